@@ -1,0 +1,10 @@
+"""diffhead: text in, an animatable FLAME head avatar out.
+
+The public entry points live here; see README.md for the command line.
+"""
+
+from .head import HeadModel, load_head_model
+
+__version__ = "0.1.0"
+
+__all__ = ["HeadModel", "load_head_model", "__version__"]

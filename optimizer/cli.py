@@ -1,0 +1,126 @@
+"""The ``diffhead`` command line (also ``python -m optimizer``).
+
+Subcommands so far:
+
+- ``make-offline-assets DIR``: the stand-in head (``DIR/head.pkl``), so everything runs
+  without the licensed FLAME model;
+- ``template HEAD --out FILE.obj``: load a head model, prepare the optimiser's template
+  (subdivided, lower neck removed, enlarged) and write it as an OBJ with UVs;
+- ``demo OUT``: the end-to-end offline run; it grows as the pipeline lands.
+
+Errors about user input go to stderr with exit code 2; nothing half-written is left behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def _cmd_make_offline_assets(args: argparse.Namespace) -> int:
+    from .head.standin import write_standin_head
+
+    out = Path(args.dir)
+    path = write_standin_head(out / "head.pkl")
+    print(f"wrote the stand-in head: {path}")
+    return 0
+
+
+def _load(args: argparse.Namespace):
+    from .head import load_head_model
+
+    return load_head_model(args.head, uv=args.uv, masks=args.masks)
+
+
+def _describe_template(head, template) -> list[str]:
+    t = template.head
+    offsets = (template.enlarge ** 2).sum(1) ** 0.5
+    return [
+        f"head model: {head.num_vertices} vertices, {len(head.faces)} faces, "
+        f"{head.num_shape} identity / {head.num_expression} expression components, joints {', '.join(head.joint_names)}",
+        f"template:   {t.num_vertices} vertices, {len(t.faces)} faces, {len(t.uv_coords)} UVs "
+        f"(lower neck removed, 4-way subdivided, eyeballs kept)",
+        f"enlarged:   offsets mean {1e3 * offsets.mean():.1f} mm, max {1e3 * offsets.max():.1f} mm; "
+        f"joint change from the lower-neck removal {template.joint_refit_error:.2g} m",
+    ]
+
+
+def _cmd_template(args: argparse.Namespace) -> int:
+    from .head import TemplateConfig, prepare_template
+    from .head.obj import write_obj
+
+    head = _load(args)
+    config = TemplateConfig(enlarge_strength=args.enlarge_strength)
+    template = prepare_template(head.arrays, config)
+    vertices = template.base_vertices if args.base else template.enlarged_vertices
+    write_obj(args.out, vertices, template.head.faces, template.head.uv_coords, template.head.uv_faces)
+    for line in _describe_template(head, template):
+        print(line)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .head import load_head_model, prepare_template
+    from .head.obj import write_obj
+    from .head.standin import write_standin_head
+
+    out = Path(args.out)
+    print("demo: offline run on the stand-in head (no FLAME download, no model weights)")
+    head_path = write_standin_head(out / "assets" / "head.pkl")
+    print(f"[1] stand-in head written to {head_path}")
+    head = load_head_model(head_path)
+    template = prepare_template(head.arrays)
+    for line in _describe_template(head, template):
+        print(f"[2] {line}")
+    obj = write_obj(out / "template.obj", template.enlarged_vertices, template.head.faces,
+                    template.head.uv_coords, template.head.uv_faces)
+    print(f"[3] enlarged template written to {obj}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    parser = argparse.ArgumentParser(prog="diffhead", description="Text in, an animatable FLAME head avatar out.")
+    parser.add_argument("--version", action="version", version=f"diffhead {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("make-offline-assets", help="write the stand-in head (and, later, tiny models) to DIR")
+    p.add_argument("dir")
+    p.set_defaults(func=_cmd_make_offline_assets)
+
+    p = sub.add_parser("template", help="prepare the optimiser's template from a head model and write it as OBJ")
+    p.add_argument("head", help="FLAME .pkl / .npz, or DIR/head.pkl from make-offline-assets")
+    p.add_argument("--uv", help="head_template.obj or FLAME_texture.npz")
+    p.add_argument("--masks", help="FLAME_masks.pkl")
+    p.add_argument("--out", required=True, help="output .obj")
+    p.add_argument("--base", action="store_true", help="write the un-enlarged base instead")
+    p.add_argument("--enlarge-strength", type=float, default=1.0)
+    p.set_defaults(func=_cmd_template)
+
+    p = sub.add_parser("demo", help="the end-to-end offline demo")
+    p.add_argument("out", nargs="?", default="demo-out")
+    p.set_defaults(func=_cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .head import HeadFileError, UnsafePickleError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (HeadFileError, UnsafePickleError, FileNotFoundError, PermissionError) as exc:
+        print(f"diffhead: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("diffhead: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

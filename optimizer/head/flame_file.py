@@ -1,0 +1,210 @@
+"""Reading FLAME-layout head model files into plain numpy arrays.
+
+Supported files (TECHNICAL_NOTES section 2):
+
+- FLAME 2020 ``generic_model.pkl``: arrays wrapped in chumpy objects, ``J_regressor`` a
+  scipy sparse matrix; read without chumpy through :mod:`optimizer.head.safe_pickle`.
+- FLAME 2023 / 2023 Open ``.pkl``: plain numpy arrays and a scipy sparse ``J_regressor``.
+- ``.npz`` with the same key names (``faces`` is accepted for ``f``), read with
+  ``allow_pickle=False``; ``J_regressor`` dense.
+
+Identity and expression components share FLAME's ``shapedirs``: with 400 columns the first
+300 are identity and the last 100 expression (FLAME 2020/2023). Other files say where the
+expression components start with an integer key ``num_shape`` (a diffhead extension, used
+by the stand-in head), or the caller passes ``num_shape``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import zipfile
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .safe_pickle import safe_load, to_array
+
+__all__ = ["HeadArrays", "HeadFileError", "read_head_file", "FLAME_JOINT_NAMES"]
+
+FLAME_JOINT_NAMES = ("root", "neck", "jaw", "left_eye", "right_eye")
+
+#: identity components in FLAME files whose shapedirs hold 400 columns
+FLAME_NUM_SHAPE = 300
+
+
+class HeadFileError(ValueError):
+    """A head model file is missing, unreadable or inconsistent; the message names it."""
+
+
+@dataclasses.dataclass
+class HeadArrays:
+    """A FLAME-layout head model as numpy arrays (float64, int64).
+
+    Shapes: ``V`` vertices, ``F`` faces, ``J`` joints, ``S`` identity and ``E`` expression
+    components, ``P = 9 (J - 1)`` pose-corrective components, ``T`` UV coordinates.
+    """
+
+    v_template: np.ndarray  # (V, 3) rest vertices, metres, Y up, face towards +Z
+    faces: np.ndarray  # (F, 3) vertex indices
+    shapedirs: np.ndarray  # (V, 3, S) identity blend shapes
+    exprdirs: np.ndarray  # (V, 3, E) expression blend shapes
+    posedirs: np.ndarray  # (V, 3, P) pose correctives, weights = (R - I) of joints 1..J-1
+    J_regressor: np.ndarray  # (J, V) joints = J_regressor @ shaped vertices
+    weights: np.ndarray  # (V, J) skinning weights
+    parents: np.ndarray  # (J,) parent joint, -1 for the root
+    joint_names: tuple[str, ...] = FLAME_JOINT_NAMES
+    uv_coords: np.ndarray | None = None  # (T, 2) in [0, 1], v up (OBJ convention)
+    uv_faces: np.ndarray | None = None  # (F, 3) indices into uv_coords, per face corner
+    regions: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # name -> (V,) bool
+    source: str = ""
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.v_template.shape[0])
+
+    def replace(self, **changes: Any) -> "HeadArrays":
+        return dataclasses.replace(self, **changes)
+
+    def validate(self) -> "HeadArrays":
+        """Check shapes, index ranges and finiteness; raise :class:`HeadFileError` naming the key."""
+        src = self.source or "head model"
+        V = self.v_template.shape[0] if self.v_template.ndim == 2 else -1
+
+        def fail(key: str, msg: str) -> None:
+            raise HeadFileError(f"{src}: '{key}' {msg}")
+
+        if self.v_template.ndim != 2 or self.v_template.shape[1] != 3 or V < 4:
+            fail("v_template", f"has shape {self.v_template.shape}, expected (V, 3)")
+        J = self.parents.shape[0]
+        expected = {
+            "shapedirs": (V, 3, None),
+            "exprdirs": (V, 3, None),
+            "posedirs": (V, 3, 9 * (J - 1)),
+            "J_regressor": (J, V),
+            "weights": (V, J),
+        }
+        for key, shape in expected.items():
+            arr = getattr(self, key)
+            if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+                want = tuple("K" if s is None else s for s in shape)
+                fail("shapedirs" if key == "exprdirs" else key,
+                     f"has shape {arr.shape}, expected {want}".replace("'", ""))
+        for key in ("v_template", "shapedirs", "exprdirs", "posedirs", "J_regressor", "weights"):
+            arr = getattr(self, key)
+            if not np.isfinite(arr).all():
+                fail(key, f"contains {int((~np.isfinite(arr)).sum())} NaN/Inf values")
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3 or len(self.faces) == 0:
+            fail("f", f"has shape {self.faces.shape}, expected (F, 3)")
+        if self.faces.min() < 0 or self.faces.max() >= V:
+            fail("f", f"indexes vertex {int(self.faces.max())} but there are {V} vertices")
+        if self.parents[0] != -1 or any(not (0 <= p < j) for j, p in enumerate(self.parents[1:], 1)):
+            fail("kintree_table", f"parents {self.parents.tolist()} are not a tree rooted at joint 0")
+        if len(self.joint_names) != J:
+            fail("joint_names", f"has {len(self.joint_names)} names for {J} joints")
+        sums = self.weights.sum(1)
+        if np.abs(sums - 1.0).max() > 1e-3:
+            bad = int(np.abs(sums - 1.0).argmax())
+            fail("weights", f"rows must sum to 1 (vertex {bad} sums to {sums[bad]:.4f})")
+        if (self.uv_coords is None) != (self.uv_faces is None):
+            fail("vt/ft", "must be given together")
+        if self.uv_faces is not None:
+            if self.uv_faces.shape != self.faces.shape:
+                fail("ft", f"has shape {self.uv_faces.shape}, expected {self.faces.shape}")
+            if self.uv_faces.min() < 0 or self.uv_faces.max() >= len(self.uv_coords):
+                fail("ft", f"indexes UV {int(self.uv_faces.max())} of {len(self.uv_coords)}")
+            if self.uv_coords.ndim != 2 or self.uv_coords.shape[1] != 2 or not np.isfinite(self.uv_coords).all():
+                fail("vt", f"must be a finite (T, 2) array, got shape {self.uv_coords.shape}")
+        for name, mask in self.regions.items():
+            if mask.shape != (V,) or mask.dtype != bool:
+                fail(f"regions[{name}]", f"must be a ({V},) boolean mask")
+        return self
+
+
+def _parents_from_kintree(kintree: np.ndarray, src: str) -> np.ndarray:
+    kintree = np.asarray(kintree)
+    if kintree.ndim != 2 or kintree.shape[0] != 2:
+        raise HeadFileError(f"{src}: 'kintree_table' has shape {kintree.shape}, expected (2, J)")
+    parents = kintree[0].astype(np.int64)
+    # FLAME stores the root's parent as uint32 max (4294967295)
+    parents[0] = -1
+    parents[parents >= 2**31] = -1
+    return parents
+
+
+def _float_array(d: Mapping[str, Any], key: str, src: str) -> np.ndarray:
+    try:
+        arr = np.asarray(to_array(d[key]), dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise HeadFileError(f"{src}: '{key}' is not a numeric array ({exc})") from None
+    return arr
+
+
+def arrays_from_mapping(d: Mapping[str, Any], src: str, num_shape: int | None = None) -> HeadArrays:
+    """Build and validate :class:`HeadArrays` from a FLAME-layout key -> array mapping."""
+    faces_key = "faces" if "f" not in d and "faces" in d else "f"
+    for key in ("v_template", faces_key, "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table"):
+        if key not in d:
+            raise HeadFileError(f"{src}: missing key '{key}' (found: {sorted(d)})")
+    v_template = _float_array(d, "v_template", src)
+    faces = np.asarray(to_array(d[faces_key]))
+    if not np.issubdtype(faces.dtype, np.integer):
+        raise HeadFileError(f"{src}: '{faces_key}' has dtype {faces.dtype}, expected integers")
+    dirs = _float_array(d, "shapedirs", src)
+    if dirs.ndim != 3:
+        raise HeadFileError(f"{src}: 'shapedirs' has shape {dirs.shape}, expected (V, 3, K)")
+    K = dirs.shape[2]
+    if num_shape is None and "num_shape" in d:
+        num_shape = int(np.asarray(d["num_shape"]))
+    if num_shape is None:
+        if K == 400 or "supr_expression_metadata" in d:
+            num_shape = K - 100
+        else:
+            raise HeadFileError(
+                f"{src}: 'shapedirs' has {K} components; cannot tell identity from expression "
+                "(FLAME files have 400 = 300 + 100). Pass num_shape or add a 'num_shape' key."
+            )
+    if not 0 <= num_shape <= K:
+        raise HeadFileError(f"{src}: num_shape={num_shape} outside 0..{K}")
+    parents = _parents_from_kintree(to_array(d["kintree_table"]), src)
+    arrays = HeadArrays(
+        v_template=v_template,
+        faces=faces.astype(np.int64),
+        shapedirs=dirs[:, :, :num_shape],
+        exprdirs=dirs[:, :, num_shape:],
+        posedirs=_float_array(d, "posedirs", src),
+        J_regressor=_float_array(d, "J_regressor", src),
+        weights=_float_array(d, "weights", src),
+        parents=parents,
+        source=src,
+    )
+    if "vt" in d and "ft" in d:
+        arrays.uv_coords = _float_array(d, "vt", src)
+        arrays.uv_faces = np.asarray(to_array(d["ft"])).astype(np.int64)
+    return arrays.validate()
+
+
+def read_head_file(path: str | os.PathLike, num_shape: int | None = None) -> HeadArrays:
+    """Read a FLAME ``.pkl`` (2020, 2023, 2023 Open) or FLAME-layout ``.npz``."""
+    path = Path(path)
+    src = str(path)
+    if not path.is_file():
+        raise HeadFileError(
+            f"{src}: no such file. Download FLAME from https://flame.is.tue.mpg.de "
+            "(FLAME 2023 Open is CC BY 4.0) or run `diffhead make-offline-assets DIR` for the stand-in head."
+        )
+    if path.suffix == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                d = {k: z[k] for k in z.files}
+        except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+            raise HeadFileError(f"{src}: not a readable .npz file ({exc})") from None
+    else:
+        try:
+            d = safe_load(path, what="FLAME model")
+        except ValueError as exc:  # UnsafePickleError is not a ValueError: it propagates as is
+            raise HeadFileError(str(exc)) from None
+        if not isinstance(d, dict):
+            raise HeadFileError(f"{src}: expected a dict of arrays, found {type(d).__name__}")
+    return arrays_from_mapping(d, src, num_shape=num_shape)

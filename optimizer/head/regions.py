@@ -1,0 +1,119 @@
+"""Vertex regions of the head: from ``FLAME_masks.pkl`` or derived from the geometry.
+
+The optimiser needs six regions: ``scalp``, ``face``, ``forehead`` (weights of the prior
+Laplacian term), ``neck``, ``eyeballs`` and ``lower_neck`` (left out of subdivision, the
+lower neck also removed). ``FLAME_masks.pkl`` is a separate non-commercial download, so
+without it the regions are derived from the mesh alone:
+
+- ``left_eyeball`` / ``right_eyeball`` / ``eyeballs``: the connected components other than
+  the largest (FLAME's eyeballs are separate closed meshes); left = +x, the subject's left.
+- ``lower_neck``: the vertices of the head's open boundary (the cut at the bottom of the
+  neck) and their first ring of neighbours; the faces touching them are the lower-neck
+  faces. On the real FLAME topology these are 244 of 7,800 head faces, close to the Neural
+  Head Avatars template (see ``template.py``).
+- the others from positions in an eye-anchored frame: origin between the eyeball centres,
+  unit = their distance ``d`` (63 mm on FLAME). With ``(x, y, z)`` in units of ``d``:
+  ``face``: ``-1.75 < y < 0.45``, ``|x| < 1.05``, ``z > -0.45``, and, away from the
+  middle (``|x| > 0.6``, where the inner lips are), a normal facing forwards (``n_z > 0.2``);
+  ``forehead``: ``0.45 <= y < 1.5``, ``|x| < 1.0``, ``z > -0.7``, ``n_z > 0.2``;
+  ``scalp``: above ``y = 0.45`` or behind ``z = -1.3`` (above ``y = -0.6``), and not forehead;
+  ``neck``: below ``y = -1.6`` and not face (the lower neck included).
+  The thresholds were set on the real FLAME 2023 mesh and are checked there by the tests
+  against the RingNet facial landmarks.
+When a mesh has no eyeball components, the frame is estimated from the bounding box with
+FLAME's proportions.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .mesh import boundary_vertices, connected_components, grow_rings, vertex_normals
+from .safe_pickle import safe_load, to_array
+
+__all__ = ["REGION_NAMES", "derive_regions", "read_masks_file", "eye_frame"]
+
+REGION_NAMES = ("scalp", "face", "forehead", "neck", "eyeballs", "lower_neck")
+
+
+def _eyeball_components(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    labels = connected_components(faces, len(vertices))
+    if labels.max() < 2:
+        return None
+    # the two largest components after the head
+    a, b = labels == 1, labels == 2
+    if vertices[a, 0].mean() < vertices[b, 0].mean():
+        a, b = b, a
+    return a, b  # left (+x), right
+
+
+def eye_frame(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, float]:
+    """Origin (between the eyeball centres) and unit (their distance) of the region frame."""
+    eyes = _eyeball_components(vertices, faces)
+    if eyes is not None:
+        left, right = (vertices[m].mean(0) for m in eyes)
+        return 0.5 * (left + right), float(np.linalg.norm(left - right))
+    lo, hi = vertices.min(0), vertices.max(0)
+    width = hi[0] - lo[0]
+    # FLAME proportions: eyes at 66 % of the height, 0.29 widths apart, 0.23 widths behind the front
+    origin = np.array([0.5 * (lo[0] + hi[0]), lo[1] + 0.66 * (hi[1] - lo[1]), hi[2] - 0.23 * width])
+    return origin, float(0.29 * width)
+
+
+def derive_regions(vertices: np.ndarray, faces: np.ndarray) -> dict[str, np.ndarray]:
+    """``name -> (V,) bool`` masks for the regions described in the module docstring."""
+    V = len(vertices)
+    regions: dict[str, np.ndarray] = {}
+    eyes = _eyeball_components(vertices, faces)
+    if eyes is not None:
+        regions["left_eyeball"], regions["right_eyeball"] = eyes
+        regions["eyeballs"] = eyes[0] | eyes[1]
+    else:
+        regions["eyeballs"] = np.zeros(V, dtype=bool)
+    head = ~regions["eyeballs"]
+    head_faces = faces[head[faces].all(axis=1)]
+    open_edge = boundary_vertices(head_faces, V)
+    # the boundary and its first ring; faces touching these vertices form the lower neck
+    regions["lower_neck"] = grow_rings(open_edge, head_faces, 1) & head
+
+    origin, unit = eye_frame(vertices, faces)
+    x, y, z = ((vertices - origin) / unit).T
+    nz = vertex_normals(vertices, faces)[:, 2]
+    # the normal test keeps ears and the sides of the head out; not in the middle, where the
+    # inner lips face up and down
+    face = head & (y > -1.75) & (y < 0.45) & (np.abs(x) < 1.05) & (z > -0.45) & ((nz > 0.2) | (np.abs(x) < 0.6))
+    forehead = head & (y >= 0.45) & (y < 1.5) & (np.abs(x) < 1.0) & (z > -0.7) & (nz > 0.2)
+    scalp = head & ((y >= 0.45) | ((z < -1.3) & (y > -0.6))) & ~forehead & ~face
+    neck = head & (y < -1.6) & ~face
+    regions.update(face=face, forehead=forehead, scalp=scalp, neck=neck | regions["lower_neck"])
+    return regions
+
+
+def read_masks_file(path: str | os.PathLike, num_vertices: int) -> dict[str, np.ndarray]:
+    """Read ``FLAME_masks.pkl`` (region name -> vertex indices) as ``name -> (V,) bool``.
+
+    Adds ``eyeballs`` as the union of ``left_eyeball`` and ``right_eyeball`` when present.
+    """
+    from .flame_file import HeadFileError
+
+    data = safe_load(path, what="FLAME masks")
+    if not isinstance(data, dict) or not data:
+        raise HeadFileError(f"{path}: expected a dict of region name -> vertex indices")
+    regions = {}
+    for name, idx in data.items():
+        idx = np.asarray(to_array(idx))
+        if idx.dtype == bool and idx.shape == (num_vertices,):
+            mask = idx
+        else:
+            idx = idx.astype(np.int64).ravel()
+            if idx.size and (idx.min() < 0 or idx.max() >= num_vertices):
+                raise HeadFileError(f"{path}: region '{name}' indexes vertex {idx.max()}, "
+                                    f"but the model has {num_vertices} vertices")
+            mask = np.zeros(num_vertices, dtype=bool)
+            mask[idx] = True
+        regions[str(name)] = mask
+    if "left_eyeball" in regions and "right_eyeball" in regions:
+        regions["eyeballs"] = regions["left_eyeball"] | regions["right_eyeball"]
+    return regions

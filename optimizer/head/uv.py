@@ -1,0 +1,113 @@
+"""UV coordinates for the head: the user's FLAME UV file, or an xatlas atlas.
+
+UVs are per face corner (``uv_faces`` index ``uv_coords``), so seams keep two UVs for one
+vertex. Convention: OBJ's, ``u`` right and ``v`` up in ``[0, 1]``.
+
+Sources, in order of preference:
+
+1. ``head_template.obj`` (``vt`` lines and ``f v/vt ...`` faces) or ``FLAME_texture.npz``
+   (``vt``, ``ft``), from the FLAME download page;
+2. ``vt`` / ``ft`` stored in the model file (the stand-in head has them);
+3. an atlas built by xatlas (FLAME 2023 Open ships no UVs). Building it takes about a second
+   for FLAME; the result is cached as ``diffhead_uv_atlas_<hash>.npz`` beside the model (or in
+   ``~/.cache/diffhead`` when that folder is read-only), keyed by a hash of the mesh, so every
+   later run, and the Blender import of a bundle made from it, sees the same UVs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from ..atomic import atomic_write
+from .obj import ObjError, read_obj
+
+__all__ = ["read_uv_file", "uv_atlas", "build_uv_atlas"]
+
+
+def _uv_error(msg: str) -> Exception:
+    from .flame_file import HeadFileError
+
+    return HeadFileError(msg)
+
+
+def read_uv_file(path: str | os.PathLike, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-corner UVs ``(vt, ft)`` from ``head_template.obj`` or ``FLAME_texture.npz``,
+    checked against the model's ``faces`` ``(F, 3)``."""
+    path = Path(path)
+    if not path.is_file():
+        raise _uv_error(f"{path}: no such UV file (expected head_template.obj or FLAME_texture.npz)")
+    if path.suffix.lower() == ".obj":
+        try:
+            _, obj_faces, vt, ft = read_obj(path)
+        except ObjError as exc:
+            raise _uv_error(str(exc)) from None
+        if len(vt) == 0:
+            raise _uv_error(f"{path}: no 'vt' coordinates or no 'f v/vt' faces")
+        if obj_faces.shape != faces.shape or not np.array_equal(obj_faces, faces):
+            raise _uv_error(f"{path}: its faces differ from the model's ({len(obj_faces)} vs {len(faces)} faces): "
+                            "the UV file must come with the same FLAME topology")
+    else:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if "vt" not in z.files or "ft" not in z.files:
+                    raise _uv_error(f"{path}: missing 'vt'/'ft' (found: {sorted(z.files)})")
+                vt, ft = z["vt"].astype(np.float64), z["ft"].astype(np.int64)
+        except (ValueError, OSError, zipfile.BadZipFile) as exc:
+            raise _uv_error(f"{path}: not a readable .npz file ({exc})") from None
+        if ft.shape != faces.shape:
+            raise _uv_error(f"{path}: 'ft' has shape {ft.shape}, the model has {faces.shape[0]} faces")
+    if vt.ndim != 2 or vt.shape[1] < 2:
+        raise _uv_error(f"{path}: 'vt' has shape {vt.shape}, expected (T, 2)")
+    vt = vt[:, :2]
+    if ft.min() < 0 or ft.max() >= len(vt) or not np.isfinite(vt).all():
+        raise _uv_error(f"{path}: UV faces index outside the {len(vt)} UV coordinates, or UVs not finite")
+    return vt, ft
+
+
+def build_uv_atlas(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An xatlas atlas: ``(vt (T, 2), ft (F, 3))`` in the order of ``faces``."""
+    import xatlas
+
+    vmapping, indices, uvs = xatlas.parametrize(
+        np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.uint32)
+    )
+    if not np.array_equal(vmapping[indices], faces):
+        raise RuntimeError("xatlas changed the face order; cannot map its UVs back")
+    return uvs.astype(np.float64), indices.astype(np.int64)
+
+
+def _mesh_key(vertices: np.ndarray, faces: np.ndarray) -> str:
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(faces, np.int64).tobytes())
+    h.update(np.round(np.asarray(vertices, np.float64), 6).tobytes())
+    return h.hexdigest()[:16]
+
+
+def uv_atlas(vertices: np.ndarray, faces: np.ndarray, cache_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """The cached xatlas atlas of this mesh; built and cached on first use."""
+    name = f"diffhead_uv_atlas_{_mesh_key(vertices, faces)}.npz"
+    candidates = [Path(cache_dir), Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "diffhead"]
+    for folder in candidates:
+        cached = folder / name
+        if cached.is_file():
+            try:
+                with np.load(cached, allow_pickle=False) as z:
+                    vt, ft = z["vt"], z["ft"]
+                if ft.shape == faces.shape and ft.max() < len(vt):
+                    return vt, ft
+            except (ValueError, OSError, KeyError, zipfile.BadZipFile):
+                pass  # a damaged cache entry is rebuilt below
+    vt, ft = build_uv_atlas(vertices, faces)
+    for folder in candidates:
+        try:
+            with atomic_write(folder / name) as fh:
+                np.savez(fh, vt=vt, ft=ft)
+            break
+        except OSError:
+            continue
+    return vt, ft

@@ -1,0 +1,91 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+FLAME_PARTIAL = SHARED / "data" / "flame2023-open-partial" / "flame2023_open_partial.npz"
+RINGNET_STATIC = SHARED / "data" / "ringnet-landmarks" / "flame_static_embedding.pkl"
+
+
+@pytest.fixture(scope="session")
+def standin_path(tmp_path_factory) -> Path:
+    from optimizer.head.standin import write_standin_head
+
+    return write_standin_head(tmp_path_factory.mktemp("assets") / "head.pkl")
+
+
+@pytest.fixture(scope="session")
+def standin(standin_path):
+    from optimizer import load_head_model
+
+    return load_head_model(standin_path)
+
+
+def _require(path: Path) -> Path:
+    if not path.is_file():
+        pytest.skip(f"reference data not available: {path} (../shared is absent in a user's clone)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def flame_partial() -> dict:
+    """The real FLAME 2023 Open topology and mean shape (partial extract in ../shared)."""
+    with np.load(_require(FLAME_PARTIAL)) as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.fixture(scope="session")
+def ringnet_static() -> dict:
+    import pickle
+
+    with open(_require(RINGNET_STATIC), "rb") as fh:
+        return pickle.load(fh, encoding="latin1")
+
+
+@pytest.fixture(scope="session")
+def flame_partial_arrays(flame_partial):
+    """The real FLAME mesh as HeadArrays, with the parts the extract lacks filled in
+    synthetically: 10 smooth expression components, pose correctives, a joint regressor
+    (the root partly on lower-neck vertices, as a FLAME regressor may be) and skinning."""
+    from optimizer.head.flame_file import FLAME_JOINT_NAMES, HeadArrays
+    from optimizer.head.regions import derive_regions
+
+    rng = np.random.default_rng(0)
+    v = flame_partial["v_template"].astype(np.float64)
+    f = flame_partial["faces"].astype(np.int64)
+    V = len(v)
+    regions = derive_regions(v, f)
+    left, right = regions["left_eyeball"], regions["right_eyeball"]
+    head = ~regions["eyeballs"]
+    J_regressor = np.zeros((5, V))
+    lower = np.flatnonzero(regions["lower_neck"])
+    neck_ring = np.flatnonzero(head & (np.abs(v[:, 1] + 0.09) < 0.004))
+    jaw = np.flatnonzero(head & (np.linalg.norm(v - [0.0, -0.03, -0.01], axis=1) < 0.03))
+    for j, idx in enumerate([np.concatenate([lower, neck_ring]), neck_ring, jaw, np.flatnonzero(left), np.flatnonzero(right)]):
+        J_regressor[j, idx] = 1.0 / len(idx)
+    weights = np.zeros((V, 5))
+    weights[left, 3] = weights[right, 4] = 1.0
+    w_root = np.clip((-0.1 - v[:, 1]) / 0.05, 0, 1) * head
+    w_jaw = np.clip((-0.04 - v[:, 1]) / 0.02, 0, 1) * (v[:, 2] > 0.0) * head * (1 - w_root)
+    weights[:, 0], weights[:, 2] = w_root, w_jaw
+    weights[:, 1] = head * (1 - w_root - w_jaw)
+    freq = rng.normal(size=(46, 3)) * 20
+    fields = np.sin(v @ freq.T + rng.uniform(0, 6.3, size=46))  # (V, 46) smooth scalar fields
+    directions = rng.normal(size=(46, 3))
+    dirs = fields[:, None, :] * directions.T[None] * 1e-3  # (V, 3, 46)
+    return HeadArrays(
+        v_template=v,
+        faces=f,
+        shapedirs=flame_partial["shapedirs"].astype(np.float64)[:, :, :10],
+        exprdirs=dirs[:, :, :10],
+        posedirs=dirs[:, :, 10:46] * 3,
+        J_regressor=J_regressor,
+        weights=weights,
+        parents=np.array([-1, 0, 1, 1, 1]),
+        joint_names=FLAME_JOINT_NAMES,
+        regions=regions,
+        source=str(FLAME_PARTIAL),
+    ).validate()

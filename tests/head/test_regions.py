@@ -1,0 +1,70 @@
+import pickle
+
+import numpy as np
+import pytest
+
+from optimizer.head import HeadFileError
+from optimizer.head.regions import REGION_NAMES, derive_regions, read_masks_file
+
+
+def _landmarks(flame_partial, ringnet_static):
+    v = flame_partial["v_template"].astype(float)
+    f = flame_partial["faces"]
+    tri = f[ringnet_static["lmk_face_idx"].astype(int)]
+    points = (v[tri] * ringnet_static["lmk_b_coords"][:, :, None]).sum(1)
+    return v, f, tri, points
+
+
+def test_derived_regions_on_the_real_mesh(flame_partial, ringnet_static):
+    v, f, tri, points = _landmarks(flame_partial, ringnet_static)
+    r = derive_regions(v, f)
+    assert set(REGION_NAMES) <= set(r)
+    # FLAME's eyeballs: two closed components of 546 vertices, left eye at +x
+    assert r["left_eyeball"].sum() == r["right_eyeball"].sum() == 546
+    assert v[r["left_eyeball"], 0].mean() > 0 > v[r["right_eyeball"], 0].mean()
+    head = ~r["eyeballs"]
+    # all 51 RingNet facial landmarks (brows, nose, eyes, mouth) lie on the face region
+    on_face = r["face"][tri].mean(1)
+    assert (on_face >= 2 / 3).all(), np.flatnonzero(on_face < 2 / 3)
+    # the forehead lies above the brows and in front; the scalp holds the crown and the back
+    brow_top = points[:10, 1].max()
+    assert r["forehead"].sum() > 100 and (v[r["forehead"], 1] > brow_top).all()
+    assert r["scalp"][np.argmax(np.where(head, v[:, 1], -np.inf))]
+    assert r["scalp"][np.argmin(np.where(head, v[:, 2], np.inf))]
+    # the neck holds the lowest vertices; the lower neck is the band at the cut
+    assert r["neck"][np.argmin(np.where(head, v[:, 1], np.inf))]
+    lower_faces = r["lower_neck"][f].any(1)
+    assert lower_faces.sum() == 244
+    assert not (r["face"] & r["forehead"]).any() and not (r["face"] & r["scalp"]).any()
+    assert not (r["eyeballs"] & (r["face"] | r["scalp"] | r["neck"])).any()
+
+
+def test_derived_regions_on_the_standin(standin):
+    for name in REGION_NAMES:
+        assert standin.regions[name].any(), name
+    assert standin.regions["eyeballs"].sum() == 2 * standin.regions["left_eyeball"].sum()
+
+
+def test_masks_file(tmp_path, standin):
+    V = standin.num_vertices
+    masks = {"face": np.arange(10, 200), "scalp": np.arange(300, 400),
+             "left_eyeball": np.arange(V - 20, V - 10), "right_eyeball": np.arange(V - 10, V)}
+    path = tmp_path / "FLAME_masks.pkl"
+    path.write_bytes(pickle.dumps(masks, protocol=2))
+    r = read_masks_file(path, V)
+    assert r["face"].sum() == 190 and r["eyeballs"].sum() == 20
+    masks["face"] = np.array([V + 5])
+    path.write_bytes(pickle.dumps(masks, protocol=2))
+    with pytest.raises(HeadFileError, match="'face' indexes vertex"):
+        read_masks_file(path, V)
+
+
+def test_load_with_masks_prefers_the_file(tmp_path, standin_path, standin):
+    from optimizer import load_head_model
+
+    face = np.flatnonzero(standin.regions["face"])[:50]
+    path = tmp_path / "FLAME_masks.pkl"
+    path.write_bytes(pickle.dumps({"face": face}))
+    head = load_head_model(standin_path, masks=path)
+    assert np.array_equal(np.flatnonzero(head.regions["face"]), face)
+    assert np.array_equal(head.regions["scalp"], standin.regions["scalp"])  # derived ones fill in
