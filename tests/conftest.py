@@ -52,6 +52,7 @@ def flame_partial_arrays(flame_partial):
     (the root partly on lower-neck vertices, as a FLAME regressor may be) and skinning."""
     from optimizer.head.flame_file import FLAME_JOINT_NAMES, HeadArrays
     from optimizer.head.regions import derive_regions
+    from optimizer.head.uv import build_uv_atlas
 
     rng = np.random.default_rng(0)
     v = flame_partial["v_template"].astype(np.float64)
@@ -62,8 +63,12 @@ def flame_partial_arrays(flame_partial):
     head = ~regions["eyeballs"]
     J_regressor = np.zeros((5, V))
     lower = np.flatnonzero(regions["lower_neck"])
-    neck_ring = np.flatnonzero(head & (np.abs(v[:, 1] + 0.09) < 0.004))
-    jaw = np.flatnonzero(head & (np.linalg.norm(v - [0.0, -0.03, -0.01], axis=1) < 0.03))
+    def nearest(point, k=20):
+        d = np.where(head, np.linalg.norm(v - point, axis=1), np.inf)
+        return np.argsort(d)[:k]
+
+    neck_ring = nearest([0.0, -0.09, -0.03], 40)
+    jaw = nearest([0.0, -0.03, -0.01])
     for j, idx in enumerate([np.concatenate([lower, neck_ring]), neck_ring, jaw, np.flatnonzero(left), np.flatnonzero(right)]):
         J_regressor[j, idx] = 1.0 / len(idx)
     weights = np.zeros((V, 5))
@@ -76,6 +81,7 @@ def flame_partial_arrays(flame_partial):
     fields = np.sin(v @ freq.T + rng.uniform(0, 6.3, size=46))  # (V, 46) smooth scalar fields
     directions = rng.normal(size=(46, 3))
     dirs = fields[:, None, :] * directions.T[None] * 1e-3  # (V, 3, 46)
+    uv_coords, uv_faces = build_uv_atlas(v, f)
     return HeadArrays(
         v_template=v,
         faces=f,
@@ -86,6 +92,8 @@ def flame_partial_arrays(flame_partial):
         weights=weights,
         parents=np.array([-1, 0, 1, 1, 1]),
         joint_names=FLAME_JOINT_NAMES,
+        uv_coords=uv_coords,
+        uv_faces=uv_faces,
         regions=regions,
         source=str(FLAME_PARTIAL),
     ).validate()

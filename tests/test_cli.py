@@ -1,0 +1,35 @@
+import subprocess
+import sys
+
+import numpy as np
+
+from optimizer.cli import main
+from optimizer.head.obj import read_obj
+
+
+def test_make_offline_assets_and_template(tmp_path, capsys):
+    assert main(["make-offline-assets", str(tmp_path / "assets")]) == 0
+    head = tmp_path / "assets" / "head.pkl"
+    assert head.is_file()
+    out = tmp_path / "template.obj"
+    assert main(["template", str(head), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "template:" in text and "wrote" in text
+    v, f, vt, ft = read_obj(out)
+    assert len(f) == len(ft) > 30_000 and np.isfinite(v).all()
+
+
+def test_bad_input_exits_2_with_the_file_named(tmp_path, capsys):
+    bad = tmp_path / "broken.pkl"
+    bad.write_bytes(b"\x80\x04not a pickle")
+    assert main(["template", str(bad), "--out", str(tmp_path / "t.obj")]) == 2
+    err = capsys.readouterr().err
+    assert "broken.pkl" in err and err.startswith("diffhead: error:")
+    assert not (tmp_path / "t.obj").exists()
+
+
+def test_python_dash_m_and_demo(tmp_path):
+    result = subprocess.run([sys.executable, "-m", "optimizer", "demo", str(tmp_path / "demo")],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "demo" / "template.obj").is_file()
