@@ -1,0 +1,181 @@
+"""Hard rasterisation in pure PyTorch (CPU and CUDA), vectorised over (face, pixel) pairs.
+
+Every face is projected, its screen bounding box enumerated as candidate pixels, and each
+candidate tested with edge functions; a z-buffer keeps the nearest face per pixel with one
+``scatter_reduce(amin)`` over a packed ``(depth bits, face id)`` key, so ties break towards
+the lower face id and the result does not depend on the order of work. Candidates are
+processed in chunks of at most ``max_candidates`` pairs so that memory stays bounded
+(a 512 x 512 render of a 32k-face head needs a few hundred MB).
+
+Only the winners' barycentrics are recomputed with autograd: they are differentiable with
+respect to the vertices (as PyTorch3D's), while face ids and the z-test are not.
+Faces with a vertex closer than ``znear`` are culled (no clipping); there is no back-face
+culling.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Iterator
+
+import torch
+from torch import Tensor
+
+from .camera import Camera
+
+__all__ = ["Fragments", "rasterize", "project", "face_candidates"]
+
+#: default bound on (face, pixel) pairs processed at once
+MAX_CANDIDATES = 1 << 22
+
+
+@dataclasses.dataclass
+class Fragments:
+    """Per-pixel rasterisation results for ``B`` images of ``H x W`` pixels."""
+
+    face_id: Tensor  # (B, H, W) long, -1 where no face covers the pixel centre
+    barycentric: Tensor  # (B, H, W, 3) perspective-correct, zero on background
+    depth: Tensor  # (B, H, W) eye-space depth (distance along the view axis), -1 on background
+
+    @property
+    def mask(self) -> Tensor:
+        """``(B, H, W)`` bool: covered pixels."""
+        return self.face_id >= 0
+
+
+def project(vertices: Tensor, camera: Camera, height: int, width: int) -> tuple[Tensor, Tensor]:
+    """Screen positions and depths of vertices.
+
+    Args:
+        vertices: ``(B, V, 3)`` world positions (``(V, 3)`` or ``B = 1`` broadcast to the cameras).
+
+    Returns:
+        ``screen (B, V, 2)`` as continuous (column, row) pixel coordinates, pixel centres at
+        integers, and ``w (B, V)`` the eye-space depth (clip w).
+    """
+    if vertices.dim() == 2:
+        vertices = vertices[None]
+    B = max(vertices.shape[0], camera.batch_size)
+    vertices = vertices.expand(B, -1, -1)
+    M = camera.full_matrix.to(vertices.dtype).expand(B, 4, 4)
+    clip = vertices @ M[:, :3, :3].transpose(1, 2) + M[:, None, :3, 3]
+    w = vertices @ M[:, 3, :3, None] + M[:, None, 3, 3:]
+    w = w[..., 0]
+    ndc = clip[..., :2] / w[..., None]
+    col = (ndc[..., 0] + 1) * (width / 2) - 0.5
+    row = (1 - ndc[..., 1]) * (height / 2) - 0.5
+    return torch.stack([col, row], -1), w
+
+
+def face_candidates(
+    corners: Tensor, valid: Tensor, height: int, width: int, pad: float = 0.0,
+    max_candidates: int = MAX_CANDIDATES,
+) -> Iterator[tuple[Tensor, Tensor, Tensor]]:
+    """Enumerate the pixels in each face's (padded) screen bounding box, in chunks.
+
+    Args:
+        corners: ``(N, 3, 2)`` screen (column, row) corners of ``N`` faces.
+        valid: ``(N,)`` bool, faces to consider.
+        pad: pixels added on every side of the bounding box.
+
+    Yields:
+        ``(face, row, col)`` long tensors of equal length: candidate pairs.
+    """
+    lo = corners.amin(1) - pad
+    hi = corners.amax(1) + pad
+    c0 = torch.ceil(lo[:, 0]).clamp(0, width - 1).long()
+    c1 = torch.floor(hi[:, 0]).clamp(-1, width - 1).long()
+    r0 = torch.ceil(lo[:, 1]).clamp(0, height - 1).long()
+    r1 = torch.floor(hi[:, 1]).clamp(-1, height - 1).long()
+    inside = valid & (hi[:, 0] >= 0) & (lo[:, 0] <= width - 1) & (hi[:, 1] >= 0) & (lo[:, 1] <= height - 1)
+    box_w = (c1 - c0 + 1).clamp(min=0)
+    box_h = (r1 - r0 + 1).clamp(min=0)
+    counts = torch.where(inside, box_w * box_h, torch.zeros_like(box_w))
+    faces = torch.nonzero(counts > 0)[:, 0]
+    if len(faces) == 0:
+        return
+    counts = counts[faces]
+    ends = torch.cumsum(counts, 0)
+    start = 0
+    while start < len(faces):
+        # the longest run of faces whose candidates fit the budget (at least one face)
+        done = int(ends[start - 1]) if start else 0
+        stop = max(start + 1, int(torch.searchsorted(ends, done + max_candidates, right=True)))
+        f = faces[start:stop]
+        n = counts[start:stop]
+        face = torch.repeat_interleave(f, n)
+        offsets = torch.cumsum(n, 0) - n
+        local = torch.arange(int(n.sum()), device=corners.device) - torch.repeat_interleave(offsets, n)
+        w = box_w[face]
+        yield face, r0[face] + local // w, c0[face] + local % w
+        start = stop
+
+
+def _edge(a: Tensor, b: Tensor, p: Tensor) -> Tensor:
+    # twice the signed area of (a, b, p); positive when p is left of a->b in (col, row) space
+    return (b[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (p[..., 0] - a[..., 0])
+
+
+def screen_barycentric(corners: Tensor, point: Tensor) -> tuple[Tensor, Tensor]:
+    """Screen-space barycentrics ``(N, 3)`` of points ``(N, 2)`` in triangles ``(N, 3, 2)``,
+    and the doubled signed areas ``(N,)``."""
+    a, b, c = corners.unbind(1)
+    area = _edge(a, b, c)
+    safe = torch.where(area == 0, torch.ones_like(area), area)
+    bary = torch.stack([_edge(b, c, point), _edge(c, a, point), _edge(a, b, point)], -1) / safe[:, None]
+    return bary, area
+
+
+def perspective_correct(bary: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+    """Perspective-correct barycentrics ``(N, 3)`` and depth ``(N,)`` from screen ones and the
+    corners' eye depths ``w (N, 3)``: ``b_i' = (b_i / w_i) / sum_j (b_j / w_j)``."""
+    q = bary / w
+    s = q.sum(-1, keepdim=True)
+    return q / s, 1.0 / s[..., 0]
+
+
+def rasterize(
+    vertices: Tensor, faces: Tensor, camera: Camera, image_size: tuple[int, int] | int,
+    max_candidates: int = MAX_CANDIDATES,
+) -> Fragments:
+    """Rasterise ``(B, V, 3)`` vertices with ``(F, 3)`` faces for ``B`` cameras.
+
+    Pixel centres are tested (see ``camera.py`` for their NDC positions); a pixel exactly on
+    a shared edge goes to the nearer face, then the lower face id.
+    """
+    H, W = (image_size, image_size) if isinstance(image_size, int) else image_size
+    screen, w = project(vertices, camera, H, W)
+    B, F = screen.shape[0], faces.shape[0]
+    faces = faces.to(screen.device)
+    with torch.no_grad():
+        corners = screen.detach()[:, faces].reshape(B * F, 3, 2)
+        corner_w = w.detach()[:, faces].reshape(B * F, 3)
+        valid = (corner_w > camera.znear).all(1)
+        zbuf = torch.full((B * H * W,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=screen.device)
+        for face, row, col in face_candidates(corners, valid, H, W, max_candidates=max_candidates):
+            point = torch.stack([col, row], -1).to(corners.dtype)
+            bary, area = screen_barycentric(corners[face], point)
+            hit = (bary >= 0).all(-1) & (area != 0)
+            face, row, col, bary = face[hit], row[hit], col[hit], bary[hit]
+            _, depth = perspective_correct(bary, corner_w[face])
+            pixel = (face // F) * (H * W) + row * W + col
+            # positive float32 bit patterns sort like the floats: pack (depth, face) in one int64
+            key = (depth.float().view(torch.int32).long() << 32) | (face % F)
+            zbuf.scatter_reduce_(0, pixel, key, reduce="amin")
+        covered = zbuf != torch.iinfo(torch.int64).max
+        face_id = torch.where(covered, zbuf & 0xFFFFFFFF, torch.full_like(zbuf, -1))
+
+    # barycentrics of the winners, differentiable with respect to the vertices
+    pix = torch.nonzero(covered)[:, 0]
+    b = pix // (H * W)
+    row = (pix % (H * W)) // W
+    col = pix % W
+    f = face_id[pix]
+    win_corners = screen[b[:, None], faces[f]]  # (N, 3, 2)
+    win_w = w[b[:, None], faces[f]]  # (N, 3)
+    point = torch.stack([col, row], -1).to(screen.dtype)
+    bary, _ = screen_barycentric(win_corners, point)
+    bary, depth = perspective_correct(bary, win_w)
+    bary_img = screen.new_zeros(B * H * W, 3).index_put((pix,), bary)
+    depth_img = screen.new_full((B * H * W,), -1.0).index_put((pix,), depth)
+    return Fragments(face_id.reshape(B, H, W), bary_img.reshape(B, H, W, 3), depth_img.reshape(B, H, W))

@@ -1,0 +1,104 @@
+"""The renders the optimiser needs, as one configured object.
+
+- :meth:`Renderer.features`: the latent texture rasterised at ``render_size`` (512) and
+  downsampled to ``latent_size`` (64) with an anti-aliased bilinear filter, as the paper
+  does; also the coverage (alpha) at the latent size. Gradients reach the texture only.
+- :meth:`Renderer.shading`: the textureless Lambert render (the shading cue), same sizes.
+- :meth:`Renderer.silhouette`: the soft silhouette for the segmentation loss.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import Tensor
+
+from .camera import Camera
+from .rasterize import MAX_CANDIDATES, Fragments, rasterize
+from .shading import ShadingConfig, shade_lambert
+from .silhouette import soft_silhouette
+from .texture import downsample, interpolate, sample_texture
+
+__all__ = ["RenderConfig", "Renderer", "Render"]
+
+
+@dataclasses.dataclass
+class RenderConfig:
+    render_size: int = 512
+    latent_size: int = 64
+    #: the paper samples cameras at 0.7 m; it does not give the field of view. 30 degrees
+    #: makes FLAME's 32 cm head and neck fill about 85 % of the frame height.
+    fov: float = 30.0
+    radius: float = 0.7
+    silhouette_size: int = 64
+    sigma: float = 1e-4
+    faces_per_pixel: int = 75
+    max_candidates: int = MAX_CANDIDATES
+    shading: ShadingConfig = dataclasses.field(default_factory=ShadingConfig)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.shading, dict):
+            self.shading = ShadingConfig(**self.shading)
+        for name in ("render_size", "latent_size", "silhouette_size"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"render.{name} must be positive, got {getattr(self, name)}")
+        if self.render_size % self.latent_size:
+            raise ValueError(f"render.render_size ({self.render_size}) must be a multiple of "
+                             f"render.latent_size ({self.latent_size})")
+
+
+@dataclasses.dataclass
+class Render:
+    """An image at the latent size with its coverage."""
+
+    image: Tensor  # (B, C, h, w)
+    alpha: Tensor  # (B, 1, h, w) in [0, 1]: the downsampled coverage
+    fragments: Fragments  # at render_size
+
+
+class Renderer:
+    def __init__(self, config: RenderConfig | None = None) -> None:
+        self.config = config or RenderConfig()
+
+    def camera(self, azimuth, elevation=0.0, device=None, dtype=torch.float32) -> Camera:
+        c = self.config
+        return Camera.orbit(azimuth, elevation, c.radius, fov=c.fov, device=device, dtype=dtype)
+
+    def rasterize(self, vertices: Tensor, faces: Tensor, camera: Camera, size: int | None = None) -> Fragments:
+        size = size or self.config.render_size
+        return rasterize(vertices, faces, camera, size, max_candidates=self.config.max_candidates)
+
+    def _downsampled(self, image: Tensor, fragments: Fragments, size: int) -> Render:
+        alpha = fragments.mask.to(image.dtype)[:, None]
+        return Render(downsample(image, size), downsample(alpha, size), fragments)
+
+    def features(self, vertices: Tensor, faces: Tensor, uv_coords: Tensor, uv_faces: Tensor,
+                 texture: Tensor, camera: Camera, fragments: Fragments | None = None) -> Render:
+        """Texture features ``(B, C, latent, latent)`` (zero where no face) and alpha.
+
+        Fragments are detached from the geometry: the paper's hard rasterisation passes no
+        gradient to the vertices, only to the texture.
+        """
+        if fragments is None:
+            with torch.no_grad():
+                fragments = self.rasterize(vertices.detach(), faces, camera)
+        uv = interpolate(uv_coords, uv_faces, fragments)
+        image = sample_texture(texture, uv) * fragments.mask[:, None].to(texture.dtype)
+        return self._downsampled(image, fragments, self.config.latent_size)
+
+    def shading(self, vertices: Tensor, faces: Tensor, camera: Camera,
+                fragments: Fragments | None = None, size: int | None = None) -> Render:
+        """Grey Lambert image ``(B, 3, size, size)`` (default: the latent size) and alpha."""
+        with torch.no_grad():
+            if fragments is None:
+                fragments = self.rasterize(vertices.detach(), faces, camera)
+            image = shade_lambert(vertices.detach(), faces, fragments, self.config.shading)
+        return self._downsampled(image, fragments, size or self.config.latent_size)
+
+    def silhouette(self, vertices: Tensor, faces: Tensor, camera: Camera, size: int | None = None) -> Tensor:
+        """Soft silhouette ``(B, 1, size, size)``, differentiable in the vertices."""
+        c = self.config
+        alpha = soft_silhouette(vertices, faces, camera, size or c.silhouette_size, sigma=c.sigma,
+                                faces_per_pixel=c.faces_per_pixel, max_candidates=c.max_candidates // 2)
+        return alpha[:, None]

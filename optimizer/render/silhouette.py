@@ -1,0 +1,125 @@
+"""Soft silhouettes with PyTorch3D's semantics (SoftRasterizer), differentiable in the vertices.
+
+For each pixel, the faces considered are those whose NDC bounding box grown by
+``sqrt(blur_radius)`` contains the pixel centre and whose signed squared NDC distance ``d``
+to the pixel is below ``blur_radius`` (``d < 0`` inside the triangle, ``d`` = squared
+distance to the nearest edge outside); of those, the ``faces_per_pixel`` nearest in depth
+are kept (depth taken at the triangle point nearest the pixel). Each contributes ``p = sigmoid(-d / sigma)`` and the silhouette is
+``alpha = 1 - prod_k (1 - p_k)``. With ``blur_radius = ln(1 / 1e-4 - 1) sigma`` (the
+default), a face's influence ends where ``p`` falls to 1e-4 (TECHNICAL_NOTES section 5).
+Distances are measured in NDC units as PyTorch3D does (square images: one unit is half the
+image width).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .camera import Camera
+from .rasterize import MAX_CANDIDATES, face_candidates, perspective_correct, project, screen_barycentric
+
+__all__ = ["soft_silhouette", "blur_radius_for"]
+
+
+def blur_radius_for(sigma: float, epsilon: float = 1e-4) -> float:
+    """Squared NDC distance at which ``sigmoid(-d / sigma)`` falls to ``epsilon``."""
+    return math.log(1.0 / epsilon - 1.0) * sigma
+
+
+def _squared_distance_to_segment(p: Tensor, a: Tensor, b: Tensor) -> Tensor:
+    ab = b - a
+    t = ((p - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp(min=1e-30)
+    closest = a + t.clamp(0, 1)[..., None] * ab
+    return ((p - closest) ** 2).sum(-1)
+
+
+def _signed_squared_distance(corners_ndc: Tensor, point_ndc: Tensor, inside: Tensor) -> Tensor:
+    a, b, c = corners_ndc.unbind(1)
+    d = torch.minimum(torch.minimum(_squared_distance_to_segment(point_ndc, a, b),
+                                    _squared_distance_to_segment(point_ndc, b, c)),
+                      _squared_distance_to_segment(point_ndc, c, a))
+    return torch.where(inside, -d, d)
+
+
+def soft_silhouette(
+    vertices: Tensor,
+    faces: Tensor,
+    camera: Camera,
+    image_size: tuple[int, int] | int,
+    sigma: float = 1e-4,
+    faces_per_pixel: int = 75,
+    blur_radius: float | None = None,
+    max_candidates: int = MAX_CANDIDATES // 2,
+) -> Tensor:
+    """Soft silhouettes ``(B, H, W)`` in ``[0, 1]`` of ``(B, V, 3)`` vertices.
+
+    ``blur_radius`` defaults to :func:`blur_radius_for` ``(sigma)``.
+    """
+    H, W = (image_size, image_size) if isinstance(image_size, int) else image_size
+    if blur_radius is None:
+        blur_radius = blur_radius_for(sigma)
+    screen, w = project(vertices, camera, H, W)
+    B, F_ = screen.shape[0], faces.shape[0]
+    faces = faces.to(screen.device)
+    # pixel -> NDC: x = 2 (col + 0.5) / W - 1, y = 1 - 2 (row + 0.5) / H
+    scale = screen.new_tensor([2.0 / W, -2.0 / H])
+    shift = screen.new_tensor([1.0 / W - 1.0, 1.0 - 1.0 / H])
+    ndc = screen * scale + shift
+    pad_px = math.sqrt(blur_radius) * max(W, H) / 2
+
+    corners_px = screen.detach()[:, faces].reshape(B * F_, 3, 2)
+    corner_w = w.detach()[:, faces].reshape(B * F_, 3)
+    valid = (corner_w > camera.znear).all(1)
+
+    def evaluate(face, row, col, corners_ndc, w3):
+        point_px = torch.stack([col, row], -1).to(screen.dtype)
+        point = point_px * scale + shift
+        bary, area = screen_barycentric(corners_px[face].to(screen.dtype), point_px)
+        inside = (bary > 0).all(-1)
+        dist = _signed_squared_distance(corners_ndc, point, inside)
+        # depth at the nearest point of the triangle (barycentrics clipped to it): extrapolating
+        # the plane of a grazing triangle beyond its edges gives meaningless depths
+        clipped = bary.clamp(min=0)
+        _, depth = perspective_correct(clipped / clipped.sum(-1, keepdim=True).clamp(min=1e-12), w3)
+        keep = (area != 0) & (inside | (dist < blur_radius)) & (depth > 0)
+        return dist, depth, keep
+
+    # pass 1 (no grad): which candidates survive, and the K nearest in depth per pixel
+    chunks = []
+    with torch.no_grad():
+        ndc_flat = ndc.detach()[:, faces].reshape(B * F_, 3, 2)
+        for face, row, col in face_candidates(corners_px, valid, H, W, pad=pad_px, max_candidates=max_candidates):
+            dist, depth, keep = evaluate(face, row, col, ndc_flat[face], corner_w[face])
+            face, row, col, depth = face[keep], row[keep], col[keep], depth[keep]
+            chunks.append((face, row, col, depth))
+    if not chunks:
+        return screen.new_zeros(B, H, W)
+    face, row, col, depth = (torch.cat(x) for x in zip(*chunks))
+    pixel = (face // F_) * (H * W) + row * W + col
+    if faces_per_pixel > 0:
+        # rank within each pixel by depth: sort by depth, then stably by pixel
+        order = torch.argsort(depth, stable=True)
+        order = order[torch.argsort(pixel[order], stable=True)]
+        sorted_pixel = pixel[order]
+        first = torch.searchsorted(sorted_pixel, sorted_pixel, right=False)
+        rank = torch.empty_like(order)
+        rank[order] = torch.arange(len(order), device=order.device) - first
+        nearest = rank < faces_per_pixel
+        face, row, col, pixel = face[nearest], row[nearest], col[nearest], pixel[nearest]
+
+    # pass 2 (with grad): distances of the kept candidates, accumulated as log(1 - p)
+    ndc_faces = ndc[:, faces].reshape(B * F_, 3, 2)
+    log_transparency = screen.new_zeros(B * H * W)
+    step = max_candidates
+    for s in range(0, len(face), step):
+        f, r, c, px = face[s:s + step], row[s:s + step], col[s:s + step], pixel[s:s + step]
+        point = torch.stack([c, r], -1).to(screen.dtype) * scale + shift
+        bary, _ = screen_barycentric(corners_px[f].to(screen.dtype), torch.stack([c, r], -1).to(screen.dtype))
+        dist = _signed_squared_distance(ndc_faces[f], point, (bary > 0).all(-1))
+        # log(1 - sigmoid(-d / sigma)) = logsigmoid(d / sigma), stable for large |d|
+        log_transparency = log_transparency.index_add(0, px, F.logsigmoid(dist / sigma))
+    return (1.0 - torch.exp(log_transparency)).reshape(B, H, W)
