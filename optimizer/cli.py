@@ -6,6 +6,7 @@ Subcommands so far:
   without the licensed FLAME model;
 - ``template HEAD --out FILE.obj``: load a head model, prepare the optimiser's template
   (subdivided, lower neck removed, enlarged) and write it as an OBJ with UVs;
+- ``bench``: per-stage timings and peak memory (``optimizer/bench.py``);
 - ``demo OUT``: the end-to-end offline run; it grows as the pipeline lands.
 
 Errors about user input go to stderr with exit code 2; nothing half-written is left behind.
@@ -82,6 +83,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import main as bench_main
+
+    return bench_main(device=args.device, as_json=args.json, repeats=args.repeats)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -101,6 +108,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--base", action="store_true", help="write the un-enlarged base instead")
     p.add_argument("--enlarge-strength", type=float, default=1.0)
     p.set_defaults(func=_cmd_template)
+
+    p = sub.add_parser("bench", help="per-stage timings and peak memory")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--repeats", type=int, default=5)
+    p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("demo", help="the end-to-end offline demo")
     p.add_argument("out", nargs="?", default="demo-out")

@@ -18,6 +18,7 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from torch.utils.checkpoint import checkpoint
 
 from .camera import Camera
 from .rasterize import MAX_CANDIDATES, face_candidates, perspective_correct, project, screen_barycentric
@@ -111,15 +112,28 @@ def soft_silhouette(
         nearest = rank < faces_per_pixel
         face, row, col, pixel = face[nearest], row[nearest], col[nearest], pixel[nearest]
 
-    # pass 2 (with grad): distances of the kept candidates, accumulated as log(1 - p)
-    ndc_faces = ndc[:, faces].reshape(B * F_, 3, 2)
+    # pass 2 (with grad): distances of the kept candidates, accumulated as log(1 - p). Each
+    # chunk is checkpointed: backward recomputes its distances instead of keeping every
+    # intermediate of millions of pairs alive (a 512 px silhouette stays within ~2 GB).
     log_transparency = screen.new_zeros(B * H * W)
     step = max_candidates
     for s in range(0, len(face), step):
         f, r, c, px = face[s:s + step], row[s:s + step], col[s:s + step], pixel[s:s + step]
-        point = torch.stack([c, r], -1).to(screen.dtype) * scale + shift
-        bary, _ = screen_barycentric(corners_px[f].to(screen.dtype), torch.stack([c, r], -1).to(screen.dtype))
-        dist = _signed_squared_distance(ndc_faces[f], point, (bary > 0).all(-1))
-        # log(1 - sigmoid(-d / sigma)) = logsigmoid(d / sigma), stable for large |d|
-        log_transparency = log_transparency.index_add(0, px, F.logsigmoid(dist / sigma))
+        if ndc.requires_grad:
+            log_p = checkpoint(_log_transparency, ndc, faces, F_, f, r, c, scale, shift, corners_px, sigma,
+                               use_reentrant=False)
+        else:
+            log_p = _log_transparency(ndc, faces, F_, f, r, c, scale, shift, corners_px, sigma)
+        log_transparency = log_transparency.index_add(0, px, log_p)
     return (1.0 - torch.exp(log_transparency)).reshape(B, H, W)
+
+
+def _log_transparency(ndc: Tensor, faces: Tensor, num_faces: int, face: Tensor, row: Tensor, col: Tensor,
+                      scale: Tensor, shift: Tensor, corners_px: Tensor, sigma: float) -> Tensor:
+    """``log(1 - p)`` of candidate pairs; ``face`` indexes the flattened ``(B * F)`` faces."""
+    corners_ndc = ndc[(face // num_faces)[:, None], faces[face % num_faces]]  # (N, 3, 2)
+    point_px = torch.stack([col, row], -1).to(ndc.dtype)
+    bary, _ = screen_barycentric(corners_px[face].to(ndc.dtype), point_px)
+    dist = _signed_squared_distance(corners_ndc, point_px * scale + shift, (bary > 0).all(-1))
+    # log(1 - sigmoid(-d / sigma)) = logsigmoid(d / sigma), stable for large |d|
+    return F.logsigmoid(dist / sigma)
