@@ -2,8 +2,9 @@
 
 Subcommands so far:
 
-- ``make-offline-assets DIR``: the stand-in head (``DIR/head.pkl``), so everything runs
-  without the licensed FLAME model;
+- ``make-offline-assets DIR``: the stand-in head (``DIR/head.pkl``) and tiny random-weight
+  Stable Diffusion, Segment Anything and CLIP models (``DIR/sd``, ``DIR/sam``, ``DIR/clip``),
+  so everything runs without the licensed FLAME model or a model download;
 - ``template HEAD --out FILE.obj``: load a head model, prepare the optimiser's template
   (subdivided, lower neck removed, enlarged) and write it as an OBJ with UVs;
 - ``bench``: per-stage timings and peak memory (``optimizer/bench.py``);
@@ -22,11 +23,14 @@ __all__ = ["main"]
 
 
 def _cmd_make_offline_assets(args: argparse.Namespace) -> int:
+    from .guidance.offline_models import write_offline_models
     from .head.standin import write_standin_head
 
     out = Path(args.dir)
     path = write_standin_head(out / "head.pkl")
     print(f"wrote the stand-in head: {path}")
+    for name, folder in write_offline_models(out).items():
+        print(f"wrote the tiny random-weight {name} model: {folder}")
     return 0
 
 
@@ -96,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"diffhead {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("make-offline-assets", help="write the stand-in head (and, later, tiny models) to DIR")
+    p = sub.add_parser("make-offline-assets", help="write the stand-in head and tiny offline models to DIR")
     p.add_argument("dir")
     p.set_defaults(func=_cmd_make_offline_assets)
 
@@ -122,12 +126,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .guidance.loading import ModelLoadError
     from .head import HeadFileError, UnsafePickleError
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (HeadFileError, UnsafePickleError, FileNotFoundError, PermissionError) as exc:
+    except (HeadFileError, UnsafePickleError, ModelLoadError, FileNotFoundError, PermissionError) as exc:
         print(f"diffhead: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

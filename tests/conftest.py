@@ -18,6 +18,21 @@ def standin_path(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def offline_models(tmp_path_factory) -> dict:
+    """Tiny random-weight SD / SAM / CLIP folders, as `diffhead make-offline-assets` writes them."""
+    from optimizer.guidance.offline_models import write_offline_models
+
+    return write_offline_models(tmp_path_factory.mktemp("models"))
+
+
+@pytest.fixture(scope="session")
+def tiny_guidance(offline_models):
+    from optimizer.guidance import GuidanceConfig, StableDiffusionGuidance
+
+    return StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"])))
+
+
+@pytest.fixture(scope="session")
 def standin(standin_path):
     from optimizer import load_head_model
 

@@ -1,0 +1,24 @@
+"""The models the optimiser uses: Stable Diffusion for score distillation, Segment Anything
+for the reference masks, CLIP for evaluation; tiny offline stand-ins of each."""
+
+from .clip import ClipEmbedder
+from .latent import latents_to_rgb_linear, rgb_to_latents_linear
+from .loading import ModelLoadError
+from .sds import GuidanceConfig, StableDiffusionGuidance, sds_gradient, sds_surrogate_loss
+from .segment import BackgroundSegmenter, SamSegmenter, SegmenterConfig, build_segmenter, select_mask
+
+__all__ = [
+    "BackgroundSegmenter",
+    "ClipEmbedder",
+    "GuidanceConfig",
+    "ModelLoadError",
+    "SamSegmenter",
+    "SegmenterConfig",
+    "StableDiffusionGuidance",
+    "build_segmenter",
+    "latents_to_rgb_linear",
+    "rgb_to_latents_linear",
+    "sds_gradient",
+    "sds_surrogate_loss",
+    "select_mask",
+]

@@ -1,0 +1,45 @@
+"""The linear map between Stable Diffusion 1.x latents and RGB, both ways.
+
+``rgb ~= latent @ LATENT_TO_RGB`` for *scaled* latents (the UNet's input, ``z * 0.18215``),
+with RGB in about ``[-1, 1]`` (TECHNICAL_NOTES section 4). It stands in for the VAE where a
+decoder pass is too slow or unavailable: cheap previews, the shading cue brought into latent
+space without an encoder pass, and Blender (which has numpy but no torch). The inverse is the
+ridge-regularised least-squares solution with the same matrix.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["LATENT_TO_RGB", "rgb_to_latent_matrix", "latents_to_rgb_linear", "rgb_to_latents_linear"]
+
+#: (4, 3): rows are the latent channels
+LATENT_TO_RGB = np.array(
+    [
+        [0.298, 0.207, 0.208],
+        [0.187, 0.286, 0.173],
+        [-0.158, 0.189, 0.264],
+        [-0.184, -0.271, -0.473],
+    ]
+)
+
+
+def rgb_to_latent_matrix(ridge: float = 1e-3) -> np.ndarray:
+    """(3, 4) least-squares inverse: ``latent = rgb @ M`` minimises ``|latent @ A - rgb|^2 + ridge |latent|^2``."""
+    A = LATENT_TO_RGB
+    return np.linalg.solve(A @ A.T + ridge * np.eye(4), A).T
+
+
+def latents_to_rgb_linear(latents: Tensor) -> Tensor:
+    """``(B, 4, h, w)`` scaled latents -> ``(B, 3, h, w)`` RGB in ``[0, 1]`` (clamped)."""
+    A = torch.as_tensor(LATENT_TO_RGB, dtype=latents.dtype, device=latents.device)
+    rgb = torch.einsum("bchw,cd->bdhw", latents, A)
+    return ((rgb + 1) / 2).clamp(0, 1)
+
+
+def rgb_to_latents_linear(rgb: Tensor, ridge: float = 1e-3) -> Tensor:
+    """``(B, 3, h, w)`` RGB in ``[0, 1]`` -> ``(B, 4, h, w)`` scaled latents (same resolution)."""
+    M = torch.as_tensor(rgb_to_latent_matrix(ridge), dtype=rgb.dtype, device=rgb.device)
+    return torch.einsum("bdhw,dc->bchw", 2 * rgb - 1, M)

@@ -1,0 +1,261 @@
+"""Score distillation sampling (SDS) from a Stable Diffusion 1.x / 2.x checkpoint.
+
+For scaled latents ``z`` (the rendered 64 x 64 feature image), a timestep ``t`` and noise
+``eps`` (TECHNICAL_NOTES section 4)::
+
+    x_t     = sqrt(a_t) z + sqrt(1 - a_t) eps            (a_t = alphas_cumprod[t])
+    eps_u, eps_c = UNet(x_t, t, uncond), UNet(x_t, t, cond)   (one batched call)
+    eps_hat = eps_u + s (eps_c - eps_u)                   (classifier-free guidance, s = 100)
+    g       = w(t) (eps_hat - eps),   w(t) = 1 - a_t      (nan_to_num)
+
+and the surrogate ``loss = 0.5 * sum (z - stopgrad(z - g))^2`` has ``d loss / d z = g``
+exactly: the gradient is applied as is, not rescaled (the paper's choice). v-prediction
+checkpoints (SD 2.x 768-v) are converted to noise predictions first.
+
+The UNet is the only model in the training loop: the text encoder runs once per prompt
+(embeddings are cached, then the encoder can be released) and the VAE is loaded only when
+images are encoded or decoded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Protocol
+
+import torch
+from torch import Tensor
+
+from .latent import latents_to_rgb_linear, rgb_to_latents_linear
+from .loading import check_model_folder, load_component
+
+__all__ = ["GuidanceConfig", "NoisePredictor", "UNetNoisePredictor", "StableDiffusionGuidance", "sds_gradient",
+           "sds_surrogate_loss", "resolve_dtype"]
+
+SD_FOLDER = ("model_index.json", "unet", "vae", "text_encoder", "tokenizer", "scheduler")
+
+
+@dataclasses.dataclass
+class GuidanceConfig:
+    #: hub id (downloaded by diffusers on first use) or a local folder
+    model: str = "stable-diffusion-v1-5/stable-diffusion-v1-5"
+    prompt_prefix: str = "a photo of the face of "
+    negative_prompt: str = ""
+    guidance_scale: float = 100.0
+    min_step_percent: float = 0.02
+    max_step_percent: float = 0.98
+    #: "sds": w(t) = 1 - alpha_bar_t; "uniform": w = 1
+    weighting: str = "sds"
+    #: None, or "linear": the upper end of the timestep range falls linearly from
+    #: max_step_percent to anneal_max_step_percent over the run (the ``fast`` preset)
+    anneal: str | None = None
+    anneal_max_step_percent: float = 0.5
+    #: "auto": bfloat16 on CUDA where supported (else float16), float32 on the CPU
+    dtype: str = "auto"
+    channels_last: bool = True
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.min_step_percent < self.max_step_percent <= 1.0:
+            raise ValueError(f"guidance timestep range must satisfy 0 <= min < max <= 1, "
+                             f"got {self.min_step_percent}..{self.max_step_percent}")
+        if self.weighting not in ("sds", "uniform"):
+            raise ValueError(f"guidance.weighting must be 'sds' or 'uniform', got {self.weighting!r}")
+        if self.anneal not in (None, "linear"):
+            raise ValueError(f"guidance.anneal must be null or 'linear', got {self.anneal!r}")
+        if self.dtype not in ("auto", "float32", "float16", "bfloat16"):
+            raise ValueError(f"guidance.dtype must be auto, float32, float16 or bfloat16, got {self.dtype!r}")
+
+
+def resolve_dtype(name: str, device: torch.device) -> torch.dtype:
+    if name != "auto":
+        return getattr(torch, name)
+    if device.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return torch.float32
+
+
+class NoisePredictor(Protocol):
+    """``(x_t (N, 4, h, w), t (N,), text embeddings (N, L, D)) -> predicted noise (N, 4, h, w)``."""
+
+    alphas_cumprod: Tensor  # (T,)
+
+    def __call__(self, x_t: Tensor, t: Tensor, embeddings: Tensor) -> Tensor: ...
+
+
+class UNetNoisePredictor:
+    """A diffusers ``UNet2DConditionModel`` as a noise predictor (no grad, its own dtype)."""
+
+    def __init__(self, unet, alphas_cumprod: Tensor, prediction_type: str = "epsilon") -> None:
+        self.unet = unet
+        self.alphas_cumprod = alphas_cumprod
+        self.prediction_type = prediction_type
+        if prediction_type not in ("epsilon", "v_prediction"):
+            raise ValueError(f"unsupported prediction_type {prediction_type!r} (epsilon or v_prediction)")
+
+    @torch.no_grad()
+    def __call__(self, x_t: Tensor, t: Tensor, embeddings: Tensor) -> Tensor:
+        dtype = self.unet.dtype
+        out = self.unet(x_t.to(dtype), t, encoder_hidden_states=embeddings.to(dtype)).sample.to(x_t.dtype)
+        if self.prediction_type == "v_prediction":
+            a = self.alphas_cumprod.to(x_t.device)[t].to(x_t.dtype)[:, None, None, None]
+            # v = sqrt(a) eps - sqrt(1 - a) x0  =>  eps = sqrt(a) v + sqrt(1 - a) x_t
+            out = a.sqrt() * out + (1 - a).sqrt() * x_t
+        return out
+
+
+def sds_gradient(
+    predictor: NoisePredictor, latents: Tensor, t: Tensor, noise: Tensor, uncond: Tensor, cond: Tensor,
+    guidance_scale: float, weighting: str = "sds",
+) -> Tensor:
+    """The SDS gradient ``(B, 4, h, w)`` (module docstring) for given timesteps and noise.
+
+    ``uncond`` / ``cond`` are ``(1, L, D)`` or ``(B, L, D)`` text embeddings.
+    """
+    B = latents.shape[0]
+    a = predictor.alphas_cumprod.to(latents.device)[t].to(latents.dtype)[:, None, None, None]
+    z = latents.detach()
+    x_t = a.sqrt() * z + (1 - a).sqrt() * noise
+    embeddings = torch.cat([uncond.expand(B, -1, -1), cond.expand(B, -1, -1)])
+    eps_u, eps_c = predictor(torch.cat([x_t, x_t]), torch.cat([t, t]), embeddings).chunk(2)
+    eps_hat = eps_u + guidance_scale * (eps_c - eps_u)
+    w = (1 - a) if weighting == "sds" else torch.ones_like(a)
+    return torch.nan_to_num(w * (eps_hat - noise), nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def sds_surrogate_loss(latents: Tensor, gradient: Tensor) -> Tensor:
+    """``0.5 * sum (z - stopgrad(z - g))^2``, whose gradient with respect to ``z`` is ``g``."""
+    target = (latents - gradient).detach()
+    return 0.5 * ((latents - target) ** 2).sum()
+
+
+class StableDiffusionGuidance:
+    """SDS from a diffusers Stable Diffusion checkpoint (hub id or folder)."""
+
+    def __init__(self, config: GuidanceConfig | None = None, device: torch.device | str = "cpu") -> None:
+        from diffusers import DDPMScheduler, UNet2DConditionModel
+
+        self.config = config = config or GuidanceConfig()
+        self.device = torch.device(device)
+        self.dtype = resolve_dtype(config.dtype, self.device)
+        source = config.model
+        check_model_folder(source, SD_FOLDER, "Stable Diffusion")
+        scheduler = load_component(source, "Stable Diffusion", lambda: DDPMScheduler.from_pretrained(source, subfolder="scheduler"))
+        unet = load_component(source, "Stable Diffusion", lambda: UNet2DConditionModel.from_pretrained(
+            source, subfolder="unet", torch_dtype=self.dtype))
+        unet = unet.to(self.device).eval().requires_grad_(False)
+        if config.channels_last and self.device.type == "cuda":
+            unet = unet.to(memory_format=torch.channels_last)
+        self._set_sdpa(unet)
+        alphas = scheduler.alphas_cumprod.to(torch.float32)
+        self.num_train_timesteps = int(scheduler.config.num_train_timesteps)
+        self.predictor: NoisePredictor = UNetNoisePredictor(unet, alphas, scheduler.config.prediction_type)
+        self.latent_channels = int(unet.config.in_channels)
+        self._embeddings: dict[str, tuple[Tensor, Tensor]] = {}
+        self._text = None  # (tokenizer, text_encoder), loaded on first prompt
+        self._vae = None
+
+    @staticmethod
+    def _set_sdpa(unet) -> None:
+        try:
+            from diffusers.models.attention_processor import AttnProcessor2_0
+
+            unet.set_attn_processor(AttnProcessor2_0())
+        except (ImportError, AttributeError, ValueError):
+            pass  # recent diffusers use SDPA by default
+
+    # -- text -------------------------------------------------------------------------------
+    def full_prompt(self, prompt: str) -> str:
+        return f"{self.config.prompt_prefix}{prompt}"
+
+    def _load_text(self):
+        if self._text is None:
+            from transformers import CLIPTextModel, CLIPTokenizer
+
+            source = self.config.model
+            tokenizer = load_component(source, "Stable Diffusion", lambda: CLIPTokenizer.from_pretrained(source, subfolder="tokenizer"))
+            encoder = load_component(source, "Stable Diffusion", lambda: CLIPTextModel.from_pretrained(
+                source, subfolder="text_encoder", torch_dtype=self.dtype))
+            self._text = (tokenizer, encoder.to(self.device).eval().requires_grad_(False))
+        return self._text
+
+    @torch.no_grad()
+    def _encode_text(self, texts: list[str]) -> Tensor:
+        tokenizer, encoder = self._load_text()
+        ids = tokenizer(texts, padding="max_length", max_length=tokenizer.model_max_length,
+                        truncation=True, return_tensors="pt").input_ids.to(self.device)
+        return encoder(ids)[0].to(torch.float32)
+
+    def text_embeddings(self, prompt: str) -> tuple[Tensor, Tensor]:
+        """``(uncond, cond)`` embeddings ``(1, L, D)`` of the prefixed prompt, computed once."""
+        key = self.full_prompt(prompt)
+        if key not in self._embeddings:
+            uncond, cond = self._encode_text([self.config.negative_prompt, key]).chunk(2)
+            self._embeddings[key] = (uncond, cond)
+        return self._embeddings[key]
+
+    def release_text_encoder(self) -> None:
+        """Free the text encoder; cached embeddings stay usable."""
+        self._text = None
+        if self.device.type == "cuda":
+            torch.cuda.empty_cache()
+
+    # -- timesteps ----------------------------------------------------------------------------
+    def timestep_range(self, progress: float = 0.0) -> tuple[int, int]:
+        """Inclusive ``(min, max)`` training timesteps at ``progress`` in ``[0, 1]`` of the run."""
+        c = self.config
+        high = c.max_step_percent
+        if c.anneal == "linear":
+            high = c.max_step_percent + (c.anneal_max_step_percent - c.max_step_percent) * min(max(progress, 0.0), 1.0)
+            high = max(high, c.min_step_percent)
+        T = self.num_train_timesteps
+        return int(c.min_step_percent * T), max(int(high * T), int(c.min_step_percent * T))
+
+    def sample_timesteps(self, batch: int, progress: float = 0.0, generator: torch.Generator | None = None) -> Tensor:
+        low, high = self.timestep_range(progress)
+        return torch.randint(low, high + 1, (batch,), generator=generator,
+                             device=generator.device if generator is not None else "cpu").to(self.device)
+
+    # -- the loss -----------------------------------------------------------------------------
+    def gradient(self, latents: Tensor, prompt: str, t: Tensor, noise: Tensor) -> Tensor:
+        uncond, cond = self.text_embeddings(prompt)
+        return sds_gradient(self.predictor, latents, t, noise, uncond, cond,
+                            self.config.guidance_scale, self.config.weighting)
+
+    def loss(self, latents: Tensor, prompt: str, progress: float = 0.0,
+             generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """``(surrogate loss, gradient, timesteps)`` for a batch of latents ``(B, 4, h, w)``."""
+        B = latents.shape[0]
+        t = self.sample_timesteps(B, progress, generator)
+        noise = torch.randn(latents.shape, generator=generator, dtype=latents.dtype,
+                            device=generator.device if generator is not None else "cpu").to(latents.device)
+        g = self.gradient(latents, prompt, t, noise)
+        return sds_surrogate_loss(latents, g), g, t
+
+    # -- latents <-> images -------------------------------------------------------------------
+    @property
+    def vae(self):
+        if self._vae is None:
+            from diffusers import AutoencoderKL
+
+            source = self.config.model
+            vae = load_component(source, "Stable Diffusion", lambda: AutoencoderKL.from_pretrained(
+                source, subfolder="vae", torch_dtype=self.dtype))
+            self._vae = vae.to(self.device).eval().requires_grad_(False)
+        return self._vae
+
+    def release_vae(self) -> None:
+        self._vae = None
+
+    def decode(self, latents: Tensor) -> Tensor:
+        """Scaled latents ``(B, 4, h, w)`` -> RGB ``(B, 3, 8h, 8w)`` in ``[0, 1]``; differentiable."""
+        vae = self.vae
+        image = vae.decode((latents / vae.config.scaling_factor).to(vae.dtype)).sample
+        return ((image.to(latents.dtype) + 1) / 2).clamp(0, 1)
+
+    def encode(self, images: Tensor) -> Tensor:
+        """RGB ``(B, 3, H, W)`` in ``[0, 1]`` -> scaled latents ``(B, 4, H/8, W/8)`` (the posterior mean)."""
+        vae = self.vae
+        posterior = vae.encode((2 * images - 1).to(vae.dtype)).latent_dist
+        return (posterior.mean * vae.config.scaling_factor).to(images.dtype)
+
+    latents_to_rgb_linear = staticmethod(latents_to_rgb_linear)
+    rgb_to_latents_linear = staticmethod(rgb_to_latents_linear)

@@ -1,0 +1,144 @@
+"""Foreground masks of the avatar's decoded renders, for the segmentation loss.
+
+The paper's rule: segment each of the 61 reference views with Segment Anything and keep, of
+the candidate masks, the **largest that contains the pixel of the template centre** (so hats
+and hair count as head). Two segmenters share one interface:
+
+- :class:`SamSegmenter`: ``SamModel`` / ``SamProcessor`` from ``transformers`` (hub id or
+  folder; default ViT-H), prompted with the centre pixel and the avatar's bounding box,
+  three candidate masks per view, batched.
+- :class:`BackgroundSegmenter`: needs no weights. The render's background is known (we
+  chose it), so a pixel is foreground where the decoded image differs from the decoded
+  background by more than ``threshold``; the region connected to the centre pixel, holes
+  filled, is the mask. It is the offline fallback: it sees what the texture shows against a
+  background it was never trained on, but not the boundary between a painted background
+  and the real one when they happen to match.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .loading import check_model_folder, load_component
+
+__all__ = ["SegmenterConfig", "Segmenter", "SamSegmenter", "BackgroundSegmenter", "select_mask", "build_segmenter"]
+
+
+@dataclasses.dataclass
+class SegmenterConfig:
+    #: "sam" or "background"
+    kind: str = "sam"
+    model: str = "facebook/sam-vit-huge"
+    batch_size: int = 16
+    #: BackgroundSegmenter: largest per-channel difference (RGB in [0, 1]) that is background
+    threshold: float = 0.08
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("sam", "background"):
+            raise ValueError(f"segment.kind must be 'sam' or 'background', got {self.kind!r}")
+
+
+def select_mask(candidates: Tensor, centre: Tensor) -> tuple[Tensor, Tensor]:
+    """The paper's rule: per image, the largest candidate mask that contains the centre pixel.
+
+    Args:
+        candidates: ``(N, M, H, W)`` bool, ``M`` candidate masks per image.
+        centre: ``(N, 2)`` long ``(column, row)`` of the template centre in each image.
+
+    Returns:
+        ``masks (N, H, W)`` bool (empty where no candidate contains the centre) and
+        ``found (N,)`` bool.
+    """
+    N = candidates.shape[0]
+    idx = torch.arange(N, device=candidates.device)
+    col = centre[:, 0].clamp(0, candidates.shape[3] - 1)
+    row = centre[:, 1].clamp(0, candidates.shape[2] - 1)
+    contains = candidates[idx, :, row, col]  # (N, M)
+    area = candidates.flatten(2).sum(-1).where(contains, torch.full_like(contains, -1, dtype=torch.long))
+    best = area.argmax(1)
+    found = contains.any(1)
+    return candidates[idx, best] & found[:, None, None], found
+
+
+class Segmenter(Protocol):
+    def __call__(self, images: Tensor, centre: Tensor, boxes: Tensor,
+                 backgrounds: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``images (N, 3, H, W)`` in ``[0, 1]``, ``centre (N, 2)`` pixel ``(col, row)``,
+        ``boxes (N, 4)`` pixel ``(x0, y0, x1, y1)``, the ``backgrounds`` they were rendered
+        over -> ``(masks (N, H, W) bool, found (N,) bool)``."""
+        ...
+
+
+class SamSegmenter:
+    """Segment Anything via ``transformers`` (hub id or folder saved with ``save_pretrained``)."""
+
+    def __init__(self, config: SegmenterConfig | None = None, device: torch.device | str = "cpu") -> None:
+        from transformers import SamModel, SamProcessor
+
+        self.config = config or SegmenterConfig()
+        self.device = torch.device(device)
+        source = self.config.model
+        check_model_folder(source, ("config.json",), "Segment Anything")
+        self.processor = load_component(source, "Segment Anything", lambda: SamProcessor.from_pretrained(source))
+        model = load_component(source, "Segment Anything", lambda: SamModel.from_pretrained(source))
+        self.model = model.to(self.device).eval().requires_grad_(False)
+
+    @torch.no_grad()
+    def __call__(self, images: Tensor, centre: Tensor, boxes: Tensor,
+                 backgrounds: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        masks, found = [], []
+        step = self.config.batch_size
+        for s in range(0, len(images), step):
+            batch = images[s:s + step].detach().float().clamp(0, 1).permute(0, 2, 3, 1).cpu().numpy()
+            points = [[[[float(x), float(y)]]] for x, y in centre[s:s + step].tolist()]
+            box = [[[float(v) for v in b]] for b in boxes[s:s + step].tolist()]
+            inputs = self.processor(images=list(batch), input_points=points, input_boxes=box,
+                                    return_tensors="pt", do_rescale=False)
+            out = self.model(**{k: v.to(self.device) for k, v in inputs.items()}, multimask_output=True)
+            candidates = self.processor.image_processor.post_process_masks(
+                out.pred_masks.cpu(), inputs["original_sizes"], inputs["reshaped_input_sizes"])
+            candidates = torch.stack([c[0] for c in candidates])  # (n, 3, H, W), one prompt per image
+            m, f = select_mask(candidates, centre[s:s + step].cpu())
+            masks.append(m)
+            found.append(f)
+        return torch.cat(masks).to(images.device), torch.cat(found).to(images.device)
+
+
+class BackgroundSegmenter:
+    """Foreground = differs from the known background; the component holding the centre."""
+
+    def __init__(self, config: SegmenterConfig | None = None) -> None:
+        self.config = config or SegmenterConfig(kind="background")
+
+    @torch.no_grad()
+    def __call__(self, images: Tensor, centre: Tensor, boxes: Tensor,
+                 backgrounds: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        from scipy import ndimage
+
+        if backgrounds is None:
+            raise ValueError("BackgroundSegmenter needs the backgrounds the images were rendered over")
+        differs = (images - backgrounds).abs().amax(1) > self.config.threshold  # (N, H, W)
+        candidates = []
+        for mask in differs.cpu().numpy():
+            labels, n = ndimage.label(mask)
+            # each connected region, holes filled, is a candidate mask
+            regions = [ndimage.binary_fill_holes(labels == k) for k in range(1, n + 1)]
+            candidates.append(np.stack(regions) if regions else np.zeros((1, *mask.shape), bool))
+        M = max(len(c) for c in candidates)
+        padded = np.zeros((len(candidates), M, *differs.shape[1:]), bool)
+        for i, c in enumerate(candidates):
+            padded[i, : len(c)] = c
+        masks, found = select_mask(torch.from_numpy(padded), centre.cpu())
+        return masks.to(images.device), found.to(images.device)
+
+
+def build_segmenter(config: SegmenterConfig, device: torch.device | str = "cpu") -> Segmenter:
+    """The segmenter named by ``config.kind``."""
+    if config.kind == "sam":
+        return SamSegmenter(config, device)
+    return BackgroundSegmenter(config)

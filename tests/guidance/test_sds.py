@@ -1,0 +1,109 @@
+import math
+
+import pytest
+import torch
+
+from optimizer.guidance import GuidanceConfig, StableDiffusionGuidance, sds_gradient, sds_surrogate_loss
+from optimizer.guidance.sds import UNetNoisePredictor
+from tests.guidance.analytic import PointMassDenoiser
+
+
+def test_gradient_equals_the_formula_with_cfg_in_order(tiny_guidance):
+    g = tiny_guidance
+    torch.manual_seed(0)
+    z = torch.randn(3, 4, 64, 64)
+    t = torch.tensor([20, 500, 980])
+    noise = torch.randn_like(z)
+    grad = g.gradient(z, "a zombie", t, noise)
+    # independently: one UNet call per (image, embedding), no batching, the formula by hand
+    uncond, cond = g.text_embeddings("a zombie")
+    unet = g.predictor.unet
+    a = g.predictor.alphas_cumprod
+    for i in range(3):
+        ai = a[t[i]].item()
+        x_t = math.sqrt(ai) * z[i:i + 1] + math.sqrt(1 - ai) * noise[i:i + 1]
+        with torch.no_grad():
+            eps_u = unet(x_t, t[i:i + 1], encoder_hidden_states=uncond).sample
+            eps_c = unet(x_t, t[i:i + 1], encoder_hidden_states=cond).sample
+        expected = (1 - ai) * (eps_u + 100.0 * (eps_c - eps_u) - noise[i:i + 1])
+        swapped = (1 - ai) * (eps_c + 100.0 * (eps_u - eps_c) - noise[i:i + 1])
+        # float32 UNet outputs differ at 1e-6 between batched and single calls; CFG scales by 100
+        assert torch.allclose(grad[i:i + 1], expected, atol=1e-3, rtol=1e-4)
+        assert not torch.allclose(grad[i:i + 1], swapped, atol=1e-2)
+
+
+def test_surrogate_loss_has_exactly_that_gradient():
+    z = torch.randn(2, 4, 8, 8, requires_grad=True)
+    g = torch.randn(2, 4, 8, 8)
+    sds_surrogate_loss(z, g).backward()
+    assert torch.allclose(z.grad, g, rtol=0, atol=1e-6)  # z - (z - g) == g up to rounding
+
+
+def test_prompt_prefix_and_embedding_cache(tiny_guidance):
+    g = tiny_guidance
+    assert g.full_prompt("Batman") == "a photo of the face of Batman"
+    first = g.text_embeddings("Batman")
+    assert g.text_embeddings("Batman")[1] is first[1]  # computed once
+    assert not torch.allclose(first[0], first[1])  # negative prompt differs from the prompt
+    assert first[1].shape[:2] == (1, 77)
+
+
+def test_timesteps_and_annealing(offline_models):
+    g = StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"]), anneal="linear"))
+    assert g.timestep_range(0.0) == (20, 980)
+    assert g.timestep_range(1.0) == (20, 500)
+    t = g.sample_timesteps(4000, 0.0, torch.Generator().manual_seed(0))
+    assert t.min() >= 20 and t.max() <= 980 and t.min() < 40 and t.max() > 960
+    assert g.sample_timesteps(1000, 1.0).max() <= 500
+
+
+def test_v_prediction_is_converted_to_noise(tiny_guidance):
+    unet = tiny_guidance.predictor.unet
+    a = tiny_guidance.predictor.alphas_cumprod
+    v_pred = UNetNoisePredictor(unet, a, "v_prediction")
+    eps_pred = UNetNoisePredictor(unet, a, "epsilon")
+    x = torch.randn(2, 4, 64, 64)
+    t = torch.tensor([100, 700])
+    e = torch.randn(2, 77, 32)
+    raw = eps_pred(x, t, e)  # the network output, read as v
+    at = a[t][:, None, None, None]
+    assert torch.allclose(v_pred(x, t, e), at.sqrt() * raw + (1 - at).sqrt() * x, atol=1e-6)
+
+
+@pytest.mark.parametrize("scale", [1.0, 7.5, 100.0])
+def test_sds_drives_latents_to_the_analytic_target(tiny_guidance, scale):
+    """The whole guidance path, with the optimal denoiser of a point mass: SDS converges to
+    z_u + s (z_c - z_u) (= the target z_c for s = 1; CFG extrapolates beyond it otherwise)."""
+    g = StableDiffusionGuidance.__new__(StableDiffusionGuidance)
+    g.__dict__.update(tiny_guidance.__dict__)
+    g.config = GuidanceConfig(model=tiny_guidance.config.model, guidance_scale=scale)
+    torch.manual_seed(1)
+    z_c = torch.randn(1, 4, 16, 16)
+    z_u = z_c + 0.01 * torch.randn(1, 4, 16, 16)
+    uncond, cond = g.text_embeddings("a zombie")
+    g.predictor = PointMassDenoiser(tiny_guidance.predictor.alphas_cumprod, [(uncond, z_u), (cond, z_c)])
+    expected = z_u + scale * (z_c - z_u)
+    z = torch.zeros(2, 4, 16, 16, requires_grad=True)
+    opt = torch.optim.Adam([z], lr=0.02)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(600):
+        opt.zero_grad()
+        loss, _, _ = g.loss(z, "a zombie", generator=gen)
+        loss.backward()
+        opt.step()
+    error = (z.detach() - expected).abs().max().item() / expected.abs().max().item()
+    print(f"guidance scale {scale}: max |z - (z_u + s (z_c - z_u))| = {100 * error:.2f} % of max |target| "
+          f"after 600 Adam steps")
+    assert error < 0.02
+
+
+def test_vae_round_trip_and_linear_map(tiny_guidance):
+    g = tiny_guidance
+    images = torch.rand(1, 3, 512, 512)
+    latents = g.encode(images)
+    assert latents.shape == (1, 4, 64, 64)
+    decoded = g.decode(latents)
+    assert decoded.shape == (1, 3, 512, 512) and decoded.min() >= 0 and decoded.max() <= 1
+    rgb = torch.rand(2, 3, 8, 8)
+    back = g.latents_to_rgb_linear(g.rgb_to_latents_linear(rgb))
+    assert (back - rgb).abs().max() < 0.05 and (back - rgb).abs().mean() < 0.01

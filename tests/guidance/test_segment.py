@@ -1,0 +1,72 @@
+import numpy as np
+import torch
+
+from optimizer.guidance import BackgroundSegmenter, SamSegmenter, SegmenterConfig, select_mask
+from optimizer.head import prepare_template
+from optimizer.render import Renderer, composite, random_backgrounds
+
+
+def _disc(h, w, cx, cy, r):
+    yy, xx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    return (xx - cx) ** 2 + (yy - cy) ** 2 <= r * r
+
+
+def test_rule_keeps_the_largest_mask_containing_the_centre():
+    H = W = 32
+    head = _disc(H, W, 16, 16, 8)
+    hat = _disc(H, W, 16, 16, 12)  # larger, contains the centre: the answer
+    wall = torch.zeros(H, W, dtype=torch.bool)
+    wall[:, 28:] = True
+    wall[0:2] = True  # large-ish but not at the centre
+    big_elsewhere = ~_disc(H, W, 16, 16, 13)  # the largest, but excludes the centre
+    candidates = torch.stack([torch.stack([head, hat, big_elsewhere]), torch.stack([wall, big_elsewhere, wall])])
+    masks, found = select_mask(candidates, torch.tensor([[16, 16], [16, 16]]))
+    assert found.tolist() == [True, False]
+    assert torch.equal(masks[0], hat)
+    assert not masks[1].any()
+
+
+def test_sam_segmenter_on_the_tiny_model(offline_models):
+    seg = SamSegmenter(SegmenterConfig(model=str(offline_models["sam"]), batch_size=2))
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(3, 3, 96, 96, generator=g)
+    centre = torch.tensor([[48, 48], [40, 50], [60, 30]])
+    boxes = torch.tensor([[20, 10, 80, 90]] * 3)
+    masks, found = seg(images, centre, boxes)
+    assert masks.shape == (3, 96, 96) and masks.dtype == torch.bool
+    # the rule was applied to SAM's own candidates: recompute them directly
+    proc, model = seg.processor, seg.model
+    arrays = list(images.permute(0, 2, 3, 1).numpy())
+    inputs = proc(images=arrays, input_points=[[[[float(x), float(y)]]] for x, y in centre.tolist()],
+                  input_boxes=[[[float(v) for v in b]] for b in boxes.tolist()], return_tensors="pt", do_rescale=False)
+    with torch.no_grad():
+        out = model(**inputs, multimask_output=True)
+    cands = proc.image_processor.post_process_masks(out.pred_masks, inputs["original_sizes"], inputs["reshaped_input_sizes"])
+    for i in range(3):
+        c = cands[i][0]
+        assert c.shape == (3, 96, 96)
+        if found[i]:
+            assert masks[i][centre[i, 1], centre[i, 0]]
+            assert any(torch.equal(masks[i], c[k]) for k in range(3))
+            sizes = [int(c[k].sum()) for k in range(3) if c[k][centre[i, 1], centre[i, 0]]]
+            assert int(masks[i].sum()) == max(sizes)
+        else:
+            assert not masks[i].any()
+
+
+def test_background_segmenter_on_rendered_heads(standin):
+    t = prepare_template(standin.arrays)
+    v = torch.as_tensor(t.enlarged_vertices, dtype=torch.float32)[None]
+    f = torch.as_tensor(t.head.faces)
+    renderer = Renderer()
+    cam = renderer.camera([-30.0, -10.0, 0.0, 15.0, 30.0])
+    shaded = renderer.shading(v, f, cam, size=256)
+    alpha = shaded.alpha
+    backgrounds = random_backgrounds(5, 256, 256, torch.Generator().manual_seed(3))
+    images = composite(shaded.image, alpha, backgrounds)
+    centre = torch.tensor([[128, 128]] * 5)
+    masks, found = BackgroundSegmenter()(images, centre, torch.zeros(5, 4), backgrounds)
+    truth = alpha[:, 0] > 0.5
+    iou = ((masks & truth).sum((1, 2)).float() / (masks | truth).sum((1, 2)).float())
+    print(f"background segmenter IoU with the render coverage: {[round(x, 4) for x in iou.tolist()]}")
+    assert found.all() and (iou > 0.97).all()
