@@ -27,7 +27,7 @@ from typing import Callable
 
 import torch
 
-__all__ = ["bench_render", "main"]
+__all__ = ["bench_render", "bench_guidance", "main"]
 
 
 def _sync(device: torch.device) -> None:
@@ -114,18 +114,78 @@ def bench_render(device: torch.device, repeats: int = 5) -> dict:
     }
 
 
-def main(device: str = "auto", as_json: bool = False, repeats: int = 5) -> int:
+def bench_guidance(device: torch.device, size: str = "tiny", repeats: int = 5, batch: int = 1) -> dict:
+    """One SDS step: the classifier-free-guidance UNet pass (2 x ``batch`` samples at 64 x 64)
+    and the whole step (noise, UNet, gradient, surrogate backward), in ms.
+
+    ``size="tiny"`` uses the offline tiny model (written to a temporary folder and loaded
+    through the public path); ``"sd15"`` a random-weight UNet of SD 1.5's architecture (no
+    download: the same speed as the real model), in the dtype the guidance would use.
+    """
+    from .guidance.offline_models import sd15_unet, sd_alphas_cumprod, write_tiny_stable_diffusion
+    from .guidance.sds import GuidanceConfig, StableDiffusionGuidance, UNetNoisePredictor, resolve_dtype, sds_gradient, sds_surrogate_loss
+
+    if size == "tiny":
+        with tempfile.TemporaryDirectory() as tmp:
+            guidance = StableDiffusionGuidance(GuidanceConfig(model=str(write_tiny_stable_diffusion(Path(tmp) / "sd"))), device)
+            uncond, cond = guidance.text_embeddings("a zombie")
+        predictor = guidance.predictor
+    else:
+        dtype = resolve_dtype("auto", device)
+        unet = sd15_unet(dtype).to(device).eval().requires_grad_(False)
+        if device.type == "cuda":
+            unet = unet.to(memory_format=torch.channels_last)
+        predictor = UNetNoisePredictor(unet, sd_alphas_cumprod())
+        uncond = torch.randn(1, 77, 768, device=device)
+        cond = torch.randn(1, 77, 768, device=device)
+    latents = torch.randn(batch, 4, 64, 64, device=device, requires_grad=True)
+    t = torch.full((batch,), 500, device=device, dtype=torch.long)
+    noise = torch.randn(batch, 4, 64, 64, device=device)
+    embeddings = torch.cat([uncond.expand(batch, -1, -1), cond.expand(batch, -1, -1)])
+
+    def unet_pass():
+        predictor(torch.cat([latents.detach()] * 2), torch.cat([t, t]), embeddings)
+
+    def sds_step():
+        g = sds_gradient(predictor, latents, t, noise, uncond, cond, 100.0)
+        sds_surrogate_loss(latents, g).backward()
+
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    return {
+        "device": device_description(device),
+        "model": "tiny offline SD" if size == "tiny" else "SD 1.5 architecture, random weights",
+        "dtype": str(getattr(predictor, "unet").dtype),
+        "batch": batch,
+        "ms": {"unet_cfg_pass": _time(unet_pass, device, repeats), "sds_step": _time(sds_step, device, repeats)},
+        "peak_memory_mb": _peak_memory_mb(device),
+    }
+
+
+def main(device: str = "auto", as_json: bool = False, repeats: int = 5, size: str = "tiny",
+         stages: tuple[str, ...] = ("render", "guidance")) -> int:
     dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
                        ("cpu" if device == "auto" else device))
-    report = {"render": bench_render(dev, repeats)}
+    report = {}
+    if "render" in stages:
+        report["render"] = bench_render(dev, repeats)
+    if "guidance" in stages:
+        report["guidance"] = bench_guidance(dev, size, repeats)
     if as_json:
         print(json.dumps(report, indent=2))
-    else:
+        return 0
+    if "render" in report:
         r = report["render"]
         print(f"device: {r['device']}")
-        print(f"mesh: {r['vertices']} vertices, {r['faces']} faces (stand-in template)")
+        print(f"renderer, mesh: {r['vertices']} vertices, {r['faces']} faces (stand-in template)")
         for stage, ms in r["ms"].items():
             print(f"  {stage:<24} {ms:9.1f} ms / frame")
         print(f"  peak memory {r['peak_memory_mb']:.0f} MB "
               f"({r['peak_memory_mb_without_512_silhouette']:.0f} MB before the 512 px silhouette)")
+    if "guidance" in report:
+        g = report["guidance"]
+        print(f"guidance: {g['model']}, {g['dtype']}, batch {g['batch']}, on {g['device']}")
+        for stage, ms in g["ms"].items():
+            print(f"  {stage:<24} {ms:9.1f} ms")
+        print(f"  peak memory {g['peak_memory_mb']:.0f} MB")
     return 0

@@ -90,7 +90,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from .bench import main as bench_main
 
-    return bench_main(device=args.device, as_json=args.json, repeats=args.repeats)
+    return bench_main(device=args.device, as_json=args.json, repeats=args.repeats, size=args.size,
+                      stages=tuple(args.stages.split(",")))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -117,6 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--size", choices=("tiny", "sd15"), default="tiny",
+                   help="the guidance model: the tiny offline one, or SD 1.5's architecture with random weights")
+    p.add_argument("--stages", default="render,guidance", help="comma-separated: render, guidance")
     p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("demo", help="the end-to-end offline demo")

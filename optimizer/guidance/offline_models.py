@@ -24,7 +24,8 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["write_offline_models", "write_tiny_tokenizer", "write_tiny_stable_diffusion", "write_tiny_sam", "write_tiny_clip"]
+__all__ = ["write_offline_models", "write_tiny_tokenizer", "write_tiny_stable_diffusion", "write_tiny_sam",
+           "write_tiny_clip", "sd15_unet", "sd_alphas_cumprod"]
 
 # A few merges of common English pieces, so that prompts tokenise into more than single bytes
 _MERGES = ["t h", "th e</w>", "o f</w>", "f a", "fa c", "fac e</w>", "p h", "ph o", "pho t",
@@ -96,6 +97,26 @@ def write_tiny_stable_diffusion(folder: str | os.PathLike, seed: int = 0) -> Pat
     pipe.save_pretrained(folder)
     _remove_tree(folder / "_tokenizer_build")
     return folder
+
+
+def sd15_unet(dtype: torch.dtype = torch.float32):
+    """A random-weight UNet of Stable Diffusion 1.5's architecture (860M parameters): the real
+    model's speed and memory without its weights (TECHNICAL_NOTES section 4)."""
+    from diffusers import UNet2DConditionModel
+
+    unet = UNet2DConditionModel(
+        sample_size=64, in_channels=4, out_channels=4, layers_per_block=2,
+        block_out_channels=(320, 640, 1280, 1280), cross_attention_dim=768, attention_head_dim=8,
+        down_block_types=("CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"),
+        up_block_types=("UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"),
+    )
+    return unet if dtype == torch.float32 else unet.to(dtype)
+
+
+def sd_alphas_cumprod() -> torch.Tensor:
+    """``alphas_cumprod`` of SD's training schedule (scaled linear betas 0.00085..0.012, 1000 steps)."""
+    betas = torch.linspace(0.00085 ** 0.5, 0.012 ** 0.5, 1000, dtype=torch.float64) ** 2
+    return torch.cumprod(1 - betas, 0).float()
 
 
 def write_tiny_sam(folder: str | os.PathLike, seed: int = 0) -> Path:
