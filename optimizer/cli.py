@@ -7,6 +7,7 @@ Subcommands so far:
   so everything runs without the licensed FLAME model or a model download;
 - ``template HEAD --out FILE.obj``: load a head model, prepare the optimiser's template
   (subdivided, lower neck removed, enlarged) and write it as an OBJ with UVs;
+- ``generate PROMPT --out DIR``: the optimisation, ending in an avatar bundle;
 - ``bench``: per-stage timings and peak memory (``optimizer/bench.py``);
 - ``demo OUT``: the end-to-end offline run; it grows as the pipeline lands.
 
@@ -87,6 +88,81 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+ABLATIONS = {"seg": "schedule.geometry=false", "schedule": "schedule.scheduled=false",
+             "shading": "schedule.shading_cue=false"}
+
+
+def _generate_config(args: argparse.Namespace):
+    import json
+
+    from .train.config import PRESETS, build_config
+
+    file = None
+    if args.config:
+        try:
+            file = json.loads(Path(args.config).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"--config {args.config}: {exc}") from None
+    overrides = list(args.set or [])
+    for name, flag in (("flame", "inputs.flame"), ("uv", "inputs.uv"), ("masks", "inputs.masks"),
+                       ("sequence", "inputs.sequence"), ("model", "guidance.model"), ("sam", "segment.model"),
+                       ("segmenter", "segment.kind"), ("seed", "run.seed"), ("device", "run.device")):
+        value = getattr(args, name)
+        if value is not None:
+            overrides.append(f"{flag}={json.dumps(value)}")
+    for ablation in args.ablate or []:
+        overrides.append(ABLATIONS[ablation])
+    if args.iterations is not None:
+        # keep the preset's proportions: scale every schedule length with the iteration count
+        base = {**PRESETS["paper"].get("schedule", {}), **PRESETS[args.preset].get("schedule", {})}
+        from .train.schedule import ScheduleConfig
+
+        ref = ScheduleConfig(**base)
+        factor = args.iterations / ref.iterations
+        for key in ("texture_warmup", "dual_block", "texture_block", "mask_every", "alpha_ramp"):
+            value = getattr(ref, key)
+            overrides.append(f"schedule.{key}={max(1 if key in ('dual_block', 'mask_every') else 0, round(value * factor))}")
+        overrides.append(f"schedule.iterations={args.iterations}")
+    return build_config(args.prompt, args.preset, file, overrides)
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from .train.loop import RunInterrupted, Trainer, write_json_line
+
+    config = _generate_config(args)
+    if args.progress == "json":
+        report = write_json_line
+        bar = None
+    else:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.schedule.iterations, desc="diffhead", unit="it", file=sys.stderr)
+
+        def report(event: dict) -> None:
+            if event.get("event") == "progress":
+                bar.n = event["iteration"]
+                losses = event["losses"]
+                bar.set_postfix_str(f"{event['phase']} sds {losses['sds']:.3g}"
+                                    + (f" seg {losses['seg']:.3g}" if "seg" in losses else ""), refresh=False)
+                bar.refresh()
+            elif event.get("event") in ("note", "rollback"):
+                bar.write(f"diffhead: {event.get('message') or event}")
+    trainer = Trainer(config, args.out, progress=report)
+    if args.progress != "json":
+        bar.n = trainer.iteration
+    try:
+        bundle = trainer.run(resume=args.resume)
+    except RunInterrupted as exc:
+        print(f"diffhead: {exc}; continue with --resume", file=sys.stderr)
+        return 130
+    finally:
+        if bar is not None:
+            bar.close()
+    if args.progress != "json":
+        print(f"wrote the avatar bundle {bundle}")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from .bench import main as bench_main
 
@@ -114,6 +190,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--enlarge-strength", type=float, default=1.0)
     p.set_defaults(func=_cmd_template)
 
+    p = sub.add_parser("generate", help="optimise an avatar for a prompt and write its bundle")
+    p.add_argument("prompt")
+    p.add_argument("--out", required=True, help="bundle folder to write (replaced atomically at the end)")
+    p.add_argument("--flame", help="FLAME .pkl/.npz (default: the built-in stand-in head)")
+    p.add_argument("--uv", help="head_template.obj or FLAME_texture.npz")
+    p.add_argument("--masks", help="FLAME_masks.pkl")
+    p.add_argument("--sequence", help="FLAME parameter sequence .npz to sample expressions and poses from")
+    p.add_argument("--model", help="Stable Diffusion hub id or folder")
+    p.add_argument("--sam", help="Segment Anything hub id or folder")
+    p.add_argument("--segmenter", choices=("sam", "background"), help="reference-mask segmenter")
+    p.add_argument("--preset", default="paper", choices=("paper", "fast", "smoke"))
+    p.add_argument("--config", help="JSON file of settings (same sections as the saved config)")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one setting (JSON value)")
+    p.add_argument("--ablate", action="append", choices=sorted(ABLATIONS), help="the paper's ablations")
+    p.add_argument("--iterations", type=int, help="iterations (the preset's schedule is scaled to it)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--resume", action="store_true", help="continue from OUT.run/checkpoint.pt")
+    p.add_argument("--progress", choices=("bar", "json"), default="bar",
+                   help="a progress bar on stderr, or one JSON object per line on stdout")
+    p.set_defaults(func=_cmd_generate)
+
     p = sub.add_parser("bench", help="per-stage timings and peak memory")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.add_argument("--json", action="store_true", help="print JSON")
@@ -130,15 +228,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .bundle.format import BundleError
     from .guidance.loading import ModelLoadError
     from .head import HeadFileError, UnsafePickleError
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (HeadFileError, UnsafePickleError, ModelLoadError, FileNotFoundError, PermissionError) as exc:
+    except (HeadFileError, UnsafePickleError, ModelLoadError, BundleError, FileNotFoundError,
+            PermissionError, ValueError) as exc:
         print(f"diffhead: error: {exc}", file=sys.stderr)
         return 2
+    except FloatingPointError as exc:
+        print(f"diffhead: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("diffhead: interrupted", file=sys.stderr)
         return 130

@@ -13,17 +13,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..bundle.format import SD1_LATENT_TO_RGB
+
 __all__ = ["LATENT_TO_RGB", "rgb_to_latent_matrix", "latents_to_rgb_linear", "rgb_to_latents_linear"]
 
-#: (4, 3): rows are the latent channels
-LATENT_TO_RGB = np.array(
-    [
-        [0.298, 0.207, 0.208],
-        [0.187, 0.286, 0.173],
-        [-0.158, 0.189, 0.264],
-        [-0.184, -0.271, -0.473],
-    ]
-)
+#: (4, 3): rows are the latent channels (defined with the torch-free bundle format)
+LATENT_TO_RGB = np.asarray(SD1_LATENT_TO_RGB, dtype=np.float64)
 
 
 def rgb_to_latent_matrix(ridge: float = 1e-3) -> np.ndarray:

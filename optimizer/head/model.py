@@ -69,6 +69,8 @@ class HeadModel(nn.Module):
     def _batch(self, shape: Tensor | None, expression: Tensor | None, pose: Tensor | None) -> int:
         sizes = {t.shape[0] for t in (shape, expression, pose) if t is not None and t.dim() > 1}
         if len(sizes) > 1:
+            sizes.discard(1)  # a batch of 1 broadcasts (one identity for many expressions)
+        if len(sizes) > 1:
             raise ValueError(f"shape, expression and pose disagree on the batch size: {sorted(sizes)}")
         return sizes.pop() if sizes else 1
 
@@ -77,8 +79,8 @@ class HeadModel(nn.Module):
         if value is None:
             return ref.new_zeros(batch, size)
         value = torch.as_tensor(value, dtype=ref.dtype, device=ref.device)
-        if value.dim() == 1:
-            value = value.expand(batch, -1)
+        if value.dim() == 1 or value.shape[0] == 1:
+            value = value.reshape(1, -1).expand(batch, -1)
         if value.shape[1] > size:
             raise ValueError(f"{name} has {value.shape[1]} coefficients, the model has {size}")
         if value.shape[1] < size:  # fewer leading components: the rest are zero
@@ -116,8 +118,8 @@ class HeadModel(nn.Module):
             pose = ref.new_zeros(B, self.num_joints, 3)
         else:
             pose = torch.as_tensor(pose, dtype=ref.dtype, device=ref.device)
-            if pose.dim() == 1:
-                pose = pose.expand(B, -1)
+            if pose.dim() == 1 or pose.shape[0] == 1:
+                pose = pose.reshape(1, -1).expand(B, -1)
             if pose.numel() != B * self.num_joints * 3:
                 raise ValueError(f"pose must hold {self.num_joints} x 3 axis-angle values per item, got {tuple(pose.shape)}")
             pose = pose.reshape(B, self.num_joints, 3)

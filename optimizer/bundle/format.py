@@ -1,0 +1,260 @@
+"""The avatar bundle: a versioned folder that needs neither torch nor bpy to read.
+
+This module is numpy + json + the standard library only: the optimiser writes bundles with
+it and the Blender add-on reads them with it (one reader, not two). The format is documented
+in ``docs/bundle.md``; ``read_bundle`` checks the format name, version, keys, shapes and
+finiteness and raises :class:`BundleError` naming the file and field.
+
+Layout::
+
+    avatar.json          format, version, prompt, resolved config, counts, joint names, files
+    avatar.npz           the rig in FLAME's key names (allow_pickle=False)
+    texture.png          baked RGB texture (optional: Blender can use the latent instead)
+    texture_latent.npy   (4, h, w) float32 latent texture, SD's scaled latent space
+    previews/            PNG previews (final grid, loss plot)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["FORMAT", "VERSION", "BundleError", "Bundle", "read_bundle", "write_bundle", "RIG_KEYS",
+           "latent_to_rgb", "articulate", "load_avatar"]
+
+FORMAT = "diffhead-avatar"
+VERSION = 1
+RIG_KEYS = ("v_template", "f", "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table", "vt", "ft")
+JOINT_NAMES = ("root", "neck", "jaw", "left_eye", "right_eye")
+#: Stable Diffusion 1.x: rgb ~= scaled latent @ this (4, 3) matrix, RGB in about [-1, 1]
+SD1_LATENT_TO_RGB = (
+    (0.298, 0.207, 0.208),
+    (0.187, 0.286, 0.173),
+    (-0.158, 0.189, 0.264),
+    (-0.184, -0.271, -0.473),
+)
+
+
+class BundleError(ValueError):
+    """A bundle is missing, incompatible or inconsistent; the message names the file and field."""
+
+
+@dataclasses.dataclass
+class Bundle:
+    folder: Path
+    meta: dict[str, Any]
+    rig: dict[str, np.ndarray]
+    texture_png: Path | None  # None when the bundle has only the latent texture
+    texture_latent: np.ndarray | None  # (4, h, w)
+
+    @property
+    def prompt(self) -> str:
+        return str(self.meta.get("prompt", ""))
+
+    @property
+    def num_expression(self) -> int:
+        return int(self.rig["shapedirs"].shape[2])
+
+    @property
+    def parents(self) -> np.ndarray:
+        parents = self.rig["kintree_table"][0].astype(np.int64)
+        parents[0] = -1
+        return parents
+
+    def vertices(self, expression: np.ndarray | None = None, pose: np.ndarray | None = None) -> np.ndarray:
+        """Posed vertices ``(V, 3)`` (or ``(B, V, 3)`` for batched inputs), numpy only."""
+        return articulate(self.rig, expression, pose)
+
+
+def _check(cond: bool, where: str, msg: str) -> None:
+    if not cond:
+        raise BundleError(f"{where}: {msg}")
+
+
+def validate_rig(rig: dict[str, np.ndarray], where: str) -> None:
+    for key in RIG_KEYS:
+        _check(key in rig, where, f"missing array '{key}'")
+    V = rig["v_template"].shape[0]
+    J = rig["kintree_table"].shape[1] if rig["kintree_table"].ndim == 2 else -1
+    shapes = {
+        "v_template": (V, 3), "f": (None, 3), "shapedirs": (V, 3, None), "posedirs": (V, 3, 9 * (J - 1)),
+        "J_regressor": (J, V), "weights": (V, J), "kintree_table": (2, J), "vt": (None, 2),
+        "ft": (rig["f"].shape[0], 3),
+    }
+    for key, shape in shapes.items():
+        arr = rig[key]
+        ok = arr.ndim == len(shape) and all(s is None or s == a for s, a in zip(shape, arr.shape))
+        _check(ok, where, f"'{key}' has shape {arr.shape}, expected {tuple('*' if s is None else s for s in shape)}")
+        if arr.dtype.kind == "f":
+            _check(bool(np.isfinite(arr).all()), where, f"'{key}' contains NaN or Inf")
+    _check(int(rig["f"].min()) >= 0 and int(rig["f"].max()) < V, where, f"'f' indexes outside the {V} vertices")
+    _check(int(rig["ft"].min()) >= 0 and int(rig["ft"].max()) < len(rig["vt"]), where, "'ft' indexes outside 'vt'")
+
+
+def read_bundle(folder: str | os.PathLike) -> Bundle:
+    """Read and validate a bundle; nothing is returned half-checked."""
+    folder = Path(folder)
+    meta_path = folder / "avatar.json"
+    _check(folder.is_dir(), str(folder), "no such bundle folder")
+    _check(meta_path.is_file(), str(folder), "not an avatar bundle (no avatar.json)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BundleError(f"{meta_path}: not valid JSON ({exc})") from None
+    _check(isinstance(meta, dict) and meta.get("format") == FORMAT, str(meta_path),
+           f"'format' is {meta.get('format') if isinstance(meta, dict) else None!r}, expected {FORMAT!r}")
+    version = meta.get("version")
+    _check(isinstance(version, int) and 1 <= version <= VERSION, str(meta_path),
+           f"format version {version!r} is not supported (this reader knows 1..{VERSION}); update diffhead")
+    files = meta.get("files", {})
+    rig_path = folder / files.get("rig", "avatar.npz")
+    _check(rig_path.is_file(), str(folder), f"missing {rig_path.name}")
+    try:
+        with np.load(rig_path, allow_pickle=False) as z:
+            rig = {k: z[k] for k in z.files}
+    except (ValueError, OSError, zipfile.BadZipFile) as exc:
+        raise BundleError(f"{rig_path}: unreadable ({exc})") from None
+    validate_rig(rig, str(rig_path))
+    texture_png = folder / files["texture"] if files.get("texture") else None
+    if texture_png is not None:
+        _check(texture_png.is_file(), str(folder), f"missing {texture_png.name}")
+    latent = None
+    if files.get("texture_latent"):
+        latent_path = folder / files["texture_latent"]
+        _check(latent_path.is_file(), str(folder), f"missing {latent_path.name}")
+        try:
+            latent = np.load(latent_path, allow_pickle=False)
+        except (ValueError, OSError) as exc:
+            raise BundleError(f"{latent_path}: unreadable ({exc})") from None
+        _check(latent.ndim == 3 and latent.shape[0] == 4 and np.isfinite(latent).all(), str(latent_path),
+               f"expected a finite (4, h, w) array, got shape {latent.shape}")
+    _check(texture_png is not None or latent is not None, str(folder), "has neither texture.png nor texture_latent.npy")
+    return Bundle(folder, meta, rig, texture_png, latent)
+
+
+def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str, np.ndarray],
+                 texture_rgb: np.ndarray | None, texture_latent: np.ndarray | None,
+                 previews: dict[str, np.ndarray] | None = None) -> Path:
+    """Write a bundle atomically: into a temporary sibling folder, then renamed into place.
+
+    An existing bundle at ``folder`` is replaced only once the new one is complete.
+    ``texture_rgb`` is ``(H, W, 3)`` uint8; previews are ``name -> (H, W, 3)`` uint8 images.
+    """
+    from PIL import Image
+
+    folder = Path(folder)
+    # float32 on disk (as FLAME ships), integer arrays as int64
+    rig = {k: np.ascontiguousarray(rig[k], dtype=np.float32 if rig[k].dtype.kind == "f" else np.int64)
+           for k in RIG_KEYS}
+    validate_rig(rig, "bundle being written")
+    if texture_latent is not None and not np.isfinite(texture_latent).all():
+        raise BundleError("refusing to write a bundle with a non-finite latent texture")
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".tmp"))
+    tmp.chmod(0o755)  # mkdtemp makes it private; a bundle is an ordinary folder
+    try:
+        files: dict[str, Any] = {"rig": "avatar.npz"}
+        np.savez(tmp / "avatar.npz", **rig)
+        if texture_rgb is not None:
+            Image.fromarray(texture_rgb).save(tmp / "texture.png")
+            files["texture"] = "texture.png"
+        if texture_latent is not None:
+            np.save(tmp / "texture_latent.npy", texture_latent.astype(np.float32))
+            files["texture_latent"] = "texture_latent.npy"
+        names = []
+        if previews:
+            (tmp / "previews").mkdir()
+            for name, image in previews.items():
+                Image.fromarray(image).save(tmp / "previews" / f"{name}.png")
+                names.append(f"previews/{name}.png")
+        files["previews"] = names
+        meta = {**meta, "format": FORMAT, "version": VERSION, "files": files}
+        (tmp / "avatar.json").write_text(json.dumps(meta, indent=2))
+        read_bundle(tmp)  # never leave a bundle we could not read back
+        if folder.exists():
+            old = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".old"))
+            old.rmdir()
+            os.replace(folder, old)
+            os.replace(tmp, folder)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return folder
+
+
+# -- numpy articulation (FLAME's LBS), for readers without torch ------------------------------
+
+def _rodrigues(r: np.ndarray) -> np.ndarray:
+    """``(..., 3)`` axis-angle -> ``(..., 3, 3)``."""
+    t2 = (r * r).sum(-1)
+    small = t2 < 1e-8
+    t = np.sqrt(np.where(small, 1.0, t2))
+    a = np.where(small, 1 - t2 / 6, np.sin(t) / t)
+    b = np.where(small, 0.5 - t2 / 24, (1 - np.cos(t)) / np.where(small, 1.0, t2))
+    x, y, z = r[..., 0], r[..., 1], r[..., 2]
+    zero = np.zeros_like(x)
+    K = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*r.shape[:-1], 3, 3)
+    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def articulate(rig: dict[str, np.ndarray], expression: np.ndarray | None = None,
+               pose: np.ndarray | None = None) -> np.ndarray:
+    """FLAME LBS on a bundle's rig in float64: ``expression (E',)`` or ``(B, E')``, ``pose (15,)``,
+    ``(5, 3)`` or ``(B, 5, 3)`` -> vertices ``(V, 3)`` or ``(B, V, 3)``."""
+    v_template = rig["v_template"].astype(np.float64)
+    dirs = rig["shapedirs"].astype(np.float64)
+    J_reg = rig["J_regressor"].astype(np.float64)
+    weights = rig["weights"].astype(np.float64)
+    posedirs = rig["posedirs"].astype(np.float64)
+    parents = rig["kintree_table"][0].astype(np.int64)
+    parents[0] = -1
+    J = len(parents)
+    batched = (expression is not None and np.ndim(expression) == 2) or (pose is not None and np.ndim(pose) == 3)
+    expr = np.zeros((1, dirs.shape[2])) if expression is None else np.atleast_2d(np.asarray(expression, np.float64))
+    if expr.shape[1] > dirs.shape[2]:
+        raise BundleError(f"{expr.shape[1]} expression coefficients given, the rig has {dirs.shape[2]}")
+    expr = np.concatenate([expr, np.zeros((len(expr), dirs.shape[2] - expr.shape[1]))], 1)
+    p = np.zeros((1, J, 3)) if pose is None else np.asarray(pose, np.float64).reshape(-1, J, 3)
+    B = max(len(expr), len(p))
+    expr, p = np.broadcast_to(expr, (B, expr.shape[1])), np.broadcast_to(p, (B, J, 3))
+    v_shaped = v_template + np.einsum("bk,vck->bvc", expr, dirs)  # 1. expression blend shapes
+    joints = np.einsum("jv,bvc->bjc", J_reg, v_shaped)  # 2. joints
+    R = _rodrigues(p)  # 3. pose correctives
+    feature = (R[:, 1:] - np.eye(3)).reshape(B, -1)
+    v_posed = v_shaped + np.einsum("bp,vcp->bvc", feature, posedirs)
+    world = np.zeros((B, J, 4, 4))  # 4. kinematic chain
+    for j in range(J):
+        local = np.zeros((B, 4, 4))
+        local[:, :3, :3] = R[:, j]
+        local[:, :3, 3] = joints[:, j] - (joints[:, parents[j]] if j else 0)
+        local[:, 3, 3] = 1
+        world[:, j] = local if j == 0 else world[:, parents[j]] @ local
+    A = world.copy()
+    A[:, :, :3, 3] -= np.einsum("bjrc,bjc->bjr", world[:, :, :3, :3], joints)
+    T = np.einsum("vj,bjrc->bvrc", weights, A)  # 5. skinning
+    out = np.einsum("bvrc,bvc->bvr", T[..., :3, :3], v_posed) + T[..., :3, 3]
+    return out if batched else out[0]
+
+
+def latent_to_rgb(latent: np.ndarray, matrix: np.ndarray | list | None = None) -> np.ndarray:
+    """``(4, h, w)`` scaled latent -> ``(h, w, 3)`` uint8 via the linear approximation (the
+    bundle's ``latent_to_rgb`` matrix, SD 1.x's by default)."""
+    A = np.asarray(matrix if matrix is not None else SD1_LATENT_TO_RGB, dtype=np.float64)
+    rgb = np.einsum("chw,cd->hwd", latent.astype(np.float64), A)
+    return (np.clip((rgb + 1) / 2, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def load_avatar(folder: str | os.PathLike) -> Bundle:
+    """Read a bundle; ``.vertices(expression, pose)`` articulates it with numpy."""
+    return read_bundle(folder)

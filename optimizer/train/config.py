@@ -1,0 +1,197 @@
+"""The run's configuration: one dataclass per part, presets as plain data, overrides by path.
+
+``TrainConfig.from_dict(d)`` builds every part with ``Part(**d[part])``, so an unknown key
+fails with its dotted name. Presets (``PRESETS``):
+
+- ``paper``: the paper's numbers (20,000 iterations, the 6k / 4k / 2k schedule, lr 8e-3 /
+  1e-4, CFG 100, loss weights 1000 / 0.5 / 5000 / 5000, 512 -> 64 renders, 61 mask views),
+  the shading cue brought into latent space with the VAE encoder.
+- ``fast``: 5,000 iterations with the same proportions (1,500 texture warm-up, then 1,000
+  dual / 500 texture blocks, masks every 500 geometry iterations), the timestep range's upper
+  end annealed from 0.98 to 0.5 (larger steps early, detail late, as in threestudio's
+  configs), the shading cue through the linear latent map (no VAE pass per iteration), a
+  1024 px baked texture.
+- ``smoke``: tiny sizes that finish on a 2-core CPU in about a minute with the offline
+  models: 24 iterations, 128 px renders to 16 px latents, 64 px texture, 5 mask views.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+from typing import Any
+
+from ..avatar import AvatarConfig
+from ..guidance.sds import GuidanceConfig
+from ..guidance.segment import SegmenterConfig
+from ..head.template import TemplateConfig
+from ..render.renderer import RenderConfig
+from .schedule import ScheduleConfig
+
+__all__ = ["LossConfig", "OptimConfig", "RunConfig", "InputConfig", "TrainConfig", "PRESETS", "build_config"]
+
+
+@dataclasses.dataclass
+class LossConfig:
+    seg: float = 1000.0
+    offset: float = 0.5
+    laplacian: float = 5000.0
+    prior: float = 5000.0
+
+
+@dataclasses.dataclass
+class OptimConfig:
+    texture_lr: float = 8e-3
+    geometry_lr: float = 1e-4
+    #: after a non-finite step: roll back and multiply both learning rates by this
+    nan_lr_factor: float = 0.5
+    max_nan_rollbacks: int = 10
+
+
+@dataclasses.dataclass
+class InputConfig:
+    #: FLAME .pkl/.npz; None = the built-in stand-in head
+    flame: str | None = None
+    uv: str | None = None
+    masks: str | None = None
+    #: FLAME parameter sequence .npz; None = the built-in expression sampler
+    sequence: str | None = None
+
+
+@dataclasses.dataclass
+class RunConfig:
+    seed: int = 0
+    device: str = "auto"
+    views_per_iteration: int = 1
+    azimuth_range: tuple[float, float] = (-30.0, 30.0)
+    elevation: float = 0.0
+    #: reference mask views: azimuths spread evenly over azimuth_range (61 = every degree)
+    mask_views: int = 61
+    #: bring the shading image into latent space with "vae" (the encoder) or "linear"
+    shading_encoder: str = "vae"
+    checkpoint_every: int = 500
+    preview_every: int = 1000
+    log_every: int = 10
+    bake_size: int = 2048
+    bake_azimuths: tuple[float, ...] = (-90.0, -60.0, -30.0, 0.0, 30.0, 60.0, 90.0, 180.0)
+    bake_elevations: tuple[float, ...] = (-20.0, 0.0, 25.0)
+
+    def __post_init__(self) -> None:
+        if self.shading_encoder not in ("vae", "linear"):
+            raise ValueError(f"run.shading_encoder must be 'vae' or 'linear', got {self.shading_encoder!r}")
+        self.azimuth_range = tuple(self.azimuth_range)
+        self.bake_azimuths = tuple(self.bake_azimuths)
+        self.bake_elevations = tuple(self.bake_elevations)
+
+
+_PARTS = {
+    "inputs": InputConfig,
+    "template": TemplateConfig,
+    "avatar": AvatarConfig,
+    "render": RenderConfig,
+    "guidance": GuidanceConfig,
+    "segment": SegmenterConfig,
+    "schedule": ScheduleConfig,
+    "loss": LossConfig,
+    "optim": OptimConfig,
+    "run": RunConfig,
+}
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    prompt: str
+    preset: str = "paper"
+    inputs: InputConfig = dataclasses.field(default_factory=InputConfig)
+    template: TemplateConfig = dataclasses.field(default_factory=TemplateConfig)
+    avatar: AvatarConfig = dataclasses.field(default_factory=AvatarConfig)
+    render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
+    guidance: GuidanceConfig = dataclasses.field(default_factory=GuidanceConfig)
+    segment: SegmenterConfig = dataclasses.field(default_factory=SegmenterConfig)
+    schedule: ScheduleConfig = dataclasses.field(default_factory=ScheduleConfig)
+    loss: LossConfig = dataclasses.field(default_factory=LossConfig)
+    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+    run: RunConfig = dataclasses.field(default_factory=RunConfig)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        d = dict(d)
+        unknown = set(d) - set(_PARTS) - {"prompt", "preset"}
+        if unknown:
+            raise ValueError(f"unknown config section(s): {', '.join(sorted(unknown))}")
+        if not isinstance(d.get("prompt"), str) or not d["prompt"].strip():
+            raise ValueError("config: 'prompt' must be a non-empty string")
+        parts = {}
+        for name, part in _PARTS.items():
+            values = dict(d.get(name) or {})
+            fields = {f.name for f in dataclasses.fields(part)}
+            bad = set(values) - fields
+            if bad:
+                raise ValueError(f"unknown config key(s): {', '.join(f'{name}.{k}' for k in sorted(bad))}")
+            parts[name] = part(**values)
+        return cls(prompt=d["prompt"], preset=d.get("preset", "paper"), **parts)
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "fast": {
+        "schedule": {"iterations": 5000, "texture_warmup": 1500, "dual_block": 1000, "texture_block": 500,
+                     "mask_every": 500, "alpha_ramp": 1000},
+        "guidance": {"anneal": "linear", "anneal_max_step_percent": 0.5},
+        "run": {"shading_encoder": "linear", "bake_size": 1024, "checkpoint_every": 250, "preview_every": 500},
+    },
+    "smoke": {
+        "schedule": {"iterations": 24, "texture_warmup": 8, "dual_block": 6, "texture_block": 2, "mask_every": 6,
+                     "alpha_ramp": 8},
+        "render": {"render_size": 128, "latent_size": 16, "silhouette_size": 32},
+        "avatar": {"texture_size": 64},
+        "run": {"mask_views": 5, "shading_encoder": "linear", "checkpoint_every": 10, "preview_every": 12,
+                "log_every": 1, "bake_size": 128, "bake_azimuths": [-45.0, 0.0, 45.0], "bake_elevations": [0.0]},
+    },
+}
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in extra.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def build_config(prompt: str, preset: str = "paper", file: dict | None = None,
+                 overrides: list[str] | dict[str, Any] | None = None) -> TrainConfig:
+    """Preset, then a config file's dict, then ``section.key=value`` overrides (JSON values)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+    d = _merge({"prompt": prompt, "preset": preset}, PRESETS[preset])
+    if file:
+        d = _merge(d, file)
+    items = overrides.items() if isinstance(overrides, dict) else [
+        (o.split("=", 1)[0], _parse_value(o.split("=", 1)[1])) for o in (overrides or []) if "=" in o]
+    for o in ([] if isinstance(overrides, dict) else overrides or []):
+        if "=" not in o:
+            raise ValueError(f"override {o!r} must look like section.key=value")
+    for path, value in items:
+        section, _, key = path.partition(".")
+        if not key:
+            raise ValueError(f"override {path!r} must name section.key")
+        d.setdefault(section, {})
+        if not isinstance(d[section], dict):
+            raise ValueError(f"override {path!r}: {section} is not a section")
+        d[section][key] = value
+    d["prompt"] = prompt
+    return TrainConfig.from_dict(d)

@@ -1,0 +1,466 @@
+"""The optimisation: one run from a prompt to an avatar bundle.
+
+Each iteration, in the paper's order:
+
+1. sample a camera (elevation 0, azimuth in [-30, 30], radius 0.7), an expression and pose,
+   a background and the shading-cue weight ``alpha``;
+2. render the latent-texture features (512 -> 64, hard rasterisation: no gradient to the
+   geometry) and the textureless shading image, composite both over the background (in
+   latent space) and blend ``alpha F + (1 - alpha) I``;
+3. SDS on the blend: its gradient reaches the texture ``T`` only;
+4. in dual iterations: refresh the reference masks when due, then
+   ``1000 L_seg + 0.5 L_off + 5000 L_lap + 5000 L_prior`` on the neutral avatar, into
+   ``beta``, ``theta`` and ``C`` only;
+5. step both optimisers (Adam: texture lr 8e-3, geometry lr 1e-4), unless a loss or gradient
+   is not finite: then roll back to the last good state and lower the learning rates.
+
+Everything random comes from one generator whose state is checkpointed, so a run that is
+interrupted and resumed ends exactly where the uninterrupted run does.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import math
+import signal
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..atomic import atomic_write
+from ..avatar import Avatar
+from ..guidance.latent import rgb_to_latents_linear
+from ..head import load_head_model, prepare_template
+from ..render import Renderer, composite, downsample, random_backgrounds
+from .config import TrainConfig
+from .losses import laplacian_loss, laplacian_matrix, offset_loss, prior_loss, segmentation_loss
+from .sampling import ExpressionSampler, load_sequence
+from .schedule import Schedule
+
+__all__ = ["RenderContext", "Trainer", "RunInterrupted", "resolve_device"]
+
+
+class RunInterrupted(Exception):
+    """SIGINT/SIGTERM: the run stopped after checkpointing; ``--resume`` continues it."""
+
+
+@dataclasses.dataclass
+class RenderContext:
+    """What an iteration rendered, for guidance that needs more than the latents (tests' analytic
+    guidance uses it; Stable Diffusion ignores it)."""
+
+    camera: Any
+    expression: Tensor
+    pose: Tensor
+    background_latent: Tensor
+    shaded_latent: Tensor
+    alpha: float
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device is available (torch.cuda.is_available() is False)")
+    return torch.device(name)
+
+
+class Trainer:
+    def __init__(self, config: TrainConfig, out: str | Path, guidance=None, segmenter=None,
+                 progress: Callable[[dict], None] | None = None) -> None:
+        self.config = config
+        self.out = Path(out)
+        self.run_dir = self.out.with_name(self.out.name + ".run")
+        self.device = resolve_device(config.run.device)
+        self.progress = progress or (lambda event: None)
+        self._guidance = guidance
+        self._segmenter = segmenter
+        self._stop_signal: int | None = None
+        self.notes: list[str] = []
+
+        # -- the parts -----------------------------------------------------------------------
+        inputs = config.inputs
+        head_path = inputs.flame
+        if head_path is None:
+            from ..head.standin import write_standin_head
+
+            head_path = write_standin_head(self.run_dir / "standin" / "head.pkl")
+            self.notes.append("no FLAME model given (--flame): using the built-in stand-in head")
+        head = load_head_model(head_path, uv=inputs.uv, masks=inputs.masks)
+        self.template = prepare_template(head.arrays, config.template)
+        with torch.random.fork_rng(devices=[]):  # the initial parameters follow the run's seed
+            torch.manual_seed(config.run.seed)
+            self.avatar = Avatar(self.template, config.avatar).to(self.device)
+        self.renderer = Renderer(config.render)
+        self.schedule = Schedule(config.schedule)
+        sequence = load_sequence(inputs.sequence) if inputs.sequence else None
+        self.sampler = ExpressionSampler(self.avatar.head.num_expression, sequence)
+        self.laplacian = laplacian_matrix(self.template.head.faces, self.avatar.head.num_vertices, self.device)
+        with torch.no_grad():
+            self.base_laplacian = torch.sparse.mm(self.laplacian, self.avatar.head.v_template)
+        self.texture_optim = torch.optim.Adam(self.avatar.texture_parameters(), lr=config.optim.texture_lr)
+        self.geometry_optim = torch.optim.Adam(self.avatar.geometry_parameters(), lr=config.optim.geometry_lr)
+
+        # -- run state (all of it is checkpointed) ------------------------------------------
+        self.generator = torch.Generator().manual_seed(config.run.seed)
+        self.iteration = 0
+        self.lr_scale = 1.0
+        self.rollbacks = 0
+        self.history: list[dict[str, float]] = []
+        self.reference_masks: Tensor | None = None
+        c = config.run
+        self.mask_azimuths = torch.linspace(c.azimuth_range[0], c.azimuth_range[1], c.mask_views).tolist()
+        self._good = self._snapshot()
+        self.latest_preview: str | None = None
+
+    # -- lazily built models --------------------------------------------------------------------
+    @property
+    def guidance(self):
+        if self._guidance is None:
+            from ..guidance import StableDiffusionGuidance
+
+            self._guidance = StableDiffusionGuidance(self.config.guidance, self.device)
+        return self._guidance
+
+    @property
+    def segmenter(self):
+        if self._segmenter is None:
+            from ..guidance import build_segmenter
+
+            self._segmenter = build_segmenter(self.config.segment, self.device)
+        return self._segmenter
+
+    # -- sampling ---------------------------------------------------------------------------------
+    def _uniform(self, *shape) -> Tensor:
+        return torch.rand(*shape, generator=self.generator)
+
+    def _to_latent(self, rgb_full: Tensor) -> Tensor:
+        """RGB at render size -> latent at latent size, by the configured encoder."""
+        if self.config.run.shading_encoder == "vae":
+            return self.guidance.encode(rgb_full)
+        return rgb_to_latents_linear(downsample(rgb_full, self.config.render.latent_size))
+
+    # -- one iteration ----------------------------------------------------------------------------
+    def step(self) -> dict[str, float]:
+        c, i = self.config, self.iteration
+        B = c.run.views_per_iteration
+        R = c.render.render_size
+        av = self.avatar
+        head = av.head
+        progress = i / max(c.schedule.iterations - 1, 1)
+
+        # 1. camera, expression/pose, background, alpha
+        lo, hi = c.run.azimuth_range
+        azimuth = (lo + (hi - lo) * self._uniform(B)).tolist()
+        camera = self.renderer.camera(azimuth, c.run.elevation, device=self.device)
+        expression, pose = self.sampler.sample(B, self.generator, self.device)
+        background = random_backgrounds(B, R, R, self.generator).to(self.device)
+        alpha = self.schedule.alpha(i, float(self._uniform(1)))
+
+        # 2. renders, composited in latent space, blended with the shading cue
+        with torch.no_grad():
+            vertices = av.vertices(expression, pose)
+            fragments = self.renderer.rasterize(vertices, head.faces, camera)
+            background_latent = self._to_latent(background)
+            if alpha < 1.0:
+                shade = self.renderer.shading(vertices, head.faces, camera, fragments=fragments, size=R)
+                shaded_latent = self._to_latent(composite(shade.image, shade.alpha, background))
+            else:
+                shaded_latent = background_latent
+        features = self.renderer.features(vertices, head.faces, head.uv_coords, head.uv_faces, av.texture,
+                                          camera, fragments=fragments)
+        feature_latent = features.image + (1 - features.alpha) * background_latent
+        latents = alpha * feature_latent + (1 - alpha) * shaded_latent
+        context = RenderContext(camera, expression, pose, background_latent, shaded_latent, alpha)
+
+        # 3. SDS into the texture only
+        self.texture_optim.zero_grad(set_to_none=True)
+        self.geometry_optim.zero_grad(set_to_none=True)
+        sds, _, t = self.guidance.loss(latents, c.prompt, progress, self.generator, context=context) \
+            if _accepts_context(self.guidance) else self.guidance.loss(latents, c.prompt, progress, self.generator)
+        sds.backward()
+        losses = {"sds": float(sds.detach()) / B, "alpha": alpha, "t": float(t.float().mean())}
+
+        # 4. geometry: segmentation and regularisers into beta, theta, C only
+        geometry_step = self.schedule.geometry_step(i)
+        if geometry_step is not None:
+            if self.schedule.refresh_masks(i) or self.reference_masks is None:
+                self.refresh_masks()
+            k = int(torch.randint(len(self.mask_azimuths), (1,), generator=self.generator))
+            ref_camera = self.renderer.camera(self.mask_azimuths[k], 0.0, device=self.device)
+            rest = av.vertices()
+            silhouette = self.renderer.silhouette(rest, head.faces, ref_camera)
+            l_seg = segmentation_loss(self.reference_masks[k:k + 1].to(self.device), silhouette)
+            v0 = rest[0]
+            l_off = offset_loss(av.rest_offsets())
+            l_lap = laplacian_loss(self.laplacian, v0)
+            l_prior = prior_loss(self.laplacian, v0, self.base_laplacian, av.prior_weights)
+            w = c.loss
+            geometry_loss = w.seg * l_seg + w.offset * l_off + w.laplacian * l_lap + w.prior * l_prior
+            geometry_loss.backward()
+            losses.update(seg=float(l_seg.detach()), offset=float(l_off.detach()), laplacian=float(l_lap.detach()),
+                          prior=float(l_prior.detach()), geometry=float(geometry_loss.detach()))
+
+        # 5. step, or roll back on non-finite values
+        if not self._finite(losses):
+            self._rollback(i, losses)
+        else:
+            self.texture_optim.step()
+            if geometry_step is not None:
+                self.geometry_optim.step()
+            if not all(torch.isfinite(p).all() for p in av.parameters()):
+                self._rollback(i, losses)
+            elif i % 10 == 0:
+                self._good = self._snapshot()
+        self.iteration += 1
+        losses["iteration"] = i
+        return losses
+
+    # -- non-finite guard -------------------------------------------------------------------------
+    def _finite(self, losses: dict[str, float]) -> bool:
+        if not all(math.isfinite(v) for v in losses.values()):
+            return False
+        return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in self.avatar.parameters())
+
+    def _snapshot(self) -> dict:
+        return {
+            "avatar": copy.deepcopy(self.avatar.state_dict()),
+            "texture_optim": copy.deepcopy(self.texture_optim.state_dict()),
+            "geometry_optim": copy.deepcopy(self.geometry_optim.state_dict()),
+        }
+
+    def _rollback(self, i: int, losses: dict[str, float]) -> None:
+        self.rollbacks += 1
+        if self.rollbacks > self.config.optim.max_nan_rollbacks:
+            raise FloatingPointError(f"non-finite values at iteration {i} after {self.rollbacks - 1} rollbacks; "
+                                     f"losses {losses}")
+        self.avatar.load_state_dict(self._good["avatar"])
+        self.texture_optim.load_state_dict(self._good["texture_optim"])
+        self.geometry_optim.load_state_dict(self._good["geometry_optim"])
+        self.lr_scale *= self.config.optim.nan_lr_factor
+        self._apply_lr()
+        self.notes.append(f"iteration {i}: non-finite loss or gradient, rolled back to the last good state "
+                          f"and lowered the learning rates to x{self.lr_scale:g}")
+        self.progress({"event": "rollback", "iteration": i, "lr_scale": self.lr_scale})
+
+    def _apply_lr(self) -> None:
+        for optim, lr in ((self.texture_optim, self.config.optim.texture_lr),
+                          (self.geometry_optim, self.config.optim.geometry_lr)):
+            for group in optim.param_groups:
+                group["lr"] = lr * self.lr_scale
+
+    # -- reference masks ----------------------------------------------------------------------------
+    @torch.no_grad()
+    def reference_views(self, azimuths: list[float], background_rgb: Tensor):
+        """Decoded neutral renders ``(N, 3, H, W)`` over ``background_rgb (N, 3, R, R)``, with the
+        centre pixel ``(N, 2)`` and bounding boxes ``(N, 4)`` of the avatar, at decoded size."""
+        av, head = self.avatar, self.avatar.head
+        cam = self.renderer.camera(azimuths, 0.0, device=self.device)
+        rest = av.vertices().expand(len(azimuths), -1, -1)
+        feats = self.renderer.features(rest, head.faces, head.uv_coords, head.uv_faces, av.texture, cam)
+        bg_latent = self._to_latent(background_rgb)
+        images = self.guidance.decode(feats.image + (1 - feats.alpha) * bg_latent)
+        backgrounds = self.guidance.decode(bg_latent)
+        from ..render.rasterize import project
+
+        size = images.shape[-1]
+        screen, _ = project(rest, cam, size, size)
+        centre_world = av.head.v_template.mean(0, keepdim=True)[None].expand(len(azimuths), -1, -1)
+        centre, _ = project(centre_world, cam, size, size)
+        lo, hi = screen.amin(1), screen.amax(1)
+        pad = 0.05 * (hi - lo)
+        boxes = torch.cat([lo - pad, hi + pad], 1).clamp(0, size - 1)
+        return images, backgrounds, centre[:, 0].round().long(), boxes, feats
+
+    def refresh_masks(self) -> None:
+        """Segment the decoded neutral renders at every mask azimuth (the paper's 61 views)."""
+        R = self.config.render.render_size
+        N = len(self.mask_azimuths)
+        # a uniform background per view (grey for SAM; the fallback segmenter needs it known)
+        colours = self._uniform(N, 3).to(self.device)
+        background = colours[:, :, None, None].expand(N, 3, R, R).contiguous()
+        images, backgrounds, centre, boxes, feats = self.reference_views(self.mask_azimuths, background)
+        masks, found = self.segmenter(images, centre, boxes, backgrounds)
+        if not bool(found.all()):
+            # no mask holds the centre pixel: keep the render's own coverage for those views
+            coverage = torch.nn.functional.interpolate(feats.alpha, size=masks.shape[-2:], mode="bilinear") [:, 0] > 0.5
+            masks = torch.where(found[:, None, None], masks, coverage)
+            self.notes.append(f"iteration {self.iteration}: {int((~found).sum())} reference views had no mask "
+                              "containing the centre pixel; their render coverage was used")
+        self.reference_masks = masks.cpu()
+
+    # -- checkpoints ------------------------------------------------------------------------------
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.run_dir / "checkpoint.pt"
+
+    def save_checkpoint(self) -> None:
+        state = {
+            "config": self.config.to_dict(),
+            "iteration": self.iteration,
+            "avatar": self.avatar.state_dict(),
+            "texture_optim": self.texture_optim.state_dict(),
+            "geometry_optim": self.geometry_optim.state_dict(),
+            "generator": self.generator.get_state(),
+            "lr_scale": self.lr_scale,
+            "rollbacks": self.rollbacks,
+            "history": self.history,
+            "reference_masks": self.reference_masks,
+            "notes": self.notes,
+        }
+        with atomic_write(self.checkpoint_path) as fh:
+            torch.save(state, fh)
+
+    def load_checkpoint(self) -> bool:
+        if not self.checkpoint_path.is_file():
+            return False
+        state = torch.load(self.checkpoint_path, map_location=self.device, weights_only=False)
+        saved, now = state["config"], self.config.to_dict()
+        for key in ("prompt", "template", "avatar", "render", "schedule", "inputs"):
+            if saved.get(key) != now.get(key):
+                raise ValueError(f"{self.checkpoint_path}: the checkpoint was made with a different '{key}' "
+                                 "configuration; resume with the same settings or start a new --out folder")
+        self.avatar.load_state_dict(state["avatar"])
+        self.texture_optim.load_state_dict(state["texture_optim"])
+        self.geometry_optim.load_state_dict(state["geometry_optim"])
+        self.generator.set_state(state["generator"])
+        self.iteration = state["iteration"]
+        self.lr_scale = state["lr_scale"]
+        self.rollbacks = state["rollbacks"]
+        self.history = state["history"]
+        self.reference_masks = state["reference_masks"]
+        self.notes = state["notes"] + [f"resumed at iteration {self.iteration}"]
+        self._apply_lr()
+        self._good = self._snapshot()
+        return True
+
+    # -- the run ------------------------------------------------------------------------------------
+    def _on_signal(self, signum, frame) -> None:
+        self._stop_signal = signum
+
+    def run(self, resume: bool = False, stop_after: int | None = None) -> Path:
+        """Optimise and write the bundle to ``out``; returns its path.
+
+        ``stop_after``: stop (checkpointed, like a signal) once this many iterations are done.
+        """
+        c = self.config
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if resume and not self.load_checkpoint():
+            self.notes.append("--resume: no checkpoint found, starting from the beginning")
+        for note in self.notes:
+            self.progress({"event": "note", "message": note})
+        handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)} \
+            if _main_thread() else {}
+        total = c.schedule.iterations
+        start_time, start_iter = time.perf_counter(), self.iteration
+        try:
+            while self.iteration < total:
+                losses = self.step()
+                i = self.iteration
+                if i % c.run.log_every == 0 or i == total:
+                    self.history.append(losses)
+                    rate = (i - start_iter) / max(time.perf_counter() - start_time, 1e-9)
+                    self.progress({"event": "progress", "iteration": i, "total": total,
+                                   "phase": self.schedule.phase(i - 1), "losses": losses,
+                                   "it_per_s": rate, "eta_s": (total - i) / max(rate, 1e-9),
+                                   "preview": self.latest_preview})
+                if i % c.run.preview_every == 0 and i < total:
+                    self.latest_preview = str(self.write_preview(self.run_dir / "previews" / f"iter_{i:06d}.png"))
+                if i % c.run.checkpoint_every == 0 or self._stop_signal is not None or i == stop_after:
+                    self.save_checkpoint()
+                if self._stop_signal is not None or i == stop_after:
+                    raise RunInterrupted(f"stopped at iteration {i} of {total}; checkpoint {self.checkpoint_path}")
+        finally:
+            for s, h in handlers.items():
+                signal.signal(s, h)
+        self.save_checkpoint()
+        bundle = self.write_bundle()
+        # the run folder (checkpoint, previews so far) has served its purpose
+        import shutil
+
+        shutil.rmtree(self.run_dir, ignore_errors=True)
+        self.progress({"event": "done", "iteration": self.iteration, "total": total, "bundle": str(bundle)})
+        return bundle
+
+    # -- outputs --------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def preview_grid(self) -> np.ndarray:
+        """Decoded views (top) and textureless views (bottom), neutral and one sampled expression."""
+        R = self.config.render.render_size
+        azimuths = [-30.0, 0.0, 30.0]
+        grey = torch.full((3, 3, R, R), 0.5, device=self.device)
+        images, _, _, _, _ = self.reference_views(azimuths, grey)
+        cam = self.renderer.camera(azimuths, 0.0, device=self.device)
+        rest = self.avatar.vertices().expand(3, -1, -1)
+        shade = self.renderer.shading(rest, self.avatar.head.faces, cam, size=images.shape[-1])
+        shaded = composite(shade.image, shade.alpha, grey[:, :, : images.shape[-2], : images.shape[-1]])
+        rows = [torch.cat(list(images), dim=2), torch.cat(list(shaded), dim=2)]
+        grid = torch.cat(rows, dim=1).clamp(0, 1)
+        return (grid.permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+
+    def write_preview(self, path: Path) -> Path:
+        from PIL import Image
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_write(path) as fh:
+            Image.fromarray(self.preview_grid()).save(fh, format="PNG")
+        return path
+
+    def write_bundle(self) -> Path:
+        from ..bundle.bake import bake_agreement, bake_texture
+        from ..bundle.format import write_bundle
+        from .plot import loss_plot
+
+        c = self.config
+        texture_rgb = bake_texture(self.avatar, self.renderer, self.guidance.decode, c.run.bake_size,
+                                   c.run.bake_azimuths, c.run.bake_elevations)
+        psnr = bake_agreement(self.avatar, self.renderer, self.guidance.decode, texture_rgb,
+                              c.run.bake_azimuths, c.run.bake_elevations)
+        rig = self.avatar.export_rig()
+        latent = self.avatar.texture.detach()[0].cpu().numpy()
+        from .. import __version__
+        from ..bundle.format import SD1_LATENT_TO_RGB
+
+        meta = {
+            "prompt": c.prompt,
+            "full_prompt": f"{c.guidance.prompt_prefix}{c.prompt}",
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "generator": f"diffhead {__version__}",
+            "config": c.to_dict(),
+            "counts": {"vertices": int(rig["v_template"].shape[0]), "faces": int(rig["f"].shape[0]),
+                       "uvs": int(rig["vt"].shape[0]), "expression_components": int(rig["shapedirs"].shape[2]),
+                       "joints": int(rig["kintree_table"].shape[1]), "iterations": self.iteration},
+            "joint_names": list(self.avatar.head.joint_names),
+            "units": "metres", "up": "+Y", "forward": "+Z",
+            "latent_to_rgb": [list(r) for r in SD1_LATENT_TO_RGB],
+            "texture_bake": {"size": c.run.bake_size, "psnr_vs_decoded_renders_db": round(psnr, 2),
+                             "azimuths": list(c.run.bake_azimuths), "elevations": list(c.run.bake_elevations)},
+            "notes": self.notes,
+        }
+        previews = {"final": self.preview_grid(), "losses": loss_plot(self.history)}
+        return write_bundle(self.out, meta, rig, texture_rgb, latent, previews)
+
+
+def _accepts_context(guidance) -> bool:
+    import inspect
+
+    try:
+        return "context" in inspect.signature(guidance.loss).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def write_json_line(event: dict) -> None:
+    print(json.dumps(event, default=float), flush=True)

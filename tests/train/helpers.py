@@ -1,0 +1,75 @@
+"""Small configurations and analytic parts for optimiser tests."""
+
+from __future__ import annotations
+
+import torch
+
+from optimizer.guidance.sds import sds_gradient, sds_surrogate_loss
+from optimizer.train.config import build_config
+
+
+def smoke_config(tmp_path, **overrides):
+    sets = {"segment.kind": "background", "run.device": "cpu"}
+    sets.update(overrides)
+    return build_config("a zombie", "smoke", overrides=sets)
+
+
+class TargetTextureGuidance:
+    """SDS whose denoiser is optimal for one known texture: the point mass at the blended
+    latent that the *target* texture would have produced for this iteration's render."""
+
+    def __init__(self, trainer, target_texture: torch.Tensor, decode=None) -> None:
+        self.trainer = trainer
+        self.target = target_texture
+        self._decode = decode
+        from optimizer.guidance.offline_models import sd_alphas_cumprod
+
+        self.alphas = sd_alphas_cumprod()
+
+    def loss(self, latents, prompt, progress, generator, context):
+        tr = self.trainer
+        head = tr.avatar.head
+        with torch.no_grad():
+            vertices = tr.avatar.vertices(context.expression, context.pose)
+            feats = tr.renderer.features(vertices, head.faces, head.uv_coords, head.uv_faces, self.target, context.camera)
+            target = context.alpha * (feats.image + (1 - feats.alpha) * context.background_latent) \
+                + (1 - context.alpha) * context.shaded_latent
+        B = latents.shape[0]
+        alphas = self.alphas
+
+        class PointMass:  # the optimal denoiser of a point mass at `target` (both CFG halves)
+            alphas_cumprod = alphas
+
+            def __call__(self, x_t, t, embeddings):
+                a = alphas[t][:, None, None, None]
+                return (x_t - a.sqrt() * torch.cat([target, target])) / (1 - a).sqrt()
+
+        t = torch.randint(20, 981, (B,), generator=generator)
+        noise = torch.randn(latents.shape, generator=generator)
+        marker = torch.zeros(1, 1, 1)
+        g = sds_gradient(PointMass(), latents, t, noise, marker, marker, 1.0)
+        return sds_surrogate_loss(latents, g), g, t
+
+    def decode(self, latents):
+        from optimizer.guidance.latent import latents_to_rgb_linear
+
+        up = torch.nn.functional.interpolate(latents, scale_factor=8, mode="bilinear", align_corners=False)
+        return latents_to_rgb_linear(up)
+
+    def encode(self, images):
+        raise AssertionError("not used with the linear shading encoder")
+
+
+class TargetMeshSegmenter:
+    """Reference masks = the hard silhouette of a known target mesh (an analytic segmenter)."""
+
+    def __init__(self, trainer, target_vertices: torch.Tensor) -> None:
+        self.trainer = trainer
+        self.target = target_vertices
+
+    def __call__(self, images, centre, boxes, backgrounds=None):
+        tr = self.trainer
+        cam = tr.renderer.camera(tr.mask_azimuths, 0.0)
+        frags = tr.renderer.rasterize(self.target[None].expand(len(tr.mask_azimuths), -1, -1), tr.avatar.head.faces,
+                                      cam, size=images.shape[-1])
+        return frags.mask, torch.ones(len(images), dtype=torch.bool)

@@ -1,0 +1,127 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from optimizer.bundle import load_avatar, read_bundle
+from optimizer.train.loop import RunInterrupted, Trainer
+from tests.train.helpers import smoke_config
+
+
+def test_cli_smoke_run_writes_a_valid_bundle(tmp_path, offline_models):
+    out = tmp_path / "zombie"
+    result = subprocess.run(
+        [sys.executable, "-m", "optimizer", "generate", "a zombie", "--out", str(out), "--preset", "smoke",
+         "--model", str(offline_models["sd"]), "--segmenter", "background", "--device", "cpu", "--progress", "json"],
+        capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    events = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
+    progress = [e for e in events if e["event"] == "progress"]
+    assert progress[-1]["iteration"] == progress[-1]["total"] == 24
+    assert {"phase", "losses", "it_per_s", "eta_s", "preview"} <= set(progress[-1])
+    assert any(e["event"] == "note" and "stand-in" in e["message"] for e in events)
+    assert events[-1] == {"event": "done", "iteration": 24, "total": 24, "bundle": str(out)}
+    bundle = read_bundle(out)
+    assert bundle.prompt == "a zombie" and bundle.meta["config"]["preset"] == "smoke"
+    assert bundle.texture_png.is_file() and bundle.texture_latent.shape == (4, 64, 64)
+    assert (out / "previews" / "final.png").is_file() and (out / "previews" / "losses.png").is_file()
+    assert not out.with_name("zombie.run").exists()
+
+
+def test_bad_arguments_exit_2(tmp_path):
+    result = subprocess.run([sys.executable, "-m", "optimizer", "generate", "x", "--out", str(tmp_path / "o"),
+                             "--preset", "smoke", "--set", "render.no_such_key=1"], capture_output=True, text=True)
+    assert result.returncode == 2 and "render.no_such_key" in result.stderr
+
+
+def _trainer(tmp_path, name, tiny_guidance, **overrides):
+    return Trainer(smoke_config(tmp_path, **overrides), tmp_path / name, guidance=tiny_guidance)
+
+
+@pytest.fixture
+def one_thread():
+    # multi-threaded CPU kernels add floats in a thread-dependent order (differences of 1e-7);
+    # with one thread a run is bit-for-bit reproducible, which is what resuming must preserve
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_resumed_run_ends_where_the_uninterrupted_one_does(tmp_path, tiny_guidance, one_thread):
+    straight = _trainer(tmp_path, "a", tiny_guidance)
+    straight.run()
+    interrupted = _trainer(tmp_path, "b", tiny_guidance)
+    with pytest.raises(RunInterrupted):
+        interrupted.run(stop_after=11)  # mid dual block, masks already computed
+    assert interrupted.checkpoint_path.is_file() and not (tmp_path / "b").exists()
+    resumed = _trainer(tmp_path, "b", tiny_guidance)
+    resumed.run(resume=True)
+    assert resumed.notes[-1] == "resumed at iteration 11" or "resumed at iteration 11" in resumed.notes
+    for (name, p), q in zip(straight.avatar.state_dict().items(), resumed.avatar.state_dict().values()):
+        assert torch.equal(p, q), name
+    a, b = read_bundle(tmp_path / "a"), read_bundle(tmp_path / "b")
+    assert np.array_equal(a.rig["v_template"], b.rig["v_template"])
+    assert np.array_equal(a.texture_latent, b.texture_latent)
+
+
+class _NaNOnce:
+    """Wraps the real guidance; the 5th call returns a NaN loss (fault injection)."""
+
+    def __init__(self, inner):
+        self.inner, self.calls = inner, 0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def loss(self, latents, prompt, progress=0.0, generator=None):
+        loss, g, t = self.inner.loss(latents, prompt, progress, generator)
+        self.calls += 1
+        if self.calls == 5:
+            loss = loss * float("nan")
+        return loss, g, t
+
+
+def test_nan_rolls_back_lowers_the_learning_rate_and_writes_a_finite_bundle(tmp_path, tiny_guidance):
+    trainer = Trainer(smoke_config(tmp_path), tmp_path / "nan", guidance=_NaNOnce(tiny_guidance))
+    events = []
+    trainer.progress = events.append
+    trainer.run()
+    assert trainer.rollbacks == 1 and trainer.lr_scale == 0.5
+    assert trainer.texture_optim.param_groups[0]["lr"] == pytest.approx(0.5 * 8e-3)
+    assert any(e.get("event") == "rollback" and e["iteration"] == 4 for e in events)
+    bundle = read_bundle(tmp_path / "nan")
+    assert any("rolled back" in n for n in bundle.meta["notes"])
+
+
+def test_bundle_articulation_matches_the_optimiser_and_smplx(tmp_path, tiny_guidance):
+    import smplx.lbs
+
+    trainer = _trainer(tmp_path, "rig", tiny_guidance)
+    with torch.no_grad():  # move the geometry away from the template so the check means something
+        trainer.avatar.beta.normal_(0, 1)
+        trainer.avatar.features.normal_(0, 0.5)
+    bundle_dir = trainer.write_bundle()
+    avatar = load_avatar(bundle_dir)
+    rng = np.random.default_rng(0)
+    E = avatar.num_expression
+    expression = rng.normal(size=(4, E)) * 1.5
+    pose = rng.normal(size=(4, 5, 3)) * 0.4
+    with torch.no_grad():
+        ours = trainer.avatar.vertices(torch.as_tensor(expression, dtype=torch.float32),
+                                       torch.as_tensor(pose, dtype=torch.float32)).double().numpy()
+    numpy_lbs = avatar.vertices(expression, pose)
+    rig = {k: torch.as_tensor(v.astype(np.float64) if v.dtype.kind == "f" else v) for k, v in avatar.rig.items()}
+    V = rig["v_template"].shape[0]
+    parents = rig["kintree_table"][0].clone()
+    parents[0] = -1
+    ref, _ = smplx.lbs.lbs(torch.as_tensor(expression), torch.as_tensor(pose.reshape(4, -1)), rig["v_template"],
+                           rig["shapedirs"], rig["posedirs"].reshape(V * 3, -1).T, rig["J_regressor"], parents,
+                           rig["weights"])
+    err_smplx = np.abs(numpy_lbs - ref.numpy()).max()
+    err_ours = np.abs(numpy_lbs - ours).max()
+    print(f"bundle LBS vs smplx {err_smplx:.2g} m, vs the optimiser's avatar {err_ours:.2g} m")
+    assert err_smplx < 1e-5 and err_ours < 1e-5
