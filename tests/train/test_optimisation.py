@@ -1,0 +1,107 @@
+"""The optimisation really optimises: analytic guidance and segmentation with known answers."""
+
+import math
+
+import torch
+
+from optimizer.train.loop import Trainer
+from tests.train.helpers import TargetMeshSegmenter, TargetTextureGuidance, smoke_config
+
+
+def _psnr(a, b):
+    return 10 * math.log10(1.0 / max(float(((a - b) ** 2).mean()), 1e-12))
+
+
+def test_texture_converges_to_the_target(tmp_path):
+    config = smoke_config(tmp_path, **{
+        "schedule.geometry": False, "schedule.iterations": 200, "render.render_size": 256, "render.latent_size": 32,
+        "optim.texture_lr": 0.03})
+    trainer = Trainer(config, tmp_path / "tex")
+    g = torch.Generator().manual_seed(5)
+    target = torch.nn.functional.interpolate(torch.randn(1, 4, 8, 8, generator=g), size=64, mode="bilinear",
+                                             align_corners=False)
+    trainer._guidance = TargetTextureGuidance(trainer, target)
+    head = trainer.avatar.head
+
+    def render_psnr():
+        with torch.no_grad():
+            cam = trainer.renderer.camera([-25.0, -5.0, 10.0, 28.0])
+            v = trainer.avatar.vertices().expand(4, -1, -1)
+            ours = trainer.renderer.features(v, head.faces, head.uv_coords, head.uv_faces, trainer.avatar.texture, cam)
+            ref = trainer.renderer.features(v, head.faces, head.uv_coords, head.uv_faces, target, cam)
+            covered = ref.alpha > 0.99
+            scale = float(ref.image.abs().max())
+            return _psnr((ours.image / scale)[covered.expand_as(ours.image)], (ref.image / scale)[covered.expand_as(ref.image)])
+
+    before = render_psnr()
+    for _ in range(200):
+        trainer.step()
+    after = render_psnr()
+    print(f"render PSNR of the latent texture against the target: {before:.1f} dB before, {after:.1f} dB after")
+    assert after > 30 and after > before + 15
+
+
+def test_silhouette_converges_to_a_known_deformed_head(tmp_path, tiny_guidance):
+    # the target is 8 % narrower and taller everywhere, which the L1 offset regulariser resists
+    # at the paper's weight (0.5 x sum |offset|: IoU stalls near 0.94); a tenth of it lets the
+    # segmentation loss show what it does
+    config = smoke_config(tmp_path, **{
+        "schedule.scheduled": False, "schedule.iterations": 100, "optim.geometry_lr": 2e-3, "run.mask_views": 5,
+        "render.silhouette_size": 64, "loss.offset": 0.05})
+    trainer = Trainer(config, tmp_path / "geo", guidance=tiny_guidance)
+    base = trainer.avatar.head.v_template
+    centre = base.mean(0)
+    target = centre + (base - centre) * torch.tensor([0.92, 1.08, 1.0])  # narrower and taller than the template
+    trainer._segmenter = TargetMeshSegmenter(trainer, target)
+    head = trainer.avatar.head
+
+    def iou():
+        with torch.no_grad():
+            cam = trainer.renderer.camera(trainer.mask_azimuths)
+            n = len(trainer.mask_azimuths)
+            # the avatar's silhouette as the loss sees it: the soft silhouette, at 0.5
+            ours = trainer.renderer.silhouette(trainer.avatar.vertices().expand(n, -1, -1), head.faces, cam, 128)[:, 0] > 0.5
+            ref = trainer.renderer.rasterize(target[None].expand(n, -1, -1), head.faces, cam, 128).mask
+            return float(((ours & ref).sum() / (ours | ref).sum()))
+
+    before = iou()
+    for _ in range(100):
+        trainer.step()
+    after = iou()
+    print(f"silhouette IoU with the target head: {before:.3f} before, {after:.3f} after")
+    assert after >= 0.95 and after > before
+
+
+def _geometry_state(trainer):
+    return [p.detach().clone() for p in trainer.avatar.geometry_parameters()]
+
+
+def _changed(a, b):
+    return any(not torch.equal(x, y) for x, y in zip(a, b))
+
+
+def test_each_ablation_switches_off_exactly_its_part(tmp_path, tiny_guidance):
+    def run(name, **sets):
+        trainer = Trainer(smoke_config(tmp_path, **sets), tmp_path / name, guidance=tiny_guidance)
+        start = _geometry_state(trainer)
+        texture = trainer.avatar.texture.detach().clone()
+        records = [trainer.step() for _ in range(3)]
+        early = _geometry_state(trainer)
+        records += [trainer.step() for _ in range(9)]
+        return trainer, start, early, texture, records
+
+    full, start, early, tex0, rec = run("full")
+    assert not _changed(start, early) and _changed(early, _geometry_state(full))  # geometry only after warm-up
+    assert rec[0]["alpha"] == 0.0 and any(r["alpha"] < 1 for r in rec[8:])  # shading cue on
+    assert not torch.equal(tex0, full.avatar.texture)
+
+    seg, start, _, tex0, rec = run("seg", **{"schedule.geometry": False})
+    assert not _changed(start, _geometry_state(seg)) and not torch.equal(tex0, seg.avatar.texture)
+    assert all("seg" not in r for r in rec) and any(r["alpha"] < 1 for r in rec)
+
+    sched, start, early, _, rec = run("schedule", **{"schedule.scheduled": False})
+    assert _changed(start, early) and "seg" in rec[0]  # dual optimisation from the first iteration
+
+    shade, start, early, _, rec = run("shading", **{"schedule.shading_cue": False})
+    assert all(r["alpha"] == 1.0 for r in rec)
+    assert not _changed(start, early) and _changed(early, _geometry_state(shade))  # schedule untouched
