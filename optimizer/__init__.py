@@ -3,8 +3,9 @@
 The public entry points live here; see README.md for the command line.
 """
 
+from .bundle.format import load_avatar
 from .head import HeadModel, load_head_model
 
 __version__ = "0.1.0"
 
-__all__ = ["HeadModel", "load_head_model", "__version__"]
+__all__ = ["HeadModel", "load_avatar", "load_head_model", "__version__"]

@@ -70,21 +70,33 @@ def _cmd_template(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from .head import load_head_model, prepare_template
-    from .head.obj import write_obj
+    from .guidance.offline_models import write_offline_models
     from .head.standin import write_standin_head
+    from .train.config import build_config
+    from .train.loop import Trainer, write_json_line
 
     out = Path(args.out)
-    print("demo: offline run on the stand-in head (no FLAME download, no model weights)")
-    head_path = write_standin_head(out / "assets" / "head.pkl")
-    print(f"[1] stand-in head written to {head_path}")
-    head = load_head_model(head_path)
-    template = prepare_template(head.arrays)
-    for line in _describe_template(head, template):
-        print(f"[2] {line}")
-    obj = write_obj(out / "template.obj", template.enlarged_vertices, template.head.faces,
-                    template.head.uv_coords, template.head.uv_faces)
-    print(f"[3] enlarged template written to {obj}")
+    print("demo: an offline run on the stand-in head with tiny random-weight models (no downloads);")
+    print("      the models produce noise, not a zombie: the demo shows the pipeline, not the quality")
+    assets = out / "assets"
+    head = write_standin_head(assets / "head.pkl")
+    models = write_offline_models(assets)
+    print(f"[1] offline assets in {assets}: stand-in head, tiny SD / SAM / CLIP")
+    config = build_config("a zombie", "smoke", overrides={
+        "inputs.flame": str(head), "guidance.model": str(models["sd"]), "segment.model": str(models["sam"]),
+        "run.device": "cpu"})
+
+    def report(event: dict) -> None:
+        if event.get("event") == "progress" and event["iteration"] % 6 == 0:
+            print(f"    iteration {event['iteration']}/{event['total']} ({event['phase']}), "
+                  f"{event['it_per_s']:.1f} it/s")
+        elif event.get("event") == "note":
+            print(f"    {event['message']}")
+
+    start = __import__("time").perf_counter()
+    bundle = Trainer(config, out / "zombie", progress=report).run()
+    print(f"[2] avatar bundle written to {bundle} in {__import__('time').perf_counter() - start:.0f} s "
+          f"(previews in {bundle / 'previews'})")
     return 0
 
 

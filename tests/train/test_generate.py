@@ -125,3 +125,25 @@ def test_bundle_articulation_matches_the_optimiser_and_smplx(tmp_path, tiny_guid
     err_ours = np.abs(numpy_lbs - ours).max()
     print(f"bundle LBS vs smplx {err_smplx:.2g} m, vs the optimiser's avatar {err_ours:.2g} m")
     assert err_smplx < 1e-5 and err_ours < 1e-5
+
+
+def test_sigint_checkpoints_and_resume_finishes(tmp_path, offline_models):
+    import signal
+
+    out = tmp_path / "sig"
+    cmd = [sys.executable, "-m", "optimizer", "generate", "a zombie", "--out", str(out), "--preset", "smoke",
+           "--model", str(offline_models["sd"]), "--segmenter", "background", "--device", "cpu", "--progress", "json"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in proc.stdout:
+        if line.startswith("{") and json.loads(line).get("iteration", 0) >= 3:
+            proc.send_signal(signal.SIGINT)
+            break
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err[-1000:]
+    assert "--resume" in err
+    assert (tmp_path / "sig.run" / "checkpoint.pt").is_file() and not out.exists()
+    done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    events = [json.loads(l) for l in done.stdout.splitlines() if l.startswith("{")]
+    assert any(e.get("event") == "note" and e["message"].startswith("resumed at iteration") for e in events)
+    assert read_bundle(out).meta["counts"]["iterations"] == 24
