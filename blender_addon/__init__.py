@@ -1,0 +1,32 @@
+"""diffhead for Blender: import text-generated FLAME avatars as rigged heads.
+
+This package never imports torch: it reads bundles with numpy (``bundle_format.py``, the same
+module the optimiser writes them with) and builds scenes with bpy.
+"""
+
+bl_info = {
+    "name": "diffhead",
+    "author": "diffhead developers",
+    "version": (0, 1, 0),
+    "blender": (4, 2, 0),
+    "location": "File > Import > diffhead avatar; View3D > Sidebar > diffhead",
+    "description": "Import text-generated FLAME head avatars as rigged, textured heads",
+    "category": "Import-Export",
+}
+
+if "bpy" in locals():  # re-registration from Blender's add-on reload
+    import importlib
+
+    for _m in ("rig_math", "build_rig", "operators"):
+        if _m in locals():
+            importlib.reload(locals()[_m])
+
+from . import operators  # noqa: E402
+
+
+def register():
+    operators.register()
+
+
+def unregister():
+    operators.unregister()

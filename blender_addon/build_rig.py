@@ -1,0 +1,265 @@
+"""Build a rigged FLAME head in the scene from a validated bundle (bpy code only here).
+
+Expressions are set on the rig: the armature object's ``diffhead_expression`` property (one
+coefficient per component; the panel shows sliders, sequences keyframe it). The ``Exp###``
+shape keys follow it by drivers, because the bones need the expression too (FLAME's joints
+move with it, see ``rig_math``), and a driver reading shape-key values from the pose would
+close a dependency cycle through the pose-corrective drivers on the same shape keys.
+
+The mesh and armature data stay in FLAME's frame (metres, +Y up, face towards +Z); the
+armature object is rotated +90 degrees about X so the head stands Z-up in Blender
+(``to_blender_up``). Bones point +Y in armature space with roll 0, so their rest orientation
+is the identity and a FLAME axis-angle is written into a bone's quaternion as it is.
+"""
+
+from __future__ import annotations
+
+import math
+
+import bpy
+import numpy as np
+
+from . import rig_math
+from .bundle_format import JOINT_NAMES, Bundle, latent_to_rgb
+
+BONE_LENGTH = 0.01  # 1 cm, as the official FLAME add-on
+EXPRESSION_SLIDER = 3.0  # soft range of the expression sliders
+KEY_RANGE = 10.0  # Blender clamps shape-key values to their slider range; 10 is its widest
+
+
+def to_blender_up(obj) -> None:
+    """FLAME's +Y up shown as Blender's +Z up, by the object's rotation (the data is untouched)."""
+    obj.rotation_mode = "XYZ"
+    obj.rotation_euler = (math.pi / 2, 0.0, 0.0)
+
+
+def _joints(rig) -> np.ndarray:
+    return rig["J_regressor"].astype(np.float64) @ rig["v_template"].astype(np.float64)
+
+
+def _build_mesh(name: str, rig) -> bpy.types.Object:
+    v = rig["v_template"].astype(np.float32)
+    f = rig["f"].astype(np.int32)
+    mesh = bpy.data.meshes.new(name)
+    mesh.vertices.add(len(v))
+    mesh.vertices.foreach_set("co", v.ravel())
+    mesh.loops.add(f.size)
+    mesh.loops.foreach_set("vertex_index", f.ravel())
+    mesh.polygons.add(len(f))
+    mesh.polygons.foreach_set("loop_start", np.arange(0, f.size, 3, dtype=np.int32))
+    mesh.polygons.foreach_set("loop_total", np.full(len(f), 3, dtype=np.int32))
+    uv = mesh.uv_layers.new(name="UVMap")
+    uv.data.foreach_set("uv", rig["vt"].astype(np.float32)[rig["ft"].ravel()].ravel())
+    mesh.update(calc_edges=True)
+    mesh.validate(verbose=False)
+    mesh.polygons.foreach_set("use_smooth", np.ones(len(f), dtype=bool))
+    return bpy.data.objects.new(name, mesh)
+
+
+def _build_material(name: str, bundle: Bundle) -> tuple[bpy.types.Material, str]:
+    if bundle.texture_png is not None:
+        image = bpy.data.images.load(str(bundle.texture_png), check_existing=False)
+        image.name = f"{name}_texture"
+        how = "baked RGB texture"
+    else:
+        rgb = latent_to_rgb(bundle.texture_latent, bundle.meta.get("latent_to_rgb"))  # (h, w, 3), row 0 = top
+        h, w = rgb.shape[:2]
+        image = bpy.data.images.new(f"{name}_texture", w, h, alpha=True)
+        rgba = np.concatenate([rgb[::-1].astype(np.float32) / 255, np.ones((h, w, 1), np.float32)], -1)
+        image.pixels.foreach_set(rgba.ravel())
+        image.pack()
+        how = "latent texture decoded with the linear approximation (no texture.png in the bundle)"
+    mat = bpy.data.materials.new(f"{name}_material")
+    mat.use_nodes = True
+    nodes = mat.node_tree.nodes
+    bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
+    tex = nodes.new("ShaderNodeTexImage")
+    tex.image = image
+    tex.location = (-400, 200)
+    mat.node_tree.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
+    bsdf.inputs["Roughness"].default_value = 0.6
+    return mat, how
+
+
+def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray]) -> bpy.types.Object:
+    rig = bundle.rig
+    names = bundle.meta.get("joint_names") or list(JOINT_NAMES)
+    joints = _joints(rig)
+    parents = bundle.parents
+    arm = bpy.data.armatures.new(name)
+    arm_obj = bpy.data.objects.new(name, arm)
+    bpy.context.scene.collection.objects.link(arm_obj)
+    view_layer = bpy.context.view_layer
+    previous = view_layer.objects.active
+    view_layer.objects.active = arm_obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    bones = {}
+    for j, joint_name in enumerate(names):
+        if j in offsets:  # helper that carries the expression-dependent joint shift
+            helper = arm.edit_bones.new(f"{joint_name}.offset")
+            helper.head = joints[j]
+            helper.tail = joints[j] + np.array([0.0, BONE_LENGTH / 2, 0.0])
+            helper.roll = 0.0
+            helper.use_deform = False
+            bones[f"{joint_name}.offset"] = helper
+        b = arm.edit_bones.new(joint_name)
+        b.head = joints[j]
+        b.tail = joints[j] + np.array([0.0, BONE_LENGTH, 0.0])
+        b.roll = 0.0
+        bones[joint_name] = b
+    for j, joint_name in enumerate(names):
+        parent = bones[names[parents[j]]] if parents[j] >= 0 else None
+        if j in offsets:
+            bones[f"{joint_name}.offset"].parent = parent
+            bones[joint_name].parent = bones[f"{joint_name}.offset"]
+        else:
+            bones[joint_name].parent = parent
+        bones[joint_name].use_connect = False
+    bpy.ops.object.mode_set(mode="OBJECT")
+    view_layer.objects.active = previous
+    for pb in arm_obj.pose.bones:
+        pb.rotation_mode = "QUATERNION"
+    return arm_obj
+
+
+def _add_vertex_groups(obj, rig, names) -> None:
+    weights = rig["weights"].astype(np.float32)
+    for j, joint_name in enumerate(names):
+        group = obj.vertex_groups.new(name=joint_name)
+        w = weights[:, j]
+        nz = np.flatnonzero(w > 0)
+        # one call per distinct weight: vertex_groups have no foreach_set
+        values, inverse = np.unique(w[nz], return_inverse=True)
+        for k, value in enumerate(values):
+            group.add(nz[inverse == k].tolist(), float(value), "REPLACE")
+
+
+def _quaternion_variables(driver, arm_obj, bone: str) -> None:
+    # the raw quaternion channels of the bone (a property read: it depends on the bone's own
+    # channels only, not on its evaluated pose, so the helper bones above it do not cycle)
+    for c, name in enumerate("wxyz"):
+        var = driver.variables.new()
+        var.name = name
+        var.type = "SINGLE_PROP"
+        var.targets[0].id_type = "OBJECT"
+        var.targets[0].id = arm_obj
+        var.targets[0].data_path = f'pose.bones["{bone}"].rotation_quaternion[{c}]'
+
+
+
+EXPRESSION_PROPERTY = "diffhead_expression"
+
+
+def _expression_variable(driver, arm_obj, k: int, name: str) -> None:
+    var = driver.variables.new()
+    var.name = name
+    var.type = "SINGLE_PROP"
+    var.targets[0].id_type = "OBJECT"
+    var.targets[0].id = arm_obj
+    var.targets[0].data_path = f'["{EXPRESSION_PROPERTY}"][{k}]'
+
+
+def _add_shape_keys(obj, rig, arm_obj, names) -> None:
+    """Basis, one key per expression component (driven by the rig's expression property) and
+    the 36 pose correctives (driven by the bones' quaternions)."""
+    v = rig["v_template"].astype(np.float64)
+    basis = obj.shape_key_add(name="Basis", from_mix=False)
+    basis.interpolation = "KEY_LINEAR"
+    dirs = rig["shapedirs"].astype(np.float64)
+    E = dirs.shape[2]
+    arm_obj[EXPRESSION_PROPERTY] = [0.0] * E
+    arm_obj.id_properties_ui(EXPRESSION_PROPERTY).update(min=-10.0, max=10.0, soft_min=-EXPRESSION_SLIDER,
+                                                         soft_max=EXPRESSION_SLIDER,
+                                                         description="FLAME expression coefficients")
+    for k in range(E):
+        key = obj.shape_key_add(name=f"Exp{k:03d}", from_mix=False)
+        key.data.foreach_set("co", (v + dirs[:, :, k]).astype(np.float32).ravel())
+        key.slider_min, key.slider_max = -KEY_RANGE, KEY_RANGE
+        key.value = 0.0
+        driver = key.driver_add("value").driver
+        driver.type = "SCRIPTED"
+        _expression_variable(driver, arm_obj, k, "e")
+        driver.expression = "e"
+    posedirs = rig["posedirs"].astype(np.float64)
+    for p, (joint, expression) in enumerate(rig_math.corrective_expressions(len(names))):
+        key = obj.shape_key_add(name=f"Pose{p:02d}", from_mix=False)
+        key.data.foreach_set("co", (v + posedirs[:, :, p]).astype(np.float32).ravel())
+        key.slider_min, key.slider_max = -2.0, 2.0
+        key.value = 0.0
+        driver = key.driver_add("value").driver
+        driver.type = "SCRIPTED"
+        _quaternion_variables(driver, arm_obj, names[joint])
+        driver.expression = expression
+
+
+def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) -> None:
+    """Helper-bone locations ``(I - R_j) dJ_j`` with ``dJ_j = D_j @ expression`` (see rig_math).
+
+    Driver expressions hold 255 characters, so ``dJ`` is summed in pieces: each piece a
+    property of the rig driven by a short linear expression, each axis a ``SUM`` driver of its
+    pieces, and the location a short expression of ``dJ`` and the quaternion."""
+    for j, D in offsets.items():  # D: (3, E)
+        joint = names[j]
+        shift = f"diffhead_dJ_{joint}"
+        arm_obj[shift] = [0.0, 0.0, 0.0]
+        for axis in range(3):
+            pieces = rig_math.linear_chunks(D[axis])
+            for p, chunk in enumerate(pieces):
+                prop = f"diffhead_dJ_{joint}_{'xyz'[axis]}{p}"
+                arm_obj[prop] = 0.0
+                driver = arm_obj.driver_add(f'["{prop}"]').driver
+                driver.type = "SCRIPTED"
+                for k, _ in chunk:
+                    _expression_variable(driver, arm_obj, k, f"e{k}")
+                driver.expression = "+".join(term for _, term in chunk)
+            total = arm_obj.driver_add(f'["{shift}"]', axis).driver
+            total.type = "SUM"
+            for p in range(len(pieces)):
+                var = total.variables.new()
+                var.name = f"p{p}"
+                var.type = "SINGLE_PROP"
+                var.targets[0].id_type = "OBJECT"
+                var.targets[0].id = arm_obj
+                var.targets[0].data_path = f'["diffhead_dJ_{joint}_{"xyz"[axis]}{p}"]'
+        helper = arm_obj.pose.bones[f"{joint}.offset"]
+        for axis in range(3):
+            driver = helper.driver_add("location", axis).driver
+            driver.type = "SCRIPTED"
+            _quaternion_variables(driver, arm_obj, joint)
+            for c, name in enumerate(("dx", "dy", "dz")):
+                var = driver.variables.new()
+                var.name = name
+                var.type = "SINGLE_PROP"
+                var.targets[0].id_type = "OBJECT"
+                var.targets[0].id = arm_obj
+                var.targets[0].data_path = f'["{shift}"][{c}]'
+            driver.expression = rig_math.offset_location_expression(axis)
+
+
+def build_avatar(bundle: Bundle, name: str | None = None) -> tuple[bpy.types.Object, bpy.types.Object, str]:
+    """Create the armature and the mesh; returns ``(armature object, mesh object, texture note)``."""
+    rig = bundle.rig
+    name = name or (bundle.prompt.strip().replace(" ", "_")[:40] or "diffhead_avatar")
+    names = list(bundle.meta.get("joint_names") or JOINT_NAMES)
+    D = rig_math.joint_expression_offsets(rig["J_regressor"], rig["shapedirs"])
+    offsets = {j: D[j] for j in range(len(names)) if np.abs(D[j]).max() > 1e-9}
+    arm_obj = _build_armature(f"{name}_rig", bundle, offsets)
+    obj = _build_mesh(name, rig)
+    bpy.context.scene.collection.objects.link(obj)
+    obj.parent = arm_obj
+    mat, how = _build_material(name, bundle)
+    obj.data.materials.append(mat)
+    _add_vertex_groups(obj, rig, names)
+    modifier = obj.modifiers.new("Armature", "ARMATURE")
+    modifier.object = arm_obj
+    modifier.use_deform_preserve_volume = False
+    _add_shape_keys(obj, rig, arm_obj, names)
+    if offsets:
+        _add_joint_offset_drivers(arm_obj, names, offsets)
+    to_blender_up(arm_obj)
+    for target in (obj, arm_obj):
+        target["diffhead_prompt"] = bundle.prompt
+        target["diffhead_format_version"] = int(bundle.meta.get("version", 0))
+        target["diffhead_generator"] = str(bundle.meta.get("generator", ""))
+        target["diffhead_bundle"] = str(bundle.folder)
+    return arm_obj, obj, how

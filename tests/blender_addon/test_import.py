@@ -1,0 +1,124 @@
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from optimizer.bundle import load_avatar
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _import(bpy, folder):
+    result = bpy.ops.diffhead.import_avatar(directory=str(folder))
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    mesh = next(o for o in bpy.data.objects if o.type == "MESH")
+    return result, arm, mesh
+
+
+def _evaluated(bpy, arm, mesh, expression, pose):
+    from blender_addon import rig_math
+
+    arm["diffhead_expression"] = [float(x) for x in expression]
+    for j, name in enumerate(("root", "neck", "jaw", "left_eye", "right_eye")):
+        arm.pose.bones[name].rotation_quaternion = rig_math.axis_angle_to_quaternion(pose[j])
+    arm.update_tag()
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    depsgraph.update()
+    evaluated = mesh.evaluated_get(depsgraph).to_mesh()
+    co = np.zeros(len(evaluated.vertices) * 3, np.float32)
+    evaluated.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3).astype(np.float64)
+
+
+def test_imported_rig_matches_the_bundle_articulation(blender, smoke_bundle):
+    bpy = blender
+    result, arm, mesh = _import(bpy, smoke_bundle)
+    assert result == {"FINISHED"}
+    avatar = load_avatar(smoke_bundle)
+    keys = mesh.data.shape_keys.key_blocks
+    E = avatar.num_expression
+    assert [k.name for k in keys][:2] == ["Basis", "Exp000"] and len(keys) == 1 + E + 36
+    assert [k.name for k in keys[1:] if k.value != 0.0] == [] and keys["Exp000"].slider_min <= -3 and keys["Exp000"].slider_max >= 3
+    assert {"root", "neck", "jaw", "left_eye", "right_eye"} <= {b.name for b in arm.data.bones}
+    assert [g.name for g in mesh.vertex_groups] == ["root", "neck", "jaw", "left_eye", "right_eye"]
+    assert mesh.modifiers[0].type == "ARMATURE" and mesh.parent == arm
+    assert tuple(round(a, 6) for a in arm.rotation_euler) == (round(np.pi / 2, 6), 0.0, 0.0)
+    assert np.allclose(np.array([v.co for v in mesh.data.vertices[:10]]), avatar.rig["v_template"][:10], atol=1e-7)
+    assert mesh["diffhead_prompt"] == "a zombie" and arm["diffhead_format_version"] == 1
+    drivers = list(mesh.data.shape_keys.animation_data.drivers) + list(arm.animation_data.drivers if arm.animation_data else [])
+    not_simple = [(fc.data_path, fc.driver.expression) for fc in drivers
+                  if fc.driver.type != "SUM" and not fc.driver.is_simple_expression]
+    assert drivers and not not_simple  # they must evaluate with auto-run Python scripts off
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(4):
+        expression = rng.normal(size=E) * 1.5
+        pose = rng.normal(size=(5, 3)) * 0.4
+        blender_vertices = _evaluated(bpy, arm, mesh, expression, pose)
+        worst = max(worst, np.abs(blender_vertices - avatar.vertices(expression, pose)).max())
+    print(f"Blender rig vs bundle articulation: max {worst:.2g} m over 4 random expressions and poses "
+          f"({E} expression keys, 36 pose correctives)")
+    assert worst < 1e-4
+
+
+def test_broken_bundle_is_reported_and_leaves_the_scene_alone(blender, smoke_bundle, tmp_path):
+    bpy = blender
+    broken = tmp_path / "broken"
+    shutil.copytree(smoke_bundle, broken)
+    meta = json.loads((broken / "avatar.json").read_text())
+    meta["version"] = 42
+    (broken / "avatar.json").write_text(json.dumps(meta))
+    before = (len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.materials), len(bpy.data.armatures))
+    with pytest.raises(RuntimeError, match="version 42"):
+        bpy.ops.diffhead.import_avatar(directory=str(broken))
+    assert (len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.materials), len(bpy.data.armatures)) == before
+
+
+def test_latent_only_bundle_gets_the_linear_texture(blender, smoke_bundle, tmp_path):
+    bpy = blender
+    latent_only = tmp_path / "latent"
+    shutil.copytree(smoke_bundle, latent_only)
+    meta = json.loads((latent_only / "avatar.json").read_text())
+    del meta["files"]["texture"]
+    (latent_only / "texture.png").unlink()
+    (latent_only / "avatar.json").write_text(json.dumps(meta))
+    result, _, mesh = _import(bpy, latent_only)
+    assert result == {"FINISHED"}
+    image = next(n for n in mesh.active_material.node_tree.nodes if n.type == "TEX_IMAGE").image
+    assert tuple(image.size) == (64, 64)
+
+
+def test_render_of_the_posed_head(blender, smoke_bundle, tmp_path):
+    bpy = blender
+    _, arm, mesh = _import(bpy, smoke_bundle)
+    expression = np.zeros(load_avatar(smoke_bundle).num_expression)
+    expression[0] = 3.0  # jaw open
+    pose = np.zeros((5, 3))
+    pose[2, 0] = 0.3
+    pose[1, 1] = 0.4
+    _evaluated(bpy, arm, mesh, expression, pose)
+    scene = bpy.context.scene
+    camera = bpy.data.objects.new("camera", bpy.data.cameras.new("camera"))
+    scene.collection.objects.link(camera)
+    camera.location = (0.0, -0.8, 0.0)
+    camera.rotation_euler = (np.pi / 2, 0.0, 0.0)
+    camera.data.lens = 70
+    scene.camera = camera
+    scene.render.engine = "BLENDER_WORKBENCH"
+    scene.display.shading.color_type = "TEXTURE"
+    scene.render.resolution_x = scene.render.resolution_y = 256
+    scene.render.filepath = str(tmp_path / "render.png")
+    bpy.ops.render.render(write_still=True)
+    out = tmp_path / "render.png"
+    assert out.is_file() and out.stat().st_size > 1000
+
+
+def test_addon_imports_without_torch():
+    code = ("import sys; sys.modules['torch'] = None; sys.path.insert(0, %r); import blender_addon, "
+            "blender_addon.build_rig, blender_addon.bundle_format; print('ok')") % str(REPO)
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-1500:]
