@@ -45,11 +45,112 @@ class DIFFHEAD_OT_import_avatar(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class DIFFHEAD_OT_import_sequence(bpy.types.Operator):
+    """Keyframe a FLAME parameter sequence (.npz: expression (T, E), pose (T, 15)) on the active avatar"""
+
+    bl_idname = "diffhead.import_sequence"
+    bl_label = "Import FLAME Sequence"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filepath: StringProperty(name="Sequence", subtype="FILE_PATH")
+    filter_glob: StringProperty(default="*.npz", options={"HIDDEN"})
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        from .animation import find_rig, keyframe_sequence
+        from .flame_sequence import load_sequence
+
+        rig = find_rig(context.object)
+        if rig is None:
+            self.report({"ERROR"}, "diffhead: select an imported avatar (its mesh or armature) first")
+            return {"CANCELLED"}
+        try:
+            sequence = load_sequence(self.filepath)
+        except ValueError as exc:
+            self.report({"ERROR"}, f"diffhead: {exc}")
+            return {"CANCELLED"}
+        self.report({"INFO"}, "diffhead: " + keyframe_sequence(rig, sequence, context.scene))
+        return {"FINISHED"}
+
+
+class DIFFHEAD_OT_reset_pose(bpy.types.Operator):
+    """Neutral expression and rest pose"""
+
+    bl_idname = "diffhead.reset_pose"
+    bl_label = "Reset"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        from .animation import find_rig, set_pose
+
+        rig = find_rig(context.object)
+        if rig is None:
+            return {"CANCELLED"}
+        set_pose(rig, [0.0] * len(rig["diffhead_expression"]), [[0.0] * 3] * 5)
+        return {"FINISHED"}
+
+
+class DIFFHEAD_OT_random_pose(bpy.types.Operator):
+    """A random plausible expression and pose"""
+
+    bl_idname = "diffhead.random_pose"
+    bl_label = "Random"
+    bl_options = {"REGISTER", "UNDO"}
+
+    seed: bpy.props.IntProperty(name="Seed", default=0)
+
+    def execute(self, context):
+        import numpy as np
+
+        from .animation import find_rig, random_pose, set_pose
+
+        rig = find_rig(context.object)
+        if rig is None:
+            return {"CANCELLED"}
+        expression, pose = random_pose(np.random.default_rng(self.seed or None), len(rig["diffhead_expression"]))
+        set_pose(rig, expression, pose)
+        return {"FINISHED"}
+
+
+class DIFFHEAD_PT_avatar(bpy.types.Panel):
+    bl_label = "diffhead Avatar"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "diffhead"
+
+    def draw(self, context):
+        from .animation import find_rig
+
+        layout = self.layout
+        layout.operator(DIFFHEAD_OT_import_avatar.bl_idname, icon="IMPORT")
+        rig = find_rig(context.object)
+        if rig is None:
+            layout.label(text="Select an imported avatar to animate it")
+            return
+        layout.label(text=f"Prompt: {rig.get('diffhead_prompt', '')}")
+        row = layout.row(align=True)
+        row.operator(DIFFHEAD_OT_reset_pose.bl_idname, icon="LOOP_BACK")
+        row.operator(DIFFHEAD_OT_random_pose.bl_idname, icon="MOD_NOISE")
+        layout.operator(DIFFHEAD_OT_import_sequence.bl_idname, icon="ACTION")
+        box = layout.box()
+        box.label(text="Expressions")
+        for k in range(min(10, len(rig["diffhead_expression"]))):
+            box.prop(rig, '["diffhead_expression"]', index=k, text=f"Exp{k:03d}", slider=True)
+        box = layout.box()
+        box.label(text="Jaw, neck, eyes (quaternion)")
+        for name in ("jaw", "neck", "left_eye", "right_eye"):
+            box.prop(rig.pose.bones[name], "rotation_quaternion", text=name)
+
+
 def _menu_import(self, context):
     self.layout.operator(DIFFHEAD_OT_import_avatar.bl_idname, text="diffhead Avatar (folder)")
 
 
-CLASSES = (DIFFHEAD_OT_import_avatar,)
+CLASSES = (DIFFHEAD_OT_import_avatar, DIFFHEAD_OT_import_sequence, DIFFHEAD_OT_reset_pose,
+           DIFFHEAD_OT_random_pose, DIFFHEAD_PT_avatar)
 
 
 def register():
