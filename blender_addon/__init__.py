@@ -17,16 +17,18 @@ bl_info = {
 if "bpy" in locals():  # re-registration from Blender's add-on reload
     import importlib
 
-    for _m in ("rig_math", "build_rig", "operators"):
+    for _m in ("rig_math", "build_rig", "animation", "jobs", "operators", "ui_generate"):
         if _m in locals():
             importlib.reload(locals()[_m])
 
-from . import operators  # noqa: E402
+from . import operators, ui_generate  # noqa: E402
 
 
 def register():
     operators.register()
+    ui_generate.register()
 
 
 def unregister():
+    ui_generate.unregister()
     operators.unregister()

@@ -1,0 +1,134 @@
+"""Batch use without the UI.
+
+With the ``bpy`` wheel::
+
+    python -m blender_addon.batch import BUNDLE --out FILE.blend [--render FILE.png]
+    python -m blender_addon.batch generate "a zombie" --out DIR [--python PY] [--preset ...]
+
+or inside Blender: ``blender --background --python-expr "import blender_addon.batch as b; b.main()" -- <command>``
+(the add-on folder on Blender's path). ``generate`` takes a prompt, or a text file with one
+prompt per line, and writes ``DIR/<name>/`` (the bundle) and ``DIR/<name>.blend`` per prompt.
+Work is synchronous; the exit code is non-zero on failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from pathlib import Path
+
+
+def _slug(prompt: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "_", prompt).strip("_").lower()[:60] or "avatar"
+
+
+def _fresh_scene(bpy) -> None:
+    import blender_addon
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    if not hasattr(bpy.types, "DIFFHEAD_OT_import_avatar"):  # not registered yet in this session
+        blender_addon.register()
+
+
+def import_bundle(bundle: str, blend: str, render: str | None = None, expression=None, pose=None) -> None:
+    import bpy
+
+    _fresh_scene(bpy)
+    if bpy.ops.diffhead.import_avatar(directory=str(bundle)) != {"FINISHED"}:
+        raise RuntimeError(f"could not import {bundle}")
+    if render:
+        render_png(bpy, render, expression, pose)
+    Path(blend).parent.mkdir(parents=True, exist_ok=True)
+    bpy.ops.wm.save_as_mainfile(filepath=str(Path(blend).resolve()))
+
+
+def render_png(bpy, path: str, expression=None, pose=None, size: int = 512) -> None:
+    """A Workbench render of the active avatar (a non-neutral face by default)."""
+    import math
+
+    import numpy as np
+
+    from .animation import find_rig, set_pose
+
+    rig = next(find_rig(o) for o in bpy.data.objects if find_rig(o) is not None)
+    if expression is None:
+        expression = np.zeros(len(rig["diffhead_expression"]))
+        expression[: min(2, len(expression))] = 2.0
+    if pose is None:
+        pose = np.zeros((5, 3))
+        pose[2, 0], pose[1, 1] = 0.25, 0.3
+    set_pose(rig, expression, pose)
+    scene = bpy.context.scene
+    cam = bpy.data.objects.new("diffhead_camera", bpy.data.cameras.new("diffhead_camera"))
+    scene.collection.objects.link(cam)
+    cam.location = (0.25, -0.75, 0.0)
+    cam.rotation_euler = (math.pi / 2, 0.0, math.radians(18))
+    cam.data.lens = 60
+    scene.camera = cam
+    scene.render.engine = "BLENDER_WORKBENCH"
+    scene.display.shading.color_type = "TEXTURE"
+    scene.render.resolution_x = scene.render.resolution_y = size
+    scene.render.filepath = str(Path(path).resolve())
+    bpy.ops.render.render(write_still=True)
+
+
+def generate(prompts: list[str], out: str, python: str, extra: list[str], preset: str) -> int:
+    from .jobs import GenerateRequest, OptimiserJob
+
+    out_dir = Path(out)
+    failures = 0
+    for prompt in prompts:
+        name = _slug(prompt)
+        job = OptimiserJob(GenerateRequest(prompt=prompt, out=str(out_dir / name), python=python, preset=preset,
+                                           extra=extra))
+        job.start()
+        code = job.wait()
+        if code != 0 or not job.bundle:
+            print(f"diffhead batch: '{prompt}' failed (exit {code}): {job.error}", file=sys.stderr)
+            failures += 1
+            continue
+        import_bundle(job.bundle, str(out_dir / f"{name}.blend"))
+        print(f"diffhead batch: '{prompt}' -> {job.bundle}, {out_dir / (name + '.blend')}")
+    return 1 if failures else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    parser = argparse.ArgumentParser(prog="blender_addon.batch")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("import", help="import a bundle and save a .blend")
+    p.add_argument("bundle")
+    p.add_argument("--out", required=True)
+    p.add_argument("--render", help="also render a PNG of the rigged head at a non-neutral expression")
+    p = sub.add_parser("generate", help="optimise avatars for prompts, save a bundle and a .blend each")
+    p.add_argument("prompts", help="a prompt, or a text file with one prompt per line")
+    p.add_argument("--out", required=True)
+    p.add_argument("--python", default=sys.executable, help="interpreter of the optimiser environment")
+    p.add_argument("--preset", default="paper")
+    p.add_argument("optimiser_args", nargs=argparse.REMAINDER, help="passed on to `diffhead generate`")
+    p = sub.add_parser("export", help="export a bundle as glb / fbx (not built yet)")
+    p.add_argument("bundle")
+    p.add_argument("--format", choices=("glb", "fbx", "obj"), required=True)
+    p.add_argument("--out", required=True)
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "import":
+            import_bundle(args.bundle, args.out, args.render)
+            print(f"diffhead batch: wrote {args.out}" + (f" and {args.render}" if args.render else ""))
+            return 0
+        if args.command == "generate":
+            path = Path(args.prompts)
+            prompts = [l.strip() for l in path.read_text().splitlines() if l.strip()] if path.is_file() else [args.prompts]
+            extra = [a for a in args.optimiser_args if a != "--"]
+            return generate(prompts, args.out, args.python, extra, args.preset)
+        print("diffhead batch: export is not available yet", file=sys.stderr)
+        return 2
+    except (RuntimeError, ValueError, OSError) as exc:
+        print(f"diffhead batch: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
