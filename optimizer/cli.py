@@ -97,6 +97,28 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     bundle = Trainer(config, out / "zombie", progress=report).run()
     print(f"[2] avatar bundle written to {bundle} in {__import__('time').perf_counter() - start:.0f} s "
           f"(previews in {bundle / 'previews'})")
+    return _demo_blender(bundle, out)
+
+
+def _demo_blender(bundle: Path, out: Path) -> int:
+    """The demo's last step: the bundle imported into a saved .blend, and a render of it."""
+    import importlib.util
+    import os
+    import subprocess
+
+    repo = Path(__file__).resolve().parents[1]
+    if importlib.util.find_spec("bpy") is None or not (repo / "blender_addon").is_dir():
+        print("[3] skipped the Blender step: install the `blender` extra (pip install -e \".[blender]\") "
+              "in a clone of the repository")
+        return 0
+    blend, png = out / "zombie.blend", out / "zombie.png"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(repo), os.environ.get("PYTHONPATH", "")])}
+    result = subprocess.run([sys.executable, "-m", "blender_addon.batch", "import", str(bundle), "--out", str(blend),
+                             "--render", str(png)], env=env, capture_output=True, text=True)
+    if result.returncode != 0:
+        print(f"diffhead: error: the Blender step failed: {result.stderr.strip().splitlines()[-1:]}", file=sys.stderr)
+        return 1
+    print(f"[3] imported into Blender as a rigged head: {blend}; rendered at a non-neutral expression: {png}")
     return 0
 
 
