@@ -134,16 +134,21 @@ def _add_vertex_groups(obj, rig, names) -> None:
             group.add(nz[inverse == k].tolist(), float(value), "REPLACE")
 
 
+def _prop_variable(driver, name: str, arm_obj, data_path: str) -> None:
+    """A driver variable reading one property of the rig object."""
+    var = driver.variables.new()
+    var.name = name
+    var.type = "SINGLE_PROP"
+    var.targets[0].id_type = "OBJECT"
+    var.targets[0].id = arm_obj
+    var.targets[0].data_path = data_path
+
+
 def _quaternion_variables(driver, arm_obj, bone: str) -> None:
     # the raw quaternion channels of the bone (a property read: it depends on the bone's own
     # channels only, not on its evaluated pose, so the helper bones above it do not cycle)
     for c, name in enumerate("wxyz"):
-        var = driver.variables.new()
-        var.name = name
-        var.type = "SINGLE_PROP"
-        var.targets[0].id_type = "OBJECT"
-        var.targets[0].id = arm_obj
-        var.targets[0].data_path = f'pose.bones["{bone}"].rotation_quaternion[{c}]'
+        _prop_variable(driver, name, arm_obj, f'pose.bones["{bone}"].rotation_quaternion[{c}]')
 
 
 
@@ -151,12 +156,7 @@ EXPRESSION_PROPERTY = "diffhead_expression"
 
 
 def _expression_variable(driver, arm_obj, k: int, name: str) -> None:
-    var = driver.variables.new()
-    var.name = name
-    var.type = "SINGLE_PROP"
-    var.targets[0].id_type = "OBJECT"
-    var.targets[0].id = arm_obj
-    var.targets[0].data_path = f'["{EXPRESSION_PROPERTY}"][{k}]'
+    _prop_variable(driver, name, arm_obj, f'["{EXPRESSION_PROPERTY}"][{k}]')
 
 
 def _add_shape_keys(obj, rig, arm_obj, names) -> None:
@@ -215,24 +215,14 @@ def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) ->
             total = arm_obj.driver_add(f'["{shift}"]', axis).driver
             total.type = "SUM"
             for p in range(len(pieces)):
-                var = total.variables.new()
-                var.name = f"p{p}"
-                var.type = "SINGLE_PROP"
-                var.targets[0].id_type = "OBJECT"
-                var.targets[0].id = arm_obj
-                var.targets[0].data_path = f'["diffhead_dJ_{joint}_{"xyz"[axis]}{p}"]'
+                _prop_variable(total, f"p{p}", arm_obj, f'["diffhead_dJ_{joint}_{"xyz"[axis]}{p}"]')
         helper = arm_obj.pose.bones[f"{joint}.offset"]
         for axis in range(3):
             driver = helper.driver_add("location", axis).driver
             driver.type = "SCRIPTED"
             _quaternion_variables(driver, arm_obj, joint)
             for c, name in enumerate(("dx", "dy", "dz")):
-                var = driver.variables.new()
-                var.name = name
-                var.type = "SINGLE_PROP"
-                var.targets[0].id_type = "OBJECT"
-                var.targets[0].id = arm_obj
-                var.targets[0].data_path = f'["{shift}"][{c}]'
+                _prop_variable(driver, name, arm_obj, f'["{shift}"][{c}]')
             driver.expression = rig_math.offset_location_expression(axis)
 
 

@@ -64,6 +64,13 @@ def write_tiny_tokenizer(folder: str | os.PathLike):
     return tokenizer
 
 
+def _tiny_text_config(tokenizer) -> dict:
+    """A 2-layer CLIP text tower sized to the tiny tokenizer (shared by the SD and CLIP models)."""
+    return dict(vocab_size=len(tokenizer), hidden_size=32, intermediate_size=64, num_hidden_layers=2,
+                num_attention_heads=4, max_position_embeddings=77, bos_token_id=tokenizer.bos_token_id,
+                eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id)
+
+
 def write_tiny_stable_diffusion(folder: str | os.PathLike, seed: int = 0) -> Path:
     from diffusers import AutoencoderKL, DDPMScheduler, StableDiffusionPipeline, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
@@ -83,11 +90,7 @@ def write_tiny_stable_diffusion(folder: str | os.PathLike, seed: int = 0) -> Pat
         down_block_types=("DownEncoderBlock2D",) * 4, up_block_types=("UpDecoderBlock2D",) * 4,
         sample_size=512,
     )
-    text_encoder = CLIPTextModel(CLIPTextConfig(
-        vocab_size=len(tokenizer), hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-        num_attention_heads=4, max_position_embeddings=77, bos_token_id=tokenizer.bos_token_id,
-        eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id,
-    ))
+    text_encoder = CLIPTextModel(CLIPTextConfig(**_tiny_text_config(tokenizer)))
     scheduler = DDPMScheduler(beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear",
                               num_train_timesteps=1000, clip_sample=False, prediction_type="epsilon",
                               steps_offset=1)
@@ -149,9 +152,7 @@ def write_tiny_clip(folder: str | os.PathLike, seed: int = 0) -> Path:
     torch.manual_seed(seed)
     tokenizer = write_tiny_tokenizer(folder / "_tokenizer_build")
     config = CLIPConfig(
-        text_config=dict(vocab_size=len(tokenizer), hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-                         num_attention_heads=4, max_position_embeddings=77, bos_token_id=tokenizer.bos_token_id,
-                         eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id),
+        text_config=_tiny_text_config(tokenizer),
         vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4,
                            image_size=64, patch_size=8),
         projection_dim=16,
