@@ -80,6 +80,7 @@ class Trainer:
         self.device = resolve_device(config.run.device)
         self.progress = progress or (lambda event: None)
         self._guidance = guidance
+        self._guidance_takes_context: bool | None = None
         self._segmenter = segmenter
         self._stop_signal: int | None = None
         self.notes: list[str] = []
@@ -182,8 +183,10 @@ class Trainer:
         # 3. SDS into the texture only
         self.texture_optim.zero_grad(set_to_none=True)
         self.geometry_optim.zero_grad(set_to_none=True)
-        sds, _, t = self.guidance.loss(latents, c.prompt, progress, self.generator, context=context) \
-            if _accepts_context(self.guidance) else self.guidance.loss(latents, c.prompt, progress, self.generator)
+        if self._guidance_takes_context is None:  # asked once, not every iteration
+            self._guidance_takes_context = _accepts_context(self.guidance)
+        extra = {"context": context} if self._guidance_takes_context else {}
+        sds, _, t = self.guidance.loss(latents, c.prompt, progress, self.generator, **extra)
         sds.backward()
         losses = {"sds": float(sds.detach()) / B, "alpha": alpha, "t": float(t.float().mean())}
 
