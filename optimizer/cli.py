@@ -73,7 +73,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .guidance.offline_models import write_offline_models
     from .head.standin import write_standin_head
     from .train.config import build_config
-    from .train.loop import Trainer, write_json_line
+    from .train.loop import Trainer
 
     out = Path(args.out)
     print("demo: an offline run on the stand-in head with tiny random-weight models (no downloads);")

@@ -191,7 +191,7 @@ def build_standin_head(seed: int = 0) -> dict[str, np.ndarray]:
     ft = np.concatenate([part[:, ::-1] for part in ft_parts])
 
     # regions used to build the rig
-    y, z = v_template[:, 1], v_template[:, 2]
+    y = v_template[:, 1]
     is_head = np.arange(V) < n_head
     S_all = np.concatenate([[0.0], S, np.ones(V - n_head)])
     P_all = np.concatenate([[0.0], P, np.zeros(V - n_head)])

@@ -4,7 +4,7 @@ import os
 import numpy as np
 import pytest
 
-from optimizer.bundle.format import BundleError, RIG_KEYS, articulate, latent_to_rgb, read_bundle, write_bundle
+from optimizer.bundle.format import BundleError, RIG_KEYS, latent_to_rgb, read_bundle, write_bundle
 from tests.flame_files import random_flame
 
 

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from optimizer.guidance import GuidanceConfig, StableDiffusionGuidance, sds_gradient, sds_surrogate_loss
+from optimizer.guidance import GuidanceConfig, StableDiffusionGuidance, sds_surrogate_loss
 from optimizer.guidance.sds import UNetNoisePredictor
 from tests.guidance.analytic import PointMassDenoiser
 

@@ -1,4 +1,3 @@
-import numpy as np
 import torch
 
 from optimizer.guidance import BackgroundSegmenter, SamSegmenter, SegmenterConfig, select_mask
