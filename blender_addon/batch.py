@@ -4,6 +4,7 @@ With the ``bpy`` wheel::
 
     python -m blender_addon.batch import BUNDLE --out FILE.blend [--render FILE.png]
     python -m blender_addon.batch generate "a zombie" --out DIR [--python PY] [--preset ...]
+    python -m blender_addon.batch export BUNDLE --format glb|fbx|obj --out FILE [--expression ...] [--pose ...]
 
 or inside Blender: ``blender --background --python-expr "import blender_addon.batch as b; b.main()" -- <command>``
 (the add-on folder on Blender's path). ``generate`` takes a prompt, or a text file with one
@@ -93,6 +94,41 @@ def generate(prompts: list[str], out: str, python: str, extra: list[str], preset
     return 1 if failures else 0
 
 
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.replace(",", " ").split()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, correctives: bool = True) -> Path:
+    """Import ``bundle`` into a fresh scene and export it (``blender_addon.export``)."""
+    import bpy
+
+    from .animation import find_rig, set_pose
+    from .export import export_avatar
+
+    if fmt != "obj" and (expression is not None or pose is not None):
+        raise ValueError("--expression / --pose apply to --format obj only (GLB and FBX carry the rig)")
+    if pose is not None and len(pose) != 15:
+        raise ValueError(f"--pose needs 15 values (5 joints x axis-angle), got {len(pose)}")
+    _fresh_scene(bpy)
+    if bpy.ops.diffhead.import_avatar(directory=str(bundle)) != {"FINISHED"}:
+        raise RuntimeError(f"could not import {bundle}")
+    rig = find_rig(bpy.context.view_layer.objects.active)
+    mesh = next((c for c in rig.children if c.type == "MESH"), None) if rig is not None else None
+    if mesh is None:
+        raise RuntimeError(f"importing {bundle} did not leave a diffhead rig active")
+    if expression is not None and len(expression) > len(rig["diffhead_expression"]):
+        raise ValueError(f"--expression has {len(expression)} values, the avatar {len(rig['diffhead_expression'])}")
+    if fmt == "obj":
+        import numpy as np
+
+        set_pose(rig, expression, None if pose is None else np.reshape(pose, (5, 3)))
+        bpy.context.view_layer.update()
+    return export_avatar(rig, mesh, fmt, out, correctives)
+
+
 def main(argv: list[str] | None = None) -> int:
     if argv is None:
         argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
@@ -108,10 +144,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--python", default=sys.executable, help="interpreter of the optimiser environment")
     p.add_argument("--preset", default="paper")
     p.add_argument("optimiser_args", nargs=argparse.REMAINDER, help="passed on to `diffhead generate`")
-    p = sub.add_parser("export", help="export a bundle as glb / fbx (not built yet)")
+    p = sub.add_parser("export", help="export a bundle as a rigged GLB / FBX or a posed OBJ")
     p.add_argument("bundle")
     p.add_argument("--format", choices=("glb", "fbx", "obj"), required=True)
     p.add_argument("--out", required=True)
+    p.add_argument("--expression", type=_floats, help="obj: expression coefficients, comma-separated (default 0)")
+    p.add_argument("--pose", type=_floats, help="obj: 15 axis-angle values, root neck jaw left_eye right_eye")
+    p.add_argument("--no-correctives", action="store_true", help="glb/fbx: leave out the pose-corrective morph targets")
     args = parser.parse_args(argv)
     try:
         if args.command == "import":
@@ -123,8 +162,9 @@ def main(argv: list[str] | None = None) -> int:
             prompts = [l.strip() for l in path.read_text().splitlines() if l.strip()] if path.is_file() else [args.prompts]
             extra = [a for a in args.optimiser_args if a != "--"]
             return generate(prompts, args.out, args.python, extra, args.preset)
-        print("diffhead batch: export is not available yet", file=sys.stderr)
-        return 2
+        out = export_bundle(args.bundle, args.format, args.out, args.expression, args.pose, not args.no_correctives)
+        print(f"diffhead batch: wrote {out}")
+        return 0
     except (RuntimeError, ValueError, OSError) as exc:
         print(f"diffhead batch: error: {exc}", file=sys.stderr)
         return 1

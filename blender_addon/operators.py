@@ -115,6 +115,53 @@ class DIFFHEAD_OT_random_pose(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class DIFFHEAD_OT_export_avatar(bpy.types.Operator):
+    """Export the active avatar: rigged GLB or FBX (morph targets, five-joint skin), or the posed mesh as OBJ"""
+
+    bl_idname = "diffhead.export_avatar"
+    bl_label = "Export diffhead Avatar"
+
+    filepath: StringProperty(name="File", subtype="FILE_PATH")
+    file_format: bpy.props.EnumProperty(name="Format", items=(
+        ("glb", "GLB", "glTF binary: mesh, texture, morph targets, skin (Unity, Unreal, web)"),
+        ("fbx", "FBX", "FBX with the same content, through Blender's exporter"),
+        ("obj", "OBJ", "the mesh as posed now, with its material and texture"),
+    ), default="glb")
+    correctives: bpy.props.BoolProperty(name="Pose correctives", default=True,
+                                        description="GLB/FBX: include FLAME's pose correctives as morph targets")
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        from pathlib import Path
+
+        from .animation import find_rig
+        from .export import export_avatar
+
+        rig = find_rig(context.object)
+        mesh = next((c for c in rig.children if c.type == "MESH"), None) if rig is not None else None
+        if mesh is None:
+            self.report({"ERROR"}, "diffhead: select an imported avatar (its mesh or armature) first")
+            return {"CANCELLED"}
+        path = Path(bpy.path.abspath(self.filepath)).with_suffix(f".{self.file_format}")
+        if context.object.mode != "OBJECT":
+            bpy.ops.object.mode_set(mode="OBJECT")
+        active, selected = context.view_layer.objects.active, list(context.selected_objects)
+        try:
+            out = export_avatar(rig, mesh, self.file_format, path, self.correctives)
+        except (RuntimeError, OSError) as exc:
+            self.report({"ERROR"}, f"diffhead: export failed: {exc}")
+            return {"CANCELLED"}
+        finally:
+            for obj in context.view_layer.objects:
+                obj.select_set(obj in selected)
+            context.view_layer.objects.active = active
+        self.report({"INFO"}, f"diffhead: wrote {out}")
+        return {"FINISHED"}
+
+
 class DIFFHEAD_PT_avatar(bpy.types.Panel):
     bl_label = "diffhead Avatar"
     bl_space_type = "VIEW_3D"
@@ -135,6 +182,7 @@ class DIFFHEAD_PT_avatar(bpy.types.Panel):
         row.operator(DIFFHEAD_OT_reset_pose.bl_idname, icon="LOOP_BACK")
         row.operator(DIFFHEAD_OT_random_pose.bl_idname, icon="MOD_NOISE")
         layout.operator(DIFFHEAD_OT_import_sequence.bl_idname, icon="ACTION")
+        layout.operator(DIFFHEAD_OT_export_avatar.bl_idname, icon="EXPORT")
         box = layout.box()
         box.label(text="Expressions")
         for k in range(min(10, len(rig["diffhead_expression"]))):
@@ -149,17 +197,23 @@ def _menu_import(self, context):
     self.layout.operator(DIFFHEAD_OT_import_avatar.bl_idname, text="diffhead Avatar (folder)")
 
 
+def _menu_export(self, context):
+    self.layout.operator(DIFFHEAD_OT_export_avatar.bl_idname, text="diffhead Avatar (.glb/.fbx/.obj)")
+
+
 CLASSES = (DIFFHEAD_OT_import_avatar, DIFFHEAD_OT_import_sequence, DIFFHEAD_OT_reset_pose,
-           DIFFHEAD_OT_random_pose, DIFFHEAD_PT_avatar)
+           DIFFHEAD_OT_random_pose, DIFFHEAD_OT_export_avatar, DIFFHEAD_PT_avatar)
 
 
 def register():
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     bpy.types.TOPBAR_MT_file_import.append(_menu_import)
+    bpy.types.TOPBAR_MT_file_export.append(_menu_export)
 
 
 def unregister():
+    bpy.types.TOPBAR_MT_file_export.remove(_menu_export)
     bpy.types.TOPBAR_MT_file_import.remove(_menu_import)
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

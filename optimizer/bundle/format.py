@@ -209,9 +209,13 @@ def _rodrigues(r: np.ndarray) -> np.ndarray:
 
 
 def articulate(rig: dict[str, np.ndarray], expression: np.ndarray | None = None,
-               pose: np.ndarray | None = None) -> np.ndarray:
+               pose: np.ndarray | None = None, fixed_joints: bool = False) -> np.ndarray:
     """FLAME LBS on a bundle's rig in float64: ``expression (E',)`` or ``(B, E')``, ``pose (15,)``,
-    ``(5, 3)`` or ``(B, 5, 3)`` -> vertices ``(V, 3)`` or ``(B, V, 3)``."""
+    ``(5, 3)`` or ``(B, 5, 3)`` -> vertices ``(V, 3)`` or ``(B, V, 3)``.
+
+    ``fixed_joints``: regress the joints from the neutral mesh instead of the expression-shaped
+    one, as rigs whose joints cannot move with the expression (GLB, FBX exports) articulate.
+    """
     v_template = rig["v_template"].astype(np.float64)
     dirs = rig["shapedirs"].astype(np.float64)
     J_reg = rig["J_regressor"].astype(np.float64)
@@ -229,7 +233,8 @@ def articulate(rig: dict[str, np.ndarray], expression: np.ndarray | None = None,
     B = max(len(expr), len(p))
     expr, p = np.broadcast_to(expr, (B, expr.shape[1])), np.broadcast_to(p, (B, J, 3))
     v_shaped = v_template + np.einsum("bk,vck->bvc", expr, dirs)  # 1. expression blend shapes
-    joints = np.einsum("jv,bvc->bjc", J_reg, v_shaped)  # 2. joints
+    joints = np.einsum("jv,bvc->bjc", J_reg, v_template[None] if fixed_joints else v_shaped)  # 2. joints
+    joints = np.broadcast_to(joints, (B, J, 3))
     R = _rodrigues(p)  # 3. pose correctives
     feature = (R[:, 1:] - np.eye(3)).reshape(B, -1)
     v_posed = v_shaped + np.einsum("bp,vcp->bvc", feature, posedirs)

@@ -1,0 +1,164 @@
+"""Exports of an imported avatar for other tools: GLB and FBX (rigged, morph targets), OBJ (static).
+
+Blender's own exporters write the files; this module prepares what they see.
+
+- **GLB / FBX**: a copy of the rig that other tools can drive without Blender's drivers: the
+  mesh with UVs and its texture, one shape key (morph target) per expression component
+  ``Exp000``..., the pose correctives ``Pose00``... (FLAME's ``posedirs``, one per entry of
+  ``R - I`` of the neck, jaw and eyes; weight ``R[a, b] - I[a, b]`` reproduces FLAME's pose
+  correction exactly, weight 0 gives plain skinning), and a skin with the five joints
+  ``root neck jaw left_eye right_eye``. What cannot travel: FLAME moves its joints with the
+  expression; exported joints stay at their neutral place (the add-on's helper bones that
+  do this are Blender-only), an error of at most |(I - R) dJ(expression)|.
+- **OBJ / MTL**: the posed mesh at one expression and pose (the full rig evaluated), with
+  the texture copied beside it.
+
+Coordinates: exporters convert Blender's +Z up to the files' +Y up, so the files hold
+FLAME's own frame (metres, +Y up, face towards +Z).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import bpy
+
+from .build_rig import EXPRESSION_PROPERTY
+
+__all__ = ["FORMATS", "strip_to_portable_rig", "export_avatar"]
+
+FORMATS = ("glb", "fbx", "obj")
+_HELPER_BONE = re.compile(r"\.offset$")
+
+
+def _select_only(objects) -> None:
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    for o in objects:
+        o.select_set(True)
+    bpy.context.view_layer.objects.active = objects[0]
+
+
+def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True) -> None:
+    """Turn an imported rig into one without drivers or helper bones, at the neutral pose.
+
+    The shape keys keep their names and become plain morph targets (value 0); the joints'
+    helper parents are removed (their rest transform is the identity, so nothing moves).
+    """
+    key = mesh_obj.data.shape_keys
+    if key is not None:
+        key.animation_data_clear()
+        for block in list(key.key_blocks[1:]):
+            if not correctives and block.name.startswith("Pose"):
+                mesh_obj.shape_key_remove(block)
+            else:
+                block.value = 0.0
+    arm_obj.animation_data_clear()
+    # a skinned mesh must be a root node in glTF (its parent's transform would be ignored)
+    world = mesh_obj.matrix_world.copy()
+    mesh_obj.parent = None
+    mesh_obj.matrix_world = world
+    for pb in arm_obj.pose.bones:
+        pb.location = (0.0, 0.0, 0.0)
+        pb.rotation_mode = "QUATERNION"
+        pb.rotation_quaternion = (1.0, 0.0, 0.0, 0.0)
+    if EXPRESSION_PROPERTY in arm_obj:
+        del arm_obj[EXPRESSION_PROPERTY]
+    _select_only([arm_obj])
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        bones = arm_obj.data.edit_bones
+        for helper in [b for b in bones if _HELPER_BONE.search(b.name)]:
+            for child in helper.children:
+                child.parent = helper.parent
+            bones.remove(helper)
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def export_glb(path: Path, arm_obj, mesh_obj) -> None:
+    _select_only([arm_obj, mesh_obj])
+    bpy.ops.export_scene.gltf(
+        filepath=str(path), export_format="GLB", use_selection=True,
+        export_texcoords=True, export_normals=True, export_materials="EXPORT", export_image_format="AUTO",
+        export_skins=True, export_def_bones=True, export_leaf_bone=False,
+        export_morph=True, export_morph_normal=False, export_morph_tangent=False,
+        export_animations=False, export_apply=False, export_yup=True,
+    )
+
+
+def export_fbx(path: Path, arm_obj, mesh_obj) -> None:
+    _select_only([arm_obj, mesh_obj])
+    bpy.ops.export_scene.fbx(
+        filepath=str(path), use_selection=True, object_types={"ARMATURE", "MESH"},
+        use_armature_deform_only=True, add_leaf_bones=False, bake_anim=False,
+        path_mode="COPY", embed_textures=True, axis_forward="-Z", axis_up="Y",
+        primary_bone_axis="Y", secondary_bone_axis="X",
+    )
+
+
+def export_obj(path: Path, mesh_obj) -> None:
+    _select_only([mesh_obj])
+    bpy.ops.wm.obj_export(
+        filepath=str(path), export_selected_objects=True, apply_modifiers=True,
+        export_eval_mode="DAG_EVAL_VIEWPORT", export_uv=True, export_normals=True,
+        export_materials=True, path_mode="COPY", forward_axis="NEGATIVE_Z", up_axis="Y",
+        export_triangulated_mesh=True,
+    )
+
+
+def _portable_copy(arm_obj, mesh_obj, correctives: bool):
+    """Copies of the rig and mesh, stripped for export; the user's avatar is left untouched."""
+    arm = arm_obj.copy()
+    arm.data = arm_obj.data.copy()
+    mesh = mesh_obj.copy()
+    mesh.data = mesh_obj.data.copy()
+    collection = bpy.context.scene.collection
+    collection.objects.link(arm)
+    collection.objects.link(mesh)
+    mesh.parent = arm
+    mesh.matrix_parent_inverse = mesh_obj.matrix_parent_inverse.copy()
+    for modifier in mesh.modifiers:
+        if modifier.type == "ARMATURE":
+            modifier.object = arm
+    arm.name, mesh.name = arm_obj.name, mesh_obj.name  # the originals become .001 while we export
+    strip_to_portable_rig(arm, mesh, correctives)
+    return arm, mesh
+
+
+def _remove(objects) -> None:
+    for obj in objects:
+        data = obj.data
+        bpy.data.objects.remove(obj)
+        (bpy.data.armatures if isinstance(data, bpy.types.Armature) else bpy.data.meshes).remove(data)
+
+
+def export_avatar(arm_obj, mesh_obj, fmt: str, out: str | Path, correctives: bool = True) -> Path:
+    """Write ``out`` in ``fmt`` (one of :data:`FORMATS`): GLB/FBX from a stripped copy of the
+    rig, OBJ from the rig as currently posed. The scene is left as it was."""
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    out = Path(out).resolve()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.stem}.partial{out.suffix}")
+    if fmt == "obj":
+        export_obj(tmp, mesh_obj)
+        mtl = tmp.with_suffix(".mtl")
+        if mtl.exists():  # the .obj names its .mtl: keep the final name in both
+            final_mtl = out.with_suffix(".mtl")
+            mtl.replace(final_mtl)
+            text = tmp.read_text().replace(f"mtllib {mtl.name}", f"mtllib {final_mtl.name}")
+            tmp.write_text(text)
+    else:
+        names = arm_obj.name, mesh_obj.name
+        arm, mesh = _portable_copy(arm_obj, mesh_obj, correctives)
+        try:
+            (export_glb if fmt == "glb" else export_fbx)(tmp, arm, mesh)
+        finally:
+            _remove([mesh, arm])
+            arm_obj.name, mesh_obj.name = names
+    if not tmp.is_file():
+        raise RuntimeError(f"Blender's {fmt} exporter wrote nothing to {tmp}")
+    tmp.replace(out)  # atomic: a failed export never leaves a truncated file under the final name
+    return out
