@@ -8,6 +8,8 @@ Subcommands so far:
 - ``template HEAD --out FILE.obj``: load a head model, prepare the optimiser's template
   (subdivided, lower neck removed, enlarged) and write it as an OBJ with UVs;
 - ``generate PROMPT --out DIR``: the optimisation, ending in an avatar bundle;
+- ``render BUNDLE --out FILE.mp4 (--sequence FILE.npz | --turntable)``: a video of a bundle;
+- ``evaluate BUNDLE... --clip ID``: CLIP R-Precision as in the paper (``optimizer/evaluate``);
 - ``bench``: per-stage timings and peak memory (``optimizer/bench.py``);
 - ``demo OUT``: the end-to-end offline run; it grows as the pipeline lands.
 
@@ -197,6 +199,66 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _decoder(model: str | None, bundle, device: str):
+    """The VAE decode function for ``bundle``: ``model``, else the model the bundle was trained with."""
+    from .guidance.sds import load_vae, vae_decode
+
+    source = model or bundle.meta.get("config", {}).get("guidance", {}).get("model")
+    if not source:
+        raise ValueError(f"{bundle.folder}: the bundle does not name its Stable Diffusion model; pass --model")
+    vae = load_vae(source, device)
+    return lambda latents: vae_decode(vae, latents)
+
+
+def _torch_device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from .bundle import read_bundle
+    from .bundle.sequence import load_sequence
+    from .bundle.views import BundleViews, sequence_views, turntable_views
+    from .video import VideoConfig, render_frames, write_video
+
+    config = VideoConfig(size=args.size, fps=args.fps or 25.0, texture=args.texture, geometry=args.geometry,
+                         background=args.background)
+    bundle = read_bundle(args.bundle)
+    device = _torch_device(args.device)
+    if args.turntable:
+        views = turntable_views(args.frames or 120, bundle.num_expression, args.elevation, args.sweep)
+    else:
+        sequence = load_sequence(args.sequence)
+        if args.fps is None and sequence.fps:
+            config.fps = sequence.fps
+        views = sequence_views(sequence.expression, sequence.pose, args.azimuth, args.sway, args.elevation)
+        views = views[: args.frames] if args.frames else views
+    decode = _decoder(args.model, bundle, device) if args.texture == "decoded" else None
+    frames = render_frames(BundleViews(bundle, config.size, device), views, config, decode)
+    out = write_video(frames, args.out, config.fps, len(views), args.png_dir)
+    print(f"wrote {out} ({len(views)} frames at {config.fps:g} fps" + (f"; PNG frames in {args.png_dir}" if args.png_dir else "") + ")")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluate.run import EvaluateConfig, evaluate, write_report
+
+    config = EvaluateConfig(clip_models=args.clip, renders=args.renders, size=args.size, seed=args.seed,
+                            texture=args.texture, sequence=args.sequence, extra_prompts=args.prompts)
+    device = _torch_device(args.device)
+    decoders = {}
+    if args.texture == "decoded":
+        from .bundle import read_bundle
+
+        decoders = {b: _decoder(args.model, read_bundle(b), device) for b in args.bundles}
+    report = evaluate(args.bundles, config, device=device, decoders=decoders)
+    print(write_report(report, args.json, args.markdown))
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from .bench import main as bench_main
 
@@ -254,6 +316,46 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the guidance model: the tiny offline one, or SD 1.5's architecture with random weights")
     p.add_argument("--stages", default="render,guidance", help="comma-separated: render, guidance")
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("render", help="a video of a bundle: a FLAME sequence or a turntable")
+    p.add_argument("bundle")
+    p.add_argument("--out", required=True, help="output .mp4")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--sequence", help="FLAME parameter sequence .npz (expression (T, E), pose (T, 15))")
+    what.add_argument("--turntable", action="store_true", help="the neutral head turning around")
+    p.add_argument("--frames", type=int, help="number of frames (turntable: 120; sequence: all)")
+    p.add_argument("--fps", type=float, help="frame rate (default: the sequence's, else 25)")
+    p.add_argument("--size", type=int, default=512, help="frame height in pixels (a multiple of 16)")
+    p.add_argument("--texture", choices=("baked", "decoded"), default="baked",
+                   help="baked: texture.png, no model needed; decoded: the latent texture through the VAE "
+                        "(the paper's renders; needs the Stable Diffusion model)")
+    p.add_argument("--model", help="Stable Diffusion hub id or folder for --texture decoded (default: the bundle's)")
+    p.add_argument("--geometry", action="store_true", help="add the textureless render side by side")
+    p.add_argument("--png-dir", help="also write every frame as PNG into this folder")
+    p.add_argument("--azimuth", type=float, default=0.0, help="sequence: camera azimuth in degrees")
+    p.add_argument("--sway", type=float, default=0.0, help="sequence: camera swing amplitude in degrees")
+    p.add_argument("--elevation", type=float, default=0.0)
+    p.add_argument("--sweep", type=float, default=360.0, help="turntable: degrees turned over the clip")
+    p.add_argument("--background", type=float, default=1.0, help="background grey level in [0, 1]")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    p.set_defaults(func=_cmd_render)
+
+    p = sub.add_parser("evaluate", help="CLIP R-Precision of bundles (the paper's Table 1)")
+    p.add_argument("bundles", nargs="+", help="bundle folders; each is scored against its own prompt")
+    p.add_argument("--clip", action="append", required=True, metavar="ID|DIR",
+                   help="CLIP model (repeat for several; the table averages them)")
+    p.add_argument("--renders", type=int, default=100, help="renders per bundle and look")
+    p.add_argument("--size", type=int, default=224, help="render size in pixels")
+    p.add_argument("--texture", choices=("baked", "decoded"), default="baked",
+                   help="the Color renders: baked texture, or the latent decoded by the VAE (the paper's)")
+    p.add_argument("--model", help="Stable Diffusion hub id or folder for --texture decoded (default: the bundle's)")
+    p.add_argument("--sequence", help="draw expressions and poses from this FLAME sequence (default: built-in sampler)")
+    p.add_argument("--prompts", help="text file of extra candidate prompts, one per line")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", help="write the full report as JSON here")
+    p.add_argument("--markdown", help="write the table as Markdown here")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("demo", help="the end-to-end offline demo")
     p.add_argument("out", nargs="?", default="demo-out")

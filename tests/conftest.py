@@ -112,3 +112,20 @@ def flame_partial_arrays(flame_partial):
         regions=regions,
         source=str(FLAME_PARTIAL),
     ).validate()
+
+
+@pytest.fixture(scope="session")
+def smoke_bundle(tmp_path_factory, tiny_guidance):
+    """A bundle from the optimiser (smoke sizes), geometry moved off the template so that
+    identity and offsets are really baked in."""
+    import torch
+
+    from optimizer.train.loop import Trainer
+    from tests.train.helpers import smoke_config
+
+    tmp = tmp_path_factory.mktemp("bundle")
+    trainer = Trainer(smoke_config(tmp), tmp / "zombie", guidance=tiny_guidance)
+    with torch.no_grad():
+        trainer.avatar.beta.normal_(0, 1, generator=torch.Generator().manual_seed(0))
+        trainer.avatar.features.normal_(0, 0.5, generator=torch.Generator().manual_seed(1))
+    return trainer.write_bundle()

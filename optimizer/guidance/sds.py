@@ -29,7 +29,7 @@ from .latent import latents_to_rgb_linear, rgb_to_latents_linear
 from .loading import check_model_folder, load_component
 
 __all__ = ["GuidanceConfig", "NoisePredictor", "UNetNoisePredictor", "StableDiffusionGuidance", "sds_gradient",
-           "sds_surrogate_loss", "resolve_dtype"]
+           "sds_surrogate_loss", "resolve_dtype", "load_vae", "vae_decode"]
 
 SD_FOLDER = ("model_index.json", "unet", "vae", "text_encoder", "tokenizer", "scheduler")
 
@@ -125,6 +125,23 @@ def sds_surrogate_loss(latents: Tensor, gradient: Tensor) -> Tensor:
     """``0.5 * sum (z - stopgrad(z - g))^2``, whose gradient with respect to ``z`` is ``g``."""
     target = (latents - gradient).detach()
     return 0.5 * ((latents - target) ** 2).sum()
+
+
+def load_vae(source: str, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32):
+    """The VAE of a Stable Diffusion checkpoint (hub id or folder), alone: decoding renders
+    needs neither the UNet nor the text encoder."""
+    from diffusers import AutoencoderKL
+
+    check_model_folder(source, ("vae",), "Stable Diffusion")
+    vae = load_component(source, "Stable Diffusion", lambda: AutoencoderKL.from_pretrained(
+        source, subfolder="vae", torch_dtype=dtype))
+    return vae.to(device).eval().requires_grad_(False)
+
+
+def vae_decode(vae, latents: Tensor) -> Tensor:
+    """Scaled latents ``(B, 4, h, w)`` -> RGB ``(B, 3, 8h, 8w)`` in ``[0, 1]``."""
+    image = vae.decode((latents / vae.config.scaling_factor).to(vae.dtype)).sample
+    return ((image.to(latents.dtype) + 1) / 2).clamp(0, 1)
 
 
 class StableDiffusionGuidance:
@@ -234,12 +251,7 @@ class StableDiffusionGuidance:
     @property
     def vae(self):
         if self._vae is None:
-            from diffusers import AutoencoderKL
-
-            source = self.config.model
-            vae = load_component(source, "Stable Diffusion", lambda: AutoencoderKL.from_pretrained(
-                source, subfolder="vae", torch_dtype=self.dtype))
-            self._vae = vae.to(self.device).eval().requires_grad_(False)
+            self._vae = load_vae(self.config.model, self.device, self.dtype)
         return self._vae
 
     def release_vae(self) -> None:
@@ -247,9 +259,7 @@ class StableDiffusionGuidance:
 
     def decode(self, latents: Tensor) -> Tensor:
         """Scaled latents ``(B, 4, h, w)`` -> RGB ``(B, 3, 8h, 8w)`` in ``[0, 1]``; differentiable."""
-        vae = self.vae
-        image = vae.decode((latents / vae.config.scaling_factor).to(vae.dtype)).sample
-        return ((image.to(latents.dtype) + 1) / 2).clamp(0, 1)
+        return vae_decode(self.vae, latents)
 
     def encode(self, images: Tensor) -> Tensor:
         """RGB ``(B, 3, H, W)`` in ``[0, 1]`` -> scaled latents ``(B, 4, H/8, W/8)`` (the posterior mean)."""

@@ -1,0 +1,1 @@
+"""CLIP R-Precision evaluation of bundles (the paper's Table 1)."""

@@ -1,0 +1,182 @@
+"""``diffhead evaluate``: CLIP R-Precision of bundles, the paper's Table 1 protocol.
+
+Per bundle, ``renders`` images (100 in the paper) in each of two looks:
+
+- **Color**: the textured head (the baked texture, or the latent decoded by the VAE: the
+  paper's renders);
+- **Geo**: the textureless mesh (Lambert),
+
+each with a random expression and pose (a FLAME sequence's frames, or the optimiser's
+built-in sampler), azimuth uniform in [-30, 30] degrees, elevation 0, over per-pixel random
+noise. The same images go to every CLIP model; the candidates (``prompts.py``) all carry the
+prefix "a photo of the face of ". The table holds one row per bundle and their mean; the
+``Average`` columns average the CLIP models, as the paper's do.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from ..atomic import atomic_write
+from ..bundle import read_bundle
+from ..bundle.views import BundleViews, View, noise_backgrounds
+from .prompts import PREFIX, candidate_prompts
+from .r_precision import r_precision
+
+__all__ = ["EvaluateConfig", "evaluate", "markdown_table", "write_report"]
+
+LOOKS = ("color", "geo")
+
+
+@dataclasses.dataclass
+class EvaluateConfig:
+    clip_models: list[str]
+    renders: int = 100
+    size: int = 224
+    seed: int = 0
+    texture: str = "baked"  # or "decoded"
+    sequence: str | None = None
+    extra_prompts: str | None = None  # a text file, one prompt per line
+    azimuth_range: float = 30.0
+    batch: int = 16
+
+    def __post_init__(self) -> None:
+        self.clip_models = list(dict.fromkeys(self.clip_models))  # each model once
+        if not self.clip_models:
+            raise ValueError("evaluate needs at least one CLIP model (--clip ID|DIR)")
+        if self.renders <= 0:
+            raise ValueError(f"renders must be positive, got {self.renders}")
+        if self.texture not in ("baked", "decoded"):
+            raise ValueError(f"texture must be 'baked' or 'decoded', got {self.texture!r}")
+
+
+def sample_views(num_expression: int, count: int, generator: torch.Generator, azimuth_range: float,
+                 sequence=None) -> list[View]:
+    """Random expression/pose (sequence frames or the built-in sampler) and azimuth."""
+    from ..train.sampling import ExpressionSampler
+
+    expression, pose = ExpressionSampler(num_expression, sequence).sample(count, generator)
+    azimuth = (torch.rand(count, generator=generator) * 2 - 1) * azimuth_range
+    return [View(expression[i].numpy(), pose[i].numpy(), float(azimuth[i]), 0.0) for i in range(count)]
+
+
+def render_looks(views_of: BundleViews, views: list[View], generator: torch.Generator, batch: int,
+                 decode: Callable[[Tensor], Tensor] | None = None) -> dict[str, Tensor]:
+    """``{"color": (N, 3, S, S), "geo": (N, 3, S, S)}`` over fresh noise backgrounds."""
+    out: dict[str, list[Tensor]] = {look: [] for look in LOOKS}
+    for s in range(0, len(views), batch):
+        chunk = views[s:s + batch]
+        background = noise_backgrounds(len(chunk), views_of.size, generator)
+        color = views_of.decoded(chunk, background, decode) if decode else views_of.color(chunk, background)
+        out["color"].append(color.cpu())
+        out["geo"].append(views_of.geometry(chunk, noise_backgrounds(len(chunk), views_of.size, generator)).cpu())
+    return {look: torch.cat(images) for look, images in out.items()}
+
+
+def _read_prompts(path: str | None) -> list[str]:
+    if path is None:
+        return []
+    try:
+        return [line.strip() for line in Path(path).read_text().splitlines() if line.strip()]
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the prompt list ({exc})") from None
+
+
+def evaluate(bundles: list[str | os.PathLike], config: EvaluateConfig, device: str = "cpu",
+             decoders: dict | None = None, progress: bool = True) -> dict:
+    """The report: candidates, per-bundle and mean R-Precision per CLIP model and look."""
+    from tqdm import tqdm
+
+    from ..bundle.sequence import load_sequence
+    from ..guidance.clip import ClipEmbedder
+
+    loaded = [read_bundle(b) for b in bundles]  # every bundle checked before any model loads
+    for b in loaded:
+        if not b.prompt.strip():
+            raise ValueError(f"{b.folder}: the bundle has no prompt to score against")
+    decoders = decoders or {}
+    if config.texture == "decoded":
+        missing = [str(b) for b in bundles if b not in decoders]
+        if missing:
+            raise ValueError(f"texture='decoded' needs a VAE decoder for: {', '.join(missing)}")
+    sequence = load_sequence(config.sequence) if config.sequence else None
+    candidates = candidate_prompts([*_read_prompts(config.extra_prompts), *(b.prompt for b in loaded)])
+    lower = [c.lower() for c in candidates]
+    targets = [lower.index(b.prompt.strip().lower()) for b in loaded]
+    texts = [PREFIX + c for c in candidates]
+
+    images = []
+    for b, source in zip(tqdm(loaded, desc="render", unit="bundle", disable=not progress), bundles):
+        generator = torch.Generator().manual_seed(config.seed)
+        views = sample_views(b.num_expression, config.renders, generator, config.azimuth_range, sequence)
+        images.append(render_looks(BundleViews(b, config.size, device), views, generator, config.batch,
+                                   decoders.get(source) if config.texture == "decoded" else None))
+
+    scores: list[dict] = [{} for _ in loaded]
+    for model in tqdm(config.clip_models, desc="CLIP", unit="model", disable=not progress):
+        clip = ClipEmbedder(model, device=device)
+        text_embeddings = clip.texts(texts)
+        for i, looks in enumerate(images):
+            target = torch.full((config.renders,), targets[i])
+            scores[i][model] = {look: r_precision(clip.images(looks[look]), text_embeddings, target)
+                                for look in LOOKS}
+        del clip
+
+    def average(per_model: dict) -> dict:
+        return {look: sum(m[look] for m in per_model.values()) / len(per_model) for look in LOOKS}
+
+    rows = [{"bundle": str(b.folder), "prompt": b.prompt, "scores": s, "average": average(s)}
+            for b, s in zip(loaded, scores)]
+    mean = {model: {look: sum(r["scores"][model][look] for r in rows) / len(rows) for look in LOOKS}
+            for model in config.clip_models}
+    return {
+        "metric": "CLIP R-Precision (R=1), share of renders whose own prompt is retrieved first",
+        "prefix": PREFIX,
+        "num_candidates": len(candidates),
+        "candidates": candidates,
+        "renders_per_bundle": config.renders,
+        "config": dataclasses.asdict(config),
+        "rows": rows,
+        "mean": {"scores": mean, "average": average(mean)},
+    }
+
+
+def _short(model: str) -> str:
+    return Path(model.rstrip("/")).name
+
+
+def markdown_table(report: dict) -> str:
+    """A Table-1-style table in percent: per CLIP model Color / Geo, then their average."""
+    models = list(report["mean"]["scores"])
+    head = ["Avatar"] + [f"{_short(m)} {look}" for m in models for look in ("Color", "Geo")] + ["Average Color", "Average Geo"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
+
+    def cells(scores: dict, avg: dict) -> list[str]:
+        values = [scores[m][look] for m in models for look in LOOKS] + [avg[look] for look in LOOKS]
+        return [f"{100 * v:.1f}" for v in values]
+
+    for row in report["rows"]:
+        lines.append("| " + " | ".join([row["prompt"]] + cells(row["scores"], row["average"])) + " |")
+    if len(report["rows"]) > 1:
+        lines.append("| " + " | ".join(["**mean**"] + cells(report["mean"]["scores"], report["mean"]["average"])) + " |")
+    lines.append("")
+    lines.append(f"CLIP R-Precision (%), {report['renders_per_bundle']} renders per avatar and look, "
+                 f"{report['num_candidates']} candidate prompts with the prefix \"{report['prefix'].strip()}\".")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(report: dict, json_path: str | None = None, markdown_path: str | None = None) -> str:
+    """Write the JSON / Markdown files asked for (atomically); return the Markdown table."""
+    table = markdown_table(report)
+    for path, text in ((json_path, json.dumps(report, indent=2)), (markdown_path, table)):
+        if path:
+            with atomic_write(path, "w") as fh:
+                fh.write(text)
+    return table

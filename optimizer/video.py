@@ -1,0 +1,102 @@
+"""Videos of a bundle: a FLAME sequence or a turntable, encoded to MP4 (and PNG frames).
+
+Frames are rendered in small batches by :class:`~optimizer.bundle.views.BundleViews`; the
+colour comes from the baked texture (fast, no model) or from the latent texture decoded by
+the VAE (the paper's path); an optional textureless view is placed to the right. MP4 is
+H.264 (yuv420p, plays everywhere) through ``imageio-ffmpeg``, whose wheel carries ffmpeg.
+The file is written under a temporary name and renamed when complete, so an interrupted
+render never leaves a truncated video under the requested name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .bundle.views import BundleViews, View
+
+__all__ = ["VideoConfig", "render_frames", "write_video"]
+
+
+@dataclasses.dataclass
+class VideoConfig:
+    size: int = 512
+    fps: float = 25.0
+    #: "baked" (texture.png) or "decoded" (latent texture through the VAE)
+    texture: str = "baked"
+    #: add the textureless render on the right
+    geometry: bool = False
+    #: background grey level in [0, 1]
+    background: float = 1.0
+    batch: int = 4
+
+    def __post_init__(self) -> None:
+        if self.texture not in ("baked", "decoded"):
+            raise ValueError(f"texture must be 'baked' or 'decoded', got {self.texture!r}")
+        if self.size % 16:
+            raise ValueError(f"video size must be a multiple of 16 (H.264 macroblocks), got {self.size}")
+        if self.fps <= 0:
+            raise ValueError(f"fps must be positive, got {self.fps}")
+
+
+def render_frames(views_of: BundleViews, views: list[View], config: VideoConfig,
+                  decode: Callable[[Tensor], Tensor] | None = None) -> Iterator[np.ndarray]:
+    """Yield ``(size, size or 2 size, 3)`` uint8 frames, one per view."""
+    if config.texture == "decoded" and decode is None:
+        raise ValueError("texture='decoded' needs the VAE decoder (pass the Stable Diffusion model)")
+    for s in range(0, len(views), config.batch):
+        batch = views[s:s + config.batch]
+        background = torch.full((len(batch), 3, config.size, config.size), float(config.background))
+        if config.texture == "decoded":
+            images = views_of.decoded(batch, background, decode)
+        else:
+            images = views_of.color(batch, background)
+        if config.geometry:
+            images = torch.cat([images, views_of.geometry(batch, background)], dim=3)
+        for image in images:
+            yield (image.permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+
+
+def write_video(frames: Iterable[np.ndarray], out: str | os.PathLike, fps: float, total: int,
+                png_dir: str | os.PathLike | None = None, progress: bool = True) -> Path:
+    """Encode ``frames`` to ``out`` (.mp4), optionally also writing ``png_dir/frame_0000.png``..."""
+    import imageio_ffmpeg
+    from PIL import Image
+    from tqdm import tqdm
+
+    out = Path(out)
+    if out.suffix.lower() != ".mp4":
+        raise ValueError(f"{out}: the video is written as MP4; name the file .mp4")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.stem}.partial.mp4")
+    if png_dir is not None:
+        png_dir = Path(png_dir)
+        png_dir.mkdir(parents=True, exist_ok=True)
+    writer = None
+    try:
+        for i, frame in enumerate(tqdm(frames, total=total, desc="render", unit="frame", disable=not progress)):
+            if writer is None:
+                h, w = frame.shape[:2]
+                writer = imageio_ffmpeg.write_frames(str(tmp), (w, h), fps=fps, codec="libx264",
+                                                     pix_fmt_out="yuv420p", quality=8, macro_block_size=16,
+                                                     ffmpeg_log_level="error")
+                writer.send(None)  # start the encoder
+            writer.send(np.ascontiguousarray(frame))
+            if png_dir is not None:
+                Image.fromarray(frame).save(png_dir / f"frame_{i:04d}.png")
+        if writer is None:
+            raise ValueError("no frames to encode")
+        writer.close()
+        writer = None
+        os.replace(tmp, out)
+    finally:
+        if writer is not None:
+            writer.close()
+        tmp.unlink(missing_ok=True)
+    return out

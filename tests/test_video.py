@@ -1,0 +1,60 @@
+import numpy as np
+import pytest
+from PIL import Image
+
+from optimizer.cli import main
+
+
+def _read_mp4(path):
+    import imageio_ffmpeg
+
+    reader = imageio_ffmpeg.read_frames(str(path))
+    meta = reader.__next__()
+    w, h = meta["size"]
+    frames = [np.frombuffer(f, np.uint8).reshape(h, w, 3) for f in reader]
+    return meta, frames
+
+
+def test_turntable_video_with_geometry_and_png_frames(smoke_bundle, tmp_path):
+    out = tmp_path / "turn.mp4"
+    assert main(["render", str(smoke_bundle), "--turntable", "--frames", "6", "--size", "64", "--geometry",
+                 "--png-dir", str(tmp_path / "png"), "--out", str(out), "--device", "cpu"]) == 0
+    meta, frames = _read_mp4(out)
+    assert len(frames) == 6 and meta["size"] == (128, 64) and abs(meta["fps"] - 25) < 1e-6
+    pngs = sorted((tmp_path / "png").glob("frame_*.png"))
+    assert [p.name for p in pngs] == [f"frame_{i:04d}.png" for i in range(6)]
+    for png, frame in zip(pngs, frames):  # H.264 is lossy; the frames are the same pictures
+        assert np.abs(np.asarray(Image.open(png), np.float64) - frame).mean() < 6
+    first = np.asarray(Image.open(pngs[0]), np.float64)
+    left, right = first[:, :64], first[:, 64:]
+    assert right.std(axis=2).max() < 1.0 and left.std(axis=2).max() > 5  # grey mesh | coloured texture
+    assert np.abs(np.asarray(Image.open(pngs[3]), np.float64) - first).mean() > 5  # the head turned
+    assert not list(tmp_path.glob(".*partial*"))
+
+
+def test_sequence_video_takes_the_sequences_frame_rate(smoke_bundle, tmp_path):
+    T = 5
+    expression = np.zeros((T, 10), np.float32)
+    expression[:, 0] = np.linspace(-2, 2, T)
+    pose = np.zeros((T, 15), np.float32)
+    pose[:, 6] = np.linspace(0, 0.4, T)  # the jaw opens
+    np.savez(tmp_path / "talk.npz", expression=expression, pose=pose, fps=np.float32(30))
+    out = tmp_path / "talk.mp4"
+    assert main(["render", str(smoke_bundle), "--sequence", str(tmp_path / "talk.npz"), "--size", "64", "--geometry",
+                 "--out", str(out), "--device", "cpu"]) == 0
+    meta, frames = _read_mp4(out)
+    assert len(frames) == T and abs(meta["fps"] - 30) < 1e-6
+    changed = (np.abs(frames[-1].astype(float) - frames[0]) > 40).any(axis=2)
+    assert changed[:, 64:].sum() >= 10  # the jaw opened (the textureless half shows it)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--turntable", "--out", "x.gif"], "name the file .mp4"),
+    (["--turntable", "--size", "60", "--out", "x.mp4"], "multiple of 16"),
+    (["--sequence", "missing.npz", "--out", "x.mp4"], "no such sequence file"),
+])
+def test_render_rejects_bad_input_and_writes_nothing(smoke_bundle, tmp_path, monkeypatch, capsys, args, message):
+    monkeypatch.chdir(tmp_path)
+    assert main(["render", str(smoke_bundle), "--frames", "2", "--device", "cpu", *args]) == 2
+    assert message in capsys.readouterr().err
+    assert not [p for p in tmp_path.iterdir() if p.suffix in (".mp4", ".gif")]
