@@ -1,6 +1,19 @@
 """``diffhead bench``: per-stage timings and peak memory, printed (and as JSON).
 
-Stages measured so far (the renderer; guidance and the full iteration join as they land):
+``--stages iteration`` (the default) times the real training loop (``Trainer.step``) of a
+preset on the stand-in head, with the tiny offline models or SD 1.5-sized random-weight
+models (``--size sd15``: Stable Diffusion 1.5's UNet, VAE and text tower, SAM ViT-B; the
+real models' speed and memory without a download), per stage (``optimizer/timing.py``
+synchronises at stage boundaries while profiling): sample, render_features (hard render +
+downsample), render_shading, shading_encode, sds_guidance (the classifier-free-guidance
+UNet pass with the SDS arithmetic), backward, soft_silhouette, geometry_losses,
+optimizer_step, and the mask refresh (61 decoded views segmented) amortised over the
+iterations between refreshes. It reports texture-only and dual (texture + geometry)
+iterations, iterations/s measured without profiling (no synchronisation inside the loop),
+``overhead_share`` = share of an iteration spent outside the UNet pass, the preset's whole
+schedule projected from these, and peak memory.
+
+The renderer and guidance stages alone (``--stages render,guidance``):
 
 - ``features_512_to_64``: hard rasterisation at 512 x 512, UV interpolation, latent texture
   lookup (4 channels, 512 x 512 texture), anti-aliased downsampling to 64 x 64, forward and
@@ -27,7 +40,7 @@ from typing import Callable
 
 import torch
 
-__all__ = ["bench_render", "bench_guidance", "main"]
+__all__ = ["bench_render", "bench_guidance", "bench_iteration", "main"]
 
 
 def _sync(device: torch.device) -> None:
@@ -162,11 +175,130 @@ def bench_guidance(device: torch.device, size: str = "tiny", repeats: int = 5, b
     }
 
 
+def _stage_ms(timer, steps: int) -> dict[str, float]:
+    return {name: 1e3 * sum(times) / steps for name, times in timer.seconds.items()}
+
+
+def _iteration_figures(trainer, start: int, repeats: int) -> dict:
+    """Profiled per-stage ms and unprofiled ms per iteration, starting at iteration ``start``."""
+    device = trainer.device
+    trainer.iteration = start
+    trainer.step()  # warm-up (allocations, lazy loading)
+    trainer.timer.reset()
+    trainer.timer.enabled = True
+    for _ in range(repeats):
+        trainer.step()
+    trainer.timer.enabled = False
+    stages = _stage_ms(trainer.timer, repeats)
+    _sync(device)
+    begin = time.perf_counter()
+    for _ in range(repeats):
+        losses = trainer.step()
+    trainer.check_finite(losses)  # the loop's one sync per log interval
+    iteration_ms = 1e3 * (time.perf_counter() - begin) / repeats
+    unet = stages.get("sds_guidance", 0.0)
+    return {"stages_ms": stages, "profiled_ms": sum(stages.values()), "iteration_ms": iteration_ms,
+            "iterations_per_s": 1e3 / iteration_ms, "overhead_share": max(0.0, 1 - unet / iteration_ms)}
+
+
+def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "paper", repeats: int = 5) -> dict:
+    """The training loop of ``preset``: per-stage times of texture-only and dual iterations,
+    the mask refresh, and the whole schedule projected from them."""
+    from .guidance.offline_models import (write_random_sam, write_random_stable_diffusion, write_tiny_sam,
+                                          write_tiny_stable_diffusion)
+    from .head.standin import write_standin_head
+    from .train.config import build_config
+    from .train.loop import Trainer
+    from .train.schedule import Schedule
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        start = time.perf_counter()
+        if size == "tiny":
+            sd, sam = write_tiny_stable_diffusion(tmp / "sd"), write_tiny_sam(tmp / "sam")
+        else:
+            sd, sam = write_random_stable_diffusion(tmp / "sd"), write_random_sam(tmp / "sam")
+        write_s = time.perf_counter() - start
+        config = build_config("a zombie", preset, overrides={
+            "inputs.flame": str(write_standin_head(tmp / "head.pkl")), "guidance.model": str(sd),
+            "segment.model": str(sam), "run.device": device.type})
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
+        trainer = Trainer(config, tmp / "out", progress=lambda event: None)
+        trainer.guidance.text_embeddings(config.prompt)  # loads the models once
+        schedule = Schedule(config.schedule)
+        c = config.schedule
+        iterations = range(c.iterations)
+        dual = [i for i in iterations if schedule.geometry_step(i) is not None]
+        refreshes = sum(1 for i in dual if schedule.refresh_masks(i))
+        # the mask refresh: decoded neutral views, segmented
+        refresh_times = []
+        for _ in range(2):
+            _sync(device)
+            begin = time.perf_counter()
+            trainer.refresh_masks()
+            _sync(device)
+            refresh_times.append(time.perf_counter() - begin)
+        refresh_s = refresh_times[-1]
+        # a texture-only iteration past the alpha ramp (shading cue on), and a dual one
+        texture_only = [i for i in iterations if schedule.geometry_step(i) is None]
+        texture_start = next((i for i in texture_only if i >= c.alpha_ramp), texture_only[0] if texture_only else 0)
+        texture = _iteration_figures(trainer, texture_start, repeats) if texture_only else None
+        dual_figures = _iteration_figures(trainer, dual[0] + 1, repeats) if dual else None
+        n_texture = c.iterations - len(dual)
+        total_s = (n_texture * (texture["iteration_ms"] if texture else 0)
+                   + len(dual) * (dual_figures["iteration_ms"] if dual_figures else 0)) / 1e3 + refreshes * refresh_s
+        between = len(dual) / max(refreshes, 1)
+        if dual_figures:
+            dual_figures["mask_refresh_amortised_ms"] = 1e3 * refresh_s / between
+        return {
+            "device": device_description(device),
+            "models": "tiny offline" if size == "tiny" else "SD 1.5 size, random weights (UNet, VAE, text tower); SAM ViT-B",
+            "unet_dtype": str(trainer.guidance.predictor.unet.dtype),
+            "preset": preset,
+            "shading_encoder": config.run.shading_encoder,
+            "mask_views": config.run.mask_views,
+            "texture_iteration": texture,
+            "dual_iteration": dual_figures,
+            "mask_refresh_s": refresh_s,
+            "mask_refresh_first_s": refresh_times[0],
+            "schedule": {"iterations": c.iterations, "texture_only": n_texture, "dual": len(dual), "mask_refreshes": refreshes},
+            "projected_run_s": total_s,
+            "model_write_s": write_s,
+            "peak_memory_mb": _peak_memory_mb(device),
+        }
+
+
+def _print_iteration(r: dict) -> None:
+    print(f"training loop, preset {r['preset']} ({r['models']}; UNet {r['unet_dtype']}, "
+          f"shading encoder {r['shading_encoder']}) on {r['device']}")
+    for kind in ("texture_iteration", "dual_iteration"):
+        it = r[kind]
+        if it is None:
+            continue
+        print(f"  {kind.replace('_', ' ')}: {it['iteration_ms']:.1f} ms ({it['iterations_per_s']:.2f} it/s), "
+              f"overhead_share {it['overhead_share']:.2f}")
+        for stage, ms in sorted(it["stages_ms"].items(), key=lambda kv: -kv[1]):
+            print(f"    {stage:<22} {ms:9.1f} ms")
+        if "mask_refresh_amortised_ms" in it:
+            print(f"    {'mask refresh, amortised':<22} {it['mask_refresh_amortised_ms']:9.1f} ms")
+    s = r["schedule"]
+    print(f"  mask refresh ({r['mask_views']} views): {r['mask_refresh_s']:.2f} s (first call {r['mask_refresh_first_s']:.2f} s)")
+    print(f"  whole schedule ({s['iterations']} iterations: {s['texture_only']} texture-only, {s['dual']} dual, "
+          f"{s['mask_refreshes']} mask refreshes): {r['projected_run_s'] / 60:.1f} min projected")
+    print(f"  peak memory {r['peak_memory_mb']:.0f} MB")
+
+
 def main(device: str = "auto", as_json: bool = False, repeats: int = 5, size: str = "tiny",
-         stages: tuple[str, ...] = ("render", "guidance")) -> int:
+         stages: tuple[str, ...] = ("iteration",), preset: str = "paper") -> int:
     dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
                        ("cpu" if device == "auto" else device))
+    unknown = set(stages) - {"iteration", "render", "guidance"}
+    if unknown:
+        raise ValueError(f"unknown bench stage(s) {', '.join(sorted(unknown))}: choose iteration, render, guidance")
     report = {}
+    if "iteration" in stages:
+        report["iteration"] = bench_iteration(dev, size, preset, repeats)
     if "render" in stages:
         report["render"] = bench_render(dev, repeats)
     if "guidance" in stages:
@@ -174,6 +306,8 @@ def main(device: str = "auto", as_json: bool = False, repeats: int = 5, size: st
     if as_json:
         print(json.dumps(report, indent=2))
         return 0
+    if "iteration" in report:
+        _print_iteration(report["iteration"])
     if "render" in report:
         r = report["render"]
         print(f"device: {r['device']}")

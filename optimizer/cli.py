@@ -99,6 +99,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     bundle = Trainer(config, out / "zombie", progress=report).run()
     print(f"[2] avatar bundle written to {bundle} in {__import__('time').perf_counter() - start:.0f} s "
           f"(previews in {bundle / 'previews'})")
+    _cmd_render(build_parser().parse_args(["render", str(bundle), "--turntable", "--frames", "48", "--size", "256",
+                                           "--geometry", "--out", str(out / "zombie_turntable.mp4"), "--device", "cpu"]))
     return _demo_blender(bundle, out)
 
 
@@ -121,6 +123,13 @@ def _demo_blender(bundle: Path, out: Path) -> int:
         print(f"diffhead: error: the Blender step failed: {result.stderr.strip().splitlines()[-1:]}", file=sys.stderr)
         return 1
     print(f"[3] imported into Blender as a rigged head: {blend}; rendered at a non-neutral expression: {png}")
+    glb = out / "zombie.glb"
+    result = subprocess.run([sys.executable, "-m", "blender_addon.batch", "export", str(bundle), "--format", "glb",
+                             "--out", str(glb)], env=env, capture_output=True, text=True)
+    if result.returncode != 0:
+        print(f"diffhead: error: the GLB export failed: {result.stderr.strip().splitlines()[-1:]}", file=sys.stderr)
+        return 1
+    print(f"[4] exported for other tools (Unity, Unreal, three.js): {glb}")
     return 0
 
 
@@ -263,7 +272,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from .bench import main as bench_main
 
     return bench_main(device=args.device, as_json=args.json, repeats=args.repeats, size=args.size,
-                      stages=tuple(args.stages.split(",")))
+                      stages=tuple(args.stages.split(",")), preset=args.preset)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -314,7 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--size", choices=("tiny", "sd15"), default="tiny",
                    help="the guidance model: the tiny offline one, or SD 1.5's architecture with random weights")
-    p.add_argument("--stages", default="render,guidance", help="comma-separated: render, guidance")
+    p.add_argument("--stages", default="iteration",
+                   help="comma-separated: iteration (the training loop), render, guidance")
+    p.add_argument("--preset", default="paper", choices=("paper", "fast", "smoke"), help="iteration: the preset to time")
     p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("render", help="a video of a bundle: a FLAME sequence or a turntable")

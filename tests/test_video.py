@@ -58,3 +58,11 @@ def test_render_rejects_bad_input_and_writes_nothing(smoke_bundle, tmp_path, mon
     assert main(["render", str(smoke_bundle), "--frames", "2", "--device", "cpu", *args]) == 2
     assert message in capsys.readouterr().err
     assert not [p for p in tmp_path.iterdir() if p.suffix in (".mp4", ".gif")]
+
+
+def test_decoded_video_goes_through_the_vae(smoke_bundle, offline_models, tmp_path):
+    out = tmp_path / "decoded.mp4"
+    assert main(["render", str(smoke_bundle), "--turntable", "--frames", "2", "--size", "64", "--texture", "decoded",
+                 "--model", str(offline_models["sd"]), "--out", str(out), "--device", "cpu"]) == 0
+    meta, frames = _read_mp4(out)
+    assert len(frames) == 2 and meta["size"] == (64, 64)

@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 __all__ = ["write_offline_models", "write_tiny_tokenizer", "write_tiny_stable_diffusion", "write_tiny_sam",
-           "write_tiny_clip", "sd15_unet", "sd_alphas_cumprod"]
+           "write_tiny_clip", "sd15_unet", "sd_alphas_cumprod", "write_random_stable_diffusion", "write_random_sam"]
 
 # A few merges of common English pieces, so that prompts tokenise into more than single bytes
 _MERGES = ["t h", "th e</w>", "o f</w>", "f a", "fa c", "fac e</w>", "p h", "ph o", "pho t",
@@ -114,6 +114,47 @@ def sd15_unet(dtype: torch.dtype = torch.float32):
         up_block_types=("UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"),
     )
     return unet if dtype == torch.float32 else unet.to(dtype)
+
+
+def write_random_stable_diffusion(folder: str | os.PathLike, seed: int = 0) -> Path:
+    """A Stable Diffusion 1.5-sized pipeline folder with random weights (UNet 860M, the SD VAE,
+    a CLIP ViT-L/14-sized 12-layer text tower; the tiny tokenizer): the real model's speed and
+    memory through the real loading path, for ``diffhead bench --size sd15``. Saved in fp16."""
+    from diffusers import AutoencoderKL, DDPMScheduler, StableDiffusionPipeline
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    folder = Path(folder)
+    torch.manual_seed(seed)
+    tokenizer = write_tiny_tokenizer(folder / "_tokenizer_build")
+    vae = AutoencoderKL(
+        in_channels=3, out_channels=3, latent_channels=4, layers_per_block=2, norm_num_groups=32,
+        block_out_channels=(128, 256, 512, 512), scaling_factor=0.18215, sample_size=512,
+        down_block_types=("DownEncoderBlock2D",) * 4, up_block_types=("UpDecoderBlock2D",) * 4,
+    )
+    text = {**_tiny_text_config(tokenizer), "hidden_size": 768, "intermediate_size": 3072,
+            "num_hidden_layers": 12, "num_attention_heads": 12}
+    text_encoder = CLIPTextModel(CLIPTextConfig(**text))
+    scheduler = DDPMScheduler(beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear",
+                              num_train_timesteps=1000, clip_sample=False, prediction_type="epsilon",
+                              steps_offset=1)
+    pipe = StableDiffusionPipeline(vae=vae, text_encoder=text_encoder, tokenizer=tokenizer, unet=sd15_unet(),
+                                   scheduler=scheduler, safety_checker=None, feature_extractor=None,
+                                   requires_safety_checker=False).to(torch.float16)
+    pipe.save_pretrained(folder)
+    _remove_tree(folder / "_tokenizer_build")
+    return folder
+
+
+def write_random_sam(folder: str | os.PathLike, seed: int = 0) -> Path:
+    """``SamModel`` with transformers' default configuration (the ViT-B image encoder of
+    ``facebook/sam-vit-base``, 1024 px inputs), random weights, and its processor."""
+    from transformers import SamConfig, SamImageProcessor, SamModel, SamProcessor
+
+    folder = Path(folder)
+    torch.manual_seed(seed)
+    SamModel(SamConfig()).save_pretrained(folder)
+    SamProcessor(SamImageProcessor()).save_pretrained(folder)
+    return folder
 
 
 def sd_alphas_cumprod() -> torch.Tensor:

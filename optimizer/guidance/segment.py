@@ -22,6 +22,7 @@ from typing import Protocol
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from .loading import check_model_folder, load_component
@@ -88,29 +89,48 @@ class SamSegmenter:
         model = load_component(source, "Segment Anything", lambda: SamModel.from_pretrained(source))
         self.model = model.to(self.device).eval().requires_grad_(False)
 
+    def _pixel_values(self, images: Tensor) -> tuple[Tensor, float, tuple[int, int]]:
+        """SAM's preprocessing as tensor work on the images' device (no PIL round trip):
+        longest edge resized to the processor's size, normalised, padded bottom-right."""
+        ip = self.processor.image_processor
+        H, W = images.shape[-2:]
+        scale = ip.size["longest_edge"] / max(H, W)
+        h, w = int(H * scale + 0.5), int(W * scale + 0.5)
+        x = F.interpolate(images.float().clamp(0, 1), size=(h, w), mode="bilinear", antialias=True, align_corners=False)
+        mean = torch.tensor(ip.image_mean, device=x.device)[:, None, None]
+        std = torch.tensor(ip.image_std, device=x.device)[:, None, None]
+        x = F.pad((x - mean) / std, (0, ip.pad_size["width"] - w, 0, ip.pad_size["height"] - h))
+        return x, scale, (h, w)
+
+    @torch.no_grad()
+    def candidates(self, images: Tensor, centre: Tensor, boxes: Tensor) -> Tensor:
+        """SAM's three multimask candidates ``(N, 3, H, W)`` (bool) for images ``(N, 3, H, W)``
+        in [0, 1], each prompted with its centre point ``(N, 2)`` and box ``(N, 4)`` (pixels)."""
+        H, W = images.shape[-2:]
+        out = []
+        for s in range(0, len(images), self.config.batch_size):
+            pixels, scale, (h, w) = self._pixel_values(images[s:s + self.config.batch_size].to(self.device))
+            points = centre[s:s + len(pixels)].to(self.device).float()[:, None, None, :] * scale  # (n, 1, 1, 2)
+            box = boxes[s:s + len(pixels)].to(self.device).float()[:, None, :] * scale  # (n, 1, 4)
+            pred = self.model(pixel_values=pixels.to(self.model.dtype), input_points=points, input_boxes=box,
+                              multimask_output=True).pred_masks[:, 0].float()  # (n, 3, 256, 256)
+            ip = self.processor.image_processor
+            full = F.interpolate(pred, size=(ip.pad_size["height"], ip.pad_size["width"]), mode="bilinear",
+                                 align_corners=False)[..., :h, :w]
+            out.append(F.interpolate(full, size=(H, W), mode="bilinear", align_corners=False) > 0)
+        return torch.cat(out)
+
     @torch.no_grad()
     def __call__(self, images: Tensor, centre: Tensor, boxes: Tensor,
                  backgrounds: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        masks, found = [], []
-        step = self.config.batch_size
-        for s in range(0, len(images), step):
-            batch = images[s:s + step].detach().float().clamp(0, 1).permute(0, 2, 3, 1).cpu().numpy()
-            points = [[[[float(x), float(y)]]] for x, y in centre[s:s + step].tolist()]
-            box = [[[float(v) for v in b]] for b in boxes[s:s + step].tolist()]
-            inputs = self.processor(images=list(batch), input_points=points, input_boxes=box,
-                                    return_tensors="pt", do_rescale=False)
-            out = self.model(**{k: v.to(self.device) for k, v in inputs.items()}, multimask_output=True)
-            candidates = self.processor.image_processor.post_process_masks(
-                out.pred_masks.cpu(), inputs["original_sizes"], inputs["reshaped_input_sizes"])
-            candidates = torch.stack([c[0] for c in candidates])  # (n, 3, H, W), one prompt per image
-            m, f = select_mask(candidates, centre[s:s + step].cpu())
-            masks.append(m)
-            found.append(f)
-        return torch.cat(masks).to(images.device), torch.cat(found).to(images.device)
+        masks, found = select_mask(self.candidates(images, centre, boxes), centre.to(self.device))
+        return masks.to(images.device), found.to(images.device)
 
 
 class BackgroundSegmenter:
     """Foreground = differs from the known background; the component holding the centre."""
+
+    needs_backgrounds = True  # the trainer decodes the backgrounds only for segmenters that say so
 
     def __init__(self, config: SegmenterConfig | None = None) -> None:
         self.config = config or SegmenterConfig(kind="background")

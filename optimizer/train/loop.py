@@ -11,8 +11,10 @@ Each iteration, in the paper's order:
 4. in dual iterations: refresh the reference masks when due, then
    ``1000 L_seg + 0.5 L_off + 5000 L_lap + 5000 L_prior`` on the neutral avatar, into
    ``beta``, ``theta`` and ``C`` only;
-5. step both optimisers (Adam: texture lr 8e-3, geometry lr 1e-4), unless a loss or gradient
-   is not finite: then roll back to the last good state and lower the learning rates.
+5. step both optimisers (Adam: texture lr 8e-3, geometry lr 1e-4). Losses stay on the device;
+   every ``run.log_every`` iterations they are read (the loop's only host-device sync) and,
+   if a loss or parameter went non-finite since the last check, the run rolls back to the
+   state of that check and lowers the learning rates.
 
 Everything random comes from one generator whose state is checkpointed, so a run that is
 interrupted and resumed ends exactly where the uninterrupted run does.
@@ -34,6 +36,7 @@ import torch
 from torch import Tensor
 
 from ..atomic import atomic_write
+from ..timing import StageTimer
 from ..avatar import Avatar
 from ..guidance.latent import rgb_to_latents_linear
 from ..head import load_head_model, prepare_template
@@ -118,7 +121,10 @@ class Trainer:
         c = config.run
         self.mask_azimuths = torch.linspace(c.azimuth_range[0], c.azimuth_range[1], c.mask_views).tolist()
         self._good = self._snapshot()
+        self._nonfinite: Tensor | None = None  # device flag: a non-finite value since the last check
         self.latest_preview: str | None = None
+        self.timer = StageTimer(self.device)
+        self._masks_on_device: tuple[Tensor, Tensor] | None = None
 
     # -- lazily built models --------------------------------------------------------------------
     @property
@@ -148,8 +154,10 @@ class Trainer:
         return rgb_to_latents_linear(downsample(rgb_full, self.config.render.latent_size))
 
     # -- one iteration ----------------------------------------------------------------------------
-    def step(self) -> dict[str, float]:
-        c, i = self.config, self.iteration
+    def step(self) -> dict[str, Tensor | float]:
+        """One iteration. Losses come back as device tensors: nothing here waits for the GPU
+        (``run`` reads them, and checks them for NaN, every ``run.log_every`` iterations)."""
+        c, i, timer = self.config, self.iteration, self.timer
         B = c.run.views_per_iteration
         R = c.render.render_size
         av = self.avatar
@@ -157,25 +165,32 @@ class Trainer:
         progress = i / max(c.schedule.iterations - 1, 1)
 
         # 1. camera, expression/pose, background, alpha
-        lo, hi = c.run.azimuth_range
-        azimuth = (lo + (hi - lo) * self._uniform(B)).tolist()
-        camera = self.renderer.camera(azimuth, c.run.elevation, device=self.device)
-        expression, pose = self.sampler.sample(B, self.generator, self.device)
-        background = random_backgrounds(B, R, R, self.generator).to(self.device)
-        alpha = self.schedule.alpha(i, float(self._uniform(1)))
+        with timer("sample"):
+            lo, hi = c.run.azimuth_range
+            azimuth = (lo + (hi - lo) * self._uniform(B)).tolist()
+            camera = self.renderer.camera(azimuth, c.run.elevation, device=self.device)
+            expression, pose = self.sampler.sample(B, self.generator, self.device)
+            background = random_backgrounds(B, R, R, self.generator, device=self.device)
+            alpha = self.schedule.alpha(i, float(self._uniform(1)))
 
         # 2. renders, composited in latent space, blended with the shading cue
+        with timer("render_features"):
+            with torch.no_grad():
+                vertices = av.vertices(expression, pose)
+                fragments = self.renderer.rasterize(vertices, head.faces, camera)
+            features = self.renderer.features(vertices, head.faces, head.uv_coords, head.uv_faces, av.texture,
+                                              camera, fragments=fragments)
         with torch.no_grad():
-            vertices = av.vertices(expression, pose)
-            fragments = self.renderer.rasterize(vertices, head.faces, camera)
-            background_latent = self._to_latent(background)
             if alpha < 1.0:
-                shade = self.renderer.shading(vertices, head.faces, camera, fragments=fragments, size=R)
-                shaded_latent = self._to_latent(composite(shade.image, shade.alpha, background))
+                with timer("render_shading"):
+                    shade = self.renderer.shading(vertices, head.faces, camera, fragments=fragments, size=R)
+                    shaded_rgb = composite(shade.image, shade.alpha, background)
+                with timer("shading_encode"):
+                    both = self._to_latent(torch.cat([background, shaded_rgb]))  # one encoder call
+                    background_latent, shaded_latent = both[:B], both[B:]
             else:
-                shaded_latent = background_latent
-        features = self.renderer.features(vertices, head.faces, head.uv_coords, head.uv_faces, av.texture,
-                                          camera, fragments=fragments)
+                with timer("shading_encode"):
+                    background_latent = shaded_latent = self._to_latent(background)
         feature_latent = features.image + (1 - features.alpha) * background_latent
         latents = alpha * feature_latent + (1 - alpha) * shaded_latent
         context = RenderContext(camera, expression, pose, background_latent, shaded_latent, alpha)
@@ -186,51 +201,69 @@ class Trainer:
         if self._guidance_takes_context is None:  # asked once, not every iteration
             self._guidance_takes_context = _accepts_context(self.guidance)
         extra = {"context": context} if self._guidance_takes_context else {}
-        sds, _, t = self.guidance.loss(latents, c.prompt, progress, self.generator, **extra)
-        sds.backward()
-        losses = {"sds": float(sds.detach()) / B, "alpha": alpha, "t": float(t.float().mean())}
+        with timer("sds_guidance"):
+            sds, _, t = self.guidance.loss(latents, c.prompt, progress, self.generator, **extra)
+        with timer("backward"):
+            sds.backward()
+        losses: dict[str, Tensor | float] = {"sds": sds.detach() / B, "alpha": alpha, "t": t.float().mean()}
+        total = losses["sds"]
 
         # 4. geometry: segmentation and regularisers into beta, theta, C only
         geometry_step = self.schedule.geometry_step(i)
         if geometry_step is not None:
             if self.schedule.refresh_masks(i) or self.reference_masks is None:
-                self.refresh_masks()
-            k = int(torch.randint(len(self.mask_azimuths), (1,), generator=self.generator))
-            ref_camera = self.renderer.camera(self.mask_azimuths[k], 0.0, device=self.device)
-            rest = av.vertices()
-            silhouette = self.renderer.silhouette(rest, head.faces, ref_camera)
-            l_seg = segmentation_loss(self.reference_masks[k:k + 1].to(self.device), silhouette)
-            v0 = rest[0]
-            l_off = offset_loss(av.rest_offsets())
-            l_lap = laplacian_loss(self.laplacian, v0)
-            l_prior = prior_loss(self.laplacian, v0, self.base_laplacian, av.prior_weights)
-            w = c.loss
-            geometry_loss = w.seg * l_seg + w.offset * l_off + w.laplacian * l_lap + w.prior * l_prior
-            geometry_loss.backward()
-            losses.update(seg=float(l_seg.detach()), offset=float(l_off.detach()), laplacian=float(l_lap.detach()),
-                          prior=float(l_prior.detach()), geometry=float(geometry_loss.detach()))
+                with timer("mask_refresh"):
+                    self.refresh_masks()
+            with timer("soft_silhouette"):
+                k = int(torch.randint(len(self.mask_azimuths), (1,), generator=self.generator))
+                ref_camera = self.renderer.camera(self.mask_azimuths[k], 0.0, device=self.device)
+                rest = av.vertices()
+                silhouette = self.renderer.silhouette(rest, head.faces, ref_camera)
+            with timer("geometry_losses"):
+                l_seg = segmentation_loss(self._device_masks()[k:k + 1], silhouette)
+                v0 = rest[0]
+                l_off = offset_loss(av.rest_offsets())
+                l_lap = laplacian_loss(self.laplacian, v0)
+                l_prior = prior_loss(self.laplacian, v0, self.base_laplacian, av.prior_weights)
+                w = c.loss
+                geometry_loss = w.seg * l_seg + w.offset * l_off + w.laplacian * l_lap + w.prior * l_prior
+            with timer("backward"):
+                geometry_loss.backward()
+            losses.update(seg=l_seg.detach(), offset=l_off.detach(), laplacian=l_lap.detach(),
+                          prior=l_prior.detach(), geometry=geometry_loss.detach())
+            total = total + losses["geometry"]
 
-        # 5. step, or roll back on non-finite values
-        if not self._finite(losses):
-            self._rollback(i, losses)
-        else:
+        # 5. step; a non-finite loss or parameter is flagged on the device, read by ``run``
+        with timer("optimizer_step"):
             self.texture_optim.step()
             if geometry_step is not None:
                 self.geometry_optim.step()
-            if not all(torch.isfinite(p).all() for p in av.parameters()):
-                self._rollback(i, losses)
-            elif i % 10 == 0:
-                self._good = self._snapshot()
+            sums = torch.stack([p.detach().sum() for p in av.parameters()])
+            finite = torch.isfinite(total) & torch.isfinite(sums).all()
+            self._nonfinite = ~finite if self._nonfinite is None else self._nonfinite | ~finite
         self.iteration += 1
         losses["iteration"] = i
         return losses
 
-    # -- non-finite guard -------------------------------------------------------------------------
-    def _finite(self, losses: dict[str, float]) -> bool:
-        if not all(math.isfinite(v) for v in losses.values()):
-            return False
-        return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in self.avatar.parameters())
+    def _device_masks(self) -> Tensor:
+        """The reference masks on the device, copied once per refresh (not every iteration)."""
+        if self._masks_on_device is None or self._masks_on_device[0] is not self.reference_masks:
+            self._masks_on_device = (self.reference_masks, self.reference_masks.to(self.device))
+        return self._masks_on_device[1]
 
+    def check_finite(self, losses: dict[str, Tensor | float]) -> dict[str, float]:
+        """Read the losses (one sync) and the non-finite flag since the last check: roll back to
+        the last good state if it is set, else make this state the good one."""
+        values = {k: float(v) for k, v in losses.items()}
+        bad = self._nonfinite is not None and bool(self._nonfinite)
+        self._nonfinite = None
+        if bad or not all(math.isfinite(v) for v in values.values()):
+            self._rollback(int(values["iteration"]), values)
+        else:
+            self._good = self._snapshot()
+        return values
+
+    # -- non-finite guard -------------------------------------------------------------------------
     def _snapshot(self) -> dict:
         return {
             "avatar": copy.deepcopy(self.avatar.state_dict()),
@@ -260,16 +293,17 @@ class Trainer:
 
     # -- reference masks ----------------------------------------------------------------------------
     @torch.no_grad()
-    def reference_views(self, azimuths: list[float], background_rgb: Tensor):
+    def reference_views(self, azimuths: list[float], background_rgb: Tensor, decode_backgrounds: bool = True):
         """Decoded neutral renders ``(N, 3, H, W)`` over ``background_rgb (N, 3, R, R)``, with the
-        centre pixel ``(N, 2)`` and bounding boxes ``(N, 4)`` of the avatar, at decoded size."""
+        decoded backgrounds (None unless ``decode_backgrounds``), the centre pixel ``(N, 2)`` and
+        bounding boxes ``(N, 4)`` of the avatar, at decoded size."""
         av, head = self.avatar, self.avatar.head
         cam = self.renderer.camera(azimuths, 0.0, device=self.device)
         rest = av.vertices().expand(len(azimuths), -1, -1)
         feats = self.renderer.features(rest, head.faces, head.uv_coords, head.uv_faces, av.texture, cam)
         bg_latent = self._to_latent(background_rgb)
         images = self.guidance.decode(feats.image + (1 - feats.alpha) * bg_latent)
-        backgrounds = self.guidance.decode(bg_latent)
+        backgrounds = self.guidance.decode(bg_latent) if decode_backgrounds else None
         from ..render.rasterize import project
 
         size = images.shape[-1]
@@ -288,7 +322,9 @@ class Trainer:
         # a uniform background per view (grey for SAM; the fallback segmenter needs it known)
         colours = self._uniform(N, 3).to(self.device)
         background = colours[:, :, None, None].expand(N, 3, R, R).contiguous()
-        images, backgrounds, centre, boxes, feats = self.reference_views(self.mask_azimuths, background)
+        # only a segmenter that compares with the background needs it decoded (SAM does not)
+        needs = getattr(self.segmenter, "needs_backgrounds", False)
+        images, backgrounds, centre, boxes, feats = self.reference_views(self.mask_azimuths, background, needs)
         masks, found = self.segmenter(images, centre, boxes, backgrounds)
         if not bool(found.all()):
             # no mask holds the centre pixel: keep the render's own coverage for those views
@@ -366,7 +402,8 @@ class Trainer:
             while self.iteration < total:
                 losses = self.step()
                 i = self.iteration
-                if i % c.run.log_every == 0 or i == total:
+                if i % c.run.log_every == 0 or i == total or i == stop_after or self._stop_signal is not None:
+                    losses = self.check_finite(losses)
                     self.history.append(losses)
                     rate = (i - start_iter) / max(time.perf_counter() - start_time, 1e-9)
                     self.progress({"event": "progress", "iteration": i, "total": total,
@@ -398,7 +435,7 @@ class Trainer:
         R = self.config.render.render_size
         azimuths = [-30.0, 0.0, 30.0]
         grey = torch.full((3, 3, R, R), 0.5, device=self.device)
-        images, _, _, _, _ = self.reference_views(azimuths, grey)
+        images, _, _, _, _ = self.reference_views(azimuths, grey, decode_backgrounds=False)
         cam = self.renderer.camera(azimuths, 0.0, device=self.device)
         rest = self.avatar.vertices().expand(3, -1, -1)
         shade = self.renderer.shading(rest, self.avatar.head.faces, cam, size=images.shape[-1])

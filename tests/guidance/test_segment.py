@@ -33,17 +33,23 @@ def test_sam_segmenter_on_the_tiny_model(offline_models):
     boxes = torch.tensor([[20, 10, 80, 90]] * 3)
     masks, found = seg(images, centre, boxes)
     assert masks.shape == (3, 96, 96) and masks.dtype == torch.bool
-    # the rule was applied to SAM's own candidates: recompute them directly
+    ours = seg.candidates(images, centre, boxes)
+    assert ours.shape == (3, 3, 96, 96)
+    # the tensor preprocessing matches transformers' SamProcessor path (PIL resize, its post-processing)
     proc, model = seg.processor, seg.model
     arrays = list(images.permute(0, 2, 3, 1).numpy())
     inputs = proc(images=arrays, input_points=[[[[float(x), float(y)]]] for x, y in centre.tolist()],
                   input_boxes=[[[float(v) for v in b]] for b in boxes.tolist()], return_tensors="pt", do_rescale=False)
     with torch.no_grad():
         out = model(**inputs, multimask_output=True)
-    cands = proc.image_processor.post_process_masks(out.pred_masks, inputs["original_sizes"], inputs["reshaped_input_sizes"])
+    reference = torch.stack([c[0] for c in proc.image_processor.post_process_masks(
+        out.pred_masks, inputs["original_sizes"], inputs["reshaped_input_sizes"])])
+    agree = (ours == reference).float().mean()
+    print(f"SAM candidates, tensor preprocessing vs SamProcessor: {100 * float(agree):.2f} % of pixels agree")
+    assert agree > 0.99
+    # the rule was applied to those candidates
     for i in range(3):
-        c = cands[i][0]
-        assert c.shape == (3, 96, 96)
+        c = ours[i]
         if found[i]:
             assert masks[i][centre[i, 1], centre[i, 0]]
             assert any(torch.equal(masks[i], c[k]) for k in range(3))
