@@ -77,9 +77,15 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True) -> None:
         bpy.ops.object.mode_set(mode="OBJECT")
 
 
+def _call(operator, **options) -> None:
+    """Run an exporter with the options this Blender version has (4.2 lacks some of 5.0's)."""
+    known = {p.identifier for p in operator.get_rna_type().properties}
+    operator(**{k: v for k, v in options.items() if k in known})
+
+
 def export_glb(path: Path, arm_obj, mesh_obj) -> None:
     _select_only([arm_obj, mesh_obj])
-    bpy.ops.export_scene.gltf(
+    _call(bpy.ops.export_scene.gltf,
         filepath=str(path), export_format="GLB", use_selection=True,
         export_texcoords=True, export_normals=True, export_materials="EXPORT", export_image_format="AUTO",
         export_skins=True, export_def_bones=True, export_leaf_bone=False,
@@ -90,7 +96,7 @@ def export_glb(path: Path, arm_obj, mesh_obj) -> None:
 
 def export_fbx(path: Path, arm_obj, mesh_obj) -> None:
     _select_only([arm_obj, mesh_obj])
-    bpy.ops.export_scene.fbx(
+    _call(bpy.ops.export_scene.fbx,
         filepath=str(path), use_selection=True, object_types={"ARMATURE", "MESH"},
         use_armature_deform_only=True, add_leaf_bones=False, bake_anim=False,
         path_mode="COPY", embed_textures=True, axis_forward="-Z", axis_up="Y",
@@ -100,7 +106,7 @@ def export_fbx(path: Path, arm_obj, mesh_obj) -> None:
 
 def export_obj(path: Path, mesh_obj) -> None:
     _select_only([mesh_obj])
-    bpy.ops.wm.obj_export(
+    _call(bpy.ops.wm.obj_export,
         filepath=str(path), export_selected_objects=True, apply_modifiers=True,
         export_eval_mode="DAG_EVAL_VIEWPORT", export_uv=True, export_normals=True,
         export_materials=True, path_mode="COPY", forward_axis="NEGATIVE_Z", up_axis="Y",

@@ -10,7 +10,7 @@ UNet pass with the SDS arithmetic), backward, soft_silhouette, geometry_losses,
 optimizer_step, and the mask refresh (61 decoded views segmented) amortised over the
 iterations between refreshes. It reports texture-only and dual (texture + geometry)
 iterations, iterations/s measured without profiling (no synchronisation inside the loop),
-``overhead_share`` = share of an iteration spent outside the UNet pass, the preset's whole
+``overhead_share`` = share of the profiled iteration spent outside the UNet pass, the preset's whole
 schedule projected from these, and peak memory.
 
 The renderer and guidance stages alone (``--stages render,guidance``):
@@ -196,14 +196,17 @@ def _iteration_figures(trainer, start: int, repeats: int) -> dict:
         losses = trainer.step()
     trainer.check_finite(losses)  # the loop's one sync per log interval
     iteration_ms = 1e3 * (time.perf_counter() - begin) / repeats
-    unet = stages.get("sds_guidance", 0.0)
-    return {"stages_ms": stages, "profiled_ms": sum(stages.values()), "iteration_ms": iteration_ms,
-            "iterations_per_s": 1e3 / iteration_ms, "overhead_share": max(0.0, 1 - unet / iteration_ms)}
+    unet, profiled = stages.get("sds_guidance", 0.0), sum(stages.values())
+    # from the profiled stages (one measurement): the unprofiled loop overlaps host and GPU work
+    return {"stages_ms": stages, "profiled_ms": profiled, "iteration_ms": iteration_ms,
+            "iterations_per_s": 1e3 / iteration_ms, "overhead_share": 1 - unet / profiled}
 
 
-def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "paper", repeats: int = 5) -> dict:
-    """The training loop of ``preset``: per-stage times of texture-only and dual iterations,
-    the mask refresh, and the whole schedule projected from them."""
+def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "paper", repeats: int = 5,
+                    overrides: list[str] | None = None) -> dict:
+    """The training loop of ``preset`` (with ``section.key=value`` ``overrides``): per-stage
+    times of texture-only and dual iterations, the mask refresh, and the whole schedule
+    projected from them."""
     from .guidance.offline_models import (write_random_sam, write_random_stable_diffusion, write_tiny_sam,
                                           write_tiny_stable_diffusion)
     from .head.standin import write_standin_head
@@ -219,9 +222,10 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
         else:
             sd, sam = write_random_stable_diffusion(tmp / "sd"), write_random_sam(tmp / "sam")
         write_s = time.perf_counter() - start
-        config = build_config("a zombie", preset, overrides={
-            "inputs.flame": str(write_standin_head(tmp / "head.pkl")), "guidance.model": str(sd),
-            "segment.model": str(sam), "run.device": device.type})
+        config = build_config("a zombie", preset, overrides=[
+            f"inputs.flame={json.dumps(str(write_standin_head(tmp / 'head.pkl')))}",
+            f"guidance.model={json.dumps(str(sd))}", f"segment.model={json.dumps(str(sam))}",
+            f"run.device={json.dumps(device.type)}", *(overrides or [])])
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
         trainer = Trainer(config, tmp / "out", progress=lambda event: None)
@@ -231,15 +235,13 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
         iterations = range(c.iterations)
         dual = [i for i in iterations if schedule.geometry_step(i) is not None]
         refreshes = sum(1 for i in dual if schedule.refresh_masks(i))
-        # the mask refresh: decoded neutral views, segmented
-        refresh_times = []
-        for _ in range(2):
-            _sync(device)
-            begin = time.perf_counter()
-            trainer.refresh_masks()
-            _sync(device)
-            refresh_times.append(time.perf_counter() - begin)
-        refresh_s = refresh_times[-1]
+        # the mask refresh: decoded neutral views, segmented (models loaded first, not timed)
+        trainer.segmenter, trainer.guidance.vae
+        _sync(device)
+        begin = time.perf_counter()
+        trainer.refresh_masks()
+        _sync(device)
+        refresh_s = time.perf_counter() - begin
         # a texture-only iteration past the alpha ramp (shading cue on), and a dual one
         texture_only = [i for i in iterations if schedule.geometry_step(i) is None]
         texture_start = next((i for i in texture_only if i >= c.alpha_ramp), texture_only[0] if texture_only else 0)
@@ -256,12 +258,12 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
             "models": "tiny offline" if size == "tiny" else "SD 1.5 size, random weights (UNet, VAE, text tower); SAM ViT-B",
             "unet_dtype": str(trainer.guidance.predictor.unet.dtype),
             "preset": preset,
+            "overrides": list(overrides or []),
             "shading_encoder": config.run.shading_encoder,
             "mask_views": config.run.mask_views,
             "texture_iteration": texture,
             "dual_iteration": dual_figures,
             "mask_refresh_s": refresh_s,
-            "mask_refresh_first_s": refresh_times[0],
             "schedule": {"iterations": c.iterations, "texture_only": n_texture, "dual": len(dual), "mask_refreshes": refreshes},
             "projected_run_s": total_s,
             "model_write_s": write_s,
@@ -270,8 +272,8 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
 
 
 def _print_iteration(r: dict) -> None:
-    print(f"training loop, preset {r['preset']} ({r['models']}; UNet {r['unet_dtype']}, "
-          f"shading encoder {r['shading_encoder']}) on {r['device']}")
+    print(f"training loop, preset {r['preset']}{' with ' + ' '.join(r['overrides']) if r['overrides'] else ''} "
+          f"({r['models']}; UNet {r['unet_dtype']}, shading encoder {r['shading_encoder']}) on {r['device']}")
     for kind in ("texture_iteration", "dual_iteration"):
         it = r[kind]
         if it is None:
@@ -283,14 +285,14 @@ def _print_iteration(r: dict) -> None:
         if "mask_refresh_amortised_ms" in it:
             print(f"    {'mask refresh, amortised':<22} {it['mask_refresh_amortised_ms']:9.1f} ms")
     s = r["schedule"]
-    print(f"  mask refresh ({r['mask_views']} views): {r['mask_refresh_s']:.2f} s (first call {r['mask_refresh_first_s']:.2f} s)")
+    print(f"  mask refresh ({r['mask_views']} views): {r['mask_refresh_s']:.2f} s")
     print(f"  whole schedule ({s['iterations']} iterations: {s['texture_only']} texture-only, {s['dual']} dual, "
           f"{s['mask_refreshes']} mask refreshes): {r['projected_run_s'] / 60:.1f} min projected")
     print(f"  peak memory {r['peak_memory_mb']:.0f} MB")
 
 
 def main(device: str = "auto", as_json: bool = False, repeats: int = 5, size: str = "tiny",
-         stages: tuple[str, ...] = ("iteration",), preset: str = "paper") -> int:
+         stages: tuple[str, ...] = ("iteration",), preset: str = "paper", overrides: list[str] | None = None) -> int:
     dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
                        ("cpu" if device == "auto" else device))
     unknown = set(stages) - {"iteration", "render", "guidance"}
@@ -298,7 +300,7 @@ def main(device: str = "auto", as_json: bool = False, repeats: int = 5, size: st
         raise ValueError(f"unknown bench stage(s) {', '.join(sorted(unknown))}: choose iteration, render, guidance")
     report = {}
     if "iteration" in stages:
-        report["iteration"] = bench_iteration(dev, size, preset, repeats)
+        report["iteration"] = bench_iteration(dev, size, preset, repeats, overrides)
     if "render" in stages:
         report["render"] = bench_render(dev, repeats)
     if "guidance" in stages:

@@ -272,7 +272,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from .bench import main as bench_main
 
     return bench_main(device=args.device, as_json=args.json, repeats=args.repeats, size=args.size,
-                      stages=tuple(args.stages.split(",")), preset=args.preset)
+                      stages=tuple(args.stages.split(",")), preset=args.preset, overrides=args.set)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -326,6 +326,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stages", default="iteration",
                    help="comma-separated: iteration (the training loop), render, guidance")
     p.add_argument("--preset", default="paper", choices=("paper", "fast", "smoke"), help="iteration: the preset to time")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="iteration: override one setting of the preset (JSON value), e.g. guidance.compile=\"reduce-overhead\"")
     p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("render", help="a video of a bundle: a FLAME sequence or a turntable")

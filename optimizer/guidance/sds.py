@@ -52,6 +52,9 @@ class GuidanceConfig:
     #: "auto": bfloat16 on CUDA where supported (else float16), float32 on the CPU
     dtype: str = "auto"
     channels_last: bool = True
+    #: None, or a ``torch.compile`` mode for the UNet: "default", "reduce-overhead" (CUDA
+    #: graphs), "max-autotune"; shapes are static in the loop, so it compiles once per run
+    compile: str | None = None
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.min_step_percent < self.max_step_percent <= 1.0:
@@ -61,6 +64,8 @@ class GuidanceConfig:
             raise ValueError(f"guidance.weighting must be 'sds' or 'uniform', got {self.weighting!r}")
         if self.anneal not in (None, "linear"):
             raise ValueError(f"guidance.anneal must be null or 'linear', got {self.anneal!r}")
+        if self.compile not in (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"):
+            raise ValueError(f"guidance.compile must be null, default, reduce-overhead or max-autotune, got {self.compile!r}")
         if self.dtype not in ("auto", "float32", "float16", "bfloat16"):
             raise ValueError(f"guidance.dtype must be auto, float32, float16 or bfloat16, got {self.dtype!r}")
 
@@ -162,6 +167,8 @@ class StableDiffusionGuidance:
         if config.channels_last and self.device.type == "cuda":
             unet = unet.to(memory_format=torch.channels_last)
         self._set_sdpa(unet)
+        if config.compile:
+            unet = torch.compile(unet, mode=config.compile, dynamic=False)
         alphas = scheduler.alphas_cumprod.to(torch.float32)
         self.num_train_timesteps = int(scheduler.config.num_train_timesteps)
         self.predictor: NoisePredictor = UNetNoisePredictor(unet, alphas, scheduler.config.prediction_type)

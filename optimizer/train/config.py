@@ -68,6 +68,9 @@ class RunConfig:
     elevation: float = 0.0
     #: reference mask views: azimuths spread evenly over azimuth_range (61 = every degree)
     mask_views: int = 61
+    #: views rendered and VAE-decoded at a time for the mask refresh and previews (the SD
+    #: VAE decoder needs about 2-3 GB per 512 px image: all 61 views at once would not fit)
+    decode_batch: int = 8
     #: bring the shading image into latent space with "vae" (the encoder) or "linear"
     shading_encoder: str = "vae"
     checkpoint_every: int = 500

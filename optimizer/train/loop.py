@@ -295,15 +295,25 @@ class Trainer:
     @torch.no_grad()
     def reference_views(self, azimuths: list[float], background_rgb: Tensor, decode_backgrounds: bool = True):
         """Decoded neutral renders ``(N, 3, H, W)`` over ``background_rgb (N, 3, R, R)``, with the
-        decoded backgrounds (None unless ``decode_backgrounds``), the centre pixel ``(N, 2)`` and
-        bounding boxes ``(N, 4)`` of the avatar, at decoded size."""
+        decoded backgrounds (None unless ``decode_backgrounds``), the centre pixel ``(N, 2)``,
+        bounding boxes ``(N, 4)`` of the avatar at decoded size, and the coverage ``(N, 1, h, w)``."""
         av, head = self.avatar, self.avatar.head
         cam = self.renderer.camera(azimuths, 0.0, device=self.device)
         rest = av.vertices().expand(len(azimuths), -1, -1)
-        feats = self.renderer.features(rest, head.faces, head.uv_coords, head.uv_faces, av.texture, cam)
-        bg_latent = self._to_latent(background_rgb)
-        images = self.guidance.decode(feats.image + (1 - feats.alpha) * bg_latent)
-        backgrounds = self.guidance.decode(bg_latent) if decode_backgrounds else None
+        step = self.config.run.decode_batch
+        images, backgrounds, alphas = [], [], []
+        for s in range(0, len(azimuths), step):  # in chunks: the VAE decoder is memory-hungry
+            part = slice(s, s + step)
+            view_cam = self.renderer.camera(azimuths[part], 0.0, device=self.device)
+            feats = self.renderer.features(rest[part], head.faces, head.uv_coords, head.uv_faces, av.texture, view_cam)
+            bg_latent = self._to_latent(background_rgb[part])
+            images.append(self.guidance.decode(feats.image + (1 - feats.alpha) * bg_latent))
+            if decode_backgrounds:
+                backgrounds.append(self.guidance.decode(bg_latent))
+            alphas.append(feats.alpha)
+        images = torch.cat(images)
+        backgrounds = torch.cat(backgrounds) if decode_backgrounds else None
+        alpha = torch.cat(alphas)
         from ..render.rasterize import project
 
         size = images.shape[-1]
@@ -313,7 +323,7 @@ class Trainer:
         lo, hi = screen.amin(1), screen.amax(1)
         pad = 0.05 * (hi - lo)
         boxes = torch.cat([lo - pad, hi + pad], 1).clamp(0, size - 1)
-        return images, backgrounds, centre[:, 0].round().long(), boxes, feats
+        return images, backgrounds, centre[:, 0].round().long(), boxes, alpha
 
     def refresh_masks(self) -> None:
         """Segment the decoded neutral renders at every mask azimuth (the paper's 61 views)."""
@@ -324,11 +334,11 @@ class Trainer:
         background = colours[:, :, None, None].expand(N, 3, R, R).contiguous()
         # only a segmenter that compares with the background needs it decoded (SAM does not)
         needs = getattr(self.segmenter, "needs_backgrounds", False)
-        images, backgrounds, centre, boxes, feats = self.reference_views(self.mask_azimuths, background, needs)
+        images, backgrounds, centre, boxes, alpha = self.reference_views(self.mask_azimuths, background, needs)
         masks, found = self.segmenter(images, centre, boxes, backgrounds)
         if not bool(found.all()):
             # no mask holds the centre pixel: keep the render's own coverage for those views
-            coverage = torch.nn.functional.interpolate(feats.alpha, size=masks.shape[-2:], mode="bilinear") [:, 0] > 0.5
+            coverage = torch.nn.functional.interpolate(alpha, size=masks.shape[-2:], mode="bilinear")[:, 0] > 0.5
             masks = torch.where(found[:, None, None], masks, coverage)
             self.notes.append(f"iteration {self.iteration}: {int((~found).sum())} reference views had no mask "
                               "containing the centre pixel; their render coverage was used")

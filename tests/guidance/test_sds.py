@@ -107,3 +107,16 @@ def test_vae_round_trip_and_linear_map(tiny_guidance):
     rgb = torch.rand(2, 3, 8, 8)
     back = g.latents_to_rgb_linear(g.rgb_to_latents_linear(rgb))
     assert (back - rgb).abs().max() < 0.05 and (back - rgb).abs().mean() < 0.01
+
+
+def test_compiled_unet_gives_the_same_gradient(offline_models, tiny_guidance):
+    """``guidance.compile``: torch.compile (inductor, here on the CPU) of the real UNet class."""
+    compiled = StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"]), compile="default"))
+    g = torch.Generator().manual_seed(0)
+    latents, noise = torch.randn(1, 4, 64, 64, generator=g), torch.randn(1, 4, 64, 64, generator=g)
+    t = torch.tensor([500])
+    reference = tiny_guidance.gradient(latents, "a zombie", t, noise)
+    result = compiled.gradient(latents, "a zombie", t, noise)
+    assert torch.allclose(result, reference, atol=1e-4 * float(reference.abs().max()))
+    with pytest.raises(ValueError, match="guidance.compile"):
+        GuidanceConfig(compile="fastest")

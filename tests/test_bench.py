@@ -1,0 +1,25 @@
+import json
+
+from optimizer.cli import main
+
+
+def test_bench_times_the_training_loop_of_a_preset(capsys):
+    assert main(["bench", "--device", "cpu", "--preset", "smoke", "--repeats", "2", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)["iteration"]
+    assert report["preset"] == "smoke" and "CPU" in report["device"]
+    dual = report["dual_iteration"]
+    expected = {"sample", "render_features", "shading_encode", "sds_guidance", "backward", "soft_silhouette",
+                "geometry_losses", "optimizer_step"}
+    assert expected <= set(dual["stages_ms"])
+    assert all(ms > 0 for ms in dual["stages_ms"].values())
+    assert 0 < dual["overhead_share"] < 1 and dual["iterations_per_s"] > 0
+    # the profiled stages account for the iteration (profiling adds synchronisation, not work)
+    assert 0.5 < dual["profiled_ms"] / dual["iteration_ms"] < 2.0
+    s = report["schedule"]
+    assert s["texture_only"] + s["dual"] == s["iterations"] and s["mask_refreshes"] >= 1
+    assert report["mask_refresh_s"] > 0 and dual["mask_refresh_amortised_ms"] > 0 and report["projected_run_s"] > 0
+
+
+def test_bench_rejects_an_unknown_stage(capsys):
+    assert main(["bench", "--stages", "render,warp"]) == 2
+    assert "unknown bench stage(s) warp" in capsys.readouterr().err
