@@ -167,8 +167,11 @@ def markdown_table(report: dict) -> str:
     if len(report["rows"]) > 1:
         lines.append("| " + " | ".join(["**mean**"] + cells(report["mean"]["scores"], report["mean"]["average"])) + " |")
     lines.append("")
+    color = ("the latent texture decoded by the VAE (the paper's renders)" if report["config"]["texture"] == "decoded"
+             else "the baked RGB texture")
     lines.append(f"CLIP R-Precision (%), {report['renders_per_bundle']} renders per avatar and look, "
-                 f"{report['num_candidates']} candidate prompts with the prefix \"{report['prefix'].strip()}\".")
+                 f"{report['num_candidates']} candidate prompts with the prefix \"{report['prefix'].strip()}\". "
+                 f"Color: {color}; Geo: the textureless mesh.")
     return "\n".join(lines) + "\n"
 
 
