@@ -61,6 +61,7 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True) -> None:
     mesh_obj.matrix_world = world
     for pb in arm_obj.pose.bones:
         pb.location = (0.0, 0.0, 0.0)
+        pb.scale = (1.0, 1.0, 1.0)
         pb.rotation_mode = "QUATERNION"
         pb.rotation_quaternion = (1.0, 0.0, 0.0, 0.0)
     if EXPRESSION_PROPERTY in arm_obj:
@@ -78,8 +79,12 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True) -> None:
 
 
 def _call(operator, **options) -> None:
-    """Run an exporter with the options this Blender version has (4.2 lacks some of 5.0's)."""
+    """Run an exporter with the options this Blender version has (4.2 lacks some of 5.0's),
+    saying which ones it had to leave out."""
     known = {p.identifier for p in operator.get_rna_type().properties}
+    dropped = sorted(set(options) - known)
+    if dropped:
+        print(f"diffhead: this Blender's {operator.idname_py()} has no option {', '.join(dropped)}; exported without")
     operator(**{k: v for k, v in options.items() if k in known})
 
 
@@ -115,11 +120,18 @@ def export_obj(path: Path, mesh_obj) -> None:
 
 
 def _portable_copy(arm_obj, mesh_obj, correctives: bool):
-    """Copies of the rig and mesh, stripped for export; the user's avatar is left untouched."""
+    """Copies of the rig and mesh under the originals' names, stripped for export; the
+    originals are parked under temporary names (Blender gives a taken name a suffix instead)
+    until :func:`_restore` puts everything back."""
+    names = [(obj, obj.name, obj.data.name) for obj in (arm_obj, mesh_obj)]
+    for obj, name, data_name in names:
+        obj.name, obj.data.name = f"{name}.diffhead_original", f"{data_name}.diffhead_original"
     arm = arm_obj.copy()
     arm.data = arm_obj.data.copy()
     mesh = mesh_obj.copy()
     mesh.data = mesh_obj.data.copy()
+    for copy, (_, name, data_name) in zip((arm, mesh), names):
+        copy.name, copy.data.name = name, data_name
     collection = bpy.context.scene.collection
     collection.objects.link(arm)
     collection.objects.link(mesh)
@@ -128,43 +140,47 @@ def _portable_copy(arm_obj, mesh_obj, correctives: bool):
     for modifier in mesh.modifiers:
         if modifier.type == "ARMATURE":
             modifier.object = arm
-    arm.name, mesh.name = arm_obj.name, mesh_obj.name  # the originals become .001 while we export
     strip_to_portable_rig(arm, mesh, correctives)
-    return arm, mesh
+    return arm, mesh, names
 
 
-def _remove(objects) -> None:
-    for obj in objects:
+def _restore(copies, names) -> None:
+    for obj in copies:
         data = obj.data
         bpy.data.objects.remove(obj)
         (bpy.data.armatures if isinstance(data, bpy.types.Armature) else bpy.data.meshes).remove(data)
+    for obj, name, data_name in names:
+        obj.name, obj.data.name = name, data_name
 
 
 def export_avatar(arm_obj, mesh_obj, fmt: str, out: str | Path, correctives: bool = True) -> Path:
     """Write ``out`` in ``fmt`` (one of :data:`FORMATS`): GLB/FBX from a stripped copy of the
-    rig, OBJ from the rig as currently posed. The scene is left as it was."""
+    rig, OBJ from the rig as currently posed. The scene is left as it was; so is ``out`` (and
+    its ``.mtl``) if the export fails."""
     if fmt not in FORMATS:
         raise ValueError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
     out = Path(out).resolve()
+    if out.suffix.lower() != f".{fmt}":
+        raise ValueError(f"{out}: a {fmt.upper()} export must be named .{fmt}")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.partial{out.suffix}")
-    if fmt == "obj":
-        export_obj(tmp, mesh_obj)
-        mtl = tmp.with_suffix(".mtl")
-        if mtl.exists():  # the .obj names its .mtl: keep the final name in both
-            final_mtl = out.with_suffix(".mtl")
-            mtl.replace(final_mtl)
-            text = tmp.read_text().replace(f"mtllib {mtl.name}", f"mtllib {final_mtl.name}")
-            tmp.write_text(text)
-    else:
-        names = arm_obj.name, mesh_obj.name
-        arm, mesh = _portable_copy(arm_obj, mesh_obj, correctives)
-        try:
-            (export_glb if fmt == "glb" else export_fbx)(tmp, arm, mesh)
-        finally:
-            _remove([mesh, arm])
-            arm_obj.name, mesh_obj.name = names
-    if not tmp.is_file():
-        raise RuntimeError(f"Blender's {fmt} exporter wrote nothing to {tmp}")
-    tmp.replace(out)  # atomic: a failed export never leaves a truncated file under the final name
+    tmp_mtl = tmp.with_suffix(".mtl")
+    try:
+        if fmt == "obj":
+            export_obj(tmp, mesh_obj)
+        else:
+            arm, mesh, names = _portable_copy(arm_obj, mesh_obj, correctives)
+            try:
+                (export_glb if fmt == "glb" else export_fbx)(tmp, arm, mesh)
+            finally:
+                _restore([mesh, arm], names)
+        if not tmp.is_file():
+            raise RuntimeError(f"Blender's {fmt} exporter wrote nothing to {tmp}")
+        if tmp_mtl.exists():  # the .obj names its .mtl: give both their final names
+            tmp.write_text(tmp.read_text().replace(f"mtllib {tmp_mtl.name}", f"mtllib {out.with_suffix('.mtl').name}"))
+            tmp_mtl.replace(out.with_suffix(".mtl"))
+        tmp.replace(out)  # a failed export never leaves a truncated file under the final name
+    finally:
+        tmp.unlink(missing_ok=True)
+        tmp_mtl.unlink(missing_ok=True)
     return out

@@ -145,13 +145,16 @@ class DIFFHEAD_OT_export_avatar(bpy.types.Operator):
         if mesh is None:
             self.report({"ERROR"}, "diffhead: select an imported avatar (its mesh or armature) first")
             return {"CANCELLED"}
-        path = Path(bpy.path.abspath(self.filepath)).with_suffix(f".{self.file_format}")
+        path = Path(bpy.path.abspath(self.filepath or "//"))
+        if self.filepath.endswith(("/", "\\")) or path.is_dir():  # a folder: name the file after the avatar
+            path = path / mesh.name
+        path = path.with_suffix(f".{self.file_format}")
         if context.object.mode != "OBJECT":
             bpy.ops.object.mode_set(mode="OBJECT")
         active, selected = context.view_layer.objects.active, list(context.selected_objects)
         try:
             out = export_avatar(rig, mesh, self.file_format, path, self.correctives)
-        except (RuntimeError, OSError) as exc:
+        except (RuntimeError, OSError, ValueError) as exc:
             self.report({"ERROR"}, f"diffhead: export failed: {exc}")
             return {"CANCELLED"}
         finally:

@@ -237,6 +237,8 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
         refreshes = sum(1 for i in dual if schedule.refresh_masks(i))
         # the mask refresh: decoded neutral views, segmented (models loaded first, not timed)
         trainer.segmenter, trainer.guidance.vae
+        if device.type == "cuda":
+            trainer.refresh_masks()  # warm-up: kernel selection, allocator (too slow to repeat on a CPU)
         _sync(device)
         begin = time.perf_counter()
         trainer.refresh_masks()

@@ -4,14 +4,16 @@ Frames are rendered in small batches by :class:`~optimizer.bundle.views.BundleVi
 colour comes from the baked texture (fast, no model) or from the latent texture decoded by
 the VAE (the paper's path); an optional textureless view is placed to the right. MP4 is
 H.264 (yuv420p, plays everywhere) through ``imageio-ffmpeg``, whose wheel carries ffmpeg.
-The file is written under a temporary name and renamed when complete, so an interrupted
-render never leaves a truncated video under the requested name.
+The file is written under a temporary name and renamed when complete (PNG frames into a
+temporary sibling folder, moved in at the end), so an interrupted render never leaves a
+truncated video or a partial set of frames under the requested names.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
@@ -75,9 +77,12 @@ def write_video(frames: Iterable[np.ndarray], out: str | os.PathLike, fps: float
         raise ValueError(f"{out}: the video is written as MP4; name the file .mp4")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.partial.mp4")
-    if png_dir is not None:
+    png_tmp = None
+    if png_dir is not None:  # frames go to a sibling folder, moved in once the video is complete
         png_dir = Path(png_dir)
-        png_dir.mkdir(parents=True, exist_ok=True)
+        png_tmp = png_dir.with_name(f".{png_dir.name}.partial")
+        shutil.rmtree(png_tmp, ignore_errors=True)
+        png_tmp.mkdir(parents=True)
     writer = None
     try:
         for i, frame in enumerate(tqdm(frames, total=total, desc="render", unit="frame", disable=not progress)):
@@ -88,15 +93,21 @@ def write_video(frames: Iterable[np.ndarray], out: str | os.PathLike, fps: float
                                                      ffmpeg_log_level="error")
                 writer.send(None)  # start the encoder
             writer.send(np.ascontiguousarray(frame))
-            if png_dir is not None:
-                Image.fromarray(frame).save(png_dir / f"frame_{i:04d}.png")
+            if png_tmp is not None:
+                Image.fromarray(frame).save(png_tmp / f"frame_{i:04d}.png")
         if writer is None:
             raise ValueError("no frames to encode")
         writer.close()
         writer = None
+        if png_tmp is not None:
+            png_dir.mkdir(parents=True, exist_ok=True)
+            for frame_png in sorted(png_tmp.iterdir()):
+                os.replace(frame_png, png_dir / frame_png.name)
         os.replace(tmp, out)
     finally:
         if writer is not None:
             writer.close()
         tmp.unlink(missing_ok=True)
+        if png_tmp is not None:
+            shutil.rmtree(png_tmp, ignore_errors=True)
     return out

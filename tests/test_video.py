@@ -40,12 +40,14 @@ def test_sequence_video_takes_the_sequences_frame_rate(smoke_bundle, tmp_path):
     pose[:, 6] = np.linspace(0, 0.4, T)  # the jaw opens
     np.savez(tmp_path / "talk.npz", expression=expression, pose=pose, fps=np.float32(30))
     out = tmp_path / "talk.mp4"
-    assert main(["render", str(smoke_bundle), "--sequence", str(tmp_path / "talk.npz"), "--size", "64", "--geometry",
-                 "--out", str(out), "--device", "cpu"]) == 0
+    assert main(["render", str(smoke_bundle), "--sequence", str(tmp_path / "talk.npz"), "--size", "128", "--geometry",
+                 "--png-dir", str(tmp_path / "png"), "--out", str(out), "--device", "cpu"]) == 0
     meta, frames = _read_mp4(out)
     assert len(frames) == T and abs(meta["fps"] - 30) < 1e-6
-    changed = (np.abs(frames[-1].astype(float) - frames[0]) > 40).any(axis=2)
-    assert changed[:, 64:].sum() >= 10  # the jaw opened (the textureless half shows it)
+    first, last = (np.asarray(Image.open(tmp_path / "png" / f"frame_{i:04d}.png"), np.float64) for i in (0, T - 1))
+    changed = (np.abs(last - first) > 20).any(axis=2)
+    print("pixels changed by the jaw:", int(changed[:, 128:].sum()))
+    assert changed[:, 128:].sum() >= 40  # the jaw opened (the textureless half shows it)
 
 
 @pytest.mark.parametrize("args, message", [
@@ -66,3 +68,16 @@ def test_decoded_video_goes_through_the_vae(smoke_bundle, offline_models, tmp_pa
                  "--model", str(offline_models["sd"]), "--out", str(out), "--device", "cpu"]) == 0
     meta, frames = _read_mp4(out)
     assert len(frames) == 2 and meta["size"] == (64, 64)
+
+
+def test_an_interrupted_render_leaves_neither_video_nor_frames(smoke_bundle, tmp_path):
+    from optimizer.video import write_video
+
+    def frames():
+        yield np.zeros((64, 64, 3), np.uint8)
+        yield np.full((64, 64, 3), 255, np.uint8)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        write_video(frames(), tmp_path / "cut.mp4", 25, 3, png_dir=tmp_path / "png", progress=False)
+    assert list(tmp_path.iterdir()) == []

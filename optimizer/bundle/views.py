@@ -5,9 +5,9 @@ run that made it (field of view and radius from its resolved config), in three l
 
 - ``color``: the baked RGB texture (``texture.png``), anti-aliased (rendered at twice the
   size, then downsampled). No model needed.
-- ``decoded``: the paper's path: the latent texture rasterised at ``render_size`` (512),
-  downsampled to the latent size (64), composited over the background's latent and decoded
-  by the Stable Diffusion VAE.
+- ``decoded``: the paper's path: the latent texture rasterised at the run's ``render_size``
+  (512), downsampled to its latent size (64), composited over the background's latent and
+  decoded by the Stable Diffusion VAE.
 - ``geometry``: the textureless Lambert render of the mesh (the paper's "Geo" images).
 """
 
@@ -23,7 +23,7 @@ from torch import Tensor
 
 from ..guidance.latent import rgb_to_latents_linear
 from ..head.lbs import lbs
-from ..render import RenderConfig, Renderer, composite, downsample
+from ..render import RenderConfig, Renderer, downsample
 from .format import Bundle
 
 __all__ = ["View", "BundleViews", "turntable_views", "sequence_views", "noise_backgrounds"]
@@ -82,7 +82,8 @@ class BundleViews:
         camera = {k: trained[k] for k in ("fov", "radius", "shading") if k in trained}
         # 2x supersampling for the RGB and textureless looks; the trained sizes for the decoded one
         self.renderer = Renderer(RenderConfig(render_size=2 * size, latent_size=size, **camera))
-        self.latent_renderer = Renderer(RenderConfig(render_size=512, latent_size=64, **camera))
+        self.latent_renderer = Renderer(RenderConfig(render_size=trained.get("render_size", 512),
+                                                     latent_size=trained.get("latent_size", 64), **camera))
         self._texture_rgb: Tensor | None = None
         self._texture_latent: Tensor | None = None
 
@@ -141,7 +142,8 @@ class BundleViews:
         """``(B, 3, size, size)``: the textureless mesh (Lambert) over ``background``."""
         out = self.renderer.shading(self.vertices(views), self.faces, self._camera(self.renderer, views),
                                     size=self.size)
-        return composite(out.image, out.alpha, background.to(self.device)).clamp(0, 1)
+        # the downsampled shading is premultiplied (zero off the mesh), as the features are
+        return (out.image + (1 - out.alpha) * background.to(self.device)).clamp(0, 1)
 
     @torch.no_grad()
     def decoded(self, views: list[View], background: Tensor, decode: Callable[[Tensor], Tensor]) -> Tensor:

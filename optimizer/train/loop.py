@@ -254,8 +254,13 @@ class Trainer:
     def check_finite(self, losses: dict[str, Tensor | float]) -> dict[str, float]:
         """Read the losses (one sync) and the non-finite flag since the last check: roll back to
         the last good state if it is set, else make this state the good one."""
-        values = {k: float(v) for k, v in losses.items()}
-        bad = self._nonfinite is not None and bool(self._nonfinite)
+        keys = list(losses)
+        flag = self._nonfinite if self._nonfinite is not None else torch.zeros((), dtype=torch.bool, device=self.device)
+        read = torch.stack([torch.as_tensor(losses[k], dtype=torch.float64, device=self.device) for k in keys]
+                           + [flag.double()]).tolist()  # the one host-device sync
+        values = dict(zip(keys, read[:-1]))
+        values["iteration"] = int(values["iteration"])
+        bad = read[-1] > 0
         self._nonfinite = None
         if bad or not all(math.isfinite(v) for v in values.values()):
             self._rollback(int(values["iteration"]), values)
@@ -269,6 +274,9 @@ class Trainer:
             "avatar": copy.deepcopy(self.avatar.state_dict()),
             "texture_optim": copy.deepcopy(self.texture_optim.state_dict()),
             "geometry_optim": copy.deepcopy(self.geometry_optim.state_dict()),
+            # replaced, never modified in place, on refresh: keeping the reference is enough; masks
+            # refreshed from non-finite renders since the last check are dropped with the rest
+            "reference_masks": self.reference_masks,
         }
 
     def _rollback(self, i: int, losses: dict[str, float]) -> None:
@@ -279,6 +287,7 @@ class Trainer:
         self.avatar.load_state_dict(self._good["avatar"])
         self.texture_optim.load_state_dict(self._good["texture_optim"])
         self.geometry_optim.load_state_dict(self._good["geometry_optim"])
+        self.reference_masks = self._good["reference_masks"]
         self.lr_scale *= self.config.optim.nan_lr_factor
         self._apply_lr()
         self.notes.append(f"iteration {i}: non-finite loss or gradient, rolled back to the last good state "
@@ -412,9 +421,12 @@ class Trainer:
             while self.iteration < total:
                 losses = self.step()
                 i = self.iteration
-                if i % c.run.log_every == 0 or i == total or i == stop_after or self._stop_signal is not None:
+                # every state that leaves the loop (a log line, preview, checkpoint, the end) is checked first
+                if (i % c.run.log_every == 0 or i % c.run.preview_every == 0 or i % c.run.checkpoint_every == 0
+                        or i == total or i == stop_after or self._stop_signal is not None):
                     losses = self.check_finite(losses)
-                    self.history.append(losses)
+                    if all(math.isfinite(v) for v in losses.values()):  # a rolled-back NaN is a note, not a point
+                        self.history.append(losses)
                     rate = (i - start_iter) / max(time.perf_counter() - start_time, 1e-9)
                     self.progress({"event": "progress", "iteration": i, "total": total,
                                    "phase": self.schedule.phase(i - 1), "losses": losses,

@@ -54,7 +54,7 @@ def _glb_json(path):
     return json.loads(data[20:20 + length])
 
 
-def _flame_skinning(rig, pose, fixed_joints=True):
+def _flame_skinning(rig, pose):
     """FLAME's joint transforms ``A (5, 4, 4)`` (world pose relative to rest), in FLAME's frame."""
     from optimizer.bundle.format import _rodrigues
 
@@ -113,6 +113,14 @@ def _reimported_error(bpy, path, avatar, importer):
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
     mesh = next(o for o in bpy.data.objects if o.type == "MESH")
     rest = _world_vertices(bpy, mesh)
+    # the skeleton itself: FLAME's joints at the bone heads, FLAME's parents (engines drive local rotations)
+    joints = avatar.rig["J_regressor"].astype(np.float64) @ avatar.rig["v_template"].astype(np.float64)
+    to_flame = np.linalg.inv(FLAME_TO_BLENDER) @ np.array(arm.matrix_world)
+    heads = np.array([to_flame[:3, :3] @ np.array(arm.data.bones[n].head_local) + to_flame[:3, 3] for n in JOINTS])
+    assert np.abs(heads - joints).max() < 1e-5
+    parents = avatar.rig["kintree_table"][0]
+    assert [arm.data.bones[n].parent.name if arm.data.bones[n].parent else None for n in JOINTS] == \
+        [None] + [JOINTS[parents[j]] for j in range(1, 5)]
     # importers split vertices along UV seams: match them back by their rest position
     distance, index = cKDTree(avatar.rig["v_template"].astype(np.float64)).query(rest)
     assert distance.max() < 1e-5 and len(np.unique(index)) == len(avatar.rig["v_template"])
@@ -139,6 +147,7 @@ def test_glb_passes_the_khronos_validator_and_carries_the_rig(blender, smoke_bun
     gltf = _glb_json(out)
     (skin,) = gltf["skins"]
     assert sorted(gltf["nodes"][j]["name"] for j in skin["joints"]) == sorted(JOINTS)
+    assert {n["name"] for n in gltf["nodes"]} == {*JOINTS, "a_zombie", "a_zombie_rig"}  # the avatar's own names
     (mesh,) = gltf["meshes"]
     names = mesh["extras"]["targetNames"]
     E = avatar.num_expression
@@ -183,6 +192,7 @@ def test_export_rejects_options_it_cannot_honour(blender, smoke_bundle, tmp_path
     assert main(["export", str(smoke_bundle), "--format", "glb", "--out", str(tmp_path / "a.glb"), "--pose", "0.1"]) == 1
     assert main(["export", str(smoke_bundle), "--format", "obj", "--out", str(tmp_path / "a.obj"), "--pose", "1,2"]) == 1
     assert main(["export", str(tmp_path / "missing"), "--format", "fbx", "--out", str(tmp_path / "a.fbx")]) == 1
+    assert main(["export", str(smoke_bundle), "--format", "fbx", "--out", str(tmp_path / "a.glb")]) == 1
     assert not list(tmp_path.iterdir())
 
 

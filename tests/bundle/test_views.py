@@ -43,10 +43,23 @@ def test_color_render_shows_the_texture_over_the_background(smoke_bundle, tmp_pa
     assert torch.allclose(image.permute(0, 2, 3, 1)[outside], background.permute(0, 2, 3, 1)[outside], atol=1e-6)
     grey = views_of.geometry(views, background).permute(0, 2, 3, 1)[inside]
     assert torch.allclose(grey[:, 0], grey[:, 2]) and grey.std() > 0.02  # shaded, untextured
+    # both looks composite once: linear in the background with slope (1 - coverage), no dark fringe
+    zeros, ones = torch.zeros_like(background), torch.ones_like(background)
+    for look in (views_of.color, views_of.geometry):
+        slope = look(views, ones) - look(views, zeros)
+        assert torch.allclose(slope, slope[:, :1].expand_as(slope), atol=1e-6)  # the same for every channel
+        assert float(slope[:, 0][inside].abs().max()) < 1e-6 and torch.allclose(slope[:, 0][outside], torch.ones(1))
+    # over black, the textureless look is the renderer's premultiplied shading itself (no alpha^2 fringe)
+    shading = views_of.renderer.shading(views_of.vertices(views), views_of.faces,
+                                        views_of._camera(views_of.renderer, views), size=64).image
+    assert torch.allclose(views_of.geometry(views, zeros), shading.clamp(0, 1), atol=1e-6)
+    flat = torch.as_tensor(colour / 255).float()[None, :, None, None].expand(3, 3, 64, 64)
+    assert torch.allclose(views_of.color(views, flat), flat, atol=1e-5)  # same colour inside and out: no seam
 
 
 def test_decoded_render_uses_the_vae_at_the_trained_sizes(smoke_bundle, offline_models):
     bundle = read_bundle(smoke_bundle)
+    trained = bundle.meta["config"]["render"]
     vae = load_vae(str(offline_models["sd"]))
     seen = []
 
@@ -55,7 +68,8 @@ def test_decoded_render_uses_the_vae_at_the_trained_sizes(smoke_bundle, offline_
         return vae_decode(vae, latents)
 
     image = BundleViews(bundle, 96).decoded(_views(bundle.num_expression)[:2], torch.full((2, 3, 96, 96), 0.5), decode)
-    assert seen == [(2, 4, 64, 64)] and image.shape == (2, 3, 96, 96) and 0 <= float(image.min()) <= float(image.max()) <= 1
+    latent = trained["latent_size"]
+    assert seen == [(2, 4, latent, latent)] and image.shape == (2, 3, 96, 96) and 0 <= float(image.min()) <= float(image.max()) <= 1
 
 
 def test_frame_schedules():

@@ -1,4 +1,5 @@
 import json
+import math
 import subprocess
 import sys
 
@@ -147,3 +148,16 @@ def test_sigint_checkpoints_and_resume_finishes(tmp_path, offline_models):
     events = [json.loads(l) for l in done.stdout.splitlines() if l.startswith("{")]
     assert any(e.get("event") == "note" and e["message"].startswith("resumed at iteration") for e in events)
     assert read_bundle(out).meta["counts"]["iterations"] == 24
+
+
+def test_a_nan_between_checks_is_caught_at_the_next_check_and_rolled_back(tmp_path, tiny_guidance):
+    # losses are read every 4 iterations: the NaN of step 4 is found at the check after step 7
+    trainer = Trainer(smoke_config(tmp_path, **{"run.log_every": 4}), tmp_path / "nan4", guidance=_NaNOnce(tiny_guidance))
+    events = []
+    trainer.progress = events.append
+    trainer.run()
+    assert trainer.rollbacks == 1 and trainer.lr_scale == 0.5
+    assert [e["iteration"] for e in events if e.get("event") == "rollback"] == [7]
+    assert all(torch.isfinite(p).all() for p in trainer.avatar.parameters())
+    assert all(math.isfinite(v) for h in trainer.history for v in h.values())
+    assert np.isfinite(read_bundle(tmp_path / "nan4").texture_latent).all()
