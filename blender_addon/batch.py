@@ -5,6 +5,7 @@ With the ``bpy`` wheel::
     python -m blender_addon.batch import BUNDLE --out FILE.blend [--render FILE.png]
     python -m blender_addon.batch generate "a zombie" --out DIR [--python PY] [--preset ...]
     python -m blender_addon.batch export BUNDLE --format glb|fbx|obj --out FILE [--expression ...] [--pose ...]
+        [--sequence FILE.npz] [--no-correctives]
 
 or inside Blender: ``blender --background --python-expr "import blender_addon.batch as b; b.main()" -- <command>``
 (the add-on folder on Blender's path). ``generate`` takes a prompt, or a text file with one
@@ -101,8 +102,10 @@ def _floats(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
 
 
-def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, correctives: bool = True) -> Path:
-    """Import ``bundle`` into a fresh scene and export it (``blender_addon.export``)."""
+def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, correctives: bool = True,
+                  sequence: str | None = None) -> Path:
+    """Import ``bundle`` into a fresh scene and export it (``blender_addon.export``), with a
+    FLAME ``sequence`` file as the animation (GLB, FBX)."""
     import bpy
 
     from .animation import find_rig, set_pose
@@ -112,6 +115,11 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
         raise ValueError("--expression / --pose apply to --format obj only (GLB and FBX carry the rig)")
     if pose is not None and len(pose) != 15:
         raise ValueError(f"--pose needs 15 values (5 joints x axis-angle), got {len(pose)}")
+    loaded = None
+    if sequence is not None:
+        from .flame_sequence import load_sequence
+
+        loaded = load_sequence(sequence)  # checked before the scene is touched
     _fresh_scene(bpy)
     if bpy.ops.diffhead.import_avatar(directory=str(bundle)) != {"FINISHED"}:
         raise RuntimeError(f"could not import {bundle}")
@@ -126,7 +134,7 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
 
         set_pose(rig, expression, None if pose is None else np.reshape(pose, (5, 3)))
         bpy.context.view_layer.update()
-    return export_avatar(rig, mesh, fmt, out, correctives)
+    return export_avatar(rig, mesh, fmt, out, correctives, loaded)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -151,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--expression", type=_floats, help="obj: expression coefficients, comma-separated (default 0)")
     p.add_argument("--pose", type=_floats, help="obj: 15 axis-angle values, root neck jaw left_eye right_eye")
     p.add_argument("--no-correctives", action="store_true", help="glb/fbx: leave out the pose-corrective morph targets")
+    p.add_argument("--sequence", help="glb/fbx: a FLAME parameter sequence .npz to carry as the file's animation")
     args = parser.parse_args(argv)
     try:
         if args.command == "import":
@@ -162,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
             prompts = [l.strip() for l in path.read_text().splitlines() if l.strip()] if path.is_file() else [args.prompts]
             extra = [a for a in args.optimiser_args if a != "--"]
             return generate(prompts, args.out, args.python, extra, args.preset)
-        out = export_bundle(args.bundle, args.format, args.out, args.expression, args.pose, not args.no_correctives)
+        out = export_bundle(args.bundle, args.format, args.out, args.expression, args.pose, not args.no_correctives,
+                            args.sequence)
         print(f"diffhead batch: wrote {out}")
         return 0
     except (RuntimeError, ValueError, OSError) as exc:

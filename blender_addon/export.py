@@ -10,6 +10,9 @@ Blender's own exporters write the files; this module prepares what they see.
   ``root neck jaw left_eye right_eye``. What cannot travel: FLAME moves its joints with the
   expression; exported joints stay at their neutral place (the add-on's helper bones that
   do this are Blender-only), an error of at most |(I - R) dJ(expression)|.
+- With a FLAME sequence, GLB and FBX also carry it as one animation: per frame the five
+  joints' rotations and every morph weight (expression, and the correctives' ``R - I``
+  entries), so an engine plays it back with no FLAME code.
 - **OBJ / MTL**: the posed mesh at one expression and pose (the full rig evaluated), with
   the texture copied beside it.
 
@@ -24,7 +27,9 @@ from pathlib import Path
 
 import bpy
 
+from . import rig_math
 from .build_rig import EXPRESSION_PROPERTY
+from .bundle_format import JOINT_NAMES, axis_angle_to_matrix
 
 __all__ = ["FORMATS", "strip_to_portable_rig", "export_avatar"]
 
@@ -78,6 +83,37 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True) -> None:
         bpy.ops.object.mode_set(mode="OBJECT")
 
 
+def keyframe_portable_rig(arm_obj, mesh_obj, sequence) -> str:
+    """Keyframe a FlameSequence on a stripped rig, one frame per sequence frame from the
+    scene's start: joint rotations, ``Exp###`` = the coefficients, ``Pose##`` = vec(R - I)."""
+    import numpy as np
+
+    scene = bpy.context.scene
+    keys = mesh_obj.data.shape_keys.key_blocks
+    expression_keys = sorted(k.name for k in keys if k.name.startswith("Exp"))
+    pose_keys = [k.name for k in keys if k.name.startswith("Pose")]
+    if sequence.fps:
+        scene.render.fps, scene.render.fps_base = max(1, round(sequence.fps)), 1.0
+    T, E = len(sequence), min(len(expression_keys), sequence.expression.shape[1])
+    start = scene.frame_start
+    for t in range(T):
+        frame = start + t
+        pose = np.asarray(sequence.pose[t], np.float64).reshape(5, 3)
+        for j, name in enumerate(JOINT_NAMES):
+            pb = arm_obj.pose.bones[name]
+            pb.rotation_quaternion = rig_math.axis_angle_to_quaternion(pose[j])
+            pb.keyframe_insert("rotation_quaternion", frame=frame)
+        values = {name: 0.0 for name in expression_keys}
+        values.update({expression_keys[k]: float(sequence.expression[t, k]) for k in range(E)})
+        feature = (axis_angle_to_matrix(pose[1:]) - np.eye(3)).reshape(-1)
+        values.update({name: float(feature[p]) for p, name in enumerate(pose_keys)})
+        for name, value in values.items():
+            keys[name].value = value
+            keys[name].keyframe_insert("value", frame=frame)
+    scene.frame_end = start + T - 1
+    return f"{T} frames at {scene.render.fps} fps"
+
+
 def _call(operator, **options) -> None:
     """Run an exporter with the options this Blender version has (4.2 lacks some of 5.0's),
     saying which ones it had to leave out."""
@@ -88,22 +124,27 @@ def _call(operator, **options) -> None:
     operator(**{k: v for k, v in options.items() if k in known})
 
 
-def export_glb(path: Path, arm_obj, mesh_obj) -> None:
+def export_glb(path: Path, arm_obj, mesh_obj, animated: bool = False) -> None:
     _select_only([arm_obj, mesh_obj])
+    animation = dict(export_animations=True, export_animation_mode="SCENE", export_force_sampling=True,
+                     export_morph_animation=True, export_anim_slide_to_zero=True,
+                     export_anim_scene_split_object=False) if animated else {}
     _call(bpy.ops.export_scene.gltf,
         filepath=str(path), export_format="GLB", use_selection=True,
         export_texcoords=True, export_normals=True, export_materials="EXPORT", export_image_format="AUTO",
         export_skins=True, export_def_bones=True, export_leaf_bone=False,
         export_morph=True, export_morph_normal=False, export_morph_tangent=False,
-        export_animations=False, export_apply=False, export_yup=True,
+        export_apply=False, export_yup=True, **({"export_animations": False} | animation),
     )
 
 
-def export_fbx(path: Path, arm_obj, mesh_obj) -> None:
+def export_fbx(path: Path, arm_obj, mesh_obj, animated: bool = False) -> None:
     _select_only([arm_obj, mesh_obj])
     _call(bpy.ops.export_scene.fbx,
         filepath=str(path), use_selection=True, object_types={"ARMATURE", "MESH"},
-        use_armature_deform_only=True, add_leaf_bones=False, bake_anim=False,
+        use_armature_deform_only=True, add_leaf_bones=False, bake_anim=animated,
+        bake_anim_use_all_bones=True, bake_anim_use_nla_strips=False, bake_anim_use_all_actions=False,
+        bake_anim_force_startend_keying=True, bake_anim_simplify_factor=0.0,
         path_mode="COPY", embed_textures=True, axis_forward="-Z", axis_up="Y",
         primary_bone_axis="Y", secondary_bone_axis="X",
     )
@@ -146,6 +187,9 @@ def _portable_copy(arm_obj, mesh_obj, correctives: bool):
 
 def _restore(copies, names) -> None:
     for obj in copies:
+        owners = (obj, obj.data, getattr(obj.data, "shape_keys", None))
+        for action in {o.animation_data.action for o in owners if o is not None and o.animation_data and o.animation_data.action}:
+            bpy.data.actions.remove(action)  # the export's animation, not the user's
         data = obj.data
         bpy.data.objects.remove(obj)
         (bpy.data.armatures if isinstance(data, bpy.types.Armature) else bpy.data.meshes).remove(data)
@@ -153,12 +197,16 @@ def _restore(copies, names) -> None:
         obj.name, obj.data.name = name, data_name
 
 
-def export_avatar(arm_obj, mesh_obj, fmt: str, out: str | Path, correctives: bool = True) -> Path:
+def export_avatar(arm_obj, mesh_obj, fmt: str, out: str | Path, correctives: bool = True, sequence=None) -> Path:
     """Write ``out`` in ``fmt`` (one of :data:`FORMATS`): GLB/FBX from a stripped copy of the
-    rig, OBJ from the rig as currently posed. The scene is left as it was; so is ``out`` (and
-    its ``.mtl``) if the export fails."""
+    rig (with ``sequence``, a FlameSequence, as its animation), OBJ from the rig as currently
+    posed. The scene is left as it was; so is ``out`` (and its ``.mtl``) if the export fails."""
     if fmt not in FORMATS:
         raise ValueError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    if sequence is not None and fmt == "obj":
+        raise ValueError("an OBJ is static: export a sequence as GLB or FBX")
+    if sequence is not None and not correctives:
+        raise ValueError("an animated export needs the pose correctives (their weights are part of the animation)")
     out = Path(out).resolve()
     if out.suffix.lower() != f".{fmt}":
         raise ValueError(f"{out}: a {fmt.upper()} export must be named .{fmt}")
@@ -169,11 +217,16 @@ def export_avatar(arm_obj, mesh_obj, fmt: str, out: str | Path, correctives: boo
         if fmt == "obj":
             export_obj(tmp, mesh_obj)
         else:
+            scene = bpy.context.scene
+            timeline = scene.frame_start, scene.frame_end, scene.frame_current, scene.render.fps, scene.render.fps_base
             arm, mesh, names = _portable_copy(arm_obj, mesh_obj, correctives)
             try:
-                (export_glb if fmt == "glb" else export_fbx)(tmp, arm, mesh)
+                if sequence is not None:
+                    keyframe_portable_rig(arm, mesh, sequence)
+                (export_glb if fmt == "glb" else export_fbx)(tmp, arm, mesh, animated=sequence is not None)
             finally:
                 _restore([mesh, arm], names)
+                scene.frame_start, scene.frame_end, scene.frame_current, scene.render.fps, scene.render.fps_base = timeline
         if not tmp.is_file():
             raise RuntimeError(f"Blender's {fmt} exporter wrote nothing to {tmp}")
         if tmp_mtl.exists():  # the .obj names its .mtl: give both their final names

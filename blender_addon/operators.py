@@ -129,6 +129,8 @@ class DIFFHEAD_OT_export_avatar(bpy.types.Operator):
     ), default="glb")
     correctives: bpy.props.BoolProperty(name="Pose correctives", default=True,
                                         description="GLB/FBX: include FLAME's pose correctives as morph targets")
+    sequence: StringProperty(name="FLAME sequence", subtype="FILE_PATH", default="",
+                             description="GLB/FBX: a FLAME parameter sequence (.npz) to carry as the file's animation")
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
@@ -153,7 +155,12 @@ class DIFFHEAD_OT_export_avatar(bpy.types.Operator):
             bpy.ops.object.mode_set(mode="OBJECT")
         active, selected = context.view_layer.objects.active, list(context.selected_objects)
         try:
-            out = export_avatar(rig, mesh, self.file_format, path, self.correctives)
+            sequence = None
+            if self.sequence:
+                from .flame_sequence import load_sequence
+
+                sequence = load_sequence(bpy.path.abspath(self.sequence))
+            out = export_avatar(rig, mesh, self.file_format, path, self.correctives, sequence)
         except (RuntimeError, OSError, ValueError) as exc:
             self.report({"ERROR"}, f"diffhead: export failed: {exc}")
             return {"CANCELLED"}

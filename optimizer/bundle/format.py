@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["FORMAT", "VERSION", "BundleError", "Bundle", "read_bundle", "write_bundle", "RIG_KEYS",
-           "latent_to_rgb", "articulate", "load_avatar"]
+           "latent_to_rgb", "articulate", "axis_angle_to_matrix", "load_avatar"]
 
 FORMAT = "diffhead-avatar"
 VERSION = 1
@@ -195,7 +195,7 @@ def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str,
 
 # -- numpy articulation (FLAME's LBS), for readers without torch ------------------------------
 
-def _rodrigues(r: np.ndarray) -> np.ndarray:
+def axis_angle_to_matrix(r: np.ndarray) -> np.ndarray:
     """``(..., 3)`` axis-angle -> ``(..., 3, 3)``."""
     t2 = (r * r).sum(-1)
     small = t2 < 1e-8
@@ -235,7 +235,7 @@ def articulate(rig: dict[str, np.ndarray], expression: np.ndarray | None = None,
     v_shaped = v_template + np.einsum("bk,vck->bvc", expr, dirs)  # 1. expression blend shapes
     joints = np.einsum("jv,bvc->bjc", J_reg, v_template[None] if fixed_joints else v_shaped)  # 2. joints
     joints = np.broadcast_to(joints, (B, J, 3))
-    R = _rodrigues(p)  # 3. pose correctives
+    R = axis_angle_to_matrix(p)  # 3. pose correctives
     feature = (R[:, 1:] - np.eye(3)).reshape(B, -1)
     v_posed = v_shaped + np.einsum("bp,vcp->bvc", feature, posedirs)
     world = np.zeros((B, J, 4, 4))  # 4. kinematic chain

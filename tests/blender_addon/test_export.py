@@ -56,11 +56,11 @@ def _glb_json(path):
 
 def _flame_skinning(rig, pose):
     """FLAME's joint transforms ``A (5, 4, 4)`` (world pose relative to rest), in FLAME's frame."""
-    from optimizer.bundle.format import _rodrigues
+    from optimizer.bundle.format import axis_angle_to_matrix
 
     joints = rig["J_regressor"].astype(np.float64) @ rig["v_template"].astype(np.float64)
     parents = rig["kintree_table"][0].astype(int)
-    R = _rodrigues(np.asarray(pose, float).reshape(5, 3))
+    R = axis_angle_to_matrix(np.asarray(pose, float).reshape(5, 3))
     world = np.zeros((5, 4, 4))
     for j in range(5):
         local = np.eye(4)
@@ -211,3 +211,49 @@ def test_export_operator_leaves_the_users_avatar_as_it_was(blender, smoke_bundle
     assert len(arm.children[0].data.shape_keys.animation_data.drivers) == drivers
     assert tuple(round(x, 6) for x in arm.pose.bones["jaw"].rotation_quaternion) == (0.98, 0.2, 0.0, 0.0)
     assert any(b.name.endswith(".offset") for b in arm.data.bones)
+
+
+def test_glb_and_fbx_carry_a_flame_sequence_as_their_animation(blender, smoke_bundle, tmp_path, gltf_validator):
+    bpy = blender
+    avatar = load_avatar(smoke_bundle)
+    T, E = 6, avatar.num_expression
+    rng = np.random.default_rng(5)
+    expression = (rng.normal(size=(T, E)) * 1.2).astype(np.float32)
+    pose = np.zeros((T, 5, 3), np.float32)
+    pose[:, 1] = rng.normal(size=(T, 3)) * 0.2
+    pose[:, 2, 0] = np.linspace(0, 0.35, T)
+    np.savez(tmp_path / "talk.npz", expression=expression, pose=pose.reshape(T, 15), fps=np.float32(30))
+    glb = _export(bpy, smoke_bundle, "glb", tmp_path / "talk.glb", sequence=str(tmp_path / "talk.npz"))
+    report = gltf_validator(glb)
+    assert report["issues"]["numErrors"] == 0, report["issues"]["messages"]
+    (animation,) = _glb_json(glb)["animations"]
+    paths = {c["target"]["path"] for c in animation["channels"]}
+    assert {"rotation", "weights"} <= paths
+    fbx = _export(bpy, smoke_bundle, "fbx", tmp_path / "talk.fbx", sequence=str(tmp_path / "talk.npz"))
+    for path, importer in ((glb, bpy.ops.import_scene.gltf), (fbx, bpy.ops.import_scene.fbx)):
+        bpy.ops.wm.read_homefile(use_empty=True)
+        scene = bpy.context.scene
+        scene.render.fps = 30  # importers turn the file's seconds into frames at the scene's rate
+        importer(filepath=str(path))
+        mesh = next(o for o in bpy.data.objects if o.type == "MESH")
+        animated = [o for o in (*bpy.data.objects, *bpy.data.shape_keys) if o.animation_data and o.animation_data.action]
+        actions = {o: o.animation_data.action for o in animated}
+        first = min(a.frame_range[0] for a in actions.values())
+        for o in animated:  # the rest pose, for the vertex correspondence
+            o.animation_data.action = None
+        for pb in next(o for o in bpy.data.objects if o.type == "ARMATURE").pose.bones:
+            pb.matrix_basis.identity()
+        for key in mesh.data.shape_keys.key_blocks[1:]:
+            key.slider_min, key.slider_max = -10.0, 10.0  # Blender's importers set [0, 1], and Blender clamps to it
+            key.value = 0.0
+        bpy.context.view_layer.update()
+        _, index = cKDTree(avatar.rig["v_template"].astype(np.float64)).query(_world_vertices(bpy, mesh))
+        for o, action in actions.items():
+            o.animation_data.action = action
+        worst = 0.0
+        for t in (1, 4):
+            scene.frame_set(int(round(first)) + t)
+            expected = articulate(avatar.rig, expression[t], pose[t], fixed_joints=True)[index]
+            worst = max(worst, np.abs(_world_vertices(bpy, mesh) - expected).max())
+        print(f"{path.suffix} animation re-imported vs the bundle's articulation at sequence frames 1 and 4: {worst:.2g} m")
+        assert worst < 1e-4

@@ -108,7 +108,7 @@ def test_differentiable_in_every_input(tmp_path):
     assert torch.autograd.gradcheck(f, (*inputs, offsets), eps=1e-6, atol=1e-5)
 
 
-def test_rodrigues_is_a_rotation_and_smooth_at_zero():
+def testaxis_angle_to_matrix_is_a_rotation_and_smooth_at_zero():
     rng = np.random.default_rng(6)
     r = torch.as_tensor(rng.normal(size=(100, 3)) * 2, dtype=torch.float64)
     R = axis_angle_to_matrix(r)
