@@ -57,3 +57,11 @@ def test_evaluate_rejects_bad_input_before_loading_models(smoke_bundle, tmp_path
     assert "no such bundle folder" in capsys.readouterr().err
     assert main(["evaluate", str(smoke_bundle), "--clip", "x/y", "--renders", "0"]) == 2
     assert "renders must be positive" in capsys.readouterr().err
+
+
+def test_evaluate_decoded_color_goes_through_the_vae(smoke_bundle, offline_models, tmp_path):
+    code = main(["evaluate", str(smoke_bundle), "--clip", str(offline_models["clip"]), "--renders", "2", "--size", "64",
+                 "--texture", "decoded", "--model", str(offline_models["sd"]), "--markdown", str(tmp_path / "t.md"),
+                 "--device", "cpu"])
+    assert code == 0
+    assert "Color: the latent texture decoded by the VAE" in (tmp_path / "t.md").read_text()
