@@ -26,6 +26,11 @@ from .rasterize import MAX_CANDIDATES, face_candidates, perspective_correct, pro
 __all__ = ["soft_silhouette", "blur_radius_for"]
 
 
+#: above this many (face, pixel) pairs the soft silhouette checkpoints its chunks (~160 B of
+#: autograd intermediates per pair: 1M pairs keep ~160 MB alive)
+CHECKPOINT_PAIRS = 1 << 20
+
+
 def blur_radius_for(sigma: float, epsilon: float = 1e-4) -> float:
     """Squared NDC distance at which ``sigmoid(-d / sigma)`` falls to ``epsilon``."""
     return math.log(1.0 / epsilon - 1.0) * sigma
@@ -112,14 +117,16 @@ def soft_silhouette(
         nearest = rank < faces_per_pixel
         face, row, col, pixel = face[nearest], row[nearest], col[nearest], pixel[nearest]
 
-    # pass 2 (with grad): distances of the kept candidates, accumulated as log(1 - p). Each
-    # chunk is checkpointed: backward recomputes its distances instead of keeping every
-    # intermediate of millions of pairs alive (a 512 px silhouette stays within ~2 GB).
+    # pass 2 (with grad): distances of the kept candidates, accumulated as log(1 - p). With
+    # many pairs each chunk is checkpointed: backward recomputes its distances instead of
+    # keeping every intermediate of millions of pairs alive (a 512 px silhouette stays within
+    # ~2 GB); below CHECKPOINT_PAIRS (the training loop's 64 px case) keeping them is cheaper.
     log_transparency = screen.new_zeros(B * H * W)
     step = max_candidates
+    recompute = len(face) > CHECKPOINT_PAIRS
     for s in range(0, len(face), step):
         f, r, c, px = face[s:s + step], row[s:s + step], col[s:s + step], pixel[s:s + step]
-        if ndc.requires_grad:
+        if ndc.requires_grad and recompute:
             log_p = checkpoint(_log_transparency, ndc, faces, F_, f, r, c, scale, shift, corners_px, sigma,
                                use_reentrant=False)
         else:
