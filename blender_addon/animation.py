@@ -18,6 +18,11 @@ def find_rig(obj):
     return obj if obj.type == "ARMATURE" and EXPRESSION_PROPERTY in obj else None
 
 
+def avatar_mesh(rig):
+    """The mesh of a diffhead armature (None if ``rig`` is None or has none)."""
+    return next((c for c in rig.children if c.type == "MESH"), None) if rig is not None else None
+
+
 def set_pose(rig, expression=None, pose=None) -> None:
     """Write FLAME coefficients ``(E',)`` and axis-angle pose ``(5, 3)`` into the rig."""
     if expression is not None:

@@ -108,7 +108,7 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
     FLAME ``sequence`` file as the animation (GLB, FBX)."""
     import bpy
 
-    from .animation import find_rig, set_pose
+    from .animation import avatar_mesh, find_rig, set_pose
     from .export import export_avatar
 
     if fmt != "obj" and (expression is not None or pose is not None):
@@ -124,7 +124,7 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
     if bpy.ops.diffhead.import_avatar(directory=str(bundle)) != {"FINISHED"}:
         raise RuntimeError(f"could not import {bundle}")
     rig = find_rig(bpy.context.view_layer.objects.active)
-    mesh = next((c for c in rig.children if c.type == "MESH"), None) if rig is not None else None
+    mesh = avatar_mesh(rig)
     if mesh is None:
         raise RuntimeError(f"importing {bundle} did not leave a diffhead rig active")
     if expression is not None and len(expression) > len(rig["diffhead_expression"]):

@@ -83,7 +83,7 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True) -> None:
         bpy.ops.object.mode_set(mode="OBJECT")
 
 
-def keyframe_portable_rig(arm_obj, mesh_obj, sequence) -> str:
+def keyframe_portable_rig(arm_obj, mesh_obj, sequence) -> None:
     """Keyframe a FlameSequence on a stripped rig, one frame per sequence frame from the
     scene's start: joint rotations, ``Exp###`` = the coefficients, ``Pose##`` = vec(R - I)."""
     import numpy as np
@@ -111,7 +111,6 @@ def keyframe_portable_rig(arm_obj, mesh_obj, sequence) -> str:
             keys[name].value = value
             keys[name].keyframe_insert("value", frame=frame)
     scene.frame_end = start + T - 1
-    return f"{T} frames at {scene.render.fps} fps"
 
 
 def _call(operator, **options) -> None:

@@ -139,11 +139,11 @@ class DIFFHEAD_OT_export_avatar(bpy.types.Operator):
     def execute(self, context):
         from pathlib import Path
 
-        from .animation import find_rig
+        from .animation import avatar_mesh, find_rig
         from .export import export_avatar
 
         rig = find_rig(context.object)
-        mesh = next((c for c in rig.children if c.type == "MESH"), None) if rig is not None else None
+        mesh = avatar_mesh(rig)
         if mesh is None:
             self.report({"ERROR"}, "diffhead: select an imported avatar (its mesh or armature) first")
             return {"CANCELLED"}

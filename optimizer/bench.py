@@ -295,8 +295,9 @@ def _print_iteration(r: dict) -> None:
 
 def main(device: str = "auto", as_json: bool = False, repeats: int = 5, size: str = "tiny",
          stages: tuple[str, ...] = ("iteration",), preset: str = "paper", overrides: list[str] | None = None) -> int:
-    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
-                       ("cpu" if device == "auto" else device))
+    from .train.loop import resolve_device
+
+    dev = resolve_device(device)
     unknown = set(stages) - {"iteration", "render", "guidance"}
     if unknown:
         raise ValueError(f"unknown bench stage(s) {', '.join(sorted(unknown))}: choose iteration, render, guidance")

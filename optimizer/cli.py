@@ -219,24 +219,17 @@ def _decoder(model: str | None, bundle, device: str):
     return lambda latents: vae_decode(vae, latents)
 
 
-def _torch_device(name: str) -> str:
-    import torch
-
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return name
-
-
 def _cmd_render(args: argparse.Namespace) -> int:
     from .bundle import read_bundle
     from .bundle.sequence import load_sequence
     from .bundle.views import BundleViews, sequence_views, turntable_views
+    from .train.loop import resolve_device
     from .video import VideoConfig, render_frames, write_video
 
     config = VideoConfig(size=args.size, fps=args.fps or 25.0, texture=args.texture, geometry=args.geometry,
                          background=args.background)
     bundle = read_bundle(args.bundle)
-    device = _torch_device(args.device)
+    device = resolve_device(args.device)
     if args.turntable:
         views = turntable_views(args.frames or 120, bundle.num_expression, args.elevation, args.sweep)
     else:
@@ -254,10 +247,11 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .evaluate.run import EvaluateConfig, evaluate, write_report
+    from .train.loop import resolve_device
 
     config = EvaluateConfig(clip_models=args.clip, renders=args.renders, size=args.size, seed=args.seed,
                             texture=args.texture, sequence=args.sequence, extra_prompts=args.prompts)
-    device = _torch_device(args.device)
+    device = resolve_device(args.device)
     decoders = {}
     if args.texture == "decoded":
         from .bundle import read_bundle

@@ -55,10 +55,7 @@ def render_frames(views_of: BundleViews, views: list[View], config: VideoConfig,
     for s in range(0, len(views), config.batch):
         batch = views[s:s + config.batch]
         background = torch.full((len(batch), 3, config.size, config.size), float(config.background))
-        if config.texture == "decoded":
-            images = views_of.decoded(batch, background, decode)
-        else:
-            images = views_of.color(batch, background)
+        images = views_of.textured(batch, background, decode if config.texture == "decoded" else None)
         if config.geometry:
             images = torch.cat([images, views_of.geometry(batch, background)], dim=3)
         for image in images:

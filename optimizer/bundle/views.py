@@ -145,6 +145,11 @@ class BundleViews:
         # the downsampled shading is premultiplied (zero off the mesh), as the features are
         return (out.image + (1 - out.alpha) * background.to(self.device)).clamp(0, 1)
 
+    def textured(self, views: list[View], background: Tensor,
+                 decode: Callable[[Tensor], Tensor] | None = None) -> Tensor:
+        """The textured look: ``decoded`` with a VAE ``decode`` function, else ``color``."""
+        return self.color(views, background) if decode is None else self.decoded(views, background, decode)
+
     @torch.no_grad()
     def decoded(self, views: list[View], background: Tensor, decode: Callable[[Tensor], Tensor]) -> Tensor:
         """``(B, 3, size, size)``: the latent texture decoded by ``decode`` (the VAE), as in training."""

@@ -74,8 +74,7 @@ def render_looks(views_of: BundleViews, views: list[View], generator: torch.Gene
     for s in range(0, len(views), batch):
         chunk = views[s:s + batch]
         background = noise_backgrounds(len(chunk), views_of.size, generator)
-        color = views_of.decoded(chunk, background, decode) if decode else views_of.color(chunk, background)
-        out["color"].append(color.cpu())
+        out["color"].append(views_of.textured(chunk, background, decode).cpu())
         out["geo"].append(views_of.geometry(chunk, noise_backgrounds(len(chunk), views_of.size, generator)).cpu())
     return {look: torch.cat(images) for look, images in out.items()}
 

@@ -251,9 +251,10 @@ class Trainer:
             self._masks_on_device = (self.reference_masks, self.reference_masks.to(self.device))
         return self._masks_on_device[1]
 
-    def check_finite(self, losses: dict[str, Tensor | float]) -> dict[str, float]:
+    def check_finite(self, losses: dict[str, Tensor | float]) -> tuple[dict[str, float], bool]:
         """Read the losses (one sync) and the non-finite flag since the last check: roll back to
-        the last good state if it is set, else make this state the good one."""
+        the last good state if it is set, else make this state the good one. Returns the
+        values and whether they were good (False: rolled back)."""
         keys = list(losses)
         flag = self._nonfinite if self._nonfinite is not None else torch.zeros((), dtype=torch.bool, device=self.device)
         read = torch.stack([torch.as_tensor(losses[k], dtype=torch.float64, device=self.device) for k in keys]
@@ -262,11 +263,12 @@ class Trainer:
         values["iteration"] = int(values["iteration"])
         bad = read[-1] > 0
         self._nonfinite = None
-        if bad or not all(math.isfinite(v) for v in values.values()):
-            self._rollback(int(values["iteration"]), values)
-        else:
+        good = not bad and all(math.isfinite(v) for v in values.values())
+        if good:
             self._good = self._snapshot()
-        return values
+        else:
+            self._rollback(values["iteration"], values)
+        return values, good
 
     # -- non-finite guard -------------------------------------------------------------------------
     def _snapshot(self) -> dict:
@@ -424,8 +426,8 @@ class Trainer:
                 # every state that leaves the loop (a log line, preview, checkpoint, the end) is checked first
                 if (i % c.run.log_every == 0 or i % c.run.preview_every == 0 or i % c.run.checkpoint_every == 0
                         or i == total or i == stop_after or self._stop_signal is not None):
-                    losses = self.check_finite(losses)
-                    if all(math.isfinite(v) for v in losses.values()):  # a rolled-back NaN is a note, not a point
+                    losses, good = self.check_finite(losses)
+                    if good:  # a rolled-back state is a note, not a point of the history
                         self.history.append(losses)
                     rate = (i - start_iter) / max(time.perf_counter() - start_time, 1e-9)
                     self.progress({"event": "progress", "iteration": i, "total": total,
