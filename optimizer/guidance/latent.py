@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 
 from ..bundle.format import SD1_LATENT_TO_RGB
+from ..host_sync import upload
 
 __all__ = ["LATENT_TO_RGB", "rgb_to_latent_matrix", "latents_to_rgb_linear", "rgb_to_latents_linear"]
 
@@ -29,12 +30,12 @@ def rgb_to_latent_matrix(ridge: float = 1e-3) -> np.ndarray:
 
 def latents_to_rgb_linear(latents: Tensor) -> Tensor:
     """``(B, 4, h, w)`` scaled latents -> ``(B, 3, h, w)`` RGB in ``[0, 1]`` (clamped)."""
-    A = torch.as_tensor(LATENT_TO_RGB, dtype=latents.dtype, device=latents.device)
+    A = upload(torch.as_tensor(LATENT_TO_RGB, dtype=latents.dtype), latents.device)
     rgb = torch.einsum("bchw,cd->bdhw", latents, A)
     return ((rgb + 1) / 2).clamp(0, 1)
 
 
 def rgb_to_latents_linear(rgb: Tensor, ridge: float = 1e-3) -> Tensor:
     """``(B, 3, h, w)`` RGB in ``[0, 1]`` -> ``(B, 4, h, w)`` scaled latents (same resolution)."""
-    M = torch.as_tensor(rgb_to_latent_matrix(ridge), dtype=rgb.dtype, device=rgb.device)
+    M = upload(torch.as_tensor(rgb_to_latent_matrix(ridge), dtype=rgb.dtype), rgb.device)
     return torch.einsum("bdhw,dc->bchw", 2 * rgb - 1, M)

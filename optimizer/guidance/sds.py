@@ -25,6 +25,7 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
+from ..host_sync import upload
 from .latent import latents_to_rgb_linear, rgb_to_latents_linear
 from .loading import check_model_folder, load_component
 
@@ -91,8 +92,8 @@ class UNetNoisePredictor:
 
     def __init__(self, unet, alphas_cumprod: Tensor, prediction_type: str = "epsilon") -> None:
         self.unet = unet
-        self.alphas_cumprod = alphas_cumprod
         self.prediction_type = prediction_type
+        self.alphas_cumprod = alphas_cumprod.to(unet.device)  # indexed every step: kept where the UNet is
         if prediction_type not in ("epsilon", "v_prediction"):
             raise ValueError(f"unsupported prediction_type {prediction_type!r} (epsilon or v_prediction)")
 
@@ -101,7 +102,7 @@ class UNetNoisePredictor:
         dtype = self.unet.dtype
         out = self.unet(x_t.to(dtype), t, encoder_hidden_states=embeddings.to(dtype)).sample.to(x_t.dtype)
         if self.prediction_type == "v_prediction":
-            a = self.alphas_cumprod.to(x_t.device)[t].to(x_t.dtype)[:, None, None, None]
+            a = self.alphas_cumprod[t].to(x_t.dtype)[:, None, None, None]
             # v = sqrt(a) eps - sqrt(1 - a) x0  =>  eps = sqrt(a) v + sqrt(1 - a) x_t
             out = a.sqrt() * out + (1 - a).sqrt() * x_t
         return out
@@ -116,7 +117,10 @@ def sds_gradient(
     ``uncond`` / ``cond`` are ``(1, L, D)`` or ``(B, L, D)`` text embeddings.
     """
     B = latents.shape[0]
-    a = predictor.alphas_cumprod.to(latents.device)[t].to(latents.dtype)[:, None, None, None]
+    alphas = predictor.alphas_cumprod
+    if alphas.device != latents.device:
+        alphas = alphas.to(latents.device)
+    a = alphas[t].to(latents.dtype)[:, None, None, None]
     z = latents.detach()
     x_t = a.sqrt() * z + (1 - a).sqrt() * noise
     embeddings = torch.cat([uncond.expand(B, -1, -1), cond.expand(B, -1, -1)])
@@ -235,8 +239,9 @@ class StableDiffusionGuidance:
 
     def sample_timesteps(self, batch: int, progress: float = 0.0, generator: torch.Generator | None = None) -> Tensor:
         low, high = self.timestep_range(progress)
-        return torch.randint(low, high + 1, (batch,), generator=generator,
-                             device=generator.device if generator is not None else "cpu").to(self.device)
+        t = torch.randint(low, high + 1, (batch,), generator=generator,
+                          device=generator.device if generator is not None else "cpu")
+        return upload(t, self.device)
 
     # -- the loss -----------------------------------------------------------------------------
     def gradient(self, latents: Tensor, prompt: str, t: Tensor, noise: Tensor) -> Tensor:
@@ -249,8 +254,8 @@ class StableDiffusionGuidance:
         """``(surrogate loss, gradient, timesteps)`` for a batch of latents ``(B, 4, h, w)``."""
         B = latents.shape[0]
         t = self.sample_timesteps(B, progress, generator)
-        noise = torch.randn(latents.shape, generator=generator, dtype=latents.dtype,
-                            device=generator.device if generator is not None else "cpu").to(latents.device)
+        noise = upload(torch.randn(latents.shape, generator=generator, dtype=latents.dtype,
+                                   device=generator.device if generator is not None else "cpu"), latents.device)
         g = self.gradient(latents, prompt, t, noise)
         return sds_surrogate_loss(latents, g), g, t
 

@@ -13,6 +13,8 @@ Shapes use ``B`` batch, ``V`` vertices, ``J`` joints, ``K`` blend-shape componen
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import torch
 from torch import Tensor
 
@@ -65,28 +67,30 @@ def pose_feature(rotations: Tensor) -> Tensor:
     return (rotations[:, 1:] - eye).reshape(rotations.shape[0], -1)
 
 
-def rigid_transforms(rotations: Tensor, joints: Tensor, parents: Tensor) -> tuple[Tensor, Tensor]:
+def rigid_transforms(rotations: Tensor, joints: Tensor, parents: Tensor | Sequence[int]) -> tuple[Tensor, Tensor]:
     """World transforms of the kinematic chain, relative to the rest pose.
 
     Args:
         rotations: ``(B, J, 3, 3)`` local joint rotations.
         joints: ``(B, J, 3)`` rest joint positions.
-        parents: ``(J,)`` parent indices, ``parents[0] = -1``, ``parents[j] < j``.
+        parents: ``(J,)`` parent indices, ``parents[0] = -1``, ``parents[j] < j``; a host
+            sequence (the chain is walked on the host: a device tensor is read first).
 
     Returns:
         posed joints ``(B, J, 3)`` and the skinning transforms ``(B, J, 4, 4)`` that map
         rest-pose points to posed points (``A_j = G_j [I, -J_j; 0, 1]``).
     """
     B, J = joints.shape[:2]
+    parents = parents.tolist() if isinstance(parents, Tensor) else list(parents)
     local_t = joints.clone()
-    local_t[:, 1:] = joints[:, 1:] - joints[:, parents[1:]]
+    local_t[:, 1:] = joints[:, 1:] - torch.stack([joints[:, p] for p in parents[1:]], 1)
     local = torch.zeros(B, J, 4, 4, dtype=joints.dtype, device=joints.device)
     local[:, :, :3, :3] = rotations
     local[:, :, :3, 3] = local_t
     local[:, :, 3, 3] = 1.0
     chain = [local[:, 0]]
     for j in range(1, J):
-        chain.append(chain[int(parents[j])] @ local[:, j])
+        chain.append(chain[parents[j]] @ local[:, j])
     world = torch.stack(chain, dim=1)
     posed_joints = world[:, :, :3, 3]
     # subtract the transformed rest joint so A_j maps rest positions, not joint-local ones
@@ -110,7 +114,7 @@ def lbs(
     dirs: Tensor,
     posedirs: Tensor,
     J_regressor: Tensor,
-    parents: Tensor,
+    parents: Tensor | Sequence[int],
     weights: Tensor,
 ) -> tuple[Tensor, Tensor]:
     """FLAME articulation.
@@ -122,7 +126,7 @@ def lbs(
         dirs: ``(V, 3, K)`` blend shapes.
         posedirs: ``(V, 3, 9 (J - 1))`` pose correctives.
         J_regressor: ``(J, V)``.
-        parents: ``(J,)``.
+        parents: ``(J,)``, best a host sequence (see :func:`rigid_transforms`).
         weights: ``(V, J)`` skinning weights.
 
     Returns:

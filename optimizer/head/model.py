@@ -42,6 +42,8 @@ class HeadModel(nn.Module):
         buf("weights", arrays.weights)
         buf("faces", arrays.faces, torch.long)
         buf("parents", arrays.parents, torch.long)
+        #: the same on the host: walking the kinematic chain reads it, and must not wait for the GPU
+        self.parent_list = tuple(int(p) for p in arrays.parents)
         if arrays.uv_coords is not None:
             buf("uv_coords", arrays.uv_coords)
             buf("uv_faces", arrays.uv_faces, torch.long)
@@ -125,7 +127,7 @@ class HeadModel(nn.Module):
             pose = pose.reshape(B, self.num_joints, 3)
         v_template = self.v_template if rest_offsets is None else self.v_template + rest_offsets
         return lbs_math.lbs(coeffs, pose, v_template, dirs, self.posedirs, self.J_regressor,
-                            self.parents, self.weights)
+                            self.parent_list, self.weights)
 
     def vertices(
         self,

@@ -1,7 +1,7 @@
 """Differentiable rendering in pure PyTorch: cameras, rasterisation, textures, soft
 silhouettes, shading and backgrounds. Conventions are in ``camera.py`` and ``texture.py``."""
 
-from .background import checkerboard, composite, random_backgrounds
+from .background import BackgroundDraw, checkerboard, composite, draw_backgrounds, random_backgrounds, render_backgrounds
 from .camera import Camera
 from .rasterize import Fragments, rasterize
 from .renderer import Render, RenderConfig, Renderer
@@ -10,6 +10,7 @@ from .silhouette import blur_radius_for, soft_silhouette
 from .texture import downsample, interpolate, sample_texture
 
 __all__ = [
+    "BackgroundDraw",
     "Camera",
     "Fragments",
     "Render",
@@ -20,9 +21,11 @@ __all__ = [
     "checkerboard",
     "composite",
     "downsample",
+    "draw_backgrounds",
     "interpolate",
     "random_backgrounds",
     "rasterize",
+    "render_backgrounds",
     "sample_texture",
     "shade_lambert",
     "soft_silhouette",

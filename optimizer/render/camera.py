@@ -22,6 +22,8 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
+from ..host_sync import upload
+
 __all__ = ["Camera", "look_at", "perspective"]
 
 
@@ -51,7 +53,14 @@ def perspective(fov: Tensor, aspect: float, znear: float, zfar: float) -> Tensor
 
 
 def _as_batch(value, dtype, device) -> Tensor:
-    return torch.atleast_1d(torch.as_tensor(value, dtype=dtype, device=device))
+    """``(n,)`` on ``device``; numbers are filled there and host data is copied without waiting,
+    so that building cameras in the training loop never makes the host wait for the GPU."""
+    if isinstance(value, (int, float)):
+        return torch.full((1,), float(value), dtype=dtype, device=device)
+    if isinstance(value, Tensor) and device is not None and value.device.type == torch.device(device).type:
+        return torch.atleast_1d(value.to(dtype))
+    value = torch.atleast_1d(torch.as_tensor(value, dtype=dtype))
+    return upload(value, torch.device(device)) if device is not None else value
 
 
 @dataclasses.dataclass
@@ -81,10 +90,11 @@ class Camera:
         a, e, r, fov_t = (_as_batch(x, dtype, device) for x in (azimuth, elevation, radius, fov))
         B = max(len(a), len(e), len(r), len(fov_t))
         a, e, r, fov_t = (x.expand(B) for x in (a, e, r, fov_t))
-        target = torch.as_tensor(target, dtype=dtype, device=device).reshape(-1, 3).expand(B, 3)
+        target = _as_batch(target, dtype, device).reshape(-1, 3).expand(B, 3)
         a, e = torch.deg2rad(a), torch.deg2rad(e)
         eye = target + r[:, None] * torch.stack([torch.cos(e) * torch.sin(a), torch.sin(e), torch.cos(e) * torch.cos(a)], -1)
-        up = torch.tensor([0.0, 1.0, 0.0], dtype=dtype, device=device)
+        up = torch.zeros(3, dtype=dtype, device=device)
+        up[1] = 1.0
         return cls(look_at(eye, target, up), perspective(fov_t, aspect, znear, zfar), znear, zfar)
 
     @property

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from .camera import Camera
-from .rasterize import MAX_CANDIDATES, Fragments, rasterize
+from .rasterize import MAX_CANDIDATES, CandidateBudget, Fragments, rasterize
 from .shading import ShadingConfig, shade_lambert
 from .silhouette import soft_silhouette
 from .texture import downsample, interpolate, sample_texture
@@ -35,6 +35,14 @@ class RenderConfig:
     sigma: float = 1e-4
     faces_per_pixel: int = 75
     max_candidates: int = MAX_CANDIDATES
+    #: the training loop's rasterisations: "fixed" = a candidate budget sized once, so no
+    #: tensor size depends on the data and the host never waits for the GPU (about 2x the
+    #: arithmetic: right on a GPU); "exact" = sized to each render (reads counts on the host:
+    #: free on the CPU); "auto" = fixed on CUDA, exact elsewhere
+    candidate_budget: str = "auto"
+    #: a fixed budget is this many times the first render's count (the loop grows it, and
+    #: redoes the iterations since its last check, should a render ever need more)
+    budget_headroom: float = 1.5
     shading: ShadingConfig = dataclasses.field(default_factory=ShadingConfig)
 
     def __post_init__(self) -> None:
@@ -43,6 +51,10 @@ class RenderConfig:
         for name in ("render_size", "latent_size", "silhouette_size"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"render.{name} must be positive, got {getattr(self, name)}")
+        if self.candidate_budget not in ("auto", "fixed", "exact"):
+            raise ValueError(f"render.candidate_budget must be auto, fixed or exact, got {self.candidate_budget!r}")
+        if self.budget_headroom < 1.0:
+            raise ValueError(f"render.budget_headroom must be at least 1, got {self.budget_headroom}")
         if self.render_size % self.latent_size:
             raise ValueError(f"render.render_size ({self.render_size}) must be a multiple of "
                              f"render.latent_size ({self.latent_size})")
@@ -65,9 +77,10 @@ class Renderer:
         c = self.config
         return Camera.orbit(azimuth, elevation, c.radius, fov=c.fov, device=device, dtype=dtype)
 
-    def rasterize(self, vertices: Tensor, faces: Tensor, camera: Camera, size: int | None = None) -> Fragments:
+    def rasterize(self, vertices: Tensor, faces: Tensor, camera: Camera, size: int | None = None,
+                  budget: CandidateBudget | None = None) -> Fragments:
         size = size or self.config.render_size
-        return rasterize(vertices, faces, camera, size, max_candidates=self.config.max_candidates)
+        return rasterize(vertices, faces, camera, size, max_candidates=self.config.max_candidates, budget=budget)
 
     def _downsampled(self, image: Tensor, fragments: Fragments, size: int) -> Render:
         alpha = fragments.mask.to(image.dtype)[:, None]
@@ -96,9 +109,11 @@ class Renderer:
             image = shade_lambert(vertices.detach(), faces, fragments, self.config.shading)
         return self._downsampled(image, fragments, size or self.config.latent_size)
 
-    def silhouette(self, vertices: Tensor, faces: Tensor, camera: Camera, size: int | None = None) -> Tensor:
+    def silhouette(self, vertices: Tensor, faces: Tensor, camera: Camera, size: int | None = None,
+                   budget: CandidateBudget | None = None) -> Tensor:
         """Soft silhouette ``(B, 1, size, size)``, differentiable in the vertices."""
         c = self.config
         alpha = soft_silhouette(vertices, faces, camera, size or c.silhouette_size, sigma=c.sigma,
-                                faces_per_pixel=c.faces_per_pixel, max_candidates=c.max_candidates // 2)
+                                faces_per_pixel=c.faces_per_pixel, max_candidates=c.max_candidates // 2,
+                                budget=budget)
         return alpha[:, None]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 import torch.nn.functional as F
@@ -45,8 +46,10 @@ def shade_lambert(vertices: Tensor, faces: Tensor, fragments: Fragments,
     config = config or ShadingConfig()
     normals = vertex_normals(vertices, faces)
     n = F.normalize(interpolate(normals, faces, fragments), dim=-1, eps=1e-20)  # (B, H, W, 3)
-    light = F.normalize(torch.tensor(config.light_direction, dtype=n.dtype, device=n.device), dim=0)
-    lambert = (n @ light).clamp(min=0)
+    # the light as host numbers: a tensor copied to the GPU per render would make the host wait
+    lx, ly, lz = config.light_direction
+    norm = math.sqrt(lx * lx + ly * ly + lz * lz)
+    lambert = ((n[..., 0] * lx + n[..., 1] * ly + n[..., 2] * lz) / norm).clamp(min=0)
     value = config.albedo * (config.ambient + config.diffuse * lambert)
     value = value * fragments.mask.to(value.dtype)
     return value[:, None].expand(-1, 3, -1, -1)

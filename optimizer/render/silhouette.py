@@ -21,7 +21,8 @@ from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
 from .camera import Camera
-from .rasterize import MAX_CANDIDATES, face_candidates, perspective_correct, project, screen_barycentric
+from .rasterize import (MAX_CANDIDATES, CandidateBudget, budget_candidates, face_candidates, perspective_correct,
+                        project, screen_barycentric)
 
 __all__ = ["soft_silhouette", "blur_radius_for"]
 
@@ -60,20 +61,26 @@ def soft_silhouette(
     faces_per_pixel: int = 75,
     blur_radius: float | None = None,
     max_candidates: int = MAX_CANDIDATES // 2,
+    budget: CandidateBudget | None = None,
 ) -> Tensor:
     """Soft silhouettes ``(B, H, W)`` in ``[0, 1]`` of ``(B, V, 3)`` vertices.
 
-    ``blur_radius`` defaults to :func:`blur_radius_for` ``(sigma)``.
+    ``blur_radius`` defaults to :func:`blur_radius_for` ``(sigma)``. With a ``budget`` every
+    size is fixed (no host-device sync): candidates that do not count are routed to a spare
+    pixel instead of being removed.
     """
     H, W = (image_size, image_size) if isinstance(image_size, int) else image_size
     if blur_radius is None:
         blur_radius = blur_radius_for(sigma)
     screen, w = project(vertices, camera, H, W)
     B, F_ = screen.shape[0], faces.shape[0]
-    faces = faces.to(screen.device)
-    # pixel -> NDC: x = 2 (col + 0.5) / W - 1, y = 1 - 2 (row + 0.5) / H
-    scale = screen.new_tensor([2.0 / W, -2.0 / H])
-    shift = screen.new_tensor([1.0 / W - 1.0, 1.0 - 1.0 / H])
+    if faces.device != screen.device:
+        faces = faces.to(screen.device)
+    # pixel -> NDC: x = 2 (col + 0.5) / W - 1, y = 1 - 2 (row + 0.5) / H (filled on the
+    # device: a small host tensor copied there would make the host wait)
+    scale, shift = screen.new_empty(2), screen.new_empty(2)
+    scale[0], scale[1] = 2.0 / W, -2.0 / H
+    shift[0], shift[1] = 1.0 / W - 1.0, 1.0 - 1.0 / H
     ndc = screen * scale + shift
     pad_px = math.sqrt(blur_radius) * max(W, H) / 2
 
@@ -96,16 +103,25 @@ def soft_silhouette(
 
     # pass 1 (no grad): which candidates survive, and the K nearest in depth per pixel
     chunks = []
+    spare = B * H * W  # with a budget, pairs that do not count land on this extra pixel
     with torch.no_grad():
         ndc_flat = ndc.detach()[:, faces].reshape(B * F_, 3, 2)
-        for face, row, col in face_candidates(corners_px, valid, H, W, pad=pad_px, max_candidates=max_candidates):
-            dist, depth, keep = evaluate(face, row, col, ndc_flat[face], corner_w[face])
-            face, row, col, depth = face[keep], row[keep], col[keep], depth[keep]
-            chunks.append((face, row, col, depth))
+        if budget is None:
+            candidates = face_candidates(corners_px, valid, H, W, pad=pad_px, max_candidates=max_candidates)
+        else:
+            candidates = budget_candidates(corners_px, valid, H, W, budget, pad=pad_px, max_candidates=max_candidates)
+        for face, row, col, *used in candidates:
+            _, depth, keep = evaluate(face, row, col, ndc_flat[face], corner_w[face])
+            pixel = (face // F_) * (H * W) + row * W + col
+            if used:
+                keep = keep & used[0]
+                chunks.append((face, row, col, torch.where(keep, depth, torch.full_like(depth, math.inf)),
+                               torch.where(keep, pixel, torch.full_like(pixel, spare))))
+            else:
+                chunks.append((face[keep], row[keep], col[keep], depth[keep], pixel[keep]))
     if not chunks:
         return screen.new_zeros(B, H, W)
-    face, row, col, depth = (torch.cat(x) for x in zip(*chunks))
-    pixel = (face // F_) * (H * W) + row * W + col
+    face, row, col, depth, pixel = (torch.cat(x) for x in zip(*chunks))
     if faces_per_pixel > 0:
         # rank within each pixel by depth: sort by depth, then stably by pixel
         order = torch.argsort(depth, stable=True)
@@ -115,13 +131,16 @@ def soft_silhouette(
         rank = torch.empty_like(order)
         rank[order] = torch.arange(len(order), device=order.device) - first
         nearest = rank < faces_per_pixel
-        face, row, col, pixel = face[nearest], row[nearest], col[nearest], pixel[nearest]
+        if budget is None:
+            face, row, col, pixel = face[nearest], row[nearest], col[nearest], pixel[nearest]
+        else:
+            pixel = torch.where(nearest, pixel, torch.full_like(pixel, spare))
 
     # pass 2 (with grad): distances of the kept candidates, accumulated as log(1 - p). With
     # many pairs each chunk is checkpointed: backward recomputes its distances instead of
     # keeping every intermediate of millions of pairs alive (a 512 px silhouette stays within
     # ~2 GB); below CHECKPOINT_PAIRS (the training loop's 64 px case) keeping them is cheaper.
-    log_transparency = screen.new_zeros(B * H * W)
+    log_transparency = screen.new_zeros(spare + 1)
     step = max_candidates
     recompute = len(face) > CHECKPOINT_PAIRS
     for s in range(0, len(face), step):
@@ -132,7 +151,7 @@ def soft_silhouette(
         else:
             log_p = _log_transparency(ndc, faces, F_, f, r, c, scale, shift, corners_px, sigma)
         log_transparency = log_transparency.index_add(0, px, log_p)
-    return (1.0 - torch.exp(log_transparency)).reshape(B, H, W)
+    return (1.0 - torch.exp(log_transparency[:spare])).reshape(B, H, W)
 
 
 def _log_transparency(ndc: Tensor, faces: Tensor, num_faces: int, face: Tensor, row: Tensor, col: Tensor,

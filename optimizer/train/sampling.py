@@ -54,6 +54,6 @@ class ExpressionSampler:
         pose[:, 3, :2] = gaze
         pose[:, 4, :2] = gaze
         neutral = rand(batch) < 0.2
-        expr[neutral] = 0
-        pose[neutral] = 0
+        expr = torch.where(neutral[:, None], 0.0, expr)
+        pose = torch.where(neutral[:, None, None], 0.0, pose)
         return expr.to(device), pose.to(device)

@@ -4,6 +4,7 @@ import torch
 
 from optimizer.head import prepare_template
 from optimizer.render import Camera, rasterize
+from optimizer.render.rasterize import CandidateBudget
 from tests.render.raycast import ray_cast
 
 
@@ -87,3 +88,40 @@ def test_cuda_matches_cpu(standin):
     cpu = rasterize(v[None], f, cams, 256)
     gpu = rasterize(v[None].cuda(), f.cuda(), cams.to("cuda"), 256)
     assert (gpu.face_id.cpu() == cpu.face_id).float().mean() > 0.999
+
+
+def _template_views(standin, azimuths):
+    t = prepare_template(standin.arrays)
+    v = torch.as_tensor(t.enlarged_vertices, dtype=torch.float32)
+    cams = Camera.orbit(azimuths, 0.0, 0.7, fov=30.0)
+    return v[None].expand(len(azimuths), -1, -1).clone().requires_grad_(), torch.as_tensor(t.head.faces), cams
+
+
+@pytest.mark.parametrize("max_candidates", [1 << 22, 30_000])
+def test_a_fixed_candidate_budget_renders_what_exact_sizes_do(standin, max_candidates):
+    v, f, cams = _template_views(standin, [-30.0, 25.0])
+    exact = rasterize(v, f, cams, 128, max_candidates=max_candidates)
+    budget = CandidateBudget(headroom=1.5)
+    fixed = rasterize(v, f, cams, 128, max_candidates=max_candidates, budget=budget)
+    # the same fragments, bit for bit; only the order of the gradient's sums differs
+    assert torch.equal(exact.face_id, fixed.face_id) and torch.equal(exact.barycentric, fixed.barycentric)
+    assert torch.equal(exact.depth, fixed.depth)
+    g_exact, = torch.autograd.grad((exact.barycentric ** 2).sum() + exact.depth.sum(), v)
+    g_fixed, = torch.autograd.grad((fixed.barycentric ** 2).sum() + fixed.depth.sum(), v)
+    assert torch.allclose(g_exact, g_fixed, rtol=1e-5, atol=1e-6 * g_exact.abs().max())
+    needed = int(budget.needed)
+    assert needed <= budget.pairs < 1.5 * needed + budget.granule and budget.pairs % budget.granule == 0
+
+
+def test_an_overflowed_budget_says_so_and_drops_only_faces(standin):
+    v, f, cams = _template_views(standin, [0.0])
+    exact = rasterize(v, f, cams, 128)
+    budget = CandidateBudget()
+    rasterize(v, f, cams, 128, budget=budget)
+    budget.pairs = budget.granule  # far too small
+    short = rasterize(v, f, cams, 128, budget=budget)
+    assert int(budget.needed) > budget.pairs
+    assert (short.mask & ~exact.mask).sum() == 0 and (exact.mask & ~short.mask).sum() > 0
+    budget.grow(int(budget.needed))
+    assert torch.equal(rasterize(v, f, cams, 128, budget=budget).face_id, exact.face_id)
+    assert int(budget.needed) <= budget.pairs

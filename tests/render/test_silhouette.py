@@ -6,6 +6,7 @@ import trimesh
 
 from optimizer.head import prepare_template
 from optimizer.render import Camera, blur_radius_for, rasterize, soft_silhouette
+from optimizer.render.rasterize import CandidateBudget
 
 
 def test_single_triangle_matches_the_formula():
@@ -92,3 +93,19 @@ def test_faces_per_pixel_keeps_the_nearest():
     p = one[one < 0.5].max()
     assert torch.isclose(a10[one == p].max(), 1 - (1 - p) ** 10, rtol=1e-2)
     assert a75[one == p].max() > a10[one == p].max()
+
+
+def test_a_fixed_candidate_budget_gives_the_same_soft_silhouette(standin):
+    t = prepare_template(standin.arrays)
+    v = torch.as_tensor(t.enlarged_vertices, dtype=torch.float32)[None].expand(2, -1, -1).clone().requires_grad_()
+    f = torch.as_tensor(t.head.faces)
+    cams = Camera.orbit([-20.0, 10.0], 0.0, 0.7, fov=30.0)
+    weights = torch.rand(2, 48, 48, generator=torch.Generator().manual_seed(0))
+    exact = soft_silhouette(v, f, cams, 48, max_candidates=40_000)
+    budget = CandidateBudget()
+    fixed = soft_silhouette(v, f, cams, 48, max_candidates=40_000, budget=budget)
+    assert torch.equal(exact, fixed)
+    g_exact, = torch.autograd.grad((exact * weights).sum(), v)
+    g_fixed, = torch.autograd.grad((fixed * weights).sum(), v)
+    assert torch.isfinite(g_fixed).all()
+    assert torch.allclose(g_exact, g_fixed, rtol=1e-5, atol=1e-6 * g_exact.abs().max())
