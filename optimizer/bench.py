@@ -4,14 +4,18 @@
 preset on the stand-in head, with the tiny offline models or SD 1.5-sized random-weight
 models (``--size sd15``: Stable Diffusion 1.5's UNet, VAE and text tower, SAM ViT-B; the
 real models' speed and memory without a download), per stage (``optimizer/timing.py``
-synchronises at stage boundaries while profiling): sample, render_features (hard render +
+synchronises at stage boundaries while profiling): draw (the host's random draws), upload
+(cameras, expressions and backgrounds on the device), render_features (hard render +
 downsample), render_shading, shading_encode, sds_guidance (the classifier-free-guidance
 UNet pass with the SDS arithmetic), backward, soft_silhouette, geometry_losses,
 optimizer_step, and the mask refresh (61 decoded views segmented) amortised over the
 iterations between refreshes. It reports texture-only and dual (texture + geometry)
 iterations, iterations/s measured without profiling (no synchronisation inside the loop),
 ``overhead_share`` = share of the profiled iteration spent outside the UNet pass, the preset's whole
-schedule projected from these, and peak memory.
+schedule projected from these, and peak memory. One more iteration of each kind runs under
+the host-sync audit (``optimizer/host_sync.py``: every call that would make the host wait
+for a GPU, with its source line; on CUDA also the count ``set_sync_debug_mode`` reports) and
+torch's FLOP counter, per stage: device-independent figures, measurable on a CPU.
 
 The renderer and guidance stages alone (``--stages render,guidance``):
 
@@ -179,11 +183,39 @@ def _stage_ms(timer, steps: int) -> dict[str, float]:
     return {name: 1e3 * sum(times) / steps for name, times in timer.seconds.items()}
 
 
+def _cuda_syncs(step: Callable[[], None]) -> int:
+    """Synchronisations CUDA itself reports during ``step`` (``set_sync_debug_mode``)."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            step()
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    return sum(1 for w in caught if "synchroniz" in str(w.message))
+
+
+def _audit(trainer) -> dict:
+    """One iteration under the host-sync audit and the FLOP counter (``optimizer/timing.py``)."""
+    with trainer.timer.audit() as audit:
+        trainer.step()
+    out = {"host_syncs": audit.count(), "host_syncs_by_stage": audit.by_stage(),
+           "host_sync_sites": [f"{stage} {kind} {where} x{n}" for stage, kind, where, n in audit.where()[:12]],
+           "gflop_by_stage": {k: round(v, 3) for k, v in trainer.timer.gflop.items() if v > 0}}
+    if trainer.device.type == "cuda":
+        out["cuda_syncs_reported"] = _cuda_syncs(trainer.step)
+    return out
+
+
 def _iteration_figures(trainer, start: int, repeats: int) -> dict:
-    """Profiled per-stage ms and unprofiled ms per iteration, starting at iteration ``start``."""
+    """Profiled per-stage ms and unprofiled ms per iteration, starting at iteration ``start``,
+    and one audited iteration's sync points and FLOPs."""
     device = trainer.device
     trainer.iteration = start
     trainer.step()  # warm-up (allocations, lazy loading)
+    audit = _audit(trainer)
     trainer.timer.reset()
     trainer.timer.enabled = True
     for _ in range(repeats):
@@ -199,7 +231,7 @@ def _iteration_figures(trainer, start: int, repeats: int) -> dict:
     unet, profiled = stages.get("sds_guidance", 0.0), sum(stages.values())
     # from the profiled stages (one measurement): the unprofiled loop overlaps host and GPU work
     return {"stages_ms": stages, "profiled_ms": profiled, "iteration_ms": iteration_ms,
-            "iterations_per_s": 1e3 / iteration_ms, "overhead_share": 1 - unet / profiled}
+            "iterations_per_s": 1e3 / iteration_ms, "overhead_share": 1 - unet / profiled, **audit}
 
 
 def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "paper", repeats: int = 5,
@@ -262,6 +294,7 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
             "preset": preset,
             "overrides": list(overrides or []),
             "shading_encoder": config.run.shading_encoder,
+            "rasteriser_sizes": "fixed budget" if trainer.budgets is not None else "exact",
             "mask_views": config.run.mask_views,
             "texture_iteration": texture,
             "dual_iteration": dual_figures,
@@ -275,17 +308,24 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
 
 def _print_iteration(r: dict) -> None:
     print(f"training loop, preset {r['preset']}{' with ' + ' '.join(r['overrides']) if r['overrides'] else ''} "
-          f"({r['models']}; UNet {r['unet_dtype']}, shading encoder {r['shading_encoder']}) on {r['device']}")
+          f"({r['models']}; UNet {r['unet_dtype']}, shading encoder {r['shading_encoder']}, "
+          f"rasteriser sizes {r['rasteriser_sizes']}) on {r['device']}")
     for kind in ("texture_iteration", "dual_iteration"):
         it = r[kind]
         if it is None:
             continue
         print(f"  {kind.replace('_', ' ')}: {it['iteration_ms']:.1f} ms ({it['iterations_per_s']:.2f} it/s), "
               f"overhead_share {it['overhead_share']:.2f}")
+        gflop = it["gflop_by_stage"]
         for stage, ms in sorted(it["stages_ms"].items(), key=lambda kv: -kv[1]):
-            print(f"    {stage:<22} {ms:9.1f} ms")
+            work = f"{gflop[stage]:10.3g} GFLOP" if stage in gflop else ""
+            print(f"    {stage:<22} {ms:9.1f} ms{work}")
         if "mask_refresh_amortised_ms" in it:
             print(f"    {'mask refresh, amortised':<22} {it['mask_refresh_amortised_ms']:9.1f} ms")
+        cuda = f", {it['cuda_syncs_reported']} reported by CUDA" if "cuda_syncs_reported" in it else ""
+        print(f"    host-device sync points per iteration: {it['host_syncs']}{cuda}")
+        for site in it["host_sync_sites"]:
+            print(f"      {site}")
     s = r["schedule"]
     print(f"  mask refresh ({r['mask_views']} views): {r['mask_refresh_s']:.2f} s")
     print(f"  whole schedule ({s['iterations']} iterations: {s['texture_only']} texture-only, {s['dual']} dual, "

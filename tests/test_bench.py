@@ -8,13 +8,18 @@ def test_bench_times_the_training_loop_of_a_preset(capsys):
     report = json.loads(capsys.readouterr().out)["iteration"]
     assert report["preset"] == "smoke" and "CPU" in report["device"]
     dual = report["dual_iteration"]
-    expected = {"sample", "render_features", "shading_encode", "sds_guidance", "backward", "soft_silhouette",
+    expected = {"draw", "upload", "render_features", "shading_encode", "sds_guidance", "backward", "soft_silhouette",
                 "geometry_losses", "optimizer_step"}
     assert expected <= set(dual["stages_ms"])
     assert all(ms > 0 for ms in dual["stages_ms"].values())
     assert 0 < dual["overhead_share"] < 1 and dual["iterations_per_s"] > 0
     # the profiled stages account for the iteration (profiling adds synchronisation, not work)
     assert 0.5 < dual["profiled_ms"] / dual["iteration_ms"] < 2.0
+    # the audited iteration: FLOPs where the models and the renderer's matrix products run;
+    # the CPU's exact rasteriser sizes are read on the host (the fixed budget removes them)
+    assert dual["gflop_by_stage"]["sds_guidance"] > 0 and dual["gflop_by_stage"]["backward"] > 0
+    assert report["rasteriser_sizes"] == "exact" and dual["host_syncs"] > 0
+    assert all(site.split()[0] in {"render_features", "soft_silhouette"} for site in dual["host_sync_sites"])
     s = report["schedule"]
     assert s["texture_only"] + s["dual"] == s["iterations"] and s["mask_refreshes"] >= 1
     assert report["mask_refresh_s"] > 0 and dual["mask_refresh_amortised_ms"] > 0 and report["projected_run_s"] > 0
@@ -23,3 +28,12 @@ def test_bench_times_the_training_loop_of_a_preset(capsys):
 def test_bench_rejects_an_unknown_stage(capsys):
     assert main(["bench", "--stages", "render,warp"]) == 2
     assert "unknown bench stage(s) warp" in capsys.readouterr().err
+
+
+def test_bench_with_fixed_rasteriser_sizes_finds_no_sync_points(capsys):
+    assert main(["bench", "--device", "cpu", "--preset", "smoke", "--repeats", "1", "--json",
+                 "--set", 'render.candidate_budget="fixed"']) == 0
+    report = json.loads(capsys.readouterr().out)["iteration"]
+    assert report["rasteriser_sizes"] == "fixed budget"
+    for kind in ("texture_iteration", "dual_iteration"):
+        assert report[kind]["host_syncs"] == 0, report[kind]["host_sync_sites"]

@@ -40,17 +40,31 @@ from ..timing import StageTimer
 from ..avatar import Avatar
 from ..guidance.latent import rgb_to_latents_linear
 from ..head import load_head_model, prepare_template
-from ..render import Renderer, composite, downsample, random_backgrounds
+from ..host_sync import upload
+from ..render import BackgroundDraw, Renderer, composite, downsample, draw_backgrounds, render_backgrounds
+from ..render.rasterize import CandidateBudget
 from .config import TrainConfig
 from .losses import laplacian_loss, laplacian_matrix, offset_loss, prior_loss, segmentation_loss
 from .sampling import ExpressionSampler, load_sequence
 from .schedule import Schedule
 
-__all__ = ["RenderContext", "Trainer", "RunInterrupted", "resolve_device"]
+__all__ = ["IterationDraw", "RenderContext", "Trainer", "RunInterrupted", "resolve_device"]
 
 
 class RunInterrupted(Exception):
     """SIGINT/SIGTERM: the run stopped after checkpointing; ``--resume`` continues it."""
+
+
+@dataclasses.dataclass
+class IterationDraw:
+    """An iteration's random choices, drawn on the host from the run's generator."""
+
+    azimuth: Tensor  # (B,) degrees
+    expression: Tensor  # (B, E)
+    pose: Tensor  # (B, 5, 3)
+    background: BackgroundDraw
+    alpha: float  # the shading-cue blend weight
+    mask_view: int | None  # the reference view of a dual iteration
 
 
 @dataclasses.dataclass
@@ -108,8 +122,8 @@ class Trainer:
         self.laplacian = laplacian_matrix(self.template.head.faces, self.avatar.head.num_vertices, self.device)
         with torch.no_grad():
             self.base_laplacian = torch.sparse.mm(self.laplacian, self.avatar.head.v_template)
-        self.texture_optim = torch.optim.Adam(self.avatar.texture_parameters(), lr=config.optim.texture_lr)
-        self.geometry_optim = torch.optim.Adam(self.avatar.geometry_parameters(), lr=config.optim.geometry_lr)
+        self.texture_optim = _adam(self.avatar.texture_parameters(), config.optim.texture_lr)
+        self.geometry_optim = _adam(self.avatar.geometry_parameters(), config.optim.geometry_lr)
 
         # -- run state (all of it is checkpointed) ------------------------------------------
         self.generator = torch.Generator().manual_seed(config.run.seed)
@@ -124,6 +138,11 @@ class Trainer:
         self._nonfinite: Tensor | None = None  # device flag: a non-finite value since the last check
         self.latest_preview: str | None = None
         self.timer = StageTimer(self.device)
+        # fixed rasteriser sizes (no host-device sync) where a sync costs something: see RenderConfig
+        h = config.render.budget_headroom
+        fixed = config.render.candidate_budget == "fixed" or (
+            config.render.candidate_budget == "auto" and self.device.type == "cuda")
+        self.budgets = {"render": CandidateBudget(h), "silhouette": CandidateBudget(h)} if fixed else None
         self._masks_on_device: tuple[Tensor, Tensor] | None = None
 
     # -- lazily built models --------------------------------------------------------------------
@@ -154,6 +173,22 @@ class Trainer:
         return rgb_to_latents_linear(downsample(rgb_full, self.config.render.latent_size))
 
     # -- one iteration ----------------------------------------------------------------------------
+    def draw(self, iteration: int, geometry: bool) -> IterationDraw:
+        """The iteration's random choices from the run's generator, on the host (timesteps and
+        noise are drawn by the guidance)."""
+        c, B = self.config.run, self.config.run.views_per_iteration
+        lo, hi = c.azimuth_range
+        azimuth = lo + (hi - lo) * self._uniform(B)
+        expression, pose = self.sampler.sample(B, self.generator)
+        background = draw_backgrounds(B, self.generator)
+        alpha = self.schedule.alpha(iteration, self._uniform(1).item())
+        mask_view = int(torch.randint(len(self.mask_azimuths), (1,), generator=self.generator)) if geometry else None
+        return IterationDraw(azimuth, expression, pose, background, alpha, mask_view)
+
+    def _budget(self, name: str) -> CandidateBudget | None:
+        """The fixed candidate budget of one of the loop's rasterisations (None: exact sizes)."""
+        return self.budgets.get(name) if self.budgets is not None else None
+
     def step(self) -> dict[str, Tensor | float]:
         """One iteration. Losses come back as device tensors: nothing here waits for the GPU
         (``run`` reads them, and checks them for NaN, every ``run.log_every`` iterations)."""
@@ -164,20 +199,21 @@ class Trainer:
         head = av.head
         progress = i / max(c.schedule.iterations - 1, 1)
 
-        # 1. camera, expression/pose, background, alpha
-        with timer("sample"):
-            lo, hi = c.run.azimuth_range
-            azimuth = (lo + (hi - lo) * self._uniform(B)).tolist()
-            camera = self.renderer.camera(azimuth, c.run.elevation, device=self.device)
-            expression, pose = self.sampler.sample(B, self.generator, self.device)
-            background = random_backgrounds(B, R, R, self.generator, device=self.device)
-            alpha = self.schedule.alpha(i, float(self._uniform(1)))
+        # 1. every random choice of the iteration, on the host; then on the device without waiting
+        geometry_step = self.schedule.geometry_step(i)
+        with timer("draw"):
+            draw = self.draw(i, geometry_step is not None)
+        with timer("upload"):
+            camera = self.renderer.camera(upload(draw.azimuth, self.device), c.run.elevation, device=self.device)
+            expression, pose = upload(draw.expression, self.device), upload(draw.pose, self.device)
+            background = render_backgrounds(draw.background.to(self.device), R, R)
+            alpha = draw.alpha
 
         # 2. renders, composited in latent space, blended with the shading cue
         with timer("render_features"):
             with torch.no_grad():
                 vertices = av.vertices(expression, pose)
-                fragments = self.renderer.rasterize(vertices, head.faces, camera)
+                fragments = self.renderer.rasterize(vertices, head.faces, camera, budget=self._budget("render"))
             features = self.renderer.features(vertices, head.faces, head.uv_coords, head.uv_faces, av.texture,
                                               camera, fragments=fragments)
         with torch.no_grad():
@@ -209,16 +245,15 @@ class Trainer:
         total = losses["sds"]
 
         # 4. geometry: segmentation and regularisers into beta, theta, C only
-        geometry_step = self.schedule.geometry_step(i)
         if geometry_step is not None:
             if self.schedule.refresh_masks(i) or self.reference_masks is None:
                 with timer("mask_refresh"):
                     self.refresh_masks()
             with timer("soft_silhouette"):
-                k = int(torch.randint(len(self.mask_azimuths), (1,), generator=self.generator))
+                k = draw.mask_view
                 ref_camera = self.renderer.camera(self.mask_azimuths[k], 0.0, device=self.device)
                 rest = av.vertices()
-                silhouette = self.renderer.silhouette(rest, head.faces, ref_camera)
+                silhouette = self.renderer.silhouette(rest, head.faces, ref_camera, budget=self._budget("silhouette"))
             with timer("geometry_losses"):
                 l_seg = segmentation_loss(self._device_masks()[k:k + 1], silhouette)
                 v0 = rest[0]
@@ -252,22 +287,31 @@ class Trainer:
         return self._masks_on_device[1]
 
     def check_finite(self, losses: dict[str, Tensor | float]) -> tuple[dict[str, float], bool]:
-        """Read the losses (one sync) and the non-finite flag since the last check: roll back to
-        the last good state if it is set, else make this state the good one. Returns the
+        """Read the losses (one sync), the non-finite flag and the rasteriser budgets' needs since
+        the last check: roll back to the last good state if a value went non-finite or a render
+        overflowed its budget (then grown), else make this state the good one. Returns the
         values and whether they were good (False: rolled back)."""
         keys = list(losses)
         flag = self._nonfinite if self._nonfinite is not None else torch.zeros((), dtype=torch.bool, device=self.device)
+        budgets = [(name, b) for name, b in (self.budgets or {}).items() if b.needed is not None]
         read = torch.stack([torch.as_tensor(losses[k], dtype=torch.float64, device=self.device) for k in keys]
-                           + [flag.double()]).tolist()  # the one host-device sync
-        values = dict(zip(keys, read[:-1]))
+                           + [flag.double()] + [b.needed.double() for _, b in budgets]).tolist()  # the one sync
+        values = dict(zip(keys, read[:len(keys)]))
         values["iteration"] = int(values["iteration"])
-        bad = read[-1] > 0
+        bad = read[len(keys)] > 0
         self._nonfinite = None
-        good = not bad and all(math.isfinite(v) for v in values.values())
+        overflowed = [(name, b, int(n)) for (name, b), n in zip(budgets, read[len(keys) + 1:]) if n > b.pairs]
+        for name, budget, needed in overflowed:
+            old = budget.pairs
+            budget.grow(needed)
+            self.notes.append(f"iteration {values['iteration']}: the {name} rasterisation needed {needed} candidate "
+                              f"pairs, more than its budget of {old}; grew it to {budget.pairs} and rolled back "
+                              "the iterations since the last check")
+        good = not bad and not overflowed and all(math.isfinite(v) for v in values.values())
         if good:
             self._good = self._snapshot()
         else:
-            self._rollback(values["iteration"], values)
+            self._rollback(values["iteration"], values, non_finite=bad or not overflowed)
         return values, good
 
     # -- non-finite guard -------------------------------------------------------------------------
@@ -281,19 +325,23 @@ class Trainer:
             "reference_masks": self.reference_masks,
         }
 
-    def _rollback(self, i: int, losses: dict[str, float]) -> None:
-        self.rollbacks += 1
-        if self.rollbacks > self.config.optim.max_nan_rollbacks:
-            raise FloatingPointError(f"non-finite values at iteration {i} after {self.rollbacks - 1} rollbacks; "
-                                     f"losses {losses}")
+    def _rollback(self, i: int, losses: dict[str, float], non_finite: bool = True) -> None:
+        """Back to the last checked state; after non-finite values also with lower learning
+        rates (an overflowed rasteriser budget is not the optimisation's fault: rates stay)."""
+        if non_finite:
+            self.rollbacks += 1
+            if self.rollbacks > self.config.optim.max_nan_rollbacks:
+                raise FloatingPointError(f"non-finite values at iteration {i} after {self.rollbacks - 1} rollbacks; "
+                                         f"losses {losses}")
         self.avatar.load_state_dict(self._good["avatar"])
         self.texture_optim.load_state_dict(self._good["texture_optim"])
         self.geometry_optim.load_state_dict(self._good["geometry_optim"])
         self.reference_masks = self._good["reference_masks"]
-        self.lr_scale *= self.config.optim.nan_lr_factor
-        self._apply_lr()
-        self.notes.append(f"iteration {i}: non-finite loss or gradient, rolled back to the last good state "
-                          f"and lowered the learning rates to x{self.lr_scale:g}")
+        if non_finite:
+            self.lr_scale *= self.config.optim.nan_lr_factor
+            self._apply_lr()
+            self.notes.append(f"iteration {i}: non-finite loss or gradient, rolled back to the last good state "
+                              f"and lowered the learning rates to x{self.lr_scale:g}")
         self.progress({"event": "rollback", "iteration": i, "lr_scale": self.lr_scale})
 
     def _apply_lr(self) -> None:
@@ -509,6 +557,12 @@ class Trainer:
         }
         previews = {"final": self.preview_grid(), "losses": loss_plot(self.history)}
         return write_bundle(self.out, meta, rig, texture_rgb, latent, previews)
+
+
+def _adam(parameters, lr: float) -> torch.optim.Adam:
+    """Adam as one fused kernel per step: its step counts stay on the device (the default
+    implementation reads them on the host every step)."""
+    return torch.optim.Adam(parameters, lr=lr, fused=True)
 
 
 def _accepts_context(guidance) -> bool:

@@ -161,3 +161,23 @@ def test_a_nan_between_checks_is_caught_at_the_next_check_and_rolled_back(tmp_pa
     assert all(torch.isfinite(p).all() for p in trainer.avatar.parameters())
     assert all(math.isfinite(v) for h in trainer.history for v in h.values())
     assert np.isfinite(read_bundle(tmp_path / "nan4").texture_latent).all()
+
+
+def test_an_overflowed_rasteriser_budget_is_grown_and_its_iterations_redone(tmp_path, tiny_guidance):
+    trainer = Trainer(smoke_config(tmp_path, **{"render.candidate_budget": "fixed"}), tmp_path / "grow",
+                      guidance=tiny_guidance)
+    _, good = trainer.check_finite(trainer.step())
+    assert good and trainer.budgets["render"].pairs is not None
+    checked = {k: v.clone() for k, v in trainer.avatar.state_dict().items()}
+    render = trainer.budgets["render"]
+    render.pairs = 1000  # far fewer pairs than a 128 px render needs
+    trainer.step()
+    _, good = trainer.check_finite(trainer.step())
+    assert not good and render.pairs > 1000
+    for name, value in trainer.avatar.state_dict().items():  # the short renders' updates are gone
+        assert torch.equal(value, checked[name]), name
+    assert trainer.rollbacks == 0 and trainer.lr_scale == 1.0  # not a numerical failure
+    assert sum("grew it to" in n for n in trainer.notes) == 1
+    trainer.run()
+    assert sum("grew it to" in n for n in trainer.notes) == 1  # grown once, enough for the rest
+    assert read_bundle(tmp_path / "grow").meta["counts"]["iterations"] == 24

@@ -1,0 +1,45 @@
+import torch
+
+from optimizer.host_sync import HostSyncAudit, upload
+
+
+def _kinds(audit):
+    return sorted((kind, n) for _, kind, _, n in audit.where())
+
+
+def test_the_audit_names_each_kind_of_sync_and_its_source_line():
+    x = torch.arange(6.0)
+    with HostSyncAudit("cpu") as audit:
+        float(x[0])                                # read
+        x.tolist()                                 # read
+        torch.nonzero(x > 2)                       # shape
+        x[x > 2]                                   # shape: boolean mask
+        torch.repeat_interleave(x, torch.tensor([1, 2, 0, 1, 1, 1]))  # shape (the counts live on the host here)
+        torch.tensor([1.0, 2.0], device="cpu")     # upload: host data to the compute device
+        x.to("cpu")                                # upload, blocking
+    assert _kinds(audit) == [("read", 1), ("read", 1), ("shape", 1), ("shape", 1), ("shape", 1), ("upload", 1),
+                             ("upload", 1)]
+    assert all(where.startswith("test_host_sync.py:") for _, _, where, _ in audit.where())
+
+
+def test_what_does_not_make_the_host_wait_is_not_counted():
+    x = torch.arange(6.0)
+    with HostSyncAudit("cpu") as audit:
+        upload(torch.ones(3), torch.device("cpu"))   # non-blocking
+        torch.tensor([1.0, 2.0])                     # host data staying on the host
+        torch.full((3,), 2.0, device="cpu")          # filled on the device
+        x[1:3] * 2                                   # integer indexing, arithmetic
+        torch.where(x > 2, x, 0.0)                   # fixed size
+        torch.repeat_interleave(x, torch.ones(6, dtype=torch.long), output_size=6)
+        x.to(torch.float64)                          # a dtype change only
+    assert audit.count() == 0, audit.where()
+
+
+def test_the_audit_attributes_calls_to_the_stage_being_run():
+    audit = HostSyncAudit("cpu")
+    with audit:
+        audit.stage = "render"
+        torch.nonzero(torch.ones(3))
+        audit.stage, audit.enabled = "draw", False
+        float(torch.ones(1))
+    assert audit.by_stage() == {"render": {"shape": 1}}
