@@ -234,25 +234,31 @@ def _iteration_figures(trainer, start: int, repeats: int) -> dict:
             "iterations_per_s": 1e3 / iteration_ms, "overhead_share": 1 - unet / profiled, **audit}
 
 
-def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "paper", repeats: int = 5,
-                    overrides: list[str] | None = None) -> dict:
-    """The training loop of ``preset`` (with ``section.key=value`` ``overrides``): per-stage
-    times of texture-only and dual iterations, the mask refresh, and the whole schedule
-    projected from them."""
+def write_models(folder: Path, size: str = "tiny") -> tuple[Path, Path]:
+    """The Stable Diffusion and SAM folders the benchmark loads: tiny, or SD 1.5 / ViT-B sized."""
     from .guidance.offline_models import (write_random_sam, write_random_stable_diffusion, write_tiny_sam,
                                           write_tiny_stable_diffusion)
+
+    if size == "tiny":
+        return write_tiny_stable_diffusion(folder / "sd"), write_tiny_sam(folder / "sam")
+    return write_random_stable_diffusion(folder / "sd"), write_random_sam(folder / "sam")
+
+
+def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "paper", repeats: int = 5,
+                    overrides: list[str] | None = None, models: tuple[Path, Path] | None = None) -> dict:
+    """The training loop of ``preset`` (with ``section.key=value`` ``overrides``): per-stage
+    times of texture-only and dual iterations, the mask refresh, and the whole schedule
+    projected from them. ``models``: already written folders (:func:`write_models`)."""
     from .head.standin import write_standin_head
     from .train.config import build_config
+    from .render import draw_backgrounds
     from .train.loop import Trainer
     from .train.schedule import Schedule
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         start = time.perf_counter()
-        if size == "tiny":
-            sd, sam = write_tiny_stable_diffusion(tmp / "sd"), write_tiny_sam(tmp / "sam")
-        else:
-            sd, sam = write_random_stable_diffusion(tmp / "sd"), write_random_sam(tmp / "sam")
+        sd, sam = models or write_models(tmp, size)
         write_s = time.perf_counter() - start
         config = build_config("a zombie", preset, overrides=[
             f"inputs.flame={json.dumps(str(write_standin_head(tmp / 'head.pkl')))}",
@@ -276,6 +282,15 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
         trainer.refresh_masks()
         _sync(device)
         refresh_s = time.perf_counter() - begin
+        if trainer._pools_backgrounds:  # encoded once per run: timed apart, like the refresh
+            _sync(device)
+            begin = time.perf_counter()
+            trainer.pool_draw = draw_backgrounds(config.run.background_pool, trainer.generator)
+            trainer.background_pool()
+            _sync(device)
+            pool_s = time.perf_counter() - begin
+        else:
+            pool_s = 0.0
         # a texture-only iteration past the alpha ramp (shading cue on), and a dual one
         texture_only = [i for i in iterations if schedule.geometry_step(i) is None]
         texture_start = next((i for i in texture_only if i >= c.alpha_ramp), texture_only[0] if texture_only else 0)
@@ -283,7 +298,8 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
         dual_figures = _iteration_figures(trainer, dual[0] + 1, repeats) if dual else None
         n_texture = c.iterations - len(dual)
         total_s = (n_texture * (texture["iteration_ms"] if texture else 0)
-                   + len(dual) * (dual_figures["iteration_ms"] if dual_figures else 0)) / 1e3 + refreshes * refresh_s
+                   + len(dual) * (dual_figures["iteration_ms"] if dual_figures else 0)) / 1e3 + refreshes * refresh_s \
+            + pool_s
         between = len(dual) / max(refreshes, 1)
         if dual_figures:
             dual_figures["mask_refresh_amortised_ms"] = 1e3 * refresh_s / between
@@ -299,11 +315,62 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
             "texture_iteration": texture,
             "dual_iteration": dual_figures,
             "mask_refresh_s": refresh_s,
+            "background_pool_s": pool_s,
             "schedule": {"iterations": c.iterations, "texture_only": n_texture, "dual": len(dual), "mask_refreshes": refreshes},
             "projected_run_s": total_s,
             "model_write_s": write_s,
             "peak_memory_mb": _peak_memory_mb(device),
         }
+
+
+#: issue 8's targets for one H100 and the SD 1.5 architecture: (figure, limit, what)
+TARGETS = (
+    ("overhead_share", 0.25, "share of a paper iteration outside the UNet pass (texture-only, dual)"),
+    ("paper_run_min", 6.0, "the paper preset's 20,000 iterations, projected, minutes"),
+    ("peak_memory_gb", 6.0, "peak GPU memory, GB"),
+    ("mask_refresh_s", 5.0, "one 61-view mask refresh, seconds"),
+)
+
+
+def bench_targets(device: torch.device, size: str = "sd15", repeats: int = 5,
+                  overrides: list[str] | None = None) -> dict:
+    """The GPU check as one run: the ``paper`` and ``fast`` presets on the same written models,
+    and on CUDA the paper preset with the UNet compiled to CUDA graphs, against
+    :data:`TARGETS` (``overrides`` apply to every run)."""
+    common = list(overrides or [])
+    runs = {"paper": common, "fast": common}
+    if device.type == "cuda":
+        runs["paper, UNet compiled (CUDA graphs)"] = [*common, 'guidance.compile="reduce-overhead"']
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        models = write_models(Path(tmp), size)
+        write_s = time.perf_counter() - start
+        results = {}
+        for name, overrides in runs.items():
+            if device.type == "cuda":
+                torch.cuda.empty_cache()
+            results[name] = bench_iteration(device, size, name.split(",")[0], repeats, overrides, models)
+    paper = results["paper"]
+    figures = {
+        "overhead_share": max(paper[k]["overhead_share"] for k in ("texture_iteration", "dual_iteration")),
+        "paper_run_min": paper["projected_run_s"] / 60,
+        "peak_memory_gb": max(r["peak_memory_mb"] for r in results.values()) / 1024,
+        "mask_refresh_s": paper["mask_refresh_s"],
+    }
+    targets = [{"figure": k, "value": figures[k], "limit": limit, "met": figures[k] <= limit, "what": what}
+               for k, limit, what in TARGETS]
+    return {"device": device_description(device), "model_write_s": write_s, "targets": targets, "runs": results}
+
+
+def _print_targets(r: dict) -> None:
+    print(f"targets on {r['device']}:")
+    for t in r["targets"]:
+        print(f"  {'met ' if t['met'] else 'MISS'} {t['figure']:<16} {t['value']:8.2f} (limit {t['limit']:g}): {t['what']}")
+    for name, run in r["runs"].items():
+        tex, dual = run["texture_iteration"], run["dual_iteration"]
+        print(f"  {name}: texture {tex['iteration_ms']:.1f} ms, dual {dual['iteration_ms']:.1f} ms, "
+              f"refresh {run['mask_refresh_s']:.2f} s, run {run['projected_run_s'] / 60:.1f} min projected, "
+              f"peak {run['peak_memory_mb']:.0f} MB, sync points {tex['host_syncs']}/{dual['host_syncs']}")
 
 
 def _print_iteration(r: dict) -> None:
@@ -338,10 +405,13 @@ def main(device: str = "auto", as_json: bool = False, repeats: int = 5, size: st
     from .train.loop import resolve_device
 
     dev = resolve_device(device)
-    unknown = set(stages) - {"iteration", "render", "guidance"}
+    unknown = set(stages) - {"iteration", "render", "guidance", "targets"}
     if unknown:
-        raise ValueError(f"unknown bench stage(s) {', '.join(sorted(unknown))}: choose iteration, render, guidance")
+        raise ValueError(f"unknown bench stage(s) {', '.join(sorted(unknown))}: choose iteration, render, guidance, "
+                         "targets")
     report = {}
+    if "targets" in stages:
+        report["targets"] = bench_targets(dev, size, repeats, overrides)
     if "iteration" in stages:
         report["iteration"] = bench_iteration(dev, size, preset, repeats, overrides)
     if "render" in stages:
@@ -351,6 +421,8 @@ def main(device: str = "auto", as_json: bool = False, repeats: int = 5, size: st
     if as_json:
         print(json.dumps(report, indent=2))
         return 0
+    if "targets" in report:
+        _print_targets(report["targets"])
     if "iteration" in report:
         _print_iteration(report["iteration"])
     if "render" in report:

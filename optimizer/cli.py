@@ -318,7 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", choices=("tiny", "sd15"), default="tiny",
                    help="the guidance model: the tiny offline one, or SD 1.5's architecture with random weights")
     p.add_argument("--stages", default="iteration",
-                   help="comma-separated: iteration (the training loop), render, guidance")
+                   help="comma-separated: iteration (the training loop), render, guidance, targets (the GPU check: "
+                        "paper and fast presets, and the compiled UNet on CUDA, against issue 8's targets)")
     p.add_argument("--preset", default="paper", choices=("paper", "fast", "smoke"), help="iteration: the preset to time")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="iteration: override one setting of the preset (JSON value), e.g. guidance.compile=\"reduce-overhead\"")

@@ -37,3 +37,18 @@ def test_bench_with_fixed_rasteriser_sizes_finds_no_sync_points(capsys):
     assert report["rasteriser_sizes"] == "fixed budget"
     for kind in ("texture_iteration", "dual_iteration"):
         assert report[kind]["host_syncs"] == 0, report[kind]["host_sync_sites"]
+
+
+def test_bench_targets_reports_each_target_with_its_figure(capsys):
+    assert main(["bench", "--stages", "targets", "--size", "tiny", "--device", "cpu", "--repeats", "1", "--json",
+                 "--set", "run.mask_views=3", "--set", "run.background_pool=4"]) == 0
+    report = json.loads(capsys.readouterr().out)["targets"]
+    assert set(report["runs"]) == {"paper", "fast"}  # the CUDA-graph run needs CUDA
+    figures = {t["figure"]: t for t in report["targets"]}
+    assert set(figures) == {"overhead_share", "paper_run_min", "peak_memory_gb", "mask_refresh_s"}
+    paper = report["runs"]["paper"]
+    assert figures["paper_run_min"]["value"] == paper["projected_run_s"] / 60
+    assert figures["mask_refresh_s"]["value"] == paper["mask_refresh_s"]
+    assert all(t["met"] == (t["value"] <= t["limit"]) for t in report["targets"])
+    # the paper preset pools its encoded backgrounds (timed once); fast uses the linear map
+    assert paper["background_pool_s"] > 0 and report["runs"]["fast"]["background_pool_s"] == 0

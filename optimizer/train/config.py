@@ -73,6 +73,11 @@ class RunConfig:
     decode_batch: int = 8
     #: bring the shading image into latent space with "vae" (the encoder) or "linear"
     shading_encoder: str = "vae"
+    #: with the VAE shading encoder: this many backgrounds drawn and encoded once, one of them
+    #: composited each iteration, so an iteration encodes only its shading image (the
+    #: encoder's 512 px pass costs about 0.7 of the UNet pass's FLOPs); 0 = a fresh background
+    #: encoded every iteration
+    background_pool: int = 256
     checkpoint_every: int = 500
     preview_every: int = 1000
     log_every: int = 10
@@ -81,6 +86,8 @@ class RunConfig:
     bake_elevations: tuple[float, ...] = (-20.0, 0.0, 25.0)
 
     def __post_init__(self) -> None:
+        if self.background_pool < 0:
+            raise ValueError(f"run.background_pool must not be negative, got {self.background_pool}")
         if self.shading_encoder not in ("vae", "linear"):
             raise ValueError(f"run.shading_encoder must be 'vae' or 'linear', got {self.shading_encoder!r}")
         self.azimuth_range = tuple(self.azimuth_range)

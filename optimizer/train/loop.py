@@ -62,7 +62,8 @@ class IterationDraw:
     azimuth: Tensor  # (B,) degrees
     expression: Tensor  # (B, E)
     pose: Tensor  # (B, 5, 3)
-    background: BackgroundDraw
+    background: BackgroundDraw | None  # a fresh background per view, or
+    background_index: Tensor | None  # (B,) long: backgrounds of the encoded pool (run.background_pool)
     alpha: float  # the shading-cue blend weight
     mask_view: int | None  # the reference view of a dual iteration
 
@@ -132,6 +133,8 @@ class Trainer:
         self.rollbacks = 0
         self.history: list[dict[str, float]] = []
         self.reference_masks: Tensor | None = None
+        self.pool_draw: BackgroundDraw | None = None  # run.background_pool's backgrounds (host)
+        self._pool: tuple[BackgroundDraw, Tensor] | None = None  # on the device, with their latents
         c = config.run
         self.mask_azimuths = torch.linspace(c.azimuth_range[0], c.azimuth_range[1], c.mask_views).tolist()
         self._good = self._snapshot()
@@ -180,10 +183,32 @@ class Trainer:
         lo, hi = c.azimuth_range
         azimuth = lo + (hi - lo) * self._uniform(B)
         expression, pose = self.sampler.sample(B, self.generator)
-        background = draw_backgrounds(B, self.generator)
+        background = index = None
+        if self._pools_backgrounds:
+            if self.pool_draw is None:  # once per run (checkpointed), encoded on the device later
+                self.pool_draw = draw_backgrounds(c.background_pool, self.generator)
+            index = torch.randint(c.background_pool, (B,), generator=self.generator)
+        else:
+            background = draw_backgrounds(B, self.generator)
         alpha = self.schedule.alpha(iteration, self._uniform(1).item())
         mask_view = int(torch.randint(len(self.mask_azimuths), (1,), generator=self.generator)) if geometry else None
-        return IterationDraw(azimuth, expression, pose, background, alpha, mask_view)
+        return IterationDraw(azimuth, expression, pose, background, index, alpha, mask_view)
+
+    @property
+    def _pools_backgrounds(self) -> bool:
+        return self.config.run.background_pool > 0 and self.config.run.shading_encoder == "vae"
+
+    def background_pool(self) -> tuple[BackgroundDraw, Tensor]:
+        """The pooled backgrounds' draws on the device and their latents ``(P, 4, h, w)``,
+        encoded once (in ``run.decode_batch`` chunks) at first use."""
+        if self._pool is None:
+            R, step = self.config.render.render_size, self.config.run.decode_batch
+            draw = self.pool_draw.to(self.device)
+            with torch.no_grad():
+                latents = torch.cat([self._to_latent(render_backgrounds(draw[s:s + step], R, R))
+                                     for s in range(0, len(draw.square), step)])
+            self._pool = (draw, latents)
+        return self._pool
 
     def _budget(self, name: str) -> CandidateBudget | None:
         """The fixed candidate budget of one of the loop's rasterisations (None: exact sizes)."""
@@ -206,7 +231,13 @@ class Trainer:
         with timer("upload"):
             camera = self.renderer.camera(upload(draw.azimuth, self.device), c.run.elevation, device=self.device)
             expression, pose = upload(draw.expression, self.device), upload(draw.pose, self.device)
-            background = render_backgrounds(draw.background.to(self.device), R, R)
+            pooled_latent = None
+            if draw.background_index is not None:
+                pool, pool_latents = self.background_pool()
+                index = upload(draw.background_index, self.device)
+                background, pooled_latent = render_backgrounds(pool[index], R, R), pool_latents[index]
+            else:
+                background = render_backgrounds(draw.background.to(self.device), R, R)
             alpha = draw.alpha
 
         # 2. renders, composited in latent space, blended with the shading cue
@@ -222,11 +253,15 @@ class Trainer:
                     shade = self.renderer.shading(vertices, head.faces, camera, fragments=fragments, size=R)
                     shaded_rgb = composite(shade.image, shade.alpha, background)
                 with timer("shading_encode"):
-                    both = self._to_latent(torch.cat([background, shaded_rgb]))  # one encoder call
-                    background_latent, shaded_latent = both[:B], both[B:]
+                    if pooled_latent is not None:
+                        background_latent, shaded_latent = pooled_latent, self._to_latent(shaded_rgb)
+                    else:
+                        both = self._to_latent(torch.cat([background, shaded_rgb]))  # one encoder call
+                        background_latent, shaded_latent = both[:B], both[B:]
             else:
                 with timer("shading_encode"):
-                    background_latent = shaded_latent = self._to_latent(background)
+                    background_latent = shaded_latent = (
+                        pooled_latent if pooled_latent is not None else self._to_latent(background))
         feature_latent = features.image + (1 - features.alpha) * background_latent
         latents = alpha * feature_latent + (1 - alpha) * shaded_latent
         context = RenderContext(camera, expression, pose, background_latent, shaded_latent, alpha)
@@ -420,6 +455,7 @@ class Trainer:
             "rollbacks": self.rollbacks,
             "history": self.history,
             "reference_masks": self.reference_masks,
+            "background_pool": dataclasses.asdict(self.pool_draw) if self.pool_draw is not None else None,
             "notes": self.notes,
         }
         with atomic_write(self.checkpoint_path) as fh:
@@ -428,7 +464,8 @@ class Trainer:
     def load_checkpoint(self) -> bool:
         if not self.checkpoint_path.is_file():
             return False
-        state = torch.load(self.checkpoint_path, map_location=self.device, weights_only=False)
+        # tensors, numbers, strings and containers only: no pickled objects are accepted
+        state = torch.load(self.checkpoint_path, map_location=self.device, weights_only=True)
         saved, now = state["config"], self.config.to_dict()
         for key in ("prompt", "template", "avatar", "render", "schedule", "inputs"):
             if saved.get(key) != now.get(key):
@@ -443,6 +480,9 @@ class Trainer:
         self.rollbacks = state["rollbacks"]
         self.history = state["history"]
         self.reference_masks = state["reference_masks"]
+        pool = state.get("background_pool")
+        self.pool_draw = BackgroundDraw(**{k: v.cpu() for k, v in pool.items()}) if pool is not None else None
+        self._pool = None
         self.notes = state["notes"] + [f"resumed at iteration {self.iteration}"]
         self._apply_lr()
         self._good = self._snapshot()

@@ -52,14 +52,18 @@ def one_thread():
     torch.set_num_threads(n)
 
 
-def test_resumed_run_ends_where_the_uninterrupted_one_does(tmp_path, tiny_guidance, one_thread):
-    straight = _trainer(tmp_path, "a", tiny_guidance)
+@pytest.mark.parametrize("sets", [{}, {"run.shading_encoder": "vae", "run.background_pool": 6,
+                                       "render.candidate_budget": "fixed"}], ids=["linear", "vae-pool-fixed"])
+def test_resumed_run_ends_where_the_uninterrupted_one_does(tmp_path, tiny_guidance, one_thread, sets):
+    straight = _trainer(tmp_path, "a", tiny_guidance, **sets)
     straight.run()
-    interrupted = _trainer(tmp_path, "b", tiny_guidance)
+    interrupted = _trainer(tmp_path, "b", tiny_guidance, **sets)
     with pytest.raises(RunInterrupted):
         interrupted.run(stop_after=11)  # mid dual block, masks already computed
     assert interrupted.checkpoint_path.is_file() and not (tmp_path / "b").exists()
-    resumed = _trainer(tmp_path, "b", tiny_guidance)
+    if sets:  # the pooled backgrounds were drawn once, before the interruption, and are resumed
+        assert torch.load(interrupted.checkpoint_path, weights_only=True)["background_pool"]["square"].shape == (6,)
+    resumed = _trainer(tmp_path, "b", tiny_guidance, **sets)
     resumed.run(resume=True)
     assert resumed.notes[-1] == "resumed at iteration 11" or "resumed at iteration 11" in resumed.notes
     for (name, p), q in zip(straight.avatar.state_dict().items(), resumed.avatar.state_dict().values()):
