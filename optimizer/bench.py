@@ -15,7 +15,8 @@ iterations, iterations/s measured without profiling (no synchronisation inside t
 schedule projected from these, and peak memory. One more iteration of each kind runs under
 the host-sync audit (``optimizer/host_sync.py``: every call that would make the host wait
 for a GPU, with its source line; on CUDA also the count ``set_sync_debug_mode`` reports) and
-torch's FLOP counter, per stage: device-independent figures, measurable on a CPU.
+torch's FLOP counter, and a count of the operators dispatched (about one GPU kernel launch
+each), per stage: device-independent figures, measurable on a CPU.
 
 The renderer and guidance stages alone (``--stages render,guidance``):
 
@@ -203,7 +204,8 @@ def _audit(trainer) -> dict:
         trainer.step()
     out = {"host_syncs": audit.count(), "host_syncs_by_stage": audit.by_stage(),
            "host_sync_sites": [f"{stage} {kind} {where} x{n}" for stage, kind, where, n in audit.where()[:12]],
-           "gflop_by_stage": {k: round(v, 3) for k, v in trainer.timer.gflop.items() if v > 0}}
+           "gflop_by_stage": {k: round(v, 3) for k, v in trainer.timer.gflop.items() if v > 0},
+           "operators": sum(trainer.timer.ops.values()), "operators_by_stage": dict(trainer.timer.ops)}
     if trainer.device.type == "cuda":
         out["cuda_syncs_reported"] = _cuda_syncs(trainer.step)
     return out
@@ -214,7 +216,8 @@ def _iteration_figures(trainer, start: int, repeats: int) -> dict:
     and one audited iteration's sync points and FLOPs."""
     device = trainer.device
     trainer.iteration = start
-    trainer.step()  # warm-up (allocations, lazy loading)
+    for _ in range(2):  # warm-up: allocations, lazy loading; the first sizes the rasteriser budgets
+        trainer.step()  # and the second compiles what is to be compiled
     audit = _audit(trainer)
     trainer.timer.reset()
     trainer.timer.enabled = True
@@ -335,12 +338,14 @@ TARGETS = (
 def bench_targets(device: torch.device, size: str = "sd15", repeats: int = 5,
                   overrides: list[str] | None = None) -> dict:
     """The GPU check as one run: the ``paper`` and ``fast`` presets on the same written models,
-    and on CUDA the paper preset with the UNet compiled to CUDA graphs, against
+    and on CUDA the paper preset with the UNet compiled to CUDA graphs and the renderer
+    compiled, against
     :data:`TARGETS` (``overrides`` apply to every run)."""
     common = list(overrides or [])
     runs = {"paper": common, "fast": common}
     if device.type == "cuda":
-        runs["paper, UNet compiled (CUDA graphs)"] = [*common, 'guidance.compile="reduce-overhead"']
+        runs["paper, compiled (UNet as CUDA graphs, renderer)"] = [
+            *common, 'guidance.compile="reduce-overhead"', "render.compile=true"]
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         models = write_models(Path(tmp), size)
@@ -383,10 +388,10 @@ def _print_iteration(r: dict) -> None:
             continue
         print(f"  {kind.replace('_', ' ')}: {it['iteration_ms']:.1f} ms ({it['iterations_per_s']:.2f} it/s), "
               f"overhead_share {it['overhead_share']:.2f}")
-        gflop = it["gflop_by_stage"]
+        gflop, ops = it["gflop_by_stage"], it["operators_by_stage"]
         for stage, ms in sorted(it["stages_ms"].items(), key=lambda kv: -kv[1]):
-            work = f"{gflop[stage]:10.3g} GFLOP" if stage in gflop else ""
-            print(f"    {stage:<22} {ms:9.1f} ms{work}")
+            work = f"{gflop[stage]:10.3g} GFLOP" if stage in gflop else " " * 16
+            print(f"    {stage:<22} {ms:9.1f} ms{work} {ops.get(stage, 0):6d} operators")
         if "mask_refresh_amortised_ms" in it:
             print(f"    {'mask refresh, amortised':<22} {it['mask_refresh_amortised_ms']:9.1f} ms")
         cuda = f", {it['cuda_syncs_reported']} reported by CUDA" if "cuda_syncs_reported" in it else ""

@@ -5,8 +5,11 @@ Off (the default) it costs nothing and never synchronises: the loop runs without
 for the GPU. With ``enabled`` it synchronises CUDA at each stage boundary, so each stage's
 time is its own (the loop is then a little slower than unprofiled; the benchmark reports
 both). :meth:`StageTimer.audit` runs a block under a :class:`~optimizer.host_sync.HostSyncAudit`
-and torch's ``FlopCounterMode``, attributing both to the stages; the ``draw`` stage (the
-loop's host-side random draws) is host work by design and is not audited for syncs.
+torch's ``FlopCounterMode`` and an operator counter, attributing all three to the stages:
+sync points, floating-point work, and operators dispatched (on a GPU, about one kernel
+launch each: what the host spends launching is about their number times a few
+microseconds). The ``draw`` stage (the loop's host-side random draws) is host work by
+design and is not audited for syncs.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from collections import defaultdict
 from typing import Iterator
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from .host_sync import HostSyncAudit
 
@@ -24,6 +28,23 @@ __all__ = ["StageTimer", "HOST_STAGES"]
 
 #: stages that are host work by design (random draws from the run's CPU generator)
 HOST_STAGES = frozenset({"draw"})
+
+
+class _OperatorCounter(TorchDispatchMode):
+    """Counts the ATen operators dispatched that would launch work on a GPU (views,
+    allocations and metadata queries launch none)."""
+
+    _NO_KERNEL = ("aten::empty", "aten::sym_", "aten::is_", "aten::_local_scalar_dense", "aten::lift_fresh",
+                  "aten::detach", "aten::alias", "aten::_to_copy")
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.count = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if not (func.is_view or func.name().startswith(self._NO_KERNEL)):
+            self.count += 1
+        return func(*args, **(kwargs or {}))
 
 
 class StageTimer:
@@ -34,7 +55,9 @@ class StageTimer:
         self.syncs: HostSyncAudit | None = None  # the last audit's record
         self._audit: HostSyncAudit | None = None
         self.gflop: dict[str, float] = defaultdict(float)
+        self.ops: dict[str, int] = defaultdict(int)
         self._flops = None
+        self._ops: _OperatorCounter | None = None
 
     def _sync(self) -> None:
         if self.device.type == "cuda":
@@ -42,7 +65,7 @@ class StageTimer:
 
     @contextlib.contextmanager
     def __call__(self, name: str) -> Iterator[None]:
-        audit, flops = self._audit, self._flops
+        audit, flops, ops = self._audit, self._flops, self._ops
         if not self.enabled and audit is None:
             yield
             return
@@ -50,6 +73,7 @@ class StageTimer:
             outer = (audit.stage, audit.enabled)
             audit.stage, audit.enabled = name, name not in HOST_STAGES
         flops_before = flops.get_total_flops() if flops is not None else 0
+        ops_before = ops.count if ops is not None else 0
         if self.enabled:
             self._sync()
         start = time.perf_counter()
@@ -63,21 +87,28 @@ class StageTimer:
                 audit.stage, audit.enabled = outer
             if flops is not None:
                 self.gflop[name] += (flops.get_total_flops() - flops_before) / 1e9
+            if ops is not None:
+                self.ops[name] += ops.count - ops_before
 
     @contextlib.contextmanager
     def audit(self) -> Iterator[HostSyncAudit]:
-        """Record sync points and FLOPs per stage for the enclosed block (outside any stage:
-        stage ``""``)."""
+        """Record sync points, FLOPs and operators per stage for the enclosed block (outside
+        any stage: stage ``""``), with compiled parts run eagerly (their eager operator counts:
+        compiled, they launch fewer kernels)."""
         from torch.utils.flop_counter import FlopCounterMode
 
         self.syncs = self._audit = HostSyncAudit(self.device)
         self._flops = FlopCounterMode(display=False)
+        self._ops = _OperatorCounter()
         self.gflop.clear()
+        self.ops.clear()
         try:
-            with self._flops, self._audit:
+            # compiled parts run eagerly while audited: dispatch modes cannot see into a compiled
+            # graph, and tracing under them would spoil the compiled cache for the real run
+            with torch.compiler.set_stance("force_eager"), self._flops, self._ops, self._audit:
                 yield self._audit
         finally:
-            self._audit = self._flops = None
+            self._audit = self._flops = self._ops = None
 
     def reset(self) -> None:
         self.seconds.clear()

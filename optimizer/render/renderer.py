@@ -43,6 +43,9 @@ class RenderConfig:
     #: a fixed budget is this many times the first render's count (the loop grows it, and
     #: redoes the iterations since its last check, should a render ever need more)
     budget_headroom: float = 1.5
+    #: ``torch.compile`` the fixed-budget rasterisation and soft silhouette (static shapes:
+    #: each compiles to one graph, far fewer kernel launches per iteration); eager otherwise
+    compile: bool = False
     shading: ShadingConfig = dataclasses.field(default_factory=ShadingConfig)
 
     def __post_init__(self) -> None:
@@ -72,6 +75,16 @@ class Render:
 class Renderer:
     def __init__(self, config: RenderConfig | None = None) -> None:
         self.config = config or RenderConfig()
+        self._compiled: dict[str, object] = {}
+
+    def _fixed(self, name: str, eager, budget: CandidateBudget | None):
+        """The compiled ``eager`` for a sized budget when ``compile`` is on (the first call,
+        which sizes the budget by reading a count, stays eager), else ``eager``."""
+        if not self.config.compile or budget is None or budget.pairs is None:
+            return eager
+        if name not in self._compiled:
+            self._compiled[name] = torch.compile(eager, dynamic=False)
+        return self._compiled[name]
 
     def camera(self, azimuth, elevation=0.0, device=None, dtype=torch.float32) -> Camera:
         c = self.config
@@ -80,7 +93,8 @@ class Renderer:
     def rasterize(self, vertices: Tensor, faces: Tensor, camera: Camera, size: int | None = None,
                   budget: CandidateBudget | None = None) -> Fragments:
         size = size or self.config.render_size
-        return rasterize(vertices, faces, camera, size, max_candidates=self.config.max_candidates, budget=budget)
+        fn = self._fixed("rasterize", rasterize, budget)
+        return fn(vertices, faces, camera, size, max_candidates=self.config.max_candidates, budget=budget)
 
     def _downsampled(self, image: Tensor, fragments: Fragments, size: int) -> Render:
         alpha = fragments.mask.to(image.dtype)[:, None]
@@ -113,7 +127,7 @@ class Renderer:
                    budget: CandidateBudget | None = None) -> Tensor:
         """Soft silhouette ``(B, 1, size, size)``, differentiable in the vertices."""
         c = self.config
-        alpha = soft_silhouette(vertices, faces, camera, size or c.silhouette_size, sigma=c.sigma,
-                                faces_per_pixel=c.faces_per_pixel, max_candidates=c.max_candidates // 2,
-                                budget=budget)
+        fn = self._fixed("silhouette", soft_silhouette, budget)
+        alpha = fn(vertices, faces, camera, size or c.silhouette_size, sigma=c.sigma,
+                   faces_per_pixel=c.faces_per_pixel, max_candidates=c.max_candidates // 2, budget=budget)
         return alpha[:, None]
