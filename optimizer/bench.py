@@ -198,37 +198,42 @@ def _cuda_syncs(step: Callable[[], None]) -> int:
     return sum(1 for w in caught if "synchroniz" in str(w.message))
 
 
-def _audit(trainer) -> dict:
+def _audit(step: Callable[[], object], trainer) -> dict:
     """One iteration under the host-sync audit and the FLOP counter (``optimizer/timing.py``)."""
     with trainer.timer.audit() as audit:
-        trainer.step()
+        step()
     out = {"host_syncs": audit.count(), "host_syncs_by_stage": audit.by_stage(),
            "host_sync_sites": [f"{stage} {kind} {where} x{n}" for stage, kind, where, n in audit.where()[:12]],
            "gflop_by_stage": {k: round(v, 3) for k, v in trainer.timer.gflop.items() if v > 0},
            "operators": sum(trainer.timer.ops.values()), "operators_by_stage": dict(trainer.timer.ops)}
     if trainer.device.type == "cuda":
-        out["cuda_syncs_reported"] = _cuda_syncs(trainer.step)
+        out["cuda_syncs_reported"] = _cuda_syncs(step)
     return out
 
 
 def _iteration_figures(trainer, start: int, repeats: int) -> dict:
-    """Profiled per-stage ms and unprofiled ms per iteration, starting at iteration ``start``,
-    and one audited iteration's sync points and FLOPs."""
+    """Profiled per-stage ms and unprofiled ms per iteration of the kind iteration ``start``
+    is (every measured step is run as iteration ``start``, so a window never crosses into
+    another phase of the schedule), and one audited iteration's sync points and FLOPs."""
     device = trainer.device
-    trainer.iteration = start
+
+    def step():
+        trainer.iteration = start
+        return trainer.step()
+
     for _ in range(2):  # warm-up: allocations, lazy loading; the first sizes the rasteriser budgets
-        trainer.step()  # and the second compiles what is to be compiled
-    audit = _audit(trainer)
+        step()  # and the second compiles what is to be compiled
+    audit = _audit(step, trainer)
     trainer.timer.reset()
     trainer.timer.enabled = True
     for _ in range(repeats):
-        trainer.step()
+        step()
     trainer.timer.enabled = False
     stages = _stage_ms(trainer.timer, repeats)
     _sync(device)
     begin = time.perf_counter()
     for _ in range(repeats):
-        losses = trainer.step()
+        losses = step()
     trainer.check_finite(losses)  # the loop's one sync per log interval
     iteration_ms = 1e3 * (time.perf_counter() - begin) / repeats
     unet, profiled = stages.get("sds_guidance", 0.0), sum(stages.values())
