@@ -242,18 +242,20 @@ def _iteration_figures(trainer, start: int, repeats: int) -> dict:
             "iterations_per_s": 1e3 / iteration_ms, "overhead_share": 1 - unet / profiled, **audit}
 
 
-def write_models(folder: Path, size: str = "tiny") -> tuple[Path, Path]:
-    """The Stable Diffusion and SAM folders the benchmark loads: tiny, or SD 1.5 / ViT-B sized."""
-    from .guidance.offline_models import (write_random_sam, write_random_stable_diffusion, write_tiny_sam,
-                                          write_tiny_stable_diffusion)
+def write_models(folder: Path, size: str = "tiny") -> tuple[Path, Path, Path]:
+    """The Stable Diffusion, SAM and tiny-autoencoder folders the benchmark loads: tiny, or
+    SD 1.5 / ViT-B sized (TAESD is written at its real size either way)."""
+    from .guidance.offline_models import (write_random_sam, write_random_stable_diffusion, write_tiny_autoencoder,
+                                          write_tiny_sam, write_tiny_stable_diffusion)
 
+    taesd = write_tiny_autoencoder(folder / "taesd")
     if size == "tiny":
-        return write_tiny_stable_diffusion(folder / "sd"), write_tiny_sam(folder / "sam")
-    return write_random_stable_diffusion(folder / "sd"), write_random_sam(folder / "sam")
+        return write_tiny_stable_diffusion(folder / "sd"), write_tiny_sam(folder / "sam"), taesd
+    return write_random_stable_diffusion(folder / "sd"), write_random_sam(folder / "sam"), taesd
 
 
 def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "paper", repeats: int = 5,
-                    overrides: list[str] | None = None, models: tuple[Path, Path] | None = None) -> dict:
+                    overrides: list[str] | None = None, models: tuple[Path, Path, Path] | None = None) -> dict:
     """The training loop of ``preset`` (with ``section.key=value`` ``overrides``): per-stage
     times of texture-only and dual iterations, the mask refresh, and the whole schedule
     projected from them. ``models``: already written folders (:func:`write_models`)."""
@@ -266,11 +268,12 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         start = time.perf_counter()
-        sd, sam = models or write_models(tmp, size)
+        sd, sam, taesd = models or write_models(tmp, size)
         write_s = time.perf_counter() - start
         config = build_config("a zombie", preset, overrides=[
             f"inputs.flame={json.dumps(str(write_standin_head(tmp / 'head.pkl')))}",
             f"guidance.model={json.dumps(str(sd))}", f"segment.model={json.dumps(str(sam))}",
+            f"guidance.tiny_vae={json.dumps(str(taesd))}",
             f"run.device={json.dumps(device.type)}", *(overrides or [])])
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
@@ -347,7 +350,8 @@ def bench_targets(device: torch.device, size: str = "sd15", repeats: int = 5,
     compiled, against
     :data:`TARGETS` (``overrides`` apply to every run)."""
     common = list(overrides or [])
-    runs = {"paper": common, "fast": common}
+    runs = {"paper": common, "paper, tiny_vae shading encoder": [*common, 'run.shading_encoder="tiny_vae"'],
+            "fast": common}
     if device.type == "cuda":
         runs["paper, compiled (UNet as CUDA graphs, renderer)"] = [
             *common, 'guidance.compile="reduce-overhead"', "render.compile=true"]

@@ -3,7 +3,8 @@
 Subcommands so far:
 
 - ``make-offline-assets DIR``: the stand-in head (``DIR/head.pkl``) and tiny random-weight
-  Stable Diffusion, Segment Anything and CLIP models (``DIR/sd``, ``DIR/sam``, ``DIR/clip``),
+  Stable Diffusion, Segment Anything and CLIP models and a TAESD-architecture tiny
+  autoencoder (``DIR/sd``, ``DIR/sam``, ``DIR/clip``, ``DIR/taesd``),
   so everything runs without the licensed FLAME model or a model download;
 - ``template HEAD --out FILE.obj``: load a head model, prepare the optimiser's template
   (subdivided, lower neck removed, enlarged) and write it as an OBJ with UVs;
@@ -83,7 +84,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     assets = out / "assets"
     head = write_standin_head(assets / "head.pkl")
     models = write_offline_models(assets)
-    print(f"[1] offline assets in {assets}: stand-in head, tiny SD / SAM / CLIP")
+    print(f"[1] offline assets in {assets}: stand-in head, tiny SD / SAM / CLIP / TAESD")
     config = build_config("a zombie", "smoke", overrides={
         "inputs.flame": str(head), "guidance.model": str(models["sd"]), "segment.model": str(models["sam"]),
         "run.device": "cpu"})

@@ -29,7 +29,7 @@ def offline_models(tmp_path_factory) -> dict:
 def tiny_guidance(offline_models):
     from optimizer.guidance import GuidanceConfig, StableDiffusionGuidance
 
-    return StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"])))
+    return StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"]), tiny_vae=str(offline_models["taesd"])))
 
 
 @pytest.fixture(scope="session")

@@ -44,7 +44,7 @@ def test_bench_targets_reports_each_target_with_its_figure(capsys):
     assert main(["bench", "--stages", "targets", "--size", "tiny", "--device", "cpu", "--repeats", "1", "--json",
                  "--set", "run.mask_views=3", "--set", "run.background_pool=4"]) == 0
     report = json.loads(capsys.readouterr().out)["targets"]
-    assert set(report["runs"]) == {"paper", "fast"}  # the CUDA-graph run needs CUDA
+    assert set(report["runs"]) == {"paper", "paper, tiny_vae shading encoder", "fast"}  # CUDA graphs need CUDA
     figures = {t["figure"]: t for t in report["targets"]}
     assert set(figures) == {"overhead_share", "paper_run_min", "peak_memory_gb", "mask_refresh_s"}
     paper = report["runs"]["paper"]

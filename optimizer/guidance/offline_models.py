@@ -11,6 +11,8 @@ code a user's hub id or folder goes through loads them:
 - ``DIR/sam``: a ``SamModel`` (ViT image encoder, prompt encoder, mask decoder) for 128 px
   inputs, and its ``SamProcessor``.
 - ``DIR/clip``: a ``CLIPModel`` (text and vision towers) and its ``CLIPProcessor``.
+- ``DIR/taesd``: an ``AutoencoderTiny`` with TAESD's architecture (``madebyollin/taesd``,
+  2.4M parameters: small enough to write at full size), the optional fast shading encoder.
 
 They produce noise, not pictures: they exist to exercise the real code paths and to time
 them. The sizes are kept small so the whole set builds in seconds.
@@ -25,7 +27,7 @@ from pathlib import Path
 import torch
 
 __all__ = ["write_offline_models", "write_tiny_tokenizer", "write_tiny_stable_diffusion", "write_tiny_sam",
-           "write_tiny_clip", "sd15_unet", "sd_alphas_cumprod", "write_random_stable_diffusion", "write_random_sam"]
+           "write_tiny_clip", "write_tiny_autoencoder", "sd15_unet", "sd_alphas_cumprod", "write_random_stable_diffusion", "write_random_sam"]
 
 # A few merges of common English pieces, so that prompts tokenise into more than single bytes
 _MERGES = ["t h", "th e</w>", "o f</w>", "f a", "fa c", "fac e</w>", "p h", "ph o", "pho t",
@@ -214,10 +216,22 @@ def _remove_tree(path: Path) -> None:
     shutil.rmtree(path, ignore_errors=True)
 
 
+def write_tiny_autoencoder(folder: str | os.PathLike, seed: int = 0) -> Path:
+    """``AutoencoderTiny`` with diffusers' default configuration, TAESD's architecture (the
+    distilled SD 1.x latent encoder and decoder of ``madebyollin/taesd``), random weights."""
+    from diffusers import AutoencoderTiny
+
+    folder = Path(folder)
+    torch.manual_seed(seed)
+    AutoencoderTiny().save_pretrained(folder)
+    return folder
+
+
 def write_offline_models(folder: str | os.PathLike) -> dict[str, Path]:
     folder = Path(folder)
     return {
         "sd": write_tiny_stable_diffusion(folder / "sd"),
         "sam": write_tiny_sam(folder / "sam"),
         "clip": write_tiny_clip(folder / "clip"),
+        "taesd": write_tiny_autoencoder(folder / "taesd"),
     }

@@ -30,7 +30,7 @@ from .latent import latents_to_rgb_linear, rgb_to_latents_linear
 from .loading import check_model_folder, load_component
 
 __all__ = ["GuidanceConfig", "NoisePredictor", "UNetNoisePredictor", "StableDiffusionGuidance", "sds_gradient",
-           "sds_surrogate_loss", "resolve_dtype", "load_vae", "vae_decode"]
+           "sds_surrogate_loss", "resolve_dtype", "load_vae", "load_tiny_vae", "vae_encode", "vae_decode"]
 
 SD_FOLDER = ("model_index.json", "unet", "vae", "text_encoder", "tokenizer", "scheduler")
 
@@ -53,6 +53,8 @@ class GuidanceConfig:
     #: "auto": bfloat16 on CUDA where supported (else float16), float32 on the CPU
     dtype: str = "auto"
     channels_last: bool = True
+    #: the tiny autoencoder (TAESD: hub id or folder) of ``run.shading_encoder = "tiny_vae"``
+    tiny_vae: str = "madebyollin/taesd"
     #: None, or a ``torch.compile`` mode for the UNet: "default", "reduce-overhead" (CUDA
     #: graphs), "max-autotune"; shapes are static in the loop, so it compiles once per run
     compile: str | None = None
@@ -147,6 +149,25 @@ def load_vae(source: str, device: torch.device | str = "cpu", dtype: torch.dtype
     return vae.to(device).eval().requires_grad_(False)
 
 
+def load_tiny_vae(source: str, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32):
+    """A diffusers ``AutoencoderTiny`` (TAESD: a distilled encoder into SD 1.x's scaled latent
+    space, about a ninth of the SD VAE encoder's FLOPs at 512 px) from a hub id or folder."""
+    from diffusers import AutoencoderTiny
+
+    check_model_folder(source, ("config.json",), "tiny autoencoder")
+    tiny = load_component(source, "tiny autoencoder", lambda: AutoencoderTiny.from_pretrained(
+        source, torch_dtype=dtype))
+    return tiny.to(device).eval().requires_grad_(False)
+
+
+def vae_encode(vae, images: Tensor) -> Tensor:
+    """RGB ``(B, 3, H, W)`` in ``[0, 1]`` -> scaled latents ``(B, 4, H/8, W/8)``: the posterior
+    mean of the SD VAE, or the latents of an ``AutoencoderTiny`` (already in that space)."""
+    encoded = vae.encode((2 * images - 1).to(vae.dtype))
+    latents = encoded.latent_dist.mean if hasattr(encoded, "latent_dist") else encoded.latents
+    return (latents * vae.config.scaling_factor).to(images.dtype)
+
+
 def vae_decode(vae, latents: Tensor) -> Tensor:
     """Scaled latents ``(B, 4, h, w)`` -> RGB ``(B, 3, 8h, 8w)`` in ``[0, 1]``."""
     image = vae.decode((latents / vae.config.scaling_factor).to(vae.dtype)).sample
@@ -180,6 +201,7 @@ class StableDiffusionGuidance:
         self._embeddings: dict[str, tuple[Tensor, Tensor]] = {}
         self._text = None  # (tokenizer, text_encoder), loaded on first prompt
         self._vae = None
+        self._tiny_vae = None
 
     @staticmethod
     def _set_sdpa(unet) -> None:
@@ -269,15 +291,23 @@ class StableDiffusionGuidance:
     def release_vae(self) -> None:
         self._vae = None
 
+    @property
+    def tiny_vae(self):
+        if self._tiny_vae is None:
+            self._tiny_vae = load_tiny_vae(self.config.tiny_vae, self.device, self.dtype)
+        return self._tiny_vae
+
     def decode(self, latents: Tensor) -> Tensor:
         """Scaled latents ``(B, 4, h, w)`` -> RGB ``(B, 3, 8h, 8w)`` in ``[0, 1]``; differentiable."""
         return vae_decode(self.vae, latents)
 
     def encode(self, images: Tensor) -> Tensor:
         """RGB ``(B, 3, H, W)`` in ``[0, 1]`` -> scaled latents ``(B, 4, H/8, W/8)`` (the posterior mean)."""
-        vae = self.vae
-        posterior = vae.encode((2 * images - 1).to(vae.dtype)).latent_dist
-        return (posterior.mean * vae.config.scaling_factor).to(images.dtype)
+        return vae_encode(self.vae, images)
+
+    def encode_tiny(self, images: Tensor) -> Tensor:
+        """:meth:`encode` approximated by the tiny autoencoder (``config.tiny_vae``)."""
+        return vae_encode(self.tiny_vae, images)
 
     latents_to_rgb_linear = staticmethod(latents_to_rgb_linear)
     rgb_to_latents_linear = staticmethod(rgb_to_latents_linear)

@@ -71,9 +71,11 @@ class RunConfig:
     #: views rendered and VAE-decoded at a time for the mask refresh and previews (the SD
     #: VAE decoder needs about 2-3 GB per 512 px image: all 61 views at once would not fit)
     decode_batch: int = 8
-    #: bring the shading image into latent space with "vae" (the encoder) or "linear"
+    #: bring the shading image into latent space with "vae" (the SD VAE's encoder), "tiny_vae"
+    #: (TAESD, ``guidance.tiny_vae``: its distilled approximation, a ninth of the FLOPs) or
+    #: "linear" (the pseudo-inverse of the linear latent-to-RGB map: no network at all)
     shading_encoder: str = "vae"
-    #: with the VAE shading encoder: this many backgrounds drawn and encoded once, one of them
+    #: with an encoder network: this many backgrounds drawn and encoded once, one of them
     #: composited each iteration, so an iteration encodes only its shading image (the
     #: encoder's 512 px pass costs about 0.7 of the UNet pass's FLOPs); 0 = a fresh background
     #: encoded every iteration
@@ -88,8 +90,8 @@ class RunConfig:
     def __post_init__(self) -> None:
         if self.background_pool < 0:
             raise ValueError(f"run.background_pool must not be negative, got {self.background_pool}")
-        if self.shading_encoder not in ("vae", "linear"):
-            raise ValueError(f"run.shading_encoder must be 'vae' or 'linear', got {self.shading_encoder!r}")
+        if self.shading_encoder not in ("vae", "tiny_vae", "linear"):
+            raise ValueError(f"run.shading_encoder must be 'vae', 'tiny_vae' or 'linear', got {self.shading_encoder!r}")
         self.azimuth_range = tuple(self.azimuth_range)
         self.bake_azimuths = tuple(self.bake_azimuths)
         self.bake_elevations = tuple(self.bake_elevations)

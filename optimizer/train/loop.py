@@ -171,8 +171,11 @@ class Trainer:
 
     def _to_latent(self, rgb_full: Tensor) -> Tensor:
         """RGB at render size -> latent at latent size, by the configured encoder."""
-        if self.config.run.shading_encoder == "vae":
+        encoder = self.config.run.shading_encoder
+        if encoder == "vae":
             return self.guidance.encode(rgb_full)
+        if encoder == "tiny_vae":
+            return self.guidance.encode_tiny(rgb_full)
         return rgb_to_latents_linear(downsample(rgb_full, self.config.render.latent_size))
 
     # -- one iteration ----------------------------------------------------------------------------
@@ -196,7 +199,7 @@ class Trainer:
 
     @property
     def _pools_backgrounds(self) -> bool:
-        return self.config.run.background_pool > 0 and self.config.run.shading_encoder == "vae"
+        return self.config.run.background_pool > 0 and self.config.run.shading_encoder != "linear"
 
     def background_pool(self) -> tuple[BackgroundDraw, Tensor]:
         """The pooled backgrounds' draws on the device and their latents ``(P, 4, h, w)``,

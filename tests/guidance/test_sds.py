@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from optimizer.guidance import GuidanceConfig, StableDiffusionGuidance, sds_surrogate_loss
+from optimizer.guidance import GuidanceConfig, ModelLoadError, StableDiffusionGuidance, sds_surrogate_loss
 from optimizer.guidance.sds import UNetNoisePredictor
 from tests.guidance.analytic import PointMassDenoiser
 
@@ -120,3 +120,17 @@ def test_compiled_unet_gives_the_same_gradient(offline_models, tiny_guidance):
     assert torch.allclose(result, reference, atol=1e-4 * float(reference.abs().max()))
     with pytest.raises(ValueError, match="guidance.compile"):
         GuidanceConfig(compile="fastest")
+
+
+def test_the_tiny_autoencoder_encodes_images_in_the_range_taesd_was_trained_on(offline_models):
+    """TAESD's encoder layers take RGB in [0, 1] and give SD's scaled latents: ``encode_tiny``
+    must hand them exactly the image (diffusers' wrapper expects [-1, 1] and maps it back)."""
+    g = StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"]), tiny_vae=str(offline_models["taesd"])))
+    images = torch.rand(2, 3, 128, 128, generator=torch.Generator().manual_seed(1))
+    latents = g.encode_tiny(images)
+    assert latents.shape == (2, 4, 16, 16)
+    with torch.no_grad():
+        direct = g.tiny_vae.encoder.layers(images) * g.tiny_vae.config.scaling_factor
+    assert torch.allclose(latents, direct, atol=1e-5)
+    with pytest.raises(ModelLoadError, match="tiny autoencoder model folder"):
+        StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"]), tiny_vae="./no-such-taesd")).tiny_vae

@@ -53,7 +53,9 @@ def one_thread():
 
 
 @pytest.mark.parametrize("sets", [{}, {"run.shading_encoder": "vae", "run.background_pool": 6,
-                                       "render.candidate_budget": "fixed"}], ids=["linear", "vae-pool-fixed"])
+                                       "render.candidate_budget": "fixed"},
+                                  {"run.shading_encoder": "tiny_vae", "run.background_pool": 6}],
+                         ids=["linear", "vae-pool-fixed", "tiny-vae-pool"])
 def test_resumed_run_ends_where_the_uninterrupted_one_does(tmp_path, tiny_guidance, one_thread, sets):
     straight = _trainer(tmp_path, "a", tiny_guidance, **sets)
     straight.run()
