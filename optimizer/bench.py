@@ -2,7 +2,7 @@
 
 ``--stages iteration`` (the default) times the real training loop (``Trainer.step``) of a
 preset on the stand-in head, with the tiny offline models or SD 1.5-sized random-weight
-models (``--size sd15``: Stable Diffusion 1.5's UNet, VAE and text tower, SAM ViT-B; the
+models (``--size sd15``: Stable Diffusion 1.5's UNet, VAE and text tower, SAM ViT-H; the
 real models' speed and memory without a download), per stage (``optimizer/timing.py``
 synchronises at stage boundaries while profiling): draw (the host's random draws), upload
 (cameras, expressions and backgrounds on the device), render_features (hard render +
@@ -244,7 +244,7 @@ def _iteration_figures(trainer, start: int, repeats: int) -> dict:
 
 def write_models(folder: Path, size: str = "tiny") -> tuple[Path, Path, Path]:
     """The Stable Diffusion, SAM and tiny-autoencoder folders the benchmark loads: tiny, or
-    SD 1.5 / ViT-B sized (TAESD is written at its real size either way)."""
+    SD 1.5 / SAM ViT-H sized (TAESD is written at its real size either way)."""
     from .guidance.offline_models import (write_random_sam, write_random_stable_diffusion, write_tiny_autoencoder,
                                           write_tiny_sam, write_tiny_stable_diffusion)
 
@@ -278,7 +278,7 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
         trainer = Trainer(config, tmp / "out", progress=lambda event: None)
-        trainer.guidance.text_embeddings(config.prompt)  # loads the models once
+        trainer.prepare_guidance()  # loads the models; the text encoder is freed, as in a run
         schedule = Schedule(config.schedule)
         c = config.schedule
         iterations = range(c.iterations)
@@ -316,7 +316,7 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
             dual_figures["mask_refresh_amortised_ms"] = 1e3 * refresh_s / between
         return {
             "device": device_description(device),
-            "models": "tiny offline" if size == "tiny" else "SD 1.5 size, random weights (UNet, VAE, text tower); SAM ViT-B",
+            "models": "tiny offline" if size == "tiny" else "SD 1.5 size, random weights (UNet, VAE, text tower); SAM ViT-H (the default facebook/sam-vit-huge)",
             "unet_dtype": str(trainer.guidance.predictor.unet.dtype),
             "preset": preset,
             "overrides": list(overrides or []),

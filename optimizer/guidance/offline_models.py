@@ -147,14 +147,24 @@ def write_random_stable_diffusion(folder: str | os.PathLike, seed: int = 0) -> P
     return folder
 
 
-def write_random_sam(folder: str | os.PathLike, seed: int = 0) -> Path:
-    """``SamModel`` with transformers' default configuration (the ViT-B image encoder of
-    ``facebook/sam-vit-base``, 1024 px inputs), random weights, and its processor."""
+def write_random_sam(folder: str | os.PathLike, seed: int = 0, vision: str = "vit-h") -> Path:
+    """``SamModel`` of ``facebook/sam-vit-huge``'s architecture (the segmenter's default: a
+    ViT-H image encoder, 32 layers of width 1280, 1024 px inputs; ``vision="vit-b"``:
+    transformers' default configuration, ``facebook/sam-vit-base``), random weights saved in
+    float16, and its processor."""
     from transformers import SamConfig, SamImageProcessor, SamModel, SamProcessor
+    from transformers.models.sam.configuration_sam import SamVisionConfig
 
     folder = Path(folder)
     torch.manual_seed(seed)
-    SamModel(SamConfig()).save_pretrained(folder)
+    if vision == "vit-h":
+        config = SamConfig(vision_config=SamVisionConfig(hidden_size=1280, num_hidden_layers=32, num_attention_heads=16,
+                                                         global_attn_indexes=[7, 15, 23, 31], mlp_dim=5120))
+    elif vision == "vit-b":
+        config = SamConfig()
+    else:
+        raise ValueError(f"vision must be vit-h or vit-b, got {vision!r}")
+    SamModel(config).to(torch.float16).save_pretrained(folder)
     SamProcessor(SamImageProcessor()).save_pretrained(folder)
     return folder
 

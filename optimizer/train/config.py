@@ -69,8 +69,9 @@ class RunConfig:
     #: reference mask views: azimuths spread evenly over azimuth_range (61 = every degree)
     mask_views: int = 61
     #: views rendered and VAE-decoded at a time for the mask refresh and previews (the SD
-    #: VAE decoder needs about 2-3 GB per 512 px image: all 61 views at once would not fit)
-    decode_batch: int = 8
+    #: VAE decoder's activations are 0.7-1.0 GB per 512 px image in float32, measured on the
+    #: CPU, about half that in bf16: all 61 views at once would not fit)
+    decode_batch: int = 4
     #: bring the shading image into latent space with "vae" (the SD VAE's encoder), "tiny_vae"
     #: (TAESD, ``guidance.tiny_vae``: its distilled approximation, a ninth of the FLOPs) or
     #: "linear" (the pseudo-inverse of the linear latent-to-RGB map: no network at all)

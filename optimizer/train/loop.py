@@ -165,6 +165,13 @@ class Trainer:
             self._segmenter = build_segmenter(self.config.segment, self.device)
         return self._segmenter
 
+    def prepare_guidance(self) -> None:
+        """Encode the prompt once and free the text encoder: the loop needs only the embeddings
+        (a guidance without a text encoder, such as the tests' analytic ones, is left alone)."""
+        if hasattr(self.guidance, "text_embeddings") and hasattr(self.guidance, "release_text_encoder"):
+            self.guidance.text_embeddings(self.config.prompt)
+            self.guidance.release_text_encoder()
+
     # -- sampling ---------------------------------------------------------------------------------
     def _uniform(self, *shape) -> Tensor:
         return torch.rand(*shape, generator=self.generator)
@@ -506,6 +513,7 @@ class Trainer:
             self.notes.append("--resume: no checkpoint found, starting from the beginning")
         for note in self.notes:
             self.progress({"event": "note", "message": note})
+        self.prepare_guidance()
         handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)} \
             if _main_thread() else {}
         total = c.schedule.iterations
