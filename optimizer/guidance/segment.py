@@ -39,7 +39,9 @@ class SegmenterConfig:
     #: activations peak at 2.4 GB in float32 (measured on the CPU; about half in bf16): larger
     #: batches cost memory, not speed
     batch_size: int = 1
-    #: "auto": bfloat16 on CUDA where supported (else float16), float32 on the CPU
+    #: "auto": float16 on CUDA (half the memory of float32; closer to it than bfloat16: with
+    #: the tiny model's logits, 97.7 % of mask pixels agree with float32, bfloat16 87.0 %),
+    #: float32 on the CPU
     dtype: str = "auto"
     #: BackgroundSegmenter: largest per-channel difference (RGB in [0, 1]) that is background
     threshold: float = 0.08
@@ -95,9 +97,9 @@ class SamSegmenter:
         source = self.config.model
         check_model_folder(source, ("config.json",), "Segment Anything")
         self.processor = load_component(source, "Segment Anything", lambda: SamProcessor.from_pretrained(source))
-        from .sds import resolve_dtype
-
-        dtype = resolve_dtype(self.config.dtype, self.device)
+        name = self.config.dtype
+        dtype = getattr(torch, name) if name != "auto" else (
+            torch.float16 if self.device.type == "cuda" else torch.float32)
         model = load_component(source, "Segment Anything", lambda: SamModel.from_pretrained(source, torch_dtype=dtype))
         self.model = model.to(self.device).eval().requires_grad_(False)
 

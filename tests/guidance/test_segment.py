@@ -75,3 +75,16 @@ def test_background_segmenter_on_rendered_heads(standin):
     iou = ((masks & truth).sum((1, 2)).float() / (masks | truth).sum((1, 2)).float())
     print(f"background segmenter IoU with the render coverage: {[round(x, 4) for x in iou.tolist()]}")
     assert found.all() and (iou > 0.97).all()
+
+
+def test_half_precision_sam_gives_the_float32_masks(offline_models):
+    """The dtype plumbing (model weights, pixel values, prompts): float16 SAM's candidates
+    agree with float32's except where the tiny model's logits sit at the threshold."""
+    images = torch.rand(3, 3, 128, 128, generator=torch.Generator().manual_seed(0))
+    centre = torch.tensor([[64, 64], [60, 70], [50, 50]])
+    boxes = torch.tensor([[10.0, 10.0, 110.0, 110.0], [5.0, 5.0, 120.0, 120.0], [20.0, 20.0, 100.0, 100.0]])
+    full = SamSegmenter(SegmenterConfig(model=str(offline_models["sam"]), dtype="float32"))
+    half = SamSegmenter(SegmenterConfig(model=str(offline_models["sam"]), dtype="float16"))
+    assert half.model.dtype == torch.float16 and full.model.dtype == torch.float32
+    agree = (half.candidates(images, centre, boxes) == full.candidates(images, centre, boxes)).float().mean()
+    assert agree > 0.95
