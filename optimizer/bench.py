@@ -366,7 +366,8 @@ def bench_targets(device: torch.device, size: str = "sd15", repeats: int = 5,
             results[name] = bench_iteration(device, size, name.split(",")[0], repeats, overrides, models)
     paper = results["paper"]
     figures = {
-        "overhead_share": max(paper[k]["overhead_share"] for k in ("texture_iteration", "dual_iteration")),
+        "overhead_share": max(paper[k]["overhead_share"] for k in ("texture_iteration", "dual_iteration")
+                              if paper[k] is not None),
         "paper_run_min": paper["projected_run_s"] / 60,
         "peak_memory_gb": max(r["peak_memory_mb"] for r in results.values()) / 1024,
         "mask_refresh_s": paper["mask_refresh_s"],
@@ -381,10 +382,10 @@ def _print_targets(r: dict) -> None:
     for t in r["targets"]:
         print(f"  {'met ' if t['met'] else 'MISS'} {t['figure']:<16} {t['value']:8.2f} (limit {t['limit']:g}): {t['what']}")
     for name, run in r["runs"].items():
-        tex, dual = run["texture_iteration"], run["dual_iteration"]
-        print(f"  {name}: texture {tex['iteration_ms']:.1f} ms, dual {dual['iteration_ms']:.1f} ms, "
-              f"refresh {run['mask_refresh_s']:.2f} s, run {run['projected_run_s'] / 60:.1f} min projected, "
-              f"peak {run['peak_memory_mb']:.0f} MB, sync points {tex['host_syncs']}/{dual['host_syncs']}")
+        kinds = [(k, run[f"{k}_iteration"]) for k in ("texture", "dual") if run[f"{k}_iteration"] is not None]
+        times = ", ".join(f"{k} {it['iteration_ms']:.1f} ms ({it['host_syncs']} sync points)" for k, it in kinds)
+        print(f"  {name}: {times}, refresh {run['mask_refresh_s']:.2f} s, "
+              f"run {run['projected_run_s'] / 60:.1f} min projected, peak {run['peak_memory_mb']:.0f} MB")
 
 
 def _print_iteration(r: dict) -> None:

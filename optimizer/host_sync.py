@@ -9,7 +9,7 @@ while the host catches up. The training loop is meant to have none between its l
 source line that made them, and works on any device (so the CPU tests check the loop):
 
 - ``read``: a value brought to the host: ``item``, ``float()``, ``int()``, ``bool()``,
-  ``tolist``, ``numpy``, ``cpu``;
+  ``tolist``, ``numpy``, ``cpu``, printing or formatting a tensor, ``in``, ``equal``, ``allclose``;
 - ``shape``: an output whose size depends on the data: ``nonzero``, boolean-mask indexing,
   ``masked_select``, ``unique``, ``repeat_interleave`` of tensor counts without
   ``output_size``, one-argument ``where``;
@@ -21,6 +21,14 @@ as a device tensor and a ``device=`` argument naming the compute device as an up
 is what the same code does on a GPU. Host-side work (random draws from the run's CPU
 generator) is kept out of audited blocks by the caller: the training loop does it in its
 ``draw`` stage, which :class:`~optimizer.timing.StageTimer` leaves out of the audit.
+A second layer, a ``TorchDispatchMode``, sees the ATen operators underneath, including the
+ones autograd runs in ``backward`` and the ones nested inside a Python-level call (a
+``repr``, an ``np.asarray``): ``_local_scalar_dense``, ``equal``, ``nonzero``,
+``masked_select``, the ``unique`` family, ``bincount``, ``_coalesce``, boolean or host-tensor
+indices, ``repeat_interleave`` without ``output_size``, and copies between host and device.
+It records them with the kind above and the operator's name; a call the function layer has
+already recorded is not counted again.
+
 On CUDA, ``torch.cuda.set_sync_debug_mode`` is the ground truth; the benchmark records it too.
 """
 
@@ -34,11 +42,13 @@ from typing import Any
 import torch
 from torch import Tensor
 from torch.overrides import TorchFunctionMode
+from torch.utils._python_dispatch import TorchDispatchMode
 
 __all__ = ["HostSyncAudit", "upload"]
 
 _READS = {Tensor.item, Tensor.__float__, Tensor.__int__, Tensor.__bool__, Tensor.__index__, Tensor.tolist,
-          Tensor.numpy, Tensor.cpu}
+          Tensor.numpy, Tensor.cpu, Tensor.__array__, Tensor.__repr__, Tensor.__format__, Tensor.__contains__,
+          torch.equal, torch.allclose, Tensor.equal, Tensor.allclose}
 _SHAPES = {torch.nonzero, Tensor.nonzero, torch.argwhere, Tensor.argwhere, torch.masked_select,
            Tensor.masked_select, torch.unique, Tensor.unique, torch.unique_consecutive, Tensor.unique_consecutive}
 _INDEXING = {Tensor.__getitem__, Tensor.__setitem__, Tensor.index_put, Tensor.index_put_, torch.index_put}
@@ -49,10 +59,13 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 
 def upload(tensor: Tensor, device: torch.device) -> Tensor:
     """A host tensor on ``device`` without waiting: pinned, then copied asynchronously on CUDA
-    (the caching host allocator keeps the pinned buffer until the copy has run)."""
-    if device.type == "cuda" and tensor.device.type == "cpu":
-        tensor = tensor.pin_memory()
-    return tensor.to(device, non_blocking=True)
+    (the caching host allocator keeps the pinned buffer until the copy has run). Anything
+    else (already there, or a copy towards the host, which must wait) is an ordinary ``to``."""
+    if tensor.device == device:
+        return tensor
+    if tensor.device.type == "cpu" and device.type != "cpu":
+        return tensor.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else tensor.to(device)
+    return tensor.to(device)
 
 
 def _has_bool_index(index: Any) -> bool:
@@ -85,6 +98,61 @@ def _caller() -> str:
     return first or "?"
 
 
+_ATEN_READS = ("aten::_local_scalar_dense", "aten::equal", "aten::is_nonzero")
+_ATEN_SHAPES = ("aten::nonzero", "aten::masked_select", "aten::_unique", "aten::unique", "aten::bincount",
+                "aten::_coalesce", "aten::argwhere")
+_ATEN_INDEXING = ("aten::index.Tensor", "aten::index_put", "aten::_index_put_impl", "aten::index_put_")
+
+
+class _OperatorAudit(TorchDispatchMode):
+    """The dispatch layer of :class:`HostSyncAudit` (module docstring)."""
+
+    def __init__(self, owner: "HostSyncAudit") -> None:
+        super().__init__()
+        self.owner = owner
+
+    def _kind(self, func, args: tuple, kwargs: dict) -> str | None:
+        name = func.name()
+        compute = self.owner.device.type
+        if name.startswith(_ATEN_READS):
+            return "read"
+        if name.startswith(_ATEN_SHAPES):
+            return "shape"
+        if name == "aten::repeat_interleave.Tensor" and kwargs.get("output_size") is None:
+            return "shape"
+        if name.startswith(_ATEN_INDEXING):
+            indices = args[1] if len(args) > 1 else kwargs.get("indices", ())
+            tensors = [i for i in (indices or ()) if isinstance(i, Tensor)]
+            if any(i.dtype == torch.bool for i in tensors):
+                return "shape"
+            if compute != "cpu" and any(i.device.type == "cpu" and i.dim() > 0 for i in tensors):
+                return "upload"  # host indices for a device tensor: copied there first
+            return None
+        if compute != "cpu" and name in ("aten::_to_copy", "aten::copy_"):
+            if name == "aten::copy_":
+                dst, src = args[0], args[1]
+                source, target, non_blocking = src.device, dst.device, bool(args[2]) if len(args) > 2 else False
+            else:
+                source = args[0].device
+                target = kwargs.get("device") or source
+                non_blocking = kwargs.get("non_blocking", False)
+            source, target = torch.device(source), torch.device(target)
+            if source.type == "cpu" and target.type == compute and not non_blocking:
+                return "upload"
+            if source.type == compute and target.type == "cpu":
+                return "read"
+        return None
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        owner = self.owner
+        if owner.enabled and not owner._recorded:
+            kind = self._kind(func, args, kwargs)
+            if kind is not None:
+                owner.events[(owner.stage, kind, f"{_caller()} ({func.name()})")] += 1
+        return func(*args, **kwargs)
+
+
 class HostSyncAudit(TorchFunctionMode):
     """Record host-device synchronisation points (module docstring) while ``enabled``.
 
@@ -98,6 +166,18 @@ class HostSyncAudit(TorchFunctionMode):
         self.enabled = True
         self.stage = ""
         self.events: collections.Counter[tuple[str, str, str]] = collections.Counter()
+        self._recorded = 0  # inside a call the function layer recorded: the operators are not counted again
+        self._operators = _OperatorAudit(self)
+
+    def __enter__(self):
+        self._operators.__enter__()
+        return super().__enter__()
+
+    def __exit__(self, *exc):
+        try:
+            return super().__exit__(*exc)
+        finally:
+            self._operators.__exit__(*exc)
 
     def _on_device(self, t: Tensor) -> bool:
         return t.device.type == self.device.type
@@ -130,19 +210,26 @@ class HostSyncAudit(TorchFunctionMode):
                 moves = isinstance(src, Tensor) and src.device != first.device and self._on_device(first)
             else:
                 target = torch.device("cuda") if func is Tensor.cuda else _target_device(args, kwargs)
+                elsewhere = first.device.type != target.type if target is not None else False
+                if target is not None and not elsewhere and target.index is not None:
+                    elsewhere = first.device.index != target.index
                 moves = target is not None and target.type == self.device.type and (
-                    first.device != target or self.device.type == "cpu")
+                    elsewhere or self.device.type == "cpu")
             non_blocking = kwargs.get("non_blocking", False) or (func is Tensor.copy_ and len(args) > 2 and args[2])
             return "upload" if moves and not non_blocking else None
         return None
 
     def __torch_function__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
-        if self.enabled:
-            kind = self._kind(func, args, kwargs)
-            if kind is not None:
-                self.events[(self.stage, kind, _caller())] += 1
-        return func(*args, **kwargs)
+        kind = self._kind(func, args, kwargs) if self.enabled else None
+        if kind is None:
+            return func(*args, **kwargs)
+        self.events[(self.stage, kind, _caller())] += 1
+        self._recorded += 1
+        try:
+            return func(*args, **kwargs)
+        finally:
+            self._recorded -= 1
 
     def count(self, stage: str | None = None, kind: str | None = None) -> int:
         return sum(n for (s, k, _), n in self.events.items()

@@ -35,7 +35,7 @@ class _OperatorCounter(TorchDispatchMode):
     allocations and metadata queries launch none)."""
 
     _NO_KERNEL = ("aten::empty", "aten::sym_", "aten::is_", "aten::_local_scalar_dense", "aten::lift_fresh",
-                  "aten::detach", "aten::alias", "aten::_to_copy")
+                  "aten::detach", "aten::alias")
 
     def __init__(self) -> None:
         super().__init__()

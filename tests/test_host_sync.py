@@ -43,3 +43,30 @@ def test_the_audit_attributes_calls_to_the_stage_being_run():
         audit.stage, audit.enabled = "draw", False
         float(torch.ones(1))
     assert audit.by_stage() == {"render": {"shape": 1}}
+
+
+class _ReadsInBackward(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x):
+        return x * 2
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad * float(grad.sum())  # a read only autograd runs
+
+
+def test_the_operator_layer_sees_backward_and_nested_calls():
+    x = torch.arange(6.0, requires_grad=True)
+    with HostSyncAudit("cpu") as audit:
+        audit.stage = "backward"
+        x[x.detach() > 2].sum().backward()      # forward: one boolean index; its backward scatters
+        _ReadsInBackward.apply(x).sum().backward()  # backward: a read
+        f"{x.detach()[0]:.2f}"                  # formatting: a read
+    kinds = audit.by_stage()["backward"]
+    assert kinds["read"] >= 2 and kinds["shape"] >= 1
+    names = " ".join(where for _, _, where, _ in audit.where())
+    assert "aten::_local_scalar_dense" in names  # the backward's read, seen underneath
+    # a call recorded by the function layer is not counted again underneath
+    with HostSyncAudit("cpu") as once:
+        float(torch.ones(1))
+    assert once.count() == 1

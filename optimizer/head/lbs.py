@@ -83,7 +83,8 @@ def rigid_transforms(rotations: Tensor, joints: Tensor, parents: Tensor | Sequen
     B, J = joints.shape[:2]
     parents = parents.tolist() if isinstance(parents, Tensor) else list(parents)
     local_t = joints.clone()
-    local_t[:, 1:] = joints[:, 1:] - torch.stack([joints[:, p] for p in parents[1:]], 1)
+    if J > 1:
+        local_t[:, 1:] = joints[:, 1:] - torch.stack([joints[:, p] for p in parents[1:]], 1)
     local = torch.zeros(B, J, 4, 4, dtype=joints.dtype, device=joints.device)
     local[:, :, :3, :3] = rotations
     local[:, :, :3, 3] = local_t

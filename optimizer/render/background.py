@@ -47,10 +47,13 @@ class BackgroundDraw:
 
 
 def draw_backgrounds(batch: int, generator: torch.Generator | None = None, checker_probability: float = 0.5,
-                     square_range: tuple[int, int] = (15, 25), dtype=torch.float32) -> BackgroundDraw:
-    """Draw ``batch`` backgrounds' colours, square sizes, phases and kinds on the host."""
+                     square_range: tuple[int, int] = (15, 25), dtype=torch.float32, device=None) -> BackgroundDraw:
+    """Draw ``batch`` backgrounds' colours, square sizes, phases and kinds: on the generator's
+    device (the training loop's: the host), or without one from ``device``'s default generator."""
+    where = generator.device if generator is not None else device
+
     def rand(*shape):
-        return torch.rand(*shape, generator=generator, dtype=dtype)
+        return torch.rand(*shape, generator=generator, dtype=dtype, device=where)
 
     colour_a, colour_b = rand(batch, 3), rand(batch, 3)
     lo, hi = square_range
@@ -72,7 +75,7 @@ def random_backgrounds(
     device=None, dtype=torch.float32,
 ) -> Tensor:
     """``(B, 3, H, W)`` RGB backgrounds in ``[0, 1]``: uniform or checkerboard, chosen per image."""
-    draw = draw_backgrounds(batch, generator, checker_probability, square_range, dtype)
+    draw = draw_backgrounds(batch, generator, checker_probability, square_range, dtype, device)
     return render_backgrounds(draw.to(device) if device is not None else draw, height, width)
 
 

@@ -57,10 +57,12 @@ def _as_batch(value, dtype, device) -> Tensor:
     so that building cameras in the training loop never makes the host wait for the GPU."""
     if isinstance(value, (int, float)):
         return torch.full((1,), float(value), dtype=dtype, device=device)
-    if isinstance(value, Tensor) and device is not None and value.device.type == torch.device(device).type:
-        return torch.atleast_1d(value.to(dtype))
-    value = torch.atleast_1d(torch.as_tensor(value, dtype=dtype))
-    return upload(value, torch.device(device)) if device is not None else value
+    value = torch.atleast_1d(torch.as_tensor(value, dtype=dtype))  # host data stays on the host here
+    if device is None:
+        return value
+    target = torch.device(device)
+    same = value.device.type == target.type and (target.index is None or value.device.index == target.index)
+    return value if same else upload(value, target)
 
 
 @dataclasses.dataclass

@@ -48,7 +48,7 @@ def shade_lambert(vertices: Tensor, faces: Tensor, fragments: Fragments,
     n = F.normalize(interpolate(normals, faces, fragments), dim=-1, eps=1e-20)  # (B, H, W, 3)
     # the light as host numbers: a tensor copied to the GPU per render would make the host wait
     lx, ly, lz = config.light_direction
-    norm = math.sqrt(lx * lx + ly * ly + lz * lz)
+    norm = max(math.sqrt(lx * lx + ly * ly + lz * lz), 1e-12)  # no light: ambient only
     lambert = ((n[..., 0] * lx + n[..., 1] * ly + n[..., 2] * lz) / norm).clamp(min=0)
     value = config.albedo * (config.ambient + config.diffuse * lambert)
     value = value * fragments.mask.to(value.dtype)

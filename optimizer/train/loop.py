@@ -122,7 +122,7 @@ class Trainer:
         self.sampler = ExpressionSampler(self.avatar.head.num_expression, sequence)
         self.laplacian = laplacian_matrix(self.template.head.faces, self.avatar.head.num_vertices, self.device)
         with torch.no_grad():
-            self.base_laplacian = torch.sparse.mm(self.laplacian, self.avatar.head.v_template)
+            self.base_laplacian = self.laplacian @ self.avatar.head.v_template
         self.texture_optim = _adam(self.avatar.texture_parameters(), config.optim.texture_lr)
         self.geometry_optim = _adam(self.avatar.geometry_parameters(), config.optim.geometry_lr)
 
@@ -368,6 +368,9 @@ class Trainer:
             # replaced, never modified in place, on refresh: keeping the reference is enough; masks
             # refreshed from non-finite renders since the last check are dropped with the rest
             "reference_masks": self.reference_masks,
+            # an overflowed budget redoes the iterations since: from here, with the same draws
+            "iteration": self.iteration,
+            "generator": self.generator.get_state(),
         }
 
     def _rollback(self, i: int, losses: dict[str, float], non_finite: bool = True) -> None:
@@ -382,6 +385,9 @@ class Trainer:
         self.texture_optim.load_state_dict(self._good["texture_optim"])
         self.geometry_optim.load_state_dict(self._good["geometry_optim"])
         self.reference_masks = self._good["reference_masks"]
+        if not non_finite:  # the renders were short, not the step wrong: redo the same iterations
+            self.iteration = self._good["iteration"]
+            self.generator.set_state(self._good["generator"])
         if non_finite:
             self.lr_scale *= self.config.optim.nan_lr_factor
             self._apply_lr()
@@ -434,7 +440,7 @@ class Trainer:
         R = self.config.render.render_size
         N = len(self.mask_azimuths)
         # a uniform background per view (grey for SAM; the fallback segmenter needs it known)
-        colours = self._uniform(N, 3).to(self.device)
+        colours = upload(self._uniform(N, 3), self.device)
         background = colours[:, :, None, None].expand(N, 3, R, R).contiguous()
         # only a segmenter that compares with the background needs it decoded (SAM does not)
         needs = getattr(self.segmenter, "needs_backgrounds", False)
@@ -466,6 +472,7 @@ class Trainer:
             "history": self.history,
             "reference_masks": self.reference_masks,
             "background_pool": dataclasses.asdict(self.pool_draw) if self.pool_draw is not None else None,
+            "budgets": {name: b.pairs for name, b in (self.budgets or {}).items() if b.pairs is not None},
             "notes": self.notes,
         }
         with atomic_write(self.checkpoint_path) as fh:
@@ -484,16 +491,26 @@ class Trainer:
         self.avatar.load_state_dict(state["avatar"])
         self.texture_optim.load_state_dict(state["texture_optim"])
         self.geometry_optim.load_state_dict(state["geometry_optim"])
-        self.generator.set_state(state["generator"])
+        self.generator.set_state(state["generator"].cpu())  # map_location moved it with the rest
         self.iteration = state["iteration"]
         self.lr_scale = state["lr_scale"]
         self.rollbacks = state["rollbacks"]
         self.history = state["history"]
         self.reference_masks = state["reference_masks"]
+        self.notes = state["notes"] + [f"resumed at iteration {self.iteration}"]
         pool = state.get("background_pool")
         self.pool_draw = BackgroundDraw(**{k: v.cpu() for k, v in pool.items()}) if pool is not None else None
         self._pool = None
-        self.notes = state["notes"] + [f"resumed at iteration {self.iteration}"]
+        if self.pool_draw is not None and len(self.pool_draw.square) != self.config.run.background_pool:
+            self.notes.append(f"the checkpoint's pool of {len(self.pool_draw.square)} backgrounds does not match "
+                              f"run.background_pool = {self.config.run.background_pool}: drawing a new pool")
+            self.pool_draw = None
+        for name, pairs in (state.get("budgets") or {}).items():
+            if self.budgets is not None and name in self.budgets:
+                self.budgets[name].pairs = pairs  # as sized (and grown) before the interruption
+        for optim in (self.texture_optim, self.geometry_optim):  # saved groups override the fused kernel
+            for group in optim.param_groups:
+                group["fused"] = True
         self._apply_lr()
         self._good = self._snapshot()
         return True
@@ -533,6 +550,10 @@ class Trainer:
                                    "phase": self.schedule.phase(i - 1), "losses": losses,
                                    "it_per_s": rate, "eta_s": (total - i) / max(rate, 1e-9),
                                    "preview": self.latest_preview})
+                    if self.iteration != i:  # an overflowed budget: the iterations since are redone
+                        if self._stop_signal is None:
+                            continue
+                        i = self.iteration
                 if i % c.run.preview_every == 0 and i < total:
                     self.latest_preview = str(self.write_preview(self.run_dir / "previews" / f"iter_{i:06d}.png"))
                 if i % c.run.checkpoint_every == 0 or self._stop_signal is not None or i == stop_after:

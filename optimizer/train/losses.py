@@ -13,6 +13,8 @@ the sum of absolute values for ``L_off`` (eq. 8).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -20,16 +22,34 @@ from torch import Tensor
 
 from ..head.mesh import uniform_laplacian
 
-__all__ = ["laplacian_matrix", "segmentation_loss", "offset_loss", "laplacian_loss", "prior_loss"]
+__all__ = ["EdgeLaplacian", "laplacian_matrix", "segmentation_loss", "offset_loss", "laplacian_loss", "prior_loss"]
 
 
-def laplacian_matrix(faces: np.ndarray, num_vertices: int, device=None) -> Tensor:
-    """Sparse ``(V, V)`` uniform Laplacian ``I - D^-1 A`` as a torch COO tensor."""
+@dataclasses.dataclass
+class EdgeLaplacian:
+    """A sparse ``(V, V)`` matrix applied as a gather and a scatter-add over its entries:
+    ``(L X)_i = sum_k value_k X_{col_k}`` over the entries ``k`` of row ``i``. The same
+    product as ``torch.sparse.mm``, with fixed shapes both ways: the sparse product's
+    backward transposes the matrix and coalesces it, which on CUDA reads its new size on the
+    host (a sync every geometry iteration)."""
+
+    row: Tensor  # (K,) long
+    col: Tensor  # (K,) long
+    value: Tensor  # (K,)
+    num_vertices: int
+
+    def __matmul__(self, x: Tensor) -> Tensor:
+        """``(V, C) -> (V, C)``."""
+        return x.new_zeros(self.num_vertices, x.shape[1]).index_add(0, self.row, x[self.col] * self.value[:, None])
+
+
+def laplacian_matrix(faces: np.ndarray, num_vertices: int, device=None) -> EdgeLaplacian:
+    """The uniform Laplacian ``I - D^-1 A`` of the mesh (:func:`~optimizer.head.mesh.uniform_laplacian`)."""
     L = uniform_laplacian(faces, num_vertices).tocoo()
     L.sum_duplicates()
-    index = torch.as_tensor(np.stack([L.row, L.col]), dtype=torch.long)
-    return torch.sparse_coo_tensor(index, torch.as_tensor(L.data, dtype=torch.float32), (num_vertices, num_vertices),
-                                   device=device, is_coalesced=True, check_invariants=False)
+    return EdgeLaplacian(torch.as_tensor(L.row, dtype=torch.long, device=device),
+                         torch.as_tensor(L.col, dtype=torch.long, device=device),
+                         torch.as_tensor(L.data, dtype=torch.float32, device=device), num_vertices)
 
 
 def segmentation_loss(reference: Tensor, silhouette: Tensor) -> Tensor:
@@ -43,11 +63,11 @@ def offset_loss(offsets: Tensor) -> Tensor:
     return offsets.abs().sum()
 
 
-def laplacian_loss(L: Tensor, vertices: Tensor) -> Tensor:
+def laplacian_loss(L: EdgeLaplacian, vertices: Tensor) -> Tensor:
     """Mean per-vertex norm of ``L V``: ``vertices (V, 3)``."""
-    return torch.sparse.mm(L, vertices).norm(dim=1).mean()
+    return (L @ vertices).norm(dim=1).mean()
 
 
-def prior_loss(L: Tensor, vertices: Tensor, base_laplacian: Tensor, weights: Tensor) -> Tensor:
+def prior_loss(L: EdgeLaplacian, vertices: Tensor, base_laplacian: Tensor, weights: Tensor) -> Tensor:
     """Weighted mean per-vertex norm of ``L V - L T``: ``base_laplacian (V, 3)``, ``weights (V,)``."""
-    return (weights * (torch.sparse.mm(L, vertices) - base_laplacian).norm(dim=1)).mean()
+    return (weights * ((L @ vertices) - base_laplacian).norm(dim=1)).mean()

@@ -63,8 +63,11 @@ def test_resumed_run_ends_where_the_uninterrupted_one_does(tmp_path, tiny_guidan
     with pytest.raises(RunInterrupted):
         interrupted.run(stop_after=11)  # mid dual block, masks already computed
     assert interrupted.checkpoint_path.is_file() and not (tmp_path / "b").exists()
+    saved = torch.load(interrupted.checkpoint_path, weights_only=True)
     if sets:  # the pooled backgrounds were drawn once, before the interruption, and are resumed
-        assert torch.load(interrupted.checkpoint_path, weights_only=True)["background_pool"]["square"].shape == (6,)
+        assert saved["background_pool"]["square"].shape == (6,)
+    if interrupted.budgets is not None:  # and the budgets as sized
+        assert saved["budgets"] == {n: b.pairs for n, b in interrupted.budgets.items()}
     resumed = _trainer(tmp_path, "b", tiny_guidance, **sets)
     resumed.run(resume=True)
     assert resumed.notes[-1] == "resumed at iteration 11" or "resumed at iteration 11" in resumed.notes
@@ -175,6 +178,7 @@ def test_an_overflowed_rasteriser_budget_is_grown_and_its_iterations_redone(tmp_
     _, good = trainer.check_finite(trainer.step())
     assert good and trainer.budgets["render"].pairs is not None
     checked = {k: v.clone() for k, v in trainer.avatar.state_dict().items()}
+    redo_from = trainer.generator.get_state()
     render = trainer.budgets["render"]
     render.pairs = 1000  # far fewer pairs than a 128 px render needs
     trainer.step()
@@ -182,8 +186,19 @@ def test_an_overflowed_rasteriser_budget_is_grown_and_its_iterations_redone(tmp_
     assert not good and render.pairs > 1000
     for name, value in trainer.avatar.state_dict().items():  # the short renders' updates are gone
         assert torch.equal(value, checked[name]), name
+    assert trainer.iteration == 1 and torch.equal(trainer.generator.get_state(), redo_from)  # to be redone
     assert trainer.rollbacks == 0 and trainer.lr_scale == 1.0  # not a numerical failure
     assert sum("grew it to" in n for n in trainer.notes) == 1
     trainer.run()
     assert sum("grew it to" in n for n in trainer.notes) == 1  # grown once, enough for the rest
     assert read_bundle(tmp_path / "grow").meta["counts"]["iterations"] == 24
+
+
+def test_resuming_with_another_background_pool_size_draws_a_new_pool(tmp_path, tiny_guidance):
+    sets = {"run.shading_encoder": "tiny_vae", "run.background_pool": 6}
+    with pytest.raises(RunInterrupted):
+        _trainer(tmp_path, "p", tiny_guidance, **sets).run(stop_after=3)
+    resumed = _trainer(tmp_path, "p", tiny_guidance, **{**sets, "run.background_pool": 9})
+    resumed.run(resume=True)
+    assert any("does not match run.background_pool = 9" in n for n in resumed.notes)
+    assert len(resumed.pool_draw.square) == 9
