@@ -45,6 +45,8 @@ from typing import Callable
 
 import torch
 
+from .timing import HOST_STAGES
+
 __all__ = ["bench_render", "bench_guidance", "bench_iteration", "main"]
 
 
@@ -205,7 +207,9 @@ def _audit(step: Callable[[], object], trainer) -> dict:
     out = {"host_syncs": audit.count(), "host_syncs_by_stage": audit.by_stage(),
            "host_sync_sites": [f"{stage} {kind} {where} x{n}" for stage, kind, where, n in audit.where()[:12]],
            "gflop_by_stage": {k: round(v, 3) for k, v in trainer.timer.gflop.items() if v > 0},
-           "operators": sum(trainer.timer.ops.values()), "operators_by_stage": dict(trainer.timer.ops)}
+           # the device's operators: the draw stage's are host arithmetic, launching nothing on a GPU
+           "operators": sum(n for stage, n in trainer.timer.ops.items() if stage not in HOST_STAGES),
+           "operators_by_stage": dict(trainer.timer.ops)}
     if trainer.device.type == "cuda":
         out["cuda_syncs_reported"] = _cuda_syncs(step)
     return out

@@ -18,7 +18,8 @@ def test_bench_times_the_training_loop_of_a_preset(capsys):
     # the audited iteration: FLOPs where the models and the renderer's matrix products run;
     # the CPU's exact rasteriser sizes are read on the host (the fixed budget removes them)
     assert dual["gflop_by_stage"]["sds_guidance"] > 0 and dual["gflop_by_stage"]["backward"] > 0
-    assert dual["operators"] == sum(dual["operators_by_stage"].values()) and dual["operators_by_stage"]["sds_guidance"] > 0
+    by_stage = dual["operators_by_stage"]
+    assert dual["operators"] == sum(n for stage, n in by_stage.items() if stage != "draw") and by_stage["sds_guidance"] > 0
     assert report["rasteriser_sizes"] == "exact" and dual["host_syncs"] > 0
     assert all(site.split()[0] in {"render_features", "soft_silhouette"} for site in dual["host_sync_sites"])
     s = report["schedule"]

@@ -42,6 +42,7 @@ from ..guidance.latent import rgb_to_latents_linear
 from ..head import load_head_model, prepare_template
 from ..host_sync import upload
 from ..render import BackgroundDraw, Renderer, composite, downsample, draw_backgrounds, render_backgrounds
+from ..render.camera import Camera
 from ..render.rasterize import CandidateBudget
 from .config import TrainConfig
 from .losses import laplacian_loss, laplacian_matrix, offset_loss, prior_loss, segmentation_loss
@@ -60,6 +61,7 @@ class IterationDraw:
     """An iteration's random choices, drawn on the host from the run's generator."""
 
     azimuth: Tensor  # (B,) degrees
+    camera: Camera  # on the host
     expression: Tensor  # (B, E)
     pose: Tensor  # (B, 5, 3)
     background: BackgroundDraw | None  # a fresh background per view, or
@@ -147,6 +149,7 @@ class Trainer:
             config.render.candidate_budget == "auto" and self.device.type == "cuda")
         self.budgets = {"render": CandidateBudget(h), "silhouette": CandidateBudget(h)} if fixed else None
         self._masks_on_device: tuple[Tensor, Tensor] | None = None
+        self._mask_camera_batch = None
 
     # -- lazily built models --------------------------------------------------------------------
     @property
@@ -202,7 +205,10 @@ class Trainer:
             background = draw_backgrounds(B, self.generator)
         alpha = self.schedule.alpha(iteration, self._uniform(1).item())
         mask_view = int(torch.randint(len(self.mask_azimuths), (1,), generator=self.generator)) if geometry else None
-        return IterationDraw(azimuth, expression, pose, background, index, alpha, mask_view)
+        # the camera's 4 x 4 matrices are host arithmetic too (~50 tiny operators): built here,
+        # then sent to the device as two copies
+        camera = self.renderer.camera(azimuth, c.elevation)
+        return IterationDraw(azimuth, camera, expression, pose, background, index, alpha, mask_view)
 
     @property
     def _pools_backgrounds(self) -> bool:
@@ -239,7 +245,8 @@ class Trainer:
         with timer("draw"):
             draw = self.draw(i, geometry_step is not None)
         with timer("upload"):
-            camera = self.renderer.camera(upload(draw.azimuth, self.device), c.run.elevation, device=self.device)
+            camera = dataclasses.replace(draw.camera, view=upload(draw.camera.view, self.device),
+                                         projection=upload(draw.camera.projection, self.device))
             expression, pose = upload(draw.expression, self.device), upload(draw.pose, self.device)
             pooled_latent = None
             if draw.background_index is not None:
@@ -296,7 +303,7 @@ class Trainer:
                     self.refresh_masks()
             with timer("soft_silhouette"):
                 k = draw.mask_view
-                ref_camera = self.renderer.camera(self.mask_azimuths[k], 0.0, device=self.device)
+                ref_camera = self._mask_cameras()[k]
                 rest = av.vertices()
                 silhouette = self.renderer.silhouette(rest, head.faces, ref_camera, budget=self._budget("silhouette"))
             with timer("geometry_losses"):
@@ -324,6 +331,12 @@ class Trainer:
         self.iteration += 1
         losses["iteration"] = i
         return losses
+
+    def _mask_cameras(self):
+        """The reference views' cameras on the device, built once."""
+        if self._mask_camera_batch is None:
+            self._mask_camera_batch = self.renderer.camera(self.mask_azimuths, 0.0, device=self.device)
+        return self._mask_camera_batch
 
     def _device_masks(self) -> Tensor:
         """The reference masks on the device, copied once per refresh (not every iteration)."""
