@@ -342,14 +342,15 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
 TARGETS = (
     ("overhead_share", 0.25, "share of a paper iteration outside the UNet pass (texture-only, dual)"),
     ("paper_run_min", 6.0, "the paper preset's 20,000 iterations, projected, minutes"),
-    ("peak_memory_gb", 6.0, "peak GPU memory, GB"),
-    ("mask_refresh_s", 5.0, "one 61-view mask refresh, seconds"),
+    ("peak_memory_gb", 6.0, "peak memory (CUDA: max allocated; CPU: resident set), GB"),
+    ("mask_refresh_s", 5.0, "one mask refresh of the run's views (61 in the presets), seconds"),
 )
 
 
 def bench_targets(device: torch.device, size: str = "sd15", repeats: int = 5,
                   overrides: list[str] | None = None) -> dict:
-    """The GPU check as one run: the ``paper`` and ``fast`` presets on the same written models,
+    """The GPU check as one run: the ``paper`` and ``fast`` presets on the same written models
+    (with ``size="tiny"`` TAESD is still real-sized, so it is slower than the tiny SD VAE),
     and on CUDA the paper preset with the UNet compiled to CUDA graphs and the renderer
     compiled, against
     :data:`TARGETS` (``overrides`` apply to every run)."""
