@@ -55,6 +55,15 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def _seconds(fn: Callable[[], object], device: torch.device) -> float:
+    """Wall time of one call of ``fn``, the device's queued work included."""
+    _sync(device)
+    begin = time.perf_counter()
+    fn()
+    _sync(device)
+    return time.perf_counter() - begin
+
+
 def _time(fn: Callable[[], None], device: torch.device, repeats: int) -> float:
     fn()  # warm-up
     _sync(device)
@@ -265,7 +274,6 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
     projected from them. ``models``: already written folders (:func:`write_models`)."""
     from .head.standin import write_standin_head
     from .train.config import build_config
-    from .render import draw_backgrounds
     from .train.loop import Trainer
     from .train.schedule import Schedule
 
@@ -292,20 +300,9 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
         trainer.segmenter, trainer.guidance.vae
         if device.type == "cuda":
             trainer.refresh_masks()  # warm-up: kernel selection, allocator (too slow to repeat on a CPU)
-        _sync(device)
-        begin = time.perf_counter()
-        trainer.refresh_masks()
-        _sync(device)
-        refresh_s = time.perf_counter() - begin
-        if trainer._pools_backgrounds:  # encoded once per run: timed apart, like the refresh
-            _sync(device)
-            begin = time.perf_counter()
-            trainer.pool_draw = draw_backgrounds(config.run.background_pool, trainer.generator)
-            trainer.background_pool()
-            _sync(device)
-            pool_s = time.perf_counter() - begin
-        else:
-            pool_s = 0.0
+        refresh_s = _seconds(trainer.refresh_masks, device)
+        # drawn and encoded once per run: timed apart, like the refresh
+        pool_s = _seconds(trainer.background_pool, device) if trainer._pools_backgrounds else 0.0
         # a texture-only iteration past the alpha ramp (shading cue on), and a dual one
         texture_only = [i for i in iterations if schedule.geometry_step(i) is None]
         texture_start = next((i for i in texture_only if i >= c.alpha_ramp), texture_only[0] if texture_only else 0)
@@ -325,7 +322,7 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
             "preset": preset,
             "overrides": list(overrides or []),
             "shading_encoder": config.run.shading_encoder,
-            "rasteriser_sizes": "fixed budget" if trainer.budgets is not None else "exact",
+            "rasteriser_sizes": "fixed budget" if trainer.budgets else "exact",
             "mask_views": config.run.mask_views,
             "texture_iteration": texture,
             "dual_iteration": dual_figures,

@@ -44,7 +44,7 @@ from torch import Tensor
 from torch.overrides import TorchFunctionMode
 from torch.utils._python_dispatch import TorchDispatchMode
 
-__all__ = ["HostSyncAudit", "upload"]
+__all__ = ["HostSyncAudit", "upload", "same_device"]
 
 _READS = {Tensor.item, Tensor.__float__, Tensor.__int__, Tensor.__bool__, Tensor.__index__, Tensor.tolist,
           Tensor.numpy, Tensor.cpu, Tensor.__array__, Tensor.__repr__, Tensor.__format__, Tensor.__contains__,
@@ -57,11 +57,19 @@ _FACTORIES = {torch.tensor, torch.as_tensor, Tensor.new_tensor}
 _HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def upload(tensor: Tensor, device: torch.device) -> Tensor:
+def same_device(a: torch.device, b: torch.device) -> bool:
+    """Whether a tensor on ``a`` is already on ``b`` (a device named without an index, such as
+    ``"cuda"``, stands for any of its kind)."""
+    return a.type == b.type and (a.index is None or b.index is None or a.index == b.index)
+
+
+def upload(tensor: Tensor, device: torch.device | str) -> Tensor:
     """A host tensor on ``device`` without waiting: pinned, then copied asynchronously on CUDA
-    (the caching host allocator keeps the pinned buffer until the copy has run). Anything
-    else (already there, or a copy towards the host, which must wait) is an ordinary ``to``."""
-    if tensor.device == device:
+    (the caching host allocator keeps the pinned buffer until the copy has run). A tensor
+    already there is returned as is; any other copy (towards the host, which must wait) is an
+    ordinary ``to``."""
+    device = torch.device(device)
+    if same_device(tensor.device, device):
         return tensor
     if tensor.device.type == "cpu" and device.type != "cpu":
         return tensor.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else tensor.to(device)
@@ -210,9 +218,7 @@ class HostSyncAudit(TorchFunctionMode):
                 moves = isinstance(src, Tensor) and src.device != first.device and self._on_device(first)
             else:
                 target = torch.device("cuda") if func is Tensor.cuda else _target_device(args, kwargs)
-                elsewhere = first.device.type != target.type if target is not None else False
-                if target is not None and not elsewhere and target.index is not None:
-                    elsewhere = first.device.index != target.index
+                elsewhere = target is not None and not same_device(first.device, target)
                 moves = target is not None and target.type == self.device.type and (
                     elsewhere or self.device.type == "cpu")
             non_blocking = kwargs.get("non_blocking", False) or (func is Tensor.copy_ and len(args) > 2 and args[2])

@@ -119,10 +119,7 @@ def sds_gradient(
     ``uncond`` / ``cond`` are ``(1, L, D)`` or ``(B, L, D)`` text embeddings.
     """
     B = latents.shape[0]
-    alphas = predictor.alphas_cumprod
-    if alphas.device != latents.device:
-        alphas = alphas.to(latents.device)
-    a = alphas[t].to(latents.dtype)[:, None, None, None]
+    a = upload(predictor.alphas_cumprod, latents.device)[t].to(latents.dtype)[:, None, None, None]
     z = latents.detach()
     x_t = a.sqrt() * z + (1 - a).sqrt() * noise
     embeddings = torch.cat([uncond.expand(B, -1, -1), cond.expand(B, -1, -1)])

@@ -58,11 +58,7 @@ def _as_batch(value, dtype, device) -> Tensor:
     if isinstance(value, (int, float)):
         return torch.full((1,), float(value), dtype=dtype, device=device)
     value = torch.atleast_1d(torch.as_tensor(value, dtype=dtype))  # host data stays on the host here
-    if device is None:
-        return value
-    target = torch.device(device)
-    same = value.device.type == target.type and (target.index is None or value.device.index == target.index)
-    return value if same else upload(value, target)
+    return upload(value, device) if device is not None else value
 
 
 @dataclasses.dataclass
@@ -115,8 +111,11 @@ class Camera:
         return self.projection @ self.view
 
     def to(self, device=None, dtype=None) -> "Camera":
-        return dataclasses.replace(self, view=self.view.to(device=device, dtype=dtype),
-                                   projection=self.projection.to(device=device, dtype=dtype))
+        """On ``device`` (from the host without waiting: :func:`~optimizer.host_sync.upload`)."""
+        def move(m: Tensor) -> Tensor:
+            m = m.to(dtype) if dtype is not None else m
+            return upload(m, device) if device is not None else m
+        return dataclasses.replace(self, view=move(self.view), projection=move(self.projection))
 
     def __getitem__(self, index) -> "Camera":
         return dataclasses.replace(self, view=self.view[index].reshape(-1, 4, 4),

@@ -26,6 +26,7 @@ from typing import Iterator
 import torch
 from torch import Tensor
 
+from ..host_sync import upload
 from .camera import Camera
 
 __all__ = ["Fragments", "rasterize", "project", "face_candidates", "budget_candidates", "CandidateBudget"]
@@ -222,8 +223,7 @@ def rasterize(
     H, W = (image_size, image_size) if isinstance(image_size, int) else image_size
     screen, w = project(vertices, camera, H, W)
     B, F = screen.shape[0], faces.shape[0]
-    if faces.device != screen.device:
-        faces = faces.to(screen.device)
+    faces = upload(faces, screen.device)
     empty = torch.iinfo(torch.int64).max
     with torch.no_grad():
         corners = screen.detach()[:, faces].reshape(B * F, 3, 2)

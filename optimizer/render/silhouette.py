@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
+from ..host_sync import upload
 from .camera import Camera
 from .rasterize import (MAX_CANDIDATES, CandidateBudget, budget_candidates, face_candidates, perspective_correct,
                         project, screen_barycentric)
@@ -74,8 +75,7 @@ def soft_silhouette(
         blur_radius = blur_radius_for(sigma)
     screen, w = project(vertices, camera, H, W)
     B, F_ = screen.shape[0], faces.shape[0]
-    if faces.device != screen.device:
-        faces = faces.to(screen.device)
+    faces = upload(faces, screen.device)
     # pixel -> NDC: x = 2 (col + 0.5) / W - 1, y = 1 - 2 (row + 0.5) / H (filled on the
     # device: a small host tensor copied there would make the host wait)
     scale, shift = screen.new_empty(2), screen.new_empty(2)
@@ -107,14 +107,15 @@ def soft_silhouette(
     with torch.no_grad():
         ndc_flat = ndc.detach()[:, faces].reshape(B * F_, 3, 2)
         if budget is None:
-            candidates = face_candidates(corners_px, valid, H, W, pad=pad_px, max_candidates=max_candidates)
+            candidates = ((f, r, c, None) for f, r, c in
+                          face_candidates(corners_px, valid, H, W, pad=pad_px, max_candidates=max_candidates))
         else:
             candidates = budget_candidates(corners_px, valid, H, W, budget, pad=pad_px, max_candidates=max_candidates)
-        for face, row, col, *used in candidates:
+        for face, row, col, used in candidates:
             _, depth, keep = evaluate(face, row, col, ndc_flat[face], corner_w[face])
             pixel = (face // F_) * (H * W) + row * W + col
-            if used:
-                keep = keep & used[0]
+            if used is not None:
+                keep = keep & used
                 chunks.append((face, row, col, torch.where(keep, depth, torch.full_like(depth, math.inf)),
                                torch.where(keep, pixel, torch.full_like(pixel, spare))))
             else:

@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..host_sync import upload
 from .rasterize import Fragments
 
 __all__ = ["interpolate", "sample_texture", "downsample"]
@@ -35,9 +36,7 @@ def interpolate(values: Tensor, index_faces: Tensor, fragments: Fragments) -> Te
         values = values[None]
     values = values.expand(B, -1, -1)
     face = fragments.face_id.clamp(min=0)
-    if index_faces.device != face.device:
-        index_faces = index_faces.to(face.device)
-    corner_index = index_faces[face]  # (B, H, W, 3)
+    corner_index = upload(index_faces, face.device)[face]  # (B, H, W, 3)
     batch = torch.arange(B, device=face.device)[:, None, None, None]
     corners = values[batch, corner_index]  # (B, H, W, 3, C)
     out = (fragments.barycentric[..., None] * corners).sum(-2)

@@ -60,7 +60,6 @@ class RunInterrupted(Exception):
 class IterationDraw:
     """An iteration's random choices, drawn on the host from the run's generator."""
 
-    azimuth: Tensor  # (B,) degrees
     camera: Camera  # on the host
     expression: Tensor  # (B, E)
     pose: Tensor  # (B, 5, 3)
@@ -147,7 +146,8 @@ class Trainer:
         h = config.render.budget_headroom
         fixed = config.render.candidate_budget == "fixed" or (
             config.render.candidate_budget == "auto" and self.device.type == "cuda")
-        self.budgets = {"render": CandidateBudget(h), "silhouette": CandidateBudget(h)} if fixed else None
+        self.budgets: dict[str, CandidateBudget] = (
+            {"render": CandidateBudget(h), "silhouette": CandidateBudget(h)} if fixed else {})
         self._masks_on_device: tuple[Tensor, Tensor] | None = None
         self._mask_camera_batch = None
 
@@ -198,8 +198,6 @@ class Trainer:
         expression, pose = self.sampler.sample(B, self.generator)
         background = index = None
         if self._pools_backgrounds:
-            if self.pool_draw is None:  # once per run (checkpointed), encoded on the device later
-                self.pool_draw = draw_backgrounds(c.background_pool, self.generator)
             index = torch.randint(c.background_pool, (B,), generator=self.generator)
         else:
             background = draw_backgrounds(B, self.generator)
@@ -208,15 +206,18 @@ class Trainer:
         # the camera's 4 x 4 matrices are host arithmetic too (~50 tiny operators): built here,
         # then sent to the device as two copies
         camera = self.renderer.camera(azimuth, c.elevation)
-        return IterationDraw(azimuth, camera, expression, pose, background, index, alpha, mask_view)
+        return IterationDraw(camera, expression, pose, background, index, alpha, mask_view)
 
     @property
     def _pools_backgrounds(self) -> bool:
         return self.config.run.background_pool > 0 and self.config.run.shading_encoder != "linear"
 
     def background_pool(self) -> tuple[BackgroundDraw, Tensor]:
-        """The pooled backgrounds' draws on the device and their latents ``(P, 4, h, w)``,
-        encoded once (in ``run.decode_batch`` chunks) at first use."""
+        """The pooled backgrounds' draws on the device and their latents ``(P, 4, h, w)``:
+        drawn once per run from its generator (checkpointed) and encoded (in
+        ``run.decode_batch`` chunks) at first use."""
+        if self.pool_draw is None:
+            self.pool_draw = draw_backgrounds(self.config.run.background_pool, self.generator)
         if self._pool is None:
             R, step = self.config.render.render_size, self.config.run.decode_batch
             draw = self.pool_draw.to(self.device)
@@ -225,10 +226,6 @@ class Trainer:
                                      for s in range(0, len(draw.square), step)])
             self._pool = (draw, latents)
         return self._pool
-
-    def _budget(self, name: str) -> CandidateBudget | None:
-        """The fixed candidate budget of one of the loop's rasterisations (None: exact sizes)."""
-        return self.budgets.get(name) if self.budgets is not None else None
 
     def step(self) -> dict[str, Tensor | float]:
         """One iteration. Losses come back as device tensors: nothing here waits for the GPU
@@ -245,8 +242,7 @@ class Trainer:
         with timer("draw"):
             draw = self.draw(i, geometry_step is not None)
         with timer("upload"):
-            camera = dataclasses.replace(draw.camera, view=upload(draw.camera.view, self.device),
-                                         projection=upload(draw.camera.projection, self.device))
+            camera = draw.camera.to(self.device)
             expression, pose = upload(draw.expression, self.device), upload(draw.pose, self.device)
             pooled_latent = None
             if draw.background_index is not None:
@@ -261,7 +257,7 @@ class Trainer:
         with timer("render_features"):
             with torch.no_grad():
                 vertices = av.vertices(expression, pose)
-                fragments = self.renderer.rasterize(vertices, head.faces, camera, budget=self._budget("render"))
+                fragments = self.renderer.rasterize(vertices, head.faces, camera, budget=self.budgets.get("render"))
             features = self.renderer.features(vertices, head.faces, head.uv_coords, head.uv_faces, av.texture,
                                               camera, fragments=fragments)
         with torch.no_grad():
@@ -305,7 +301,7 @@ class Trainer:
                 k = draw.mask_view
                 ref_camera = self._mask_cameras()[k]
                 rest = av.vertices()
-                silhouette = self.renderer.silhouette(rest, head.faces, ref_camera, budget=self._budget("silhouette"))
+                silhouette = self.renderer.silhouette(rest, head.faces, ref_camera, budget=self.budgets.get("silhouette"))
             with timer("geometry_losses"):
                 l_seg = segmentation_loss(self._device_masks()[k:k + 1], silhouette)
                 v0 = rest[0]
@@ -351,7 +347,7 @@ class Trainer:
         values and whether they were good (False: rolled back)."""
         keys = list(losses)
         flag = self._nonfinite if self._nonfinite is not None else torch.zeros((), dtype=torch.bool, device=self.device)
-        budgets = [(name, b) for name, b in (self.budgets or {}).items() if b.needed is not None]
+        budgets = [(name, b) for name, b in self.budgets.items() if b.needed is not None]
         read = torch.stack([torch.as_tensor(losses[k], dtype=torch.float64, device=self.device) for k in keys]
                            + [flag.double()] + [b.needed.double() for _, b in budgets]).tolist()  # the one sync
         values = dict(zip(keys, read[:len(keys)]))
@@ -398,14 +394,14 @@ class Trainer:
         self.texture_optim.load_state_dict(self._good["texture_optim"])
         self.geometry_optim.load_state_dict(self._good["geometry_optim"])
         self.reference_masks = self._good["reference_masks"]
-        if not non_finite:  # the renders were short, not the step wrong: redo the same iterations
-            self.iteration = self._good["iteration"]
-            self.generator.set_state(self._good["generator"])
         if non_finite:
             self.lr_scale *= self.config.optim.nan_lr_factor
             self._apply_lr()
             self.notes.append(f"iteration {i}: non-finite loss or gradient, rolled back to the last good state "
                               f"and lowered the learning rates to x{self.lr_scale:g}")
+        else:  # the renders were short, not the step wrong: redo the same iterations
+            self.iteration = self._good["iteration"]
+            self.generator.set_state(self._good["generator"])
         self.progress({"event": "rollback", "iteration": i, "lr_scale": self.lr_scale})
 
     def _apply_lr(self) -> None:
@@ -427,8 +423,7 @@ class Trainer:
         images, backgrounds, alphas = [], [], []
         for s in range(0, len(azimuths), step):  # in chunks: the VAE decoder is memory-hungry
             part = slice(s, s + step)
-            view_cam = self.renderer.camera(azimuths[part], 0.0, device=self.device)
-            feats = self.renderer.features(rest[part], head.faces, head.uv_coords, head.uv_faces, av.texture, view_cam)
+            feats = self.renderer.features(rest[part], head.faces, head.uv_coords, head.uv_faces, av.texture, cam[part])
             bg_latent = self._to_latent(background_rgb[part])
             images.append(self.guidance.decode(feats.image + (1 - feats.alpha) * bg_latent))
             if decode_backgrounds:
@@ -485,7 +480,7 @@ class Trainer:
             "history": self.history,
             "reference_masks": self.reference_masks,
             "background_pool": dataclasses.asdict(self.pool_draw) if self.pool_draw is not None else None,
-            "budgets": {name: b.pairs for name, b in (self.budgets or {}).items() if b.pairs is not None},
+            "budgets": {name: b.pairs for name, b in self.budgets.items() if b.pairs is not None},
             "notes": self.notes,
         }
         with atomic_write(self.checkpoint_path) as fh:
@@ -519,7 +514,7 @@ class Trainer:
                               f"run.background_pool = {self.config.run.background_pool}: drawing a new pool")
             self.pool_draw = None
         for name, pairs in (state.get("budgets") or {}).items():
-            if self.budgets is not None and name in self.budgets:
+            if name in self.budgets:
                 self.budgets[name].pairs = pairs  # as sized (and grown) before the interruption
         for optim in (self.texture_optim, self.geometry_optim):  # saved groups override the fused kernel
             for group in optim.param_groups:

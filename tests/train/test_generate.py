@@ -66,7 +66,7 @@ def test_resumed_run_ends_where_the_uninterrupted_one_does(tmp_path, tiny_guidan
     saved = torch.load(interrupted.checkpoint_path, weights_only=True)
     if sets:  # the pooled backgrounds were drawn once, before the interruption, and are resumed
         assert saved["background_pool"]["square"].shape == (6,)
-    if interrupted.budgets is not None:  # and the budgets as sized
+    if interrupted.budgets:  # and the budgets as sized
         assert saved["budgets"] == {n: b.pairs for n, b in interrupted.budgets.items()}
     resumed = _trainer(tmp_path, "b", tiny_guidance, **sets)
     resumed.run(resume=True)
