@@ -34,6 +34,7 @@ size on the CPU.
 
 from __future__ import annotations
 
+import copy
 import json
 import platform
 import resource
@@ -44,10 +45,11 @@ from pathlib import Path
 from typing import Callable
 
 import torch
+from torch import Tensor
 
 from .timing import HOST_STAGES
 
-__all__ = ["bench_render", "bench_guidance", "bench_iteration", "main"]
+__all__ = ["bench_render", "bench_guidance", "bench_iteration", "bench_precision", "main"]
 
 
 def _sync(device: torch.device) -> None:
@@ -189,6 +191,88 @@ def bench_guidance(device: torch.device, size: str = "tiny", repeats: int = 5, b
         "ms": {"unet_cfg_pass": _time(unet_pass, device, repeats), "sds_step": _time(sds_step, device, repeats)},
         "peak_memory_mb": _peak_memory_mb(device),
     }
+
+
+PRECISIONS = {  # name -> (weights dtype, autocast dtype)
+    "float16": (torch.float16, None),
+    "bfloat16": (torch.bfloat16, None),
+    "float16_autocast": (torch.float32, torch.float16),
+    "bfloat16_autocast": (torch.float32, torch.bfloat16),
+}
+
+
+def bench_precision(device: torch.device, size: str = "sd15", samples: int = 8, guidance_scale: float = 100.0,
+                    seed: int = 0) -> dict:
+    """The SDS gradient in half precision against float32, on the same inputs.
+
+    For ``samples`` draws (timesteps spread evenly over 20..980, latents, noise and text
+    embeddings ``N(0, 1)``), ``g = eps_u + s (eps_c - eps_u) - eps`` at CFG ``s`` with w = 1
+    (the paper's), from the float32 UNet and from each entry of ``PRECISIONS`` (half weights, or
+    float32 weights under ``torch.autocast``). Reports per precision the relative error
+    ``|g_half - g_32| / |g_32|`` (median, max over the draws), the same for the guided
+    difference ``s (eps_c - eps_u)`` alone, and the cosine between the gradients. ``size``:
+    ``"sd15"`` (SD 1.5's UNet architecture, random weights) or ``"tiny"``.
+    """
+    from .guidance.offline_models import sd15_unet, sd_alphas_cumprod
+    from .guidance.sds import UNetNoisePredictor, guided_noise, noisy_latents
+
+    g = torch.Generator().manual_seed(seed)
+    if size == "sd15":
+        torch.manual_seed(seed)
+        unet32, width = sd15_unet().to(device).eval().requires_grad_(False), 768
+    else:
+        from diffusers import UNet2DConditionModel
+
+        with tempfile.TemporaryDirectory() as tmp:
+            from .guidance.offline_models import write_tiny_stable_diffusion
+
+            folder = write_tiny_stable_diffusion(Path(tmp) / "sd", seed)
+            unet32 = UNet2DConditionModel.from_pretrained(folder, subfolder="unet").to(device).eval().requires_grad_(False)
+        width = int(unet32.config.cross_attention_dim)
+    alphas = sd_alphas_cumprod()
+    timesteps = torch.linspace(20, 980, samples).round().long()
+    draws = [(torch.randn(1, 4, 64, 64, generator=g), torch.randn(1, 4, 64, 64, generator=g),
+              torch.randn(1, 77, width, generator=g), torch.randn(1, 77, width, generator=g)) for _ in range(samples)]
+
+    def gradients(predictor) -> list[tuple[Tensor, Tensor]]:
+        out = []
+        for k, (z, eps, uncond, cond) in enumerate(draws):
+            z, eps, uncond, cond = (x.to(device) for x in (z, eps, uncond, cond))
+            t = timesteps[k:k + 1].to(device)
+            x_t = noisy_latents(alphas.to(device)[t][:, None, None, None], z, eps)
+            eps_u, eps_c = (e.double().cpu() for e in guided_noise(predictor, x_t, t, uncond, cond))
+            diff = guidance_scale * (eps_c - eps_u)
+            out.append((eps_u + diff - eps.double().cpu(), diff))  # w = 1: sds_gradient's arithmetic
+        return out
+
+    reference = gradients(UNetNoisePredictor(unet32, alphas))
+    rows = {}
+    for name, (weights, autocast) in PRECISIONS.items():
+        unet = unet32 if weights == torch.float32 else copy.deepcopy(unet32).to(weights)
+        start = time.perf_counter()
+        half = gradients(UNetNoisePredictor(unet, alphas, autocast=autocast))
+        seconds = (time.perf_counter() - start) / samples
+        del unet
+        rel = [float((h - r).norm() / r.norm()) for (h, _), (r, _) in zip(half, reference)]
+        rel_diff = [float((h - r).norm() / r.norm()) for (_, h), (_, r) in zip(half, reference)]
+        cos = [float(torch.nn.functional.cosine_similarity(h.flatten(), r.flatten(), dim=0))
+               for (h, _), (r, _) in zip(half, reference)]
+        rows[name] = {"rel_error_median": statistics.median(rel), "rel_error_max": max(rel),
+                      "guided_difference_rel_error_median": statistics.median(rel_diff),
+                      "cosine_min": min(cos), "finite": all(bool(torch.isfinite(h).all()) for h, _ in half),
+                      "seconds_per_draw": seconds}
+    return {"device": device_description(device), "model": f"{size} UNet, random weights",
+            "guidance_scale": guidance_scale, "samples": samples, "timesteps": timesteps.tolist(), "precisions": rows}
+
+
+def _print_precision(r: dict) -> None:
+    print(f"SDS gradient in half precision vs float32: {r['model']}, CFG {r['guidance_scale']:g}, "
+          f"{r['samples']} draws (t = {r['timesteps']}), on {r['device']}")
+    print(f"  {'precision':<20} {'rel err median':>15} {'rel err max':>12} {'s(eps_c-eps_u) median':>22} "
+          f"{'cosine min':>11} {'s / draw':>9}")
+    for name, row in r["precisions"].items():
+        print(f"  {name:<20} {row['rel_error_median']:15.2e} {row['rel_error_max']:12.2e} "
+              f"{row['guided_difference_rel_error_median']:22.2e} {row['cosine_min']:11.6f} {row['seconds_per_draw']:9.1f}")
 
 
 def _stage_ms(timer, steps: int) -> dict[str, float]:
@@ -422,10 +506,10 @@ def main(device: str = "auto", as_json: bool = False, repeats: int = 5, size: st
     from .train.loop import resolve_device
 
     dev = resolve_device(device)
-    unknown = set(stages) - {"iteration", "render", "guidance", "targets"}
+    unknown = set(stages) - {"iteration", "render", "guidance", "targets", "precision"}
     if unknown:
         raise ValueError(f"unknown bench stage(s) {', '.join(sorted(unknown))}: choose iteration, render, guidance, "
-                         "targets")
+                         "targets, precision")
     report = {}
     if "targets" in stages:
         report["targets"] = bench_targets(dev, size, repeats, overrides)
@@ -435,9 +519,13 @@ def main(device: str = "auto", as_json: bool = False, repeats: int = 5, size: st
         report["render"] = bench_render(dev, repeats)
     if "guidance" in stages:
         report["guidance"] = bench_guidance(dev, size, repeats)
+    if "precision" in stages:
+        report["precision"] = bench_precision(dev, size, samples=repeats)
     if as_json:
         print(json.dumps(report, indent=2))
         return 0
+    if "precision" in report:
+        _print_precision(report["precision"])
     if "targets" in report:
         _print_targets(report["targets"])
     if "iteration" in report:

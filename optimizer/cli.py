@@ -320,7 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the guidance model: the tiny offline one, or SD 1.5's architecture with random weights")
     p.add_argument("--stages", default="iteration",
                    help="comma-separated: iteration (the training loop), render, guidance, targets (the GPU check: "
-                        "paper and fast presets, and the compiled UNet on CUDA, against issue 8's targets)")
+                        "paper and fast presets, and the compiled UNet on CUDA, against issue 8's targets), precision (the "
+                        "CFG-100 SDS gradient in float16 / bfloat16 against float32, --repeats draws)")
     p.add_argument("--preset", default="paper", choices=("paper", "fast", "smoke"), help="iteration: the preset to time")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="iteration: override one setting of the preset (JSON value), e.g. guidance.compile=\"reduce-overhead\"")

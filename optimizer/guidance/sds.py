@@ -6,11 +6,21 @@ For scaled latents ``z`` (the rendered 64 x 64 feature image), a timestep ``t`` 
     x_t     = sqrt(a_t) z + sqrt(1 - a_t) eps            (a_t = alphas_cumprod[t])
     eps_u, eps_c = UNet(x_t, t, uncond), UNet(x_t, t, cond)   (one batched call)
     eps_hat = eps_u + s (eps_c - eps_u)                   (classifier-free guidance, s = 100)
-    g       = w(t) (eps_hat - eps),   w(t) = 1 - a_t      (nan_to_num)
+    g       = w(t) (eps_hat - eps)
 
 and the surrogate ``loss = 0.5 * sum (z - stopgrad(z - g))^2`` has ``d loss / d z = g``
-exactly: the gradient is applied as is, not rescaled (the paper's choice). v-prediction
-checkpoints (SD 2.x 768-v) are converted to noise predictions first.
+exactly. The paper's supplement: "We use the score distillation loss implementation provided
+in Score Jacobian Chaining ... We do not scale or alter these gradients by any value", so
+the ``paper`` preset uses ``w(t) = 1`` (``guidance.weighting = "uniform"``, the default);
+``"dreamfusion"`` is DreamFusion's / threestudio's ``w(t) = 1 - a_t``, which the ``fast``
+preset uses with its annealed timestep range. A non-finite UNet output is not zeroed: it makes
+the loss non-finite, the loop rolls the step back and lowers the learning rates, and counts
+the event (``guidance_nonfinite`` in the progress events and the bundle's metadata).
+v-prediction checkpoints (SD 2.x 768-v) are converted to noise predictions first.
+
+Precision (``guidance.dtype``, ``docs/method.md``): with CFG 100 the guided difference
+``eps_c - eps_u`` is amplified 100 x, so its rounding error is too; measured by
+``diffhead bench --stages precision``.
 
 The UNet is the only model in the training loop: the text encoder runs once per prompt
 (embeddings are cached, then the encoder can be released) and the VAE is loaded only when
@@ -29,7 +39,7 @@ from ..host_sync import upload
 from .latent import latents_to_rgb_linear, rgb_to_latents_linear
 from .loading import check_model_folder, load_component
 
-__all__ = ["GuidanceConfig", "NoisePredictor", "UNetNoisePredictor", "StableDiffusionGuidance", "sds_gradient",
+__all__ = ["GuidanceConfig", "NoisePredictor", "UNetNoisePredictor", "StableDiffusionGuidance", "sds_gradient", "noisy_latents", "guided_noise", "sds_weight",
            "sds_surrogate_loss", "resolve_dtype", "load_vae", "load_tiny_vae", "vae_encode", "vae_decode"]
 
 SD_FOLDER = ("model_index.json", "unet", "vae", "text_encoder", "tokenizer", "scheduler")
@@ -44,8 +54,9 @@ class GuidanceConfig:
     guidance_scale: float = 100.0
     min_step_percent: float = 0.02
     max_step_percent: float = 0.98
-    #: "sds": w(t) = 1 - alpha_bar_t; "uniform": w = 1
-    weighting: str = "sds"
+    #: "uniform": w(t) = 1, the paper's (its gradients are not scaled); "dreamfusion":
+    #: w(t) = 1 - alpha_bar_t (DreamFusion, threestudio)
+    weighting: str = "uniform"
     #: None, or "linear": the upper end of the timestep range falls linearly from
     #: max_step_percent to anneal_max_step_percent over the run (the ``fast`` preset)
     anneal: str | None = None
@@ -63,8 +74,9 @@ class GuidanceConfig:
         if not 0.0 <= self.min_step_percent < self.max_step_percent <= 1.0:
             raise ValueError(f"guidance timestep range must satisfy 0 <= min < max <= 1, "
                              f"got {self.min_step_percent}..{self.max_step_percent}")
-        if self.weighting not in ("sds", "uniform"):
-            raise ValueError(f"guidance.weighting must be 'sds' or 'uniform', got {self.weighting!r}")
+        if self.weighting not in ("uniform", "dreamfusion"):
+            raise ValueError(f"guidance.weighting must be 'uniform' (the paper's w = 1) or 'dreamfusion' "
+                             f"(w = 1 - alpha_bar_t), got {self.weighting!r}")
         if self.anneal not in (None, "linear"):
             raise ValueError(f"guidance.anneal must be null or 'linear', got {self.anneal!r}")
         if self.compile not in (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"):
@@ -90,19 +102,30 @@ class NoisePredictor(Protocol):
 
 
 class UNetNoisePredictor:
-    """A diffusers ``UNet2DConditionModel`` as a noise predictor (no grad, its own dtype)."""
+    """A diffusers ``UNet2DConditionModel`` as a noise predictor (no grad).
 
-    def __init__(self, unet, alphas_cumprod: Tensor, prediction_type: str = "epsilon") -> None:
+    It runs in the UNet's own dtype, or, with ``autocast`` (a half dtype), under
+    ``torch.autocast``: float32 weights, matrix products and convolutions in half precision,
+    normalisations and softmax in float32 (how Score Jacobian Chaining ran it).
+    """
+
+    def __init__(self, unet, alphas_cumprod: Tensor, prediction_type: str = "epsilon",
+                 autocast: torch.dtype | None = None) -> None:
         self.unet = unet
         self.prediction_type = prediction_type
+        self.autocast = autocast
         self.alphas_cumprod = alphas_cumprod.to(unet.device)  # indexed every step: kept where the UNet is
         if prediction_type not in ("epsilon", "v_prediction"):
             raise ValueError(f"unsupported prediction_type {prediction_type!r} (epsilon or v_prediction)")
 
     @torch.no_grad()
     def __call__(self, x_t: Tensor, t: Tensor, embeddings: Tensor) -> Tensor:
-        dtype = self.unet.dtype
-        out = self.unet(x_t.to(dtype), t, encoder_hidden_states=embeddings.to(dtype)).sample.to(x_t.dtype)
+        if self.autocast is not None:
+            with torch.autocast(x_t.device.type, dtype=self.autocast):
+                out = self.unet(x_t, t, encoder_hidden_states=embeddings).sample.to(x_t.dtype)
+        else:
+            dtype = self.unet.dtype
+            out = self.unet(x_t.to(dtype), t, encoder_hidden_states=embeddings.to(dtype)).sample.to(x_t.dtype)
         if self.prediction_type == "v_prediction":
             a = self.alphas_cumprod[t].to(x_t.dtype)[:, None, None, None]
             # v = sqrt(a) eps - sqrt(1 - a) x0  =>  eps = sqrt(a) v + sqrt(1 - a) x_t
@@ -110,23 +133,39 @@ class UNetNoisePredictor:
         return out
 
 
-def sds_gradient(
-    predictor: NoisePredictor, latents: Tensor, t: Tensor, noise: Tensor, uncond: Tensor, cond: Tensor,
-    guidance_scale: float, weighting: str = "sds",
-) -> Tensor:
-    """The SDS gradient ``(B, 4, h, w)`` (module docstring) for given timesteps and noise.
+def noisy_latents(alphas_cumprod_t: Tensor, latents: Tensor, noise: Tensor) -> Tensor:
+    """``x_t = sqrt(a_t) z + sqrt(1 - a_t) eps``: ``alphas_cumprod_t (B, 1, 1, 1)``, latents
+    and noise ``(B, 4, h, w)`` (the latents detached: the UNet pass is not differentiated)."""
+    return alphas_cumprod_t.sqrt() * latents.detach() + (1 - alphas_cumprod_t).sqrt() * noise
 
-    ``uncond`` / ``cond`` are ``(1, L, D)`` or ``(B, L, D)`` text embeddings.
-    """
-    B = latents.shape[0]
-    a = upload(predictor.alphas_cumprod, latents.device)[t].to(latents.dtype)[:, None, None, None]
-    z = latents.detach()
-    x_t = a.sqrt() * z + (1 - a).sqrt() * noise
+
+def guided_noise(predictor: NoisePredictor, x_t: Tensor, t: Tensor, uncond: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
+    """``(eps_u, eps_c)`` ``(B, 4, h, w)``: the unconditional and conditional noise predictions
+    at ``x_t`` ``(B, 4, h, w)``, in one batched UNet call. ``uncond`` / ``cond`` are
+    ``(1, L, D)`` or ``(B, L, D)`` text embeddings."""
+    B = x_t.shape[0]
     embeddings = torch.cat([uncond.expand(B, -1, -1), cond.expand(B, -1, -1)])
     eps_u, eps_c = predictor(torch.cat([x_t, x_t]), torch.cat([t, t]), embeddings).chunk(2)
+    return eps_u, eps_c
+
+
+def sds_weight(alphas_cumprod_t: Tensor, weighting: str) -> Tensor:
+    """``w(t)`` for ``a_t`` of any shape: 1 (``"uniform"``, the paper's) or ``1 - a_t``
+    (``"dreamfusion"``)."""
+    return (1 - alphas_cumprod_t) if weighting == "dreamfusion" else torch.ones_like(alphas_cumprod_t)
+
+
+def sds_gradient(
+    predictor: NoisePredictor, latents: Tensor, t: Tensor, noise: Tensor, uncond: Tensor, cond: Tensor,
+    guidance_scale: float, weighting: str = "uniform",
+) -> Tensor:
+    """The SDS gradient ``w(t) (eps_u + s (eps_c - eps_u) - eps)`` ``(B, 4, h, w)`` for given
+    timesteps and noise (module docstring). A non-finite UNet output stays non-finite: the
+    loop's check rolls the step back instead of applying a zero gradient silently."""
+    a = upload(predictor.alphas_cumprod, latents.device)[t].to(latents.dtype)[:, None, None, None]
+    eps_u, eps_c = guided_noise(predictor, noisy_latents(a, latents, noise), t, uncond, cond)
     eps_hat = eps_u + guidance_scale * (eps_c - eps_u)
-    w = (1 - a) if weighting == "sds" else torch.ones_like(a)
-    return torch.nan_to_num(w * (eps_hat - noise), nan=0.0, posinf=0.0, neginf=0.0)
+    return sds_weight(a, weighting) * (eps_hat - noise)
 
 
 def sds_surrogate_loss(latents: Tensor, gradient: Tensor) -> Tensor:

@@ -2,7 +2,9 @@
 
 The paper's rule: segment each of the 61 reference views with Segment Anything and keep, of
 the candidate masks, the **largest that contains the pixel of the template centre** (so hats
-and hair count as head). Two segmenters share one interface:
+and hair count as head). The paper is silent on failures; we reject a mask that covers most of
+the frame or far more than the render's own coverage (:func:`plausible_masks`), and that view
+falls back to the coverage (counted as ``mask_fallbacks``). Two segmenters share one interface:
 
 - :class:`SamSegmenter`: ``SamModel`` / ``SamProcessor`` from ``transformers`` (hub id or
   folder; default ViT-H), prompted with the centre pixel and the avatar's bounding box,
@@ -27,7 +29,8 @@ from torch import Tensor
 
 from .loading import check_model_folder, load_component
 
-__all__ = ["SegmenterConfig", "Segmenter", "SamSegmenter", "BackgroundSegmenter", "select_mask", "build_segmenter"]
+__all__ = ["SegmenterConfig", "Segmenter", "SamSegmenter", "BackgroundSegmenter", "select_mask", "plausible_masks",
+           "build_segmenter"]
 
 
 @dataclasses.dataclass
@@ -45,6 +48,13 @@ class SegmenterConfig:
     dtype: str = "auto"
     #: BackgroundSegmenter: largest per-channel difference (RGB in [0, 1]) that is background
     threshold: float = 0.08
+    #: a mask is implausible (that view falls back to the render's coverage) when it covers
+    #: more than this share of the frame (SAM took the background) ...
+    max_frame_fraction: float = 0.9
+    #: ... or more than this many times the render's own coverage: the texture is painted on
+    #: the mesh only, so the head cannot reach far beyond it (the VAE decoder blurs edges by a
+    #: few pixels; a hat painted on the enlarged scalp stays inside the render)
+    max_coverage_ratio: float = 1.5
 
     def __post_init__(self) -> None:
         if self.kind not in ("sam", "background"):
@@ -53,6 +63,10 @@ class SegmenterConfig:
             raise ValueError(f"segment.batch_size must be positive, got {self.batch_size}")
         if self.dtype not in ("auto", "float32", "float16", "bfloat16"):
             raise ValueError(f"segment.dtype must be auto, float32, float16 or bfloat16, got {self.dtype!r}")
+        if not 0.0 < self.max_frame_fraction <= 1.0:
+            raise ValueError(f"segment.max_frame_fraction must be in (0, 1], got {self.max_frame_fraction}")
+        if self.max_coverage_ratio <= 0.0:
+            raise ValueError(f"segment.max_coverage_ratio must be positive, got {self.max_coverage_ratio}")
 
 
 def select_mask(candidates: Tensor, centre: Tensor) -> tuple[Tensor, Tensor]:
@@ -75,6 +89,16 @@ def select_mask(candidates: Tensor, centre: Tensor) -> tuple[Tensor, Tensor]:
     best = area.argmax(1)
     found = contains.any(1)
     return candidates[idx, best] & found[:, None, None], found
+
+
+def plausible_masks(masks: Tensor, coverage: Tensor, config: SegmenterConfig) -> Tensor:
+    """``(N,)`` bool: which masks ``(N, H, W)`` are plausible heads given the render's own
+    coverage ``(N, H, W)`` bool: at most ``max_frame_fraction`` of the frame and at most
+    ``max_coverage_ratio`` times the coverage's area (an empty render has no plausible mask)."""
+    area = masks.flatten(1).float().sum(1)
+    covered = coverage.flatten(1).float().sum(1)
+    frame = masks[0].numel()
+    return (area <= config.max_frame_fraction * frame) & (area <= config.max_coverage_ratio * covered) & (covered > 0)
 
 
 class Segmenter(Protocol):

@@ -4,12 +4,13 @@
 fails with its dotted name. Presets (``PRESETS``):
 
 - ``paper``: the paper's numbers (20,000 iterations, the 6k / 4k / 2k schedule, lr 8e-3 /
-  1e-4, CFG 100, loss weights 1000 / 0.5 / 5000 / 5000, 512 -> 64 renders, 61 mask views),
-  the shading cue brought into latent space with the VAE encoder.
+  1e-4, CFG 100 with unscaled SDS gradients (w(t) = 1), loss weights 1000 / 0.5 / 5000 /
+  5000, 512 -> 64 renders, 61 mask views), the shading cue brought into latent space with the
+  VAE encoder.
 - ``fast``: 5,000 iterations with the same proportions (1,500 texture warm-up, then 1,000
   dual / 500 texture blocks, masks every 500 geometry iterations), the timestep range's upper
-  end annealed from 0.98 to 0.5 (larger steps early, detail late, as in threestudio's
-  configs), the shading cue through the linear latent map (no VAE pass per iteration), a
+  end annealed from 0.98 to 0.5 with DreamFusion's weighting w(t) = 1 - alpha_bar_t (larger
+  steps early, detail late, as in threestudio's configs), the shading cue through the linear latent map (no VAE pass per iteration), a
   1024 px baked texture.
 - ``smoke``: tiny sizes that finish on a 2-core CPU in about a minute with the offline
   models: 24 iterations, 128 px renders to 16 px latents, 64 px texture, 5 mask views.
@@ -154,7 +155,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "fast": {
         "schedule": {"iterations": 5000, "texture_warmup": 1500, "dual_block": 1000, "texture_block": 500,
                      "mask_every": 500, "alpha_ramp": 1000},
-        "guidance": {"anneal": "linear", "anneal_max_step_percent": 0.5},
+        "guidance": {"anneal": "linear", "anneal_max_step_percent": 0.5, "weighting": "dreamfusion"},
         "run": {"shading_encoder": "linear", "bake_size": 1024, "checkpoint_every": 250, "preview_every": 500},
     },
     "smoke": {

@@ -39,6 +39,7 @@ from ..atomic import atomic_write
 from ..timing import StageTimer
 from ..avatar import Avatar
 from ..guidance.latent import rgb_to_latents_linear
+from ..guidance.segment import plausible_masks
 from ..head import load_head_model, prepare_template
 from ..host_sync import upload
 from ..render import BackgroundDraw, Renderer, composite, downsample, draw_backgrounds, render_backgrounds
@@ -49,7 +50,8 @@ from .losses import laplacian_loss, laplacian_matrix, offset_loss, prior_loss, s
 from .sampling import ExpressionSampler, load_sequence
 from .schedule import Schedule
 
-__all__ = ["IterationDraw", "RenderContext", "Trainer", "RunInterrupted", "resolve_device"]
+__all__ = ["IterationDraw", "RenderContext", "Trainer", "RunInterrupted", "resolve_device", "changed_settings",
+           "RESUMABLE_SETTINGS"]
 
 
 class RunInterrupted(Exception):
@@ -132,6 +134,8 @@ class Trainer:
         self.iteration = 0
         self.lr_scale = 1.0
         self.rollbacks = 0
+        self.guidance_nonfinite = 0  # iterations whose SDS gradient (the UNet's output) was not finite
+        self.mask_fallbacks = 0  # reference views whose segmentation was missing or implausible
         self.history: list[dict[str, float]] = []
         self.reference_masks: Tensor | None = None
         self.pool_draw: BackgroundDraw | None = None  # run.background_pool's backgrounds (host)
@@ -140,6 +144,7 @@ class Trainer:
         self.mask_azimuths = torch.linspace(c.azimuth_range[0], c.azimuth_range[1], c.mask_views).tolist()
         self._good = self._snapshot()
         self._nonfinite: Tensor | None = None  # device flag: a non-finite value since the last check
+        self._guidance_nonfinite: Tensor | None = None  # device count of such SDS gradients since then
         self.latest_preview: str | None = None
         self.timer = StageTimer(self.device)
         # fixed rasteriser sizes (no host-device sync) where a sync costs something: see RenderConfig
@@ -286,7 +291,11 @@ class Trainer:
             self._guidance_takes_context = _accepts_context(self.guidance)
         extra = {"context": context} if self._guidance_takes_context else {}
         with timer("sds_guidance"):
-            sds, _, t = self.guidance.loss(latents, c.prompt, progress, self.generator, **extra)
+            sds, gradient, t = self.guidance.loss(latents, c.prompt, progress, self.generator, **extra)
+            # counted, not zeroed: the check below rolls the step back (docs/method.md)
+            bad_gradient = (~torch.isfinite(gradient).all()).int()
+            self._guidance_nonfinite = bad_gradient if self._guidance_nonfinite is None \
+                else self._guidance_nonfinite + bad_gradient
         with timer("backward"):
             sds.backward()
         losses: dict[str, Tensor | float] = {"sds": sds.detach() / B, "alpha": alpha, "t": t.float().mean()}
@@ -346,15 +355,23 @@ class Trainer:
         overflowed its budget (then grown), else make this state the good one. Returns the
         values and whether they were good (False: rolled back)."""
         keys = list(losses)
-        flag = self._nonfinite if self._nonfinite is not None else torch.zeros((), dtype=torch.bool, device=self.device)
+        zero = torch.zeros((), device=self.device)
+        flag = self._nonfinite if self._nonfinite is not None else zero
+        bad_guidance = self._guidance_nonfinite if self._guidance_nonfinite is not None else zero
         budgets = [(name, b) for name, b in self.budgets.items() if b.needed is not None]
         read = torch.stack([torch.as_tensor(losses[k], dtype=torch.float64, device=self.device) for k in keys]
-                           + [flag.double()] + [b.needed.double() for _, b in budgets]).tolist()  # the one sync
+                           + [flag.double(), bad_guidance.double()]
+                           + [b.needed.double() for _, b in budgets]).tolist()  # the one sync
         values = dict(zip(keys, read[:len(keys)]))
         values["iteration"] = int(values["iteration"])
         bad = read[len(keys)] > 0
-        self._nonfinite = None
-        overflowed = [(name, b, int(n)) for (name, b), n in zip(budgets, read[len(keys) + 1:]) if n > b.pairs]
+        new_bad_guidance = int(read[len(keys) + 1])
+        self._nonfinite = self._guidance_nonfinite = None
+        if new_bad_guidance:
+            self.guidance_nonfinite += new_bad_guidance
+            self.notes.append(f"iteration {values['iteration']}: the guidance returned a non-finite SDS gradient in "
+                              f"{new_bad_guidance} iteration(s) since the last check ({self.guidance_nonfinite} in all)")
+        overflowed = [(name, b, int(n)) for (name, b), n in zip(budgets, read[len(keys) + 2:]) if n > b.pairs]
         for name, budget, needed in overflowed:
             old = budget.pairs
             budget.grow(needed)
@@ -367,6 +384,13 @@ class Trainer:
         else:
             self._rollback(values["iteration"], values, non_finite=bad or not overflowed)
         return values, good
+
+    def stability(self) -> dict[str, int]:
+        """The run's counts of what went wrong and was handled: non-finite steps rolled back,
+        non-finite SDS gradients among them, reference views that fell back to the render's
+        coverage (in progress events and the bundle's metadata)."""
+        return {"rollbacks": self.rollbacks, "guidance_nonfinite": self.guidance_nonfinite,
+                "mask_fallbacks": self.mask_fallbacks}
 
     # -- non-finite guard -------------------------------------------------------------------------
     def _snapshot(self) -> dict:
@@ -454,12 +478,18 @@ class Trainer:
         needs = getattr(self.segmenter, "needs_backgrounds", False)
         images, backgrounds, centre, boxes, alpha = self.reference_views(self.mask_azimuths, background, needs)
         masks, found = self.segmenter(images, centre, boxes, backgrounds)
-        if not bool(found.all()):
-            # no mask holds the centre pixel: keep the render's own coverage for those views
-            coverage = torch.nn.functional.interpolate(alpha, size=masks.shape[-2:], mode="bilinear")[:, 0] > 0.5
-            masks = torch.where(found[:, None, None], masks, coverage)
-            self.notes.append(f"iteration {self.iteration}: {int((~found).sum())} reference views had no mask "
-                              "containing the centre pixel; their render coverage was used")
+        coverage = torch.nn.functional.interpolate(alpha, size=masks.shape[-2:], mode="bilinear")[:, 0] > 0.5
+        plausible = plausible_masks(masks, coverage, self.config.segment)
+        usable = found & plausible
+        if not bool(usable.all()):
+            # no signal rather than a wrong one: those views keep the render's own coverage, so
+            # L_seg neither grows nor trims the geometry there
+            masks = torch.where(usable[:, None, None], masks, coverage)
+            missing, implausible = int((~found).sum()), int((found & ~plausible).sum())
+            self.mask_fallbacks += missing + implausible
+            self.notes.append(f"iteration {self.iteration}: of {len(masks)} reference views, {missing} had no mask "
+                              f"containing the centre pixel and {implausible} an implausible one (segment."
+                              "max_frame_fraction / max_coverage_ratio); their render coverage was used")
         self.reference_masks = masks.cpu()
 
     # -- checkpoints ------------------------------------------------------------------------------
@@ -477,6 +507,8 @@ class Trainer:
             "generator": self.generator.get_state(),
             "lr_scale": self.lr_scale,
             "rollbacks": self.rollbacks,
+            "guidance_nonfinite": self.guidance_nonfinite,
+            "mask_fallbacks": self.mask_fallbacks,
             "history": self.history,
             "reference_masks": self.reference_masks,
             "background_pool": dataclasses.asdict(self.pool_draw) if self.pool_draw is not None else None,
@@ -491,11 +523,11 @@ class Trainer:
             return False
         # tensors, numbers, strings and containers only: no pickled objects are accepted
         state = torch.load(self.checkpoint_path, map_location=self.device, weights_only=True)
-        saved, now = state["config"], self.config.to_dict()
-        for key in ("prompt", "template", "avatar", "render", "schedule", "inputs"):
-            if saved.get(key) != now.get(key):
-                raise ValueError(f"{self.checkpoint_path}: the checkpoint was made with a different '{key}' "
-                                 "configuration; resume with the same settings or start a new --out folder")
+        changed = changed_settings(state["config"], self.config.to_dict())
+        if changed:
+            raise ValueError(f"{self.checkpoint_path}: the checkpoint was made with other settings that change the "
+                             f"result: {'; '.join(changed)}. Resume with the checkpoint's settings or start a new "
+                             "--out folder")
         self.avatar.load_state_dict(state["avatar"])
         self.texture_optim.load_state_dict(state["texture_optim"])
         self.geometry_optim.load_state_dict(state["geometry_optim"])
@@ -503,16 +535,14 @@ class Trainer:
         self.iteration = state["iteration"]
         self.lr_scale = state["lr_scale"]
         self.rollbacks = state["rollbacks"]
+        self.guidance_nonfinite = state.get("guidance_nonfinite", 0)
+        self.mask_fallbacks = state.get("mask_fallbacks", 0)
         self.history = state["history"]
         self.reference_masks = state["reference_masks"]
         self.notes = state["notes"] + [f"resumed at iteration {self.iteration}"]
         pool = state.get("background_pool")
         self.pool_draw = BackgroundDraw(**{k: v.cpu() for k, v in pool.items()}) if pool is not None else None
         self._pool = None
-        if self.pool_draw is not None and len(self.pool_draw.square) != self.config.run.background_pool:
-            self.notes.append(f"the checkpoint's pool of {len(self.pool_draw.square)} backgrounds does not match "
-                              f"run.background_pool = {self.config.run.background_pool}: drawing a new pool")
-            self.pool_draw = None
         for name, pairs in (state.get("budgets") or {}).items():
             if name in self.budgets:
                 self.budgets[name].pairs = pairs  # as sized (and grown) before the interruption
@@ -557,7 +587,7 @@ class Trainer:
                     self.progress({"event": "progress", "iteration": i, "total": total,
                                    "phase": self.schedule.phase(i - 1), "losses": losses,
                                    "it_per_s": rate, "eta_s": (total - i) / max(rate, 1e-9),
-                                   "preview": self.latest_preview})
+                                   "preview": self.latest_preview, **self.stability()})
                     if self.iteration != i:  # an overflowed budget: the iterations since are redone
                         if self._stop_signal is None:
                             continue
@@ -633,10 +663,35 @@ class Trainer:
             "latent_to_rgb": [list(r) for r in SD1_LATENT_TO_RGB],
             "texture_bake": {"size": c.run.bake_size, "psnr_vs_decoded_renders_db": round(psnr, 2),
                              "azimuths": list(c.run.bake_azimuths), "elevations": list(c.run.bake_elevations)},
+            "stability": self.stability(),
             "notes": self.notes,
         }
         previews = {"final": self.preview_grid(), "losses": loss_plot(self.history)}
         return write_bundle(self.out, meta, rig, texture_rgb, latent, previews)
+
+
+#: settings a resumed run may change: where it runs and how often it reports, not what it computes
+RESUMABLE_SETTINGS = frozenset({"run.device", "run.checkpoint_every", "run.preview_every", "run.log_every"})
+
+
+def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def changed_settings(saved: dict, now: dict) -> list[str]:
+    """``"key: checkpoint X, now Y"`` for every setting (dotted key) that differs between two
+    configs (``TrainConfig.to_dict``), except ``RESUMABLE_SETTINGS``."""
+    a, b = _flatten(saved), _flatten(now)
+    missing = object()
+    return [f"{k}: checkpoint {a.get(k, 'unset')!r}, now {b.get(k, 'unset')!r}"
+            for k in sorted(set(a) | set(b))
+            if k not in RESUMABLE_SETTINGS and a.get(k, missing) != b.get(k, missing)]
 
 
 def _adam(parameters, lr: float) -> torch.optim.Adam:

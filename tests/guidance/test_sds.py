@@ -25,11 +25,58 @@ def test_gradient_equals_the_formula_with_cfg_in_order(tiny_guidance):
         with torch.no_grad():
             eps_u = unet(x_t, t[i:i + 1], encoder_hidden_states=uncond).sample
             eps_c = unet(x_t, t[i:i + 1], encoder_hidden_states=cond).sample
-        expected = (1 - ai) * (eps_u + 100.0 * (eps_c - eps_u) - noise[i:i + 1])
-        swapped = (1 - ai) * (eps_c + 100.0 * (eps_u - eps_c) - noise[i:i + 1])
+        # the paper's SDS: "we do not scale or alter these gradients by any value", w(t) = 1
+        expected = eps_u + 100.0 * (eps_c - eps_u) - noise[i:i + 1]
+        swapped = eps_c + 100.0 * (eps_u - eps_c) - noise[i:i + 1]
         # float32 UNet outputs differ at 1e-6 between batched and single calls; CFG scales by 100
         assert torch.allclose(grad[i:i + 1], expected, atol=1e-3, rtol=1e-4)
         assert not torch.allclose(grad[i:i + 1], swapped, atol=1e-2)
+
+
+def test_paper_preset_is_unweighted_and_dreamfusion_weighting_is_an_option(offline_models):
+    from optimizer.train.config import build_config
+
+    assert build_config("a zombie", "paper").guidance.weighting == "uniform"
+    assert build_config("a zombie", "fast").guidance.weighting == "dreamfusion"
+    plain = StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"])))
+    weighted = StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"]), weighting="dreamfusion"))
+    z, noise = torch.randn(2, 4, 64, 64), torch.randn(2, 4, 64, 64)
+    t = torch.tensor([30, 900])
+    a = plain.predictor.alphas_cumprod[t][:, None, None, None]
+    g1, g2 = plain.gradient(z, "a zombie", t, noise), weighted.gradient(z, "a zombie", t, noise)
+    assert torch.allclose(g2, (1 - a) * g1, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(g1, g2, rtol=1e-2)
+    with pytest.raises(ValueError, match="guidance.weighting must be 'uniform'"):
+        GuidanceConfig(weighting="sds")
+
+
+def test_a_non_finite_unet_output_stays_non_finite():
+    from optimizer.guidance.sds import sds_gradient
+
+    class Overflowing:  # a UNet that overflowed in half precision at one element
+        alphas_cumprod = torch.linspace(0.99, 0.01, 1000)
+
+        def __call__(self, x_t, t, embeddings):
+            out = torch.zeros_like(x_t)
+            out[0, 0, 0, 0] = float("inf")
+            return out
+
+    e = torch.zeros(1, 1, 1)
+    g = sds_gradient(Overflowing(), torch.zeros(1, 4, 8, 8), torch.tensor([500]), torch.zeros(1, 4, 8, 8), e, e, 100.0)
+    assert not torch.isfinite(g).all()  # reported to the loop's check, not turned into a zero step
+
+
+def test_autocast_predictor_runs_float32_weights_in_half_precision(offline_models):
+    from diffusers import UNet2DConditionModel
+
+    unet = UNet2DConditionModel.from_pretrained(offline_models["sd"], subfolder="unet").eval().requires_grad_(False)
+    alphas = torch.linspace(0.99, 0.01, 1000)
+    x, t, e = torch.randn(2, 4, 16, 16), torch.tensor([10, 700]), torch.randn(2, 77, unet.config.cross_attention_dim)
+    full = UNetNoisePredictor(unet, alphas)(x, t, e)
+    half = UNetNoisePredictor(unet, alphas, autocast=torch.bfloat16)(x, t, e)
+    assert half.dtype == torch.float32 and unet.dtype == torch.float32
+    err = float((half - full).norm() / full.norm())
+    assert 1e-4 < err < 0.1  # rounded in bfloat16 (8 mantissa bits), not float32 and not garbage
 
 
 def test_surrogate_loss_has_exactly_that_gradient():
@@ -70,13 +117,19 @@ def test_v_prediction_is_converted_to_noise(tiny_guidance):
     assert torch.allclose(v_pred(x, t, e), at.sqrt() * raw + (1 - at).sqrt() * x, atol=1e-6)
 
 
-@pytest.mark.parametrize("scale", [1.0, 7.5, 100.0])
-def test_sds_drives_latents_to_the_analytic_target(tiny_guidance, scale):
+@pytest.mark.parametrize("scale,weighting,steps", [(1.0, "dreamfusion", 600), (7.5, "dreamfusion", 600),
+                                                    (100.0, "uniform", 1500)])
+def test_sds_drives_latents_to_the_analytic_target(tiny_guidance, scale, weighting, steps):
     """The whole guidance path, with the optimal denoiser of a point mass: SDS converges to
-    z_u + s (z_c - z_u) (= the target z_c for s = 1; CFG extrapolates beyond it otherwise)."""
+    z_u + s (z_c - z_u) (= the target z_c for s = 1; CFG extrapolates beyond it otherwise).
+
+    With the paper's w(t) = 1 the point mass's gradient is ``sqrt(a_t / (1 - a_t)) (z - z*)``,
+    up to ~70 x larger at low t than at high t; Adam's second moment remembers those draws, so
+    its steps near the fixed point are smaller than with w = 1 - a_t and it needs more of them
+    (measured: 9.0 % left after 600 steps at CFG 100, 0.7 % after 1,500)."""
     g = StableDiffusionGuidance.__new__(StableDiffusionGuidance)
     g.__dict__.update(tiny_guidance.__dict__)
-    g.config = GuidanceConfig(model=tiny_guidance.config.model, guidance_scale=scale)
+    g.config = GuidanceConfig(model=tiny_guidance.config.model, guidance_scale=scale, weighting=weighting)
     torch.manual_seed(1)
     z_c = torch.randn(1, 4, 16, 16)
     z_u = z_c + 0.01 * torch.randn(1, 4, 16, 16)
@@ -86,14 +139,14 @@ def test_sds_drives_latents_to_the_analytic_target(tiny_guidance, scale):
     z = torch.zeros(2, 4, 16, 16, requires_grad=True)
     opt = torch.optim.Adam([z], lr=0.02)
     gen = torch.Generator().manual_seed(0)
-    for _ in range(600):
+    for _ in range(steps):
         opt.zero_grad()
         loss, _, _ = g.loss(z, "a zombie", generator=gen)
         loss.backward()
         opt.step()
     error = (z.detach() - expected).abs().max().item() / expected.abs().max().item()
-    print(f"guidance scale {scale}: max |z - (z_u + s (z_c - z_u))| = {100 * error:.2f} % of max |target| "
-          f"after 600 Adam steps")
+    print(f"guidance scale {scale}, {weighting}: max |z - (z_u + s (z_c - z_u))| = {100 * error:.2f} % of "
+          f"max |target| after {steps} Adam steps")
     assert error < 0.02
 
 

@@ -194,11 +194,74 @@ def test_an_overflowed_rasteriser_budget_is_grown_and_its_iterations_redone(tmp_
     assert read_bundle(tmp_path / "grow").meta["counts"]["iterations"] == 24
 
 
-def test_resuming_with_another_background_pool_size_draws_a_new_pool(tmp_path, tiny_guidance):
+def test_resume_refuses_settings_that_change_the_result_and_names_them(tmp_path, tiny_guidance):
     sets = {"run.shading_encoder": "tiny_vae", "run.background_pool": 6}
     with pytest.raises(RunInterrupted):
         _trainer(tmp_path, "p", tiny_guidance, **sets).run(stop_after=3)
-    resumed = _trainer(tmp_path, "p", tiny_guidance, **{**sets, "run.background_pool": 9})
+    changed = {**sets, "run.background_pool": 9, "guidance.guidance_scale": 50.0, "loss.seg": 10.0}
+    with pytest.raises(ValueError) as error:
+        _trainer(tmp_path, "p", tiny_guidance, **changed).run(resume=True)
+    message = str(error.value)
+    for key in ("run.background_pool: checkpoint 6, now 9", "guidance.guidance_scale: checkpoint 100.0, now 50.0",
+                "loss.seg: checkpoint 1000.0, now 10.0"):
+        assert key in message, message
+    assert "checkpoint.pt" in message and (tmp_path / "p.run" / "checkpoint.pt").is_file()  # nothing lost
+    # where it runs and how often it reports may change
+    resumed = _trainer(tmp_path, "p", tiny_guidance, **{**sets, "run.log_every": 2, "run.checkpoint_every": 4,
+                                                        "run.preview_every": 6})
     resumed.run(resume=True)
-    assert any("does not match run.background_pool = 9" in n for n in resumed.notes)
-    assert len(resumed.pool_draw.square) == 9
+    assert read_bundle(tmp_path / "p").meta["counts"]["iterations"] == 24
+
+
+def test_changed_settings_ignores_only_device_and_cadence():
+    from optimizer.train.config import build_config
+    from optimizer.train.loop import RESUMABLE_SETTINGS, changed_settings
+
+    base = build_config("a zombie", "smoke").to_dict()
+    other = build_config("a zombie", "smoke", overrides=[
+        "run.device=\"cuda\"", "run.log_every=7", "run.checkpoint_every=3", "run.preview_every=9"]).to_dict()
+    assert changed_settings(base, other) == []
+    assert RESUMABLE_SETTINGS == {"run.device", "run.checkpoint_every", "run.preview_every", "run.log_every"}
+    for override, key in (("run.bake_size=64", "run.bake_size"), ("segment.kind=\"background\"", "segment.kind"),
+                          ("guidance.weighting=\"dreamfusion\"", "guidance.weighting"),
+                          ("optim.texture_lr=0.1", "optim.texture_lr")):
+        diff = changed_settings(base, build_config("a zombie", "smoke", overrides=[override]).to_dict())
+        assert [d.split(":")[0] for d in diff] == [key]
+    assert changed_settings(base, build_config("a ghost", "smoke").to_dict()) == [
+        "prompt: checkpoint 'a zombie', now 'a ghost'"]
+
+
+class _NaNUNetOnce:
+    """Wraps a real noise predictor; its 5th call returns NaN in one element (fault injection:
+    what a half-precision overflow in the UNet looks like)."""
+
+    def __init__(self, inner):
+        self.inner, self.calls = inner, 0
+        self.alphas_cumprod = inner.alphas_cumprod
+
+    def __call__(self, x_t, t, embeddings):
+        out = self.inner(x_t, t, embeddings)
+        self.calls += 1
+        if self.calls == 5:
+            out = out.clone()
+            out.view(-1)[123] = float("nan")
+        return out
+
+
+def test_a_non_finite_unet_output_is_rolled_back_and_counted(tmp_path, offline_models):
+    from optimizer.guidance import GuidanceConfig, StableDiffusionGuidance
+
+    guidance = StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"])))
+    guidance.predictor = _NaNUNetOnce(guidance.predictor)
+    trainer = Trainer(smoke_config(tmp_path), tmp_path / "unet-nan", guidance=guidance)
+    events = []
+    trainer.progress = events.append
+    trainer.run()
+    # not a silent zero gradient: the step is rolled back and the rates lowered
+    assert trainer.rollbacks == 1 and trainer.lr_scale == 0.5 and trainer.guidance_nonfinite == 1
+    progress = [e for e in events if e.get("event") == "progress"]
+    assert [e["guidance_nonfinite"] for e in progress][3:5] == [0, 1]  # the 5th iteration, read at its check
+    assert progress[-1]["rollbacks"] == 1 and progress[-1]["mask_fallbacks"] == 0
+    meta = read_bundle(tmp_path / "unet-nan").meta
+    assert meta["stability"] == {"rollbacks": 1, "guidance_nonfinite": 1, "mask_fallbacks": 0}
+    assert any("non-finite SDS gradient" in n for n in meta["notes"])
