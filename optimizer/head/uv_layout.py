@@ -1,0 +1,701 @@
+"""A face-continuous UV layout for the FLAME topology, built from the mesh itself.
+
+FLAME 2023 Open ships no UVs, and xatlas (``uv.build_uv_atlas``) cuts FLAME into 132 charts
+with seams across the face, where the latent texture and its decoder show them and score
+distillation cannot paint across them. This module builds a head-specific layout instead,
+deterministically (no randomness, no iteration order that depends on the run) and in well
+under a second, so it is not cached: the same mesh gives the same UVs on every run.
+
+Charts and seams (the only UV-discontinuous edges):
+
+1. **Head**: FLAME's head surface is open at the neck and at the mouth. One seam runs from
+   the back of the neck cut up the back of the head along the midline to the crown (the
+   head vertex nearest the midline point 1.6 eye distances above the eyes and 0.6 behind
+   them; the forehead region ends at 1.5). The path is a Dijkstra shortest path whose edge
+   lengths grow with the distance from the mid-sagittal plane, ``l (1 + (|x| / 0.1 d)^2)``,
+   so it stays on the midline (a plain geodesic slips round behind an ear). The mouth
+   opening stays a hole inside the face chart (the mouth cavity faces added later reuse the
+   lip vertices' UVs), so no seam leaves it.
+2. **Eyeballs**: each eyeball (a separate closed component) is cut at its equator into a
+   front and a back cap (the front pole looks along ``+z``); four small charts.
+
+Parametrisation of the head chart, in two steps:
+
+a. the **face** (the ``face | forehead`` regions of :func:`regions.derive_regions`, one
+   disc with the mouth hole) by **LSCM** (least-squares conformal maps, Lévy et al. 2002:
+   per triangle ``|W_T U|^2`` with ``W_T`` the triangle's complex edge vectors in its own
+   plane, two boundary vertices pinned), scaled to its 3D area times ``FACE_SCALE^2``;
+b. the rest of the head by **ARAP** (as-rigid-as-possible, Liu et al. 2008: alternating
+   per-triangle best rotations and one cotangent-Laplacian solve, factorised once), with the
+   face vertices fixed, started from LSCM with the face pinned. The face keeps its nearly
+   conformal, nearly uniform map; the scalp, ears and neck take up the curvature. The lower
+   neck, which the template removes (``template.py``), is given half the linear scale.
+
+Why this and not one map of the whole head: a conformal map of a surface that is nearly a
+sphere scales area by orders of magnitude (LSCM of the whole cut head gives the face 5.4 %
+of the chart against 21.7 % of the surface, and the neck tens of times the face's texel
+density); ARAP over the whole head evens area out but bends the face (anisotropy p50 1.30,
+p90 1.57 on the face). Fixing the face's LSCM map and relaxing the rest around it gives
+face anisotropy p50 1.02 / p90 1.08.
+
+Why scipy and not libigl: ``pip download libigl`` works (2.6.3, a 14 MB wheel), and it has
+``lscm`` and ``ARAP``, but both are ~40 lines each over ``scipy.sparse`` here, the pinned
+LSCM + fixed-face ARAP combination is not one libigl call, and scipy is already a
+dependency; so no new dependency.
+
+Packing: the head chart, face upright (eye-frame ``x`` to ``u``, ``y`` to ``v``), fills the
+width of the unit square at the top; the four eyeball caps sit in a row below it, the
+front caps at the head's texel density, the back caps (hidden in the sockets) at half.
+
+Measures (:func:`layout_measures`), definitions: a *seam edge* is a mesh edge shared by two
+faces whose UV corners differ at one of its ends. *Stretch*: per face, the singular values
+``s1 >= s2`` of the Jacobian of the affine map from the triangle (in its own plane) to UV,
+divided by the mean texel density ``sqrt(total UV area / total 3D area)`` over the faces
+measured; the *anisotropy* ``s1 / s2`` (1 = conformal) and the *area scale* ``s1 s2``
+(1 = the mean texel density); percentiles weighted by 3D area. On the real FLAME 2023 Open
+mesh (see ``docs/uv_layout.md`` and ``tests/head/test_uv_layout.py``): MEASURES.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components as _components
+from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.linalg import splu
+
+from .mesh import boundary_vertices, connected_components, unique_edges
+from .regions import derive_regions, eye_frame
+
+__all__ = [
+    "is_flame_topology",
+    "flame_head_layout",
+    "split_corners",
+    "lscm",
+    "arap",
+    "triangle_frames",
+    "untangle",
+    "face_stretch",
+    "layout_measures",
+    "LayoutMeasures",
+    "draw_layout",
+]
+
+#: FLAME (2020, 2023, 2023 Open): 5023 vertices, 9976 faces; a head surface of 3931
+#: vertices open at the neck (30 boundary edges) and the mouth (32), and two eyeballs of 546
+FLAME_SIZES = (5023, 9976)
+FLAME_COMPONENTS = (3931, 546, 546)
+FLAME_HOLES = (30, 32)
+
+#: linear texel density of the face relative to the rest of the head (its area share grows
+#: with the square); 1.0 keeps the face at its share of the surface. See the module docstring.
+FACE_SCALE = 1.0
+LOWER_NECK_SCALE = 0.5
+ARAP_ITERATIONS = 40
+FACE_RIM_RINGS = 2
+MARGIN = 0.01  # UV units between charts and at the border
+
+
+# --- topology ---------------------------------------------------------------------------
+
+
+def _boundary_loops(faces: np.ndarray, num_vertices: int) -> list[np.ndarray]:
+    """Vertex sets of the open boundary loops, as sorted index arrays."""
+    edges, _, counts = unique_edges(faces)
+    open_edges = edges[counts == 1]
+    if len(open_edges) == 0:
+        return []
+    A = sp.coo_matrix((np.ones(len(open_edges)), (open_edges[:, 0], open_edges[:, 1])),
+                      shape=(num_vertices, num_vertices))
+    _, labels = _components(A + A.T, directed=False)
+    used = np.unique(open_edges)
+    return [used[labels[used] == k] for k in np.unique(labels[used])]
+
+
+def is_flame_topology(faces: np.ndarray, num_vertices: int) -> bool:
+    """Whether ``faces (F, 3)`` is FLAME's mesh: sizes, components and holes all FLAME's.
+
+    Structural, so that every FLAME release (same topology, other mean shapes) passes and a
+    mesh that only happens to have 5023 vertices does not.
+    """
+    faces = np.asarray(faces)
+    if (num_vertices, len(faces)) != FLAME_SIZES or faces.ndim != 2 or faces.shape[1] != 3:
+        return False
+    labels = connected_components(faces, num_vertices)
+    if tuple(np.bincount(labels)) != FLAME_COMPONENTS:
+        return False
+    head = faces[(labels[faces] == 0).all(axis=1)]
+    loops = _boundary_loops(head, num_vertices)
+    return tuple(sorted(len(loop) for loop in loops)) == FLAME_HOLES
+
+
+def split_corners(faces: np.ndarray, seams: np.ndarray) -> np.ndarray:
+    """UV index of every face corner, ``(F, 3)``: corners of one vertex share a UV unless a
+    seam separates them.
+
+    Args:
+        faces: ``(F, 3)`` vertex indices.
+        seams: ``(E,)`` bool over ``unique_edges(faces)[0]``: the edges to cut along.
+    Corners of one vertex in two faces across a non-seam edge are joined; the connected
+    classes of corners are the UV vertices (numbered in order of their first corner).
+    """
+    F = len(faces)
+    _, face_edges, _ = unique_edges(faces)
+    slot_edge = face_edges.ravel()  # (3F,) edge of (face, slot), slot s = corners s -> s+1
+    order = np.argsort(slot_edge, kind="stable")
+    sorted_edges = slot_edge[order]
+    pair = sorted_edges[1:] == sorted_edges[:-1]  # manifold: at most two faces per edge
+    a, b = order[:-1][pair], order[1:][pair]
+    keep = ~seams[sorted_edges[:-1][pair]]
+    a, b = a[keep], b[keep]
+    fa, sa, fb, sb = a // 3, a % 3, b // 3, b % 3
+    links_a, links_b = [], []
+    for shift in (0, 1):  # both ends of the shared edge
+        ca = 3 * fa + (sa + shift) % 3
+        vertex = faces[fa, (sa + shift) % 3]
+        cb = np.where(faces[fb, sb] == vertex, 3 * fb + sb, 3 * fb + (sb + 1) % 3)
+        links_a.append(ca)
+        links_b.append(cb)
+    ca, cb = np.concatenate(links_a), np.concatenate(links_b)
+    G = sp.coo_matrix((np.ones(len(ca)), (ca, cb)), shape=(3 * F, 3 * F))
+    _, labels = _components(G, directed=False)
+    # renumber in order of first corner, so the numbering does not depend on scipy's
+    first = np.full(labels.max() + 1, 3 * F)
+    np.minimum.at(first, labels, np.arange(3 * F))
+    rank = np.empty_like(first)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+    return rank[labels].reshape(F, 3)
+
+
+# --- maps -------------------------------------------------------------------------------
+
+
+def triangle_frames(tri_points: np.ndarray) -> np.ndarray:
+    """Each triangle ``(M, 3, 3)`` in its own plane: ``(M, 3, 2)``, first corner at the
+    origin, first edge along ``+x``, counter-clockwise kept."""
+    e1 = tri_points[:, 1] - tri_points[:, 0]
+    e2 = tri_points[:, 2] - tri_points[:, 0]
+    n = np.cross(e1, e2)
+    len1 = np.linalg.norm(e1, axis=1)
+    x = e1 / np.maximum(len1, 1e-30)[:, None]
+    y = np.cross(n / np.maximum(np.linalg.norm(n, axis=1), 1e-30)[:, None], x)
+    out = np.zeros(tri_points.shape[:1] + (3, 2))
+    out[:, 1, 0] = len1
+    out[:, 2, 0] = (e2 * x).sum(1)
+    out[:, 2, 1] = (e2 * y).sum(1)
+    return out
+
+
+def lscm(points: np.ndarray, tri: np.ndarray, pins: np.ndarray, pin_uv: np.ndarray) -> np.ndarray:
+    """Least-squares conformal map (Lévy et al. 2002) of a triangle mesh with pinned vertices.
+
+    Args:
+        points: ``(N, 3)`` vertex positions; ``tri``: ``(M, 3)`` indices into them.
+        pins: ``(P,)`` vertex indices, ``P >= 2``; ``pin_uv``: ``(P, 2)`` their UVs.
+    Returns ``(N, 2)`` UVs minimising ``sum_T |sum_j W_Tj U_j|^2 / (2 A_T)`` with
+    ``W_T = (z3 - z2, z1 - z3, z2 - z1)`` the triangle's corners ``z`` as complex numbers in
+    its own plane (the conformal energy: zero exactly for a similarity of each triangle).
+    """
+    n, m = len(points), len(tri)
+    local = triangle_frames(points[tri])
+    z = local[..., 0] + 1j * local[..., 1]  # (M, 3)
+    double_area = local[:, 1, 0] * local[:, 2, 1]
+    W = np.stack([z[:, 2] - z[:, 1], z[:, 0] - z[:, 2], z[:, 1] - z[:, 0]], 1)
+    W = W / np.sqrt(np.maximum(double_area, 1e-30))[:, None]
+    rows = np.repeat(np.arange(m), 3)
+    M = sp.csr_matrix((W.ravel(), (rows, tri.ravel())), shape=(m, n))
+    # complex residual (Mr + i Mi)(u + i v) as real rows [Mr -Mi; Mi Mr] [u; v]
+    A = sp.bmat([[M.real, -M.imag], [M.imag, M.real]]).tocsc()
+    pins = np.asarray(pins)
+    fixed = np.concatenate([pins, pins + n])
+    values = np.concatenate([pin_uv[:, 0], pin_uv[:, 1]])
+    free = np.setdiff1d(np.arange(2 * n), fixed)
+    A_free = A[:, free]
+    rhs = -(A[:, fixed] @ values)
+    x = splu((A_free.T @ A_free).tocsc()).solve(A_free.T @ rhs)
+    out = np.empty(2 * n)
+    out[free], out[fixed] = x, values
+    return np.stack([out[:n], out[n:]], 1)
+
+
+def _cotangents(local: np.ndarray) -> np.ndarray:
+    """``(M, 3)``: cotangent of the angle at corner k (opposite edge k+1 -> k+2)."""
+    cot = np.empty(local.shape[:2])
+    for k in range(3):
+        a = local[:, (k + 1) % 3] - local[:, k]
+        b = local[:, (k + 2) % 3] - local[:, k]
+        cross = np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+        cot[:, k] = (a * b).sum(1) / np.maximum(cross, 1e-30)
+    # FLAME has a few needle triangles: bound their weights so that one cannot dominate
+    return np.clip(cot, -1e3, 1e3)
+
+
+def arap(
+    points: np.ndarray,
+    tri: np.ndarray,
+    init: np.ndarray,
+    fixed: np.ndarray,
+    *,
+    scale: np.ndarray | None = None,
+    iterations: int = ARAP_ITERATIONS,
+) -> np.ndarray:
+    """As-rigid-as-possible map (Liu et al. 2008) with some vertices fixed.
+
+    Args:
+        points: ``(N, 3)``; ``tri``: ``(M, 3)``; ``init``: ``(N, 2)`` starting UVs, whose
+            ``fixed`` rows (``(K,)`` indices, ``K >= 1``) are kept.
+        scale: ``(M,)`` target linear size of each triangle (1 = its 3D size).
+    Minimises ``sum_T sum_edges cot / 2 |(u_i - u_j) - R_T s_T (x_i - x_j)|^2`` over the UVs
+    and per-triangle rotations ``R_T``, alternating a closed-form rotation per triangle
+    (SVD, reflections excluded) and one sparse solve with the factorised cotangent Laplacian.
+    """
+    n, m = len(points), len(tri)
+    local = triangle_frames(points[tri])
+    if scale is not None:
+        local = local * scale[:, None, None]
+    cot = _cotangents(local)
+    # edge k of a triangle joins corners i = k+1 and j = k+2 (opposite corner k)
+    ei = tri[:, [1, 2, 0]]  # (M, 3)
+    ej = tri[:, [2, 0, 1]]
+    dx = local[:, [1, 2, 0]] - local[:, [2, 0, 1]]  # (M, 3, 2): x_i - x_j
+    w = 0.5 * cot
+    L = sp.coo_matrix(
+        (np.concatenate([w, w, -w, -w], axis=None),
+         (np.concatenate([ei, ej, ei, ej], axis=None), np.concatenate([ei, ej, ej, ei], axis=None))),
+        shape=(n, n),
+    ).tocsr()
+    # rhs b = D r, r the rotated edge vectors (3M, 2): +w to vertex i, -w to vertex j
+    D = sp.coo_matrix(
+        (np.concatenate([w.ravel(), -w.ravel()]),
+         (np.concatenate([ei.ravel(), ej.ravel()]), np.tile(np.arange(3 * m), 2))),
+        shape=(n, 3 * m),
+    ).tocsr()
+    fixed = np.asarray(fixed)
+    free = np.setdiff1d(np.arange(n), fixed)
+    solver = splu(L[free][:, free].tocsc())
+    L_fixed = L[free][:, fixed]
+    U = np.array(init, dtype=np.float64)
+    for _ in range(iterations):
+        du = U[ei] - U[ej]  # (M, 3, 2)
+        S = np.einsum("mk,mka,mkb->mab", cot, du, dx)  # (M, 2, 2) covariance
+        u_, _, vt = np.linalg.svd(S)
+        flip = np.linalg.det(u_ @ vt) < 0
+        u_[flip, :, 1] *= -1
+        R = u_ @ vt
+        r = np.einsum("mab,mkb->mka", R, dx).reshape(3 * m, 2)
+        U[free] = solver.solve(D[free] @ r - L_fixed @ U[fixed])
+    return U
+
+
+def untangle(uv: np.ndarray, tri: np.ndarray, fixed: np.ndarray, rounds: int = 200) -> np.ndarray:
+    """Unfold flipped triangles: move the free vertices within two rings of a flipped
+    triangle to the mean of their neighbours (Tutte's barycentric step, which cannot fold
+    a neighbourhood whose rim is convex), until none is flipped or ``rounds`` pass.
+
+    Args: uv ``(N, 2)``; tri ``(M, 3)``; fixed ``(N,)`` bool, vertices not to move.
+    ARAP keeps almost every triangle's orientation but not all: on FLAME 2 to 4 small faces
+    behind the ears flip, and this step unfolds them with a local change.
+    """
+    uv = uv.copy()
+    n = len(uv)
+    edges, _, _ = unique_edges(tri)
+    A = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    A = (A + A.T).tocsr()
+    degree = np.asarray(A.sum(axis=1)).ravel()
+    for _ in range(rounds):
+        flipped = _uv_areas(uv[tri]) <= 0
+        if not flipped.any():
+            break
+        move = np.zeros(n, bool)
+        move[tri[flipped].ravel()] = True
+        for _ in range(2):
+            move[tri[move[tri].any(axis=1)].ravel()] = True
+        move &= ~fixed
+        mean = (A @ uv) / np.maximum(degree, 1)[:, None]
+        uv[move] = mean[move]
+    return uv
+
+
+# --- the layout -------------------------------------------------------------------------
+
+
+def _midline_seam(vertices, faces, head_faces, origin, unit) -> np.ndarray:
+    """``(E,)`` bool over ``unique_edges(faces)``: the back seam, neck cut to crown."""
+    V = len(vertices)
+    p = (vertices - origin) / unit  # eye frame: x left, y up, z forwards, unit = eye distance
+    loops = _boundary_loops(head_faces, V)
+    neck = min(loops, key=lambda loop: p[loop, 1].mean())  # the lower hole
+    behind = neck[p[neck, 2] < p[neck, 2].mean()]
+    start = int(behind[np.argmin(np.abs(p[behind, 0]))])
+    on_head = np.zeros(V, bool)
+    on_head[head_faces.ravel()] = True
+    head_idx = np.flatnonzero(on_head)
+    crown = int(head_idx[np.argmin(np.linalg.norm(p[head_idx] - [0.0, 1.6, -0.6], axis=1))])
+    edges, _, _ = unique_edges(faces)
+    length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    off_mid = np.abs(p[edges, 0]).max(axis=1)
+    weight = length * (1.0 + (off_mid / 0.1) ** 2)
+    head_edge = on_head[edges].all(axis=1)
+    G = sp.coo_matrix((weight[head_edge], (edges[head_edge, 0], edges[head_edge, 1])), shape=(V, V))
+    _, pred = dijkstra(G.tocsr(), directed=False, indices=start, return_predecessors=True)
+    path = [crown]
+    while path[-1] != start:
+        if pred[path[-1]] < 0:
+            raise ValueError("head layout: the crown is not connected to the neck cut")
+        path.append(int(pred[path[-1]]))
+    key = {(min(a, b), max(a, b)) for a, b in zip(path[:-1], path[1:])}
+    return np.array([(int(a), int(b)) in key for a, b in edges])
+
+
+def _equator_seams(vertices, faces, eyeball: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Front-cap face mask ``(F,)`` of one eyeball (``(V,)`` mask) and the equator seam
+    ``(E,)`` between its caps."""
+    in_eye = eyeball[faces].all(axis=1)
+    centre = vertices[eyeball].mean(0)
+    front = in_eye & (vertices[faces].mean(1)[:, 2] > centre[2])
+    edges, face_edges, _ = unique_edges(faces)
+    touches_front = np.zeros(len(edges), bool)
+    touches_back = np.zeros(len(edges), bool)
+    touches_front[face_edges[front].ravel()] = True
+    touches_back[face_edges[in_eye & ~front].ravel()] = True
+    return front, touches_front & touches_back
+
+
+def _chart_mesh(vertices, faces, uv_index, face_mask):
+    """One chart's own mesh: ``(points (N, 3), tri (M, 3), uv_ids (N,))``."""
+    ids, tri = np.unique(uv_index[face_mask], return_inverse=True)
+    tri = tri.reshape(-1, 3)
+    points = np.zeros((len(ids), 3))
+    points[tri.ravel()] = vertices[faces[face_mask]].reshape(-1, 3)
+    return points, tri, ids
+
+
+def _chart_vertices(chart_faces: np.ndarray, tri: np.ndarray, n: int) -> np.ndarray:
+    """``(n,)`` the mesh vertex of each chart vertex (``tri`` numbers ``chart_faces``'s corners)."""
+    out = np.zeros(n, np.int64)
+    out[tri.ravel()] = chart_faces.ravel()
+    return out
+
+
+def _grow(mask: np.ndarray, tri: np.ndarray, rings: int) -> np.ndarray:
+    mask = mask.copy()
+    for _ in range(rings):
+        mask[tri[mask[tri].any(axis=1)].ravel()] = True
+    return mask
+
+
+def _far_pair(points: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+    """The two of ``candidates`` farthest apart (LSCM's two pins)."""
+    c = points[candidates]
+    d = np.linalg.norm(c[:, None] - c[None], axis=2)
+    i, j = np.unravel_index(np.argmax(d), d.shape)
+    return candidates[[i, j]]
+
+
+def _close_hole(points: np.ndarray, tri: np.ndarray, loop_mask: np.ndarray) -> np.ndarray:
+    """Faces ``(M + B - 2, 3)``: ``tri`` with the hole whose rim is ``loop_mask (N,)``
+    closed by a zig-zag strip between its two halves (split at the rim's extremes in the
+    direction of its longest extent: the mouth corners), oriented as the faces around it.
+
+    Flattening with the mouth closed keeps its rim a simple, slit-like polygon in UV (with it
+    open, FLAME's inner lips fold over the outer ones; a fan to the centre rounds the lips).
+    """
+    edges, face_edges, counts = unique_edges(tri)
+    directed = np.stack([tri, np.roll(tri, -1, axis=1)], -1).reshape(-1, 2)  # (3M, 2) a -> b
+    on_rim = (counts[face_edges.ravel()] == 1) & loop_mask[directed].all(axis=1)
+    nxt = dict(zip(*directed[on_rim].T))  # the faces' direction around the hole
+    c = points[loop_mask] - points[loop_mask].mean(0)
+    axis = np.linalg.svd(c, full_matrices=False)[2][0]
+    start = min(nxt, key=lambda i: float(points[i] @ axis))
+    ring = [start]
+    while nxt[ring[-1]] != start:
+        ring.append(int(nxt[ring[-1]]))
+    ring = ring[::-1]  # the hole's faces run the other way round
+    k = int(np.argmax(points[ring] @ axis))
+    top, bottom = ring[: k + 1], ring[k:] + [ring[0]]  # both from `start` to the far corner
+    bottom = bottom[::-1]
+    i = j = 0
+    strip = []
+    while i < len(top) - 1 or j < len(bottom) - 1:
+        # advance on the side whose next diagonal is shorter (ties: the top)
+        go_top = j == len(bottom) - 1 or (i < len(top) - 1 and np.linalg.norm(points[top[i + 1]] - points[bottom[j]])
+                                         <= np.linalg.norm(points[top[i]] - points[bottom[j + 1]]))
+        if go_top:
+            strip.append((top[i], top[i + 1], bottom[j]))
+            i += 1
+        else:
+            strip.append((top[i], bottom[j + 1], bottom[j]))
+            j += 1
+    strip = [t for t in strip if len(set(t)) == 3]
+    return np.concatenate([tri, np.array(strip, np.int64).reshape(-1, 3)])
+
+
+def _density(points, tri, uv) -> float:
+    """Linear texel density ``sqrt(UV area / 3D area)``."""
+    return math.sqrt(_uv_areas(uv[tri]).sum() / _areas3(points[tri]).sum())
+
+
+def _areas3(t: np.ndarray) -> np.ndarray:
+    return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+
+
+def _uv_areas(t: np.ndarray) -> np.ndarray:
+    """Signed UV areas ``(M,)`` of ``(M, 3, 2)`` triangles (positive counter-clockwise)."""
+    a, b = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    return 0.5 * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+
+
+def _upright(uv: np.ndarray, eye_xy: np.ndarray) -> np.ndarray:
+    """Rotate ``uv (N, 2)`` (about its mean) to best match the eye-frame ``(x, y)`` of the
+    same vertices, so that the face is upright with its left on ``+u``."""
+    a = uv - uv.mean(0)
+    b = eye_xy - eye_xy.mean(0)
+    u_, _, vt = np.linalg.svd(a.T @ b)
+    R = u_ @ vt
+    if np.linalg.det(R) < 0:  # LSCM keeps orientation; a reflection here means a mirrored fit
+        u_[:, 1] *= -1
+        R = u_ @ vt
+    return a @ R
+
+
+def _cap_chart(vertices, faces, uv_index, mask):
+    """One eyeball cap flattened: LSCM then ARAP; ``(uv (N, 2) at unit density, ids)``."""
+    points, tri, ids = _chart_mesh(vertices, faces, uv_index, mask)
+    rim = np.flatnonzero(boundary_vertices(tri, len(points)))
+    pins = _far_pair(points, rim)
+    uv = lscm(points, tri, pins, np.array([[0.0, 0.0], [1.0, 0.0]]))
+    uv = arap(points, tri, uv, pins[:1])
+    uv = uv / _density(points, tri, uv)
+    # view from the front (x right in the image is the subject's right, -x): u = -x... keep
+    # the same handedness as the head chart: u follows +x for a front cap seen from behind
+    return uv - uv.min(0), ids
+
+
+def flame_head_layout(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The head layout of the module docstring for a FLAME-topology mesh.
+
+    Args:
+        vertices: ``(5023, 3)`` the mean shape (``v_template``); faces: ``(9976, 3)``.
+    Returns ``(vt (T, 2), ft (F, 3))``, UVs per face corner in the order of ``faces``, in
+    ``[0, 1]``, ``v`` up.
+    """
+    vertices = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64)
+    if not is_flame_topology(faces, len(vertices)):
+        raise ValueError(f"head layout: not the FLAME topology ({len(vertices)} vertices, {len(faces)} faces)")
+    regions = derive_regions(vertices, faces)
+    origin, unit = eye_frame(vertices, faces)
+    head_mask = ~regions["eyeballs"][faces].all(axis=1)
+    head_faces = faces[head_mask]
+
+    # 1. seams: the back midline of the head, each eyeball's equator
+    seams = _midline_seam(vertices, faces, head_faces, origin, unit)
+    fronts = []
+    for side in ("left_eyeball", "right_eyeball"):
+        front, equator = _equator_seams(vertices, faces, regions[side])
+        fronts.append(front)
+        seams |= equator
+    uv_index = split_corners(faces, seams)
+    vt = np.zeros((uv_index.max() + 1, 2))
+
+    # 2. the face by LSCM, at FACE_SCALE times the 3D size
+    points, tri, ids = _chart_mesh(vertices, faces, uv_index, head_mask)
+    tri_face = (regions["face"] | regions["forehead"])[head_faces].all(axis=1)
+    # the mouth closed by a strip of faces, for the flattening only
+    mouth = np.zeros(len(points), bool)
+    mouth[boundary_vertices(tri, len(points))] = True
+    mouth &= (regions["face"] | regions["forehead"])[_chart_vertices(faces[head_mask], tri, len(points))]
+    tri_closed = _close_hole(points, tri, mouth)
+    tri_face = np.concatenate([tri_face, np.ones(len(tri_closed) - len(tri), bool)])
+    face_ids, face_tri = np.unique(tri_closed[tri_face], return_inverse=True)
+    face_tri = face_tri.reshape(-1, 3)
+    face_points = points[face_ids]
+    rim = np.flatnonzero(boundary_vertices(face_tri, len(face_ids)))
+    # pins at the rim's extremes left and right (the temples): symmetric, far apart
+    rim_x = ((face_points[rim] - origin) / unit)[:, 0]
+    pins = rim[[np.argmin(rim_x), np.argmax(rim_x)]]
+    face_uv = lscm(face_points, face_tri, pins, np.array([[0.0, 0.0], [1.0, 0.0]]))
+    face_uv *= FACE_SCALE / _density(face_points, face_tri, face_uv)
+    face_uv = _upright(face_uv, ((face_points - origin) / unit)[:, :2] * unit)
+
+    # 3. the rest of the head: LSCM with the face pinned, relaxed by ARAP around it
+    init = lscm(points, tri_closed, face_ids, face_uv)
+    lower = np.concatenate([regions["lower_neck"][head_faces].any(axis=1), np.zeros(len(tri_closed) - len(tri), bool)])
+    scale = np.where(lower, LOWER_NECK_SCALE, 1.0)
+    # fixed: the face less its outer rings, so that ARAP can round off the region's
+    # staircase rim (fixing all of it folds a few faces in its concave corners)
+    is_face = np.zeros(len(points), bool)
+    is_face[face_ids] = True
+    fixed = ~_grow(~is_face, tri_closed, FACE_RIM_RINGS)
+    head_uv = arap(points, tri_closed, init, np.flatnonzero(fixed), scale=scale)
+    head_uv = untangle(head_uv, tri_closed, fixed)
+
+    # 4. the eyeball caps
+    caps = []
+    for front, side in zip(fronts, ("left_eyeball", "right_eyeball")):
+        in_eye = regions[side][faces].all(axis=1)
+        for mask, density in ((front, 1.0), (in_eye & ~front, 0.5)):
+            uv, cap_ids = _cap_chart(vertices, faces, uv_index, mask)
+            caps.append((uv * density, cap_ids))
+
+    # 5. pack: head across the top, caps in a row below, one common scale
+    head_uv = head_uv - head_uv.min(0)
+    head_w, head_h = head_uv.max(0)
+    cap_w = sum(uv[:, 0].max() for uv, _ in caps)
+    cap_h = max(uv[:, 1].max() for uv, _ in caps)
+    usable = 1.0 - 2 * MARGIN
+    s = min(usable / head_w, (usable - MARGIN - cap_h * usable / head_w) / head_h,
+            (usable - 3 * MARGIN) / max(cap_w, 1e-12))
+    s = min(s, (usable - MARGIN) / (head_h + cap_h))
+    vt[ids] = head_uv * s + [MARGIN + (usable - head_w * s) / 2, 1.0 - MARGIN - head_h * s]
+    x = MARGIN
+    for uv, cap_ids in caps:
+        vt[cap_ids] = uv * s + [x, MARGIN]
+        x += uv[:, 0].max() * s + MARGIN
+    return vt, uv_index
+
+
+# --- measures ---------------------------------------------------------------------------
+
+
+def face_stretch(points: np.ndarray, tri: np.ndarray, uv_tri: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-face stretch, normalised by the mean texel density of the faces given.
+
+    Args:
+        points: ``(N, 3)``; tri: ``(M, 3)``; uv_tri: ``(M, 3, 2)`` the UVs of each corner.
+    Returns ``(anisotropy (M,), area_scale (M,), signed_det (M,))``: ``s1 / s2``, ``s1 s2``
+    for the singular values of the Jacobian (3D triangle plane -> UV), and its determinant
+    (negative: the triangle is flipped in UV).
+    """
+    local = triangle_frames(points[tri])
+    P = np.stack([local[:, 1] - local[:, 0], local[:, 2] - local[:, 0]], 2)  # (M, 2, 2) columns
+    Q = np.stack([uv_tri[:, 1] - uv_tri[:, 0], uv_tri[:, 2] - uv_tri[:, 0]], 2)
+    ok = np.abs(np.linalg.det(P)) > 1e-30
+    J = np.zeros_like(P)
+    J[ok] = Q[ok] @ np.linalg.inv(P[ok])
+    area = _areas3(points[tri])
+    det = np.linalg.det(J)
+    density = (np.abs(det) * area).sum() / area.sum()
+    sv = np.linalg.svd(J, compute_uv=False) / math.sqrt(density)
+    aniso = sv[:, 0] / np.maximum(sv[:, 1], 1e-30)
+    return aniso, sv[:, 0] * sv[:, 1], det / density
+
+
+def _weighted_percentile(x: np.ndarray, w: np.ndarray, q: float) -> float:
+    order = np.argsort(x, kind="stable")
+    cum = np.cumsum(w[order]) / w.sum()
+    return float(x[order][min(np.searchsorted(cum, q), len(x) - 1)])
+
+
+def coverage_count(vt: np.ndarray, ft: np.ndarray, size: int = 1024) -> np.ndarray:
+    """``(size, size)`` int: how many UV triangles cover each texel centre (strictly inside,
+    so shared edges do not count twice). Overlapping charts show as counts above 1."""
+    count = np.zeros((size, size), np.int32)
+    tris = vt[ft] * size - 0.5  # texel centres at integer coordinates
+    for t in tris:
+        lo = np.maximum(np.floor(t.min(0)).astype(int), 0)
+        hi = np.minimum(np.ceil(t.max(0)).astype(int), size - 1)
+        if (hi < lo).any():
+            continue
+        xs, ys = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1))
+        p = np.stack([xs, ys], -1).astype(np.float64)
+        a, b, c = t
+        d = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+        if abs(d) < 1e-12:
+            continue
+        l1 = ((b[0] - p[..., 0]) * (c[1] - p[..., 1]) - (b[1] - p[..., 1]) * (c[0] - p[..., 0])) / d
+        l2 = ((c[0] - p[..., 0]) * (a[1] - p[..., 1]) - (c[1] - p[..., 1]) * (a[0] - p[..., 0])) / d
+        inside = (l1 > 1e-9) & (l2 > 1e-9) & (1 - l1 - l2 > 1e-9)
+        count[ys[inside], xs[inside]] += 1
+    return count
+
+
+@dataclasses.dataclass
+class LayoutMeasures:
+    """What :func:`layout_measures` finds; definitions in the module docstring."""
+
+    charts: int
+    seam_edges: int
+    seam_edges_in_face: int  # seam edges with both ends in the face | forehead regions
+    flipped: int
+    in_unit_square: bool
+    max_coverage: int  # most UV triangles over one texel centre (1 = no overlap)
+    face_share_of_uv: float  # UV area of the face | forehead faces / all UV area
+    face_share_of_square: float  # the same / the unit square
+    uv_fill: float  # all UV area / the unit square
+    anisotropy: dict[str, tuple[float, float, float]]  # region -> p50, p90, p99
+    area_scale: dict[str, tuple[float, float, float]]  # region -> p10, p50, p90
+
+
+def layout_measures(vertices: np.ndarray, faces: np.ndarray, vt: np.ndarray, ft: np.ndarray,
+                    regions: dict[str, np.ndarray], coverage_size: int = 1024) -> LayoutMeasures:
+    """Measure a UV layout ``(vt (T, 2), ft (F, 3))`` of ``faces (F, 3)`` against
+    ``regions`` (``face``, ``forehead``, ``eyeballs`` vertex masks)."""
+    edges, face_edges, counts = unique_edges(faces)
+    # per edge, the (face, slot) uses; a seam: the two faces disagree at an end of the edge
+    slot_edge = face_edges.ravel()
+    order = np.argsort(slot_edge, kind="stable")
+    se = slot_edge[order]
+    pair = se[1:] == se[:-1]
+    a, b = order[:-1][pair], order[1:][pair]
+    fa, sa, fb, sb = a // 3, a % 3, b // 3, b % 3
+    seam = np.zeros(len(edges), bool)
+    for shift in (0, 1):
+        vertex = faces[fa, (sa + shift) % 3]
+        uv_a = ft[fa, (sa + shift) % 3]
+        uv_b = np.where(faces[fb, sb] == vertex, ft[fb, sb], ft[fb, (sb + 1) % 3])
+        seam[se[:-1][pair]] |= np.any(vt[uv_a] != vt[uv_b], axis=1)
+    face_v = regions["face"] | regions["forehead"]
+    uv_tri = vt[ft]
+    uv_area = np.abs(_uv_areas(uv_tri))
+    in_face = face_v[faces].all(axis=1)
+    chart_of_uv = np.zeros(len(vt), bool)
+    adjacency = sp.coo_matrix((np.ones(3 * len(ft)), (ft.ravel(), np.roll(ft, 1, 1).ravel())),
+                              shape=(len(vt), len(vt)))
+    n_charts, labels = _components(adjacency, directed=False)
+    used = np.unique(ft)
+    charts = len(np.unique(labels[used]))
+    del chart_of_uv, n_charts
+    measured = ~regions["eyeballs"][faces].all(axis=1)
+    aniso, area_scale, det = face_stretch(vertices, faces[measured], uv_tri[measured])
+    w = _areas3(vertices[faces[measured]])
+    groups = {"head": np.ones(measured.sum(), bool), "face": in_face[measured]}
+    return LayoutMeasures(
+        charts=charts,
+        seam_edges=int(seam.sum()),
+        seam_edges_in_face=int((seam & face_v[edges].all(axis=1)).sum()),
+        flipped=int((_uv_areas(uv_tri) <= 0).sum()),
+        in_unit_square=bool(vt[used].min() >= 0 and vt[used].max() <= 1),
+        max_coverage=int(coverage_count(vt, ft, coverage_size).max()),
+        face_share_of_uv=float(uv_area[in_face].sum() / uv_area.sum()),
+        face_share_of_square=float(uv_area[in_face].sum()),
+        uv_fill=float(uv_area.sum()),
+        anisotropy={k: tuple(_weighted_percentile(aniso[m], w[m], q) for q in (0.5, 0.9, 0.99))
+                    for k, m in groups.items()},
+        area_scale={k: tuple(_weighted_percentile(area_scale[m], w[m], q) for q in (0.1, 0.5, 0.9))
+                    for k, m in groups.items()},
+    )
+
+
+def draw_layout(vt: np.ndarray, ft: np.ndarray, faces: np.ndarray, regions: dict[str, np.ndarray],
+                path, size: int = 1024):
+    """Draw the layout with PIL: triangles coloured by region, edges grey; ``v`` up."""
+    from PIL import Image, ImageDraw
+
+    colours = [("eyeballs", (250, 250, 250)), ("face", (240, 170, 140)), ("forehead", (245, 205, 120)),
+               ("neck", (170, 200, 160)), ("scalp", (150, 170, 220))]
+    label = np.full((len(faces), 3), 205)
+    for name, colour in colours[::-1]:
+        if name in regions:
+            label[regions[name][faces].all(axis=1)] = colour
+    image = Image.new("RGB", (size, size), (255, 255, 255))
+    draw = ImageDraw.Draw(image)
+    corners = np.stack([vt[ft][..., 0] * size, (1 - vt[ft][..., 1]) * size], -1)
+    for tri, colour in zip(corners, label):
+        draw.polygon([tuple(p) for p in tri], fill=tuple(int(c) for c in colour), outline=(90, 90, 90))
+    draw.rectangle([0, 0, size - 1, size - 1], outline=(0, 0, 0))
+    image.save(path)
+    return path
