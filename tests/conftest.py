@@ -64,10 +64,11 @@ def ringnet_static() -> dict:
 def flame_partial_arrays(flame_partial):
     """The real FLAME mesh as HeadArrays, with the parts the extract lacks filled in
     synthetically: 10 smooth expression components, pose correctives, a joint regressor
-    (the root partly on lower-neck vertices, as a FLAME regressor may be) and skinning."""
+    (the root partly on lower-neck vertices, as a FLAME regressor may be) and skinning.
+    UVs: the head layout, as ``load_head_model`` gives a FLAME file without UVs."""
     from optimizer.head.flame_file import FLAME_JOINT_NAMES, HeadArrays
     from optimizer.head.regions import derive_regions
-    from optimizer.head.uv import build_uv_atlas
+    from optimizer.head.uv_layout import flame_head_layout
 
     rng = np.random.default_rng(0)
     v = flame_partial["v_template"].astype(np.float64)
@@ -96,7 +97,7 @@ def flame_partial_arrays(flame_partial):
     fields = np.sin(v @ freq.T + rng.uniform(0, 6.3, size=46))  # (V, 46) smooth scalar fields
     directions = rng.normal(size=(46, 3))
     dirs = fields[:, None, :] * directions.T[None] * 1e-3  # (V, 3, 46)
-    uv_coords, uv_faces = build_uv_atlas(v, f)
+    uv_coords, uv_faces = flame_head_layout(v, f)
     return HeadArrays(
         v_template=v,
         faces=f,

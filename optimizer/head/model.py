@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ from torch import Tensor, nn
 from . import lbs as lbs_math
 from .flame_file import HeadArrays, read_head_file
 from .regions import derive_regions, read_masks_file
-from .uv import read_uv_file, uv_atlas
+from .uv import default_uvs, read_uv_file
 
 __all__ = ["HeadModel", "load_head_model"]
 
@@ -158,8 +159,9 @@ def load_head_model(
         path: FLAME 2020 ``generic_model.pkl``, FLAME 2023 / 2023 Open ``.pkl``, or a
             FLAME-layout ``.npz`` (e.g. the stand-in head of ``diffhead make-offline-assets``).
         uv: ``head_template.obj`` or ``FLAME_texture.npz``. Without it, UVs stored in the
-            model file (``vt``/``ft``) are used, else an xatlas atlas is built once and
-            cached beside the model (or in ``atlas_cache``).
+            model file (``vt``/``ft``) are used, else the head layout (FLAME topology) or an
+            xatlas atlas (other meshes) is built once and cached beside the model (or in
+            ``atlas_cache``); see :mod:`optimizer.head.uv`. One line on stderr says which.
         masks: ``FLAME_masks.pkl``. Without it the regions are derived geometrically
             (:func:`optimizer.head.regions.derive_regions`).
         num_shape: number of identity components, for files that do not say.
@@ -168,10 +170,15 @@ def load_head_model(
     if uv is not None:
         vt, ft = read_uv_file(uv, arrays.faces)
         arrays = arrays.replace(uv_coords=vt, uv_faces=ft)
+        source = str(uv)
     elif arrays.uv_coords is None:
         cache_dir = Path(atlas_cache) if atlas_cache is not None else Path(path).parent
-        vt, ft = uv_atlas(arrays.v_template, arrays.faces, cache_dir)
+        vt, ft, source = default_uvs(arrays.v_template, arrays.faces, cache_dir)
         arrays = arrays.replace(uv_coords=vt, uv_faces=ft)
+    else:
+        source = "from the model file"
+    # stderr: some CLI modes write JSON lines to stdout
+    print(f"diffhead: UVs: {source}", file=sys.stderr)
     if masks is not None:
         regions = read_masks_file(masks, arrays.num_vertices)
         regions = {**derive_regions(arrays.v_template, arrays.faces), **regions}

@@ -1,4 +1,4 @@
-"""UV coordinates for the head: the user's FLAME UV file, or an xatlas atlas.
+"""UV coordinates for the head: the user's FLAME UV file, the head layout, or an xatlas atlas.
 
 UVs are per face corner (``uv_faces`` index ``uv_coords``), so seams keep two UVs for one
 vertex. Convention: OBJ's, ``u`` right and ``v`` up in ``[0, 1]``.
@@ -8,10 +8,16 @@ Sources, in order of preference:
 1. ``head_template.obj`` (``vt`` lines and ``f v/vt ...`` faces) or ``FLAME_texture.npz``
    (``vt``, ``ft``), from the FLAME download page;
 2. ``vt`` / ``ft`` stored in the model file (the stand-in head has them);
-3. an atlas built by xatlas (FLAME 2023 Open ships no UVs). Building it takes about a second
-   for FLAME; the result is cached as ``diffhead_uv_atlas_<hash>.npz`` beside the model (or in
-   ``~/.cache/diffhead`` when that folder is read-only), keyed by a hash of the mesh, so every
-   later run, and the Blender import of a bundle made from it, sees the same UVs.
+3. for the FLAME topology (FLAME 2023 Open ships no UVs), the head layout of
+   :mod:`optimizer.head.uv_layout`, built from the mesh: one face chart without seams, a seam
+   up the back of the head, the eyeballs apart;
+4. for any other mesh, an atlas built by xatlas (on FLAME it cuts 132 charts, with seams
+   across the face, which is why FLAME gets its own layout).
+
+Built UVs (3 and 4, one to three seconds) are cached as ``diffhead_uv_<kind>_<hash>.npz``
+beside the model (or in ``~/.cache/diffhead`` when that folder is read-only), keyed by a
+hash of the mesh, so every later run, and the Blender import of a bundle made from it, sees
+the same UVs. :func:`default_uvs` says which it used.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ import numpy as np
 from ..atomic import atomic_write
 from .obj import ObjError, read_obj
 
-__all__ = ["read_uv_file", "uv_atlas", "build_uv_atlas"]
+__all__ = ["read_uv_file", "uv_atlas", "build_uv_atlas", "head_layout", "default_uvs"]
 
 
 def _uv_error(msg: str) -> Exception:
@@ -88,9 +94,10 @@ def _mesh_key(vertices: np.ndarray, faces: np.ndarray) -> str:
     return h.hexdigest()[:16]
 
 
-def uv_atlas(vertices: np.ndarray, faces: np.ndarray, cache_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """The cached xatlas atlas of this mesh; built and cached on first use."""
-    name = f"diffhead_uv_atlas_{_mesh_key(vertices, faces)}.npz"
+def _cached(kind: str, vertices: np.ndarray, faces: np.ndarray, cache_dir: str | os.PathLike,
+            build) -> tuple[np.ndarray, np.ndarray]:
+    """``build(vertices, faces)``'s ``(vt, ft)``, cached as ``diffhead_uv_<kind>_<hash>.npz``."""
+    name = f"diffhead_uv_{kind}_{_mesh_key(vertices, faces)}.npz"
     candidates = [Path(cache_dir), Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "diffhead"]
     for folder in candidates:
         cached = folder / name
@@ -102,7 +109,7 @@ def uv_atlas(vertices: np.ndarray, faces: np.ndarray, cache_dir: str | os.PathLi
                     return vt, ft
             except (ValueError, OSError, KeyError, zipfile.BadZipFile):
                 pass  # a damaged cache entry is rebuilt below
-    vt, ft = build_uv_atlas(vertices, faces)
+    vt, ft = build(vertices, faces)
     for folder in candidates:
         try:
             with atomic_write(folder / name) as fh:
@@ -111,3 +118,28 @@ def uv_atlas(vertices: np.ndarray, faces: np.ndarray, cache_dir: str | os.PathLi
         except OSError:
             continue
     return vt, ft
+
+
+def uv_atlas(vertices: np.ndarray, faces: np.ndarray, cache_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """The cached xatlas atlas of this mesh; built and cached on first use."""
+    return _cached("atlas", vertices, faces, cache_dir, build_uv_atlas)
+
+
+def head_layout(vertices: np.ndarray, faces: np.ndarray, cache_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """The cached head layout (:func:`optimizer.head.uv_layout.flame_head_layout`)."""
+    from .uv_layout import flame_head_layout
+
+    return _cached("head", vertices, faces, cache_dir, flame_head_layout)
+
+
+def default_uvs(vertices: np.ndarray, faces: np.ndarray,
+                cache_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, str]:
+    """UVs for a model without any: ``(vt, ft, what)``, the head layout for the FLAME
+    topology, else the xatlas atlas; ``what`` says which, for the run's log."""
+    from .uv_layout import chart_count, is_flame_topology
+
+    if is_flame_topology(faces, len(vertices)):
+        vt, ft = head_layout(vertices, faces, cache_dir)
+        return vt, ft, "head layout (FLAME topology, built from the mesh)"
+    vt, ft = uv_atlas(vertices, faces, cache_dir)
+    return vt, ft, f"xatlas atlas ({chart_count(ft, len(vt))} charts)"

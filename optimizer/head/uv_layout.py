@@ -3,8 +3,8 @@
 FLAME 2023 Open ships no UVs, and xatlas (``uv.build_uv_atlas``) cuts FLAME into 132 charts
 with seams across the face, where the latent texture and its decoder show them and score
 distillation cannot paint across them. This module builds a head-specific layout instead,
-deterministically (no randomness, no iteration order that depends on the run) and in well
-under a second, so it is not cached: the same mesh gives the same UVs on every run.
+deterministically (no randomness; fixed pins, seam and iteration count), so the same mesh
+gives the same UVs on every run; ``uv.head_layout`` caches it beside the model like the atlas.
 
 Charts and seams (the only UV-discontinuous edges):
 
@@ -19,33 +19,42 @@ Charts and seams (the only UV-discontinuous edges):
 2. **Eyeballs**: each eyeball (a separate closed component) is cut at its equator into a
    front and a back cap (the front pole looks along ``+z``); four small charts.
 
-Parametrisation of the head chart, in two steps:
+Parametrisation of the head chart:
 
-a. the **face** (the ``face | forehead`` regions of :func:`regions.derive_regions`, one
-   disc with the mouth hole) by **LSCM** (least-squares conformal maps, Lévy et al. 2002:
+a. the **face** (the ``face | forehead`` regions of :func:`regions.derive_regions`, a disc
+   once the mouth is closed, c) by **LSCM** (least-squares conformal maps, Lévy et al. 2002:
    per triangle ``|W_T U|^2`` with ``W_T`` the triangle's complex edge vectors in its own
    plane, two boundary vertices pinned), scaled to its 3D area times ``FACE_SCALE^2``;
-b. the rest of the head by **ARAP** (as-rigid-as-possible, Liu et al. 2008: alternating
-   per-triangle best rotations and one cotangent-Laplacian solve, factorised once), with the
-   face vertices fixed, started from LSCM with the face pinned. The face keeps its nearly
-   conformal, nearly uniform map; the scalp, ears and neck take up the curvature. The lower
-   neck, which the template removes (``template.py``), is given half the linear scale.
+b. the whole head by **ARAP** (as-rigid-as-possible, Liu et al. 2008: alternating
+   per-triangle best rotations and one cotangent-Laplacian solve, factorised once), started
+   from LSCM with the face pinned to (a); the face triangles' targets are their shapes in
+   (a), ten times as stiff as the rest, whose targets are their 3D shapes. The face keeps
+   its nearly conformal, nearly uniform map; the scalp, ears and neck take up the
+   curvature. The lower neck, which the template removes (``template.py``), is given half
+   the linear scale. ARAP leaves 3 small faces behind the ears folded; a local Tutte step
+   (:func:`untangle`) unfolds them.
+c. for the flattening only, the mouth is closed by a 30-face strip between the lips
+   (without it the inner lips fold over the outer ones in UV); the mouth's rim is then a
+   simple polygon in UV, which the mouth cavity faces added later can cover.
 
 Why this and not one map of the whole head: a conformal map of a surface that is nearly a
 sphere scales area by orders of magnitude (LSCM of the whole cut head gives the face 5.4 %
 of the chart against 21.7 % of the surface, and the neck tens of times the face's texel
-density); ARAP over the whole head evens area out but bends the face (anisotropy p50 1.30,
-p90 1.57 on the face). Fixing the face's LSCM map and relaxing the rest around it gives
-face anisotropy p50 1.02 / p90 1.08.
+density); plain ARAP over the whole head evens area out but bends the face (face
+anisotropy p50 about 1.3 in trials on this mesh). Keeping the face's own LSCM map (1.02 /
+1.08 alone) as stiff ARAP targets and relaxing the rest around it gives 1.05 / 1.15.
 
-Why scipy and not libigl: ``pip download libigl`` works (2.6.3, a 14 MB wheel), and it has
-``lscm`` and ``ARAP``, but both are ~40 lines each over ``scipy.sparse`` here, the pinned
-LSCM + fixed-face ARAP combination is not one libigl call, and scipy is already a
-dependency; so no new dependency.
+Why scipy and not libigl: ``pip download libigl`` works (2.6.3, a 14 MB wheel) and it has
+LSCM and ARAP, but each is about 40 lines over ``scipy.sparse`` here, the combination used
+(LSCM with many pins, ARAP with per-triangle targets, weights and scales) is not one libigl
+call, and scipy is already a dependency; so no new dependency. Both solvers are checked
+against exact references in the tests (a plane: LSCM is a similarity; a developable
+cylinder: ARAP is an isometry).
 
 Packing: the head chart, face upright (eye-frame ``x`` to ``u``, ``y`` to ``v``), fills the
 width of the unit square at the top; the four eyeball caps sit in a row below it, the
-front caps at the head's texel density, the back caps (hidden in the sockets) at half.
+front caps (the irises) at twice the head's texel density, the back caps (hidden in the
+sockets) at half.
 
 Measures (:func:`layout_measures`), definitions: a *seam edge* is a mesh edge shared by two
 faces whose UV corners differ at one of its ends. *Stretch*: per face, the singular values
@@ -53,7 +62,18 @@ faces whose UV corners differ at one of its ends. *Stretch*: per face, the singu
 divided by the mean texel density ``sqrt(total UV area / total 3D area)`` over the faces
 measured; the *anisotropy* ``s1 / s2`` (1 = conformal) and the *area scale* ``s1 s2``
 (1 = the mean texel density); percentiles weighted by 3D area. On the real FLAME 2023 Open
-mesh (see ``docs/uv_layout.md`` and ``tests/head/test_uv_layout.py``): MEASURES.
+mesh (``docs/uv_layout.md``, ``tests/head/test_uv_layout.py``; xatlas in brackets):
+
+- 5 charts [132]; 127 seam edges [1,478], 0 with both ends in the face or forehead [465];
+  no flipped triangle, all UVs in [0, 1], no texel centre under two triangles;
+- the face and forehead take 26.7 % of the UV area [21.6 %] and 17.6 % of the unit square
+  [13.3 %] (their share of the 3D surface: 21.7 %; ``FACE_SCALE = 1.2`` gives them 1.44
+  times the density of the rest); 66 % of the square is used [62 %];
+- anisotropy p50 / p90 / p99: face 1.05 / 1.15 / 1.79, head 1.46 / 2.38 / 4.41 (the scalp
+  and the neck's sides take the curvature) [xatlas, many small charts: 1.04 / 1.07 / 1.12];
+- area scale p10 / p50 / p90: face 0.45 / 1.29 / 1.94 (the hidden inner lips and eye
+  sockets are the low end), head 0.44 / 1.01 / 1.43;
+- built in 1 to 3 s (two shared CPU cores), cached like the atlas.
 """
 
 from __future__ import annotations
@@ -80,6 +100,8 @@ __all__ = [
     "untangle",
     "face_stretch",
     "layout_measures",
+    "chart_count",
+    "coverage_count",
     "LayoutMeasures",
     "draw_layout",
 ]
@@ -92,10 +114,10 @@ FLAME_HOLES = (30, 32)
 
 #: linear texel density of the face relative to the rest of the head (its area share grows
 #: with the square); 1.0 keeps the face at its share of the surface. See the module docstring.
-FACE_SCALE = 1.0
+FACE_SCALE = 1.2
 LOWER_NECK_SCALE = 0.5
 ARAP_ITERATIONS = 40
-FACE_RIM_RINGS = 2
+FACE_STIFFNESS = 10.0
 MARGIN = 0.01  # UV units between charts and at the border
 
 
@@ -241,6 +263,8 @@ def arap(
     *,
     scale: np.ndarray | None = None,
     iterations: int = ARAP_ITERATIONS,
+    targets: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
 ) -> np.ndarray:
     """As-rigid-as-possible map (Liu et al. 2008) with some vertices fixed.
 
@@ -256,7 +280,12 @@ def arap(
     local = triangle_frames(points[tri])
     if scale is not None:
         local = local * scale[:, None, None]
+    if targets is not None:  # rows with finite targets replace the triangle's own shape
+        given = np.isfinite(targets).all(axis=(1, 2))
+        local[given] = targets[given]
     cot = _cotangents(local)
+    if weights is not None:
+        cot = cot * weights[:, None]
     # edge k of a triangle joins corners i = k+1 and j = k+2 (opposite corner k)
     ei = tri[:, [1, 2, 0]]  # (M, 3)
     ej = tri[:, [2, 0, 1]]
@@ -296,8 +325,8 @@ def untangle(uv: np.ndarray, tri: np.ndarray, fixed: np.ndarray, rounds: int = 2
     a neighbourhood whose rim is convex), until none is flipped or ``rounds`` pass.
 
     Args: uv ``(N, 2)``; tri ``(M, 3)``; fixed ``(N,)`` bool, vertices not to move.
-    ARAP keeps almost every triangle's orientation but not all: on FLAME 2 to 4 small faces
-    behind the ears flip, and this step unfolds them with a local change.
+    ARAP keeps almost every triangle's orientation but not all: on FLAME 3 small faces
+    behind the ears flip (one of them a needle), and this step unfolds them locally.
     """
     uv = uv.copy()
     n = len(uv)
@@ -378,13 +407,6 @@ def _chart_vertices(chart_faces: np.ndarray, tri: np.ndarray, n: int) -> np.ndar
     out = np.zeros(n, np.int64)
     out[tri.ravel()] = chart_faces.ravel()
     return out
-
-
-def _grow(mask: np.ndarray, tri: np.ndarray, rings: int) -> np.ndarray:
-    mask = mask.copy()
-    for _ in range(rings):
-        mask[tri[mask[tri].any(axis=1)].ravel()] = True
-    return mask
 
 
 def _far_pair(points: np.ndarray, candidates: np.ndarray) -> np.ndarray:
@@ -469,8 +491,6 @@ def _cap_chart(vertices, faces, uv_index, mask):
     uv = lscm(points, tri, pins, np.array([[0.0, 0.0], [1.0, 0.0]]))
     uv = arap(points, tri, uv, pins[:1])
     uv = uv / _density(points, tri, uv)
-    # view from the front (x right in the image is the subject's right, -x): u = -x... keep
-    # the same handedness as the head chart: u follows +x for a front cap seen from behind
     return uv - uv.min(0), ids
 
 
@@ -525,19 +545,25 @@ def flame_head_layout(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     init = lscm(points, tri_closed, face_ids, face_uv)
     lower = np.concatenate([regions["lower_neck"][head_faces].any(axis=1), np.zeros(len(tri_closed) - len(tri), bool)])
     scale = np.where(lower, LOWER_NECK_SCALE, 1.0)
-    # fixed: the face less its outer rings, so that ARAP can round off the region's
-    # staircase rim (fixing all of it folds a few faces in its concave corners)
-    is_face = np.zeros(len(points), bool)
-    is_face[face_ids] = True
-    fixed = ~_grow(~is_face, tri_closed, FACE_RIM_RINGS)
-    head_uv = arap(points, tri_closed, init, np.flatnonzero(fixed), scale=scale)
+    # the face's LSCM triangles as ARAP targets, ten times as stiff as the rest: the face
+    # keeps its shape while its staircase rim rounds off (fixing the face's vertices
+    # instead folds a few faces in the rim's concave corners)
+    targets = np.full((len(tri_closed), 3, 2), np.nan)
+    index_in_face = np.zeros(len(points), np.int64)
+    index_in_face[face_ids] = np.arange(len(face_ids))
+    targets[tri_face] = face_uv[index_in_face[tri_closed[tri_face]]]
+    weights = np.where(tri_face, FACE_STIFFNESS, 1.0)
+    pin = face_ids[pins[:1]]
+    head_uv = arap(points, tri_closed, init, pin, scale=scale, targets=targets, weights=weights)
+    fixed = np.zeros(len(points), bool)
+    fixed[pin] = True
     head_uv = untangle(head_uv, tri_closed, fixed)
 
     # 4. the eyeball caps
     caps = []
     for front, side in zip(fronts, ("left_eyeball", "right_eyeball")):
         in_eye = regions[side][faces].all(axis=1)
-        for mask, density in ((front, 1.0), (in_eye & ~front, 0.5)):
+        for mask, density in ((front, 2.0), (in_eye & ~front, 0.5)):
             uv, cap_ids = _cap_chart(vertices, faces, uv_index, mask)
             caps.append((uv * density, cap_ids))
 
@@ -582,6 +608,13 @@ def face_stretch(points: np.ndarray, tri: np.ndarray, uv_tri: np.ndarray) -> tup
     sv = np.linalg.svd(J, compute_uv=False) / math.sqrt(density)
     aniso = sv[:, 0] / np.maximum(sv[:, 1], 1e-30)
     return aniso, sv[:, 0] * sv[:, 1], det / density
+
+
+def chart_count(ft: np.ndarray, num_uvs: int) -> int:
+    """Number of UV charts: groups of UV vertices connected by UV faces ``ft (F, 3)``."""
+    A = sp.coo_matrix((np.ones(ft.size), (ft.ravel(), np.roll(ft, 1, axis=1).ravel())), shape=(num_uvs, num_uvs))
+    _, labels = _components(A, directed=False)
+    return len(np.unique(labels[np.unique(ft)]))
 
 
 def _weighted_percentile(x: np.ndarray, w: np.ndarray, q: float) -> float:
@@ -652,19 +685,13 @@ def layout_measures(vertices: np.ndarray, faces: np.ndarray, vt: np.ndarray, ft:
     uv_tri = vt[ft]
     uv_area = np.abs(_uv_areas(uv_tri))
     in_face = face_v[faces].all(axis=1)
-    chart_of_uv = np.zeros(len(vt), bool)
-    adjacency = sp.coo_matrix((np.ones(3 * len(ft)), (ft.ravel(), np.roll(ft, 1, 1).ravel())),
-                              shape=(len(vt), len(vt)))
-    n_charts, labels = _components(adjacency, directed=False)
     used = np.unique(ft)
-    charts = len(np.unique(labels[used]))
-    del chart_of_uv, n_charts
     measured = ~regions["eyeballs"][faces].all(axis=1)
     aniso, area_scale, det = face_stretch(vertices, faces[measured], uv_tri[measured])
     w = _areas3(vertices[faces[measured]])
     groups = {"head": np.ones(measured.sum(), bool), "face": in_face[measured]}
     return LayoutMeasures(
-        charts=charts,
+        charts=chart_count(ft, len(vt)),
         seam_edges=int(seam.sum()),
         seam_edges_in_face=int((seam & face_v[edges].all(axis=1)).sum()),
         flipped=int((_uv_areas(uv_tri) <= 0).sum()),
@@ -699,3 +726,34 @@ def draw_layout(vt: np.ndarray, ft: np.ndarray, faces: np.ndarray, regions: dict
     draw.rectangle([0, 0, size - 1, size - 1], outline=(0, 0, 0))
     image.save(path)
     return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m optimizer.head.uv_layout MODEL [OUT.png]``: build the layout of a FLAME
+    model file, print its measures (JSON) and, with ``OUT.png``, draw it (the figure of
+    ``docs/uv_layout.md``)."""
+    import argparse
+    import json
+
+    from .flame_file import HeadFileError, read_head_file
+
+    parser = argparse.ArgumentParser(prog="python -m optimizer.head.uv_layout", description=main.__doc__)
+    parser.add_argument("model", help="FLAME .pkl / .npz (or an .npz with v_template and faces)")
+    parser.add_argument("out", nargs="?", help="PNG to draw the layout into")
+    args = parser.parse_args(argv)
+    try:
+        arrays = read_head_file(args.model)
+        vertices, faces = arrays.v_template, arrays.faces
+    except HeadFileError:  # e.g. a mesh-only extract: v_template and faces
+        with np.load(args.model, allow_pickle=False) as z:
+            vertices, faces = z["v_template"].astype(np.float64), z["faces"].astype(np.int64)
+    vt, ft = flame_head_layout(vertices, faces)
+    regions = derive_regions(vertices, faces)
+    print(json.dumps(dataclasses.asdict(layout_measures(vertices, faces, vt, ft, regions)), indent=1))
+    if args.out:
+        draw_layout(vt, ft, faces, regions, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
