@@ -61,7 +61,9 @@ class GuidanceConfig:
     #: max_step_percent to anneal_max_step_percent over the run (the ``fast`` preset)
     anneal: str | None = None
     anneal_max_step_percent: float = 0.5
-    #: "auto": bfloat16 on CUDA where supported (else float16), float32 on the CPU
+    #: the UNet's, VAE's and text encoder's weights: "auto" = float16 on CUDA (the CFG-100
+    #: gradient's error against float32 is about a tenth of bfloat16's: docs/method.md,
+    #: ``diffhead bench --stages precision``), float32 on the CPU; or float32, float16, bfloat16
     dtype: str = "auto"
     channels_last: bool = True
     #: the tiny autoencoder (TAESD: hub id or folder) of ``run.shading_encoder = "tiny_vae"``
@@ -88,9 +90,7 @@ class GuidanceConfig:
 def resolve_dtype(name: str, device: torch.device) -> torch.dtype:
     if name != "auto":
         return getattr(torch, name)
-    if device.type == "cuda":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    return torch.float32
+    return torch.float16 if device.type == "cuda" else torch.float32
 
 
 class NoisePredictor(Protocol):

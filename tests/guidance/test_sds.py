@@ -50,6 +50,15 @@ def test_paper_preset_is_unweighted_and_dreamfusion_weighting_is_an_option(offli
         GuidanceConfig(weighting="sds")
 
 
+def test_half_precision_default_is_float16_on_cuda():
+    from optimizer.guidance.sds import resolve_dtype
+
+    # chosen from the measured CFG-100 gradient error (docs/method.md): float16 ~10x closer to float32
+    assert resolve_dtype("auto", torch.device("cuda")) == torch.float16
+    assert resolve_dtype("auto", torch.device("cpu")) == torch.float32
+    assert resolve_dtype("bfloat16", torch.device("cuda")) == torch.bfloat16  # the option
+
+
 def test_a_non_finite_unet_output_stays_non_finite():
     from optimizer.guidance.sds import sds_gradient
 

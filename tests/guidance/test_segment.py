@@ -88,3 +88,55 @@ def test_half_precision_sam_gives_the_float32_masks(offline_models):
     assert half.model.dtype == torch.float16 and full.model.dtype == torch.float32
     agree = (half.candidates(images, centre, boxes) == full.candidates(images, centre, boxes)).float().mean()
     assert agree > 0.95
+
+
+def test_implausible_masks_are_rejected():
+    from optimizer.guidance.segment import plausible_masks
+
+    H = W = 64
+    coverage = torch.zeros(4, H, W, dtype=torch.bool)
+    coverage[:, 16:48, 20:44] = True  # the render covers 768 of 4,096 pixels
+    masks = coverage.clone()
+    masks[1] = True  # the whole frame: SAM took the background
+    masks[2, 8:56, 8:56] = True  # 2,304 pixels: three times the render's coverage
+    masks[3, 12:52, 18:46] = True  # 1,120 pixels: the coverage and a decoder's blur around it
+    ok = plausible_masks(masks, coverage, SegmenterConfig())
+    assert ok.tolist() == [True, False, False, True]
+    assert not plausible_masks(masks[:1], torch.zeros_like(coverage[:1]), SegmenterConfig()).any()  # nothing rendered
+
+
+class _BackgroundOnView:
+    """The real background segmenter, except that view ``k`` comes back as the whole frame
+    (fault injection: SAM picking the background)."""
+
+    needs_backgrounds = True
+
+    def __init__(self, k):
+        self.inner, self.k = BackgroundSegmenter(), k
+
+    def __call__(self, images, centre, boxes, backgrounds=None):
+        masks, found = self.inner(images, centre, boxes, backgrounds)
+        masks = masks.clone()
+        masks[self.k] = True
+        return masks, found
+
+
+def test_an_implausible_view_falls_back_to_the_render_coverage_and_is_counted(tmp_path, tiny_guidance):
+    from optimizer.train.loop import Trainer
+    from tests.train.helpers import smoke_config
+
+    trainer = Trainer(smoke_config(tmp_path, **{"schedule.scheduled": False}), tmp_path / "fallback",
+                      guidance=tiny_guidance, segmenter=_BackgroundOnView(2))
+    trainer.refresh_masks()
+    masks = trainer.reference_masks
+    assert trainer.mask_fallbacks == 1 and trainer.stability()["mask_fallbacks"] == 1
+    assert masks[2].float().mean() < 0.5  # not the whole frame: the render's coverage
+    assert any("1 an implausible one" in n for n in trainer.notes)
+    plain = Trainer(smoke_config(tmp_path, **{"schedule.scheduled": False}), tmp_path / "plain",
+                    guidance=tiny_guidance, segmenter=BackgroundSegmenter())
+    plain.refresh_masks()
+    assert plain.mask_fallbacks == 0
+    for k in (0, 1, 3, 4):  # the other views keep their segmentation
+        assert torch.equal(masks[k], plain.reference_masks[k])
+    iou = (masks[2] & plain.reference_masks[2]).sum() / (masks[2] | plain.reference_masks[2]).sum()
+    assert iou > 0.8  # the coverage is close to what the segmenter would have found
