@@ -9,6 +9,8 @@ from scipy.sparse.csgraph import connected_components as _components
 __all__ = [
     "unique_edges",
     "boundary_vertices",
+    "boundary_edges",
+    "boundary_loops",
     "vertex_adjacency",
     "connected_components",
     "grow_rings",
@@ -36,6 +38,47 @@ def boundary_vertices(faces: np.ndarray, num_vertices: int) -> np.ndarray:
     mask = np.zeros(num_vertices, dtype=bool)
     mask[edges[counts == 1].ravel()] = True
     return mask
+
+
+def boundary_edges(faces: np.ndarray) -> np.ndarray:
+    """``(B, 2)`` the open edges of a triangle list, directed as their one face uses them."""
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]], axis=0)
+    edges, inverse, counts = np.unique(np.sort(directed, axis=1), axis=0, return_inverse=True,
+                                       return_counts=True)
+    return directed[counts[inverse.ravel()] == 1]
+
+
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """The open boundary as closed loops of vertex indices, each ``(L,)``.
+
+    Each loop is ordered as its faces traverse it (``loop[i] -> loop[i + 1]`` is an edge of
+    a face), starting at its smallest vertex index; loops are listed by that index, so the
+    result is deterministic. Raises ``ValueError`` where the boundary is not a set of simple
+    loops (a vertex with two outgoing open edges: a non-manifold boundary vertex).
+    """
+    edges = boundary_edges(faces)
+    nxt: dict[int, int] = {}
+    for a, b in edges.tolist():
+        if a in nxt:
+            raise ValueError(f"boundary vertex {a} starts two open edges; the boundary is not a set of simple loops")
+        nxt[a] = b
+    loops = []
+    unseen = set(nxt)
+    while unseen:
+        start = min(unseen)
+        loop = [start]
+        while True:
+            unseen.discard(loop[-1])
+            following = nxt.get(loop[-1])
+            if following is None:
+                raise ValueError(f"open boundary at vertex {loop[-1]} does not close into a loop")
+            if following == start:
+                break
+            if following not in unseen:
+                raise ValueError(f"boundary vertex {following} is on two open loops")
+            loop.append(following)
+        loops.append(np.asarray(loop, dtype=np.int64))
+    return loops
 
 
 def vertex_adjacency(faces: np.ndarray, num_vertices: int) -> sp.csr_matrix:

@@ -7,10 +7,15 @@ without it the regions are derived from the mesh alone:
 
 - ``left_eyeball`` / ``right_eyeball`` / ``eyeballs``: the connected components other than
   the largest (FLAME's eyeballs are separate closed meshes); left = +x, the subject's left.
-- ``lower_neck``: the vertices of the head's open boundary (the cut at the bottom of the
-  neck) and their first ring of neighbours; the faces touching them are the lower-neck
-  faces. On the real FLAME topology these are 244 of 7,800 head faces, close to the Neural
-  Head Avatars template (see ``template.py``).
+- ``lower_neck``: the head's neck loop (the lowest of its two open boundary loops, the cut
+  at the bottom of the neck; the other is the mouth opening between the inner lips, which
+  stays: see ``mouth.py``) and ``LOWER_NECK_RINGS = 4`` rings of neighbours; the faces
+  touching them are the lower-neck faces. On the real FLAME topology the neck loop has 30
+  vertices and the mouth loop 32; the lower neck is 140 vertices, all below
+  ``y = -0.108`` m (the chin reaches -0.086), and 276 of the 7,800 head faces: exactly
+  Neural Head Avatars' ``lower_neck_face_idcs.npy`` (1 ring would give 60 vertices / 116
+  faces). Taking both loops, as an earlier version did, also removed the 128 inner-lip
+  faces around the mouth loop and labelled its 64 vertices neck.
 - the others from positions in an eye-anchored frame: origin between the eyeball centres,
   unit = their distance ``d`` (63 mm on FLAME). With ``(x, y, z)`` in units of ``d``:
   ``face``: ``-1.75 < y < 0.45``, ``|x| < 1.05``, ``z > -0.45``, and, away from the
@@ -30,12 +35,16 @@ import os
 
 import numpy as np
 
-from .mesh import boundary_vertices, connected_components, grow_rings, vertex_normals
+from .mesh import connected_components, grow_rings, vertex_normals
+from .mouth import neck_and_mouth_loops
 from .safe_pickle import safe_load, to_array
 
 __all__ = ["REGION_NAMES", "derive_regions", "read_masks_file", "eye_frame"]
 
 REGION_NAMES = ("scalp", "face", "forehead", "neck", "eyeballs", "lower_neck")
+
+#: rings of neighbours around the neck loop in the lower neck; 4 reproduces NHA's face list
+LOWER_NECK_RINGS = 4
 
 
 def _eyeball_components(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -62,8 +71,11 @@ def eye_frame(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, floa
     return origin, float(0.29 * width)
 
 
-def derive_regions(vertices: np.ndarray, faces: np.ndarray) -> dict[str, np.ndarray]:
-    """``name -> (V,) bool`` masks for the regions described in the module docstring."""
+def derive_regions(vertices: np.ndarray, faces: np.ndarray, neck_rings: int = LOWER_NECK_RINGS) -> dict[str, np.ndarray]:
+    """``name -> (V,) bool`` masks for the regions described in the module docstring.
+
+    ``neck_rings``: rings of neighbours around the neck loop that form the lower neck.
+    """
     V = len(vertices)
     regions: dict[str, np.ndarray] = {}
     eyes = _eyeball_components(vertices, faces)
@@ -74,9 +86,13 @@ def derive_regions(vertices: np.ndarray, faces: np.ndarray) -> dict[str, np.ndar
         regions["eyeballs"] = np.zeros(V, dtype=bool)
     head = ~regions["eyeballs"]
     head_faces = faces[head[faces].all(axis=1)]
-    open_edge = boundary_vertices(head_faces, V)
-    # the boundary and its first ring; faces touching these vertices form the lower neck
-    regions["lower_neck"] = grow_rings(open_edge, head_faces, 1) & head
+    # the neck loop and its rings; faces touching these vertices form the lower neck. Not
+    # the mouth loop: the inner lips stay (the template closes the mouth instead).
+    neck_loop, _ = neck_and_mouth_loops(vertices, head_faces)
+    cut = np.zeros(V, dtype=bool)
+    if neck_loop is not None:
+        cut[neck_loop] = True
+    regions["lower_neck"] = grow_rings(cut, head_faces, neck_rings) & head
 
     origin, unit = eye_frame(vertices, faces)
     x, y, z = ((vertices - origin) / unit).T

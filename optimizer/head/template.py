@@ -33,6 +33,7 @@ import scipy.sparse as sp
 
 from .flame_file import HeadArrays
 from .mesh import boundary_vertices, connected_components, uniform_laplacian, vertex_normals
+from .mouth import close_mouth
 from .subdivide import split_faces, subdivide_head
 
 __all__ = ["TemplateConfig", "Template", "prepare_template", "enlarge_offsets", "prior_weights"]
@@ -42,6 +43,8 @@ __all__ = ["TemplateConfig", "Template", "prepare_template", "enlarge_offsets", 
 class TemplateConfig:
     subdivide: bool = True
     remove_lower_neck: bool = True
+    #: close the mouth loop with cavity faces (``mouth.py``), subdivided with the rest
+    close_mouth: bool = True
     #: metres-free gain of the negative-strength smoothing; 0 disables enlargement
     enlarge_strength: float = 1.0
     enlarge_iterations: int = 80
@@ -58,6 +61,8 @@ class Template:
     enlarge: np.ndarray  # (V, 3) offsets of the enlarged template from the base
     prior_weights: np.ndarray  # (V,) per-vertex weights of L_prior
     joint_refit_error: float = 0.0  # metres, see subdivide.refit_joint_regressor
+    #: ``(F,)`` bool, the faces closing the mouth (the last ones; none without ``close_mouth``)
+    cavity: np.ndarray | None = None
 
     @property
     def base_vertices(self) -> np.ndarray:
@@ -156,6 +161,9 @@ def prepare_template(arrays: HeadArrays, config: TemplateConfig | None = None) -
     lower = arrays.regions.get("lower_neck", np.zeros(arrays.num_vertices, bool))
     remove = lower[arrays.faces].any(1) if config.remove_lower_neck else np.zeros(F, bool)
     trimmed, joint_error = subdivide_head(arrays, np.zeros(F, bool), remove)
+    cavity = np.zeros(len(trimmed.faces), bool)
+    if config.close_mouth:
+        trimmed, cavity = close_mouth(trimmed)
     eyeballs = trimmed.regions.get("eyeballs", np.zeros(trimmed.num_vertices, bool))
     enlarge = enlarge_offsets(trimmed.v_template, trimmed.faces, config.enlarge_strength,
                               config.enlarge_iterations, eyeballs=eyeballs,
@@ -165,6 +173,7 @@ def prepare_template(arrays: HeadArrays, config: TemplateConfig | None = None) -
         head, _ = subdivide_head(trimmed, split, np.zeros(len(trimmed.faces), bool))
         _, edges = split_faces(trimmed.faces, split, trimmed.num_vertices)
         enlarge = np.concatenate([enlarge, 0.5 * (enlarge[edges[:, 0]] + enlarge[edges[:, 1]])])
+        cavity = np.repeat(cavity, np.where(split, 4, 1))  # split_faces keeps each face's place
     else:
         head = trimmed
     return Template(
@@ -172,4 +181,5 @@ def prepare_template(arrays: HeadArrays, config: TemplateConfig | None = None) -
         enlarge=enlarge,
         prior_weights=prior_weights(head.regions, head.num_vertices, config),
         joint_refit_error=joint_error,
+        cavity=cavity,
     )
