@@ -31,10 +31,16 @@ def test_derived_regions_on_the_real_mesh(flame_partial, ringnet_static):
     assert r["forehead"].sum() > 100 and (v[r["forehead"], 1] > brow_top).all()
     assert r["scalp"][np.argmax(np.where(head, v[:, 1], -np.inf))]
     assert r["scalp"][np.argmin(np.where(head, v[:, 2], np.inf))]
-    # the neck holds the lowest vertices; the lower neck is the band at the cut
+    # the neck holds the lowest vertices; the lower neck is the band at the neck cut (the
+    # neck loop and 4 rings: 140 vertices, 276 faces, NHA's list), not at the mouth loop
     assert r["neck"][np.argmin(np.where(head, v[:, 1], np.inf))]
     lower_faces = r["lower_neck"][f].any(1)
-    assert lower_faces.sum() == 244
+    assert r["lower_neck"].sum() == 140 and lower_faces.sum() == 276
+    lips = points[31:, 1].min()  # the lowest RingNet mouth landmark
+    assert v[np.unique(f[lower_faces]), 1].max() < lips - 0.04
+    assert (~r["lower_neck"] | r["neck"]).all()
+    one_ring = derive_regions(v, f, neck_rings=1)["lower_neck"]
+    assert one_ring.sum() == 60 and one_ring[f].any(1).sum() == 116 and (one_ring <= r["lower_neck"]).all()
     assert not (r["face"] & r["forehead"]).any() and not (r["face"] & r["scalp"]).any()
     assert not (r["eyeballs"] & (r["face"] | r["scalp"] | r["neck"])).any()
 

@@ -1,7 +1,7 @@
 import numpy as np
 import torch
 
-from optimizer.head import HeadModel, prepare_template
+from optimizer.head import HeadModel, TemplateConfig, prepare_template
 from optimizer.head.mesh import unique_edges
 from optimizer.head.subdivide import split_faces, subdivide_head
 
@@ -76,11 +76,21 @@ def test_lower_neck_removal_refits_the_root_joint(flame_partial_arrays):
 
 
 def test_counts_on_the_real_flame_topology(flame_partial_arrays):
+    """Neural Head Avatars' template from FLAME 2020 has 16,227 vertices / 32,392 faces
+    (the paper's supplement quotes the 16,227). FLAME 2023 Open has the same 5,023 / 9,976
+    topology. Faces: 2,176 eyeball faces kept, and 4 x (7,800 head faces - 276 lower-neck
+    faces + 30 mouth-cavity faces). Ours match exactly: our lower neck is NHA's face list
+    (the neck loop and 4 rings) and the cavity, a triangulation of the mouth loop, is
+    subdivided with the rest as NHA's is; NHA's 30 faces lie elsewhere (on the lip contact
+    line, see ``mouth.py``) but also add 29 interior edges, so the counts agree. Without the
+    cavity: 29 midpoints and 120 faces fewer."""
     template = prepare_template(flame_partial_arrays)
     t = template.head
     print(f"subdivided FLAME template: {t.num_vertices} vertices, {len(t.faces)} faces "
           f"(Neural Head Avatars: 16,227 / 32,392)")
-    assert (t.num_vertices, len(t.faces)) == (16262, 32400)
+    assert (t.num_vertices, len(t.faces)) == (16227, 32392)
     assert t.regions["eyeballs"].sum() == 2 * 546  # eyeballs not subdivided
     assert not t.regions["lower_neck"].any()  # lower neck removed
     assert t.uv_faces.shape == t.faces.shape
+    open_mouth = prepare_template(flame_partial_arrays, TemplateConfig(close_mouth=False, enlarge_strength=0.0)).head
+    assert (open_mouth.num_vertices, len(open_mouth.faces)) == (16227 - 29, 32392 - 120)
