@@ -51,7 +51,8 @@ def _describe_template(head, template) -> list[str]:
         f"head model: {head.num_vertices} vertices, {len(head.faces)} faces, "
         f"{head.num_shape} identity / {head.num_expression} expression components, joints {', '.join(head.joint_names)}",
         f"template:   {t.num_vertices} vertices, {len(t.faces)} faces, {len(t.uv_coords)} UVs "
-        f"(lower neck removed, 4-way subdivided, eyeballs kept)",
+        f"(lower neck removed, mouth closed by {int(template.cavity.sum())} cavity faces, "
+        "4-way subdivided, eyeballs kept)",
         f"enlarged:   offsets mean {1e3 * offsets.mean():.1f} mm, max {1e3 * offsets.max():.1f} mm; "
         f"joint change from the lower-neck removal {template.joint_refit_error:.2g} m",
     ]

@@ -2,10 +2,18 @@
 
 Paper and supplement (TECHNICAL_NOTES sections 1 and 3):
 
-1. **Subdivision** as Neural Head Avatars: the lower neck removed, then all faces four-way
-   split except the eyeballs. On the real FLAME topology this gives
-   16,262 vertices and 32,400 faces (NHA's template: 16,227 / 32,392, whose exact lower-neck
-   face list and 30 added mouth-cavity faces are shipped data, not derivable).
+1. **Subdivision** as Neural Head Avatars: the lower neck removed (the band at the neck cut,
+   ``regions.py``), the mouth closed (``mouth.py``: a strip of 30 faces across FLAME's
+   32-vertex mouth loop, so the neck cut is the only open boundary and a view through an
+   open mouth meets the cavity, not the inside of the head), then all faces four-way split
+   except the eyeballs, the cavity included (so the lip edges' midpoints are shared with
+   it: no T-junctions). On the real FLAME topology this gives 16,227 vertices and 32,392
+   faces, NHA's template exactly (FLAME 2020 and 2023 Open share the 5,023 / 9,976
+   topology): faces 2,176 (eyeballs) + 4 x (7,800 - 276 lower-neck + 30 cavity); vertices
+   3,791 kept head vertices + 1,092 eyeball vertices + 11,344 edge midpoints, 29 of them on
+   the cavity's interior edges. NHA's own 30 faces are shipped data and close a different
+   32-vertex ring (``mouth.py``) with the same face and edge counts. Without
+   ``close_mouth``: 16,198 / 32,272.
 2. **Enlargement** by Laplacian smoothing with negative strength: ``k`` steps of uniform
    Laplacian smoothing give the shrunken mesh ``S``; smoothing with strength ``t`` would
    move each vertex by ``t (S - v)``, and with the negative strength ``t = -enlarge_strength``
@@ -150,7 +158,8 @@ def prior_weights(regions: dict[str, np.ndarray], num_vertices: int, config: Tem
 
 
 def prepare_template(arrays: HeadArrays, config: TemplateConfig | None = None) -> Template:
-    """Remove the lower neck, enlarge, subdivide, weight: the optimiser's starting mesh.
+    """Remove the lower neck, close the mouth, enlarge, subdivide, weight: the optimiser's
+    starting mesh.
 
     The enlargement is computed on the mesh before subdivision and carried to the midpoints
     like every other per-vertex array, so its smoothing radius does not depend on the
