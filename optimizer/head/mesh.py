@@ -1,4 +1,8 @@
-"""Mesh connectivity helpers (numpy / scipy.sparse, no torch)."""
+"""Mesh connectivity helpers (numpy / scipy.sparse, no torch).
+
+``boundary_loops`` orders the open edges into loops as the faces traverse them; on FLAME's
+head surface there are two, the neck cut (30 vertices) and the mouth opening (32).
+"""
 
 from __future__ import annotations
 
@@ -43,8 +47,7 @@ def boundary_vertices(faces: np.ndarray, num_vertices: int) -> np.ndarray:
 def boundary_edges(faces: np.ndarray) -> np.ndarray:
     """``(B, 2)`` the open edges of a triangle list, directed as their one face uses them."""
     directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]], axis=0)
-    edges, inverse, counts = np.unique(np.sort(directed, axis=1), axis=0, return_inverse=True,
-                                       return_counts=True)
+    _, inverse, counts = np.unique(np.sort(directed, axis=1), axis=0, return_inverse=True, return_counts=True)
     return directed[counts[inverse.ravel()] == 1]
 
 

@@ -9,13 +9,14 @@ without it the regions are derived from the mesh alone:
   the largest (FLAME's eyeballs are separate closed meshes); left = +x, the subject's left.
 - ``lower_neck``: the head's neck loop (the lowest of its two open boundary loops, the cut
   at the bottom of the neck; the other is the mouth opening between the inner lips, which
-  stays: see ``mouth.py``) and ``LOWER_NECK_RINGS = 4`` rings of neighbours; the faces
+  stays: see ``mouth.py``) and ``LOWER_NECK_RINGS = 1`` ring of neighbours; the faces
   touching them are the lower-neck faces. On the real FLAME topology the neck loop has 30
-  vertices and the mouth loop 32; the lower neck is 140 vertices, all below
-  ``y = -0.108`` m (the chin reaches -0.086), and 276 of the 7,800 head faces: exactly
-  Neural Head Avatars' ``lower_neck_face_idcs.npy`` (1 ring would give 60 vertices / 116
-  faces). Taking both loops, as an earlier version did, also removed the 128 inner-lip
-  faces around the mouth loop and labelled its 64 vertices neck.
+  vertices and the mouth loop 32; the lower neck is 60 vertices and 116 of the 7,800 head
+  faces, all below ``y = -0.129`` m (the chin reaches -0.086). ``neck_rings=4`` gives
+  140 vertices / 276 faces, exactly Neural Head Avatars' ``lower_neck_face_idcs.npy``
+  (their template's 16,227 vertices: ``template.py``). Taking both loops, as an earlier
+  version did, also removed the 128 inner-lip faces around the mouth loop (244 faces in
+  all) and labelled the mouth loop and its ring (64 vertices) neck.
 - the others from positions in an eye-anchored frame: origin between the eyeball centres,
   unit = their distance ``d`` (63 mm on FLAME). With ``(x, y, z)`` in units of ``d``:
   ``face``: ``-1.75 < y < 0.45``, ``|x| < 1.05``, ``z > -0.45``, and, away from the
@@ -44,7 +45,8 @@ __all__ = ["REGION_NAMES", "derive_regions", "read_masks_file", "eye_frame"]
 REGION_NAMES = ("scalp", "face", "forehead", "neck", "eyeballs", "lower_neck")
 
 #: rings of neighbours around the neck loop in the lower neck; 4 reproduces NHA's face list
-LOWER_NECK_RINGS = 4
+#: on FLAME, 1 removes less of the neck (and is what the stand-in head's tests are set on)
+LOWER_NECK_RINGS = 1
 
 
 def _eyeball_components(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -71,7 +73,9 @@ def eye_frame(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, floa
     return origin, float(0.29 * width)
 
 
-def derive_regions(vertices: np.ndarray, faces: np.ndarray, neck_rings: int = LOWER_NECK_RINGS) -> dict[str, np.ndarray]:
+def derive_regions(
+    vertices: np.ndarray, faces: np.ndarray, neck_rings: int = LOWER_NECK_RINGS
+) -> dict[str, np.ndarray]:
     """``name -> (V,) bool`` masks for the regions described in the module docstring.
 
     ``neck_rings``: rings of neighbours around the neck loop that form the lower neck.

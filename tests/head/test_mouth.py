@@ -129,7 +129,7 @@ def test_template_has_only_the_neck_cut_open(real):
     lowest_lip = a.v_template[mouth, 1].min()
     print(f"template: one open loop of {len(loops[0])} vertices, highest at y = {v[loops[0], 1].max():.3f} m "
           f"(lowest lip vertex {lowest_lip:.3f} m); {t.cavity.sum()} cavity faces")
-    assert len(loops[0]) == 2 * 26  # NHA's neck cut after the lower neck goes, subdivided
+    assert len(loops[0]) == 2 * 26  # the 26-vertex cut the lower neck leaves, subdivided
     assert v[loops[0], 1].max() < lowest_lip - 0.04  # below the chin (-0.086 m on FLAME)
     # manifold and consistently oriented: no edge in three faces, no directed edge twice
     _, _, counts = unique_edges(head_faces)

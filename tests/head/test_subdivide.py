@@ -77,20 +77,26 @@ def test_lower_neck_removal_refits_the_root_joint(flame_partial_arrays):
 
 def test_counts_on_the_real_flame_topology(flame_partial_arrays):
     """Neural Head Avatars' template from FLAME 2020 has 16,227 vertices / 32,392 faces
-    (the paper's supplement quotes the 16,227). FLAME 2023 Open has the same 5,023 / 9,976
-    topology. Faces: 2,176 eyeball faces kept, and 4 x (7,800 head faces - 276 lower-neck
-    faces + 30 mouth-cavity faces). Ours match exactly: our lower neck is NHA's face list
-    (the neck loop and 4 rings) and the cavity, a triangulation of the mouth loop, is
-    subdivided with the rest as NHA's is; NHA's 30 faces lie elsewhere (on the lip contact
-    line, see ``mouth.py``) but also add 29 interior edges, so the counts agree. Without the
-    cavity: 29 midpoints and 120 faces fewer."""
-    template = prepare_template(flame_partial_arrays)
-    t = template.head
+    (the figure the paper's supplement quotes); FLAME 2023 Open has the same 5,023 / 9,976
+    topology. Both keep the 2,176 eyeball faces and split 4 x (7,800 head faces - lower
+    neck + 30 mouth-cavity faces), the cavity subdivided with the rest. Ours: 116
+    lower-neck faces -> 16,547 / 33,032. NHA: 276 (its lower_neck_face_idcs.npy, which is
+    the neck loop's 4 rings) -> 160 faces more gone, 4 x 160 = 640 faces, 80 original
+    vertices and 240 midpoints fewer: with ``neck_rings=4`` the counts are NHA's exactly.
+    NHA's 30 cavity faces lie elsewhere (on the lip contact line, see ``mouth.py``) but
+    add the same 29 interior edges. Without the cavity: 29 midpoints and 120 faces fewer."""
+    from optimizer.head.regions import derive_regions
+
+    a = flame_partial_arrays
+    t = prepare_template(a, TemplateConfig(enlarge_strength=0.0)).head
     print(f"subdivided FLAME template: {t.num_vertices} vertices, {len(t.faces)} faces "
           f"(Neural Head Avatars: 16,227 / 32,392)")
-    assert (t.num_vertices, len(t.faces)) == (16227, 32392)
+    assert (t.num_vertices, len(t.faces)) == (16547, 33032)
     assert t.regions["eyeballs"].sum() == 2 * 546  # eyeballs not subdivided
     assert not t.regions["lower_neck"].any()  # lower neck removed
     assert t.uv_faces.shape == t.faces.shape
-    open_mouth = prepare_template(flame_partial_arrays, TemplateConfig(close_mouth=False, enlarge_strength=0.0)).head
-    assert (open_mouth.num_vertices, len(open_mouth.faces)) == (16227 - 29, 32392 - 120)
+    open_mouth = prepare_template(a, TemplateConfig(close_mouth=False, enlarge_strength=0.0)).head
+    assert (open_mouth.num_vertices, len(open_mouth.faces)) == (16547 - 29, 33032 - 120)
+    nha_neck = a.replace(regions=derive_regions(a.v_template, a.faces, neck_rings=4))
+    nha = prepare_template(nha_neck, TemplateConfig(enlarge_strength=0.0)).head
+    assert (nha.num_vertices, len(nha.faces)) == (16227, 32392)
