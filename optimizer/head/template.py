@@ -2,10 +2,22 @@
 
 Paper and supplement (TECHNICAL_NOTES sections 1 and 3):
 
-1. **Subdivision** as Neural Head Avatars: the lower neck removed, then all faces four-way
-   split except the eyeballs. On the real FLAME topology this gives
-   16,262 vertices and 32,400 faces (NHA's template: 16,227 / 32,392, whose exact lower-neck
-   face list and 30 added mouth-cavity faces are shipped data, not derivable).
+1. **Subdivision** as Neural Head Avatars: the lower neck removed (the band at the neck cut,
+   ``regions.py``), the mouth closed (``mouth.py``: a strip of 30 faces across FLAME's
+   32-vertex mouth loop, so the neck cut is the only open boundary and a view through an
+   open mouth meets the cavity, not the inside of the head), then all faces four-way split
+   except the eyeballs, the cavity included (so the lip edges' midpoints are shared with
+   it: no T-junctions). On the real FLAME topology this gives 16,547 vertices and 33,032
+   faces: faces 2,176 (eyeballs) + 4 x (7,800 head - 116 lower-neck + 30 cavity);
+   vertices 3,871 kept head vertices + 1,092 eyeball vertices + 11,584 edge midpoints, 29
+   of them on the cavity's interior edges (without ``close_mouth``: 16,518 / 32,912).
+   Neural Head Avatars' template (FLAME 2020, which has FLAME 2023 Open's 5,023 / 9,976
+   topology) has 16,227 / 32,392, the figure the paper quotes; the whole difference is
+   the lower neck: NHA removes 276 faces, the neck loop's 4 rings, 160 more than our one
+   ring (4 x 160 = 640 faces; 80 original vertices and 240 midpoints), and with
+   ``derive_regions(..., neck_rings=4)`` our counts are NHA's exactly. NHA's own 30 cavity
+   faces are shipped data and close a different 32-vertex ring (``mouth.py``), with the
+   same face and edge counts.
 2. **Enlargement** by Laplacian smoothing with negative strength: ``k`` steps of uniform
    Laplacian smoothing give the shrunken mesh ``S``; smoothing with strength ``t`` would
    move each vertex by ``t (S - v)``, and with the negative strength ``t = -enlarge_strength``
@@ -33,6 +45,7 @@ import scipy.sparse as sp
 
 from .flame_file import HeadArrays
 from .mesh import boundary_vertices, connected_components, uniform_laplacian, vertex_normals
+from .mouth import close_mouth
 from .subdivide import split_faces, subdivide_head
 
 __all__ = ["TemplateConfig", "Template", "prepare_template", "enlarge_offsets", "prior_weights"]
@@ -42,6 +55,8 @@ __all__ = ["TemplateConfig", "Template", "prepare_template", "enlarge_offsets", 
 class TemplateConfig:
     subdivide: bool = True
     remove_lower_neck: bool = True
+    #: close the mouth loop with cavity faces (``mouth.py``), subdivided with the rest
+    close_mouth: bool = True
     #: metres-free gain of the negative-strength smoothing; 0 disables enlargement
     enlarge_strength: float = 1.0
     enlarge_iterations: int = 80
@@ -58,6 +73,8 @@ class Template:
     enlarge: np.ndarray  # (V, 3) offsets of the enlarged template from the base
     prior_weights: np.ndarray  # (V,) per-vertex weights of L_prior
     joint_refit_error: float = 0.0  # metres, see subdivide.refit_joint_regressor
+    #: ``(F,)`` bool, the faces closing the mouth (the last ones; none without ``close_mouth``)
+    cavity: np.ndarray | None = None
 
     @property
     def base_vertices(self) -> np.ndarray:
@@ -145,7 +162,8 @@ def prior_weights(regions: dict[str, np.ndarray], num_vertices: int, config: Tem
 
 
 def prepare_template(arrays: HeadArrays, config: TemplateConfig | None = None) -> Template:
-    """Remove the lower neck, enlarge, subdivide, weight: the optimiser's starting mesh.
+    """Remove the lower neck, close the mouth, enlarge, subdivide, weight: the optimiser's
+    starting mesh.
 
     The enlargement is computed on the mesh before subdivision and carried to the midpoints
     like every other per-vertex array, so its smoothing radius does not depend on the
@@ -156,6 +174,9 @@ def prepare_template(arrays: HeadArrays, config: TemplateConfig | None = None) -
     lower = arrays.regions.get("lower_neck", np.zeros(arrays.num_vertices, bool))
     remove = lower[arrays.faces].any(1) if config.remove_lower_neck else np.zeros(F, bool)
     trimmed, joint_error = subdivide_head(arrays, np.zeros(F, bool), remove)
+    cavity = np.zeros(len(trimmed.faces), bool)
+    if config.close_mouth:
+        trimmed, cavity = close_mouth(trimmed)
     eyeballs = trimmed.regions.get("eyeballs", np.zeros(trimmed.num_vertices, bool))
     enlarge = enlarge_offsets(trimmed.v_template, trimmed.faces, config.enlarge_strength,
                               config.enlarge_iterations, eyeballs=eyeballs,
@@ -165,6 +186,7 @@ def prepare_template(arrays: HeadArrays, config: TemplateConfig | None = None) -
         head, _ = subdivide_head(trimmed, split, np.zeros(len(trimmed.faces), bool))
         _, edges = split_faces(trimmed.faces, split, trimmed.num_vertices)
         enlarge = np.concatenate([enlarge, 0.5 * (enlarge[edges[:, 0]] + enlarge[edges[:, 1]])])
+        cavity = np.repeat(cavity, np.where(split, 4, 1))  # split_faces keeps each face's place
     else:
         head = trimmed
     return Template(
@@ -172,4 +194,5 @@ def prepare_template(arrays: HeadArrays, config: TemplateConfig | None = None) -
         enlarge=enlarge,
         prior_weights=prior_weights(head.regions, head.num_vertices, config),
         joint_refit_error=joint_error,
+        cavity=cavity,
     )
