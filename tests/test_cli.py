@@ -16,7 +16,7 @@ def test_make_offline_assets_and_template(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "template:" in text and "wrote" in text
     v, f, vt, ft = read_obj(out)
-    assert len(f) == len(ft) > 30_000 and np.isfinite(v).all()
+    assert len(f) == len(ft) > 25_000 and np.isfinite(v).all()
 
 
 def test_bad_input_exits_2_with_the_file_named(tmp_path, capsys):

@@ -9,12 +9,12 @@ without it the regions are derived from the mesh alone:
   the largest (FLAME's eyeballs are separate closed meshes); left = +x, the subject's left.
 - ``lower_neck``: the head's neck loop (the lowest of its two open boundary loops, the cut
   at the bottom of the neck; the other is the mouth opening between the inner lips, which
-  stays: see ``mouth.py``) and ``LOWER_NECK_RINGS = 1`` ring of neighbours; the faces
+  stays: see ``mouth.py``) and ``LOWER_NECK_RINGS = 4`` rings of neighbours; the faces
   touching them are the lower-neck faces. On the real FLAME topology the neck loop has 30
-  vertices and the mouth loop 32; the lower neck is 60 vertices and 116 of the 7,800 head
-  faces, all below ``y = -0.129`` m (the chin reaches -0.086). ``neck_rings=4`` gives
-  140 vertices / 276 faces, exactly Neural Head Avatars' ``lower_neck_face_idcs.npy``
-  (their template's 16,227 vertices: ``template.py``). Taking both loops, as an earlier
+  vertices and the mouth loop 32; the lower neck is 140 vertices and 276 of the 7,800 head
+  faces, exactly Neural Head Avatars' ``lower_neck_face_idcs.npy`` (their template's
+  16,227 vertices, the paper's: ``template.py``), all well below the lips; one ring would
+  be 60 vertices / 116 faces. Taking both loops, as an earlier
   version did, also removed the 128 inner-lip faces around the mouth loop (244 faces in
   all) and labelled the mouth loop and its ring (64 vertices) neck.
 - the others from positions in an eye-anchored frame: origin between the eyeball centres,
@@ -44,9 +44,10 @@ __all__ = ["REGION_NAMES", "derive_regions", "read_masks_file", "eye_frame"]
 
 REGION_NAMES = ("scalp", "face", "forehead", "neck", "eyeballs", "lower_neck")
 
-#: rings of neighbours around the neck loop in the lower neck; 4 reproduces NHA's face list
-#: on FLAME, 1 removes less of the neck (and is what the stand-in head's tests are set on)
-LOWER_NECK_RINGS = 1
+#: rings of neighbours around the neck loop in the lower neck: 4 reproduces Neural Head
+#: Avatars' face list on FLAME exactly (276 faces), so the template is the paper's 16,227
+#: vertices / 32,392 faces
+LOWER_NECK_RINGS = 4
 
 
 def _eyeball_components(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:

@@ -7,17 +7,15 @@ Paper and supplement (TECHNICAL_NOTES sections 1 and 3):
    32-vertex mouth loop, so the neck cut is the only open boundary and a view through an
    open mouth meets the cavity, not the inside of the head), then all faces four-way split
    except the eyeballs, the cavity included (so the lip edges' midpoints are shared with
-   it: no T-junctions). On the real FLAME topology this gives 16,547 vertices and 33,032
-   faces: faces 2,176 (eyeballs) + 4 x (7,800 head - 116 lower-neck + 30 cavity);
-   vertices 3,871 kept head vertices + 1,092 eyeball vertices + 11,584 edge midpoints, 29
-   of them on the cavity's interior edges (without ``close_mouth``: 16,518 / 32,912).
-   Neural Head Avatars' template (FLAME 2020, which has FLAME 2023 Open's 5,023 / 9,976
-   topology) has 16,227 / 32,392, the figure the paper quotes; the whole difference is
-   the lower neck: NHA removes 276 faces, the neck loop's 4 rings, 160 more than our one
-   ring (4 x 160 = 640 faces; 80 original vertices and 240 midpoints), and with
-   ``derive_regions(..., neck_rings=4)`` our counts are NHA's exactly. NHA's own 30 cavity
-   faces are shipped data and close a different 32-vertex ring (``mouth.py``), with the
-   same face and edge counts.
+   it: no T-junctions). On the real FLAME topology this gives 16,227 vertices and 32,392
+   faces, exactly Neural Head Avatars' template (FLAME 2020, which has FLAME 2023 Open's
+   5,023 / 9,976 topology), the figure the paper quotes: faces 2,176 (eyeballs) + 4 x
+   (7,800 head - 276 lower-neck + 30 cavity); vertices 3,791 kept head vertices + 1,092
+   eyeball vertices + 11,344 edge midpoints, 29 of them on the cavity's interior edges
+   (without ``close_mouth``: 16,198 / 32,272). The lower neck is the neck loop's 4 rings,
+   which is NHA's shipped face list exactly (``regions.py``); NHA's own 30 cavity faces are
+   shipped data and close a different 32-vertex ring (``mouth.py``), with the same face
+   and edge counts, so the totals agree.
 2. **Enlargement** by Laplacian smoothing with negative strength: ``k`` steps of uniform
    Laplacian smoothing give the shrunken mesh ``S``; smoothing with strength ``t`` would
    move each vertex by ``t (S - v)``, and with the negative strength ``t = -enlarge_strength``

@@ -87,7 +87,7 @@ from scipy.sparse.csgraph import connected_components as _components
 from scipy.sparse.csgraph import dijkstra
 from scipy.sparse.linalg import splu
 
-from .mesh import boundary_vertices, connected_components, unique_edges
+from .mesh import boundary_loops, boundary_vertices, connected_components, unique_edges
 from .regions import derive_regions, eye_frame
 
 __all__ = [
@@ -124,19 +124,6 @@ MARGIN = 0.01  # UV units between charts and at the border
 # --- topology ---------------------------------------------------------------------------
 
 
-def _boundary_loops(faces: np.ndarray, num_vertices: int) -> list[np.ndarray]:
-    """Vertex sets of the open boundary loops, as sorted index arrays."""
-    edges, _, counts = unique_edges(faces)
-    open_edges = edges[counts == 1]
-    if len(open_edges) == 0:
-        return []
-    A = sp.coo_matrix((np.ones(len(open_edges)), (open_edges[:, 0], open_edges[:, 1])),
-                      shape=(num_vertices, num_vertices))
-    _, labels = _components(A + A.T, directed=False)
-    used = np.unique(open_edges)
-    return [used[labels[used] == k] for k in np.unique(labels[used])]
-
-
 def is_flame_topology(faces: np.ndarray, num_vertices: int) -> bool:
     """Whether ``faces (F, 3)`` is FLAME's mesh: sizes, components and holes all FLAME's.
 
@@ -150,7 +137,10 @@ def is_flame_topology(faces: np.ndarray, num_vertices: int) -> bool:
     if tuple(np.bincount(labels)) != FLAME_COMPONENTS:
         return False
     head = faces[(labels[faces] == 0).all(axis=1)]
-    loops = _boundary_loops(head, num_vertices)
+    try:
+        loops = boundary_loops(head)
+    except ValueError:  # a boundary that is not simple loops is not FLAME's
+        return False
     return tuple(sorted(len(loop) for loop in loops)) == FLAME_HOLES
 
 
@@ -355,7 +345,7 @@ def _midline_seam(vertices, faces, head_faces, origin, unit) -> np.ndarray:
     """``(E,)`` bool over ``unique_edges(faces)``: the back seam, neck cut to crown."""
     V = len(vertices)
     p = (vertices - origin) / unit  # eye frame: x left, y up, z forwards, unit = eye distance
-    loops = _boundary_loops(head_faces, V)
+    loops = boundary_loops(head_faces)
     neck = min(loops, key=lambda loop: p[loop, 1].mean())  # the lower hole
     behind = neck[p[neck, 2] < p[neck, 2].mean()]
     start = int(behind[np.argmin(np.abs(p[behind, 0]))])

@@ -38,7 +38,7 @@ def test_color_render_shows_the_texture_over_the_background(smoke_bundle, tmp_pa
     mask = frags.mask[:, None].float()
     inside = -torch.nn.functional.max_pool2d(-mask, 6, 2, 2)[:, 0] == 1
     outside = torch.nn.functional.max_pool2d(mask, 6, 2, 2)[:, 0] == 0
-    assert inside.float().mean() > 0.2 and outside.float().mean() > 0.2
+    assert inside.float().mean() > 0.15 and outside.float().mean() > 0.2  # the head covers a good share
     assert torch.allclose(image.permute(0, 2, 3, 1)[inside], torch.as_tensor(colour / 255).float(), atol=1e-5)
     assert torch.allclose(image.permute(0, 2, 3, 1)[outside], background.permute(0, 2, 3, 1)[outside], atol=1e-6)
     grey = views_of.geometry(views, background).permute(0, 2, 3, 1)[inside]

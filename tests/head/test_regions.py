@@ -32,18 +32,18 @@ def test_derived_regions_on_the_real_mesh(flame_partial, ringnet_static):
     assert r["scalp"][np.argmax(np.where(head, v[:, 1], -np.inf))]
     assert r["scalp"][np.argmin(np.where(head, v[:, 2], np.inf))]
     # the neck holds the lowest vertices; the lower neck is the band at the neck cut (the
-    # neck loop and its ring: 60 vertices, 116 faces), not at the mouth loop (the old
-    # count, both loops, was 244 faces: 128 of them inner lips)
+    # neck loop and its 4 rings: 140 vertices, 276 faces, NHA's lower_neck_face_idcs.npy, a
+    # fact checked once against it), not at the mouth loop (the old count, one ring of both
+    # loops, was 244 faces: 128 of them inner lips)
     assert r["neck"][np.argmin(np.where(head, v[:, 1], np.inf))]
     lower_faces = r["lower_neck"][f].any(1)
-    assert r["lower_neck"].sum() == 60 and lower_faces.sum() == 116
+    assert r["lower_neck"].sum() == 140 and lower_faces.sum() == 276
     lips = points[31:, 1].min()  # the lowest RingNet mouth landmark
-    assert v[np.unique(f[lower_faces]), 1].max() < lips - 0.06
+    assert v[np.unique(f[lower_faces]), 1].max() < lips - 0.04
     assert (~r["lower_neck"] | r["neck"]).all()
-    # four rings: NHA's lower_neck_face_idcs.npy (276 faces, a fact checked once against it)
-    four = derive_regions(v, f, neck_rings=4)["lower_neck"]
-    assert four.sum() == 140 and four[f].any(1).sum() == 276 and (r["lower_neck"] <= four).all()
-    assert v[np.unique(f[four[f].any(1)]), 1].max() < lips - 0.04
+    one = derive_regions(v, f, neck_rings=1)["lower_neck"]
+    assert one.sum() == 60 and one[f].any(1).sum() == 116 and (one <= r["lower_neck"]).all()
+    assert v[np.unique(f[one[f].any(1)]), 1].max() < lips - 0.06
     assert not (r["face"] & r["forehead"]).any() and not (r["face"] & r["scalp"]).any()
     assert not (r["eyeballs"] & (r["face"] | r["scalp"] | r["neck"])).any()
 

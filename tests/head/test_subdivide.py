@@ -79,24 +79,24 @@ def test_counts_on_the_real_flame_topology(flame_partial_arrays):
     """Neural Head Avatars' template from FLAME 2020 has 16,227 vertices / 32,392 faces
     (the figure the paper's supplement quotes); FLAME 2023 Open has the same 5,023 / 9,976
     topology. Both keep the 2,176 eyeball faces and split 4 x (7,800 head faces - lower
-    neck + 30 mouth-cavity faces), the cavity subdivided with the rest. Ours: 116
-    lower-neck faces -> 16,547 / 33,032. NHA: 276 (its lower_neck_face_idcs.npy, which is
-    the neck loop's 4 rings) -> 160 faces more gone, 4 x 160 = 640 faces, 80 original
-    vertices and 240 midpoints fewer: with ``neck_rings=4`` the counts are NHA's exactly.
-    NHA's 30 cavity faces lie elsewhere (on the lip contact line, see ``mouth.py``) but
-    add the same 29 interior edges. Without the cavity: 29 midpoints and 120 faces fewer."""
+    neck + 30 mouth-cavity faces), the cavity subdivided with the rest. The lower neck is
+    the neck loop's 4 rings, 276 faces (NHA's lower_neck_face_idcs.npy exactly) -> NHA's
+    counts exactly. NHA's 30 cavity faces lie elsewhere (on the lip contact line, see
+    ``mouth.py``) but add the same 29 interior edges. Without the cavity: 29 midpoints and
+    120 faces fewer; with one ring of lower neck (116 faces) 160 faces more stay: 640
+    faces, 80 original vertices and 240 midpoints more."""
     from optimizer.head.regions import derive_regions
 
     a = flame_partial_arrays
     t = prepare_template(a, TemplateConfig(enlarge_strength=0.0)).head
     print(f"subdivided FLAME template: {t.num_vertices} vertices, {len(t.faces)} faces "
           f"(Neural Head Avatars: 16,227 / 32,392)")
-    assert (t.num_vertices, len(t.faces)) == (16547, 33032)
+    assert (t.num_vertices, len(t.faces)) == (16227, 32392)
     assert t.regions["eyeballs"].sum() == 2 * 546  # eyeballs not subdivided
     assert not t.regions["lower_neck"].any()  # lower neck removed
     assert t.uv_faces.shape == t.faces.shape
     open_mouth = prepare_template(a, TemplateConfig(close_mouth=False, enlarge_strength=0.0)).head
-    assert (open_mouth.num_vertices, len(open_mouth.faces)) == (16547 - 29, 33032 - 120)
-    nha_neck = a.replace(regions=derive_regions(a.v_template, a.faces, neck_rings=4))
-    nha = prepare_template(nha_neck, TemplateConfig(enlarge_strength=0.0)).head
-    assert (nha.num_vertices, len(nha.faces)) == (16227, 32392)
+    assert (open_mouth.num_vertices, len(open_mouth.faces)) == (16227 - 29, 32392 - 120)
+    one_ring = a.replace(regions=derive_regions(a.v_template, a.faces, neck_rings=1))
+    thin = prepare_template(one_ring, TemplateConfig(enlarge_strength=0.0)).head
+    assert (thin.num_vertices, len(thin.faces)) == (16227 + 320, 32392 + 640)
