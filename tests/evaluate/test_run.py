@@ -18,7 +18,7 @@ def test_evaluation_renders_follow_the_protocol(smoke_bundle):
     assert azimuths.min() >= -30 and azimuths.max() <= 30 and azimuths.std() > 10
     assert all(v.elevation == 0 for v in views)
     moving = [v for v in views if np.abs(v.expression).max() > 0]
-    assert 0.6 * len(views) < len(moving) < len(views)  # the sampler's neutral share is 0.2
+    assert 0.6 * len(views) < len(moving) < len(views)  # the sampler's neutral share is 0.1
     looks = render_looks(BundleViews(bundle, 64), views[:4], g, batch=2)
     assert {k: tuple(v.shape) for k, v in looks.items()} == {"color": (4, 3, 64, 64), "geo": (4, 3, 64, 64)}
     # over noise: the corner pixels differ between images and between looks

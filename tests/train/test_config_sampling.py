@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from optimizer.train.config import PRESETS, build_config
-from optimizer.train.sampling import ExpressionSampler, load_sequence
+from optimizer.train.sampling import ExpressionPrior, ExpressionSampler, expression_std, load_sequence
 from optimizer.train.schedule import Schedule, ScheduleConfig
 
 
@@ -55,10 +55,88 @@ def test_sequence_files_and_tracker_layouts(tmp_path):
     assert expr.shape == (5, 24) and pose.shape == (5, 5, 3)  # longer sequences are cut to the model
 
 
-def test_builtin_sampler_is_plausible():
-    expr, pose = ExpressionSampler(24).sample(2000, torch.Generator().manual_seed(0))
-    assert expr.shape == (2000, 24) and pose.shape == (2000, 5, 3)
+def _prior_draws(E=100, n=20000, seed=0):
+    return ExpressionSampler(E).sample(n, torch.Generator().manual_seed(seed))
+
+
+def test_builtin_prior_is_talking_like():
+    """The default sampler's statistics on 20,000 draws (numbers in sampling.py's docstring)."""
+    expr, pose = _prior_draws()
+    assert expr.shape == (20000, 100) and pose.shape == (20000, 5, 3)
     assert (pose[:, 0] == 0).all()  # no root rotation: the camera orbits instead
-    assert pose[:, 2, 0].min() >= 0 and pose[:, 2, 0].max() <= 0.35  # jaw opens, not hyper-extends
-    assert torch.equal(pose[:, 3], pose[:, 4])  # both eyes look the same way
-    assert 0.1 < ((expr == 0).all(1)).float().mean() < 0.3  # some neutral frames
+    assert torch.equal(pose[:, 3], pose[:, 4]) and (pose[:, 3:, 2] == 0).all()  # one shared gaze, no roll
+    opening = np.degrees(pose[:, 2, 0].numpy())
+    assert opening.min() >= 0  # +x opens the mouth; the jaw never closes past the rest pose
+    assert 0.78 < (opening < 5).mean() < 0.84  # mostly near closed (80.8 % measured)
+    p95, p99 = np.percentile(opening, [95, 99])
+    assert 12.0 < p95 < 14.0 and 16.5 < p99 < 19.5 and 19.0 < opening.max() <= 20.0 + 1e-4
+    energy = (expr.double() ** 2).sum(0)
+    assert float(energy[:10].sum() / energy.sum()) > 0.85  # energy in the leading components (90.0 %)
+    neutral = (expr == 0).all(1) & (pose == 0).flatten(1).all(1)
+    assert 0.09 < float(neutral.float().mean()) < 0.11
+    moving = ~neutral
+    neck = np.degrees(pose[moving, 1].numpy()).std(0)
+    gaze = np.degrees(pose[moving, 3, :2].numpy()).std(0)
+    side = np.degrees(pose[moving, 2, 1:].numpy()).std(0)
+    assert np.allclose(neck, 3.0, rtol=0.04) and np.allclose(gaze, 4.0, rtol=0.04) and np.allclose(side, 1.0, rtol=0.04)
+
+
+def test_builtin_prior_matches_its_distributions():
+    """Against scipy's distributions: the jaw opening's CDF (mixture of two half-normals, the
+    open one truncated) and the per-component expression std."""
+    from scipy import stats
+
+    prior = ExpressionPrior()
+    expr, pose = _prior_draws()
+    moving = ~((expr == 0).all(1))
+    opening = np.sort(np.degrees(pose[moving, 2, 0].numpy()))
+    closed = stats.halfnorm(scale=prior.jaw_closed_std)
+    b = prior.jaw_max / prior.jaw_open_std
+    wide = stats.truncnorm(-b, b, scale=prior.jaw_open_std)  # |.| of a symmetric truncation
+
+    def cdf(x):
+        return prior.jaw_closed * closed.cdf(x) + (1 - prior.jaw_closed) * (2 * wide.cdf(x) - 1)
+
+    empirical = np.arange(1, len(opening) + 1) / len(opening)
+    assert np.abs(empirical - cdf(opening)).max() < 0.015  # Kolmogorov-Smirnov distance
+    std = expr[moving].double().std(0).numpy()
+    expected = prior.expression_scale * np.exp(-np.arange(100) / prior.expression_decay)
+    assert np.allclose(std, expected, rtol=0.04)
+    assert np.allclose(expression_std(100, prior).numpy(), expected, rtol=1e-6)
+    # the prior's numbers are the sampler's: a wider prior widens the draws
+    _, wider = ExpressionSampler(10, prior=ExpressionPrior(jaw_closed=0.0, neck_std=6.0)).sample(
+        20000, torch.Generator().manual_seed(0))
+    assert np.degrees(wider[:, 1].std().item()) > 5.5 and (np.degrees(wider[:, 2, 0].numpy()) < 5).mean() < 0.5
+
+
+def test_samplers_are_deterministic_and_the_sequence_path_reads_frames(tmp_path):
+    a = _prior_draws(24, 500, seed=3)
+    b = _prior_draws(24, 500, seed=3)
+    c = _prior_draws(24, 500, seed=4)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1]) and not torch.equal(a[0], c[0])
+    # the sequence path: whole tracked frames, uniformly drawn by index, cut or zero-padded to E
+    rng = np.random.default_rng(0)
+    T = 9
+    np.savez(tmp_path / "seq.npz", expression=rng.normal(size=(T, 6)), pose=rng.normal(size=(T, 15)))
+    seq = load_sequence(tmp_path / "seq.npz")
+    expr, pose = ExpressionSampler(8, seq).sample(300, torch.Generator().manual_seed(5))
+    idx = torch.randint(T, (300,), generator=torch.Generator().manual_seed(5)).numpy()
+    assert np.array_equal(expr[:, :6].numpy(), seq.expression[idx]) and (expr[:, 6:] == 0).all()
+    assert np.array_equal(pose.reshape(300, 15).numpy(), seq.pose[idx])
+    assert len(np.unique(idx)) == T
+
+
+def test_vhap_tracking_file_loads_as_a_sequence(tmp_path):
+    """The keys and shapes VHAP's FlameTracker.save_result writes (tracked_flame_params_<epoch>.npz)."""
+    rng = np.random.default_rng(0)
+    T = 5
+    arrays = {"rotation": rng.normal(size=(T, 3)), "translation": rng.normal(size=(T, 3)),
+              "neck_pose": rng.normal(size=(T, 3)), "jaw_pose": rng.normal(size=(T, 3)),
+              "eyes_pose": rng.normal(size=(T, 6)), "shape": rng.normal(size=300), "expr": rng.normal(size=(T, 100)),
+              "timestep_id": np.array([f"{t:05d}" for t in range(T)]), "n_processed_frames": np.array(T),
+              "focal_length": np.array([1.5]), "image_size": np.array([512, 512])}
+    np.savez(tmp_path / "tracked_flame_params_30.npz", **arrays)
+    seq = load_sequence(tmp_path / "tracked_flame_params_30.npz")
+    assert np.allclose(seq.expression, arrays["expr"])
+    expected = np.concatenate([arrays[k] for k in ("rotation", "neck_pose", "jaw_pose", "eyes_pose")], 1)
+    assert np.allclose(seq.pose, expected)
