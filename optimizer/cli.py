@@ -355,10 +355,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="CLIP model (repeat for several; the table averages them)")
     p.add_argument("--renders", type=int, default=100, help="renders per bundle and look")
     p.add_argument("--size", type=int, default=224, help="render size in pixels")
-    p.add_argument("--texture", choices=("baked", "decoded"), default="baked",
-                   help="the Color renders: baked texture, or the latent decoded by the VAE (the paper's)")
-    p.add_argument("--model", help="Stable Diffusion hub id or folder for --texture decoded (default: the bundle's)")
-    p.add_argument("--sequence", help="draw expressions and poses from this FLAME sequence (default: built-in sampler)")
+    p.add_argument("--texture", choices=("baked", "decoded"), default="decoded",
+                   help="the Color renders: decoded (default, the paper's): the latent texture through the "
+                        "Stable Diffusion VAE; baked: texture.png, no model needed")
+    p.add_argument("--model", help="Stable Diffusion hub id or folder for the VAE of --texture decoded "
+                                   "(default: the bundle's)")
+    p.add_argument("--sequence", help="draw expressions and poses from this FLAME sequence (default: the built-in "
+                                      "talking-like prior)")
     p.add_argument("--prompts", help="text file of extra candidate prompts, one per line")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the full report as JSON here")

@@ -7,7 +7,10 @@ run that made it (field of view and radius from its resolved config), in three l
   size, then downsampled). No model needed.
 - ``decoded``: the paper's path: the latent texture rasterised at the run's ``render_size``
   (512), downsampled to its latent size (64), composited over the background's latent and
-  decoded by the Stable Diffusion VAE.
+  decoded by the Stable Diffusion VAE; the decoded head is then laid over the background
+  itself by its coverage at the output size, so that the background stays what it is per
+  pixel (the evaluation's per-pixel RGB noise, a video's flat colour) instead of its blurred
+  VAE reconstruction.
 - ``geometry``: the textureless Lambert render of the mesh (the paper's "Geo" images).
 """
 
@@ -55,8 +58,9 @@ def sequence_views(expression: np.ndarray, pose: np.ndarray, azimuth: float = 0.
 
 
 def noise_backgrounds(batch: int, size: int, generator: torch.Generator | None = None) -> Tensor:
-    """``(B, 3, size, size)`` uniform per-pixel noise: the evaluation's background (the paper's
-    supplement), so that CLIP cannot match prompts on the silhouette against a flat colour."""
+    """``(B, 3, size, size)`` noise, ``U(0, 1)`` independently per pixel and RGB channel (mean
+    0.5, std ``1 / sqrt(12)`` = 0.289): the evaluation's background (the paper's supplement),
+    so that CLIP cannot match prompts on the silhouette against a flat colour."""
     return torch.rand(batch, 3, size, size, generator=generator)
 
 
@@ -154,13 +158,25 @@ class BundleViews:
     def decoded(self, views: list[View], background: Tensor, decode: Callable[[Tensor], Tensor]) -> Tensor:
         """``(B, 3, size, size)``: the latent texture decoded by ``decode`` (the VAE), as in training."""
         r = self.latent_renderer
-        out = r.features(self.vertices(views), self.faces, self.uv_coords, self.uv_faces,
+        vertices = self.vertices(views)
+        out = r.features(vertices, self.faces, self.uv_coords, self.uv_faces,
                          self.texture_latent.expand(len(views), -1, -1, -1), self._camera(r, views))
-        bg = torch.nn.functional.interpolate(background.to(self.device), size=r.config.render_size,
-                                             mode="bilinear", align_corners=False)
+        background = background.to(self.device)
+        bg = torch.nn.functional.interpolate(background, size=r.config.render_size, mode="bilinear",
+                                             align_corners=False)
         bg_latent = rgb_to_latents_linear(downsample(bg, r.config.latent_size))
         rgb = decode(out.image + (1 - out.alpha) * bg_latent)
         if rgb.shape[-1] != self.size:
             rgb = torch.nn.functional.interpolate(rgb, size=self.size, mode="bilinear", antialias=True,
                                                   align_corners=False)
-        return rgb.clamp(0, 1)
+        # the VAE reconstructs the background blurred (8 pixels per latent): keep the decoded
+        # head only, by its coverage at the output size, over the background as it is
+        coverage = self.coverage(views, vertices)
+        return (rgb.clamp(0, 1) * coverage + (1 - coverage) * background).clamp(0, 1)
+
+    @torch.no_grad()
+    def coverage(self, views: list[View], vertices: Tensor | None = None) -> Tensor:
+        """``(B, 1, size, size)`` share of each pixel the head covers (2x supersampled)."""
+        vertices = self.vertices(views) if vertices is None else vertices
+        fragments = self.renderer.rasterize(vertices, self.faces, self._camera(self.renderer, views))
+        return downsample(fragments.mask[:, None].float(), self.size)

@@ -2,15 +2,20 @@
 
 Per bundle, ``renders`` images (100 in the paper) in each of two looks:
 
-- **Color**: the textured head (the baked texture, or the latent decoded by the VAE: the
-  paper's renders);
+- **Color**: the textured head, by default as the paper renders it: the latent texture
+  decoded by the Stable Diffusion VAE (``texture="decoded"``; ``"baked"`` uses texture.png
+  and needs no model);
 - **Geo**: the textureless mesh (Lambert),
 
 each with a random expression and pose (a FLAME sequence's frames, or the optimiser's
-built-in sampler), azimuth uniform in [-30, 30] degrees, elevation 0, over per-pixel random
-noise. The same images go to every CLIP model; the candidates (``prompts.py``) all carry the
-prefix "a photo of the face of ". The table holds one row per bundle and their mean; the
-``Average`` columns average the CLIP models, as the paper's do.
+built-in sampler), azimuth uniform in [-30, 30] degrees, elevation 0, over noise drawn
+independently per pixel and RGB channel, ``U(0, 1)`` (fresh for every image and look; the
+decoded head is laid over it by its coverage, so the noise is not blurred by the VAE). The
+same images go to every CLIP model; the candidates (``prompts.py``: the paper's head prompts,
+the bundles' own, 267 or more DreamFusion gallery prompts drawn with a fixed seed, 327 in
+all for the paper's 7) all carry the prefix "a photo of the face of ". The table holds one
+row per bundle and their mean; the ``Average`` columns average the CLIP models, as the
+paper's do.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from torch import Tensor
 from ..atomic import atomic_write
 from ..bundle import read_bundle
 from ..bundle.views import BundleViews, View, noise_backgrounds
-from .prompts import PREFIX, candidate_prompts
+from .prompts import GALLERY_FILE, GALLERY_SEED, PREFIX, candidate_prompts, prefixed
 from .r_precision import r_precision
 
 __all__ = ["EvaluateConfig", "evaluate", "markdown_table", "write_report"]
@@ -41,7 +46,7 @@ class EvaluateConfig:
     renders: int = 100
     size: int = 224
     seed: int = 0
-    texture: str = "baked"  # or "decoded"
+    texture: str = "decoded"  # the paper's: the VAE decodes the latent texture; or "baked"
     sequence: str | None = None
     extra_prompts: str | None = None  # a text file, one prompt per line
     azimuth_range: float = 30.0
@@ -106,10 +111,10 @@ def evaluate(bundles: list[str | os.PathLike], config: EvaluateConfig, device: s
         if missing:
             raise ValueError(f"texture='decoded' needs a VAE decoder for: {', '.join(missing)}")
     sequence = load_sequence(config.sequence) if config.sequence else None
-    candidates = candidate_prompts([*_read_prompts(config.extra_prompts), *(b.prompt for b in loaded)])
+    candidates = candidate_prompts([*(b.prompt for b in loaded), *_read_prompts(config.extra_prompts)])
     lower = [c.lower() for c in candidates]
     targets = [lower.index(b.prompt.strip().lower()) for b in loaded]
-    texts = [PREFIX + c for c in candidates]
+    texts = prefixed(candidates)
 
     images = []
     for b, source in zip(tqdm(loaded, desc="render", unit="bundle", disable=not progress), bundles):
@@ -139,6 +144,7 @@ def evaluate(bundles: list[str | os.PathLike], config: EvaluateConfig, device: s
         "metric": "CLIP R-Precision (R=1), share of renders whose own prompt is retrieved first",
         "prefix": PREFIX,
         "num_candidates": len(candidates),
+        "gallery": {"file": f"optimizer/evaluate/{GALLERY_FILE}", "seed": GALLERY_SEED},
         "candidates": candidates,
         "renders_per_bundle": config.renders,
         "config": dataclasses.asdict(config),

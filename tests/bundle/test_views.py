@@ -70,6 +70,20 @@ def test_decoded_render_uses_the_vae_at_the_trained_sizes(smoke_bundle, offline_
     image = BundleViews(bundle, 96).decoded(_views(bundle.num_expression)[:2], torch.full((2, 3, 96, 96), 0.5), decode)
     latent = trained["latent_size"]
     assert seen == [(2, 4, latent, latent)] and image.shape == (2, 3, 96, 96) and 0 <= float(image.min()) <= float(image.max()) <= 1
+    # the decoded head over the background itself: where the head covers nothing, the background
+    # exactly (per pixel, not its VAE reconstruction)
+    views_of = BundleViews(bundle, 96)
+    views = _views(bundle.num_expression)[:2]
+    noise = torch.rand(2, 3, 96, 96, generator=torch.Generator().manual_seed(0))
+    coverage = views_of.coverage(views).expand(-1, 3, -1, -1)
+    assert float((coverage == 0).float().mean()) > 0.2 and float((coverage == 1).float().mean()) > 0.05
+    over_noise = views_of.decoded(views, noise, decode)
+    assert torch.equal(over_noise[coverage == 0], noise[coverage == 0])
+    flat = torch.full_like(noise, 0.5)
+    decoded_flat = views_of.decoded(views, flat, decode)
+    assert torch.allclose(decoded_flat[coverage == 0], flat[coverage == 0])
+    inside = coverage == 1
+    assert (over_noise[inside] - noise[inside]).abs().mean() > 0.1  # the head, not the noise
 
 
 def test_frame_schedules():

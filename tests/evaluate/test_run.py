@@ -6,8 +6,8 @@ import torch
 from optimizer.bundle import read_bundle
 from optimizer.bundle.views import BundleViews, noise_backgrounds
 from optimizer.cli import main
-from optimizer.evaluate.prompts import PREFIX
-from optimizer.evaluate.run import render_looks, sample_views
+from optimizer.evaluate.prompts import PREFIX, candidate_prompts
+from optimizer.evaluate.run import EvaluateConfig, render_looks, sample_views
 
 
 def test_evaluation_renders_follow_the_protocol(smoke_bundle):
@@ -29,18 +29,68 @@ def test_evaluation_renders_follow_the_protocol(smoke_bundle):
     assert torch.allclose(centre[:, 0], centre[:, 1]) and torch.allclose(centre[:, 1], centre[:, 2])
 
 
-def test_noise_backgrounds_are_per_pixel_uniform():
-    bg = noise_backgrounds(2, 32, torch.Generator().manual_seed(0))
-    assert bg.shape == (2, 3, 32, 32) and 0.45 < float(bg.mean()) < 0.55 and float(bg.std()) > 0.25
+def _per_pixel_noise_statistics(pixels):
+    """Mean and std per channel, and the largest |correlation| between horizontal and vertical
+    neighbours and between channels, of ``(B, 3, H, W)`` images (NaN where masked out)."""
+    def corr(a, b):
+        keep = ~(torch.isnan(a) | torch.isnan(b))
+        return float(torch.corrcoef(torch.stack([a[keep], b[keep]]))[0, 1])
+
+    channels = [pixels[:, c] for c in range(3)]
+    mean = [float(ch[~torch.isnan(ch)].mean()) for ch in channels]
+    std = [float(ch[~torch.isnan(ch)].std()) for ch in channels]
+    neighbours = max(max(abs(corr(ch[:, :, 1:], ch[:, :, :-1])), abs(corr(ch[:, 1:], ch[:, :-1]))) for ch in channels)
+    between = max(abs(corr(channels[i], channels[j])) for i, j in ((0, 1), (0, 2), (1, 2)))
+    return mean, std, neighbours, between
+
+
+def test_noise_backgrounds_are_per_pixel_uniform_rgb():
+    bg = noise_backgrounds(4, 128, torch.Generator().manual_seed(0))
+    assert bg.shape == (4, 3, 128, 128) and 0 <= float(bg.min()) and float(bg.max()) < 1
+    mean, std, neighbours, between = _per_pixel_noise_statistics(bg)
+    assert np.allclose(mean, 0.5, atol=0.005) and np.allclose(std, 12 ** -0.5, atol=0.003)  # U(0, 1)
+    assert neighbours < 0.01 and between < 0.01  # independent per pixel and per channel
+    assert not torch.equal(bg, noise_backgrounds(4, 128, torch.Generator().manual_seed(1)))
+
+
+def test_both_looks_keep_the_noise_per_pixel_around_the_head(smoke_bundle, offline_models):
+    """Outside the head the evaluation images are the RGB noise itself, the VAE-decoded Color
+    look included (the VAE would blur it into 8-pixel blocks)."""
+    from optimizer.guidance.sds import load_vae, vae_decode
+
+    bundle = read_bundle(smoke_bundle)
+    vae = load_vae(str(offline_models["sd"]))
+    views_of = BundleViews(bundle, 96)
+    views = sample_views(bundle.num_expression, 4, torch.Generator().manual_seed(0), 30.0)
+    looks = render_looks(views_of, views, torch.Generator().manual_seed(1), batch=4,
+                         decode=lambda latents: vae_decode(vae, latents))
+    frags = views_of.renderer.rasterize(views_of.vertices(views), views_of.faces, views_of._camera(views_of.renderer, views))
+    # 2x supersampled and anti-aliased: an output pixel sees about 3 render pixels either way
+    near = torch.nn.functional.max_pool2d(frags.mask[:, None].float(), 6, 2, 2)
+    assert 0.05 < float(near.mean()) < 0.9 and (views_of.coverage(views)[near == 0] == 0).all()
+    outside = (near == 0).expand(-1, 3, -1, -1)
+    for look in ("color", "geo"):
+        pixels = torch.where(outside, looks[look], torch.nan)
+        mean, std, neighbours, between = _per_pixel_noise_statistics(pixels)
+        assert np.allclose(mean, 0.5, atol=0.02) and np.allclose(std, 12 ** -0.5, atol=0.01), (look, mean, std)
+        assert neighbours < 0.05 and between < 0.05, (look, neighbours, between)
+    # the two looks and the images have their own noise
+    assert not torch.equal(looks["color"][outside], looks["geo"][outside])
 
 
 def test_evaluate_command_on_the_tiny_clip(smoke_bundle, offline_models, tmp_path, capsys):
     clip = str(offline_models["clip"])
     code = main(["evaluate", str(smoke_bundle), "--clip", clip, "--renders", "6", "--size", "64",
+                 "--model", str(offline_models["sd"]),  # the smoke bundle names the real SD 1.5
                  "--json", str(tmp_path / "report.json"), "--markdown", str(tmp_path / "table.md"), "--device", "cpu"])
     assert code == 0
     report = json.loads((tmp_path / "report.json").read_text())
-    assert report["prefix"] == PREFIX and "a zombie" in report["candidates"] and report["num_candidates"] >= 138
+    assert report["prefix"] == PREFIX and "a zombie" in report["candidates"]
+    # the paper's candidates: 50 head prompts (the bundle's among them) and 277 gallery prompts
+    assert report["num_candidates"] == 327 and report["candidates"] == candidate_prompts(["a zombie"])
+    assert report["gallery"] == {"file": "optimizer/evaluate/data/dreamfusion_prompts.json", "seed": 0}
+    # the paper's look by default: the latent texture decoded by the VAE (the bundle's model)
+    assert report["config"]["texture"] == "decoded" and EvaluateConfig(clip_models=["x"]).texture == "decoded"
     (row,) = report["rows"]
     assert row["prompt"] == "a zombie" and set(row["scores"]) == {clip}
     for look in ("color", "geo"):
@@ -50,6 +100,7 @@ def test_evaluate_command_on_the_tiny_clip(smoke_bundle, offline_models, tmp_pat
     assert table in capsys.readouterr().out  # the command prints the table it wrote
     assert table.splitlines()[0] == "| Avatar | clip Color | clip Geo | Average Color | Average Geo |"
     assert table.splitlines()[2].startswith("| a zombie |")
+    assert "327 candidate prompts" in table and "Color: the latent texture decoded by the VAE" in table
 
 
 def test_evaluate_rejects_bad_input_before_loading_models(smoke_bundle, tmp_path, capsys):
@@ -59,9 +110,9 @@ def test_evaluate_rejects_bad_input_before_loading_models(smoke_bundle, tmp_path
     assert "renders must be positive" in capsys.readouterr().err
 
 
-def test_evaluate_decoded_color_goes_through_the_vae(smoke_bundle, offline_models, tmp_path):
+def test_evaluate_baked_color_needs_no_model(smoke_bundle, offline_models, tmp_path):
     code = main(["evaluate", str(smoke_bundle), "--clip", str(offline_models["clip"]), "--renders", "2", "--size", "64",
-                 "--texture", "decoded", "--model", str(offline_models["sd"]), "--markdown", str(tmp_path / "t.md"),
+                 "--texture", "baked", "--model", str(tmp_path / "no-such-model"), "--markdown", str(tmp_path / "t.md"),
                  "--device", "cpu"])
     assert code == 0
-    assert "Color: the latent texture decoded by the VAE" in (tmp_path / "t.md").read_text()
+    assert "Color: the baked RGB texture" in (tmp_path / "t.md").read_text()
