@@ -257,3 +257,93 @@ def test_glb_and_fbx_carry_a_flame_sequence_as_their_animation(blender, smoke_bu
             worst = max(worst, np.abs(_world_vertices(bpy, mesh) - expected).max())
         print(f"{path.suffix} animation re-imported vs the bundle's articulation at sequence frames 1 and 4: {worst:.2g} m")
         assert worst < 1e-4
+
+
+# -- hostile cases: nothing a user has is replaced, and a failed write is an error, not "wrote" ---------
+def _folder(path):
+    """name -> bytes of every file in a folder (hidden temporaries included)."""
+    return {p.name: p.read_bytes() for p in sorted(Path(path).iterdir()) if p.is_file()}
+
+
+def _other_avatar(smoke_bundle, tmp_path):
+    """A copy of the bundle with a texture of its own (same size, other pixels)."""
+    import shutil
+
+    from PIL import Image
+
+    other = tmp_path / "bundles" / "other"
+    shutil.copytree(smoke_bundle, other)
+    with Image.open(other / "texture.png") as im:
+        size = im.size
+    Image.fromarray(np.full((size[1], size[0], 3), (200, 30, 90), np.uint8)).save(other / "texture.png")
+    return other
+
+
+def test_obj_exports_into_one_folder_keep_every_texture(blender, smoke_bundle, tmp_path):
+    """Two avatars into one folder beside a user's texture.png and a_texture.png: four distinct
+    textures afterwards, each MTL naming its own; a re-export reuses its own names."""
+    other = _other_avatar(smoke_bundle, tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "texture.png").write_bytes(b"the user's own texture")
+    (out / "a_texture.png").write_bytes(b"another file of the user's")
+    _export(blender, smoke_bundle, "obj", out / "a.obj")
+    _export(blender, other, "obj", out / "b.obj")
+    files = _folder(out)
+    assert files["texture.png"] == b"the user's own texture" and files["a_texture.png"] == b"another file of the user's"
+    assert sorted(files) == ["a-2_texture.png", "a.mtl", "a.obj", "a_texture.png", "b.mtl", "b.obj", "b_texture.png",
+                             "texture.png"]
+    assert "map_Kd a-2_texture.png" in files["a.mtl"].decode() and "map_Kd b_texture.png" in files["b.mtl"].decode()
+    assert files["a-2_texture.png"] == (smoke_bundle / "texture.png").read_bytes()
+    assert files["b_texture.png"] == (other / "texture.png").read_bytes() != files["a-2_texture.png"]
+    _export(blender, smoke_bundle, "obj", out / "a.obj")  # again: its own files are replaced, nothing added
+    assert sorted(_folder(out)) == sorted(files)
+
+
+def _truncate(path, keep=0.5):
+    data = Path(path).read_bytes()
+    Path(path).write_bytes(data[: int(len(data) * keep)])
+
+
+def _wrap(module, name, after):
+    """``module.name`` that runs the real writer, then ``after(args)`` (a short write)."""
+    real = getattr(module, name)
+
+    def writer(*args, **kwargs):
+        real(*args, **kwargs)
+        after(*args)
+
+    return writer
+
+
+# (case, format, what breaks the write, what the error names)
+FAILING_WRITES = [
+    ("obj cut short (disk full)", "obj", ("export_obj", lambda path, mesh: _truncate(path)), "faces"),
+    ("mtl empty (disk full)", "obj", ("export_obj", lambda path, mesh: _truncate(Path(path).with_suffix(".mtl"), 0)),
+     "empty"),
+    ("texture cut short", "obj", ("write_image", lambda image, path: _truncate(path)), "PNG"),
+    ("glb cut short", "glb", ("export_glb", lambda path, *a: _truncate(path)), "header"),
+    ("fbx cut short", "fbx", ("export_fbx", lambda path, *a: _truncate(path, 0.9)), "footer"),
+    ("a folder where the file goes", "obj", None, "is a folder"),
+]
+
+
+@pytest.mark.parametrize("case, fmt, fault, message", FAILING_WRITES, ids=[c[0] for c in FAILING_WRITES])
+def test_a_failed_write_is_an_error_and_leaves_the_folder_as_it_was(blender, smoke_bundle, tmp_path, monkeypatch,
+                                                                   capsys, case, fmt, fault, message):
+    from blender_addon import export
+    from blender_addon.batch import main
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "texture.png").write_bytes(b"the user's own texture")
+    (out / "head.mtl").write_bytes(b"an earlier export's material")
+    if fault is None:
+        (out / f"head.{fmt}").mkdir()
+    else:
+        monkeypatch.setattr(export, fault[0], _wrap(export, *fault))
+    before = _folder(out)
+    assert main(["export", str(smoke_bundle), "--format", fmt, "--out", str(out / f"head.{fmt}")]) == 1
+    captured = capsys.readouterr()
+    assert "error" in captured.err and message in captured.err and "diffhead batch: wrote" not in captured.out, captured
+    assert _folder(out) == before  # no half files, no hidden temporaries, nothing replaced
