@@ -3,7 +3,18 @@
 ``OptimiserJob`` starts ``PYTHON -m optimizer generate ... --progress json`` in its own process
 group (Blender never imports torch), reads its stdout on a thread into a queue, and keeps
 stderr for error messages. The UI polls ``poll()`` from a ``bpy.app.timers`` callback on the
-main thread; batch mode calls ``wait()``. ``cancel()`` terminates, then kills, the whole group.
+main thread; batch mode calls ``wait()``.
+
+Cancel never loses a run: the optimiser checkpoints and exits (130) at the next iteration
+boundary after SIGTERM (``optimizer.train.loop.Trainer.run``), so ``request_cancel()`` sends
+SIGTERM once to the process group and waits for that boundary: ``cancel_wait_s`` =
+max(60 s, 5 x the slowest iteration seen), the slowest iteration taken from the progress
+events (``1 / it_per_s``, the run's mean rate, and the time between two events divided by the
+iterations between them, which sees one slow stretch). The paper preset on a CPU is about
+10 s an iteration, so Cancel waits 60 s there; only after that wait is the group SIGKILLed,
+with a message that progress since the last periodic checkpoint may be lost. ``poll()`` does
+the escalation for the UI (non-blocking, the panel shows "saving checkpoint..."); ``cancel()``
+is the blocking form.
 """
 
 from __future__ import annotations
@@ -15,10 +26,14 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["GenerateRequest", "OptimiserJob", "check_python"]
+__all__ = ["GenerateRequest", "OptimiserJob", "check_python", "MIN_CANCEL_WAIT_S", "SLOWEST_ITERATIONS"]
+
+MIN_CANCEL_WAIT_S = 60.0  # the least Cancel waits for the checkpoint before SIGKILL
+SLOWEST_ITERATIONS = 5.0  # ... and at least this many of the slowest iteration seen
 
 
 @dataclass
@@ -61,8 +76,19 @@ def check_python(python: str) -> tuple[bool, str]:
 
 
 class OptimiserJob:
-    def __init__(self, request: GenerateRequest) -> None:
+    """The optimiser as a child process. ``command`` replaces ``request.command()`` (a stand-in
+    child in tests); ``min_wait_s`` is the floor of the Cancel wait."""
+
+    def __init__(self, request: GenerateRequest, command: list[str] | None = None,
+                 min_wait_s: float = MIN_CANCEL_WAIT_S) -> None:
         self.request = request
+        self.command = list(command) if command is not None else request.command()
+        self.min_wait_s = float(min_wait_s)
+        self.slowest_iteration_s = 0.0  # measured from the progress events (reader thread)
+        self._last_progress: tuple[int, float] | None = None  # (iteration, monotonic time)
+        self.cancel_requested_at: float | None = None
+        self.cancel_deadline: float | None = None
+        self.killed = False
         self.events: queue.Queue = queue.Queue()
         self.latest: dict = {}
         self.bundle: str | None = None
@@ -72,7 +98,7 @@ class OptimiserJob:
 
     def start(self) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self._proc = subprocess.Popen(self.request.command(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        self._proc = subprocess.Popen(self.command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                       text=True, env=env, start_new_session=True)
         threading.Thread(target=self._read_stdout, daemon=True).start()
         threading.Thread(target=self._read_stderr, daemon=True).start()
@@ -82,9 +108,37 @@ class OptimiserJob:
             line = line.strip()
             if line.startswith("{"):
                 try:
-                    self.events.put(json.loads(line))
+                    event = json.loads(line)
                 except json.JSONDecodeError:
-                    pass
+                    continue
+                if isinstance(event, dict):
+                    self._observe(event, time.monotonic())
+                    self.events.put(event)
+
+    def _observe(self, event: dict, now: float) -> None:
+        """Keep the slowest iteration seen: ``1 / it_per_s`` and the time between two progress
+        events over the iterations between them (received times: the child prints unbuffered)."""
+        if event.get("event") != "progress":
+            return
+        try:
+            iteration, rate = int(event["iteration"]), float(event.get("it_per_s", 0.0))
+        except (KeyError, TypeError, ValueError):
+            return
+        seconds = [1.0 / rate] if rate > 0 and rate == rate else []
+        if self._last_progress is not None and iteration > self._last_progress[0]:
+            seconds.append((now - self._last_progress[1]) / (iteration - self._last_progress[0]))
+        self._last_progress = (iteration, now)
+        self.slowest_iteration_s = max([self.slowest_iteration_s, *seconds])
+
+    @property
+    def cancel_wait_s(self) -> float:
+        """How long Cancel waits for the checkpoint before SIGKILL."""
+        return max(self.min_wait_s, SLOWEST_ITERATIONS * self.slowest_iteration_s)
+
+    @property
+    def cancelling(self) -> bool:
+        """Cancel was asked and the child is still saving its checkpoint."""
+        return self.cancel_requested_at is not None and self.running
 
     def _read_stderr(self) -> None:
         for line in self._proc.stderr:
@@ -104,6 +158,8 @@ class OptimiserJob:
                 self.latest = event
             elif event.get("event") == "done":
                 self.bundle = event.get("bundle")
+        if self.cancelling and time.monotonic() >= self.cancel_deadline:
+            self._kill()
         if self._proc is not None and self.returncode is None and self._proc.poll() is not None:
             self._proc.wait()
             self.returncode = self._proc.returncode
@@ -115,24 +171,57 @@ class OptimiserJob:
 
     def wait(self, timeout: float | None = None) -> int:
         self._proc.wait(timeout=timeout)
-        import time
-
         time.sleep(0.05)  # let the reader threads drain the pipes
         self.poll()
         return self.returncode
 
-    def cancel(self, grace: float = 5.0) -> None:
-        """End the whole process group: SIGTERM (the optimiser checkpoints), then SIGKILL."""
+    def request_cancel(self) -> None:
+        """Send SIGTERM to the process group, once: the optimiser checkpoints at the next
+        iteration boundary and exits 130. ``poll()`` SIGKILLs only ``cancel_wait_s`` later."""
+        if not self.running or self.cancel_requested_at is not None:
+            return
+        self.cancel_requested_at = time.monotonic()
+        self.cancel_deadline = self.cancel_requested_at + self.cancel_wait_s
+        try:
+            os.killpg(os.getpgid(self._proc.pid), signal.SIGTERM)
+        except ProcessLookupError:  # it ended just now
+            pass
+
+    def cancel(self) -> None:
+        """Blocking Cancel: SIGTERM once, wait up to ``cancel_wait_s`` for the checkpoint, then SIGKILL."""
+        self.request_cancel()
+        if self.cancel_deadline is None:
+            return
+        try:
+            self._proc.wait(timeout=max(self.cancel_deadline - time.monotonic(), 0.0))
+        except subprocess.TimeoutExpired:
+            self._kill()
+        time.sleep(0.05)  # let the reader threads drain the pipes
+        self.poll()
+
+    def _kill(self) -> None:
+        """The last resort: SIGKILL the group (a checkpoint being written is lost)."""
         if not self.running:
             return
-        pgid = os.getpgid(self._proc.pid)
-        os.killpg(pgid, signal.SIGTERM)
         try:
-            self._proc.wait(timeout=grace)
-        except subprocess.TimeoutExpired:
-            os.killpg(pgid, signal.SIGKILL)
-            self._proc.wait()
-        self.poll()
+            os.killpg(os.getpgid(self._proc.pid), signal.SIGKILL)
+        except ProcessLookupError:
+            return
+        self.killed = True
+        self._proc.wait()
+
+    @property
+    def cancel_message(self) -> str:
+        """What the UI shows while and after cancelling ("" when Cancel was not asked)."""
+        if self.cancel_requested_at is None:
+            return ""
+        if self.killed:
+            return (f"the optimiser did not stop within {self.cancel_wait_s:.0f} s of Cancel and was killed: "
+                    "the run may be lost (progress since its last periodic checkpoint is)")
+        if self.running:
+            left = max(self.cancel_deadline - time.monotonic(), 0.0)
+            return f"saving checkpoint... (finishing the current iteration; forced stop in {left:.0f} s)"
+        return "cancelled; the checkpoint is kept"
 
     @property
     def error(self) -> str:

@@ -3,6 +3,9 @@
 The optimiser runs as a child process (``jobs.OptimiserJob``); a ``bpy.app.timers`` callback
 on the main thread reads its progress, updates the panel (progress, phase, ETA, latest
 preview) and imports the bundle when it is done. In background mode (batch), Start waits.
+Cancel sends SIGTERM once and the panel shows "saving checkpoint..." until the optimiser has
+checkpointed at its next iteration boundary; only a child still running ``cancel_wait_s``
+later (max(60 s, 5 x its slowest iteration)) is killed, and the panel says the run may be lost.
 """
 
 from __future__ import annotations
@@ -95,7 +98,10 @@ def _request(context) -> GenerateRequest:
 
 
 def _finish(job: OptimiserJob) -> None:
-    if job.returncode == 0 and job.bundle:
+    if job.killed:
+        State.error = job.cancel_message
+        State.status = "killed"
+    elif job.returncode == 0 and job.bundle:
         State.status = f"done: {job.bundle}"
         bpy.ops.diffhead.import_avatar(directory=job.bundle)
     elif job.returncode in (130, -15, 143):
@@ -106,7 +112,7 @@ def _finish(job: OptimiserJob) -> None:
     State.job = None
 
 
-def _apply(events) -> None:
+def _apply(events, job: OptimiserJob | None = None) -> None:
     for event in events:
         if event.get("event") == "progress":
             State.progress = event["iteration"] / max(event["total"], 1)
@@ -116,13 +122,15 @@ def _apply(events) -> None:
                 State.preview = event["preview"]
         elif event.get("event") == "note":
             State.status = event["message"]
+    if job is not None and job.cancelling:  # the saving state stays visible over the progress lines
+        State.status = job.cancel_message
 
 
 def _poll_timer():
     job = State.job
     if job is None:
         return None
-    _apply(job.poll())
+    _apply(job.poll(), job)  # poll() also SIGKILLs a child still running past the Cancel wait
     if preview := State.preview:
         _show_preview(preview)
     for window in bpy.context.window_manager.windows:
@@ -189,8 +197,12 @@ class DIFFHEAD_OT_cancel(bpy.types.Operator):
     bl_label = "Cancel"
 
     def execute(self, context):
-        if State.job is not None:
-            State.job.cancel()
+        job = State.job
+        if job is None or job.cancelling:  # SIGTERM once: a second one changes nothing
+            return {"CANCELLED"}
+        job.request_cancel()
+        State.status = job.cancel_message
+        self.report({"INFO"}, f"diffhead: {job.cancel_message}")
         return {"FINISHED"}
 
 
@@ -210,7 +222,11 @@ class DIFFHEAD_PT_generate(bpy.types.Panel):
         row.operator(DIFFHEAD_OT_generate.bl_idname, icon="PLAY")
         if State.job is not None:
             layout.progress(factor=State.progress, text=State.status or "running")
-            layout.operator(DIFFHEAD_OT_cancel.bl_idname, icon="CANCEL")
+            row = layout.row()
+            row.enabled = not State.job.cancelling
+            row.operator(DIFFHEAD_OT_cancel.bl_idname, icon="CANCEL")
+            if State.job.cancelling:
+                layout.label(text=State.job.cancel_message, icon="FILE_TICK")
         elif State.status:
             layout.label(text=State.status)
         if State.error:
@@ -234,7 +250,7 @@ def register():
 
 def unregister():
     if State.job is not None:
-        State.job.cancel()
+        State.job.cancel()  # blocking: the checkpoint is written before the add-on goes
     if bpy.app.timers.is_registered(_poll_timer):
         bpy.app.timers.unregister(_poll_timer)
     del bpy.types.Scene.diffhead

@@ -72,3 +72,101 @@ def test_batch_import_writes_a_blend_and_a_render(tmp_path, smoke_bundle):
     bad = subprocess.run([sys.executable, "-m", "blender_addon.batch", "import", str(tmp_path), "--out",
                           str(tmp_path / "x.blend")], env=ENV, capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "avatar.json" in bad.stderr
+
+
+# -- Cancel never loses a run: a stand-in optimiser as the child (the job code is the real one) ----------
+STAND_IN = r"""
+import json, signal, sys, time
+# argv: seconds of each iteration (comma-separated, the last repeats), seconds to ignore SIGTERM, checkpoint path
+durations, ignore, checkpoint = [float(x) for x in sys.argv[1].split(",")], float(sys.argv[2]), sys.argv[3]
+asked = []
+signal.signal(signal.SIGTERM, lambda signum, frame: asked.append(time.monotonic()))
+i = 0
+while True:
+    seconds = durations[min(i, len(durations) - 1)]
+    start = time.monotonic()
+    while time.monotonic() - start < seconds:
+        time.sleep(0.01)
+    i += 1
+    print(json.dumps({"event": "progress", "iteration": i, "total": 1000, "phase": "geometry",
+                      "it_per_s": 1.0 / seconds, "eta_s": 1.0}), flush=True)
+    if asked and time.monotonic() - asked[0] >= ignore:  # at the iteration boundary, as Trainer.run
+        with open(checkpoint, "w") as fh:
+            fh.write(str(i))
+        sys.exit(130)
+"""
+
+
+def _stand_in(tmp_path, durations, ignore=0.0, **kwargs):
+    script = tmp_path / "stand_in.py"
+    script.write_text(STAND_IN)
+    command = [sys.executable, str(script), durations, str(ignore), str(tmp_path / "checkpoint")]
+    job = OptimiserJob(GenerateRequest(prompt="a zombie", out=str(tmp_path / "out")), command=command, **kwargs)
+    job.start()
+    deadline = time.monotonic() + 30
+    while not job.latest and time.monotonic() < deadline:
+        job.poll()
+        time.sleep(0.02)
+    assert job.latest, job.error
+    return job
+
+
+def test_cancel_waits_out_a_7_s_iteration_and_the_checkpoint_is_written(tmp_path):
+    """The paper preset on a CPU takes ~10 s an iteration: Cancel during a 7 s one must not
+    SIGKILL at 5 s (the old grace) but let the optimiser reach the boundary and checkpoint."""
+    job = _stand_in(tmp_path, "0.2,7")
+    asked = time.monotonic()
+    job.request_cancel()
+    job.request_cancel()  # a second click sends nothing more
+    assert job.cancelling and "saving checkpoint" in job.cancel_message
+    assert job.cancel_wait_s == 60.0  # max(60 s, 5 x 0.2 s)
+    while job.running:
+        job.poll()  # the UI's timer path
+        time.sleep(0.05)
+    elapsed = time.monotonic() - asked
+    job.poll()
+    print(f"cancel during a 7 s iteration: exit {job.returncode} after {elapsed:.1f} s, wait allowed {job.cancel_wait_s:.0f} s")
+    assert 6.0 < elapsed < 60.0 and job.returncode == 130 and not job.killed
+    assert (tmp_path / "checkpoint").read_text() == "2" and job.cancel_message.startswith("cancelled")
+
+
+def test_a_child_ignoring_sigterm_is_killed_only_after_the_computed_wait(tmp_path):
+    """Iterations of 0.5 s and a floor of 1 s: the wait is 5 x 0.5 s = 2.5 s (the slowest seen);
+    the child is alive up to then, killed just after, and the message says the run may be lost."""
+    job = _stand_in(tmp_path, "0.5", ignore=1e9, min_wait_s=1.0)
+    while job.latest.get("iteration", 0) < 2:
+        job.poll()
+        time.sleep(0.02)
+    wait = job.cancel_wait_s
+    assert 2.5 <= wait < 3.5, wait
+    asked = time.monotonic()
+    job.request_cancel()
+    while time.monotonic() - asked < wait - 0.3:
+        job.poll()
+        assert job.running and not job.killed
+        time.sleep(0.05)
+    while job.running:
+        job.poll()
+        time.sleep(0.05)
+    elapsed = time.monotonic() - asked
+    print(f"child ignoring SIGTERM: killed after {elapsed:.2f} s (computed wait {wait:.2f} s)")
+    assert wait <= elapsed < wait + 1.5 and job.killed and job.returncode == -9
+    assert "may be lost" in job.cancel_message and not (tmp_path / "checkpoint").exists()
+
+
+# (progress events as (received s, iteration, it_per_s), floor, expected wait s)
+CANCEL_WAITS = [
+    ([(0.0, 10, 1.0)], 60.0, 60.0),  # fast iterations: the 60 s floor
+    ([(0.0, 10, 0.1)], 60.0, 60.0),  # the paper preset on a CPU, ~10 s an iteration: 5 x 10 s = 50 s < 60 s
+    ([(0.0, 10, 0.05)], 60.0, 100.0),  # 20 s an iteration: 5 x 20 s
+    ([(0.0, 10, 1.0), (300.0, 20, 1.0)], 60.0, 150.0),  # a slow stretch the mean rate hides: 30 s an iteration
+    ([(0.0, 10, 1.0), (5.0, 10, 1.0)], 1.0, 5.0),  # a repeated iteration (rolled back) is not a 0-length step
+]
+
+
+@pytest.mark.parametrize("events, floor, expected", CANCEL_WAITS)
+def test_cancel_wait_follows_the_slowest_iteration(events, floor, expected):
+    job = OptimiserJob(GenerateRequest(prompt="a zombie", out="unused"), min_wait_s=floor)
+    for received, iteration, rate in events:
+        job._observe({"event": "progress", "iteration": iteration, "it_per_s": rate}, received)
+    assert job.cancel_wait_s == pytest.approx(expected)
