@@ -3,26 +3,24 @@
 With the ``bpy`` wheel::
 
     python -m blender_addon.batch import BUNDLE --out FILE.blend [--render FILE.png]
-    python -m blender_addon.batch generate "a zombie" --out DIR [--python PY] [--preset ...]
+    python -m blender_addon.batch generate "a zombie" --out DIR [--python PY] [--preset ...] [--seed N]
+        [-- diffhead generate options]
     python -m blender_addon.batch export BUNDLE --format glb|fbx|obj --out FILE [--expression ...] [--pose ...]
         [--sequence FILE.npz] [--no-correctives]
 
 or inside Blender: ``blender --background --python-expr "import blender_addon.batch as b; b.main()" -- <command>``
 (the add-on folder on Blender's path). ``generate`` takes a prompt, or a text file with one
-prompt per line, and writes ``DIR/<name>/`` (the bundle) and ``DIR/<name>.blend`` per prompt.
+prompt per line, and writes ``DIR/<name>/`` (the bundle) and ``DIR/<name>.blend`` per prompt,
+``<name>`` = a slug of the prompt and a hash of the exact prompt and seed ("a zombie" and
+"A Zombie!" get two folders); nothing in ``DIR`` is ever replaced.
 Work is synchronous; the exit code is non-zero on failure.
 """
 
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 from pathlib import Path
-
-
-def _slug(prompt: str) -> str:
-    return re.sub(r"[^A-Za-z0-9]+", "_", prompt).strip("_").lower()[:60] or "avatar"
 
 
 def _fresh_scene(bpy) -> None:
@@ -75,24 +73,66 @@ def render_png(bpy, path: str, expression=None, pose=None, size: int = 512) -> N
     bpy.ops.render.render(write_still=True)
 
 
-def generate(prompts: list[str], out: str, python: str, extra: list[str], preset: str) -> int:
-    from .jobs import GenerateRequest, OptimiserJob
+def generate(prompts: list[str], out: str, python: str, extra: list[str], preset: str, seed: int = 0,
+             job_factory=None) -> int:
+    """One optimiser run per prompt: ``DIR/<slug>-<hash>/`` (the bundle, :func:`jobs.avatar_folder_name`
+    of the exact prompt and seed) and ``DIR/<slug>-<hash>.blend``. Nothing is replaced: a folder
+    that already holds this prompt's bundle is kept (and imported if its .blend is missing), any
+    other folder or .blend in the way is refused. Each prompt's outcome is printed; the exit
+    code is 1 when any prompt failed or was refused. ``job_factory(request)`` makes the job
+    (``OptimiserJob``; a stand-in in tests)."""
+    from .jobs import GenerateRequest, OptimiserJob, avatar_folder_name, existing_avatar
 
     out_dir = Path(out)
-    failures = 0
+    job_factory = job_factory or OptimiserJob
+    outcome = {"generated": 0, "kept": 0, "failed": 0}
+
+    def report(prompt: str, kind: str, message: str) -> None:
+        outcome[kind] += 1
+        print(f"diffhead batch: '{prompt}' {message}", file=sys.stderr if kind == "failed" else sys.stdout)
+
     for prompt in prompts:
-        name = _slug(prompt)
-        job = OptimiserJob(GenerateRequest(prompt=prompt, out=str(out_dir / name), python=python, preset=preset,
-                                           extra=extra))
-        job.start()
+        name = avatar_folder_name(prompt, seed)
+        bundle, blend = out_dir / name, out_dir / f"{name}.blend"
+        try:
+            kept = existing_avatar(bundle, prompt, seed)
+            if not kept and blend.exists():
+                raise ValueError(f"{blend} exists without its bundle: not replaced")
+        except ValueError as exc:
+            report(prompt, "failed", f"refused: {exc}")
+            continue
+        if kept:
+            try:
+                if not blend.exists():
+                    import_bundle(str(bundle), str(blend))
+            except (RuntimeError, ValueError, OSError) as exc:
+                report(prompt, "failed", f"kept {bundle}, but its .blend failed: {exc}")
+                continue
+            report(prompt, "kept", f"already generated: kept {bundle}, {blend} (not regenerated)")
+            continue
+        resume = ["--resume"] if (out_dir / f"{name}.run").is_dir() else []
+        job = job_factory(GenerateRequest(prompt=prompt, out=str(bundle), python=python, preset=preset, seed=seed,
+                                          extra=extra + resume))
+        try:
+            job.start()
+        except OSError as exc:
+            report(prompt, "failed", f"failed to start the optimiser ({python}): {exc}")
+            continue
         code = job.wait()
         if code != 0 or not job.bundle:
-            print(f"diffhead batch: '{prompt}' failed (exit {code}): {job.error}", file=sys.stderr)
-            failures += 1
+            report(prompt, "failed", f"failed (exit {code}): {job.error}")
             continue
-        import_bundle(job.bundle, str(out_dir / f"{name}.blend"))
-        print(f"diffhead batch: '{prompt}' -> {job.bundle}, {out_dir / (name + '.blend')}")
-    return 1 if failures else 0
+        try:
+            if Path(job.bundle).resolve() != bundle.resolve() or not existing_avatar(bundle, prompt, seed):
+                raise RuntimeError(f"the optimiser reported {job.bundle}, expected {bundle} with this prompt's bundle")
+            import_bundle(job.bundle, str(blend))
+        except (RuntimeError, ValueError, OSError) as exc:
+            report(prompt, "failed", f"failed after the run: {exc}")
+            continue
+        report(prompt, "generated", f"-> {bundle}, {blend}")
+    print(f"diffhead batch: {outcome['generated']} generated, {outcome['kept']} kept, {outcome['failed']} failed "
+          f"of {len(prompts)}")
+    return 1 if outcome["failed"] else 0
 
 
 def _floats(text: str) -> list[float]:
@@ -151,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--python", default=sys.executable, help="interpreter of the optimiser environment")
     p.add_argument("--preset", default="paper")
-    p.add_argument("optimiser_args", nargs=argparse.REMAINDER, help="passed on to `diffhead generate`")
+    p.add_argument("--seed", type=int, default=0, help="the optimiser's seed (part of each avatar's folder name)")
     p = sub.add_parser("export", help="export a bundle as a rigged GLB / FBX or a posed OBJ")
     p.add_argument("bundle")
     p.add_argument("--format", choices=("glb", "fbx", "obj"), required=True)
@@ -160,6 +200,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pose", type=_floats, help="obj: 15 axis-angle values, root neck jaw left_eye right_eye")
     p.add_argument("--no-correctives", action="store_true", help="glb/fbx: leave out the pose-corrective morph targets")
     p.add_argument("--sequence", help="glb/fbx: a FLAME parameter sequence .npz to carry as the file's animation")
+    # `-- OPTIONS` after generate's own options go to `diffhead generate` (argparse's REMAINDER
+    # after the prompt would swallow --out too: the README's example failed with "--out required")
+    passthrough: list[str] = []
+    if argv[:1] == ["generate"] and "--" in argv:
+        cut = argv.index("--")
+        argv, passthrough = argv[:cut], argv[cut + 1:]
     args = parser.parse_args(argv)
     try:
         if args.command == "import":
@@ -169,8 +215,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "generate":
             path = Path(args.prompts)
             prompts = [l.strip() for l in path.read_text().splitlines() if l.strip()] if path.is_file() else [args.prompts]
-            extra = [a for a in args.optimiser_args if a != "--"]
-            return generate(prompts, args.out, args.python, extra, args.preset)
+            owned = sorted({a.split("=")[0] for a in passthrough} & {"--out", "--seed", "--preset", "--progress", "--resume"})
+            if owned:
+                raise ValueError(f"{', '.join(owned)}: give these as batch generate's own options (before --), "
+                                 "they name each avatar's folder")
+            return generate(prompts, args.out, args.python, passthrough, args.preset, args.seed)
         out = export_bundle(args.bundle, args.format, args.out, args.expression, args.pose, not args.no_correctives,
                             args.sequence)
         print(f"diffhead batch: wrote {out}")

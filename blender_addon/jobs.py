@@ -30,10 +30,43 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["GenerateRequest", "OptimiserJob", "check_python", "MIN_CANCEL_WAIT_S", "SLOWEST_ITERATIONS"]
+__all__ = ["GenerateRequest", "OptimiserJob", "avatar_folder_name", "check_python", "MIN_CANCEL_WAIT_S", "SLOWEST_ITERATIONS"]
 
 MIN_CANCEL_WAIT_S = 60.0  # the least Cancel waits for the checkpoint before SIGKILL
 SLOWEST_ITERATIONS = 5.0  # ... and at least this many of the slowest iteration seen
+
+
+def avatar_folder_name(prompt: str, seed: int) -> str:
+    """One avatar per folder: ``<slug>-<8 hex>``, the slug readable (lower-case, ``_`` for runs
+    of other characters, 48 at most), the hex the start of SHA-256 of the exact prompt and seed.
+    "a zombie" and "A Zombie!" share the slug ``a_zombie`` but not the folder; the same prompt
+    and seed always give the same folder (so Start / a batch rerun resumes or keeps it)."""
+    import hashlib
+    import re
+
+    slug = re.sub(r"[^A-Za-z0-9]+", "_", prompt).strip("_").lower()[:48].rstrip("_") or "avatar"
+    digest = hashlib.sha256(f"{prompt}\0{int(seed)}".encode("utf-8")).hexdigest()[:8]
+    return f"{slug}-{digest}"
+
+
+def existing_avatar(folder: str | Path, prompt: str, seed: int) -> bool:
+    """Is ``folder`` already the bundle of exactly ``prompt`` and ``seed``? False when nothing is
+    there; ``ValueError`` (naming the folder and what it holds) when anything else is, which a
+    new run must not replace: another prompt's bundle (the name's hash collided) or a user's files."""
+    folder = Path(folder)
+    if not (folder.exists() or folder.is_symlink()):
+        return False
+    meta_path = folder / "avatar.json"
+    try:
+        meta = json.loads(meta_path.read_text())
+        held = (meta["prompt"], int(meta["config"]["run"]["seed"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        raise ValueError(f"{folder} exists and is not a diffhead bundle (no readable avatar.json with prompt and "
+                         "seed): not replaced; move it or choose another output folder") from None
+    if held != (prompt, int(seed)):
+        raise ValueError(f"{folder} holds the avatar of {held[0]!r} (seed {held[1]}), not {prompt!r} (seed {seed}): "
+                         "not replaced; choose another output folder")
+    return True
 
 
 @dataclass

@@ -13,7 +13,7 @@ from __future__ import annotations
 import bpy
 from bpy.props import EnumProperty, IntProperty, PointerProperty, StringProperty
 
-from .jobs import GenerateRequest, OptimiserJob, check_python
+from .jobs import GenerateRequest, OptimiserJob, avatar_folder_name, check_python, existing_avatar
 
 PRESETS = [("paper", "Paper", "the paper's 20,000 iterations"), ("fast", "Fast", "5,000 iterations"),
            ("smoke", "Smoke", "tiny sizes, for a quick check")]
@@ -87,9 +87,9 @@ def _request(context) -> GenerateRequest:
     if not python:
         raise ValueError("set the optimiser's Python in the add-on preferences (Edit > Preferences > Add-ons > diffhead)")
     output = bpy.path.abspath(s.output or (prefs.output if prefs else "//diffhead_avatars/"))
-    name = "".join(c if c.isalnum() else "_" for c in s.prompt).strip("_").lower()[:60] or "avatar"
     import os
 
+    name = avatar_folder_name(s.prompt, s.seed)  # one avatar per folder: prompt and seed
     return GenerateRequest(prompt=s.prompt, out=os.path.join(output, name), python=python, preset=s.preset,
                            seed=s.seed, iterations=s.iterations, model=s.model or (prefs.model if prefs else ""),
                            sam=s.sam or (prefs.sam if prefs else ""),
@@ -173,6 +173,13 @@ class DIFFHEAD_OT_generate(bpy.types.Operator):
             return {"CANCELLED"}
         import os
 
+        try:
+            if existing_avatar(request.out, request.prompt, request.seed):
+                raise ValueError(f"{request.out} already holds this prompt's avatar (seed {request.seed}): import it "
+                                 "(diffhead Avatar > Import), or change the seed for another")
+        except ValueError as exc:  # never replace a bundle, this prompt's or another's
+            self.report({"ERROR"}, f"diffhead: {exc}")
+            return {"CANCELLED"}
         if os.path.isdir(request.out + ".run"):
             request.extra.append("--resume")
         State.job, State.error, State.status, State.progress, State.preview = OptimiserJob(request), "", "starting", 0.0, ""
