@@ -271,3 +271,24 @@ def test_batch_generate_refuses_a_folder_it_did_not_write(blender, tmp_path, fak
     assert {p.relative_to(out): p.stat().st_mtime_ns for p in out.rglob("*")} == before and not log.exists()
     assert main(["generate", "a ghost", "--out", str(out), "--python", str(python), "--", "--seed", "3"]) == 1
     assert "before --" in capsys.readouterr().err
+
+
+def test_the_panels_cancel_shows_saving_until_the_checkpoint_then_cancelled(blender, tmp_path):
+    from blender_addon import ui_generate
+
+    job = _stand_in(tmp_path, "0.2,2")
+    ui_generate.State.job = job
+    try:
+        assert blender.ops.diffhead.cancel() == {"FINISHED"}
+        assert blender.ops.diffhead.cancel() == {"CANCELLED"}  # SIGTERM once
+        seen = set()
+        while ui_generate._poll_timer() is not None:
+            seen.add(ui_generate.State.status.split(" (")[0])
+            time.sleep(0.1)
+        assert seen == {"saving checkpoint..."}, seen
+        assert ui_generate.State.status.startswith("cancelled (the checkpoint is kept") and not ui_generate.State.error
+        assert job.returncode == 130 and (tmp_path / "checkpoint").is_file()
+    finally:
+        if job.running:
+            job._kill()
+        ui_generate.State.job = None
