@@ -66,13 +66,14 @@ mesh (``docs/uv_layout.md``, ``tests/head/test_uv_layout.py``; xatlas in bracket
 
 - 5 charts [132]; 127 seam edges [1,478], 0 with both ends in the face or forehead [465];
   no flipped triangle, all UVs in [0, 1], no texel centre under two triangles;
-- the face and forehead take 26.7 % of the UV area [21.6 %] and 17.6 % of the unit square
+- the face and forehead take 28.6 % of the UV area [21.6 %] and 17.8 % of the unit square
   [13.3 %] (their share of the 3D surface: 21.7 %; ``FACE_SCALE = 1.2`` gives them 1.44
-  times the density of the rest); 66 % of the square is used [62 %];
-- anisotropy p50 / p90 / p99: face 1.05 / 1.15 / 1.79, head 1.46 / 2.38 / 4.41 (the scalp
+  times the density of the rest; the lower neck, which the template removes, half of it);
+  62 % of the square is used [62 %];
+- anisotropy p50 / p90 / p99: face 1.05 / 1.15 / 1.79, head 1.52 / 2.59 / 4.78 (the scalp
   and the neck's sides take the curvature) [xatlas, many small charts: 1.04 / 1.07 / 1.12];
-- area scale p10 / p50 / p90: face 0.45 / 1.29 / 1.94 (the hidden inner lips and eye
-  sockets are the low end), head 0.44 / 1.01 / 1.43;
+- area scale p10 / p50 / p90: face 0.48 / 1.39 / 2.08 (the hidden inner lips and eye
+  sockets are the low end), head 0.38 / 1.00 / 1.55 (measured with the 4-ring lower neck);
 - built in 1 to 3 s (two shared CPU cores), cached like the atlas.
 """
 

@@ -45,7 +45,7 @@ def test_face_has_no_seam_and_the_layout_is_valid(measures):
 
 
 def test_face_share_and_stretch(measures):
-    """Bounds a little looser than measured (face 26.7 % of the UV area, 17.6 % of the square;
+    """Bounds a little looser than measured (face 28.6 % of the UV area, 17.8 % of the square;
     xatlas gives the face 21.6 % / 13.3 %), and the face nearly conformal."""
     m = measures
     assert m.face_share_of_uv > 0.25
@@ -53,9 +53,9 @@ def test_face_share_and_stretch(measures):
     p50, p90, p99 = m.anisotropy["face"]
     assert p50 < 1.08 and p90 < 1.2 and p99 < 2.0  # measured 1.05, 1.15, 1.79
     p50, p90, p99 = m.anisotropy["head"]
-    assert p50 < 1.55 and p90 < 2.6 and p99 < 5.0  # measured 1.46, 2.38, 4.41
+    assert p50 < 1.6 and p90 < 2.8 and p99 < 5.2  # measured 1.52, 2.59, 4.78
     lo, mid, hi = m.area_scale["face"]  # texel density on the face, relative to the head's mean
-    assert 1.15 < mid < 1.45 and lo > 0.35 and hi < 2.2  # measured 0.45, 1.29, 1.94
+    assert 1.15 < mid < 1.5 and lo > 0.35 and hi < 2.3  # measured 0.48, 1.39, 2.08
 
 
 def test_seams_run_only_up_the_back_and_around_the_eyeballs(real):
