@@ -174,9 +174,11 @@ def _generate_config(args: argparse.Namespace):
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
-    from .train.loop import RunInterrupted, Trainer, write_json_line
+    from .train.loop import RunInterrupted, Trainer, check_outputs, write_json_line
 
     config = _generate_config(args)
+    # the output policy before anything loads: a refusal comes in a second, not after the models
+    check_outputs(args.out, config, resume=args.resume, overwrite=args.overwrite)
     if args.progress == "json":
         report = write_json_line
         bar = None
@@ -194,7 +196,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
                 bar.refresh()
             elif event.get("event") in ("note", "rollback"):
                 bar.write(f"diffhead: {event.get('message') or event}")
-    trainer = Trainer(config, args.out, progress=report)
+    trainer = Trainer(config, args.out, progress=report, overwrite=args.overwrite)
     if args.progress != "json":
         bar.n = trainer.iteration
     try:
@@ -293,7 +295,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("generate", help="optimise an avatar for a prompt and write its bundle")
     p.add_argument("prompt")
-    p.add_argument("--out", required=True, help="bundle folder to write (replaced atomically at the end)")
+    p.add_argument("--out", required=True,
+                   help="bundle folder to write: new, empty, or this prompt and seed's bundle (replaced atomically "
+                        "at the end); anything else is refused")
     p.add_argument("--flame", help="FLAME .pkl/.npz (default: the built-in stand-in head)")
     p.add_argument("--uv", help="head_template.obj or FLAME_texture.npz")
     p.add_argument("--masks", help="FLAME_masks.pkl")
@@ -309,6 +313,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int)
     p.add_argument("--device", choices=("auto", "cpu", "cuda"))
     p.add_argument("--resume", action="store_true", help="continue from OUT.run/checkpoint.pt")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace a bundle of another prompt or seed at --out, and discard a pending checkpoint "
+                        "(never anything that is not diffhead's)")
     p.add_argument("--progress", choices=("bar", "json"), default="bar",
                    help="a progress bar on stderr, or one JSON object per line on stdout")
     p.set_defaults(func=_cmd_generate)

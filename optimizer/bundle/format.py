@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
 import tempfile
 import zipfile
 from pathlib import Path
@@ -143,12 +142,19 @@ def read_bundle(folder: str | os.PathLike) -> Bundle:
 def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str, np.ndarray],
                  texture_rgb: np.ndarray | None, texture_latent: np.ndarray | None,
                  previews: dict[str, np.ndarray] | None = None) -> Path:
-    """Write a bundle atomically: into a temporary sibling folder, then renamed into place.
+    """Write a bundle atomically and recoverably: assembled in a marked temporary sibling
+    folder, read back, then renamed into place.
 
-    An existing bundle at ``folder`` is replaced only once the new one is complete.
-    ``texture_rgb`` is ``(H, W, 3)`` uint8; previews are ``name -> (H, W, 3)`` uint8 images.
+    ``folder`` may be absent, an empty folder or a diffhead bundle (replaced only once the new
+    one is complete); anything else is refused (:class:`~optimizer.outputs.OutputError`), never
+    deleted. Replacing takes two renames (old aside as ``.NAME.XXXX.old``, new in); a process
+    killed between them leaves both marked, and the next write (or run) puts the old one back
+    (:func:`~optimizer.outputs.recover_leftovers`). ``texture_rgb`` is ``(H, W, 3)`` uint8;
+    previews are ``name -> (H, W, 3)`` uint8 images.
     """
     from PIL import Image
+
+    from ..outputs import MARKER, check_bundle_target, recover_leftovers, remove_marked
 
     folder = Path(folder)
     # float32 on disk (as FLAME ships), integer arrays as int64
@@ -158,8 +164,12 @@ def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str,
     if texture_latent is not None and not np.isfinite(texture_latent).all():
         raise BundleError("refusing to write a bundle with a non-finite latent texture")
     folder.parent.mkdir(parents=True, exist_ok=True)
+    recover_leftovers(folder)
+    check_bundle_target(folder, flag="bundle folder")
     tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".tmp"))
+    (tmp / MARKER).touch()  # first: whatever is left of this folder is known to be ours
     tmp.chmod(0o755)  # mkdtemp makes it private; a bundle is an ordinary folder
+    old = None
     try:
         files: dict[str, Any] = {"rig": "avatar.npz"}
         np.savez(tmp / "avatar.npz", **rig)
@@ -182,14 +192,24 @@ def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str,
         if folder.exists():
             old = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".old"))
             old.rmdir()
+            (folder / MARKER).touch()  # marked before it is set aside, so that it can be found and restored
             os.replace(folder, old)
-            os.replace(tmp, folder)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, folder)
+        os.replace(tmp, folder)
+        tmp = None
+        (folder / MARKER).unlink()
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp is not None and old is not None and old.exists() and not folder.exists():
+            os.replace(old, folder)  # the new one never arrived: the old one back
+            (folder / MARKER).unlink(missing_ok=True)
+            old = None
+        if folder.is_dir():
+            (folder / MARKER).unlink(missing_ok=True)
+        if tmp is not None:
+            remove_marked(tmp)
         raise
+    finally:
+        if old is not None and old.exists() and folder.exists():
+            remove_marked(old)
     return folder
 
 

@@ -36,6 +36,8 @@ import torch
 from torch import Tensor
 
 from ..atomic import atomic_write
+from ..outputs import (OutputError, OutputLock, check_bundle_target, check_run_dir, clean_run_dir, make_run_dir,
+                       recover_leftovers, run_dir_of)
 from ..timing import StageTimer
 from ..avatar import Avatar
 from ..guidance.latent import rgb_to_latents_linear
@@ -51,7 +53,7 @@ from .sampling import ExpressionSampler, load_sequence
 from .schedule import Schedule
 
 __all__ = ["IterationDraw", "RenderContext", "Trainer", "RunInterrupted", "resolve_device", "changed_settings",
-           "RESUMABLE_SETTINGS"]
+           "RESUMABLE_SETTINGS", "check_outputs"]
 
 
 class RunInterrupted(Exception):
@@ -94,16 +96,20 @@ def resolve_device(name: str) -> torch.device:
 
 class Trainer:
     def __init__(self, config: TrainConfig, out: str | Path, guidance=None, segmenter=None,
-                 progress: Callable[[dict], None] | None = None) -> None:
+                 progress: Callable[[dict], None] | None = None, overwrite: bool = False) -> None:
         self.config = config
         self.out = Path(out)
-        self.run_dir = self.out.with_name(self.out.name + ".run")
+        self.run_dir = run_dir_of(self.out)
+        self.overwrite = overwrite  # replace another avatar's bundle at ``out``, discard a pending checkpoint
+        # the output policy first, before anything is loaded or written (``run`` checks again under the lock)
+        check_outputs(self.out, config, resume=None, overwrite=overwrite)
         self.device = resolve_device(config.run.device)
         self.progress = progress or (lambda event: None)
         self._guidance = guidance
         self._guidance_takes_context: bool | None = None
         self._segmenter = segmenter
         self._stop_signal: int | None = None
+        self._finishing = False  # in the final write: a signal is deferred (``_on_signal``)
         self.notes: list[str] = []
 
         # -- the parts -----------------------------------------------------------------------
@@ -555,7 +561,27 @@ class Trainer:
 
     # -- the run ------------------------------------------------------------------------------------
     def _on_signal(self, signum, frame) -> None:
+        if self._finishing and self._stop_signal is not None:
+            raise KeyboardInterrupt  # a second signal during the final write: the user insists
         self._stop_signal = signum
+
+    def _claim_outputs(self, resume: bool) -> list[str]:
+        """Take the output's lock (``self._lock``), recover leftovers of an interrupted write and
+        check the output policy under it; returns the notes. On a refusal nothing is left held."""
+        created = make_run_dir(self.run_dir)
+        self._lock = OutputLock(self.run_dir)
+        try:
+            self._lock.acquire()
+            notes = self._lock.notes + recover_leftovers(self.out)
+            notes += check_outputs(self.out, self.config, resume, self.overwrite)
+        except BaseException:
+            self._lock.release()
+            if created:
+                clean_run_dir(self.run_dir)
+            raise
+        if not resume and self.checkpoint_path.is_file():  # --overwrite: the pending run is discarded
+            self.checkpoint_path.unlink()
+        return notes
 
     def run(self, resume: bool = False, stop_after: int | None = None) -> Path:
         """Optimise and write the bundle to ``out``; returns its path.
@@ -563,12 +589,20 @@ class Trainer:
         ``stop_after``: stop (checkpointed, like a signal) once this many iterations are done.
         """
         c = self.config
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        policy = self._claim_outputs(resume)
+        try:
+            return self._run(resume, stop_after, policy)
+        finally:
+            self._lock.release()
+
+    def _run(self, resume: bool, stop_after: int | None, policy: list[str]) -> Path:
+        c = self.config
         if resume and not self.load_checkpoint():
             self.notes.append("--resume: no checkpoint found, starting from the beginning")
-        for note in self.notes:
+        for note in policy + self.notes:  # the output policy's notes are not the avatar's: not in the bundle
             self.progress({"event": "note", "message": note})
         self.prepare_guidance()
+        self._finishing = False
         handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)} \
             if _main_thread() else {}
         total = c.schedule.iterations
@@ -598,15 +632,22 @@ class Trainer:
                     self.save_checkpoint()
                 if self._stop_signal is not None or i == stop_after:
                     raise RunInterrupted(f"stopped at iteration {i} of {total}; checkpoint {self.checkpoint_path}")
+            # the final write (seconds): a signal now is deferred until the bundle is complete, so that
+            # a finished run is never lost to it (a second signal interrupts; the write then restores
+            # the old bundle, or the next run does)
+            self._finishing = True
+            self.save_checkpoint()
+            bundle = self.write_bundle()
+            # the run folder (checkpoint, previews so far) has served its purpose
+            for note in clean_run_dir(self.run_dir):
+                self.progress({"event": "note", "message": note})
         finally:
             for s, h in handlers.items():
                 signal.signal(s, h)
-        self.save_checkpoint()
-        bundle = self.write_bundle()
-        # the run folder (checkpoint, previews so far) has served its purpose
-        import shutil
-
-        shutil.rmtree(self.run_dir, ignore_errors=True)
+            self._finishing = False
+        if self._stop_signal is not None:
+            self.progress({"event": "note", "message": f"signal {signal.Signals(self._stop_signal).name} arrived "
+                           "during the final write; the bundle was completed first"})
         self.progress({"event": "done", "iteration": self.iteration, "total": total, "bundle": str(bundle)})
         return bundle
 
@@ -668,6 +709,38 @@ class Trainer:
         }
         previews = {"final": self.preview_grid(), "losses": loss_plot(self.history)}
         return write_bundle(self.out, meta, rig, texture_rgb, latent, previews)
+
+
+def check_outputs(out: str | Path, config: TrainConfig, resume: bool | None = False,
+                  overwrite: bool = False) -> list[str]:
+    """The output policy for a run into ``out`` (docs/bundle.md, "Output policy"); read-only, so
+    the CLI calls it before anything loads. Raises :class:`~optimizer.outputs.OutputError`
+    (exit 2) naming what was found; returns notes.
+
+    ``resume`` None: not known yet (the pending-checkpoint rule is left to the later check).
+    """
+    out = Path(out)
+    notes = check_bundle_target(out, config.prompt, config.run.seed, overwrite)
+    run_dir = run_dir_of(out)
+    check_run_dir(run_dir)
+    pending = run_dir / "checkpoint.pt"
+    if resume is False and pending.is_file():
+        where = _describe_checkpoint(pending)
+        if not overwrite:
+            raise OutputError(f"{pending}: a pending run ({where}) would be overwritten; continue it with --resume, or "
+                              "pass --overwrite to discard it")
+        notes.append(f"--overwrite: discarding the pending run in {pending} ({where})")
+    return notes
+
+
+def _describe_checkpoint(path: Path) -> str:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        config = state["config"]
+        return (f"{config.get('prompt')!r}, seed {config['run']['seed']}, at iteration {state['iteration']} of "
+                f"{config['schedule']['iterations']}")
+    except Exception as exc:  # an unreadable checkpoint is still somebody's: describe, do not judge
+        return f"unreadable: {type(exc).__name__}"
 
 
 #: settings a resumed run may change: where it runs and how often it reports, not what it computes

@@ -1,0 +1,300 @@
+"""The output policy: never delete or replace what is not ours (``docs/bundle.md``, "Output policy").
+
+Standard library only (the bundle writer and the CLI use it before torch or any model loads).
+
+- An existing ``--out`` is replaced only when it is a diffhead bundle (``avatar.json`` with our
+  format) of the same prompt and seed, or of another one with ``--overwrite``; an empty folder
+  is used as it is; a file, a link or a folder holding anything else is refused, always.
+- What we create beside an output is marked as ours: a bundle being assembled
+  (``.NAME.XXXX.tmp``) or set aside while it is replaced (``.NAME.XXXX.old``) holds the marker
+  file :data:`MARKER`; the run folder ``NAME.run/`` holds :data:`RUN_MARKER`. Only marked
+  things are ever removed; :func:`recover_leftovers` cleans them up after an interruption and
+  restores a set-aside bundle whose replacement never arrived.
+- :class:`OutputLock`: one run per output folder. ``fcntl.flock`` is the exclusion (the kernel
+  drops it with the process, so a crashed run leaves no stale lock); the lock file carries the
+  holder's pid, host and start time for the refusal message.
+
+Refusals raise :class:`OutputError` (a ``ValueError``: the CLI prints one line, exit 2).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import socket
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["OutputError", "MARKER", "RUN_MARKER", "RUN_FILES", "bundle_meta", "check_bundle_target",
+           "check_file_target", "recover_leftovers", "remove_marked", "run_dir_of", "check_run_dir",
+           "make_run_dir", "clean_run_dir", "OutputLock"]
+
+#: inside a temporary or set-aside bundle folder: this folder was made by diffhead's bundle writer
+MARKER = ".diffhead-partial"
+#: inside ``OUT.run/``: this run folder was made by diffhead
+RUN_MARKER = ".diffhead-run"
+#: what a run writes into ``OUT.run/`` (a run folder of an earlier version holds only these)
+RUN_FILES = frozenset({RUN_MARKER, "checkpoint.pt", "previews", "standin", "lock"})
+_BUNDLE_FORMAT = "diffhead-avatar"  # = bundle.format.FORMAT (not imported: that module needs numpy)
+
+
+class OutputError(ValueError):
+    """An output path holds something that is not ours, or is in use; the message names it."""
+
+
+def _listing(folder: Path, limit: int = 3) -> str:
+    names = sorted(os.listdir(folder))
+    shown = ", ".join(names[:limit])
+    return shown + (f", ... ({len(names)} entries)" if len(names) > limit else "")
+
+
+def bundle_meta(folder: Path) -> dict[str, Any] | None:
+    """``avatar.json`` of the diffhead bundle at ``folder``, or None when it is not one."""
+    try:
+        meta = json.loads((folder / "avatar.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return meta if isinstance(meta, dict) and meta.get("format") == _BUNDLE_FORMAT else None
+
+
+def _identity(meta: dict[str, Any]) -> tuple[str, Any]:
+    return str(meta.get("prompt", "")), (meta.get("config") or {}).get("run", {}).get("seed")
+
+
+def check_bundle_target(out: str | os.PathLike, prompt: str | None = None, seed: int | None = None,
+                        overwrite: bool = False, flag: str = "--out") -> list[str]:
+    """Refuse (:class:`OutputError`) a bundle destination that is not ours to replace; return notes.
+
+    ``prompt`` / ``seed`` None: any bundle may be replaced (the low-level writer's rule).
+    Read-only: it may run without the lock.
+    """
+    out = Path(out)
+    if out.is_symlink():
+        raise OutputError(f"{flag} {out}: is a symbolic link; give the real folder")
+    if not out.exists():
+        return []
+    if not out.is_dir():
+        raise OutputError(f"{flag} {out}: exists and is a file, not a diffhead bundle folder; choose another path "
+                          "(diffhead never replaces it, even with --overwrite)")
+    if not any(out.iterdir()):
+        return []
+    meta = bundle_meta(out)
+    if meta is None:
+        raise OutputError(f"{flag} {out}: exists and is not a diffhead bundle (holds {_listing(out)}); choose another "
+                          "folder (diffhead never deletes it, even with --overwrite)")
+    if prompt is None:
+        return [f"replacing the bundle {out}"]
+    old_prompt, old_seed = _identity(meta)
+    if (old_prompt, old_seed) != (prompt, seed):
+        if not overwrite:
+            raise OutputError(f"{flag} {out}: holds the avatar of {old_prompt!r} (seed {old_seed}), not of {prompt!r} "
+                              f"(seed {seed}); one avatar per folder: choose another folder or pass --overwrite")
+        return [f"--overwrite: replacing the avatar of {old_prompt!r} (seed {old_seed}) in {out}"]
+    return [f"replacing the earlier bundle of {prompt!r} (seed {seed}) in {out}"]
+
+
+def check_file_target(path: str | os.PathLike, ours: bool, overwrite: bool = False, flag: str = "--out") -> None:
+    """A single-file output (a video, a report): refuse a folder or link there, always, and an
+    existing file unless it is ``ours`` (one we wrote, judged by the caller) or ``overwrite``."""
+    path = Path(path)
+    if path.is_symlink() or (path.exists() and not path.is_file()):
+        raise OutputError(f"{flag} {path}: exists and is not a file; choose another path")
+    if path.exists() and not ours and not overwrite:
+        raise OutputError(f"{flag} {path}: exists and was not written by diffhead; choose another path or "
+                          "pass --overwrite")
+
+
+def _siblings(out: Path, suffix: str) -> list[Path]:
+    parent = out.parent if out.parent != Path("") else Path(".")
+    if not parent.is_dir():
+        return []
+    prefix = f".{out.name}."
+    return sorted((p for p in parent.iterdir() if p.name.startswith(prefix) and p.name.endswith(suffix)),
+                  key=lambda p: p.stat().st_mtime if p.exists() else 0)
+
+
+def remove_marked(folder: Path) -> None:
+    """Delete a folder that holds :data:`MARKER`, the marker last: a deletion cut short still
+    leaves it marked (and so cleaned next time), never an unmarked remainder."""
+    for entry in folder.iterdir():
+        if entry.name == MARKER:
+            continue
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
+    (folder / MARKER).unlink(missing_ok=True)
+    folder.rmdir()
+
+
+def recover_leftovers(out: str | os.PathLike) -> list[str]:
+    """Clean up after an interrupted bundle write to ``out``; return what was done, as notes.
+
+    A set-aside ``.NAME.*.old`` bundle is put back when ``out`` is missing (a write killed
+    between its two renames); other marked ``.tmp`` / ``.old`` folders are removed. Unmarked
+    look-alikes (an earlier version's, or the user's) are left alone and named. Call it under
+    the output's lock (it renames and deletes).
+    """
+    out = Path(out)
+    notes = []
+    olds = [p for p in _siblings(out, ".old") if p.is_dir() and (p / MARKER).is_file()]
+    if not out.exists() and not out.is_symlink():
+        restorable = [p for p in olds if bundle_meta(p) is not None]
+        if restorable:
+            keep = restorable[-1]  # the newest
+            os.replace(keep, out)
+            (out / MARKER).unlink(missing_ok=True)
+            olds.remove(keep)
+            notes.append(f"restored the bundle {out} from {keep.name}, set aside by an interrupted write")
+    elif out.is_dir():
+        (out / MARKER).unlink(missing_ok=True)  # a write cut short right after its last rename
+    for p in olds + [p for p in _siblings(out, ".tmp") if p.is_dir() and (p / MARKER).is_file()]:
+        remove_marked(p)
+        notes.append(f"removed {p.name}, left by an interrupted write")
+    unmarked = [p.name for p in _siblings(out, ".old") + _siblings(out, ".tmp") if not (p / MARKER).is_file()]
+    if unmarked:
+        notes.append(f"left alone beside {out.name} (not marked as diffhead's): {', '.join(unmarked)}")
+    return notes
+
+
+# -- the run folder --------------------------------------------------------------------------------
+
+def run_dir_of(out: str | os.PathLike) -> Path:
+    out = Path(out)
+    return out.with_name(out.name + ".run")
+
+
+def check_run_dir(run_dir: Path) -> None:
+    """``OUT.run`` must be absent, ours (marked, or holding only what a run writes) or empty."""
+    if run_dir.is_symlink() or (run_dir.exists() and not run_dir.is_dir()):
+        raise OutputError(f"{run_dir}: exists and is not diffhead's run folder; move it away (diffhead keeps its "
+                          "checkpoint there)")
+    if run_dir.is_dir() and not (run_dir / RUN_MARKER).is_file() and not set(os.listdir(run_dir)) <= RUN_FILES:
+        raise OutputError(f"{run_dir}: exists and is not diffhead's run folder (holds {_listing(run_dir)}); move it "
+                          "away (diffhead keeps its checkpoint there)")
+
+
+def make_run_dir(run_dir: Path) -> bool:
+    """Create (or adopt) ``OUT.run`` with its marker; True when this call created the folder."""
+    check_run_dir(run_dir)
+    created = not run_dir.exists()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / RUN_MARKER).touch()
+    return created
+
+
+def clean_run_dir(run_dir: Path) -> list[str]:
+    """Remove what a run wrote into ``OUT.run`` and then the folder, if nothing else is in it."""
+    if not run_dir.is_dir():
+        return []
+    for name in sorted(RUN_FILES - {RUN_MARKER, "lock"}):
+        entry = run_dir / name
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        elif entry.exists() or entry.is_symlink():
+            entry.unlink()
+    for name in ("lock", RUN_MARKER):  # the lock file goes while still held (its fd keeps it)
+        (run_dir / name).unlink(missing_ok=True)
+    rest = os.listdir(run_dir)
+    if rest:
+        return [f"left {run_dir} in place: it also holds {', '.join(sorted(rest)[:3])}, which diffhead did not write"]
+    run_dir.rmdir()
+    return []
+
+
+class OutputLock:
+    """An exclusive lock on one output, held in ``OUT.run/lock``.
+
+    ``acquire`` refuses (:class:`OutputError`, naming the holder's pid and host) while another
+    process holds it. Without ``fcntl`` (Windows) the pid file alone excludes: a lock whose pid
+    is not alive on this host is stale and taken over, with a note.
+    """
+
+    def __init__(self, run_dir: Path) -> None:
+        self.path = Path(run_dir) / "lock"
+        self._fd: int | None = None
+        self.notes: list[str] = []
+
+    @staticmethod
+    def _holder(path: Path) -> dict[str, Any]:
+        try:
+            return json.loads(path.read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def _refuse(self, holder: dict[str, Any]) -> None:
+        since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(holder["start"])) if "start" in holder else "?"
+        raise OutputError(f"{self.path}: another diffhead run (pid {holder.get('pid', '?')} on "
+                          f"{holder.get('host', '?')}, since {since}) is writing this output; wait for it or "
+                          "choose another --out")
+
+    def acquire(self) -> "OutputLock":
+        info = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "start": time.time()})
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - Windows
+            fcntl = None
+        for _ in range(10):  # the holder may remove the file between our open and our lock
+            if fcntl is None:  # pragma: no cover
+                try:
+                    fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_RDWR, 0o644)
+                except FileExistsError:
+                    holder = self._holder(self.path)
+                    if holder.get("host") == socket.gethostname() and not _alive(holder.get("pid")):
+                        self.notes.append(f"took over the stale lock {self.path} of pid {holder.get('pid')}")
+                        self.path.unlink(missing_ok=True)
+                        continue
+                    self._refuse(holder)
+            else:
+                fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except OSError:
+                    os.close(fd)
+                    self._refuse(self._holder(self.path))
+                try:
+                    same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+                except FileNotFoundError:
+                    same = False
+                if not same:  # we locked a file its holder had just removed: try again
+                    os.close(fd)
+                    continue
+                stale = self._holder(self.path)
+                if stale.get("pid") is not None:  # its holder died without removing it (the flock died with it)
+                    self.notes.append(f"took over the lock {self.path} left by pid {stale.get('pid')} "
+                                      f"on {stale.get('host', '?')}, which no longer holds it")
+            os.ftruncate(fd, 0)
+            os.write(fd, info.encode())
+            self._fd = fd
+            return self
+        raise OutputError(f"{self.path}: could not take the lock (it kept changing); try again")
+
+    def release(self) -> None:
+        if self._fd is not None:
+            with contextlib.suppress(OSError):
+                if os.stat(self.path).st_ino == os.fstat(self._fd).st_ino:
+                    self.path.unlink()  # still ours: removed while held (a waiting run retries on a new file)
+            with contextlib.suppress(OSError):
+                os.close(self._fd)  # closing drops the flock
+            self._fd = None
+
+    def __enter__(self) -> "OutputLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def _alive(pid: Any) -> bool:
+    if not isinstance(pid, int):
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
