@@ -272,6 +272,26 @@ class OutputLock:
             return self
         raise OutputError(f"{self.path}: could not take the lock (it kept changing); try again")
 
+    def check_free(self) -> None:
+        """Refuse now if another process holds the lock (read-only: the CLI's early check)."""
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - Windows: the pid file is the lock
+            holder = self._holder(self.path)
+            if holder and _alive(holder.get("pid")):
+                self._refuse(holder)
+            return
+        try:
+            fd = os.open(self.path, os.O_RDONLY)
+        except OSError:
+            return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except OSError:
+            self._refuse(self._holder(self.path))
+        finally:
+            os.close(fd)
+
     def release(self) -> None:
         if self._fd is not None:
             with contextlib.suppress(OSError):

@@ -573,7 +573,7 @@ class Trainer:
         try:
             self._lock.acquire()
             notes = self._lock.notes + recover_leftovers(self.out)
-            notes += check_outputs(self.out, self.config, resume, self.overwrite)
+            notes += check_outputs(self.out, self.config, resume, self.overwrite, locked=True)
         except BaseException:
             self._lock.release()
             if created:
@@ -712,17 +712,20 @@ class Trainer:
 
 
 def check_outputs(out: str | Path, config: TrainConfig, resume: bool | None = False,
-                  overwrite: bool = False) -> list[str]:
+                  overwrite: bool = False, locked: bool = False) -> list[str]:
     """The output policy for a run into ``out`` (docs/bundle.md, "Output policy"); read-only, so
     the CLI calls it before anything loads. Raises :class:`~optimizer.outputs.OutputError`
     (exit 2) naming what was found; returns notes.
 
-    ``resume`` None: not known yet (the pending-checkpoint rule is left to the later check).
+    ``resume`` None: not known yet (the pending-checkpoint rule is left to the later check);
+    ``locked``: the caller holds the output's lock (else a run holding it is refused here).
     """
     out = Path(out)
     notes = check_bundle_target(out, config.prompt, config.run.seed, overwrite)
     run_dir = run_dir_of(out)
     check_run_dir(run_dir)
+    if not locked:  # the caller is not the lock's holder: is anybody?
+        OutputLock(run_dir).check_free()
     pending = run_dir / "checkpoint.pt"
     if resume is False and pending.is_file():
         where = _describe_checkpoint(pending)
