@@ -228,8 +228,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from .bundle.sequence import load_sequence
     from .bundle.views import BundleViews, sequence_views, turntable_views
     from .train.loop import resolve_device
-    from .video import VideoConfig, render_frames, write_video
+    from .video import VideoConfig, check_video_targets, render_frames, write_video
 
+    check_video_targets(args.out, args.png_dir, args.overwrite)  # before anything loads
     config = VideoConfig(size=args.size, fps=args.fps or 25.0, texture=args.texture, geometry=args.geometry,
                          background=args.background)
     bundle = read_bundle(args.bundle)
@@ -244,15 +245,16 @@ def _cmd_render(args: argparse.Namespace) -> int:
         views = views[: args.frames] if args.frames else views
     decode = _decoder(args.model, bundle, device) if args.texture == "decoded" else None
     frames = render_frames(BundleViews(bundle, config.size, device), views, config, decode)
-    out = write_video(frames, args.out, config.fps, len(views), args.png_dir)
+    out = write_video(frames, args.out, config.fps, len(views), args.png_dir, overwrite=args.overwrite)
     print(f"wrote {out} ({len(views)} frames at {config.fps:g} fps" + (f"; PNG frames in {args.png_dir}" if args.png_dir else "") + ")")
     return 0
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from .evaluate.run import EvaluateConfig, evaluate, write_report
+    from .evaluate.run import EvaluateConfig, check_report_targets, evaluate, write_report
     from .train.loop import resolve_device
 
+    check_report_targets(args.json, args.markdown, args.overwrite)  # before anything loads
     config = EvaluateConfig(clip_models=args.clip, renders=args.renders, size=args.size, seed=args.seed,
                             texture=args.texture, sequence=args.sequence, extra_prompts=args.prompts)
     device = resolve_device(args.device)
@@ -262,7 +264,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
         decoders = {b: _decoder(args.model, read_bundle(b), device) for b in args.bundles}
     report = evaluate(args.bundles, config, device=device, decoders=decoders)
-    print(write_report(report, args.json, args.markdown))
+    print(write_report(report, args.json, args.markdown, overwrite=args.overwrite))
     return 0
 
 
@@ -350,6 +352,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="Stable Diffusion hub id or folder for --texture decoded (default: the bundle's)")
     p.add_argument("--geometry", action="store_true", help="add the textureless render side by side")
     p.add_argument("--png-dir", help="also write every frame as PNG into this folder")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing file at --out that diffhead did not write (never a folder)")
     p.add_argument("--azimuth", type=float, default=0.0, help="sequence: camera azimuth in degrees")
     p.add_argument("--sway", type=float, default=0.0, help="sequence: camera swing amplitude in degrees")
     p.add_argument("--elevation", type=float, default=0.0)
@@ -375,6 +379,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the full report as JSON here")
     p.add_argument("--markdown", help="write the table as Markdown here")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace existing --json / --markdown files that diffhead did not write (never a folder)")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.set_defaults(func=_cmd_evaluate)
 

@@ -7,13 +7,19 @@ H.264 (yuv420p, plays everywhere) through ``imageio-ffmpeg``, whose wheel carrie
 The file is written under a temporary name and renamed when complete (PNG frames into a
 temporary sibling folder, moved in at the end), so an interrupted render never leaves a
 truncated video or a partial set of frames under the requested names.
+
+Output policy (``docs/bundle.md``): an existing video is replaced only when diffhead wrote it
+(its MP4 ``comment`` tag is :data:`VIDEO_TAG`) or with ``--overwrite``; a folder or link at
+``--out``, and a ``--png-dir`` holding anything but ``frame_NNNN.png`` files, are refused.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import shutil
+import tempfile
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
@@ -23,7 +29,11 @@ from torch import Tensor
 
 from .bundle.views import BundleViews, View
 
-__all__ = ["VideoConfig", "render_frames", "write_video"]
+__all__ = ["VideoConfig", "render_frames", "write_video", "check_video_targets", "VIDEO_TAG"]
+
+#: the MP4 comment tag of diffhead's videos: a file carrying it may be replaced
+VIDEO_TAG = b"written by diffhead"
+_FRAME = re.compile(r"frame_\d{4,}\.png")
 
 
 @dataclasses.dataclass
@@ -62,24 +72,56 @@ def render_frames(views_of: BundleViews, views: list[View], config: VideoConfig,
             yield (image.permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)
 
 
+def _is_our_video(path: Path) -> bool:
+    """True when ``path`` carries :data:`VIDEO_TAG` (the moov atom, with the tag, is at either end)."""
+    chunk = 1 << 22
+    with open(path, "rb") as fh:
+        head = fh.read(chunk)
+        fh.seek(max(0, path.stat().st_size - chunk))
+        return VIDEO_TAG in head or VIDEO_TAG in fh.read(chunk)
+
+
+def check_video_targets(out: str | os.PathLike, png_dir: str | os.PathLike | None = None,
+                        overwrite: bool = False) -> None:
+    """Refuse (:class:`~optimizer.outputs.OutputError`, exit 2) outputs a render must not replace;
+    read-only, so the CLI calls it before anything loads."""
+    from .outputs import OutputError, check_file_target
+
+    out = Path(out)
+    if out.suffix.lower() != ".mp4":
+        raise ValueError(f"{out}: the video is written as MP4; name the file .mp4")
+    check_file_target(out, out.is_file() and _is_our_video(out), overwrite)
+    if png_dir is not None:
+        png_dir = Path(png_dir)
+        if png_dir.is_symlink() or (png_dir.exists() and not png_dir.is_dir()):
+            raise OutputError(f"--png-dir {png_dir}: exists and is not a folder; choose another path")
+        other = sorted(p.name for p in png_dir.iterdir() if not _FRAME.fullmatch(p.name)) if png_dir.is_dir() else []
+        if other:
+            raise OutputError(f"--png-dir {png_dir}: holds {', '.join(other[:3])}, not only frame_NNNN.png files; "
+                              "choose another folder (diffhead replaces only its own frames)")
+
+
 def write_video(frames: Iterable[np.ndarray], out: str | os.PathLike, fps: float, total: int,
-                png_dir: str | os.PathLike | None = None, progress: bool = True) -> Path:
-    """Encode ``frames`` to ``out`` (.mp4), optionally also writing ``png_dir/frame_0000.png``..."""
+                png_dir: str | os.PathLike | None = None, progress: bool = True, overwrite: bool = False) -> Path:
+    """Encode ``frames`` to ``out`` (.mp4), optionally also writing ``png_dir/frame_0000.png``...
+
+    Refuses what :func:`check_video_targets` refuses (``overwrite``: any existing file at ``out``).
+    """
     import imageio_ffmpeg
     from PIL import Image
     from tqdm import tqdm
 
     out = Path(out)
-    if out.suffix.lower() != ".mp4":
-        raise ValueError(f"{out}: the video is written as MP4; name the file .mp4")
+    check_video_targets(out, png_dir, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.partial.mp4")
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.stem}.", suffix=".partial.mp4")
+    os.close(fd)
+    tmp = Path(tmp)
     png_tmp = None
-    if png_dir is not None:  # frames go to a sibling folder, moved in once the video is complete
+    if png_dir is not None:  # frames go to a fresh sibling folder, moved in once the video is complete
         png_dir = Path(png_dir)
-        png_tmp = png_dir.with_name(f".{png_dir.name}.partial")
-        shutil.rmtree(png_tmp, ignore_errors=True)
-        png_tmp.mkdir(parents=True)
+        png_dir.parent.mkdir(parents=True, exist_ok=True)
+        png_tmp = Path(tempfile.mkdtemp(dir=png_dir.parent, prefix=f".{png_dir.name}.", suffix=".partial"))
     writer = None
     try:
         for i, frame in enumerate(tqdm(frames, total=total, desc="render", unit="frame", disable=not progress)):
@@ -87,7 +129,8 @@ def write_video(frames: Iterable[np.ndarray], out: str | os.PathLike, fps: float
                 h, w = frame.shape[:2]
                 writer = imageio_ffmpeg.write_frames(str(tmp), (w, h), fps=fps, codec="libx264",
                                                      pix_fmt_out="yuv420p", quality=8, macro_block_size=16,
-                                                     ffmpeg_log_level="error")
+                                                     ffmpeg_log_level="error",
+                                                     output_params=["-metadata", f"comment={VIDEO_TAG.decode()}"])
                 writer.send(None)  # start the encoder
             writer.send(np.ascontiguousarray(frame))
             if png_tmp is not None:

@@ -1,3 +1,5 @@
+import os
+
 import numpy as np
 import pytest
 from PIL import Image
@@ -81,3 +83,49 @@ def test_an_interrupted_render_leaves_neither_video_nor_frames(smoke_bundle, tmp
     with pytest.raises(KeyboardInterrupt):
         write_video(frames(), tmp_path / "cut.mp4", 25, 3, png_dir=tmp_path / "png", progress=False)
     assert list(tmp_path.iterdir()) == []
+
+
+def _two_frames():
+    yield np.zeros((64, 64, 3), np.uint8)
+    yield np.full((64, 64, 3), 255, np.uint8)
+
+
+def _user_folder(tmp):
+    (tmp / "x.mp4").mkdir()
+    (tmp / "x.mp4" / "clip.mov").write_bytes(b"mine")
+
+
+RENDER_TARGETS = [  # setup, extra arguments, message; the user's bytes must stay as they were
+    (lambda tmp: (tmp / "x.mp4").write_bytes(b"my holiday video"), [], "--out x.mp4: exists and was not written by diffhead"),
+    (_user_folder, ["--overwrite"], "--out x.mp4: exists and is not a file"),
+    (lambda tmp: ((tmp / "png").mkdir(), (tmp / "png" / "notes.txt").write_text("mine")), ["--png-dir", "png"],
+     "--png-dir png: holds notes.txt, not only frame_NNNN.png files"),
+]
+
+
+@pytest.mark.parametrize("setup, extra, message", RENDER_TARGETS, ids=["foreign-file", "folder", "png-dir"])
+def test_render_refuses_to_replace_what_it_did_not_write(tmp_path, monkeypatch, capsys, setup, extra, message):
+    monkeypatch.chdir(tmp_path)
+    setup(tmp_path)
+    before = {str(p): p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    # refused before the bundle is even read: the bundle named here does not exist
+    assert main(["render", "no-such-bundle", "--turntable", "--out", "x.mp4", "--device", "cpu", *extra]) == 2
+    assert message in capsys.readouterr().err
+    assert {str(p): p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+
+
+def test_a_video_of_ours_is_replaced_a_foreign_one_only_with_overwrite(tmp_path):
+    from optimizer.outputs import OutputError
+    from optimizer.video import VIDEO_TAG, write_video
+
+    out = tmp_path / "v.mp4"
+    write_video(_two_frames(), out, 25, 2, png_dir=tmp_path / "png", progress=False)
+    assert VIDEO_TAG in out.read_bytes()
+    write_video(_two_frames(), out, 25, 2, png_dir=tmp_path / "png", progress=False)  # ours: replaced
+    assert len(_read_mp4(out)[1]) == 2 and sorted(os.listdir(tmp_path)) == ["png", "v.mp4"]
+    out.write_bytes(b"somebody's video")
+    with pytest.raises(OutputError, match="not written by diffhead"):
+        write_video(_two_frames(), out, 25, 2, progress=False)
+    assert out.read_bytes() == b"somebody's video"
+    write_video(_two_frames(), out, 25, 2, progress=False, overwrite=True)
+    assert len(_read_mp4(out)[1]) == 2

@@ -180,8 +180,36 @@ def markdown_table(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_report(report: dict, json_path: str | None = None, markdown_path: str | None = None) -> str:
+def _is_our_report(path: Path) -> bool:
+    """A report this module wrote: JSON with our ``metric``, or Markdown ending in our caption."""
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError):
+        return False
+    if path.suffix.lower() == ".json":
+        try:
+            data = json.loads(text)
+        except ValueError:
+            return False
+        return isinstance(data, dict) and str(data.get("metric", "")).startswith("CLIP R-Precision")
+    return text.startswith("| Avatar |") and "CLIP R-Precision (%)" in text
+
+
+def check_report_targets(json_path: str | None = None, markdown_path: str | None = None,
+                         overwrite: bool = False) -> None:
+    """Refuse (exit 2) a report path that holds a folder, or a file diffhead did not write
+    (unless ``overwrite``); read-only, so the CLI calls it before anything loads."""
+    from ..outputs import check_file_target
+
+    for flag, path in (("--json", json_path), ("--markdown", markdown_path)):
+        if path:
+            check_file_target(path, Path(path).is_file() and _is_our_report(Path(path)), overwrite, flag)
+
+
+def write_report(report: dict, json_path: str | None = None, markdown_path: str | None = None,
+                 overwrite: bool = False) -> str:
     """Write the JSON / Markdown files asked for (atomically); return the Markdown table."""
+    check_report_targets(json_path, markdown_path, overwrite)
     table = markdown_table(report)
     for path, text in ((json_path, json.dumps(report, indent=2)), (markdown_path, table)):
         if path:

@@ -1,6 +1,7 @@
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from optimizer.bundle import read_bundle
@@ -116,3 +117,32 @@ def test_evaluate_baked_color_needs_no_model(smoke_bundle, offline_models, tmp_p
                  "--device", "cpu"])
     assert code == 0
     assert "Color: the baked RGB texture" in (tmp_path / "t.md").read_text()
+
+
+@pytest.mark.parametrize("flag, name", [("--json", "notes.json"), ("--markdown", "README.md")])
+def test_evaluate_refuses_to_replace_a_report_it_did_not_write(tmp_path, capsys, flag, name):
+    (tmp_path / name).write_text("the user's own text")
+    # refused before anything loads: neither the bundle nor the CLIP model exists
+    assert main(["evaluate", str(tmp_path / "no-bundle"), "--clip", "x/y", flag, str(tmp_path / name)]) == 2
+    assert f"{flag} {tmp_path / name}: exists and was not written by diffhead" in capsys.readouterr().err
+    assert (tmp_path / name).read_text() == "the user's own text"
+
+
+def test_write_report_replaces_its_own_reports_and_others_only_with_overwrite(tmp_path):
+    from optimizer.evaluate.run import write_report
+    from optimizer.outputs import OutputError
+
+    report = {"metric": "CLIP R-Precision (R=1), test", "prefix": "a photo of ", "num_candidates": 2,
+              "renders_per_bundle": 1, "config": {"texture": "baked"},
+              "rows": [{"prompt": "a", "scores": {"m": {"color": 1.0, "geo": 0.0}},
+                        "average": {"color": 1.0, "geo": 0.0}}],
+              "mean": {"scores": {"m": {"color": 1.0, "geo": 0.0}}, "average": {"color": 1.0, "geo": 0.0}}}
+    j, md = tmp_path / "r.json", tmp_path / "r.md"
+    write_report(report, str(j), str(md))
+    write_report(report, str(j), str(md))  # its own: replaced
+    md.write_text("# my notes\n")
+    with pytest.raises(OutputError, match="not written by diffhead"):
+        write_report(report, str(j), str(md))
+    assert md.read_text() == "# my notes\n"
+    write_report(report, str(j), str(md), overwrite=True)
+    assert md.read_text().startswith("| Avatar |")
