@@ -1,3 +1,4 @@
+import os
 import subprocess
 import sys
 
@@ -36,3 +37,12 @@ def test_python_dash_m_and_demo(tmp_path):
 
     bundle = read_bundle(tmp_path / "demo" / "zombie")
     assert bundle.meta["config"]["preset"] == "smoke" and (tmp_path / "demo" / "zombie" / "texture.png").is_file()
+
+
+def test_generate_refuses_a_foreign_out_before_loading_anything(tmp_path, capsys):
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d" / "thesis.txt").write_text("thesis")
+    # no model is given: the refusal comes first
+    assert main(["generate", "x", "--out", str(tmp_path / "d"), "--preset", "smoke", "--model", "no/such-model"]) == 2
+    assert "--out" in capsys.readouterr().err and (tmp_path / "d" / "thesis.txt").read_text() == "thesis"
+    assert sorted(os.listdir(tmp_path)) == ["d"]

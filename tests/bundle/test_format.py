@@ -80,3 +80,15 @@ def test_latent_to_rgb_matches_the_torch_map():
     ours = latent_to_rgb(latent)
     ref = (latents_to_rgb_linear(torch.as_tensor(latent)[None])[0].permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
     assert np.abs(ours.astype(int) - ref.astype(int)).max() <= 1
+
+
+def test_an_empty_folder_is_used_and_a_foreign_one_refused(tmp_path):
+    from optimizer.outputs import OutputError
+
+    (tmp_path / "empty").mkdir()
+    assert read_bundle(_write(tmp_path / "empty")).prompt == "a zombie"
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "thesis.txt").write_text("thesis")
+    with pytest.raises(OutputError, match=r"not a diffhead bundle \(holds thesis.txt\)"):
+        _write(tmp_path / "mine")
+    assert os.listdir(tmp_path / "mine") == ["thesis.txt"] and sorted(os.listdir(tmp_path)) == ["empty", "mine"]
