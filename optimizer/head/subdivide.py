@@ -95,10 +95,18 @@ def refit_joint_regressor(
         centre = (np.abs(J_regressor[j, lost]) @ v_template[lost]) / np.abs(J_regressor[j, lost]).sum()
         candidates = np.flatnonzero(keep)
         order = np.argsort(np.linalg.norm(v_template[candidates] - centre, axis=1))
-        support = candidates[order[: min(len(candidates), 2 * features.shape[1] + 64)]]
-        # weights already on kept vertices stay; solve for the remainder on the support
+        support = candidates[order[: min(len(candidates), 4 * features.shape[1] + 64)]]
+        # weights already on kept vertices stay; solve for the remainder on the support. The
+        # exact minimum-norm solution has huge cancelling weights (on the stand-in head with
+        # FLAME's 4-ring lower neck: sum |w| = 110,622 for a joint whose weights summed to 1),
+        # which turn float32 rounding and any rest offset near the neck into joint motion; a
+        # tiny ridge term (1e-10 of the mean eigenvalue) keeps them small (sum |w| 176) for
+        # a joint error of micrometres (returned, and reported by the template)
         residual_target = target - J_new[j] @ features
-        delta, *_ = np.linalg.lstsq(features[support].T, residual_target, rcond=None)
+        A = features[support].T  # (d, n)
+        gram = A @ A.T
+        ridge = 1e-10 * np.trace(gram) / len(gram)
+        delta = A.T @ np.linalg.solve(gram + ridge * np.eye(len(gram)), residual_target)
         J_new[j, support] += delta
         error = J_new[j] @ features - target
         worst = max(worst, float(np.abs(error[:3]).max()), float(np.abs(error[3:3 + 3 * K]).max(initial=0.0)))

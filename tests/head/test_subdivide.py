@@ -64,7 +64,11 @@ def test_lower_neck_removal_refits_the_root_joint(flame_partial_arrays):
     a = flame_partial_arrays
     assert (a.J_regressor[0][a.regions["lower_neck"]] > 0).any()  # the fixture's root uses the cut
     template = prepare_template(a)
-    assert template.joint_refit_error < 1e-9
+    # the ridge-regularised refit: micrometres of joint error for weights that stay small (the
+    # exact minimum-norm fit cancels weights of hundreds to 1e5, which turn float32 rounding
+    # and neck offsets into joint motion); measured 0.25 um, sum |w| = 11.3
+    assert template.joint_refit_error < 1e-6
+    assert np.abs(template.head.J_regressor[0]).sum() < 20
     coarse, fine = HeadModel(a, torch.float64), HeadModel(template.head, torch.float64)
     rng = np.random.default_rng(1)
     shape = torch.as_tensor(rng.normal(size=(4, coarse.num_shape)) * 2, dtype=torch.float64)
@@ -72,7 +76,7 @@ def test_lower_neck_removal_refits_the_root_joint(flame_partial_arrays):
     _, jc = coarse.articulate(shape, expr)
     _, jf = fine.articulate(shape, expr)
     print(f"joint change after removing the lower neck: {(jc - jf).abs().max().item():.3g} m")
-    assert (jc - jf).abs().max() < 1e-9
+    assert (jc - jf).abs().max() < 5e-6  # measured 1.4 um for coefficients of std 2
 
 
 def test_counts_on_the_real_flame_topology(flame_partial_arrays):
