@@ -1,14 +1,43 @@
 """The paper's geometry losses as small pure functions (eqs. 6-10 and the supplement).
 
-``L_seg  = mean (S0(a) - Upsample(M(a)))^2``                    (x 1000)
-``L_geom = 0.5 L_off + 5000 L_lap + 5000 L_prior``
-``L_off   = sum |G_theta([T; C])|``  offsets from the un-enlarged base
-``L_lap   = |L V|``                   uniform-weight Laplacian of the avatar mesh
-``L_prior = |w (L V - L T)|``         against the base template's Laplacian, per-vertex weights
+``L_seg  = E_a ||S0(a) - Upsample(M(a))||^2``                     (eq. 6, x 1000)
+``L_geom = 0.5 L_off + 5000 L_lap + 5000 L_prior``                  (eq. 7)
+``L_off   = sum |G_theta([T; C])|``  offsets from the un-enlarged base (eq. 8)
+``L_lap   = |L V|``                   uniform-weight Laplacian of the avatar mesh (eq. 9)
+``L_prior = |L V - L T|``             against the base template's Laplacian, per-region weights (eq. 10)
 
-``|.|`` of a vertex field is read as the mean Euclidean norm per vertex for the Laplacian terms
-(PyTorch3D's ``mesh_laplacian_smoothing`` with uniform weights, which the paper used) and as
-the sum of absolute values for ``L_off`` (eq. 8).
+How each norm is reduced (the paper writes norms, its weights were tuned on its code, which
+used PyTorch3D, whose losses are means):
+
+- ``L_seg``: the squared difference *averaged* over the mask's pixels; ``E_a`` over the
+  reference views is sampled, one view per dual iteration (a mean over views in
+  expectation). 1000 x L_seg is then 1000 x the fraction of wrongly covered pixels.
+- ``L_lap``: PyTorch3D's ``mesh_laplacian_smoothing(method="uniform")`` exactly: its
+  ``L = D^-1 A - I`` (``laplacian_packed``: 1/deg off the diagonal, -1 on it; ours is
+  ``I - D^-1 A``, the same norms), the Euclidean norm of ``(L V)_i`` per vertex, weighted by
+  ``1 / V`` and summed: the *mean* per-vertex norm, in metres.
+- ``L_prior``: "a weighted L2 difference" with the base mesh's Laplacian: the per-vertex
+  Euclidean norm of ``(L V - L T)_i`` times its region weight (1; scalp 0.1; face and
+  forehead 0.5), *averaged* over the vertices like ``L_lap``, so that lambda_2 = lambda_3 =
+  5000 weigh the two on one scale.
+- ``L_off``: ``|G_i|`` is the L1 norm of vertex ``i``'s offset (the sum of its three
+  coordinates' magnitudes) and the sum over vertices is read, as in the two Laplacian
+  terms, as a *mean* over the ``V`` vertices: metres of mean L1 offset. 0.5 x L_off is then
+  0.5 per metre: an offset of 1 cm along one axis at every vertex costs 0.005, against
+  1000 x L_seg = 10 for 1 % of the mask's pixels wrong. The offsets are the avatar's whole
+  displacement from the un-enlarged base (enlargement + ``G_theta``), so at initialisation
+  L_off is the enlargement's mean L1 norm (15.6 mm on the real FLAME template: 0.0078 x
+  0.5).
+
+Why means. Adam normalises each parameter's gradient by its running RMS, so a common scale of
+the total loss changes nothing and only the terms' *ratios* set the direction of the step
+(the learning rate sets its size). A sum over the ~16k vertices multiplies the offset term's
+ratio to the others by V = 16,262 (a sum over coordinates by 3 V): 0.5 x sum |G| weighs like
+8,131 x the mean, and since every offset points outwards from the base it pulls the whole
+shared MLP inwards harder than the silhouette can hold it. Measured on the real topology
+(``tests/train/test_geometry_growth.py``; 6 cm hat, analytic masks, no SDS, the paper's
+weights): with the sum the scalp moves inwards while the silhouette IoU still rises; with
+the mean the scalp grows to the hat (figures in that test and in docs/method.md).
 """
 
 from __future__ import annotations
@@ -53,21 +82,25 @@ def laplacian_matrix(faces: np.ndarray, num_vertices: int, device=None) -> EdgeL
 
 
 def segmentation_loss(reference: Tensor, silhouette: Tensor) -> Tensor:
-    """``mean (S0 - Upsample(M))^2``: ``reference (B, H, W)`` in {0, 1}, ``silhouette (B, 1, h, w)``."""
+    """``mean (S0 - Upsample(M))^2`` over the views and the reference's pixels (eq. 6):
+    ``reference (B, H, W)`` in {0, 1}, ``silhouette (B, 1, h, w)`` bilinearly upsampled to it."""
     up = F.interpolate(silhouette, size=reference.shape[-2:], mode="bilinear", align_corners=False)[:, 0]
     return ((reference.to(up.dtype) - up) ** 2).mean()
 
 
 def offset_loss(offsets: Tensor) -> Tensor:
-    """``sum |G|`` over vertices and coordinates: ``offsets (V, 3)``."""
-    return offsets.abs().sum()
+    """Mean over vertices of each offset's L1 norm, ``(1/V) sum_i sum_c |G_ic|`` (eq. 8 as a
+    mean over vertices, module docstring): ``offsets (V, 3)`` in metres."""
+    return offsets.abs().sum(dim=1).mean()
 
 
 def laplacian_loss(L: EdgeLaplacian, vertices: Tensor) -> Tensor:
-    """Mean per-vertex norm of ``L V``: ``vertices (V, 3)``."""
+    """Mean per-vertex Euclidean norm of ``L V`` (eq. 9; PyTorch3D's uniform
+    ``mesh_laplacian_smoothing``): ``vertices (V, 3)``."""
     return (L @ vertices).norm(dim=1).mean()
 
 
 def prior_loss(L: EdgeLaplacian, vertices: Tensor, base_laplacian: Tensor, weights: Tensor) -> Tensor:
-    """Weighted mean per-vertex norm of ``L V - L T``: ``base_laplacian (V, 3)``, ``weights (V,)``."""
+    """``(1/V) sum_i w_i |(L V - L T)_i|`` (eq. 10): ``base_laplacian (V, 3)`` is ``L T`` of the
+    un-enlarged base, ``weights (V,)`` the region weights."""
     return (weights * ((L @ vertices) - base_laplacian).norm(dim=1)).mean()

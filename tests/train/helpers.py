@@ -73,3 +73,15 @@ class TargetMeshSegmenter:
         frags = tr.renderer.rasterize(self.target[None].expand(len(tr.mask_azimuths), -1, -1), tr.avatar.head.faces,
                                       cam, size=images.shape[-1])
         return frags.mask, torch.ones(len(images), dtype=torch.bool)
+
+
+class NoGuidance:
+    """No SDS: a zero loss (so the texture gets a zero gradient and Adam leaves it exactly
+    where it is), for tests of the geometry step alone. ``decode`` only gives the reference
+    views their size (the analytic segmenters do not look at the pixels)."""
+
+    def loss(self, latents, prompt, progress, generator):
+        return latents.sum() * 0.0, None, torch.zeros(latents.shape[0])
+
+    def decode(self, latents):
+        return torch.nn.functional.interpolate(latents[:, :3], scale_factor=8, mode="nearest")

@@ -3,7 +3,7 @@ import torch
 
 from optimizer.head import prepare_template
 from optimizer.head.mesh import uniform_laplacian
-from optimizer.train.losses import laplacian_loss, laplacian_matrix
+from optimizer.train.losses import laplacian_loss, laplacian_matrix, offset_loss, prior_loss, segmentation_loss
 
 
 def test_the_edge_laplacian_is_the_sparse_matrix_product_both_ways(standin):
@@ -21,3 +21,25 @@ def test_the_edge_laplacian_is_the_sparse_matrix_product_both_ways(standin):
     v = torch.as_tensor(t.enlarged_vertices, dtype=torch.float32)
     assert torch.isclose(laplacian_loss(L, v), torch.as_tensor(np.linalg.norm(reference @ v.numpy(), axis=1).mean(),
                                                                dtype=torch.float32), rtol=1e-5)
+
+
+def test_the_losses_are_means_as_pytorch3d_reduces_them():
+    g = torch.Generator().manual_seed(2)
+    offsets = torch.randn(50, 3, generator=g) * 0.01
+    # eq. 8: the mean over vertices of each offset's L1 norm (metres), not a sum over vertices
+    assert torch.isclose(offset_loss(offsets), torch.as_tensor(np.abs(offsets.numpy()).sum(1).mean()), rtol=1e-6)
+    assert torch.isclose(offset_loss(torch.cat([offsets, offsets])), offset_loss(offsets))  # independent of V
+    # a uniform 1 cm offset along one axis: 0.01 whatever the vertex count
+    assert torch.isclose(offset_loss(torch.tensor([[0.01, 0.0, 0.0]]).expand(1000, 3)), torch.tensor(0.01))
+    # eq. 6: the mean over views and pixels; a fully wrong quarter of the mask is 0.25
+    ref = torch.zeros(2, 8, 8)
+    ref[:, :4, :4] = 1
+    assert torch.isclose(segmentation_loss(ref, torch.zeros(2, 1, 8, 8)), torch.tensor(0.25))
+    # eq. 10: the weighted mean per-vertex Euclidean norm of L V - L T
+    faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1], [1, 3, 2]])
+    L = laplacian_matrix(faces, 4)
+    v, t = torch.randn(4, 3, generator=g), torch.randn(4, 3, generator=g)
+    w = torch.tensor([1.0, 0.1, 0.5, 0.5])
+    dense = torch.eye(4) - (torch.ones(4, 4) - torch.eye(4)) / 3  # the tetrahedron's I - D^-1 A
+    expected = (w * (dense @ v - dense @ t).norm(dim=1)).mean()
+    assert torch.isclose(prior_loss(L, v, L @ t, w), expected, rtol=1e-5)

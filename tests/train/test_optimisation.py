@@ -42,12 +42,13 @@ def test_texture_converges_to_the_target(tmp_path):
 
 
 def test_silhouette_converges_to_a_known_deformed_head(tmp_path, tiny_guidance):
-    # the target is 8 % narrower and taller everywhere, which the L1 offset regulariser resists
-    # at the paper's weight (0.5 x sum |offset|: IoU stalls near 0.94); a tenth of it lets the
-    # segmentation loss show what it does
+    # the target is 8 % narrower and taller everywhere; at the paper's weights (L_off a mean
+    # over vertices: with the old sum over them the offset term held the IoU near 0.94 and the
+    # test needed a tenth of the paper's 0.5)
     config = smoke_config(tmp_path, **{
         "schedule.scheduled": False, "schedule.iterations": 100, "optim.geometry_lr": 2e-3, "run.mask_views": 5,
-        "render.silhouette_size": 64, "loss.offset": 0.05})
+        "render.silhouette_size": 64})
+    assert (config.loss.seg, config.loss.offset, config.loss.laplacian, config.loss.prior) == (1000, 0.5, 5000, 5000)
     trainer = Trainer(config, tmp_path / "geo", guidance=tiny_guidance)
     base = trainer.avatar.head.v_template
     centre = base.mean(0)
