@@ -25,9 +25,9 @@ used PyTorch3D, whose losses are means):
   terms, as a *mean* over the ``V`` vertices: metres of mean L1 offset. 0.5 x L_off is then
   0.5 per metre: an offset of 1 cm along one axis at every vertex costs 0.005, against
   1000 x L_seg = 10 for 1 % of the mask's pixels wrong. The offsets are the avatar's whole
-  displacement from the un-enlarged base (enlargement + ``G_theta``), so at initialisation
-  L_off is the enlargement's mean L1 norm (15.6 mm on the real FLAME template: 0.0078 x
-  0.5).
+  displacement from the un-enlarged base (enlargement + ``G_theta``): at initialisation, on
+  the real FLAME template, 15.6 mm (the enlargement alone 8.8 mm, the default-initialised
+  MLP's output the rest), so 0.5 L_off = 0.0078; as the old sum it was 0.5 x 254 = 127.
 
 Why means. Adam normalises each parameter's gradient by its running RMS, so a common scale of
 the total loss changes nothing and only the terms' *ratios* set the direction of the step

@@ -61,17 +61,28 @@ class TargetTextureGuidance:
 
 
 class TargetMeshSegmenter:
-    """Reference masks = the hard silhouette of a known target mesh (an analytic segmenter)."""
+    """Reference masks = the hard silhouette of a known target mesh (an analytic segmenter);
+    ``as_the_loss_sees_it``: instead, the target's soft silhouette at the loss's size, upsampled
+    as the loss upsamples it, at 0.5 (the soft silhouette of a finely tessellated mesh is
+    fatter than its hard one: 1.5 mm at the outline on the real FLAME template, at 64 and at
+    128 px, since sigma is in NDC units)."""
 
-    def __init__(self, trainer, target_vertices: torch.Tensor) -> None:
+    def __init__(self, trainer, target_vertices: torch.Tensor, as_the_loss_sees_it: bool = False) -> None:
         self.trainer = trainer
         self.target = target_vertices
+        self.soft = as_the_loss_sees_it
 
     def __call__(self, images, centre, boxes, backgrounds=None):
         tr = self.trainer
         cam = tr.renderer.camera(tr.mask_azimuths, 0.0)
-        frags = tr.renderer.rasterize(self.target[None].expand(len(tr.mask_azimuths), -1, -1), tr.avatar.head.faces,
-                                      cam, size=images.shape[-1])
+        target = self.target[None].expand(len(tr.mask_azimuths), -1, -1)
+        size = images.shape[-1]
+        if self.soft:
+            with torch.no_grad():
+                soft = tr.renderer.silhouette(target, tr.avatar.head.faces, cam)
+            up = torch.nn.functional.interpolate(soft, size=(size, size), mode="bilinear", align_corners=False)
+            return up[:, 0] > 0.5, torch.ones(len(images), dtype=torch.bool)
+        frags = tr.renderer.rasterize(target, tr.avatar.head.faces, cam, size=size)
         return frags.mask, torch.ones(len(images), dtype=torch.bool)
 
 

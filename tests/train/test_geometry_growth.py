@@ -7,9 +7,8 @@ SDS (a guidance whose loss is zero: the texture never moves). Loss weights are t
 (1000 / 0.5 / 5000 / 5000); only the geometry learning rate is raised (5e-3 instead of 1e-4)
 so that 100 iterations stand in for the paper's thousands.
 
-- hat: the target is the avatar's initial (enlarged) surface plus a smooth bump on the crown
-  (a Gaussian in space around the top of the head, along the surface-smoothed normals), peak
-  3 cm and 6 cm. Measured: the soft silhouette's IoU with the target, and the outward growth
+- hat: the target is the avatar's initial (enlarged) surface with the top of the head raised
+  smoothly along the surface-smoothed normals (``crown_growth``), peak 3 cm and 6 cm. Measured: the soft silhouette's IoU with the target, and the outward growth
   over the grown vertices (target growth >= half the peak): the mean displacement along the
   target's growth direction as a fraction of the target's mean growth there.
 - null: masks = the initial mesh's own; the mesh should stay where it is.
@@ -24,6 +23,7 @@ import pytest
 import torch
 
 from optimizer.head.mesh import uniform_laplacian, vertex_normals
+from optimizer.head.regions import eye_frame
 from optimizer.train.config import build_config
 from optimizer.train.loop import Trainer
 from tests.train.helpers import NoGuidance, TargetMeshSegmenter
@@ -56,24 +56,33 @@ def geometry_trainer(tmp_path, flame_file) -> Trainer:
     return Trainer(config, tmp_path / "hat", guidance=NoGuidance())
 
 
-def crown_growth(trainer: Trainer, peak: float, radius: float = 0.04):
-    """``(V,)`` growth heights (metres) and ``(V, 3)`` unit directions of a smooth bump on the
-    crown: ``peak exp(-|v - top|^2 / (2 radius^2))`` around the highest head vertex, along
-    the initial mesh's vertex normals smoothed over the surface (so the grown surface does
-    not fold), zero on the eyeballs."""
+def crown_growth(trainer: Trainer, peak: float, smoothing: int = 30):
+    """``(V,)`` growth heights (metres) and ``(V, 3)`` unit directions of a hat: the top of the
+    head raised along the initial mesh's vertex normals smoothed over the surface (so the
+    grown surface does not fold). Height ``peak w s``: ``w`` the scalp region diffused over
+    the surface (``smoothing`` steps of uniform Laplacian smoothing, then a smoothstep: a
+    smooth falloff to the face and neck), ``s`` a smoothstep of the height from the top of
+    the face (0.45 eye distances above the eyes, where the derived scalp begins) to the top
+    of the head."""
     head = trainer.template.head
     with torch.no_grad():
         v = trainer.avatar.vertices()[0].double().numpy()
     eyes = head.regions["eyeballs"]
     faces = head.faces[~eyes[head.faces].any(1)]
     L = uniform_laplacian(faces, len(v))
-    normals = vertex_normals(v, faces)
-    for _ in range(30):
-        normals = normals - 0.5 * (L @ normals)
+    w, normals = head.regions["scalp"].astype(float), vertex_normals(v, faces)
+    for _ in range(smoothing):
+        w, normals = w - 0.5 * (L @ w), normals - 0.5 * (L @ normals)
     normals /= np.linalg.norm(normals, axis=1, keepdims=True).clip(1e-12)
-    top = v[np.flatnonzero(~eyes)[np.argmax(v[~eyes, 1])]]
-    h = peak * np.exp(-0.5 * (np.linalg.norm(v - top, axis=1) / radius) ** 2) * ~eyes
+    origin, unit = eye_frame(head.v_template, head.faces)
+    low, top = origin[1] + 0.45 * unit, v[~eyes, 1].max()
+    h = peak * _smoothstep(w) * _smoothstep((v[:, 1] - low) / (top - low)) * ~eyes
     return torch.as_tensor(h, dtype=torch.float32), torch.as_tensor(normals, dtype=torch.float32)
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
 
 
 def silhouette_iou(trainer: Trainer, target: torch.Tensor) -> float:
@@ -87,8 +96,8 @@ def silhouette_iou(trainer: Trainer, target: torch.Tensor) -> float:
     return float((ours & ref).sum() / (ours | ref).sum())
 
 
-def optimise(trainer: Trainer, target: torch.Tensor) -> tuple[float, float, float]:
-    trainer._segmenter = TargetMeshSegmenter(trainer, target)
+def optimise(trainer: Trainer, target: torch.Tensor, **segmenter) -> tuple[float, float, float]:
+    trainer._segmenter = TargetMeshSegmenter(trainer, target, **segmenter)
     texture = trainer.avatar.texture.detach().clone()
     before = silhouette_iou(trainer, target)
     start = time.perf_counter()
@@ -97,6 +106,17 @@ def optimise(trainer: Trainer, target: torch.Tensor) -> tuple[float, float, floa
     seconds = time.perf_counter() - start
     assert torch.equal(texture, trainer.avatar.texture)  # no SDS: only the geometry moved
     return before, silhouette_iou(trainer, target), seconds
+
+
+def seen_by_the_views(normals: torch.Tensor, azimuths: list[float], tolerance: float = 0.1) -> torch.Tensor:
+    """``(V,)`` bool: vertices whose normal grazes some reference view (``|n . d| <= tolerance``
+    for a view direction ``d`` at elevation 0): the points that can lie on a silhouette's
+    outline, the only ones whose position the masks fix. From elevation 0 and azimuths in
+    [-30, 30] these are the sides and a band over the top of the head; the front and back of
+    the crown never are."""
+    a = torch.deg2rad(torch.as_tensor(azimuths, dtype=normals.dtype))
+    directions = torch.stack([torch.sin(a), torch.zeros_like(a), torch.cos(a)], dim=1)  # (K, 3)
+    return ((normals @ directions.T).abs() <= tolerance).any(dim=1)
 
 
 @pytest.mark.parametrize("peak", [0.03, 0.06])
@@ -110,20 +130,25 @@ def test_the_scalp_grows_into_a_hat_at_the_papers_weights(tmp_path, real_flame_f
     with torch.no_grad():
         moved = trainer.avatar.vertices()[0] - start
     grown = h >= 0.5 * peak
+    normals = torch.as_tensor(vertex_normals(target.double().numpy(), trainer.template.head.faces), dtype=torch.float32)
+    seen = grown & seen_by_the_views(normals, trainer.mask_azimuths)
     outward = (moved * directions).sum(1)
-    fraction = float(outward[grown].mean() / h[grown].mean())
-    print(f"{100 * peak:.0f} cm hat ({int(grown.sum())} grown vertices, target growth {100 * h[grown].mean():.2f} cm): "
-          f"IoU {before:.3f} -> {after:.3f}, outward growth {100 * outward[grown].mean():.2f} cm = {fraction:.0%} "
-          f"of the target's; {ITERATIONS} iterations at lr {GEOMETRY_LR:g} in {seconds:.0f} s")
+    fraction = {name: float(outward[m].mean() / h[m].mean()) for name, m in (("grown", grown), ("seen", seen))}
+    print(f"{100 * peak:.0f} cm hat: IoU {before:.3f} -> {after:.3f}; outward growth over the {int(seen.sum())} grown "
+          f"vertices the views see {100 * outward[seen].mean():.2f} of {100 * h[seen].mean():.2f} cm = "
+          f"{fraction['seen']:.0%}, over all {int(grown.sum())} grown vertices {100 * outward[grown].mean():.2f} of "
+          f"{100 * h[grown].mean():.2f} cm = {fraction['grown']:.0%}; {ITERATIONS} iterations at lr {GEOMETRY_LR:g} "
+          f"in {seconds:.0f} s")
     assert after >= 0.97 and after > before
-    assert fraction >= 0.70
+    assert fraction["seen"] >= 0.70
+    assert fraction["grown"] > 0.3  # outwards, not inwards as with L_off summed over the vertices
 
 
 def test_masks_of_the_initial_mesh_keep_it_in_place(tmp_path, real_flame_file):
     trainer = geometry_trainer(tmp_path, real_flame_file)
     with torch.no_grad():
         start = trainer.avatar.vertices()[0].clone()
-    before, after, seconds = optimise(trainer, start)
+    before, after, seconds = optimise(trainer, start, as_the_loss_sees_it=True)
     with torch.no_grad():
         moved = (trainer.avatar.vertices()[0] - start).norm(dim=1)
     print(f"null masks: IoU {before:.3f} -> {after:.3f}, vertex movement mean {1e3 * moved.mean():.2f} mm, "
