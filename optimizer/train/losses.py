@@ -36,8 +36,11 @@ ratio to the others by V = 16,262 (a sum over coordinates by 3 V): 0.5 x sum |G|
 8,131 x the mean, and since every offset points outwards from the base it pulls the whole
 shared MLP inwards harder than the silhouette can hold it. Measured on the real topology
 (``tests/train/test_geometry_growth.py``; 6 cm hat, analytic masks, no SDS, the paper's
-weights): with the sum the scalp moves inwards while the silhouette IoU still rises; with
-the mean the scalp grows to the hat (figures in that test and in docs/method.md).
+weights, lr 5e-3, 100 iterations): with the sum the IoU rises (0.876 -> 0.983) while the
+scalp moves *inwards* (-2.1 cm where the hat grows 4.5 cm); with the mean it grows outwards
+(3 cm bump: +1.2 of 2.2 cm where the views see it, IoU 0.914 -> 0.989; a hat over the whole
+top of the head, 6 cm: IoU 0.780 -> 0.986, +2.9 of 4.9 cm, 87-94 % over the band across the
+crown that the views at elevation 0 see, 38 % at the back of the crown that none sees).
 """
 
 from __future__ import annotations
