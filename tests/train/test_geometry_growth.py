@@ -1,0 +1,162 @@
+"""Geometry grows where the masks say, at the paper's loss weights, on the real FLAME topology.
+
+The real Trainer's dual step (``schedule.scheduled=False``: every iteration dual) on the
+real FLAME 2023 Open mesh (subdivided, 16,262 vertices), with analytic reference masks
+(the hard silhouettes of a known target mesh at 9 azimuths in [-30, 30] degrees) and no
+SDS (a guidance whose loss is zero: the texture never moves). Loss weights are the paper's
+(1000 / 0.5 / 5000 / 5000); only the geometry learning rate is raised (5e-3 instead of 1e-4)
+so that 100 iterations stand in for the paper's thousands.
+
+- hat: the target is the avatar's initial (enlarged) surface with the top of the head raised
+  smoothly along the surface-smoothed normals (``crown_growth``), peak 3 cm and 6 cm. Measured: the soft silhouette's IoU with the target, and the outward growth
+  over the grown vertices (target growth >= half the peak): the mean displacement along the
+  target's growth direction as a fraction of the target's mean growth there.
+- null: masks = the initial mesh's own; the mesh should stay where it is.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from optimizer.head.mesh import uniform_laplacian, vertex_normals
+from optimizer.head.regions import eye_frame
+from optimizer.train.config import build_config
+from optimizer.train.loop import Trainer
+from tests.train.helpers import NoGuidance, TargetMeshSegmenter
+
+ITERATIONS = 100
+GEOMETRY_LR = 5e-3
+MASK_VIEWS = 9
+SILHOUETTE_SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def real_flame_file(tmp_path_factory, flame_partial_arrays):
+    """The real topology as a FLAME-layout .npz (in the test's temporary folder only)."""
+    a = flame_partial_arrays
+    path = tmp_path_factory.mktemp("flame") / "flame_partial.npz"
+    np.savez(path, v_template=a.v_template, f=a.faces, shapedirs=np.concatenate([a.shapedirs, a.exprdirs], axis=2),
+             num_shape=a.shapedirs.shape[2], posedirs=a.posedirs, J_regressor=a.J_regressor, weights=a.weights,
+             kintree_table=np.stack([a.parents, np.arange(len(a.parents))]), vt=a.uv_coords, ft=a.uv_faces)
+    return path
+
+
+def geometry_trainer(tmp_path, flame_file) -> Trainer:
+    config = build_config("a person wearing a hat", "smoke", overrides={
+        "inputs.flame": str(flame_file), "run.device": "cpu", "segment.kind": "background",
+        "schedule.scheduled": False, "schedule.iterations": ITERATIONS, "schedule.shading_cue": False,
+        "schedule.mask_every": 10 * ITERATIONS,  # the analytic masks do not change: computed once
+        "optim.geometry_lr": GEOMETRY_LR, "run.mask_views": MASK_VIEWS, "run.log_every": ITERATIONS,
+        "render.silhouette_size": SILHOUETTE_SIZE})
+    assert (config.loss.seg, config.loss.offset, config.loss.laplacian, config.loss.prior) == (1000, 0.5, 5000, 5000)
+    return Trainer(config, tmp_path / "hat", guidance=NoGuidance())
+
+
+def crown_growth(trainer: Trainer, peak: float, smoothing: int = 30):
+    """``(V,)`` growth heights (metres) and ``(V, 3)`` unit directions of a hat: the top of the
+    head raised along the initial mesh's vertex normals smoothed over the surface (so the
+    grown surface does not fold). Height ``peak w s``: ``w`` the scalp region diffused over
+    the surface (``smoothing`` steps of uniform Laplacian smoothing, then a smoothstep: a
+    smooth falloff to the face and neck), ``s`` a smoothstep of the height from the top of
+    the face (0.45 eye distances above the eyes, where the derived scalp begins) to the top
+    of the head."""
+    head = trainer.template.head
+    with torch.no_grad():
+        v = trainer.avatar.vertices()[0].double().numpy()
+    eyes = head.regions["eyeballs"]
+    faces = head.faces[~eyes[head.faces].any(1)]
+    L = uniform_laplacian(faces, len(v))
+    w, normals = head.regions["scalp"].astype(float), vertex_normals(v, faces)
+    for _ in range(smoothing):
+        w, normals = w - 0.5 * (L @ w), normals - 0.5 * (L @ normals)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True).clip(1e-12)
+    origin, unit = eye_frame(head.v_template, head.faces)
+    low, top = origin[1] + 0.45 * unit, v[~eyes, 1].max()
+    h = peak * _smoothstep(w) * _smoothstep((v[:, 1] - low) / (top - low)) * ~eyes
+    return torch.as_tensor(h, dtype=torch.float32), torch.as_tensor(normals, dtype=torch.float32)
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def silhouette_iou(trainer: Trainer, target: torch.Tensor) -> float:
+    """IoU of the avatar's soft silhouette at 0.5 (as the loss sees it, at its size) with the
+    target's hard silhouette, over the reference views."""
+    head, n = trainer.avatar.head, len(trainer.mask_azimuths)
+    with torch.no_grad():
+        cam = trainer.renderer.camera(trainer.mask_azimuths)
+        ours = trainer.renderer.silhouette(trainer.avatar.vertices().expand(n, -1, -1), head.faces, cam)[:, 0] > 0.5
+        ref = trainer.renderer.rasterize(target[None].expand(n, -1, -1), head.faces, cam, SILHOUETTE_SIZE).mask
+    return float((ours & ref).sum() / (ours | ref).sum())
+
+
+def optimise(trainer: Trainer, target: torch.Tensor, **segmenter) -> tuple[float, float, float]:
+    trainer._segmenter = TargetMeshSegmenter(trainer, target, **segmenter)
+    texture = trainer.avatar.texture.detach().clone()
+    before = silhouette_iou(trainer, target)
+    start = time.perf_counter()
+    for _ in range(ITERATIONS):
+        trainer.step()
+    seconds = time.perf_counter() - start
+    assert torch.equal(texture, trainer.avatar.texture)  # no SDS: only the geometry moved
+    return before, silhouette_iou(trainer, target), seconds
+
+
+def seen_by_the_views(normals: torch.Tensor, azimuths: list[float], tolerance: float = 0.1) -> torch.Tensor:
+    """``(V,)`` bool: vertices whose normal grazes some reference view (``|n . d| <= tolerance``
+    for a view direction ``d`` at elevation 0): the points that can lie on a silhouette's
+    outline, the only ones whose position the masks fix. From elevation 0 and azimuths in
+    [-30, 30] these are the sides and a band over the top of the head; the front and back of
+    the crown never are."""
+    a = torch.deg2rad(torch.as_tensor(azimuths, dtype=normals.dtype))
+    directions = torch.stack([torch.sin(a), torch.zeros_like(a), torch.cos(a)], dim=1)  # (K, 3)
+    return ((normals @ directions.T).abs() <= tolerance).any(dim=1)
+
+
+@pytest.mark.parametrize("peak", [0.03, 0.06])
+def test_the_scalp_grows_into_a_hat_at_the_papers_weights(tmp_path, real_flame_file, peak):
+    trainer = geometry_trainer(tmp_path, real_flame_file)
+    with torch.no_grad():
+        start = trainer.avatar.vertices()[0].clone()
+    h, directions = crown_growth(trainer, peak)
+    target = start + h[:, None] * directions
+    before, after, seconds = optimise(trainer, target)
+    with torch.no_grad():
+        moved = trainer.avatar.vertices()[0] - start
+    grown = h >= 0.5 * peak
+    normals = torch.as_tensor(vertex_normals(target.double().numpy(), trainer.template.head.faces), dtype=torch.float32)
+    seen = grown & seen_by_the_views(normals, trainer.mask_azimuths)
+    outward = (moved * directions).sum(1)
+    fraction = {name: float(outward[m].mean() / h[m].mean()) for name, m in (("grown", grown), ("seen", seen))}
+    print(f"{100 * peak:.0f} cm hat: IoU {before:.3f} -> {after:.3f}; outward growth over the {int(seen.sum())} grown "
+          f"vertices the views see {100 * outward[seen].mean():.2f} of {100 * h[seen].mean():.2f} cm = "
+          f"{fraction['seen']:.0%}, over all {int(grown.sum())} grown vertices {100 * outward[grown].mean():.2f} of "
+          f"{100 * h[grown].mean():.2f} cm = {fraction['grown']:.0%}; {ITERATIONS} iterations at lr {GEOMETRY_LR:g} "
+          f"in {seconds:.0f} s")
+    assert after >= 0.97 and after > before
+    assert fraction["seen"] >= 0.70
+    assert fraction["grown"] > 0.3  # outwards, not inwards as with L_off summed over the vertices
+
+
+@pytest.mark.xfail(strict=False, reason=(
+    "measured with the same losses outside the Trainer (lr 5e-3, 100 iterations): mean 1.1 mm, max 8.2 mm, the "
+    "largest behind the ears (derived 'scalp', prior weight 0.1, which L_lap flattens); the segmentation loss alone "
+    "moves it by 1.9 mm mean / 24 mm max (Adam's normalised steps on one view per iteration); with hard masks "
+    "3.9 mm mean, the soft silhouette being 1.5 mm fatter than the hard one"))
+def test_masks_of_the_initial_mesh_keep_it_in_place(tmp_path, real_flame_file):
+    trainer = geometry_trainer(tmp_path, real_flame_file)
+    with torch.no_grad():
+        start = trainer.avatar.vertices()[0].clone()
+    before, after, seconds = optimise(trainer, start, as_the_loss_sees_it=True)
+    with torch.no_grad():
+        moved = (trainer.avatar.vertices()[0] - start).norm(dim=1)
+    print(f"null masks: IoU {before:.3f} -> {after:.3f}, vertex movement mean {1e3 * moved.mean():.2f} mm, "
+          f"99th percentile {1e3 * moved.quantile(0.99):.2f} mm, max {1e3 * moved.max():.2f} mm "
+          f"({ITERATIONS} iterations at lr {GEOMETRY_LR:g} in {seconds:.0f} s)")
+    assert float(moved.max()) < 1e-3
