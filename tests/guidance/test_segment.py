@@ -105,14 +105,12 @@ def test_implausible_masks_are_rejected():
     assert not plausible_masks(masks[:1], torch.zeros_like(coverage[:1]), SegmenterConfig()).any()  # nothing rendered
 
 
-class _BackgroundOnView:
-    """The real background segmenter, except that view ``k`` comes back as the whole frame
-    (fault injection: SAM picking the background)."""
+class _WholeFrameOnView:
+    """A real segmenter, except that view ``k`` comes back as the whole frame (fault
+    injection: SAM picking the background)."""
 
-    needs_backgrounds = True
-
-    def __init__(self, k):
-        self.inner, self.k = BackgroundSegmenter(), k
+    def __init__(self, inner, k):
+        self.inner, self.k = inner, k
 
     def __call__(self, images, centre, boxes, backgrounds=None):
         masks, found = self.inner(images, centre, boxes, backgrounds)
@@ -123,20 +121,23 @@ class _BackgroundOnView:
 
 def test_an_implausible_view_falls_back_to_the_render_coverage_and_is_counted(tmp_path, tiny_guidance):
     from optimizer.train.loop import Trainer
-    from tests.train.helpers import smoke_config
+    from tests.train.helpers import TargetMeshSegmenter, smoke_config
 
-    trainer = Trainer(smoke_config(tmp_path, **{"schedule.scheduled": False}), tmp_path / "fallback",
-                      guidance=tiny_guidance, segmenter=_BackgroundOnView(2))
-    trainer.refresh_masks()
-    masks = trainer.reference_masks
-    assert trainer.mask_fallbacks == 1 and trainer.stability()["mask_fallbacks"] == 1
-    assert masks[2].float().mean() < 0.5  # not the whole frame: the render's coverage
-    assert any("1 an implausible one" in n for n in trainer.notes)
-    plain = Trainer(smoke_config(tmp_path, **{"schedule.scheduled": False}), tmp_path / "plain",
-                    guidance=tiny_guidance, segmenter=BackgroundSegmenter())
-    plain.refresh_masks()
+    def trainer(name, faulty):
+        t = Trainer(smoke_config(tmp_path, **{"schedule.scheduled": False}), tmp_path / name, guidance=tiny_guidance)
+        with torch.no_grad():  # analytic masks: the avatar's own silhouette (the tiny VAE's decoded
+            own = t.avatar.vertices()[0]  # views are noise to a segmenter that looks at pixels)
+        t._segmenter = _WholeFrameOnView(TargetMeshSegmenter(t, own), 2) if faulty else TargetMeshSegmenter(t, own)
+        t.refresh_masks()
+        return t
+
+    faulty, plain = trainer("fallback", True), trainer("plain", False)
+    masks = faulty.reference_masks
+    assert faulty.mask_fallbacks == 1 and faulty.stability()["mask_fallbacks"] == 1
     assert plain.mask_fallbacks == 0
+    assert masks[2].float().mean() < 0.5  # not the whole frame: the render's coverage
+    assert any("1 an implausible one" in n for n in faulty.notes)
     for k in (0, 1, 3, 4):  # the other views keep their segmentation
         assert torch.equal(masks[k], plain.reference_masks[k])
     iou = (masks[2] & plain.reference_masks[2]).sum() / (masks[2] | plain.reference_masks[2]).sum()
-    assert iou > 0.8  # the coverage is close to what the segmenter would have found
+    assert iou > 0.9  # the coverage is close to the silhouette the segmenter would have given

@@ -92,7 +92,7 @@ class NoGuidance:
     views their size (the analytic segmenters do not look at the pixels)."""
 
     def loss(self, latents, prompt, progress, generator):
-        return latents.sum() * 0.0, None, torch.zeros(latents.shape[0])
+        return latents.sum() * 0.0, torch.zeros_like(latents), torch.zeros(latents.shape[0])
 
     def decode(self, latents):
         return torch.nn.functional.interpolate(latents[:, :3], scale_factor=8, mode="nearest")

@@ -1,7 +1,7 @@
 """Geometry grows where the masks say, at the paper's loss weights, on the real FLAME topology.
 
 The real Trainer's dual step (``schedule.scheduled=False``: every iteration dual) on the
-real FLAME 2023 Open mesh (subdivided, 16,262 vertices), with analytic reference masks
+real FLAME 2023 Open mesh (the template: 16,227 vertices), with analytic reference masks
 (the hard silhouettes of a known target mesh at 9 azimuths in [-30, 30] degrees) and no
 SDS (a guidance whose loss is zero: the texture never moves). Loss weights are the paper's
 (1000 / 0.5 / 5000 / 5000); only the geometry learning rate is raised (5e-3 instead of 1e-4)
@@ -144,11 +144,12 @@ def test_the_scalp_grows_into_a_hat_at_the_papers_weights(tmp_path, real_flame_f
     assert fraction["grown"] > 0.3  # outwards, not inwards as with L_off summed over the vertices
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "measured with the same losses outside the Trainer (lr 5e-3, 100 iterations): mean 1.1 mm, max 8.2 mm, the "
-    "largest behind the ears (derived 'scalp', prior weight 0.1, which L_lap flattens); the segmentation loss alone "
-    "moves it by 1.9 mm mean / 24 mm max (Adam's normalised steps on one view per iteration); with hard masks "
-    "3.9 mm mean, the soft silhouette being 1.5 mm fatter than the hard one"))
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
+    "the issue's < 1 mm is not met: measured through the Trainer (lr 5e-3, 100 iterations) mean 1.35 mm, 99th "
+    "percentile 5.9 mm, max 12.8 mm. The regularisers are not at rest at the enlarged template (L_off pulls to the "
+    "un-enlarged base, L_lap flattens the low-weight scalp and ears) and the masks hold only the outlines the "
+    "elevation-0 views see; with the same losses outside the Trainer the segmentation loss alone moved it 1.9 mm "
+    "mean (Adam's normalised steps on one view per iteration)"))
 def test_masks_of_the_initial_mesh_keep_it_in_place(tmp_path, real_flame_file):
     trainer = geometry_trainer(tmp_path, real_flame_file)
     with torch.no_grad():
