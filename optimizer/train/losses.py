@@ -38,9 +38,8 @@ shared MLP inwards harder than the silhouette can hold it. Measured on the real 
 (``tests/train/test_geometry_growth.py``; 6 cm hat, analytic masks, no SDS, the paper's
 weights, lr 5e-3, 100 iterations): with the sum the IoU rises (0.876 -> 0.983) while the
 scalp moves *inwards* (-2.1 cm where the hat grows 4.5 cm); with the mean it grows outwards
-(3 cm bump: +1.2 of 2.2 cm where the views see it, IoU 0.914 -> 0.989; a hat over the whole
-top of the head, 6 cm: IoU 0.780 -> 0.986, +2.9 of 4.9 cm, 87-94 % over the band across the
-crown that the views at elevation 0 see, 38 % at the back of the crown that none sees).
+(the test's hat over the top of the head through the Trainer, lr 2e-3, 300 iterations: 3 cm
+IoU 0.854 -> 0.987, 80 % of the growth where the views see it; 6 cm 0.765 -> 0.989, 84 %).
 """
 
 from __future__ import annotations

@@ -4,8 +4,12 @@ The real Trainer's dual step (``schedule.scheduled=False``: every iteration dual
 real FLAME 2023 Open mesh (the template: 16,227 vertices), with analytic reference masks
 (the hard silhouettes of a known target mesh at 9 azimuths in [-30, 30] degrees) and no
 SDS (a guidance whose loss is zero: the texture never moves). Loss weights are the paper's
-(1000 / 0.5 / 5000 / 5000); only the geometry learning rate is raised (5e-3 instead of 1e-4)
-so that 100 iterations stand in for the paper's thousands.
+(1000 / 0.5 / 5000 / 5000); only the geometry learning rate is raised (2e-3 instead of 1e-4,
+the issue's own setting) so that 300 iterations stand in for the paper's thousands. Measured
+(2026-12-15, 2-core CPU, ~50 s a test): 3 cm hat IoU 0.854 -> 0.987, growth 80 % of the way
+over the grown vertices the views see (76 % over all grown vertices); 6 cm hat 0.765 -> 0.989,
+84 % (80 %). At lr 5e-3 / 100 iterations the same runs gave 68-80 % depending on the float
+summation order (Adam's larger steps amplify it), hence the smaller rate.
 
 - hat: the target is the avatar's initial (enlarged) surface with the top of the head raised
   smoothly along the surface-smoothed normals (``crown_growth``), peak 3 cm and 6 cm. Measured: the soft silhouette's IoU with the target, and the outward growth
@@ -28,8 +32,8 @@ from optimizer.train.config import build_config
 from optimizer.train.loop import Trainer
 from tests.train.helpers import NoGuidance, TargetMeshSegmenter
 
-ITERATIONS = 100
-GEOMETRY_LR = 5e-3
+ITERATIONS = 300
+GEOMETRY_LR = 2e-3
 MASK_VIEWS = 9
 SILHOUETTE_SIZE = 64
 
@@ -145,8 +149,8 @@ def test_the_scalp_grows_into_a_hat_at_the_papers_weights(tmp_path, real_flame_f
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "the issue's < 1 mm is not met: measured through the Trainer (lr 5e-3, 100 iterations) mean 1.35 mm, 99th "
-    "percentile 5.9 mm, max 12.8 mm. The regularisers are not at rest at the enlarged template (L_off pulls to the "
+    "the issue's < 1 mm is not met: measured through the Trainer (lr 2e-3, 300 iterations) mean 4.5 mm, 99th "
+    "percentile 14 mm, max 22 mm, growing with the iterations (lr 5e-3: 1.35 mm mean after 100, 2.84 after 200). The regularisers are not at rest at the enlarged template (L_off pulls to the "
     "un-enlarged base, L_lap flattens the low-weight scalp and ears) and the masks hold only the outlines the "
     "elevation-0 views see; with the same losses outside the Trainer the segmentation loss alone moved it 1.9 mm "
     "mean (Adam's normalised steps on one view per iteration)"))
