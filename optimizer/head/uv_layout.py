@@ -89,6 +89,7 @@ from scipy.sparse.csgraph import dijkstra
 from scipy.sparse.linalg import splu
 
 from .mesh import boundary_loops, boundary_vertices, connected_components, unique_edges
+from .mouth import neck_and_mouth_loops
 from .regions import derive_regions, eye_frame
 
 __all__ = [
@@ -346,8 +347,7 @@ def _midline_seam(vertices, faces, head_faces, origin, unit) -> np.ndarray:
     """``(E,)`` bool over ``unique_edges(faces)``: the back seam, neck cut to crown."""
     V = len(vertices)
     p = (vertices - origin) / unit  # eye frame: x left, y up, z forwards, unit = eye distance
-    loops = boundary_loops(head_faces)
-    neck = min(loops, key=lambda loop: p[loop, 1].mean())  # the lower hole
+    neck, _ = neck_and_mouth_loops(vertices, head_faces)  # the lower hole
     behind = neck[p[neck, 2] < p[neck, 2].mean()]
     start = int(behind[np.argmin(np.abs(p[behind, 0]))])
     on_head = np.zeros(V, bool)
@@ -603,8 +603,7 @@ def face_stretch(points: np.ndarray, tri: np.ndarray, uv_tri: np.ndarray) -> tup
 
 def chart_count(ft: np.ndarray, num_uvs: int) -> int:
     """Number of UV charts: groups of UV vertices connected by UV faces ``ft (F, 3)``."""
-    A = sp.coo_matrix((np.ones(ft.size), (ft.ravel(), np.roll(ft, 1, axis=1).ravel())), shape=(num_uvs, num_uvs))
-    _, labels = _components(A, directed=False)
+    labels = connected_components(ft, num_uvs)
     return len(np.unique(labels[np.unique(ft)]))
 
 
