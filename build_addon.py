@@ -1,9 +1,9 @@
 """Package the Blender add-on: ``python build_addon.py`` writes ``dist/diffhead-<version>.zip``.
 
 The zip is a Blender 4.2+ extension (``blender_manifest.toml`` at its root) that also keeps
-a legacy ``bl_info`` for older installs. Symlinks are dereferenced (``bundle_format.py`` is
-the optimiser's own bundle module, so both halves share one reader); tests and caches are
-left out.
+a legacy ``bl_info`` for older installs. The folder is packaged as it is (the shared layer
+``diffhead_formats/`` is real files inside it, the same ones the optimiser imports); tests and
+caches are left out.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def build(out_dir: Path = ROOT / "dist") -> Path:
             if any(part in EXCLUDE_DIRS for part in rel.parts) or path.suffix in (".pyc", ".blend1"):
                 continue
             if path.is_file():
-                zf.writestr(str(rel), path.resolve().read_bytes())  # resolve(): follow the symlink
+                zf.writestr(str(rel), path.read_bytes())
     tmp.replace(target)
     return target
 

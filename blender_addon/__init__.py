@@ -1,7 +1,7 @@
 """diffhead for Blender: import text-generated FLAME avatars as rigged heads.
 
-This package never imports torch: it reads bundles with numpy (``bundle_format.py``, the same
-module the optimiser writes them with) and builds scenes with bpy.
+This package never imports torch: it reads bundles with numpy (``diffhead_formats/``, the
+shared layer the optimiser imports too) and builds scenes with bpy.
 """
 
 bl_info = {

@@ -6,7 +6,7 @@ import numpy as np
 
 from . import rig_math
 from .build_rig import EXPRESSION_PROPERTY
-from .bundle_format import JOINT_NAMES
+from .diffhead_formats.constants import JOINT_NAMES
 
 
 def find_rig(obj):

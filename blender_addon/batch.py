@@ -75,13 +75,14 @@ def render_png(bpy, path: str, expression=None, pose=None, size: int = 512) -> N
 
 def generate(prompts: list[str], out: str, python: str, extra: list[str], preset: str, seed: int = 0,
              job_factory=None) -> int:
-    """One optimiser run per prompt: ``DIR/<slug>-<hash>/`` (the bundle, :func:`jobs.avatar_folder_name`
+    """One optimiser run per prompt: ``DIR/<slug>-<hash>/`` (the bundle, :func:`diffhead_formats.constants.avatar_folder_name`
     of the exact prompt and seed) and ``DIR/<slug>-<hash>.blend``. Nothing is replaced: a folder
     that already holds this prompt's bundle is kept (and imported if its .blend is missing), any
     other folder or .blend in the way is refused. Each prompt's outcome is printed; the exit
     code is 1 when any prompt failed or was refused. ``job_factory(request)`` makes the job
     (``OptimiserJob``; a stand-in in tests)."""
-    from .jobs import GenerateRequest, OptimiserJob, avatar_folder_name, existing_avatar
+    from .diffhead_formats.constants import avatar_folder_name
+    from .jobs import GenerateRequest, OptimiserJob, existing_avatar
 
     out_dir = Path(out)
     job_factory = job_factory or OptimiserJob
@@ -157,7 +158,7 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
         raise ValueError(f"--pose needs 15 values (5 joints x axis-angle), got {len(pose)}")
     loaded = None
     if sequence is not None:
-        from .flame_sequence import load_sequence
+        from .diffhead_formats.sequence import load_sequence
 
         loaded = load_sequence(sequence)  # checked before the scene is touched
     _fresh_scene(bpy)

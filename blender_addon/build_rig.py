@@ -20,7 +20,8 @@ import bpy
 import numpy as np
 
 from . import rig_math
-from .bundle_format import JOINT_NAMES, Bundle, latent_to_rgb
+from .diffhead_formats.bundle import Bundle, latent_to_rgb
+from .diffhead_formats.constants import JOINT_NAMES
 
 BONE_LENGTH = 0.01  # 1 cm, as the official FLAME add-on
 EXPRESSION_SLIDER = 3.0  # soft range of the expression sliders

@@ -29,7 +29,8 @@ import bpy
 
 from . import rig_math
 from .build_rig import EXPRESSION_PROPERTY
-from .bundle_format import JOINT_NAMES, axis_angle_to_matrix
+from .diffhead_formats.bundle import axis_angle_to_matrix
+from .diffhead_formats.constants import JOINT_NAMES
 
 __all__ = ["FORMATS", "ExportError", "strip_to_portable_rig", "export_avatar"]
 

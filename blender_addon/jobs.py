@@ -30,23 +30,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["GenerateRequest", "OptimiserJob", "avatar_folder_name", "check_python", "MIN_CANCEL_WAIT_S", "SLOWEST_ITERATIONS"]
+from .diffhead_formats.protocol import DONE, ERROR_PREFIX, PROGRESS, parse_event_line
+
+__all__ = ["GenerateRequest", "OptimiserJob", "check_python", "MIN_CANCEL_WAIT_S", "SLOWEST_ITERATIONS"]
 
 MIN_CANCEL_WAIT_S = 60.0  # the least Cancel waits for the checkpoint before SIGKILL
 SLOWEST_ITERATIONS = 5.0  # ... and at least this many of the slowest iteration seen
-
-
-def avatar_folder_name(prompt: str, seed: int) -> str:
-    """One avatar per folder: ``<slug>-<8 hex>``, the slug readable (lower-case, ``_`` for runs
-    of other characters, 48 at most), the hex the start of SHA-256 of the exact prompt and seed.
-    "a zombie" and "A Zombie!" share the slug ``a_zombie`` but not the folder; the same prompt
-    and seed always give the same folder (so Start / a batch rerun resumes or keeps it)."""
-    import hashlib
-    import re
-
-    slug = re.sub(r"[^A-Za-z0-9]+", "_", prompt).strip("_").lower()[:48].rstrip("_") or "avatar"
-    digest = hashlib.sha256(f"{prompt}\0{int(seed)}".encode("utf-8")).hexdigest()[:8]
-    return f"{slug}-{digest}"
 
 
 def existing_avatar(folder: str | Path, prompt: str, seed: int) -> bool:
@@ -138,20 +127,15 @@ class OptimiserJob:
 
     def _read_stdout(self) -> None:
         for line in self._proc.stdout:
-            line = line.strip()
-            if line.startswith("{"):
-                try:
-                    event = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                if isinstance(event, dict):
-                    self._observe(event, time.monotonic())
-                    self.events.put(event)
+            event = parse_event_line(line)
+            if event is not None:
+                self._observe(event, time.monotonic())
+                self.events.put(event)
 
     def _observe(self, event: dict, now: float) -> None:
         """Keep the slowest iteration seen: ``1 / it_per_s`` and the time between two progress
         events over the iterations between them (received times: the child prints unbuffered)."""
-        if event.get("event") != "progress":
+        if event.get("event") != PROGRESS:
             return
         try:
             iteration, rate = int(event["iteration"]), float(event.get("it_per_s", 0.0))
@@ -187,9 +171,9 @@ class OptimiserJob:
             except queue.Empty:
                 break
             new.append(event)
-            if event.get("event") == "progress":
+            if event.get("event") == PROGRESS:
                 self.latest = event
-            elif event.get("event") == "done":
+            elif event.get("event") == DONE:
                 self.bundle = event.get("bundle")
         if self.cancelling and time.monotonic() >= self.cancel_deadline:
             self._kill()
@@ -259,5 +243,5 @@ class OptimiserJob:
     @property
     def error(self) -> str:
         """The child's error as plain text (never an unpickled exception)."""
-        errors = [l for l in self.stderr_lines if l.startswith("diffhead: error:")]
+        errors = [l for l in self.stderr_lines if l.startswith(ERROR_PREFIX)]
         return errors[-1] if errors else "\n".join(self.stderr_lines[-5:])

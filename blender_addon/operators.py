@@ -7,7 +7,7 @@ import time
 import bpy
 from bpy.props import StringProperty
 
-from .bundle_format import BundleError, read_bundle
+from .diffhead_formats.bundle import BundleError, read_bundle
 
 
 class DIFFHEAD_OT_import_avatar(bpy.types.Operator):
@@ -61,7 +61,7 @@ class DIFFHEAD_OT_import_sequence(bpy.types.Operator):
 
     def execute(self, context):
         from .animation import find_rig, keyframe_sequence
-        from .flame_sequence import load_sequence
+        from .diffhead_formats.sequence import load_sequence
 
         rig = find_rig(context.object)
         if rig is None:
@@ -157,7 +157,7 @@ class DIFFHEAD_OT_export_avatar(bpy.types.Operator):
         try:
             sequence = None
             if self.sequence:
-                from .flame_sequence import load_sequence
+                from .diffhead_formats.sequence import load_sequence
 
                 sequence = load_sequence(bpy.path.abspath(self.sequence))
             out = export_avatar(rig, mesh, self.file_format, path, self.correctives, sequence)

@@ -13,7 +13,9 @@ from __future__ import annotations
 import bpy
 from bpy.props import EnumProperty, IntProperty, PointerProperty, StringProperty
 
-from .jobs import GenerateRequest, OptimiserJob, avatar_folder_name, check_python, existing_avatar
+from .diffhead_formats.constants import avatar_folder_name
+from .diffhead_formats.protocol import CANCELLED_RETURNCODES, NOTE, PROGRESS
+from .jobs import GenerateRequest, OptimiserJob, check_python, existing_avatar
 
 PRESETS = [("paper", "Paper", "the paper's 20,000 iterations"), ("fast", "Fast", "5,000 iterations"),
            ("smoke", "Smoke", "tiny sizes, for a quick check")]
@@ -104,7 +106,7 @@ def _finish(job: OptimiserJob) -> None:
     elif job.returncode == 0 and job.bundle:
         State.status = f"done: {job.bundle}"
         bpy.ops.diffhead.import_avatar(directory=job.bundle)
-    elif job.returncode in (130, -15, 143):
+    elif job.returncode in CANCELLED_RETURNCODES:
         State.status = "cancelled (the checkpoint is kept: Start with the same settings resumes it)"
     else:
         State.error = job.error or f"the optimiser exited with code {job.returncode}"
@@ -114,13 +116,13 @@ def _finish(job: OptimiserJob) -> None:
 
 def _apply(events, job: OptimiserJob | None = None) -> None:
     for event in events:
-        if event.get("event") == "progress":
+        if event.get("event") == PROGRESS:
             State.progress = event["iteration"] / max(event["total"], 1)
             State.status = (f"{event['phase']} {event['iteration']}/{event['total']}, "
                             f"{event['it_per_s']:.1f} it/s, ETA {event['eta_s'] / 60:.1f} min")
             if event.get("preview"):
                 State.preview = event["preview"]
-        elif event.get("event") == "note":
+        elif event.get("event") == NOTE:
             State.status = event["message"]
     if job is not None and job.cancelling:  # the saving state stays visible over the progress lines
         State.status = job.cancel_message

@@ -3,7 +3,8 @@
 The public entry points live here; see README.md for the command line.
 """
 
-from .bundle.format import load_avatar
+from diffhead_formats.bundle import load_avatar
+
 from .head import HeadModel, load_head_model
 
 __version__ = "0.1.0"

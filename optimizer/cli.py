@@ -1,6 +1,6 @@
 """The ``diffhead`` command line (also ``python -m optimizer``).
 
-Subcommands so far:
+Subcommands (each parses its flags, builds its config and hands over; the work is elsewhere):
 
 - ``make-offline-assets DIR``: the stand-in head (``DIR/head.pkl``) and tiny random-weight
   Stable Diffusion, Segment Anything and CLIP models and a TAESD-architecture tiny
@@ -11,8 +11,8 @@ Subcommands so far:
 - ``generate PROMPT --out DIR``: the optimisation, ending in an avatar bundle;
 - ``render BUNDLE --out FILE.mp4 (--sequence FILE.npz | --turntable)``: a video of a bundle;
 - ``evaluate BUNDLE... --clip ID``: CLIP R-Precision as in the paper (``optimizer/evaluate``);
-- ``bench``: per-stage timings and peak memory (``optimizer/bench.py``);
-- ``demo OUT``: the end-to-end offline run; it grows as the pipeline lands.
+- ``bench``: per-stage timings and peak memory (``optimizer/profiling/bench.py``);
+- ``demo OUT``: the end-to-end offline run (``optimizer/demo.py``).
 
 Errors about user input go to stderr with exit code 2; nothing half-written is left behind.
 """
@@ -22,6 +22,8 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+
+from diffhead_formats.protocol import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, NOTE, PROGRESS, ROLLBACK, error_line
 
 __all__ = ["main"]
 
@@ -74,82 +76,18 @@ def _cmd_template(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from .guidance.offline_models import write_offline_models
-    from .head.standin import write_standin_head
-    from .train.config import build_config
-    from .train.loop import Trainer
+    from .demo import run_demo
 
-    out = Path(args.out)
-    print("demo: an offline run on the stand-in head with tiny random-weight models (no downloads);")
-    print("      the models produce noise, not a zombie: the demo shows the pipeline, not the quality")
-    assets = out / "assets"
-    head = write_standin_head(assets / "head.pkl")
-    models = write_offline_models(assets)
-    print(f"[1] offline assets in {assets}: stand-in head, tiny SD / SAM / CLIP / TAESD")
-    config = build_config("a zombie", "smoke", overrides={
-        "inputs.flame": str(head), "guidance.model": str(models["sd"]), "segment.model": str(models["sam"]),
-        "run.device": "cpu"})
-
-    def report(event: dict) -> None:
-        if event.get("event") == "progress" and event["iteration"] % 6 == 0:
-            print(f"    iteration {event['iteration']}/{event['total']} ({event['phase']}), "
-                  f"{event['it_per_s']:.1f} it/s")
-        elif event.get("event") == "note":
-            print(f"    {event['message']}")
-
-    start = __import__("time").perf_counter()
-    bundle = Trainer(config, out / "zombie", progress=report).run()
-    print(f"[2] avatar bundle written to {bundle} in {__import__('time').perf_counter() - start:.0f} s "
-          f"(previews in {bundle / 'previews'})")
-    _cmd_render(build_parser().parse_args(["render", str(bundle), "--turntable", "--frames", "48", "--size", "256",
-                                           "--geometry", "--out", str(out / "zombie_turntable.mp4"), "--device", "cpu"]))
-    return _demo_blender(bundle, out)
-
-
-def _demo_blender(bundle: Path, out: Path) -> int:
-    """The demo's last step: the bundle imported into a saved .blend, and a render of it."""
-    import importlib.util
-    import os
-    import subprocess
-
-    repo = Path(__file__).resolve().parents[1]
-    if importlib.util.find_spec("bpy") is None or not (repo / "blender_addon").is_dir():
-        print("[3] skipped the Blender step: install the `blender` extra (pip install -e \".[blender]\") "
-              "in a clone of the repository")
-        return 0
-    blend, png = out / "zombie.blend", out / "zombie.png"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(repo), os.environ.get("PYTHONPATH", "")])}
-    result = subprocess.run([sys.executable, "-m", "blender_addon.batch", "import", str(bundle), "--out", str(blend),
-                             "--render", str(png)], env=env, capture_output=True, text=True)
-    if result.returncode != 0:
-        print(f"diffhead: error: the Blender step failed: {result.stderr.strip().splitlines()[-1:]}", file=sys.stderr)
-        return 1
-    print(f"[3] imported into Blender as a rigged head: {blend}; rendered at a non-neutral expression: {png}")
-    glb = out / "zombie.glb"
-    result = subprocess.run([sys.executable, "-m", "blender_addon.batch", "export", str(bundle), "--format", "glb",
-                             "--out", str(glb)], env=env, capture_output=True, text=True)
-    if result.returncode != 0:
-        print(f"diffhead: error: the GLB export failed: {result.stderr.strip().splitlines()[-1:]}", file=sys.stderr)
-        return 1
-    print(f"[4] exported for other tools (Unity, Unreal, three.js): {glb}")
-    return 0
-
-
-ABLATIONS = {"seg": "schedule.geometry=false", "schedule": "schedule.scheduled=false",
-             "shading": "schedule.shading_cue=false"}
+    return run_demo(Path(args.out))
 
 
 def _generate_config(args: argparse.Namespace):
+    """The run's config from the command line: everything is ``build_config``'s, the flags are
+    only names for settings."""
     import json
 
-    from .train.config import PRESETS, build_config
+    from .train.config import build_config, load_config_file
 
-    file = None
-    if args.config:
-        try:
-            file = json.loads(Path(args.config).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ValueError(f"--config {args.config}: {exc}") from None
     overrides = list(args.set or [])
     for name, flag in (("flame", "inputs.flame"), ("uv", "inputs.uv"), ("masks", "inputs.masks"),
                        ("sequence", "inputs.sequence"), ("model", "guidance.model"), ("sam", "segment.model"),
@@ -157,24 +95,14 @@ def _generate_config(args: argparse.Namespace):
         value = getattr(args, name)
         if value is not None:
             overrides.append(f"{flag}={json.dumps(value)}")
-    for ablation in args.ablate or []:
-        overrides.append(ABLATIONS[ablation])
-    if args.iterations is not None:
-        # keep the preset's proportions: scale every schedule length with the iteration count
-        base = {**PRESETS["paper"].get("schedule", {}), **PRESETS[args.preset].get("schedule", {})}
-        from .train.schedule import ScheduleConfig
-
-        ref = ScheduleConfig(**base)
-        factor = args.iterations / ref.iterations
-        for key in ("texture_warmup", "dual_block", "texture_block", "mask_every", "alpha_ramp"):
-            value = getattr(ref, key)
-            overrides.append(f"schedule.{key}={max(1 if key in ('dual_block', 'mask_every') else 0, round(value * factor))}")
-        overrides.append(f"schedule.iterations={args.iterations}")
-    return build_config(args.prompt, args.preset, file, overrides)
+    file = load_config_file(args.config) if args.config else None
+    return build_config(args.prompt, args.preset, file, overrides, ablate=args.ablate or (),
+                        iterations=args.iterations)
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
-    from .train.loop import RunInterrupted, Trainer, check_outputs, write_json_line
+    from .train.checkpoint import check_outputs
+    from .train.loop import RunInterrupted, Trainer, write_json_line
 
     config = _generate_config(args)
     # the output policy before anything loads: a refusal comes in a second, not after the models
@@ -188,22 +116,22 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         bar = tqdm(total=config.schedule.iterations, desc="diffhead", unit="it", file=sys.stderr)
 
         def report(event: dict) -> None:
-            if event.get("event") == "progress":
+            if event.get("event") == PROGRESS:
                 bar.n = event["iteration"]
                 losses = event["losses"]
                 bar.set_postfix_str(f"{event['phase']} sds {losses['sds']:.3g}"
                                     + (f" seg {losses['seg']:.3g}" if "seg" in losses else ""), refresh=False)
                 bar.refresh()
-            elif event.get("event") in ("note", "rollback"):
+            elif event.get("event") in (NOTE, ROLLBACK):
                 bar.write(f"diffhead: {event.get('message') or event}")
     trainer = Trainer(config, args.out, progress=report, overwrite=args.overwrite)
     if args.progress != "json":
-        bar.n = trainer.iteration
+        bar.n = trainer.state.iteration
     try:
         bundle = trainer.run(resume=args.resume)
     except RunInterrupted as exc:
         print(f"diffhead: {exc}; continue with --resume", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     finally:
         if bar is not None:
             bar.close()
@@ -224,10 +152,10 @@ def _decoder(model: str | None, bundle, device: str):
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
-    from .bundle import read_bundle
-    from .bundle.sequence import load_sequence
+    from diffhead_formats.bundle import read_bundle
+    from diffhead_formats.sequence import load_sequence
     from .bundle.views import BundleViews, sequence_views, turntable_views
-    from .train.loop import resolve_device
+    from .device import resolve_device
     from .video import VideoConfig, check_video_targets, render_frames, write_video
 
     check_video_targets(args.out, args.png_dir, args.overwrite)  # before anything loads
@@ -252,7 +180,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .evaluate.run import EvaluateConfig, check_report_targets, evaluate, write_report
-    from .train.loop import resolve_device
+    from .device import resolve_device
 
     check_report_targets(args.json, args.markdown, args.overwrite)  # before anything loads
     config = EvaluateConfig(clip_models=args.clip, renders=args.renders, size=args.size, seed=args.seed,
@@ -260,7 +188,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     device = resolve_device(args.device)
     decoders = {}
     if args.texture == "decoded":
-        from .bundle import read_bundle
+        from diffhead_formats.bundle import read_bundle
 
         decoders = {b: _decoder(args.model, read_bundle(b), device) for b in args.bundles}
     report = evaluate(args.bundles, config, device=device, decoders=decoders)
@@ -269,7 +197,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from .bench import main as bench_main
+    from .profiling.bench import main as bench_main
 
     return bench_main(device=args.device, as_json=args.json, repeats=args.repeats, size=args.size,
                       stages=tuple(args.stages.split(",")), preset=args.preset, overrides=args.set)
@@ -277,6 +205,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
+    from .train.config import ABLATIONS
 
     parser = argparse.ArgumentParser(prog="diffhead", description="Text in, an animatable FLAME head avatar out.")
     parser.add_argument("--version", action="version", version=f"diffhead {__version__}")
@@ -330,7 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the guidance model: the tiny offline one, or SD 1.5's architecture with random weights")
     p.add_argument("--stages", default="iteration",
                    help="comma-separated: iteration (the training loop), render, guidance, targets (the GPU check: "
-                        "paper and fast presets, and the compiled UNet on CUDA, against issue 8's targets), precision (the "
+                        "paper and fast presets, and the compiled UNet on CUDA, against the speed targets of docs/performance.md), precision (the "
                         "CFG-100 SDS gradient in float16 / bfloat16 against float32, --repeats draws)")
     p.add_argument("--preset", default="paper", choices=("paper", "fast", "smoke"), help="iteration: the preset to time")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
@@ -391,7 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .bundle.format import BundleError
+    from diffhead_formats.bundle import BundleError
     from .guidance.loading import ModelLoadError
     from .head import HeadFileError, UnsafePickleError
 
@@ -400,14 +329,14 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except (HeadFileError, UnsafePickleError, ModelLoadError, BundleError, FileNotFoundError,
             PermissionError, ValueError) as exc:
-        print(f"diffhead: error: {exc}", file=sys.stderr)
-        return 2
+        print(error_line(str(exc)), file=sys.stderr)
+        return EXIT_USAGE
     except FloatingPointError as exc:
-        print(f"diffhead: error: {exc}", file=sys.stderr)
-        return 1
+        print(error_line(str(exc)), file=sys.stderr)
+        return EXIT_FAILED
     except KeyboardInterrupt:
         print("diffhead: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

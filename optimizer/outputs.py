@@ -28,6 +28,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from diffhead_formats.constants import FORMAT
+
 __all__ = ["OutputError", "MARKER", "RUN_MARKER", "RUN_FILES", "bundle_meta", "check_bundle_target",
            "check_file_target", "recover_leftovers", "remove_marked", "run_dir_of", "check_run_dir",
            "make_run_dir", "clean_run_dir", "OutputLock"]
@@ -38,7 +40,6 @@ MARKER = ".diffhead-partial"
 RUN_MARKER = ".diffhead-run"
 #: what a run writes into ``OUT.run/`` (a run folder of an earlier version holds only these)
 RUN_FILES = frozenset({RUN_MARKER, "checkpoint.pt", "previews", "standin", "lock"})
-_BUNDLE_FORMAT = "diffhead-avatar"  # = bundle.format.FORMAT (not imported: that module needs numpy)
 
 
 class OutputError(ValueError):
@@ -57,7 +58,7 @@ def bundle_meta(folder: Path) -> dict[str, Any] | None:
         meta = json.loads((folder / "avatar.json").read_text())
     except (OSError, ValueError):
         return None
-    return meta if isinstance(meta, dict) and meta.get("format") == _BUNDLE_FORMAT else None
+    return meta if isinstance(meta, dict) and meta.get("format") == FORMAT else None
 
 
 def _identity(meta: dict[str, Any]) -> tuple[str, Any]:

@@ -33,7 +33,7 @@ def test_python_dash_m_and_demo(tmp_path):
     result = subprocess.run([sys.executable, "-m", "optimizer", "demo", str(tmp_path / "demo")],
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
-    from optimizer.bundle import read_bundle
+    from diffhead_formats.bundle import read_bundle
 
     bundle = read_bundle(tmp_path / "demo" / "zombie")
     assert bundle.meta["config"]["preset"] == "smoke" and (tmp_path / "demo" / "zombie" / "texture.png").is_file()

@@ -1,5 +1,3 @@
-"""The avatar bundle: format (torch-free), texture baking and writing."""
-
-from .format import FORMAT, VERSION, Bundle, BundleError, load_avatar, read_bundle, write_bundle
-
-__all__ = ["FORMAT", "VERSION", "Bundle", "BundleError", "load_avatar", "read_bundle", "write_bundle"]
+"""The optimiser's side of the avatar bundle: texture baking, rendering a bundle's views
+(torch), and writing bundles. Reading them, and the format itself, is the shared layer's
+``diffhead_formats.bundle``."""

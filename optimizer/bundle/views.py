@@ -27,7 +27,7 @@ from torch import Tensor
 from ..guidance.latent import rgb_to_latents_linear
 from ..head.lbs import lbs
 from ..render import RenderConfig, Renderer, downsample
-from .format import Bundle
+from diffhead_formats.bundle import Bundle
 
 __all__ = ["View", "BundleViews", "turntable_views", "sequence_views", "noise_backgrounds"]
 
@@ -98,7 +98,7 @@ class BundleViews:
         if self._texture_rgb is None:
             from PIL import Image
 
-            from .format import latent_to_rgb
+            from diffhead_formats.bundle import latent_to_rgb
 
             if self.bundle.texture_png is not None:
                 rgb = np.asarray(Image.open(self.bundle.texture_png).convert("RGB"))

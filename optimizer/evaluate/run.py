@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from ..atomic import atomic_write
-from ..bundle import read_bundle
+from diffhead_formats.bundle import read_bundle
 from ..bundle.views import BundleViews, View, noise_backgrounds
 from .prompts import GALLERY_FILE, GALLERY_SEED, PREFIX, candidate_prompts, prefixed
 from .r_precision import r_precision
@@ -98,7 +98,7 @@ def evaluate(bundles: list[str | os.PathLike], config: EvaluateConfig, device: s
     """The report: candidates, per-bundle and mean R-Precision per CLIP model and look."""
     from tqdm import tqdm
 
-    from ..bundle.sequence import load_sequence
+    from diffhead_formats.sequence import load_sequence
     from ..guidance.clip import ClipEmbedder
 
     loaded = [read_bundle(b) for b in bundles]  # every bundle checked before any model loads

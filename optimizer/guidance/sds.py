@@ -35,7 +35,7 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
-from ..host_sync import upload
+from ..device import resolve_dtype, upload
 from .latent import latents_to_rgb_linear, rgb_to_latents_linear
 from .loading import check_model_folder, load_component
 
@@ -85,12 +85,6 @@ class GuidanceConfig:
             raise ValueError(f"guidance.compile must be null, default, reduce-overhead or max-autotune, got {self.compile!r}")
         if self.dtype not in ("auto", "float32", "float16", "bfloat16"):
             raise ValueError(f"guidance.dtype must be auto, float32, float16 or bfloat16, got {self.dtype!r}")
-
-
-def resolve_dtype(name: str, device: torch.device) -> torch.dtype:
-    if name != "auto":
-        return getattr(torch, name)
-    return torch.float16 if device.type == "cuda" else torch.float32
 
 
 class NoisePredictor(Protocol):
@@ -307,9 +301,15 @@ class StableDiffusionGuidance:
         return sds_gradient(self.predictor, latents, t, noise, uncond, cond,
                             self.config.guidance_scale, self.config.weighting)
 
+    def prepare(self, prompt: str) -> None:
+        """Encode the prompt once and free the text encoder: the loop needs only the embeddings."""
+        self.text_embeddings(prompt)
+        self.release_text_encoder()
+
     def loss(self, latents: Tensor, prompt: str, progress: float = 0.0,
-             generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
-        """``(surrogate loss, gradient, timesteps)`` for a batch of latents ``(B, 4, h, w)``."""
+             generator: torch.Generator | None = None, context=None) -> tuple[Tensor, Tensor, Tensor]:
+        """``(surrogate loss, gradient, timesteps)`` for a batch of latents ``(B, 4, h, w)``
+        (:class:`~optimizer.guidance.protocol.Guidance`; the render ``context`` is not needed)."""
         B = latents.shape[0]
         t = self.sample_timesteps(B, progress, generator)
         noise = upload(torch.randn(latents.shape, generator=generator, dtype=latents.dtype,

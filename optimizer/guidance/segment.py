@@ -102,6 +102,10 @@ def plausible_masks(masks: Tensor, coverage: Tensor, config: SegmenterConfig) ->
 
 
 class Segmenter(Protocol):
+    #: whether the trainer must decode the backgrounds too (only a segmenter that compares the
+    #: render with its background needs them; SAM does not)
+    needs_backgrounds: bool
+
     def __call__(self, images: Tensor, centre: Tensor, boxes: Tensor,
                  backgrounds: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``images (N, 3, H, W)`` in ``[0, 1]``, ``centre (N, 2)`` pixel ``(col, row)``,
@@ -112,6 +116,8 @@ class Segmenter(Protocol):
 
 class SamSegmenter:
     """Segment Anything via ``transformers`` (hub id or folder saved with ``save_pretrained``)."""
+
+    needs_backgrounds = False
 
     def __init__(self, config: SegmenterConfig | None = None, device: torch.device | str = "cpu") -> None:
         from transformers import SamModel, SamProcessor

@@ -24,11 +24,12 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from diffhead_formats.constants import JOINT_NAMES as FLAME_JOINT_NAMES
+
 from .safe_pickle import safe_load, to_array
 
 __all__ = ["HeadArrays", "HeadFileError", "read_head_file", "FLAME_JOINT_NAMES"]
 
-FLAME_JOINT_NAMES = ("root", "neck", "jaw", "left_eye", "right_eye")
 
 #: identity components in FLAME files whose shapedirs hold 400 columns
 FLAME_NUM_SHAPE = 300

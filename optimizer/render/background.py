@@ -11,7 +11,7 @@ import dataclasses
 import torch
 from torch import Tensor
 
-from ..host_sync import upload
+from ..device import upload
 
 __all__ = ["BackgroundDraw", "draw_backgrounds", "render_backgrounds", "random_backgrounds", "checkerboard",
            "composite"]

@@ -22,7 +22,7 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from ..host_sync import upload
+from ..device import upload
 
 __all__ = ["Camera", "look_at", "perspective"]
 
@@ -111,7 +111,7 @@ class Camera:
         return self.projection @ self.view
 
     def to(self, device=None, dtype=None) -> "Camera":
-        """On ``device`` (from the host without waiting: :func:`~optimizer.host_sync.upload`)."""
+        """On ``device`` (from the host without waiting: :func:`~optimizer.device.upload`)."""
         def move(m: Tensor) -> Tensor:
             m = m.to(dtype) if dtype is not None else m
             return upload(m, device) if device is not None else m

@@ -26,7 +26,7 @@ from typing import Iterator
 import torch
 from torch import Tensor
 
-from ..host_sync import upload
+from ..device import upload
 from .camera import Camera
 
 __all__ = ["Fragments", "rasterize", "project", "face_candidates", "budget_candidates", "CandidateBudget"]

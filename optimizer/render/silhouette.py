@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
-from ..host_sync import upload
+from ..device import upload
 from .camera import Camera
 from .rasterize import (MAX_CANDIDATES, CandidateBudget, budget_candidates, face_candidates, perspective_correct,
                         project, screen_barycentric)

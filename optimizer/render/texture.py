@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..host_sync import upload
+from ..device import upload
 from .rasterize import Fragments
 
 __all__ = ["interpolate", "sample_texture", "downsample"]

@@ -12,7 +12,7 @@ fails with its dotted name. Presets (``PRESETS``):
   end annealed from 0.98 to 0.5 with DreamFusion's weighting w(t) = 1 - alpha_bar_t (larger
   steps early, detail late, as in threestudio's configs), the shading cue through the linear latent map (no VAE pass per iteration), a
   1024 px baked texture.
-- ``smoke``: tiny sizes that finish on a 2-core CPU in about a minute with the offline
+- ``smoke``: tiny sizes that finish on a 2-core CPU in about 15 s with the offline
   models: 24 iterations, 128 px renders to 16 px latents, 64 px texture, 5 mask views.
 """
 
@@ -30,7 +30,8 @@ from ..head.template import TemplateConfig
 from ..render.renderer import RenderConfig
 from .schedule import ScheduleConfig
 
-__all__ = ["LossConfig", "OptimConfig", "RunConfig", "InputConfig", "TrainConfig", "PRESETS", "build_config"]
+__all__ = ["LossConfig", "OptimConfig", "RunConfig", "InputConfig", "TrainConfig", "PRESETS", "ABLATIONS",
+           "build_config", "scaled_schedule", "load_config_file"]
 
 
 @dataclasses.dataclass
@@ -186,19 +187,66 @@ def _parse_value(text: str) -> Any:
         return text
 
 
+#: the paper's ablations (Sec. 4.4, Table 2): name -> the setting that removes that part
+ABLATIONS: dict[str, tuple[str, Any]] = {
+    "seg": ("schedule.geometry", False),  # no geometry optimisation (no L_seg, no regularisers)
+    "schedule": ("schedule.scheduled", False),  # dual from the first iteration (no texture warm-up or blocks)
+    "shading": ("schedule.shading_cue", False),  # no textureless blend (alpha = 1)
+}
+#: the schedule lengths that scale with the iteration count (``scaled_schedule``)
+SCALED_SCHEDULE_KEYS = ("texture_warmup", "dual_block", "texture_block", "mask_every", "alpha_ramp")
+
+
+def scaled_schedule(preset: str, iterations: int) -> dict[str, int]:
+    """``preset``'s schedule for ``iterations`` iterations in the same proportions: every
+    length scaled by ``iterations / the preset's iterations`` (blocks and the mask interval at
+    least 1)."""
+    from .schedule import ScheduleConfig
+
+    reference = ScheduleConfig(**{**PRESETS["paper"].get("schedule", {}), **PRESETS[preset].get("schedule", {})})
+    factor = iterations / reference.iterations
+    out = {key: max(1 if key in ("dual_block", "mask_every") else 0, round(getattr(reference, key) * factor))
+           for key in SCALED_SCHEDULE_KEYS}
+    return {**out, "iterations": iterations}
+
+
+def load_config_file(path: str) -> dict[str, Any]:
+    """A ``--config`` JSON file: an object of sections (the saved config's layout)."""
+    from pathlib import Path
+
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"--config {path}: {exc}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"--config {path}: expected a JSON object of sections (as a bundle's avatar.json "
+                         f"'config'), found a {type(data).__name__}")
+    return data
+
+
 def build_config(prompt: str, preset: str = "paper", file: dict | None = None,
-                 overrides: list[str] | dict[str, Any] | None = None) -> TrainConfig:
-    """Preset, then a config file's dict, then ``section.key=value`` overrides (JSON values)."""
+                 overrides: list[str] | dict[str, Any] | None = None, ablate: tuple[str, ...] | list[str] = (),
+                 iterations: int | None = None) -> TrainConfig:
+    """Preset, then a config file's dict, then ``section.key=value`` overrides (JSON values),
+    then the ``ablate`` -d parts (:data:`ABLATIONS`), then ``iterations`` with the preset's
+    schedule scaled to it (:func:`scaled_schedule`): the same run from Python, the command line
+    and Blender."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
     d = _merge({"prompt": prompt, "preset": preset}, PRESETS[preset])
     if file:
         d = _merge(d, file)
-    items = overrides.items() if isinstance(overrides, dict) else [
+    items = list(overrides.items()) if isinstance(overrides, dict) else [
         (o.split("=", 1)[0], _parse_value(o.split("=", 1)[1])) for o in (overrides or []) if "=" in o]
     for o in ([] if isinstance(overrides, dict) else overrides or []):
         if "=" not in o:
             raise ValueError(f"override {o!r} must look like section.key=value")
+    for name in ablate:
+        if name not in ABLATIONS:
+            raise ValueError(f"unknown ablation {name!r}; choose from {', '.join(ABLATIONS)}")
+        items.append(ABLATIONS[name])
+    if iterations is not None:
+        items += [(f"schedule.{k}", v) for k, v in scaled_schedule(preset, iterations).items()]
     for path, value in items:
         section, _, key = path.partition(".")
         if not key:

@@ -22,10 +22,8 @@ interrupted and resumed ends exactly where the uninterrupted run does.
 
 from __future__ import annotations
 
-import copy
+import contextlib
 import dataclasses
-import json
-import math
 import signal
 import time
 from pathlib import Path
@@ -35,25 +33,27 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..atomic import atomic_write
-from ..outputs import (OutputError, OutputLock, check_bundle_target, check_run_dir, clean_run_dir, make_run_dir,
-                       recover_leftovers, run_dir_of)
-from ..timing import StageTimer
+from diffhead_formats.protocol import DONE, NOTE, PROGRESS, ROLLBACK, event_line
+
 from ..avatar import Avatar
+from ..device import resolve_device, upload
 from ..guidance.latent import rgb_to_latents_linear
-from ..guidance.segment import plausible_masks
+from ..guidance.protocol import Guidance
 from ..head import load_head_model, prepare_template
-from ..host_sync import upload
+from ..outputs import OutputLock, clean_run_dir, make_run_dir, recover_leftovers, run_dir_of
 from ..render import BackgroundDraw, Renderer, composite, downsample, draw_backgrounds, render_backgrounds
 from ..render.camera import Camera
 from ..render.rasterize import CandidateBudget
+from .checkpoint import CheckpointError, check_outputs, read_checkpoint, write_checkpoint
 from .config import TrainConfig
+from .guard import StepFlags
 from .losses import laplacian_loss, laplacian_matrix, offset_loss, prior_loss, segmentation_loss
 from .sampling import ExpressionSampler, load_sequence
 from .schedule import Schedule
+from .state import SNAPSHOT_KEYS, RunState
+from .views import decoded_views, preview_grid, segment_views, write_png
 
-__all__ = ["IterationDraw", "RenderContext", "Trainer", "RunInterrupted", "resolve_device", "changed_settings",
-           "RESUMABLE_SETTINGS", "check_outputs"]
+__all__ = ["IterationDraw", "RenderContext", "Scene", "Trainer", "RunInterrupted", "write_json_line"]
 
 
 class RunInterrupted(Exception):
@@ -86,31 +86,45 @@ class RenderContext:
     alpha: float
 
 
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda: no CUDA device is available (torch.cuda.is_available() is False)")
-    return torch.device(name)
+@dataclasses.dataclass
+class Scene:
+    """An iteration's draws on the device: what the renders are made of."""
+
+    camera: Camera
+    expression: Tensor  # (B, E)
+    pose: Tensor  # (B, 5, 3)
+    background: Tensor  # (B, 3, R, R) RGB
+    background_latent: Tensor | None  # (B, 4, h, w) when pooled (encoded once per run), else None
+    alpha: float
 
 
 class Trainer:
-    def __init__(self, config: TrainConfig, out: str | Path, guidance=None, segmenter=None,
-                 progress: Callable[[dict], None] | None = None, overwrite: bool = False) -> None:
+    """One run: its parts (head template, avatar, renderer, guidance, segmenter, optimisers),
+    its :class:`~optimizer.train.state.RunState`, and the loop. ``step`` is the paper's
+    iteration as a recipe of stage methods; ``run`` loops, checks, checkpoints and writes the
+    bundle. ``guidance`` / ``segmenter``: parts to use instead of the configured models
+    (:class:`~optimizer.guidance.protocol.Guidance`, ``Segmenter``); ``timer(stage)`` wraps each
+    stage of ``step`` (``diffhead bench`` passes a StageTimer)."""
+
+    def __init__(self, config: TrainConfig, out: str | Path, guidance: Guidance | None = None, segmenter=None,
+                 progress: Callable[[dict], None] | None = None, overwrite: bool = False,
+                 timer: Callable[[str], Any] | None = None) -> None:
         self.config = config
         self.out = Path(out)
         self.run_dir = run_dir_of(self.out)
+        self.checkpoint_path = self.run_dir / "checkpoint.pt"
         self.overwrite = overwrite  # replace another avatar's bundle at ``out``, discard a pending checkpoint
         # the output policy first, before anything is loaded or written (``run`` checks again under the lock)
         check_outputs(self.out, config, resume=None, overwrite=overwrite)
         self.device = resolve_device(config.run.device)
         self.progress = progress or (lambda event: None)
+        self.timer = timer or _untimed
         self._guidance = guidance
-        self._guidance_takes_context: bool | None = None
         self._segmenter = segmenter
         self._stop_signal: int | None = None
         self._finishing = False  # in the final write: a signal is deferred (``_on_signal``)
-        self.notes: list[str] = []
+        self.latest_preview: str | None = None
+        notes: list[str] = []
 
         # -- the parts -----------------------------------------------------------------------
         inputs = config.inputs
@@ -119,7 +133,7 @@ class Trainer:
             from ..head.standin import write_standin_head
 
             head_path = write_standin_head(self.run_dir / "standin" / "head.pkl")
-            self.notes.append("no FLAME model given (--flame): using the built-in stand-in head")
+            notes.append("no FLAME model given (--flame): using the built-in stand-in head")
         head = load_head_model(head_path, uv=inputs.uv, masks=inputs.masks)
         self.template = prepare_template(head.arrays, config.template)
         with torch.random.fork_rng(devices=[]):  # the initial parameters follow the run's seed
@@ -134,37 +148,27 @@ class Trainer:
             self.base_laplacian = self.laplacian @ self.avatar.head.v_template
         self.texture_optim = _adam(self.avatar.texture_parameters(), config.optim.texture_lr)
         self.geometry_optim = _adam(self.avatar.geometry_parameters(), config.optim.geometry_lr)
-
-        # -- run state (all of it is checkpointed) ------------------------------------------
-        self.generator = torch.Generator().manual_seed(config.run.seed)
-        self.iteration = 0
-        self.lr_scale = 1.0
-        self.rollbacks = 0
-        self.guidance_nonfinite = 0  # iterations whose SDS gradient (the UNet's output) was not finite
-        self.mask_fallbacks = 0  # reference views whose segmentation was missing or implausible
-        self.history: list[dict[str, float]] = []
-        self.reference_masks: Tensor | None = None
-        self.pool_draw: BackgroundDraw | None = None  # run.background_pool's backgrounds (host)
-        self._pool: tuple[BackgroundDraw, Tensor] | None = None  # on the device, with their latents
+        #: the parts whose ``state_dict`` is run state (``state.MODULE_KEYS``)
+        self.modules = {"avatar": self.avatar, "texture_optim": self.texture_optim, "geometry_optim": self.geometry_optim}
         c = config.run
         self.mask_azimuths = torch.linspace(c.azimuth_range[0], c.azimuth_range[1], c.mask_views).tolist()
-        self._good = self._snapshot()
-        self._nonfinite: Tensor | None = None  # device flag: a non-finite value since the last check
-        self._guidance_nonfinite: Tensor | None = None  # device count of such SDS gradients since then
-        self.latest_preview: str | None = None
-        self.timer = StageTimer(self.device)
+        self._mask_cameras = self.renderer.camera(self.mask_azimuths, 0.0, device=self.device)
         # fixed rasteriser sizes (no host-device sync) where a sync costs something: see RenderConfig
         h = config.render.budget_headroom
         fixed = config.render.candidate_budget == "fixed" or (
             config.render.candidate_budget == "auto" and self.device.type == "cuda")
-        self.budgets: dict[str, CandidateBudget] = (
-            {"render": CandidateBudget(h), "silhouette": CandidateBudget(h)} if fixed else {})
+        budgets = {"render": CandidateBudget(h), "silhouette": CandidateBudget(h)} if fixed else {}
+
+        # -- the run state (checkpointed) and its guard -----------------------------------------
+        self.state = RunState(torch.Generator().manual_seed(config.run.seed), budgets=budgets, notes=notes)
+        self.flags = StepFlags(self.device)
+        self._good = self.snapshot()
+        self._pool: tuple[BackgroundDraw, Tensor] | None = None  # the pooled backgrounds on the device
         self._masks_on_device: tuple[Tensor, Tensor] | None = None
-        self._mask_camera_batch = None
 
     # -- lazily built models --------------------------------------------------------------------
     @property
-    def guidance(self):
+    def guidance(self) -> Guidance:
         if self._guidance is None:
             from ..guidance import StableDiffusionGuidance
 
@@ -179,17 +183,6 @@ class Trainer:
             self._segmenter = build_segmenter(self.config.segment, self.device)
         return self._segmenter
 
-    def prepare_guidance(self) -> None:
-        """Encode the prompt once and free the text encoder: the loop needs only the embeddings
-        (a guidance without a text encoder, such as the tests' analytic ones, is left alone)."""
-        if hasattr(self.guidance, "text_embeddings") and hasattr(self.guidance, "release_text_encoder"):
-            self.guidance.text_embeddings(self.config.prompt)
-            self.guidance.release_text_encoder()
-
-    # -- sampling ---------------------------------------------------------------------------------
-    def _uniform(self, *shape) -> Tensor:
-        return torch.rand(*shape, generator=self.generator)
-
     def _to_latent(self, rgb_full: Tensor) -> Tensor:
         """RGB at render size -> latent at latent size, by the configured encoder."""
         encoder = self.config.run.shading_encoder
@@ -199,371 +192,266 @@ class Trainer:
             return self.guidance.encode_tiny(rgb_full)
         return rgb_to_latents_linear(downsample(rgb_full, self.config.render.latent_size))
 
-    # -- one iteration ----------------------------------------------------------------------------
+    # -- one iteration: the recipe --------------------------------------------------------------
+    def step(self, iteration: int | None = None) -> dict[str, Tensor | float]:
+        """One iteration (the next, or ``iteration``: the benchmark repeats one). Losses come back
+        as device tensors: nothing here waits for the GPU (``run`` reads and checks them every
+        ``run.log_every`` iterations)."""
+        if iteration is not None:
+            self.state.iteration = iteration
+        i = self.state.iteration
+        dual = self.schedule.geometry_step(i) is not None
+        self.texture_optim.zero_grad(set_to_none=True)
+        self.geometry_optim.zero_grad(set_to_none=True)
+
+        # 1. every random choice of the iteration, on the host; then on the device without waiting
+        with self.timer("draw"):
+            draw = self.draw(i, dual)
+        with self.timer("upload"):
+            scene = self.upload(draw)
+        # 2. renders, composited in latent space, blended with the shading cue
+        latents, context = self.render_latents(scene)
+        # 3. SDS into the texture only
+        losses = self.distil_texture(latents, context, i)
+        # 4. in dual iterations: segmentation and regularisers into beta, theta and C only
+        if dual:
+            losses.update(self.geometry_losses(draw.mask_view, i))
+        # 5. step both optimisers; a non-finite value is flagged on the device for the next check
+        with self.timer("optimizer_step"):
+            self.texture_optim.step()
+            if dual:
+                self.geometry_optim.step()
+            total = losses["sds"] + losses["geometry"] if dual else losses["sds"]
+            self.flags.step(total, self.avatar.parameters())
+        self.state.iteration += 1
+        losses["iteration"] = i
+        return losses
+
     def draw(self, iteration: int, geometry: bool) -> IterationDraw:
         """The iteration's random choices from the run's generator, on the host (timesteps and
         noise are drawn by the guidance)."""
-        c, B = self.config.run, self.config.run.views_per_iteration
+        c, B, generator = self.config.run, self.config.run.views_per_iteration, self.state.generator
         lo, hi = c.azimuth_range
-        azimuth = lo + (hi - lo) * self._uniform(B)
-        expression, pose = self.sampler.sample(B, self.generator)
+        azimuth = lo + (hi - lo) * torch.rand(B, generator=generator)
+        expression, pose = self.sampler.sample(B, generator)
         background = index = None
-        if self._pools_backgrounds:
-            index = torch.randint(c.background_pool, (B,), generator=self.generator)
+        if self.pools_backgrounds:
+            index = torch.randint(c.background_pool, (B,), generator=generator)
         else:
-            background = draw_backgrounds(B, self.generator)
-        alpha = self.schedule.alpha(iteration, self._uniform(1).item())
-        mask_view = int(torch.randint(len(self.mask_azimuths), (1,), generator=self.generator)) if geometry else None
+            background = draw_backgrounds(B, generator)
+        alpha = self.schedule.alpha(iteration, torch.rand(1, generator=generator).item())
+        mask_view = int(torch.randint(len(self.mask_azimuths), (1,), generator=generator)) if geometry else None
         # the camera's 4 x 4 matrices are host arithmetic too (~50 tiny operators): built here,
         # then sent to the device as two copies
         camera = self.renderer.camera(azimuth, c.elevation)
         return IterationDraw(camera, expression, pose, background, index, alpha, mask_view)
 
+    def upload(self, draw: IterationDraw) -> Scene:
+        """The draws on the device (no waiting), backgrounds rendered or taken from the pool."""
+        R = self.config.render.render_size
+        camera = draw.camera.to(self.device)
+        expression, pose = upload(draw.expression, self.device), upload(draw.pose, self.device)
+        if draw.background_index is not None:
+            pool, pool_latents = self.background_pool()
+            index = upload(draw.background_index, self.device)
+            return Scene(camera, expression, pose, render_backgrounds(pool[index], R, R), pool_latents[index], draw.alpha)
+        background = render_backgrounds(draw.background.to(self.device), R, R)
+        return Scene(camera, expression, pose, background, None, draw.alpha)
+
+    def render_latents(self, scene: Scene) -> tuple[Tensor, RenderContext]:
+        """``alpha F + (1 - alpha) I`` in latent space ``(B, 4, h, w)``: the latent-texture
+        features ``F`` (hard rasterisation: no gradient to the geometry) and the textureless
+        shading image ``I``, each over the background."""
+        timer, av, B, R = self.timer, self.avatar, self.config.run.views_per_iteration, self.config.render.render_size
+        head, alpha = av.head, scene.alpha
+        with timer("render_features"):
+            with torch.no_grad():
+                vertices = av.vertices(scene.expression, scene.pose)
+                fragments = self.renderer.rasterize(vertices, head.faces, scene.camera, budget=self.state.budgets.get("render"))
+            features = self.renderer.features(vertices, head.faces, head.uv_coords, head.uv_faces, av.texture,
+                                              scene.camera, fragments=fragments)
+        pooled = scene.background_latent
+        with torch.no_grad():
+            if alpha < 1.0:
+                with timer("render_shading"):
+                    shade = self.renderer.shading(vertices, head.faces, scene.camera, fragments=fragments, size=R)
+                    shaded_rgb = composite(shade.image, shade.alpha, scene.background)
+                with timer("shading_encode"):
+                    if pooled is not None:
+                        background_latent, shaded_latent = pooled, self._to_latent(shaded_rgb)
+                    else:
+                        both = self._to_latent(torch.cat([scene.background, shaded_rgb]))  # one encoder call
+                        background_latent, shaded_latent = both[:B], both[B:]
+            else:
+                with timer("shading_encode"):
+                    background_latent = shaded_latent = pooled if pooled is not None else self._to_latent(scene.background)
+        feature_latent = features.image + (1 - features.alpha) * background_latent
+        latents = alpha * feature_latent + (1 - alpha) * shaded_latent
+        return latents, RenderContext(scene.camera, scene.expression, scene.pose, background_latent, shaded_latent, alpha)
+
+    def distil_texture(self, latents: Tensor, context: RenderContext, iteration: int) -> dict[str, Tensor | float]:
+        """SDS on the blended latents, back-propagated into the texture ``T`` only."""
+        progress = iteration / max(self.config.schedule.iterations - 1, 1)
+        with self.timer("sds_guidance"):
+            sds, gradient, t = self.guidance.loss(latents, self.config.prompt, progress, self.state.generator, context)
+            self.flags.guidance(gradient)  # counted, not zeroed: the check rolls the step back (docs/method.md)
+        with self.timer("backward"):
+            sds.backward()
+        return {"sds": sds.detach() / latents.shape[0], "alpha": context.alpha, "t": t.float().mean()}
+
+    def geometry_losses(self, mask_view: int, iteration: int) -> dict[str, Tensor]:
+        """``1000 L_seg + 0.5 L_off + 5000 L_lap + 5000 L_prior`` on the neutral avatar against
+        reference view ``mask_view`` (the masks refreshed first when due), back-propagated into
+        beta, theta and C only."""
+        av, w = self.avatar, self.config.loss
+        if self.schedule.refresh_masks(iteration) or self.state.reference_masks is None:
+            with self.timer("mask_refresh"):
+                self.refresh_masks()
+        with self.timer("soft_silhouette"):
+            rest = av.vertices()
+            silhouette = self.renderer.silhouette(rest, av.head.faces, self._mask_cameras[mask_view],
+                                                  budget=self.state.budgets.get("silhouette"))
+        with self.timer("geometry_losses"):
+            l_seg = segmentation_loss(self._device_masks()[mask_view:mask_view + 1], silhouette)
+            v0 = rest[0]
+            l_off = offset_loss(av.rest_offsets())
+            l_lap = laplacian_loss(self.laplacian, v0)
+            l_prior = prior_loss(self.laplacian, v0, self.base_laplacian, av.prior_weights)
+            geometry = w.seg * l_seg + w.offset * l_off + w.laplacian * l_lap + w.prior * l_prior
+        with self.timer("backward"):
+            geometry.backward()
+        return {"seg": l_seg.detach(), "offset": l_off.detach(), "laplacian": l_lap.detach(),
+                "prior": l_prior.detach(), "geometry": geometry.detach()}
+
+    # -- backgrounds and reference masks --------------------------------------------------------------
     @property
-    def _pools_backgrounds(self) -> bool:
+    def pools_backgrounds(self) -> bool:
+        """Whether backgrounds come from the encoded pool (``run.background_pool``)."""
         return self.config.run.background_pool > 0 and self.config.run.shading_encoder != "linear"
 
     def background_pool(self) -> tuple[BackgroundDraw, Tensor]:
         """The pooled backgrounds' draws on the device and their latents ``(P, 4, h, w)``:
         drawn once per run from its generator (checkpointed) and encoded (in
         ``run.decode_batch`` chunks) at first use."""
-        if self.pool_draw is None:
-            self.pool_draw = draw_backgrounds(self.config.run.background_pool, self.generator)
+        if self.state.pool_draw is None:
+            self.state.pool_draw = draw_backgrounds(self.config.run.background_pool, self.state.generator)
         if self._pool is None:
             R, step = self.config.render.render_size, self.config.run.decode_batch
-            draw = self.pool_draw.to(self.device)
+            draw = self.state.pool_draw.to(self.device)
             with torch.no_grad():
                 latents = torch.cat([self._to_latent(render_backgrounds(draw[s:s + step], R, R))
                                      for s in range(0, len(draw.square), step)])
             self._pool = (draw, latents)
         return self._pool
 
-    def step(self) -> dict[str, Tensor | float]:
-        """One iteration. Losses come back as device tensors: nothing here waits for the GPU
-        (``run`` reads them, and checks them for NaN, every ``run.log_every`` iterations)."""
-        c, i, timer = self.config, self.iteration, self.timer
-        B = c.run.views_per_iteration
-        R = c.render.render_size
-        av = self.avatar
-        head = av.head
-        progress = i / max(c.schedule.iterations - 1, 1)
-
-        # 1. every random choice of the iteration, on the host; then on the device without waiting
-        geometry_step = self.schedule.geometry_step(i)
-        with timer("draw"):
-            draw = self.draw(i, geometry_step is not None)
-        with timer("upload"):
-            camera = draw.camera.to(self.device)
-            expression, pose = upload(draw.expression, self.device), upload(draw.pose, self.device)
-            pooled_latent = None
-            if draw.background_index is not None:
-                pool, pool_latents = self.background_pool()
-                index = upload(draw.background_index, self.device)
-                background, pooled_latent = render_backgrounds(pool[index], R, R), pool_latents[index]
-            else:
-                background = render_backgrounds(draw.background.to(self.device), R, R)
-            alpha = draw.alpha
-
-        # 2. renders, composited in latent space, blended with the shading cue
-        with timer("render_features"):
-            with torch.no_grad():
-                vertices = av.vertices(expression, pose)
-                fragments = self.renderer.rasterize(vertices, head.faces, camera, budget=self.budgets.get("render"))
-            features = self.renderer.features(vertices, head.faces, head.uv_coords, head.uv_faces, av.texture,
-                                              camera, fragments=fragments)
-        with torch.no_grad():
-            if alpha < 1.0:
-                with timer("render_shading"):
-                    shade = self.renderer.shading(vertices, head.faces, camera, fragments=fragments, size=R)
-                    shaded_rgb = composite(shade.image, shade.alpha, background)
-                with timer("shading_encode"):
-                    if pooled_latent is not None:
-                        background_latent, shaded_latent = pooled_latent, self._to_latent(shaded_rgb)
-                    else:
-                        both = self._to_latent(torch.cat([background, shaded_rgb]))  # one encoder call
-                        background_latent, shaded_latent = both[:B], both[B:]
-            else:
-                with timer("shading_encode"):
-                    background_latent = shaded_latent = (
-                        pooled_latent if pooled_latent is not None else self._to_latent(background))
-        feature_latent = features.image + (1 - features.alpha) * background_latent
-        latents = alpha * feature_latent + (1 - alpha) * shaded_latent
-        context = RenderContext(camera, expression, pose, background_latent, shaded_latent, alpha)
-
-        # 3. SDS into the texture only
-        self.texture_optim.zero_grad(set_to_none=True)
-        self.geometry_optim.zero_grad(set_to_none=True)
-        if self._guidance_takes_context is None:  # asked once, not every iteration
-            self._guidance_takes_context = _accepts_context(self.guidance)
-        extra = {"context": context} if self._guidance_takes_context else {}
-        with timer("sds_guidance"):
-            sds, gradient, t = self.guidance.loss(latents, c.prompt, progress, self.generator, **extra)
-            # counted, not zeroed: the check below rolls the step back (docs/method.md)
-            bad_gradient = (~torch.isfinite(gradient).all()).int()
-            self._guidance_nonfinite = bad_gradient if self._guidance_nonfinite is None \
-                else self._guidance_nonfinite + bad_gradient
-        with timer("backward"):
-            sds.backward()
-        losses: dict[str, Tensor | float] = {"sds": sds.detach() / B, "alpha": alpha, "t": t.float().mean()}
-        total = losses["sds"]
-
-        # 4. geometry: segmentation and regularisers into beta, theta, C only
-        if geometry_step is not None:
-            if self.schedule.refresh_masks(i) or self.reference_masks is None:
-                with timer("mask_refresh"):
-                    self.refresh_masks()
-            with timer("soft_silhouette"):
-                k = draw.mask_view
-                ref_camera = self._mask_cameras()[k]
-                rest = av.vertices()
-                silhouette = self.renderer.silhouette(rest, head.faces, ref_camera, budget=self.budgets.get("silhouette"))
-            with timer("geometry_losses"):
-                l_seg = segmentation_loss(self._device_masks()[k:k + 1], silhouette)
-                v0 = rest[0]
-                l_off = offset_loss(av.rest_offsets())
-                l_lap = laplacian_loss(self.laplacian, v0)
-                l_prior = prior_loss(self.laplacian, v0, self.base_laplacian, av.prior_weights)
-                w = c.loss
-                geometry_loss = w.seg * l_seg + w.offset * l_off + w.laplacian * l_lap + w.prior * l_prior
-            with timer("backward"):
-                geometry_loss.backward()
-            losses.update(seg=l_seg.detach(), offset=l_off.detach(), laplacian=l_lap.detach(),
-                          prior=l_prior.detach(), geometry=geometry_loss.detach())
-            total = total + losses["geometry"]
-
-        # 5. step; a non-finite loss or parameter is flagged on the device, read by ``run``
-        with timer("optimizer_step"):
-            self.texture_optim.step()
-            if geometry_step is not None:
-                self.geometry_optim.step()
-            sums = torch.stack([p.detach().sum() for p in av.parameters()])
-            finite = torch.isfinite(total) & torch.isfinite(sums).all()
-            self._nonfinite = ~finite if self._nonfinite is None else self._nonfinite | ~finite
-        self.iteration += 1
-        losses["iteration"] = i
-        return losses
-
-    def _mask_cameras(self):
-        """The reference views' cameras on the device, built once."""
-        if self._mask_camera_batch is None:
-            self._mask_camera_batch = self.renderer.camera(self.mask_azimuths, 0.0, device=self.device)
-        return self._mask_camera_batch
+    def refresh_masks(self) -> None:
+        """Segment the decoded neutral renders at every mask azimuth (the paper's 61 views)."""
+        R, N = self.config.render.render_size, len(self.mask_azimuths)
+        # a uniform background per view (grey for SAM; the fallback segmenter needs it known)
+        colours = upload(torch.rand(N, 3, generator=self.state.generator), self.device)
+        background = colours[:, :, None, None].expand(N, 3, R, R).contiguous()
+        views = decoded_views(self.avatar, self.renderer, self.guidance.decode, self._to_latent, self.mask_azimuths,
+                              background, self.config.run.decode_batch, self.segmenter.needs_backgrounds)
+        masks, missing, implausible = segment_views(self.segmenter, views, self.config.segment)
+        if missing or implausible:
+            self.state.mask_fallbacks += missing + implausible
+            self.state.notes.append(
+                f"iteration {self.state.iteration}: of {len(masks)} reference views, {missing} had no mask containing "
+                f"the centre pixel and {implausible} an implausible one (segment.max_frame_fraction / "
+                "max_coverage_ratio); their render coverage was used")
+        self.state.reference_masks = masks.cpu()
 
     def _device_masks(self) -> Tensor:
         """The reference masks on the device, copied once per refresh (not every iteration)."""
-        if self._masks_on_device is None or self._masks_on_device[0] is not self.reference_masks:
-            self._masks_on_device = (self.reference_masks, self.reference_masks.to(self.device))
+        masks = self.state.reference_masks
+        if self._masks_on_device is None or self._masks_on_device[0] is not masks:
+            self._masks_on_device = (masks, masks.to(self.device))
         return self._masks_on_device[1]
 
+    # -- the stability guard ----------------------------------------------------------------------------
     def check_finite(self, losses: dict[str, Tensor | float]) -> tuple[dict[str, float], bool]:
-        """Read the losses (one sync), the non-finite flag and the rasteriser budgets' needs since
-        the last check: roll back to the last good state if a value went non-finite or a render
-        overflowed its budget (then grown), else make this state the good one. Returns the
-        values and whether they were good (False: rolled back)."""
-        keys = list(losses)
-        zero = torch.zeros((), device=self.device)
-        flag = self._nonfinite if self._nonfinite is not None else zero
-        bad_guidance = self._guidance_nonfinite if self._guidance_nonfinite is not None else zero
-        budgets = [(name, b) for name, b in self.budgets.items() if b.needed is not None]
-        read = torch.stack([torch.as_tensor(losses[k], dtype=torch.float64, device=self.device) for k in keys]
-                           + [flag.double(), bad_guidance.double()]
-                           + [b.needed.double() for _, b in budgets]).tolist()  # the one sync
-        values = dict(zip(keys, read[:len(keys)]))
-        values["iteration"] = int(values["iteration"])
-        bad = read[len(keys)] > 0
-        new_bad_guidance = int(read[len(keys) + 1])
-        self._nonfinite = self._guidance_nonfinite = None
-        if new_bad_guidance:
-            self.guidance_nonfinite += new_bad_guidance
-            self.notes.append(f"iteration {values['iteration']}: the guidance returned a non-finite SDS gradient in "
-                              f"{new_bad_guidance} iteration(s) since the last check ({self.guidance_nonfinite} in all)")
-        overflowed = [(name, b, int(n)) for (name, b), n in zip(budgets, read[len(keys) + 2:]) if n > b.pairs]
-        for name, budget, needed in overflowed:
+        """Read the losses and the guard's flags (one sync); then commit this state as the good
+        one, or roll back to the last good one: after a non-finite value with lower learning
+        rates, after a rasteriser budget overflow (the budget grown) redoing the iterations
+        since. Returns the values and whether they were good."""
+        result = self.flags.read(losses, self.state.budgets)
+        values, state = result.values, self.state
+        if result.guidance_nonfinite:
+            state.guidance_nonfinite += result.guidance_nonfinite
+            state.notes.append(f"iteration {values['iteration']}: the guidance returned a non-finite SDS gradient in "
+                               f"{result.guidance_nonfinite} iteration(s) since the last check "
+                               f"({state.guidance_nonfinite} in all)")
+        for name, budget, needed in result.overflowed:
             old = budget.pairs
             budget.grow(needed)
-            self.notes.append(f"iteration {values['iteration']}: the {name} rasterisation needed {needed} candidate "
-                              f"pairs, more than its budget of {old}; grew it to {budget.pairs} and rolled back "
-                              "the iterations since the last check")
-        good = not bad and not overflowed and all(math.isfinite(v) for v in values.values())
-        if good:
-            self._good = self._snapshot()
+            state.notes.append(f"iteration {values['iteration']}: the {name} rasterisation needed {needed} candidate "
+                               f"pairs, more than its budget of {old}; grew it to {budget.pairs} and rolled back "
+                               "the iterations since the last check")
+        if result.good:
+            self._good = self.snapshot()
         else:
-            self._rollback(values["iteration"], values, non_finite=bad or not overflowed)
-        return values, good
+            self.rollback(values, non_finite=result.nonfinite or not result.overflowed)
+        return values, result.good
 
-    def stability(self) -> dict[str, int]:
-        """The run's counts of what went wrong and was handled: non-finite steps rolled back,
-        non-finite SDS gradients among them, reference views that fell back to the render's
-        coverage (in progress events and the bundle's metadata)."""
-        return {"rollbacks": self.rollbacks, "guidance_nonfinite": self.guidance_nonfinite,
-                "mask_fallbacks": self.mask_fallbacks}
+    def snapshot(self) -> dict[str, Any]:
+        """What a rollback restores (``state.SNAPSHOT_KEYS``)."""
+        return self.state.to_dict(self.modules, SNAPSHOT_KEYS)
 
-    # -- non-finite guard -------------------------------------------------------------------------
-    def _snapshot(self) -> dict:
-        return {
-            "avatar": copy.deepcopy(self.avatar.state_dict()),
-            "texture_optim": copy.deepcopy(self.texture_optim.state_dict()),
-            "geometry_optim": copy.deepcopy(self.geometry_optim.state_dict()),
-            # replaced, never modified in place, on refresh: keeping the reference is enough; masks
-            # refreshed from non-finite renders since the last check are dropped with the rest
-            "reference_masks": self.reference_masks,
-            # an overflowed budget redoes the iterations since: from here, with the same draws
-            "iteration": self.iteration,
-            "generator": self.generator.get_state(),
-        }
-
-    def _rollback(self, i: int, losses: dict[str, float], non_finite: bool = True) -> None:
+    def rollback(self, losses: dict[str, float], non_finite: bool = True) -> None:
         """Back to the last checked state; after non-finite values also with lower learning
-        rates (an overflowed rasteriser budget is not the optimisation's fault: rates stay)."""
+        rates (an overflowed rasteriser budget is not the optimisation's fault: rates stay, and
+        the same iterations are redone with the same draws)."""
+        state, i = self.state, losses["iteration"]
         if non_finite:
-            self.rollbacks += 1
-            if self.rollbacks > self.config.optim.max_nan_rollbacks:
-                raise FloatingPointError(f"non-finite values at iteration {i} after {self.rollbacks - 1} rollbacks; "
+            state.rollbacks += 1
+            if state.rollbacks > self.config.optim.max_nan_rollbacks:
+                raise FloatingPointError(f"non-finite values at iteration {i} after {state.rollbacks - 1} rollbacks; "
                                          f"losses {losses}")
-        self.avatar.load_state_dict(self._good["avatar"])
-        self.texture_optim.load_state_dict(self._good["texture_optim"])
-        self.geometry_optim.load_state_dict(self._good["geometry_optim"])
-        self.reference_masks = self._good["reference_masks"]
+        keys = SNAPSHOT_KEYS if not non_finite else tuple(k for k in SNAPSHOT_KEYS if k not in ("iteration", "generator"))
+        state.load_dict(self._good, self.modules, keys)
         if non_finite:
-            self.lr_scale *= self.config.optim.nan_lr_factor
-            self._apply_lr()
-            self.notes.append(f"iteration {i}: non-finite loss or gradient, rolled back to the last good state "
-                              f"and lowered the learning rates to x{self.lr_scale:g}")
-        else:  # the renders were short, not the step wrong: redo the same iterations
-            self.iteration = self._good["iteration"]
-            self.generator.set_state(self._good["generator"])
-        self.progress({"event": "rollback", "iteration": i, "lr_scale": self.lr_scale})
-
-    def _apply_lr(self) -> None:
-        for optim, lr in ((self.texture_optim, self.config.optim.texture_lr),
-                          (self.geometry_optim, self.config.optim.geometry_lr)):
-            for group in optim.param_groups:
-                group["lr"] = lr * self.lr_scale
-
-    # -- reference masks ----------------------------------------------------------------------------
-    @torch.no_grad()
-    def reference_views(self, azimuths: list[float], background_rgb: Tensor, decode_backgrounds: bool = True):
-        """Decoded neutral renders ``(N, 3, H, W)`` over ``background_rgb (N, 3, R, R)``, with the
-        decoded backgrounds (None unless ``decode_backgrounds``), the centre pixel ``(N, 2)``,
-        bounding boxes ``(N, 4)`` of the avatar at decoded size, and the coverage ``(N, 1, h, w)``."""
-        av, head = self.avatar, self.avatar.head
-        cam = self.renderer.camera(azimuths, 0.0, device=self.device)
-        rest = av.vertices().expand(len(azimuths), -1, -1)
-        step = self.config.run.decode_batch
-        images, backgrounds, alphas = [], [], []
-        for s in range(0, len(azimuths), step):  # in chunks: the VAE decoder is memory-hungry
-            part = slice(s, s + step)
-            feats = self.renderer.features(rest[part], head.faces, head.uv_coords, head.uv_faces, av.texture, cam[part])
-            bg_latent = self._to_latent(background_rgb[part])
-            images.append(self.guidance.decode(feats.image + (1 - feats.alpha) * bg_latent))
-            if decode_backgrounds:
-                backgrounds.append(self.guidance.decode(bg_latent))
-            alphas.append(feats.alpha)
-        images = torch.cat(images)
-        backgrounds = torch.cat(backgrounds) if decode_backgrounds else None
-        alpha = torch.cat(alphas)
-        from ..render.rasterize import project
-
-        size = images.shape[-1]
-        screen, _ = project(rest, cam, size, size)
-        centre_world = av.head.v_template.mean(0, keepdim=True)[None].expand(len(azimuths), -1, -1)
-        centre, _ = project(centre_world, cam, size, size)
-        lo, hi = screen.amin(1), screen.amax(1)
-        pad = 0.05 * (hi - lo)
-        boxes = torch.cat([lo - pad, hi + pad], 1).clamp(0, size - 1)
-        return images, backgrounds, centre[:, 0].round().long(), boxes, alpha
-
-    def refresh_masks(self) -> None:
-        """Segment the decoded neutral renders at every mask azimuth (the paper's 61 views)."""
-        R = self.config.render.render_size
-        N = len(self.mask_azimuths)
-        # a uniform background per view (grey for SAM; the fallback segmenter needs it known)
-        colours = upload(self._uniform(N, 3), self.device)
-        background = colours[:, :, None, None].expand(N, 3, R, R).contiguous()
-        # only a segmenter that compares with the background needs it decoded (SAM does not)
-        needs = getattr(self.segmenter, "needs_backgrounds", False)
-        images, backgrounds, centre, boxes, alpha = self.reference_views(self.mask_azimuths, background, needs)
-        masks, found = self.segmenter(images, centre, boxes, backgrounds)
-        coverage = torch.nn.functional.interpolate(alpha, size=masks.shape[-2:], mode="bilinear")[:, 0] > 0.5
-        plausible = plausible_masks(masks, coverage, self.config.segment)
-        usable = found & plausible
-        if not bool(usable.all()):
-            # no signal rather than a wrong one: those views keep the render's own coverage, so
-            # L_seg neither grows nor trims the geometry there
-            masks = torch.where(usable[:, None, None], masks, coverage)
-            missing, implausible = int((~found).sum()), int((found & ~plausible).sum())
-            self.mask_fallbacks += missing + implausible
-            self.notes.append(f"iteration {self.iteration}: of {len(masks)} reference views, {missing} had no mask "
-                              f"containing the centre pixel and {implausible} an implausible one (segment."
-                              "max_frame_fraction / max_coverage_ratio); their render coverage was used")
-        self.reference_masks = masks.cpu()
+            state.lr_scale *= self.config.optim.nan_lr_factor
+            _scale_learning_rates(self.texture_optim, self.geometry_optim, self.config.optim, self.state.lr_scale)
+            state.notes.append(f"iteration {i}: non-finite loss or gradient, rolled back to the last good state "
+                               f"and lowered the learning rates to x{state.lr_scale:g}")
+        self.progress({"event": ROLLBACK, "iteration": i, "lr_scale": state.lr_scale})
 
     # -- checkpoints ------------------------------------------------------------------------------
-    @property
-    def checkpoint_path(self) -> Path:
-        return self.run_dir / "checkpoint.pt"
-
     def save_checkpoint(self) -> None:
-        state = {
-            "config": self.config.to_dict(),
-            "iteration": self.iteration,
-            "avatar": self.avatar.state_dict(),
-            "texture_optim": self.texture_optim.state_dict(),
-            "geometry_optim": self.geometry_optim.state_dict(),
-            "generator": self.generator.get_state(),
-            "lr_scale": self.lr_scale,
-            "rollbacks": self.rollbacks,
-            "guidance_nonfinite": self.guidance_nonfinite,
-            "mask_fallbacks": self.mask_fallbacks,
-            "history": self.history,
-            "reference_masks": self.reference_masks,
-            "background_pool": dataclasses.asdict(self.pool_draw) if self.pool_draw is not None else None,
-            "budgets": {name: b.pairs for name, b in self.budgets.items() if b.pairs is not None},
-            "notes": self.notes,
-        }
-        with atomic_write(self.checkpoint_path) as fh:
-            torch.save(state, fh)
+        write_checkpoint(self.checkpoint_path, self.config.to_dict(), self.state.to_dict(self.modules))
 
     def load_checkpoint(self) -> bool:
+        """Resume from ``checkpoint_path`` (False when there is none)."""
         if not self.checkpoint_path.is_file():
             return False
-        # tensors, numbers, strings and containers only: no pickled objects are accepted
-        state = torch.load(self.checkpoint_path, map_location=self.device, weights_only=True)
-        changed = changed_settings(state["config"], self.config.to_dict())
-        if changed:
-            raise ValueError(f"{self.checkpoint_path}: the checkpoint was made with other settings that change the "
-                             f"result: {'; '.join(changed)}. Resume with the checkpoint's settings or start a new "
-                             "--out folder")
-        self.avatar.load_state_dict(state["avatar"])
-        self.texture_optim.load_state_dict(state["texture_optim"])
-        self.geometry_optim.load_state_dict(state["geometry_optim"])
-        self.generator.set_state(state["generator"].cpu())  # map_location moved it with the rest
-        self.iteration = state["iteration"]
-        self.lr_scale = state["lr_scale"]
-        self.rollbacks = state["rollbacks"]
-        self.guidance_nonfinite = state.get("guidance_nonfinite", 0)
-        self.mask_fallbacks = state.get("mask_fallbacks", 0)
-        self.history = state["history"]
-        self.reference_masks = state["reference_masks"]
-        self.notes = state["notes"] + [f"resumed at iteration {self.iteration}"]
-        pool = state.get("background_pool")
-        self.pool_draw = BackgroundDraw(**{k: v.cpu() for k, v in pool.items()}) if pool is not None else None
+        saved = read_checkpoint(self.checkpoint_path, self.config.to_dict(), self.device)
+        del saved["config"]
+        try:
+            self.state.load_dict(saved, self.modules)
+        except (KeyError, ValueError, RuntimeError, TypeError, AttributeError) as exc:
+            raise CheckpointError(f"{self.checkpoint_path}: does not fit this run ({type(exc).__name__}: "
+                                  f"{str(exc).splitlines()[0][:200]}); continue without --resume and with "
+                                  "--overwrite to discard it and start again") from None
+        self.state.notes.append(f"resumed at iteration {self.state.iteration}")
         self._pool = None
-        for name, pairs in (state.get("budgets") or {}).items():
-            if name in self.budgets:
-                self.budgets[name].pairs = pairs  # as sized (and grown) before the interruption
         for optim in (self.texture_optim, self.geometry_optim):  # saved groups override the fused kernel
             for group in optim.param_groups:
                 group["fused"] = True
-        self._apply_lr()
-        self._good = self._snapshot()
+        _scale_learning_rates(self.texture_optim, self.geometry_optim, self.config.optim, self.state.lr_scale)
+        self._good = self.snapshot()
         return True
 
     # -- the run ------------------------------------------------------------------------------------
-    def _on_signal(self, signum, frame) -> None:
-        if self._finishing and self._stop_signal is not None:
-            raise KeyboardInterrupt  # a second signal during the final write: the user insists
-        self._stop_signal = signum
+    def run(self, resume: bool = False, stop_after: int | None = None) -> Path:
+        """Optimise and write the bundle to ``out``; returns its path.
+
+        ``stop_after``: stop (checkpointed, like a signal) once this many iterations are done.
+        """
+        policy = self._claim_outputs(resume)
+        try:
+            return self._run(resume, stop_after, policy)
+        finally:
+            self._lock.release()
 
     def _claim_outputs(self, resume: bool) -> list[str]:
         """Take the output's lock (``self._lock``), recover leftovers of an interrupted write and
@@ -583,51 +471,44 @@ class Trainer:
             self.checkpoint_path.unlink()
         return notes
 
-    def run(self, resume: bool = False, stop_after: int | None = None) -> Path:
-        """Optimise and write the bundle to ``out``; returns its path.
-
-        ``stop_after``: stop (checkpointed, like a signal) once this many iterations are done.
-        """
-        c = self.config
-        policy = self._claim_outputs(resume)
-        try:
-            return self._run(resume, stop_after, policy)
-        finally:
-            self._lock.release()
+    def _on_signal(self, signum, frame) -> None:
+        if self._finishing and self._stop_signal is not None:
+            raise KeyboardInterrupt  # a second signal during the final write: the user insists
+        self._stop_signal = signum
 
     def _run(self, resume: bool, stop_after: int | None, policy: list[str]) -> Path:
-        c = self.config
+        c, state = self.config, self.state
         if resume and not self.load_checkpoint():
-            self.notes.append("--resume: no checkpoint found, starting from the beginning")
-        for note in policy + self.notes:  # the output policy's notes are not the avatar's: not in the bundle
-            self.progress({"event": "note", "message": note})
-        self.prepare_guidance()
+            state.notes.append("--resume: no checkpoint found, starting from the beginning")
+        for note in policy + state.notes:  # the output policy's notes are not the avatar's: not in the bundle
+            self.progress({"event": NOTE, "message": note})
+        self.guidance.prepare(c.prompt)
         self._finishing = False
         handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)} \
             if _main_thread() else {}
         total = c.schedule.iterations
-        start_time, start_iter = time.perf_counter(), self.iteration
+        start_time, start_iter = time.perf_counter(), state.iteration
         try:
-            while self.iteration < total:
+            while state.iteration < total:
                 losses = self.step()
-                i = self.iteration
+                i = state.iteration
                 # every state that leaves the loop (a log line, preview, checkpoint, the end) is checked first
                 if (i % c.run.log_every == 0 or i % c.run.preview_every == 0 or i % c.run.checkpoint_every == 0
                         or i == total or i == stop_after or self._stop_signal is not None):
                     losses, good = self.check_finite(losses)
                     if good:  # a rolled-back state is a note, not a point of the history
-                        self.history.append(losses)
+                        state.history.append(losses)
                     rate = (i - start_iter) / max(time.perf_counter() - start_time, 1e-9)
-                    self.progress({"event": "progress", "iteration": i, "total": total,
+                    self.progress({"event": PROGRESS, "iteration": i, "total": total,
                                    "phase": self.schedule.phase(i - 1), "losses": losses,
                                    "it_per_s": rate, "eta_s": (total - i) / max(rate, 1e-9),
-                                   "preview": self.latest_preview, **self.stability()})
-                    if self.iteration != i:  # an overflowed budget: the iterations since are redone
+                                   "preview": self.latest_preview, **state.stability()})
+                    if state.iteration != i:  # an overflowed budget: the iterations since are redone
                         if self._stop_signal is None:
                             continue
-                        i = self.iteration
+                        i = state.iteration
                 if i % c.run.preview_every == 0 and i < total:
-                    self.latest_preview = str(self.write_preview(self.run_dir / "previews" / f"iter_{i:06d}.png"))
+                    self.latest_preview = str(write_png(self.run_dir / "previews" / f"iter_{i:06d}.png", self.preview_grid()))
                 if i % c.run.checkpoint_every == 0 or self._stop_signal is not None or i == stop_after:
                     self.save_checkpoint()
                 if self._stop_signal is not None or i == stop_after:
@@ -640,44 +521,26 @@ class Trainer:
             bundle = self.write_bundle()
             # the run folder (checkpoint, previews so far) has served its purpose
             for note in clean_run_dir(self.run_dir):
-                self.progress({"event": "note", "message": note})
+                self.progress({"event": NOTE, "message": note})
         finally:
             for s, h in handlers.items():
                 signal.signal(s, h)
             self._finishing = False
         if self._stop_signal is not None:
-            self.progress({"event": "note", "message": f"signal {signal.Signals(self._stop_signal).name} arrived "
+            self.progress({"event": NOTE, "message": f"signal {signal.Signals(self._stop_signal).name} arrived "
                            "during the final write; the bundle was completed first"})
-        self.progress({"event": "done", "iteration": self.iteration, "total": total, "bundle": str(bundle)})
+        self.progress({"event": DONE, "iteration": state.iteration, "total": total, "bundle": str(bundle)})
         return bundle
 
     # -- outputs --------------------------------------------------------------------------------------
-    @torch.no_grad()
     def preview_grid(self) -> np.ndarray:
-        """Decoded views (top) and textureless views (bottom), neutral and one sampled expression."""
-        R = self.config.render.render_size
-        azimuths = [-30.0, 0.0, 30.0]
-        grey = torch.full((3, 3, R, R), 0.5, device=self.device)
-        images, _, _, _, _ = self.reference_views(azimuths, grey, decode_backgrounds=False)
-        cam = self.renderer.camera(azimuths, 0.0, device=self.device)
-        rest = self.avatar.vertices().expand(3, -1, -1)
-        shade = self.renderer.shading(rest, self.avatar.head.faces, cam, size=images.shape[-1])
-        shaded = composite(shade.image, shade.alpha, grey[:, :, : images.shape[-2], : images.shape[-1]])
-        rows = [torch.cat(list(images), dim=2), torch.cat(list(shaded), dim=2)]
-        grid = torch.cat(rows, dim=1).clamp(0, 1)
-        return (grid.permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)
-
-    def write_preview(self, path: Path) -> Path:
-        from PIL import Image
-
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_write(path) as fh:
-            Image.fromarray(self.preview_grid()).save(fh, format="PNG")
-        return path
+        return preview_grid(self.avatar, self.renderer, self.guidance.decode, self._to_latent,
+                            self.config.render.render_size, self.config.run.decode_batch, self.device)
 
     def write_bundle(self) -> Path:
+        """Bake the texture, assemble the metadata and write the bundle (``optimizer/bundle/writer.py``)."""
         from ..bundle.bake import bake_agreement, bake_texture
-        from ..bundle.format import write_bundle
+        from ..bundle.writer import bundle_metadata, write_bundle
         from .plot import loss_plot
 
         c = self.config
@@ -687,87 +550,12 @@ class Trainer:
                               c.run.bake_azimuths, c.run.bake_elevations)
         rig = self.avatar.export_rig()
         latent = self.avatar.texture.detach()[0].cpu().numpy()
-        from .. import __version__
-        from ..bundle.format import SD1_LATENT_TO_RGB
-
-        meta = {
-            "prompt": c.prompt,
-            "full_prompt": f"{c.guidance.prompt_prefix}{c.prompt}",
-            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "generator": f"diffhead {__version__}",
-            "config": c.to_dict(),
-            "counts": {"vertices": int(rig["v_template"].shape[0]), "faces": int(rig["f"].shape[0]),
-                       "uvs": int(rig["vt"].shape[0]), "expression_components": int(rig["shapedirs"].shape[2]),
-                       "joints": int(rig["kintree_table"].shape[1]), "iterations": self.iteration},
-            "joint_names": list(self.avatar.head.joint_names),
-            "units": "metres", "up": "+Y", "forward": "+Z",
-            "latent_to_rgb": [list(r) for r in SD1_LATENT_TO_RGB],
-            "texture_bake": {"size": c.run.bake_size, "psnr_vs_decoded_renders_db": round(psnr, 2),
-                             "azimuths": list(c.run.bake_azimuths), "elevations": list(c.run.bake_elevations)},
-            "stability": self.stability(),
-            "notes": self.notes,
-        }
-        previews = {"final": self.preview_grid(), "losses": loss_plot(self.history)}
+        bake = {"size": c.run.bake_size, "psnr_vs_decoded_renders_db": round(psnr, 2),
+                "azimuths": list(c.run.bake_azimuths), "elevations": list(c.run.bake_elevations)}
+        meta = bundle_metadata(c, rig, self.avatar.head.joint_names, self.state.iteration, bake,
+                               self.state.stability(), self.state.notes)
+        previews = {"final": self.preview_grid(), "losses": loss_plot(self.state.history)}
         return write_bundle(self.out, meta, rig, texture_rgb, latent, previews)
-
-
-def check_outputs(out: str | Path, config: TrainConfig, resume: bool | None = False,
-                  overwrite: bool = False, locked: bool = False) -> list[str]:
-    """The output policy for a run into ``out`` (docs/bundle.md, "Output policy"); read-only, so
-    the CLI calls it before anything loads. Raises :class:`~optimizer.outputs.OutputError`
-    (exit 2) naming what was found; returns notes.
-
-    ``resume`` None: not known yet (the pending-checkpoint rule is left to the later check);
-    ``locked``: the caller holds the output's lock (else a run holding it is refused here).
-    """
-    out = Path(out)
-    notes = check_bundle_target(out, config.prompt, config.run.seed, overwrite)
-    run_dir = run_dir_of(out)
-    check_run_dir(run_dir)
-    if not locked:  # the caller is not the lock's holder: is anybody?
-        OutputLock(run_dir).check_free()
-    pending = run_dir / "checkpoint.pt"
-    if resume is False and pending.is_file():
-        where = _describe_checkpoint(pending)
-        if not overwrite:
-            raise OutputError(f"{pending}: a pending run ({where}) would be overwritten; continue it with --resume, or "
-                              "pass --overwrite to discard it")
-        notes.append(f"--overwrite: discarding the pending run in {pending} ({where})")
-    return notes
-
-
-def _describe_checkpoint(path: Path) -> str:
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        config = state["config"]
-        return (f"{config.get('prompt')!r}, seed {config['run']['seed']}, at iteration {state['iteration']} of "
-                f"{config['schedule']['iterations']}")
-    except Exception as exc:  # an unreadable checkpoint is still somebody's: describe, do not judge
-        return f"unreadable: {type(exc).__name__}"
-
-
-#: settings a resumed run may change: where it runs and how often it reports, not what it computes
-RESUMABLE_SETTINGS = frozenset({"run.device", "run.checkpoint_every", "run.preview_every", "run.log_every"})
-
-
-def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-def changed_settings(saved: dict, now: dict) -> list[str]:
-    """``"key: checkpoint X, now Y"`` for every setting (dotted key) that differs between two
-    configs (``TrainConfig.to_dict``), except ``RESUMABLE_SETTINGS``."""
-    a, b = _flatten(saved), _flatten(now)
-    missing = object()
-    return [f"{k}: checkpoint {a.get(k, 'unset')!r}, now {b.get(k, 'unset')!r}"
-            for k in sorted(set(a) | set(b))
-            if k not in RESUMABLE_SETTINGS and a.get(k, missing) != b.get(k, missing)]
 
 
 def _adam(parameters, lr: float) -> torch.optim.Adam:
@@ -776,13 +564,15 @@ def _adam(parameters, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(parameters, lr=lr, fused=True)
 
 
-def _accepts_context(guidance) -> bool:
-    import inspect
+def _scale_learning_rates(texture_optim, geometry_optim, config, scale: float) -> None:
+    """Both optimisers at ``scale`` times their configured rates (``OptimConfig``)."""
+    for optim, lr in ((texture_optim, config.texture_lr), (geometry_optim, config.geometry_lr)):
+        for group in optim.param_groups:
+            group["lr"] = lr * scale
 
-    try:
-        return "context" in inspect.signature(guidance.loss).parameters
-    except (TypeError, ValueError):
-        return False
+
+def _untimed(stage: str) -> contextlib.nullcontext:
+    return contextlib.nullcontext()
 
 
 def _main_thread() -> bool:
@@ -792,4 +582,4 @@ def _main_thread() -> bool:
 
 
 def write_json_line(event: dict) -> None:
-    print(json.dumps(event, default=float), flush=True)
+    print(event_line(event), flush=True)

@@ -1,13 +1,13 @@
 """Expressions and poses for each iteration.
 
 Expression and pose come from a FLAME parameter sequence file (``--sequence``, the faithful
-path; ``optimizer/bundle/sequence.py`` documents the layout), or from the built-in sampler.
+path; ``blender_addon/diffhead_formats/sequence.py`` documents the layout), or from the built-in sampler.
 
 **The paper's data.** Training drew from 1,496 frames of FLAME expression and pose tracked
 on the first sample video of Neural Head Avatars (a person talking); that tracking is not
 public. To train or evaluate as the paper, track a video of a talking person with a public
 FLAME tracker and pass its per-frame parameters as ``--sequence`` (``.npz``, the layout in
-``optimizer/bundle/sequence.py``). What two trackers write (read from their code):
+``blender_addon/diffhead_formats/sequence.py``). What two trackers write (read from their code):
 
 - VHAP (Qian, FLAME 2023): ``tracked_flame_params_<epoch>.npz`` with ``expr`` ``(T, 100)``,
   ``rotation``, ``neck_pose``, ``jaw_pose`` ``(T, 3)`` and ``eyes_pose`` ``(T, 6)``, all
@@ -58,7 +58,7 @@ import math
 import torch
 from torch import Tensor
 
-from ..bundle.sequence import FlameSequence, load_sequence
+from diffhead_formats.sequence import FlameSequence, load_sequence
 
 __all__ = ["FlameSequence", "load_sequence", "ExpressionPrior", "ExpressionSampler", "expression_std"]
 

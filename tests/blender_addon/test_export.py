@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from optimizer.bundle import load_avatar
-from optimizer.bundle.format import articulate
+from diffhead_formats.bundle import load_avatar
+from diffhead_formats.bundle import articulate
 
 JOINTS = ("root", "neck", "jaw", "left_eye", "right_eye")
 GLTF_VALIDATOR = "gltf-validator@2.0.0-dev.3.10"
@@ -56,7 +56,7 @@ def _glb_json(path):
 
 def _flame_skinning(rig, pose):
     """FLAME's joint transforms ``A (5, 4, 4)`` (world pose relative to rest), in FLAME's frame."""
-    from optimizer.bundle.format import axis_angle_to_matrix
+    from diffhead_formats.bundle import axis_angle_to_matrix
 
     joints = rig["J_regressor"].astype(np.float64) @ rig["v_template"].astype(np.float64)
     parents = rig["kintree_table"][0].astype(int)

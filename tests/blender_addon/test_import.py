@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from optimizer.bundle import load_avatar
+from diffhead_formats.bundle import load_avatar
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -119,7 +119,7 @@ def test_render_of_the_posed_head(blender, smoke_bundle, tmp_path):
 
 def test_addon_imports_without_torch():
     code = ("import sys; sys.modules['torch'] = None; sys.path.insert(0, %r); import blender_addon, "
-            "blender_addon.build_rig, blender_addon.bundle_format; print('ok')") % str(REPO)
+            "blender_addon.build_rig, blender_addon.diffhead_formats.bundle, blender_addon.diffhead_formats.sequence; print('ok')") % str(REPO)
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-1500:]
 

@@ -44,7 +44,7 @@ def test_generate_from_the_panel_imports_the_result(tmp_path, offline_models):
                             text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
     assert "objects ['ARMATURE', 'MESH']" in result.stdout
-    from blender_addon.jobs import avatar_folder_name
+    from blender_addon.diffhead_formats.constants import avatar_folder_name
 
     assert (tmp_path / "out" / avatar_folder_name("a zombie", 0) / "avatar.json").is_file()
 
@@ -254,7 +254,7 @@ def test_batch_generate_refuses_a_folder_it_did_not_write(blender, tmp_path, fak
     import shutil
 
     from blender_addon.batch import main
-    from blender_addon.jobs import avatar_folder_name
+    from blender_addon.diffhead_formats.constants import avatar_folder_name
 
     python, log = fake_optimiser
     out = tmp_path / "avatars"

@@ -27,10 +27,14 @@ def test_build_writes_an_extension_zip(tmp_path):
     path = build_addon.build(tmp_path)
     assert path.name == f"diffhead-{build_addon.addon_version()}.zip"
     names = zipfile.ZipFile(path).namelist()
-    assert {"blender_manifest.toml", "__init__.py", "bundle_format.py", "build_rig.py", "operators.py"} <= set(names)
+    assert {"blender_manifest.toml", "__init__.py", "diffhead_formats/bundle.py", "build_rig.py", "operators.py"} <= set(names)
     assert not any("__pycache__" in n or n.startswith("tests") for n in names)
-    # the bundle reader is the optimiser's own module, not a copy that could drift
-    assert zipfile.ZipFile(path).read("bundle_format.py") == (REPO / "optimizer" / "bundle" / "format.py").read_bytes()
+    # the shared layer is packaged as it is in the repository, the one copy the optimiser imports too
+    import diffhead_formats.bundle
+
+    shared = Path(diffhead_formats.bundle.__file__).resolve()
+    assert shared == REPO / "blender_addon" / "diffhead_formats" / "bundle.py"
+    assert zipfile.ZipFile(path).read("diffhead_formats/bundle.py") == shared.read_bytes()
     assert "bl_info" in zipfile.ZipFile(path).read("__init__.py").decode()
 
 

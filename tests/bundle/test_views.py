@@ -4,7 +4,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from optimizer.bundle import read_bundle
+from diffhead_formats.bundle import read_bundle
 from optimizer.bundle.views import BundleViews, View, sequence_views, turntable_views
 from optimizer.guidance.sds import load_vae, vae_decode
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from optimizer.bundle import read_bundle
+from diffhead_formats.bundle import read_bundle
 from optimizer.bundle.views import BundleViews, noise_backgrounds
 from optimizer.cli import main
 from optimizer.evaluate.prompts import PREFIX, candidate_prompts

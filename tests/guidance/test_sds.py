@@ -51,7 +51,7 @@ def test_paper_preset_is_unweighted_and_dreamfusion_weighting_is_an_option(offli
 
 
 def test_half_precision_default_is_float16_on_cuda():
-    from optimizer.guidance.sds import resolve_dtype
+    from optimizer.device import resolve_dtype
 
     # chosen from the measured CFG-100 gradient error (docs/method.md): float16 ~10x closer to float32
     assert resolve_dtype("auto", torch.device("cuda")) == torch.float16

@@ -111,6 +111,7 @@ class _WholeFrameOnView:
 
     def __init__(self, inner, k):
         self.inner, self.k = inner, k
+        self.needs_backgrounds = inner.needs_backgrounds
 
     def __call__(self, images, centre, boxes, backgrounds=None):
         masks, found = self.inner(images, centre, boxes, backgrounds)
@@ -132,12 +133,12 @@ def test_an_implausible_view_falls_back_to_the_render_coverage_and_is_counted(tm
         return t
 
     faulty, plain = trainer("fallback", True), trainer("plain", False)
-    masks = faulty.reference_masks
-    assert faulty.mask_fallbacks == 1 and faulty.stability()["mask_fallbacks"] == 1
-    assert plain.mask_fallbacks == 0
+    masks = faulty.state.reference_masks
+    assert faulty.state.mask_fallbacks == 1 and faulty.state.stability()["mask_fallbacks"] == 1
+    assert plain.state.mask_fallbacks == 0
     assert masks[2].float().mean() < 0.5  # not the whole frame: the render's coverage
-    assert any("1 an implausible one" in n for n in faulty.notes)
+    assert any("1 an implausible one" in n for n in faulty.state.notes)
     for k in (0, 1, 3, 4):  # the other views keep their segmentation
-        assert torch.equal(masks[k], plain.reference_masks[k])
-    iou = (masks[2] & plain.reference_masks[2]).sum() / (masks[2] | plain.reference_masks[2]).sum()
+        assert torch.equal(masks[k], plain.state.reference_masks[k])
+    iou = (masks[2] & plain.state.reference_masks[2]).sum() / (masks[2] | plain.state.reference_masks[2]).sum()
     assert iou > 0.9  # the coverage is close to the silhouette the segmenter would have given

@@ -20,10 +20,12 @@ import numpy as np
 import pytest
 import torch
 
-from optimizer.bundle.format import read_bundle, write_bundle
+from diffhead_formats.bundle import read_bundle
+from optimizer.bundle.writer import write_bundle
 from optimizer.outputs import MARKER, OutputError, OutputLock, clean_run_dir, recover_leftovers
 from optimizer.train.config import build_config
-from optimizer.train.loop import Trainer, check_outputs
+from optimizer.train.checkpoint import check_outputs
+from optimizer.train.loop import Trainer
 from tests.flame_files import random_flame
 
 REPO = Path(__file__).resolve().parents[2]
@@ -169,7 +171,7 @@ def replace(a, b):
     if len(calls) == 2:  # the old bundle is aside, the new one not yet in: killed hard
         os._exit(9)
     real(a, b)
-import optimizer.bundle.format as f
+import optimizer.bundle.writer as f
 f.os.replace = replace
 _bundle({out!r}, prompt="second")
 """
@@ -193,7 +195,7 @@ def test_a_kill_between_the_renames_is_recovered_by_the_next_write(tmp_path):
 
 
 def test_an_exception_between_the_renames_puts_the_old_bundle_back(tmp_path, monkeypatch):
-    import optimizer.bundle.format as f
+    import optimizer.bundle.writer as f
 
     out = _bundle(tmp_path / "d", prompt="first")
     first = _snapshot(out)

@@ -26,6 +26,9 @@ class TargetTextureGuidance:
 
         self.alphas = sd_alphas_cumprod()
 
+    def prepare(self, prompt):
+        pass
+
     def loss(self, latents, prompt, progress, generator, context):
         tr = self.trainer
         head = tr.avatar.head
@@ -67,6 +70,8 @@ class TargetMeshSegmenter:
     fatter than its hard one: 1.5 mm at the outline on the real FLAME template, at 64 and at
     128 px, since sigma is in NDC units)."""
 
+    needs_backgrounds = False
+
     def __init__(self, trainer, target_vertices: torch.Tensor, as_the_loss_sees_it: bool = False) -> None:
         self.trainer = trainer
         self.target = target_vertices
@@ -91,7 +96,10 @@ class NoGuidance:
     where it is), for tests of the geometry step alone. ``decode`` only gives the reference
     views their size (the analytic segmenters do not look at the pixels)."""
 
-    def loss(self, latents, prompt, progress, generator):
+    def prepare(self, prompt):
+        pass
+
+    def loss(self, latents, prompt, progress, generator, context=None):
         return latents.sum() * 0.0, torch.zeros_like(latents), torch.zeros(latents.shape[0])
 
     def decode(self, latents):

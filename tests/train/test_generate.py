@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from optimizer.bundle import load_avatar, read_bundle
+from diffhead_formats.bundle import load_avatar, read_bundle
 from optimizer.train.loop import RunInterrupted, Trainer
 from tests.train.helpers import smoke_config
 
@@ -65,12 +65,12 @@ def test_resumed_run_ends_where_the_uninterrupted_one_does(tmp_path, tiny_guidan
     assert interrupted.checkpoint_path.is_file() and not (tmp_path / "b").exists()
     saved = torch.load(interrupted.checkpoint_path, weights_only=True)
     if sets:  # the pooled backgrounds were drawn once, before the interruption, and are resumed
-        assert saved["background_pool"]["square"].shape == (6,)
-    if interrupted.budgets:  # and the budgets as sized
-        assert saved["budgets"] == {n: b.pairs for n, b in interrupted.budgets.items()}
+        assert saved["pool_draw"]["square"].shape == (6,)
+    if interrupted.state.budgets:  # and the budgets as sized
+        assert saved["budgets"] == {n: b.pairs for n, b in interrupted.state.budgets.items()}
     resumed = _trainer(tmp_path, "b", tiny_guidance, **sets)
     resumed.run(resume=True)
-    assert resumed.notes[-1] == "resumed at iteration 11" or "resumed at iteration 11" in resumed.notes
+    assert resumed.state.notes[-1] == "resumed at iteration 11" or "resumed at iteration 11" in resumed.state.notes
     for (name, p), q in zip(straight.avatar.state_dict().items(), resumed.avatar.state_dict().values()):
         assert torch.equal(p, q), name
     a, b = read_bundle(tmp_path / "a"), read_bundle(tmp_path / "b")
@@ -87,8 +87,8 @@ class _NaNOnce:
     def __getattr__(self, name):
         return getattr(self.inner, name)
 
-    def loss(self, latents, prompt, progress=0.0, generator=None):
-        loss, g, t = self.inner.loss(latents, prompt, progress, generator)
+    def loss(self, latents, prompt, progress=0.0, generator=None, context=None):
+        loss, g, t = self.inner.loss(latents, prompt, progress, generator, context)
         self.calls += 1
         if self.calls == 5:
             loss = loss * float("nan")
@@ -100,7 +100,7 @@ def test_nan_rolls_back_lowers_the_learning_rate_and_writes_a_finite_bundle(tmp_
     events = []
     trainer.progress = events.append
     trainer.run()
-    assert trainer.rollbacks == 1 and trainer.lr_scale == 0.5
+    assert trainer.state.rollbacks == 1 and trainer.state.lr_scale == 0.5
     assert trainer.texture_optim.param_groups[0]["lr"] == pytest.approx(0.5 * 8e-3)
     assert any(e.get("event") == "rollback" and e["iteration"] == 4 for e in events)
     bundle = read_bundle(tmp_path / "nan")
@@ -165,10 +165,10 @@ def test_a_nan_between_checks_is_caught_at_the_next_check_and_rolled_back(tmp_pa
     events = []
     trainer.progress = events.append
     trainer.run()
-    assert trainer.rollbacks == 1 and trainer.lr_scale == 0.5
+    assert trainer.state.rollbacks == 1 and trainer.state.lr_scale == 0.5
     assert [e["iteration"] for e in events if e.get("event") == "rollback"] == [7]
     assert all(torch.isfinite(p).all() for p in trainer.avatar.parameters())
-    assert all(math.isfinite(v) for h in trainer.history for v in h.values())
+    assert all(math.isfinite(v) for h in trainer.state.history for v in h.values())
     assert np.isfinite(read_bundle(tmp_path / "nan4").texture_latent).all()
 
 
@@ -176,21 +176,21 @@ def test_an_overflowed_rasteriser_budget_is_grown_and_its_iterations_redone(tmp_
     trainer = Trainer(smoke_config(tmp_path, **{"render.candidate_budget": "fixed"}), tmp_path / "grow",
                       guidance=tiny_guidance)
     _, good = trainer.check_finite(trainer.step())
-    assert good and trainer.budgets["render"].pairs is not None
+    assert good and trainer.state.budgets["render"].pairs is not None
     checked = {k: v.clone() for k, v in trainer.avatar.state_dict().items()}
-    redo_from = trainer.generator.get_state()
-    render = trainer.budgets["render"]
+    redo_from = trainer.state.generator.get_state()
+    render = trainer.state.budgets["render"]
     render.pairs = 1000  # far fewer pairs than a 128 px render needs
     trainer.step()
     _, good = trainer.check_finite(trainer.step())
     assert not good and render.pairs > 1000
     for name, value in trainer.avatar.state_dict().items():  # the short renders' updates are gone
         assert torch.equal(value, checked[name]), name
-    assert trainer.iteration == 1 and torch.equal(trainer.generator.get_state(), redo_from)  # to be redone
-    assert trainer.rollbacks == 0 and trainer.lr_scale == 1.0  # not a numerical failure
-    assert sum("grew it to" in n for n in trainer.notes) == 1
+    assert trainer.state.iteration == 1 and torch.equal(trainer.state.generator.get_state(), redo_from)  # to be redone
+    assert trainer.state.rollbacks == 0 and trainer.state.lr_scale == 1.0  # not a numerical failure
+    assert sum("grew it to" in n for n in trainer.state.notes) == 1
     trainer.run()
-    assert sum("grew it to" in n for n in trainer.notes) == 1  # grown once, enough for the rest
+    assert sum("grew it to" in n for n in trainer.state.notes) == 1  # grown once, enough for the rest
     assert read_bundle(tmp_path / "grow").meta["counts"]["iterations"] == 24
 
 
@@ -215,7 +215,7 @@ def test_resume_refuses_settings_that_change_the_result_and_names_them(tmp_path,
 
 def test_changed_settings_ignores_only_device_and_cadence():
     from optimizer.train.config import build_config
-    from optimizer.train.loop import RESUMABLE_SETTINGS, changed_settings
+    from optimizer.train.checkpoint import RESUMABLE_SETTINGS, changed_settings
 
     base = build_config("a zombie", "smoke").to_dict()
     other = build_config("a zombie", "smoke", overrides=[
@@ -258,12 +258,12 @@ def test_a_non_finite_unet_output_is_rolled_back_and_counted(tmp_path, offline_m
     trainer.progress = events.append
     trainer.run()
     # not a silent zero gradient: the step is rolled back and the rates lowered
-    assert trainer.rollbacks == 1 and trainer.lr_scale == 0.5 and trainer.guidance_nonfinite == 1
+    assert trainer.state.rollbacks == 1 and trainer.state.lr_scale == 0.5 and trainer.state.guidance_nonfinite == 1
     progress = [e for e in events if e.get("event") == "progress"]
     assert [e["guidance_nonfinite"] for e in progress][3:5] == [0, 1]  # the 5th iteration, read at its check
     # (the tiny random VAE's decoded views differ from their backgrounds all over the frame: the
     # background segmenter's whole-frame masks are rejected as implausible and counted too)
-    assert progress[-1]["rollbacks"] == 1 and progress[-1]["mask_fallbacks"] == trainer.mask_fallbacks
+    assert progress[-1]["rollbacks"] == 1 and progress[-1]["mask_fallbacks"] == trainer.state.mask_fallbacks
     meta = read_bundle(tmp_path / "unet-nan").meta
-    assert meta["stability"] == {"rollbacks": 1, "guidance_nonfinite": 1, "mask_fallbacks": trainer.mask_fallbacks}
+    assert meta["stability"] == {"rollbacks": 1, "guidance_nonfinite": 1, "mask_fallbacks": trainer.state.mask_fallbacks}
     assert any("non-finite SDS gradient" in n for n in meta["notes"])

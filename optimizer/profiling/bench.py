@@ -3,7 +3,7 @@
 ``--stages iteration`` (the default) times the real training loop (``Trainer.step``) of a
 preset on the stand-in head, with the tiny offline models or SD 1.5-sized random-weight
 models (``--size sd15``: Stable Diffusion 1.5's UNet, VAE and text tower, SAM ViT-H; the
-real models' speed and memory without a download), per stage (``optimizer/timing.py``
+real models' speed and memory without a download), per stage (``optimizer/profiling/timing.py``
 synchronises at stage boundaries while profiling): draw (the host's random draws), upload
 (cameras, expressions and backgrounds on the device), render_features (hard render +
 downsample), render_shading, shading_encode, sds_guidance (the classifier-free-guidance
@@ -13,7 +13,7 @@ iterations between refreshes. It reports texture-only and dual (texture + geomet
 iterations, iterations/s measured without profiling (no synchronisation inside the loop),
 ``overhead_share`` = share of the profiled iteration spent outside the UNet pass, the preset's whole
 schedule projected from these, and peak memory. One more iteration of each kind runs under
-the host-sync audit (``optimizer/host_sync.py``: every call that would make the host wait
+the host-sync audit (``optimizer/profiling/host_sync.py``: every call that would make the host wait
 for a GPU, with its source line; on CUDA also the count ``set_sync_debug_mode`` reports) and
 torch's FLOP counter, and a count of the operators dispatched (about one GPU kernel launch
 each), per stage: device-independent figures, measurable on a CPU.
@@ -47,7 +47,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from .timing import HOST_STAGES
+from .timing import HOST_STAGES, StageTimer
 
 __all__ = ["bench_render", "bench_guidance", "bench_iteration", "bench_precision", "main"]
 
@@ -91,8 +91,8 @@ def device_description(device: torch.device) -> str:
 
 
 def _template_mesh(device: torch.device):
-    from .head import load_head_model, prepare_template
-    from .head.standin import write_standin_head
+    from ..head import load_head_model, prepare_template
+    from ..head.standin import write_standin_head
 
     with tempfile.TemporaryDirectory() as tmp:
         head = load_head_model(write_standin_head(Path(tmp) / "head.pkl"))
@@ -106,7 +106,7 @@ def _template_mesh(device: torch.device):
 
 def bench_render(device: torch.device, repeats: int = 5) -> dict:
     """Renderer stage timings (ms per frame) and peak memory for one view."""
-    from .render import RenderConfig, Renderer
+    from ..render import RenderConfig, Renderer
 
     v, f, uv, uvf = _template_mesh(device)
     renderer = Renderer(RenderConfig())
@@ -153,8 +153,9 @@ def bench_guidance(device: torch.device, size: str = "tiny", repeats: int = 5, b
     through the public path); ``"sd15"`` a random-weight UNet of SD 1.5's architecture (no
     download: the same speed as the real model), in the dtype the guidance would use.
     """
-    from .guidance.offline_models import sd15_unet, sd_alphas_cumprod, write_tiny_stable_diffusion
-    from .guidance.sds import GuidanceConfig, StableDiffusionGuidance, UNetNoisePredictor, resolve_dtype, sds_gradient, sds_surrogate_loss
+    from ..guidance.offline_models import sd15_unet, sd_alphas_cumprod, write_tiny_stable_diffusion
+    from ..device import resolve_dtype
+    from ..guidance.sds import GuidanceConfig, StableDiffusionGuidance, UNetNoisePredictor, sds_gradient, sds_surrogate_loss
 
     if size == "tiny":
         with tempfile.TemporaryDirectory() as tmp:
@@ -213,8 +214,8 @@ def bench_precision(device: torch.device, size: str = "sd15", samples: int = 8, 
     difference ``s (eps_c - eps_u)`` alone, and the cosine between the gradients. ``size``:
     ``"sd15"`` (SD 1.5's UNet architecture, random weights) or ``"tiny"``.
     """
-    from .guidance.offline_models import sd15_unet, sd_alphas_cumprod
-    from .guidance.sds import UNetNoisePredictor, guided_noise, noisy_latents
+    from ..guidance.offline_models import sd15_unet, sd_alphas_cumprod
+    from ..guidance.sds import UNetNoisePredictor, guided_noise, noisy_latents
 
     g = torch.Generator().manual_seed(seed)
     if size == "sd15":
@@ -224,7 +225,7 @@ def bench_precision(device: torch.device, size: str = "sd15", samples: int = 8, 
         from diffusers import UNet2DConditionModel
 
         with tempfile.TemporaryDirectory() as tmp:
-            from .guidance.offline_models import write_tiny_stable_diffusion
+            from ..guidance.offline_models import write_tiny_stable_diffusion
 
             folder = write_tiny_stable_diffusion(Path(tmp) / "sd", seed)
             unet32 = UNet2DConditionModel.from_pretrained(folder, subfolder="unet").to(device).eval().requires_grad_(False)
@@ -294,7 +295,7 @@ def _cuda_syncs(step: Callable[[], None]) -> int:
 
 
 def _audit(step: Callable[[], object], trainer) -> dict:
-    """One iteration under the host-sync audit and the FLOP counter (``optimizer/timing.py``)."""
+    """One iteration under the host-sync audit and the FLOP counter (``optimizer/profiling/timing.py``)."""
     with trainer.timer.audit() as audit:
         step()
     out = {"host_syncs": audit.count(), "host_syncs_by_stage": audit.by_stage(),
@@ -315,8 +316,7 @@ def _iteration_figures(trainer, start: int, repeats: int) -> dict:
     device = trainer.device
 
     def step():
-        trainer.iteration = start
-        return trainer.step()
+        return trainer.step(iteration=start)
 
     for _ in range(2):  # warm-up: allocations, lazy loading; the first sizes the rasteriser budgets
         step()  # and the second compiles what is to be compiled
@@ -342,7 +342,7 @@ def _iteration_figures(trainer, start: int, repeats: int) -> dict:
 def write_models(folder: Path, size: str = "tiny") -> tuple[Path, Path, Path]:
     """The Stable Diffusion, SAM and tiny-autoencoder folders the benchmark loads: tiny, or
     SD 1.5 / SAM ViT-H sized (TAESD is written at its real size either way)."""
-    from .guidance.offline_models import (write_random_sam, write_random_stable_diffusion, write_tiny_autoencoder,
+    from ..guidance.offline_models import (write_random_sam, write_random_stable_diffusion, write_tiny_autoencoder,
                                           write_tiny_sam, write_tiny_stable_diffusion)
 
     taesd = write_tiny_autoencoder(folder / "taesd")
@@ -356,10 +356,10 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
     """The training loop of ``preset`` (with ``section.key=value`` ``overrides``): per-stage
     times of texture-only and dual iterations, the mask refresh, and the whole schedule
     projected from them. ``models``: already written folders (:func:`write_models`)."""
-    from .head.standin import write_standin_head
-    from .train.config import build_config
-    from .train.loop import Trainer
-    from .train.schedule import Schedule
+    from ..head.standin import write_standin_head
+    from ..train.config import build_config
+    from ..train.loop import Trainer
+    from ..train.schedule import Schedule
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -373,8 +373,8 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
             f"run.device={json.dumps(device.type)}", *(overrides or [])])
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
-        trainer = Trainer(config, tmp / "out", progress=lambda event: None)
-        trainer.prepare_guidance()  # loads the models; the text encoder is freed, as in a run
+        trainer = Trainer(config, tmp / "out", progress=lambda event: None, timer=StageTimer(device))
+        trainer.guidance.prepare(config.prompt)  # loads the models; the text encoder is freed, as in a run
         schedule = Schedule(config.schedule)
         c = config.schedule
         iterations = range(c.iterations)
@@ -386,7 +386,7 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
             trainer.refresh_masks()  # warm-up: kernel selection, allocator (too slow to repeat on a CPU)
         refresh_s = _seconds(trainer.refresh_masks, device)
         # drawn and encoded once per run: timed apart, like the refresh
-        pool_s = _seconds(trainer.background_pool, device) if trainer._pools_backgrounds else 0.0
+        pool_s = _seconds(trainer.background_pool, device) if trainer.pools_backgrounds else 0.0
         # a texture-only iteration past the alpha ramp (shading cue on), and a dual one
         texture_only = [i for i in iterations if schedule.geometry_step(i) is None]
         texture_start = next((i for i in texture_only if i >= c.alpha_ramp), texture_only[0] if texture_only else 0)
@@ -406,7 +406,7 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
             "preset": preset,
             "overrides": list(overrides or []),
             "shading_encoder": config.run.shading_encoder,
-            "rasteriser_sizes": "fixed budget" if trainer.budgets else "exact",
+            "rasteriser_sizes": "fixed budget" if trainer.state.budgets else "exact",
             "mask_views": config.run.mask_views,
             "texture_iteration": texture,
             "dual_iteration": dual_figures,
@@ -419,7 +419,7 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
         }
 
 
-#: issue 8's targets for one H100 and the SD 1.5 architecture: (figure, limit, what)
+#: the speed targets for one H100 and the SD 1.5 architecture (docs/performance.md): (figure, limit, what)
 TARGETS = (
     ("overhead_share", 0.25, "share of a paper iteration outside the UNet pass (texture-only, dual)"),
     ("paper_run_min", 6.0, "the paper preset's 20,000 iterations, projected, minutes"),
@@ -503,7 +503,7 @@ def _print_iteration(r: dict) -> None:
 
 def main(device: str = "auto", as_json: bool = False, repeats: int = 5, size: str = "tiny",
          stages: tuple[str, ...] = ("iteration",), preset: str = "paper", overrides: list[str] | None = None) -> int:
-    from .train.loop import resolve_device
+    from ..device import resolve_device
 
     dev = resolve_device(device)
     unknown = set(stages) - {"iteration", "render", "guidance", "targets", "precision"}

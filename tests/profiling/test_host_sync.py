@@ -1,6 +1,7 @@
 import torch
 
-from optimizer.host_sync import HostSyncAudit, upload
+from optimizer.device import upload
+from optimizer.profiling.host_sync import HostSyncAudit
 
 
 def _kinds(audit):

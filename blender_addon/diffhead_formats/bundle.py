@@ -1,9 +1,10 @@
 """The avatar bundle: a versioned folder that needs neither torch nor bpy to read.
 
-This module is numpy + json + the standard library only: the optimiser writes bundles with
-it and the Blender add-on reads them with it (one reader, not two). The format is documented
-in ``docs/bundle.md``; ``read_bundle`` checks the format name, version, keys, shapes and
-finiteness and raises :class:`BundleError` naming the file and field.
+This module is numpy + json + the standard library only: the add-on reads bundles with it,
+and the optimiser reads back every bundle it writes (``optimizer/bundle/writer.py``) with it:
+one reader, not two. The format is documented in ``docs/bundle.md``; ``read_bundle`` checks
+the format name, version, keys, shapes and finiteness and raises :class:`BundleError` naming
+the file and field; ``validate_rig`` is the same check of the arrays alone.
 
 Layout::
 
@@ -19,27 +20,18 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["FORMAT", "VERSION", "BundleError", "Bundle", "read_bundle", "write_bundle", "RIG_KEYS",
-           "latent_to_rgb", "articulate", "axis_angle_to_matrix", "load_avatar"]
+from .constants import FORMAT, SD1_LATENT_TO_RGB, VERSION
 
-FORMAT = "diffhead-avatar"
-VERSION = 1
+__all__ = ["BundleError", "Bundle", "read_bundle", "RIG_KEYS",
+           "validate_rig", "latent_to_rgb", "articulate", "axis_angle_to_matrix", "load_avatar"]
+
 RIG_KEYS = ("v_template", "f", "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table", "vt", "ft")
-JOINT_NAMES = ("root", "neck", "jaw", "left_eye", "right_eye")
-#: Stable Diffusion 1.x: rgb ~= scaled latent @ this (4, 3) matrix, RGB in about [-1, 1]
-SD1_LATENT_TO_RGB = (
-    (0.298, 0.207, 0.208),
-    (0.187, 0.286, 0.173),
-    (-0.158, 0.189, 0.264),
-    (-0.184, -0.271, -0.473),
-)
 
 
 class BundleError(ValueError):
@@ -137,80 +129,6 @@ def read_bundle(folder: str | os.PathLike) -> Bundle:
                f"expected a finite (4, h, w) array, got shape {latent.shape}")
     _check(texture_png is not None or latent is not None, str(folder), "has neither texture.png nor texture_latent.npy")
     return Bundle(folder, meta, rig, texture_png, latent)
-
-
-def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str, np.ndarray],
-                 texture_rgb: np.ndarray | None, texture_latent: np.ndarray | None,
-                 previews: dict[str, np.ndarray] | None = None) -> Path:
-    """Write a bundle atomically and recoverably: assembled in a marked temporary sibling
-    folder, read back, then renamed into place.
-
-    ``folder`` may be absent, an empty folder or a diffhead bundle (replaced only once the new
-    one is complete); anything else is refused (:class:`~optimizer.outputs.OutputError`), never
-    deleted. Replacing takes two renames (old aside as ``.NAME.XXXX.old``, new in); a process
-    killed between them leaves both marked, and the next write (or run) puts the old one back
-    (:func:`~optimizer.outputs.recover_leftovers`). ``texture_rgb`` is ``(H, W, 3)`` uint8;
-    previews are ``name -> (H, W, 3)`` uint8 images.
-    """
-    from PIL import Image
-
-    from ..outputs import MARKER, check_bundle_target, recover_leftovers, remove_marked
-
-    folder = Path(folder)
-    # float32 on disk (as FLAME ships), integer arrays as int64
-    rig = {k: np.ascontiguousarray(rig[k], dtype=np.float32 if rig[k].dtype.kind == "f" else np.int64)
-           for k in RIG_KEYS}
-    validate_rig(rig, "bundle being written")
-    if texture_latent is not None and not np.isfinite(texture_latent).all():
-        raise BundleError("refusing to write a bundle with a non-finite latent texture")
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    recover_leftovers(folder)
-    check_bundle_target(folder, flag="bundle folder")
-    tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".tmp"))
-    (tmp / MARKER).touch()  # first: whatever is left of this folder is known to be ours
-    tmp.chmod(0o755)  # mkdtemp makes it private; a bundle is an ordinary folder
-    old = None
-    try:
-        files: dict[str, Any] = {"rig": "avatar.npz"}
-        np.savez(tmp / "avatar.npz", **rig)
-        if texture_rgb is not None:
-            Image.fromarray(texture_rgb).save(tmp / "texture.png")
-            files["texture"] = "texture.png"
-        if texture_latent is not None:
-            np.save(tmp / "texture_latent.npy", texture_latent.astype(np.float32))
-            files["texture_latent"] = "texture_latent.npy"
-        names = []
-        if previews:
-            (tmp / "previews").mkdir()
-            for name, image in previews.items():
-                Image.fromarray(image).save(tmp / "previews" / f"{name}.png")
-                names.append(f"previews/{name}.png")
-        files["previews"] = names
-        meta = {**meta, "format": FORMAT, "version": VERSION, "files": files}
-        (tmp / "avatar.json").write_text(json.dumps(meta, indent=2))
-        read_bundle(tmp)  # never leave a bundle we could not read back
-        if folder.exists():
-            old = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".old"))
-            old.rmdir()
-            (folder / MARKER).touch()  # marked before it is set aside, so that it can be found and restored
-            os.replace(folder, old)
-        os.replace(tmp, folder)
-        tmp = None
-        (folder / MARKER).unlink()
-    except BaseException:
-        if tmp is not None and old is not None and old.exists() and not folder.exists():
-            os.replace(old, folder)  # the new one never arrived: the old one back
-            (folder / MARKER).unlink(missing_ok=True)
-            old = None
-        if folder.is_dir():
-            (folder / MARKER).unlink(missing_ok=True)
-        if tmp is not None:
-            remove_marked(tmp)
-        raise
-    finally:
-        if old is not None and old.exists() and folder.exists():
-            remove_marked(old)
-    return folder
 
 
 # -- numpy articulation (FLAME's LBS), for readers without torch ------------------------------

@@ -4,7 +4,8 @@ import os
 import numpy as np
 import pytest
 
-from optimizer.bundle.format import BundleError, RIG_KEYS, latent_to_rgb, read_bundle, write_bundle
+from diffhead_formats.bundle import RIG_KEYS, BundleError, latent_to_rgb, read_bundle
+from optimizer.bundle.writer import write_bundle
 from tests.flame_files import random_flame
 
 

@@ -20,7 +20,7 @@ On a CPU machine host and device are the same memory; the audit then treats ever
 as a device tensor and a ``device=`` argument naming the compute device as an upload, which
 is what the same code does on a GPU. Host-side work (random draws from the run's CPU
 generator) is kept out of audited blocks by the caller: the training loop does it in its
-``draw`` stage, which :class:`~optimizer.timing.StageTimer` leaves out of the audit.
+``draw`` stage, which :class:`~optimizer.profiling.timing.StageTimer` leaves out of the audit.
 A second layer, a ``TorchDispatchMode``, sees the ATen operators underneath, including the
 ones autograd runs in ``backward`` and the ones nested inside a Python-level call (a
 ``repr``, an ``np.asarray``): ``_local_scalar_dense``, ``equal``, ``nonzero``,
@@ -44,7 +44,9 @@ from torch import Tensor
 from torch.overrides import TorchFunctionMode
 from torch.utils._python_dispatch import TorchDispatchMode
 
-__all__ = ["HostSyncAudit", "upload", "same_device"]
+from ..device import same_device
+
+__all__ = ["HostSyncAudit"]
 
 _READS = {Tensor.item, Tensor.__float__, Tensor.__int__, Tensor.__bool__, Tensor.__index__, Tensor.tolist,
           Tensor.numpy, Tensor.cpu, Tensor.__array__, Tensor.__repr__, Tensor.__format__, Tensor.__contains__,
@@ -55,25 +57,6 @@ _INDEXING = {Tensor.__getitem__, Tensor.__setitem__, Tensor.index_put, Tensor.in
 _TRANSFERS = {Tensor.to, Tensor.cuda, Tensor.copy_}
 _FACTORIES = {torch.tensor, torch.as_tensor, Tensor.new_tensor}
 _HERE = os.path.dirname(os.path.abspath(__file__))
-
-
-def same_device(a: torch.device, b: torch.device) -> bool:
-    """Whether a tensor on ``a`` is already on ``b`` (a device named without an index, such as
-    ``"cuda"``, stands for any of its kind)."""
-    return a.type == b.type and (a.index is None or b.index is None or a.index == b.index)
-
-
-def upload(tensor: Tensor, device: torch.device | str) -> Tensor:
-    """A host tensor on ``device`` without waiting: pinned, then copied asynchronously on CUDA
-    (the caching host allocator keeps the pinned buffer until the copy has run). A tensor
-    already there is returned as is; any other copy (towards the host, which must wait) is an
-    ordinary ``to``."""
-    device = torch.device(device)
-    if same_device(tensor.device, device):
-        return tensor
-    if tensor.device.type == "cpu" and device.type != "cpu":
-        return tensor.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else tensor.to(device)
-    return tensor.to(device)
 
 
 def _has_bool_index(index: Any) -> bool:

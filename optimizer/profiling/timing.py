@@ -4,7 +4,7 @@ request) host-device synchronisation points and floating-point work.
 Off (the default) it costs nothing and never synchronises: the loop runs without waiting
 for the GPU. With ``enabled`` it synchronises CUDA at each stage boundary, so each stage's
 time is its own (the loop is then a little slower than unprofiled; the benchmark reports
-both). :meth:`StageTimer.audit` runs a block under a :class:`~optimizer.host_sync.HostSyncAudit`
+both). :meth:`StageTimer.audit` runs a block under a :class:`~optimizer.profiling.host_sync.HostSyncAudit`
 torch's ``FlopCounterMode`` and an operator counter, attributing all three to the stages:
 sync points, floating-point work, and operators dispatched (on a GPU, about one kernel
 launch each: what the host spends launching is about their number times a few

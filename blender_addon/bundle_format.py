@@ -1,1 +1,0 @@
-../optimizer/bundle/format.py

@@ -1,0 +1,60 @@
+"""How the optimiser talks to whoever runs it (the add-on's jobs, the CLI's progress bar).
+
+``diffhead generate --progress json`` prints one JSON object a line on stdout; each has an
+``"event"``:
+
+- ``progress``: ``iteration``, ``total``, ``phase``, ``losses`` (name -> float), ``it_per_s``,
+  ``eta_s``, ``preview`` (a PNG path or null) and the stability counts (``rollbacks``,
+  ``guidance_nonfinite``, ``mask_fallbacks``);
+- ``note``: ``message``, something the user should know (a fallback, a resume, a cleaned leftover);
+- ``rollback``: ``iteration``, ``lr_scale``: a non-finite step was undone;
+- ``done``: ``iteration``, ``total``, ``bundle`` (the bundle folder written).
+
+Errors go to stderr as one line starting with :data:`ERROR_PREFIX`; the exit code says how
+the run ended (:data:`EXIT_OK` ... :data:`EXIT_INTERRUPTED`). A child ended by SIGTERM before
+its handler was installed shows as ``-15`` (``subprocess``) or ``143`` (a shell): both are
+a cancel too (:data:`CANCELLED_RETURNCODES`). Standard library only.
+"""
+
+from __future__ import annotations
+
+import json
+
+__all__ = ["PROGRESS", "NOTE", "ROLLBACK", "DONE", "ERROR_PREFIX", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE",
+           "EXIT_INTERRUPTED", "CANCELLED_RETURNCODES", "event_line", "parse_event_line", "error_line"]
+
+PROGRESS, NOTE, ROLLBACK, DONE = "progress", "note", "rollback", "done"
+
+ERROR_PREFIX = "diffhead: error:"
+
+EXIT_OK = 0
+#: the optimisation itself failed (non-finite values after every rollback, a failed step)
+EXIT_FAILED = 1
+#: bad input: a file, a setting or an output that is refused; the message names it
+EXIT_USAGE = 2
+#: stopped by SIGINT / SIGTERM after checkpointing: ``--resume`` continues
+EXIT_INTERRUPTED = 130
+CANCELLED_RETURNCODES = (EXIT_INTERRUPTED, -15, 143)
+
+
+def event_line(event: dict) -> str:
+    """One event as its JSON line (numbers such as numpy floats written as floats)."""
+    return json.dumps(event, default=float)
+
+
+def parse_event_line(line: str) -> dict | None:
+    """The event on a line of the child's stdout, or None for anything else (a library's
+    print, a partial line)."""
+    line = line.strip()
+    if not line.startswith("{"):
+        return None
+    try:
+        event = json.loads(line)
+    except json.JSONDecodeError:
+        return None
+    return event if isinstance(event, dict) and "event" in event else None
+
+
+def error_line(message: str) -> str:
+    """The stderr line of an error (``diffhead: error: ...``)."""
+    return f"{ERROR_PREFIX} {message}"

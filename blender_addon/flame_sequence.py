@@ -1,1 +1,0 @@
-../optimizer/bundle/sequence.py

@@ -1,0 +1,120 @@
+"""Writing an avatar bundle: its metadata assembled from a finished run, and the atomic write.
+
+The format itself (what a reader checks) is the shared layer's ``diffhead_formats.bundle``;
+every bundle written here is read back with that reader before it replaces anything.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from diffhead_formats.bundle import RIG_KEYS, BundleError, read_bundle, validate_rig
+from diffhead_formats.constants import FORMAT, SD1_LATENT_TO_RGB, VERSION
+
+__all__ = ["bundle_metadata", "write_bundle"]
+
+
+def bundle_metadata(config, rig: dict[str, np.ndarray], joint_names, iterations: int, bake: dict[str, Any],
+                    stability: dict[str, int], notes: list[str]) -> dict[str, Any]:
+    """``avatar.json``'s content (``docs/bundle.md``) but the format, version and file list that
+    :func:`write_bundle` adds: ``config`` the run's ``TrainConfig``, ``rig`` its FLAME-layout
+    arrays, ``bake`` the texture bake's settings and agreement."""
+    from .. import __version__
+
+    return {
+        "prompt": config.prompt,
+        "full_prompt": f"{config.guidance.prompt_prefix}{config.prompt}",
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "generator": f"diffhead {__version__}",
+        "config": config.to_dict(),
+        "counts": {"vertices": int(rig["v_template"].shape[0]), "faces": int(rig["f"].shape[0]),
+                   "uvs": int(rig["vt"].shape[0]), "expression_components": int(rig["shapedirs"].shape[2]),
+                   "joints": int(rig["kintree_table"].shape[1]), "iterations": int(iterations)},
+        "joint_names": list(joint_names),
+        "units": "metres", "up": "+Y", "forward": "+Z",
+        "latent_to_rgb": [list(r) for r in SD1_LATENT_TO_RGB],
+        "texture_bake": bake,
+        "stability": stability,
+        "notes": list(notes),
+    }
+
+
+def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str, np.ndarray],
+                 texture_rgb: np.ndarray | None, texture_latent: np.ndarray | None,
+                 previews: dict[str, np.ndarray] | None = None) -> Path:
+    """Write a bundle atomically and recoverably: assembled in a marked temporary sibling
+    folder, read back, then renamed into place.
+
+    ``folder`` may be absent, an empty folder or a diffhead bundle (replaced only once the new
+    one is complete); anything else is refused (:class:`~optimizer.outputs.OutputError`), never
+    deleted. Replacing takes two renames (old aside as ``.NAME.XXXX.old``, new in); a process
+    killed between them leaves both marked, and the next write (or run) puts the old one back
+    (:func:`~optimizer.outputs.recover_leftovers`). ``texture_rgb`` is ``(H, W, 3)`` uint8;
+    previews are ``name -> (H, W, 3)`` uint8 images.
+    """
+    from PIL import Image
+
+    from ..outputs import MARKER, check_bundle_target, recover_leftovers, remove_marked
+
+    folder = Path(folder)
+    # float32 on disk (as FLAME ships), integer arrays as int64
+    rig = {k: np.ascontiguousarray(rig[k], dtype=np.float32 if rig[k].dtype.kind == "f" else np.int64)
+           for k in RIG_KEYS}
+    validate_rig(rig, "bundle being written")
+    if texture_latent is not None and not np.isfinite(texture_latent).all():
+        raise BundleError("refusing to write a bundle with a non-finite latent texture")
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    recover_leftovers(folder)
+    check_bundle_target(folder, flag="bundle folder")
+    tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".tmp"))
+    (tmp / MARKER).touch()  # first: whatever is left of this folder is known to be ours
+    tmp.chmod(0o755)  # mkdtemp makes it private; a bundle is an ordinary folder
+    old = None
+    try:
+        files: dict[str, Any] = {"rig": "avatar.npz"}
+        np.savez(tmp / "avatar.npz", **rig)
+        if texture_rgb is not None:
+            Image.fromarray(texture_rgb).save(tmp / "texture.png")
+            files["texture"] = "texture.png"
+        if texture_latent is not None:
+            np.save(tmp / "texture_latent.npy", texture_latent.astype(np.float32))
+            files["texture_latent"] = "texture_latent.npy"
+        names = []
+        if previews:
+            (tmp / "previews").mkdir()
+            for name, image in previews.items():
+                Image.fromarray(image).save(tmp / "previews" / f"{name}.png")
+                names.append(f"previews/{name}.png")
+        files["previews"] = names
+        meta = {**meta, "format": FORMAT, "version": VERSION, "files": files}
+        (tmp / "avatar.json").write_text(json.dumps(meta, indent=2))
+        read_bundle(tmp)  # never leave a bundle we could not read back
+        if folder.exists():
+            old = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".old"))
+            old.rmdir()
+            (folder / MARKER).touch()  # marked before it is set aside, so that it can be found and restored
+            os.replace(folder, old)
+        os.replace(tmp, folder)
+        tmp = None
+        (folder / MARKER).unlink()
+    except BaseException:
+        if tmp is not None and old is not None and old.exists() and not folder.exists():
+            os.replace(old, folder)  # the new one never arrived: the old one back
+            (folder / MARKER).unlink(missing_ok=True)
+            old = None
+        if folder.is_dir():
+            (folder / MARKER).unlink(missing_ok=True)
+        if tmp is not None:
+            remove_marked(tmp)
+        raise
+    finally:
+        if old is not None and old.exists() and folder.exists():
+            remove_marked(old)
+    return folder

@@ -1,0 +1,93 @@
+"""``diffhead demo OUT``: the whole product offline, in four steps, with no download.
+
+The stand-in head and tiny random-weight models (so the avatar is noise, not a zombie: the
+demo shows the pipeline, not the quality), a smoke-preset run to a bundle, a turntable video
+of it, and, where bpy is installed in a clone of the repository, the bundle imported into a
+saved ``.blend`` (rendered at a non-neutral expression) and exported as GLB.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from diffhead_formats.protocol import EXIT_FAILED, NOTE, PROGRESS, error_line
+
+__all__ = ["run_demo"]
+
+
+def run_demo(out: Path) -> int:
+    from .guidance.offline_models import write_offline_models
+    from .head.standin import write_standin_head
+    from .train.config import build_config
+    from .train.loop import Trainer
+
+    print("demo: an offline run on the stand-in head with tiny random-weight models (no downloads);")
+    print("      the models produce noise, not a zombie: the demo shows the pipeline, not the quality")
+    assets = out / "assets"
+    head = write_standin_head(assets / "head.pkl")
+    models = write_offline_models(assets)
+    print(f"[1] offline assets in {assets}: stand-in head, tiny SD / SAM / CLIP / TAESD")
+    config = build_config("a zombie", "smoke", overrides={
+        "inputs.flame": str(head), "guidance.model": str(models["sd"]), "segment.model": str(models["sam"]),
+        "run.device": "cpu"})
+
+    def report(event: dict) -> None:
+        if event.get("event") == PROGRESS and event["iteration"] % 6 == 0:
+            print(f"    iteration {event['iteration']}/{event['total']} ({event['phase']}), "
+                  f"{event['it_per_s']:.1f} it/s")
+        elif event.get("event") == NOTE:
+            print(f"    {event['message']}")
+
+    start = time.perf_counter()
+    bundle = Trainer(config, out / "zombie", progress=report).run()
+    print(f"[2] avatar bundle written to {bundle} in {time.perf_counter() - start:.0f} s "
+          f"(previews in {bundle / 'previews'})")
+    video = write_turntable(bundle, out / "zombie_turntable.mp4")
+    print(f"    wrote {video}")
+    return _demo_blender(bundle, out)
+
+
+def write_turntable(bundle_dir: Path, out: Path, frames: int = 48, size: int = 256) -> Path:
+    """A turntable of the baked texture beside the textureless render, on the CPU."""
+    import torch
+
+    from diffhead_formats.bundle import read_bundle
+
+    from .bundle.views import BundleViews, turntable_views
+    from .video import VideoConfig, render_frames, write_video
+
+    config = VideoConfig(size=size, fps=25.0, texture="baked", geometry=True, background=1.0)
+    bundle = read_bundle(bundle_dir)
+    views = turntable_views(frames, bundle.num_expression, 0.0, 360.0)
+    video = render_frames(BundleViews(bundle, config.size, torch.device("cpu")), views, config, None)
+    return write_video(video, out, config.fps, len(views), None)
+
+
+def _demo_blender(bundle: Path, out: Path) -> int:
+    """The demo's last step: the bundle imported into a saved .blend, and a render of it."""
+    repo = Path(__file__).resolve().parents[1]
+    if importlib.util.find_spec("bpy") is None or not (repo / "blender_addon").is_dir():
+        print("[3] skipped the Blender step: install the `blender` extra (pip install -e \".[blender]\") "
+              "in a clone of the repository")
+        return 0
+    blend, png = out / "zombie.blend", out / "zombie.png"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(repo), os.environ.get("PYTHONPATH", "")])}
+    result = subprocess.run([sys.executable, "-m", "blender_addon.batch", "import", str(bundle), "--out", str(blend),
+                             "--render", str(png)], env=env, capture_output=True, text=True)
+    if result.returncode != 0:
+        print(error_line(f"the Blender step failed: {result.stderr.strip().splitlines()[-1:]}"), file=sys.stderr)
+        return EXIT_FAILED
+    print(f"[3] imported into Blender as a rigged head: {blend}; rendered at a non-neutral expression: {png}")
+    glb = out / "zombie.glb"
+    result = subprocess.run([sys.executable, "-m", "blender_addon.batch", "export", str(bundle), "--format", "glb",
+                             "--out", str(glb)], env=env, capture_output=True, text=True)
+    if result.returncode != 0:
+        print(error_line(f"the GLB export failed: {result.stderr.strip().splitlines()[-1:]}"), file=sys.stderr)
+        return EXIT_FAILED
+    print(f"[4] exported for other tools (Unity, Unreal, three.js): {glb}")
+    return 0

@@ -1,0 +1,39 @@
+"""What the training loop asks of a guidance (threestudio's swappable guidance part).
+
+:class:`~optimizer.guidance.sds.StableDiffusionGuidance` is the one the product uses; tests
+use analytic ones (a point-mass denoiser, no guidance at all) through the same methods.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import torch
+from torch import Tensor
+
+__all__ = ["Guidance"]
+
+
+class Guidance(Protocol):
+    def prepare(self, prompt: str) -> None:
+        """Called once before the loop: whatever can be computed from the prompt alone (Stable
+        Diffusion encodes it and frees its text encoder)."""
+        ...
+
+    def loss(self, latents: Tensor, prompt: str, progress: float, generator: torch.Generator,
+             context: Any = None) -> tuple[Tensor, Tensor, Tensor]:
+        """``(surrogate loss, gradient, timesteps)`` for latents ``(B, 4, h, w)``: the loss's
+        gradient with respect to the latents is ``gradient``; ``progress`` in ``[0, 1]`` is the
+        run's (for timestep annealing); random draws come from ``generator``; ``context`` is the
+        iteration's :class:`~optimizer.train.loop.RenderContext` (what was rendered, for
+        guidance that needs more than the latents)."""
+        ...
+
+    def decode(self, latents: Tensor) -> Tensor:
+        """Scaled latents ``(B, 4, h, w)`` -> RGB ``(B, 3, 8h, 8w)`` in ``[0, 1]``."""
+        ...
+
+    def encode(self, images: Tensor) -> Tensor:
+        """RGB ``(B, 3, H, W)`` in ``[0, 1]`` -> scaled latents; used with
+        ``run.shading_encoder = "vae"`` (``encode_tiny`` with ``"tiny_vae"``)."""
+        ...

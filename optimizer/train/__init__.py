@@ -1,0 +1,1 @@
+"""The optimisation: configuration, schedule, sampling, losses and the training loop."""

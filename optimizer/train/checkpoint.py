@@ -1,0 +1,119 @@
+"""Checkpoints: the run state on disk, and the rules for resuming from one.
+
+``OUT.run/checkpoint.pt`` holds the config (``TrainConfig.to_dict``) and the run state
+(:class:`~optimizer.train.state.RunState`, all of it), written atomically. It is read with
+``torch.load(weights_only=True)``: tensors, numbers, strings and containers only, never a
+pickled object. A resume refuses a checkpoint made with other settings that change the result
+(all but :data:`RESUMABLE_SETTINGS`), and a checkpoint it cannot read is reported with what to
+do, not as a traceback. :func:`check_outputs` is a run's output policy: its bundle folder,
+its run folder, and the pending checkpoint a run without ``--resume`` would overwrite.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..atomic import atomic_write
+from ..outputs import OutputError, OutputLock, check_bundle_target, check_run_dir, run_dir_of
+from .state import MODULE_KEYS
+
+__all__ = ["CheckpointError", "RESUMABLE_SETTINGS", "changed_settings", "check_outputs", "describe_checkpoint",
+           "read_checkpoint", "write_checkpoint"]
+
+#: settings a resumed run may change: where it runs and how often it reports, not what it computes
+RESUMABLE_SETTINGS = frozenset({"run.device", "run.checkpoint_every", "run.preview_every", "run.log_every"})
+#: what every checkpoint holds besides the run state's optional keys
+REQUIRED_KEYS = ("config", "iteration", "generator", *MODULE_KEYS)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint cannot be read or does not belong to this run; the message says what to do."""
+
+
+def write_checkpoint(path: Path, config: dict[str, Any], state: dict[str, Any]) -> None:
+    with atomic_write(path) as fh:
+        torch.save({"config": config, **state}, fh)
+
+
+def read_checkpoint(path: Path, config: dict[str, Any], device: torch.device | str = "cpu") -> dict[str, Any]:
+    """The checkpoint at ``path`` for a run with ``config`` (``TrainConfig.to_dict``).
+    :class:`CheckpointError` when it is unreadable, not a diffhead checkpoint, or made with
+    settings that change the result."""
+    advice = ("continue without --resume and with --overwrite to discard it and start again, or restore the file "
+              "from a backup")
+    if not path.is_file():
+        raise CheckpointError(f"{path}: not a file; {advice}")
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # truncated, random bytes, a pickle of objects (refused by weights_only)
+        raise CheckpointError(f"{path}: cannot be read as a checkpoint ({type(exc).__name__}: "
+                              f"{str(exc).splitlines()[0][:200] if str(exc) else 'no detail'}); {advice}") from None
+    missing = [k for k in REQUIRED_KEYS if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise CheckpointError(f"{path}: not a diffhead checkpoint (missing {', '.join(missing)}); {advice}")
+    if not isinstance(state["config"], dict):
+        raise CheckpointError(f"{path}: its 'config' is a {type(state['config']).__name__}, not a mapping; {advice}")
+    changed = changed_settings(state["config"], config)
+    if changed:
+        raise CheckpointError(f"{path}: the checkpoint was made with other settings that change the result: "
+                              f"{'; '.join(changed)}. Resume with the checkpoint's settings or start a new --out folder")
+    return state
+
+
+def check_outputs(out: str | Path, config, resume: bool | None = False,
+                  overwrite: bool = False, locked: bool = False) -> list[str]:
+    """The output policy for a run into ``out`` (docs/bundle.md, "Output policy"); read-only, so
+    the CLI calls it before anything loads. Raises :class:`~optimizer.outputs.OutputError`
+    (exit 2) naming what was found; returns notes.
+
+    ``resume`` None: not known yet (the pending-checkpoint rule is left to the later check);
+    ``locked``: the caller holds the output's lock (else a run holding it is refused here).
+    """
+    out = Path(out)
+    notes = check_bundle_target(out, config.prompt, config.run.seed, overwrite)
+    run_dir = run_dir_of(out)
+    check_run_dir(run_dir)
+    if not locked:  # the caller is not the lock's holder: is anybody?
+        OutputLock(run_dir).check_free()
+    pending = run_dir / "checkpoint.pt"
+    if resume is False and pending.is_file():
+        where = describe_checkpoint(pending)
+        if not overwrite:
+            raise OutputError(f"{pending}: a pending run ({where}) would be overwritten; continue it with --resume, or "
+                              "pass --overwrite to discard it")
+        notes.append(f"--overwrite: discarding the pending run in {pending} ({where})")
+    return notes
+
+
+def describe_checkpoint(path: Path) -> str:
+    """``'a zombie', seed 0, at iteration 40 of 100`` (for messages about a pending run)."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        config = state["config"]
+        return (f"{config.get('prompt')!r}, seed {config['run']['seed']}, at iteration {state['iteration']} of "
+                f"{config['schedule']['iterations']}")
+    except Exception as exc:  # an unreadable checkpoint is still somebody's: describe, do not judge
+        return f"unreadable: {type(exc).__name__}"
+
+
+def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def changed_settings(saved: dict, now: dict) -> list[str]:
+    """``"key: checkpoint X, now Y"`` for every setting (dotted key) that differs between two
+    configs (``TrainConfig.to_dict``), except ``RESUMABLE_SETTINGS``."""
+    a, b = _flatten(saved), _flatten(now)
+    missing = object()
+    return [f"{k}: checkpoint {a.get(k, 'unset')!r}, now {b.get(k, 'unset')!r}"
+            for k in sorted(set(a) | set(b))
+            if k not in RESUMABLE_SETTINGS and a.get(k, missing) != b.get(k, missing)]
