@@ -101,12 +101,14 @@ def _generate_config(args: argparse.Namespace):
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
-    from .train.checkpoint import check_outputs
+    from .train.checkpoint import check_outputs, check_resumable
     from .train.loop import RunInterrupted, Trainer, write_json_line
 
     config = _generate_config(args)
     # the output policy before anything loads: a refusal comes in a second, not after the models
     check_outputs(args.out, config, resume=args.resume, overwrite=args.overwrite)
+    if args.resume:
+        check_resumable(args.out, config)
     if args.progress == "json":
         report = write_json_line
         bar = None

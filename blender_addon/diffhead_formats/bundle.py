@@ -29,7 +29,7 @@ import numpy as np
 from .constants import FORMAT, SD1_LATENT_TO_RGB, VERSION
 
 __all__ = ["BundleError", "Bundle", "read_bundle", "RIG_KEYS",
-           "validate_rig", "latent_to_rgb", "articulate", "axis_angle_to_matrix", "load_avatar"]
+           "validate_rig", "check_png", "MAX_TEXTURE_SIZE", "latent_to_rgb", "articulate", "axis_angle_to_matrix", "load_avatar"]
 
 RIG_KEYS = ("v_template", "f", "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table", "vt", "ft")
 
@@ -70,9 +70,38 @@ def _check(cond: bool, where: str, msg: str) -> None:
         raise BundleError(f"{where}: {msg}")
 
 
+#: the largest texture a bundle may carry (a PNG's header is checked before any reader decodes it)
+MAX_TEXTURE_SIZE = 16384
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_INTEGER_KEYS = ("f", "ft", "kintree_table")
+
+
+def check_png(path: Path, where: str | None = None) -> tuple[int, int]:
+    """``(width, height)`` of a complete PNG file, read from its header and its last chunk
+    without decoding it: :class:`BundleError` for text, an empty or truncated file, or a size
+    over :data:`MAX_TEXTURE_SIZE`."""
+    where = where or str(path)
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(33)
+        fh.seek(max(size - 12, 0))
+        tail = fh.read(12)
+    _check(size >= 45 and head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR", where,
+           f"not a PNG image ({size} bytes)")
+    width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    _check(1 <= width <= MAX_TEXTURE_SIZE and 1 <= height <= MAX_TEXTURE_SIZE, where,
+           f"a {width} x {height} image; a texture must be 1 to {MAX_TEXTURE_SIZE} pixels a side")
+    _check(tail[4:8] == b"IEND", where, "truncated PNG (no IEND chunk at its end)")
+    return width, height
+
+
 def validate_rig(rig: dict[str, np.ndarray], where: str) -> None:
     for key in RIG_KEYS:
         _check(key in rig, where, f"missing array '{key}'")
+    for key in RIG_KEYS:
+        kinds = "iu" if key in _INTEGER_KEYS else "f"
+        _check(rig[key].dtype.kind in kinds, where,
+               f"'{key}' holds {rig[key].dtype} values, expected {'integers' if kinds == 'iu' else 'floats'}")
     V = rig["v_template"].shape[0]
     J = rig["kintree_table"].shape[1] if rig["kintree_table"].ndim == 2 else -1
     shapes = {
@@ -86,8 +115,42 @@ def validate_rig(rig: dict[str, np.ndarray], where: str) -> None:
         _check(ok, where, f"'{key}' has shape {arr.shape}, expected {tuple('*' if s is None else s for s in shape)}")
         if arr.dtype.kind == "f":
             _check(bool(np.isfinite(arr).all()), where, f"'{key}' contains NaN or Inf")
-    _check(int(rig["f"].min()) >= 0 and int(rig["f"].max()) < V, where, f"'f' indexes outside the {V} vertices")
-    _check(int(rig["ft"].min()) >= 0 and int(rig["ft"].max()) < len(rig["vt"]), where, "'ft' indexes outside 'vt'")
+    _check(V >= 3 and len(rig["f"]) >= 1 and J >= 1, where,
+           f"{V} vertices, {len(rig['f'])} faces and {J} joints: a head needs at least 3, 1 and 1")
+    _check(int(rig["f"].min()) >= 0 and int(rig["f"].max()) < V, where,
+           f"'f' holds vertex indices from {int(rig['f'].min())} to {int(rig['f'].max())}, outside 0..{V - 1}")
+    _check(len(rig["vt"]) >= 1 and int(rig["ft"].min()) >= 0 and int(rig["ft"].max()) < len(rig["vt"]), where,
+           f"'ft' holds UV indices outside the {len(rig['vt'])} entries of 'vt'")
+    parents = rig["kintree_table"][0]
+    _check(bool(((parents[1:] >= 0) & (parents[1:] < np.arange(1, J))).all()), where,
+           f"'kintree_table' parents {parents.tolist()} must each name an earlier joint (the root's is ignored)")
+
+
+def _check_meta(meta: dict, where: str, num_joints: int) -> None:
+    """The metadata a reader relies on besides the files: joint names, the latent-to-RGB matrix."""
+    names = meta.get("joint_names")
+    if names is not None:
+        _check(isinstance(names, list) and all(isinstance(n, str) and n for n in names) and len(names) == num_joints,
+               where, f"'joint_names' must be {num_joints} names (one per joint), found {names!r}")
+    matrix = meta.get("latent_to_rgb")
+    if matrix is not None:
+        ok = isinstance(matrix, list) and len(matrix) == 4 and all(
+            isinstance(r, list) and len(r) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                       and np.isfinite(x) for x in r) for r in matrix)
+        _check(ok, where, f"'latent_to_rgb' must be 4 rows of 3 finite numbers, found {matrix!r}")
+
+
+def _check_files(files: Any, where: str) -> None:
+    """The bundle's file list: names of files inside the bundle folder only."""
+    _check(isinstance(files, dict), where, f"'files' must be a mapping of file names, found {files!r}")
+    for key, name in files.items():
+        names = name if key == "previews" else [name]
+        _check(isinstance(names, list) and all(isinstance(n, str) for n in names), where,
+               f"'files.{key}' must name files inside the bundle, found {name!r}")
+        for n in names:
+            parts = Path(n).parts
+            _check(bool(parts) and not Path(n).is_absolute() and ".." not in parts, where,
+                   f"'files.{key}' names {n!r}, outside the bundle folder")
 
 
 def read_bundle(folder: str | os.PathLike) -> Bundle:
@@ -103,9 +166,10 @@ def read_bundle(folder: str | os.PathLike) -> Bundle:
     _check(isinstance(meta, dict) and meta.get("format") == FORMAT, str(meta_path),
            f"'format' is {meta.get('format') if isinstance(meta, dict) else None!r}, expected {FORMAT!r}")
     version = meta.get("version")
-    _check(isinstance(version, int) and 1 <= version <= VERSION, str(meta_path),
+    _check(type(version) is int and 1 <= version <= VERSION, str(meta_path),
            f"format version {version!r} is not supported (this reader knows 1..{VERSION}); update diffhead")
     files = meta.get("files", {})
+    _check_files(files, str(meta_path))
     rig_path = folder / files.get("rig", "avatar.npz")
     _check(rig_path.is_file(), str(folder), f"missing {rig_path.name}")
     try:
@@ -114,9 +178,11 @@ def read_bundle(folder: str | os.PathLike) -> Bundle:
     except (ValueError, OSError, zipfile.BadZipFile) as exc:
         raise BundleError(f"{rig_path}: unreadable ({exc})") from None
     validate_rig(rig, str(rig_path))
+    _check_meta(meta, str(meta_path), rig["kintree_table"].shape[1])
     texture_png = folder / files["texture"] if files.get("texture") else None
     if texture_png is not None:
         _check(texture_png.is_file(), str(folder), f"missing {texture_png.name}")
+        check_png(texture_png)
     latent = None
     if files.get("texture_latent"):
         latent_path = folder / files["texture_latent"]
@@ -125,8 +191,9 @@ def read_bundle(folder: str | os.PathLike) -> Bundle:
             latent = np.load(latent_path, allow_pickle=False)
         except (ValueError, OSError) as exc:
             raise BundleError(f"{latent_path}: unreadable ({exc})") from None
-        _check(latent.ndim == 3 and latent.shape[0] == 4 and np.isfinite(latent).all(), str(latent_path),
-               f"expected a finite (4, h, w) array, got shape {latent.shape}")
+        _check(latent.ndim == 3 and latent.shape[0] == 4 and min(latent.shape[1:]) >= 1
+               and latent.dtype.kind == "f" and np.isfinite(latent).all(), str(latent_path),
+               f"expected a finite (4, h, w) float array with h, w >= 1, got {latent.dtype} of shape {latent.shape}")
     _check(texture_png is not None or latent is not None, str(folder), "has neither texture.png nor texture_latent.npy")
     return Bundle(folder, meta, rig, texture_png, latent)
 

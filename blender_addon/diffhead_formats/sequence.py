@@ -32,6 +32,13 @@ class FlameSequence:
         return len(self.pose)
 
 
+#: bounds checked before anything is loaded: about an hour at 25 fps; FLAME has 100 expression
+#: components (a tracker may write a few hundred), and frame rates outside [1, 1000] are not video
+MAX_FRAMES = 100_000
+MAX_EXPRESSION = 1_000
+FPS_RANGE = (1.0, 1000.0)
+
+
 def _first(d: dict, *names: str):
     for n in names:
         if n in d:
@@ -39,41 +46,88 @@ def _first(d: dict, *names: str):
     return None
 
 
+def _member_shapes(path: Path) -> dict[str, tuple[int, ...]]:
+    """The shape of every array in an ``.npz`` from its ``.npy`` headers, without reading the data."""
+    shapes = {}
+    with zipfile.ZipFile(path) as zf:
+        for info in zf.infolist():
+            if not info.filename.endswith(".npy"):
+                continue
+            with zf.open(info) as fh:
+                version = np.lib.format.read_magic(fh)
+                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape = read(fh)[0]  # (shape, fortran_order, dtype); version 3 only changed the text encoding
+            shapes[info.filename[:-4]] = tuple(int(n) for n in shape)
+    return shapes
+
+
+def _float_array(path: Path, key: str, value: np.ndarray) -> np.ndarray:
+    if value.dtype.kind not in "biuf":
+        raise ValueError(f"{path}: '{key}' holds {value.dtype} values, expected numbers")
+    return np.asarray(value, dtype=np.float32)
+
+
+def _fps(path: Path, value: np.ndarray) -> float:
+    if value.shape not in ((), (1,)) or value.dtype.kind not in "iuf":
+        raise ValueError(f"{path}: 'fps' must be one number, found shape {value.shape} of {value.dtype}")
+    fps = float(value.reshape(()))
+    lo, hi = FPS_RANGE
+    if not (np.isfinite(fps) and lo <= fps <= hi):
+        raise ValueError(f"{path}: 'fps' is {fps!r}, expected a frame rate in [{lo:g}, {hi:g}]")
+    return fps
+
+
 def load_sequence(path: str | os.PathLike) -> FlameSequence:
-    """Read a FLAME parameter sequence (module docstring); errors name the file and key."""
+    """Read a FLAME parameter sequence (module docstring); errors name the file and key.
+    Sizes are checked from the file's headers before its arrays are read (:data:`MAX_FRAMES`,
+    :data:`MAX_EXPRESSION`)."""
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path}: is a folder, expected a sequence .npz file")
+    try:
+        shapes = _member_shapes(path)
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such sequence file") from None
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+        raise ValueError(f"{path}: not a readable .npz sequence ({exc})") from None
+    for key, shape in shapes.items():
+        if shape and shape[0] > MAX_FRAMES:
+            raise ValueError(f"{path}: '{key}' has {shape[0]} frames, more than the {MAX_FRAMES} a sequence may have; "
+                             "split it")
+        if int(np.prod(shape, dtype=np.int64)) > MAX_FRAMES * MAX_EXPRESSION:
+            raise ValueError(f"{path}: '{key}' has shape {shape}, too large for a FLAME sequence")
     try:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such sequence file") from None
-    except (ValueError, OSError, zipfile.BadZipFile) as exc:
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
         raise ValueError(f"{path}: not a readable .npz sequence ({exc})") from None
     key = _first(d, "expression", "exp", "expr")
     if key is None:
         raise ValueError(f"{path}: no 'expression' array (found: {sorted(d)})")
-    expression = np.asarray(d[key], dtype=np.float32)
-    if expression.ndim != 2:
-        raise ValueError(f"{path}: '{key}' has shape {expression.shape}, expected (T, E)")
+    expression = _float_array(path, key, d[key])
+    if expression.ndim != 2 or expression.shape[0] < 1 or not 1 <= expression.shape[1] <= MAX_EXPRESSION:
+        raise ValueError(f"{path}: '{key}' has shape {expression.shape}, expected (T, E) with T >= 1 frames and "
+                         f"1 <= E <= {MAX_EXPRESSION} components")
     T = len(expression)
     if "pose" in d:
-        pose = np.asarray(d["pose"], dtype=np.float32).reshape(T, -1) if d["pose"].size == T * 15 else None
-        if pose is None:
-            raise ValueError(f"{path}: 'pose' has shape {d['pose'].shape}, expected ({T}, 15)")
+        pose = _float_array(path, "pose", d["pose"])
+        if pose.shape not in ((T, 15), (T, 5, 3)):
+            raise ValueError(f"{path}: 'pose' has shape {pose.shape}, expected ({T}, 15) or ({T}, 5, 3): one row of "
+                             "root, neck, jaw, left eye, right eye axis-angles per frame")
+        pose = pose.reshape(T, 15)
     else:
         pose = np.zeros((T, 15), np.float32)
         parts = {0: ("global_pose", "root_pose", "rotation"), 1: ("neck_pose",), 2: ("jaw_pose",)}
-        for joint, names in parts.items():
-            k = _first(d, *names)
-            if k is not None:
-                pose[:, 3 * joint:3 * joint + 3] = np.asarray(d[k], np.float32).reshape(T, 3)
-        k = _first(d, "eyes_pose")
-        if k is not None:
-            pose[:, 9:15] = np.asarray(d[k], np.float32).reshape(T, 6)
-        for joint, name in ((3, "left_eye_pose"), (4, "right_eye_pose")):
-            if name in d:
-                pose[:, 3 * joint:3 * joint + 3] = np.asarray(d[name], np.float32).reshape(T, 3)
+        slots = [(joint, _first(d, *names), 3) for joint, names in parts.items()]
+        slots += [(3, _first(d, "eyes_pose"), 6), (3, _first(d, "left_eye_pose"), 3), (4, _first(d, "right_eye_pose"), 3)]
+        for joint, k, width in slots:
+            if k is None:
+                continue
+            value = _float_array(path, k, d[k])
+            if value.shape not in ((T, width), (T, 1, width)):
+                raise ValueError(f"{path}: '{k}' has shape {value.shape}, expected ({T}, {width})")
+            pose[:, 3 * joint:3 * joint + width] = value.reshape(T, width)
     if not (np.isfinite(expression).all() and np.isfinite(pose).all()):
         raise ValueError(f"{path}: contains NaN or Inf values")
-    fps = float(np.asarray(d["fps"])) if "fps" in d else None
+    fps = _fps(path, d["fps"]) if "fps" in d else None
     return FlameSequence(expression, pose, str(path), fps)

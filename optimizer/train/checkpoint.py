@@ -20,7 +20,7 @@ from ..atomic import atomic_write
 from ..outputs import OutputError, OutputLock, check_bundle_target, check_run_dir, run_dir_of
 from .state import MODULE_KEYS
 
-__all__ = ["CheckpointError", "RESUMABLE_SETTINGS", "changed_settings", "check_outputs", "describe_checkpoint",
+__all__ = ["CheckpointError", "RESUMABLE_SETTINGS", "changed_settings", "check_outputs", "check_resumable", "describe_checkpoint",
            "read_checkpoint", "write_checkpoint"]
 
 #: settings a resumed run may change: where it runs and how often it reports, not what it computes
@@ -86,6 +86,14 @@ def check_outputs(out: str | Path, config, resume: bool | None = False,
                               "pass --overwrite to discard it")
         notes.append(f"--overwrite: discarding the pending run in {pending} ({where})")
     return notes
+
+
+def check_resumable(out: str | Path, config) -> None:
+    """Before anything loads: the checkpoint a ``--resume`` into ``out`` would continue, if there
+    is one, is readable, a diffhead checkpoint, and of these settings (:func:`read_checkpoint`)."""
+    path = run_dir_of(Path(out)) / "checkpoint.pt"
+    if path.exists() or path.is_symlink():
+        read_checkpoint(path, config.to_dict())
 
 
 def describe_checkpoint(path: Path) -> str:

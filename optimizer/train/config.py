@@ -21,6 +21,10 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import math
+import re
+import types
+import typing
 from typing import Any
 
 from ..avatar import AvatarConfig
@@ -93,11 +97,108 @@ class RunConfig:
     def __post_init__(self) -> None:
         if self.background_pool < 0:
             raise ValueError(f"run.background_pool must not be negative, got {self.background_pool}")
+        if not re.fullmatch(r"auto|cpu|cuda(:\d+)?|mps", self.device):
+            raise ValueError(f"run.device must be auto, cpu, cuda, cuda:N or mps, got {self.device!r}")
+        if len(self.azimuth_range) != 2 or not self.azimuth_range[0] < self.azimuth_range[1]:
+            raise ValueError(f"run.azimuth_range must be [low, high] degrees with low < high, got {self.azimuth_range!r}")
+        if not (self.bake_azimuths and self.bake_elevations):
+            raise ValueError("run.bake_azimuths and run.bake_elevations must each hold at least one angle")
+        if not 0 <= self.seed < 2 ** 63:
+            raise ValueError(f"run.seed must be in [0, 2^63), got {self.seed}")
         if self.shading_encoder not in ("vae", "tiny_vae", "linear"):
             raise ValueError(f"run.shading_encoder must be 'vae', 'tiny_vae' or 'linear', got {self.shading_encoder!r}")
         self.azimuth_range = tuple(self.azimuth_range)
         self.bake_azimuths = tuple(self.bake_azimuths)
         self.bake_elevations = tuple(self.bake_elevations)
+
+
+#: counts and sizes that must be at least 1
+AT_LEAST_ONE = ("run.views_per_iteration", "run.mask_views", "run.decode_batch", "run.checkpoint_every",
+                "run.preview_every", "run.log_every", "run.bake_size", "avatar.texture_size", "avatar.feature_dim",
+                "avatar.hidden", "avatar.layers", "optim.max_nan_rollbacks", "template.enlarge_iterations")
+#: weights, rates and scales that must be finite and not negative
+NOT_NEGATIVE = ("loss.seg", "loss.offset", "loss.laplacian", "loss.prior", "optim.texture_lr", "optim.geometry_lr",
+                "avatar.offset_scale", "avatar.feature_init_std", "avatar.texture_init_std", "template.enlarge_strength",
+                "template.enlarge_spatial_sigma", "template.scalp_weight", "template.face_weight",
+                "template.forehead_weight", "render.sigma", "render.radius", "guidance.guidance_scale")
+
+
+def check_types(section: str, part: type, values: dict[str, Any]) -> None:
+    """Every value of ``values`` (a config section's dict) of the type its field declares
+    (``int``, ``float``, ``str``, ``bool``, tuples, ``X | None``, nested parts), before any part is
+    built: ``ValueError`` naming the dotted key, what was expected and what was found."""
+    hints = typing.get_type_hints(part)
+    for key, value in values.items():
+        if key in hints and not _matches(value, hints[key], f"{section}.{key}"):
+            raise ValueError(f"config: {section}.{key} must be {_describe(hints[key])}, found {value!r} "
+                             f"({type(value).__name__})")
+
+
+def _matches(value: Any, annotation: Any, where: str) -> bool:
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        return any(_matches(value, a, where) for a in args)
+    if annotation is type(None):
+        return value is None
+    if annotation is bool:
+        return isinstance(value, bool)
+    if annotation is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if annotation is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if annotation is str:
+        return isinstance(value, str)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_matches(v, args[0], where) for v in value)
+        return len(value) == len(args) and all(_matches(v, a, where) for v, a in zip(value, args))
+    if dataclasses.is_dataclass(annotation):
+        if isinstance(value, annotation):
+            return True
+        if not isinstance(value, dict):
+            return False
+        check_types(where, annotation, value)
+        return True
+    return True  # an annotation this check does not know: the part's own checks decide
+
+
+def _describe(annotation: Any) -> str:
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in args)
+    if annotation is type(None):
+        return "null"
+    if origin is tuple:
+        plural = {bool: "booleans", int: "integers", float: "finite numbers", str: "strings"}.get(args[0], "values")
+        return f"a list of {plural}" if len(args) == 2 and args[1] is Ellipsis else f"a list of {len(args)} {plural}"
+    if dataclasses.is_dataclass(annotation):
+        return "a section (a JSON object)"
+    return {bool: "true or false", int: "an integer", float: "a finite number", str: "a string"}.get(
+        annotation, getattr(annotation, "__name__", str(annotation)))
+
+
+def _check_ranges(parts: dict[str, Any]) -> None:
+    for path in AT_LEAST_ONE + NOT_NEGATIVE:
+        section, key = path.split(".")
+        value = getattr(parts[section], key)
+        if path in AT_LEAST_ONE and value < 1:
+            raise ValueError(f"config: {path} must be at least 1, found {value!r}")
+        if path in NOT_NEGATIVE and value < 0:
+            raise ValueError(f"config: {path} must not be negative, found {value!r}")
+    render, run = parts["render"], parts["run"]
+    if run.shading_encoder != "linear" and render.render_size != 8 * render.latent_size:
+        raise ValueError(f"config: render.render_size ({render.render_size}) must be 8 x render.latent_size "
+                         f"({render.latent_size}) with run.shading_encoder {run.shading_encoder!r}: Stable "
+                         "Diffusion's autoencoders map 8 pixels to one latent (512 -> 64)")
+    if not 0 < parts["optim"].nan_lr_factor <= 1:
+        raise ValueError(f"config: optim.nan_lr_factor must be in (0, 1], found {parts['optim'].nan_lr_factor!r}")
+    if not 0 < render.fov < 180:
+        raise ValueError(f"config: render.fov must be in (0, 180) degrees, found {render.fov!r}")
+    if parts["avatar"].texture_channels != 4:
+        raise ValueError(f"config: avatar.texture_channels must be 4 (Stable Diffusion's latent channels), "
+                         f"found {parts['avatar'].texture_channels!r}")
 
 
 _PARTS = {
@@ -139,12 +240,16 @@ class TrainConfig:
             raise ValueError("config: 'prompt' must be a non-empty string")
         parts = {}
         for name, part in _PARTS.items():
-            values = dict(d.get(name) or {})
+            values = d.get(name) or {}
+            if not isinstance(values, dict):
+                raise ValueError(f"config: {name} must be a section (a JSON object), found {values!r}")
             fields = {f.name for f in dataclasses.fields(part)}
             bad = set(values) - fields
             if bad:
                 raise ValueError(f"unknown config key(s): {', '.join(f'{name}.{k}' for k in sorted(bad))}")
+            check_types(name, part, values)
             parts[name] = part(**values)
+        _check_ranges(parts)
         return cls(prompt=d["prompt"], preset=d.get("preset", "paper"), **parts)
 
     def to_dict(self) -> dict[str, Any]:

@@ -148,20 +148,46 @@ def test_the_scalp_grows_into_a_hat_at_the_papers_weights(tmp_path, real_flame_f
     assert fraction["grown"] > 0.3  # outwards, not inwards as with L_off summed over the vertices
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "the issue's < 1 mm is not met: measured through the Trainer (lr 2e-3, 300 iterations) mean 4.5 mm, 99th "
-    "percentile 14 mm, max 22 mm, growing with the iterations (lr 5e-3: 1.35 mm mean after 100, 2.84 after 200). The regularisers are not at rest at the enlarged template (L_off pulls to the "
-    "un-enlarged base, L_lap flattens the low-weight scalp and ears) and the masks hold only the outlines the "
-    "elevation-0 views see; with the same losses outside the Trainer the segmentation loss alone moved it 1.9 mm "
-    "mean (Adam's normalised steps on one view per iteration)"))
-def test_masks_of_the_initial_mesh_keep_it_in_place(tmp_path, real_flame_file):
+def _null_run(tmp_path, real_flame_file):
+    """Masks of the initial mesh: ``(trainer, start (V, 3), moved (V, 3), distance to the initial
+    surface (V,))``, the last an independent reference (trimesh's closest point on the initial
+    mesh's triangles): how far the *shape* moved, apart from vertices sliding over it."""
+    import trimesh
+
     trainer = geometry_trainer(tmp_path, real_flame_file)
     with torch.no_grad():
         start = trainer.avatar.vertices()[0].clone()
     before, after, seconds = optimise(trainer, start, as_the_loss_sees_it=True)
     with torch.no_grad():
-        moved = (trainer.avatar.vertices()[0] - start).norm(dim=1)
-    print(f"null masks: IoU {before:.3f} -> {after:.3f}, vertex movement mean {1e3 * moved.mean():.2f} mm, "
-          f"99th percentile {1e3 * moved.quantile(0.99):.2f} mm, max {1e3 * moved.max():.2f} mm "
-          f"({ITERATIONS} iterations at lr {GEOMETRY_LR:g} in {seconds:.0f} s)")
+        end = trainer.avatar.vertices()[0]
+    surface = trimesh.Trimesh(start.double().numpy(), trainer.template.head.faces, process=False)
+    _, distance, _ = trimesh.proximity.closest_point(surface, end.double().numpy())
+    moved = (end - start).norm(dim=1)
+    print(f"null masks: IoU {before:.3f} -> {after:.3f}; vertex movement mean {1e3 * moved.mean():.2f} mm, 99th "
+          f"percentile {1e3 * moved.quantile(0.99):.2f} mm, max {1e3 * moved.max():.2f} mm; distance to the initial "
+          f"surface mean {1e3 * distance.mean():.2f} mm, 99th percentile {1e3 * np.quantile(distance, 0.99):.2f} mm, "
+          f"max {1e3 * distance.max():.2f} mm ({ITERATIONS} iterations at lr {GEOMETRY_LR:g} in {seconds:.0f} s)")
+    return moved, distance
+
+
+@pytest.fixture(scope="module")
+def null_run(tmp_path_factory, real_flame_file):
+    return _null_run(tmp_path_factory.mktemp("null"), real_flame_file)
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
+    "the issue's < 1 mm is not met: measured through the Trainer (lr 2e-3, 300 iterations) vertex movement mean "
+    "4.5 mm, max 18-22 mm. L_seg itself is not at rest at the masks of its own soft silhouette (masks thresholded "
+    "at 0.5; squared error against binary masks pulls the soft outline sharper): with L_seg alone the mesh moved "
+    "6.6 mm mean, with all 9 views every iteration instead of one sampled 8.3 mm (so not sampling noise), mostly "
+    "along the surface (mean normal component -0.4 to -1.5 mm); the paper's regularisers reduce it. See "
+    "test_masks_of_the_initial_mesh_keep_its_shape for the distance to the initial surface"))
+def test_masks_of_the_initial_mesh_keep_it_in_place(null_run):
+    moved, _ = null_run
     assert float(moved.max()) < 1e-3
+
+
+def test_masks_of_the_initial_mesh_keep_its_shape(null_run):
+    """What the null case can promise: the surface stays where it was (vertices may slide over it)."""
+    _, distance = null_run
+    assert float(np.quantile(distance, 0.99)) < 2e-3 and float(distance.mean()) < 1e-3

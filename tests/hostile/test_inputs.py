@@ -1,0 +1,234 @@
+"""Hostile inputs (issue 15, items 10-13 and 17): every bad input is one clear line, exit 2,
+before any model loads, and nothing the user had is changed.
+
+The cases are data: ``(family, name, make, argv, fragment)``. ``make(tmp, bundle)`` builds the
+bad input in ``tmp`` (``bundle`` is a good bundle to copy) and returns a mapping for the
+``{placeholders}`` of ``argv``; the command then runs in this process (``optimizer.cli.main``)
+and must exit 2 with ``fragment`` in its ``diffhead: error:`` line, no traceback, every file
+that was in ``tmp`` before byte for byte unchanged, and nothing new written but what the case
+allows (no ``OUT.run/``, no video, no report).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from optimizer.cli import main
+
+
+def _copy(tmp: Path, bundle: Path) -> Path:
+    out = tmp / "bundle"
+    shutil.copytree(bundle, out)
+    return out
+
+
+def _edit_meta(**changes):
+    def make(tmp, bundle):
+        out = _copy(tmp, bundle)
+        meta = json.loads((out / "avatar.json").read_text())
+        for key, value in changes.items():
+            if value is _DELETE:
+                meta.pop(key, None)
+            else:
+                meta[key] = value(meta) if callable(value) else value
+        (out / "avatar.json").write_text(json.dumps(meta))
+        return {"bundle": out}
+    return make
+
+
+_DELETE = object()
+
+
+def _texture(data: bytes | None = None, transform=None):
+    def make(tmp, bundle):
+        out = _copy(tmp, bundle)
+        png = out / "texture.png"
+        png.write_bytes(transform(png.read_bytes()) if transform else data)
+        return {"bundle": out}
+    return make
+
+
+def _huge_png_header(data: bytes) -> bytes:
+    return data[:16] + (60000).to_bytes(4, "big") + (60000).to_bytes(4, "big") + data[24:]
+
+
+def _rig(**changes):
+    def make(tmp, bundle):
+        out = _copy(tmp, bundle)
+        with np.load(out / "avatar.npz") as z:
+            rig = {k: z[k] for k in z.files}
+        for key, fn in changes.items():
+            rig[key] = fn(rig[key])
+        np.savez(out / "avatar.npz", **rig)
+        return {"bundle": out}
+    return make
+
+
+def _kintree_out_of_range(k):
+    k = k.copy()
+    k[0, 2] = 7
+    return k
+
+
+def _sequence(**arrays):
+    def make(tmp, bundle):
+        path = tmp / "seq.npz"
+        if arrays.get("raw") is not None:
+            path.write_bytes(arrays["raw"])
+        else:
+            np.savez(path, **arrays)
+        return {"bundle": bundle, "sequence": path}
+    return make
+
+
+def _config_file(content: str):
+    def make(tmp, bundle):
+        path = tmp / "config.json"
+        path.write_text(content)
+        return {"config": path}
+    return make
+
+
+def _checkpoint(content: bytes | None, directory: bool = False):
+    def make(tmp, bundle):
+        run = tmp / "out.run"
+        run.mkdir()
+        (run / ".diffhead-run").touch()
+        if directory:
+            (run / "checkpoint.pt").mkdir()
+        else:
+            (run / "checkpoint.pt").write_bytes(content)
+        return {}
+    return make
+
+
+def _checkpoint_of(state):
+    def make(tmp, bundle):
+        import torch
+
+        run = tmp / "out.run"
+        run.mkdir()
+        (run / ".diffhead-run").touch()
+        torch.save(state, run / "checkpoint.pt")
+        return {}
+    return make
+
+
+def _nothing(tmp, bundle):
+    return {"bundle": bundle}
+
+
+GENERATE = ["generate", "a zombie", "--out", "{tmp}/out", "--preset", "smoke"]
+RENDER = ["render", "{bundle}", "--out", "{tmp}/video.mp4", "--turntable", "--frames", "2", "--size", "32",
+          "--device", "cpu"]
+SEQUENCE = ["render", "{bundle}", "--out", "{tmp}/video.mp4", "--sequence", "{sequence}", "--size", "32",
+            "--device", "cpu"]
+T, E = 6, 10
+
+CASES = [
+    # -- command lines and configs (item 13): refused before anything loads, no OUT.run/ left ----
+    ("config", "log_every 0", _nothing, GENERATE + ["--set", "run.log_every=0"], "run.log_every must be at least 1"),
+    ("config", "views_per_iteration 0", _nothing, GENERATE + ["--set", "run.views_per_iteration=0"],
+     "run.views_per_iteration must be at least 1"),
+    ("config", "mask_views 0", _nothing, GENERATE + ["--set", "run.mask_views=0"], "run.mask_views must be at least 1"),
+    ("config", "texture_size -1", _nothing, GENERATE + ["--set", "avatar.texture_size=-1"],
+     "avatar.texture_size must be at least 1"),
+    ("config", "bake_size 0", _nothing, GENERATE + ["--set", "run.bake_size=0"], "run.bake_size must be at least 1"),
+    ("config", "azimuth_range a number", _nothing, GENERATE + ["--set", "run.azimuth_range=5"],
+     "run.azimuth_range must be a list of 2 finite numbers, found 5"),
+    ("config", "azimuth_range reversed", _nothing, GENERATE + ["--set", "run.azimuth_range=[30, -30]"],
+     "low < high"),
+    ("config", "iterations a word", _nothing, GENERATE + ["--set", 'schedule.iterations="abc"'],
+     "schedule.iterations must be an integer, found 'abc'"),
+    ("config", "device tpu", _nothing, GENERATE + ["--set", 'run.device="tpu"'], "run.device must be auto, cpu, cuda"),
+    ("config", "render size without its latent size", _nothing,
+     GENERATE[:-2] + ["--set", "render.render_size=256"], "must be 8 x render.latent_size (64)"),
+    ("config", "a NaN learning rate", _nothing, GENERATE + ["--set", "optim.texture_lr=NaN"],
+     "optim.texture_lr must be a finite number"),
+    ("config", "a section that is a number", _nothing, GENERATE + ["--set", "run=3"], "must name section.key"),
+    ("config", "--config a JSON list", _config_file("[1, 2]"), GENERATE + ["--config", "{config}"],
+     "expected a JSON object of sections"),
+    ("config", "--config not JSON", _config_file("{run: 1"), GENERATE + ["--config", "{config}"], "--config"),
+    ("config", "--config a section a list", _config_file('{"run": [1]}'), GENERATE + ["--config", "{config}"],
+     "config: run must be a section"),
+    # -- checkpoints (item 11): what is wrong and what to do, the file left as it was -------------
+    ("checkpoint", "truncated", _checkpoint(b"PK\x03\x04garbage"), GENERATE + ["--resume"],
+     "cannot be read as a checkpoint"),
+    ("checkpoint", "random bytes", _checkpoint(bytes(range(256)) * 8), GENERATE + ["--resume"],
+     "cannot be read as a checkpoint"),
+    ("checkpoint", "empty", _checkpoint(b""), GENERATE + ["--resume"], "cannot be read as a checkpoint"),
+    ("checkpoint", "a directory", _checkpoint(None, directory=True), GENERATE + ["--resume"], "not a file"),
+    ("checkpoint", "an empty dict", _checkpoint_of({}), GENERATE + ["--resume"], "not a diffhead checkpoint"),
+    ("checkpoint", "another state", _checkpoint_of({"config": {"prompt": "a zombie"}, "iteration": 3,
+                                                    "generator": 0, "avatar": {}, "texture_optim": {},
+                                                    "geometry_optim": {}}),
+     GENERATE + ["--resume"], "other settings that change the result"),
+    # -- bundles (items 10, 17) into render ------------------------------------------------------------
+    ("bundle", "texture.png is text", _texture(b"hello, I am not an image"), RENDER, "not a PNG image"),
+    ("bundle", "texture.png is empty", _texture(b""), RENDER, "not a PNG image (0 bytes)"),
+    ("bundle", "texture.png truncated", _texture(transform=lambda d: d[: len(d) // 2]), RENDER, "truncated PNG"),
+    ("bundle", "texture.png declares 60000 x 60000", _texture(transform=_huge_png_header), RENDER,
+     "a 60000 x 60000 image"),
+    ("bundle", "version true", _edit_meta(version=True), RENDER, "format version True is not supported"),
+    ("bundle", "3 joint names for 5 joints", _edit_meta(joint_names=["a", "b", "c"]), RENDER,
+     "'joint_names' must be 5 names"),
+    ("bundle", "integer joint names", _edit_meta(joint_names=[0, 1, 2, 3, 4]), RENDER, "'joint_names' must be 5 names"),
+    ("bundle", "a garbage latent_to_rgb", _edit_meta(latent_to_rgb="purple"), RENDER,
+     "'latent_to_rgb' must be 4 rows of 3 finite numbers"),
+    ("bundle", "a file outside the bundle", _edit_meta(files=lambda m: {**m["files"], "texture": "../../etc/passwd"}),
+     RENDER, "outside the bundle folder"),
+    ("bundle", "files a list", _edit_meta(files=["avatar.npz"]), RENDER, "'files' must be a mapping"),
+    ("bundle", "kintree parent out of range", _rig(kintree_table=_kintree_out_of_range), RENDER,
+     "'kintree_table' parents"),
+    ("bundle", "faces as floats", _rig(f=lambda f: f.astype(np.float32)), RENDER, "'f' holds float32 values"),
+    ("bundle", "a negative face index", _rig(f=lambda f: np.where(np.arange(f.size).reshape(f.shape) == 0, -1, f)),
+     RENDER, "'f' holds vertex indices from -1"),
+    # -- sequences (item 12) into render ------------------------------------------------------------
+    ("sequence", "fps a list", _sequence(expression=np.zeros((T, E)), pose=np.zeros((T, 15)), fps=[25, 30]),
+     SEQUENCE, "'fps' must be one number"),
+    ("sequence", "fps inf", _sequence(expression=np.zeros((T, E)), pose=np.zeros((T, 15)), fps=np.inf), SEQUENCE,
+     "'fps' is inf"),
+    ("sequence", "fps negative", _sequence(expression=np.zeros((T, E)), pose=np.zeros((T, 15)), fps=-25.0), SEQUENCE,
+     "'fps' is -25.0"),
+    ("sequence", "fps NaN", _sequence(expression=np.zeros((T, E)), pose=np.zeros((T, 15)), fps=np.nan), SEQUENCE,
+     "'fps' is nan"),
+    ("sequence", "fps 1e-6", _sequence(expression=np.zeros((T, E)), pose=np.zeros((T, 15)), fps=1e-6), SEQUENCE,
+     "expected a frame rate in [1, 1000]"),
+    ("sequence", "pose (15, T)", _sequence(expression=np.zeros((T, E)), pose=np.zeros((15, T))), SEQUENCE,
+     "'pose' has shape (15, 6), expected (6, 15)"),
+    ("sequence", "zero frames", _sequence(expression=np.zeros((0, E)), pose=np.zeros((0, 15))), SEQUENCE,
+     "expected (T, E) with T >= 1 frames"),
+    ("sequence", "strings", _sequence(expression=np.array([["a"] * E] * T), pose=np.zeros((T, 15))), SEQUENCE,
+     "'expression' holds <U1 values, expected numbers"),
+    ("sequence", "a jaw of the wrong width", _sequence(expression=np.zeros((T, E)), jaw_pose=np.zeros((T, 4))),
+     SEQUENCE, "'jaw_pose' has shape (6, 4), expected (6, 3)"),
+    ("sequence", "too many frames", _sequence(expression=np.zeros((100_001, 1), np.float32)), SEQUENCE,
+     "more than the 100000 a sequence may have"),
+    ("sequence", "not a zip", _sequence(raw=b"expression,pose\n1,2\n"), SEQUENCE, "not a readable .npz sequence"),
+    ("sequence", "a folder", lambda tmp, bundle: {"bundle": bundle, "sequence": tmp}, SEQUENCE,
+     "is a folder, expected a sequence .npz file"),
+]
+
+
+def _tree(folder: Path) -> dict[str, bytes | None]:
+    return {str(p.relative_to(folder)): (p.read_bytes() if p.is_file() else None) for p in sorted(folder.rglob("*"))}
+
+
+@pytest.mark.parametrize("family, name, make, argv, fragment", CASES, ids=[f"{c[0]}: {c[1]}" for c in CASES])
+def test_a_bad_input_is_one_clear_error_and_changes_nothing(tmp_path, smoke_bundle, capsys, family, name, make,
+                                                             argv, fragment):
+    places = make(tmp_path, smoke_bundle) or {}
+    before = _tree(tmp_path)
+    args = [a.format(tmp=tmp_path, **places) for a in argv]
+    code = main(args)
+    err = capsys.readouterr().err
+    assert code == 2, err
+    errors = [line for line in err.splitlines() if line.startswith("diffhead: error:")]
+    assert len(errors) == 1 and fragment in errors[0], err
+    assert "Traceback" not in err
+    assert _tree(tmp_path) == before  # nothing changed, nothing new (no OUT.run/, no video)
