@@ -1,9 +1,12 @@
 """The linear map between Stable Diffusion 1.x latents and RGB, both ways.
 
 ``rgb ~= latent @ LATENT_TO_RGB`` for *scaled* latents (the UNet's input, ``z * 0.18215``),
-with RGB in about ``[-1, 1]`` (TECHNICAL_NOTES section 4). It stands in for the VAE where a
-decoder pass is too slow or unavailable: cheap previews, the shading cue brought into latent
-space without an encoder pass, and Blender (which has numpy but no torch). The inverse is the
+with RGB in about ``[-1, 1]``: the approximate linear transform that the paper's supplement
+(section 1.1, Texture) cites from Latent-NeRF (Metzger et al., 2022), whose code takes it
+from discuss.huggingface.co/t/decoding-latents-to-rgb-without-upscaling/23204. It stands in
+for the VAE where a decoder pass is too slow or unavailable: cheap previews, the shading cue
+brought into latent space without an encoder pass, and Blender (which has numpy but no
+torch). The inverse is the
 ridge-regularised least-squares solution with the same matrix.
 """
 

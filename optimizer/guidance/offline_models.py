@@ -106,7 +106,8 @@ def write_tiny_stable_diffusion(folder: str | os.PathLike, seed: int = 0) -> Pat
 
 def sd15_unet(dtype: torch.dtype = torch.float32):
     """A random-weight UNet of Stable Diffusion 1.5's architecture (860M parameters): the real
-    model's speed and memory without its weights (TECHNICAL_NOTES section 4)."""
+    model's speed and memory without its weights (the sizes of the checkpoint's
+    ``unet/config.json``, ``stable-diffusion-v1-5/stable-diffusion-v1-5``)."""
     from diffusers import UNet2DConditionModel
 
     unet = UNet2DConditionModel(

@@ -1,7 +1,9 @@
 """Score distillation sampling (SDS) from a Stable Diffusion 1.x / 2.x checkpoint.
 
 For scaled latents ``z`` (the rendered 64 x 64 feature image), a timestep ``t`` and noise
-``eps`` (TECHNICAL_NOTES section 4)::
+``eps`` (DreamFusion's SDS, Poole et al. 2022, the paper's eq. 4 in section 3.2; the forward
+noising of diffusers' ``DDPMScheduler.add_noise``; classifier-free guidance as in Ho and
+Salimans 2022; ``docs/method.md``, Guidance)::
 
     x_t     = sqrt(a_t) z + sqrt(1 - a_t) eps            (a_t = alphas_cumprod[t])
     eps_u, eps_c = UNet(x_t, t, uncond), UNet(x_t, t, cond)   (one batched call)

@@ -1,6 +1,7 @@
 """Reading FLAME-layout head model files into plain numpy arrays.
 
-Supported files (TECHNICAL_NOTES section 2):
+Supported files (the FLAME releases at flame.is.tue.mpg.de, FLAME by Li et al., SIGGRAPH Asia
+2017; licences and downloads in the README's FLAME table):
 
 - FLAME 2020 ``generic_model.pkl``: arrays wrapped in chumpy objects, ``J_regressor`` a
   scipy sparse matrix; read without chumpy through :mod:`optimizer.head.safe_pickle`.
@@ -9,7 +10,8 @@ Supported files (TECHNICAL_NOTES section 2):
   ``allow_pickle=False``; ``J_regressor`` dense.
 
 Identity and expression components share FLAME's ``shapedirs``: with 400 columns the first
-300 are identity and the last 100 expression (FLAME 2020/2023). Other files say where the
+300 are identity and the last 100 expression (FLAME 2020/2023; the split Neural Head Avatars'
+loader uses too, ``FLAME_N_SHAPE = 300``). Other files say where the
 expression components start with an integer key ``num_shape`` (a diffhead extension, used
 by the stand-in head), or the caller passes ``num_shape``.
 """

@@ -1,10 +1,11 @@
 """The head's two open boundary loops, and the faces that close the mouth.
 
-FLAME's head surface (eyeballs aside) has two open boundary loops (TECHNICAL_NOTES
-section 3): the cut at the bottom of the neck (30 vertices on FLAME 2020 / 2023 Open) and
-the mouth opening between the inner lips (32 vertices). Only the neck loop bounds the lower
-neck (``regions.py``); the mouth loop is closed by a cavity, so that a view through an
-open mouth meets a surface instead of the inside of the head.
+FLAME's head surface (eyeballs aside) has two open boundary loops, found on the mesh by
+:func:`neck_and_mouth_loops` (``docs/method.md``, Representation, the template rows): the
+cut at the bottom of the neck (30 vertices on FLAME 2020 / 2023 Open) and the mouth opening
+between the inner lips (32 vertices). Only the neck loop bounds the lower neck
+(``regions.py``); the mouth loop is closed by a cavity, so that a view through an open mouth
+meets a surface instead of the inside of the head.
 
 Method:
 

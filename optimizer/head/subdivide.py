@@ -1,14 +1,16 @@
 """Four-way subdivision of a FLAME-layout head, as Neural Head Avatars builds its template.
 
-Every edge of a face being subdivided gets a midpoint vertex and each such face becomes four
-(TECHNICAL_NOTES section 3)::
+Every edge of a face being subdivided gets a midpoint vertex and each such face becomes four,
+in the child order of Neural Head Avatars' ``edge_subdivide`` (Grassal et al., CVPR 2022;
+``nha/util/meshes.py``)::
 
     (a, ab, ca), (ab, b, bc), (ca, ab, bc), (ca, bc, c)
 
-Midpoints take the mean of the two endpoints for every per-vertex array (``v_template``,
-``shapedirs``, ``exprdirs``, ``posedirs``, ``weights``), the UV layout is split the same way
-on UV edges (so seams stay seams), a midpoint belongs to a region only if both endpoints do,
-and its ``J_regressor`` column is zero, so the joints are unchanged. Faces that are removed
+As NHA's ``FlameHead._upsample_faces`` (``nha/models/flame.py``) does, midpoints take the
+mean of the two endpoints for every per-vertex array (``v_template``, ``shapedirs``,
+``exprdirs``, ``posedirs``, ``weights``), the UV layout is split the same way on UV edges (so
+seams stay seams), a midpoint belongs to a region only if both endpoints do, and its
+``J_regressor`` column is zero, so the joints are unchanged. Faces that are removed
 (the lower neck) go, and with them the vertices no face uses any more.
 """
 

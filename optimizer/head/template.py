@@ -1,6 +1,8 @@
 """The optimiser's template: subdivided, lower neck removed, enlarged; with region weights.
 
-Paper and supplement (TECHNICAL_NOTES sections 1 and 3):
+Sources: the paper's supplement (1.1 Shape; 1.2 Initialization and Geometry regularization),
+which builds on Neural Head Avatars' FLAME template (Grassal et al., CVPR 2022); each detail,
+with our choices where the paper is silent, is a row of ``docs/method.md`` (Representation):
 
 1. **Subdivision** as Neural Head Avatars: the lower neck removed (the band at the neck cut,
    ``regions.py``), the mouth closed (``mouth.py``: a strip of 30 faces across FLAME's
@@ -27,8 +29,8 @@ Paper and supplement (TECHNICAL_NOTES sections 1 and 3):
    other (the lip slit, behind the ears) move together. The offsets are roughly along the
    normals, smooth, and add no self-intersection (checked by the tests on the real mesh).
    The neck cut is pinned; the eyeballs move rigidly with the surface around them.
-3. **Region weights** of the prior Laplacian term ``L_prior``: 1 everywhere, scalp 0.1,
-   face 0.5, forehead 0.5.
+3. **Region weights** of the prior Laplacian term ``L_prior`` (eq. 10; supplement, Geometry
+   regularization): 1 everywhere, scalp 0.1, face 0.5, forehead 0.5.
 
 The un-enlarged vertices stay in ``Template.head.v_template``: the offset regulariser
 ``L_off`` and the prior Laplacian are measured from them.

@@ -6,7 +6,10 @@ to the pixel is below ``blur_radius`` (``d < 0`` inside the triangle, ``d`` = sq
 distance to the nearest edge outside); of those, the ``faces_per_pixel`` nearest in depth
 are kept (depth taken at the triangle point nearest the pixel). Each contributes ``p = sigmoid(-d / sigma)`` and the silhouette is
 ``alpha = 1 - prod_k (1 - p_k)``. With ``blur_radius = ln(1 / 1e-4 - 1) sigma`` (the
-default), a face's influence ends where ``p`` falls to 1e-4 (TECHNICAL_NOTES section 5).
+default, the blur radius PyTorch3D's silhouette tutorials pair with ``SoftSilhouetteShader``),
+a face's influence ends where ``p`` falls to 1e-4. The paper's settings (supplement,
+Rasterization): sigma = 1e-4, 75 faces per pixel (its gamma = 1e-4 does not enter a
+silhouette).
 Distances are measured in NDC units as PyTorch3D does (square images: one unit is half the
 image width).
 """
