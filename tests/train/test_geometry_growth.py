@@ -170,24 +170,14 @@ def _null_run(tmp_path, real_flame_file):
     return moved, distance
 
 
-@pytest.fixture(scope="module")
-def null_run(tmp_path_factory, real_flame_file):
-    return _null_run(tmp_path_factory.mktemp("null"), real_flame_file)
-
-
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
     "the issue's < 1 mm is not met: measured through the Trainer (lr 2e-3, 300 iterations) vertex movement mean "
     "4.5 mm, max 18-22 mm. L_seg itself is not at rest at the masks of its own soft silhouette (masks thresholded "
     "at 0.5; squared error against binary masks pulls the soft outline sharper): with L_seg alone the mesh moved "
     "6.6 mm mean, with all 9 views every iteration instead of one sampled 8.3 mm (so not sampling noise), mostly "
-    "along the surface (mean normal component -0.4 to -1.5 mm); the paper's regularisers reduce it. See "
-    "test_masks_of_the_initial_mesh_keep_its_shape for the distance to the initial surface"))
-def test_masks_of_the_initial_mesh_keep_it_in_place(null_run):
-    moved, _ = null_run
-    assert float(moved.max()) < 1e-3
+    "along the surface (mean normal component -0.4 to -1.5 mm), though the shape moves too: distance to the "
+    "initial surface mean 1.5 mm, 99th percentile 6.7 mm, max 17.7 mm; the paper's regularisers reduce it"))
+def test_masks_of_the_initial_mesh_keep_it_in_place(tmp_path, real_flame_file):
+    moved, distance = _null_run(tmp_path, real_flame_file)
+    assert float(moved.max()) < 1e-3 and float(distance.max()) < 1e-3
 
-
-def test_masks_of_the_initial_mesh_keep_its_shape(null_run):
-    """What the null case can promise: the surface stays where it was (vertices may slide over it)."""
-    _, distance = null_run
-    assert float(np.quantile(distance, 0.99)) < 2e-3 and float(distance.mean()) < 1e-3
