@@ -56,37 +56,45 @@ class _FakeChumpyArray:
         self._make_sparse = False
 
 
+def fake_module_pickle(data, classes: dict[str, type], protocol: int = 2) -> bytes:
+    """``pickle.dumps(data)`` with ``classes`` (``"module.Name" -> class``) pickled under those
+    module paths, as if chumpy or scipy were the writers (neither need be installed: the modules
+    exist only while pickling)."""
+    saved = dict(sys.modules)
+    try:
+        for path, cls in classes.items():
+            module_name, name = path.rsplit(".", 1)
+            if module_name in saved:
+                raise ValueError(f"{module_name} is a real, imported module: not patched")
+            parts = module_name.split(".")
+            for i in range(1, len(parts) + 1):
+                sys.modules.setdefault(".".join(parts[:i]), types.ModuleType(".".join(parts[:i])))
+            module = sys.modules[module_name]
+            cls.__module__, cls.__qualname__, cls.__name__ = module_name, name, name
+            setattr(module, name, cls)
+        return pickle.dumps(data, protocol=protocol)
+    finally:
+        for k in set(sys.modules) - set(saved):
+            sys.modules.pop(k, None)
+        sys.modules.update(saved)
+
+
 def write_flame2020(path: Path, model: dict) -> Path:
     """chumpy-wrapped arrays, as FLAME 2020 ``generic_model.pkl`` (chumpy need not be installed
-    to write or read it: a fake ``chumpy.ch`` module exists only while pickling)."""
-    module = types.ModuleType("chumpy.ch")
-    _FakeChumpyArray.__module__ = "chumpy.ch"
-    _FakeChumpyArray.__qualname__ = _FakeChumpyArray.__name__ = "Ch"
-    module.Ch = _FakeChumpyArray
-    package = types.ModuleType("chumpy")
-    package.ch = module
-    saved = {k: sys.modules.get(k) for k in ("chumpy", "chumpy.ch")}
-    sys.modules["chumpy"], sys.modules["chumpy.ch"] = package, module
-    try:
-        data = {
-            "v_template": _FakeChumpyArray(model["v_template"]),
-            "f": model["f"],
-            "shapedirs": _FakeChumpyArray(model["shapedirs"]),
-            "posedirs": _FakeChumpyArray(model["posedirs"]),
-            "J_regressor": sp.csc_matrix(model["J_regressor"]),
-            "weights": _FakeChumpyArray(model["weights"]),
-            "kintree_table": model["kintree_table"],
-            "J": _FakeChumpyArray(model["J_regressor"] @ model["v_template"]),
-            "bs_style": "lbs",
-            "bs_type": "lrotmin",
-        }
-        path.write_bytes(pickle.dumps(data, protocol=2))
-    finally:
-        for k, m in saved.items():
-            if m is None:
-                sys.modules.pop(k, None)
-            else:
-                sys.modules[k] = m
+    to write or read it)."""
+    data = {
+        "v_template": _FakeChumpyArray(model["v_template"]),
+        "f": model["f"],
+        "shapedirs": _FakeChumpyArray(model["shapedirs"]),
+        "posedirs": _FakeChumpyArray(model["posedirs"]),
+        "J_regressor": sp.csc_matrix(model["J_regressor"]),
+        "weights": _FakeChumpyArray(model["weights"]),
+        "kintree_table": model["kintree_table"],
+        "J": _FakeChumpyArray(model["J_regressor"] @ model["v_template"]),
+        "bs_style": "lbs",
+        "bs_type": "lrotmin",
+    }
+    path.write_bytes(fake_module_pickle(data, {"chumpy.ch.Ch": _FakeChumpyArray}))
     return path
 
 

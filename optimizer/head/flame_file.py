@@ -101,7 +101,8 @@ class HeadArrays:
         if self.faces.ndim != 2 or self.faces.shape[1] != 3 or len(self.faces) == 0:
             fail("f", f"has shape {self.faces.shape}, expected (F, 3)")
         if self.faces.min() < 0 or self.faces.max() >= V:
-            fail("f", f"indexes vertex {int(self.faces.max())} but there are {V} vertices")
+            fail("f", f"holds vertex indices from {int(self.faces.min())} to {int(self.faces.max())}, "
+                      f"outside 0..{V - 1} ({V} vertices)")
         if self.parents[0] != -1 or any(not (0 <= p < j) for j, p in enumerate(self.parents[1:], 1)):
             fail("kintree_table", f"parents {self.parents.tolist()} are not a tree rooted at joint 0")
         if len(self.joint_names) != J:
@@ -136,12 +137,16 @@ def _parents_from_kintree(kintree: np.ndarray, src: str) -> np.ndarray:
     return parents
 
 
-def _float_array(d: Mapping[str, Any], key: str, src: str) -> np.ndarray:
+def _array(d: Mapping[str, Any], key: str, src: str, dtype=None) -> np.ndarray:
+    """``d[key]`` as an array (captured chumpy / sparse objects converted, within their bounds)."""
     try:
-        arr = np.asarray(to_array(d[key]), dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise HeadFileError(f"{src}: '{key}' is not a numeric array ({exc})") from None
-    return arr
+        return np.asarray(to_array(d[key]), dtype=dtype)
+    except (TypeError, ValueError, MemoryError) as exc:
+        raise HeadFileError(f"{src}: '{key}' is not a numeric array ({type(exc).__name__}: {str(exc)[:200]})") from None
+
+
+def _float_array(d: Mapping[str, Any], key: str, src: str) -> np.ndarray:
+    return _array(d, key, src, np.float64)
 
 
 def arrays_from_mapping(d: Mapping[str, Any], src: str, num_shape: int | None = None) -> HeadArrays:
@@ -151,9 +156,12 @@ def arrays_from_mapping(d: Mapping[str, Any], src: str, num_shape: int | None = 
         if key not in d:
             raise HeadFileError(f"{src}: missing key '{key}' (found: {sorted(d)})")
     v_template = _float_array(d, "v_template", src)
-    faces = np.asarray(to_array(d[faces_key]))
+    faces = _array(d, faces_key, src)
     if not np.issubdtype(faces.dtype, np.integer):
         raise HeadFileError(f"{src}: '{faces_key}' has dtype {faces.dtype}, expected integers")
+    if np.iinfo(faces.dtype).max < len(v_template) - 1:
+        raise HeadFileError(f"{src}: '{faces_key}' has dtype {faces.dtype}, too small to index {len(v_template)} "
+                            "vertices (its indices have wrapped around)")
     dirs = _float_array(d, "shapedirs", src)
     if dirs.ndim != 3:
         raise HeadFileError(f"{src}: 'shapedirs' has shape {dirs.shape}, expected (V, 3, K)")
@@ -170,7 +178,7 @@ def arrays_from_mapping(d: Mapping[str, Any], src: str, num_shape: int | None = 
             )
     if not 0 <= num_shape <= K:
         raise HeadFileError(f"{src}: num_shape={num_shape} outside 0..{K}")
-    parents = _parents_from_kintree(to_array(d["kintree_table"]), src)
+    parents = _parents_from_kintree(_array(d, "kintree_table", src), src)
     arrays = HeadArrays(
         v_template=v_template,
         faces=faces.astype(np.int64),
@@ -184,7 +192,7 @@ def arrays_from_mapping(d: Mapping[str, Any], src: str, num_shape: int | None = 
     )
     if "vt" in d and "ft" in d:
         arrays.uv_coords = _float_array(d, "vt", src)
-        arrays.uv_faces = np.asarray(to_array(d["ft"])).astype(np.int64)
+        arrays.uv_faces = _array(d, "ft", src).astype(np.int64)
     return arrays.validate()
 
 
@@ -192,6 +200,9 @@ def read_head_file(path: str | os.PathLike, num_shape: int | None = None) -> Hea
     """Read a FLAME ``.pkl`` (2020, 2023, 2023 Open) or FLAME-layout ``.npz``."""
     path = Path(path)
     src = str(path)
+    if path.is_dir():
+        raise HeadFileError(f"{src}: is a folder; pass the FLAME model file in it (e.g. flame2023.pkl, "
+                            "generic_model.pkl or a FLAME-layout .npz)")
     if not path.is_file():
         raise HeadFileError(
             f"{src}: no such file. Download FLAME from https://flame.is.tue.mpg.de "

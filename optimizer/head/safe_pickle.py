@@ -13,9 +13,14 @@ out a short list of harmless constructors:
 - ``chumpy`` objects (FLAME 2020 wraps its arrays in ``chumpy.ch.Ch``), captured the same
   way without chumpy being installed: their array is ``state["x"]``;
 - a few builtins that plain data needs (``set``, ``frozenset``, ``OrderedDict``,
-  ``_codecs.encode`` which Python 3 uses for ``bytes`` in protocol-2 pickles).
+  ``_codecs.encode`` which Python 3 uses for ``bytes`` in protocol-2 pickles, and ``bytes``
+  itself, which it uses for an empty one: only from nothing, bytes or a string, never from a
+  count, which would allocate).
 
-Anything else raises :class:`UnsafePickleError` before it is called.
+Anything else raises :class:`UnsafePickleError` before it is called. Sizes are bounded: a
+captured sparse matrix is made dense only up to :data:`MAX_DENSE_ELEMENTS`, nesting of captured
+objects (a chumpy array whose array is itself, say) up to :data:`MAX_NESTING`, and a pickle
+that recurses or asks for more memory than there is is an error naming the file.
 """
 
 from __future__ import annotations
@@ -36,6 +41,13 @@ __all__ = [
     "to_array",
     "sparse_to_dense",
 ]
+
+
+#: the most elements a captured sparse matrix may have once dense (FLAME's largest, the 5 x 5023
+#: joint regressor of FLAME 2020 or a 16k x 5k upsampling matrix, are far below)
+MAX_DENSE_ELEMENTS = 200_000_000
+#: captured objects inside captured objects (chumpy wraps an array once)
+MAX_NESTING = 8
 
 
 class UnsafePickleError(pickle.UnpicklingError):
@@ -96,7 +108,21 @@ _SPARSE_NAMES = {
     "csc_array", "csr_array", "coo_array",
 }
 
+def _bytes(*args: Any) -> bytes:
+    """``bytes`` as protocol-2 pickles use it (``bytes()`` for b"", or from bytes / a string and
+    its encoding); ``bytes(n)`` of a count is refused: it would allocate ``n`` bytes."""
+    if not args:
+        return b""
+    if isinstance(args[0], (bytes, bytearray)) and len(args) == 1:
+        return bytes(args[0])
+    if isinstance(args[0], str) and len(args) == 2 and isinstance(args[1], str):
+        return args[0].encode(args[1])
+    raise UnsafePickleError(f"refusing bytes() of {type(args[0]).__name__}")
+
+
 _BUILTINS = {
+    ("builtins", "bytes"): _bytes,
+    ("__builtin__", "bytes"): _bytes,
     ("builtins", "set"): set,
     ("builtins", "frozenset"): frozenset,
     ("builtins", "object"): object,
@@ -143,8 +169,9 @@ def safe_load(path: str | os.PathLike, *, what: str = "file") -> Any:
     except UnsafePickleError as exc:
         raise UnsafePickleError(f"{path}: {exc}") from None
     except (EOFError, pickle.UnpicklingError, ValueError, TypeError, IndexError,
-            AttributeError, KeyError) as exc:
-        raise ValueError(f"{path}: not a readable {what} pickle ({type(exc).__name__}: {exc})") from None
+            AttributeError, KeyError, RecursionError, MemoryError, OverflowError) as exc:
+        raise ValueError(f"{path}: not a readable {what} pickle ({type(exc).__name__}: "
+                         f"{str(exc)[:200]})") from None
 
 
 def _state_dict(obj: CapturedObject) -> dict:
@@ -166,6 +193,9 @@ def sparse_to_dense(obj: CapturedObject) -> np.ndarray:
     if shape is None:
         raise ValueError(f"{obj.kind} without a shape")
     shape = tuple(int(s) for s in shape)
+    if len(shape) != 2 or min(shape) < 0 or shape[0] * shape[1] > MAX_DENSE_ELEMENTS:
+        raise ValueError(f"{obj.kind} of shape {shape}: a FLAME matrix has two dimensions and at most "
+                         f"{MAX_DENSE_ELEMENTS} elements")
     fmt = obj.kind.rsplit(".", 1)[-1][:3]
     if fmt in ("csc", "csr"):
         cls = sp.csc_matrix if fmt == "csc" else sp.csr_matrix
@@ -181,9 +211,11 @@ def sparse_to_dense(obj: CapturedObject) -> np.ndarray:
     return np.asarray(m.toarray())
 
 
-def to_array(value: Any) -> Any:
+def to_array(value: Any, _depth: int = 0) -> Any:
     """Turn captured chumpy / sparse objects into numpy arrays; other values unchanged."""
     if isinstance(value, CapturedObject):
+        if _depth >= MAX_NESTING:
+            raise ValueError(f"{value.kind} objects nested more than {MAX_NESTING} deep (one that holds itself?)")
         if value.kind.startswith("scipy.sparse"):
             return sparse_to_dense(value)
         state = _state_dict(value)
@@ -192,5 +224,5 @@ def to_array(value: Any) -> Any:
                 f"a chumpy expression ({value.kind}) cannot be evaluated without chumpy; "
                 "only plain chumpy arrays (chumpy.ch.Ch) are supported"
             )
-        return np.asarray(to_array(state["x"]))
+        return np.asarray(to_array(state["x"], _depth + 1))
     return value

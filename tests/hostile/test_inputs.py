@@ -119,10 +119,51 @@ def _checkpoint_of(state):
     return make
 
 
+class _SelfHolding:
+    """A chumpy-like object whose array is itself."""
+
+    def __init__(self):
+        self.x = self
+
+
+class _HugeSparse:
+    """A scipy.sparse-like state declaring 5 x 10^12 elements (931 GiB dense)."""
+
+    def __init__(self):
+        self._shape = (5, 10 ** 12)
+        self.data, self.row, self.col = np.ones(1), np.zeros(1, np.int64), np.zeros(1, np.int64)
+
+
+def _flame_pickle(**changes):
+    def make(tmp, bundle):
+        from tests.flame_files import fake_module_pickle, random_flame
+
+        model = random_flame(num_components=400)
+        model.update({k: v() for k, v in changes.items()})
+        path = tmp / "flame.pkl"
+        path.write_bytes(fake_module_pickle(model, {"chumpy.ch.Ch": _SelfHolding,
+                                                    "scipy.sparse.hostile.coo_matrix": _HugeSparse}))
+        return {"flame": path}
+    return make
+
+
+def _flame_npz(**changes):
+    def make(tmp, bundle):
+        from tests.flame_files import random_flame
+
+        model = random_flame(num_components=400)
+        model.update({k: v(model[k]) for k, v in changes.items()})
+        path = tmp / "flame.npz"
+        np.savez(path, **model)
+        return {"flame": path}
+    return make
+
+
 def _nothing(tmp, bundle):
     return {"bundle": bundle}
 
 
+TEMPLATE = ["template", "{flame}", "--out", "{tmp}/template.obj"]
 GENERATE = ["generate", "a zombie", "--out", "{tmp}/out", "--preset", "smoke"]
 RENDER = ["render", "{bundle}", "--out", "{tmp}/video.mp4", "--turntable", "--frames", "2", "--size", "32",
           "--device", "cpu"]
@@ -131,6 +172,16 @@ SEQUENCE = ["render", "{bundle}", "--out", "{tmp}/video.mp4", "--sequence", "{se
 T, E = 6, 10
 
 CASES = [
+    # -- FLAME files (items 14, 17): bounded before allocation, named, nothing written ----------------
+    ("flame", "a chumpy array holding itself", _flame_pickle(v_template=_SelfHolding), TEMPLATE,
+     "nested more than 8 deep"),
+    ("flame", "a sparse J_regressor of 5 x 10^12", _flame_pickle(J_regressor=_HugeSparse), TEMPLATE,
+     "(5, 1000000000000): a FLAME matrix has two dimensions and at most"),
+    ("flame", "faces as int8 for 246 vertices", _flame_npz(f=lambda f: f.astype(np.int8)), TEMPLATE,
+     "too small to index 246 vertices"),
+    ("flame", "a negative face index", _flame_npz(f=lambda f: np.where(f == f.max(), -1, f.astype(np.int64))),
+     TEMPLATE, "'f' holds vertex indices from -1 to"),
+    ("flame", "--flame a folder", lambda tmp, bundle: {"flame": tmp}, TEMPLATE, "is a folder; pass the FLAME model"),
     # -- command lines and configs (item 13): refused before anything loads, no OUT.run/ left ----
     ("config", "log_every 0", _nothing, GENERATE + ["--set", "run.log_every=0"], "run.log_every must be at least 1"),
     ("config", "views_per_iteration 0", _nothing, GENERATE + ["--set", "run.views_per_iteration=0"],
@@ -213,6 +264,23 @@ CASES = [
     ("sequence", "a folder", lambda tmp, bundle: {"bundle": bundle, "sequence": tmp}, SEQUENCE,
      "is a folder, expected a sequence .npz file"),
 ]
+
+
+def test_a_protocol_2_pickle_with_an_empty_array_is_read(tmp_path):
+    """Python writes ``b""`` in protocol 2 as ``__builtin__.bytes()``: allowed (``bytes(n)`` of a
+    count, which would allocate, is not)."""
+    import pickle
+
+    from optimizer.head.safe_pickle import UnsafePickleError, safe_load
+
+    path = tmp_path / "empty.pkl"
+    path.write_bytes(pickle.dumps({"a": np.zeros(0), "b": b""}, protocol=2))
+    assert b"bytes" in path.read_bytes()
+    loaded = safe_load(path)
+    assert loaded["a"].shape == (0,) and loaded["b"] == b""
+    path.write_bytes(b"\x80\x02c__builtin__\nbytes\nJ\x00\xca\x9a;\x85R.")  # bytes(10**9)
+    with pytest.raises(UnsafePickleError, match="refusing bytes"):
+        safe_load(path)
 
 
 def _tree(folder: Path) -> dict[str, bytes | None]:
