@@ -1,7 +1,8 @@
 """Atomic file writes: write to a temporary file beside the target, then rename.
 
 A reader never sees a half-written file, and an interrupted write leaves the previous
-file (if any) untouched.
+file (if any) untouched. The file gets the permissions an ordinary ``open`` would give it
+(``0o666`` less the umask), not the temporary file's private ``0o600``.
 """
 
 from __future__ import annotations
@@ -12,7 +13,14 @@ import tempfile
 from pathlib import Path
 from typing import IO, Iterator
 
-__all__ = ["atomic_write"]
+__all__ = ["atomic_write", "default_mode"]
+
+
+def default_mode() -> int:
+    """``0o666`` less the process's umask: what ``open(path, "w")`` would create."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
 
 
 @contextlib.contextmanager
@@ -26,6 +34,7 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, default_mode())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -333,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
             PermissionError, ValueError) as exc:
         print(error_line(str(exc)), file=sys.stderr)
         return EXIT_USAGE
-    except FloatingPointError as exc:
+    except (FloatingPointError, OSError) as exc:  # a failed run, or a full disk: nothing is lost (atomic writes)
         print(error_line(str(exc)), file=sys.stderr)
         return EXIT_FAILED
     except KeyboardInterrupt:

@@ -72,9 +72,12 @@ def check_bundle_target(out: str | os.PathLike, prompt: str | None = None, seed:
     ``prompt`` / ``seed`` None: any bundle may be replaced (the low-level writer's rule).
     Read-only: it may run without the lock.
     """
-    out = Path(out)
+    out = Path(os.path.abspath(out))  # "." and ".." by their names, as the messages show them
     if out.is_symlink():
         raise OutputError(f"{flag} {out}: is a symbolic link; give the real folder")
+    blocking = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
+    if blocking is not None:
+        raise OutputError(f"{flag} {out}: {blocking} is a file, not a folder; choose another path")
     if not out.exists():
         return []
     if not out.is_dir():

@@ -45,6 +45,16 @@ def random_flame(seed: int = 0, num_components: int = 400) -> dict:
     }
 
 
+def random_bundle_rig(num_components: int = 12) -> dict:
+    """:func:`random_flame` in a bundle's layout (``RIG_KEYS``: integer faces and kintree, UVs)."""
+    m = random_flame(num_components=num_components)
+    rng = np.random.default_rng(1)
+    return {"v_template": m["v_template"], "f": m["f"].astype(np.int64), "shapedirs": m["shapedirs"],
+            "posedirs": m["posedirs"], "J_regressor": m["J_regressor"], "weights": m["weights"],
+            "kintree_table": m["kintree_table"].astype(np.int64), "vt": rng.random((10, 2)),
+            "ft": rng.integers(0, 10, size=m["f"].shape)}
+
+
 class _FakeChumpyArray:
     """Pickles like ``chumpy.ch.Ch``: module/class path and a ``__dict__`` with ``x``."""
 

@@ -15,9 +15,10 @@ __all__ = ["Guidance"]
 
 
 class Guidance(Protocol):
-    def prepare(self, prompt: str) -> None:
+    def prepare(self, prompt: str) -> list[str] | None:
         """Called once before the loop: whatever can be computed from the prompt alone (Stable
-        Diffusion encodes it and frees its text encoder)."""
+        Diffusion encodes it and frees its text encoder). Returns notes for the user (a prompt
+        cut short, say), or None."""
         ...
 
     def loss(self, latents: Tensor, prompt: str, progress: float, generator: torch.Generator,

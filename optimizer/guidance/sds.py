@@ -303,10 +303,20 @@ class StableDiffusionGuidance:
         return sds_gradient(self.predictor, latents, t, noise, uncond, cond,
                             self.config.guidance_scale, self.config.weighting)
 
-    def prepare(self, prompt: str) -> None:
-        """Encode the prompt once and free the text encoder: the loop needs only the embeddings."""
+    def prepare(self, prompt: str) -> list[str]:
+        """Encode the prompt once and free the text encoder: the loop needs only the embeddings.
+        Returns a note when the prompt is longer than the text encoder reads (CLIP's 77 tokens)."""
+        tokenizer, _ = self._load_text()
+        full = self.full_prompt(prompt)
+        ids = tokenizer(full, truncation=False).input_ids
+        notes = []
+        if len(ids) > tokenizer.model_max_length:
+            kept = tokenizer.decode(ids[1:tokenizer.model_max_length - 1], skip_special_tokens=True)
+            notes.append(f"the prompt is {len(ids)} tokens; the text encoder reads only {tokenizer.model_max_length} "
+                         f"(with its start and end tokens): {kept!r}; the rest is ignored")
         self.text_embeddings(prompt)
         self.release_text_encoder()
+        return notes
 
     def loss(self, latents: Tensor, prompt: str, progress: float = 0.0,
              generator: torch.Generator | None = None, context=None) -> tuple[Tensor, Tensor, Tensor]:

@@ -11,6 +11,7 @@ its run folder, and the pending checkpoint a run without ``--resume`` would over
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -34,8 +35,15 @@ class CheckpointError(ValueError):
 
 
 def write_checkpoint(path: Path, config: dict[str, Any], state: dict[str, Any]) -> None:
-    with atomic_write(path) as fh:
-        torch.save({"config": config, **state}, fh)
+    """Atomically: a failed write (a full disk) leaves the previous checkpoint as it was and
+    raises ``OSError`` saying so."""
+    try:
+        with atomic_write(path) as fh:
+            torch.save({"config": config, **state}, fh)
+    except (OSError, RuntimeError) as exc:  # torch.save reports a failed write as a RuntimeError
+        kept = "the previous checkpoint is kept" if path.is_file() else "no earlier checkpoint exists"
+        raise OSError(f"{path}: could not write the checkpoint ({str(exc).splitlines()[0][:200]}); {kept}; free "
+                      "disk space and continue with --resume") from None
 
 
 def read_checkpoint(path: Path, config: dict[str, Any], device: torch.device | str = "cpu") -> dict[str, Any]:
@@ -72,7 +80,7 @@ def check_outputs(out: str | Path, config, resume: bool | None = False,
     ``resume`` None: not known yet (the pending-checkpoint rule is left to the later check);
     ``locked``: the caller holds the output's lock (else a run holding it is refused here).
     """
-    out = Path(out)
+    out = Path(os.path.abspath(out))
     notes = check_bundle_target(out, config.prompt, config.run.seed, overwrite)
     run_dir = run_dir_of(out)
     check_run_dir(run_dir)

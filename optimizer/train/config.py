@@ -238,6 +238,12 @@ class TrainConfig:
             raise ValueError(f"unknown config section(s): {', '.join(sorted(unknown))}")
         if not isinstance(d.get("prompt"), str) or not d["prompt"].strip():
             raise ValueError("config: 'prompt' must be a non-empty string")
+        try:
+            d["prompt"].encode("utf-8")
+        except UnicodeEncodeError as exc:  # argv bytes that were not UTF-8 arrive as surrogates
+            bad = d["prompt"][exc.start:exc.end].encode("utf-8", "surrogateescape")
+            raise ValueError(f"config: the prompt is not valid UTF-8 text (bytes {bad!r} at character "
+                             f"{exc.start}); write it in UTF-8") from None
         parts = {}
         for name, part in _PARTS.items():
             values = d.get(name) or {}

@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import os
 import signal
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -110,7 +112,7 @@ class Trainer:
                  progress: Callable[[dict], None] | None = None, overwrite: bool = False,
                  timer: Callable[[str], Any] | None = None) -> None:
         self.config = config
-        self.out = Path(out)
+        self.out = Path(os.path.abspath(out))  # "--out ." by its name
         self.run_dir = run_dir_of(self.out)
         self.checkpoint_path = self.run_dir / "checkpoint.pt"
         self.overwrite = overwrite  # replace another avatar's bundle at ``out``, discard a pending checkpoint
@@ -480,15 +482,20 @@ class Trainer:
         c, state = self.config, self.state
         if resume and not self.load_checkpoint():
             state.notes.append("--resume: no checkpoint found, starting from the beginning")
-        for note in policy + state.notes:  # the output policy's notes are not the avatar's: not in the bundle
-            self.progress({"event": NOTE, "message": note})
-        self.guidance.prepare(c.prompt)
         self._finishing = False
+        # from here a signal (or a reader of the progress that went away) stops the run at the next
+        # iteration boundary, checkpointed
         handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)} \
             if _main_thread() else {}
         total = c.schedule.iterations
-        start_time, start_iter = time.perf_counter(), state.iteration
         try:
+            for note in policy + state.notes:  # the output policy's notes are not the avatar's: not in the bundle
+                self.progress({"event": NOTE, "message": note})
+            for note in self.guidance.prepare(c.prompt) or []:
+                if note not in state.notes:  # a resumed run has it already
+                    state.notes.append(note)
+                self.progress({"event": NOTE, "message": note})
+            start_time, start_iter = time.perf_counter(), state.iteration
             while state.iteration < total:
                 losses = self.step()
                 i = state.iteration
@@ -582,4 +589,14 @@ def _main_thread() -> bool:
 
 
 def write_json_line(event: dict) -> None:
-    print(event_line(event), flush=True)
+    """``--progress json``: one event a line on stdout. A reader that went away (``| head -1``,
+    a closed panel) is a request to stop: the run checkpoints at the next iteration boundary,
+    as after SIGTERM, instead of dying of a BrokenPipeError (later writes go to /dev/null)."""
+    try:
+        print(event_line(event), flush=True)
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # Python's advice: no second error at exit
+        os.close(devnull)
+        if _main_thread():
+            signal.raise_signal(signal.SIGTERM)

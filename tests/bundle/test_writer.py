@@ -6,15 +6,11 @@ import pytest
 
 from diffhead_formats.bundle import RIG_KEYS, BundleError, latent_to_rgb, read_bundle
 from optimizer.bundle.writer import write_bundle
-from tests.flame_files import random_flame
+from tests.flame_files import random_bundle_rig
 
 
 def _rig():
-    m = random_flame(num_components=12)
-    return {"v_template": m["v_template"], "f": m["f"].astype(np.int64), "shapedirs": m["shapedirs"],
-            "posedirs": m["posedirs"], "J_regressor": m["J_regressor"], "weights": m["weights"],
-            "kintree_table": m["kintree_table"].astype(np.int64), "vt": np.random.rand(10, 2),
-            "ft": np.random.randint(0, 10, size=m["f"].shape)}
+    return random_bundle_rig(num_components=12)
 
 
 def _write(folder, **kw):

@@ -207,6 +207,13 @@ CASES = [
     ("config", "--config not JSON", _config_file("{run: 1"), GENERATE + ["--config", "{config}"], "--config"),
     ("config", "--config a section a list", _config_file('{"run": [1]}'), GENERATE + ["--config", "{config}"],
      "config: run must be a section"),
+    ("config", "--out under a file", lambda tmp, bundle: (tmp / "afile").write_text("mine") and {},
+     ["generate", "a zombie", "--out", "{tmp}/afile/b", "--preset", "smoke"], "afile is a file, not a folder"),
+    ("config", "--out . in a folder of the user's", lambda tmp, bundle: (tmp / "thesis.txt").write_text("mine") and {},
+     ["generate", "a zombie", "--out", "{tmp}/.", "--preset", "smoke"], "is not a diffhead bundle (holds thesis.txt)"),
+    ("config", "a prompt that is not UTF-8", _nothing,
+     ["generate", "a \udcff zombie", "--out", "{tmp}/out", "--preset", "smoke"],
+     "the prompt is not valid UTF-8 text (bytes b'\\xff' at character 2)"),
     # -- checkpoints (item 11): what is wrong and what to do, the file left as it was -------------
     ("checkpoint", "truncated", _checkpoint(b"PK\x03\x04garbage"), GENERATE + ["--resume"],
      "cannot be read as a checkpoint"),
@@ -281,6 +288,67 @@ def test_a_protocol_2_pickle_with_an_empty_array_is_read(tmp_path):
     path.write_bytes(b"\x80\x02c__builtin__\nbytes\nJ\x00\xca\x9a;\x85R.")  # bytes(10**9)
     with pytest.raises(UnsafePickleError, match="refusing bytes"):
         safe_load(path)
+
+
+def test_a_checkpoint_that_cannot_be_written_keeps_the_previous_one(tmp_path, monkeypatch):
+    """A full disk during a checkpoint (torch.save reports it as a RuntimeError): one OSError line
+    saying the earlier checkpoint is kept, and its bytes are."""
+    import torch
+
+    from optimizer.train.checkpoint import write_checkpoint
+
+    path = tmp_path / "out.run" / "checkpoint.pt"
+    write_checkpoint(path, {"prompt": "x"}, {"iteration": 1})
+    before = path.read_bytes()
+
+    def full_disk(obj, fh):
+        fh.write(b"partial")
+        raise RuntimeError("PytorchStreamWriter failed writing file data/0: file write failed")
+
+    monkeypatch.setattr(torch, "save", full_disk)
+    with pytest.raises(OSError, match="could not write the checkpoint .*the previous checkpoint is kept"):
+        write_checkpoint(path, {"prompt": "x"}, {"iteration": 2})
+    assert path.read_bytes() == before and sorted(p.name for p in path.parent.iterdir()) == ["checkpoint.pt"]
+
+
+def test_written_files_follow_the_umask(tmp_path):
+    import os
+
+    from optimizer.atomic import atomic_write
+
+    old = os.umask(0o022)
+    try:
+        with atomic_write(tmp_path / "a.json", "w") as fh:
+            fh.write("{}")
+        os.umask(0o077)
+        with atomic_write(tmp_path / "b.json", "w") as fh:
+            fh.write("{}")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "b.json").stat().st_mode & 0o777 == 0o600
+
+
+def test_a_progress_reader_that_goes_away_stops_the_run_with_a_checkpoint(tmp_path, offline_models, standin_path):
+    """``--progress json | head -1``: the run stops at the next iteration boundary, checkpointed
+    (exit 130, "continue with --resume"), instead of a BrokenPipeError; ``--resume`` finishes it."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "optimizer", "generate", "a zombie", "--out", str(out), "--preset", "smoke",
+           "--flame", str(standin_path), "--model", str(offline_models["sd"]), "--segmenter", "background",
+           "--device", "cpu", "--progress", "json"]
+    reader = subprocess.Popen(["head", "-1"], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL)
+    result = subprocess.run(cmd, stdout=reader.stdin, stderr=subprocess.PIPE, text=True, timeout=600)
+    reader.stdin.close()
+    reader.wait()
+    assert result.returncode == 130, result.stderr[-2000:]
+    assert "BrokenPipeError" not in result.stderr and "continue with --resume" in result.stderr
+    assert (tmp_path / "out.run" / "checkpoint.pt").is_file() and not out.exists()
+    done = subprocess.run(cmd[:-2] + ["--resume"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (out / "avatar.json").is_file()
 
 
 def _tree(folder: Path) -> dict[str, bytes | None]:

@@ -26,17 +26,13 @@ from optimizer.outputs import MARKER, OutputError, OutputLock, clean_run_dir, re
 from optimizer.train.config import build_config
 from optimizer.train.checkpoint import check_outputs
 from optimizer.train.loop import Trainer
-from tests.flame_files import random_flame
+from tests.flame_files import random_bundle_rig
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 def _rig():
-    m = random_flame(num_components=4)
-    return {"v_template": m["v_template"], "f": m["f"].astype(np.int64), "shapedirs": m["shapedirs"],
-            "posedirs": m["posedirs"], "J_regressor": m["J_regressor"], "weights": m["weights"],
-            "kintree_table": m["kintree_table"].astype(np.int64), "vt": np.random.rand(10, 2),
-            "ft": np.random.randint(0, 10, size=m["f"].shape)}
+    return random_bundle_rig(num_components=4)
 
 
 def _bundle(folder: Path, prompt: str = "x", seed: int = 0) -> Path:
