@@ -17,7 +17,7 @@ bl_info = {
 if "bpy" in locals():  # re-registration from Blender's add-on reload
     import importlib
 
-    for _m in ("rig_math", "build_rig", "animation", "jobs", "operators", "ui_generate"):
+    for _m in ("rig", "jobs", "operators", "ui_generate"):
         if _m in locals():
             importlib.reload(locals()[_m])
 

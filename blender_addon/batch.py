@@ -49,7 +49,7 @@ def render_png(bpy, path: str, expression=None, pose=None, size: int = 512) -> N
 
     import numpy as np
 
-    from .animation import find_rig, set_pose
+    from .rig.animation import find_rig, set_pose
 
     rig = next(find_rig(o) for o in bpy.data.objects if find_rig(o) is not None)
     if expression is None:
@@ -149,7 +149,7 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
     FLAME ``sequence`` file as the animation (GLB, FBX)."""
     import bpy
 
-    from .animation import avatar_mesh, find_rig, set_pose
+    from .rig.animation import avatar_mesh, find_rig, set_pose
     from .export import export_avatar
 
     if fmt != "obj" and (expression is not None or pose is not None):

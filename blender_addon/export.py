@@ -27,10 +27,10 @@ from pathlib import Path
 
 import bpy
 
-from . import rig_math
-from .build_rig import EXPRESSION_PROPERTY
 from .diffhead_formats.bundle import axis_angle_to_matrix
 from .diffhead_formats.constants import JOINT_NAMES
+from .rig import drivers_math
+from .rig.build import EXPRESSION_PROPERTY
 
 __all__ = ["FORMATS", "ExportError", "strip_to_portable_rig", "export_avatar"]
 
@@ -102,7 +102,7 @@ def keyframe_portable_rig(arm_obj, mesh_obj, sequence) -> None:
         pose = np.asarray(sequence.pose[t], np.float64).reshape(5, 3)
         for j, name in enumerate(JOINT_NAMES):
             pb = arm_obj.pose.bones[name]
-            pb.rotation_quaternion = rig_math.axis_angle_to_quaternion(pose[j])
+            pb.rotation_quaternion = drivers_math.axis_angle_to_quaternion(pose[j])
             pb.keyframe_insert("rotation_quaternion", frame=frame)
         values = {name: 0.0 for name in expression_keys}
         values.update({expression_keys[k]: float(sequence.expression[t, k]) for k in range(E)})

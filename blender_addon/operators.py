@@ -24,7 +24,7 @@ class DIFFHEAD_OT_import_avatar(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
-        from .build_rig import build_avatar
+        from .rig.build import build_avatar
 
         start = time.perf_counter()
         try:
@@ -60,7 +60,7 @@ class DIFFHEAD_OT_import_sequence(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
-        from .animation import find_rig, keyframe_sequence
+        from .rig.animation import find_rig, keyframe_sequence
         from .diffhead_formats.sequence import load_sequence
 
         rig = find_rig(context.object)
@@ -84,7 +84,7 @@ class DIFFHEAD_OT_reset_pose(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
-        from .animation import find_rig, set_pose
+        from .rig.animation import find_rig, set_pose
 
         rig = find_rig(context.object)
         if rig is None:
@@ -105,7 +105,7 @@ class DIFFHEAD_OT_random_pose(bpy.types.Operator):
     def execute(self, context):
         import numpy as np
 
-        from .animation import find_rig, random_pose, set_pose
+        from .rig.animation import find_rig, random_pose, set_pose
 
         rig = find_rig(context.object)
         if rig is None:
@@ -139,7 +139,7 @@ class DIFFHEAD_OT_export_avatar(bpy.types.Operator):
     def execute(self, context):
         from pathlib import Path
 
-        from .animation import avatar_mesh, find_rig
+        from .rig.animation import avatar_mesh, find_rig
         from .export import export_avatar
 
         rig = find_rig(context.object)
@@ -179,7 +179,7 @@ class DIFFHEAD_PT_avatar(bpy.types.Panel):
     bl_category = "diffhead"
 
     def draw(self, context):
-        from .animation import find_rig
+        from .rig.animation import find_rig
 
         layout = self.layout
         layout.operator(DIFFHEAD_OT_import_avatar.bl_idname, icon="IMPORT")

@@ -27,7 +27,7 @@ def test_build_writes_an_extension_zip(tmp_path):
     path = build_addon.build(tmp_path)
     assert path.name == f"diffhead-{build_addon.addon_version()}.zip"
     names = zipfile.ZipFile(path).namelist()
-    assert {"blender_manifest.toml", "__init__.py", "diffhead_formats/bundle.py", "build_rig.py", "operators.py"} <= set(names)
+    assert {"blender_manifest.toml", "__init__.py", "diffhead_formats/bundle.py", "rig/build.py", "operators.py"} <= set(names)
     assert not any("__pycache__" in n or n.startswith("tests") for n in names)
     # the shared layer is packaged as it is in the repository, the one copy the optimiser imports too
     import diffhead_formats.bundle

@@ -3,7 +3,7 @@
 Expressions are set on the rig: the armature object's ``diffhead_expression`` property (one
 coefficient per component; the panel shows sliders, sequences keyframe it). The ``Exp###``
 shape keys follow it by drivers, because the bones need the expression too (FLAME's joints
-move with it, see ``rig_math``), and a driver reading shape-key values from the pose would
+move with it, see ``drivers_math``), and a driver reading shape-key values from the pose would
 close a dependency cycle through the pose-corrective drivers on the same shape keys.
 
 The mesh and armature data stay in FLAME's frame (metres, +Y up, face towards +Z); the
@@ -19,9 +19,9 @@ import math
 import bpy
 import numpy as np
 
-from . import rig_math
-from .diffhead_formats.bundle import Bundle, latent_to_rgb
-from .diffhead_formats.constants import JOINT_NAMES
+from . import drivers_math
+from ..diffhead_formats.bundle import Bundle, latent_to_rgb
+from ..diffhead_formats.constants import JOINT_NAMES
 
 BONE_LENGTH = 0.01  # 1 cm, as the official FLAME add-on
 EXPRESSION_SLIDER = 3.0  # soft range of the expression sliders
@@ -182,7 +182,7 @@ def _add_shape_keys(obj, rig, arm_obj, names) -> None:
         _expression_variable(driver, arm_obj, k, "e")
         driver.expression = "e"
     posedirs = rig["posedirs"].astype(np.float64)
-    for p, (joint, expression) in enumerate(rig_math.corrective_expressions(len(names))):
+    for p, (joint, expression) in enumerate(drivers_math.corrective_expressions(len(names))):
         key = obj.shape_key_add(name=f"Pose{p:02d}", from_mix=False)
         key.data.foreach_set("co", (v + posedirs[:, :, p]).astype(np.float32).ravel())
         key.slider_min, key.slider_max = -2.0, 2.0
@@ -194,7 +194,7 @@ def _add_shape_keys(obj, rig, arm_obj, names) -> None:
 
 
 def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) -> None:
-    """Helper-bone locations ``(I - R_j) dJ_j`` with ``dJ_j = D_j @ expression`` (see rig_math).
+    """Helper-bone locations ``(I - R_j) dJ_j`` with ``dJ_j = D_j @ expression`` (see drivers_math).
 
     Driver expressions hold 255 characters, so ``dJ`` is summed in pieces: each piece a
     property of the rig driven by a short linear expression, each axis a ``SUM`` driver of its
@@ -204,7 +204,7 @@ def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) ->
         shift = f"diffhead_dJ_{joint}"
         arm_obj[shift] = [0.0, 0.0, 0.0]
         for axis in range(3):
-            pieces = rig_math.linear_chunks(D[axis])
+            pieces = drivers_math.linear_chunks(D[axis])
             for p, chunk in enumerate(pieces):
                 prop = f"diffhead_dJ_{joint}_{'xyz'[axis]}{p}"
                 arm_obj[prop] = 0.0
@@ -224,7 +224,7 @@ def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) ->
             _quaternion_variables(driver, arm_obj, joint)
             for c, name in enumerate(("dx", "dy", "dz")):
                 _prop_variable(driver, name, arm_obj, f'["{shift}"][{c}]')
-            driver.expression = rig_math.offset_location_expression(axis)
+            driver.expression = drivers_math.offset_location_expression(axis)
 
 
 def build_avatar(bundle: Bundle, name: str | None = None) -> tuple[bpy.types.Object, bpy.types.Object, str]:
@@ -232,7 +232,7 @@ def build_avatar(bundle: Bundle, name: str | None = None) -> tuple[bpy.types.Obj
     rig = bundle.rig
     name = name or (bundle.prompt.strip().replace(" ", "_")[:40] or "diffhead_avatar")
     names = list(bundle.meta.get("joint_names") or JOINT_NAMES)
-    D = rig_math.joint_expression_offsets(rig["J_regressor"], rig["shapedirs"])
+    D = drivers_math.joint_expression_offsets(rig["J_regressor"], rig["shapedirs"])
     offsets = {j: D[j] for j in range(len(names)) if np.abs(D[j]).max() > 1e-9}
     arm_obj = _build_armature(f"{name}_rig", bundle, offsets)
     obj = _build_mesh(name, rig)

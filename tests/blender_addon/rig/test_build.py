@@ -1,30 +1,22 @@
+"""Building the rig from a bundle (``blender_addon.rig.build``, ``rig.drivers_math``): the Blender rig
+against the bundle's articulation, broken and latent-only bundles, a render of the posed head."""
+
 import json
 import shutil
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from diffhead_formats.bundle import load_avatar
-
-REPO = Path(__file__).resolve().parents[2]
-
-
-def _import(bpy, folder):
-    result = bpy.ops.diffhead.import_avatar(directory=str(folder))
-    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
-    mesh = next(o for o in bpy.data.objects if o.type == "MESH")
-    return result, arm, mesh
+from tests.blender_addon.helpers import import_avatar
 
 
 def _evaluated(bpy, arm, mesh, expression, pose):
-    from blender_addon import rig_math
+    from blender_addon.rig import drivers_math
 
     arm["diffhead_expression"] = [float(x) for x in expression]
     for j, name in enumerate(("root", "neck", "jaw", "left_eye", "right_eye")):
-        arm.pose.bones[name].rotation_quaternion = rig_math.axis_angle_to_quaternion(pose[j])
+        arm.pose.bones[name].rotation_quaternion = drivers_math.axis_angle_to_quaternion(pose[j])
     arm.update_tag()
     depsgraph = bpy.context.evaluated_depsgraph_get()
     depsgraph.update()
@@ -36,7 +28,7 @@ def _evaluated(bpy, arm, mesh, expression, pose):
 
 def test_imported_rig_matches_the_bundle_articulation(blender, smoke_bundle):
     bpy = blender
-    result, arm, mesh = _import(bpy, smoke_bundle)
+    result, arm, mesh = import_avatar(bpy, smoke_bundle)
     assert result == {"FINISHED"}
     avatar = load_avatar(smoke_bundle)
     keys = mesh.data.shape_keys.key_blocks
@@ -86,7 +78,7 @@ def test_latent_only_bundle_gets_the_linear_texture(blender, smoke_bundle, tmp_p
     del meta["files"]["texture"]
     (latent_only / "texture.png").unlink()
     (latent_only / "avatar.json").write_text(json.dumps(meta))
-    result, _, mesh = _import(bpy, latent_only)
+    result, _, mesh = import_avatar(bpy, latent_only)
     assert result == {"FINISHED"}
     image = next(n for n in mesh.active_material.node_tree.nodes if n.type == "TEX_IMAGE").image
     assert tuple(image.size) == (64, 64)
@@ -94,7 +86,7 @@ def test_latent_only_bundle_gets_the_linear_texture(blender, smoke_bundle, tmp_p
 
 def test_render_of_the_posed_head(blender, smoke_bundle, tmp_path):
     bpy = blender
-    _, arm, mesh = _import(bpy, smoke_bundle)
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
     expression = np.zeros(load_avatar(smoke_bundle).num_expression)
     expression[0] = 3.0  # jaw open
     pose = np.zeros((5, 3))
@@ -115,37 +107,3 @@ def test_render_of_the_posed_head(blender, smoke_bundle, tmp_path):
     bpy.ops.render.render(write_still=True)
     out = tmp_path / "render.png"
     assert out.is_file() and out.stat().st_size > 1000
-
-
-def test_addon_imports_without_torch():
-    code = ("import sys; sys.modules['torch'] = None; sys.path.insert(0, %r); import blender_addon, "
-            "blender_addon.build_rig, blender_addon.diffhead_formats.bundle, blender_addon.diffhead_formats.sequence; print('ok')") % str(REPO)
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-1500:]
-
-
-def test_sequence_becomes_keyframes_at_the_scene_frame_rate(blender, smoke_bundle, tmp_path):
-    bpy = blender
-    _, arm, mesh = _import(bpy, smoke_bundle)
-    E = load_avatar(smoke_bundle).num_expression
-    rng = np.random.default_rng(3)
-    T = 5
-    expression = rng.normal(size=(T, E + 6))  # longer than the avatar's: reported and cut
-    pose = rng.normal(size=(T, 15)) * 0.2
-    np.savez(tmp_path / "seq.npz", expression=expression, pose=pose, fps=12.5)
-    bpy.context.view_layer.objects.active = mesh
-    bpy.context.scene.render.fps, bpy.context.scene.render.fps_base = 25, 1.0
-    with bpy.context.temp_override(object=mesh, active_object=mesh):
-        assert bpy.ops.diffhead.import_sequence(filepath=str(tmp_path / "seq.npz")) == {"FINISHED"}
-    start = bpy.context.scene.frame_start
-    bpy.context.scene.frame_set(start + 2 * 2)  # frame of the third sample (25 fps / 12.5 fps = 2)
-    assert np.allclose(list(arm["diffhead_expression"]), expression[2, :E], atol=1e-5)
-    from blender_addon import rig_math
-
-    for j, name in enumerate(("root", "neck", "jaw", "left_eye", "right_eye")):
-        assert np.allclose(tuple(arm.pose.bones[name].rotation_quaternion),
-                           rig_math.axis_angle_to_quaternion(pose[2, 3 * j:3 * j + 3]), atol=1e-5)
-    with bpy.context.temp_override(object=mesh, active_object=mesh):
-        assert bpy.ops.diffhead.reset_pose() == {"FINISHED"}
-        assert bpy.ops.diffhead.random_pose(seed=1) == {"FINISHED"}
-    assert any(abs(x) > 0 for x in arm["diffhead_expression"])

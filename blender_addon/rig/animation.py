@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import rig_math
-from .build_rig import EXPRESSION_PROPERTY
-from .diffhead_formats.constants import JOINT_NAMES
+from . import drivers_math
+from ..diffhead_formats.constants import JOINT_NAMES
+from .build import EXPRESSION_PROPERTY
 
 
 def find_rig(obj):
@@ -33,7 +33,7 @@ def set_pose(rig, expression=None, pose=None) -> None:
         rig[EXPRESSION_PROPERTY] = values
     if pose is not None:
         for j, name in enumerate(JOINT_NAMES):
-            rig.pose.bones[name].rotation_quaternion = rig_math.axis_angle_to_quaternion(np.asarray(pose)[j])
+            rig.pose.bones[name].rotation_quaternion = drivers_math.axis_angle_to_quaternion(np.asarray(pose)[j])
     rig.update_tag()
 
 
