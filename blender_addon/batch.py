@@ -49,11 +49,12 @@ def render_png(bpy, path: str, expression=None, pose=None, size: int = 512) -> N
 
     import numpy as np
 
+    from .names import EXPRESSION_PROPERTY
     from .rig.animation import find_rig, set_pose
 
     rig = next(find_rig(o) for o in bpy.data.objects if find_rig(o) is not None)
     if expression is None:
-        expression = np.zeros(len(rig["diffhead_expression"]))
+        expression = np.zeros(len(rig[EXPRESSION_PROPERTY]))
         expression[: min(2, len(expression))] = 2.0
     if pose is None:
         pose = np.zeros((5, 3))
@@ -149,8 +150,9 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
     FLAME ``sequence`` file as the animation (GLB, FBX)."""
     import bpy
 
-    from .rig.animation import avatar_mesh, find_rig, set_pose
     from .export import export_avatar
+    from .names import EXPRESSION_PROPERTY
+    from .rig.animation import avatar_mesh, find_rig, set_pose
 
     if fmt != "obj" and (expression is not None or pose is not None):
         raise ValueError("--expression / --pose apply to --format obj only (GLB and FBX carry the rig)")
@@ -168,8 +170,8 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
     mesh = avatar_mesh(rig)
     if mesh is None:
         raise RuntimeError(f"importing {bundle} did not leave a diffhead rig active")
-    if expression is not None and len(expression) > len(rig["diffhead_expression"]):
-        raise ValueError(f"--expression has {len(expression)} values, the avatar {len(rig['diffhead_expression'])}")
+    if expression is not None and len(expression) > len(rig[EXPRESSION_PROPERTY]):
+        raise ValueError(f"--expression has {len(expression)} values, the avatar {len(rig[EXPRESSION_PROPERTY])}")
     if fmt == "obj":
         import numpy as np
 

@@ -22,20 +22,17 @@ FLAME's own frame (metres, +Y up, face towards +Z).
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import bpy
 
 from .diffhead_formats.bundle import axis_angle_to_matrix
-from .diffhead_formats.constants import JOINT_NAMES
+from .names import EXPRESSION_KEY_PREFIX, EXPRESSION_PROPERTY, HELPER_BONE_SUFFIX, JOINT_NAMES, POSE_KEY_PREFIX
 from .rig import drivers_math
-from .rig.build import EXPRESSION_PROPERTY
 
 __all__ = ["FORMATS", "ExportError", "strip_to_portable_rig", "export_avatar"]
 
 FORMATS = ("glb", "fbx", "obj")
-_HELPER_BONE = re.compile(r"\.offset$")
 
 
 def _select_only(objects) -> None:
@@ -56,7 +53,7 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True) -> None:
     if key is not None:
         key.animation_data_clear()
         for block in list(key.key_blocks[1:]):
-            if not correctives and block.name.startswith("Pose"):
+            if not correctives and block.name.startswith(POSE_KEY_PREFIX):
                 mesh_obj.shape_key_remove(block)
             else:
                 block.value = 0.0
@@ -76,7 +73,7 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True) -> None:
     bpy.ops.object.mode_set(mode="EDIT")
     try:
         bones = arm_obj.data.edit_bones
-        for helper in [b for b in bones if _HELPER_BONE.search(b.name)]:
+        for helper in [b for b in bones if b.name.endswith(HELPER_BONE_SUFFIX)]:
             for child in helper.children:
                 child.parent = helper.parent
             bones.remove(helper)
@@ -91,8 +88,8 @@ def keyframe_portable_rig(arm_obj, mesh_obj, sequence) -> None:
 
     scene = bpy.context.scene
     keys = mesh_obj.data.shape_keys.key_blocks
-    expression_keys = sorted(k.name for k in keys if k.name.startswith("Exp"))
-    pose_keys = [k.name for k in keys if k.name.startswith("Pose")]
+    expression_keys = sorted(k.name for k in keys if k.name.startswith(EXPRESSION_KEY_PREFIX))
+    pose_keys = [k.name for k in keys if k.name.startswith(POSE_KEY_PREFIX)]
     if sequence.fps:
         scene.render.fps, scene.render.fps_base = max(1, round(sequence.fps)), 1.0
     T, E = len(sequence), min(len(expression_keys), sequence.expression.shape[1])

@@ -8,6 +8,7 @@ import bpy
 from bpy.props import StringProperty
 
 from .diffhead_formats.bundle import BundleError, read_bundle
+from .names import EXPRESSION_PROPERTY, PROMPT_PROPERTY, expression_key
 
 
 class DIFFHEAD_OT_import_avatar(bpy.types.Operator):
@@ -89,7 +90,7 @@ class DIFFHEAD_OT_reset_pose(bpy.types.Operator):
         rig = find_rig(context.object)
         if rig is None:
             return {"CANCELLED"}
-        set_pose(rig, [0.0] * len(rig["diffhead_expression"]), [[0.0] * 3] * 5)
+        set_pose(rig, [0.0] * len(rig[EXPRESSION_PROPERTY]), [[0.0] * 3] * 5)
         return {"FINISHED"}
 
 
@@ -110,7 +111,7 @@ class DIFFHEAD_OT_random_pose(bpy.types.Operator):
         rig = find_rig(context.object)
         if rig is None:
             return {"CANCELLED"}
-        expression, pose = random_pose(np.random.default_rng(self.seed or None), len(rig["diffhead_expression"]))
+        expression, pose = random_pose(np.random.default_rng(self.seed or None), len(rig[EXPRESSION_PROPERTY]))
         set_pose(rig, expression, pose)
         return {"FINISHED"}
 
@@ -187,7 +188,7 @@ class DIFFHEAD_PT_avatar(bpy.types.Panel):
         if rig is None:
             layout.label(text="Select an imported avatar to animate it")
             return
-        layout.label(text=f"Prompt: {rig.get('diffhead_prompt', '')}")
+        layout.label(text=f"Prompt: {rig.get(PROMPT_PROPERTY, '')}")
         row = layout.row(align=True)
         row.operator(DIFFHEAD_OT_reset_pose.bl_idname, icon="LOOP_BACK")
         row.operator(DIFFHEAD_OT_random_pose.bl_idname, icon="MOD_NOISE")
@@ -195,8 +196,8 @@ class DIFFHEAD_PT_avatar(bpy.types.Panel):
         layout.operator(DIFFHEAD_OT_export_avatar.bl_idname, icon="EXPORT")
         box = layout.box()
         box.label(text="Expressions")
-        for k in range(min(10, len(rig["diffhead_expression"]))):
-            box.prop(rig, '["diffhead_expression"]', index=k, text=f"Exp{k:03d}", slider=True)
+        for k in range(min(10, len(rig[EXPRESSION_PROPERTY]))):
+            box.prop(rig, f'["{EXPRESSION_PROPERTY}"]', index=k, text=expression_key(k), slider=True)
         box = layout.box()
         box.label(text="Jaw, neck, eyes (quaternion)")
         for name in ("jaw", "neck", "left_eye", "right_eye"):

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import drivers_math
-from ..diffhead_formats.constants import JOINT_NAMES
-from .build import EXPRESSION_PROPERTY
+from ..names import EXPRESSION_PROPERTY, JOINT_NAMES
 
 
 def find_rig(obj):

@@ -10,6 +10,8 @@ The mesh and armature data stay in FLAME's frame (metres, +Y up, face towards +Z
 armature object is rotated +90 degrees about X so the head stands Z-up in Blender
 (``to_blender_up``). Bones point +Y in armature space with roll 0, so their rest orientation
 is the identity and a FLAME axis-angle is written into a bone's quaternion as it is.
+
+The names of what is built (properties, shape keys, helper bones) are the add-on's ``names``.
 """
 
 from __future__ import annotations
@@ -21,7 +23,9 @@ import numpy as np
 
 from . import drivers_math
 from ..diffhead_formats.bundle import Bundle, latent_to_rgb
-from ..diffhead_formats.constants import JOINT_NAMES
+from ..names import (BUNDLE_PROPERTY, EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY, JOINT_NAMES,
+                     PROMPT_PROPERTY, expression_key, helper_bone, joint_shift_piece_property, joint_shift_property,
+                     pose_key)
 
 BONE_LENGTH = 0.01  # 1 cm, as the official FLAME add-on
 EXPRESSION_SLIDER = 3.0  # soft range of the expression sliders
@@ -97,12 +101,12 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray]) -
     bones = {}
     for j, joint_name in enumerate(names):
         if j in offsets:  # helper that carries the expression-dependent joint shift
-            helper = arm.edit_bones.new(f"{joint_name}.offset")
+            helper = arm.edit_bones.new(helper_bone(joint_name))
             helper.head = joints[j]
             helper.tail = joints[j] + np.array([0.0, BONE_LENGTH / 2, 0.0])
             helper.roll = 0.0
             helper.use_deform = False
-            bones[f"{joint_name}.offset"] = helper
+            bones[helper_bone(joint_name)] = helper
         b = arm.edit_bones.new(joint_name)
         b.head = joints[j]
         b.tail = joints[j] + np.array([0.0, BONE_LENGTH, 0.0])
@@ -111,8 +115,8 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray]) -
     for j, joint_name in enumerate(names):
         parent = bones[names[parents[j]]] if parents[j] >= 0 else None
         if j in offsets:
-            bones[f"{joint_name}.offset"].parent = parent
-            bones[joint_name].parent = bones[f"{joint_name}.offset"]
+            bones[helper_bone(joint_name)].parent = parent
+            bones[joint_name].parent = bones[helper_bone(joint_name)]
         else:
             bones[joint_name].parent = parent
         bones[joint_name].use_connect = False
@@ -152,10 +156,6 @@ def _quaternion_variables(driver, arm_obj, bone: str) -> None:
         _prop_variable(driver, name, arm_obj, f'pose.bones["{bone}"].rotation_quaternion[{c}]')
 
 
-
-EXPRESSION_PROPERTY = "diffhead_expression"
-
-
 def _expression_variable(driver, arm_obj, k: int, name: str) -> None:
     _prop_variable(driver, name, arm_obj, f'["{EXPRESSION_PROPERTY}"][{k}]')
 
@@ -173,7 +173,7 @@ def _add_shape_keys(obj, rig, arm_obj, names) -> None:
                                                          soft_max=EXPRESSION_SLIDER,
                                                          description="FLAME expression coefficients")
     for k in range(E):
-        key = obj.shape_key_add(name=f"Exp{k:03d}", from_mix=False)
+        key = obj.shape_key_add(name=expression_key(k), from_mix=False)
         key.data.foreach_set("co", (v + dirs[:, :, k]).astype(np.float32).ravel())
         key.slider_min, key.slider_max = -KEY_RANGE, KEY_RANGE
         key.value = 0.0
@@ -183,7 +183,7 @@ def _add_shape_keys(obj, rig, arm_obj, names) -> None:
         driver.expression = "e"
     posedirs = rig["posedirs"].astype(np.float64)
     for p, (joint, expression) in enumerate(drivers_math.corrective_expressions(len(names))):
-        key = obj.shape_key_add(name=f"Pose{p:02d}", from_mix=False)
+        key = obj.shape_key_add(name=pose_key(p), from_mix=False)
         key.data.foreach_set("co", (v + posedirs[:, :, p]).astype(np.float32).ravel())
         key.slider_min, key.slider_max = -2.0, 2.0
         key.value = 0.0
@@ -201,12 +201,12 @@ def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) ->
     pieces, and the location a short expression of ``dJ`` and the quaternion."""
     for j, D in offsets.items():  # D: (3, E)
         joint = names[j]
-        shift = f"diffhead_dJ_{joint}"
+        shift = joint_shift_property(joint)
         arm_obj[shift] = [0.0, 0.0, 0.0]
         for axis in range(3):
             pieces = drivers_math.linear_chunks(D[axis])
             for p, chunk in enumerate(pieces):
-                prop = f"diffhead_dJ_{joint}_{'xyz'[axis]}{p}"
+                prop = joint_shift_piece_property(joint, axis, p)
                 arm_obj[prop] = 0.0
                 driver = arm_obj.driver_add(f'["{prop}"]').driver
                 driver.type = "SCRIPTED"
@@ -216,8 +216,8 @@ def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) ->
             total = arm_obj.driver_add(f'["{shift}"]', axis).driver
             total.type = "SUM"
             for p in range(len(pieces)):
-                _prop_variable(total, f"p{p}", arm_obj, f'["diffhead_dJ_{joint}_{"xyz"[axis]}{p}"]')
-        helper = arm_obj.pose.bones[f"{joint}.offset"]
+                _prop_variable(total, f"p{p}", arm_obj, f'["{joint_shift_piece_property(joint, axis, p)}"]')
+        helper = arm_obj.pose.bones[helper_bone(joint)]
         for axis in range(3):
             driver = helper.driver_add("location", axis).driver
             driver.type = "SCRIPTED"
@@ -249,8 +249,8 @@ def build_avatar(bundle: Bundle, name: str | None = None) -> tuple[bpy.types.Obj
         _add_joint_offset_drivers(arm_obj, names, offsets)
     to_blender_up(arm_obj)
     for target in (obj, arm_obj):
-        target["diffhead_prompt"] = bundle.prompt
-        target["diffhead_format_version"] = int(bundle.meta.get("version", 0))
-        target["diffhead_generator"] = str(bundle.meta.get("generator", ""))
-        target["diffhead_bundle"] = str(bundle.folder)
+        target[PROMPT_PROPERTY] = bundle.prompt
+        target[FORMAT_VERSION_PROPERTY] = int(bundle.meta.get("version", 0))
+        target[GENERATOR_PROPERTY] = str(bundle.meta.get("generator", ""))
+        target[BUNDLE_PROPERTY] = str(bundle.folder)
     return arm_obj, obj, how

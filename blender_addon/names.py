@@ -1,0 +1,81 @@
+"""Every name the add-on spells in more than one place (bpy-free, standard library only).
+
+The rig's properties and shape keys, its bones, the scene's settings, the preview image and
+the operators' idnames are written here once; the modules that build, read, draw or export
+them import these. Avatar folder names are the shared layer's
+(:func:`.diffhead_formats.constants.avatar_folder_name`, :func:`~.diffhead_formats.constants.prompt_slug`),
+FLAME's joint names too (:data:`.diffhead_formats.constants.JOINT_NAMES`).
+"""
+
+from __future__ import annotations
+
+from .diffhead_formats.constants import JOINT_NAMES
+
+__all__ = [
+    "JOINT_NAMES", "EXPRESSION_PROPERTY", "PROMPT_PROPERTY", "FORMAT_VERSION_PROPERTY", "GENERATOR_PROPERTY",
+    "BUNDLE_PROPERTY", "joint_shift_property", "joint_shift_piece_property", "EXPRESSION_KEY_PREFIX",
+    "POSE_KEY_PREFIX", "expression_key", "pose_key", "HELPER_BONE_SUFFIX", "helper_bone", "SCENE_SETTINGS",
+    "PREVIEW_IMAGE", "PANEL_CATEGORY", "OP_IMPORT_AVATAR", "OP_IMPORT_SEQUENCE", "OP_RESET_POSE",
+    "OP_RANDOM_POSE", "OP_EXPORT_AVATAR", "OP_CHECK_PYTHON", "OP_GENERATE", "OP_CANCEL",
+]
+
+# -- custom properties of the imported objects -----------------------------------------------------
+#: the armature's FLAME expression coefficients (the shape keys and helper bones follow it by drivers)
+EXPRESSION_PROPERTY = "diffhead_expression"
+#: the bundle's prompt, format version, generator and folder, on the armature and the mesh
+PROMPT_PROPERTY = "diffhead_prompt"
+FORMAT_VERSION_PROPERTY = "diffhead_format_version"
+GENERATOR_PROPERTY = "diffhead_generator"
+BUNDLE_PROPERTY = "diffhead_bundle"
+
+
+def joint_shift_property(joint: str) -> str:
+    """The armature's 3-vector property: how far the expression moves ``joint`` (``dJ``)."""
+    return f"diffhead_dJ_{joint}"
+
+
+def joint_shift_piece_property(joint: str, axis: int, piece: int) -> str:
+    """One driven piece of an axis of :func:`joint_shift_property` (driver expressions are short)."""
+    return f"{joint_shift_property(joint)}_{'xyz'[axis]}{piece}"
+
+
+# -- shape keys and bones --------------------------------------------------------------------------
+EXPRESSION_KEY_PREFIX = "Exp"
+POSE_KEY_PREFIX = "Pose"
+
+
+def expression_key(k: int) -> str:
+    """The shape key of expression component ``k``: ``Exp000``..."""
+    return f"{EXPRESSION_KEY_PREFIX}{k:03d}"
+
+
+def pose_key(p: int) -> str:
+    """The shape key of pose corrective ``p``: ``Pose00``..."""
+    return f"{POSE_KEY_PREFIX}{p:02d}"
+
+
+#: the helper bone above a joint that carries its expression-dependent shift (Blender-only)
+HELPER_BONE_SUFFIX = ".offset"
+
+
+def helper_bone(joint: str) -> str:
+    return f"{joint}{HELPER_BONE_SUFFIX}"
+
+
+# -- the UI ----------------------------------------------------------------------------------------
+#: ``bpy.types.Scene`` attribute of the generate settings (``context.scene.diffhead``)
+SCENE_SETTINGS = "diffhead"
+#: the image that shows the running optimiser's latest preview in the generate panel
+PREVIEW_IMAGE = "diffhead_preview"
+#: the 3D view sidebar tab of the panels
+PANEL_CATEGORY = "diffhead"
+
+# operator idnames (``bpy.ops.diffhead.*``), used by the operators, panels, menus and preferences
+OP_IMPORT_AVATAR = "diffhead.import_avatar"
+OP_IMPORT_SEQUENCE = "diffhead.import_sequence"
+OP_RESET_POSE = "diffhead.reset_pose"
+OP_RANDOM_POSE = "diffhead.random_pose"
+OP_EXPORT_AVATAR = "diffhead.export_avatar"
+OP_CHECK_PYTHON = "diffhead.check_python"
+OP_GENERATE = "diffhead.generate"
+OP_CANCEL = "diffhead.cancel"
