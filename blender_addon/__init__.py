@@ -2,6 +2,12 @@
 
 This package never imports torch: it reads bundles with numpy (``diffhead_formats/``, the
 shared layer the optimiser imports too) and builds scenes with bpy.
+
+Modules by role: ``registration`` (the one list of classes, menus, scene settings),
+``names`` (every name spelled in more than one place), ``properties`` (preferences and
+settings), ``operators``, ``panels`` (and menu entries), ``generation`` (the UI's optimiser
+job, around the bpy-free ``jobs``), ``rig/`` (building and posing the rig), ``export``
+(GLB / FBX / OBJ) and ``batch`` (the command line).
 """
 
 bl_info = {
@@ -14,21 +20,19 @@ bl_info = {
     "category": "Import-Export",
 }
 
-if "bpy" in locals():  # re-registration from Blender's add-on reload
-    import importlib
+if "registration" in locals():  # re-registration from Blender's add-on reload: every module afresh
+    import sys
 
-    for _m in ("rig", "jobs", "operators", "ui_generate"):
-        if _m in locals():
-            importlib.reload(locals()[_m])
+    for _name in [n for n in sys.modules if n.startswith(__name__ + ".")]:
+        del sys.modules[_name]
+        globals().pop(_name[len(__name__) + 1:], None)  # else `from . import x` would keep the old one
 
-from . import operators, ui_generate  # noqa: E402
+from . import registration  # noqa: E402
 
 
 def register():
-    operators.register()
-    ui_generate.register()
+    registration.register()
 
 
 def unregister():
-    ui_generate.unregister()
-    operators.unregister()
+    registration.unregister()

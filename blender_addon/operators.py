@@ -1,4 +1,8 @@
-"""Operators and menu entries."""
+"""The add-on's operators: import an avatar or a sequence, pose, export, and generate.
+
+The work is elsewhere (``rig``, ``export``, ``generation``); an operator checks its input,
+calls it and reports. Their idnames are in ``names``, for the panels and menus.
+"""
 
 from __future__ import annotations
 
@@ -7,14 +11,17 @@ import time
 import bpy
 from bpy.props import StringProperty
 
+from . import generation, names
 from .diffhead_formats.bundle import BundleError, read_bundle
-from .names import EXPRESSION_PROPERTY, PROMPT_PROPERTY, expression_key
+from .generation import State
+from .jobs import check_python
+from .properties import preferences
 
 
 class DIFFHEAD_OT_import_avatar(bpy.types.Operator):
     """Import a diffhead avatar bundle as a rigged FLAME head"""
 
-    bl_idname = "diffhead.import_avatar"
+    bl_idname = names.OP_IMPORT_AVATAR
     bl_label = "Import diffhead Avatar"
     bl_options = {"REGISTER", "UNDO"}
 
@@ -49,7 +56,7 @@ class DIFFHEAD_OT_import_avatar(bpy.types.Operator):
 class DIFFHEAD_OT_import_sequence(bpy.types.Operator):
     """Keyframe a FLAME parameter sequence (.npz: expression (T, E), pose (T, 15)) on the active avatar"""
 
-    bl_idname = "diffhead.import_sequence"
+    bl_idname = names.OP_IMPORT_SEQUENCE
     bl_label = "Import FLAME Sequence"
     bl_options = {"REGISTER", "UNDO"}
 
@@ -80,7 +87,7 @@ class DIFFHEAD_OT_import_sequence(bpy.types.Operator):
 class DIFFHEAD_OT_reset_pose(bpy.types.Operator):
     """Neutral expression and rest pose"""
 
-    bl_idname = "diffhead.reset_pose"
+    bl_idname = names.OP_RESET_POSE
     bl_label = "Reset"
     bl_options = {"REGISTER", "UNDO"}
 
@@ -90,14 +97,14 @@ class DIFFHEAD_OT_reset_pose(bpy.types.Operator):
         rig = find_rig(context.object)
         if rig is None:
             return {"CANCELLED"}
-        set_pose(rig, [0.0] * len(rig[EXPRESSION_PROPERTY]), [[0.0] * 3] * 5)
+        set_pose(rig, [0.0] * len(rig[names.EXPRESSION_PROPERTY]), [[0.0] * 3] * 5)
         return {"FINISHED"}
 
 
 class DIFFHEAD_OT_random_pose(bpy.types.Operator):
     """A random plausible expression and pose"""
 
-    bl_idname = "diffhead.random_pose"
+    bl_idname = names.OP_RANDOM_POSE
     bl_label = "Random"
     bl_options = {"REGISTER", "UNDO"}
 
@@ -111,7 +118,7 @@ class DIFFHEAD_OT_random_pose(bpy.types.Operator):
         rig = find_rig(context.object)
         if rig is None:
             return {"CANCELLED"}
-        expression, pose = random_pose(np.random.default_rng(self.seed or None), len(rig[EXPRESSION_PROPERTY]))
+        expression, pose = random_pose(np.random.default_rng(self.seed or None), len(rig[names.EXPRESSION_PROPERTY]))
         set_pose(rig, expression, pose)
         return {"FINISHED"}
 
@@ -119,7 +126,7 @@ class DIFFHEAD_OT_random_pose(bpy.types.Operator):
 class DIFFHEAD_OT_export_avatar(bpy.types.Operator):
     """Export the active avatar: rigged GLB or FBX (morph targets, five-joint skin), or the posed mesh as OBJ"""
 
-    bl_idname = "diffhead.export_avatar"
+    bl_idname = names.OP_EXPORT_AVATAR
     bl_label = "Export diffhead Avatar"
 
     filepath: StringProperty(name="File", subtype="FILE_PATH")
@@ -173,58 +180,56 @@ class DIFFHEAD_OT_export_avatar(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class DIFFHEAD_PT_avatar(bpy.types.Panel):
-    bl_label = "diffhead Avatar"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "diffhead"
+class DIFFHEAD_OT_check_python(bpy.types.Operator):
+    """Check that the optimiser's Python imports diffhead and torch"""
 
-    def draw(self, context):
-        from .rig.animation import find_rig
+    bl_idname = names.OP_CHECK_PYTHON
+    bl_label = "Check Optimiser Python"
 
-        layout = self.layout
-        layout.operator(DIFFHEAD_OT_import_avatar.bl_idname, icon="IMPORT")
-        rig = find_rig(context.object)
-        if rig is None:
-            layout.label(text="Select an imported avatar to animate it")
-            return
-        layout.label(text=f"Prompt: {rig.get(PROMPT_PROPERTY, '')}")
-        row = layout.row(align=True)
-        row.operator(DIFFHEAD_OT_reset_pose.bl_idname, icon="LOOP_BACK")
-        row.operator(DIFFHEAD_OT_random_pose.bl_idname, icon="MOD_NOISE")
-        layout.operator(DIFFHEAD_OT_import_sequence.bl_idname, icon="ACTION")
-        layout.operator(DIFFHEAD_OT_export_avatar.bl_idname, icon="EXPORT")
-        box = layout.box()
-        box.label(text="Expressions")
-        for k in range(min(10, len(rig[EXPRESSION_PROPERTY]))):
-            box.prop(rig, f'["{EXPRESSION_PROPERTY}"]', index=k, text=expression_key(k), slider=True)
-        box = layout.box()
-        box.label(text="Jaw, neck, eyes (quaternion)")
-        for name in ("jaw", "neck", "left_eye", "right_eye"):
-            box.prop(rig.pose.bones[name], "rotation_quaternion", text=name)
+    def execute(self, context):
+        prefs = preferences(context)
+        ok, message = check_python(prefs.python if prefs else "")
+        self.report({"INFO" if ok else "ERROR"}, f"diffhead: {message}")
+        return {"FINISHED"} if ok else {"CANCELLED"}
 
 
-def _menu_import(self, context):
-    self.layout.operator(DIFFHEAD_OT_import_avatar.bl_idname, text="diffhead Avatar (folder)")
+class DIFFHEAD_OT_generate(bpy.types.Operator):
+    """Generate an avatar for the prompt with the optimiser (a separate process), then import it"""
+
+    bl_idname = names.OP_GENERATE
+    bl_label = "Start"
+
+    def execute(self, context):
+        if State.job is not None:
+            self.report({"ERROR"}, "diffhead: a job is already running")
+            return {"CANCELLED"}
+        try:
+            request = generation.prepare(context)
+        except ValueError as exc:  # no optimiser Python, or a bundle in the way
+            self.report({"ERROR"}, f"diffhead: {exc}")
+            return {"CANCELLED"}
+        generation.start(request)
+        if bpy.app.background:
+            generation.wait()
+            if State.error:
+                self.report({"ERROR"}, f"diffhead: {State.error}")
+                return {"CANCELLED"}
+            return {"FINISHED"}
+        generation.watch()
+        return {"FINISHED"}
 
 
-def _menu_export(self, context):
-    self.layout.operator(DIFFHEAD_OT_export_avatar.bl_idname, text="diffhead Avatar (.glb/.fbx/.obj)")
+class DIFFHEAD_OT_cancel(bpy.types.Operator):
+    """Stop the running optimiser (its process group); the checkpoint is kept for resuming"""
 
+    bl_idname = names.OP_CANCEL
+    bl_label = "Cancel"
 
-CLASSES = (DIFFHEAD_OT_import_avatar, DIFFHEAD_OT_import_sequence, DIFFHEAD_OT_reset_pose,
-           DIFFHEAD_OT_random_pose, DIFFHEAD_OT_export_avatar, DIFFHEAD_PT_avatar)
-
-
-def register():
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
-    bpy.types.TOPBAR_MT_file_import.append(_menu_import)
-    bpy.types.TOPBAR_MT_file_export.append(_menu_export)
-
-
-def unregister():
-    bpy.types.TOPBAR_MT_file_export.remove(_menu_export)
-    bpy.types.TOPBAR_MT_file_import.remove(_menu_import)
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+    def execute(self, context):
+        job = State.job
+        if job is None or job.cancelling:  # SIGTERM once: a second one changes nothing
+            return {"CANCELLED"}
+        job.request_cancel()
+        State.status = job.cancel_message
+        self.report({"INFO"}, f"diffhead: {job.cancel_message}")
+        return {"FINISHED"}

@@ -1,0 +1,159 @@
+"""Generating from the UI: the bpy side of the optimiser job (the job itself is ``jobs``, bpy-free).
+
+The optimiser runs as a child process (``jobs.OptimiserJob``); a ``bpy.app.timers`` callback
+on the main thread reads its progress, updates the panel (progress, phase, ETA, latest
+preview) and imports the bundle when it is done. In background mode (batch), Start waits.
+Cancel sends SIGTERM once and the panel shows "saving checkpoint..." until the optimiser has
+checkpointed at its next iteration boundary; only a child still running ``cancel_wait_s``
+later (max(60 s, 5 x its slowest iteration)) is killed, and the panel says the run may be lost.
+
+The Start and Cancel operators are in ``operators``, the panel in ``panels``; this module
+holds what they share: the job's :class:`State`, the request built from the settings, the
+timer, and what happens when the job ends.
+"""
+
+from __future__ import annotations
+
+import os
+
+import bpy
+
+from .diffhead_formats.constants import avatar_folder_name
+from .diffhead_formats.protocol import CANCELLED_RETURNCODES, NOTE, PROGRESS
+from .jobs import GenerateRequest, OptimiserJob, existing_avatar
+from .names import PREVIEW_IMAGE
+from .properties import DEFAULT_OUTPUT, preferences, settings
+
+POLL_INTERVAL_S = 0.5
+
+
+class State:
+    """The one job the UI runs at a time (module state: bpy data must not hold Python objects)."""
+
+    job: OptimiserJob | None = None
+    status: str = ""
+    error: str = ""
+    progress: float = 0.0
+    preview: str = ""
+
+
+def build_request(context) -> GenerateRequest:
+    """The job for the scene's settings, the preferences filling what they leave empty."""
+    s = settings(context)
+    prefs = preferences(context)
+    python = prefs.python if prefs else ""
+    if not python:
+        raise ValueError("set the optimiser's Python in the add-on preferences (Edit > Preferences > Add-ons > diffhead)")
+    output = bpy.path.abspath(s.output or (prefs.output if prefs else DEFAULT_OUTPUT))
+    name = avatar_folder_name(s.prompt, s.seed)  # one avatar per folder: prompt and seed
+    return GenerateRequest(prompt=s.prompt, out=os.path.join(output, name), python=python, preset=s.preset,
+                           seed=s.seed, iterations=s.iterations, model=s.model or (prefs.model if prefs else ""),
+                           sam=s.sam or (prefs.sam if prefs else ""),
+                           flame=bpy.path.abspath(s.flame or (prefs.flame if prefs else "")),
+                           device=s.device or (prefs.device if prefs else "auto"))
+
+
+def prepare(context) -> GenerateRequest:
+    """:func:`build_request`, refused (``ValueError``) when its folder holds a bundle, this
+    prompt's or another's; ``--resume`` when a run of it was cancelled (its ``.run`` folder)."""
+    request = build_request(context)
+    if existing_avatar(request.out, request.prompt, request.seed):  # never replace a bundle
+        raise ValueError(f"{request.out} already holds this prompt's avatar (seed {request.seed}): import it "
+                         "(diffhead Avatar > Import), or change the seed for another")
+    if os.path.isdir(request.out + ".run"):
+        request.extra.append("--resume")
+    return request
+
+
+def start(request: GenerateRequest) -> None:
+    """Start the job (the state of the previous one cleared)."""
+    State.job, State.error, State.status, State.progress, State.preview = OptimiserJob(request), "", "starting", 0.0, ""
+    State.job.start()
+
+
+def wait() -> None:
+    """Background mode: wait for the job, then finish it as the timer would."""
+    State.job.wait()
+    apply_events(State.job.poll())
+    finish(State.job)
+
+
+def watch() -> None:
+    """The UI: follow the job from a timer on the main thread."""
+    bpy.app.timers.register(poll_timer, first_interval=POLL_INTERVAL_S)
+
+
+def stop() -> None:
+    """When the add-on goes: cancel a running job (blocking: the checkpoint is written first)
+    and remove the timer."""
+    if State.job is not None:
+        State.job.cancel()
+    if bpy.app.timers.is_registered(poll_timer):
+        bpy.app.timers.unregister(poll_timer)
+
+
+def finish(job: OptimiserJob) -> None:
+    """The job has ended: import its bundle, or say why there is none."""
+    if job.killed:
+        State.error = job.cancel_message
+        State.status = "killed"
+    elif job.returncode == 0 and job.bundle:
+        State.status = f"done: {job.bundle}"
+        bpy.ops.diffhead.import_avatar(directory=job.bundle)
+    elif job.returncode in CANCELLED_RETURNCODES:
+        State.status = "cancelled (the checkpoint is kept: Start with the same settings resumes it)"
+    else:
+        State.error = job.error or f"the optimiser exited with code {job.returncode}"
+        State.status = "failed"
+    State.job = None
+
+
+def apply_events(events, job: OptimiserJob | None = None) -> None:
+    """The panel's progress and status from the optimiser's events."""
+    for event in events:
+        if event.get("event") == PROGRESS:
+            State.progress = event["iteration"] / max(event["total"], 1)
+            State.status = (f"{event['phase']} {event['iteration']}/{event['total']}, "
+                            f"{event['it_per_s']:.1f} it/s, ETA {event['eta_s'] / 60:.1f} min")
+            if event.get("preview"):
+                State.preview = event["preview"]
+        elif event.get("event") == NOTE:
+            State.status = event["message"]
+    if job is not None and job.cancelling:  # the saving state stays visible over the progress lines
+        State.status = job.cancel_message
+
+
+def poll_timer():
+    """The ``bpy.app.timers`` callback: seconds to the next call, None when the job has ended."""
+    job = State.job
+    if job is None:
+        return None
+    apply_events(job.poll(), job)  # poll() also SIGKILLs a child still running past the Cancel wait
+    if preview := State.preview:
+        show_preview(preview)
+    for window in bpy.context.window_manager.windows:
+        for area in window.screen.areas:
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
+    if not job.running and job.returncode is not None:
+        finish(job)
+        return None
+    return POLL_INTERVAL_S
+
+
+def preview_image():
+    """The image the panel shows the latest preview in (None before the first)."""
+    return bpy.data.images.get(PREVIEW_IMAGE)
+
+
+def show_preview(path: str) -> None:
+    image = preview_image()
+    if image is None or image.filepath != path:
+        try:
+            if image is not None:
+                bpy.data.images.remove(image)
+            image = bpy.data.images.load(path, check_existing=False)
+            image.name = PREVIEW_IMAGE
+            image.preview_ensure()
+        except RuntimeError:
+            pass

@@ -1,0 +1,82 @@
+"""What the add-on draws: the sidebar panels (avatar, generate) and the File > Import / Export entries."""
+
+from __future__ import annotations
+
+import bpy
+
+from . import names
+from .generation import State, preview_image
+from .properties import settings
+
+
+class _Sidebar:
+    """Where the panels are: the 3D view's sidebar, in the add-on's tab."""
+
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = names.PANEL_CATEGORY
+
+
+class DIFFHEAD_PT_avatar(_Sidebar, bpy.types.Panel):
+    bl_label = "diffhead Avatar"
+
+    def draw(self, context):
+        from .rig.animation import find_rig
+
+        layout = self.layout
+        layout.operator(names.OP_IMPORT_AVATAR, icon="IMPORT")
+        rig = find_rig(context.object)
+        if rig is None:
+            layout.label(text="Select an imported avatar to animate it")
+            return
+        layout.label(text=f"Prompt: {rig.get(names.PROMPT_PROPERTY, '')}")
+        row = layout.row(align=True)
+        row.operator(names.OP_RESET_POSE, icon="LOOP_BACK")
+        row.operator(names.OP_RANDOM_POSE, icon="MOD_NOISE")
+        layout.operator(names.OP_IMPORT_SEQUENCE, icon="ACTION")
+        layout.operator(names.OP_EXPORT_AVATAR, icon="EXPORT")
+        box = layout.box()
+        box.label(text="Expressions")
+        for k in range(min(10, len(rig[names.EXPRESSION_PROPERTY]))):
+            box.prop(rig, f'["{names.EXPRESSION_PROPERTY}"]', index=k, text=names.expression_key(k), slider=True)
+        box = layout.box()
+        box.label(text="Jaw, neck, eyes (quaternion)")
+        for name in ("jaw", "neck", "left_eye", "right_eye"):
+            box.prop(rig.pose.bones[name], "rotation_quaternion", text=name)
+
+
+class DIFFHEAD_PT_generate(_Sidebar, bpy.types.Panel):
+    bl_label = "diffhead Generate"
+
+    def draw(self, context):
+        layout = self.layout
+        s = settings(context)
+        for name in ("prompt", "preset", "seed", "iterations", "model", "sam", "flame", "output", "device"):
+            layout.prop(s, name)
+        row = layout.row()
+        row.enabled = State.job is None
+        row.operator(names.OP_GENERATE, icon="PLAY")
+        if State.job is not None:
+            layout.progress(factor=State.progress, text=State.status or "running")
+            row = layout.row()
+            row.enabled = not State.job.cancelling
+            row.operator(names.OP_CANCEL, icon="CANCEL")
+            if State.job.cancelling:
+                layout.label(text=State.job.cancel_message, icon="FILE_TICK")
+        elif State.status:
+            layout.label(text=State.status)
+        if State.error:
+            box = layout.box()
+            for line in State.error.splitlines()[-4:]:
+                box.label(text=line, icon="ERROR")
+        image = preview_image()
+        if image is not None and image.preview is not None:
+            layout.template_icon(icon_value=image.preview.icon_id, scale=8)
+
+
+def menu_import(self, context):
+    self.layout.operator(names.OP_IMPORT_AVATAR, text="diffhead Avatar (folder)")
+
+
+def menu_export(self, context):
+    self.layout.operator(names.OP_EXPORT_AVATAR, text="diffhead Avatar (.glb/.fbx/.obj)")

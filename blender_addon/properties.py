@@ -1,0 +1,57 @@
+"""The add-on's stored settings: its preferences and the scene's generate settings."""
+
+from __future__ import annotations
+
+import bpy
+from bpy.props import EnumProperty, IntProperty, StringProperty
+
+from .names import OP_CHECK_PYTHON, SCENE_SETTINGS
+
+PRESETS = [("paper", "Paper", "the paper's 20,000 iterations"), ("fast", "Fast", "5,000 iterations"),
+           ("smoke", "Smoke", "tiny sizes, for a quick check")]
+DEVICES = [("auto", "Auto", ""), ("cuda", "CUDA", ""), ("cpu", "CPU", "")]
+#: where avatars go when neither the scene nor the preferences name a folder
+DEFAULT_OUTPUT = "//diffhead_avatars/"
+
+
+def preferences(context):
+    """The add-on's preferences (None when it is not enabled as an add-on)."""
+    addon = context.preferences.addons.get(__package__)
+    return addon.preferences if addon is not None else None
+
+
+def settings(context) -> DiffheadSettings:
+    """The scene's generate settings (``context.scene.diffhead``)."""
+    return getattr(context.scene, SCENE_SETTINGS)
+
+
+class DiffheadPreferences(bpy.types.AddonPreferences):
+    bl_idname = __package__
+
+    python: StringProperty(name="Optimiser Python", subtype="FILE_PATH",
+                           description="Interpreter of the environment where diffhead (and torch) is installed")
+    flame: StringProperty(name="FLAME model", subtype="FILE_PATH", description="Empty: the built-in stand-in head")
+    model: StringProperty(name="Diffusion model", default="",
+                          description="Hub id or folder; empty: stable-diffusion-v1-5/stable-diffusion-v1-5")
+    sam: StringProperty(name="Segment Anything", default="",
+                        description="Hub id or folder; empty: facebook/sam-vit-huge")
+    device: EnumProperty(name="Device", items=DEVICES, default="auto")
+    output: StringProperty(name="Output folder", subtype="DIR_PATH", default=DEFAULT_OUTPUT)
+
+    def draw(self, context):
+        layout = self.layout
+        for name in ("python", "flame", "model", "sam", "device", "output"):
+            layout.prop(self, name)
+        layout.operator(OP_CHECK_PYTHON, icon="CHECKMARK")
+
+
+class DiffheadSettings(bpy.types.PropertyGroup):
+    prompt: StringProperty(name="Prompt", default="a zombie")
+    preset: EnumProperty(name="Preset", items=PRESETS, default="fast")
+    seed: IntProperty(name="Seed", default=0, min=0)
+    iterations: IntProperty(name="Iterations", default=0, min=0, description="0: the preset's")
+    model: StringProperty(name="Model", description="Override the preferences' diffusion model")
+    sam: StringProperty(name="SAM", description="Override the preferences' Segment Anything model")
+    flame: StringProperty(name="FLAME", subtype="FILE_PATH", description="Override the preferences' FLAME model")
+    output: StringProperty(name="Output", subtype="DIR_PATH", description="Override the preferences' output folder")
+    device: EnumProperty(name="Device", items=[("", "Preferences", "")] + DEVICES, default="")

@@ -1,0 +1,119 @@
+"""The command line (``python -m blender_addon.batch``): import, and generate with a stand-in optimiser."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tests.blender_addon.helpers import ENV
+
+
+def test_batch_import_writes_a_blend_and_a_render(tmp_path, smoke_bundle):
+    pytest.importorskip("bpy")
+    blend, png = tmp_path / "z.blend", tmp_path / "z.png"
+    result = subprocess.run([sys.executable, "-m", "blender_addon.batch", "import", str(smoke_bundle), "--out",
+                             str(blend), "--render", str(png)], env=ENV, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert blend.stat().st_size > 100_000 and png.stat().st_size > 1000
+    bad = subprocess.run([sys.executable, "-m", "blender_addon.batch", "import", str(tmp_path), "--out",
+                          str(tmp_path / "x.blend")], env=ENV, capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "avatar.json" in bad.stderr
+
+
+# -- batch generate: one avatar per folder, nothing replaced -----------------------------------------
+FAKE_OPTIMISER = r"""#!/bin/sh
+exec "{python}" "{script}" "$@"
+"""
+FAKE_OPTIMISER_PY = r"""
+import json, shutil, sys
+# called as PYTHON -m optimizer generate PROMPT --out DIR ... : a bundle copied from the smoke bundle
+args = sys.argv[1:]
+assert args[:3] == ["-m", "optimizer", "generate"], args
+prompt, options = args[3], args[4:]
+out, seed = options[options.index("--out") + 1], int(options[options.index("--seed") + 1])
+with open({log!r}, "a") as fh:
+    fh.write(json.dumps(args) + "\n")
+shutil.copytree({bundle!r}, out)
+meta = json.load(open(out + "/avatar.json"))
+meta["prompt"], meta["config"]["run"]["seed"] = prompt, seed
+json.dump(meta, open(out + "/avatar.json", "w"))
+print(json.dumps({{"event": "done", "bundle": out}}), flush=True)
+"""
+
+
+@pytest.fixture
+def fake_optimiser(tmp_path, smoke_bundle):
+    """An executable standing in for the optimiser's Python (the batch and job code are the real ones)."""
+    script, log = tmp_path / "fake_optimiser.py", tmp_path / "calls.jsonl"
+    script.write_text(FAKE_OPTIMISER_PY.format(log=str(log), bundle=str(smoke_bundle)))
+    python = tmp_path / "python"
+    python.write_text(FAKE_OPTIMISER.format(python=sys.executable, script=script))
+    python.chmod(0o755)
+    return python, log
+
+
+def _meta(folder):
+    import json
+
+    meta = json.loads((folder / "avatar.json").read_text())
+    return meta["prompt"], meta["config"]["run"]["seed"]
+
+
+# (prompts of one batch, then of a second batch into the same folder; expected folders' prompts, summary lines)
+BATCHES = [
+    (["a zombie", "A Zombie!"], [], {"a zombie", "A Zombie!"}, ["2 generated, 0 kept, 0 failed"]),
+    (["a zombie", "a zombie"], ["a zombie"], {"a zombie"}, ["1 generated, 1 kept, 0 failed", "0 generated, 1 kept"]),
+]
+
+
+@pytest.mark.parametrize("first, second, prompts, summaries", BATCHES)
+def test_batch_generate_gives_each_prompt_its_own_folder(blender, tmp_path, fake_optimiser, capsys, first, second,
+                                                        prompts, summaries):
+    """The README's example as written (options after `--` passed on); "a zombie" and "A Zombie!"
+    (one slug) get two bundles and two .blend files; a repeated prompt keeps, never replaces."""
+    from blender_addon.batch import main
+
+    python, log = fake_optimiser
+    out = tmp_path / "avatars"
+    lists = [tmp_path / f"prompts{k}.txt" for k in range(2)]
+    for path, batch in zip(lists, (first, second)):
+        path.write_text("\n".join(batch) + "\n")
+    assert main(["generate", str(lists[0]), "--out", str(out), "--python", str(python), "--preset", "smoke",
+                 "--", "--iterations", "5"]) == 0
+    stamps = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    if second:
+        assert main(["generate", str(lists[1]), "--out", str(out), "--python", str(python)]) == 0
+        assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == stamps  # nothing rewritten
+    printed = capsys.readouterr().out
+    bundles = sorted(p for p in out.iterdir() if p.is_dir())
+    assert {_meta(b)[0] for b in bundles} == prompts and len(bundles) == len(prompts)
+    assert all(b.with_suffix(".blend").stat().st_size > 100_000 for b in bundles)
+    assert all(s in printed for s in summaries), printed
+    calls = [json.loads(l) for l in log.read_text().splitlines()]
+    assert len(calls) == len(prompts) and all(c[-2:] == ["--iterations", "5"] and "smoke" in c for c in calls)
+
+
+def test_batch_generate_refuses_a_folder_it_did_not_write(blender, tmp_path, fake_optimiser, smoke_bundle, capsys):
+    """Another prompt's bundle under this prompt's folder name (a hash collision, or a rename),
+    a user's folder, a .blend without its bundle: each refused, named, untouched."""
+    import shutil
+
+    from blender_addon.batch import main
+    from blender_addon.diffhead_formats.constants import avatar_folder_name
+
+    python, log = fake_optimiser
+    out = tmp_path / "avatars"
+    out.mkdir()
+    shutil.copytree(smoke_bundle, out / avatar_folder_name("a ghost", 0))  # holds 'a zombie'
+    (out / avatar_folder_name("a vampire", 0)).mkdir()
+    (out / avatar_folder_name("a vampire", 0) / "notes.txt").write_text("mine")
+    (out / f"{avatar_folder_name('a witch', 0)}.blend").write_bytes(b"my scene")
+    before = {p.relative_to(out): p.stat().st_mtime_ns for p in out.rglob("*")}
+    (tmp_path / "p.txt").write_text("a ghost\na vampire\na witch\n")
+    assert main(["generate", str(tmp_path / "p.txt"), "--out", str(out), "--python", str(python)]) == 1
+    err = capsys.readouterr().err
+    assert "holds the avatar of 'a zombie'" in err and "is not a diffhead bundle" in err and "without its bundle" in err
+    assert {p.relative_to(out): p.stat().st_mtime_ns for p in out.rglob("*")} == before and not log.exists()
+    assert main(["generate", "a ghost", "--out", str(out), "--python", str(python), "--", "--seed", "3"]) == 1
+    assert "before --" in capsys.readouterr().err
