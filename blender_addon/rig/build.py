@@ -23,6 +23,7 @@ import numpy as np
 
 from . import drivers_math
 from ..diffhead_formats.bundle import Bundle, latent_to_rgb
+from ..diffhead_formats.constants import prompt_slug
 from ..names import (BUNDLE_PROPERTY, EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY, JOINT_NAMES,
                      PROMPT_PROPERTY, expression_key, helper_bone, joint_shift_piece_property, joint_shift_property,
                      pose_key)
@@ -230,7 +231,7 @@ def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) ->
 def build_avatar(bundle: Bundle, name: str | None = None) -> tuple[bpy.types.Object, bpy.types.Object, str]:
     """Create the armature and the mesh; returns ``(armature object, mesh object, texture note)``."""
     rig = bundle.rig
-    name = name or (bundle.prompt.strip().replace(" ", "_")[:40] or "diffhead_avatar")
+    name = name or prompt_slug(bundle.prompt, 40)  # the one slug rule (the avatar folders' too)
     names = list(bundle.meta.get("joint_names") or JOINT_NAMES)
     D = drivers_math.joint_expression_offsets(rig["J_regressor"], rig["shapedirs"])
     offsets = {j: D[j] for j in range(len(names)) if np.abs(D[j]).max() > 1e-9}

@@ -107,3 +107,18 @@ def test_render_of_the_posed_head(blender, smoke_bundle, tmp_path):
     bpy.ops.render.render(write_still=True)
     out = tmp_path / "render.png"
     assert out.is_file() and out.stat().st_size > 1000
+
+
+def test_objects_are_named_by_the_one_slug_rule(blender, smoke_bundle, tmp_path):
+    """The imported objects' names follow ``prompt_slug``, the rule of the avatar folders."""
+    from blender_addon.diffhead_formats.constants import prompt_slug
+
+    renamed = tmp_path / "renamed"
+    shutil.copytree(smoke_bundle, renamed)
+    meta = json.loads((renamed / "avatar.json").read_text())
+    meta["prompt"] = "A, Zombie!"
+    (renamed / "avatar.json").write_text(json.dumps(meta))
+    _, arm, mesh = import_avatar(blender, renamed)
+    slug = prompt_slug("A, Zombie!")
+    assert (mesh.name, arm.name) == (slug, f"{slug}_rig") == ("a_zombie", "a_zombie_rig")
+    assert mesh["diffhead_prompt"] == "A, Zombie!"
