@@ -24,11 +24,11 @@ from pathlib import Path
 
 
 def _fresh_scene(bpy) -> None:
-    import blender_addon
+    from .registration import register
 
     bpy.ops.wm.read_homefile(use_empty=True)
     if not hasattr(bpy.types, "DIFFHEAD_OT_import_avatar"):  # not registered yet in this session
-        blender_addon.register()
+        register()
 
 
 def import_bundle(bundle: str, blend: str, render: str | None = None, expression=None, pose=None) -> None:
