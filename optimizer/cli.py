@@ -11,6 +11,7 @@ Subcommands (each parses its flags, builds its config and hands over; the work i
 - ``generate PROMPT --out DIR``: the optimisation, ending in an avatar bundle;
 - ``render BUNDLE --out FILE.mp4 (--sequence FILE.npz | --turntable)``: a video of a bundle;
 - ``evaluate BUNDLE... --clip ID``: CLIP R-Precision as in the paper (``optimizer/evaluate``);
+- ``batch PROMPTS --out DIR``: many avatars, locally or on Ray (``optimizer/batch``);
 - ``bench``: per-stage timings and peak memory (``optimizer/profiling/bench.py``);
 - ``demo OUT``: the end-to-end offline run (``optimizer/demo.py``).
 
@@ -142,6 +143,44 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+#: generate options a batch passes to every avatar (the per-avatar ones, prompt, seed and --out, are its own)
+BATCH_PASSED = (("preset", "--preset"), ("flame", "--flame"), ("uv", "--uv"), ("masks", "--masks"),
+                ("model", "--model"), ("sam", "--sam"), ("segmenter", "--segmenter"), ("device", "--device"),
+                ("iterations", "--iterations"), ("config", "--config"))
+
+
+def _cmd_batch(args: argparse.Namespace) -> int:
+    from diffhead_formats.protocol import event_line
+
+    from .batch.engines import BatchSettings, run_batch
+    from .batch.rows import read_rows
+
+    if args.seeds is not None and args.seed is not None:
+        raise ValueError("--seeds and --seed: give one (N seeds 0..N-1 per prompt, or the one seed S)")
+    rows = read_rows(args.prompts, seeds=args.seeds, seed=args.seed)
+    common = [a for name, flag in BATCH_PASSED if getattr(args, name) is not None
+              for a in (flag, str(getattr(args, name)))]
+    common += [a for s in args.set or [] for a in ("--set", s)]
+
+    def check(row) -> None:
+        """A row's settings as its optimiser will read them (ValueError: the row fails, unrun)."""
+        row_args = [*common, *(a for s in row.overrides for a in ("--set", s))]
+        _generate_config(build_parser().parse_args(["generate", row.prompt, "--out", "x", "--seed", str(row.seed),
+                                                    *row_args]))
+
+    settings = BatchSettings(out=args.out, args=tuple(common), engine=args.engine, address=args.address,
+                             gpus_per_avatar=args.gpus_per_avatar, max_retries=args.max_retries)
+    report = (lambda event: print(event_line(event), flush=True)) if args.progress == "json" else None
+    manifest = run_batch(rows, settings, report, check)
+    failed = [e for e in manifest.entries if e.status != "done"]
+    if args.progress != "json":
+        print(f"diffhead batch: {len(manifest.entries) - len(failed)} of {len(manifest.entries)} avatars done "
+              f"({manifest.path})")
+    for e in failed:
+        print(f"diffhead batch: '{e.prompt}' (seed {e.seed}) {e.status}: {e.error}", file=sys.stderr)
+    return EXIT_FAILED if failed else 0
+
+
 def _decoder(model: str | None, bundle, device: str):
     """The VAE decode function for ``bundle``: ``model``, else the model the bundle was trained with."""
     from .guidance.sds import load_vae, vae_decode
@@ -252,6 +291,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--progress", choices=("bar", "json"), default="bar",
                    help="a progress bar on stderr, or one JSON object per line on stdout")
     p.set_defaults(func=_cmd_generate)
+
+    p = sub.add_parser("batch", help="many avatars, one bundle each, on this machine or a Ray cluster (resumable)")
+    p.add_argument("prompts", help="prompts file: text (one a line, # comments), JSON or CSV with prompt, seed and "
+                                   "settings per row")
+    p.add_argument("--out", required=True, help="folder of the bundles (DIR/<slug>-<seed>/) and manifest.json")
+    p.add_argument("--preset", choices=("paper", "fast", "smoke"))
+    seeds = p.add_mutually_exclusive_group()
+    seeds.add_argument("--seeds", type=int, help="N avatars per prompt, seeds 0..N-1")
+    seeds.add_argument("--seed", type=int, help="the seed of every prompt without its own (default 0)")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="a setting for every avatar")
+    p.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="local: one avatar after another, no Ray needed; ray: one Ray task per avatar")
+    p.add_argument("--address", help="ray: the cluster (auto, or ray://HOST:PORT); default: a local Ray")
+    p.add_argument("--gpus-per-avatar", type=float, default=1.0, help="ray: GPUs a task asks for (0 on CPU clusters)")
+    p.add_argument("--max-retries", type=int, default=2,
+                   help="times an avatar whose optimiser or worker died is resumed from its checkpoint")
+    p.add_argument("--progress", choices=("bar", "json"), default="bar")
+    for name in ("flame", "uv", "masks", "model", "sam", "config"):
+        p.add_argument(f"--{name}", help="as for generate (every avatar)")
+    p.add_argument("--segmenter", choices=("sam", "background"))
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--iterations", type=int)
+    p.set_defaults(func=_cmd_batch)
 
     p = sub.add_parser("bench", help="per-stage timings and peak memory")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
