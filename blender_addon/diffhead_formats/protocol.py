@@ -10,6 +10,10 @@
 - ``rollback``: ``iteration``, ``lr_scale``: a non-finite step was undone;
 - ``done``: ``iteration``, ``total``, ``bundle`` (the bundle folder written).
 
+``diffhead batch --progress json`` prints, per avatar finished, an ``avatar`` event
+(``prompt``, ``seed``, ``folder``, ``status``, ``attempts``, ``seconds``, ``error``) and then a
+``batch`` event (``finished``, ``total``, ``done``, ``failed``, ``eta_s``).
+
 Errors go to stderr as one line starting with :data:`ERROR_PREFIX`; the exit code says how
 the run ended (:data:`EXIT_OK` ... :data:`EXIT_INTERRUPTED`). A child ended by SIGTERM before
 its handler was installed shows as ``-15`` (``subprocess``) or ``143`` (a shell): both are
@@ -20,10 +24,11 @@ from __future__ import annotations
 
 import json
 
-__all__ = ["PROGRESS", "NOTE", "ROLLBACK", "DONE", "ERROR_PREFIX", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE",
+__all__ = ["PROGRESS", "NOTE", "ROLLBACK", "DONE", "AVATAR", "BATCH", "ERROR_PREFIX", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE",
            "EXIT_INTERRUPTED", "CANCELLED_RETURNCODES", "event_line", "parse_event_line", "error_line"]
 
 PROGRESS, NOTE, ROLLBACK, DONE = "progress", "note", "rollback", "done"
+AVATAR, BATCH = "avatar", "batch"
 
 ERROR_PREFIX = "diffhead: error:"
 

@@ -20,14 +20,13 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from diffhead_formats.protocol import AVATAR, BATCH
+
 from .avatar import AvatarJob, AvatarResult, is_done, run_avatar
 from .manifest import Entry, Manifest
 from .rows import BatchRow, row_folder_names
 
-__all__ = ["BatchSettings", "run_batch", "AVATAR", "BATCH"]
-
-#: the batch's progress events (``--progress json``): one per avatar outcome, one per change of the totals
-AVATAR, BATCH = "avatar", "batch"
+__all__ = ["BatchSettings", "run_batch"]
 
 
 @dataclasses.dataclass
