@@ -49,3 +49,45 @@ def test_zip_installs_into_blender_and_imports_a_bundle(tmp_path, smoke_bundle):
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert "installed and imported ['ARMATURE', 'MESH']" in result.stdout
+
+
+def _blender_ext_cli() -> Path:
+    """Blender's own extension command line (``blender --command extension``), shipped in the bpy wheel."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("bpy")
+    if spec is None or spec.origin is None:
+        pytest.skip("bpy is not installed")
+    found = sorted(Path(spec.origin).parent.glob("*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
+    assert found, f"no blender_ext.py under {Path(spec.origin).parent}"
+    return found[-1]
+
+
+def test_blenders_validator_accepts_the_manifest():
+    """What extensions.blender.org and ``blender --command extension validate`` check: the lengths
+    of tagline and permissions, the tags, the platforms."""
+    result = subprocess.run([sys.executable, str(_blender_ext_cli()), "validate", str(REPO / "blender_addon")],
+                            capture_output=True, text=True, timeout=120)
+    print(result.stdout.strip())
+    assert result.returncode == 0 and "Success" in result.stdout, result.stdout + result.stderr
+
+
+def test_blenders_own_build_installs_enables_and_imports(tmp_path, smoke_bundle):
+    """``blender_ext.py build`` (Blender's packaging, which follows no links and packs only the
+    add-on folder) gives a zip that installs, enables and imports a bundle."""
+    out = tmp_path / "dist"
+    out.mkdir()
+    result = subprocess.run([sys.executable, str(_blender_ext_cli()), "build", "--source-dir",
+                             str(REPO / "blender_addon"), "--output-dir", str(out)],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    (path,) = out.glob("diffhead-*.zip")
+    names = set(zipfile.ZipFile(path).namelist())
+    assert {"blender_manifest.toml", "__init__.py", "diffhead_formats/bundle.py", "diffhead_formats/sequence.py",
+            "rig/build.py", "batch.py"} <= names
+    assert not any("__pycache__" in n or n.endswith(".pyc") or n.startswith("tests/") for n in names)
+    env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
+    result = subprocess.run([sys.executable, "-c", INSTALL, str(path), str(smoke_bundle)], env=env,
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "installed and imported ['ARMATURE', 'MESH']" in result.stdout
