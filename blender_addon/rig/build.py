@@ -140,6 +140,19 @@ def _add_vertex_groups(obj, rig, names) -> None:
             group.add(nz[inverse == k].tolist(), float(value), "REPLACE")
 
 
+def _add_driver(owner, data_path: str, index: int = -1) -> bpy.types.Driver:
+    """A driver whose F-curve passes its value through unchanged.
+
+    ``driver_add()`` gives the new F-curve a Generator modifier (4.x) or two Bezier keys (5.0),
+    and evaluating those snaps small values to 0 on 5.0.1 (a ``4.7e-06*e`` driver read 0, a
+    rig error of 5e-5 m): with no keys and no modifiers the F-curve is the driver's value."""
+    fcurve = owner.driver_add(data_path, index)
+    for modifier in list(fcurve.modifiers):
+        fcurve.modifiers.remove(modifier)
+    fcurve.keyframe_points.clear()
+    return fcurve.driver
+
+
 def _prop_variable(driver, name: str, arm_obj, data_path: str) -> None:
     """A driver variable reading one property of the rig object."""
     var = driver.variables.new()
@@ -178,7 +191,7 @@ def _add_shape_keys(obj, rig, arm_obj, names) -> None:
         key.data.foreach_set("co", (v + dirs[:, :, k]).astype(np.float32).ravel())
         key.slider_min, key.slider_max = -KEY_RANGE, KEY_RANGE
         key.value = 0.0
-        driver = key.driver_add("value").driver
+        driver = _add_driver(key, "value")
         driver.type = "SCRIPTED"
         _expression_variable(driver, arm_obj, k, "e")
         driver.expression = "e"
@@ -188,7 +201,7 @@ def _add_shape_keys(obj, rig, arm_obj, names) -> None:
         key.data.foreach_set("co", (v + posedirs[:, :, p]).astype(np.float32).ravel())
         key.slider_min, key.slider_max = -2.0, 2.0
         key.value = 0.0
-        driver = key.driver_add("value").driver
+        driver = _add_driver(key, "value")
         driver.type = "SCRIPTED"
         _quaternion_variables(driver, arm_obj, names[joint])
         driver.expression = expression
@@ -209,18 +222,18 @@ def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) ->
             for p, chunk in enumerate(pieces):
                 prop = joint_shift_piece_property(joint, axis, p)
                 arm_obj[prop] = 0.0
-                driver = arm_obj.driver_add(f'["{prop}"]').driver
+                driver = _add_driver(arm_obj, f'["{prop}"]')
                 driver.type = "SCRIPTED"
                 for k, _ in chunk:
                     _expression_variable(driver, arm_obj, k, f"e{k}")
                 driver.expression = "+".join(term for _, term in chunk)
-            total = arm_obj.driver_add(f'["{shift}"]', axis).driver
+            total = _add_driver(arm_obj, f'["{shift}"]', axis)
             total.type = "SUM"
             for p in range(len(pieces)):
                 _prop_variable(total, f"p{p}", arm_obj, f'["{joint_shift_piece_property(joint, axis, p)}"]')
         helper = arm_obj.pose.bones[helper_bone(joint)]
         for axis in range(3):
-            driver = helper.driver_add("location", axis).driver
+            driver = _add_driver(helper, "location", axis)
             driver.type = "SCRIPTED"
             _quaternion_variables(driver, arm_obj, joint)
             for c, name in enumerate(("dx", "dy", "dz")):

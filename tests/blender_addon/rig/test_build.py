@@ -45,16 +45,20 @@ def test_imported_rig_matches_the_bundle_articulation(blender, smoke_bundle):
     not_simple = [(fc.data_path, fc.driver.expression) for fc in drivers
                   if fc.driver.type != "SUM" and not fc.driver.is_simple_expression]
     assert drivers and not not_simple  # they must evaluate with auto-run Python scripts off
+    # every driver's F-curve passes the driver's value through (bpy 5.0's driver_add() keys snap
+    # values in (0, 1e-4] to 0; 4.x's Generator modifier is the identity but removed too)
+    assert not [fc.data_path for fc in drivers if len(fc.keyframe_points) or len(fc.modifiers)]
     rng = np.random.default_rng(0)
     worst = 0.0
-    for _ in range(4):
-        expression = rng.normal(size=E) * 1.5
-        pose = rng.normal(size=(5, 3)) * 0.4
+    scales = [(1.5, 0.4)] * 4 + [(1e-3, 1e-3), (1e-5, 1e-4)]  # large faces, and small values (the snap)
+    for expression_scale, pose_scale in scales:
+        expression = rng.normal(size=E) * expression_scale
+        pose = rng.normal(size=(5, 3)) * pose_scale
         blender_vertices = _evaluated(bpy, arm, mesh, expression, pose)
         worst = max(worst, np.abs(blender_vertices - avatar.vertices(expression, pose)).max())
-    print(f"Blender rig vs bundle articulation: max {worst:.2g} m over 4 random expressions and poses "
-          f"({E} expression keys, 36 pose correctives)")
-    assert worst < 1e-4
+    print(f"Blender {bpy.app.version_string} rig vs bundle articulation: max {worst:.2g} m over {len(scales)} random "
+          f"expressions and poses ({E} expression keys, 36 pose correctives)")
+    assert worst < 1e-6
 
 
 def test_broken_bundle_is_reported_and_leaves_the_scene_alone(blender, smoke_bundle, tmp_path):
