@@ -23,12 +23,28 @@ import sys
 from pathlib import Path
 
 
+class _Session:
+    #: did this command line register the add-on (then it unregisters it before exiting)?
+    registered = False
+
+
 def _fresh_scene(bpy) -> None:
     from .registration import register
 
     bpy.ops.wm.read_homefile(use_empty=True)
     if not hasattr(bpy.types, "DIFFHEAD_OT_import_avatar"):  # not registered yet in this session
         register()
+        _Session.registered = True
+
+
+def _release() -> None:
+    """Unregister what :func:`_fresh_scene` registered: bpy 4.5 hangs at interpreter exit while
+    the add-on's classes are still registered."""
+    if _Session.registered:
+        from .registration import unregister
+
+        _Session.registered = False
+        unregister()
 
 
 def import_bundle(bundle: str, blend: str, render: str | None = None, expression=None, pose=None) -> None:
@@ -138,10 +154,17 @@ def generate(prompts: list[str], out: str, python: str, extra: list[str], preset
 
 
 def _floats(text: str) -> list[float]:
+    """Comma-separated finite numbers (a NaN or an infinity would be written into the mesh)."""
+    import math
+
     try:
-        return [float(x) for x in text.replace(",", " ").split()]
+        values = [float(x) for x in text.replace(",", " ").split()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    bad = [x for x in values if not math.isfinite(x)]
+    if bad:
+        raise argparse.ArgumentTypeError(f"expected finite numbers, got {', '.join(map(str, bad))} in {text!r}")
+    return values
 
 
 def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, correctives: bool = True,
@@ -156,6 +179,11 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
 
     if fmt != "obj" and (expression is not None or pose is not None):
         raise ValueError("--expression / --pose apply to --format obj only (GLB and FBX carry the rig)")
+    import numpy as np
+
+    for flag, values in (("--expression", expression), ("--pose", pose)):
+        if values is not None and not np.isfinite(np.asarray(values, dtype=np.float64)).all():
+            raise ValueError(f"{flag} holds a NaN or an infinity: only finite values can pose a mesh")
     if pose is not None and len(pose) != 15:
         raise ValueError(f"--pose needs 15 values (5 joints x axis-angle), got {len(pose)}")
     loaded = None
@@ -173,8 +201,6 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
     if expression is not None and len(expression) > len(rig[EXPRESSION_PROPERTY]):
         raise ValueError(f"--expression has {len(expression)} values, the avatar {len(rig[EXPRESSION_PROPERTY])}")
     if fmt == "obj":
-        import numpy as np
-
         set_pose(rig, expression, None if pose is None else np.reshape(pose, (5, 3)))
         bpy.context.view_layer.update()
     return export_avatar(rig, mesh, fmt, out, correctives, loaded)
@@ -230,6 +256,8 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, ValueError, OSError) as exc:
         print(f"diffhead batch: error: {exc}", file=sys.stderr)
         return 1
+    finally:
+        _release()
 
 
 if __name__ == "__main__":

@@ -117,3 +117,44 @@ def test_batch_generate_refuses_a_folder_it_did_not_write(blender, tmp_path, fak
     assert {p.relative_to(out): p.stat().st_mtime_ns for p in out.rglob("*")} == before and not log.exists()
     assert main(["generate", "a ghost", "--out", str(out), "--python", str(python), "--", "--seed", "3"]) == 1
     assert "before --" in capsys.readouterr().err
+
+
+EXIT_CLEANLY = """
+import sys
+import bpy
+from blender_addon.batch import main
+code = main(["import", sys.argv[1], "--out", sys.argv[2]])
+print("registered after main:", hasattr(bpy.types, "DIFFHEAD_OT_import_avatar"))
+sys.exit(code)
+"""
+
+
+def test_batch_unregisters_what_it_registered_and_exits(tmp_path, smoke_bundle):
+    """bpy 4.5 hangs at interpreter exit while the add-on's classes are registered: the command
+    line unregisters what it registered, and the process ends promptly (on both versions)."""
+    pytest.importorskip("bpy")
+    import time
+
+    start = time.monotonic()
+    result = subprocess.run([sys.executable, "-c", EXIT_CLEANLY, str(smoke_bundle), str(tmp_path / "z.blend")],
+                            env=ENV, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "registered after main: False" in result.stdout
+    print(f"batch import exited in {time.monotonic() - start:.1f} s")
+
+
+@pytest.mark.parametrize("flag, value", [("--pose", "nan" + ",0" * 14), ("--expression", "1,inf"),
+                                         ("--expression", "-inf")])
+def test_batch_export_refuses_values_that_are_not_finite(tmp_path, smoke_bundle, capsys, flag, value):
+    """NaN poses were written into an OBJ: the values are checked when parsed (exit 2, named)."""
+    from blender_addon.batch import export_bundle, main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["export", str(smoke_bundle), "--format", "obj", "--out", str(tmp_path / "x.obj"), f"{flag}={value}"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "finite" in err and flag in err
+    assert not list(tmp_path.iterdir())
+    with pytest.raises(ValueError, match="NaN or an infinity"):  # the same for the Python API
+        export_bundle(str(smoke_bundle), "obj", str(tmp_path / "x.obj"),
+                      **{flag[2:]: [float(x) for x in value.split(",")]})
