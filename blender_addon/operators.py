@@ -54,7 +54,7 @@ class DIFFHEAD_OT_import_avatar(bpy.types.Operator):
 
 
 class DIFFHEAD_OT_import_sequence(bpy.types.Operator):
-    """Keyframe a FLAME parameter sequence (.npz: expression (T, E), pose (T, 15)) on the active avatar"""
+    """Keyframe a FLAME parameter sequence (.npz: expression (T, E), pose (T, 15)) on the active avatar, on the scene's whole frames"""
 
     bl_idname = names.OP_IMPORT_SEQUENCE
     bl_label = "Import FLAME Sequence"
@@ -80,7 +80,12 @@ class DIFFHEAD_OT_import_sequence(bpy.types.Operator):
         except ValueError as exc:
             self.report({"ERROR"}, f"diffhead: {exc}")
             return {"CANCELLED"}
-        self.report({"INFO"}, "diffhead: " + keyframe_sequence(rig, sequence, context.scene))
+        try:
+            report = keyframe_sequence(rig, sequence, context.scene, context.window_manager)
+        except ValueError as exc:  # more frames at the scene's rate than a sequence may have
+            self.report({"ERROR"}, f"diffhead: {exc}")
+            return {"CANCELLED"}
+        self.report({"INFO"}, "diffhead: " + report)
         return {"FINISHED"}
 
 

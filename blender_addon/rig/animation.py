@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import drivers_math
+from ..diffhead_formats.sequence import MAX_FRAMES
 from ..names import EXPRESSION_PROPERTY, JOINT_NAMES
 
 
@@ -48,24 +49,127 @@ def random_pose(rng: np.random.Generator, num_expression: int):
     return expression, pose
 
 
-def keyframe_sequence(rig, sequence, scene) -> str:
-    """Keyframe a FlameSequence on the rig at the scene's frame rate; returns a report."""
+def resample(sequence, fps_scene: float) -> tuple[np.ndarray, np.ndarray]:
+    """The sequence on the scene's whole frames: ``(expression (K, E), quaternions (K, 5, 4))``.
+
+    Scene frame ``k`` is at ``k / fps_scene`` s, between samples ``floor(u)`` and ``floor(u) + 1``
+    of the sequence (``u = k * fps / fps_scene``): the expression is interpolated linearly, each
+    joint's rotation by slerp. ``K`` covers the sequence's duration (its last sample at most
+    one scene frame after frame ``K - 1``). A sequence without ``fps`` is one sample a frame.
+    The quaternions keep one sign from frame to frame, so the keys interpolate the short way."""
+    expression = np.asarray(sequence.expression, np.float64)
+    T = len(expression)
+    rate = sequence.fps / fps_scene if sequence.fps else 1.0  # samples per scene frame
+    K = int(np.floor((T - 1) / rate + 1e-6)) + 1
+    if K > MAX_FRAMES:
+        raise ValueError(f"{sequence.source}: {T} frames at {sequence.fps:g} fps are {K} frames at the scene's "
+                         f"{fps_scene:g} fps, more than the {MAX_FRAMES} a sequence may have")
+    u = np.arange(K) * rate
+    i0 = np.minimum(np.floor(u + 1e-9).astype(np.int64), T - 1)
+    i1 = np.minimum(i0 + 1, T - 1)
+    w = np.clip(u - i0, 0.0, 1.0)
+    expression_k = expression[i0] * (1 - w)[:, None] + expression[i1] * w[:, None]
+    q = drivers_math.axis_angles_to_quaternions(np.asarray(sequence.pose, np.float64).reshape(T, 5, 3))
+    q0, q1 = q[i0], q[i1]
+    dot = np.einsum("kjc,kjc->kj", q0, q1)
+    q1 = np.where(dot[..., None] < 0, -q1, q1)
+    dot = np.abs(dot).clip(max=1.0)
+    theta = np.arccos(dot)
+    small = theta < 1e-6
+    sin = np.where(small, 1.0, np.sin(theta))
+    wk = w[:, None]
+    a = np.where(small, 1 - wk, np.sin((1 - wk) * theta) / sin)
+    b = np.where(small, wk, np.sin(wk * theta) / sin)
+    quaternions = a[..., None] * q0 + b[..., None] * q1
+    quaternions /= np.linalg.norm(quaternions, axis=-1, keepdims=True)
+    flips = np.einsum("kjc,kjc->kj", quaternions[1:], quaternions[:-1]) < 0  # one sign along the frames
+    sign = np.concatenate([np.ones((1, 5)), np.cumprod(np.where(flips, -1.0, 1.0), axis=0)])
+    return expression_k, quaternions * sign[..., None]
+
+
+def _fcurves(owner):
+    """The F-curves of ``owner``'s action (4.4+ keeps them in the action slot's channel bag)."""
+    data = owner.animation_data
+    try:
+        from bpy_extras.anim_utils import action_get_channelbag_for_slot
+    except ImportError:  # Blender 4.2, 4.3
+        return data.action.fcurves
+    bag = action_get_channelbag_for_slot(data.action, data.action_slot)
+    return bag.fcurves if bag is not None else data.action.fcurves
+
+
+def _write_keys(fcurve, frames: np.ndarray, values: np.ndarray) -> None:
+    """Linear keys at ``frames``, replacing the F-curve's keys in their range, keeping the others."""
+    n = len(fcurve.keyframe_points)
+    old = np.zeros(2 * n)
+    fcurve.keyframe_points.foreach_get("co", old)
+    old = old.reshape(-1, 2)
+    keep = (old[:, 0] < frames[0] - 0.5) | (old[:, 0] > frames[-1] + 0.5)
+    kept_ipo = np.zeros(n, np.int32)
+    fcurve.keyframe_points.foreach_get("interpolation", kept_ipo)
+    co = np.concatenate([old[keep], np.stack([frames, values], 1)])
+    ipo = np.concatenate([kept_ipo[keep], np.full(len(frames), LINEAR, np.int32)])
+    order = np.argsort(co[:, 0], kind="stable")
+    fcurve.keyframe_points.clear()
+    fcurve.keyframe_points.add(len(co))
+    fcurve.keyframe_points.foreach_set("co", co[order].ravel())
+    fcurve.keyframe_points.foreach_set("interpolation", ipo[order])
+    fcurve.update()
+
+
+LINEAR = 1  # the "LINEAR" item of a keyframe's interpolation, as foreach_set takes it
+PROGRESS_EVERY = 20  # F-curves between two progress lines in background mode
+
+
+def keyframe_sequence(rig, sequence, scene, window_manager=None) -> str:
+    """Keyframe a FlameSequence on the rig on the scene's whole frames from ``frame_start``
+    (:func:`resample`: linear expression, slerped joints); returns a report.
+
+    One key per frame and channel, written as arrays (``keyframe_points.foreach_set``: 20,000
+    frames in seconds). Keys in the sequence's frame range are replaced, others kept. Progress
+    goes to ``window_manager`` (the status bar's progress), and in background mode one line
+    every :data:`PROGRESS_EVERY` channels for long sequences."""
+    import bpy
+
     values = list(rig[EXPRESSION_PROPERTY])
     E, T = len(values), len(sequence.pose)
     fps_scene = scene.render.fps / scene.render.fps_base
-    step = fps_scene / sequence.fps if sequence.fps else 1.0
+    expression, quaternions = resample(sequence, fps_scene)
+    K = len(expression)
     start = scene.frame_start
-    for t in range(T):
-        frame = start + t * step
-        set_pose(rig, sequence.expression[t], sequence.pose[t].reshape(5, 3))
-        rig.keyframe_insert(data_path=f'["{EXPRESSION_PROPERTY}"]', frame=frame)
-        for name in JOINT_NAMES:
-            rig.pose.bones[name].keyframe_insert("rotation_quaternion", frame=frame)
-    scene.frame_end = max(scene.frame_end, int(round(start + (T - 1) * step)))
-    given = sequence.expression.shape[1]
+    frames = np.arange(K, dtype=np.float64) + start
+    E_given = expression.shape[1]
+    expression = np.concatenate([expression[:, :E], np.zeros((K, max(E - E_given, 0)))], 1)
+    # one key each through the API creates the F-curves in the right place (action, slot, groups)
+    rig[EXPRESSION_PROPERTY] = [float(x) for x in expression[0]]
+    rig.keyframe_insert(data_path=f'["{EXPRESSION_PROPERTY}"]', frame=start)
+    for j, name in enumerate(JOINT_NAMES):
+        rig.pose.bones[name].rotation_quaternion = tuple(quaternions[0, j])
+        rig.pose.bones[name].keyframe_insert("rotation_quaternion", frame=start)
+    fcurves = _fcurves(rig)
+    channels = [(f'["{EXPRESSION_PROPERTY}"]', k, expression[:, k]) for k in range(E)]
+    channels += [(f'pose.bones["{name}"].rotation_quaternion', c, quaternions[:, j, c])
+                 for j, name in enumerate(JOINT_NAMES) for c in range(4)]
+    verbose = bpy.app.background and K * len(channels) >= 200_000
+    if window_manager is not None:
+        window_manager.progress_begin(0, len(channels))
+    try:
+        for n, (path, index, curve) in enumerate(channels):
+            _write_keys(fcurves.find(path, index=index), frames, curve)
+            if window_manager is not None:
+                window_manager.progress_update(n + 1)
+            if verbose and ((n + 1) % PROGRESS_EVERY == 0 or n + 1 == len(channels)):
+                print(f"diffhead: keyed {n + 1} of {len(channels)} channels ({K} frames)", flush=True)
+    finally:
+        if window_manager is not None:
+            window_manager.progress_end()
+    scene.frame_end = max(scene.frame_end, start + K - 1)
+    scene.frame_set(scene.frame_current)
     note = ""
-    if given > E:
-        note = f"; the sequence has {given} expression components, the avatar {E}: the extra ones were dropped"
-    elif given < E:
-        note = f"; the sequence has {given} expression components, the avatar {E}: the rest are zero"
-    return f"keyframed {T} frames from {sequence.source}" + note
+    if E_given > E:
+        note = f"; the sequence has {E_given} expression components, the avatar {E}: the extra ones were dropped"
+    elif E_given < E:
+        note = f"; the sequence has {E_given} expression components, the avatar {E}: the rest are zero"
+    if sequence.fps and abs(sequence.fps - fps_scene) > 1e-9:
+        note += f"; resampled from {sequence.fps:g} fps to the scene's {fps_scene:g} fps"
+    return f"keyframed {T} samples as {K} frames from {sequence.source}" + note

@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 __all__ = ["rotation_entry_expression", "corrective_expressions", "axis_angle_to_quaternion",
-           "joint_expression_offsets", "offset_location_expression"]
+           "axis_angles_to_quaternions", "joint_expression_offsets", "offset_location_expression"]
 
 _NORM = "(w*w+x*x+y*y+z*z)"
 
@@ -58,6 +58,14 @@ def axis_angle_to_quaternion(r) -> tuple[float, float, float, float]:
     axis = r / angle
     s = math.sin(angle / 2)
     return (math.cos(angle / 2), *(float(a) * s for a in axis))
+
+
+def axis_angles_to_quaternions(r) -> np.ndarray:
+    """``(..., 3)`` axis-angles as ``(..., 4)`` unit quaternions ``(w, x, y, z)``."""
+    r = np.asarray(r, dtype=np.float64)
+    angle = np.linalg.norm(r, axis=-1, keepdims=True)
+    safe = np.where(angle < 1e-12, 1.0, angle)
+    return np.concatenate([np.cos(angle / 2), r / safe * np.sin(angle / 2)], -1)
 
 
 def joint_expression_offsets(J_regressor: np.ndarray, shapedirs: np.ndarray) -> np.ndarray:

@@ -1,6 +1,7 @@
 """Posing and animating an imported avatar (``blender_addon.rig.animation`` and its operators)."""
 
 import numpy as np
+import pytest
 
 from diffhead_formats.bundle import load_avatar
 from tests.blender_addon.helpers import import_avatar
@@ -31,3 +32,80 @@ def test_sequence_becomes_keyframes_at_the_scene_frame_rate(blender, smoke_bundl
         assert bpy.ops.diffhead.reset_pose() == {"FINISHED"}
         assert bpy.ops.diffhead.random_pose(seed=1) == {"FINISHED"}
     assert any(abs(x) > 0 for x in arm["diffhead_expression"])
+
+
+def _keyed_frames(arm):
+    from blender_addon.rig.animation import _fcurves
+
+    return sorted({p.co[0] for fc in _fcurves(arm) for p in fc.keyframe_points})
+
+
+def _import_sequence(bpy, mesh, path):
+    with bpy.context.temp_override(object=mesh, active_object=mesh):
+        return bpy.ops.diffhead.import_sequence(filepath=str(path))
+
+
+def test_a_30_fps_sequence_in_a_24_fps_scene_is_keyed_on_whole_frames(blender, smoke_bundle, tmp_path):
+    """Resampled to the scene's rate: whole frames only, the expression interpolated linearly
+    and the joints by slerp (scipy's Slerp as the reference)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    bpy = blender
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
+    E = load_avatar(smoke_bundle).num_expression
+    rng = np.random.default_rng(5)
+    T = 31  # 1 s at 30 fps: 25 frames at 24 fps
+    expression = rng.normal(size=(T, E))
+    pose = rng.normal(size=(T, 15)) * 0.5
+    np.savez(tmp_path / "seq.npz", expression=expression, pose=pose, fps=30.0)
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 24, 1.0
+    scene.frame_start, scene.frame_end = 1, 10
+    assert _import_sequence(bpy, mesh, tmp_path / "seq.npz") == {"FINISHED"}
+    frames = _keyed_frames(arm)
+    assert frames == [float(f) for f in range(1, 26)] and scene.frame_end == 25
+    times = np.arange(25) / 24.0
+    samples = np.arange(T) / 30.0
+    want_expression = np.stack([np.interp(times, samples, expression[:, k]) for k in range(E)], 1)
+    want_rotations = [Slerp(samples, Rotation.from_rotvec(pose[:, 3 * j:3 * j + 3]))(times) for j in range(5)]
+    worst_e = worst_r = 0.0
+    for k in range(25):
+        scene.frame_set(1 + k)
+        worst_e = max(worst_e, np.abs(np.array(arm["diffhead_expression"]) - want_expression[k]).max())
+        for j, name in enumerate(("root", "neck", "jaw", "left_eye", "right_eye")):
+            w, x, y, z = arm.pose.bones[name].rotation_quaternion
+            got = Rotation.from_quat([x, y, z, w]).as_matrix()
+            worst_r = max(worst_r, np.abs(got - want_rotations[j][k].as_matrix()).max())
+    assert worst_e < 1e-5 and worst_r < 1e-5, (worst_e, worst_r)
+
+
+def test_a_long_sequence_keys_quickly_with_progress_and_the_bound_is_kept(blender, smoke_bundle, tmp_path, capfd):
+    """20,000 frames took 248 s one keyframe_insert at a time; now arrays, with progress lines in
+    background mode. A sequence that resamples to more than MAX_FRAMES is refused, the rig untouched."""
+    import time
+
+    from diffhead_formats.sequence import MAX_FRAMES
+
+    bpy = blender
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
+    E = load_avatar(smoke_bundle).num_expression
+    rng = np.random.default_rng(6)
+    T = 20_000
+    np.savez(tmp_path / "long.npz", expression=rng.normal(size=(T, E)).astype(np.float32),
+             pose=(rng.normal(size=(T, 15)) * 0.2).astype(np.float32), fps=25.0)
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 25, 1.0
+    start = time.perf_counter()
+    assert _import_sequence(bpy, mesh, tmp_path / "long.npz") == {"FINISHED"}
+    seconds = time.perf_counter() - start
+    assert "diffhead: keyed" in capfd.readouterr().out
+    print(f"keyed {T} frames in {seconds:.1f} s")
+    assert len(_keyed_frames(arm)) == T and scene.frame_end == scene.frame_start + T - 1
+    assert seconds < 60
+    # 900 samples at 1 fps are 107,881 frames at 120 fps: more than a sequence may have
+    np.savez(tmp_path / "slow.npz", expression=np.zeros((900, E)), pose=np.zeros((900, 15)), fps=1.0)
+    scene.render.fps = 120
+    assert (899 * 120 + 1) > MAX_FRAMES
+    with pytest.raises(RuntimeError, match="more than the"):
+        _import_sequence(bpy, mesh, tmp_path / "slow.npz")
+    assert len(_keyed_frames(arm)) == T
