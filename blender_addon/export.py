@@ -30,9 +30,26 @@ from .diffhead_formats.bundle import axis_angle_to_matrix
 from .names import EXPRESSION_KEY_PREFIX, EXPRESSION_PROPERTY, HELPER_BONE_SUFFIX, JOINT_NAMES, POSE_KEY_PREFIX
 from .rig import drivers_math
 
-__all__ = ["FORMATS", "ExportError", "strip_to_portable_rig", "export_avatar"]
+__all__ = ["FORMATS", "ExportError", "export_target", "strip_to_portable_rig", "export_avatar"]
 
 FORMATS = ("glb", "fbx", "obj")
+
+
+def export_target(filepath: str | Path, fmt: str, avatar_name: str) -> Path:
+    """The file an export of ``fmt`` writes for ``filepath``.
+
+    A folder (an existing one, or a path ending in a separator) gets ``<avatar_name>.<fmt>``,
+    the whole name kept (``a_zombie.001`` -> ``a_zombie.001.glb``: a second avatar never takes
+    the first one's file). A file name keeps its stem: another export format's extension is
+    replaced (``head.fbx`` -> ``head.glb``), any other suffix is part of the name
+    (``take.001`` -> ``take.001.glb``)."""
+    text = str(filepath)
+    path = Path(text)
+    if text.endswith(("/", "\\")) or path.is_dir():
+        return path / f"{avatar_name}.{fmt}"
+    if path.suffix.lower() in {f".{f}" for f in FORMATS}:
+        return path.with_suffix(f".{fmt}")
+    return path.with_name(f"{path.name}.{fmt}")
 
 
 def _select_only(objects) -> None:

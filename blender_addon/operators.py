@@ -144,26 +144,41 @@ class DIFFHEAD_OT_export_avatar(bpy.types.Operator):
                                         description="GLB/FBX: include FLAME's pose correctives as morph targets")
     sequence: StringProperty(name="FLAME sequence", subtype="FILE_PATH", default="",
                              description="GLB/FBX: a FLAME parameter sequence (.npz) to carry as the file's animation")
+    check_existing: bpy.props.BoolProperty(default=True, options={"HIDDEN", "SKIP_SAVE"})
+    overwrite: bpy.props.BoolProperty(name="Overwrite", default=False, options={"SKIP_SAVE"},
+                                      description="Replace a file of the export's name (else an existing file is refused)")
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
-    def execute(self, context):
-        from pathlib import Path
+    def check(self, context):
+        """The file browser's name with the format's extension (so its "file exists" warning is right)."""
+        from .export import export_target
 
+        if not self.filepath or self.filepath.endswith(("/", "\\")):
+            return False
+        fixed = str(export_target(self.filepath, self.file_format, ""))
+        if fixed != self.filepath:
+            self.filepath = fixed
+            return True
+        return False
+
+    def execute(self, context):
         from .rig.animation import avatar_mesh, find_rig
-        from .export import export_avatar
+        from .export import export_avatar, export_target
 
         rig = find_rig(context.object)
         mesh = avatar_mesh(rig)
         if mesh is None:
             self.report({"ERROR"}, "diffhead: select an imported avatar (its mesh or armature) first")
             return {"CANCELLED"}
-        path = Path(bpy.path.abspath(self.filepath or "//"))
-        if self.filepath.endswith(("/", "\\")) or path.is_dir():  # a folder: name the file after the avatar
-            path = path / mesh.name
-        path = path.with_suffix(f".{self.file_format}")
+        filepath = self.filepath or "//"
+        path = export_target(bpy.path.abspath(filepath) + ("/" if filepath.endswith(("/", "\\")) else ""),
+                             self.file_format, mesh.name)  # a folder: the file named after the avatar
+        if (path.exists() or path.is_symlink()) and not self.overwrite:
+            self.report({"ERROR"}, f"diffhead: {path} exists: not replaced (turn on Overwrite, or choose another name)")
+            return {"CANCELLED"}
         if context.object.mode != "OBJECT":
             bpy.ops.object.mode_set(mode="OBJECT")
         active, selected = context.view_layer.objects.active, list(context.selected_objects)

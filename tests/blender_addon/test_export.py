@@ -347,3 +347,36 @@ def test_a_failed_write_is_an_error_and_leaves_the_folder_as_it_was(blender, smo
     captured = capsys.readouterr()
     assert "error" in captured.err and message in captured.err and "diffhead batch: wrote" not in captured.out, captured
     assert _folder(out) == before  # no half files, no hidden temporaries, nothing replaced
+
+
+def test_export_names_keep_the_whole_avatar_name_and_never_overwrite_unasked(blender, smoke_bundle, tmp_path):
+    """Into a folder, ``a_zombie.001`` (a second import) is ``a_zombie.001.glb``, not the first
+    avatar's ``a_zombie.glb``; an existing file is refused unless Overwrite is on."""
+    from blender_addon.export import export_target
+
+    assert export_target(tmp_path, "glb", "a_zombie.001") == tmp_path / "a_zombie.001.glb"
+    assert export_target(f"{tmp_path}/new/", "obj", "a_zombie") == tmp_path / "new" / "a_zombie.obj"
+    assert export_target(tmp_path / "head.fbx", "glb", "x") == tmp_path / "head.glb"
+    assert export_target(tmp_path / "take.001", "fbx", "x") == tmp_path / "take.001.fbx"
+    bpy = blender
+    out = tmp_path / "out"
+    out.mkdir()
+    meshes = []
+    for _ in range(2):
+        assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle)) == {"FINISHED"}
+        meshes.append(bpy.context.view_layer.objects.active.children[0])
+    assert [m.name for m in meshes] == ["a_zombie", "a_zombie.001"]
+
+    def export(mesh, **options):
+        with bpy.context.temp_override(object=mesh, active_object=mesh):
+            return bpy.ops.diffhead.export_avatar(filepath=str(out) + "/", file_format="glb", **options)
+
+    for mesh in meshes:
+        assert export(mesh) == {"FINISHED"}
+    assert sorted(p.name for p in out.iterdir()) == ["a_zombie.001.glb", "a_zombie.glb"]
+    first = (out / "a_zombie.glb").stat().st_mtime_ns
+    with pytest.raises(RuntimeError, match="exists: not replaced"):
+        export(meshes[0])
+    assert (out / "a_zombie.glb").stat().st_mtime_ns == first
+    assert export(meshes[0], overwrite=True) == {"FINISHED"}
+    assert sorted(p.name for p in out.iterdir()) == ["a_zombie.001.glb", "a_zombie.glb"]
