@@ -277,11 +277,15 @@ def material_images(mesh_obj) -> dict[str, "bpy.types.Image"]:
 
 
 def write_image(image, path: Path) -> None:
-    """Write ``image`` as PNG to ``path``: the file's own bytes when it is a PNG on disk (no
+    """Write ``image`` as PNG to ``path``: the PNG's own bytes when it is packed or on disk (no
     re-encoding), else Blender's PNG writer on a copy (packed or generated images)."""
     import shutil
 
-    source = Path(bpy.path.abspath(image.filepath)) if image.filepath and not image.packed_file else None
+    packed = image.packed_file
+    if packed is not None and bytes(packed.data[:8]) == b"\x89PNG\r\n\x1a\n":  # a packed PNG: its bytes
+        path.write_bytes(bytes(packed.data))
+        return
+    source = Path(bpy.path.abspath(image.filepath)) if image.filepath and packed is None else None
     if source is not None and source.suffix.lower() == ".png" and source.is_file():
         shutil.copyfile(source, path)
         return

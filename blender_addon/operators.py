@@ -26,6 +26,9 @@ class DIFFHEAD_OT_import_avatar(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     directory: StringProperty(name="Bundle folder", subtype="DIR_PATH")
+    pack_images: bpy.props.BoolProperty(name="Pack Texture", default=True,
+                                        description="Keep the texture inside the .blend (off: link the bundle's "
+                                                    "texture.png, which changes when the bundle moves or is regenerated)")
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
@@ -42,7 +45,7 @@ class DIFFHEAD_OT_import_avatar(bpy.types.Operator):
             return {"CANCELLED"}
         if context.object is not None and context.object.mode != "OBJECT":
             bpy.ops.object.mode_set(mode="OBJECT")
-        arm, mesh, how = build_avatar(bundle)
+        arm, mesh, how = build_avatar(bundle, pack_images=self.pack_images)
         for obj in context.selected_objects:
             obj.select_set(False)
         mesh.select_set(True)

@@ -62,11 +62,15 @@ def _build_mesh(name: str, rig) -> bpy.types.Object:
     return bpy.data.objects.new(name, mesh)
 
 
-def _build_material(name: str, bundle: Bundle) -> tuple[bpy.types.Material, str]:
+def _build_material(name: str, bundle: Bundle, pack: bool = True) -> tuple[bpy.types.Material, str]:
     if bundle.texture_png is not None:
         image = bpy.data.images.load(str(bundle.texture_png), check_existing=False)
         image.name = f"{name}_texture"
         how = "baked RGB texture"
+        if pack:  # the .blend keeps this texture: moving the bundle or regenerating it changes nothing
+            image.pack()
+        else:
+            how += ", linked to the bundle's texture.png"
     else:
         rgb = latent_to_rgb(bundle.texture_latent, bundle.meta.get("latent_to_rgb"))  # (h, w, 3), row 0 = top
         h, w = rgb.shape[:2]
@@ -241,8 +245,11 @@ def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) ->
             driver.expression = drivers_math.offset_location_expression(axis)
 
 
-def build_avatar(bundle: Bundle, name: str | None = None) -> tuple[bpy.types.Object, bpy.types.Object, str]:
-    """Create the armature and the mesh; returns ``(armature object, mesh object, texture note)``."""
+def build_avatar(bundle: Bundle, name: str | None = None,
+                 pack_images: bool = True) -> tuple[bpy.types.Object, bpy.types.Object, str]:
+    """Create the armature and the mesh; returns ``(armature object, mesh object, texture note)``.
+    The texture is packed into the .blend unless ``pack_images`` is off (then it links to the
+    bundle's ``texture.png``; the decoded latent texture is always packed, it has no file)."""
     rig = bundle.rig
     name = name or prompt_slug(bundle.prompt, 40)  # the one slug rule (the avatar folders' too)
     names = list(bundle.meta.get("joint_names") or JOINT_NAMES)
@@ -252,7 +259,7 @@ def build_avatar(bundle: Bundle, name: str | None = None) -> tuple[bpy.types.Obj
     obj = _build_mesh(name, rig)
     bpy.context.scene.collection.objects.link(obj)
     obj.parent = arm_obj
-    mat, how = _build_material(name, bundle)
+    mat, how = _build_material(name, bundle, pack_images)
     obj.data.materials.append(mat)
     _add_vertex_groups(obj, rig, names)
     modifier = obj.modifiers.new("Armature", "ARMATURE")

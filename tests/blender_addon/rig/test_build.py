@@ -3,6 +3,7 @@ against the bundle's articulation, broken and latent-only bundles, a render of t
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -126,3 +127,35 @@ def test_objects_are_named_by_the_one_slug_rule(blender, smoke_bundle, tmp_path)
     slug = prompt_slug("A, Zombie!")
     assert (mesh.name, arm.name) == (slug, f"{slug}_rig") == ("a_zombie", "a_zombie_rig")
     assert mesh["diffhead_prompt"] == "A, Zombie!"
+
+
+def _texture(mesh):
+    return next(n for n in mesh.active_material.node_tree.nodes if n.type == "TEX_IMAGE").image
+
+
+def test_the_texture_is_packed_so_moving_the_bundle_changes_nothing(blender, smoke_bundle, tmp_path):
+    """Packed by default: after the bundle is gone, the saved .blend still has the texture, its
+    pixels the bundle's PNG; with Pack Texture off the image links the bundle's file."""
+    from PIL import Image
+
+    bpy = blender
+    moved = tmp_path / "moved"
+    shutil.copytree(smoke_bundle, moved)
+    want = np.asarray(Image.open(smoke_bundle / "texture.png").convert("RGB"), np.float64)[::-1] / 255
+    _, _, mesh = import_avatar(bpy, moved)
+    assert _texture(mesh).packed_file is not None
+    assert bytes(_texture(mesh).packed_file.data) == (smoke_bundle / "texture.png").read_bytes()
+    blend = tmp_path / "scene.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    shutil.rmtree(moved)  # moved away, or regenerated: the .blend does not care
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    image = _texture(next(o for o in bpy.data.objects if o.type == "MESH"))
+    h, w = want.shape[:2]
+    assert tuple(image.size) == (w, h)
+    pixels = np.zeros(w * h * 4, np.float32)
+    image.pixels.foreach_get(pixels)
+    assert np.abs(pixels.reshape(h, w, 4)[..., :3] - want).max() < 1e-6
+    bpy.ops.wm.read_homefile(use_empty=True)
+    assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle), pack_images=False) == {"FINISHED"}
+    image = _texture(next(o for o in bpy.data.objects if o.type == "MESH"))
+    assert image.packed_file is None and Path(bpy.path.abspath(image.filepath)) == smoke_bundle / "texture.png"
