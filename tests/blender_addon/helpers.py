@@ -9,7 +9,9 @@ from pathlib import Path
 from blender_addon.jobs import GenerateRequest, OptimiserJob
 
 REPO = Path(__file__).resolve().parents[2]
-ENV = {**os.environ, "PYTHONPATH": str(REPO)}
+# the repository first, then what the caller had (a checkout run without an editable install
+# puts blender_addon/ there for the shared layer, diffhead_formats)
+ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO)] + [p for p in [os.environ.get("PYTHONPATH")] if p])}
 
 
 def import_avatar(bpy, folder):
