@@ -79,15 +79,38 @@ def wait() -> None:
 
 
 def watch() -> None:
-    """The UI: follow the job from a timer on the main thread."""
-    bpy.app.timers.register(poll_timer, first_interval=POLL_INTERVAL_S)
+    """The UI: follow the job from a timer on the main thread. The timer is persistent: opening
+    another file keeps following the job (a plain timer was dropped with the old file, the job
+    orphaned and Start refused until Blender restarted); the result goes into the open file."""
+    if not bpy.app.timers.is_registered(poll_timer):
+        bpy.app.timers.register(poll_timer, first_interval=POLL_INTERVAL_S, persistent=True)
+
+
+def settle() -> bool:
+    """Finish a job whose process has ended but that no timer has finished yet (True when there
+    is no job left): Start and Cancel never stay stuck on a job that is gone."""
+    job = State.job
+    if job is None:
+        return True
+    if job.running:
+        return False
+    apply_events(job.poll(), job)
+    if job.returncode is None and job.started:
+        job.wait()  # it has ended: let the reader threads drain its last lines
+        apply_events(job.poll(), job)
+    finish(job)
+    return True
 
 
 def stop() -> None:
-    """When the add-on goes: cancel a running job (blocking: the checkpoint is written first)
-    and remove the timer."""
-    if State.job is not None:
-        State.job.cancel()
+    """When the add-on goes (disabled, or Blender quitting: Blender disables every add-on
+    first, and ``registration`` does at interpreter exit for the bpy module): cancel a running
+    job (blocking: the checkpoint is written first), clear it and remove the timer."""
+    job = State.job
+    if job is not None:
+        job.cancel()
+        State.job = None
+        State.status = "stopped with the add-on" + (f": {job.cancel_message}" if job.cancel_message else "")
     if bpy.app.timers.is_registered(poll_timer):
         bpy.app.timers.unregister(poll_timer)
 

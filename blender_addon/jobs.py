@@ -183,6 +183,10 @@ class OptimiserJob:
         return new
 
     @property
+    def started(self) -> bool:
+        return self._proc is not None
+
+    @property
     def running(self) -> bool:
         return self._proc is not None and self._proc.poll() is None
 

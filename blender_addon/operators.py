@@ -43,9 +43,22 @@ class DIFFHEAD_OT_import_avatar(bpy.types.Operator):
         except BundleError as exc:
             self.report({"ERROR"}, f"diffhead: {exc}")
             return {"CANCELLED"}
-        if context.object is not None and context.object.mode != "OBJECT":
+        view_layer = context.view_layer
+        active, selected = view_layer.objects.active, list(context.selected_objects)
+        mode = active.mode if active is not None else "OBJECT"
+        if active is not None and mode != "OBJECT":
             bpy.ops.object.mode_set(mode="OBJECT")
-        arm, mesh, how = build_avatar(bundle, pack_images=self.pack_images)
+        try:  # into the active collection; a failure removes everything made (build_avatar)
+            arm, mesh, how = build_avatar(bundle, pack_images=self.pack_images, parent_collection=context.collection)
+        except Exception as exc:
+            view_layer.objects.active = active
+            for obj in view_layer.objects:
+                obj.select_set(obj in selected)
+            if active is not None and mode != "OBJECT":
+                bpy.ops.object.mode_set(mode=mode)
+            self.report({"ERROR"}, f"diffhead: importing {self.directory} failed, the scene is unchanged: "
+                                   f"{type(exc).__name__}: {exc}")
+            return {"CANCELLED"}
         for obj in context.selected_objects:
             obj.select_set(False)
         mesh.select_set(True)
@@ -223,7 +236,7 @@ class DIFFHEAD_OT_generate(bpy.types.Operator):
     bl_label = "Start"
 
     def execute(self, context):
-        if State.job is not None:
+        if not generation.settle():
             self.report({"ERROR"}, "diffhead: a job is already running")
             return {"CANCELLED"}
         try:
@@ -250,9 +263,11 @@ class DIFFHEAD_OT_cancel(bpy.types.Operator):
 
     def execute(self, context):
         job = State.job
-        if job is None or job.cancelling:  # SIGTERM once: a second one changes nothing
+        if generation.settle() or job.cancelling:  # no job (left), or SIGTERM sent: once is enough
             return {"CANCELLED"}
         job.request_cancel()
         State.status = job.cancel_message
+        if not bpy.app.background:
+            generation.watch()  # the timer finishes the job once the checkpoint is written
         self.report({"INFO"}, f"diffhead: {job.cancel_message}")
         return {"FINISHED"}

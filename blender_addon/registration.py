@@ -7,6 +7,8 @@ them in this order).
 
 from __future__ import annotations
 
+import atexit
+
 import bpy
 from bpy.props import PointerProperty
 
@@ -35,7 +37,25 @@ MENUS = (
 )
 
 
+class _Registered:
+    now = False
+
+
+def _at_exit() -> None:
+    """At interpreter exit, unregister if nobody did: the bpy 4.5 module hangs at exit with
+    classes registered, and a running optimiser child is ended (checkpointed) this way. Blender
+    itself disables every add-on before Python ends, so there this finds nothing to do."""
+    if _Registered.now:
+        try:
+            unregister()
+        except Exception as exc:  # exiting anyway: say why, do not hang or raise
+            print(f"diffhead: unregister at exit failed: {exc}")
+
+
 def register():
+    atexit.unregister(_at_exit)  # one entry, however often registered
+    atexit.register(_at_exit)
+    _Registered.now = True
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     setattr(bpy.types.Scene, SCENE_SETTINGS, PointerProperty(type=properties.DiffheadSettings))
@@ -44,6 +64,8 @@ def register():
 
 
 def unregister():
+    _Registered.now = False
+    atexit.unregister(_at_exit)
     generation.stop()  # a running job checkpoints before the add-on goes
     for menu, draw in reversed(MENUS):
         getattr(bpy.types, menu).remove(draw)

@@ -91,14 +91,14 @@ def _build_material(name: str, bundle: Bundle, pack: bool = True) -> tuple[bpy.t
     return mat, how
 
 
-def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray]) -> bpy.types.Object:
+def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], collection) -> bpy.types.Object:
     rig = bundle.rig
     names = bundle.meta.get("joint_names") or list(JOINT_NAMES)
     joints = _joints(rig)
     parents = bundle.parents
     arm = bpy.data.armatures.new(name)
     arm_obj = bpy.data.objects.new(name, arm)
-    bpy.context.scene.collection.objects.link(arm_obj)
+    collection.objects.link(arm_obj)
     view_layer = bpy.context.view_layer
     previous = view_layer.objects.active
     view_layer.objects.active = arm_obj
@@ -245,19 +245,53 @@ def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) ->
             driver.expression = drivers_math.offset_location_expression(axis)
 
 
-def build_avatar(bundle: Bundle, name: str | None = None,
-                 pack_images: bool = True) -> tuple[bpy.types.Object, bpy.types.Object, str]:
-    """Create the armature and the mesh; returns ``(armature object, mesh object, texture note)``.
-    The texture is packed into the .blend unless ``pack_images`` is off (then it links to the
-    bundle's ``texture.png``; the decoded latent texture is always packed, it has no file)."""
+#: the ``bpy.data`` collections an import adds to (what a failed import removes again)
+CREATED = ("objects", "meshes", "armatures", "materials", "images", "collections", "actions", "shape_keys")
+
+
+def _snapshot() -> dict[str, set]:
+    return {kind: set(getattr(bpy.data, kind)) for kind in CREATED}
+
+
+def remove_created(before: dict[str, set]) -> None:
+    """Remove every datablock made since ``before`` (a failed import: the scene as it was).
+    Leaves Edit Mode first (a failure while the bones are built)."""
+    if bpy.context.object is not None and bpy.context.object.mode != "OBJECT":
+        bpy.ops.object.mode_set(mode="OBJECT")
+    for kind in CREATED:
+        if kind == "shape_keys":  # owned by their mesh: freed with it
+            continue
+        data = getattr(bpy.data, kind)
+        for block in [b for b in data if b not in before[kind]]:
+            data.remove(block)
+
+
+def build_avatar(bundle: Bundle, name: str | None = None, pack_images: bool = True,
+                 parent_collection=None) -> tuple[bpy.types.Object, bpy.types.Object, str]:
+    """Create the armature and the mesh in a new collection (named like the mesh) inside
+    ``parent_collection`` (the scene's when None); returns ``(armature object, mesh object,
+    texture note)``. The texture is packed into the .blend unless ``pack_images`` is off (then
+    it links to the bundle's ``texture.png``; the decoded latent texture is always packed).
+    On any exception everything made so far is removed before it propagates."""
+    before = _snapshot()
+    try:
+        return _build_avatar(bundle, name, pack_images, parent_collection or bpy.context.scene.collection)
+    except BaseException:
+        remove_created(before)
+        raise
+
+
+def _build_avatar(bundle: Bundle, name: str | None, pack_images: bool, parent_collection):
     rig = bundle.rig
     name = name or prompt_slug(bundle.prompt, 40)  # the one slug rule (the avatar folders' too)
     names = list(bundle.meta.get("joint_names") or JOINT_NAMES)
     D = drivers_math.joint_expression_offsets(rig["J_regressor"], rig["shapedirs"])
     offsets = {j: D[j] for j in range(len(names)) if np.abs(D[j]).max() > 1e-9}
-    arm_obj = _build_armature(f"{name}_rig", bundle, offsets)
+    collection = bpy.data.collections.new(name)
+    parent_collection.children.link(collection)
+    arm_obj = _build_armature(f"{name}_rig", bundle, offsets, collection)
     obj = _build_mesh(name, rig)
-    bpy.context.scene.collection.objects.link(obj)
+    collection.objects.link(obj)
     obj.parent = arm_obj
     mat, how = _build_material(name, bundle, pack_images)
     obj.data.materials.append(mat)

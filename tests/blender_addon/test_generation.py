@@ -58,3 +58,121 @@ def test_the_panels_cancel_shows_saving_until_the_checkpoint_then_cancelled(blen
         if job.running:
             job._kill()
         generation.State.job = None
+
+
+DONE_STAND_IN = r"""
+import json, sys
+print(json.dumps({"event": "done", "bundle": sys.argv[1]}), flush=True)
+"""
+
+
+def _done_job_factory(tmp_path, bundle):
+    """``OptimiserJob`` as generation.start makes it, running a stand-in that reports ``bundle`` done."""
+    from blender_addon.jobs import OptimiserJob
+
+    script = tmp_path / "done.py"
+    script.write_text(DONE_STAND_IN)
+    return lambda request: OptimiserJob(request, command=[sys.executable, str(script), str(bundle)])
+
+
+def test_opening_another_file_mid_job_keeps_following_it_and_start_works_again(blender, tmp_path, smoke_bundle,
+                                                                                 monkeypatch):
+    """The timer is persistent: after ``read_homefile`` mid-job it still follows the job; Cancel
+    ends it and clears it, and Start then runs a new job and imports its result."""
+    from blender_addon import generation
+    from blender_addon.jobs import GenerateRequest
+
+    bpy = blender
+    job = stand_in(tmp_path, "0.1")
+    generation.State.job = job
+    try:
+        generation.watch()
+        bpy.ops.wm.read_homefile(use_empty=True)  # another file opened mid-job
+        assert bpy.app.timers.is_registered(generation.poll_timer) and generation.State.job is job
+        assert generation.poll_timer() == generation.POLL_INTERVAL_S
+        assert bpy.ops.diffhead.cancel() == {"FINISHED"}
+        while generation.poll_timer() is not None:
+            time.sleep(0.05)
+        assert generation.State.job is None and job.returncode == 130
+    finally:
+        if job.running:
+            job._kill()
+    monkeypatch.setattr(generation, "OptimiserJob", _done_job_factory(tmp_path, smoke_bundle))
+    monkeypatch.setattr(generation, "prepare", lambda context: GenerateRequest(prompt="a zombie", out=str(smoke_bundle)))
+    assert bpy.ops.diffhead.generate() == {"FINISHED"}  # Start again
+    assert generation.State.job is None and generation.State.status.startswith("done")
+    assert sorted(o.type for o in bpy.data.objects) == ["ARMATURE", "MESH"]
+
+
+def test_a_job_whose_timer_is_gone_does_not_block_start(blender, tmp_path, smoke_bundle, monkeypatch):
+    """A job that ended with nobody following it (its timer lost) is finished by Start itself."""
+    from blender_addon import generation
+    from blender_addon.jobs import GenerateRequest
+
+    bpy = blender
+    factory = _done_job_factory(tmp_path, smoke_bundle)
+    generation.State.job = job = factory(GenerateRequest(prompt="a zombie", out=str(smoke_bundle)))
+    job.start()
+    job._proc.wait()
+    monkeypatch.setattr(generation, "OptimiserJob", factory)
+    monkeypatch.setattr(generation, "prepare", lambda context: GenerateRequest(prompt="a zombie", out=str(smoke_bundle)))
+    assert bpy.ops.diffhead.generate() == {"FINISHED"}
+    assert generation.State.job is None and len([o for o in bpy.data.objects if o.type == "MESH"]) == 2
+
+
+def test_disabling_the_addon_mid_job_ends_and_clears_it(blender, tmp_path):
+    import blender_addon
+    from blender_addon import generation
+
+    bpy = blender
+    job = stand_in(tmp_path, "0.1")
+    generation.State.job = job
+    generation.watch()
+    try:
+        blender_addon.unregister()
+        assert generation.State.job is None and not bpy.app.timers.is_registered(generation.poll_timer)
+        assert job.returncode == 130 and (tmp_path / "checkpoint").is_file()
+    finally:
+        if job.running:
+            job._kill()
+        blender_addon.register()  # for the fixture's unregister
+
+
+QUIT_MID_JOB = """
+import sys
+import bpy
+import blender_addon
+from blender_addon import generation
+from blender_addon.jobs import GenerateRequest, OptimiserJob
+bpy.ops.wm.read_homefile(use_empty=True)
+blender_addon.register()
+job = OptimiserJob(GenerateRequest(prompt="a zombie", out=sys.argv[1]), command=sys.argv[2:])
+generation.State.job = job
+job.start()
+while not job.latest:
+    job.poll()
+print("child", job._proc.pid, flush=True)
+# the interpreter ends here with the add-on registered and the job running
+"""
+
+
+def test_quitting_mid_job_ends_the_child_and_exits(tmp_path):
+    """Python ends with the add-on registered and the job running: the add-on unregisters at
+    exit (bpy 4.5 would hang), which cancels the child (checkpointed, exit 130)."""
+    pytest.importorskip("bpy")
+    import os
+
+    from tests.blender_addon.helpers import STAND_IN
+
+    script = tmp_path / "stand_in.py"
+    script.write_text(STAND_IN)
+    command = [sys.executable, str(script), "0.1", "0", str(tmp_path / "checkpoint")]
+    start = time.monotonic()
+    result = subprocess.run([sys.executable, "-c", QUIT_MID_JOB, str(tmp_path / "out"), *command], env=ENV,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    pid = int(result.stdout.split("child ")[1].split()[0])
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
+    assert (tmp_path / "checkpoint").is_file()
+    print(f"quit mid-job: exited and ended the child in {time.monotonic() - start:.1f} s")

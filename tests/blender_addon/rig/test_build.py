@@ -159,3 +159,52 @@ def test_the_texture_is_packed_so_moving_the_bundle_changes_nothing(blender, smo
     assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle), pack_images=False) == {"FINISHED"}
     image = _texture(next(o for o in bpy.data.objects if o.type == "MESH"))
     assert image.packed_file is None and Path(bpy.path.abspath(image.filepath)) == smoke_bundle / "texture.png"
+
+
+def _counts(bpy):
+    return {kind: len(getattr(bpy.data, kind)) for kind in
+            ("objects", "meshes", "armatures", "materials", "images", "collections", "actions", "shape_keys")}
+
+
+@pytest.mark.parametrize("where", ["helper_bone", "_add_vertex_groups", "_add_shape_keys", "_add_joint_offset_drivers"])
+def test_a_failure_midway_leaves_the_scene_exactly_as_it_was(blender, smoke_bundle, monkeypatch, where):
+    """Any exception while building (here injected: in Edit Mode while the bones are made, after
+    the mesh, midway through the drivers) removes everything the import made and gives back the
+    mode, the active object and the selection; the next import works."""
+    import blender_addon.rig.build as build
+
+    bpy = blender
+    mesh = bpy.data.meshes.new("user_mesh")
+    mesh.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [(0, 1, 2)])
+    user = bpy.data.objects.new("user_object", mesh)
+    bpy.context.collection.objects.link(user)
+    bpy.context.view_layer.objects.active = user
+    user.select_set(True)
+    bpy.ops.object.mode_set(mode="EDIT")
+    before, mode = _counts(bpy), bpy.context.mode
+    assert mode == "EDIT_MESH"
+    calls = []
+
+    def fail(*args, **kwargs):
+        calls.append(where)
+        raise RuntimeError(f"injected failure in {where}")
+
+    monkeypatch.setattr(build, where, fail)
+    with pytest.raises(RuntimeError, match=f"failed, the scene is unchanged: RuntimeError: injected failure in {where}"):
+        bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle))
+    assert calls and _counts(bpy) == before and bpy.context.mode == mode
+    assert bpy.context.view_layer.objects.active == user and list(bpy.context.selected_objects) == [user]
+    monkeypatch.undo()
+    bpy.ops.object.mode_set(mode="OBJECT")
+    assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle)) == {"FINISHED"}
+    assert _counts(bpy)["objects"] == before["objects"] + 2
+
+
+def test_objects_go_into_a_collection_of_their_own_in_the_active_one(blender, smoke_bundle):
+    bpy = blender
+    target = bpy.data.collections.new("characters")
+    bpy.context.scene.collection.children.link(target)
+    bpy.context.view_layer.active_layer_collection = bpy.context.view_layer.layer_collection.children["characters"]
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
+    (own,) = target.children
+    assert own.name == "a_zombie" and set(own.objects) == {arm, mesh} and not bpy.context.scene.collection.objects
