@@ -22,7 +22,7 @@ from .diffhead_formats.constants import avatar_folder_name
 from .diffhead_formats.protocol import CANCELLED_RETURNCODES, NOTE, PROGRESS
 from .jobs import GenerateRequest, OptimiserJob, existing_avatar
 from .names import PREVIEW_IMAGE
-from .properties import DEFAULT_OUTPUT, preferences, settings
+from .properties import DEFAULT_OUTPUT, FROM_PREFERENCES, preferences, settings
 
 POLL_INTERVAL_S = 0.5
 
@@ -50,7 +50,13 @@ def build_request(context) -> GenerateRequest:
                            seed=s.seed, iterations=s.iterations, model=s.model or (prefs.model if prefs else ""),
                            sam=s.sam or (prefs.sam if prefs else ""),
                            flame=bpy.path.abspath(s.flame or (prefs.flame if prefs else "")),
-                           device=s.device or (prefs.device if prefs else "auto"))
+                           device=(s.device if s.device != FROM_PREFERENCES else prefs.device if prefs else "auto"),
+                           offline=not online_access())
+
+
+def online_access() -> bool:
+    """Blender's "Allow Online Access" (Preferences > System); off, the optimiser is started offline."""
+    return bool(getattr(bpy.app, "online_access", True))
 
 
 def prepare(context) -> GenerateRequest:

@@ -71,6 +71,8 @@ class GenerateRequest:
     flame: str = ""
     device: str = "auto"
     extra: list[str] = field(default_factory=list)
+    #: Blender's online access is off: the child gets HF_HUB_OFFLINE=1 (models only from the cache or folders)
+    offline: bool = False
 
     def command(self) -> list[str]:
         cmd = [self.python, "-m", "optimizer", "generate", self.prompt, "--out", self.out, "--preset", self.preset,
@@ -120,6 +122,8 @@ class OptimiserJob:
 
     def start(self) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        if self.request.offline:
+            env.update(HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1", HF_DATASETS_OFFLINE="1")
         self._proc = subprocess.Popen(self.command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                       text=True, env=env, start_new_session=True)
         threading.Thread(target=self._read_stdout, daemon=True).start()

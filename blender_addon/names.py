@@ -58,6 +58,11 @@ def pose_key(p: int) -> str:
 HELPER_BONE_SUFFIX = ".offset"
 
 
+#: the armature's bone collections: the five FLAME joints, and the (hidden) helper bones
+JOINT_BONE_COLLECTION = "FLAME joints"
+HELPER_BONE_COLLECTION = "diffhead helpers"
+
+
 def helper_bone(joint: str) -> str:
     return f"{joint}{HELPER_BONE_SUFFIX}"
 

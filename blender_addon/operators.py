@@ -79,6 +79,12 @@ class DIFFHEAD_OT_import_sequence(bpy.types.Operator):
     filepath: StringProperty(name="Sequence", subtype="FILE_PATH")
     filter_glob: StringProperty(default="*.npz", options={"HIDDEN"})
 
+    @classmethod
+    def poll(cls, context):
+        from .rig.animation import find_rig
+
+        return find_rig(context.object) is not None
+
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
@@ -112,6 +118,12 @@ class DIFFHEAD_OT_reset_pose(bpy.types.Operator):
     bl_label = "Reset"
     bl_options = {"REGISTER", "UNDO"}
 
+    @classmethod
+    def poll(cls, context):
+        from .rig.animation import find_rig
+
+        return find_rig(context.object) is not None
+
     def execute(self, context):
         from .rig.animation import find_rig, set_pose
 
@@ -130,6 +142,12 @@ class DIFFHEAD_OT_random_pose(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     seed: bpy.props.IntProperty(name="Seed", default=0)
+
+    @classmethod
+    def poll(cls, context):
+        from .rig.animation import find_rig
+
+        return find_rig(context.object) is not None
 
     def execute(self, context):
         import numpy as np
@@ -163,6 +181,12 @@ class DIFFHEAD_OT_export_avatar(bpy.types.Operator):
     check_existing: bpy.props.BoolProperty(default=True, options={"HIDDEN", "SKIP_SAVE"})
     overwrite: bpy.props.BoolProperty(name="Overwrite", default=False, options={"SKIP_SAVE"},
                                       description="Replace a file of the export's name (else an existing file is refused)")
+
+    @classmethod
+    def poll(cls, context):
+        from .rig.animation import find_rig
+
+        return find_rig(context.object) is not None
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
@@ -235,6 +259,10 @@ class DIFFHEAD_OT_generate(bpy.types.Operator):
     bl_idname = names.OP_GENERATE
     bl_label = "Start"
 
+    @classmethod
+    def poll(cls, context):
+        return State.job is None or not State.job.running  # an ended job is finished by execute
+
     def execute(self, context):
         if not generation.settle():
             self.report({"ERROR"}, "diffhead: a job is already running")
@@ -260,6 +288,10 @@ class DIFFHEAD_OT_cancel(bpy.types.Operator):
 
     bl_idname = names.OP_CANCEL
     bl_label = "Cancel"
+
+    @classmethod
+    def poll(cls, context):
+        return State.job is not None
 
     def execute(self, context):
         job = State.job

@@ -10,6 +10,8 @@ from .names import OP_CHECK_PYTHON, SCENE_SETTINGS
 PRESETS = [("paper", "Paper", "the paper's 20,000 iterations"), ("fast", "Fast", "5,000 iterations"),
            ("smoke", "Smoke", "tiny sizes, for a quick check")]
 DEVICES = [("auto", "Auto", ""), ("cuda", "CUDA", ""), ("cpu", "CPU", "")]
+#: the scene's device item that defers to the preferences (an empty identifier is a heading, not a value)
+FROM_PREFERENCES = "PREFERENCES"
 #: where avatars go when neither the scene nor the preferences name a folder
 DEFAULT_OUTPUT = "//diffhead_avatars/"
 
@@ -54,4 +56,5 @@ class DiffheadSettings(bpy.types.PropertyGroup):
     sam: StringProperty(name="SAM", description="Override the preferences' Segment Anything model")
     flame: StringProperty(name="FLAME", subtype="FILE_PATH", description="Override the preferences' FLAME model")
     output: StringProperty(name="Output", subtype="DIR_PATH", description="Override the preferences' output folder")
-    device: EnumProperty(name="Device", items=[("", "Preferences", "")] + DEVICES, default="")
+    device: EnumProperty(name="Device", items=[(FROM_PREFERENCES, "Preferences", "the add-on preferences' device")]
+                         + DEVICES, default=FROM_PREFERENCES)

@@ -24,7 +24,8 @@ import numpy as np
 from . import drivers_math
 from ..diffhead_formats.bundle import Bundle, latent_to_rgb
 from ..diffhead_formats.constants import prompt_slug
-from ..names import (BUNDLE_PROPERTY, EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY, JOINT_NAMES,
+from ..names import (BUNDLE_PROPERTY, EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY,
+                     HELPER_BONE_COLLECTION, HELPER_BONE_SUFFIX, JOINT_BONE_COLLECTION, JOINT_NAMES,
                      PROMPT_PROPERTY, expression_key, helper_bone, joint_shift_piece_property, joint_shift_property,
                      pose_key)
 
@@ -80,7 +81,8 @@ def _build_material(name: str, bundle: Bundle, pack: bool = True) -> tuple[bpy.t
         image.pack()
         how = "latent texture decoded with the linear approximation (no texture.png in the bundle)"
     mat = bpy.data.materials.new(f"{name}_material")
-    mat.use_nodes = True
+    if bpy.app.version < (5, 0, 0):  # 5.0 materials always have their node tree (use_nodes is deprecated)
+        mat.use_nodes = True
     nodes = mat.node_tree.nodes
     bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
     tex = nodes.new("ShaderNodeTexImage")
@@ -125,6 +127,12 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], c
         else:
             bones[joint_name].parent = parent
         bones[joint_name].use_connect = False
+    joints = arm.collections.new(JOINT_BONE_COLLECTION)
+    helpers = arm.collections.new(HELPER_BONE_COLLECTION)
+    for bone_name, bone in bones.items():
+        (helpers if bone_name.endswith(HELPER_BONE_SUFFIX) else joints).assign(bone)
+        bone.hide_select = bone_name.endswith(HELPER_BONE_SUFFIX)
+    helpers.is_visible = False  # driven, never posed by hand
     bpy.ops.object.mode_set(mode="OBJECT")
     view_layer.objects.active = previous
     for pb in arm_obj.pose.bones:

@@ -34,7 +34,7 @@ after = {n: m for n, m in sys.modules.items() if n.startswith("blender_addon.")}
 stale = sorted(n for n in before if after[n] is before[n])
 assert not stale and set(after) == set(before), (stale, set(after) ^ set(before))
 assert bpy.types.DIFFHEAD_OT_generate is sys.modules["blender_addon.operators"].DIFFHEAD_OT_generate
-assert bpy.ops.diffhead.reset_pose.poll() and bpy.context.scene.diffhead.prompt == "a zombie"
+assert bpy.ops.diffhead.import_avatar.poll() and bpy.context.scene.diffhead.prompt == "a zombie"
 blender_addon.unregister()
 print("reloaded", len(before), "modules")
 """

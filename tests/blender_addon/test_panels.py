@@ -62,3 +62,59 @@ def test_generate_panel_preferences_and_menus(blender):
     assert _operators(_draw(properties.DiffheadPreferences.draw, blender.context)) == ["diffhead.check_python"]
     assert _operators(_draw(panels.menu_import, blender.context)) == ["diffhead.import_avatar"]
     assert _operators(_draw(panels.menu_export, blender.context)) == ["diffhead.export_avatar"]
+
+
+def test_operators_poll_for_what_they_need(blender, smoke_bundle):
+    from blender_addon import generation
+    from tests.blender_addon.helpers import import_avatar
+
+    bpy = blender
+    needs_rig = ("reset_pose", "random_pose", "import_sequence", "export_avatar")
+    assert not any(getattr(bpy.ops.diffhead, name).poll() for name in needs_rig)
+    assert bpy.ops.diffhead.import_avatar.poll() and bpy.ops.diffhead.generate.poll()
+    assert not bpy.ops.diffhead.cancel.poll()  # no job
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
+    for obj in (arm, mesh):
+        with bpy.context.temp_override(object=obj, active_object=obj):
+            assert all(getattr(bpy.ops.diffhead, name).poll() for name in needs_rig)
+    assert generation.State.job is None
+
+
+def test_the_scene_device_defers_to_the_preferences_with_a_real_item(blender, monkeypatch):
+    """The scene's "Preferences" device is an item with an identifier (an empty one is a heading:
+    warnings on every read and an error when set back); build_request resolves it, and starts the
+    optimiser offline when Blender's online access is off."""
+    from types import SimpleNamespace
+
+    from blender_addon import generation
+
+    s = blender.context.scene.diffhead
+    assert s.device == "PREFERENCES"
+    s.device = "cpu"
+    s.device = "PREFERENCES"
+    prefs = SimpleNamespace(python="/usr/bin/python3", output="/tmp/x/", model="", sam="", flame="", device="cuda")
+    monkeypatch.setattr(generation, "preferences", lambda context: prefs)
+    for online in (True, False):
+        monkeypatch.setattr(generation, "online_access", lambda: online)
+        request = generation.build_request(blender.context)
+        assert request.device == "cuda" and request.offline is (not online)
+    s.device = "cpu"
+    assert generation.build_request(blender.context).device == "cpu"
+
+
+def test_an_offline_request_starts_the_optimiser_offline(tmp_path):
+    import json
+    import sys
+
+    from blender_addon.jobs import GenerateRequest, OptimiserJob
+
+    script = tmp_path / "env.py"
+    script.write_text("import json, os\nprint(json.dumps({'event': 'done', 'bundle': os.environ.get('HF_HUB_OFFLINE', '-')}))\n")
+    seen = []
+    for offline in (False, True):
+        job = OptimiserJob(GenerateRequest(prompt="a zombie", out=str(tmp_path), offline=offline),
+                           command=[sys.executable, str(script)])
+        job.start()
+        job.wait()
+        seen.append(job.bundle)
+    assert seen[1] == "1" and seen[0] in ("-", __import__("os").environ.get("HF_HUB_OFFLINE", "-"))

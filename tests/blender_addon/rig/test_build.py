@@ -37,6 +37,10 @@ def test_imported_rig_matches_the_bundle_articulation(blender, smoke_bundle):
     assert [k.name for k in keys][:2] == ["Basis", "Exp000"] and len(keys) == 1 + E + 36
     assert [k.name for k in keys[1:] if k.value != 0.0] == [] and keys["Exp000"].slider_min <= -3 and keys["Exp000"].slider_max >= 3
     assert {"root", "neck", "jaw", "left_eye", "right_eye"} <= {b.name for b in arm.data.bones}
+    helpers, joints = arm.data.collections["diffhead helpers"], arm.data.collections["FLAME joints"]
+    assert {b.name for b in helpers.bones} == {b.name for b in arm.data.bones if b.name.endswith(".offset")} != set()
+    assert {b.name for b in joints.bones} == {"root", "neck", "jaw", "left_eye", "right_eye"}
+    assert not helpers.is_visible and joints.is_visible and all(b.hide_select for b in helpers.bones)
     assert [g.name for g in mesh.vertex_groups] == ["root", "neck", "jaw", "left_eye", "right_eye"]
     assert mesh.modifiers[0].type == "ARMATURE" and mesh.parent == arm
     assert tuple(round(a, 6) for a in arm.rotation_euler) == (round(np.pi / 2, 6), 0.0, 0.0)
