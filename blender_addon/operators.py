@@ -26,6 +26,9 @@ class DIFFHEAD_OT_import_avatar(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     directory: StringProperty(name="Bundle folder", subtype="DIR_PATH")
+    pack_images: bpy.props.BoolProperty(name="Pack Texture", default=True,
+                                        description="Keep the texture inside the .blend (off: link the bundle's "
+                                                    "texture.png, which changes when the bundle moves or is regenerated)")
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
@@ -40,9 +43,22 @@ class DIFFHEAD_OT_import_avatar(bpy.types.Operator):
         except BundleError as exc:
             self.report({"ERROR"}, f"diffhead: {exc}")
             return {"CANCELLED"}
-        if context.object is not None and context.object.mode != "OBJECT":
+        view_layer = context.view_layer
+        active, selected = view_layer.objects.active, list(context.selected_objects)
+        mode = active.mode if active is not None else "OBJECT"
+        if active is not None and mode != "OBJECT":
             bpy.ops.object.mode_set(mode="OBJECT")
-        arm, mesh, how = build_avatar(bundle)
+        try:  # into the active collection; a failure removes everything made (build_avatar)
+            arm, mesh, how = build_avatar(bundle, pack_images=self.pack_images, parent_collection=context.collection)
+        except Exception as exc:
+            view_layer.objects.active = active
+            for obj in view_layer.objects:
+                obj.select_set(obj in selected)
+            if active is not None and mode != "OBJECT":
+                bpy.ops.object.mode_set(mode=mode)
+            self.report({"ERROR"}, f"diffhead: importing {self.directory} failed, the scene is unchanged: "
+                                   f"{type(exc).__name__}: {exc}")
+            return {"CANCELLED"}
         for obj in context.selected_objects:
             obj.select_set(False)
         mesh.select_set(True)
@@ -54,7 +70,7 @@ class DIFFHEAD_OT_import_avatar(bpy.types.Operator):
 
 
 class DIFFHEAD_OT_import_sequence(bpy.types.Operator):
-    """Keyframe a FLAME parameter sequence (.npz: expression (T, E), pose (T, 15)) on the active avatar"""
+    """Keyframe a FLAME parameter sequence (.npz: expression (T, E), pose (T, 15)) on the active avatar, on the scene's whole frames"""
 
     bl_idname = names.OP_IMPORT_SEQUENCE
     bl_label = "Import FLAME Sequence"
@@ -62,6 +78,12 @@ class DIFFHEAD_OT_import_sequence(bpy.types.Operator):
 
     filepath: StringProperty(name="Sequence", subtype="FILE_PATH")
     filter_glob: StringProperty(default="*.npz", options={"HIDDEN"})
+
+    @classmethod
+    def poll(cls, context):
+        from .rig.animation import find_rig
+
+        return find_rig(context.object) is not None
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
@@ -80,7 +102,12 @@ class DIFFHEAD_OT_import_sequence(bpy.types.Operator):
         except ValueError as exc:
             self.report({"ERROR"}, f"diffhead: {exc}")
             return {"CANCELLED"}
-        self.report({"INFO"}, "diffhead: " + keyframe_sequence(rig, sequence, context.scene))
+        try:
+            report = keyframe_sequence(rig, sequence, context.scene, context.window_manager)
+        except ValueError as exc:  # more frames at the scene's rate than a sequence may have
+            self.report({"ERROR"}, f"diffhead: {exc}")
+            return {"CANCELLED"}
+        self.report({"INFO"}, "diffhead: " + report)
         return {"FINISHED"}
 
 
@@ -90,6 +117,12 @@ class DIFFHEAD_OT_reset_pose(bpy.types.Operator):
     bl_idname = names.OP_RESET_POSE
     bl_label = "Reset"
     bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        from .rig.animation import find_rig
+
+        return find_rig(context.object) is not None
 
     def execute(self, context):
         from .rig.animation import find_rig, set_pose
@@ -109,6 +142,12 @@ class DIFFHEAD_OT_random_pose(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     seed: bpy.props.IntProperty(name="Seed", default=0)
+
+    @classmethod
+    def poll(cls, context):
+        from .rig.animation import find_rig
+
+        return find_rig(context.object) is not None
 
     def execute(self, context):
         import numpy as np
@@ -139,26 +178,47 @@ class DIFFHEAD_OT_export_avatar(bpy.types.Operator):
                                         description="GLB/FBX: include FLAME's pose correctives as morph targets")
     sequence: StringProperty(name="FLAME sequence", subtype="FILE_PATH", default="",
                              description="GLB/FBX: a FLAME parameter sequence (.npz) to carry as the file's animation")
+    check_existing: bpy.props.BoolProperty(default=True, options={"HIDDEN", "SKIP_SAVE"})
+    overwrite: bpy.props.BoolProperty(name="Overwrite", default=False, options={"SKIP_SAVE"},
+                                      description="Replace a file of the export's name (else an existing file is refused)")
+
+    @classmethod
+    def poll(cls, context):
+        from .rig.animation import find_rig
+
+        return find_rig(context.object) is not None
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
-    def execute(self, context):
-        from pathlib import Path
+    def check(self, context):
+        """The file browser's name with the format's extension (so its "file exists" warning is right)."""
+        from .export import export_target
 
+        if not self.filepath or self.filepath.endswith(("/", "\\")):
+            return False
+        fixed = str(export_target(self.filepath, self.file_format, ""))
+        if fixed != self.filepath:
+            self.filepath = fixed
+            return True
+        return False
+
+    def execute(self, context):
         from .rig.animation import avatar_mesh, find_rig
-        from .export import export_avatar
+        from .export import export_avatar, export_target
 
         rig = find_rig(context.object)
         mesh = avatar_mesh(rig)
         if mesh is None:
             self.report({"ERROR"}, "diffhead: select an imported avatar (its mesh or armature) first")
             return {"CANCELLED"}
-        path = Path(bpy.path.abspath(self.filepath or "//"))
-        if self.filepath.endswith(("/", "\\")) or path.is_dir():  # a folder: name the file after the avatar
-            path = path / mesh.name
-        path = path.with_suffix(f".{self.file_format}")
+        filepath = self.filepath or "//"
+        path = export_target(bpy.path.abspath(filepath) + ("/" if filepath.endswith(("/", "\\")) else ""),
+                             self.file_format, mesh.name)  # a folder: the file named after the avatar
+        if (path.exists() or path.is_symlink()) and not self.overwrite:
+            self.report({"ERROR"}, f"diffhead: {path} exists: not replaced (turn on Overwrite, or choose another name)")
+            return {"CANCELLED"}
         if context.object.mode != "OBJECT":
             bpy.ops.object.mode_set(mode="OBJECT")
         active, selected = context.view_layer.objects.active, list(context.selected_objects)
@@ -199,8 +259,12 @@ class DIFFHEAD_OT_generate(bpy.types.Operator):
     bl_idname = names.OP_GENERATE
     bl_label = "Start"
 
+    @classmethod
+    def poll(cls, context):
+        return State.job is None or not State.job.running  # an ended job is finished by execute
+
     def execute(self, context):
-        if State.job is not None:
+        if not generation.settle():
             self.report({"ERROR"}, "diffhead: a job is already running")
             return {"CANCELLED"}
         try:
@@ -225,11 +289,17 @@ class DIFFHEAD_OT_cancel(bpy.types.Operator):
     bl_idname = names.OP_CANCEL
     bl_label = "Cancel"
 
+    @classmethod
+    def poll(cls, context):
+        return State.job is not None
+
     def execute(self, context):
         job = State.job
-        if job is None or job.cancelling:  # SIGTERM once: a second one changes nothing
+        if generation.settle() or job.cancelling:  # no job (left), or SIGTERM sent: once is enough
             return {"CANCELLED"}
         job.request_cancel()
         State.status = job.cancel_message
+        if not bpy.app.background:
+            generation.watch()  # the timer finishes the job once the checkpoint is written
         self.report({"INFO"}, f"diffhead: {job.cancel_message}")
         return {"FINISHED"}

@@ -24,7 +24,8 @@ import numpy as np
 from . import drivers_math
 from ..diffhead_formats.bundle import Bundle, latent_to_rgb
 from ..diffhead_formats.constants import prompt_slug
-from ..names import (BUNDLE_PROPERTY, EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY, JOINT_NAMES,
+from ..names import (BUNDLE_PROPERTY, EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY,
+                     HELPER_BONE_COLLECTION, HELPER_BONE_SUFFIX, JOINT_BONE_COLLECTION, JOINT_NAMES,
                      PROMPT_PROPERTY, expression_key, helper_bone, joint_shift_piece_property, joint_shift_property,
                      pose_key)
 
@@ -62,11 +63,15 @@ def _build_mesh(name: str, rig) -> bpy.types.Object:
     return bpy.data.objects.new(name, mesh)
 
 
-def _build_material(name: str, bundle: Bundle) -> tuple[bpy.types.Material, str]:
+def _build_material(name: str, bundle: Bundle, pack: bool = True) -> tuple[bpy.types.Material, str]:
     if bundle.texture_png is not None:
         image = bpy.data.images.load(str(bundle.texture_png), check_existing=False)
         image.name = f"{name}_texture"
         how = "baked RGB texture"
+        if pack:  # the .blend keeps this texture: moving the bundle or regenerating it changes nothing
+            image.pack()
+        else:
+            how += ", linked to the bundle's texture.png"
     else:
         rgb = latent_to_rgb(bundle.texture_latent, bundle.meta.get("latent_to_rgb"))  # (h, w, 3), row 0 = top
         h, w = rgb.shape[:2]
@@ -76,7 +81,8 @@ def _build_material(name: str, bundle: Bundle) -> tuple[bpy.types.Material, str]
         image.pack()
         how = "latent texture decoded with the linear approximation (no texture.png in the bundle)"
     mat = bpy.data.materials.new(f"{name}_material")
-    mat.use_nodes = True
+    if bpy.app.version < (5, 0, 0):  # 5.0 materials always have their node tree (use_nodes is deprecated)
+        mat.use_nodes = True
     nodes = mat.node_tree.nodes
     bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
     tex = nodes.new("ShaderNodeTexImage")
@@ -87,14 +93,14 @@ def _build_material(name: str, bundle: Bundle) -> tuple[bpy.types.Material, str]
     return mat, how
 
 
-def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray]) -> bpy.types.Object:
+def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], collection) -> bpy.types.Object:
     rig = bundle.rig
     names = bundle.meta.get("joint_names") or list(JOINT_NAMES)
     joints = _joints(rig)
     parents = bundle.parents
     arm = bpy.data.armatures.new(name)
     arm_obj = bpy.data.objects.new(name, arm)
-    bpy.context.scene.collection.objects.link(arm_obj)
+    collection.objects.link(arm_obj)
     view_layer = bpy.context.view_layer
     previous = view_layer.objects.active
     view_layer.objects.active = arm_obj
@@ -121,6 +127,12 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray]) -
         else:
             bones[joint_name].parent = parent
         bones[joint_name].use_connect = False
+    joints = arm.collections.new(JOINT_BONE_COLLECTION)
+    helpers = arm.collections.new(HELPER_BONE_COLLECTION)
+    for bone_name, bone in bones.items():
+        (helpers if bone_name.endswith(HELPER_BONE_SUFFIX) else joints).assign(bone)
+        bone.hide_select = bone_name.endswith(HELPER_BONE_SUFFIX)
+    helpers.is_visible = False  # driven, never posed by hand
     bpy.ops.object.mode_set(mode="OBJECT")
     view_layer.objects.active = previous
     for pb in arm_obj.pose.bones:
@@ -138,6 +150,19 @@ def _add_vertex_groups(obj, rig, names) -> None:
         values, inverse = np.unique(w[nz], return_inverse=True)
         for k, value in enumerate(values):
             group.add(nz[inverse == k].tolist(), float(value), "REPLACE")
+
+
+def _add_driver(owner, data_path: str, index: int = -1) -> bpy.types.Driver:
+    """A driver whose F-curve passes its value through unchanged.
+
+    ``driver_add()`` gives the new F-curve a Generator modifier (4.x) or two Bezier keys (5.0),
+    and evaluating those snaps small values to 0 on 5.0.1 (a ``4.7e-06*e`` driver read 0, a
+    rig error of 5e-5 m): with no keys and no modifiers the F-curve is the driver's value."""
+    fcurve = owner.driver_add(data_path, index)
+    for modifier in list(fcurve.modifiers):
+        fcurve.modifiers.remove(modifier)
+    fcurve.keyframe_points.clear()
+    return fcurve.driver
 
 
 def _prop_variable(driver, name: str, arm_obj, data_path: str) -> None:
@@ -178,7 +203,7 @@ def _add_shape_keys(obj, rig, arm_obj, names) -> None:
         key.data.foreach_set("co", (v + dirs[:, :, k]).astype(np.float32).ravel())
         key.slider_min, key.slider_max = -KEY_RANGE, KEY_RANGE
         key.value = 0.0
-        driver = key.driver_add("value").driver
+        driver = _add_driver(key, "value")
         driver.type = "SCRIPTED"
         _expression_variable(driver, arm_obj, k, "e")
         driver.expression = "e"
@@ -188,7 +213,7 @@ def _add_shape_keys(obj, rig, arm_obj, names) -> None:
         key.data.foreach_set("co", (v + posedirs[:, :, p]).astype(np.float32).ravel())
         key.slider_min, key.slider_max = -2.0, 2.0
         key.value = 0.0
-        driver = key.driver_add("value").driver
+        driver = _add_driver(key, "value")
         driver.type = "SCRIPTED"
         _quaternion_variables(driver, arm_obj, names[joint])
         driver.expression = expression
@@ -209,18 +234,18 @@ def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) ->
             for p, chunk in enumerate(pieces):
                 prop = joint_shift_piece_property(joint, axis, p)
                 arm_obj[prop] = 0.0
-                driver = arm_obj.driver_add(f'["{prop}"]').driver
+                driver = _add_driver(arm_obj, f'["{prop}"]')
                 driver.type = "SCRIPTED"
                 for k, _ in chunk:
                     _expression_variable(driver, arm_obj, k, f"e{k}")
                 driver.expression = "+".join(term for _, term in chunk)
-            total = arm_obj.driver_add(f'["{shift}"]', axis).driver
+            total = _add_driver(arm_obj, f'["{shift}"]', axis)
             total.type = "SUM"
             for p in range(len(pieces)):
                 _prop_variable(total, f"p{p}", arm_obj, f'["{joint_shift_piece_property(joint, axis, p)}"]')
         helper = arm_obj.pose.bones[helper_bone(joint)]
         for axis in range(3):
-            driver = helper.driver_add("location", axis).driver
+            driver = _add_driver(helper, "location", axis)
             driver.type = "SCRIPTED"
             _quaternion_variables(driver, arm_obj, joint)
             for c, name in enumerate(("dx", "dy", "dz")):
@@ -228,18 +253,55 @@ def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) ->
             driver.expression = drivers_math.offset_location_expression(axis)
 
 
-def build_avatar(bundle: Bundle, name: str | None = None) -> tuple[bpy.types.Object, bpy.types.Object, str]:
-    """Create the armature and the mesh; returns ``(armature object, mesh object, texture note)``."""
+#: the ``bpy.data`` collections an import adds to (what a failed import removes again)
+CREATED = ("objects", "meshes", "armatures", "materials", "images", "collections", "actions", "shape_keys")
+
+
+def _snapshot() -> dict[str, set]:
+    return {kind: set(getattr(bpy.data, kind)) for kind in CREATED}
+
+
+def remove_created(before: dict[str, set]) -> None:
+    """Remove every datablock made since ``before`` (a failed import: the scene as it was).
+    Leaves Edit Mode first (a failure while the bones are built)."""
+    if bpy.context.object is not None and bpy.context.object.mode != "OBJECT":
+        bpy.ops.object.mode_set(mode="OBJECT")
+    for kind in CREATED:
+        if kind == "shape_keys":  # owned by their mesh: freed with it
+            continue
+        data = getattr(bpy.data, kind)
+        for block in [b for b in data if b not in before[kind]]:
+            data.remove(block)
+
+
+def build_avatar(bundle: Bundle, name: str | None = None, pack_images: bool = True,
+                 parent_collection=None) -> tuple[bpy.types.Object, bpy.types.Object, str]:
+    """Create the armature and the mesh in a new collection (named like the mesh) inside
+    ``parent_collection`` (the scene's when None); returns ``(armature object, mesh object,
+    texture note)``. The texture is packed into the .blend unless ``pack_images`` is off (then
+    it links to the bundle's ``texture.png``; the decoded latent texture is always packed).
+    On any exception everything made so far is removed before it propagates."""
+    before = _snapshot()
+    try:
+        return _build_avatar(bundle, name, pack_images, parent_collection or bpy.context.scene.collection)
+    except BaseException:
+        remove_created(before)
+        raise
+
+
+def _build_avatar(bundle: Bundle, name: str | None, pack_images: bool, parent_collection):
     rig = bundle.rig
     name = name or prompt_slug(bundle.prompt, 40)  # the one slug rule (the avatar folders' too)
     names = list(bundle.meta.get("joint_names") or JOINT_NAMES)
     D = drivers_math.joint_expression_offsets(rig["J_regressor"], rig["shapedirs"])
     offsets = {j: D[j] for j in range(len(names)) if np.abs(D[j]).max() > 1e-9}
-    arm_obj = _build_armature(f"{name}_rig", bundle, offsets)
+    collection = bpy.data.collections.new(name)
+    parent_collection.children.link(collection)
+    arm_obj = _build_armature(f"{name}_rig", bundle, offsets, collection)
     obj = _build_mesh(name, rig)
-    bpy.context.scene.collection.objects.link(obj)
+    collection.objects.link(obj)
     obj.parent = arm_obj
-    mat, how = _build_material(name, bundle)
+    mat, how = _build_material(name, bundle, pack_images)
     obj.data.materials.append(mat)
     _add_vertex_groups(obj, rig, names)
     modifier = obj.modifiers.new("Armature", "ARMATURE")

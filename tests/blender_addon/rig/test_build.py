@@ -3,6 +3,7 @@ against the bundle's articulation, broken and latent-only bundles, a render of t
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -36,6 +37,10 @@ def test_imported_rig_matches_the_bundle_articulation(blender, smoke_bundle):
     assert [k.name for k in keys][:2] == ["Basis", "Exp000"] and len(keys) == 1 + E + 36
     assert [k.name for k in keys[1:] if k.value != 0.0] == [] and keys["Exp000"].slider_min <= -3 and keys["Exp000"].slider_max >= 3
     assert {"root", "neck", "jaw", "left_eye", "right_eye"} <= {b.name for b in arm.data.bones}
+    helpers, joints = arm.data.collections["diffhead helpers"], arm.data.collections["FLAME joints"]
+    assert {b.name for b in helpers.bones} == {b.name for b in arm.data.bones if b.name.endswith(".offset")} != set()
+    assert {b.name for b in joints.bones} == {"root", "neck", "jaw", "left_eye", "right_eye"}
+    assert not helpers.is_visible and joints.is_visible and all(b.hide_select for b in helpers.bones)
     assert [g.name for g in mesh.vertex_groups] == ["root", "neck", "jaw", "left_eye", "right_eye"]
     assert mesh.modifiers[0].type == "ARMATURE" and mesh.parent == arm
     assert tuple(round(a, 6) for a in arm.rotation_euler) == (round(np.pi / 2, 6), 0.0, 0.0)
@@ -45,16 +50,20 @@ def test_imported_rig_matches_the_bundle_articulation(blender, smoke_bundle):
     not_simple = [(fc.data_path, fc.driver.expression) for fc in drivers
                   if fc.driver.type != "SUM" and not fc.driver.is_simple_expression]
     assert drivers and not not_simple  # they must evaluate with auto-run Python scripts off
+    # every driver's F-curve passes the driver's value through (bpy 5.0's driver_add() keys snap
+    # values in (0, 1e-4] to 0; 4.x's Generator modifier is the identity but removed too)
+    assert not [fc.data_path for fc in drivers if len(fc.keyframe_points) or len(fc.modifiers)]
     rng = np.random.default_rng(0)
     worst = 0.0
-    for _ in range(4):
-        expression = rng.normal(size=E) * 1.5
-        pose = rng.normal(size=(5, 3)) * 0.4
+    scales = [(1.5, 0.4)] * 4 + [(1e-3, 1e-3), (1e-5, 1e-4)]  # large faces, and small values (the snap)
+    for expression_scale, pose_scale in scales:
+        expression = rng.normal(size=E) * expression_scale
+        pose = rng.normal(size=(5, 3)) * pose_scale
         blender_vertices = _evaluated(bpy, arm, mesh, expression, pose)
         worst = max(worst, np.abs(blender_vertices - avatar.vertices(expression, pose)).max())
-    print(f"Blender rig vs bundle articulation: max {worst:.2g} m over 4 random expressions and poses "
-          f"({E} expression keys, 36 pose correctives)")
-    assert worst < 1e-4
+    print(f"Blender {bpy.app.version_string} rig vs bundle articulation: max {worst:.2g} m over {len(scales)} random "
+          f"expressions and poses ({E} expression keys, 36 pose correctives)")
+    assert worst < 1e-6
 
 
 def test_broken_bundle_is_reported_and_leaves_the_scene_alone(blender, smoke_bundle, tmp_path):
@@ -122,3 +131,84 @@ def test_objects_are_named_by_the_one_slug_rule(blender, smoke_bundle, tmp_path)
     slug = prompt_slug("A, Zombie!")
     assert (mesh.name, arm.name) == (slug, f"{slug}_rig") == ("a_zombie", "a_zombie_rig")
     assert mesh["diffhead_prompt"] == "A, Zombie!"
+
+
+def _texture(mesh):
+    return next(n for n in mesh.active_material.node_tree.nodes if n.type == "TEX_IMAGE").image
+
+
+def test_the_texture_is_packed_so_moving_the_bundle_changes_nothing(blender, smoke_bundle, tmp_path):
+    """Packed by default: after the bundle is gone, the saved .blend still has the texture, its
+    pixels the bundle's PNG; with Pack Texture off the image links the bundle's file."""
+    from PIL import Image
+
+    bpy = blender
+    moved = tmp_path / "moved"
+    shutil.copytree(smoke_bundle, moved)
+    want = np.asarray(Image.open(smoke_bundle / "texture.png").convert("RGB"), np.float64)[::-1] / 255
+    _, _, mesh = import_avatar(bpy, moved)
+    assert _texture(mesh).packed_file is not None
+    assert bytes(_texture(mesh).packed_file.data) == (smoke_bundle / "texture.png").read_bytes()
+    blend = tmp_path / "scene.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    shutil.rmtree(moved)  # moved away, or regenerated: the .blend does not care
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    image = _texture(next(o for o in bpy.data.objects if o.type == "MESH"))
+    h, w = want.shape[:2]
+    assert tuple(image.size) == (w, h)
+    pixels = np.zeros(w * h * 4, np.float32)
+    image.pixels.foreach_get(pixels)
+    assert np.abs(pixels.reshape(h, w, 4)[..., :3] - want).max() < 1e-6
+    bpy.ops.wm.read_homefile(use_empty=True)
+    assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle), pack_images=False) == {"FINISHED"}
+    image = _texture(next(o for o in bpy.data.objects if o.type == "MESH"))
+    assert image.packed_file is None and Path(bpy.path.abspath(image.filepath)) == smoke_bundle / "texture.png"
+
+
+def _counts(bpy):
+    return {kind: len(getattr(bpy.data, kind)) for kind in
+            ("objects", "meshes", "armatures", "materials", "images", "collections", "actions", "shape_keys")}
+
+
+@pytest.mark.parametrize("where", ["helper_bone", "_add_vertex_groups", "_add_shape_keys", "_add_joint_offset_drivers"])
+def test_a_failure_midway_leaves_the_scene_exactly_as_it_was(blender, smoke_bundle, monkeypatch, where):
+    """Any exception while building (here injected: in Edit Mode while the bones are made, after
+    the mesh, midway through the drivers) removes everything the import made and gives back the
+    mode, the active object and the selection; the next import works."""
+    import blender_addon.rig.build as build
+
+    bpy = blender
+    mesh = bpy.data.meshes.new("user_mesh")
+    mesh.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [(0, 1, 2)])
+    user = bpy.data.objects.new("user_object", mesh)
+    bpy.context.collection.objects.link(user)
+    bpy.context.view_layer.objects.active = user
+    user.select_set(True)
+    bpy.ops.object.mode_set(mode="EDIT")
+    before, mode = _counts(bpy), bpy.context.mode
+    assert mode == "EDIT_MESH"
+    calls = []
+
+    def fail(*args, **kwargs):
+        calls.append(where)
+        raise RuntimeError(f"injected failure in {where}")
+
+    monkeypatch.setattr(build, where, fail)
+    with pytest.raises(RuntimeError, match=f"failed, the scene is unchanged: RuntimeError: injected failure in {where}"):
+        bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle))
+    assert calls and _counts(bpy) == before and bpy.context.mode == mode
+    assert bpy.context.view_layer.objects.active == user and list(bpy.context.selected_objects) == [user]
+    monkeypatch.undo()
+    bpy.ops.object.mode_set(mode="OBJECT")
+    assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle)) == {"FINISHED"}
+    assert _counts(bpy)["objects"] == before["objects"] + 2
+
+
+def test_objects_go_into_a_collection_of_their_own_in_the_active_one(blender, smoke_bundle):
+    bpy = blender
+    target = bpy.data.collections.new("characters")
+    bpy.context.scene.collection.children.link(target)
+    bpy.context.view_layer.active_layer_collection = bpy.context.view_layer.layer_collection.children["characters"]
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
+    (own,) = target.children
+    assert own.name == "a_zombie" and set(own.objects) == {arm, mesh} and not bpy.context.scene.collection.objects
