@@ -153,18 +153,18 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     from diffhead_formats.protocol import event_line
 
     from .batch.engines import BatchSettings, run_batch
-    from .batch.rows import read_rows
+    from .batch.rows import read_rows, set_arguments
 
     if args.seeds is not None and args.seed is not None:
         raise ValueError("--seeds and --seed: give one (N seeds 0..N-1 per prompt, or the one seed S)")
     rows = read_rows(args.prompts, seeds=args.seeds, seed=args.seed)
     common = [a for name, flag in BATCH_PASSED if getattr(args, name) is not None
               for a in (flag, str(getattr(args, name)))]
-    common += [a for s in args.set or [] for a in ("--set", s)]
+    common += set_arguments(args.set or [])
 
     def check(row) -> None:
         """A row's settings as its optimiser will read them (ValueError: the row fails, unrun)."""
-        row_args = [*common, *(a for s in row.overrides for a in ("--set", s))]
+        row_args = [*common, *set_arguments(row.overrides)]
         _generate_config(build_parser().parse_args(["generate", row.prompt, "--out", "x", "--seed", str(row.seed),
                                                     *row_args]))
 

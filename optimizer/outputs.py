@@ -30,7 +30,7 @@ from typing import Any
 
 from diffhead_formats.constants import FORMAT
 
-__all__ = ["OutputError", "MARKER", "RUN_MARKER", "RUN_FILES", "bundle_meta", "check_bundle_target",
+__all__ = ["OutputError", "MARKER", "RUN_MARKER", "RUN_FILES", "bundle_meta", "bundle_identity", "check_bundle_target",
            "check_file_target", "recover_leftovers", "remove_marked", "run_dir_of", "check_run_dir",
            "make_run_dir", "clean_run_dir", "OutputLock"]
 
@@ -61,7 +61,8 @@ def bundle_meta(folder: Path) -> dict[str, Any] | None:
     return meta if isinstance(meta, dict) and meta.get("format") == FORMAT else None
 
 
-def _identity(meta: dict[str, Any]) -> tuple[str, Any]:
+def bundle_identity(meta: dict[str, Any]) -> tuple[str, Any]:
+    """``(prompt, seed)`` of a bundle's ``avatar.json``: what makes it one avatar."""
     return str(meta.get("prompt", "")), (meta.get("config") or {}).get("run", {}).get("seed")
 
 
@@ -91,7 +92,7 @@ def check_bundle_target(out: str | os.PathLike, prompt: str | None = None, seed:
                           "folder (diffhead never deletes it, even with --overwrite)")
     if prompt is None:
         return [f"replacing the bundle {out}"]
-    old_prompt, old_seed = _identity(meta)
+    old_prompt, old_seed = bundle_identity(meta)
     if (old_prompt, old_seed) != (prompt, seed):
         if not overwrite:
             raise OutputError(f"{flag} {out}: holds the avatar of {old_prompt!r} (seed {old_seed}), not of {prompt!r} "

@@ -18,7 +18,7 @@ from typing import Callable
 
 from diffhead_formats.protocol import CANCELLED_RETURNCODES, DONE, ERROR_PREFIX, PROGRESS, parse_event_line
 
-from ..outputs import bundle_meta, run_dir_of
+from ..outputs import bundle_identity, bundle_meta, run_dir_of
 
 __all__ = ["AvatarJob", "AvatarResult", "run_avatar", "is_done"]
 
@@ -46,7 +46,7 @@ class AvatarResult:
 def is_done(out: str | Path, prompt: str, seed: int) -> bool:
     """``out`` holds the finished bundle of exactly this prompt and seed."""
     meta = bundle_meta(Path(out))
-    return meta is not None and meta.get("prompt") == prompt and (meta.get("config") or {}).get("run", {}).get("seed") == seed
+    return meta is not None and bundle_identity(meta) == (prompt, seed)
 
 
 def _die_with_parent() -> None:

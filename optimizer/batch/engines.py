@@ -23,8 +23,8 @@ from typing import Callable
 from diffhead_formats.protocol import AVATAR, BATCH
 
 from .avatar import AvatarJob, AvatarResult, is_done, run_avatar
-from .manifest import Entry, Manifest
-from .rows import BatchRow, row_folder_names
+from .manifest import Manifest
+from .rows import BatchRow, row_folder_names, set_arguments
 
 __all__ = ["BatchSettings", "run_batch"]
 
@@ -56,7 +56,7 @@ def run_batch(rows: list[BatchRow], settings: BatchSettings, report: Callable[[d
     folders = row_folder_names(rows)
     manifest = Manifest.for_rows(out / "manifest.json", rows, folders,
                                  {"engine": settings.engine, "args": list(settings.args)})
-    jobs = [AvatarJob(e.prompt, e.seed, str(out / e.folder), settings.args + _row_sets(e), settings.python,
+    jobs = [AvatarJob(e.prompt, e.seed, str(out / e.folder), settings.args + set_arguments(e.settings), settings.python,
                       settings.env) for e in manifest.entries]
     todo = []
     for i, entry in enumerate(manifest.entries):
@@ -75,10 +75,6 @@ def run_batch(rows: list[BatchRow], settings: BatchSettings, report: Callable[[d
     (_run_ray if settings.engine == "ray" else _run_local)(manifest, jobs, todo, settings, progress)
     progress.close()
     return manifest
-
-
-def _row_sets(entry: Entry) -> tuple[str, ...]:
-    return tuple(a for s in entry.settings for a in ("--set", s))
 
 
 def _record(manifest: Manifest, i: int, result: AvatarResult, max_retries: int) -> bool:

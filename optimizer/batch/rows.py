@@ -20,7 +20,7 @@ from typing import Any
 
 from diffhead_formats.constants import avatar_folder_name, prompt_slug
 
-__all__ = ["BatchRow", "read_rows", "row_folder_names"]
+__all__ = ["BatchRow", "read_rows", "row_folder_names", "set_arguments"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,6 +32,11 @@ class BatchRow:
     def key(self) -> str:
         """What identifies a row across re-runs (the manifest matches rows by it)."""
         return json.dumps([self.prompt, self.seed, list(self.overrides)])
+
+
+def set_arguments(overrides) -> tuple[str, ...]:
+    """``("--set", o1, "--set", o2, ...)``: overrides as ``diffhead generate`` arguments."""
+    return tuple(a for o in overrides for a in ("--set", o))
 
 
 def _override(path: Path, where: str, key: str, value: Any) -> str:
