@@ -4,11 +4,15 @@ Standard library only (the bundle writer and the CLI use it before torch or any 
 
 - An existing ``--out`` is replaced only when it is a diffhead bundle (``avatar.json`` with our
   format) of the same prompt and seed, or of another one with ``--overwrite``; an empty folder
-  is used as it is; a file, a link or a folder holding anything else is refused, always.
+  is used as it is; a file, a link or a folder holding anything else is refused, always; so is
+  an ``--out`` inside a bundle. Replacing a bundle replaces only what the bundle format names
+  (:data:`BUNDLE_NAMES`): whatever else the user keeps in the folder is carried into the new one
+  (:func:`foreign_entries`, :func:`retire_old_bundle`).
 - What we create beside an output is marked as ours: a bundle being assembled
   (``.NAME.XXXX.tmp``) or set aside while it is replaced (``.NAME.XXXX.old``) holds the marker
-  file :data:`MARKER`; the run folder ``NAME.run/`` holds :data:`RUN_MARKER`. Only marked
-  things are ever removed; :func:`recover_leftovers` cleans them up after an interruption and
+  file :data:`MARKER`; the run folder ``NAME.run/`` holds :data:`RUN_MARKER` (an unmarked one
+  is never ours, whatever it holds). Only marked things are ever removed, and of a set-aside
+  bundle only its bundle files; :func:`recover_leftovers` cleans them up after an interruption and
   restores a set-aside bundle whose replacement never arrived.
 - :class:`OutputLock`: one run per output folder. ``fcntl.flock`` is the exclusion (the kernel
   drops it with the process, so a crashed run leaves no stale lock); the lock file carries the
@@ -30,9 +34,9 @@ from typing import Any
 
 from diffhead_formats.constants import FORMAT, bundle_identity
 
-__all__ = ["OutputError", "MARKER", "RUN_MARKER", "RUN_FILES", "bundle_meta", "bundle_identity", "check_bundle_target",
-           "check_file_target", "recover_leftovers", "remove_marked", "run_dir_of", "check_run_dir",
-           "make_run_dir", "clean_run_dir", "OutputLock"]
+__all__ = ["OutputError", "MARKER", "RUN_MARKER", "RUN_FILES", "BUNDLE_NAMES", "bundle_meta", "bundle_identity",
+           "check_bundle_target", "check_file_target", "foreign_entries", "recover_leftovers", "remove_marked",
+           "retire_old_bundle", "run_dir_of", "check_run_dir", "make_run_dir", "clean_run_dir", "OutputLock"]
 
 #: inside a temporary or set-aside bundle folder: this folder was made by diffhead's bundle writer
 MARKER = ".diffhead-partial"
@@ -40,6 +44,10 @@ MARKER = ".diffhead-partial"
 RUN_MARKER = ".diffhead-run"
 #: what a run writes into ``OUT.run/`` (a run folder of an earlier version holds only these)
 RUN_FILES = frozenset({RUN_MARKER, "checkpoint.pt", "previews", "standin", "lock"})
+#: the top-level names a bundle writer writes (``docs/bundle.md``); inside ``previews/`` only the
+#: images its ``avatar.json`` lists are ours. Anything else in a bundle folder is the user's.
+BUNDLE_NAMES = frozenset({"avatar.json", "avatar.npz", "texture.png", "texture_latent.npy", "avatar_state.pt",
+                          "previews", MARKER})
 
 
 class OutputError(ValueError):
@@ -61,9 +69,34 @@ def bundle_meta(folder: Path) -> dict[str, Any] | None:
     return meta if isinstance(meta, dict) and meta.get("format") == FORMAT else None
 
 
+def foreign_entries(folder: Path, meta: dict[str, Any] | None = None) -> list[str]:
+    """What bundle ``folder`` holds that a bundle writer did not write, as paths relative to it
+    (``"notes.txt"``, ``"myrenders"``, ``"previews/shot.png"``), sorted: top-level entries
+    outside :data:`BUNDLE_NAMES`, and in ``previews/`` what ``meta`` (its ``avatar.json``, read
+    when None) does not list."""
+    meta = bundle_meta(folder) if meta is None else meta
+    listed = (meta or {}).get("files", {}).get("previews", []) if isinstance((meta or {}).get("files"), dict) else []
+    ours = {str(n) for n in listed} if isinstance(listed, list) else set()
+    out = [name for name in os.listdir(folder) if name not in BUNDLE_NAMES]
+    previews = folder / "previews"
+    if previews.is_dir() and not previews.is_symlink():
+        out += [f"previews/{name}" for name in os.listdir(previews) if f"previews/{name}" not in ours]
+    return sorted(out)
+
+
+def _inside_bundle(out: Path) -> Path | None:
+    """The nearest folder above ``out`` (by its name and by the real path) that is a bundle."""
+    for candidate in (out, Path(os.path.realpath(out))):
+        for parent in candidate.parents:
+            if parent.is_dir() and bundle_meta(parent) is not None:
+                return parent
+    return None
+
+
 def check_bundle_target(out: str | os.PathLike, prompt: str | None = None, seed: int | None = None,
                         overwrite: bool = False, flag: str = "--out") -> list[str]:
-    """Refuse (:class:`OutputError`) a bundle destination that is not ours to replace; return notes.
+    """Refuse (:class:`OutputError`) a bundle destination that is not ours to replace; return notes
+    (a replaced bundle's notes name the user's files it keeps: :func:`foreign_entries`).
 
     ``prompt`` / ``seed`` None: any bundle may be replaced (the low-level writer's rule).
     Read-only: it may run without the lock.
@@ -74,6 +107,10 @@ def check_bundle_target(out: str | os.PathLike, prompt: str | None = None, seed:
     blocking = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
     if blocking is not None:
         raise OutputError(f"{flag} {out}: {blocking} is a file, not a folder; choose another path")
+    host = _inside_bundle(out)
+    if host is not None:
+        raise OutputError(f"{flag} {out}: is inside the diffhead bundle {host}; a bundle never holds another "
+                          "(and an edit never writes into its source): choose a folder outside it")
     if not out.exists():
         return []
     if not out.is_dir():
@@ -85,15 +122,21 @@ def check_bundle_target(out: str | os.PathLike, prompt: str | None = None, seed:
     if meta is None:
         raise OutputError(f"{flag} {out}: exists and is not a diffhead bundle (holds {_listing(out)}); choose another "
                           "folder (diffhead never deletes it, even with --overwrite)")
+    foreign = foreign_entries(out, meta)
+    kept = [f"keeping what diffhead did not write in {out}: {_names(foreign)}"] if foreign else []
     if prompt is None:
-        return [f"replacing the bundle {out}"]
+        return [f"replacing the bundle {out}"] + kept
     old_prompt, old_seed = bundle_identity(meta)
     if (old_prompt, old_seed) != (prompt, seed):
         if not overwrite:
             raise OutputError(f"{flag} {out}: holds the avatar of {old_prompt!r} (seed {old_seed}), not of {prompt!r} "
                               f"(seed {seed}); one avatar per folder: choose another folder or pass --overwrite")
-        return [f"--overwrite: replacing the avatar of {old_prompt!r} (seed {old_seed}) in {out}"]
-    return [f"replacing the earlier bundle of {prompt!r} (seed {seed}) in {out}"]
+        return [f"--overwrite: replacing the avatar of {old_prompt!r} (seed {old_seed}) in {out}"] + kept
+    return [f"replacing the earlier bundle of {prompt!r} (seed {seed}) in {out}"] + kept
+
+
+def _names(paths: list[str], limit: int = 5) -> str:
+    return ", ".join(paths[:limit]) + (f", ... ({len(paths)} in all)" if len(paths) > limit else "")
 
 
 def check_file_target(path: str | os.PathLike, ours: bool, overwrite: bool = False, flag: str = "--out") -> None:
@@ -117,8 +160,9 @@ def _siblings(out: Path, suffix: str) -> list[Path]:
 
 
 def remove_marked(folder: Path) -> None:
-    """Delete a folder that holds :data:`MARKER`, the marker last: a deletion cut short still
-    leaves it marked (and so cleaned next time), never an unmarked remainder."""
+    """Delete a folder diffhead made that holds :data:`MARKER` (a ``.tmp`` being assembled: all
+    of it is ours), the marker last: a deletion cut short still leaves it marked (and so cleaned
+    next time), never an unmarked remainder. A set-aside bundle is :func:`retire_old_bundle`'s."""
     for entry in folder.iterdir():
         if entry.name == MARKER:
             continue
@@ -130,11 +174,53 @@ def remove_marked(folder: Path) -> None:
     folder.rmdir()
 
 
+def retire_old_bundle(old: Path, out: Path) -> list[str]:
+    """Finish replacing a bundle: move what the user kept in the set-aside bundle ``old``
+    (:func:`foreign_entries`) into its replacement ``out``, then delete ``old``'s bundle files and
+    ``old`` itself. Each move is one rename, and the marker goes last, so a process killed half
+    way leaves ``old`` marked and the next write (:func:`recover_leftovers`) carries on. An entry
+    whose name the new bundle already has stays in ``old``, which is then kept (and named in the
+    returned notes): nothing of the user's is deleted or overwritten."""
+    meta = bundle_meta(old)
+    foreign = foreign_entries(old, meta)
+    clashes = []
+    for rel in foreign:
+        target = out / rel
+        if os.path.lexists(target):
+            clashes.append(rel)
+            continue
+        target.parent.mkdir(exist_ok=True)
+        os.replace(old / rel, target)
+    for name in sorted(BUNDLE_NAMES - {MARKER, "previews"}):
+        entry = old / name
+        if entry.is_dir() and not entry.is_symlink():
+            continue  # not what the writer writes there: the user's, under one of our names
+        if entry.exists() or entry.is_symlink():
+            entry.unlink()
+    previews = old / "previews"
+    if previews.is_dir() and not previews.is_symlink():
+        for name in os.listdir(previews):
+            if f"previews/{name}" not in clashes and (previews / name).is_file():
+                (previews / name).unlink()
+        if not os.listdir(previews):
+            previews.rmdir()
+    left = set(os.listdir(old)) - {MARKER}
+    if left:
+        named = clashes or sorted(left)
+        return [f"kept {old}: it holds {_names(named)} of yours, whose names the new bundle in {out} also has; "
+                "move them by hand"]
+    (old / MARKER).unlink(missing_ok=True)
+    old.rmdir()
+    return []
+
+
 def recover_leftovers(out: str | os.PathLike) -> list[str]:
     """Clean up after an interrupted bundle write to ``out``; return what was done, as notes.
 
     A set-aside ``.NAME.*.old`` bundle is put back when ``out`` is missing (a write killed
-    between its two renames); other marked ``.tmp`` / ``.old`` folders are removed. Unmarked
+    between its two renames); other marked ``.old`` bundles are retired into ``out`` (the
+    user's files in them moved over: :func:`retire_old_bundle`) and marked ``.tmp`` folders
+    removed. Unmarked
     look-alikes (an earlier version's, or the user's) are left alone and named. Call it under
     the output's lock (it renames and deletes).
     """
@@ -151,7 +237,14 @@ def recover_leftovers(out: str | os.PathLike) -> list[str]:
             notes.append(f"restored the bundle {out} from {keep.name}, set aside by an interrupted write")
     elif out.is_dir():
         (out / MARKER).unlink(missing_ok=True)  # a write cut short right after its last rename
-    for p in olds + [p for p in _siblings(out, ".tmp") if p.is_dir() and (p / MARKER).is_file()]:
+    for p in olds:
+        if out.is_dir() and bundle_meta(out) is not None:
+            notes += retire_old_bundle(p, out) or [f"finished replacing {out.name}: removed {p.name}, left by an "
+                                                    "interrupted write (what you kept in it is in the bundle)"]
+        else:
+            notes.append(f"left alone beside {out.name}: {p.name}, an earlier bundle set aside by an interrupted "
+                         f"write, since {out.name} is not a bundle now")
+    for p in [p for p in _siblings(out, ".tmp") if p.is_dir() and (p / MARKER).is_file()]:
         remove_marked(p)
         notes.append(f"removed {p.name}, left by an interrupted write")
     unmarked = [p.name for p in _siblings(out, ".old") + _siblings(out, ".tmp") if not (p / MARKER).is_file()]
@@ -168,13 +261,17 @@ def run_dir_of(out: str | os.PathLike) -> Path:
 
 
 def check_run_dir(run_dir: Path) -> None:
-    """``OUT.run`` must be absent, ours (marked, or holding only what a run writes) or empty."""
+    """``OUT.run`` must be absent, empty or ours: marked with :data:`RUN_MARKER`. An unmarked
+    one is the user's whatever its entries are called (a ``previews/`` of theirs would otherwise
+    be emptied at the end of the run)."""
     if run_dir.is_symlink() or (run_dir.exists() and not run_dir.is_dir()):
         raise OutputError(f"{run_dir}: exists and is not diffhead's run folder; move it away (diffhead keeps its "
                           "checkpoint there)")
-    if run_dir.is_dir() and not (run_dir / RUN_MARKER).is_file() and not set(os.listdir(run_dir)) <= RUN_FILES:
-        raise OutputError(f"{run_dir}: exists and is not diffhead's run folder (holds {_listing(run_dir)}); move it "
-                          "away (diffhead keeps its checkpoint there)")
+    if run_dir.is_dir() and not (run_dir / RUN_MARKER).is_file() and os.listdir(run_dir):
+        legacy = ("; if an earlier diffhead made it, mark it as diffhead's with `touch "
+                  f"{run_dir / RUN_MARKER}`" if set(os.listdir(run_dir)) <= RUN_FILES else "")
+        raise OutputError(f"{run_dir}: exists and is not diffhead's run folder (holds {_listing(run_dir)}) "
+                          f"without its {RUN_MARKER} marker; move it away (diffhead keeps its checkpoint there){legacy}")
 
 
 def make_run_dir(run_dir: Path) -> bool:
@@ -187,8 +284,9 @@ def make_run_dir(run_dir: Path) -> bool:
 
 
 def clean_run_dir(run_dir: Path) -> list[str]:
-    """Remove what a run wrote into ``OUT.run`` and then the folder, if nothing else is in it."""
-    if not run_dir.is_dir():
+    """Remove what a run wrote into ``OUT.run`` and then the folder, if nothing else is in it;
+    an unmarked folder (not ours) is left as it is."""
+    if not run_dir.is_dir() or not (run_dir / RUN_MARKER).is_file():
         return []
     for name in sorted(RUN_FILES - {RUN_MARKER, "lock"}):
         entry = run_dir / name

@@ -52,7 +52,8 @@ def bundle_metadata(config, rig: dict[str, np.ndarray], joint_names, iterations:
 
 def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str, np.ndarray],
                  texture_rgb: np.ndarray | None, texture_latent: np.ndarray | None,
-                 previews: dict[str, np.ndarray] | None = None, avatar_state: dict[str, Any] | None = None) -> Path:
+                 previews: dict[str, np.ndarray] | None = None, avatar_state: dict[str, Any] | None = None,
+                 notes: list[str] | None = None) -> Path:
     """Write a bundle atomically and recoverably: assembled in a marked temporary sibling
     folder, read back, then renamed into place.
 
@@ -60,13 +61,15 @@ def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str,
     one is complete); anything else is refused (:class:`~optimizer.outputs.OutputError`), never
     deleted. Replacing takes two renames (old aside as ``.NAME.XXXX.old``, new in); a process
     killed between them leaves both marked, and the next write (or run) puts the old one back
-    (:func:`~optimizer.outputs.recover_leftovers`). ``texture_rgb`` is ``(H, W, 3)`` uint8;
+    (:func:`~optimizer.outputs.recover_leftovers`). What the user kept in the old bundle (files
+    the format does not name) is then moved into the new one
+    (:func:`~optimizer.outputs.retire_old_bundle`), and what could not be is named in ``notes``. ``texture_rgb`` is ``(H, W, 3)`` uint8;
     previews are ``name -> (H, W, 3)`` uint8 images; ``avatar_state`` the trainable state
     (:func:`~optimizer.bundle.state.avatar_state`) for ``diffhead edit``.
     """
     from PIL import Image
 
-    from ..outputs import MARKER, check_bundle_target, recover_leftovers, remove_marked
+    from ..outputs import MARKER, check_bundle_target, recover_leftovers, remove_marked, retire_old_bundle
 
     folder = Path(folder)
     # float32 on disk (as FLAME ships), integer arrays as int64
@@ -126,5 +129,7 @@ def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str,
         raise
     finally:
         if old is not None and old.exists() and folder.exists():
-            remove_marked(old)
+            kept = retire_old_bundle(old, folder)
+            if notes is not None:
+                notes += kept
     return folder

@@ -147,6 +147,7 @@ class Trainer:
         if head_path is None:
             from ..head.standin import write_standin_head
 
+            make_run_dir(self.run_dir)  # marked as ours before anything is written into it
             head_path = write_standin_head(self.run_dir / "standin" / "head.pkl")
             notes.append("no FLAME model given (--flame): using the built-in stand-in head")
         head = load_head_model(head_path, uv=inputs.uv, masks=inputs.masks)
@@ -611,7 +612,11 @@ class Trainer:
         meta = bundle_metadata(c, rig, self.avatar.head.joint_names, self.state.iteration, bake,
                                self.state.stability(), self.state.notes, self.landmarks)
         previews = {"final": self.preview_grid(), "losses": loss_plot(self.state.history)}
-        return write_bundle(self.out, meta, rig, texture_rgb, latent, previews, avatar_state(self.avatar))
+        notes: list[str] = []
+        folder = write_bundle(self.out, meta, rig, texture_rgb, latent, previews, avatar_state(self.avatar), notes)
+        for note in notes:
+            self.progress({"event": NOTE, "message": note})
+        return folder
 
 
 def _adam(parameters, lr: float) -> torch.optim.Adam:

@@ -48,6 +48,7 @@ def _snapshot(root: Path) -> dict[str, bytes]:
 def _checkpoint(run_dir: Path, prompt="x", iteration=11) -> None:
     config = build_config(prompt, "smoke").to_dict()
     run_dir.mkdir(parents=True)
+    (run_dir / ".diffhead-run").touch()  # as a run makes it
     torch.save({"config": config, "iteration": iteration}, run_dir / "checkpoint.pt")
 
 
@@ -75,6 +76,19 @@ def _foreign_run_dir(tmp):
     (tmp / "d.run" / "draft.docx").write_text("mine")
 
 
+def _unmarked_run_dir_with_our_names(tmp):
+    """Issue 24 D4: a folder of the user's that happens to use only names a run writes."""
+    (tmp / "d.run" / "previews").mkdir(parents=True)
+    (tmp / "d.run" / "previews" / "shot.png").write_bytes(b"my render")
+    (tmp / "d.run" / "standin").mkdir()
+    (tmp / "d.run" / "standin" / "head.obj").write_text("my head")
+
+
+def _inside_another_bundle(tmp):
+    """Issue 24 D3: --out d/inner where d is a bundle (of the same prompt and seed, even)."""
+    _bundle(tmp / "d")
+
+
 CASES = [  # id, setup, extra arguments, exit code, message fragment
     ("non-bundle-folder", _thesis, [], 2, "exists and is not a diffhead bundle (holds thesis.txt)"),
     ("non-bundle-folder-overwrite", _thesis, ["--overwrite"], 2, "never deletes it, even with --overwrite"),
@@ -84,11 +98,16 @@ CASES = [  # id, setup, extra arguments, exit code, message fragment
     ("pending-checkpoint", _pending, [], 2, "a pending run ('x', seed 0, at iteration 11 of 24)"),
     ("foreign-run-folder", _foreign_run_dir, [], 2, "is not diffhead's run folder (holds draft.docx)"),
     ("foreign-run-folder-resume", _foreign_run_dir, ["--resume"], 2, "is not diffhead's run folder"),
+    ("unmarked-run-folder-with-our-names", _unmarked_run_dir_with_our_names, [], 2,
+     "is not diffhead's run folder (holds previews, standin) without its .diffhead-run marker"),
+    ("inside-another-bundle", _inside_another_bundle, ["--overwrite"], 2, "is inside the diffhead bundle"),
+    ("unmarked-run-folder-with-our-names-resume", _unmarked_run_dir_with_our_names, ["--resume"], 2,
+     "touch"),
 ]
 
 
-def _generate(tmp: Path, *extra: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "optimizer", "generate", "x", "--out", str(tmp / "d"), "--preset",
+def _generate(tmp: Path, *extra: str, out: str = "d") -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "optimizer", "generate", "x", "--out", str(tmp / out), "--preset",
                            "smoke", "--device", "cpu", "--model", str(tmp / "no-model"), *extra],
                           capture_output=True, text=True, timeout=300, cwd=REPO)
 
@@ -99,7 +118,7 @@ def test_generate_refuses_and_changes_nothing(tmp_path, case):
     setup(tmp_path)
     before = _snapshot(tmp_path)
     names = sorted(os.listdir(tmp_path))
-    result = _generate(tmp_path, *extra)
+    result = _generate(tmp_path, *extra, out="d/inner" if setup is _inside_another_bundle else "d")
     assert result.returncode == code, result.stderr[-2000:]
     err = result.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("diffhead: error: ") and message in err[0], result.stderr
@@ -109,6 +128,7 @@ def test_generate_refuses_and_changes_nothing(tmp_path, case):
 
 def test_a_second_run_into_a_locked_output_is_refused(tmp_path):
     (tmp_path / "d.run").mkdir()
+    (tmp_path / "d.run" / ".diffhead-run").touch()  # as the first run made it
     with OutputLock(tmp_path / "d.run"):  # this process is "the first run"
         result = _generate(tmp_path)
         assert result.returncode == 2 and f"another diffhead run (pid {os.getpid()} on" in result.stderr
@@ -245,6 +265,7 @@ def test_write_bundle_refuses_what_is_not_a_bundle(tmp_path):
 def test_the_run_folder_is_removed_only_of_what_the_run_wrote(tmp_path):
     run_dir = tmp_path / "d.run"
     (run_dir / "previews").mkdir(parents=True)
+    (run_dir / ".diffhead-run").touch()  # made by the run
     (run_dir / "checkpoint.pt").write_bytes(b"x")
     (run_dir / "notes.txt").write_text("mine")
     notes = clean_run_dir(run_dir)
@@ -286,3 +307,80 @@ def test_a_signal_during_the_final_write_is_deferred_until_the_bundle_is_complet
     assert read_bundle(bundle).meta["counts"]["iterations"] == 4
     assert any("SIGINT arrived during the final write" in e.get("message", "") for e in events)
     assert sorted(os.listdir(tmp_path)) == ["d"]  # no run folder, no hidden leftovers
+
+
+# -- issue 24: a replaced bundle keeps what the user put in it (D1); --out inside a bundle (D3) -------
+
+def _users_files(folder: Path) -> None:
+    (folder / "notes.txt").write_text("notes")
+    (folder / "myrenders").mkdir()
+    (folder / "myrenders" / "shot.png").write_bytes(b"x")
+    (folder / "previews").mkdir(exist_ok=True)
+    (folder / "previews" / "sketch.png").write_bytes(b"my sketch")  # theirs: avatar.json does not list it
+
+
+USERS_FILES = {"notes.txt": b"notes", "myrenders/shot.png": b"x", "previews/sketch.png": b"my sketch"}
+
+
+def test_rerunning_generate_into_a_bundle_keeps_the_users_files(tmp_path, offline_models, standin_path):
+    """The issue's reproduction, through the command: the same prompt and seed twice (and then
+    another prompt with --overwrite) into one folder holding the user's notes and renders."""
+    out = tmp_path / "b2"
+    cmd = [sys.executable, "-m", "optimizer", "generate", "a zombie", "--out", str(out), "--preset", "smoke",
+           "--flame", str(standin_path), "--model", str(offline_models["sd"]), "--segmenter", "background",
+           "--device", "cpu", "--iterations", "2"]
+    for run, extra in enumerate(([], [], ["--overwrite"])):
+        if extra:
+            cmd[4] = "a ghost"
+        result = subprocess.run(cmd + extra, capture_output=True, text=True, timeout=600, cwd=REPO)
+        assert result.returncode == 0, result.stderr[-2000:]
+        if run == 0:
+            _users_files(out)
+        else:
+            said = result.stdout + result.stderr  # the bar writes its notes to stdout
+            assert "keeping what diffhead did not write" in said and "notes.txt" in said, said[-3000:]
+        assert {k: v for k, v in _snapshot(out).items() if k in USERS_FILES} == USERS_FILES
+        assert read_bundle(out).prompt == cmd[4]
+        assert sorted(os.listdir(tmp_path)) == ["b2"]  # no .old left behind, no run folder
+
+
+def test_a_write_killed_while_moving_the_users_files_is_finished_by_the_next(tmp_path):
+    """The state a kill leaves after the new bundle is in: the old one aside and marked, some of the
+    user's files moved, some not. The next write moves the rest; none is lost."""
+    out = _bundle(tmp_path / "d", prompt="first")
+    _users_files(out)
+    (out / MARKER).touch()
+    aside = tmp_path / ".d.k1ll.old"
+    os.replace(out, aside)
+    _bundle(out, prompt="second")  # recovers nothing yet: d exists; then retires the stale .old into d
+    assert {k: v for k, v in _snapshot(out).items() if k in USERS_FILES} == USERS_FILES
+    assert sorted(os.listdir(tmp_path)) == ["d"] and read_bundle(out).prompt == "second"
+
+
+def test_a_users_file_under_a_name_the_new_bundle_has_stays_aside_and_is_named(tmp_path):
+    out = _bundle(tmp_path / "d", prompt="first")
+    (out / "previews").mkdir(exist_ok=True)
+    (out / "previews" / "final.png").write_bytes(b"mine, not listed in avatar.json")
+    notes: list[str] = []
+    write_bundle(out, {"prompt": "again", "config": {"run": {"seed": 0}}}, _rig(), np.zeros((8, 8, 3), np.uint8),
+                 None, {"final": np.zeros((4, 4, 3), np.uint8)}, notes=notes)
+    aside = [n for n in os.listdir(tmp_path) if n.endswith(".old")]
+    assert len(aside) == 1 and (tmp_path / aside[0] / "previews" / "final.png").read_bytes().startswith(b"mine")
+    assert notes and "previews/final.png" in notes[0] and "move them by hand" in notes[0]
+    assert read_bundle(out).prompt == "again"
+
+
+def test_edit_refuses_an_out_inside_its_source(tmp_path, smoke_bundle, capsys):
+    import shutil
+
+    from optimizer.cli import main
+
+    source = tmp_path / "src"
+    shutil.copytree(smoke_bundle, source)
+    (tmp_path / "link").symlink_to(source)
+    before = _snapshot(tmp_path)
+    for out in (source / "inner", source / "previews" / "x", tmp_path / "link" / "inner"):
+        code = main(["edit", str(source), "a ghost", "--out", str(out), "--device", "cpu"])
+        err = capsys.readouterr().err
+        assert code == 2 and "is inside the diffhead bundle" in err and "Traceback" not in err, err
+    assert _snapshot(tmp_path) == before
