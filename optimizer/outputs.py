@@ -64,7 +64,7 @@ def bundle_meta(folder: Path) -> dict[str, Any] | None:
     """``avatar.json`` of the diffhead bundle at ``folder``, or None when it is not one."""
     try:
         meta = json.loads((folder / "avatar.json").read_text())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):  # RecursionError: JSON nested thousands deep
         return None
     return meta if isinstance(meta, dict) and meta.get("format") == FORMAT else None
 

@@ -49,9 +49,11 @@ def write_checkpoint(path: Path, config: dict[str, Any], state: dict[str, Any]) 
         with atomic_write(path) as fh:
             torch.save({"config": config, **state}, fh)
     except (OSError, RuntimeError) as exc:  # torch.save reports a failed write as a RuntimeError
-        kept = "the previous checkpoint is kept" if path.is_file() else "no earlier checkpoint exists"
-        raise OSError(f"{path}: could not write the checkpoint ({str(exc).splitlines()[0][:200]}); {kept}; free "
-                      "disk space and continue with --resume") from None
+        if path.is_file():
+            then = "the previous checkpoint is kept; free disk space and continue with --resume"
+        else:
+            then = "there is no earlier checkpoint to resume from; free disk space and run again"
+        raise OSError(f"{path}: could not write the checkpoint ({str(exc).splitlines()[0][:200]}); {then}") from None
 
 
 def read_checkpoint(path: Path, config: dict[str, Any], device: torch.device | str = "cpu") -> dict[str, Any]:

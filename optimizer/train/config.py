@@ -39,7 +39,7 @@ from ..head.template import TemplateConfig
 from ..render.renderer import RenderConfig
 from .schedule import ScheduleConfig
 
-__all__ = ["LossConfig", "OptimConfig", "RunConfig", "InputConfig", "TrainConfig", "PRESETS", "ABLATIONS",
+__all__ = ["LossConfig", "OptimConfig", "RunConfig", "InputConfig", "TrainConfig", "PRESETS", "ABLATIONS", "AT_MOST",
            "build_config", "scaled_schedule", "load_config_file"]
 
 
@@ -162,6 +162,34 @@ NOT_NEGATIVE = ("loss.seg", "loss.offset", "loss.laplacian", "loss.prior", "opti
                 "template.forehead_weight", "render.sigma", "render.radius", "guidance.guidance_scale", "guidance.perp_neg")
 
 
+#: upper bounds on every count and size that sets how much memory or time a run asks for:
+#: ``dotted key -> (limit, why)``, each well above what the product needs (the paper's value,
+#: and the largest the presets use, in the reason), so that a typo (100000 for 1000) is one line
+#: before anything loads instead of an allocation traceback or the kernel's OOM killer. The
+#: README's "Size limits" table is this one.
+AT_MOST: dict[str, tuple[int, str]] = {
+    "schedule.iterations": (1_000_000, "the paper runs 20,000"),
+    "run.views_per_iteration": (16, "the paper renders 1 view an iteration; each is a 512 px render and a UNet row"),
+    "run.mask_views": (720, "the paper uses 61 (every degree of [-30, 30]); 720 is every half degree all round"),
+    "run.decode_batch": (64, "4 views a decode take about 4 GB of VAE activations"),
+    "run.bake_size": (8192, "the paper's texture is 2048 px; 8192 px is the largest engines take"),
+    "run.background_pool": (4096, "256 encoded backgrounds is the default"),
+    "run.bake_azimuths": (360, "the default bakes from 8 azimuths"),
+    "run.bake_elevations": (180, "the default bakes from 3 elevations"),
+    "avatar.texture_size": (4096, "the paper's latent texture is 512 texels"),
+    "avatar.feature_dim": (1024, "32 features a vertex by default"),
+    "avatar.hidden": (4096, "the offset MLP is 128 wide by default"),
+    "avatar.layers": (32, "the offset MLP has 3 layers by default"),
+    "render.render_size": (2048, "Stable Diffusion 1.5 renders at 512 px"),
+    "render.latent_size": (256, "Stable Diffusion 1.5's latents are 64 px"),
+    "render.silhouette_size": (2048, "the paper's silhouettes are 64 px"),
+    "render.faces_per_pixel": (1024, "75 faces a pixel by default"),
+    "render.max_candidates": (1 << 28, "the rasteriser's chunk is 2^22 face-pixel pairs by default"),
+    "segment.batch_size": (64, "Segment Anything takes 1 view at a time by default"),
+    "template.enlarge_iterations": (10_000, "the enlarged template takes 80 smoothing iterations"),
+}
+
+
 def check_types(section: str, part: type, values: dict[str, Any]) -> None:
     """Every value of ``values`` (a config section's dict) of the type its field declares
     (``int``, ``float``, ``str``, ``bool``, tuples, ``X | None``, nested parts), before any part is
@@ -219,6 +247,13 @@ def _describe(annotation: Any) -> str:
 
 
 def _check_ranges(parts: dict[str, Any]) -> None:
+    for path, (limit, why) in AT_MOST.items():
+        section, key = path.split(".")
+        value = getattr(parts[section], key)
+        count = len(value) if isinstance(value, (tuple, list)) else value
+        if count > limit:
+            what = f"{path} holds {count} values" if isinstance(value, (tuple, list)) else f"{path} is {value!r}"
+            raise ValueError(f"config: {what}, more than the {limit} it may be ({why})")
     for path in AT_LEAST_ONE + NOT_NEGATIVE:
         section, key = path.split(".")
         value = getattr(parts[section], key)
@@ -387,10 +422,12 @@ def load_config_file(path: str) -> dict[str, Any]:
 def build_config(prompt: str, preset: str = "paper", file: dict | None = None,
                  overrides: list[str] | dict[str, Any] | None = None, ablate: tuple[str, ...] | list[str] = (),
                  iterations: int | None = None) -> TrainConfig:
-    """Preset, then a config file's dict, then ``section.key=value`` overrides (JSON values),
-    then the ``ablate`` -d parts (:data:`ABLATIONS`), then ``iterations`` with the preset's
-    schedule scaled to it (:func:`scaled_schedule`): the same run from Python, the command line
-    and Blender."""
+    """Preset, then a config file's dict, then ``iterations`` with the preset's schedule scaled
+    to it (:func:`scaled_schedule`), then ``section.key=value`` overrides (JSON values), then the
+    ``ablate`` -d parts (:data:`ABLATIONS`): the same run from Python, the command line and
+    Blender. Every setting given is applied: an override of a scaled schedule length wins over
+    the scaling, and ``iterations`` with a ``schedule.iterations`` override is refused (one of
+    them would be ignored)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
     d = _merge({"prompt": prompt, "preset": preset}, PRESETS[preset])
@@ -401,12 +438,17 @@ def build_config(prompt: str, preset: str = "paper", file: dict | None = None,
     for o in ([] if isinstance(overrides, dict) else overrides or []):
         if "=" not in o:
             raise ValueError(f"override {o!r} must look like section.key=value")
+    if iterations is not None:
+        given = next((value for path, value in items if path == "schedule.iterations"), None)
+        if given is not None:
+            raise ValueError(f"the iterations are given twice: {iterations} (--iterations, or an edit's share of its "
+                             f"source's) and schedule.iterations={json.dumps(given)}; give --iterations N alone "
+                             "(the schedule is scaled to it)")
+        items = [(f"schedule.{k}", v) for k, v in scaled_schedule(preset, iterations).items()] + items
     for name in ablate:
         if name not in ABLATIONS:
             raise ValueError(f"unknown ablation {name!r}; choose from {', '.join(ABLATIONS)}")
         items.append(ABLATIONS[name])
-    if iterations is not None:
-        items += [(f"schedule.{k}", v) for k, v in scaled_schedule(preset, iterations).items()]
     for path, value in items:
         section, _, key = path.partition(".")
         if not key:

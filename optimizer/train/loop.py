@@ -46,7 +46,7 @@ from ..device import resolve_device, upload
 from ..guidance.latent import rgb_to_latents_linear
 from ..guidance.protocol import Guidance
 from ..head import load_head_model, prepare_template
-from ..outputs import OutputLock, clean_run_dir, make_run_dir, recover_leftovers, run_dir_of
+from ..outputs import RUN_MARKER, OutputLock, clean_run_dir, make_run_dir, recover_leftovers, run_dir_of
 from ..render import BackgroundDraw, Renderer, composite, downsample, draw_backgrounds, render_backgrounds
 from ..render.camera import Camera
 from ..render.rasterize import CandidateBudget
@@ -147,8 +147,13 @@ class Trainer:
         if head_path is None:
             from ..head.standin import write_standin_head
 
-            make_run_dir(self.run_dir)  # marked as ours before anything is written into it
-            head_path = write_standin_head(self.run_dir / "standin" / "head.pkl")
+            created = make_run_dir(self.run_dir)  # marked as ours before anything is written into it
+            try:
+                head_path = write_standin_head(self.run_dir / "standin" / "head.pkl")
+            except BaseException:  # a full disk: no half-made run folder left
+                if created:
+                    clean_run_dir(self.run_dir)
+                raise
             notes.append("no FLAME model given (--flame): using the built-in stand-in head")
         head = load_head_model(head_path, uv=inputs.uv, masks=inputs.masks)
         self.template = prepare_template(head.arrays, config.template)
@@ -501,6 +506,14 @@ class Trainer:
         policy = self._claim_outputs(resume)
         try:
             return self._run(resume, stop_after, policy)
+        except RunInterrupted:
+            raise
+        except BaseException:
+            # a failed run with nothing to resume or look at (no checkpoint, no previews yet) leaves
+            # no run folder behind
+            if not set(os.listdir(self.run_dir)) - {RUN_MARKER, "lock", "standin"}:
+                clean_run_dir(self.run_dir)
+            raise
         finally:
             self._lock.release()
 

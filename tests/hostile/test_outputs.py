@@ -384,3 +384,34 @@ def test_edit_refuses_an_out_inside_its_source(tmp_path, smoke_bundle, capsys):
         err = capsys.readouterr().err
         assert code == 2 and "is inside the diffhead bundle" in err and "Traceback" not in err, err
     assert _snapshot(tmp_path) == before
+
+
+# -- issue 24: a full disk (a real one: a 512 KiB tmpfs, as root) ------------------------------------
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A 512 KiB file system of its own (tmpfs; needs root, as CI runs): a real ENOSPC."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=512k", "tmpfs", str(mount)], capture_output=True)
+    if made.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here ({made.stderr.decode().strip()[:100]})")
+    yield mount
+    subprocess.run(["umount", str(mount)], check=False)
+
+
+@pytest.mark.parametrize("flame", [True, False], ids=["first checkpoint", "stand-in head"])
+def test_a_full_disk_names_the_file_and_leaves_nothing_half_made(tiny_disk, offline_models, standin_path, flame):
+    """The first checkpoint (or, without --flame, the stand-in head the run writes first) does not
+    fit: one line naming the file, no advice to --resume what does not exist, no OUT.run left."""
+    cmd = [sys.executable, "-m", "optimizer", "generate", "a zombie", "--out", str(tiny_disk / "b"), "--preset", "smoke",
+           "--model", str(offline_models["sd"]), "--segmenter", "background", "--device", "cpu", "--iterations", "12"]
+    result = subprocess.run(cmd + (["--flame", str(standin_path)] if flame else []), capture_output=True, text=True,
+                            timeout=600, cwd=REPO)
+    errors = [line for line in result.stderr.replace("\r", "\n").splitlines() if "error:" in line]
+    assert result.returncode == 1 and len(errors) == 1 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    named = "b.run/checkpoint.pt: could not write the checkpoint" if flame else "could not write " + str(
+        tiny_disk / "b.run" / "standin" / "head.pkl")
+    assert named in errors[0], errors[0]
+    assert "--resume" not in errors[0]
+    assert os.listdir(tiny_disk) == []  # no half-made run folder
