@@ -13,6 +13,8 @@ because Blender's own extension build packages that folder and nothing outside i
   (standard library only);
 - :mod:`.bundle`: the avatar bundle (read, validate, write, articulate);
 - :mod:`.sequence`: FLAME parameter sequence files;
+- :mod:`.npz`: bounded ``.npy`` / ``.npz`` reading (only the members a format names, each
+  header checked before its data is read), which those two and the optimiser's FLAME reader use;
 - :mod:`.engine_rig`: the exported rig as an engine drives it (the description a GLB / FBX
   carries, the per-frame joint translations).
 

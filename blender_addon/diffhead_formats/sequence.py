@@ -11,10 +11,11 @@ neck, jaw, left eye, right eye; optional ``fps``. Tracker layouts are accepted w
 from __future__ import annotations
 
 import os
-import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from .npz import NpyHeader, read_npz
 
 __all__ = ["FlameSequence", "load_sequence", "write_sequence"]
 
@@ -38,27 +39,24 @@ MAX_FRAMES = 100_000
 MAX_EXPRESSION = 1_000
 FPS_RANGE = (1.0, 1000.0)
 
+_EXPRESSION_NAMES = ("expression", "exp", "expr")
+#: the members this format names, with the most elements each may declare (checked from its
+#: header before it is read); a file's other members are never opened (trackers add their own)
+MEMBER_ELEMENTS = {
+    **{name: MAX_FRAMES * MAX_EXPRESSION for name in _EXPRESSION_NAMES},
+    "pose": MAX_FRAMES * 15,
+    **{name: MAX_FRAMES * 3 for name in ("global_pose", "root_pose", "rotation", "neck_pose", "jaw_pose",
+                                         "left_eye_pose", "right_eye_pose")},
+    "eyes_pose": MAX_FRAMES * 6,
+    "fps": MAX_FRAMES,  # one number; a longer array is refused with its shape once read
+}
+
 
 def _first(d: dict, *names: str):
     for n in names:
         if n in d:
             return n
     return None
-
-
-def _member_shapes(path: Path) -> dict[str, tuple[int, ...]]:
-    """The shape of every array in an ``.npz`` from its ``.npy`` headers, without reading the data."""
-    shapes = {}
-    with zipfile.ZipFile(path) as zf:
-        for info in zf.infolist():
-            if not info.filename.endswith(".npy"):
-                continue
-            with zf.open(info) as fh:
-                version = np.lib.format.read_magic(fh)
-                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-                shape = read(fh)[0]  # (shape, fortran_order, dtype); version 3 only changed the text encoding
-            shapes[info.filename[:-4]] = tuple(int(n) for n in shape)
-    return shapes
 
 
 def _float_array(path: Path, key: str, value: np.ndarray) -> np.ndarray:
@@ -77,33 +75,26 @@ def _fps(path: Path, value: np.ndarray) -> float:
     return fps
 
 
+def _frames(name: str, header: NpyHeader) -> str | None:
+    if name != "fps" and header.shape and header.shape[0] > MAX_FRAMES:
+        return f"'{name}' has {header.shape[0]} frames, more than the {MAX_FRAMES} a sequence may have; split it"
+    return None
+
+
 def load_sequence(path: str | os.PathLike) -> FlameSequence:
     """Read a FLAME parameter sequence (module docstring); errors name the file and key.
-    Sizes are checked from the file's headers before its arrays are read (:data:`MAX_FRAMES`,
-    :data:`MAX_EXPRESSION`)."""
+    Only the members the format names are read, each one's size checked from its header first
+    (:data:`MEMBER_ELEMENTS`, :data:`MAX_FRAMES`); other members are ignored."""
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"{path}: is a folder, expected a sequence .npz file")
     try:
-        shapes = _member_shapes(path)
+        d = read_npz(path, MEMBER_ELEMENTS, what=".npz sequence", check=_frames)
     except FileNotFoundError:
         raise ValueError(f"{path}: no such sequence file") from None
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
-        raise ValueError(f"{path}: not a readable .npz sequence ({exc})") from None
-    for key, shape in shapes.items():
-        if shape and shape[0] > MAX_FRAMES:
-            raise ValueError(f"{path}: '{key}' has {shape[0]} frames, more than the {MAX_FRAMES} a sequence may have; "
-                             "split it")
-        if int(np.prod(shape, dtype=np.int64)) > MAX_FRAMES * MAX_EXPRESSION:
-            raise ValueError(f"{path}: '{key}' has shape {shape}, too large for a FLAME sequence")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
-        raise ValueError(f"{path}: not a readable .npz sequence ({exc})") from None
-    key = _first(d, "expression", "exp", "expr")
+    key = _first(d, *_EXPRESSION_NAMES)
     if key is None:
-        raise ValueError(f"{path}: no 'expression' array (found: {sorted(d)})")
+        raise ValueError(f"{path}: no 'expression' array (nor 'exp' or 'expr')")
     expression = _float_array(path, key, d[key])
     if expression.ndim != 2 or expression.shape[0] < 1 or not 1 <= expression.shape[1] <= MAX_EXPRESSION:
         raise ValueError(f"{path}: '{key}' has shape {expression.shape}, expected (T, E) with T >= 1 frames and "
