@@ -20,18 +20,35 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .constants import FORMAT, SD1_LATENT_TO_RGB, VERSION
+from .npz import NpyHeader, read_npy, read_npz
 
 __all__ = ["BundleError", "Bundle", "read_bundle", "RIG_KEYS",
-           "validate_rig", "check_png", "MAX_TEXTURE_SIZE", "latent_to_rgb", "articulate", "axis_angle_to_matrix", "load_avatar"]
+           "validate_rig", "check_png", "MAX_TEXTURE_SIZE", "MAX_VERTICES", "MAX_FACES", "MAX_JOINTS",
+           "MAX_EXPRESSION", "RIG_ELEMENTS", "latent_to_rgb", "articulate", "axis_angle_to_matrix", "load_avatar"]
 
 RIG_KEYS = ("v_template", "f", "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table", "vt", "ft")
+
+#: the largest rig a bundle may hold. The optimiser's template has 16,227 vertices (FLAME's
+#: 5,023 with the face subdivided; four-way subdivision of every face at most quadruples them),
+#: 5 joints and FLAME's 100 expression components: these leave room for 6x the template, 3x the
+#: expressions, and, at the limits, keep the largest array (``shapedirs``) under 100 M elements
+MAX_VERTICES = 100_000
+MAX_FACES = 2 * MAX_VERTICES + 1_000  # a closed mesh has 2 V - 4 faces; a few hundred more close holes
+MAX_JOINTS = 16
+MAX_EXPRESSION = 300
+MAX_UVS = 3 * MAX_FACES  # at most one per face corner
+#: the most elements each ``avatar.npz`` array may declare, checked from its header before it is read
+RIG_ELEMENTS = {
+    "v_template": MAX_VERTICES * 3, "f": MAX_FACES * 3, "shapedirs": MAX_VERTICES * 3 * MAX_EXPRESSION,
+    "posedirs": MAX_VERTICES * 3 * 9 * (MAX_JOINTS - 1), "J_regressor": MAX_JOINTS * MAX_VERTICES,
+    "weights": MAX_VERTICES * MAX_JOINTS, "kintree_table": 2 * MAX_JOINTS, "vt": MAX_UVS * 2, "ft": MAX_FACES * 3,
+}
 
 
 class BundleError(ValueError):
@@ -117,6 +134,13 @@ def validate_rig(rig: dict[str, np.ndarray], where: str) -> None:
             _check(bool(np.isfinite(arr).all()), where, f"'{key}' contains NaN or Inf")
     _check(V >= 3 and len(rig["f"]) >= 1 and J >= 1, where,
            f"{V} vertices, {len(rig['f'])} faces and {J} joints: a head needs at least 3, 1 and 1")
+    _check(V <= MAX_VERTICES and len(rig["f"]) <= MAX_FACES and J <= MAX_JOINTS, where,
+           f"{V} vertices, {len(rig['f'])} faces and {J} joints: a bundle holds at most {MAX_VERTICES}, "
+           f"{MAX_FACES} and {MAX_JOINTS}")
+    E = rig["shapedirs"].shape[2]
+    # zero would pass every reader here and then fail in Blender (a rig with no expression to drive)
+    _check(1 <= E <= MAX_EXPRESSION, where,
+           f"'shapedirs' has {E} expression components; a rig has 1 to {MAX_EXPRESSION} (FLAME has 100)")
     _check(int(rig["f"].min()) >= 0 and int(rig["f"].max()) < V, where,
            f"'f' holds vertex indices from {int(rig['f'].min())} to {int(rig['f'].max())}, outside 0..{V - 1}")
     _check(len(rig["vt"]) >= 1 and int(rig["ft"].min()) >= 0 and int(rig["ft"].max()) < len(rig["vt"]), where,
@@ -174,6 +198,14 @@ def _check_files(files: Any, where: str) -> None:
                    f"'files.{key}' names {n!r}, outside the bundle folder")
 
 
+def _latent_shape(name: str, header: NpyHeader) -> str | None:
+    """A latent texture is ``(4, h, w)``, each side 1 to :data:`MAX_TEXTURE_SIZE` (as a PNG's)."""
+    shape = header.shape
+    if len(shape) != 3 or shape[0] != 4 or not all(1 <= n <= MAX_TEXTURE_SIZE for n in shape[1:]):
+        return f"'{name}' declares shape {shape}, expected (4, h, w) with 1 <= h, w <= {MAX_TEXTURE_SIZE}"
+    return None
+
+
 def read_bundle(folder: str | os.PathLike) -> Bundle:
     """Read and validate a bundle; nothing is returned half-checked."""
     folder = Path(folder)
@@ -182,8 +214,10 @@ def read_bundle(folder: str | os.PathLike) -> Bundle:
     _check(meta_path.is_file(), str(folder), "not an avatar bundle (no avatar.json)")
     try:
         meta = json.loads(meta_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise BundleError(f"{meta_path}: not valid JSON ({exc})") from None
+    except RecursionError:  # '[' * 100000: json recurses once per level
+        raise BundleError(f"{meta_path}: not valid JSON (nested too deeply)") from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError, an integer of too many digits
+        raise BundleError(f"{meta_path}: not valid JSON ({str(exc)[:200]})") from None
     _check(isinstance(meta, dict) and meta.get("format") == FORMAT, str(meta_path),
            f"'format' is {meta.get('format') if isinstance(meta, dict) else None!r}, expected {FORMAT!r}")
     version = meta.get("version")
@@ -193,11 +227,7 @@ def read_bundle(folder: str | os.PathLike) -> Bundle:
     _check_files(files, str(meta_path))
     rig_path = folder / files.get("rig", "avatar.npz")
     _check(rig_path.is_file(), str(folder), f"missing {rig_path.name}")
-    try:
-        with np.load(rig_path, allow_pickle=False) as z:
-            rig = {k: z[k] for k in z.files}
-    except (ValueError, OSError, zipfile.BadZipFile) as exc:
-        raise BundleError(f"{rig_path}: unreadable ({exc})") from None
+    rig = read_npz(rig_path, RIG_ELEMENTS, what="rig (.npz)", error=BundleError)
     validate_rig(rig, str(rig_path))
     _check_meta(meta, str(meta_path), rig["kintree_table"].shape[1])
     if meta.get("landmarks") is not None:
@@ -210,10 +240,8 @@ def read_bundle(folder: str | os.PathLike) -> Bundle:
     if files.get("texture_latent"):
         latent_path = folder / files["texture_latent"]
         _check(latent_path.is_file(), str(folder), f"missing {latent_path.name}")
-        try:
-            latent = np.load(latent_path, allow_pickle=False)
-        except (ValueError, OSError) as exc:
-            raise BundleError(f"{latent_path}: unreadable ({exc})") from None
+        latent = read_npy(latent_path, 4 * MAX_TEXTURE_SIZE ** 2, name="texture_latent", error=BundleError,
+                          check=_latent_shape)
         _check(latent.ndim == 3 and latent.shape[0] == 4 and min(latent.shape[1:]) >= 1
                and latent.dtype.kind == "f" and np.isfinite(latent).all(), str(latent_path),
                f"expected a finite (4, h, w) float array with h, w >= 1, got {latent.dtype} of shape {latent.shape}")
