@@ -7,7 +7,13 @@ Supported files (the FLAME releases at flame.is.tue.mpg.de, FLAME by Li et al., 
   scipy sparse matrix; read without chumpy through :mod:`optimizer.head.safe_pickle`.
 - FLAME 2023 / 2023 Open ``.pkl``: plain numpy arrays and a scipy sparse ``J_regressor``.
 - ``.npz`` with the same key names (``faces`` is accepted for ``f``), read with
-  ``allow_pickle=False``; ``J_regressor`` dense.
+  ``allow_pickle=False``; ``J_regressor`` dense. Only the keys named here are read; other
+  members are ignored, never opened.
+
+Sizes are bounded before anything large is allocated (:data:`HEAD_ELEMENTS`, from the ``.npy``
+headers of an ``.npz``, from the declared shapes of a pickle's arrays), and the model's counts
+(:data:`MAX_VERTICES`, :data:`MAX_SHAPE_COMPONENTS`, :data:`MAX_EXPRESSION_COMPONENTS`,
+:data:`MAX_JOINTS`) before the template is built from it.
 
 Identity and expression components share FLAME's ``shapedirs``: with 400 columns the first
 300 are identity and the last 100 expression (FLAME 2020/2023; the split Neural Head Avatars'
@@ -20,21 +26,43 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import zipfile
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
+from diffhead_formats import bundle
 from diffhead_formats.constants import JOINT_NAMES as FLAME_JOINT_NAMES
+from diffhead_formats.npz import read_npz
 
-from .safe_pickle import safe_load, to_array
+from .safe_pickle import dense_array, safe_load
 
-__all__ = ["HeadArrays", "HeadFileError", "read_head_file", "FLAME_JOINT_NAMES"]
+__all__ = ["HeadArrays", "HeadFileError", "read_head_file", "FLAME_JOINT_NAMES", "HEAD_ELEMENTS", "MAX_VERTICES",
+           "MAX_FACES", "MAX_JOINTS", "MAX_SHAPE_COMPONENTS", "MAX_EXPRESSION_COMPONENTS"]
 
 
 #: identity components in FLAME files whose shapedirs hold 400 columns
 FLAME_NUM_SHAPE = 300
+
+#: the largest head model read. FLAME has 5,023 vertices, 9,976 faces, 5 joints, 300 identity and
+#: 100 expression components. The template subdivides at most every face (4x the faces, at
+#: most 4x the vertices) and keeps every expression component, so a model within these bounds
+#: gives a bundle within the bundle's (``diffhead_formats.bundle``): about 5x FLAME's vertices, 3x its
+#: expressions, 2x its identity components (which the joint refit solves with: a (3K+4)^2 system)
+MAX_VERTICES = bundle.MAX_VERTICES // 4
+MAX_FACES = bundle.MAX_FACES // 4
+MAX_JOINTS = bundle.MAX_JOINTS
+MAX_SHAPE_COMPONENTS = 600
+MAX_EXPRESSION_COMPONENTS = bundle.MAX_EXPRESSION
+#: the most elements each array a head model file names may hold (an ``.npz`` member's checked from
+#: its header before it is read, a pickle's before it is converted)
+HEAD_ELEMENTS = {
+    "v_template": MAX_VERTICES * 3, "f": MAX_FACES * 3, "faces": MAX_FACES * 3,
+    "shapedirs": MAX_VERTICES * 3 * (MAX_SHAPE_COMPONENTS + MAX_EXPRESSION_COMPONENTS),
+    "posedirs": MAX_VERTICES * 3 * 9 * (MAX_JOINTS - 1), "J_regressor": MAX_JOINTS * MAX_VERTICES,
+    "weights": MAX_VERTICES * MAX_JOINTS, "kintree_table": 2 * MAX_JOINTS, "num_shape": 1,
+    "vt": 3 * MAX_FACES * 2, "ft": MAX_FACES * 3, "supr_expression_metadata": 1_000_000,
+}
 
 
 class HeadFileError(ValueError):
@@ -138,11 +166,42 @@ def _parents_from_kintree(kintree: np.ndarray, src: str) -> np.ndarray:
 
 
 def _array(d: Mapping[str, Any], key: str, src: str, dtype=None) -> np.ndarray:
-    """``d[key]`` as an array (captured chumpy / sparse objects converted, within their bounds)."""
+    """``d[key]`` as an array (captured chumpy / sparse objects converted, within their bounds),
+    its size checked against :data:`HEAD_ELEMENTS` before it is converted to ``dtype``."""
     try:
-        return np.asarray(to_array(d[key]), dtype=dtype)
+        value = dense_array(d[key])
+        limit = HEAD_ELEMENTS.get(key)
+        if limit is not None and value.size > limit:
+            raise HeadFileError(f"{src}: '{key}' has shape {value.shape} ({value.size} elements), more than the "
+                                f"{limit} it may have")
+        return np.asarray(value, dtype=dtype)
     except (TypeError, ValueError, MemoryError) as exc:
+        if isinstance(exc, HeadFileError):
+            raise
         raise HeadFileError(f"{src}: '{key}' is not a numeric array ({type(exc).__name__}: {str(exc)[:200]})") from None
+
+
+def _names(d: Mapping[str, Any], limit: int = 20) -> str:
+    """The keys of ``d`` for a message, whatever their types (a pickle's dict may mix them)."""
+    names = sorted(repr(k)[:60] for k in d)
+    return ", ".join(names[:limit]) + (f", ... ({len(names)} keys)" if len(names) > limit else "")
+
+
+def _num_shape(d: Mapping[str, Any], src: str) -> int:
+    value = _array(d, "num_shape", src)
+    if value.size != 1 or value.dtype.kind not in "iu":
+        raise HeadFileError(f"{src}: 'num_shape' must be one integer, found {value.dtype} of shape {value.shape}")
+    return int(value.reshape(()))
+
+
+def _check_counts(src: str, V: int, F: int, J: int, num_shape: int, num_expression: int) -> None:
+    """The model's counts within this reader's bounds (module docstring), before anything is built from it."""
+    for what, n, limit in (("vertices", V, MAX_VERTICES), ("faces", F, MAX_FACES), ("joints", J, MAX_JOINTS),
+                           ("identity components", num_shape, MAX_SHAPE_COMPONENTS),
+                           ("expression components", num_expression, MAX_EXPRESSION_COMPONENTS)):
+        if n > limit:
+            raise HeadFileError(f"{src}: {n} {what}, more than the {limit} a head model may have "
+                                "(FLAME: 5023 vertices, 300 identity and 100 expression components)")
 
 
 def _float_array(d: Mapping[str, Any], key: str, src: str) -> np.ndarray:
@@ -154,9 +213,13 @@ def arrays_from_mapping(d: Mapping[str, Any], src: str, num_shape: int | None = 
     faces_key = "faces" if "f" not in d and "faces" in d else "f"
     for key in ("v_template", faces_key, "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table"):
         if key not in d:
-            raise HeadFileError(f"{src}: missing key '{key}' (found: {sorted(d)})")
+            raise HeadFileError(f"{src}: missing key '{key}' (found: {_names(d)})")
     v_template = _float_array(d, "v_template", src)
+    if v_template.ndim != 2 or v_template.shape[1:] != (3,):
+        raise HeadFileError(f"{src}: 'v_template' has shape {v_template.shape}, expected (V, 3)")
     faces = _array(d, faces_key, src)
+    if faces.ndim != 2 or faces.shape[1:] != (3,):
+        raise HeadFileError(f"{src}: '{faces_key}' has shape {faces.shape}, expected (F, 3)")
     if not np.issubdtype(faces.dtype, np.integer):
         raise HeadFileError(f"{src}: '{faces_key}' has dtype {faces.dtype}, expected integers")
     if np.iinfo(faces.dtype).max < len(v_template) - 1:
@@ -167,7 +230,7 @@ def arrays_from_mapping(d: Mapping[str, Any], src: str, num_shape: int | None = 
         raise HeadFileError(f"{src}: 'shapedirs' has shape {dirs.shape}, expected (V, 3, K)")
     K = dirs.shape[2]
     if num_shape is None and "num_shape" in d:
-        num_shape = int(np.asarray(d["num_shape"]))
+        num_shape = _num_shape(d, src)
     if num_shape is None:
         if K == 400 or "supr_expression_metadata" in d:
             num_shape = K - 100
@@ -179,6 +242,7 @@ def arrays_from_mapping(d: Mapping[str, Any], src: str, num_shape: int | None = 
     if not 0 <= num_shape <= K:
         raise HeadFileError(f"{src}: num_shape={num_shape} outside 0..{K}")
     parents = _parents_from_kintree(_array(d, "kintree_table", src), src)
+    _check_counts(src, len(v_template), len(faces), len(parents), num_shape, K - num_shape)
     arrays = HeadArrays(
         v_template=v_template,
         faces=faces.astype(np.int64),
@@ -209,11 +273,7 @@ def read_head_file(path: str | os.PathLike, num_shape: int | None = None) -> Hea
             "(FLAME 2023 Open is CC BY 4.0) or run `diffhead make-offline-assets DIR` for the stand-in head."
         )
     if path.suffix == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                d = {k: z[k] for k in z.files}
-        except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
-            raise HeadFileError(f"{src}: not a readable .npz file ({exc})") from None
+        d = read_npz(path, HEAD_ELEMENTS, what=".npz file", error=HeadFileError)
     else:
         try:
             d = safe_load(path, what="FLAME model")
