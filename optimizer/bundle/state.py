@@ -16,6 +16,8 @@ from typing import Any
 
 import torch
 
+from ..torch_files import load_failure, load_plain
+
 __all__ = ["STATE_FILE", "avatar_state", "write_avatar_state", "read_avatar_state", "load_avatar_state"]
 
 STATE_FILE = "avatar_state.pt"
@@ -39,9 +41,9 @@ def read_avatar_state(path: str | os.PathLike) -> dict[str, Any]:
         raise ValueError(f"{path}: no avatar state: this bundle was written before diffhead kept it (or it was "
                          "removed); `diffhead edit` needs it: generate the avatar again to edit it")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = load_plain(path)
     except Exception as exc:  # a truncated or foreign file: the reader's own error, in one line
-        raise ValueError(f"{path}: not a readable avatar state ({type(exc).__name__}: {exc})") from None
+        raise ValueError(f"{path}: not a readable avatar state ({load_failure(exc)})") from None
     if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
         raise ValueError(f"{path}: not a diffhead avatar state (format {state.get('format') if isinstance(state, dict) else type(state).__name__!r})")
     if not isinstance(state.get("version"), int) or state["version"] > STATE_VERSION:

@@ -19,6 +19,7 @@ import torch
 
 from ..atomic import atomic_write
 from ..outputs import OutputError, OutputLock, check_bundle_target, check_run_dir, run_dir_of
+from ..torch_files import load_failure, load_plain
 from .state import MODULE_KEYS
 
 __all__ = ["CheckpointError", "RESUMABLE_SETTINGS", "changed_settings", "check_outputs", "check_resumable", "describe_checkpoint",
@@ -63,10 +64,9 @@ def read_checkpoint(path: Path, config: dict[str, Any], device: torch.device | s
     if not path.is_file():
         raise CheckpointError(f"{path}: not a file; {advice}")
     try:
-        state = torch.load(path, map_location=device, weights_only=True)
+        state = load_plain(path, map_location=device)
     except Exception as exc:  # truncated, random bytes, a pickle of objects (refused by weights_only)
-        raise CheckpointError(f"{path}: cannot be read as a checkpoint ({type(exc).__name__}: "
-                              f"{str(exc).splitlines()[0][:200] if str(exc) else 'no detail'}); {advice}") from None
+        raise CheckpointError(f"{path}: cannot be read as a checkpoint ({load_failure(exc)}); {advice}") from None
     missing = [k for k in REQUIRED_KEYS if not isinstance(state, dict) or k not in state]
     if missing:
         raise CheckpointError(f"{path}: not a diffhead checkpoint (missing {', '.join(missing)}); {advice}")
@@ -115,7 +115,7 @@ def check_resumable(out: str | Path, config) -> None:
 def describe_checkpoint(path: Path) -> str:
     """``'a zombie', seed 0, at iteration 40 of 100`` (for messages about a pending run)."""
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = load_plain(path)
         config = state["config"]
         return (f"{config.get('prompt')!r}, seed {config['run']['seed']}, at iteration {state['iteration']} of "
                 f"{config['schedule']['iterations']}")
