@@ -2,11 +2,11 @@
 
 With the ``bpy`` wheel::
 
-    python -m blender_addon.batch import BUNDLE --out FILE.blend [--render FILE.png]
+    python -m blender_addon.batch import BUNDLE --out FILE.blend [--render FILE.png] [--overwrite]
     python -m blender_addon.batch generate "a zombie" --out DIR [--python PY] [--preset ...] [--seed N]
         [-- diffhead batch options: --model, --device, --engine ray, --set ...]
     python -m blender_addon.batch export BUNDLE --format glb|fbx|obj --out FILE [--expression ...] [--pose ...]
-        [--sequence FILE.npz] [--no-correctives]
+        [--sequence FILE.npz] [--no-correctives] [--overwrite]
 
 or with the installed extension, Blender's own command line (4.2+)::
 
@@ -17,7 +17,9 @@ blender_addon.batch as b; b.main()" -- <command>`` (the add-on folder on Blender
 prompt per line, runs them through the optimiser's batch scheduler (``diffhead batch``: the same
 folders, manifest, resume and retries) and writes ``DIR/<slug>-<seed>/`` (the bundle) and
 ``DIR/<slug>-<seed>.blend`` per prompt ("a zombie" and "A Zombie!" get two folders); nothing in
-``DIR`` is ever replaced.
+``DIR`` is ever replaced. ``import`` and ``export`` refuse an existing ``--out`` (or ``--render``)
+file unless ``--overwrite`` is given, as the panel's Overwrite does, and write every file
+atomically (a temporary beside it, read back, renamed).
 Work is synchronous; the exit code is non-zero on failure.
 """
 
@@ -52,20 +54,74 @@ def _release() -> None:
         unregister()
 
 
-def import_bundle(bundle: str, blend: str, render: str | None = None, expression=None, pose=None) -> None:
+#: how a command line allows replacing a file (:func:`.export.check_replaceable`)
+ALLOW_OVERWRITE = "give --overwrite"
+
+
+def import_bundle(bundle: str, blend: str, render: str | None = None, expression=None, pose=None,
+                  overwrite: bool = False) -> None:
+    """Import ``bundle`` into a fresh scene and save it as ``blend`` (with ``render``, a PNG of it
+    too). An existing ``blend`` or ``render`` is refused before anything is read, unless
+    ``overwrite`` (the panel's rule, :func:`.export.check_replaceable`); both are written
+    atomically (:func:`save_blend`)."""
     import bpy
 
+    from .export import check_replaceable
+
+    blend_path = Path(blend).resolve()
+    targets = [blend_path] + ([Path(render).resolve()] if render else [])
+    for target in targets:
+        check_replaceable(target, overwrite, ALLOW_OVERWRITE)
     _fresh_scene(bpy)
     if bpy.ops.diffhead.import_avatar(directory=str(bundle)) != {"FINISHED"}:
         raise RuntimeError(f"could not import {bundle}")
     if render:
         render_png(bpy, render, expression, pose)
-    Path(blend).parent.mkdir(parents=True, exist_ok=True)
-    bpy.ops.wm.save_as_mainfile(filepath=str(Path(blend).resolve()))
+    blend_path.parent.mkdir(parents=True, exist_ok=True)
+    save_blend(bpy, blend_path)
+
+
+def _partial(path: Path) -> Path:
+    """The hidden sibling a file is written to before its rename (same folder: same filesystem)."""
+    return path.with_name(f".{path.stem}.partial{path.suffix}")
+
+
+def save_blend(bpy, blend: Path) -> None:
+    """Save the scene as ``blend``: a copy written to a hidden sibling (relative paths remapped
+    for the same folder), read back with Blender's own reader, then renamed. On a full disk
+    Blender 5.0 reports "Saved" for a .blend cut short (no DNA block: it never opens again), and
+    saving in place would rename that over the user's file; here it is an ``OSError`` and
+    ``blend`` is as it was. (No ``NAME.blend1`` backup is made: the copy has a fresh name.)"""
+    from .export import exporter_failure
+
+    tmp = _partial(blend)
+    objects = sorted(o.name for o in bpy.data.objects)
+    try:
+        for leftover in (tmp, Path(f"{tmp}@")):  # a crashed run's (Blender would back it up as .blend1)
+            leftover.unlink(missing_ok=True)
+        try:
+            bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True)
+        except RuntimeError as exc:
+            raise OSError(f"{blend}: not saved ({exporter_failure(str(exc))}); nothing was replaced") from None
+        try:
+            with bpy.data.libraries.load(str(tmp)) as (saved, _):
+                written = sorted(saved.objects)
+        except OSError:
+            written = None
+        if written != objects:
+            raise OSError(f"{blend}: the saved file does not read back ("
+                          + ("it does not open: a short write, disk full?" if written is None
+                             else f"objects {written}, the scene has {objects}") + "); nothing was replaced")
+        tmp.replace(blend)
+    finally:
+        for leftover in (tmp, Path(f"{tmp}@")):
+            leftover.unlink(missing_ok=True)
 
 
 def render_png(bpy, path: str, expression=None, pose=None, size: int = 512) -> None:
-    """A Workbench render of the active avatar (a non-neutral face by default)."""
+    """A Workbench render of the active avatar (a non-neutral face by default), written to a
+    hidden sibling, read back (the whole PNG decoded), then renamed to ``path``."""
+    from .export import verify_png
     import math
 
     import numpy as np
@@ -91,8 +147,18 @@ def render_png(bpy, path: str, expression=None, pose=None, size: int = 512) -> N
     scene.render.engine = "BLENDER_WORKBENCH"
     scene.display.shading.color_type = "TEXTURE"
     scene.render.resolution_x = scene.render.resolution_y = size
-    scene.render.filepath = str(Path(path).resolve())
-    bpy.ops.render.render(write_still=True)
+    final = Path(path).resolve()
+    tmp = final.with_name(f".{final.name}.partial.png")  # the .png keeps Blender from adding one
+    saved = scene.render.filepath, scene.render.image_settings.file_format
+    scene.render.filepath, scene.render.image_settings.file_format = str(tmp), "PNG"
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        bpy.ops.render.render(write_still=True)
+        verify_png(tmp, (size, size), final)
+        tmp.replace(final)
+    finally:
+        scene.render.filepath, scene.render.image_settings.file_format = saved
+        tmp.unlink(missing_ok=True)
 
 
 def generate(prompts: list[str], out: str, python: str, extra: list[str], preset: str, seed: int = 0) -> int:
@@ -194,13 +260,14 @@ def _floats(text: str) -> list[float]:
 
 
 def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, correctives: bool = True,
-                  sequence: str | None = None):
+                  sequence: str | None = None, overwrite: bool = False):
     """Import ``bundle`` into a fresh scene and export it (``blender_addon.export``), with a
     FLAME ``sequence`` file as the animation (GLB, FBX); returns the ``ExportResult`` (the path
-    and what the file could not carry)."""
+    and what the file could not carry). An existing ``out`` is refused before anything is read,
+    unless ``overwrite`` (the panel's rule, :func:`.export.check_replaceable`)."""
     import bpy
 
-    from .export import export_avatar
+    from .export import check_replaceable, export_avatar
     from .names import EXPRESSION_PROPERTY
     from .rig.animation import avatar_mesh, find_rig, set_pose
 
@@ -213,6 +280,7 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
             raise ValueError(f"{flag} holds a NaN or an infinity: only finite values can pose a mesh")
     if pose is not None and len(pose) != 15:
         raise ValueError(f"--pose needs 15 values (5 joints x axis-angle), got {len(pose)}")
+    check_replaceable(Path(out).resolve(), overwrite, ALLOW_OVERWRITE)
     loaded = None
     if sequence is not None:
         from .diffhead_formats.sequence import load_sequence
@@ -242,6 +310,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("bundle")
     p.add_argument("--out", required=True)
     p.add_argument("--render", help="also render a PNG of the rigged head at a non-neutral expression")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out / --render file")
     p = sub.add_parser("generate", help="optimise avatars for prompts, save a bundle and a .blend each")
     p.add_argument("prompts", help="a prompt, or a text file with one prompt per line")
     p.add_argument("--out", required=True)
@@ -256,6 +325,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pose", type=_floats, help="obj: 15 axis-angle values, root neck jaw left_eye right_eye")
     p.add_argument("--no-correctives", action="store_true", help="glb/fbx: leave out the pose-corrective morph targets")
     p.add_argument("--sequence", help="glb/fbx: a FLAME parameter sequence .npz to carry as the file's animation")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     # `-- OPTIONS` after generate's own options go to `diffhead generate` (argparse's REMAINDER
     # after the prompt would swallow --out too: the README's example failed with "--out required")
     passthrough: list[str] = []
@@ -265,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.command == "import":
-            import_bundle(args.bundle, args.out, args.render)
+            import_bundle(args.bundle, args.out, args.render, overwrite=args.overwrite)
             print(f"diffhead batch: wrote {args.out}" + (f" and {args.render}" if args.render else ""))
             return 0
         if args.command == "generate":
@@ -278,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
                                  "they name each avatar's folder")
             return generate(prompts, args.out, args.python, passthrough, args.preset, args.seed)
         result = export_bundle(args.bundle, args.format, args.out, args.expression, args.pose,
-                               not args.no_correctives, args.sequence)
+                               not args.no_correctives, args.sequence, args.overwrite)
         for warning in result.warnings:
             print(f"diffhead batch: warning: {warning}", file=sys.stderr)
         print(f"diffhead batch: wrote {result.path}")

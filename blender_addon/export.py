@@ -56,7 +56,8 @@ from .names import (BUNDLE_PROPERTY, EXPRESSION_KEY_PREFIX, EXPRESSION_PROPERTY,
 from .rig import drivers_math
 from .rig.animation import fcurves_of, write_keys
 
-__all__ = ["FORMATS", "MAX_INFLUENCES", "MIN_INFLUENCE", "ExportError", "ExportResult", "export_target", "strip_to_portable_rig",
+__all__ = ["FORMATS", "MAX_INFLUENCES", "MIN_INFLUENCE", "ExportError", "ExportResult", "export_target",
+           "check_replaceable", "exporter_failure", "strip_to_portable_rig",
            "rig_description", "influence_warning", "export_avatar", "fbx_summary"]
 
 FORMATS = ("glb", "fbx", "obj")
@@ -91,6 +92,35 @@ def export_target(filepath: str | Path, fmt: str, avatar_name: str) -> Path:
     if path.suffix.lower() in {f".{f}" for f in FORMATS}:
         return path.with_suffix(f".{fmt}")
     return path.with_name(f"{path.name}.{fmt}")
+
+
+def check_replaceable(path: str | Path, overwrite: bool, allow: str) -> None:
+    """The one rule for a file the add-on writes under a name the user gave (the panel's
+    exports, ``blender_addon.batch``'s exports, .blend and render): whatever is at ``path`` (a
+    file, or a link, even a dangling one) is replaced only with ``overwrite``, and a folder
+    never is. ``allow`` says how to allow it (``"turn on Overwrite"``, ``"give --overwrite"``).
+    Raises ``FileExistsError`` (one line, naming ``path``); checked before anything is read or
+    written, so a refusal changes nothing."""
+    path = Path(path)
+    if path.is_dir():
+        raise FileExistsError(f"{path} is a folder: name the file to write")
+    if (path.exists() or path.is_symlink()) and not overwrite:
+        raise FileExistsError(f"{path} exists: not replaced ({allow}, or choose another name)")
+
+
+def exporter_failure(report: str) -> str:
+    """The line that says why one of Blender's exporters failed, out of the ``RuntimeError``
+    text ``bpy.ops`` raises for it: for a Python exporter that text is the whole traceback
+    (``Error: Python: Traceback ...``, ``OSError: [Errno 28] No space left on device``,
+    ``Location: .../ops.py:109``), whose last exception line is the reason; a one-line report
+    (``Error: Cannot open file ...``) is kept, less its ``Error:``."""
+    lines = [l.rstrip() for l in report.strip().splitlines() if l.strip()]
+    exception = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt)(: .*)?$")
+    reasons = [l for l in lines if exception.match(l) and not l.startswith("Error: Python:")]
+    if reasons:
+        return reasons[-1]
+    first = lines[0] if lines else "no reason given"
+    return first[len("Error: "):] if first.startswith("Error: ") else first
 
 
 # -- the context an export runs in --------------------------------------------------------------
@@ -775,7 +805,11 @@ def _write_obj(out: Path, mesh_obj) -> list[Path]:
     temporaries = [tmp, tmp_mtl, *tmp_textures.values()]
     placed: list[Path] = []
     try:
-        export_obj(tmp, mesh_obj)
+        try:
+            export_obj(tmp, mesh_obj)
+        except RuntimeError as exc:  # one that could not open its file reports it
+            raise ExportError(f"{out}: Blender's OBJ exporter failed ({exporter_failure(str(exc))}); "
+                              "nothing was kept") from None
         _nonempty(tmp, out)
         _nonempty(tmp_mtl, mtl)
         vertices, faces = mesh_counts(mesh_obj)
@@ -869,7 +903,11 @@ def _write_rigged(out: Path, fmt: str, arm_obj, mesh_obj, correctives: bool, seq
             expected = Expected(mesh=mesh.name, morph_targets=morphs, animated=sequence is not None)
             if sequence is not None:
                 keyframe_portable_rig(arm, mesh, sequence, description)
-            (export_glb if fmt == "glb" else export_fbx)(tmp, arm, mesh, animated=sequence is not None)
+            try:
+                (export_glb if fmt == "glb" else export_fbx)(tmp, arm, mesh, animated=sequence is not None)
+            except RuntimeError as exc:  # bpy.ops' text of the exporter's own exception (a full disk: OSError)
+                raise ExportError(f"{out}: Blender's {fmt.upper()} exporter failed ({exporter_failure(str(exc))}); "
+                                  "nothing was kept") from None
         finally:
             _restore([mesh, arm], names)
             scene.frame_start, scene.frame_end, scene.frame_current, scene.render.fps, scene.render.fps_base = timeline

@@ -226,7 +226,7 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
 
     def execute(self, context):
         from .rig.animation import avatar_mesh, find_rig
-        from .export import export_avatar, export_target
+        from .export import check_replaceable, export_avatar, export_target
 
         rig = find_rig(context.object)
         mesh = avatar_mesh(rig)
@@ -236,8 +236,10 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
         filepath = self.filepath or "//"
         path = export_target(bpy.path.abspath(filepath) + ("/" if filepath.endswith(("/", "\\")) else ""),
                              self.file_format, mesh.name)  # a folder: the file named after the avatar
-        if (path.exists() or path.is_symlink()) and not self.overwrite:
-            self.report({"ERROR"}, f"diffhead: {path} exists: not replaced (turn on Overwrite, or choose another name)")
+        try:  # the batch's rule too (`--overwrite`)
+            check_replaceable(path, self.overwrite, "turn on Overwrite")
+        except FileExistsError as exc:
+            self.report({"ERROR"}, f"diffhead: {exc}")
             return {"CANCELLED"}
         # (Edit / Pose Mode and context overrides: export_avatar runs in a context of its own)
         active, selected = context.view_layer.objects.active, list(context.selected_objects)
@@ -287,12 +289,13 @@ class DIFFHEAD_OT_export_sequence(_OnAvatar, bpy.types.Operator, ExportHelper):
         if not self.filepath:
             self.report({"ERROR"}, "diffhead: name the sequence file to write")
             return {"CANCELLED"}
+        from .export import check_replaceable
+
         path = Path(bpy.path.ensure_ext(bpy.path.abspath(self.filepath), ".npz"))
-        if path.is_dir():
-            self.report({"ERROR"}, f"diffhead: {path} is a folder: name the .npz file to write")
-            return {"CANCELLED"}
-        if (path.exists() or path.is_symlink()) and not self.overwrite:
-            self.report({"ERROR"}, f"diffhead: {path} exists: not replaced (turn on Overwrite, or choose another name)")
+        try:
+            check_replaceable(path, self.overwrite, "turn on Overwrite")
+        except FileExistsError as exc:
+            self.report({"ERROR"}, f"diffhead: {exc}")
             return {"CANCELLED"}
         scene = context.scene
         start, end = (None, None) if self.use_scene_range else (self.frame_start, self.frame_end)

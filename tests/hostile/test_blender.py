@@ -1,0 +1,161 @@
+"""Hostile tests of the Blender side's command line (issue 24): ``python -m blender_addon.batch
+import / export`` never replaces a user's file unasked (the panel's Overwrite rule, as
+``--overwrite``), and a full disk is one line naming the file, with nothing left half-written
+under the final name and a replaced file kept whole until its successor is complete.
+
+The cases are data: the command's arguments after the bundle (``{out}`` is the target), the
+file a user has there or none, whether ``--overwrite`` is given, and what must come out. Each
+runs the real command in a child process, with the real exporters writing for real; the full
+disk is a small tmpfs (root), or else ``RLIMIT_FSIZE``, where write() fails with EFBIG.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import shutil
+import signal
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from optimizer.bundle.writer import write_bundle
+from tests.flame_files import random_bundle_rig
+
+REPO = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO)] + [p for p in [os.environ.get("PYTHONPATH")] if p])}
+USERS_BYTES = b"the user's own file, not diffhead's\n"
+#: the full disk: smaller than every file the avatar exports (GLB ~600 KB, FBX ~200 KB, .blend
+#: ~200 KB, OBJ ~25 KB for the random rig below), larger than the user's file
+DISK_BYTES = 16 * 1024
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    pytest.importorskip("bpy")
+    folder = tmp_path_factory.mktemp("bundle") / "b"
+    return write_bundle(folder, {"prompt": "x", "config": {"run": {"seed": 0}}}, random_bundle_rig(num_components=4),
+                        np.zeros((8, 8, 3), np.uint8), np.zeros((4, 8, 8), np.float32))
+
+
+def _fsize_limit() -> None:  # in the child: a write past DISK_BYTES fails (EFBIG), it does not kill
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (DISK_BYTES, DISK_BYTES))
+
+
+@pytest.fixture
+def full_disk(tmp_path):
+    """``(folder, preexec)``: a folder whose disk holds DISK_BYTES (a tmpfs), or, where mounting
+    is not allowed, a plain folder and a child limited to files of DISK_BYTES."""
+    folder = tmp_path / "disk"
+    folder.mkdir()
+    mounted = os.geteuid() == 0 and shutil.which("mount") and subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={DISK_BYTES}", f"diffhead-test-{uuid.uuid4().hex[:8]}", str(folder)],
+        capture_output=True).returncode == 0
+    try:
+        yield folder, None if mounted else _fsize_limit
+    finally:
+        if mounted:
+            subprocess.run(["umount", str(folder)], check=True)
+
+
+def _batch(bundle: Path, args: list[str], preexec=None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "blender_addon.batch", *args[:1], str(bundle), *args[1:]],
+                          env=ENV, cwd=REPO, capture_output=True, text=True, timeout=300, preexec_fn=preexec)
+
+
+def _snapshot(root: Path) -> dict[str, bytes]:
+    """Every file under ``root`` (hidden ones too) -> its bytes."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _opens_as_blend(path: Path) -> bool:
+    code = f"import bpy\nwith bpy.data.libraries.load({str(path)!r}) as (src, dst):\n    assert src.objects\n"
+    return subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, timeout=120).returncode == 0
+
+
+def _complete(path: Path) -> bool:
+    """``path`` is a whole file of its format (read back as the add-on's own checks do)."""
+    data = path.read_bytes()
+    if path.suffix == ".glb":
+        return data[:4] == b"glTF" and int.from_bytes(data[8:12], "little") == len(data)
+    if path.suffix == ".fbx":
+        return data.startswith(b"Kaydara FBX Binary  \x00") and b"\xf8\x5a\x8c\x6a\xde\xf5\xd9\x7e" in data[-200:]
+    if path.suffix == ".obj":
+        return b"\nmtllib " in data and data.count(b"\nf ") > 100
+    if path.suffix == ".png":
+        return data.startswith(b"\x89PNG\r\n\x1a\n") and data.endswith(b"IEND\xaeB`\x82")
+    return path.suffix == ".blend" and _opens_as_blend(path)
+
+
+# -- a user's file in the way: refused unasked, replaced (whole) with --overwrite ---------------------
+TARGETS = [  # id, arguments ({out}: the user's file), the file the user has
+    ("glb", ["export", "--format", "glb", "--out", "{out}"], "mine.glb"),
+    ("fbx", ["export", "--format", "fbx", "--out", "{out}"], "mine.fbx"),
+    ("obj", ["export", "--format", "obj", "--out", "{out}"], "mine.obj"),
+    ("blend", ["import", "--out", "{out}"], "mine.blend"),
+    ("render", ["import", "--out", "{folder}/new.blend", "--render", "{out}"], "mine.png"),
+]
+
+
+def _args(args: list[str], out: Path) -> list[str]:
+    return [a.format(out=out, folder=out.parent) for a in args]
+
+
+@pytest.mark.parametrize("case", TARGETS, ids=[c[0] for c in TARGETS])
+def test_an_existing_file_is_refused_without_overwrite(bundle, tmp_path, case):
+    _, args, name = case
+    out = tmp_path / name
+    out.write_bytes(USERS_BYTES)
+    result = _batch(bundle, _args(args, out))
+    assert result.returncode == 1, result.stderr[-2000:]
+    err = result.stderr.strip().splitlines()
+    assert err[-1] == f"diffhead batch: error: {out} exists: not replaced (give --overwrite, or choose another name)"
+    assert "Traceback" not in result.stderr and "diffhead batch: wrote" not in result.stdout
+    assert _snapshot(tmp_path) == {name: USERS_BYTES}  # nothing replaced, nothing added (no temporaries)
+
+
+@pytest.mark.parametrize("case", TARGETS, ids=[c[0] for c in TARGETS])
+def test_overwrite_replaces_the_file_with_a_whole_one(bundle, tmp_path, case):
+    _, args, name = case
+    out = tmp_path / name
+    out.write_bytes(USERS_BYTES)
+    result = _batch(bundle, _args(args, out) + ["--overwrite"])
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert out.read_bytes() != USERS_BYTES and _complete(out)
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".") or p.name.endswith(("@", ".blend1"))]
+
+
+# -- a full disk: one line naming the file; nothing half-written kept; a replaced file stays whole ------
+FULL_DISK = [  # id, arguments, the user's file there (replaced with --overwrite) or None
+    ("glb", ["export", "--format", "glb", "--out", "{out}"], "head.glb", False),
+    ("fbx", ["export", "--format", "fbx", "--out", "{out}"], "head.fbx", False),
+    ("blend", ["import", "--out", "{out}"], "head.blend", False),
+    ("glb-over-mine", ["export", "--format", "glb", "--out", "{out}"], "mine.glb", True),
+    ("fbx-over-mine", ["export", "--format", "fbx", "--out", "{out}"], "mine.fbx", True),
+    ("obj-over-mine", ["export", "--format", "obj", "--out", "{out}"], "mine.obj", True),
+    ("blend-over-mine", ["import", "--out", "{out}"], "mine.blend", True),
+]
+
+
+@pytest.mark.parametrize("case", FULL_DISK, ids=[c[0] for c in FULL_DISK])
+def test_a_full_disk_is_one_line_and_keeps_what_was_there(bundle, full_disk, case):
+    _, args, name, users = case
+    folder, preexec = full_disk
+    out = folder / name
+    if users:
+        out.write_bytes(USERS_BYTES)
+    before = _snapshot(folder)
+    result = _batch(bundle, _args(args, out) + (["--overwrite"] if users else []), preexec)
+    assert result.returncode == 1, result.stdout[-2000:] + result.stderr[-2000:]
+    last = result.stderr.strip().splitlines()[-1]
+    # the command's own last word: one line naming the file or its companion (mine.mtl); Blender
+    # prints the exporter's own traceback before it
+    assert last.startswith(f"diffhead batch: error: {folder / out.stem}.") and ("disk full" in last or "No space left" in last
+                                                                  or "File too large" in last), result.stderr[-3000:]
+    assert "diffhead batch: wrote" not in result.stdout
+    assert _snapshot(folder) == before  # the user's bytes, no half file, no temporaries
