@@ -254,7 +254,10 @@ def test_obj_exports_into_one_folder_keep_every_texture(blender, smoke_bundle, t
     assert "map_Kd a-2_texture.png" in files["a.mtl"].decode() and "map_Kd b_texture.png" in files["b.mtl"].decode()
     assert files["a-2_texture.png"] == (smoke_bundle / "texture.png").read_bytes()
     assert files["b_texture.png"] == (other / "texture.png").read_bytes() != files["a-2_texture.png"]
-    _export(blender, smoke_bundle, "obj", out / "a.obj")  # again: its own files are replaced, nothing added
+    with pytest.raises(FileExistsError, match="a.obj exists: not replaced"):  # again, unasked: refused
+        _export(blender, smoke_bundle, "obj", out / "a.obj")
+    assert _folder(out) == files
+    _export(blender, smoke_bundle, "obj", out / "a.obj", overwrite=True)  # its own files are replaced, nothing added
     assert sorted(_folder(out)) == sorted(files)
 
 
