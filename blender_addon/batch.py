@@ -26,6 +26,7 @@ Work is synchronous; the exit code is non-zero on failure.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -54,6 +55,14 @@ def _release() -> None:
         unregister()
 
 
+def _import(bpy, bundle: str) -> None:
+    """Import ``bundle`` (its folder, or the avatar.json in it: the operator's
+    ``bundle_folder``) into the scene."""
+    where = {"filepath": str(bundle)} if Path(bundle).is_file() else {"directory": str(bundle)}
+    if bpy.ops.diffhead.import_avatar(**where) != {"FINISHED"}:
+        raise RuntimeError(f"could not import {bundle}")
+
+
 #: how a command line allows replacing a file (:func:`.export.check_replaceable`)
 ALLOW_OVERWRITE = "give --overwrite"
 
@@ -73,8 +82,7 @@ def import_bundle(bundle: str, blend: str, render: str | None = None, expression
     for target in targets:
         check_replaceable(target, overwrite, ALLOW_OVERWRITE)
     _fresh_scene(bpy)
-    if bpy.ops.diffhead.import_avatar(directory=str(bundle)) != {"FINISHED"}:
-        raise RuntimeError(f"could not import {bundle}")
+    _import(bpy, bundle)
     if render:
         render_png(bpy, render, expression, pose)
     blend_path.parent.mkdir(parents=True, exist_ok=True)
@@ -259,6 +267,12 @@ def _floats(text: str) -> list[float]:
     return values
 
 
+#: ``--pose`` values, radians: every rotation has an axis-angle of norm <= pi, so 2 pi per
+#: component leaves room; far beyond, the angle's sine is noise (1e300 overflowed to a
+#: "math domain error")
+MAX_POSE_RADIANS = 2 * math.pi
+
+
 def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, correctives: bool = True,
                   sequence: str | None = None, overwrite: bool = False):
     """Import ``bundle`` into a fresh scene and export it (``blender_addon.export``), with a
@@ -280,6 +294,9 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
             raise ValueError(f"{flag} holds a NaN or an infinity: only finite values can pose a mesh")
     if pose is not None and len(pose) != 15:
         raise ValueError(f"--pose needs 15 values (5 joints x axis-angle), got {len(pose)}")
+    if pose is not None and np.abs(pose).max() > MAX_POSE_RADIANS:
+        raise ValueError(f"--pose: {max(pose, key=abs):g} is outside [-{MAX_POSE_RADIANS:.4g}, {MAX_POSE_RADIANS:.4g}] "
+                         "radians (every rotation has an axis-angle within pi)")
     check_replaceable(Path(out).resolve(), overwrite, ALLOW_OVERWRITE)
     loaded = None
     if sequence is not None:
@@ -287,14 +304,21 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
 
         loaded = load_sequence(sequence)  # checked before the scene is touched
     _fresh_scene(bpy)
-    if bpy.ops.diffhead.import_avatar(directory=str(bundle)) != {"FINISHED"}:
-        raise RuntimeError(f"could not import {bundle}")
+    _import(bpy, bundle)
     rig = find_rig(bpy.context.view_layer.objects.active)
     mesh = avatar_mesh(rig)
     if mesh is None:
         raise RuntimeError(f"importing {bundle} did not leave a diffhead rig active")
     if expression is not None and len(expression) > len(rig[EXPRESSION_PROPERTY]):
         raise ValueError(f"--expression has {len(expression)} values, the avatar {len(rig[EXPRESSION_PROPERTY])}")
+    if expression is not None and len(expression):
+        # the rig's own limits: Blender clamps the shape keys there, so a value beyond gave a
+        # file at another expression than asked, reported as written
+        limits = rig.id_properties_ui(EXPRESSION_PROPERTY).as_dict()
+        low, high = limits.get("min", -np.inf), limits.get("max", np.inf)
+        outside = [x for x in expression if not low <= x <= high]
+        if outside:
+            raise ValueError(f"--expression: {outside[0]:g} is outside the avatar's range [{low:g}, {high:g}]")
     if fmt == "obj":
         set_pose(rig, expression, None if pose is None else np.reshape(pose, (5, 3)))
         bpy.context.view_layer.update()

@@ -159,3 +159,31 @@ def test_a_full_disk_is_one_line_and_keeps_what_was_there(bundle, full_disk, cas
                                                                   or "File too large" in last), result.stderr[-3000:]
     assert "diffhead batch: wrote" not in result.stdout
     assert _snapshot(folder) == before  # the user's bytes, no half file, no temporaries
+
+
+# -- values the exporter cannot honour: refused, named, nothing written ------------------------------
+ZEROS_14 = ",0" * 14
+BAD_VALUES = [  # id, arguments after the bundle, message fragment
+    # Blender clamps the shape keys to the avatar's range: an OBJ at another expression, "wrote"
+    ("expression-beyond-range", ["--expression", "0,10.5"], "--expression: 10.5 is outside the avatar's range [-10, 10]"),
+    ("expression-huge", ["--expression", "1e300"], "--expression: 1e+300 is outside the avatar's range"),
+    # the angle overflowed: "math domain error", naming nothing
+    ("pose-huge", ["--pose", "1e300" + ZEROS_14], "--pose: 1e+300 is outside [-6.283, 6.283] radians"),
+]
+
+
+@pytest.mark.parametrize("case", BAD_VALUES, ids=[c[0] for c in BAD_VALUES])
+def test_values_beyond_what_the_rig_holds_are_refused(bundle, tmp_path, case):
+    _, extra, message = case
+    result = _batch(bundle, ["export", "--format", "obj", "--out", str(tmp_path / "x.obj"), *extra])
+    assert result.returncode == 1, result.stdout[-1000:] + result.stderr[-2000:]
+    assert result.stderr.strip().splitlines()[-1].startswith(f"diffhead batch: error: {message}"), result.stderr[-2000:]
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_bundle_named_by_its_avatar_json_is_imported(bundle, tmp_path):
+    """The panel takes a bundle's avatar.json for the bundle (a drop, the file browser); the
+    command line said "no such bundle folder" for a file that is there."""
+    result = _batch(bundle / "avatar.json", ["import", "--out", str(tmp_path / "x.blend")])
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert _complete(tmp_path / "x.blend")
