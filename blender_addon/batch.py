@@ -94,6 +94,18 @@ def _partial(path: Path) -> Path:
     return path.with_name(f".{path.stem}.partial{path.suffix}")
 
 
+def _free(folder: Path) -> str:
+    """The free space on ``folder``'s disk, for a message (``"12 KB"``; ``"unknown"``)."""
+    import shutil
+
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return "unknown"
+    return next(f"{free / scale:.3g} {unit}" for scale, unit in ((1e9, "GB"), (1e6, "MB"), (1e3, "KB"), (1, "bytes"))
+                if free >= scale or scale == 1)
+
+
 def save_blend(bpy, blend: Path) -> None:
     """Save the scene as ``blend``: a copy written to a hidden sibling (relative paths remapped
     for the same folder), read back with Blender's own reader, then renamed. On a full disk
@@ -109,8 +121,9 @@ def save_blend(bpy, blend: Path) -> None:
             leftover.unlink(missing_ok=True)
         try:
             bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True)
-        except RuntimeError as exc:
-            raise OSError(f"{blend}: not saved ({exporter_failure(str(exc))}); nothing was replaced") from None
+        except RuntimeError as exc:  # bpy 4.5 on a full disk says "No such file or directory": the space is named too
+            raise OSError(f"{blend}: not saved (Blender: {exporter_failure(str(exc))}; {_free(blend.parent)} free "
+                          "there); nothing was replaced") from None
         try:
             with bpy.data.libraries.load(str(tmp)) as (saved, _):
                 written = sorted(saved.objects)

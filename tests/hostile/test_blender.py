@@ -153,10 +153,11 @@ def test_a_full_disk_is_one_line_and_keeps_what_was_there(bundle, full_disk, cas
     result = _batch(bundle, _args(args, out) + (["--overwrite"] if users else []), preexec)
     assert result.returncode == 1, result.stdout[-2000:] + result.stderr[-2000:]
     last = result.stderr.strip().splitlines()[-1]
-    # the command's own last word: one line naming the file or its companion (mine.mtl); Blender
-    # prints the exporter's own traceback before it
-    assert last.startswith(f"diffhead batch: error: {folder / out.stem}.") and ("disk full" in last or "No space left" in last
-                                                                  or "File too large" in last), result.stderr[-3000:]
+    # the command's own last word: one line naming the file or its companion (mine.mtl), and the
+    # disk (bpy 4.5's .blend writer says "No such file or directory": the free space is named);
+    # Blender prints the exporter's own traceback before it
+    assert last.startswith(f"diffhead batch: error: {folder / out.stem}."), result.stderr[-3000:]
+    assert any(s in last for s in ("disk full", "No space left", "File too large", "B free there")), last
     assert "diffhead batch: wrote" not in result.stdout
     assert _snapshot(folder) == before  # the user's bytes, no half file, no temporaries
 
