@@ -324,6 +324,9 @@ def keyframe_portable_rig(arm_obj, mesh_obj, sequence, description: dict) -> Non
     the rest: the bones' frames are FLAME's), ``Exp###`` = the coefficients, ``Pose##`` =
     vec(R - I). The scene is left at the first frame: the file's default state."""
     scene = bpy.context.scene
+    if mesh_obj.data.shape_keys is None:  # removed by the user since the import
+        raise ExportError(f"{mesh_obj.name} has no shape keys: an animation drives its expression and corrective "
+                          "morph targets (re-import the avatar, or export without the sequence)")
     keys = mesh_obj.data.shape_keys.key_blocks
     expression_keys = sorted(k.name for k in keys if k.name.startswith(EXPRESSION_KEY_PREFIX))
     pose_keys = [k.name for k in keys if k.name.startswith(POSE_KEY_PREFIX)]

@@ -188,3 +188,38 @@ def test_a_bundle_named_by_its_avatar_json_is_imported(bundle, tmp_path):
     result = _batch(bundle / "avatar.json", ["import", "--out", str(tmp_path / "x.blend")])
     assert result.returncode == 0, result.stderr[-2000:]
     assert _complete(tmp_path / "x.blend")
+
+
+# -- the panel's export of an avatar the user has changed -------------------------------------------
+ANIMATED_EXPORT_WITHOUT_SHAPE_KEYS = """
+import sys
+import bpy
+import numpy as np
+import blender_addon
+
+bundle, sequence, out = sys.argv[1:4]
+np.savez(sequence, expression=np.zeros((5, 4), np.float32), pose=np.zeros((5, 15), np.float32))
+bpy.ops.wm.read_homefile(use_empty=True)
+blender_addon.register()
+assert bpy.ops.diffhead.import_avatar(directory=bundle) == {"FINISHED"}
+bpy.context.view_layer.objects.active.children[0].shape_key_clear()  # the user removed the shape keys
+try:
+    bpy.ops.diffhead.export_avatar(filepath=out, file_format=out[-3:], sequence=sequence)
+except RuntimeError as exc:
+    print("REPORTED:", str(exc).strip().replace(chr(10), " | "))
+blender_addon.unregister()
+"""
+
+
+@pytest.mark.parametrize("fmt", ["glb", "fbx"])
+def test_an_animated_export_of_a_mesh_without_shape_keys_is_one_line(bundle, tmp_path, fmt):
+    """It was an AttributeError traceback from the operator (``shape_keys`` is None)."""
+    out = tmp_path / f"x.{fmt}"
+    result = subprocess.run([sys.executable, "-c", ANIMATED_EXPORT_WITHOUT_SHAPE_KEYS, str(bundle),
+                             str(tmp_path / "talk.npz"), str(out)], env=ENV, cwd=REPO, capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    (reported,) = [l for l in result.stdout.splitlines() if l.startswith("REPORTED:")]
+    assert reported == ("REPORTED: Error: diffhead: export failed: x has no shape keys: an animation drives its "
+                        "expression and corrective morph targets (re-import the avatar, or export without the sequence)")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["talk.npz"]
