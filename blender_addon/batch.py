@@ -142,10 +142,11 @@ def save_blend(bpy, blend: Path) -> None:
 def render_png(bpy, path: str, expression=None, pose=None, size: int = 512) -> None:
     """A Workbench render of the active avatar (a non-neutral face by default), written to a
     hidden sibling, read back (the whole PNG decoded), then renamed to ``path``."""
-    from .export import verify_png
     import math
 
     import numpy as np
+
+    from .export import verify_png
 
     from .names import EXPRESSION_PROPERTY
     from .rig.animation import find_rig, set_pose
@@ -168,6 +169,7 @@ def render_png(bpy, path: str, expression=None, pose=None, size: int = 512) -> N
     scene.render.engine = "BLENDER_WORKBENCH"
     scene.display.shading.color_type = "TEXTURE"
     scene.render.resolution_x = scene.render.resolution_y = size
+    scene.render.resolution_percentage = 100  # the PNG is read back at size x size
     final = Path(path).resolve()
     tmp = final.with_name(f".{final.name}.partial.png")  # the .png keeps Blender from adding one
     saved = scene.render.filepath, scene.render.image_settings.file_format
