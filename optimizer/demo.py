@@ -77,15 +77,16 @@ def _demo_blender(bundle: Path, out: Path) -> int:
         return 0
     blend, png = out / "zombie.blend", out / "zombie.png"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(repo), os.environ.get("PYTHONPATH", "")])}
+    # --overwrite: a re-run of the demo replaces its own results, as it does the bundle and the video
     result = subprocess.run([sys.executable, "-m", "blender_addon.batch", "import", str(bundle), "--out", str(blend),
-                             "--render", str(png)], env=env, capture_output=True, text=True)
+                             "--render", str(png), "--overwrite"], env=env, capture_output=True, text=True)
     if result.returncode != 0:
         print(error_line(f"the Blender step failed: {result.stderr.strip().splitlines()[-1:]}"), file=sys.stderr)
         return EXIT_FAILED
     print(f"[3] imported into Blender as a rigged head: {blend}; rendered at a non-neutral expression: {png}")
     glb = out / "zombie.glb"
     result = subprocess.run([sys.executable, "-m", "blender_addon.batch", "export", str(bundle), "--format", "glb",
-                             "--out", str(glb)], env=env, capture_output=True, text=True)
+                             "--out", str(glb), "--overwrite"], env=env, capture_output=True, text=True)
     if result.returncode != 0:
         print(error_line(f"the GLB export failed: {result.stderr.strip().splitlines()[-1:]}"), file=sys.stderr)
         return EXIT_FAILED
