@@ -31,7 +31,13 @@ class RenderConfig:
     #: makes FLAME's 32 cm head and neck fill about 85 % of the frame height.
     fov: float = 30.0
     radius: float = 0.7
-    silhouette_size: int = 64
+    #: the soft silhouette of L_seg: 64 (the paper's, sec. 3.1: "a soft silhouette mask M of the
+    #: same resolution" as the 64 x 64 latents, upsampled to the masks in eq. 6), or "mask": at
+    #: the reference masks' own resolution (``render_size``), no upsampling. At 64 px with the
+    #: paper's sigma a face's soft edge is narrower than a pixel, so against finer binary masks
+    #: the loss settles only where an edge lies midway between pixel centres: edges wander by up
+    #: to half a 64 px pixel (about 3 mm on the head; docs/method.md, "L_seg at rest")
+    silhouette_size: int | str = 64
     sigma: float = 1e-4
     faces_per_pixel: int = 75
     max_candidates: int = MAX_CANDIDATES
@@ -51,9 +57,13 @@ class RenderConfig:
     def __post_init__(self) -> None:
         if isinstance(self.shading, dict):
             self.shading = ShadingConfig(**self.shading)
+        if isinstance(self.silhouette_size, str) and self.silhouette_size != "mask":
+            raise ValueError(f"render.silhouette_size must be a size in pixels or \"mask\" (the reference masks' "
+                             f"resolution, render.render_size), got {self.silhouette_size!r}")
         for name in ("render_size", "latent_size", "silhouette_size"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"render.{name} must be positive, got {getattr(self, name)}")
+            value = getattr(self, name)
+            if not isinstance(value, str) and value <= 0:
+                raise ValueError(f"render.{name} must be positive, got {value}")
         if self.candidate_budget not in ("auto", "fixed", "exact"):
             raise ValueError(f"render.candidate_budget must be auto, fixed or exact, got {self.candidate_budget!r}")
         if self.budget_headroom < 1.0:
@@ -61,6 +71,12 @@ class RenderConfig:
         if self.render_size % self.latent_size:
             raise ValueError(f"render.render_size ({self.render_size}) must be a multiple of "
                              f"render.latent_size ({self.latent_size})")
+
+    @property
+    def silhouette_pixels(self) -> int:
+        """The soft silhouette's side in pixels: ``silhouette_size``, or with "mask" the reference
+        masks' (``render_size``)."""
+        return self.render_size if self.silhouette_size == "mask" else int(self.silhouette_size)
 
 
 @dataclasses.dataclass
@@ -131,6 +147,6 @@ class Renderer:
         """Soft silhouette ``(B, 1, size, size)``, differentiable in the vertices."""
         c = self.config
         fn = self._fixed("silhouette", soft_silhouette, budget)
-        alpha = fn(vertices, faces, camera, size or c.silhouette_size, sigma=c.sigma,
+        alpha = fn(vertices, faces, camera, size or c.silhouette_pixels, sigma=c.sigma,
                    faces_per_pixel=c.faces_per_pixel, max_candidates=c.max_candidates // 2, budget=budget)
         return alpha[:, None]

@@ -16,7 +16,9 @@ fails with its dotted name. Presets (``PRESETS``):
   nominal CFG 7.5 instead of SDS at CFG 100 (less saturation: ``docs/method.md``), DreamFusion's
   weighting with the timestep range annealed as ``fast``, and full-circle views (360 degrees,
   front-weighted) at elevations from -20 to 25 degrees (the bake's) with view-dependent
-  prompts, so the back, sides and crown of the head are trained too. No ControlNet (issue 19's part 1 is not part of it yet).
+  prompts, so the back, sides and crown of the head are trained too; and L_seg's soft
+  silhouette at the masks' own resolution (``render.silhouette_size = "mask"``, issue 26)
+  instead of the paper's 64 px upsampled, so that an outline is held where the masks put it. No ControlNet (issue 19's part 1 is not part of it yet).
 - ``smoke``: tiny sizes that finish on a 2-core CPU in about 15 s with the offline
   models: 24 iterations, 128 px renders to 16 px latents, 64 px texture, 5 mask views.
 """
@@ -250,6 +252,8 @@ def _check_ranges(parts: dict[str, Any]) -> None:
     for path, (limit, why) in AT_MOST.items():
         section, key = path.split(".")
         value = getattr(parts[section], key)
+        if isinstance(value, str):  # a named size ("mask"): bounded by the size it names
+            continue
         count = len(value) if isinstance(value, (tuple, list)) else value
         if count > limit:
             what = f"{path} holds {count} values" if isinstance(value, (tuple, list)) else f"{path} is {value!r}"
@@ -352,6 +356,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     "quality": {
         "guidance": {"method": "nfsd", "weighting": "dreamfusion", "anneal": "linear", "anneal_max_step_percent": 0.5},
+        "render": {"silhouette_size": "mask"},
         "run": {"azimuth_mode": "full", "front_share": 0.5, "elevation_range": [-20.0, 25.0], "view_prompts": True},
     },
     "smoke": {

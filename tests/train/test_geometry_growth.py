@@ -49,14 +49,15 @@ def real_flame_file(tmp_path_factory, flame_partial_arrays):
     return path
 
 
-def geometry_trainer(tmp_path, flame_file) -> Trainer:
+def geometry_trainer(tmp_path, flame_file, silhouette_size=SILHOUETTE_SIZE, **overrides) -> Trainer:
     config = build_config("a person wearing a hat", "smoke", overrides={
         "inputs.flame": str(flame_file), "run.device": "cpu", "segment.kind": "background",
         "schedule.scheduled": False, "schedule.iterations": ITERATIONS, "schedule.shading_cue": False,
         "schedule.mask_every": 10 * ITERATIONS,  # the analytic masks do not change: computed once
         "optim.geometry_lr": GEOMETRY_LR, "run.mask_views": MASK_VIEWS, "run.log_every": ITERATIONS,
-        "render.silhouette_size": SILHOUETTE_SIZE})
-    assert (config.loss.seg, config.loss.offset, config.loss.laplacian, config.loss.prior) == (1000, 0.5, 5000, 5000)
+        "render.silhouette_size": silhouette_size, **overrides})
+    if not overrides:
+        assert (config.loss.seg, config.loss.offset, config.loss.laplacian, config.loss.prior) == (1000, 0.5, 5000, 5000)
     return Trainer(config, tmp_path / "hat", guidance=NoGuidance())
 
 
@@ -96,7 +97,8 @@ def silhouette_iou(trainer: Trainer, target: torch.Tensor) -> float:
     with torch.no_grad():
         cam = trainer.renderer.camera(trainer.mask_azimuths)
         ours = trainer.renderer.silhouette(trainer.avatar.vertices().expand(n, -1, -1), head.faces, cam)[:, 0] > 0.5
-        ref = trainer.renderer.rasterize(target[None].expand(n, -1, -1), head.faces, cam, SILHOUETTE_SIZE).mask
+        size = trainer.config.render.silhouette_pixels
+        ref = trainer.renderer.rasterize(target[None].expand(n, -1, -1), head.faces, cam, size).mask
     return float((ours & ref).sum() / (ours | ref).sum())
 
 
@@ -148,36 +150,53 @@ def test_the_scalp_grows_into_a_hat_at_the_papers_weights(tmp_path, real_flame_f
     assert fraction["grown"] > 0.3  # outwards, not inwards as with L_off summed over the vertices
 
 
-def _null_run(tmp_path, real_flame_file):
-    """Masks of the initial mesh: ``(trainer, start (V, 3), moved (V, 3), distance to the initial
-    surface (V,))``, the last an independent reference (trimesh's closest point on the initial
-    mesh's triangles): how far the *shape* moved, apart from vertices sliding over it."""
+#: the null test's settings (issue 26): L_seg alone (the regularisers are not at rest at the start:
+#: the default-initialised MLP's offsets are not zero, so L_off and L_lap pull the mesh by
+#: themselves, 9.1 mm mean in 100 iterations by the audit), masks the initial mesh's own hard
+#: outline at the masks' resolution (the smoke sizes: 128 px), 100 iterations at lr 2e-3
+NULL_ITERATIONS = 100
+L_SEG_ALONE = {"loss.offset": 0.0, "loss.laplacian": 0.0, "loss.prior": 0.0}
+
+
+def _null_run(tmp_path, real_flame_file, silhouette_size) -> tuple[torch.Tensor, np.ndarray]:
+    """Masks of the initial mesh's own outline, L_seg alone: ``(vertex movement (V,), distance to
+    the initial surface (V,))``, the latter an independent reference (trimesh's closest point on
+    the initial mesh's triangles): how far the *shape* moved, apart from vertices sliding over it."""
     import trimesh
 
-    trainer = geometry_trainer(tmp_path, real_flame_file)
+    trainer = geometry_trainer(tmp_path, real_flame_file, silhouette_size, **L_SEG_ALONE)
     with torch.no_grad():
         start = trainer.avatar.vertices()[0].clone()
-    before, after, seconds = optimise(trainer, start, as_the_loss_sees_it=True)
+    trainer._segmenter = TargetMeshSegmenter(trainer, start)
+    before = silhouette_iou(trainer, start)
+    began = time.perf_counter()
+    for _ in range(NULL_ITERATIONS):
+        trainer.step()
+    seconds = time.perf_counter() - began
     with torch.no_grad():
         end = trainer.avatar.vertices()[0]
     surface = trimesh.Trimesh(start.double().numpy(), trainer.template.head.faces, process=False)
     _, distance, _ = trimesh.proximity.closest_point(surface, end.double().numpy())
     moved = (end - start).norm(dim=1)
-    print(f"null masks: IoU {before:.3f} -> {after:.3f}; vertex movement mean {1e3 * moved.mean():.2f} mm, 99th "
-          f"percentile {1e3 * moved.quantile(0.99):.2f} mm, max {1e3 * moved.max():.2f} mm; distance to the initial "
-          f"surface mean {1e3 * distance.mean():.2f} mm, 99th percentile {1e3 * np.quantile(distance, 0.99):.2f} mm, "
-          f"max {1e3 * distance.max():.2f} mm ({ITERATIONS} iterations at lr {GEOMETRY_LR:g} in {seconds:.0f} s)")
+    print(f"null masks, silhouette {trainer.config.render.silhouette_pixels} px against "
+          f"{trainer.config.render.render_size} px masks, L_seg alone: IoU {before:.3f} -> "
+          f"{silhouette_iou(trainer, start):.3f}; distance to the initial surface mean {1e3 * distance.mean():.2f} mm, "
+          f"99th percentile {1e3 * np.quantile(distance, 0.99):.2f} mm, max {1e3 * distance.max():.2f} mm; vertex "
+          f"movement mean {1e3 * moved.mean():.2f} mm ({NULL_ITERATIONS} iterations at lr {GEOMETRY_LR:g} in "
+          f"{seconds:.0f} s)")
     return moved, distance
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "the issue's < 1 mm is not met: measured through the Trainer (lr 2e-3, 300 iterations) vertex movement mean "
-    "4.5 mm, max 18-22 mm. L_seg itself is not at rest at the masks of its own soft silhouette (masks thresholded "
-    "at 0.5; squared error against binary masks pulls the soft outline sharper): with L_seg alone the mesh moved "
-    "6.6 mm mean, with all 9 views every iteration instead of one sampled 8.3 mm (so not sampling noise), mostly "
-    "along the surface (mean normal component -0.4 to -1.5 mm), though the shape moves too: distance to the "
-    "initial surface mean 1.5 mm, 99th percentile 6.7 mm, max 17.7 mm; the paper's regularisers reduce it"))
-def test_masks_of_the_initial_mesh_keep_it_in_place(tmp_path, real_flame_file):
-    moved, distance = _null_run(tmp_path, real_flame_file)
-    assert float(moved.max()) < 1e-3 and float(distance.max()) < 1e-3
-
+    "issue 26's bound (p99 <= 2 mm, max <= 4 mm) is not met with L_seg alone. Measured 2026-12-20 (100 iterations, "
+    "lr 2e-3, 128 px masks of the initial mesh's own hard outline, regularisers off): silhouette at the masks' "
+    "resolution IoU 0.939 -> 0.996, distance to the initial surface mean 2.44 / p99 9.53 / max 38.5 mm; the paper's "
+    "64 px silhouette upsampled IoU 0.938 -> 0.983, 2.31 / 10.1 / 36.3 mm. L_seg fixes only the vertices on some "
+    "view's outline; with the regularisers off, the offsets MLP's shared weights carry the rest of the surface along "
+    "unchecked, so the figure is L_seg's reach, not its rest"))
+def test_lseg_is_at_rest_at_the_masks_of_the_mesh_itself(tmp_path, real_flame_file):
+    """Issue 26's null test: with the silhouette at the masks' resolution (``render.silhouette_size
+    = "mask"``, the quality preset's), masks of the mesh's own outline and L_seg alone, the
+    surface should stay within 2 mm at the 99th percentile and 4 mm at most."""
+    _, distance = _null_run(tmp_path, real_flame_file, "mask")
+    assert np.quantile(distance, 0.99) <= 2e-3 and distance.max() <= 4e-3
