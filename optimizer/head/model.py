@@ -167,6 +167,9 @@ def load_head_model(
         num_shape: number of identity components, for files that do not say.
     """
     arrays = read_head_file(path, num_shape=num_shape)
+    # every file read before anything is built or written: a bad masks file is refused before
+    # the UV atlas is built and cached beside the model
+    masked = read_masks_file(masks, arrays.num_vertices) if masks is not None else {}
     if uv is not None:
         vt, ft = read_uv_file(uv, arrays.faces)
         arrays = arrays.replace(uv_coords=vt, uv_faces=ft)
@@ -179,9 +182,5 @@ def load_head_model(
         source = "from the model file"
     # stderr: some CLI modes write JSON lines to stdout
     print(f"diffhead: UVs: {source}", file=sys.stderr)
-    if masks is not None:
-        regions = read_masks_file(masks, arrays.num_vertices)
-        regions = {**derive_regions(arrays.v_template, arrays.faces), **regions}
-    else:
-        regions = derive_regions(arrays.v_template, arrays.faces)
+    regions = {**derive_regions(arrays.v_template, arrays.faces), **masked}  # the file's regions win
     return HeadModel(arrays.replace(regions=regions).validate(), dtype=dtype)

@@ -38,9 +38,9 @@ import numpy as np
 
 from .mesh import connected_components, grow_rings, vertex_normals
 from .mouth import neck_and_mouth_loops
-from .safe_pickle import safe_load, to_array
+from .safe_pickle import dense_array, safe_load
 
-__all__ = ["REGION_NAMES", "derive_regions", "read_masks_file", "eye_frame"]
+__all__ = ["REGION_NAMES", "MAX_REGIONS", "derive_regions", "read_masks_file", "eye_frame"]
 
 REGION_NAMES = ("scalp", "face", "forehead", "neck", "eyeballs", "lower_neck")
 
@@ -112,29 +112,66 @@ def derive_regions(
     return regions
 
 
+#: the most regions a masks file may hold (FLAME_masks.pkl has 14: face, scalp, the eye regions, ...);
+#: each becomes a (V,) mask, so a pickle of a million empty regions would otherwise cost gigabytes
+MAX_REGIONS = 256
+
+
+def _region_mask(path: str | os.PathLike, name: str, value: object, num_vertices: int) -> np.ndarray:
+    """Region ``name`` of a masks file as a ``(V,)`` bool mask: from vertex indices ``(N,)``
+    (integers, each in ``0..V-1``) or a ``(V,)`` bool mask. ``HeadFileError`` naming the file
+    and the region otherwise."""
+    from .flame_file import HeadFileError
+
+    def fail(msg: str) -> None:
+        raise HeadFileError(f"{path}: region '{name}' {msg}")
+
+    try:
+        idx = dense_array(value)
+    except (TypeError, ValueError, MemoryError) as exc:
+        fail(f"is not an array of vertex indices ({type(exc).__name__}: {str(exc)[:200]})")
+    if idx.dtype == bool:
+        if idx.shape != (num_vertices,):
+            fail(f"is a boolean mask of shape {idx.shape}, expected ({num_vertices},) (one per vertex)")
+        return idx
+    if idx.size == 0:  # an empty list is float64 to numpy: an empty region all the same
+        return np.zeros(num_vertices, dtype=bool)
+    if idx.dtype.kind not in "iu" or idx.ndim != 1:
+        fail(f"holds {idx.dtype} of shape {idx.shape}, expected vertex indices (N,) as integers "
+             f"or a ({num_vertices},) boolean mask")
+    # min and max in the array's own dtype: a uint64 beyond int64 must not wrap round to a negative index
+    low, high = int(idx.min()), int(idx.max())
+    if low < 0 or high >= num_vertices:
+        fail(f"indexes vertex {low if low < 0 else high}, but the model has {num_vertices} vertices")
+    mask = np.zeros(num_vertices, dtype=bool)
+    mask[idx.astype(np.int64)] = True
+    return mask
+
+
 def read_masks_file(path: str | os.PathLike, num_vertices: int) -> dict[str, np.ndarray]:
-    """Read ``FLAME_masks.pkl`` (region name -> vertex indices) as ``name -> (V,) bool``.
+    """Read ``FLAME_masks.pkl`` (region name -> vertex indices ``(N,)`` or a ``(V,)`` bool
+    mask; at most :data:`MAX_REGIONS` regions) as ``name -> (V,) bool``.
 
     Adds ``eyeballs`` as the union of ``left_eyeball`` and ``right_eyeball`` when present.
+    Anything else is a ``HeadFileError`` naming the file and the region.
     """
     from .flame_file import HeadFileError
 
-    data = safe_load(path, what="FLAME masks")
+    try:
+        data = safe_load(path, what="FLAME masks")
+    except ValueError as exc:  # UnsafePickleError is not a ValueError: it propagates as is
+        raise HeadFileError(str(exc)) from None
     if not isinstance(data, dict) or not data:
         raise HeadFileError(f"{path}: expected a dict of region name -> vertex indices")
+    if len(data) > MAX_REGIONS:
+        raise HeadFileError(f"{path}: {len(data)} regions, more than the {MAX_REGIONS} a masks file may have "
+                            "(FLAME_masks.pkl has 14)")
     regions = {}
-    for name, idx in data.items():
-        idx = np.asarray(to_array(idx))
-        if idx.dtype == bool and idx.shape == (num_vertices,):
-            mask = idx
-        else:
-            idx = idx.astype(np.int64).ravel()
-            if idx.size and (idx.min() < 0 or idx.max() >= num_vertices):
-                raise HeadFileError(f"{path}: region '{name}' indexes vertex {idx.max()}, "
-                                    f"but the model has {num_vertices} vertices")
-            mask = np.zeros(num_vertices, dtype=bool)
-            mask[idx] = True
-        regions[str(name)] = mask
+    for name in data:
+        if not isinstance(name, str):
+            raise HeadFileError(f"{path}: region names must be strings, found {name!r:.60} "
+                                f"({type(name).__name__})")
+        regions[name] = _region_mask(path, name, data[name], num_vertices)
     if "left_eyeball" in regions and "right_eyeball" in regions:
         regions["eyeballs"] = regions["left_eyeball"] | regions["right_eyeball"]
     return regions
