@@ -24,21 +24,34 @@ from __future__ import annotations
 
 import hashlib
 import os
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from diffhead_formats.npz import read_npz
+
 from ..atomic import atomic_write
+from .flame_file import MAX_FACES, HeadFileError
 from .obj import ObjError, read_obj
 
 __all__ = ["read_uv_file", "uv_atlas", "build_uv_atlas", "head_layout", "default_uvs"]
 
 
 def _uv_error(msg: str) -> Exception:
-    from .flame_file import HeadFileError
-
     return HeadFileError(msg)
+
+
+#: the most elements ``vt`` and ``ft`` of a UV ``.npz`` may declare (checked from their headers):
+#: one UV per face corner of the largest head model read (``flame_file.MAX_FACES``), with 3 values
+#: each for ``vt`` files that carry a third coordinate
+UV_ELEMENTS = {"vt": 3 * MAX_FACES * 3, "ft": MAX_FACES * 3}
+
+
+def _numeric(name: str, header) -> str | None:
+    """Refuse a member whose header declares other than numbers (text, bytes, records)."""
+    if header.dtype.kind not in "biuf":
+        return f"'{name}' holds {header.dtype}, expected numbers"
+    return None
 
 
 def read_uv_file(path: str | os.PathLike, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -58,13 +71,13 @@ def read_uv_file(path: str | os.PathLike, faces: np.ndarray) -> tuple[np.ndarray
             raise _uv_error(f"{path}: its faces differ from the model's ({len(obj_faces)} vs {len(faces)} faces): "
                             "the UV file must come with the same FLAME topology")
     else:
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                if "vt" not in z.files or "ft" not in z.files:
-                    raise _uv_error(f"{path}: missing 'vt'/'ft' (found: {sorted(z.files)})")
-                vt, ft = z["vt"].astype(np.float64), z["ft"].astype(np.int64)
-        except (ValueError, OSError, zipfile.BadZipFile) as exc:
-            raise _uv_error(f"{path}: not a readable .npz file ({exc})") from None
+        # only vt and ft are read, each bounded from its header; other members are not opened
+        z = read_npz(path, UV_ELEMENTS, what="UV .npz file", error=HeadFileError, check=_numeric)
+        if "vt" not in z or "ft" not in z:
+            raise _uv_error(f"{path}: missing 'vt'/'ft' (found: {', '.join(sorted(z)) or 'neither'})")
+        if z["ft"].dtype.kind not in "iu":
+            raise _uv_error(f"{path}: 'ft' holds {z['ft'].dtype}, expected integer indices into 'vt'")
+        vt, ft = z["vt"].astype(np.float64), z["ft"].astype(np.int64)
         if ft.shape != faces.shape:
             raise _uv_error(f"{path}: 'ft' has shape {ft.shape}, the model has {faces.shape[0]} faces")
     if vt.ndim != 2 or vt.shape[1] < 2:
@@ -102,12 +115,13 @@ def _cached(kind: str, vertices: np.ndarray, faces: np.ndarray, cache_dir: str |
     for folder in candidates:
         cached = folder / name
         if cached.is_file():
-            try:
-                with np.load(cached, allow_pickle=False) as z:
-                    vt, ft = z["vt"], z["ft"]
-                if ft.shape == faces.shape and ft.max() < len(vt):
+            try:  # bounded like a user's UV file: the cache sits in the model's folder
+                z = read_npz(cached, UV_ELEMENTS, what="UV cache", check=_numeric)
+                vt, ft = z["vt"], z["ft"]
+                if (vt.ndim == 2 and vt.shape[1] == 2 and ft.shape == faces.shape and ft.dtype.kind in "iu"
+                        and 0 <= ft.min() and ft.max() < len(vt)):
                     return vt, ft
-            except (ValueError, OSError, KeyError, zipfile.BadZipFile):
+            except (ValueError, OSError, KeyError):
                 pass  # a damaged cache entry is rebuilt below
     vt, ft = build(vertices, faces)
     for folder in candidates:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -78,22 +77,46 @@ class LandmarkEmbedding:
                                  np.concatenate([self.mediapipe, [RIGHT_PUPIL, LEFT_PUPIL]]).astype(np.int64))
 
 
+#: the most landmarks an embedding file may hold (MediaPipe's face mesh has 468, FLAME's embedding
+#: 105): each array's declared size is checked against this from its ``.npy`` header before it is read
+MAX_LANDMARKS = 10_000
+#: ``member -> the most elements it may declare``: the members read; any others are not opened
+EMBEDDING_ELEMENTS = {"lmk_face_idx": MAX_LANDMARKS, "lmk_b_coords": 3 * MAX_LANDMARKS,
+                      "landmark_indices": MAX_LANDMARKS}
+
+
+def _numeric(name: str, header) -> str | None:
+    """Refuse a member whose header declares other than numbers (text, bytes, records)."""
+    if header.dtype.kind not in "iuf":
+        return f"'{name}' holds {header.dtype}, expected numbers"
+    return None
+
+
+def _indices(path: Path, data: dict[str, np.ndarray], key: str) -> np.ndarray:
+    """``data[key]`` as ``(L,)`` int64: integers only (a float would be truncated to some other face)."""
+    value = data[key]
+    if value.dtype.kind not in "iu":
+        raise ValueError(f"{path}: '{key}' holds {value.dtype}, expected integer indices")
+    return value.astype(np.int64).ravel()
+
+
 def load_landmark_embedding(path: str | os.PathLike, faces: np.ndarray) -> LandmarkEmbedding:
-    """Read an embedding ``.npz`` for a FLAME mesh with ``faces (F, 3)``; errors name the file and key."""
+    """Read an embedding ``.npz`` for a FLAME mesh with ``faces (F, 3)``; errors name the file and key.
+    Only the three members it names are read, each bounded from its header
+    (:data:`EMBEDDING_ELEMENTS`); other members are ignored, never opened."""
+    from diffhead_formats.npz import read_npz
+
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
+        data = read_npz(path, EMBEDDING_ELEMENTS, what="landmark embedding .npz", check=_numeric)
     except FileNotFoundError:
         raise ValueError(f"{path}: no such landmark embedding file") from None
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
-        raise ValueError(f"{path}: not a readable landmark embedding .npz ({exc})") from None
-    for key in ("lmk_face_idx", "lmk_b_coords", "landmark_indices"):
+    for key in EMBEDDING_ELEMENTS:
         if key not in data:
-            raise ValueError(f"{path}: no '{key}' array (found: {sorted(data)})")
-    face_idx = np.asarray(data["lmk_face_idx"]).astype(np.int64).ravel()
+            raise ValueError(f"{path}: no '{key}' array (found: {', '.join(sorted(data)) or 'none of the three'})")
+    face_idx = _indices(path, data, "lmk_face_idx")
     bary = np.asarray(data["lmk_b_coords"], np.float64)
-    index = np.asarray(data["landmark_indices"]).astype(np.int64).ravel()
+    index = _indices(path, data, "landmark_indices")
     L = len(face_idx)
     if bary.shape != (L, 3) or index.shape != (L,):
         raise ValueError(f"{path}: lmk_b_coords {bary.shape} and landmark_indices {index.shape} do not match "
