@@ -165,14 +165,14 @@ def _train(config, args: argparse.Namespace) -> int:
     check_outputs(args.out, config, resume=args.resume, overwrite=args.overwrite)
     if args.resume:
         check_resumable(args.out, config)
+    if config.inputs.flame is not None:  # a model no avatar can be made of is refused now, not at the end
+        from .head.flame_file import check_head_file_makes_bundle
+
+        check_head_file_makes_bundle(config.inputs.flame)
+    bar = None  # made once the parts are loaded: an error while loading is then a line of its own
     if args.progress == "json":
         report = write_json_line
-        bar = None
     else:
-        from tqdm import tqdm
-
-        bar = tqdm(total=config.schedule.iterations, desc="diffhead", unit="it", file=sys.stderr)
-
         def report(event: dict) -> None:
             if event.get("event") == PROGRESS:
                 bar.n = event["iteration"]
@@ -184,6 +184,9 @@ def _train(config, args: argparse.Namespace) -> int:
                 bar.write(f"diffhead: {event.get('message') or event}")
     trainer = Trainer(config, args.out, progress=report, overwrite=args.overwrite)
     if args.progress != "json":
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.schedule.iterations, desc="diffhead", unit="it", file=sys.stderr)
         bar.n = trainer.state.iteration
     try:
         bundle = trainer.run(resume=args.resume)
@@ -219,9 +222,13 @@ def _cmd_batch(args: argparse.Namespace) -> int:
 
     def check(row) -> None:
         """A row's settings as its optimiser will read them (ValueError: the row fails, unrun)."""
+        from .head.flame_file import check_head_file_makes_bundle
+
         row_args = [*common, *set_arguments(row.overrides)]
-        _generate_config(build_parser().parse_args(["generate", row.prompt, "--out", "x", "--seed", str(row.seed),
-                                                    *row_args]))
+        config = _generate_config(build_parser().parse_args(["generate", row.prompt, "--out", "x", "--seed",
+                                                             str(row.seed), *row_args]))
+        if config.inputs.flame is not None:  # read once for all the rows that share it
+            check_head_file_makes_bundle(config.inputs.flame)
 
     settings = BatchSettings(out=args.out, args=tuple(common), engine=args.engine, address=args.address,
                              gpus_per_avatar=args.gpus_per_avatar, max_retries=args.max_retries)

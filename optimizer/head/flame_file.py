@@ -25,6 +25,7 @@ by the stand-in head), or the caller passes ``num_shape``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from pathlib import Path
 from typing import Any, Mapping
@@ -35,10 +36,11 @@ from diffhead_formats import bundle
 from diffhead_formats.constants import JOINT_NAMES as FLAME_JOINT_NAMES
 from diffhead_formats.npz import read_npz
 
-from .safe_pickle import dense_array, safe_load
+from .safe_pickle import UnsafePickleError, dense_array, safe_load
 
 __all__ = ["HeadArrays", "HeadFileError", "read_head_file", "FLAME_JOINT_NAMES", "HEAD_ELEMENTS", "MAX_VERTICES",
-           "MAX_FACES", "MAX_JOINTS", "MAX_SHAPE_COMPONENTS", "MAX_EXPRESSION_COMPONENTS"]
+           "MAX_FACES", "MAX_JOINTS", "MAX_SHAPE_COMPONENTS", "MAX_EXPRESSION_COMPONENTS", "MIN_BUNDLE_EXPRESSION",
+           "check_makes_bundle", "check_head_file_makes_bundle"]
 
 
 #: identity components in FLAME files whose shapedirs hold 400 columns
@@ -54,6 +56,10 @@ MAX_FACES = bundle.MAX_FACES // 4
 MAX_JOINTS = bundle.MAX_JOINTS
 MAX_SHAPE_COMPONENTS = 600
 MAX_EXPRESSION_COMPONENTS = bundle.MAX_EXPRESSION
+#: the fewest expression components of a model an avatar is made of: a bundle's rig drives at least
+#: one (``diffhead_formats.bundle.validate_rig``). The reader itself accepts none (``diffhead
+#: template`` of an identity-only model); the commands that make a bundle check this first.
+MIN_BUNDLE_EXPRESSION = 1
 #: the most elements each array a head model file names may hold (an ``.npz`` member's checked from
 #: its header before it is read, a pickle's before it is converted)
 HEAD_ELEMENTS = {
@@ -282,3 +288,37 @@ def read_head_file(path: str | os.PathLike, num_shape: int | None = None) -> Hea
         if not isinstance(d, dict):
             raise HeadFileError(f"{src}: expected a dict of arrays, found {type(d).__name__}")
     return arrays_from_mapping(d, src, num_shape=num_shape)
+
+
+def check_makes_bundle(arrays: HeadArrays) -> HeadArrays:
+    """``arrays`` as they are when an avatar bundle can be made of them (at least
+    :data:`MIN_BUNDLE_EXPRESSION` expression components), else :class:`HeadFileError`."""
+    E = arrays.exprdirs.shape[2]
+    if E < MIN_BUNDLE_EXPRESSION:
+        raise HeadFileError(
+            f"{arrays.source or 'head model'}: {E} expression components (all {arrays.shapedirs.shape[2]} of "
+            f"'shapedirs' are identity): an avatar's rig needs {MIN_BUNDLE_EXPRESSION} to {bundle.MAX_EXPRESSION} "
+            "(FLAME has 100); `diffhead template` accepts this model, but no avatar can be made of it")
+    return arrays
+
+
+@functools.lru_cache(maxsize=8)
+def _file_makes_bundle(path: str, where: str, stamp: tuple[int, int]) -> None:
+    # ``where`` (the absolute path) and ``stamp`` (mtime, size) key the cache: a batch checks every
+    # row, most with the same model; ``path`` as given names it in the message
+    try:
+        check_makes_bundle(read_head_file(path))
+    except UnsafePickleError as exc:  # a ValueError here: a batch fails the row, not the whole batch
+        raise HeadFileError(str(exc)) from None
+
+
+def check_head_file_makes_bundle(path: str | os.PathLike) -> None:
+    """Before anything loads, for the commands that make a bundle (``generate``, each ``batch``
+    row): the head model file at ``path`` is readable (:func:`read_head_file`'s errors) and an
+    avatar can be made of it (:func:`check_makes_bundle`). Read once per file version."""
+    try:
+        st = os.stat(path)
+        stamp = (st.st_mtime_ns, st.st_size)
+    except OSError:
+        stamp = (0, -1)  # read_head_file names what is wrong
+    _file_makes_bundle(str(path), os.path.abspath(path), stamp)

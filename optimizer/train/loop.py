@@ -46,6 +46,7 @@ from ..device import resolve_device, upload
 from ..guidance.latent import rgb_to_latents_linear
 from ..guidance.protocol import Guidance
 from ..head import load_head_model, prepare_template
+from ..head.flame_file import check_makes_bundle
 from ..outputs import RUN_MARKER, OutputLock, clean_run_dir, make_run_dir, recover_leftovers, run_dir_of
 from ..render import BackgroundDraw, Renderer, composite, downsample, draw_backgrounds, render_backgrounds
 from ..render.camera import Camera
@@ -156,6 +157,7 @@ class Trainer:
                 raise
             notes.append("no FLAME model given (--flame): using the built-in stand-in head")
         head = load_head_model(head_path, uv=inputs.uv, masks=inputs.masks)
+        check_makes_bundle(head.arrays)  # before the template: else only the bundle writer refuses it, at the end
         self.template = prepare_template(head.arrays, config.template)
         #: the MediaPipe landmarks on the template (``inputs.landmarks``), or None
         self.landmarks = template_embedding(inputs.landmarks, head.arrays, self.template) if inputs.landmarks else None
