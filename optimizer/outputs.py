@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from diffhead_formats.constants import FORMAT, bundle_identity
+from diffhead_formats.jsontext import loads as json_loads
 
 __all__ = ["OutputError", "MARKER", "RUN_MARKER", "RUN_FILES", "BUNDLE_NAMES", "bundle_meta", "bundle_identity",
            "check_bundle_target", "check_file_target", "foreign_entries", "recover_leftovers", "remove_marked",
@@ -319,7 +320,7 @@ class OutputLock:
     @staticmethod
     def _holder(path: Path) -> dict[str, Any]:
         try:
-            return json.loads(path.read_text())
+            return json_loads(path.read_text())
         except (OSError, ValueError):
             return {}
 

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import json
 
+from .jsontext import loads as json_loads
+
 __all__ = ["PROGRESS", "NOTE", "ROLLBACK", "DONE", "AVATAR", "BATCH", "ERROR_PREFIX", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE",
            "EXIT_INTERRUPTED", "CANCELLED_RETURNCODES", "event_line", "parse_event_line", "error_line"]
 
@@ -54,7 +56,7 @@ def parse_event_line(line: str) -> dict | None:
     if not line.startswith("{"):
         return None
     try:
-        event = json.loads(line)
+        event = json_loads(line)
     except json.JSONDecodeError:
         return None
     return event if isinstance(event, dict) and "event" in event else None

@@ -16,6 +16,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from diffhead_formats.jsontext import loads as json_loads
+
 from ..atomic import atomic_write
 from .rows import BatchRow
 
@@ -55,7 +57,9 @@ class Manifest:
         earlier: dict[str, dict] = {}
         if path.is_file():
             try:
-                data = json.loads(path.read_text())
+                data = json_loads(path.read_text())
+                if not isinstance(data, dict) or not isinstance(data.get("rows", []), list):
+                    raise ValueError(f"expected an object with a list of 'rows', found a {type(data).__name__}")
                 earlier = {Entry(**e).key: e for e in data.get("rows", [])}
             except (OSError, ValueError, TypeError) as exc:
                 raise ValueError(f"{path}: not a readable batch manifest ({exc}); move it away to start afresh") from None

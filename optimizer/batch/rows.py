@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from diffhead_formats.constants import avatar_folder_name, prompt_slug
+from diffhead_formats.jsontext import loads as json_loads
 
 __all__ = ["BatchRow", "read_rows", "row_folder_names", "set_arguments"]
 
@@ -47,7 +48,7 @@ def _override(path: Path, where: str, key: str, value: Any) -> str:
 
 def _json_cell(text: str) -> Any:
     try:
-        return json.loads(text)
+        return json_loads(text)
     except json.JSONDecodeError:
         return text
 
@@ -73,7 +74,7 @@ def _entries(path: Path) -> list[tuple[str, str, int | None, tuple[str, ...]]]:
     out = []
     if path.suffix.lower() == ".json":
         try:
-            data = json.loads(text)
+            data = json_loads(text)
         except json.JSONDecodeError as exc:
             raise ValueError(f"{path}: not valid JSON ({exc})") from None
         if not isinstance(data, list):

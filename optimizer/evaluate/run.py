@@ -31,6 +31,7 @@ from torch import Tensor
 
 from ..atomic import atomic_write
 from diffhead_formats.bundle import read_bundle
+from diffhead_formats.jsontext import loads as json_loads
 from ..bundle.views import BundleViews, View, noise_backgrounds
 from .prompts import GALLERY_FILE, GALLERY_SEED, PREFIX, candidate_prompts, prefixed
 from .landmarks import embedding_of, landmark_alignment, mediapipe_detector
@@ -89,8 +90,8 @@ def _read_prompts(path: str | None) -> list[str]:
     if path is None:
         return []
     try:
-        return [line.strip() for line in Path(path).read_text().splitlines() if line.strip()]
-    except OSError as exc:
+        return [line.strip() for line in Path(path).read_text(encoding="utf-8").splitlines() if line.strip()]
+    except (OSError, UnicodeDecodeError) as exc:
         raise ValueError(f"{path}: cannot read the prompt list ({exc})") from None
 
 
@@ -211,7 +212,7 @@ def _is_our_report(path: Path) -> bool:
         return False
     if path.suffix.lower() == ".json":
         try:
-            data = json.loads(text)
+            data = json_loads(text)
         except ValueError:
             return False
         return isinstance(data, dict) and str(data.get("metric", "")).startswith("CLIP R-Precision")

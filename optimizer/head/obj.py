@@ -27,6 +27,8 @@ def read_obj(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarra
                 continue
             try:
                 if parts[0] == "v":
+                    if len(parts) < 4:  # else one short line makes the list ragged: numpy's error, unnamed
+                        raise ValueError("a vertex needs x, y and z")
                     v.append([float(x) for x in parts[1:4]])
                 elif parts[0] == "vt":
                     vt.append([float(parts[1]), float(parts[2])])

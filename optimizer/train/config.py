@@ -32,6 +32,8 @@ import types
 import typing
 from typing import Any
 
+from diffhead_formats.jsontext import loads as json_loads
+
 from ..avatar import AvatarConfig
 from ..guidance.sds import GuidanceConfig
 from ..guidance.segment import SegmenterConfig
@@ -197,8 +199,14 @@ def check_types(section: str, part: type, values: dict[str, Any]) -> None:
     hints = typing.get_type_hints(part)
     for key, value in values.items():
         if key in hints and not _matches(value, hints[key], f"{section}.{key}"):
-            raise ValueError(f"config: {section}.{key} must be {_describe(hints[key])}, found {value!r} "
+            raise ValueError(f"config: {section}.{key} must be {_describe(hints[key])}, found {_shown(value)} "
                              f"({type(value).__name__})")
+
+
+def _shown(value: Any, limit: int = 200) -> str:
+    """``repr(value)`` for a message, at most ``limit`` characters (a value may be a whole file)."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
 def _matches(value: Any, annotation: Any, where: str) -> bool:
@@ -328,7 +336,7 @@ class TrainConfig:
         for name, part in _PARTS.items():
             values = d.get(name) or {}
             if not isinstance(values, dict):
-                raise ValueError(f"config: {name} must be a section (a JSON object), found {values!r}")
+                raise ValueError(f"config: {name} must be a section (a JSON object), found {_shown(values)}")
             fields = {f.name for f in dataclasses.fields(part)}
             bad = set(values) - fields
             if bad:
@@ -377,7 +385,7 @@ def _merge(base: dict, extra: dict) -> dict:
 
 def _parse_value(text: str) -> Any:
     try:
-        return json.loads(text)
+        return json_loads(text)
     except json.JSONDecodeError:
         return text
 
@@ -410,7 +418,7 @@ def load_config_file(path: str) -> dict[str, Any]:
     from pathlib import Path
 
     try:
-        data = json.loads(Path(path).read_text())
+        data = json_loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"--config {path}: {exc}") from None
     if not isinstance(data, dict):

@@ -28,6 +28,8 @@ import tempfile
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
+from diffhead_formats.jsontext import loads as json_loads
+
 __all__ = ["PINNED_THREE", "ViewerError", "ViewerServer", "default_three_dir", "resolve_three", "install_three",
            "export_glb", "load_glb", "sequence_json", "serve"]
 
@@ -70,7 +72,7 @@ def resolve_three(three_dir: str | os.PathLike | None = None) -> Path:
 
 def three_version(folder: Path) -> str:
     try:
-        return str(json.loads((folder / "package.json").read_text())["version"])
+        return str(json_loads((folder / "package.json").read_text())["version"])
     except (OSError, ValueError, KeyError, TypeError):
         return "unknown"
 
