@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 
 from optimizer.cli import main
-from tests.hostile.test_inputs import GENERATE, RENDER, SEQUENCE, TEMPLATE, _checkpoint_of, _copy, _rig, _tree
+from tests.hostile.test_inputs import (GENERATE, RENDER, SEQUENCE, TEMPLATE, _checkpoint_of, _config_file, _copy,
+                                      _nothing, _rig, _tree)
 
 E, T = 10, 6
 
@@ -176,10 +177,85 @@ def _sequence_members(raw: dict[str, bytes], **arrays):
     return make
 
 
+def _uv_changes():
+    """``_flame_pickle`` changes that give the model its own UVs, so that a run writes no UV
+    atlas cache beside it (the tree stays as it was up to the file under test)."""
+    return {"vt": lambda m: np.random.default_rng(0).random((10, 2)),
+            "ft": lambda m: (np.arange(3 * len(m["f"])) % 10).reshape(-1, 3)}
+
+
+def _masks(masks: dict, flame_changes: dict | None = None):
+    """``random_flame`` as ``{flame}`` and the pickle of ``masks`` as ``{masks}``."""
+    def make(tmp, bundle):
+        places = _flame_pickle(**(flame_changes or {}))(tmp, bundle)
+        path = tmp / "FLAME_masks.pkl"
+        path.write_bytes(pickle.dumps(masks, protocol=2))
+        return {**places, "masks": path}
+    return make
+
+
+def _uv_npz(arrays: dict[str, np.ndarray], raw: dict[str, bytes] | None = None):
+    """``random_flame`` as ``{flame}``, a UV ``.npz`` of ``arrays`` and ``raw`` members as ``{uv}``."""
+    def make(tmp, bundle):
+        return {**_flame_pickle()(tmp, bundle), "uv": _write_npz(tmp / "FLAME_texture.npz", arrays, raw)}
+    return make
+
+
+def _good_uv(faces: int = 320 + 2 * 80) -> dict[str, np.ndarray]:
+    """vt, ft for ``random_flame``'s faces (a 320-face head and two 80-face eyeballs)."""
+    return {"vt": np.random.default_rng(0).random((10, 2)), "ft": (np.arange(3 * faces) % 10).reshape(-1, 3)}
+
+
+L = 5
+
+
+def _good_embedding() -> dict[str, np.ndarray]:
+    """An embedding of ``L`` landmarks on ``random_flame``'s head faces."""
+    return {"lmk_face_idx": np.arange(L, dtype=np.int64) * 7, "lmk_b_coords": np.full((L, 3), 1 / 3),
+            "landmark_indices": np.arange(L, dtype=np.int64)}
+
+
+def _embedding(raw: dict[str, bytes] | None = None, zeros=None, **changes):
+    """``random_flame`` with UVs as ``{flame}`` and an embedding ``.npz`` as ``{landmarks}``:
+    ``_good_embedding`` with ``changes`` (None removes a member), ``raw`` and ``zeros`` members."""
+    def make(tmp, bundle):
+        arrays = {**_good_embedding(), **changes}
+        arrays = {k: v for k, v in arrays.items() if v is not None}
+        return {**_flame_pickle(**_uv_changes())(tmp, bundle),
+                "landmarks": _write_npz(tmp / "embedding.npz", arrays, raw, zeros)}
+    return make
+
+
+def _text_files(**files: str):
+    """Text files ``tmp/<path>`` (``name="path:text"``), each as ``{name}``."""
+    def make(tmp, bundle):
+        places = {"bundle": bundle}
+        for name, spec in files.items():
+            where, text = spec.split(":", 1)
+            path = tmp / where
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(text)
+            places[name] = path
+        return places
+    return make
+
+
+def _uv_obj(text: str):
+    def make(tmp, bundle):
+        path = tmp / "head_template.obj"
+        path.write_text(text)
+        return {**_flame_pickle()(tmp, bundle), "uv": path}
+    return make
+
+
 EDIT = ["edit", "{bundle}", "a vampire", "--out", "{tmp}/edited", "--device", "cpu"]
 #: protocol 2: ``_codecs.encode("abc", "..os")``
 _CODECS_PICKLE = b"\x80\x02c_codecs\nencode\nX\x03\x00\x00\x00abcX\x04\x00\x00\x00..os\x86R."
 _DEEP_JSON = "[" * 100_000
+MASKS = TEMPLATE + ["--masks", "{masks}"]
+UV = TEMPLATE + ["--uv", "{uv}"]
+#: a run with the model's own UVs and a landmark embedding: refused when the embedding is read
+LANDMARKS = GENERATE + ["--flame", "{flame}", "--landmarks", "{landmarks}", "--device", "cpu"]
 
 CASES = [
     # -- FLAME files: sizes bounded before allocation, counts bounded, one clear line ----------------
@@ -208,6 +284,76 @@ CASES = [
     ("flame", "num_shape a word", _flame_npz(shapedirs=lambda m: m["shapedirs"][:, :, :20],
                                              num_shape=lambda m: np.array("ten")), TEMPLATE,
      "'num_shape' must be one integer, found <U3 of shape ()"),
+    # -- FLAME_masks.pkl (--masks): every region indices or a full mask, named when it is not ------
+    ("masks", "a region that is a dict", _masks({"face": {"a": 1}}), MASKS,
+     "FLAME_masks.pkl: region 'face' holds object of shape (), expected vertex indices"),
+    ("masks", "a region that is None", _masks({"face": np.arange(5), "scalp": None}), MASKS,
+     "FLAME_masks.pkl: region 'scalp' holds object of shape ()"),
+    ("masks", "a region that is a word", _masks({"face": "abc"}), MASKS,
+     "FLAME_masks.pkl: region 'face' holds <U3 of shape (), expected vertex indices"),
+    ("masks", "a region of float indices with a NaN", _masks({"face": np.array([1.5, np.nan])}), MASKS,
+     "FLAME_masks.pkl: region 'face' holds float64 of shape (2,), expected vertex indices (N,) as integers"),
+    ("masks", "a region indexing vertex 2^63 as uint64", _masks({"face": np.array([3, 2 ** 63], np.uint64)}),
+     MASKS, "FLAME_masks.pkl: region 'face' indexes vertex 9223372036854775808, but the model has 246 vertices"),
+    ("masks", "a boolean region of 10 values for 246 vertices", _masks({"face": np.ones(10, bool)}), MASKS,
+     "FLAME_masks.pkl: region 'face' is a boolean mask of shape (10,), expected (246,)"),
+    ("masks", "ragged nested lists", _masks({"face": [[1, 2], [3]]}), MASKS,
+     "FLAME_masks.pkl: region 'face' is not an array of vertex indices (ValueError"),
+    ("masks", "a region named by a number", _masks({1: np.arange(3), "face": np.arange(3)}), MASKS,
+     "FLAME_masks.pkl: region names must be strings, found 1 (int)"),
+    ("masks", "300 regions", _masks({f"r{i}": np.arange(3) for i in range(300)}), MASKS,
+     "FLAME_masks.pkl: 300 regions, more than the 256 a masks file may have"),
+    ("masks", "a region that is a dict, for generate", _masks({"face": {"a": 1}}),
+     GENERATE + ["--flame", "{flame}", "--masks", "{masks}", "--device", "cpu"],
+     "FLAME_masks.pkl: region 'face' holds object of shape ()"),
+    # -- UV .npz (--uv): only vt and ft read, each bounded from its header ---------------------------
+    ("uv", "vt declaring (10^12, 2)", _uv_npz({"ft": _good_uv()["ft"]}, {"vt.npy": _npy_header((10 ** 12, 2))}), UV,
+     "FLAME_texture.npz: 'vt' declares shape (1000000000000, 2) (2000000000000 elements), more than the"),
+    ("uv", "vt stored as raw bytes, not .npy", _uv_npz({"ft": _good_uv()["ft"]}, {"vt": b"\0" * 160}), UV,
+     "FLAME_texture.npz: 'vt' is not a .npy array"),
+    ("uv", "ft as words", _uv_npz({**_good_uv(), "ft": _good_uv()["ft"].astype("<U3")}), UV,
+     "FLAME_texture.npz: 'ft' holds <U3, expected numbers"),
+    ("uv", "ft as fractions", _uv_npz({**_good_uv(), "ft": _good_uv()["ft"] + 0.5}), UV,
+     "FLAME_texture.npz: 'ft' holds float64, expected integer indices into 'vt'"),
+    # -- landmark embedding .npz (--landmarks): the same -------------------------------------------
+    ("landmarks", "lmk_face_idx declaring (10^12,)", _embedding(lmk_face_idx=None,
+                                                              raw={"lmk_face_idx.npy": _npy_header((10 ** 12,), "<i8")}),
+     LANDMARKS, "embedding.npz: 'lmk_face_idx' declares shape (1000000000000,) (1000000000000 elements), more than "
+                "the 10000"),
+    ("landmarks", "lmk_b_coords stored as raw bytes, not .npy",
+     _embedding(lmk_b_coords=None, raw={"lmk_b_coords": b"\0" * (L * 24)}), LANDMARKS,
+     "embedding.npz: 'lmk_b_coords' is not a .npy array"),
+    ("landmarks", "lmk_face_idx as words", _embedding(lmk_face_idx=np.array(["0", "7", "14", "21", "28"])),
+     LANDMARKS, "embedding.npz: 'lmk_face_idx' holds <U2, expected numbers"),
+    ("landmarks", "lmk_face_idx as fractions", _embedding(lmk_face_idx=np.arange(L) * 7 + 0.5), LANDMARKS,
+     "embedding.npz: 'lmk_face_idx' holds float64, expected integer indices"),
+    # -- a model no avatar can be made of: refused before anything loads, not by the bundle writer ---
+    ("flame", "no expression components, for generate",
+     _flame_pickle(shapedirs=lambda m: m["shapedirs"][:, :, :20], num_shape=lambda m: np.array(20), **_uv_changes()),
+     GENERATE + ["--flame", "{flame}", "--device", "cpu"],
+     "flame.pkl: 0 expression components (all 20 of 'shapedirs' are identity): an avatar's rig needs 1 to 300"),
+    # -- JSON nested 100000 deep, wherever diffhead reads JSON: invalid JSON, not a RecursionError ----
+    ("json", "--config nested 100000 deep", _config_file(_DEEP_JSON), GENERATE + ["--config", "{config}"],
+     "config.json: nested too deeply"),
+    ("json", "a --set value nested 100000 deep", _nothing, GENERATE + ["--set", f"run.seed={_DEEP_JSON}"],
+     "config: run.seed must be an integer, found '[[[["),
+    ("json", "a prompts .json nested 100000 deep", _text_files(prompts=f"rows.json:{_DEEP_JSON}"),
+     ["batch", "{prompts}", "--out", "{tmp}/batch", "--preset", "smoke"],
+     "rows.json: not valid JSON (nested too deeply"),
+    ("json", "a batch manifest.json nested 100000 deep",
+     _text_files(prompts="rows.txt:a zombie\n", manifest=f"batch/manifest.json:{_DEEP_JSON}"),
+     ["batch", "{prompts}", "--out", "{tmp}/batch", "--preset", "smoke"],
+     "manifest.json: not a readable batch manifest (nested too deeply"),
+    ("json", "a batch manifest.json that is a list", _text_files(prompts="rows.txt:a zombie\n",
+                                                                manifest="batch/manifest.json:[1]"),
+     ["batch", "{prompts}", "--out", "{tmp}/batch", "--preset", "smoke"],
+     "manifest.json: not a readable batch manifest (expected an object with a list of 'rows', found a list)"),
+    ("json", "an evaluate --json target nested 100000 deep", _text_files(report=f"report.json:{_DEEP_JSON}"),
+     ["evaluate", "{bundle}", "--clip", "{tmp}/no-clip", "--json", "{report}"],
+     "report.json: exists and was not written by diffhead"),
+    # -- head_template.obj (--uv) ------------------------------------------------------------------
+    ("uv", "an OBJ vertex with one coordinate", _uv_obj("v 1\nv 0 0 0\nvt 0 0\nf 1/1 2/1 2/1\n"), UV,
+     "head_template.obj:1: cannot parse 'v 1'"),
     # -- sequences ---------------------------------------------------------------------------------
     ("sequence", "pose stored as raw bytes, not .npy",
      _sequence_members({"pose": b"\0" * (T * 15 * 8)}, expression=np.zeros((T, E))), SEQUENCE,
@@ -269,6 +415,19 @@ def _read_flame(path):
     assert read_head_file(path).exprdirs.shape[2] == 100
 
 
+def _read_embedding(path):
+    from optimizer.landmarks.embedding import load_landmark_embedding
+    from tests.flame_files import random_flame
+
+    assert len(load_landmark_embedding(path, random_flame(num_components=1)["f"])) == L
+
+
+def _embedding_with(raw=None, zeros=None):
+    def make(tmp, bundle):
+        return _embedding(raw, zeros)(tmp, bundle)["landmarks"]
+    return make
+
+
 def _sequence_with(raw=None, zeros=None):
     def make(tmp, bundle):
         return _write_npz(tmp / "seq.npz", {"expression": np.zeros((T, E)), "pose": np.zeros((T, 15))}, raw, zeros)
@@ -300,6 +459,10 @@ EXTRAS = [
      _bundle_with({"extra.npy": _npy_header((10 ** 12,))}), _read_rig, 64 << 20),
     ("a FLAME .npz with an extra member declaring 10^12 elements",
      _flame_with({"J.npy": _npy_header((10 ** 12, 3))}), _read_flame, 64 << 20),
+    ("a landmark embedding with an extra member declaring 10^12 elements",
+     _embedding_with(raw={"lmk_names.npy": _npy_header((10 ** 12,))}), _read_embedding, 1 << 20),
+    ("a landmark embedding with an extra 100 M element array",
+     _embedding_with(zeros={"dense_weights": ((10_000, 10_000), "|u1")}), _read_embedding, 1 << 20),
 ]
 
 
@@ -355,3 +518,39 @@ def test_rig_and_head_limits_leave_room_for_what_the_product_makes(standin_path)
     head = read_head_file(standin_path)
     assert 1 <= head.exprdirs.shape[2] <= flame_file.MAX_EXPRESSION_COMPONENTS
     assert 4 * head.num_vertices <= bundle.MAX_VERTICES and 4 * 5023 <= flame_file.MAX_VERTICES
+
+
+# -- a model no avatar can be made of ------------------------------------------------------------
+
+_NO_EXPRESSION = _flame_pickle(shapedirs=lambda m: m["shapedirs"][:, :, :20], num_shape=lambda m: np.array(20),
+                               **_uv_changes())
+
+
+def test_a_model_without_expressions_makes_a_template_and_batch_rows_fail_unrun(tmp_path, offline_models, capsys):
+    """The FLAME reader accepts a model whose components are all identity (``template`` makes
+    a template of it); every ``batch`` row with it fails in the row check, before its avatar
+    starts, instead of after its run, when the bundle writer reads the bundle back."""
+    flame = _NO_EXPRESSION(tmp_path, None)["flame"]
+    assert main(["template", str(flame), "--out", str(tmp_path / "template.obj")]) == 0
+    prompts = tmp_path / "rows.txt"
+    prompts.write_text("a zombie\n")
+    out = tmp_path / "out"
+    code = main(["batch", str(prompts), "--out", str(out), "--preset", "smoke", "--flame", str(flame),
+                 "--model", str(offline_models["sd"]), "--segmenter", "background", "--device", "cpu"])
+    err = capsys.readouterr().err
+    assert code == 1, err[-3000:]
+    (row,) = json.loads((out / "manifest.json").read_text())["rows"]
+    assert row["status"] == "failed" and row["attempts"] == 0, row
+    assert f"{flame}: 0 expression components (all 20 of 'shapedirs' are identity)" in row["error"]
+    assert sorted(os.listdir(out)) == ["manifest.json"]  # nothing of the avatar was started
+    assert "Traceback" not in err
+
+
+
+def test_a_progress_line_nested_too_deeply_is_not_an_event():
+    """The Blender add-on and the batch read the optimiser's stdout a line at a time: a line that
+    only looks like an event (a library's print) is skipped, however deep it nests."""
+    from diffhead_formats.protocol import parse_event_line
+
+    assert parse_event_line('{"event": ' + _DEEP_JSON) is None
+    assert parse_event_line('{"event": "note", "message": "x"}') == {"event": "note", "message": "x"}
