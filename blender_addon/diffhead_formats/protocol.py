@@ -5,7 +5,7 @@
 
 - ``progress``: ``iteration``, ``total``, ``phase``, ``losses`` (name -> float), ``it_per_s``,
   ``eta_s``, ``preview`` (a PNG path or null) and the stability counts (``rollbacks``,
-  ``guidance_nonfinite``, ``mask_fallbacks``);
+  ``guidance_nonfinite``, ``mask_fallbacks``, ``mask_background_rejections``);
 - ``note``: ``message``, something the user should know (a fallback, a resume, a cleaned leftover);
 - ``rollback``: ``iteration``, ``lr_scale``: a non-finite step was undone;
 - ``done``: ``iteration``, ``total``, ``bundle`` (the bundle folder written).

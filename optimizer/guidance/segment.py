@@ -1,14 +1,27 @@
 """Foreground masks of the avatar's decoded renders, for the segmentation loss.
 
-The paper's rule: segment each of the 61 reference views with Segment Anything and keep, of
-the candidate masks, the **largest that contains the pixel of the template centre** (so hats
-and hair count as head). The paper is silent on failures; we reject a mask that covers most of
-the frame or far more than the render's own coverage (:func:`plausible_masks`), and that view
-falls back to the coverage (counted as ``mask_fallbacks``). Two segmenters share one interface:
+The paper's rule (supplement, Geometry optimization): segment each of the 61 reference views
+with Segment Anything, which "returns various segmentation masks at different levels of
+specificity", and keep the candidate "which has the largest amount of pixels, and includes
+pixels known to intersect with the center of the FLAME template" (:func:`select_mask`), so
+that hats and hair count as head. The candidates are SAM's three multimask outputs for the
+template centre's pixel as the only prompt (``segment.prompt = "point"``, the default;
+``docs/method.md``, "Masks as the paper chooses them", says why this reading). The paper is
+silent on failures; two guards of ours:
+
+- a candidate whose pixels are mostly the render's known background (:func:`background_candidates`,
+  ``segment.max_background_fraction``) is no candidate: the rule takes the largest of the
+  others (counted as ``mask_background_rejections``);
+- a chosen mask that covers most of the frame or far more than the render's own coverage
+  (:func:`plausible_masks`) is not used: that view falls back to the coverage (counted as
+  ``mask_fallbacks``).
+
+Two segmenters share one interface:
 
 - :class:`SamSegmenter`: ``SamModel`` / ``SamProcessor`` from ``transformers`` (hub id or
-  folder; default ViT-H), prompted with the centre pixel and the avatar's bounding box,
-  three candidate masks per view, batched.
+  folder; default ViT-H), prompted with the centre pixel (and, with ``segment.prompt =
+  "point_box"``, the avatar's padded bounding box, as before issue 26), three candidate masks
+  per view, batched.
 - :class:`BackgroundSegmenter`: needs no weights. The render's background is known (we
   chose it), so a pixel is foreground where the decoded image differs from the decoded
   background by more than ``threshold``; the region connected to the centre pixel, holes
@@ -29,8 +42,10 @@ from torch import Tensor
 
 from .loading import check_model_folder, load_component
 
-__all__ = ["SegmenterConfig", "Segmenter", "SamSegmenter", "BackgroundSegmenter", "select_mask", "plausible_masks",
-           "build_segmenter"]
+__all__ = ["SegmenterConfig", "Segmenter", "SamSegmenter", "BackgroundSegmenter", "select_mask", "background_candidates",
+           "choose_mask", "plausible_masks", "build_segmenter"]
+
+PROMPTS = ("point", "point_box")
 
 
 @dataclasses.dataclass
@@ -38,6 +53,12 @@ class SegmenterConfig:
     #: "sam" or "background"
     kind: str = "sam"
     model: str = "facebook/sam-vit-huge"
+    #: SAM's prompt: "point", the template centre's pixel alone (the paper's rule: its three
+    #: multimask candidates are the "levels of specificity" the rule chooses from), or
+    #: "point_box", that pixel and the avatar's bounding box padded 5 % (the prompt before
+    #: issue 26, which a checkpoint made before it resumes with). The box confines SAM to the
+    #: box, so its largest candidate is often the box itself: head plus the background inside it
+    prompt: str = "point"
     #: images per SAM pass. One ViT-H image at 1024 px is already ~3 TFLOP of work, and its
     #: activations peak at 2.4 GB in float32 (measured on the CPU; about half in bf16): larger
     #: batches cost memory, not speed
@@ -46,8 +67,15 @@ class SegmenterConfig:
     #: the tiny model's logits, 97.7 % of mask pixels agree with float32, bfloat16 87.0 %),
     #: float32 on the CPU
     dtype: str = "auto"
-    #: BackgroundSegmenter: largest per-channel difference (RGB in [0, 1]) that is background
+    #: BackgroundSegmenter and the background guard: largest per-channel difference (RGB in
+    #: [0, 1]) from the decoded background that is background
     threshold: float = 0.08
+    #: the background guard (SAM): a candidate of which more than this share of pixels is the
+    #: render's background (within ``threshold`` of the decoded background) is no candidate.
+    #: A head's own mask holds only its blurred outline of background (a few %); a box-shaped
+    #: candidate around the head holds 35 % (the padded box is 1.54 x the head's coverage at 0
+    #: and +-30 degrees), the whole frame far more. 1 turns the guard off (as before issue 26)
+    max_background_fraction: float = 0.2
     #: a mask is implausible (that view falls back to the render's coverage) when it covers
     #: more than this share of the frame (SAM took the background) ...
     max_frame_fraction: float = 0.9
@@ -59,6 +87,10 @@ class SegmenterConfig:
     def __post_init__(self) -> None:
         if self.kind not in ("sam", "background"):
             raise ValueError(f"segment.kind must be 'sam' or 'background', got {self.kind!r}")
+        if self.prompt not in PROMPTS:
+            raise ValueError(f"segment.prompt must be 'point' or 'point_box', got {self.prompt!r}")
+        if not 0.0 < self.max_background_fraction <= 1.0:
+            raise ValueError(f"segment.max_background_fraction must be in (0, 1], got {self.max_background_fraction}")
         if self.batch_size <= 0:
             raise ValueError(f"segment.batch_size must be positive, got {self.batch_size}")
         if self.dtype not in ("auto", "float32", "float16", "bfloat16"):
@@ -69,26 +101,69 @@ class SegmenterConfig:
             raise ValueError(f"segment.max_coverage_ratio must be positive, got {self.max_coverage_ratio}")
 
 
-def select_mask(candidates: Tensor, centre: Tensor) -> tuple[Tensor, Tensor]:
+def select_mask(candidates: Tensor, centre: Tensor, allowed: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """The paper's rule: per image, the largest candidate mask that contains the centre pixel.
 
     Args:
         candidates: ``(N, M, H, W)`` bool, ``M`` candidate masks per image.
         centre: ``(N, 2)`` long ``(column, row)`` of the template centre in each image.
+        allowed: ``(N, M)`` bool, the candidates the rule may take (default: all).
 
     Returns:
-        ``masks (N, H, W)`` bool (empty where no candidate contains the centre) and
+        ``masks (N, H, W)`` bool (empty where no allowed candidate contains the centre) and
         ``found (N,)`` bool.
     """
-    N = candidates.shape[0]
-    idx = torch.arange(N, device=candidates.device)
-    col = centre[:, 0].clamp(0, candidates.shape[3] - 1)
-    row = centre[:, 1].clamp(0, candidates.shape[2] - 1)
-    contains = candidates[idx, :, row, col]  # (N, M)
+    contains = _contains_centre(candidates, centre)
+    if allowed is not None:
+        contains = contains & allowed
+    idx = torch.arange(candidates.shape[0], device=candidates.device)
     area = candidates.flatten(2).sum(-1).where(contains, torch.full_like(contains, -1, dtype=torch.long))
     best = area.argmax(1)
     found = contains.any(1)
     return candidates[idx, best] & found[:, None, None], found
+
+
+def _contains_centre(candidates: Tensor, centre: Tensor) -> Tensor:
+    """``(N, M)`` bool: whether each candidate ``(N, M, H, W)`` holds its image's centre pixel
+    ``(N, 2)`` ``(column, row)`` (clamped into the frame)."""
+    idx = torch.arange(candidates.shape[0], device=candidates.device)
+    col = centre[:, 0].clamp(0, candidates.shape[3] - 1)
+    row = centre[:, 1].clamp(0, candidates.shape[2] - 1)
+    return candidates[idx, :, row, col]
+
+
+def background_candidates(candidates: Tensor, images: Tensor, backgrounds: Tensor, config: SegmenterConfig) -> Tensor:
+    """``(N, M)`` bool: which candidates ``(N, M, H, W)`` are mostly background: more than
+    ``max_background_fraction`` of their pixels lie within ``threshold`` (every channel) of the
+    decoded background ``(N, 3, H, W)`` that the images ``(N, 3, H, W)`` were rendered over.
+    An empty candidate is not background (it has no pixels to be)."""
+    is_background = (images - backgrounds).abs().amax(1) <= config.threshold  # (N, H, W)
+    pixels = candidates.flatten(2).sum(-1)
+    on_background = (candidates & is_background[:, None]).flatten(2).sum(-1)
+    return on_background.float() > config.max_background_fraction * pixels.float()
+
+
+def choose_mask(candidates: Tensor, centre: Tensor, images: Tensor | None = None, backgrounds: Tensor | None = None,
+                config: SegmenterConfig | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """The paper's rule (:func:`select_mask`) among the candidates the background guard keeps
+    (:func:`background_candidates`; no guard without ``backgrounds`` or with
+    ``max_background_fraction`` 1).
+
+    Returns ``masks (N, H, W)`` bool, ``found (N,)`` bool and ``rejected (N,)`` long: per image,
+    how many candidates the guard took away from the rule (mostly background, holding the
+    centre pixel, larger than the mask kept: the rule would have chosen them first).
+    """
+    config = config or SegmenterConfig()
+    N, M = candidates.shape[:2]
+    if backgrounds is None or config.max_background_fraction >= 1.0:
+        masks, found = select_mask(candidates, centre)
+        return masks, found, torch.zeros(N, dtype=torch.long, device=candidates.device)
+    background = background_candidates(candidates, images, backgrounds, config)
+    masks, found = select_mask(candidates, centre, ~background)
+    kept = torch.where(found, masks.flatten(1).sum(1), torch.full_like(found, -1, dtype=torch.long))
+    larger = candidates.flatten(2).sum(-1) > kept[:, None]
+    rejected = (background & _contains_centre(candidates, centre) & larger).sum(1)
+    return masks, found, rejected
 
 
 def plausible_masks(masks: Tensor, coverage: Tensor, config: SegmenterConfig) -> Tensor:
@@ -103,27 +178,29 @@ def plausible_masks(masks: Tensor, coverage: Tensor, config: SegmenterConfig) ->
 
 class Segmenter(Protocol):
     #: whether the trainer must decode the backgrounds too (only a segmenter that compares the
-    #: render with its background needs them; SAM does not)
+    #: render with its background needs them: the background segmenter, SAM's background guard)
     needs_backgrounds: bool
 
     def __call__(self, images: Tensor, centre: Tensor, boxes: Tensor,
                  backgrounds: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``images (N, 3, H, W)`` in ``[0, 1]``, ``centre (N, 2)`` pixel ``(col, row)``,
         ``boxes (N, 4)`` pixel ``(x0, y0, x1, y1)``, the ``backgrounds`` they were rendered
-        over -> ``(masks (N, H, W) bool, found (N,) bool)``."""
+        over -> ``(masks (N, H, W) bool, found (N,) bool)``. A segmenter with a background
+        guard also sets ``background_rejections (N,)`` long, per image the candidates it
+        rejected (:func:`choose_mask`), which the trainer counts."""
         ...
 
 
 class SamSegmenter:
     """Segment Anything via ``transformers`` (hub id or folder saved with ``save_pretrained``)."""
 
-    needs_backgrounds = False
-
     def __init__(self, config: SegmenterConfig | None = None, device: torch.device | str = "cpu") -> None:
         from transformers import SamModel, SamProcessor
 
         self.config = config or SegmenterConfig()
         self.device = torch.device(device)
+        #: the background guard's count for the last call (see :class:`Segmenter`)
+        self.background_rejections: Tensor | None = None
         source = self.config.model
         check_model_folder(source, ("config.json",), "Segment Anything")
         self.processor = load_component(source, "Segment Anything", lambda: SamProcessor.from_pretrained(source))
@@ -132,6 +209,12 @@ class SamSegmenter:
             torch.float16 if self.device.type == "cuda" else torch.float32)
         model = load_component(source, "Segment Anything", lambda: SamModel.from_pretrained(source, torch_dtype=dtype))
         self.model = model.to(self.device).eval().requires_grad_(False)
+
+    @property
+    def needs_backgrounds(self) -> bool:
+        """The background guard compares each candidate with the decoded background (one more
+        decode per reference view, every ``schedule.mask_every`` iterations)."""
+        return self.config.max_background_fraction < 1.0
 
     def _pixel_values(self, images: Tensor) -> tuple[Tensor, float, tuple[int, int]]:
         """SAM's preprocessing as tensor work on the images' device (no PIL round trip):
@@ -149,13 +232,15 @@ class SamSegmenter:
     @torch.no_grad()
     def candidates(self, images: Tensor, centre: Tensor, boxes: Tensor) -> Tensor:
         """SAM's three multimask candidates ``(N, 3, H, W)`` (bool) for images ``(N, 3, H, W)``
-        in [0, 1], each prompted with its centre point ``(N, 2)`` and box ``(N, 4)`` (pixels)."""
+        in [0, 1], each prompted with its centre point ``(N, 2)`` (pixels) and, with
+        ``segment.prompt = "point_box"``, its box ``(N, 4)`` (pixels; unused otherwise)."""
         H, W = images.shape[-2:]
+        with_box = self.config.prompt == "point_box"
         out = []
         for s in range(0, len(images), self.config.batch_size):
             pixels, scale, (h, w) = self._pixel_values(images[s:s + self.config.batch_size].to(self.device))
             points = centre[s:s + len(pixels)].to(self.device).float()[:, None, None, :] * scale  # (n, 1, 1, 2)
-            box = boxes[s:s + len(pixels)].to(self.device).float()[:, None, :] * scale  # (n, 1, 4)
+            box = boxes[s:s + len(pixels)].to(self.device).float()[:, None, :] * scale if with_box else None  # (n, 1, 4)
             pred = self.model(pixel_values=pixels.to(self.model.dtype), input_points=points, input_boxes=box,
                               multimask_output=True).pred_masks[:, 0].float()  # (n, 3, 256, 256)
             ip = self.processor.image_processor
@@ -167,7 +252,14 @@ class SamSegmenter:
     @torch.no_grad()
     def __call__(self, images: Tensor, centre: Tensor, boxes: Tensor,
                  backgrounds: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        masks, found = select_mask(self.candidates(images, centre, boxes), centre.to(self.device))
+        if self.needs_backgrounds and backgrounds is None:
+            raise ValueError("SamSegmenter's background guard needs the backgrounds the images were rendered over "
+                             "(or segment.max_background_fraction = 1 to turn it off)")
+        candidates = self.candidates(images, centre, boxes)
+        bg = backgrounds.to(self.device) if backgrounds is not None else None
+        masks, found, rejected = choose_mask(candidates, centre.to(self.device), images.to(self.device), bg,
+                                             self.config)
+        self.background_rejections = rejected.to(images.device)
         return masks.to(images.device), found.to(images.device)
 
 

@@ -29,12 +29,15 @@ __all__ = ["CheckpointError", "RESUMABLE_SETTINGS", "changed_settings", "check_o
 RESUMABLE_SETTINGS = frozenset({"run.device", "run.checkpoint_every", "run.preview_every", "run.log_every"})
 #: settings added since checkpoints were first written, with the value every run before them
 #: had: a checkpoint without one ran with that value and resumes as it was (issue 19's: the
-#: distillation methods and views, ``diffhead edit``'s, the landmark ControlNet's; a key this
-#: version does not have is ignored)
+#: distillation methods and views, ``diffhead edit``'s, the landmark ControlNet's; issue 26's:
+#: SAM's point + box prompt and no background guard, which the defaults no longer are, so such
+#: a checkpoint resumes with ``--set segment.prompt=point_box --set
+#: segment.max_background_fraction=1``; a key this version does not have is ignored)
 ADDED_SETTINGS = {"guidance.method": "sds", "guidance.perp_neg": 0.0, "run.azimuth_mode": "range", "run.front_share": 0.5,
                   "run.elevation_range": None, "run.view_prompts": False,
                   "optim.freeze_texture": False, "inputs.avatar_state": None,
-                  "guidance.controlnet": None, "guidance.controlnet_scale": 1.0, "inputs.landmarks": None}
+                  "guidance.controlnet": None, "guidance.controlnet_scale": 1.0, "inputs.landmarks": None,
+                  "segment.prompt": "point_box", "segment.max_background_fraction": 1.0}
 #: what every checkpoint holds besides the run state's optional keys
 REQUIRED_KEYS = ("config", "iteration", "generator", *MODULE_KEYS)
 

@@ -408,7 +408,12 @@ class Trainer:
         background = colours[:, :, None, None].expand(N, 3, R, R).contiguous()
         views = decoded_views(self.avatar, self.renderer, self.guidance.decode, self._to_latent, self.mask_azimuths,
                               background, self.config.run.decode_batch, self.segmenter.needs_backgrounds)
-        masks, missing, implausible = segment_views(self.segmenter, views, self.config.segment)
+        masks, missing, implausible, rejected = segment_views(self.segmenter, views, self.config.segment)
+        if rejected:
+            self.state.mask_background_rejections += rejected
+            self.state.notes.append(
+                f"iteration {self.state.iteration}: of the {len(masks)} reference views' candidate masks, {rejected} "
+                "were mostly background (segment.max_background_fraction) and not taken")
         if missing or implausible:
             self.state.mask_fallbacks += missing + implausible
             self.state.notes.append(

@@ -35,6 +35,7 @@ class RunState:
     rollbacks: int = 0  # non-finite steps rolled back
     guidance_nonfinite: int = 0  # iterations whose SDS gradient (the UNet's output) was not finite
     mask_fallbacks: int = 0  # reference views whose segmentation was missing or implausible
+    mask_background_rejections: int = 0  # candidate masks the segmenter rejected as mostly background
     history: list[dict[str, float]] = dataclasses.field(default_factory=list)  # checked losses
     reference_masks: Tensor | None = None  # (N, H, W) bool on the host; replaced, never changed in place
     pool_draw: BackgroundDraw | None = None  # run.background_pool's backgrounds (host)
@@ -44,7 +45,7 @@ class RunState:
     def stability(self) -> dict[str, int]:
         """The counts of what went wrong and was handled (progress events, bundle metadata)."""
         return {"rollbacks": self.rollbacks, "guidance_nonfinite": self.guidance_nonfinite,
-                "mask_fallbacks": self.mask_fallbacks}
+                "mask_fallbacks": self.mask_fallbacks, "mask_background_rejections": self.mask_background_rejections}
 
     def to_dict(self, modules: dict[str, Any], keys: tuple[str, ...] | None = None) -> dict[str, Any]:
         """Plain data (tensors, numbers, strings, containers: what ``torch.load(weights_only=True)``

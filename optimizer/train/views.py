@@ -59,19 +59,23 @@ def decoded_views(avatar, renderer, decode: Callable[[Tensor], Tensor], to_laten
                         centre[:, 0].round().long(), boxes, torch.cat(alphas))
 
 
-def segment_views(segmenter, views: DecodedViews, config: SegmenterConfig) -> tuple[Tensor, int, int]:
-    """Reference masks ``(N, H, W)`` bool of decoded views, and how many views fell back to the
+def segment_views(segmenter, views: DecodedViews, config: SegmenterConfig) -> tuple[Tensor, int, int, int]:
+    """Reference masks ``(N, H, W)`` bool of decoded views; how many views fell back to the
     render's own coverage because the segmenter found no mask containing the centre pixel, or an
     implausible one (``segment.max_frame_fraction`` / ``max_coverage_ratio``): no signal rather
-    than a wrong one, so that ``L_seg`` neither grows nor trims the geometry there."""
+    than a wrong one, so that ``L_seg`` neither grows nor trims the geometry there; and how many
+    candidate masks the segmenter's background guard rejected (its ``background_rejections``,
+    0 for a segmenter without one)."""
     masks, found = segmenter(views.images, views.centre, views.boxes, views.backgrounds)
+    rejected = getattr(segmenter, "background_rejections", None)
+    rejected = int(rejected.sum()) if rejected is not None else 0
     coverage = torch.nn.functional.interpolate(views.coverage, size=masks.shape[-2:], mode="bilinear")[:, 0] > 0.5
     plausible = plausible_masks(masks, coverage, config)
     usable = found & plausible
     if bool(usable.all()):
-        return masks, 0, 0
+        return masks, 0, 0, rejected
     masks = torch.where(usable[:, None, None], masks, coverage)
-    return masks, int((~found).sum()), int((found & ~plausible).sum())
+    return masks, int((~found).sum()), int((found & ~plausible).sum()), rejected
 
 
 @torch.no_grad()

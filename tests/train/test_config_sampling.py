@@ -163,7 +163,11 @@ def test_the_paper_preset_is_what_it_was_before_issue_19():
             assert now[section][key] == value, f"{section}.{key}: {now[section][key]!r}, was {value!r}"
     added = {f"{s}.{k}": v for s, values in now.items() if isinstance(values, dict) for k, v in values.items()
              if k not in before.get(s, {})}
-    assert added == {k: v for k, v in ADDED_SETTINGS.items() if k.split(".")[1] in now[k.split(".")[0]]}
+    # issue 26 changed, on purpose, how the paper's masks are chosen (the paper's rule: SAM's
+    # candidates for the centre point alone, and a background guard); earlier runs had the rest
+    chosen_since = {"segment.prompt": "point", "segment.max_background_fraction": 0.2}
+    assert added == {k: chosen_since.get(k, v) for k, v in ADDED_SETTINGS.items()
+                     if k.split(".")[1] in now[k.split(".")[0]]}
     assert {"guidance.method", "guidance.perp_neg", "run.azimuth_mode", "run.view_prompts"} <= set(added)
     assert set(now) == set(before)
 

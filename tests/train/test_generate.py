@@ -237,14 +237,43 @@ def test_a_checkpoint_from_before_issue_19_resumes_with_the_settings_it_ran_with
     from optimizer.train.checkpoint import ADDED_SETTINGS, changed_settings
     from optimizer.train.config import build_config
 
-    now = build_config("a zombie", "smoke").to_dict()
+    now = build_config("a zombie", "smoke", overrides=_BEFORE_ISSUE_26).to_dict()
     old = {s: ({k: v for k, v in values.items() if f"{s}.{k}" not in ADDED_SETTINGS} if isinstance(values, dict) else values)
            for s, values in now.items()}
     assert "guidance.method" in ADDED_SETTINGS and "method" not in old["guidance"]
     assert old != now and changed_settings(old, now) == []
-    quality = build_config("a zombie", "smoke", overrides={"guidance.method": "nfsd", "run.azimuth_mode": "full"})
+    quality = build_config("a zombie", "smoke", overrides={**_BEFORE_ISSUE_26, "guidance.method": "nfsd",
+                                                           "run.azimuth_mode": "full"})
     diff = changed_settings(old, quality.to_dict())
     assert "guidance.method: checkpoint 'sds', now 'nfsd'" in diff and "run.azimuth_mode: checkpoint 'range', now 'full'" in diff
+
+
+#: SAM's mask choice before issue 26 (point + box prompt, no background guard)
+_BEFORE_ISSUE_26 = {"segment.prompt": "point_box", "segment.max_background_fraction": 1.0}
+
+
+def test_a_checkpoint_from_before_issue_26_resumes_with_the_point_box_prompt(tmp_path, tiny_guidance):
+    """A checkpoint whose config has neither ``segment.prompt`` nor ``max_background_fraction``
+    ran with SAM prompted by point and box and no guard: today's defaults (the paper's rule)
+    would change its result, so they are refused by name; with those two settings it resumes."""
+    from optimizer.train.checkpoint import CheckpointError
+
+    sets = {"segment.kind": "background", "run.device": "cpu", "run.checkpoint_every": 4}
+    with pytest.raises(RunInterrupted):
+        _trainer(tmp_path, "old", tiny_guidance, **sets, **_BEFORE_ISSUE_26).run(stop_after=8)
+    path = tmp_path / "old.run" / "checkpoint.pt"
+    state = torch.load(path, weights_only=True)
+    for key in _BEFORE_ISSUE_26:  # as a checkpoint written before issue 26 holds it
+        del state["config"]["segment"][key.split(".")[1]]
+    del state["mask_background_rejections"]
+    torch.save(state, path)
+    with pytest.raises(CheckpointError, match="segment.max_background_fraction: checkpoint 1.0, now 0.2; "
+                                              "segment.prompt: checkpoint 'point_box', now 'point'"):
+        _trainer(tmp_path, "old", tiny_guidance, **sets).run(resume=True)
+    resumed = _trainer(tmp_path, "old", tiny_guidance, **sets, **_BEFORE_ISSUE_26)
+    resumed.run(resume=True)
+    assert resumed.state.iteration == 24 and resumed.state.mask_background_rejections == 0
+    assert read_bundle(tmp_path / "old").meta["counts"]["iterations"] == 24
 
 
 class _NaNUNetOnce:
@@ -281,7 +310,8 @@ def test_a_non_finite_unet_output_is_rolled_back_and_counted(tmp_path, offline_m
     # background segmenter's whole-frame masks are rejected as implausible and counted too)
     assert progress[-1]["rollbacks"] == 1 and progress[-1]["mask_fallbacks"] == trainer.state.mask_fallbacks
     meta = read_bundle(tmp_path / "unet-nan").meta
-    assert meta["stability"] == {"rollbacks": 1, "guidance_nonfinite": 1, "mask_fallbacks": trainer.state.mask_fallbacks}
+    assert meta["stability"] == {"rollbacks": 1, "guidance_nonfinite": 1, "mask_fallbacks": trainer.state.mask_fallbacks,
+                                 "mask_background_rejections": 0}  # the background segmenter has no such guard
     assert any("non-finite SDS gradient" in n for n in meta["notes"])
 
 
