@@ -201,12 +201,12 @@ def test_the_two_prompts_on_the_same_views(offline_models):
         rule, _ = select_mask(candidates, centre)  # the paper's rule without the guard
 
         def iou(m):
-            return ((m & heads).sum((1, 2)).float() / (m | heads).sum((1, 2)).clamp(min=1).float()).round(decimals=3)
+            return [f"{x:.3f}" for x in ((m & heads).sum((1, 2)).float() / (m | heads).sum((1, 2)).clamp(min=1).float())]
 
         rows[prompt] = candidates
         print(f"{prompt:9s}: candidate sizes {candidates.flatten(2).sum(-1).tolist()}; the rule's choice: IoU with "
-              f"the head {iou(rule).tolist()}; with the guard: found {found.tolist()}, background rejections "
-              f"{seg.background_rejections.tolist()}, IoU {iou(masks).tolist()}")
+              f"the head {iou(rule)}; with the guard: found {found.tolist()}, background rejections "
+              f"{seg.background_rejections.tolist()}, IoU {iou(masks)}")
     assert not torch.equal(rows["point"], rows["point_box"])
 
 
