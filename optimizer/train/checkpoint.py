@@ -37,7 +37,8 @@ ADDED_SETTINGS = {"guidance.method": "sds", "guidance.perp_neg": 0.0, "run.azimu
                   "run.elevation_range": None, "run.view_prompts": False,
                   "optim.freeze_texture": False, "inputs.avatar_state": None,
                   "guidance.controlnet": None, "guidance.controlnet_scale": 1.0, "inputs.landmarks": None,
-                  "segment.prompt": "point_box", "segment.max_background_fraction": 1.0}
+                  "segment.prompt": "point_box", "segment.max_background_fraction": 1.0,
+                  "loss.prior_form": "norm"}
 #: what every checkpoint holds besides the run state's optional keys
 REQUIRED_KEYS = ("config", "iteration", "generator", *MODULE_KEYS)
 

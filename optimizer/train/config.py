@@ -53,6 +53,14 @@ class LossConfig:
     offset: float = 0.5
     laplacian: float = 5000.0
     prior: float = 5000.0
+    #: how L_prior reduces each vertex's Laplacian difference: "norm", its Euclidean norm (eq. 10's
+    #: ``|.|``, the form of eq. 9's PyTorch3D L_lap), or "squared", its squared norm (``|.|^2``, the
+    #: other reading of the supplement's "weighted L2 difference"); docs/method.md, Loss reductions
+    prior_form: str = "norm"
+
+    def __post_init__(self) -> None:
+        if self.prior_form not in ("norm", "squared"):
+            raise ValueError(f"loss.prior_form must be 'norm' or 'squared', got {self.prior_form!r}")
 
 
 @dataclasses.dataclass

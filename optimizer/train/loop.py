@@ -374,7 +374,7 @@ class Trainer:
             v0 = rest[0]
             l_off = offset_loss(av.rest_offsets())
             l_lap = laplacian_loss(self.laplacian, v0)
-            l_prior = prior_loss(self.laplacian, v0, self.base_laplacian, av.prior_weights)
+            l_prior = prior_loss(self.laplacian, v0, self.base_laplacian, av.prior_weights, w.prior_form)
             geometry = w.seg * l_seg + w.offset * l_off + w.laplacian * l_lap + w.prior * l_prior
         with self.timer("backward"):
             geometry.backward()

@@ -102,7 +102,12 @@ def laplacian_loss(L: EdgeLaplacian, vertices: Tensor) -> Tensor:
     return (L @ vertices).norm(dim=1).mean()
 
 
-def prior_loss(L: EdgeLaplacian, vertices: Tensor, base_laplacian: Tensor, weights: Tensor) -> Tensor:
-    """``(1/V) sum_i w_i |(L V - L T)_i|`` (eq. 10): ``base_laplacian (V, 3)`` is ``L T`` of the
-    un-enlarged base, ``weights (V,)`` the region weights."""
-    return (weights * ((L @ vertices) - base_laplacian).norm(dim=1)).mean()
+def prior_loss(L: EdgeLaplacian, vertices: Tensor, base_laplacian: Tensor, weights: Tensor,
+               form: str = "norm") -> Tensor:
+    """``(1/V) sum_i w_i |(L V - L T)_i|`` (eq. 10; ``form = "norm"``, metres) or
+    ``(1/V) sum_i w_i |(L V - L T)_i|^2`` (``"squared"``, square metres): ``base_laplacian (V, 3)``
+    is ``L T`` of the un-enlarged base, ``weights (V,)`` the region weights."""
+    difference = (L @ vertices) - base_laplacian
+    if form == "squared":
+        return (weights * difference.square().sum(dim=1)).mean()
+    return (weights * difference.norm(dim=1)).mean()

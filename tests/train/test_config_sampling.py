@@ -233,3 +233,22 @@ def test_perp_neg_weights_and_its_requirement():
     with pytest.raises(ValueError, match="guidance.perp_neg must not be negative"):
         build_config("x", overrides={"guidance.perp_neg": -1.0, "run.view_prompts": True})
     assert build_config("x", "quality", overrides={"guidance.perp_neg": 1.0}).guidance.perp_neg == 1.0
+
+
+def test_the_prior_form_is_a_setting_that_old_checkpoints_resume_with():
+    """``loss.prior_form`` (issue 26): "norm" (the default, every preset's, every earlier run's) or
+    "squared"; anything else is one line naming the key and both choices; a checkpoint without
+    the key ran with "norm" (``ADDED_SETTINGS``), so it resumes, and "squared" is named."""
+    from optimizer.train.checkpoint import ADDED_SETTINGS, changed_settings
+
+    for preset in PRESETS:
+        assert build_config("a zombie", preset).loss.prior_form == "norm"
+    assert build_config("a zombie", "smoke", overrides={"loss.prior_form": "squared"}).loss.prior_form == "squared"
+    with pytest.raises(ValueError, match=r"^loss.prior_form must be 'norm' or 'squared', got 'cubic'$"):
+        build_config("a zombie", "smoke", overrides={"loss.prior_form": "cubic"})
+    assert ADDED_SETTINGS["loss.prior_form"] == "norm"
+    now = build_config("a zombie", "smoke").to_dict()
+    old = {**now, "loss": {k: v for k, v in now["loss"].items() if k != "prior_form"}}
+    assert changed_settings(old, now) == []
+    squared = build_config("a zombie", "smoke", overrides={"loss.prior_form": "squared"}).to_dict()
+    assert changed_settings(old, squared) == ["loss.prior_form: checkpoint 'norm', now 'squared'"]

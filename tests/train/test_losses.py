@@ -43,3 +43,26 @@ def test_the_losses_are_means_as_pytorch3d_reduces_them():
     dense = torch.eye(4) - (torch.ones(4, 4) - torch.eye(4)) / 3  # the tetrahedron's I - D^-1 A
     expected = (w * (dense @ v - dense @ t).norm(dim=1)).mean()
     assert torch.isclose(prior_loss(L, v, L @ t, w), expected, rtol=1e-5)
+    assert torch.isclose(prior_loss(L, v, L @ t, w, form="norm"), expected, rtol=1e-5)
+
+
+def test_the_squared_prior_is_the_weighted_mean_squared_norm():
+    """``loss.prior_form = "squared"``: ``(1/V) sum_i w_i |(L V - L T)_i|^2`` (square metres), the
+    other reading of "a weighted L2 difference"; at a difference of 0.1 mm per vertex it is
+    1e-4 times the norm's value, which is why the paper's lambda_3 = 5000 cannot be its weight
+    (docs/method.md, Loss reductions)."""
+    g = torch.Generator().manual_seed(3)
+    faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1], [1, 3, 2]])
+    L = laplacian_matrix(faces, 4)
+    v, t = torch.randn(4, 3, generator=g), torch.randn(4, 3, generator=g)
+    w = torch.tensor([1.0, 0.1, 0.5, 0.5])
+    dense = torch.eye(4) - (torch.ones(4, 4) - torch.eye(4)) / 3
+    d = (dense @ v - dense @ t).double().numpy()
+    expected = float((w.double().numpy() * (d ** 2).sum(1)).mean())
+    assert np.isclose(float(prior_loss(L, v, L @ t, w, form="squared")), expected, rtol=1e-5)
+    # a uniform 0.1 mm difference at every vertex: the norm 1e-4 m, the squared form 1e-8 m^2
+    base = L @ t
+    shifted = base - torch.tensor([1e-4, 0.0, 0.0])  # L V - L T = (1e-4, 0, 0) at every vertex
+    ones = torch.ones(4)
+    assert torch.isclose(prior_loss(L, t, shifted, ones), torch.tensor(1e-4), rtol=1e-4)
+    assert torch.isclose(prior_loss(L, t, shifted, ones, form="squared"), torch.tensor(1e-8), rtol=1e-3)
