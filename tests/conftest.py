@@ -62,10 +62,16 @@ def ringnet_static() -> dict:
 
 @pytest.fixture(scope="session")
 def flame_partial_arrays(flame_partial):
+    """The real FLAME mesh as HeadArrays (:func:`real_flame_arrays`)."""
+    return real_flame_arrays(flame_partial)
+
+
+def real_flame_arrays(flame_partial: dict):
     """The real FLAME mesh as HeadArrays, with the parts the extract lacks filled in
     synthetically: 10 smooth expression components, pose correctives, a joint regressor
     (the root partly on lower-neck vertices, as a FLAME regressor may be) and skinning.
-    UVs: the head layout, as ``load_head_model`` gives a FLAME file without UVs."""
+    UVs: the head layout, as ``load_head_model`` gives a FLAME file without UVs. A plain
+    function too, for the scripts under ``tests/tools``."""
     from optimizer.head.flame_file import FLAME_JOINT_NAMES, HeadArrays
     from optimizer.head.regions import derive_regions
     from optimizer.head.uv_layout import flame_head_layout

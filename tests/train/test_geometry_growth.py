@@ -41,8 +41,11 @@ SILHOUETTE_SIZE = 64
 @pytest.fixture(scope="module")
 def real_flame_file(tmp_path_factory, flame_partial_arrays):
     """The real topology as a FLAME-layout .npz (in the test's temporary folder only)."""
-    a = flame_partial_arrays
-    path = tmp_path_factory.mktemp("flame") / "flame_partial.npz"
+    return write_flame_file(flame_partial_arrays, tmp_path_factory.mktemp("flame") / "flame_partial.npz")
+
+
+def write_flame_file(a, path):
+    """``a`` (HeadArrays) as a FLAME-layout .npz at ``path``; returns ``path``."""
     np.savez(path, v_template=a.v_template, f=a.faces, shapedirs=np.concatenate([a.shapedirs, a.exprdirs], axis=2),
              num_shape=a.shapedirs.shape[2], posedirs=a.posedirs, J_regressor=a.J_regressor, weights=a.weights,
              kintree_table=np.stack([a.parents, np.arange(len(a.parents))]), vt=a.uv_coords, ft=a.uv_faces)
@@ -125,6 +128,22 @@ def seen_by_the_views(normals: torch.Tensor, azimuths: list[float], tolerance: f
     return ((normals @ directions.T).abs() <= tolerance).any(dim=1)
 
 
+def growth(trainer: Trainer, start: torch.Tensor, target: torch.Tensor, h: torch.Tensor, directions: torch.Tensor,
+           peak: float):
+    """The hat's growth so far: ``({"grown": f, "seen": f}, outward (V,), grown (V,), seen (V,))``,
+    ``f`` the mean outward displacement along the target's growth directions over the grown
+    vertices (target growth >= half the peak; ``seen``: those the reference views see) as a
+    fraction of the target's mean growth there."""
+    with torch.no_grad():
+        moved = trainer.avatar.vertices()[0] - start
+    grown = h >= 0.5 * peak
+    normals = torch.as_tensor(vertex_normals(target.double().numpy(), trainer.template.head.faces), dtype=torch.float32)
+    seen = grown & seen_by_the_views(normals, trainer.mask_azimuths)
+    outward = (moved * directions).sum(1)
+    fraction = {name: float(outward[m].mean() / h[m].mean()) for name, m in (("grown", grown), ("seen", seen))}
+    return fraction, outward, grown, seen
+
+
 @pytest.mark.parametrize("peak", [0.03, 0.06])
 def test_the_scalp_grows_into_a_hat_at_the_papers_weights(tmp_path, real_flame_file, peak):
     trainer = geometry_trainer(tmp_path, real_flame_file)
@@ -133,13 +152,7 @@ def test_the_scalp_grows_into_a_hat_at_the_papers_weights(tmp_path, real_flame_f
     h, directions = crown_growth(trainer, peak)
     target = start + h[:, None] * directions
     before, after, seconds = optimise(trainer, target)
-    with torch.no_grad():
-        moved = trainer.avatar.vertices()[0] - start
-    grown = h >= 0.5 * peak
-    normals = torch.as_tensor(vertex_normals(target.double().numpy(), trainer.template.head.faces), dtype=torch.float32)
-    seen = grown & seen_by_the_views(normals, trainer.mask_azimuths)
-    outward = (moved * directions).sum(1)
-    fraction = {name: float(outward[m].mean() / h[m].mean()) for name, m in (("grown", grown), ("seen", seen))}
+    fraction, outward, grown, seen = growth(trainer, start, target, h, directions, peak)
     print(f"{100 * peak:.0f} cm hat: IoU {before:.3f} -> {after:.3f}; outward growth over the {int(seen.sum())} grown "
           f"vertices the views see {100 * outward[seen].mean():.2f} of {100 * h[seen].mean():.2f} cm = "
           f"{fraction['seen']:.0%}, over all {int(grown.sum())} grown vertices {100 * outward[grown].mean():.2f} of "
