@@ -19,7 +19,10 @@ used PyTorch3D, whose losses are means):
 - ``L_prior``: "a weighted L2 difference" with the base mesh's Laplacian: the per-vertex
   Euclidean norm of ``(L V - L T)_i`` times its region weight (1; scalp 0.1; face and
   forehead 0.5), *averaged* over the vertices like ``L_lap``, so that lambda_2 = lambda_3 =
-  5000 weigh the two on one scale.
+  5000 weigh the two on one scale. Its square (``loss.prior_form = "squared"``, opt-in) is
+  the other reading; at the first dual iteration on the real template it is 1.1e-4 weighted
+  (the norm: 0.47) and its gradient 3,200 x smaller: off at lambda_3 = 5000
+  (``docs/method.md``, Loss reductions).
 - ``L_off``: ``|G_i|`` is the L1 norm of vertex ``i``'s offset (the sum of its three
   coordinates' magnitudes) and the sum over vertices is read, as in the two Laplacian
   terms, as a *mean* over the ``V`` vertices: metres of mean L1 offset. 0.5 x L_off is then
