@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
                 grads = torch.autograd.grad(weight * value, params, retain_graph=True, allow_unused=True)
                 norm = torch.sqrt(sum((g.double() ** 2).sum() for g in grads if g is not None))
                 weighted[key] = float(weight * value.detach())
-                print(f"  {key:9s} raw {float(value):.4e}  weighted {weighted[key]:.4e}  |grad| {float(norm):.4e}")
+                print(f"  {key:9s} raw {float(value.detach()):.4e}  weighted {weighted[key]:.4e}  |grad| {float(norm):.4e}")
             total = sum(weighted.values())
             print("  shares of the weighted total: " + ", ".join(f"{k} {v / total:.1%}" for k, v in weighted.items()))
     return 0

@@ -9,7 +9,10 @@ the issue's own setting) so that 300 iterations stand in for the paper's thousan
 (2026-12-15, 2-core CPU, ~50 s a test): 3 cm hat IoU 0.854 -> 0.987, growth 80 % of the way
 over the grown vertices the views see (76 % over all grown vertices); 6 cm hat 0.765 -> 0.989,
 84 % (80 %). At lr 5e-3 / 100 iterations the same runs gave 68-80 % depending on the float
-summation order (Adam's larger steps amplify it), hence the smaller rate.
+summation order (Adam's larger steps amplify it), hence the smaller rate. At the paper's own
+1e-4 the 3 cm hat grows as far, only later: IoU 0.988 and 86 % by 500 iterations, 82-84 % from
+2,000 to 4,500 (``tests/tools/hat_growth_run.py``; docs/method.md, The paper's geometry
+learning rate on the 3 cm hat).
 
 - hat: the target is the avatar's initial (enlarged) surface with the top of the head raised
   smoothly along the surface-smoothed normals (``crown_growth``), peak 3 cm and 6 cm. Measured: the soft silhouette's IoU with the target, and the outward growth
