@@ -51,8 +51,8 @@ import numpy as np
 from .diffhead_formats.bundle import axis_angle_to_matrix
 from .diffhead_formats.engine_rig import RIG_DESCRIPTION_VERSION, joint_shifts, pose_feature
 from .names import (BUNDLE_PROPERTY, EXPRESSION_KEY_PREFIX, EXPRESSION_PROPERTY, HELPER_BONE_SUFFIX, JOINT_NAMES,
-                    POSE_KEY_PREFIX, RIG_DESCRIPTION_PROPERTY, joint_shift_piece_property,
-                    joint_shift_property)
+                    POSE_KEY_PREFIX, RIG_DESCRIPTION_PROPERTY, expression_key, joint_shift_piece_property,
+                    joint_shift_property, pose_key)
 from .rig import drivers_math
 from .rig.animation import fcurves_of, write_keys
 
@@ -329,7 +329,18 @@ def keyframe_portable_rig(arm_obj, mesh_obj, sequence, description: dict) -> Non
                           "morph targets (re-import the avatar, or export without the sequence)")
     keys = mesh_obj.data.shape_keys.key_blocks
     expression_keys = sorted(k.name for k in keys if k.name.startswith(EXPRESSION_KEY_PREFIX))
-    pose_keys = [k.name for k in keys if k.name.startswith(POSE_KEY_PREFIX)]
+    pose_keys = sorted(k.name for k in keys if k.name.startswith(POSE_KEY_PREFIX))
+    # each key is driven by the coefficient its name numbers, not by its place in the list: a user
+    # who deleted some keys must not get the others' weights shifted onto the wrong morph targets
+    expected_pose = [pose_key(p) for p in range(len(pose_keys))]
+    expected_expression = [expression_key(k) for k in range(len(expression_keys))]
+    if pose_keys != expected_pose or expression_keys != expected_expression:
+        missing = sorted(set(expected_expression + expected_pose) - set(expression_keys + pose_keys))
+        raise ExportError(f"{mesh_obj.name}: its shape keys are not the avatar's numbered set (missing "
+                          f"{', '.join(missing[:5]) or 'none'}{', ...' if len(missing) > 5 else ''}; "
+                          f"{len(expression_keys)} {EXPRESSION_KEY_PREFIX}### and {len(pose_keys)} "
+                          f"{POSE_KEY_PREFIX}## keys): an animation would drive the wrong morph targets; re-import "
+                          "the avatar")
     if sequence.fps:
         scene.render.fps, scene.render.fps_base = max(1, round(sequence.fps)), 1.0
     T, E = len(sequence), min(len(expression_keys), sequence.expression.shape[1])

@@ -202,7 +202,12 @@ np.savez(sequence, expression=np.zeros((5, 4), np.float32), pose=np.zeros((5, 15
 bpy.ops.wm.read_homefile(use_empty=True)
 blender_addon.register()
 assert bpy.ops.diffhead.import_avatar(directory=bundle) == {"FINISHED"}
-bpy.context.view_layer.objects.active.children[0].shape_key_clear()  # the user removed the shape keys
+mesh = bpy.context.view_layer.objects.active.children[0]
+if sys.argv[4] == "all":
+    mesh.shape_key_clear()  # the user removed the shape keys
+else:  # ... or some of them
+    for name in sys.argv[4].split(","):
+        mesh.shape_key_remove(mesh.data.shape_keys.key_blocks[name])
 try:
     bpy.ops.diffhead.export_avatar(filepath=out, file_format=out[-3:], sequence=sequence)
 except RuntimeError as exc:
@@ -215,11 +220,26 @@ blender_addon.unregister()
 def test_an_animated_export_of_a_mesh_without_shape_keys_is_one_line(bundle, tmp_path, fmt):
     """It was an AttributeError traceback from the operator (``shape_keys`` is None)."""
     out = tmp_path / f"x.{fmt}"
-    result = subprocess.run([sys.executable, "-c", ANIMATED_EXPORT_WITHOUT_SHAPE_KEYS, str(bundle),
-                             str(tmp_path / "talk.npz"), str(out)], env=ENV, cwd=REPO, capture_output=True, text=True,
-                            timeout=300)
-    assert result.returncode == 0, result.stderr[-2000:]
-    (reported,) = [l for l in result.stdout.splitlines() if l.startswith("REPORTED:")]
+    reported = _export_with_removed_keys(bundle, tmp_path, fmt, "all")
     assert reported == ("REPORTED: Error: diffhead: export failed: x has no shape keys: an animation drives its "
                         "expression and corrective morph targets (re-import the avatar, or export without the sequence)")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["talk.npz"]
+
+
+def _export_with_removed_keys(bundle, tmp_path, fmt, removed: str) -> str:
+    out = tmp_path / f"x.{fmt}"
+    result = subprocess.run([sys.executable, "-c", ANIMATED_EXPORT_WITHOUT_SHAPE_KEYS, str(bundle),
+                             str(tmp_path / "talk.npz"), str(out), removed], env=ENV, cwd=REPO, capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    (reported,) = [l for l in result.stdout.splitlines() if l.startswith("REPORTED:")]
+    return reported
+
+
+@pytest.mark.parametrize("removed", ["Pose05", "Exp001"])
+def test_an_animated_export_with_some_shape_keys_removed_is_refused(bundle, tmp_path, removed):
+    """The keys were driven by their place in the list: with Pose05 gone, Pose06 got Pose05's
+    weights and so on, a silently wrong animation."""
+    reported = _export_with_removed_keys(bundle, tmp_path, "glb", removed)
+    assert f"its shape keys are not the avatar's numbered set (missing {removed};" in reported, reported
     assert sorted(p.name for p in tmp_path.iterdir()) == ["talk.npz"]
