@@ -86,6 +86,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(Path(args.out))
 
 
+#: generate's flags that are names for settings (applied after ``--set``: the flag wins)
+FLAG_SETTINGS = (("flame", "inputs.flame"), ("uv", "inputs.uv"), ("masks", "inputs.masks"),
+                 ("sequence", "inputs.sequence"), ("landmarks", "inputs.landmarks"),
+                 ("controlnet", "guidance.controlnet"), ("model", "guidance.model"), ("sam", "segment.model"),
+                 ("segmenter", "segment.kind"), ("seed", "run.seed"), ("device", "run.device"))
+
+
 def _generate_config(args: argparse.Namespace):
     """The run's config from the command line: everything is ``build_config``'s, the flags are
     only names for settings."""
@@ -94,10 +101,7 @@ def _generate_config(args: argparse.Namespace):
     from .train.config import build_config, load_config_file
 
     overrides = list(args.set or [])
-    for name, flag in (("flame", "inputs.flame"), ("uv", "inputs.uv"), ("masks", "inputs.masks"),
-                       ("sequence", "inputs.sequence"), ("landmarks", "inputs.landmarks"),
-                       ("controlnet", "guidance.controlnet"), ("model", "guidance.model"), ("sam", "segment.model"),
-                       ("segmenter", "segment.kind"), ("seed", "run.seed"), ("device", "run.device")):
+    for name, flag in FLAG_SETTINGS:
         value = getattr(args, name)
         if value is not None:
             overrides.append(f"{flag}={json.dumps(value)}")
@@ -198,35 +202,78 @@ def _train(config, args: argparse.Namespace) -> int:
     return 0
 
 
-#: generate options a batch passes to every avatar (the per-avatar ones, prompt, seed and --out, are its own)
-BATCH_PASSED = (("preset", "--preset"), ("flame", "--flame"), ("uv", "--uv"), ("masks", "--masks"),
-                ("landmarks", "--landmarks"), ("controlnet", "--controlnet"), ("model", "--model"), ("sam", "--sam"), ("segmenter", "--segmenter"), ("device", "--device"),
-                ("iterations", "--iterations"), ("config", "--config"))
+#: generate options a batch passes to every avatar as options (the per-avatar ones, prompt, seed and --out,
+#: are its own); its other generate flags reach each avatar as settings (:data:`BATCH_FLAG_SETTINGS`)
+BATCH_OPTIONS = (("preset", "--preset"), ("iterations", "--iterations"), ("config", "--config"))
+#: the batch's flags that name settings: passed as ``--set`` after the batch's own ``--set`` (the flag
+#: wins, as in generate) and before the row's settings (a row's own value wins over the batch's)
+BATCH_FLAG_SETTINGS = tuple((name, key) for name, key in FLAG_SETTINGS if name not in ("sequence", "seed"))
+
+
+def _key(override: str) -> str:
+    return override.split("=", 1)[0].strip()
+
+
+def _batch_common_arguments(args: argparse.Namespace) -> tuple[str, ...]:
+    """The generate arguments every avatar of the batch gets, before its row's ``--set``."""
+    import json
+
+    from .batch.rows import set_arguments
+
+    options = [a for name, flag in BATCH_OPTIONS if getattr(args, name) is not None
+               for a in (flag, str(getattr(args, name)))]
+    flags = [f"{key}={json.dumps(getattr(args, name))}" for name, key in BATCH_FLAG_SETTINGS
+             if getattr(args, name) is not None]
+    return (*options, *set_arguments([*(args.set or []), *flags]))
+
+
+def _check_row_applies(row, iterations: int | None) -> None:
+    """Refuse (``ValueError``) a row setting that its avatar would not run with: the schedule
+    lengths that the batch's ``--iterations`` sets after every ``--set``. (``run.seed`` is refused
+    when the file is read; every other row setting comes last and is applied.)"""
+    from .train.config import SCALED_SCHEDULE_KEYS
+
+    scaled = {f"schedule.{k}" for k in ("iterations", *SCALED_SCHEDULE_KEYS)}
+    clash = [_key(o) for o in row.overrides if _key(o) in scaled]
+    if iterations is not None and clash:
+        raise ValueError(f"setting {clash[0]}: the batch's --iterations {iterations} sets the schedule of every "
+                         "avatar (it would override this); drop one of them")
 
 
 def _cmd_batch(args: argparse.Namespace) -> int:
     from diffhead_formats.protocol import event_line
 
-    from .batch.engines import BatchSettings, run_batch
-    from .batch.rows import read_rows, set_arguments
+    from .batch.engines import BatchInterrupted, BatchSettings, run_batch
+    from .batch.rows import ROW_SEED_KEY, read_rows, set_arguments
 
     if args.seeds is not None and args.seed is not None:
         raise ValueError("--seeds and --seed: give one (N seeds 0..N-1 per prompt, or the one seed S)")
+    if any(_key(o) == ROW_SEED_KEY for o in args.set or []):
+        raise ValueError(f"--set {ROW_SEED_KEY}: each avatar's seed is its row's (--seed S, --seeds N, or a row's "
+                         "\"seed\"); it names the avatar's folder and bundle")
+    if args.report_pending_after <= 0:
+        raise ValueError(f"--report-pending-after {args.report_pending_after:g}: must be more than 0 seconds")
     rows = read_rows(args.prompts, seeds=args.seeds, seed=args.seed)
-    common = [a for name, flag in BATCH_PASSED if getattr(args, name) is not None
-              for a in (flag, str(getattr(args, name)))]
-    common += set_arguments(args.set or [])
+    common = _batch_common_arguments(args)
 
     def check(row) -> None:
         """A row's settings as its optimiser will read them (ValueError: the row fails, unrun)."""
+        _check_row_applies(row, args.iterations)
         row_args = [*common, *set_arguments(row.overrides)]
         _generate_config(build_parser().parse_args(["generate", row.prompt, "--out", "x", "--seed", str(row.seed),
                                                     *row_args]))
 
-    settings = BatchSettings(out=args.out, args=tuple(common), engine=args.engine, address=args.address,
-                             gpus_per_avatar=args.gpus_per_avatar, max_retries=args.max_retries)
+    settings = BatchSettings(out=args.out, args=common, engine=args.engine, address=args.address,
+                             device=args.device, gpus_per_avatar=args.gpus_per_avatar, max_retries=args.max_retries,
+                             report_pending_after=args.report_pending_after)
     report = (lambda event: print(event_line(event), flush=True)) if args.progress == "json" else None
-    manifest = run_batch(rows, settings, report, check)
+    try:
+        manifest = run_batch(rows, settings, report, check)
+    except BatchInterrupted as stop:
+        stopped = [e for e in stop.manifest.entries if e.status == "interrupted"]
+        print(f"diffhead batch: interrupted ({stop.signal_name}): {len(stopped)} avatars stopped at their checkpoints; "
+              f"run the same command again to resume ({stop.manifest.path})", file=sys.stderr)
+        return EXIT_INTERRUPTED
     failed = [e for e in manifest.entries if e.status != "done"]
     if args.progress != "json":
         print(f"diffhead batch: {len(manifest.entries) - len(failed)} of {len(manifest.entries)} avatars done "
@@ -394,7 +441,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--engine", choices=("local", "ray"), default="local",
                    help="local: one avatar after another, no Ray needed; ray: one Ray task per avatar")
     p.add_argument("--address", help="ray: the cluster (auto, or ray://HOST:PORT); default: a local Ray")
-    p.add_argument("--gpus-per-avatar", type=float, default=1.0, help="ray: GPUs a task asks for (0 on CPU clusters)")
+    p.add_argument("--gpus-per-avatar", type=float,
+                   help="ray: GPUs a task asks for (default: 0 with --device cpu or on a cluster without GPUs, else 1); "
+                        "a request no node of the cluster can meet is refused before anything runs")
+    p.add_argument("--report-pending-after", type=float, default=120.0, metavar="SECONDS",
+                   help="ray: when avatars have waited this long for Ray resources with none running, say what they "
+                        "wait for and what the cluster has free (again after each further wait as long)")
     p.add_argument("--max-retries", type=int, default=2,
                    help="times an avatar whose optimiser or worker died is resumed from its checkpoint")
     p.add_argument("--progress", choices=("bar", "json"), default="bar")

@@ -11,6 +11,8 @@ because Blender's own extension build packages that folder and nothing outside i
   the avatar folder naming rule (standard library only: no numpy);
 - :mod:`.protocol`: the optimiser's progress events, error prefix and exit codes
   (standard library only);
+- :mod:`.safe_json`: JSON from a user's file, any content one ``ValueError`` naming the file
+  (deep nesting included; standard library only);
 - :mod:`.bundle`: the avatar bundle (read, validate, write, articulate);
 - :mod:`.sequence`: FLAME parameter sequence files;
 - :mod:`.engine_rig`: the exported rig as an engine drives it (the description a GLB / FBX

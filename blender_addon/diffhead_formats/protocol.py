@@ -12,7 +12,10 @@
 
 ``diffhead batch --progress json`` prints, per avatar finished, an ``avatar`` event
 (``prompt``, ``seed``, ``folder``, ``status``, ``attempts``, ``seconds``, ``error``) and then a
-``batch`` event (``finished``, ``total``, ``done``, ``failed``, ``eta_s``).
+``batch`` event (``finished``, ``total``, ``done``, ``failed``, ``eta_s``); with ``--engine ray``
+also a ``pending`` event (``message``, ``waiting``, ``seconds``, ``demand``, ``available``) when
+avatars waited that long for Ray resources with none running, and a ``stopping`` event
+(``message``, ``running``) when a signal stops the batch.
 
 Errors go to stderr as one line starting with :data:`ERROR_PREFIX`; the exit code says how
 the run ended (:data:`EXIT_OK` ... :data:`EXIT_INTERRUPTED`). A child ended by SIGTERM before
@@ -24,11 +27,11 @@ from __future__ import annotations
 
 import json
 
-__all__ = ["PROGRESS", "NOTE", "ROLLBACK", "DONE", "AVATAR", "BATCH", "ERROR_PREFIX", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE",
+__all__ = ["PROGRESS", "NOTE", "ROLLBACK", "DONE", "AVATAR", "BATCH", "PENDING", "STOPPING", "ERROR_PREFIX", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE",
            "EXIT_INTERRUPTED", "CANCELLED_RETURNCODES", "event_line", "parse_event_line", "error_line"]
 
 PROGRESS, NOTE, ROLLBACK, DONE = "progress", "note", "rollback", "done"
-AVATAR, BATCH = "avatar", "batch"
+AVATAR, BATCH, PENDING, STOPPING = "avatar", "batch", "pending", "stopping"
 
 ERROR_PREFIX = "diffhead: error:"
 

@@ -6,6 +6,7 @@ the same way everywhere; nothing here imports torch.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import signal
 import socket
@@ -16,6 +17,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from diffhead_formats.processes import child_options, request_stop
 from diffhead_formats.protocol import CANCELLED_RETURNCODES, DONE, ERROR_PREFIX, PROGRESS, parse_event_line
 
 from ..outputs import bundle_identity, bundle_meta, run_dir_of
@@ -35,7 +37,10 @@ class AvatarJob:
 
 @dataclasses.dataclass
 class AvatarResult:
-    status: str  # "done", "failed" (not worth retrying: bad input, a failed optimisation) or "died"
+    # "done"; "failed" (not worth retrying: bad input, a failed optimisation); "died" (killed, its
+    # worker or node lost: resumed); "interrupted" (stopped at its checkpoint by the batch's stop);
+    # "unstarted" (the batch stopped before this attempt began)
+    status: str
     seconds: float
     device: str
     returncode: int | None = None
@@ -60,8 +65,16 @@ def _die_with_parent() -> None:
         pass
 
 
-def run_avatar(job: AvatarJob, on_event: Callable[[dict], None] | None = None) -> AvatarResult:
-    """Run (or resume) one avatar to its bundle. ``on_event`` gets the child's progress events."""
+def run_avatar(job: AvatarJob, on_event: Callable[[dict], None] | None = None,
+               should_stop: Callable[[], bool] | None = None) -> AvatarResult:
+    """Run (or resume) one avatar to its bundle. ``on_event`` gets the child's progress events.
+
+    ``should_stop()`` is polled every :data:`STOP_POLL_S` while the child runs; once it is true
+    the child gets SIGTERM (to its process group), checkpoints and exits, and the result is
+    ``interrupted`` (``done`` when the bundle was finished first). An exception here (a
+    ``KeyboardInterrupt``, Ray cancelling the task) stops the child the same way and waits for
+    its checkpoint before it propagates, so that no optimiser is left running without a parent
+    that reads it."""
     device = f"{socket.gethostname()}: {_requested_device(job.args)}"
     start = time.perf_counter()
     if is_done(job.out, job.prompt, job.seed):
@@ -71,23 +84,35 @@ def run_avatar(job: AvatarJob, on_event: Callable[[dict], None] | None = None) -
            *job.args, *resume, "--progress", "json"]
     env = {**os.environ, **(job.env or {})}
     try:
+        # a session of its own: a Ctrl-C at the terminal reaches the batch, which stops the child
+        # (once), instead of reaching both
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                                preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+                                preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+                                **child_options())
     except OSError as exc:
         return AvatarResult("failed", 0.0, device, None, f"could not start {job.python}: {exc}")
+    stop_sent = threading.Event()
+    if should_stop is not None:
+        threading.Thread(target=_stop_when, args=(proc, should_stop, stop_sent), daemon=True).start()
     stderr: list[str] = []
     reader = threading.Thread(target=lambda: stderr.extend(proc.stderr), daemon=True)
     reader.start()
     bundle = None
-    for line in proc.stdout:
-        event = parse_event_line(line)
-        if event is None:
-            continue
-        if event.get("event") == DONE:
-            bundle = event.get("bundle")
-        if on_event is not None and event.get("event") in (PROGRESS, DONE):
-            on_event(event)
-    code = proc.wait()
+    try:
+        for line in proc.stdout:
+            event = parse_event_line(line)
+            if event is None:
+                continue
+            if event.get("event") == DONE:
+                bundle = event.get("bundle")
+            if on_event is not None and event.get("event") in (PROGRESS, DONE):
+                on_event(event)
+        code = proc.wait()
+    except BaseException:
+        stop_sent.set()
+        request_stop(proc)
+        proc.wait()
+        raise
     reader.join(timeout=5)
     seconds = time.perf_counter() - start
     if code == 0 and bundle:
@@ -97,11 +122,37 @@ def run_avatar(job: AvatarJob, on_event: Callable[[dict], None] | None = None) -
     # bad input (exit 2) or a failed optimisation (1) would fail again; a killed or interrupted
     # run resumes from its checkpoint
     died = code < 0 or code in CANCELLED_RETURNCODES or code == 137
+    if died and stop_sent.is_set():
+        return AvatarResult("interrupted", seconds, device, code, f"stopped by the batch (exit {code})")
     if died:
         error = f"the optimiser was stopped (exit {code}): {error}"
     return AvatarResult("died" if died else "failed", seconds, device, code, error)
 
 
+#: seconds between two polls of ``should_stop`` (a stop reaches the optimiser within this)
+STOP_POLL_S = 0.2
+
+
+def _stop_when(proc: subprocess.Popen, should_stop: Callable[[], bool], sent: threading.Event) -> None:
+    """SIGTERM to ``proc``'s group once ``should_stop()`` (polled while it runs); sets ``sent``."""
+    while proc.poll() is None:
+        if should_stop():
+            sent.set()
+            request_stop(proc)
+            return
+        time.sleep(STOP_POLL_S)
+
+
 def _requested_device(args: tuple[str, ...]) -> str:
+    """The device the arguments ask for: the last ``--set run.device=...`` (or ``--device``)."""
+    device = "auto"
     args = list(args)
-    return args[args.index("--device") + 1] if "--device" in args[:-1] else "auto"
+    for flag, value in zip(args, args[1:]):
+        if flag == "--device":
+            device = value
+        elif flag == "--set" and value.split("=", 1)[0].strip() == "run.device":
+            try:
+                device = str(json.loads(value.split("=", 1)[1]))
+            except ValueError:
+                device = value.split("=", 1)[1]
+    return device

@@ -8,6 +8,10 @@
 
 ``--seeds N`` makes each prompt without its own seed N rows (seeds 0..N-1); ``--seed S`` gives
 them seed S. Each row's folder is ``<slug>-<seed>`` (:func:`row_folder_names`).
+
+A seed is a whole number in ``[0, 2^63)`` (the optimiser's ``run.seed``), never a boolean; a
+row's seed is its ``seed``, so a row setting ``run.seed`` is refused (it would be overridden).
+A batch has at most :data:`MAX_ROWS` rows, checked before any row list is built.
 """
 
 from __future__ import annotations
@@ -15,12 +19,23 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
 from diffhead_formats.constants import avatar_folder_name, prompt_slug
+from diffhead_formats.safe_json import loads_json
 
-__all__ = ["BatchRow", "read_rows", "row_folder_names", "set_arguments"]
+__all__ = ["BatchRow", "MAX_ROWS", "MAX_SEED", "read_rows", "row_folder_names", "set_arguments"]
+
+#: rows in one batch (``--seeds`` included): the manifest is rewritten after every change, so its
+#: cost grows with the square of the rows; 10,000 avatars are ~170 GPU-hours at the paper
+#: preset's 1 minute target per avatar (a few days of a small cluster), a manifest of ~5 MB
+MAX_ROWS = 10_000
+#: seeds are ``run.seed`` values: ``[0, 2^63)`` (the optimiser's generator takes 64-bit seeds)
+MAX_SEED = 2 ** 63 - 1
+#: a row's own seed is its ``seed``: a setting of it would be overridden by that seed
+ROW_SEED_KEY = "run.seed"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,10 +54,17 @@ def set_arguments(overrides) -> tuple[str, ...]:
     return tuple(a for o in overrides for a in ("--set", o))
 
 
-def _override(path: Path, where: str, key: str, value: Any) -> str:
+def _check_key(path: Path, where: str, key: Any) -> str:
     if not isinstance(key, str) or "." not in key:
         raise ValueError(f"{path}: {where}: setting {key!r} must be section.key")
-    return f"{key}={json.dumps(value)}"
+    if key.strip() == ROW_SEED_KEY:
+        raise ValueError(f"{path}: {where}: setting {ROW_SEED_KEY}: a row's seed is its 'seed' (its folder and its "
+                         "bundle are named by it); give \"seed\" instead")
+    return key
+
+
+def _override(path: Path, where: str, key: Any, value: Any) -> str:
+    return f"{_check_key(path, where, key)}={json.dumps(value)}"
 
 
 def _json_cell(text: str) -> Any:
@@ -53,14 +75,20 @@ def _json_cell(text: str) -> Any:
 
 
 def _seed(path: Path, where: str, value: Any) -> int | None:
+    """A row's seed: None (the batch's), or a whole number in ``[0, MAX_SEED]``; a boolean is
+    not a number here (``True`` would otherwise become seed 1)."""
     if value is None or value == "":
         return None
+    if isinstance(value, bool):
+        raise ValueError(f"{path}: {where}: seed {value!r} is not an integer (a boolean)")
     try:
         seed = int(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ValueError(f"{path}: {where}: seed {value!r} is not an integer") from None
     if seed < 0 or seed != float(value):
         raise ValueError(f"{path}: {where}: seed {value!r} must be a whole number >= 0")
+    if seed > MAX_SEED:
+        raise ValueError(f"{path}: {where}: seed {value!r} is above the largest seed, 2^63 - 1")
     return seed
 
 
@@ -72,10 +100,7 @@ def _entries(path: Path) -> list[tuple[str, str, int | None, tuple[str, ...]]]:
         raise ValueError(f"{path}: cannot read the prompts file ({exc})") from None
     out = []
     if path.suffix.lower() == ".json":
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: not valid JSON ({exc})") from None
+        data = loads_json(text, str(path))
         if not isinstance(data, list):
             raise ValueError(f"{path}: expected a JSON list of rows, found a {type(data).__name__}")
         for i, item in enumerate(data):
@@ -90,7 +115,7 @@ def _entries(path: Path) -> list[tuple[str, str, int | None, tuple[str, ...]]]:
             if isinstance(sets, dict):
                 overrides = tuple(_override(path, where, k, v) for k, v in sets.items())
             elif isinstance(sets, list) and all(isinstance(s, str) and "=" in s for s in sets):
-                overrides = tuple(sets)
+                overrides = tuple(f"{_check_key(path, where, s.split('=', 1)[0])}={s.split('=', 1)[1]}" for s in sets)
             else:
                 raise ValueError(f"{path}: {where}: 'set' must be an object or a list of section.key=value")
             out.append((where, item["prompt"], _seed(path, where, item.get("seed")), overrides))
@@ -115,10 +140,17 @@ def read_rows(path: str | Path, seeds: int | None = None, seed: int | None = Non
     """The batch's rows, in file order (each prompt's seeds together). ``ValueError`` naming the
     file and line for anything malformed, before any avatar starts."""
     path = Path(path)
-    if seeds is not None and seeds < 1:
-        raise ValueError(f"--seeds {seeds}: must be at least 1")
+    if seeds is not None and not 1 <= seeds <= MAX_ROWS:
+        raise ValueError(f"--seeds {seeds}: must be 1 to {MAX_ROWS} (a batch has at most {MAX_ROWS} avatars)")
+    if seed is not None and not 0 <= seed <= MAX_SEED:
+        raise ValueError(f"--seed {seed}: must be a whole number in [0, 2^63 - 1]")
+    entries = _entries(path)
+    count = sum(1 if own_seed is not None else (seeds or 1) for _, _, own_seed, _ in entries)
+    if count > MAX_ROWS:
+        raise ValueError(f"{path}: {count} avatars ({len(entries)} rows{f' x --seeds {seeds}' if seeds else ''}): a "
+                         f"batch has at most {MAX_ROWS}; split it into several batches")
     rows: list[BatchRow] = []
-    for where, prompt, own_seed, overrides in _entries(path):
+    for where, prompt, own_seed, overrides in entries:
         if not prompt.strip():
             raise ValueError(f"{path}: {where}: empty prompt")
         if own_seed is not None:
@@ -130,7 +162,7 @@ def read_rows(path: str | Path, seeds: int | None = None, seed: int | None = Non
         rows += [BatchRow(prompt.strip(), s, overrides) for s in row_seeds]
     if not rows:
         raise ValueError(f"{path}: no prompts (one a line; '#' starts a comment)")
-    duplicates = {r.key() for r in rows if sum(q.key() == r.key() for q in rows) > 1}
+    duplicates = [key for key, n in Counter(r.key() for r in rows).items() if n > 1]
     if duplicates:
         raise ValueError(f"{path}: the same row twice: {sorted(duplicates)[0]} (one avatar per prompt, seed and settings)")
     return rows
@@ -140,5 +172,6 @@ def row_folder_names(rows: list[BatchRow]) -> list[str]:
     """``<slug>-<seed>`` per row; rows whose slug and seed collide ("a zombie" and "A Zombie!", or
     one prompt with two settings) get the hash of their exact prompt, seed and settings too."""
     plain = [f"{prompt_slug(r.prompt)}-{r.seed}" for r in rows]
-    return [name if plain.count(name) == 1 else f"{name}-{avatar_folder_name(r.key(), r.seed).rsplit('-', 1)[1]}"
+    counts = Counter(plain)
+    return [name if counts[name] == 1 else f"{name}-{avatar_folder_name(r.key(), r.seed).rsplit('-', 1)[1]}"
             for name, r in zip(plain, rows)]
