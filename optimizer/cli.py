@@ -243,6 +243,7 @@ def _check_row_applies(row, iterations: int | None) -> None:
 def _cmd_batch(args: argparse.Namespace) -> int:
     from diffhead_formats.protocol import event_line
 
+    from .batch.avatar import requested_device
     from .batch.engines import BatchInterrupted, BatchSettings, run_batch
     from .batch.rows import ROW_SEED_KEY, read_rows, set_arguments
 
@@ -251,8 +252,8 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     if any(_key(o) == ROW_SEED_KEY for o in args.set or []):
         raise ValueError(f"--set {ROW_SEED_KEY}: each avatar's seed is its row's (--seed S, --seeds N, or a row's "
                          "\"seed\"); it names the avatar's folder and bundle")
-    if args.report_pending_after <= 0:
-        raise ValueError(f"--report-pending-after {args.report_pending_after:g}: must be more than 0 seconds")
+    if not 0 < args.report_pending_after < float("inf"):
+        raise ValueError(f"--report-pending-after {args.report_pending_after:g}: must be a number of seconds above 0")
     rows = read_rows(args.prompts, seeds=args.seeds, seed=args.seed)
     common = _batch_common_arguments(args)
 
@@ -264,8 +265,8 @@ def _cmd_batch(args: argparse.Namespace) -> int:
                                                     *row_args]))
 
     settings = BatchSettings(out=args.out, args=common, engine=args.engine, address=args.address,
-                             device=args.device, gpus_per_avatar=args.gpus_per_avatar, max_retries=args.max_retries,
-                             report_pending_after=args.report_pending_after)
+                             device=requested_device(common), gpus_per_avatar=args.gpus_per_avatar,
+                             max_retries=args.max_retries, report_pending_after=args.report_pending_after)
     report = (lambda event: print(event_line(event), flush=True)) if args.progress == "json" else None
     try:
         manifest = run_batch(rows, settings, report, check)

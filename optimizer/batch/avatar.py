@@ -22,7 +22,7 @@ from diffhead_formats.protocol import CANCELLED_RETURNCODES, DONE, ERROR_PREFIX,
 
 from ..outputs import bundle_identity, bundle_meta, run_dir_of
 
-__all__ = ["AvatarJob", "AvatarResult", "run_avatar", "is_done"]
+__all__ = ["AvatarJob", "AvatarResult", "run_avatar", "is_done", "requested_device"]
 
 
 @dataclasses.dataclass
@@ -75,7 +75,7 @@ def run_avatar(job: AvatarJob, on_event: Callable[[dict], None] | None = None,
     ``KeyboardInterrupt``, Ray cancelling the task) stops the child the same way and waits for
     its checkpoint before it propagates, so that no optimiser is left running without a parent
     that reads it."""
-    device = f"{socket.gethostname()}: {_requested_device(job.args)}"
+    device = f"{socket.gethostname()}: {requested_device(job.args)}"
     start = time.perf_counter()
     if is_done(job.out, job.prompt, job.seed):
         return AvatarResult("done", 0.0, device, 0, bundle=job.out)
@@ -143,7 +143,7 @@ def _stop_when(proc: subprocess.Popen, should_stop: Callable[[], bool], sent: th
         time.sleep(STOP_POLL_S)
 
 
-def _requested_device(args: tuple[str, ...]) -> str:
+def requested_device(args: tuple[str, ...]) -> str:
     """The device the arguments ask for: the last ``--set run.device=...`` (or ``--device``)."""
     device = "auto"
     args = list(args)

@@ -78,8 +78,8 @@ def run_batch(rows: list[BatchRow], settings: BatchSettings, report: Callable[[d
         raise ValueError(f"--engine {settings.engine!r}: choose local or ray")
     if settings.max_retries < 0:
         raise ValueError(f"--max-retries {settings.max_retries}: must be 0 or more")
-    if settings.gpus_per_avatar is not None and settings.gpus_per_avatar < 0:
-        raise ValueError(f"--gpus-per-avatar {settings.gpus_per_avatar:g}: must be 0 or more")
+    if settings.gpus_per_avatar is not None and not 0 <= settings.gpus_per_avatar < float("inf"):
+        raise ValueError(f"--gpus-per-avatar {settings.gpus_per_avatar:g}: must be a number, 0 or more")
     out = Path(settings.out)
     folders = row_folder_names(rows)
     # read (and refuse) an earlier manifest before anything is created or started

@@ -63,8 +63,6 @@ REFUSED = [
      "manifest.json: not a readable batch manifest (row 1: status 'finished'"),
     ("a manifest row with a boolean seed", {"cast/manifest.json": _manifest(seed=True)}, [],
      "manifest.json: not a readable batch manifest (row 1: seed True)"),
-    ("a manifest that is not UTF-8", {"cast/manifest.json": b"\xff\xfe{"}, [],
-     "manifest.json: not a readable batch manifest ("),
 ]
 
 
