@@ -90,14 +90,18 @@ def _stop(nodes: list[subprocess.Popen], temp: str) -> None:
             p.terminate()
         except psutil.Error:
             pass
-    _, alive = psutil.wait_procs(procs, timeout=15)
+    for node in nodes:  # ``ray start --block`` stops its own processes on SIGTERM
+        try:
+            node.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            node.kill()
+    _, alive = psutil.wait_procs(procs, timeout=3)
     for p in alive:
         try:
-            p.kill()
+            if p.status() != psutil.STATUS_ZOMBIE:  # a zombie has ended already (its parent reaps it)
+                p.kill()
         except psutil.Error:
             pass
-    for node in nodes:
-        node.wait(timeout=15)
 
 
 @pytest.fixture
