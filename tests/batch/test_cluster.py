@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -126,6 +127,7 @@ def two_node_cluster():
         yield address, raylet
     finally:
         _stop(nodes, temp)
+        shutil.rmtree(temp, ignore_errors=True)
 
 
 def _runner_node(pid: int, raylet: "psutil.Process") -> bool:
