@@ -11,6 +11,7 @@ because Blender's own extension build packages that folder and nothing outside i
   the avatar folder naming rule (standard library only: no numpy);
 - :mod:`.protocol`: the optimiser's progress events, error prefix and exit codes
   (standard library only);
+  (deep nesting included; standard library only);
 - :mod:`.bundle`: the avatar bundle (read, validate, write, articulate);
 - :mod:`.sequence`: FLAME parameter sequence files;
 - :mod:`.npz`: bounded ``.npy`` / ``.npz`` reading (only the members a format names, each

@@ -344,10 +344,7 @@ CASES = [
      _text_files(prompts="rows.txt:a zombie\n", manifest=f"batch/manifest.json:{_DEEP_JSON}"),
      ["batch", "{prompts}", "--out", "{tmp}/batch", "--preset", "smoke"],
      "manifest.json: not a readable batch manifest (nested too deeply"),
-    ("json", "a batch manifest.json that is a list", _text_files(prompts="rows.txt:a zombie\n",
-                                                                manifest="batch/manifest.json:[1]"),
-     ["batch", "{prompts}", "--out", "{tmp}/batch", "--preset", "smoke"],
-     "manifest.json: not a readable batch manifest (expected an object with a list of 'rows', found a list)"),
+    # (a manifest that is a list: tests/hostile/test_batch.py)
     ("json", "an evaluate --json target nested 100000 deep", _text_files(report=f"report.json:{_DEEP_JSON}"),
      ["evaluate", "{bundle}", "--clip", "{tmp}/no-clip", "--json", "{report}"],
      "report.json: exists and was not written by diffhead"),
