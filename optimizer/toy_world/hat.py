@@ -1,0 +1,81 @@
+"""The hat: a separate mesh on the scalp, real geometry, and the margin it is sized to.
+
+The paper's mechanism for a hat is the enlarged template: the texture paints the hat on the
+enlarged scalp and L_seg keeps that part of the surface while it trims the rest back. A hat
+thicker than the enlargement's margin over the crown could not be reached from the template,
+so the world's hat is a shell over the scalp at that margin: :func:`crown_margin` measures
+it (the enlarged template's highest point above the base's, ``template.py``), and
+:class:`Hat` offsets the head's own scalp faces along the posed vertex normals by it, so the
+hat follows identity, expression and pose as the scalp does.
+
+The hat covers the head above a brim that runs through the eye frame (units of ``d``, the
+eyeball distance): 0.75 d above the eyes at the front (above the brows, on the forehead),
+falling to 0.1 d above them at the back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..head.flame_file import HeadArrays
+from ..head.regions import eye_frame
+
+__all__ = ["crown_margin", "Hat", "build_hat"]
+
+#: brim height in the eye frame (units of d) at the front and at the back of the head
+BRIM_FRONT, BRIM_BACK = 0.75, 0.1
+
+
+def crown_margin(arrays: HeadArrays) -> float:
+    """Metres by which the enlarged template's crown stands above the base's (the paper's
+    enlargement with its default settings, ``prepare_template``)."""
+    from ..head.template import prepare_template
+
+    template = prepare_template(arrays)
+    eyes = template.head.regions.get("eyeballs", np.zeros(template.head.num_vertices, bool))
+    base = template.base_vertices[~eyes, 1].max()
+    enlarged = template.enlarged_vertices[~eyes, 1].max()
+    return float(enlarged - base)
+
+
+@dataclasses.dataclass
+class Hat:
+    """The hat's topology over a head: ``vertex_map`` ``(H,)`` head vertices it is built on,
+    ``faces`` ``(Fh, 3)`` indices into its own ``H`` vertices, ``thickness`` metres."""
+
+    vertex_map: Tensor
+    faces: Tensor
+    thickness: float
+
+    def vertices(self, head_vertices: Tensor, head_normals: Tensor, worn: Tensor) -> Tensor:
+        """``(B, H, 3)`` hat vertices over posed ``(B, V, 3)`` head vertices and their unit
+        normals. Where ``worn`` ``(B,)`` is False every hat vertex collapses to the origin
+        (inside the head): its faces have no area and never rasterise."""
+        shell = head_vertices[:, self.vertex_map] + self.thickness * head_normals[:, self.vertex_map]
+        return shell * worn.to(shell.dtype)[:, None, None]
+
+
+def build_hat(arrays: HeadArrays, thickness: float) -> Hat:
+    """The hat of ``thickness`` metres over the head's faces above the brim (module docstring)."""
+    origin, unit = eye_frame(arrays.v_template, arrays.faces)
+    rel = (arrays.v_template - origin) / unit
+    eyes = arrays.regions.get("eyeballs", np.zeros(arrays.num_vertices, bool))
+    # front-back position: the cosine of the azimuth about the head's vertical axis through
+    # its bounding box's centre, +1 at the front, -1 at the back
+    head = rel[~eyes]
+    centre = 0.5 * (head.min(0) + head.max(0))
+    forward = np.cos(np.arctan2(rel[:, 0] - centre[0], rel[:, 2] - centre[2]))
+    brim = BRIM_BACK + (BRIM_FRONT - BRIM_BACK) * 0.5 * (1 + forward)
+    inside = (rel[:, 1] > brim) & ~eyes
+    faces = arrays.faces[inside[arrays.faces].all(1)]
+    if len(faces) == 0:
+        raise ValueError(f"{arrays.source or 'head model'}: no faces above the hat's brim")
+    used = np.unique(faces)
+    remap = np.full(arrays.num_vertices, -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return Hat(torch.as_tensor(used, dtype=torch.long), torch.as_tensor(remap[faces], dtype=torch.long),
+               float(thickness))
