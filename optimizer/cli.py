@@ -17,6 +17,7 @@ Subcommands (each parses its flags, builds its config and hands over; the work i
 - ``bench``: per-stage timings and peak memory (``optimizer/profiling/bench.py``);
 - ``view BUNDLE_OR_GLB``: a local web page (127.0.0.1) that shows the head with three.js and drives
   it from FLAME parameters (``optimizer/view``);
+- ``toy-world train DIR``: the miniature world's models (``optimizer/toy_world``);
 - ``demo OUT``: the end-to-end offline run (``optimizer/demo.py``).
 
 Errors about user input go to stderr with exit code 2; nothing half-written is left behind.
@@ -78,6 +79,12 @@ def _cmd_template(args: argparse.Namespace) -> int:
         print(line)
     print(f"wrote {args.out}")
     return 0
+
+
+def _cmd_toy_world_train(args: argparse.Namespace) -> int:
+    from .toy_world.train import main_train
+
+    return main_train(args)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -486,6 +493,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="npm install the pinned three.js into ~/.cache/diffhead/web (once)")
     p.add_argument("--no-open", action="store_true", help="do not open a browser")
     p.set_defaults(func=_cmd_view)
+
+    p = sub.add_parser("toy-world", help="the miniature world of docs/toy_world.md: train its models")
+    toy = p.add_subparsers(dest="toy_command", required=True)
+    t = toy.add_parser("train", help="train the world's VAE, then its UNet and text encoder, into a Stable Diffusion "
+                                     "pipeline folder DIR (deterministic given --seed and the step counts)")
+    t.add_argument("dir", help="the pipeline folder to write: new, empty, or an earlier toy-world output (replaced "
+                               "at the end); checkpoints go to DIR.train/")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--minutes", type=float,
+                   help="choose the step counts that take about this long on the reference CPU (fixed numbers, so "
+                        "the result does not depend on the machine's speed)")
+    t.add_argument("--images", type=int, help="world images rendered for training (default 1024)")
+    t.add_argument("--vae-steps", type=int)
+    t.add_argument("--unet-steps", type=int)
+    t.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: see optimizer/toy_world/train.py)")
+    t.add_argument("--resume", action="store_true", help="continue from DIR.train/checkpoint.pt")
+    t.set_defaults(func=_cmd_toy_world_train)
 
     p = sub.add_parser("demo", help="the end-to-end offline demo")
     p.add_argument("out", nargs="?", default="demo-out")

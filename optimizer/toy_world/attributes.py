@@ -86,12 +86,12 @@ _TEMPLATES = (
     "a photo of the face of a {subject}{extra}",
     "a {subject}{extra}",
     "a portrait of a {subject}{extra}",
-    "a 3d render of the head of a {subject}{extra}",
+    "a render of the head of a {subject}{extra}",
     "the face of a {subject}{extra}",
 )
 _GEOMETRY_TEMPLATES = (
     "a textureless render of a head{extra}",
-    "a grey shaded 3d model of a head{extra}",
+    "a grey shaded model of a head{extra}",
     "a plain grey head{extra}",
 )
 _HAT_PHRASES = ("wearing a hat", "wearing a black hat", "with a hat")
@@ -113,7 +113,14 @@ def caption(attributes: Attributes, rng: np.random.Generator) -> str:
     if len(phrases) == 2 and rng.random() < 0.5:
         phrases.reverse()
     extra = "".join(f" {p}" if i == 0 else f" and {p}" for i, p in enumerate(phrases))
-    return template.format(subject=subject, extra=extra)
+    return _articles(template.format(subject=subject, extra=extra))
+
+
+def _articles(text: str) -> str:
+    """'a' before a vowel becomes 'an' ("an orange person")."""
+    words = text.split(" ")
+    return " ".join("an" if w == "a" and i + 1 < len(words) and words[i + 1][:1] in "aeiou" else w
+                    for i, w in enumerate(words))
 
 
 def geometry_caption(headwear: str, rng: np.random.Generator) -> str:
@@ -141,4 +148,4 @@ def caption_words(text: str) -> dict[str, str | bool | None]:
 WORLD_WORDS: tuple[str, ...] = tuple(sorted({
     w for t in (*_TEMPLATES, *_GEOMETRY_TEMPLATES, *_HAT_PHRASES)
     for w in t.replace("{subject}", " ").replace("{extra}", " ").split()
-} | set(SKIN_COLOURS) | set(HAIR_COLOURS) | {"person", "bald", "with", "hair", "and"}))
+} | set(SKIN_COLOURS) | set(HAIR_COLOURS) | {"person", "bald", "with", "hair", "and", "an"}))

@@ -1,0 +1,337 @@
+"""``diffhead toy-world train DIR``: the world's VAE, then its UNet and text encoder.
+
+1. **Images.** ``images`` draws of the world (indices ``0..images-1`` of the seed), rendered
+   once and kept in memory as bytes, with their captions.
+2. **VAE** (``vae_steps``): L1 reconstruction of a sampled posterior's decoding plus
+   ``kl_weight`` times the KL term (SD's VAE has a KL weight of 1e-6 too; it has LPIPS and a
+   GAN term as well, which this one has not). Then SD's latent scaling: ``scaling_factor`` =
+   1 / std of the posterior means over all the images.
+3. **UNet and text encoder** (``unet_steps``), jointly, from scratch (SD's text encoder was
+   a pretrained CLIP; here none exists): SD's epsilon loss at timesteps uniform in
+   ``0..999`` on the scaled latents (a posterior sample per step), the caption dropped to the
+   empty prompt with probability ``caption_dropout`` (classifier-free guidance).
+
+Every random draw comes from generators seeded from ``seed``; the step counts are fixed
+numbers (``--minutes`` chooses them from the rates measured on this CPU, see
+:data:`STEP_SECONDS`), so a seed and a length give the same models on any machine of the
+same arithmetic. A checkpoint (``DIR.train/checkpoint.pt``, written atomically) is saved
+every ``checkpoint_every`` steps and at the end of the VAE phase; ``--resume`` continues from
+it bit for bit. The models are written at the end, all at once (``models.save_pipeline``),
+with ``toy_world.json`` (settings, loss curves, wall time).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+import torch.nn.functional as F
+
+from ..atomic import atomic_write
+from .models import ModelsConfig, build_scheduler, build_text_encoder, build_tokenizer, build_unet, build_vae, \
+    folder_megabytes, parameter_count, save_pipeline
+from .world import ToyWorld, WorldConfig
+
+__all__ = ["TrainConfig", "train", "MARKER", "STEP_SECONDS", "check_output"]
+
+#: the file that marks a folder as this command's output (it may be replaced)
+MARKER = "toy_world.json"
+#: seconds per image rendered, per VAE step and per UNet step at the default sizes and batches,
+#: one thread, measured on this 2-core CPU while shared (issue 25's first session); only
+#: ``--minutes`` reads them
+STEP_SECONDS = {"image": 0.035, "vae": 1.3, "unet": 0.65}
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    seed: int = 0
+    images: int = 1024
+    vae_steps: int = 200
+    unet_steps: int = 500
+    vae_batch: int = 8
+    unet_batch: int = 16
+    vae_lr: float = 1e-3
+    unet_lr: float = 5e-4
+    kl_weight: float = 1e-6
+    caption_dropout: float = 0.1
+    checkpoint_every: int = 50
+    log_every: int = 10
+    #: torch's CPU threads while training. One: on this shared 2-core CPU two threads made
+    #: a step 5 to 10 times slower (they wait on each other), and one thread also fixes the
+    #: order of every reduction
+    threads: int = 1
+    models: ModelsConfig = dataclasses.field(default_factory=ModelsConfig)
+    world: WorldConfig = dataclasses.field(default_factory=WorldConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("images", "vae_batch", "unet_batch", "checkpoint_every", "log_every", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"toy-world train: {name} must be at least 1, got {getattr(self, name)}")
+        for name in ("vae_steps", "unet_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"toy-world train: {name} must not be negative, got {getattr(self, name)}")
+        if self.models.image_size != self.world.image_size:
+            raise ValueError(f"toy-world train: the models' image size {self.models.image_size} is not the world's "
+                             f"{self.world.image_size}")
+
+    @classmethod
+    def for_minutes(cls, minutes: float, **changes) -> "TrainConfig":
+        """Step counts that take about ``minutes`` at :data:`STEP_SECONDS`: the images first,
+        then a third of the rest for the VAE and two thirds for the UNet."""
+        if not minutes > 0:
+            raise ValueError(f"toy-world train: --minutes must be positive, got {minutes}")
+        config = cls(**changes)
+        left = max(minutes * 60.0 - config.images * STEP_SECONDS["image"], 0.0)
+        config.vae_steps = max(1, int(left / 3 / STEP_SECONDS["vae"]))
+        config.unet_steps = max(1, int(2 * left / 3 / STEP_SECONDS["unet"]))
+        return config
+
+    def settings(self) -> dict:
+        """The settings a checkpoint must share to be resumed (all but the logging)."""
+        d = dataclasses.asdict(self)
+        d.pop("log_every")
+        d.pop("checkpoint_every")
+        return json.loads(json.dumps(d))
+
+
+def check_output(out: Path) -> None:
+    """``out`` must be new, empty, or an earlier output of this command (then replaced at the end)."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"toy-world train: {out} is a file, not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / MARKER).is_file():
+        raise ValueError(f"toy-world train: {out} holds files that are not a toy-world model folder "
+                         f"(no {MARKER}); choose a new or empty folder")
+
+
+def _report_default(line: str) -> None:
+    print(line, flush=True)
+
+
+def _render_pool(world: ToyWorld, config: TrainConfig, report) -> tuple[torch.Tensor, list[str]]:
+    images, captions = [], []
+    start = time.perf_counter()
+    for samples, batch in world.images(config.seed, range(config.images), batch=16):
+        images.append((batch * 255 + 0.5).clamp(0, 255).to(torch.uint8))
+        captions += [s.caption for s in samples]
+        done = len(captions)
+        if done % 256 == 0 or done == config.images:
+            report(f"images {done}/{config.images} ({(time.perf_counter() - start) / done:.3f} s/image)")
+    return torch.cat(images), captions
+
+
+class _Run:
+    """The models, optimisers, generators and loss curves of one training run."""
+
+    def __init__(self, config: TrainConfig, work: Path) -> None:
+        torch.manual_seed(config.seed)
+        self.config = config
+        self.tokenizer = build_tokenizer(work / "tokenizer", config.models.max_tokens)
+        self.vae = build_vae(config.models)
+        self.unet = build_unet(config.models)
+        self.text_encoder = build_text_encoder(config.models, self.tokenizer)
+        self.vae_optim = torch.optim.AdamW(self.vae.parameters(), lr=config.vae_lr, weight_decay=0.0)
+        self.unet_optim = torch.optim.AdamW([*self.unet.parameters(), *self.text_encoder.parameters()],
+                                            lr=config.unet_lr, weight_decay=0.0)
+        self.generator = torch.Generator().manual_seed(config.seed + 1)
+        self.losses = {"vae": [], "unet": []}
+        self.elapsed = 0.0  # seconds of training before this process (a resumed run)
+
+    def state(self) -> dict:
+        return {"settings": self.config.settings(), "vae": self.vae.state_dict(), "unet": self.unet.state_dict(),
+                "text_encoder": self.text_encoder.state_dict(), "vae_optim": self.vae_optim.state_dict(),
+                "unet_optim": self.unet_optim.state_dict(), "generator": self.generator.get_state(),
+                "losses": self.losses, "scaling_factor": float(self.vae.config.scaling_factor),
+                "elapsed": self.elapsed}
+
+    def load(self, state: dict) -> None:
+        self.vae.load_state_dict(state["vae"])
+        self.unet.load_state_dict(state["unet"])
+        self.text_encoder.load_state_dict(state["text_encoder"])
+        self.vae_optim.load_state_dict(state["vae_optim"])
+        self.unet_optim.load_state_dict(state["unet_optim"])
+        self.generator.set_state(state["generator"])
+        self.losses = state["losses"]
+        self.vae.register_to_config(scaling_factor=state["scaling_factor"])
+        self.elapsed = float(state["elapsed"])
+
+
+def _save_checkpoint(path: Path, run: _Run, started: float) -> None:
+    state = run.state()
+    state["elapsed"] = run.elapsed + time.perf_counter() - started
+    with atomic_write(path) as fh:
+        torch.save(state, fh)
+
+
+def _vae_step(run: _Run, pool: torch.Tensor) -> float:
+    c, g = run.config, run.generator
+    idx = torch.randint(len(pool), (c.vae_batch,), generator=g)
+    x = pool[idx].float() / 127.5 - 1
+    posterior = run.vae.encode(x).latent_dist
+    z = posterior.mean + posterior.std * torch.randn(posterior.mean.shape, generator=g)
+    reconstruction = run.vae.decode(z).sample
+    loss = F.l1_loss(reconstruction, x) + c.kl_weight * posterior.kl().mean()
+    run.vae_optim.zero_grad(set_to_none=True)
+    loss.backward()
+    run.vae_optim.step()
+    return loss.item()
+
+
+@torch.no_grad()
+def _encode_pool(vae, pool: torch.Tensor, batch: int = 32) -> tuple[torch.Tensor, torch.Tensor]:
+    """Posterior means and stds ``(N, 4, h, w)`` of every image."""
+    means, stds = [], []
+    for start in range(0, len(pool), batch):
+        posterior = vae.encode(pool[start:start + batch].float() / 127.5 - 1).latent_dist
+        means.append(posterior.mean)
+        stds.append(posterior.std)
+    return torch.cat(means), torch.cat(stds)
+
+
+def _unet_step(run: _Run, means, stds, ids, empty, noise_scheduler) -> float:
+    c, g = run.config, run.generator
+    idx = torch.randint(len(means), (c.unet_batch,), generator=g)
+    scale = float(run.vae.config.scaling_factor)
+    latents = (means[idx] + stds[idx] * torch.randn(means[idx].shape, generator=g)) * scale
+    noise = torch.randn(latents.shape, generator=g)
+    t = torch.randint(0, noise_scheduler.config.num_train_timesteps, (c.unet_batch,), generator=g)
+    noisy = noise_scheduler.add_noise(latents, noise, t)
+    drop = torch.rand(c.unet_batch, generator=g) < c.caption_dropout
+    tokens = torch.where(drop[:, None], empty, ids[idx])
+    embedding = run.text_encoder(tokens)[0]
+    prediction = run.unet(noisy, t, embedding).sample
+    loss = F.mse_loss(prediction, noise)
+    run.unet_optim.zero_grad(set_to_none=True)
+    loss.backward()
+    run.unet_optim.step()
+    return loss.item()
+
+
+def train(out: str | Path, config: TrainConfig | None = None, resume: bool = False,
+          report: Callable[[str], None] = _report_default) -> dict:
+    """Train the world's models into the pipeline folder ``out`` (module docstring); returns
+    the summary written to ``out/toy_world.json``."""
+    config = config or TrainConfig()
+    out = Path(out)
+    check_output(out)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        return _train(out, config, resume, report)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str], None]) -> dict:
+    from diffusers import DDPMScheduler
+
+    work = out.with_name(out.name + ".train")
+    checkpoint = work / "checkpoint.pt"
+    if resume and not checkpoint.is_file():
+        raise ValueError(f"toy-world train: --resume, but there is no checkpoint at {checkpoint}")
+    if work.exists() and (not work.is_dir() or set(p.name for p in work.iterdir()) - {"checkpoint.pt", "tokenizer"}):
+        raise ValueError(f"toy-world train: {work} (where this run keeps its checkpoint) holds files that are not "
+                         "a toy-world checkpoint; move them away")
+    if not resume and work.exists():
+        shutil.rmtree(work)  # an earlier run's checkpoint of this output: starting again discards it
+    work.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    run = _Run(config, work)
+    if resume:
+        state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        if state["settings"] != config.settings():
+            raise ValueError(f"toy-world train: {checkpoint} was written with other settings (seed, sizes or steps); "
+                             "rerun without --resume to start again")
+        run.load(state)
+        report(f"resumed at VAE step {len(run.losses['vae'])}, UNet step {len(run.losses['unet'])}")
+    world = ToyWorld(config.world)
+    report(f"world: crown margin {world.margin * 100:.2f} cm (the hat's thickness); rendering {config.images} images")
+    t0 = time.perf_counter()
+    pool, captions = _render_pool(world, config, report)
+    image_seconds = (time.perf_counter() - t0) / len(pool)
+
+    def log(phase: str, step: int, total: int) -> None:
+        recent = run.losses[phase][-config.log_every:]
+        report(f"{phase} step {step}/{total} loss {sum(recent) / len(recent):.4f} "
+               f"({run.elapsed + time.perf_counter() - started:.0f} s)")
+
+    run.vae.train()
+    for step in range(len(run.losses["vae"]), config.vae_steps):
+        run.losses["vae"].append(_vae_step(run, pool))
+        if (step + 1) % config.log_every == 0 or step + 1 == config.vae_steps:
+            log("vae", step + 1, config.vae_steps)
+        if (step + 1) % config.checkpoint_every == 0:
+            _save_checkpoint(checkpoint, run, started)
+    run.vae.eval().requires_grad_(False)
+    means, stds = _encode_pool(run.vae, pool)
+    if not run.losses["unet"]:  # SD's rule, once, from the trained VAE (a resumed run keeps its own)
+        run.vae.register_to_config(scaling_factor=float(1.0 / means.std().clamp(min=1e-6)))
+        _save_checkpoint(checkpoint, run, started)
+    report(f"latent scaling factor {run.vae.config.scaling_factor:.5f} (1 / std of the latents)")
+
+    scheduler = build_scheduler()
+    noise_scheduler = DDPMScheduler.from_config(scheduler.config)
+    tok = run.tokenizer
+    ids = tok(captions, padding="max_length", max_length=tok.model_max_length, truncation=True,
+              return_tensors="pt").input_ids
+    empty = tok([""], padding="max_length", max_length=tok.model_max_length, return_tensors="pt").input_ids
+    run.unet.train()
+    run.text_encoder.train()
+    for step in range(len(run.losses["unet"]), config.unet_steps):
+        run.losses["unet"].append(_unet_step(run, means, stds, ids, empty, noise_scheduler))
+        if (step + 1) % config.log_every == 0 or step + 1 == config.unet_steps:
+            log("unet", step + 1, config.unet_steps)
+        if (step + 1) % config.checkpoint_every == 0:
+            _save_checkpoint(checkpoint, run, started)
+    run.unet.eval()
+    run.text_encoder.eval()
+
+    wall = run.elapsed + time.perf_counter() - started
+    summary = {
+        "settings": config.settings(),
+        "crown_margin_m": world.margin,
+        "seconds_per_image": image_seconds,
+        "wall_seconds": wall,
+        "scaling_factor": float(run.vae.config.scaling_factor),
+        "parameters": {"vae": parameter_count(run.vae), "unet": parameter_count(run.unet),
+                       "text_encoder": parameter_count(run.text_encoder)},
+        "losses": run.losses,
+    }
+    save_pipeline(out, run.vae, run.text_encoder, run.tokenizer, run.unet, scheduler,
+                  extra_files={MARKER: json.dumps(summary, indent=1)})
+    summary["megabytes"] = folder_megabytes(out)
+    shutil.rmtree(work, ignore_errors=True)
+    report(f"wrote {out} ({summary['megabytes']['total']:.1f} MB, {wall:.0f} s)")
+    return summary
+
+
+def first_last(losses: list[float], n: int = 5) -> tuple[float, float]:
+    """Mean of the first and the last ``n`` losses (a curve's start and end)."""
+    if not losses:
+        return math.nan, math.nan
+    n = min(n, len(losses))
+    return sum(losses[:n]) / n, sum(losses[-n:]) / n
+
+
+def main_train(args) -> int:
+    """The CLI's ``toy-world train`` (parsed flags in ``args``)."""
+    changes = {"seed": args.seed, "threads": args.threads}
+    if args.images is not None:
+        changes["images"] = args.images
+    config = TrainConfig.for_minutes(args.minutes, **changes) if args.minutes is not None else TrainConfig(**changes)
+    if args.vae_steps is not None:
+        config.vae_steps = args.vae_steps
+    if args.unet_steps is not None:
+        config.unet_steps = args.unet_steps
+    config.__post_init__()
+    summary = train(args.dir, config, resume=args.resume)
+    for phase in ("vae", "unet"):
+        first, last = first_last(summary["losses"][phase])
+        print(f"{phase} loss {first:.4f} -> {last:.4f} over {len(summary['losses'][phase])} steps", file=sys.stderr)
+    return 0

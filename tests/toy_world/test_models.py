@@ -1,0 +1,131 @@
+"""The world's models (issue 25): the tokenizer covers the captions, a short training run from
+the training command's own code learns, and its folder loads through the real loading path
+(the guidance's, as for a hub id) and samples with ``StableDiffusionPipeline``.
+
+The run here is the real training code at small sizes (a few seconds a step on this shared
+CPU at the shipped sizes would not fit the test budget); the shipped sizes are checked for
+their layout and size without training."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from optimizer.toy_world.attributes import caption, draw_attributes
+from optimizer.toy_world.models import TOKENIZER_WORDS, ModelsConfig, build_scheduler, build_text_encoder, \
+    build_tokenizer, build_unet, build_vae, folder_megabytes, save_pipeline
+from optimizer.toy_world.train import MARKER, TrainConfig, first_last, train
+from optimizer.toy_world.world import WorldConfig
+
+SMALL = dict(vae_channels=(8, 8, 16, 16), vae_groups=4, unet_channels=(16, 32, 32), unet_groups=8,
+             attention_head_dim=4, text_width=32, text_layers=1, text_heads=2)
+
+
+def small_config(seed=0, vae_steps=30, unet_steps=30, images=24) -> TrainConfig:
+    return TrainConfig(seed=seed, images=images, vae_steps=vae_steps, unet_steps=unet_steps, vae_batch=4,
+                       unet_batch=8, vae_lr=3e-3, unet_lr=2e-3, log_every=10, checkpoint_every=10,
+                       models=ModelsConfig(**SMALL), world=WorldConfig())
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One torch thread, as the training command uses: on a shared 2-core CPU two threads wait
+    on each other (a step 5 to 10 times slower)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("toy") / "sd"
+    lines = []
+    summary = train(out, small_config(), report=lines.append)
+    return out, summary, lines
+
+
+def test_every_caption_word_is_one_token(tmp_path):
+    tokenizer = build_tokenizer(tmp_path / "tok")
+    for word in TOKENIZER_WORDS:
+        assert len(tokenizer.tokenize(word)) == 1, word
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        text = caption(draw_attributes(rng), rng)
+        ids = tokenizer(text).input_ids
+        assert len(ids) <= tokenizer.model_max_length, text  # never truncated
+        assert tokenizer.decode(ids, skip_special_tokens=True).strip() == text
+
+
+def test_a_short_training_run_learns(trained):
+    out, summary, lines = trained
+    for phase in ("vae", "unet"):
+        first, last = first_last(summary["losses"][phase])
+        assert last < 0.85 * first, (phase, first, last)
+    assert any(line.startswith("vae step 10/30 loss") for line in lines)
+    assert any(line.startswith("unet step 30/30 loss") for line in lines)
+    assert (out / MARKER).is_file() and not out.with_name(out.name + ".train").exists()
+    assert json.loads((out / MARKER).read_text())["losses"] == summary["losses"]
+    # SD's latent scaling: the scaled latents of the training images have unit std
+    assert 0.01 < summary["scaling_factor"] < 100
+
+
+def test_the_folder_loads_through_the_guidance_path_and_samples(trained):
+    from diffusers import StableDiffusionPipeline
+
+    from optimizer.guidance import GuidanceConfig, StableDiffusionGuidance
+
+    out, _, _ = trained
+    guidance = StableDiffusionGuidance(GuidanceConfig(model=str(out)))  # check_model_folder + from_pretrained
+    torch.manual_seed(0)
+    z = torch.randn(2, 4, 16, 16)
+    grad = guidance.gradient(z, "a blue person wearing a hat", torch.tensor([100, 700]), torch.randn_like(z))
+    assert grad.shape == z.shape and torch.isfinite(grad).all() and grad.abs().sum() > 0
+    rgb = guidance.decode(z[:1])
+    assert rgb.shape == (1, 3, 128, 128)
+    pipe = StableDiffusionPipeline.from_pretrained(out)
+    image = pipe("a photo of the face of a blue person wearing a hat", num_inference_steps=3, output_type="np",
+                 generator=torch.Generator().manual_seed(0)).images
+    assert image.shape == (1, 128, 128, 3) and np.isfinite(image).all()
+    assert type(pipe.scheduler).__name__ == "PNDMScheduler"
+
+
+def test_training_is_determined_by_the_seed(tmp_path):
+    runs = [train(tmp_path / name, small_config(seed, 3, 3, images=8), report=lambda _: None)
+            for name, seed in (("a", 0), ("b", 0), ("c", 1))]
+    assert runs[0]["losses"] == runs[1]["losses"]
+    assert runs[0]["losses"] != runs[2]["losses"]
+    a, b = ((tmp_path / n / "unet" / "diffusion_pytorch_model.safetensors").read_bytes() for n in ("a", "b"))
+    assert a == b
+
+
+def test_the_shipped_sizes_fit_the_budget(tmp_path):
+    config = ModelsConfig()
+    tokenizer = build_tokenizer(tmp_path / "tok")
+    vae, unet = build_vae(config), build_unet(config)
+    save_pipeline(tmp_path / "sd", vae, build_text_encoder(config, tokenizer), tokenizer, unet, build_scheduler())
+    sizes = folder_megabytes(tmp_path / "sd")
+    assert sizes["total"] < 25, sizes
+    assert 2 ** (len(vae.config.block_out_channels) - 1) == 8  # SD's 8x: the pipeline's sizes hold
+    assert unet.config.sample_size * 8 == config.image_size
+    with torch.no_grad():
+        latents = vae.encode(torch.zeros(1, 3, 128, 128)).latent_dist.mean
+    assert latents.shape == (1, 4, 16, 16)
+    assert any("CrossAttn" in block for block in unet.config.down_block_types)
+
+
+def test_the_command_refuses_a_folder_that_is_not_its_own(tmp_path, capsys):
+    from optimizer.cli import main
+
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    assert main(["toy-world", "train", str(foreign), "--vae-steps", "1", "--unet-steps", "1", "--images", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("diffhead: error:") and "mine" in err[0]
+    assert (foreign / "notes.txt").read_text() == "keep me" and sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
+    assert main(["toy-world", "train", str(tmp_path / "new"), "--minutes", "-1"]) == 2
+    assert "--minutes" in capsys.readouterr().err
