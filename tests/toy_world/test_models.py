@@ -129,3 +129,32 @@ def test_the_command_refuses_a_folder_that_is_not_its_own(tmp_path, capsys):
     assert (foreign / "notes.txt").read_text() == "keep me" and sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
     assert main(["toy-world", "train", str(tmp_path / "new"), "--minutes", "-1"]) == 2
     assert "--minutes" in capsys.readouterr().err
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_an_interrupted_run_resumes_to_the_same_models(tmp_path):
+    config = small_config(0, 3, 4, images=8)
+    config.log_every = config.checkpoint_every = 1
+    whole = train(tmp_path / "whole", config, report=lambda _: None)
+
+    def interrupt(line):
+        if line.startswith("unet step 3/4"):  # after the checkpoint of step 2, before that of step 3
+            raise _Stop
+
+    out = tmp_path / "cut"
+    with pytest.raises(_Stop):
+        train(out, config, report=interrupt)
+    assert not out.exists() and (tmp_path / "cut.train" / "checkpoint.pt").is_file()  # nothing half-written
+    resumed = train(out, config, resume=True, report=lambda _: None)
+    assert resumed["losses"] == whole["losses"]
+    a, b = ((tmp_path / n / "unet" / "diffusion_pytorch_model.safetensors").read_bytes() for n in ("whole", "cut"))
+    assert a == b
+    other = small_config(1, 3, 4, images=8)
+    other.log_every = other.checkpoint_every = 1
+    (tmp_path / "cut.train").mkdir()
+    torch.save({"settings": config.settings()}, tmp_path / "cut.train" / "checkpoint.pt")
+    with pytest.raises(ValueError, match="other settings"):
+        train(tmp_path / "cut", other, resume=True, report=lambda _: None)
