@@ -4,7 +4,7 @@ It is not FLAME, but it has everything FLAME has, at FLAME's scale and in FLAME'
 (metres, Y up, face towards +Z, eyes about 23 mm above the origin):
 
 - a closed-top head with an open neck (a latitude-longitude surface with a nose, brows,
-  eye sockets, lips, chin and ears) plus two separate eyeball spheres: 5,105 vertices;
+  eye sockets, lips, chin and ears) plus two separate eyeball spheres: 4,353 vertices, 8,620 faces;
 - 5 joints in FLAME's tree (root -> neck -> jaw, left eye, right eye), a ``J_regressor`` that
   averages vertex sets (rings of the neck, the jaw hinges, the eyeballs), smooth skinning
   weights;
