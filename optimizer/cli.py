@@ -547,7 +547,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-open", action="store_true", help="do not open a browser")
     p.set_defaults(func=_cmd_view)
 
-    p = sub.add_parser("toy-world", help="the miniature world of docs/toy_world.md: train its models")
+    p = sub.add_parser("toy-world", help="the miniature world (optimizer/toy_world): train its models")
     toy = p.add_subparsers(dest="toy_command", required=True)
     t = toy.add_parser("train", help="train the world's VAE, then its UNet and text encoder, into a Stable Diffusion "
                                      "pipeline folder DIR (deterministic given --seed and the step counts)")
