@@ -176,10 +176,6 @@ def _train(config, args: argparse.Namespace) -> int:
     check_outputs(args.out, config, resume=args.resume, overwrite=args.overwrite)
     if args.resume:
         check_resumable(args.out, config)
-    if config.inputs.flame is not None:  # a model no avatar can be made of is refused now, not at the end
-        from .head.flame_file import check_head_file_makes_bundle
-
-        check_head_file_makes_bundle(config.inputs.flame)
     bar = None  # made once the parts are loaded: an error while loading is then a line of its own
     if args.progress == "json":
         report = write_json_line

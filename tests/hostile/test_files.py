@@ -92,38 +92,36 @@ class _RunsCode:
         return os.system, ("true",)
 
 
+def _changed_flame(changes: dict) -> dict:
+    """``random_flame`` (400 components) with ``changes`` applied: ``name -> f(model) -> value``,
+    None to remove the key."""
+    from tests.flame_files import random_flame
+
+    model = random_flame(num_components=400)
+    for key, value in changes.items():
+        if value is None:
+            model.pop(key)
+        else:
+            model[key] = value(model)
+    return model
+
+
 def _flame_pickle(raw: bytes | None = None, **changes):
     """``random_flame`` (400 components: 300 identity + 100 expression) as a plain pickle, keys
     replaced by ``changes`` (``name -> f(model) -> value``, None to remove), or the bytes ``raw``."""
     def make(tmp, bundle):
-        from tests.flame_files import random_flame
-
         path = tmp / "flame.pkl"
         if raw is not None:
             path.write_bytes(raw)
             return {"flame": path}
-        model = random_flame(num_components=400)
-        for key, value in changes.items():
-            if value is None:
-                model.pop(key)
-            else:
-                model[key] = value(model)
-        path.write_bytes(pickle.dumps(model, protocol=2))
+        path.write_bytes(pickle.dumps(_changed_flame(changes), protocol=2))
         return {"flame": path}
     return make
 
 
 def _flame_npz(raw: dict[str, bytes] | None = None, **changes):
     def make(tmp, bundle):
-        from tests.flame_files import random_flame
-
-        model = random_flame(num_components=400)
-        for key, value in changes.items():
-            if value is None:
-                model.pop(key)
-            else:
-                model[key] = value(model)
-        return {"flame": _write_npz(tmp / "flame.npz", model, raw)}
+        return {"flame": _write_npz(tmp / "flame.npz", _changed_flame(changes), raw)}
     return make
 
 

@@ -30,16 +30,6 @@ def small_config(seed=0, vae_steps=30, unet_steps=30, images=24) -> TrainConfig:
                        models=ModelsConfig(**SMALL), world=WorldConfig())
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One torch thread, as the training command uses: on a shared 2-core CPU two threads wait
-    on each other (a step 5 to 10 times slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     out = tmp_path_factory.mktemp("toy") / "sd"

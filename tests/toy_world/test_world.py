@@ -15,16 +15,6 @@ from optimizer.toy_world import HAIR_COLOURS, HELD_OUT, SKIN_COLOURS, Attributes
 from optimizer.toy_world.attributes import HAIR, HEADWEAR, WORLD_WORDS, caption
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One torch thread, as the training command uses: on a shared 2-core CPU two threads wait
-    on each other (a step 5 to 10 times slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def world():
     return ToyWorld()
