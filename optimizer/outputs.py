@@ -34,6 +34,7 @@ from typing import Any
 
 from diffhead_formats.constants import FORMAT, bundle_identity
 from diffhead_formats.jsontext import loads as json_loads
+from diffhead_formats.jsontext import loads as json_loads
 
 __all__ = ["OutputError", "MARKER", "RUN_MARKER", "RUN_FILES", "BUNDLE_NAMES", "bundle_meta", "bundle_identity",
            "check_bundle_target", "check_file_target", "foreign_entries", "recover_leftovers", "remove_marked",
@@ -55,17 +56,20 @@ class OutputError(ValueError):
     """An output path holds something that is not ours, or is in use; the message names it."""
 
 
+def _names(names: list[str], limit: int = 5) -> str:
+    """``a, b, c, ... (N entries)``: the first ``limit`` of ``names``."""
+    return ", ".join(names[:limit]) + (f", ... ({len(names)} entries)" if len(names) > limit else "")
+
+
 def _listing(folder: Path, limit: int = 3) -> str:
-    names = sorted(os.listdir(folder))
-    shown = ", ".join(names[:limit])
-    return shown + (f", ... ({len(names)} entries)" if len(names) > limit else "")
+    return _names(sorted(os.listdir(folder)), limit)
 
 
 def bundle_meta(folder: Path) -> dict[str, Any] | None:
     """``avatar.json`` of the diffhead bundle at ``folder``, or None when it is not one."""
     try:
-        meta = json.loads((folder / "avatar.json").read_text())
-    except (OSError, ValueError, RecursionError):  # RecursionError: JSON nested thousands deep
+        meta = json_loads((folder / "avatar.json").read_text())
+    except (OSError, ValueError):
         return None
     return meta if isinstance(meta, dict) and meta.get("format") == FORMAT else None
 
@@ -76,7 +80,8 @@ def foreign_entries(folder: Path, meta: dict[str, Any] | None = None) -> list[st
     outside :data:`BUNDLE_NAMES`, and in ``previews/`` what ``meta`` (its ``avatar.json``, read
     when None) does not list."""
     meta = bundle_meta(folder) if meta is None else meta
-    listed = (meta or {}).get("files", {}).get("previews", []) if isinstance((meta or {}).get("files"), dict) else []
+    files = (meta or {}).get("files")
+    listed = files.get("previews", []) if isinstance(files, dict) else []
     ours = {str(n) for n in listed} if isinstance(listed, list) else set()
     out = [name for name in os.listdir(folder) if name not in BUNDLE_NAMES]
     previews = folder / "previews"
@@ -134,10 +139,6 @@ def check_bundle_target(out: str | os.PathLike, prompt: str | None = None, seed:
                               f"(seed {seed}); one avatar per folder: choose another folder or pass --overwrite")
         return [f"--overwrite: replacing the avatar of {old_prompt!r} (seed {old_seed}) in {out}"] + kept
     return [f"replacing the earlier bundle of {prompt!r} (seed {seed}) in {out}"] + kept
-
-
-def _names(paths: list[str], limit: int = 5) -> str:
-    return ", ".join(paths[:limit]) + (f", ... ({len(paths)} in all)" if len(paths) > limit else "")
 
 
 def check_file_target(path: str | os.PathLike, ours: bool, overwrite: bool = False, flag: str = "--out") -> None:
