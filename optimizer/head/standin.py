@@ -32,6 +32,8 @@ __all__ = ["EXPRESSION_NAMES", "NUM_SHAPE", "build_standin_head", "write_standin
 
 NUM_SHAPE = 50
 ROWS, COLS = 52, 76  # latitude rings below the top pole, vertices per ring
+#: the rings' spacing exponent (``_head_surface``): 0.45 gives a crown margin of 2.97 cm, FLAME's is 3.0 cm
+CROWN_POWER = 0.45
 EYE_ROWS, EYE_COLS = 12, 18
 EYE_RADIUS = 0.0125
 EYE_CENTRES = np.array([[0.031, 0.023, 0.030], [-0.031, 0.023, 0.030]])  # left (+x), right
@@ -77,7 +79,13 @@ def _gauss(a: np.ndarray, centre: float, sigma: float) -> np.ndarray:
 
 def _head_surface() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rest vertices of the head, the latitude parameter s and the azimuth phi per vertex."""
-    s = np.arange(1, ROWS + 1) / ROWS  # 0 at the crown, 1 at the neck cut
+    # 0 at the crown, 1 at the neck cut. The rings are spaced as s = (k / ROWS) ** CROWN_POWER:
+    # sparse over the crown (as FLAME's scalp is coarse) and dense down the neck, the face's
+    # spacing about uniform's. Why: the template's enlargement (negative-strength smoothing,
+    # template.py) grows a surface by an amount set by its edge lengths; with uniform rings the
+    # enlarged crown stood 0.60 cm above the stand-in's own, against 3.0 cm on FLAME's real
+    # topology, too little for the toy world's hat to show at 128 px (issue 25)
+    s = (np.arange(1, ROWS + 1) / ROWS) ** CROWN_POWER
     phi = -np.pi + 2 * np.pi * np.arange(COLS) / COLS  # 0 = front (+Z)
     S, P = np.meshgrid(s, phi, indexing="ij")
     s_head = 0.72

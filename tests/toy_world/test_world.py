@@ -92,8 +92,9 @@ def test_the_hat_is_black_geometry_where_the_hat_mesh_rasterises(world):
 
 
 def test_the_hat_is_sized_to_the_enlarged_templates_crown_margin(world):
-    # the stand-in's margin (issue 25: 0.6 cm) is the hat's thickness
-    assert world.margin == pytest.approx(0.006, abs=0.0005)
+    # the stand-in's margin is the hat's thickness; its crown rings are spaced (CROWN_POWER) so
+    # that it is FLAME's (3.0 cm on the real topology, next test), not the 0.6 cm of uniform rings
+    assert world.margin == pytest.approx(0.0297, abs=0.001)
     assert world.hat.thickness == world.margin
     head_top = world.arrays.v_template[:, 1].max()
     vertices, _ = world.geometry([_posed(world, Attributes("red", "hat", "bald"))])
@@ -102,6 +103,15 @@ def test_the_hat_is_sized_to_the_enlarged_templates_crown_margin(world):
     hat_top = vertices[0, world.head.num_vertices:, 1].max()
     assert float(hat_top - posed_head) == pytest.approx(world.margin, rel=0.25)
     assert head_top > 0.1
+
+
+def test_the_standins_crown_margin_is_flames(flame_partial_arrays):
+    from optimizer.toy_world.hat import crown_margin
+    from optimizer.toy_world.world import standin_arrays
+
+    flame, standin = crown_margin(flame_partial_arrays), crown_margin(standin_arrays())
+    assert flame == pytest.approx(0.030, abs=0.002)
+    assert standin == pytest.approx(flame, rel=0.1), (standin, flame)
 
 
 @pytest.mark.parametrize("skin", sorted(SKIN_COLOURS))
