@@ -87,6 +87,39 @@ def _cmd_toy_world_train(args: argparse.Namespace) -> int:
     return main_train(args)
 
 
+def _cmd_toy_world_check(args: argparse.Namespace) -> int:
+    import json
+
+    from .atomic import atomic_write
+    from .toy_world.prior import PriorCheckConfig, check_prior, markdown, save_grid
+
+    report = check_prior(args.model, config=PriorCheckConfig(per_prompt=args.samples, steps=args.steps,
+                                                             guidance_scale=args.guidance_scale, seed=args.seed))
+    print(markdown(report))
+    if args.json:
+        with atomic_write(args.json, "w") as fh:
+            json.dump({k: v for k, v in report.items() if k != "images"}, fh, indent=1)
+    if args.grid:
+        save_grid(report, args.grid)
+    return 0
+
+
+def _cmd_toy_world_measure(args: argparse.Namespace) -> int:
+    from .toy_world.measure import GROUPS, markdown, measure, pictures, plan
+
+    groups = tuple(args.groups.split(",")) if args.groups else tuple(GROUPS)
+    unknown = [g for g in groups if g not in GROUPS]
+    if unknown:
+        raise ValueError(f"toy-world measure: unknown group(s) {', '.join(unknown)}; choose from {', '.join(GROUPS)}")
+    seeds = tuple(range(args.seeds))
+    result = measure(args.out, plan(seeds, groups=groups), jobs=args.jobs, renders=args.renders, model=args.model,
+                     edit=not args.no_edit, iterations=args.iterations)
+    if "main" in groups:
+        pictures(args.out, result)
+    print(markdown(result))
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
@@ -338,7 +371,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     check_report_targets(args.json, args.markdown, args.overwrite)  # before anything loads
     config = EvaluateConfig(clip_models=args.clip, renders=args.renders, size=args.size, seed=args.seed,
-                            texture=args.texture, sequence=args.sequence, extra_prompts=args.prompts)
+                            texture=args.texture, sequence=args.sequence, extra_prompts=args.prompts,
+                            candidates=args.candidates)
     device = resolve_device(args.device)
     decoders = {}
     if args.texture == "decoded":
@@ -522,6 +556,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sequence", help="draw expressions and poses from this FLAME sequence (default: the built-in "
                                       "talking-like prior)")
     p.add_argument("--prompts", help="text file of extra candidate prompts, one per line")
+    p.add_argument("--candidates", help="text file of the candidate prompts, one per line, in place of the paper's "
+                                        "head prompts and the DreamFusion gallery (e.g. the toy world's: "
+                                        "docs/toy_world.md)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the full report as JSON here")
     p.add_argument("--markdown", help="write the table as Markdown here")
@@ -543,22 +580,51 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-open", action="store_true", help="do not open a browser")
     p.set_defaults(func=_cmd_view)
 
-    p = sub.add_parser("toy-world", help="the miniature world (optimizer/toy_world): train its models")
+    p = sub.add_parser("toy-world", help="the miniature world (optimizer/toy_world, docs/toy_world.md): train its "
+                                         "models, check its prior, measure the method in it")
     toy = p.add_subparsers(dest="toy_command", required=True)
-    t = toy.add_parser("train", help="train the world's VAE, then its UNet and text encoder, into a Stable Diffusion "
-                                     "pipeline folder DIR (deterministic given --seed and the step counts)")
+    t = toy.add_parser("train", help="train the world's VAE, then its UNet and text encoder, then a CLIP model (in "
+                                     "DIR/clip), into a Stable Diffusion pipeline folder DIR (deterministic given "
+                                     "--seed and the step counts)")
     t.add_argument("dir", help="the pipeline folder to write: new, empty, or an earlier toy-world output (replaced "
                                "at the end); checkpoints go to DIR.train/")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--minutes", type=float,
                    help="choose the step counts that take about this long on the reference CPU (fixed numbers, so "
                         "the result does not depend on the machine's speed)")
-    t.add_argument("--images", type=int, help="world images rendered for training (default 1024)")
+    t.add_argument("--images", type=int, help="world images rendered for training (default 2048)")
     t.add_argument("--vae-steps", type=int)
     t.add_argument("--unet-steps", type=int)
+    t.add_argument("--clip-steps", type=int)
     t.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: see optimizer/toy_world/train.py)")
     t.add_argument("--resume", action="store_true", help="continue from DIR.train/checkpoint.pt")
     t.set_defaults(func=_cmd_toy_world_train)
+    from .train.config import TOY_WORLD_MODEL
+
+    t = toy.add_parser("check", help="the prior checked first: sample world prompts with StableDiffusionPipeline "
+                                     "and classify the samples with the world's CLIP (DIR/clip)")
+    t.add_argument("--model", default=str(TOY_WORLD_MODEL), help="the world's pipeline folder (default: the shipped one)")
+    t.add_argument("--samples", type=int, default=8, help="samples per prompt")
+    t.add_argument("--steps", type=int, default=25, help="sampling steps (PNDM)")
+    t.add_argument("--guidance-scale", type=float, default=7.5)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--json", help="write the report (per prompt and per attribute) here")
+    t.add_argument("--grid", help="write a PNG of the samples, a row per prompt")
+    t.set_defaults(func=_cmd_toy_world_check)
+    t = toy.add_parser("measure", help="the world's measurements (docs/toy_world.md): generate avatars with the toy "
+                                       "preset, evaluate them with the world's CLIP, measure face colour and crown "
+                                       "height; continues where an earlier run into OUT stopped")
+    t.add_argument("out", help="folder for the avatars, logs and measurements.json")
+    t.add_argument("--groups", help="comma-separated groups (default all: main, the ablations no_seg, no_schedule, "
+                                    "no_shading, and csd, nfsd, mask_silhouette, quality)")
+    t.add_argument("--seeds", type=int, default=2, help="seeds of the main group (the others use the first)")
+    t.add_argument("--jobs", type=int, default=2, help="avatars generated at once (one thread each)")
+    t.add_argument("--renders", type=int, default=100, help="evaluation renders per avatar and look")
+    t.add_argument("--model", help="the world's pipeline folder (default: the shipped one)")
+    t.add_argument("--no-edit", action="store_true", help="skip the one diffhead edit (blue to red)")
+    t.add_argument("--iterations", type=int, help="iterations per avatar, the schedule scaled (default: the toy "
+                                                  "preset's 400; fewer for a quick look, not for the table)")
+    t.set_defaults(func=_cmd_toy_world_measure)
 
     p = sub.add_parser("demo", help="the end-to-end offline demo")
     p.add_argument("out", nargs="?", default="demo-out")

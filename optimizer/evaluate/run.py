@@ -51,6 +51,10 @@ class EvaluateConfig:
     texture: str = "decoded"  # the paper's: the VAE decodes the latent texture; or "baked"
     sequence: str | None = None
     extra_prompts: str | None = None  # a text file, one prompt per line
+    #: a text file of the candidates, one per line, in place of the paper's head prompts and
+    #: the gallery (a world's own prompts: the toy world's CLIP knows no other words); the
+    #: bundles' prompts and ``extra_prompts`` are added
+    candidates: str | None = None
     azimuth_range: float = 30.0
     batch: int = 16
 
@@ -114,7 +118,14 @@ def evaluate(bundles: list[str | os.PathLike], config: EvaluateConfig, device: s
         if missing:
             raise ValueError(f"texture='decoded' needs a VAE decoder for: {', '.join(missing)}")
     sequence = load_sequence(config.sequence) if config.sequence else None
-    candidates = candidate_prompts([*(b.prompt for b in loaded), *_read_prompts(config.extra_prompts)])
+    extra = [*(b.prompt for b in loaded), *_read_prompts(config.extra_prompts)]
+    if config.candidates is not None:
+        first: dict[str, str] = {}  # each candidate once (case-insensitive), its first spelling kept
+        for c in [*_read_prompts(config.candidates), *extra]:
+            first.setdefault(c.strip().lower(), c.strip())
+        candidates = list(first.values())
+    else:
+        candidates = candidate_prompts(extra)
     lower = [c.lower() for c in candidates]
     targets = [lower.index(b.prompt.strip().lower()) for b in loaded]
     texts = prefixed(candidates)
@@ -160,7 +171,8 @@ def evaluate(bundles: list[str | os.PathLike], config: EvaluateConfig, device: s
         "metric": "CLIP R-Precision (R=1), share of renders whose own prompt is retrieved first",
         "prefix": PREFIX,
         "num_candidates": len(candidates),
-        "gallery": {"file": f"optimizer/evaluate/{GALLERY_FILE}", "seed": GALLERY_SEED},
+        "gallery": ({"file": f"optimizer/evaluate/{GALLERY_FILE}", "seed": GALLERY_SEED}
+                    if config.candidates is None else None),
         "candidates": candidates,
         "renders_per_bundle": config.renders,
         "config": dataclasses.asdict(config),

@@ -146,3 +146,19 @@ def test_write_report_replaces_its_own_reports_and_others_only_with_overwrite(tm
     assert md.read_text() == "# my notes\n"
     write_report(report, str(j), str(md), overwrite=True)
     assert md.read_text().startswith("| Avatar |")
+
+
+def test_candidates_replace_the_papers_prompts(smoke_bundle, offline_models, tmp_path):
+    # a world's own candidate list (the toy world's CLIP knows no other words); the bundle's
+    # own prompt is added, duplicates (case-insensitive) once
+    listing = tmp_path / "candidates.txt"
+    listing.write_text("a blue person\nA Zombie\n\na red person\na blue person\n")
+    config = EvaluateConfig(clip_models=[str(offline_models["clip"])], renders=2, size=64, texture="baked",
+                            candidates=str(listing))
+    from optimizer.evaluate.run import evaluate
+
+    report = evaluate([smoke_bundle], config, progress=False)
+    assert report["candidates"] == ["a blue person", "A Zombie", "a red person"]
+    assert report["num_candidates"] == 3 and report["gallery"] is None
+    (row,) = report["rows"]
+    assert row["prompt"] == "a zombie"  # found as "A Zombie"
