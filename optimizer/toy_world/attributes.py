@@ -23,7 +23,7 @@ import dataclasses
 import numpy as np
 
 __all__ = ["SKIN_COLOURS", "HAIR_COLOURS", "HEADWEAR", "HAIR", "HELD_OUT", "Attributes", "is_held_out",
-           "draw_attributes", "caption", "geometry_caption", "caption_words", "WORLD_WORDS"]
+           "draw_attributes", "caption", "canonical_caption", "all_combinations", "geometry_caption", "caption_words", "WORLD_WORDS"]
 
 #: named skin colours and the RGB (linear, in [0, 1]) their texture is built around
 SKIN_COLOURS: dict[str, tuple[float, float, float]] = {
@@ -102,18 +102,38 @@ def caption(attributes: Attributes, rng: np.random.Generator) -> str:
     if attributes.textureless:
         return geometry_caption(attributes.headwear, rng)
     template = _TEMPLATES[int(rng.integers(len(_TEMPLATES)))]
+    hat_phrase = _HAT_PHRASES[int(rng.integers(len(_HAT_PHRASES)))] if attributes.headwear == "hat" else ""
+    hair_phrase = f"with {attributes.hair} hair" if attributes.hair != "bald" else ""
+    hat_first = bool(hat_phrase and hair_phrase and rng.random() < 0.5)
+    return _compose(template, attributes, hat_phrase, hair_phrase, hat_first)
+
+
+def canonical_caption(attributes: Attributes) -> str:
+    """The one caption of ``attributes`` that classification and the demo use: the first
+    template and hat phrase, hair before hat ("a photo of the face of a blue person wearing
+    a hat")."""
+    if attributes.textureless:
+        return _GEOMETRY_TEMPLATES[0].format(extra=f" {_HAT_PHRASES[0]}" if attributes.headwear == "hat" else "")
+    hair_phrase = f"with {attributes.hair} hair" if attributes.hair != "bald" else ""
+    return _compose(_TEMPLATES[0], attributes, _HAT_PHRASES[0] if attributes.headwear == "hat" else "",
+                    hair_phrase, False)
+
+
+def _compose(template: str, attributes: Attributes, hat_phrase: str, hair_phrase: str, hat_first: bool) -> str:
     subject = f"{attributes.skin} person"
     if attributes.hair == "bald":
         subject = f"bald {subject}"
-    phrases = []
-    if attributes.hair != "bald":
-        phrases.append(f"with {attributes.hair} hair")
-    if attributes.headwear == "hat":
-        phrases.append(_HAT_PHRASES[int(rng.integers(len(_HAT_PHRASES)))])
-    if len(phrases) == 2 and rng.random() < 0.5:
-        phrases.reverse()
+    phrases = [p for p in ((hat_phrase, hair_phrase) if hat_first else (hair_phrase, hat_phrase)) if p]
     extra = "".join(f" {p}" if i == 0 else f" and {p}" for i, p in enumerate(phrases))
     return _articles(template.format(subject=subject, extra=extra))
+
+
+def all_combinations(textureless: bool = False) -> list[Attributes]:
+    """Every colour combination (skin x headwear x hair), or with ``textureless`` the two
+    geometry ones (hat or not)."""
+    if textureless:
+        return [Attributes("grey", h, "bald", True) for h in HEADWEAR]
+    return [Attributes(s, h, hair) for s in SKIN_COLOURS for h in HEADWEAR for hair in HAIR]
 
 
 def _articles(text: str) -> str:

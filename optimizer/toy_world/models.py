@@ -4,9 +4,12 @@
   its ``scaling_factor`` is SD's rule, 1 / std of the latents over the training images
   (SD's 0.18215 was found the same way), measured after the VAE is trained;
 - ``UNet2DConditionModel`` with cross-attention in its two upper levels;
-- ``CLIPTextModel`` and a real byte-level BPE ``CLIPTokenizer`` in which every word of the
-  world's captions (and the view suffixes of the training loop) is one token, built here
-  from the word list (no download);
+- a ``CLIPModel`` (ViT vision tower, text tower) trained contrastively on the world's renders
+  and captions, for ``diffhead evaluate``; its text tower, frozen, is the pipeline's
+  ``CLIPTextModel``, as SD's text encoder is OpenAI CLIP's (:func:`text_encoder_of`);
+- a real byte-level BPE ``CLIPTokenizer`` in which every word of the world's captions (and
+  the view suffixes of the training loop) is one token, built here from the word list (no
+  download);
 - SD 1.5's scheduler: ``PNDMScheduler`` with SD's config (scaled-linear betas
   0.00085..0.012 over 1,000 steps, ``skip_prk_steps``, ``steps_offset`` 1), the same
   ``alphas_cumprod`` the guidance's ``DDPMScheduler`` reads from it.
@@ -29,8 +32,8 @@ import torch
 
 from .attributes import WORLD_WORDS
 
-__all__ = ["ModelsConfig", "build_tokenizer", "build_vae", "build_unet", "build_text_encoder", "build_scheduler",
-           "save_pipeline", "replace_folder", "TOKENIZER_WORDS"]
+__all__ = ["ModelsConfig", "build_tokenizer", "build_vae", "build_unet", "text_encoder_of", "build_scheduler",
+           "build_clip", "save_clip", "save_pipeline", "replace_folder", "TOKENIZER_WORDS"]
 
 #: words the tokenizer keeps whole: the captions' and the training loop's view suffixes (CLIP's
 #: pre-tokenizer splits digits from letters, so "3d" is always "3" + "d": letters only here)
@@ -48,11 +51,18 @@ class ModelsConfig:
     unet_channels: tuple[int, int, int] = (32, 64, 64)
     unet_groups: int = 16
     attention_head_dim: int = 8
-    text_width: int = 64
-    text_layers: int = 2
-    text_heads: int = 4
     #: tokens per caption (the world's longest caption is 19 words)
     max_tokens: int = 32
+    #: the CLIPModel: both towers' width and heads (the text tower's width is the UNet's
+    #: cross-attention width), its text and vision layers; the vision tower sees
+    #: ``clip_image_size`` px (its processor resizes the renders) in patches of ``clip_patch`` px
+    clip_width: int = 64
+    clip_heads: int = 4
+    text_layers: int = 2
+    clip_layers: int = 3
+    clip_image_size: int = 64
+    clip_patch: int = 8
+    clip_projection: int = 64
 
     def __post_init__(self) -> None:
         self.vae_channels = tuple(self.vae_channels)
@@ -153,20 +163,50 @@ def build_unet(config: ModelsConfig):
         block_out_channels=config.unet_channels,
         down_block_types=("CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"),
         up_block_types=("UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"),
-        cross_attention_dim=config.text_width, attention_head_dim=config.attention_head_dim,
+        cross_attention_dim=config.clip_width, attention_head_dim=config.attention_head_dim,
         norm_num_groups=config.unet_groups,
     )
 
 
-def build_text_encoder(config: ModelsConfig, tokenizer):
-    from transformers import CLIPTextConfig, CLIPTextModel
+def text_encoder_of(clip):
+    """The ``CLIPTextModel`` of a ``CLIPModel``'s text tower (its weights copied; SD reads
+    the tower's last hidden states, not the projection), frozen and in eval mode."""
+    from transformers import CLIPTextModel
 
-    return CLIPTextModel(CLIPTextConfig(
-        vocab_size=len(tokenizer), hidden_size=config.text_width, intermediate_size=2 * config.text_width,
-        num_hidden_layers=config.text_layers, num_attention_heads=config.text_heads,
-        max_position_embeddings=config.max_tokens, bos_token_id=tokenizer.bos_token_id,
-        eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id,
-    ))
+    encoder = CLIPTextModel(clip.config.text_config)
+    # transformers 5: CLIPModel.text_model is a CLIPTextModel; 4.x: the CLIPTextTransformer
+    # that a CLIPTextModel holds as its own .text_model
+    target = encoder.text_model if hasattr(encoder, "text_model") else encoder
+    target.load_state_dict(clip.text_model.state_dict())
+    return encoder.eval().requires_grad_(False)
+
+
+def build_clip(config: ModelsConfig, tokenizer):
+    """A ``CLIPModel`` (a ViT vision tower and a text tower over the world's tokenizer) and its
+    ``CLIPProcessor`` (resize and centre crop to ``clip_image_size``, CLIP's normalisation)."""
+    from transformers import CLIPConfig, CLIPImageProcessor, CLIPModel, CLIPProcessor
+
+    text = dict(vocab_size=len(tokenizer), hidden_size=config.clip_width, intermediate_size=2 * config.clip_width,
+                num_hidden_layers=config.text_layers, num_attention_heads=config.clip_heads,
+                max_position_embeddings=config.max_tokens, bos_token_id=tokenizer.bos_token_id,
+                eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id)
+    vision = dict(hidden_size=config.clip_width, intermediate_size=2 * config.clip_width,
+                  num_hidden_layers=config.clip_layers, num_attention_heads=config.clip_heads,
+                  image_size=config.clip_image_size, patch_size=config.clip_patch)
+    model = CLIPModel(CLIPConfig(text_config=text, vision_config=vision, projection_dim=config.clip_projection))
+    size = config.clip_image_size
+    processor = CLIPProcessor(image_processor=CLIPImageProcessor(size={"shortest_edge": size},
+                                                                 crop_size={"height": size, "width": size}),
+                              tokenizer=tokenizer)
+    return model, processor
+
+
+def save_clip(folder: str | os.PathLike, model, processor) -> Path:
+    """``save_pretrained`` of the CLIP model and its processor into ``folder`` (safetensors)."""
+    folder = Path(folder)
+    model.save_pretrained(folder, safe_serialization=True)
+    processor.save_pretrained(folder)
+    return folder
 
 
 def build_scheduler():
@@ -190,9 +230,11 @@ def replace_folder(staged: Path, target: Path) -> None:
 
 
 def save_pipeline(folder: str | os.PathLike, vae, text_encoder, tokenizer, unet, scheduler=None,
-                  extra_files: dict[str, str] | None = None) -> Path:
+                  extra_files: dict[str, str] | None = None, clip=None) -> Path:
     """Write a Stable Diffusion pipeline folder (safetensors) atomically: staged beside
-    ``folder`` and renamed into place. ``extra_files``: name -> text written into it too."""
+    ``folder`` and renamed into place. ``extra_files``: name -> text written into it too;
+    ``clip``: ``(model, processor)`` written to its ``clip`` subfolder (the pipeline's
+    ``model_index.json`` does not name it, so loading the pipeline ignores it)."""
     from diffusers import StableDiffusionPipeline
 
     folder = Path(folder)
@@ -203,6 +245,8 @@ def save_pipeline(folder: str | os.PathLike, vae, text_encoder, tokenizer, unet,
                                        scheduler=scheduler or build_scheduler(), safety_checker=None,
                                        feature_extractor=None, requires_safety_checker=False)
         pipe.save_pretrained(staged, safe_serialization=True)
+        if clip is not None:
+            save_clip(staged / "clip", *clip)
         for name, text in (extra_files or {}).items():
             (staged / name).write_text(text)
         os.chmod(staged, 0o777 & ~_umask())
@@ -223,7 +267,7 @@ def folder_megabytes(folder: str | os.PathLike) -> dict[str, float]:
     """MB (10^6 bytes) of each component's weight files in a pipeline folder, and the total."""
     folder = Path(folder)
     sizes = {}
-    for sub in ("vae", "unet", "text_encoder"):
+    for sub in ("vae", "unet", "text_encoder", "clip"):
         sizes[sub] = sum(p.stat().st_size for p in (folder / sub).glob("*.safetensors")) / 1e6
     sizes["total"] = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) / 1e6
     return sizes

@@ -1,15 +1,33 @@
-"""``diffhead toy-world train DIR``: the world's VAE, then its UNet and text encoder.
+"""``diffhead toy-world train DIR``: the world's VAE, then its CLIP, then its UNet.
 
 1. **Images.** ``images`` draws of the world (indices ``0..images-1`` of the seed), rendered
    once and kept in memory as bytes, with their captions.
 2. **VAE** (``vae_steps``): L1 reconstruction of a sampled posterior's decoding plus
    ``kl_weight`` times the KL term (SD's VAE has a KL weight of 1e-6 too; it has LPIPS and a
-   GAN term as well, which this one has not). Then SD's latent scaling: ``scaling_factor`` =
+   GAN term as well, which this one has not), on random ``vae_crop`` px crops (SD's VAE was
+   trained on 256 px crops of larger images; the model is convolutional, so it encodes the
+   whole 128 px image as well). Why crops: a step costs a quarter, and the VAE needs the
+   steps: after 300 whole-image steps (batch 8) its decodings had lost the colours (mean
+   absolute error 0.19 of the [0, 1] range, the per-pixel chroma a fifth of the images'). Then SD's latent scaling: ``scaling_factor`` =
    1 / std of the posterior means over all the images.
-3. **UNet and text encoder** (``unet_steps``), jointly, from scratch (SD's text encoder was
-   a pretrained CLIP; here none exists): SD's epsilon loss at timesteps uniform in
-   ``0..999`` on the scaled latents (a posterior sample per step), the caption dropped to the
-   empty prompt with probability ``caption_dropout`` (classifier-free guidance).
+3. **CLIP** (``clip_steps``): a ``CLIPModel``, contrastively on (render, caption) pairs,
+   colour and textureless. The targets are supervised-contrastive: an image's positives are
+   every caption in the batch that names the same attributes (the world has few
+   combinations, so a batch holds many paraphrases of one; CLIP's one-hot targets would push
+   them apart). With probability ``clip_noise_share`` the background is replaced by
+   per-pixel uniform noise, the evaluation protocol's (the renders' coverage is kept with
+   them); the images pass through the model's own ``CLIPProcessor`` as at evaluation. It
+   scores ``diffhead evaluate``, and its text tower is the pipeline's text encoder.
+4. **UNet** (``unet_steps``), from scratch, conditioned on the CLIP text tower's last hidden
+   states, frozen: SD's own design (its text encoder is OpenAI CLIP's, never trained with
+   the UNet). SD's epsilon loss at timesteps uniform in ``0..999`` on the scaled latents (a
+   posterior sample per step), the caption dropped to the empty prompt with probability
+   ``caption_dropout`` (classifier-free guidance). Why frozen CLIP and not a text encoder
+   trained with the UNet from scratch (the first version): after 1,800 steps that one had
+   learned the hat but not the colours. Its hidden states for "red" and "blue" captions
+   differed by 13 % of their norm, the UNet's predictions did not differ at all, and the
+   samples' colour followed the initial noise whatever the prompt (18 % skin accuracy, chance
+   17 %); the contrastive CLIP's differ by 150 %.
 
 Every random draw comes from generators seeded from ``seed``; the step counts are fixed
 numbers (``--minutes`` chooses them from the rates measured on this CPU, see
@@ -35,8 +53,9 @@ import torch
 import torch.nn.functional as F
 
 from ..atomic import atomic_write
-from .models import ModelsConfig, build_scheduler, build_text_encoder, build_tokenizer, build_unet, build_vae, \
-    folder_megabytes, parameter_count, save_pipeline
+from .attributes import caption_words
+from .models import ModelsConfig, build_clip, build_scheduler, build_tokenizer, build_unet, build_vae, \
+    folder_megabytes, parameter_count, save_pipeline, text_encoder_of
 from .world import ToyWorld, WorldConfig
 
 __all__ = ["TrainConfig", "train", "MARKER", "STEP_SECONDS", "check_output"]
@@ -46,19 +65,25 @@ MARKER = "toy_world.json"
 #: seconds per image rendered, per VAE step and per UNet step at the default sizes and batches,
 #: one thread, measured on this 2-core CPU while shared (issue 25's first session); only
 #: ``--minutes`` reads them
-STEP_SECONDS = {"image": 0.035, "vae": 1.3, "unet": 0.65}
+STEP_SECONDS = {"image": 0.035, "vae": 0.15, "unet": 0.65, "clip": 0.25}
 
 
 @dataclasses.dataclass
 class TrainConfig:
     seed: int = 0
-    images: int = 1024
-    vae_steps: int = 200
-    unet_steps: int = 500
+    # the defaults are the shipped models' run (about 30 minutes on this 2-core CPU, one thread)
+    images: int = 2048
+    vae_steps: int = 3000
+    unet_steps: int = 1800
+    clip_steps: int = 600
     vae_batch: int = 8
+    vae_crop: int = 64
     unet_batch: int = 16
+    clip_batch: int = 64
     vae_lr: float = 1e-3
-    unet_lr: float = 5e-4
+    unet_lr: float = 1e-3
+    clip_lr: float = 1e-3
+    clip_noise_share: float = 0.5
     kl_weight: float = 1e-6
     caption_dropout: float = 0.1
     checkpoint_every: int = 50
@@ -71,12 +96,14 @@ class TrainConfig:
     world: WorldConfig = dataclasses.field(default_factory=WorldConfig)
 
     def __post_init__(self) -> None:
-        for name in ("images", "vae_batch", "unet_batch", "checkpoint_every", "log_every", "threads"):
+        for name in ("images", "vae_batch", "unet_batch", "clip_batch", "checkpoint_every", "log_every", "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"toy-world train: {name} must be at least 1, got {getattr(self, name)}")
-        for name in ("vae_steps", "unet_steps"):
+        for name in ("vae_steps", "unet_steps", "clip_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"toy-world train: {name} must not be negative, got {getattr(self, name)}")
+        if self.vae_crop < 8 or self.vae_crop % 8:
+            raise ValueError(f"toy-world train: vae_crop must be a positive multiple of 8, got {self.vae_crop}")
         if self.models.image_size != self.world.image_size:
             raise ValueError(f"toy-world train: the models' image size {self.models.image_size} is not the world's "
                              f"{self.world.image_size}")
@@ -84,13 +111,16 @@ class TrainConfig:
     @classmethod
     def for_minutes(cls, minutes: float, **changes) -> "TrainConfig":
         """Step counts that take about ``minutes`` at :data:`STEP_SECONDS`: the images first,
-        then a third of the rest for the VAE and two thirds for the UNet."""
+        then a tenth of the rest for CLIP, and of what is left a quarter for the VAE and
+        three quarters for the UNet."""
         if not minutes > 0:
             raise ValueError(f"toy-world train: --minutes must be positive, got {minutes}")
         config = cls(**changes)
         left = max(minutes * 60.0 - config.images * STEP_SECONDS["image"], 0.0)
-        config.vae_steps = max(1, int(left / 3 / STEP_SECONDS["vae"]))
-        config.unet_steps = max(1, int(2 * left / 3 / STEP_SECONDS["unet"]))
+        config.clip_steps = max(1, int(left / 10 / STEP_SECONDS["clip"]))
+        left *= 0.9
+        config.vae_steps = max(1, int(left / 4 / STEP_SECONDS["vae"]))
+        config.unet_steps = max(1, int(3 * left / 4 / STEP_SECONDS["unet"]))
         return config
 
     def settings(self) -> dict:
@@ -114,16 +144,24 @@ def _report_default(line: str) -> None:
     print(line, flush=True)
 
 
-def _render_pool(world: ToyWorld, config: TrainConfig, report) -> tuple[torch.Tensor, list[str]]:
-    images, captions = [], []
+def _to_bytes(x: torch.Tensor) -> torch.Tensor:
+    return (x * 255 + 0.5).clamp(0, 255).to(torch.uint8)
+
+
+def _render_pool(world: ToyWorld, config: TrainConfig, report) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
+    """Images ``(N, 3, S, S)`` and coverages ``(N, 1, S, S)`` as bytes, and the captions."""
+    images, alphas, captions = [], [], []
     start = time.perf_counter()
-    for samples, batch in world.images(config.seed, range(config.images), batch=16):
-        images.append((batch * 255 + 0.5).clamp(0, 255).to(torch.uint8))
+    for start_index in range(0, config.images, 16):
+        samples = [world.sample(config.seed, i) for i in range(start_index, min(start_index + 16, config.images))]
+        rendered = world.render(samples)
+        images.append(_to_bytes(rendered["image"]))
+        alphas.append(_to_bytes(rendered["alpha"]))
         captions += [s.caption for s in samples]
         done = len(captions)
         if done % 256 == 0 or done == config.images:
             report(f"images {done}/{config.images} ({(time.perf_counter() - start) / done:.3f} s/image)")
-    return torch.cat(images), captions
+    return torch.cat(images), torch.cat(alphas), captions
 
 
 class _Run:
@@ -135,27 +173,29 @@ class _Run:
         self.tokenizer = build_tokenizer(work / "tokenizer", config.models.max_tokens)
         self.vae = build_vae(config.models)
         self.unet = build_unet(config.models)
-        self.text_encoder = build_text_encoder(config.models, self.tokenizer)
+        self.clip, self.clip_processor = build_clip(config.models, self.tokenizer)
         self.vae_optim = torch.optim.AdamW(self.vae.parameters(), lr=config.vae_lr, weight_decay=0.0)
-        self.unet_optim = torch.optim.AdamW([*self.unet.parameters(), *self.text_encoder.parameters()],
-                                            lr=config.unet_lr, weight_decay=0.0)
+        self.unet_optim = torch.optim.AdamW(self.unet.parameters(), lr=config.unet_lr, weight_decay=0.0)
+        self.clip_optim = torch.optim.AdamW(self.clip.parameters(), lr=config.clip_lr, weight_decay=0.0)
         self.generator = torch.Generator().manual_seed(config.seed + 1)
-        self.losses = {"vae": [], "unet": []}
+        self.losses = {"vae": [], "unet": [], "clip": []}
         self.elapsed = 0.0  # seconds of training before this process (a resumed run)
 
     def state(self) -> dict:
         return {"settings": self.config.settings(), "vae": self.vae.state_dict(), "unet": self.unet.state_dict(),
-                "text_encoder": self.text_encoder.state_dict(), "vae_optim": self.vae_optim.state_dict(),
-                "unet_optim": self.unet_optim.state_dict(), "generator": self.generator.get_state(),
+                "vae_optim": self.vae_optim.state_dict(),
+                "unet_optim": self.unet_optim.state_dict(), "clip": self.clip.state_dict(),
+                "clip_optim": self.clip_optim.state_dict(), "generator": self.generator.get_state(),
                 "losses": self.losses, "scaling_factor": float(self.vae.config.scaling_factor),
                 "elapsed": self.elapsed}
 
     def load(self, state: dict) -> None:
         self.vae.load_state_dict(state["vae"])
         self.unet.load_state_dict(state["unet"])
-        self.text_encoder.load_state_dict(state["text_encoder"])
         self.vae_optim.load_state_dict(state["vae_optim"])
         self.unet_optim.load_state_dict(state["unet_optim"])
+        self.clip.load_state_dict(state["clip"])
+        self.clip_optim.load_state_dict(state["clip_optim"])
         self.generator.set_state(state["generator"])
         self.losses = state["losses"]
         self.vae.register_to_config(scaling_factor=state["scaling_factor"])
@@ -172,7 +212,10 @@ def _save_checkpoint(path: Path, run: _Run, started: float) -> None:
 def _vae_step(run: _Run, pool: torch.Tensor) -> float:
     c, g = run.config, run.generator
     idx = torch.randint(len(pool), (c.vae_batch,), generator=g)
-    x = pool[idx].float() / 127.5 - 1
+    size = pool.shape[-1]
+    crop = min(c.vae_crop, size)
+    i, j = torch.randint(0, size - crop + 1, (2,), generator=g).tolist()
+    x = pool[idx, :, i:i + crop, j:j + crop].float() / 127.5 - 1
     posterior = run.vae.encode(x).latent_dist
     z = posterior.mean + posterior.std * torch.randn(posterior.mean.shape, generator=g)
     reconstruction = run.vae.decode(z).sample
@@ -194,7 +237,7 @@ def _encode_pool(vae, pool: torch.Tensor, batch: int = 32) -> tuple[torch.Tensor
     return torch.cat(means), torch.cat(stds)
 
 
-def _unet_step(run: _Run, means, stds, ids, empty, noise_scheduler) -> float:
+def _unet_step(run: _Run, means, stds, hidden, empty, noise_scheduler) -> float:
     c, g = run.config, run.generator
     idx = torch.randint(len(means), (c.unet_batch,), generator=g)
     scale = float(run.vae.config.scaling_factor)
@@ -203,13 +246,43 @@ def _unet_step(run: _Run, means, stds, ids, empty, noise_scheduler) -> float:
     t = torch.randint(0, noise_scheduler.config.num_train_timesteps, (c.unet_batch,), generator=g)
     noisy = noise_scheduler.add_noise(latents, noise, t)
     drop = torch.rand(c.unet_batch, generator=g) < c.caption_dropout
-    tokens = torch.where(drop[:, None], empty, ids[idx])
-    embedding = run.text_encoder(tokens)[0]
+    embedding = torch.where(drop[:, None, None], empty, hidden[idx])
     prediction = run.unet(noisy, t, embedding).sample
     loss = F.mse_loss(prediction, noise)
     run.unet_optim.zero_grad(set_to_none=True)
     loss.backward()
     run.unet_optim.step()
+    return loss.item()
+
+
+def attribute_keys(captions: list[str]) -> torch.Tensor:
+    """``(N,)`` one integer per distinct set of attributes the captions name (paraphrases of
+    one set share it)."""
+    seen: dict[tuple, int] = {}
+    return torch.tensor([seen.setdefault(tuple(sorted(caption_words(c).items())), len(seen)) for c in captions])
+
+
+def _soft_cross_entropy(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    return -(targets * logits.log_softmax(-1)).sum(-1).mean()
+
+
+def _clip_step(run: _Run, pool, alphas, ids, attention, keys) -> float:
+    c, g = run.config, run.generator
+    idx = torch.randint(len(pool), (c.clip_batch,), generator=g)
+    x = pool[idx].float() / 255
+    alpha = alphas[idx].float() / 255
+    noise = torch.rand(x.shape, generator=g)
+    noisy = torch.rand(c.clip_batch, generator=g) < c.clip_noise_share
+    x = torch.where(noisy[:, None, None, None], x * alpha + noise * (1 - alpha), x)
+    pixels = run.clip_processor.image_processor(images=list(x.permute(0, 2, 3, 1).numpy()), return_tensors="pt",
+                                                do_rescale=False)["pixel_values"]
+    logits = run.clip(input_ids=ids[idx], attention_mask=attention[idx], pixel_values=pixels).logits_per_image
+    same = (keys[idx][:, None] == keys[idx][None, :]).float()
+    targets = same / same.sum(1, keepdim=True)
+    loss = 0.5 * (_soft_cross_entropy(logits, targets) + _soft_cross_entropy(logits.T, targets.T))
+    run.clip_optim.zero_grad(set_to_none=True)
+    loss.backward()
+    run.clip_optim.step()
     return loss.item()
 
 
@@ -249,11 +322,12 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
             raise ValueError(f"toy-world train: {checkpoint} was written with other settings (seed, sizes or steps); "
                              "rerun without --resume to start again")
         run.load(state)
-        report(f"resumed at VAE step {len(run.losses['vae'])}, UNet step {len(run.losses['unet'])}")
+        report(f"resumed at VAE step {len(run.losses['vae'])}, CLIP step {len(run.losses['clip'])}, "
+               f"UNet step {len(run.losses['unet'])}")
     world = ToyWorld(config.world)
     report(f"world: crown margin {world.margin * 100:.2f} cm (the hat's thickness); rendering {config.images} images")
     t0 = time.perf_counter()
-    pool, captions = _render_pool(world, config, report)
+    pool, alphas, captions = _render_pool(world, config, report)
     image_seconds = (time.perf_counter() - t0) / len(pool)
 
     def log(phase: str, step: int, total: int) -> None:
@@ -270,27 +344,39 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
             _save_checkpoint(checkpoint, run, started)
     run.vae.eval().requires_grad_(False)
     means, stds = _encode_pool(run.vae, pool)
-    if not run.losses["unet"]:  # SD's rule, once, from the trained VAE (a resumed run keeps its own)
+    if not run.losses["clip"] and not run.losses["unet"]:  # SD's rule, once, from the trained VAE
         run.vae.register_to_config(scaling_factor=float(1.0 / means.std().clamp(min=1e-6)))
         _save_checkpoint(checkpoint, run, started)
     report(f"latent scaling factor {run.vae.config.scaling_factor:.5f} (1 / std of the latents)")
 
+    tok = run.tokenizer
+    tokens = tok(captions, padding="max_length", max_length=tok.model_max_length, truncation=True,
+                 return_tensors="pt")
+    keys = attribute_keys(captions)
+    run.clip.train()
+    for step in range(len(run.losses["clip"]), config.clip_steps):
+        run.losses["clip"].append(_clip_step(run, pool, alphas, tokens.input_ids, tokens.attention_mask, keys))
+        if (step + 1) % config.log_every == 0 or step + 1 == config.clip_steps:
+            log("clip", step + 1, config.clip_steps)
+        if (step + 1) % config.checkpoint_every == 0:
+            _save_checkpoint(checkpoint, run, started)
+    run.clip.eval()
+
+    text_encoder = text_encoder_of(run.clip)
+    empty_ids = tok([""], padding="max_length", max_length=tok.model_max_length, return_tensors="pt").input_ids
+    with torch.no_grad():  # frozen: every caption's hidden states once
+        hidden = torch.cat([text_encoder(tokens.input_ids[i:i + 256])[0] for i in range(0, len(captions), 256)])
+        empty = text_encoder(empty_ids)[0]
     scheduler = build_scheduler()
     noise_scheduler = DDPMScheduler.from_config(scheduler.config)
-    tok = run.tokenizer
-    ids = tok(captions, padding="max_length", max_length=tok.model_max_length, truncation=True,
-              return_tensors="pt").input_ids
-    empty = tok([""], padding="max_length", max_length=tok.model_max_length, return_tensors="pt").input_ids
     run.unet.train()
-    run.text_encoder.train()
     for step in range(len(run.losses["unet"]), config.unet_steps):
-        run.losses["unet"].append(_unet_step(run, means, stds, ids, empty, noise_scheduler))
+        run.losses["unet"].append(_unet_step(run, means, stds, hidden, empty, noise_scheduler))
         if (step + 1) % config.log_every == 0 or step + 1 == config.unet_steps:
             log("unet", step + 1, config.unet_steps)
         if (step + 1) % config.checkpoint_every == 0:
             _save_checkpoint(checkpoint, run, started)
     run.unet.eval()
-    run.text_encoder.eval()
 
     wall = run.elapsed + time.perf_counter() - started
     summary = {
@@ -300,11 +386,11 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
         "wall_seconds": wall,
         "scaling_factor": float(run.vae.config.scaling_factor),
         "parameters": {"vae": parameter_count(run.vae), "unet": parameter_count(run.unet),
-                       "text_encoder": parameter_count(run.text_encoder)},
+                       "clip": parameter_count(run.clip)},
         "losses": run.losses,
     }
-    save_pipeline(out, run.vae, run.text_encoder, run.tokenizer, run.unet, scheduler,
-                  extra_files={MARKER: json.dumps(summary, indent=1)})
+    save_pipeline(out, run.vae, text_encoder, run.tokenizer, run.unet, scheduler,
+                  extra_files={MARKER: json.dumps(summary, indent=1)}, clip=(run.clip, run.clip_processor))
     summary["megabytes"] = folder_megabytes(out)
     shutil.rmtree(work, ignore_errors=True)
     report(f"wrote {out} ({summary['megabytes']['total']:.1f} MB, {wall:.0f} s)")
@@ -329,9 +415,11 @@ def main_train(args) -> int:
         config.vae_steps = args.vae_steps
     if args.unet_steps is not None:
         config.unet_steps = args.unet_steps
+    if args.clip_steps is not None:
+        config.clip_steps = args.clip_steps
     config.__post_init__()
     summary = train(args.dir, config, resume=args.resume)
-    for phase in ("vae", "unet"):
+    for phase in ("vae", "unet", "clip"):
         first, last = first_last(summary["losses"][phase])
         print(f"{phase} loss {first:.4f} -> {last:.4f} over {len(summary['losses'][phase])} steps", file=sys.stderr)
     return 0

@@ -15,18 +15,19 @@ import pytest
 import torch
 
 from optimizer.toy_world.attributes import caption, draw_attributes
-from optimizer.toy_world.models import TOKENIZER_WORDS, ModelsConfig, build_scheduler, build_text_encoder, \
-    build_tokenizer, build_unet, build_vae, folder_megabytes, save_pipeline
+from optimizer.toy_world.models import TOKENIZER_WORDS, ModelsConfig, build_clip, build_scheduler, build_tokenizer, \
+    build_unet, build_vae, folder_megabytes, save_pipeline, text_encoder_of
 from optimizer.toy_world.train import MARKER, TrainConfig, first_last, train
 from optimizer.toy_world.world import WorldConfig
 
 SMALL = dict(vae_channels=(8, 8, 16, 16), vae_groups=4, unet_channels=(16, 32, 32), unet_groups=8,
-             attention_head_dim=4, text_width=32, text_layers=1, text_heads=2)
+             attention_head_dim=4, clip_width=32, clip_heads=2, text_layers=1, clip_layers=1)
 
 
-def small_config(seed=0, vae_steps=30, unet_steps=30, images=24) -> TrainConfig:
-    return TrainConfig(seed=seed, images=images, vae_steps=vae_steps, unet_steps=unet_steps, vae_batch=4,
-                       unet_batch=8, vae_lr=3e-3, unet_lr=2e-3, log_every=10, checkpoint_every=10,
+def small_config(seed=0, vae_steps=60, unet_steps=30, images=24, clip_steps=30) -> TrainConfig:
+    return TrainConfig(seed=seed, images=images, vae_steps=vae_steps, unet_steps=unet_steps, clip_steps=clip_steps,
+                       vae_batch=4, unet_batch=8, clip_batch=16, vae_lr=3e-3, unet_lr=2e-3, log_every=10,
+                       checkpoint_every=10,
                        models=ModelsConfig(**SMALL), world=WorldConfig())
 
 
@@ -52,12 +53,14 @@ def test_every_caption_word_is_one_token(tmp_path):
 
 def test_a_short_training_run_learns(trained):
     out, summary, lines = trained
-    for phase in ("vae", "unet"):
+    for phase in ("vae", "unet", "clip"):
         first, last = first_last(summary["losses"][phase])
         assert last < 0.85 * first, (phase, first, last)
-    assert any(line.startswith("vae step 10/30 loss") for line in lines)
+    assert any(line.startswith("vae step 10/60 loss") for line in lines)
     assert any(line.startswith("unet step 30/30 loss") for line in lines)
+    assert any(line.startswith("clip step 30/30 loss") for line in lines)
     assert (out / MARKER).is_file() and not out.with_name(out.name + ".train").exists()
+    assert (out / "clip" / "model.safetensors").is_file()
     assert json.loads((out / MARKER).read_text())["losses"] == summary["losses"]
     # SD's latent scaling: the scaled latents of the training images have unit std
     assert 0.01 < summary["scaling_factor"] < 100
@@ -81,10 +84,19 @@ def test_the_folder_loads_through_the_guidance_path_and_samples(trained):
                  generator=torch.Generator().manual_seed(0)).images
     assert image.shape == (1, 128, 128, 3) and np.isfinite(image).all()
     assert type(pipe.scheduler).__name__ == "PNDMScheduler"
+    # the CLIP model beside it loads as `diffhead evaluate --clip DIR/clip` loads one
+    from optimizer.guidance.clip import ClipEmbedder
+
+    clip = ClipEmbedder(str(out / "clip"))
+    assert clip.images(torch.rand(2, 3, 224, 224)).shape == clip.texts(["a blue person", "a red person"]).shape
+    # the pipeline's text encoder is that CLIP's text tower (SD's design), hidden state for hidden state
+    ids = pipe.tokenizer(["a photo of the face of a blue person"], padding="max_length", return_tensors="pt").input_ids
+    with torch.no_grad():
+        assert torch.equal(pipe.text_encoder(ids)[0], clip.model.text_model(ids)[0])
 
 
 def test_training_is_determined_by_the_seed(tmp_path):
-    runs = [train(tmp_path / name, small_config(seed, 3, 3, images=8), report=lambda _: None)
+    runs = [train(tmp_path / name, small_config(seed, 3, 3, images=8, clip_steps=3), report=lambda _: None)
             for name, seed in (("a", 0), ("b", 0), ("c", 1))]
     assert runs[0]["losses"] == runs[1]["losses"]
     assert runs[0]["losses"] != runs[2]["losses"]
@@ -96,7 +108,8 @@ def test_the_shipped_sizes_fit_the_budget(tmp_path):
     config = ModelsConfig()
     tokenizer = build_tokenizer(tmp_path / "tok")
     vae, unet = build_vae(config), build_unet(config)
-    save_pipeline(tmp_path / "sd", vae, build_text_encoder(config, tokenizer), tokenizer, unet, build_scheduler())
+    clip = build_clip(config, tokenizer)
+    save_pipeline(tmp_path / "sd", vae, text_encoder_of(clip[0]), tokenizer, unet, build_scheduler(), clip=clip)
     sizes = folder_megabytes(tmp_path / "sd")
     assert sizes["total"] < 25, sizes
     assert 2 ** (len(vae.config.block_out_channels) - 1) == 8  # SD's 8x: the pipeline's sizes hold
@@ -126,7 +139,7 @@ class _Stop(Exception):
 
 
 def test_an_interrupted_run_resumes_to_the_same_models(tmp_path):
-    config = small_config(0, 3, 4, images=8)
+    config = small_config(0, 3, 4, images=8, clip_steps=2)
     config.log_every = config.checkpoint_every = 1
     whole = train(tmp_path / "whole", config, report=lambda _: None)
 
@@ -142,7 +155,7 @@ def test_an_interrupted_run_resumes_to_the_same_models(tmp_path):
     assert resumed["losses"] == whole["losses"]
     a, b = ((tmp_path / n / "unet" / "diffusion_pytorch_model.safetensors").read_bytes() for n in ("whole", "cut"))
     assert a == b
-    other = small_config(1, 3, 4, images=8)
+    other = small_config(1, 3, 4, images=8, clip_steps=2)
     other.log_every = other.checkpoint_every = 1
     (tmp_path / "cut.train").mkdir()
     torch.save({"settings": config.settings()}, tmp_path / "cut.train" / "checkpoint.pt")
