@@ -1,0 +1,91 @@
+"""The measurement's CLIP-free measures (``toy_world/measure.py``) against independent
+references: the face colour against a texel-by-texel raster of the face's UV triangles, the
+crown height against the template's own and enlarged crowns."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from diffhead_formats.bundle import read_bundle
+from optimizer.toy_world.measure import _template_crown, crown_height, face_colour, plan, world_prompt
+from optimizer.toy_world.attributes import Attributes, caption_words
+
+
+def _copy(bundle, tmp_path):
+    out = tmp_path / "bundle"
+    shutil.copytree(bundle, out)
+    return out
+
+
+def _texel_raster_mean(b, texture: np.ndarray) -> np.ndarray:
+    """Mean texel colour over the texels whose centres lie in a face-region UV triangle (each
+    texel counted once per triangle that holds it, triangle by triangle)."""
+    from optimizer.head.regions import derive_regions
+
+    v, f, vt, ft = b.rig["v_template"], b.rig["f"], b.rig["vt"], b.rig["ft"]
+    face = derive_regions(v, f)["face"][f].all(1)
+    H, W = texture.shape[:2]
+    total, count = np.zeros(3), 0
+    for tri in vt[ft[face]]:
+        px = np.stack([tri[:, 0] * W - 0.5, (1 - tri[:, 1]) * H - 0.5], 1)
+        lo, hi = np.floor(px.min(0)).astype(int), np.ceil(px.max(0)).astype(int)
+        xs, ys = np.meshgrid(np.arange(max(lo[0], 0), min(hi[0], W - 1) + 1),
+                             np.arange(max(lo[1], 0), min(hi[1], H - 1) + 1))
+        p = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+        a, bb, c = px
+        d = (bb[1] - c[1]) * (a[0] - c[0]) + (c[0] - bb[0]) * (a[1] - c[1])
+        if abs(d) < 1e-12:
+            continue
+        l1 = ((bb[1] - c[1]) * (p[:, 0] - c[0]) + (c[0] - bb[0]) * (p[:, 1] - c[1])) / d
+        l2 = ((c[1] - a[1]) * (p[:, 0] - c[0]) + (a[0] - c[0]) * (p[:, 1] - c[1])) / d
+        inside = (l1 >= 0) & (l2 >= 0) & (1 - l1 - l2 >= 0)
+        total += texture[p[inside, 1].astype(int), p[inside, 0].astype(int)].sum(0)
+        count += int(inside.sum())
+    return total / count
+
+
+def test_face_colour_is_the_textures_mean_over_the_face(smoke_bundle, tmp_path):
+    bundle = _copy(smoke_bundle, tmp_path)
+    b = read_bundle(bundle)
+    size = 256
+    # a smooth texture: R ramps with u, G with v, B constant (the two means agree where the
+    # texture is smooth; a per-texel noise would not average the same over so few texels)
+    u, v = np.meshgrid((np.arange(size) + 0.5) / size, 1 - (np.arange(size) + 0.5) / size)
+    texture = np.stack([u, v, np.full_like(u, 0.3)], -1)
+    Image.fromarray((texture * 255 + 0.5).astype(np.uint8)).save(b.texture_png)
+    measured = np.array(face_colour(bundle)["rgb"])
+    reference = _texel_raster_mean(b, np.asarray(Image.open(b.texture_png), np.float64) / 255)
+    assert np.abs(measured - reference).max() < 0.02, (measured, reference)
+    # a uniform texture is its own colour, and the nearest named colour is found
+    Image.fromarray(np.full((size, size, 3), (31, 71, 224), np.uint8)).save(b.texture_png)
+    result = face_colour(bundle)
+    assert np.allclose(result["rgb"], np.array([31, 71, 224]) / 255, atol=1e-6) and result["nearest"] == "blue"
+
+
+def test_crown_height_reads_the_template_crowns(smoke_bundle, tmp_path):
+    from optimizer.bundle.writer import write_bundle
+    from optimizer.head.template import prepare_template
+    from optimizer.toy_world.world import standin_arrays
+
+    b = read_bundle(smoke_bundle)
+    template = prepare_template(standin_arrays())
+    base, margin = _template_crown()
+    assert margin == pytest.approx(0.0297, abs=0.001)
+    for name, vertices, share in (("base", template.base_vertices, 0.0), ("enlarged", template.enlarged_vertices, 1.0)):
+        rig = {**b.rig, "v_template": vertices.astype(b.rig["v_template"].dtype)}
+        out = write_bundle(tmp_path / name, b.meta, rig, np.asarray(Image.open(b.texture_png).convert("RGB")),
+                           b.texture_latent)
+        assert crown_height(out) / margin == pytest.approx(share, abs=0.01), name
+
+
+def test_the_plan_names_its_prompts_as_captions():
+    runs = plan((0, 1))
+    assert len([r for r in runs if r.group == "main"]) == 12
+    assert {r.group for r in runs} >= {"main", "no_seg", "no_schedule", "no_shading", "csd", "nfsd"}
+    words = caption_words("a photo of the face of " + world_prompt(Attributes("purple", "hat", "bald")))
+    assert words == {"skin": "purple", "hair": "bald", "hat": True, "textureless": False}
+    assert len({r.name for r in runs}) == len(runs)
