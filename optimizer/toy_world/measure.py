@@ -265,8 +265,10 @@ def measure(out: str | Path, runs: list[Run] | None = None, jobs: int = 2, rende
         bundle = out / "avatars" / run.name
         if (bundle / "avatar.json").is_file():
             return
-        seconds[run.name] = _run_logged(_generate_command(run, bundle, model, iterations),
-                                        out / "logs" / f"{run.name}.log", 1)
+        command = _generate_command(run, bundle, model, iterations)
+        if (bundle.with_name(bundle.name + ".run") / "checkpoint.pt").is_file():
+            command.append("--resume")  # an interrupted measurement: continue this avatar
+        seconds[run.name] = _run_logged(command, out / "logs" / f"{run.name}.log", 1)
         report(f"{run.name}: {seconds[run.name]:.0f} s")
 
     with ThreadPoolExecutor(max_workers=jobs) as pool:

@@ -19,6 +19,9 @@ fails with its dotted name. Presets (``PRESETS``):
   prompts, so the back, sides and crown of the head are trained too; and L_seg's soft
   silhouette at the masks' own resolution (``render.silhouette_size = "mask"``, issue 26)
   instead of the paper's 64 px upsampled, so that an outline is held where the masks put it. No ControlNet (issue 19's part 1 is not part of it yet).
+- ``toy``: the miniature world (issue 25, ``docs/toy_world.md``): the paper's schedule shape
+  and settings at the world's sizes (400 iterations, 128 px renders, 16 x 16 latents), with
+  the world's shipped models (``TOY_WORLD_MODEL``) and background masks.
 - ``smoke``: tiny sizes that finish on a 2-core CPU in about 15 s with the offline
   models: 24 iterations, 128 px renders to 16 px latents, 64 px texture, 5 mask views.
 """
@@ -32,6 +35,7 @@ import math
 import re
 import types
 import typing
+from pathlib import Path
 from typing import Any
 
 from diffhead_formats.jsontext import loads as json_loads
@@ -42,6 +46,10 @@ from ..guidance.segment import SegmenterConfig
 from ..head.template import TemplateConfig
 from ..render.renderer import RenderConfig
 from .schedule import ScheduleConfig
+
+#: the miniature world's shipped Stable Diffusion folder (its CLIP in ``clip/``), the ``toy``
+#: preset's model (``optimizer/toy_world``, made by ``diffhead toy-world train``)
+TOY_WORLD_MODEL = Path(__file__).resolve().parent.parent / "toy_world" / "weights" / "sd"
 
 __all__ = ["LossConfig", "OptimConfig", "RunConfig", "InputConfig", "TrainConfig", "PRESETS", "ABLATIONS", "AT_MOST",
            "build_config", "scaled_schedule", "load_config_file"]
@@ -374,6 +382,22 @@ PRESETS: dict[str, dict[str, Any]] = {
         "guidance": {"method": "nfsd", "weighting": "dreamfusion", "anneal": "linear", "anneal_max_step_percent": 0.5},
         "render": {"silhouette_size": "mask"},
         "run": {"azimuth_mode": "full", "front_share": 0.5, "elevation_range": [-20.0, 25.0], "view_prompts": True},
+    },
+    "toy": {
+        # the miniature world (issue 25, docs/toy_world.md): the paper's schedule shape and
+        # settings at the world's sizes. 400 iterations in the paper's proportions (30 %
+        # texture warm-up, then dual / texture blocks of 2 : 1, masks refreshed every texture
+        # block's length, the alpha ramp as long as a dual block); 128 px renders to 16 x 16
+        # latents as the world's models are trained; the silhouette at latent size as the
+        # paper's 64 px is SD's; the latent texture 128 px (the paper's 512 is 8 x its latents);
+        # the world's shipped models; background masks (SAM is not trained for the world)
+        "schedule": {"iterations": 400, "texture_warmup": 120, "dual_block": 80, "texture_block": 40,
+                     "mask_every": 40, "alpha_ramp": 80},
+        "guidance": {"model": str(TOY_WORLD_MODEL)},
+        "segment": {"kind": "background"},
+        "render": {"render_size": 128, "latent_size": 16, "silhouette_size": 16},
+        "avatar": {"texture_size": 128},
+        "run": {"bake_size": 256, "checkpoint_every": 100, "preview_every": 100},
     },
     "smoke": {
         "schedule": {"iterations": 24, "texture_warmup": 8, "dual_block": 6, "texture_block": 2, "mask_every": 6,

@@ -618,7 +618,12 @@ def test_skin_weights_an_export_cannot_carry_are_reported(blender, smoke_bundle,
     result = export_bundle(str(bundle), "glb", str(tmp_path / "five.glb"))
     (warning,) = result.warnings
     assert "10 vertices have more than 4 joint influences" in warning and "0.05" in warning and "GLB" in warning
-    assert "16 vertices have joint weights <= 0.0001" in warning  # the stand-in head's own (up to 5.8e-5)
+    # the stand-in head's own small weights, counted from the bundle's arrays
+    with np.load(bundle / "avatar.npz") as z:
+        weights = z["weights"]
+    small = ((weights > 0) & (weights <= 1e-4)).any(1)
+    assert f"{int(small.sum())} vertices have joint weights <= 0.0001" in warning and small.sum() > 0
+    assert f"(the largest {weights[(weights > 0) & (weights <= 1e-4)].max():.3g})" in warning
     assert main(["export", str(bundle), "--format", "fbx", "--out", str(tmp_path / "five.fbx")]) == 0
     err = capsys.readouterr().err
     assert "warning:" in err and "10 vertices have more than 4 joint influences" in err and "FBX keeps them" in err

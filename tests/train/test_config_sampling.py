@@ -2,7 +2,9 @@ import numpy as np
 import pytest
 import torch
 
-from optimizer.train.config import PRESETS, build_config
+from pathlib import Path
+
+from optimizer.train.config import PRESETS, build_config, scaled_schedule
 from optimizer.train.sampling import ExpressionPrior, ExpressionSampler, expression_std, load_sequence
 from optimizer.train.schedule import Schedule, ScheduleConfig
 
@@ -18,7 +20,15 @@ def test_presets_and_overrides():
     c = build_config("x", "smoke", overrides=["render.fov=25", "guidance.negative_prompt=\"blurry\""])
     assert c.render.fov == 25 and c.guidance.negative_prompt == "blurry"
     assert c.to_dict()["render"]["fov"] == 25
-    assert set(PRESETS) == {"paper", "fast", "quality", "smoke"}
+    assert set(PRESETS) == {"paper", "fast", "quality", "toy", "smoke"}
+    toy = build_config("a blue person wearing a hat", "toy")
+    # the paper's schedule proportions at 400 iterations, the world's sizes and models
+    assert (toy.schedule.iterations, toy.schedule.texture_warmup, toy.schedule.dual_block, toy.schedule.texture_block,
+            toy.schedule.mask_every, toy.schedule.alpha_ramp) == (400, 120, 80, 40, 40, 80)
+    assert scaled_schedule("paper", 400) == {k: getattr(toy.schedule, k) for k in scaled_schedule("paper", 400)}
+    assert (toy.render.render_size, toy.render.latent_size, toy.avatar.texture_size) == (128, 16, 128)
+    assert toy.segment.kind == "background" and toy.guidance.method == "sds" and toy.optim == paper.optim
+    assert (Path(toy.guidance.model) / "model_index.json").is_file()
     with pytest.raises(ValueError, match="render.nope"):
         build_config("x", overrides=["render.nope=1"])
     with pytest.raises(ValueError, match="unknown preset"):
