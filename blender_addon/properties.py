@@ -9,6 +9,8 @@ from .names import OP_CHECK_PYTHON, SCENE_SETTINGS
 
 PRESETS = [("paper", "Paper", "the paper's 20,000 iterations"), ("fast", "Fast", "5,000 iterations"),
            ("quality", "Quality", "the paper's 20,000 iterations with NFSD at CFG 7.5 and views all round the head"),
+           ("toy", "Toy world", "the miniature world's small trained models (docs/toy_world.md): its prompts, "
+                                "such as \"a blue person wearing a hat\", in about 2 minutes on a CPU"),
            ("smoke", "Smoke", "tiny sizes, for a quick check")]
 DEVICES = [("auto", "Auto", ""), ("cuda", "CUDA", ""), ("cpu", "CPU", "")]
 #: the scene's device item that defers to the preferences (an empty identifier is a heading, not a value)

@@ -1,9 +1,11 @@
 """``diffhead demo OUT``: the whole product offline, in four steps, with no download.
 
-The stand-in head and tiny random-weight models (so the avatar is noise, not a zombie: the
-demo shows the pipeline, not the quality), a smoke-preset run to a bundle, a turntable video
-of it, and, where bpy is installed in a clone of the repository, the bundle imported into a
-saved ``.blend`` (rendered at a non-neutral expression) and exported as GLB.
+The miniature world's small trained models (``docs/toy_world.md``: a diffusion model trained
+here on renders of coloured stand-in heads, some wearing a hat) and its ``toy`` preset turn
+one of the world's prompts, "a blue person wearing a hat", into a bundle; then a turntable
+video of it and, where bpy is installed in a clone of the repository, the bundle imported into
+a saved ``.blend`` (rendered at a non-neutral expression) and exported as GLB. Real avatars of
+any prompt need the real Stable Diffusion and SAM weights and a GPU.
 """
 
 from __future__ import annotations
@@ -17,37 +19,35 @@ from pathlib import Path
 
 from diffhead_formats.protocol import EXIT_FAILED, NOTE, PROGRESS, error_line
 
-__all__ = ["run_demo"]
+__all__ = ["run_demo", "DEMO_PROMPT", "DEMO_NAME"]
+
+#: the demo's prompt (one of the miniature world's) and the name of its files
+DEMO_PROMPT = "a blue person wearing a hat"
+DEMO_NAME = "blue_hat"
 
 
 def run_demo(out: Path) -> int:
-    from .guidance.offline_models import write_offline_models
-    from .head.standin import write_standin_head
     from .train.config import build_config
     from .train.loop import Trainer
 
-    print("demo: an offline run on the stand-in head with tiny random-weight models (no downloads);")
-    print("      the models produce noise, not a zombie: the demo shows the pipeline, not the quality")
-    assets = out / "assets"
-    head = write_standin_head(assets / "head.pkl")
-    models = write_offline_models(assets)
-    print(f"[1] offline assets in {assets}: stand-in head, tiny SD / SAM / CLIP / TAESD")
-    config = build_config("a zombie", "smoke", overrides={
-        "inputs.flame": str(head), "guidance.model": str(models["sd"]), "segment.model": str(models["sam"]),
-        "run.device": "cpu"})
+    print("demo: the miniature world's small trained models (docs/toy_world.md), no downloads; they know only")
+    print("      the world's prompts (coloured heads, hats, hair): real avatars need Stable Diffusion, SAM and a GPU")
+    config = build_config(DEMO_PROMPT, "toy", overrides={"run.device": "cpu"})
+    print(f"[1] prompt {DEMO_PROMPT!r}, the toy preset ({config.schedule.iterations} iterations, "
+          f"{config.render.render_size} px renders), the stand-in head")
 
     def report(event: dict) -> None:
-        if event.get("event") == PROGRESS and event["iteration"] % 6 == 0:
+        if event.get("event") == PROGRESS and event["iteration"] % 50 == 0:
             print(f"    iteration {event['iteration']}/{event['total']} ({event['phase']}), "
                   f"{event['it_per_s']:.1f} it/s")
         elif event.get("event") == NOTE:
             print(f"    {event['message']}")
 
     start = time.perf_counter()
-    bundle = Trainer(config, out / "zombie", progress=report).run()
+    bundle = Trainer(config, out / DEMO_NAME, progress=report).run()
     print(f"[2] avatar bundle written to {bundle} in {time.perf_counter() - start:.0f} s "
           f"(previews in {bundle / 'previews'})")
-    video = write_turntable(bundle, out / "zombie_turntable.mp4")
+    video = write_turntable(bundle, out / f"{DEMO_NAME}_turntable.mp4")
     print(f"    wrote {video}")
     return _demo_blender(bundle, out)
 
@@ -75,7 +75,7 @@ def _demo_blender(bundle: Path, out: Path) -> int:
         print("[3] skipped the Blender step: install the `blender` extra (pip install -e \".[blender]\") "
               "in a clone of the repository")
         return 0
-    blend, png = out / "zombie.blend", out / "zombie.png"
+    blend, png = out / f"{DEMO_NAME}.blend", out / f"{DEMO_NAME}.png"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(repo), os.environ.get("PYTHONPATH", "")])}
     # --overwrite: a re-run of the demo replaces its own results, as it does the bundle and the video
     result = subprocess.run([sys.executable, "-m", "blender_addon.batch", "import", str(bundle), "--out", str(blend),
@@ -84,7 +84,7 @@ def _demo_blender(bundle: Path, out: Path) -> int:
         print(error_line(f"the Blender step failed: {result.stderr.strip().splitlines()[-1:]}"), file=sys.stderr)
         return EXIT_FAILED
     print(f"[3] imported into Blender as a rigged head: {blend}; rendered at a non-neutral expression: {png}")
-    glb = out / "zombie.glb"
+    glb = out / f"{DEMO_NAME}.glb"
     result = subprocess.run([sys.executable, "-m", "blender_addon.batch", "export", str(bundle), "--format", "glb",
                              "--out", str(glb), "--overwrite"], env=env, capture_output=True, text=True)
     if result.returncode != 0:

@@ -1,3 +1,4 @@
+import importlib.util
 import os
 import subprocess
 import sys
@@ -31,12 +32,22 @@ def test_bad_input_exits_2_with_the_file_named(tmp_path, capsys):
 
 def test_python_dash_m_and_demo(tmp_path):
     result = subprocess.run([sys.executable, "-m", "optimizer", "demo", str(tmp_path / "demo")],
-                            capture_output=True, text=True, timeout=300)
+                            capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
     from diffhead_formats.bundle import read_bundle
 
-    bundle = read_bundle(tmp_path / "demo" / "zombie")
-    assert bundle.meta["config"]["preset"] == "smoke" and (tmp_path / "demo" / "zombie" / "texture.png").is_file()
+    from optimizer.demo import DEMO_NAME, DEMO_PROMPT
+    from optimizer.toy_world.measure import face_colour
+
+    demo = tmp_path / "demo"
+    bundle = read_bundle(demo / DEMO_NAME)
+    assert bundle.meta["config"]["preset"] == "toy" and bundle.prompt == DEMO_PROMPT
+    assert (demo / DEMO_NAME / "texture.png").is_file() and (demo / f"{DEMO_NAME}_turntable.mp4").stat().st_size > 0
+    if importlib.util.find_spec("bpy") is not None:
+        for suffix in (".blend", ".png", ".glb"):
+            assert (demo / f"{DEMO_NAME}{suffix}").stat().st_size > 0, suffix
+    # the world's prior is learned: the baked face is nearest the prompt's blue
+    assert face_colour(demo / DEMO_NAME)["nearest"] == "blue"
 
 
 def test_generate_refuses_a_foreign_out_before_loading_anything(tmp_path, capsys):

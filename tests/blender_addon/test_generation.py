@@ -39,6 +39,40 @@ def test_generate_from_the_panel_imports_the_result(tmp_path, offline_models):
     assert (tmp_path / "out" / avatar_folder_name("a zombie", 0) / "avatar.json").is_file()
 
 
+GENERATE_TOY_FROM_UI = """
+import sys
+import bpy
+import addon_utils
+bpy.ops.wm.read_homefile(use_empty=True)
+addon_utils.enable("blender_addon", default_set=True)
+prefs = bpy.context.preferences.addons["blender_addon"].preferences
+prefs.python = sys.executable
+s = bpy.context.scene.diffhead
+s.prompt, s.preset, s.device, s.iterations, s.output = "a blue person wearing a hat", "toy", "cpu", 12, sys.argv[1]
+assert bpy.ops.diffhead.check_python() == {"FINISHED"}
+assert bpy.ops.diffhead.generate() == {"FINISHED"}
+mesh = next(o for o in bpy.data.objects if o.type == "MESH")
+image = next(n.image for n in mesh.active_material.node_tree.nodes if n.type == "TEX_IMAGE")
+print("objects", sorted(o.type for o in bpy.data.objects), "texture", tuple(image.size))
+"""
+
+
+def test_generate_from_the_panel_with_the_toy_worlds_models(tmp_path):
+    # no model or SAM given: the toy preset's own (the shipped world models, background masks)
+    pytest.importorskip("bpy")
+    env = {**ENV, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
+    result = subprocess.run([sys.executable, "-c", GENERATE_TOY_FROM_UI, str(tmp_path / "out")], env=env,
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "objects ['ARMATURE', 'MESH'] texture (256, 256)" in result.stdout
+    from blender_addon.diffhead_formats.bundle import read_bundle
+    from blender_addon.diffhead_formats.constants import avatar_folder_name
+
+    bundle = read_bundle(tmp_path / "out" / avatar_folder_name("a blue person wearing a hat", 0))
+    assert bundle.meta["config"]["preset"] == "toy" and bundle.meta["counts"]["iterations"] == 12
+    assert bundle.meta["config"]["segment"]["kind"] == "background"
+
+
 EDIT_FROM_UI = """
 import sys
 import bpy
