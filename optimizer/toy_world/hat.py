@@ -24,22 +24,27 @@ from torch import Tensor
 from ..head.flame_file import HeadArrays
 from ..head.regions import eye_frame
 
-__all__ = ["crown_margin", "Hat", "build_hat"]
+__all__ = ["crown_margin", "template_crowns", "Hat", "build_hat"]
 
 #: brim height in the eye frame (units of d) at the front and at the back of the head
 BRIM_FRONT, BRIM_BACK = 0.75, 0.1
 
 
-def crown_margin(arrays: HeadArrays) -> float:
-    """Metres by which the enlarged template's crown stands above the base's (the paper's
-    enlargement with its default settings, ``prepare_template``)."""
+def template_crowns(arrays: HeadArrays) -> tuple[float, float]:
+    """The template's own crown height (metres, its highest non-eyeball point) and the
+    enlarged template's margin above it (the paper's enlargement with its default settings,
+    ``prepare_template``)."""
     from ..head.template import prepare_template
 
     template = prepare_template(arrays)
     eyes = template.head.regions.get("eyeballs", np.zeros(template.head.num_vertices, bool))
-    base = template.base_vertices[~eyes, 1].max()
-    enlarged = template.enlarged_vertices[~eyes, 1].max()
-    return float(enlarged - base)
+    base = float(template.base_vertices[~eyes, 1].max())
+    return base, float(template.enlarged_vertices[~eyes, 1].max()) - base
+
+
+def crown_margin(arrays: HeadArrays) -> float:
+    """Metres by which the enlarged template's crown stands above the base's."""
+    return template_crowns(arrays)[1]
 
 
 @dataclasses.dataclass

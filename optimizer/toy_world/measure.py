@@ -25,6 +25,7 @@ an interrupted measurement continues where it stopped.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import subprocess
@@ -35,12 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..evaluate.prompts import PREFIX
 from .attributes import SKIN_COLOURS, Attributes, canonical_caption
 
 __all__ = ["Run", "plan", "face_colour", "crown_height", "measure", "world_prompt", "candidates"]
-
-PREFIX = "a photo of the face of "
-
 
 def world_prompt(attributes: Attributes) -> str:
     """The prompt a user types for ``attributes`` (the canonical caption without the
@@ -232,17 +231,13 @@ def crown_height(bundle_folder: str | Path) -> float:
     return float(v[~eyes, 1].max() - _template_crown()[0])
 
 
+@functools.lru_cache(maxsize=1)
 def _template_crown() -> tuple[float, float]:
     """The stand-in template's own crown height and its enlarged margin (metres)."""
-    if not hasattr(_template_crown, "value"):
-        from ..head.template import prepare_template
-        from .world import standin_arrays
+    from .hat import template_crowns
+    from .world import standin_arrays
 
-        template = prepare_template(standin_arrays())
-        eyes = template.head.regions.get("eyeballs", np.zeros(template.head.num_vertices, bool))
-        base = float(template.base_vertices[~eyes, 1].max())
-        _template_crown.value = (base, float(template.enlarged_vertices[~eyes, 1].max()) - base)
-    return _template_crown.value
+    return template_crowns(standin_arrays())
 
 
 # -- the whole measurement ----------------------------------------------------------------------

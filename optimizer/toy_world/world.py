@@ -106,7 +106,7 @@ def standin_arrays(seed: int = 0) -> HeadArrays:
 
 
 class ToyWorld:
-    """The generator: :meth:`sample` draws, :meth:`render` images, :meth:`images` both."""
+    """The generator: :meth:`sample` draws, :meth:`render` images."""
 
     def __init__(self, config: WorldConfig | None = None, arrays: HeadArrays | None = None) -> None:
         self.config = c = config or WorldConfig()
@@ -218,10 +218,3 @@ class ToyWorld:
         a = torch.tensor(ambient)[:, None, None, None]
         d = torch.tensor(diffuse)[:, None, None, None]
         return a + d * lambert
-
-    def images(self, seed: int, indices, batch: int = 16):
-        """Yield ``(samples, images (B, 3, S, S))`` for ``indices`` of ``seed``, ``batch`` at a time."""
-        indices = list(indices)
-        for start in range(0, len(indices), batch):
-            samples = [self.sample(seed, i) for i in indices[start:start + batch]]
-            yield samples, self.render(samples)["image"]
