@@ -391,6 +391,53 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                       stages=tuple(args.stages.split(",")), preset=args.preset, overrides=args.set)
 
 
+def _cmd_landmarks(args: argparse.Namespace) -> int:
+    from .landmarks.detector import install_detector
+
+    if args.install_detector:
+        print(f"diffhead landmarks: the detector is installed; its Python is {install_detector()}")
+        if args.landmarks_command is None:
+            return 0
+    if args.landmarks_command is None:
+        raise ValueError("diffhead landmarks: name a command (embed) or --install-detector")
+    return args.landmarks_func(args)
+
+
+def _cmd_landmarks_embed(args: argparse.Namespace) -> int:
+    import json
+
+    from .atomic import atomic_write
+    from .landmarks.detector import FaceMeshDetector
+    from .landmarks.embed import EmbedConfig, embed_head, picture, summary_lines, write_embedding
+
+    if args.flame is not None:
+        from .head.flame_file import read_head_file
+
+        arrays = read_head_file(args.flame)
+    else:
+        from .toy_world.world import standin_arrays
+
+        arrays = standin_arrays()
+    held_out = [tuple(float(x) for x in view.split(",")) for view in args.held_out] if args.held_out else None
+    if held_out and any(len(v) != 2 for v in held_out):
+        raise ValueError(f"--held-out takes AZIMUTH,ELEVATION in degrees, got {args.held_out}")
+    with FaceMeshDetector(args.detector_python) as detect:
+        embedding, result = embed_head(arrays.v_template, arrays.faces, detect, EmbedConfig(size=args.size),
+                                       **({"held_out": held_out} if held_out else {}), ringnet=args.ringnet,
+                                       compare=args.compare,
+                                       report=print)
+        write_embedding(args.out, embedding)
+        if args.picture:
+            picture(arrays.v_template, arrays.faces, embedding, detect, args.picture, size=args.size)
+    for line in summary_lines(result):
+        print(line)
+    if args.json:
+        with atomic_write(args.json, "w") as fh:
+            json.dump({"head": args.flame or "stand-in", **result}, fh, indent=1)
+    print(f"diffhead landmarks: wrote {args.out} (pass it as --landmarks)")
+    return 0
+
+
 def _cmd_view(args: argparse.Namespace) -> int:
     from .view.server import install_three, serve
 
@@ -579,6 +626,31 @@ def build_parser() -> argparse.ArgumentParser:
                    help="npm install the pinned three.js into ~/.cache/diffhead/web (once)")
     p.add_argument("--no-open", action="store_true", help="do not open a browser")
     p.set_defaults(func=_cmd_view)
+
+    p = sub.add_parser("landmarks", help="MediaPipe's trained face mesh beside diffhead: install it, and embed its "
+                                         "468 landmarks on any head (the file --landmarks reads)")
+    p.add_argument("--install-detector", action="store_true",
+                   help="make the detector's own virtual environment (mediapipe==0.10.14, numpy 2) in "
+                        "~/.cache/diffhead/detector (once)")
+    p.set_defaults(func=_cmd_landmarks)
+    lm = p.add_subparsers(dest="landmarks_command")
+    t = lm.add_parser("embed", help="render the neutral head from several views, detect the landmarks, back-project "
+                                    "them onto the mesh and write the embedding .npz")
+    t.add_argument("--flame", help="FLAME .pkl/.npz (default: the built-in stand-in head)")
+    t.add_argument("--out", required=True, help="the embedding .npz to write (lmk_face_idx, lmk_b_coords, "
+                                                "landmark_indices, as the FLAME site's)")
+    t.add_argument("--size", type=int, default=512, help="render size in pixels")
+    t.add_argument("--held-out", action="append", metavar="AZ,EL",
+                   help="a view to score the embedding in, degrees (repeat; default 20,0 -20,0 10,-5)")
+    t.add_argument("--ringnet", help="RingNet's flame_static_embedding.pkl: report the 3D distances to its points "
+                                     "(FLAME topology only)")
+    t.add_argument("--compare", metavar="EMB.npz", help="another MediaPipe embedding of this head (e.g. the FLAME "
+                                                        "site's): report the 3D distances at the points both hold")
+    t.add_argument("--json", help="write the report here")
+    t.add_argument("--picture", help="write a PNG: the detected points on a render, and the embedding's")
+    t.add_argument("--detector-python", help="a Python with mediapipe (default: $DIFFHEAD_DETECTOR_PYTHON, else "
+                                             "the one --install-detector made)")
+    t.set_defaults(landmarks_func=_cmd_landmarks_embed)
 
     p = sub.add_parser("toy-world", help="the miniature world (optimizer/toy_world, docs/toy_world.md): train its "
                                          "models, check its prior, measure the method in it")

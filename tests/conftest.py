@@ -136,3 +136,17 @@ def smoke_bundle(tmp_path_factory, tiny_guidance):
         trainer.avatar.beta.normal_(0, 1, generator=torch.Generator().manual_seed(0))
         trainer.avatar.features.normal_(0, 0.5, generator=torch.Generator().manual_seed(1))
     return trainer.write_bundle()
+
+
+@pytest.fixture(scope="session")
+def face_mesh():
+    """MediaPipe's face mesh in its own environment (``diffhead landmarks --install-detector``,
+    which CI runs); the tests that need it skip, saying so, where it is not installed."""
+    from optimizer.landmarks.detector import DetectorError, FaceMeshDetector
+
+    try:
+        detector = FaceMeshDetector()
+    except DetectorError as exc:
+        pytest.skip(f"the landmark detector is not installed here: {exc}")
+    yield detector
+    detector.close()

@@ -1,16 +1,20 @@
 """Landmark alignment: do the painted eyes and mouth sit on the rig's eyes and mouth?
 
-For a bundle that carries its landmark embedding (``avatar.json`` ``landmarks``: written when
-the run had ``inputs.landmarks``), each Color render is compared with the rig itself: the
-embedding's points on the posed mesh, projected with the render's camera and kept where the
-depth buffer shows them, against the same MediaPipe landmarks *detected* on the render. The
-figure is their mean distance in pixels of the render, over the landmarks both have.
+Each Color render is compared with the rig itself: the embedding's points on the posed mesh,
+projected with the render's camera and kept where the depth buffer shows them, against the same
+MediaPipe landmarks *detected* on the render. The figure is their mean distance in pixels of the
+render, over the landmarks both have, with the detection rate (``detected`` of ``renders``: a
+render where no face is found counts as such, not as a distance).
 
-The detector is optional: MediaPipe's face mesh (the legacy ``mediapipe.solutions.face_mesh``
-of ``mediapipe`` 0.10.x, whose wheel carries its model files, so nothing is downloaded) when
-the package imports; otherwise the figure is reported as not measured, with the reason. A
-render where no face is detected counts as such (``detected`` of ``renders``), not as a
-distance.
+The embedding is the bundle's own (``avatar.json`` ``landmarks``: written when the run had
+``inputs.landmarks``), else one built on the bundle's neutral *geometry* by the same detector
+(:func:`geometry_embedding`: textureless renders, ``diffhead landmarks embed``'s method). With the
+latter the figure says how far the features the texture paints lie from the features the shape
+has: the paper's "misaligned facial features" (Fig. 6, without the shading cue), in pixels.
+
+The detector is MediaPipe's trained face mesh in its own environment
+(:class:`~optimizer.landmarks.detector.FaceMeshDetector`); where it is not installed the figure is
+reported as not measured, with the command that installs it.
 """
 
 from __future__ import annotations
@@ -21,28 +25,33 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["mediapipe_detector", "alignment_px", "landmark_alignment", "embedding_of"]
+__all__ = ["face_mesh_detector", "alignment_px", "landmark_alignment", "embedding_of", "geometry_embedding"]
 
 
-def mediapipe_detector() -> tuple[Callable[[np.ndarray], np.ndarray | None] | None, str]:
-    """``(detect, note)``: ``detect(rgb uint8 (H, W, 3)) -> (478, 2) pixel positions or None``,
-    or ``(None, why not)`` when MediaPipe's face mesh is not installed."""
+def face_mesh_detector() -> tuple[Callable[[np.ndarray], np.ndarray | None] | None, str]:
+    """``(detect, note)``: ``detect(rgb uint8 (H, W, 3)) -> (478, 2) pixel positions or None``
+    (a :class:`~optimizer.landmarks.detector.FaceMeshDetector`: close it), or ``(None, why not)``."""
+    from ..landmarks.detector import PINNED_MEDIAPIPE, DetectorError, FaceMeshDetector
+
     try:
-        from mediapipe.python.solutions import face_mesh  # noqa: F401  (the legacy solution API)
-    except Exception as exc:  # not installed, or a build without the solutions API
-        return None, (f"not measured: no landmark detector ({type(exc).__name__}: {exc}); "
-                      "pip install 'mediapipe==0.10.14' for MediaPipe's face mesh")
-    mesh = face_mesh.FaceMesh(static_image_mode=True, max_num_faces=1, refine_landmarks=True)
+        return FaceMeshDetector(), f"MediaPipe {PINNED_MEDIAPIPE} face mesh"
+    except DetectorError as exc:
+        return None, f"not measured: {exc}"
 
-    def detect(image: np.ndarray) -> np.ndarray | None:
-        found = mesh.process(np.ascontiguousarray(image)).multi_face_landmarks
-        if not found:
-            return None
-        H, W = image.shape[:2]
-        # MediaPipe's normalised coordinates put pixel edges at 0 and 1; ours, pixel centres at integers
-        return np.array([(p.x * W - 0.5, p.y * H - 0.5) for p in found[0].landmark])
 
-    return detect, "MediaPipe face mesh (mediapipe.solutions.face_mesh, refine_landmarks)"
+def geometry_embedding(rig: dict, detect, size: int = 512):
+    """``(embedding, None)``: the MediaPipe landmarks found on the bundle's neutral textureless
+    head (``rig``: ``avatar.npz``'s arrays), as a :class:`~optimizer.landmarks.LandmarkEmbedding`
+    on its vertices; or ``(None, why not)`` where the detector finds too few views with a face."""
+    from ..landmarks import LandmarkEmbedding
+    from ..landmarks.embed import EmbedConfig, build_embedding
+
+    faces = np.asarray(rig["f"], np.int64)
+    try:
+        built, _ = build_embedding(np.asarray(rig["v_template"], np.float64), faces, detect, EmbedConfig(size=size))
+    except ValueError as exc:
+        return None, f"not measured: no embedding on the bundle's geometry ({exc})"
+    return LandmarkEmbedding(faces[built.face], built.barycentric, built.mediapipe), None
 
 
 def alignment_px(projected: np.ndarray, visible: np.ndarray, mediapipe: np.ndarray, detected: np.ndarray) -> float:

@@ -34,7 +34,7 @@ from diffhead_formats.bundle import read_bundle
 from diffhead_formats.jsontext import loads as json_loads
 from ..bundle.views import BundleViews, View, noise_backgrounds
 from .prompts import GALLERY_FILE, GALLERY_SEED, PREFIX, candidate_prompts, prefixed
-from .landmarks import embedding_of, landmark_alignment, mediapipe_detector
+from .landmarks import embedding_of, face_mesh_detector, geometry_embedding, landmark_alignment
 from .r_precision import r_precision
 
 __all__ = ["EvaluateConfig", "evaluate", "markdown_table", "write_report"]
@@ -99,6 +99,21 @@ def _read_prompts(path: str | None) -> list[str]:
         raise ValueError(f"{path}: cannot read the prompt list ({exc})") from None
 
 
+def _alignment(b, views_of, views, color, detect, detector_note: str) -> dict:
+    """One bundle's landmark alignment (:mod:`.landmarks`): against its own embedding, else one
+    the detector finds on its geometry; ``px`` None with the reason where it cannot be measured."""
+    if detect is None:
+        return {"px": None, "note": detector_note}
+    embedding, source = embedding_of(b.meta), "the bundle's landmark embedding"
+    if embedding is None:
+        embedding, why_not = geometry_embedding(b.rig, detect)
+        if embedding is None:
+            return {"px": None, "note": why_not}
+        source = "landmarks detected on the bundle's own textureless geometry"
+    return {**landmark_alignment(views_of, views, color, embedding, detect), "embedding": source,
+            "note": f"{detector_note}; against {source}"}
+
+
 def evaluate(bundles: list[str | os.PathLike], config: EvaluateConfig, device: str = "cpu",
              decoders: dict | None = None, progress: bool = True, detector=None) -> dict:
     """The report: candidates, per-bundle and mean R-Precision per CLIP model and look, and per
@@ -131,24 +146,17 @@ def evaluate(bundles: list[str | os.PathLike], config: EvaluateConfig, device: s
     texts = prefixed(candidates)
 
     images, alignment = [], []
-    detect, detector_note = None, ""
-    if any(embedding_of(b.meta) is not None for b in loaded):
-        detect, detector_note = (detector or mediapipe_detector)()
-    for b, source in zip(tqdm(loaded, desc="render", unit="bundle", disable=not progress), bundles):
-        generator = torch.Generator().manual_seed(config.seed)
-        views = sample_views(b.num_expression, config.renders, generator, config.azimuth_range, sequence)
-        views_of = BundleViews(b, config.size, device)
-        images.append(render_looks(views_of, views, generator, config.batch,
-                                   decoders.get(source) if config.texture == "decoded" else None))
-        embedding = embedding_of(b.meta)
-        if embedding is None:
-            alignment.append({"px": None, "note": "not measured: the bundle has no landmark embedding "
-                                                  "(generated without inputs.landmarks)"})
-        elif detect is None:
-            alignment.append({"px": None, "note": detector_note})
-        else:
-            alignment.append({**landmark_alignment(views_of, views, images[-1]["color"], embedding, detect),
-                              "note": detector_note})
+    detect, detector_note = (detector or face_mesh_detector)()
+    try:
+        for b, source in zip(tqdm(loaded, desc="render", unit="bundle", disable=not progress), bundles):
+            generator = torch.Generator().manual_seed(config.seed)
+            views = sample_views(b.num_expression, config.renders, generator, config.azimuth_range, sequence)
+            views_of = BundleViews(b, config.size, device)
+            images.append(render_looks(views_of, views, generator, config.batch,
+                                       decoders.get(source) if config.texture == "decoded" else None))
+            alignment.append(_alignment(b, views_of, views, images[-1]["color"], detect, detector_note))
+    finally:
+        getattr(detect, "close", lambda: None)()
 
     scores: list[dict] = [{} for _ in loaded]
     for model in tqdm(config.clip_models, desc="CLIP", unit="model", disable=not progress):

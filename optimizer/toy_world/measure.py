@@ -279,12 +279,14 @@ def measure(out: str | Path, runs: list[Run] | None = None, jobs: int = 2, rende
                    "--model", str(model or TOY_WORLD_MODEL), "--json", str(evaluation), "--overwrite"]
         if not evaluation.is_file():
             _run_logged(command, out / "logs" / f"evaluate-{group}.log", 2)
-        scores = {row["bundle"]: row["scores"][clip_model] for row in json.loads(evaluation.read_text())["rows"]}
+        evaluated = {row["bundle"]: row for row in json.loads(evaluation.read_text())["rows"]}
         for r in chosen:
             bundle = out / "avatars" / r.name
             colour = face_colour(bundle)
             rows.append({"group": group, "name": r.name, "prompt": r.prompt, "seed": r.seed,
-                         "attributes": dataclasses.asdict(r.attributes), "r_precision": scores[str(bundle)],
+                         "attributes": dataclasses.asdict(r.attributes),
+                         "r_precision": evaluated[str(bundle)]["scores"][clip_model],
+                         "landmarks": evaluated[str(bundle)].get("landmark_alignment"),
                          "face_colour": colour, "colour_correct": colour["nearest"] == r.attributes.skin,
                          "back_colour": face_colour(bundle, region="back"),
                          "crown_height_m": crown_height(bundle), "seconds": seconds.get(r.name)})
@@ -318,10 +320,23 @@ def summarise(rows: list[dict]) -> dict:
             # bald prompts only: the back of a head with hair is the hair's colour
             "back_distance": _mean_or_none([r["back_colour"]["distances"][r["attributes"]["skin"]] for r in chosen
                                             if r["attributes"]["hair"] == "bald"]),
+            **_landmark_summary([r.get("landmarks") or {} for r in chosen]),
             "crown_share_hat": float(np.mean(hat)) if hat else None,
             "crown_share_no_hat": float(np.mean(none)) if none else None,
         }
     return out
+
+
+def _landmark_summary(alignments: list[dict]) -> dict:
+    """The detector's figures over a group's Color renders (``diffhead evaluate``'s landmark
+    alignment): the share of renders with a face found, and the mean pixels over those; None
+    where the detector was not installed."""
+    measured = [a for a in alignments if "renders" in a]
+    if not measured:
+        return {"face_detected": None, "landmark_px": None}
+    found = sum(a["detected"] for a in measured) / sum(a["renders"] for a in measured)
+    return {"face_detected": float(found), "landmark_px": _mean_or_none([a["px"] for a in measured
+                                                                        if a.get("px") is not None])}
 
 
 def _mean_or_none(values: list[float]) -> float | None:
@@ -330,7 +345,8 @@ def _mean_or_none(values: list[float]) -> float | None:
 
 def markdown(result: dict) -> str:
     lines = ["| Group | Avatars | Color R-Prec. | Geo R-Prec. | Face colour nearest | Face to named | "
-             "Back to named (bald) | Crown, hat | Crown, no hat |", "|---|---|---|---|---|---|---|---|---|"]
+             "Back to named (bald) | Crown, hat | Crown, no hat | Face detected | Landmarks (px) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def pct(v):
         return "-" if v is None else f"{100 * v:.0f} %"
@@ -340,7 +356,8 @@ def markdown(result: dict) -> str:
                      f"{pct(g['colour_correct'])} | {g['colour_distance']:.3f} | "
                      f"{'-' if g['back_distance'] is None else format(g['back_distance'], '.3f')} | "
                      f"{pct(g['crown_share_hat'])} | "
-                     f"{pct(g['crown_share_no_hat'])} |")
+                     f"{pct(g['crown_share_no_hat'])} | {pct(g.get('face_detected'))} | "
+                     f"{'-' if g.get('landmark_px') is None else format(g['landmark_px'], '.1f')} |")
     return "\n".join(lines)
 
 

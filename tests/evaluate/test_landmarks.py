@@ -1,5 +1,6 @@
 """The landmark-alignment figure of ``diffhead evaluate``: the rig's projected landmarks against a
-detector's, in pixels; "not measured" with the reason where there is no detector or no embedding."""
+detector's, in pixels; measured with MediaPipe's real face mesh on a bundle without an embedding of
+its own; "not measured" with the reason where there is no detector."""
 
 import json
 import shutil
@@ -7,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 
-from optimizer.evaluate.landmarks import alignment_px, mediapipe_detector
+from optimizer.evaluate.landmarks import alignment_px, face_mesh_detector
 from optimizer.evaluate.run import EvaluateConfig, evaluate, markdown_table
 
 
@@ -80,12 +81,58 @@ def test_evaluate_reports_the_distance_to_a_detectors_landmarks(landmark_bundle,
     assert "Landmark alignment of a zombie: 5.0 px" in markdown_table(report)
 
 
-def test_without_a_detector_or_an_embedding_it_is_not_measured(smoke_bundle, landmark_bundle, offline_models):
+def test_without_a_detector_it_is_not_measured(smoke_bundle, landmark_bundle, offline_models, tmp_path,
+                                                monkeypatch):
     config = EvaluateConfig(clip_models=[str(offline_models["clip"])], renders=2, size=64, texture="baked")
     none = lambda: (None, "not measured: no landmark detector (test)")  # noqa: E731
     report = evaluate([smoke_bundle, landmark_bundle], config, detector=none, progress=False)
-    first, second = (r["landmark_alignment"] for r in report["rows"])
-    assert first["px"] is None and "no landmark embedding" in first["note"]
-    assert second["px"] is None and second["note"] == "not measured: no landmark detector (test)"
-    detect, note = mediapipe_detector()  # this machine has no MediaPipe: said how to get it
-    assert detect is not None or "pip install" in note
+    for row in report["rows"]:
+        assert row["landmark_alignment"] == {"px": None, "note": "not measured: no landmark detector (test)"}
+    monkeypatch.setenv("DIFFHEAD_DETECTOR_PYTHON", str(tmp_path / "none"))
+    detect, note = face_mesh_detector()  # not installed: the note says how to install it
+    assert detect is None and "diffhead landmarks --install-detector" in note
+
+
+@pytest.fixture()
+def painted_bundle(tiny_guidance, tmp_path):
+    """A bundle of the stand-in head at its initial shape (the smoke bundle's random identity is
+    too far from a face for the detector) with a face painted on its texture: the miniature world's procedural skin
+    (darker brows and lips, white eyes with dark irises, placed by the eye frame on the bundle's own
+    mesh) times the rest normals' front-facing shading, so a Color render shows the shape's features
+    where the shape has them."""
+    from types import SimpleNamespace
+
+    from PIL import Image
+
+    from diffhead_formats.bundle import read_bundle
+    from optimizer.head.regions import derive_regions
+    from optimizer.toy_world.texture import skin_texture, uv_surface
+
+    from optimizer.train.loop import Trainer
+    from tests.train.helpers import smoke_config
+
+    folder = Trainer(smoke_config(tmp_path), tmp_path / "painted", guidance=tiny_guidance).write_bundle()
+    b = read_bundle(folder)
+    v, f = b.rig["v_template"], b.rig["f"]
+    mesh = SimpleNamespace(v_template=v, faces=f, uv_coords=b.rig["vt"], uv_faces=b.rig["ft"],
+                           regions=derive_regions(v, f), num_vertices=len(v), source=str(folder))
+    surface = uv_surface(mesh, Image.open(b.texture_png).size[0])
+    albedo = skin_texture(surface, (0.85, 0.65, 0.55), None, np.random.default_rng(0))
+    texture = albedo * np.clip(0.25 + 0.75 * surface.normal_z, 0, 1)[None]
+    Image.fromarray((texture.transpose(1, 2, 0) * 255 + 0.5).astype(np.uint8)).save(b.texture_png)
+    return folder
+
+
+def test_evaluate_measures_the_alignment_with_the_real_detector(face_mesh, painted_bundle, offline_models):
+    """No embedding in the bundle: the detector embeds its landmarks on the bundle's textureless
+    geometry, then finds the painted face in every Color render of the paper's protocol (noise
+    backgrounds, azimuth in [-30, 30], talking-like expressions) within a few pixels of them."""
+    config = EvaluateConfig(clip_models=[str(offline_models["clip"])], renders=6, size=224, texture="baked")
+    shared = lambda image: face_mesh(image)  # noqa: E731  (evaluate closes what it is given; the session keeps this one)
+    report = evaluate([painted_bundle], config, detector=lambda: (shared, "MediaPipe (test)"), progress=False)
+    a = report["rows"][0]["landmark_alignment"]
+    print(a)
+    assert a["embedding"] == "landmarks detected on the bundle's own textureless geometry"
+    assert a["detected"] >= 5 and a["renders"] == 6
+    assert a["px"] is not None and 0 < a["px"] < 12
+    assert "Landmark alignment of a zombie" in markdown_table(report)

@@ -1,0 +1,166 @@
+"""MediaPipe's face mesh, a real trained landmark detector, run beside diffhead in a child process.
+
+MediaPipe 0.10.14's wheel ships the face detector and the face-landmark model
+(``face_detection_short_range.tflite``, ``face_landmark.tflite``) with the graphs that run them;
+the legacy ``mediapipe.solutions.face_mesh.FaceMesh`` runs them on the CPU with no download. It
+needs numpy 2, and bpy 5.0.1 needs numpy < 2, so it lives in a virtual environment of its own:
+
+- ``diffhead landmarks --install-detector`` makes it (``python -m venv`` and ``pip install
+  mediapipe==0.10.14``) in ``~/.cache/diffhead/detector``;
+- :class:`FaceMeshDetector` starts that environment's Python on ``detector_worker.py`` and sends
+  it images through a pipe (the protocol is in that file's docstring), one model load per detector;
+- ``$DIFFHEAD_DETECTOR_PYTHON`` names another Python that has mediapipe, instead of the cache's.
+
+Landmarks come back in diffhead's pixel convention (column, row; pixel centres at integers, as the
+rasteriser's :func:`~optimizer.render.rasterize.project`): MediaPipe puts the image's edges at 0
+and 1, so ``x_pixel = x * width - 0.5``.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["PINNED_MEDIAPIPE", "DetectorError", "FaceMeshDetector", "default_detector_dir", "detector_python",
+           "install_detector", "NUM_MESH_LANDMARKS"]
+
+#: the MediaPipe release whose wheel carries the models (later wheels dropped the legacy solutions)
+PINNED_MEDIAPIPE = "0.10.14"
+#: the face mesh's own points (468-477 are the refined iris points)
+NUM_MESH_LANDMARKS = 468
+WORKER = Path(__file__).resolve().with_name("detector_worker.py")
+INSTALL_HINT = "run `diffhead landmarks --install-detector` once"
+
+
+class DetectorError(ValueError):
+    """The landmark detector is missing or failed; the message says what to do."""
+
+
+def default_detector_dir() -> Path:
+    return Path.home() / ".cache" / "diffhead" / "detector"
+
+
+def _venv_python(folder: Path) -> Path:
+    return folder / ("Scripts/python.exe" if os.name == "nt" else "bin/python")
+
+
+def detector_python(python: str | os.PathLike | None = None) -> Path:
+    """The Python that runs the detector: ``python``, else ``$DIFFHEAD_DETECTOR_PYTHON``, else the
+    cache's environment (:func:`default_detector_dir`); :class:`DetectorError` naming the command
+    to run when it is not there."""
+    chosen = python or os.environ.get("DIFFHEAD_DETECTOR_PYTHON")
+    path = Path(chosen).expanduser() if chosen else _venv_python(default_detector_dir())
+    if not path.is_file():
+        where = f"{'the given' if python else '$DIFFHEAD_DETECTOR_PYTHON'} {path}" if chosen else str(path)
+        raise DetectorError(f"the landmark detector (MediaPipe {PINNED_MEDIAPIPE}'s face mesh) is not installed: "
+                            f"no Python at {where}; {INSTALL_HINT} (it makes a virtual environment in "
+                            f"{default_detector_dir()})")
+    return path
+
+
+def install_detector(folder: str | os.PathLike | None = None, base_python: str = sys.executable,
+                     report=print) -> Path:
+    """Make the detector's environment in ``folder`` (default :func:`default_detector_dir`):
+    a virtual environment with ``mediapipe==PINNED_MEDIAPIPE``; checked by starting the detector.
+    Returns its Python. An existing environment is reused (pip makes it match the pin)."""
+    folder = Path(folder) if folder is not None else default_detector_dir()
+    python = _venv_python(folder)
+    if not python.is_file():
+        report(f"diffhead landmarks: making a virtual environment in {folder}")
+        done = subprocess.run([base_python, "-m", "venv", str(folder)], capture_output=True, text=True)
+        if done.returncode:
+            raise DetectorError(f"python -m venv {folder} failed (exit {done.returncode}): "
+                                f"{(done.stderr or done.stdout).strip()[-600:]}")
+    report(f"diffhead landmarks: pip install mediapipe=={PINNED_MEDIAPIPE} (with numpy 2 and OpenCV, in that "
+           "environment only)")
+    done = subprocess.run([str(python), "-m", "pip", "install", "--disable-pip-version-check", "-q",
+                           f"mediapipe=={PINNED_MEDIAPIPE}"], capture_output=True, text=True)
+    if done.returncode:
+        raise DetectorError(f"pip install mediapipe=={PINNED_MEDIAPIPE} into {folder} failed (exit "
+                            f"{done.returncode}): {(done.stderr or done.stdout).strip()[-800:]}")
+    with FaceMeshDetector(python):  # the model loads: the environment works
+        pass
+    return python
+
+
+class FaceMeshDetector:
+    """``detect(rgb uint8 (H, W, 3)) -> (478, 2) pixel positions, or None where no face is found``.
+
+    One child process per detector (the model loads once); use it as a context manager, or call
+    :meth:`close`. Images are sent whole through a pipe, so a call costs the detection (about
+    30 ms at 512 px) and a copy."""
+
+    def __init__(self, python: str | os.PathLike | None = None) -> None:
+        self.python = detector_python(python)
+        self._log = tempfile.TemporaryFile()
+        env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+        env.update({"GLOG_minloglevel": "2", "TF_CPP_MIN_LOG_LEVEL": "2", "PYTHONWARNINGS": "ignore"})
+        self._process = subprocess.Popen([str(self.python), str(WORKER)], stdin=subprocess.PIPE,
+                                         stdout=subprocess.PIPE, stderr=self._log, env=env)
+        ready = self._process.stdout.read(4)
+        if ready != b"DHFM":
+            self.close()
+            raise DetectorError(f"the landmark detector did not start with {self.python} "
+                                f"(exit {self._process.returncode}): {self._tail()}; {INSTALL_HINT}")
+
+    def _tail(self) -> str:
+        self._log.seek(0)
+        lines = [line for line in self._log.read().decode(errors="replace").splitlines()
+                 if line.strip() and not line.startswith(("W0000", "I0000", "WARNING: All log"))]
+        return " / ".join(lines[-6:]) or "no output"
+
+    def _read(self, size: int) -> bytes:
+        data = self._process.stdout.read(size)
+        if len(data) < size:
+            code = self._process.wait()
+            raise DetectorError(f"the landmark detector stopped (exit {code}): {self._tail()}")
+        return data
+
+    def normalised(self, image: np.ndarray) -> np.ndarray | None:
+        """MediaPipe's own ``(478, 3)`` normalised landmarks for ``image``, or None."""
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+            raise ValueError(f"the landmark detector takes RGB uint8 (H, W, 3) images, got {image.dtype} "
+                             f"{image.shape}")
+        if self._process.poll() is not None:
+            raise DetectorError(f"the landmark detector has stopped (exit {self._process.returncode})")
+        height, width = image.shape[:2]
+        self._process.stdin.write(struct.pack("<II", height, width) + np.ascontiguousarray(image).tobytes())
+        self._process.stdin.flush()
+        (count,) = struct.unpack("<I", self._read(4))
+        if count == 0:
+            return None
+        return np.frombuffer(self._read(count * 24), "<f8").reshape(count, 3).astype(np.float64)
+
+    def __call__(self, image: np.ndarray) -> np.ndarray | None:
+        found = self.normalised(image)
+        if found is None:
+            return None
+        height, width = np.asarray(image).shape[:2]
+        return np.stack([found[:, 0] * width - 0.5, found[:, 1] * height - 0.5], 1)
+
+    def close(self) -> None:
+        process = getattr(self, "_process", None)
+        if process is not None and process.poll() is None:
+            try:
+                process.stdin.write(struct.pack("<II", 0, 0))
+                process.stdin.close()
+                process.wait(timeout=10)
+            except (OSError, subprocess.TimeoutExpired):
+                process.kill()
+                process.wait()
+        if process is not None and process.stdout:
+            process.stdout.close()
+        self._log.close()
+
+    def __enter__(self) -> "FaceMeshDetector":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
