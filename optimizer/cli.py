@@ -93,8 +93,15 @@ def _cmd_toy_world_check(args: argparse.Namespace) -> int:
     from .atomic import atomic_write
     from .toy_world.prior import PriorCheckConfig, check_prior, markdown, save_grid
 
-    report = check_prior(args.model, config=PriorCheckConfig(per_prompt=args.samples, steps=args.steps,
-                                                             guidance_scale=args.guidance_scale, seed=args.seed))
+    config = PriorCheckConfig(per_prompt=args.samples, steps=args.steps, guidance_scale=args.guidance_scale,
+                              seed=args.seed)
+    if args.landmarks:
+        from .landmarks.detector import FaceMeshDetector
+
+        with FaceMeshDetector() as detect:
+            report = check_prior(args.model, config=config, detect=detect)
+    else:
+        report = check_prior(args.model, config=config)
     print(markdown(report))
     if args.json:
         with atomic_write(args.json, "w") as fh:
@@ -682,6 +689,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--json", help="write the report (per prompt and per attribute) here")
     t.add_argument("--grid", help="write a PNG of the samples, a row per prompt")
+    t.add_argument("--landmarks", action="store_true",
+                   help="also count the samples, renders and VAE round trips in which MediaPipe's face mesh finds "
+                        "a face (diffhead landmarks --install-detector)")
     t.set_defaults(func=_cmd_toy_world_check)
     t = toy.add_parser("measure", help="the world's measurements (docs/toy_world.md): generate avatars with the toy "
                                        "preset, evaluate them with the world's CLIP, measure face colour and crown "

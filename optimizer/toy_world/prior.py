@@ -10,6 +10,11 @@ fresh (the ceiling the classifier allows, independent of the prior).
 
 Textureless prompts ("a textureless render of a head wearing a hat") are classified among the
 two geometry combinations (hat or none), and only the hat is scored.
+
+Given a face detector (``toy-world check --landmarks``: MediaPipe's face mesh), the report also
+counts the images in which it finds a face: the prior's samples, the world's renders, and the
+renders after a round trip through the world's VAE (encode, decode), which tells whether facial
+features survive the latents at all.
 """
 
 from __future__ import annotations
@@ -81,11 +86,18 @@ def _world_renders(prompt: Attributes, count: int, seed: int) -> Tensor:
     return world.render(samples)["image"]
 
 
+def faces_found(detect, images: Tensor) -> int:
+    """How many of ``(N, 3, H, W)`` images in [0, 1] the detector finds a face in."""
+    return sum(detect((image.permute(1, 2, 0).clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)) is not None
+               for image in images)
+
+
 def check_prior(model_dir: str | Path, prompts: list[Attributes] | None = None,
-                config: PriorCheckConfig | None = None, progress: bool = True) -> dict:
+                config: PriorCheckConfig | None = None, progress: bool = True, detect=None) -> dict:
     """Sample each prompt, classify; the report per prompt and per attribute, held in and held
-    out, for the prior's samples and for the world's renders (module docstring). Also returns
-    the samples (``"images"``: prompt caption -> ``(per_prompt, 3, H, W)``)."""
+    out, for the prior's samples and for the world's renders (module docstring); with ``detect``
+    the faces found (``"faces"``). Also returns the samples (``"images"``: prompt caption ->
+    ``(per_prompt, 3, H, W)``)."""
     from diffusers import StableDiffusionPipeline
     from tqdm import tqdm
 
@@ -112,7 +124,13 @@ def check_prior(model_dir: str | Path, prompts: list[Attributes] | None = None,
         samples = torch.cat(samples)
         images[text] = samples
         renders = _world_renders(prompt, config.per_prompt, config.seed)
-        rows.append({"prompt": text, "held_out": (not prompt.textureless) and is_held_out(prompt.skin, prompt.headwear,
+        faces = None
+        if detect is not None:
+            with torch.no_grad():
+                round_trip = pipe.vae.decode(pipe.vae.encode(renders * 2 - 1).latent_dist.mean).sample
+            faces = {"samples": faces_found(detect, samples), "renders": faces_found(detect, renders),
+                     "vae_round_trip": faces_found(detect, (round_trip.float() + 1) / 2), "images": len(samples)}
+        rows.append({"faces": faces, "prompt": text, "held_out": (not prompt.textureless) and is_held_out(prompt.skin, prompt.headwear,
                                                                                           prompt.hair),
                      "textureless": prompt.textureless,
                      "samples": [dataclasses.asdict(a) for a in classify(clip, samples, prompt.textureless)],
@@ -125,8 +143,11 @@ def check_prior(model_dir: str | Path, prompts: list[Attributes] | None = None,
         found = [Attributes(**a) for r in chosen for a in r[which]]
         return accuracy(wanted, found)
 
+    counted = [r["faces"] for r in rows if r["faces"] is not None]
+    faces = ({which: sum(c[which] for c in counted) / sum(c["images"] for c in counted)
+              for which in ("samples", "renders", "vae_round_trip")} if counted else None)
     return {
-        "model": model_dir, "config": dataclasses.asdict(config), "rows": rows,
+        "model": model_dir, "config": dataclasses.asdict(config), "rows": rows, "faces": faces,
         "accuracy": {which: {"all": summary(which, None), "held_in": summary(which, False),
                              "held_out": summary(which, True)} for which in ("samples", "renders")},
         "images": images,
@@ -144,6 +165,10 @@ def markdown(report: dict) -> str:
             acc = report["accuracy"][which][part]
             lines.append(f"| {label} | {part.replace('_', '-')} | {cell(acc['skin'])} | {cell(acc['headwear'])} | "
                          f"{cell(acc['hair'])} |")
+    if report.get("faces"):
+        f = report["faces"]
+        lines.append(f"\nFaces found by the detector: prior's samples {cell(f['samples'])} %, world's renders "
+                     f"{cell(f['renders'])} %, the renders through the VAE and back {cell(f['vae_round_trip'])} %.")
     return "\n".join(lines)
 
 

@@ -64,3 +64,18 @@ def test_a_short_toy_generate_moves_the_face_towards_the_prompts_colour(tmp_path
     assert colours["blue"]["distances"]["blue"] < colours["red"]["distances"]["blue"], colours
     assert colours["red"]["distances"]["red"] < colours["blue"]["distances"]["red"], colours
 
+
+
+def test_the_prior_check_counts_the_faces_the_detector_finds(face_mesh):
+    """``toy-world check --landmarks``: faces counted in the samples, the world's renders and their
+    VAE round trips (the figures of docs/toy_world.md, "Landmarks"; here only their bookkeeping
+    and that the detector finds faces in the world's own renders of a front-heavy prompt)."""
+    from optimizer.toy_world.prior import PriorCheckConfig, check_prior, markdown
+
+    report = check_prior(TOY_WORLD_MODEL, [Attributes("orange", "none", "bald")], PriorCheckConfig(per_prompt=6, steps=10),
+                         progress=False, detect=face_mesh)
+    faces = report["rows"][0]["faces"]
+    assert faces["images"] == 6 and all(0 <= faces[k] <= 6 for k in ("samples", "renders", "vae_round_trip"))
+    assert faces["renders"] >= 1  # the world's renders show faces the detector finds
+    assert report["faces"]["renders"] == faces["renders"] / 6
+    assert "Faces found by the detector" in markdown(report)
