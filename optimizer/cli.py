@@ -410,6 +410,15 @@ def _cmd_landmarks(args: argparse.Namespace) -> int:
     return args.landmarks_func(args)
 
 
+def _view_degrees(text: str) -> tuple[float, float]:
+    """``"AZ,EL"`` -> ``(azimuth, elevation)`` in degrees; a clear error naming the value."""
+    try:
+        azimuth, elevation = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"--held-out takes AZIMUTH,ELEVATION in degrees (e.g. 20,0), got {text!r}") from None
+    return azimuth, elevation
+
+
 def _cmd_landmarks_embed(args: argparse.Namespace) -> int:
     import json
 
@@ -425,14 +434,11 @@ def _cmd_landmarks_embed(args: argparse.Namespace) -> int:
         from .toy_world.world import standin_arrays
 
         arrays = standin_arrays()
-    held_out = [tuple(float(x) for x in view.split(",")) for view in args.held_out] if args.held_out else None
-    if held_out and any(len(v) != 2 for v in held_out):
-        raise ValueError(f"--held-out takes AZIMUTH,ELEVATION in degrees, got {args.held_out}")
+    held_out = [_view_degrees(view) for view in args.held_out] if args.held_out else None
     with FaceMeshDetector(args.detector_python) as detect:
         embedding, result = embed_head(arrays.v_template, arrays.faces, detect, EmbedConfig(size=args.size),
                                        **({"held_out": held_out} if held_out else {}), ringnet=args.ringnet,
-                                       compare=args.compare,
-                                       report=print)
+                                       compare=args.compare, report=print)
         write_embedding(args.out, embedding)
         if args.picture:
             picture(arrays.v_template, arrays.faces, embedding, detect, args.picture, size=args.size)

@@ -145,3 +145,10 @@ def test_the_command_without_a_subcommand_says_what_to_run(capsys):
 
     assert main(["landmarks"]) != 0
     assert "--install-detector" in capsys.readouterr().err
+
+
+def test_a_held_out_view_that_is_not_two_numbers_is_named(capsys):
+    from optimizer.cli import main
+
+    assert main(["landmarks", "embed", "--out", "x.npz", "--held-out", "20"]) != 0
+    assert "--held-out takes AZIMUTH,ELEVATION in degrees (e.g. 20,0), got '20'" in capsys.readouterr().err
