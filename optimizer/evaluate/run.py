@@ -219,6 +219,9 @@ def markdown_table(report: dict) -> str:
             lines.append(f"Landmark alignment of {row['prompt']}: {a['px']:.1f} px mean distance between the rig's "
                          f"landmarks and the detected ones ({a['detected']} of {a['renders']} renders with a face "
                          f"detected; {a['note']}).")
+        elif "renders" in a:
+            lines.append(f"Landmark alignment of {row['prompt']}: not measured, no face detected in any of its "
+                         f"{a['renders']} renders ({a['note']}).")
         else:
             lines.append(f"Landmark alignment of {row['prompt']}: {a.get('note', 'not measured')}.")
     return "\n".join(lines) + "\n"

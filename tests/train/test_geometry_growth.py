@@ -207,9 +207,13 @@ def _null_run(tmp_path, real_flame_file, silhouette_size) -> tuple[torch.Tensor,
     "issue 26's bound (p99 <= 2 mm, max <= 4 mm) is not met with L_seg alone. Measured 2026-12-20 (100 iterations, "
     "lr 2e-3, 128 px masks of the initial mesh's own hard outline, regularisers off): silhouette at the masks' "
     "resolution IoU 0.939 -> 0.996, distance to the initial surface mean 2.44 / p99 9.53 / max 38.5 mm; the paper's "
-    "64 px silhouette upsampled IoU 0.938 -> 0.983, 2.31 / 10.1 / 36.3 mm. L_seg fixes only the vertices on some "
-    "view's outline; with the regularisers off, the offsets MLP's shared weights carry the rest of the surface along "
-    "unchecked, so the figure is L_seg's reach, not its rest"))
+    "64 px silhouette upsampled IoU 0.938 -> 0.983, 2.31 / 10.1 / 36.3 mm. Most of it is the masks, not L_seg's rest: "
+    "the soft silhouette is fatter than the hard outline (IoU 0.94 at the start), and L_seg pulls the mesh in to "
+    "match; with masks on the loss's own 0.5 level (tests/tools/null_masks_run.py --masks soft, measured "
+    "2026-12-21) 0.78 / 3.27 / 6.05 mm at the masks' resolution and 1.59 / 6.36 / 15.1 mm at 64 px, still over "
+    "the bound. Not Adam's step scale: lr 2e-4 for 300 iterations moves it as far as 2e-3 for 100 (p99 11 mm). "
+    "L_seg fixes only the vertices on some view's outline; with the regularisers off, the offsets MLP's shared "
+    "weights carry the rest of the surface along unchecked"))
 def test_lseg_is_at_rest_at_the_masks_of_the_mesh_itself(tmp_path, real_flame_file):
     """Issue 26's null test: with the silhouette at the masks' resolution (``render.silhouette_size
     = "mask"``, the quality preset's), masks of the mesh's own outline and L_seg alone, the
