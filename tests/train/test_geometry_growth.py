@@ -147,16 +147,19 @@ def growth(trainer: Trainer, start: torch.Tensor, target: torch.Tensor, h: torch
     return fraction, outward, grown, seen
 
 
-@pytest.mark.parametrize("peak", [0.03, 0.06])
-def test_the_scalp_grows_into_a_hat_at_the_papers_weights(tmp_path, real_flame_file, peak):
-    trainer = geometry_trainer(tmp_path, real_flame_file)
+@pytest.mark.parametrize("peak, silhouette_size", [(0.03, 64), (0.06, 64), (0.03, "mask")])
+def test_the_scalp_grows_into_a_hat_at_the_papers_weights(tmp_path, real_flame_file, peak, silhouette_size):
+    """The paper's 64 px silhouette (both hats) and the masks' resolution (the quality preset's;
+    the 3 cm hat, issue 26: the hat tests at both settings)."""
+    trainer = geometry_trainer(tmp_path, real_flame_file, silhouette_size)
     with torch.no_grad():
         start = trainer.avatar.vertices()[0].clone()
     h, directions = crown_growth(trainer, peak)
     target = start + h[:, None] * directions
     before, after, seconds = optimise(trainer, target)
     fraction, outward, grown, seen = growth(trainer, start, target, h, directions, peak)
-    print(f"{100 * peak:.0f} cm hat: IoU {before:.3f} -> {after:.3f}; outward growth over the {int(seen.sum())} grown "
+    print(f"{100 * peak:.0f} cm hat, silhouette {trainer.config.render.silhouette_pixels} px: IoU {before:.3f} -> "
+          f"{after:.3f}; outward growth over the {int(seen.sum())} grown "
           f"vertices the views see {100 * outward[seen].mean():.2f} of {100 * h[seen].mean():.2f} cm = "
           f"{fraction['seen']:.0%}, over all {int(grown.sum())} grown vertices {100 * outward[grown].mean():.2f} of "
           f"{100 * h[grown].mean():.2f} cm = {fraction['grown']:.0%}; {ITERATIONS} iterations at lr {GEOMETRY_LR:g} "
