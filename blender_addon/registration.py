@@ -80,6 +80,11 @@ def register():
 
 
 def unregister():
+    """Undo :func:`register`; a second call does nothing. Blender disables every add-on at exit
+    after Python's ``atexit`` hooks may already have run :func:`_at_exit`, so an installed
+    extension is unregistered twice in one session's end."""
+    if not _Registered.now:
+        return
     _Registered.now = False
     atexit.unregister(_at_exit)
     generation.stop()  # a running job checkpoints before the add-on goes

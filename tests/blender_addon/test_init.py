@@ -47,3 +47,14 @@ def test_reload_brings_back_every_module():
     result = subprocess.run([sys.executable, "-c", RELOAD], env=ENV, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert "reloaded" in result.stdout
+
+
+def test_unregistering_twice_at_exit_is_quiet(blender):
+    """Issue 27 #10: at the end of a session Python's ``atexit`` hook unregisters the add-on,
+    then Blender disables it: the second ``unregister`` does nothing (it raised
+    ``AttributeError: 'PoseBone' has no attribute 'diffhead_rotation'`` at every exit)."""
+    from blender_addon import registration
+
+    registration._at_exit()  # Python's atexit hook
+    registration.unregister()  # Blender's own disable; the fixture unregisters a third time
+    assert not hasattr(blender.types.Scene, "diffhead") and not hasattr(blender.types, "DIFFHEAD_OT_generate")
