@@ -83,6 +83,16 @@ def test_blenders_validator_accepts_the_manifest():
     assert result.returncode == 0 and "Success" in result.stdout, result.stdout + result.stderr
 
 
+def test_the_manifest_installs_on_every_platform():
+    """Issue 27 #11: a pure-Python extension names no ``platforms`` (Blender then offers it on all,
+    ARM Linux and Windows on ARM included); a list refuses the installs it leaves out."""
+    import tomllib
+
+    manifest = tomllib.loads((REPO / "blender_addon" / "blender_manifest.toml").read_text())
+    assert "platforms" not in manifest, manifest.get("platforms")
+    assert not [p for p in (REPO / "blender_addon").rglob("*") if p.suffix in (".so", ".pyd", ".dll", ".whl")]
+
+
 def test_blenders_own_build_installs_enables_and_imports(tmp_path, smoke_bundle):
     """``blender_ext.py build`` (Blender's packaging, which follows no links and packs only the
     add-on folder) gives a zip that installs, enables and imports a bundle."""
