@@ -27,7 +27,23 @@ class _OnAvatar:
     def poll(cls, context):
         from .rig.animation import find_rig
 
-        return find_rig(context.object) is not None
+        if find_rig(context.object) is None:
+            cls.poll_message_set(SELECT_AN_AVATAR)
+            return False
+        return True
+
+
+#: why an operator on an avatar is greyed out (the tooltip of a disabled button, F3's message)
+SELECT_AN_AVATAR = "Select an imported diffhead avatar (its mesh or armature)"
+JOB_RUNNING = "A generation is running: wait for it or cancel it first"
+
+
+def _no_job_running(cls) -> bool:
+    """Whether a new job may start (an ended job is finished by the operator); says why not."""
+    if State.job is not None and State.job.running:
+        cls.poll_message_set(JOB_RUNNING)
+        return False
+    return True
 
 
 def bundle_folder(filepath: str, directory: str) -> Path:
@@ -194,8 +210,11 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
                                         description="GLB/FBX: include FLAME's pose correctives as morph targets")
     sequence: StringProperty(name="FLAME sequence", subtype="FILE_PATH", default="",
                              description="GLB/FBX: a FLAME parameter sequence (.npz) to carry as the file's animation")
-    overwrite: bpy.props.BoolProperty(name="Overwrite", default=False, options={"SKIP_SAVE"},
-                                      description="Replace a file of the export's name (else an existing file is refused)")
+    #: on, as in Blender's own exporters: the file browser has already asked "replace?" (scripts
+    #: that must not replace pass ``overwrite=False``; the batch command line asks for --overwrite)
+    overwrite: bpy.props.BoolProperty(name="Overwrite", default=True,
+                                      description="Replace a file of the export's name (off: an existing file is "
+                                                  "refused)")
 
     @property
     def filename_ext(self) -> str:
@@ -275,8 +294,8 @@ class DIFFHEAD_OT_export_sequence(_OnAvatar, bpy.types.Operator, ExportHelper):
                                             description="Export the scene's frame range (off: the range below)")
     frame_start: bpy.props.IntProperty(name="Start", default=1)
     frame_end: bpy.props.IntProperty(name="End", default=250)
-    overwrite: bpy.props.BoolProperty(name="Overwrite", default=False, options={"SKIP_SAVE"},
-                                      description="Replace a file of this name (else an existing file is refused)")
+    overwrite: bpy.props.BoolProperty(name="Overwrite", default=True,
+                                      description="Replace a file of this name (off: an existing file is refused)")
 
     def execute(self, context):
         from .diffhead_formats.sequence import write_sequence
@@ -352,7 +371,7 @@ class DIFFHEAD_OT_generate(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return State.job is None or not State.job.running  # an ended job is finished by execute
+        return _no_job_running(cls)
 
     def execute(self, context):
         return _start_job(self, context)
@@ -369,7 +388,13 @@ class DIFFHEAD_OT_edit_avatar(bpy.types.Operator):
         from .rig.animation import find_rig
 
         rig = find_rig(context.object)
-        return rig is not None and names.BUNDLE_PROPERTY in rig and (State.job is None or not State.job.running)
+        if rig is None:
+            cls.poll_message_set(SELECT_AN_AVATAR)
+            return False
+        if names.BUNDLE_PROPERTY not in rig:
+            cls.poll_message_set("The selected avatar does not name the bundle it was imported from")
+            return False
+        return _no_job_running(cls)
 
     def execute(self, context):
         from .rig.animation import find_rig
@@ -407,7 +432,10 @@ class DIFFHEAD_OT_cancel(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return State.job is not None
+        if State.job is None:
+            cls.poll_message_set("No generation is running")
+            return False
+        return True
 
     def execute(self, context):
         job = State.job

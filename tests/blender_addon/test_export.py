@@ -310,9 +310,11 @@ def test_a_failed_write_is_an_error_and_leaves_the_folder_as_it_was(blender, smo
     assert _folder(out) == before  # no half files, no hidden temporaries, nothing replaced
 
 
-def test_export_names_keep_the_whole_avatar_name_and_never_overwrite_unasked(blender, smoke_bundle, tmp_path):
+def test_export_names_keep_the_whole_avatar_name_and_re_export_replaces(blender, smoke_bundle, tmp_path):
     """Into a folder, ``a_zombie.001`` (a second import) is ``a_zombie.001.glb``, not the first
-    avatar's ``a_zombie.glb``; an existing file is refused unless Overwrite is on."""
+    avatar's ``a_zombie.glb``. Exporting again to the same file replaces it, as Blender's glTF,
+    FBX and OBJ exporters do once the file browser has asked (issue 27 #1: it was refused unless
+    Overwrite was ticked, every time); ``overwrite=False`` refuses."""
     from blender_addon.export import export_target
 
     assert export_target(tmp_path, "glb", "a_zombie.001") == tmp_path / "a_zombie.001.glb"
@@ -337,9 +339,11 @@ def test_export_names_keep_the_whole_avatar_name_and_never_overwrite_unasked(ble
     assert sorted(p.name for p in out.iterdir()) == ["a_zombie.001.glb", "a_zombie.glb"]
     first = (out / "a_zombie.glb").stat().st_mtime_ns
     with pytest.raises(RuntimeError, match="exists: not replaced"):
-        export(meshes[0])
+        export(meshes[0], overwrite=False)
     assert (out / "a_zombie.glb").stat().st_mtime_ns == first
-    assert export(meshes[0], overwrite=True) == {"FINISHED"}
+    (out / "a_zombie.glb").write_bytes(b"an older export")
+    assert export(meshes[0]) == {"FINISHED"}  # the default, the file browser's path
+    assert (out / "a_zombie.glb").read_bytes()[:4] == b"glTF"
     assert sorted(p.name for p in out.iterdir()) == ["a_zombie.001.glb", "a_zombie.glb"]
 
 

@@ -3,6 +3,8 @@
 
 import types
 
+import pytest
+
 from tests.blender_addon.helpers import import_avatar
 
 
@@ -137,3 +139,16 @@ def test_an_offline_request_starts_the_optimiser_offline(tmp_path):
         job.wait()
         seen.append(job.bundle)
     assert seen[1] == "1" and seen[0] in ("-", __import__("os").environ.get("HF_HUB_OFFLINE", "-"))
+
+
+def test_a_disabled_operator_says_why(blender, smoke_bundle):
+    """Issue 27 #8: each poll that fails sets its reason (``poll_message_set``: the tooltip of a
+    greyed-out button, and the message of F3 search and of a script's ``RuntimeError``)."""
+    from blender_addon.operators import SELECT_AN_AVATAR
+
+    bpy = blender
+    for name in ("reset_pose", "random_pose", "import_sequence", "export_avatar", "export_sequence", "edit_avatar"):
+        with pytest.raises(RuntimeError, match=SELECT_AN_AVATAR.split(" (")[0]):
+            getattr(bpy.ops.diffhead, name)()
+    with pytest.raises(RuntimeError, match="No generation is running"):
+        bpy.ops.diffhead.cancel()

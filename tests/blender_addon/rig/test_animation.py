@@ -118,7 +118,8 @@ def _export_sequence(bpy, mesh, path, **kwargs):
 
 def test_export_flame_sequence_gives_back_the_imported_arrays(blender, smoke_bundle, tmp_path):
     """Import -> Export FLAME Sequence -> load_sequence: the same arrays to 1e-6, the scene's fps,
-    as many frames as the scene's range; an existing file is refused unless Overwrite."""
+    as many frames as the scene's range; exporting again replaces the file (issue 27 #1), unless
+    ``overwrite=False``."""
     from diffhead_formats.sequence import load_sequence
 
     bpy = blender
@@ -143,14 +144,15 @@ def test_export_flame_sequence_gives_back_the_imported_arrays(blender, smoke_bun
     # a part of the range, and the scene path (an NLA strip moves the rig, not the action)
     before = (tmp_path / "out.npz").read_bytes()
     with pytest.raises(RuntimeError, match="exists: not replaced"):
-        _export_sequence(bpy, mesh, tmp_path / "out.npz", use_scene_range=False, frame_start=5, frame_end=9)
-    assert (tmp_path / "out.npz").read_bytes() == before  # not replaced unasked
+        _export_sequence(bpy, mesh, tmp_path / "out.npz", use_scene_range=False, frame_start=5, frame_end=9,
+                         overwrite=False)
+    assert (tmp_path / "out.npz").read_bytes() == before  # not replaced when asked not to
     action = arm.animation_data.action
     track = arm.animation_data.nla_tracks.new()
     track.strips.new("take", 1, action)
     arm.animation_data.action = None
     assert _export_sequence(bpy, mesh, tmp_path / "out.npz", use_scene_range=False, frame_start=5,
-                            frame_end=9, overwrite=True) == {"FINISHED"}
+                            frame_end=9) == {"FINISHED"}  # the default replaces, as the file browser asked
     part = load_sequence(tmp_path / "out.npz")
     assert len(part) == 5
     assert np.abs(part.expression - expression[4:9]).max() < 1e-5
