@@ -64,6 +64,18 @@ def bundle_folder(filepath: str, directory: str) -> Path:
     return Path(bpy.path.abspath(directory))
 
 
+def drop_refusal(filepath: str) -> str | None:
+    """Why a dropped file is not ours to import (None: it is a bundle's ``avatar.json``).
+    Blender matches a FileHandler by extension alone, and its ``poll_drop`` does not see the
+    file, so the handler is offered for every ``.json``; the import declines the rest."""
+    path = Path(filepath)
+    if path.name != "avatar.json":
+        return f"{path.name} is not an avatar bundle's avatar.json: nothing imported"
+    if not (path.parent / "avatar.npz").is_file():
+        return f"{path}: no avatar.npz beside it, so not an avatar bundle: nothing imported"
+    return None
+
+
 class DIFFHEAD_OT_import_avatar(bpy.types.Operator, ImportHelper):
     """Import a diffhead avatar bundle (its folder, or the avatar.json in it) as a rigged FLAME head"""
 
@@ -78,8 +90,17 @@ class DIFFHEAD_OT_import_avatar(bpy.types.Operator, ImportHelper):
                                         description="Keep the texture inside the .blend (off: link the bundle's "
                                                     "texture.png, which changes when the bundle moves or is regenerated)")
 
+    #: the dropped files (the FileHandler's; ImportHelper.invoke_popup reads it)
+    files: bpy.props.CollectionProperty(type=bpy.types.OperatorFileListElement, options={"HIDDEN", "SKIP_SAVE"})
+
     def invoke(self, context, event):
         if self.properties.is_property_set("filepath"):  # dropped on the 3D view (the FileHandler)
+            refusal = drop_refusal(self.filepath)
+            if refusal is not None:  # Blender offers the handler for every .json: decline the others
+                self.report({"WARNING"}, f"diffhead: {refusal}")
+                return {"CANCELLED"}
+            if hasattr(ImportHelper, "invoke_popup"):  # the options, as Blender's importers show on a drop
+                return self.invoke_popup(context)
             return self.execute(context)
         return ImportHelper.invoke(self, context, event)
 

@@ -45,3 +45,17 @@ def test_the_drop_handler_takes_drops_on_the_3d_view_and_the_outliner_only(blend
         area.type = kind
         with bpy.context.temp_override(area=area, screen=screen):
             assert _drop_target(bpy.context) is expected
+
+
+def test_a_drop_of_another_json_is_declined(tmp_path, smoke_bundle):
+    """Issue 27 #14: Blender offers a FileHandler for every file of its extension (``poll_drop``
+    does not see the file), so a dropped ``.json`` that is not a bundle's avatar.json is declined
+    with a warning, before any popup; a bundle's is imported through the options popup
+    (``invoke_popup``, which headless Blender cannot show: ``invoke`` does not run there)."""
+    from blender_addon.operators import drop_refusal
+
+    (tmp_path / "settings.json").write_text("{}")
+    assert "settings.json is not an avatar bundle's avatar.json" in drop_refusal(str(tmp_path / "settings.json"))
+    (tmp_path / "avatar.json").write_text("{}")
+    assert "no avatar.npz beside it" in drop_refusal(str(tmp_path / "avatar.json"))
+    assert drop_refusal(str(smoke_bundle / "avatar.json")) is None
