@@ -50,11 +50,12 @@ import numpy as np
 
 from .diffhead_formats.bundle import axis_angle_to_matrix
 from .diffhead_formats.engine_rig import RIG_DESCRIPTION_VERSION, joint_shifts, pose_feature
-from .names import (BUNDLE_PROPERTY, EXPRESSION_KEY_PREFIX, EXPRESSION_PROPERTY, HELPER_BONE_SUFFIX, JOINT_NAMES,
+from .names import (BUNDLE_PROPERTY, EXPRESSION_KEY_PREFIX, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY,
+                    HELPER_BONE_SUFFIX, JOINT_NAMES,
                     POSE_KEY_PREFIX, RIG_DESCRIPTION_PROPERTY, expression_key, joint_shift_piece_property,
                     joint_shift_property, pose_key)
 from .rig import drivers_math
-from .rig.animation import fcurves_of, write_keys
+from .rig.animation import fcurves_of, joint_bones, joint_name_of, write_keys
 
 __all__ = ["FORMATS", "MAX_INFLUENCES", "MIN_INFLUENCE", "ExportError", "ExportResult", "export_target",
            "check_replaceable", "exporter_failure", "strip_to_portable_rig",
@@ -199,23 +200,25 @@ def rig_description(arm_obj) -> dict:
     """The imported rig's :func:`.diffhead_formats.engine_rig.rig_description` (what an export
     carries), from the Blender data: the rest joints are the bones' heads (armature space is
     FLAME's frame), the basis the joint-shift drivers' coefficients."""
-    bones = arm_obj.data.bones
-    missing = [n for n in JOINT_NAMES if n not in bones]
-    if missing or EXPRESSION_PROPERTY not in arm_obj:
-        raise ExportError(f"{arm_obj.name} is not a diffhead rig (no {', '.join(missing) or EXPRESSION_PROPERTY})")
+    if EXPRESSION_PROPERTY not in arm_obj:
+        raise ExportError(f"{arm_obj.name} is not a diffhead rig (no {EXPRESSION_PROPERTY})")
+    try:
+        bones = [pb.bone for pb in joint_bones(arm_obj)]  # renamed bones too: FLAME's names in the file
+    except ValueError as exc:
+        raise ExportError(str(exc)) from None
 
-    def joint_parent(name: str) -> int:
-        parent = bones[name].parent
-        while parent is not None and parent.name.endswith(HELPER_BONE_SUFFIX):
+    def joint_parent(bone) -> int:
+        parent = bone.parent
+        while parent is not None and joint_name_of(parent) is None:  # the helpers above the joints
             parent = parent.parent
-        return JOINT_NAMES.index(parent.name) if parent is not None else -1
+        return JOINT_NAMES.index(joint_name_of(parent)) if parent is not None else -1
 
     E = len(arm_obj[EXPRESSION_PROPERTY])
-    rest = np.array([bones[n].head_local for n in JOINT_NAMES], np.float64)
+    rest = np.array([bone.head_local for bone in bones], np.float64)
     return {
         "version": RIG_DESCRIPTION_VERSION,
         "joints": list(JOINT_NAMES),
-        "parents": [joint_parent(n) for n in JOINT_NAMES],
+        "parents": [joint_parent(bone) for bone in bones],
         "rest_joints": [float(x) for x in rest.reshape(-1)],
         "expression_count": E,
         "joint_expression_basis": [float(x) for x in _joint_expression_basis(arm_obj, E).reshape(-1)],
@@ -224,13 +227,14 @@ def rig_description(arm_obj) -> dict:
     }
 
 
-def influence_warning(mesh_obj, fmt: str, limit: int = MAX_INFLUENCES, floor: float = MIN_INFLUENCE) -> str | None:
+def influence_warning(mesh_obj, fmt: str, limit: int = MAX_INFLUENCES, floor: float = MIN_INFLUENCE,
+                      joint_names=JOINT_NAMES) -> str | None:
     """A warning when the skin of ``mesh_obj`` holds what ``fmt`` cannot carry, None otherwise.
 
     Blender's glTF exporter keeps a vertex's ``limit`` largest joint weights above ``floor`` and
     renormalises them; its FBX exporter keeps every weight, but engines' FBX importers commonly
     keep 4 (Unity's default). Says how many vertices lose influences and the largest weight lost."""
-    joints = {g.index for g in mesh_obj.vertex_groups if g.name in JOINT_NAMES}
+    joints = {g.index for g in mesh_obj.vertex_groups if g.name in joint_names}  # the joints' bones' names
     over = tiny = 0
     largest_over = largest_tiny = 0.0
     for vertex in mesh_obj.data.vertices:
@@ -266,6 +270,21 @@ def _bake_object_transform(arm_obj, mesh_obj) -> None:
     bpy.context.view_layer.update()
 
 
+def _flame_joint_names(arm_obj) -> None:
+    """The joints' bones under FLAME's names again (an animator may have renamed them; the
+    vertex groups of the mesh it deforms follow): what engines and the rig description name."""
+    bones = [pb.bone for pb in joint_bones(arm_obj)]
+    if [b.name for b in bones] == list(JOINT_NAMES):
+        return
+    for k, bone in enumerate(bones):  # through unique names first: the user may have swapped two
+        bone.name = f"diffhead_joint_{k}_renaming"
+    for bone, name in zip(bones, JOINT_NAMES):
+        taken = arm_obj.data.bones.get(name)
+        if taken is not None:  # a bone of the user's has the name: it gives way in the export's copy
+            taken.name = f"{name}.user"
+        bone.name = name
+
+
 def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True, bake_transform: bool = False) -> None:
     """Turn an imported rig into one without drivers or helper bones, at the neutral pose.
 
@@ -275,14 +294,22 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True, bake_tran
     FLAME's frame without rounding. ``bake_transform``: the objects' transforms go into the data
     (:func:`_bake_object_transform`).
     """
+    _flame_joint_names(arm_obj)
     key = mesh_obj.data.shape_keys
     if key is not None:
         key.animation_data_clear()
+        scale = float(mesh_obj.get(EXPRESSION_KEY_SCALE_PROPERTY, 1.0))
+        basis = np.zeros(3 * len(mesh_obj.data.vertices), np.float32)
+        key.key_blocks[0].data.foreach_get("co", basis)
         for block in list(key.key_blocks[1:]):
             if not correctives and block.name.startswith(POSE_KEY_PREFIX):
                 mesh_obj.shape_key_remove(block)
-            else:
-                block.value = 0.0
+                continue
+            block.value = 0.0
+            if scale != 1.0 and block.name.startswith(EXPRESSION_KEY_PREFIX):  # a plain morph target again
+                co = np.zeros_like(basis)
+                block.data.foreach_get("co", co)
+                block.data.foreach_set("co", basis + (co - basis) / scale)
     arm_obj.animation_data_clear()
     # a skinned mesh must be a root node in glTF (its parent's transform would be ignored)
     world = mesh_obj.matrix_world.copy()
@@ -295,7 +322,7 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True, bake_tran
         pb.rotation_quaternion = (1.0, 0.0, 0.0, 0.0)
     # the rig's own properties (expression, its driven joint shifts) and the bundle's local path stay home
     for obj in (arm_obj, mesh_obj):
-        for name in [k for k in obj.keys() if k == EXPRESSION_PROPERTY or k == BUNDLE_PROPERTY
+        for name in [k for k in obj.keys() if k in (EXPRESSION_PROPERTY, BUNDLE_PROPERTY, EXPRESSION_KEY_SCALE_PROPERTY)
                      or k.startswith(joint_shift_property(""))]:
             del obj[name]
     flame_up = np.array(arm_obj.matrix_world.to_3x3()) @ np.array([0.0, 1.0, 0.0])  # FLAME's +Y in armature space
@@ -894,8 +921,8 @@ def export_avatar(arm_obj, mesh_obj, fmt: str, out: str | Path, correctives: boo
         if fmt == "obj":
             _write_obj(out, mesh_obj)
             return ExportResult(out)
-        warning = influence_warning(mesh_obj, fmt)
         description = rig_description(arm_obj)
+        warning = influence_warning(mesh_obj, fmt, joint_names=[pb.name for pb in joint_bones(arm_obj)])
         _write_rigged(out, fmt, arm_obj, mesh_obj, correctives, sequence, description)
     return ExportResult(out, (warning,) if warning else ())
 

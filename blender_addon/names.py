@@ -13,7 +13,7 @@ from .diffhead_formats.constants import JOINT_NAMES
 
 __all__ = [
     "JOINT_NAMES", "EXPRESSION_PROPERTY", "PROMPT_PROPERTY", "FORMAT_VERSION_PROPERTY", "GENERATOR_PROPERTY",
-    "BUNDLE_PROPERTY", "RIG_DESCRIPTION_PROPERTY", "joint_shift_property", "joint_shift_piece_property",
+    "BUNDLE_PROPERTY", "RIG_DESCRIPTION_PROPERTY", "EXPRESSION_KEY_SCALE_PROPERTY", "JOINT_PROPERTY", "joint_shift_property", "joint_shift_piece_property",
     "EXPRESSION_KEY_PREFIX", "POSE_KEY_PREFIX", "expression_key", "pose_key", "HELPER_BONE_SUFFIX", "helper_bone",
     "SCENE_SETTINGS", "PREVIEW_IMAGE", "PANEL_CATEGORY", "OP_IMPORT_AVATAR", "OP_IMPORT_SEQUENCE", "OP_RESET_POSE",
     "OP_RANDOM_POSE", "OP_EXPORT_AVATAR", "OP_EXPORT_SEQUENCE", "OP_CHECK_PYTHON", "OP_GENERATE", "OP_EDIT",
@@ -31,6 +31,11 @@ BUNDLE_PROPERTY = "diffhead_bundle"
 #: an exported armature's description for engines (``diffhead_formats.engine_rig.rig_description``):
 #: glTF ``extras["diffhead_rig"]`` on the armature node, an FBX custom property (JSON text)
 RIG_DESCRIPTION_PROPERTY = "diffhead_rig"
+#: on the mesh: each ``Exp###`` shape key holds this many times its component's blend shape and
+#: is driven by coefficient / scale, because Blender clamps a shape key's value to +-10 (its
+#: widest slider range): with 10 the rig follows coefficients to +-100. Absent (1) on rigs
+#: imported before; the exports write plain morph targets (weight = coefficient) either way
+EXPRESSION_KEY_SCALE_PROPERTY = "diffhead_expression_key_scale"
 
 
 def joint_shift_property(joint: str) -> str:
@@ -61,6 +66,9 @@ def pose_key(p: int) -> str:
 #: the helper bone above a joint that carries its expression-dependent shift (Blender-only)
 HELPER_BONE_SUFFIX = ".offset"
 
+
+#: on each joint's bone (armature data): the FLAME joint it is, so that a renamed bone is still found
+JOINT_PROPERTY = "diffhead_joint"
 
 #: the armature's bone collections: the five FLAME joints, and the (hidden) helper bones
 JOINT_BONE_COLLECTION = "FLAME joints"

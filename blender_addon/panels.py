@@ -21,7 +21,7 @@ class DIFFHEAD_PT_avatar(_Sidebar, bpy.types.Panel):
     bl_label = "diffhead Avatar"
 
     def draw(self, context):
-        from .rig.animation import find_rig
+        from .rig.animation import find_rig, joint_bones
 
         layout = self.layout
         layout.operator(names.OP_IMPORT_AVATAR, icon="IMPORT")
@@ -51,8 +51,13 @@ class DIFFHEAD_PT_avatar(_Sidebar, bpy.types.Panel):
         row.operator(names.OP_EDIT, icon="GREASEPENCIL")
         box = layout.box()
         box.label(text="Jaw, neck, eyes (FLAME axis-angle, degrees)")
+        try:
+            bones = dict(zip(names.JOINT_NAMES, joint_bones(rig)))
+        except ValueError as exc:  # a joint's bone was deleted
+            box.label(text=str(exc), icon="ERROR")
+            return
         for name in ("jaw", "neck", "left_eye", "right_eye"):
-            box.prop(rig.pose.bones[name], JOINT_ROTATION, text=name)
+            box.prop(bones[name], JOINT_ROTATION, text=bones[name].name)
 
 
 class DIFFHEAD_PT_generate(_Sidebar, bpy.types.Panel):

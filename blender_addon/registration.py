@@ -65,6 +65,25 @@ def _at_exit() -> None:
             print(f"diffhead: unregister at exit failed: {exc}")
 
 
+@bpy.app.handlers.persistent
+def _joints_renamed(scene, depsgraph) -> None:
+    """After a change to an armature (a bone renamed among them), the drivers of the diffhead
+    rigs using it that read the joints read their bones by their current names
+    (:func:`.rig.build.retarget_joint_drivers`)."""
+    from .names import EXPRESSION_PROPERTY
+    from .rig.build import retarget_joint_drivers
+
+    changed = {update.id.original for update in depsgraph.updates if isinstance(update.id, bpy.types.Armature)}
+    if not changed:
+        return
+    for obj in scene.objects:
+        if obj.type == "ARMATURE" and obj.data in changed and EXPRESSION_PROPERTY in obj and obj.library is None:
+            try:
+                retarget_joint_drivers(obj)
+            except ValueError:  # a joint's bone deleted: the panel says so
+                pass
+
+
 def register():
     atexit.unregister(_at_exit)  # one entry, however often registered
     atexit.register(_at_exit)
@@ -75,6 +94,7 @@ def register():
     setattr(bpy.types.PoseBone, properties.JOINT_ROTATION, properties.joint_rotation)
     for menu, draw in MENUS:
         getattr(bpy.types, menu).append(draw)
+    bpy.app.handlers.depsgraph_update_post.append(_joints_renamed)
     if hasattr(bpy.utils, "register_cli_command"):
         _Registered.cli = bpy.utils.register_cli_command("diffhead", _batch_command)
 
@@ -93,6 +113,8 @@ def unregister():
         _Registered.cli = None
     for menu, draw in reversed(MENUS):
         getattr(bpy.types, menu).remove(draw)
+    for handler in [h for h in bpy.app.handlers.depsgraph_update_post if getattr(h, "__name__", "") == "_joints_renamed"]:
+        bpy.app.handlers.depsgraph_update_post.remove(handler)  # this module's, and a reloaded one's
     delattr(bpy.types.PoseBone, properties.JOINT_ROTATION)
     delattr(bpy.types.Scene, SCENE_SETTINGS)
     for cls in reversed(CLASSES):

@@ -6,7 +6,7 @@ import numpy as np
 
 from . import drivers_math
 from ..diffhead_formats.sequence import MAX_FRAMES, FlameSequence
-from ..names import EXPRESSION_PROPERTY, JOINT_NAMES
+from ..names import EXPRESSION_PROPERTY, JOINT_NAMES, JOINT_PROPERTY
 
 
 def find_rig(obj):
@@ -16,6 +16,31 @@ def find_rig(obj):
     if obj.type == "MESH" and obj.parent is not None:
         obj = obj.parent
     return obj if obj.type == "ARMATURE" and EXPRESSION_PROPERTY in obj else None
+
+
+def joint_bones(rig) -> list:
+    """The rig's FLAME joints' pose bones in FLAME's order (:data:`JOINT_NAMES`), found by the
+    joint each bone says it is (``JOINT_PROPERTY``), so that a renamed bone is still its joint;
+    rigs imported before that property, by name. Raises ``ValueError`` naming a joint no bone is
+    (a deleted bone)."""
+    found = {}
+    for pb in rig.pose.bones:
+        joint = pb.bone.get(JOINT_PROPERTY)
+        if joint in JOINT_NAMES:
+            found.setdefault(joint, pb)
+    for name in JOINT_NAMES:
+        if name not in found and name in rig.pose.bones and JOINT_PROPERTY not in rig.pose.bones[name].bone:
+            found[name] = rig.pose.bones[name]
+    missing = [name for name in JOINT_NAMES if name not in found]
+    if missing:
+        raise ValueError(f"{rig.name}: no bone is FLAME's {', '.join(missing)} joint (deleted?): re-import the avatar")
+    return [found[name] for name in JOINT_NAMES]
+
+
+def joint_name_of(bone) -> str | None:
+    """The FLAME joint a ``Bone`` is (None for a helper or a bone of the user's)."""
+    joint = bone.get(JOINT_PROPERTY)
+    return joint if joint in JOINT_NAMES else (bone.name if bone.name in JOINT_NAMES and joint is None else None)
 
 
 def avatar_mesh(rig):
@@ -32,8 +57,8 @@ def set_pose(rig, expression=None, pose=None) -> None:
         values[n:] = [0.0] * (len(values) - n)
         rig[EXPRESSION_PROPERTY] = values
     if pose is not None:
-        for j, name in enumerate(JOINT_NAMES):
-            rig.pose.bones[name].rotation_quaternion = drivers_math.axis_angle_to_quaternion(np.asarray(pose)[j])
+        for j, pb in enumerate(joint_bones(rig)):
+            pb.rotation_quaternion = drivers_math.axis_angle_to_quaternion(np.asarray(pose)[j])
     rig.update_tag()
 
 
@@ -143,13 +168,14 @@ def keyframe_sequence(rig, sequence, scene, window_manager=None) -> str:
     # one key each through the API creates the F-curves in the right place (action, slot, groups)
     rig[EXPRESSION_PROPERTY] = [float(x) for x in expression[0]]
     rig.keyframe_insert(data_path=f'["{EXPRESSION_PROPERTY}"]', frame=start)
-    for j, name in enumerate(JOINT_NAMES):
-        rig.pose.bones[name].rotation_quaternion = tuple(quaternions[0, j])
-        rig.pose.bones[name].keyframe_insert("rotation_quaternion", frame=start)
+    bones = joint_bones(rig)
+    for j, pb in enumerate(bones):
+        pb.rotation_quaternion = tuple(quaternions[0, j])
+        pb.keyframe_insert("rotation_quaternion", frame=start)
     fcurves = fcurves_of(rig)
     channels = [(f'["{EXPRESSION_PROPERTY}"]', k, expression[:, k]) for k in range(E)]
-    channels += [(f'pose.bones["{name}"].rotation_quaternion', c, quaternions[:, j, c])
-                 for j, name in enumerate(JOINT_NAMES) for c in range(4)]
+    channels += [(pb.path_from_id("rotation_quaternion"), c, quaternions[:, j, c])
+                 for j, pb in enumerate(bones) for c in range(4)]
     verbose = bpy.app.background and K * len(channels) >= 200_000
     if window_manager is not None:
         window_manager.progress_begin(0, len(channels))
@@ -183,7 +209,8 @@ def _fcurve_path(rig, frames: np.ndarray):
     data = rig.animation_data
     if data is not None and (any(not t.mute for t in data.nla_tracks) or data.drivers):
         return None
-    if any(rig.pose.bones[name].rotation_mode != "QUATERNION" for name in JOINT_NAMES):
+    bones = joint_bones(rig)
+    if any(pb.rotation_mode != "QUATERNION" for pb in bones):
         return None
     fcurves = fcurves_of(rig) if data is not None and data.action is not None else None
 
@@ -195,9 +222,8 @@ def _fcurve_path(rig, frames: np.ndarray):
 
     values = list(rig[EXPRESSION_PROPERTY])
     expression = np.stack([channel(f'["{EXPRESSION_PROPERTY}"]', k, v) for k, v in enumerate(values)], 1)
-    quaternions = np.stack([np.stack([channel(f'pose.bones["{name}"].rotation_quaternion', c,
-                                              rig.pose.bones[name].rotation_quaternion[c]) for c in range(4)], 1)
-                            for name in JOINT_NAMES], 1)
+    quaternions = np.stack([np.stack([channel(pb.path_from_id("rotation_quaternion"), c, pb.rotation_quaternion[c])
+                                      for c in range(4)], 1) for pb in bones], 1)
     return expression, quaternions
 
 
@@ -205,12 +231,13 @@ def _scene_path(rig, scene, frames: np.ndarray):
     """The same by evaluating the scene at every frame (NLA, drivers, constraints on the
     inputs, Euler bones: whatever Blender animates); the current frame is restored."""
     current = scene.frame_current, scene.frame_subframe
+    bones = joint_bones(rig)
     expression, quaternions = [], []
     try:
         for f in frames:
             scene.frame_set(int(f))
             expression.append(list(rig[EXPRESSION_PROPERTY]))
-            quaternions.append([tuple(rig.pose.bones[name].matrix_basis.to_quaternion()) for name in JOINT_NAMES])
+            quaternions.append([tuple(pb.matrix_basis.to_quaternion()) for pb in bones])
     finally:
         scene.frame_set(current[0], subframe=current[1])
     return np.array(expression, np.float64), np.array(quaternions, np.float64)

@@ -24,14 +24,17 @@ import numpy as np
 from . import drivers_math
 from ..diffhead_formats.bundle import Bundle, latent_to_rgb
 from ..diffhead_formats.constants import prompt_slug
-from ..names import (BUNDLE_PROPERTY, EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY,
-                     HELPER_BONE_COLLECTION, HELPER_BONE_SUFFIX, JOINT_BONE_COLLECTION, JOINT_NAMES,
+from ..names import (BUNDLE_PROPERTY, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY,
+                     HELPER_BONE_COLLECTION, HELPER_BONE_SUFFIX, JOINT_BONE_COLLECTION, JOINT_NAMES, JOINT_PROPERTY,
                      PROMPT_PROPERTY, expression_key, helper_bone, joint_shift_piece_property, joint_shift_property,
                      pose_key)
 
 BONE_LENGTH = 0.01  # 1 cm, as the official FLAME add-on
 EXPRESSION_SLIDER = 3.0  # soft range of the expression sliders
 KEY_RANGE = 10.0  # Blender clamps shape-key values to their slider range; 10 is its widest
+#: an ``Exp###`` key holds 10 x its blend shape, driven by coefficient / 10: coefficients to +-100
+#: (names.EXPRESSION_KEY_SCALE_PROPERTY; at 1 a sequence's 12 showed as 10, issue 27 #12)
+EXPRESSION_KEY_SCALE = 10.0
 
 
 def to_blender_up(obj) -> None:
@@ -135,6 +138,8 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], c
     helpers.is_visible = False  # driven, never posed by hand
     bpy.ops.object.mode_set(mode="OBJECT")
     view_layer.objects.active = previous
+    for joint_name in names:  # the joints are found by this, not by their names (users rename bones)
+        arm.bones[joint_name][JOINT_PROPERTY] = joint_name
     for pb in arm_obj.pose.bones:
         pb.rotation_mode = "QUATERNION"
     return arm_obj
@@ -195,21 +200,23 @@ def _add_shape_keys(obj, rig, arm_obj, names) -> None:
     dirs = rig["shapedirs"].astype(np.float64)
     E = dirs.shape[2]
     arm_obj[EXPRESSION_PROPERTY] = [0.0] * E
-    arm_obj.id_properties_ui(EXPRESSION_PROPERTY).update(min=-10.0, max=10.0, soft_min=-EXPRESSION_SLIDER,
+    limit = KEY_RANGE * EXPRESSION_KEY_SCALE  # what the keys follow: the property may not go beyond
+    arm_obj.id_properties_ui(EXPRESSION_PROPERTY).update(min=-limit, max=limit, soft_min=-EXPRESSION_SLIDER,
                                                          soft_max=EXPRESSION_SLIDER,
                                                          description="FLAME expression coefficients")
     # a linked character is animated through a library override: without this its expression
     # could be changed there but would not be saved
     arm_obj.property_overridable_library_set(f'["{EXPRESSION_PROPERTY}"]', True)
+    obj[EXPRESSION_KEY_SCALE_PROPERTY] = EXPRESSION_KEY_SCALE
     for k in range(E):
         key = obj.shape_key_add(name=expression_key(k), from_mix=False)
-        key.data.foreach_set("co", (v + dirs[:, :, k]).astype(np.float32).ravel())
+        key.data.foreach_set("co", (v + EXPRESSION_KEY_SCALE * dirs[:, :, k]).astype(np.float32).ravel())
         key.slider_min, key.slider_max = -KEY_RANGE, KEY_RANGE
         key.value = 0.0
         driver = _add_driver(key, "value")
         driver.type = "SCRIPTED"
         _expression_variable(driver, arm_obj, k, "e")
-        driver.expression = "e"
+        driver.expression = f"e/{EXPRESSION_KEY_SCALE:g}"
     posedirs = rig["posedirs"].astype(np.float64)
     for p, (joint, expression) in enumerate(drivers_math.corrective_expressions(len(names))):
         key = obj.shape_key_add(name=pose_key(p), from_mix=False)
@@ -220,6 +227,54 @@ def _add_shape_keys(obj, rig, arm_obj, names) -> None:
         driver.type = "SCRIPTED"
         _quaternion_variables(driver, arm_obj, names[joint])
         driver.expression = expression
+
+
+def _retarget_quaternion_variables(driver, rig, bone_name: str) -> int:
+    """Point a driver's ``w x y z`` variables (:func:`_quaternion_variables`) at ``bone_name``."""
+    name = bpy.utils.escape_identifier(bone_name)
+    changed = 0
+    for variable in driver.variables:
+        if variable.name in ("w", "x", "y", "z"):
+            target = variable.targets[0]
+            path = f'pose.bones["{name}"].rotation_quaternion[{"wxyz".index(variable.name)}]'
+            if target.id == rig and target.data_path != path:
+                target.data_path = path
+                changed += 1
+    return changed
+
+
+def retarget_joint_drivers(rig) -> int:
+    """Point the drivers that read the joints' rotations (the pose correctives on the mesh's
+    shape keys, the helper bones' locations on the rig) at the joints' bones under their current
+    names; returns how many variables changed. Blender does not rename driver variables' paths
+    when a bone is renamed (measured on 4.5 and 5.0: after ``jaw`` -> ``Jaw`` the jaw's and eyes'
+    36 corrective variables read a missing bone, 0, and divided by zero; after swapping two
+    names the helpers read each other's joint). Called by the add-on's depsgraph handler
+    (``registration``) after a change to an armature."""
+    from .animation import avatar_mesh, joint_bones
+
+    bones = joint_bones(rig)
+    changed = 0
+    mesh = avatar_mesh(rig)
+    key = mesh.data.shape_keys if mesh is not None else None
+    if key is not None and key.animation_data is not None:
+        for p, (joint, _) in enumerate(drivers_math.corrective_expressions(len(bones))):
+            fcurve = key.animation_data.drivers.find(f'key_blocks["{pose_key(p)}"].value')
+            if fcurve is not None:
+                changed += _retarget_quaternion_variables(fcurve.driver, rig, bones[joint].name)
+        if changed:
+            key.update_tag()
+    helpers = 0
+    if rig.animation_data is not None:
+        for flame_name, pb in zip(JOINT_NAMES, bones):
+            helper = rig.pose.bones.get(helper_bone(flame_name))
+            for axis in range(3) if helper is not None else ():
+                fcurve = rig.animation_data.drivers.find(helper.path_from_id("location"), index=axis)
+                if fcurve is not None:
+                    helpers += _retarget_quaternion_variables(fcurve.driver, rig, pb.name)
+    if helpers:
+        rig.update_tag()
+    return changed + helpers
 
 
 def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) -> None:

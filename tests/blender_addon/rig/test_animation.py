@@ -175,3 +175,69 @@ def test_export_flame_sequence_refuses_what_is_not_a_sequence(blender, smoke_bun
 
     still = load_sequence(tmp_path / "still.npz")
     assert len(still) == 3 and not still.pose.any() and not still.expression.any()
+
+
+@pytest.fixture(scope="module")
+def real_topology_bundle(tmp_path_factory, flame_partial_arrays):
+    """The real FLAME topology as a bundle (its jaw and eyes move with the expression: every
+    joint has a helper bone)."""
+    from tests.blender_addon.engine_reference import write_head_arrays_bundle
+
+    return write_head_arrays_bundle(flame_partial_arrays, tmp_path_factory.mktemp("real") / "real")
+
+
+@pytest.mark.parametrize("topology", ["stand-in", "real FLAME"])
+def test_renamed_joints_still_pose_draw_and_export(blender, request, topology, tmp_path):
+    """Issue 27 #13: an animator renames the bones (``jaw`` -> ``Jaw``, the eyes to ``eye.L`` /
+    ``eye.R``, swaps two names): Reset, a sequence, the panel and the exports find the joints by
+    what they are (``names.JOINT_PROPERTY``), the mesh still follows the bundle's articulation,
+    and the GLB names FLAME's joints as engines expect."""
+    import json
+    import struct
+
+    from blender_addon import panels
+    from blender_addon.rig import drivers_math
+    from tests.blender_addon.test_panels import _draw
+
+    bpy = blender
+    bundle = request.getfixturevalue("smoke_bundle" if topology == "stand-in" else "real_topology_bundle")
+    _, arm, mesh = import_avatar(bpy, bundle)
+    avatar = load_avatar(bundle)
+    for old, new in (("jaw", "Jaw"), ("left_eye", "eye.L"), ("right_eye", "eye.R"), ("neck", "tmp")):
+        arm.data.bones[old].name = new
+    arm.data.bones["root"].name, arm.data.bones["tmp"].name = "neck", "root"  # the two swapped
+    bpy.context.view_layer.update()  # as the UI's redraw does: the add-on's handler retargets the correctives
+    rng = np.random.default_rng(11)
+    expression, pose = rng.normal(size=avatar.num_expression), rng.normal(size=(5, 3)) * 0.3
+    by_joint = {pb.bone["diffhead_joint"]: pb for pb in arm.pose.bones if "diffhead_joint" in pb.bone}
+    assert by_joint["root"].name == "neck" and by_joint["jaw"].name == "Jaw"
+    from blender_addon.rig.animation import set_pose
+
+    set_pose(arm, expression, pose)
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    depsgraph.update()
+    evaluated = mesh.evaluated_get(depsgraph).to_mesh()
+    co = np.zeros(len(evaluated.vertices) * 3, np.float32)
+    evaluated.vertices.foreach_get("co", co)
+    assert np.abs(co.reshape(-1, 3) - avatar.vertices(expression, pose)).max() < 1e-6
+    assert np.allclose(tuple(by_joint["jaw"].rotation_quaternion), drivers_math.axis_angle_to_quaternion(pose[2]))
+    with bpy.context.temp_override(object=arm, active_object=arm):
+        assert bpy.ops.diffhead.reset_pose() == {"FINISHED"}
+    assert all(tuple(pb.rotation_quaternion) == (1.0, 0.0, 0.0, 0.0) for pb in arm.pose.bones)
+    calls = _draw(panels.DIFFHEAD_PT_avatar.draw, bpy.context)
+    assert [kw["text"] for name, args, kw in calls if name == "prop" and args[1] == "diffhead_rotation"] == \
+        ["Jaw", "root", "eye.L", "eye.R"]
+    np.savez(tmp_path / "seq.npz", expression=np.zeros((3, avatar.num_expression)), pose=np.tile(pose.reshape(1, 15), (3, 1)))
+    _import_sequence(bpy, mesh, tmp_path / "seq.npz")
+    assert _export_sequence(bpy, mesh, tmp_path / "back.npz") == {"FINISHED"}
+    from diffhead_formats.sequence import load_sequence
+
+    assert np.abs(load_sequence(tmp_path / "back.npz").pose[0] - pose.reshape(15)).max() < 1e-5
+    with bpy.context.temp_override(object=mesh, active_object=mesh):
+        assert bpy.ops.diffhead.export_avatar(filepath=str(tmp_path / "head.glb"), file_format="glb") == {"FINISHED"}
+    data = (tmp_path / "head.glb").read_bytes()
+    length = struct.unpack_from("<I", data, 12)[0]
+    gltf = json.loads(data[20:20 + length])
+    joints = [gltf["nodes"][i]["name"] for i in gltf["skins"][0]["joints"]]
+    assert sorted(joints) == sorted(("root", "neck", "jaw", "left_eye", "right_eye"))
+    assert {b.name for b in arm.data.bones if "diffhead_joint" in b} == {"neck", "root", "Jaw", "eye.L", "eye.R"}

@@ -258,3 +258,22 @@ def _world_vertices(bpy, obj):
         return co.reshape(-1, 3) @ np.array(evaluated.matrix_world)[:3, :3].T + np.array(evaluated.matrix_world)[:3, 3]
     finally:
         evaluated.to_mesh_clear()
+
+
+def test_expressions_beyond_ten_are_not_clamped(blender, smoke_bundle):
+    """Issue 27 #12: Blender clamps a shape key's value to +-10, so a coefficient of 12 showed as 10
+    (18 mm off) while the joints moved with 12. The keys hold 10 x their blend shape: the rig
+    follows coefficients to +-100, to 1e-6 m of the bundle's articulation."""
+    bpy = blender
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
+    avatar = load_avatar(smoke_bundle)
+    E = avatar.num_expression
+    pose = np.zeros((5, 3))
+    worst = 0.0
+    for k, value in ((0, 12.0), (1, -25.0), (0, 60.0), (2, -99.0)):
+        expression = np.zeros(E)
+        expression[k] = value
+        worst = max(worst, np.abs(_evaluated(bpy, arm, mesh, expression, pose) - avatar.vertices(expression, pose)).max())
+    print(f"expressions 12, -25, 60, -99: rig vs bundle max {worst:.2g} m")
+    assert worst < 1e-6
+    assert arm.id_properties_ui("diffhead_expression").as_dict()["max"] >= 100
