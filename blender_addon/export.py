@@ -475,23 +475,38 @@ def _portable_copy(arm_obj, mesh_obj, correctives: bool, bake_transform: bool = 
     originals are parked under temporary names (Blender gives a taken name a suffix instead)
     until :func:`_restore` puts everything back."""
     names = [(obj, obj.name, obj.data.name) for obj in (arm_obj, mesh_obj)]
-    for obj, name, data_name in names:
-        obj.name, obj.data.name = f"{name}.diffhead_original", f"{data_name}.diffhead_original"
-    arm = arm_obj.copy()
-    arm.data = arm_obj.data.copy()
-    mesh = mesh_obj.copy()
-    mesh.data = mesh_obj.data.copy()
-    for copy, (_, name, data_name) in zip((arm, mesh), names):
-        copy.name, copy.data.name = name, data_name
-    collection = bpy.context.scene.collection
-    collection.objects.link(arm)
-    collection.objects.link(mesh)
-    mesh.parent = arm
-    mesh.matrix_parent_inverse = mesh_obj.matrix_parent_inverse.copy()
-    for modifier in mesh.modifiers:
-        if modifier.type == "ARMATURE":
-            modifier.object = arm
-    strip_to_portable_rig(arm, mesh, correctives, bake_transform)
+    try:
+        for obj, name, data_name in names:
+            obj.name = f"{name}.diffhead_original"
+            if _renamable(obj.data):  # linked data (a library override's) keeps its name: it is the
+                obj.data.name = f"{data_name}.diffhead_original"  # library's, a local copy may share it
+    except BaseException:
+        _put_names_back(names)
+        raise
+    copies = []
+    try:
+        for original in (arm_obj, mesh_obj):
+            data = original.data.copy()  # first: a copy in `copies` never holds the user's data
+            copy = original.copy()
+            copy.data = data
+            copies.append(copy)
+            if copy.override_library is not None:  # a library override's copy is one too, and an
+                copy.make_local(clear_liboverride=True)  # override cannot enter Edit Mode (issue 27 #5)
+        arm, mesh = copies
+        for copy, (_, name, data_name) in zip(copies, names):
+            copy.name, copy.data.name = name, data_name
+        collection = bpy.context.scene.collection
+        collection.objects.link(arm)
+        collection.objects.link(mesh)
+        mesh.parent = arm
+        mesh.matrix_parent_inverse = mesh_obj.matrix_parent_inverse.copy()
+        for modifier in mesh.modifiers:
+            if modifier.type == "ARMATURE":
+                modifier.object = arm
+        strip_to_portable_rig(arm, mesh, correctives, bake_transform)
+    except BaseException:  # the user's objects under their own names again, no copies left
+        _restore(copies, names)
+        raise
     return arm, mesh, names
 
 
@@ -505,8 +520,21 @@ def _restore(copies, names) -> None:
         data = obj.data
         bpy.data.objects.remove(obj)
         (bpy.data.armatures if isinstance(data, bpy.types.Armature) else bpy.data.meshes).remove(data)
+    _put_names_back(names)
+
+
+def _renamable(block) -> bool:
+    """Whether a datablock's name may change: not a linked one's (read-only, issue 27 #5: a
+    library-overridden character's armature and mesh data are linked)."""
+    return block.library is None
+
+
+def _put_names_back(names) -> None:
     for obj, name, data_name in names:
-        obj.name, obj.data.name = name, data_name
+        if obj.name != name:
+            obj.name = name
+        if obj.data.name != data_name and _renamable(obj.data):
+            obj.data.name = data_name
 
 
 # -- writing and checking the files ------------------------------------------------------------

@@ -759,3 +759,32 @@ console.log(JSON.stringify({{weights: head.morphTargetInfluences,
         M = local[engine.by_name[name]]
         assert np.abs(quaternion_matrix(np.array(q)) - M[:3, :3]).max() < 1e-12
         assert np.abs(np.array(p) - M[:3, 3]).max() < 1e-12
+
+
+def test_a_library_overridden_character_exports_and_keeps_its_names(blender, smoke_bundle, tmp_path):
+    """Issue 27 #5: the avatar saved in a library .blend, linked into a shot and library-overridden
+    (as studios animate characters): its armature and mesh data are linked, their names
+    read-only, and a copy of an override object is an override too (no Edit Mode). GLB and FBX
+    export; the user's objects keep their names and no copy is left (it crashed with
+    ``attribute "name" from "Armature" is read-only`` and left ``..._rig.diffhead_original``)."""
+    bpy = blender
+    assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle)) == {"FINISHED"}
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "character.blend"))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    with bpy.data.libraries.load(str(tmp_path / "character.blend"), link=True) as (_, linked):
+        linked.collections = ["a_zombie"]
+    override = linked.collections[0].override_hierarchy_create(bpy.context.scene, bpy.context.view_layer,
+                                                               do_fully_editable=True)
+    arm = next(o for o in override.all_objects if o.type == "ARMATURE")
+    mesh = next(o for o in override.all_objects if o.type == "MESH")
+    assert arm.override_library is not None and arm.data.library is not None  # what a studio's shot holds
+    before = sorted((o.name, o.data.name) for o in bpy.data.objects)
+    arm["diffhead_expression"] = [1.5] + [0.0] * (len(arm["diffhead_expression"]) - 1)  # animated in the shot
+    for fmt in ("glb", "fbx"):
+        with bpy.context.temp_override(object=mesh, active_object=mesh):
+            assert bpy.ops.diffhead.export_avatar(filepath=str(tmp_path / f"shot.{fmt}"), file_format=fmt) == {"FINISHED"}
+        assert sorted((o.name, o.data.name) for o in bpy.data.objects) == before
+    gltf = _glb_json(tmp_path / "shot.glb")
+    assert {n["name"] for n in gltf["nodes"]} >= {"a_zombie", "a_zombie_rig", "root", "jaw"}
+    assert len(gltf["meshes"][0]["primitives"][0]["targets"]) == len(arm["diffhead_expression"]) + 36
+    assert (tmp_path / "shot.fbx").stat().st_size > 0
