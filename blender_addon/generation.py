@@ -151,13 +151,21 @@ def settle() -> bool:
 
 def stop() -> None:
     """When the add-on goes (disabled, or Blender quitting: Blender disables every add-on
-    first, and ``registration`` does at interpreter exit for the bpy module): cancel a running
-    job (blocking: the checkpoint is written first), clear it and remove the timer."""
+    first, and ``registration`` does at interpreter exit for the bpy module): ask a running job
+    to stop, clear it and remove the timer. Not blocking (issue 27 #9: waiting for the
+    checkpoint froze Blender for up to a minute with no feedback): the optimiser, in its own
+    process group, writes its checkpoint at the next iteration boundary and exits by itself,
+    also once Blender has gone (a closed progress pipe is a request to stop too); the console
+    says so."""
     job = State.job
     if job is not None:
-        job.cancel()
+        running = job.running
+        job.request_cancel()
         State.job = None
         State.status = "stopped with the add-on" + (f": {job.cancel_message}" if job.cancel_message else "")
+        if running:
+            print(f"diffhead: the add-on is going: the running generation (process {job.pid}) was asked to stop; it "
+                  "writes its checkpoint and exits by itself (Start with the same settings resumes it)", flush=True)
     if bpy.app.timers.is_registered(poll_timer):
         bpy.app.timers.unregister(poll_timer)
 

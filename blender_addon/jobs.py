@@ -243,6 +243,11 @@ class OptimiserJob:
         self._proc.wait()
 
     @property
+    def pid(self) -> int | None:
+        """The optimiser's process id (None before ``start``)."""
+        return self._proc.pid if self._proc is not None else None
+
+    @property
     def cancel_message(self) -> str:
         """What the UI shows while and after cancelling ("" when Cancel was not asked)."""
         if self.cancel_requested_at is None:

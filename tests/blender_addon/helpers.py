@@ -23,7 +23,7 @@ def import_avatar(bpy, folder):
 
 # -- Cancel never loses a run: a stand-in optimiser as the child (the job code is the real one) ----------
 STAND_IN = r"""
-import json, signal, sys, time
+import json, os, signal, sys, time
 # argv: seconds of each iteration (comma-separated, the last repeats), seconds to ignore SIGTERM, checkpoint path
 durations, ignore, checkpoint = [float(x) for x in sys.argv[1].split(",")], float(sys.argv[2]), sys.argv[3]
 asked = []
@@ -35,8 +35,12 @@ while True:
     while time.monotonic() - start < seconds:
         time.sleep(0.01)
     i += 1
-    print(json.dumps({"event": "progress", "iteration": i, "total": 1000, "phase": "geometry",
-                      "it_per_s": 1.0 / seconds, "eta_s": 1.0}), flush=True)
+    try:
+        print(json.dumps({"event": "progress", "iteration": i, "total": 1000, "phase": "geometry",
+                          "it_per_s": 1.0 / seconds, "eta_s": 1.0}), flush=True)
+    except BrokenPipeError:  # the reader went away (Blender quit): as the optimiser, a request to stop
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        asked.append(time.monotonic())
     if asked and time.monotonic() - asked[0] >= ignore:  # at the iteration boundary, as Trainer.run
         with open(checkpoint, "w") as fh:
             fh.write(str(i))

@@ -196,18 +196,25 @@ def test_a_job_whose_timer_is_gone_does_not_block_start(blender, tmp_path, smoke
     assert generation.State.job is None and len([o for o in bpy.data.objects if o.type == "MESH"]) == 2
 
 
-def test_disabling_the_addon_mid_job_ends_and_clears_it(blender, tmp_path):
+def test_disabling_the_addon_mid_job_ends_and_clears_it_without_waiting(blender, tmp_path, capsys):
+    """Issue 27 #9: disabling the add-on (or quitting) with a job running returns at once (it
+    waited for the checkpoint: 4 s with this 2 s-an-iteration stand-in, up to a minute with the
+    real optimiser, with no feedback) and says so; the child checkpoints and exits by itself."""
     import blender_addon
     from blender_addon import generation
 
     bpy = blender
-    job = stand_in(tmp_path, "0.1")
+    job = stand_in(tmp_path, "0.05,2")
     generation.State.job = job
     generation.watch()
     try:
+        began = time.monotonic()
         blender_addon.unregister()
+        seconds = time.monotonic() - began
         assert generation.State.job is None and not bpy.app.timers.is_registered(generation.poll_timer)
-        assert job.returncode == 130 and (tmp_path / "checkpoint").is_file()
+        assert seconds < 1.0 and job.running, seconds
+        assert f"process {job.pid}) was asked to stop" in capsys.readouterr().out
+        assert job.wait(timeout=30) == 130 and (tmp_path / "checkpoint").is_file()
     finally:
         if job.running:
             job._kill()
@@ -232,9 +239,26 @@ print("child", job._proc.pid, flush=True)
 """
 
 
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` still runs (an exited child that nobody has reaped yet, a zombie
+    under a container's init, has ended)."""
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
 def test_quitting_mid_job_ends_the_child_and_exits(tmp_path):
     """Python ends with the add-on registered and the job running: the add-on unregisters at
-    exit (bpy 4.5 would hang), which cancels the child (checkpointed, exit 130)."""
+    exit (bpy 4.5 would hang), which asks the child to stop without waiting (issue 27 #9); the
+    child checkpoints and exits by itself."""
     pytest.importorskip("bpy")
     import os
 
@@ -248,8 +272,12 @@ def test_quitting_mid_job_ends_the_child_and_exits(tmp_path):
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-2000:]
     pid = int(result.stdout.split("child ")[1].split()[0])
-    with pytest.raises(ProcessLookupError):
-        os.kill(pid, 0)
+    deadline = time.monotonic() + 30  # the child ends by itself, checkpointed, after Python has gone
+    while time.monotonic() < deadline and (tmp_path / "checkpoint").exists() is False:
+        time.sleep(0.05)
+    while time.monotonic() < deadline and _alive(pid):
+        time.sleep(0.05)
+    assert not _alive(pid)
     assert (tmp_path / "checkpoint").is_file()
     print(f"quit mid-job: exited and ended the child in {time.monotonic() - start:.1f} s")
 
