@@ -50,12 +50,12 @@ import numpy as np
 
 from .diffhead_formats.bundle import axis_angle_to_matrix
 from .diffhead_formats.engine_rig import RIG_DESCRIPTION_VERSION, joint_shifts, pose_feature
-from .names import (BUNDLE_PROPERTY, EXPRESSION_KEY_PREFIX, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY,
+from .names import (BUNDLE_PROPERTY, DEFORM_BONE_SUFFIX, EXPRESSION_KEY_PREFIX, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY,
                     HELPER_BONE_SUFFIX, JOINT_NAMES,
-                    POSE_KEY_PREFIX, RIG_DESCRIPTION_PROPERTY, expression_key, joint_shift_piece_property,
+                    POSE_KEY_PREFIX, RIG_DESCRIPTION_PROPERTY, deform_bone, expression_key, joint_shift_piece_property,
                     joint_shift_property, pose_key)
 from .rig import drivers_math
-from .rig.animation import fcurves_of, joint_bones, joint_name_of, write_keys
+from .rig.animation import fcurves_of, joint_bones, joint_name_of, skin_group_names, write_keys
 
 __all__ = ["FORMATS", "MAX_INFLUENCES", "MIN_INFLUENCE", "ExportError", "ExportResult", "export_target",
            "check_replaceable", "exporter_failure", "strip_to_portable_rig",
@@ -286,10 +286,11 @@ def _flame_joint_names(arm_obj) -> None:
 
 
 def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True, bake_transform: bool = False) -> None:
-    """Turn an imported rig into one without drivers or helper bones, at the neutral pose.
+    """Turn an imported rig into one without drivers, constraints or helper bones, at the neutral pose.
 
     The shape keys keep their names and become plain morph targets (value 0); the joints'
-    helper parents are removed (their rest transform is the identity, so nothing moves); the
+    helper parents and deform children are removed (their rest transforms are the identity, so
+    nothing moves), the joints deform the mesh themselves (the vertex groups named after them); the
     joints get tails exactly along FLAME's +Y and roll 0, so that their rest orientation is
     FLAME's frame without rounding. ``bake_transform``: the objects' transforms go into the data
     (:func:`_bake_object_transform`).
@@ -316,10 +317,17 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True, bake_tran
     mesh_obj.parent = None
     mesh_obj.matrix_world = world
     for pb in arm_obj.pose.bones:
+        for constraint in list(pb.constraints):  # an animator's gaze target: the animation carries its effect
+            pb.constraints.remove(constraint)
         pb.location = (0.0, 0.0, 0.0)
         pb.scale = (1.0, 1.0, 1.0)
         pb.rotation_mode = "QUATERNION"
         pb.rotation_quaternion = (1.0, 0.0, 0.0, 0.0)
+    for name in JOINT_NAMES:  # the deform bone's vertex group becomes its joint's
+        group = mesh_obj.vertex_groups.get(deform_bone(name))
+        if group is not None:
+            group.name = name
+            arm_obj.data.bones[name].use_deform = True
     # the rig's own properties (expression, its driven joint shifts) and the bundle's local path stay home
     for obj in (arm_obj, mesh_obj):
         for name in [k for k in obj.keys() if k in (EXPRESSION_PROPERTY, BUNDLE_PROPERTY, EXPRESSION_KEY_SCALE_PROPERTY)
@@ -334,7 +342,7 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True, bake_tran
     _set_mode(arm_obj, "EDIT")
     try:
         bones = arm_obj.data.edit_bones
-        for helper in [b for b in bones if b.name.endswith(HELPER_BONE_SUFFIX)]:
+        for helper in [b for b in bones if b.name.endswith((HELPER_BONE_SUFFIX, DEFORM_BONE_SUFFIX))]:
             for child in helper.children:
                 child.parent = helper.parent
             bones.remove(helper)
@@ -950,7 +958,7 @@ def export_avatar(arm_obj, mesh_obj, fmt: str, out: str | Path, correctives: boo
             _write_obj(out, mesh_obj)
             return ExportResult(out)
         description = rig_description(arm_obj)
-        warning = influence_warning(mesh_obj, fmt, joint_names=[pb.name for pb in joint_bones(arm_obj)])
+        warning = influence_warning(mesh_obj, fmt, joint_names=skin_group_names(arm_obj))
         _write_rigged(out, fmt, arm_obj, mesh_obj, correctives, sequence, description)
     return ExportResult(out, (warning,) if warning else ())
 

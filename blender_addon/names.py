@@ -15,6 +15,7 @@ __all__ = [
     "JOINT_NAMES", "EXPRESSION_PROPERTY", "PROMPT_PROPERTY", "FORMAT_VERSION_PROPERTY", "GENERATOR_PROPERTY",
     "BUNDLE_PROPERTY", "RIG_DESCRIPTION_PROPERTY", "EXPRESSION_KEY_SCALE_PROPERTY", "JOINT_PROPERTY", "joint_shift_property", "joint_shift_piece_property",
     "EXPRESSION_KEY_PREFIX", "POSE_KEY_PREFIX", "expression_key", "pose_key", "HELPER_BONE_SUFFIX", "helper_bone",
+    "DEFORM_BONE_SUFFIX", "deform_bone",
     "SCENE_SETTINGS", "PREVIEW_IMAGE", "PANEL_CATEGORY", "OP_IMPORT_AVATAR", "OP_IMPORT_SEQUENCE", "OP_RESET_POSE",
     "OP_RANDOM_POSE", "OP_EXPORT_AVATAR", "OP_EXPORT_SEQUENCE", "OP_CHECK_PYTHON", "OP_GENERATE", "OP_EDIT",
     "OP_CANCEL",
@@ -65,18 +66,24 @@ def pose_key(p: int) -> str:
 
 #: the helper bone above a joint that carries its expression-dependent shift (Blender-only)
 HELPER_BONE_SUFFIX = ".offset"
+#: the bone below a shifted joint that takes the shift back and deforms the mesh (its vertex group)
+DEFORM_BONE_SUFFIX = ".deform"
 
 
 #: on each joint's bone (armature data): the FLAME joint it is, so that a renamed bone is still found
 JOINT_PROPERTY = "diffhead_joint"
 
-#: the armature's bone collections: the five FLAME joints, and the (hidden) helper bones
+#: the armature's bone collections: the five FLAME joints, and the (hidden) helper and deform bones
 JOINT_BONE_COLLECTION = "FLAME joints"
 HELPER_BONE_COLLECTION = "diffhead helpers"
 
 
 def helper_bone(joint: str) -> str:
     return f"{joint}{HELPER_BONE_SUFFIX}"
+
+
+def deform_bone(joint: str) -> str:
+    return f"{joint}{DEFORM_BONE_SUFFIX}"
 
 
 # -- the UI ----------------------------------------------------------------------------------------

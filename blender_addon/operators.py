@@ -229,8 +229,13 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
     ), default="glb")
     correctives: bpy.props.BoolProperty(name="Pose correctives", default=True,
                                         description="GLB/FBX: include FLAME's pose correctives as morph targets")
+    use_scene_animation: bpy.props.BoolProperty(
+        name="Scene Animation", default=True,
+        description="GLB/FBX: carry the rig's animation over the scene's frame range (its action, NLA strips, "
+                    "drivers), one key per frame, when it has one (issue 27 #6: a keyed face exported at rest)")
     sequence: StringProperty(name="FLAME sequence", subtype="FILE_PATH", default="",
-                             description="GLB/FBX: a FLAME parameter sequence (.npz) to carry as the file's animation")
+                             description="GLB/FBX: a FLAME parameter sequence (.npz) to carry as the file's animation "
+                                         "instead of the scene's")
     #: on, as in Blender's own exporters: the file browser has already asked "replace?" (scripts
     #: that must not replace pass ``overwrite=False``; the batch command line asks for --overwrite)
     overwrite: bpy.props.BoolProperty(name="Overwrite", default=True,
@@ -289,6 +294,10 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
                 from .diffhead_formats.sequence import load_sequence
 
                 sequence = load_sequence(bpy.path.abspath(self.sequence))
+            elif self.use_scene_animation and self.file_format != "obj" and is_animated(rig):
+                from .rig.animation import sample_sequence
+
+                sequence, _ = sample_sequence(rig, context.scene)
             result = export_avatar(rig, mesh, self.file_format, path, self.correctives, sequence)
         except (RuntimeError, OSError, ValueError) as exc:
             self.report({"ERROR"}, f"diffhead: export failed: {exc}")
@@ -301,6 +310,13 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
             self.report({"WARNING"}, f"diffhead: {warning}")
         self.report({"INFO"}, f"diffhead: wrote {result.path}")
         return {"FINISHED"}
+
+
+def is_animated(rig) -> bool:
+    """Whether the rig moves over the scene's frames: an action, or an NLA strip that is not muted."""
+    data = rig.animation_data
+    return data is not None and (data.action is not None or any(
+        not track.mute and len(track.strips) for track in data.nla_tracks))
 
 
 class DIFFHEAD_OT_export_sequence(_OnAvatar, bpy.types.Operator, ExportHelper):

@@ -76,19 +76,19 @@ JOINT_ROTATION = "diffhead_rotation"
 
 
 def _get_rotation(pose_bone):
-    from .rig import drivers_math
+    from .rig.animation import joint_rotation
 
-    return tuple(drivers_math.quaternions_to_axis_angles(tuple(pose_bone.rotation_quaternion)))
+    return tuple(joint_rotation(pose_bone))
 
 
 def _set_rotation(pose_bone, value):
-    from .rig import drivers_math
+    from .rig.animation import set_joint_rotation
 
-    pose_bone.rotation_quaternion = drivers_math.axis_angle_to_quaternion(value)
+    set_joint_rotation(pose_bone, value)
 
 
-#: a view of ``rotation_quaternion`` (which stays what is keyed and driven), so not animatable itself
+#: a view of the bone's rotation channels in its own mode (they are what is keyed), so not animatable itself
 joint_rotation = FloatVectorProperty(
     name="FLAME Rotation", size=3, subtype="EULER", unit="ROTATION", get=_get_rotation, set=_set_rotation,
     options=set(), description="The joint's FLAME axis-angle (direction: the axis; length: the angle), in degrees; "
-                               "it sets the bone's quaternion, which is what keyframes hold")
+                               "it sets the bone's rotation in its own mode, which is what keyframes hold")

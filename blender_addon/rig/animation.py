@@ -6,7 +6,7 @@ import numpy as np
 
 from . import drivers_math
 from ..diffhead_formats.sequence import MAX_FRAMES, FlameSequence
-from ..names import EXPRESSION_PROPERTY, JOINT_NAMES, JOINT_PROPERTY
+from ..names import EXPRESSION_PROPERTY, JOINT_NAMES, JOINT_PROPERTY, deform_bone
 
 
 def find_rig(obj):
@@ -43,6 +43,32 @@ def joint_name_of(bone) -> str | None:
     return joint if joint in JOINT_NAMES else (bone.name if bone.name in JOINT_NAMES and joint is None else None)
 
 
+def skin_group_names(rig) -> list[str]:
+    """The vertex groups of the rig's joints in FLAME's order: a joint's deform bone's where it
+    has one (the joints the expression moves), else its own bone's."""
+    return [deform_bone(name) if deform_bone(name) in rig.pose.bones else pb.name
+            for name, pb in zip(JOINT_NAMES, joint_bones(rig))]
+
+
+def set_joint_rotation(pb, axis_angle) -> None:
+    """Set a joint's rotation to a FLAME axis-angle in the bone's own rotation mode."""
+    from mathutils import Quaternion
+
+    q = Quaternion(drivers_math.axis_angle_to_quaternion(axis_angle))
+    if pb.rotation_mode == "QUATERNION":
+        pb.rotation_quaternion = q
+    elif pb.rotation_mode == "AXIS_ANGLE":
+        axis, angle = q.to_axis_angle()
+        pb.rotation_axis_angle = (angle, *axis)
+    else:
+        pb.rotation_euler = q.to_euler(pb.rotation_mode, pb.rotation_euler)  # the nearest to the current one
+
+
+def joint_rotation(pb) -> np.ndarray:
+    """A joint's rotation channels (whatever its mode) as a FLAME axis-angle ``(3,)``."""
+    return drivers_math.quaternions_to_axis_angles(tuple(pb.matrix_basis.to_quaternion()))
+
+
 def avatar_mesh(rig):
     """The mesh of a diffhead armature (None if ``rig`` is None or has none)."""
     return next((c for c in rig.children if c.type == "MESH"), None) if rig is not None else None
@@ -58,7 +84,7 @@ def set_pose(rig, expression=None, pose=None) -> None:
         rig[EXPRESSION_PROPERTY] = values
     if pose is not None:
         for j, pb in enumerate(joint_bones(rig)):
-            pb.rotation_quaternion = drivers_math.axis_angle_to_quaternion(np.asarray(pose)[j])
+            set_joint_rotation(pb, np.asarray(pose)[j])
     rig.update_tag()
 
 
@@ -169,7 +195,9 @@ def keyframe_sequence(rig, sequence, scene, window_manager=None) -> str:
     rig[EXPRESSION_PROPERTY] = [float(x) for x in expression[0]]
     rig.keyframe_insert(data_path=f'["{EXPRESSION_PROPERTY}"]', frame=start)
     bones = joint_bones(rig)
+    switched = [pb.name for pb in bones if pb.rotation_mode != "QUATERNION"]
     for j, pb in enumerate(bones):
+        pb.rotation_mode = "QUATERNION"  # what a sequence keys: an Euler bone would ignore the keys
         pb.rotation_quaternion = tuple(quaternions[0, j])
         pb.keyframe_insert("rotation_quaternion", frame=start)
     fcurves = fcurves_of(rig)
@@ -198,6 +226,8 @@ def keyframe_sequence(rig, sequence, scene, window_manager=None) -> str:
         note = f"; the sequence has {E_given} expression components, the avatar {E}: the rest are zero"
     if sequence.fps and abs(sequence.fps - fps_scene) > 1e-9:
         note += f"; resampled from {sequence.fps:g} fps to the scene's {fps_scene:g} fps"
+    if switched:
+        note += f"; {', '.join(switched)} switched to Quaternion rotation (the sequence keys quaternions)"
     return f"keyframed {T} samples as {K} frames from {sequence.source}" + note
 
 
@@ -210,7 +240,8 @@ def _fcurve_path(rig, frames: np.ndarray):
     if data is not None and (any(not t.mute for t in data.nla_tracks) or data.drivers):
         return None
     bones = joint_bones(rig)
-    if any(pb.rotation_mode != "QUATERNION" for pb in bones):
+    if any(pb.rotation_mode != "QUATERNION" or any(c.enabled and c.influence > 0 for c in pb.constraints)
+           for pb in bones):
         return None
     fcurves = fcurves_of(rig) if data is not None and data.action is not None else None
 
@@ -228,16 +259,23 @@ def _fcurve_path(rig, frames: np.ndarray):
 
 
 def _scene_path(rig, scene, frames: np.ndarray):
-    """The same by evaluating the scene at every frame (NLA, drivers, constraints on the
-    inputs, Euler bones: whatever Blender animates); the current frame is restored."""
+    """The same by evaluating the scene at every frame (NLA, drivers, Euler bones, the joints'
+    constraints: whatever Blender animates); each joint's rotation is its evaluated local
+    rotation, constraints included (issue 27 #7: the channels alone missed a gaze target's 18
+    degrees). The current frame is restored."""
+    import bpy
+
     current = scene.frame_current, scene.frame_subframe
-    bones = joint_bones(rig)
+    names = [pb.name for pb in joint_bones(rig)]
     expression, quaternions = [], []
     try:
         for f in frames:
             scene.frame_set(int(f))
             expression.append(list(rig[EXPRESSION_PROPERTY]))
-            quaternions.append([tuple(pb.matrix_basis.to_quaternion()) for pb in bones])
+            evaluated = rig.evaluated_get(bpy.context.evaluated_depsgraph_get())
+            quaternions.append([tuple(evaluated.convert_space(pose_bone=evaluated.pose.bones[n],
+                                                              matrix=evaluated.pose.bones[n].matrix, from_space="POSE",
+                                                              to_space="LOCAL").to_quaternion()) for n in names])
     finally:
         scene.frame_set(current[0], subframe=current[1])
     return np.array(expression, np.float64), np.array(quaternions, np.float64)
@@ -248,7 +286,7 @@ def sample_sequence(rig, scene, frame_start: int | None = None, frame_end: int |
     per whole scene frame in ``[frame_start, frame_end]`` (default: the scene's range) the
     expression coefficients ``(T, E)`` and the five joints' rotations as axis-angles ``(T, 15)``,
     ``fps`` the scene's. Returns ``(sequence, how)``: the F-curves of the active action are
-    evaluated directly, anything else (NLA, drivers, Euler bones) by stepping the scene."""
+    evaluated directly, anything else (NLA, drivers, Euler bones, constraints) by stepping the scene."""
     start = scene.frame_start if frame_start is None else int(frame_start)
     end = scene.frame_end if frame_end is None else int(frame_end)
     if end < start:

@@ -3,13 +3,21 @@
 Expressions are set on the rig: the armature object's ``diffhead_expression`` property (one
 coefficient per component; the panel shows sliders, sequences keyframe it). The ``Exp###``
 shape keys follow it by drivers, because the bones need the expression too (FLAME's joints
-move with it, see ``drivers_math``), and a driver reading shape-key values from the pose would
-close a dependency cycle through the pose-corrective drivers on the same shape keys.
+move with it, see ``drivers_math``).
 
 The mesh and armature data stay in FLAME's frame (metres, +Y up, face towards +Z); the
 armature object is rotated +90 degrees about X so the head stands Z-up in Blender
 (``to_blender_up``). Bones point +Y in armature space with roll 0, so their rest orientation
-is the identity and a FLAME axis-angle is written into a bone's quaternion as it is.
+is the identity and a FLAME axis-angle is a bone's local rotation as it is.
+
+Each FLAME joint is a control bone the animator poses, in any rotation mode, under any
+constraint. A joint the expression moves (by ``dJ``) has two driven bones around it: a helper
+above (location ``+dJ``) and a deform bone below (location ``-dJ``) that carries its vertex
+group; FLAME's rotation about the shifted joint ``J + dJ`` is then Blender's own bone chain,
+``T(J + dJ) R T(-J - dJ)``, whatever ``R`` is. No driver reads a bone's rotation but the pose
+correctives, which read each control's evaluated rotation (``TRANSFORMS`` variables: the
+rotation mode and constraints included); nothing in the armature depends on them, so there is
+no dependency cycle.
 
 The names of what is built (properties, shape keys, helper bones) are the add-on's ``names``.
 """
@@ -25,7 +33,8 @@ from . import drivers_math
 from ..diffhead_formats.bundle import Bundle, latent_to_rgb
 from ..diffhead_formats.constants import prompt_slug
 from ..names import (BUNDLE_PROPERTY, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY,
-                     HELPER_BONE_COLLECTION, HELPER_BONE_SUFFIX, JOINT_BONE_COLLECTION, JOINT_NAMES, JOINT_PROPERTY,
+                     DEFORM_BONE_SUFFIX, HELPER_BONE_COLLECTION, HELPER_BONE_SUFFIX, JOINT_BONE_COLLECTION, JOINT_NAMES,
+                     JOINT_PROPERTY, deform_bone,
                      PROMPT_PROPERTY, expression_key, helper_bone, joint_shift_piece_property, joint_shift_property,
                      pose_key)
 
@@ -109,32 +118,33 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], c
     view_layer.objects.active = arm_obj
     bpy.ops.object.mode_set(mode="EDIT")
     bones = {}
-    for j, joint_name in enumerate(names):
-        if j in offsets:  # helper that carries the expression-dependent joint shift
-            helper = arm.edit_bones.new(helper_bone(joint_name))
-            helper.head = joints[j]
-            helper.tail = joints[j] + np.array([0.0, BONE_LENGTH / 2, 0.0])
-            helper.roll = 0.0
-            helper.use_deform = False
-            bones[helper_bone(joint_name)] = helper
-        b = arm.edit_bones.new(joint_name)
+
+    def new_bone(bone_name: str, j: int, length: float, deform: bool):
+        b = arm.edit_bones.new(bone_name)
         b.head = joints[j]
-        b.tail = joints[j] + np.array([0.0, BONE_LENGTH, 0.0])
+        b.tail = joints[j] + np.array([0.0, length, 0.0])
         b.roll = 0.0
-        bones[joint_name] = b
+        b.use_deform = deform
+        b.use_connect = False
+        bones[bone_name] = b
+        return b
+
     for j, joint_name in enumerate(names):
-        parent = bones[names[parents[j]]] if parents[j] >= 0 else None
-        if j in offsets:
-            bones[helper_bone(joint_name)].parent = parent
-            bones[joint_name].parent = bones[helper_bone(joint_name)]
+        parent = bones[skin_bone_name(names[parents[j]], offsets, names)] if parents[j] >= 0 else None
+        control = new_bone(joint_name, j, BONE_LENGTH, deform=j not in offsets)
+        if j in offsets:  # the expression-dependent shift: +dJ above the control, -dJ below it
+            helper = new_bone(helper_bone(joint_name), j, BONE_LENGTH / 2, deform=False)
+            helper.parent = parent
+            control.parent = helper
+            new_bone(deform_bone(joint_name), j, BONE_LENGTH / 2, deform=True).parent = control
         else:
-            bones[joint_name].parent = parent
-        bones[joint_name].use_connect = False
+            control.parent = parent
     joints = arm.collections.new(JOINT_BONE_COLLECTION)
     helpers = arm.collections.new(HELPER_BONE_COLLECTION)
     for bone_name, bone in bones.items():
-        (helpers if bone_name.endswith(HELPER_BONE_SUFFIX) else joints).assign(bone)
-        bone.hide_select = bone_name.endswith(HELPER_BONE_SUFFIX)
+        driven = bone_name.endswith((HELPER_BONE_SUFFIX, DEFORM_BONE_SUFFIX))
+        (helpers if driven else joints).assign(bone)
+        bone.hide_select = driven
     helpers.is_visible = False  # driven, never posed by hand
     bpy.ops.object.mode_set(mode="OBJECT")
     view_layer.objects.active = previous
@@ -145,10 +155,16 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], c
     return arm_obj
 
 
-def _add_vertex_groups(obj, rig, names) -> None:
+def skin_bone_name(joint_name: str, offsets, names) -> str:
+    """The bone that deforms joint ``joint_name``'s vertices (and parents its child joints): its
+    deform bone where the expression moves the joint, else the joint's bone itself."""
+    return deform_bone(joint_name) if names.index(joint_name) in offsets else joint_name
+
+
+def _add_vertex_groups(obj, rig, names, offsets) -> None:
     weights = rig["weights"].astype(np.float32)
     for j, joint_name in enumerate(names):
-        group = obj.vertex_groups.new(name=joint_name)
+        group = obj.vertex_groups.new(name=skin_bone_name(joint_name, offsets, names))
         w = weights[:, j]
         nz = np.flatnonzero(w > 0)
         # one call per distinct weight: vertex_groups have no foreach_set
@@ -180,11 +196,20 @@ def _prop_variable(driver, name: str, arm_obj, data_path: str) -> None:
     var.targets[0].data_path = data_path
 
 
-def _quaternion_variables(driver, arm_obj, bone: str) -> None:
-    # the raw quaternion channels of the bone (a property read: it depends on the bone's own
-    # channels only, not on its evaluated pose, so the helper bones above it do not cycle)
+def _rotation_variables(driver, arm_obj, bone: str) -> None:
+    """The bone's evaluated local rotation as a quaternion ``w x y z`` (``TRANSFORMS`` in its
+    transform space: any rotation mode, constraints included; issue 27 #3 and #7: the raw
+    ``rotation_quaternion`` these read before ignored Euler modes and constraints)."""
     for c, name in enumerate("wxyz"):
-        _prop_variable(driver, name, arm_obj, f'pose.bones["{bone}"].rotation_quaternion[{c}]')
+        var = driver.variables.new()
+        var.name = name
+        var.type = "TRANSFORMS"
+        target = var.targets[0]
+        target.id = arm_obj
+        target.bone_target = bone
+        target.transform_type = f"ROT_{name.upper()}"
+        target.rotation_mode = "QUATERNION"
+        target.transform_space = "LOCAL_SPACE"
 
 
 def _expression_variable(driver, arm_obj, k: int, name: str) -> None:
@@ -225,19 +250,28 @@ def _add_shape_keys(obj, rig, arm_obj, names) -> None:
         key.value = 0.0
         driver = _add_driver(key, "value")
         driver.type = "SCRIPTED"
-        _quaternion_variables(driver, arm_obj, names[joint])
+        _rotation_variables(driver, arm_obj, names[joint])
         driver.expression = expression
 
 
-def _retarget_quaternion_variables(driver, rig, bone_name: str) -> int:
-    """Point a driver's ``w x y z`` variables (:func:`_quaternion_variables`) at ``bone_name``."""
+def _retarget_rotation_variables(driver, rig, bone_name: str) -> int:
+    """Point a driver's ``w x y z`` variables at ``bone_name``: :func:`_rotation_variables`, or
+    the raw ``rotation_quaternion`` reads of rigs imported before them."""
     name = bpy.utils.escape_identifier(bone_name)
     changed = 0
     for variable in driver.variables:
-        if variable.name in ("w", "x", "y", "z"):
-            target = variable.targets[0]
+        if variable.name not in ("w", "x", "y", "z"):
+            continue
+        target = variable.targets[0]
+        if target.id != rig:
+            continue
+        if variable.type == "TRANSFORMS":
+            if target.bone_target != bone_name:
+                target.bone_target = bone_name
+                changed += 1
+        else:
             path = f'pose.bones["{name}"].rotation_quaternion[{"wxyz".index(variable.name)}]'
-            if target.id == rig and target.data_path != path:
+            if target.data_path != path:
                 target.data_path = path
                 changed += 1
     return changed
@@ -245,12 +279,12 @@ def _retarget_quaternion_variables(driver, rig, bone_name: str) -> int:
 
 def retarget_joint_drivers(rig) -> int:
     """Point the drivers that read the joints' rotations (the pose correctives on the mesh's
-    shape keys, the helper bones' locations on the rig) at the joints' bones under their current
-    names; returns how many variables changed. Blender does not rename driver variables' paths
-    when a bone is renamed (measured on 4.5 and 5.0: after ``jaw`` -> ``Jaw`` the jaw's and eyes'
-    36 corrective variables read a missing bone, 0, and divided by zero; after swapping two
-    names the helpers read each other's joint). Called by the add-on's depsgraph handler
-    (``registration``) after a change to an armature."""
+    shape keys; on rigs imported before the deform bones, also the helper bones' locations) at
+    the joints' bones under their current names; returns how many variables changed. Blender
+    does not follow a bone's rename in the drivers of other datablocks (measured on 4.5 and
+    5.0: after ``jaw`` -> ``Jaw`` the jaw's and eyes' 36 corrective variables read a missing
+    bone, 0, and divided by zero). Called by the add-on's depsgraph handler (``registration``)
+    after a change to an armature."""
     from .animation import avatar_mesh, joint_bones
 
     bones = joint_bones(rig)
@@ -261,7 +295,7 @@ def retarget_joint_drivers(rig) -> int:
         for p, (joint, _) in enumerate(drivers_math.corrective_expressions(len(bones))):
             fcurve = key.animation_data.drivers.find(f'key_blocks["{pose_key(p)}"].value')
             if fcurve is not None:
-                changed += _retarget_quaternion_variables(fcurve.driver, rig, bones[joint].name)
+                changed += _retarget_rotation_variables(fcurve.driver, rig, bones[joint].name)
         if changed:
             key.update_tag()
     helpers = 0
@@ -271,18 +305,20 @@ def retarget_joint_drivers(rig) -> int:
             for axis in range(3) if helper is not None else ():
                 fcurve = rig.animation_data.drivers.find(helper.path_from_id("location"), index=axis)
                 if fcurve is not None:
-                    helpers += _retarget_quaternion_variables(fcurve.driver, rig, pb.name)
+                    helpers += _retarget_rotation_variables(fcurve.driver, rig, pb.name)
     if helpers:
         rig.update_tag()
     return changed + helpers
 
 
 def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) -> None:
-    """Helper-bone locations ``(I - R_j) dJ_j`` with ``dJ_j = D_j @ expression`` (see drivers_math).
+    """The helper bones' locations ``+dJ_j`` and the deform bones' ``-dJ_j``, with
+    ``dJ_j = D_j @ expression`` (see the module docstring): linear in the expression, never a
+    rotation.
 
     Driver expressions hold 255 characters, so ``dJ`` is summed in pieces: each piece a
     property of the rig driven by a short linear expression, each axis a ``SUM`` driver of its
-    pieces, and the location a short expression of ``dJ`` and the quaternion."""
+    pieces, and each location a driver of that sum."""
     for j, D in offsets.items():  # D: (3, E)
         joint = names[j]
         shift = joint_shift_property(joint)
@@ -301,14 +337,12 @@ def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) ->
             total.type = "SUM"
             for p in range(len(pieces)):
                 _prop_variable(total, f"p{p}", arm_obj, f'["{joint_shift_piece_property(joint, axis, p)}"]')
-        helper = arm_obj.pose.bones[helper_bone(joint)]
-        for axis in range(3):
-            driver = _add_driver(helper, "location", axis)
-            driver.type = "SCRIPTED"
-            _quaternion_variables(driver, arm_obj, joint)
-            for c, name in enumerate(("dx", "dy", "dz")):
-                _prop_variable(driver, name, arm_obj, f'["{shift}"][{c}]')
-            driver.expression = drivers_math.offset_location_expression(axis)
+        for bone, sign in ((helper_bone(joint), ""), (deform_bone(joint), "-")):
+            for axis in range(3):
+                driver = _add_driver(arm_obj.pose.bones[bone], "location", axis)
+                driver.type = "SCRIPTED"
+                _prop_variable(driver, "d", arm_obj, f'["{shift}"][{axis}]')
+                driver.expression = f"{sign}d"
 
 
 #: the ``bpy.data`` collections an import adds to (what a failed import removes again)
@@ -361,7 +395,7 @@ def _build_avatar(bundle: Bundle, name: str | None, pack_images: bool, parent_co
     obj.parent = arm_obj
     mat, how = _build_material(name, bundle, pack_images)
     obj.data.materials.append(mat)
-    _add_vertex_groups(obj, rig, names)
+    _add_vertex_groups(obj, rig, names, offsets)
     modifier = obj.modifiers.new("Armature", "ARMATURE")
     modifier.object = arm_obj
     modifier.use_deform_preserve_volume = False

@@ -241,3 +241,89 @@ def test_renamed_joints_still_pose_draw_and_export(blender, request, topology, t
     joints = [gltf["nodes"][i]["name"] for i in gltf["skins"][0]["joints"]]
     assert sorted(joints) == sorted(("root", "neck", "jaw", "left_eye", "right_eye"))
     assert {b.name for b in arm.data.bones if "diffhead_joint" in b} == {"neck", "root", "Jaw", "eye.L", "eye.R"}
+
+
+def _mesh_now(bpy, mesh):
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    depsgraph.update()
+    evaluated = mesh.evaluated_get(depsgraph).to_mesh()
+    co = np.zeros(len(evaluated.vertices) * 3, np.float32)
+    evaluated.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3).astype(np.float64)
+
+
+def _evaluated_pose(bpy, arm):
+    """``(5, 3)``: each joint's evaluated local rotation (its mode, its constraints) as FLAME's axis-angle."""
+    from blender_addon.rig import drivers_math
+    from blender_addon.rig.animation import joint_bones
+
+    evaluated = arm.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    quaternions = [tuple(evaluated.convert_space(pose_bone=evaluated.pose.bones[pb.name],
+                                                 matrix=evaluated.pose.bones[pb.name].matrix, from_space="POSE",
+                                                 to_space="LOCAL").to_quaternion()) for pb in joint_bones(arm)]
+    return drivers_math.quaternions_to_axis_angles(np.array(quaternions))
+
+
+@pytest.mark.parametrize("topology", ["stand-in", "real FLAME"])
+def test_any_rotation_mode_gives_the_flame_shape(blender, request, topology):
+    """Issue 27 #3: animators switch the jaw to XYZ Euler (and the neck to axis-angle, an eye to
+    ZYX): the mesh is FLAME's for that rotation to 1e-6 m (it was 6.3 mm off at 0.4 rad: the
+    correctives and the joint shifts read the quaternion channels), and the panel's FLAME field
+    shows and sets the bone's own rotation."""
+    from mathutils import Euler
+
+    bpy = blender
+    bundle = request.getfixturevalue("smoke_bundle" if topology == "stand-in" else "real_topology_bundle")
+    _, arm, mesh = import_avatar(bpy, bundle)
+    avatar = load_avatar(bundle)
+    rng = np.random.default_rng(21)
+    expression = rng.normal(size=avatar.num_expression)
+    arm["diffhead_expression"] = [float(x) for x in expression]
+    jaw, neck, eye = arm.pose.bones["jaw"], arm.pose.bones["neck"], arm.pose.bones["left_eye"]
+    jaw.rotation_mode, neck.rotation_mode, eye.rotation_mode = "XYZ", "AXIS_ANGLE", "ZYX"
+    jaw.rotation_euler = (0.4, 0.05, -0.1)
+    neck.rotation_axis_angle = (0.3, 0.6, 0.8, 0.0)
+    eye.rotation_euler = Euler((0.1, -0.2, 0.05), "ZYX")
+    arm.update_tag()
+    pose = _evaluated_pose(bpy, arm)
+    assert abs(np.linalg.norm(pose[2]) - np.linalg.norm(Euler((0.4, 0.05, -0.1), "XYZ").to_quaternion().to_axis_angle()[1])) < 1e-6
+    error = np.abs(_mesh_now(bpy, mesh) - avatar.vertices(expression, pose)).max()
+    print(f"Euler / axis-angle joints ({topology}): rig vs bundle max {error:.2g} m")
+    assert error < 1e-6
+    assert np.abs(np.array(jaw.diffhead_rotation) - pose[2]).max() < 1e-6  # the panel's readout
+    jaw.diffhead_rotation = (0.2, 0.0, 0.1)  # and its setter, in the bone's own mode
+    assert jaw.rotation_mode == "XYZ" and np.abs(_evaluated_pose(bpy, arm)[2] - (0.2, 0.0, 0.1)).max() < 1e-6
+
+
+@pytest.mark.parametrize("topology", ["stand-in", "real FLAME"])
+def test_a_gaze_constraint_moves_the_correctives_and_the_exported_sequence(blender, request, topology, tmp_path):
+    """Issue 27 #7: a Damped Track on each eye at a target (the standard gaze rig): the mesh is
+    FLAME's for the eyes' constrained rotations to 1e-6 m (the correctives were 0.23 mm off), and
+    Export FLAME Sequence writes those rotations (it wrote 0 degrees while the eyes looked 18
+    degrees aside)."""
+    from diffhead_formats.sequence import load_sequence
+
+    bpy = blender
+    bundle = request.getfixturevalue("smoke_bundle" if topology == "stand-in" else "real_topology_bundle")
+    _, arm, mesh = import_avatar(bpy, bundle)
+    avatar = load_avatar(bundle)
+    target = bpy.data.objects.new("gaze", None)
+    bpy.context.scene.collection.objects.link(target)
+    target.location = (0.25, -0.6, 0.05)  # Blender's Z-up: in front of the face (FLAME's +Z is Blender's -Y), to one side
+    for name in ("left_eye", "right_eye"):
+        constraint = arm.pose.bones[name].constraints.new("DAMPED_TRACK")
+        constraint.target, constraint.track_axis = target, "TRACK_Z"  # FLAME's eyes look along +Z
+    arm["diffhead_expression"] = [0.5] * avatar.num_expression
+    arm.update_tag()
+    pose = _evaluated_pose(bpy, arm)
+    angle = np.degrees(np.linalg.norm(pose[3]))
+    assert 5 < angle < 60 and not pose[:3].any()
+    error = np.abs(_mesh_now(bpy, mesh) - avatar.vertices(np.full(avatar.num_expression, 0.5), pose)).max()
+    print(f"gaze constraint ({topology}): eyes {angle:.1f} degrees, rig vs bundle max {error:.2g} m")
+    assert error < 1e-6
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, 2
+    with bpy.context.temp_override(object=mesh, active_object=mesh):
+        assert bpy.ops.diffhead.export_sequence(filepath=str(tmp_path / "gaze.npz")) == {"FINISHED"}
+    written = load_sequence(tmp_path / "gaze.npz")
+    assert np.abs(written.pose[0].reshape(5, 3) - pose).max() < 1e-5

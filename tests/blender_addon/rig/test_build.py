@@ -38,10 +38,14 @@ def test_imported_rig_matches_the_bundle_articulation(blender, smoke_bundle):
     assert [k.name for k in keys[1:] if k.value != 0.0] == [] and keys["Exp000"].slider_min <= -3 and keys["Exp000"].slider_max >= 3
     assert {"root", "neck", "jaw", "left_eye", "right_eye"} <= {b.name for b in arm.data.bones}
     helpers, joints = arm.data.collections["diffhead helpers"], arm.data.collections["FLAME joints"]
-    assert {b.name for b in helpers.bones} == {b.name for b in arm.data.bones if b.name.endswith(".offset")} != set()
+    shifted = [b.name[:-len(".offset")] for b in arm.data.bones if b.name.endswith(".offset")]
+    assert shifted and {b.name for b in helpers.bones} == {f"{j}{s}" for j in shifted for s in (".offset", ".deform")}
     assert {b.name for b in joints.bones} == {"root", "neck", "jaw", "left_eye", "right_eye"}
     assert not helpers.is_visible and joints.is_visible and all(b.hide_select for b in helpers.bones)
-    assert [g.name for g in mesh.vertex_groups] == ["root", "neck", "jaw", "left_eye", "right_eye"]
+    # a joint the expression moves deforms through its deform bone (-dJ below the control)
+    assert [g.name for g in mesh.vertex_groups] == [f"{j}.deform" if j in shifted else j
+                                                    for j in ("root", "neck", "jaw", "left_eye", "right_eye")]
+    assert {b.name for b in arm.data.bones if b.use_deform} == {g.name for g in mesh.vertex_groups}
     assert mesh.modifiers[0].type == "ARMATURE" and mesh.parent == arm
     assert tuple(round(a, 6) for a in arm.rotation_euler) == (round(np.pi / 2, 6), 0.0, 0.0)
     assert np.allclose(np.array([v.co for v in mesh.data.vertices[:10]]), avatar.rig["v_template"][:10], atol=1e-7)
