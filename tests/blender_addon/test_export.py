@@ -788,3 +788,61 @@ def test_a_library_overridden_character_exports_and_keeps_its_names(blender, smo
     assert {n["name"] for n in gltf["nodes"]} >= {"a_zombie", "a_zombie_rig", "root", "jaw"}
     assert len(gltf["meshes"][0]["primitives"][0]["targets"]) == len(arm["diffhead_expression"]) + 36
     assert (tmp_path / "shot.fbx").stat().st_size > 0
+
+
+def test_glb_export_carries_the_scenes_animation_frame_by_frame(blender, head, tmp_path):
+    """Issue 27 #6: a face keyed in Blender (expression keys, the jaw keyed in XYZ Euler, the eyes
+    on a Damped Track to a moving target) exports to GLB with that animation (it exported the
+    rest pose unless a .npz was given); the GLB's tracks, played by the numpy engine, are the
+    Blender animation at every frame: the same joints' rotations and expression, and the mesh
+    within the skin weights a GLB carries."""
+    from tests.blender_addon.engine_reference import GlbEngine, glb_carried_weights, smplx_vertices
+    from tests.blender_addon.rig.test_animation import _evaluated_pose, _mesh_now
+
+    bpy = blender
+    name, bundle = head
+    avatar = load_avatar(bundle)
+    from tests.blender_addon.helpers import import_avatar
+
+    _, arm, mesh = import_avatar(bpy, bundle)
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 30, 1.0
+    scene.frame_start, scene.frame_end = 1, 6
+    rng = np.random.default_rng(4)
+    jaw = arm.pose.bones["jaw"]
+    jaw.rotation_mode = "XYZ"
+    target = bpy.data.objects.new("gaze", None)
+    scene.collection.objects.link(target)
+    for eye in ("left_eye", "right_eye"):
+        constraint = arm.pose.bones[eye].constraints.new("DAMPED_TRACK")
+        constraint.target, constraint.track_axis = target, "TRACK_Z"
+    for frame in (1, 3, 6):
+        arm["diffhead_expression"] = [float(x) for x in rng.normal(size=avatar.num_expression)]
+        arm.keyframe_insert('["diffhead_expression"]', frame=frame)
+        jaw.rotation_euler = (float(rng.uniform(0, 0.4)), 0.0, float(rng.normal() * 0.1))
+        jaw.keyframe_insert("rotation_euler", frame=frame)
+        target.location = (float(rng.normal() * 0.2), -0.6, float(rng.normal() * 0.1))
+        target.keyframe_insert("location", frame=frame)
+    expected, blender_mesh = [], []
+    for frame in range(1, 7):
+        scene.frame_set(frame)
+        expected.append((np.array(arm["diffhead_expression"]), _evaluated_pose(bpy, arm)))
+        blender_mesh.append(_mesh_now(bpy, mesh))
+    scene.frame_set(1)
+    with bpy.context.temp_override(object=mesh, active_object=mesh):
+        assert bpy.ops.diffhead.export_avatar(filepath=str(tmp_path / "keyed.glb"), file_format="glb") == {"FINISHED"}
+    engine = GlbEngine(tmp_path / "keyed.glb")
+    index = _to_template(avatar, engine.positions)
+    expression = np.stack([e for e, _ in expected])
+    pose = np.stack([p for _, p in expected])
+    carried = smplx_vertices({**avatar.rig, "weights": glb_carried_weights(avatar.rig["weights"])}, expression, pose)
+    played = [engine.skin(*reversed(engine.animation_frame(t / 30))) for t in range(6)]
+    rig_error = max(np.abs(blender_mesh[t] - avatar.vertices(expression[t], pose[t])).max() for t in range(6))
+    to_blender = max(np.abs(played[t] - blender_mesh[t][index]).max() for t in range(6))
+    to_carried = max(np.abs(played[t] - carried[t][index]).max() for t in range(6))
+    print(f"scene animation ({name}): Blender rig vs bundle {rig_error:.2g} m; GLB played vs Blender's mesh "
+          f"{to_blender:.2g} m ({to_carried:.2g} m with the skin weights a GLB carries), 6 frames, eyes "
+          f"{np.degrees(np.linalg.norm(pose[:, 3], axis=1)).max():.0f} degrees at most")
+    assert rig_error < 1e-6
+    _assert_within(to_blender, to_carried, avatar, bundle)
+    assert np.abs(pose[:, 3]).max() > 0.05 and np.abs(pose[:, 2]).max() > 0.05  # the gaze and the jaw did move
