@@ -57,7 +57,16 @@ class DIFFHEAD_PT_avatar(_Sidebar, bpy.types.Panel):
             box.label(text=str(exc), icon="ERROR")
             return
         for name in ("jaw", "neck", "left_eye", "right_eye"):
-            box.prop(bones[name], JOINT_ROTATION, text=bones[name].name)
+            pb = bones[name]
+            box.prop(pb, JOINT_ROTATION, text=pb.name)
+            # the bone's own channels in its mode: what I over a field keys (the FLAME view cannot be keyed)
+            box.prop(pb, rotation_channels(pb), text="")
+
+
+def rotation_channels(pose_bone) -> str:
+    """The property that holds a bone's rotation in its mode (the one keyframes hold)."""
+    return {"QUATERNION": "rotation_quaternion", "AXIS_ANGLE": "rotation_axis_angle"}.get(pose_bone.rotation_mode,
+                                                                                        "rotation_euler")
 
 
 class DIFFHEAD_PT_generate(_Sidebar, bpy.types.Panel):

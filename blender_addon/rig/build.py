@@ -402,6 +402,9 @@ def _build_avatar(bundle: Bundle, name: str | None, pack_images: bool, parent_co
     _add_shape_keys(obj, rig, arm_obj, names)
     if offsets:
         _add_joint_offset_drivers(arm_obj, names, offsets)
+    from .controls import add_controls
+
+    add_controls(arm_obj, rig, _joints(rig), collection, name)
     to_blender_up(arm_obj)
     for target in (obj, arm_obj):
         target[PROMPT_PROPERTY] = bundle.prompt

@@ -17,7 +17,7 @@ ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO)] + [p for p in [os
 def import_avatar(bpy, folder):
     result = bpy.ops.diffhead.import_avatar(directory=str(folder))
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
-    mesh = next(o for o in bpy.data.objects if o.type == "MESH")
+    mesh = next(o for o in arm.children if o.type == "MESH")  # not the controls' widget meshes
     return result, arm, mesh
 
 

@@ -776,7 +776,7 @@ def test_a_library_overridden_character_exports_and_keeps_its_names(blender, smo
     override = linked.collections[0].override_hierarchy_create(bpy.context.scene, bpy.context.view_layer,
                                                                do_fully_editable=True)
     arm = next(o for o in override.all_objects if o.type == "ARMATURE")
-    mesh = next(o for o in override.all_objects if o.type == "MESH")
+    mesh = next(o for o in override.all_objects if o.type == "MESH" and o.parent is not None)
     assert arm.override_library is not None and arm.data.library is not None  # what a studio's shot holds
     before = sorted((o.name, o.data.name) for o in bpy.data.objects)
     arm["diffhead_expression"] = [1.5] + [0.0] * (len(arm["diffhead_expression"]) - 1)  # animated in the shot

@@ -22,7 +22,7 @@ s.prompt, s.preset, s.device = "a zombie", "smoke", "cpu"
 s.model, s.sam, s.output = sys.argv[1], sys.argv[2], sys.argv[3]
 assert bpy.ops.diffhead.check_python() == {"FINISHED"}
 assert bpy.ops.diffhead.generate() == {"FINISHED"}
-print("objects", sorted(o.type for o in bpy.data.objects))
+print("objects", sorted(o.type for o in bpy.data.objects if not o.name.startswith("WGT-")))
 """
 
 
@@ -51,9 +51,9 @@ s = bpy.context.scene.diffhead
 s.prompt, s.preset, s.device, s.iterations, s.output = "a blue person wearing a hat", "toy", "cpu", 12, sys.argv[1]
 assert bpy.ops.diffhead.check_python() == {"FINISHED"}
 assert bpy.ops.diffhead.generate() == {"FINISHED"}
-mesh = next(o for o in bpy.data.objects if o.type == "MESH")
+mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.parent is not None)
 image = next(n.image for n in mesh.active_material.node_tree.nodes if n.type == "TEX_IMAGE")
-print("objects", sorted(o.type for o in bpy.data.objects), "texture", tuple(image.size))
+print("objects", sorted(o.type for o in bpy.data.objects if not o.name.startswith("WGT-")), "texture", tuple(image.size))
 """
 
 
@@ -177,7 +177,7 @@ def test_opening_another_file_mid_job_keeps_following_it_and_start_works_again(b
     monkeypatch.setattr(generation, "prepare", lambda context, rig=None: GenerateRequest(prompt="a zombie", out=str(smoke_bundle)))
     assert bpy.ops.diffhead.generate() == {"FINISHED"}  # Start again
     assert generation.State.job is None and generation.State.status.startswith("done")
-    assert sorted(o.type for o in bpy.data.objects) == ["ARMATURE", "MESH"]
+    assert sorted(o.type for o in bpy.data.objects if not o.name.startswith("WGT-")) == ["ARMATURE", "MESH"]
 
 
 def test_a_job_whose_timer_is_gone_does_not_block_start(blender, tmp_path, smoke_bundle, monkeypatch):
@@ -193,7 +193,7 @@ def test_a_job_whose_timer_is_gone_does_not_block_start(blender, tmp_path, smoke
     monkeypatch.setattr(generation, "OptimiserJob", factory)
     monkeypatch.setattr(generation, "prepare", lambda context, rig=None: GenerateRequest(prompt="a zombie", out=str(smoke_bundle)))
     assert bpy.ops.diffhead.generate() == {"FINISHED"}
-    assert generation.State.job is None and len([o for o in bpy.data.objects if o.type == "MESH"]) == 2
+    assert generation.State.job is None and len([o for o in bpy.data.objects if o.type == "MESH" and o.parent is not None]) == 2
 
 
 def test_disabling_the_addon_mid_job_ends_and_clears_it_without_waiting(blender, tmp_path, capsys):

@@ -16,7 +16,7 @@ assert bpy.ops.extensions.package_install_files(filepath=sys.argv[1], repo="user
                                                 enable_on_install=True) == {"FINISHED"}
 assert "bl_ext.user_default.diffhead" in bpy.context.preferences.addons
 assert bpy.ops.diffhead.import_avatar(directory=sys.argv[2]) == {"FINISHED"}
-print("installed and imported", sorted(o.type for o in bpy.data.objects))
+print("installed and imported", sorted(o.type for o in bpy.data.objects if not o.name.startswith("WGT-")))
 """
 
 

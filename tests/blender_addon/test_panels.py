@@ -47,6 +47,16 @@ def test_avatar_panel_shows_the_operators_sliders_and_joints(blender, smoke_bund
     assert len(sliders) == min(10, len(blender.context.object["diffhead_expression"]))
     assert [kwargs["text"] for name, args, kwargs in calls if name == "prop" and args[1] == "diffhead_rotation"] == \
         ["jaw", "neck", "left_eye", "right_eye"]
+    # beside each, the bone's own channels, which I over the field keys (issue 27 #2)
+    channels = [(args[0].name, args[1]) for name, args, kwargs in calls if name == "prop" and args[1].startswith("rotation_")]
+    assert channels == [(j, "rotation_quaternion") for j in ("jaw", "neck", "left_eye", "right_eye")]
+    arm = blender.context.object
+    assert arm.pose.bones["jaw"].bl_rna.properties["rotation_quaternion"].is_animatable
+    arm.pose.bones["jaw"].rotation_mode = "XYZ"
+    calls = _draw(panels.DIFFHEAD_PT_avatar.draw, blender.context)
+    assert ("jaw", "rotation_euler") in [(args[0].name, args[1]) for name, args, kwargs in calls if name == "prop"]
+    arm.pose.bones["jaw"].keyframe_insert("rotation_euler", frame=1)  # what keying the field does
+    assert arm.animation_data.action is not None
 
 
 def test_joint_controls_are_flame_axis_angles_shown_in_degrees(blender, smoke_bundle):

@@ -157,7 +157,7 @@ def test_the_texture_is_packed_so_moving_the_bundle_changes_nothing(blender, smo
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     shutil.rmtree(moved)  # moved away, or regenerated: the .blend does not care
     bpy.ops.wm.open_mainfile(filepath=str(blend))
-    image = _texture(next(o for o in bpy.data.objects if o.type == "MESH"))
+    image = _texture(next(o for o in bpy.data.objects if o.type == "MESH" and o.parent is not None))
     h, w = want.shape[:2]
     assert tuple(image.size) == (w, h)
     pixels = np.zeros(w * h * 4, np.float32)
@@ -165,7 +165,7 @@ def test_the_texture_is_packed_so_moving_the_bundle_changes_nothing(blender, smo
     assert np.abs(pixels.reshape(h, w, 4)[..., :3] - want).max() < 1e-6
     bpy.ops.wm.read_homefile(use_empty=True)
     assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle), pack_images=False) == {"FINISHED"}
-    image = _texture(next(o for o in bpy.data.objects if o.type == "MESH"))
+    image = _texture(next(o for o in bpy.data.objects if o.type == "MESH" and o.parent is not None))
     assert image.packed_file is None and Path(bpy.path.abspath(image.filepath)) == smoke_bundle / "texture.png"
 
 
@@ -234,7 +234,7 @@ def test_a_linked_avatar_is_animated_through_a_library_override(blender, smoke_b
     scene.collection.objects.link(instance)
     override = linked.collections[0].override_hierarchy_create(scene, bpy.context.view_layer)
     arm = next(o for o in override.all_objects if o.type == "ARMATURE")
-    mesh = next(o for o in override.all_objects if o.type == "MESH")
+    mesh = next(o for o in override.all_objects if o.type == "MESH" and o.parent is not None)
     assert arm.override_library is not None
     rest = _world_vertices(bpy, mesh)
     values = list(arm["diffhead_expression"])
@@ -247,7 +247,7 @@ def test_a_linked_avatar_is_animated_through_a_library_override(blender, smoke_b
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
     bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "shot.blend"))
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o.override_library is not None)
-    mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None)
+    mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None and o.parent is not None)
     assert list(arm["diffhead_expression"])[:2] == [2.0, -1.0]
     assert np.abs(_world_vertices(bpy, mesh) - posed).max() < 1e-6
 
@@ -281,3 +281,39 @@ def test_expressions_beyond_ten_are_not_clamped(blender, smoke_bundle):
     print(f"expressions 12, -25, 60, -99: rig vs bundle max {worst:.2g} m")
     assert worst < 1e-6
     assert arm.id_properties_ui("diffhead_expression").as_dict()["max"] >= 100
+
+
+@pytest.mark.parametrize("topology", ["stand-in", "real FLAME"])
+def test_the_joints_are_controls_an_animator_can_see_and_pick(blender, request, tmp_path, topology):
+    """Issue 27 #2: each joint has a custom shape (in a hidden widgets collection), a bone colour,
+    and the armature is drawn in front of the head; the jaw's shape reaches the chin (the bone
+    itself points up), the eyes' rings sit in front of the eyeballs; the driven helper and deform
+    bones stay hidden and unselectable."""
+    if topology == "stand-in":
+        bundle = request.getfixturevalue("smoke_bundle")
+    else:
+        from tests.blender_addon.engine_reference import write_head_arrays_bundle
+
+        bundle = write_head_arrays_bundle(request.getfixturevalue("flame_partial_arrays"), tmp_path / "real")
+    bpy = blender
+    _, arm, mesh = import_avatar(bpy, bundle)
+    avatar = load_avatar(bundle)
+    assert arm.show_in_front
+    joints = avatar.rig["J_regressor"].astype(np.float64) @ avatar.rig["v_template"].astype(np.float64)
+    for j, name in enumerate(("root", "neck", "jaw", "left_eye", "right_eye")):
+        pb = arm.pose.bones[name]
+        shape = pb.custom_shape
+        assert shape is not None and shape.type == "MESH" and not pb.use_custom_shape_bone_size
+        assert pb.bone.color.palette != "DEFAULT" and not pb.bone.hide_select
+        assert all(c.hide_viewport and c.hide_render for c in shape.users_collection)
+        points = np.array([v.co for v in shape.data.vertices]) + joints[j]  # bone space = FLAME's axes here
+        if name == "jaw":
+            v = avatar.rig["v_template"].astype(np.float64)
+            jaw_mesh = v[avatar.rig["weights"][:, 2] > 0.5]
+            below = jaw_mesh[jaw_mesh[:, 1] < joints[2, 1] - 0.03]  # the jaw under its joint, the throat included
+            chin = below[np.argmax(below[:, 2])]  # its most forward point
+            assert np.linalg.norm(points - chin, axis=1).min() < 0.015
+        if name.endswith("_eye"):
+            assert points[:, 2].min() > joints[j, 2]  # in front of the eyeball's centre
+    driven = [b for b in arm.data.bones if b.name.endswith((".offset", ".deform"))]
+    assert all(b.hide_select for b in driven) and not arm.data.collections["diffhead helpers"].is_visible

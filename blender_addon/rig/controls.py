@@ -1,0 +1,93 @@
+"""The joints as controls an animator can see and pick (issue 27 #2): bone shapes, colours, in front.
+
+The joints' bones stay 1 cm long along FLAME's +Y with the identity rest orientation (a FLAME
+axis-angle is their local rotation as it is); what the viewport draws is a custom shape per
+joint, in armature units (``use_custom_shape_bone_size`` off), in a hidden widgets collection
+beside the avatar, as Rigify keeps its widgets:
+
+- the jaw: a line from the jaw's joint to the chin and a ring around the chin, so the control
+  reads as the jaw (the bone itself points up);
+- each eye: a ring in front of the eyeball;
+- the neck and the root: rings around the neck.
+
+The armature is drawn in front of the mesh, and each control has a bone colour.
+"""
+
+from __future__ import annotations
+
+import math
+
+import bpy
+import numpy as np
+
+from ..names import JOINT_NAMES
+
+#: bone colour palettes (Blender's theme sets): root red, neck green, jaw yellow, eyes blue
+COLOURS = {"root": "THEME01", "neck": "THEME03", "jaw": "THEME09", "left_eye": "THEME04", "right_eye": "THEME04"}
+RING_SEGMENTS = 24
+
+
+def _ring(radius: float, centre, plane: str) -> tuple[list, list]:
+    """Vertices and edges of a circle of ``radius`` around ``centre`` in ``plane`` ("xy" or "xz")."""
+    t = np.linspace(0.0, 2 * math.pi, RING_SEGMENTS, endpoint=False)
+    a, b = radius * np.cos(t), radius * np.sin(t)
+    zero = np.zeros_like(t)
+    points = np.stack([a, b, zero] if plane == "xy" else [a, zero, b], 1) + np.asarray(centre, np.float64)
+    edges = [(i, (i + 1) % RING_SEGMENTS) for i in range(RING_SEGMENTS)]
+    return points.tolist(), edges
+
+
+def _widget(name: str, parts, collection) -> bpy.types.Object:
+    """A wire-only mesh object of ``parts`` (each ``(vertices, edges)``), linked to ``collection``."""
+    vertices, edges = [], []
+    for part_vertices, part_edges in parts:
+        offset = len(vertices)
+        vertices += part_vertices
+        edges += [(a + offset, b + offset) for a, b in part_edges]
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata(vertices, edges, [])
+    obj = bpy.data.objects.new(name, mesh)
+    collection.objects.link(obj)
+    return obj
+
+
+def chin_point(rig, jaw: int = 2) -> np.ndarray:
+    """The chin ``(3,)`` in FLAME's frame: of the vertices the jaw moves most (weight > 0.5), the
+    one furthest forward and down (largest ``z - y``)."""
+    v = rig["v_template"].astype(np.float64)
+    moved = rig["weights"][:, jaw] > 0.5
+    candidates = v[moved] if moved.any() else v
+    return candidates[np.argmax(candidates[:, 2] - candidates[:, 1])]
+
+
+def widget_shapes(rig, joints: np.ndarray) -> dict[str, list]:
+    """Each joint's custom shape as parts ``(vertices, edges)`` relative to its joint (metres,
+    FLAME's axes: a joint's bone space). Sizes from the head: the eyes' distance."""
+    eye_distance = float(np.linalg.norm(joints[3] - joints[4])) or 0.06
+    chin = chin_point(rig) - joints[2]
+    return {
+        "root": [_ring(1.6 * eye_distance, (0.0, 0.0, 0.0), "xz")],
+        "neck": [_ring(1.1 * eye_distance, (0.0, 0.0, 0.0), "xz")],
+        "jaw": [([[0.0, 0.0, 0.0], chin.tolist()], [(0, 1)]), _ring(0.15 * eye_distance, chin, "xz")],
+        "left_eye": [_ring(0.22 * eye_distance, (0.0, 0.0, 0.35 * eye_distance), "xy")],
+        "right_eye": [_ring(0.22 * eye_distance, (0.0, 0.0, 0.35 * eye_distance), "xy")],
+    }
+
+
+def add_controls(arm_obj, rig, joints: np.ndarray, collection, name: str) -> bpy.types.Collection:
+    """Custom shapes, colours and in-front drawing for the joints of ``arm_obj``; the widget
+    objects go into a hidden collection ``<name>_widgets`` inside ``collection`` (returned)."""
+    widgets = bpy.data.collections.new(f"{name}_widgets")
+    collection.children.link(widgets)
+    widgets.hide_viewport = widgets.hide_render = True
+    arm_obj.show_in_front = True
+    for joint, parts in widget_shapes(rig, joints).items():
+        pb = arm_obj.pose.bones[joint]
+        pb.custom_shape = _widget(f"WGT-{name}_{joint}", parts, widgets)
+        pb.use_custom_shape_bone_size = False  # the shape in metres, not in bone lengths
+        pb.bone.color.palette = COLOURS[joint]
+        pb.color.palette = COLOURS[joint]
+    return widgets
+
+
+__all__ = ["add_controls", "chin_point", "widget_shapes", "COLOURS", "JOINT_NAMES"]
