@@ -170,6 +170,38 @@ def stop() -> None:
         bpy.app.timers.unregister(poll_timer)
 
 
+def import_as_an_undo_step(folder: str, label: str) -> None:
+    """Import a finished job's bundle as an undo step of its own, leaving the user's mode, active
+    object and selection as they were (issue 27 #4: the import ran from a timer, so one Ctrl+Z
+    took the user's next action and the avatar together, and it left Edit or Sculpt Mode and
+    replaced the selection when the job ended, whatever the user was doing)."""
+    view_layer = bpy.context.view_layer
+    active, selected = view_layer.objects.active, [o for o in view_layer.objects if o.select_get()]
+    mode = active.mode if active is not None else "OBJECT"
+    try:
+        bpy.ops.diffhead.import_avatar(directory=folder)  # in Object Mode (it leaves the user's mode)
+    finally:
+        _push_undo(label)  # the avatar, made in Object Mode: a step of the global undo
+        for obj in view_layer.objects:
+            obj.select_set(obj in selected)
+        view_layer.objects.active = active
+        if active is not None and mode != "OBJECT" and active.name in view_layer.objects:
+            with bpy.context.temp_override(active_object=active, object=active):
+                bpy.ops.object.mode_set(mode=mode)
+
+
+def _push_undo(label: str) -> None:
+    """One undo step named ``label``; from a timer the context may have no window: the first one's."""
+    if bpy.ops.ed.undo_push.poll():
+        bpy.ops.ed.undo_push(message=label)
+        return
+    windows = bpy.context.window_manager.windows
+    if windows:
+        with bpy.context.temp_override(window=windows[0]):
+            if bpy.ops.ed.undo_push.poll():
+                bpy.ops.ed.undo_push(message=label)
+
+
 def finish(job: OptimiserJob) -> None:
     """The job has ended: import its bundle, or say why there is none."""
     if job.killed:
@@ -177,7 +209,7 @@ def finish(job: OptimiserJob) -> None:
         State.status = "killed"
     elif job.returncode == 0 and job.bundle:
         State.status = f"done: {job.bundle}"
-        bpy.ops.diffhead.import_avatar(directory=job.bundle)
+        import_as_an_undo_step(job.bundle, "Import Generated Avatar")
     elif job.returncode in CANCELLED_RETURNCODES:
         State.status = "cancelled (the checkpoint is kept: Start with the same settings resumes it)"
     else:

@@ -302,3 +302,46 @@ def test_the_default_output_folder_of_an_unsaved_file_is_in_the_home_folder_not_
     (tmp_path / "shots").mkdir()
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shots" / "shot.blend"))
     assert os.path.normpath(generation.output_folder(DEFAULT_OUTPUT)) == str(tmp_path / "shots" / "diffhead_avatars")
+
+
+def test_a_finished_job_imports_as_its_own_undo_step_and_leaves_the_user_where_they_were(blender, tmp_path,
+                                                                                         smoke_bundle):
+    """Issue 27 #4: the avatar a job made arrives (from the timer) as one undo step of its own:
+    Ctrl+Z after the user's next action takes that action only, a second Ctrl+Z the avatar; and
+    the user, in Edit Mode on their own mesh with it selected, stays there."""
+    from blender_addon import generation
+    from blender_addon.jobs import GenerateRequest
+
+    bpy = blender
+    mesh = bpy.data.meshes.new("user_mesh")
+    mesh.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [(0, 1, 2)])
+    user = bpy.data.objects.new("user_object", mesh)
+    bpy.context.collection.objects.link(user)
+    bpy.context.view_layer.objects.active = user
+    user.select_set(True)
+    bpy.ops.ed.undo_push(message="the user's scene")
+    bpy.ops.object.mode_set(mode="EDIT")
+    job = _done_job_factory(tmp_path, smoke_bundle)(GenerateRequest(prompt="a zombie", out=str(smoke_bundle)))
+    job.start()
+    job._proc.wait()
+    generation.State.job = job
+    while generation.poll_timer() is not None:  # the timer finishes the job: the import
+        time.sleep(0.05)
+    assert generation.State.status.startswith("done")
+    assert bpy.context.mode == "EDIT_MESH" and bpy.context.view_layer.objects.active.name == "user_object"
+    assert [o.name for o in bpy.context.selected_objects] == ["user_object"]
+
+    def avatars():
+        return len([o for o in bpy.data.objects if o.type == "ARMATURE"])
+
+    assert avatars() == 1
+    bpy.ops.object.mode_set(mode="OBJECT")
+    bpy.ops.object.empty_add()  # the user's next action
+    bpy.ops.ed.undo_push(message="Add Empty")
+    assert len([o for o in bpy.data.objects if o.type == "EMPTY"]) == 1
+    states = []
+    while bpy.ops.ed.undo.poll():
+        bpy.ops.ed.undo()
+        states.append((len([o for o in bpy.data.objects if o.type == "EMPTY"]), avatars(), "user_object" in bpy.data.objects))
+    # (empties, avatars, the user's object) after each Ctrl+Z: the user's action, then the avatar
+    assert states == [(0, 1, True), (0, 0, True)], states
