@@ -36,7 +36,7 @@ RIG_DESCRIPTION_PROPERTY = "diffhead_rig"
 #: is driven by coefficient / scale, because Blender clamps a shape key's value to +-10 (its
 #: widest slider range): with 10 the rig follows coefficients to +-100. Absent (1) on rigs
 #: imported before; the exports write plain morph targets (weight = coefficient) either way
-EXPRESSION_KEY_SCALE_PROPERTY = "diffhead_expression_key_scale"
+EXPRESSION_KEY_SCALE_PROPERTY = "diffhead_exp_key_scale"
 
 
 def joint_shift_property(joint: str) -> str:
