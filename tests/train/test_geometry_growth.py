@@ -24,6 +24,7 @@ learning rate on the 3 cm hat).
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -177,49 +178,83 @@ NULL_ITERATIONS = 100
 L_SEG_ALONE = {"loss.offset": 0.0, "loss.laplacian": 0.0, "loss.prior": 0.0}
 
 
-def _null_run(tmp_path, real_flame_file, silhouette_size) -> tuple[torch.Tensor, np.ndarray]:
-    """Masks of the initial mesh's own outline, L_seg alone: ``(vertex movement (V,), distance to
-    the initial surface (V,))``, the latter an independent reference (trimesh's closest point on
-    the initial mesh's triangles): how far the *shape* moved, apart from vertices sliding over it."""
+@dataclass
+class NullRun:
+    """One null run's result: the initial and final vertices ``(V, 3)``, the distance of each
+    final vertex to the initial *surface* ``(V,)`` (metres), the silhouette IoU with the
+    initial mesh's hard outline before and after, and the seconds the iterations took."""
+
+    trainer: Trainer
+    start: torch.Tensor
+    end: torch.Tensor
+    distance: np.ndarray
+    iou: tuple[float, float]
+    seconds: float
+
+    def line(self, label: str) -> str:
+        d, moved = self.distance, (self.end - self.start).norm(dim=1)
+        render = self.trainer.config.render
+        return (f"null masks ({label}), silhouette {render.silhouette_pixels} px against {render.render_size} px "
+                f"masks: IoU {self.iou[0]:.3f} -> {self.iou[1]:.3f}; distance to the initial surface mean "
+                f"{1e3 * d.mean():.2f} mm, 99th percentile {1e3 * np.quantile(d, 0.99):.2f} mm, max "
+                f"{1e3 * d.max():.2f} mm; vertex movement mean {1e3 * moved.mean():.2f} mm ({self.seconds:.0f} s)")
+
+
+def null_run(tmp_path, flame_file, silhouette_size, iterations: int = NULL_ITERATIONS, soft_masks: bool = False,
+             **overrides) -> NullRun:
+    """Masks of the initial mesh's own outline (``soft_masks``: its soft silhouette at the loss's
+    0.5 level instead of its hard outline), L_seg alone unless ``overrides`` say otherwise,
+    ``iterations`` dual steps. The distance to the initial surface is an independent reference
+    (trimesh's closest point on the initial mesh's triangles): how far the *shape* moved, apart
+    from vertices sliding over it."""
     import trimesh
 
-    trainer = geometry_trainer(tmp_path, real_flame_file, silhouette_size, **L_SEG_ALONE)
+    settings = {**L_SEG_ALONE, "schedule.iterations": iterations, "schedule.mask_every": 10 * iterations,
+                "run.log_every": iterations, **overrides}
+    trainer = geometry_trainer(tmp_path, flame_file, silhouette_size, **settings)
     with torch.no_grad():
         start = trainer.avatar.vertices()[0].clone()
-    trainer._segmenter = TargetMeshSegmenter(trainer, start)
+    trainer._segmenter = TargetMeshSegmenter(trainer, start, as_the_loss_sees_it=soft_masks)
     before = silhouette_iou(trainer, start)
     began = time.perf_counter()
-    for _ in range(NULL_ITERATIONS):
+    for _ in range(iterations):
         trainer.step()
     seconds = time.perf_counter() - began
     with torch.no_grad():
-        end = trainer.avatar.vertices()[0]
+        end = trainer.avatar.vertices()[0].clone()
     surface = trimesh.Trimesh(start.double().numpy(), trainer.template.head.faces, process=False)
     _, distance, _ = trimesh.proximity.closest_point(surface, end.double().numpy())
-    moved = (end - start).norm(dim=1)
-    print(f"null masks, silhouette {trainer.config.render.silhouette_pixels} px against "
-          f"{trainer.config.render.render_size} px masks, L_seg alone: IoU {before:.3f} -> "
-          f"{silhouette_iou(trainer, start):.3f}; distance to the initial surface mean {1e3 * distance.mean():.2f} mm, "
-          f"99th percentile {1e3 * np.quantile(distance, 0.99):.2f} mm, max {1e3 * distance.max():.2f} mm; vertex "
-          f"movement mean {1e3 * moved.mean():.2f} mm ({NULL_ITERATIONS} iterations at lr {GEOMETRY_LR:g} in "
-          f"{seconds:.0f} s)")
-    return moved, distance
+    return NullRun(trainer, start, end, distance, (before, silhouette_iou(trainer, start)), seconds)
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "issue 26's bound (p99 <= 2 mm, max <= 4 mm) is not met with L_seg alone. Measured 2026-12-20 (100 iterations, "
-    "lr 2e-3, 128 px masks of the initial mesh's own hard outline, regularisers off): silhouette at the masks' "
-    "resolution IoU 0.939 -> 0.996, distance to the initial surface mean 2.44 / p99 9.53 / max 38.5 mm; the paper's "
-    "64 px silhouette upsampled IoU 0.938 -> 0.983, 2.31 / 10.1 / 36.3 mm. Most of it is the masks, not L_seg's rest: "
-    "the soft silhouette is fatter than the hard outline (IoU 0.94 at the start), and L_seg pulls the mesh in to "
-    "match; with masks on the loss's own 0.5 level (tests/tools/null_masks_run.py --masks soft, measured "
-    "2026-12-21) 0.78 / 3.27 / 6.05 mm at the masks' resolution and 1.59 / 6.36 / 15.1 mm at 64 px, still over "
-    "the bound. Not Adam's step scale: lr 2e-4 for 300 iterations moves it as far as 2e-3 for 100 (p99 11 mm). "
-    "L_seg fixes only the vertices on some view's outline; with the regularisers off, the offsets MLP's shared "
-    "weights carry the rest of the surface along unchecked"))
+    "issue 26's bound (p99 <= 2 mm, max <= 4 mm) is not met with L_seg alone at any setting measured "
+    "(docs/method.md, L_seg at rest: the null test; tests/tools/null_masks_run.py, 2026-12-20/21): hard masks of "
+    "the mesh's own outline, 100 iterations at lr 2e-3, distance to the initial surface mean / p99 / max 2.43 / "
+    "10.2 / 34.9 mm at the masks' 128 px, 2.44 / 11.6 / 31.4 mm at 512 px, 2.76 / 9.93 / 44.6 mm at the paper's "
+    "weights; with beta and C frozen (the MLP alone) 1.77 / 6.36 / 14.7 mm; masks on the loss's own 0.5 level "
+    "0.8 / 3.2 / 6.1 mm. The soft silhouette is fatter than the hard outline (IoU 0.94) and the offsets MLP's "
+    "shared weights carry the whole surface while L_seg pulls the outlines in; nothing holds the surface the "
+    "nine views' outlines do not see"))
 def test_lseg_is_at_rest_at_the_masks_of_the_mesh_itself(tmp_path, real_flame_file):
     """Issue 26's null test: with the silhouette at the masks' resolution (``render.silhouette_size
     = "mask"``, the quality preset's), masks of the mesh's own outline and L_seg alone, the
     surface should stay within 2 mm at the 99th percentile and 4 mm at most."""
-    _, distance = _null_run(tmp_path, real_flame_file, "mask")
+    run = null_run(tmp_path, real_flame_file, "mask")
+    print(run.line(f"L_seg alone, {NULL_ITERATIONS} iterations at lr {GEOMETRY_LR:g}"))
+    distance = run.distance
     assert np.quantile(distance, 0.99) <= 2e-3 and distance.max() <= 4e-3
+
+
+def test_the_masks_resolution_holds_the_surface_closer_than_64_px(tmp_path, real_flame_file):
+    """Issue 26's second null test, the paper's 64 px figure beside the masks' resolution: masks
+    on the loss's own 0.5 level (the initial soft silhouette, so the soft/hard fatness is not
+    part of it), L_seg alone. The masks' resolution halves the drift (measured 2026-12-21:
+    0.78 / 3.27 / 6.05 mm mean / p99 / max against 1.59 / 6.36 / 15.1 mm at 64 px): an edge
+    settles where its own pixels are, not midway between a coarser grid's (issue 26's audit)."""
+    runs = {size: null_run(tmp_path / str(size), real_flame_file, size, soft_masks=True) for size in ("mask", 64)}
+    for size, run in runs.items():
+        print(run.line(f"soft masks, L_seg alone, silhouette {size}"))
+    fine, paper = runs["mask"].distance, runs[64].distance
+    assert np.quantile(fine, 0.99) < 0.75 * np.quantile(paper, 0.99) and fine.max() < 0.75 * paper.max()
+    assert fine.mean() < paper.mean()

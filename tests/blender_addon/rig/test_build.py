@@ -205,7 +205,7 @@ def test_a_failure_midway_leaves_the_scene_exactly_as_it_was(blender, smoke_bund
     monkeypatch.undo()
     bpy.ops.object.mode_set(mode="OBJECT")
     assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle)) == {"FINISHED"}
-    assert _counts(bpy)["objects"] == before["objects"] + 2
+    assert _counts(bpy)["objects"] == before["objects"] + 2 + 5  # the rig, the head, the joints' five widgets
 
 
 def test_objects_go_into_a_collection_of_their_own_in_the_active_one(blender, smoke_bundle):
