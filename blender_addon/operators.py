@@ -141,7 +141,7 @@ class DIFFHEAD_OT_import_avatar(bpy.types.Operator, ImportHelper):
 
 
 class DIFFHEAD_OT_import_sequence(_OnAvatar, bpy.types.Operator):
-    """Keyframe a FLAME parameter sequence (.npz: expression (T, E), pose (T, 15)) on the active avatar, on the scene's whole frames"""
+    """Keyframe a FLAME parameter sequence (.npz: expression (T, E), pose (T, 15)) on the active avatar as an Action named after the file, from the current frame"""
 
     bl_idname = names.OP_IMPORT_SEQUENCE
     bl_label = "Import FLAME Sequence"
@@ -149,6 +149,10 @@ class DIFFHEAD_OT_import_sequence(_OnAvatar, bpy.types.Operator):
 
     filepath: StringProperty(name="Sequence", subtype="FILE_PATH")
     filter_glob: StringProperty(default="*.npz", options={"HIDDEN"})
+    use_nla: bpy.props.BoolProperty(name="As NLA Strip", default=False,
+                                    description="Put the clip on an NLA track of its own at the current frame, "
+                                                "leaving the active action as it is (off: the clip becomes the "
+                                                "active action and the previous one is stashed)")
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
@@ -168,7 +172,7 @@ class DIFFHEAD_OT_import_sequence(_OnAvatar, bpy.types.Operator):
             self.report({"ERROR"}, f"diffhead: {exc}")
             return {"CANCELLED"}
         try:
-            report = keyframe_sequence(rig, sequence, context.scene, context.window_manager)
+            report = keyframe_sequence(rig, sequence, context.scene, context.window_manager, as_strip=self.use_nla)
         except ValueError as exc:  # more frames at the scene's rate than a sequence may have
             self.report({"ERROR"}, f"diffhead: {exc}")
             return {"CANCELLED"}

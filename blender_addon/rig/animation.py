@@ -172,14 +172,31 @@ LINEAR = 1  # the "LINEAR" item of a keyframe's interpolation, as foreach_set ta
 PROGRESS_EVERY = 20  # F-curves between two progress lines in background mode
 
 
-def keyframe_sequence(rig, sequence, scene, window_manager=None) -> str:
-    """Keyframe a FlameSequence on the rig on the scene's whole frames from ``frame_start``
-    (:func:`resample`: linear expression, slerped joints); returns a report.
+#: the F-curve group of the expression coefficients (the joints' channels are grouped by bone)
+EXPRESSION_GROUP = "Expression"
+#: the muted NLA track an active action is kept on when a clip replaces it (Blender's own name)
+STASH_TRACK = "[Action Stash]"
 
-    One key per frame and channel, written as arrays (``keyframe_points.foreach_set``: 20,000
-    frames in seconds). Keys in the sequence's frame range are replaced, others kept. Progress
-    goes to ``window_manager`` (the status bar's progress), and in background mode one line
-    every :data:`PROGRESS_EVERY` channels for long sequences."""
+
+def clip_name(sequence) -> str:
+    """A clip's Action name: its file's name without the extension."""
+    from pathlib import PurePath
+
+    return PurePath(str(sequence.source)).stem or "FLAME sequence"
+
+
+def keyframe_sequence(rig, sequence, scene, window_manager=None, as_strip: bool = False) -> str:
+    """Keyframe a FlameSequence on the rig as an Action of its own, named after its file, on the
+    scene's whole frames from the current frame (:func:`resample`: linear expression, slerped
+    joints); returns a report.
+
+    The clip becomes the rig's active action; the one it replaces is kept on a muted NLA track
+    (``[Action Stash]``, as Blender's Action Editor does). With ``as_strip`` it goes onto an NLA
+    track of its own instead, as a strip at the current frame, and the active action stays: so
+    clips stack up on the NLA without replacing other keys. One key per frame and channel,
+    written as arrays (``keyframe_points.foreach_set``: 20,000 frames in seconds). Progress goes
+    to ``window_manager`` (the status bar's progress), and in background mode one line every
+    :data:`PROGRESS_EVERY` channels for long sequences."""
     import bpy
 
     values = list(rig[EXPRESSION_PROPERTY])
@@ -187,13 +204,17 @@ def keyframe_sequence(rig, sequence, scene, window_manager=None) -> str:
     fps_scene = scene.render.fps / scene.render.fps_base
     expression, quaternions = resample(sequence, fps_scene)
     K = len(expression)
-    start = scene.frame_start
+    start = scene.frame_current
     frames = np.arange(K, dtype=np.float64) + start
     E_given = expression.shape[1]
     expression = np.concatenate([expression[:, :E], np.zeros((K, max(E - E_given, 0)))], 1)
+    data = rig.animation_data_create()
+    previous = data.action
+    action = bpy.data.actions.new(clip_name(sequence))
+    data.action = action
     # one key each through the API creates the F-curves in the right place (action, slot, groups)
     rig[EXPRESSION_PROPERTY] = [float(x) for x in expression[0]]
-    rig.keyframe_insert(data_path=f'["{EXPRESSION_PROPERTY}"]', frame=start)
+    rig.keyframe_insert(data_path=f'["{EXPRESSION_PROPERTY}"]', frame=start, group=EXPRESSION_GROUP)
     bones = joint_bones(rig)
     switched = [pb.name for pb in bones if pb.rotation_mode != "QUATERNION"]
     for j, pb in enumerate(bones):
@@ -217,6 +238,20 @@ def keyframe_sequence(rig, sequence, scene, window_manager=None) -> str:
     finally:
         if window_manager is not None:
             window_manager.progress_end()
+    if as_strip:
+        track = data.nla_tracks.new()
+        track.name = action.name
+        strip = track.strips.new(action.name, int(start), action)
+        strip.extrapolation = "NOTHING"  # a clip acts over its own frames (a first strip would hold over all)
+        data.action = previous
+        where = f"on the NLA track '{track.name}'"
+    else:
+        if previous is not None:
+            stash = data.nla_tracks.get(STASH_TRACK) or data.nla_tracks.new()
+            stash.name, stash.mute = STASH_TRACK, True
+            stash.strips.new(previous.name, int(previous.frame_range[0]), previous)
+        where = "as the active action" + (f" (the previous one, '{previous.name}', kept on '{STASH_TRACK}')"
+                                          if previous is not None else "")
     scene.frame_end = max(scene.frame_end, start + K - 1)
     scene.frame_set(scene.frame_current)
     note = ""
@@ -228,7 +263,8 @@ def keyframe_sequence(rig, sequence, scene, window_manager=None) -> str:
         note += f"; resampled from {sequence.fps:g} fps to the scene's {fps_scene:g} fps"
     if switched:
         note += f"; {', '.join(switched)} switched to Quaternion rotation (the sequence keys quaternions)"
-    return f"keyframed {T} samples as {K} frames from {sequence.source}" + note
+    return (f"keyframed {T} samples as {K} frames from frame {start} from {sequence.source}: Action '{action.name}' "
+            f"{where}" + note)
 
 
 def _fcurve_path(rig, frames: np.ndarray):

@@ -327,3 +327,48 @@ def test_a_gaze_constraint_moves_the_correctives_and_the_exported_sequence(blend
         assert bpy.ops.diffhead.export_sequence(filepath=str(tmp_path / "gaze.npz")) == {"FINISHED"}
     written = load_sequence(tmp_path / "gaze.npz")
     assert np.abs(written.pose[0].reshape(5, 3) - pose).max() < 1e-5
+
+
+def test_two_sequences_become_two_actions_on_the_nla(blender, smoke_bundle, tmp_path):
+    """Issue 27, Actions and NLA: each imported clip is an Action named after its file, keyed
+    from the current frame; as NLA strips two clips sit one after the other, the user's own
+    action stays active and keeps its keys; without the NLA option a clip becomes the active
+    action and the one it replaced is stashed, not lost. The scene then plays both clips."""
+    bpy = blender
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
+    E = load_avatar(smoke_bundle).num_expression
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 25, 1.0
+    rng = np.random.default_rng(8)
+    clips = {}
+    for name, T in (("hello", 6), ("smile_take", 4)):
+        clips[name] = (rng.normal(size=(T, E)), rng.normal(size=(T, 15)) * 0.2)
+        np.savez(tmp_path / f"{name}.npz", expression=clips[name][0], pose=clips[name][1], fps=25.0)
+    arm.pose.bones["neck"].keyframe_insert("rotation_quaternion", frame=1)  # the animator's own key
+    own = arm.animation_data.action
+    for name, frame in (("hello", 1), ("smile_take", 7)):
+        scene.frame_set(frame)
+        with bpy.context.temp_override(object=mesh, active_object=mesh):
+            assert bpy.ops.diffhead.import_sequence(filepath=str(tmp_path / f"{name}.npz"), use_nla=True) == {"FINISHED"}
+    data = arm.animation_data
+    assert data.action == own
+    strips = {t.name: t.strips[0] for t in data.nla_tracks}
+    assert set(strips) == {"hello", "smile_take"}
+    assert strips["hello"].action.name == "hello" and strips["smile_take"].action.name == "smile_take"
+    assert (strips["hello"].frame_start, strips["smile_take"].frame_start) == (1, 7)
+    data.action = None  # the NLA alone plays the clips
+    for name, first in (("hello", 1), ("smile_take", 7)):
+        expression, pose = clips[name]
+        for t in range(len(expression)):
+            scene.frame_set(first + t)
+            assert np.abs(np.array(arm["diffhead_expression"]) - expression[t]).max() < 1e-5, (name, t)
+    # without the option: the clip is the active action, the animator's action stashed, not lost
+    data.action = own
+    scene.frame_set(20)
+    with bpy.context.temp_override(object=mesh, active_object=mesh):
+        assert bpy.ops.diffhead.import_sequence(filepath=str(tmp_path / "hello.npz")) == {"FINISHED"}
+    assert data.action.name.startswith("hello") and data.action != strips["hello"].action
+    stash = data.nla_tracks["[Action Stash]"]
+    assert stash.mute and stash.strips[0].action == own
+    scene.frame_set(20)
+    assert np.abs(np.array(arm["diffhead_expression"]) - clips["hello"][0][0]).max() < 1e-5
