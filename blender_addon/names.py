@@ -18,7 +18,7 @@ __all__ = [
     "DEFORM_BONE_SUFFIX", "deform_bone",
     "SCENE_SETTINGS", "PREVIEW_IMAGE", "PANEL_CATEGORY", "OP_IMPORT_AVATAR", "OP_IMPORT_SEQUENCE", "OP_RESET_POSE",
     "OP_RANDOM_POSE", "OP_EXPORT_AVATAR", "OP_EXPORT_SEQUENCE", "OP_CHECK_PYTHON", "OP_GENERATE", "OP_EDIT",
-    "OP_CANCEL",
+    "OP_CANCEL", "OP_ADD_EYE_TARGET", "OP_POSE_CORRECTIVES", "EYE_TARGET_SUFFIX",
 ]
 
 # -- custom properties of the imported objects -----------------------------------------------------
@@ -105,3 +105,8 @@ OP_CHECK_PYTHON = "diffhead.check_python"
 OP_GENERATE = "diffhead.generate"
 OP_EDIT = "diffhead.edit_avatar"
 OP_CANCEL = "diffhead.cancel"
+OP_ADD_EYE_TARGET = "diffhead.add_eye_target"
+OP_POSE_CORRECTIVES = "diffhead.pose_correctives"
+
+#: the empty the eyes look at (``<rig name><suffix>``), made by Add Eye Target
+EYE_TARGET_SUFFIX = "_eye_target"

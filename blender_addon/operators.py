@@ -197,6 +197,40 @@ class DIFFHEAD_OT_reset_pose(_OnAvatar, bpy.types.Operator):
         return {"FINISHED"}
 
 
+class DIFFHEAD_OT_add_eye_target(_OnAvatar, bpy.types.Operator):
+    """Add an empty in front of the face that the eyes look at (a Damped Track on each eye; move the empty to aim the gaze)"""
+
+    bl_idname = names.OP_ADD_EYE_TARGET
+    bl_label = "Add Eye Target"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        from .rig.animation import find_rig
+        from .rig.controls import add_eye_target
+
+        target = add_eye_target(find_rig(context.object))
+        self.report({"INFO"}, f"diffhead: the eyes look at {target.name}")
+        return {"FINISHED"}
+
+
+class DIFFHEAD_OT_pose_correctives(_OnAvatar, bpy.types.Operator):
+    """Turn FLAME's pose correctives on or off (off: faster playback while animating; the exports include them either way)"""
+
+    bl_idname = names.OP_POSE_CORRECTIVES
+    bl_label = "Pose Correctives"
+    bl_options = {"REGISTER", "UNDO"}
+
+    enable: bpy.props.BoolProperty(name="Enable", default=True)
+
+    def execute(self, context):
+        from .rig.animation import find_rig
+        from .rig.build import set_pose_correctives
+
+        count = set_pose_correctives(find_rig(context.object), self.enable)
+        self.report({"INFO"}, f"diffhead: {count} pose correctives {'on' if self.enable else 'off'}")
+        return {"FINISHED"}
+
+
 class DIFFHEAD_OT_random_pose(_OnAvatar, bpy.types.Operator):
     """A random plausible expression and pose"""
 

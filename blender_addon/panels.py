@@ -22,6 +22,7 @@ class DIFFHEAD_PT_avatar(_Sidebar, bpy.types.Panel):
 
     def draw(self, context):
         from .rig.animation import find_rig, joint_bones
+        from .rig.build import pose_correctives_on
 
         layout = self.layout
         layout.operator(names.OP_IMPORT_AVATAR, icon="IMPORT")
@@ -34,6 +35,11 @@ class DIFFHEAD_PT_avatar(_Sidebar, bpy.types.Panel):
         row.operator(names.OP_RESET_POSE, icon="LOOP_BACK")
         row.operator(names.OP_RANDOM_POSE, icon="MOD_NOISE")
         layout.operator(names.OP_IMPORT_SEQUENCE, icon="ACTION")
+        row = layout.row(align=True)
+        row.operator(names.OP_ADD_EYE_TARGET, icon="HIDE_OFF")
+        on = pose_correctives_on(rig)
+        row.operator(names.OP_POSE_CORRECTIVES, text="Pose Correctives", icon="CHECKBOX_HLT" if on else "CHECKBOX_DEHLT",
+                     depress=on).enable = not on
         row = layout.row(align=True)
         row.operator(names.OP_EXPORT_AVATAR, icon="EXPORT")
         row.operator(names.OP_EXPORT_SEQUENCE, icon="ACTION", text="Export Sequence")

@@ -22,6 +22,8 @@ CLASSES = (
     operators.DIFFHEAD_OT_import_sequence,
     operators.DIFFHEAD_OT_reset_pose,
     operators.DIFFHEAD_OT_random_pose,
+    operators.DIFFHEAD_OT_add_eye_target,
+    operators.DIFFHEAD_OT_pose_correctives,
     operators.DIFFHEAD_OT_export_avatar,
     operators.DIFFHEAD_OT_export_sequence,
     operators.DIFFHEAD_FH_avatar,

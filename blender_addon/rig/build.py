@@ -34,7 +34,7 @@ from ..diffhead_formats.bundle import Bundle, latent_to_rgb
 from ..diffhead_formats.constants import prompt_slug
 from ..names import (BUNDLE_PROPERTY, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY,
                      DEFORM_BONE_SUFFIX, HELPER_BONE_COLLECTION, HELPER_BONE_SUFFIX, JOINT_BONE_COLLECTION, JOINT_NAMES,
-                     JOINT_PROPERTY, deform_bone,
+                     JOINT_PROPERTY, POSE_KEY_PREFIX, deform_bone,
                      PROMPT_PROPERTY, expression_key, helper_bone, joint_shift_piece_property, joint_shift_property,
                      pose_key)
 
@@ -252,6 +252,37 @@ def _add_shape_keys(obj, rig, arm_obj, names) -> None:
         driver.type = "SCRIPTED"
         _rotation_variables(driver, arm_obj, names[joint])
         driver.expression = expression
+
+
+def pose_correctives_on(rig) -> bool:
+    """Whether the rig's pose correctives follow its joints (their drivers are not muted)."""
+    from .animation import avatar_mesh
+
+    mesh = avatar_mesh(rig)
+    key = mesh.data.shape_keys if mesh is not None else None
+    drivers = key.animation_data.drivers if key is not None and key.animation_data is not None else ()
+    return not any(fc.mute for fc in drivers if fc.data_path.startswith(f'key_blocks["{POSE_KEY_PREFIX}'))
+
+
+def set_pose_correctives(rig, enable: bool) -> int:
+    """Mute (and zero) or unmute the 36 pose correctives' drivers, as the official FLAME add-on's
+    switch does for playback speed; returns how many changed state. The exports write their own
+    correctives from the pose, whichever way this is."""
+    from .animation import avatar_mesh
+
+    mesh = avatar_mesh(rig)
+    key = mesh.data.shape_keys if mesh is not None else None
+    if key is None or key.animation_data is None:
+        return 0
+    changed = 0
+    for fcurve in key.animation_data.drivers:
+        if fcurve.data_path.startswith(f'key_blocks["{POSE_KEY_PREFIX}') and fcurve.mute == enable:
+            fcurve.mute = not enable
+            changed += 1
+            if not enable:  # a muted driver leaves its last value: the rest shape instead
+                key.path_resolve(fcurve.data_path.rsplit(".", 1)[0]).value = 0.0
+    key.update_tag()
+    return changed
 
 
 def _retarget_rotation_variables(driver, rig, bone_name: str) -> int:

@@ -90,4 +90,33 @@ def add_controls(arm_obj, rig, joints: np.ndarray, collection, name: str) -> bpy
     return widgets
 
 
-__all__ = ["add_controls", "chin_point", "widget_shapes", "COLOURS", "JOINT_NAMES"]
+def add_eye_target(arm_obj, distance: float = 0.5):
+    """An empty the eyes look at, ``distance`` in front of them (FLAME's +Z), a child of the rig's
+    object, and a Damped Track on each eye's control towards it (their +Z, FLAME's gaze axis;
+    the eyes then turn through the FLAME joints, and the correctives follow). Returns the empty;
+    a second call moves nothing and returns the one there is."""
+    from ..names import EYE_TARGET_SUFFIX
+    from .animation import joint_bones
+
+    bones = dict(zip(JOINT_NAMES, joint_bones(arm_obj)))
+    eyes = [bones["left_eye"], bones["right_eye"]]
+    target = bpy.data.objects.get(f"{arm_obj.name}{EYE_TARGET_SUFFIX}")
+    if target is None:
+        target = bpy.data.objects.new(f"{arm_obj.name}{EYE_TARGET_SUFFIX}", None)
+        target.empty_display_type = "SPHERE"
+        target.empty_display_size = 0.02
+        for collection in arm_obj.users_collection:
+            collection.objects.link(target)
+        target.parent = arm_obj  # armature space is FLAME's frame: the location is FLAME's point
+        middle = (np.array(eyes[0].bone.head_local) + np.array(eyes[1].bone.head_local)) / 2
+        target.location = tuple(middle + np.array([0.0, 0.0, distance]))
+    for pb in eyes:
+        constraint = next((c for c in pb.constraints if c.type == "DAMPED_TRACK" and c.target == target), None)
+        if constraint is None:
+            constraint = pb.constraints.new("DAMPED_TRACK")
+            constraint.name = "diffhead eye target"
+        constraint.target, constraint.track_axis = target, "TRACK_Z"
+    return target
+
+
+__all__ = ["add_controls", "add_eye_target", "chin_point", "widget_shapes", "COLOURS", "JOINT_NAMES"]

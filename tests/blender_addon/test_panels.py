@@ -17,7 +17,9 @@ class _Layout:
     def __getattr__(self, name):
         def call(*args, **kwargs):
             self.calls.append((name, args, kwargs))
-            return _Layout(self.calls) if name in ("row", "box") else None
+            if name == "operator":  # UILayout.operator gives the operator's properties to set
+                return types.SimpleNamespace()
+            return _Layout(self.calls) if name in ("row", "box", "column") else None
 
         return call
 
@@ -39,8 +41,8 @@ def test_avatar_panel_shows_the_operators_sliders_and_joints(blender, smoke_bund
     import_avatar(blender, smoke_bundle)
     calls = _draw(panels.DIFFHEAD_PT_avatar.draw, blender.context)
     assert _operators(calls) == ["diffhead.import_avatar", "diffhead.reset_pose", "diffhead.random_pose",
-                                 "diffhead.import_sequence", "diffhead.export_avatar", "diffhead.export_sequence",
-                                 "diffhead.edit_avatar"]
+                                 "diffhead.import_sequence", "diffhead.add_eye_target", "diffhead.pose_correctives",
+                                 "diffhead.export_avatar", "diffhead.export_sequence", "diffhead.edit_avatar"]
     assert ("label", (), {"text": "Prompt: a zombie"}) in calls
     sliders = [(args[1], kwargs["text"]) for name, args, kwargs in calls if name == "prop" and "index" in kwargs]
     assert sliders[:2] == [('["diffhead_expression"]', "Exp000"), ('["diffhead_expression"]', "Exp001")]

@@ -372,3 +372,54 @@ def test_two_sequences_become_two_actions_on_the_nla(blender, smoke_bundle, tmp_
     assert stash.mute and stash.strips[0].action == own
     scene.frame_set(20)
     assert np.abs(np.array(arm["diffhead_expression"]) - clips["hello"][0][0]).max() < 1e-5
+
+
+@pytest.mark.parametrize("topology", ["stand-in", "real FLAME"])
+def test_the_eyes_follow_their_target_through_the_flame_joints(blender, request, topology):
+    """Issue 27's face rig: Add Eye Target puts an empty in front of the face and the eyes aim at
+    it wherever it goes (their gaze axis, FLAME's +Z, through the target within 1e-4 rad), the
+    mesh FLAME's for that pose to 1e-6 m; a second call adds nothing."""
+    from mathutils import Vector
+
+    bpy = blender
+    bundle = request.getfixturevalue("smoke_bundle" if topology == "stand-in" else "real_topology_bundle")
+    _, arm, mesh = import_avatar(bpy, bundle)
+    avatar = load_avatar(bundle)
+    with bpy.context.temp_override(object=arm, active_object=arm):
+        assert bpy.ops.diffhead.add_eye_target() == {"FINISHED"}
+        assert bpy.ops.diffhead.add_eye_target() == {"FINISHED"}
+    (target,) = [o for o in bpy.data.objects if o.name.endswith("_eye_target")]
+    assert len(arm.pose.bones["left_eye"].constraints) == 1 and target.parent == arm
+    for location in ((0.1, 0.05, 0.5), (-0.2, -0.1, 0.3)):  # FLAME's frame: the rig's object space
+        target.location = location
+        bpy.context.view_layer.update()
+        evaluated = arm.evaluated_get(bpy.context.evaluated_depsgraph_get())
+        for eye in ("left_eye", "right_eye"):
+            pb = evaluated.pose.bones[eye]
+            head, gaze = pb.matrix.translation, pb.matrix.to_3x3() @ Vector((0.0, 0.0, 1.0))
+            angle = gaze.angle(Vector(location) - head)
+            assert angle < 1e-4, (eye, angle)
+        pose = _evaluated_pose(bpy, arm)
+        assert np.abs(_mesh_now(bpy, mesh) - avatar.vertices(np.zeros(avatar.num_expression), pose)).max() < 1e-6
+
+
+def test_the_pose_correctives_switch(blender, smoke_bundle):
+    """The official FLAME add-on's switch: off mutes the 36 correctives' drivers and sets them to
+    0 (faster playback), on brings them back and the mesh is FLAME's again to 1e-6 m."""
+    bpy = blender
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
+    avatar = load_avatar(smoke_bundle)
+    from blender_addon.rig.animation import set_pose
+
+    pose = np.random.default_rng(2).normal(size=(5, 3)) * 0.3
+    set_pose(arm, np.zeros(avatar.num_expression), pose)
+    keys = mesh.data.shape_keys.key_blocks
+    with bpy.context.temp_override(object=arm, active_object=arm):
+        assert bpy.ops.diffhead.pose_correctives(enable=False) == {"FINISHED"}
+    _mesh_now(bpy, mesh)
+    drivers = [fc for fc in mesh.data.shape_keys.animation_data.drivers if "Pose" in fc.data_path]
+    assert len(drivers) == 36 and all(fc.mute for fc in drivers) and not any(k.value for k in keys if k.name.startswith("Pose"))
+    with bpy.context.temp_override(object=arm, active_object=arm):
+        assert bpy.ops.diffhead.pose_correctives(enable=True) == {"FINISHED"}
+    assert not any(fc.mute for fc in drivers)
+    assert np.abs(_mesh_now(bpy, mesh) - avatar.vertices(np.zeros(avatar.num_expression), pose)).max() < 1e-6
