@@ -148,12 +148,11 @@ def render_png(bpy, path: str, expression=None, pose=None, size: int = 512) -> N
 
     from .export import verify_png
 
-    from .names import EXPRESSION_PROPERTY
-    from .rig.animation import find_rig, set_pose
+    from .rig.animation import find_rig, get_expression, set_pose
 
     rig = next(find_rig(o) for o in bpy.data.objects if find_rig(o) is not None)
     if expression is None:
-        expression = np.zeros(len(rig[EXPRESSION_PROPERTY]))
+        expression = np.zeros(len(get_expression(rig)))
         expression[: min(2, len(expression))] = 2.0
     if pose is None:
         pose = np.zeros((5, 3))
@@ -298,7 +297,7 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
 
     from .export import check_replaceable, export_avatar
     from .names import EXPRESSION_PROPERTY
-    from .rig.animation import avatar_mesh, find_rig, set_pose
+    from .rig.animation import avatar_mesh, expression_owner, find_rig, get_expression, set_pose
 
     if fmt != "obj" and (expression is not None or pose is not None):
         raise ValueError("--expression / --pose apply to --format obj only (GLB and FBX carry the rig)")
@@ -324,12 +323,12 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
     mesh = avatar_mesh(rig)
     if mesh is None:
         raise RuntimeError(f"importing {bundle} did not leave a diffhead rig active")
-    if expression is not None and len(expression) > len(rig[EXPRESSION_PROPERTY]):
-        raise ValueError(f"--expression has {len(expression)} values, the avatar {len(rig[EXPRESSION_PROPERTY])}")
+    if expression is not None and len(expression) > len(get_expression(rig)):
+        raise ValueError(f"--expression has {len(expression)} values, the avatar {len(get_expression(rig))}")
     if expression is not None and len(expression):
         # the rig's own limits: Blender clamps the shape keys there, so a value beyond gave a
         # file at another expression than asked, reported as written
-        limits = rig.id_properties_ui(EXPRESSION_PROPERTY).as_dict()
+        limits = expression_owner(rig).id_properties_ui(EXPRESSION_PROPERTY).as_dict()
         low, high = limits.get("min", -np.inf), limits.get("max", np.inf)
         outside = [x for x in expression if not low <= x <= high]
         if outside:

@@ -55,7 +55,8 @@ from .names import (BUNDLE_PROPERTY, DEFORM_BONE_SUFFIX, EXPRESSION_KEY_PREFIX, 
                     POSE_KEY_PREFIX, RIG_DESCRIPTION_PROPERTY, deform_bone, expression_key, joint_shift_piece_property,
                     joint_shift_property, pose_key)
 from .rig import drivers_math
-from .rig.animation import fcurves_of, joint_bones, joint_name_of, skin_group_names, write_keys
+from .rig.animation import (expression_owner, fcurves_of, find_rig, get_expression, joint_bones, joint_name_of,
+                             skin_group_names, write_keys)
 
 __all__ = ["FORMATS", "MAX_INFLUENCES", "MIN_INFLUENCE", "ExportError", "ExportResult", "export_target",
            "check_replaceable", "exporter_failure", "strip_to_portable_rig",
@@ -200,7 +201,7 @@ def rig_description(arm_obj) -> dict:
     """The imported rig's :func:`.diffhead_formats.engine_rig.rig_description` (what an export
     carries), from the Blender data: the rest joints are the bones' heads (armature space is
     FLAME's frame), the basis the joint-shift drivers' coefficients."""
-    if EXPRESSION_PROPERTY not in arm_obj:
+    if find_rig(arm_obj) is None or EXPRESSION_PROPERTY not in expression_owner(arm_obj):
         raise ExportError(f"{arm_obj.name} is not a diffhead rig (no {EXPRESSION_PROPERTY})")
     try:
         bones = [pb.bone for pb in joint_bones(arm_obj)]  # renamed bones too: FLAME's names in the file
@@ -213,7 +214,7 @@ def rig_description(arm_obj) -> dict:
             parent = parent.parent
         return JOINT_NAMES.index(joint_name_of(parent)) if parent is not None else -1
 
-    E = len(arm_obj[EXPRESSION_PROPERTY])
+    E = len(get_expression(arm_obj))
     rest = np.array([bone.head_local for bone in bones], np.float64)
     return {
         "version": RIG_DESCRIPTION_VERSION,
@@ -333,6 +334,7 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True, bake_tran
         for name in [k for k in obj.keys() if k in (EXPRESSION_PROPERTY, BUNDLE_PROPERTY, EXPRESSION_KEY_SCALE_PROPERTY)
                      or k.startswith(joint_shift_property(""))]:
             del obj[name]
+    controls = [pb.name for pb in arm_obj.pose.bones if EXPRESSION_PROPERTY in pb]  # not a joint: not exported
     flame_up = np.array(arm_obj.matrix_world.to_3x3()) @ np.array([0.0, 1.0, 0.0])  # FLAME's +Y in armature space
     if bake_transform:
         _bake_object_transform(arm_obj, mesh_obj)
@@ -342,7 +344,7 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True, bake_tran
     _set_mode(arm_obj, "EDIT")
     try:
         bones = arm_obj.data.edit_bones
-        for helper in [b for b in bones if b.name.endswith((HELPER_BONE_SUFFIX, DEFORM_BONE_SUFFIX))]:
+        for helper in [b for b in bones if b.name.endswith((HELPER_BONE_SUFFIX, DEFORM_BONE_SUFFIX)) or b.name in controls]:
             for child in helper.children:
                 child.parent = helper.parent
             bones.remove(helper)

@@ -18,12 +18,16 @@ __all__ = [
     "DEFORM_BONE_SUFFIX", "deform_bone",
     "SCENE_SETTINGS", "PREVIEW_IMAGE", "PANEL_CATEGORY", "OP_IMPORT_AVATAR", "OP_IMPORT_SEQUENCE", "OP_RESET_POSE",
     "OP_RANDOM_POSE", "OP_EXPORT_AVATAR", "OP_EXPORT_SEQUENCE", "OP_CHECK_PYTHON", "OP_GENERATE", "OP_EDIT",
-    "OP_CANCEL", "OP_ADD_EYE_TARGET", "OP_POSE_CORRECTIVES", "EYE_TARGET_SUFFIX",
+    "OP_CANCEL", "OP_ADD_EYE_TARGET", "OP_POSE_CORRECTIVES", "EYE_TARGET_SUFFIX", "EXPRESSION_BONE",
 ]
 
 # -- custom properties of the imported objects -----------------------------------------------------
-#: the armature's FLAME expression coefficients (the shape keys and helper bones follow it by drivers)
+#: the FLAME expression coefficients, a property of the rig's ``EXPRESSION_BONE`` (the shape keys
+#: and helper bones follow it by drivers); on rigs imported before, of the armature object
 EXPRESSION_PROPERTY = "diffhead_expression"
+#: the control bone that holds the expression: a pose bone's property is what Blender's Pose
+#: Library, Copy / Paste Pose and the Whole Character keying set take (an object's is not)
+EXPRESSION_BONE = "expressions"
 #: the bundle's prompt, format version, generator and folder, on the armature and the mesh
 PROMPT_PROPERTY = "diffhead_prompt"
 FORMAT_VERSION_PROPERTY = "diffhead_format_version"

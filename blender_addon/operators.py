@@ -188,12 +188,12 @@ class DIFFHEAD_OT_reset_pose(_OnAvatar, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
-        from .rig.animation import find_rig, set_pose
+        from .rig.animation import find_rig, get_expression, set_pose
 
         rig = find_rig(context.object)
         if rig is None:
             return {"CANCELLED"}
-        set_pose(rig, [0.0] * len(rig[names.EXPRESSION_PROPERTY]), [[0.0] * 3] * 5)
+        set_pose(rig, [0.0] * len(get_expression(rig)), [[0.0] * 3] * 5)
         return {"FINISHED"}
 
 
@@ -243,12 +243,12 @@ class DIFFHEAD_OT_random_pose(_OnAvatar, bpy.types.Operator):
     def execute(self, context):
         import numpy as np
 
-        from .rig.animation import find_rig, random_pose, set_pose
+        from .rig.animation import find_rig, get_expression, random_pose, set_pose
 
         rig = find_rig(context.object)
         if rig is None:
             return {"CANCELLED"}
-        expression, pose = random_pose(np.random.default_rng(self.seed or None), len(rig[names.EXPRESSION_PROPERTY]))
+        expression, pose = random_pose(np.random.default_rng(self.seed or None), len(get_expression(rig)))
         set_pose(rig, expression, pose)
         return {"FINISHED"}
 

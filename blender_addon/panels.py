@@ -21,7 +21,7 @@ class DIFFHEAD_PT_avatar(_Sidebar, bpy.types.Panel):
     bl_label = "diffhead Avatar"
 
     def draw(self, context):
-        from .rig.animation import find_rig, joint_bones
+        from .rig.animation import expression_owner, find_rig, joint_bones
         from .rig.build import pose_correctives_on
 
         layout = self.layout
@@ -45,8 +45,9 @@ class DIFFHEAD_PT_avatar(_Sidebar, bpy.types.Panel):
         row.operator(names.OP_EXPORT_SEQUENCE, icon="ACTION", text="Export Sequence")
         box = layout.box()
         box.label(text="Expressions")
-        for k in range(min(10, len(rig[names.EXPRESSION_PROPERTY]))):
-            box.prop(rig, f'["{names.EXPRESSION_PROPERTY}"]', index=k, text=names.expression_key(k), slider=True)
+        owner = expression_owner(rig)
+        for k in range(min(10, len(owner[names.EXPRESSION_PROPERTY]))):
+            box.prop(owner, f'["{names.EXPRESSION_PROPERTY}"]', index=k, text=names.expression_key(k), slider=True)
         box = layout.box()
         box.label(text="Edit with Prompt")
         s = settings(context)

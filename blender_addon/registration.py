@@ -72,14 +72,14 @@ def _joints_renamed(scene, depsgraph) -> None:
     """After a change to an armature (a bone renamed among them), the drivers of the diffhead
     rigs using it that read the joints read their bones by their current names
     (:func:`.rig.build.retarget_joint_drivers`)."""
-    from .names import EXPRESSION_PROPERTY
+    from .rig.animation import find_rig
     from .rig.build import retarget_joint_drivers
 
     changed = {update.id.original for update in depsgraph.updates if isinstance(update.id, bpy.types.Armature)}
     if not changed:
         return
     for obj in scene.objects:
-        if obj.type == "ARMATURE" and obj.data in changed and EXPRESSION_PROPERTY in obj and obj.library is None:
+        if obj.type == "ARMATURE" and obj.data in changed and find_rig(obj) is not None and obj.library is None:
             try:
                 retarget_joint_drivers(obj)
             except ValueError:  # a joint's bone deleted: the panel says so

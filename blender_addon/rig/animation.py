@@ -6,7 +6,7 @@ import numpy as np
 
 from . import drivers_math
 from ..diffhead_formats.sequence import MAX_FRAMES, FlameSequence
-from ..names import EXPRESSION_PROPERTY, JOINT_NAMES, JOINT_PROPERTY, deform_bone
+from ..names import EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, JOINT_NAMES, JOINT_PROPERTY, deform_bone
 
 
 def find_rig(obj):
@@ -15,7 +15,32 @@ def find_rig(obj):
         return None
     if obj.type == "MESH" and obj.parent is not None:
         obj = obj.parent
-    return obj if obj.type == "ARMATURE" and EXPRESSION_PROPERTY in obj else None
+    return obj if obj.type == "ARMATURE" and (FORMAT_VERSION_PROPERTY in obj or EXPRESSION_PROPERTY in obj) else None
+
+
+def expression_owner(rig):
+    """What holds the rig's expression coefficients: its expressions control bone (the pose bone
+    with ``EXPRESSION_PROPERTY``, whatever it is called now), or the armature object on rigs
+    imported before."""
+    for pb in rig.pose.bones:
+        if EXPRESSION_PROPERTY in pb:
+            return pb
+    return rig
+
+
+def expression_path(rig) -> str:
+    """The data path of the expression property from the rig object (drivers, F-curves)."""
+    owner = expression_owner(rig)
+    return (f'["{EXPRESSION_PROPERTY}"]' if owner == rig
+            else owner.path_from_id(f'["{EXPRESSION_PROPERTY}"]'))
+
+
+def get_expression(rig) -> list[float]:
+    return list(expression_owner(rig)[EXPRESSION_PROPERTY])
+
+
+def set_expression(rig, values) -> None:
+    expression_owner(rig)[EXPRESSION_PROPERTY] = [float(x) for x in values]
 
 
 def joint_bones(rig) -> list:
@@ -77,11 +102,11 @@ def avatar_mesh(rig):
 def set_pose(rig, expression=None, pose=None) -> None:
     """Write FLAME coefficients ``(E',)`` and axis-angle pose ``(5, 3)`` into the rig."""
     if expression is not None:
-        values = list(rig[EXPRESSION_PROPERTY])
+        values = get_expression(rig)
         n = min(len(values), len(expression))
         values[:n] = [float(x) for x in expression[:n]]
         values[n:] = [0.0] * (len(values) - n)
-        rig[EXPRESSION_PROPERTY] = values
+        set_expression(rig, values)
     if pose is not None:
         for j, pb in enumerate(joint_bones(rig)):
             set_joint_rotation(pb, np.asarray(pose)[j])
@@ -199,7 +224,7 @@ def keyframe_sequence(rig, sequence, scene, window_manager=None, as_strip: bool 
     :data:`PROGRESS_EVERY` channels for long sequences."""
     import bpy
 
-    values = list(rig[EXPRESSION_PROPERTY])
+    values = get_expression(rig)
     E, T = len(values), len(sequence.pose)
     fps_scene = scene.render.fps / scene.render.fps_base
     expression, quaternions = resample(sequence, fps_scene)
@@ -213,8 +238,10 @@ def keyframe_sequence(rig, sequence, scene, window_manager=None, as_strip: bool 
     action = bpy.data.actions.new(clip_name(sequence))
     data.action = action
     # one key each through the API creates the F-curves in the right place (action, slot, groups)
-    rig[EXPRESSION_PROPERTY] = [float(x) for x in expression[0]]
-    rig.keyframe_insert(data_path=f'["{EXPRESSION_PROPERTY}"]', frame=start, group=EXPRESSION_GROUP)
+    set_expression(rig, expression[0])
+    owner = expression_owner(rig)
+    owner.keyframe_insert(data_path=f'["{EXPRESSION_PROPERTY}"]', frame=start,
+                          group=EXPRESSION_GROUP if owner == rig else owner.name)
     bones = joint_bones(rig)
     switched = [pb.name for pb in bones if pb.rotation_mode != "QUATERNION"]
     for j, pb in enumerate(bones):
@@ -222,7 +249,7 @@ def keyframe_sequence(rig, sequence, scene, window_manager=None, as_strip: bool 
         pb.rotation_quaternion = tuple(quaternions[0, j])
         pb.keyframe_insert("rotation_quaternion", frame=start)
     fcurves = fcurves_of(rig)
-    channels = [(f'["{EXPRESSION_PROPERTY}"]', k, expression[:, k]) for k in range(E)]
+    channels = [(expression_path(rig), k, expression[:, k]) for k in range(E)]
     channels += [(pb.path_from_id("rotation_quaternion"), c, quaternions[:, j, c])
                  for j, pb in enumerate(bones) for c in range(4)]
     verbose = bpy.app.background and K * len(channels) >= 200_000
@@ -287,8 +314,8 @@ def _fcurve_path(rig, frames: np.ndarray):
             return np.full(len(frames), current)
         return np.array([fc.evaluate(float(f)) for f in frames])
 
-    values = list(rig[EXPRESSION_PROPERTY])
-    expression = np.stack([channel(f'["{EXPRESSION_PROPERTY}"]', k, v) for k, v in enumerate(values)], 1)
+    values = get_expression(rig)
+    expression = np.stack([channel(expression_path(rig), k, v) for k, v in enumerate(values)], 1)
     quaternions = np.stack([np.stack([channel(pb.path_from_id("rotation_quaternion"), c, pb.rotation_quaternion[c])
                                       for c in range(4)], 1) for pb in bones], 1)
     return expression, quaternions
@@ -307,7 +334,7 @@ def _scene_path(rig, scene, frames: np.ndarray):
     try:
         for f in frames:
             scene.frame_set(int(f))
-            expression.append(list(rig[EXPRESSION_PROPERTY]))
+            expression.append(get_expression(rig))
             evaluated = rig.evaluated_get(bpy.context.evaluated_depsgraph_get())
             quaternions.append([tuple(evaluated.convert_space(pose_bone=evaluated.pose.bones[n],
                                                               matrix=evaluated.pose.bones[n].matrix, from_space="POSE",

@@ -32,7 +32,7 @@ import numpy as np
 from . import drivers_math
 from ..diffhead_formats.bundle import Bundle, latent_to_rgb
 from ..diffhead_formats.constants import prompt_slug
-from ..names import (BUNDLE_PROPERTY, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY,
+from ..names import (BUNDLE_PROPERTY, EXPRESSION_BONE, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY,
                      DEFORM_BONE_SUFFIX, HELPER_BONE_COLLECTION, HELPER_BONE_SUFFIX, JOINT_BONE_COLLECTION, JOINT_NAMES,
                      JOINT_PROPERTY, POSE_KEY_PREFIX, deform_bone,
                      PROMPT_PROPERTY, expression_key, helper_bone, joint_shift_piece_property, joint_shift_property,
@@ -139,6 +139,15 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], c
             new_bone(deform_bone(joint_name), j, BONE_LENGTH / 2, deform=True).parent = control
         else:
             control.parent = parent
+    # the expressions control, in front of the forehead; no parent: the shifts of the joints
+    # depend on its property, so it must not depend on them
+    v = rig["v_template"].astype(np.float64)
+    eyes = (joints[3] + joints[4]) / 2 if len(joints) > 4 else joints[0]
+    control = arm.edit_bones.new(EXPRESSION_BONE)
+    control.head = (0.0, eyes[1] + 0.06, v[:, 2].max() + 0.03)
+    control.tail = control.head + type(control.head)((0.0, BONE_LENGTH, 0.0))
+    control.roll, control.use_deform = 0.0, False
+    bones[EXPRESSION_BONE] = control
     joints = arm.collections.new(JOINT_BONE_COLLECTION)
     helpers = arm.collections.new(HELPER_BONE_COLLECTION)
     for bone_name, bone in bones.items():
@@ -213,7 +222,7 @@ def _rotation_variables(driver, arm_obj, bone: str) -> None:
 
 
 def _expression_variable(driver, arm_obj, k: int, name: str) -> None:
-    _prop_variable(driver, name, arm_obj, f'["{EXPRESSION_PROPERTY}"][{k}]')
+    _prop_variable(driver, name, arm_obj, f'pose.bones["{EXPRESSION_BONE}"]["{EXPRESSION_PROPERTY}"][{k}]')
 
 
 def _add_shape_keys(obj, rig, arm_obj, names) -> None:
@@ -224,14 +233,15 @@ def _add_shape_keys(obj, rig, arm_obj, names) -> None:
     basis.interpolation = "KEY_LINEAR"
     dirs = rig["shapedirs"].astype(np.float64)
     E = dirs.shape[2]
-    arm_obj[EXPRESSION_PROPERTY] = [0.0] * E
+    owner = arm_obj.pose.bones[EXPRESSION_BONE]
+    owner[EXPRESSION_PROPERTY] = [0.0] * E
     limit = KEY_RANGE * EXPRESSION_KEY_SCALE  # what the keys follow: the property may not go beyond
-    arm_obj.id_properties_ui(EXPRESSION_PROPERTY).update(min=-limit, max=limit, soft_min=-EXPRESSION_SLIDER,
-                                                         soft_max=EXPRESSION_SLIDER,
-                                                         description="FLAME expression coefficients")
+    owner.id_properties_ui(EXPRESSION_PROPERTY).update(min=-limit, max=limit, soft_min=-EXPRESSION_SLIDER,
+                                                       soft_max=EXPRESSION_SLIDER,
+                                                       description="FLAME expression coefficients")
     # a linked character is animated through a library override: without this its expression
     # could be changed there but would not be saved
-    arm_obj.property_overridable_library_set(f'["{EXPRESSION_PROPERTY}"]', True)
+    owner.property_overridable_library_set(f'["{EXPRESSION_PROPERTY}"]', True)
     obj[EXPRESSION_KEY_SCALE_PROPERTY] = EXPRESSION_KEY_SCALE
     for k in range(E):
         key = obj.shape_key_add(name=expression_key(k), from_mix=False)
@@ -308,6 +318,30 @@ def _retarget_rotation_variables(driver, rig, bone_name: str) -> int:
     return changed
 
 
+def _retarget_expression_variables(rig, key) -> int:
+    """Point the variables that read the expression (the ``Exp###`` keys', the joint shifts')
+    at the expressions bone under its current name."""
+    from .animation import expression_path
+
+    path = expression_path(rig)
+    suffix = f'["{EXPRESSION_PROPERTY}"]'
+    changed = 0
+    for owner in (key, rig):
+        drivers = owner.animation_data.drivers if owner is not None and owner.animation_data is not None else ()
+        for fcurve in drivers:
+            for variable in fcurve.driver.variables:
+                target = variable.targets[0]
+                if variable.type != "SINGLE_PROP" or target.id != rig or suffix + "[" not in target.data_path:
+                    continue
+                head, index = target.data_path.rsplit(suffix, 1)
+                if head + suffix != path:
+                    target.data_path = path + index
+                    changed += 1
+        if changed and owner is not None:
+            owner.update_tag()
+    return changed
+
+
 def retarget_joint_drivers(rig) -> int:
     """Point the drivers that read the joints' rotations (the pose correctives on the mesh's
     shape keys; on rigs imported before the deform bones, also the helper bones' locations) at
@@ -322,6 +356,7 @@ def retarget_joint_drivers(rig) -> int:
     changed = 0
     mesh = avatar_mesh(rig)
     key = mesh.data.shape_keys if mesh is not None else None
+    changed += _retarget_expression_variables(rig, key)
     if key is not None and key.animation_data is not None:
         for p, (joint, _) in enumerate(drivers_math.corrective_expressions(len(bones))):
             fcurve = key.animation_data.drivers.find(f'key_blocks["{pose_key(p)}"].value')

@@ -8,7 +8,9 @@ beside the avatar, as Rigify keeps its widgets:
 - the jaw: a line from the jaw's joint to the chin and a ring around the chin, so the control
   reads as the jaw (the bone itself points up);
 - each eye: a ring in front of the eyeball;
-- the neck and the root: rings around the neck.
+- the neck and the root: rings around the neck;
+- the expressions control (the bone that holds the expression coefficients): a bar in front
+  of the forehead.
 
 The armature is drawn in front of the mesh, and each control has a bone colour.
 """
@@ -20,10 +22,11 @@ import math
 import bpy
 import numpy as np
 
-from ..names import JOINT_NAMES
+from ..names import EXPRESSION_BONE, JOINT_NAMES
 
 #: bone colour palettes (Blender's theme sets): root red, neck green, jaw yellow, eyes blue
-COLOURS = {"root": "THEME01", "neck": "THEME03", "jaw": "THEME09", "left_eye": "THEME04", "right_eye": "THEME04"}
+COLOURS = {"root": "THEME01", "neck": "THEME03", "jaw": "THEME09", "left_eye": "THEME04", "right_eye": "THEME04",
+           EXPRESSION_BONE: "THEME06"}
 RING_SEGMENTS = 24
 
 
@@ -81,7 +84,12 @@ def add_controls(arm_obj, rig, joints: np.ndarray, collection, name: str) -> bpy
     collection.children.link(widgets)
     widgets.hide_viewport = widgets.hide_render = True
     arm_obj.show_in_front = True
-    for joint, parts in widget_shapes(rig, joints).items():
+    shapes = widget_shapes(rig, joints)
+    eye_distance = float(np.linalg.norm(joints[3] - joints[4])) or 0.06
+    w, h = 0.5 * eye_distance, 0.12 * eye_distance  # a bar: the expressions' control
+    shapes[EXPRESSION_BONE] = [([[-w, -h, 0.0], [w, -h, 0.0], [w, h, 0.0], [-w, h, 0.0]],
+                                [(0, 1), (1, 2), (2, 3), (3, 0)])]
+    for joint, parts in shapes.items():
         pb = arm_obj.pose.bones[joint]
         pb.custom_shape = _widget(f"WGT-{name}_{joint}", parts, widgets)
         pb.use_custom_shape_bone_size = False  # the shape in metres, not in bone lengths

@@ -779,14 +779,14 @@ def test_a_library_overridden_character_exports_and_keeps_its_names(blender, smo
     mesh = next(o for o in override.all_objects if o.type == "MESH" and o.parent is not None)
     assert arm.override_library is not None and arm.data.library is not None  # what a studio's shot holds
     before = sorted((o.name, o.data.name) for o in bpy.data.objects)
-    arm["diffhead_expression"] = [1.5] + [0.0] * (len(arm["diffhead_expression"]) - 1)  # animated in the shot
+    arm.pose.bones["expressions"]["diffhead_expression"] = [1.5] + [0.0] * (len(arm.pose.bones["expressions"]["diffhead_expression"]) - 1)  # animated in the shot
     for fmt in ("glb", "fbx"):
         with bpy.context.temp_override(object=mesh, active_object=mesh):
             assert bpy.ops.diffhead.export_avatar(filepath=str(tmp_path / f"shot.{fmt}"), file_format=fmt) == {"FINISHED"}
         assert sorted((o.name, o.data.name) for o in bpy.data.objects) == before
     gltf = _glb_json(tmp_path / "shot.glb")
     assert {n["name"] for n in gltf["nodes"]} >= {"a_zombie", "a_zombie_rig", "root", "jaw"}
-    assert len(gltf["meshes"][0]["primitives"][0]["targets"]) == len(arm["diffhead_expression"]) + 36
+    assert len(gltf["meshes"][0]["primitives"][0]["targets"]) == len(arm.pose.bones["expressions"]["diffhead_expression"]) + 36
     assert (tmp_path / "shot.fbx").stat().st_size > 0
 
 
@@ -817,8 +817,8 @@ def test_glb_export_carries_the_scenes_animation_frame_by_frame(blender, head, t
         constraint = arm.pose.bones[eye].constraints.new("DAMPED_TRACK")
         constraint.target, constraint.track_axis = target, "TRACK_Z"
     for frame in (1, 3, 6):
-        arm["diffhead_expression"] = [float(x) for x in rng.normal(size=avatar.num_expression)]
-        arm.keyframe_insert('["diffhead_expression"]', frame=frame)
+        arm.pose.bones["expressions"]["diffhead_expression"] = [float(x) for x in rng.normal(size=avatar.num_expression)]
+        arm.pose.bones["expressions"].keyframe_insert('["diffhead_expression"]', frame=frame)
         jaw.rotation_euler = (float(rng.uniform(0, 0.4)), 0.0, float(rng.normal() * 0.1))
         jaw.keyframe_insert("rotation_euler", frame=frame)
         target.location = (float(rng.normal() * 0.2), -0.6, float(rng.normal() * 0.1))
@@ -826,7 +826,7 @@ def test_glb_export_carries_the_scenes_animation_frame_by_frame(blender, head, t
     expected, blender_mesh = [], []
     for frame in range(1, 7):
         scene.frame_set(frame)
-        expected.append((np.array(arm["diffhead_expression"]), _evaluated_pose(bpy, arm)))
+        expected.append((np.array(arm.pose.bones["expressions"]["diffhead_expression"]), _evaluated_pose(bpy, arm)))
         blender_mesh.append(_mesh_now(bpy, mesh))
     scene.frame_set(1)
     with bpy.context.temp_override(object=mesh, active_object=mesh):

@@ -45,8 +45,8 @@ def test_avatar_panel_shows_the_operators_sliders_and_joints(blender, smoke_bund
                                  "diffhead.export_avatar", "diffhead.export_sequence", "diffhead.edit_avatar"]
     assert ("label", (), {"text": "Prompt: a zombie"}) in calls
     sliders = [(args[1], kwargs["text"]) for name, args, kwargs in calls if name == "prop" and "index" in kwargs]
-    assert sliders[:2] == [('["diffhead_expression"]', "Exp000"), ('["diffhead_expression"]', "Exp001")]
-    assert len(sliders) == min(10, len(blender.context.object["diffhead_expression"]))
+    assert sliders[:2] == [('["diffhead_expression"]', "Exp000"), ('["diffhead_expression"]', "Exp001")]  # on the expressions bone
+    assert len(sliders) == min(10, len(blender.context.object.pose.bones["expressions"]["diffhead_expression"]))
     assert [kwargs["text"] for name, args, kwargs in calls if name == "prop" and args[1] == "diffhead_rotation"] == \
         ["jaw", "neck", "left_eye", "right_eye"]
     # beside each, the bone's own channels, which I over the field keys (issue 27 #2)

@@ -22,7 +22,7 @@ def test_sequence_becomes_keyframes_at_the_scene_frame_rate(blender, smoke_bundl
         assert bpy.ops.diffhead.import_sequence(filepath=str(tmp_path / "seq.npz")) == {"FINISHED"}
     start = bpy.context.scene.frame_start
     bpy.context.scene.frame_set(start + 2 * 2)  # frame of the third sample (25 fps / 12.5 fps = 2)
-    assert np.allclose(list(arm["diffhead_expression"]), expression[2, :E], atol=1e-5)
+    assert np.allclose(list(arm.pose.bones["expressions"]["diffhead_expression"]), expression[2, :E], atol=1e-5)
     from blender_addon.rig import drivers_math
 
     for j, name in enumerate(("root", "neck", "jaw", "left_eye", "right_eye")):
@@ -31,7 +31,7 @@ def test_sequence_becomes_keyframes_at_the_scene_frame_rate(blender, smoke_bundl
     with bpy.context.temp_override(object=mesh, active_object=mesh):
         assert bpy.ops.diffhead.reset_pose() == {"FINISHED"}
         assert bpy.ops.diffhead.random_pose(seed=1) == {"FINISHED"}
-    assert any(abs(x) > 0 for x in arm["diffhead_expression"])
+    assert any(abs(x) > 0 for x in arm.pose.bones["expressions"]["diffhead_expression"])
 
 
 def _keyed_frames(arm):
@@ -71,7 +71,7 @@ def test_a_30_fps_sequence_in_a_24_fps_scene_is_keyed_on_whole_frames(blender, s
     worst_e = worst_r = 0.0
     for k in range(25):
         scene.frame_set(1 + k)
-        worst_e = max(worst_e, np.abs(np.array(arm["diffhead_expression"]) - want_expression[k]).max())
+        worst_e = max(worst_e, np.abs(np.array(arm.pose.bones["expressions"]["diffhead_expression"]) - want_expression[k]).max())
         for j, name in enumerate(("root", "neck", "jaw", "left_eye", "right_eye")):
             w, x, y, z = arm.pose.bones[name].rotation_quaternion
             got = Rotation.from_quat([x, y, z, w]).as_matrix()
@@ -278,7 +278,7 @@ def test_any_rotation_mode_gives_the_flame_shape(blender, request, topology):
     avatar = load_avatar(bundle)
     rng = np.random.default_rng(21)
     expression = rng.normal(size=avatar.num_expression)
-    arm["diffhead_expression"] = [float(x) for x in expression]
+    arm.pose.bones["expressions"]["diffhead_expression"] = [float(x) for x in expression]
     jaw, neck, eye = arm.pose.bones["jaw"], arm.pose.bones["neck"], arm.pose.bones["left_eye"]
     jaw.rotation_mode, neck.rotation_mode, eye.rotation_mode = "XYZ", "AXIS_ANGLE", "ZYX"
     jaw.rotation_euler = (0.4, 0.05, -0.1)
@@ -313,7 +313,7 @@ def test_a_gaze_constraint_moves_the_correctives_and_the_exported_sequence(blend
     for name in ("left_eye", "right_eye"):
         constraint = arm.pose.bones[name].constraints.new("DAMPED_TRACK")
         constraint.target, constraint.track_axis = target, "TRACK_Z"  # FLAME's eyes look along +Z
-    arm["diffhead_expression"] = [0.5] * avatar.num_expression
+    arm.pose.bones["expressions"]["diffhead_expression"] = [0.5] * avatar.num_expression
     arm.update_tag()
     pose = _evaluated_pose(bpy, arm)
     angle = np.degrees(np.linalg.norm(pose[3]))
@@ -361,7 +361,7 @@ def test_two_sequences_become_two_actions_on_the_nla(blender, smoke_bundle, tmp_
         expression, pose = clips[name]
         for t in range(len(expression)):
             scene.frame_set(first + t)
-            assert np.abs(np.array(arm["diffhead_expression"]) - expression[t]).max() < 1e-5, (name, t)
+            assert np.abs(np.array(arm.pose.bones["expressions"]["diffhead_expression"]) - expression[t]).max() < 1e-5, (name, t)
     # without the option: the clip is the active action, the animator's action stashed, not lost
     data.action = own
     scene.frame_set(20)
@@ -371,7 +371,7 @@ def test_two_sequences_become_two_actions_on_the_nla(blender, smoke_bundle, tmp_
     stash = data.nla_tracks["[Action Stash]"]
     assert stash.mute and stash.strips[0].action == own
     scene.frame_set(20)
-    assert np.abs(np.array(arm["diffhead_expression"]) - clips["hello"][0][0]).max() < 1e-5
+    assert np.abs(np.array(arm.pose.bones["expressions"]["diffhead_expression"]) - clips["hello"][0][0]).max() < 1e-5
 
 
 @pytest.mark.parametrize("topology", ["stand-in", "real FLAME"])

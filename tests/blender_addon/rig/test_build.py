@@ -15,7 +15,7 @@ from tests.blender_addon.helpers import import_avatar
 def _evaluated(bpy, arm, mesh, expression, pose):
     from blender_addon.rig import drivers_math
 
-    arm["diffhead_expression"] = [float(x) for x in expression]
+    arm.pose.bones["expressions"]["diffhead_expression"] = [float(x) for x in expression]
     for j, name in enumerate(("root", "neck", "jaw", "left_eye", "right_eye")):
         arm.pose.bones[name].rotation_quaternion = drivers_math.axis_angle_to_quaternion(pose[j])
     arm.update_tag()
@@ -40,7 +40,7 @@ def test_imported_rig_matches_the_bundle_articulation(blender, smoke_bundle):
     helpers, joints = arm.data.collections["diffhead helpers"], arm.data.collections["FLAME joints"]
     shifted = [b.name[:-len(".offset")] for b in arm.data.bones if b.name.endswith(".offset")]
     assert shifted and {b.name for b in helpers.bones} == {f"{j}{s}" for j in shifted for s in (".offset", ".deform")}
-    assert {b.name for b in joints.bones} == {"root", "neck", "jaw", "left_eye", "right_eye"}
+    assert {b.name for b in joints.bones} == {"root", "neck", "jaw", "left_eye", "right_eye", "expressions"}
     assert not helpers.is_visible and joints.is_visible and all(b.hide_select for b in helpers.bones)
     # a joint the expression moves deforms through its deform bone (-dJ below the control)
     assert [g.name for g in mesh.vertex_groups] == [f"{j}.deform" if j in shifted else j
@@ -205,7 +205,7 @@ def test_a_failure_midway_leaves_the_scene_exactly_as_it_was(blender, smoke_bund
     monkeypatch.undo()
     bpy.ops.object.mode_set(mode="OBJECT")
     assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle)) == {"FINISHED"}
-    assert _counts(bpy)["objects"] == before["objects"] + 2 + 5  # the rig, the head, the joints' five widgets
+    assert _counts(bpy)["objects"] == before["objects"] + 2 + 6  # the rig, the head, the six controls' widgets
 
 
 def test_objects_go_into_a_collection_of_their_own_in_the_active_one(blender, smoke_bundle):
@@ -237,9 +237,9 @@ def test_a_linked_avatar_is_animated_through_a_library_override(blender, smoke_b
     mesh = next(o for o in override.all_objects if o.type == "MESH" and o.parent is not None)
     assert arm.override_library is not None
     rest = _world_vertices(bpy, mesh)
-    values = list(arm["diffhead_expression"])
+    values = list(arm.pose.bones["expressions"]["diffhead_expression"])
     values[0], values[1] = 2.0, -1.0
-    arm["diffhead_expression"] = values
+    arm.pose.bones["expressions"]["diffhead_expression"] = values
     arm.pose.bones["jaw"].diffhead_rotation = (0.3, 0.0, 0.0)
     bpy.context.view_layer.update()
     posed = _world_vertices(bpy, mesh)
@@ -248,7 +248,7 @@ def test_a_linked_avatar_is_animated_through_a_library_override(blender, smoke_b
     bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "shot.blend"))
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o.override_library is not None)
     mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None and o.parent is not None)
-    assert list(arm["diffhead_expression"])[:2] == [2.0, -1.0]
+    assert list(arm.pose.bones["expressions"]["diffhead_expression"])[:2] == [2.0, -1.0]
     assert np.abs(_world_vertices(bpy, mesh) - posed).max() < 1e-6
 
 
@@ -280,7 +280,7 @@ def test_expressions_beyond_ten_are_not_clamped(blender, smoke_bundle):
         worst = max(worst, np.abs(_evaluated(bpy, arm, mesh, expression, pose) - avatar.vertices(expression, pose)).max())
     print(f"expressions 12, -25, 60, -99: rig vs bundle max {worst:.2g} m")
     assert worst < 1e-6
-    assert arm.id_properties_ui("diffhead_expression").as_dict()["max"] >= 100
+    assert arm.pose.bones["expressions"].id_properties_ui("diffhead_expression").as_dict()["max"] >= 100
 
 
 @pytest.mark.parametrize("topology", ["stand-in", "real FLAME"])
