@@ -50,8 +50,8 @@ import numpy as np
 
 from .diffhead_formats.bundle import axis_angle_to_matrix
 from .diffhead_formats.engine_rig import RIG_DESCRIPTION_VERSION, joint_shifts, pose_feature
-from .names import (BUNDLE_PROPERTY, DEFORM_BONE_SUFFIX, EXPRESSION_KEY_PREFIX, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY,
-                    HELPER_BONE_SUFFIX, JOINT_NAMES,
+from .names import (BUNDLE_PROPERTY, EXPRESSION_KEY_PREFIX, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY,
+                    JOINT_NAMES, is_driven_bone,
                     POSE_KEY_PREFIX, RIG_DESCRIPTION_PROPERTY, deform_bone, expression_key, joint_shift_piece_property,
                     joint_shift_property, pose_key)
 from .rig import drivers_math
@@ -344,7 +344,7 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True, bake_tran
     _set_mode(arm_obj, "EDIT")
     try:
         bones = arm_obj.data.edit_bones
-        for helper in [b for b in bones if b.name.endswith((HELPER_BONE_SUFFIX, DEFORM_BONE_SUFFIX)) or b.name in controls]:
+        for helper in [b for b in bones if is_driven_bone(b.name) or b.name in controls]:
             for child in helper.children:
                 child.parent = helper.parent
             bones.remove(helper)

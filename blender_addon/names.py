@@ -14,8 +14,8 @@ from .diffhead_formats.constants import JOINT_NAMES
 __all__ = [
     "JOINT_NAMES", "EXPRESSION_PROPERTY", "PROMPT_PROPERTY", "FORMAT_VERSION_PROPERTY", "GENERATOR_PROPERTY",
     "BUNDLE_PROPERTY", "RIG_DESCRIPTION_PROPERTY", "EXPRESSION_KEY_SCALE_PROPERTY", "JOINT_PROPERTY", "joint_shift_property", "joint_shift_piece_property",
-    "EXPRESSION_KEY_PREFIX", "POSE_KEY_PREFIX", "expression_key", "pose_key", "HELPER_BONE_SUFFIX", "helper_bone",
-    "DEFORM_BONE_SUFFIX", "deform_bone",
+    "EXPRESSION_KEY_PREFIX", "POSE_KEY_PREFIX", "expression_key", "pose_key", "HELPER_BONE_PREFIX", "helper_bone",
+    "DEFORM_BONE_PREFIX", "deform_bone", "OLD_HELPER_BONE_SUFFIX", "is_driven_bone",
     "SCENE_SETTINGS", "PREVIEW_IMAGE", "PANEL_CATEGORY", "OP_IMPORT_AVATAR", "OP_IMPORT_SEQUENCE", "OP_RESET_POSE",
     "OP_RANDOM_POSE", "OP_EXPORT_AVATAR", "OP_EXPORT_SEQUENCE", "OP_CHECK_PYTHON", "OP_GENERATE", "OP_EDIT",
     "OP_CANCEL", "OP_ADD_EYE_TARGET", "OP_POSE_CORRECTIVES", "EYE_TARGET_SUFFIX", "EXPRESSION_BONE",
@@ -68,11 +68,13 @@ def pose_key(p: int) -> str:
     return f"{POSE_KEY_PREFIX}{p:02d}"
 
 
-#: the helper bone above a joint that carries its expression-dependent shift (Blender-only)
-HELPER_BONE_SUFFIX = ".offset"
-#: the bone below a shifted joint that takes the shift back and deforms the mesh (its vertex group)
-DEFORM_BONE_SUFFIX = ".deform"
-
+#: the helper bone above a joint that carries its expression-dependent shift, and the bone below
+#: it that takes the shift back and deforms the mesh (its vertex group): Rigify's prefixes, which
+#: the Whole Character keying set and animators' tools pass over (rigs imported before named
+#: the helper ``<joint>.offset`` and had no deform bone)
+HELPER_BONE_PREFIX = "MCH-"
+DEFORM_BONE_PREFIX = "DEF-"
+OLD_HELPER_BONE_SUFFIX = ".offset"
 
 #: on each joint's bone (armature data): the FLAME joint it is, so that a renamed bone is still found
 JOINT_PROPERTY = "diffhead_joint"
@@ -83,11 +85,16 @@ HELPER_BONE_COLLECTION = "diffhead helpers"
 
 
 def helper_bone(joint: str) -> str:
-    return f"{joint}{HELPER_BONE_SUFFIX}"
+    return f"{HELPER_BONE_PREFIX}{joint}"
 
 
 def deform_bone(joint: str) -> str:
-    return f"{joint}{DEFORM_BONE_SUFFIX}"
+    return f"{DEFORM_BONE_PREFIX}{joint}"
+
+
+def is_driven_bone(name: str) -> bool:
+    """A helper or deform bone (driven, never posed by hand), of this rig or an earlier one."""
+    return name.startswith((HELPER_BONE_PREFIX, DEFORM_BONE_PREFIX)) or name.endswith(OLD_HELPER_BONE_SUFFIX)
 
 
 # -- the UI ----------------------------------------------------------------------------------------

@@ -33,7 +33,7 @@ from . import drivers_math
 from ..diffhead_formats.bundle import Bundle, latent_to_rgb
 from ..diffhead_formats.constants import prompt_slug
 from ..names import (BUNDLE_PROPERTY, EXPRESSION_BONE, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY,
-                     DEFORM_BONE_SUFFIX, HELPER_BONE_COLLECTION, HELPER_BONE_SUFFIX, JOINT_BONE_COLLECTION, JOINT_NAMES,
+                     HELPER_BONE_COLLECTION, JOINT_BONE_COLLECTION, JOINT_NAMES, is_driven_bone,
                      JOINT_PROPERTY, POSE_KEY_PREFIX, deform_bone,
                      PROMPT_PROPERTY, expression_key, helper_bone, joint_shift_piece_property, joint_shift_property,
                      pose_key)
@@ -151,7 +151,7 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], c
     joints = arm.collections.new(JOINT_BONE_COLLECTION)
     helpers = arm.collections.new(HELPER_BONE_COLLECTION)
     for bone_name, bone in bones.items():
-        driven = bone_name.endswith((HELPER_BONE_SUFFIX, DEFORM_BONE_SUFFIX))
+        driven = is_driven_bone(bone_name)
         (helpers if driven else joints).assign(bone)
         bone.hide_select = driven
     helpers.is_visible = False  # driven, never posed by hand

@@ -214,7 +214,7 @@ def test_export_operator_leaves_the_users_avatar_as_it_was(blender, smoke_bundle
     assert after == before and bpy.context.view_layer.objects.active == arm
     assert len(arm.children[0].data.shape_keys.animation_data.drivers) == drivers
     assert tuple(round(x, 6) for x in arm.pose.bones["jaw"].rotation_quaternion) == (0.98, 0.2, 0.0, 0.0)
-    assert any(b.name.endswith(".offset") for b in arm.data.bones)
+    assert any(b.name.startswith("MCH-") for b in arm.data.bones)
 
 
 # -- hostile cases: nothing a user has is replaced, and a failed write is an error, not "wrote" ---------

@@ -14,7 +14,7 @@ NAMES = [
     ("diffhead_expression", "in"), ("diffhead_prompt", "in"), ("diffhead_format_version", "in"),
     ("diffhead_generator", "in"), ("diffhead_bundle", "in"), ("diffhead_dJ", "in"), ("diffhead_preview", "in"),
     ("diffhead_rig", "in"),
-    (".offset", "in"), ("Exp", "is"), ("Pose", "is"),
+    ("MCH-", "in"), ("DEF-", "in"), (".offset", "in"), ("Exp", "is"), ("Pose", "is"),
     *((f"diffhead.{op}", "in") for op in ("import_avatar", "import_sequence", "reset_pose", "random_pose",
                                           "export_avatar", "check_python", "generate", "cancel")),
 ]

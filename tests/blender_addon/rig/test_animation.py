@@ -423,3 +423,68 @@ def test_the_pose_correctives_switch(blender, smoke_bundle):
         assert bpy.ops.diffhead.pose_correctives(enable=True) == {"FINISHED"}
     assert not any(fc.mute for fc in drivers)
     assert np.abs(_mesh_now(bpy, mesh) - avatar.vertices(np.zeros(avatar.num_expression), pose)).max() < 1e-6
+
+
+def _pose_mode_context(bpy, arm):
+    """A 3D view context in Pose Mode on ``arm`` (the keying-set and pose operators poll for one)."""
+    window = bpy.context.window_manager.windows[0]
+    area = window.screen.areas[0]
+    area.type = "VIEW_3D"
+    region = next(r for r in area.regions if r.type == "WINDOW")
+    return bpy.context.temp_override(window=window, area=area, region=region, active_object=arm, object=arm)
+
+
+def test_the_expression_is_held_by_the_pose_library_keying_sets_and_copy_paste_pose(blender, smoke_bundle):
+    """Issue 27's face rig: the expression is a property of the 'expressions' control bone, so
+    Blender's own tools hold it: the Whole Character keying set keys it (and no helper or
+    deform bone: their MCH- / DEF- prefixes), a Pose Library asset made of the face stores it
+    and applying the asset gives the face back (the mesh FLAME's to 1e-6 m), and Copy / Paste
+    Pose carries it."""
+    import dataclasses
+    import addon_utils
+
+    bpy = blender
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
+    avatar = load_avatar(smoke_bundle)
+    controls = arm.pose.bones["expressions"]
+    smile = np.random.default_rng(9).normal(size=avatar.num_expression)
+    controls["diffhead_expression"] = [float(x) for x in smile]
+    arm.pose.bones["jaw"].diffhead_rotation = (0.2, 0.0, 0.0)
+    with _pose_mode_context(bpy, arm):
+        bpy.ops.object.mode_set(mode="POSE")
+        bpy.ops.pose.select_all(action="SELECT")
+        assert bpy.ops.anim.keyframe_insert_by_name(type="WholeCharacter") == {"FINISHED"}
+        keyed = {fc.data_path for fc in fcurves_of_rig(arm)}
+        assert 'pose.bones["expressions"]["diffhead_expression"]' in keyed
+        assert not [p for p in keyed if "MCH-" in p or "DEF-" in p]
+        assert bpy.ops.pose.copy() == {"FINISHED"}
+        controls["diffhead_expression"] = [0.0] * avatar.num_expression
+        assert bpy.ops.pose.paste() == {"FINISHED"}
+        assert np.abs(np.array(controls["diffhead_expression"]) - smile).max() < 1e-6
+        bpy.ops.object.mode_set(mode="OBJECT")
+    addon_utils.enable("pose_library")
+    from pose_library import pose_creation
+
+    fields = {f.name for f in dataclasses.fields(pose_creation.PoseCreationParams)}
+    data = arm.animation_data
+    params = {"armature_ob": arm, "src_action": data.action, "src_frame_nr": bpy.context.scene.frame_current,
+              "bone_names": frozenset({"expressions", "jaw"}), "new_asset_name": "smile"}
+    if "src_action_slot" in fields:  # 4.4+: slotted actions
+        params["src_action_slot"] = data.action_slot
+    asset = pose_creation.create_pose_asset(pose_creation.PoseCreationParams(**params))
+    assert asset is not None and asset.asset_data is not None
+    data.action = None
+    from blender_addon.rig.animation import set_pose
+
+    set_pose(arm, np.zeros(avatar.num_expression), np.zeros((5, 3)))
+    arm.pose.apply_pose_from_action(asset, evaluation_time=bpy.context.scene.frame_current)
+    assert np.abs(np.array(controls["diffhead_expression"]) - smile).max() < 1e-6
+    pose = _evaluated_pose(bpy, arm)
+    assert np.abs(pose[2] - (0.2, 0.0, 0.0)).max() < 1e-6
+    assert np.abs(_mesh_now(bpy, mesh) - avatar.vertices(smile, pose)).max() < 1e-6
+
+
+def fcurves_of_rig(arm):
+    from blender_addon.rig.animation import fcurves_of
+
+    return list(fcurves_of(arm))

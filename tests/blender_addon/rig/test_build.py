@@ -38,12 +38,12 @@ def test_imported_rig_matches_the_bundle_articulation(blender, smoke_bundle):
     assert [k.name for k in keys[1:] if k.value != 0.0] == [] and keys["Exp000"].slider_min <= -3 and keys["Exp000"].slider_max >= 3
     assert {"root", "neck", "jaw", "left_eye", "right_eye"} <= {b.name for b in arm.data.bones}
     helpers, joints = arm.data.collections["diffhead helpers"], arm.data.collections["FLAME joints"]
-    shifted = [b.name[:-len(".offset")] for b in arm.data.bones if b.name.endswith(".offset")]
-    assert shifted and {b.name for b in helpers.bones} == {f"{j}{s}" for j in shifted for s in (".offset", ".deform")}
+    shifted = [b.name[len("MCH-"):] for b in arm.data.bones if b.name.startswith("MCH-")]
+    assert shifted and {b.name for b in helpers.bones} == {f"{p}{j}" for j in shifted for p in ("MCH-", "DEF-")}
     assert {b.name for b in joints.bones} == {"root", "neck", "jaw", "left_eye", "right_eye", "expressions"}
     assert not helpers.is_visible and joints.is_visible and all(b.hide_select for b in helpers.bones)
     # a joint the expression moves deforms through its deform bone (-dJ below the control)
-    assert [g.name for g in mesh.vertex_groups] == [f"{j}.deform" if j in shifted else j
+    assert [g.name for g in mesh.vertex_groups] == [f"DEF-{j}" if j in shifted else j
                                                     for j in ("root", "neck", "jaw", "left_eye", "right_eye")]
     assert {b.name for b in arm.data.bones if b.use_deform} == {g.name for g in mesh.vertex_groups}
     assert mesh.modifiers[0].type == "ARMATURE" and mesh.parent == arm
@@ -315,5 +315,5 @@ def test_the_joints_are_controls_an_animator_can_see_and_pick(blender, request, 
             assert np.linalg.norm(points - chin, axis=1).min() < 0.015
         if name.endswith("_eye"):
             assert points[:, 2].min() > joints[j, 2]  # in front of the eyeball's centre
-    driven = [b for b in arm.data.bones if b.name.endswith((".offset", ".deform"))]
+    driven = [b for b in arm.data.bones if b.name.startswith(("MCH-", "DEF-"))]
     assert all(b.hide_select for b in driven) and not arm.data.collections["diffhead helpers"].is_visible
