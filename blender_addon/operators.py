@@ -181,10 +181,10 @@ class DIFFHEAD_OT_import_sequence(_OnAvatar, bpy.types.Operator):
 
 
 class DIFFHEAD_OT_reset_pose(_OnAvatar, bpy.types.Operator):
-    """Neutral expression and rest pose"""
+    """Set the neutral expression and the rest pose"""
 
     bl_idname = names.OP_RESET_POSE
-    bl_label = "Reset"
+    bl_label = "Reset Pose"
     bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
@@ -232,10 +232,10 @@ class DIFFHEAD_OT_pose_correctives(_OnAvatar, bpy.types.Operator):
 
 
 class DIFFHEAD_OT_random_pose(_OnAvatar, bpy.types.Operator):
-    """A random plausible expression and pose"""
+    """Set a random, plausible expression and pose"""
 
     bl_idname = names.OP_RANDOM_POSE
-    bl_label = "Random"
+    bl_label = "Random Pose"
     bl_options = {"REGISTER", "UNDO"}
 
     seed: bpy.props.IntProperty(name="Seed", default=0)
@@ -442,7 +442,7 @@ class DIFFHEAD_OT_generate(bpy.types.Operator):
     """Generate an avatar for the prompt with the optimiser (a separate process), then import it"""
 
     bl_idname = names.OP_GENERATE
-    bl_label = "Start"
+    bl_label = "Generate Avatar"
 
     @classmethod
     def poll(cls, context):
@@ -503,7 +503,7 @@ class DIFFHEAD_OT_cancel(bpy.types.Operator):
     """Stop the running optimiser (its process group); the checkpoint is kept for resuming"""
 
     bl_idname = names.OP_CANCEL
-    bl_label = "Cancel"
+    bl_label = "Cancel Generation"
 
     @classmethod
     def poll(cls, context):

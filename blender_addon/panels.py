@@ -17,16 +17,21 @@ class _Sidebar:
     bl_category = names.PANEL_CATEGORY
 
 
+def _rig(context):
+    from .rig.animation import find_rig
+
+    return find_rig(context.object)
+
+
 class DIFFHEAD_PT_avatar(_Sidebar, bpy.types.Panel):
-    bl_label = "diffhead Avatar"
+    """The selected avatar: import, pose and export (its subpanels: expressions, pose, edit)."""
+
+    bl_label = "Avatar"
 
     def draw(self, context):
-        from .rig.animation import expression_owner, find_rig, joint_bones
-        from .rig.build import pose_correctives_on
-
         layout = self.layout
         layout.operator(names.OP_IMPORT_AVATAR, icon="IMPORT")
-        rig = find_rig(context.object)
+        rig = _rig(context)
         if rig is None:
             layout.label(text="Select an imported avatar to animate it")
             return
@@ -36,38 +41,78 @@ class DIFFHEAD_PT_avatar(_Sidebar, bpy.types.Panel):
         row.operator(names.OP_RANDOM_POSE, icon="MOD_NOISE")
         layout.operator(names.OP_IMPORT_SEQUENCE, icon="ACTION")
         row = layout.row(align=True)
+        row.operator(names.OP_EXPORT_AVATAR, icon="EXPORT")
+        row.operator(names.OP_EXPORT_SEQUENCE, icon="ACTION", text="Export Sequence")
+
+
+class _AvatarSubpanel(_Sidebar):
+    bl_parent_id = "DIFFHEAD_PT_avatar"
+
+    @classmethod
+    def poll(cls, context):
+        return _rig(context) is not None
+
+
+class DIFFHEAD_PT_avatar_expressions(_AvatarSubpanel, bpy.types.Panel):
+    """Every expression component of the selected avatar, as sliders on its expressions control."""
+
+    bl_label = "Expressions"
+
+    def draw(self, context):
+        from .rig.animation import expression_owner
+
+        layout = self.layout
+        layout.use_property_split = True
+        owner = expression_owner(_rig(context))
+        column = layout.column(align=True)
+        for k in range(len(owner[names.EXPRESSION_PROPERTY])):
+            column.prop(owner, f'["{names.EXPRESSION_PROPERTY}"]', index=k, text=names.expression_key(k), slider=True)
+
+
+class DIFFHEAD_PT_avatar_pose(_AvatarSubpanel, bpy.types.Panel):
+    """The jaw, neck and eyes: FLAME's axis-angle in degrees, the bone's own keyable channels, the eye target."""
+
+    bl_label = "Pose"
+
+    def draw(self, context):
+        from .rig.animation import joint_bones
+        from .rig.build import pose_correctives_on
+
+        layout = self.layout
+        rig = _rig(context)
+        row = layout.row(align=True)
         row.operator(names.OP_ADD_EYE_TARGET, icon="HIDE_OFF")
         on = pose_correctives_on(rig)
         row.operator(names.OP_POSE_CORRECTIVES, text="Pose Correctives", icon="CHECKBOX_HLT" if on else "CHECKBOX_DEHLT",
                      depress=on).enable = not on
-        row = layout.row(align=True)
-        row.operator(names.OP_EXPORT_AVATAR, icon="EXPORT")
-        row.operator(names.OP_EXPORT_SEQUENCE, icon="ACTION", text="Export Sequence")
-        box = layout.box()
-        box.label(text="Expressions")
-        owner = expression_owner(rig)
-        for k in range(min(10, len(owner[names.EXPRESSION_PROPERTY]))):
-            box.prop(owner, f'["{names.EXPRESSION_PROPERTY}"]', index=k, text=names.expression_key(k), slider=True)
-        box = layout.box()
-        box.label(text="Edit with Prompt")
-        s = settings(context)
-        box.prop(s, "edit_prompt", text="")
-        box.prop(s, "edit_keep")
-        row = box.row()
-        row.enabled = State.job is None
-        row.operator(names.OP_EDIT, icon="GREASEPENCIL")
-        box = layout.box()
-        box.label(text="Jaw, neck, eyes (FLAME axis-angle, degrees)")
         try:
             bones = dict(zip(names.JOINT_NAMES, joint_bones(rig)))
         except ValueError as exc:  # a joint's bone was deleted
-            box.label(text=str(exc), icon="ERROR")
+            layout.label(text=str(exc), icon="ERROR")
             return
         for name in ("jaw", "neck", "left_eye", "right_eye"):
             pb = bones[name]
-            box.prop(pb, JOINT_ROTATION, text=pb.name)
+            column = layout.column(align=True)
+            column.prop(pb, JOINT_ROTATION, text=pb.name)
             # the bone's own channels in its mode: what I over a field keys (the FLAME view cannot be keyed)
-            box.prop(pb, rotation_channels(pb), text="")
+            column.prop(pb, rotation_channels(pb), text="")
+
+
+class DIFFHEAD_PT_avatar_edit(_AvatarSubpanel, bpy.types.Panel):
+    """A new prompt for the selected avatar (diffhead edit), imported as a new avatar."""
+
+    bl_label = "Edit with Prompt"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        s = settings(context)
+        layout.prop(s, "edit_prompt", text="Prompt")
+        layout.prop(s, "edit_keep")
+        row = layout.row()
+        row.enabled = State.job is None
+        row.operator(names.OP_EDIT, icon="GREASEPENCIL")
 
 
 def rotation_channels(pose_bone) -> str:
@@ -77,12 +122,15 @@ def rotation_channels(pose_bone) -> str:
 
 
 class DIFFHEAD_PT_generate(_Sidebar, bpy.types.Panel):
-    bl_label = "diffhead Generate"
+    """Generate an avatar from a prompt with the optimiser (a separate process), with progress and a preview."""
+
+    bl_label = "Generate"
 
     def draw(self, context):
         layout = self.layout
+        layout.use_property_split = True
         s = settings(context)
-        for name in ("prompt", "preset", "seed", "iterations", "model", "sam", "flame", "output", "device"):
+        for name in ("prompt", "preset", "seed", "iterations"):
             layout.prop(s, name)
         row = layout.row()
         row.enabled = State.job is None
@@ -103,6 +151,21 @@ class DIFFHEAD_PT_generate(_Sidebar, bpy.types.Panel):
         image = preview_image()
         if image is not None and image.preview is not None:
             layout.template_icon(icon_value=image.preview.icon_id, scale=8)
+
+
+class DIFFHEAD_PT_generate_advanced(_Sidebar, bpy.types.Panel):
+    """The models, the FLAME file, the output folder and the device (empty: the preferences')."""
+
+    bl_label = "Advanced"
+    bl_parent_id = "DIFFHEAD_PT_generate"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        s = settings(context)
+        for name in ("model", "sam", "flame", "output", "device"):
+            layout.prop(s, name)
 
 
 def menu_import(self, context):

@@ -32,7 +32,11 @@ CLASSES = (
     operators.DIFFHEAD_OT_edit_avatar,
     operators.DIFFHEAD_OT_cancel,
     panels.DIFFHEAD_PT_avatar,
+    panels.DIFFHEAD_PT_avatar_expressions,
+    panels.DIFFHEAD_PT_avatar_pose,
+    panels.DIFFHEAD_PT_avatar_edit,
     panels.DIFFHEAD_PT_generate,
+    panels.DIFFHEAD_PT_generate_advanced,
 )
 
 #: (``bpy.types`` menu, draw function appended to it)

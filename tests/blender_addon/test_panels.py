@@ -35,18 +35,30 @@ def _operators(calls):
 
 
 def test_avatar_panel_shows_the_operators_sliders_and_joints(blender, smoke_bundle):
+    """The Avatar panel and its subpanels (issue 27, UI by Blender's conventions): titles without
+    the tab's name, Expressions with every component, Pose with the joints, Edit with Prompt."""
     from blender_addon import panels
 
     assert _operators(_draw(panels.DIFFHEAD_PT_avatar.draw, blender.context)) == ["diffhead.import_avatar"]
+    assert not panels.DIFFHEAD_PT_avatar_expressions.poll(blender.context)  # nothing selected
     import_avatar(blender, smoke_bundle)
+    assert all(p.poll(blender.context) for p in (panels.DIFFHEAD_PT_avatar_expressions, panels.DIFFHEAD_PT_avatar_pose,
+                                                 panels.DIFFHEAD_PT_avatar_edit))
+    assert [p.bl_label for p in (panels.DIFFHEAD_PT_avatar, panels.DIFFHEAD_PT_avatar_expressions,
+                                 panels.DIFFHEAD_PT_avatar_pose, panels.DIFFHEAD_PT_avatar_edit, panels.DIFFHEAD_PT_generate,
+                                 panels.DIFFHEAD_PT_generate_advanced)] == \
+        ["Avatar", "Expressions", "Pose", "Edit with Prompt", "Generate", "Advanced"]
     calls = _draw(panels.DIFFHEAD_PT_avatar.draw, blender.context)
     assert _operators(calls) == ["diffhead.import_avatar", "diffhead.reset_pose", "diffhead.random_pose",
-                                 "diffhead.import_sequence", "diffhead.add_eye_target", "diffhead.pose_correctives",
-                                 "diffhead.export_avatar", "diffhead.export_sequence", "diffhead.edit_avatar"]
+                                 "diffhead.import_sequence", "diffhead.export_avatar", "diffhead.export_sequence"]
     assert ("label", (), {"text": "Prompt: a zombie"}) in calls
+    calls = _draw(panels.DIFFHEAD_PT_avatar_expressions.draw, blender.context)
     sliders = [(args[1], kwargs["text"]) for name, args, kwargs in calls if name == "prop" and "index" in kwargs]
     assert sliders[:2] == [('["diffhead_expression"]', "Exp000"), ('["diffhead_expression"]', "Exp001")]  # on the expressions bone
-    assert len(sliders) == min(10, len(blender.context.object.pose.bones["expressions"]["diffhead_expression"]))
+    E = len(blender.context.object.pose.bones["expressions"]["diffhead_expression"])
+    assert len(sliders) == E > 10  # every component, not only the first 10
+    calls = _draw(panels.DIFFHEAD_PT_avatar_pose.draw, blender.context)
+    assert _operators(calls) == ["diffhead.add_eye_target", "diffhead.pose_correctives"]
     assert [kwargs["text"] for name, args, kwargs in calls if name == "prop" and args[1] == "diffhead_rotation"] == \
         ["jaw", "neck", "left_eye", "right_eye"]
     # beside each, the bone's own channels, which I over the field keys (issue 27 #2)
@@ -55,10 +67,20 @@ def test_avatar_panel_shows_the_operators_sliders_and_joints(blender, smoke_bund
     arm = blender.context.object
     assert arm.pose.bones["jaw"].bl_rna.properties["rotation_quaternion"].is_animatable
     arm.pose.bones["jaw"].rotation_mode = "XYZ"
-    calls = _draw(panels.DIFFHEAD_PT_avatar.draw, blender.context)
+    calls = _draw(panels.DIFFHEAD_PT_avatar_pose.draw, blender.context)
     assert ("jaw", "rotation_euler") in [(args[0].name, args[1]) for name, args, kwargs in calls if name == "prop"]
     arm.pose.bones["jaw"].keyframe_insert("rotation_euler", frame=1)  # what keying the field does
     assert arm.animation_data.action is not None
+    assert _operators(_draw(panels.DIFFHEAD_PT_avatar_edit.draw, blender.context)) == ["diffhead.edit_avatar"]
+
+
+def test_operator_labels_stand_alone(blender):
+    """In F3 search and Undo History an operator's label is all there is (issue 27, UI)."""
+    labels = {name: getattr(blender.types, cls).bl_label for name, cls in (
+        ("generate", "DIFFHEAD_OT_generate"), ("cancel", "DIFFHEAD_OT_cancel"), ("reset", "DIFFHEAD_OT_reset_pose"),
+        ("random", "DIFFHEAD_OT_random_pose"))}
+    assert labels == {"generate": "Generate Avatar", "cancel": "Cancel Generation", "reset": "Reset Pose",
+                      "random": "Random Pose"}
 
 
 def test_joint_controls_are_flame_axis_angles_shown_in_degrees(blender, smoke_bundle):
@@ -83,8 +105,10 @@ def test_generate_panel_preferences_and_menus(blender):
     from blender_addon import generation, panels, properties
 
     calls = _draw(panels.DIFFHEAD_PT_generate.draw, blender.context)
-    assert [args[1] for name, args, _ in calls if name == "prop"] == \
-        ["prompt", "preset", "seed", "iterations", "model", "sam", "flame", "output", "device"]
+    assert [args[1] for name, args, _ in calls if name == "prop"] == ["prompt", "preset", "seed", "iterations"]
+    advanced = _draw(panels.DIFFHEAD_PT_generate_advanced.draw, blender.context)
+    assert [args[1] for name, args, _ in advanced if name == "prop"] == ["model", "sam", "flame", "output", "device"]
+    assert panels.DIFFHEAD_PT_generate_advanced.bl_options == {"DEFAULT_CLOSED"}
     assert _operators(calls) == ["diffhead.generate"]
     generation.State.status, generation.State.error = "failed", "first\nsecond"
     try:
