@@ -72,7 +72,7 @@ class DIFFHEAD_PT_avatar_expressions(_AvatarSubpanel, bpy.types.Panel):
 class DIFFHEAD_PT_avatar_pose(_AvatarSubpanel, bpy.types.Panel):
     """The jaw, neck and eyes: FLAME's axis-angle in degrees, the bone's own keyable channels, the eye target."""
 
-    bl_label = "Pose"
+    bl_label = "Pose and Gaze"
 
     def draw(self, context):
         from .rig.animation import joint_bones

@@ -47,7 +47,7 @@ def test_avatar_panel_shows_the_operators_sliders_and_joints(blender, smoke_bund
     assert [p.bl_label for p in (panels.DIFFHEAD_PT_avatar, panels.DIFFHEAD_PT_avatar_expressions,
                                  panels.DIFFHEAD_PT_avatar_pose, panels.DIFFHEAD_PT_avatar_edit, panels.DIFFHEAD_PT_generate,
                                  panels.DIFFHEAD_PT_generate_advanced)] == \
-        ["Avatar", "Expressions", "Pose", "Edit with Prompt", "Generate", "Advanced"]
+        ["Avatar", "Expressions", "Pose and Gaze", "Edit with Prompt", "Generate", "Advanced"]
     calls = _draw(panels.DIFFHEAD_PT_avatar.draw, blender.context)
     assert _operators(calls) == ["diffhead.import_avatar", "diffhead.reset_pose", "diffhead.random_pose",
                                  "diffhead.import_sequence", "diffhead.export_avatar", "diffhead.export_sequence"]

@@ -224,7 +224,7 @@ def test_renamed_joints_still_pose_draw_and_export(blender, request, topology, t
     with bpy.context.temp_override(object=arm, active_object=arm):
         assert bpy.ops.diffhead.reset_pose() == {"FINISHED"}
     assert all(tuple(pb.rotation_quaternion) == (1.0, 0.0, 0.0, 0.0) for pb in arm.pose.bones)
-    calls = _draw(panels.DIFFHEAD_PT_avatar.draw, bpy.context)
+    calls = _draw(panels.DIFFHEAD_PT_avatar_pose.draw, bpy.context)
     assert [kw["text"] for name, args, kw in calls if name == "prop" and args[1] == "diffhead_rotation"] == \
         ["Jaw", "root", "eye.L", "eye.R"]
     np.savez(tmp_path / "seq.npz", expression=np.zeros((3, avatar.num_expression)), pose=np.tile(pose.reshape(1, 15), (3, 1)))
@@ -488,3 +488,93 @@ def fcurves_of_rig(arm):
     from blender_addon.rig.animation import fcurves_of
 
     return list(fcurves_of(arm))
+
+
+def test_an_animators_session_exports_to_a_glb_that_plays_the_same(blender, real_topology_bundle, tmp_path):
+    """Issue 27's done-when, as one script on the real topology: pick the jaw control and key it
+    in XYZ Euler, apply a smile from the Pose Library, aim the eyes at a moving target, import
+    two sequences as two actions on the NLA, export to GLB. At every frame the mesh is the
+    bundle's articulation of the evaluated face to 1e-6 m, and the GLB's animation (played by
+    the numpy engine of the engine tests) is Blender's, within the skin weights a GLB carries."""
+    import dataclasses
+
+    import addon_utils
+
+    from blender_addon.rig.animation import set_pose
+    from tests.blender_addon.engine_reference import GlbEngine, glb_carried_weights, smplx_vertices
+    from tests.blender_addon.test_export import _assert_within, _to_template
+
+    bpy = blender
+    _, arm, mesh = import_avatar(bpy, real_topology_bundle)
+    avatar = load_avatar(real_topology_bundle)
+    E = avatar.num_expression
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 24, 1.0
+    scene.frame_start, scene.frame_end = 1, 24
+    rng = np.random.default_rng(27)
+    # pick the jaw control (selectable, with a shape) and key it in Euler mode
+    jaw = arm.pose.bones["jaw"]
+    assert not jaw.bone.hide_select and jaw.custom_shape is not None
+    arm.data.bones.active = jaw.bone
+    jaw.rotation_mode = "XYZ"
+    for frame, angle in ((1, 0.0), (8, 0.35), (12, 0.1)):
+        jaw.rotation_euler = (angle, 0.0, 0.0)
+        jaw.keyframe_insert("rotation_euler", frame=frame)
+    # a smile from the Pose Library: an asset made of the expressions control, applied and keyed at frame 6
+    controls = arm.pose.bones["expressions"]
+    smile = rng.normal(size=E)
+    scene.frame_set(6)
+    controls["diffhead_expression"] = [float(x) for x in smile]
+    controls.keyframe_insert('["diffhead_expression"]', frame=6)
+    addon_utils.enable("pose_library")
+    from pose_library import pose_creation
+
+    fields = {f.name for f in dataclasses.fields(pose_creation.PoseCreationParams)}
+    params = {"armature_ob": arm, "src_action": arm.animation_data.action, "src_frame_nr": 6,
+              "bone_names": frozenset({"expressions"}), "new_asset_name": "smile"}
+    if "src_action_slot" in fields:
+        params["src_action_slot"] = arm.animation_data.action_slot
+    asset = pose_creation.create_pose_asset(pose_creation.PoseCreationParams(**params))
+    set_pose(arm, np.zeros(E), None)
+    arm.pose.apply_pose_from_action(asset, evaluation_time=6)
+    assert np.abs(np.array(controls["diffhead_expression"]) - smile).max() < 1e-6
+    controls.keyframe_insert('["diffhead_expression"]', frame=6)
+    # the eyes on a moving target
+    with bpy.context.temp_override(object=arm, active_object=arm):
+        assert bpy.ops.diffhead.add_eye_target() == {"FINISHED"}
+    target = next(o for o in bpy.data.objects if o.name.endswith("_eye_target"))
+    for frame, x in ((1, -0.15), (24, 0.15)):
+        target.location.x = x
+        target.keyframe_insert("location", frame=frame)
+    # two sequences, two actions on the NLA
+    for name, frame, T in (("hello", 13, 6), ("nod", 19, 6)):
+        np.savez(tmp_path / f"{name}.npz", expression=rng.normal(size=(T, E)), pose=rng.normal(size=(T, 15)) * 0.15,
+                 fps=24.0)
+        scene.frame_set(frame)
+        with bpy.context.temp_override(object=mesh, active_object=mesh):
+            assert bpy.ops.diffhead.import_sequence(filepath=str(tmp_path / f"{name}.npz"), use_nla=True) == {"FINISHED"}
+    assert {t.name for t in arm.animation_data.nla_tracks} == {"hello", "nod"}
+    # what Blender plays, frame by frame
+    expected, blender_mesh = [], []
+    for frame in range(1, 25):
+        scene.frame_set(frame)
+        expected.append((np.array(controls["diffhead_expression"]), _evaluated_pose(bpy, arm)))
+        blender_mesh.append(_mesh_now(bpy, mesh))
+    expression = np.stack([e for e, _ in expected])
+    pose = np.stack([p for _, p in expected])
+    rig_error = max(np.abs(blender_mesh[t] - avatar.vertices(expression[t], pose[t])).max() for t in range(24))
+    scene.frame_set(1)
+    with bpy.context.temp_override(object=mesh, active_object=mesh):
+        assert bpy.ops.diffhead.export_avatar(filepath=str(tmp_path / "session.glb"), file_format="glb") == {"FINISHED"}
+    engine = GlbEngine(tmp_path / "session.glb")
+    index = _to_template(avatar, engine.positions)
+    carried = smplx_vertices({**avatar.rig, "weights": glb_carried_weights(avatar.rig["weights"])}, expression, pose)
+    played = [engine.skin(*reversed(engine.animation_frame(t / 24))) for t in range(24)]
+    to_blender = max(np.abs(played[t] - blender_mesh[t][index]).max() for t in range(24))
+    to_carried = max(np.abs(played[t] - carried[t][index]).max() for t in range(24))
+    print(f"animator's session (24 frames): rig vs bundle {rig_error:.2g} m, GLB played vs Blender {to_blender:.2g} m "
+          f"({to_carried:.2g} m with the weights a GLB carries); jaw up to {np.abs(pose[:, 2]).max():.2f} rad, eyes up "
+          f"to {np.degrees(np.linalg.norm(pose[:, 3], axis=1)).max():.0f} degrees")
+    assert rig_error < 1e-6
+    _assert_within(to_blender, to_carried, avatar, real_topology_bundle)
+    assert np.abs(pose[:, 2]).max() > 0.3 and np.abs(pose[:, 3]).max() > 0.05
