@@ -193,6 +193,27 @@ def write_keys(fcurve, frames: np.ndarray, values: np.ndarray) -> None:
     fcurve.update()
 
 
+def rotation_channels(mode: str, quaternions: np.ndarray) -> tuple[str, np.ndarray]:
+    """A joint's rotations ``(K, 4)`` as the channels of rotation mode ``mode``: ``(property,
+    (K, C) values)``: the quaternions themselves, axis-angles ``(angle, x, y, z)``, or Euler
+    angles of that order, each frame's the nearest to the last (no 360-degree jumps)."""
+    from mathutils import Euler, Quaternion
+
+    if mode == "QUATERNION":
+        return "rotation_quaternion", np.asarray(quaternions, np.float64)
+    if mode == "AXIS_ANGLE":
+        values = []
+        for q in quaternions:
+            axis, angle = Quaternion(q).to_axis_angle()
+            values.append((angle, *axis))
+        return "rotation_axis_angle", np.array(values)
+    values, last = [], Euler((0.0, 0.0, 0.0), mode)
+    for q in quaternions:
+        last = Quaternion(q).to_euler(mode, last)
+        values.append(tuple(last))
+    return "rotation_euler", np.array(values)
+
+
 LINEAR = 1  # the "LINEAR" item of a keyframe's interpolation, as foreach_set takes it
 PROGRESS_EVERY = 20  # F-curves between two progress lines in background mode
 
@@ -243,15 +264,14 @@ def keyframe_sequence(rig, sequence, scene, window_manager=None, as_strip: bool 
     owner.keyframe_insert(data_path=f'["{EXPRESSION_PROPERTY}"]', frame=start,
                           group=EXPRESSION_GROUP if owner == rig else owner.name)
     bones = joint_bones(rig)
-    switched = [pb.name for pb in bones if pb.rotation_mode != "QUATERNION"]
-    for j, pb in enumerate(bones):
-        pb.rotation_mode = "QUATERNION"  # what a sequence keys: an Euler bone would ignore the keys
-        pb.rotation_quaternion = tuple(quaternions[0, j])
-        pb.keyframe_insert("rotation_quaternion", frame=start)
+    rotations = [rotation_channels(pb.rotation_mode, quaternions[:, j]) for j, pb in enumerate(bones)]
+    for pb, (prop, values) in zip(bones, rotations):  # each joint keyed in its own rotation mode
+        setattr(pb, prop, tuple(values[0]))
+        pb.keyframe_insert(prop, frame=start)
     fcurves = fcurves_of(rig)
     channels = [(expression_path(rig), k, expression[:, k]) for k in range(E)]
-    channels += [(pb.path_from_id("rotation_quaternion"), c, quaternions[:, j, c])
-                 for j, pb in enumerate(bones) for c in range(4)]
+    channels += [(pb.path_from_id(prop), c, values[:, c])
+                 for pb, (prop, values) in zip(bones, rotations) for c in range(values.shape[1])]
     verbose = bpy.app.background and K * len(channels) >= 200_000
     if window_manager is not None:
         window_manager.progress_begin(0, len(channels))
@@ -288,8 +308,6 @@ def keyframe_sequence(rig, sequence, scene, window_manager=None, as_strip: bool 
         note = f"; the sequence has {E_given} expression components, the avatar {E}: the rest are zero"
     if sequence.fps and abs(sequence.fps - fps_scene) > 1e-9:
         note += f"; resampled from {sequence.fps:g} fps to the scene's {fps_scene:g} fps"
-    if switched:
-        note += f"; {', '.join(switched)} switched to Quaternion rotation (the sequence keys quaternions)"
     return (f"keyframed {T} samples as {K} frames from frame {start} from {sequence.source}: Action '{action.name}' "
             f"{where}" + note)
 

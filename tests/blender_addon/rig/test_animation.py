@@ -536,6 +536,7 @@ def test_an_animators_session_exports_to_a_glb_that_plays_the_same(blender, real
         params["src_action_slot"] = arm.animation_data.action_slot
     asset = pose_creation.create_pose_asset(pose_creation.PoseCreationParams(**params))
     set_pose(arm, np.zeros(E), None)
+    _select_bones(arm, {"expressions"})  # as an animator applies a face: the face control selected
     arm.pose.apply_pose_from_action(asset, evaluation_time=6)
     assert np.abs(np.array(controls["diffhead_expression"]) - smile).max() < 1e-6
     controls.keyframe_insert('["diffhead_expression"]', frame=6)
@@ -554,6 +555,7 @@ def test_an_animators_session_exports_to_a_glb_that_plays_the_same(blender, real
         with bpy.context.temp_override(object=mesh, active_object=mesh):
             assert bpy.ops.diffhead.import_sequence(filepath=str(tmp_path / f"{name}.npz"), use_nla=True) == {"FINISHED"}
     assert {t.name for t in arm.animation_data.nla_tracks} == {"hello", "nod"}
+    assert jaw.rotation_mode == "XYZ"  # the clips keyed the jaw in the animator's mode, not over it
     # what Blender plays, frame by frame
     expected, blender_mesh = [], []
     for frame in range(1, 25):
@@ -578,3 +580,39 @@ def test_an_animators_session_exports_to_a_glb_that_plays_the_same(blender, real
     assert rig_error < 1e-6
     _assert_within(to_blender, to_carried, avatar, real_topology_bundle)
     assert np.abs(pose[:, 2]).max() > 0.3 and np.abs(pose[:, 3]).max() > 0.05
+
+
+def test_a_sequence_keys_each_joint_in_its_own_rotation_mode(blender, smoke_bundle, tmp_path):
+    """An animator's jaw in ZXY Euler and neck in axis-angle stay so when a clip is imported:
+    the clip keys those channels (Euler angles continuous from frame to frame), and the
+    evaluated rotations are the sequence's."""
+    bpy = blender
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
+    E = load_avatar(smoke_bundle).num_expression
+    arm.pose.bones["jaw"].rotation_mode, arm.pose.bones["neck"].rotation_mode = "ZXY", "AXIS_ANGLE"
+    T = 8
+    pose = np.random.default_rng(12).normal(size=(T, 15)) * 0.6
+    np.savez(tmp_path / "take.npz", expression=np.zeros((T, E)), pose=pose, fps=24.0)
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 24, 1.0
+    scene.frame_set(1)
+    assert _import_sequence(bpy, mesh, tmp_path / "take.npz") == {"FINISHED"}
+    assert (arm.pose.bones["jaw"].rotation_mode, arm.pose.bones["neck"].rotation_mode) == ("ZXY", "AXIS_ANGLE")
+    paths = {fc.data_path for fc in fcurves_of_rig(arm)}
+    assert 'pose.bones["jaw"].rotation_euler' in paths and 'pose.bones["neck"].rotation_axis_angle' in paths
+    from scipy.spatial.transform import Rotation
+
+    for t in range(T):
+        scene.frame_set(1 + t)
+        got = Rotation.from_rotvec(_evaluated_pose(bpy, arm)).as_matrix()
+        want = Rotation.from_rotvec(pose[t].reshape(5, 3)).as_matrix()
+        assert np.abs(got - want).max() < 1e-5, t
+
+
+def _select_bones(arm, names) -> None:
+    """Select exactly ``names`` (5.0 selects pose bones, 4.5 the armature's bones)."""
+    for pb in arm.pose.bones:
+        if hasattr(pb, "select"):
+            pb.select = pb.name in names
+        else:
+            pb.bone.select = pb.name in names
