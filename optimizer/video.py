@@ -24,6 +24,8 @@ from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
 import numpy as np
+
+from .atomic import default_mode
 import torch
 from torch import Tensor
 
@@ -143,6 +145,7 @@ def write_video(frames: Iterable[np.ndarray], out: str | os.PathLike, fps: float
             png_dir.mkdir(parents=True, exist_ok=True)
             for frame_png in sorted(png_tmp.iterdir()):
                 os.replace(frame_png, png_dir / frame_png.name)
+        os.chmod(tmp, default_mode())  # mkstemp's 0600 would survive the rename (issue 28 #4)
         os.replace(tmp, out)
     finally:
         if writer is not None:

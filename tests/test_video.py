@@ -32,6 +32,10 @@ def test_turntable_video_with_geometry_and_png_frames(smoke_bundle, tmp_path):
     assert right.std(axis=2).max() < 1.0 and left.std(axis=2).max() > 5  # grey mesh | coloured texture
     assert np.abs(np.asarray(Image.open(pngs[3]), np.float64) - first).mean() > 5  # the head turned
     assert not list(tmp_path.glob(".*partial*"))
+    # the video's mode is what any other output gets under the umask (issue 28 #4: mkstemp's 0600 survived)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o666 & ~umask == pngs[0].stat().st_mode & 0o777
 
 
 def test_sequence_video_takes_the_sequences_frame_rate(smoke_bundle, tmp_path):

@@ -343,7 +343,8 @@ class TrainConfig:
         d = dict(d)
         unknown = set(d) - set(_PARTS) - {"prompt", "preset"}
         if unknown:
-            raise ValueError(f"unknown config section(s): {', '.join(sorted(unknown))}")
+            sections = set(_PARTS) | {"prompt", "preset"}
+            raise ValueError(f"unknown config section(s): {', '.join(_with_suggestion('', k, sections) for k in sorted(unknown))}")
         if not isinstance(d.get("prompt"), str) or not d["prompt"].strip():
             raise ValueError("config: 'prompt' must be a non-empty string")
         try:
@@ -360,7 +361,7 @@ class TrainConfig:
             fields = {f.name for f in dataclasses.fields(part)}
             bad = set(values) - fields
             if bad:
-                raise ValueError(f"unknown config key(s): {', '.join(f'{name}.{k}' for k in sorted(bad))}")
+                raise ValueError(f"unknown config key(s): {', '.join(_with_suggestion(name, k, fields) for k in sorted(bad))}")
             check_types(name, part, values)
             parts[name] = part(**values)
         _check_ranges(parts)
@@ -504,3 +505,21 @@ def build_config(prompt: str, preset: str = "paper", file: dict | None = None,
         d[section][key] = value
     d["prompt"] = prompt
     return TrainConfig.from_dict(d)
+
+
+def _with_suggestion(section: str, key: str, known) -> str:
+    """``section.key``, with the nearest known name when one is close: in its own section, else
+    in another (issue 28 #10: a mistyped ``run.iteratons`` said only that it was unknown; it is
+    ``schedule.iterations``)."""
+    import difflib
+
+    name = f"{section}.{key}" if section else key
+    close = difflib.get_close_matches(key, sorted(known), n=1, cutoff=0.75)
+    if close:
+        return f"{name} (did you mean {section + '.' if section else ''}{close[0]}?)"
+    if section:
+        elsewhere = {f.name: other for other, part in _PARTS.items() for f in dataclasses.fields(part)}
+        close = difflib.get_close_matches(key, sorted(elsewhere), n=1, cutoff=0.75)
+        if close:
+            return f"{name} (did you mean {elsewhere[close[0]]}.{close[0]}?)"
+    return name

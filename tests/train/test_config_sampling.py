@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -262,3 +264,14 @@ def test_the_prior_form_is_a_setting_that_old_checkpoints_resume_with():
     assert changed_settings(old, now) == []
     squared = build_config("a zombie", "smoke", overrides={"loss.prior_form": "squared"}).to_dict()
     assert changed_settings(old, squared) == ["loss.prior_form: checkpoint 'norm', now 'squared'"]
+
+
+def test_a_mistyped_key_gets_the_nearest_known_one(tmp_path):
+    """Issue 28 #10: an unknown key names the one it is likely to be, in its section or another."""
+    for override, suggestion in (({"render.silhouete_size": 64}, "did you mean render.silhouette_size?"),
+                                 ({"run.iteratons": 5}, "did you mean schedule.iterations?")):
+        with pytest.raises(ValueError, match=re.escape(suggestion)):
+            build_config("a zombie", "smoke", overrides=override)
+    with pytest.raises(ValueError) as info:
+        build_config("a zombie", "smoke", overrides={"run.zzzz": 1})
+    assert "did you mean" not in str(info.value) and "run.zzzz" in str(info.value)
