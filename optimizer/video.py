@@ -148,9 +148,10 @@ def write_video(frames: Iterable[np.ndarray], out: str | os.PathLike, fps: float
         os.chmod(tmp, default_mode())  # mkstemp's 0600 would survive the rename (issue 28 #4)
         os.replace(tmp, out)
     finally:
-        if writer is not None:
-            writer.close()
-        tmp.unlink(missing_ok=True)
+        try:
+            if writer is not None:
+                writer.close()
+        finally:  # even when closing the encoder fails, no .NAME.*.partial.mp4 stays behind
         if png_tmp is not None:
             shutil.rmtree(png_tmp, ignore_errors=True)
     return out
