@@ -152,6 +152,7 @@ def write_video(frames: Iterable[np.ndarray], out: str | os.PathLike, fps: float
             if writer is not None:
                 writer.close()
         finally:  # even when closing the encoder fails, no .NAME.*.partial.mp4 stays behind
-        if png_tmp is not None:
-            shutil.rmtree(png_tmp, ignore_errors=True)
+            tmp.unlink(missing_ok=True)
+            if png_tmp is not None:
+                shutil.rmtree(png_tmp, ignore_errors=True)
     return out
