@@ -153,12 +153,38 @@ def _generate_config(args: argparse.Namespace):
         if value is not None:
             overrides.append(f"{flag}={json.dumps(value)}")
     file = load_config_file(args.config) if args.config else None
-    return build_config(args.prompt, args.preset, file, overrides, ablate=args.ablate or (),
+    return build_config(args.prompt, args.preset or DEFAULT_PRESET, file, overrides, ablate=args.ablate or (),
                         iterations=args.iterations)
 
 
+#: generate's preset when none is given: the paper's run (on a CPU only when asked for by name)
+DEFAULT_PRESET = "paper"
+#: seconds an iteration at Stable Diffusion 1.5's size takes on a 2-core CPU (docs/performance.md,
+#: The training loop: 7.6-8.5 s), for the refusal's estimate
+CPU_SECONDS_PER_SD15_ITERATION = 8.0
+
+
+def check_cpu_preset(args: argparse.Namespace, config) -> None:
+    """Issue 28 #3: on a CPU the paper's 20,000 iterations at Stable Diffusion 1.5's size take
+    days; a run that chose nothing (no preset, iterations or config file) is refused with the
+    estimate and the way to run it anyway. Named, it runs."""
+    from .device import resolve_device
+
+    chose = args.preset is not None or args.iterations is not None or args.config is not None
+    if chose or config.schedule.iterations < 10_000 or resolve_device(config.run.device).type != "cpu":
+        return
+    hours = config.schedule.iterations * CPU_SECONDS_PER_SD15_ITERATION / 3600
+    raise ValueError(f"no --preset given: the default, the paper's {config.schedule.iterations:,} iterations, would "
+                     f"take about {hours:.0f} hours on this CPU at Stable Diffusion 1.5's size (about "
+                     f"{CPU_SECONDS_PER_SD15_ITERATION:g} s an iteration on a 2-core machine, more with its mask "
+                     "refreshes); give --preset paper to run it anyway, or choose --preset toy (the miniature "
+                     "world, minutes), smoke (a check) or fast, or run on a GPU (--device cuda)")
+
+
 def _cmd_generate(args: argparse.Namespace) -> int:
-    return _train(_generate_config(args), args)
+    config = _generate_config(args)
+    check_cpu_preset(args, config)
+    return _train(config, args)
 
 
 #: ``diffhead edit`` without ``--iterations``: this fraction of the source run's iterations
@@ -500,13 +526,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--landmarks", help="FLAME -> MediaPipe landmark embedding .npz (mediapipe_landmark_embedding.npz)")
     p.add_argument("--sam", help="Segment Anything hub id or folder")
     p.add_argument("--segmenter", choices=("sam", "background"), help="reference-mask segmenter")
-    p.add_argument("--preset", default="paper", choices=tuple(PRESETS))
+    p.add_argument("--preset", choices=tuple(PRESETS),
+                   help="the settings to start from (default: paper, the paper's 20,000 iterations; on a CPU "
+                        "name it to run it: toy and smoke take minutes)")
     p.add_argument("--config", help="JSON file of settings (same sections as the saved config)")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one setting (JSON value)")
     p.add_argument("--ablate", action="append", choices=sorted(ABLATIONS), help="the paper's ablations")
     p.add_argument("--iterations", type=int, help="iterations (the preset's schedule is scaled to it)")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--seed", type=int, help="the run's random seed (default 0): another seed, another avatar")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="default auto: CUDA when there is a GPU")
     p.add_argument("--resume", action="store_true", help="continue from OUT.run/checkpoint.pt")
     p.add_argument("--overwrite", action="store_true",
                    help="replace a bundle of another prompt or seed at --out, and discard a pending checkpoint "

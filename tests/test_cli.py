@@ -57,3 +57,13 @@ def test_generate_refuses_a_foreign_out_before_loading_anything(tmp_path, capsys
     assert main(["generate", "x", "--out", str(tmp_path / "d"), "--preset", "smoke", "--model", "no/such-model"]) == 2
     assert "--out" in capsys.readouterr().err and (tmp_path / "d" / "thesis.txt").read_text() == "thesis"
     assert sorted(os.listdir(tmp_path)) == ["d"]
+
+
+def test_the_paper_preset_is_not_run_on_a_cpu_unless_named(tmp_path, capsys):
+    """Issue 28 #3: `generate` without a preset on a CPU would start the paper's 20,000
+    iterations (days at Stable Diffusion 1.5's size, with only an ETA to say so): it is refused
+    at once with the estimate and the way to run it anyway; nothing is written."""
+    assert main(["generate", "a wizard wearing a hat", "--out", str(tmp_path / "wizard"), "--device", "cpu"]) == 2
+    err = capsys.readouterr().err
+    assert "no --preset given" in err and "hours" in err and "give --preset paper to run it anyway" in err
+    assert list(tmp_path.iterdir()) == []
