@@ -139,14 +139,16 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], c
             new_bone(deform_bone(joint_name), j, BONE_LENGTH / 2, deform=True).parent = control
         else:
             control.parent = parent
-    # the expressions control, in front of the forehead; no parent: the shifts of the joints
-    # depend on its property, so it must not depend on them
+    # the expressions control, in front of the forehead, following the head (a child of the
+    # neck's skin bone): the joints' shifts read its property, which does not depend on its pose,
+    # so no dependency cycle (checked on 4.5 and 5.0)
     v = rig["v_template"].astype(np.float64)
     eyes = (joints[3] + joints[4]) / 2 if len(joints) > 4 else joints[0]
     control = arm.edit_bones.new(EXPRESSION_BONE)
     control.head = (0.0, eyes[1] + 0.06, v[:, 2].max() + 0.03)
     control.tail = control.head + type(control.head)((0.0, BONE_LENGTH, 0.0))
     control.roll, control.use_deform = 0.0, False
+    control.parent = bones[skin_bone_name(names[1], offsets, names)]
     bones[EXPRESSION_BONE] = control
     joints = arm.collections.new(JOINT_BONE_COLLECTION)
     helpers = arm.collections.new(HELPER_BONE_COLLECTION)
