@@ -796,8 +796,7 @@ def test_glb_export_carries_the_scenes_animation_frame_by_frame(blender, head, t
     rest pose unless a .npz was given); the GLB's tracks, played by the numpy engine, are the
     Blender animation at every frame: the same joints' rotations and expression, and the mesh
     within the skin weights a GLB carries."""
-    from tests.blender_addon.engine_reference import GlbEngine, glb_carried_weights, smplx_vertices
-    from tests.blender_addon.rig.test_animation import _evaluated_pose, _mesh_now
+    from tests.blender_addon.helpers import evaluated_pose, glb_playback_errors, mesh_now
 
     bpy = blender
     name, bundle = head
@@ -826,20 +825,15 @@ def test_glb_export_carries_the_scenes_animation_frame_by_frame(blender, head, t
     expected, blender_mesh = [], []
     for frame in range(1, 7):
         scene.frame_set(frame)
-        expected.append((np.array(arm.pose.bones["expressions"]["diffhead_expression"]), _evaluated_pose(bpy, arm)))
-        blender_mesh.append(_mesh_now(bpy, mesh))
+        expected.append((np.array(arm.pose.bones["expressions"]["diffhead_expression"]), evaluated_pose(bpy, arm)))
+        blender_mesh.append(mesh_now(bpy, mesh))
     scene.frame_set(1)
     with bpy.context.temp_override(object=mesh, active_object=mesh):
         assert bpy.ops.diffhead.export_avatar(filepath=str(tmp_path / "keyed.glb"), file_format="glb") == {"FINISHED"}
-    engine = GlbEngine(tmp_path / "keyed.glb")
-    index = _to_template(avatar, engine.positions)
     expression = np.stack([e for e, _ in expected])
     pose = np.stack([p for _, p in expected])
-    carried = smplx_vertices({**avatar.rig, "weights": glb_carried_weights(avatar.rig["weights"])}, expression, pose)
-    played = [engine.skin(*reversed(engine.animation_frame(t / 30))) for t in range(6)]
     rig_error = max(np.abs(blender_mesh[t] - avatar.vertices(expression[t], pose[t])).max() for t in range(6))
-    to_blender = max(np.abs(played[t] - blender_mesh[t][index]).max() for t in range(6))
-    to_carried = max(np.abs(played[t] - carried[t][index]).max() for t in range(6))
+    to_blender, to_carried = glb_playback_errors(tmp_path / "keyed.glb", avatar, expression, pose, blender_mesh, 30)
     print(f"scene animation ({name}): Blender rig vs bundle {rig_error:.2g} m; GLB played vs Blender's mesh "
           f"{to_blender:.2g} m ({to_carried:.2g} m with the skin weights a GLB carries), 6 frames, eyes "
           f"{np.degrees(np.linalg.norm(pose[:, 3], axis=1)).max():.0f} degrees at most")

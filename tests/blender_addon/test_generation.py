@@ -313,12 +313,9 @@ def test_a_finished_job_imports_as_its_own_undo_step_and_leaves_the_user_where_t
     from blender_addon.jobs import GenerateRequest
 
     bpy = blender
-    mesh = bpy.data.meshes.new("user_mesh")
-    mesh.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [(0, 1, 2)])
-    user = bpy.data.objects.new("user_object", mesh)
-    bpy.context.collection.objects.link(user)
-    bpy.context.view_layer.objects.active = user
-    user.select_set(True)
+    from tests.blender_addon.helpers import user_object
+
+    user = user_object(bpy)
     bpy.ops.ed.undo_push(message="the user's scene")
     bpy.ops.object.mode_set(mode="EDIT")
     job = _done_job_factory(tmp_path, smoke_bundle)(GenerateRequest(prompt="a zombie", out=str(smoke_bundle)))

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from diffhead_formats.bundle import load_avatar
-from tests.blender_addon.helpers import import_avatar
+from tests.blender_addon.helpers import evaluated_pose, glb_playback_errors, import_avatar, mesh_now
 
 
 def test_sequence_becomes_keyframes_at_the_scene_frame_rate(blender, smoke_bundle, tmp_path):
@@ -243,27 +243,6 @@ def test_renamed_joints_still_pose_draw_and_export(blender, request, topology, t
     assert {b.name for b in arm.data.bones if "diffhead_joint" in b} == {"neck", "root", "Jaw", "eye.L", "eye.R"}
 
 
-def _mesh_now(bpy, mesh):
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    depsgraph.update()
-    evaluated = mesh.evaluated_get(depsgraph).to_mesh()
-    co = np.zeros(len(evaluated.vertices) * 3, np.float32)
-    evaluated.vertices.foreach_get("co", co)
-    return co.reshape(-1, 3).astype(np.float64)
-
-
-def _evaluated_pose(bpy, arm):
-    """``(5, 3)``: each joint's evaluated local rotation (its mode, its constraints) as FLAME's axis-angle."""
-    from blender_addon.rig import drivers_math
-    from blender_addon.rig.animation import joint_bones
-
-    evaluated = arm.evaluated_get(bpy.context.evaluated_depsgraph_get())
-    quaternions = [tuple(evaluated.convert_space(pose_bone=evaluated.pose.bones[pb.name],
-                                                 matrix=evaluated.pose.bones[pb.name].matrix, from_space="POSE",
-                                                 to_space="LOCAL").to_quaternion()) for pb in joint_bones(arm)]
-    return drivers_math.quaternions_to_axis_angles(np.array(quaternions))
-
-
 @pytest.mark.parametrize("topology", ["stand-in", "real FLAME"])
 def test_any_rotation_mode_gives_the_flame_shape(blender, request, topology):
     """Issue 27 #3: animators switch the jaw to XYZ Euler (and the neck to axis-angle, an eye to
@@ -285,14 +264,14 @@ def test_any_rotation_mode_gives_the_flame_shape(blender, request, topology):
     neck.rotation_axis_angle = (0.3, 0.6, 0.8, 0.0)
     eye.rotation_euler = Euler((0.1, -0.2, 0.05), "ZYX")
     arm.update_tag()
-    pose = _evaluated_pose(bpy, arm)
+    pose = evaluated_pose(bpy, arm)
     assert abs(np.linalg.norm(pose[2]) - np.linalg.norm(Euler((0.4, 0.05, -0.1), "XYZ").to_quaternion().to_axis_angle()[1])) < 1e-6
-    error = np.abs(_mesh_now(bpy, mesh) - avatar.vertices(expression, pose)).max()
+    error = np.abs(mesh_now(bpy, mesh) - avatar.vertices(expression, pose)).max()
     print(f"Euler / axis-angle joints ({topology}): rig vs bundle max {error:.2g} m")
     assert error < 1e-6
     assert np.abs(np.array(jaw.diffhead_rotation) - pose[2]).max() < 1e-6  # the panel's readout
     jaw.diffhead_rotation = (0.2, 0.0, 0.1)  # and its setter, in the bone's own mode
-    assert jaw.rotation_mode == "XYZ" and np.abs(_evaluated_pose(bpy, arm)[2] - (0.2, 0.0, 0.1)).max() < 1e-6
+    assert jaw.rotation_mode == "XYZ" and np.abs(evaluated_pose(bpy, arm)[2] - (0.2, 0.0, 0.1)).max() < 1e-6
 
 
 @pytest.mark.parametrize("topology", ["stand-in", "real FLAME"])
@@ -315,10 +294,10 @@ def test_a_gaze_constraint_moves_the_correctives_and_the_exported_sequence(blend
         constraint.target, constraint.track_axis = target, "TRACK_Z"  # FLAME's eyes look along +Z
     arm.pose.bones["expressions"]["diffhead_expression"] = [0.5] * avatar.num_expression
     arm.update_tag()
-    pose = _evaluated_pose(bpy, arm)
+    pose = evaluated_pose(bpy, arm)
     angle = np.degrees(np.linalg.norm(pose[3]))
     assert 5 < angle < 60 and not pose[:3].any()
-    error = np.abs(_mesh_now(bpy, mesh) - avatar.vertices(np.full(avatar.num_expression, 0.5), pose)).max()
+    error = np.abs(mesh_now(bpy, mesh) - avatar.vertices(np.full(avatar.num_expression, 0.5), pose)).max()
     print(f"gaze constraint ({topology}): eyes {angle:.1f} degrees, rig vs bundle max {error:.2g} m")
     assert error < 1e-6
     scene = bpy.context.scene
@@ -399,8 +378,8 @@ def test_the_eyes_follow_their_target_through_the_flame_joints(blender, request,
             head, gaze = pb.matrix.translation, pb.matrix.to_3x3() @ Vector((0.0, 0.0, 1.0))
             angle = gaze.angle(Vector(location) - head)
             assert angle < 1e-4, (eye, angle)
-        pose = _evaluated_pose(bpy, arm)
-        assert np.abs(_mesh_now(bpy, mesh) - avatar.vertices(np.zeros(avatar.num_expression), pose)).max() < 1e-6
+        pose = evaluated_pose(bpy, arm)
+        assert np.abs(mesh_now(bpy, mesh) - avatar.vertices(np.zeros(avatar.num_expression), pose)).max() < 1e-6
 
 
 def test_the_pose_correctives_switch(blender, smoke_bundle):
@@ -416,13 +395,13 @@ def test_the_pose_correctives_switch(blender, smoke_bundle):
     keys = mesh.data.shape_keys.key_blocks
     with bpy.context.temp_override(object=arm, active_object=arm):
         assert bpy.ops.diffhead.pose_correctives(enable=False) == {"FINISHED"}
-    _mesh_now(bpy, mesh)
+    mesh_now(bpy, mesh)
     drivers = [fc for fc in mesh.data.shape_keys.animation_data.drivers if "Pose" in fc.data_path]
     assert len(drivers) == 36 and all(fc.mute for fc in drivers) and not any(k.value for k in keys if k.name.startswith("Pose"))
     with bpy.context.temp_override(object=arm, active_object=arm):
         assert bpy.ops.diffhead.pose_correctives(enable=True) == {"FINISHED"}
     assert not any(fc.mute for fc in drivers)
-    assert np.abs(_mesh_now(bpy, mesh) - avatar.vertices(np.zeros(avatar.num_expression), pose)).max() < 1e-6
+    assert np.abs(mesh_now(bpy, mesh) - avatar.vertices(np.zeros(avatar.num_expression), pose)).max() < 1e-6
 
 
 def _pose_mode_context(bpy, arm):
@@ -479,9 +458,9 @@ def test_the_expression_is_held_by_the_pose_library_keying_sets_and_copy_paste_p
     set_pose(arm, np.zeros(avatar.num_expression), np.zeros((5, 3)))
     arm.pose.apply_pose_from_action(asset, evaluation_time=bpy.context.scene.frame_current)
     assert np.abs(np.array(controls["diffhead_expression"]) - smile).max() < 1e-6
-    pose = _evaluated_pose(bpy, arm)
+    pose = evaluated_pose(bpy, arm)
     assert np.abs(pose[2] - (0.2, 0.0, 0.0)).max() < 1e-6
-    assert np.abs(_mesh_now(bpy, mesh) - avatar.vertices(smile, pose)).max() < 1e-6
+    assert np.abs(mesh_now(bpy, mesh) - avatar.vertices(smile, pose)).max() < 1e-6
 
 
 def fcurves_of_rig(arm):
@@ -501,8 +480,7 @@ def test_an_animators_session_exports_to_a_glb_that_plays_the_same(blender, real
     import addon_utils
 
     from blender_addon.rig.animation import set_pose
-    from tests.blender_addon.engine_reference import GlbEngine, glb_carried_weights, smplx_vertices
-    from tests.blender_addon.test_export import _assert_within, _to_template
+    from tests.blender_addon.test_export import _assert_within
 
     bpy = blender
     _, arm, mesh = import_avatar(bpy, real_topology_bundle)
@@ -560,20 +538,15 @@ def test_an_animators_session_exports_to_a_glb_that_plays_the_same(blender, real
     expected, blender_mesh = [], []
     for frame in range(1, 25):
         scene.frame_set(frame)
-        expected.append((np.array(controls["diffhead_expression"]), _evaluated_pose(bpy, arm)))
-        blender_mesh.append(_mesh_now(bpy, mesh))
+        expected.append((np.array(controls["diffhead_expression"]), evaluated_pose(bpy, arm)))
+        blender_mesh.append(mesh_now(bpy, mesh))
     expression = np.stack([e for e, _ in expected])
     pose = np.stack([p for _, p in expected])
     rig_error = max(np.abs(blender_mesh[t] - avatar.vertices(expression[t], pose[t])).max() for t in range(24))
     scene.frame_set(1)
     with bpy.context.temp_override(object=mesh, active_object=mesh):
         assert bpy.ops.diffhead.export_avatar(filepath=str(tmp_path / "session.glb"), file_format="glb") == {"FINISHED"}
-    engine = GlbEngine(tmp_path / "session.glb")
-    index = _to_template(avatar, engine.positions)
-    carried = smplx_vertices({**avatar.rig, "weights": glb_carried_weights(avatar.rig["weights"])}, expression, pose)
-    played = [engine.skin(*reversed(engine.animation_frame(t / 24))) for t in range(24)]
-    to_blender = max(np.abs(played[t] - blender_mesh[t][index]).max() for t in range(24))
-    to_carried = max(np.abs(played[t] - carried[t][index]).max() for t in range(24))
+    to_blender, to_carried = glb_playback_errors(tmp_path / "session.glb", avatar, expression, pose, blender_mesh, 24)
     print(f"animator's session (24 frames): rig vs bundle {rig_error:.2g} m, GLB played vs Blender {to_blender:.2g} m "
           f"({to_carried:.2g} m with the weights a GLB carries); jaw up to {np.abs(pose[:, 2]).max():.2f} rad, eyes up "
           f"to {np.degrees(np.linalg.norm(pose[:, 3], axis=1)).max():.0f} degrees")
@@ -604,7 +577,7 @@ def test_a_sequence_keys_each_joint_in_its_own_rotation_mode(blender, smoke_bund
 
     for t in range(T):
         scene.frame_set(1 + t)
-        got = Rotation.from_rotvec(_evaluated_pose(bpy, arm)).as_matrix()
+        got = Rotation.from_rotvec(evaluated_pose(bpy, arm)).as_matrix()
         want = Rotation.from_rotvec(pose[t].reshape(5, 3)).as_matrix()
         assert np.abs(got - want).max() < 1e-5, t
 

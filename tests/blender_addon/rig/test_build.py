@@ -9,22 +9,14 @@ import numpy as np
 import pytest
 
 from diffhead_formats.bundle import load_avatar
-from tests.blender_addon.helpers import import_avatar
+from tests.blender_addon.helpers import import_avatar, mesh_now, user_object
 
 
 def _evaluated(bpy, arm, mesh, expression, pose):
-    from blender_addon.rig import drivers_math
+    from blender_addon.rig.animation import set_pose
 
-    arm.pose.bones["expressions"]["diffhead_expression"] = [float(x) for x in expression]
-    for j, name in enumerate(("root", "neck", "jaw", "left_eye", "right_eye")):
-        arm.pose.bones[name].rotation_quaternion = drivers_math.axis_angle_to_quaternion(pose[j])
-    arm.update_tag()
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    depsgraph.update()
-    evaluated = mesh.evaluated_get(depsgraph).to_mesh()
-    co = np.zeros(len(evaluated.vertices) * 3, np.float32)
-    evaluated.vertices.foreach_get("co", co)
-    return co.reshape(-1, 3).astype(np.float64)
+    set_pose(arm, expression, pose)
+    return mesh_now(bpy, mesh)
 
 
 def test_imported_rig_matches_the_bundle_articulation(blender, smoke_bundle):
@@ -182,12 +174,7 @@ def test_a_failure_midway_leaves_the_scene_exactly_as_it_was(blender, smoke_bund
     import blender_addon.rig.build as build
 
     bpy = blender
-    mesh = bpy.data.meshes.new("user_mesh")
-    mesh.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [(0, 1, 2)])
-    user = bpy.data.objects.new("user_object", mesh)
-    bpy.context.collection.objects.link(user)
-    bpy.context.view_layer.objects.active = user
-    user.select_set(True)
+    user = user_object(bpy)
     bpy.ops.object.mode_set(mode="EDIT")
     before, mode = _counts(bpy), bpy.context.mode
     assert mode == "EDIT_MESH"
