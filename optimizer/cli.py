@@ -492,7 +492,7 @@ def _cmd_view(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
-    from .train.config import ABLATIONS, PRESETS
+    from .train.presets import ABLATIONS, PRESETS
 
     parser = argparse.ArgumentParser(prog="diffhead", description="Text in, an animatable FLAME head avatar out.")
     parser.add_argument("--version", action="version", version=f"diffhead {__version__}")
@@ -712,7 +712,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: see optimizer/toy_world/train.py)")
     t.add_argument("--resume", action="store_true", help="continue from DIR.train/checkpoint.pt")
     t.set_defaults(func=_cmd_toy_world_train)
-    from .train.config import TOY_WORLD_MODEL
+    from .train.presets import TOY_WORLD_MODEL
 
     t = toy.add_parser("check", help="the prior checked first: sample world prompts with StableDiffusionPipeline "
                                      "and classify the samples with the world's CLIP (DIR/clip)")
@@ -749,11 +749,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)  # first: --help needs no torch (the imports below do)
     from diffhead_formats.bundle import BundleError
     from .guidance.loading import ModelLoadError
     from .head import HeadFileError, UnsafePickleError
 
-    args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except (HeadFileError, UnsafePickleError, ModelLoadError, BundleError, FileNotFoundError,

@@ -67,3 +67,14 @@ def test_the_paper_preset_is_not_run_on_a_cpu_unless_named(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no --preset given" in err and "hours" in err and "give --preset paper to run it anyway" in err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_help_needs_no_torch():
+    """Issue 28 #10: `diffhead --help` took 8.6 s, most of it importing torch for the parser's
+    choices; the parser is torch-free now (the presets' names in optimizer/train/presets.py)."""
+    code = "import sys; from optimizer.cli import build_parser; build_parser().format_help(); print('torch' in sys.modules)"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0 and result.stdout.strip() == "False", result.stdout + result.stderr
+    result = subprocess.run([sys.executable, "-m", "optimizer", "generate", "--help"], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0 and "--preset" in result.stdout
