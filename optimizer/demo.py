@@ -91,4 +91,19 @@ def _demo_blender(bundle: Path, out: Path) -> int:
         print(error_line(f"the GLB export failed: {result.stderr.strip().splitlines()[-1:]}"), file=sys.stderr)
         return EXIT_FAILED
     print(f"[4] exported for other tools (Unity, Unreal, three.js): {glb}")
+    for line in next_steps(out):
+        print(line)
     return 0
+
+
+def next_steps(out: Path) -> list[str]:
+    """What a user runs after the demo (issue 28: the demo's last lines said nothing of it): another
+    prompt of the world, the viewer, an export; the README's Next steps give the same."""
+    return ["next:",
+            f'  diffhead generate "a red person with white hair" --preset toy --out {out / "red"}   # another of the '
+            "world's prompts, about 2 minutes",
+            f"  diffhead view {out / DEMO_NAME}                  # the avatar in the browser (once: diffhead view "
+            "--install-three)",
+            f"  python -m blender_addon.batch export {out / DEMO_NAME} --format fbx --out {out / (DEMO_NAME + '.fbx')}"
+            "   # GLB, FBX or OBJ for an engine",
+            "  real avatars of any prompt: README.md, Real use (FLAME, Stable Diffusion, SAM, a GPU)"]
