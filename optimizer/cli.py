@@ -235,6 +235,7 @@ def _cmd_edit(args: argparse.Namespace) -> int:
 def _train(config, args: argparse.Namespace) -> int:
     """Run ``config`` into ``args.out`` (generate and edit): the output policy, resume, the
     progress bar or JSON events, the bundle."""
+    from .outputs import clean_run_dir, run_dir_of
     from .train.checkpoint import check_outputs, check_resumable
     from .train.loop import RunInterrupted, Trainer, write_json_line
 
@@ -253,22 +254,31 @@ def _train(config, args: argparse.Namespace) -> int:
                 bar.set_postfix_str(f"{event['phase']} sds {losses['sds']:.3g}"
                                     + (f" seg {losses['seg']:.3g}" if "seg" in losses else ""), refresh=False)
                 bar.refresh()
-            elif event.get("event") in (NOTE, ROLLBACK):
-                bar.write(f"diffhead: {event.get('message') or event}")
-    trainer = Trainer(config, args.out, progress=report, overwrite=args.overwrite)
-    if args.progress != "json":
-        from tqdm import tqdm
-
-        bar = tqdm(total=config.schedule.iterations, desc="diffhead", unit="it", file=sys.stderr)
-        bar.n = trainer.state.iteration
+            elif event.get("event") in (NOTE, ROLLBACK):  # stderr, with the bar (tqdm.write's default is stdout)
+                bar.write(f"diffhead: {event.get('message') or event}", file=sys.stderr)
+    run_dir = run_dir_of(Path(args.out))
+    fresh = not run_dir.exists()
     try:
-        bundle = trainer.run(resume=args.resume)
-    except RunInterrupted as exc:
-        print(f"diffhead: {exc}; continue with --resume", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    finally:
-        if bar is not None:
-            bar.close()
+        trainer = Trainer(config, args.out, progress=report, overwrite=args.overwrite)
+        if args.progress != "json":
+            from tqdm import tqdm
+
+            bar = tqdm(total=config.schedule.iterations, desc="diffhead", unit="it", file=sys.stderr)
+            bar.n = trainer.state.iteration
+        try:
+            bundle = trainer.run(resume=args.resume)
+        except RunInterrupted as exc:
+            print(f"diffhead: {exc}; continue with --resume", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        finally:
+            if bar is not None:
+                bar.close()
+    except BaseException:
+        # a run that failed before its first checkpoint (a model that would not load) has nothing
+        # to resume: its fresh OUT.run goes (issue 28 #2: wizard.run/ stayed behind)
+        if fresh and not (run_dir / "checkpoint.pt").exists():
+            clean_run_dir(run_dir)
+        raise
     if args.progress != "json":
         print(f"wrote the avatar bundle {bundle}")
     return 0

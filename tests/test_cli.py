@@ -81,3 +81,14 @@ def test_help_needs_no_torch():
     result = subprocess.run([sys.executable, "-m", "optimizer", "generate", "--help"], capture_output=True, text=True,
                             timeout=120)
     assert result.returncode == 0 and "--preset" in result.stdout
+
+
+def test_a_run_whose_model_does_not_load_leaves_no_run_folder(tmp_path, capsys):
+    """Issue 28 #2: a model that does not load (here a folder that is not there) ends the run
+    before its first checkpoint: nothing to resume, so its fresh OUT.run/ goes; the stand-in
+    head's note went to stdout, everything else to stderr: the notes go to stderr too."""
+    assert main(["generate", "a wizard wearing a hat", "--out", str(tmp_path / "wizard"), "--preset", "smoke",
+                 "--model", str(tmp_path / "no-such-model"), "--device", "cpu"]) == 2
+    captured = capsys.readouterr()
+    assert "no-such-model" in captured.err and "no FLAME model given" not in captured.out
+    assert list(tmp_path.iterdir()) == []
