@@ -92,3 +92,15 @@ def test_a_run_whose_model_does_not_load_leaves_no_run_folder(tmp_path, capsys):
     captured = capsys.readouterr()
     assert "no-such-model" in captured.err and "no FLAME model given" not in captured.out
     assert list(tmp_path.iterdir()) == []
+
+
+def test_help_says_the_defaults():
+    """Issue 28 #3 / #10: `--help` shows what an option does when left out (render's 512 px frames
+    were only in the code)."""
+    from optimizer.cli import build_parser
+
+    commands = build_parser()._subparsers._group_actions[0].choices
+    render = commands["render"].format_help()
+    assert "(default: 512)" in " ".join(render.split()) and "(default: 360.0)" in " ".join(render.split())
+    generate = " ".join(commands["generate"].format_help().split())
+    assert "(default: None)" not in generate and "(default: False)" not in generate

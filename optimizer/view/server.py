@@ -211,9 +211,9 @@ class ViewerServer(http.server.ThreadingHTTPServer):
         self.verbose = verbose
         try:
             super().__init__((host, int(port)), _Handler)
-        except OSError as exc:
-            raise OSError(f"cannot listen on {host}:{port} ({exc.strerror or exc}): choose another --port "
-                          "(0 picks a free one)") from None
+        except OSError as exc:  # a port in use: a usage error like the others (exit 2, issue 28 #10)
+            raise ViewerError(f"cannot listen on {host}:{port} ({exc.strerror or exc}): choose another --port "
+                              "(0 picks a free one)") from None
         self.port = self.server_address[1]
         self.url = f"http://{HOST}:{self.port}/"
         self.allowed_hosts = {f"{HOST}:{self.port}", f"localhost:{self.port}"}

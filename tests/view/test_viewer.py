@@ -342,6 +342,15 @@ def test_server_binds_127_0_0_1_only(tmp_path, capsys):
             ViewerServer(glb, three, port=0, host=host)
     assert main(["view", str(glb), "--three", str(three), "--host", "0.0.0.0", "--no-open"]) == 2
     assert "127.0.0.1 only" in capsys.readouterr().err
+    # a port in use is a usage error too, exit 2 like every other (issue 28 #10: it was 1)
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert main(["view", str(glb), "--three", str(three), "--port", str(port), "--no-open"]) == 2
+    assert f"cannot listen on 127.0.0.1:{port}" in capsys.readouterr().err
 
 
 def test_missing_three_is_an_error_naming_the_command(tmp_path, capsys, monkeypatch):
