@@ -4,11 +4,12 @@
 ``"event"``:
 
 - ``progress``: ``iteration``, ``total``, ``phase``, ``losses`` (name -> float), ``it_per_s``,
-  ``eta_s``, ``preview`` (a PNG path or null) and the stability counts (``rollbacks``,
-  ``guidance_nonfinite``, ``mask_fallbacks``, ``mask_background_rejections``);
+  ``eta_s``, ``preview`` (a PNG path or null), ``device`` (the torch device the run uses, e.g.
+  ``cpu``, ``cuda:0``) and the stability counts (``rollbacks``, ``guidance_nonfinite``,
+  ``mask_fallbacks``, ``mask_background_rejections``);
 - ``note``: ``message``, something the user should know (a fallback, a resume, a cleaned leftover);
 - ``rollback``: ``iteration``, ``lr_scale``: a non-finite step was undone;
-- ``done``: ``iteration``, ``total``, ``bundle`` (the bundle folder written).
+- ``done``: ``iteration``, ``total``, ``bundle`` (the bundle folder written), ``device``.
 
 ``diffhead batch --progress json`` prints, per avatar finished, an ``avatar`` event
 (``prompt``, ``seed``, ``folder``, ``status``, ``attempts``, ``seconds``, ``error``) and then a

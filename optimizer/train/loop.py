@@ -578,7 +578,8 @@ class Trainer:
                     self.progress({"event": PROGRESS, "iteration": i, "total": total,
                                    "phase": self.schedule.phase(i - 1), "losses": losses,
                                    "it_per_s": rate, "eta_s": (total - i) / max(rate, 1e-9),
-                                   "preview": self.latest_preview, **state.stability()})
+                                   "preview": self.latest_preview, "device": str(self.device),
+                                   **state.stability()})
                     if state.iteration != i:  # an overflowed budget: the iterations since are redone
                         if self._stop_signal is None:
                             continue
@@ -605,7 +606,8 @@ class Trainer:
         if self._stop_signal is not None:
             self.progress({"event": NOTE, "message": f"signal {signal.Signals(self._stop_signal).name} arrived "
                            "during the final write; the bundle was completed first"})
-        self.progress({"event": DONE, "iteration": state.iteration, "total": total, "bundle": str(bundle)})
+        self.progress({"event": DONE, "iteration": state.iteration, "total": total, "bundle": str(bundle),
+                       "device": str(self.device)})
         return bundle
 
     # -- outputs --------------------------------------------------------------------------------------

@@ -58,8 +58,10 @@ def test_a_local_ray_runs_four_prompts_to_four_bundles_as_the_local_engine_does(
     for row in data["rows"]:
         assert row["status"] == "done" and row["attempts"] == 1 and row["seconds"] > 0 and "gpus none" in row["device"]
         assert read_bundle(out / row["folder"]).prompt == row["prompt"]
+        assert ": cpu (" in row["device"]  # the device the run used, as its events say (not the "auto" asked for)
     assert [e for e in events if e["event"] == "batch"][-1]["done"] == 4
     local_out, _ = local_batch
+    assert all(row["device"].endswith(": cpu") for row in _manifest(local_out)["rows"])  # issue 28 #9: was "host: auto"
     for folder in row_folder_names([BatchRow(p, 0) for p in PROMPTS[:2]]):
         assert _same_bundle(out / folder, local_out / folder), folder  # same rows and seeds, same bundles
 

@@ -24,7 +24,7 @@ def test_cli_smoke_run_writes_a_valid_bundle(tmp_path, offline_models):
     assert progress[-1]["iteration"] == progress[-1]["total"] == 24
     assert {"phase", "losses", "it_per_s", "eta_s", "preview"} <= set(progress[-1])
     assert any(e["event"] == "note" and "stand-in" in e["message"] for e in events)
-    assert events[-1] == {"event": "done", "iteration": 24, "total": 24, "bundle": str(out)}
+    assert events[-1] == {"event": "done", "iteration": 24, "total": 24, "bundle": str(out), "device": "cpu"}
     bundle = read_bundle(out)
     assert bundle.prompt == "a zombie" and bundle.meta["config"]["preset"] == "smoke"
     assert bundle.texture_png.is_file() and bundle.texture_latent.shape == (4, 64, 64)
