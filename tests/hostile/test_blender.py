@@ -166,7 +166,8 @@ def test_a_full_disk_is_one_line_and_keeps_what_was_there(bundle, full_disk, cas
 ZEROS_14 = ",0" * 14
 BAD_VALUES = [  # id, arguments after the bundle, message fragment
     # Blender clamps the shape keys to the avatar's range: an OBJ at another expression, "wrote"
-    ("expression-beyond-range", ["--expression", "0,10.5"], "--expression: 10.5 is outside the avatar's range [-10, 10]"),
+    ("expression-beyond-range", ["--expression", "0,100.5"],
+     "--expression: 100.5 is outside the avatar's range [-100, 100]"),  # +-100 since issue 27 #12
     ("expression-huge", ["--expression", "1e300"], "--expression: 1e+300 is outside the avatar's range"),
     # the angle overflowed: "math domain error", naming nothing
     ("pose-huge", ["--pose", "1e300" + ZEROS_14], "--pose: 1e+300 is outside [-6.283, 6.283] radians"),
