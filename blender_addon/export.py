@@ -982,11 +982,17 @@ def _write_rigged(out: Path, fmt: str, arm_obj, mesh_obj, correctives: bool, seq
             expected = Expected(mesh=mesh.name, morph_targets=morphs, animated=sequence is not None)
             if sequence is not None:
                 keyframe_portable_rig(arm, mesh, sequence, description)
+            # the exporters name the animation after the scene ("Scene"): after the clip instead (issue 28 #7)
+            scene_name = scene.name
+            if sequence is not None and sequence.name:
+                scene.name = sequence.name
             try:
                 (export_glb if fmt == "glb" else export_fbx)(tmp, arm, mesh, animated=sequence is not None)
             except RuntimeError as exc:  # bpy.ops' text of the exporter's own exception (a full disk: OSError)
                 raise ExportError(f"{out}: Blender's {fmt.upper()} exporter failed ({exporter_failure(str(exc))}); "
                                   "nothing was kept") from None
+            finally:
+                scene.name = scene_name
         finally:
             _restore([mesh, arm], names)
             scene.frame_start, scene.frame_end, scene.frame_current, scene.render.fps, scene.render.fps_base = timeline

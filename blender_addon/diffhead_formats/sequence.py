@@ -11,7 +11,7 @@ neck, jaw, left eye, right eye; optional ``fps``. Tracker layouts are accepted w
 from __future__ import annotations
 
 import os
-from pathlib import Path
+from pathlib import Path, PurePath
 
 import numpy as np
 
@@ -21,13 +21,16 @@ __all__ = ["FlameSequence", "load_sequence", "write_sequence"]
 
 
 class FlameSequence:
-    """A loaded sequence: ``expression (T, E)`` and ``pose (T, 15)`` float32 arrays."""
+    """A loaded sequence: ``expression (T, E)`` and ``pose (T, 15)`` float32 arrays; ``name`` is
+    what an animation of it is called (default: its file's name without the extension)."""
 
-    def __init__(self, expression: np.ndarray, pose: np.ndarray, source: str = "", fps: float | None = None) -> None:
+    def __init__(self, expression: np.ndarray, pose: np.ndarray, source: str = "", fps: float | None = None,
+                 name: str = "") -> None:
         self.expression = expression
         self.pose = pose
         self.source = source
         self.fps = fps
+        self.name = name or (PurePath(str(source)).stem if source else "")
 
     def __len__(self) -> int:
         return len(self.pose)

@@ -226,9 +226,7 @@ STASH_TRACK = "[Action Stash]"
 
 def clip_name(sequence) -> str:
     """A clip's Action name: its file's name without the extension."""
-    from pathlib import PurePath
-
-    return PurePath(str(sequence.source)).stem or "FLAME sequence"
+    return sequence.name or "FLAME sequence"
 
 
 def keyframe_sequence(rig, sequence, scene, window_manager=None, as_strip: bool = False) -> str:
@@ -382,4 +380,6 @@ def sample_sequence(rig, scene, frame_start: int | None = None, frame_end: int |
     expression, quaternions = read
     pose = drivers_math.quaternions_to_axis_angles(quaternions).reshape(len(frames), 15)
     fps = scene.render.fps / scene.render.fps_base
-    return FlameSequence(expression.astype(np.float32), pose.astype(np.float32), "", fps), how
+    data = rig.animation_data
+    name = data.action.name if data is not None and data.action is not None else scene.name  # the clip's name
+    return FlameSequence(expression.astype(np.float32), pose.astype(np.float32), "", fps, name=name), how

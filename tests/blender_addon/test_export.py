@@ -516,6 +516,7 @@ def test_animated_glb_and_fbx_reproduce_smplx_at_every_frame(blender, head, tmp_
     assert report["issues"]["numErrors"] == 0, report["issues"]["messages"]
     engine = GlbEngine(glb)
     (animation,) = engine.gltf["animations"]
+    assert animation["name"] == "talk"  # after the clip, not the exporter's "Scene" (issue 28 #7)
     paths = {(engine.nodes[c["target"]["node"]]["name"], c["target"]["path"]) for c in animation["channels"]}
     assert {(j, p) for j in JOINTS for p in ("rotation", "translation")} <= paths
     index = _to_template(avatar, engine.positions)
@@ -834,6 +835,8 @@ def test_glb_export_carries_the_scenes_animation_frame_by_frame(blender, head, t
     pose = np.stack([p for _, p in expected])
     rig_error = max(np.abs(blender_mesh[t] - avatar.vertices(expression[t], pose[t])).max() for t in range(6))
     to_blender, to_carried = glb_playback_errors(tmp_path / "keyed.glb", avatar, expression, pose, blender_mesh, 30)
+    assert _glb_json(tmp_path / "keyed.glb")["animations"][0]["name"] == arm.animation_data.action.name
+    assert bpy.context.scene.name == "Scene"  # the scene's own name back
     print(f"scene animation ({name}): Blender rig vs bundle {rig_error:.2g} m; GLB played vs Blender's mesh "
           f"{to_blender:.2g} m ({to_carried:.2g} m with the skin weights a GLB carries), 6 frames, eyes "
           f"{np.degrees(np.linalg.norm(pose[:, 3], axis=1)).max():.0f} degrees at most")
