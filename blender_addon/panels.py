@@ -75,7 +75,7 @@ class DIFFHEAD_PT_avatar_pose(_AvatarSubpanel, bpy.types.Panel):
     bl_label = "Pose and Gaze"
 
     def draw(self, context):
-        from .rig.animation import joint_bones
+        from .rig.animation import joint_bones, rotation_property
         from .rig.build import pose_correctives_on
 
         layout = self.layout
@@ -95,7 +95,7 @@ class DIFFHEAD_PT_avatar_pose(_AvatarSubpanel, bpy.types.Panel):
             column = layout.column(align=True)
             column.prop(pb, JOINT_ROTATION, text=pb.name)
             # the bone's own channels in its mode: what I over a field keys (the FLAME view cannot be keyed)
-            column.prop(pb, rotation_channels(pb), text="")
+            column.prop(pb, rotation_property(pb.rotation_mode), text="")
 
 
 class DIFFHEAD_PT_avatar_edit(_AvatarSubpanel, bpy.types.Panel):
@@ -113,12 +113,6 @@ class DIFFHEAD_PT_avatar_edit(_AvatarSubpanel, bpy.types.Panel):
         row = layout.row()
         row.enabled = State.job is None
         row.operator(names.OP_EDIT, icon="GREASEPENCIL")
-
-
-def rotation_channels(pose_bone) -> str:
-    """The property that holds a bone's rotation in its mode (the one keyframes hold)."""
-    return {"QUATERNION": "rotation_quaternion", "AXIS_ANGLE": "rotation_axis_angle"}.get(pose_bone.rotation_mode,
-                                                                                        "rotation_euler")
 
 
 class DIFFHEAD_PT_generate(_Sidebar, bpy.types.Panel):

@@ -76,17 +76,11 @@ def skin_group_names(rig) -> list[str]:
 
 
 def set_joint_rotation(pb, axis_angle) -> None:
-    """Set a joint's rotation to a FLAME axis-angle in the bone's own rotation mode."""
-    from mathutils import Quaternion
-
-    q = Quaternion(drivers_math.axis_angle_to_quaternion(axis_angle))
-    if pb.rotation_mode == "QUATERNION":
-        pb.rotation_quaternion = q
-    elif pb.rotation_mode == "AXIS_ANGLE":
-        axis, angle = q.to_axis_angle()
-        pb.rotation_axis_angle = (angle, *axis)
-    else:
-        pb.rotation_euler = q.to_euler(pb.rotation_mode, pb.rotation_euler)  # the nearest to the current one
+    """Set a joint's rotation to a FLAME axis-angle in the bone's own rotation mode (Euler
+    angles the nearest to the bone's current ones)."""
+    prop, values = rotation_channels(pb.rotation_mode, [drivers_math.axis_angle_to_quaternion(axis_angle)],
+                                     pb.rotation_euler)
+    setattr(pb, prop, tuple(values[0]))
 
 
 def joint_rotation(pb) -> np.ndarray:
@@ -193,25 +187,31 @@ def write_keys(fcurve, frames: np.ndarray, values: np.ndarray) -> None:
     fcurve.update()
 
 
-def rotation_channels(mode: str, quaternions: np.ndarray) -> tuple[str, np.ndarray]:
-    """A joint's rotations ``(K, 4)`` as the channels of rotation mode ``mode``: ``(property,
-    (K, C) values)``: the quaternions themselves, axis-angles ``(angle, x, y, z)``, or Euler
-    angles of that order, each frame's the nearest to the last (no 360-degree jumps)."""
+def rotation_property(mode: str) -> str:
+    """The pose bone property that holds a rotation in ``mode`` (the one keyframes hold)."""
+    return {"QUATERNION": "rotation_quaternion", "AXIS_ANGLE": "rotation_axis_angle"}.get(mode, "rotation_euler")
+
+
+def rotation_channels(mode: str, quaternions, euler_start=(0.0, 0.0, 0.0)) -> tuple[str, np.ndarray]:
+    """Rotations ``(K, 4)`` as the channels of rotation mode ``mode``: ``(property, (K, C)
+    values)``: the quaternions themselves, axis-angles ``(angle, x, y, z)``, or Euler angles of
+    that order, each the nearest to the one before (from ``euler_start``: no 360-degree jumps)."""
     from mathutils import Euler, Quaternion
 
+    prop = rotation_property(mode)
     if mode == "QUATERNION":
-        return "rotation_quaternion", np.asarray(quaternions, np.float64)
+        return prop, np.asarray(quaternions, np.float64)
     if mode == "AXIS_ANGLE":
         values = []
         for q in quaternions:
             axis, angle = Quaternion(q).to_axis_angle()
             values.append((angle, *axis))
-        return "rotation_axis_angle", np.array(values)
-    values, last = [], Euler((0.0, 0.0, 0.0), mode)
+        return prop, np.array(values)
+    values, last = [], Euler(tuple(euler_start), mode)
     for q in quaternions:
         last = Quaternion(q).to_euler(mode, last)
         values.append(tuple(last))
-    return "rotation_euler", np.array(values)
+    return prop, np.array(values)
 
 
 LINEAR = 1  # the "LINEAR" item of a keyframe's interpolation, as foreach_set takes it
