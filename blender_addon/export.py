@@ -51,9 +51,8 @@ import numpy as np
 from .diffhead_formats.bundle import axis_angle_to_matrix
 from .diffhead_formats.engine_rig import RIG_DESCRIPTION_VERSION, joint_shifts, pose_feature
 from .names import (BUNDLE_PROPERTY, EXPRESSION_KEY_PREFIX, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY,
-                    JOINT_NAMES, is_driven_bone,
-                    POSE_KEY_PREFIX, RIG_DESCRIPTION_PROPERTY, deform_bone, expression_key, joint_shift_piece_property,
-                    joint_shift_property, pose_key)
+                    JOINT_NAMES, POSE_KEY_PREFIX, RIG_DESCRIPTION_PROPERTY, deform_bone, expression_key,
+                    is_driven_bone, joint_shift_piece_property, joint_shift_property, pose_key)
 from .rig import drivers_math
 from .rig.animation import (expression_owner, fcurves_of, find_rig, get_expression, joint_bones, joint_name_of,
                              skin_group_names, write_keys)
@@ -334,7 +333,8 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True, bake_tran
         for name in [k for k in obj.keys() if k in (EXPRESSION_PROPERTY, BUNDLE_PROPERTY, EXPRESSION_KEY_SCALE_PROPERTY)
                      or k.startswith(joint_shift_property(""))]:
             del obj[name]
-    controls = [pb.name for pb in arm_obj.pose.bones if EXPRESSION_PROPERTY in pb]  # not a joint: not exported
+    owner = expression_owner(arm_obj)
+    controls = {owner.name} if owner != arm_obj else set()  # the expressions control: not a joint, not exported
     flame_up = np.array(arm_obj.matrix_world.to_3x3()) @ np.array([0.0, 1.0, 0.0])  # FLAME's +Y in armature space
     if bake_transform:
         _bake_object_transform(arm_obj, mesh_obj)

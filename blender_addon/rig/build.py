@@ -1,7 +1,9 @@
 """Build a rigged FLAME head in the scene from a validated bundle (bpy code only here).
 
-Expressions are set on the rig: the armature object's ``diffhead_expression`` property (one
-coefficient per component; the panel shows sliders, sequences keyframe it). The ``Exp###``
+Expressions are set on the rig: the ``diffhead_expression`` property of its ``expressions``
+control bone (one coefficient per component; the panel shows sliders, sequences keyframe it;
+a pose bone's property, so that Blender's Pose Library, Copy / Paste Pose and keying sets hold
+it). The ``Exp###``
 shape keys follow it by drivers, because the bones need the expression too (FLAME's joints
 move with it, see ``drivers_math``).
 
@@ -30,13 +32,13 @@ import bpy
 import numpy as np
 
 from . import drivers_math
+from .controls import add_controls
 from ..diffhead_formats.bundle import Bundle, latent_to_rgb
 from ..diffhead_formats.constants import prompt_slug
-from ..names import (BUNDLE_PROPERTY, EXPRESSION_BONE, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY,
-                     HELPER_BONE_COLLECTION, JOINT_BONE_COLLECTION, JOINT_NAMES, is_driven_bone,
-                     JOINT_PROPERTY, POSE_KEY_PREFIX, deform_bone,
-                     PROMPT_PROPERTY, expression_key, helper_bone, joint_shift_piece_property, joint_shift_property,
-                     pose_key)
+from ..names import (BUNDLE_PROPERTY, EXPRESSION_BONE, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY,
+                     FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY, HELPER_BONE_COLLECTION, JOINT_BONE_COLLECTION,
+                     JOINT_NAMES, JOINT_PROPERTY, POSE_KEY_PREFIX, PROMPT_PROPERTY, deform_bone, expression_key,
+                     helper_bone, is_driven_bone, joint_shift_piece_property, joint_shift_property, pose_key)
 
 BONE_LENGTH = 0.01  # 1 cm, as the official FLAME add-on
 EXPRESSION_SLIDER = 3.0  # soft range of the expression sliders
@@ -119,10 +121,10 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], c
     bpy.ops.object.mode_set(mode="EDIT")
     bones = {}
 
-    def new_bone(bone_name: str, j: int, length: float, deform: bool):
+    def new_bone(bone_name: str, head, length: float, deform: bool):
         b = arm.edit_bones.new(bone_name)
-        b.head = joints[j]
-        b.tail = joints[j] + np.array([0.0, length, 0.0])
+        b.head = head
+        b.tail = np.asarray(head, np.float64) + np.array([0.0, length, 0.0])
         b.roll = 0.0
         b.use_deform = deform
         b.use_connect = False
@@ -131,12 +133,12 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], c
 
     for j, joint_name in enumerate(names):
         parent = bones[skin_bone_name(names[parents[j]], offsets, names)] if parents[j] >= 0 else None
-        control = new_bone(joint_name, j, BONE_LENGTH, deform=j not in offsets)
+        control = new_bone(joint_name, joints[j], BONE_LENGTH, deform=j not in offsets)
         if j in offsets:  # the expression-dependent shift: +dJ above the control, -dJ below it
-            helper = new_bone(helper_bone(joint_name), j, BONE_LENGTH / 2, deform=False)
+            helper = new_bone(helper_bone(joint_name), joints[j], BONE_LENGTH / 2, deform=False)
             helper.parent = parent
             control.parent = helper
-            new_bone(deform_bone(joint_name), j, BONE_LENGTH / 2, deform=True).parent = control
+            new_bone(deform_bone(joint_name), joints[j], BONE_LENGTH / 2, deform=True).parent = control
         else:
             control.parent = parent
     # the expressions control, in front of the forehead, following the head (a child of the
@@ -144,12 +146,8 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], c
     # so no dependency cycle (checked on 4.5 and 5.0)
     v = rig["v_template"].astype(np.float64)
     eyes = (joints[3] + joints[4]) / 2 if len(joints) > 4 else joints[0]
-    control = arm.edit_bones.new(EXPRESSION_BONE)
-    control.head = (0.0, eyes[1] + 0.06, v[:, 2].max() + 0.03)
-    control.tail = control.head + type(control.head)((0.0, BONE_LENGTH, 0.0))
-    control.roll, control.use_deform = 0.0, False
+    control = new_bone(EXPRESSION_BONE, (0.0, eyes[1] + 0.06, v[:, 2].max() + 0.03), BONE_LENGTH, deform=False)
     control.parent = bones[skin_bone_name(names[1], offsets, names)]
-    bones[EXPRESSION_BONE] = control
     joints = arm.collections.new(JOINT_BONE_COLLECTION)
     helpers = arm.collections.new(HELPER_BONE_COLLECTION)
     for bone_name, bone in bones.items():
@@ -266,34 +264,37 @@ def _add_shape_keys(obj, rig, arm_obj, names) -> None:
         driver.expression = expression
 
 
-def pose_correctives_on(rig) -> bool:
-    """Whether the rig's pose correctives follow its joints (their drivers are not muted)."""
+def _corrective_drivers(rig):
+    """``(shape keys, [the pose correctives' driver F-curves])`` of the rig's mesh (None and []
+    when it has none)."""
     from .animation import avatar_mesh
 
     mesh = avatar_mesh(rig)
     key = mesh.data.shape_keys if mesh is not None else None
-    drivers = key.animation_data.drivers if key is not None and key.animation_data is not None else ()
-    return not any(fc.mute for fc in drivers if fc.data_path.startswith(f'key_blocks["{POSE_KEY_PREFIX}'))
+    if key is None or key.animation_data is None:
+        return key, []
+    return key, [fc for fc in key.animation_data.drivers if fc.data_path.startswith(f'key_blocks["{POSE_KEY_PREFIX}')]
+
+
+def pose_correctives_on(rig) -> bool:
+    """Whether the rig's pose correctives follow its joints (their drivers are not muted)."""
+    return not any(fc.mute for fc in _corrective_drivers(rig)[1])
 
 
 def set_pose_correctives(rig, enable: bool) -> int:
     """Mute (and zero) or unmute the 36 pose correctives' drivers, as the official FLAME add-on's
     switch does for playback speed; returns how many changed state. The exports write their own
     correctives from the pose, whichever way this is."""
-    from .animation import avatar_mesh
-
-    mesh = avatar_mesh(rig)
-    key = mesh.data.shape_keys if mesh is not None else None
-    if key is None or key.animation_data is None:
-        return 0
+    key, drivers = _corrective_drivers(rig)
     changed = 0
-    for fcurve in key.animation_data.drivers:
-        if fcurve.data_path.startswith(f'key_blocks["{POSE_KEY_PREFIX}') and fcurve.mute == enable:
+    for fcurve in drivers:
+        if fcurve.mute == enable:
             fcurve.mute = not enable
             changed += 1
             if not enable:  # a muted driver leaves its last value: the rest shape instead
                 key.path_resolve(fcurve.data_path.rsplit(".", 1)[0]).value = 0.0
-    key.update_tag()
+    if key is not None:
+        key.update_tag()
     return changed
 
 
@@ -470,8 +471,6 @@ def _build_avatar(bundle: Bundle, name: str | None, pack_images: bool, parent_co
     _add_shape_keys(obj, rig, arm_obj, names)
     if offsets:
         _add_joint_offset_drivers(arm_obj, names, offsets)
-    from .controls import add_controls
-
     add_controls(arm_obj, rig, _joints(rig), collection, name)
     to_blender_up(arm_obj)
     for target in (obj, arm_obj):

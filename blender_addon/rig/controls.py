@@ -64,16 +64,20 @@ def chin_point(rig, jaw: int = 2) -> np.ndarray:
 
 
 def widget_shapes(rig, joints: np.ndarray) -> dict[str, list]:
-    """Each joint's custom shape as parts ``(vertices, edges)`` relative to its joint (metres,
-    FLAME's axes: a joint's bone space). Sizes from the head: the eyes' distance."""
+    """Each control's custom shape (the joints', the expressions control's) as parts
+    ``(vertices, edges)`` relative to its bone (metres, FLAME's axes: a bone's space). Sizes from
+    the head: the eyes' distance."""
     eye_distance = float(np.linalg.norm(joints[3] - joints[4])) or 0.06
     chin = chin_point(rig) - joints[2]
+    w, h = 0.5 * eye_distance, 0.12 * eye_distance
     return {
         "root": [_ring(1.6 * eye_distance, (0.0, 0.0, 0.0), "xz")],
         "neck": [_ring(1.1 * eye_distance, (0.0, 0.0, 0.0), "xz")],
         "jaw": [([[0.0, 0.0, 0.0], chin.tolist()], [(0, 1)]), _ring(0.15 * eye_distance, chin, "xz")],
         "left_eye": [_ring(0.22 * eye_distance, (0.0, 0.0, 0.35 * eye_distance), "xy")],
         "right_eye": [_ring(0.22 * eye_distance, (0.0, 0.0, 0.35 * eye_distance), "xy")],
+        EXPRESSION_BONE: [([[-w, -h, 0.0], [w, -h, 0.0], [w, h, 0.0], [-w, h, 0.0]],  # a bar
+                           [(0, 1), (1, 2), (2, 3), (3, 0)])],
     }
 
 
@@ -84,12 +88,7 @@ def add_controls(arm_obj, rig, joints: np.ndarray, collection, name: str) -> bpy
     collection.children.link(widgets)
     widgets.hide_viewport = widgets.hide_render = True
     arm_obj.show_in_front = True
-    shapes = widget_shapes(rig, joints)
-    eye_distance = float(np.linalg.norm(joints[3] - joints[4])) or 0.06
-    w, h = 0.5 * eye_distance, 0.12 * eye_distance  # a bar: the expressions' control
-    shapes[EXPRESSION_BONE] = [([[-w, -h, 0.0], [w, -h, 0.0], [w, h, 0.0], [-w, h, 0.0]],
-                                [(0, 1), (1, 2), (2, 3), (3, 0)])]
-    for joint, parts in shapes.items():
+    for joint, parts in widget_shapes(rig, joints).items():
         pb = arm_obj.pose.bones[joint]
         pb.custom_shape = _widget(f"WGT-{name}_{joint}", parts, widgets)
         pb.use_custom_shape_bone_size = False  # the shape in metres, not in bone lengths

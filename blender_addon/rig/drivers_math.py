@@ -6,11 +6,10 @@ norm, which keeps non-normalised quaternions right), so each corrective weight i
 *simple expression* of four driver variables: it evaluates without "auto-run Python scripts".
 
 FLAME also regresses joints from the expression-deformed mesh, so an expression moves the
-joints by ``dJ = J_regressor @ (shapedirs @ expression)``; Blender's bones stay at their rest
-heads. With rest bones at the neutral joints, identity rest orientation and the pose matrix
-``T(loc) R``, FLAME's transform of joint ``j`` is reproduced exactly by a helper bone between
-the joint and its parent whose location is ``(I - R_j) dJ_j`` (the parent terms cancel:
-``P_j = G'_j T(-dJ_j)`` by induction), a driver of the bone's quaternion and the expression.
+joints by ``dJ = J_regressor @ (shapedirs @ expression)`` (:func:`joint_expression_offsets`);
+the rig carries it on driven bones around each joint, linear in the expression (``build``'s
+module docstring), in driver expressions of at most :data:`MAX_EXPRESSION` characters
+(:func:`linear_chunks`).
 """
 
 from __future__ import annotations
@@ -20,7 +19,7 @@ import math
 import numpy as np
 
 __all__ = ["rotation_entry_expression", "corrective_expressions", "axis_angle_to_quaternion",
-           "axis_angles_to_quaternions", "joint_expression_offsets", "offset_location_expression"]
+           "axis_angles_to_quaternions", "joint_expression_offsets", "linear_chunks"]
 
 _NORM = "(w*w+x*x+y*y+z*z)"
 
@@ -89,14 +88,6 @@ def joint_expression_offsets(J_regressor: np.ndarray, shapedirs: np.ndarray) -> 
 
 #: Blender stores driver expressions in 256 characters
 MAX_EXPRESSION = 255
-
-
-def offset_location_expression(axis: int) -> str:
-    """Component ``axis`` of ``(I - R) dJ`` from the quaternion variables w, x, y, z and the
-    joint shift variables dx, dy, dz."""
-    d = ("dx", "dy", "dz")
-    terms = "+".join(f"({_R_MINUS_I[(axis, c)]})*{d[c]}" for c in range(3))
-    return f"-({terms})/{_NORM}"
 
 
 def linear_chunks(coefficients: np.ndarray, threshold: float = 0.0) -> list[list[tuple[int, str]]]:
