@@ -24,11 +24,10 @@ from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
 import numpy as np
-
-from .atomic import default_mode
 import torch
 from torch import Tensor
 
+from .atomic import default_mode
 from .bundle.views import BundleViews, View
 
 __all__ = ["VideoConfig", "render_frames", "write_video", "check_video_targets", "VIDEO_TAG"]
