@@ -13,7 +13,8 @@ from .diffhead_formats.constants import JOINT_NAMES
 
 __all__ = [
     "JOINT_NAMES", "EXPRESSION_PROPERTY", "PROMPT_PROPERTY", "FORMAT_VERSION_PROPERTY", "GENERATOR_PROPERTY",
-    "BUNDLE_PROPERTY", "RIG_DESCRIPTION_PROPERTY", "EXPRESSION_KEY_SCALE_PROPERTY", "JOINT_PROPERTY", "joint_shift_property", "joint_shift_piece_property",
+    "BUNDLE_PROPERTY", "RIG_DESCRIPTION_PROPERTY", "EXPRESSION_KEY_SCALE_PROPERTY", "JOINT_PROPERTY",
+    "joint_shift_property", "joint_shift_piece_property",
     "EXPRESSION_KEY_PREFIX", "POSE_KEY_PREFIX", "expression_key", "pose_key", "HELPER_BONE_PREFIX", "helper_bone",
     "DEFORM_BONE_PREFIX", "deform_bone", "OLD_HELPER_BONE_SUFFIX", "is_driven_bone",
     "SCENE_SETTINGS", "PREVIEW_IMAGE", "PANEL_CATEGORY", "OP_IMPORT_AVATAR", "OP_IMPORT_SEQUENCE", "OP_RESET_POSE",

@@ -37,8 +37,9 @@ from ..diffhead_formats.bundle import Bundle, latent_to_rgb
 from ..diffhead_formats.constants import prompt_slug
 from ..names import (BUNDLE_PROPERTY, EXPRESSION_BONE, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY,
                      FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY, HELPER_BONE_COLLECTION, JOINT_BONE_COLLECTION,
-                     JOINT_NAMES, JOINT_PROPERTY, POSE_KEY_PREFIX, PROMPT_PROPERTY, deform_bone, expression_key,
-                     helper_bone, is_driven_bone, joint_shift_piece_property, joint_shift_property, pose_key)
+                     JOINT_NAMES, JOINT_PROPERTY, OLD_HELPER_BONE_SUFFIX, POSE_KEY_PREFIX, PROMPT_PROPERTY,
+                     deform_bone, expression_key, helper_bone, is_driven_bone, joint_shift_piece_property,
+                     joint_shift_property, pose_key)
 
 BONE_LENGTH = 0.01  # 1 cm, as the official FLAME add-on
 EXPRESSION_SLIDER = 3.0  # soft range of the expression sliders
@@ -368,9 +369,9 @@ def retarget_joint_drivers(rig) -> int:
         if changed:
             key.update_tag()
     helpers = 0
-    if rig.animation_data is not None:
+    if rig.animation_data is not None:  # only rigs imported before have helpers that read a rotation
         for flame_name, pb in zip(JOINT_NAMES, bones):
-            helper = rig.pose.bones.get(helper_bone(flame_name))
+            helper = rig.pose.bones.get(f"{flame_name}{OLD_HELPER_BONE_SUFFIX}")
             for axis in range(3) if helper is not None else ():
                 fcurve = rig.animation_data.drivers.find(helper.path_from_id("location"), index=axis)
                 if fcurve is not None:
