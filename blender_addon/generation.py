@@ -4,7 +4,8 @@ The optimiser runs as a child process (``jobs.OptimiserJob``); a ``bpy.app.timer
 on the main thread reads its progress, updates the panel (progress, phase, ETA, latest
 preview) and imports the bundle when it is done. In background mode (batch), Start waits.
 Cancel sends SIGTERM once and the panel shows "saving checkpoint..." until the optimiser has
-checkpointed at its next iteration boundary; only a child still running ``cancel_wait_s``
+checkpointed (it abandons the iteration in progress and saves the last boundary's state,
+within about a second); only a child still running ``cancel_wait_s``
 later (max(60 s, 5 x its slowest iteration)) is killed, and the panel says the run may be lost.
 
 The Start and Cancel operators are in ``operators``, the panel in ``panels``; this module
@@ -18,7 +19,8 @@ import os
 
 import bpy
 
-from .diffhead_formats.constants import avatar_folder_name, bundle_identity
+from .diffhead_formats.constants import avatar_folder_name
+from .diffhead_formats.layout import META_FILE, bundle_identity, bundle_meta, run_folder
 from .diffhead_formats.protocol import CANCELLED_RETURNCODES, NOTE, PROGRESS
 from .jobs import GenerateRequest, OptimiserJob, existing_avatar
 from .names import PREVIEW_IMAGE
@@ -71,21 +73,19 @@ def build_edit_request(context, rig) -> GenerateRequest:
     """The edit of ``rig``'s avatar with the scene's edit prompt: ``diffhead edit`` of the bundle
     the rig was imported from, into ``<output>/<slug>-<hash>`` of the new prompt and the source's
     seed, models and device as for Start."""
-    import json
-
     from .names import BUNDLE_PROPERTY
 
     s = settings(context)
     source = str(rig.get(BUNDLE_PROPERTY, ""))
-    if not source or not os.path.isfile(os.path.join(source, "avatar.json")):
+    meta = bundle_meta(source) if source else None
+    if meta is None:
         raise ValueError(f"the avatar's bundle {source!r} is not there any more: import it again from its folder")
     if not s.edit_prompt.strip():
         raise ValueError("type the edit's prompt first")
     try:
-        with open(os.path.join(source, "avatar.json"), encoding="utf-8") as fh:
-            seed = int(bundle_identity(json.load(fh))[1])
-    except (OSError, ValueError, TypeError):
-        raise ValueError(f"{source}/avatar.json has no run seed: not a bundle diffhead can edit") from None
+        seed = int(bundle_identity(meta)[1])
+    except (ValueError, TypeError):
+        raise ValueError(f"{source}/{META_FILE} has no run seed: not a bundle diffhead can edit") from None
     request = build_request(context)
     name = avatar_folder_name(s.edit_prompt, seed)
     return GenerateRequest(prompt=s.edit_prompt, out=os.path.join(os.path.dirname(request.out), name),
@@ -107,7 +107,7 @@ def prepare(context, rig=None) -> GenerateRequest:
     if existing_avatar(request.out, request.prompt, request.seed):  # never replace a bundle
         raise ValueError(f"{request.out} already holds this prompt's avatar (seed {request.seed}): import it "
                          "(diffhead Avatar > Import), or change the seed for another")
-    if os.path.isdir(request.out + ".run"):
+    if run_folder(request.out).is_dir():
         request.extra.append("--resume")
     return request
 
@@ -154,7 +154,7 @@ def stop() -> None:
     first, and ``registration`` does at interpreter exit for the bpy module): ask a running job
     to stop, clear it and remove the timer. Not blocking (issue 27 #9: waiting for the
     checkpoint froze Blender for up to a minute with no feedback): the optimiser, in its own
-    process group, writes its checkpoint at the next iteration boundary and exits by itself,
+    process group, abandons its iteration, writes its checkpoint and exits by itself,
     also once Blender has gone (a closed progress pipe is a request to stop too); the console
     says so."""
     job = State.job

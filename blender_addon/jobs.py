@@ -5,8 +5,9 @@ group (Blender never imports torch), reads its stdout on a thread into a queue, 
 stderr for error messages. The UI polls ``poll()`` from a ``bpy.app.timers`` callback on the
 main thread; batch mode calls ``wait()``.
 
-Cancel never loses a run: the optimiser checkpoints and exits (130) at the next iteration
-boundary after SIGTERM (``optimizer.train.loop.Trainer.run``), so ``request_cancel()`` sends
+Cancel never loses a run: after SIGTERM the optimiser abandons the iteration in progress (or
+finishes an optimiser step under way), checkpoints the last iteration boundary and exits (130)
+(``optimizer.train.loop.Trainer.run``), so ``request_cancel()`` sends
 SIGTERM once to the process group (on Windows ``CTRL_BREAK_EVENT`` to the child's console group:
 :mod:`.diffhead_formats.processes`) and waits for that boundary: ``cancel_wait_s`` =
 max(60 s, 5 x the slowest iteration seen), the slowest iteration taken from the progress
@@ -20,8 +21,6 @@ is the blocking form.
 
 from __future__ import annotations
 
-import json
-import os
 import queue
 import subprocess
 import sys
@@ -30,9 +29,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .diffhead_formats import processes
-from .diffhead_formats.constants import bundle_identity
-from .diffhead_formats.protocol import DONE, ERROR_PREFIX, PROGRESS, parse_event_line
+from .diffhead_formats.child import OFFLINE_ENV, OptimiserProcess, optimiser_command
+from .diffhead_formats.layout import check_avatar_folder
+from .diffhead_formats.protocol import DONE, PROGRESS
 
 __all__ = ["GenerateRequest", "OptimiserJob", "check_python", "MIN_CANCEL_WAIT_S", "SLOWEST_ITERATIONS"]
 
@@ -40,24 +39,8 @@ MIN_CANCEL_WAIT_S = 60.0  # the least Cancel waits for the checkpoint before SIG
 SLOWEST_ITERATIONS = 5.0  # ... and at least this many of the slowest iteration seen
 
 
-def existing_avatar(folder: str | Path, prompt: str, seed: int) -> bool:
-    """Is ``folder`` already the bundle of exactly ``prompt`` and ``seed``? False when nothing is
-    there; ``ValueError`` (naming the folder and what it holds) when anything else is, which a
-    new run must not replace: another prompt's bundle (the name's hash collided) or a user's files."""
-    folder = Path(folder)
-    if not (folder.exists() or folder.is_symlink()):
-        return False
-    meta_path = folder / "avatar.json"
-    try:
-        prompt, seed_held = bundle_identity(json.loads(meta_path.read_text()))
-        held = (prompt, int(seed_held))
-    except (OSError, ValueError, KeyError, TypeError):
-        raise ValueError(f"{folder} exists and is not a diffhead bundle (no readable avatar.json with prompt and "
-                         "seed): not replaced; move it or choose another output folder") from None
-    if held != (prompt, int(seed)):
-        raise ValueError(f"{folder} holds the avatar of {held[0]!r} (seed {held[1]}), not {prompt!r} (seed {seed}): "
-                         "not replaced; choose another output folder")
-    return True
+#: "is this folder already this avatar's bundle?" (the shared layer's one answer)
+existing_avatar = check_avatar_folder
 
 
 @dataclass
@@ -80,14 +63,15 @@ class GenerateRequest:
     keep: str = ""  # an edit's --keep: "", "geometry" or "texture"
 
     def command(self) -> list[str]:
+        """The optimiser's argv: ``diffhead generate`` (``diffhead edit`` of ``edit_source``)."""
         if self.edit_source:
-            cmd = [self.python, "-m", "optimizer", "edit", self.edit_source, self.prompt, "--out", self.out,
-                   "--seed", str(self.seed), "--device", self.device, "--progress", "json"]
+            cmd = optimiser_command(self.python, "edit", self.edit_source, self.prompt, "--out", self.out,
+                                    "--seed", self.seed, "--device", self.device)
             options = (("--iterations", self.iterations or ""), ("--model", self.model), ("--sam", self.sam),
                        ("--keep", self.keep))
         else:
-            cmd = [self.python, "-m", "optimizer", "generate", self.prompt, "--out", self.out, "--preset", self.preset,
-                   "--seed", str(self.seed), "--device", self.device, "--progress", "json"]
+            cmd = optimiser_command(self.python, "generate", self.prompt, "--out", self.out, "--preset", self.preset,
+                                    "--seed", self.seed, "--device", self.device)
             options = (("--iterations", self.iterations or ""), ("--model", self.model), ("--sam", self.sam),
                        ("--flame", self.flame))
         for flag, value in options:
@@ -128,25 +112,21 @@ class OptimiserJob:
         self.events: queue.Queue = queue.Queue()
         self.latest: dict = {}
         self.bundle: str | None = None
-        self.stderr_lines: list[str] = []
         self.returncode: int | None = None
-        self._proc: subprocess.Popen | None = None
+        self.process = OptimiserProcess(self.command, env=OFFLINE_ENV if request.offline else None)
 
     def start(self) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        if self.request.offline:
-            env.update(HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1", HF_DATASETS_OFFLINE="1")
-        self._proc = subprocess.Popen(self.command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                      text=True, env=env, **processes.child_options())
-        threading.Thread(target=self._read_stdout, daemon=True).start()
-        threading.Thread(target=self._read_stderr, daemon=True).start()
+        self.process.start()
+        threading.Thread(target=self._read_events, daemon=True).start()
 
-    def _read_stdout(self) -> None:
-        for line in self._proc.stdout:
-            event = parse_event_line(line)
-            if event is not None:
-                self._observe(event, time.monotonic())
-                self.events.put(event)
+    def _read_events(self) -> None:
+        for event in self.process.events():
+            self._observe(event, time.monotonic())
+            self.events.put(event)
+
+    @property
+    def stderr_lines(self) -> list[str]:
+        return self.process.stderr_lines
 
     def _observe(self, event: dict, now: float) -> None:
         """Keep the slowest iteration seen: ``1 / it_per_s`` and the time between two progress
@@ -173,11 +153,6 @@ class OptimiserJob:
         """Cancel was asked and the child is still saving its checkpoint."""
         return self.cancel_requested_at is not None and self.running
 
-    def _read_stderr(self) -> None:
-        for line in self._proc.stderr:
-            self.stderr_lines.append(line.rstrip())
-            del self.stderr_lines[:-200]
-
     def poll(self) -> list[dict]:
         """New events since the last call (main thread); updates ``latest`` and ``bundle``."""
         new = []
@@ -193,33 +168,32 @@ class OptimiserJob:
                 self.bundle = event.get("bundle")
         if self.cancelling and time.monotonic() >= self.cancel_deadline:
             self._kill()
-        if self._proc is not None and self.returncode is None and self._proc.poll() is not None:
-            self._proc.wait()
-            self.returncode = self._proc.returncode
+        if self.returncode is None and self.process.returncode is not None:
+            self.returncode = self.process.wait()
         return new
 
     @property
     def started(self) -> bool:
-        return self._proc is not None
+        return self.process.popen is not None
 
     @property
     def running(self) -> bool:
-        return self._proc is not None and self._proc.poll() is None
+        return self.process.running
 
     def wait(self, timeout: float | None = None) -> int:
-        self._proc.wait(timeout=timeout)
+        self.process.wait(timeout=timeout)
         time.sleep(0.05)  # let the reader threads drain the pipes
         self.poll()
         return self.returncode
 
     def request_cancel(self) -> None:
-        """Send SIGTERM to the process group, once: the optimiser checkpoints at the next
-        iteration boundary and exits 130. ``poll()`` SIGKILLs only ``cancel_wait_s`` later."""
+        """Send SIGTERM to the process group, once: the optimiser abandons its iteration,
+        checkpoints and exits 130. ``poll()`` SIGKILLs only ``cancel_wait_s`` later."""
         if not self.running or self.cancel_requested_at is not None:
             return
         self.cancel_requested_at = time.monotonic()
         self.cancel_deadline = self.cancel_requested_at + self.cancel_wait_s
-        processes.request_stop(self._proc)
+        self.process.request_stop()
 
     def cancel(self) -> None:
         """Blocking Cancel: SIGTERM once, wait up to ``cancel_wait_s`` for the checkpoint, then SIGKILL."""
@@ -227,7 +201,7 @@ class OptimiserJob:
         if self.cancel_deadline is None:
             return
         try:
-            self._proc.wait(timeout=max(self.cancel_deadline - time.monotonic(), 0.0))
+            self.process.wait(timeout=max(self.cancel_deadline - time.monotonic(), 0.0))
         except subprocess.TimeoutExpired:
             self._kill()
         time.sleep(0.05)  # let the reader threads drain the pipes
@@ -237,15 +211,15 @@ class OptimiserJob:
         """The last resort: SIGKILL the group (a checkpoint being written is lost)."""
         if not self.running:
             return
-        if not processes.kill(self._proc):
+        if not self.process.kill():
             return
         self.killed = True
-        self._proc.wait()
+        self.process.wait()
 
     @property
     def pid(self) -> int | None:
         """The optimiser's process id (None before ``start``)."""
-        return self._proc.pid if self._proc is not None else None
+        return self.process.pid
 
     @property
     def cancel_message(self) -> str:
@@ -257,11 +231,10 @@ class OptimiserJob:
                     "the run may be lost (progress since its last periodic checkpoint is)")
         if self.running:
             left = max(self.cancel_deadline - time.monotonic(), 0.0)
-            return f"saving checkpoint... (finishing the current iteration; forced stop in {left:.0f} s)"
+            return f"saving checkpoint... (forced stop in {left:.0f} s)"
         return "cancelled; the checkpoint is kept"
 
     @property
     def error(self) -> str:
         """The child's error as plain text (never an unpickled exception)."""
-        errors = [l for l in self.stderr_lines if l.startswith(ERROR_PREFIX)]
-        return errors[-1] if errors else "\n".join(self.stderr_lines[-5:])
+        return self.process.error(tail=5)

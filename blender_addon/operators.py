@@ -15,6 +15,7 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from . import generation, names
 from .diffhead_formats.bundle import BundleError, read_bundle
+from .diffhead_formats.layout import ARRAYS_FILE, META_FILE
 from .generation import State
 from .jobs import check_python
 from .properties import preferences
@@ -53,7 +54,7 @@ def bundle_folder(filepath: str, directory: str) -> Path:
         path = Path(bpy.path.abspath(filepath))
         if path.is_dir():
             return path
-        if path.name in ("avatar.json", "avatar.npz"):
+        if path.name in (META_FILE, ARRAYS_FILE):
             return path.parent
         if path.exists():
             raise ValueError(f"{path}: not a bundle's avatar.json: choose a bundle folder or the avatar.json in it")
@@ -69,9 +70,9 @@ def drop_refusal(filepath: str) -> str | None:
     Blender matches a FileHandler by extension alone, and its ``poll_drop`` does not see the
     file, so the handler is offered for every ``.json``; the import declines the rest."""
     path = Path(filepath)
-    if path.name != "avatar.json":
+    if path.name != META_FILE:
         return f"{path.name} is not an avatar bundle's avatar.json: nothing imported"
-    if not (path.parent / "avatar.npz").is_file():
+    if not (path.parent / ARRAYS_FILE).is_file():
         return f"{path}: no avatar.npz beside it, so not an avatar bundle: nothing imported"
     return None
 
@@ -84,7 +85,7 @@ class DIFFHEAD_OT_import_avatar(bpy.types.Operator, ImportHelper):
     bl_options = {"REGISTER", "UNDO"}
 
     filename_ext = ".json"
-    filter_glob: StringProperty(default="avatar.json", options={"HIDDEN"})
+    filter_glob: StringProperty(default=META_FILE, options={"HIDDEN"})
     directory: StringProperty(name="Bundle folder", subtype="DIR_PATH", options={"SKIP_SAVE"})
     pack_images: bpy.props.BoolProperty(name="Pack Texture", default=True,
                                         description="Keep the texture inside the .blend (off: link the bundle's "

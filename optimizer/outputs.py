@@ -32,9 +32,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from diffhead_formats.constants import FORMAT, bundle_identity
+from diffhead_formats import layout
 from diffhead_formats.jsontext import loads as json_loads
-from diffhead_formats.jsontext import loads as json_loads
+from diffhead_formats.layout import bundle_identity, bundle_meta, run_folder
 
 __all__ = ["OutputError", "MARKER", "RUN_MARKER", "RUN_FILES", "BUNDLE_NAMES", "bundle_meta", "bundle_identity",
            "check_bundle_target", "check_file_target", "foreign_entries", "recover_leftovers", "remove_marked",
@@ -45,11 +45,11 @@ MARKER = ".diffhead-partial"
 #: inside ``OUT.run/``: this run folder was made by diffhead
 RUN_MARKER = ".diffhead-run"
 #: what a run writes into ``OUT.run/`` (a run folder of an earlier version holds only these)
-RUN_FILES = frozenset({RUN_MARKER, "checkpoint.pt", "previews", "standin", "lock"})
+RUN_FILES = frozenset({RUN_MARKER, layout.CHECKPOINT_FILE, layout.PREVIEWS_DIR, "standin", "lock"})
 #: the top-level names a bundle writer writes (``docs/bundle.md``); inside ``previews/`` only the
 #: images its ``avatar.json`` lists are ours. Anything else in a bundle folder is the user's.
-BUNDLE_NAMES = frozenset({"avatar.json", "avatar.npz", "texture.png", "texture_latent.npy", "avatar_state.pt",
-                          "previews", MARKER})
+BUNDLE_NAMES = frozenset({layout.META_FILE, layout.ARRAYS_FILE, layout.TEXTURE_FILE, layout.LATENT_FILE,
+                          layout.STATE_FILE, layout.PREVIEWS_DIR, MARKER})
 
 
 class OutputError(ValueError):
@@ -63,15 +63,6 @@ def _names(names: list[str], limit: int = 5) -> str:
 
 def _listing(folder: Path, limit: int = 3) -> str:
     return _names(sorted(os.listdir(folder)), limit)
-
-
-def bundle_meta(folder: Path) -> dict[str, Any] | None:
-    """``avatar.json`` of the diffhead bundle at ``folder``, or None when it is not one."""
-    try:
-        meta = json_loads((folder / "avatar.json").read_text())
-    except (OSError, ValueError):
-        return None
-    return meta if isinstance(meta, dict) and meta.get("format") == FORMAT else None
 
 
 def foreign_entries(folder: Path, meta: dict[str, Any] | None = None) -> list[str]:
@@ -257,9 +248,8 @@ def recover_leftovers(out: str | os.PathLike) -> list[str]:
 
 # -- the run folder --------------------------------------------------------------------------------
 
-def run_dir_of(out: str | os.PathLike) -> Path:
-    out = Path(out)
-    return out.with_name(out.name + ".run")
+#: the run folder beside a bundle (:func:`diffhead_formats.layout.run_folder`)
+run_dir_of = run_folder
 
 
 def check_run_dir(run_dir: Path) -> None:

@@ -11,7 +11,13 @@ because Blender's own extension build packages that folder and nothing outside i
   the avatar folder naming rule (standard library only: no numpy);
 - :mod:`.protocol`: the optimiser's progress events, error prefix and exit codes
   (standard library only);
-  (deep nesting included; standard library only);
+- :mod:`.jsontext`: JSON text from files anyone may have written (deep nesting included;
+  standard library only);
+- :mod:`.layout`: the file names of a bundle, its run folder and a batch; which avatar a folder
+  holds (standard library only);
+- :mod:`.processes` and :mod:`.child`: the optimiser as a child process, started, read, stopped
+  (the one client the add-on's jobs, the batch and the Blender batch use; standard library only);
+- :mod:`.manifest`: a batch's ``manifest.json`` as both halves read it (standard library only);
 - :mod:`.bundle`: the avatar bundle (read, validate, write, articulate);
 - :mod:`.sequence`: FLAME parameter sequence files;
 - :mod:`.npz`: bounded ``.npy`` / ``.npz`` reading (only the members a format names, each

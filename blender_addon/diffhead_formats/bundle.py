@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from .constants import FORMAT, SD1_LATENT_TO_RGB, VERSION
+from .layout import ARRAYS_FILE, META_FILE
 from .npz import NpyHeader, read_npy, read_npz
 
 __all__ = ["BundleError", "Bundle", "read_bundle", "RIG_KEYS",
@@ -209,7 +210,7 @@ def _latent_shape(name: str, header: NpyHeader) -> str | None:
 def read_bundle(folder: str | os.PathLike) -> Bundle:
     """Read and validate a bundle; nothing is returned half-checked."""
     folder = Path(folder)
-    meta_path = folder / "avatar.json"
+    meta_path = folder / META_FILE
     _check(folder.is_dir(), str(folder), "no such bundle folder")
     _check(meta_path.is_file(), str(folder), "not an avatar bundle (no avatar.json)")
     try:
@@ -225,7 +226,7 @@ def read_bundle(folder: str | os.PathLike) -> Bundle:
            f"format version {version!r} is not supported (this reader knows 1..{VERSION}); update diffhead")
     files = meta.get("files", {})
     _check_files(files, str(meta_path))
-    rig_path = folder / files.get("rig", "avatar.npz")
+    rig_path = folder / files.get("rig", ARRAYS_FILE)
     _check(rig_path.is_file(), str(folder), f"missing {rig_path.name}")
     rig = read_npz(rig_path, RIG_ELEMENTS, what="rig (.npz)", error=BundleError)
     validate_rig(rig, str(rig_path))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 import re
 
-__all__ = ["bundle_identity", "FORMAT", "VERSION", "JOINT_NAMES", "SD1_LATENT_TO_RGB", "prompt_slug", "avatar_folder_name"]
+__all__ = ["FORMAT", "VERSION", "JOINT_NAMES", "SD1_LATENT_TO_RGB", "prompt_slug", "avatar_folder_name"]
 
 #: the bundle's ``avatar.json`` "format" and "version"
 FORMAT = "diffhead-avatar"
@@ -35,10 +35,3 @@ def avatar_folder_name(prompt: str, seed: int) -> str:
     digest = hashlib.sha256(f"{prompt}\0{int(seed)}".encode("utf-8")).hexdigest()[:8]
     return f"{prompt_slug(prompt)}-{digest}"
 
-
-def bundle_identity(meta: dict) -> tuple[str, object]:
-    """``(prompt, seed)`` of a bundle's ``avatar.json``: what makes it one avatar (the optimiser's
-    output policy, the batch's "done", the add-on's "already generated" all ask this)."""
-    config = meta.get("config") if isinstance(meta, dict) else None
-    run = config.get("run") if isinstance(config, dict) else None
-    return str(meta.get("prompt", "")) if isinstance(meta, dict) else "", run.get("seed") if isinstance(run, dict) else None

@@ -7,20 +7,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 from typing import Callable
 
-from diffhead_formats.processes import child_options, request_stop
-from diffhead_formats.protocol import CANCELLED_RETURNCODES, DONE, ERROR_PREFIX, PROGRESS, parse_event_line
-
-from ..outputs import bundle_identity, bundle_meta, run_dir_of
+from diffhead_formats.child import OptimiserProcess, optimiser_command
+from diffhead_formats.layout import CHECKPOINT_FILE, is_bundle_of, run_folder
+from diffhead_formats.protocol import CANCELLED_RETURNCODES, DONE, PROGRESS
 
 __all__ = ["AvatarJob", "AvatarResult", "run_avatar", "is_done", "requested_device"]
 
@@ -48,10 +44,8 @@ class AvatarResult:
     bundle: str | None = None
 
 
-def is_done(out: str | Path, prompt: str, seed: int) -> bool:
-    """``out`` holds the finished bundle of exactly this prompt and seed."""
-    meta = bundle_meta(Path(out))
-    return meta is not None and bundle_identity(meta) == (prompt, seed)
+#: ``out`` holds the finished bundle of exactly this prompt and seed
+is_done = is_bundle_of
 
 
 def _die_with_parent() -> None:
@@ -77,32 +71,24 @@ def run_avatar(job: AvatarJob, on_event: Callable[[dict], None] | None = None,
     that reads it."""
     device = f"{socket.gethostname()}: {requested_device(job.args)}"
     start = time.perf_counter()
-    if is_done(job.out, job.prompt, job.seed):
+    if is_bundle_of(job.out, job.prompt, job.seed):
         return AvatarResult("done", 0.0, device, 0, bundle=job.out)
-    resume = ["--resume"] if (run_dir_of(Path(job.out)) / "checkpoint.pt").is_file() else []
-    cmd = [job.python, "-m", "optimizer", "generate", job.prompt, "--out", job.out, "--seed", str(job.seed),
-           *job.args, *resume, "--progress", "json"]
-    env = {**os.environ, **(job.env or {})}
+    resume = ["--resume"] if (run_folder(job.out) / CHECKPOINT_FILE).is_file() else []
+    # a session of its own: a Ctrl-C at the terminal reaches the batch, which stops the child
+    # (once), instead of reaching both
+    process = OptimiserProcess(
+        optimiser_command(job.python, "generate", job.prompt, "--out", job.out, "--seed", job.seed, *job.args, *resume),
+        env=job.env, preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
     try:
-        # a session of its own: a Ctrl-C at the terminal reaches the batch, which stops the child
-        # (once), instead of reaching both
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                                preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
-                                **child_options())
+        process.start()
     except OSError as exc:
         return AvatarResult("failed", 0.0, device, None, f"could not start {job.python}: {exc}")
     stop_sent = threading.Event()
     if should_stop is not None:
-        threading.Thread(target=_stop_when, args=(proc, should_stop, stop_sent), daemon=True).start()
-    stderr: list[str] = []
-    reader = threading.Thread(target=lambda: stderr.extend(proc.stderr), daemon=True)
-    reader.start()
+        threading.Thread(target=_stop_when, args=(process, should_stop, stop_sent), daemon=True).start()
     bundle = None
     try:
-        for line in proc.stdout:
-            event = parse_event_line(line)
-            if event is None:
-                continue
+        for event in process.events():
             if event.get("event") == DONE:
                 bundle = event.get("bundle")
             if event.get("event") in (PROGRESS, DONE) and event.get("device"):
@@ -110,18 +96,16 @@ def run_avatar(job: AvatarJob, on_event: Callable[[dict], None] | None = None,
                 device = f"{socket.gethostname()}: {event['device']}"
             if on_event is not None and event.get("event") in (PROGRESS, DONE):
                 on_event(event)
-        code = proc.wait()
+        code = process.wait()
     except BaseException:
         stop_sent.set()
-        request_stop(proc)
-        proc.wait()
+        process.request_stop()
+        process.wait()
         raise
-    reader.join(timeout=5)
     seconds = time.perf_counter() - start
     if code == 0 and bundle:
         return AvatarResult("done", seconds, device, code, bundle=bundle)
-    errors = [l.strip() for l in stderr if l.startswith(ERROR_PREFIX)]
-    error = errors[-1] if errors else (stderr[-1].strip() if stderr else f"exit code {code}")
+    error = process.error()
     # bad input (exit 2) or a failed optimisation (1) would fail again; a killed or interrupted
     # run resumes from its checkpoint
     died = code < 0 or code in CANCELLED_RETURNCODES or code == 137
@@ -136,12 +120,12 @@ def run_avatar(job: AvatarJob, on_event: Callable[[dict], None] | None = None,
 STOP_POLL_S = 0.2
 
 
-def _stop_when(proc: subprocess.Popen, should_stop: Callable[[], bool], sent: threading.Event) -> None:
-    """SIGTERM to ``proc``'s group once ``should_stop()`` (polled while it runs); sets ``sent``."""
-    while proc.poll() is None:
+def _stop_when(process: OptimiserProcess, should_stop: Callable[[], bool], sent: threading.Event) -> None:
+    """Ask ``process`` to stop once ``should_stop()`` (polled while it runs); sets ``sent``."""
+    while process.running:
         if should_stop():
             sent.set()
-            request_stop(proc)
+            process.request_stop()
             return
         time.sleep(STOP_POLL_S)
 

@@ -35,6 +35,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from diffhead_formats.layout import MANIFEST_FILE
 from diffhead_formats.processes import stop_signals
 from diffhead_formats.protocol import AVATAR, BATCH, PENDING, STOPPING
 
@@ -83,7 +84,7 @@ def run_batch(rows: list[BatchRow], settings: BatchSettings, report: Callable[[d
     out = Path(settings.out)
     folders = row_folder_names(rows)
     # read (and refuse) an earlier manifest before anything is created or started
-    manifest = Manifest.for_rows(out / "manifest.json", rows, folders,
+    manifest = Manifest.for_rows(out / MANIFEST_FILE, rows, folders,
                                  {"engine": settings.engine, "args": list(settings.args)})
     engine = _RayEngine(settings) if settings.engine == "ray" else _LocalEngine(settings)
     with engine:  # Ray started and the request checked against the cluster: refusals come here

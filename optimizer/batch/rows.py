@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from diffhead_formats.constants import avatar_folder_name, prompt_slug
+from diffhead_formats.manifest import row_key
 from diffhead_formats.jsontext import loads as json_loads
 
 __all__ = ["BatchRow", "MAX_ROWS", "MAX_SEED", "read_rows", "row_folder_names", "set_arguments"]
@@ -46,7 +47,7 @@ class BatchRow:
 
     def key(self) -> str:
         """What identifies a row across re-runs (the manifest matches rows by it)."""
-        return json.dumps([self.prompt, self.seed, list(self.overrides)])
+        return row_key(self.prompt, self.seed, self.overrides)
 
 
 def set_arguments(overrides) -> tuple[str, ...]:

@@ -15,12 +15,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from diffhead_formats import layout
 
 from ..torch_files import load_failure, load_plain
 
 __all__ = ["STATE_FILE", "avatar_state", "write_avatar_state", "read_avatar_state", "load_avatar_state"]
 
-STATE_FILE = "avatar_state.pt"
+STATE_FILE = layout.STATE_FILE
 STATE_FORMAT, STATE_VERSION = "diffhead-avatar-state", 1
 
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from diffhead_formats.bundle import RIG_KEYS, BundleError, read_bundle, validate_rig
 from diffhead_formats.constants import FORMAT, SD1_LATENT_TO_RGB, VERSION
+from diffhead_formats.layout import ARRAYS_FILE, LATENT_FILE, META_FILE, TEXTURE_FILE
 
 __all__ = ["bundle_metadata", "write_bundle"]
 
@@ -86,14 +87,14 @@ def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str,
     tmp.chmod(0o755)  # mkdtemp makes it private; a bundle is an ordinary folder
     old = None
     try:
-        files: dict[str, Any] = {"rig": "avatar.npz"}
-        np.savez(tmp / "avatar.npz", **rig)
+        files: dict[str, Any] = {"rig": ARRAYS_FILE}
+        np.savez(tmp / ARRAYS_FILE, **rig)
         if texture_rgb is not None:
-            Image.fromarray(texture_rgb).save(tmp / "texture.png")
-            files["texture"] = "texture.png"
+            Image.fromarray(texture_rgb).save(tmp / TEXTURE_FILE)
+            files["texture"] = TEXTURE_FILE
         if texture_latent is not None:
-            np.save(tmp / "texture_latent.npy", texture_latent.astype(np.float32))
-            files["texture_latent"] = "texture_latent.npy"
+            np.save(tmp / LATENT_FILE, texture_latent.astype(np.float32))
+            files["texture_latent"] = LATENT_FILE
         if avatar_state is not None:
             from .state import STATE_FILE, write_avatar_state
 
@@ -107,7 +108,7 @@ def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str,
                 names.append(f"previews/{name}.png")
         files["previews"] = names
         meta = {**meta, "format": FORMAT, "version": VERSION, "files": files}
-        (tmp / "avatar.json").write_text(json.dumps(meta, indent=2))
+        (tmp / META_FILE).write_text(json.dumps(meta, indent=2))
         read_bundle(tmp)  # never leave a bundle we could not read back
         if folder.exists():
             old = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".old"))

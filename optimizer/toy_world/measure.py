@@ -35,6 +35,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+from diffhead_formats.layout import CHECKPOINT_FILE, META_FILE, run_folder
 
 from ..evaluate.prompts import PREFIX
 from .attributes import SKIN_COLOURS, Attributes, canonical_caption
@@ -140,7 +141,7 @@ def _measure_edit(out: Path, runs: list[Run], model: str | None) -> dict | None:
     command = [sys.executable, "-m", "optimizer", "edit", str(out / "avatars" / source.name), world_prompt(EDIT[1]),
                "--out", str(edited), "--progress", "json"] + (["--model", model] if model else [])
     seconds = None
-    if not (edited / "avatar.json").is_file():
+    if not (edited / META_FILE).is_file():
         seconds = _run_logged(command, out / "logs" / f"{edited.name}.log", 1)
     before, after = face_colour(out / "avatars" / source.name), face_colour(edited)
     return {"source": source.name, "prompt": world_prompt(EDIT[1]), "bundle": edited.name, "seconds": seconds,
@@ -258,10 +259,10 @@ def measure(out: str | Path, runs: list[Run] | None = None, jobs: int = 2, rende
 
     def generate(run: Run) -> None:
         bundle = out / "avatars" / run.name
-        if (bundle / "avatar.json").is_file():
+        if (bundle / META_FILE).is_file():
             return
         command = _generate_command(run, bundle, model, iterations)
-        if (bundle.with_name(bundle.name + ".run") / "checkpoint.pt").is_file():
+        if (run_folder(bundle) / CHECKPOINT_FILE).is_file():
             command.append("--resume")  # an interrupted measurement: continue this avatar
         seconds[run.name] = _run_logged(command, out / "logs" / f"{run.name}.log", 1)
         report(f"{run.name}: {seconds[run.name]:.0f} s")

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from diffhead_formats.layout import CHECKPOINT_FILE
 
 from ..atomic import atomic_write
 from ..outputs import OutputError, OutputLock, check_bundle_target, check_run_dir, run_dir_of
@@ -100,7 +101,7 @@ def check_outputs(out: str | Path, config, resume: bool | None = False,
     check_run_dir(run_dir)
     if not locked:  # the caller is not the lock's holder: is anybody?
         OutputLock(run_dir).check_free()
-    pending = run_dir / "checkpoint.pt"
+    pending = run_dir / CHECKPOINT_FILE
     if resume is False and pending.is_file():
         where = describe_checkpoint(pending)
         if not overwrite:
@@ -113,7 +114,7 @@ def check_outputs(out: str | Path, config, resume: bool | None = False,
 def check_resumable(out: str | Path, config) -> None:
     """Before anything loads: the checkpoint a ``--resume`` into ``out`` would continue, if there
     is one, is readable, a diffhead checkpoint, and of these settings (:func:`read_checkpoint`)."""
-    path = run_dir_of(Path(out)) / "checkpoint.pt"
+    path = run_dir_of(Path(out)) / CHECKPOINT_FILE
     if path.exists() or path.is_symlink():
         read_checkpoint(path, config.to_dict())
 

@@ -189,7 +189,7 @@ def test_a_job_whose_timer_is_gone_does_not_block_start(blender, tmp_path, smoke
     factory = _done_job_factory(tmp_path, smoke_bundle)
     generation.State.job = job = factory(GenerateRequest(prompt="a zombie", out=str(smoke_bundle)))
     job.start()
-    job._proc.wait()
+    job.process.wait()
     monkeypatch.setattr(generation, "OptimiserJob", factory)
     monkeypatch.setattr(generation, "prepare", lambda context, rig=None: GenerateRequest(prompt="a zombie", out=str(smoke_bundle)))
     assert bpy.ops.diffhead.generate() == {"FINISHED"}
@@ -234,7 +234,7 @@ generation.State.job = job
 job.start()
 while not job.latest:
     job.poll()
-print("child", job._proc.pid, flush=True)
+print("child", job.pid, flush=True)
 # the interpreter ends here with the add-on registered and the job running
 """
 
@@ -320,7 +320,7 @@ def test_a_finished_job_imports_as_its_own_undo_step_and_leaves_the_user_where_t
     bpy.ops.object.mode_set(mode="EDIT")
     job = _done_job_factory(tmp_path, smoke_bundle)(GenerateRequest(prompt="a zombie", out=str(smoke_bundle)))
     job.start()
-    job._proc.wait()
+    job.process.wait()
     generation.State.job = job
     while generation.poll_timer() is not None:  # the timer finishes the job: the import
         time.sleep(0.05)
