@@ -146,7 +146,7 @@ def render_png(bpy, path: str, expression=None, pose=None, size: int = 512) -> N
 
     import numpy as np
 
-    from .export import verify_png
+    from .file_checks import verify_png
 
     from .rig.animation import find_rig, get_expression, set_pose
 
@@ -194,12 +194,13 @@ def generate(prompts: list[str], out: str, python: str, extra: list[str], preset
     policy), and an existing .blend is never overwritten (kept when it is beside its bundle).
     Progress and each avatar's outcome are printed; the exit code is 1 when any avatar failed.
     ``extra``: ``diffhead batch`` options (``--model``, ``--device``, ``--set``...)."""
-    import json
     import subprocess
     import tempfile
 
-    from .diffhead_formats.processes import child_options, kill, request_stop
-    from .diffhead_formats.protocol import AVATAR, BATCH, parse_event_line
+    from .diffhead_formats.child import OptimiserProcess, optimiser_command
+    from .diffhead_formats.layout import MANIFEST_FILE
+    from .diffhead_formats.manifest import read_entries
+    from .diffhead_formats.protocol import AVATAR, BATCH
 
     out_dir = Path(out)
     outcome = {"generated": 0, "kept": 0, "failed": 0}
@@ -212,43 +213,42 @@ def generate(prompts: list[str], out: str, python: str, extra: list[str], preset
         listing = Path(tmp) / "prompts.txt"
         # one prompt a line: a line break inside a prompt would make two rows
         listing.write_text("".join(" ".join(p.split()) + "\n" for p in prompts), encoding="utf-8")
-        cmd = [python, "-m", "optimizer", "batch", str(listing), "--out", str(out_dir), "--preset", preset,
-               "--seed", str(seed), "--progress", "json", *extra]
+        process = OptimiserProcess(optimiser_command(python, "batch", listing, "--out", out_dir, "--preset", preset,
+                                                     "--seed", seed, *extra), keep_stderr=False)
         try:
-            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, **child_options())
+            process.start()
         except OSError as exc:
             print(f"diffhead batch: error: could not start the optimiser ({python}): {exc}", file=sys.stderr)
             return 1
         ran: set[str] = set()  # the rows this batch ran (the others were done before)
         try:
-            for line in proc.stdout:
-                event = parse_event_line(line)
-                if event is not None and event.get("event") == BATCH:
+            for event in process.events():
+                if event.get("event") == BATCH:
                     print(f"diffhead batch: {event.get('finished')} of {event.get('total')} avatars finished "
                           f"({event.get('done', 0)} done, {event.get('failed', 0)} failed)", flush=True)
-                elif event is not None and event.get("event") == AVATAR:
+                elif event.get("event") == AVATAR:
                     ran.add(str(event.get("folder")))
                     print(f"diffhead batch: '{event.get('prompt')}' {event.get('status')} "
                           f"({event.get('folder')})", flush=True)
-            code = proc.wait()
+            code = process.wait()
         except BaseException:  # Ctrl+C here: the scheduler checkpoints its avatar, as generate does
-            request_stop(proc)
+            process.request_stop()
             try:
-                proc.wait(timeout=120)
+                process.wait(timeout=120)
             except subprocess.TimeoutExpired:
-                kill(proc)
+                process.kill()
             raise
     try:
-        rows = json.loads((out_dir / "manifest.json").read_text())["rows"]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+        rows = read_entries(out_dir / MANIFEST_FILE)
+    except ValueError as exc:
         print(f"diffhead batch: error: the optimiser's batch exited {code} without a readable "
-              f"{out_dir / 'manifest.json'} ({exc})", file=sys.stderr)
+              f"{out_dir / MANIFEST_FILE} ({exc})", file=sys.stderr)
         return 1
     for row in rows:
-        prompt, folder = row.get("prompt", ""), row.get("folder", "")
+        prompt, folder = row.prompt, row.folder
         bundle, blend = out_dir / folder, out_dir / f"{folder}.blend"
-        if row.get("status") != "done":
-            report(prompt, "failed", f"{row.get('status')}: {row.get('error')}")
+        if row.status != "done":
+            report(prompt, "failed", f"{row.status}: {row.error}")
             continue
         if blend.exists() or blend.is_symlink():
             if folder in ran:  # generated now: the .blend was someone else's
@@ -339,6 +339,39 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
     return export_avatar(rig, mesh, fmt, out, correctives, loaded)
 
 
+def _progress_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--progress", choices=("text", "json"), default="text",
+                        help="json: the outcome as protocol events (diffhead_formats.protocol) on stdout, among "
+                             "Blender's own lines, for a program that runs this one (`diffhead export`)")
+
+
+class _Report:
+    """How a command's outcome is printed: lines for a person (``text``), or the protocol's
+    events for a program (``json``: a ``note`` per warning and a ``done`` with the ``files``
+    written on stdout, where Blender's own prints land too; an error as the protocol's error line
+    on stderr)."""
+
+    def __init__(self, mode: str) -> None:
+        self.json = mode == "json"
+
+    def done(self, files: list[str], warnings: list[str]) -> None:
+        from .diffhead_formats.protocol import DONE, NOTE, event_line
+
+        if self.json:
+            for warning in warnings:
+                print(event_line({"event": NOTE, "message": warning}), flush=True)
+            print(event_line({"event": DONE, "files": [str(f) for f in files]}), flush=True)
+            return
+        for warning in warnings:
+            print(f"diffhead batch: warning: {warning}", file=sys.stderr)
+        print("diffhead batch: wrote " + " and ".join(map(str, files)))
+
+    def error(self, message: str) -> None:
+        from .diffhead_formats.protocol import error_line
+
+        print(error_line(message) if self.json else f"diffhead batch: error: {message}", file=sys.stderr, flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     if argv is None:
         argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
@@ -349,6 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--render", help="also render a PNG of the rigged head at a non-neutral expression")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out / --render file")
+    _progress_option(p)
     p = sub.add_parser("generate", help="optimise avatars for prompts, save a bundle and a .blend each")
     p.add_argument("prompts", help="a prompt, or a text file with one prompt per line")
     p.add_argument("--out", required=True)
@@ -364,6 +398,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-correctives", action="store_true", help="glb/fbx: leave out the pose-corrective morph targets")
     p.add_argument("--sequence", help="glb/fbx: a FLAME parameter sequence .npz to carry as the file's animation")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    _progress_option(p)
     # `-- OPTIONS` after generate's own options go to `diffhead generate` (argparse's REMAINDER
     # after the prompt would swallow --out too: the README's example failed with "--out required")
     passthrough: list[str] = []
@@ -371,10 +406,11 @@ def main(argv: list[str] | None = None) -> int:
         cut = argv.index("--")
         argv, passthrough = argv[:cut], argv[cut + 1:]
     args = parser.parse_args(argv)
+    report = _Report(getattr(args, "progress", "text"))
     try:
         if args.command == "import":
             import_bundle(args.bundle, args.out, args.render, overwrite=args.overwrite)
-            print(f"diffhead batch: wrote {args.out}" + (f" and {args.render}" if args.render else ""))
+            report.done([args.out] + ([args.render] if args.render else []), [])
             return 0
         if args.command == "generate":
             path = Path(args.prompts)
@@ -387,12 +423,10 @@ def main(argv: list[str] | None = None) -> int:
             return generate(prompts, args.out, args.python, passthrough, args.preset, args.seed)
         result = export_bundle(args.bundle, args.format, args.out, args.expression, args.pose,
                                not args.no_correctives, args.sequence, args.overwrite)
-        for warning in result.warnings:
-            print(f"diffhead batch: warning: {warning}", file=sys.stderr)
-        print(f"diffhead batch: wrote {result.path}")
+        report.done([str(result.path)], list(result.warnings))
         return 0
     except (RuntimeError, ValueError, OSError) as exc:
-        print(f"diffhead batch: error: {exc}", file=sys.stderr)
+        report.error(str(exc))
         return 1
     finally:
         _release()

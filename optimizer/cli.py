@@ -29,6 +29,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from diffhead_formats.layout import CHECKPOINT_FILE
 from diffhead_formats.protocol import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, NOTE, PROGRESS, ROLLBACK, error_line
 
 __all__ = ["main"]
@@ -276,7 +277,7 @@ def _train(config, args: argparse.Namespace) -> int:
     except BaseException:
         # a run that failed before its first checkpoint (a model that would not load) has nothing
         # to resume: its fresh OUT.run goes (issue 28 #2: wizard.run/ stayed behind)
-        if fresh and not (run_dir / "checkpoint.pt").exists():
+        if fresh and not (run_dir / CHECKPOINT_FILE).exists():
             clean_run_dir(run_dir)
         raise
     if args.progress != "json":
@@ -500,6 +501,18 @@ def _cmd_view(args: argparse.Namespace) -> int:
                  open_browser=not args.no_open, host=args.host)
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .export import export_bundle
+
+    result = export_bundle(args.bundle, args.out, args.format, sequence=args.sequence, expression=args.expression,
+                           pose=args.pose, correctives=not args.no_correctives, overwrite=args.overwrite,
+                           python=args.python, verbose=args.verbose)
+    for warning in result.warnings:
+        print(f"diffhead export: warning: {warning}", file=sys.stderr)
+    print(f"diffhead export: wrote {', '.join(result.files)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     from .train.presets import ABLATIONS, PRESETS
@@ -664,6 +677,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="replace existing --json / --markdown files that diffhead did not write (never a folder)")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("export", help="a bundle as a rigged GLB or FBX for an engine (with a FLAME sequence as its "
+                                      "animation), or a posed OBJ, through Blender's module (bpy)")
+    p.add_argument("bundle", help="bundle folder")
+    p.add_argument("--out", required=True, help="the file to write (.glb, .fbx or .obj)")
+    p.add_argument("--format", choices=("glb", "fbx", "obj"), help="default: the one --out's name ends in")
+    p.add_argument("--sequence", help="glb/fbx: a FLAME parameter sequence .npz carried as the file's animation")
+    p.add_argument("--expression", metavar="E0,E1,...", help="obj: expression coefficients (default: all 0)")
+    p.add_argument("--pose", metavar="15 VALUES", help="obj: axis-angle radians of root, neck, jaw, left_eye, "
+                                                        "right_eye, comma-separated (default: all 0)")
+    p.add_argument("--no-correctives", action="store_true", help="glb/fbx: leave out the pose-corrective morph targets")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    p.add_argument("--python", default=sys.executable,
+                   help="a Python with bpy (Blender's module) if this one has none")
+    p.add_argument("--verbose", action="store_true", help="show Blender's own output (on stderr)")
+    p.set_defaults(func=_cmd_export)
 
     p = sub.add_parser("view", help="a local web page that shows a bundle or GLB with three.js, driven by FLAME "
                                     "parameters")

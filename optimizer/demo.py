@@ -10,9 +10,6 @@ any prompt need the real Stable Diffusion and SAM weights and a GPU.
 
 from __future__ import annotations
 
-import importlib.util
-import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -70,25 +67,20 @@ def write_turntable(bundle_dir: Path, out: Path, frames: int = 48, size: int = 2
 
 def _demo_blender(bundle: Path, out: Path) -> int:
     """The demo's last step: the bundle imported into a saved .blend, and a render of it."""
-    repo = Path(__file__).resolve().parents[1]
-    if importlib.util.find_spec("bpy") is None or not (repo / "blender_addon").is_dir():
-        print("[3] skipped the Blender step: install the `blender` extra (pip install -e \".[blender]\") "
-              "in a clone of the repository")
+    from .export import ExportError, blender_problem, export_bundle, run_blender_batch
+
+    problem = blender_problem()
+    if problem is not None:
+        print(f"[3] skipped the Blender step: {problem}")
         return 0
-    blend, png = out / f"{DEMO_NAME}.blend", out / f"{DEMO_NAME}.png"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(repo), os.environ.get("PYTHONPATH", "")])}
-    # --overwrite: a re-run of the demo replaces its own results, as it does the bundle and the video
-    result = subprocess.run([sys.executable, "-m", "blender_addon.batch", "import", str(bundle), "--out", str(blend),
-                             "--render", str(png), "--overwrite"], env=env, capture_output=True, text=True)
-    if result.returncode != 0:
-        print(error_line(f"the Blender step failed: {result.stderr.strip().splitlines()[-1:]}"), file=sys.stderr)
-        return EXIT_FAILED
-    print(f"[3] imported into Blender as a rigged head: {blend}; rendered at a non-neutral expression: {png}")
-    glb = out / f"{DEMO_NAME}.glb"
-    result = subprocess.run([sys.executable, "-m", "blender_addon.batch", "export", str(bundle), "--format", "glb",
-                             "--out", str(glb), "--overwrite"], env=env, capture_output=True, text=True)
-    if result.returncode != 0:
-        print(error_line(f"the GLB export failed: {result.stderr.strip().splitlines()[-1:]}"), file=sys.stderr)
+    blend, png, glb = out / f"{DEMO_NAME}.blend", out / f"{DEMO_NAME}.png", out / f"{DEMO_NAME}.glb"
+    try:
+        # --overwrite: a re-run of the demo replaces its own results, as it does the bundle and the video
+        run_blender_batch("import", bundle, "--out", blend, "--render", png, "--overwrite")
+        print(f"[3] imported into Blender as a rigged head: {blend}; rendered at a non-neutral expression: {png}")
+        export_bundle(bundle, glb, "glb", overwrite=True)
+    except ExportError as exc:
+        print(error_line(f"the Blender step failed: {exc}"), file=sys.stderr)
         return EXIT_FAILED
     print(f"[4] exported for other tools (Unity, Unreal, three.js): {glb}")
     for line in next_steps(out):
@@ -104,6 +96,6 @@ def next_steps(out: Path) -> list[str]:
             "world's prompts, about 2 minutes",
             f"  diffhead view {out / DEMO_NAME}                  # the avatar in the browser (once: diffhead view "
             "--install-three)",
-            f"  python -m blender_addon.batch export {out / DEMO_NAME} --format fbx --out {out / (DEMO_NAME + '.fbx')}"
+            f"  diffhead export {out / DEMO_NAME} --out {out / (DEMO_NAME + '.fbx')}"
             "   # GLB, FBX or OBJ for an engine",
             "  real avatars of any prompt: README.md, Real use (FLAME, Stable Diffusion, SAM, a GPU)"]

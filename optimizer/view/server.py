@@ -118,23 +118,15 @@ def load_glb(path: str | os.PathLike) -> bytes:
 
 
 def export_glb(bundle: str | os.PathLike, out: str | os.PathLike, python: str = sys.executable) -> Path:
-    """Export a bundle to ``out`` (.glb) with the add-on's exporter, in a child process
-    (``python -m blender_addon.batch export``; ``python`` must have ``bpy``)."""
-    from diffhead_formats.bundle import read_bundle
+    """Export a bundle to ``out`` (.glb) with the add-on's exporter, in a child Python that has
+    ``bpy`` (:func:`optimizer.export.export_bundle`)."""
+    from ..export import ExportError, export_bundle
 
-    read_bundle(bundle)  # a broken bundle is named here, not in Blender's output
-    if not (REPO / "blender_addon" / "batch.py").is_file():
-        raise ViewerError(f"{bundle} is a bundle folder and the Blender add-on's exporter is not beside this "
-                          "installation: export a GLB in Blender (Diffhead panel > Export) and pass the .glb")
-    if python == sys.executable and importlib.util.find_spec("bpy") is None:
-        raise ViewerError(f"{bundle} is a bundle folder: viewing it needs bpy in this Python to export a GLB "
-                          "(pip install 'diffhead[blender]'), or pass a .glb exported from Blender")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])])}
-    done = subprocess.run([python, "-m", "blender_addon.batch", "export", str(bundle), "--format", "glb",
-                           "--out", str(out)], capture_output=True, text=True, env=env, cwd=REPO)
-    if done.returncode or not Path(out).is_file():
-        raise ViewerError(f"exporting {bundle} to a GLB failed (exit {done.returncode}): "
-                          f"{(done.stderr or done.stdout).strip()[-800:]}")
+    try:
+        export_bundle(bundle, out, "glb", python=python)
+    except ExportError as exc:
+        raise ViewerError(f"{bundle} is a bundle folder, and exporting it to a GLB for the page failed: {exc}; "
+                          "or pass a .glb exported from Blender") from None
     return Path(out)
 
 

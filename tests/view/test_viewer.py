@@ -389,7 +389,7 @@ def test_a_bundle_without_bpy_is_an_error_saying_to_pass_a_glb(smoke_bundle, tmp
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "bpy" else real(name, *a))
     assert main(["view", str(smoke_bundle), "--three", str(_fake_three(tmp_path / "three")), "--no-open"]) == 2
     err = capsys.readouterr().err
-    assert "needs bpy in this Python" in err and "pass a .glb" in err, err
+    assert "this Python has no bpy" in err and "pass a .glb" in err, err
 
 
 def test_view_refuses_what_it_cannot_show(tmp_path, capsys):
