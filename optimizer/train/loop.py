@@ -39,6 +39,7 @@ import torch
 from torch import Tensor
 
 from diffhead_formats.protocol import DONE, NOTE, PROGRESS, ROLLBACK, event_line
+from diffhead_formats.layout import CHECKPOINT_FILE
 from diffhead_formats.processes import stop_signals
 
 from ..avatar import Avatar
@@ -67,6 +68,19 @@ __all__ = ["IterationDraw", "RenderContext", "Scene", "Trainer", "RunInterrupted
 class RunInterrupted(Exception):
     """SIGINT/SIGTERM (Windows: also SIGBREAK, the panel's Cancel): the run stopped after checkpointing;
     ``--resume`` continues it."""
+
+
+class _IterationAbandoned(BaseException):
+    """Raised by the signal handler inside an iteration's renders and guidance (a
+    ``BaseException``, so that no ``except Exception`` on the way swallows it): the run stops
+    now instead of at the iteration's end (minutes at the paper's sizes on a CPU)."""
+
+
+#: what an iteration changes before its optimiser step besides gradients: restored when the
+#: iteration is abandoned, so that the state is the last iteration boundary's and a resumed run
+#: draws what an uninterrupted one would
+ABANDON_KEYS = ("generator", "pool_draw", "reference_masks", "guidance_nonfinite", "mask_fallbacks",
+                "mask_background_rejections", "notes")
 
 
 @dataclasses.dataclass
@@ -128,7 +142,7 @@ class Trainer:
         self.config = config
         self.out = Path(os.path.abspath(out))  # "--out ." by its name
         self.run_dir = run_dir_of(self.out)
-        self.checkpoint_path = self.run_dir / "checkpoint.pt"
+        self.checkpoint_path = self.run_dir / CHECKPOINT_FILE
         self.overwrite = overwrite  # replace another avatar's bundle at ``out``, discard a pending checkpoint
         # the output policy first, before anything is loaded or written (``run`` checks again under the lock)
         check_outputs(self.out, config, resume=None, overwrite=overwrite)
@@ -139,6 +153,8 @@ class Trainer:
         self._segmenter = segmenter
         self._stop_signal: int | None = None
         self._finishing = False  # in the final write: a signal is deferred (``_on_signal``)
+        self._in_run = False  # ``run``'s loop: a signal inside an iteration's renders abandons it
+        self._abandonable = False  # now in such a part of an iteration (``step``)
         self.latest_preview: str | None = None
         notes: list[str] = []
 
@@ -244,6 +260,9 @@ class Trainer:
         self.texture_optim.zero_grad(set_to_none=True)
         self.geometry_optim.zero_grad(set_to_none=True)
 
+        # until the optimiser step, a stop request abandons the iteration (``_on_signal``); from the
+        # step on the iteration is finished first (its parameters and moments change together)
+        self._abandonable = self._in_run
         # 1. every random choice of the iteration, on the host; then on the device without waiting
         with self.timer("draw"):
             draw = self.draw(i, dual)
@@ -257,6 +276,7 @@ class Trainer:
         if dual:
             losses.update(self.geometry_losses(draw.mask_view, i))
         # 5. step both optimisers; a non-finite value is flagged on the device for the next check
+        self._abandonable = False
         with self.timer("optimizer_step"):
             if distil:
                 self.texture_optim.step()
@@ -546,14 +566,32 @@ class Trainer:
         if self._finishing and self._stop_signal is not None:
             raise KeyboardInterrupt  # a second signal during the final write: the user insists
         self._stop_signal = signum
+        if self._abandonable:
+            self._abandonable = False
+            raise _IterationAbandoned
+
+    def _abandonable_step(self) -> dict[str, Tensor | float] | None:
+        """:meth:`step`, or None when a stop request abandoned it: then the state is put back
+        to the iteration's start (:data:`ABANDON_KEYS`; the parameters and moments were not
+        touched yet)."""
+        start = self.state.to_dict(self.modules, ABANDON_KEYS)
+        try:
+            return self.step()
+        except _IterationAbandoned:
+            self.state.load_dict(start, self.modules)
+            if self.state.pool_draw is None:
+                self._pool = None
+            return None
+        finally:
+            self._abandonable = False
 
     def _run(self, resume: bool, stop_after: int | None, policy: list[str]) -> Path:
         c, state = self.config, self.state
         if resume and not self.load_checkpoint():
             state.notes.append("--resume: no checkpoint found, starting from the beginning")
         self._finishing = False
-        # from here a signal (or a reader of the progress that went away) stops the run at the next
-        # iteration boundary, checkpointed
+        # from here a signal (or a reader of the progress that went away) stops the run, checkpointed:
+        # at once inside an iteration's renders and guidance (abandoned), else at its end
         handlers = {s: signal.signal(s, self._on_signal) for s in stop_signals()} \
             if _main_thread() else {}
         total = c.schedule.iterations
@@ -565,9 +603,15 @@ class Trainer:
                     state.notes.append(note)
                 self.progress({"event": NOTE, "message": note})
             start_time, start_iter = time.perf_counter(), state.iteration
+            self._in_run = True
             while state.iteration < total:
-                losses = self.step()
+                losses = self._abandonable_step()
                 i = state.iteration
+                if losses is None:  # a stop request inside the iteration: its boundary state is kept
+                    self._in_run = False
+                    self.save_checkpoint()
+                    raise RunInterrupted(f"stopped during iteration {i + 1} of {total} (abandoned); checkpoint "
+                                         f"{self.checkpoint_path} at iteration {i}")
                 # every state that leaves the loop (a log line, preview, checkpoint, the end) is checked first
                 if (i % c.run.log_every == 0 or i % c.run.preview_every == 0 or i % c.run.checkpoint_every == 0
                         or i == total or i == stop_after or self._stop_signal is not None):
@@ -590,6 +634,7 @@ class Trainer:
                     self.save_checkpoint()
                 if self._stop_signal is not None or i == stop_after:
                     raise RunInterrupted(f"stopped at iteration {i} of {total}; checkpoint {self.checkpoint_path}")
+            self._in_run = False
             # the final write (seconds): a signal now is deferred until the bundle is complete, so that
             # a finished run is never lost to it (a second signal interrupts; the write then restores
             # the old bundle, or the next run does)
@@ -602,7 +647,7 @@ class Trainer:
         finally:
             for s, h in handlers.items():
                 signal.signal(s, h)
-            self._finishing = False
+            self._finishing = self._in_run = False
         if self._stop_signal is not None:
             self.progress({"event": NOTE, "message": f"signal {signal.Signals(self._stop_signal).name} arrived "
                            "during the final write; the bundle was completed first"})
@@ -666,8 +711,7 @@ def _main_thread() -> bool:
 
 def write_json_line(event: dict) -> None:
     """``--progress json``: one event a line on stdout. A reader that went away (``| head -1``,
-    a closed panel) is a request to stop: the run checkpoints at the next iteration boundary,
-    as after SIGTERM, instead of dying of a BrokenPipeError (later writes go to /dev/null)."""
+    a closed panel) is a request to stop: the run checkpoints and stops, as after SIGTERM, instead of dying of a BrokenPipeError (later writes go to /dev/null)."""
     try:
         print(event_line(event), flush=True)
     except BrokenPipeError:

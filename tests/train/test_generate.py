@@ -78,6 +78,48 @@ def test_resumed_run_ends_where_the_uninterrupted_one_does(tmp_path, tiny_guidan
     assert np.array_equal(a.texture_latent, b.texture_latent)
 
 
+class _StopInside:
+    """Wraps the real guidance; its ``at``-th call sends this process SIGTERM from inside the
+    guidance, as a Cancel arriving while the UNet runs would, and keeps going."""
+
+    def __init__(self, inner, at):
+        self.inner, self.calls, self.at, self.returned_after_signal = inner, 0, at, False
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def loss(self, latents, prompt, progress=0.0, generator=None, context=None):
+        import signal
+
+        self.calls += 1
+        if self.calls == self.at:
+            signal.raise_signal(signal.SIGTERM)
+            self.returned_after_signal = True  # never reached: the iteration is abandoned
+        return self.inner.loss(latents, prompt, progress, generator, context)
+
+
+def test_a_stop_inside_an_iteration_abandons_it_and_the_resumed_run_ends_where_the_straight_one_does(
+        tmp_path, tiny_guidance, one_thread):
+    """Issue 28 #3: a stop request ends the run without finishing the iteration (at the paper's
+    sizes on a CPU, minutes); the checkpoint holds the boundary before it, draws included."""
+    sets = {"run.shading_encoder": "tiny_vae", "run.background_pool": 6}
+    straight = _trainer(tmp_path, "a", tiny_guidance, **sets)
+    straight.run()
+    stopping = _StopInside(tiny_guidance, at=14)  # iteration 14 (index 13): mid dual block
+    interrupted = Trainer(smoke_config(tmp_path, **sets), tmp_path / "b", guidance=stopping)
+    with pytest.raises(RunInterrupted, match=r"during iteration 14 of 24 \(abandoned\).* at iteration 13"):
+        interrupted.run()
+    assert not stopping.returned_after_signal and stopping.calls == 14
+    saved = torch.load(interrupted.checkpoint_path, weights_only=True)
+    assert saved["iteration"] == 13
+    resumed = _trainer(tmp_path, "b", tiny_guidance, **sets)
+    resumed.run(resume=True)
+    assert "resumed at iteration 13" in resumed.state.notes
+    for (name, p), q in zip(straight.avatar.state_dict().items(), resumed.avatar.state_dict().values()):
+        assert torch.equal(p, q), name
+    assert np.array_equal(read_bundle(tmp_path / "a").texture_latent, read_bundle(tmp_path / "b").texture_latent)
+
+
 class _NaNOnce:
     """Wraps the real guidance; the 5th call returns a NaN loss (fault injection)."""
 
