@@ -9,11 +9,14 @@ that says what was looked for and how to supply it.
 
 from __future__ import annotations
 
+import functools
 import os
+import socket
 from pathlib import Path
 from typing import Callable, TypeVar
+from urllib.parse import urlsplit
 
-__all__ = ["ModelLoadError", "check_model_folder", "load_component"]
+__all__ = ["ModelLoadError", "check_model_folder", "check_hub_reachable", "hub_reachable", "load_component"]
 
 T = TypeVar("T")
 
@@ -42,12 +45,57 @@ def check_model_folder(source: str, required: tuple[str, ...], kind: str) -> Pat
     return path
 
 
+#: how long to wait for the hub before saying it cannot be reached
+HUB_CONNECT_TIMEOUT_S = 3.0
+
+
+@functools.lru_cache(maxsize=None)
+def hub_reachable(endpoint: str, timeout: float = HUB_CONNECT_TIMEOUT_S) -> bool:
+    """Does a TCP connection to ``endpoint`` (the hub's URL) open within ``timeout``? Asked
+    once per process and endpoint."""
+    url = urlsplit(endpoint)
+    port = url.port or (443 if url.scheme == "https" else 80)
+    try:
+        with socket.create_connection((url.hostname or "", port), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def _in_hub_cache(repo_id: str) -> bool:
+    """Is some snapshot of ``repo_id`` in the hub cache (a model downloaded before)?"""
+    from huggingface_hub import constants
+
+    snapshots = Path(constants.HF_HUB_CACHE) / f"models--{repo_id.replace('/', '--')}" / "snapshots"
+    return snapshots.is_dir() and any(snapshots.iterdir())
+
+
+def check_hub_reachable(source: str, kind: str) -> None:
+    """A hub id that is not in the cache needs the hub: refused at once (:class:`ModelLoadError`)
+    when it cannot be reached, instead of after the libraries' retries (issue 28 #2: about 45 s
+    before the same error). Offline mode, local folders and cached models pass."""
+    if Path(source).expanduser().exists() or os.environ.get("HF_HUB_OFFLINE", "") not in ("", "0"):
+        return
+    from huggingface_hub import constants
+
+    if _in_hub_cache(source) or hub_reachable(constants.ENDPOINT):
+        return
+    raise ModelLoadError(
+        f"the {kind} model '{source}' is not in the hub cache ({constants.HF_HUB_CACHE}) and the hub "
+        f"({constants.ENDPOINT}) cannot be reached from here (no connection within {HUB_CONNECT_TIMEOUT_S:g} s). "
+        f"Download it where there is network (e.g. `huggingface-cli download {source} --local-dir DIR`) and "
+        "pass the folder instead, or use the offline models of `diffhead make-offline-assets DIR` (the README's "
+        "Quick start).")
+
+
 def load_component(source: str, kind: str, loader: Callable[[], T]) -> T:
     """Run ``loader`` (a ``from_pretrained`` call) and explain failures.
 
-    Network and cache failures (offline, no such repository, missing files) become a
+    A hub id the hub cannot serve is refused first (:func:`check_hub_reachable`). Network and
+    cache failures (offline, no such repository, missing files) become a
     :class:`ModelLoadError` that says where the model was looked for.
     """
+    check_hub_reachable(source, kind)
     try:
         return loader()
     except ModelLoadError:
