@@ -26,6 +26,7 @@ Errors about user input go to stderr with exit code 2; nothing half-written is l
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -802,8 +803,22 @@ class DefaultsHelpFormatter(argparse.HelpFormatter):
         return text
 
 
+#: the libraries' own chatter, off in our commands unless the user set these (issue 28 #1: a
+#: fallback warning per image processor and a "Writing model shards" bar per model drowned the
+#: progress); the user's own setting wins, e.g. TRANSFORMERS_VERBOSITY=info
+QUIET_LIBRARIES = {"TRANSFORMERS_VERBOSITY": "error", "DIFFUSERS_VERBOSITY": "error", "HF_HUB_DISABLE_PROGRESS_BARS": "1"}
+
+
+def quiet_libraries() -> None:
+    """Set :data:`QUIET_LIBRARIES` where the environment does not say otherwise, before any of
+    those libraries is imported (they read it then); the children we start inherit it."""
+    for name, value in QUIET_LIBRARIES.items():
+        os.environ.setdefault(name, value)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)  # first: --help needs no torch (the imports below do)
+    quiet_libraries()
     from diffhead_formats.bundle import BundleError
     from .guidance.loading import ModelLoadError
     from .head import HeadFileError, UnsafePickleError
