@@ -50,7 +50,7 @@ def test_python_dash_m_and_demo(tmp_path):
     assert face_colour(demo / DEMO_NAME)["nearest"] == "blue"
     # its last lines say what to run next (issue 28): another prompt, the viewer, an export
     assert "next:" in result.stdout and f"diffhead view {demo / DEMO_NAME}" in result.stdout
-    assert "--preset toy" in result.stdout and "--format fbx" in result.stdout
+    assert "--preset toy" in result.stdout and f"diffhead export {demo / DEMO_NAME} --out" in result.stdout
 
 
 def test_generate_refuses_a_foreign_out_before_loading_anything(tmp_path, capsys):
