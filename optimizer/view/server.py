@@ -7,6 +7,8 @@ What it serves (everything else is 404, any ``..`` in a path is refused)::
     /model.glb              the GLB being viewed (a bundle is exported to one first)
     /sequence.json          the --sequence file as JSON: {"fps", "expression" (T, E), "pose" (T, 15)}
     /config.json            what the page needs to know: name, whether a sequence is there, three's version
+    POST /sequence          a dropped .npz (application/octet-stream, at most 64 MB) read with the one
+                            sequence reader, answered as /sequence.json's JSON (nothing is kept)
     /three/build/...        three.js's ES modules, from a node_modules/three folder (never a copy
     /three/examples/jsm/... in the repository, never a CDN)
 
@@ -26,7 +28,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
-from urllib.parse import unquote, urlsplit
+from urllib.parse import parse_qs, unquote, urlsplit
 
 from diffhead_formats.jsontext import loads as json_loads
 
@@ -38,9 +40,12 @@ PINNED_THREE = "0.187.0"
 HOST = "127.0.0.1"
 STATIC = Path(__file__).resolve().parent / "static"
 STATIC_FILES = ("viewer.html", "viewer.js", "flame_rig.js")
+#: the largest .npz a page may send to POST /sequence
+MAX_SEQUENCE_BYTES = 64 * 2 ** 20
 #: the parts of the three package the page imports (the import map points into these folders)
 THREE_FOLDERS = ("build", "examples/jsm")
-THREE_FILES = ("build/three.module.js", "examples/jsm/loaders/GLTFLoader.js", "examples/jsm/controls/OrbitControls.js")
+THREE_FILES = ("build/three.module.js", "examples/jsm/loaders/GLTFLoader.js", "examples/jsm/controls/OrbitControls.js",
+               "examples/jsm/environments/RoomEnvironment.js")
 REPO = Path(__file__).resolve().parents[2]
 CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                  ".json": "application/json", ".glb": "model/gltf-binary"}
@@ -130,13 +135,28 @@ def export_glb(bundle: str | os.PathLike, out: str | os.PathLike, python: str = 
     return Path(out)
 
 
-def sequence_json(path: str | os.PathLike) -> bytes:
-    """A FLAME sequence file as the page reads it (``diffhead_formats.sequence.load_sequence``)."""
+def sequence_json(path: str | os.PathLike, name: str | None = None) -> bytes:
+    """A FLAME sequence file as the page reads it (``diffhead_formats.sequence.load_sequence``);
+    ``source`` is ``name`` or the file's name."""
     from diffhead_formats.sequence import load_sequence
 
     seq = load_sequence(path)
     return json.dumps({"fps": seq.fps, "expression": seq.expression.tolist(), "pose": seq.pose.tolist(),
-                       "source": Path(path).name}).encode()
+                       "source": name or Path(path).name}).encode()
+
+
+def dropped_sequence_json(data: bytes, name: str = "dropped.npz") -> bytes:
+    """A sequence the page sent (a dropped or opened .npz, ``name`` its file name) as
+    :func:`sequence_json` gives it: written to a temporary file for the one reader, removed at
+    once; an error names ``name``, not the temporary."""
+    name = Path(name.replace("\\", "/")).name[:200] or "dropped.npz"
+    with tempfile.TemporaryDirectory(prefix="diffhead-view-drop-") as tmp:
+        path = Path(tmp) / "dropped.npz"
+        path.write_bytes(data)
+        try:
+            return sequence_json(path, name=name)
+        except ValueError as exc:
+            raise ValueError(str(exc).replace(str(path), name)) from None
 
 
 # -- the HTTP server ------------------------------------------------------------------------------
@@ -154,6 +174,39 @@ class _Handler(http.server.BaseHTTPRequestHandler):
     def do_GET(self):
         self._respond(head=False)
 
+    def do_POST(self):
+        """``/sequence``: a .npz from the page, answered as JSON. Only from this page's own origin:
+        the body's type (``application/octet-stream``) is one another site cannot send without
+        a CORS preflight, which is never answered."""
+        if not self._host_allowed(head=False):
+            return
+        url = urlsplit(self.path)
+        if unquote(url.path) != "/sequence":
+            return self._error(404, f"POST {self.path} is not served here", head=False)
+        if (self.headers.get("Content-Type") or "").split(";")[0].strip().lower() != "application/octet-stream":
+            return self._error(415, "send the .npz as application/octet-stream", head=False)
+        try:
+            length = int(self.headers.get("Content-Length") or "")
+        except ValueError:
+            return self._error(411, "a Content-Length is needed", head=False)
+        if not 0 < length <= MAX_SEQUENCE_BYTES:
+            return self._error(413, f"a sequence of {length:,} bytes: at most {MAX_SEQUENCE_BYTES:,} are read",
+                               head=False)
+        data = self.rfile.read(length)
+        try:
+            body = dropped_sequence_json(data, parse_qs(url.query).get("name", ["dropped.npz"])[0])
+        except (ValueError, OSError) as exc:
+            return self._error(400, str(exc), head=False)
+        self._send(200, body, CONTENT_TYPES[".json"], head=False)
+
+    def _host_allowed(self, head: bool) -> bool:
+        # a page on another site may not reach this one through a name that resolves to 127.0.0.1
+        host = (self.headers.get("Host") or "").lower()
+        if host not in self.server.allowed_hosts:
+            self._error(403, f"Host {host!r} refused: open {self.server.url}", head)
+            return False
+        return True
+
     def _send(self, status: int, body: bytes, content_type: str, head: bool) -> None:
         self.send_response(status)
         self.send_header("Content-Type", content_type)
@@ -168,10 +221,8 @@ class _Handler(http.server.BaseHTTPRequestHandler):
         self._send(status, f"{status}: {message}\n".encode(), "text/plain; charset=utf-8", head)
 
     def _respond(self, head: bool) -> None:
-        # a page on another site may not reach this one through a name that resolves to 127.0.0.1
-        host = (self.headers.get("Host") or "").lower()
-        if host not in self.server.allowed_hosts:
-            return self._error(403, f"Host {host!r} refused: open {self.server.url}", head)
+        if not self._host_allowed(head):
+            return
         raw = unquote(urlsplit(self.path).path)
         parts = raw.split("/")
         if ".." in parts or "\\" in raw or "\0" in raw or not raw.startswith("/"):

@@ -271,13 +271,226 @@ def test_the_page_controls_drive_the_head(bundle_page, bundle):
     pose[6] = np.radians(25)
     moved = np.abs(opened - smplx_vertices(rig, np.zeros(rig["shapedirs"].shape[2]), pose)[index])  # psi = 0: joints J0
     assert moved.max() < TOLERANCE and np.abs(opened - rest).max() > 1e-3
-    page.click("#play-sequence")
+    page.click("#play")  # the timeline plays the --sequence
     page.wait_for_timeout(300)
-    assert page.inner_text("#play-sequence") == "Stop sequence" and np.abs(page_vertices(page) - rest).max() > 1e-3
+    assert page.inner_text("#play") == "Pause" and np.abs(page_vertices(page) - rest).max() > 1e-3
     page.click("#neutral")
-    assert page.inner_text("#play-sequence") == "Play sequence"
+    assert page.inner_text("#play") == "Play"
     assert np.abs(page_vertices(page) - rest).max() < 1e-7
     assert not [m for m in page.messages if m.startswith(("pageerror", "error"))], page.messages
+
+
+# -- (6) the page as a product (issue 28 #7, #8) --------------------------------------------------------
+def _slider_step_close(shown, expected, step):
+    """Range inputs snap to their step: the slider shows the value to within half a step."""
+    return np.abs(np.asarray(shown) - np.asarray(expected)).max() <= step / 2 + 1e-9
+
+
+def test_the_timeline_scrubs_plays_and_the_sliders_follow_the_sequence(bundle_page, bundle, talk_sequence):
+    from diffhead_formats.sequence import load_sequence
+
+    page, _ = bundle_page
+    seq = load_sequence(talk_sequence)
+    rig = load_avatar(bundle).rig
+    index = correspondence(page, rig)
+    page.select_option("#source", "sequence")
+    assert page.evaluate("() => window.diffhead.timeline()") == {"source": "sequence", "frame": 0,
+                                                                   "frames": len(seq), "playing": False}
+    scrub = page.locator("#scrub")
+    scrub.fill("3")
+    scrub.dispatch_event("input")
+    assert page.inner_text("#frame") == f"4 / {len(seq)}"
+    shown = page.evaluate("() => window.diffhead.sliderValues()")
+    n = len(shown["expression"])
+    assert n == min(10, rig["shapedirs"].shape[2])
+    assert _slider_step_close(shown["expression"], seq.expression[3][:n], 0.01)
+    jaw_open = shown["pose"][0]  # the first pose slider: jaw open, in whole degrees
+    assert abs(np.degrees(jaw_open) - np.degrees(seq.pose[3][6])) <= 0.5 + 1e-6
+    exact = np.abs(page_vertices(page) - smplx_vertices(rig, seq.expression[3], seq.pose[3], np.zeros(3))[index]).max()
+    assert exact < TOLERANCE
+    page.click("#play")
+    assert page.inner_text("#play") == "Pause"
+    page.wait_for_timeout(400)  # at 30 fps, about 12 frames: the 6 frames loop
+    playing = page.evaluate("() => window.diffhead.timeline()")
+    assert playing["playing"] and page.inner_text("#frame") == f"{playing['frame'] + 1} / {len(seq)}"
+    page.keyboard.press("Space")  # pause, from the keyboard
+    assert page.inner_text("#play") == "Play" and not page.evaluate("() => window.diffhead.timeline()")["playing"]
+    frame = page.evaluate("() => window.diffhead.timeline()")["frame"]
+    shown = page.evaluate("() => window.diffhead.sliderValues()")  # the sliders show the frame that stayed
+    assert _slider_step_close(shown["expression"], seq.expression[frame][:n], 0.01)
+
+
+def test_the_sliders_follow_the_files_own_clip(browser, three_dir, exported, talk_sequence):
+    from diffhead_formats.sequence import load_sequence
+
+    seq = load_sequence(talk_sequence)
+    with running(exported["animated"], three_dir) as server:
+        page = open_page(browser, server.url)
+        assert page.evaluate("() => window.diffhead.timeline()")["source"] == "clip"
+        for t in (1, 4):
+            page.evaluate("(t) => window.diffhead.playClip(t)", t)
+            read = page.evaluate("() => window.diffhead.shownParams()")  # the bones and weights read back
+            assert np.abs(np.asarray(read["expression"]) - seq.expression[t]).max() < 1e-5
+            assert np.abs(np.asarray(read["pose"]) - seq.pose[t].ravel()).max() < 1e-5
+            shown = page.evaluate("() => window.diffhead.sliderValues()")
+            assert _slider_step_close(shown["expression"], seq.expression[t][:len(shown["expression"])], 0.01)
+            assert page.inner_text("#frame") == f"{t + 1} / {len(seq)}"
+        page.close()
+
+
+def _glb_counts(path):
+    """(vertices, triangles, morph targets, joints) of a GLB's document, summed over its primitives."""
+    data = Path(path).read_bytes()
+    gltf = json.loads(data[20:20 + struct.unpack_from("<I", data, 12)[0]])
+    vertices = triangles = targets = 0
+    for mesh in gltf["meshes"]:
+        for primitive in mesh["primitives"]:
+            vertices += gltf["accessors"][primitive["attributes"]["POSITION"]]["count"]
+            triangles += gltf["accessors"][primitive["indices"]]["count"] // 3
+            targets += len(primitive.get("targets", []))
+    return vertices, triangles, targets, len(gltf["skins"][0]["joints"])
+
+
+def test_stats_view_toggles_and_the_count_box(browser, three_dir, exported, bundle):
+    from PIL import Image
+
+    E = load_avatar(bundle).num_expression
+    with running(exported["static"], three_dir) as server:
+        page = open_page(browser, server.url)
+        stats = page.evaluate("() => window.diffhead.stats()")
+        assert (stats["vertices"], stats["triangles"], stats["morphTargets"], stats["bones"]) == _glb_counts(exported["static"])
+        assert f"{stats['vertices']:,} vertices" in page.inner_text("#stats")
+        assert "drag: orbit" in page.inner_text("#hint") and page.is_hidden("#loading")
+
+        def shot():
+            page.evaluate("() => window.diffhead.render()")
+            return np.asarray(Image.open(io.BytesIO(page.locator("#view canvas").screenshot())).convert("RGB"), np.float64)
+
+        plain = shot()
+        assert page.evaluate("() => window.diffhead.view()") == {"wireframe": False, "grid": False, "axes": False,
+                                                                  "lighting": "studio", "environment": True}
+        page.check("#wireframe")
+        page.check("#grid")
+        page.check("#axes")
+        page.select_option("#lighting", "flat")
+        assert page.evaluate("() => window.diffhead.view()") == {"wireframe": True, "grid": True, "axes": True,
+                                                                  "lighting": "flat", "environment": False}
+        assert np.abs(shot() - plain).max(-1).mean() > 0.01 * 255 / 255  # the picture changed
+        for box in ("#wireframe", "#grid", "#axes"):
+            page.uncheck(box)
+        page.select_option("#lighting", "studio")
+        assert np.abs(shot() - plain).max() < 2  # and back
+        page.fill("#count", "99")  # more than the file has: the box says what is shown
+        page.dispatch_event("#count", "change")
+        assert page.input_value("#count") == str(E)
+        assert page.locator("#expression input").count() == E
+        labels = page.eval_on_selector_all("#expression label", "els => els.map(e => e.textContent)")
+        assert labels[:2] == ["expression 0", "expression 1"]
+        assert "morph target Exp000" in page.get_attribute("#expression .row", "title")
+        canvas = page.locator("#view canvas").bounding_box()
+        page.mouse.move(canvas["x"] + canvas["width"] / 2, canvas["y"] + canvas["height"] / 2)
+        page.mouse.down()
+        page.mouse.move(canvas["x"] + canvas["width"] / 2 + 40, canvas["y"] + canvas["height"] / 2)
+        page.mouse.up()
+        assert "faded" in page.get_attribute("#hint", "class")  # the hint goes once the user orbits
+        assert not [m for m in page.messages if m.startswith(("pageerror", "error"))], page.messages
+        page.close()
+
+
+def test_the_screenshot_and_download_buttons_save_files(browser, three_dir, exported, tmp_path):
+    from PIL import Image
+
+    with running(exported["static"], three_dir) as server:
+        page = open_page(browser, server.url)
+        with page.expect_download() as shot:
+            page.click("#screenshot")
+        assert shot.value.suggested_filename == "zombie.png"
+        shot.value.save_as(tmp_path / "shot.png")
+        with Image.open(tmp_path / "shot.png") as image:
+            assert image.format == "PNG" and min(image.size) > 100
+        with page.expect_download() as glb:
+            page.click("#download")
+        assert glb.value.suggested_filename == "zombie.glb"
+        glb.value.save_as(tmp_path / "saved.glb")
+        assert (tmp_path / "saved.glb").read_bytes() == Path(exported["static"]).read_bytes()
+        page.close()
+
+
+DROP = """async ([name, base64]) => {
+  const bytes = Uint8Array.from(atob(base64), (c) => c.charCodeAt(0));
+  const data = new DataTransfer();
+  data.items.add(new File([bytes], name));
+  document.getElementById('view').dispatchEvent(new DragEvent('drop', { dataTransfer: data, bubbles: true, cancelable: true }));
+  await window.diffhead.dropped;
+  return window.diffhead.info();
+}"""
+
+
+def _drop(page, path, name=None):
+    import base64
+
+    return page.evaluate(DROP, [name or Path(path).name, base64.b64encode(Path(path).read_bytes()).decode()])
+
+
+def test_a_dropped_glb_and_npz_are_shown_and_a_bad_one_is_named(browser, three_dir, exported, bundle, talk_sequence,
+                                                                tmp_path):
+    from diffhead_formats.sequence import load_sequence
+
+    seq = load_sequence(talk_sequence)
+    rig = load_avatar(bundle).rig
+    with running(exported["static"], three_dir) as server:
+        page = open_page(browser, server.url)
+        assert page.is_visible("#no-animation")
+        info = _drop(page, exported["animated"], "talk.glb")  # a GLB with its clip
+        assert info["name"] == "talk" and info["clipFrames"] == len(seq) and page.inner_text("#title") == "talk"
+        assert page.evaluate("() => window.diffhead.timeline()")["source"] == "clip"
+        info = _drop(page, talk_sequence, "talk.npz")  # a FLAME sequence, read by the server's one reader
+        assert info["sequenceFrames"] == len(seq)
+        assert page.evaluate("() => window.diffhead.timeline()") == {"source": "sequence", "frame": 0,
+                                                                       "frames": len(seq), "playing": False}
+        index = correspondence(page, rig)
+        page.evaluate("(t) => window.diffhead.showSequenceFrame(t)", 2)
+        exact = np.abs(page_vertices(page) - smplx_vertices(rig, seq.expression[2], seq.pose[2], np.zeros(3))[index]).max()
+        assert exact < TOLERANCE
+        bad = tmp_path / "bad.npz"
+        np.savez(bad, expression=np.zeros((3, 4)), pose=np.zeros((3, 15)), fps=np.float32(-1))
+        with pytest.raises(Exception, match="fps"):
+            _drop(page, bad)
+        assert "could not open bad.npz" in page.inner_text("#status") and "bad.npz: 'fps'" in page.inner_text("#status")
+        with pytest.raises(Exception, match="open a .glb"):
+            _drop(page, bad, "notes.txt")
+        assert page.evaluate("() => window.diffhead.info()")["name"] == "talk"  # what was shown stays
+        page.close()
+
+
+def test_post_sequence_takes_only_the_pages_own_npz(tmp_path, talk_sequence):
+    """POST /sequence: this origin's octet-stream .npz only, bounded, the error naming the file."""
+    import http.client
+
+    from optimizer.view.server import MAX_SEQUENCE_BYTES
+
+    glb = _tiny_glb(tmp_path / "m.glb")
+    with running(glb, _fake_three(tmp_path / "three")) as server:
+        def post(body, content_type="application/octet-stream", host=None, path="/sequence?name=talk.npz", length=None):
+            connection = http.client.HTTPConnection("127.0.0.1", server.port, timeout=30)
+            connection.putrequest("POST", path, skip_host=True)
+            connection.putheader("Host", host or f"127.0.0.1:{server.port}")
+            connection.putheader("Content-Type", content_type)
+            connection.putheader("Content-Length", str(len(body) if length is None else length))
+            connection.endheaders()
+            connection.send(body)
+            response = connection.getresponse()
+            return response.status, response.read().decode()
+
+        data = Path(talk_sequence).read_bytes()
+        status, body = post(data)
+        assert status == 200 and json.loads(body)["source"] == "talk.npz" and len(json.loads(body)["pose"]) == 6
+        assert post(data, content_type="application/x-www-form-urlencoded")[0] == 415  # a plain form from another site
+        assert post(data, host="evil.example:80")[0] == 403
+        assert post(data, path="/elsewhere")[0] == 404
+        assert post(b"", length=MAX_SEQUENCE_BYTES + 1)[0] == 413
+        status, body = post(b"not a zip")
+        assert status == 400 and "talk.npz" in body and "diffhead-view-drop" not in body
 
 
 # -- (5) the server's refusals ------------------------------------------------------------------------
@@ -290,7 +503,8 @@ def _tiny_glb(path):
 
 
 def _fake_three(folder):
-    for name in ("build/three.module.js", "examples/jsm/loaders/GLTFLoader.js", "examples/jsm/controls/OrbitControls.js"):
+    for name in ("build/three.module.js", "examples/jsm/loaders/GLTFLoader.js", "examples/jsm/controls/OrbitControls.js",
+                 "examples/jsm/environments/RoomEnvironment.js"):
         (folder / name).parent.mkdir(parents=True, exist_ok=True)
         (folder / name).write_text("export {};\n")
     (folder / "package.json").write_text('{"version": "0.0.0-test"}')

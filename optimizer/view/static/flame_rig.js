@@ -203,3 +203,28 @@ export function worldVertices(rig) {
   }
   return out;
 }
+
+/** Unit quaternion (three's) -> axis-angle (3), the inverse of quaternionFromAxisAngle (angle in [0, pi]). */
+export function axisAngleFromQuaternion(q) {
+  const sign = q.w < 0 ? -1 : 1; // q and -q are one rotation: the angle within pi
+  const [x, y, z, w] = [sign * q.x, sign * q.y, sign * q.z, sign * q.w];
+  const s = Math.sqrt(x * x + y * y + z * z);
+  if (s < 1e-12) return [2 * x, 2 * y, 2 * z];
+  const angle = 2 * Math.atan2(s, w);
+  return [(x / s) * angle, (y / s) * angle, (z / s) * angle];
+}
+
+/**
+ * What the rig shows, as FLAME parameters: the expression from the first mesh's Exp morph
+ * weights and each joint's axis-angle from its bone's rotation over its rest (what an
+ * AnimationMixer clip sets); {expression (E), pose (15)}.
+ */
+export function readFlame(rig) {
+  const weights = rig.meshes[0].morphTargetInfluences || [];
+  const expression = rig.morphs[0].expression.map((index) => (index >= 0 ? weights[index] : 0));
+  const pose = [];
+  rig.bones.forEach((bone, j) => {
+    pose.push(...axisAngleFromQuaternion(_q.copy(rig.restQuaternions[j]).invert().multiply(bone.quaternion)));
+  });
+  return { expression, pose };
+}
