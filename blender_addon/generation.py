@@ -21,7 +21,7 @@ import bpy
 
 from .diffhead_formats.constants import avatar_folder_name
 from .diffhead_formats.layout import META_FILE, bundle_identity, bundle_meta, run_folder
-from .diffhead_formats.protocol import CANCELLED_RETURNCODES, NOTE, PROGRESS
+from .diffhead_formats.protocol import CANCELLED_RETURNCODES, NOTE, PROGRESS, duration_text
 from .jobs import GenerateRequest, OptimiserJob, existing_avatar
 from .names import PREVIEW_IMAGE
 from .properties import DEFAULT_OUTPUT, FROM_PREFERENCES, preferences, settings
@@ -224,7 +224,7 @@ def apply_events(events, job: OptimiserJob | None = None) -> None:
         if event.get("event") == PROGRESS:
             State.progress = event["iteration"] / max(event["total"], 1)
             State.status = (f"{event['phase']} {event['iteration']}/{event['total']}, "
-                            f"{event['it_per_s']:.1f} it/s, ETA {event['eta_s'] / 60:.1f} min")
+                            f"{event['it_per_s']:.1f} it/s, ETA {duration_text(event.get('eta_s'))}")
             if event.get("preview"):
                 State.preview = event["preview"]
         elif event.get("event") == NOTE:

@@ -816,9 +816,26 @@ def quiet_libraries() -> None:
         os.environ.setdefault(name, value)
 
 
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def stop_like_ctrl_c() -> None:
+    """SIGTERM (a job system, ``kill``) as Ctrl-C: the command's clean-up runs (a render's
+    ``.NAME.*.partial.mp4``, an export's child) and it exits 130, instead of dying where it
+    stood (issue 28 #5). ``generate`` puts its own handlers over this one while it trains."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread() and hasattr(signal, "SIGTERM"):
+        signal.signal(signal.SIGTERM, _interrupt)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)  # first: --help needs no torch (the imports below do)
     quiet_libraries()
+    if argv is None:  # the command line itself (not a caller's in-process use, whose handlers stay)
+        stop_like_ctrl_c()
     from diffhead_formats.bundle import BundleError
     from .guidance.loading import ModelLoadError
     from .head import HeadFileError, UnsafePickleError

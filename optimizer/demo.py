@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from diffhead_formats.protocol import EXIT_FAILED, NOTE, PROGRESS, error_line
+from diffhead_formats.protocol import EXIT_FAILED, NOTE, PROGRESS, duration_text, error_line
 
 __all__ = ["run_demo", "DEMO_PROMPT", "DEMO_NAME"]
 
@@ -36,7 +36,7 @@ def run_demo(out: Path) -> int:
     def report(event: dict) -> None:
         if event.get("event") == PROGRESS and event["iteration"] % 50 == 0:
             print(f"    iteration {event['iteration']}/{event['total']} ({event['phase']}), "
-                  f"{event['it_per_s']:.1f} it/s")
+                  f"{event['it_per_s']:.1f} it/s, ETA {duration_text(event.get('eta_s'))}")
         elif event.get("event") == NOTE:
             print(f"    {event['message']}")
 

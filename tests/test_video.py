@@ -133,3 +133,25 @@ def test_a_video_of_ours_is_replaced_a_foreign_one_only_with_overwrite(tmp_path)
     assert out.read_bytes() == b"somebody's video"
     write_video(_two_frames(), out, 25, 2, progress=False, overwrite=True)
     assert len(_read_mp4(out)[1]) == 2
+
+
+def test_sigterm_to_a_render_leaves_no_partial_file(smoke_bundle, tmp_path):
+    """Issue 28 #5: a render stopped by SIGTERM (a job system, `kill`) cleans up as Ctrl-C does."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "spin.mp4"
+    proc = subprocess.Popen([sys.executable, "-m", "optimizer", "render", str(smoke_bundle), "--out", str(out),
+                             "--turntable", "--frames", "400", "--size", "64", "--device", "cpu"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob(".spin.*.partial.mp4")) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    assert list(tmp_path.glob(".spin.*.partial.mp4")), "the render never started writing"
+    time.sleep(0.5)  # some frames encoded
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err[-800:]
+    assert list(tmp_path.iterdir()) == []

@@ -11,7 +11,9 @@
 - ``rollback``: ``iteration``, ``lr_scale``: a non-finite step was undone;
 - ``done``: ``iteration``, ``total``, ``bundle`` (the bundle folder written), ``device``.
 
-``diffhead batch --progress json`` prints, per avatar finished, an ``avatar`` event
+``diffhead batch --progress json`` prints, while an avatar runs, its ``avatar_progress`` events
+(``prompt``, ``seed``, ``folder``, ``iteration``, ``total``, ``eta_s``, ``device``: its own
+optimiser's progress, at most one a second per avatar), per avatar finished an ``avatar`` event
 (``prompt``, ``seed``, ``folder``, ``status``, ``attempts``, ``seconds``, ``error``) and then a
 ``batch`` event (``finished``, ``total``, ``done``, ``failed``, ``eta_s``); with ``--engine ray``
 also a ``pending`` event (``message``, ``waiting``, ``seconds``, ``demand``, ``available``) when
@@ -30,11 +32,11 @@ import json
 
 from .jsontext import loads as json_loads
 
-__all__ = ["PROGRESS", "NOTE", "ROLLBACK", "DONE", "AVATAR", "BATCH", "PENDING", "STOPPING", "ERROR_PREFIX", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE",
-           "EXIT_INTERRUPTED", "CANCELLED_RETURNCODES", "event_line", "parse_event_line", "error_line"]
+__all__ = ["PROGRESS", "NOTE", "ROLLBACK", "DONE", "AVATAR", "AVATAR_PROGRESS", "BATCH", "PENDING", "STOPPING", "ERROR_PREFIX", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE",
+           "EXIT_INTERRUPTED", "CANCELLED_RETURNCODES", "event_line", "parse_event_line", "error_line", "duration_text"]
 
 PROGRESS, NOTE, ROLLBACK, DONE = "progress", "note", "rollback", "done"
-AVATAR, BATCH, PENDING, STOPPING = "avatar", "batch", "pending", "stopping"
+AVATAR, AVATAR_PROGRESS, BATCH, PENDING, STOPPING = "avatar", "avatar_progress", "batch", "pending", "stopping"
 
 ERROR_PREFIX = "diffhead: error:"
 
@@ -69,3 +71,15 @@ def parse_event_line(line: str) -> dict | None:
 def error_line(message: str) -> str:
     """The stderr line of an error (``diffhead: error: ...``)."""
     return f"{ERROR_PREFIX} {message}"
+
+
+def duration_text(seconds) -> str:
+    """An event's ``eta_s`` (or any seconds) for a person: ``"45 s"``, ``"12 min"``, ``"3.5 h"``;
+    ``"?"`` when unknown (None, NaN, negative)."""
+    try:
+        seconds = float(seconds)
+    except (TypeError, ValueError):
+        return "?"
+    if not seconds == seconds or seconds < 0 or seconds == float("inf"):
+        return "?"
+    return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.0f} min" if seconds < 5400 else f"{seconds / 3600:.1f} h"

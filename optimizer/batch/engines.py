@@ -37,7 +37,7 @@ from typing import Callable
 
 from diffhead_formats.layout import MANIFEST_FILE
 from diffhead_formats.processes import stop_signals
-from diffhead_formats.protocol import AVATAR, BATCH, PENDING, STOPPING
+from diffhead_formats.protocol import AVATAR, AVATAR_PROGRESS, BATCH, PENDING, PROGRESS, STOPPING, duration_text
 
 from .avatar import AvatarJob, AvatarResult, is_done, run_avatar
 from .manifest import Manifest
@@ -192,7 +192,8 @@ class _LocalEngine:
         for i in todo:
             while not stop.requested:
                 _start(manifest, i)
-                result = run_avatar(jobs[i], should_stop=lambda: stop.requested)
+                result = run_avatar(jobs[i], on_event=lambda event: progress.iteration(i, event),
+                                    should_stop=lambda: stop.requested)
                 if not _record(manifest, i, result, self.settings.max_retries, stop.requested):
                     break
             if stop.requested:
@@ -299,6 +300,9 @@ class _RayEngine:
                 if n == attempt[i] and entry.status == "pending":
                     _start(manifest, i, n, device)
                     waiting.moved()
+            for i, n, event in _drain(ray, board, "drain_progress"):
+                if n == attempt[i] and manifest.entries[i].status == "running":
+                    progress.iteration(i, event)
             if stop.requested and not stopping:
                 stopping = True
                 board.stop.remote()
@@ -363,6 +367,7 @@ class _Board:
 
     def __init__(self) -> None:
         self.started: list = []
+        self.latest: dict = {}  # task -> (attempt, its optimiser's latest progress event)
         self.stopping = False
 
     def start(self, i: int, attempt: int, device: str) -> bool:
@@ -374,6 +379,15 @@ class _Board:
 
     def drain(self) -> list:
         out, self.started = self.started, []
+        return out
+
+    def progress(self, i: int, attempt: int, event: dict) -> None:
+        """Task ``i``'s optimiser reported ``event`` (a ``progress`` event); the latest is kept."""
+        self.latest[i] = (attempt, event)
+
+    def drain_progress(self) -> list:
+        out = [(i, attempt, event) for i, (attempt, event) in self.latest.items()]
+        self.latest = {}
         return out
 
     def stop(self) -> None:
@@ -396,9 +410,9 @@ def _board(ray):
     return ray.remote(**options)(_Board).remote()
 
 
-def _drain(ray, board) -> list:
+def _drain(ray, board, method: str = "drain") -> list:
     try:
-        return ray.get(board.drain.remote(), timeout=30)
+        return ray.get(getattr(board, method).remote(), timeout=30)
     except ray.exceptions.RayError:
         return []
 
@@ -429,18 +443,32 @@ def _ray_avatar(job: AvatarJob, board, i: int, attempt: int) -> AvatarResult:
                 pass
         return checked["stop"]
 
-    result = run_avatar(dataclasses.replace(job, env=env), should_stop=should_stop)
+    sent = {"at": 0.0}
+
+    def report(event: dict) -> None:  # the optimiser's progress to the board, at most once a second
+        if event.get("event") == PROGRESS and time.monotonic() - sent["at"] >= PROGRESS_EVERY_S:
+            sent["at"] = time.monotonic()
+            board.progress.remote(i, attempt, event)
+
+    result = run_avatar(dataclasses.replace(job, env=env), on_event=report, should_stop=should_stop)
     result.device = f"{result.device} ({where})"
     return result
 
 
+#: the least time between two reports of one avatar's progress (Ray's board, JSON events)
+PROGRESS_EVERY_S = 1.0
+
+
 class _Progress:
-    """A bar over avatars on stderr (or JSON events), with an ETA from the avatars done so far."""
+    """A bar over avatars on stderr (or JSON events), with an ETA from the avatars done so far,
+    and each running avatar's iteration and ETA (from its optimiser's progress events)."""
 
     def __init__(self, manifest: Manifest, total: int, report: Callable[[dict], None] | None) -> None:
         self.manifest, self.total, self.report = manifest, total, report
         self.start = time.perf_counter()
         self.count = 0
+        self.running: dict[int, dict] = {}  # row -> its optimiser's latest progress event
+        self.reported: dict[int, float] = {}  # row -> when its progress was last reported (JSON)
         self.bar = None
         if report is None:
             from tqdm import tqdm
@@ -454,15 +482,43 @@ class _Progress:
         else:
             self.report({**event, "message": message})
 
+    def iteration(self, i: int, event: dict) -> None:
+        """Row ``i``'s optimiser reported ``event``: its iteration and ETA on the bar, or an
+        ``avatar_progress`` event (at most one a second per avatar)."""
+        if event.get("event") != PROGRESS:
+            return
+        self.running[i] = event
+        if self.bar is not None:
+            self._show()
+            return
+        now = time.monotonic()
+        if now - self.reported.get(i, -PROGRESS_EVERY_S) < PROGRESS_EVERY_S and event.get("iteration") != event.get("total"):
+            return
+        self.reported[i] = now
+        entry = self.manifest.entries[i]
+        self.report({"event": AVATAR_PROGRESS, "prompt": entry.prompt, "seed": entry.seed, "folder": entry.folder,
+                     "iteration": event.get("iteration"), "total": event.get("total"),
+                     "eta_s": event.get("eta_s"), "device": event.get("device")})
+
+    def _show(self) -> None:
+        """The bar's postfix: done and failed, and each running avatar's iteration and ETA."""
+        counts = {s: sum(e.status == s for e in self.manifest.entries) for s in ("done", "failed")}
+        parts = [f"{counts['done']} done, {counts['failed']} failed"]
+        for i, event in list(self.running.items())[:3]:
+            parts.append(f"'{self.manifest.entries[i].prompt[:24]}' {event.get('iteration')}/{event.get('total')} it, "
+                         f"ETA {duration_text(event.get('eta_s'))}")
+        self.bar.set_postfix_str("; ".join(parts), refresh=True)
+
     def finished(self, i: int) -> None:
         self.count += 1
+        self.running.pop(i, None)
         entry = self.manifest.entries[i]
         elapsed = time.perf_counter() - self.start
         eta = elapsed / self.count * (self.total - self.count)
         counts = {s: sum(e.status == s for e in self.manifest.entries) for s in ("done", "failed")}
         if self.bar is not None:
             self.bar.update(1)
-            self.bar.set_postfix_str(f"{counts['done']} done, {counts['failed']} failed", refresh=True)
+            self._show()
             if entry.status == "failed":
                 self.bar.write(f"diffhead batch: '{entry.prompt}' (seed {entry.seed}) failed: {entry.error}")
         else:

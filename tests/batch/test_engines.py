@@ -60,7 +60,15 @@ def test_a_local_ray_runs_four_prompts_to_four_bundles_as_the_local_engine_does(
         assert read_bundle(out / row["folder"]).prompt == row["prompt"]
         assert ": cpu (" in row["device"]  # the device the run used, as its events say (not the "auto" asked for)
     assert [e for e in events if e["event"] == "batch"][-1]["done"] == 4
-    local_out, _ = local_batch
+    local_out, _, local_events = local_batch
+    # issue 28 #9: each running avatar's own iteration and ETA, through Ray's board and locally
+    for name, seen, prompts in (("ray", events, PROMPTS), ("local", local_events, PROMPTS[:2])):
+        moving = [e for e in seen if e["event"] == "avatar_progress"]
+        assert {e["prompt"] for e in moving} == set(prompts), name
+        assert all(0 < e["iteration"] <= e["total"] and e["eta_s"] >= 0 and e["device"] == "cpu" for e in moving), name
+        for prompt in prompts:  # reported before the avatar's own "avatar" event
+            first = next(k for k, e in enumerate(seen) if e.get("prompt") == prompt)
+            assert seen[first]["event"] == "avatar_progress", (name, seen[first])
     assert all(row["device"].endswith(": cpu") for row in _manifest(local_out)["rows"])  # issue 28 #9: was "host: auto"
     for folder in row_folder_names([BatchRow(p, 0) for p in PROMPTS[:2]]):
         assert _same_bundle(out / folder, local_out / folder), folder  # same rows and seeds, same bundles
@@ -214,10 +222,11 @@ def test_a_killed_avatar_resumes_to_the_same_bundle_and_a_bad_row_fails_alone(tm
     data = _manifest(out)
     zombie, ghost = data["rows"]
     assert zombie["status"] == "done" and zombie["attempts"] == 2  # killed once, resumed
-    local_out, _ = local_batch
+    local_out, _, local_events = local_batch
     assert _same_bundle(out / folder, local_out / folder)  # identical to the uninterrupted run
     assert ghost["status"] == "failed" and "run.log_every must be at least 1" in ghost["error"]
     assert "'a ghost' (seed 0) failed: config: run.log_every must be at least 1" in err
+    assert "'a zombie' 24/24 it, ETA 0 s" in err or "'a zombie' " in err and " it, ETA " in err  # issue 28 #9
     before = (out / folder / "avatar.json").stat().st_mtime_ns
     # a re-run retries only what is not done: the bundle is kept as it is, the bad row fails again
     assert main(["batch", str(prompts), "--out", str(out), *_args(offline_models, standin_path)]) == 1

@@ -31,3 +31,11 @@ def test_one_slug_rule_and_one_folder_per_prompt_and_seed():
     names = {avatar_folder_name(p, s) for p in ("a zombie", "A Zombie!") for s in (0, 1)}
     assert len(names) == 4 and all(n.startswith("a_zombie-") for n in names)
     assert avatar_folder_name("a zombie", 0) == avatar_folder_name("a zombie", 0)
+
+
+def test_durations_for_a_person():
+    from diffhead_formats.protocol import duration_text
+
+    assert [duration_text(s) for s in (0, 44.6, 89, 90, 3000, 5399, 5400, 158400)] == [
+        "0 s", "45 s", "89 s", "2 min", "50 min", "90 min", "1.5 h", "44.0 h"]
+    assert {duration_text(s) for s in (None, float("nan"), -1, float("inf"), "x")} == {"?"}
