@@ -7,7 +7,8 @@ Modules by role: ``registration`` (the one list of classes, menus, scene setting
 ``names`` (every name spelled in more than one place), ``properties`` (preferences and
 settings), ``operators``, ``panels`` (and menu entries), ``generation`` (the UI's optimiser
 job, around the bpy-free ``jobs``), ``rig/`` (building and posing the rig), ``export``
-(GLB / FBX / OBJ) and ``batch`` (the command line).
+(GLB / FBX / OBJ, with ``portable_rig``, ``export_context`` and the bpy-free ``file_checks``)
+and ``batch`` (the command line).
 """
 
 bl_info = {
