@@ -1,10 +1,11 @@
-"""Every name the add-on spells in more than one place (bpy-free, standard library only).
+"""The add-on's own names in Blender (bpy-free, standard library only).
 
 The rig's properties and shape keys, its bones, the scene's settings, the preview image and
 the operators' idnames are written here once; the modules that build, read, draw or export
-them import these. Avatar folder names are the shared layer's
+them import these. What both halves spell is the shared layer's: avatar folder names
 (:func:`.diffhead_formats.constants.avatar_folder_name`, :func:`~.diffhead_formats.constants.prompt_slug`),
-FLAME's joint names too (:data:`.diffhead_formats.constants.JOINT_NAMES`).
+FLAME's joint names (:data:`.diffhead_formats.constants.JOINT_NAMES`) and the bundle's file
+names (:mod:`.diffhead_formats.layout`).
 """
 
 from __future__ import annotations
