@@ -26,7 +26,9 @@ Errors about user input go to stderr with exit code 2; nothing half-written is l
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -135,25 +137,76 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(Path(args.out))
 
 
-#: generate's flags that are names for settings (applied after ``--set``: the flag wins)
-FLAG_SETTINGS = (("flame", "inputs.flame"), ("uv", "inputs.uv"), ("masks", "inputs.masks"),
-                 ("sequence", "inputs.sequence"), ("landmarks", "inputs.landmarks"),
-                 ("controlnet", "guidance.controlnet"), ("model", "guidance.model"), ("sam", "segment.model"),
-                 ("segmenter", "segment.kind"), ("seed", "run.seed"), ("device", "run.device"))
+#: what --device takes everywhere (``optimizer.device.resolve_device``)
+DEVICE_HELP = "auto (CUDA when there is a GPU), cpu, cuda or cuda:N"
+
+
+def device_name(text: str) -> str:
+    """``--device``'s type: auto, cpu, cuda or cuda:N (argparse names a wrong one)."""
+    if text in ("auto", "cpu", "cuda") or re.fullmatch(r"cuda:\d+", text):
+        return text
+    raise argparse.ArgumentTypeError(f"{text!r}: expected {DEVICE_HELP}")
+
+
+def add_device_option(parser: argparse.ArgumentParser, default: str | None = "auto", help: str = DEVICE_HELP) -> None:
+    """The one ``--device`` (``default`` None: the config's or the source bundle's)."""
+    parser.add_argument("--device", type=device_name, default=default, help=help)
+
+
+@dataclasses.dataclass(frozen=True)
+class SettingFlag:
+    """A flag that is only a name for one setting (``key``, given as ``KEY=VALUE`` to
+    ``build_config``); ``options`` are add_argument's besides the help."""
+
+    name: str
+    key: str
+    help: str
+    options: tuple = ()
+
+
+#: the flags of generate that name settings, the one table (edit and batch take some of them)
+SETTING_FLAGS = {flag.name: flag for flag in (
+    SettingFlag("flame", "inputs.flame", "FLAME .pkl/.npz (default: the built-in stand-in head)"),
+    SettingFlag("uv", "inputs.uv", "head_template.obj or FLAME_texture.npz"),
+    SettingFlag("masks", "inputs.masks", "FLAME_masks.pkl"),
+    SettingFlag("sequence", "inputs.sequence", "FLAME parameter sequence .npz to sample expressions and poses from"),
+    SettingFlag("model", "guidance.model", "Stable Diffusion hub id or folder"),
+    SettingFlag("controlnet", "guidance.controlnet", "landmark ControlNet hub id or folder (e.g. "
+                "CrucibleAI/ControlNetMediaPipeFace; needs --landmarks)"),
+    SettingFlag("landmarks", "inputs.landmarks", "FLAME -> MediaPipe landmark embedding .npz "
+                "(mediapipe_landmark_embedding.npz)"),
+    SettingFlag("sam", "segment.model", "Segment Anything hub id or folder"),
+    SettingFlag("segmenter", "segment.kind", "reference-mask segmenter", (("choices", ("sam", "background")),)),
+    SettingFlag("seed", "run.seed", "the run's random seed (another seed, another avatar)", (("type", int),)),
+    SettingFlag("device", "run.device", DEVICE_HELP, (("type", device_name),)),
+)}
+#: edit's: the source bundle gives the rest
+EDIT_FLAGS = ("model", "sam", "segmenter", "seed", "device")
+#: batch's: every avatar's settings (the seed and a sequence are a row's)
+BATCH_FLAGS = tuple(name for name in SETTING_FLAGS if name not in ("sequence", "seed"))
+
+
+def add_setting_flags(parser: argparse.ArgumentParser, names, suffix: str = "") -> None:
+    """``--NAME`` for each of ``names`` (:data:`SETTING_FLAGS`), its help ending in ``suffix``."""
+    for name in names:
+        flag = SETTING_FLAGS[name]
+        parser.add_argument(f"--{name}", help=flag.help + suffix, **dict(flag.options))
+
+
+def setting_overrides(args: argparse.Namespace, names) -> list[str]:
+    """``KEY=VALUE`` (JSON) of each flag of ``names`` that was given."""
+    import json
+
+    return [f"{SETTING_FLAGS[name].key}={json.dumps(getattr(args, name))}" for name in names
+            if getattr(args, name) is not None]
 
 
 def _generate_config(args: argparse.Namespace):
     """The run's config from the command line: everything is ``build_config``'s, the flags are
     only names for settings."""
-    import json
-
     from .train.config import build_config, load_config_file
 
-    overrides = list(args.set or [])
-    for name, flag in FLAG_SETTINGS:
-        value = getattr(args, name)
-        if value is not None:
-            overrides.append(f"{flag}={json.dumps(value)}")
+    overrides = list(args.set or []) + setting_overrides(args, SETTING_FLAGS)  # after --set: the flag wins
     file = load_config_file(args.config) if args.config else None
     return build_config(args.prompt, args.preset or DEFAULT_PRESET, file, overrides, ablate=args.ablate or (),
                         iterations=args.iterations)
@@ -189,20 +242,14 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     return _train(config, args)
 
 
-#: ``diffhead edit`` without ``--iterations``: this fraction of the source run's iterations
-EDIT_FRACTION = 0.25
-
-
 def _edit_config(args: argparse.Namespace):
     """The edit's config: the source bundle's own config (its head model, template, sizes,
     seed), the new prompt, the avatar state to start from, ``--keep`` as schedule and optimiser
-    settings, then the flags and ``--set`` as for generate."""
-    import json
-
+    settings, then the flags and ``--set`` as for generate (the rules: ``train.config.edit_config``)."""
     from diffhead_formats.bundle import read_bundle
 
     from .bundle.state import STATE_FILE, read_avatar_state
-    from .train.config import build_config
+    from .train.config import edit_config
 
     source = read_bundle(args.bundle)
     if Path(args.out).resolve() == source.folder.resolve():
@@ -212,22 +259,8 @@ def _edit_config(args: argparse.Namespace):
     base = dict(source.meta.get("config") or {})
     if not base:
         raise ValueError(f"{source.folder}: avatar.json has no 'config': cannot continue its run")
-    preset = base.pop("preset", "paper")
-    base.pop("prompt", None)
-    total = int(base.get("schedule", {}).get("iterations", 0)) or 1
-    iterations = args.iterations if args.iterations is not None else max(1, round(total * EDIT_FRACTION))
-    overrides = [f"inputs.avatar_state={json.dumps(str(state_path))}"]
-    if args.keep == "geometry":
-        overrides.append("schedule.geometry=false")  # texture iterations only
-    elif args.keep == "texture":
-        overrides += ["optim.freeze_texture=true", "schedule.scheduled=false"]  # geometry iterations only
-    for name, flag in (("model", "guidance.model"), ("sam", "segment.model"), ("segmenter", "segment.kind"),
-                       ("seed", "run.seed"), ("device", "run.device")):
-        value = getattr(args, name)
-        if value is not None:
-            overrides.append(f"{flag}={json.dumps(value)}")
-    overrides += list(args.set or [])
-    return build_config(args.prompt, preset, base, overrides, iterations=iterations)
+    return edit_config(args.prompt, base, state_path, args.keep, args.iterations,
+                       setting_overrides(args, EDIT_FLAGS) + list(args.set or []))
 
 
 def _cmd_edit(args: argparse.Namespace) -> int:
@@ -287,11 +320,9 @@ def _train(config, args: argparse.Namespace) -> int:
 
 
 #: generate options a batch passes to every avatar as options (the per-avatar ones, prompt, seed and --out,
-#: are its own); its other generate flags reach each avatar as settings (:data:`BATCH_FLAG_SETTINGS`)
+#: are its own); its flags of :data:`BATCH_FLAGS` reach each avatar as ``--set`` after the batch's own
+#: ``--set`` (the flag wins, as in generate) and before the row's settings (a row's own value wins)
 BATCH_OPTIONS = (("preset", "--preset"), ("iterations", "--iterations"), ("config", "--config"))
-#: the batch's flags that name settings: passed as ``--set`` after the batch's own ``--set`` (the flag
-#: wins, as in generate) and before the row's settings (a row's own value wins over the batch's)
-BATCH_FLAG_SETTINGS = tuple((name, key) for name, key in FLAG_SETTINGS if name not in ("sequence", "seed"))
 
 
 def _key(override: str) -> str:
@@ -300,14 +331,11 @@ def _key(override: str) -> str:
 
 def _batch_common_arguments(args: argparse.Namespace) -> tuple[str, ...]:
     """The generate arguments every avatar of the batch gets, before its row's ``--set``."""
-    import json
-
     from .batch.rows import set_arguments
 
     options = [a for name, flag in BATCH_OPTIONS if getattr(args, name) is not None
                for a in (flag, str(getattr(args, name)))]
-    flags = [f"{key}={json.dumps(getattr(args, name))}" for name, key in BATCH_FLAG_SETTINGS
-             if getattr(args, name) is not None]
+    flags = setting_overrides(args, BATCH_FLAGS)
     return (*options, *set_arguments([*(args.set or []), *flags]))
 
 
@@ -324,12 +352,25 @@ def _check_row_applies(row, iterations: int | None) -> None:
                          "avatar (it would override this); drop one of them")
 
 
+def _batch_row_config(args: argparse.Namespace, row):
+    """The config a row's avatar will run with, as its ``generate`` builds it from the batch's
+    arguments (:func:`_batch_common_arguments`): the batch's ``--set`` and flags, the row's
+    settings, its seed last."""
+    import json
+
+    from .train.config import build_config, load_config_file
+
+    overrides = [*(args.set or []), *setting_overrides(args, BATCH_FLAGS), *row.overrides, f"run.seed={json.dumps(row.seed)}"]
+    file = load_config_file(args.config) if args.config else None
+    return build_config(row.prompt, args.preset or DEFAULT_PRESET, file, overrides, iterations=args.iterations)
+
+
 def _cmd_batch(args: argparse.Namespace) -> int:
     from diffhead_formats.protocol import event_line
 
     from .batch.avatar import requested_device
     from .batch.engines import BatchInterrupted, BatchSettings, run_batch
-    from .batch.rows import ROW_SEED_KEY, read_rows, set_arguments
+    from .batch.rows import ROW_SEED_KEY, read_rows
 
     if args.seeds is not None and args.seed is not None:
         raise ValueError("--seeds and --seed: give one (N seeds 0..N-1 per prompt, or the one seed S)")
@@ -346,9 +387,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
         from .head.flame_file import check_head_file_makes_bundle
 
         _check_row_applies(row, args.iterations)
-        row_args = [*common, *set_arguments(row.overrides)]
-        config = _generate_config(build_parser().parse_args(["generate", row.prompt, "--out", "x", "--seed",
-                                                             str(row.seed), *row_args]))
+        config = _batch_row_config(args, row)
         if config.inputs.flame is not None:  # read once for all the rows that share it
             check_head_file_makes_bundle(config.inputs.flame)
 
@@ -514,18 +553,13 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
-    from .train.presets import ABLATIONS, PRESETS
-
-    parser = argparse.ArgumentParser(prog="diffhead", description="Text in, an animatable FLAME head avatar out.")
-    parser.add_argument("--version", action="version", version=f"diffhead {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_make_offline_assets(sub) -> None:
     p = sub.add_parser("make-offline-assets", help="write the stand-in head and tiny offline models to DIR")
     p.add_argument("dir")
     p.set_defaults(func=_cmd_make_offline_assets)
 
+
+def _add_template(sub) -> None:
     p = sub.add_parser("template", help="prepare the optimiser's template from a head model and write it as OBJ")
     p.add_argument("head", help="FLAME .pkl / .npz, or DIR/head.pkl from make-offline-assets")
     p.add_argument("--uv", help="head_template.obj or FLAME_texture.npz")
@@ -535,21 +569,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--enlarge-strength", type=float, default=1.0)
     p.set_defaults(func=_cmd_template)
 
+
+def _add_generate(sub) -> None:
+    from .train.presets import ABLATIONS, PRESETS
+
     p = sub.add_parser("generate", help="optimise an avatar for a prompt and write its bundle")
     p.add_argument("prompt")
     p.add_argument("--out", required=True,
                    help="bundle folder to write: new, empty, or this prompt and seed's bundle (replaced atomically "
                         "at the end); anything else is refused")
-    p.add_argument("--flame", help="FLAME .pkl/.npz (default: the built-in stand-in head)")
-    p.add_argument("--uv", help="head_template.obj or FLAME_texture.npz")
-    p.add_argument("--masks", help="FLAME_masks.pkl")
-    p.add_argument("--sequence", help="FLAME parameter sequence .npz to sample expressions and poses from")
-    p.add_argument("--model", help="Stable Diffusion hub id or folder")
-    p.add_argument("--controlnet", help="landmark ControlNet hub id or folder (e.g. CrucibleAI/ControlNetMediaPipeFace; "
-                                        "needs --landmarks)")
-    p.add_argument("--landmarks", help="FLAME -> MediaPipe landmark embedding .npz (mediapipe_landmark_embedding.npz)")
-    p.add_argument("--sam", help="Segment Anything hub id or folder")
-    p.add_argument("--segmenter", choices=("sam", "background"), help="reference-mask segmenter")
+    add_setting_flags(p, SETTING_FLAGS)
     p.add_argument("--preset", choices=tuple(PRESETS),
                    help="the settings to start from (default: paper, the paper's 20,000 iterations; on a CPU "
                         "name it to run it: toy and smoke take minutes)")
@@ -557,8 +586,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one setting (JSON value)")
     p.add_argument("--ablate", action="append", choices=sorted(ABLATIONS), help="the paper's ablations")
     p.add_argument("--iterations", type=int, help="iterations (the preset's schedule is scaled to it)")
-    p.add_argument("--seed", type=int, help="the run's random seed (default 0): another seed, another avatar")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="default auto: CUDA when there is a GPU")
     p.add_argument("--resume", action="store_true", help="continue from OUT.run/checkpoint.pt")
     p.add_argument("--overwrite", action="store_true",
                    help="replace a bundle of another prompt or seed at --out, and discard a pending checkpoint "
@@ -566,6 +593,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--progress", choices=("bar", "json"), default="bar",
                    help="a progress bar on stderr, or one JSON object per line on stdout")
     p.set_defaults(func=_cmd_generate)
+
+
+def _add_edit(sub) -> None:
+    from .train.presets import EDIT_FRACTION
 
     p = sub.add_parser("edit", help="continue an avatar with a new prompt into a new bundle (the source is unchanged)")
     p.add_argument("bundle", help="the avatar to edit (a bundle written with its avatar_state.pt)")
@@ -575,16 +606,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="freeze one half: geometry (texture iterations only) or texture (geometry iterations only)")
     p.add_argument("--iterations", type=int,
                    help=f"iterations (default: {EDIT_FRACTION:g} of the source run's, its schedule scaled)")
-    p.add_argument("--model", help="Stable Diffusion hub id or folder (default: the source's)")
-    p.add_argument("--sam", help="Segment Anything hub id or folder (default: the source's)")
-    p.add_argument("--segmenter", choices=("sam", "background"))
-    p.add_argument("--seed", type=int, help="default: the source's")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"))
+    add_setting_flags(p, EDIT_FLAGS, suffix=" (default: the source's)")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one setting (JSON value)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted edit from OUT.run/checkpoint.pt")
     p.add_argument("--overwrite", action="store_true", help="as for generate")
     p.add_argument("--progress", choices=("bar", "json"), default="bar")
     p.set_defaults(func=_cmd_edit)
+
+
+def _add_batch(sub) -> None:
+    from .train.presets import PRESETS
 
     p = sub.add_parser("batch", help="many avatars, one bundle each, on this machine or a Ray cluster (resumable)")
     p.add_argument("prompts", help="prompts file: text (one a line, # comments), JSON or CSV with prompt, seed and "
@@ -607,15 +638,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-retries", type=int, default=2,
                    help="times an avatar whose optimiser or worker died is resumed from its checkpoint")
     p.add_argument("--progress", choices=("bar", "json"), default="bar")
-    for name in ("flame", "uv", "masks", "landmarks", "controlnet", "model", "sam", "config"):
-        p.add_argument(f"--{name}", help="as for generate (every avatar)")
-    p.add_argument("--segmenter", choices=("sam", "background"))
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"))
-    p.add_argument("--iterations", type=int)
+    add_setting_flags(p, BATCH_FLAGS, suffix=" (every avatar)")
+    p.add_argument("--config", help="JSON file of settings, as for generate (every avatar)")
+    p.add_argument("--iterations", type=int, help="iterations, as for generate (every avatar)")
     p.set_defaults(func=_cmd_batch)
 
+
+def _add_bench(sub) -> None:
+    from .train.presets import PRESETS
+
     p = sub.add_parser("bench", help="per-stage timings and peak memory")
-    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    add_device_option(p)
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--size", choices=("tiny", "sd15"), default="tiny",
@@ -629,6 +662,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="iteration: override one setting of the preset (JSON value), e.g. guidance.compile=\"reduce-overhead\"")
     p.set_defaults(func=_cmd_bench)
 
+
+def _add_render(sub) -> None:
     p = sub.add_parser("render", help="a video of a bundle: a FLAME sequence or a turntable")
     p.add_argument("bundle")
     p.add_argument("--out", required=True, help="output .mp4")
@@ -651,9 +686,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--elevation", type=float, default=0.0)
     p.add_argument("--sweep", type=float, default=360.0, help="turntable: degrees turned over the clip")
     p.add_argument("--background", type=float, default=1.0, help="background grey level in [0, 1]")
-    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    add_device_option(p)
     p.set_defaults(func=_cmd_render)
 
+
+def _add_evaluate(sub) -> None:
     p = sub.add_parser("evaluate", help="CLIP R-Precision of bundles (the paper's Table 1)")
     p.add_argument("bundles", nargs="+", help="bundle folders; each is scored against its own prompt")
     p.add_argument("--clip", action="append", required=True, metavar="ID|DIR",
@@ -676,9 +713,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--markdown", help="write the table as Markdown here")
     p.add_argument("--overwrite", action="store_true",
                    help="replace existing --json / --markdown files that diffhead did not write (never a folder)")
-    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    add_device_option(p)
     p.set_defaults(func=_cmd_evaluate)
 
+
+def _add_export(sub) -> None:
     p = sub.add_parser("export", help="a bundle as a rigged GLB or FBX for an engine (with a FLAME sequence as its "
                                       "animation), or a posed OBJ, through Blender's module (bpy)")
     p.add_argument("bundle", help="bundle folder")
@@ -695,6 +734,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--verbose", action="store_true", help="show Blender's own output (on stderr)")
     p.set_defaults(func=_cmd_export)
 
+
+def _add_view(sub) -> None:
     p = sub.add_parser("view", help="a local web page that shows a bundle or GLB with three.js, driven by FLAME "
                                     "parameters")
     p.add_argument("source", nargs="?", help="bundle folder (exported to a temporary GLB; needs bpy) or a .glb")
@@ -708,6 +749,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-open", action="store_true", help="do not open a browser")
     p.set_defaults(func=_cmd_view)
 
+
+def _add_landmarks(sub) -> None:
     p = sub.add_parser("landmarks", help="MediaPipe's trained face mesh beside diffhead: install it, and embed its "
                                          "468 landmarks on any head (the file --landmarks reads)")
     p.add_argument("--install-detector", action="store_true",
@@ -733,6 +776,8 @@ def build_parser() -> argparse.ArgumentParser:
                                              "the one --install-detector made)")
     t.set_defaults(landmarks_func=_cmd_landmarks_embed)
 
+
+def _add_toy_world(sub) -> None:
     p = sub.add_parser("toy-world", help="the miniature world (optimizer/toy_world, docs/toy_world.md): train its "
                                          "models, check its prior, measure the method in it")
     toy = p.add_subparsers(dest="toy_command", required=True)
@@ -782,9 +827,33 @@ def build_parser() -> argparse.ArgumentParser:
                                                   "preset's 400; fewer for a quick look, not for the table)")
     t.set_defaults(func=_cmd_toy_world_measure)
 
+
+def _add_demo(sub) -> None:
     p = sub.add_parser("demo", help="the end-to-end offline demo")
     p.add_argument("out", nargs="?", default="demo-out")
     p.set_defaults(func=_cmd_demo)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    parser = argparse.ArgumentParser(prog="diffhead", description="Text in, an animatable FLAME head avatar out.")
+    parser.add_argument("--version", action="version", version=f"diffhead {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    _add_make_offline_assets(sub)
+    _add_template(sub)
+    _add_generate(sub)
+    _add_edit(sub)
+    _add_batch(sub)
+    _add_bench(sub)
+    _add_render(sub)
+    _add_evaluate(sub)
+    _add_export(sub)
+    _add_view(sub)
+    _add_landmarks(sub)
+    _add_toy_world(sub)
+    _add_demo(sub)
     for command in sub.choices.values():  # every option's default in --help (issue 28 #3, #10)
         command.formatter_class = DefaultsHelpFormatter
     return parser

@@ -45,11 +45,11 @@ from ..guidance.sds import GuidanceConfig
 from ..guidance.segment import SegmenterConfig
 from ..head.template import TemplateConfig
 from ..render.renderer import RenderConfig
-from .presets import ABLATIONS, PRESETS, TOY_WORLD_MODEL  # noqa: F401 (the presets' home: torch-free)
+from .presets import ABLATIONS, EDIT_FRACTION, KEEP_SETTINGS, PRESETS, TOY_WORLD_MODEL  # noqa: F401 (the presets' home: torch-free)
 from .schedule import ScheduleConfig
 
 __all__ = ["LossConfig", "OptimConfig", "RunConfig", "InputConfig", "TrainConfig", "PRESETS", "ABLATIONS", "AT_MOST",
-           "build_config", "scaled_schedule", "load_config_file"]
+           "build_config", "edit_config", "scaled_schedule", "load_config_file"]
 
 
 @dataclasses.dataclass
@@ -474,3 +474,19 @@ def _with_suggestion(section: str, key: str, known) -> str:
         if close:
             return f"{name} (did you mean {elsewhere[close[0]]}.{close[0]}?)"
     return name
+
+
+def edit_config(prompt: str, source: dict, avatar_state: str | Path, keep: str | None = None,
+                iterations: int | None = None, overrides=()) -> "TrainConfig":
+    """``diffhead edit``'s config: the source bundle's resolved config ``source`` (its head model,
+    template, sizes, seed) with the new ``prompt``, starting from ``avatar_state``, ``keep``'s
+    settings (:data:`KEEP_SETTINGS`), then ``overrides``; ``iterations`` default
+    :data:`EDIT_FRACTION` of the source run's, its schedule scaled."""
+    base = dict(source)
+    preset = base.pop("preset", "paper")
+    base.pop("prompt", None)
+    total = int(base.get("schedule", {}).get("iterations", 0)) or 1
+    if iterations is None:
+        iterations = max(1, round(total * EDIT_FRACTION))
+    settings = [f"inputs.avatar_state={json.dumps(str(avatar_state))}", *KEEP_SETTINGS[keep], *overrides]
+    return build_config(prompt, preset, base, settings, iterations=iterations)

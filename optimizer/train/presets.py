@@ -58,3 +58,11 @@ ABLATIONS: dict[str, tuple[str, Any]] = {
     "schedule": ("schedule.scheduled", False),  # dual from the first iteration (no texture warm-up or blocks)
     "shading": ("schedule.shading_cue", False),  # no textureless blend (alpha = 1)
 }
+
+
+#: ``diffhead edit`` without ``--iterations``: this fraction of the source run's iterations
+EDIT_FRACTION = 0.25
+#: an edit's ``--keep``: the settings that freeze one half (geometry: texture iterations only;
+#: texture: geometry iterations only)
+KEEP_SETTINGS = {None: (), "geometry": ("schedule.geometry=false",),
+                 "texture": ("optim.freeze_texture=true", "schedule.scheduled=false")}
