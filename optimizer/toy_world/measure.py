@@ -35,6 +35,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+from diffhead_formats.child import optimiser_command
 from diffhead_formats.layout import CHECKPOINT_FILE, META_FILE, run_folder
 
 from ..evaluate.prompts import PREFIX
@@ -107,8 +108,7 @@ def _generate_command(run: Run, out: Path, model: str | None, iterations: int | 
     if iterations is not None:  # the schedule scaled to it (a quick look; the table uses the preset's)
         args = _drop_schedule(args) + ("--iterations", str(iterations))
     preset = () if "--preset" in args else ("--preset", "toy")
-    command = [sys.executable, "-m", "optimizer", "generate", run.prompt, *preset, *args, "--seed", str(run.seed),
-               "--out", str(out), "--progress", "json"]
+    command = optimiser_command(sys.executable, "generate", run.prompt, *preset, *args, "--seed", run.seed, "--out", out)
     if model is not None:
         command += ["--model", model]
     if "--preset" in args:  # another preset: the world's model, masks and sizes given explicitly
@@ -138,8 +138,8 @@ def _measure_edit(out: Path, runs: list[Run], model: str | None) -> dict | None:
     if source is None:
         return None
     edited = out / "avatars" / f"edit-{world_prompt(EDIT[1]).replace(' ', '_')}-from-{source.name}"
-    command = [sys.executable, "-m", "optimizer", "edit", str(out / "avatars" / source.name), world_prompt(EDIT[1]),
-               "--out", str(edited), "--progress", "json"] + (["--model", model] if model else [])
+    command = optimiser_command(sys.executable, "edit", out / "avatars" / source.name, world_prompt(EDIT[1]),
+                                "--out", edited, *(["--model", model] if model else []))
     seconds = None
     if not (edited / META_FILE).is_file():
         seconds = _run_logged(command, out / "logs" / f"{edited.name}.log", 1)
@@ -275,9 +275,10 @@ def measure(out: str | Path, runs: list[Run] | None = None, jobs: int = 2, rende
     for group in dict.fromkeys(r.group for r in runs):
         chosen = [r for r in runs if r.group == group]
         evaluation = out / f"evaluate-{group}.json"
-        command = [sys.executable, "-m", "optimizer", "evaluate", *(str(out / "avatars" / r.name) for r in chosen),
-                   "--clip", clip_model, "--candidates", str(out / "candidates.txt"), "--renders", str(renders),
-                   "--model", str(model or TOY_WORLD_MODEL), "--json", str(evaluation), "--overwrite"]
+        command = optimiser_command(sys.executable, "evaluate", *(out / "avatars" / r.name for r in chosen),
+                                    "--clip", clip_model, "--candidates", out / "candidates.txt", "--renders", renders,
+                                    "--model", model or TOY_WORLD_MODEL, "--json", evaluation, "--overwrite",
+                                    progress=False)
         if not evaluation.is_file():
             _run_logged(command, out / "logs" / f"evaluate-{group}.log", 2)
         evaluated = {row["bundle"]: row for row in json.loads(evaluation.read_text())["rows"]}
