@@ -19,6 +19,8 @@ from diffhead_formats.bundle import RIG_KEYS, BundleError, read_bundle, validate
 from diffhead_formats.constants import FORMAT, SD1_LATENT_TO_RGB, VERSION
 from diffhead_formats.layout import ARRAYS_FILE, LATENT_FILE, META_FILE, TEXTURE_FILE
 
+from ..guidance.prompts import full_prompt
+
 __all__ = ["bundle_metadata", "write_bundle"]
 
 
@@ -35,7 +37,7 @@ def bundle_metadata(config, rig: dict[str, np.ndarray], joint_names, iterations:
         "barycentric": [[round(float(x), 9) for x in row] for row in landmarks.barycentric]}}
     return {**extra, 
         "prompt": config.prompt,
-        "full_prompt": f"{config.guidance.prompt_prefix}{config.prompt}",
+        "full_prompt": full_prompt(config.guidance.prompt_prefix, config.prompt),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "generator": f"diffhead {__version__}",
         "config": config.to_dict(),

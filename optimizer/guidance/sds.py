@@ -60,6 +60,7 @@ from torch import Tensor
 from ..device import resolve_dtype, upload
 from .latent import latents_to_rgb_linear, rgb_to_latents_linear
 from .loading import check_model_folder, load_component
+from .prompts import full_prompt
 
 __all__ = ["GuidanceConfig", "NoisePredictor", "UNetNoisePredictor", "StableDiffusionGuidance", "sds_gradient", "noisy_latents", "guided_noise", "sds_weight",
            "sds_surrogate_loss", "resolve_dtype", "load_vae", "load_tiny_vae", "vae_encode", "vae_decode",
@@ -344,7 +345,7 @@ class StableDiffusionGuidance:
 
     # -- text -------------------------------------------------------------------------------
     def full_prompt(self, prompt: str) -> str:
-        return f"{self.config.prompt_prefix}{prompt}"
+        return full_prompt(self.config.prompt_prefix, prompt)
 
     @property
     def unconditional_prompt(self) -> str:
@@ -461,9 +462,9 @@ class StableDiffusionGuidance:
         t = self.sample_timesteps(B, progress, generator)
         noise = upload(torch.randn(latents.shape, generator=generator, dtype=latents.dtype,
                                    device=generator.device if generator is not None else "cpu"), latents.device)
-        perp = getattr(context, "perp_negative", None) if self.config.perp_neg > 0 else None
+        perp = context.perp_negative if context is not None and self.config.perp_neg > 0 else None
         if self.config.controlnet:
-            control = getattr(context, "control", None)
+            control = context.control if context is not None else None
             if control is None:
                 raise ValueError("guidance.controlnet needs each iteration's landmark image (inputs.landmarks)")
             self.predictor.set_control(control)

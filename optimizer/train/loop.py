@@ -45,7 +45,8 @@ from diffhead_formats.processes import stop_signals
 from ..avatar import Avatar
 from ..device import resolve_device, upload
 from ..guidance.latent import rgb_to_latents_linear
-from ..guidance.protocol import Guidance
+from ..guidance.prompts import PromptProcessor
+from ..guidance.protocol import Guidance, RenderContext
 from ..head import load_head_model, prepare_template
 from ..head.flame_file import check_makes_bundle
 from ..outputs import RUN_MARKER, OutputLock, clean_run_dir, make_run_dir, recover_leftovers, run_dir_of
@@ -56,7 +57,7 @@ from .checkpoint import CheckpointError, check_outputs, read_checkpoint, write_c
 from .config import TrainConfig
 from .guard import StepFlags
 from .losses import laplacian_loss, laplacian_matrix, offset_loss, prior_loss, segmentation_loss
-from .sampling import ExpressionSampler, load_sequence, mask_azimuths, sample_azimuths, sample_elevations, view_prompts, VIEW_SUFFIXES, perp_neg_weights
+from .sampling import ExpressionSampler, load_sequence, mask_azimuths, sample_azimuths, sample_elevations
 from .schedule import Schedule
 from ..landmarks import LandmarkAnnotator, template_embedding
 from .state import SNAPSHOT_KEYS, RunState
@@ -95,24 +96,6 @@ class IterationDraw:
     alpha: float  # the shading-cue blend weight
     mask_view: int | None  # the reference view of a dual iteration
     azimuth: Tensor | None = None  # (B,) degrees: the views' azimuths (for view-dependent prompts)
-
-
-@dataclasses.dataclass
-class RenderContext:
-    """What an iteration rendered, for guidance that needs more than the latents (tests' analytic
-    guidance uses it; Stable Diffusion ignores it)."""
-
-    camera: Any
-    expression: Tensor
-    pose: Tensor
-    background_latent: Tensor
-    shaded_latent: Tensor
-    alpha: float
-    azimuth: Tensor | None = None  # (B,) degrees, on the host
-    #: Perp-Neg (``guidance.perp_neg``): each view's negative prompt and weights (B,), or None
-    perp_negative: tuple[list[str], Tensor] | None = None
-    #: ``guidance.controlnet``: the landmark annotation of each view ``(B, 3, S, S)``, or None
-    control: Tensor | None = None
 
 
 @dataclasses.dataclass
@@ -190,6 +173,7 @@ class Trainer:
             notes.append(f"started from the avatar state {inputs.avatar_state}")
         self.renderer = Renderer(config.render)
         self.schedule = Schedule(config.schedule)
+        self.prompts = PromptProcessor.from_config(config)
         sequence = load_sequence(inputs.sequence) if inputs.sequence else None
         self.sampler = ExpressionSampler(self.avatar.head.num_expression, sequence)
         self.laplacian = laplacian_matrix(self.template.head.faces, self.avatar.head.num_vertices, self.device)
@@ -216,10 +200,8 @@ class Trainer:
         self._masks_on_device: tuple[Tensor, Tensor] | None = None
 
     def training_prompts(self) -> str | list[str]:
-        """What the guidance is asked for: the prompt, or its view-dependent variants (each
-        encoded once before the loop, ``Guidance.prepare``)."""
-        c = self.config
-        return [c.prompt + suffix for suffix in VIEW_SUFFIXES] if c.run.view_prompts else c.prompt
+        """What the guidance is asked for (each encoded once before the loop, ``Guidance.prepare``)."""
+        return self.prompts.training_prompts()
 
     # -- lazily built models --------------------------------------------------------------------
     @property
@@ -363,15 +345,11 @@ class Trainer:
         """SDS (``guidance.method``) on the blended latents, back-propagated into the texture ``T``
         only; the prompt per view with ``run.view_prompts``."""
         progress = iteration / max(self.config.schedule.iterations - 1, 1)
-        prompt, c = self.config.prompt, self.config
-        if c.run.view_prompts and context.azimuth is not None:
-            prompt = view_prompts(c.prompt, context.azimuth)
-            if c.guidance.perp_neg > 0:  # the front view as the negative of side and back views
-                negatives = [c.prompt + VIEW_SUFFIXES[0]] * len(prompt)
-                context = dataclasses.replace(context, perp_negative=(
-                    negatives, perp_neg_weights(context.azimuth, c.guidance.perp_neg)))
+        views = self.prompts.for_views(context.azimuth)
+        if views.perp_negative is not None:
+            context = dataclasses.replace(context, perp_negative=views.perp_negative)
         with self.timer("sds_guidance"):
-            sds, gradient, t = self.guidance.loss(latents, prompt, progress, self.state.generator, context)
+            sds, gradient, t = self.guidance.loss(latents, views.prompts, progress, self.state.generator, context)
             self.flags.guidance(gradient)  # counted, not zeroed: the check rolls the step back (docs/method.md)
         with self.timer("backward"):
             sds.backward()

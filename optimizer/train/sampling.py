@@ -8,12 +8,8 @@ on and the sides and back get the rest (the back, |azimuth| > 135, an eighth of 
 Elevations are ``run.elevation`` (the paper's 0), or with ``run.elevation_range`` uniform in
 it (:func:`sample_elevations`), drawn after the azimuths. The mask views (:func:`mask_azimuths`,
 at elevation 0) span the same azimuths: ``mask_views`` evenly over
-``azimuth_range`` or over the circle. **View-dependent prompts** (``run.view_prompts``,
-:func:`view_suffix`): DreamFusion's suffixes by azimuth, with threestudio's thresholds:
-", front view" for |azimuth| < 45, ", back view" for |azimuth| > 135, ", side view" between
-(elevation is not used: the paper's cameras stay at elevation 0). With ``guidance.perp_neg``
-the front-view prompt is also a Perp-Neg negative for side and back views
-(:func:`perp_neg_weights`).
+``azimuth_range`` or over the circle. The prompts each view is guided by (``run.view_prompts``,
+``guidance.perp_neg``) are :mod:`optimizer.guidance.prompts`'.
 
 Expression and pose come from a FLAME parameter sequence file (``--sequence``, the faithful
 path; ``blender_addon/diffhead_formats/sequence.py`` documents the layout), or from the built-in sampler.
@@ -76,13 +72,8 @@ from torch import Tensor
 from diffhead_formats.sequence import FlameSequence, load_sequence
 
 __all__ = ["FlameSequence", "load_sequence", "ExpressionPrior", "ExpressionSampler", "expression_std",
-           "sample_azimuths", "sample_elevations", "mask_azimuths", "view_suffix", "view_prompts", "VIEW_SUFFIXES",
-           "perp_neg_weights"]
+           "sample_azimuths", "sample_elevations", "mask_azimuths", ]
 
-#: DreamFusion's view-dependent prompt suffixes (module docstring)
-VIEW_SUFFIXES = (", front view", ", side view", ", back view")
-#: |azimuth| below which a view is the front, above which the back (threestudio's 45 degrees each)
-FRONT_LIMIT, BACK_LIMIT = 45.0, 135.0
 
 
 def sample_azimuths(batch: int, mode: str, azimuth_range: tuple[float, float], front_share: float,
@@ -114,17 +105,6 @@ def mask_azimuths(mode: str, azimuth_range: tuple[float, float], views: int) -> 
     if mode == "range":
         return torch.linspace(azimuth_range[0], azimuth_range[1], views).tolist()
     return [-180.0 + 360.0 * k / views for k in range(views)]
-
-
-def view_suffix(azimuth: float) -> str:
-    """The prompt suffix of a view at ``azimuth`` degrees (any turn: wrapped to (-180, 180])."""
-    a = abs((float(azimuth) + 180.0) % 360.0 - 180.0)
-    return VIEW_SUFFIXES[0] if a < FRONT_LIMIT else VIEW_SUFFIXES[2] if a > BACK_LIMIT else VIEW_SUFFIXES[1]
-
-
-def view_prompts(prompt: str, azimuths) -> list[str]:
-    """``prompt`` with each view's suffix, one per azimuth."""
-    return [prompt + view_suffix(a) for a in torch.as_tensor(azimuths).reshape(-1).tolist()]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,12 +192,3 @@ def sample_prior(prior: ExpressionPrior, num_expression: int, batch: int,
     expr = torch.where(neutral[:, None], 0.0, expr)
     pose = torch.where(neutral[:, None, None], 0.0, pose)
     return expr, pose
-
-
-def perp_neg_weights(azimuths, weight: float) -> Tensor:
-    """``(B,)`` Perp-Neg weights of the front-view negative (``guidance.perp_neg``): 0 on the
-    front (|azimuth| <= 45), rising linearly across the side to ``weight`` at the back
-    (|azimuth| >= 135), so that no face is pushed onto the back and none taken off the front."""
-    a = torch.as_tensor(azimuths, dtype=torch.float32).reshape(-1)
-    a = ((a + 180.0) % 360.0 - 180.0).abs()
-    return weight * ((a - FRONT_LIMIT) / (BACK_LIMIT - FRONT_LIMIT)).clamp(0.0, 1.0)

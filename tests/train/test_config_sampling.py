@@ -226,7 +226,7 @@ def test_full_circle_azimuths_weight_the_front():
 
 
 def test_view_dependent_prompt_suffixes():
-    from optimizer.train.sampling import view_prompts, view_suffix
+    from optimizer.guidance.prompts import view_prompts, view_suffix
 
     assert [view_suffix(a) for a in (0, 44.9, -44.9, 45, -90, 135, 135.1, 180, -170, 190, 400)] == [
         ", front view", ", front view", ", front view", ", side view", ", side view", ", side view", ", back view",
@@ -236,7 +236,7 @@ def test_view_dependent_prompt_suffixes():
 
 
 def test_perp_neg_weights_and_its_requirement():
-    from optimizer.train.sampling import perp_neg_weights
+    from optimizer.guidance.prompts import perp_neg_weights
 
     w = perp_neg_weights(torch.tensor([0.0, 45.0, 90.0, -90.0, 135.0, 180.0, -170.0, 30.0]), 2.0)
     assert torch.allclose(w, torch.tensor([0.0, 0.0, 1.0, 1.0, 2.0, 2.0, 2.0, 0.0]))

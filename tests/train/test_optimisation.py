@@ -86,7 +86,7 @@ def test_full_circle_training_reaches_every_texel_the_bake_sees(tmp_path, mode):
     degrees front-weighted, elevations -20 to 25) every one of them is trained. Measured (200
     iterations, 128 px renders, 64 px texture): of 3,328 texels the bake sees, 1,272 untouched
     with "range", 0 with "full"; the back view's feature variance 3.9e-5 against 0.41."""
-    from optimizer.train.sampling import view_suffix
+    from optimizer.guidance.prompts import view_suffix
 
     sets = {"schedule.geometry": False, "schedule.iterations": 200, "optim.texture_lr": 0.03,
             "run.bake_azimuths": [-90.0, -60.0, -30.0, 0.0, 30.0, 60.0, 90.0, 180.0],
