@@ -272,7 +272,8 @@ def _train(config, args: argparse.Namespace) -> int:
     progress bar or JSON events, the bundle."""
     from .outputs import clean_run_dir, run_dir_of
     from .train.checkpoint import check_outputs, check_resumable
-    from .train.loop import RunInterrupted, Trainer, write_json_line
+    from .train.lifecycle import write_json_line
+    from .train.loop import RunInterrupted, Trainer
 
     # the output policy before anything loads: a refusal comes in a second, not after the models
     check_outputs(args.out, config, resume=args.resume, overwrite=args.overwrite)
@@ -894,9 +895,10 @@ def stop_like_ctrl_c() -> None:
     ``.NAME.*.partial.mp4``, an export's child) and it exits 130, instead of dying where it
     stood (issue 28 #5). ``generate`` puts its own handlers over this one while it trains."""
     import signal
-    import threading
 
-    if threading.current_thread() is threading.main_thread() and hasattr(signal, "SIGTERM"):
+    from .train.lifecycle import main_thread
+
+    if main_thread() and hasattr(signal, "SIGTERM"):
         signal.signal(signal.SIGTERM, _interrupt)
 
 

@@ -86,8 +86,10 @@ class BundleViews:
         camera = {k: trained[k] for k in ("fov", "radius", "shading") if k in trained}
         # 2x supersampling for the RGB and textureless looks; the trained sizes for the decoded one
         self.renderer = Renderer(RenderConfig(render_size=2 * size, latent_size=size, **camera))
-        self.latent_renderer = Renderer(RenderConfig(render_size=trained.get("render_size", 512),
-                                                     latent_size=trained.get("latent_size", 64), **camera))
+        # the decoded look at the sizes the run trained at (RenderConfig's own defaults for an
+        # older bundle that did not record them)
+        sizes = {k: trained[k] for k in ("render_size", "latent_size") if k in trained}
+        self.latent_renderer = Renderer(RenderConfig(**sizes, **camera))
         self._texture_rgb: Tensor | None = None
         self._texture_latent: Tensor | None = None
 

@@ -93,6 +93,11 @@ class Renderer:
         self.config = config or RenderConfig()
         self._compiled: dict[str, object] = {}
 
+
+    @property
+    def size(self) -> int:
+        """The side of its square renders in pixels (``render.render_size``)."""
+        return self.config.render_size
     def _fixed(self, name: str, eager, budget: CandidateBudget | None):
         """The compiled ``eager`` for a sized budget when ``compile`` is on (the first call,
         which sizes the budget by reading a count, stays eager), else ``eager``."""

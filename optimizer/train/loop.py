@@ -29,7 +29,6 @@ import contextlib
 import dataclasses
 import os
 import signal
-import sys
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -38,9 +37,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from diffhead_formats.protocol import DONE, NOTE, PROGRESS, ROLLBACK, event_line
+from diffhead_formats.protocol import DONE, NOTE, PROGRESS, ROLLBACK
 from diffhead_formats.layout import CHECKPOINT_FILE
-from diffhead_formats.processes import stop_signals
 
 from ..avatar import Avatar
 from ..device import resolve_device, upload
@@ -49,7 +47,7 @@ from ..guidance.prompts import PromptProcessor
 from ..guidance.protocol import Guidance, RenderContext
 from ..head import load_head_model, prepare_template
 from ..head.flame_file import check_makes_bundle
-from ..outputs import RUN_MARKER, OutputLock, clean_run_dir, make_run_dir, recover_leftovers, run_dir_of
+from ..outputs import RUN_MARKER, clean_run_dir, make_run_dir, run_dir_of
 from ..render import BackgroundDraw, Renderer, composite, downsample, draw_backgrounds, render_backgrounds
 from ..render.camera import Camera
 from ..render.rasterize import CandidateBudget
@@ -57,13 +55,14 @@ from .checkpoint import CheckpointError, check_outputs, read_checkpoint, write_c
 from .config import TrainConfig
 from .guard import StepFlags
 from .losses import laplacian_loss, laplacian_matrix, offset_loss, prior_loss, segmentation_loss
+from .lifecycle import claim_outputs, handling_stop_signals
 from .sampling import ExpressionSampler, load_sequence, mask_azimuths, sample_azimuths, sample_elevations
 from .schedule import Schedule
 from ..landmarks import LandmarkAnnotator, template_embedding
 from .state import SNAPSHOT_KEYS, RunState
 from .views import decoded_views, preview_grid, segment_views, write_png
 
-__all__ = ["IterationDraw", "RenderContext", "Scene", "Trainer", "RunInterrupted", "write_json_line"]
+__all__ = ["IterationDraw", "RenderContext", "Scene", "Trainer", "RunInterrupted"]
 
 
 class RunInterrupted(Exception):
@@ -291,7 +290,7 @@ class Trainer:
 
     def upload(self, draw: IterationDraw) -> Scene:
         """The draws on the device (no waiting), backgrounds rendered or taken from the pool."""
-        R = self.config.render.render_size
+        R = self.renderer.size
         camera = draw.camera.to(self.device)
         expression, pose = upload(draw.expression, self.device), upload(draw.pose, self.device)
         if draw.background_index is not None:
@@ -306,7 +305,7 @@ class Trainer:
         """``alpha F + (1 - alpha) I`` in latent space ``(B, 4, h, w)``: the latent-texture
         features ``F`` (hard rasterisation: no gradient to the geometry) and the textureless
         shading image ``I``, each over the background."""
-        timer, av, B, R = self.timer, self.avatar, self.config.run.views_per_iteration, self.config.render.render_size
+        timer, av, B, R = self.timer, self.avatar, self.config.run.views_per_iteration, self.renderer.size
         head, alpha = av.head, scene.alpha
         with timer("render_features"):
             with torch.no_grad():
@@ -392,7 +391,7 @@ class Trainer:
         if self.state.pool_draw is None:
             self.state.pool_draw = draw_backgrounds(self.config.run.background_pool, self.state.generator)
         if self._pool is None:
-            R, step = self.config.render.render_size, self.config.run.decode_batch
+            R, step = self.renderer.size, self.config.run.decode_batch
             draw = self.state.pool_draw.to(self.device)
             with torch.no_grad():
                 latents = torch.cat([self._to_latent(render_backgrounds(draw[s:s + step], R, R))
@@ -402,7 +401,7 @@ class Trainer:
 
     def refresh_masks(self) -> None:
         """Segment the decoded neutral renders at every mask azimuth (the paper's 61 views)."""
-        R, N = self.config.render.render_size, len(self.mask_azimuths)
+        R, N = self.renderer.size, len(self.mask_azimuths)
         # a uniform background per view (grey for SAM; the fallback segmenter needs it known)
         colours = upload(torch.rand(N, 3, generator=self.state.generator), self.device)
         background = colours[:, :, None, None].expand(N, 3, R, R).contiguous()
@@ -523,19 +522,11 @@ class Trainer:
             self._lock.release()
 
     def _claim_outputs(self, resume: bool) -> list[str]:
-        """Take the output's lock (``self._lock``), recover leftovers of an interrupted write and
-        check the output policy under it; returns the notes. On a refusal nothing is left held."""
-        created = make_run_dir(self.run_dir)
-        self._lock = OutputLock(self.run_dir)
-        try:
-            self._lock.acquire()
-            notes = self._lock.notes + recover_leftovers(self.out)
-            notes += check_outputs(self.out, self.config, resume, self.overwrite, locked=True)
-        except BaseException:
-            self._lock.release()
-            if created:
-                clean_run_dir(self.run_dir)
-            raise
+        """Take the output's lock (``self._lock``) and check the output policy under it
+        (:func:`.lifecycle.claim_outputs`); returns the notes. ``--overwrite``: a pending run's
+        checkpoint is discarded."""
+        self._lock, notes = claim_outputs(self.out, self.run_dir, lambda: check_outputs(
+            self.out, self.config, resume, self.overwrite, locked=True))
         if not resume and self.checkpoint_path.is_file():  # --overwrite: the pending run is discarded
             self.checkpoint_path.unlink()
         return notes
@@ -564,79 +555,83 @@ class Trainer:
             self._abandonable = False
 
     def _run(self, resume: bool, stop_after: int | None, policy: list[str]) -> Path:
-        c, state = self.config, self.state
+        state = self.state
         if resume and not self.load_checkpoint():
             state.notes.append("--resume: no checkpoint found, starting from the beginning")
         self._finishing = False
         # from here a signal (or a reader of the progress that went away) stops the run, checkpointed:
         # at once inside an iteration's renders and guidance (abandoned), else at its end
-        handlers = {s: signal.signal(s, self._on_signal) for s in stop_signals()} \
-            if _main_thread() else {}
-        total = c.schedule.iterations
         try:
-            for note in policy + state.notes:  # the output policy's notes are not the avatar's: not in the bundle
-                self.progress({"event": NOTE, "message": note})
-            for note in self.guidance.prepare(self.training_prompts()) or []:
-                if note not in state.notes:  # a resumed run has it already
-                    state.notes.append(note)
-                self.progress({"event": NOTE, "message": note})
-            start_time, start_iter = time.perf_counter(), state.iteration
-            self._in_run = True
-            while state.iteration < total:
-                losses = self._abandonable_step()
-                i = state.iteration
-                if losses is None:  # a stop request inside the iteration: its boundary state is kept
-                    self._in_run = False
-                    self.save_checkpoint()
-                    raise RunInterrupted(f"stopped during iteration {i + 1} of {total} (abandoned); checkpoint "
-                                         f"{self.checkpoint_path} at iteration {i}")
-                # every state that leaves the loop (a log line, preview, checkpoint, the end) is checked first
-                if (i % c.run.log_every == 0 or i % c.run.preview_every == 0 or i % c.run.checkpoint_every == 0
-                        or i == total or i == stop_after or self._stop_signal is not None):
-                    losses, good = self.check_finite(losses)
-                    if good:  # a rolled-back state is a note, not a point of the history
-                        state.history.append(losses)
-                    rate = (i - start_iter) / max(time.perf_counter() - start_time, 1e-9)
-                    self.progress({"event": PROGRESS, "iteration": i, "total": total,
-                                   "phase": self.schedule.phase(i - 1), "losses": losses,
-                                   "it_per_s": rate, "eta_s": (total - i) / max(rate, 1e-9),
-                                   "preview": self.latest_preview, "device": str(self.device),
-                                   **state.stability()})
-                    if state.iteration != i:  # an overflowed budget: the iterations since are redone
-                        if self._stop_signal is None:
-                            continue
-                        i = state.iteration
-                if i % c.run.preview_every == 0 and i < total:
-                    self.latest_preview = str(write_png(self.run_dir / "previews" / f"iter_{i:06d}.png", self.preview_grid()))
-                if i % c.run.checkpoint_every == 0 or self._stop_signal is not None or i == stop_after:
-                    self.save_checkpoint()
-                if self._stop_signal is not None or i == stop_after:
-                    raise RunInterrupted(f"stopped at iteration {i} of {total}; checkpoint {self.checkpoint_path}")
-            self._in_run = False
-            # the final write (seconds): a signal now is deferred until the bundle is complete, so that
-            # a finished run is never lost to it (a second signal interrupts; the write then restores
-            # the old bundle, or the next run does)
-            self._finishing = True
-            self.save_checkpoint()
-            bundle = self.write_bundle()
-            # the run folder (checkpoint, previews so far) has served its purpose
-            for note in clean_run_dir(self.run_dir):
-                self.progress({"event": NOTE, "message": note})
+            with handling_stop_signals(self._on_signal):
+                bundle = self._iterate(stop_after, policy)
         finally:
-            for s, h in handlers.items():
-                signal.signal(s, h)
             self._finishing = self._in_run = False
         if self._stop_signal is not None:
             self.progress({"event": NOTE, "message": f"signal {signal.Signals(self._stop_signal).name} arrived "
                            "during the final write; the bundle was completed first"})
-        self.progress({"event": DONE, "iteration": state.iteration, "total": total, "bundle": str(bundle),
-                       "device": str(self.device)})
+        self.progress({"event": DONE, "iteration": state.iteration, "total": self.config.schedule.iterations,
+                       "bundle": str(bundle), "device": str(self.device)})
+        return bundle
+
+    def _iterate(self, stop_after: int | None, policy: list[str]) -> Path:
+        """The notes, the iterations with their checks, previews and checkpoints, then the
+        final write; returns the bundle (``RunInterrupted`` when a stop request arrived)."""
+        c, state = self.config, self.state
+        total = c.schedule.iterations
+        for note in policy + state.notes:  # the output policy's notes are not the avatar's: not in the bundle
+            self.progress({"event": NOTE, "message": note})
+        for note in self.guidance.prepare(self.training_prompts()) or []:
+            if note not in state.notes:  # a resumed run has it already
+                state.notes.append(note)
+            self.progress({"event": NOTE, "message": note})
+        start_time, start_iter = time.perf_counter(), state.iteration
+        self._in_run = True
+        while state.iteration < total:
+            losses = self._abandonable_step()
+            i = state.iteration
+            if losses is None:  # a stop request inside the iteration: its boundary state is kept
+                self._in_run = False
+                self.save_checkpoint()
+                raise RunInterrupted(f"stopped during iteration {i + 1} of {total} (abandoned); checkpoint "
+                                     f"{self.checkpoint_path} at iteration {i}")
+            # every state that leaves the loop (a log line, preview, checkpoint, the end) is checked first
+            if (i % c.run.log_every == 0 or i % c.run.preview_every == 0 or i % c.run.checkpoint_every == 0
+                    or i == total or i == stop_after or self._stop_signal is not None):
+                losses, good = self.check_finite(losses)
+                if good:  # a rolled-back state is a note, not a point of the history
+                    state.history.append(losses)
+                rate = (i - start_iter) / max(time.perf_counter() - start_time, 1e-9)
+                self.progress({"event": PROGRESS, "iteration": i, "total": total,
+                               "phase": self.schedule.phase(i - 1), "losses": losses,
+                               "it_per_s": rate, "eta_s": (total - i) / max(rate, 1e-9),
+                               "preview": self.latest_preview, "device": str(self.device),
+                               **state.stability()})
+                if state.iteration != i:  # an overflowed budget: the iterations since are redone
+                    if self._stop_signal is None:
+                        continue
+                    i = state.iteration
+            if i % c.run.preview_every == 0 and i < total:
+                self.latest_preview = str(write_png(self.run_dir / "previews" / f"iter_{i:06d}.png", self.preview_grid()))
+            if i % c.run.checkpoint_every == 0 or self._stop_signal is not None or i == stop_after:
+                self.save_checkpoint()
+            if self._stop_signal is not None or i == stop_after:
+                raise RunInterrupted(f"stopped at iteration {i} of {total}; checkpoint {self.checkpoint_path}")
+        self._in_run = False
+        # the final write (seconds): a signal now is deferred until the bundle is complete, so that
+        # a finished run is never lost to it (a second signal interrupts; the write then restores
+        # the old bundle, or the next run does)
+        self._finishing = True
+        self.save_checkpoint()
+        bundle = self.write_bundle()
+        # the run folder (checkpoint, previews so far) has served its purpose
+        for note in clean_run_dir(self.run_dir):
+            self.progress({"event": NOTE, "message": note})
         return bundle
 
     # -- outputs --------------------------------------------------------------------------------------
     def preview_grid(self) -> np.ndarray:
         return preview_grid(self.avatar, self.renderer, self.guidance.decode, self._to_latent,
-                            self.config.render.render_size, self.config.run.decode_batch, self.device)
+                            self.config.run.decode_batch, self.device)
 
     def write_bundle(self) -> Path:
         """Bake the texture, assemble the metadata and write the bundle (``optimizer/bundle/writer.py``)."""
@@ -679,22 +674,3 @@ def _scale_learning_rates(texture_optim, geometry_optim, config, scale: float) -
 
 def _untimed(stage: str) -> contextlib.nullcontext:
     return contextlib.nullcontext()
-
-
-def _main_thread() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
-
-
-def write_json_line(event: dict) -> None:
-    """``--progress json``: one event a line on stdout. A reader that went away (``| head -1``,
-    a closed panel) is a request to stop: the run checkpoints and stops, as after SIGTERM, instead of dying of a BrokenPipeError (later writes go to /dev/null)."""
-    try:
-        print(event_line(event), flush=True)
-    except BrokenPipeError:
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())  # Python's advice: no second error at exit
-        os.close(devnull)
-        if _main_thread():
-            signal.raise_signal(signal.SIGTERM)

@@ -79,12 +79,12 @@ def segment_views(segmenter, views: DecodedViews, config: SegmenterConfig) -> tu
 
 
 @torch.no_grad()
-def preview_grid(avatar, renderer, decode, to_latent, render_size: int, decode_batch: int,
+def preview_grid(avatar, renderer, decode, to_latent, decode_batch: int,
                  device: torch.device) -> np.ndarray:
     """``(H, W, 3)`` uint8: decoded views at -30, 0 and 30 degrees (top) and the textureless
     views (bottom), over grey."""
     azimuths = [-30.0, 0.0, 30.0]
-    grey = torch.full((3, 3, render_size, render_size), 0.5, device=device)
+    grey = torch.full((3, 3, renderer.size, renderer.size), 0.5, device=device)
     images = decoded_views(avatar, renderer, decode, to_latent, azimuths, grey, decode_batch,
                            decode_backgrounds=False).images
     cam = renderer.camera(azimuths, 0.0, device=device)

@@ -32,6 +32,8 @@ from urllib.parse import parse_qs, unquote, urlsplit
 
 from diffhead_formats.jsontext import loads as json_loads
 
+from ..train.lifecycle import main_thread
+
 __all__ = ["PINNED_THREE", "ViewerError", "ViewerServer", "default_three_dir", "resolve_three", "install_three",
            "export_glb", "load_glb", "sequence_json", "serve"]
 
@@ -310,7 +312,7 @@ def serve(source: str | os.PathLike, port: int = 8765, sequence: str | os.PathLi
             glb = source
         server = ViewerServer(glb, three, sequence=sequence, port=port, host=host)
         previous = signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(0)) \
-            if hasattr(signal, "SIGTERM") and _main_thread() else None
+            if hasattr(signal, "SIGTERM") and main_thread() else None
         try:
             print(f"diffhead view: {glb} at {server.url} (three.js {three_version(three)}; Ctrl-C to stop)",
                   flush=True)
@@ -326,9 +328,3 @@ def serve(source: str | os.PathLike, port: int = 8765, sequence: str | os.PathLi
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
     return 0
-
-
-def _main_thread() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
