@@ -248,7 +248,7 @@ def _edit_config(args: argparse.Namespace):
     settings, then the flags and ``--set`` as for generate (the rules: ``train.config.edit_config``)."""
     from diffhead_formats.bundle import read_bundle
 
-    from .bundle.state import STATE_FILE, read_avatar_state
+    from .bundle.avatar_state import STATE_FILE, read_avatar_state
     from .train.config import edit_config
 
     source = read_bundle(args.bundle)
@@ -369,7 +369,7 @@ def _batch_row_config(args: argparse.Namespace, row):
 def _cmd_batch(args: argparse.Namespace) -> int:
     from diffhead_formats.protocol import event_line
 
-    from .batch.avatar import requested_device
+    from .batch.avatar_run import requested_device
     from .batch.engines import BatchInterrupted, BatchSettings, run_batch
     from .batch.rows import ROW_SEED_KEY, read_rows
 
@@ -426,7 +426,7 @@ def _decoder(model: str | None, bundle, device: str):
 def _cmd_render(args: argparse.Namespace) -> int:
     from diffhead_formats.bundle import read_bundle
     from diffhead_formats.sequence import load_sequence
-    from .bundle.views import BundleViews, sequence_views, turntable_views
+    from .bundle.renders import BundleViews, sequence_views, turntable_views
     from .device import resolve_device
     from .video import VideoConfig, check_video_targets, render_frames, write_video
 

@@ -55,7 +55,7 @@ def write_turntable(bundle_dir: Path, out: Path, frames: int = 48, size: int = 2
 
     from diffhead_formats.bundle import read_bundle
 
-    from .bundle.views import BundleViews, turntable_views
+    from .bundle.renders import BundleViews, turntable_views
     from .video import VideoConfig, render_frames, write_video
 
     config = VideoConfig(size=size, fps=25.0, texture="baked", geometry=True, background=1.0)

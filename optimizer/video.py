@@ -1,6 +1,6 @@
 """Videos of a bundle: a FLAME sequence or a turntable, encoded to MP4 (and PNG frames).
 
-Frames are rendered in small batches by :class:`~optimizer.bundle.views.BundleViews`; the
+Frames are rendered in small batches by :class:`~optimizer.bundle.renders.BundleViews`; the
 colour comes from the baked texture (fast, no model) or from the latent texture decoded by
 the VAE (the paper's path); an optional textureless view is placed to the right. MP4 is
 H.264 (yuv420p, plays everywhere) through ``imageio-ffmpeg``, whose wheel carries ffmpeg.
@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from .atomic import default_mode
-from .bundle.views import BundleViews, View
+from .bundle.renders import BundleViews, View
 
 __all__ = ["VideoConfig", "render_frames", "write_video", "check_video_targets", "VIDEO_TAG"]
 

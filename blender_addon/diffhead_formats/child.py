@@ -1,6 +1,6 @@
 """The optimiser as a child process: the one client that every driver uses (standard library only).
 
-The add-on's jobs (``blender_addon.jobs``), a batch's avatars (``optimizer.batch.avatar``) and the
+The add-on's jobs (``blender_addon.jobs``), a batch's avatars (``optimizer.batch.avatar_run``) and the
 Blender batch (``blender_addon.batch``) all start ``PYTHON -m optimizer COMMAND ... --progress
 json``, read its :mod:`.protocol` events from stdout and take its error from stderr. This module
 is that once:

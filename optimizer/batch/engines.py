@@ -1,6 +1,6 @@
 """Running a batch: the rows to do, an engine that runs them, retries, the manifest, progress.
 
-Both engines run each avatar with :func:`~optimizer.batch.avatar.run_avatar` and apply one rule
+Both engines run each avatar with :func:`~optimizer.batch.avatar_run.run_avatar` and apply one rule
 (:func:`_record`): ``done`` is done; ``failed`` (bad input, a failed optimisation: it would fail
 again) is recorded and not retried; ``died`` (the optimiser or its worker killed: SIGKILL, OOM, a
 lost node) is retried from the avatar's own checkpoint, at most ``max_retries`` times, then
@@ -39,7 +39,7 @@ from diffhead_formats.layout import MANIFEST_FILE
 from diffhead_formats.processes import stop_signals
 from diffhead_formats.protocol import AVATAR, AVATAR_PROGRESS, BATCH, PENDING, PROGRESS, STOPPING, duration_text
 
-from .avatar import AvatarJob, AvatarResult, is_done, run_avatar
+from .avatar_run import AvatarJob, AvatarResult, is_done, run_avatar
 from .manifest import Manifest
 from .rows import BatchRow, row_folder_names, set_arguments
 

@@ -68,7 +68,7 @@ def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str,
     the format does not name) is then moved into the new one
     (:func:`~optimizer.outputs.retire_old_bundle`), and what could not be is named in ``notes``. ``texture_rgb`` is ``(H, W, 3)`` uint8;
     previews are ``name -> (H, W, 3)`` uint8 images; ``avatar_state`` the trainable state
-    (:func:`~optimizer.bundle.state.avatar_state`) for ``diffhead edit``.
+    (:func:`~optimizer.bundle.avatar_state.avatar_state`) for ``diffhead edit``.
     """
     from PIL import Image
 
@@ -98,7 +98,7 @@ def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str,
             np.save(tmp / LATENT_FILE, texture_latent.astype(np.float32))
             files["texture_latent"] = LATENT_FILE
         if avatar_state is not None:
-            from .state import STATE_FILE, write_avatar_state
+            from .avatar_state import STATE_FILE, write_avatar_state
 
             write_avatar_state(tmp / STATE_FILE, avatar_state)
             files["avatar_state"] = STATE_FILE

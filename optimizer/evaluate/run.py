@@ -32,7 +32,7 @@ from torch import Tensor
 from ..atomic import atomic_write
 from diffhead_formats.bundle import read_bundle
 from diffhead_formats.jsontext import loads as json_loads
-from ..bundle.views import BundleViews, View, noise_backgrounds
+from ..bundle.renders import BundleViews, View, noise_backgrounds
 from .prompts import GALLERY_FILE, GALLERY_SEED, PREFIX, candidate_prompts, prefixed
 from .landmarks import embedding_of, face_mesh_detector, geometry_embedding, landmark_alignment
 from .r_precision import r_precision

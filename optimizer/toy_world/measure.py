@@ -380,7 +380,7 @@ def views_strip(bundle_folder: str | Path, azimuths=(0.0,), size: int = 128, geo
     import torch
 
     from diffhead_formats.bundle import read_bundle
-    from ..bundle.views import BundleViews, View
+    from ..bundle.renders import BundleViews, View
 
     b = read_bundle(bundle_folder)
     views = [View(np.zeros(b.num_expression), np.zeros((5, 3)), float(a), 0.0) for a in azimuths]

@@ -60,7 +60,7 @@ from .sampling import ExpressionSampler, load_sequence, mask_azimuths, sample_az
 from .schedule import Schedule
 from ..landmarks import LandmarkAnnotator, template_embedding
 from .state import SNAPSHOT_KEYS, RunState
-from .views import decoded_views, preview_grid, segment_views, write_png
+from .reference_views import decoded_views, preview_grid, segment_views, write_png
 
 __all__ = ["IterationDraw", "RenderContext", "Scene", "Trainer", "RunInterrupted"]
 
@@ -166,7 +166,7 @@ class Trainer:
             torch.manual_seed(config.run.seed)
             self.avatar = Avatar(self.template, config.avatar).to(self.device)
         if inputs.avatar_state:  # `diffhead edit`: continue from another avatar's trained state
-            from ..bundle.state import load_avatar_state, read_avatar_state
+            from ..bundle.avatar_state import load_avatar_state, read_avatar_state
 
             load_avatar_state(self.avatar, read_avatar_state(inputs.avatar_state), inputs.avatar_state)
             notes.append(f"started from the avatar state {inputs.avatar_state}")
@@ -636,7 +636,7 @@ class Trainer:
     def write_bundle(self) -> Path:
         """Bake the texture, assemble the metadata and write the bundle (``optimizer/bundle/writer.py``)."""
         from ..bundle.bake import bake_agreement, bake_texture
-        from ..bundle.state import avatar_state
+        from ..bundle.avatar_state import avatar_state
         from ..bundle.writer import bundle_metadata, write_bundle
         from .plot import loss_plot
 

@@ -49,7 +49,7 @@ def _project(points, views_of, views, size):
 def test_evaluate_reports_the_distance_to_a_detectors_landmarks(landmark_bundle, offline_models):
     """A detector that finds every landmark 3 px right and 4 px down of the rig's: 5 px."""
     from diffhead_formats.bundle import read_bundle
-    from optimizer.bundle.views import BundleViews
+    from optimizer.bundle.renders import BundleViews
     from optimizer.evaluate.landmarks import embedding_of
     from optimizer.evaluate.run import sample_views
     from optimizer.landmarks import landmark_points

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from diffhead_formats.bundle import read_bundle
-from optimizer.bundle.state import STATE_FILE, load_avatar_state, read_avatar_state
+from optimizer.bundle.avatar_state import STATE_FILE, load_avatar_state, read_avatar_state
 from optimizer.cli import main
 
 

@@ -1,4 +1,4 @@
-"""One avatar of a batch (``optimizer/batch/avatar.py``): what it records from its optimiser's events."""
+"""One avatar of a batch (``optimizer/batch/avatar_run.py``): what it records from its optimiser's events."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ def test_the_device_recorded_is_the_one_the_run_used(tmp_path):
     progress and done events say which device it runs on (``device``), and that is recorded.
     The child here is an interpreter that answers as ``python -m optimizer generate --progress
     json`` does (the protocol's events), on a GPU this machine does not have."""
-    from optimizer.batch.avatar import AvatarJob, run_avatar
+    from optimizer.batch.avatar_run import AvatarJob, run_avatar
 
     bundle = tmp_path / "wizard"
     child = tmp_path / "python"

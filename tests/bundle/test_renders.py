@@ -5,7 +5,7 @@ import torch
 from PIL import Image
 
 from diffhead_formats.bundle import read_bundle
-from optimizer.bundle.views import BundleViews, View, sequence_views, turntable_views
+from optimizer.bundle.renders import BundleViews, View, sequence_views, turntable_views
 from optimizer.guidance.sds import load_vae, vae_decode
 
 
