@@ -245,26 +245,29 @@ def generate(prompts: list[str], out: str, python: str, extra: list[str], preset
               f"{out_dir / MANIFEST_FILE} ({exc})", file=sys.stderr)
         return 1
     for row in rows:
-        prompt, folder = row.prompt, row.folder
-        bundle, blend = out_dir / folder, out_dir / f"{folder}.blend"
-        if row.status != "done":
-            report(prompt, "failed", f"{row.status}: {row.error}")
-            continue
-        if blend.exists() or blend.is_symlink():
-            if folder in ran:  # generated now: the .blend was someone else's
-                report(prompt, "failed", f"generated {bundle}, but {blend} exists: not replaced")
-            else:
-                report(prompt, "kept", f"already generated: kept {bundle}, {blend} (not regenerated)")
-            continue
-        try:
-            import_bundle(str(bundle), str(blend))
-        except (RuntimeError, ValueError, OSError) as exc:
-            report(prompt, "failed", f"{bundle} is done, but its .blend failed: {exc}")
-            continue
-        report(prompt, "generated" if folder in ran else "kept", f"-> {bundle}, {blend}")
+        kind, message = _blend_for(row, out_dir, row.folder in ran)
+        report(row.prompt, kind, message)
     print(f"diffhead batch: {outcome['generated']} generated, {outcome['kept']} kept, {outcome['failed']} failed "
           f"of {len(rows)}")
     return 1 if outcome["failed"] or code != 0 else 0
+
+
+def _blend_for(row, out_dir: Path, ran: bool) -> tuple[str, str]:
+    """A finished row's bundle imported into ``DIR/<folder>.blend`` (never over an existing one):
+    ``(outcome, message)``, the outcome ``generated``, ``kept`` or ``failed``. ``ran``: this
+    batch ran the row (else it was done before)."""
+    bundle, blend = out_dir / row.folder, out_dir / f"{row.folder}.blend"
+    if row.status != "done":
+        return "failed", f"{row.status}: {row.error}"
+    if blend.exists() or blend.is_symlink():
+        if ran:  # generated now: the .blend was someone else's
+            return "failed", f"generated {bundle}, but {blend} exists: not replaced"
+        return "kept", f"already generated: kept {bundle}, {blend} (not regenerated)"
+    try:
+        import_bundle(str(bundle), str(blend))
+    except (RuntimeError, ValueError, OSError) as exc:
+        return "failed", f"{bundle} is done, but its .blend failed: {exc}"
+    return ("generated" if ran else "kept"), f"-> {bundle}, {blend}"
 
 
 def _floats(text: str) -> list[float]:

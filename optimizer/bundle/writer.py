@@ -17,7 +17,7 @@ import numpy as np
 
 from diffhead_formats.bundle import RIG_KEYS, BundleError, read_bundle, validate_rig
 from diffhead_formats.constants import FORMAT, SD1_LATENT_TO_RGB, VERSION
-from diffhead_formats.layout import ARRAYS_FILE, LATENT_FILE, META_FILE, TEXTURE_FILE
+from diffhead_formats.layout import ARRAYS_FILE, LATENT_FILE, META_FILE, PREVIEWS_DIR, TEXTURE_FILE
 
 from ..guidance.prompts import full_prompt
 
@@ -53,6 +53,35 @@ def bundle_metadata(config, rig: dict[str, np.ndarray], joint_names, iterations:
     }
 
 
+def _write_bundle_files(tmp: Path, rig: dict[str, np.ndarray], texture_rgb: np.ndarray | None,
+                        texture_latent: np.ndarray | None, previews: dict[str, np.ndarray] | None,
+                        avatar_state: dict[str, Any] | None) -> dict[str, Any]:
+    """The bundle's files but ``avatar.json``, into the folder ``tmp``; returns its ``files`` entry."""
+    from PIL import Image
+
+    files: dict[str, Any] = {"rig": ARRAYS_FILE}
+    np.savez(tmp / ARRAYS_FILE, **rig)
+    if texture_rgb is not None:
+        Image.fromarray(texture_rgb).save(tmp / TEXTURE_FILE)
+        files["texture"] = TEXTURE_FILE
+    if texture_latent is not None:
+        np.save(tmp / LATENT_FILE, texture_latent.astype(np.float32))
+        files["texture_latent"] = LATENT_FILE
+    if avatar_state is not None:
+        from .avatar_state import STATE_FILE, write_avatar_state
+
+        write_avatar_state(tmp / STATE_FILE, avatar_state)
+        files["avatar_state"] = STATE_FILE
+    names = []
+    if previews:
+        (tmp / PREVIEWS_DIR).mkdir()
+        for name, image in previews.items():
+            Image.fromarray(image).save(tmp / PREVIEWS_DIR / f"{name}.png")
+            names.append(f"{PREVIEWS_DIR}/{name}.png")
+    files["previews"] = names
+    return files
+
+
 def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str, np.ndarray],
                  texture_rgb: np.ndarray | None, texture_latent: np.ndarray | None,
                  previews: dict[str, np.ndarray] | None = None, avatar_state: dict[str, Any] | None = None,
@@ -70,8 +99,6 @@ def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str,
     previews are ``name -> (H, W, 3)`` uint8 images; ``avatar_state`` the trainable state
     (:func:`~optimizer.bundle.avatar_state.avatar_state`) for ``diffhead edit``.
     """
-    from PIL import Image
-
     from ..outputs import MARKER, check_bundle_target, recover_leftovers, remove_marked, retire_old_bundle
 
     folder = Path(folder)
@@ -89,26 +116,7 @@ def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str,
     tmp.chmod(0o755)  # mkdtemp makes it private; a bundle is an ordinary folder
     old = None
     try:
-        files: dict[str, Any] = {"rig": ARRAYS_FILE}
-        np.savez(tmp / ARRAYS_FILE, **rig)
-        if texture_rgb is not None:
-            Image.fromarray(texture_rgb).save(tmp / TEXTURE_FILE)
-            files["texture"] = TEXTURE_FILE
-        if texture_latent is not None:
-            np.save(tmp / LATENT_FILE, texture_latent.astype(np.float32))
-            files["texture_latent"] = LATENT_FILE
-        if avatar_state is not None:
-            from .avatar_state import STATE_FILE, write_avatar_state
-
-            write_avatar_state(tmp / STATE_FILE, avatar_state)
-            files["avatar_state"] = STATE_FILE
-        names = []
-        if previews:
-            (tmp / "previews").mkdir()
-            for name, image in previews.items():
-                Image.fromarray(image).save(tmp / "previews" / f"{name}.png")
-                names.append(f"previews/{name}.png")
-        files["previews"] = names
+        files = _write_bundle_files(tmp, rig, texture_rgb, texture_latent, previews, avatar_state)
         meta = {**meta, "format": FORMAT, "version": VERSION, "files": files}
         (tmp / META_FILE).write_text(json.dumps(meta, indent=2))
         read_bundle(tmp)  # never leave a bundle we could not read back
