@@ -67,11 +67,9 @@ def soft_silhouette(
     max_candidates: int = MAX_CANDIDATES // 2,
     budget: CandidateBudget | None = None,
 ) -> Tensor:
-    """Soft silhouettes ``(B, H, W)`` in ``[0, 1]`` of ``(B, V, 3)`` vertices.
-
-    ``blur_radius`` defaults to :func:`blur_radius_for` ``(sigma)``. With a ``budget`` every
-    size is fixed (no host-device sync): candidates that do not count are routed to a spare
-    pixel instead of being removed.
+    """Soft silhouettes ``(B, H, W)`` in ``[0, 1]`` of ``(B, V, 3)`` vertices. ``blur_radius``
+    defaults to :func:`blur_radius_for` ``(sigma)``. With a ``budget`` every size is fixed (no
+    host-device sync): candidates that do not count go to a spare pixel instead of being removed.
     """
     H, W = (image_size, image_size) if isinstance(image_size, int) else image_size
     if blur_radius is None:
@@ -127,35 +125,48 @@ def soft_silhouette(
         return screen.new_zeros(B, H, W)
     face, row, col, depth, pixel = (torch.cat(x) for x in zip(*chunks))
     if faces_per_pixel > 0:
-        # rank within each pixel by depth: sort by depth, then stably by pixel
-        order = torch.argsort(depth, stable=True)
-        order = order[torch.argsort(pixel[order], stable=True)]
-        sorted_pixel = pixel[order]
-        first = torch.searchsorted(sorted_pixel, sorted_pixel, right=False)
-        rank = torch.empty_like(order)
-        rank[order] = torch.arange(len(order), device=order.device) - first
-        nearest = rank < faces_per_pixel
+        nearest = nearest_in_depth(depth, pixel, faces_per_pixel)
         if budget is None:
             face, row, col, pixel = face[nearest], row[nearest], col[nearest], pixel[nearest]
         else:
             pixel = torch.where(nearest, pixel, torch.full_like(pixel, spare))
 
-    # pass 2 (with grad): distances of the kept candidates, accumulated as log(1 - p). With
-    # many pairs each chunk is checkpointed: backward recomputes its distances instead of
-    # keeping every intermediate of millions of pairs alive (a 512 px silhouette stays within
-    # ~2 GB); below CHECKPOINT_PAIRS (the training loop's 64 px case) keeping them is cheaper.
-    log_transparency = screen.new_zeros(spare + 1)
-    step = max_candidates
+    # pass 2 (with grad): distances of the kept candidates, accumulated as log(1 - p)
+    log_transparency = _accumulated_log_transparency(ndc, faces, F_, (face, row, col, pixel), scale, shift,
+                                                     corners_px, sigma, spare + 1, max_candidates)
+    return (1.0 - torch.exp(log_transparency[:spare])).reshape(B, H, W)
+
+
+def nearest_in_depth(depth: Tensor, pixel: Tensor, k: int) -> Tensor:
+    """``(N,)`` bool: which of N (pixel, depth) candidates are among the ``k`` nearest in depth at
+    their pixel (sorted by depth, then stably by pixel: each candidate's rank within its pixel)."""
+    order = torch.argsort(depth, stable=True)
+    order = order[torch.argsort(pixel[order], stable=True)]
+    sorted_pixel = pixel[order]
+    first = torch.searchsorted(sorted_pixel, sorted_pixel, right=False)
+    rank = torch.empty_like(order)
+    rank[order] = torch.arange(len(order), device=order.device) - first
+    return rank < k
+
+
+def _accumulated_log_transparency(ndc: Tensor, faces: Tensor, num_faces: int, pairs, scale: Tensor, shift: Tensor,
+                                  corners_px: Tensor, sigma: float, pixels: int, step: int) -> Tensor:
+    """``(pixels,)``: sum of ``log(1 - p)`` over the (face, row, col, pixel) ``pairs``, in chunks of
+    ``step``. With many pairs each chunk is checkpointed: backward recomputes its distances
+    instead of keeping every intermediate of millions of pairs alive (a 512 px silhouette stays
+    within ~2 GB); below CHECKPOINT_PAIRS (the training loop's 64 px case) keeping them is cheaper."""
+    face, row, col, pixel = pairs
+    log_transparency = ndc.new_zeros(pixels)
     recompute = len(face) > CHECKPOINT_PAIRS
     for s in range(0, len(face), step):
         f, r, c, px = face[s:s + step], row[s:s + step], col[s:s + step], pixel[s:s + step]
         if ndc.requires_grad and recompute:
-            log_p = checkpoint(_log_transparency, ndc, faces, F_, f, r, c, scale, shift, corners_px, sigma,
+            log_p = checkpoint(_log_transparency, ndc, faces, num_faces, f, r, c, scale, shift, corners_px, sigma,
                                use_reentrant=False)
         else:
-            log_p = _log_transparency(ndc, faces, F_, f, r, c, scale, shift, corners_px, sigma)
+            log_p = _log_transparency(ndc, faces, num_faces, f, r, c, scale, shift, corners_px, sigma)
         log_transparency = log_transparency.index_add(0, px, log_p)
-    return (1.0 - torch.exp(log_transparency[:spare])).reshape(B, H, W)
+    return log_transparency
 
 
 def _log_transparency(ndc: Tensor, faces: Tensor, num_faces: int, face: Tensor, row: Tensor, col: Tensor,
