@@ -99,15 +99,17 @@ class IterationDraw:
 
 @dataclasses.dataclass
 class Scene:
-    """An iteration's draws on the device: what the renders are made of."""
+    """An iteration's draws on the device, what the renders are made of: the camera, expression
+    and pose copied there, the backgrounds rendered; the host-side choices (alpha, azimuths, the
+    mask view) stay in ``draw``. (Two stages, two types: the copies are made once, without
+    waiting for the device.)"""
 
+    draw: IterationDraw
     camera: Camera
     expression: Tensor  # (B, E)
     pose: Tensor  # (B, 5, 3)
     background: Tensor  # (B, 3, R, R) RGB
     background_latent: Tensor | None  # (B, 4, h, w) when pooled (encoded once per run), else None
-    alpha: float
-    azimuth: Tensor | None = None  # (B,) degrees, on the host
 
 
 class Trainer:
@@ -296,17 +298,16 @@ class Trainer:
         if draw.background_index is not None:
             pool, pool_latents = self.background_pool()
             index = upload(draw.background_index, self.device)
-            return Scene(camera, expression, pose, render_backgrounds(pool[index], R, R), pool_latents[index], draw.alpha,
-                         draw.azimuth)
+            return Scene(draw, camera, expression, pose, render_backgrounds(pool[index], R, R), pool_latents[index])
         background = render_backgrounds(draw.background.to(self.device), R, R)
-        return Scene(camera, expression, pose, background, None, draw.alpha, draw.azimuth)
+        return Scene(draw, camera, expression, pose, background, None)
 
     def render_latents(self, scene: Scene) -> tuple[Tensor, RenderContext]:
         """``alpha F + (1 - alpha) I`` in latent space ``(B, 4, h, w)``: the latent-texture
         features ``F`` (hard rasterisation: no gradient to the geometry) and the textureless
         shading image ``I``, each over the background."""
         timer, av, B, R = self.timer, self.avatar, self.config.run.views_per_iteration, self.renderer.size
-        head, alpha = av.head, scene.alpha
+        head, alpha = av.head, scene.draw.alpha
         with timer("render_features"):
             with torch.no_grad():
                 vertices = av.vertices(scene.expression, scene.pose)
@@ -338,7 +339,7 @@ class Trainer:
             with timer("landmark_annotation"):
                 control = self._annotator(vertices, scene.camera, fragments)  # the rendered mesh's own landmarks
         return latents, RenderContext(scene.camera, scene.expression, scene.pose, background_latent, shaded_latent, alpha,
-                                      scene.azimuth, control=control)
+                                      scene.draw.azimuth, control=control)
 
     def distil_texture(self, latents: Tensor, context: RenderContext, iteration: int) -> dict[str, Tensor | float]:
         """SDS (``guidance.method``) on the blended latents, back-propagated into the texture ``T``
