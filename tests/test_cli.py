@@ -104,3 +104,28 @@ def test_help_says_the_defaults():
     assert "(default: 512)" in " ".join(render.split()) and "(default: 360.0)" in " ".join(render.split())
     generate = " ".join(commands["generate"].format_help().split())
     assert "(default: None)" not in generate and "(default: False)" not in generate
+
+
+def test_our_commands_keep_the_libraries_chatter_off_stderr(tmp_path):
+    """Issue 28 #1: make-offline-assets printed a torchvision fallback warning per image processor
+    and a "Writing model shards" bar per model; a user's own setting still wins."""
+    env = {k: v for k, v in os.environ.items() if k not in ("TRANSFORMERS_VERBOSITY", "DIFFUSERS_VERBOSITY",
+                                                             "HF_HUB_DISABLE_PROGRESS_BARS")}
+    done = subprocess.run([sys.executable, "-m", "optimizer", "make-offline-assets", str(tmp_path / "a")],
+                          capture_output=True, text=True, timeout=600, env=env)
+    assert done.returncode == 0, done.stderr
+    assert "Writing model shards" not in done.stderr and "[transformers]" not in done.stderr, done.stderr
+    assert done.stdout.count("wrote the tiny random-weight") == 5
+    from optimizer.cli import QUIET_LIBRARIES, quiet_libraries
+
+    saved = {k: os.environ.get(k) for k in QUIET_LIBRARIES}
+    try:
+        os.environ["TRANSFORMERS_VERBOSITY"] = "info"
+        quiet_libraries()
+        assert os.environ["TRANSFORMERS_VERBOSITY"] == "info" and os.environ["HF_HUB_DISABLE_PROGRESS_BARS"] == "1"
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
