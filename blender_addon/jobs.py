@@ -168,8 +168,8 @@ class OptimiserJob:
                 self.bundle = event.get("bundle")
         if self.cancelling and time.monotonic() >= self.cancel_deadline:
             self._kill()
-        if self.returncode is None and self.process.returncode is not None:
-            self.returncode = self.process.wait()
+        if self.returncode is None:  # never blocks: Blender's main thread calls this from a timer
+            self.returncode = self.process.returncode
         return new
 
     @property
