@@ -32,7 +32,7 @@ from urllib.parse import parse_qs, unquote, urlsplit
 
 from diffhead_formats.jsontext import loads as json_loads
 
-from ..train.lifecycle import main_thread
+from ..train.lifecycle import handling_stop_signals
 
 __all__ = ["PINNED_THREE", "ViewerError", "ViewerServer", "default_three_dir", "resolve_three", "install_three",
            "export_glb", "load_glb", "sequence_json", "serve"]
@@ -294,7 +294,6 @@ def serve(source: str | os.PathLike, port: int = 8765, sequence: str | os.PathLi
           python: str = sys.executable, ready=None) -> int:
     """``diffhead view``: serve ``source`` (a .glb, or a bundle folder exported to a temporary GLB,
     removed on exit) until Ctrl-C or SIGTERM. ``ready(server)`` is called once it listens."""
-    import signal
     import webbrowser
 
     # the quick checks first, before an export that takes seconds
@@ -311,20 +310,24 @@ def serve(source: str | os.PathLike, port: int = 8765, sequence: str | os.PathLi
         else:
             glb = source
         server = ViewerServer(glb, three, sequence=sequence, port=port, host=host)
-        previous = signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(0)) \
-            if hasattr(signal, "SIGTERM") and main_thread() else None
-        try:
-            print(f"diffhead view: {glb} at {server.url} (three.js {three_version(three)}; Ctrl-C to stop)",
-                  flush=True)
-            if ready is not None:
-                ready(server)
-            if open_browser:
-                webbrowser.open(server.url)
-            server.serve_forever()
-        except KeyboardInterrupt:
-            print("diffhead view: stopped")
-        finally:
-            server.server_close()
-            if previous is not None:
-                signal.signal(signal.SIGTERM, previous)
+        # every stop signal ends the serving as Ctrl-C does, set here rather than inherited: a
+        # shell that starts a background job ignores SIGINT in it, and then Ctrl-C's signal (a
+        # job system's, a test's) did nothing
+        with handling_stop_signals(_stop_serving):
+            try:
+                print(f"diffhead view: {glb} at {server.url} (three.js {three_version(three)}; Ctrl-C to stop)",
+                      flush=True)
+                if ready is not None:
+                    ready(server)
+                if open_browser:
+                    webbrowser.open(server.url)
+                server.serve_forever()
+            except KeyboardInterrupt:
+                print("diffhead view: stopped")
+            finally:
+                server.server_close()
     return 0
+
+
+def _stop_serving(signum, frame) -> None:
+    raise KeyboardInterrupt

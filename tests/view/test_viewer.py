@@ -635,9 +635,11 @@ def test_diffhead_view_serves_until_sigterm_or_ctrl_c_and_removes_its_export(tmp
     glb = _tiny_glb(tmp_path / "head.glb")
     three = _fake_three(tmp_path / "three")
     for sig in (signal.SIGTERM, signal.SIGINT):
+        # SIGINT ignored, as a shell leaves it in a background job (CI launched with `&`): the
+        # command sets its own handlers, so Ctrl-C's signal still stops it
         child = subprocess.Popen([sys.executable, "-m", "optimizer", "view", str(glb), "--three", str(three),
                                   "--port", "0", "--no-open"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                 text=True, env=ENV)
+                                 text=True, env=ENV, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
         try:
             line = child.stdout.readline()
             assert line.startswith(f"diffhead view: {glb} at http://127.0.0.1:"), line + child.stderr.read()
