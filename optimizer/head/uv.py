@@ -150,7 +150,8 @@ def default_uvs(vertices: np.ndarray, faces: np.ndarray,
                 cache_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, str]:
     """UVs for a model without any: ``(vt, ft, what)``, the head layout for the FLAME
     topology, else the xatlas atlas; ``what`` says which, for the run's log."""
-    from .uv_layout import chart_count, is_flame_topology
+    from .uv_layout import is_flame_topology
+    from .uv_measures import chart_count
 
     if is_flame_topology(faces, len(vertices)):
         vt, ft = head_layout(vertices, faces, cache_dir)

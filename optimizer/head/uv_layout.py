@@ -86,27 +86,14 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components as _components
 from scipy.sparse.csgraph import dijkstra
-from scipy.sparse.linalg import splu
 
 from .mesh import boundary_loops, boundary_vertices, connected_components, unique_edges
 from .mouth import neck_and_mouth_loops
 from .regions import derive_regions, eye_frame
+from .uv_maps import arap, areas3, lscm, untangle, uv_areas
+from .uv_measures import draw_layout, layout_measures
 
-__all__ = [
-    "is_flame_topology",
-    "flame_head_layout",
-    "split_corners",
-    "lscm",
-    "arap",
-    "triangle_frames",
-    "untangle",
-    "face_stretch",
-    "layout_measures",
-    "chart_count",
-    "coverage_count",
-    "LayoutMeasures",
-    "draw_layout",
-]
+__all__ = ["is_flame_topology", "flame_head_layout", "split_corners", "main"]
 
 #: FLAME (2020, 2023, 2023 Open): 5023 vertices, 9976 faces; a head surface of 3931
 #: vertices open at the neck (30 boundary edges) and the mouth (32), and two eyeballs of 546
@@ -118,7 +105,6 @@ FLAME_HOLES = (30, 32)
 #: with the square); 1.0 keeps the face at its share of the surface. See the module docstring.
 FACE_SCALE = 1.2
 LOWER_NECK_SCALE = 0.5
-ARAP_ITERATIONS = 40
 FACE_STIFFNESS = 10.0
 MARGIN = 0.01  # UV units between charts and at the border
 
@@ -182,162 +168,6 @@ def split_corners(faces: np.ndarray, seams: np.ndarray) -> np.ndarray:
     rank = np.empty_like(first)
     rank[np.argsort(first, kind="stable")] = np.arange(len(first))
     return rank[labels].reshape(F, 3)
-
-
-# --- maps -------------------------------------------------------------------------------
-
-
-def triangle_frames(tri_points: np.ndarray) -> np.ndarray:
-    """Each triangle ``(M, 3, 3)`` in its own plane: ``(M, 3, 2)``, first corner at the
-    origin, first edge along ``+x``, counter-clockwise kept."""
-    e1 = tri_points[:, 1] - tri_points[:, 0]
-    e2 = tri_points[:, 2] - tri_points[:, 0]
-    n = np.cross(e1, e2)
-    len1 = np.linalg.norm(e1, axis=1)
-    x = e1 / np.maximum(len1, 1e-30)[:, None]
-    y = np.cross(n / np.maximum(np.linalg.norm(n, axis=1), 1e-30)[:, None], x)
-    out = np.zeros(tri_points.shape[:1] + (3, 2))
-    out[:, 1, 0] = len1
-    out[:, 2, 0] = (e2 * x).sum(1)
-    out[:, 2, 1] = (e2 * y).sum(1)
-    return out
-
-
-def lscm(points: np.ndarray, tri: np.ndarray, pins: np.ndarray, pin_uv: np.ndarray) -> np.ndarray:
-    """Least-squares conformal map (Lévy et al. 2002) of a triangle mesh with pinned vertices.
-
-    Args:
-        points: ``(N, 3)`` vertex positions; ``tri``: ``(M, 3)`` indices into them.
-        pins: ``(P,)`` vertex indices, ``P >= 2``; ``pin_uv``: ``(P, 2)`` their UVs.
-    Returns ``(N, 2)`` UVs minimising ``sum_T |sum_j W_Tj U_j|^2 / (2 A_T)`` with
-    ``W_T = (z3 - z2, z1 - z3, z2 - z1)`` the triangle's corners ``z`` as complex numbers in
-    its own plane (the conformal energy: zero exactly for a similarity of each triangle).
-    """
-    n, m = len(points), len(tri)
-    local = triangle_frames(points[tri])
-    z = local[..., 0] + 1j * local[..., 1]  # (M, 3)
-    double_area = local[:, 1, 0] * local[:, 2, 1]
-    W = np.stack([z[:, 2] - z[:, 1], z[:, 0] - z[:, 2], z[:, 1] - z[:, 0]], 1)
-    W = W / np.sqrt(np.maximum(double_area, 1e-30))[:, None]
-    rows = np.repeat(np.arange(m), 3)
-    M = sp.csr_matrix((W.ravel(), (rows, tri.ravel())), shape=(m, n))
-    # complex residual (Mr + i Mi)(u + i v) as real rows [Mr -Mi; Mi Mr] [u; v]
-    A = sp.bmat([[M.real, -M.imag], [M.imag, M.real]]).tocsc()
-    pins = np.asarray(pins)
-    fixed = np.concatenate([pins, pins + n])
-    values = np.concatenate([pin_uv[:, 0], pin_uv[:, 1]])
-    free = np.setdiff1d(np.arange(2 * n), fixed)
-    A_free = A[:, free]
-    rhs = -(A[:, fixed] @ values)
-    x = splu((A_free.T @ A_free).tocsc()).solve(A_free.T @ rhs)
-    out = np.empty(2 * n)
-    out[free], out[fixed] = x, values
-    return np.stack([out[:n], out[n:]], 1)
-
-
-def _cotangents(local: np.ndarray) -> np.ndarray:
-    """``(M, 3)``: cotangent of the angle at corner k (opposite edge k+1 -> k+2)."""
-    cot = np.empty(local.shape[:2])
-    for k in range(3):
-        a = local[:, (k + 1) % 3] - local[:, k]
-        b = local[:, (k + 2) % 3] - local[:, k]
-        cross = np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
-        cot[:, k] = (a * b).sum(1) / np.maximum(cross, 1e-30)
-    # FLAME has a few needle triangles: bound their weights so that one cannot dominate
-    return np.clip(cot, -1e3, 1e3)
-
-
-def arap(
-    points: np.ndarray,
-    tri: np.ndarray,
-    init: np.ndarray,
-    fixed: np.ndarray,
-    *,
-    scale: np.ndarray | None = None,
-    iterations: int = ARAP_ITERATIONS,
-    targets: np.ndarray | None = None,
-    weights: np.ndarray | None = None,
-) -> np.ndarray:
-    """As-rigid-as-possible map (Liu et al. 2008) with some vertices fixed.
-
-    Args:
-        points: ``(N, 3)``; ``tri``: ``(M, 3)``; ``init``: ``(N, 2)`` starting UVs, whose
-            ``fixed`` rows (``(K,)`` indices, ``K >= 1``) are kept.
-        scale: ``(M,)`` target linear size of each triangle (1 = its 3D size).
-    Minimises ``sum_T sum_edges cot / 2 |(u_i - u_j) - R_T s_T (x_i - x_j)|^2`` over the UVs
-    and per-triangle rotations ``R_T``, alternating a closed-form rotation per triangle
-    (SVD, reflections excluded) and one sparse solve with the factorised cotangent Laplacian.
-    """
-    n, m = len(points), len(tri)
-    local = triangle_frames(points[tri])
-    if scale is not None:
-        local = local * scale[:, None, None]
-    if targets is not None:  # rows with finite targets replace the triangle's own shape
-        given = np.isfinite(targets).all(axis=(1, 2))
-        local[given] = targets[given]
-    cot = _cotangents(local)
-    if weights is not None:
-        cot = cot * weights[:, None]
-    # edge k of a triangle joins corners i = k+1 and j = k+2 (opposite corner k)
-    ei = tri[:, [1, 2, 0]]  # (M, 3)
-    ej = tri[:, [2, 0, 1]]
-    dx = local[:, [1, 2, 0]] - local[:, [2, 0, 1]]  # (M, 3, 2): x_i - x_j
-    w = 0.5 * cot
-    L = sp.coo_matrix(
-        (np.concatenate([w, w, -w, -w], axis=None),
-         (np.concatenate([ei, ej, ei, ej], axis=None), np.concatenate([ei, ej, ej, ei], axis=None))),
-        shape=(n, n),
-    ).tocsr()
-    # rhs b = D r, r the rotated edge vectors (3M, 2): +w to vertex i, -w to vertex j
-    D = sp.coo_matrix(
-        (np.concatenate([w.ravel(), -w.ravel()]),
-         (np.concatenate([ei.ravel(), ej.ravel()]), np.tile(np.arange(3 * m), 2))),
-        shape=(n, 3 * m),
-    ).tocsr()
-    fixed = np.asarray(fixed)
-    free = np.setdiff1d(np.arange(n), fixed)
-    solver = splu(L[free][:, free].tocsc())
-    L_fixed = L[free][:, fixed]
-    U = np.array(init, dtype=np.float64)
-    for _ in range(iterations):
-        du = U[ei] - U[ej]  # (M, 3, 2)
-        S = np.einsum("mk,mka,mkb->mab", cot, du, dx)  # (M, 2, 2) covariance
-        u_, _, vt = np.linalg.svd(S)
-        flip = np.linalg.det(u_ @ vt) < 0
-        u_[flip, :, 1] *= -1
-        R = u_ @ vt
-        r = np.einsum("mab,mkb->mka", R, dx).reshape(3 * m, 2)
-        U[free] = solver.solve(D[free] @ r - L_fixed @ U[fixed])
-    return U
-
-
-def untangle(uv: np.ndarray, tri: np.ndarray, fixed: np.ndarray, rounds: int = 200) -> np.ndarray:
-    """Unfold flipped triangles: move the free vertices within two rings of a flipped
-    triangle to the mean of their neighbours (Tutte's barycentric step, which cannot fold
-    a neighbourhood whose rim is convex), until none is flipped or ``rounds`` pass.
-
-    Args: uv ``(N, 2)``; tri ``(M, 3)``; fixed ``(N,)`` bool, vertices not to move.
-    ARAP keeps almost every triangle's orientation but not all: on FLAME 3 small faces
-    behind the ears flip (one of them a needle), and this step unfolds them locally.
-    """
-    uv = uv.copy()
-    n = len(uv)
-    edges, _, _ = unique_edges(tri)
-    A = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
-    A = (A + A.T).tocsr()
-    degree = np.asarray(A.sum(axis=1)).ravel()
-    for _ in range(rounds):
-        flipped = _uv_areas(uv[tri]) <= 0
-        if not flipped.any():
-            break
-        move = np.zeros(n, bool)
-        move[tri[flipped].ravel()] = True
-        for _ in range(2):
-            move[tri[move[tri].any(axis=1)].ravel()] = True
-        move &= ~fixed
-        mean = (A @ uv) / np.maximum(degree, 1)[:, None]
-        uv[move] = mean[move]
-    return uv
 
 
 # --- the layout -------------------------------------------------------------------------
@@ -448,17 +278,7 @@ def _close_hole(points: np.ndarray, tri: np.ndarray, loop_mask: np.ndarray) -> n
 
 def _density(points, tri, uv) -> float:
     """Linear texel density ``sqrt(UV area / 3D area)``."""
-    return math.sqrt(_uv_areas(uv[tri]).sum() / _areas3(points[tri]).sum())
-
-
-def _areas3(t: np.ndarray) -> np.ndarray:
-    return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
-
-
-def _uv_areas(t: np.ndarray) -> np.ndarray:
-    """Signed UV areas ``(M,)`` of ``(M, 3, 2)`` triangles (positive counter-clockwise)."""
-    a, b = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
-    return 0.5 * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+    return math.sqrt(uv_areas(uv[tri]).sum() / areas3(points[tri]).sum())
 
 
 def _upright(uv: np.ndarray, eye_xy: np.ndarray) -> np.ndarray:
@@ -573,149 +393,6 @@ def flame_head_layout(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
         vt[cap_ids] = uv * s + [x, MARGIN]
         x += uv[:, 0].max() * s + MARGIN
     return vt, uv_index
-
-
-# --- measures ---------------------------------------------------------------------------
-
-
-def face_stretch(points: np.ndarray, tri: np.ndarray, uv_tri: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-face stretch, normalised by the mean texel density of the faces given.
-
-    Args:
-        points: ``(N, 3)``; tri: ``(M, 3)``; uv_tri: ``(M, 3, 2)`` the UVs of each corner.
-    Returns ``(anisotropy (M,), area_scale (M,), signed_det (M,))``: ``s1 / s2``, ``s1 s2``
-    for the singular values of the Jacobian (3D triangle plane -> UV), and its determinant
-    (negative: the triangle is flipped in UV).
-    """
-    local = triangle_frames(points[tri])
-    P = np.stack([local[:, 1] - local[:, 0], local[:, 2] - local[:, 0]], 2)  # (M, 2, 2) columns
-    Q = np.stack([uv_tri[:, 1] - uv_tri[:, 0], uv_tri[:, 2] - uv_tri[:, 0]], 2)
-    ok = np.abs(np.linalg.det(P)) > 1e-30
-    J = np.zeros_like(P)
-    J[ok] = Q[ok] @ np.linalg.inv(P[ok])
-    area = _areas3(points[tri])
-    det = np.linalg.det(J)
-    density = (np.abs(det) * area).sum() / area.sum()
-    sv = np.linalg.svd(J, compute_uv=False) / math.sqrt(density)
-    aniso = sv[:, 0] / np.maximum(sv[:, 1], 1e-30)
-    return aniso, sv[:, 0] * sv[:, 1], det / density
-
-
-def chart_count(ft: np.ndarray, num_uvs: int) -> int:
-    """Number of UV charts: groups of UV vertices connected by UV faces ``ft (F, 3)``."""
-    labels = connected_components(ft, num_uvs)
-    return len(np.unique(labels[np.unique(ft)]))
-
-
-def _weighted_percentile(x: np.ndarray, w: np.ndarray, q: float) -> float:
-    order = np.argsort(x, kind="stable")
-    cum = np.cumsum(w[order]) / w.sum()
-    return float(x[order][min(np.searchsorted(cum, q), len(x) - 1)])
-
-
-def coverage_count(vt: np.ndarray, ft: np.ndarray, size: int = 1024) -> np.ndarray:
-    """``(size, size)`` int: how many UV triangles cover each texel centre (strictly inside,
-    so shared edges do not count twice). Overlapping charts show as counts above 1."""
-    count = np.zeros((size, size), np.int32)
-    tris = vt[ft] * size - 0.5  # texel centres at integer coordinates
-    for t in tris:
-        lo = np.maximum(np.floor(t.min(0)).astype(int), 0)
-        hi = np.minimum(np.ceil(t.max(0)).astype(int), size - 1)
-        if (hi < lo).any():
-            continue
-        xs, ys = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1))
-        p = np.stack([xs, ys], -1).astype(np.float64)
-        a, b, c = t
-        d = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
-        if abs(d) < 1e-12:
-            continue
-        l1 = ((b[0] - p[..., 0]) * (c[1] - p[..., 1]) - (b[1] - p[..., 1]) * (c[0] - p[..., 0])) / d
-        l2 = ((c[0] - p[..., 0]) * (a[1] - p[..., 1]) - (c[1] - p[..., 1]) * (a[0] - p[..., 0])) / d
-        inside = (l1 > 1e-9) & (l2 > 1e-9) & (1 - l1 - l2 > 1e-9)
-        count[ys[inside], xs[inside]] += 1
-    return count
-
-
-@dataclasses.dataclass
-class LayoutMeasures:
-    """What :func:`layout_measures` finds; definitions in the module docstring."""
-
-    charts: int
-    seam_edges: int
-    seam_edges_in_face: int  # seam edges with both ends in the face | forehead regions
-    flipped: int
-    in_unit_square: bool
-    max_coverage: int  # most UV triangles over one texel centre (1 = no overlap)
-    face_share_of_uv: float  # UV area of the face | forehead faces / all UV area
-    face_share_of_square: float  # the same / the unit square
-    uv_fill: float  # all UV area / the unit square
-    anisotropy: dict[str, tuple[float, float, float]]  # region -> p50, p90, p99
-    area_scale: dict[str, tuple[float, float, float]]  # region -> p10, p50, p90
-
-
-def layout_measures(vertices: np.ndarray, faces: np.ndarray, vt: np.ndarray, ft: np.ndarray,
-                    regions: dict[str, np.ndarray], coverage_size: int = 1024) -> LayoutMeasures:
-    """Measure a UV layout ``(vt (T, 2), ft (F, 3))`` of ``faces (F, 3)`` against
-    ``regions`` (``face``, ``forehead``, ``eyeballs`` vertex masks)."""
-    edges, face_edges, counts = unique_edges(faces)
-    # per edge, the (face, slot) uses; a seam: the two faces disagree at an end of the edge
-    slot_edge = face_edges.ravel()
-    order = np.argsort(slot_edge, kind="stable")
-    se = slot_edge[order]
-    pair = se[1:] == se[:-1]
-    a, b = order[:-1][pair], order[1:][pair]
-    fa, sa, fb, sb = a // 3, a % 3, b // 3, b % 3
-    seam = np.zeros(len(edges), bool)
-    for shift in (0, 1):
-        vertex = faces[fa, (sa + shift) % 3]
-        uv_a = ft[fa, (sa + shift) % 3]
-        uv_b = np.where(faces[fb, sb] == vertex, ft[fb, sb], ft[fb, (sb + 1) % 3])
-        seam[se[:-1][pair]] |= np.any(vt[uv_a] != vt[uv_b], axis=1)
-    face_v = regions["face"] | regions["forehead"]
-    uv_tri = vt[ft]
-    uv_area = np.abs(_uv_areas(uv_tri))
-    in_face = face_v[faces].all(axis=1)
-    used = np.unique(ft)
-    measured = ~regions["eyeballs"][faces].all(axis=1)
-    aniso, area_scale, det = face_stretch(vertices, faces[measured], uv_tri[measured])
-    w = _areas3(vertices[faces[measured]])
-    groups = {"head": np.ones(measured.sum(), bool), "face": in_face[measured]}
-    return LayoutMeasures(
-        charts=chart_count(ft, len(vt)),
-        seam_edges=int(seam.sum()),
-        seam_edges_in_face=int((seam & face_v[edges].all(axis=1)).sum()),
-        flipped=int((_uv_areas(uv_tri) <= 0).sum()),
-        in_unit_square=bool(vt[used].min() >= 0 and vt[used].max() <= 1),
-        max_coverage=int(coverage_count(vt, ft, coverage_size).max()),
-        face_share_of_uv=float(uv_area[in_face].sum() / uv_area.sum()),
-        face_share_of_square=float(uv_area[in_face].sum()),
-        uv_fill=float(uv_area.sum()),
-        anisotropy={k: tuple(_weighted_percentile(aniso[m], w[m], q) for q in (0.5, 0.9, 0.99))
-                    for k, m in groups.items()},
-        area_scale={k: tuple(_weighted_percentile(area_scale[m], w[m], q) for q in (0.1, 0.5, 0.9))
-                    for k, m in groups.items()},
-    )
-
-
-def draw_layout(vt: np.ndarray, ft: np.ndarray, faces: np.ndarray, regions: dict[str, np.ndarray],
-                path, size: int = 1024):
-    """Draw the layout with PIL: triangles coloured by region, edges grey; ``v`` up."""
-    from PIL import Image, ImageDraw
-
-    colours = [("eyeballs", (250, 250, 250)), ("face", (240, 170, 140)), ("forehead", (245, 205, 120)),
-               ("neck", (170, 200, 160)), ("scalp", (150, 170, 220))]
-    label = np.full((len(faces), 3), 205)
-    for name, colour in colours[::-1]:
-        if name in regions:
-            label[regions[name][faces].all(axis=1)] = colour
-    image = Image.new("RGB", (size, size), (255, 255, 255))
-    draw = ImageDraw.Draw(image)
-    corners = np.stack([vt[ft][..., 0] * size, (1 - vt[ft][..., 1]) * size], -1)
-    for tri, colour in zip(corners, label):
-        draw.polygon([tuple(p) for p in tri], fill=tuple(int(c) for c in colour), outline=(90, 90, 90))
-    draw.rectangle([0, 0, size - 1, size - 1], outline=(0, 0, 0))
-    image.save(path)
-    return path
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,4 +1,5 @@
-"""The FLAME head layout (optimizer/head/uv_layout.py), measured on the real topology."""
+"""The FLAME head layout (optimizer/head/uv_layout.py, with uv_maps.py and uv_measures.py), measured on the
+real topology."""
 
 import numpy as np
 import pytest
@@ -7,17 +8,9 @@ from optimizer import load_head_model
 from optimizer.head.mesh import unique_edges
 from optimizer.head.regions import derive_regions, eye_frame
 from optimizer.head.uv import build_uv_atlas
-from optimizer.head.uv_layout import (
-    arap,
-    coverage_count,
-    draw_layout,
-    face_stretch,
-    flame_head_layout,
-    is_flame_topology,
-    layout_measures,
-    lscm,
-    split_corners,
-)
+from optimizer.head.uv_layout import flame_head_layout, is_flame_topology, split_corners
+from optimizer.head.uv_maps import arap, lscm
+from optimizer.head.uv_measures import coverage_count, draw_layout, face_stretch, layout_measures
 from tests.flame_files import random_flame, write_flame2023, write_npz
 
 
