@@ -379,6 +379,14 @@ def flame_head_layout(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
             caps.append((uv * density, cap_ids))
 
     # 5. pack: head across the top, caps in a row below, one common scale
+    _pack(vt, head_uv, ids, caps)
+    return vt, uv_index
+
+
+def _pack(vt: np.ndarray, head_uv: np.ndarray, head_ids: np.ndarray, caps) -> None:
+    """Place the charts into ``vt`` in ``[0, 1]``: the head chart ``head_uv`` (its UV indices
+    ``head_ids``) centred across the top, the ``caps`` (``(uv, ids)`` each) in a row below, one
+    common scale, :data:`MARGIN` between charts and at the border."""
     head_uv = head_uv - head_uv.min(0)
     head_w, head_h = head_uv.max(0)
     cap_w = sum(uv[:, 0].max() for uv, _ in caps)
@@ -387,12 +395,11 @@ def flame_head_layout(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     s = min(usable / head_w, (usable - MARGIN - cap_h * usable / head_w) / head_h,
             (usable - 3 * MARGIN) / max(cap_w, 1e-12))
     s = min(s, (usable - MARGIN) / (head_h + cap_h))
-    vt[ids] = head_uv * s + [MARGIN + (usable - head_w * s) / 2, 1.0 - MARGIN - head_h * s]
+    vt[head_ids] = head_uv * s + [MARGIN + (usable - head_w * s) / 2, 1.0 - MARGIN - head_h * s]
     x = MARGIN
     for uv, cap_ids in caps:
         vt[cap_ids] = uv * s + [x, MARGIN]
         x += uv[:, 0].max() * s + MARGIN
-    return vt, uv_index
 
 
 def main(argv: list[str] | None = None) -> int:
