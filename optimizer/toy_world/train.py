@@ -301,9 +301,9 @@ def train(out: str | Path, config: TrainConfig | None = None, resume: bool = Fal
         torch.set_num_threads(threads)
 
 
-def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str], None]) -> dict:
-    from diffusers import DDPMScheduler
-
+def _work_folder(out: Path, resume: bool) -> tuple[Path, Path]:
+    """``OUT.train/`` (where the run keeps its checkpoint) and the checkpoint's path: refused
+    when it holds anything else, emptied when not resuming, made."""
     work = out.with_name(out.name + ".train")
     checkpoint = work / "checkpoint.pt"
     if resume and not checkpoint.is_file():
@@ -314,6 +314,13 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
     if not resume and work.exists():
         shutil.rmtree(work)  # an earlier run's checkpoint of this output: starting again discards it
     work.mkdir(parents=True, exist_ok=True)
+    return work, checkpoint
+
+
+def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str], None]) -> dict:
+    from diffusers import DDPMScheduler
+
+    work, checkpoint = _work_folder(out, resume)
     started = time.perf_counter()
     run = _Run(config, work)
     if resume:
@@ -330,18 +337,19 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
     pool, alphas, captions = _render_pool(world, config, report)
     image_seconds = (time.perf_counter() - t0) / len(pool)
 
-    def log(phase: str, step: int, total: int) -> None:
-        recent = run.losses[phase][-config.log_every:]
-        report(f"{phase} step {step}/{total} loss {sum(recent) / len(recent):.4f} "
-               f"({run.elapsed + time.perf_counter() - started:.0f} s)")
+    def phase(name: str, total: int, step: Callable[[], float]) -> None:
+        """Steps of one phase from where its losses end to ``total``: logged, checkpointed."""
+        for done in range(len(run.losses[name]) + 1, total + 1):
+            run.losses[name].append(step())
+            if done % config.log_every == 0 or done == total:
+                recent = run.losses[name][-config.log_every:]
+                report(f"{name} step {done}/{total} loss {sum(recent) / len(recent):.4f} "
+                       f"({run.elapsed + time.perf_counter() - started:.0f} s)")
+            if done % config.checkpoint_every == 0:
+                _save_checkpoint(checkpoint, run, started)
 
     run.vae.train()
-    for step in range(len(run.losses["vae"]), config.vae_steps):
-        run.losses["vae"].append(_vae_step(run, pool))
-        if (step + 1) % config.log_every == 0 or step + 1 == config.vae_steps:
-            log("vae", step + 1, config.vae_steps)
-        if (step + 1) % config.checkpoint_every == 0:
-            _save_checkpoint(checkpoint, run, started)
+    phase("vae", config.vae_steps, lambda: _vae_step(run, pool))
     run.vae.eval().requires_grad_(False)
     means, stds = _encode_pool(run.vae, pool)
     if not run.losses["clip"] and not run.losses["unet"]:  # SD's rule, once, from the trained VAE
@@ -354,12 +362,7 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
                  return_tensors="pt")
     keys = attribute_keys(captions)
     run.clip.train()
-    for step in range(len(run.losses["clip"]), config.clip_steps):
-        run.losses["clip"].append(_clip_step(run, pool, alphas, tokens.input_ids, tokens.attention_mask, keys))
-        if (step + 1) % config.log_every == 0 or step + 1 == config.clip_steps:
-            log("clip", step + 1, config.clip_steps)
-        if (step + 1) % config.checkpoint_every == 0:
-            _save_checkpoint(checkpoint, run, started)
+    phase("clip", config.clip_steps, lambda: _clip_step(run, pool, alphas, tokens.input_ids, tokens.attention_mask, keys))
     run.clip.eval()
 
     text_encoder = text_encoder_of(run.clip)
@@ -370,12 +373,7 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
     scheduler = build_scheduler()
     noise_scheduler = DDPMScheduler.from_config(scheduler.config)
     run.unet.train()
-    for step in range(len(run.losses["unet"]), config.unet_steps):
-        run.losses["unet"].append(_unet_step(run, means, stds, hidden, empty, noise_scheduler))
-        if (step + 1) % config.log_every == 0 or step + 1 == config.unet_steps:
-            log("unet", step + 1, config.unet_steps)
-        if (step + 1) % config.checkpoint_every == 0:
-            _save_checkpoint(checkpoint, run, started)
+    phase("unet", config.unet_steps, lambda: _unet_step(run, means, stds, hidden, empty, noise_scheduler))
     run.unet.eval()
 
     wall = run.elapsed + time.perf_counter() - started
