@@ -140,72 +140,64 @@ def _lat_long_faces(rows: int, cols: int, first: int, top: int, bottom: int | No
     return np.concatenate(faces)
 
 
-def build_standin_head(seed: int = 0) -> dict[str, np.ndarray]:
-    """The stand-in head as a FLAME-layout dict of numpy arrays (see module docstring)."""
-    rng = np.random.default_rng(seed)
-    head, S, P = _head_surface()
-    n_head = len(head)
-
-    # eyeballs: latitude-longitude spheres with a pole at the front (+Z)
-    eyes = []
+def _eyeball_unit_sphere() -> np.ndarray:
+    """``(N, 3)``: a latitude-longitude unit sphere with a pole at the front (+Z), poles first and last."""
     lat = np.arange(1, EYE_ROWS) / EYE_ROWS * np.pi
     lon = 2 * np.pi * np.arange(EYE_COLS) / EYE_COLS
     T, L = np.meshgrid(lat, lon, indexing="ij")
     unit = np.stack([np.sin(T) * np.cos(L), np.sin(T) * np.sin(L), np.cos(T)], -1).reshape(-1, 3)
-    unit = np.concatenate([[[0, 0, 1.0]], unit, [[0, 0, -1.0]]])
-    for c in EYE_CENTRES:
-        eyes.append(c + EYE_RADIUS * unit)
-    v_template = np.concatenate([head, *eyes])
-    V = len(v_template)
-    n_eye = len(unit)
+    return np.concatenate([[[0, 0, 1.0]], unit, [[0, 0, -1.0]]])
 
-    faces = [_lat_long_faces(ROWS, COLS, 1, 0, None)[:, ::-1]]  # outward normals
+
+def _standin_faces(n_head: int, n_eye: int) -> np.ndarray:
+    """The head's and the two eyeballs' triangles, outward normals."""
+    faces = [_lat_long_faces(ROWS, COLS, 1, 0, None)[:, ::-1]]
     for k in range(2):
         first = n_head + k * n_eye
         f = _lat_long_faces(EYE_ROWS - 1, EYE_COLS, first + 1, first, first + n_eye - 1)
         faces.append(f[:, ::-1])
-    faces = np.concatenate(faces)
+    return np.concatenate(faces)
 
-    # UVs: head in [0, 1] x [0.12, 1], seam at the back; eyeballs in two small boxes
-    def grid_uv(rows, cols, box, first_uv, with_bottom):
-        u0, v0, u1, v1 = box
-        n_lat = rows + (2 if with_bottom else 1)
-        us = u0 + (u1 - u0) * np.arange(cols + 1) / cols
-        vs = v1 - (v1 - v0) * np.arange(1, rows + 1) / (n_lat - 1)
-        grid = np.stack(np.meshgrid(us, vs, indexing="xy"), -1).reshape(-1, 2)
-        top = np.stack([u0 + (u1 - u0) * (np.arange(cols) + 0.5) / cols, np.full(cols, v1)], 1)
-        parts, ft = [grid, top], []
-        gidx = first_uv + np.arange(rows * (cols + 1)).reshape(rows, cols + 1)
-        tidx = first_uv + len(grid) + np.arange(cols)
-        a, b = gidx[:, :-1], gidx[:, 1:]
-        ft.append(np.stack([tidx, b[0], a[0]], 1))
-        ft.append(np.stack([a[:-1], b[:-1], a[1:]], -1).reshape(-1, 3))
-        ft.append(np.stack([b[:-1], b[1:], a[1:]], -1).reshape(-1, 3))
-        if with_bottom:
-            bot = np.stack([u0 + (u1 - u0) * (np.arange(cols) + 0.5) / cols, np.full(cols, v0)], 1)
-            bidx = first_uv + len(grid) + cols + np.arange(cols)
-            parts.append(bot)
-            ft.append(np.stack([bidx, a[-1], b[-1]], 1))
-        return np.concatenate(parts), np.concatenate(ft)
 
+def _grid_uv(rows: int, cols: int, box, first_uv: int, with_bottom: bool) -> tuple[np.ndarray, np.ndarray]:
+    """UVs of a latitude-longitude grid in ``box`` (u0, v0, u1, v1): a seam column, a row of
+    pole corners at the top (and the bottom); ``(vt, ft)``, ``ft`` from ``first_uv``."""
+    u0, v0, u1, v1 = box
+    n_lat = rows + (2 if with_bottom else 1)
+    us = u0 + (u1 - u0) * np.arange(cols + 1) / cols
+    vs = v1 - (v1 - v0) * np.arange(1, rows + 1) / (n_lat - 1)
+    grid = np.stack(np.meshgrid(us, vs, indexing="xy"), -1).reshape(-1, 2)
+    top = np.stack([u0 + (u1 - u0) * (np.arange(cols) + 0.5) / cols, np.full(cols, v1)], 1)
+    parts, ft = [grid, top], []
+    gidx = first_uv + np.arange(rows * (cols + 1)).reshape(rows, cols + 1)
+    tidx = first_uv + len(grid) + np.arange(cols)
+    a, b = gidx[:, :-1], gidx[:, 1:]
+    ft.append(np.stack([tidx, b[0], a[0]], 1))
+    ft.append(np.stack([a[:-1], b[:-1], a[1:]], -1).reshape(-1, 3))
+    ft.append(np.stack([b[:-1], b[1:], a[1:]], -1).reshape(-1, 3))
+    if with_bottom:
+        bot = np.stack([u0 + (u1 - u0) * (np.arange(cols) + 0.5) / cols, np.full(cols, v0)], 1)
+        bidx = first_uv + len(grid) + cols + np.arange(cols)
+        parts.append(bot)
+        ft.append(np.stack([bidx, a[-1], b[-1]], 1))
+    return np.concatenate(parts), np.concatenate(ft)
+
+
+def _standin_uvs() -> tuple[np.ndarray, np.ndarray]:
+    """``(vt, ft)``: the head in [0, 1] x [0.12, 1], seam at the back; the eyeballs in two small boxes."""
     vt_parts, ft_parts, n_uv = [], [], 0
     boxes = [((0.0, 0.12, 1.0, 1.0), False), ((0.0, 0.0, 0.1, 0.1), True), ((0.12, 0.0, 0.22, 0.1), True)]
     for (box, bottom), rows, cols in zip(boxes, (ROWS, EYE_ROWS - 1, EYE_ROWS - 1), (COLS, EYE_COLS, EYE_COLS)):
-        vt, ft = grid_uv(rows, cols, box, n_uv, bottom)
+        vt, ft = _grid_uv(rows, cols, box, n_uv, bottom)
         vt_parts.append(vt)
         ft_parts.append(ft)
         n_uv += len(vt)
-    vt = np.concatenate(vt_parts)
-    ft = np.concatenate([part[:, ::-1] for part in ft_parts])
+    return np.concatenate(vt_parts), np.concatenate([part[:, ::-1] for part in ft_parts])
 
-    # regions used to build the rig
-    y = v_template[:, 1]
-    is_head = np.arange(V) < n_head
-    S_all = np.concatenate([[0.0], S, np.ones(V - n_head)])
-    P_all = np.concatenate([[0.0], P, np.zeros(V - n_head)])
-    cosp = np.cos(P_all)
 
-    # joints: root = neck cut (two bottom rings), neck = ring at y ~ -0.07, jaw = below the ears
+def _joint_regressor(head: np.ndarray, V: int, n_head: int, n_eye: int, is_head, P_all, y) -> np.ndarray:
+    """``(5, V)``: root = the neck cut (two bottom rings), neck = the ring at y ~ -0.07, jaw =
+    a hinge line below the ears, each eye its eyeball's mean."""
     ring_y = np.array([head[1 + r * COLS:1 + (r + 1) * COLS, 1].mean() for r in range(ROWS)])
     J_regressor = np.zeros((5, V))
     bottom_rings = np.arange(1 + (ROWS - 2) * COLS, 1 + ROWS * COLS)
@@ -218,8 +210,12 @@ def build_standin_head(seed: int = 0) -> dict[str, np.ndarray]:
     for k in range(2):
         sel = np.arange(n_head + k * n_eye, n_head + (k + 1) * n_eye)
         J_regressor[3 + k, sel] = 1.0 / n_eye
+    return J_regressor
 
-    # skinning: eyes rigid; jaw on the lower face; root at the neck base; neck elsewhere
+
+def _skinning_weights(V: int, n_head: int, n_eye: int, is_head, y, cosp) -> tuple[np.ndarray, np.ndarray]:
+    """``(weights (V, 5), w_jaw (V,))``: eyes rigid; the jaw on the lower face; the root at the
+    neck base; the neck elsewhere."""
     weights = np.zeros((V, 5))
     w_root = is_head * _smoothstep(-y, 0.12, 0.175)
     w_jaw = is_head * _smoothstep(-y, 0.046, 0.062) * _smoothstep(cosp, 0.05, 0.5) * (1 - _smoothstep(-y, 0.095, 0.12))
@@ -229,8 +225,12 @@ def build_standin_head(seed: int = 0) -> dict[str, np.ndarray]:
     weights[:, 1] = is_head * (1 - w_root - w_jaw)
     weights[n_head:n_head + n_eye, 3] = 1.0
     weights[n_head + n_eye:, 4] = 1.0
+    return weights, w_jaw
 
-    # expressions: jaw open, then Gaussian bumps on the face front
+
+def _expression_dirs(v_template: np.ndarray, is_head, cosp, S_all, w_jaw) -> np.ndarray:
+    """``(V, 3, E)``: jaw open, then Gaussian bumps on the face front (:data:`_BUMPS`)."""
+    V = len(v_template)
     X, Y = v_template[:, 0], v_template[:, 1]
     front = is_head * _smoothstep(cosp, 0.2, 0.7) * (S_all < 0.9)
     exprdirs = np.zeros((V, 3, len(EXPRESSION_NAMES)))
@@ -241,8 +241,13 @@ def build_standin_head(seed: int = 0) -> dict[str, np.ndarray]:
         if mirror:
             field = field + (_gauss(X, -cx, sx) * _gauss(Y, cy, sy) * front)[:, None] * (d * [-1, 1, 1])
         exprdirs[:, :, k] = field
+    return exprdirs
 
-    # identity: three global scales, then smooth random fields along the radial direction
+
+def _identity_dirs(v_template: np.ndarray, n_head: int, n_eye: int, rng: np.random.Generator) -> np.ndarray:
+    """``(V, 3, NUM_SHAPE)``: three global scales, then smooth random fields along the radial
+    direction; the eyeballs move rigidly with the field around them."""
+    V = len(v_template)
     centre = np.array([0.0, 0.0, -0.03])
     radial = v_template - centre
     radial /= np.linalg.norm(radial, axis=1, keepdims=True)
@@ -255,14 +260,15 @@ def build_standin_head(seed: int = 0) -> dict[str, np.ndarray]:
         amp = rng.normal(size=3)
         field = (amp * np.sin(v_template @ freq.T + phase)).sum(1) * 0.0012
         shapedirs[:, :, k] = field[:, None] * radial
-    # eyeballs keep their shape: move them rigidly with the surrounding identity field
     for k in range(2):
         sel = slice(n_head + k * n_eye, n_head + (k + 1) * n_eye)
         shapedirs[sel] = shapedirs[sel].mean(0, keepdims=True)
+    return shapedirs
 
-    # pose correctives: smooth random fields localised around each joint's region
-    joints = J_regressor @ v_template
-    posedirs = np.zeros((V, 3, 36))
+
+def _pose_dirs(v_template: np.ndarray, joints: np.ndarray, is_head, w_jaw, rng: np.random.Generator) -> np.ndarray:
+    """``(V, 3, 36)``: smooth random pose correctives localised around each joint's region."""
+    posedirs = np.zeros((len(v_template), 3, 36))
     local = [
         is_head * np.exp(-0.5 * (np.linalg.norm(v_template - joints[1], axis=1) / 0.05) ** 2),
         w_jaw * (1 - w_jaw) * 4 + 0.3 * w_jaw,
@@ -276,7 +282,33 @@ def build_standin_head(seed: int = 0) -> dict[str, np.ndarray]:
             smooth = np.sin(v_template @ freq + rng.uniform(0, 2 * np.pi))
             direction = rng.normal(size=3)
             posedirs[:, :, 9 * j + e] = (amplitude[j] * local[j] * smooth)[:, None] * direction / np.linalg.norm(direction)
+    return posedirs
 
+
+def build_standin_head(seed: int = 0) -> dict[str, np.ndarray]:
+    """The stand-in head as a FLAME-layout dict of numpy arrays (see module docstring): each
+    part by its own function above, the random ones from one generator in a fixed order."""
+    rng = np.random.default_rng(seed)
+    head, S, P = _head_surface()
+    n_head = len(head)
+    unit = _eyeball_unit_sphere()
+    v_template = np.concatenate([head, *(c + EYE_RADIUS * unit for c in EYE_CENTRES)])
+    V, n_eye = len(v_template), len(unit)
+    faces = _standin_faces(n_head, n_eye)
+    vt, ft = _standin_uvs()
+
+    # the head's own coordinates over every vertex (the eyeballs' filled in), for the rig
+    y = v_template[:, 1]
+    is_head = np.arange(V) < n_head
+    S_all = np.concatenate([[0.0], S, np.ones(V - n_head)])
+    P_all = np.concatenate([[0.0], P, np.zeros(V - n_head)])
+    cosp = np.cos(P_all)
+    J_regressor = _joint_regressor(head, V, n_head, n_eye, is_head, P_all, y)
+    weights, w_jaw = _skinning_weights(V, n_head, n_eye, is_head, y, cosp)
+    exprdirs = _expression_dirs(v_template, is_head, cosp, S_all, w_jaw)
+    shapedirs = _identity_dirs(v_template, n_head, n_eye, rng)
+    joints = J_regressor @ v_template
+    posedirs = _pose_dirs(v_template, joints, is_head, w_jaw, rng)
     return {
         "v_template": v_template,
         "f": faces.astype(np.uint32),
