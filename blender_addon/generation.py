@@ -20,9 +20,9 @@ import os
 import bpy
 
 from .diffhead_formats.constants import avatar_folder_name
-from .diffhead_formats.layout import META_FILE, bundle_identity, bundle_meta, run_folder
+from .diffhead_formats.layout import META_FILE, bundle_identity, bundle_meta, check_avatar_folder, run_folder
 from .diffhead_formats.protocol import CANCELLED_RETURNCODES, NOTE, PROGRESS, duration_text
-from .jobs import GenerateRequest, OptimiserJob, existing_avatar
+from .jobs import GenerateRequest, OptimiserJob
 from .names import PREVIEW_IMAGE
 from .properties import DEFAULT_OUTPUT, FROM_PREFERENCES, preferences, settings
 
@@ -104,7 +104,7 @@ def prepare(context, rig=None) -> GenerateRequest:
     when its folder holds a bundle, this prompt's or another's; ``--resume`` when a run of it
     was cancelled (its ``.run`` folder)."""
     request = build_request(context) if rig is None else build_edit_request(context, rig)
-    if existing_avatar(request.out, request.prompt, request.seed):  # never replace a bundle
+    if check_avatar_folder(request.out, request.prompt, request.seed):  # never replace a bundle
         raise ValueError(f"{request.out} already holds this prompt's avatar (seed {request.seed}): import it "
                          "(diffhead Avatar > Import), or change the seed for another")
     if run_folder(request.out).is_dir():

@@ -30,17 +30,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .diffhead_formats.child import OFFLINE_ENV, OptimiserProcess, optimiser_command
-from .diffhead_formats.layout import check_avatar_folder
 from .diffhead_formats.protocol import DONE, PROGRESS
 
 __all__ = ["GenerateRequest", "OptimiserJob", "check_python", "MIN_CANCEL_WAIT_S", "SLOWEST_ITERATIONS"]
 
 MIN_CANCEL_WAIT_S = 60.0  # the least Cancel waits for the checkpoint before SIGKILL
 SLOWEST_ITERATIONS = 5.0  # ... and at least this many of the slowest iteration seen
-
-
-#: "is this folder already this avatar's bundle?" (the shared layer's one answer)
-existing_avatar = check_avatar_folder
 
 
 @dataclass

@@ -206,7 +206,9 @@ def _cmd_edit(args: argparse.Namespace) -> int:
 def _train(config, args: argparse.Namespace) -> int:
     """Run ``config`` into ``args.out`` (generate and edit): the output policy, resume, the
     progress bar or JSON events, the bundle."""
-    from .outputs import clean_run_dir, run_dir_of
+    from diffhead_formats.layout import run_folder
+
+    from .outputs import clean_run_dir
     from .train.checkpoint import check_outputs, check_resumable
     from .train.lifecycle import write_json_line
     from .train.loop import RunInterrupted, Trainer
@@ -228,7 +230,7 @@ def _train(config, args: argparse.Namespace) -> int:
                 bar.refresh()
             elif event.get("event") in (NOTE, ROLLBACK):  # stderr, with the bar (tqdm.write's default is stdout)
                 bar.write(f"diffhead: {event.get('message') or event}", file=sys.stderr)
-    run_dir = run_dir_of(Path(args.out))
+    run_dir = run_folder(args.out)
     fresh = not run_dir.exists()
     try:
         trainer = Trainer(config, args.out, progress=report, overwrite=args.overwrite)

@@ -34,11 +34,11 @@ from typing import Any
 
 from diffhead_formats import layout
 from diffhead_formats.jsontext import loads as json_loads
-from diffhead_formats.layout import bundle_identity, bundle_meta, run_folder
+from diffhead_formats.layout import bundle_identity, bundle_meta
 
 __all__ = ["OutputError", "MARKER", "RUN_MARKER", "RUN_FILES", "BUNDLE_NAMES", "bundle_meta", "bundle_identity",
            "check_bundle_target", "check_file_target", "foreign_entries", "recover_leftovers", "remove_marked",
-           "retire_old_bundle", "run_dir_of", "check_run_dir", "make_run_dir", "clean_run_dir", "OutputLock"]
+           "retire_old_bundle", "check_run_dir", "make_run_dir", "clean_run_dir", "OutputLock"]
 
 #: inside a temporary or set-aside bundle folder: this folder was made by diffhead's bundle writer
 MARKER = ".diffhead-partial"
@@ -247,10 +247,6 @@ def recover_leftovers(out: str | os.PathLike) -> list[str]:
 
 
 # -- the run folder --------------------------------------------------------------------------------
-
-#: the run folder beside a bundle (:func:`diffhead_formats.layout.run_folder`)
-run_dir_of = run_folder
-
 
 def check_run_dir(run_dir: Path) -> None:
     """``OUT.run`` must be absent, empty or ours: marked with :data:`RUN_MARKER`. An unmarked

@@ -18,7 +18,7 @@ from diffhead_formats.child import OptimiserProcess, optimiser_command
 from diffhead_formats.layout import CHECKPOINT_FILE, is_bundle_of, run_folder
 from diffhead_formats.protocol import CANCELLED_RETURNCODES, DONE, PROGRESS
 
-__all__ = ["AvatarJob", "AvatarResult", "run_avatar", "is_done", "requested_device"]
+__all__ = ["AvatarJob", "AvatarResult", "run_avatar", "requested_device"]
 
 
 @dataclasses.dataclass
@@ -42,10 +42,6 @@ class AvatarResult:
     returncode: int | None = None
     error: str | None = None
     bundle: str | None = None
-
-
-#: ``out`` holds the finished bundle of exactly this prompt and seed
-is_done = is_bundle_of
 
 
 def _die_with_parent() -> None:

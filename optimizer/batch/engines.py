@@ -35,11 +35,11 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from diffhead_formats.layout import MANIFEST_FILE
+from diffhead_formats.layout import MANIFEST_FILE, is_bundle_of
 from diffhead_formats.processes import stop_signals
 from diffhead_formats.protocol import AVATAR, AVATAR_PROGRESS, BATCH, PENDING, PROGRESS, STOPPING, duration_text
 
-from .avatar_run import AvatarJob, AvatarResult, is_done, run_avatar
+from .avatar_run import AvatarJob, AvatarResult, run_avatar
 from .manifest import Manifest
 from .rows import BatchRow, row_folder_names, set_arguments
 
@@ -93,7 +93,7 @@ def run_batch(rows: list[BatchRow], settings: BatchSettings, report: Callable[[d
                           settings.python, settings.env) for e in manifest.entries]
         todo = []
         for i, entry in enumerate(manifest.entries):
-            if entry.status == "done" and is_done(jobs[i].out, entry.prompt, entry.seed):
+            if entry.status == "done" and is_bundle_of(jobs[i].out, entry.prompt, entry.seed):
                 continue
             entry.status, entry.error, entry.attempts, entry.seconds = "pending", None, 0, 0.0
             try:

@@ -16,10 +16,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from diffhead_formats.layout import CHECKPOINT_FILE
+from diffhead_formats.layout import CHECKPOINT_FILE, run_folder
 
 from ..atomic import atomic_write
-from ..outputs import OutputError, OutputLock, check_bundle_target, check_run_dir, run_dir_of
+from ..outputs import OutputError, OutputLock, check_bundle_target, check_run_dir
 from ..torch_files import load_failure, load_plain
 from .state import MODULE_KEYS
 
@@ -97,7 +97,7 @@ def check_outputs(out: str | Path, config, resume: bool | None = False,
     """
     out = Path(os.path.abspath(out))
     notes = check_bundle_target(out, config.prompt, config.run.seed, overwrite)
-    run_dir = run_dir_of(out)
+    run_dir = run_folder(out)
     check_run_dir(run_dir)
     if not locked:  # the caller is not the lock's holder: is anybody?
         OutputLock(run_dir).check_free()
@@ -114,7 +114,7 @@ def check_outputs(out: str | Path, config, resume: bool | None = False,
 def check_resumable(out: str | Path, config) -> None:
     """Before anything loads: the checkpoint a ``--resume`` into ``out`` would continue, if there
     is one, is readable, a diffhead checkpoint, and of these settings (:func:`read_checkpoint`)."""
-    path = run_dir_of(Path(out)) / CHECKPOINT_FILE
+    path = run_folder(out) / CHECKPOINT_FILE
     if path.exists() or path.is_symlink():
         read_checkpoint(path, config.to_dict())
 

@@ -38,7 +38,7 @@ import torch
 from torch import Tensor
 
 from diffhead_formats.protocol import DONE, NOTE, PROGRESS, ROLLBACK
-from diffhead_formats.layout import CHECKPOINT_FILE
+from diffhead_formats.layout import CHECKPOINT_FILE, run_folder
 
 from ..avatar import Avatar
 from ..device import resolve_device, upload
@@ -47,7 +47,7 @@ from ..guidance.prompts import PromptProcessor
 from ..guidance.protocol import Guidance, RenderContext
 from ..head import load_head_model, prepare_template
 from ..head.flame_file import check_makes_bundle
-from ..outputs import RUN_MARKER, clean_run_dir, make_run_dir, run_dir_of
+from ..outputs import RUN_MARKER, clean_run_dir, make_run_dir
 from ..render import BackgroundDraw, Renderer, composite, downsample, draw_backgrounds, render_backgrounds
 from ..render.camera import Camera
 from ..render.rasterize import CandidateBudget
@@ -125,7 +125,7 @@ class Trainer:
                  timer: Callable[[str], Any] | None = None) -> None:
         self.config = config
         self.out = Path(os.path.abspath(out))  # "--out ." by its name
-        self.run_dir = run_dir_of(self.out)
+        self.run_dir = run_folder(self.out)
         self.checkpoint_path = self.run_dir / CHECKPOINT_FILE
         self.overwrite = overwrite  # replace another avatar's bundle at ``out``, discard a pending checkpoint
         # the output policy first, before anything is loaded or written (``run`` checks again under the lock)
