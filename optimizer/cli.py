@@ -140,12 +140,17 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _generate_config(args: argparse.Namespace):
     """The run's config from the command line: everything is ``build_config``'s, the flags are
     only names for settings."""
+    overrides = list(args.set or []) + setting_overrides(args, SETTING_FLAGS)  # after --set: the flag wins
+    return _config(args.prompt, args, overrides, ablate=args.ablate or ())
+
+
+def _config(prompt: str, args: argparse.Namespace, overrides: list[str], ablate=()):
+    """``build_config`` as generate calls it: ``--preset`` (else :data:`DEFAULT_PRESET`),
+    ``--config``, the settings, ``--iterations``."""
     from .train.config import build_config, load_config_file
 
-    overrides = list(args.set or []) + setting_overrides(args, SETTING_FLAGS)  # after --set: the flag wins
     file = load_config_file(args.config) if args.config else None
-    return build_config(args.prompt, args.preset or DEFAULT_PRESET, file, overrides, ablate=args.ablate or (),
-                        iterations=args.iterations)
+    return build_config(prompt, args.preset or DEFAULT_PRESET, file, overrides, ablate=ablate, iterations=args.iterations)
 
 
 #: generate's preset when none is given: the paper's run (on a CPU only when asked for by name)
@@ -297,11 +302,8 @@ def _batch_row_config(args: argparse.Namespace, row):
     settings, its seed last."""
     import json
 
-    from .train.config import build_config, load_config_file
-
     overrides = [*(args.set or []), *setting_overrides(args, BATCH_FLAGS), *row.overrides, f"run.seed={json.dumps(row.seed)}"]
-    file = load_config_file(args.config) if args.config else None
-    return build_config(row.prompt, args.preset or DEFAULT_PRESET, file, overrides, iterations=args.iterations)
+    return _config(row.prompt, args, overrides)
 
 
 def _cmd_batch(args: argparse.Namespace) -> int:
@@ -505,20 +507,16 @@ def quiet_libraries() -> None:
         os.environ.setdefault(name, value)
 
 
-def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
-
-
 def stop_like_ctrl_c() -> None:
     """SIGTERM (a job system, ``kill``) as Ctrl-C: the command's clean-up runs (a render's
     ``.NAME.*.partial.mp4``, an export's child) and it exits 130, instead of dying where it
     stood (issue 28 #5). ``generate`` puts its own handlers over this one while it trains."""
     import signal
 
-    from .train.lifecycle import main_thread
+    from .train.lifecycle import interrupt, main_thread
 
     if main_thread() and hasattr(signal, "SIGTERM"):
-        signal.signal(signal.SIGTERM, _interrupt)
+        signal.signal(signal.SIGTERM, interrupt)
 
 
 def main(argv: list[str] | None = None) -> int:

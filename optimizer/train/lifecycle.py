@@ -18,12 +18,18 @@ from diffhead_formats.protocol import event_line
 
 from ..outputs import OutputLock, clean_run_dir, make_run_dir, recover_leftovers
 
-__all__ = ["main_thread", "handling_stop_signals", "claim_outputs", "write_json_line"]
+__all__ = ["main_thread", "interrupt", "handling_stop_signals", "claim_outputs", "write_json_line"]
 
 
 def main_thread() -> bool:
     """Signal handlers can only be set (and signals only be raised usefully) on the main thread."""
     return threading.current_thread() is threading.main_thread()
+
+
+def interrupt(signum, frame) -> None:
+    """A stop signal's handler that stops as Ctrl-C does: ``KeyboardInterrupt`` where the main
+    thread is, so that the command's clean-up runs."""
+    raise KeyboardInterrupt
 
 
 @contextlib.contextmanager

@@ -32,7 +32,7 @@ from urllib.parse import parse_qs, unquote, urlsplit
 
 from diffhead_formats.jsontext import loads as json_loads
 
-from ..train.lifecycle import handling_stop_signals
+from ..train.lifecycle import handling_stop_signals, interrupt
 
 __all__ = ["PINNED_THREE", "ViewerError", "ViewerServer", "default_three_dir", "resolve_three", "install_three",
            "export_glb", "load_glb", "sequence_json", "serve"]
@@ -313,7 +313,7 @@ def serve(source: str | os.PathLike, port: int = 8765, sequence: str | os.PathLi
         # every stop signal ends the serving as Ctrl-C does, set here rather than inherited: a
         # shell that starts a background job ignores SIGINT in it, and then Ctrl-C's signal (a
         # job system's, a test's) did nothing
-        with handling_stop_signals(_stop_serving):
+        with handling_stop_signals(interrupt):
             try:
                 print(f"diffhead view: {glb} at {server.url} (three.js {three_version(three)}; Ctrl-C to stop)",
                       flush=True)
@@ -327,7 +327,3 @@ def serve(source: str | os.PathLike, port: int = 8765, sequence: str | os.PathLi
             finally:
                 server.server_close()
     return 0
-
-
-def _stop_serving(signum, frame) -> None:
-    raise KeyboardInterrupt

@@ -79,8 +79,8 @@ function setLighting(kind) {
 
 function setHelpers() {
   // sized to the head once one is loaded: a 10 cm grid under it, 10 cm axes at FLAME's origin
-  const size = model ? new THREE.Box3().setFromObject(model).getSize(new THREE.Vector3()).length() : 0.3;
   const box = model ? new THREE.Box3().setFromObject(model) : null;
+  const size = box ? box.getSize(new THREE.Vector3()).length() : 0.3;
   for (const helper of [grid, axes]) if (helper) { scene.remove(helper); helper.dispose(); }
   grid = new THREE.GridHelper(Math.max(1, Math.ceil(size * 4)), Math.max(10, Math.ceil(size * 40)), 0x555555, 0x999999);
   grid.position.y = box ? box.min.y : 0;
