@@ -34,7 +34,10 @@ def build(out_dir: Path = ROOT / "dist") -> Path:
     with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zf:
         for path in sorted(ADDON.rglob("*")):
             rel = path.relative_to(ADDON)
-            if any(part in EXCLUDE_DIRS for part in rel.parts) or path.suffix in (".pyc", ".blend1"):
+            if any(part in EXCLUDE_DIRS for part in rel.parts) or path.suffix in (
+                ".pyc",
+                ".blend1",
+            ):
                 continue
             if path.is_file():
                 zf.writestr(str(rel), path.read_bytes())

@@ -26,7 +26,9 @@ if "registration" in locals():  # re-registration from Blender's add-on reload: 
 
     for _name in [n for n in sys.modules if n.startswith(__name__ + ".")]:
         del sys.modules[_name]
-        globals().pop(_name[len(__name__) + 1:], None)  # else `from . import x` would keep the old one
+        globals().pop(
+            _name[len(__name__) + 1 :], None
+        )  # else `from . import x` would keep the old one
 
 from . import registration  # noqa: E402
 

@@ -67,8 +67,14 @@ def _import(bpy, bundle: str) -> None:
 ALLOW_OVERWRITE = "give --overwrite"
 
 
-def import_bundle(bundle: str, blend: str, render: str | None = None, expression=None, pose=None,
-                  overwrite: bool = False) -> None:
+def import_bundle(
+    bundle: str,
+    blend: str,
+    render: str | None = None,
+    expression=None,
+    pose=None,
+    overwrite: bool = False,
+) -> None:
     """Import ``bundle`` into a fresh scene and save it as ``blend`` (with ``render``, a PNG of it
     too). An existing ``blend`` or ``render`` is refused before anything is read, unless
     ``overwrite`` (the panel's rule, :func:`.export.check_replaceable`); both are written
@@ -102,8 +108,11 @@ def _free(folder: Path) -> str:
         free = shutil.disk_usage(folder).free
     except OSError:
         return "unknown"
-    return next(f"{free / scale:.3g} {unit}" for scale, unit in ((1e9, "GB"), (1e6, "MB"), (1e3, "KB"), (1, "bytes"))
-                if free >= scale or scale == 1)
+    return next(
+        f"{free / scale:.3g} {unit}"
+        for scale, unit in ((1e9, "GB"), (1e6, "MB"), (1e3, "KB"), (1, "bytes"))
+        if free >= scale or scale == 1
+    )
 
 
 def save_blend(bpy, blend: Path) -> None:
@@ -117,22 +126,35 @@ def save_blend(bpy, blend: Path) -> None:
     tmp = _partial(blend)
     objects = sorted(o.name for o in bpy.data.objects)
     try:
-        for leftover in (tmp, Path(f"{tmp}@")):  # a crashed run's (Blender would back it up as .blend1)
+        for leftover in (
+            tmp,
+            Path(f"{tmp}@"),
+        ):  # a crashed run's (Blender would back it up as .blend1)
             leftover.unlink(missing_ok=True)
         try:
             bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True)
-        except RuntimeError as exc:  # bpy 4.5 on a full disk says "No such file or directory": the space is named too
-            raise OSError(f"{blend}: not saved (Blender: {exporter_failure(str(exc))}; {_free(blend.parent)} free "
-                          "there); nothing was replaced") from None
+        except (
+            RuntimeError
+        ) as exc:  # bpy 4.5 on a full disk says "No such file or directory": the space is named too
+            raise OSError(
+                f"{blend}: not saved (Blender: {exporter_failure(str(exc))}; {_free(blend.parent)} free "
+                "there); nothing was replaced"
+            ) from None
         try:
             with bpy.data.libraries.load(str(tmp)) as (saved, _):
                 written = sorted(saved.objects)
         except OSError:
             written = None
         if written != objects:
-            raise OSError(f"{blend}: the saved file does not read back ("
-                          + ("it does not open: a short write, disk full?" if written is None
-                             else f"objects {written}, the scene has {objects}") + "); nothing was replaced")
+            raise OSError(
+                f"{blend}: the saved file does not read back ("
+                + (
+                    "it does not open: a short write, disk full?"
+                    if written is None
+                    else f"objects {written}, the scene has {objects}"
+                )
+                + "); nothing was replaced"
+            )
         tmp.replace(blend)
     finally:
         for leftover in (tmp, Path(f"{tmp}@")):
@@ -183,7 +205,9 @@ def render_png(bpy, path: str, expression=None, pose=None, size: int = 512) -> N
         tmp.unlink(missing_ok=True)
 
 
-def generate(prompts: list[str], out: str, python: str, extra: list[str], preset: str, seed: int = 0) -> int:
+def generate(
+    prompts: list[str], out: str, python: str, extra: list[str], preset: str, seed: int = 0
+) -> int:
     """The optimiser's batch scheduler (``PYTHON -m optimizer batch``: resumable, retries, one
     manifest; see the README's batch section), then a .blend per finished avatar.
 
@@ -207,29 +231,55 @@ def generate(prompts: list[str], out: str, python: str, extra: list[str], preset
 
     def report(prompt: str, kind: str, message: str) -> None:
         outcome[kind] += 1
-        print(f"diffhead batch: '{prompt}' {message}", file=sys.stderr if kind == "failed" else sys.stdout, flush=True)
+        print(
+            f"diffhead batch: '{prompt}' {message}",
+            file=sys.stderr if kind == "failed" else sys.stdout,
+            flush=True,
+        )
 
     with tempfile.TemporaryDirectory(prefix="diffhead-batch-") as tmp:
         listing = Path(tmp) / "prompts.txt"
         # one prompt a line: a line break inside a prompt would make two rows
         listing.write_text("".join(" ".join(p.split()) + "\n" for p in prompts), encoding="utf-8")
-        process = OptimiserProcess(optimiser_command(python, "batch", listing, "--out", out_dir, "--preset", preset,
-                                                     "--seed", seed, *extra), keep_stderr=False)
+        process = OptimiserProcess(
+            optimiser_command(
+                python,
+                "batch",
+                listing,
+                "--out",
+                out_dir,
+                "--preset",
+                preset,
+                "--seed",
+                seed,
+                *extra,
+            ),
+            keep_stderr=False,
+        )
         try:
             process.start()
         except OSError as exc:
-            print(f"diffhead batch: error: could not start the optimiser ({python}): {exc}", file=sys.stderr)
+            print(
+                f"diffhead batch: error: could not start the optimiser ({python}): {exc}",
+                file=sys.stderr,
+            )
             return 1
         ran: set[str] = set()  # the rows this batch ran (the others were done before)
         try:
             for event in process.events():
                 if event.get("event") == BATCH:
-                    print(f"diffhead batch: {event.get('finished')} of {event.get('total')} avatars finished "
-                          f"({event.get('done', 0)} done, {event.get('failed', 0)} failed)", flush=True)
+                    print(
+                        f"diffhead batch: {event.get('finished')} of {event.get('total')} avatars finished "
+                        f"({event.get('done', 0)} done, {event.get('failed', 0)} failed)",
+                        flush=True,
+                    )
                 elif event.get("event") == AVATAR:
                     ran.add(str(event.get("folder")))
-                    print(f"diffhead batch: '{event.get('prompt')}' {event.get('status')} "
-                          f"({event.get('folder')})", flush=True)
+                    print(
+                        f"diffhead batch: '{event.get('prompt')}' {event.get('status')} "
+                        f"({event.get('folder')})",
+                        flush=True,
+                    )
             code = process.wait()
         except BaseException:  # Ctrl+C here: the scheduler checkpoints its avatar, as generate does
             process.request_stop()
@@ -241,14 +291,19 @@ def generate(prompts: list[str], out: str, python: str, extra: list[str], preset
     try:
         rows = read_entries(out_dir / MANIFEST_FILE)
     except ValueError as exc:
-        print(f"diffhead batch: error: the optimiser's batch exited {code} without a readable "
-              f"{out_dir / MANIFEST_FILE} ({exc})", file=sys.stderr)
+        print(
+            f"diffhead batch: error: the optimiser's batch exited {code} without a readable "
+            f"{out_dir / MANIFEST_FILE} ({exc})",
+            file=sys.stderr,
+        )
         return 1
     for row in rows:
         kind, message = _blend_for(row, out_dir, row.folder in ran)
         report(row.prompt, kind, message)
-    print(f"diffhead batch: {outcome['generated']} generated, {outcome['kept']} kept, {outcome['failed']} failed "
-          f"of {len(rows)}")
+    print(
+        f"diffhead batch: {outcome['generated']} generated, {outcome['kept']} kept, {outcome['failed']} failed "
+        f"of {len(rows)}"
+    )
     return 1 if outcome["failed"] or code != 0 else 0
 
 
@@ -277,10 +332,14 @@ def _floats(text: str) -> list[float]:
     try:
         values = [float(x) for x in text.replace(",", " ").split()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}"
+        ) from None
     bad = [x for x in values if not math.isfinite(x)]
     if bad:
-        raise argparse.ArgumentTypeError(f"expected finite numbers, got {', '.join(map(str, bad))} in {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"expected finite numbers, got {', '.join(map(str, bad))} in {text!r}"
+        )
     return values
 
 
@@ -290,8 +349,16 @@ def _floats(text: str) -> list[float]:
 MAX_POSE_RADIANS = 2 * math.pi
 
 
-def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, correctives: bool = True,
-                  sequence: str | None = None, overwrite: bool = False):
+def export_bundle(
+    bundle: str,
+    fmt: str,
+    out: str,
+    expression=None,
+    pose=None,
+    correctives: bool = True,
+    sequence: str | None = None,
+    overwrite: bool = False,
+):
     """Import ``bundle`` into a fresh scene and export it (``blender_addon.export``), with a
     FLAME ``sequence`` file as the animation (GLB, FBX); returns the ``ExportResult`` (the path
     and what the file could not carry). An existing ``out`` is refused before anything is read,
@@ -303,17 +370,23 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
     from .rig.animation import avatar_mesh, expression_owner, find_rig, get_expression, set_pose
 
     if fmt != "obj" and (expression is not None or pose is not None):
-        raise ValueError("--expression / --pose apply to --format obj only (GLB and FBX carry the rig)")
+        raise ValueError(
+            "--expression / --pose apply to --format obj only (GLB and FBX carry the rig)"
+        )
     import numpy as np
 
     for flag, values in (("--expression", expression), ("--pose", pose)):
         if values is not None and not np.isfinite(np.asarray(values, dtype=np.float64)).all():
-            raise ValueError(f"{flag} holds a NaN or an infinity: only finite values can pose a mesh")
+            raise ValueError(
+                f"{flag} holds a NaN or an infinity: only finite values can pose a mesh"
+            )
     if pose is not None and len(pose) != 15:
         raise ValueError(f"--pose needs 15 values (5 joints x axis-angle), got {len(pose)}")
     if pose is not None and np.abs(pose).max() > MAX_POSE_RADIANS:
-        raise ValueError(f"--pose: {max(pose, key=abs):g} is outside [-{MAX_POSE_RADIANS:.4g}, {MAX_POSE_RADIANS:.4g}] "
-                         "radians (every rotation has an axis-angle within pi)")
+        raise ValueError(
+            f"--pose: {max(pose, key=abs):g} is outside [-{MAX_POSE_RADIANS:.4g}, {MAX_POSE_RADIANS:.4g}] "
+            "radians (every rotation has an axis-angle within pi)"
+        )
     check_replaceable(Path(out).resolve(), overwrite, ALLOW_OVERWRITE)
     loaded = None
     if sequence is not None:
@@ -327,7 +400,9 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
     if mesh is None:
         raise RuntimeError(f"importing {bundle} did not leave a diffhead rig active")
     if expression is not None and len(expression) > len(get_expression(rig)):
-        raise ValueError(f"--expression has {len(expression)} values, the avatar {len(get_expression(rig))}")
+        raise ValueError(
+            f"--expression has {len(expression)} values, the avatar {len(get_expression(rig))}"
+        )
     if expression is not None and len(expression):
         # the rig's own limits: Blender clamps the shape keys there, so a value beyond gave a
         # file at another expression than asked, reported as written
@@ -335,7 +410,9 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
         low, high = limits.get("min", -np.inf), limits.get("max", np.inf)
         outside = [x for x in expression if not low <= x <= high]
         if outside:
-            raise ValueError(f"--expression: {outside[0]:g} is outside the avatar's range [{low:g}, {high:g}]")
+            raise ValueError(
+                f"--expression: {outside[0]:g} is outside the avatar's range [{low:g}, {high:g}]"
+            )
     if fmt == "obj":
         set_pose(rig, expression, None if pose is None else np.reshape(pose, (5, 3)))
         bpy.context.view_layer.update()
@@ -343,9 +420,13 @@ def export_bundle(bundle: str, fmt: str, out: str, expression=None, pose=None, c
 
 
 def _progress_option(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--progress", choices=("text", "json"), default="text",
-                        help="json: the outcome as protocol events (diffhead_formats.protocol) on stdout, among "
-                             "Blender's own lines, for a program that runs this one (`diffhead export`)")
+    parser.add_argument(
+        "--progress",
+        choices=("text", "json"),
+        default="text",
+        help="json: the outcome as protocol events (diffhead_formats.protocol) on stdout, among "
+        "Blender's own lines, for a program that runs this one (`diffhead export`)",
+    )
 
 
 class _Report:
@@ -372,34 +453,64 @@ class _Report:
     def error(self, message: str) -> None:
         from .diffhead_formats.protocol import error_line
 
-        print(error_line(message) if self.json else f"diffhead batch: error: {message}", file=sys.stderr, flush=True)
+        print(
+            error_line(message) if self.json else f"diffhead batch: error: {message}",
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
     if argv is None:
-        argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+        argv = sys.argv[sys.argv.index("--") + 1 :] if "--" in sys.argv else sys.argv[1:]
     parser = argparse.ArgumentParser(prog="blender_addon.batch")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("import", help="import a bundle and save a .blend")
     p.add_argument("bundle")
     p.add_argument("--out", required=True)
-    p.add_argument("--render", help="also render a PNG of the rigged head at a non-neutral expression")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --out / --render file")
+    p.add_argument(
+        "--render", help="also render a PNG of the rigged head at a non-neutral expression"
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace an existing --out / --render file"
+    )
     _progress_option(p)
-    p = sub.add_parser("generate", help="optimise avatars for prompts, save a bundle and a .blend each")
+    p = sub.add_parser(
+        "generate", help="optimise avatars for prompts, save a bundle and a .blend each"
+    )
     p.add_argument("prompts", help="a prompt, or a text file with one prompt per line")
     p.add_argument("--out", required=True)
-    p.add_argument("--python", default=sys.executable, help="interpreter of the optimiser environment")
+    p.add_argument(
+        "--python", default=sys.executable, help="interpreter of the optimiser environment"
+    )
     p.add_argument("--preset", default="paper")
-    p.add_argument("--seed", type=int, default=0, help="the optimiser's seed (part of each avatar's folder name)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="the optimiser's seed (part of each avatar's folder name)",
+    )
     p = sub.add_parser("export", help="export a bundle as a rigged GLB / FBX or a posed OBJ")
     p.add_argument("bundle")
     p.add_argument("--format", choices=("glb", "fbx", "obj"), required=True)
     p.add_argument("--out", required=True)
-    p.add_argument("--expression", type=_floats, help="obj: expression coefficients, comma-separated (default 0)")
-    p.add_argument("--pose", type=_floats, help="obj: 15 axis-angle values, root neck jaw left_eye right_eye")
-    p.add_argument("--no-correctives", action="store_true", help="glb/fbx: leave out the pose-corrective morph targets")
-    p.add_argument("--sequence", help="glb/fbx: a FLAME parameter sequence .npz to carry as the file's animation")
+    p.add_argument(
+        "--expression",
+        type=_floats,
+        help="obj: expression coefficients, comma-separated (default 0)",
+    )
+    p.add_argument(
+        "--pose", type=_floats, help="obj: 15 axis-angle values, root neck jaw left_eye right_eye"
+    )
+    p.add_argument(
+        "--no-correctives",
+        action="store_true",
+        help="glb/fbx: leave out the pose-corrective morph targets",
+    )
+    p.add_argument(
+        "--sequence",
+        help="glb/fbx: a FLAME parameter sequence .npz to carry as the file's animation",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     _progress_option(p)
     # `-- OPTIONS` after generate's own options go to `diffhead generate` (argparse's REMAINDER
@@ -407,7 +518,7 @@ def main(argv: list[str] | None = None) -> int:
     passthrough: list[str] = []
     if argv[:1] == ["generate"] and "--" in argv:
         cut = argv.index("--")
-        argv, passthrough = argv[:cut], argv[cut + 1:]
+        argv, passthrough = argv[:cut], argv[cut + 1 :]
     args = parser.parse_args(argv)
     report = _Report(getattr(args, "progress", "text"))
     try:
@@ -417,15 +528,31 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.command == "generate":
             path = Path(args.prompts)
-            prompts = [l.strip() for l in path.read_text().splitlines() if l.strip()] if path.is_file() else [args.prompts]
-            owned = sorted({a.split("=")[0] for a in passthrough}
-                           & {"--out", "--seed", "--seeds", "--preset", "--progress", "--resume"})
+            prompts = (
+                [l.strip() for l in path.read_text().splitlines() if l.strip()]
+                if path.is_file()
+                else [args.prompts]
+            )
+            owned = sorted(
+                {a.split("=")[0] for a in passthrough}
+                & {"--out", "--seed", "--seeds", "--preset", "--progress", "--resume"}
+            )
             if owned:
-                raise ValueError(f"{', '.join(owned)}: give these as batch generate's own options (before --), "
-                                 "they name each avatar's folder")
+                raise ValueError(
+                    f"{', '.join(owned)}: give these as batch generate's own options (before --), "
+                    "they name each avatar's folder"
+                )
             return generate(prompts, args.out, args.python, passthrough, args.preset, args.seed)
-        result = export_bundle(args.bundle, args.format, args.out, args.expression, args.pose,
-                               not args.no_correctives, args.sequence, args.overwrite)
+        result = export_bundle(
+            args.bundle,
+            args.format,
+            args.out,
+            args.expression,
+            args.pose,
+            not args.no_correctives,
+            args.sequence,
+            args.overwrite,
+        )
         report.done([str(result.path)], list(result.warnings))
         return 0
     except (RuntimeError, ValueError, OSError) as exc:

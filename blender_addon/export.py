@@ -49,16 +49,46 @@ from pathlib import Path
 import bpy
 
 from .export_context import acting_on, in_object_mode
-from .file_checks import (ExportError, Expected, fbx_summary, nonempty, referenced, verify_fbx, verify_glb, verify_mtl,
-                          verify_obj, verify_png)
+from .file_checks import (
+    ExportError,
+    Expected,
+    fbx_summary,
+    nonempty,
+    referenced,
+    verify_fbx,
+    verify_glb,
+    verify_mtl,
+    verify_obj,
+    verify_png,
+)
 from .names import RIG_DESCRIPTION_PROPERTY
-from .portable_rig import (MAX_INFLUENCES, MIN_INFLUENCE, influence_warning, keyframe_portable_rig, portable_copy,
-                           restore, rig_description, strip_to_portable_rig)
+from .portable_rig import (
+    MAX_INFLUENCES,
+    MIN_INFLUENCE,
+    influence_warning,
+    keyframe_portable_rig,
+    portable_copy,
+    restore,
+    rig_description,
+    strip_to_portable_rig,
+)
 from .rig.animation import skin_group_names
 
-__all__ = ["FORMATS", "MAX_INFLUENCES", "MIN_INFLUENCE", "ExportError", "ExportResult", "export_target",
-           "check_replaceable", "exporter_failure", "strip_to_portable_rig",
-           "rig_description", "influence_warning", "export_avatar", "fbx_summary"]
+__all__ = [
+    "FORMATS",
+    "MAX_INFLUENCES",
+    "MIN_INFLUENCE",
+    "ExportError",
+    "ExportResult",
+    "export_target",
+    "check_replaceable",
+    "exporter_failure",
+    "strip_to_portable_rig",
+    "rig_description",
+    "influence_warning",
+    "export_avatar",
+    "fbx_summary",
+]
 
 FORMATS = ("glb", "fbx", "obj")
 
@@ -117,7 +147,7 @@ def exporter_failure(report: str) -> str:
     if reasons:
         return reasons[-1]
     first = lines[0] if lines else "no reason given"
-    return first[len("Error: "):] if first.startswith("Error: ") else first
+    return first[len("Error: ") :] if first.startswith("Error: ") else first
 
 
 # -- the exporters ------------------------------------------------------------------------------
@@ -127,24 +157,47 @@ def _call(operator, **options) -> None:
     known = {p.identifier for p in operator.get_rna_type().properties}
     dropped = sorted(set(options) - known)
     if dropped:
-        print(f"diffhead: this Blender's {operator.idname_py()} has no option {', '.join(dropped)}; exported without")
+        print(
+            f"diffhead: this Blender's {operator.idname_py()} has no option {', '.join(dropped)}; exported without"
+        )
     operator(**{k: v for k, v in options.items() if k in known})
 
 
 def export_glb(path: Path, arm_obj, mesh_obj, animated: bool = False) -> None:
-    animation = dict(export_animations=True, export_animation_mode="SCENE", export_force_sampling=True,
-                     export_morph_animation=True, export_anim_slide_to_zero=True,
-                     export_anim_scene_split_object=False,
-                     # the exporter's "optimisation" collapses a track that varies by less than 1e-4
-                     # to its first and last keys (a joint's translation moves by less than that)
-                     export_optimize_animation_size=False) if animated else {}
+    animation = (
+        dict(
+            export_animations=True,
+            export_animation_mode="SCENE",
+            export_force_sampling=True,
+            export_morph_animation=True,
+            export_anim_slide_to_zero=True,
+            export_anim_scene_split_object=False,
+            # the exporter's "optimisation" collapses a track that varies by less than 1e-4
+            # to its first and last keys (a joint's translation moves by less than that)
+            export_optimize_animation_size=False,
+        )
+        if animated
+        else {}
+    )
     with acting_on([arm_obj, mesh_obj]):
-        _call(bpy.ops.export_scene.gltf,
-            filepath=str(path), export_format="GLB", use_selection=True,
-            export_texcoords=True, export_normals=True, export_materials="EXPORT", export_image_format="AUTO",
-            export_skins=True, export_def_bones=True, export_leaf_bone=False,
-            export_morph=True, export_morph_normal=False, export_morph_tangent=False,
-            export_apply=False, export_yup=True, export_extras=True,
+        _call(
+            bpy.ops.export_scene.gltf,
+            filepath=str(path),
+            export_format="GLB",
+            use_selection=True,
+            export_texcoords=True,
+            export_normals=True,
+            export_materials="EXPORT",
+            export_image_format="AUTO",
+            export_skins=True,
+            export_def_bones=True,
+            export_leaf_bone=False,
+            export_morph=True,
+            export_morph_normal=False,
+            export_morph_tangent=False,
+            export_apply=False,
+            export_yup=True,
+            export_extras=True,
             # an animation's nodes start at its first frame, as its default morph weights do
             export_rest_position_armature=not animated,
             **({"export_animations": False} | animation),
@@ -153,16 +206,30 @@ def export_glb(path: Path, arm_obj, mesh_obj, animated: bool = False) -> None:
 
 def export_fbx(path: Path, arm_obj, mesh_obj, animated: bool = False) -> None:
     with acting_on([arm_obj, mesh_obj]):
-        _call(bpy.ops.export_scene.fbx,
-            filepath=str(path), use_selection=True, object_types={"ARMATURE", "MESH"},
-            use_armature_deform_only=True, add_leaf_bones=False, bake_anim=animated,
-            bake_anim_use_all_bones=True, bake_anim_use_nla_strips=False, bake_anim_use_all_actions=False,
-            bake_anim_force_startend_keying=True, bake_anim_simplify_factor=0.0,
-            path_mode="COPY", embed_textures=True, axis_forward="-Z", axis_up="Y",
-            primary_bone_axis="Y", secondary_bone_axis="X", use_custom_props=True,
+        _call(
+            bpy.ops.export_scene.fbx,
+            filepath=str(path),
+            use_selection=True,
+            object_types={"ARMATURE", "MESH"},
+            use_armature_deform_only=True,
+            add_leaf_bones=False,
+            bake_anim=animated,
+            bake_anim_use_all_bones=True,
+            bake_anim_use_nla_strips=False,
+            bake_anim_use_all_actions=False,
+            bake_anim_force_startend_keying=True,
+            bake_anim_simplify_factor=0.0,
+            path_mode="COPY",
+            embed_textures=True,
+            axis_forward="-Z",
+            axis_up="Y",
+            primary_bone_axis="Y",
+            secondary_bone_axis="X",
+            use_custom_props=True,
             # metres as the file's unit (UnitScaleFactor 100): the armature and mesh nodes are the
             # identity, not the scale 100 that centimetres put on them
-            apply_unit_scale=True, apply_scale_options="FBX_SCALE_UNITS",
+            apply_unit_scale=True,
+            apply_scale_options="FBX_SCALE_UNITS",
         )
 
 
@@ -170,10 +237,18 @@ def export_obj(path: Path, mesh_obj) -> None:
     """The OBJ and its MTL (texture names stripped to the file name: :func:`_write_obj`
     writes the textures itself, under names of its own)."""
     with acting_on([mesh_obj]):
-        _call(bpy.ops.wm.obj_export,
-            filepath=str(path), export_selected_objects=True, apply_modifiers=True,
-            export_eval_mode="DAG_EVAL_VIEWPORT", export_uv=True, export_normals=True,
-            export_materials=True, path_mode="STRIP", forward_axis="NEGATIVE_Z", up_axis="Y",
+        _call(
+            bpy.ops.wm.obj_export,
+            filepath=str(path),
+            export_selected_objects=True,
+            apply_modifiers=True,
+            export_eval_mode="DAG_EVAL_VIEWPORT",
+            export_uv=True,
+            export_normals=True,
+            export_materials=True,
+            path_mode="STRIP",
+            forward_axis="NEGATIVE_Z",
+            up_axis="Y",
             export_triangulated_mesh=True,
         )
 
@@ -194,7 +269,11 @@ def previous_companions(out: Path) -> set[Path]:
             if mtl.parent == out.parent and mtl.is_file():
                 ours.add(mtl)
                 mtl_text = mtl.read_text(errors="replace")
-                ours.update(out.parent / t for t in referenced(mtl_text, "map_Kd") if "/" not in t and "\\" not in t)
+                ours.update(
+                    out.parent / t
+                    for t in referenced(mtl_text, "map_Kd")
+                    if "/" not in t and "\\" not in t
+                )
     except OSError:
         pass
     return ours
@@ -222,8 +301,11 @@ def material_images(mesh_obj) -> dict[str, "bpy.types.Image"]:
         if mat is None or not mat.node_tree:
             continue
         nodes = [n for n in mat.node_tree.nodes if n.type == "TEX_IMAGE" and n.image is not None]
-        linked = [l.from_node for l in mat.node_tree.links
-                  if l.to_socket.name == "Base Color" and l.from_node in nodes]
+        linked = [
+            l.from_node
+            for l in mat.node_tree.links
+            if l.to_socket.name == "Base Color" and l.from_node in nodes
+        ]
         if linked or nodes:
             images[mat.name] = (linked or nodes)[0].image
     return images
@@ -233,7 +315,9 @@ def write_image(image, path: Path) -> None:
     """Write ``image`` as PNG to ``path``: the PNG's own bytes when it is packed or on disk (no
     re-encoding), else Blender's PNG writer on a copy (packed or generated images)."""
     packed = image.packed_file
-    if packed is not None and bytes(packed.data[:8]) == b"\x89PNG\r\n\x1a\n":  # a packed PNG: its bytes
+    if (
+        packed is not None and bytes(packed.data[:8]) == b"\x89PNG\r\n\x1a\n"
+    ):  # a packed PNG: its bytes
         path.write_bytes(bytes(packed.data))
         return
     source = Path(bpy.path.abspath(image.filepath)) if image.filepath and packed is None else None
@@ -280,15 +364,20 @@ def _write_obj(out: Path, mesh_obj) -> list[Path]:
         try:
             export_obj(tmp, mesh_obj)
         except RuntimeError as exc:  # one that could not open its file reports it
-            raise ExportError(f"{out}: Blender's OBJ exporter failed ({exporter_failure(str(exc))}); "
-                              "nothing was kept") from None
+            raise ExportError(
+                f"{out}: Blender's OBJ exporter failed ({exporter_failure(str(exc))}); "
+                "nothing was kept"
+            ) from None
         nonempty(tmp, out)
         nonempty(tmp_mtl, mtl)
         vertices, faces = mesh_counts(mesh_obj)
         # the names the files will have: the MTL's map_Kd and the OBJ's mtllib rewritten
         obj_text = tmp.read_text(errors="replace")
-        tmp.write_text("\n".join(f"mtllib {mtl.name}" if l.startswith("mtllib ") else l
-                                 for l in obj_text.split("\n")))
+        tmp.write_text(
+            "\n".join(
+                f"mtllib {mtl.name}" if l.startswith("mtllib ") else l for l in obj_text.split("\n")
+            )
+        )
         lines, current, block = [], None, 0
         for line in tmp_mtl.read_text(errors="replace").splitlines():
             words = line.split(None, 1)
@@ -317,7 +406,9 @@ def _write_obj(out: Path, mesh_obj) -> list[Path]:
         tmp.replace(out)
         placed.append(out)
     except BaseException:
-        for path in placed:  # a failed export leaves no companion behind (only fresh ones were placed)
+        for (
+            path
+        ) in placed:  # a failed export leaves no companion behind (only fresh ones were placed)
             if path not in ours:
                 path.unlink(missing_ok=True)
         raise
@@ -327,8 +418,9 @@ def _write_obj(out: Path, mesh_obj) -> list[Path]:
     return [out, mtl, *textures.values()]
 
 
-def export_avatar(arm_obj, mesh_obj, fmt: str, out: str | Path, correctives: bool = True,
-                  sequence=None) -> ExportResult:
+def export_avatar(
+    arm_obj, mesh_obj, fmt: str, out: str | Path, correctives: bool = True, sequence=None
+) -> ExportResult:
     """Write ``out`` in ``fmt`` (one of :data:`FORMATS`): GLB/FBX from a stripped copy of the
     rig (with ``sequence``, a FlameSequence, as its animation), OBJ from the rig as currently
     posed, with ``NAME.mtl`` and ``NAME_texture.png`` (see :func:`_write_obj`). Every file is
@@ -341,7 +433,9 @@ def export_avatar(arm_obj, mesh_obj, fmt: str, out: str | Path, correctives: boo
     if sequence is not None and fmt == "obj":
         raise ValueError("an OBJ is static: export a sequence as GLB or FBX")
     if sequence is not None and not correctives:
-        raise ValueError("an animated export needs the pose correctives (their weights are part of the animation)")
+        raise ValueError(
+            "an animated export needs the pose correctives (their weights are part of the animation)"
+        )
     out = Path(out).resolve()
     if out.suffix.lower() != f".{fmt}":
         raise ValueError(f"{out}: a {fmt.upper()} export must be named .{fmt}")
@@ -358,7 +452,9 @@ def export_avatar(arm_obj, mesh_obj, fmt: str, out: str | Path, correctives: boo
     return ExportResult(out, (warning,) if warning else ())
 
 
-def _write_rigged(out: Path, fmt: str, arm_obj, mesh_obj, correctives: bool, sequence, description: dict) -> None:
+def _write_rigged(
+    out: Path, fmt: str, arm_obj, mesh_obj, correctives: bool, sequence, description: dict
+) -> None:
     """GLB / FBX through a portable copy (:func:`_portable_copy`), written under ``out``'s own
     name inside a hidden temporary folder beside it (the FBX exporter names the texture folder
     after the file: ``NAME.fbm/``), read back, then moved to ``out``."""
@@ -366,8 +462,16 @@ def _write_rigged(out: Path, fmt: str, arm_obj, mesh_obj, correctives: bool, seq
     tmp = staging / out.name
     try:
         scene = bpy.context.scene
-        timeline = scene.frame_start, scene.frame_end, scene.frame_current, scene.render.fps, scene.render.fps_base
-        arm, mesh, names = portable_copy(arm_obj, mesh_obj, correctives, bake_transform=fmt == "glb")
+        timeline = (
+            scene.frame_start,
+            scene.frame_end,
+            scene.frame_current,
+            scene.render.fps,
+            scene.render.fps_base,
+        )
+        arm, mesh, names = portable_copy(
+            arm_obj, mesh_obj, correctives, bake_transform=fmt == "glb"
+        )
         try:
             # glTF extras take the nested value as it is; FBX custom properties hold text
             arm[RIG_DESCRIPTION_PROPERTY] = description if fmt == "glb" else json.dumps(description)
@@ -380,15 +484,27 @@ def _write_rigged(out: Path, fmt: str, arm_obj, mesh_obj, correctives: bool, seq
             if sequence is not None and sequence.name:
                 scene.name = sequence.name
             try:
-                (export_glb if fmt == "glb" else export_fbx)(tmp, arm, mesh, animated=sequence is not None)
-            except RuntimeError as exc:  # bpy.ops' text of the exporter's own exception (a full disk: OSError)
-                raise ExportError(f"{out}: Blender's {fmt.upper()} exporter failed ({exporter_failure(str(exc))}); "
-                                  "nothing was kept") from None
+                (export_glb if fmt == "glb" else export_fbx)(
+                    tmp, arm, mesh, animated=sequence is not None
+                )
+            except (
+                RuntimeError
+            ) as exc:  # bpy.ops' text of the exporter's own exception (a full disk: OSError)
+                raise ExportError(
+                    f"{out}: Blender's {fmt.upper()} exporter failed ({exporter_failure(str(exc))}); "
+                    "nothing was kept"
+                ) from None
             finally:
                 scene.name = scene_name
         finally:
             restore([mesh, arm], names)
-            scene.frame_start, scene.frame_end, scene.frame_current, scene.render.fps, scene.render.fps_base = timeline
+            (
+                scene.frame_start,
+                scene.frame_end,
+                scene.frame_current,
+                scene.render.fps,
+                scene.render.fps_base,
+            ) = timeline
         if not tmp.is_file():
             raise ExportError(f"Blender's {fmt} exporter wrote nothing to {tmp}")
         if fmt == "glb":

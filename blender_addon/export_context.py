@@ -28,8 +28,13 @@ def acting_on(objects):
     layer's selection, so both are set."""
     objects = list(objects)
     select_only(objects)
-    return bpy.context.temp_override(active_object=objects[0], object=objects[0], selected_objects=objects,
-                                     selected_editable_objects=objects, editable_objects=objects)
+    return bpy.context.temp_override(
+        active_object=objects[0],
+        object=objects[0],
+        selected_objects=objects,
+        selected_editable_objects=objects,
+        editable_objects=objects,
+    )
 
 
 def set_mode(obj, mode: str) -> None:

@@ -16,8 +16,20 @@ from pathlib import Path
 
 from .names import JOINT_NAMES, RIG_DESCRIPTION_PROPERTY
 
-__all__ = ["ExportError", "Expected", "referenced", "obj_counts", "verify_obj", "verify_mtl", "verify_png",
-           "nonempty", "glb_document", "verify_glb", "fbx_summary", "verify_fbx"]
+__all__ = [
+    "ExportError",
+    "Expected",
+    "referenced",
+    "obj_counts",
+    "verify_obj",
+    "verify_mtl",
+    "verify_png",
+    "nonempty",
+    "glb_document",
+    "verify_glb",
+    "fbx_summary",
+    "verify_fbx",
+]
 
 
 class ExportError(RuntimeError):
@@ -27,8 +39,11 @@ class ExportError(RuntimeError):
 def referenced(text: str, keyword: str) -> list[str]:
     """The file names after ``keyword`` (``mtllib``, ``map_Kd``...) in OBJ / MTL text; the name
     is the rest of the line (options such as ``-s 1 1 1`` are not written by Blender)."""
-    return [line.split(None, 1)[1].strip() for line in text.splitlines()
-            if line.split(None, 1)[:1] == [keyword] and len(line.split(None, 1)) == 2]
+    return [
+        line.split(None, 1)[1].strip()
+        for line in text.splitlines()
+        if line.split(None, 1)[:1] == [keyword] and len(line.split(None, 1)) == 2
+    ]
 
 
 def obj_counts(path: Path) -> tuple[int, int]:
@@ -43,12 +58,16 @@ def obj_counts(path: Path) -> tuple[int, int]:
     return n_v, n_f
 
 
-def verify_obj(path: Path, vertices: int, faces: int, mtl_name: str, shown: Path | None = None) -> None:
+def verify_obj(
+    path: Path, vertices: int, faces: int, mtl_name: str, shown: Path | None = None
+) -> None:
     nonempty(path, shown)
     n_v, n_f = obj_counts(path)
     if (n_v, n_f) != (vertices, faces):
-        raise ExportError(f"{shown or path}: read back {n_v:,} vertices and {n_f:,} faces, the mesh has "
-                          f"{vertices:,} and {faces:,} (a short write: disk full?)")
+        raise ExportError(
+            f"{shown or path}: read back {n_v:,} vertices and {n_f:,} faces, the mesh has "
+            f"{vertices:,} and {faces:,} (a short write: disk full?)"
+        )
     if referenced(path.read_text(errors="replace"), "mtllib") != [mtl_name]:
         raise ExportError(f"{shown or path}: does not name its material library {mtl_name}")
 
@@ -66,7 +85,9 @@ def verify_mtl(path: Path, textures: dict[str, str], shown: Path | None = None) 
             blocks[current].append(words[1].strip())
     for material, name in textures.items():
         if blocks.get(material) != [name]:
-            raise ExportError(f"{shown or path}: material {material} names {blocks.get(material)}, expected [{name!r}]")
+            raise ExportError(
+                f"{shown or path}: material {material} names {blocks.get(material)}, expected [{name!r}]"
+            )
 
 
 def verify_png(path: Path, size: tuple[int, int], shown: Path | None = None) -> None:
@@ -79,9 +100,13 @@ def verify_png(path: Path, size: tuple[int, int], shown: Path | None = None) -> 
             im.load()
             got = im.size
     except (OSError, SyntaxError, ValueError) as exc:
-        raise ExportError(f"{shown or path}: the texture does not read back as a PNG ({exc})") from None
+        raise ExportError(
+            f"{shown or path}: the texture does not read back as a PNG ({exc})"
+        ) from None
     if tuple(got) != tuple(size):
-        raise ExportError(f"{shown or path}: the texture reads back {got[0]}x{got[1]}, the image is {size[0]}x{size[1]}")
+        raise ExportError(
+            f"{shown or path}: the texture reads back {got[0]}x{got[1]}, the image is {size[0]}x{size[1]}"
+        )
 
 
 def glb_document(path: Path, shown: Path | None = None) -> dict:
@@ -89,11 +114,16 @@ def glb_document(path: Path, shown: Path | None = None) -> dict:
     data = nonempty(path, shown).read_bytes()
     if len(data) < 20 or data[:4] != b"glTF":
         raise ExportError(f"{shown or path}: not a GLB (no glTF header)")
-    length, json_length, kind = struct.unpack("<I", data[8:12])[0], *struct.unpack("<II", data[12:20])
+    length, json_length, kind = (
+        struct.unpack("<I", data[8:12])[0],
+        *struct.unpack("<II", data[12:20]),
+    )
     if length != len(data) or kind != 0x4E4F534A:
-        raise ExportError(f"{shown or path}: the header says {length:,} bytes, the file has {len(data):,} (a short write?)")
+        raise ExportError(
+            f"{shown or path}: the header says {length:,} bytes, the file has {len(data):,} (a short write?)"
+        )
     try:
-        return json.loads(data[20:20 + json_length])
+        return json.loads(data[20 : 20 + json_length])
     except ValueError as exc:
         raise ExportError(f"{shown or path}: the glTF JSON does not parse ({exc})") from None
 
@@ -119,19 +149,29 @@ def verify_glb(path: Path, shown: Path | None = None, expected: Expected | None 
     skins = gltf.get("skins", [])
     nodes = gltf.get("nodes", [])
     if len(meshes) != 1 or len(skins) != 1:
-        raise ExportError(f"{where}: the exporter wrote {len(meshes)} meshes named {expected.mesh} and {len(skins)} "
-                          "skins, expected one of each (the avatar was not what it exported)")
+        raise ExportError(
+            f"{where}: the exporter wrote {len(meshes)} meshes named {expected.mesh} and {len(skins)} "
+            "skins, expected one of each (the avatar was not what it exported)"
+        )
     targets = [len(p.get("targets", [])) for p in meshes[0].get("primitives", [])]
     if not targets or set(targets) != {expected.morph_targets}:
-        raise ExportError(f"{where}: the mesh has {targets} morph targets, expected {expected.morph_targets}")
+        raise ExportError(
+            f"{where}: the mesh has {targets} morph targets, expected {expected.morph_targets}"
+        )
     joints = sorted(nodes[j].get("name") for j in skins[0].get("joints", []))
     if joints != sorted(expected.joints):
-        raise ExportError(f"{where}: the skin's joints are {joints}, expected {sorted(expected.joints)}")
+        raise ExportError(
+            f"{where}: the skin's joints are {joints}, expected {sorted(expected.joints)}"
+        )
     if not any(RIG_DESCRIPTION_PROPERTY in (n.get("extras") or {}) for n in nodes):
-        raise ExportError(f"{where}: no node carries the rig description {RIG_DESCRIPTION_PROPERTY}")
+        raise ExportError(
+            f"{where}: no node carries the rig description {RIG_DESCRIPTION_PROPERTY}"
+        )
     if expected.animated != bool(gltf.get("animations")):
-        raise ExportError(f"{where}: {'no' if expected.animated else 'an'} animation was written, "
-                          f"expected {'one' if expected.animated else 'none'}")
+        raise ExportError(
+            f"{where}: {'no' if expected.animated else 'an'} animation was written, "
+            f"expected {'one' if expected.animated else 'none'}"
+        )
 
 
 # -- binary FBX, read back (the node records; enough to list the objects a file holds) ----------
@@ -151,7 +191,12 @@ def _fbx_records(data: bytes, start: int, end: int, wide: bool):
             raise ValueError(f"a record at byte {pos} ends at {end_offset}, outside its parent")
         name_length = data[pos + header - 1]
         properties = pos + header + name_length
-        yield data[pos + header:properties].decode("utf-8", "replace"), properties, properties + properties_length, end_offset
+        yield (
+            data[pos + header : properties].decode("utf-8", "replace"),
+            properties,
+            properties + properties_length,
+            end_offset,
+        )
         pos = end_offset
 
 
@@ -160,14 +205,14 @@ def _fbx_properties(data: bytes, pos: int, count: int) -> list:
     scalars = {b"Y": "<h", b"C": "<B", b"I": "<i", b"F": "<f", b"D": "<d", b"L": "<q"}
     values = []
     for _ in range(count):
-        kind, pos = data[pos:pos + 1], pos + 1
+        kind, pos = data[pos : pos + 1], pos + 1
         if kind in scalars:
             (value,) = struct.unpack_from(scalars[kind], data, pos)
             values.append(value)
             pos += struct.calcsize(scalars[kind])
         elif kind in (b"S", b"R"):
             (length,) = struct.unpack_from("<I", data, pos)
-            raw = data[pos + 4:pos + 4 + length]
+            raw = data[pos + 4 : pos + 4 + length]
             values.append(raw.decode("utf-8", "replace") if kind == b"S" else raw)
             pos += 4 + length
         elif kind in (b"f", b"d", b"l", b"i", b"b"):
@@ -189,8 +234,15 @@ def fbx_summary(path: Path) -> dict:
         raise ValueError("not a binary FBX")
     (version,) = struct.unpack_from("<I", data, 23)
     wide = version >= 7500
-    summary = {"version": version, "models": {}, "geometries": [], "blend_shape_channels": 0, "animation_stacks": 0,
-               "animation_curves": 0, "textures": []}
+    summary = {
+        "version": version,
+        "models": {},
+        "geometries": [],
+        "blend_shape_channels": 0,
+        "animation_stacks": 0,
+        "animation_curves": 0,
+        "textures": [],
+    }
     for name, _, children, end in _fbx_records(data, 27, len(data), wide):
         if name != "Objects":
             continue
@@ -208,13 +260,22 @@ def fbx_summary(path: Path) -> dict:
             elif kind == "AnimationCurve":
                 summary["animation_curves"] += 1
             elif kind in ("Texture", "Video"):
-                for field, field_properties, _, _ in _fbx_records(data, grandchildren, object_end, wide):
+                for field, field_properties, _, _ in _fbx_records(
+                    data, grandchildren, object_end, wide
+                ):
                     if field == "RelativeFilename":
-                        summary["textures"].append(str(_fbx_properties(data, field_properties, 1)[0]))
+                        summary["textures"].append(
+                            str(_fbx_properties(data, field_properties, 1)[0])
+                        )
     return summary
 
 
-def verify_fbx(path: Path, shown: Path | None = None, expected: Expected | None = None, final_name: str | None = None) -> None:
+def verify_fbx(
+    path: Path,
+    shown: Path | None = None,
+    expected: Expected | None = None,
+    final_name: str | None = None,
+) -> None:
     """Binary FBX: the magic and the 16-byte footer magic that the writer ends the file with;
     then ``expected`` read back (:func:`fbx_summary`): the mesh, the joints as limb nodes, one
     blend shape channel per morph target, the animation when there is one, and textures named
@@ -223,7 +284,10 @@ def verify_fbx(path: Path, shown: Path | None = None, expected: Expected | None 
     data = nonempty(path, shown).read_bytes()
     if not data.startswith(_FBX_MAGIC):
         raise ExportError(f"{where}: not a binary FBX")
-    if len(data) < 200 or b"\xf8\x5a\x8c\x6a\xde\xf5\xd9\x7e\xec\xe9\x0c\xe3\x75\x8f\x29\x0b" not in data[-200:]:
+    if (
+        len(data) < 200
+        or b"\xf8\x5a\x8c\x6a\xde\xf5\xd9\x7e\xec\xe9\x0c\xe3\x75\x8f\x29\x0b" not in data[-200:]
+    ):
         raise ExportError(f"{where}: the FBX footer is missing (a short write?)")
     if expected is None:
         return
@@ -233,25 +297,40 @@ def verify_fbx(path: Path, shown: Path | None = None, expected: Expected | None 
         raise ExportError(f"{where}: the FBX does not read back ({exc})") from None
     limbs = sorted(n for n, c in summary["models"].items() if c == "LimbNode")
     if summary["models"].get(expected.mesh) != "Mesh" or not summary["geometries"]:
-        raise ExportError(f"{where}: the exporter wrote no mesh {expected.mesh} (models: {summary['models']}); "
-                          "the avatar was not what it exported")
+        raise ExportError(
+            f"{where}: the exporter wrote no mesh {expected.mesh} (models: {summary['models']}); "
+            "the avatar was not what it exported"
+        )
     if limbs != sorted(expected.joints):
         raise ExportError(f"{where}: the joints are {limbs}, expected {sorted(expected.joints)}")
     if summary["blend_shape_channels"] != expected.morph_targets:
-        raise ExportError(f"{where}: {summary['blend_shape_channels']} blend shape channels, expected "
-                          f"{expected.morph_targets} morph targets")
+        raise ExportError(
+            f"{where}: {summary['blend_shape_channels']} blend shape channels, expected "
+            f"{expected.morph_targets} morph targets"
+        )
     if expected.animated != bool(summary["animation_stacks"] and summary["animation_curves"]):
-        raise ExportError(f"{where}: {'no' if expected.animated else 'an'} animation was written, "
-                          f"expected {'one' if expected.animated else 'none'}")
+        raise ExportError(
+            f"{where}: {'no' if expected.animated else 'an'} animation was written, "
+            f"expected {'one' if expected.animated else 'none'}"
+        )
     folder = f"{Path(final_name).stem}.fbm" if final_name is not None else None
-    stray = [t for t in summary["textures"]
-             if folder is not None and "/" in t.replace("\\", "/") and t.replace("\\", "/").split("/")[0] != folder]
+    stray = [
+        t
+        for t in summary["textures"]
+        if folder is not None
+        and "/" in t.replace("\\", "/")
+        and t.replace("\\", "/").split("/")[0] != folder
+    ]
     if stray:
-        raise ExportError(f"{where}: textures are referenced as {stray}, not under {folder}/ (the file's own name)")
+        raise ExportError(
+            f"{where}: textures are referenced as {stray}, not under {folder}/ (the file's own name)"
+        )
 
 
 def nonempty(path: Path, shown: Path | None = None) -> Path:
     if not path.is_file() or path.stat().st_size == 0:
-        raise ExportError(f"{shown or path}: {'empty' if path.is_file() else 'missing'} after the export "
-                          "(disk full?); nothing was kept")
+        raise ExportError(
+            f"{shown or path}: {'empty' if path.is_file() else 'missing'} after the export "
+            "(disk full?); nothing was kept"
+        )
     return path

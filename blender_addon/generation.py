@@ -20,7 +20,13 @@ import os
 import bpy
 
 from .diffhead_formats.constants import avatar_folder_name
-from .diffhead_formats.layout import META_FILE, bundle_identity, bundle_meta, check_avatar_folder, run_folder
+from .diffhead_formats.layout import (
+    META_FILE,
+    bundle_identity,
+    bundle_meta,
+    check_avatar_folder,
+    run_folder,
+)
 from .diffhead_formats.protocol import CANCELLED_RETURNCODES, NOTE, PROGRESS, duration_text
 from .jobs import GenerateRequest, OptimiserJob
 from .names import PREVIEW_IMAGE
@@ -45,15 +51,24 @@ def build_request(context) -> GenerateRequest:
     prefs = preferences(context)
     python = prefs.python if prefs else ""
     if not python:
-        raise ValueError("set the optimiser's Python in the add-on preferences (Edit > Preferences > Add-ons > diffhead)")
+        raise ValueError(
+            "set the optimiser's Python in the add-on preferences (Edit > Preferences > Add-ons > diffhead)"
+        )
     output = output_folder(s.output or (prefs.output if prefs else DEFAULT_OUTPUT))
     name = avatar_folder_name(s.prompt, s.seed)  # one avatar per folder: prompt and seed
-    return GenerateRequest(prompt=s.prompt, out=os.path.join(output, name), python=python, preset=s.preset,
-                           seed=s.seed, iterations=s.iterations, model=s.model or (prefs.model if prefs else ""),
-                           sam=s.sam or (prefs.sam if prefs else ""),
-                           flame=bpy.path.abspath(s.flame or (prefs.flame if prefs else "")),
-                           device=(s.device if s.device != FROM_PREFERENCES else prefs.device if prefs else "auto"),
-                           offline=not online_access())
+    return GenerateRequest(
+        prompt=s.prompt,
+        out=os.path.join(output, name),
+        python=python,
+        preset=s.preset,
+        seed=s.seed,
+        iterations=s.iterations,
+        model=s.model or (prefs.model if prefs else ""),
+        sam=s.sam or (prefs.sam if prefs else ""),
+        flame=bpy.path.abspath(s.flame or (prefs.flame if prefs else "")),
+        device=(s.device if s.device != FROM_PREFERENCES else prefs.device if prefs else "auto"),
+        offline=not online_access(),
+    )
 
 
 def output_folder(setting: str) -> str:
@@ -79,19 +94,32 @@ def build_edit_request(context, rig) -> GenerateRequest:
     source = str(rig.get(BUNDLE_PROPERTY, ""))
     meta = bundle_meta(source) if source else None
     if meta is None:
-        raise ValueError(f"the avatar's bundle {source!r} is not there any more: import it again from its folder")
+        raise ValueError(
+            f"the avatar's bundle {source!r} is not there any more: import it again from its folder"
+        )
     if not s.edit_prompt.strip():
         raise ValueError("type the edit's prompt first")
     try:
         seed = int(bundle_identity(meta)[1])
     except (ValueError, TypeError):
-        raise ValueError(f"{source}/{META_FILE} has no run seed: not a bundle diffhead can edit") from None
+        raise ValueError(
+            f"{source}/{META_FILE} has no run seed: not a bundle diffhead can edit"
+        ) from None
     request = build_request(context)
     name = avatar_folder_name(s.edit_prompt, seed)
-    return GenerateRequest(prompt=s.edit_prompt, out=os.path.join(os.path.dirname(request.out), name),
-                           python=request.python, seed=seed, iterations=s.iterations, model=request.model,
-                           sam=request.sam, device=request.device, offline=request.offline, edit_source=source,
-                           keep="" if s.edit_keep == "NONE" else s.edit_keep.lower())
+    return GenerateRequest(
+        prompt=s.edit_prompt,
+        out=os.path.join(os.path.dirname(request.out), name),
+        python=request.python,
+        seed=seed,
+        iterations=s.iterations,
+        model=request.model,
+        sam=request.sam,
+        device=request.device,
+        offline=request.offline,
+        edit_source=source,
+        keep="" if s.edit_keep == "NONE" else s.edit_keep.lower(),
+    )
 
 
 def online_access() -> bool:
@@ -105,8 +133,10 @@ def prepare(context, rig=None) -> GenerateRequest:
     was cancelled (its ``.run`` folder)."""
     request = build_request(context) if rig is None else build_edit_request(context, rig)
     if check_avatar_folder(request.out, request.prompt, request.seed):  # never replace a bundle
-        raise ValueError(f"{request.out} already holds this prompt's avatar (seed {request.seed}): import it "
-                         "(diffhead Avatar > Import), or change the seed for another")
+        raise ValueError(
+            f"{request.out} already holds this prompt's avatar (seed {request.seed}): import it "
+            "(diffhead Avatar > Import), or change the seed for another"
+        )
     if run_folder(request.out).is_dir():
         request.extra.append("--resume")
     return request
@@ -114,7 +144,13 @@ def prepare(context, rig=None) -> GenerateRequest:
 
 def start(request: GenerateRequest) -> None:
     """Start the job (the state of the previous one cleared)."""
-    State.job, State.error, State.status, State.progress, State.preview = OptimiserJob(request), "", "starting", 0.0, ""
+    State.job, State.error, State.status, State.progress, State.preview = (
+        OptimiserJob(request),
+        "",
+        "starting",
+        0.0,
+        "",
+    )
     State.job.start()
 
 
@@ -162,10 +198,15 @@ def stop() -> None:
         running = job.running
         job.request_cancel()
         State.job = None
-        State.status = "stopped with the add-on" + (f": {job.cancel_message}" if job.cancel_message else "")
+        State.status = "stopped with the add-on" + (
+            f": {job.cancel_message}" if job.cancel_message else ""
+        )
         if running:
-            print(f"diffhead: the add-on is going: the running generation (process {job.pid}) was asked to stop; it "
-                  "writes its checkpoint and exits by itself (Start with the same settings resumes it)", flush=True)
+            print(
+                f"diffhead: the add-on is going: the running generation (process {job.pid}) was asked to stop; it "
+                "writes its checkpoint and exits by itself (Start with the same settings resumes it)",
+                flush=True,
+            )
     if bpy.app.timers.is_registered(poll_timer):
         bpy.app.timers.unregister(poll_timer)
 
@@ -179,7 +220,9 @@ def import_as_an_undo_step(folder: str, label: str) -> None:
     active, selected = view_layer.objects.active, [o for o in view_layer.objects if o.select_get()]
     mode = active.mode if active is not None else "OBJECT"
     try:
-        bpy.ops.diffhead.import_avatar(directory=folder)  # in Object Mode (it leaves the user's mode)
+        bpy.ops.diffhead.import_avatar(
+            directory=folder
+        )  # in Object Mode (it leaves the user's mode)
     finally:
         _push_undo(label)  # the avatar, made in Object Mode: a step of the global undo
         for obj in view_layer.objects:
@@ -223,8 +266,10 @@ def apply_events(events, job: OptimiserJob | None = None) -> None:
     for event in events:
         if event.get("event") == PROGRESS:
             State.progress = event["iteration"] / max(event["total"], 1)
-            State.status = (f"{event['phase']} {event['iteration']}/{event['total']}, "
-                            f"{event['it_per_s']:.1f} it/s, ETA {duration_text(event.get('eta_s'))}")
+            State.status = (
+                f"{event['phase']} {event['iteration']}/{event['total']}, "
+                f"{event['it_per_s']:.1f} it/s, ETA {duration_text(event.get('eta_s'))}"
+            )
             if event.get("preview"):
                 State.preview = event["preview"]
         elif event.get("event") == NOTE:

@@ -32,7 +32,13 @@ from pathlib import Path
 from .diffhead_formats.child import OFFLINE_ENV, OptimiserProcess, optimiser_command
 from .diffhead_formats.protocol import DONE, PROGRESS
 
-__all__ = ["GenerateRequest", "OptimiserJob", "check_python", "MIN_CANCEL_WAIT_S", "SLOWEST_ITERATIONS"]
+__all__ = [
+    "GenerateRequest",
+    "OptimiserJob",
+    "check_python",
+    "MIN_CANCEL_WAIT_S",
+    "SLOWEST_ITERATIONS",
+]
 
 MIN_CANCEL_WAIT_S = 60.0  # the least Cancel waits for the checkpoint before SIGKILL
 SLOWEST_ITERATIONS = 5.0  # ... and at least this many of the slowest iteration seen
@@ -60,15 +66,44 @@ class GenerateRequest:
     def command(self) -> list[str]:
         """The optimiser's argv: ``diffhead generate`` (``diffhead edit`` of ``edit_source``)."""
         if self.edit_source:
-            cmd = optimiser_command(self.python, "edit", self.edit_source, self.prompt, "--out", self.out,
-                                    "--seed", self.seed, "--device", self.device)
-            options = (("--iterations", self.iterations or ""), ("--model", self.model), ("--sam", self.sam),
-                       ("--keep", self.keep))
+            cmd = optimiser_command(
+                self.python,
+                "edit",
+                self.edit_source,
+                self.prompt,
+                "--out",
+                self.out,
+                "--seed",
+                self.seed,
+                "--device",
+                self.device,
+            )
+            options = (
+                ("--iterations", self.iterations or ""),
+                ("--model", self.model),
+                ("--sam", self.sam),
+                ("--keep", self.keep),
+            )
         else:
-            cmd = optimiser_command(self.python, "generate", self.prompt, "--out", self.out, "--preset", self.preset,
-                                    "--seed", self.seed, "--device", self.device)
-            options = (("--iterations", self.iterations or ""), ("--model", self.model), ("--sam", self.sam),
-                       ("--flame", self.flame))
+            cmd = optimiser_command(
+                self.python,
+                "generate",
+                self.prompt,
+                "--out",
+                self.out,
+                "--preset",
+                self.preset,
+                "--seed",
+                self.seed,
+                "--device",
+                self.device,
+            )
+            options = (
+                ("--iterations", self.iterations or ""),
+                ("--model", self.model),
+                ("--sam", self.sam),
+                ("--flame", self.flame),
+            )
         for flag, value in options:
             if value:
                 cmd += [flag, str(value)]
@@ -85,17 +120,27 @@ def check_python(python: str) -> tuple[bool, str]:
     except (OSError, subprocess.TimeoutExpired) as exc:
         return False, f"{python}: {exc}"
     if out.returncode != 0:
-        return False, f"{python} cannot import the optimiser: {(out.stderr.strip().splitlines() or ['?'])[-1]}"
+        return (
+            False,
+            f"{python} cannot import the optimiser: {(out.stderr.strip().splitlines() or ['?'])[-1]}",
+        )
     version, torch_version, cuda = out.stdout.split()
-    return True, f"diffhead {version}, torch {torch_version}, CUDA {'available' if cuda == 'True' else 'not available'}"
+    return (
+        True,
+        f"diffhead {version}, torch {torch_version}, CUDA {'available' if cuda == 'True' else 'not available'}",
+    )
 
 
 class OptimiserJob:
     """The optimiser as a child process. ``command`` replaces ``request.command()`` (a stand-in
     child in tests); ``min_wait_s`` is the floor of the Cancel wait."""
 
-    def __init__(self, request: GenerateRequest, command: list[str] | None = None,
-                 min_wait_s: float = MIN_CANCEL_WAIT_S) -> None:
+    def __init__(
+        self,
+        request: GenerateRequest,
+        command: list[str] | None = None,
+        min_wait_s: float = MIN_CANCEL_WAIT_S,
+    ) -> None:
         self.request = request
         self.command = list(command) if command is not None else request.command()
         self.min_wait_s = float(min_wait_s)
@@ -222,8 +267,10 @@ class OptimiserJob:
         if self.cancel_requested_at is None:
             return ""
         if self.killed:
-            return (f"the optimiser did not stop within {self.cancel_wait_s:.0f} s of Cancel and was killed: "
-                    "the run may be lost (progress since its last periodic checkpoint is)")
+            return (
+                f"the optimiser did not stop within {self.cancel_wait_s:.0f} s of Cancel and was killed: "
+                "the run may be lost (progress since its last periodic checkpoint is)"
+            )
         if self.running:
             left = max(self.cancel_deadline - time.monotonic(), 0.0)
             return f"saving checkpoint... (forced stop in {left:.0f} s)"

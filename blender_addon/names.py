@@ -13,14 +13,44 @@ from __future__ import annotations
 from .diffhead_formats.constants import JOINT_NAMES
 
 __all__ = [
-    "JOINT_NAMES", "EXPRESSION_PROPERTY", "PROMPT_PROPERTY", "FORMAT_VERSION_PROPERTY", "GENERATOR_PROPERTY",
-    "BUNDLE_PROPERTY", "RIG_DESCRIPTION_PROPERTY", "EXPRESSION_KEY_SCALE_PROPERTY", "JOINT_PROPERTY",
-    "joint_shift_property", "joint_shift_piece_property",
-    "EXPRESSION_KEY_PREFIX", "POSE_KEY_PREFIX", "expression_key", "pose_key", "HELPER_BONE_PREFIX", "helper_bone",
-    "DEFORM_BONE_PREFIX", "deform_bone", "OLD_HELPER_BONE_SUFFIX", "is_driven_bone",
-    "SCENE_SETTINGS", "PREVIEW_IMAGE", "PANEL_CATEGORY", "OP_IMPORT_AVATAR", "OP_IMPORT_SEQUENCE", "OP_RESET_POSE",
-    "OP_RANDOM_POSE", "OP_EXPORT_AVATAR", "OP_EXPORT_SEQUENCE", "OP_CHECK_PYTHON", "OP_GENERATE", "OP_EDIT",
-    "OP_CANCEL", "OP_ADD_EYE_TARGET", "OP_POSE_CORRECTIVES", "EYE_TARGET_SUFFIX", "EXPRESSION_BONE",
+    "JOINT_NAMES",
+    "EXPRESSION_PROPERTY",
+    "PROMPT_PROPERTY",
+    "FORMAT_VERSION_PROPERTY",
+    "GENERATOR_PROPERTY",
+    "BUNDLE_PROPERTY",
+    "RIG_DESCRIPTION_PROPERTY",
+    "EXPRESSION_KEY_SCALE_PROPERTY",
+    "JOINT_PROPERTY",
+    "joint_shift_property",
+    "joint_shift_piece_property",
+    "EXPRESSION_KEY_PREFIX",
+    "POSE_KEY_PREFIX",
+    "expression_key",
+    "pose_key",
+    "HELPER_BONE_PREFIX",
+    "helper_bone",
+    "DEFORM_BONE_PREFIX",
+    "deform_bone",
+    "OLD_HELPER_BONE_SUFFIX",
+    "is_driven_bone",
+    "SCENE_SETTINGS",
+    "PREVIEW_IMAGE",
+    "PANEL_CATEGORY",
+    "OP_IMPORT_AVATAR",
+    "OP_IMPORT_SEQUENCE",
+    "OP_RESET_POSE",
+    "OP_RANDOM_POSE",
+    "OP_EXPORT_AVATAR",
+    "OP_EXPORT_SEQUENCE",
+    "OP_CHECK_PYTHON",
+    "OP_GENERATE",
+    "OP_EDIT",
+    "OP_CANCEL",
+    "OP_ADD_EYE_TARGET",
+    "OP_POSE_CORRECTIVES",
+    "EYE_TARGET_SUFFIX",
+    "EXPRESSION_BONE",
 ]
 
 # -- custom properties of the imported objects -----------------------------------------------------
@@ -96,7 +126,9 @@ def deform_bone(joint: str) -> str:
 
 def is_driven_bone(name: str) -> bool:
     """A helper or deform bone (driven, never posed by hand), of this rig or an earlier one."""
-    return name.startswith((HELPER_BONE_PREFIX, DEFORM_BONE_PREFIX)) or name.endswith(OLD_HELPER_BONE_SUFFIX)
+    return name.startswith((HELPER_BONE_PREFIX, DEFORM_BONE_PREFIX)) or name.endswith(
+        OLD_HELPER_BONE_SUFFIX
+    )
 
 
 # -- the UI ----------------------------------------------------------------------------------------

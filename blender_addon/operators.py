@@ -57,7 +57,9 @@ def bundle_folder(filepath: str, directory: str) -> Path:
         if path.name in (META_FILE, ARRAYS_FILE):
             return path.parent
         if path.exists():
-            raise ValueError(f"{path}: not a bundle's avatar.json: choose a bundle folder or the avatar.json in it")
+            raise ValueError(
+                f"{path}: not a bundle's avatar.json: choose a bundle folder or the avatar.json in it"
+            )
         if not directory:
             raise ValueError(f"{path}: no such bundle folder or file")
     if not directory:
@@ -87,20 +89,29 @@ class DIFFHEAD_OT_import_avatar(bpy.types.Operator, ImportHelper):
     filename_ext = ".json"
     filter_glob: StringProperty(default=META_FILE, options={"HIDDEN"})
     directory: StringProperty(name="Bundle folder", subtype="DIR_PATH", options={"SKIP_SAVE"})
-    pack_images: bpy.props.BoolProperty(name="Pack Texture", default=True,
-                                        description="Keep the texture inside the .blend (off: link the bundle's "
-                                                    "texture.png, which changes when the bundle moves or is regenerated)")
+    pack_images: bpy.props.BoolProperty(
+        name="Pack Texture",
+        default=True,
+        description="Keep the texture inside the .blend (off: link the bundle's "
+        "texture.png, which changes when the bundle moves or is regenerated)",
+    )
 
     #: the dropped files (the FileHandler's; ImportHelper.invoke_popup reads it)
-    files: bpy.props.CollectionProperty(type=bpy.types.OperatorFileListElement, options={"HIDDEN", "SKIP_SAVE"})
+    files: bpy.props.CollectionProperty(
+        type=bpy.types.OperatorFileListElement, options={"HIDDEN", "SKIP_SAVE"}
+    )
 
     def invoke(self, context, event):
         if self.properties.is_property_set("filepath"):  # dropped on the 3D view (the FileHandler)
             refusal = drop_refusal(self.filepath)
-            if refusal is not None:  # Blender offers the handler for every .json: decline the others
+            if (
+                refusal is not None
+            ):  # Blender offers the handler for every .json: decline the others
                 self.report({"WARNING"}, f"diffhead: {refusal}")
                 return {"CANCELLED"}
-            if hasattr(ImportHelper, "invoke_popup"):  # the options, as Blender's importers show on a drop
+            if hasattr(
+                ImportHelper, "invoke_popup"
+            ):  # the options, as Blender's importers show on a drop
                 return self.invoke_popup(context)
             return self.execute(context)
         return ImportHelper.invoke(self, context, event)
@@ -121,23 +132,31 @@ class DIFFHEAD_OT_import_avatar(bpy.types.Operator, ImportHelper):
         if active is not None and mode != "OBJECT":
             bpy.ops.object.mode_set(mode="OBJECT")
         try:  # into the active collection; a failure removes everything made (build_avatar)
-            arm, mesh, how = build_avatar(bundle, pack_images=self.pack_images, parent_collection=context.collection)
+            arm, mesh, how = build_avatar(
+                bundle, pack_images=self.pack_images, parent_collection=context.collection
+            )
         except Exception as exc:
             view_layer.objects.active = active
             for obj in view_layer.objects:
                 obj.select_set(obj in selected)
             if active is not None and mode != "OBJECT":
                 bpy.ops.object.mode_set(mode=mode)
-            self.report({"ERROR"}, f"diffhead: importing {folder} failed, the scene is unchanged: "
-                                   f"{type(exc).__name__}: {exc}")
+            self.report(
+                {"ERROR"},
+                f"diffhead: importing {folder} failed, the scene is unchanged: "
+                f"{type(exc).__name__}: {exc}",
+            )
             return {"CANCELLED"}
         for obj in context.selected_objects:
             obj.select_set(False)
         mesh.select_set(True)
         arm.select_set(True)
         context.view_layer.objects.active = arm
-        self.report({"INFO"}, f"diffhead: imported '{bundle.prompt}' ({len(bundle.rig['v_template'])} vertices, "
-                              f"{bundle.num_expression} expressions; {how}) in {time.perf_counter() - start:.1f} s")
+        self.report(
+            {"INFO"},
+            f"diffhead: imported '{bundle.prompt}' ({len(bundle.rig['v_template'])} vertices, "
+            f"{bundle.num_expression} expressions; {how}) in {time.perf_counter() - start:.1f} s",
+        )
         return {"FINISHED"}
 
 
@@ -150,10 +169,13 @@ class DIFFHEAD_OT_import_sequence(_OnAvatar, bpy.types.Operator):
 
     filepath: StringProperty(name="Sequence", subtype="FILE_PATH")
     filter_glob: StringProperty(default="*.npz", options={"HIDDEN"})
-    use_nla: bpy.props.BoolProperty(name="As NLA Strip", default=False,
-                                    description="Put the clip on an NLA track of its own at the current frame, "
-                                                "leaving the active action as it is (off: the clip becomes the "
-                                                "active action and the previous one is stashed)")
+    use_nla: bpy.props.BoolProperty(
+        name="As NLA Strip",
+        default=False,
+        description="Put the clip on an NLA track of its own at the current frame, "
+        "leaving the active action as it is (off: the clip becomes the "
+        "active action and the previous one is stashed)",
+    )
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
@@ -165,7 +187,9 @@ class DIFFHEAD_OT_import_sequence(_OnAvatar, bpy.types.Operator):
 
         rig = find_rig(context.object)
         if rig is None:
-            self.report({"ERROR"}, "diffhead: select an imported avatar (its mesh or armature) first")
+            self.report(
+                {"ERROR"}, "diffhead: select an imported avatar (its mesh or armature) first"
+            )
             return {"CANCELLED"}
         try:
             sequence = load_sequence(self.filepath)
@@ -173,7 +197,9 @@ class DIFFHEAD_OT_import_sequence(_OnAvatar, bpy.types.Operator):
             self.report({"ERROR"}, f"diffhead: {exc}")
             return {"CANCELLED"}
         try:
-            report = keyframe_sequence(rig, sequence, context.scene, context.window_manager, as_strip=self.use_nla)
+            report = keyframe_sequence(
+                rig, sequence, context.scene, context.window_manager, as_strip=self.use_nla
+            )
         except ValueError as exc:  # more frames at the scene's rate than a sequence may have
             self.report({"ERROR"}, f"diffhead: {exc}")
             return {"CANCELLED"}
@@ -228,7 +254,9 @@ class DIFFHEAD_OT_pose_correctives(_OnAvatar, bpy.types.Operator):
         from .rig.build import set_pose_correctives
 
         count = set_pose_correctives(find_rig(context.object), self.enable)
-        self.report({"INFO"}, f"diffhead: {count} pose correctives {'on' if self.enable else 'off'}")
+        self.report(
+            {"INFO"}, f"diffhead: {count} pose correctives {'on' if self.enable else 'off'}"
+        )
         return {"FINISHED"}
 
 
@@ -249,7 +277,9 @@ class DIFFHEAD_OT_random_pose(_OnAvatar, bpy.types.Operator):
         rig = find_rig(context.object)
         if rig is None:
             return {"CANCELLED"}
-        expression, pose = random_pose(np.random.default_rng(self.seed or None), len(get_expression(rig)))
+        expression, pose = random_pose(
+            np.random.default_rng(self.seed or None), len(get_expression(rig))
+        )
         set_pose(rig, expression, pose)
         return {"FINISHED"}
 
@@ -261,25 +291,40 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
     bl_label = "Export diffhead Avatar"
 
     filter_glob: StringProperty(default="*.glb;*.fbx;*.obj", options={"HIDDEN"})
-    file_format: bpy.props.EnumProperty(name="Format", items=(
-        ("glb", "GLB", "glTF binary: mesh, texture, morph targets, skin (Unity, Unreal, web)"),
-        ("fbx", "FBX", "FBX with the same content, through Blender's exporter"),
-        ("obj", "OBJ", "the mesh as posed now, with its material and texture"),
-    ), default="glb")
-    correctives: bpy.props.BoolProperty(name="Pose correctives", default=True,
-                                        description="GLB/FBX: include FLAME's pose correctives as morph targets")
+    file_format: bpy.props.EnumProperty(
+        name="Format",
+        items=(
+            ("glb", "GLB", "glTF binary: mesh, texture, morph targets, skin (Unity, Unreal, web)"),
+            ("fbx", "FBX", "FBX with the same content, through Blender's exporter"),
+            ("obj", "OBJ", "the mesh as posed now, with its material and texture"),
+        ),
+        default="glb",
+    )
+    correctives: bpy.props.BoolProperty(
+        name="Pose correctives",
+        default=True,
+        description="GLB/FBX: include FLAME's pose correctives as morph targets",
+    )
     use_scene_animation: bpy.props.BoolProperty(
-        name="Scene Animation", default=True,
+        name="Scene Animation",
+        default=True,
         description="GLB/FBX: carry the rig's animation over the scene's frame range (its action, NLA strips, "
-                    "drivers), one key per frame, when it has one (issue 27 #6: a keyed face exported at rest)")
-    sequence: StringProperty(name="FLAME sequence", subtype="FILE_PATH", default="",
-                             description="GLB/FBX: a FLAME parameter sequence (.npz) to carry as the file's animation "
-                                         "instead of the scene's")
+        "drivers), one key per frame, when it has one (issue 27 #6: a keyed face exported at rest)",
+    )
+    sequence: StringProperty(
+        name="FLAME sequence",
+        subtype="FILE_PATH",
+        default="",
+        description="GLB/FBX: a FLAME parameter sequence (.npz) to carry as the file's animation "
+        "instead of the scene's",
+    )
     #: on, as in Blender's own exporters: the file browser has already asked "replace?" (scripts
     #: that must not replace pass ``overwrite=False``; the batch command line asks for --overwrite)
-    overwrite: bpy.props.BoolProperty(name="Overwrite", default=True,
-                                      description="Replace a file of the export's name (off: an existing file is "
-                                                  "refused)")
+    overwrite: bpy.props.BoolProperty(
+        name="Overwrite",
+        default=True,
+        description="Replace a file of the export's name (off: an existing file is refused)",
+    )
 
     @property
     def filename_ext(self) -> str:
@@ -315,11 +360,16 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
         rig = find_rig(context.object)
         mesh = avatar_mesh(rig)
         if mesh is None:
-            self.report({"ERROR"}, "diffhead: select an imported avatar (its mesh or armature) first")
+            self.report(
+                {"ERROR"}, "diffhead: select an imported avatar (its mesh or armature) first"
+            )
             return {"CANCELLED"}
         filepath = self.filepath or "//"
-        path = export_target(bpy.path.abspath(filepath) + ("/" if filepath.endswith(("/", "\\")) else ""),
-                             self.file_format, mesh.name)  # a folder: the file named after the avatar
+        path = export_target(
+            bpy.path.abspath(filepath) + ("/" if filepath.endswith(("/", "\\")) else ""),
+            self.file_format,
+            mesh.name,
+        )  # a folder: the file named after the avatar
         try:  # the batch's rule too (`--overwrite`)
             check_replaceable(path, self.overwrite, "turn on Overwrite")
         except FileExistsError as exc:
@@ -354,8 +404,10 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
 def is_animated(rig) -> bool:
     """Whether the rig moves over the scene's frames: an action, or an NLA strip that is not muted."""
     data = rig.animation_data
-    return data is not None and (data.action is not None or any(
-        not track.mute and len(track.strips) for track in data.nla_tracks))
+    return data is not None and (
+        data.action is not None
+        or any(not track.mute and len(track.strips) for track in data.nla_tracks)
+    )
 
 
 class DIFFHEAD_OT_export_sequence(_OnAvatar, bpy.types.Operator, ExportHelper):
@@ -366,12 +418,18 @@ class DIFFHEAD_OT_export_sequence(_OnAvatar, bpy.types.Operator, ExportHelper):
 
     filename_ext = ".npz"
     filter_glob: StringProperty(default="*.npz", options={"HIDDEN"})
-    use_scene_range: bpy.props.BoolProperty(name="Scene Frame Range", default=True,
-                                            description="Export the scene's frame range (off: the range below)")
+    use_scene_range: bpy.props.BoolProperty(
+        name="Scene Frame Range",
+        default=True,
+        description="Export the scene's frame range (off: the range below)",
+    )
     frame_start: bpy.props.IntProperty(name="Start", default=1)
     frame_end: bpy.props.IntProperty(name="End", default=250)
-    overwrite: bpy.props.BoolProperty(name="Overwrite", default=True,
-                                      description="Replace a file of this name (off: an existing file is refused)")
+    overwrite: bpy.props.BoolProperty(
+        name="Overwrite",
+        default=True,
+        description="Replace a file of this name (off: an existing file is refused)",
+    )
 
     def execute(self, context):
         from .diffhead_formats.sequence import write_sequence
@@ -379,7 +437,9 @@ class DIFFHEAD_OT_export_sequence(_OnAvatar, bpy.types.Operator, ExportHelper):
 
         rig = find_rig(context.object)
         if rig is None:
-            self.report({"ERROR"}, "diffhead: select an imported avatar (its mesh or armature) first")
+            self.report(
+                {"ERROR"}, "diffhead: select an imported avatar (its mesh or armature) first"
+            )
             return {"CANCELLED"}
         if not self.filepath:
             self.report({"ERROR"}, "diffhead: name the sequence file to write")
@@ -401,16 +461,21 @@ class DIFFHEAD_OT_export_sequence(_OnAvatar, bpy.types.Operator, ExportHelper):
         except (ValueError, OSError) as exc:
             self.report({"ERROR"}, f"diffhead: {exc}")
             return {"CANCELLED"}
-        self.report({"INFO"}, f"diffhead: wrote {len(sequence)} frames at {sequence.fps:g} fps "
-                              f"({sequence.expression.shape[1]} expression components, from {how}) to {path}")
+        self.report(
+            {"INFO"},
+            f"diffhead: wrote {len(sequence)} frames at {sequence.fps:g} fps "
+            f"({sequence.expression.shape[1]} expression components, from {how}) to {path}",
+        )
         return {"FINISHED"}
 
 
 def _drop_target(context) -> bool:
     """Drops that import: on the 3D view, or on the outliner's view layer."""
     area = context.area
-    return area is not None and (area.type == "VIEW_3D" or (
-        area.type == "OUTLINER" and area.spaces.active.display_mode == "VIEW_LAYER"))
+    return area is not None and (
+        area.type == "VIEW_3D"
+        or (area.type == "OUTLINER" and area.spaces.active.display_mode == "VIEW_LAYER")
+    )
 
 
 class DIFFHEAD_FH_avatar(bpy.types.FileHandler):
@@ -468,7 +533,9 @@ class DIFFHEAD_OT_edit_avatar(bpy.types.Operator):
             cls.poll_message_set(SELECT_AN_AVATAR)
             return False
         if names.BUNDLE_PROPERTY not in rig:
-            cls.poll_message_set("The selected avatar does not name the bundle it was imported from")
+            cls.poll_message_set(
+                "The selected avatar does not name the bundle it was imported from"
+            )
             return False
         return _no_job_running(cls)
 

@@ -66,7 +66,13 @@ class DIFFHEAD_PT_avatar_expressions(_AvatarSubpanel, bpy.types.Panel):
         owner = expression_owner(_rig(context))
         column = layout.column(align=True)
         for k in range(len(owner[names.EXPRESSION_PROPERTY])):
-            column.prop(owner, f'["{names.EXPRESSION_PROPERTY}"]', index=k, text=names.expression_key(k), slider=True)
+            column.prop(
+                owner,
+                f'["{names.EXPRESSION_PROPERTY}"]',
+                index=k,
+                text=names.expression_key(k),
+                slider=True,
+            )
 
 
 class DIFFHEAD_PT_avatar_pose(_AvatarSubpanel, bpy.types.Panel):
@@ -83,8 +89,12 @@ class DIFFHEAD_PT_avatar_pose(_AvatarSubpanel, bpy.types.Panel):
         row = layout.row(align=True)
         row.operator(names.OP_ADD_EYE_TARGET, icon="HIDE_OFF")
         on = pose_correctives_on(rig)
-        row.operator(names.OP_POSE_CORRECTIVES, text="Pose Correctives", icon="CHECKBOX_HLT" if on else "CHECKBOX_DEHLT",
-                     depress=on).enable = not on
+        row.operator(
+            names.OP_POSE_CORRECTIVES,
+            text="Pose Correctives",
+            icon="CHECKBOX_HLT" if on else "CHECKBOX_DEHLT",
+            depress=on,
+        ).enable = not on
         try:
             bones = dict(zip(names.JOINT_NAMES, joint_bones(rig)))
         except ValueError as exc:  # a joint's bone was deleted

@@ -21,15 +21,41 @@ from .diffhead_formats.bundle import axis_angle_to_matrix
 from .diffhead_formats.engine_rig import RIG_DESCRIPTION_VERSION, joint_shifts, pose_feature
 from .export_context import set_mode
 from .file_checks import ExportError
-from .names import (BUNDLE_PROPERTY, EXPRESSION_KEY_PREFIX, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY,
-                    JOINT_NAMES, POSE_KEY_PREFIX, expression_key, is_driven_bone, joint_shift_piece_property,
-                    joint_shift_property, pose_key, deform_bone)
+from .names import (
+    BUNDLE_PROPERTY,
+    EXPRESSION_KEY_PREFIX,
+    EXPRESSION_KEY_SCALE_PROPERTY,
+    EXPRESSION_PROPERTY,
+    JOINT_NAMES,
+    POSE_KEY_PREFIX,
+    expression_key,
+    is_driven_bone,
+    joint_shift_piece_property,
+    joint_shift_property,
+    pose_key,
+    deform_bone,
+)
 from .rig import drivers_math
-from .rig.animation import (expression_owner, fcurves_of, find_rig, get_expression, joint_bones, joint_name_of,
-                             write_keys)
+from .rig.animation import (
+    expression_owner,
+    fcurves_of,
+    find_rig,
+    get_expression,
+    joint_bones,
+    joint_name_of,
+    write_keys,
+)
 
-__all__ = ["MAX_INFLUENCES", "MIN_INFLUENCE", "rig_description", "influence_warning", "strip_to_portable_rig",
-           "keyframe_portable_rig", "portable_copy", "restore"]
+__all__ = [
+    "MAX_INFLUENCES",
+    "MIN_INFLUENCE",
+    "rig_description",
+    "influence_warning",
+    "strip_to_portable_rig",
+    "keyframe_portable_rig",
+    "portable_copy",
+    "restore",
+]
 
 #: joints per vertex that Blender's glTF exporter keeps (the largest), and the weights it drops
 MAX_INFLUENCES = 4
@@ -40,17 +66,24 @@ def _joint_expression_basis(arm_obj, num_expression: int) -> np.ndarray:
     """``(E, J, 3)`` the imported rig's joint-shift basis, read from the drivers that sum it
     (``rig.build._add_joint_offset_drivers``: terms ``c*e{k}``, written with 9 digits); joints
     without a shift driver do not move with the expression."""
-    drivers = {fc.data_path: fc.driver for fc in (arm_obj.animation_data.drivers if arm_obj.animation_data else ())}
+    drivers = {
+        fc.data_path: fc.driver
+        for fc in (arm_obj.animation_data.drivers if arm_obj.animation_data else ())
+    }
     term = re.compile(r"([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\*e(\d+)")
     basis = np.zeros((num_expression, len(JOINT_NAMES), 3))
     for j, joint in enumerate(JOINT_NAMES):
         for axis in range(3):
             piece = 0
-            while (driver := drivers.get(f'["{joint_shift_piece_property(joint, axis, piece)}"]')) is not None:
+            while (
+                driver := drivers.get(f'["{joint_shift_piece_property(joint, axis, piece)}"]')
+            ) is not None:
                 for coefficient, k in term.findall(driver.expression):
                     if int(k) >= num_expression:
-                        raise ExportError(f"{arm_obj.name}: the driver of {joint}'s expression shift reads "
-                                          f"component {k}, the rig has {num_expression}")
+                        raise ExportError(
+                            f"{arm_obj.name}: the driver of {joint}'s expression shift reads "
+                            f"component {k}, the rig has {num_expression}"
+                        )
                     basis[int(k), j, axis] += float(coefficient)
                 piece += 1
     return basis
@@ -63,7 +96,9 @@ def rig_description(arm_obj) -> dict:
     if find_rig(arm_obj) is None or EXPRESSION_PROPERTY not in expression_owner(arm_obj):
         raise ExportError(f"{arm_obj.name} is not a diffhead rig (no {EXPRESSION_PROPERTY})")
     try:
-        bones = [pb.bone for pb in joint_bones(arm_obj)]  # renamed bones too: FLAME's names in the file
+        bones = [
+            pb.bone for pb in joint_bones(arm_obj)
+        ]  # renamed bones too: FLAME's names in the file
     except ValueError as exc:
         raise ExportError(str(exc)) from None
 
@@ -81,24 +116,35 @@ def rig_description(arm_obj) -> dict:
         "parents": [joint_parent(bone) for bone in bones],
         "rest_joints": [float(x) for x in rest.reshape(-1)],
         "expression_count": E,
-        "joint_expression_basis": [float(x) for x in _joint_expression_basis(arm_obj, E).reshape(-1)],
+        "joint_expression_basis": [
+            float(x) for x in _joint_expression_basis(arm_obj, E).reshape(-1)
+        ],
         "expression_morph_prefix": EXPRESSION_KEY_PREFIX,
         "pose_morph_prefix": POSE_KEY_PREFIX,
     }
 
 
-def influence_warning(mesh_obj, fmt: str, limit: int = MAX_INFLUENCES, floor: float = MIN_INFLUENCE,
-                      joint_names=JOINT_NAMES) -> str | None:
+def influence_warning(
+    mesh_obj,
+    fmt: str,
+    limit: int = MAX_INFLUENCES,
+    floor: float = MIN_INFLUENCE,
+    joint_names=JOINT_NAMES,
+) -> str | None:
     """A warning when the skin of ``mesh_obj`` holds what ``fmt`` cannot carry, None otherwise.
 
     Blender's glTF exporter keeps a vertex's ``limit`` largest joint weights above ``floor`` and
     renormalises them; its FBX exporter keeps every weight, but engines' FBX importers commonly
     keep 4 (Unity's default). Says how many vertices lose influences and the largest weight lost."""
-    joints = {g.index for g in mesh_obj.vertex_groups if g.name in joint_names}  # the joints' bones' names
+    joints = {
+        g.index for g in mesh_obj.vertex_groups if g.name in joint_names
+    }  # the joints' bones' names
     over = tiny = 0
     largest_over = largest_tiny = 0.0
     for vertex in mesh_obj.data.vertices:
-        weights = sorted((g.weight for g in vertex.groups if g.group in joints and g.weight > 0), reverse=True)
+        weights = sorted(
+            (g.weight for g in vertex.groups if g.group in joints and g.weight > 0), reverse=True
+        )
         if len(weights) > limit:
             over += 1
             largest_over = max(largest_over, weights[limit])
@@ -108,16 +154,27 @@ def influence_warning(mesh_obj, fmt: str, limit: int = MAX_INFLUENCES, floor: fl
             largest_tiny = max(largest_tiny, small[0])
     problems = []
     if over:
-        problems.append(f"{over:,} vertices have more than {limit} joint influences (the largest weight beyond the "
-                        f"{limit} largest: {largest_over:.3g}); "
-                        + (f"GLB keeps the {limit} largest" if fmt == "glb"
-                           else f"FBX keeps them, but engines' FBX importers commonly keep {limit}"))
+        problems.append(
+            f"{over:,} vertices have more than {limit} joint influences (the largest weight beyond the "
+            f"{limit} largest: {largest_over:.3g}); "
+            + (
+                f"GLB keeps the {limit} largest"
+                if fmt == "glb"
+                else f"FBX keeps them, but engines' FBX importers commonly keep {limit}"
+            )
+        )
     if tiny and fmt == "glb":
-        problems.append(f"{tiny:,} vertices have joint weights <= {floor:g} (the largest {largest_tiny:.3g}), which "
-                        "Blender's glTF exporter drops")
+        problems.append(
+            f"{tiny:,} vertices have joint weights <= {floor:g} (the largest {largest_tiny:.3g}), which "
+            "Blender's glTF exporter drops"
+        )
     if not problems:
         return None
-    return f"{mesh_obj.name}: " + "; ".join(problems) + " (the rest is renormalised; the skin differs there)"
+    return (
+        f"{mesh_obj.name}: "
+        + "; ".join(problems)
+        + " (the rest is renormalised; the skin differs there)"
+    )
 
 
 def _bake_object_transform(arm_obj, mesh_obj) -> None:
@@ -140,12 +197,16 @@ def _flame_joint_names(arm_obj) -> None:
         bone.name = f"diffhead_joint_{k}_renaming"
     for bone, name in zip(bones, JOINT_NAMES):
         taken = arm_obj.data.bones.get(name)
-        if taken is not None:  # a bone of the user's has the name: it gives way in the export's copy
+        if (
+            taken is not None
+        ):  # a bone of the user's has the name: it gives way in the export's copy
             taken.name = f"{name}.user"
         bone.name = name
 
 
-def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True, bake_transform: bool = False) -> None:
+def strip_to_portable_rig(
+    arm_obj, mesh_obj, correctives: bool = True, bake_transform: bool = False
+) -> None:
     """Turn an imported rig into one without drivers, constraints or helper bones, at the neutral pose.
 
     The shape keys keep their names and become plain morph targets (value 0); the joints'
@@ -167,7 +228,9 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True, bake_tran
                 mesh_obj.shape_key_remove(block)
                 continue
             block.value = 0.0
-            if scale != 1.0 and block.name.startswith(EXPRESSION_KEY_PREFIX):  # a plain morph target again
+            if scale != 1.0 and block.name.startswith(
+                EXPRESSION_KEY_PREFIX
+            ):  # a plain morph target again
                 co = np.zeros_like(basis)
                 block.data.foreach_get("co", co)
                 block.data.foreach_set("co", basis + (co - basis) / scale)
@@ -177,7 +240,9 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True, bake_tran
     mesh_obj.parent = None
     mesh_obj.matrix_world = world
     for pb in arm_obj.pose.bones:
-        for constraint in list(pb.constraints):  # an animator's gaze target: the animation carries its effect
+        for constraint in list(
+            pb.constraints
+        ):  # an animator's gaze target: the animation carries its effect
             pb.constraints.remove(constraint)
         pb.location = (0.0, 0.0, 0.0)
         pb.scale = (1.0, 1.0, 1.0)
@@ -190,12 +255,20 @@ def strip_to_portable_rig(arm_obj, mesh_obj, correctives: bool = True, bake_tran
             arm_obj.data.bones[name].use_deform = True
     # the rig's own properties (expression, its driven joint shifts) and the bundle's local path stay home
     for obj in (arm_obj, mesh_obj):
-        for name in [k for k in obj.keys() if k in (EXPRESSION_PROPERTY, BUNDLE_PROPERTY, EXPRESSION_KEY_SCALE_PROPERTY)
-                     or k.startswith(joint_shift_property(""))]:
+        for name in [
+            k
+            for k in obj.keys()
+            if k in (EXPRESSION_PROPERTY, BUNDLE_PROPERTY, EXPRESSION_KEY_SCALE_PROPERTY)
+            or k.startswith(joint_shift_property(""))
+        ]:
             del obj[name]
     owner = expression_owner(arm_obj)
-    controls = {owner.name} if owner != arm_obj else set()  # the expressions control: not a joint, not exported
-    flame_up = np.array(arm_obj.matrix_world.to_3x3()) @ np.array([0.0, 1.0, 0.0])  # FLAME's +Y in armature space
+    controls = (
+        {owner.name} if owner != arm_obj else set()
+    )  # the expressions control: not a joint, not exported
+    flame_up = np.array(arm_obj.matrix_world.to_3x3()) @ np.array(
+        [0.0, 1.0, 0.0]
+    )  # FLAME's +Y in armature space
     if bake_transform:
         _bake_object_transform(arm_obj, mesh_obj)
     else:
@@ -222,8 +295,10 @@ def keyframe_portable_rig(arm_obj, mesh_obj, sequence, description: dict) -> Non
     vec(R - I). The scene is left at the first frame: the file's default state."""
     scene = bpy.context.scene
     if mesh_obj.data.shape_keys is None:  # removed by the user since the import
-        raise ExportError(f"{mesh_obj.name} has no shape keys: an animation drives its expression and corrective "
-                          "morph targets (re-import the avatar, or export without the sequence)")
+        raise ExportError(
+            f"{mesh_obj.name} has no shape keys: an animation drives its expression and corrective "
+            "morph targets (re-import the avatar, or export without the sequence)"
+        )
     keys = mesh_obj.data.shape_keys.key_blocks
     expression_keys = sorted(k.name for k in keys if k.name.startswith(EXPRESSION_KEY_PREFIX))
     pose_keys = sorted(k.name for k in keys if k.name.startswith(POSE_KEY_PREFIX))
@@ -232,16 +307,22 @@ def keyframe_portable_rig(arm_obj, mesh_obj, sequence, description: dict) -> Non
     expected_pose = [pose_key(p) for p in range(len(pose_keys))]
     expected_expression = [expression_key(k) for k in range(len(expression_keys))]
     if pose_keys != expected_pose or expression_keys != expected_expression:
-        missing = sorted(set(expected_expression + expected_pose) - set(expression_keys + pose_keys))
-        raise ExportError(f"{mesh_obj.name}: its shape keys are not the avatar's numbered set (missing "
-                          f"{', '.join(missing[:5]) or 'none'}{', ...' if len(missing) > 5 else ''}; "
-                          f"{len(expression_keys)} {EXPRESSION_KEY_PREFIX}### and {len(pose_keys)} "
-                          f"{POSE_KEY_PREFIX}## keys): an animation would drive the wrong morph targets; re-import "
-                          "the avatar")
+        missing = sorted(
+            set(expected_expression + expected_pose) - set(expression_keys + pose_keys)
+        )
+        raise ExportError(
+            f"{mesh_obj.name}: its shape keys are not the avatar's numbered set (missing "
+            f"{', '.join(missing[:5]) or 'none'}{', ...' if len(missing) > 5 else ''}; "
+            f"{len(expression_keys)} {EXPRESSION_KEY_PREFIX}### and {len(pose_keys)} "
+            f"{POSE_KEY_PREFIX}## keys): an animation would drive the wrong morph targets; re-import "
+            "the avatar"
+        )
     if sequence.fps:
         scene.render.fps, scene.render.fps_base = max(1, round(sequence.fps)), 1.0
     T, E = len(sequence), min(len(expression_keys), sequence.expression.shape[1])
-    basis = np.asarray(description["joint_expression_basis"], np.float64).reshape(-1, len(JOINT_NAMES), 3)
+    basis = np.asarray(description["joint_expression_basis"], np.float64).reshape(
+        -1, len(JOINT_NAMES), 3
+    )
     expression = np.asarray(sequence.expression[:, :E], np.float64)
     pose = np.asarray(sequence.pose, np.float64).reshape(T, len(JOINT_NAMES), 3)
     R = axis_angle_to_matrix(pose)
@@ -260,17 +341,25 @@ def keyframe_portable_rig(arm_obj, mesh_obj, sequence, description: dict) -> Non
         pb.keyframe_insert("location", frame=start)
     values = np.zeros((T, len(expression_keys) + len(pose_keys)))
     values[:, :E] = expression
-    values[:, len(expression_keys):] = features[:, :len(pose_keys)]
+    values[:, len(expression_keys) :] = features[:, : len(pose_keys)]
     names = expression_keys + pose_keys
     for k, name in enumerate(names):
         keys[name].value = float(values[0, k])
         keys[name].keyframe_insert("value", frame=start)
     bones, shapes = fcurves_of(arm_obj), fcurves_of(mesh_obj.data.shape_keys)
-    channels = [(bones, f'pose.bones["{name}"].rotation_quaternion', c, quaternions[:, j, c])
-                for j, name in enumerate(JOINT_NAMES) for c in range(4)]
-    channels += [(bones, f'pose.bones["{name}"].location', c, shifts[:, j, c])
-                 for j, name in enumerate(JOINT_NAMES) for c in range(3)]
-    channels += [(shapes, f'key_blocks["{name}"].value', 0, values[:, k]) for k, name in enumerate(names)]
+    channels = [
+        (bones, f'pose.bones["{name}"].rotation_quaternion', c, quaternions[:, j, c])
+        for j, name in enumerate(JOINT_NAMES)
+        for c in range(4)
+    ]
+    channels += [
+        (bones, f'pose.bones["{name}"].location', c, shifts[:, j, c])
+        for j, name in enumerate(JOINT_NAMES)
+        for c in range(3)
+    ]
+    channels += [
+        (shapes, f'key_blocks["{name}"].value', 0, values[:, k]) for k, name in enumerate(names)
+    ]
     wm = bpy.context.window_manager
     wm.progress_begin(0, len(channels))
     try:
@@ -292,7 +381,9 @@ def portable_copy(arm_obj, mesh_obj, correctives: bool, bake_transform: bool = F
         for obj, name, data_name in names:
             obj.name = f"{name}.diffhead_original"
             if _renamable(obj.data):  # linked data (a library override's) keeps its name: it is the
-                obj.data.name = f"{data_name}.diffhead_original"  # library's, a local copy may share it
+                obj.data.name = (
+                    f"{data_name}.diffhead_original"  # library's, a local copy may share it
+                )
     except BaseException:
         _put_names_back(names)
         raise
@@ -304,7 +395,9 @@ def portable_copy(arm_obj, mesh_obj, correctives: bool, bake_transform: bool = F
             copy.data = data
             copies.append(copy)
             if copy.override_library is not None:  # a library override's copy is one too, and an
-                copy.make_local(clear_liboverride=True)  # override cannot enter Edit Mode (issue 27 #5)
+                copy.make_local(
+                    clear_liboverride=True
+                )  # override cannot enter Edit Mode (issue 27 #5)
         arm, mesh = copies
         for copy, (_, name, data_name) in zip(copies, names):
             copy.name, copy.data.name = name, data_name
@@ -328,11 +421,17 @@ def restore(copies, names) -> None:
         if obj.mode != "OBJECT":
             set_mode(obj, "OBJECT")
         owners = (obj, obj.data, getattr(obj.data, "shape_keys", None))
-        for action in {o.animation_data.action for o in owners if o is not None and o.animation_data and o.animation_data.action}:
+        for action in {
+            o.animation_data.action
+            for o in owners
+            if o is not None and o.animation_data and o.animation_data.action
+        }:
             bpy.data.actions.remove(action)  # the export's animation, not the user's
         data = obj.data
         bpy.data.objects.remove(obj)
-        (bpy.data.armatures if isinstance(data, bpy.types.Armature) else bpy.data.meshes).remove(data)
+        (bpy.data.armatures if isinstance(data, bpy.types.Armature) else bpy.data.meshes).remove(
+            data
+        )
     _put_names_back(names)
 
 

@@ -7,11 +7,22 @@ from bpy.props import EnumProperty, FloatVectorProperty, IntProperty, StringProp
 
 from .names import OP_CHECK_PYTHON, SCENE_SETTINGS
 
-PRESETS = [("paper", "Paper", "the paper's 20,000 iterations"), ("fast", "Fast", "5,000 iterations"),
-           ("quality", "Quality", "the paper's 20,000 iterations with NFSD at CFG 7.5 and views all round the head"),
-           ("toy", "Toy world", "the miniature world's small trained models (docs/toy_world.md): its prompts, "
-                                "such as \"a blue person wearing a hat\", in about 2 minutes on a CPU"),
-           ("smoke", "Smoke", "tiny sizes, for a quick check")]
+PRESETS = [
+    ("paper", "Paper", "the paper's 20,000 iterations"),
+    ("fast", "Fast", "5,000 iterations"),
+    (
+        "quality",
+        "Quality",
+        "the paper's 20,000 iterations with NFSD at CFG 7.5 and views all round the head",
+    ),
+    (
+        "toy",
+        "Toy world",
+        "the miniature world's small trained models (docs/toy_world.md): its prompts, "
+        'such as "a blue person wearing a hat", in about 2 minutes on a CPU',
+    ),
+    ("smoke", "Smoke", "tiny sizes, for a quick check"),
+]
 DEVICES = [("auto", "Auto", ""), ("cuda", "CUDA", ""), ("cpu", "CPU", "")]
 #: the scene's device item that defers to the preferences (an empty identifier is a heading, not a value)
 FROM_PREFERENCES = "PREFERENCES"
@@ -33,13 +44,24 @@ def settings(context) -> DiffheadSettings:
 class DiffheadPreferences(bpy.types.AddonPreferences):
     bl_idname = __package__
 
-    python: StringProperty(name="Optimiser Python", subtype="FILE_PATH",
-                           description="Interpreter of the environment where diffhead (and torch) is installed")
-    flame: StringProperty(name="FLAME model", subtype="FILE_PATH", description="Empty: the built-in stand-in head")
-    model: StringProperty(name="Diffusion model", default="",
-                          description="Hub id or folder; empty: stable-diffusion-v1-5/stable-diffusion-v1-5")
-    sam: StringProperty(name="Segment Anything", default="",
-                        description="Hub id or folder; empty: facebook/sam-vit-huge")
+    python: StringProperty(
+        name="Optimiser Python",
+        subtype="FILE_PATH",
+        description="Interpreter of the environment where diffhead (and torch) is installed",
+    )
+    flame: StringProperty(
+        name="FLAME model", subtype="FILE_PATH", description="Empty: the built-in stand-in head"
+    )
+    model: StringProperty(
+        name="Diffusion model",
+        default="",
+        description="Hub id or folder; empty: stable-diffusion-v1-5/stable-diffusion-v1-5",
+    )
+    sam: StringProperty(
+        name="Segment Anything",
+        default="",
+        description="Hub id or folder; empty: facebook/sam-vit-huge",
+    )
     device: EnumProperty(name="Device", items=DEVICES, default="auto")
     output: StringProperty(name="Output folder", subtype="DIR_PATH", default=DEFAULT_OUTPUT)
 
@@ -57,17 +79,35 @@ class DiffheadSettings(bpy.types.PropertyGroup):
     iterations: IntProperty(name="Iterations", default=0, min=0, description="0: the preset's")
     model: StringProperty(name="Model", description="Override the preferences' diffusion model")
     sam: StringProperty(name="SAM", description="Override the preferences' Segment Anything model")
-    flame: StringProperty(name="FLAME", subtype="FILE_PATH", description="Override the preferences' FLAME model")
-    output: StringProperty(name="Output", subtype="DIR_PATH", description="Override the preferences' output folder")
-    device: EnumProperty(name="Device", items=[(FROM_PREFERENCES, "Preferences", "the add-on preferences' device")]
-                         + DEVICES, default=FROM_PREFERENCES)
-    edit_prompt: StringProperty(name="Edit Prompt", default="",
-                                description="Edit with Prompt: the new prompt for the selected avatar")
-    edit_keep: EnumProperty(name="Keep", default="NONE", items=[
-        ("NONE", "Nothing", "texture and geometry both change"),
-        ("GEOMETRY", "Geometry", "only the texture changes"),
-        ("TEXTURE", "Texture", "only the geometry is refitted (the prompt cannot move it without the texture)"),
-    ])
+    flame: StringProperty(
+        name="FLAME", subtype="FILE_PATH", description="Override the preferences' FLAME model"
+    )
+    output: StringProperty(
+        name="Output", subtype="DIR_PATH", description="Override the preferences' output folder"
+    )
+    device: EnumProperty(
+        name="Device",
+        items=[(FROM_PREFERENCES, "Preferences", "the add-on preferences' device")] + DEVICES,
+        default=FROM_PREFERENCES,
+    )
+    edit_prompt: StringProperty(
+        name="Edit Prompt",
+        default="",
+        description="Edit with Prompt: the new prompt for the selected avatar",
+    )
+    edit_keep: EnumProperty(
+        name="Keep",
+        default="NONE",
+        items=[
+            ("NONE", "Nothing", "texture and geometry both change"),
+            ("GEOMETRY", "Geometry", "only the texture changes"),
+            (
+                "TEXTURE",
+                "Texture",
+                "only the geometry is refitted (the prompt cannot move it without the texture)",
+            ),
+        ],
+    )
 
 
 # -- a joint's rotation as FLAME writes it, shown in degrees -------------------------------------
@@ -89,6 +129,13 @@ def _set_rotation(pose_bone, value):
 
 #: a view of the bone's rotation channels in its own mode (they are what is keyed), so not animatable itself
 joint_rotation = FloatVectorProperty(
-    name="FLAME Rotation", size=3, subtype="EULER", unit="ROTATION", get=_get_rotation, set=_set_rotation,
-    options=set(), description="The joint's FLAME axis-angle (direction: the axis; length: the angle), in degrees; "
-                               "it sets the bone's rotation in its own mode, which is what keyframes hold")
+    name="FLAME Rotation",
+    size=3,
+    subtype="EULER",
+    unit="ROTATION",
+    get=_get_rotation,
+    set=_set_rotation,
+    options=set(),
+    description="The joint's FLAME axis-angle (direction: the axis; length: the angle), in degrees; "
+    "it sets the bone's rotation in its own mode, which is what keyframes hold",
+)

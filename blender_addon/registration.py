@@ -79,11 +79,20 @@ def _joints_renamed(scene, depsgraph) -> None:
     from .rig.animation import find_rig
     from .rig.build import retarget_joint_drivers
 
-    changed = {update.id.original for update in depsgraph.updates if isinstance(update.id, bpy.types.Armature)}
+    changed = {
+        update.id.original
+        for update in depsgraph.updates
+        if isinstance(update.id, bpy.types.Armature)
+    }
     if not changed:
         return
     for obj in scene.objects:
-        if obj.type == "ARMATURE" and obj.data in changed and find_rig(obj) is not None and obj.library is None:
+        if (
+            obj.type == "ARMATURE"
+            and obj.data in changed
+            and find_rig(obj) is not None
+            and obj.library is None
+        ):
             try:
                 retarget_joint_drivers(obj)
             except ValueError:  # a joint's bone deleted: the panel says so
@@ -119,8 +128,14 @@ def unregister():
         _Registered.cli = None
     for menu, draw in reversed(MENUS):
         getattr(bpy.types, menu).remove(draw)
-    for handler in [h for h in bpy.app.handlers.depsgraph_update_post if getattr(h, "__name__", "") == "_joints_renamed"]:
-        bpy.app.handlers.depsgraph_update_post.remove(handler)  # this module's, and a reloaded one's
+    for handler in [
+        h
+        for h in bpy.app.handlers.depsgraph_update_post
+        if getattr(h, "__name__", "") == "_joints_renamed"
+    ]:
+        bpy.app.handlers.depsgraph_update_post.remove(
+            handler
+        )  # this module's, and a reloaded one's
     delattr(bpy.types.PoseBone, properties.JOINT_ROTATION)
     delattr(bpy.types.Scene, SCENE_SETTINGS)
     for cls in reversed(CLASSES):

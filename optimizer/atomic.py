@@ -39,7 +39,9 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     except OSError as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        if exc.filename is None and exc.errno is not None:  # a failed write() names no file: name ours
+        if (
+            exc.filename is None and exc.errno is not None
+        ):  # a failed write() names no file: name ours
             raise OSError(exc.errno, f"could not write {path} ({exc.strerror})") from None
         raise
     except BaseException:

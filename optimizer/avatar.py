@@ -65,9 +65,13 @@ class Avatar(nn.Module):
         self.template = template
         self.head = HeadModel(template.head)
         self.register_buffer("enlarge", torch.as_tensor(template.enlarge, dtype=torch.float32))
-        self.register_buffer("prior_weights", torch.as_tensor(template.prior_weights, dtype=torch.float32))
+        self.register_buffer(
+            "prior_weights", torch.as_tensor(template.prior_weights, dtype=torch.float32)
+        )
         V = self.head.num_vertices
-        self.mlp = OffsetMLP(3 + config.feature_dim, config.hidden, config.layers, config.offset_scale)
+        self.mlp = OffsetMLP(
+            3 + config.feature_dim, config.hidden, config.layers, config.offset_scale
+        )
         self.features = nn.Parameter(torch.randn(V, config.feature_dim) * config.feature_init_std)
         self.beta = nn.Parameter(torch.zeros(self.head.num_shape))
         size, channels = config.texture_size, config.texture_channels
@@ -94,7 +98,9 @@ class Avatar(nn.Module):
 
     def vertices(self, expression: Tensor | None = None, pose: Tensor | None = None) -> Tensor:
         """Posed vertices ``(B, V, 3)`` for ``(B, E')`` expressions and ``(B, 5, 3)`` poses."""
-        return self.head.vertices(self.beta[None], expression, pose, rest_offsets=self.rest_offsets())
+        return self.head.vertices(
+            self.beta[None], expression, pose, rest_offsets=self.rest_offsets()
+        )
 
     def rest_vertices(self) -> Tensor:
         """The avatar's own rest mesh ``(V, 3)``: beta and offsets baked in, neutral pose."""
@@ -104,7 +110,11 @@ class Avatar(nn.Module):
         """FLAME-layout arrays of this avatar (beta and offsets baked into ``v_template``)."""
         with torch.no_grad():
             h = self.head
-            shaped = h.v_template + self.rest_offsets() + torch.einsum("k,vck->vc", self.beta, h.shapedirs)
+            shaped = (
+                h.v_template
+                + self.rest_offsets()
+                + torch.einsum("k,vck->vc", self.beta, h.shapedirs)
+            )
             return {
                 "v_template": shaped.cpu().double().numpy(),
                 "f": h.faces.cpu().numpy().astype(np.int64),
@@ -112,7 +122,9 @@ class Avatar(nn.Module):
                 "posedirs": h.posedirs.cpu().double().numpy(),
                 "J_regressor": h.J_regressor.cpu().double().numpy(),
                 "weights": h.weights.cpu().double().numpy(),
-                "kintree_table": np.stack([h.parents.cpu().numpy(), np.arange(h.num_joints)]).astype(np.int64),
+                "kintree_table": np.stack(
+                    [h.parents.cpu().numpy(), np.arange(h.num_joints)]
+                ).astype(np.int64),
                 "vt": h.uv_coords.cpu().double().numpy(),
                 "ft": h.uv_faces.cpu().numpy().astype(np.int64),
             }

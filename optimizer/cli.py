@@ -31,7 +31,15 @@ import sys
 from pathlib import Path
 
 from diffhead_formats.layout import CHECKPOINT_FILE
-from diffhead_formats.protocol import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, NOTE, PROGRESS, ROLLBACK, error_line
+from diffhead_formats.protocol import (
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_USAGE,
+    NOTE,
+    PROGRESS,
+    ROLLBACK,
+    error_line,
+)
 
 from .cli_parser import BATCH_FLAGS, EDIT_FLAGS, SETTING_FLAGS, build_parser, setting_overrides
 
@@ -58,7 +66,7 @@ def _load(args: argparse.Namespace):
 
 def _describe_template(head, template) -> list[str]:
     t = template.head
-    offsets = (template.enlarge ** 2).sum(1) ** 0.5
+    offsets = (template.enlarge**2).sum(1) ** 0.5
     return [
         f"head model: {head.num_vertices} vertices, {len(head.faces)} faces, "
         f"{head.num_shape} identity / {head.num_expression} expression components, joints {', '.join(head.joint_names)}",
@@ -78,7 +86,9 @@ def _cmd_template(args: argparse.Namespace) -> int:
     config = TemplateConfig(enlarge_strength=args.enlarge_strength)
     template = prepare_template(head.arrays, config)
     vertices = template.base_vertices if args.base else template.enlarged_vertices
-    write_obj(args.out, vertices, template.head.faces, template.head.uv_coords, template.head.uv_faces)
+    write_obj(
+        args.out, vertices, template.head.faces, template.head.uv_coords, template.head.uv_faces
+    )
     for line in _describe_template(head, template):
         print(line)
     print(f"wrote {args.out}")
@@ -97,8 +107,12 @@ def _cmd_toy_world_check(args: argparse.Namespace) -> int:
     from .atomic import atomic_write
     from .toy_world.prior import PriorCheckConfig, check_prior, markdown, save_grid
 
-    config = PriorCheckConfig(per_prompt=args.samples, steps=args.steps, guidance_scale=args.guidance_scale,
-                              seed=args.seed)
+    config = PriorCheckConfig(
+        per_prompt=args.samples,
+        steps=args.steps,
+        guidance_scale=args.guidance_scale,
+        seed=args.seed,
+    )
     if args.landmarks:
         from .landmarks.detector import FaceMeshDetector
 
@@ -121,10 +135,19 @@ def _cmd_toy_world_measure(args: argparse.Namespace) -> int:
     groups = tuple(args.groups.split(",")) if args.groups else tuple(GROUPS)
     unknown = [g for g in groups if g not in GROUPS]
     if unknown:
-        raise ValueError(f"toy-world measure: unknown group(s) {', '.join(unknown)}; choose from {', '.join(GROUPS)}")
+        raise ValueError(
+            f"toy-world measure: unknown group(s) {', '.join(unknown)}; choose from {', '.join(GROUPS)}"
+        )
     seeds = tuple(range(args.seeds))
-    result = measure(args.out, plan(seeds, groups=groups), jobs=args.jobs, renders=args.renders, model=args.model,
-                     edit=not args.no_edit, iterations=args.iterations)
+    result = measure(
+        args.out,
+        plan(seeds, groups=groups),
+        jobs=args.jobs,
+        renders=args.renders,
+        model=args.model,
+        edit=not args.no_edit,
+        iterations=args.iterations,
+    )
     if "main" in groups:
         pictures(args.out, result)
     print(markdown(result))
@@ -140,7 +163,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _generate_config(args: argparse.Namespace):
     """The run's config from the command line: everything is ``build_config``'s, the flags are
     only names for settings."""
-    overrides = list(args.set or []) + setting_overrides(args, SETTING_FLAGS)  # after --set: the flag wins
+    overrides = list(args.set or []) + setting_overrides(
+        args, SETTING_FLAGS
+    )  # after --set: the flag wins
     return _config(args.prompt, args, overrides, ablate=args.ablate or ())
 
 
@@ -150,7 +175,14 @@ def _config(prompt: str, args: argparse.Namespace, overrides: list[str], ablate=
     from .train.config import build_config, load_config_file
 
     file = load_config_file(args.config) if args.config else None
-    return build_config(prompt, args.preset or DEFAULT_PRESET, file, overrides, ablate=ablate, iterations=args.iterations)
+    return build_config(
+        prompt,
+        args.preset or DEFAULT_PRESET,
+        file,
+        overrides,
+        ablate=ablate,
+        iterations=args.iterations,
+    )
 
 
 #: generate's preset when none is given: the paper's run (on a CPU only when asked for by name)
@@ -167,14 +199,20 @@ def check_cpu_preset(args: argparse.Namespace, config) -> None:
     from .device import resolve_device
 
     chose = args.preset is not None or args.iterations is not None or args.config is not None
-    if chose or config.schedule.iterations < 10_000 or resolve_device(config.run.device).type != "cpu":
+    if (
+        chose
+        or config.schedule.iterations < 10_000
+        or resolve_device(config.run.device).type != "cpu"
+    ):
         return
     hours = config.schedule.iterations * CPU_SECONDS_PER_SD15_ITERATION / 3600
-    raise ValueError(f"no --preset given: the default, the paper's {config.schedule.iterations:,} iterations, would "
-                     f"take about {hours:.0f} hours on this CPU at Stable Diffusion 1.5's size (about "
-                     f"{CPU_SECONDS_PER_SD15_ITERATION:g} s an iteration on a 2-core machine, more with its mask "
-                     "refreshes); give --preset paper to run it anyway, or choose --preset toy (the miniature "
-                     "world, minutes), smoke (a check) or fast, or run on a GPU (--device cuda)")
+    raise ValueError(
+        f"no --preset given: the default, the paper's {config.schedule.iterations:,} iterations, would "
+        f"take about {hours:.0f} hours on this CPU at Stable Diffusion 1.5's size (about "
+        f"{CPU_SECONDS_PER_SD15_ITERATION:g} s an iteration on a 2-core machine, more with its mask "
+        "refreshes); give --preset paper to run it anyway, or choose --preset toy (the miniature "
+        "world, minutes), smoke (a check) or fast, or run on a GPU (--device cuda)"
+    )
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
@@ -194,14 +232,24 @@ def _edit_config(args: argparse.Namespace):
 
     source = read_bundle(args.bundle)
     if Path(args.out).resolve() == source.folder.resolve():
-        raise ValueError(f"--out {args.out} is the source bundle: an edit never changes its source; choose another folder")
+        raise ValueError(
+            f"--out {args.out} is the source bundle: an edit never changes its source; choose another folder"
+        )
     state_path = source.folder / STATE_FILE
-    read_avatar_state(state_path)  # checked before anything loads: a clear refusal for older bundles
+    read_avatar_state(
+        state_path
+    )  # checked before anything loads: a clear refusal for older bundles
     base = dict(source.meta.get("config") or {})
     if not base:
         raise ValueError(f"{source.folder}: avatar.json has no 'config': cannot continue its run")
-    return edit_config(args.prompt, base, state_path, args.keep, args.iterations,
-                       setting_overrides(args, EDIT_FLAGS) + list(args.set or []))
+    return edit_config(
+        args.prompt,
+        base,
+        state_path,
+        args.keep,
+        args.iterations,
+        setting_overrides(args, EDIT_FLAGS) + list(args.set or []),
+    )
 
 
 def _cmd_edit(args: argparse.Namespace) -> int:
@@ -226,15 +274,23 @@ def _train(config, args: argparse.Namespace) -> int:
     if args.progress == "json":
         report = write_json_line
     else:
+
         def report(event: dict) -> None:
             if event.get("event") == PROGRESS:
                 bar.n = event["iteration"]
                 losses = event["losses"]
-                bar.set_postfix_str(f"{event['phase']} sds {losses['sds']:.3g}"
-                                    + (f" seg {losses['seg']:.3g}" if "seg" in losses else ""), refresh=False)
+                bar.set_postfix_str(
+                    f"{event['phase']} sds {losses['sds']:.3g}"
+                    + (f" seg {losses['seg']:.3g}" if "seg" in losses else ""),
+                    refresh=False,
+                )
                 bar.refresh()
-            elif event.get("event") in (NOTE, ROLLBACK):  # stderr, with the bar (tqdm.write's default is stdout)
+            elif event.get("event") in (
+                NOTE,
+                ROLLBACK,
+            ):  # stderr, with the bar (tqdm.write's default is stdout)
                 bar.write(f"diffhead: {event.get('message') or event}", file=sys.stderr)
+
     run_dir = run_folder(args.out)
     fresh = not run_dir.exists()
     try:
@@ -242,7 +298,9 @@ def _train(config, args: argparse.Namespace) -> int:
         if args.progress != "json":
             from tqdm import tqdm
 
-            bar = tqdm(total=config.schedule.iterations, desc="diffhead", unit="it", file=sys.stderr)
+            bar = tqdm(
+                total=config.schedule.iterations, desc="diffhead", unit="it", file=sys.stderr
+            )
             bar.n = trainer.state.iteration
         try:
             bundle = trainer.run(resume=args.resume)
@@ -277,8 +335,12 @@ def _batch_common_arguments(args: argparse.Namespace) -> tuple[str, ...]:
     """The generate arguments every avatar of the batch gets, before its row's ``--set``."""
     from .batch.rows import set_arguments
 
-    options = [a for name, flag in BATCH_OPTIONS if getattr(args, name) is not None
-               for a in (flag, str(getattr(args, name)))]
+    options = [
+        a
+        for name, flag in BATCH_OPTIONS
+        if getattr(args, name) is not None
+        for a in (flag, str(getattr(args, name)))
+    ]
     flags = setting_overrides(args, BATCH_FLAGS)
     return (*options, *set_arguments([*(args.set or []), *flags]))
 
@@ -292,8 +354,10 @@ def _check_row_applies(row, iterations: int | None) -> None:
     scaled = {f"schedule.{k}" for k in ("iterations", *SCALED_SCHEDULE_KEYS)}
     clash = [_key(o) for o in row.overrides if _key(o) in scaled]
     if iterations is not None and clash:
-        raise ValueError(f"setting {clash[0]}: the batch's --iterations {iterations} sets the schedule of every "
-                         "avatar (it would override this); drop one of them")
+        raise ValueError(
+            f"setting {clash[0]}: the batch's --iterations {iterations} sets the schedule of every "
+            "avatar (it would override this); drop one of them"
+        )
 
 
 def _batch_row_config(args: argparse.Namespace, row):
@@ -302,7 +366,12 @@ def _batch_row_config(args: argparse.Namespace, row):
     settings, its seed last."""
     import json
 
-    overrides = [*(args.set or []), *setting_overrides(args, BATCH_FLAGS), *row.overrides, f"run.seed={json.dumps(row.seed)}"]
+    overrides = [
+        *(args.set or []),
+        *setting_overrides(args, BATCH_FLAGS),
+        *row.overrides,
+        f"run.seed={json.dumps(row.seed)}",
+    ]
     return _config(row.prompt, args, overrides)
 
 
@@ -314,12 +383,18 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     from .batch.rows import ROW_SEED_KEY, read_rows
 
     if args.seeds is not None and args.seed is not None:
-        raise ValueError("--seeds and --seed: give one (N seeds 0..N-1 per prompt, or the one seed S)")
+        raise ValueError(
+            "--seeds and --seed: give one (N seeds 0..N-1 per prompt, or the one seed S)"
+        )
     if any(_key(o) == ROW_SEED_KEY for o in args.set or []):
-        raise ValueError(f"--set {ROW_SEED_KEY}: each avatar's seed is its row's (--seed S, --seeds N, or a row's "
-                         "\"seed\"); it names the avatar's folder and bundle")
+        raise ValueError(
+            f"--set {ROW_SEED_KEY}: each avatar's seed is its row's (--seed S, --seeds N, or a row's "
+            '"seed"); it names the avatar\'s folder and bundle'
+        )
     if not 0 < args.report_pending_after < float("inf"):
-        raise ValueError(f"--report-pending-after {args.report_pending_after:g}: must be a number of seconds above 0")
+        raise ValueError(
+            f"--report-pending-after {args.report_pending_after:g}: must be a number of seconds above 0"
+        )
     rows = read_rows(args.prompts, seeds=args.seeds, seed=args.seed)
     common = _batch_common_arguments(args)
 
@@ -332,23 +407,39 @@ def _cmd_batch(args: argparse.Namespace) -> int:
         if config.inputs.flame is not None:  # read once for all the rows that share it
             check_head_file_makes_bundle(config.inputs.flame)
 
-    settings = BatchSettings(out=args.out, args=common, engine=args.engine, address=args.address,
-                             device=requested_device(common), gpus_per_avatar=args.gpus_per_avatar,
-                             max_retries=args.max_retries, report_pending_after=args.report_pending_after)
-    report = (lambda event: print(event_line(event), flush=True)) if args.progress == "json" else None
+    settings = BatchSettings(
+        out=args.out,
+        args=common,
+        engine=args.engine,
+        address=args.address,
+        device=requested_device(common),
+        gpus_per_avatar=args.gpus_per_avatar,
+        max_retries=args.max_retries,
+        report_pending_after=args.report_pending_after,
+    )
+    report = (
+        (lambda event: print(event_line(event), flush=True)) if args.progress == "json" else None
+    )
     try:
         manifest = run_batch(rows, settings, report, check)
     except BatchInterrupted as stop:
         stopped = [e for e in stop.manifest.entries if e.status == "interrupted"]
-        print(f"diffhead batch: interrupted ({stop.signal_name}): {len(stopped)} avatars stopped at their checkpoints; "
-              f"run the same command again to resume ({stop.manifest.path})", file=sys.stderr)
+        print(
+            f"diffhead batch: interrupted ({stop.signal_name}): {len(stopped)} avatars stopped at their checkpoints; "
+            f"run the same command again to resume ({stop.manifest.path})",
+            file=sys.stderr,
+        )
         return EXIT_INTERRUPTED
     failed = [e for e in manifest.entries if e.status != "done"]
     if args.progress != "json":
-        print(f"diffhead batch: {len(manifest.entries) - len(failed)} of {len(manifest.entries)} avatars done "
-              f"({manifest.path})")
+        print(
+            f"diffhead batch: {len(manifest.entries) - len(failed)} of {len(manifest.entries)} avatars done "
+            f"({manifest.path})"
+        )
     for e in failed:
-        print(f"diffhead batch: '{e.prompt}' (seed {e.seed}) {e.status}: {e.error}", file=sys.stderr)
+        print(
+            f"diffhead batch: '{e.prompt}' (seed {e.seed}) {e.status}: {e.error}", file=sys.stderr
+        )
     return EXIT_FAILED if failed else 0
 
 
@@ -358,7 +449,9 @@ def _decoder(model: str | None, bundle, device: str):
 
     source = model or bundle.meta.get("config", {}).get("guidance", {}).get("model")
     if not source:
-        raise ValueError(f"{bundle.folder}: the bundle does not name its Stable Diffusion model; pass --model")
+        raise ValueError(
+            f"{bundle.folder}: the bundle does not name its Stable Diffusion model; pass --model"
+        )
     vae = load_vae(source, device)
     return lambda latents: vae_decode(vae, latents)
 
@@ -371,22 +464,37 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from .video import VideoConfig, check_video_targets, render_frames, write_video
 
     check_video_targets(args.out, args.png_dir, args.overwrite)  # before anything loads
-    config = VideoConfig(size=args.size, fps=args.fps or 25.0, texture=args.texture, geometry=args.geometry,
-                         background=args.background)
+    config = VideoConfig(
+        size=args.size,
+        fps=args.fps or 25.0,
+        texture=args.texture,
+        geometry=args.geometry,
+        background=args.background,
+    )
     bundle = read_bundle(args.bundle)
     device = resolve_device(args.device)
     if args.turntable:
-        views = turntable_views(args.frames or 120, bundle.num_expression, args.elevation, args.sweep)
+        views = turntable_views(
+            args.frames or 120, bundle.num_expression, args.elevation, args.sweep
+        )
     else:
         sequence = load_sequence(args.sequence)
         if args.fps is None and sequence.fps:
             config.fps = sequence.fps
-        views = sequence_views(sequence.expression, sequence.pose, args.azimuth, args.sway, args.elevation)
+        views = sequence_views(
+            sequence.expression, sequence.pose, args.azimuth, args.sway, args.elevation
+        )
         views = views[: args.frames] if args.frames else views
     decode = _decoder(args.model, bundle, device) if args.texture == "decoded" else None
     frames = render_frames(BundleViews(bundle, config.size, device), views, config, decode)
-    out = write_video(frames, args.out, config.fps, len(views), args.png_dir, overwrite=args.overwrite)
-    print(f"wrote {out} ({len(views)} frames at {config.fps:g} fps" + (f"; PNG frames in {args.png_dir}" if args.png_dir else "") + ")")
+    out = write_video(
+        frames, args.out, config.fps, len(views), args.png_dir, overwrite=args.overwrite
+    )
+    print(
+        f"wrote {out} ({len(views)} frames at {config.fps:g} fps"
+        + (f"; PNG frames in {args.png_dir}" if args.png_dir else "")
+        + ")"
+    )
     return 0
 
 
@@ -395,9 +503,16 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .device import resolve_device
 
     check_report_targets(args.json, args.markdown, args.overwrite)  # before anything loads
-    config = EvaluateConfig(clip_models=args.clip, renders=args.renders, size=args.size, seed=args.seed,
-                            texture=args.texture, sequence=args.sequence, extra_prompts=args.prompts,
-                            candidates=args.candidates)
+    config = EvaluateConfig(
+        clip_models=args.clip,
+        renders=args.renders,
+        size=args.size,
+        seed=args.seed,
+        texture=args.texture,
+        sequence=args.sequence,
+        extra_prompts=args.prompts,
+        candidates=args.candidates,
+    )
     device = resolve_device(args.device)
     decoders = {}
     if args.texture == "decoded":
@@ -412,8 +527,15 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from .profiling.bench import main as bench_main
 
-    return bench_main(device=args.device, as_json=args.json, repeats=args.repeats, size=args.size,
-                      stages=tuple(args.stages.split(",")), preset=args.preset, overrides=args.set)
+    return bench_main(
+        device=args.device,
+        as_json=args.json,
+        repeats=args.repeats,
+        size=args.size,
+        stages=tuple(args.stages.split(",")),
+        preset=args.preset,
+        overrides=args.set,
+    )
 
 
 def _cmd_landmarks(args: argparse.Namespace) -> int:
@@ -433,7 +555,9 @@ def _view_degrees(text: str) -> tuple[float, float]:
     try:
         azimuth, elevation = (float(x) for x in text.split(","))
     except ValueError:
-        raise ValueError(f"--held-out takes AZIMUTH,ELEVATION in degrees (e.g. 20,0), got {text!r}") from None
+        raise ValueError(
+            f"--held-out takes AZIMUTH,ELEVATION in degrees (e.g. 20,0), got {text!r}"
+        ) from None
     return azimuth, elevation
 
 
@@ -454,12 +578,21 @@ def _cmd_landmarks_embed(args: argparse.Namespace) -> int:
         arrays = standin_arrays()
     held_out = [_view_degrees(view) for view in args.held_out] if args.held_out else None
     with FaceMeshDetector(args.detector_python) as detect:
-        embedding, result = embed_head(arrays.v_template, arrays.faces, detect, EmbedConfig(size=args.size),
-                                       **({"held_out": held_out} if held_out else {}), ringnet=args.ringnet,
-                                       compare=args.compare, report=print)
+        embedding, result = embed_head(
+            arrays.v_template,
+            arrays.faces,
+            detect,
+            EmbedConfig(size=args.size),
+            **({"held_out": held_out} if held_out else {}),
+            ringnet=args.ringnet,
+            compare=args.compare,
+            report=print,
+        )
         write_embedding(args.out, embedding)
         if args.picture:
-            picture(arrays.v_template, arrays.faces, embedding, detect, args.picture, size=args.size)
+            picture(
+                arrays.v_template, arrays.faces, embedding, detect, args.picture, size=args.size
+            )
     for line in summary_lines(result):
         print(line)
     if args.json:
@@ -478,16 +611,31 @@ def _cmd_view(args: argparse.Namespace) -> int:
             return 0
     if args.source is None:
         raise ValueError("diffhead view: name a bundle folder or a .glb (or --install-three)")
-    return serve(args.source, port=args.port, sequence=args.sequence, three_dir=args.three,
-                 open_browser=not args.no_open, host=args.host)
+    return serve(
+        args.source,
+        port=args.port,
+        sequence=args.sequence,
+        three_dir=args.three,
+        open_browser=not args.no_open,
+        host=args.host,
+    )
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from .export import export_bundle
 
-    result = export_bundle(args.bundle, args.out, args.format, sequence=args.sequence, expression=args.expression,
-                           pose=args.pose, correctives=not args.no_correctives, overwrite=args.overwrite,
-                           python=args.python, verbose=args.verbose)
+    result = export_bundle(
+        args.bundle,
+        args.out,
+        args.format,
+        sequence=args.sequence,
+        expression=args.expression,
+        pose=args.pose,
+        correctives=not args.no_correctives,
+        overwrite=args.overwrite,
+        python=args.python,
+        verbose=args.verbose,
+    )
     for warning in result.warnings:
         print(f"diffhead export: warning: {warning}", file=sys.stderr)
     print(f"diffhead export: wrote {', '.join(result.files)}")
@@ -497,7 +645,11 @@ def _cmd_export(args: argparse.Namespace) -> int:
 #: the libraries' own chatter, off in our commands unless the user set these (issue 28 #1: a
 #: fallback warning per image processor and a "Writing model shards" bar per model drowned the
 #: progress); the user's own setting wins, e.g. TRANSFORMERS_VERBOSITY=info
-QUIET_LIBRARIES = {"TRANSFORMERS_VERBOSITY": "error", "DIFFUSERS_VERBOSITY": "error", "HF_HUB_DISABLE_PROGRESS_BARS": "1"}
+QUIET_LIBRARIES = {
+    "TRANSFORMERS_VERBOSITY": "error",
+    "DIFFUSERS_VERBOSITY": "error",
+    "HF_HUB_DISABLE_PROGRESS_BARS": "1",
+}
 
 
 def quiet_libraries() -> None:
@@ -530,11 +682,21 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return args.func(args)
-    except (HeadFileError, UnsafePickleError, ModelLoadError, BundleError, FileNotFoundError,
-            PermissionError, ValueError) as exc:
+    except (
+        HeadFileError,
+        UnsafePickleError,
+        ModelLoadError,
+        BundleError,
+        FileNotFoundError,
+        PermissionError,
+        ValueError,
+    ) as exc:
         print(error_line(str(exc)), file=sys.stderr)
         return EXIT_USAGE
-    except (FloatingPointError, OSError) as exc:  # a failed run, or a full disk: nothing is lost (atomic writes)
+    except (
+        FloatingPointError,
+        OSError,
+    ) as exc:  # a failed run, or a full disk: nothing is lost (atomic writes)
         print(error_line(str(exc)), file=sys.stderr)
         return EXIT_FAILED
     except KeyboardInterrupt:

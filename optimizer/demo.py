@@ -27,23 +27,33 @@ def run_demo(out: Path) -> int:
     from .train.config import build_config
     from .train.loop import Trainer
 
-    print("demo: the miniature world's small trained models (docs/toy_world.md), no downloads; they know only")
-    print("      the world's prompts (coloured heads, hats, hair): real avatars need Stable Diffusion, SAM and a GPU")
+    print(
+        "demo: the miniature world's small trained models (docs/toy_world.md), no downloads; they know only"
+    )
+    print(
+        "      the world's prompts (coloured heads, hats, hair): real avatars need Stable Diffusion, SAM and a GPU"
+    )
     config = build_config(DEMO_PROMPT, "toy", overrides={"run.device": "cpu"})
-    print(f"[1] prompt {DEMO_PROMPT!r}, the toy preset ({config.schedule.iterations} iterations, "
-          f"{config.render.render_size} px renders), the stand-in head")
+    print(
+        f"[1] prompt {DEMO_PROMPT!r}, the toy preset ({config.schedule.iterations} iterations, "
+        f"{config.render.render_size} px renders), the stand-in head"
+    )
 
     def report(event: dict) -> None:
         if event.get("event") == PROGRESS and event["iteration"] % 50 == 0:
-            print(f"    iteration {event['iteration']}/{event['total']} ({event['phase']}), "
-                  f"{event['it_per_s']:.1f} it/s, ETA {duration_text(event.get('eta_s'))}")
+            print(
+                f"    iteration {event['iteration']}/{event['total']} ({event['phase']}), "
+                f"{event['it_per_s']:.1f} it/s, ETA {duration_text(event.get('eta_s'))}"
+            )
         elif event.get("event") == NOTE:
             print(f"    {event['message']}")
 
     start = time.perf_counter()
     bundle = Trainer(config, out / DEMO_NAME, progress=report).run()
-    print(f"[2] avatar bundle written to {bundle} in {time.perf_counter() - start:.0f} s "
-          f"(previews in {bundle / 'previews'})")
+    print(
+        f"[2] avatar bundle written to {bundle} in {time.perf_counter() - start:.0f} s "
+        f"(previews in {bundle / 'previews'})"
+    )
     video = write_turntable(bundle, out / f"{DEMO_NAME}_turntable.mp4")
     print(f"    wrote {video}")
     return _demo_blender(bundle, out)
@@ -61,7 +71,9 @@ def write_turntable(bundle_dir: Path, out: Path, frames: int = 48, size: int = 2
     config = VideoConfig(size=size, fps=25.0, texture="baked", geometry=True, background=1.0)
     bundle = read_bundle(bundle_dir)
     views = turntable_views(frames, bundle.num_expression, 0.0, 360.0)
-    video = render_frames(BundleViews(bundle, config.size, torch.device("cpu")), views, config, None)
+    video = render_frames(
+        BundleViews(bundle, config.size, torch.device("cpu")), views, config, None
+    )
     return write_video(video, out, config.fps, len(views), None)
 
 
@@ -77,7 +89,9 @@ def _demo_blender(bundle: Path, out: Path) -> int:
     try:
         # --overwrite: a re-run of the demo replaces its own results, as it does the bundle and the video
         run_blender_batch("import", bundle, "--out", blend, "--render", png, "--overwrite")
-        print(f"[3] imported into Blender as a rigged head: {blend}; rendered at a non-neutral expression: {png}")
+        print(
+            f"[3] imported into Blender as a rigged head: {blend}; rendered at a non-neutral expression: {png}"
+        )
         export_bundle(bundle, glb, "glb", overwrite=True)
     except ExportError as exc:
         print(error_line(f"the Blender step failed: {exc}"), file=sys.stderr)
@@ -91,11 +105,13 @@ def _demo_blender(bundle: Path, out: Path) -> int:
 def next_steps(out: Path) -> list[str]:
     """What a user runs after the demo (issue 28: the demo's last lines said nothing of it): another
     prompt of the world, the viewer, an export; the README's Next steps give the same."""
-    return ["next:",
-            f'  diffhead generate "a red person with white hair" --preset toy --out {out / "red"}   # another of the '
-            "world's prompts, about 2 minutes",
-            f"  diffhead view {out / DEMO_NAME}                  # the avatar in the browser (once: diffhead view "
-            "--install-three)",
-            f"  diffhead export {out / DEMO_NAME} --out {out / (DEMO_NAME + '.fbx')}"
-            "   # GLB, FBX or OBJ for an engine",
-            "  real avatars of any prompt: README.md, Real use (FLAME, Stable Diffusion, SAM, a GPU)"]
+    return [
+        "next:",
+        f'  diffhead generate "a red person with white hair" --preset toy --out {out / "red"}   # another of the '
+        "world's prompts, about 2 minutes",
+        f"  diffhead view {out / DEMO_NAME}                  # the avatar in the browser (once: diffhead view "
+        "--install-three)",
+        f"  diffhead export {out / DEMO_NAME} --out {out / (DEMO_NAME + '.fbx')}"
+        "   # GLB, FBX or OBJ for an engine",
+        "  real avatars of any prompt: README.md, Real use (FLAME, Stable Diffusion, SAM, a GPU)",
+    ]

@@ -15,7 +15,9 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda: no CUDA device is available (torch.cuda.is_available() is False)")
+        raise ValueError(
+            "--device cuda: no CUDA device is available (torch.cuda.is_available() is False)"
+        )
     return torch.device(name)
 
 
@@ -42,5 +44,9 @@ def upload(tensor: Tensor, device: torch.device | str) -> Tensor:
     if same_device(tensor.device, device):
         return tensor
     if tensor.device.type == "cpu" and device.type != "cpu":
-        return tensor.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else tensor.to(device)
+        return (
+            tensor.pin_memory().to(device, non_blocking=True)
+            if device.type == "cuda"
+            else tensor.to(device)
+        )
     return tensor.to(device)

@@ -21,8 +21,16 @@ from pathlib import Path
 from diffhead_formats.child import OptimiserProcess
 from diffhead_formats.protocol import DONE, ERROR_PREFIX, NOTE
 
-__all__ = ["ExportError", "BlenderResult", "ADDON_DIR", "FORMATS", "blender_problem", "run_blender_batch",
-           "export_bundle", "export_format"]
+__all__ = [
+    "ExportError",
+    "BlenderResult",
+    "ADDON_DIR",
+    "FORMATS",
+    "blender_problem",
+    "run_blender_batch",
+    "export_bundle",
+    "export_format",
+]
 
 #: the add-on, beside this package in a clone of the repository
 ADDON_DIR = Path(__file__).resolve().parents[1] / "blender_addon"
@@ -45,15 +53,21 @@ def blender_problem(python: str = sys.executable) -> str | None:
     beside this installation, or this Python has no ``bpy`` (another ``python`` is trusted, and
     its failure reported when it runs)."""
     if not (ADDON_DIR / "batch.py").is_file():
-        return (f"the Blender add-on is not beside this installation ({ADDON_DIR}): run diffhead from a clone of "
-                "the repository (pip install -e .), or export in Blender (Diffhead panel > Export)")
+        return (
+            f"the Blender add-on is not beside this installation ({ADDON_DIR}): run diffhead from a clone of "
+            "the repository (pip install -e .), or export in Blender (Diffhead panel > Export)"
+        )
     if python == sys.executable and importlib.util.find_spec("bpy") is None:
-        return ("this Python has no bpy, Blender's module: pip install 'bpy==5.0.1' (the `blender` extra; it needs "
-                "numpy < 2), or give --python with an environment that has it")
+        return (
+            "this Python has no bpy, Blender's module: pip install 'bpy==5.0.1' (the `blender` extra; it needs "
+            "numpy < 2), or give --python with an environment that has it"
+        )
     return None
 
 
-def run_blender_batch(command: str, *arguments: str, python: str = sys.executable, verbose: bool = False) -> BlenderResult:
+def run_blender_batch(
+    command: str, *arguments: str, python: str = sys.executable, verbose: bool = False
+) -> BlenderResult:
     """``python -m blender_addon.batch COMMAND ARGUMENTS --progress json``, from any folder;
     :class:`ExportError` when it cannot start or fails (with the child's error, else the last lines
     of its log). ``verbose``: Blender's own lines go to stderr as they come."""
@@ -61,8 +75,11 @@ def run_blender_batch(command: str, *arguments: str, python: str = sys.executabl
     if problem is not None:
         raise ExportError(problem)
     path = os.pathsep.join([str(ADDON_DIR.parent), *filter(None, [os.environ.get("PYTHONPATH")])])
-    process = OptimiserProcess([python, "-m", "blender_addon.batch", command, *map(str, arguments), "--progress", "json"],
-                               env={"PYTHONPATH": path}, keep_stderr=not verbose)
+    process = OptimiserProcess(
+        [python, "-m", "blender_addon.batch", command, *map(str, arguments), "--progress", "json"],
+        env={"PYTHONPATH": path},
+        keep_stderr=not verbose,
+    )
     log: list[str] = []
 
     def other(line: str) -> None:
@@ -92,7 +109,7 @@ def run_blender_batch(command: str, *arguments: str, python: str = sys.executabl
     if code != 0 or not files:
         error = process.error(tail=5)
         if error.startswith(ERROR_PREFIX):  # the add-on's own message names the file and the fix
-            raise ExportError(error[len(ERROR_PREFIX):].strip())
+            raise ExportError(error[len(ERROR_PREFIX) :].strip())
         tail = "\n".join(line for line in log if line.strip())[-800:]
         raise ExportError(f"Blender's {command} failed (exit {code}): {tail or error}")
     return BlenderResult(files, warnings, log)
@@ -104,17 +121,30 @@ def export_format(out: str, fmt: str | None) -> str:
     suffix = Path(out).suffix.lower().lstrip(".")
     if fmt is None:
         if suffix not in FORMATS:
-            raise ExportError(f"--out {out}: give --format ({'/'.join(FORMATS)}) or end the file name in "
-                              f"{', '.join('.' + f for f in FORMATS)}")
+            raise ExportError(
+                f"--out {out}: give --format ({'/'.join(FORMATS)}) or end the file name in "
+                f"{', '.join('.' + f for f in FORMATS)}"
+            )
         return suffix
     if suffix in FORMATS and suffix != fmt:
-        raise ExportError(f"--out {out} ends in .{suffix}, but --format is {fmt}: name the file .{fmt}")
+        raise ExportError(
+            f"--out {out} ends in .{suffix}, but --format is {fmt}: name the file .{fmt}"
+        )
     return fmt
 
 
-def export_bundle(bundle: str | os.PathLike, out: str | os.PathLike, fmt: str | None = None, sequence: str | None = None,
-                  expression: str | None = None, pose: str | None = None, correctives: bool = True,
-                  overwrite: bool = False, python: str = sys.executable, verbose: bool = False) -> BlenderResult:
+def export_bundle(
+    bundle: str | os.PathLike,
+    out: str | os.PathLike,
+    fmt: str | None = None,
+    sequence: str | None = None,
+    expression: str | None = None,
+    pose: str | None = None,
+    correctives: bool = True,
+    overwrite: bool = False,
+    python: str = sys.executable,
+    verbose: bool = False,
+) -> BlenderResult:
     """Export ``bundle`` as a rigged GLB / FBX (``sequence``: a FLAME parameter sequence as its
     animation) or a posed OBJ (``expression``, ``pose``: comma-separated values) to ``out``.
     The bundle and the sequence are read here first, so that a broken one is named before
@@ -123,7 +153,9 @@ def export_bundle(bundle: str | os.PathLike, out: str | os.PathLike, fmt: str | 
 
     fmt = export_format(str(out), fmt)
     if not overwrite and (os.path.lexists(out)):
-        raise ExportError(f"--out {out}: exists; give --overwrite to replace it, or choose another name")
+        raise ExportError(
+            f"--out {out}: exists; give --overwrite to replace it, or choose another name"
+        )
     read_bundle(bundle)
     if sequence is not None:
         from diffhead_formats.sequence import load_sequence
@@ -134,7 +166,9 @@ def export_bundle(bundle: str | os.PathLike, out: str | os.PathLike, fmt: str | 
         arguments += ["--sequence", str(Path(sequence).resolve())]
     for flag, values in (("--expression", expression), ("--pose", pose)):
         if values is not None:
-            arguments.append(f"{flag}={values}")  # "=": a value that starts with "-" is not an option
+            arguments.append(
+                f"{flag}={values}"
+            )  # "=": a value that starts with "-" is not an option
     if not correctives:
         arguments.append("--no-correctives")
     if overwrite:

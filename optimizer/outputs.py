@@ -36,9 +36,25 @@ from diffhead_formats import layout
 from diffhead_formats.jsontext import loads as json_loads
 from diffhead_formats.layout import bundle_identity, bundle_meta
 
-__all__ = ["OutputError", "MARKER", "RUN_MARKER", "RUN_FILES", "BUNDLE_NAMES", "bundle_meta", "bundle_identity",
-           "check_bundle_target", "check_file_target", "foreign_entries", "recover_leftovers", "remove_marked",
-           "retire_old_bundle", "check_run_dir", "make_run_dir", "clean_run_dir", "OutputLock"]
+__all__ = [
+    "OutputError",
+    "MARKER",
+    "RUN_MARKER",
+    "RUN_FILES",
+    "BUNDLE_NAMES",
+    "bundle_meta",
+    "bundle_identity",
+    "check_bundle_target",
+    "check_file_target",
+    "foreign_entries",
+    "recover_leftovers",
+    "remove_marked",
+    "retire_old_bundle",
+    "check_run_dir",
+    "make_run_dir",
+    "clean_run_dir",
+    "OutputLock",
+]
 
 #: inside a temporary or set-aside bundle folder: this folder was made by diffhead's bundle writer
 MARKER = ".diffhead-partial"
@@ -48,8 +64,17 @@ RUN_MARKER = ".diffhead-run"
 RUN_FILES = frozenset({RUN_MARKER, layout.CHECKPOINT_FILE, layout.PREVIEWS_DIR, "standin", "lock"})
 #: the top-level names a bundle writer writes (``docs/bundle.md``); inside ``previews/`` only the
 #: images its ``avatar.json`` lists are ours. Anything else in a bundle folder is the user's.
-BUNDLE_NAMES = frozenset({layout.META_FILE, layout.ARRAYS_FILE, layout.TEXTURE_FILE, layout.LATENT_FILE,
-                          layout.STATE_FILE, layout.PREVIEWS_DIR, MARKER})
+BUNDLE_NAMES = frozenset(
+    {
+        layout.META_FILE,
+        layout.ARRAYS_FILE,
+        layout.TEXTURE_FILE,
+        layout.LATENT_FILE,
+        layout.STATE_FILE,
+        layout.PREVIEWS_DIR,
+        MARKER,
+    }
+)
 
 
 class OutputError(ValueError):
@@ -58,7 +83,9 @@ class OutputError(ValueError):
 
 def _names(names: list[str], limit: int = 5) -> str:
     """``a, b, c, ... (N entries)``: the first ``limit`` of ``names``."""
-    return ", ".join(names[:limit]) + (f", ... ({len(names)} entries)" if len(names) > limit else "")
+    return ", ".join(names[:limit]) + (
+        f", ... ({len(names)} entries)" if len(names) > limit else ""
+    )
 
 
 def _listing(folder: Path, limit: int = 3) -> str:
@@ -77,7 +104,9 @@ def foreign_entries(folder: Path, meta: dict[str, Any] | None = None) -> list[st
     out = [name for name in os.listdir(folder) if name not in BUNDLE_NAMES]
     previews = folder / "previews"
     if previews.is_dir() and not previews.is_symlink():
-        out += [f"previews/{name}" for name in os.listdir(previews) if f"previews/{name}" not in ours]
+        out += [
+            f"previews/{name}" for name in os.listdir(previews) if f"previews/{name}" not in ours
+        ]
     return sorted(out)
 
 
@@ -90,8 +119,13 @@ def _inside_bundle(out: Path) -> Path | None:
     return None
 
 
-def check_bundle_target(out: str | os.PathLike, prompt: str | None = None, seed: int | None = None,
-                        overwrite: bool = False, flag: str = "--out") -> list[str]:
+def check_bundle_target(
+    out: str | os.PathLike,
+    prompt: str | None = None,
+    seed: int | None = None,
+    overwrite: bool = False,
+    flag: str = "--out",
+) -> list[str]:
     """Refuse (:class:`OutputError`) a bundle destination that is not ours to replace; return notes
     (a replaced bundle's notes name the user's files it keeps: :func:`foreign_entries`).
 
@@ -106,19 +140,25 @@ def check_bundle_target(out: str | os.PathLike, prompt: str | None = None, seed:
         raise OutputError(f"{flag} {out}: {blocking} is a file, not a folder; choose another path")
     host = _inside_bundle(out)
     if host is not None:
-        raise OutputError(f"{flag} {out}: is inside the diffhead bundle {host}; a bundle never holds another "
-                          "(and an edit never writes into its source): choose a folder outside it")
+        raise OutputError(
+            f"{flag} {out}: is inside the diffhead bundle {host}; a bundle never holds another "
+            "(and an edit never writes into its source): choose a folder outside it"
+        )
     if not out.exists():
         return []
     if not out.is_dir():
-        raise OutputError(f"{flag} {out}: exists and is a file, not a diffhead bundle folder; choose another path "
-                          "(diffhead never replaces it, even with --overwrite)")
+        raise OutputError(
+            f"{flag} {out}: exists and is a file, not a diffhead bundle folder; choose another path "
+            "(diffhead never replaces it, even with --overwrite)"
+        )
     if not any(out.iterdir()):
         return []
     meta = bundle_meta(out)
     if meta is None:
-        raise OutputError(f"{flag} {out}: exists and is not a diffhead bundle (holds {_listing(out)}); choose another "
-                          "folder (diffhead never deletes it, even with --overwrite)")
+        raise OutputError(
+            f"{flag} {out}: exists and is not a diffhead bundle (holds {_listing(out)}); choose another "
+            "folder (diffhead never deletes it, even with --overwrite)"
+        )
     foreign = foreign_entries(out, meta)
     kept = [f"keeping what diffhead did not write in {out}: {_names(foreign)}"] if foreign else []
     if prompt is None:
@@ -126,21 +166,29 @@ def check_bundle_target(out: str | os.PathLike, prompt: str | None = None, seed:
     old_prompt, old_seed = bundle_identity(meta)
     if (old_prompt, old_seed) != (prompt, seed):
         if not overwrite:
-            raise OutputError(f"{flag} {out}: holds the avatar of {old_prompt!r} (seed {old_seed}), not of {prompt!r} "
-                              f"(seed {seed}); one avatar per folder: choose another folder or pass --overwrite")
-        return [f"--overwrite: replacing the avatar of {old_prompt!r} (seed {old_seed}) in {out}"] + kept
+            raise OutputError(
+                f"{flag} {out}: holds the avatar of {old_prompt!r} (seed {old_seed}), not of {prompt!r} "
+                f"(seed {seed}); one avatar per folder: choose another folder or pass --overwrite"
+            )
+        return [
+            f"--overwrite: replacing the avatar of {old_prompt!r} (seed {old_seed}) in {out}"
+        ] + kept
     return [f"replacing the earlier bundle of {prompt!r} (seed {seed}) in {out}"] + kept
 
 
-def check_file_target(path: str | os.PathLike, ours: bool, overwrite: bool = False, flag: str = "--out") -> None:
+def check_file_target(
+    path: str | os.PathLike, ours: bool, overwrite: bool = False, flag: str = "--out"
+) -> None:
     """A single-file output (a video, a report): refuse a folder or link there, always, and an
     existing file unless it is ``ours`` (one we wrote, judged by the caller) or ``overwrite``."""
     path = Path(path)
     if path.is_symlink() or (path.exists() and not path.is_file()):
         raise OutputError(f"{flag} {path}: exists and is not a file; choose another path")
     if path.exists() and not ours and not overwrite:
-        raise OutputError(f"{flag} {path}: exists and was not written by diffhead; choose another path or "
-                          "pass --overwrite")
+        raise OutputError(
+            f"{flag} {path}: exists and was not written by diffhead; choose another path or "
+            "pass --overwrite"
+        )
 
 
 def _siblings(out: Path, suffix: str) -> list[Path]:
@@ -148,8 +196,10 @@ def _siblings(out: Path, suffix: str) -> list[Path]:
     if not parent.is_dir():
         return []
     prefix = f".{out.name}."
-    return sorted((p for p in parent.iterdir() if p.name.startswith(prefix) and p.name.endswith(suffix)),
-                  key=lambda p: p.stat().st_mtime if p.exists() else 0)
+    return sorted(
+        (p for p in parent.iterdir() if p.name.startswith(prefix) and p.name.endswith(suffix)),
+        key=lambda p: p.stat().st_mtime if p.exists() else 0,
+    )
 
 
 def remove_marked(folder: Path) -> None:
@@ -200,8 +250,10 @@ def retire_old_bundle(old: Path, out: Path) -> list[str]:
     left = set(os.listdir(old)) - {MARKER}
     if left:
         named = clashes or sorted(left)
-        return [f"kept {old}: it holds {_names(named)} of yours, whose names the new bundle in {out} also has; "
-                "move them by hand"]
+        return [
+            f"kept {old}: it holds {_names(named)} of yours, whose names the new bundle in {out} also has; "
+            "move them by hand"
+        ]
     (old / MARKER).unlink(missing_ok=True)
     old.rmdir()
     return []
@@ -227,39 +279,60 @@ def recover_leftovers(out: str | os.PathLike) -> list[str]:
             os.replace(keep, out)
             (out / MARKER).unlink(missing_ok=True)
             olds.remove(keep)
-            notes.append(f"restored the bundle {out} from {keep.name}, set aside by an interrupted write")
+            notes.append(
+                f"restored the bundle {out} from {keep.name}, set aside by an interrupted write"
+            )
     elif out.is_dir():
         (out / MARKER).unlink(missing_ok=True)  # a write cut short right after its last rename
     for p in olds:
         if out.is_dir() and bundle_meta(out) is not None:
-            notes += retire_old_bundle(p, out) or [f"finished replacing {out.name}: removed {p.name}, left by an "
-                                                    "interrupted write (what you kept in it is in the bundle)"]
+            notes += retire_old_bundle(p, out) or [
+                f"finished replacing {out.name}: removed {p.name}, left by an "
+                "interrupted write (what you kept in it is in the bundle)"
+            ]
         else:
-            notes.append(f"left alone beside {out.name}: {p.name}, an earlier bundle set aside by an interrupted "
-                         f"write, since {out.name} is not a bundle now")
+            notes.append(
+                f"left alone beside {out.name}: {p.name}, an earlier bundle set aside by an interrupted "
+                f"write, since {out.name} is not a bundle now"
+            )
     for p in [p for p in _siblings(out, ".tmp") if p.is_dir() and (p / MARKER).is_file()]:
         remove_marked(p)
         notes.append(f"removed {p.name}, left by an interrupted write")
-    unmarked = [p.name for p in _siblings(out, ".old") + _siblings(out, ".tmp") if not (p / MARKER).is_file()]
+    unmarked = [
+        p.name
+        for p in _siblings(out, ".old") + _siblings(out, ".tmp")
+        if not (p / MARKER).is_file()
+    ]
     if unmarked:
-        notes.append(f"left alone beside {out.name} (not marked as diffhead's): {', '.join(unmarked)}")
+        notes.append(
+            f"left alone beside {out.name} (not marked as diffhead's): {', '.join(unmarked)}"
+        )
     return notes
 
 
 # -- the run folder --------------------------------------------------------------------------------
+
 
 def check_run_dir(run_dir: Path) -> None:
     """``OUT.run`` must be absent, empty or ours: marked with :data:`RUN_MARKER`. An unmarked
     one is the user's whatever its entries are called (a ``previews/`` of theirs would otherwise
     be emptied at the end of the run)."""
     if run_dir.is_symlink() or (run_dir.exists() and not run_dir.is_dir()):
-        raise OutputError(f"{run_dir}: exists and is not diffhead's run folder; move it away (diffhead keeps its "
-                          "checkpoint there)")
+        raise OutputError(
+            f"{run_dir}: exists and is not diffhead's run folder; move it away (diffhead keeps its "
+            "checkpoint there)"
+        )
     if run_dir.is_dir() and not (run_dir / RUN_MARKER).is_file() and os.listdir(run_dir):
-        legacy = ("; if an earlier diffhead made it, mark it as diffhead's with `touch "
-                  f"{run_dir / RUN_MARKER}`" if set(os.listdir(run_dir)) <= RUN_FILES else "")
-        raise OutputError(f"{run_dir}: exists and is not diffhead's run folder (holds {_listing(run_dir)}) "
-                          f"without its {RUN_MARKER} marker; move it away (diffhead keeps its checkpoint there){legacy}")
+        legacy = (
+            "; if an earlier diffhead made it, mark it as diffhead's with `touch "
+            f"{run_dir / RUN_MARKER}`"
+            if set(os.listdir(run_dir)) <= RUN_FILES
+            else ""
+        )
+        raise OutputError(
+            f"{run_dir}: exists and is not diffhead's run folder (holds {_listing(run_dir)}) "
+            f"without its {RUN_MARKER} marker; move it away (diffhead keeps its checkpoint there){legacy}"
+        )
 
 
 def make_run_dir(run_dir: Path) -> bool:
@@ -286,7 +359,9 @@ def clean_run_dir(run_dir: Path) -> list[str]:
         (run_dir / name).unlink(missing_ok=True)
     rest = os.listdir(run_dir)
     if rest:
-        return [f"left {run_dir} in place: it also holds {', '.join(sorted(rest)[:3])}, which diffhead did not write"]
+        return [
+            f"left {run_dir} in place: it also holds {', '.join(sorted(rest)[:3])}, which diffhead did not write"
+        ]
     run_dir.rmdir()
     return []
 
@@ -312,10 +387,16 @@ class OutputLock:
             return {}
 
     def _refuse(self, holder: dict[str, Any]) -> None:
-        since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(holder["start"])) if "start" in holder else "?"
-        raise OutputError(f"{self.path}: another diffhead run (pid {holder.get('pid', '?')} on "
-                          f"{holder.get('host', '?')}, since {since}) is writing this output; wait for it or "
-                          "choose another --out")
+        since = (
+            time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(holder["start"]))
+            if "start" in holder
+            else "?"
+        )
+        raise OutputError(
+            f"{self.path}: another diffhead run (pid {holder.get('pid', '?')} on "
+            f"{holder.get('host', '?')}, since {since}) is writing this output; wait for it or "
+            "choose another --out"
+        )
 
     def acquire(self) -> "OutputLock":
         info = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "start": time.time()})
@@ -330,7 +411,9 @@ class OutputLock:
                 except FileExistsError:
                     holder = self._holder(self.path)
                     if holder.get("host") == socket.gethostname() and not _alive(holder.get("pid")):
-                        self.notes.append(f"took over the stale lock {self.path} of pid {holder.get('pid')}")
+                        self.notes.append(
+                            f"took over the stale lock {self.path} of pid {holder.get('pid')}"
+                        )
                         self.path.unlink(missing_ok=True)
                         continue
                     self._refuse(holder)
@@ -349,9 +432,13 @@ class OutputLock:
                     os.close(fd)
                     continue
                 stale = self._holder(self.path)
-                if stale.get("pid") is not None:  # its holder died without removing it (the flock died with it)
-                    self.notes.append(f"took over the lock {self.path} left by pid {stale.get('pid')} "
-                                      f"on {stale.get('host', '?')}, which no longer holds it")
+                if (
+                    stale.get("pid") is not None
+                ):  # its holder died without removing it (the flock died with it)
+                    self.notes.append(
+                        f"took over the lock {self.path} left by pid {stale.get('pid')} "
+                        f"on {stale.get('host', '?')}, which no longer holds it"
+                    )
             os.ftruncate(fd, 0)
             os.write(fd, info.encode())
             self._fd = fd

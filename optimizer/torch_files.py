@@ -34,9 +34,13 @@ def load_failure(exc: BaseException) -> str:
     if text.startswith("Weights only load failed"):
         name = re.search(r"GLOBAL ([\w.]+)", text)
         opcode = re.search(r"Unsupported operand (\d+)", text)
-        what = (f"it holds {name.group(1)}, which is not a tensor or plain data" if name
-                else f"it uses pickle opcode {opcode.group(1)}, which no tensor file needs" if opcode
-                else "it holds objects other than tensors and plain data")
+        what = (
+            f"it holds {name.group(1)}, which is not a tensor or plain data"
+            if name
+            else f"it uses pickle opcode {opcode.group(1)}, which no tensor file needs"
+            if opcode
+            else "it holds objects other than tensors and plain data"
+        )
         return f"refused: {what} (nothing in it was run)"
     line = text.strip().splitlines()[0][:200] if text.strip() else "no detail"
     return f"{type(exc).__name__}: {line}"

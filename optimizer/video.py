@@ -53,20 +53,30 @@ class VideoConfig:
         if self.texture not in ("baked", "decoded"):
             raise ValueError(f"texture must be 'baked' or 'decoded', got {self.texture!r}")
         if self.size % 16:
-            raise ValueError(f"video size must be a multiple of 16 (H.264 macroblocks), got {self.size}")
+            raise ValueError(
+                f"video size must be a multiple of 16 (H.264 macroblocks), got {self.size}"
+            )
         if self.fps <= 0:
             raise ValueError(f"fps must be positive, got {self.fps}")
 
 
-def render_frames(views_of: BundleViews, views: list[View], config: VideoConfig,
-                  decode: Callable[[Tensor], Tensor] | None = None) -> Iterator[np.ndarray]:
+def render_frames(
+    views_of: BundleViews,
+    views: list[View],
+    config: VideoConfig,
+    decode: Callable[[Tensor], Tensor] | None = None,
+) -> Iterator[np.ndarray]:
     """Yield ``(size, size or 2 size, 3)`` uint8 frames, one per view."""
     if config.texture == "decoded" and decode is None:
-        raise ValueError("texture='decoded' needs the VAE decoder (pass the Stable Diffusion model)")
+        raise ValueError(
+            "texture='decoded' needs the VAE decoder (pass the Stable Diffusion model)"
+        )
     for s in range(0, len(views), config.batch):
-        batch = views[s:s + config.batch]
+        batch = views[s : s + config.batch]
         background = torch.full((len(batch), 3, config.size, config.size), float(config.background))
-        images = views_of.textured(batch, background, decode if config.texture == "decoded" else None)
+        images = views_of.textured(
+            batch, background, decode if config.texture == "decoded" else None
+        )
         if config.geometry:
             images = torch.cat([images, views_of.geometry(batch, background)], dim=3)
         for image in images:
@@ -82,8 +92,9 @@ def _is_our_video(path: Path) -> bool:
         return VIDEO_TAG in head or VIDEO_TAG in fh.read(chunk)
 
 
-def check_video_targets(out: str | os.PathLike, png_dir: str | os.PathLike | None = None,
-                        overwrite: bool = False) -> None:
+def check_video_targets(
+    out: str | os.PathLike, png_dir: str | os.PathLike | None = None, overwrite: bool = False
+) -> None:
     """Refuse (:class:`~optimizer.outputs.OutputError`, exit 2) outputs a render must not replace;
     read-only, so the CLI calls it before anything loads."""
     from .outputs import OutputError, check_file_target
@@ -95,15 +106,30 @@ def check_video_targets(out: str | os.PathLike, png_dir: str | os.PathLike | Non
     if png_dir is not None:
         png_dir = Path(png_dir)
         if png_dir.is_symlink() or (png_dir.exists() and not png_dir.is_dir()):
-            raise OutputError(f"--png-dir {png_dir}: exists and is not a folder; choose another path")
-        other = sorted(p.name for p in png_dir.iterdir() if not _FRAME.fullmatch(p.name)) if png_dir.is_dir() else []
+            raise OutputError(
+                f"--png-dir {png_dir}: exists and is not a folder; choose another path"
+            )
+        other = (
+            sorted(p.name for p in png_dir.iterdir() if not _FRAME.fullmatch(p.name))
+            if png_dir.is_dir()
+            else []
+        )
         if other:
-            raise OutputError(f"--png-dir {png_dir}: holds {', '.join(other[:3])}, not only frame_NNNN.png files; "
-                              "choose another folder (diffhead replaces only its own frames)")
+            raise OutputError(
+                f"--png-dir {png_dir}: holds {', '.join(other[:3])}, not only frame_NNNN.png files; "
+                "choose another folder (diffhead replaces only its own frames)"
+            )
 
 
-def write_video(frames: Iterable[np.ndarray], out: str | os.PathLike, fps: float, total: int,
-                png_dir: str | os.PathLike | None = None, progress: bool = True, overwrite: bool = False) -> Path:
+def write_video(
+    frames: Iterable[np.ndarray],
+    out: str | os.PathLike,
+    fps: float,
+    total: int,
+    png_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> Path:
     """Encode ``frames`` to ``out`` (.mp4), optionally also writing ``png_dir/frame_0000.png``...
 
     Refuses what :func:`check_video_targets` refuses (``overwrite``: any existing file at ``out``).
@@ -119,19 +145,32 @@ def write_video(frames: Iterable[np.ndarray], out: str | os.PathLike, fps: float
     os.close(fd)
     tmp = Path(tmp)
     png_tmp = None
-    if png_dir is not None:  # frames go to a fresh sibling folder, moved in once the video is complete
+    if (
+        png_dir is not None
+    ):  # frames go to a fresh sibling folder, moved in once the video is complete
         png_dir = Path(png_dir)
         png_dir.parent.mkdir(parents=True, exist_ok=True)
-        png_tmp = Path(tempfile.mkdtemp(dir=png_dir.parent, prefix=f".{png_dir.name}.", suffix=".partial"))
+        png_tmp = Path(
+            tempfile.mkdtemp(dir=png_dir.parent, prefix=f".{png_dir.name}.", suffix=".partial")
+        )
     writer = None
     try:
-        for i, frame in enumerate(tqdm(frames, total=total, desc="render", unit="frame", disable=not progress)):
+        for i, frame in enumerate(
+            tqdm(frames, total=total, desc="render", unit="frame", disable=not progress)
+        ):
             if writer is None:
                 h, w = frame.shape[:2]
-                writer = imageio_ffmpeg.write_frames(str(tmp), (w, h), fps=fps, codec="libx264",
-                                                     pix_fmt_out="yuv420p", quality=8, macro_block_size=16,
-                                                     ffmpeg_log_level="error",
-                                                     output_params=["-metadata", f"comment={VIDEO_TAG.decode()}"])
+                writer = imageio_ffmpeg.write_frames(
+                    str(tmp),
+                    (w, h),
+                    fps=fps,
+                    codec="libx264",
+                    pix_fmt_out="yuv420p",
+                    quality=8,
+                    macro_block_size=16,
+                    ffmpeg_log_level="error",
+                    output_params=["-metadata", f"comment={VIDEO_TAG.decode()}"],
+                )
                 writer.send(None)  # start the encoder
             writer.send(np.ascontiguousarray(frame))
             if png_tmp is not None:

@@ -29,7 +29,9 @@ def offline_models(tmp_path_factory) -> dict:
 def tiny_guidance(offline_models):
     from optimizer.guidance import GuidanceConfig, StableDiffusionGuidance
 
-    return StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"]), tiny_vae=str(offline_models["taesd"])))
+    return StableDiffusionGuidance(
+        GuidanceConfig(model=str(offline_models["sd"]), tiny_vae=str(offline_models["taesd"]))
+    )
 
 
 @pytest.fixture(scope="session")
@@ -85,13 +87,22 @@ def real_flame_arrays(flame_partial: dict):
     head = ~regions["eyeballs"]
     J_regressor = np.zeros((5, V))
     lower = np.flatnonzero(regions["lower_neck"])
+
     def nearest(point, k=20):
         d = np.where(head, np.linalg.norm(v - point, axis=1), np.inf)
         return np.argsort(d)[:k]
 
     neck_ring = nearest([0.0, -0.09, -0.03], 40)
     jaw = nearest([0.0, -0.03, -0.01])
-    for j, idx in enumerate([np.concatenate([lower, neck_ring]), neck_ring, jaw, np.flatnonzero(left), np.flatnonzero(right)]):
+    for j, idx in enumerate(
+        [
+            np.concatenate([lower, neck_ring]),
+            neck_ring,
+            jaw,
+            np.flatnonzero(left),
+            np.flatnonzero(right),
+        ]
+    ):
         J_regressor[j, idx] = 1.0 / len(idx)
     weights = np.zeros((V, 5))
     weights[left, 3] = weights[right, 4] = 1.0

@@ -24,8 +24,16 @@ def random_flame(seed: int = 0, num_components: int = 400) -> dict:
     rng = np.random.default_rng(seed)
     head = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
     eye = trimesh.creation.icosphere(subdivisions=1, radius=0.012)
-    parts = [head.vertices, eye.vertices + [0.031, 0.023, 0.08], eye.vertices + [-0.031, 0.023, 0.08]]
-    faces = [head.faces, eye.faces + len(head.vertices), eye.faces + len(head.vertices) + len(eye.vertices)]
+    parts = [
+        head.vertices,
+        eye.vertices + [0.031, 0.023, 0.08],
+        eye.vertices + [-0.031, 0.023, 0.08],
+    ]
+    faces = [
+        head.faces,
+        eye.faces + len(head.vertices),
+        eye.faces + len(head.vertices) + len(eye.vertices),
+    ]
     v = np.concatenate(parts)
     V = len(v)
     J_regressor = np.zeros((5, V))
@@ -49,10 +57,17 @@ def random_bundle_rig(num_components: int = 12) -> dict:
     """:func:`random_flame` in a bundle's layout (``RIG_KEYS``: integer faces and kintree, UVs)."""
     m = random_flame(num_components=num_components)
     rng = np.random.default_rng(1)
-    return {"v_template": m["v_template"], "f": m["f"].astype(np.int64), "shapedirs": m["shapedirs"],
-            "posedirs": m["posedirs"], "J_regressor": m["J_regressor"], "weights": m["weights"],
-            "kintree_table": m["kintree_table"].astype(np.int64), "vt": rng.random((10, 2)),
-            "ft": rng.integers(0, 10, size=m["f"].shape)}
+    return {
+        "v_template": m["v_template"],
+        "f": m["f"].astype(np.int64),
+        "shapedirs": m["shapedirs"],
+        "posedirs": m["posedirs"],
+        "J_regressor": m["J_regressor"],
+        "weights": m["weights"],
+        "kintree_table": m["kintree_table"].astype(np.int64),
+        "vt": rng.random((10, 2)),
+        "ft": rng.integers(0, 10, size=m["f"].shape),
+    }
 
 
 class _FakeChumpyArray:

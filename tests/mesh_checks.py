@@ -26,7 +26,9 @@ def edge_face_crossings(vertices: np.ndarray, faces: np.ndarray) -> set[tuple[in
     counts = np.array([len(n) for n in near])
     edge_of = np.repeat(np.arange(len(edges)), counts)
     face_of = np.concatenate([np.asarray(n, dtype=np.int64) for n in near])
-    shared = (faces[face_of] == edges[edge_of, 0][:, None]).any(1) | (faces[face_of] == edges[edge_of, 1][:, None]).any(1)
+    shared = (faces[face_of] == edges[edge_of, 0][:, None]).any(1) | (
+        faces[face_of] == edges[edge_of, 1][:, None]
+    ).any(1)
     edge_of, face_of = edge_of[~shared], face_of[~shared]
     origin = vertices[edges[edge_of, 0]]
     direction = vertices[edges[edge_of, 1]] - origin

@@ -34,7 +34,7 @@ def _imported(name: str, path: Path, init: bool, known: set[str]) -> set[str]:
         if isinstance(node, ast.Import):
             found |= {alias.name for alias in node.names}
         elif isinstance(node, ast.ImportFrom):
-            base = here[:len(here) - node.level + 1] if node.level else []
+            base = here[: len(here) - node.level + 1] if node.level else []
             module = ".".join(base + ([node.module] if node.module else []))
             for alias in node.names:
                 found.add(f"{module}.{alias.name}" if f"{module}.{alias.name}" in known else module)
@@ -56,7 +56,9 @@ def _entry(module: str, package: str) -> str | None:
 
 def code_arrows(folder: Path, package: str, skip_shared: bool) -> dict[str, set[str]]:
     modules = list(_modules(folder, package))
-    known = {name for name, _, _ in modules} | {f"{SHARED}.{p.stem}" for p in (REPO / "blender_addon" / SHARED).glob("*.py")}
+    known = {name for name, _, _ in modules} | {
+        f"{SHARED}.{p.stem}" for p in (REPO / "blender_addon" / SHARED).glob("*.py")
+    }
     entries = {_entry(name, package) for name in known} - {None}
     arrows: dict[str, set[str]] = {}
     for name, path, init in modules:
@@ -96,8 +98,12 @@ def _differences(documented: dict[str, set[str]], actual: dict[str, set[str]]) -
     problems = []
     for source in sorted(set(documented) | set(actual)):
         listed, real = documented.get(source, set()), actual.get(source, set())
-        problems += [f"{source} ──> {t}: in the document, not in the code" for t in sorted(listed - real)]
-        problems += [f"{source} ──> {t}: in the code, not in the document" for t in sorted(real - listed)]
+        problems += [
+            f"{source} ──> {t}: in the document, not in the code" for t in sorted(listed - real)
+        ]
+        problems += [
+            f"{source} ──> {t}: in the code, not in the document" for t in sorted(real - listed)
+        ]
     return problems
 
 
@@ -111,7 +117,12 @@ def test_the_shared_layers_arrows_are_its_imports():
 
 
 def test_the_optimisers_arrows_are_its_imports():
-    assert _differences(doc_arrows()[1], code_arrows(REPO / "optimizer", "optimizer", skip_shared=False)) == []
+    assert (
+        _differences(
+            doc_arrows()[1], code_arrows(REPO / "optimizer", "optimizer", skip_shared=False)
+        )
+        == []
+    )
 
 
 def test_the_add_ons_arrows_are_its_imports():
@@ -122,5 +133,7 @@ def test_the_add_ons_arrows_are_its_imports():
 def test_a_stale_arrow_and_a_missing_one_are_both_named():
     documented = {"cli": {"train", "view"}}
     actual = {"cli": {"train", "export"}}
-    assert _differences(documented, actual) == ["cli ──> view: in the document, not in the code",
-                                                "cli ──> export: in the code, not in the document"]
+    assert _differences(documented, actual) == [
+        "cli ──> view: in the document, not in the code",
+        "cli ──> export: in the code, not in the document",
+    ]

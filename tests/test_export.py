@@ -11,15 +11,23 @@ import pytest
 
 from blender_addon.file_checks import fbx_summary, glb_document
 
-pytestmark = pytest.mark.skipif(__import__("importlib").util.find_spec("bpy") is None, reason="needs bpy")
+pytestmark = pytest.mark.skipif(
+    __import__("importlib").util.find_spec("bpy") is None, reason="needs bpy"
+)
 
 
 def _diffhead(*args, cwd):
     """``diffhead ARGS`` as a user runs it: the installed command, from ``cwd`` (not the
     checkout), without the checkout on PYTHONPATH."""
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    return subprocess.run([sys.executable, "-m", "optimizer", *map(str, args)], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "optimizer", *map(str, args)],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -29,15 +37,21 @@ def talk(tmp_path_factory, smoke_bundle):
     E = load_avatar(smoke_bundle).num_expression
     rng = np.random.default_rng(2)
     path = tmp_path_factory.mktemp("seq") / "talk.npz"
-    np.savez(path, expression=rng.normal(size=(5, E)).astype(np.float32),
-             pose=(rng.normal(size=(5, 15)) * 0.1).astype(np.float32), fps=np.float32(25))
+    np.savez(
+        path,
+        expression=rng.normal(size=(5, E)).astype(np.float32),
+        pose=(rng.normal(size=(5, 15)) * 0.1).astype(np.float32),
+        fps=np.float32(25),
+    )
     return path
 
 
 def test_a_glb_from_another_folder_with_only_our_line_on_stdout(smoke_bundle, talk, tmp_path):
     done = _diffhead("export", smoke_bundle, "--out", "talk.glb", "--sequence", talk, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
-    assert done.stdout == f"diffhead export: wrote {tmp_path / 'talk.glb'}\n"  # Blender's lines kept apart
+    assert (
+        done.stdout == f"diffhead export: wrote {tmp_path / 'talk.glb'}\n"
+    )  # Blender's lines kept apart
     assert "diffhead batch" not in done.stdout + done.stderr
     gltf = glb_document(tmp_path / "talk.glb")
     assert len(gltf["skins"]) == 1 and [a["name"] for a in gltf["animations"]] == ["talk"]
@@ -51,27 +65,37 @@ def _umask() -> int:
 
 
 def test_fbx_by_its_suffix_and_verbose_shows_blenders_own_lines(smoke_bundle, tmp_path):
-    done = _diffhead("export", smoke_bundle, "--out", tmp_path / "head.fbx", "--verbose", cwd=tmp_path)
+    done = _diffhead(
+        "export", smoke_bundle, "--out", tmp_path / "head.fbx", "--verbose", cwd=tmp_path
+    )
     assert done.returncode == 0, done.stderr
     assert "FBX export starting" in done.stderr and "FBX export" not in done.stdout
     summary = fbx_summary(tmp_path / "head.fbx")
     assert sorted(n for n, c in summary["models"].items() if c == "LimbNode") == sorted(
-        ["root", "neck", "jaw", "left_eye", "right_eye"])
+        ["root", "neck", "jaw", "left_eye", "right_eye"]
+    )
 
 
 def test_a_posed_obj(smoke_bundle, tmp_path):
     pose = ",".join(["0"] * 6 + ["0.3"] + ["0"] * 8)  # the jaw open
-    done = _diffhead("export", smoke_bundle, "--out", tmp_path / "open.obj", "--pose", pose, cwd=tmp_path)
+    done = _diffhead(
+        "export", smoke_bundle, "--out", tmp_path / "open.obj", "--pose", pose, cwd=tmp_path
+    )
     assert done.returncode == 0, done.stderr
-    assert (tmp_path / "open.mtl").is_file() and (tmp_path / "open.obj").read_text().count("\nv ") > 100
+    assert (tmp_path / "open.mtl").is_file() and (tmp_path / "open.obj").read_text().count(
+        "\nv "
+    ) > 100
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--out", "x.obj", "--format", "fbx"], "ends in .obj, but --format is fbx"),
-    (["--out", "x.stl"], "give --format (glb/fbx/obj)"),
-    (["--out", "kept.glb"], "kept.glb: exists; give --overwrite"),
-    (["--out", "x.obj", "--pose", "1,2"], "--pose needs 15 values"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--out", "x.obj", "--format", "fbx"], "ends in .obj, but --format is fbx"),
+        (["--out", "x.stl"], "give --format (glb/fbx/obj)"),
+        (["--out", "kept.glb"], "kept.glb: exists; give --overwrite"),
+        (["--out", "x.obj", "--pose", "1,2"], "--pose needs 15 values"),
+    ],
+)
 def test_refusals_name_the_value_and_keep_what_is_there(smoke_bundle, tmp_path, args, message):
     (tmp_path / "kept.glb").write_bytes(b"the user's")
     done = _diffhead("export", smoke_bundle, *args, cwd=tmp_path)

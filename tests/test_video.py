@@ -19,8 +19,27 @@ def _read_mp4(path):
 
 def test_turntable_video_with_geometry_and_png_frames(smoke_bundle, tmp_path):
     out = tmp_path / "turn.mp4"
-    assert main(["render", str(smoke_bundle), "--turntable", "--frames", "6", "--size", "64", "--geometry",
-                 "--png-dir", str(tmp_path / "png"), "--out", str(out), "--device", "cpu"]) == 0
+    assert (
+        main(
+            [
+                "render",
+                str(smoke_bundle),
+                "--turntable",
+                "--frames",
+                "6",
+                "--size",
+                "64",
+                "--geometry",
+                "--png-dir",
+                str(tmp_path / "png"),
+                "--out",
+                str(out),
+                "--device",
+                "cpu",
+            ]
+        )
+        == 0
+    )
     meta, frames = _read_mp4(out)
     assert len(frames) == 6 and meta["size"] == (128, 64) and abs(meta["fps"] - 25) < 1e-6
     pngs = sorted((tmp_path / "png").glob("frame_*.png"))
@@ -29,7 +48,9 @@ def test_turntable_video_with_geometry_and_png_frames(smoke_bundle, tmp_path):
         assert np.abs(np.asarray(Image.open(png), np.float64) - frame).mean() < 6
     first = np.asarray(Image.open(pngs[0]), np.float64)
     left, right = first[:, :64], first[:, 64:]
-    assert right.std(axis=2).max() < 1.0 and left.std(axis=2).max() > 5  # grey mesh | coloured texture
+    assert (
+        right.std(axis=2).max() < 1.0 and left.std(axis=2).max() > 5
+    )  # grey mesh | coloured texture
     assert np.abs(np.asarray(Image.open(pngs[3]), np.float64) - first).mean() > 5  # the head turned
     assert not list(tmp_path.glob(".*partial*"))
     # the video's mode is what any other output gets under the umask (issue 28 #4: mkstemp's 0600 survived)
@@ -46,22 +67,48 @@ def test_sequence_video_takes_the_sequences_frame_rate(smoke_bundle, tmp_path):
     pose[:, 6] = np.linspace(0, 0.4, T)  # the jaw opens
     np.savez(tmp_path / "talk.npz", expression=expression, pose=pose, fps=np.float32(30))
     out = tmp_path / "talk.mp4"
-    assert main(["render", str(smoke_bundle), "--sequence", str(tmp_path / "talk.npz"), "--size", "128", "--geometry",
-                 "--png-dir", str(tmp_path / "png"), "--out", str(out), "--device", "cpu"]) == 0
+    assert (
+        main(
+            [
+                "render",
+                str(smoke_bundle),
+                "--sequence",
+                str(tmp_path / "talk.npz"),
+                "--size",
+                "128",
+                "--geometry",
+                "--png-dir",
+                str(tmp_path / "png"),
+                "--out",
+                str(out),
+                "--device",
+                "cpu",
+            ]
+        )
+        == 0
+    )
     meta, frames = _read_mp4(out)
     assert len(frames) == T and abs(meta["fps"] - 30) < 1e-6
-    first, last = (np.asarray(Image.open(tmp_path / "png" / f"frame_{i:04d}.png"), np.float64) for i in (0, T - 1))
+    first, last = (
+        np.asarray(Image.open(tmp_path / "png" / f"frame_{i:04d}.png"), np.float64)
+        for i in (0, T - 1)
+    )
     changed = (np.abs(last - first) > 20).any(axis=2)
     print("pixels changed by the jaw:", int(changed[:, 128:].sum()))
     assert changed[:, 128:].sum() >= 40  # the jaw opened (the textureless half shows it)
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--turntable", "--out", "x.gif"], "name the file .mp4"),
-    (["--turntable", "--size", "60", "--out", "x.mp4"], "multiple of 16"),
-    (["--sequence", "missing.npz", "--out", "x.mp4"], "no such sequence file"),
-])
-def test_render_rejects_bad_input_and_writes_nothing(smoke_bundle, tmp_path, monkeypatch, capsys, args, message):
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--turntable", "--out", "x.gif"], "name the file .mp4"),
+        (["--turntable", "--size", "60", "--out", "x.mp4"], "multiple of 16"),
+        (["--sequence", "missing.npz", "--out", "x.mp4"], "no such sequence file"),
+    ],
+)
+def test_render_rejects_bad_input_and_writes_nothing(
+    smoke_bundle, tmp_path, monkeypatch, capsys, args, message
+):
     monkeypatch.chdir(tmp_path)
     assert main(["render", str(smoke_bundle), "--frames", "2", "--device", "cpu", *args]) == 2
     assert message in capsys.readouterr().err
@@ -70,8 +117,28 @@ def test_render_rejects_bad_input_and_writes_nothing(smoke_bundle, tmp_path, mon
 
 def test_decoded_video_goes_through_the_vae(smoke_bundle, offline_models, tmp_path):
     out = tmp_path / "decoded.mp4"
-    assert main(["render", str(smoke_bundle), "--turntable", "--frames", "2", "--size", "64", "--texture", "decoded",
-                 "--model", str(offline_models["sd"]), "--out", str(out), "--device", "cpu"]) == 0
+    assert (
+        main(
+            [
+                "render",
+                str(smoke_bundle),
+                "--turntable",
+                "--frames",
+                "2",
+                "--size",
+                "64",
+                "--texture",
+                "decoded",
+                "--model",
+                str(offline_models["sd"]),
+                "--out",
+                str(out),
+                "--device",
+                "cpu",
+            ]
+        )
+        == 0
+    )
     meta, frames = _read_mp4(out)
     assert len(frames) == 2 and meta["size"] == (64, 64)
 
@@ -100,20 +167,36 @@ def _user_folder(tmp):
 
 
 RENDER_TARGETS = [  # setup, extra arguments, message; the user's bytes must stay as they were
-    (lambda tmp: (tmp / "x.mp4").write_bytes(b"my holiday video"), [], "--out x.mp4: exists and was not written by diffhead"),
+    (
+        lambda tmp: (tmp / "x.mp4").write_bytes(b"my holiday video"),
+        [],
+        "--out x.mp4: exists and was not written by diffhead",
+    ),
     (_user_folder, ["--overwrite"], "--out x.mp4: exists and is not a file"),
-    (lambda tmp: ((tmp / "png").mkdir(), (tmp / "png" / "notes.txt").write_text("mine")), ["--png-dir", "png"],
-     "--png-dir png: holds notes.txt, not only frame_NNNN.png files"),
+    (
+        lambda tmp: ((tmp / "png").mkdir(), (tmp / "png" / "notes.txt").write_text("mine")),
+        ["--png-dir", "png"],
+        "--png-dir png: holds notes.txt, not only frame_NNNN.png files",
+    ),
 ]
 
 
-@pytest.mark.parametrize("setup, extra, message", RENDER_TARGETS, ids=["foreign-file", "folder", "png-dir"])
-def test_render_refuses_to_replace_what_it_did_not_write(tmp_path, monkeypatch, capsys, setup, extra, message):
+@pytest.mark.parametrize(
+    "setup, extra, message", RENDER_TARGETS, ids=["foreign-file", "folder", "png-dir"]
+)
+def test_render_refuses_to_replace_what_it_did_not_write(
+    tmp_path, monkeypatch, capsys, setup, extra, message
+):
     monkeypatch.chdir(tmp_path)
     setup(tmp_path)
     before = {str(p): p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
     # refused before the bundle is even read: the bundle named here does not exist
-    assert main(["render", "no-such-bundle", "--turntable", "--out", "x.mp4", "--device", "cpu", *extra]) == 2
+    assert (
+        main(
+            ["render", "no-such-bundle", "--turntable", "--out", "x.mp4", "--device", "cpu", *extra]
+        )
+        == 2
+    )
     assert message in capsys.readouterr().err
     assert {str(p): p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
 
@@ -125,7 +208,9 @@ def test_a_video_of_ours_is_replaced_a_foreign_one_only_with_overwrite(tmp_path)
     out = tmp_path / "v.mp4"
     write_video(_two_frames(), out, 25, 2, png_dir=tmp_path / "png", progress=False)
     assert VIDEO_TAG in out.read_bytes()
-    write_video(_two_frames(), out, 25, 2, png_dir=tmp_path / "png", progress=False)  # ours: replaced
+    write_video(
+        _two_frames(), out, 25, 2, png_dir=tmp_path / "png", progress=False
+    )  # ours: replaced
     assert len(_read_mp4(out)[1]) == 2 and sorted(os.listdir(tmp_path)) == ["png", "v.mp4"]
     out.write_bytes(b"somebody's video")
     with pytest.raises(OutputError, match="not written by diffhead"):
@@ -143,11 +228,33 @@ def test_sigterm_to_a_render_leaves_no_partial_file(smoke_bundle, tmp_path):
     import time
 
     out = tmp_path / "spin.mp4"
-    proc = subprocess.Popen([sys.executable, "-m", "optimizer", "render", str(smoke_bundle), "--out", str(out),
-                             "--turntable", "--frames", "400", "--size", "64", "--device", "cpu"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "optimizer",
+            "render",
+            str(smoke_bundle),
+            "--out",
+            str(out),
+            "--turntable",
+            "--frames",
+            "400",
+            "--size",
+            "64",
+            "--device",
+            "cpu",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 120
-    while not list(tmp_path.glob(".spin.*.partial.mp4")) and time.monotonic() < deadline and proc.poll() is None:
+    while (
+        not list(tmp_path.glob(".spin.*.partial.mp4"))
+        and time.monotonic() < deadline
+        and proc.poll() is None
+    ):
         time.sleep(0.05)
     assert list(tmp_path.glob(".spin.*.partial.mp4")), "the render never started writing"
     time.sleep(0.5)  # some frames encoded

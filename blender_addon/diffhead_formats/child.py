@@ -33,10 +33,14 @@ OFFLINE_ENV = {"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", "HF_DATASETS_
 STDERR_LINES_KEPT = 200
 
 
-def optimiser_command(python: str, command: str, *arguments: str, progress: bool = True) -> list[str]:
+def optimiser_command(
+    python: str, command: str, *arguments: str, progress: bool = True
+) -> list[str]:
     """``[python, "-m", "optimizer", command, *arguments, "--progress", "json"]`` (``progress``
     False: without the last two, for a command that prints no events)."""
-    return [str(python), "-m", "optimizer", command, *map(str, arguments)] + (["--progress", "json"] if progress else [])
+    return [str(python), "-m", "optimizer", command, *map(str, arguments)] + (
+        ["--progress", "json"] if progress else []
+    )
 
 
 class OptimiserProcess:
@@ -45,8 +49,13 @@ class OptimiserProcess:
     ``keep_stderr`` False lets the child's stderr through to ours instead of keeping it;
     ``preexec_fn`` runs in the child before it starts (POSIX)."""
 
-    def __init__(self, argv: Sequence[str], env: dict[str, str] | None = None, keep_stderr: bool = True,
-                 preexec_fn: Callable[[], None] | None = None) -> None:
+    def __init__(
+        self,
+        argv: Sequence[str],
+        env: dict[str, str] | None = None,
+        keep_stderr: bool = True,
+        preexec_fn: Callable[[], None] | None = None,
+    ) -> None:
         self.argv = [str(a) for a in argv]
         self.env = dict(env or {})
         self.keep_stderr = keep_stderr
@@ -59,9 +68,15 @@ class OptimiserProcess:
         """Start the child (``OSError`` when the interpreter cannot be started)."""
         env = {**os.environ, "PYTHONUNBUFFERED": "1", **self.env}
         extra = {"preexec_fn": self.preexec_fn} if self.preexec_fn is not None else {}
-        self.popen = subprocess.Popen(self.argv, stdout=subprocess.PIPE,
-                                      stderr=subprocess.PIPE if self.keep_stderr else None, text=True, env=env,
-                                      **processes.child_options(), **extra)
+        self.popen = subprocess.Popen(
+            self.argv,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE if self.keep_stderr else None,
+            text=True,
+            env=env,
+            **processes.child_options(),
+            **extra,
+        )
         if self.keep_stderr:
             self._stderr_reader = threading.Thread(target=self._read_stderr, daemon=True)
             self._stderr_reader.start()

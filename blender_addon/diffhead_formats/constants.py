@@ -5,7 +5,14 @@ from __future__ import annotations
 import hashlib
 import re
 
-__all__ = ["FORMAT", "VERSION", "JOINT_NAMES", "SD1_LATENT_TO_RGB", "prompt_slug", "avatar_folder_name"]
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "JOINT_NAMES",
+    "SD1_LATENT_TO_RGB",
+    "prompt_slug",
+    "avatar_folder_name",
+]
 
 #: the bundle's ``avatar.json`` "format" and "version"
 FORMAT = "diffhead-avatar"
@@ -34,4 +41,3 @@ def avatar_folder_name(prompt: str, seed: int) -> str:
     prompt and seed always give the same folder (so Start / a batch rerun resumes or keeps it)."""
     digest = hashlib.sha256(f"{prompt}\0{int(seed)}".encode("utf-8")).hexdigest()[:8]
     return f"{prompt_slug(prompt)}-{digest}"
-

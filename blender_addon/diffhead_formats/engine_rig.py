@@ -22,8 +22,15 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["RIG_DESCRIPTION_VERSION", "rest_joints", "joint_expression_basis", "rig_description", "pose_feature",
-           "joint_shifts", "joint_translations"]
+__all__ = [
+    "RIG_DESCRIPTION_VERSION",
+    "rest_joints",
+    "joint_expression_basis",
+    "rig_description",
+    "pose_feature",
+    "joint_shifts",
+    "joint_translations",
+]
 
 #: ``diffhead_rig["version"]``: bumped when the layout of the description changes
 RIG_DESCRIPTION_VERSION = 1
@@ -37,7 +44,9 @@ def rest_joints(rig: dict[str, np.ndarray]) -> np.ndarray:
 def joint_expression_basis(rig: dict[str, np.ndarray]) -> np.ndarray:
     """``(E, J, 3)``: how far expression component ``e`` moves joint ``j`` (FLAME regresses the
     joints from the expression-shaped mesh: ``dJ = J_regressor @ (shapedirs @ psi)``)."""
-    return np.einsum("jv,vce->ejc", rig["J_regressor"].astype(np.float64), rig["shapedirs"].astype(np.float64))
+    return np.einsum(
+        "jv,vce->ejc", rig["J_regressor"].astype(np.float64), rig["shapedirs"].astype(np.float64)
+    )
 
 
 def _parents(rig: dict[str, np.ndarray]) -> list[int]:
@@ -46,8 +55,12 @@ def _parents(rig: dict[str, np.ndarray]) -> list[int]:
     return [int(p) for p in parents]
 
 
-def rig_description(rig: dict[str, np.ndarray], joint_names, expression_prefix: str = "Exp",
-                    pose_prefix: str = "Pose") -> dict:
+def rig_description(
+    rig: dict[str, np.ndarray],
+    joint_names,
+    expression_prefix: str = "Exp",
+    pose_prefix: str = "Pose",
+) -> dict:
     """The JSON-compatible ``diffhead_rig`` an export carries: joints, parents, ``rest_joints``
     ``(J * 3,)`` row-major ``(j, xyz)``, ``expression_count`` E and ``joint_expression_basis``
     ``(E * J * 3,)`` row-major ``(e, j, xyz)``, and the morph targets' name prefixes."""
@@ -83,8 +96,9 @@ def joint_shifts(basis: np.ndarray, expression: np.ndarray, R: np.ndarray) -> np
     return dJ - np.einsum("...jrc,...jc->...jr", R, dJ)
 
 
-def joint_translations(rest: np.ndarray, parents, basis: np.ndarray, expression: np.ndarray,
-                       R: np.ndarray) -> np.ndarray:
+def joint_translations(
+    rest: np.ndarray, parents, basis: np.ndarray, expression: np.ndarray, R: np.ndarray
+) -> np.ndarray:
     """``(..., J, 3)`` each joint's local translation ``(J0_j - J0_parent) + (I - R_j) dJ_j(psi)``
     (root: ``J0_root + ...``); ``rest (J, 3)``, the rest as :func:`joint_shifts`."""
     rest = np.asarray(rest, np.float64)

@@ -15,9 +15,22 @@ from typing import Any
 from .constants import FORMAT
 from .jsontext import loads as json_loads
 
-__all__ = ["META_FILE", "ARRAYS_FILE", "TEXTURE_FILE", "LATENT_FILE", "STATE_FILE", "PREVIEWS_DIR", "RUN_SUFFIX",
-           "CHECKPOINT_FILE", "MANIFEST_FILE", "run_folder", "bundle_meta", "bundle_identity", "is_bundle_of",
-           "check_avatar_folder"]
+__all__ = [
+    "META_FILE",
+    "ARRAYS_FILE",
+    "TEXTURE_FILE",
+    "LATENT_FILE",
+    "STATE_FILE",
+    "PREVIEWS_DIR",
+    "RUN_SUFFIX",
+    "CHECKPOINT_FILE",
+    "MANIFEST_FILE",
+    "run_folder",
+    "bundle_meta",
+    "bundle_identity",
+    "is_bundle_of",
+    "check_avatar_folder",
+]
 
 #: a bundle's files (``docs/bundle.md``)
 META_FILE = "avatar.json"
@@ -53,7 +66,9 @@ def bundle_identity(meta: dict) -> tuple[str, object]:
     """``(prompt, seed)`` of a bundle's ``avatar.json``: what makes it one avatar."""
     config = meta.get("config") if isinstance(meta, dict) else None
     run = config.get("run") if isinstance(config, dict) else None
-    return str(meta.get("prompt", "")) if isinstance(meta, dict) else "", run.get("seed") if isinstance(run, dict) else None
+    return str(meta.get("prompt", "")) if isinstance(meta, dict) else "", run.get(
+        "seed"
+    ) if isinstance(run, dict) else None
 
 
 def is_bundle_of(folder: str | os.PathLike, prompt: str, seed: int) -> bool:
@@ -72,10 +87,14 @@ def check_avatar_folder(folder: str | os.PathLike, prompt: str, seed: int) -> bo
         return False
     meta = bundle_meta(folder)
     if meta is None:
-        raise ValueError(f"{folder} exists and is not a diffhead bundle (no readable {META_FILE} of format "
-                         f"{FORMAT!r}): not replaced; move it or choose another output folder")
+        raise ValueError(
+            f"{folder} exists and is not a diffhead bundle (no readable {META_FILE} of format "
+            f"{FORMAT!r}): not replaced; move it or choose another output folder"
+        )
     held = bundle_identity(meta)
     if held != (prompt, seed):
-        raise ValueError(f"{folder} holds the avatar of {held[0]!r} (seed {held[1]}), not {prompt!r} (seed {seed}): "
-                         "not replaced; choose another output folder")
+        raise ValueError(
+            f"{folder} holds the avatar of {held[0]!r} (seed {held[1]}), not {prompt!r} (seed {seed}): "
+            "not replaced; choose another output folder"
+        )
     return True

@@ -14,7 +14,15 @@ from pathlib import Path
 
 from .jsontext import loads as json_loads
 
-__all__ = ["Entry", "STATUSES", "MANIFEST_FORMAT", "MANIFEST_VERSION", "row_key", "read_rows", "read_entries"]
+__all__ = [
+    "Entry",
+    "STATUSES",
+    "MANIFEST_FORMAT",
+    "MANIFEST_VERSION",
+    "row_key",
+    "read_rows",
+    "read_entries",
+]
 
 MANIFEST_FORMAT = "diffhead-batch"
 MANIFEST_VERSION = 1
@@ -45,17 +53,29 @@ class Entry:
 
 
 #: an entry's fields and the types an earlier manifest must give them
-_FIELDS = {"prompt": (str,), "seed": (int,), "settings": (list,), "folder": (str,), "status": (str,),
-           "attempts": (int,), "seconds": (int, float), "device": (str, type(None)), "bundle": (str, type(None)),
-           "error": (str, type(None))}
+_FIELDS = {
+    "prompt": (str,),
+    "seed": (int,),
+    "settings": (list,),
+    "folder": (str,),
+    "status": (str,),
+    "attempts": (int,),
+    "seconds": (int, float),
+    "device": (str, type(None)),
+    "bundle": (str, type(None)),
+    "error": (str, type(None)),
+}
 
 
 def read_rows(path: Path) -> list[dict]:
     """The rows of the manifest at ``path``, each checked field by field; ``ValueError`` (one
     line naming the file) for anything else."""
+
     def refuse(why: str) -> ValueError:
-        return ValueError(f"{path}: not a readable batch manifest ({why}); move it away to start afresh "
-                          "(the bundles beside it are kept as they are)")
+        return ValueError(
+            f"{path}: not a readable batch manifest ({why}); move it away to start afresh "
+            "(the bundles beside it are kept as they are)"
+        )
 
     try:
         text = path.read_text(encoding="utf-8")
@@ -65,19 +85,28 @@ def read_rows(path: Path) -> list[dict]:
         data = json_loads(text)
     except ValueError as exc:
         raise refuse(str(exc)) from None
-    if not isinstance(data, dict) or data.get("format") != MANIFEST_FORMAT or not isinstance(data.get("rows"), list):
-        raise refuse("expected an object with \"format\": \"diffhead-batch\" and a list of \"rows\"")
+    if (
+        not isinstance(data, dict)
+        or data.get("format") != MANIFEST_FORMAT
+        or not isinstance(data.get("rows"), list)
+    ):
+        raise refuse('expected an object with "format": "diffhead-batch" and a list of "rows"')
     for n, row in enumerate(data["rows"], 1):
         if not isinstance(row, dict) or set(row) != set(_FIELDS):
             raise refuse(f"row {n}: expected an object with {', '.join(_FIELDS)}")
-        bad = next((k for k, types in _FIELDS.items() if not isinstance(row[k], types) or isinstance(row[k], bool)), None)
+        bad = next(
+            (
+                k
+                for k, types in _FIELDS.items()
+                if not isinstance(row[k], types) or isinstance(row[k], bool)
+            ),
+            None,
+        )
         if bad is not None:
             raise refuse(f"row {n}: {bad} {row[bad]!r}")
         if row["status"] not in STATUSES or not all(isinstance(o, str) for o in row["settings"]):
             raise refuse(f"row {n}: status {row['status']!r} or settings {row['settings']!r}")
     return data["rows"]
-
-
 
 
 def read_entries(path: str | Path) -> list[Entry]:

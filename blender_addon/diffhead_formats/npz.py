@@ -29,8 +29,15 @@ __all__ = ["MAX_ITEMSIZE", "NpyHeader", "read_npy", "read_npz"]
 #: the widest value a numeric array holds: complex128 (a string dtype wider than this is text, not numbers)
 MAX_ITEMSIZE = 16
 #: what reading a damaged file may raise (a truncated member, a bad CRC, a corrupt deflate stream)
-_READ_ERRORS = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError,
-                RuntimeError)  # RuntimeError: an encrypted member
+_READ_ERRORS = (
+    ValueError,
+    OSError,
+    EOFError,
+    zipfile.BadZipFile,
+    zlib.error,
+    NotImplementedError,
+    RuntimeError,
+)  # RuntimeError: an encrypted member
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,20 +61,28 @@ HeaderCheck = Callable[[str, NpyHeader], "str | None"]
 def _read_header(fh) -> NpyHeader:
     version = np.lib.format.read_magic(fh)
     # version 3 only changed the header's text encoding (utf-8 for field names): the 2.0 reader parses it
-    read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    read = (
+        np.lib.format.read_array_header_1_0
+        if version == (1, 0)
+        else np.lib.format.read_array_header_2_0
+    )
     shape, fortran_order, dtype = read(fh)
     return NpyHeader(tuple(int(n) for n in shape), dtype, bool(fortran_order))
 
 
-def _refusal(name: str, header: NpyHeader, max_elements: int, check: HeaderCheck | None) -> str | None:
+def _refusal(
+    name: str, header: NpyHeader, max_elements: int, check: HeaderCheck | None
+) -> str | None:
     """Why ``header`` may not be read (None: it may), from its declared dtype and shape only."""
     if header.dtype.hasobject:
         return f"'{name}' holds Python objects ({header.dtype}); only numeric arrays are read, never pickles"
     if header.dtype.itemsize > MAX_ITEMSIZE:
         return f"'{name}' holds {header.dtype} values of {header.dtype.itemsize} bytes each, expected numbers"
     if header.size > max_elements:
-        return (f"'{name}' declares shape {header.shape} ({header.size} elements), more than the {max_elements} "
-                "it may have")
+        return (
+            f"'{name}' declares shape {header.shape} ({header.size} elements), more than the {max_elements} "
+            "it may have"
+        )
     return check(name, header) if check is not None else None
 
 
@@ -75,7 +90,9 @@ class _Refused(Exception):
     """A refusal on its way to the caller's error class (kept apart from numpy's own ValueErrors)."""
 
 
-def _read_member(open_member: Callable, name: str, max_elements: int, check: HeaderCheck | None) -> np.ndarray:
+def _read_member(
+    open_member: Callable, name: str, max_elements: int, check: HeaderCheck | None
+) -> np.ndarray:
     """Header first, then (from the start again: ``read_array`` reads its own header) the data."""
     with open_member() as fh:
         header = _read_header(fh)
@@ -86,8 +103,14 @@ def _read_member(open_member: Callable, name: str, max_elements: int, check: Hea
         return np.lib.format.read_array(fh, allow_pickle=False)
 
 
-def read_npy(path: str | os.PathLike, max_elements: int, *, name: str | None = None,
-             error: type[ValueError] = ValueError, check: HeaderCheck | None = None) -> np.ndarray:
+def read_npy(
+    path: str | os.PathLike,
+    max_elements: int,
+    *,
+    name: str | None = None,
+    error: type[ValueError] = ValueError,
+    check: HeaderCheck | None = None,
+) -> np.ndarray:
     """The array in the ``.npy`` file ``path``, its header checked first (module docstring):
     at most ``max_elements`` elements, and ``check`` (if given) satisfied. ``name`` is what the
     messages call it (the file name by default). Raises ``error`` (``FileNotFoundError`` as is)."""
@@ -102,8 +125,14 @@ def read_npy(path: str | os.PathLike, max_elements: int, *, name: str | None = N
         raise error(f"{path}: unreadable ({type(exc).__name__}: {str(exc)[:200]})") from None
 
 
-def read_npz(path: str | os.PathLike, max_elements: Mapping[str, int], *, what: str = ".npz file",
-             error: type[ValueError] = ValueError, check: HeaderCheck | None = None) -> dict[str, np.ndarray]:
+def read_npz(
+    path: str | os.PathLike,
+    max_elements: Mapping[str, int],
+    *,
+    what: str = ".npz file",
+    error: type[ValueError] = ValueError,
+    check: HeaderCheck | None = None,
+) -> dict[str, np.ndarray]:
     """The members of the ``.npz`` at ``path`` that ``max_elements`` names and the file has
     (``name -> array``; a named member the file lacks is absent), each checked from its header
     before it is read: at most ``max_elements[name]`` elements, and ``check`` (if given)
@@ -116,7 +145,9 @@ def read_npz(path: str | os.PathLike, max_elements: Mapping[str, int], *, what: 
     except FileNotFoundError:
         raise
     except _READ_ERRORS as exc:
-        raise error(f"{path}: not a readable {what} ({type(exc).__name__}: {str(exc)[:200]})") from None
+        raise error(
+            f"{path}: not a readable {what} ({type(exc).__name__}: {str(exc)[:200]})"
+        ) from None
     arrays: dict[str, np.ndarray] = {}
     with zf:
         members = set(zf.namelist())
@@ -131,5 +162,7 @@ def read_npz(path: str | os.PathLike, max_elements: Mapping[str, int], *, what: 
             except _Refused as exc:
                 raise error(f"{path}: {exc}") from None
             except _READ_ERRORS as exc:
-                raise error(f"{path}: '{name}' is unreadable ({type(exc).__name__}: {str(exc)[:200]})") from None
+                raise error(
+                    f"{path}: '{name}' is unreadable ({type(exc).__name__}: {str(exc)[:200]})"
+                ) from None
     return arrays

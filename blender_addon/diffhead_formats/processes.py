@@ -26,7 +26,11 @@ CREATE_NEW_PROCESS_GROUP = 0x00000200
 def child_options(platform: str = os.name) -> dict:
     """The ``subprocess.Popen`` keyword arguments that put the child in a group of its own."""
     if platform == "nt":
-        return {"creationflags": getattr(subprocess, "CREATE_NEW_PROCESS_GROUP", CREATE_NEW_PROCESS_GROUP)}
+        return {
+            "creationflags": getattr(
+                subprocess, "CREATE_NEW_PROCESS_GROUP", CREATE_NEW_PROCESS_GROUP
+            )
+        }
     return {"start_new_session": True}
 
 

@@ -32,11 +32,36 @@ import json
 
 from .jsontext import loads as json_loads
 
-__all__ = ["PROGRESS", "NOTE", "ROLLBACK", "DONE", "AVATAR", "AVATAR_PROGRESS", "BATCH", "PENDING", "STOPPING", "ERROR_PREFIX", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE",
-           "EXIT_INTERRUPTED", "CANCELLED_RETURNCODES", "event_line", "parse_event_line", "error_line", "duration_text"]
+__all__ = [
+    "PROGRESS",
+    "NOTE",
+    "ROLLBACK",
+    "DONE",
+    "AVATAR",
+    "AVATAR_PROGRESS",
+    "BATCH",
+    "PENDING",
+    "STOPPING",
+    "ERROR_PREFIX",
+    "EXIT_OK",
+    "EXIT_FAILED",
+    "EXIT_USAGE",
+    "EXIT_INTERRUPTED",
+    "CANCELLED_RETURNCODES",
+    "event_line",
+    "parse_event_line",
+    "error_line",
+    "duration_text",
+]
 
 PROGRESS, NOTE, ROLLBACK, DONE = "progress", "note", "rollback", "done"
-AVATAR, AVATAR_PROGRESS, BATCH, PENDING, STOPPING = "avatar", "avatar_progress", "batch", "pending", "stopping"
+AVATAR, AVATAR_PROGRESS, BATCH, PENDING, STOPPING = (
+    "avatar",
+    "avatar_progress",
+    "batch",
+    "pending",
+    "stopping",
+)
 
 ERROR_PREFIX = "diffhead: error:"
 
@@ -82,4 +107,10 @@ def duration_text(seconds) -> str:
         return "?"
     if not seconds == seconds or seconds < 0 or seconds == float("inf"):
         return "?"
-    return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.0f} min" if seconds < 5400 else f"{seconds / 3600:.1f} h"
+    return (
+        f"{seconds:.0f} s"
+        if seconds < 90
+        else f"{seconds / 60:.0f} min"
+        if seconds < 5400
+        else f"{seconds / 3600:.1f} h"
+    )

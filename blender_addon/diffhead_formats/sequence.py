@@ -24,8 +24,14 @@ class FlameSequence:
     """A loaded sequence: ``expression (T, E)`` and ``pose (T, 15)`` float32 arrays; ``name`` is
     what an animation of it is called (default: its file's name without the extension)."""
 
-    def __init__(self, expression: np.ndarray, pose: np.ndarray, source: str = "", fps: float | None = None,
-                 name: str = "") -> None:
+    def __init__(
+        self,
+        expression: np.ndarray,
+        pose: np.ndarray,
+        source: str = "",
+        fps: float | None = None,
+        name: str = "",
+    ) -> None:
         self.expression = expression
         self.pose = pose
         self.source = source
@@ -48,8 +54,18 @@ _EXPRESSION_NAMES = ("expression", "exp", "expr")
 MEMBER_ELEMENTS = {
     **{name: MAX_FRAMES * MAX_EXPRESSION for name in _EXPRESSION_NAMES},
     "pose": MAX_FRAMES * 15,
-    **{name: MAX_FRAMES * 3 for name in ("global_pose", "root_pose", "rotation", "neck_pose", "jaw_pose",
-                                         "left_eye_pose", "right_eye_pose")},
+    **{
+        name: MAX_FRAMES * 3
+        for name in (
+            "global_pose",
+            "root_pose",
+            "rotation",
+            "neck_pose",
+            "jaw_pose",
+            "left_eye_pose",
+            "right_eye_pose",
+        )
+    },
     "eyes_pose": MAX_FRAMES * 6,
     "fps": MAX_FRAMES,  # one number; a longer array is refused with its shape once read
 }
@@ -70,7 +86,9 @@ def _float_array(path: Path, key: str, value: np.ndarray) -> np.ndarray:
 
 def _fps(path: Path, value: np.ndarray) -> float:
     if value.shape not in ((), (1,)) or value.dtype.kind not in "iuf":
-        raise ValueError(f"{path}: 'fps' must be one number, found shape {value.shape} of {value.dtype}")
+        raise ValueError(
+            f"{path}: 'fps' must be one number, found shape {value.shape} of {value.dtype}"
+        )
     fps = float(value.reshape(()))
     lo, hi = FPS_RANGE
     if not (np.isfinite(fps) and lo <= fps <= hi):
@@ -99,28 +117,40 @@ def load_sequence(path: str | os.PathLike) -> FlameSequence:
     if key is None:
         raise ValueError(f"{path}: no 'expression' array (nor 'exp' or 'expr')")
     expression = _float_array(path, key, d[key])
-    if expression.ndim != 2 or expression.shape[0] < 1 or not 1 <= expression.shape[1] <= MAX_EXPRESSION:
-        raise ValueError(f"{path}: '{key}' has shape {expression.shape}, expected (T, E) with T >= 1 frames and "
-                         f"1 <= E <= {MAX_EXPRESSION} components")
+    if (
+        expression.ndim != 2
+        or expression.shape[0] < 1
+        or not 1 <= expression.shape[1] <= MAX_EXPRESSION
+    ):
+        raise ValueError(
+            f"{path}: '{key}' has shape {expression.shape}, expected (T, E) with T >= 1 frames and "
+            f"1 <= E <= {MAX_EXPRESSION} components"
+        )
     T = len(expression)
     if "pose" in d:
         pose = _float_array(path, "pose", d["pose"])
         if pose.shape not in ((T, 15), (T, 5, 3)):
-            raise ValueError(f"{path}: 'pose' has shape {pose.shape}, expected ({T}, 15) or ({T}, 5, 3): one row of "
-                             "root, neck, jaw, left eye, right eye axis-angles per frame")
+            raise ValueError(
+                f"{path}: 'pose' has shape {pose.shape}, expected ({T}, 15) or ({T}, 5, 3): one row of "
+                "root, neck, jaw, left eye, right eye axis-angles per frame"
+            )
         pose = pose.reshape(T, 15)
     else:
         pose = np.zeros((T, 15), np.float32)
         parts = {0: ("global_pose", "root_pose", "rotation"), 1: ("neck_pose",), 2: ("jaw_pose",)}
         slots = [(joint, _first(d, *names), 3) for joint, names in parts.items()]
-        slots += [(3, _first(d, "eyes_pose"), 6), (3, _first(d, "left_eye_pose"), 3), (4, _first(d, "right_eye_pose"), 3)]
+        slots += [
+            (3, _first(d, "eyes_pose"), 6),
+            (3, _first(d, "left_eye_pose"), 3),
+            (4, _first(d, "right_eye_pose"), 3),
+        ]
         for joint, k, width in slots:
             if k is None:
                 continue
             value = _float_array(path, k, d[k])
             if value.shape not in ((T, width), (T, 1, width)):
                 raise ValueError(f"{path}: '{k}' has shape {value.shape}, expected ({T}, {width})")
-            pose[:, 3 * joint:3 * joint + width] = value.reshape(T, width)
+            pose[:, 3 * joint : 3 * joint + width] = value.reshape(T, width)
     if not (np.isfinite(expression).all() and np.isfinite(pose).all()):
         raise ValueError(f"{path}: contains NaN or Inf values")
     fps = _fps(path, d["fps"]) if "fps" in d else None
@@ -136,8 +166,10 @@ def write_sequence(path: str | os.PathLike, sequence: FlameSequence) -> Path:
     pose = np.asarray(sequence.pose, np.float32).reshape(len(sequence.pose), -1)
     T = len(expression)
     if expression.ndim != 2 or not 1 <= T <= MAX_FRAMES or pose.shape != (T, 15):
-        raise ValueError(f"{path}: a sequence needs expression (T, E) and pose (T, 15) with 1 <= T <= {MAX_FRAMES}; "
-                         f"got {expression.shape} and {pose.shape}")
+        raise ValueError(
+            f"{path}: a sequence needs expression (T, E) and pose (T, 15) with 1 <= T <= {MAX_FRAMES}; "
+            f"got {expression.shape} and {pose.shape}"
+        )
     if not (np.isfinite(expression).all() and np.isfinite(pose).all()):
         raise ValueError(f"{path}: the sequence has NaN or Inf values; not written")
     arrays = {"expression": expression, "pose": pose}

@@ -6,7 +6,13 @@ import numpy as np
 
 from . import drivers_math
 from ..diffhead_formats.sequence import MAX_FRAMES, FlameSequence
-from ..names import EXPRESSION_PROPERTY, FORMAT_VERSION_PROPERTY, JOINT_NAMES, JOINT_PROPERTY, deform_bone
+from ..names import (
+    EXPRESSION_PROPERTY,
+    FORMAT_VERSION_PROPERTY,
+    JOINT_NAMES,
+    JOINT_PROPERTY,
+    deform_bone,
+)
 
 
 def find_rig(obj):
@@ -15,7 +21,11 @@ def find_rig(obj):
         return None
     if obj.type == "MESH" and obj.parent is not None:
         obj = obj.parent
-    return obj if obj.type == "ARMATURE" and (FORMAT_VERSION_PROPERTY in obj or EXPRESSION_PROPERTY in obj) else None
+    return (
+        obj
+        if obj.type == "ARMATURE" and (FORMAT_VERSION_PROPERTY in obj or EXPRESSION_PROPERTY in obj)
+        else None
+    )
 
 
 def expression_owner(rig):
@@ -31,8 +41,11 @@ def expression_owner(rig):
 def expression_path(rig) -> str:
     """The data path of the expression property from the rig object (drivers, F-curves)."""
     owner = expression_owner(rig)
-    return (f'["{EXPRESSION_PROPERTY}"]' if owner == rig
-            else owner.path_from_id(f'["{EXPRESSION_PROPERTY}"]'))
+    return (
+        f'["{EXPRESSION_PROPERTY}"]'
+        if owner == rig
+        else owner.path_from_id(f'["{EXPRESSION_PROPERTY}"]')
+    )
 
 
 def get_expression(rig) -> list[float]:
@@ -54,32 +67,45 @@ def joint_bones(rig) -> list:
         if joint in JOINT_NAMES:
             found.setdefault(joint, pb)
     for name in JOINT_NAMES:
-        if name not in found and name in rig.pose.bones and JOINT_PROPERTY not in rig.pose.bones[name].bone:
+        if (
+            name not in found
+            and name in rig.pose.bones
+            and JOINT_PROPERTY not in rig.pose.bones[name].bone
+        ):
             found[name] = rig.pose.bones[name]
     missing = [name for name in JOINT_NAMES if name not in found]
     if missing:
-        raise ValueError(f"{rig.name}: no bone is FLAME's {', '.join(missing)} joint (deleted?): re-import the avatar")
+        raise ValueError(
+            f"{rig.name}: no bone is FLAME's {', '.join(missing)} joint (deleted?): re-import the avatar"
+        )
     return [found[name] for name in JOINT_NAMES]
 
 
 def joint_name_of(bone) -> str | None:
     """The FLAME joint a ``Bone`` is (None for a helper or a bone of the user's)."""
     joint = bone.get(JOINT_PROPERTY)
-    return joint if joint in JOINT_NAMES else (bone.name if bone.name in JOINT_NAMES and joint is None else None)
+    return (
+        joint
+        if joint in JOINT_NAMES
+        else (bone.name if bone.name in JOINT_NAMES and joint is None else None)
+    )
 
 
 def skin_group_names(rig) -> list[str]:
     """The vertex groups of the rig's joints in FLAME's order: a joint's deform bone's where it
     has one (the joints the expression moves), else its own bone's."""
-    return [deform_bone(name) if deform_bone(name) in rig.pose.bones else pb.name
-            for name, pb in zip(JOINT_NAMES, joint_bones(rig))]
+    return [
+        deform_bone(name) if deform_bone(name) in rig.pose.bones else pb.name
+        for name, pb in zip(JOINT_NAMES, joint_bones(rig))
+    ]
 
 
 def set_joint_rotation(pb, axis_angle) -> None:
     """Set a joint's rotation to a FLAME axis-angle in the bone's own rotation mode (Euler
     angles the nearest to the bone's current ones)."""
-    prop, values = rotation_channels(pb.rotation_mode, [drivers_math.axis_angle_to_quaternion(axis_angle)],
-                                     pb.rotation_euler)
+    prop, values = rotation_channels(
+        pb.rotation_mode, [drivers_math.axis_angle_to_quaternion(axis_angle)], pb.rotation_euler
+    )
     setattr(pb, prop, tuple(values[0]))
 
 
@@ -132,14 +158,18 @@ def resample(sequence, fps_scene: float) -> tuple[np.ndarray, np.ndarray]:
     rate = sequence.fps / fps_scene if sequence.fps else 1.0  # samples per scene frame
     K = int(np.floor((T - 1) / rate + 1e-6)) + 1
     if K > MAX_FRAMES:
-        raise ValueError(f"{sequence.source}: {T} frames at {sequence.fps:g} fps are {K} frames at the scene's "
-                         f"{fps_scene:g} fps, more than the {MAX_FRAMES} a sequence may have")
+        raise ValueError(
+            f"{sequence.source}: {T} frames at {sequence.fps:g} fps are {K} frames at the scene's "
+            f"{fps_scene:g} fps, more than the {MAX_FRAMES} a sequence may have"
+        )
     u = np.arange(K) * rate
     i0 = np.minimum(np.floor(u + 1e-9).astype(np.int64), T - 1)
     i1 = np.minimum(i0 + 1, T - 1)
     w = np.clip(u - i0, 0.0, 1.0)
     expression_k = expression[i0] * (1 - w)[:, None] + expression[i1] * w[:, None]
-    q = drivers_math.axis_angles_to_quaternions(np.asarray(sequence.pose, np.float64).reshape(T, 5, 3))
+    q = drivers_math.axis_angles_to_quaternions(
+        np.asarray(sequence.pose, np.float64).reshape(T, 5, 3)
+    )
     q0, q1 = q[i0], q[i1]
     dot = np.einsum("kjc,kjc->kj", q0, q1)
     q1 = np.where(dot[..., None] < 0, -q1, q1)
@@ -152,7 +182,9 @@ def resample(sequence, fps_scene: float) -> tuple[np.ndarray, np.ndarray]:
     b = np.where(small, wk, np.sin(wk * theta) / sin)
     quaternions = a[..., None] * q0 + b[..., None] * q1
     quaternions /= np.linalg.norm(quaternions, axis=-1, keepdims=True)
-    flips = np.einsum("kjc,kjc->kj", quaternions[1:], quaternions[:-1]) < 0  # one sign along the frames
+    flips = (
+        np.einsum("kjc,kjc->kj", quaternions[1:], quaternions[:-1]) < 0
+    )  # one sign along the frames
     sign = np.concatenate([np.ones((1, 5)), np.cumprod(np.where(flips, -1.0, 1.0), axis=0)])
     return expression_k, quaternions * sign[..., None]
 
@@ -189,10 +221,14 @@ def write_keys(fcurve, frames: np.ndarray, values: np.ndarray) -> None:
 
 def rotation_property(mode: str) -> str:
     """The pose bone property that holds a rotation in ``mode`` (the one keyframes hold)."""
-    return {"QUATERNION": "rotation_quaternion", "AXIS_ANGLE": "rotation_axis_angle"}.get(mode, "rotation_euler")
+    return {"QUATERNION": "rotation_quaternion", "AXIS_ANGLE": "rotation_axis_angle"}.get(
+        mode, "rotation_euler"
+    )
 
 
-def rotation_channels(mode: str, quaternions, euler_start=(0.0, 0.0, 0.0)) -> tuple[str, np.ndarray]:
+def rotation_channels(
+    mode: str, quaternions, euler_start=(0.0, 0.0, 0.0)
+) -> tuple[str, np.ndarray]:
     """Rotations ``(K, 4)`` as the channels of rotation mode ``mode``: ``(property, (K, C)
     values)``: the quaternions themselves, axis-angles ``(angle, x, y, z)``, or Euler angles of
     that order, each the nearest to the one before (from ``euler_start``: no 360-degree jumps)."""
@@ -259,17 +295,25 @@ def keyframe_sequence(rig, sequence, scene, window_manager=None, as_strip: bool 
     # one key each through the API creates the F-curves in the right place (action, slot, groups)
     set_expression(rig, expression[0])
     owner = expression_owner(rig)
-    owner.keyframe_insert(data_path=f'["{EXPRESSION_PROPERTY}"]', frame=start,
-                          group=EXPRESSION_GROUP if owner == rig else owner.name)
+    owner.keyframe_insert(
+        data_path=f'["{EXPRESSION_PROPERTY}"]',
+        frame=start,
+        group=EXPRESSION_GROUP if owner == rig else owner.name,
+    )
     bones = joint_bones(rig)
-    rotations = [rotation_channels(pb.rotation_mode, quaternions[:, j]) for j, pb in enumerate(bones)]
+    rotations = [
+        rotation_channels(pb.rotation_mode, quaternions[:, j]) for j, pb in enumerate(bones)
+    ]
     for pb, (prop, values) in zip(bones, rotations):  # each joint keyed in its own rotation mode
         setattr(pb, prop, tuple(values[0]))
         pb.keyframe_insert(prop, frame=start)
     fcurves = fcurves_of(rig)
     channels = [(expression_path(rig), k, expression[:, k]) for k in range(E)]
-    channels += [(pb.path_from_id(prop), c, values[:, c])
-                 for pb, (prop, values) in zip(bones, rotations) for c in range(values.shape[1])]
+    channels += [
+        (pb.path_from_id(prop), c, values[:, c])
+        for pb, (prop, values) in zip(bones, rotations)
+        for c in range(values.shape[1])
+    ]
     verbose = bpy.app.background and K * len(channels) >= 200_000
     if window_manager is not None:
         window_manager.progress_begin(0, len(channels))
@@ -279,7 +323,9 @@ def keyframe_sequence(rig, sequence, scene, window_manager=None, as_strip: bool 
             if window_manager is not None:
                 window_manager.progress_update(n + 1)
             if verbose and ((n + 1) % PROGRESS_EVERY == 0 or n + 1 == len(channels)):
-                print(f"diffhead: keyed {n + 1} of {len(channels)} channels ({K} frames)", flush=True)
+                print(
+                    f"diffhead: keyed {n + 1} of {len(channels)} channels ({K} frames)", flush=True
+                )
     finally:
         if window_manager is not None:
             window_manager.progress_end()
@@ -287,7 +333,9 @@ def keyframe_sequence(rig, sequence, scene, window_manager=None, as_strip: bool 
         track = data.nla_tracks.new()
         track.name = action.name
         strip = track.strips.new(action.name, int(start), action)
-        strip.extrapolation = "NOTHING"  # a clip acts over its own frames (a first strip would hold over all)
+        strip.extrapolation = (
+            "NOTHING"  # a clip acts over its own frames (a first strip would hold over all)
+        )
         data.action = previous
         where = f"on the NLA track '{track.name}'"
     else:
@@ -295,19 +343,26 @@ def keyframe_sequence(rig, sequence, scene, window_manager=None, as_strip: bool 
             stash = data.nla_tracks.get(STASH_TRACK) or data.nla_tracks.new()
             stash.name, stash.mute = STASH_TRACK, True
             stash.strips.new(previous.name, int(previous.frame_range[0]), previous)
-        where = "as the active action" + (f" (the previous one, '{previous.name}', kept on '{STASH_TRACK}')"
-                                          if previous is not None else "")
+        where = "as the active action" + (
+            f" (the previous one, '{previous.name}', kept on '{STASH_TRACK}')"
+            if previous is not None
+            else ""
+        )
     scene.frame_end = max(scene.frame_end, start + K - 1)
     scene.frame_set(scene.frame_current)
     note = ""
     if E_given > E:
         note = f"; the sequence has {E_given} expression components, the avatar {E}: the extra ones were dropped"
     elif E_given < E:
-        note = f"; the sequence has {E_given} expression components, the avatar {E}: the rest are zero"
+        note = (
+            f"; the sequence has {E_given} expression components, the avatar {E}: the rest are zero"
+        )
     if sequence.fps and abs(sequence.fps - fps_scene) > 1e-9:
         note += f"; resampled from {sequence.fps:g} fps to the scene's {fps_scene:g} fps"
-    return (f"keyframed {T} samples as {K} frames from frame {start} from {sequence.source}: Action '{action.name}' "
-            f"{where}" + note)
+    return (
+        f"keyframed {T} samples as {K} frames from frame {start} from {sequence.source}: Action '{action.name}' "
+        f"{where}" + note
+    )
 
 
 def _fcurve_path(rig, frames: np.ndarray):
@@ -319,8 +374,11 @@ def _fcurve_path(rig, frames: np.ndarray):
     if data is not None and (any(not t.mute for t in data.nla_tracks) or data.drivers):
         return None
     bones = joint_bones(rig)
-    if any(pb.rotation_mode != "QUATERNION" or any(c.enabled and c.influence > 0 for c in pb.constraints)
-           for pb in bones):
+    if any(
+        pb.rotation_mode != "QUATERNION"
+        or any(c.enabled and c.influence > 0 for c in pb.constraints)
+        for pb in bones
+    ):
         return None
     fcurves = fcurves_of(rig) if data is not None and data.action is not None else None
 
@@ -332,8 +390,19 @@ def _fcurve_path(rig, frames: np.ndarray):
 
     values = get_expression(rig)
     expression = np.stack([channel(expression_path(rig), k, v) for k, v in enumerate(values)], 1)
-    quaternions = np.stack([np.stack([channel(pb.path_from_id("rotation_quaternion"), c, pb.rotation_quaternion[c])
-                                      for c in range(4)], 1) for pb in bones], 1)
+    quaternions = np.stack(
+        [
+            np.stack(
+                [
+                    channel(pb.path_from_id("rotation_quaternion"), c, pb.rotation_quaternion[c])
+                    for c in range(4)
+                ],
+                1,
+            )
+            for pb in bones
+        ],
+        1,
+    )
     return expression, quaternions
 
 
@@ -352,15 +421,27 @@ def _scene_path(rig, scene, frames: np.ndarray):
             scene.frame_set(int(f))
             expression.append(get_expression(rig))
             evaluated = rig.evaluated_get(bpy.context.evaluated_depsgraph_get())
-            quaternions.append([tuple(evaluated.convert_space(pose_bone=evaluated.pose.bones[n],
-                                                              matrix=evaluated.pose.bones[n].matrix, from_space="POSE",
-                                                              to_space="LOCAL").to_quaternion()) for n in names])
+            quaternions.append(
+                [
+                    tuple(
+                        evaluated.convert_space(
+                            pose_bone=evaluated.pose.bones[n],
+                            matrix=evaluated.pose.bones[n].matrix,
+                            from_space="POSE",
+                            to_space="LOCAL",
+                        ).to_quaternion()
+                    )
+                    for n in names
+                ]
+            )
     finally:
         scene.frame_set(current[0], subframe=current[1])
     return np.array(expression, np.float64), np.array(quaternions, np.float64)
 
 
-def sample_sequence(rig, scene, frame_start: int | None = None, frame_end: int | None = None) -> tuple[FlameSequence, str]:
+def sample_sequence(
+    rig, scene, frame_start: int | None = None, frame_end: int | None = None
+) -> tuple[FlameSequence, str]:
     """The rig's animation as a FLAME sequence, the way back of :func:`keyframe_sequence`:
     per whole scene frame in ``[frame_start, frame_end]`` (default: the scene's range) the
     expression coefficients ``(T, E)`` and the five joints' rotations as axis-angles ``(T, 15)``,
@@ -371,7 +452,9 @@ def sample_sequence(rig, scene, frame_start: int | None = None, frame_end: int |
     if end < start:
         raise ValueError(f"the frame range {start}..{end} is empty")
     if end - start + 1 > MAX_FRAMES:
-        raise ValueError(f"frames {start}..{end} are {end - start + 1}, more than the {MAX_FRAMES} a sequence may have")
+        raise ValueError(
+            f"frames {start}..{end} are {end - start + 1}, more than the {MAX_FRAMES} a sequence may have"
+        )
     frames = np.arange(start, end + 1, dtype=np.float64)
     read = _fcurve_path(rig, frames)
     how = "the active action's F-curves"
@@ -381,5 +464,9 @@ def sample_sequence(rig, scene, frame_start: int | None = None, frame_end: int |
     pose = drivers_math.quaternions_to_axis_angles(quaternions).reshape(len(frames), 15)
     fps = scene.render.fps / scene.render.fps_base
     data = rig.animation_data
-    name = data.action.name if data is not None and data.action is not None else scene.name  # the clip's name
-    return FlameSequence(expression.astype(np.float32), pose.astype(np.float32), "", fps, name=name), how
+    name = (
+        data.action.name if data is not None and data.action is not None else scene.name
+    )  # the clip's name
+    return FlameSequence(
+        expression.astype(np.float32), pose.astype(np.float32), "", fps, name=name
+    ), how

@@ -35,11 +35,28 @@ from . import drivers_math
 from .controls import add_controls
 from ..diffhead_formats.bundle import Bundle, latent_to_rgb
 from ..diffhead_formats.constants import prompt_slug
-from ..names import (BUNDLE_PROPERTY, EXPRESSION_BONE, EXPRESSION_KEY_SCALE_PROPERTY, EXPRESSION_PROPERTY,
-                     FORMAT_VERSION_PROPERTY, GENERATOR_PROPERTY, HELPER_BONE_COLLECTION, JOINT_BONE_COLLECTION,
-                     JOINT_NAMES, JOINT_PROPERTY, OLD_HELPER_BONE_SUFFIX, POSE_KEY_PREFIX, PROMPT_PROPERTY,
-                     deform_bone, expression_key, helper_bone, is_driven_bone, joint_shift_piece_property,
-                     joint_shift_property, pose_key)
+from ..names import (
+    BUNDLE_PROPERTY,
+    EXPRESSION_BONE,
+    EXPRESSION_KEY_SCALE_PROPERTY,
+    EXPRESSION_PROPERTY,
+    FORMAT_VERSION_PROPERTY,
+    GENERATOR_PROPERTY,
+    HELPER_BONE_COLLECTION,
+    JOINT_BONE_COLLECTION,
+    JOINT_NAMES,
+    JOINT_PROPERTY,
+    OLD_HELPER_BONE_SUFFIX,
+    POSE_KEY_PREFIX,
+    PROMPT_PROPERTY,
+    deform_bone,
+    expression_key,
+    helper_bone,
+    is_driven_bone,
+    joint_shift_piece_property,
+    joint_shift_property,
+    pose_key,
+)
 
 BONE_LENGTH = 0.01  # 1 cm, as the official FLAME add-on
 EXPRESSION_SLIDER = 3.0  # soft range of the expression sliders
@@ -83,20 +100,30 @@ def _build_material(name: str, bundle: Bundle, pack: bool = True) -> tuple[bpy.t
         image = bpy.data.images.load(str(bundle.texture_png), check_existing=False)
         image.name = f"{name}_texture"
         how = "baked RGB texture"
-        if pack:  # the .blend keeps this texture: moving the bundle or regenerating it changes nothing
+        if (
+            pack
+        ):  # the .blend keeps this texture: moving the bundle or regenerating it changes nothing
             image.pack()
         else:
             how += ", linked to the bundle's texture.png"
     else:
-        rgb = latent_to_rgb(bundle.texture_latent, bundle.meta.get("latent_to_rgb"))  # (h, w, 3), row 0 = top
+        rgb = latent_to_rgb(
+            bundle.texture_latent, bundle.meta.get("latent_to_rgb")
+        )  # (h, w, 3), row 0 = top
         h, w = rgb.shape[:2]
         image = bpy.data.images.new(f"{name}_texture", w, h, alpha=True)
-        rgba = np.concatenate([rgb[::-1].astype(np.float32) / 255, np.ones((h, w, 1), np.float32)], -1)
+        rgba = np.concatenate(
+            [rgb[::-1].astype(np.float32) / 255, np.ones((h, w, 1), np.float32)], -1
+        )
         image.pixels.foreach_set(rgba.ravel())
         image.pack()
         how = "latent texture decoded with the linear approximation (no texture.png in the bundle)"
     mat = bpy.data.materials.new(f"{name}_material")
-    if bpy.app.version < (5, 0, 0):  # 5.0 materials always have their node tree (use_nodes is deprecated)
+    if bpy.app.version < (
+        5,
+        0,
+        0,
+    ):  # 5.0 materials always have their node tree (use_nodes is deprecated)
         mat.use_nodes = True
     nodes = mat.node_tree.nodes
     bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
@@ -108,7 +135,9 @@ def _build_material(name: str, bundle: Bundle, pack: bool = True) -> tuple[bpy.t
     return mat, how
 
 
-def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], collection) -> bpy.types.Object:
+def _build_armature(
+    name: str, bundle: Bundle, offsets: dict[int, np.ndarray], collection
+) -> bpy.types.Object:
     rig = bundle.rig
     names = bundle.meta.get("joint_names") or list(JOINT_NAMES)
     joints = _joints(rig)
@@ -133,13 +162,17 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], c
         return b
 
     for j, joint_name in enumerate(names):
-        parent = bones[skin_bone_name(names[parents[j]], offsets, names)] if parents[j] >= 0 else None
+        parent = (
+            bones[skin_bone_name(names[parents[j]], offsets, names)] if parents[j] >= 0 else None
+        )
         control = new_bone(joint_name, joints[j], BONE_LENGTH, deform=j not in offsets)
         if j in offsets:  # the expression-dependent shift: +dJ above the control, -dJ below it
             helper = new_bone(helper_bone(joint_name), joints[j], BONE_LENGTH / 2, deform=False)
             helper.parent = parent
             control.parent = helper
-            new_bone(deform_bone(joint_name), joints[j], BONE_LENGTH / 2, deform=True).parent = control
+            new_bone(
+                deform_bone(joint_name), joints[j], BONE_LENGTH / 2, deform=True
+            ).parent = control
         else:
             control.parent = parent
     # the expressions control, in front of the forehead, following the head (a child of the
@@ -147,7 +180,9 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], c
     # so no dependency cycle (checked on 4.5 and 5.0)
     v = rig["v_template"].astype(np.float64)
     eyes = (joints[3] + joints[4]) / 2 if len(joints) > 4 else joints[0]
-    control = new_bone(EXPRESSION_BONE, (0.0, eyes[1] + 0.06, v[:, 2].max() + 0.03), BONE_LENGTH, deform=False)
+    control = new_bone(
+        EXPRESSION_BONE, (0.0, eyes[1] + 0.06, v[:, 2].max() + 0.03), BONE_LENGTH, deform=False
+    )
     control.parent = bones[skin_bone_name(names[1], offsets, names)]
     joints = arm.collections.new(JOINT_BONE_COLLECTION)
     helpers = arm.collections.new(HELPER_BONE_COLLECTION)
@@ -158,7 +193,9 @@ def _build_armature(name: str, bundle: Bundle, offsets: dict[int, np.ndarray], c
     helpers.is_visible = False  # driven, never posed by hand
     bpy.ops.object.mode_set(mode="OBJECT")
     view_layer.objects.active = previous
-    for joint_name in names:  # the joints are found by this, not by their names (users rename bones)
+    for (
+        joint_name
+    ) in names:  # the joints are found by this, not by their names (users rename bones)
         arm.bones[joint_name][JOINT_PROPERTY] = joint_name
     for pb in arm_obj.pose.bones:
         pb.rotation_mode = "QUATERNION"
@@ -223,7 +260,9 @@ def _rotation_variables(driver, arm_obj, bone: str) -> None:
 
 
 def _expression_variable(driver, arm_obj, k: int, name: str) -> None:
-    _prop_variable(driver, name, arm_obj, f'pose.bones["{EXPRESSION_BONE}"]["{EXPRESSION_PROPERTY}"][{k}]')
+    _prop_variable(
+        driver, name, arm_obj, f'pose.bones["{EXPRESSION_BONE}"]["{EXPRESSION_PROPERTY}"][{k}]'
+    )
 
 
 def _add_shape_keys(obj, rig, arm_obj, names) -> None:
@@ -237,16 +276,22 @@ def _add_shape_keys(obj, rig, arm_obj, names) -> None:
     owner = arm_obj.pose.bones[EXPRESSION_BONE]
     owner[EXPRESSION_PROPERTY] = [0.0] * E
     limit = KEY_RANGE * EXPRESSION_KEY_SCALE  # what the keys follow: the property may not go beyond
-    owner.id_properties_ui(EXPRESSION_PROPERTY).update(min=-limit, max=limit, soft_min=-EXPRESSION_SLIDER,
-                                                       soft_max=EXPRESSION_SLIDER,
-                                                       description="FLAME expression coefficients")
+    owner.id_properties_ui(EXPRESSION_PROPERTY).update(
+        min=-limit,
+        max=limit,
+        soft_min=-EXPRESSION_SLIDER,
+        soft_max=EXPRESSION_SLIDER,
+        description="FLAME expression coefficients",
+    )
     # a linked character is animated through a library override: without this its expression
     # could be changed there but would not be saved
     owner.property_overridable_library_set(f'["{EXPRESSION_PROPERTY}"]', True)
     obj[EXPRESSION_KEY_SCALE_PROPERTY] = EXPRESSION_KEY_SCALE
     for k in range(E):
         key = obj.shape_key_add(name=expression_key(k), from_mix=False)
-        key.data.foreach_set("co", (v + EXPRESSION_KEY_SCALE * dirs[:, :, k]).astype(np.float32).ravel())
+        key.data.foreach_set(
+            "co", (v + EXPRESSION_KEY_SCALE * dirs[:, :, k]).astype(np.float32).ravel()
+        )
         key.slider_min, key.slider_max = -KEY_RANGE, KEY_RANGE
         key.value = 0.0
         driver = _add_driver(key, "value")
@@ -274,7 +319,11 @@ def _corrective_drivers(rig):
     key = mesh.data.shape_keys if mesh is not None else None
     if key is None or key.animation_data is None:
         return key, []
-    return key, [fc for fc in key.animation_data.drivers if fc.data_path.startswith(f'key_blocks["{POSE_KEY_PREFIX}')]
+    return key, [
+        fc
+        for fc in key.animation_data.drivers
+        if fc.data_path.startswith(f'key_blocks["{POSE_KEY_PREFIX}')
+    ]
 
 
 def pose_correctives_on(rig) -> bool:
@@ -331,11 +380,19 @@ def _retarget_expression_variables(rig, key) -> int:
     suffix = f'["{EXPRESSION_PROPERTY}"]'
     changed = 0
     for owner in (key, rig):
-        drivers = owner.animation_data.drivers if owner is not None and owner.animation_data is not None else ()
+        drivers = (
+            owner.animation_data.drivers
+            if owner is not None and owner.animation_data is not None
+            else ()
+        )
         for fcurve in drivers:
             for variable in fcurve.driver.variables:
                 target = variable.targets[0]
-                if variable.type != "SINGLE_PROP" or target.id != rig or suffix + "[" not in target.data_path:
+                if (
+                    variable.type != "SINGLE_PROP"
+                    or target.id != rig
+                    or suffix + "[" not in target.data_path
+                ):
                     continue
                 head, index = target.data_path.rsplit(suffix, 1)
                 if head + suffix != path:
@@ -369,11 +426,15 @@ def retarget_joint_drivers(rig) -> int:
         if changed:
             key.update_tag()
     helpers = 0
-    if rig.animation_data is not None:  # only rigs imported before have helpers that read a rotation
+    if (
+        rig.animation_data is not None
+    ):  # only rigs imported before have helpers that read a rotation
         for flame_name, pb in zip(JOINT_NAMES, bones):
             helper = rig.pose.bones.get(f"{flame_name}{OLD_HELPER_BONE_SUFFIX}")
             for axis in range(3) if helper is not None else ():
-                fcurve = rig.animation_data.drivers.find(helper.path_from_id("location"), index=axis)
+                fcurve = rig.animation_data.drivers.find(
+                    helper.path_from_id("location"), index=axis
+                )
                 if fcurve is not None:
                     helpers += _retarget_rotation_variables(fcurve.driver, rig, pb.name)
     if helpers:
@@ -406,7 +467,9 @@ def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) ->
             total = _add_driver(arm_obj, f'["{shift}"]', axis)
             total.type = "SUM"
             for p in range(len(pieces)):
-                _prop_variable(total, f"p{p}", arm_obj, f'["{joint_shift_piece_property(joint, axis, p)}"]')
+                _prop_variable(
+                    total, f"p{p}", arm_obj, f'["{joint_shift_piece_property(joint, axis, p)}"]'
+                )
         for bone, sign in ((helper_bone(joint), ""), (deform_bone(joint), "-")):
             for axis in range(3):
                 driver = _add_driver(arm_obj.pose.bones[bone], "location", axis)
@@ -416,7 +479,16 @@ def _add_joint_offset_drivers(arm_obj, names, offsets: dict[int, np.ndarray]) ->
 
 
 #: the ``bpy.data`` collections an import adds to (what a failed import removes again)
-CREATED = ("objects", "meshes", "armatures", "materials", "images", "collections", "actions", "shape_keys")
+CREATED = (
+    "objects",
+    "meshes",
+    "armatures",
+    "materials",
+    "images",
+    "collections",
+    "actions",
+    "shape_keys",
+)
 
 
 def _snapshot() -> dict[str, set]:
@@ -436,8 +508,9 @@ def remove_created(before: dict[str, set]) -> None:
             data.remove(block)
 
 
-def build_avatar(bundle: Bundle, name: str | None = None, pack_images: bool = True,
-                 parent_collection=None) -> tuple[bpy.types.Object, bpy.types.Object, str]:
+def build_avatar(
+    bundle: Bundle, name: str | None = None, pack_images: bool = True, parent_collection=None
+) -> tuple[bpy.types.Object, bpy.types.Object, str]:
     """Create the armature and the mesh in a new collection (named like the mesh) inside
     ``parent_collection`` (the scene's when None); returns ``(armature object, mesh object,
     texture note)``. The texture is packed into the .blend unless ``pack_images`` is off (then
@@ -445,7 +518,9 @@ def build_avatar(bundle: Bundle, name: str | None = None, pack_images: bool = Tr
     On any exception everything made so far is removed before it propagates."""
     before = _snapshot()
     try:
-        return _build_avatar(bundle, name, pack_images, parent_collection or bpy.context.scene.collection)
+        return _build_avatar(
+            bundle, name, pack_images, parent_collection or bpy.context.scene.collection
+        )
     except BaseException:
         remove_created(before)
         raise

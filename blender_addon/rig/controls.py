@@ -25,8 +25,14 @@ import numpy as np
 from ..names import EXPRESSION_BONE, JOINT_NAMES
 
 #: bone colour palettes (Blender's theme sets): root red, neck green, jaw yellow, eyes blue
-COLOURS = {"root": "THEME01", "neck": "THEME03", "jaw": "THEME09", "left_eye": "THEME04", "right_eye": "THEME04",
-           EXPRESSION_BONE: "THEME06"}
+COLOURS = {
+    "root": "THEME01",
+    "neck": "THEME03",
+    "jaw": "THEME09",
+    "left_eye": "THEME04",
+    "right_eye": "THEME04",
+    EXPRESSION_BONE: "THEME06",
+}
 RING_SEGMENTS = 24
 
 
@@ -35,7 +41,9 @@ def _ring(radius: float, centre, plane: str) -> tuple[list, list]:
     t = np.linspace(0.0, 2 * math.pi, RING_SEGMENTS, endpoint=False)
     a, b = radius * np.cos(t), radius * np.sin(t)
     zero = np.zeros_like(t)
-    points = np.stack([a, b, zero] if plane == "xy" else [a, zero, b], 1) + np.asarray(centre, np.float64)
+    points = np.stack([a, b, zero] if plane == "xy" else [a, zero, b], 1) + np.asarray(
+        centre, np.float64
+    )
     edges = [(i, (i + 1) % RING_SEGMENTS) for i in range(RING_SEGMENTS)]
     return points.tolist(), edges
 
@@ -73,11 +81,18 @@ def widget_shapes(rig, joints: np.ndarray) -> dict[str, list]:
     return {
         "root": [_ring(1.6 * eye_distance, (0.0, 0.0, 0.0), "xz")],
         "neck": [_ring(1.1 * eye_distance, (0.0, 0.0, 0.0), "xz")],
-        "jaw": [([[0.0, 0.0, 0.0], chin.tolist()], [(0, 1)]), _ring(0.15 * eye_distance, chin, "xz")],
+        "jaw": [
+            ([[0.0, 0.0, 0.0], chin.tolist()], [(0, 1)]),
+            _ring(0.15 * eye_distance, chin, "xz"),
+        ],
         "left_eye": [_ring(0.22 * eye_distance, (0.0, 0.0, 0.35 * eye_distance), "xy")],
         "right_eye": [_ring(0.22 * eye_distance, (0.0, 0.0, 0.35 * eye_distance), "xy")],
-        EXPRESSION_BONE: [([[-w, -h, 0.0], [w, -h, 0.0], [w, h, 0.0], [-w, h, 0.0]],  # a bar
-                           [(0, 1), (1, 2), (2, 3), (3, 0)])],
+        EXPRESSION_BONE: [
+            (
+                [[-w, -h, 0.0], [w, -h, 0.0], [w, h, 0.0], [-w, h, 0.0]],  # a bar
+                [(0, 1), (1, 2), (2, 3), (3, 0)],
+            )
+        ],
     }
 
 
@@ -118,7 +133,9 @@ def add_eye_target(arm_obj, distance: float = 0.5):
         middle = (np.array(eyes[0].bone.head_local) + np.array(eyes[1].bone.head_local)) / 2
         target.location = tuple(middle + np.array([0.0, 0.0, distance]))
     for pb in eyes:
-        constraint = next((c for c in pb.constraints if c.type == "DAMPED_TRACK" and c.target == target), None)
+        constraint = next(
+            (c for c in pb.constraints if c.type == "DAMPED_TRACK" and c.target == target), None
+        )
         if constraint is None:
             constraint = pb.constraints.new("DAMPED_TRACK")
             constraint.name = "diffhead eye target"
@@ -126,4 +143,11 @@ def add_eye_target(arm_obj, distance: float = 0.5):
     return target
 
 
-__all__ = ["add_controls", "add_eye_target", "chin_point", "widget_shapes", "COLOURS", "JOINT_NAMES"]
+__all__ = [
+    "add_controls",
+    "add_eye_target",
+    "chin_point",
+    "widget_shapes",
+    "COLOURS",
+    "JOINT_NAMES",
+]

@@ -18,16 +18,28 @@ import math
 
 import numpy as np
 
-__all__ = ["rotation_entry_expression", "corrective_expressions", "axis_angle_to_quaternion",
-           "axis_angles_to_quaternions", "joint_expression_offsets", "linear_chunks"]
+__all__ = [
+    "rotation_entry_expression",
+    "corrective_expressions",
+    "axis_angle_to_quaternion",
+    "axis_angles_to_quaternions",
+    "joint_expression_offsets",
+    "linear_chunks",
+]
 
 _NORM = "(w*w+x*x+y*y+z*z)"
 
 # R = I + 2/n * [[-(y2+z2), xy-wz, xz+wy], [xy+wz, -(x2+z2), yz-wx], [xz-wy, yz+wx, -(x2+y2)]]
 _R_MINUS_I = {
-    (0, 0): "-2*(y*y+z*z)", (0, 1): "2*(x*y-w*z)", (0, 2): "2*(x*z+w*y)",
-    (1, 0): "2*(x*y+w*z)", (1, 1): "-2*(x*x+z*z)", (1, 2): "2*(y*z-w*x)",
-    (2, 0): "2*(x*z-w*y)", (2, 1): "2*(y*z+w*x)", (2, 2): "-2*(x*x+y*y)",
+    (0, 0): "-2*(y*y+z*z)",
+    (0, 1): "2*(x*y-w*z)",
+    (0, 2): "2*(x*z+w*y)",
+    (1, 0): "2*(x*y+w*z)",
+    (1, 1): "-2*(x*x+z*z)",
+    (1, 2): "2*(y*z-w*x)",
+    (2, 0): "2*(x*z-w*y)",
+    (2, 1): "2*(y*z+w*x)",
+    (2, 2): "-2*(x*x+y*y)",
 }
 
 
@@ -38,15 +50,24 @@ def rotation_entry_expression(row: int, col: int) -> str:
 
 def corrective_expressions(num_joints: int = 5) -> list[tuple[int, str]]:
     """``(joint, expression)`` of the ``9 (J - 1)`` pose correctives in FLAME's order."""
-    return [(j, rotation_entry_expression(r, c)) for j in range(1, num_joints) for r in range(3) for c in range(3)]
+    return [
+        (j, rotation_entry_expression(r, c))
+        for j in range(1, num_joints)
+        for r in range(3)
+        for c in range(3)
+    ]
 
 
 def rotation_matrix_from_quaternion(q) -> np.ndarray:
     w, x, y, z = q
     n = w * w + x * x + y * y + z * z
-    return np.eye(3) + 2 / n * np.array([[-(y * y + z * z), x * y - w * z, x * z + w * y],
-                                         [x * y + w * z, -(x * x + z * z), y * z - w * x],
-                                         [x * z - w * y, y * z + w * x, -(x * x + y * y)]])
+    return np.eye(3) + 2 / n * np.array(
+        [
+            [-(y * y + z * z), x * y - w * z, x * z + w * y],
+            [x * y + w * z, -(x * x + z * z), y * z - w * x],
+            [x * z - w * y, y * z + w * x, -(x * x + y * y)],
+        ]
+    )
 
 
 def axis_angle_to_quaternion(r) -> tuple[float, float, float, float]:

@@ -55,8 +55,11 @@ def _die_with_parent() -> None:
         pass
 
 
-def run_avatar(job: AvatarJob, on_event: Callable[[dict], None] | None = None,
-               should_stop: Callable[[], bool] | None = None) -> AvatarResult:
+def run_avatar(
+    job: AvatarJob,
+    on_event: Callable[[dict], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> AvatarResult:
     """Run (or resume) one avatar to its bundle. ``on_event`` gets the child's progress events.
 
     ``should_stop()`` is polled every :data:`STOP_POLL_S` while the child runs; once it is true
@@ -73,15 +76,29 @@ def run_avatar(job: AvatarJob, on_event: Callable[[dict], None] | None = None,
     # a session of its own: a Ctrl-C at the terminal reaches the batch, which stops the child
     # (once), instead of reaching both
     process = OptimiserProcess(
-        optimiser_command(job.python, "generate", job.prompt, "--out", job.out, "--seed", job.seed, *job.args, *resume),
-        env=job.env, preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+        optimiser_command(
+            job.python,
+            "generate",
+            job.prompt,
+            "--out",
+            job.out,
+            "--seed",
+            job.seed,
+            *job.args,
+            *resume,
+        ),
+        env=job.env,
+        preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+    )
     try:
         process.start()
     except OSError as exc:
         return AvatarResult("failed", 0.0, device, None, f"could not start {job.python}: {exc}")
     stop_sent = threading.Event()
     if should_stop is not None:
-        threading.Thread(target=_stop_when, args=(process, should_stop, stop_sent), daemon=True).start()
+        threading.Thread(
+            target=_stop_when, args=(process, should_stop, stop_sent), daemon=True
+        ).start()
     bundle = None
     try:
         for event in process.events():
@@ -106,7 +123,9 @@ def run_avatar(job: AvatarJob, on_event: Callable[[dict], None] | None = None,
     # run resumes from its checkpoint
     died = code < 0 or code in CANCELLED_RETURNCODES or code == 137
     if died and stop_sent.is_set():
-        return AvatarResult("interrupted", seconds, device, code, f"stopped by the batch (exit {code})")
+        return AvatarResult(
+            "interrupted", seconds, device, code, f"stopped by the batch (exit {code})"
+        )
     if died:
         error = f"the optimiser was stopped (exit {code}): {error}"
     return AvatarResult("died" if died else "failed", seconds, device, code, error)
@@ -116,7 +135,9 @@ def run_avatar(job: AvatarJob, on_event: Callable[[dict], None] | None = None,
 STOP_POLL_S = 0.2
 
 
-def _stop_when(process: OptimiserProcess, should_stop: Callable[[], bool], sent: threading.Event) -> None:
+def _stop_when(
+    process: OptimiserProcess, should_stop: Callable[[], bool], sent: threading.Event
+) -> None:
     """Ask ``process`` to stop once ``should_stop()`` (polled while it runs); sets ``sent``."""
     while process.running:
         if should_stop():

@@ -37,7 +37,15 @@ from typing import Callable
 
 from diffhead_formats.layout import MANIFEST_FILE, is_bundle_of
 from diffhead_formats.processes import stop_signals
-from diffhead_formats.protocol import AVATAR, AVATAR_PROGRESS, BATCH, PENDING, PROGRESS, STOPPING, duration_text
+from diffhead_formats.protocol import (
+    AVATAR,
+    AVATAR_PROGRESS,
+    BATCH,
+    PENDING,
+    PROGRESS,
+    STOPPING,
+    duration_text,
+)
 
 from .avatar_run import AvatarJob, AvatarResult, run_avatar
 from .manifest import Manifest
@@ -52,11 +60,15 @@ class BatchSettings:
     args: tuple[str, ...] = ()  # generate options shared by every row (--preset, --set, ...)
     engine: str = "local"
     address: str | None = None  # ray: "auto", "HOST:PORT", "ray://HOST:PORT"; None = a local Ray
-    device: str | None = None  # the avatars' --device (auto, cpu, cuda): the default GPUs per avatar
+    device: str | None = (
+        None  # the avatars' --device (auto, cpu, cuda): the default GPUs per avatar
+    )
     gpus_per_avatar: float | None = None  # None: gpus_per_avatar(device, the cluster's GPUs)
     cpus_per_avatar: float = 1.0
     max_retries: int = 2
-    report_pending_after: float = 120.0  # ray: seconds of waiting (none running) before it is reported
+    report_pending_after: float = (
+        120.0  # ray: seconds of waiting (none running) before it is reported
+    )
     python: str = sys.executable
     env: dict[str, str] | None = None  # added to each optimiser's environment
 
@@ -69,8 +81,12 @@ class BatchInterrupted(Exception):
         self.manifest, self.signal_name = manifest, signal_name
 
 
-def run_batch(rows: list[BatchRow], settings: BatchSettings, report: Callable[[dict], None] | None = None,
-              check: Callable[[BatchRow], None] | None = None) -> Manifest:
+def run_batch(
+    rows: list[BatchRow],
+    settings: BatchSettings,
+    report: Callable[[dict], None] | None = None,
+    check: Callable[[BatchRow], None] | None = None,
+) -> Manifest:
     """Run every row not done yet; returns the manifest (also ``OUT/manifest.json``).
     ``check(row)`` raising ``ValueError`` fails that row with its message before anything runs
     (the CLI checks each row's settings as its optimiser will read them). Raises
@@ -80,17 +96,29 @@ def run_batch(rows: list[BatchRow], settings: BatchSettings, report: Callable[[d
     if settings.max_retries < 0:
         raise ValueError(f"--max-retries {settings.max_retries}: must be 0 or more")
     if settings.gpus_per_avatar is not None and not 0 <= settings.gpus_per_avatar < float("inf"):
-        raise ValueError(f"--gpus-per-avatar {settings.gpus_per_avatar:g}: must be a number, 0 or more")
+        raise ValueError(
+            f"--gpus-per-avatar {settings.gpus_per_avatar:g}: must be a number, 0 or more"
+        )
     out = Path(settings.out)
     folders = row_folder_names(rows)
     # read (and refuse) an earlier manifest before anything is created or started
-    manifest = Manifest.for_rows(out / MANIFEST_FILE, rows, folders,
-                                 {"engine": settings.engine, "args": list(settings.args)})
+    manifest = Manifest.for_rows(
+        out / MANIFEST_FILE, rows, folders, {"engine": settings.engine, "args": list(settings.args)}
+    )
     engine = _RayEngine(settings) if settings.engine == "ray" else _LocalEngine(settings)
     with engine:  # Ray started and the request checked against the cluster: refusals come here
         out.mkdir(parents=True, exist_ok=True)
-        jobs = [AvatarJob(e.prompt, e.seed, str(out / e.folder), settings.args + set_arguments(e.settings),
-                          settings.python, settings.env) for e in manifest.entries]
+        jobs = [
+            AvatarJob(
+                e.prompt,
+                e.seed,
+                str(out / e.folder),
+                settings.args + set_arguments(e.settings),
+                settings.python,
+                settings.env,
+            )
+            for e in manifest.entries
+        ]
         todo = []
         for i, entry in enumerate(manifest.entries):
             if entry.status == "done" and is_bundle_of(jobs[i].out, entry.prompt, entry.seed):
@@ -147,7 +175,9 @@ class _StopOnSignal:
             signal.signal(s, handler)
 
 
-def _record(manifest: Manifest, i: int, result: AvatarResult, max_retries: int, stopping: bool = False) -> bool:
+def _record(
+    manifest: Manifest, i: int, result: AvatarResult, max_retries: int, stopping: bool = False
+) -> bool:
     """Apply one attempt's result to row ``i``; True when the row should run again (never once
     the batch is ``stopping``: a died attempt is then ``interrupted``, resumed by a re-run)."""
     entry = manifest.entries[i]
@@ -168,7 +198,9 @@ def _record(manifest: Manifest, i: int, result: AvatarResult, max_retries: int, 
     return retry
 
 
-def _start(manifest: Manifest, i: int, attempt: int | None = None, device: str | None = None) -> None:
+def _start(
+    manifest: Manifest, i: int, attempt: int | None = None, device: str | None = None
+) -> None:
     """Row ``i`` is running (its ``attempt``-th attempt: by default one more)."""
     entry = manifest.entries[i]
     entry.status = "running"
@@ -192,8 +224,11 @@ class _LocalEngine:
         for i in todo:
             while not stop.requested:
                 _start(manifest, i)
-                result = run_avatar(jobs[i], on_event=lambda event: progress.iteration(i, event),
-                                    should_stop=lambda: stop.requested)
+                result = run_avatar(
+                    jobs[i],
+                    on_event=lambda event: progress.iteration(i, event),
+                    should_stop=lambda: stop.requested,
+                )
                 if not _record(manifest, i, result, self.settings.max_retries, stop.requested):
                     break
             if stop.requested:
@@ -214,23 +249,38 @@ def gpus_per_avatar(device: str | None, cluster_gpus: float) -> float:
 
 def _describe(resources: dict[str, float]) -> str:
     shown = {k: resources.get(k, 0.0) for k in ("CPU", "GPU")}
-    shown.update({k: v for k, v in resources.items() if k not in shown and k != "memory"
-                  and k != "object_store_memory" and not k.startswith("node:") and not k.startswith("accelerator_type")})
+    shown.update(
+        {
+            k: v
+            for k, v in resources.items()
+            if k not in shown
+            and k != "memory"
+            and k != "object_store_memory"
+            and not k.startswith("node:")
+            and not k.startswith("accelerator_type")
+        }
+    )
     return ", ".join(f"{k} {v:g}" for k, v in shown.items())
 
 
-def check_feasible(demand: dict[str, float], nodes: list[dict[str, float]], cluster: dict[str, float],
-                   asked: str) -> None:
+def check_feasible(
+    demand: dict[str, float], nodes: list[dict[str, float]], cluster: dict[str, float], asked: str
+) -> None:
     """Refuse (``ValueError``, one line) a per-task ``demand`` that no node of the cluster has,
     before anything runs (Ray would keep such a task pending for ever). ``nodes``: each alive
     node's resources; ``cluster``: the totals, for the message; ``asked``: what made the demand."""
     fits = any(all(node.get(k, 0.0) >= v for k, v in demand.items() if v > 0) for node in nodes)
     if not fits:
         largest = max(nodes, key=lambda n: (n.get("GPU", 0.0), n.get("CPU", 0.0)), default={})
-        where = (f"{len(nodes)} nodes, {_describe(cluster)} in all, the largest {_describe(largest)}"
-                 if len(nodes) > 1 else f"{len(nodes)} node, {_describe(cluster)}")
-        raise ValueError(f"{asked}: each avatar asks Ray for {_describe(demand)}, which no node of the cluster has "
-                         f"(it has {where}); ask for less (--gpus-per-avatar 0 runs on CPUs) or add nodes")
+        where = (
+            f"{len(nodes)} nodes, {_describe(cluster)} in all, the largest {_describe(largest)}"
+            if len(nodes) > 1
+            else f"{len(nodes)} node, {_describe(cluster)}"
+        )
+        raise ValueError(
+            f"{asked}: each avatar asks Ray for {_describe(demand)}, which no node of the cluster has "
+            f"(it has {where}); ask for less (--gpus-per-avatar 0 runs on CPUs) or add nodes"
+        )
 
 
 class _RayEngine:
@@ -245,7 +295,9 @@ class _RayEngine:
         try:
             import ray
         except ImportError:
-            raise ValueError("--engine ray needs Ray: pip install -e \".[ray]\" (or pip install ray)") from None
+            raise ValueError(
+                '--engine ray needs Ray: pip install -e ".[ray]" (or pip install ray)'
+            ) from None
         s = self.settings
         self.started_here = not ray.is_initialized()
         if self.started_here:
@@ -253,13 +305,22 @@ class _RayEngine:
             if s.address:
                 ray.init(address=s.address, log_to_driver=False, logging_level=logging.WARNING)
             else:
-                ray.init(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
+                ray.init(
+                    include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING
+                )
         try:
             cluster = ray.cluster_resources()
-            gpus = s.gpus_per_avatar if s.gpus_per_avatar is not None else gpus_per_avatar(s.device, cluster.get("GPU", 0.0))
+            gpus = (
+                s.gpus_per_avatar
+                if s.gpus_per_avatar is not None
+                else gpus_per_avatar(s.device, cluster.get("GPU", 0.0))
+            )
             self.demand = {"CPU": s.cpus_per_avatar, "GPU": gpus}
-            asked = (f"--gpus-per-avatar {gpus:g}" if s.gpus_per_avatar is not None
-                     else f"--device {s.device or 'auto'} ({gpus:g} GPU per avatar)")
+            asked = (
+                f"--gpus-per-avatar {gpus:g}"
+                if s.gpus_per_avatar is not None
+                else f"--device {s.device or 'auto'} ({gpus:g} GPU per avatar)"
+            )
             nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
             check_feasible(self.demand, nodes, cluster, asked)
         except BaseException:
@@ -281,7 +342,9 @@ class _RayEngine:
         import ray
 
         s = self.settings
-        task = ray.remote(num_gpus=self.demand["GPU"], num_cpus=self.demand["CPU"], max_retries=0)(_ray_avatar)
+        task = ray.remote(num_gpus=self.demand["GPU"], num_cpus=self.demand["CPU"], max_retries=0)(
+            _ray_avatar
+        )
         board = _board(ray)
         attempt = {i: 0 for i in todo}
         refs: dict = {}
@@ -307,8 +370,11 @@ class _RayEngine:
                 stopping = True
                 board.stop.remote()
                 running = sum(manifest.entries[i].status == "running" for i in refs.values())
-                progress.note(f"stopping: {running} running avatars are writing their checkpoints (a second signal "
-                              "stops at once)", {"event": STOPPING, "running": running})
+                progress.note(
+                    f"stopping: {running} running avatars are writing their checkpoints (a second signal "
+                    "stops at once)",
+                    {"event": STOPPING, "running": running},
+                )
                 for ref, i in refs.items():
                     if manifest.entries[i].status != "running":
                         ray.cancel(ref)  # still waiting for resources: never starts
@@ -320,7 +386,9 @@ class _RayEngine:
                 except ray.exceptions.TaskCancelledError:
                     result = AvatarResult("unstarted", 0.0, "ray")
                 except ray.exceptions.RayError as exc:  # the worker or its node died
-                    result = AvatarResult("died", 0.0, "ray", None, f"the Ray task died: {str(exc).splitlines()[0]}")
+                    result = AvatarResult(
+                        "died", 0.0, "ray", None, f"the Ray task died: {str(exc).splitlines()[0]}"
+                    )
                 entry = manifest.entries[i]
                 if result.status != "unstarted":
                     entry.attempts = attempt[i]  # also when its start report did not arrive
@@ -332,12 +400,19 @@ class _RayEngine:
             pending = [i for i in refs.values() if manifest.entries[i].status == "pending"]
             if not stopping and waiting.due(len(pending), len(refs) - len(pending)):
                 free = ray.available_resources()
-                progress.note(f"{len(pending)} avatars have waited {waiting.after:g} s for Ray resources, each asking "
-                              f"for {_describe(self.demand)}, and none is running; the cluster has free "
-                              f"{_describe(free)} of {_describe(ray.cluster_resources())} (`ray status` shows what "
-                              "holds them)",
-                              {"event": PENDING, "waiting": len(pending), "seconds": waiting.after,
-                               "demand": self.demand, "available": free})
+                progress.note(
+                    f"{len(pending)} avatars have waited {waiting.after:g} s for Ray resources, each asking "
+                    f"for {_describe(self.demand)}, and none is running; the cluster has free "
+                    f"{_describe(free)} of {_describe(ray.cluster_resources())} (`ray status` shows what "
+                    "holds them)",
+                    {
+                        "event": PENDING,
+                        "waiting": len(pending),
+                        "seconds": waiting.after,
+                        "demand": self.demand,
+                        "available": free,
+                    },
+                )
 
 
 class _Waiting:
@@ -403,8 +478,9 @@ def _board(ray):
     try:
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-        options["scheduling_strategy"] = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(),
-                                                                        soft=False)
+        options["scheduling_strategy"] = NodeAffinitySchedulingStrategy(
+            ray.get_runtime_context().get_node_id(), soft=False
+        )
     except (ImportError, AttributeError, RuntimeError):
         pass
     return ray.remote(**options)(_Board).remote()
@@ -426,7 +502,9 @@ def _ray_avatar(job: AvatarJob, board, i: int, attempt: int) -> AvatarResult:
 
     gpus = ray.get_gpu_ids()
     node = ray.get_runtime_context().get_node_id()
-    where = f"ray node {node[:12]}, gpus {','.join(str(g) for g in gpus) or 'none'}, pid {os.getpid()}"
+    where = (
+        f"ray node {node[:12]}, gpus {','.join(str(g) for g in gpus) or 'none'}, pid {os.getpid()}"
+    )
     if not ray.get(board.start.remote(i, attempt, f"{socket.gethostname()}: ({where})")):
         return AvatarResult("unstarted", 0.0, "ray")
     env = dict(job.env or {})
@@ -439,7 +517,9 @@ def _ray_avatar(job: AvatarJob, board, i: int, attempt: int) -> AvatarResult:
             checked["at"] = time.monotonic()
             try:
                 checked["stop"] = ray.get(board.is_stopping.remote(), timeout=10)
-            except ray.exceptions.RayError:  # the driver is gone: the worker goes too (and the child with it)
+            except (
+                ray.exceptions.RayError
+            ):  # the driver is gone: the worker goes too (and the child with it)
                 pass
         return checked["stop"]
 
@@ -463,7 +543,9 @@ class _Progress:
     """A bar over avatars on stderr (or JSON events), with an ETA from the avatars done so far,
     and each running avatar's iteration and ETA (from its optimiser's progress events)."""
 
-    def __init__(self, manifest: Manifest, total: int, report: Callable[[dict], None] | None) -> None:
+    def __init__(
+        self, manifest: Manifest, total: int, report: Callable[[dict], None] | None
+    ) -> None:
         self.manifest, self.total, self.report = manifest, total, report
         self.start = time.perf_counter()
         self.count = 0
@@ -492,21 +574,34 @@ class _Progress:
             self._show()
             return
         now = time.monotonic()
-        if now - self.reported.get(i, -PROGRESS_EVERY_S) < PROGRESS_EVERY_S and event.get("iteration") != event.get("total"):
+        if now - self.reported.get(i, -PROGRESS_EVERY_S) < PROGRESS_EVERY_S and event.get(
+            "iteration"
+        ) != event.get("total"):
             return
         self.reported[i] = now
         entry = self.manifest.entries[i]
-        self.report({"event": AVATAR_PROGRESS, "prompt": entry.prompt, "seed": entry.seed, "folder": entry.folder,
-                     "iteration": event.get("iteration"), "total": event.get("total"),
-                     "eta_s": event.get("eta_s"), "device": event.get("device")})
+        self.report(
+            {
+                "event": AVATAR_PROGRESS,
+                "prompt": entry.prompt,
+                "seed": entry.seed,
+                "folder": entry.folder,
+                "iteration": event.get("iteration"),
+                "total": event.get("total"),
+                "eta_s": event.get("eta_s"),
+                "device": event.get("device"),
+            }
+        )
 
     def _show(self) -> None:
         """The bar's postfix: done and failed, and each running avatar's iteration and ETA."""
         counts = {s: sum(e.status == s for e in self.manifest.entries) for s in ("done", "failed")}
         parts = [f"{counts['done']} done, {counts['failed']} failed"]
         for i, event in list(self.running.items())[:3]:
-            parts.append(f"'{self.manifest.entries[i].prompt[:24]}' {event.get('iteration')}/{event.get('total')} it, "
-                         f"ETA {duration_text(event.get('eta_s'))}")
+            parts.append(
+                f"'{self.manifest.entries[i].prompt[:24]}' {event.get('iteration')}/{event.get('total')} it, "
+                f"ETA {duration_text(event.get('eta_s'))}"
+            )
         self.bar.set_postfix_str("; ".join(parts), refresh=True)
 
     def finished(self, i: int) -> None:
@@ -520,13 +615,31 @@ class _Progress:
             self.bar.update(1)
             self._show()
             if entry.status == "failed":
-                self.bar.write(f"diffhead batch: '{entry.prompt}' (seed {entry.seed}) failed: {entry.error}")
+                self.bar.write(
+                    f"diffhead batch: '{entry.prompt}' (seed {entry.seed}) failed: {entry.error}"
+                )
         else:
-            self.report({"event": AVATAR, "prompt": entry.prompt, "seed": entry.seed, "folder": entry.folder,
-                         "status": entry.status, "attempts": entry.attempts, "seconds": round(entry.seconds, 2),
-                         "error": entry.error})
-            self.report({"event": BATCH, "finished": self.count, "total": self.total, **counts,
-                         "eta_s": round(eta, 1)})
+            self.report(
+                {
+                    "event": AVATAR,
+                    "prompt": entry.prompt,
+                    "seed": entry.seed,
+                    "folder": entry.folder,
+                    "status": entry.status,
+                    "attempts": entry.attempts,
+                    "seconds": round(entry.seconds, 2),
+                    "error": entry.error,
+                }
+            )
+            self.report(
+                {
+                    "event": BATCH,
+                    "finished": self.count,
+                    "total": self.total,
+                    **counts,
+                    "eta_s": round(eta, 1),
+                }
+            )
 
     def close(self) -> None:
         if self.bar is not None:

@@ -36,7 +36,9 @@ class Manifest:
         self.settings = settings  # the batch's own settings (engine, preset, common overrides)
 
     @classmethod
-    def for_rows(cls, path: Path, rows: list[BatchRow], folders: list[str], settings: dict[str, Any]) -> "Manifest":
+    def for_rows(
+        cls, path: Path, rows: list[BatchRow], folders: list[str], settings: dict[str, Any]
+    ) -> "Manifest":
         """Entries for ``rows``, carried over from an existing manifest where a row is the same."""
         earlier = {Entry(**e).key: e for e in read_rows(path)} if path.is_file() else {}
         entries = []
@@ -52,7 +54,13 @@ class Manifest:
 
     def write(self) -> None:
         counts = {s: sum(e.status == s for e in self.entries) for s in STATUSES}
-        data = {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "updated": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                "settings": self.settings, "counts": counts, "rows": [dataclasses.asdict(e) for e in self.entries]}
+        data = {
+            "format": MANIFEST_FORMAT,
+            "version": MANIFEST_VERSION,
+            "updated": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "settings": self.settings,
+            "counts": counts,
+            "rows": [dataclasses.asdict(e) for e in self.entries],
+        }
         with atomic_write(self.path, "w") as fh:
             json.dump(data, fh, indent=2)

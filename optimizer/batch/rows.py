@@ -34,7 +34,7 @@ __all__ = ["BatchRow", "MAX_ROWS", "MAX_SEED", "read_rows", "row_folder_names", 
 #: preset's 1 minute target per avatar (a few days of a small cluster), a manifest of ~5 MB
 MAX_ROWS = 10_000
 #: seeds are ``run.seed`` values: ``[0, 2^63)`` (the optimiser's generator takes 64-bit seeds)
-MAX_SEED = 2 ** 63 - 1
+MAX_SEED = 2**63 - 1
 #: a row's own seed is its ``seed``: a setting of it would be overridden by that seed
 ROW_SEED_KEY = "run.seed"
 
@@ -43,7 +43,9 @@ ROW_SEED_KEY = "run.seed"
 class BatchRow:
     prompt: str
     seed: int
-    overrides: tuple[str, ...] = ()  # "section.key=value" (JSON values), after the batch's own --set
+    overrides: tuple[
+        str, ...
+    ] = ()  # "section.key=value" (JSON values), after the batch's own --set
 
     def key(self) -> str:
         """What identifies a row across re-runs (the manifest matches rows by it)."""
@@ -59,8 +61,10 @@ def _check_key(path: Path, where: str, key: Any) -> str:
     if not isinstance(key, str) or "." not in key:
         raise ValueError(f"{path}: {where}: setting {key!r} must be section.key")
     if key.strip() == ROW_SEED_KEY:
-        raise ValueError(f"{path}: {where}: setting {ROW_SEED_KEY}: a row's seed is its 'seed' (its folder and its "
-                         "bundle are named by it); give \"seed\" instead")
+        raise ValueError(
+            f"{path}: {where}: setting {ROW_SEED_KEY}: a row's seed is its 'seed' (its folder and its "
+            'bundle are named by it); give "seed" instead'
+        )
     return key
 
 
@@ -111,17 +115,26 @@ def _entries(path: Path) -> list[tuple[str, str, int | None, tuple[str, ...]]]:
             where = f"row {i + 1}"
             item = {"prompt": item} if isinstance(item, str) else item
             if not isinstance(item, dict) or not isinstance(item.get("prompt"), str):
-                raise ValueError(f"{path}: {where}: expected an object with a 'prompt' string, found {item!r}")
+                raise ValueError(
+                    f"{path}: {where}: expected an object with a 'prompt' string, found {item!r}"
+                )
             unknown = set(item) - {"prompt", "seed", "set"}
             if unknown:
-                raise ValueError(f"{path}: {where}: unknown keys {sorted(unknown)} (rows have prompt, seed, set)")
+                raise ValueError(
+                    f"{path}: {where}: unknown keys {sorted(unknown)} (rows have prompt, seed, set)"
+                )
             sets = item.get("set") or {}
             if isinstance(sets, dict):
                 overrides = tuple(_override(path, where, k, v) for k, v in sets.items())
             elif isinstance(sets, list) and all(isinstance(s, str) and "=" in s for s in sets):
-                overrides = tuple(f"{_check_key(path, where, s.split('=', 1)[0])}={s.split('=', 1)[1]}" for s in sets)
+                overrides = tuple(
+                    f"{_check_key(path, where, s.split('=', 1)[0])}={s.split('=', 1)[1]}"
+                    for s in sets
+                )
             else:
-                raise ValueError(f"{path}: {where}: 'set' must be an object or a list of section.key=value")
+                raise ValueError(
+                    f"{path}: {where}: 'set' must be an object or a list of section.key=value"
+                )
             out.append((where, item["prompt"], _seed(path, where, item.get("seed")), overrides))
     elif path.suffix.lower() == ".csv":
         reader = csv.DictReader(text.splitlines())
@@ -129,9 +142,14 @@ def _entries(path: Path) -> list[tuple[str, str, int | None, tuple[str, ...]]]:
             raise ValueError(f"{path}: the CSV needs a 'prompt' column (found {reader.fieldnames})")
         for i, record in enumerate(reader):
             where = f"line {i + 2}"
-            overrides = tuple(_override(path, where, k, _json_cell(v)) for k, v in record.items()
-                              if k not in ("prompt", "seed") and v not in (None, ""))
-            out.append((where, record["prompt"] or "", _seed(path, where, record.get("seed")), overrides))
+            overrides = tuple(
+                _override(path, where, k, _json_cell(v))
+                for k, v in record.items()
+                if k not in ("prompt", "seed") and v not in (None, "")
+            )
+            out.append(
+                (where, record["prompt"] or "", _seed(path, where, record.get("seed")), overrides)
+            )
     else:
         for i, line in enumerate(text.splitlines()):
             line = line.strip()
@@ -140,19 +158,25 @@ def _entries(path: Path) -> list[tuple[str, str, int | None, tuple[str, ...]]]:
     return out
 
 
-def read_rows(path: str | Path, seeds: int | None = None, seed: int | None = None) -> list[BatchRow]:
+def read_rows(
+    path: str | Path, seeds: int | None = None, seed: int | None = None
+) -> list[BatchRow]:
     """The batch's rows, in file order (each prompt's seeds together). ``ValueError`` naming the
     file and line for anything malformed, before any avatar starts."""
     path = Path(path)
     if seeds is not None and not 1 <= seeds <= MAX_ROWS:
-        raise ValueError(f"--seeds {seeds}: must be 1 to {MAX_ROWS} (a batch has at most {MAX_ROWS} avatars)")
+        raise ValueError(
+            f"--seeds {seeds}: must be 1 to {MAX_ROWS} (a batch has at most {MAX_ROWS} avatars)"
+        )
     if seed is not None and not 0 <= seed <= MAX_SEED:
         raise ValueError(f"--seed {seed}: must be a whole number in [0, 2^63 - 1]")
     entries = _entries(path)
     count = sum(1 if own_seed is not None else (seeds or 1) for _, _, own_seed, _ in entries)
     if count > MAX_ROWS:
-        raise ValueError(f"{path}: {count} avatars ({len(entries)} rows{f' x --seeds {seeds}' if seeds else ''}): a "
-                         f"batch has at most {MAX_ROWS}; split it into several batches")
+        raise ValueError(
+            f"{path}: {count} avatars ({len(entries)} rows{f' x --seeds {seeds}' if seeds else ''}): a "
+            f"batch has at most {MAX_ROWS}; split it into several batches"
+        )
     rows: list[BatchRow] = []
     for where, prompt, own_seed, overrides in entries:
         if not prompt.strip():
@@ -168,7 +192,9 @@ def read_rows(path: str | Path, seeds: int | None = None, seed: int | None = Non
         raise ValueError(f"{path}: no prompts (one a line; '#' starts a comment)")
     duplicates = [key for key, n in Counter(r.key() for r in rows).items() if n > 1]
     if duplicates:
-        raise ValueError(f"{path}: the same row twice: {sorted(duplicates)[0]} (one avatar per prompt, seed and settings)")
+        raise ValueError(
+            f"{path}: the same row twice: {sorted(duplicates)[0]} (one avatar per prompt, seed and settings)"
+        )
     return rows
 
 
@@ -177,5 +203,9 @@ def row_folder_names(rows: list[BatchRow]) -> list[str]:
     one prompt with two settings) get the hash of their exact prompt, seed and settings too."""
     plain = [f"{prompt_slug(r.prompt)}-{r.seed}" for r in rows]
     counts = Counter(plain)
-    return [name if counts[name] == 1 else f"{name}-{avatar_folder_name(r.key(), r.seed).rsplit('-', 1)[1]}"
-            for name, r in zip(plain, rows)]
+    return [
+        name
+        if counts[name] == 1
+        else f"{name}-{avatar_folder_name(r.key(), r.seed).rsplit('-', 1)[1]}"
+        for name, r in zip(plain, rows)
+    ]

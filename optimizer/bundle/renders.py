@@ -42,19 +42,33 @@ class View:
     elevation: float = 0.0
 
 
-def turntable_views(frames: int, num_expression: int, elevation: float = 0.0, sweep: float = 360.0) -> list[View]:
+def turntable_views(
+    frames: int, num_expression: int, elevation: float = 0.0, sweep: float = 360.0
+) -> list[View]:
     """``frames`` views at the neutral face, azimuth from 0 through ``sweep`` degrees."""
     zero_e, zero_p = np.zeros(num_expression), np.zeros((5, 3))
     return [View(zero_e, zero_p, sweep * i / frames, elevation) for i in range(frames)]
 
 
-def sequence_views(expression: np.ndarray, pose: np.ndarray, azimuth: float = 0.0, sway: float = 0.0,
-                   elevation: float = 0.0) -> list[View]:
+def sequence_views(
+    expression: np.ndarray,
+    pose: np.ndarray,
+    azimuth: float = 0.0,
+    sway: float = 0.0,
+    elevation: float = 0.0,
+) -> list[View]:
     """One view per sequence frame (``(T, E)``, ``(T, 15)``); ``sway`` degrees of slow camera
     swing (one period over the clip) to show the 3D shape while it talks."""
     T = len(expression)
-    return [View(expression[t], pose[t].reshape(5, 3),
-                 azimuth + sway * math.sin(2 * math.pi * t / max(T, 1)), elevation) for t in range(T)]
+    return [
+        View(
+            expression[t],
+            pose[t].reshape(5, 3),
+            azimuth + sway * math.sin(2 * math.pi * t / max(T, 1)),
+            elevation,
+        )
+        for t in range(T)
+    ]
 
 
 def noise_backgrounds(batch: int, size: int, generator: torch.Generator | None = None) -> Tensor:
@@ -105,17 +119,26 @@ class BundleViews:
             if self.bundle.texture_png is not None:
                 rgb = np.asarray(Image.open(self.bundle.texture_png).convert("RGB"))
             else:
-                rgb = latent_to_rgb(self.bundle.texture_latent, self.bundle.meta.get("latent_to_rgb"))
-            self._texture_rgb = torch.as_tensor(np.array(rgb), device=self.device).permute(2, 0, 1)[None].float() / 255
+                rgb = latent_to_rgb(
+                    self.bundle.texture_latent, self.bundle.meta.get("latent_to_rgb")
+                )
+            self._texture_rgb = (
+                torch.as_tensor(np.array(rgb), device=self.device).permute(2, 0, 1)[None].float()
+                / 255
+            )
         return self._texture_rgb
 
     @property
     def texture_latent(self) -> Tensor:
         if self.bundle.texture_latent is None:
-            raise ValueError(f"{self.bundle.folder}: the bundle has no texture_latent.npy, so it cannot be "
-                             "decoded by the VAE; use the baked texture instead")
+            raise ValueError(
+                f"{self.bundle.folder}: the bundle has no texture_latent.npy, so it cannot be "
+                "decoded by the VAE; use the baked texture instead"
+            )
         if self._texture_latent is None:
-            self._texture_latent = torch.as_tensor(self.bundle.texture_latent, device=self.device)[None].float()
+            self._texture_latent = torch.as_tensor(self.bundle.texture_latent, device=self.device)[
+                None
+            ].float()
         return self._texture_latent
 
     def vertices(self, views: list[View]) -> Tensor:
@@ -124,53 +147,87 @@ class BundleViews:
         expr = np.zeros((len(views), E), np.float32)
         for i, v in enumerate(views):
             e = np.asarray(v.expression, np.float32)[:E]
-            expr[i, :len(e)] = e
+            expr[i, : len(e)] = e
         pose = np.stack([np.asarray(v.pose, np.float32).reshape(5, 3) for v in views])
-        vertices, _ = lbs(torch.as_tensor(expr, device=self.device), torch.as_tensor(pose, device=self.device),
-                          self.v_template, self.exprdirs, self.posedirs, self.J_regressor, self.parents, self.weights)
+        vertices, _ = lbs(
+            torch.as_tensor(expr, device=self.device),
+            torch.as_tensor(pose, device=self.device),
+            self.v_template,
+            self.exprdirs,
+            self.posedirs,
+            self.J_regressor,
+            self.parents,
+            self.weights,
+        )
         return vertices
 
     def _camera(self, renderer: Renderer, views: list[View]):
-        return renderer.camera([v.azimuth for v in views], [v.elevation for v in views], device=self.device)
+        return renderer.camera(
+            [v.azimuth for v in views], [v.elevation for v in views], device=self.device
+        )
 
     # -- looks ---------------------------------------------------------------------------------------
     @torch.no_grad()
     def color(self, views: list[View], background: Tensor) -> Tensor:
         """``(B, 3, size, size)``: the baked RGB texture over ``background`` ``(B, 3, size, size)``."""
-        out = self.renderer.features(self.vertices(views), self.faces, self.uv_coords, self.uv_faces,
-                                     self.texture_rgb.expand(len(views), -1, -1, -1),
-                                     self._camera(self.renderer, views))
+        out = self.renderer.features(
+            self.vertices(views),
+            self.faces,
+            self.uv_coords,
+            self.uv_faces,
+            self.texture_rgb.expand(len(views), -1, -1, -1),
+            self._camera(self.renderer, views),
+        )
         # features are premultiplied (zero where no face): add the background where uncovered
         return (out.image + (1 - out.alpha) * background.to(self.device)).clamp(0, 1)
 
     @torch.no_grad()
     def geometry(self, views: list[View], background: Tensor) -> Tensor:
         """``(B, 3, size, size)``: the textureless mesh (Lambert) over ``background``."""
-        out = self.renderer.shading(self.vertices(views), self.faces, self._camera(self.renderer, views),
-                                    size=self.size)
+        out = self.renderer.shading(
+            self.vertices(views), self.faces, self._camera(self.renderer, views), size=self.size
+        )
         # the downsampled shading is premultiplied (zero off the mesh), as the features are
         return (out.image + (1 - out.alpha) * background.to(self.device)).clamp(0, 1)
 
-    def textured(self, views: list[View], background: Tensor,
-                 decode: Callable[[Tensor], Tensor] | None = None) -> Tensor:
+    def textured(
+        self,
+        views: list[View],
+        background: Tensor,
+        decode: Callable[[Tensor], Tensor] | None = None,
+    ) -> Tensor:
         """The textured look: ``decoded`` with a VAE ``decode`` function, else ``color``."""
-        return self.color(views, background) if decode is None else self.decoded(views, background, decode)
+        return (
+            self.color(views, background)
+            if decode is None
+            else self.decoded(views, background, decode)
+        )
 
     @torch.no_grad()
-    def decoded(self, views: list[View], background: Tensor, decode: Callable[[Tensor], Tensor]) -> Tensor:
+    def decoded(
+        self, views: list[View], background: Tensor, decode: Callable[[Tensor], Tensor]
+    ) -> Tensor:
         """``(B, 3, size, size)``: the latent texture decoded by ``decode`` (the VAE), as in training."""
         r = self.latent_renderer
         vertices = self.vertices(views)
-        out = r.features(vertices, self.faces, self.uv_coords, self.uv_faces,
-                         self.texture_latent.expand(len(views), -1, -1, -1), self._camera(r, views))
+        out = r.features(
+            vertices,
+            self.faces,
+            self.uv_coords,
+            self.uv_faces,
+            self.texture_latent.expand(len(views), -1, -1, -1),
+            self._camera(r, views),
+        )
         background = background.to(self.device)
-        bg = torch.nn.functional.interpolate(background, size=r.config.render_size, mode="bilinear",
-                                             align_corners=False)
+        bg = torch.nn.functional.interpolate(
+            background, size=r.config.render_size, mode="bilinear", align_corners=False
+        )
         bg_latent = rgb_to_latents_linear(downsample(bg, r.config.latent_size))
         rgb = decode(out.image + (1 - out.alpha) * bg_latent)
         if rgb.shape[-1] != self.size:
-            rgb = torch.nn.functional.interpolate(rgb, size=self.size, mode="bilinear", antialias=True,
-                                                  align_corners=False)
+            rgb = torch.nn.functional.interpolate(
+                rgb, size=self.size, mode="bilinear", antialias=True, align_corners=False
+            )
         # the VAE reconstructs the background blurred (8 pixels per latent): keep the decoded
         # head only, by its coverage at the output size, over the background as it is
         coverage = self.coverage(views, vertices)
@@ -180,5 +237,7 @@ class BundleViews:
     def coverage(self, views: list[View], vertices: Tensor | None = None) -> Tensor:
         """``(B, 1, size, size)`` share of each pixel the head covers (2x supersampled)."""
         vertices = self.vertices(views) if vertices is None else vertices
-        fragments = self.renderer.rasterize(vertices, self.faces, self._camera(self.renderer, views))
+        fragments = self.renderer.rasterize(
+            vertices, self.faces, self._camera(self.renderer, views)
+        )
         return downsample(fragments.mask[:, None].float(), self.size)

@@ -24,28 +24,52 @@ from ..guidance.prompts import full_prompt
 __all__ = ["bundle_metadata", "write_bundle"]
 
 
-def bundle_metadata(config, rig: dict[str, np.ndarray], joint_names, iterations: int, bake: dict[str, Any],
-                    stability: dict[str, int], notes: list[str], landmarks=None) -> dict[str, Any]:
+def bundle_metadata(
+    config,
+    rig: dict[str, np.ndarray],
+    joint_names,
+    iterations: int,
+    bake: dict[str, Any],
+    stability: dict[str, int],
+    notes: list[str],
+    landmarks=None,
+) -> dict[str, Any]:
     """``avatar.json``'s content (``docs/bundle.md``) but the format, version and file list that
     :func:`write_bundle` adds: ``config`` the run's ``TrainConfig``, ``rig`` its FLAME-layout
     arrays, ``bake`` the texture bake's settings and agreement, ``landmarks`` the run's landmark
     embedding on this mesh (:class:`~optimizer.landmarks.LandmarkEmbedding`) or None."""
     from .. import __version__
 
-    extra = {} if landmarks is None else {"landmarks": {
-        "mediapipe": landmarks.mediapipe.tolist(), "vertices": landmarks.vertices.tolist(),
-        "barycentric": [[round(float(x), 9) for x in row] for row in landmarks.barycentric]}}
-    return {**extra, 
+    extra = (
+        {}
+        if landmarks is None
+        else {
+            "landmarks": {
+                "mediapipe": landmarks.mediapipe.tolist(),
+                "vertices": landmarks.vertices.tolist(),
+                "barycentric": [[round(float(x), 9) for x in row] for row in landmarks.barycentric],
+            }
+        }
+    )
+    return {
+        **extra,
         "prompt": config.prompt,
         "full_prompt": full_prompt(config.guidance.prompt_prefix, config.prompt),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "generator": f"diffhead {__version__}",
         "config": config.to_dict(),
-        "counts": {"vertices": int(rig["v_template"].shape[0]), "faces": int(rig["f"].shape[0]),
-                   "uvs": int(rig["vt"].shape[0]), "expression_components": int(rig["shapedirs"].shape[2]),
-                   "joints": int(rig["kintree_table"].shape[1]), "iterations": int(iterations)},
+        "counts": {
+            "vertices": int(rig["v_template"].shape[0]),
+            "faces": int(rig["f"].shape[0]),
+            "uvs": int(rig["vt"].shape[0]),
+            "expression_components": int(rig["shapedirs"].shape[2]),
+            "joints": int(rig["kintree_table"].shape[1]),
+            "iterations": int(iterations),
+        },
         "joint_names": list(joint_names),
-        "units": "metres", "up": "+Y", "forward": "+Z",
+        "units": "metres",
+        "up": "+Y",
+        "forward": "+Z",
         "latent_to_rgb": [list(r) for r in SD1_LATENT_TO_RGB],
         "texture_bake": bake,
         "stability": stability,
@@ -53,9 +77,14 @@ def bundle_metadata(config, rig: dict[str, np.ndarray], joint_names, iterations:
     }
 
 
-def _write_bundle_files(tmp: Path, rig: dict[str, np.ndarray], texture_rgb: np.ndarray | None,
-                        texture_latent: np.ndarray | None, previews: dict[str, np.ndarray] | None,
-                        avatar_state: dict[str, Any] | None) -> dict[str, Any]:
+def _write_bundle_files(
+    tmp: Path,
+    rig: dict[str, np.ndarray],
+    texture_rgb: np.ndarray | None,
+    texture_latent: np.ndarray | None,
+    previews: dict[str, np.ndarray] | None,
+    avatar_state: dict[str, Any] | None,
+) -> dict[str, Any]:
     """The bundle's files but ``avatar.json``, into the folder ``tmp``; returns its ``files`` entry."""
     from PIL import Image
 
@@ -82,10 +111,16 @@ def _write_bundle_files(tmp: Path, rig: dict[str, np.ndarray], texture_rgb: np.n
     return files
 
 
-def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str, np.ndarray],
-                 texture_rgb: np.ndarray | None, texture_latent: np.ndarray | None,
-                 previews: dict[str, np.ndarray] | None = None, avatar_state: dict[str, Any] | None = None,
-                 notes: list[str] | None = None) -> Path:
+def write_bundle(
+    folder: str | os.PathLike,
+    meta: dict[str, Any],
+    rig: dict[str, np.ndarray],
+    texture_rgb: np.ndarray | None,
+    texture_latent: np.ndarray | None,
+    previews: dict[str, np.ndarray] | None = None,
+    avatar_state: dict[str, Any] | None = None,
+    notes: list[str] | None = None,
+) -> Path:
     """Write a bundle atomically and recoverably: assembled in a marked temporary sibling
     folder, read back, then renamed into place.
 
@@ -99,12 +134,20 @@ def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str,
     previews are ``name -> (H, W, 3)`` uint8 images; ``avatar_state`` the trainable state
     (:func:`~optimizer.bundle.avatar_state.avatar_state`) for ``diffhead edit``.
     """
-    from ..outputs import MARKER, check_bundle_target, recover_leftovers, remove_marked, retire_old_bundle
+    from ..outputs import (
+        MARKER,
+        check_bundle_target,
+        recover_leftovers,
+        remove_marked,
+        retire_old_bundle,
+    )
 
     folder = Path(folder)
     # float32 on disk (as FLAME ships), integer arrays as int64
-    rig = {k: np.ascontiguousarray(rig[k], dtype=np.float32 if rig[k].dtype.kind == "f" else np.int64)
-           for k in RIG_KEYS}
+    rig = {
+        k: np.ascontiguousarray(rig[k], dtype=np.float32 if rig[k].dtype.kind == "f" else np.int64)
+        for k in RIG_KEYS
+    }
     validate_rig(rig, "bundle being written")
     if texture_latent is not None and not np.isfinite(texture_latent).all():
         raise BundleError("refusing to write a bundle with a non-finite latent texture")
@@ -121,9 +164,13 @@ def write_bundle(folder: str | os.PathLike, meta: dict[str, Any], rig: dict[str,
         (tmp / META_FILE).write_text(json.dumps(meta, indent=2))
         read_bundle(tmp)  # never leave a bundle we could not read back
         if folder.exists():
-            old = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".old"))
+            old = Path(
+                tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".old")
+            )
             old.rmdir()
-            (folder / MARKER).touch()  # marked before it is set aside, so that it can be found and restored
+            (
+                folder / MARKER
+            ).touch()  # marked before it is set aside, so that it can be found and restored
             os.replace(folder, old)
         os.replace(tmp, folder)
         tmp = None

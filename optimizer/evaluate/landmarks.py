@@ -25,7 +25,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["face_mesh_detector", "alignment_px", "landmark_alignment", "embedding_of", "geometry_embedding"]
+__all__ = [
+    "face_mesh_detector",
+    "alignment_px",
+    "landmark_alignment",
+    "embedding_of",
+    "geometry_embedding",
+]
 
 
 def face_mesh_detector() -> tuple[Callable[[np.ndarray], np.ndarray | None] | None, str]:
@@ -48,13 +54,17 @@ def geometry_embedding(rig: dict, detect, size: int = 512):
 
     faces = np.asarray(rig["f"], np.int64)
     try:
-        built, _ = build_embedding(np.asarray(rig["v_template"], np.float64), faces, detect, EmbedConfig(size=size))
+        built, _ = build_embedding(
+            np.asarray(rig["v_template"], np.float64), faces, detect, EmbedConfig(size=size)
+        )
     except ValueError as exc:
         return None, f"not measured: no embedding on the bundle's geometry ({exc})"
     return LandmarkEmbedding(faces[built.face], built.barycentric, built.mediapipe), None
 
 
-def alignment_px(projected: np.ndarray, visible: np.ndarray, mediapipe: np.ndarray, detected: np.ndarray) -> float:
+def alignment_px(
+    projected: np.ndarray, visible: np.ndarray, mediapipe: np.ndarray, detected: np.ndarray
+) -> float:
     """Mean distance (pixels) between the rig's ``projected (L, 2)`` landmarks that are
     ``visible (L,)`` and the ``detected`` MediaPipe landmarks at the same indices."""
     keep = visible & (mediapipe < len(detected))
@@ -70,8 +80,11 @@ def embedding_of(meta: dict):
     landmarks = meta.get("landmarks")
     if not landmarks:
         return None
-    return LandmarkEmbedding(np.asarray(landmarks["vertices"], np.int64), np.asarray(landmarks["barycentric"]),
-                             np.asarray(landmarks["mediapipe"], np.int64))
+    return LandmarkEmbedding(
+        np.asarray(landmarks["vertices"], np.int64),
+        np.asarray(landmarks["barycentric"]),
+        np.asarray(landmarks["mediapipe"], np.int64),
+    )
 
 
 @torch.no_grad()
@@ -84,17 +97,30 @@ def landmark_alignment(views_of, views, images: Tensor, embedding, detect) -> di
     size = images.shape[-1]
     distances = []
     for s in range(0, len(views), 8):
-        chunk = views[s:s + 8]
+        chunk = views[s : s + 8]
         vertices = views_of.vertices(chunk)
-        camera = views_of.renderer.camera([v.azimuth for v in chunk], [v.elevation for v in chunk],
-                                          device=vertices.device)
+        camera = views_of.renderer.camera(
+            [v.azimuth for v in chunk], [v.elevation for v in chunk], device=vertices.device
+        )
         fragments = views_of.renderer.rasterize(vertices, views_of.faces, camera, size=size)
-        screen, visible = project_landmarks(landmark_points(vertices, embedding), camera, size, fragments)
+        screen, visible = project_landmarks(
+            landmark_points(vertices, embedding), camera, size, fragments
+        )
         for k in range(len(chunk)):
             image = (images[s + k].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy()
             found = detect(image)
             if found is not None:
-                distances.append(alignment_px(screen[k].cpu().numpy(), visible[k].cpu().numpy(),
-                                              embedding.mediapipe, found))
+                distances.append(
+                    alignment_px(
+                        screen[k].cpu().numpy(),
+                        visible[k].cpu().numpy(),
+                        embedding.mediapipe,
+                        found,
+                    )
+                )
     good = [d for d in distances if np.isfinite(d)]
-    return {"px": float(np.mean(good)) if good else None, "detected": len(distances), "renders": len(views)}
+    return {
+        "px": float(np.mean(good)) if good else None,
+        "detected": len(distances),
+        "renders": len(views),
+    }

@@ -35,9 +35,19 @@ from importlib import resources
 
 import numpy as np
 
-__all__ = ["PAPER_HEAD_PROMPTS", "PAPER_EVALUATION_PROMPTS", "PREFIX", "GALLERY_FILE", "GALLERY_SEED",
-           "GALLERY_DRAW", "PAPER_HEAD_COUNT", "gallery_library", "gallery_prompts", "candidate_prompts",
-           "prefixed"]
+__all__ = [
+    "PAPER_HEAD_PROMPTS",
+    "PAPER_EVALUATION_PROMPTS",
+    "PREFIX",
+    "GALLERY_FILE",
+    "GALLERY_SEED",
+    "GALLERY_DRAW",
+    "PAPER_HEAD_COUNT",
+    "gallery_library",
+    "gallery_prompts",
+    "candidate_prompts",
+    "prefixed",
+]
 
 PREFIX = "a photo of the face of "
 #: the shipped gallery, inside this package
@@ -50,7 +60,12 @@ GALLERY_DRAW = 267
 PAPER_HEAD_COUNT = 60
 
 PAPER_EVALUATION_PROMPTS = (
-    "an alien", "Elon Musk", "a zombie", "a sumo wrestler", "a construction worker", "a graduate student",
+    "an alien",
+    "Elon Musk",
+    "a zombie",
+    "a sumo wrestler",
+    "a construction worker",
+    "a graduate student",
     "a man with a large afro",
 )
 
@@ -141,7 +156,9 @@ def gallery_prompts(count: int | None = GALLERY_DRAW) -> list[str]:
     """The first ``count`` gallery prompts of the seeded order (module docstring); all if None."""
     order = _gallery_order()
     if count is not None and not 0 <= count <= len(order):
-        raise ValueError(f"{GALLERY_FILE}: asked for {count} gallery prompts, it holds {len(order)}")
+        raise ValueError(
+            f"{GALLERY_FILE}: asked for {count} gallery prompts, it holds {len(order)}"
+        )
     return list(order if count is None else order[:count])
 
 

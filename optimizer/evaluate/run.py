@@ -68,25 +68,35 @@ class EvaluateConfig:
             raise ValueError(f"texture must be 'baked' or 'decoded', got {self.texture!r}")
 
 
-def sample_views(num_expression: int, count: int, generator: torch.Generator, azimuth_range: float,
-                 sequence=None) -> list[View]:
+def sample_views(
+    num_expression: int, count: int, generator: torch.Generator, azimuth_range: float, sequence=None
+) -> list[View]:
     """Random expression/pose (sequence frames or the built-in sampler) and azimuth."""
     from ..train.sampling import ExpressionSampler
 
     expression, pose = ExpressionSampler(num_expression, sequence).sample(count, generator)
     azimuth = (torch.rand(count, generator=generator) * 2 - 1) * azimuth_range
-    return [View(expression[i].numpy(), pose[i].numpy(), float(azimuth[i]), 0.0) for i in range(count)]
+    return [
+        View(expression[i].numpy(), pose[i].numpy(), float(azimuth[i]), 0.0) for i in range(count)
+    ]
 
 
-def render_looks(views_of: BundleViews, views: list[View], generator: torch.Generator, batch: int,
-                 decode: Callable[[Tensor], Tensor] | None = None) -> dict[str, Tensor]:
+def render_looks(
+    views_of: BundleViews,
+    views: list[View],
+    generator: torch.Generator,
+    batch: int,
+    decode: Callable[[Tensor], Tensor] | None = None,
+) -> dict[str, Tensor]:
     """``{"color": (N, 3, S, S), "geo": (N, 3, S, S)}`` over fresh noise backgrounds."""
     out: dict[str, list[Tensor]] = {look: [] for look in LOOKS}
     for s in range(0, len(views), batch):
-        chunk = views[s:s + batch]
+        chunk = views[s : s + batch]
         background = noise_backgrounds(len(chunk), views_of.size, generator)
         out["color"].append(views_of.textured(chunk, background, decode).cpu())
-        out["geo"].append(views_of.geometry(chunk, noise_backgrounds(len(chunk), views_of.size, generator)).cpu())
+        out["geo"].append(
+            views_of.geometry(chunk, noise_backgrounds(len(chunk), views_of.size, generator)).cpu()
+        )
     return {look: torch.cat(images) for look, images in out.items()}
 
 
@@ -94,7 +104,11 @@ def _read_prompts(path: str | None) -> list[str]:
     if path is None:
         return []
     try:
-        return [line.strip() for line in Path(path).read_text(encoding="utf-8").splitlines() if line.strip()]
+        return [
+            line.strip()
+            for line in Path(path).read_text(encoding="utf-8").splitlines()
+            if line.strip()
+        ]
     except (OSError, UnicodeDecodeError) as exc:
         raise ValueError(f"{path}: cannot read the prompt list ({exc})") from None
 
@@ -110,12 +124,21 @@ def _alignment(b, views_of, views, color, detect, detector_note: str) -> dict:
         if embedding is None:
             return {"px": None, "note": why_not}
         source = "landmarks detected on the bundle's own textureless geometry"
-    return {**landmark_alignment(views_of, views, color, embedding, detect), "embedding": source,
-            "note": f"{detector_note}; against {source}"}
+    return {
+        **landmark_alignment(views_of, views, color, embedding, detect),
+        "embedding": source,
+        "note": f"{detector_note}; against {source}",
+    }
 
 
-def evaluate(bundles: list[str | os.PathLike], config: EvaluateConfig, device: str = "cpu",
-             decoders: dict | None = None, progress: bool = True, detector=None) -> dict:
+def evaluate(
+    bundles: list[str | os.PathLike],
+    config: EvaluateConfig,
+    device: str = "cpu",
+    decoders: dict | None = None,
+    progress: bool = True,
+    detector=None,
+) -> dict:
     """The report: candidates, per-bundle and mean R-Precision per CLIP model and look, and per
     bundle the landmark alignment (:mod:`.landmarks`; ``detector()`` replaces MediaPipe's)."""
     from tqdm import tqdm
@@ -135,7 +158,9 @@ def evaluate(bundles: list[str | os.PathLike], config: EvaluateConfig, device: s
     sequence = load_sequence(config.sequence) if config.sequence else None
     extra = [*(b.prompt for b in loaded), *_read_prompts(config.extra_prompts)]
     if config.candidates is not None:
-        first: dict[str, str] = {}  # each candidate once (case-insensitive), its first spelling kept
+        first: dict[
+            str, str
+        ] = {}  # each candidate once (case-insensitive), its first spelling kept
         for c in [*_read_prompts(config.candidates), *extra]:
             first.setdefault(c.strip().lower(), c.strip())
         candidates = list(first.values())
@@ -148,13 +173,26 @@ def evaluate(bundles: list[str | os.PathLike], config: EvaluateConfig, device: s
     images, alignment = [], []
     detect, detector_note = (detector or face_mesh_detector)()
     try:
-        for b, source in zip(tqdm(loaded, desc="render", unit="bundle", disable=not progress), bundles):
+        for b, source in zip(
+            tqdm(loaded, desc="render", unit="bundle", disable=not progress), bundles
+        ):
             generator = torch.Generator().manual_seed(config.seed)
-            views = sample_views(b.num_expression, config.renders, generator, config.azimuth_range, sequence)
+            views = sample_views(
+                b.num_expression, config.renders, generator, config.azimuth_range, sequence
+            )
             views_of = BundleViews(b, config.size, device)
-            images.append(render_looks(views_of, views, generator, config.batch,
-                                       decoders.get(source) if config.texture == "decoded" else None))
-            alignment.append(_alignment(b, views_of, views, images[-1]["color"], detect, detector_note))
+            images.append(
+                render_looks(
+                    views_of,
+                    views,
+                    generator,
+                    config.batch,
+                    decoders.get(source) if config.texture == "decoded" else None,
+                )
+            )
+            alignment.append(
+                _alignment(b, views_of, views, images[-1]["color"], detect, detector_note)
+            )
     finally:
         getattr(detect, "close", lambda: None)()
 
@@ -164,23 +202,38 @@ def evaluate(bundles: list[str | os.PathLike], config: EvaluateConfig, device: s
         text_embeddings = clip.texts(texts)
         for i, looks in enumerate(images):
             target = torch.full((config.renders,), targets[i])
-            scores[i][model] = {look: r_precision(clip.images(looks[look]), text_embeddings, target)
-                                for look in LOOKS}
+            scores[i][model] = {
+                look: r_precision(clip.images(looks[look]), text_embeddings, target)
+                for look in LOOKS
+            }
         del clip
 
     def average(per_model: dict) -> dict:
         return {look: sum(m[look] for m in per_model.values()) / len(per_model) for look in LOOKS}
 
-    rows = [{"bundle": str(b.folder), "prompt": b.prompt, "scores": s, "average": average(s),
-             "landmark_alignment": a} for b, s, a in zip(loaded, scores, alignment)]
-    mean = {model: {look: sum(r["scores"][model][look] for r in rows) / len(rows) for look in LOOKS}
-            for model in config.clip_models}
+    rows = [
+        {
+            "bundle": str(b.folder),
+            "prompt": b.prompt,
+            "scores": s,
+            "average": average(s),
+            "landmark_alignment": a,
+        }
+        for b, s, a in zip(loaded, scores, alignment)
+    ]
+    mean = {
+        model: {look: sum(r["scores"][model][look] for r in rows) / len(rows) for look in LOOKS}
+        for model in config.clip_models
+    }
     return {
         "metric": "CLIP R-Precision (R=1), share of renders whose own prompt is retrieved first",
         "prefix": PREFIX,
         "num_candidates": len(candidates),
-        "gallery": ({"file": f"optimizer/evaluate/{GALLERY_FILE}", "seed": GALLERY_SEED}
-                    if config.candidates is None else None),
+        "gallery": (
+            {"file": f"optimizer/evaluate/{GALLERY_FILE}", "seed": GALLERY_SEED}
+            if config.candidates is None
+            else None
+        ),
         "candidates": candidates,
         "renders_per_bundle": config.renders,
         "config": dataclasses.asdict(config),
@@ -196,32 +249,54 @@ def _short(model: str) -> str:
 def markdown_table(report: dict) -> str:
     """A Table-1-style table in percent: per CLIP model Color / Geo, then their average."""
     models = list(report["mean"]["scores"])
-    head = ["Avatar"] + [f"{_short(m)} {look}" for m in models for look in ("Color", "Geo")] + ["Average Color", "Average Geo"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
+    head = (
+        ["Avatar"]
+        + [f"{_short(m)} {look}" for m in models for look in ("Color", "Geo")]
+        + ["Average Color", "Average Geo"]
+    )
+    lines = [
+        "| " + " | ".join(head) + " |",
+        "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|",
+    ]
 
     def cells(scores: dict, avg: dict) -> list[str]:
         values = [scores[m][look] for m in models for look in LOOKS] + [avg[look] for look in LOOKS]
         return [f"{100 * v:.1f}" for v in values]
 
     for row in report["rows"]:
-        lines.append("| " + " | ".join([row["prompt"]] + cells(row["scores"], row["average"])) + " |")
+        lines.append(
+            "| " + " | ".join([row["prompt"]] + cells(row["scores"], row["average"])) + " |"
+        )
     if len(report["rows"]) > 1:
-        lines.append("| " + " | ".join(["**mean**"] + cells(report["mean"]["scores"], report["mean"]["average"])) + " |")
+        lines.append(
+            "| "
+            + " | ".join(["**mean**"] + cells(report["mean"]["scores"], report["mean"]["average"]))
+            + " |"
+        )
     lines.append("")
-    color = ("the latent texture decoded by the VAE (the paper's renders)" if report["config"]["texture"] == "decoded"
-             else "the baked RGB texture")
-    lines.append(f"CLIP R-Precision (%), {report['renders_per_bundle']} renders per avatar and look, "
-                 f"{report['num_candidates']} candidate prompts with the prefix \"{report['prefix'].strip()}\". "
-                 f"Color: {color}; Geo: the textureless mesh.")
+    color = (
+        "the latent texture decoded by the VAE (the paper's renders)"
+        if report["config"]["texture"] == "decoded"
+        else "the baked RGB texture"
+    )
+    lines.append(
+        f"CLIP R-Precision (%), {report['renders_per_bundle']} renders per avatar and look, "
+        f'{report["num_candidates"]} candidate prompts with the prefix "{report["prefix"].strip()}". '
+        f"Color: {color}; Geo: the textureless mesh."
+    )
     for row in report["rows"]:
         a = row.get("landmark_alignment") or {}
         if a.get("px") is not None:
-            lines.append(f"Landmark alignment of {row['prompt']}: {a['px']:.1f} px mean distance between the rig's "
-                         f"landmarks and the detected ones ({a['detected']} of {a['renders']} renders with a face "
-                         f"detected; {a['note']}).")
+            lines.append(
+                f"Landmark alignment of {row['prompt']}: {a['px']:.1f} px mean distance between the rig's "
+                f"landmarks and the detected ones ({a['detected']} of {a['renders']} renders with a face "
+                f"detected; {a['note']})."
+            )
         elif "renders" in a:
-            lines.append(f"Landmark alignment of {row['prompt']}: not measured, no face detected in any of its "
-                         f"{a['renders']} renders ({a['note']}).")
+            lines.append(
+                f"Landmark alignment of {row['prompt']}: not measured, no face detected in any of its "
+                f"{a['renders']} renders ({a['note']})."
+            )
         else:
             lines.append(f"Landmark alignment of {row['prompt']}: {a.get('note', 'not measured')}.")
     return "\n".join(lines) + "\n"
@@ -242,19 +317,26 @@ def _is_our_report(path: Path) -> bool:
     return text.startswith("| Avatar |") and "CLIP R-Precision (%)" in text
 
 
-def check_report_targets(json_path: str | None = None, markdown_path: str | None = None,
-                         overwrite: bool = False) -> None:
+def check_report_targets(
+    json_path: str | None = None, markdown_path: str | None = None, overwrite: bool = False
+) -> None:
     """Refuse (exit 2) a report path that holds a folder, or a file diffhead did not write
     (unless ``overwrite``); read-only, so the CLI calls it before anything loads."""
     from ..outputs import check_file_target
 
     for flag, path in (("--json", json_path), ("--markdown", markdown_path)):
         if path:
-            check_file_target(path, Path(path).is_file() and _is_our_report(Path(path)), overwrite, flag)
+            check_file_target(
+                path, Path(path).is_file() and _is_our_report(Path(path)), overwrite, flag
+            )
 
 
-def write_report(report: dict, json_path: str | None = None, markdown_path: str | None = None,
-                 overwrite: bool = False) -> str:
+def write_report(
+    report: dict,
+    json_path: str | None = None,
+    markdown_path: str | None = None,
+    overwrite: bool = False,
+) -> str:
     """Write the JSON / Markdown files asked for (atomically); return the Markdown table."""
     check_report_targets(json_path, markdown_path, overwrite)
     table = markdown_table(report)

@@ -5,7 +5,14 @@ from .clip import ClipEmbedder
 from .latent import latents_to_rgb_linear, rgb_to_latents_linear
 from .loading import ModelLoadError
 from .sds import GuidanceConfig, StableDiffusionGuidance, sds_gradient, sds_surrogate_loss
-from .segment import BackgroundSegmenter, SamSegmenter, SegmenterConfig, build_segmenter, choose_mask, select_mask
+from .segment import (
+    BackgroundSegmenter,
+    SamSegmenter,
+    SegmenterConfig,
+    build_segmenter,
+    choose_mask,
+    select_mask,
+)
 
 __all__ = [
     "BackgroundSegmenter",

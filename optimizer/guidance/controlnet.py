@@ -29,7 +29,9 @@ def load_controlnet(source: str, device: torch.device, dtype: torch.dtype):
     from diffusers import ControlNetModel
 
     check_model_folder(source, CONTROLNET_FOLDER, "ControlNet")
-    model = load_component(source, "ControlNet", lambda: ControlNetModel.from_pretrained(source, torch_dtype=dtype))
+    model = load_component(
+        source, "ControlNet", lambda: ControlNetModel.from_pretrained(source, torch_dtype=dtype)
+    )
     return model.to(device).eval().requires_grad_(False)
 
 
@@ -54,10 +56,17 @@ class ControlledNoisePredictor:
         if control is None:
             return self.predictor(x_t, t, embeddings)
         if x_t.shape[0] % control.shape[0]:
-            raise ValueError(f"conditioning images for a batch of {control.shape[0]}, called with {x_t.shape[0]}")
+            raise ValueError(
+                f"conditioning images for a batch of {control.shape[0]}, called with {x_t.shape[0]}"
+            )
         control = control.repeat(x_t.shape[0] // control.shape[0], 1, 1, 1)
         dtype = self.controlnet.dtype
-        down, mid = self.controlnet(x_t.to(dtype), t, encoder_hidden_states=embeddings.to(dtype),
-                                    controlnet_cond=control.to(dtype), conditioning_scale=self.scale,
-                                    return_dict=False)
+        down, mid = self.controlnet(
+            x_t.to(dtype),
+            t,
+            encoder_hidden_states=embeddings.to(dtype),
+            controlnet_cond=control.to(dtype),
+            conditioning_scale=self.scale,
+            return_dict=False,
+        )
         return self.predictor(x_t, t, embeddings, residuals=(down, mid))

@@ -20,7 +20,12 @@ from diffhead_formats.constants import SD1_LATENT_TO_RGB
 
 from ..device import upload
 
-__all__ = ["LATENT_TO_RGB", "rgb_to_latent_matrix", "latents_to_rgb_linear", "rgb_to_latents_linear"]
+__all__ = [
+    "LATENT_TO_RGB",
+    "rgb_to_latent_matrix",
+    "latents_to_rgb_linear",
+    "rgb_to_latents_linear",
+]
 
 #: (4, 3): rows are the latent channels (defined in the shared, torch-free layer)
 LATENT_TO_RGB = np.asarray(SD1_LATENT_TO_RGB, dtype=np.float64)

@@ -16,7 +16,13 @@ from pathlib import Path
 from typing import Callable, TypeVar
 from urllib.parse import urlsplit
 
-__all__ = ["ModelLoadError", "check_model_folder", "check_hub_reachable", "hub_reachable", "load_component"]
+__all__ = [
+    "ModelLoadError",
+    "check_model_folder",
+    "check_hub_reachable",
+    "hub_reachable",
+    "load_component",
+]
 
 T = TypeVar("T")
 
@@ -34,14 +40,20 @@ def check_model_folder(source: str, required: tuple[str, ...], kind: str) -> Pat
     if not path.exists():
         if source.count("/") == 1 and not source.startswith((".", "/", "~")):
             return None  # owner/name: a hub id
-        raise ModelLoadError(f"{kind} model folder '{source}' does not exist. Pass a folder written with "
-                             f"save_pretrained (holding {', '.join(required)}) or a Hugging Face hub id.")
+        raise ModelLoadError(
+            f"{kind} model folder '{source}' does not exist. Pass a folder written with "
+            f"save_pretrained (holding {', '.join(required)}) or a Hugging Face hub id."
+        )
     if not path.is_dir():
-        raise ModelLoadError(f"{kind} model '{source}' is a file; expected a folder holding {', '.join(required)}")
+        raise ModelLoadError(
+            f"{kind} model '{source}' is a file; expected a folder holding {', '.join(required)}"
+        )
     missing = [name for name in required if not (path / name).exists()]
     if missing:
-        raise ModelLoadError(f"{kind} model folder '{path}' is incomplete: missing {', '.join(missing)} "
-                             f"(a complete folder holds {', '.join(required)}; write one with save_pretrained)")
+        raise ModelLoadError(
+            f"{kind} model folder '{path}' is incomplete: missing {', '.join(missing)} "
+            f"(a complete folder holds {', '.join(required)}; write one with save_pretrained)"
+        )
     return path
 
 
@@ -85,7 +97,8 @@ def check_hub_reachable(source: str, kind: str) -> None:
         f"({constants.ENDPOINT}) cannot be reached from here (no connection within {HUB_CONNECT_TIMEOUT_S:g} s). "
         f"Download it where there is network (e.g. `huggingface-cli download {source} --local-dir DIR`) and "
         "pass the folder instead, or use the offline models of `diffhead make-offline-assets DIR` (the README's "
-        "Quick start).")
+        "Quick start)."
+    )
 
 
 def load_component(source: str, kind: str, loader: Callable[[], T]) -> T:
@@ -102,9 +115,14 @@ def load_component(source: str, kind: str, loader: Callable[[], T]) -> T:
         raise
     except (OSError, ValueError) as exc:  # huggingface_hub errors derive from these
         offline = os.environ.get("HF_HUB_OFFLINE", "") not in ("", "0")
-        cache = os.environ.get("HF_HUB_CACHE") or os.environ.get("HF_HOME") or "~/.cache/huggingface"
-        where = (f"the local folder '{source}'" if Path(source).expanduser().exists()
-                 else f"the Hugging Face hub id '{source}' (cache: {cache}{'; HF_HUB_OFFLINE is set' if offline else ''})")
+        cache = (
+            os.environ.get("HF_HUB_CACHE") or os.environ.get("HF_HOME") or "~/.cache/huggingface"
+        )
+        where = (
+            f"the local folder '{source}'"
+            if Path(source).expanduser().exists()
+            else f"the Hugging Face hub id '{source}' (cache: {cache}{'; HF_HUB_OFFLINE is set' if offline else ''})"
+        )
         raise ModelLoadError(
             f"could not load the {kind} model from {where}: {type(exc).__name__}: {str(exc).splitlines()[0]}\n"
             f"Without network access, download it where there is one (e.g. `huggingface-cli download {source} "

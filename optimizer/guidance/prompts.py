@@ -19,8 +19,17 @@ import dataclasses
 import torch
 from torch import Tensor
 
-__all__ = ["VIEW_SUFFIXES", "FRONT_LIMIT", "BACK_LIMIT", "full_prompt", "view_suffix", "view_prompts",
-           "perp_neg_weights", "ViewPrompts", "PromptProcessor"]
+__all__ = [
+    "VIEW_SUFFIXES",
+    "FRONT_LIMIT",
+    "BACK_LIMIT",
+    "full_prompt",
+    "view_suffix",
+    "view_prompts",
+    "perp_neg_weights",
+    "ViewPrompts",
+    "PromptProcessor",
+]
 
 #: DreamFusion's view-dependent prompt suffixes: front, side, back
 VIEW_SUFFIXES = (", front view", ", side view", ", back view")
@@ -36,7 +45,13 @@ def full_prompt(prefix: str, prompt: str) -> str:
 def view_suffix(azimuth: float) -> str:
     """The suffix of one view: front, side or back by its azimuth in degrees (any turn)."""
     a = abs((float(azimuth) + 180.0) % 360.0 - 180.0)
-    return VIEW_SUFFIXES[0] if a < FRONT_LIMIT else VIEW_SUFFIXES[2] if a > BACK_LIMIT else VIEW_SUFFIXES[1]
+    return (
+        VIEW_SUFFIXES[0]
+        if a < FRONT_LIMIT
+        else VIEW_SUFFIXES[2]
+        if a > BACK_LIMIT
+        else VIEW_SUFFIXES[1]
+    )
 
 
 def view_prompts(prompt: str, azimuths) -> list[str]:
@@ -80,7 +95,11 @@ class PromptProcessor:
 
     def training_prompts(self) -> str | list[str]:
         """Everything :meth:`for_views` may ask for: the prompt, or its three variants."""
-        return [self.prompt + suffix for suffix in VIEW_SUFFIXES] if self.view_dependent else self.prompt
+        return (
+            [self.prompt + suffix for suffix in VIEW_SUFFIXES]
+            if self.view_dependent
+            else self.prompt
+        )
 
     def for_views(self, azimuths: Tensor | None) -> ViewPrompts:
         """The prompts of views at ``azimuths`` ``(B,)`` degrees (None: views without a known

@@ -42,8 +42,14 @@ class Guidance(Protocol):
         user (a prompt cut short, say), or None."""
         ...
 
-    def loss(self, latents: Tensor, prompt: str | list[str], progress: float, generator: torch.Generator,
-             context: Any = None) -> tuple[Tensor, Tensor, Tensor]:
+    def loss(
+        self,
+        latents: Tensor,
+        prompt: str | list[str],
+        progress: float,
+        generator: torch.Generator,
+        context: Any = None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """``(surrogate loss, gradient, timesteps)`` for latents ``(B, 4, h, w)`` and the prompt
         (one for every view, or one per view with ``run.view_prompts``): the loss's
         gradient with respect to the latents is ``gradient``; ``progress`` in ``[0, 1]`` is the

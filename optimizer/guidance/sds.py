@@ -62,9 +62,27 @@ from .latent import latents_to_rgb_linear, rgb_to_latents_linear
 from .loading import check_model_folder, load_component
 from .prompts import full_prompt
 
-__all__ = ["GuidanceConfig", "NoisePredictor", "UNetNoisePredictor", "StableDiffusionGuidance", "sds_gradient", "noisy_latents", "guided_noise", "sds_weight",
-           "sds_surrogate_loss", "resolve_dtype", "load_vae", "load_tiny_vae", "vae_encode", "vae_decode",
-           "METHODS", "DEFAULT_GUIDANCE_SCALES", "NFSD_NEGATIVE_PROMPT", "NFSD_SMALL_T", "perpendicular_negative"]
+__all__ = [
+    "GuidanceConfig",
+    "NoisePredictor",
+    "UNetNoisePredictor",
+    "StableDiffusionGuidance",
+    "sds_gradient",
+    "noisy_latents",
+    "guided_noise",
+    "sds_weight",
+    "sds_surrogate_loss",
+    "resolve_dtype",
+    "load_vae",
+    "load_tiny_vae",
+    "vae_encode",
+    "vae_decode",
+    "METHODS",
+    "DEFAULT_GUIDANCE_SCALES",
+    "NFSD_NEGATIVE_PROMPT",
+    "NFSD_SMALL_T",
+    "perpendicular_negative",
+]
 
 SD_FOLDER = ("model_index.json", "unet", "vae", "text_encoder", "tokenizer", "scheduler")
 #: the distilled directions (module docstring)
@@ -74,8 +92,10 @@ METHODS = ("sds", "csd", "nfsd")
 #: w = 1); NFSD's "nominal" CFG 7.5 (Katzir et al.)
 DEFAULT_GUIDANCE_SCALES = {"sds": 100.0, "csd": 1.0, "nfsd": 7.5}
 #: NFSD's negative prompt for delta_D at large timesteps (Katzir et al.)
-NFSD_NEGATIVE_PROMPT = ("unrealistic, blurry, low quality, out of focus, ugly, low contrast, dull, dark, "
-                        "low-resolution, gloomy")
+NFSD_NEGATIVE_PROMPT = (
+    "unrealistic, blurry, low quality, out of focus, ugly, low contrast, dull, dark, "
+    "low-resolution, gloomy"
+)
 #: NFSD's switch: below this share of the training timesteps (200 of 1000) delta_D = eps_u
 NFSD_SMALL_T = 0.2
 
@@ -125,23 +145,41 @@ class GuidanceConfig:
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
-            raise ValueError(f"guidance.method must be one of {', '.join(METHODS)}, got {self.method!r}")
+            raise ValueError(
+                f"guidance.method must be one of {', '.join(METHODS)}, got {self.method!r}"
+            )
         if self.guidance_scale is None:  # the method's own scale when none was set
             self.guidance_scale = DEFAULT_GUIDANCE_SCALES[self.method]
         if not 0.0 <= self.min_step_percent < self.max_step_percent <= 1.0:
-            raise ValueError(f"guidance timestep range must satisfy 0 <= min < max <= 1, "
-                             f"got {self.min_step_percent}..{self.max_step_percent}")
+            raise ValueError(
+                f"guidance timestep range must satisfy 0 <= min < max <= 1, "
+                f"got {self.min_step_percent}..{self.max_step_percent}"
+            )
         if self.weighting not in ("uniform", "dreamfusion"):
-            raise ValueError(f"guidance.weighting must be 'uniform' (the paper's w = 1) or 'dreamfusion' "
-                             f"(w = 1 - alpha_bar_t), got {self.weighting!r}")
+            raise ValueError(
+                f"guidance.weighting must be 'uniform' (the paper's w = 1) or 'dreamfusion' "
+                f"(w = 1 - alpha_bar_t), got {self.weighting!r}"
+            )
         if self.anneal not in (None, "linear"):
             raise ValueError(f"guidance.anneal must be null or 'linear', got {self.anneal!r}")
-        if self.compile not in (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"):
-            raise ValueError(f"guidance.compile must be null, default, reduce-overhead or max-autotune, got {self.compile!r}")
+        if self.compile not in (
+            None,
+            "default",
+            "reduce-overhead",
+            "max-autotune",
+            "max-autotune-no-cudagraphs",
+        ):
+            raise ValueError(
+                f"guidance.compile must be null, default, reduce-overhead or max-autotune, got {self.compile!r}"
+            )
         if self.dtype not in ("auto", "float32", "float16", "bfloat16"):
-            raise ValueError(f"guidance.dtype must be auto, float32, float16 or bfloat16, got {self.dtype!r}")
+            raise ValueError(
+                f"guidance.dtype must be auto, float32, float16 or bfloat16, got {self.dtype!r}"
+            )
         if not self.controlnet_scale >= 0:
-            raise ValueError(f"guidance.controlnet_scale must not be negative, got {self.controlnet_scale!r}")
+            raise ValueError(
+                f"guidance.controlnet_scale must not be negative, got {self.controlnet_scale!r}"
+            )
 
 
 class NoisePredictor(Protocol):
@@ -160,14 +198,23 @@ class UNetNoisePredictor:
     normalisations and softmax in float32 (how Score Jacobian Chaining ran it).
     """
 
-    def __init__(self, unet, alphas_cumprod: Tensor, prediction_type: str = "epsilon",
-                 autocast: torch.dtype | None = None) -> None:
+    def __init__(
+        self,
+        unet,
+        alphas_cumprod: Tensor,
+        prediction_type: str = "epsilon",
+        autocast: torch.dtype | None = None,
+    ) -> None:
         self.unet = unet
         self.prediction_type = prediction_type
         self.autocast = autocast
-        self.alphas_cumprod = alphas_cumprod.to(unet.device)  # indexed every step: kept where the UNet is
+        self.alphas_cumprod = alphas_cumprod.to(
+            unet.device
+        )  # indexed every step: kept where the UNet is
         if prediction_type not in ("epsilon", "v_prediction"):
-            raise ValueError(f"unsupported prediction_type {prediction_type!r} (epsilon or v_prediction)")
+            raise ValueError(
+                f"unsupported prediction_type {prediction_type!r} (epsilon or v_prediction)"
+            )
 
     @torch.no_grad()
     def __call__(self, x_t: Tensor, t: Tensor, embeddings: Tensor, residuals=None) -> Tensor:
@@ -175,14 +222,23 @@ class UNetNoisePredictor:
         (:mod:`~optimizer.guidance.controlnet`), or None."""
         # under autocast the UNet takes any dtype; otherwise its own
         dtype = None if self.autocast is not None else self.unet.dtype
-        extra = {} if residuals is None else {
-            "down_block_additional_residuals": [r.to(dtype or r.dtype) for r in residuals[0]],
-            "mid_block_additional_residual": residuals[1].to(dtype or residuals[1].dtype)}
+        extra = (
+            {}
+            if residuals is None
+            else {
+                "down_block_additional_residuals": [r.to(dtype or r.dtype) for r in residuals[0]],
+                "mid_block_additional_residual": residuals[1].to(dtype or residuals[1].dtype),
+            }
+        )
         if self.autocast is not None:
             with torch.autocast(x_t.device.type, dtype=self.autocast):
-                out = self.unet(x_t, t, encoder_hidden_states=embeddings, **extra).sample.to(x_t.dtype)
+                out = self.unet(x_t, t, encoder_hidden_states=embeddings, **extra).sample.to(
+                    x_t.dtype
+                )
         else:
-            out = self.unet(x_t.to(dtype), t, encoder_hidden_states=embeddings.to(dtype), **extra).sample.to(x_t.dtype)
+            out = self.unet(
+                x_t.to(dtype), t, encoder_hidden_states=embeddings.to(dtype), **extra
+            ).sample.to(x_t.dtype)
         if self.prediction_type == "v_prediction":
             a = self.alphas_cumprod[t].to(x_t.dtype)[:, None, None, None]
             # v = sqrt(a) eps - sqrt(1 - a) x0  =>  eps = sqrt(a) v + sqrt(1 - a) x_t
@@ -196,8 +252,9 @@ def noisy_latents(alphas_cumprod_t: Tensor, latents: Tensor, noise: Tensor) -> T
     return alphas_cumprod_t.sqrt() * latents.detach() + (1 - alphas_cumprod_t).sqrt() * noise
 
 
-def guided_noise(predictor: NoisePredictor, x_t: Tensor, t: Tensor, uncond: Tensor, cond: Tensor,
-                 *more: Tensor) -> tuple[Tensor, ...]:
+def guided_noise(
+    predictor: NoisePredictor, x_t: Tensor, t: Tensor, uncond: Tensor, cond: Tensor, *more: Tensor
+) -> tuple[Tensor, ...]:
     """``(eps_u, eps_c, *eps_more)`` ``(B, 4, h, w)``: the noise predictions at ``x_t``
     ``(B, 4, h, w)`` for each text embedding, in one batched UNet call (``K B`` rows for K
     embeddings). Embeddings are ``(1, L, D)`` or ``(B, L, D)``."""
@@ -211,21 +268,36 @@ def guided_noise(predictor: NoisePredictor, x_t: Tensor, t: Tensor, uncond: Tens
 def sds_weight(alphas_cumprod_t: Tensor, weighting: str) -> Tensor:
     """``w(t)`` for ``a_t`` of any shape: 1 (``"uniform"``, the paper's) or ``1 - a_t``
     (``"dreamfusion"``)."""
-    return (1 - alphas_cumprod_t) if weighting == "dreamfusion" else torch.ones_like(alphas_cumprod_t)
+    return (
+        (1 - alphas_cumprod_t) if weighting == "dreamfusion" else torch.ones_like(alphas_cumprod_t)
+    )
 
 
 def perpendicular_negative(delta_c: Tensor, delta_n: Tensor, weight: Tensor) -> Tensor:
     """Perp-Neg: ``delta_c - w (delta_n - proj_{delta_c} delta_n)`` per view, for directions
     ``(B, 4, h, w)`` and weights ``(B,)`` (the projection over each view's latent)."""
     dims = tuple(range(1, delta_c.dim()))
-    along = (delta_n * delta_c).sum(dims, keepdim=True) / (delta_c * delta_c).sum(dims, keepdim=True).clamp(min=1e-20)
-    return delta_c - weight.to(delta_c.dtype).reshape(-1, *[1] * len(dims)) * (delta_n - along * delta_c)
+    along = (delta_n * delta_c).sum(dims, keepdim=True) / (delta_c * delta_c).sum(
+        dims, keepdim=True
+    ).clamp(min=1e-20)
+    return delta_c - weight.to(delta_c.dtype).reshape(-1, *[1] * len(dims)) * (
+        delta_n - along * delta_c
+    )
 
 
 def sds_gradient(
-    predictor: NoisePredictor, latents: Tensor, t: Tensor, noise: Tensor, uncond: Tensor, cond: Tensor,
-    guidance_scale: float, weighting: str = "uniform", method: str = "sds", negative: Tensor | None = None,
-    perp_negative: Tensor | None = None, perp_weight: Tensor | None = None,
+    predictor: NoisePredictor,
+    latents: Tensor,
+    t: Tensor,
+    noise: Tensor,
+    uncond: Tensor,
+    cond: Tensor,
+    guidance_scale: float,
+    weighting: str = "uniform",
+    method: str = "sds",
+    negative: Tensor | None = None,
+    perp_negative: Tensor | None = None,
+    perp_weight: Tensor | None = None,
 ) -> Tensor:
     """The distillation gradient ``(B, 4, h, w)`` of ``method`` for given timesteps and noise
     (module docstring): SDS ``w (eps_u + s delta_C - eps)``, CSD ``w s delta_C``, NFSD
@@ -240,7 +312,11 @@ def sds_gradient(
         raise ValueError("NFSD needs the negative prompt's embedding (negative=)")
     a = upload(predictor.alphas_cumprod, latents.device)[t].to(latents.dtype)[:, None, None, None]
     x_t = noisy_latents(a, latents, noise)
-    rows = [uncond, cond] + ([negative] if method == "nfsd" else []) + ([perp_negative] if perp_negative is not None else [])
+    rows = (
+        [uncond, cond]
+        + ([negative] if method == "nfsd" else [])
+        + ([perp_negative] if perp_negative is not None else [])
+    )
     eps = guided_noise(predictor, x_t, t, *rows)
     eps_u, eps_c = eps[0], eps[1]
     delta_c = eps_c - eps_u
@@ -270,19 +346,27 @@ def load_vae(source: str, device: torch.device | str = "cpu", dtype: torch.dtype
     from diffusers import AutoencoderKL
 
     check_model_folder(source, ("vae",), "Stable Diffusion")
-    vae = load_component(source, "Stable Diffusion", lambda: AutoencoderKL.from_pretrained(
-        source, subfolder="vae", torch_dtype=dtype))
+    vae = load_component(
+        source,
+        "Stable Diffusion",
+        lambda: AutoencoderKL.from_pretrained(source, subfolder="vae", torch_dtype=dtype),
+    )
     return vae.to(device).eval().requires_grad_(False)
 
 
-def load_tiny_vae(source: str, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32):
+def load_tiny_vae(
+    source: str, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32
+):
     """A diffusers ``AutoencoderTiny`` (TAESD: a distilled encoder into SD 1.x's scaled latent
     space, about a ninth of the SD VAE encoder's FLOPs at 512 px) from a hub id or folder."""
     from diffusers import AutoencoderTiny
 
     check_model_folder(source, ("config.json",), "tiny autoencoder")
-    tiny = load_component(source, "tiny autoencoder", lambda: AutoencoderTiny.from_pretrained(
-        source, torch_dtype=dtype))
+    tiny = load_component(
+        source,
+        "tiny autoencoder",
+        lambda: AutoencoderTiny.from_pretrained(source, torch_dtype=dtype),
+    )
     return tiny.to(device).eval().requires_grad_(False)
 
 
@@ -303,7 +387,9 @@ def vae_decode(vae, latents: Tensor) -> Tensor:
 class StableDiffusionGuidance:
     """SDS from a diffusers Stable Diffusion checkpoint (hub id or folder)."""
 
-    def __init__(self, config: GuidanceConfig | None = None, device: torch.device | str = "cpu") -> None:
+    def __init__(
+        self, config: GuidanceConfig | None = None, device: torch.device | str = "cpu"
+    ) -> None:
         from diffusers import DDPMScheduler, UNet2DConditionModel
 
         self.config = config = config or GuidanceConfig()
@@ -311,9 +397,18 @@ class StableDiffusionGuidance:
         self.dtype = resolve_dtype(config.dtype, self.device)
         source = config.model
         check_model_folder(source, SD_FOLDER, "Stable Diffusion")
-        scheduler = load_component(source, "Stable Diffusion", lambda: DDPMScheduler.from_pretrained(source, subfolder="scheduler"))
-        unet = load_component(source, "Stable Diffusion", lambda: UNet2DConditionModel.from_pretrained(
-            source, subfolder="unet", torch_dtype=self.dtype))
+        scheduler = load_component(
+            source,
+            "Stable Diffusion",
+            lambda: DDPMScheduler.from_pretrained(source, subfolder="scheduler"),
+        )
+        unet = load_component(
+            source,
+            "Stable Diffusion",
+            lambda: UNet2DConditionModel.from_pretrained(
+                source, subfolder="unet", torch_dtype=self.dtype
+            ),
+        )
         unet = unet.to(self.device).eval().requires_grad_(False)
         if config.channels_last and self.device.type == "cuda":
             unet = unet.to(memory_format=torch.channels_last)
@@ -322,12 +417,17 @@ class StableDiffusionGuidance:
             unet = torch.compile(unet, mode=config.compile, dynamic=False)
         alphas = scheduler.alphas_cumprod.to(torch.float32)
         self.num_train_timesteps = int(scheduler.config.num_train_timesteps)
-        self.predictor: NoisePredictor = UNetNoisePredictor(unet, alphas, scheduler.config.prediction_type)
+        self.predictor: NoisePredictor = UNetNoisePredictor(
+            unet, alphas, scheduler.config.prediction_type
+        )
         if config.controlnet:  # the rig's landmarks steer the UNet (landmark-locked guidance)
             from .controlnet import ControlledNoisePredictor, load_controlnet
 
-            self.predictor = ControlledNoisePredictor(self.predictor, load_controlnet(config.controlnet, self.device,
-                                                                                    self.dtype), config.controlnet_scale)
+            self.predictor = ControlledNoisePredictor(
+                self.predictor,
+                load_controlnet(config.controlnet, self.device, self.dtype),
+                config.controlnet_scale,
+            )
         self.latent_channels = int(unet.config.in_channels)
         self._embeddings: dict[str, Tensor] = {}  # text -> (1, L, D)
         self._text = None  # (tokenizer, text_encoder), loaded on first prompt
@@ -362,17 +462,31 @@ class StableDiffusionGuidance:
             from transformers import CLIPTextModel, CLIPTokenizer
 
             source = self.config.model
-            tokenizer = load_component(source, "Stable Diffusion", lambda: CLIPTokenizer.from_pretrained(source, subfolder="tokenizer"))
-            encoder = load_component(source, "Stable Diffusion", lambda: CLIPTextModel.from_pretrained(
-                source, subfolder="text_encoder", torch_dtype=self.dtype))
+            tokenizer = load_component(
+                source,
+                "Stable Diffusion",
+                lambda: CLIPTokenizer.from_pretrained(source, subfolder="tokenizer"),
+            )
+            encoder = load_component(
+                source,
+                "Stable Diffusion",
+                lambda: CLIPTextModel.from_pretrained(
+                    source, subfolder="text_encoder", torch_dtype=self.dtype
+                ),
+            )
             self._text = (tokenizer, encoder.to(self.device).eval().requires_grad_(False))
         return self._text
 
     @torch.no_grad()
     def _encode_text(self, texts: list[str]) -> Tensor:
         tokenizer, encoder = self._load_text()
-        ids = tokenizer(texts, padding="max_length", max_length=tokenizer.model_max_length,
-                        truncation=True, return_tensors="pt").input_ids.to(self.device)
+        ids = tokenizer(
+            texts,
+            padding="max_length",
+            max_length=tokenizer.model_max_length,
+            truncation=True,
+            return_tensors="pt",
+        ).input_ids.to(self.device)
         return encoder(ids)[0].to(torch.float32)
 
     def _embedding(self, text: str) -> Tensor:
@@ -406,20 +520,35 @@ class StableDiffusionGuidance:
         c = self.config
         high = c.max_step_percent
         if c.anneal == "linear":
-            high = c.max_step_percent + (c.anneal_max_step_percent - c.max_step_percent) * min(max(progress, 0.0), 1.0)
+            high = c.max_step_percent + (c.anneal_max_step_percent - c.max_step_percent) * min(
+                max(progress, 0.0), 1.0
+            )
             high = max(high, c.min_step_percent)
         T = self.num_train_timesteps
         return int(c.min_step_percent * T), max(int(high * T), int(c.min_step_percent * T))
 
-    def sample_timesteps(self, batch: int, progress: float = 0.0, generator: torch.Generator | None = None) -> Tensor:
+    def sample_timesteps(
+        self, batch: int, progress: float = 0.0, generator: torch.Generator | None = None
+    ) -> Tensor:
         low, high = self.timestep_range(progress)
-        t = torch.randint(low, high + 1, (batch,), generator=generator,
-                          device=generator.device if generator is not None else "cpu")
+        t = torch.randint(
+            low,
+            high + 1,
+            (batch,),
+            generator=generator,
+            device=generator.device if generator is not None else "cpu",
+        )
         return upload(t, self.device)
 
     # -- the loss -----------------------------------------------------------------------------
-    def gradient(self, latents: Tensor, prompt: str | Sequence[str], t: Tensor, noise: Tensor,
-                 perp_negative: tuple[Sequence[str], Tensor] | None = None) -> Tensor:
+    def gradient(
+        self,
+        latents: Tensor,
+        prompt: str | Sequence[str],
+        t: Tensor,
+        noise: Tensor,
+        perp_negative: tuple[Sequence[str], Tensor] | None = None,
+    ) -> Tensor:
         """The configured method's gradient (:func:`sds_gradient`); ``prompt``: one, or one per
         view; ``perp_negative``: Perp-Neg's negative prompt per view and weights ``(B,)``."""
         c = self.config
@@ -430,8 +559,20 @@ class StableDiffusionGuidance:
             texts, perp_weight = perp_negative
             perp_embeddings = self.text_embeddings(list(texts))[1]
             perp_weight = upload(torch.as_tensor(perp_weight, dtype=latents.dtype), latents.device)
-        return sds_gradient(self.predictor, latents, t, noise, uncond, cond, c.guidance_scale, c.weighting,
-                            c.method, negative, perp_embeddings, perp_weight)
+        return sds_gradient(
+            self.predictor,
+            latents,
+            t,
+            noise,
+            uncond,
+            cond,
+            c.guidance_scale,
+            c.weighting,
+            c.method,
+            negative,
+            perp_embeddings,
+            perp_weight,
+        )
 
     def prepare(self, prompt: str | Sequence[str]) -> list[str]:
         """Encode the prompt (or each of its view-dependent variants) once and free the text
@@ -442,17 +583,27 @@ class StableDiffusionGuidance:
         for p in [prompt] if isinstance(prompt, str) else list(prompt):
             ids = tokenizer(self.full_prompt(p), truncation=False).input_ids
             if len(ids) > tokenizer.model_max_length:
-                kept = tokenizer.decode(ids[1:tokenizer.model_max_length - 1], skip_special_tokens=True)
-                notes.append(f"the prompt is {len(ids)} tokens; the text encoder reads only {tokenizer.model_max_length} "
-                             f"(with its start and end tokens): {kept!r}; the rest is ignored")
+                kept = tokenizer.decode(
+                    ids[1 : tokenizer.model_max_length - 1], skip_special_tokens=True
+                )
+                notes.append(
+                    f"the prompt is {len(ids)} tokens; the text encoder reads only {tokenizer.model_max_length} "
+                    f"(with its start and end tokens): {kept!r}; the rest is ignored"
+                )
             self.text_embeddings(p)
         if self.config.method == "nfsd":
             self.negative_embedding()
         self.release_text_encoder()
         return notes
 
-    def loss(self, latents: Tensor, prompt: str | Sequence[str], progress: float = 0.0,
-             generator: torch.Generator | None = None, context=None) -> tuple[Tensor, Tensor, Tensor]:
+    def loss(
+        self,
+        latents: Tensor,
+        prompt: str | Sequence[str],
+        progress: float = 0.0,
+        generator: torch.Generator | None = None,
+        context=None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """``(surrogate loss, gradient, timesteps)`` for a batch of latents ``(B, 4, h, w)``
         (:class:`~optimizer.guidance.protocol.Guidance`); ``prompt``: one for all views, or one
         per view; of the render ``context`` only Perp-Neg's ``perp_negative`` (when
@@ -460,13 +611,22 @@ class StableDiffusionGuidance:
         ``guidance.controlnet``) are read."""
         B = latents.shape[0]
         t = self.sample_timesteps(B, progress, generator)
-        noise = upload(torch.randn(latents.shape, generator=generator, dtype=latents.dtype,
-                                   device=generator.device if generator is not None else "cpu"), latents.device)
+        noise = upload(
+            torch.randn(
+                latents.shape,
+                generator=generator,
+                dtype=latents.dtype,
+                device=generator.device if generator is not None else "cpu",
+            ),
+            latents.device,
+        )
         perp = context.perp_negative if context is not None and self.config.perp_neg > 0 else None
         if self.config.controlnet:
             control = context.control if context is not None else None
             if control is None:
-                raise ValueError("guidance.controlnet needs each iteration's landmark image (inputs.landmarks)")
+                raise ValueError(
+                    "guidance.controlnet needs each iteration's landmark image (inputs.landmarks)"
+                )
             self.predictor.set_control(control)
         g = self.gradient(latents, prompt, t, noise, perp)
         return sds_surrogate_loss(latents, g), g, t

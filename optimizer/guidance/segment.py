@@ -42,8 +42,17 @@ from torch import Tensor
 
 from .loading import check_model_folder, load_component
 
-__all__ = ["SegmenterConfig", "Segmenter", "SamSegmenter", "BackgroundSegmenter", "select_mask", "background_candidates",
-           "choose_mask", "plausible_masks", "build_segmenter"]
+__all__ = [
+    "SegmenterConfig",
+    "Segmenter",
+    "SamSegmenter",
+    "BackgroundSegmenter",
+    "select_mask",
+    "background_candidates",
+    "choose_mask",
+    "plausible_masks",
+    "build_segmenter",
+]
 
 PROMPTS = ("point", "point_box")
 
@@ -90,18 +99,28 @@ class SegmenterConfig:
         if self.prompt not in PROMPTS:
             raise ValueError(f"segment.prompt must be 'point' or 'point_box', got {self.prompt!r}")
         if not 0.0 < self.max_background_fraction <= 1.0:
-            raise ValueError(f"segment.max_background_fraction must be in (0, 1], got {self.max_background_fraction}")
+            raise ValueError(
+                f"segment.max_background_fraction must be in (0, 1], got {self.max_background_fraction}"
+            )
         if self.batch_size <= 0:
             raise ValueError(f"segment.batch_size must be positive, got {self.batch_size}")
         if self.dtype not in ("auto", "float32", "float16", "bfloat16"):
-            raise ValueError(f"segment.dtype must be auto, float32, float16 or bfloat16, got {self.dtype!r}")
+            raise ValueError(
+                f"segment.dtype must be auto, float32, float16 or bfloat16, got {self.dtype!r}"
+            )
         if not 0.0 < self.max_frame_fraction <= 1.0:
-            raise ValueError(f"segment.max_frame_fraction must be in (0, 1], got {self.max_frame_fraction}")
+            raise ValueError(
+                f"segment.max_frame_fraction must be in (0, 1], got {self.max_frame_fraction}"
+            )
         if self.max_coverage_ratio <= 0.0:
-            raise ValueError(f"segment.max_coverage_ratio must be positive, got {self.max_coverage_ratio}")
+            raise ValueError(
+                f"segment.max_coverage_ratio must be positive, got {self.max_coverage_ratio}"
+            )
 
 
-def select_mask(candidates: Tensor, centre: Tensor, allowed: Tensor | None = None) -> tuple[Tensor, Tensor]:
+def select_mask(
+    candidates: Tensor, centre: Tensor, allowed: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
     """The paper's rule: per image, the largest candidate mask that contains the centre pixel.
 
     Args:
@@ -117,7 +136,11 @@ def select_mask(candidates: Tensor, centre: Tensor, allowed: Tensor | None = Non
     if allowed is not None:
         contains = contains & allowed
     idx = torch.arange(candidates.shape[0], device=candidates.device)
-    area = candidates.flatten(2).sum(-1).where(contains, torch.full_like(contains, -1, dtype=torch.long))
+    area = (
+        candidates.flatten(2)
+        .sum(-1)
+        .where(contains, torch.full_like(contains, -1, dtype=torch.long))
+    )
     best = area.argmax(1)
     found = contains.any(1)
     return candidates[idx, best] & found[:, None, None], found
@@ -132,7 +155,9 @@ def _contains_centre(candidates: Tensor, centre: Tensor) -> Tensor:
     return candidates[idx, :, row, col]
 
 
-def background_candidates(candidates: Tensor, images: Tensor, backgrounds: Tensor, config: SegmenterConfig) -> Tensor:
+def background_candidates(
+    candidates: Tensor, images: Tensor, backgrounds: Tensor, config: SegmenterConfig
+) -> Tensor:
     """``(N, M)`` bool: which candidates ``(N, M, H, W)`` are mostly background: more than
     ``max_background_fraction`` of their pixels lie within ``threshold`` (every channel) of the
     decoded background ``(N, 3, H, W)`` that the images ``(N, 3, H, W)`` were rendered over.
@@ -143,8 +168,13 @@ def background_candidates(candidates: Tensor, images: Tensor, backgrounds: Tenso
     return on_background.float() > config.max_background_fraction * pixels.float()
 
 
-def choose_mask(candidates: Tensor, centre: Tensor, images: Tensor | None = None, backgrounds: Tensor | None = None,
-                config: SegmenterConfig | None = None) -> tuple[Tensor, Tensor, Tensor]:
+def choose_mask(
+    candidates: Tensor,
+    centre: Tensor,
+    images: Tensor | None = None,
+    backgrounds: Tensor | None = None,
+    config: SegmenterConfig | None = None,
+) -> tuple[Tensor, Tensor, Tensor]:
     """The paper's rule (:func:`select_mask`) among the candidates the background guard keeps
     (:func:`background_candidates`; no guard without ``backgrounds`` or with
     ``max_background_fraction`` 1).
@@ -173,7 +203,11 @@ def plausible_masks(masks: Tensor, coverage: Tensor, config: SegmenterConfig) ->
     area = masks.flatten(1).float().sum(1)
     covered = coverage.flatten(1).float().sum(1)
     frame = masks[0].numel()
-    return (area <= config.max_frame_fraction * frame) & (area <= config.max_coverage_ratio * covered) & (covered > 0)
+    return (
+        (area <= config.max_frame_fraction * frame)
+        & (area <= config.max_coverage_ratio * covered)
+        & (covered > 0)
+    )
 
 
 class Segmenter(Protocol):
@@ -181,8 +215,9 @@ class Segmenter(Protocol):
     #: render with its background needs them: the background segmenter, SAM's background guard)
     needs_backgrounds: bool
 
-    def __call__(self, images: Tensor, centre: Tensor, boxes: Tensor,
-                 backgrounds: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def __call__(
+        self, images: Tensor, centre: Tensor, boxes: Tensor, backgrounds: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         """``images (N, 3, H, W)`` in ``[0, 1]``, ``centre (N, 2)`` pixel ``(col, row)``,
         ``boxes (N, 4)`` pixel ``(x0, y0, x1, y1)``, the ``backgrounds`` they were rendered
         over -> ``(masks (N, H, W) bool, found (N,) bool)``. A segmenter with a background
@@ -194,7 +229,9 @@ class Segmenter(Protocol):
 class SamSegmenter:
     """Segment Anything via ``transformers`` (hub id or folder saved with ``save_pretrained``)."""
 
-    def __init__(self, config: SegmenterConfig | None = None, device: torch.device | str = "cpu") -> None:
+    def __init__(
+        self, config: SegmenterConfig | None = None, device: torch.device | str = "cpu"
+    ) -> None:
         from transformers import SamModel, SamProcessor
 
         self.config = config or SegmenterConfig()
@@ -203,11 +240,18 @@ class SamSegmenter:
         self.background_rejections: Tensor | None = None
         source = self.config.model
         check_model_folder(source, ("config.json",), "Segment Anything")
-        self.processor = load_component(source, "Segment Anything", lambda: SamProcessor.from_pretrained(source))
+        self.processor = load_component(
+            source, "Segment Anything", lambda: SamProcessor.from_pretrained(source)
+        )
         name = self.config.dtype
-        dtype = getattr(torch, name) if name != "auto" else (
-            torch.float16 if self.device.type == "cuda" else torch.float32)
-        model = load_component(source, "Segment Anything", lambda: SamModel.from_pretrained(source, torch_dtype=dtype))
+        dtype = (
+            getattr(torch, name)
+            if name != "auto"
+            else (torch.float16 if self.device.type == "cuda" else torch.float32)
+        )
+        model = load_component(
+            source, "Segment Anything", lambda: SamModel.from_pretrained(source, torch_dtype=dtype)
+        )
         self.model = model.to(self.device).eval().requires_grad_(False)
 
     @property
@@ -223,7 +267,13 @@ class SamSegmenter:
         H, W = images.shape[-2:]
         scale = ip.size["longest_edge"] / max(H, W)
         h, w = int(H * scale + 0.5), int(W * scale + 0.5)
-        x = F.interpolate(images.float().clamp(0, 1), size=(h, w), mode="bilinear", antialias=True, align_corners=False)
+        x = F.interpolate(
+            images.float().clamp(0, 1),
+            size=(h, w),
+            mode="bilinear",
+            antialias=True,
+            align_corners=False,
+        )
         mean = torch.tensor(ip.image_mean, device=x.device)[:, None, None]
         std = torch.tensor(ip.image_std, device=x.device)[:, None, None]
         x = F.pad((x - mean) / std, (0, ip.pad_size["width"] - w, 0, ip.pad_size["height"] - h))
@@ -238,27 +288,51 @@ class SamSegmenter:
         with_box = self.config.prompt == "point_box"
         out = []
         for s in range(0, len(images), self.config.batch_size):
-            pixels, scale, (h, w) = self._pixel_values(images[s:s + self.config.batch_size].to(self.device))
-            points = centre[s:s + len(pixels)].to(self.device).float()[:, None, None, :] * scale  # (n, 1, 1, 2)
-            box = boxes[s:s + len(pixels)].to(self.device).float()[:, None, :] * scale if with_box else None  # (n, 1, 4)
-            pred = self.model(pixel_values=pixels.to(self.model.dtype), input_points=points, input_boxes=box,
-                              multimask_output=True).pred_masks[:, 0].float()  # (n, 3, 256, 256)
+            pixels, scale, (h, w) = self._pixel_values(
+                images[s : s + self.config.batch_size].to(self.device)
+            )
+            points = (
+                centre[s : s + len(pixels)].to(self.device).float()[:, None, None, :] * scale
+            )  # (n, 1, 1, 2)
+            box = (
+                boxes[s : s + len(pixels)].to(self.device).float()[:, None, :] * scale
+                if with_box
+                else None
+            )  # (n, 1, 4)
+            pred = (
+                self.model(
+                    pixel_values=pixels.to(self.model.dtype),
+                    input_points=points,
+                    input_boxes=box,
+                    multimask_output=True,
+                )
+                .pred_masks[:, 0]
+                .float()
+            )  # (n, 3, 256, 256)
             ip = self.processor.image_processor
-            full = F.interpolate(pred, size=(ip.pad_size["height"], ip.pad_size["width"]), mode="bilinear",
-                                 align_corners=False)[..., :h, :w]
+            full = F.interpolate(
+                pred,
+                size=(ip.pad_size["height"], ip.pad_size["width"]),
+                mode="bilinear",
+                align_corners=False,
+            )[..., :h, :w]
             out.append(F.interpolate(full, size=(H, W), mode="bilinear", align_corners=False) > 0)
         return torch.cat(out)
 
     @torch.no_grad()
-    def __call__(self, images: Tensor, centre: Tensor, boxes: Tensor,
-                 backgrounds: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def __call__(
+        self, images: Tensor, centre: Tensor, boxes: Tensor, backgrounds: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         if self.needs_backgrounds and backgrounds is None:
-            raise ValueError("SamSegmenter's background guard needs the backgrounds the images were rendered over "
-                             "(or segment.max_background_fraction = 1 to turn it off)")
+            raise ValueError(
+                "SamSegmenter's background guard needs the backgrounds the images were rendered over "
+                "(or segment.max_background_fraction = 1 to turn it off)"
+            )
         candidates = self.candidates(images, centre, boxes)
         bg = backgrounds.to(self.device) if backgrounds is not None else None
-        masks, found, rejected = choose_mask(candidates, centre.to(self.device), images.to(self.device), bg,
-                                             self.config)
+        masks, found, rejected = choose_mask(
+            candidates, centre.to(self.device), images.to(self.device), bg, self.config
+        )
         self.background_rejections = rejected.to(images.device)
         return masks.to(images.device), found.to(images.device)
 
@@ -272,12 +346,15 @@ class BackgroundSegmenter:
         self.config = config or SegmenterConfig(kind="background")
 
     @torch.no_grad()
-    def __call__(self, images: Tensor, centre: Tensor, boxes: Tensor,
-                 backgrounds: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def __call__(
+        self, images: Tensor, centre: Tensor, boxes: Tensor, backgrounds: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         from scipy import ndimage
 
         if backgrounds is None:
-            raise ValueError("BackgroundSegmenter needs the backgrounds the images were rendered over")
+            raise ValueError(
+                "BackgroundSegmenter needs the backgrounds the images were rendered over"
+            )
         differs = (images - backgrounds).abs().amax(1) > self.config.threshold  # (N, H, W)
         candidates = []
         for mask in differs.cpu().numpy():

@@ -38,9 +38,21 @@ from diffhead_formats.npz import read_npz
 
 from .safe_pickle import UnsafePickleError, dense_array, safe_load
 
-__all__ = ["HeadArrays", "HeadFileError", "read_head_file", "FLAME_JOINT_NAMES", "HEAD_ELEMENTS", "MAX_VERTICES",
-           "MAX_FACES", "MAX_JOINTS", "MAX_SHAPE_COMPONENTS", "MAX_EXPRESSION_COMPONENTS", "MIN_BUNDLE_EXPRESSION",
-           "check_makes_bundle", "check_head_file_makes_bundle"]
+__all__ = [
+    "HeadArrays",
+    "HeadFileError",
+    "read_head_file",
+    "FLAME_JOINT_NAMES",
+    "HEAD_ELEMENTS",
+    "MAX_VERTICES",
+    "MAX_FACES",
+    "MAX_JOINTS",
+    "MAX_SHAPE_COMPONENTS",
+    "MAX_EXPRESSION_COMPONENTS",
+    "MIN_BUNDLE_EXPRESSION",
+    "check_makes_bundle",
+    "check_head_file_makes_bundle",
+]
 
 
 #: identity components in FLAME files whose shapedirs hold 400 columns
@@ -63,11 +75,18 @@ MIN_BUNDLE_EXPRESSION = 1
 #: the most elements each array a head model file names may hold (an ``.npz`` member's checked from
 #: its header before it is read, a pickle's before it is converted)
 HEAD_ELEMENTS = {
-    "v_template": MAX_VERTICES * 3, "f": MAX_FACES * 3, "faces": MAX_FACES * 3,
+    "v_template": MAX_VERTICES * 3,
+    "f": MAX_FACES * 3,
+    "faces": MAX_FACES * 3,
     "shapedirs": MAX_VERTICES * 3 * (MAX_SHAPE_COMPONENTS + MAX_EXPRESSION_COMPONENTS),
-    "posedirs": MAX_VERTICES * 3 * 9 * (MAX_JOINTS - 1), "J_regressor": MAX_JOINTS * MAX_VERTICES,
-    "weights": MAX_VERTICES * MAX_JOINTS, "kintree_table": 2 * MAX_JOINTS, "num_shape": 1,
-    "vt": 3 * MAX_FACES * 2, "ft": MAX_FACES * 3, "supr_expression_metadata": 1_000_000,
+    "posedirs": MAX_VERTICES * 3 * 9 * (MAX_JOINTS - 1),
+    "J_regressor": MAX_JOINTS * MAX_VERTICES,
+    "weights": MAX_VERTICES * MAX_JOINTS,
+    "kintree_table": 2 * MAX_JOINTS,
+    "num_shape": 1,
+    "vt": 3 * MAX_FACES * 2,
+    "ft": MAX_FACES * 3,
+    "supr_expression_metadata": 1_000_000,
 }
 
 
@@ -124,10 +143,14 @@ class HeadArrays:
         }
         for key, shape in expected.items():
             arr = getattr(self, key)
-            if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+            if arr.ndim != len(shape) or any(
+                s is not None and s != a for s, a in zip(shape, arr.shape)
+            ):
                 want = tuple("K" if s is None else s for s in shape)
-                fail("shapedirs" if key == "exprdirs" else key,
-                     f"has shape {arr.shape}, expected {want}".replace("'", ""))
+                fail(
+                    "shapedirs" if key == "exprdirs" else key,
+                    f"has shape {arr.shape}, expected {want}".replace("'", ""),
+                )
         for key in ("v_template", "shapedirs", "exprdirs", "posedirs", "J_regressor", "weights"):
             arr = getattr(self, key)
             if not np.isfinite(arr).all():
@@ -135,10 +158,17 @@ class HeadArrays:
         if self.faces.ndim != 2 or self.faces.shape[1] != 3 or len(self.faces) == 0:
             fail("f", f"has shape {self.faces.shape}, expected (F, 3)")
         if self.faces.min() < 0 or self.faces.max() >= V:
-            fail("f", f"holds vertex indices from {int(self.faces.min())} to {int(self.faces.max())}, "
-                      f"outside 0..{V - 1} ({V} vertices)")
-        if self.parents[0] != -1 or any(not (0 <= p < j) for j, p in enumerate(self.parents[1:], 1)):
-            fail("kintree_table", f"parents {self.parents.tolist()} are not a tree rooted at joint 0")
+            fail(
+                "f",
+                f"holds vertex indices from {int(self.faces.min())} to {int(self.faces.max())}, "
+                f"outside 0..{V - 1} ({V} vertices)",
+            )
+        if self.parents[0] != -1 or any(
+            not (0 <= p < j) for j, p in enumerate(self.parents[1:], 1)
+        ):
+            fail(
+                "kintree_table", f"parents {self.parents.tolist()} are not a tree rooted at joint 0"
+            )
         if len(self.joint_names) != J:
             fail("joint_names", f"has {len(self.joint_names)} names for {J} joints")
         sums = self.weights.sum(1)
@@ -152,7 +182,11 @@ class HeadArrays:
                 fail("ft", f"has shape {self.uv_faces.shape}, expected {self.faces.shape}")
             if self.uv_faces.min() < 0 or self.uv_faces.max() >= len(self.uv_coords):
                 fail("ft", f"indexes UV {int(self.uv_faces.max())} of {len(self.uv_coords)}")
-            if self.uv_coords.ndim != 2 or self.uv_coords.shape[1] != 2 or not np.isfinite(self.uv_coords).all():
+            if (
+                self.uv_coords.ndim != 2
+                or self.uv_coords.shape[1] != 2
+                or not np.isfinite(self.uv_coords).all()
+            ):
                 fail("vt", f"must be a finite (T, 2) array, got shape {self.uv_coords.shape}")
         for name, mask in self.regions.items():
             if mask.shape != (V,) or mask.dtype != bool:
@@ -178,13 +212,17 @@ def _array(d: Mapping[str, Any], key: str, src: str, dtype=None) -> np.ndarray:
         value = dense_array(d[key])
         limit = HEAD_ELEMENTS.get(key)
         if limit is not None and value.size > limit:
-            raise HeadFileError(f"{src}: '{key}' has shape {value.shape} ({value.size} elements), more than the "
-                                f"{limit} it may have")
+            raise HeadFileError(
+                f"{src}: '{key}' has shape {value.shape} ({value.size} elements), more than the "
+                f"{limit} it may have"
+            )
         return np.asarray(value, dtype=dtype)
     except (TypeError, ValueError, MemoryError) as exc:
         if isinstance(exc, HeadFileError):
             raise
-        raise HeadFileError(f"{src}: '{key}' is not a numeric array ({type(exc).__name__}: {str(exc)[:200]})") from None
+        raise HeadFileError(
+            f"{src}: '{key}' is not a numeric array ({type(exc).__name__}: {str(exc)[:200]})"
+        ) from None
 
 
 def _names(d: Mapping[str, Any], limit: int = 20) -> str:
@@ -196,18 +234,26 @@ def _names(d: Mapping[str, Any], limit: int = 20) -> str:
 def _num_shape(d: Mapping[str, Any], src: str) -> int:
     value = _array(d, "num_shape", src)
     if value.size != 1 or value.dtype.kind not in "iu":
-        raise HeadFileError(f"{src}: 'num_shape' must be one integer, found {value.dtype} of shape {value.shape}")
+        raise HeadFileError(
+            f"{src}: 'num_shape' must be one integer, found {value.dtype} of shape {value.shape}"
+        )
     return int(value.reshape(()))
 
 
 def _check_counts(src: str, V: int, F: int, J: int, num_shape: int, num_expression: int) -> None:
     """The model's counts within this reader's bounds (module docstring), before anything is built from it."""
-    for what, n, limit in (("vertices", V, MAX_VERTICES), ("faces", F, MAX_FACES), ("joints", J, MAX_JOINTS),
-                           ("identity components", num_shape, MAX_SHAPE_COMPONENTS),
-                           ("expression components", num_expression, MAX_EXPRESSION_COMPONENTS)):
+    for what, n, limit in (
+        ("vertices", V, MAX_VERTICES),
+        ("faces", F, MAX_FACES),
+        ("joints", J, MAX_JOINTS),
+        ("identity components", num_shape, MAX_SHAPE_COMPONENTS),
+        ("expression components", num_expression, MAX_EXPRESSION_COMPONENTS),
+    ):
         if n > limit:
-            raise HeadFileError(f"{src}: {n} {what}, more than the {limit} a head model may have "
-                                "(FLAME: 5023 vertices, 300 identity and 100 expression components)")
+            raise HeadFileError(
+                f"{src}: {n} {what}, more than the {limit} a head model may have "
+                "(FLAME: 5023 vertices, 300 identity and 100 expression components)"
+            )
 
 
 def _float_array(d: Mapping[str, Any], key: str, src: str) -> np.ndarray:
@@ -217,7 +263,15 @@ def _float_array(d: Mapping[str, Any], key: str, src: str) -> np.ndarray:
 def arrays_from_mapping(d: Mapping[str, Any], src: str, num_shape: int | None = None) -> HeadArrays:
     """Build and validate :class:`HeadArrays` from a FLAME-layout key -> array mapping."""
     faces_key = "faces" if "f" not in d and "faces" in d else "f"
-    for key in ("v_template", faces_key, "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table"):
+    for key in (
+        "v_template",
+        faces_key,
+        "shapedirs",
+        "posedirs",
+        "J_regressor",
+        "weights",
+        "kintree_table",
+    ):
         if key not in d:
             raise HeadFileError(f"{src}: missing key '{key}' (found: {_names(d)})")
     v_template = _float_array(d, "v_template", src)
@@ -229,8 +283,10 @@ def arrays_from_mapping(d: Mapping[str, Any], src: str, num_shape: int | None = 
     if not np.issubdtype(faces.dtype, np.integer):
         raise HeadFileError(f"{src}: '{faces_key}' has dtype {faces.dtype}, expected integers")
     if np.iinfo(faces.dtype).max < len(v_template) - 1:
-        raise HeadFileError(f"{src}: '{faces_key}' has dtype {faces.dtype}, too small to index {len(v_template)} "
-                            "vertices (its indices have wrapped around)")
+        raise HeadFileError(
+            f"{src}: '{faces_key}' has dtype {faces.dtype}, too small to index {len(v_template)} "
+            "vertices (its indices have wrapped around)"
+        )
     dirs = _float_array(d, "shapedirs", src)
     if dirs.ndim != 3:
         raise HeadFileError(f"{src}: 'shapedirs' has shape {dirs.shape}, expected (V, 3, K)")
@@ -271,8 +327,10 @@ def read_head_file(path: str | os.PathLike, num_shape: int | None = None) -> Hea
     path = Path(path)
     src = str(path)
     if path.is_dir():
-        raise HeadFileError(f"{src}: is a folder; pass the FLAME model file in it (e.g. flame2023.pkl, "
-                            "generic_model.pkl or a FLAME-layout .npz)")
+        raise HeadFileError(
+            f"{src}: is a folder; pass the FLAME model file in it (e.g. flame2023.pkl, "
+            "generic_model.pkl or a FLAME-layout .npz)"
+        )
     if not path.is_file():
         raise HeadFileError(
             f"{src}: no such file. Download FLAME from https://flame.is.tue.mpg.de "
@@ -298,7 +356,8 @@ def check_makes_bundle(arrays: HeadArrays) -> HeadArrays:
         raise HeadFileError(
             f"{arrays.source or 'head model'}: {E} expression components (all {arrays.shapedirs.shape[2]} of "
             f"'shapedirs' are identity): an avatar's rig needs {MIN_BUNDLE_EXPRESSION} to {bundle.MAX_EXPRESSION} "
-            "(FLAME has 100); `diffhead template` accepts this model, but no avatar can be made of it")
+            "(FLAME has 100); `diffhead template` accepts this model, but no avatar can be made of it"
+        )
     return arrays
 
 
@@ -308,7 +367,9 @@ def _file_makes_bundle(path: str, where: str, stamp: tuple[int, int]) -> None:
     # row, most with the same model; ``path`` as given names it in the message
     try:
         check_makes_bundle(read_head_file(path))
-    except UnsafePickleError as exc:  # a ValueError here: a batch fails the row, not the whole batch
+    except (
+        UnsafePickleError
+    ) as exc:  # a ValueError here: a batch fails the row, not the whole batch
         raise HeadFileError(str(exc)) from None
 
 

@@ -50,7 +50,9 @@ def axis_angle_to_matrix(axis_angle: Tensor) -> Tensor:
     """
     x, y, z = axis_angle.unbind(-1)
     zero = torch.zeros_like(x)
-    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(*axis_angle.shape[:-1], 3, 3)
+    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(
+        *axis_angle.shape[:-1], 3, 3
+    )
     t2 = (axis_angle * axis_angle).sum(-1)
     small = t2 < 1e-8
     t2_safe = torch.where(small, torch.ones_like(t2), t2)
@@ -67,7 +69,9 @@ def pose_feature(rotations: Tensor) -> Tensor:
     return (rotations[:, 1:] - eye).reshape(rotations.shape[0], -1)
 
 
-def rigid_transforms(rotations: Tensor, joints: Tensor, parents: Tensor | Sequence[int]) -> tuple[Tensor, Tensor]:
+def rigid_transforms(
+    rotations: Tensor, joints: Tensor, parents: Tensor | Sequence[int]
+) -> tuple[Tensor, Tensor]:
     """World transforms of the kinematic chain, relative to the rest pose.
 
     Args:

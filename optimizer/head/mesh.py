@@ -47,7 +47,9 @@ def boundary_vertices(faces: np.ndarray, num_vertices: int) -> np.ndarray:
 def boundary_edges(faces: np.ndarray) -> np.ndarray:
     """``(B, 2)`` the open edges of a triangle list, directed as their one face uses them."""
     directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]], axis=0)
-    _, inverse, counts = np.unique(np.sort(directed, axis=1), axis=0, return_inverse=True, return_counts=True)
+    _, inverse, counts = np.unique(
+        np.sort(directed, axis=1), axis=0, return_inverse=True, return_counts=True
+    )
     return directed[counts[inverse.ravel()] == 1]
 
 
@@ -63,7 +65,9 @@ def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     nxt: dict[int, int] = {}
     for a, b in edges.tolist():
         if a in nxt:
-            raise ValueError(f"boundary vertex {a} starts two open edges; the boundary is not a set of simple loops")
+            raise ValueError(
+                f"boundary vertex {a} starts two open edges; the boundary is not a set of simple loops"
+            )
         nxt[a] = b
     loops = []
     unseen = set(nxt)

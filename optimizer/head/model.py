@@ -74,7 +74,9 @@ class HeadModel(nn.Module):
         if len(sizes) > 1:
             sizes.discard(1)  # a batch of 1 broadcasts (one identity for many expressions)
         if len(sizes) > 1:
-            raise ValueError(f"shape, expression and pose disagree on the batch size: {sorted(sizes)}")
+            raise ValueError(
+                f"shape, expression and pose disagree on the batch size: {sorted(sizes)}"
+            )
         return sizes.pop() if sizes else 1
 
     def _coefficients(self, value: Tensor | None, size: int, batch: int, name: str) -> Tensor:
@@ -124,11 +126,21 @@ class HeadModel(nn.Module):
             if pose.dim() == 1 or pose.shape[0] == 1:
                 pose = pose.reshape(1, -1).expand(B, -1)
             if pose.numel() != B * self.num_joints * 3:
-                raise ValueError(f"pose must hold {self.num_joints} x 3 axis-angle values per item, got {tuple(pose.shape)}")
+                raise ValueError(
+                    f"pose must hold {self.num_joints} x 3 axis-angle values per item, got {tuple(pose.shape)}"
+                )
             pose = pose.reshape(B, self.num_joints, 3)
         v_template = self.v_template if rest_offsets is None else self.v_template + rest_offsets
-        return lbs_math.lbs(coeffs, pose, v_template, dirs, self.posedirs, self.J_regressor,
-                            self.parent_list, self.weights)
+        return lbs_math.lbs(
+            coeffs,
+            pose,
+            v_template,
+            dirs,
+            self.posedirs,
+            self.J_regressor,
+            self.parent_list,
+            self.weights,
+        )
 
     def vertices(
         self,
@@ -182,5 +194,8 @@ def load_head_model(
         source = "from the model file"
     # stderr: some CLI modes write JSON lines to stdout
     print(f"diffhead: UVs: {source}", file=sys.stderr)
-    regions = {**derive_regions(arrays.v_template, arrays.faces), **masked}  # the file's regions win
+    regions = {
+        **derive_regions(arrays.v_template, arrays.faces),
+        **masked,
+    }  # the file's regions win
     return HeadModel(arrays.replace(regions=regions).validate(), dtype=dtype)

@@ -41,7 +41,9 @@ from .mesh import boundary_loops
 __all__ = ["neck_and_mouth_loops", "mouth_cavity_faces", "cavity_uv_faces", "close_mouth"]
 
 
-def neck_and_mouth_loops(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+def neck_and_mouth_loops(
+    vertices: np.ndarray, faces: np.ndarray
+) -> tuple[np.ndarray | None, np.ndarray | None]:
     """The neck loop and the mouth loop of a head surface, each ``(L,)`` or ``None``.
 
     Args:
@@ -90,7 +92,9 @@ def mouth_cavity_faces(vertices: np.ndarray, loop: np.ndarray) -> np.ndarray:
     triangles = []
     i = j = 0
     while i < len(first) - 1 or j < len(second) - 1:
-        advance_first = j == len(second) - 1 or (i < len(first) - 1 and t_first[i + 1] <= t_second[j + 1])
+        advance_first = j == len(second) - 1 or (
+            i < len(first) - 1 and t_first[i + 1] <= t_second[j + 1]
+        )
         if advance_first:
             tri = (first[i], first[i + 1], second[j])
             i += 1
@@ -104,7 +108,9 @@ def mouth_cavity_faces(vertices: np.ndarray, loop: np.ndarray) -> np.ndarray:
     return loop[out]
 
 
-def cavity_uv_faces(faces: np.ndarray, uv_faces: np.ndarray, loop: np.ndarray, cavity: np.ndarray) -> np.ndarray:
+def cavity_uv_faces(
+    faces: np.ndarray, uv_faces: np.ndarray, loop: np.ndarray, cavity: np.ndarray
+) -> np.ndarray:
     """``(C, 3)`` UV indices of the ``cavity`` ``(C, 3)`` faces closing ``loop`` ``(L,)``.
 
     Each loop vertex takes the UV corner of the face ``(F, 3)`` that holds the loop edge
@@ -139,6 +145,8 @@ def close_mouth(arrays: HeadArrays) -> tuple[HeadArrays, np.ndarray]:
     cavity = mouth_cavity_faces(arrays.v_template, mouth)
     uv_faces = None
     if arrays.uv_faces is not None:
-        uv_faces = np.concatenate([arrays.uv_faces, cavity_uv_faces(arrays.faces, arrays.uv_faces, mouth, cavity)])
+        uv_faces = np.concatenate(
+            [arrays.uv_faces, cavity_uv_faces(arrays.faces, arrays.uv_faces, mouth, cavity)]
+        )
     out = arrays.replace(faces=np.concatenate([arrays.faces, cavity]), uv_faces=uv_faces)
     return out.validate(), np.concatenate([cavity_mask, np.ones(len(cavity), bool)])

@@ -50,7 +50,9 @@ REGION_NAMES = ("scalp", "face", "forehead", "neck", "eyeballs", "lower_neck")
 LOWER_NECK_RINGS = 4
 
 
-def _eyeball_components(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+def _eyeball_components(
+    vertices: np.ndarray, faces: np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | None:
     labels = connected_components(faces, len(vertices))
     if labels.max() < 2:
         return None
@@ -104,7 +106,14 @@ def derive_regions(
     nz = vertex_normals(vertices, faces)[:, 2]
     # the normal test keeps ears and the sides of the head out; not in the middle, where the
     # inner lips face up and down
-    face = head & (y > -1.75) & (y < 0.45) & (np.abs(x) < 1.05) & (z > -0.45) & ((nz > 0.2) | (np.abs(x) < 0.6))
+    face = (
+        head
+        & (y > -1.75)
+        & (y < 0.45)
+        & (np.abs(x) < 1.05)
+        & (z > -0.45)
+        & ((nz > 0.2) | (np.abs(x) < 0.6))
+    )
     forehead = head & (y >= 0.45) & (y < 1.5) & (np.abs(x) < 1.0) & (z > -0.7) & (nz > 0.2)
     scalp = head & ((y >= 0.45) | ((z < -1.3) & (y > -0.6))) & ~forehead & ~face
     neck = head & (y < -1.6) & ~face
@@ -117,7 +126,9 @@ def derive_regions(
 MAX_REGIONS = 256
 
 
-def _region_mask(path: str | os.PathLike, name: str, value: object, num_vertices: int) -> np.ndarray:
+def _region_mask(
+    path: str | os.PathLike, name: str, value: object, num_vertices: int
+) -> np.ndarray:
     """Region ``name`` of a masks file as a ``(V,)`` bool mask: from vertex indices ``(N,)``
     (integers, each in ``0..V-1``) or a ``(V,)`` bool mask. ``HeadFileError`` naming the file
     and the region otherwise."""
@@ -132,17 +143,23 @@ def _region_mask(path: str | os.PathLike, name: str, value: object, num_vertices
         fail(f"is not an array of vertex indices ({type(exc).__name__}: {str(exc)[:200]})")
     if idx.dtype == bool:
         if idx.shape != (num_vertices,):
-            fail(f"is a boolean mask of shape {idx.shape}, expected ({num_vertices},) (one per vertex)")
+            fail(
+                f"is a boolean mask of shape {idx.shape}, expected ({num_vertices},) (one per vertex)"
+            )
         return idx
     if idx.size == 0:  # an empty list is float64 to numpy: an empty region all the same
         return np.zeros(num_vertices, dtype=bool)
     if idx.dtype.kind not in "iu" or idx.ndim != 1:
-        fail(f"holds {idx.dtype} of shape {idx.shape}, expected vertex indices (N,) as integers "
-             f"or a ({num_vertices},) boolean mask")
+        fail(
+            f"holds {idx.dtype} of shape {idx.shape}, expected vertex indices (N,) as integers "
+            f"or a ({num_vertices},) boolean mask"
+        )
     # min and max in the array's own dtype: a uint64 beyond int64 must not wrap round to a negative index
     low, high = int(idx.min()), int(idx.max())
     if low < 0 or high >= num_vertices:
-        fail(f"indexes vertex {low if low < 0 else high}, but the model has {num_vertices} vertices")
+        fail(
+            f"indexes vertex {low if low < 0 else high}, but the model has {num_vertices} vertices"
+        )
     mask = np.zeros(num_vertices, dtype=bool)
     mask[idx.astype(np.int64)] = True
     return mask
@@ -164,13 +181,16 @@ def read_masks_file(path: str | os.PathLike, num_vertices: int) -> dict[str, np.
     if not isinstance(data, dict) or not data:
         raise HeadFileError(f"{path}: expected a dict of region name -> vertex indices")
     if len(data) > MAX_REGIONS:
-        raise HeadFileError(f"{path}: {len(data)} regions, more than the {MAX_REGIONS} a masks file may have "
-                            "(FLAME_masks.pkl has 14)")
+        raise HeadFileError(
+            f"{path}: {len(data)} regions, more than the {MAX_REGIONS} a masks file may have "
+            "(FLAME_masks.pkl has 14)"
+        )
     regions = {}
     for name in data:
         if not isinstance(name, str):
-            raise HeadFileError(f"{path}: region names must be strings, found {name!r:.60} "
-                                f"({type(name).__name__})")
+            raise HeadFileError(
+                f"{path}: region names must be strings, found {name!r:.60} ({type(name).__name__})"
+            )
         regions[name] = _region_mask(path, name, data[name], num_vertices)
     if "left_eyeball" in regions and "right_eyeball" in regions:
         regions["eyeballs"] = regions["left_eyeball"] | regions["right_eyeball"]

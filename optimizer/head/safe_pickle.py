@@ -105,15 +105,23 @@ def _check_declared(shape: tuple[int, ...], dtype: np.dtype, what: str) -> None:
     """Refuse (``ValueError``) an array of ``shape`` and ``dtype`` larger than the bound, before
     anything is allocated."""
     size = math.prod(shape)
-    if min(shape, default=0) < 0 or size > MAX_DENSE_ELEMENTS or size * dtype.itemsize > 8 * MAX_DENSE_ELEMENTS:
-        raise ValueError(f"{what} of shape {shape} ({dtype}): an array in a FLAME file has at most "
-                         f"{MAX_DENSE_ELEMENTS} elements and {8 * MAX_DENSE_ELEMENTS / 1e9:g} GB")
+    if (
+        min(shape, default=0) < 0
+        or size > MAX_DENSE_ELEMENTS
+        or size * dtype.itemsize > 8 * MAX_DENSE_ELEMENTS
+    ):
+        raise ValueError(
+            f"{what} of shape {shape} ({dtype}): an array in a FLAME file has at most "
+            f"{MAX_DENSE_ELEMENTS} elements and {8 * MAX_DENSE_ELEMENTS / 1e9:g} GB"
+        )
 
 
 def _ndarray(*args: Any, **kwargs: Any) -> Any:
     """``numpy.ndarray`` as a pickle names it: the type handed to ``_reconstruct``, never called
     (``ndarray(shape, dtype, buffer, offset, strides)`` may lay any shape over a few bytes)."""
-    raise UnsafePickleError("refusing to call numpy.ndarray directly (arrays are rebuilt with _reconstruct)")
+    raise UnsafePickleError(
+        "refusing to call numpy.ndarray directly (arrays are rebuilt with _reconstruct)"
+    )
 
 
 def _reconstruct_array(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
@@ -143,9 +151,14 @@ _NUMPY_ALLOWED = {
 }
 
 _SPARSE_NAMES = {
-    "csc_matrix", "csr_matrix", "coo_matrix",
-    "csc_array", "csr_array", "coo_array",
+    "csc_matrix",
+    "csr_matrix",
+    "coo_matrix",
+    "csc_array",
+    "csr_array",
+    "coo_array",
 }
+
 
 def _bytes(*args: Any) -> bytes:
     """``bytes`` as protocol-2 pickles use it (``bytes()`` for b"", or from bytes / a string and
@@ -160,17 +173,25 @@ def _bytes(*args: Any) -> bytes:
 
 
 #: the encodings Python's pickler uses for ``bytes`` in protocols 0-2 (latin-1), and plain text ones
-_TEXT_ENCODINGS = frozenset({"latin1", "latin-1", "iso-8859-1", "iso8859-1", "utf-8", "utf8", "ascii"})
+_TEXT_ENCODINGS = frozenset(
+    {"latin1", "latin-1", "iso-8859-1", "iso8859-1", "utf-8", "utf8", "ascii"}
+)
 
 
 def _encode(text: Any, encoding: Any = "utf-8", errors: Any = "strict") -> bytes:
     """``_codecs.encode`` as pickles use it: a string in a text encoding. Other codecs are
     refused, not looked up (a lookup by name imports ``encodings.<name>``; bytes codecs such as
     zlib or base64 turn data into other data)."""
-    if not (isinstance(text, str) and isinstance(encoding, str) and encoding.lower() in _TEXT_ENCODINGS
-            and errors == "strict"):
-        raise UnsafePickleError(f"refusing _codecs.encode({type(text).__name__}, {str(encoding)[:40]!r}): a FLAME "
-                                f"pickle only encodes text, with one of {', '.join(sorted(_TEXT_ENCODINGS))}")
+    if not (
+        isinstance(text, str)
+        and isinstance(encoding, str)
+        and encoding.lower() in _TEXT_ENCODINGS
+        and errors == "strict"
+    ):
+        raise UnsafePickleError(
+            f"refusing _codecs.encode({type(text).__name__}, {str(encoding)[:40]!r}): a FLAME "
+            f"pickle only encodes text, with one of {', '.join(sorted(_TEXT_ENCODINGS))}"
+        )
     return text.encode(encoding)
 
 
@@ -222,10 +243,22 @@ def safe_load(path: str | os.PathLike, *, what: str = "file") -> Any:
         return _AllowListUnpickler(io.BytesIO(data), encoding="latin1").load()
     except UnsafePickleError as exc:
         raise UnsafePickleError(f"{path}: {exc}") from None
-    except (EOFError, pickle.UnpicklingError, ValueError, TypeError, IndexError, AttributeError, KeyError,
-            LookupError, RecursionError, MemoryError, OverflowError) as exc:
-        raise ValueError(f"{path}: not a readable {what} pickle ({type(exc).__name__}: "
-                         f"{str(exc)[:200]})") from None
+    except (
+        EOFError,
+        pickle.UnpicklingError,
+        ValueError,
+        TypeError,
+        IndexError,
+        AttributeError,
+        KeyError,
+        LookupError,
+        RecursionError,
+        MemoryError,
+        OverflowError,
+    ) as exc:
+        raise ValueError(
+            f"{path}: not a readable {what} pickle ({type(exc).__name__}: {str(exc)[:200]})"
+        ) from None
 
 
 def _state_dict(obj: CapturedObject) -> dict:
@@ -248,20 +281,25 @@ def sparse_to_dense(obj: CapturedObject) -> np.ndarray:
         raise ValueError(f"{obj.kind} without a shape")
     shape = tuple(int(s) for s in shape)
     if len(shape) != 2 or min(shape) < 0 or shape[0] * shape[1] > MAX_DENSE_ELEMENTS:
-        raise ValueError(f"{obj.kind} of shape {shape}: a FLAME matrix has two dimensions and at most "
-                         f"{MAX_DENSE_ELEMENTS} elements")
+        raise ValueError(
+            f"{obj.kind} of shape {shape}: a FLAME matrix has two dimensions and at most "
+            f"{MAX_DENSE_ELEMENTS} elements"
+        )
     fmt = obj.kind.rsplit(".", 1)[-1][:3]
     if fmt in ("csc", "csr"):
         cls = sp.csc_matrix if fmt == "csc" else sp.csr_matrix
-        m = cls((np.asarray(state["data"]), np.asarray(state["indices"]),
-                 np.asarray(state["indptr"])), shape=shape)
+        m = cls(
+            (np.asarray(state["data"]), np.asarray(state["indices"]), np.asarray(state["indptr"])),
+            shape=shape,
+        )
     else:
         if "coords" in state:
             row, col = state["coords"]
         else:
             row, col = state["row"], state["col"]
-        m = sp.coo_matrix((np.asarray(state["data"]), (np.asarray(row), np.asarray(col))),
-                          shape=shape)
+        m = sp.coo_matrix(
+            (np.asarray(state["data"]), (np.asarray(row), np.asarray(col))), shape=shape
+        )
     return np.asarray(m.toarray())
 
 
@@ -269,7 +307,9 @@ def to_array(value: Any, _depth: int = 0) -> Any:
     """Turn captured chumpy / sparse objects into numpy arrays; other values unchanged."""
     if isinstance(value, CapturedObject):
         if _depth >= MAX_NESTING:
-            raise ValueError(f"{value.kind} objects nested more than {MAX_NESTING} deep (one that holds itself?)")
+            raise ValueError(
+                f"{value.kind} objects nested more than {MAX_NESTING} deep (one that holds itself?)"
+            )
         if value.kind.startswith("scipy.sparse"):
             return sparse_to_dense(value)
         state = _state_dict(value)
@@ -291,9 +331,14 @@ def _check_nested(value: list | tuple) -> None:
         item = stack.pop()
         count += 1
         # every item on the stack is still to be counted: refuse before a long list is copied onto it
-        if count + len(stack) + (len(item) if isinstance(item, (list, tuple)) else 0) > MAX_LIST_ELEMENTS:
-            raise ValueError(f"nested lists of more than {MAX_LIST_ELEMENTS} items: too large for an array in a "
-                             "FLAME file")
+        if (
+            count + len(stack) + (len(item) if isinstance(item, (list, tuple)) else 0)
+            > MAX_LIST_ELEMENTS
+        ):
+            raise ValueError(
+                f"nested lists of more than {MAX_LIST_ELEMENTS} items: too large for an array in a "
+                "FLAME file"
+            )
         if isinstance(item, (list, tuple)):
             stack.extend(item)
 

@@ -115,9 +115,13 @@ def _head_surface() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     h = np.zeros(len(verts))
     h += 0.021 * _gauss(X, 0, 0.009) * _gauss(Y, -0.004, 0.016)  # nose
     h += 0.008 * _gauss(X, 0, 0.006) * _gauss(Y, 0.022, 0.012)  # nose bridge
-    h -= 0.019 * (_gauss(X, 0.031, 0.011) + _gauss(X, -0.031, 0.011)) * _gauss(Y, 0.023, 0.009)  # sockets
+    h -= (
+        0.019 * (_gauss(X, 0.031, 0.011) + _gauss(X, -0.031, 0.011)) * _gauss(Y, 0.023, 0.009)
+    )  # sockets
     h += 0.005 * _gauss(Y, 0.042, 0.006) * _gauss(X, 0, 0.03)  # brow ridge
-    h += 0.006 * (_gauss(X, 0.04, 0.012) + _gauss(X, -0.04, 0.012)) * _gauss(Y, -0.012, 0.012)  # cheeks
+    h += (
+        0.006 * (_gauss(X, 0.04, 0.012) + _gauss(X, -0.04, 0.012)) * _gauss(Y, -0.012, 0.012)
+    )  # cheeks
     h += 0.004 * _gauss(X, 0, 0.014) * (_gauss(Y, -0.036, 0.004) + _gauss(Y, -0.051, 0.005))  # lips
     h -= 0.003 * _gauss(X, 0, 0.02) * _gauss(Y, -0.0435, 0.0018)  # mouth line
     h += 0.014 * _gauss(X, 0, 0.016) * _gauss(Y, -0.078, 0.012)  # chin
@@ -159,7 +163,9 @@ def _standin_faces(n_head: int, n_eye: int) -> np.ndarray:
     return np.concatenate(faces)
 
 
-def _grid_uv(rows: int, cols: int, box, first_uv: int, with_bottom: bool) -> tuple[np.ndarray, np.ndarray]:
+def _grid_uv(
+    rows: int, cols: int, box, first_uv: int, with_bottom: bool
+) -> tuple[np.ndarray, np.ndarray]:
     """UVs of a latitude-longitude grid in ``box`` (u0, v0, u1, v1): a seam column, a row of
     pole corners at the top (and the bottom); ``(vt, ft)``, ``ft`` from ``first_uv``."""
     u0, v0, u1, v1 = box
@@ -186,8 +192,14 @@ def _grid_uv(rows: int, cols: int, box, first_uv: int, with_bottom: bool) -> tup
 def _standin_uvs() -> tuple[np.ndarray, np.ndarray]:
     """``(vt, ft)``: the head in [0, 1] x [0.12, 1], seam at the back; the eyeballs in two small boxes."""
     vt_parts, ft_parts, n_uv = [], [], 0
-    boxes = [((0.0, 0.12, 1.0, 1.0), False), ((0.0, 0.0, 0.1, 0.1), True), ((0.12, 0.0, 0.22, 0.1), True)]
-    for (box, bottom), rows, cols in zip(boxes, (ROWS, EYE_ROWS - 1, EYE_ROWS - 1), (COLS, EYE_COLS, EYE_COLS)):
+    boxes = [
+        ((0.0, 0.12, 1.0, 1.0), False),
+        ((0.0, 0.0, 0.1, 0.1), True),
+        ((0.12, 0.0, 0.22, 0.1), True),
+    ]
+    for (box, bottom), rows, cols in zip(
+        boxes, (ROWS, EYE_ROWS - 1, EYE_ROWS - 1), (COLS, EYE_COLS, EYE_COLS)
+    ):
         vt, ft = _grid_uv(rows, cols, box, n_uv, bottom)
         vt_parts.append(vt)
         ft_parts.append(ft)
@@ -195,10 +207,12 @@ def _standin_uvs() -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(vt_parts), np.concatenate([part[:, ::-1] for part in ft_parts])
 
 
-def _joint_regressor(head: np.ndarray, V: int, n_head: int, n_eye: int, is_head, P_all, y) -> np.ndarray:
+def _joint_regressor(
+    head: np.ndarray, V: int, n_head: int, n_eye: int, is_head, P_all, y
+) -> np.ndarray:
     """``(5, V)``: root = the neck cut (two bottom rings), neck = the ring at y ~ -0.07, jaw =
     a hinge line below the ears, each eye its eyeball's mean."""
-    ring_y = np.array([head[1 + r * COLS:1 + (r + 1) * COLS, 1].mean() for r in range(ROWS)])
+    ring_y = np.array([head[1 + r * COLS : 1 + (r + 1) * COLS, 1].mean() for r in range(ROWS)])
     J_regressor = np.zeros((5, V))
     bottom_rings = np.arange(1 + (ROWS - 2) * COLS, 1 + ROWS * COLS)
     J_regressor[0, bottom_rings] = 1.0 / len(bottom_rings)
@@ -213,18 +227,25 @@ def _joint_regressor(head: np.ndarray, V: int, n_head: int, n_eye: int, is_head,
     return J_regressor
 
 
-def _skinning_weights(V: int, n_head: int, n_eye: int, is_head, y, cosp) -> tuple[np.ndarray, np.ndarray]:
+def _skinning_weights(
+    V: int, n_head: int, n_eye: int, is_head, y, cosp
+) -> tuple[np.ndarray, np.ndarray]:
     """``(weights (V, 5), w_jaw (V,))``: eyes rigid; the jaw on the lower face; the root at the
     neck base; the neck elsewhere."""
     weights = np.zeros((V, 5))
     w_root = is_head * _smoothstep(-y, 0.12, 0.175)
-    w_jaw = is_head * _smoothstep(-y, 0.046, 0.062) * _smoothstep(cosp, 0.05, 0.5) * (1 - _smoothstep(-y, 0.095, 0.12))
+    w_jaw = (
+        is_head
+        * _smoothstep(-y, 0.046, 0.062)
+        * _smoothstep(cosp, 0.05, 0.5)
+        * (1 - _smoothstep(-y, 0.095, 0.12))
+    )
     w_jaw = np.minimum(w_jaw, 1 - w_root)
     weights[:, 0] = w_root
     weights[:, 2] = w_jaw
     weights[:, 1] = is_head * (1 - w_root - w_jaw)
-    weights[n_head:n_head + n_eye, 3] = 1.0
-    weights[n_head + n_eye:, 4] = 1.0
+    weights[n_head : n_head + n_eye, 3] = 1.0
+    weights[n_head + n_eye :, 4] = 1.0
     return weights, w_jaw
 
 
@@ -239,12 +260,16 @@ def _expression_dirs(v_template: np.ndarray, is_head, cosp, S_all, w_jaw) -> np.
         d = np.array(d)
         field = (_gauss(X, cx, sx) * _gauss(Y, cy, sy) * front)[:, None] * d
         if mirror:
-            field = field + (_gauss(X, -cx, sx) * _gauss(Y, cy, sy) * front)[:, None] * (d * [-1, 1, 1])
+            field = field + (_gauss(X, -cx, sx) * _gauss(Y, cy, sy) * front)[:, None] * (
+                d * [-1, 1, 1]
+            )
         exprdirs[:, :, k] = field
     return exprdirs
 
 
-def _identity_dirs(v_template: np.ndarray, n_head: int, n_eye: int, rng: np.random.Generator) -> np.ndarray:
+def _identity_dirs(
+    v_template: np.ndarray, n_head: int, n_eye: int, rng: np.random.Generator
+) -> np.ndarray:
     """``(V, 3, NUM_SHAPE)``: three global scales, then smooth random fields along the radial
     direction; the eyeballs move rigidly with the field around them."""
     V = len(v_template)
@@ -266,7 +291,9 @@ def _identity_dirs(v_template: np.ndarray, n_head: int, n_eye: int, rng: np.rand
     return shapedirs
 
 
-def _pose_dirs(v_template: np.ndarray, joints: np.ndarray, is_head, w_jaw, rng: np.random.Generator) -> np.ndarray:
+def _pose_dirs(
+    v_template: np.ndarray, joints: np.ndarray, is_head, w_jaw, rng: np.random.Generator
+) -> np.ndarray:
     """``(V, 3, 36)``: smooth random pose correctives localised around each joint's region."""
     posedirs = np.zeros((len(v_template), 3, 36))
     local = [
@@ -281,7 +308,9 @@ def _pose_dirs(v_template: np.ndarray, joints: np.ndarray, is_head, w_jaw, rng: 
             freq = rng.normal(size=3) * 15.0
             smooth = np.sin(v_template @ freq + rng.uniform(0, 2 * np.pi))
             direction = rng.normal(size=3)
-            posedirs[:, :, 9 * j + e] = (amplitude[j] * local[j] * smooth)[:, None] * direction / np.linalg.norm(direction)
+            posedirs[:, :, 9 * j + e] = (
+                (amplitude[j] * local[j] * smooth)[:, None] * direction / np.linalg.norm(direction)
+            )
     return posedirs
 
 

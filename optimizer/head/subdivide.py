@@ -24,7 +24,9 @@ from .mesh import unique_edges
 __all__ = ["split_faces", "subdivide_head", "refit_joint_regressor"]
 
 
-def split_faces(faces: np.ndarray, split: np.ndarray, first_new: int) -> tuple[np.ndarray, np.ndarray]:
+def split_faces(
+    faces: np.ndarray, split: np.ndarray, first_new: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Split the faces marked in ``split`` four ways.
 
     Args:
@@ -88,13 +90,17 @@ def refit_joint_regressor(
     worst = 0.0
     K = dirs.shape[2]
     # one row per vertex: [x, y, z, dirs (3K), 1]
-    features = np.concatenate([v_template, dirs.reshape(len(v_template), -1), np.ones((len(v_template), 1))], 1)
+    features = np.concatenate(
+        [v_template, dirs.reshape(len(v_template), -1), np.ones((len(v_template), 1))], 1
+    )
     for j in range(J_regressor.shape[0]):
         lost = (~keep) & (J_regressor[j] != 0)
         if not lost.any():
             continue
         target = J_regressor[j] @ features
-        centre = (np.abs(J_regressor[j, lost]) @ v_template[lost]) / np.abs(J_regressor[j, lost]).sum()
+        centre = (np.abs(J_regressor[j, lost]) @ v_template[lost]) / np.abs(
+            J_regressor[j, lost]
+        ).sum()
         candidates = np.flatnonzero(keep)
         order = np.argsort(np.linalg.norm(v_template[candidates] - centre, axis=1))
         support = candidates[order[: min(len(candidates), 4 * features.shape[1] + 64)]]
@@ -111,11 +117,17 @@ def refit_joint_regressor(
         delta = A.T @ np.linalg.solve(gram + ridge * np.eye(len(gram)), residual_target)
         J_new[j, support] += delta
         error = J_new[j] @ features - target
-        worst = max(worst, float(np.abs(error[:3]).max()), float(np.abs(error[3:3 + 3 * K]).max(initial=0.0)))
+        worst = max(
+            worst,
+            float(np.abs(error[:3]).max()),
+            float(np.abs(error[3 : 3 + 3 * K]).max(initial=0.0)),
+        )
     return J_new, worst
 
 
-def subdivide_head(arrays: HeadArrays, split: np.ndarray, remove: np.ndarray) -> tuple[HeadArrays, float]:
+def subdivide_head(
+    arrays: HeadArrays, split: np.ndarray, remove: np.ndarray
+) -> tuple[HeadArrays, float]:
     """Subdivide the faces in ``split``, drop those in ``remove`` (both ``(F,)`` bool).
 
     Returns the new arrays and the joint error left by the regressor refit (0 when the
@@ -135,7 +147,9 @@ def subdivide_head(arrays: HeadArrays, split: np.ndarray, remove: np.ndarray) ->
     exprdirs = grow(arrays.exprdirs)
     posedirs = grow(arrays.posedirs)
     weights = grow(arrays.weights)
-    regions = {k: np.concatenate([m, m[edges[:, 0]] & m[edges[:, 1]]]) for k, m in arrays.regions.items()}
+    regions = {
+        k: np.concatenate([m, m[edges[:, 0]] & m[edges[:, 1]]]) for k, m in arrays.regions.items()
+    }
 
     uv_coords = uv_faces = None
     if arrays.uv_coords is not None:
@@ -147,11 +161,15 @@ def subdivide_head(arrays: HeadArrays, split: np.ndarray, remove: np.ndarray) ->
     # drop vertices no face uses any more (the lower neck), refitting joints that used them
     used = np.zeros(len(v_template), dtype=bool)
     used[new_faces.ravel()] = True
-    J_regressor = np.concatenate([arrays.J_regressor, np.zeros((arrays.J_regressor.shape[0], len(edges)))], 1)
+    J_regressor = np.concatenate(
+        [arrays.J_regressor, np.zeros((arrays.J_regressor.shape[0], len(edges)))], 1
+    )
     joint_error = 0.0
     if not used[:V].all():
         dirs = np.concatenate([shapedirs[:V], exprdirs[:V]], axis=2)
-        J_orig, joint_error = refit_joint_regressor(arrays.J_regressor, used[:V], arrays.v_template, dirs)
+        J_orig, joint_error = refit_joint_regressor(
+            arrays.J_regressor, used[:V], arrays.v_template, dirs
+        )
         J_regressor[:, :V] = J_orig
     remap = np.cumsum(used) - 1
     if uv_faces is not None:

@@ -85,16 +85,27 @@ class Template:
         return self.head.v_template + self.enlarge
 
 
-def _smooth(laplacian: sp.csr_matrix, values: np.ndarray, iterations: int, pinned: np.ndarray | None = None,
-            step: float = 0.5) -> np.ndarray:
+def _smooth(
+    laplacian: sp.csr_matrix,
+    values: np.ndarray,
+    iterations: int,
+    pinned: np.ndarray | None = None,
+    step: float = 0.5,
+) -> np.ndarray:
     # explicit uniform Laplacian smoothing x <- x - step * L x; pinned rows keep their values
-    move = step if pinned is None else step * (~pinned).astype(float).reshape(-1, *[1] * (values.ndim - 1))
+    move = (
+        step
+        if pinned is None
+        else step * (~pinned).astype(float).reshape(-1, *[1] * (values.ndim - 1))
+    )
     for _ in range(iterations):
         values = values - move * (laplacian @ values)
     return values
 
 
-def _smooth_in_space(points: np.ndarray, values: np.ndarray, active: np.ndarray, sigma: float) -> np.ndarray:
+def _smooth_in_space(
+    points: np.ndarray, values: np.ndarray, active: np.ndarray, sigma: float
+) -> np.ndarray:
     """Gaussian-weighted average of ``values`` over active points within ``3 sigma`` (metres)."""
     from scipy.spatial import cKDTree
 
@@ -102,8 +113,10 @@ def _smooth_in_space(points: np.ndarray, values: np.ndarray, active: np.ndarray,
     idx = np.flatnonzero(active)
     tree = cKDTree(points[idx])
     pairs = tree.query_pairs(3 * sigma, output_type="ndarray")
-    i, j = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(len(idx))]), np.concatenate(
-        [pairs[:, 1], pairs[:, 0], np.arange(len(idx))])
+    i, j = (
+        np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(len(idx))]),
+        np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(len(idx))]),
+    )
     w = np.exp(-0.5 * (np.linalg.norm(points[idx[i]] - points[idx[j]], axis=1) / sigma) ** 2)
     W = sp.csr_matrix((w, (i, j)), shape=(len(idx), len(idx)))
     norm = np.asarray(W.sum(1)).ravel()
@@ -112,7 +125,11 @@ def _smooth_in_space(points: np.ndarray, values: np.ndarray, active: np.ndarray,
 
 
 def enlarge_offsets(
-    vertices: np.ndarray, faces: np.ndarray, strength: float, iterations: int, eyeballs: np.ndarray | None = None,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    strength: float,
+    iterations: int,
+    eyeballs: np.ndarray | None = None,
     spatial_sigma: float = 0.01,
 ) -> np.ndarray:
     """``(V, 3)`` outward offsets of negative-strength Laplacian smoothing (module docstring).
@@ -151,11 +168,16 @@ def enlarge_offsets(
     return offsets
 
 
-def prior_weights(regions: dict[str, np.ndarray], num_vertices: int, config: TemplateConfig) -> np.ndarray:
+def prior_weights(
+    regions: dict[str, np.ndarray], num_vertices: int, config: TemplateConfig
+) -> np.ndarray:
     """``(V,)`` weights of the prior Laplacian term: 1, lowered on scalp, face and forehead."""
     w = np.ones(num_vertices)
-    for name, value in (("scalp", config.scalp_weight), ("face", config.face_weight),
-                        ("forehead", config.forehead_weight)):
+    for name, value in (
+        ("scalp", config.scalp_weight),
+        ("face", config.face_weight),
+        ("forehead", config.forehead_weight),
+    ):
         if name in regions:
             w[regions[name]] = np.minimum(w[regions[name]], value)
     return w
@@ -178,9 +200,14 @@ def prepare_template(arrays: HeadArrays, config: TemplateConfig | None = None) -
     if config.close_mouth:
         trimmed, cavity = close_mouth(trimmed)
     eyeballs = trimmed.regions.get("eyeballs", np.zeros(trimmed.num_vertices, bool))
-    enlarge = enlarge_offsets(trimmed.v_template, trimmed.faces, config.enlarge_strength,
-                              config.enlarge_iterations, eyeballs=eyeballs,
-                              spatial_sigma=config.enlarge_spatial_sigma)
+    enlarge = enlarge_offsets(
+        trimmed.v_template,
+        trimmed.faces,
+        config.enlarge_strength,
+        config.enlarge_iterations,
+        eyeballs=eyeballs,
+        spatial_sigma=config.enlarge_spatial_sigma,
+    )
     if config.subdivide:
         split = ~eyeballs[trimmed.faces].any(1)
         head, _ = subdivide_head(trimmed, split, np.zeros(len(trimmed.faces), bool))

@@ -59,7 +59,9 @@ def read_uv_file(path: str | os.PathLike, faces: np.ndarray) -> tuple[np.ndarray
     checked against the model's ``faces`` ``(F, 3)``."""
     path = Path(path)
     if not path.is_file():
-        raise _uv_error(f"{path}: no such UV file (expected head_template.obj or FLAME_texture.npz)")
+        raise _uv_error(
+            f"{path}: no such UV file (expected head_template.obj or FLAME_texture.npz)"
+        )
     if path.suffix.lower() == ".obj":
         try:
             _, obj_faces, vt, ft = read_obj(path)
@@ -68,23 +70,33 @@ def read_uv_file(path: str | os.PathLike, faces: np.ndarray) -> tuple[np.ndarray
         if len(vt) == 0:
             raise _uv_error(f"{path}: no 'vt' coordinates or no 'f v/vt' faces")
         if obj_faces.shape != faces.shape or not np.array_equal(obj_faces, faces):
-            raise _uv_error(f"{path}: its faces differ from the model's ({len(obj_faces)} vs {len(faces)} faces): "
-                            "the UV file must come with the same FLAME topology")
+            raise _uv_error(
+                f"{path}: its faces differ from the model's ({len(obj_faces)} vs {len(faces)} faces): "
+                "the UV file must come with the same FLAME topology"
+            )
     else:
         # only vt and ft are read, each bounded from its header; other members are not opened
         z = read_npz(path, UV_ELEMENTS, what="UV .npz file", error=HeadFileError, check=_numeric)
         if "vt" not in z or "ft" not in z:
-            raise _uv_error(f"{path}: missing 'vt'/'ft' (found: {', '.join(sorted(z)) or 'neither'})")
+            raise _uv_error(
+                f"{path}: missing 'vt'/'ft' (found: {', '.join(sorted(z)) or 'neither'})"
+            )
         if z["ft"].dtype.kind not in "iu":
-            raise _uv_error(f"{path}: 'ft' holds {z['ft'].dtype}, expected integer indices into 'vt'")
+            raise _uv_error(
+                f"{path}: 'ft' holds {z['ft'].dtype}, expected integer indices into 'vt'"
+            )
         vt, ft = z["vt"].astype(np.float64), z["ft"].astype(np.int64)
         if ft.shape != faces.shape:
-            raise _uv_error(f"{path}: 'ft' has shape {ft.shape}, the model has {faces.shape[0]} faces")
+            raise _uv_error(
+                f"{path}: 'ft' has shape {ft.shape}, the model has {faces.shape[0]} faces"
+            )
     if vt.ndim != 2 or vt.shape[1] < 2:
         raise _uv_error(f"{path}: 'vt' has shape {vt.shape}, expected (T, 2)")
     vt = vt[:, :2]
     if ft.min() < 0 or ft.max() >= len(vt) or not np.isfinite(vt).all():
-        raise _uv_error(f"{path}: UV faces index outside the {len(vt)} UV coordinates, or UVs not finite")
+        raise _uv_error(
+            f"{path}: UV faces index outside the {len(vt)} UV coordinates, or UVs not finite"
+        )
     return vt, ft
 
 
@@ -107,19 +119,29 @@ def _mesh_key(vertices: np.ndarray, faces: np.ndarray) -> str:
     return h.hexdigest()[:16]
 
 
-def _cached(kind: str, vertices: np.ndarray, faces: np.ndarray, cache_dir: str | os.PathLike,
-            build) -> tuple[np.ndarray, np.ndarray]:
+def _cached(
+    kind: str, vertices: np.ndarray, faces: np.ndarray, cache_dir: str | os.PathLike, build
+) -> tuple[np.ndarray, np.ndarray]:
     """``build(vertices, faces)``'s ``(vt, ft)``, cached as ``diffhead_uv_<kind>_<hash>.npz``."""
     name = f"diffhead_uv_{kind}_{_mesh_key(vertices, faces)}.npz"
-    candidates = [Path(cache_dir), Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "diffhead"]
+    candidates = [
+        Path(cache_dir),
+        Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "diffhead",
+    ]
     for folder in candidates:
         cached = folder / name
         if cached.is_file():
             try:  # bounded like a user's UV file: the cache sits in the model's folder
                 z = read_npz(cached, UV_ELEMENTS, what="UV cache", check=_numeric)
                 vt, ft = z["vt"], z["ft"]
-                if (vt.ndim == 2 and vt.shape[1] == 2 and ft.shape == faces.shape and ft.dtype.kind in "iu"
-                        and 0 <= ft.min() and ft.max() < len(vt)):
+                if (
+                    vt.ndim == 2
+                    and vt.shape[1] == 2
+                    and ft.shape == faces.shape
+                    and ft.dtype.kind in "iu"
+                    and 0 <= ft.min()
+                    and ft.max() < len(vt)
+                ):
                     return vt, ft
             except (ValueError, OSError, KeyError):
                 pass  # a damaged cache entry is rebuilt below
@@ -134,20 +156,25 @@ def _cached(kind: str, vertices: np.ndarray, faces: np.ndarray, cache_dir: str |
     return vt, ft
 
 
-def uv_atlas(vertices: np.ndarray, faces: np.ndarray, cache_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+def uv_atlas(
+    vertices: np.ndarray, faces: np.ndarray, cache_dir: str | os.PathLike
+) -> tuple[np.ndarray, np.ndarray]:
     """The cached xatlas atlas of this mesh; built and cached on first use."""
     return _cached("atlas", vertices, faces, cache_dir, build_uv_atlas)
 
 
-def head_layout(vertices: np.ndarray, faces: np.ndarray, cache_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+def head_layout(
+    vertices: np.ndarray, faces: np.ndarray, cache_dir: str | os.PathLike
+) -> tuple[np.ndarray, np.ndarray]:
     """The cached head layout (:func:`optimizer.head.uv_layout.flame_head_layout`)."""
     from .uv_layout import flame_head_layout
 
     return _cached("head", vertices, faces, cache_dir, flame_head_layout)
 
 
-def default_uvs(vertices: np.ndarray, faces: np.ndarray,
-                cache_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, str]:
+def default_uvs(
+    vertices: np.ndarray, faces: np.ndarray, cache_dir: str | os.PathLike
+) -> tuple[np.ndarray, np.ndarray, str]:
     """UVs for a model without any: ``(vt, ft, what)``, the head layout for the FLAME
     topology, else the xatlas atlas; ``what`` says which, for the run's log."""
     from .uv_layout import is_flame_topology

@@ -264,8 +264,11 @@ def _close_hole(points: np.ndarray, tri: np.ndarray, loop_mask: np.ndarray) -> n
     strip = []
     while i < len(top) - 1 or j < len(bottom) - 1:
         # advance on the side whose next diagonal is shorter (ties: the top)
-        go_top = j == len(bottom) - 1 or (i < len(top) - 1 and np.linalg.norm(points[top[i + 1]] - points[bottom[j]])
-                                         <= np.linalg.norm(points[top[i]] - points[bottom[j + 1]]))
+        go_top = j == len(bottom) - 1 or (
+            i < len(top) - 1
+            and np.linalg.norm(points[top[i + 1]] - points[bottom[j]])
+            <= np.linalg.norm(points[top[i]] - points[bottom[j + 1]])
+        )
         if go_top:
             strip.append((top[i], top[i + 1], bottom[j]))
             i += 1
@@ -316,7 +319,9 @@ def flame_head_layout(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     vertices = np.asarray(vertices, np.float64)
     faces = np.asarray(faces, np.int64)
     if not is_flame_topology(faces, len(vertices)):
-        raise ValueError(f"head layout: not the FLAME topology ({len(vertices)} vertices, {len(faces)} faces)")
+        raise ValueError(
+            f"head layout: not the FLAME topology ({len(vertices)} vertices, {len(faces)} faces)"
+        )
     regions = derive_regions(vertices, faces)
     origin, unit = eye_frame(vertices, faces)
     head_mask = ~regions["eyeballs"][faces].all(axis=1)
@@ -338,7 +343,9 @@ def flame_head_layout(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     # the mouth closed by a strip of faces, for the flattening only
     mouth = np.zeros(len(points), bool)
     mouth[boundary_vertices(tri, len(points))] = True
-    mouth &= (regions["face"] | regions["forehead"])[_chart_vertices(faces[head_mask], tri, len(points))]
+    mouth &= (regions["face"] | regions["forehead"])[
+        _chart_vertices(faces[head_mask], tri, len(points))
+    ]
     tri_closed = _close_hole(points, tri, mouth)
     tri_face = np.concatenate([tri_face, np.ones(len(tri_closed) - len(tri), bool)])
     face_ids, face_tri = np.unique(tri_closed[tri_face], return_inverse=True)
@@ -354,7 +361,9 @@ def flame_head_layout(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
 
     # 3. the rest of the head: LSCM with the face pinned, relaxed by ARAP around it
     init = lscm(points, tri_closed, face_ids, face_uv)
-    lower = np.concatenate([regions["lower_neck"][head_faces].any(axis=1), np.zeros(len(tri_closed) - len(tri), bool)])
+    lower = np.concatenate(
+        [regions["lower_neck"][head_faces].any(axis=1), np.zeros(len(tri_closed) - len(tri), bool)]
+    )
     scale = np.where(lower, LOWER_NECK_SCALE, 1.0)
     # the face's LSCM triangles as ARAP targets, ten times as stiff as the rest: the face
     # keeps its shape while its staircase rim rounds off (fixing the face's vertices
@@ -392,8 +401,11 @@ def _pack(vt: np.ndarray, head_uv: np.ndarray, head_ids: np.ndarray, caps) -> No
     cap_w = sum(uv[:, 0].max() for uv, _ in caps)
     cap_h = max(uv[:, 1].max() for uv, _ in caps)
     usable = 1.0 - 2 * MARGIN
-    s = min(usable / head_w, (usable - MARGIN - cap_h * usable / head_w) / head_h,
-            (usable - 3 * MARGIN) / max(cap_w, 1e-12))
+    s = min(
+        usable / head_w,
+        (usable - MARGIN - cap_h * usable / head_w) / head_h,
+        (usable - 3 * MARGIN) / max(cap_w, 1e-12),
+    )
     s = min(s, (usable - MARGIN) / (head_h + cap_h))
     vt[head_ids] = head_uv * s + [MARGIN + (usable - head_w * s) / 2, 1.0 - MARGIN - head_h * s]
     x = MARGIN
@@ -411,7 +423,9 @@ def main(argv: list[str] | None = None) -> int:
 
     from .flame_file import HeadFileError, read_head_file
 
-    parser = argparse.ArgumentParser(prog="python -m optimizer.head.uv_layout", description=main.__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m optimizer.head.uv_layout", description=main.__doc__
+    )
     parser.add_argument("model", help="FLAME .pkl / .npz (or an .npz with v_template and faces)")
     parser.add_argument("out", nargs="?", help="PNG to draw the layout into")
     args = parser.parse_args(argv)
@@ -423,7 +437,9 @@ def main(argv: list[str] | None = None) -> int:
             vertices, faces = z["v_template"].astype(np.float64), z["faces"].astype(np.int64)
     vt, ft = flame_head_layout(vertices, faces)
     regions = derive_regions(vertices, faces)
-    print(json.dumps(dataclasses.asdict(layout_measures(vertices, faces, vt, ft, regions)), indent=1))
+    print(
+        json.dumps(dataclasses.asdict(layout_measures(vertices, faces, vt, ft, regions)), indent=1)
+    )
     if args.out:
         draw_layout(vt, ft, faces, regions, args.out)
     return 0

@@ -126,14 +126,21 @@ def arap(
     dx = local[:, [1, 2, 0]] - local[:, [2, 0, 1]]  # (M, 3, 2): x_i - x_j
     w = 0.5 * cot
     L = sp.coo_matrix(
-        (np.concatenate([w, w, -w, -w], axis=None),
-         (np.concatenate([ei, ej, ei, ej], axis=None), np.concatenate([ei, ej, ej, ei], axis=None))),
+        (
+            np.concatenate([w, w, -w, -w], axis=None),
+            (
+                np.concatenate([ei, ej, ei, ej], axis=None),
+                np.concatenate([ei, ej, ej, ei], axis=None),
+            ),
+        ),
         shape=(n, n),
     ).tocsr()
     # rhs b = D r, r the rotated edge vectors (3M, 2): +w to vertex i, -w to vertex j
     D = sp.coo_matrix(
-        (np.concatenate([w.ravel(), -w.ravel()]),
-         (np.concatenate([ei.ravel(), ej.ravel()]), np.tile(np.arange(3 * m), 2))),
+        (
+            np.concatenate([w.ravel(), -w.ravel()]),
+            (np.concatenate([ei.ravel(), ej.ravel()]), np.tile(np.arange(3 * m), 2)),
+        ),
         shape=(n, 3 * m),
     ).tocsr()
     fixed = np.asarray(fixed)

@@ -12,10 +12,19 @@ import numpy as np
 from .mesh import connected_components, unique_edges
 from .uv_maps import areas3, triangle_frames, uv_areas
 
-__all__ = ["face_stretch", "chart_count", "coverage_count", "LayoutMeasures", "layout_measures", "draw_layout"]
+__all__ = [
+    "face_stretch",
+    "chart_count",
+    "coverage_count",
+    "LayoutMeasures",
+    "layout_measures",
+    "draw_layout",
+]
 
 
-def face_stretch(points: np.ndarray, tri: np.ndarray, uv_tri: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def face_stretch(
+    points: np.ndarray, tri: np.ndarray, uv_tri: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-face stretch, normalised by the mean texel density of the faces given.
 
     Args:
@@ -90,8 +99,14 @@ class LayoutMeasures:
     area_scale: dict[str, tuple[float, float, float]]  # region -> p10, p50, p90
 
 
-def layout_measures(vertices: np.ndarray, faces: np.ndarray, vt: np.ndarray, ft: np.ndarray,
-                    regions: dict[str, np.ndarray], coverage_size: int = 1024) -> LayoutMeasures:
+def layout_measures(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    vt: np.ndarray,
+    ft: np.ndarray,
+    regions: dict[str, np.ndarray],
+    coverage_size: int = 1024,
+) -> LayoutMeasures:
     """Measure a UV layout ``(vt (T, 2), ft (F, 3))`` of ``faces (F, 3)`` against
     ``regions`` (``face``, ``forehead``, ``eyeballs`` vertex masks)."""
     edges, face_edges, counts = unique_edges(faces)
@@ -127,20 +142,35 @@ def layout_measures(vertices: np.ndarray, faces: np.ndarray, vt: np.ndarray, ft:
         face_share_of_uv=float(uv_area[in_face].sum() / uv_area.sum()),
         face_share_of_square=float(uv_area[in_face].sum()),
         uv_fill=float(uv_area.sum()),
-        anisotropy={k: tuple(_weighted_percentile(aniso[m], w[m], q) for q in (0.5, 0.9, 0.99))
-                    for k, m in groups.items()},
-        area_scale={k: tuple(_weighted_percentile(area_scale[m], w[m], q) for q in (0.1, 0.5, 0.9))
-                    for k, m in groups.items()},
+        anisotropy={
+            k: tuple(_weighted_percentile(aniso[m], w[m], q) for q in (0.5, 0.9, 0.99))
+            for k, m in groups.items()
+        },
+        area_scale={
+            k: tuple(_weighted_percentile(area_scale[m], w[m], q) for q in (0.1, 0.5, 0.9))
+            for k, m in groups.items()
+        },
     )
 
 
-def draw_layout(vt: np.ndarray, ft: np.ndarray, faces: np.ndarray, regions: dict[str, np.ndarray],
-                path, size: int = 1024):
+def draw_layout(
+    vt: np.ndarray,
+    ft: np.ndarray,
+    faces: np.ndarray,
+    regions: dict[str, np.ndarray],
+    path,
+    size: int = 1024,
+):
     """Draw the layout with PIL: triangles coloured by region, edges grey; ``v`` up."""
     from PIL import Image, ImageDraw
 
-    colours = [("eyeballs", (250, 250, 250)), ("face", (240, 170, 140)), ("forehead", (245, 205, 120)),
-               ("neck", (170, 200, 160)), ("scalp", (150, 170, 220))]
+    colours = [
+        ("eyeballs", (250, 250, 250)),
+        ("face", (240, 170, 140)),
+        ("forehead", (245, 205, 120)),
+        ("neck", (170, 200, 160)),
+        ("scalp", (150, 170, 220)),
+    ]
     label = np.full((len(faces), 3), 205)
     for name, colour in colours[::-1]:
         if name in regions:
@@ -149,7 +179,9 @@ def draw_layout(vt: np.ndarray, ft: np.ndarray, faces: np.ndarray, regions: dict
     draw = ImageDraw.Draw(image)
     corners = np.stack([vt[ft][..., 0] * size, (1 - vt[ft][..., 1]) * size], -1)
     for tri, colour in zip(corners, label):
-        draw.polygon([tuple(p) for p in tri], fill=tuple(int(c) for c in colour), outline=(90, 90, 90))
+        draw.polygon(
+            [tuple(p) for p in tri], fill=tuple(int(c) for c in colour), outline=(90, 90, 90)
+        )
     draw.rectangle([0, 0, size - 1, size - 1], outline=(0, 0, 0))
     image.save(path)
     return path

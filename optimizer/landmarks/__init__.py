@@ -7,8 +7,30 @@ from a FLAME-site file, carried onto the optimiser's template, evaluated on pose
 buffer hides, and drawing MediaPipe's face-mesh contours in their colours.
 """
 
-from .annotation import CONNECTIONS, COLOURS, Drawing, LandmarkAnnotator, draw_annotation, project_landmarks
-from .embedding import LandmarkEmbedding, landmark_points, load_landmark_embedding, template_embedding
+from .annotation import (
+    CONNECTIONS,
+    COLOURS,
+    Drawing,
+    LandmarkAnnotator,
+    draw_annotation,
+    project_landmarks,
+)
+from .embedding import (
+    LandmarkEmbedding,
+    landmark_points,
+    load_landmark_embedding,
+    template_embedding,
+)
 
-__all__ = ["LandmarkEmbedding", "load_landmark_embedding", "template_embedding", "landmark_points",
-           "project_landmarks", "Drawing", "draw_annotation", "LandmarkAnnotator", "CONNECTIONS", "COLOURS"]
+__all__ = [
+    "LandmarkEmbedding",
+    "load_landmark_embedding",
+    "template_embedding",
+    "landmark_points",
+    "project_landmarks",
+    "Drawing",
+    "draw_annotation",
+    "LandmarkAnnotator",
+    "CONNECTIONS",
+    "COLOURS",
+]

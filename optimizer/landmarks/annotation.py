@@ -20,8 +20,16 @@ from ..render.camera import Camera
 from ..render.rasterize import Fragments, project
 from .embedding import LEFT_PUPIL, RIGHT_PUPIL, interpolate_points
 
-__all__ = ["CONNECTIONS", "COLOURS", "PUPIL_COLOURS", "project_landmarks", "segments", "Drawing",
-           "draw_annotation", "LandmarkAnnotator"]
+__all__ = [
+    "CONNECTIONS",
+    "COLOURS",
+    "PUPIL_COLOURS",
+    "project_landmarks",
+    "segments",
+    "Drawing",
+    "draw_annotation",
+    "LandmarkAnnotator",
+]
 
 
 def _chain(*indices: int) -> list[tuple[int, int]]:
@@ -30,27 +38,82 @@ def _chain(*indices: int) -> list[tuple[int, int]]:
 
 #: MediaPipe face-mesh contours by part, in the annotator's drawing order (later parts on top)
 CONNECTIONS: dict[str, list[tuple[int, int]]] = {
-    "face_oval": _chain(10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400, 377,
-                        152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67, 109, 10),
-    "left_eye": _chain(263, 249, 390, 373, 374, 380, 381, 382, 362) + _chain(263, 466, 388, 387, 386, 385, 384, 398, 362),
+    "face_oval": _chain(
+        10,
+        338,
+        297,
+        332,
+        284,
+        251,
+        389,
+        356,
+        454,
+        323,
+        361,
+        288,
+        397,
+        365,
+        379,
+        378,
+        400,
+        377,
+        152,
+        148,
+        176,
+        149,
+        150,
+        136,
+        172,
+        58,
+        132,
+        93,
+        234,
+        127,
+        162,
+        21,
+        54,
+        103,
+        67,
+        109,
+        10,
+    ),
+    "left_eye": _chain(263, 249, 390, 373, 374, 380, 381, 382, 362)
+    + _chain(263, 466, 388, 387, 386, 385, 384, 398, 362),
     "left_eyebrow": _chain(276, 283, 282, 295, 285) + _chain(300, 293, 334, 296, 336),
-    "right_eye": _chain(33, 7, 163, 144, 145, 153, 154, 155, 133) + _chain(33, 246, 161, 160, 159, 158, 157, 173, 133),
+    "right_eye": _chain(33, 7, 163, 144, 145, 153, 154, 155, 133)
+    + _chain(33, 246, 161, 160, 159, 158, 157, 173, 133),
     "right_eyebrow": _chain(46, 53, 52, 65, 55) + _chain(70, 63, 105, 66, 107),
-    "lips": (_chain(61, 146, 91, 181, 84, 17, 314, 405, 321, 375, 291) + _chain(61, 185, 40, 39, 37, 0, 267, 269, 270, 409, 291)
-             + _chain(78, 95, 88, 178, 87, 14, 317, 402, 318, 324, 308) + _chain(78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308)),
+    "lips": (
+        _chain(61, 146, 91, 181, 84, 17, 314, 405, 321, 375, 291)
+        + _chain(61, 185, 40, 39, 37, 0, 267, 269, 270, 409, 291)
+        + _chain(78, 95, 88, 178, 87, 14, 317, 402, 318, 324, 308)
+        + _chain(78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308)
+    ),
 }
 #: RGB colour of each part (the annotator's BGR tuples reversed)
 COLOURS: dict[str, tuple[int, int, int]] = {
-    "face_oval": (10, 200, 10), "left_eye": (10, 200, 180), "left_eyebrow": (10, 220, 180),
-    "right_eye": (180, 200, 10), "right_eyebrow": (180, 220, 10), "lips": (10, 180, 10),
+    "face_oval": (10, 200, 10),
+    "left_eye": (10, 200, 180),
+    "left_eyebrow": (10, 220, 180),
+    "right_eye": (180, 200, 10),
+    "right_eyebrow": (180, 220, 10),
+    "lips": (10, 180, 10),
 }
-PUPIL_COLOURS: dict[int, tuple[int, int, int]] = {RIGHT_PUPIL: (250, 200, 10), LEFT_PUPIL: (10, 200, 250)}
+PUPIL_COLOURS: dict[int, tuple[int, int, int]] = {
+    RIGHT_PUPIL: (250, 200, 10),
+    LEFT_PUPIL: (10, 200, 250),
+}
 #: the annotator's line width and pupil half-width, in pixels at 512 x 512
 LINE_WIDTH, PUPIL_HALF_WIDTH, REFERENCE_SIZE = 2.0, 2.0, 512
 
 
-def project_landmarks(points: Tensor, camera: Camera, size: int, fragments: Fragments | None = None,
-                      tolerance: float = 0.004) -> tuple[Tensor, Tensor]:
+def project_landmarks(
+    points: Tensor,
+    camera: Camera,
+    size: int,
+    fragments: Fragments | None = None,
+    tolerance: float = 0.004,
+) -> tuple[Tensor, Tensor]:
     """Screen positions of ``(B, L, 3)`` landmarks and which are seen.
 
     Returns ``screen (B, L, 2)`` (column, row; pixel centres at integers, as the rasteriser)
@@ -64,7 +127,7 @@ def project_landmarks(points: Tensor, camera: Camera, size: int, fragments: Frag
     visible = inside
     if fragments is not None:
         B = screen.shape[0]
-        flat = (row.clamp(0, size - 1) * size + col.clamp(0, size - 1))
+        flat = row.clamp(0, size - 1) * size + col.clamp(0, size - 1)
         depth = fragments.depth.reshape(B, -1).gather(1, flat)
         visible = inside & (depth > 0) & (w <= depth + tolerance)
     return screen, visible
@@ -80,7 +143,9 @@ def segments(mediapipe: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             if a in where and b in where:
                 pairs.append((where[a], where[b]))
                 colours.append(COLOURS[part])
-    return np.array(pairs, np.int64).reshape(-1, 2), np.array(colours, np.float32).reshape(-1, 3) / 255.0
+    return np.array(pairs, np.int64).reshape(-1, 2), np.array(colours, np.float32).reshape(
+        -1, 3
+    ) / 255.0
 
 
 def _stencil(radius: float, device) -> Tensor:
@@ -88,7 +153,7 @@ def _stencil(radius: float, device) -> Tensor:
     r = int(np.floor(radius))
     d = np.arange(-r, r + 1)
     grid = np.stack(np.meshgrid(d, d, indexing="xy"), -1).reshape(-1, 2)
-    return torch.as_tensor(grid[(grid ** 2).sum(1) <= radius ** 2 + 1e-9], device=device)
+    return torch.as_tensor(grid[(grid**2).sum(1) <= radius**2 + 1e-9], device=device)
 
 
 class Drawing:
@@ -102,7 +167,9 @@ class Drawing:
     it, a later segment over an earlier one (the annotator's drawing order); line width and
     pupil size are scaled from the annotator's 512 x 512."""
 
-    def __init__(self, mediapipe: np.ndarray, size: int, device: torch.device | str = "cpu") -> None:
+    def __init__(
+        self, mediapipe: np.ndarray, size: int, device: torch.device | str = "cpu"
+    ) -> None:
         self.size = size
         scale = size / REFERENCE_SIZE
         pairs, colours = segments(mediapipe)
@@ -112,13 +179,19 @@ class Drawing:
         self.samples = torch.linspace(0.0, 1.0, K, device=device)
         self.stencil = _stencil(LINE_WIDTH * scale / 2, device)  # (O, 2)
         self.order = torch.arange(S, device=device)[:, None, None].expand(S, K, len(self.stencil))
-        ys, xs = torch.meshgrid(torch.arange(size, device=device, dtype=torch.float32),
-                                torch.arange(size, device=device, dtype=torch.float32), indexing="ij")
+        ys, xs = torch.meshgrid(
+            torch.arange(size, device=device, dtype=torch.float32),
+            torch.arange(size, device=device, dtype=torch.float32),
+            indexing="ij",
+        )
         self.pixels = torch.stack([xs.reshape(-1), ys.reshape(-1)], -1)
         self.pupil_half_width = PUPIL_HALF_WIDTH * scale
         where = {int(m): k for k, m in enumerate(mediapipe)}
-        self.pupils = [(where[index], torch.tensor(colour, device=device, dtype=torch.float32) / 255.0)
-                       for index, colour in PUPIL_COLOURS.items() if index in where]
+        self.pupils = [
+            (where[index], torch.tensor(colour, device=device, dtype=torch.float32) / 255.0)
+            for index, colour in PUPIL_COLOURS.items()
+            if index in where
+        ]
 
     @torch.no_grad()
     def __call__(self, screen: Tensor, visible: Tensor) -> Tensor:
@@ -134,16 +207,26 @@ class Drawing:
             if len(pairs):
                 a, b = s[pairs[:, 0]], s[pairs[:, 1]]  # (S, 2)
                 samples = a[:, None] + self.samples[None, :, None] * (b - a)[:, None]  # (S, K, 2)
-                cells = samples.round().long()[:, :, None, :] + self.stencil[None, None]  # (S, K, O, 2)
+                cells = (
+                    samples.round().long()[:, :, None, :] + self.stencil[None, None]
+                )  # (S, K, O, 2)
                 col, row = cells[..., 0], cells[..., 1]
-                ok = (col >= 0) & (col < size) & (row >= 0) & (row < size) & visible[i][pairs].all(1)[:, None, None]
+                ok = (
+                    (col >= 0)
+                    & (col < size)
+                    & (row >= 0)
+                    & (row < size)
+                    & visible[i][pairs].all(1)[:, None, None]
+                )
                 index = torch.where(ok, row * size + col, torch.zeros_like(col)).reshape(-1)
                 value = torch.where(ok, self.order, torch.full_like(self.order, -1)).reshape(-1)
                 last = torch.full((size * size,), -1, dtype=torch.long, device=screen.device)
                 last = last.scatter_reduce(0, index, value, reduce="amax")
                 image = torch.where((last >= 0)[:, None], self.colours[last.clamp_min(0)], image)
             for k, colour in self.pupils:
-                inside = ((self.pixels - s[k]).abs() <= self.pupil_half_width).all(-1) & visible[i, k]
+                inside = ((self.pixels - s[k]).abs() <= self.pupil_half_width).all(-1) & visible[
+                    i, k
+                ]
                 image = torch.where(inside[:, None], colour, image)
             images.append(image)
         return torch.stack(images).reshape(-1, size, size, 3).permute(0, 3, 1, 2)
@@ -162,7 +245,9 @@ class LandmarkAnnotator:
 
     def __init__(self, embedding, size: int, device: torch.device | str = "cpu") -> None:
         self.index = torch.as_tensor(embedding.vertices, device=device)
-        self.barycentric = torch.as_tensor(embedding.barycentric, dtype=torch.float32, device=device)
+        self.barycentric = torch.as_tensor(
+            embedding.barycentric, dtype=torch.float32, device=device
+        )
         self.drawing = Drawing(embedding.mediapipe, size, device)
 
     @torch.no_grad()

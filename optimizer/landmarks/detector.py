@@ -27,8 +27,15 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["PINNED_MEDIAPIPE", "DetectorError", "FaceMeshDetector", "default_detector_dir", "detector_python",
-           "install_detector", "NUM_MESH_LANDMARKS"]
+__all__ = [
+    "PINNED_MEDIAPIPE",
+    "DetectorError",
+    "FaceMeshDetector",
+    "default_detector_dir",
+    "detector_python",
+    "install_detector",
+    "NUM_MESH_LANDMARKS",
+]
 
 #: the MediaPipe release whose wheel carries the models (later wheels dropped the legacy solutions)
 PINNED_MEDIAPIPE = "0.10.14"
@@ -57,15 +64,22 @@ def detector_python(python: str | os.PathLike | None = None) -> Path:
     chosen = python or os.environ.get("DIFFHEAD_DETECTOR_PYTHON")
     path = Path(chosen).expanduser() if chosen else _venv_python(default_detector_dir())
     if not path.is_file():
-        where = f"{'the given' if python else '$DIFFHEAD_DETECTOR_PYTHON'} {path}" if chosen else str(path)
-        raise DetectorError(f"the landmark detector (MediaPipe {PINNED_MEDIAPIPE}'s face mesh) is not installed: "
-                            f"no Python at {where}; {INSTALL_HINT} (it makes a virtual environment in "
-                            f"{default_detector_dir()})")
+        where = (
+            f"{'the given' if python else '$DIFFHEAD_DETECTOR_PYTHON'} {path}"
+            if chosen
+            else str(path)
+        )
+        raise DetectorError(
+            f"the landmark detector (MediaPipe {PINNED_MEDIAPIPE}'s face mesh) is not installed: "
+            f"no Python at {where}; {INSTALL_HINT} (it makes a virtual environment in "
+            f"{default_detector_dir()})"
+        )
     return path
 
 
-def install_detector(folder: str | os.PathLike | None = None, base_python: str = sys.executable,
-                     report=print) -> Path:
+def install_detector(
+    folder: str | os.PathLike | None = None, base_python: str = sys.executable, report=print
+) -> Path:
     """Make the detector's environment in ``folder`` (default :func:`default_detector_dir`):
     a virtual environment with ``mediapipe==PINNED_MEDIAPIPE``; checked by starting the detector.
     Returns its Python. An existing environment is reused (pip makes it match the pin)."""
@@ -73,17 +87,36 @@ def install_detector(folder: str | os.PathLike | None = None, base_python: str =
     python = _venv_python(folder)
     if not python.is_file():
         report(f"diffhead landmarks: making a virtual environment in {folder}")
-        done = subprocess.run([base_python, "-m", "venv", str(folder)], capture_output=True, text=True)
+        done = subprocess.run(
+            [base_python, "-m", "venv", str(folder)], capture_output=True, text=True
+        )
         if done.returncode:
-            raise DetectorError(f"python -m venv {folder} failed (exit {done.returncode}): "
-                                f"{(done.stderr or done.stdout).strip()[-600:]}")
-    report(f"diffhead landmarks: pip install mediapipe=={PINNED_MEDIAPIPE} (with numpy 2 and OpenCV, in that "
-           "environment only)")
-    done = subprocess.run([str(python), "-m", "pip", "install", "--disable-pip-version-check", "-q",
-                           f"mediapipe=={PINNED_MEDIAPIPE}"], capture_output=True, text=True)
+            raise DetectorError(
+                f"python -m venv {folder} failed (exit {done.returncode}): "
+                f"{(done.stderr or done.stdout).strip()[-600:]}"
+            )
+    report(
+        f"diffhead landmarks: pip install mediapipe=={PINNED_MEDIAPIPE} (with numpy 2 and OpenCV, in that "
+        "environment only)"
+    )
+    done = subprocess.run(
+        [
+            str(python),
+            "-m",
+            "pip",
+            "install",
+            "--disable-pip-version-check",
+            "-q",
+            f"mediapipe=={PINNED_MEDIAPIPE}",
+        ],
+        capture_output=True,
+        text=True,
+    )
     if done.returncode:
-        raise DetectorError(f"pip install mediapipe=={PINNED_MEDIAPIPE} into {folder} failed (exit "
-                            f"{done.returncode}): {(done.stderr or done.stdout).strip()[-800:]}")
+        raise DetectorError(
+            f"pip install mediapipe=={PINNED_MEDIAPIPE} into {folder} failed (exit "
+            f"{done.returncode}): {(done.stderr or done.stdout).strip()[-800:]}"
+        )
     with FaceMeshDetector(python):  # the model loads: the environment works
         pass
     return python
@@ -100,19 +133,31 @@ class FaceMeshDetector:
         self.python = detector_python(python)
         self._log = tempfile.TemporaryFile()
         env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
-        env.update({"GLOG_minloglevel": "2", "TF_CPP_MIN_LOG_LEVEL": "2", "PYTHONWARNINGS": "ignore"})
-        self._process = subprocess.Popen([str(self.python), str(WORKER)], stdin=subprocess.PIPE,
-                                         stdout=subprocess.PIPE, stderr=self._log, env=env)
+        env.update(
+            {"GLOG_minloglevel": "2", "TF_CPP_MIN_LOG_LEVEL": "2", "PYTHONWARNINGS": "ignore"}
+        )
+        self._process = subprocess.Popen(
+            [str(self.python), str(WORKER)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=self._log,
+            env=env,
+        )
         ready = self._process.stdout.read(4)
         if ready != b"DHFM":
             self.close()
-            raise DetectorError(f"the landmark detector did not start with {self.python} "
-                                f"(exit {self._process.returncode}): {self._tail()}; {INSTALL_HINT}")
+            raise DetectorError(
+                f"the landmark detector did not start with {self.python} "
+                f"(exit {self._process.returncode}): {self._tail()}; {INSTALL_HINT}"
+            )
 
     def _tail(self) -> str:
         self._log.seek(0)
-        lines = [line for line in self._log.read().decode(errors="replace").splitlines()
-                 if line.strip() and not line.startswith(("W0000", "I0000", "WARNING: All log"))]
+        lines = [
+            line
+            for line in self._log.read().decode(errors="replace").splitlines()
+            if line.strip() and not line.startswith(("W0000", "I0000", "WARNING: All log"))
+        ]
         return " / ".join(lines[-6:]) or "no output"
 
     def _read(self, size: int) -> bytes:
@@ -126,12 +171,18 @@ class FaceMeshDetector:
         """MediaPipe's own ``(478, 3)`` normalised landmarks for ``image``, or None."""
         image = np.asarray(image)
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-            raise ValueError(f"the landmark detector takes RGB uint8 (H, W, 3) images, got {image.dtype} "
-                             f"{image.shape}")
+            raise ValueError(
+                f"the landmark detector takes RGB uint8 (H, W, 3) images, got {image.dtype} "
+                f"{image.shape}"
+            )
         if self._process.poll() is not None:
-            raise DetectorError(f"the landmark detector has stopped (exit {self._process.returncode})")
+            raise DetectorError(
+                f"the landmark detector has stopped (exit {self._process.returncode})"
+            )
         height, width = image.shape[:2]
-        self._process.stdin.write(struct.pack("<II", height, width) + np.ascontiguousarray(image).tobytes())
+        self._process.stdin.write(
+            struct.pack("<II", height, width) + np.ascontiguousarray(image).tobytes()
+        )
         self._process.stdin.flush()
         (count,) = struct.unpack("<I", self._read(4))
         if count == 0:

@@ -37,8 +37,21 @@ from ..render.renderer import Renderer, RenderConfig
 from .annotation import CONNECTIONS, project_landmarks
 from .detector import NUM_MESH_LANDMARKS
 
-__all__ = ["EmbedConfig", "Embedding", "GROUPS", "RINGNET_PAIRS", "shaded_views", "back_project", "combine",
-           "build_embedding", "reprojection", "ringnet_distances", "embedding_distances", "write_embedding", "points_of"]
+__all__ = [
+    "EmbedConfig",
+    "Embedding",
+    "GROUPS",
+    "RINGNET_PAIRS",
+    "shaded_views",
+    "back_project",
+    "combine",
+    "build_embedding",
+    "reprojection",
+    "ringnet_distances",
+    "embedding_distances",
+    "write_embedding",
+    "points_of",
+]
 
 
 def _indices(*parts: str) -> tuple[int, ...]:
@@ -50,7 +63,32 @@ def _indices(*parts: str) -> tuple[int, ...]:
 GROUPS: dict[str, tuple[int, ...]] = {
     "eyes": _indices("left_eye", "right_eye"),
     "brows": _indices("left_eyebrow", "right_eyebrow"),
-    "nose": (1, 2, 4, 5, 6, 19, 45, 48, 64, 94, 97, 98, 115, 168, 195, 197, 220, 275, 278, 294, 326, 327, 344, 440),
+    "nose": (
+        1,
+        2,
+        4,
+        5,
+        6,
+        19,
+        45,
+        48,
+        64,
+        94,
+        97,
+        98,
+        115,
+        168,
+        195,
+        197,
+        220,
+        275,
+        278,
+        294,
+        326,
+        327,
+        344,
+        440,
+    ),
     "lips": _indices("lips"),
     "oval": _indices("face_oval"),
 }
@@ -65,12 +103,18 @@ GROUPS: dict[str, tuple[int, ...]] = {
 #: our 4 is the embedding's most forward nose point and 1 lies 6 mm below it (docs/method.md).
 #: RingNet's static embedding holds iBUG points 17-67, in order.
 RINGNET_PAIRS: dict[str, tuple[int, int]] = {
-    "right eye, outer corner": (33, 36), "right eye, inner corner": (133, 39),
-    "left eye, inner corner": (362, 42), "left eye, outer corner": (263, 45),
-    "nose tip": (4, 30), "nose base (subnasale)": (2, 33),
-    "mouth, right corner": (61, 48), "mouth, left corner": (291, 54),
-    "upper lip, outer midpoint": (0, 51), "lower lip, outer midpoint": (17, 57),
-    "upper lip, inner midpoint": (13, 62), "lower lip, inner midpoint": (14, 66),
+    "right eye, outer corner": (33, 36),
+    "right eye, inner corner": (133, 39),
+    "left eye, inner corner": (362, 42),
+    "left eye, outer corner": (263, 45),
+    "nose tip": (4, 30),
+    "nose base (subnasale)": (2, 33),
+    "mouth, right corner": (61, 48),
+    "mouth, left corner": (291, 54),
+    "upper lip, outer midpoint": (0, 51),
+    "lower lip, outer midpoint": (17, 57),
+    "upper lip, inner midpoint": (13, 62),
+    "lower lip, inner midpoint": (14, 66),
 }
 RINGNET_FIRST = 17
 
@@ -79,7 +123,15 @@ RINGNET_FIRST = 17
 class EmbedConfig:
     size: int = 512
     #: (azimuth, elevation) in degrees of the views the embedding is built from
-    views: tuple[tuple[float, float], ...] = ((0, 0), (15, 0), (-15, 0), (30, 0), (-30, 0), (0, 10), (0, -10))
+    views: tuple[tuple[float, float], ...] = (
+        (0, 0),
+        (15, 0),
+        (-15, 0),
+        (30, 0),
+        (-30, 0),
+        (0, 10),
+        (0, -10),
+    )
     #: views whose surface point lies further than this from the landmark's median are left out (m)
     inlier: float = 0.004
     #: at least this many views must agree on a landmark for it to be written
@@ -100,8 +152,14 @@ class Embedding:
 
 
 # -- rendering and back-projection -----------------------------------------------------------------
-def shaded_views(vertices: np.ndarray, faces: np.ndarray, views, size: int = 512, background: float = 1.0,
-                 renderer: Renderer | None = None) -> tuple[np.ndarray, Fragments, Camera]:
+def shaded_views(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    views,
+    size: int = 512,
+    background: float = 1.0,
+    renderer: Renderer | None = None,
+) -> tuple[np.ndarray, Fragments, Camera]:
     """``(N, size, size, 3)`` uint8 Lambert renders of the mesh (light at the camera) over grey
     ``background``, with their fragments and cameras (the optimiser's orbit: 0.7 m, 30 degrees)."""
     renderer = renderer or Renderer(RenderConfig(render_size=size, latent_size=size))
@@ -109,10 +167,20 @@ def shaded_views(vertices: np.ndarray, faces: np.ndarray, views, size: int = 512
     f = torch.as_tensor(np.asarray(faces, np.int64))
     camera = renderer.camera([float(a) for a, _ in views], [float(e) for _, e in views])
     fragments = renderer.rasterize(v.expand(len(views), -1, -1), f, camera, size=size)
-    shaded = renderer.shading(v.expand(len(views), -1, -1), f, camera, fragments=fragments, size=size,
-                              light_follows_camera=True)
+    shaded = renderer.shading(
+        v.expand(len(views), -1, -1),
+        f,
+        camera,
+        fragments=fragments,
+        size=size,
+        light_follows_camera=True,
+    )
     image = shaded.image + background * (1 - shaded.alpha)
-    return (image.permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8), fragments, camera
+    return (
+        (image.permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8),
+        fragments,
+        camera,
+    )
 
 
 def pixel_rays(camera: Camera, pixels: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -126,10 +194,14 @@ def pixel_rays(camera: Camera, pixels: np.ndarray, size: int) -> tuple[np.ndarra
     far = far[:, :3] / far[:, 3:]
     origin = camera.position[0].double().numpy()
     direction = far - origin
-    return np.broadcast_to(origin, far.shape).copy(), direction / np.linalg.norm(direction, axis=1, keepdims=True)
+    return np.broadcast_to(origin, far.shape).copy(), direction / np.linalg.norm(
+        direction, axis=1, keepdims=True
+    )
 
 
-def ray_triangles(origins: np.ndarray, directions: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def ray_triangles(
+    origins: np.ndarray, directions: np.ndarray, triangles: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Möller-Trumbore for ``(L, 3)`` rays against ``(L, K, 3, 3)`` triangles: distance along the
     ray ``t (L, K)`` (inf where parallel) and barycentric coordinates ``(L, K, 3)`` of the hit on
     each triangle's plane (outside ``[0, 1]`` where the ray misses the triangle)."""
@@ -147,8 +219,14 @@ def ray_triangles(origins: np.ndarray, directions: np.ndarray, triangles: np.nda
     return np.where(np.isfinite(safe), t, np.inf), np.stack([1 - u - v, u, v], -1)
 
 
-def back_project(pixels: np.ndarray, face_id: np.ndarray, camera: Camera, vertices: np.ndarray,
-                 faces: np.ndarray, tolerance: float = 1e-4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def back_project(
+    pixels: np.ndarray,
+    face_id: np.ndarray,
+    camera: Camera,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    tolerance: float = 1e-4,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Surface points under ``pixels (L, 2)`` in one view (``face_id (S, S)``: its rasterised
     face ids; ``camera``: that view's, batch 1).
 
@@ -189,7 +267,9 @@ def geometric_median(points: np.ndarray, valid: np.ndarray, iterations: int = 50
     return estimate
 
 
-def combine(points: np.ndarray, valid: np.ndarray, inlier: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def combine(
+    points: np.ndarray, valid: np.ndarray, inlier: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``points (N, L, 3)`` from N views (``valid (N, L)``) -> ``(L, 3)`` the mean of the views
     within ``inlier`` metres of the geometric median, ``agreeing (N, L)`` bool, and the RMS
     distance of those views from the mean ``(L,)``."""
@@ -202,7 +282,9 @@ def combine(points: np.ndarray, valid: np.ndarray, inlier: float) -> tuple[np.nd
     return mean, agreeing, spread
 
 
-def snap_to_surface(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def snap_to_surface(
+    points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """The closest surface point to each of ``points (L, 3)``: ``face (L,)`` and ``barycentric (L, 3)``."""
     import trimesh
 
@@ -213,13 +295,18 @@ def snap_to_surface(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray)
     return face.astype(np.int64), bary / bary.sum(1, keepdims=True)
 
 
-def points_of(face: np.ndarray, barycentric: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def points_of(
+    face: np.ndarray, barycentric: np.ndarray, vertices: np.ndarray, faces: np.ndarray
+) -> np.ndarray:
     """``(L, 3)`` points of an embedding (faces and barycentric coordinates) on a mesh."""
-    return np.einsum("lk,lkc->lc", barycentric, np.asarray(vertices, np.float64)[np.asarray(faces)[face]])
+    return np.einsum(
+        "lk,lkc->lc", barycentric, np.asarray(vertices, np.float64)[np.asarray(faces)[face]]
+    )
 
 
-def build_embedding(vertices: np.ndarray, faces: np.ndarray, detect, config: EmbedConfig | None = None,
-                    report=None) -> tuple[Embedding, dict]:
+def build_embedding(
+    vertices: np.ndarray, faces: np.ndarray, detect, config: EmbedConfig | None = None, report=None
+) -> tuple[Embedding, dict]:
     """The embedding of MediaPipe's 468 face-mesh points on the mesh ``vertices (V, 3)``,
     ``faces (F, 3)`` (module docstring), and a report: per view whether a face was found."""
     config = config or EmbedConfig()
@@ -232,26 +319,45 @@ def build_embedding(vertices: np.ndarray, faces: np.ndarray, detect, config: Emb
         detected = detect(images[k])
         found.append(detected is not None)
         if report is not None:
-            report(f"view {config.views[k]}: {'a face' if detected is not None else 'no face found'}")
+            report(
+                f"view {config.views[k]}: {'a face' if detected is not None else 'no face found'}"
+            )
         if detected is None:
             continue
-        face, _, hit = back_project(detected[:L], fragments.face_id[k].numpy(), cameras[k], vertices, faces)
+        face, _, hit = back_project(
+            detected[:L], fragments.face_id[k].numpy(), cameras[k], vertices, faces
+        )
         points[k], valid[k] = hit, face >= 0
     if sum(found) < config.min_views:
-        raise ValueError(f"the detector found a face in {sum(found)} of {N} views of the head; at least "
-                         f"{config.min_views} are needed (is the mesh a face, facing +Z?)")
+        raise ValueError(
+            f"the detector found a face in {sum(found)} of {N} views of the head; at least "
+            f"{config.min_views} are needed (is the mesh a face, facing +Z?)"
+        )
     mean, agreeing, spread = combine(points, valid, config.inlier)
     seen = agreeing.sum(0)
     keep = seen >= config.min_views
     face, bary = snap_to_surface(mean[keep], vertices, faces)
-    embedding = Embedding(face, bary, np.flatnonzero(keep).astype(np.int64), seen[keep], spread[keep])
-    return embedding, {"views": [list(v) for v in config.views], "face_found": found,
-                       "landmarks": int(keep.sum()), "left_out": np.flatnonzero(~keep).tolist()}
+    embedding = Embedding(
+        face, bary, np.flatnonzero(keep).astype(np.int64), seen[keep], spread[keep]
+    )
+    return embedding, {
+        "views": [list(v) for v in config.views],
+        "face_found": found,
+        "landmarks": int(keep.sum()),
+        "left_out": np.flatnonzero(~keep).tolist(),
+    }
 
 
 # -- scoring ----------------------------------------------------------------------------------------
-def reprojection(embedding: Embedding, vertices: np.ndarray, faces: np.ndarray, detect, views, size: int = 512,
-                 images=None) -> dict:
+def reprojection(
+    embedding: Embedding,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    detect,
+    views,
+    size: int = 512,
+    images=None,
+) -> dict:
     """Pixels between the embedding's points projected into ``views`` (where the depth buffer
     shows them) and the detector's points there: per view and group, ``{"mean", "p90", "max",
     "landmarks"}``; ``None`` for a view where no face is found."""
@@ -259,8 +365,12 @@ def reprojection(embedding: Embedding, vertices: np.ndarray, faces: np.ndarray, 
         images, fragments, cameras = shaded_views(vertices, faces, views, size)
     else:
         images, fragments, cameras = images
-    world = torch.as_tensor(points_of(embedding.face, embedding.barycentric, vertices, faces), dtype=torch.float32)
-    screen, visible = project_landmarks(world[None].expand(len(views), -1, -1), cameras, size, fragments)
+    world = torch.as_tensor(
+        points_of(embedding.face, embedding.barycentric, vertices, faces), dtype=torch.float32
+    )
+    screen, visible = project_landmarks(
+        world[None].expand(len(views), -1, -1), cameras, size, fragments
+    )
     out = []
     for k, view in enumerate(views):
         detected = detect(images[k])
@@ -273,34 +383,63 @@ def reprojection(embedding: Embedding, vertices: np.ndarray, faces: np.ndarray, 
         for name, members in {**GROUPS, "all": tuple(range(NUM_MESH_LANDMARKS))}.items():
             chosen = seen & np.isin(embedding.mediapipe, members)
             e = error[chosen]
-            groups[name] = ({"mean": float(e.mean()), "p90": float(np.quantile(e, 0.9)), "max": float(e.max()),
-                             "landmarks": int(chosen.sum())} if chosen.any() else None)
+            groups[name] = (
+                {
+                    "mean": float(e.mean()),
+                    "p90": float(np.quantile(e, 0.9)),
+                    "max": float(e.max()),
+                    "landmarks": int(chosen.sum()),
+                }
+                if chosen.any()
+                else None
+            )
         out.append({"view": list(view), "found": True, "groups": groups})
     return {"views": out}
 
 
-def ringnet_distances(embedding: Embedding, vertices: np.ndarray, faces: np.ndarray, ringnet_face: np.ndarray,
-                      ringnet_barycentric: np.ndarray) -> dict[str, float | None]:
+def ringnet_distances(
+    embedding: Embedding,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    ringnet_face: np.ndarray,
+    ringnet_barycentric: np.ndarray,
+) -> dict[str, float | None]:
     """Millimetres between this embedding's and RingNet's static embedding's points (both on the
     mesh ``vertices``, ``faces``) at :data:`RINGNET_PAIRS`; None where ours lacks the point."""
     ours = points_of(embedding.face, embedding.barycentric, vertices, faces)
-    theirs = points_of(np.asarray(ringnet_face, np.int64), np.asarray(ringnet_barycentric, np.float64), vertices, faces)
+    theirs = points_of(
+        np.asarray(ringnet_face, np.int64),
+        np.asarray(ringnet_barycentric, np.float64),
+        vertices,
+        faces,
+    )
     where = {int(m): k for k, m in enumerate(embedding.mediapipe)}
     out = {}
     for name, (mediapipe, ibug) in RINGNET_PAIRS.items():
         row = ibug - RINGNET_FIRST
-        out[name] = (float(1e3 * np.linalg.norm(ours[where[mediapipe]] - theirs[row])) if mediapipe in where
-                     and 0 <= row < len(theirs) else None)
+        out[name] = (
+            float(1e3 * np.linalg.norm(ours[where[mediapipe]] - theirs[row]))
+            if mediapipe in where and 0 <= row < len(theirs)
+            else None
+        )
     return out
 
 
-def embedding_distances(embedding: Embedding, vertices: np.ndarray, faces: np.ndarray, other_face: np.ndarray,
-                        other_barycentric: np.ndarray, other_mediapipe: np.ndarray) -> dict:
+def embedding_distances(
+    embedding: Embedding,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    other_face: np.ndarray,
+    other_barycentric: np.ndarray,
+    other_mediapipe: np.ndarray,
+) -> dict:
     """Millimetres between this embedding and another MediaPipe embedding on the same mesh (e.g.
     the FLAME site's ``mediapipe_landmark_embedding.npz``) at the face-mesh points both hold:
     per group of :data:`GROUPS` and over all, ``{"mean", "max", "landmarks"}``."""
     ours = points_of(embedding.face, embedding.barycentric, vertices, faces)
-    theirs = points_of(np.asarray(other_face, np.int64), np.asarray(other_barycentric, np.float64), vertices, faces)
+    theirs = points_of(
+        np.asarray(other_face, np.int64), np.asarray(other_barycentric, np.float64), vertices, faces
+    )
     where = {int(m): k for k, m in enumerate(embedding.mediapipe)}
     pairs = [(where[int(m)], k, int(m)) for k, m in enumerate(other_mediapipe) if int(m) in where]
     distance = np.array([1e3 * np.linalg.norm(ours[a] - theirs[b]) for a, b, _ in pairs])
@@ -308,24 +447,37 @@ def embedding_distances(embedding: Embedding, vertices: np.ndarray, faces: np.nd
     out = {}
     for name, members in {**GROUPS, "all": tuple(range(NUM_MESH_LANDMARKS))}.items():
         chosen = np.isin(index, members)
-        out[name] = ({"mean": float(distance[chosen].mean()), "max": float(distance[chosen].max()),
-                      "landmarks": int(chosen.sum())} if chosen.any() else None)
+        out[name] = (
+            {
+                "mean": float(distance[chosen].mean()),
+                "max": float(distance[chosen].max()),
+                "landmarks": int(chosen.sum()),
+            }
+            if chosen.any()
+            else None
+        )
     return out
 
 
-def read_ringnet_embedding(path: str | os.PathLike, num_faces: int) -> tuple[np.ndarray, np.ndarray]:
+def read_ringnet_embedding(
+    path: str | os.PathLike, num_faces: int
+) -> tuple[np.ndarray, np.ndarray]:
     """RingNet's ``flame_static_embedding.pkl`` (read with the allow-listed unpickler):
     ``lmk_face_idx (51,)`` and ``lmk_b_coords (51, 3)`` on FLAME's faces."""
     from ..head.safe_pickle import safe_load, to_array
 
     data = safe_load(path, what="RingNet landmark embedding")
     if not isinstance(data, dict) or "lmk_face_idx" not in data or "lmk_b_coords" not in data:
-        raise ValueError(f"{path}: not a RingNet landmark embedding (no lmk_face_idx / lmk_b_coords)")
+        raise ValueError(
+            f"{path}: not a RingNet landmark embedding (no lmk_face_idx / lmk_b_coords)"
+        )
     face = np.asarray(to_array(data["lmk_face_idx"])).astype(np.int64).ravel()
     bary = np.asarray(to_array(data["lmk_b_coords"]), np.float64).reshape(-1, 3)
     if len(face) != len(bary) or face.min() < 0 or face.max() >= num_faces:
-        raise ValueError(f"{path}: its {len(face)} landmarks do not index this mesh's {num_faces} faces "
-                         "(RingNet's embedding is on FLAME's topology)")
+        raise ValueError(
+            f"{path}: its {len(face)} landmarks do not index this mesh's {num_faces} faces "
+            "(RingNet's embedding is on FLAME's topology)"
+        )
     return face, bary
 
 
@@ -336,11 +488,15 @@ def write_embedding(path: str | os.PathLike, embedding: Embedding) -> Path:
 
     path = Path(path)
     with atomic_write(path) as fh:
-        np.savez(fh, lmk_face_idx=embedding.face.astype(np.int64), lmk_b_coords=embedding.barycentric,
-                 landmark_indices=embedding.mediapipe.astype(np.int64), views_seen=embedding.views_seen,
-                 spread_m=embedding.spread)
+        np.savez(
+            fh,
+            lmk_face_idx=embedding.face.astype(np.int64),
+            lmk_b_coords=embedding.barycentric,
+            landmark_indices=embedding.mediapipe.astype(np.int64),
+            views_seen=embedding.views_seen,
+            spread_m=embedding.spread,
+        )
     return path
-
 
 
 # -- the command ------------------------------------------------------------------------------------
@@ -348,19 +504,34 @@ def write_embedding(path: str | os.PathLike, embedding: Embedding) -> Path:
 HELD_OUT_VIEWS = ((20.0, 0.0), (-20.0, 0.0), (10.0, -5.0))
 
 
-def embed_head(vertices: np.ndarray, faces: np.ndarray, detect, config: EmbedConfig | None = None,
-               held_out=HELD_OUT_VIEWS, ringnet: str | os.PathLike | None = None,
-               compare: str | os.PathLike | None = None, report=None) -> tuple[Embedding, dict]:
+def embed_head(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    detect,
+    config: EmbedConfig | None = None,
+    held_out=HELD_OUT_VIEWS,
+    ringnet: str | os.PathLike | None = None,
+    compare: str | os.PathLike | None = None,
+    report=None,
+) -> tuple[Embedding, dict]:
     """:func:`build_embedding`, then :func:`reprojection` in the ``held_out`` views; given
     RingNet's static embedding file, :func:`ringnet_distances`; given another MediaPipe embedding
     ``.npz`` on this mesh (``compare``), :func:`embedding_distances`. Returns the embedding and
     the report (everything JSON-ready)."""
     config = config or EmbedConfig()
     embedding, built = build_embedding(vertices, faces, detect, config, report)
-    result = {"built": built, "views_seen": np.bincount(embedding.views_seen, minlength=len(config.views) + 1).tolist(),
-              "spread_mm": {"mean": float(1e3 * embedding.spread.mean()), "max": float(1e3 * embedding.spread.max())}}
+    result = {
+        "built": built,
+        "views_seen": np.bincount(embedding.views_seen, minlength=len(config.views) + 1).tolist(),
+        "spread_mm": {
+            "mean": float(1e3 * embedding.spread.mean()),
+            "max": float(1e3 * embedding.spread.max()),
+        },
+    }
     if held_out:
-        result["held_out"] = reprojection(embedding, vertices, faces, detect, list(held_out), config.size)
+        result["held_out"] = reprojection(
+            embedding, vertices, faces, detect, list(held_out), config.size
+        )
     if ringnet is not None:
         face, bary = read_ringnet_embedding(ringnet, len(faces))
         result["ringnet_mm"] = ringnet_distances(embedding, vertices, faces, face, bary)
@@ -371,36 +542,63 @@ def embed_head(vertices: np.ndarray, faces: np.ndarray, detect, config: EmbedCon
         # the loader keeps the triangles' vertices; the faces they are are found again here
         index = {tuple(t): k for k, t in enumerate(np.asarray(faces, np.int64).tolist())}
         other_face = np.array([index[tuple(t)] for t in other.vertices.tolist()], np.int64)
-        result["compare"] = {"file": str(compare), "mm": embedding_distances(
-            embedding, vertices, faces, other_face, other.barycentric, other.mediapipe)}
+        result["compare"] = {
+            "file": str(compare),
+            "mm": embedding_distances(
+                embedding, vertices, faces, other_face, other.barycentric, other.mediapipe
+            ),
+        }
     return embedding, result
 
 
 def summary_lines(result: dict) -> list[str]:
     """The report as lines for the terminal."""
     built = result["built"]
-    lines = [f"{built['landmarks']} of {NUM_MESH_LANDMARKS} landmarks embedded from {sum(built['face_found'])} of "
-             f"{len(built['views'])} views with a face; views agreeing per landmark: "
-             + ", ".join(f"{n}: {c}" for n, c in enumerate(result["views_seen"]) if c)
-             + f"; their spread {result['spread_mm']['mean']:.2f} mm mean, {result['spread_mm']['max']:.2f} mm max"]
+    lines = [
+        f"{built['landmarks']} of {NUM_MESH_LANDMARKS} landmarks embedded from {sum(built['face_found'])} of "
+        f"{len(built['views'])} views with a face; views agreeing per landmark: "
+        + ", ".join(f"{n}: {c}" for n, c in enumerate(result["views_seen"]) if c)
+        + f"; their spread {result['spread_mm']['mean']:.2f} mm mean, {result['spread_mm']['max']:.2f} mm max"
+    ]
     for view in result.get("held_out", {}).get("views", []):
         if not view["found"]:
             lines.append(f"held-out view {view['view']}: no face found")
             continue
-        parts = [f"{name} {g['mean']:.2f} (max {g['max']:.1f})" for name, g in view["groups"].items() if g]
+        parts = [
+            f"{name} {g['mean']:.2f} (max {g['max']:.1f})"
+            for name, g in view["groups"].items()
+            if g
+        ]
         lines.append(f"held-out view {view['view']}, px: " + ", ".join(parts))
     if "compare" in result:
-        lines.append(f"against {result['compare']['file']}, mm: " + ", ".join(
-            f"{name} {g['mean']:.1f} (max {g['max']:.1f}, {g['landmarks']} points)"
-            for name, g in result["compare"]["mm"].items() if g))
+        lines.append(
+            f"against {result['compare']['file']}, mm: "
+            + ", ".join(
+                f"{name} {g['mean']:.1f} (max {g['max']:.1f}, {g['landmarks']} points)"
+                for name, g in result["compare"]["mm"].items()
+                if g
+            )
+        )
     if "ringnet_mm" in result:
-        lines.append("against RingNet's embedding, mm: " + ", ".join(
-            f"{name} {'-' if d is None else format(d, '.1f')}" for name, d in result["ringnet_mm"].items()))
+        lines.append(
+            "against RingNet's embedding, mm: "
+            + ", ".join(
+                f"{name} {'-' if d is None else format(d, '.1f')}"
+                for name, d in result["ringnet_mm"].items()
+            )
+        )
     return lines
 
 
-def picture(vertices: np.ndarray, faces: np.ndarray, embedding: Embedding, detect, path: str | os.PathLike,
-            held_out=(20.0, 0.0), size: int = 512) -> Path:
+def picture(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    embedding: Embedding,
+    detect,
+    path: str | os.PathLike,
+    held_out=(20.0, 0.0),
+    size: int = 512,
+) -> Path:
     """A PNG of three panels: the front render with the detector's points (green); a held-out
     view with the detector's points (green) and the embedding's projected (magenta); the
     embedding's points on the mesh seen from 60 degrees (magenta, where visible)."""
@@ -410,7 +608,9 @@ def picture(vertices: np.ndarray, faces: np.ndarray, embedding: Embedding, detec
 
     views = [(0.0, 0.0), tuple(held_out), (60.0, 0.0)]
     images, fragments, cameras = shaded_views(vertices, faces, views, size)
-    world = torch.as_tensor(points_of(embedding.face, embedding.barycentric, vertices, faces), dtype=torch.float32)
+    world = torch.as_tensor(
+        points_of(embedding.face, embedding.barycentric, vertices, faces), dtype=torch.float32
+    )
     screen, visible = project_landmarks(world[None].expand(3, -1, -1), cameras, size, fragments)
     panels = []
     for k in range(3):
@@ -420,7 +620,9 @@ def picture(vertices: np.ndarray, faces: np.ndarray, embedding: Embedding, detec
         if k < 2:
             found = detect(images[k])
             if found is not None:
-                dots.append((found[:NUM_MESH_LANDMARKS], np.ones(NUM_MESH_LANDMARKS, bool), (0, 170, 0)))
+                dots.append(
+                    (found[:NUM_MESH_LANDMARKS], np.ones(NUM_MESH_LANDMARKS, bool), (0, 170, 0))
+                )
         if k > 0:
             dots.append((screen[k].numpy(), visible[k].numpy(), (220, 0, 200)))
         for points, shown, colour in dots:

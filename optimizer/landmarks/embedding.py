@@ -39,28 +39,38 @@ class LandmarkEmbedding:
     def __post_init__(self) -> None:
         L = len(self.mediapipe)
         if self.vertices.shape != (L, 3) or self.barycentric.shape != (L, 3):
-            raise ValueError(f"landmark embedding: vertices {self.vertices.shape}, barycentric "
-                             f"{self.barycentric.shape}, indices {self.mediapipe.shape} do not agree")
+            raise ValueError(
+                f"landmark embedding: vertices {self.vertices.shape}, barycentric "
+                f"{self.barycentric.shape}, indices {self.mediapipe.shape} do not agree"
+            )
 
     def __len__(self) -> int:
         return len(self.mediapipe)
 
-    def retarget(self, source_rest: np.ndarray, target_rest: np.ndarray, tolerance: float = 1e-7) -> "LandmarkEmbedding":
+    def retarget(
+        self, source_rest: np.ndarray, target_rest: np.ndarray, tolerance: float = 1e-7
+    ) -> "LandmarkEmbedding":
         """The same landmarks on another mesh that holds the source's triangle corners at the same
         rest positions (``(V_source, 3)``, ``(V_target, 3)``, metres); ``ValueError`` when one is missing."""
         from scipy.spatial import cKDTree
 
         used = np.unique(self.vertices)
-        distance, found = cKDTree(np.asarray(target_rest, np.float64)).query(np.asarray(source_rest, np.float64)[used])
+        distance, found = cKDTree(np.asarray(target_rest, np.float64)).query(
+            np.asarray(source_rest, np.float64)[used]
+        )
         if (distance > tolerance).any():
             missing = used[distance > tolerance]
-            raise ValueError(f"landmark embedding: {len(missing)} of its vertices (e.g. {missing[0]}) are not on the "
-                             "template (removed with the lower neck, or another FLAME topology)")
+            raise ValueError(
+                f"landmark embedding: {len(missing)} of its vertices (e.g. {missing[0]}) are not on the "
+                "template (removed with the lower neck, or another FLAME topology)"
+            )
         mapping = dict(zip(used.tolist(), found.tolist()))
         vertices = np.vectorize(mapping.__getitem__, otypes=[np.int64])(self.vertices)
         return dataclasses.replace(self, vertices=vertices)
 
-    def with_pupils(self, rest: np.ndarray, eyeballs: np.ndarray, labels: np.ndarray) -> "LandmarkEmbedding":
+    def with_pupils(
+        self, rest: np.ndarray, eyeballs: np.ndarray, labels: np.ndarray
+    ) -> "LandmarkEmbedding":
         """Add MediaPipe's iris centres: per eyeball component (``labels`` of the ``eyeballs``
         vertices), the front-most (+Z) vertex at rest; right = the one at -X."""
         points = []
@@ -72,17 +82,22 @@ class LandmarkEmbedding:
         (_, right), (_, left) = sorted(points)
         extra_vertices = np.array([[right] * 3, [left] * 3], np.int64)
         extra_bary = np.array([[1.0, 0.0, 0.0]] * 2)
-        return LandmarkEmbedding(np.concatenate([self.vertices, extra_vertices]),
-                                 np.concatenate([self.barycentric, extra_bary]),
-                                 np.concatenate([self.mediapipe, [RIGHT_PUPIL, LEFT_PUPIL]]).astype(np.int64))
+        return LandmarkEmbedding(
+            np.concatenate([self.vertices, extra_vertices]),
+            np.concatenate([self.barycentric, extra_bary]),
+            np.concatenate([self.mediapipe, [RIGHT_PUPIL, LEFT_PUPIL]]).astype(np.int64),
+        )
 
 
 #: the most landmarks an embedding file may hold (MediaPipe's face mesh has 468, FLAME's embedding
 #: 105): each array's declared size is checked against this from its ``.npy`` header before it is read
 MAX_LANDMARKS = 10_000
 #: ``member -> the most elements it may declare``: the members read; any others are not opened
-EMBEDDING_ELEMENTS = {"lmk_face_idx": MAX_LANDMARKS, "lmk_b_coords": 3 * MAX_LANDMARKS,
-                      "landmark_indices": MAX_LANDMARKS}
+EMBEDDING_ELEMENTS = {
+    "lmk_face_idx": MAX_LANDMARKS,
+    "lmk_b_coords": 3 * MAX_LANDMARKS,
+    "landmark_indices": MAX_LANDMARKS,
+}
 
 
 def _numeric(name: str, header) -> str | None:
@@ -113,19 +128,27 @@ def load_landmark_embedding(path: str | os.PathLike, faces: np.ndarray) -> Landm
         raise ValueError(f"{path}: no such landmark embedding file") from None
     for key in EMBEDDING_ELEMENTS:
         if key not in data:
-            raise ValueError(f"{path}: no '{key}' array (found: {', '.join(sorted(data)) or 'none of the three'})")
+            raise ValueError(
+                f"{path}: no '{key}' array (found: {', '.join(sorted(data)) or 'none of the three'})"
+            )
     face_idx = _indices(path, data, "lmk_face_idx")
     bary = np.asarray(data["lmk_b_coords"], np.float64)
     index = _indices(path, data, "landmark_indices")
     L = len(face_idx)
     if bary.shape != (L, 3) or index.shape != (L,):
-        raise ValueError(f"{path}: lmk_b_coords {bary.shape} and landmark_indices {index.shape} do not match "
-                         f"lmk_face_idx ({L},)")
+        raise ValueError(
+            f"{path}: lmk_b_coords {bary.shape} and landmark_indices {index.shape} do not match "
+            f"lmk_face_idx ({L},)"
+        )
     if L == 0 or face_idx.min() < 0 or face_idx.max() >= len(faces):
-        raise ValueError(f"{path}: lmk_face_idx must index the model's {len(faces)} faces, found "
-                         f"[{face_idx.min() if L else '-'}, {face_idx.max() if L else '-'}]")
+        raise ValueError(
+            f"{path}: lmk_face_idx must index the model's {len(faces)} faces, found "
+            f"[{face_idx.min() if L else '-'}, {face_idx.max() if L else '-'}]"
+        )
     if not np.isfinite(bary).all() or (bary < -1e-6).any() or np.abs(bary.sum(1) - 1).max() > 1e-4:
-        raise ValueError(f"{path}: lmk_b_coords must be barycentric coordinates (non-negative, rows summing to 1)")
+        raise ValueError(
+            f"{path}: lmk_b_coords must be barycentric coordinates (non-negative, rows summing to 1)"
+        )
     return LandmarkEmbedding(np.asarray(faces, np.int64)[face_idx], bary, index)
 
 
@@ -137,8 +160,11 @@ def interpolate_points(vertices: Tensor, index: Tensor, barycentric: Tensor) -> 
 
 def landmark_points(vertices: Tensor, embedding: LandmarkEmbedding) -> Tensor:
     """``(B, V, 3)`` vertices -> ``(B, L, 3)`` landmark positions (differentiable)."""
-    return interpolate_points(vertices, torch.as_tensor(embedding.vertices, device=vertices.device),
-                              torch.as_tensor(embedding.barycentric, device=vertices.device))
+    return interpolate_points(
+        vertices,
+        torch.as_tensor(embedding.vertices, device=vertices.device),
+        torch.as_tensor(embedding.barycentric, device=vertices.device),
+    )
 
 
 def template_embedding(path: str | os.PathLike, arrays, template) -> LandmarkEmbedding:
@@ -150,5 +176,9 @@ def template_embedding(path: str | os.PathLike, arrays, template) -> LandmarkEmb
     eyeballs = head.regions.get("eyeballs")
     if eyeballs is None or not eyeballs.any():
         raise ValueError(f"{path}: the head model has no eyeball components for the pupils")
-    embedding = load_landmark_embedding(path, arrays.faces).retarget(arrays.v_template, head.v_template)
-    return embedding.with_pupils(head.v_template, eyeballs, connected_components(head.faces, head.num_vertices))
+    embedding = load_landmark_embedding(path, arrays.faces).retarget(
+        arrays.v_template, head.v_template
+    )
+    return embedding.with_pupils(
+        head.v_template, eyeballs, connected_components(head.faces, head.num_vertices)
+    )

@@ -126,6 +126,7 @@ def bench_render(device: torch.device, repeats: int = 5) -> dict:
 
         def run():
             renderer.silhouette(vertices, f, camera, size=size).mean().backward()
+
         return run
 
     if device.type == "cuda":
@@ -145,7 +146,9 @@ def bench_render(device: torch.device, repeats: int = 5) -> dict:
     }
 
 
-def bench_guidance(device: torch.device, size: str = "tiny", repeats: int = 5, batch: int = 1) -> dict:
+def bench_guidance(
+    device: torch.device, size: str = "tiny", repeats: int = 5, batch: int = 1
+) -> dict:
     """One SDS step: the classifier-free-guidance UNet pass (2 x ``batch`` samples at 64 x 64)
     and the whole step (noise, UNet, gradient, surrogate backward), in ms.
 
@@ -155,11 +158,19 @@ def bench_guidance(device: torch.device, size: str = "tiny", repeats: int = 5, b
     """
     from ..guidance.offline_models import sd15_unet, sd_alphas_cumprod, write_tiny_stable_diffusion
     from ..device import resolve_dtype
-    from ..guidance.sds import GuidanceConfig, StableDiffusionGuidance, UNetNoisePredictor, sds_gradient, sds_surrogate_loss
+    from ..guidance.sds import (
+        GuidanceConfig,
+        StableDiffusionGuidance,
+        UNetNoisePredictor,
+        sds_gradient,
+        sds_surrogate_loss,
+    )
 
     if size == "tiny":
         with tempfile.TemporaryDirectory() as tmp:
-            guidance = StableDiffusionGuidance(GuidanceConfig(model=str(write_tiny_stable_diffusion(Path(tmp) / "sd"))), device)
+            guidance = StableDiffusionGuidance(
+                GuidanceConfig(model=str(write_tiny_stable_diffusion(Path(tmp) / "sd"))), device
+            )
             uncond, cond = guidance.text_embeddings("a zombie")
         predictor = guidance.predictor
     else:
@@ -189,7 +200,10 @@ def bench_guidance(device: torch.device, size: str = "tiny", repeats: int = 5, b
         "model": "tiny offline SD" if size == "tiny" else "SD 1.5 architecture, random weights",
         "dtype": str(getattr(predictor, "unet").dtype),
         "batch": batch,
-        "ms": {"unet_cfg_pass": _time(unet_pass, device, repeats), "sds_step": _time(sds_step, device, repeats)},
+        "ms": {
+            "unet_cfg_pass": _time(unet_pass, device, repeats),
+            "sds_step": _time(sds_step, device, repeats),
+        },
         "peak_memory_mb": _peak_memory_mb(device),
     }
 
@@ -202,8 +216,13 @@ PRECISIONS = {  # name -> (weights dtype, autocast dtype)
 }
 
 
-def bench_precision(device: torch.device, size: str = "sd15", samples: int = 8, guidance_scale: float = 100.0,
-                    seed: int = 0) -> dict:
+def bench_precision(
+    device: torch.device,
+    size: str = "sd15",
+    samples: int = 8,
+    guidance_scale: float = 100.0,
+    seed: int = 0,
+) -> dict:
     """The SDS gradient in half precision against float32, on the same inputs.
 
     For ``samples`` draws (timesteps spread evenly over 20..980, latents, noise and text
@@ -228,22 +247,36 @@ def bench_precision(device: torch.device, size: str = "sd15", samples: int = 8, 
             from ..guidance.offline_models import write_tiny_stable_diffusion
 
             folder = write_tiny_stable_diffusion(Path(tmp) / "sd", seed)
-            unet32 = UNet2DConditionModel.from_pretrained(folder, subfolder="unet").to(device).eval().requires_grad_(False)
+            unet32 = (
+                UNet2DConditionModel.from_pretrained(folder, subfolder="unet")
+                .to(device)
+                .eval()
+                .requires_grad_(False)
+            )
         width = int(unet32.config.cross_attention_dim)
     alphas = sd_alphas_cumprod()
     timesteps = torch.linspace(20, 980, samples).round().long()
-    draws = [(torch.randn(1, 4, 64, 64, generator=g), torch.randn(1, 4, 64, 64, generator=g),
-              torch.randn(1, 77, width, generator=g), torch.randn(1, 77, width, generator=g)) for _ in range(samples)]
+    draws = [
+        (
+            torch.randn(1, 4, 64, 64, generator=g),
+            torch.randn(1, 4, 64, 64, generator=g),
+            torch.randn(1, 77, width, generator=g),
+            torch.randn(1, 77, width, generator=g),
+        )
+        for _ in range(samples)
+    ]
 
     def gradients(predictor) -> list[tuple[Tensor, Tensor]]:
         out = []
         for k, (z, eps, uncond, cond) in enumerate(draws):
             z, eps, uncond, cond = (x.to(device) for x in (z, eps, uncond, cond))
-            t = timesteps[k:k + 1].to(device)
+            t = timesteps[k : k + 1].to(device)
             x_t = noisy_latents(alphas.to(device)[t][:, None, None, None], z, eps)
             eps_u, eps_c = (e.double().cpu() for e in guided_noise(predictor, x_t, t, uncond, cond))
             diff = guidance_scale * (eps_c - eps_u)
-            out.append((eps_u + diff - eps.double().cpu(), diff))  # w = 1: sds_gradient's arithmetic
+            out.append(
+                (eps_u + diff - eps.double().cpu(), diff)
+            )  # w = 1: sds_gradient's arithmetic
         return out
 
     reference = gradients(UNetNoisePredictor(unet32, alphas))
@@ -256,24 +289,42 @@ def bench_precision(device: torch.device, size: str = "sd15", samples: int = 8, 
         del unet
         rel = [float((h - r).norm() / r.norm()) for (h, _), (r, _) in zip(half, reference)]
         rel_diff = [float((h - r).norm() / r.norm()) for (_, h), (_, r) in zip(half, reference)]
-        cos = [float(torch.nn.functional.cosine_similarity(h.flatten(), r.flatten(), dim=0))
-               for (h, _), (r, _) in zip(half, reference)]
-        rows[name] = {"rel_error_median": statistics.median(rel), "rel_error_max": max(rel),
-                      "guided_difference_rel_error_median": statistics.median(rel_diff),
-                      "cosine_min": min(cos), "finite": all(bool(torch.isfinite(h).all()) for h, _ in half),
-                      "seconds_per_draw": seconds}
-    return {"device": device_description(device), "model": f"{size} UNet, random weights",
-            "guidance_scale": guidance_scale, "samples": samples, "timesteps": timesteps.tolist(), "precisions": rows}
+        cos = [
+            float(torch.nn.functional.cosine_similarity(h.flatten(), r.flatten(), dim=0))
+            for (h, _), (r, _) in zip(half, reference)
+        ]
+        rows[name] = {
+            "rel_error_median": statistics.median(rel),
+            "rel_error_max": max(rel),
+            "guided_difference_rel_error_median": statistics.median(rel_diff),
+            "cosine_min": min(cos),
+            "finite": all(bool(torch.isfinite(h).all()) for h, _ in half),
+            "seconds_per_draw": seconds,
+        }
+    return {
+        "device": device_description(device),
+        "model": f"{size} UNet, random weights",
+        "guidance_scale": guidance_scale,
+        "samples": samples,
+        "timesteps": timesteps.tolist(),
+        "precisions": rows,
+    }
 
 
 def _print_precision(r: dict) -> None:
-    print(f"SDS gradient in half precision vs float32: {r['model']}, CFG {r['guidance_scale']:g}, "
-          f"{r['samples']} draws (t = {r['timesteps']}), on {r['device']}")
-    print(f"  {'precision':<20} {'rel err median':>15} {'rel err max':>12} {'s(eps_c-eps_u) median':>22} "
-          f"{'cosine min':>11} {'s / draw':>9}")
+    print(
+        f"SDS gradient in half precision vs float32: {r['model']}, CFG {r['guidance_scale']:g}, "
+        f"{r['samples']} draws (t = {r['timesteps']}), on {r['device']}"
+    )
+    print(
+        f"  {'precision':<20} {'rel err median':>15} {'rel err max':>12} {'s(eps_c-eps_u) median':>22} "
+        f"{'cosine min':>11} {'s / draw':>9}"
+    )
     for name, row in r["precisions"].items():
-        print(f"  {name:<20} {row['rel_error_median']:15.2e} {row['rel_error_max']:12.2e} "
-              f"{row['guided_difference_rel_error_median']:22.2e} {row['cosine_min']:11.6f} {row['seconds_per_draw']:9.1f}")
+        print(
+            f"  {name:<20} {row['rel_error_median']:15.2e} {row['rel_error_max']:12.2e} "
+            f"{row['guided_difference_rel_error_median']:22.2e} {row['cosine_min']:11.6f} {row['seconds_per_draw']:9.1f}"
+        )
 
 
 def _stage_ms(timer, steps: int) -> dict[str, float]:
@@ -298,12 +349,17 @@ def _audit(step: Callable[[], object], trainer) -> dict:
     """One iteration under the host-sync audit and the FLOP counter (``optimizer/profiling/timing.py``)."""
     with trainer.timer.audit() as audit:
         step()
-    out = {"host_syncs": audit.count(), "host_syncs_by_stage": audit.by_stage(),
-           "host_sync_sites": [f"{stage} {kind} {where} x{n}" for stage, kind, where, n in audit.where()[:12]],
-           "gflop_by_stage": {k: round(v, 3) for k, v in trainer.timer.gflop.items() if v > 0},
-           # the device's operators: the draw stage's are host arithmetic, launching nothing on a GPU
-           "operators": sum(n for stage, n in trainer.timer.ops.items() if stage not in HOST_STAGES),
-           "operators_by_stage": dict(trainer.timer.ops)}
+    out = {
+        "host_syncs": audit.count(),
+        "host_syncs_by_stage": audit.by_stage(),
+        "host_sync_sites": [
+            f"{stage} {kind} {where} x{n}" for stage, kind, where, n in audit.where()[:12]
+        ],
+        "gflop_by_stage": {k: round(v, 3) for k, v in trainer.timer.gflop.items() if v > 0},
+        # the device's operators: the draw stage's are host arithmetic, launching nothing on a GPU
+        "operators": sum(n for stage, n in trainer.timer.ops.items() if stage not in HOST_STAGES),
+        "operators_by_stage": dict(trainer.timer.ops),
+    }
     if trainer.device.type == "cuda":
         out["cuda_syncs_reported"] = _cuda_syncs(step)
     return out
@@ -335,15 +391,26 @@ def _iteration_figures(trainer, start: int, repeats: int) -> dict:
     iteration_ms = 1e3 * (time.perf_counter() - begin) / repeats
     unet, profiled = stages.get("sds_guidance", 0.0), sum(stages.values())
     # from the profiled stages (one measurement): the unprofiled loop overlaps host and GPU work
-    return {"stages_ms": stages, "profiled_ms": profiled, "iteration_ms": iteration_ms,
-            "iterations_per_s": 1e3 / iteration_ms, "overhead_share": 1 - unet / profiled, **audit}
+    return {
+        "stages_ms": stages,
+        "profiled_ms": profiled,
+        "iteration_ms": iteration_ms,
+        "iterations_per_s": 1e3 / iteration_ms,
+        "overhead_share": 1 - unet / profiled,
+        **audit,
+    }
 
 
 def write_models(folder: Path, size: str = "tiny") -> tuple[Path, Path, Path]:
     """The Stable Diffusion, SAM and tiny-autoencoder folders the benchmark loads: tiny, or
     SD 1.5 / SAM ViT-H sized (TAESD is written at its real size either way)."""
-    from ..guidance.offline_models import (write_random_sam, write_random_stable_diffusion, write_tiny_autoencoder,
-                                          write_tiny_sam, write_tiny_stable_diffusion)
+    from ..guidance.offline_models import (
+        write_random_sam,
+        write_random_stable_diffusion,
+        write_tiny_autoencoder,
+        write_tiny_sam,
+        write_tiny_stable_diffusion,
+    )
 
     taesd = write_tiny_autoencoder(folder / "taesd")
     if size == "tiny":
@@ -351,8 +418,14 @@ def write_models(folder: Path, size: str = "tiny") -> tuple[Path, Path, Path]:
     return write_random_stable_diffusion(folder / "sd"), write_random_sam(folder / "sam"), taesd
 
 
-def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "paper", repeats: int = 5,
-                    overrides: list[str] | None = None, models: tuple[Path, Path, Path] | None = None) -> dict:
+def bench_iteration(
+    device: torch.device,
+    size: str = "tiny",
+    preset: str = "paper",
+    repeats: int = 5,
+    overrides: list[str] | None = None,
+    models: tuple[Path, Path, Path] | None = None,
+) -> dict:
     """The training loop of ``preset`` (with ``section.key=value`` ``overrides``): per-stage
     times of texture-only and dual iterations, the mask refresh, and the whole schedule
     projected from them. ``models``: already written folders (:func:`write_models`)."""
@@ -366,15 +439,26 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
         start = time.perf_counter()
         sd, sam, taesd = models or write_models(tmp, size)
         write_s = time.perf_counter() - start
-        config = build_config("a zombie", preset, overrides=[
-            f"inputs.flame={json.dumps(str(write_standin_head(tmp / 'head.pkl')))}",
-            f"guidance.model={json.dumps(str(sd))}", f"segment.model={json.dumps(str(sam))}",
-            f"guidance.tiny_vae={json.dumps(str(taesd))}",
-            f"run.device={json.dumps(device.type)}", *(overrides or [])])
+        config = build_config(
+            "a zombie",
+            preset,
+            overrides=[
+                f"inputs.flame={json.dumps(str(write_standin_head(tmp / 'head.pkl')))}",
+                f"guidance.model={json.dumps(str(sd))}",
+                f"segment.model={json.dumps(str(sam))}",
+                f"guidance.tiny_vae={json.dumps(str(taesd))}",
+                f"run.device={json.dumps(device.type)}",
+                *(overrides or []),
+            ],
+        )
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
-        trainer = Trainer(config, tmp / "out", progress=lambda event: None, timer=StageTimer(device))
-        trainer.guidance.prepare(trainer.training_prompts())  # loads the models; the text encoder is freed, as in a run
+        trainer = Trainer(
+            config, tmp / "out", progress=lambda event: None, timer=StageTimer(device)
+        )
+        trainer.guidance.prepare(
+            trainer.training_prompts()
+        )  # loads the models; the text encoder is freed, as in a run
         schedule = Schedule(config.schedule)
         c = config.schedule
         iterations = range(c.iterations)
@@ -389,19 +473,29 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
         pool_s = _seconds(trainer.background_pool, device) if trainer.pools_backgrounds else 0.0
         # a texture-only iteration past the alpha ramp (shading cue on), and a dual one
         texture_only = [i for i in iterations if schedule.geometry_step(i) is None]
-        texture_start = next((i for i in texture_only if i >= c.alpha_ramp), texture_only[0] if texture_only else 0)
+        texture_start = next(
+            (i for i in texture_only if i >= c.alpha_ramp), texture_only[0] if texture_only else 0
+        )
         texture = _iteration_figures(trainer, texture_start, repeats) if texture_only else None
         dual_figures = _iteration_figures(trainer, dual[0] + 1, repeats) if dual else None
         n_texture = c.iterations - len(dual)
-        total_s = (n_texture * (texture["iteration_ms"] if texture else 0)
-                   + len(dual) * (dual_figures["iteration_ms"] if dual_figures else 0)) / 1e3 + refreshes * refresh_s \
+        total_s = (
+            (
+                n_texture * (texture["iteration_ms"] if texture else 0)
+                + len(dual) * (dual_figures["iteration_ms"] if dual_figures else 0)
+            )
+            / 1e3
+            + refreshes * refresh_s
             + pool_s
+        )
         between = len(dual) / max(refreshes, 1)
         if dual_figures:
             dual_figures["mask_refresh_amortised_ms"] = 1e3 * refresh_s / between
         return {
             "device": device_description(device),
-            "models": "tiny offline" if size == "tiny" else "SD 1.5 size, random weights (UNet, VAE, text tower); SAM ViT-H (the default facebook/sam-vit-huge)",
+            "models": "tiny offline"
+            if size == "tiny"
+            else "SD 1.5 size, random weights (UNet, VAE, text tower); SAM ViT-H (the default facebook/sam-vit-huge)",
             "unet_dtype": str(trainer.guidance.predictor.unet.dtype),
             "preset": preset,
             "overrides": list(overrides or []),
@@ -412,7 +506,12 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
             "dual_iteration": dual_figures,
             "mask_refresh_s": refresh_s,
             "background_pool_s": pool_s,
-            "schedule": {"iterations": c.iterations, "texture_only": n_texture, "dual": len(dual), "mask_refreshes": refreshes},
+            "schedule": {
+                "iterations": c.iterations,
+                "texture_only": n_texture,
+                "dual": len(dual),
+                "mask_refreshes": refreshes,
+            },
             "projected_run_s": total_s,
             "model_write_s": write_s,
             "peak_memory_mb": _peak_memory_mb(device),
@@ -421,26 +520,37 @@ def bench_iteration(device: torch.device, size: str = "tiny", preset: str = "pap
 
 #: the speed targets for one H100 and the SD 1.5 architecture (docs/performance.md): (figure, limit, what)
 TARGETS = (
-    ("overhead_share", 0.25, "share of a paper iteration outside the UNet pass (texture-only, dual)"),
+    (
+        "overhead_share",
+        0.25,
+        "share of a paper iteration outside the UNet pass (texture-only, dual)",
+    ),
     ("paper_run_min", 6.0, "the paper preset's 20,000 iterations, projected, minutes"),
     ("peak_memory_gb", 6.0, "peak memory (CUDA: max allocated; CPU: resident set), GB"),
     ("mask_refresh_s", 5.0, "one mask refresh of the run's views (61 in the presets), seconds"),
 )
 
 
-def bench_targets(device: torch.device, size: str = "sd15", repeats: int = 5,
-                  overrides: list[str] | None = None) -> dict:
+def bench_targets(
+    device: torch.device, size: str = "sd15", repeats: int = 5, overrides: list[str] | None = None
+) -> dict:
     """The GPU check as one run: the ``paper`` and ``fast`` presets on the same written models
     (with ``size="tiny"`` TAESD is still real-sized, so it is slower than the tiny SD VAE),
     and on CUDA the paper preset with the UNet compiled to CUDA graphs and the renderer
     compiled, against
     :data:`TARGETS` (``overrides`` apply to every run)."""
     common = list(overrides or [])
-    runs = {"paper": common, "paper, tiny_vae shading encoder": [*common, 'run.shading_encoder="tiny_vae"'],
-            "fast": common}
+    runs = {
+        "paper": common,
+        "paper, tiny_vae shading encoder": [*common, 'run.shading_encoder="tiny_vae"'],
+        "fast": common,
+    }
     if device.type == "cuda":
         runs["paper, compiled (UNet as CUDA graphs, renderer)"] = [
-            *common, 'guidance.compile="reduce-overhead"', "render.compile=true"]
+            *common,
+            'guidance.compile="reduce-overhead"',
+            "render.compile=true",
+        ]
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         models = write_models(Path(tmp), size)
@@ -449,67 +559,106 @@ def bench_targets(device: torch.device, size: str = "sd15", repeats: int = 5,
         for name, overrides in runs.items():
             if device.type == "cuda":
                 torch.cuda.empty_cache()
-            results[name] = bench_iteration(device, size, name.split(",")[0], repeats, overrides, models)
+            results[name] = bench_iteration(
+                device, size, name.split(",")[0], repeats, overrides, models
+            )
     paper = results["paper"]
     figures = {
-        "overhead_share": max(paper[k]["overhead_share"] for k in ("texture_iteration", "dual_iteration")
-                              if paper[k] is not None),
+        "overhead_share": max(
+            paper[k]["overhead_share"]
+            for k in ("texture_iteration", "dual_iteration")
+            if paper[k] is not None
+        ),
         "paper_run_min": paper["projected_run_s"] / 60,
         "peak_memory_gb": max(r["peak_memory_mb"] for r in results.values()) / 1024,
         "mask_refresh_s": paper["mask_refresh_s"],
     }
-    targets = [{"figure": k, "value": figures[k], "limit": limit, "met": figures[k] <= limit, "what": what}
-               for k, limit, what in TARGETS]
-    return {"device": device_description(device), "model_write_s": write_s, "targets": targets, "runs": results}
+    targets = [
+        {"figure": k, "value": figures[k], "limit": limit, "met": figures[k] <= limit, "what": what}
+        for k, limit, what in TARGETS
+    ]
+    return {
+        "device": device_description(device),
+        "model_write_s": write_s,
+        "targets": targets,
+        "runs": results,
+    }
 
 
 def _print_targets(r: dict) -> None:
     print(f"targets on {r['device']}:")
     for t in r["targets"]:
-        print(f"  {'met ' if t['met'] else 'MISS'} {t['figure']:<16} {t['value']:8.2f} (limit {t['limit']:g}): {t['what']}")
+        print(
+            f"  {'met ' if t['met'] else 'MISS'} {t['figure']:<16} {t['value']:8.2f} (limit {t['limit']:g}): {t['what']}"
+        )
     for name, run in r["runs"].items():
-        kinds = [(k, run[f"{k}_iteration"]) for k in ("texture", "dual") if run[f"{k}_iteration"] is not None]
-        times = ", ".join(f"{k} {it['iteration_ms']:.1f} ms ({it['host_syncs']} sync points)" for k, it in kinds)
-        print(f"  {name}: {times}, refresh {run['mask_refresh_s']:.2f} s, "
-              f"run {run['projected_run_s'] / 60:.1f} min projected, peak {run['peak_memory_mb']:.0f} MB")
+        kinds = [
+            (k, run[f"{k}_iteration"])
+            for k in ("texture", "dual")
+            if run[f"{k}_iteration"] is not None
+        ]
+        times = ", ".join(
+            f"{k} {it['iteration_ms']:.1f} ms ({it['host_syncs']} sync points)" for k, it in kinds
+        )
+        print(
+            f"  {name}: {times}, refresh {run['mask_refresh_s']:.2f} s, "
+            f"run {run['projected_run_s'] / 60:.1f} min projected, peak {run['peak_memory_mb']:.0f} MB"
+        )
 
 
 def _print_iteration(r: dict) -> None:
-    print(f"training loop, preset {r['preset']}{' with ' + ' '.join(r['overrides']) if r['overrides'] else ''} "
-          f"({r['models']}; UNet {r['unet_dtype']}, shading encoder {r['shading_encoder']}, "
-          f"rasteriser sizes {r['rasteriser_sizes']}) on {r['device']}")
+    print(
+        f"training loop, preset {r['preset']}{' with ' + ' '.join(r['overrides']) if r['overrides'] else ''} "
+        f"({r['models']}; UNet {r['unet_dtype']}, shading encoder {r['shading_encoder']}, "
+        f"rasteriser sizes {r['rasteriser_sizes']}) on {r['device']}"
+    )
     for kind in ("texture_iteration", "dual_iteration"):
         it = r[kind]
         if it is None:
             continue
-        print(f"  {kind.replace('_', ' ')}: {it['iteration_ms']:.1f} ms ({it['iterations_per_s']:.2f} it/s), "
-              f"overhead_share {it['overhead_share']:.2f}")
+        print(
+            f"  {kind.replace('_', ' ')}: {it['iteration_ms']:.1f} ms ({it['iterations_per_s']:.2f} it/s), "
+            f"overhead_share {it['overhead_share']:.2f}"
+        )
         gflop, ops = it["gflop_by_stage"], it["operators_by_stage"]
         for stage, ms in sorted(it["stages_ms"].items(), key=lambda kv: -kv[1]):
             work = f"{gflop[stage]:10.3g} GFLOP" if stage in gflop else " " * 16
             print(f"    {stage:<22} {ms:9.1f} ms{work} {ops.get(stage, 0):6d} operators")
         if "mask_refresh_amortised_ms" in it:
             print(f"    {'mask refresh, amortised':<22} {it['mask_refresh_amortised_ms']:9.1f} ms")
-        cuda = f", {it['cuda_syncs_reported']} reported by CUDA" if "cuda_syncs_reported" in it else ""
+        cuda = (
+            f", {it['cuda_syncs_reported']} reported by CUDA" if "cuda_syncs_reported" in it else ""
+        )
         print(f"    host-device sync points per iteration: {it['host_syncs']}{cuda}")
         for site in it["host_sync_sites"]:
             print(f"      {site}")
     s = r["schedule"]
     print(f"  mask refresh ({r['mask_views']} views): {r['mask_refresh_s']:.2f} s")
-    print(f"  whole schedule ({s['iterations']} iterations: {s['texture_only']} texture-only, {s['dual']} dual, "
-          f"{s['mask_refreshes']} mask refreshes): {r['projected_run_s'] / 60:.1f} min projected")
+    print(
+        f"  whole schedule ({s['iterations']} iterations: {s['texture_only']} texture-only, {s['dual']} dual, "
+        f"{s['mask_refreshes']} mask refreshes): {r['projected_run_s'] / 60:.1f} min projected"
+    )
     print(f"  peak memory {r['peak_memory_mb']:.0f} MB")
 
 
-def main(device: str = "auto", as_json: bool = False, repeats: int = 5, size: str = "tiny",
-         stages: tuple[str, ...] = ("iteration",), preset: str = "paper", overrides: list[str] | None = None) -> int:
+def main(
+    device: str = "auto",
+    as_json: bool = False,
+    repeats: int = 5,
+    size: str = "tiny",
+    stages: tuple[str, ...] = ("iteration",),
+    preset: str = "paper",
+    overrides: list[str] | None = None,
+) -> int:
     from ..device import resolve_device
 
     dev = resolve_device(device)
     unknown = set(stages) - {"iteration", "render", "guidance", "targets", "precision"}
     if unknown:
-        raise ValueError(f"unknown bench stage(s) {', '.join(sorted(unknown))}: choose iteration, render, guidance, "
-                         "targets, precision")
+        raise ValueError(
+            f"unknown bench stage(s) {', '.join(sorted(unknown))}: choose iteration, render, guidance, "
+            "targets, precision"
+        )
     report = {}
     if "targets" in stages:
         report["targets"] = bench_targets(dev, size, repeats, overrides)
@@ -536,8 +685,10 @@ def main(device: str = "auto", as_json: bool = False, repeats: int = 5, size: st
         print(f"renderer, mesh: {r['vertices']} vertices, {r['faces']} faces (stand-in template)")
         for stage, ms in r["ms"].items():
             print(f"  {stage:<24} {ms:9.1f} ms / frame")
-        print(f"  peak memory {r['peak_memory_mb']:.0f} MB "
-              f"({r['peak_memory_mb_without_512_silhouette']:.0f} MB before the 512 px silhouette)")
+        print(
+            f"  peak memory {r['peak_memory_mb']:.0f} MB "
+            f"({r['peak_memory_mb_without_512_silhouette']:.0f} MB before the 512 px silhouette)"
+        )
     if "guidance" in report:
         g = report["guidance"]
         print(f"guidance: {g['model']}, {g['dtype']}, batch {g['batch']}, on {g['device']}")

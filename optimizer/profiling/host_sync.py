@@ -48,12 +48,43 @@ from ..device import same_device
 
 __all__ = ["HostSyncAudit"]
 
-_READS = {Tensor.item, Tensor.__float__, Tensor.__int__, Tensor.__bool__, Tensor.__index__, Tensor.tolist,
-          Tensor.numpy, Tensor.cpu, Tensor.__array__, Tensor.__repr__, Tensor.__format__, Tensor.__contains__,
-          torch.equal, torch.allclose, Tensor.equal, Tensor.allclose}
-_SHAPES = {torch.nonzero, Tensor.nonzero, torch.argwhere, Tensor.argwhere, torch.masked_select,
-           Tensor.masked_select, torch.unique, Tensor.unique, torch.unique_consecutive, Tensor.unique_consecutive}
-_INDEXING = {Tensor.__getitem__, Tensor.__setitem__, Tensor.index_put, Tensor.index_put_, torch.index_put}
+_READS = {
+    Tensor.item,
+    Tensor.__float__,
+    Tensor.__int__,
+    Tensor.__bool__,
+    Tensor.__index__,
+    Tensor.tolist,
+    Tensor.numpy,
+    Tensor.cpu,
+    Tensor.__array__,
+    Tensor.__repr__,
+    Tensor.__format__,
+    Tensor.__contains__,
+    torch.equal,
+    torch.allclose,
+    Tensor.equal,
+    Tensor.allclose,
+}
+_SHAPES = {
+    torch.nonzero,
+    Tensor.nonzero,
+    torch.argwhere,
+    Tensor.argwhere,
+    torch.masked_select,
+    Tensor.masked_select,
+    torch.unique,
+    Tensor.unique,
+    torch.unique_consecutive,
+    Tensor.unique_consecutive,
+}
+_INDEXING = {
+    Tensor.__getitem__,
+    Tensor.__setitem__,
+    Tensor.index_put,
+    Tensor.index_put_,
+    torch.index_put,
+}
 _TRANSFERS = {Tensor.to, Tensor.cuda, Tensor.copy_}
 _FACTORIES = {torch.tensor, torch.as_tensor, Tensor.new_tensor}
 _HERE = os.path.dirname(os.path.abspath(__file__))
@@ -90,9 +121,21 @@ def _caller() -> str:
 
 
 _ATEN_READS = ("aten::_local_scalar_dense", "aten::equal", "aten::is_nonzero")
-_ATEN_SHAPES = ("aten::nonzero", "aten::masked_select", "aten::_unique", "aten::unique", "aten::bincount",
-                "aten::_coalesce", "aten::argwhere")
-_ATEN_INDEXING = ("aten::index.Tensor", "aten::index_put", "aten::_index_put_impl", "aten::index_put_")
+_ATEN_SHAPES = (
+    "aten::nonzero",
+    "aten::masked_select",
+    "aten::_unique",
+    "aten::unique",
+    "aten::bincount",
+    "aten::_coalesce",
+    "aten::argwhere",
+)
+_ATEN_INDEXING = (
+    "aten::index.Tensor",
+    "aten::index_put",
+    "aten::_index_put_impl",
+    "aten::index_put_",
+)
 
 
 class _OperatorAudit(TorchDispatchMode):
@@ -122,7 +165,11 @@ class _OperatorAudit(TorchDispatchMode):
         if compute != "cpu" and name in ("aten::_to_copy", "aten::copy_"):
             if name == "aten::copy_":
                 dst, src = args[0], args[1]
-                source, target, non_blocking = src.device, dst.device, bool(args[2]) if len(args) > 2 else False
+                source, target, non_blocking = (
+                    src.device,
+                    dst.device,
+                    bool(args[2]) if len(args) > 2 else False,
+                )
             else:
                 source = args[0].device
                 target = kwargs.get("device") or source
@@ -157,7 +204,9 @@ class HostSyncAudit(TorchFunctionMode):
         self.enabled = True
         self.stage = ""
         self.events: collections.Counter[tuple[str, str, str]] = collections.Counter()
-        self._recorded = 0  # inside a call the function layer recorded: the operators are not counted again
+        self._recorded = (
+            0  # inside a call the function layer recorded: the operators are not counted again
+        )
         self._operators = _OperatorAudit(self)
 
     def __enter__(self):
@@ -183,7 +232,11 @@ class HostSyncAudit(TorchFunctionMode):
             return "shape"
         if func in (torch.repeat_interleave, Tensor.repeat_interleave):
             repeats = args[1] if len(args) > 1 else kwargs.get("repeats")
-            return "shape" if isinstance(repeats, Tensor) and kwargs.get("output_size") is None else None
+            return (
+                "shape"
+                if isinstance(repeats, Tensor) and kwargs.get("output_size") is None
+                else None
+            )
         if func in _INDEXING:
             index = args[1] if len(args) > 1 else kwargs.get("indices")
             return "shape" if _has_bool_index(index) else None
@@ -194,17 +247,32 @@ class HostSyncAudit(TorchFunctionMode):
             device = kwargs.get("device")
             if func is Tensor.new_tensor and device is None:
                 device = first.device
-            return "upload" if device is not None and torch.device(device).type == self.device.type else None
+            return (
+                "upload"
+                if device is not None and torch.device(device).type == self.device.type
+                else None
+            )
         if func in _TRANSFERS:
             if func is Tensor.copy_:
                 src = args[1] if len(args) > 1 else kwargs.get("src")
-                moves = isinstance(src, Tensor) and src.device != first.device and self._on_device(first)
+                moves = (
+                    isinstance(src, Tensor)
+                    and src.device != first.device
+                    and self._on_device(first)
+                )
             else:
-                target = torch.device("cuda") if func is Tensor.cuda else _target_device(args, kwargs)
+                target = (
+                    torch.device("cuda") if func is Tensor.cuda else _target_device(args, kwargs)
+                )
                 elsewhere = target is not None and not same_device(first.device, target)
-                moves = target is not None and target.type == self.device.type and (
-                    elsewhere or self.device.type == "cpu")
-            non_blocking = kwargs.get("non_blocking", False) or (func is Tensor.copy_ and len(args) > 2 and args[2])
+                moves = (
+                    target is not None
+                    and target.type == self.device.type
+                    and (elsewhere or self.device.type == "cpu")
+                )
+            non_blocking = kwargs.get("non_blocking", False) or (
+                func is Tensor.copy_ and len(args) > 2 and args[2]
+            )
             return "upload" if moves and not non_blocking else None
         return None
 
@@ -221,12 +289,17 @@ class HostSyncAudit(TorchFunctionMode):
             self._recorded -= 1
 
     def count(self, stage: str | None = None, kind: str | None = None) -> int:
-        return sum(n for (s, k, _), n in self.events.items()
-                   if (stage is None or s == stage) and (kind is None or k == kind))
+        return sum(
+            n
+            for (s, k, _), n in self.events.items()
+            if (stage is None or s == stage) and (kind is None or k == kind)
+        )
 
     def by_stage(self) -> dict[str, dict[str, int]]:
         """``{stage: {kind: calls}}``."""
-        out: dict[str, dict[str, int]] = collections.defaultdict(lambda: collections.defaultdict(int))
+        out: dict[str, dict[str, int]] = collections.defaultdict(
+            lambda: collections.defaultdict(int)
+        )
         for (stage, kind, _), n in self.events.items():
             out[stage][kind] += n
         return {s: dict(k) for s, k in out.items()}

@@ -34,8 +34,15 @@ class _OperatorCounter(TorchDispatchMode):
     """Counts the ATen operators dispatched that would launch work on a GPU (views,
     allocations and metadata queries launch none)."""
 
-    _NO_KERNEL = ("aten::empty", "aten::sym_", "aten::is_", "aten::_local_scalar_dense", "aten::lift_fresh",
-                  "aten::detach", "aten::alias")
+    _NO_KERNEL = (
+        "aten::empty",
+        "aten::sym_",
+        "aten::is_",
+        "aten::_local_scalar_dense",
+        "aten::lift_fresh",
+        "aten::detach",
+        "aten::alias",
+    )
 
     def __init__(self) -> None:
         super().__init__()

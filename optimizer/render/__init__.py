@@ -1,7 +1,14 @@
 """Differentiable rendering in pure PyTorch: cameras, rasterisation, textures, soft
 silhouettes, shading and backgrounds. Conventions are in ``camera.py`` and ``texture.py``."""
 
-from .background import BackgroundDraw, checkerboard, composite, draw_backgrounds, random_backgrounds, render_backgrounds
+from .background import (
+    BackgroundDraw,
+    checkerboard,
+    composite,
+    draw_backgrounds,
+    random_backgrounds,
+    render_backgrounds,
+)
 from .camera import Camera
 from .rasterize import Fragments, rasterize
 from .renderer import Render, RenderConfig, Renderer

@@ -13,11 +13,19 @@ from torch import Tensor
 
 from ..device import upload
 
-__all__ = ["BackgroundDraw", "draw_backgrounds", "render_backgrounds", "random_backgrounds", "checkerboard",
-           "composite"]
+__all__ = [
+    "BackgroundDraw",
+    "draw_backgrounds",
+    "render_backgrounds",
+    "random_backgrounds",
+    "checkerboard",
+    "composite",
+]
 
 
-def checkerboard(colour_a: Tensor, colour_b: Tensor, square: Tensor, phase: Tensor, height: int, width: int) -> Tensor:
+def checkerboard(
+    colour_a: Tensor, colour_b: Tensor, square: Tensor, phase: Tensor, height: int, width: int
+) -> Tensor:
     """``(B, 3, H, W)`` checkerboards: colours ``(B, 3)``, square sizes ``(B,)`` px, phases ``(B, 2)`` px."""
     rows = torch.arange(height, device=colour_a.device)
     cols = torch.arange(width, device=colour_a.device)
@@ -43,11 +51,19 @@ class BackgroundDraw:
 
     def to(self, device) -> "BackgroundDraw":
         """On ``device`` without waiting for it (pinned, asynchronous copies on CUDA)."""
-        return BackgroundDraw(*(upload(getattr(self, f.name), torch.device(device)) for f in dataclasses.fields(self)))
+        return BackgroundDraw(
+            *(upload(getattr(self, f.name), torch.device(device)) for f in dataclasses.fields(self))
+        )
 
 
-def draw_backgrounds(batch: int, generator: torch.Generator | None = None, checker_probability: float = 0.5,
-                     square_range: tuple[int, int] = (15, 25), dtype=torch.float32, device=None) -> BackgroundDraw:
+def draw_backgrounds(
+    batch: int,
+    generator: torch.Generator | None = None,
+    checker_probability: float = 0.5,
+    square_range: tuple[int, int] = (15, 25),
+    dtype=torch.float32,
+    device=None,
+) -> BackgroundDraw:
     """Draw ``batch`` backgrounds' colours, square sizes, phases and kinds: on the generator's
     device (the training loop's: the host), or without one from ``device``'s default generator."""
     where = generator.device if generator is not None else device
@@ -70,9 +86,14 @@ def render_backgrounds(draw: BackgroundDraw, height: int, width: int) -> Tensor:
 
 
 def random_backgrounds(
-    batch: int, height: int, width: int, generator: torch.Generator | None = None,
-    checker_probability: float = 0.5, square_range: tuple[int, int] = (15, 25),
-    device=None, dtype=torch.float32,
+    batch: int,
+    height: int,
+    width: int,
+    generator: torch.Generator | None = None,
+    checker_probability: float = 0.5,
+    square_range: tuple[int, int] = (15, 25),
+    device=None,
+    dtype=torch.float32,
 ) -> Tensor:
     """``(B, 3, H, W)`` RGB backgrounds in ``[0, 1]``: uniform or checkerboard, chosen per image."""
     draw = draw_backgrounds(batch, generator, checker_probability, square_range, dtype, device)

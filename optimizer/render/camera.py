@@ -30,7 +30,9 @@ __all__ = ["Camera", "look_at", "perspective"]
 def look_at(eye: Tensor, target: Tensor, up: Tensor) -> Tensor:
     """World-to-eye matrices ``(B, 4, 4)`` for eyes ``(B, 3)`` looking at targets ``(B, 3)``."""
     forward = torch.nn.functional.normalize(target - eye, dim=-1)
-    right = torch.nn.functional.normalize(torch.cross(forward, up.expand_as(forward), dim=-1), dim=-1)
+    right = torch.nn.functional.normalize(
+        torch.cross(forward, up.expand_as(forward), dim=-1), dim=-1
+    )
     true_up = torch.cross(right, forward, dim=-1)
     rotation = torch.stack([right, true_up, -forward], dim=-2)  # rows: eye axes in world
     view = torch.zeros(*eye.shape[:-1], 4, 4, dtype=eye.dtype, device=eye.device)
@@ -57,7 +59,9 @@ def _as_batch(value, dtype, device) -> Tensor:
     so that building cameras in the training loop never makes the host wait for the GPU."""
     if isinstance(value, (int, float)):
         return torch.full((1,), float(value), dtype=dtype, device=device)
-    value = torch.atleast_1d(torch.as_tensor(value, dtype=dtype))  # host data stays on the host here
+    value = torch.atleast_1d(
+        torch.as_tensor(value, dtype=dtype)
+    )  # host data stays on the host here
     return upload(value, device) if device is not None else value
 
 
@@ -90,7 +94,9 @@ class Camera:
         a, e, r, fov_t = (x.expand(B) for x in (a, e, r, fov_t))
         target = _as_batch(target, dtype, device).reshape(-1, 3).expand(B, 3)
         a, e = torch.deg2rad(a), torch.deg2rad(e)
-        eye = target + r[:, None] * torch.stack([torch.cos(e) * torch.sin(a), torch.sin(e), torch.cos(e) * torch.cos(a)], -1)
+        eye = target + r[:, None] * torch.stack(
+            [torch.cos(e) * torch.sin(a), torch.sin(e), torch.cos(e) * torch.cos(a)], -1
+        )
         up = torch.zeros(3, dtype=dtype, device=device)
         up[1] = 1.0
         return cls(look_at(eye, target, up), perspective(fov_t, aspect, znear, zfar), znear, zfar)
@@ -112,19 +118,25 @@ class Camera:
 
     def to(self, device=None, dtype=None) -> "Camera":
         """On ``device`` (from the host without waiting: :func:`~optimizer.device.upload`)."""
+
         def move(m: Tensor) -> Tensor:
             m = m.to(dtype) if dtype is not None else m
             return upload(m, device) if device is not None else m
+
         return dataclasses.replace(self, view=move(self.view), projection=move(self.projection))
 
     def __getitem__(self, index) -> "Camera":
-        return dataclasses.replace(self, view=self.view[index].reshape(-1, 4, 4),
-                                   projection=self.projection[index].reshape(-1, 4, 4))
+        return dataclasses.replace(
+            self,
+            view=self.view[index].reshape(-1, 4, 4),
+            projection=self.projection[index].reshape(-1, 4, 4),
+        )
 
     @staticmethod
-    def pixel_centres_ndc(height: int, width: int, dtype=torch.float32, device=None) -> tuple[Tensor, Tensor]:
+    def pixel_centres_ndc(
+        height: int, width: int, dtype=torch.float32, device=None
+    ) -> tuple[Tensor, Tensor]:
         """NDC x ``(W,)`` of the columns and NDC y ``(H,)`` of the rows."""
         j = torch.arange(width, dtype=dtype, device=device)
         i = torch.arange(height, dtype=dtype, device=device)
         return 2 * (j + 0.5) / width - 1, 1 - 2 * (i + 0.5) / height
-

@@ -29,7 +29,14 @@ from torch import Tensor
 from ..device import upload
 from .camera import Camera
 
-__all__ = ["Fragments", "rasterize", "project", "face_candidates", "budget_candidates", "CandidateBudget"]
+__all__ = [
+    "Fragments",
+    "rasterize",
+    "project",
+    "face_candidates",
+    "budget_candidates",
+    "CandidateBudget",
+]
 
 #: default bound on (face, pixel) pairs processed at once
 MAX_CANDIDATES = 1 << 22
@@ -82,7 +89,13 @@ def _boxes(corners: Tensor, valid: Tensor, height: int, width: int, pad: float):
     c1 = torch.floor(hi[:, 0]).clamp(-1, width - 1).long()
     r0 = torch.ceil(lo[:, 1]).clamp(0, height - 1).long()
     r1 = torch.floor(hi[:, 1]).clamp(-1, height - 1).long()
-    inside = valid & (hi[:, 0] >= 0) & (lo[:, 0] <= width - 1) & (hi[:, 1] >= 0) & (lo[:, 1] <= height - 1)
+    inside = (
+        valid
+        & (hi[:, 0] >= 0)
+        & (lo[:, 0] <= width - 1)
+        & (hi[:, 1] >= 0)
+        & (lo[:, 1] <= height - 1)
+    )
     box_w = (c1 - c0 + 1).clamp(min=0)
     box_h = (r1 - r0 + 1).clamp(min=0)
     counts = torch.where(inside, box_w * box_h, torch.zeros_like(box_w))
@@ -90,7 +103,11 @@ def _boxes(corners: Tensor, valid: Tensor, height: int, width: int, pad: float):
 
 
 def face_candidates(
-    corners: Tensor, valid: Tensor, height: int, width: int, pad: float = 0.0,
+    corners: Tensor,
+    valid: Tensor,
+    height: int,
+    width: int,
+    pad: float = 0.0,
     max_candidates: int = MAX_CANDIDATES,
 ) -> Iterator[tuple[Tensor, Tensor, Tensor]]:
     """Enumerate the pixels in each face's (padded) screen bounding box, in chunks.
@@ -120,7 +137,9 @@ def face_candidates(
         n = counts[start:stop]
         face = torch.repeat_interleave(f, n)
         offsets = torch.cumsum(n, 0) - n
-        local = torch.arange(int(n.sum()), device=corners.device) - torch.repeat_interleave(offsets, n)
+        local = torch.arange(int(n.sum()), device=corners.device) - torch.repeat_interleave(
+            offsets, n
+        )
         w = box_w[face]
         yield face, r0[face] + local // w, c0[face] + local % w
         start = stop
@@ -160,7 +179,12 @@ class CandidateBudget:
 
 
 def budget_candidates(
-    corners: Tensor, valid: Tensor, height: int, width: int, budget: CandidateBudget, pad: float = 0.0,
+    corners: Tensor,
+    valid: Tensor,
+    height: int,
+    width: int,
+    budget: CandidateBudget,
+    pad: float = 0.0,
     max_candidates: int = MAX_CANDIDATES,
 ) -> Iterator[tuple[Tensor, Tensor, Tensor, Tensor]]:
     """:func:`face_candidates` with sizes fixed by ``budget``: chunks of at most
@@ -188,7 +212,9 @@ def budget_candidates(
 
 def _edge(a: Tensor, b: Tensor, p: Tensor) -> Tensor:
     # twice the signed area of (a, b, p); positive when p is left of a->b in (col, row) space
-    return (b[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (p[..., 0] - a[..., 0])
+    return (b[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (
+        p[..., 0] - a[..., 0]
+    )
 
 
 def screen_barycentric(corners: Tensor, point: Tensor) -> tuple[Tensor, Tensor]:
@@ -197,7 +223,10 @@ def screen_barycentric(corners: Tensor, point: Tensor) -> tuple[Tensor, Tensor]:
     a, b, c = corners.unbind(1)
     area = _edge(a, b, c)
     safe = torch.where(area == 0, torch.ones_like(area), area)
-    bary = torch.stack([_edge(b, c, point), _edge(c, a, point), _edge(a, b, point)], -1) / safe[:, None]
+    bary = (
+        torch.stack([_edge(b, c, point), _edge(c, a, point), _edge(a, b, point)], -1)
+        / safe[:, None]
+    )
     return bary, area
 
 
@@ -210,8 +239,12 @@ def perspective_correct(bary: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def rasterize(
-    vertices: Tensor, faces: Tensor, camera: Camera, image_size: tuple[int, int] | int,
-    max_candidates: int = MAX_CANDIDATES, budget: CandidateBudget | None = None,
+    vertices: Tensor,
+    faces: Tensor,
+    camera: Camera,
+    image_size: tuple[int, int] | int,
+    max_candidates: int = MAX_CANDIDATES,
+    budget: CandidateBudget | None = None,
 ) -> Fragments:
     """Rasterise ``(B, V, 3)`` vertices with ``(F, 3)`` faces for ``B`` cameras.
 
@@ -231,7 +264,10 @@ def rasterize(
         valid = (corner_w > camera.znear).all(1)
         zbuf = torch.full((B * H * W,), empty, dtype=torch.int64, device=screen.device)
         if budget is None:
-            chunks = ((f, r, c, None) for f, r, c in face_candidates(corners, valid, H, W, max_candidates=max_candidates))
+            chunks = (
+                (f, r, c, None)
+                for f, r, c in face_candidates(corners, valid, H, W, max_candidates=max_candidates)
+            )
         else:
             chunks = budget_candidates(corners, valid, H, W, budget, max_candidates=max_candidates)
         for face, row, col, used in chunks:
@@ -270,7 +306,9 @@ def _winners_sparse(screen, w, faces, face_id, covered, B, H, W) -> Fragments:
     bary, depth = perspective_correct(bary, win_w)
     bary_img = screen.new_zeros(B * H * W, 3).index_put((pix,), bary)
     depth_img = screen.new_full((B * H * W,), -1.0).index_put((pix,), depth)
-    return Fragments(face_id.reshape(B, H, W), bary_img.reshape(B, H, W, 3), depth_img.reshape(B, H, W))
+    return Fragments(
+        face_id.reshape(B, H, W), bary_img.reshape(B, H, W, 3), depth_img.reshape(B, H, W)
+    )
 
 
 def _winners_dense(screen, w, faces, face_id, covered, B, H, W) -> Fragments:
@@ -293,4 +331,6 @@ def _winners_dense(screen, w, faces, face_id, covered, B, H, W) -> Fragments:
     bary, depth = perspective_correct(bary, win_w)
     bary_img = torch.where(hit, bary, torch.zeros_like(bary))
     depth_img = torch.where(covered, depth, torch.full_like(depth, -1.0))
-    return Fragments(face_id.reshape(B, H, W), bary_img.reshape(B, H, W, 3), depth_img.reshape(B, H, W))
+    return Fragments(
+        face_id.reshape(B, H, W), bary_img.reshape(B, H, W, 3), depth_img.reshape(B, H, W)
+    )

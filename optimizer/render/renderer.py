@@ -58,19 +58,27 @@ class RenderConfig:
         if isinstance(self.shading, dict):
             self.shading = ShadingConfig(**self.shading)
         if isinstance(self.silhouette_size, str) and self.silhouette_size != "mask":
-            raise ValueError(f"render.silhouette_size must be a size in pixels or \"mask\" (the reference masks' "
-                             f"resolution, render.render_size), got {self.silhouette_size!r}")
+            raise ValueError(
+                f'render.silhouette_size must be a size in pixels or "mask" (the reference masks\' '
+                f"resolution, render.render_size), got {self.silhouette_size!r}"
+            )
         for name in ("render_size", "latent_size", "silhouette_size"):
             value = getattr(self, name)
             if not isinstance(value, str) and value <= 0:
                 raise ValueError(f"render.{name} must be positive, got {value}")
         if self.candidate_budget not in ("auto", "fixed", "exact"):
-            raise ValueError(f"render.candidate_budget must be auto, fixed or exact, got {self.candidate_budget!r}")
+            raise ValueError(
+                f"render.candidate_budget must be auto, fixed or exact, got {self.candidate_budget!r}"
+            )
         if self.budget_headroom < 1.0:
-            raise ValueError(f"render.budget_headroom must be at least 1, got {self.budget_headroom}")
+            raise ValueError(
+                f"render.budget_headroom must be at least 1, got {self.budget_headroom}"
+            )
         if self.render_size % self.latent_size:
-            raise ValueError(f"render.render_size ({self.render_size}) must be a multiple of "
-                             f"render.latent_size ({self.latent_size})")
+            raise ValueError(
+                f"render.render_size ({self.render_size}) must be a multiple of "
+                f"render.latent_size ({self.latent_size})"
+            )
 
     @property
     def silhouette_pixels(self) -> int:
@@ -93,11 +101,11 @@ class Renderer:
         self.config = config or RenderConfig()
         self._compiled: dict[str, object] = {}
 
-
     @property
     def size(self) -> int:
         """The side of its square renders in pixels (``render.render_size``)."""
         return self.config.render_size
+
     def _fixed(self, name: str, eager, budget: CandidateBudget | None):
         """The compiled ``eager`` for a sized budget when ``compile`` is on (the first call,
         which sizes the budget by reading a count, stays eager), else ``eager``."""
@@ -111,18 +119,34 @@ class Renderer:
         c = self.config
         return Camera.orbit(azimuth, elevation, c.radius, fov=c.fov, device=device, dtype=dtype)
 
-    def rasterize(self, vertices: Tensor, faces: Tensor, camera: Camera, size: int | None = None,
-                  budget: CandidateBudget | None = None) -> Fragments:
+    def rasterize(
+        self,
+        vertices: Tensor,
+        faces: Tensor,
+        camera: Camera,
+        size: int | None = None,
+        budget: CandidateBudget | None = None,
+    ) -> Fragments:
         size = size or self.config.render_size
         fn = self._fixed("rasterize", rasterize, budget)
-        return fn(vertices, faces, camera, size, max_candidates=self.config.max_candidates, budget=budget)
+        return fn(
+            vertices, faces, camera, size, max_candidates=self.config.max_candidates, budget=budget
+        )
 
     def _downsampled(self, image: Tensor, fragments: Fragments, size: int) -> Render:
         alpha = fragments.mask.to(image.dtype)[:, None]
         return Render(downsample(image, size), downsample(alpha, size), fragments)
 
-    def features(self, vertices: Tensor, faces: Tensor, uv_coords: Tensor, uv_faces: Tensor,
-                 texture: Tensor, camera: Camera, fragments: Fragments | None = None) -> Render:
+    def features(
+        self,
+        vertices: Tensor,
+        faces: Tensor,
+        uv_coords: Tensor,
+        uv_faces: Tensor,
+        texture: Tensor,
+        camera: Camera,
+        fragments: Fragments | None = None,
+    ) -> Render:
         """Texture features ``(B, C, latent, latent)`` (zero where no face) and alpha.
 
         Fragments are detached from the geometry: the paper's hard rasterisation passes no
@@ -135,23 +159,45 @@ class Renderer:
         image = sample_texture(texture, uv) * fragments.mask[:, None].to(texture.dtype)
         return self._downsampled(image, fragments, self.config.latent_size)
 
-    def shading(self, vertices: Tensor, faces: Tensor, camera: Camera,
-                fragments: Fragments | None = None, size: int | None = None,
-                light_follows_camera: bool = False) -> Render:
+    def shading(
+        self,
+        vertices: Tensor,
+        faces: Tensor,
+        camera: Camera,
+        fragments: Fragments | None = None,
+        size: int | None = None,
+        light_follows_camera: bool = False,
+    ) -> Render:
         """Grey Lambert image ``(B, 3, size, size)`` (default: the latent size) and alpha; with
         ``light_follows_camera`` the light turns with each camera (``shade_lambert``)."""
         with torch.no_grad():
             if fragments is None:
                 fragments = self.rasterize(vertices.detach(), faces, camera)
             rotation = camera.view[:, :3, :3] if light_follows_camera else None
-            image = shade_lambert(vertices.detach(), faces, fragments, self.config.shading, rotation)
+            image = shade_lambert(
+                vertices.detach(), faces, fragments, self.config.shading, rotation
+            )
         return self._downsampled(image, fragments, size or self.config.latent_size)
 
-    def silhouette(self, vertices: Tensor, faces: Tensor, camera: Camera, size: int | None = None,
-                   budget: CandidateBudget | None = None) -> Tensor:
+    def silhouette(
+        self,
+        vertices: Tensor,
+        faces: Tensor,
+        camera: Camera,
+        size: int | None = None,
+        budget: CandidateBudget | None = None,
+    ) -> Tensor:
         """Soft silhouette ``(B, 1, size, size)``, differentiable in the vertices."""
         c = self.config
         fn = self._fixed("silhouette", soft_silhouette, budget)
-        alpha = fn(vertices, faces, camera, size or c.silhouette_pixels, sigma=c.sigma,
-                   faces_per_pixel=c.faces_per_pixel, max_candidates=c.max_candidates // 2, budget=budget)
+        alpha = fn(
+            vertices,
+            faces,
+            camera,
+            size or c.silhouette_pixels,
+            sigma=c.sigma,
+            faces_per_pixel=c.faces_per_pixel,
+            max_candidates=c.max_candidates // 2,
+            budget=budget,
+        )
         return alpha[:, None]

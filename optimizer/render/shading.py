@@ -36,8 +36,13 @@ def vertex_normals(vertices: Tensor, faces: Tensor) -> Tensor:
     return F.normalize(normals, dim=-1, eps=1e-20)
 
 
-def shade_lambert(vertices: Tensor, faces: Tensor, fragments: Fragments,
-                  config: ShadingConfig | None = None, view_rotation: Tensor | None = None) -> Tensor:
+def shade_lambert(
+    vertices: Tensor,
+    faces: Tensor,
+    fragments: Fragments,
+    config: ShadingConfig | None = None,
+    view_rotation: Tensor | None = None,
+) -> Tensor:
     """Grey shaded image ``(B, 3, H, W)`` in ``[0, 1]``, zero on background pixels.
 
     ``albedo * (ambient + diffuse * max(0, n . l))`` with interpolated vertex normals
@@ -51,7 +56,9 @@ def shade_lambert(vertices: Tensor, faces: Tensor, fragments: Fragments,
     normals = vertex_normals(vertices, faces)
     n = F.normalize(interpolate(normals, faces, fragments), dim=-1, eps=1e-20)  # (B, H, W, 3)
     if view_rotation is not None:
-        n = torch.einsum("bij,bhwj->bhwi", view_rotation.to(n.dtype), n)  # normals in eye coordinates
+        n = torch.einsum(
+            "bij,bhwj->bhwi", view_rotation.to(n.dtype), n
+        )  # normals in eye coordinates
     # the light as host numbers: a tensor copied to the GPU per render would make the host wait
     lx, ly, lz = config.light_direction
     norm = max(math.sqrt(lx * lx + ly * ly + lz * lz), 1e-12)  # no light: ambient only

@@ -25,8 +25,15 @@ from torch.utils.checkpoint import checkpoint
 
 from ..device import upload
 from .camera import Camera
-from .rasterize import (MAX_CANDIDATES, CandidateBudget, budget_candidates, face_candidates, perspective_correct,
-                        project, screen_barycentric)
+from .rasterize import (
+    MAX_CANDIDATES,
+    CandidateBudget,
+    budget_candidates,
+    face_candidates,
+    perspective_correct,
+    project,
+    screen_barycentric,
+)
 
 __all__ = ["soft_silhouette", "blur_radius_for"]
 
@@ -50,9 +57,13 @@ def _squared_distance_to_segment(p: Tensor, a: Tensor, b: Tensor) -> Tensor:
 
 def _signed_squared_distance(corners_ndc: Tensor, point_ndc: Tensor, inside: Tensor) -> Tensor:
     a, b, c = corners_ndc.unbind(1)
-    d = torch.minimum(torch.minimum(_squared_distance_to_segment(point_ndc, a, b),
-                                    _squared_distance_to_segment(point_ndc, b, c)),
-                      _squared_distance_to_segment(point_ndc, c, a))
+    d = torch.minimum(
+        torch.minimum(
+            _squared_distance_to_segment(point_ndc, a, b),
+            _squared_distance_to_segment(point_ndc, b, c),
+        ),
+        _squared_distance_to_segment(point_ndc, c, a),
+    )
     return torch.where(inside, -d, d)
 
 
@@ -108,17 +119,30 @@ def soft_silhouette(
     with torch.no_grad():
         ndc_flat = ndc.detach()[:, faces].reshape(B * F_, 3, 2)
         if budget is None:
-            candidates = ((f, r, c, None) for f, r, c in
-                          face_candidates(corners_px, valid, H, W, pad=pad_px, max_candidates=max_candidates))
+            candidates = (
+                (f, r, c, None)
+                for f, r, c in face_candidates(
+                    corners_px, valid, H, W, pad=pad_px, max_candidates=max_candidates
+                )
+            )
         else:
-            candidates = budget_candidates(corners_px, valid, H, W, budget, pad=pad_px, max_candidates=max_candidates)
+            candidates = budget_candidates(
+                corners_px, valid, H, W, budget, pad=pad_px, max_candidates=max_candidates
+            )
         for face, row, col, used in candidates:
             _, depth, keep = evaluate(face, row, col, ndc_flat[face], corner_w[face])
             pixel = (face // F_) * (H * W) + row * W + col
             if used is not None:
                 keep = keep & used
-                chunks.append((face, row, col, torch.where(keep, depth, torch.full_like(depth, math.inf)),
-                               torch.where(keep, pixel, torch.full_like(pixel, spare))))
+                chunks.append(
+                    (
+                        face,
+                        row,
+                        col,
+                        torch.where(keep, depth, torch.full_like(depth, math.inf)),
+                        torch.where(keep, pixel, torch.full_like(pixel, spare)),
+                    )
+                )
             else:
                 chunks.append((face[keep], row[keep], col[keep], depth[keep], pixel[keep]))
     if not chunks:
@@ -132,8 +156,18 @@ def soft_silhouette(
             pixel = torch.where(nearest, pixel, torch.full_like(pixel, spare))
 
     # pass 2 (with grad): distances of the kept candidates, accumulated as log(1 - p)
-    log_transparency = _accumulated_log_transparency(ndc, faces, F_, (face, row, col, pixel), scale, shift,
-                                                     corners_px, sigma, spare + 1, max_candidates)
+    log_transparency = _accumulated_log_transparency(
+        ndc,
+        faces,
+        F_,
+        (face, row, col, pixel),
+        scale,
+        shift,
+        corners_px,
+        sigma,
+        spare + 1,
+        max_candidates,
+    )
     return (1.0 - torch.exp(log_transparency[:spare])).reshape(B, H, W)
 
 
@@ -149,8 +183,18 @@ def nearest_in_depth(depth: Tensor, pixel: Tensor, k: int) -> Tensor:
     return rank < k
 
 
-def _accumulated_log_transparency(ndc: Tensor, faces: Tensor, num_faces: int, pairs, scale: Tensor, shift: Tensor,
-                                  corners_px: Tensor, sigma: float, pixels: int, step: int) -> Tensor:
+def _accumulated_log_transparency(
+    ndc: Tensor,
+    faces: Tensor,
+    num_faces: int,
+    pairs,
+    scale: Tensor,
+    shift: Tensor,
+    corners_px: Tensor,
+    sigma: float,
+    pixels: int,
+    step: int,
+) -> Tensor:
     """``(pixels,)``: sum of ``log(1 - p)`` over the (face, row, col, pixel) ``pairs``, in chunks of
     ``step``. With many pairs each chunk is checkpointed: backward recomputes its distances
     instead of keeping every intermediate of millions of pairs alive (a 512 px silhouette stays
@@ -159,18 +203,42 @@ def _accumulated_log_transparency(ndc: Tensor, faces: Tensor, num_faces: int, pa
     log_transparency = ndc.new_zeros(pixels)
     recompute = len(face) > CHECKPOINT_PAIRS
     for s in range(0, len(face), step):
-        f, r, c, px = face[s:s + step], row[s:s + step], col[s:s + step], pixel[s:s + step]
+        f, r, c, px = face[s : s + step], row[s : s + step], col[s : s + step], pixel[s : s + step]
         if ndc.requires_grad and recompute:
-            log_p = checkpoint(_log_transparency, ndc, faces, num_faces, f, r, c, scale, shift, corners_px, sigma,
-                               use_reentrant=False)
+            log_p = checkpoint(
+                _log_transparency,
+                ndc,
+                faces,
+                num_faces,
+                f,
+                r,
+                c,
+                scale,
+                shift,
+                corners_px,
+                sigma,
+                use_reentrant=False,
+            )
         else:
-            log_p = _log_transparency(ndc, faces, num_faces, f, r, c, scale, shift, corners_px, sigma)
+            log_p = _log_transparency(
+                ndc, faces, num_faces, f, r, c, scale, shift, corners_px, sigma
+            )
         log_transparency = log_transparency.index_add(0, px, log_p)
     return log_transparency
 
 
-def _log_transparency(ndc: Tensor, faces: Tensor, num_faces: int, face: Tensor, row: Tensor, col: Tensor,
-                      scale: Tensor, shift: Tensor, corners_px: Tensor, sigma: float) -> Tensor:
+def _log_transparency(
+    ndc: Tensor,
+    faces: Tensor,
+    num_faces: int,
+    face: Tensor,
+    row: Tensor,
+    col: Tensor,
+    scale: Tensor,
+    shift: Tensor,
+    corners_px: Tensor,
+    sigma: float,
+) -> Tensor:
     """``log(1 - p)`` of candidate pairs; ``face`` indexes the flattened ``(B * F)`` faces."""
     corners_ndc = ndc[(face // num_faces)[:, None], faces[face % num_faces]]  # (N, 3, 2)
     point_px = torch.stack([col, row], -1).to(ndc.dtype)

@@ -47,8 +47,13 @@ def sample_texture(texture: Tensor, uv: Tensor) -> Tensor:
     """Bilinear lookup: ``texture (B or 1, C, h, w)``, ``uv (B, H, W, 2)`` -> ``(B, C, H, W)``."""
     B = uv.shape[0]
     grid = torch.stack([2 * uv[..., 0] - 1, 1 - 2 * uv[..., 1]], -1).to(texture.dtype)
-    return F.grid_sample(texture.expand(B, -1, -1, -1), grid, mode="bilinear",
-                         padding_mode="border", align_corners=False)
+    return F.grid_sample(
+        texture.expand(B, -1, -1, -1),
+        grid,
+        mode="bilinear",
+        padding_mode="border",
+        align_corners=False,
+    )
 
 
 def downsample(image: Tensor, size: int | tuple[int, int]) -> Tensor:

@@ -22,8 +22,22 @@ import dataclasses
 
 import numpy as np
 
-__all__ = ["SKIN_COLOURS", "HAIR_COLOURS", "HEADWEAR", "HAIR", "HELD_OUT", "Attributes", "is_held_out",
-           "draw_attributes", "caption", "canonical_caption", "all_combinations", "geometry_caption", "caption_words", "WORLD_WORDS"]
+__all__ = [
+    "SKIN_COLOURS",
+    "HAIR_COLOURS",
+    "HEADWEAR",
+    "HAIR",
+    "HELD_OUT",
+    "Attributes",
+    "is_held_out",
+    "draw_attributes",
+    "caption",
+    "canonical_caption",
+    "all_combinations",
+    "geometry_caption",
+    "caption_words",
+    "WORLD_WORDS",
+]
 
 #: named skin colours and the RGB (linear, in [0, 1]) their texture is built around
 SKIN_COLOURS: dict[str, tuple[float, float, float]] = {
@@ -62,10 +76,15 @@ class Attributes:
 
 def is_held_out(skin: str, headwear: str, hair: str) -> bool:
     """True when ``(skin, headwear, hair)`` matches a :data:`HELD_OUT` pattern."""
-    return any(all(p is None or p == v for p, v in zip(pattern, (skin, headwear, hair))) for pattern in HELD_OUT)
+    return any(
+        all(p is None or p == v for p, v in zip(pattern, (skin, headwear, hair)))
+        for pattern in HELD_OUT
+    )
 
 
-def draw_attributes(rng: np.random.Generator, textureless_share: float = 0.2, hat_share: float = 0.5) -> Attributes:
+def draw_attributes(
+    rng: np.random.Generator, textureless_share: float = 0.2, hat_share: float = 0.5
+) -> Attributes:
     """One training draw: uniform skin and hair, a hat with ``hat_share``, grey with
     ``textureless_share``; held-out combinations are redrawn (rejection keeps every allowed
     combination equally likely)."""
@@ -102,7 +121,9 @@ def caption(attributes: Attributes, rng: np.random.Generator) -> str:
     if attributes.textureless:
         return geometry_caption(attributes.headwear, rng)
     template = _TEMPLATES[int(rng.integers(len(_TEMPLATES)))]
-    hat_phrase = _HAT_PHRASES[int(rng.integers(len(_HAT_PHRASES)))] if attributes.headwear == "hat" else ""
+    hat_phrase = (
+        _HAT_PHRASES[int(rng.integers(len(_HAT_PHRASES)))] if attributes.headwear == "hat" else ""
+    )
     hair_phrase = f"with {attributes.hair} hair" if attributes.hair != "bald" else ""
     hat_first = bool(hat_phrase and hair_phrase and rng.random() < 0.5)
     return _compose(template, attributes, hat_phrase, hair_phrase, hat_first)
@@ -113,17 +134,28 @@ def canonical_caption(attributes: Attributes) -> str:
     template and hat phrase, hair before hat ("a photo of the face of a blue person wearing
     a hat")."""
     if attributes.textureless:
-        return _GEOMETRY_TEMPLATES[0].format(extra=f" {_HAT_PHRASES[0]}" if attributes.headwear == "hat" else "")
+        return _GEOMETRY_TEMPLATES[0].format(
+            extra=f" {_HAT_PHRASES[0]}" if attributes.headwear == "hat" else ""
+        )
     hair_phrase = f"with {attributes.hair} hair" if attributes.hair != "bald" else ""
-    return _compose(_TEMPLATES[0], attributes, _HAT_PHRASES[0] if attributes.headwear == "hat" else "",
-                    hair_phrase, False)
+    return _compose(
+        _TEMPLATES[0],
+        attributes,
+        _HAT_PHRASES[0] if attributes.headwear == "hat" else "",
+        hair_phrase,
+        False,
+    )
 
 
-def _compose(template: str, attributes: Attributes, hat_phrase: str, hair_phrase: str, hat_first: bool) -> str:
+def _compose(
+    template: str, attributes: Attributes, hat_phrase: str, hair_phrase: str, hat_first: bool
+) -> str:
     subject = f"{attributes.skin} person"
     if attributes.hair == "bald":
         subject = f"bald {subject}"
-    phrases = [p for p in ((hat_phrase, hair_phrase) if hat_first else (hair_phrase, hat_phrase)) if p]
+    phrases = [
+        p for p in ((hat_phrase, hair_phrase) if hat_first else (hair_phrase, hat_phrase)) if p
+    ]
     extra = "".join(f" {p}" if i == 0 else f" and {p}" for i, p in enumerate(phrases))
     return _articles(template.format(subject=subject, extra=extra))
 
@@ -139,8 +171,10 @@ def all_combinations(textureless: bool = False) -> list[Attributes]:
 def _articles(text: str) -> str:
     """'a' before a vowel becomes 'an' ("an orange person")."""
     words = text.split(" ")
-    return " ".join("an" if w == "a" and i + 1 < len(words) and words[i + 1][:1] in "aeiou" else w
-                    for i, w in enumerate(words))
+    return " ".join(
+        "an" if w == "a" and i + 1 < len(words) and words[i + 1][:1] in "aeiou" else w
+        for i, w in enumerate(words)
+    )
 
 
 def geometry_caption(headwear: str, rng: np.random.Generator) -> str:
@@ -160,12 +194,24 @@ def caption_words(text: str) -> dict[str, str | bool | None]:
         if w in HAIR_COLOURS and words[i + 1] == "hair":
             hair = w
     textureless = any(w in ("textureless", "grey") for w in words)
-    return {"skin": skins[0] if len(skins) == 1 else (None if not skins else "several"), "hair": hair,
-            "hat": "hat" in words, "textureless": textureless}
+    return {
+        "skin": skins[0] if len(skins) == 1 else (None if not skins else "several"),
+        "hair": hair,
+        "hat": "hat" in words,
+        "textureless": textureless,
+    }
 
 
 #: every word the captions use (the tokenizer makes each one token)
-WORLD_WORDS: tuple[str, ...] = tuple(sorted({
-    w for t in (*_TEMPLATES, *_GEOMETRY_TEMPLATES, *_HAT_PHRASES)
-    for w in t.replace("{subject}", " ").replace("{extra}", " ").split()
-} | set(SKIN_COLOURS) | set(HAIR_COLOURS) | {"person", "bald", "with", "hair", "and", "an"}))
+WORLD_WORDS: tuple[str, ...] = tuple(
+    sorted(
+        {
+            w
+            for t in (*_TEMPLATES, *_GEOMETRY_TEMPLATES, *_HAT_PHRASES)
+            for w in t.replace("{subject}", " ").replace("{extra}", " ").split()
+        }
+        | set(SKIN_COLOURS)
+        | set(HAIR_COLOURS)
+        | {"person", "bald", "with", "hair", "and", "an"}
+    )
+)

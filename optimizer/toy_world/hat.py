@@ -60,7 +60,9 @@ class Hat:
         """``(B, H, 3)`` hat vertices over posed ``(B, V, 3)`` head vertices and their unit
         normals. Where ``worn`` ``(B,)`` is False every hat vertex collapses to the origin
         (inside the head): its faces have no area and never rasterise."""
-        shell = head_vertices[:, self.vertex_map] + self.thickness * head_normals[:, self.vertex_map]
+        shell = (
+            head_vertices[:, self.vertex_map] + self.thickness * head_normals[:, self.vertex_map]
+        )
         return shell * worn.to(shell.dtype)[:, None, None]
 
 
@@ -82,5 +84,8 @@ def build_hat(arrays: HeadArrays, thickness: float) -> Hat:
     used = np.unique(faces)
     remap = np.full(arrays.num_vertices, -1, np.int64)
     remap[used] = np.arange(len(used))
-    return Hat(torch.as_tensor(used, dtype=torch.long), torch.as_tensor(remap[faces], dtype=torch.long),
-               float(thickness))
+    return Hat(
+        torch.as_tensor(used, dtype=torch.long),
+        torch.as_tensor(remap[faces], dtype=torch.long),
+        float(thickness),
+    )

@@ -43,11 +43,12 @@ from .attributes import SKIN_COLOURS, Attributes, canonical_caption
 
 __all__ = ["Run", "plan", "face_colour", "crown_height", "measure", "world_prompt", "candidates"]
 
+
 def world_prompt(attributes: Attributes) -> str:
     """The prompt a user types for ``attributes`` (the canonical caption without the
     guidance's prefix "a photo of the face of ")."""
     text = canonical_caption(attributes)
-    return text[len(PREFIX):] if text.startswith(PREFIX) else text
+    return text[len(PREFIX) :] if text.startswith(PREFIX) else text
 
 
 def candidates() -> list[str]:
@@ -72,12 +73,25 @@ GROUPS: dict[str, tuple[str, ...]] = {
     "no_seg": ("--ablate", "seg"),
     "no_schedule": ("--ablate", "schedule"),
     "no_shading": ("--ablate", "shading"),
-    "csd": ("--set", "guidance.method=\"csd\""),
-    "nfsd": ("--set", "guidance.method=\"nfsd\""),
-    "mask_silhouette": ("--set", "render.silhouette_size=\"mask\""),
-    "quality": ("--preset", "quality", "--set", "schedule.iterations=400", "--set", "schedule.texture_warmup=120",
-                "--set", "schedule.dual_block=80", "--set", "schedule.texture_block=40",
-                "--set", "schedule.mask_every=40", "--set", "schedule.alpha_ramp=80"),
+    "csd": ("--set", 'guidance.method="csd"'),
+    "nfsd": ("--set", 'guidance.method="nfsd"'),
+    "mask_silhouette": ("--set", 'render.silhouette_size="mask"'),
+    "quality": (
+        "--preset",
+        "quality",
+        "--set",
+        "schedule.iterations=400",
+        "--set",
+        "schedule.texture_warmup=120",
+        "--set",
+        "schedule.dual_block=80",
+        "--set",
+        "schedule.texture_block=40",
+        "--set",
+        "schedule.mask_every=40",
+        "--set",
+        "schedule.alpha_ramp=80",
+    ),
 }
 
 
@@ -103,12 +117,18 @@ def plan(seeds: tuple[int, ...] = (0, 1), prompts=MAIN_PROMPTS, groups=tuple(GRO
     return runs
 
 
-def _generate_command(run: Run, out: Path, model: str | None, iterations: int | None = None) -> list[str]:
+def _generate_command(
+    run: Run, out: Path, model: str | None, iterations: int | None = None
+) -> list[str]:
     args = GROUPS[run.group]
-    if iterations is not None:  # the schedule scaled to it (a quick look; the table uses the preset's)
+    if (
+        iterations is not None
+    ):  # the schedule scaled to it (a quick look; the table uses the preset's)
         args = _drop_schedule(args) + ("--iterations", str(iterations))
     preset = () if "--preset" in args else ("--preset", "toy")
-    command = optimiser_command(sys.executable, "generate", run.prompt, *preset, *args, "--seed", run.seed, "--out", out)
+    command = optimiser_command(
+        sys.executable, "generate", run.prompt, *preset, *args, "--seed", run.seed, "--out", out
+    )
     if model is not None:
         command += ["--model", model]
     if "--preset" in args:  # another preset: the world's model, masks and sizes given explicitly
@@ -138,14 +158,27 @@ def _measure_edit(out: Path, runs: list[Run], model: str | None) -> dict | None:
     if source is None:
         return None
     edited = out / "avatars" / f"edit-{world_prompt(EDIT[1]).replace(' ', '_')}-from-{source.name}"
-    command = optimiser_command(sys.executable, "edit", out / "avatars" / source.name, world_prompt(EDIT[1]),
-                                "--out", edited, *(["--model", model] if model else []))
+    command = optimiser_command(
+        sys.executable,
+        "edit",
+        out / "avatars" / source.name,
+        world_prompt(EDIT[1]),
+        "--out",
+        edited,
+        *(["--model", model] if model else []),
+    )
     seconds = None
     if not (edited / META_FILE).is_file():
         seconds = _run_logged(command, out / "logs" / f"{edited.name}.log", 1)
     before, after = face_colour(out / "avatars" / source.name), face_colour(edited)
-    return {"source": source.name, "prompt": world_prompt(EDIT[1]), "bundle": edited.name, "seconds": seconds,
-            "before": before, "after": after}
+    return {
+        "source": source.name,
+        "prompt": world_prompt(EDIT[1]),
+        "bundle": edited.name,
+        "seconds": seconds,
+        "before": before,
+        "after": after,
+    }
 
 
 def _drop_schedule(args: tuple[str, ...]) -> tuple[str, ...]:
@@ -167,7 +200,9 @@ def _run_logged(command: list[str], log: Path, threads: int) -> float:
     with open(log, "w") as fh:
         done = subprocess.run(command, stdout=fh, stderr=subprocess.STDOUT, env=env)
     if done.returncode != 0:
-        raise RuntimeError(f"{' '.join(command[2:5])} failed (exit {done.returncode}); its output is in {log}")
+        raise RuntimeError(
+            f"{' '.join(command[2:5])} failed (exit {done.returncode}); its output is in {log}"
+        )
     return time.perf_counter() - start
 
 
@@ -212,12 +247,22 @@ def face_colour(bundle_folder: str | Path, points: int = 6, region: str = "face"
     x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
     x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
     fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    rgb = ((1 - fx) * (1 - fy) * texture[y0, x0] + fx * (1 - fy) * texture[y0, x1]
-           + (1 - fx) * fy * texture[y1, x0] + fx * fy * texture[y1, x1])
+    rgb = (
+        (1 - fx) * (1 - fy) * texture[y0, x0]
+        + fx * (1 - fy) * texture[y0, x1]
+        + (1 - fx) * fy * texture[y1, x0]
+        + fx * fy * texture[y1, x1]
+    )
     weights = np.repeat(area, points)
     mean = (rgb * weights[:, None]).sum(0) / weights.sum()
-    distances = {name: float(np.linalg.norm(mean - np.array(c))) for name, c in SKIN_COLOURS.items()}
-    return {"rgb": [float(c) for c in mean], "distances": distances, "nearest": min(distances, key=distances.get)}
+    distances = {
+        name: float(np.linalg.norm(mean - np.array(c))) for name, c in SKIN_COLOURS.items()
+    }
+    return {
+        "rgb": [float(c) for c in mean],
+        "distances": distances,
+        "nearest": min(distances, key=distances.get),
+    }
 
 
 def crown_height(bundle_folder: str | Path) -> float:
@@ -242,8 +287,16 @@ def _template_crown() -> tuple[float, float]:
 
 
 # -- the whole measurement ----------------------------------------------------------------------
-def measure(out: str | Path, runs: list[Run] | None = None, jobs: int = 2, renders: int = 100,
-            model: str | None = None, report=print, edit: bool = True, iterations: int | None = None) -> dict:
+def measure(
+    out: str | Path,
+    runs: list[Run] | None = None,
+    jobs: int = 2,
+    renders: int = 100,
+    model: str | None = None,
+    report=print,
+    edit: bool = True,
+    iterations: int | None = None,
+) -> dict:
     """Generate every run (``jobs`` at a time, one thread each), evaluate each group, measure;
     with ``edit``, one ``diffhead edit`` (:data:`EDIT`); writes ``OUT/measurements.json`` and
     returns it."""
@@ -275,29 +328,57 @@ def measure(out: str | Path, runs: list[Run] | None = None, jobs: int = 2, rende
     for group in dict.fromkeys(r.group for r in runs):
         chosen = [r for r in runs if r.group == group]
         evaluation = out / f"evaluate-{group}.json"
-        command = optimiser_command(sys.executable, "evaluate", *(out / "avatars" / r.name for r in chosen),
-                                    "--clip", clip_model, "--candidates", out / "candidates.txt", "--renders", renders,
-                                    "--model", model or TOY_WORLD_MODEL, "--json", evaluation, "--overwrite",
-                                    progress=False)
+        command = optimiser_command(
+            sys.executable,
+            "evaluate",
+            *(out / "avatars" / r.name for r in chosen),
+            "--clip",
+            clip_model,
+            "--candidates",
+            out / "candidates.txt",
+            "--renders",
+            renders,
+            "--model",
+            model or TOY_WORLD_MODEL,
+            "--json",
+            evaluation,
+            "--overwrite",
+            progress=False,
+        )
         if not evaluation.is_file():
             _run_logged(command, out / "logs" / f"evaluate-{group}.log", 2)
         evaluated = {row["bundle"]: row for row in json.loads(evaluation.read_text())["rows"]}
         for r in chosen:
             bundle = out / "avatars" / r.name
             colour = face_colour(bundle)
-            rows.append({"group": group, "name": r.name, "prompt": r.prompt, "seed": r.seed,
-                         "attributes": dataclasses.asdict(r.attributes),
-                         "r_precision": evaluated[str(bundle)]["scores"][clip_model],
-                         "landmarks": evaluated[str(bundle)].get("landmark_alignment"),
-                         "face_colour": colour, "colour_correct": colour["nearest"] == r.attributes.skin,
-                         "back_colour": face_colour(bundle, region="back"),
-                         "crown_height_m": crown_height(bundle), "seconds": seconds.get(r.name)})
+            rows.append(
+                {
+                    "group": group,
+                    "name": r.name,
+                    "prompt": r.prompt,
+                    "seed": r.seed,
+                    "attributes": dataclasses.asdict(r.attributes),
+                    "r_precision": evaluated[str(bundle)]["scores"][clip_model],
+                    "landmarks": evaluated[str(bundle)].get("landmark_alignment"),
+                    "face_colour": colour,
+                    "colour_correct": colour["nearest"] == r.attributes.skin,
+                    "back_colour": face_colour(bundle, region="back"),
+                    "crown_height_m": crown_height(bundle),
+                    "seconds": seconds.get(r.name),
+                }
+            )
     result_edit = _measure_edit(out, runs, model) if edit else None
     base, margin = _template_crown()
     for row in rows:
         row["crown_share"] = row["crown_height_m"] / margin
-    result = {"crown_margin_m": margin, "template_crown_m": base, "renders": renders, "rows": rows,
-              "groups": summarise(rows), "edit": result_edit}
+    result = {
+        "crown_margin_m": margin,
+        "template_crown_m": base,
+        "renders": renders,
+        "rows": rows,
+        "groups": summarise(rows),
+        "edit": result_edit,
+    }
     with atomic_write(out / "measurements.json", "w") as fh:
         json.dump(result, fh, indent=1)
     return result
@@ -317,11 +398,17 @@ def summarise(rows: list[dict]) -> dict:
             "color_r_precision": float(np.mean([r["r_precision"]["color"] for r in chosen])),
             "geo_r_precision": float(np.mean([r["r_precision"]["geo"] for r in chosen])),
             "colour_correct": float(np.mean([r["colour_correct"] for r in chosen])),
-            "colour_distance": float(np.mean([r["face_colour"]["distances"][r["attributes"]["skin"]]
-                                              for r in chosen])),
+            "colour_distance": float(
+                np.mean([r["face_colour"]["distances"][r["attributes"]["skin"]] for r in chosen])
+            ),
             # bald prompts only: the back of a head with hair is the hair's colour
-            "back_distance": _mean_or_none([r["back_colour"]["distances"][r["attributes"]["skin"]] for r in chosen
-                                            if r["attributes"]["hair"] == "bald"]),
+            "back_distance": _mean_or_none(
+                [
+                    r["back_colour"]["distances"][r["attributes"]["skin"]]
+                    for r in chosen
+                    if r["attributes"]["hair"] == "bald"
+                ]
+            ),
             **_landmark_summary([r.get("landmarks") or {} for r in chosen]),
             "crown_share_hat": float(np.mean(hat)) if hat else None,
             "crown_share_no_hat": float(np.mean(none)) if none else None,
@@ -337,8 +424,10 @@ def _landmark_summary(alignments: list[dict]) -> dict:
     if not measured:
         return {"face_detected": None, "landmark_px": None}
     found = sum(a["detected"] for a in measured) / sum(a["renders"] for a in measured)
-    return {"face_detected": float(found), "landmark_px": _mean_or_none([a["px"] for a in measured
-                                                                        if a.get("px") is not None])}
+    return {
+        "face_detected": float(found),
+        "landmark_px": _mean_or_none([a["px"] for a in measured if a.get("px") is not None]),
+    }
 
 
 def _mean_or_none(values: list[float]) -> float | None:
@@ -346,20 +435,24 @@ def _mean_or_none(values: list[float]) -> float | None:
 
 
 def markdown(result: dict) -> str:
-    lines = ["| Group | Avatars | Color R-Prec. | Geo R-Prec. | Face colour nearest | Face to named | "
-             "Back to named (bald) | Crown, hat | Crown, no hat | Face detected | Landmarks (px) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| Group | Avatars | Color R-Prec. | Geo R-Prec. | Face colour nearest | Face to named | "
+        "Back to named (bald) | Crown, hat | Crown, no hat | Face detected | Landmarks (px) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
 
     def pct(v):
         return "-" if v is None else f"{100 * v:.0f} %"
 
     for group, g in result["groups"].items():
-        lines.append(f"| {group} | {g['avatars']} | {pct(g['color_r_precision'])} | {pct(g['geo_r_precision'])} | "
-                     f"{pct(g['colour_correct'])} | {g['colour_distance']:.3f} | "
-                     f"{'-' if g['back_distance'] is None else format(g['back_distance'], '.3f')} | "
-                     f"{pct(g['crown_share_hat'])} | "
-                     f"{pct(g['crown_share_no_hat'])} | {pct(g.get('face_detected'))} | "
-                     f"{'-' if g.get('landmark_px') is None else format(g['landmark_px'], '.1f')} |")
+        lines.append(
+            f"| {group} | {g['avatars']} | {pct(g['color_r_precision'])} | {pct(g['geo_r_precision'])} | "
+            f"{pct(g['colour_correct'])} | {g['colour_distance']:.3f} | "
+            f"{'-' if g['back_distance'] is None else format(g['back_distance'], '.3f')} | "
+            f"{pct(g['crown_share_hat'])} | "
+            f"{pct(g['crown_share_no_hat'])} | {pct(g.get('face_detected'))} | "
+            f"{'-' if g.get('landmark_px') is None else format(g['landmark_px'], '.1f')} |"
+        )
     return "\n".join(lines)
 
 
@@ -370,11 +463,15 @@ def _png(image, path: Path) -> Path:
     from ..atomic import atomic_write
 
     with atomic_write(path) as fh:
-        Image.fromarray((np.asarray(image) * 255 + 0.5).clip(0, 255).astype(np.uint8)).save(fh, format="PNG")
+        Image.fromarray((np.asarray(image) * 255 + 0.5).clip(0, 255).astype(np.uint8)).save(
+            fh, format="PNG"
+        )
     return path
 
 
-def views_strip(bundle_folder: str | Path, azimuths=(0.0,), size: int = 128, geometry: bool = False) -> np.ndarray:
+def views_strip(
+    bundle_folder: str | Path, azimuths=(0.0,), size: int = 128, geometry: bool = False
+) -> np.ndarray:
     """``(size [x 2], size x len(azimuths), 3)`` the baked avatar at the neutral face over
     white, one view per azimuth (and the textureless render below with ``geometry``)."""
     import torch
@@ -400,8 +497,18 @@ def pictures(out: str | Path, result: dict, group: str = "main") -> dict[str, Pa
     seeds = sorted({r["seed"] for r in rows})
     by = {(r["prompt"], r["seed"]): out / "avatars" / r["name"] for r in rows}
     blank = np.ones((128, 256, 3))
-    grid = np.concatenate([np.concatenate([views_strip(by[p, s], (0.0, 30.0)) if (p, s) in by else blank
-                                           for s in seeds], 1) for p in prompts], 0)
+    grid = np.concatenate(
+        [
+            np.concatenate(
+                [views_strip(by[p, s], (0.0, 30.0)) if (p, s) in by else blank for s in seeds], 1
+            )
+            for p in prompts
+        ],
+        0,
+    )
     first = by[prompts[0], seeds[0]]
     turntable = views_strip(first, tuple(range(0, 360, 45)), geometry=True)
-    return {"grid": _png(grid, out / "grid.png"), "turntable": _png(turntable, out / "turntable.png")}
+    return {
+        "grid": _png(grid, out / "grid.png"),
+        "turntable": _png(turntable, out / "turntable.png"),
+    }

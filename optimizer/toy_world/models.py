@@ -32,13 +32,25 @@ import torch
 
 from .attributes import WORLD_WORDS
 
-__all__ = ["ModelsConfig", "build_tokenizer", "build_vae", "build_unet", "text_encoder_of", "build_scheduler",
-           "build_clip", "save_clip", "save_pipeline", "replace_folder", "TOKENIZER_WORDS"]
+__all__ = [
+    "ModelsConfig",
+    "build_tokenizer",
+    "build_vae",
+    "build_unet",
+    "text_encoder_of",
+    "build_scheduler",
+    "build_clip",
+    "save_clip",
+    "save_pipeline",
+    "replace_folder",
+    "TOKENIZER_WORDS",
+]
 
 #: words the tokenizer keeps whole: the captions' and the training loop's view suffixes (CLIP's
 #: pre-tokenizer splits digits from letters, so "3d" is always "3" + "d": letters only here)
-TOKENIZER_WORDS: tuple[str, ...] = tuple(sorted(w for w in set(WORLD_WORDS) | {"front", "side", "back", "view"}
-                                                if w.isalpha()))
+TOKENIZER_WORDS: tuple[str, ...] = tuple(
+    sorted(w for w in set(WORLD_WORDS) | {"front", "side", "back", "view"} if w.isalpha())
+)
 
 
 @dataclasses.dataclass
@@ -68,9 +80,13 @@ class ModelsConfig:
         self.vae_channels = tuple(self.vae_channels)
         self.unet_channels = tuple(self.unet_channels)
         if len(self.vae_channels) != 4:
-            raise ValueError(f"toy models: vae_channels needs 4 blocks (SD's 8x downsampling), got {self.vae_channels}")
+            raise ValueError(
+                f"toy models: vae_channels needs 4 blocks (SD's 8x downsampling), got {self.vae_channels}"
+            )
         if self.image_size % 8:
-            raise ValueError(f"toy models: image_size must be a multiple of 8, got {self.image_size}")
+            raise ValueError(
+                f"toy models: image_size must be a multiple of 8, got {self.image_size}"
+            )
 
     @property
     def latent_size(self) -> int:
@@ -82,11 +98,13 @@ def _bpe_pieces(word: str, ranks: dict[tuple[str, str], int]) -> list[str]:
     """CLIP's BPE of one lower-case word (as ``CLIPTokenizer.bpe``): the lowest-ranked pair first."""
     pieces = list(word[:-1]) + [word[-1] + "</w>"]
     while len(pieces) > 1:
-        pairs = [(ranks.get((a, b), 1 << 30), i) for i, (a, b) in enumerate(zip(pieces, pieces[1:]))]
+        pairs = [
+            (ranks.get((a, b), 1 << 30), i) for i, (a, b) in enumerate(zip(pieces, pieces[1:]))
+        ]
         rank, i = min(pairs)
         if rank == 1 << 30:
             break
-        pieces = pieces[:i] + [pieces[i] + pieces[i + 1]] + pieces[i + 2:]
+        pieces = pieces[:i] + [pieces[i] + pieces[i + 1]] + pieces[i + 2 :]
     return pieces
 
 
@@ -134,12 +152,23 @@ def build_tokenizer(folder: str | os.PathLike, max_tokens: int = 32):
     folder.mkdir(parents=True, exist_ok=True)
     chars = list(_bytes_to_unicode().values())
     merges = world_merges()
-    tokens = chars + [c + "</w>" for c in chars] + [a + b for a, b in merges] + ["<|startoftext|>", "<|endoftext|>"]
+    tokens = (
+        chars
+        + [c + "</w>" for c in chars]
+        + [a + b for a, b in merges]
+        + ["<|startoftext|>", "<|endoftext|>"]
+    )
     vocab = {tok: i for i, tok in enumerate(dict.fromkeys(tokens))}
     (folder / "vocab.json").write_text(json.dumps(vocab))
-    (folder / "merges.txt").write_text("#version: 0.2\n" + "\n".join(f"{a} {b}" for a, b in merges) + "\n")
-    tokenizer = CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"), model_max_length=max_tokens,
-                              pad_token="<|endoftext|>")
+    (folder / "merges.txt").write_text(
+        "#version: 0.2\n" + "\n".join(f"{a} {b}" for a, b in merges) + "\n"
+    )
+    tokenizer = CLIPTokenizer(
+        str(folder / "vocab.json"),
+        str(folder / "merges.txt"),
+        model_max_length=max_tokens,
+        pad_token="<|endoftext|>",
+    )
     tokenizer.save_pretrained(folder)
     return tokenizer
 
@@ -149,9 +178,16 @@ def build_vae(config: ModelsConfig, scaling_factor: float = 0.18215):
     from diffusers import AutoencoderKL
 
     return AutoencoderKL(
-        in_channels=3, out_channels=3, latent_channels=4, layers_per_block=1, norm_num_groups=config.vae_groups,
-        block_out_channels=config.vae_channels, down_block_types=("DownEncoderBlock2D",) * 4,
-        up_block_types=("UpDecoderBlock2D",) * 4, sample_size=config.image_size, scaling_factor=scaling_factor,
+        in_channels=3,
+        out_channels=3,
+        latent_channels=4,
+        layers_per_block=1,
+        norm_num_groups=config.vae_groups,
+        block_out_channels=config.vae_channels,
+        down_block_types=("DownEncoderBlock2D",) * 4,
+        up_block_types=("UpDecoderBlock2D",) * 4,
+        sample_size=config.image_size,
+        scaling_factor=scaling_factor,
     )
 
 
@@ -159,11 +195,15 @@ def build_unet(config: ModelsConfig):
     from diffusers import UNet2DConditionModel
 
     return UNet2DConditionModel(
-        sample_size=config.latent_size, in_channels=4, out_channels=4, layers_per_block=1,
+        sample_size=config.latent_size,
+        in_channels=4,
+        out_channels=4,
+        layers_per_block=1,
         block_out_channels=config.unet_channels,
         down_block_types=("CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"),
         up_block_types=("UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"),
-        cross_attention_dim=config.clip_width, attention_head_dim=config.attention_head_dim,
+        cross_attention_dim=config.clip_width,
+        attention_head_dim=config.attention_head_dim,
         norm_num_groups=config.unet_groups,
     )
 
@@ -186,18 +226,35 @@ def build_clip(config: ModelsConfig, tokenizer):
     ``CLIPProcessor`` (resize and centre crop to ``clip_image_size``, CLIP's normalisation)."""
     from transformers import CLIPConfig, CLIPImageProcessor, CLIPModel, CLIPProcessor
 
-    text = dict(vocab_size=len(tokenizer), hidden_size=config.clip_width, intermediate_size=2 * config.clip_width,
-                num_hidden_layers=config.text_layers, num_attention_heads=config.clip_heads,
-                max_position_embeddings=config.max_tokens, bos_token_id=tokenizer.bos_token_id,
-                eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id)
-    vision = dict(hidden_size=config.clip_width, intermediate_size=2 * config.clip_width,
-                  num_hidden_layers=config.clip_layers, num_attention_heads=config.clip_heads,
-                  image_size=config.clip_image_size, patch_size=config.clip_patch)
-    model = CLIPModel(CLIPConfig(text_config=text, vision_config=vision, projection_dim=config.clip_projection))
+    text = dict(
+        vocab_size=len(tokenizer),
+        hidden_size=config.clip_width,
+        intermediate_size=2 * config.clip_width,
+        num_hidden_layers=config.text_layers,
+        num_attention_heads=config.clip_heads,
+        max_position_embeddings=config.max_tokens,
+        bos_token_id=tokenizer.bos_token_id,
+        eos_token_id=tokenizer.eos_token_id,
+        pad_token_id=tokenizer.pad_token_id,
+    )
+    vision = dict(
+        hidden_size=config.clip_width,
+        intermediate_size=2 * config.clip_width,
+        num_hidden_layers=config.clip_layers,
+        num_attention_heads=config.clip_heads,
+        image_size=config.clip_image_size,
+        patch_size=config.clip_patch,
+    )
+    model = CLIPModel(
+        CLIPConfig(text_config=text, vision_config=vision, projection_dim=config.clip_projection)
+    )
     size = config.clip_image_size
-    processor = CLIPProcessor(image_processor=CLIPImageProcessor(size={"shortest_edge": size},
-                                                                 crop_size={"height": size, "width": size}),
-                              tokenizer=tokenizer)
+    processor = CLIPProcessor(
+        image_processor=CLIPImageProcessor(
+            size={"shortest_edge": size}, crop_size={"height": size, "width": size}
+        ),
+        tokenizer=tokenizer,
+    )
     return model, processor
 
 
@@ -213,8 +270,16 @@ def build_scheduler():
     """SD 1.5's ``scheduler/scheduler_config.json`` (``stable-diffusion-v1-5``)."""
     from diffusers import PNDMScheduler
 
-    return PNDMScheduler(beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear", num_train_timesteps=1000,
-                         skip_prk_steps=True, set_alpha_to_one=False, steps_offset=1, prediction_type="epsilon")
+    return PNDMScheduler(
+        beta_start=0.00085,
+        beta_end=0.012,
+        beta_schedule="scaled_linear",
+        num_train_timesteps=1000,
+        skip_prk_steps=True,
+        set_alpha_to_one=False,
+        steps_offset=1,
+        prediction_type="epsilon",
+    )
 
 
 def replace_folder(staged: Path, target: Path) -> None:
@@ -229,8 +294,16 @@ def replace_folder(staged: Path, target: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def save_pipeline(folder: str | os.PathLike, vae, text_encoder, tokenizer, unet, scheduler=None,
-                  extra_files: dict[str, str] | None = None, clip=None) -> Path:
+def save_pipeline(
+    folder: str | os.PathLike,
+    vae,
+    text_encoder,
+    tokenizer,
+    unet,
+    scheduler=None,
+    extra_files: dict[str, str] | None = None,
+    clip=None,
+) -> Path:
     """Write a Stable Diffusion pipeline folder (safetensors) atomically: staged beside
     ``folder`` and renamed into place. ``extra_files``: name -> text written into it too;
     ``clip``: ``(model, processor)`` written to its ``clip`` subfolder (the pipeline's
@@ -241,9 +314,16 @@ def save_pipeline(folder: str | os.PathLike, vae, text_encoder, tokenizer, unet,
     folder.parent.mkdir(parents=True, exist_ok=True)
     staged = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".tmp"))
     try:
-        pipe = StableDiffusionPipeline(vae=vae, text_encoder=text_encoder, tokenizer=tokenizer, unet=unet,
-                                       scheduler=scheduler or build_scheduler(), safety_checker=None,
-                                       feature_extractor=None, requires_safety_checker=False)
+        pipe = StableDiffusionPipeline(
+            vae=vae,
+            text_encoder=text_encoder,
+            tokenizer=tokenizer,
+            unet=unet,
+            scheduler=scheduler or build_scheduler(),
+            safety_checker=None,
+            feature_extractor=None,
+            requires_safety_checker=False,
+        )
         pipe.save_pretrained(staged, safe_serialization=True)
         if clip is not None:
             save_clip(staged / "clip", *clip)

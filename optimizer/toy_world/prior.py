@@ -26,7 +26,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .attributes import HAIR, HEADWEAR, SKIN_COLOURS, Attributes, all_combinations, canonical_caption, is_held_out
+from .attributes import (
+    HAIR,
+    HEADWEAR,
+    SKIN_COLOURS,
+    Attributes,
+    all_combinations,
+    canonical_caption,
+    is_held_out,
+)
 
 __all__ = ["PriorCheckConfig", "classify", "check_prior", "default_prompts", "accuracy"]
 
@@ -53,9 +61,13 @@ def default_prompts() -> list[Attributes]:
                 if not is_held_out(skin, headwear, hair):
                     prompts.append(Attributes(skin, headwear, hair))
                     break
-    prompts += [Attributes("purple", "hat", "bald"), Attributes("purple", "hat", "white"),
-                Attributes("yellow", "none", "white"), Attributes("yellow", "hat", "white"),
-                Attributes("green", "none", "brown")]
+    prompts += [
+        Attributes("purple", "hat", "bald"),
+        Attributes("purple", "hat", "white"),
+        Attributes("yellow", "none", "white"),
+        Attributes("yellow", "hat", "white"),
+        Attributes("green", "none", "brown"),
+    ]
     return prompts + all_combinations(textureless=True)
 
 
@@ -74,7 +86,11 @@ def accuracy(wanted: list[Attributes], found: list[Attributes]) -> dict[str, flo
     out = {}
     for name in SCORED:
         pairs = [(w, f) for w, f in zip(wanted, found) if name == "headwear" or not w.textureless]
-        out[name] = None if not pairs else float(np.mean([getattr(w, name) == getattr(f, name) for w, f in pairs]))
+        out[name] = (
+            None
+            if not pairs
+            else float(np.mean([getattr(w, name) == getattr(f, name) for w, f in pairs]))
+        )
     return out
 
 
@@ -88,12 +104,20 @@ def _world_renders(prompt: Attributes, count: int, seed: int) -> Tensor:
 
 def faces_found(detect, images: Tensor) -> int:
     """How many of ``(N, 3, H, W)`` images in [0, 1] the detector finds a face in."""
-    return sum(detect((image.permute(1, 2, 0).clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)) is not None
-               for image in images)
+    return sum(
+        detect((image.permute(1, 2, 0).clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8))
+        is not None
+        for image in images
+    )
 
 
-def check_prior(model_dir: str | Path, prompts: list[Attributes] | None = None,
-                config: PriorCheckConfig | None = None, progress: bool = True, detect=None) -> dict:
+def check_prior(
+    model_dir: str | Path,
+    prompts: list[Attributes] | None = None,
+    config: PriorCheckConfig | None = None,
+    progress: bool = True,
+    detect=None,
+) -> dict:
     """Sample each prompt, classify; the report per prompt and per attribute, held in and held
     out, for the prior's samples and for the world's renders (module docstring); with ``detect``
     the faces found (``"faces"``). Also returns the samples (``"images"``: prompt caption ->
@@ -118,8 +142,14 @@ def check_prior(model_dir: str | Path, prompts: list[Attributes] | None = None,
         samples = []
         for start in range(0, config.per_prompt, config.batch):
             n = min(config.batch, config.per_prompt - start)
-            out = pipe(text, num_images_per_prompt=n, num_inference_steps=config.steps,
-                       guidance_scale=config.guidance_scale, generator=generator, output_type="pt").images
+            out = pipe(
+                text,
+                num_images_per_prompt=n,
+                num_inference_steps=config.steps,
+                guidance_scale=config.guidance_scale,
+                generator=generator,
+                output_type="pt",
+            ).images
             samples.append(out.float().clamp(0, 1))
         samples = torch.cat(samples)
         images[text] = samples
@@ -127,15 +157,31 @@ def check_prior(model_dir: str | Path, prompts: list[Attributes] | None = None,
         faces = None
         if detect is not None:
             with torch.no_grad():
-                round_trip = pipe.vae.decode(pipe.vae.encode(renders * 2 - 1).latent_dist.mean).sample
-            faces = {"samples": faces_found(detect, samples), "renders": faces_found(detect, renders),
-                     "vae_round_trip": faces_found(detect, (round_trip.float() + 1) / 2), "images": len(samples)}
-        rows.append({"faces": faces, "prompt": text, "held_out": (not prompt.textureless) and is_held_out(prompt.skin, prompt.headwear,
-                                                                                          prompt.hair),
-                     "textureless": prompt.textureless,
-                     "samples": [dataclasses.asdict(a) for a in classify(clip, samples, prompt.textureless)],
-                     "renders": [dataclasses.asdict(a) for a in classify(clip, renders, prompt.textureless)],
-                     "wanted": dataclasses.asdict(prompt)})
+                round_trip = pipe.vae.decode(
+                    pipe.vae.encode(renders * 2 - 1).latent_dist.mean
+                ).sample
+            faces = {
+                "samples": faces_found(detect, samples),
+                "renders": faces_found(detect, renders),
+                "vae_round_trip": faces_found(detect, (round_trip.float() + 1) / 2),
+                "images": len(samples),
+            }
+        rows.append(
+            {
+                "faces": faces,
+                "prompt": text,
+                "held_out": (not prompt.textureless)
+                and is_held_out(prompt.skin, prompt.headwear, prompt.hair),
+                "textureless": prompt.textureless,
+                "samples": [
+                    dataclasses.asdict(a) for a in classify(clip, samples, prompt.textureless)
+                ],
+                "renders": [
+                    dataclasses.asdict(a) for a in classify(clip, renders, prompt.textureless)
+                ],
+                "wanted": dataclasses.asdict(prompt),
+            }
+        )
 
     def summary(which: str, held_out: bool | None) -> dict:
         chosen = [r for r in rows if held_out is None or r["held_out"] == held_out]
@@ -144,18 +190,34 @@ def check_prior(model_dir: str | Path, prompts: list[Attributes] | None = None,
         return accuracy(wanted, found)
 
     counted = [r["faces"] for r in rows if r["faces"] is not None]
-    faces = ({which: sum(c[which] for c in counted) / sum(c["images"] for c in counted)
-              for which in ("samples", "renders", "vae_round_trip")} if counted else None)
+    faces = (
+        {
+            which: sum(c[which] for c in counted) / sum(c["images"] for c in counted)
+            for which in ("samples", "renders", "vae_round_trip")
+        }
+        if counted
+        else None
+    )
     return {
-        "model": model_dir, "config": dataclasses.asdict(config), "rows": rows, "faces": faces,
-        "accuracy": {which: {"all": summary(which, None), "held_in": summary(which, False),
-                             "held_out": summary(which, True)} for which in ("samples", "renders")},
+        "model": model_dir,
+        "config": dataclasses.asdict(config),
+        "rows": rows,
+        "faces": faces,
+        "accuracy": {
+            which: {
+                "all": summary(which, None),
+                "held_in": summary(which, False),
+                "held_out": summary(which, True),
+            }
+            for which in ("samples", "renders")
+        },
         "images": images,
     }
 
 
 def markdown(report: dict) -> str:
     """The report's accuracy table in percent."""
+
     def cell(v):
         return "-" if v is None else f"{100 * v:.0f}"
 
@@ -163,12 +225,16 @@ def markdown(report: dict) -> str:
     for which, label in (("samples", "prior's samples"), ("renders", "world's renders")):
         for part in ("all", "held_in", "held_out"):
             acc = report["accuracy"][which][part]
-            lines.append(f"| {label} | {part.replace('_', '-')} | {cell(acc['skin'])} | {cell(acc['headwear'])} | "
-                         f"{cell(acc['hair'])} |")
+            lines.append(
+                f"| {label} | {part.replace('_', '-')} | {cell(acc['skin'])} | {cell(acc['headwear'])} | "
+                f"{cell(acc['hair'])} |"
+            )
     if report.get("faces"):
         f = report["faces"]
-        lines.append(f"\nFaces found by the detector: prior's samples {cell(f['samples'])} %, world's renders "
-                     f"{cell(f['renders'])} %, the renders through the VAE and back {cell(f['vae_round_trip'])} %.")
+        lines.append(
+            f"\nFaces found by the detector: prior's samples {cell(f['samples'])} %, world's renders "
+            f"{cell(f['renders'])} %, the renders through the VAE and back {cell(f['vae_round_trip'])} %."
+        )
     return "\n".join(lines)
 
 

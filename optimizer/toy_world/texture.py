@@ -33,7 +33,9 @@ class UVSurface:
 
     covered: np.ndarray  # (T, T) bool: the texel lies inside a UV triangle
     position: np.ndarray  # (T, T, 3) rest-pose point in the eye frame, in units of d
-    eyeball: np.ndarray  # (T, T, 3) position relative to its eyeball's centre (units of d); 0 elsewhere
+    eyeball: (
+        np.ndarray
+    )  # (T, T, 3) position relative to its eyeball's centre (units of d); 0 elsewhere
     is_eyeball: np.ndarray  # (T, T) bool
     scalp: np.ndarray  # (T, T) float in [0, 1]: the scalp region, interpolated
     normal_z: np.ndarray  # (T, T) the rest normal's z (faces forward when > 0)
@@ -49,9 +51,13 @@ def _orthographic_identity(dtype=torch.float32) -> Camera:
 def uv_surface(arrays: HeadArrays, size: int) -> UVSurface:
     """Rasterise the UV layout of ``arrays`` at ``size x size`` texels (see module docstring)."""
     if arrays.uv_coords is None or arrays.uv_faces is None:
-        raise ValueError(f"{arrays.source or 'head model'}: no UVs, so no texture can be painted on it")
+        raise ValueError(
+            f"{arrays.source or 'head model'}: no UVs, so no texture can be painted on it"
+        )
     vt = torch.as_tensor(arrays.uv_coords, dtype=torch.float32)
-    flat = torch.cat([2 * vt - 1, torch.zeros(len(vt), 1)], 1)  # every face at depth 0: UV charts do not overlap
+    flat = torch.cat(
+        [2 * vt - 1, torch.zeros(len(vt), 1)], 1
+    )  # every face at depth 0: UV charts do not overlap
     uv_faces = torch.as_tensor(arrays.uv_faces, dtype=torch.long)
     fragments = rasterize(flat[None], uv_faces, _orthographic_identity(), size)
     faces = torch.as_tensor(arrays.faces.astype(np.int64))
@@ -67,23 +73,35 @@ def uv_surface(arrays: HeadArrays, size: int) -> UVSurface:
         if name in regions and regions[name].any():
             centre[regions[name]] = ((arrays.v_template[regions[name]] - origin) / unit).mean(0)
     eyeball = interpolate(rest - torch.as_tensor(centre, dtype=torch.float32), faces, fragments)[0]
-    is_eye = interpolate(torch.as_tensor(eyes, dtype=torch.float32)[:, None], faces, fragments)[0, ..., 0] > 0.5
-    scalp = interpolate(torch.as_tensor(regions.get("scalp", np.zeros(V, bool)), dtype=torch.float32)[:, None],
-                        faces, fragments)[0, ..., 0]
+    is_eye = (
+        interpolate(torch.as_tensor(eyes, dtype=torch.float32)[:, None], faces, fragments)[
+            0, ..., 0
+        ]
+        > 0.5
+    )
+    scalp = interpolate(
+        torch.as_tensor(regions.get("scalp", np.zeros(V, bool)), dtype=torch.float32)[:, None],
+        faces,
+        fragments,
+    )[0, ..., 0]
     from ..render.shading import vertex_normals
 
     normals = vertex_normals(torch.as_tensor(arrays.v_template, dtype=torch.float32), faces)[0]
     normal_z = interpolate(normals[:, 2:], faces, fragments)[0, ..., 0]
     covered = fragments.mask[0].numpy()
     eyeball = torch.where(is_eye[..., None], eyeball, torch.zeros_like(eyeball))
-    return UVSurface(covered, position.numpy(), eyeball.numpy(), is_eye.numpy(), scalp.numpy(), normal_z.numpy())
+    return UVSurface(
+        covered, position.numpy(), eyeball.numpy(), is_eye.numpy(), scalp.numpy(), normal_z.numpy()
+    )
 
 
 def _gauss(x: np.ndarray, centre: float, sigma: float) -> np.ndarray:
     return np.exp(-0.5 * ((x - centre) / sigma) ** 2)
 
 
-def _noise(points: np.ndarray, rng: np.random.Generator, waves: int = 6, frequency: float = 4.0) -> np.ndarray:
+def _noise(
+    points: np.ndarray, rng: np.random.Generator, waves: int = 6, frequency: float = 4.0
+) -> np.ndarray:
     """A smooth random field on ``(..., 3)`` points (units of d), about unit std: a sum of
     ``waves`` plane waves of random direction and phase."""
     directions = rng.normal(size=(waves, 3)) * frequency
@@ -101,8 +119,14 @@ def lips_and_brows(surface: UVSurface) -> tuple[np.ndarray, np.ndarray]:
     return np.clip(lips, 0, 1), np.clip(brows, 0, 1)
 
 
-def skin_texture(surface: UVSurface, skin_rgb, hair_rgb, rng: np.random.Generator, noise: float = 0.08,
-                 hue_jitter: float = 0.04) -> np.ndarray:
+def skin_texture(
+    surface: UVSurface,
+    skin_rgb,
+    hair_rgb,
+    rng: np.random.Generator,
+    noise: float = 0.08,
+    hue_jitter: float = 0.04,
+) -> np.ndarray:
     """``(3, T, T)`` float32 albedo in [0, 1]: the skin colour ``skin_rgb`` (with a per-image
     jitter of ``hue_jitter`` per channel and a smooth noise of relative amplitude ``noise``),
     lips at 0.55 and brows at 0.3 of it, ``hair_rgb`` on the scalp (None: bald, skin there),

@@ -54,8 +54,18 @@ import torch.nn.functional as F
 
 from ..atomic import atomic_write
 from .attributes import caption_words
-from .models import ModelsConfig, build_clip, build_scheduler, build_tokenizer, build_unet, build_vae, \
-    folder_megabytes, parameter_count, save_pipeline, text_encoder_of
+from .models import (
+    ModelsConfig,
+    build_clip,
+    build_scheduler,
+    build_tokenizer,
+    build_unet,
+    build_vae,
+    folder_megabytes,
+    parameter_count,
+    save_pipeline,
+    text_encoder_of,
+)
 from .world import ToyWorld, WorldConfig
 
 __all__ = ["TrainConfig", "train", "MARKER", "STEP_SECONDS", "check_output"]
@@ -96,17 +106,33 @@ class TrainConfig:
     world: WorldConfig = dataclasses.field(default_factory=WorldConfig)
 
     def __post_init__(self) -> None:
-        for name in ("images", "vae_batch", "unet_batch", "clip_batch", "checkpoint_every", "log_every", "threads"):
+        for name in (
+            "images",
+            "vae_batch",
+            "unet_batch",
+            "clip_batch",
+            "checkpoint_every",
+            "log_every",
+            "threads",
+        ):
             if getattr(self, name) < 1:
-                raise ValueError(f"toy-world train: {name} must be at least 1, got {getattr(self, name)}")
+                raise ValueError(
+                    f"toy-world train: {name} must be at least 1, got {getattr(self, name)}"
+                )
         for name in ("vae_steps", "unet_steps", "clip_steps"):
             if getattr(self, name) < 0:
-                raise ValueError(f"toy-world train: {name} must not be negative, got {getattr(self, name)}")
+                raise ValueError(
+                    f"toy-world train: {name} must not be negative, got {getattr(self, name)}"
+                )
         if self.vae_crop < 8 or self.vae_crop % 8:
-            raise ValueError(f"toy-world train: vae_crop must be a positive multiple of 8, got {self.vae_crop}")
+            raise ValueError(
+                f"toy-world train: vae_crop must be a positive multiple of 8, got {self.vae_crop}"
+            )
         if self.models.image_size != self.world.image_size:
-            raise ValueError(f"toy-world train: the models' image size {self.models.image_size} is not the world's "
-                             f"{self.world.image_size}")
+            raise ValueError(
+                f"toy-world train: the models' image size {self.models.image_size} is not the world's "
+                f"{self.world.image_size}"
+            )
 
     @classmethod
     def for_minutes(cls, minutes: float, **changes) -> "TrainConfig":
@@ -136,8 +162,10 @@ def check_output(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise ValueError(f"toy-world train: {out} is a file, not a folder")
     if out.is_dir() and any(out.iterdir()) and not (out / MARKER).is_file():
-        raise ValueError(f"toy-world train: {out} holds files that are not a toy-world model folder "
-                         f"(no {MARKER}); choose a new or empty folder")
+        raise ValueError(
+            f"toy-world train: {out} holds files that are not a toy-world model folder "
+            f"(no {MARKER}); choose a new or empty folder"
+        )
 
 
 def _report_default(line: str) -> None:
@@ -148,19 +176,26 @@ def _to_bytes(x: torch.Tensor) -> torch.Tensor:
     return (x * 255 + 0.5).clamp(0, 255).to(torch.uint8)
 
 
-def _render_pool(world: ToyWorld, config: TrainConfig, report) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
+def _render_pool(
+    world: ToyWorld, config: TrainConfig, report
+) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
     """Images ``(N, 3, S, S)`` and coverages ``(N, 1, S, S)`` as bytes, and the captions."""
     images, alphas, captions = [], [], []
     start = time.perf_counter()
     for start_index in range(0, config.images, 16):
-        samples = [world.sample(config.seed, i) for i in range(start_index, min(start_index + 16, config.images))]
+        samples = [
+            world.sample(config.seed, i)
+            for i in range(start_index, min(start_index + 16, config.images))
+        ]
         rendered = world.render(samples)
         images.append(_to_bytes(rendered["image"]))
         alphas.append(_to_bytes(rendered["alpha"]))
         captions += [s.caption for s in samples]
         done = len(captions)
         if done % 256 == 0 or done == config.images:
-            report(f"images {done}/{config.images} ({(time.perf_counter() - start) / done:.3f} s/image)")
+            report(
+                f"images {done}/{config.images} ({(time.perf_counter() - start) / done:.3f} s/image)"
+            )
     return torch.cat(images), torch.cat(alphas), captions
 
 
@@ -174,20 +209,33 @@ class _Run:
         self.vae = build_vae(config.models)
         self.unet = build_unet(config.models)
         self.clip, self.clip_processor = build_clip(config.models, self.tokenizer)
-        self.vae_optim = torch.optim.AdamW(self.vae.parameters(), lr=config.vae_lr, weight_decay=0.0)
-        self.unet_optim = torch.optim.AdamW(self.unet.parameters(), lr=config.unet_lr, weight_decay=0.0)
-        self.clip_optim = torch.optim.AdamW(self.clip.parameters(), lr=config.clip_lr, weight_decay=0.0)
+        self.vae_optim = torch.optim.AdamW(
+            self.vae.parameters(), lr=config.vae_lr, weight_decay=0.0
+        )
+        self.unet_optim = torch.optim.AdamW(
+            self.unet.parameters(), lr=config.unet_lr, weight_decay=0.0
+        )
+        self.clip_optim = torch.optim.AdamW(
+            self.clip.parameters(), lr=config.clip_lr, weight_decay=0.0
+        )
         self.generator = torch.Generator().manual_seed(config.seed + 1)
         self.losses = {"vae": [], "unet": [], "clip": []}
         self.elapsed = 0.0  # seconds of training before this process (a resumed run)
 
     def state(self) -> dict:
-        return {"settings": self.config.settings(), "vae": self.vae.state_dict(), "unet": self.unet.state_dict(),
-                "vae_optim": self.vae_optim.state_dict(),
-                "unet_optim": self.unet_optim.state_dict(), "clip": self.clip.state_dict(),
-                "clip_optim": self.clip_optim.state_dict(), "generator": self.generator.get_state(),
-                "losses": self.losses, "scaling_factor": float(self.vae.config.scaling_factor),
-                "elapsed": self.elapsed}
+        return {
+            "settings": self.config.settings(),
+            "vae": self.vae.state_dict(),
+            "unet": self.unet.state_dict(),
+            "vae_optim": self.vae_optim.state_dict(),
+            "unet_optim": self.unet_optim.state_dict(),
+            "clip": self.clip.state_dict(),
+            "clip_optim": self.clip_optim.state_dict(),
+            "generator": self.generator.get_state(),
+            "losses": self.losses,
+            "scaling_factor": float(self.vae.config.scaling_factor),
+            "elapsed": self.elapsed,
+        }
 
     def load(self, state: dict) -> None:
         self.vae.load_state_dict(state["vae"])
@@ -215,7 +263,7 @@ def _vae_step(run: _Run, pool: torch.Tensor) -> float:
     size = pool.shape[-1]
     crop = min(c.vae_crop, size)
     i, j = torch.randint(0, size - crop + 1, (2,), generator=g).tolist()
-    x = pool[idx, :, i:i + crop, j:j + crop].float() / 127.5 - 1
+    x = pool[idx, :, i : i + crop, j : j + crop].float() / 127.5 - 1
     posterior = run.vae.encode(x).latent_dist
     z = posterior.mean + posterior.std * torch.randn(posterior.mean.shape, generator=g)
     reconstruction = run.vae.decode(z).sample
@@ -231,7 +279,7 @@ def _encode_pool(vae, pool: torch.Tensor, batch: int = 32) -> tuple[torch.Tensor
     """Posterior means and stds ``(N, 4, h, w)`` of every image."""
     means, stds = [], []
     for start in range(0, len(pool), batch):
-        posterior = vae.encode(pool[start:start + batch].float() / 127.5 - 1).latent_dist
+        posterior = vae.encode(pool[start : start + batch].float() / 127.5 - 1).latent_dist
         means.append(posterior.mean)
         stds.append(posterior.std)
     return torch.cat(means), torch.cat(stds)
@@ -259,7 +307,9 @@ def attribute_keys(captions: list[str]) -> torch.Tensor:
     """``(N,)`` one integer per distinct set of attributes the captions name (paraphrases of
     one set share it)."""
     seen: dict[tuple, int] = {}
-    return torch.tensor([seen.setdefault(tuple(sorted(caption_words(c).items())), len(seen)) for c in captions])
+    return torch.tensor(
+        [seen.setdefault(tuple(sorted(caption_words(c).items())), len(seen)) for c in captions]
+    )
 
 
 def _soft_cross_entropy(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
@@ -274,9 +324,12 @@ def _clip_step(run: _Run, pool, alphas, ids, attention, keys) -> float:
     noise = torch.rand(x.shape, generator=g)
     noisy = torch.rand(c.clip_batch, generator=g) < c.clip_noise_share
     x = torch.where(noisy[:, None, None, None], x * alpha + noise * (1 - alpha), x)
-    pixels = run.clip_processor.image_processor(images=list(x.permute(0, 2, 3, 1).numpy()), return_tensors="pt",
-                                                do_rescale=False)["pixel_values"]
-    logits = run.clip(input_ids=ids[idx], attention_mask=attention[idx], pixel_values=pixels).logits_per_image
+    pixels = run.clip_processor.image_processor(
+        images=list(x.permute(0, 2, 3, 1).numpy()), return_tensors="pt", do_rescale=False
+    )["pixel_values"]
+    logits = run.clip(
+        input_ids=ids[idx], attention_mask=attention[idx], pixel_values=pixels
+    ).logits_per_image
     same = (keys[idx][:, None] == keys[idx][None, :]).float()
     targets = same / same.sum(1, keepdim=True)
     loss = 0.5 * (_soft_cross_entropy(logits, targets) + _soft_cross_entropy(logits.T, targets.T))
@@ -286,8 +339,12 @@ def _clip_step(run: _Run, pool, alphas, ids, attention, keys) -> float:
     return loss.item()
 
 
-def train(out: str | Path, config: TrainConfig | None = None, resume: bool = False,
-          report: Callable[[str], None] = _report_default) -> dict:
+def train(
+    out: str | Path,
+    config: TrainConfig | None = None,
+    resume: bool = False,
+    report: Callable[[str], None] = _report_default,
+) -> dict:
     """Train the world's models into the pipeline folder ``out`` (module docstring); returns
     the summary written to ``out/toy_world.json``."""
     config = config or TrainConfig()
@@ -308,11 +365,17 @@ def _work_folder(out: Path, resume: bool) -> tuple[Path, Path]:
     checkpoint = work / "checkpoint.pt"
     if resume and not checkpoint.is_file():
         raise ValueError(f"toy-world train: --resume, but there is no checkpoint at {checkpoint}")
-    if work.exists() and (not work.is_dir() or set(p.name for p in work.iterdir()) - {"checkpoint.pt", "tokenizer"}):
-        raise ValueError(f"toy-world train: {work} (where this run keeps its checkpoint) holds files that are not "
-                         "a toy-world checkpoint; move them away")
+    if work.exists() and (
+        not work.is_dir() or set(p.name for p in work.iterdir()) - {"checkpoint.pt", "tokenizer"}
+    ):
+        raise ValueError(
+            f"toy-world train: {work} (where this run keeps its checkpoint) holds files that are not "
+            "a toy-world checkpoint; move them away"
+        )
     if not resume and work.exists():
-        shutil.rmtree(work)  # an earlier run's checkpoint of this output: starting again discards it
+        shutil.rmtree(
+            work
+        )  # an earlier run's checkpoint of this output: starting again discards it
     work.mkdir(parents=True, exist_ok=True)
     return work, checkpoint
 
@@ -326,13 +389,19 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
     if resume:
         state = torch.load(checkpoint, map_location="cpu", weights_only=False)
         if state["settings"] != config.settings():
-            raise ValueError(f"toy-world train: {checkpoint} was written with other settings (seed, sizes or steps); "
-                             "rerun without --resume to start again")
+            raise ValueError(
+                f"toy-world train: {checkpoint} was written with other settings (seed, sizes or steps); "
+                "rerun without --resume to start again"
+            )
         run.load(state)
-        report(f"resumed at VAE step {len(run.losses['vae'])}, CLIP step {len(run.losses['clip'])}, "
-               f"UNet step {len(run.losses['unet'])}")
+        report(
+            f"resumed at VAE step {len(run.losses['vae'])}, CLIP step {len(run.losses['clip'])}, "
+            f"UNet step {len(run.losses['unet'])}"
+        )
     world = ToyWorld(config.world)
-    report(f"world: crown margin {world.margin * 100:.2f} cm (the hat's thickness); rendering {config.images} images")
+    report(
+        f"world: crown margin {world.margin * 100:.2f} cm (the hat's thickness); rendering {config.images} images"
+    )
     t0 = time.perf_counter()
     pool, alphas, captions = _render_pool(world, config, report)
     image_seconds = (time.perf_counter() - t0) / len(pool)
@@ -342,9 +411,11 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
         for done in range(len(run.losses[name]) + 1, total + 1):
             run.losses[name].append(step())
             if done % config.log_every == 0 or done == total:
-                recent = run.losses[name][-config.log_every:]
-                report(f"{name} step {done}/{total} loss {sum(recent) / len(recent):.4f} "
-                       f"({run.elapsed + time.perf_counter() - started:.0f} s)")
+                recent = run.losses[name][-config.log_every :]
+                report(
+                    f"{name} step {done}/{total} loss {sum(recent) / len(recent):.4f} "
+                    f"({run.elapsed + time.perf_counter() - started:.0f} s)"
+                )
             if done % config.checkpoint_every == 0:
                 _save_checkpoint(checkpoint, run, started)
 
@@ -358,22 +429,39 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
     report(f"latent scaling factor {run.vae.config.scaling_factor:.5f} (1 / std of the latents)")
 
     tok = run.tokenizer
-    tokens = tok(captions, padding="max_length", max_length=tok.model_max_length, truncation=True,
-                 return_tensors="pt")
+    tokens = tok(
+        captions,
+        padding="max_length",
+        max_length=tok.model_max_length,
+        truncation=True,
+        return_tensors="pt",
+    )
     keys = attribute_keys(captions)
     run.clip.train()
-    phase("clip", config.clip_steps, lambda: _clip_step(run, pool, alphas, tokens.input_ids, tokens.attention_mask, keys))
+    phase(
+        "clip",
+        config.clip_steps,
+        lambda: _clip_step(run, pool, alphas, tokens.input_ids, tokens.attention_mask, keys),
+    )
     run.clip.eval()
 
     text_encoder = text_encoder_of(run.clip)
-    empty_ids = tok([""], padding="max_length", max_length=tok.model_max_length, return_tensors="pt").input_ids
+    empty_ids = tok(
+        [""], padding="max_length", max_length=tok.model_max_length, return_tensors="pt"
+    ).input_ids
     with torch.no_grad():  # frozen: every caption's hidden states once
-        hidden = torch.cat([text_encoder(tokens.input_ids[i:i + 256])[0] for i in range(0, len(captions), 256)])
+        hidden = torch.cat(
+            [text_encoder(tokens.input_ids[i : i + 256])[0] for i in range(0, len(captions), 256)]
+        )
         empty = text_encoder(empty_ids)[0]
     scheduler = build_scheduler()
     noise_scheduler = DDPMScheduler.from_config(scheduler.config)
     run.unet.train()
-    phase("unet", config.unet_steps, lambda: _unet_step(run, means, stds, hidden, empty, noise_scheduler))
+    phase(
+        "unet",
+        config.unet_steps,
+        lambda: _unet_step(run, means, stds, hidden, empty, noise_scheduler),
+    )
     run.unet.eval()
 
     wall = run.elapsed + time.perf_counter() - started
@@ -383,12 +471,23 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
         "seconds_per_image": image_seconds,
         "wall_seconds": wall,
         "scaling_factor": float(run.vae.config.scaling_factor),
-        "parameters": {"vae": parameter_count(run.vae), "unet": parameter_count(run.unet),
-                       "clip": parameter_count(run.clip)},
+        "parameters": {
+            "vae": parameter_count(run.vae),
+            "unet": parameter_count(run.unet),
+            "clip": parameter_count(run.clip),
+        },
         "losses": run.losses,
     }
-    save_pipeline(out, run.vae, text_encoder, run.tokenizer, run.unet, scheduler,
-                  extra_files={MARKER: json.dumps(summary, indent=1)}, clip=(run.clip, run.clip_processor))
+    save_pipeline(
+        out,
+        run.vae,
+        text_encoder,
+        run.tokenizer,
+        run.unet,
+        scheduler,
+        extra_files={MARKER: json.dumps(summary, indent=1)},
+        clip=(run.clip, run.clip_processor),
+    )
     summary["megabytes"] = folder_megabytes(out)
     shutil.rmtree(work, ignore_errors=True)
     report(f"wrote {out} ({summary['megabytes']['total']:.1f} MB, {wall:.0f} s)")
@@ -408,7 +507,11 @@ def main_train(args) -> int:
     changes = {"seed": args.seed, "threads": args.threads}
     if args.images is not None:
         changes["images"] = args.images
-    config = TrainConfig.for_minutes(args.minutes, **changes) if args.minutes is not None else TrainConfig(**changes)
+    config = (
+        TrainConfig.for_minutes(args.minutes, **changes)
+        if args.minutes is not None
+        else TrainConfig(**changes)
+    )
     if args.vae_steps is not None:
         config.vae_steps = args.vae_steps
     if args.unet_steps is not None:
@@ -419,5 +522,8 @@ def main_train(args) -> int:
     summary = train(args.dir, config, resume=args.resume)
     for phase in ("vae", "unet", "clip"):
         first, last = first_last(summary["losses"][phase])
-        print(f"{phase} loss {first:.4f} -> {last:.4f} over {len(summary['losses'][phase])} steps", file=sys.stderr)
+        print(
+            f"{phase} loss {first:.4f} -> {last:.4f} over {len(summary['losses'][phase])} steps",
+            file=sys.stderr,
+        )
     return 0

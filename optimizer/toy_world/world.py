@@ -33,8 +33,19 @@ from torch import Tensor
 from ..head.flame_file import HeadArrays, arrays_from_mapping
 from ..head.model import HeadModel
 from ..head.regions import derive_regions
-from ..render import Renderer, RenderConfig, ShadingConfig, composite, downsample, draw_backgrounds, interpolate, \
-    rasterize, render_backgrounds, sample_texture, vertex_normals
+from ..render import (
+    Renderer,
+    RenderConfig,
+    ShadingConfig,
+    composite,
+    downsample,
+    draw_backgrounds,
+    interpolate,
+    rasterize,
+    render_backgrounds,
+    sample_texture,
+    vertex_normals,
+)
 from ..train.sampling import ExpressionPrior, sample_prior
 from .attributes import HAIR_COLOURS, SKIN_COLOURS, Attributes, caption, draw_attributes
 from .hat import Hat, build_hat, crown_margin
@@ -67,11 +78,15 @@ class WorldConfig:
 
     def __post_init__(self) -> None:
         if self.image_size <= 0 or self.image_size % 8:
-            raise ValueError(f"toy world: image_size must be a positive multiple of 8 (the VAE's 8x), "
-                             f"got {self.image_size}")
+            raise ValueError(
+                f"toy world: image_size must be a positive multiple of 8 (the VAE's 8x), "
+                f"got {self.image_size}"
+            )
         if self.supersample < 1 or self.texture_size < 8:
-            raise ValueError(f"toy world: supersample must be at least 1 and texture_size at least 8, got "
-                             f"{self.supersample} and {self.texture_size}")
+            raise ValueError(
+                f"toy world: supersample must be at least 1 and texture_size at least 8, got "
+                f"{self.supersample} and {self.texture_size}"
+            )
         for name in ("textureless_share", "hat_share", "front_share"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"toy world: {name} must lie in [0, 1], got {getattr(self, name)}")
@@ -113,9 +128,17 @@ class ToyWorld:
         self.arrays = arrays if arrays is not None else standin_arrays()
         self.head = HeadModel(self.arrays)
         self.margin = crown_margin(self.arrays) if c.hat_thickness is None else None
-        self.hat: Hat = build_hat(self.arrays, c.hat_thickness if c.hat_thickness is not None else self.margin)
-        self.renderer = Renderer(RenderConfig(render_size=c.image_size, latent_size=c.image_size // 8 or 1,
-                                              fov=c.fov, radius=c.radius))
+        self.hat: Hat = build_hat(
+            self.arrays, c.hat_thickness if c.hat_thickness is not None else self.margin
+        )
+        self.renderer = Renderer(
+            RenderConfig(
+                render_size=c.image_size,
+                latent_size=c.image_size // 8 or 1,
+                fov=c.fov,
+                radius=c.radius,
+            )
+        )
         self.surface: UVSurface = uv_surface(self.arrays, c.texture_size)
         F_head = len(self.head.faces)
         self.num_head_faces = F_head
@@ -135,17 +158,31 @@ class ToyWorld:
             attributes = held_out
         text = caption(attributes, rng)
         beta = rng.normal(size=self.head.num_shape) * c.beta_std
-        generator = torch.Generator().manual_seed(int(rng.integers(2 ** 62)))
+        generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
         expression, pose = sample_prior(self.prior, self.head.num_expression, 1, generator)
         lo, hi = c.azimuth_range
-        azimuth = rng.uniform(lo, hi) if rng.random() < c.front_share else rng.uniform(-180.0, 180.0)
+        azimuth = (
+            rng.uniform(lo, hi) if rng.random() < c.front_share else rng.uniform(-180.0, 180.0)
+        )
         elevation = rng.uniform(*c.elevation_range)
         light = np.array([0.0, 0.3, 1.0]) + rng.normal(size=3) * np.array([0.6, 0.4, 0.2])
         light[2] = abs(light[2])
         light /= np.linalg.norm(light)
         ambient = rng.uniform(*c.ambient_range)
-        return Sample(index, attributes, text, beta, expression[0].numpy(), pose[0].numpy(), float(azimuth),
-                      float(elevation), light, float(ambient), int(rng.integers(2 ** 62)), int(rng.integers(2 ** 62)))
+        return Sample(
+            index,
+            attributes,
+            text,
+            beta,
+            expression[0].numpy(),
+            pose[0].numpy(),
+            float(azimuth),
+            float(elevation),
+            light,
+            float(ambient),
+            int(rng.integers(2**62)),
+            int(rng.integers(2**62)),
+        )
 
     # -- rendering --------------------------------------------------------------------------
     def albedo(self, sample: Sample) -> np.ndarray:
@@ -154,7 +191,9 @@ class ToyWorld:
         if a.textureless:
             return grey_texture(self.surface, ShadingConfig().albedo)
         hair = HAIR_COLOURS.get(a.hair)  # None: bald
-        return skin_texture(self.surface, SKIN_COLOURS[a.skin], hair, np.random.default_rng(sample.texture_seed))
+        return skin_texture(
+            self.surface, SKIN_COLOURS[a.skin], hair, np.random.default_rng(sample.texture_seed)
+        )
 
     def geometry(self, samples: list[Sample]) -> tuple[Tensor, Tensor]:
         """Posed head and hat vertices ``(B, V + H, 3)`` (the hat collapsed where not worn) and
@@ -190,12 +229,24 @@ class ToyWorld:
         n = F.normalize(interpolate(normals, self.faces, fragments), dim=-1, eps=1e-20)
         shading = self._shading(samples, camera.view[:, :3, :3], n)
         image = albedo * shading * mask
-        background = torch.cat([render_backgrounds(draw_backgrounds(1, torch.Generator().manual_seed(
-            s.background_seed % (2 ** 63))), size, size) for s in samples])
+        background = torch.cat(
+            [
+                render_backgrounds(
+                    draw_backgrounds(1, torch.Generator().manual_seed(s.background_seed % (2**63))),
+                    size,
+                    size,
+                )
+                for s in samples
+            ]
+        )
         image = composite(image, mask, background)
-        return {"image": downsample(image, c.image_size).clamp(0, 1), "alpha": downsample(mask, c.image_size),
-                "albedo": downsample(albedo * mask, c.image_size),
-                "hat": downsample(on_hat, c.image_size), "fragments": fragments}
+        return {
+            "image": downsample(image, c.image_size).clamp(0, 1),
+            "alpha": downsample(mask, c.image_size),
+            "albedo": downsample(albedo * mask, c.image_size),
+            "hat": downsample(on_hat, c.image_size),
+            "fragments": fragments,
+        }
 
     def _shading(self, samples: list[Sample], view_rotation: Tensor, n: Tensor) -> Tensor:
         """``(B, 1, H, W)`` ``ambient + diffuse max(0, n . l)``: the sample's light in its camera

@@ -23,23 +23,43 @@ from ..outputs import OutputError, OutputLock, check_bundle_target, check_run_di
 from ..torch_files import load_failure, load_plain
 from .state import MODULE_KEYS
 
-__all__ = ["CheckpointError", "RESUMABLE_SETTINGS", "changed_settings", "check_outputs", "check_resumable", "describe_checkpoint",
-           "read_checkpoint", "write_checkpoint"]
+__all__ = [
+    "CheckpointError",
+    "RESUMABLE_SETTINGS",
+    "changed_settings",
+    "check_outputs",
+    "check_resumable",
+    "describe_checkpoint",
+    "read_checkpoint",
+    "write_checkpoint",
+]
 
 #: settings a resumed run may change: where it runs and how often it reports, not what it computes
-RESUMABLE_SETTINGS = frozenset({"run.device", "run.checkpoint_every", "run.preview_every", "run.log_every"})
+RESUMABLE_SETTINGS = frozenset(
+    {"run.device", "run.checkpoint_every", "run.preview_every", "run.log_every"}
+)
 #: settings added since checkpoints were first written, with the value every run before them
 #: had: a checkpoint without one ran with that value and resumes as it was (issue 19's: the
 #: distillation methods and views, ``diffhead edit``'s, the landmark ControlNet's; issue 26's:
 #: SAM's point + box prompt and no background guard, which the defaults no longer are, so such
 #: a checkpoint resumes with ``--set segment.prompt=point_box --set
 #: segment.max_background_fraction=1``; a key this version does not have is ignored)
-ADDED_SETTINGS = {"guidance.method": "sds", "guidance.perp_neg": 0.0, "run.azimuth_mode": "range", "run.front_share": 0.5,
-                  "run.elevation_range": None, "run.view_prompts": False,
-                  "optim.freeze_texture": False, "inputs.avatar_state": None,
-                  "guidance.controlnet": None, "guidance.controlnet_scale": 1.0, "inputs.landmarks": None,
-                  "segment.prompt": "point_box", "segment.max_background_fraction": 1.0,
-                  "loss.prior_form": "norm"}
+ADDED_SETTINGS = {
+    "guidance.method": "sds",
+    "guidance.perp_neg": 0.0,
+    "run.azimuth_mode": "range",
+    "run.front_share": 0.5,
+    "run.elevation_range": None,
+    "run.view_prompts": False,
+    "optim.freeze_texture": False,
+    "inputs.avatar_state": None,
+    "guidance.controlnet": None,
+    "guidance.controlnet_scale": 1.0,
+    "inputs.landmarks": None,
+    "segment.prompt": "point_box",
+    "segment.max_background_fraction": 1.0,
+    "loss.prior_form": "norm",
+}
 #: what every checkpoint holds besides the run state's optional keys
 REQUIRED_KEYS = ("config", "iteration", "generator", *MODULE_KEYS)
 
@@ -59,35 +79,56 @@ def write_checkpoint(path: Path, config: dict[str, Any], state: dict[str, Any]) 
             then = "the previous checkpoint is kept; free disk space and continue with --resume"
         else:
             then = "there is no earlier checkpoint to resume from; free disk space and run again"
-        raise OSError(f"{path}: could not write the checkpoint ({str(exc).splitlines()[0][:200]}); {then}") from None
+        raise OSError(
+            f"{path}: could not write the checkpoint ({str(exc).splitlines()[0][:200]}); {then}"
+        ) from None
 
 
-def read_checkpoint(path: Path, config: dict[str, Any], device: torch.device | str = "cpu") -> dict[str, Any]:
+def read_checkpoint(
+    path: Path, config: dict[str, Any], device: torch.device | str = "cpu"
+) -> dict[str, Any]:
     """The checkpoint at ``path`` for a run with ``config`` (``TrainConfig.to_dict``).
     :class:`CheckpointError` when it is unreadable, not a diffhead checkpoint, or made with
     settings that change the result."""
-    advice = ("continue without --resume and with --overwrite to discard it and start again, or restore the file "
-              "from a backup")
+    advice = (
+        "continue without --resume and with --overwrite to discard it and start again, or restore the file "
+        "from a backup"
+    )
     if not path.is_file():
         raise CheckpointError(f"{path}: not a file; {advice}")
     try:
         state = load_plain(path, map_location=device)
-    except Exception as exc:  # truncated, random bytes, a pickle of objects (refused by weights_only)
-        raise CheckpointError(f"{path}: cannot be read as a checkpoint ({load_failure(exc)}); {advice}") from None
+    except (
+        Exception
+    ) as exc:  # truncated, random bytes, a pickle of objects (refused by weights_only)
+        raise CheckpointError(
+            f"{path}: cannot be read as a checkpoint ({load_failure(exc)}); {advice}"
+        ) from None
     missing = [k for k in REQUIRED_KEYS if not isinstance(state, dict) or k not in state]
     if missing:
-        raise CheckpointError(f"{path}: not a diffhead checkpoint (missing {', '.join(missing)}); {advice}")
+        raise CheckpointError(
+            f"{path}: not a diffhead checkpoint (missing {', '.join(missing)}); {advice}"
+        )
     if not isinstance(state["config"], dict):
-        raise CheckpointError(f"{path}: its 'config' is a {type(state['config']).__name__}, not a mapping; {advice}")
+        raise CheckpointError(
+            f"{path}: its 'config' is a {type(state['config']).__name__}, not a mapping; {advice}"
+        )
     changed = changed_settings(state["config"], config)
     if changed:
-        raise CheckpointError(f"{path}: the checkpoint was made with other settings that change the result: "
-                              f"{'; '.join(changed)}. Resume with the checkpoint's settings or start a new --out folder")
+        raise CheckpointError(
+            f"{path}: the checkpoint was made with other settings that change the result: "
+            f"{'; '.join(changed)}. Resume with the checkpoint's settings or start a new --out folder"
+        )
     return state
 
 
-def check_outputs(out: str | Path, config, resume: bool | None = False,
-                  overwrite: bool = False, locked: bool = False) -> list[str]:
+def check_outputs(
+    out: str | Path,
+    config,
+    resume: bool | None = False,
+    overwrite: bool = False,
+    locked: bool = False,
+) -> list[str]:
     """The output policy for a run into ``out`` (docs/bundle.md, "Output policy"); read-only, so
     the CLI calls it before anything loads. Raises :class:`~optimizer.outputs.OutputError`
     (exit 2) naming what was found; returns notes.
@@ -105,8 +146,10 @@ def check_outputs(out: str | Path, config, resume: bool | None = False,
     if resume is False and pending.is_file():
         where = describe_checkpoint(pending)
         if not overwrite:
-            raise OutputError(f"{pending}: a pending run ({where}) would be overwritten; continue it with --resume, or "
-                              "pass --overwrite to discard it")
+            raise OutputError(
+                f"{pending}: a pending run ({where}) would be overwritten; continue it with --resume, or "
+                "pass --overwrite to discard it"
+            )
         notes.append(f"--overwrite: discarding the pending run in {pending} ({where})")
     return notes
 
@@ -124,8 +167,10 @@ def describe_checkpoint(path: Path) -> str:
     try:
         state = load_plain(path)
         config = state["config"]
-        return (f"{config.get('prompt')!r}, seed {config['run']['seed']}, at iteration {state['iteration']} of "
-                f"{config['schedule']['iterations']}")
+        return (
+            f"{config.get('prompt')!r}, seed {config['run']['seed']}, at iteration {state['iteration']} of "
+            f"{config['schedule']['iterations']}"
+        )
     except Exception as exc:  # an unreadable checkpoint is still somebody's: describe, do not judge
         return f"unreadable: {type(exc).__name__}"
 
@@ -146,6 +191,8 @@ def changed_settings(saved: dict, now: dict) -> list[str]:
     b = _flatten(now)
     a = {**{k: v for k, v in ADDED_SETTINGS.items() if k in b}, **_flatten(saved)}
     missing = object()
-    return [f"{k}: checkpoint {a.get(k, 'unset')!r}, now {b.get(k, 'unset')!r}"
-            for k in sorted(set(a) | set(b))
-            if k not in RESUMABLE_SETTINGS and a.get(k, missing) != b.get(k, missing)]
+    return [
+        f"{k}: checkpoint {a.get(k, 'unset')!r}, now {b.get(k, 'unset')!r}"
+        for k in sorted(set(a) | set(b))
+        if k not in RESUMABLE_SETTINGS and a.get(k, missing) != b.get(k, missing)
+    ]

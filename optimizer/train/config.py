@@ -48,8 +48,20 @@ from ..render.renderer import RenderConfig
 from .presets import ABLATIONS, EDIT_FRACTION, KEEP_SETTINGS, PRESETS, TOY_WORLD_MODEL  # noqa: F401 (the presets' home: torch-free)
 from .schedule import ScheduleConfig
 
-__all__ = ["LossConfig", "OptimConfig", "RunConfig", "InputConfig", "TrainConfig", "PRESETS", "ABLATIONS", "AT_MOST",
-           "build_config", "edit_config", "scaled_schedule", "load_config_file"]
+__all__ = [
+    "LossConfig",
+    "OptimConfig",
+    "RunConfig",
+    "InputConfig",
+    "TrainConfig",
+    "PRESETS",
+    "ABLATIONS",
+    "AT_MOST",
+    "build_config",
+    "edit_config",
+    "scaled_schedule",
+    "load_config_file",
+]
 
 
 @dataclasses.dataclass
@@ -65,7 +77,9 @@ class LossConfig:
 
     def __post_init__(self) -> None:
         if self.prior_form not in ("norm", "squared"):
-            raise ValueError(f"loss.prior_form must be 'norm' or 'squared', got {self.prior_form!r}")
+            raise ValueError(
+                f"loss.prior_form must be 'norm' or 'squared', got {self.prior_form!r}"
+            )
 
 
 @dataclasses.dataclass
@@ -139,44 +153,94 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         if self.background_pool < 0:
-            raise ValueError(f"run.background_pool must not be negative, got {self.background_pool}")
+            raise ValueError(
+                f"run.background_pool must not be negative, got {self.background_pool}"
+            )
         if not re.fullmatch(r"auto|cpu|cuda(:\d+)?|mps", self.device):
-            raise ValueError(f"run.device must be auto, cpu, cuda, cuda:N or mps, got {self.device!r}")
+            raise ValueError(
+                f"run.device must be auto, cpu, cuda, cuda:N or mps, got {self.device!r}"
+            )
         if len(self.azimuth_range) != 2 or not self.azimuth_range[0] < self.azimuth_range[1]:
-            raise ValueError(f"run.azimuth_range must be [low, high] degrees with low < high, got {self.azimuth_range!r}")
+            raise ValueError(
+                f"run.azimuth_range must be [low, high] degrees with low < high, got {self.azimuth_range!r}"
+            )
         if self.azimuth_mode not in ("range", "full"):
-            raise ValueError(f"run.azimuth_mode must be 'range' (uniform in run.azimuth_range, the paper's) or 'full' "
-                             f"(360 degrees, front-weighted), got {self.azimuth_mode!r}")
-        if self.azimuth_mode == "full" and not -180.0 <= self.azimuth_range[0] < self.azimuth_range[1] <= 180.0:
-            raise ValueError(f"run.azimuth_range is the front of run.azimuth_mode 'full' and must lie in [-180, 180] "
-                             f"degrees, got {list(self.azimuth_range)}")
+            raise ValueError(
+                f"run.azimuth_mode must be 'range' (uniform in run.azimuth_range, the paper's) or 'full' "
+                f"(360 degrees, front-weighted), got {self.azimuth_mode!r}"
+            )
+        if (
+            self.azimuth_mode == "full"
+            and not -180.0 <= self.azimuth_range[0] < self.azimuth_range[1] <= 180.0
+        ):
+            raise ValueError(
+                f"run.azimuth_range is the front of run.azimuth_mode 'full' and must lie in [-180, 180] "
+                f"degrees, got {list(self.azimuth_range)}"
+            )
         if self.elevation_range is not None:
-            if len(self.elevation_range) != 2 or not -90.0 < self.elevation_range[0] <= self.elevation_range[1] < 90.0:
-                raise ValueError(f"run.elevation_range must be null or [low, high] degrees with -90 < low <= high < 90, "
-                                 f"got {self.elevation_range!r}")
+            if (
+                len(self.elevation_range) != 2
+                or not -90.0 < self.elevation_range[0] <= self.elevation_range[1] < 90.0
+            ):
+                raise ValueError(
+                    f"run.elevation_range must be null or [low, high] degrees with -90 < low <= high < 90, "
+                    f"got {self.elevation_range!r}"
+                )
             self.elevation_range = tuple(self.elevation_range)
         if not 0.0 <= self.front_share <= 1.0:
             raise ValueError(f"run.front_share must be in [0, 1], got {self.front_share!r}")
         if not (self.bake_azimuths and self.bake_elevations):
-            raise ValueError("run.bake_azimuths and run.bake_elevations must each hold at least one angle")
-        if not 0 <= self.seed < 2 ** 63:
+            raise ValueError(
+                "run.bake_azimuths and run.bake_elevations must each hold at least one angle"
+            )
+        if not 0 <= self.seed < 2**63:
             raise ValueError(f"run.seed must be in [0, 2^63), got {self.seed}")
         if self.shading_encoder not in ("vae", "tiny_vae", "linear"):
-            raise ValueError(f"run.shading_encoder must be 'vae', 'tiny_vae' or 'linear', got {self.shading_encoder!r}")
+            raise ValueError(
+                f"run.shading_encoder must be 'vae', 'tiny_vae' or 'linear', got {self.shading_encoder!r}"
+            )
         self.azimuth_range = tuple(self.azimuth_range)
         self.bake_azimuths = tuple(self.bake_azimuths)
         self.bake_elevations = tuple(self.bake_elevations)
 
 
 #: counts and sizes that must be at least 1
-AT_LEAST_ONE = ("run.views_per_iteration", "run.mask_views", "run.decode_batch", "run.checkpoint_every",
-                "run.preview_every", "run.log_every", "run.bake_size", "avatar.texture_size", "avatar.feature_dim",
-                "avatar.hidden", "avatar.layers", "optim.max_nan_rollbacks", "template.enlarge_iterations")
+AT_LEAST_ONE = (
+    "run.views_per_iteration",
+    "run.mask_views",
+    "run.decode_batch",
+    "run.checkpoint_every",
+    "run.preview_every",
+    "run.log_every",
+    "run.bake_size",
+    "avatar.texture_size",
+    "avatar.feature_dim",
+    "avatar.hidden",
+    "avatar.layers",
+    "optim.max_nan_rollbacks",
+    "template.enlarge_iterations",
+)
 #: weights, rates and scales that must be finite and not negative
-NOT_NEGATIVE = ("loss.seg", "loss.offset", "loss.laplacian", "loss.prior", "optim.texture_lr", "optim.geometry_lr",
-                "avatar.offset_scale", "avatar.feature_init_std", "avatar.texture_init_std", "template.enlarge_strength",
-                "template.enlarge_spatial_sigma", "template.scalp_weight", "template.face_weight",
-                "template.forehead_weight", "render.sigma", "render.radius", "guidance.guidance_scale", "guidance.perp_neg")
+NOT_NEGATIVE = (
+    "loss.seg",
+    "loss.offset",
+    "loss.laplacian",
+    "loss.prior",
+    "optim.texture_lr",
+    "optim.geometry_lr",
+    "avatar.offset_scale",
+    "avatar.feature_init_std",
+    "avatar.texture_init_std",
+    "template.enlarge_strength",
+    "template.enlarge_spatial_sigma",
+    "template.scalp_weight",
+    "template.face_weight",
+    "template.forehead_weight",
+    "render.sigma",
+    "render.radius",
+    "guidance.guidance_scale",
+    "guidance.perp_neg",
+)
 
 
 #: upper bounds on every count and size that sets how much memory or time a run asks for:
@@ -186,8 +250,14 @@ NOT_NEGATIVE = ("loss.seg", "loss.offset", "loss.laplacian", "loss.prior", "opti
 #: README's "Size limits" table is this one.
 AT_MOST: dict[str, tuple[int, str]] = {
     "schedule.iterations": (1_000_000, "the paper runs 20,000"),
-    "run.views_per_iteration": (16, "the paper renders 1 view an iteration; each is a 512 px render and a UNet row"),
-    "run.mask_views": (720, "the paper uses 61 (every degree of [-30, 30]); 720 is every half degree all round"),
+    "run.views_per_iteration": (
+        16,
+        "the paper renders 1 view an iteration; each is a 512 px render and a UNet row",
+    ),
+    "run.mask_views": (
+        720,
+        "the paper uses 61 (every degree of [-30, 30]); 720 is every half degree all round",
+    ),
     "run.decode_batch": (64, "4 views a decode take about 4 GB of VAE activations"),
     "run.bake_size": (8192, "the paper's texture is 2048 px; 8192 px is the largest engines take"),
     "run.background_pool": (4096, "256 encoded backgrounds is the default"),
@@ -201,7 +271,10 @@ AT_MOST: dict[str, tuple[int, str]] = {
     "render.latent_size": (256, "Stable Diffusion 1.5's latents are 64 px"),
     "render.silhouette_size": (2048, "the paper's silhouettes are 64 px"),
     "render.faces_per_pixel": (1024, "75 faces a pixel by default"),
-    "render.max_candidates": (1 << 28, "the rasteriser's chunk is 2^22 face-pixel pairs by default"),
+    "render.max_candidates": (
+        1 << 28,
+        "the rasteriser's chunk is 2^22 face-pixel pairs by default",
+    ),
     "segment.batch_size": (64, "Segment Anything takes 1 view at a time by default"),
     "template.enlarge_iterations": (10_000, "the enlarged template takes 80 smoothing iterations"),
 }
@@ -214,8 +287,10 @@ def check_types(section: str, part: type, values: dict[str, Any]) -> None:
     hints = typing.get_type_hints(part)
     for key, value in values.items():
         if key in hints and not _matches(value, hints[key], f"{section}.{key}"):
-            raise ValueError(f"config: {section}.{key} must be {_describe(hints[key])}, found {_shown(value)} "
-                             f"({type(value).__name__})")
+            raise ValueError(
+                f"config: {section}.{key} must be {_describe(hints[key])}, found {_shown(value)} "
+                f"({type(value).__name__})"
+            )
 
 
 def _shown(value: Any, limit: int = 200) -> str:
@@ -235,7 +310,9 @@ def _matches(value: Any, annotation: Any, where: str) -> bool:
     if annotation is int:
         return isinstance(value, int) and not isinstance(value, bool)
     if annotation is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        return (
+            isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        )
     if annotation is str:
         return isinstance(value, str)
     if origin is tuple:
@@ -261,12 +338,22 @@ def _describe(annotation: Any) -> str:
     if annotation is type(None):
         return "null"
     if origin is tuple:
-        plural = {bool: "booleans", int: "integers", float: "finite numbers", str: "strings"}.get(args[0], "values")
-        return f"a list of {plural}" if len(args) == 2 and args[1] is Ellipsis else f"a list of {len(args)} {plural}"
+        plural = {bool: "booleans", int: "integers", float: "finite numbers", str: "strings"}.get(
+            args[0], "values"
+        )
+        return (
+            f"a list of {plural}"
+            if len(args) == 2 and args[1] is Ellipsis
+            else f"a list of {len(args)} {plural}"
+        )
     if dataclasses.is_dataclass(annotation):
         return "a section (a JSON object)"
-    return {bool: "true or false", int: "an integer", float: "a finite number", str: "a string"}.get(
-        annotation, getattr(annotation, "__name__", str(annotation)))
+    return {
+        bool: "true or false",
+        int: "an integer",
+        float: "a finite number",
+        str: "a string",
+    }.get(annotation, getattr(annotation, "__name__", str(annotation)))
 
 
 def _check_ranges(parts: dict[str, Any]) -> None:
@@ -277,7 +364,11 @@ def _check_ranges(parts: dict[str, Any]) -> None:
             continue
         count = len(value) if isinstance(value, (tuple, list)) else value
         if count > limit:
-            what = f"{path} holds {count} values" if isinstance(value, (tuple, list)) else f"{path} is {value!r}"
+            what = (
+                f"{path} holds {count} values"
+                if isinstance(value, (tuple, list))
+                else f"{path} is {value!r}"
+            )
             raise ValueError(f"config: {what}, more than the {limit} it may be ({why})")
     for path in AT_LEAST_ONE + NOT_NEGATIVE:
         section, key = path.split(".")
@@ -288,22 +379,32 @@ def _check_ranges(parts: dict[str, Any]) -> None:
             raise ValueError(f"config: {path} must not be negative, found {value!r}")
     render, run = parts["render"], parts["run"]
     if run.shading_encoder != "linear" and render.render_size != 8 * render.latent_size:
-        raise ValueError(f"config: render.render_size ({render.render_size}) must be 8 x render.latent_size "
-                         f"({render.latent_size}) with run.shading_encoder {run.shading_encoder!r}: Stable "
-                         "Diffusion's autoencoders map 8 pixels to one latent (512 -> 64)")
+        raise ValueError(
+            f"config: render.render_size ({render.render_size}) must be 8 x render.latent_size "
+            f"({render.latent_size}) with run.shading_encoder {run.shading_encoder!r}: Stable "
+            "Diffusion's autoencoders map 8 pixels to one latent (512 -> 64)"
+        )
     if parts["guidance"].perp_neg > 0 and not run.view_prompts:
-        raise ValueError(f"config: guidance.perp_neg ({parts['guidance'].perp_neg!r}) needs run.view_prompts = true: "
-                         "its negative is the prompt's front view, against the side and back views' prompts")
+        raise ValueError(
+            f"config: guidance.perp_neg ({parts['guidance'].perp_neg!r}) needs run.view_prompts = true: "
+            "its negative is the prompt's front view, against the side and back views' prompts"
+        )
     if parts["guidance"].controlnet and not parts["inputs"].landmarks:
-        raise ValueError(f"config: guidance.controlnet ({parts['guidance'].controlnet!r}) needs inputs.landmarks: the "
-                         "ControlNet is conditioned on the rig's own landmarks (a FLAME -> MediaPipe embedding .npz)")
+        raise ValueError(
+            f"config: guidance.controlnet ({parts['guidance'].controlnet!r}) needs inputs.landmarks: the "
+            "ControlNet is conditioned on the rig's own landmarks (a FLAME -> MediaPipe embedding .npz)"
+        )
     if not 0 < parts["optim"].nan_lr_factor <= 1:
-        raise ValueError(f"config: optim.nan_lr_factor must be in (0, 1], found {parts['optim'].nan_lr_factor!r}")
+        raise ValueError(
+            f"config: optim.nan_lr_factor must be in (0, 1], found {parts['optim'].nan_lr_factor!r}"
+        )
     if not 0 < render.fov < 180:
         raise ValueError(f"config: render.fov must be in (0, 180) degrees, found {render.fov!r}")
     if parts["avatar"].texture_channels != 4:
-        raise ValueError(f"config: avatar.texture_channels must be 4 (Stable Diffusion's latent channels), "
-                         f"found {parts['avatar'].texture_channels!r}")
+        raise ValueError(
+            f"config: avatar.texture_channels must be 4 (Stable Diffusion's latent channels), "
+            f"found {parts['avatar'].texture_channels!r}"
+        )
 
 
 _PARTS = {
@@ -341,24 +442,32 @@ class TrainConfig:
         unknown = set(d) - set(_PARTS) - {"prompt", "preset"}
         if unknown:
             sections = set(_PARTS) | {"prompt", "preset"}
-            raise ValueError(f"unknown config section(s): {', '.join(_with_suggestion('', k, sections) for k in sorted(unknown))}")
+            raise ValueError(
+                f"unknown config section(s): {', '.join(_with_suggestion('', k, sections) for k in sorted(unknown))}"
+            )
         if not isinstance(d.get("prompt"), str) or not d["prompt"].strip():
             raise ValueError("config: 'prompt' must be a non-empty string")
         try:
             d["prompt"].encode("utf-8")
         except UnicodeEncodeError as exc:  # argv bytes that were not UTF-8 arrive as surrogates
-            bad = d["prompt"][exc.start:exc.end].encode("utf-8", "surrogateescape")
-            raise ValueError(f"config: the prompt is not valid UTF-8 text (bytes {bad!r} at character "
-                             f"{exc.start}); write it in UTF-8") from None
+            bad = d["prompt"][exc.start : exc.end].encode("utf-8", "surrogateescape")
+            raise ValueError(
+                f"config: the prompt is not valid UTF-8 text (bytes {bad!r} at character "
+                f"{exc.start}); write it in UTF-8"
+            ) from None
         parts = {}
         for name, part in _PARTS.items():
             values = d.get(name) or {}
             if not isinstance(values, dict):
-                raise ValueError(f"config: {name} must be a section (a JSON object), found {_shown(values)}")
+                raise ValueError(
+                    f"config: {name} must be a section (a JSON object), found {_shown(values)}"
+                )
             fields = {f.name for f in dataclasses.fields(part)}
             bad = set(values) - fields
             if bad:
-                raise ValueError(f"unknown config key(s): {', '.join(_with_suggestion(name, k, fields) for k in sorted(bad))}")
+                raise ValueError(
+                    f"unknown config key(s): {', '.join(_with_suggestion(name, k, fields) for k in sorted(bad))}"
+                )
             check_types(name, part, values)
             parts[name] = part(**values)
         _check_ranges(parts)
@@ -395,10 +504,16 @@ def scaled_schedule(preset: str, iterations: int) -> dict[str, int]:
     least 1)."""
     from .schedule import ScheduleConfig
 
-    reference = ScheduleConfig(**{**PRESETS["paper"].get("schedule", {}), **PRESETS[preset].get("schedule", {})})
+    reference = ScheduleConfig(
+        **{**PRESETS["paper"].get("schedule", {}), **PRESETS[preset].get("schedule", {})}
+    )
     factor = iterations / reference.iterations
-    out = {key: max(1 if key in ("dual_block", "mask_every") else 0, round(getattr(reference, key) * factor))
-           for key in SCALED_SCHEDULE_KEYS}
+    out = {
+        key: max(
+            1 if key in ("dual_block", "mask_every") else 0, round(getattr(reference, key) * factor)
+        )
+        for key in SCALED_SCHEDULE_KEYS
+    }
     return {**out, "iterations": iterations}
 
 
@@ -411,14 +526,21 @@ def load_config_file(path: str) -> dict[str, Any]:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"--config {path}: {exc}") from None
     if not isinstance(data, dict):
-        raise ValueError(f"--config {path}: expected a JSON object of sections (as a bundle's avatar.json "
-                         f"'config'), found a {type(data).__name__}")
+        raise ValueError(
+            f"--config {path}: expected a JSON object of sections (as a bundle's avatar.json "
+            f"'config'), found a {type(data).__name__}"
+        )
     return data
 
 
-def build_config(prompt: str, preset: str = "paper", file: dict | None = None,
-                 overrides: list[str] | dict[str, Any] | None = None, ablate: tuple[str, ...] | list[str] = (),
-                 iterations: int | None = None) -> TrainConfig:
+def build_config(
+    prompt: str,
+    preset: str = "paper",
+    file: dict | None = None,
+    overrides: list[str] | dict[str, Any] | None = None,
+    ablate: tuple[str, ...] | list[str] = (),
+    iterations: int | None = None,
+) -> TrainConfig:
     """Preset, then a config file's dict, then ``iterations`` with the preset's schedule scaled
     to it (:func:`scaled_schedule`), then ``section.key=value`` overrides (JSON values), then the
     ``ablate`` -d parts (:data:`ABLATIONS`): the same run from Python, the command line and
@@ -430,18 +552,29 @@ def build_config(prompt: str, preset: str = "paper", file: dict | None = None,
     d = _merge({"prompt": prompt, "preset": preset}, PRESETS[preset])
     if file:
         d = _merge(d, file)
-    items = list(overrides.items()) if isinstance(overrides, dict) else [
-        (o.split("=", 1)[0], _parse_value(o.split("=", 1)[1])) for o in (overrides or []) if "=" in o]
-    for o in ([] if isinstance(overrides, dict) else overrides or []):
+    items = (
+        list(overrides.items())
+        if isinstance(overrides, dict)
+        else [
+            (o.split("=", 1)[0], _parse_value(o.split("=", 1)[1]))
+            for o in (overrides or [])
+            if "=" in o
+        ]
+    )
+    for o in [] if isinstance(overrides, dict) else overrides or []:
         if "=" not in o:
             raise ValueError(f"override {o!r} must look like section.key=value")
     if iterations is not None:
         given = next((value for path, value in items if path == "schedule.iterations"), None)
         if given is not None:
-            raise ValueError(f"the iterations are given twice: {iterations} (--iterations, or an edit's share of its "
-                             f"source's) and schedule.iterations={json.dumps(given)}; give --iterations N alone "
-                             "(the schedule is scaled to it)")
-        items = [(f"schedule.{k}", v) for k, v in scaled_schedule(preset, iterations).items()] + items
+            raise ValueError(
+                f"the iterations are given twice: {iterations} (--iterations, or an edit's share of its "
+                f"source's) and schedule.iterations={json.dumps(given)}; give --iterations N alone "
+                "(the schedule is scaled to it)"
+            )
+        items = [
+            (f"schedule.{k}", v) for k, v in scaled_schedule(preset, iterations).items()
+        ] + items
     for name in ablate:
         if name not in ABLATIONS:
             raise ValueError(f"unknown ablation {name!r}; choose from {', '.join(ABLATIONS)}")
@@ -469,15 +602,23 @@ def _with_suggestion(section: str, key: str, known) -> str:
     if close:
         return f"{name} (did you mean {section + '.' if section else ''}{close[0]}?)"
     if section:
-        elsewhere = {f.name: other for other, part in _PARTS.items() for f in dataclasses.fields(part)}
+        elsewhere = {
+            f.name: other for other, part in _PARTS.items() for f in dataclasses.fields(part)
+        }
         close = difflib.get_close_matches(key, sorted(elsewhere), n=1, cutoff=0.75)
         if close:
             return f"{name} (did you mean {elsewhere[close[0]]}.{close[0]}?)"
     return name
 
 
-def edit_config(prompt: str, source: dict, avatar_state: str | Path, keep: str | None = None,
-                iterations: int | None = None, overrides=()) -> "TrainConfig":
+def edit_config(
+    prompt: str,
+    source: dict,
+    avatar_state: str | Path,
+    keep: str | None = None,
+    iterations: int | None = None,
+    overrides=(),
+) -> "TrainConfig":
     """``diffhead edit``'s config: the source bundle's resolved config ``source`` (its head model,
     template, sizes, seed) with the new ``prompt``, starting from ``avatar_state``, ``keep``'s
     settings (:data:`KEEP_SETTINGS`), then ``overrides``; ``iterations`` default
@@ -488,5 +629,9 @@ def edit_config(prompt: str, source: dict, avatar_state: str | Path, keep: str |
     total = int(base.get("schedule", {}).get("iterations", 0)) or 1
     if iterations is None:
         iterations = max(1, round(total * EDIT_FRACTION))
-    settings = [f"inputs.avatar_state={json.dumps(str(avatar_state))}", *KEEP_SETTINGS[keep], *overrides]
+    settings = [
+        f"inputs.avatar_state={json.dumps(str(avatar_state))}",
+        *KEEP_SETTINGS[keep],
+        *overrides,
+    ]
     return build_config(prompt, preset, base, settings, iterations=iterations)

@@ -26,11 +26,17 @@ class CheckResult:
     values: dict[str, float]  # the losses, read
     nonfinite: bool  # a loss or parameter went non-finite since the last check
     guidance_nonfinite: int  # iterations since then whose SDS gradient was not finite
-    overflowed: list[tuple[str, CandidateBudget, int]]  # (name, budget, pairs needed) that ran short
+    overflowed: list[
+        tuple[str, CandidateBudget, int]
+    ]  # (name, budget, pairs needed) that ran short
 
     @property
     def good(self) -> bool:
-        return not self.nonfinite and not self.overflowed and all(math.isfinite(v) for v in self.values.values())
+        return (
+            not self.nonfinite
+            and not self.overflowed
+            and all(math.isfinite(v) for v in self.values.values())
+        )
 
 
 class StepFlags:
@@ -44,7 +50,9 @@ class StepFlags:
     def guidance(self, gradient: Tensor) -> None:
         """Count a non-finite SDS gradient (counted, not zeroed: the check rolls the step back)."""
         bad = (~torch.isfinite(gradient).all()).int()
-        self._guidance_nonfinite = bad if self._guidance_nonfinite is None else self._guidance_nonfinite + bad
+        self._guidance_nonfinite = (
+            bad if self._guidance_nonfinite is None else self._guidance_nonfinite + bad
+        )
 
     def step(self, total: Tensor, parameters) -> None:
         """Flag a non-finite total loss or parameter after an optimiser step."""
@@ -52,19 +60,27 @@ class StepFlags:
         finite = torch.isfinite(total) & torch.isfinite(sums).all()
         self._nonfinite = ~finite if self._nonfinite is None else self._nonfinite | ~finite
 
-    def read(self, losses: dict[str, Tensor | float], budgets: dict[str, CandidateBudget]) -> CheckResult:
+    def read(
+        self, losses: dict[str, Tensor | float], budgets: dict[str, CandidateBudget]
+    ) -> CheckResult:
         """The losses, the flags and the budgets' needs in one host copy; the flags are reset."""
         keys = list(losses)
         zero = torch.zeros((), device=self.device)
         flag = self._nonfinite if self._nonfinite is not None else zero
         bad_guidance = self._guidance_nonfinite if self._guidance_nonfinite is not None else zero
         recorded = [(name, b) for name, b in budgets.items() if b.needed is not None]
-        read = torch.stack([torch.as_tensor(losses[k], dtype=torch.float64, device=self.device) for k in keys]
-                           + [flag.double(), bad_guidance.double()]
-                           + [b.needed.double() for _, b in recorded]).tolist()  # the one sync
+        read = torch.stack(
+            [torch.as_tensor(losses[k], dtype=torch.float64, device=self.device) for k in keys]
+            + [flag.double(), bad_guidance.double()]
+            + [b.needed.double() for _, b in recorded]
+        ).tolist()  # the one sync
         self._nonfinite = self._guidance_nonfinite = None
-        values = dict(zip(keys, read[:len(keys)]))
+        values = dict(zip(keys, read[: len(keys)]))
         if "iteration" in values:
             values["iteration"] = int(values["iteration"])
-        overflowed = [(name, b, int(n)) for (name, b), n in zip(recorded, read[len(keys) + 2:]) if n > b.pairs]
+        overflowed = [
+            (name, b, int(n))
+            for (name, b), n in zip(recorded, read[len(keys) + 2 :])
+            if n > b.pairs
+        ]
         return CheckResult(values, read[len(keys)] > 0, int(read[len(keys) + 1]), overflowed)

@@ -46,7 +46,9 @@ def handling_stop_signals(handler: Callable, signals=None) -> Iterator[None]:
             signal.signal(s, h)
 
 
-def claim_outputs(out: Path, run_dir: Path, check: Callable[[], list[str]]) -> tuple[OutputLock, list[str]]:
+def claim_outputs(
+    out: Path, run_dir: Path, check: Callable[[], list[str]]
+) -> tuple[OutputLock, list[str]]:
     """Make ``run_dir``, take its lock, recover leftovers of an interrupted write beside ``out``
     and run ``check`` (the output policy) under the lock; returns the held lock and the notes.
     On a refusal nothing is left held, and a run folder made here is removed."""

@@ -48,7 +48,14 @@ from ..guidance.protocol import Guidance, RenderContext
 from ..head import load_head_model, prepare_template
 from ..head.flame_file import check_makes_bundle
 from ..outputs import RUN_MARKER, clean_run_dir, make_run_dir
-from ..render import BackgroundDraw, Renderer, composite, downsample, draw_backgrounds, render_backgrounds
+from ..render import (
+    BackgroundDraw,
+    Renderer,
+    composite,
+    downsample,
+    draw_backgrounds,
+    render_backgrounds,
+)
 from ..render.camera import Camera
 from ..render.rasterize import CandidateBudget
 from .checkpoint import CheckpointError, check_outputs, read_checkpoint, write_checkpoint
@@ -56,7 +63,13 @@ from .config import TrainConfig
 from .guard import StepFlags
 from .losses import laplacian_loss, laplacian_matrix, offset_loss, prior_loss, segmentation_loss
 from .lifecycle import claim_outputs, handling_stop_signals
-from .sampling import ExpressionSampler, load_sequence, mask_azimuths, sample_azimuths, sample_elevations
+from .sampling import (
+    ExpressionSampler,
+    load_sequence,
+    mask_azimuths,
+    sample_azimuths,
+    sample_elevations,
+)
 from .schedule import Schedule
 from ..landmarks import LandmarkAnnotator, template_embedding
 from .state import SNAPSHOT_KEYS, RunState
@@ -79,8 +92,15 @@ class _IterationAbandoned(BaseException):
 #: what an iteration changes before its optimiser step besides gradients: restored when the
 #: iteration is abandoned, so that the state is the last iteration boundary's and a resumed run
 #: draws what an uninterrupted one would
-ABANDON_KEYS = ("generator", "pool_draw", "reference_masks", "guidance_nonfinite", "mask_fallbacks",
-                "mask_background_rejections", "notes")
+ABANDON_KEYS = (
+    "generator",
+    "pool_draw",
+    "reference_masks",
+    "guidance_nonfinite",
+    "mask_fallbacks",
+    "mask_background_rejections",
+    "notes",
+)
 
 
 @dataclasses.dataclass
@@ -91,7 +111,9 @@ class IterationDraw:
     expression: Tensor  # (B, E)
     pose: Tensor  # (B, 5, 3)
     background: BackgroundDraw | None  # a fresh background per view, or
-    background_index: Tensor | None  # (B,) long: backgrounds of the encoded pool (run.background_pool)
+    background_index: (
+        Tensor | None
+    )  # (B,) long: backgrounds of the encoded pool (run.background_pool)
     alpha: float  # the shading-cue blend weight
     mask_view: int | None  # the reference view of a dual iteration
     azimuth: Tensor | None = None  # (B,) degrees: the views' azimuths (for view-dependent prompts)
@@ -120,14 +142,23 @@ class Trainer:
     (:class:`~optimizer.guidance.protocol.Guidance`, ``Segmenter``); ``timer(stage)`` wraps each
     stage of ``step`` (``diffhead bench`` passes a StageTimer)."""
 
-    def __init__(self, config: TrainConfig, out: str | Path, guidance: Guidance | None = None, segmenter=None,
-                 progress: Callable[[dict], None] | None = None, overwrite: bool = False,
-                 timer: Callable[[str], Any] | None = None) -> None:
+    def __init__(
+        self,
+        config: TrainConfig,
+        out: str | Path,
+        guidance: Guidance | None = None,
+        segmenter=None,
+        progress: Callable[[dict], None] | None = None,
+        overwrite: bool = False,
+        timer: Callable[[str], Any] | None = None,
+    ) -> None:
         self.config = config
         self.out = Path(os.path.abspath(out))  # "--out ." by its name
         self.run_dir = run_folder(self.out)
         self.checkpoint_path = self.run_dir / CHECKPOINT_FILE
-        self.overwrite = overwrite  # replace another avatar's bundle at ``out``, discard a pending checkpoint
+        self.overwrite = (
+            overwrite  # replace another avatar's bundle at ``out``, discard a pending checkpoint
+        )
         # the output policy first, before anything is loaded or written (``run`` checks again under the lock)
         check_outputs(self.out, config, resume=None, overwrite=overwrite)
         self.device = resolve_device(config.run.device)
@@ -148,7 +179,9 @@ class Trainer:
         if head_path is None:
             from ..head.standin import write_standin_head
 
-            created = make_run_dir(self.run_dir)  # marked as ours before anything is written into it
+            created = make_run_dir(
+                self.run_dir
+            )  # marked as ours before anything is written into it
             try:
                 head_path = write_standin_head(self.run_dir / "standin" / "head.pkl")
             except BaseException:  # a full disk: no half-made run folder left
@@ -157,47 +190,69 @@ class Trainer:
                 raise
             notes.append("no FLAME model given (--flame): using the built-in stand-in head")
         head = load_head_model(head_path, uv=inputs.uv, masks=inputs.masks)
-        check_makes_bundle(head.arrays)  # before the template: else only the bundle writer refuses it, at the end
+        check_makes_bundle(
+            head.arrays
+        )  # before the template: else only the bundle writer refuses it, at the end
         self.template = prepare_template(head.arrays, config.template)
         #: the MediaPipe landmarks on the template (``inputs.landmarks``), or None
-        self.landmarks = template_embedding(inputs.landmarks, head.arrays, self.template) if inputs.landmarks else None
+        self.landmarks = (
+            template_embedding(inputs.landmarks, head.arrays, self.template)
+            if inputs.landmarks
+            else None
+        )
         #: the ControlNet's conditioning image of each view (``guidance.controlnet``), or None
-        self._annotator = LandmarkAnnotator(self.landmarks, 8 * config.render.latent_size, self.device) \
-            if config.guidance.controlnet else None
+        self._annotator = (
+            LandmarkAnnotator(self.landmarks, 8 * config.render.latent_size, self.device)
+            if config.guidance.controlnet
+            else None
+        )
         with torch.random.fork_rng(devices=[]):  # the initial parameters follow the run's seed
             torch.manual_seed(config.run.seed)
             self.avatar = Avatar(self.template, config.avatar).to(self.device)
         if inputs.avatar_state:  # `diffhead edit`: continue from another avatar's trained state
             from ..bundle.avatar_state import load_avatar_state, read_avatar_state
 
-            load_avatar_state(self.avatar, read_avatar_state(inputs.avatar_state), inputs.avatar_state)
+            load_avatar_state(
+                self.avatar, read_avatar_state(inputs.avatar_state), inputs.avatar_state
+            )
             notes.append(f"started from the avatar state {inputs.avatar_state}")
         self.renderer = Renderer(config.render)
         self.schedule = Schedule(config.schedule)
         self.prompts = PromptProcessor.from_config(config)
         sequence = load_sequence(inputs.sequence) if inputs.sequence else None
         self.sampler = ExpressionSampler(self.avatar.head.num_expression, sequence)
-        self.laplacian = laplacian_matrix(self.template.head.faces, self.avatar.head.num_vertices, self.device)
+        self.laplacian = laplacian_matrix(
+            self.template.head.faces, self.avatar.head.num_vertices, self.device
+        )
         with torch.no_grad():
             self.base_laplacian = self.laplacian @ self.avatar.head.v_template
         self.texture_optim = _adam(self.avatar.texture_parameters(), config.optim.texture_lr)
         self.geometry_optim = _adam(self.avatar.geometry_parameters(), config.optim.geometry_lr)
         #: the parts whose ``state_dict`` is run state (``state.MODULE_KEYS``)
-        self.modules = {"avatar": self.avatar, "texture_optim": self.texture_optim, "geometry_optim": self.geometry_optim}
+        self.modules = {
+            "avatar": self.avatar,
+            "texture_optim": self.texture_optim,
+            "geometry_optim": self.geometry_optim,
+        }
         c = config.run
         self.mask_azimuths = mask_azimuths(c.azimuth_mode, c.azimuth_range, c.mask_views)
         self._mask_cameras = self.renderer.camera(self.mask_azimuths, 0.0, device=self.device)
         # fixed rasteriser sizes (no host-device sync) where a sync costs something: see RenderConfig
         h = config.render.budget_headroom
         fixed = config.render.candidate_budget == "fixed" or (
-            config.render.candidate_budget == "auto" and self.device.type == "cuda")
+            config.render.candidate_budget == "auto" and self.device.type == "cuda"
+        )
         budgets = {"render": CandidateBudget(h), "silhouette": CandidateBudget(h)} if fixed else {}
 
         # -- the run state (checkpointed) and its guard -----------------------------------------
-        self.state = RunState(torch.Generator().manual_seed(config.run.seed), budgets=budgets, notes=notes)
+        self.state = RunState(
+            torch.Generator().manual_seed(config.run.seed), budgets=budgets, notes=notes
+        )
         self.flags = StepFlags(self.device)
         self._good = self.snapshot()
-        self._pool: tuple[BackgroundDraw, Tensor] | None = None  # the pooled backgrounds on the device
+        self._pool: tuple[BackgroundDraw, Tensor] | None = (
+            None  # the pooled backgrounds on the device
+        )
         self._masks_on_device: tuple[Tensor, Tensor] | None = None
 
     def training_prompts(self) -> str | list[str]:
@@ -254,7 +309,11 @@ class Trainer:
         # 2. renders, composited in latent space, blended with the shading cue
         latents, context = self.render_latents(scene)
         # 3. SDS into the texture only
-        losses = self.distil_texture(latents, context, i) if distil else {"sds": torch.zeros((), device=self.device)}
+        losses = (
+            self.distil_texture(latents, context, i)
+            if distil
+            else {"sds": torch.zeros((), device=self.device)}
+        )
         # 4. in dual iterations: segmentation and regularisers into beta, theta and C only
         if dual:
             losses.update(self.geometry_losses(draw.mask_view, i))
@@ -284,7 +343,11 @@ class Trainer:
         else:
             background = draw_backgrounds(B, generator)
         alpha = self.schedule.alpha(iteration, torch.rand(1, generator=generator).item())
-        mask_view = int(torch.randint(len(self.mask_azimuths), (1,), generator=generator)) if geometry else None
+        mask_view = (
+            int(torch.randint(len(self.mask_azimuths), (1,), generator=generator))
+            if geometry
+            else None
+        )
         # the camera's 4 x 4 matrices are host arithmetic too (~50 tiny operators): built here,
         # then sent to the device as two copies
         camera = self.renderer.camera(azimuth, elevation)
@@ -298,7 +361,14 @@ class Trainer:
         if draw.background_index is not None:
             pool, pool_latents = self.background_pool()
             index = upload(draw.background_index, self.device)
-            return Scene(draw, camera, expression, pose, render_backgrounds(pool[index], R, R), pool_latents[index])
+            return Scene(
+                draw,
+                camera,
+                expression,
+                pose,
+                render_backgrounds(pool[index], R, R),
+                pool_latents[index],
+            )
         background = render_backgrounds(draw.background.to(self.device), R, R)
         return Scene(draw, camera, expression, pose, background, None)
 
@@ -306,42 +376,78 @@ class Trainer:
         """``alpha F + (1 - alpha) I`` in latent space ``(B, 4, h, w)``: the latent-texture
         features ``F`` (hard rasterisation: no gradient to the geometry) and the textureless
         shading image ``I``, each over the background."""
-        timer, av, B, R = self.timer, self.avatar, self.config.run.views_per_iteration, self.renderer.size
+        timer, av, B, R = (
+            self.timer,
+            self.avatar,
+            self.config.run.views_per_iteration,
+            self.renderer.size,
+        )
         head, alpha = av.head, scene.draw.alpha
         with timer("render_features"):
             with torch.no_grad():
                 vertices = av.vertices(scene.expression, scene.pose)
-                fragments = self.renderer.rasterize(vertices, head.faces, scene.camera, budget=self.state.budgets.get("render"))
-            features = self.renderer.features(vertices, head.faces, head.uv_coords, head.uv_faces, av.texture,
-                                              scene.camera, fragments=fragments)
+                fragments = self.renderer.rasterize(
+                    vertices, head.faces, scene.camera, budget=self.state.budgets.get("render")
+                )
+            features = self.renderer.features(
+                vertices,
+                head.faces,
+                head.uv_coords,
+                head.uv_faces,
+                av.texture,
+                scene.camera,
+                fragments=fragments,
+            )
         pooled = scene.background_latent
         with torch.no_grad():
             if alpha < 1.0:
                 with timer("render_shading"):
                     # all round the head the light turns with the camera: a world light from the
                     # front would leave back views an ambient-only, flat cue
-                    shade = self.renderer.shading(vertices, head.faces, scene.camera, fragments=fragments, size=R,
-                                                  light_follows_camera=self.config.run.azimuth_mode == "full")
+                    shade = self.renderer.shading(
+                        vertices,
+                        head.faces,
+                        scene.camera,
+                        fragments=fragments,
+                        size=R,
+                        light_follows_camera=self.config.run.azimuth_mode == "full",
+                    )
                     shaded_rgb = composite(shade.image, shade.alpha, scene.background)
                 with timer("shading_encode"):
                     if pooled is not None:
                         background_latent, shaded_latent = pooled, self._to_latent(shaded_rgb)
                     else:
-                        both = self._to_latent(torch.cat([scene.background, shaded_rgb]))  # one encoder call
+                        both = self._to_latent(
+                            torch.cat([scene.background, shaded_rgb])
+                        )  # one encoder call
                         background_latent, shaded_latent = both[:B], both[B:]
             else:
                 with timer("shading_encode"):
-                    background_latent = shaded_latent = pooled if pooled is not None else self._to_latent(scene.background)
+                    background_latent = shaded_latent = (
+                        pooled if pooled is not None else self._to_latent(scene.background)
+                    )
         feature_latent = features.image + (1 - features.alpha) * background_latent
         latents = alpha * feature_latent + (1 - alpha) * shaded_latent
         control = None
         if self._annotator is not None:
             with timer("landmark_annotation"):
-                control = self._annotator(vertices, scene.camera, fragments)  # the rendered mesh's own landmarks
-        return latents, RenderContext(scene.camera, scene.expression, scene.pose, background_latent, shaded_latent, alpha,
-                                      scene.draw.azimuth, control=control)
+                control = self._annotator(
+                    vertices, scene.camera, fragments
+                )  # the rendered mesh's own landmarks
+        return latents, RenderContext(
+            scene.camera,
+            scene.expression,
+            scene.pose,
+            background_latent,
+            shaded_latent,
+            alpha,
+            scene.draw.azimuth,
+            control=control,
+        )
 
-    def distil_texture(self, latents: Tensor, context: RenderContext, iteration: int) -> dict[str, Tensor | float]:
+    def distil_texture(
+        self, latents: Tensor, context: RenderContext, iteration: int
+    ) -> dict[str, Tensor | float]:
         """SDS (``guidance.method``) on the blended latents, back-propagated into the texture ``T``
         only; the prompt per view with ``run.view_prompts``."""
         progress = iteration / max(self.config.schedule.iterations - 1, 1)
@@ -349,11 +455,19 @@ class Trainer:
         if views.perp_negative is not None:
             context = dataclasses.replace(context, perp_negative=views.perp_negative)
         with self.timer("sds_guidance"):
-            sds, gradient, t = self.guidance.loss(latents, views.prompts, progress, self.state.generator, context)
-            self.flags.guidance(gradient)  # counted, not zeroed: the check rolls the step back (docs/method.md)
+            sds, gradient, t = self.guidance.loss(
+                latents, views.prompts, progress, self.state.generator, context
+            )
+            self.flags.guidance(
+                gradient
+            )  # counted, not zeroed: the check rolls the step back (docs/method.md)
         with self.timer("backward"):
             sds.backward()
-        return {"sds": sds.detach() / latents.shape[0], "alpha": context.alpha, "t": t.float().mean()}
+        return {
+            "sds": sds.detach() / latents.shape[0],
+            "alpha": context.alpha,
+            "t": t.float().mean(),
+        }
 
     def geometry_losses(self, mask_view: int, iteration: int) -> dict[str, Tensor]:
         """``1000 L_seg + 0.5 L_off + 5000 L_lap + 5000 L_prior`` on the neutral avatar against
@@ -365,19 +479,30 @@ class Trainer:
                 self.refresh_masks()
         with self.timer("soft_silhouette"):
             rest = av.vertices()
-            silhouette = self.renderer.silhouette(rest, av.head.faces, self._mask_cameras[mask_view],
-                                                  budget=self.state.budgets.get("silhouette"))
+            silhouette = self.renderer.silhouette(
+                rest,
+                av.head.faces,
+                self._mask_cameras[mask_view],
+                budget=self.state.budgets.get("silhouette"),
+            )
         with self.timer("geometry_losses"):
-            l_seg = segmentation_loss(self._device_masks()[mask_view:mask_view + 1], silhouette)
+            l_seg = segmentation_loss(self._device_masks()[mask_view : mask_view + 1], silhouette)
             v0 = rest[0]
             l_off = offset_loss(av.rest_offsets())
             l_lap = laplacian_loss(self.laplacian, v0)
-            l_prior = prior_loss(self.laplacian, v0, self.base_laplacian, av.prior_weights, w.prior_form)
+            l_prior = prior_loss(
+                self.laplacian, v0, self.base_laplacian, av.prior_weights, w.prior_form
+            )
             geometry = w.seg * l_seg + w.offset * l_off + w.laplacian * l_lap + w.prior * l_prior
         with self.timer("backward"):
             geometry.backward()
-        return {"seg": l_seg.detach(), "offset": l_off.detach(), "laplacian": l_lap.detach(),
-                "prior": l_prior.detach(), "geometry": geometry.detach()}
+        return {
+            "seg": l_seg.detach(),
+            "offset": l_off.detach(),
+            "laplacian": l_lap.detach(),
+            "prior": l_prior.detach(),
+            "geometry": geometry.detach(),
+        }
 
     # -- backgrounds and reference masks --------------------------------------------------------------
     @property
@@ -390,13 +515,19 @@ class Trainer:
         drawn once per run from its generator (checkpointed) and encoded (in
         ``run.decode_batch`` chunks) at first use."""
         if self.state.pool_draw is None:
-            self.state.pool_draw = draw_backgrounds(self.config.run.background_pool, self.state.generator)
+            self.state.pool_draw = draw_backgrounds(
+                self.config.run.background_pool, self.state.generator
+            )
         if self._pool is None:
             R, step = self.renderer.size, self.config.run.decode_batch
             draw = self.state.pool_draw.to(self.device)
             with torch.no_grad():
-                latents = torch.cat([self._to_latent(render_backgrounds(draw[s:s + step], R, R))
-                                     for s in range(0, len(draw.square), step)])
+                latents = torch.cat(
+                    [
+                        self._to_latent(render_backgrounds(draw[s : s + step], R, R))
+                        for s in range(0, len(draw.square), step)
+                    ]
+                )
             self._pool = (draw, latents)
         return self._pool
 
@@ -406,20 +537,32 @@ class Trainer:
         # a uniform background per view (grey for SAM; the fallback segmenter needs it known)
         colours = upload(torch.rand(N, 3, generator=self.state.generator), self.device)
         background = colours[:, :, None, None].expand(N, 3, R, R).contiguous()
-        views = decoded_views(self.avatar, self.renderer, self.guidance.decode, self._to_latent, self.mask_azimuths,
-                              background, self.config.run.decode_batch, self.segmenter.needs_backgrounds)
-        masks, missing, implausible, rejected = segment_views(self.segmenter, views, self.config.segment)
+        views = decoded_views(
+            self.avatar,
+            self.renderer,
+            self.guidance.decode,
+            self._to_latent,
+            self.mask_azimuths,
+            background,
+            self.config.run.decode_batch,
+            self.segmenter.needs_backgrounds,
+        )
+        masks, missing, implausible, rejected = segment_views(
+            self.segmenter, views, self.config.segment
+        )
         if rejected:
             self.state.mask_background_rejections += rejected
             self.state.notes.append(
                 f"iteration {self.state.iteration}: of the {len(masks)} reference views' candidate masks, {rejected} "
-                "were mostly background (segment.max_background_fraction) and not taken")
+                "were mostly background (segment.max_background_fraction) and not taken"
+            )
         if missing or implausible:
             self.state.mask_fallbacks += missing + implausible
             self.state.notes.append(
                 f"iteration {self.state.iteration}: of {len(masks)} reference views, {missing} had no mask containing "
                 f"the centre pixel and {implausible} an implausible one (segment.max_frame_fraction / "
-                "max_coverage_ratio); their render coverage was used")
+                "max_coverage_ratio); their render coverage was used"
+            )
         self.state.reference_masks = masks.cpu()
 
     def _device_masks(self) -> Tensor:
@@ -439,15 +582,19 @@ class Trainer:
         values, state = result.values, self.state
         if result.guidance_nonfinite:
             state.guidance_nonfinite += result.guidance_nonfinite
-            state.notes.append(f"iteration {values['iteration']}: the guidance returned a non-finite SDS gradient in "
-                               f"{result.guidance_nonfinite} iteration(s) since the last check "
-                               f"({state.guidance_nonfinite} in all)")
+            state.notes.append(
+                f"iteration {values['iteration']}: the guidance returned a non-finite SDS gradient in "
+                f"{result.guidance_nonfinite} iteration(s) since the last check "
+                f"({state.guidance_nonfinite} in all)"
+            )
         for name, budget, needed in result.overflowed:
             old = budget.pairs
             budget.grow(needed)
-            state.notes.append(f"iteration {values['iteration']}: the {name} rasterisation needed {needed} candidate "
-                               f"pairs, more than its budget of {old}; grew it to {budget.pairs} and rolled back "
-                               "the iterations since the last check")
+            state.notes.append(
+                f"iteration {values['iteration']}: the {name} rasterisation needed {needed} candidate "
+                f"pairs, more than its budget of {old}; grew it to {budget.pairs} and rolled back "
+                "the iterations since the last check"
+            )
         if result.good:
             self._good = self.snapshot()
         else:
@@ -466,20 +613,32 @@ class Trainer:
         if non_finite:
             state.rollbacks += 1
             if state.rollbacks > self.config.optim.max_nan_rollbacks:
-                raise FloatingPointError(f"non-finite values at iteration {i} after {state.rollbacks - 1} rollbacks; "
-                                         f"losses {losses}")
-        keys = SNAPSHOT_KEYS if not non_finite else tuple(k for k in SNAPSHOT_KEYS if k not in ("iteration", "generator"))
+                raise FloatingPointError(
+                    f"non-finite values at iteration {i} after {state.rollbacks - 1} rollbacks; "
+                    f"losses {losses}"
+                )
+        keys = (
+            SNAPSHOT_KEYS
+            if not non_finite
+            else tuple(k for k in SNAPSHOT_KEYS if k not in ("iteration", "generator"))
+        )
         state.load_dict(self._good, self.modules, keys)
         if non_finite:
             state.lr_scale *= self.config.optim.nan_lr_factor
-            _scale_learning_rates(self.texture_optim, self.geometry_optim, self.config.optim, self.state.lr_scale)
-            state.notes.append(f"iteration {i}: non-finite loss or gradient, rolled back to the last good state "
-                               f"and lowered the learning rates to x{state.lr_scale:g}")
+            _scale_learning_rates(
+                self.texture_optim, self.geometry_optim, self.config.optim, self.state.lr_scale
+            )
+            state.notes.append(
+                f"iteration {i}: non-finite loss or gradient, rolled back to the last good state "
+                f"and lowered the learning rates to x{state.lr_scale:g}"
+            )
         self.progress({"event": ROLLBACK, "iteration": i, "lr_scale": state.lr_scale})
 
     # -- checkpoints ------------------------------------------------------------------------------
     def save_checkpoint(self) -> None:
-        write_checkpoint(self.checkpoint_path, self.config.to_dict(), self.state.to_dict(self.modules))
+        write_checkpoint(
+            self.checkpoint_path, self.config.to_dict(), self.state.to_dict(self.modules)
+        )
 
     def load_checkpoint(self) -> bool:
         """Resume from ``checkpoint_path`` (False when there is none)."""
@@ -490,15 +649,22 @@ class Trainer:
         try:
             self.state.load_dict(saved, self.modules)
         except (KeyError, ValueError, RuntimeError, TypeError, AttributeError) as exc:
-            raise CheckpointError(f"{self.checkpoint_path}: does not fit this run ({type(exc).__name__}: "
-                                  f"{str(exc).splitlines()[0][:200]}); continue without --resume and with "
-                                  "--overwrite to discard it and start again") from None
+            raise CheckpointError(
+                f"{self.checkpoint_path}: does not fit this run ({type(exc).__name__}: "
+                f"{str(exc).splitlines()[0][:200]}); continue without --resume and with "
+                "--overwrite to discard it and start again"
+            ) from None
         self.state.notes.append(f"resumed at iteration {self.state.iteration}")
         self._pool = None
-        for optim in (self.texture_optim, self.geometry_optim):  # saved groups override the fused kernel
+        for optim in (
+            self.texture_optim,
+            self.geometry_optim,
+        ):  # saved groups override the fused kernel
             for group in optim.param_groups:
                 group["fused"] = True
-        _scale_learning_rates(self.texture_optim, self.geometry_optim, self.config.optim, self.state.lr_scale)
+        _scale_learning_rates(
+            self.texture_optim, self.geometry_optim, self.config.optim, self.state.lr_scale
+        )
         self._good = self.snapshot()
         return True
 
@@ -526,9 +692,14 @@ class Trainer:
         """Take the output's lock (``self._lock``) and check the output policy under it
         (:func:`.lifecycle.claim_outputs`); returns the notes. ``--overwrite``: a pending run's
         checkpoint is discarded."""
-        self._lock, notes = claim_outputs(self.out, self.run_dir, lambda: check_outputs(
-            self.out, self.config, resume, self.overwrite, locked=True))
-        if not resume and self.checkpoint_path.is_file():  # --overwrite: the pending run is discarded
+        self._lock, notes = claim_outputs(
+            self.out,
+            self.run_dir,
+            lambda: check_outputs(self.out, self.config, resume, self.overwrite, locked=True),
+        )
+        if (
+            not resume and self.checkpoint_path.is_file()
+        ):  # --overwrite: the pending run is discarded
             self.checkpoint_path.unlink()
         return notes
 
@@ -568,10 +739,22 @@ class Trainer:
         finally:
             self._finishing = self._in_run = False
         if self._stop_signal is not None:
-            self.progress({"event": NOTE, "message": f"signal {signal.Signals(self._stop_signal).name} arrived "
-                           "during the final write; the bundle was completed first"})
-        self.progress({"event": DONE, "iteration": state.iteration, "total": self.config.schedule.iterations,
-                       "bundle": str(bundle), "device": str(self.device)})
+            self.progress(
+                {
+                    "event": NOTE,
+                    "message": f"signal {signal.Signals(self._stop_signal).name} arrived "
+                    "during the final write; the bundle was completed first",
+                }
+            )
+        self.progress(
+            {
+                "event": DONE,
+                "iteration": state.iteration,
+                "total": self.config.schedule.iterations,
+                "bundle": str(bundle),
+                "device": str(self.device),
+            }
+        )
         return bundle
 
     def _iterate(self, stop_after: int | None, policy: list[str]) -> Path:
@@ -579,7 +762,9 @@ class Trainer:
         final write; returns the bundle (``RunInterrupted`` when a stop request arrived)."""
         c, state = self.config, self.state
         total = c.schedule.iterations
-        for note in policy + state.notes:  # the output policy's notes are not the avatar's: not in the bundle
+        for note in (
+            policy + state.notes
+        ):  # the output policy's notes are not the avatar's: not in the bundle
             self.progress({"event": NOTE, "message": note})
         for note in self.guidance.prepare(self.training_prompts()) or []:
             if note not in state.notes:  # a resumed run has it already
@@ -593,30 +778,51 @@ class Trainer:
             if losses is None:  # a stop request inside the iteration: its boundary state is kept
                 self._in_run = False
                 self.save_checkpoint()
-                raise RunInterrupted(f"stopped during iteration {i + 1} of {total} (abandoned); checkpoint "
-                                     f"{self.checkpoint_path} at iteration {i}")
+                raise RunInterrupted(
+                    f"stopped during iteration {i + 1} of {total} (abandoned); checkpoint "
+                    f"{self.checkpoint_path} at iteration {i}"
+                )
             # every state that leaves the loop (a log line, preview, checkpoint, the end) is checked first
-            if (i % c.run.log_every == 0 or i % c.run.preview_every == 0 or i % c.run.checkpoint_every == 0
-                    or i == total or i == stop_after or self._stop_signal is not None):
+            if (
+                i % c.run.log_every == 0
+                or i % c.run.preview_every == 0
+                or i % c.run.checkpoint_every == 0
+                or i == total
+                or i == stop_after
+                or self._stop_signal is not None
+            ):
                 losses, good = self.check_finite(losses)
                 if good:  # a rolled-back state is a note, not a point of the history
                     state.history.append(losses)
                 rate = (i - start_iter) / max(time.perf_counter() - start_time, 1e-9)
-                self.progress({"event": PROGRESS, "iteration": i, "total": total,
-                               "phase": self.schedule.phase(i - 1), "losses": losses,
-                               "it_per_s": rate, "eta_s": (total - i) / max(rate, 1e-9),
-                               "preview": self.latest_preview, "device": str(self.device),
-                               **state.stability()})
+                self.progress(
+                    {
+                        "event": PROGRESS,
+                        "iteration": i,
+                        "total": total,
+                        "phase": self.schedule.phase(i - 1),
+                        "losses": losses,
+                        "it_per_s": rate,
+                        "eta_s": (total - i) / max(rate, 1e-9),
+                        "preview": self.latest_preview,
+                        "device": str(self.device),
+                        **state.stability(),
+                    }
+                )
                 if state.iteration != i:  # an overflowed budget: the iterations since are redone
                     if self._stop_signal is None:
                         continue
                     i = state.iteration
             if i % c.run.preview_every == 0 and i < total:
-                self.latest_preview = str(write_png(self.run_dir / "previews" / f"iter_{i:06d}.png", self.preview_grid()))
+                self.latest_preview = str(
+                    write_png(self.run_dir / "previews" / f"iter_{i:06d}.png", self.preview_grid())
+                )
             if i % c.run.checkpoint_every == 0 or self._stop_signal is not None or i == stop_after:
                 self.save_checkpoint()
             if self._stop_signal is not None or i == stop_after:
-                raise RunInterrupted(f"stopped at iteration {i} of {total}; checkpoint {self.checkpoint_path}")
+                raise RunInterrupted(
+                    f"stopped at iteration {i} of {total}; checkpoint {self.checkpoint_path}"
+                )
         self._in_run = False
         # the final write (seconds): a signal now is deferred until the bundle is complete, so that
         # a finished run is never lost to it (a second signal interrupts; the write then restores
@@ -631,8 +837,14 @@ class Trainer:
 
     # -- outputs --------------------------------------------------------------------------------------
     def preview_grid(self) -> np.ndarray:
-        return preview_grid(self.avatar, self.renderer, self.guidance.decode, self._to_latent,
-                            self.config.run.decode_batch, self.device)
+        return preview_grid(
+            self.avatar,
+            self.renderer,
+            self.guidance.decode,
+            self._to_latent,
+            self.config.run.decode_batch,
+            self.device,
+        )
 
     def write_bundle(self) -> Path:
         """Bake the texture, assemble the metadata and write the bundle (``optimizer/bundle/writer.py``)."""
@@ -642,19 +854,45 @@ class Trainer:
         from .plot import loss_plot
 
         c = self.config
-        texture_rgb = bake_texture(self.avatar, self.renderer, self.guidance.decode, c.run.bake_size,
-                                   c.run.bake_azimuths, c.run.bake_elevations)
-        psnr = bake_agreement(self.avatar, self.renderer, self.guidance.decode, texture_rgb,
-                              c.run.bake_azimuths, c.run.bake_elevations)
+        texture_rgb = bake_texture(
+            self.avatar,
+            self.renderer,
+            self.guidance.decode,
+            c.run.bake_size,
+            c.run.bake_azimuths,
+            c.run.bake_elevations,
+        )
+        psnr = bake_agreement(
+            self.avatar,
+            self.renderer,
+            self.guidance.decode,
+            texture_rgb,
+            c.run.bake_azimuths,
+            c.run.bake_elevations,
+        )
         rig = self.avatar.export_rig()
         latent = self.avatar.texture.detach()[0].cpu().numpy()
-        bake = {"size": c.run.bake_size, "psnr_vs_decoded_renders_db": round(psnr, 2),
-                "azimuths": list(c.run.bake_azimuths), "elevations": list(c.run.bake_elevations)}
-        meta = bundle_metadata(c, rig, self.avatar.head.joint_names, self.state.iteration, bake,
-                               self.state.stability(), self.state.notes, self.landmarks)
+        bake = {
+            "size": c.run.bake_size,
+            "psnr_vs_decoded_renders_db": round(psnr, 2),
+            "azimuths": list(c.run.bake_azimuths),
+            "elevations": list(c.run.bake_elevations),
+        }
+        meta = bundle_metadata(
+            c,
+            rig,
+            self.avatar.head.joint_names,
+            self.state.iteration,
+            bake,
+            self.state.stability(),
+            self.state.notes,
+            self.landmarks,
+        )
         previews = {"final": self.preview_grid(), "losses": loss_plot(self.state.history)}
         notes: list[str] = []
-        folder = write_bundle(self.out, meta, rig, texture_rgb, latent, previews, avatar_state(self.avatar), notes)
+        folder = write_bundle(
+            self.out, meta, rig, texture_rgb, latent, previews, avatar_state(self.avatar), notes
+        )
         for note in notes:
             self.progress({"event": NOTE, "message": note})
         return folder

@@ -56,7 +56,14 @@ from torch import Tensor
 
 from ..head.mesh import uniform_laplacian
 
-__all__ = ["EdgeLaplacian", "laplacian_matrix", "segmentation_loss", "offset_loss", "laplacian_loss", "prior_loss"]
+__all__ = [
+    "EdgeLaplacian",
+    "laplacian_matrix",
+    "segmentation_loss",
+    "offset_loss",
+    "laplacian_loss",
+    "prior_loss",
+]
 
 
 @dataclasses.dataclass
@@ -74,22 +81,29 @@ class EdgeLaplacian:
 
     def __matmul__(self, x: Tensor) -> Tensor:
         """``(V, C) -> (V, C)``."""
-        return x.new_zeros(self.num_vertices, x.shape[1]).index_add(0, self.row, x[self.col] * self.value[:, None])
+        return x.new_zeros(self.num_vertices, x.shape[1]).index_add(
+            0, self.row, x[self.col] * self.value[:, None]
+        )
 
 
 def laplacian_matrix(faces: np.ndarray, num_vertices: int, device=None) -> EdgeLaplacian:
     """The uniform Laplacian ``I - D^-1 A`` of the mesh (:func:`~optimizer.head.mesh.uniform_laplacian`)."""
     L = uniform_laplacian(faces, num_vertices).tocoo()
     L.sum_duplicates()
-    return EdgeLaplacian(torch.as_tensor(L.row, dtype=torch.long, device=device),
-                         torch.as_tensor(L.col, dtype=torch.long, device=device),
-                         torch.as_tensor(L.data, dtype=torch.float32, device=device), num_vertices)
+    return EdgeLaplacian(
+        torch.as_tensor(L.row, dtype=torch.long, device=device),
+        torch.as_tensor(L.col, dtype=torch.long, device=device),
+        torch.as_tensor(L.data, dtype=torch.float32, device=device),
+        num_vertices,
+    )
 
 
 def segmentation_loss(reference: Tensor, silhouette: Tensor) -> Tensor:
     """``mean (S0 - Upsample(M))^2`` over the views and the reference's pixels (eq. 6):
     ``reference (B, H, W)`` in {0, 1}, ``silhouette (B, 1, h, w)`` bilinearly upsampled to it."""
-    up = F.interpolate(silhouette, size=reference.shape[-2:], mode="bilinear", align_corners=False)[:, 0]
+    up = F.interpolate(silhouette, size=reference.shape[-2:], mode="bilinear", align_corners=False)[
+        :, 0
+    ]
     return ((reference.to(up.dtype) - up) ** 2).mean()
 
 
@@ -105,8 +119,9 @@ def laplacian_loss(L: EdgeLaplacian, vertices: Tensor) -> Tensor:
     return (L @ vertices).norm(dim=1).mean()
 
 
-def prior_loss(L: EdgeLaplacian, vertices: Tensor, base_laplacian: Tensor, weights: Tensor,
-               form: str = "norm") -> Tensor:
+def prior_loss(
+    L: EdgeLaplacian, vertices: Tensor, base_laplacian: Tensor, weights: Tensor, form: str = "norm"
+) -> Tensor:
     """``(1/V) sum_i w_i |(L V - L T)_i|`` (eq. 10; ``form = "norm"``, metres) or
     ``(1/V) sum_i w_i |(L V - L T)_i|^2`` (``"squared"``, square metres): ``base_laplacian (V, 3)``
     is ``L T`` of the un-enlarged base, ``weights (V,)`` the region weights."""

@@ -14,15 +14,40 @@ TOY_WORLD_MODEL = Path(__file__).resolve().parent.parent / "toy_world" / "weight
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "fast": {
-        "schedule": {"iterations": 5000, "texture_warmup": 1500, "dual_block": 1000, "texture_block": 500,
-                     "mask_every": 500, "alpha_ramp": 1000},
-        "guidance": {"anneal": "linear", "anneal_max_step_percent": 0.5, "weighting": "dreamfusion"},
-        "run": {"shading_encoder": "linear", "bake_size": 1024, "checkpoint_every": 250, "preview_every": 500},
+        "schedule": {
+            "iterations": 5000,
+            "texture_warmup": 1500,
+            "dual_block": 1000,
+            "texture_block": 500,
+            "mask_every": 500,
+            "alpha_ramp": 1000,
+        },
+        "guidance": {
+            "anneal": "linear",
+            "anneal_max_step_percent": 0.5,
+            "weighting": "dreamfusion",
+        },
+        "run": {
+            "shading_encoder": "linear",
+            "bake_size": 1024,
+            "checkpoint_every": 250,
+            "preview_every": 500,
+        },
     },
     "quality": {
-        "guidance": {"method": "nfsd", "weighting": "dreamfusion", "anneal": "linear", "anneal_max_step_percent": 0.5},
+        "guidance": {
+            "method": "nfsd",
+            "weighting": "dreamfusion",
+            "anneal": "linear",
+            "anneal_max_step_percent": 0.5,
+        },
         "render": {"silhouette_size": "mask"},
-        "run": {"azimuth_mode": "full", "front_share": 0.5, "elevation_range": [-20.0, 25.0], "view_prompts": True},
+        "run": {
+            "azimuth_mode": "full",
+            "front_share": 0.5,
+            "elevation_range": [-20.0, 25.0],
+            "view_prompts": True,
+        },
     },
     "toy": {
         # the miniature world (issue 25, docs/toy_world.md): the paper's schedule shape and
@@ -32,8 +57,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         # latents as the world's models are trained; the silhouette at latent size as the
         # paper's 64 px is SD's; the latent texture 128 px (the paper's 512 is 8 x its latents);
         # the world's shipped models; background masks (SAM is not trained for the world)
-        "schedule": {"iterations": 400, "texture_warmup": 120, "dual_block": 80, "texture_block": 40,
-                     "mask_every": 40, "alpha_ramp": 80},
+        "schedule": {
+            "iterations": 400,
+            "texture_warmup": 120,
+            "dual_block": 80,
+            "texture_block": 40,
+            "mask_every": 40,
+            "alpha_ramp": 80,
+        },
         "guidance": {"model": str(TOY_WORLD_MODEL)},
         "segment": {"kind": "background"},
         "render": {"render_size": 128, "latent_size": 16, "silhouette_size": 16},
@@ -41,21 +72,37 @@ PRESETS: dict[str, dict[str, Any]] = {
         "run": {"bake_size": 256, "checkpoint_every": 100, "preview_every": 100},
     },
     "smoke": {
-        "schedule": {"iterations": 24, "texture_warmup": 8, "dual_block": 6, "texture_block": 2, "mask_every": 6,
-                     "alpha_ramp": 8},
+        "schedule": {
+            "iterations": 24,
+            "texture_warmup": 8,
+            "dual_block": 6,
+            "texture_block": 2,
+            "mask_every": 6,
+            "alpha_ramp": 8,
+        },
         "render": {"render_size": 128, "latent_size": 16, "silhouette_size": 32},
         "avatar": {"texture_size": 64},
-        "run": {"mask_views": 5, "shading_encoder": "linear", "checkpoint_every": 10, "preview_every": 12,
-                "log_every": 1, "bake_size": 128, "bake_azimuths": [-45.0, 0.0, 45.0], "bake_elevations": [0.0]},
+        "run": {
+            "mask_views": 5,
+            "shading_encoder": "linear",
+            "checkpoint_every": 10,
+            "preview_every": 12,
+            "log_every": 1,
+            "bake_size": 128,
+            "bake_azimuths": [-45.0, 0.0, 45.0],
+            "bake_elevations": [0.0],
+        },
     },
 }
-
 
 
 #: the paper's ablations (Sec. 4.4, Table 2): name -> the setting that removes that part
 ABLATIONS: dict[str, tuple[str, Any]] = {
     "seg": ("schedule.geometry", False),  # no geometry optimisation (no L_seg, no regularisers)
-    "schedule": ("schedule.scheduled", False),  # dual from the first iteration (no texture warm-up or blocks)
+    "schedule": (
+        "schedule.scheduled",
+        False,
+    ),  # dual from the first iteration (no texture warm-up or blocks)
     "shading": ("schedule.shading_cue", False),  # no textureless blend (alpha = 1)
 }
 
@@ -64,5 +111,8 @@ ABLATIONS: dict[str, tuple[str, Any]] = {
 EDIT_FRACTION = 0.25
 #: an edit's ``--keep``: the settings that freeze one half (geometry: texture iterations only;
 #: texture: geometry iterations only)
-KEEP_SETTINGS = {None: (), "geometry": ("schedule.geometry=false",),
-                 "texture": ("optim.freeze_texture=true", "schedule.scheduled=false")}
+KEEP_SETTINGS = {
+    None: (),
+    "geometry": ("schedule.geometry=false",),
+    "texture": ("optim.freeze_texture=true", "schedule.scheduled=false"),
+}

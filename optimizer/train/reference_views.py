@@ -29,9 +29,16 @@ class DecodedViews:
 
 
 @torch.no_grad()
-def decoded_views(avatar, renderer, decode: Callable[[Tensor], Tensor], to_latent: Callable[[Tensor], Tensor],
-                  azimuths: list[float], background_rgb: Tensor, decode_batch: int,
-                  decode_backgrounds: bool = True) -> DecodedViews:
+def decoded_views(
+    avatar,
+    renderer,
+    decode: Callable[[Tensor], Tensor],
+    to_latent: Callable[[Tensor], Tensor],
+    azimuths: list[float],
+    background_rgb: Tensor,
+    decode_batch: int,
+    decode_backgrounds: bool = True,
+) -> DecodedViews:
     """The neutral avatar at ``azimuths`` (elevation 0) over ``background_rgb (N, 3, R, R)``,
     composited in latent space as in training and decoded (``decode_batch`` views at a time:
     the VAE decoder is memory-hungry)."""
@@ -41,7 +48,9 @@ def decoded_views(avatar, renderer, decode: Callable[[Tensor], Tensor], to_laten
     images, backgrounds, alphas = [], [], []
     for s in range(0, len(azimuths), decode_batch):
         part = slice(s, s + decode_batch)
-        feats = renderer.features(rest[part], head.faces, head.uv_coords, head.uv_faces, avatar.texture, cam[part])
+        feats = renderer.features(
+            rest[part], head.faces, head.uv_coords, head.uv_faces, avatar.texture, cam[part]
+        )
         bg_latent = to_latent(background_rgb[part])
         images.append(decode(feats.image + (1 - feats.alpha) * bg_latent))
         if decode_backgrounds:
@@ -55,11 +64,18 @@ def decoded_views(avatar, renderer, decode: Callable[[Tensor], Tensor], to_laten
     lo, hi = screen.amin(1), screen.amax(1)
     pad = 0.05 * (hi - lo)
     boxes = torch.cat([lo - pad, hi + pad], 1).clamp(0, size - 1)
-    return DecodedViews(images, torch.cat(backgrounds) if decode_backgrounds else None,
-                        centre[:, 0].round().long(), boxes, torch.cat(alphas))
+    return DecodedViews(
+        images,
+        torch.cat(backgrounds) if decode_backgrounds else None,
+        centre[:, 0].round().long(),
+        boxes,
+        torch.cat(alphas),
+    )
 
 
-def segment_views(segmenter, views: DecodedViews, config: SegmenterConfig) -> tuple[Tensor, int, int, int]:
+def segment_views(
+    segmenter, views: DecodedViews, config: SegmenterConfig
+) -> tuple[Tensor, int, int, int]:
     """Reference masks ``(N, H, W)`` bool of decoded views; how many views fell back to the
     render's own coverage because the segmenter found no mask containing the centre pixel, or an
     implausible one (``segment.max_frame_fraction`` / ``max_coverage_ratio``): no signal rather
@@ -69,7 +85,12 @@ def segment_views(segmenter, views: DecodedViews, config: SegmenterConfig) -> tu
     masks, found = segmenter(views.images, views.centre, views.boxes, views.backgrounds)
     rejected = getattr(segmenter, "background_rejections", None)
     rejected = int(rejected.sum()) if rejected is not None else 0
-    coverage = torch.nn.functional.interpolate(views.coverage, size=masks.shape[-2:], mode="bilinear")[:, 0] > 0.5
+    coverage = (
+        torch.nn.functional.interpolate(views.coverage, size=masks.shape[-2:], mode="bilinear")[
+            :, 0
+        ]
+        > 0.5
+    )
     plausible = plausible_masks(masks, coverage, config)
     usable = found & plausible
     if bool(usable.all()):
@@ -79,14 +100,16 @@ def segment_views(segmenter, views: DecodedViews, config: SegmenterConfig) -> tu
 
 
 @torch.no_grad()
-def preview_grid(avatar, renderer, decode, to_latent, decode_batch: int,
-                 device: torch.device) -> np.ndarray:
+def preview_grid(
+    avatar, renderer, decode, to_latent, decode_batch: int, device: torch.device
+) -> np.ndarray:
     """``(H, W, 3)`` uint8: decoded views at -30, 0 and 30 degrees (top) and the textureless
     views (bottom), over grey."""
     azimuths = [-30.0, 0.0, 30.0]
     grey = torch.full((3, 3, renderer.size, renderer.size), 0.5, device=device)
-    images = decoded_views(avatar, renderer, decode, to_latent, azimuths, grey, decode_batch,
-                           decode_backgrounds=False).images
+    images = decoded_views(
+        avatar, renderer, decode, to_latent, azimuths, grey, decode_batch, decode_backgrounds=False
+    ).images
     cam = renderer.camera(azimuths, 0.0, device=device)
     rest = avatar.vertices().expand(3, -1, -1)
     shade = renderer.shading(rest, avatar.head.faces, cam, size=images.shape[-1])

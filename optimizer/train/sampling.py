@@ -71,13 +71,25 @@ from torch import Tensor
 
 from diffhead_formats.sequence import FlameSequence, load_sequence
 
-__all__ = ["FlameSequence", "load_sequence", "ExpressionPrior", "ExpressionSampler", "expression_std",
-           "sample_azimuths", "sample_elevations", "mask_azimuths", ]
+__all__ = [
+    "FlameSequence",
+    "load_sequence",
+    "ExpressionPrior",
+    "ExpressionSampler",
+    "expression_std",
+    "sample_azimuths",
+    "sample_elevations",
+    "mask_azimuths",
+]
 
 
-
-def sample_azimuths(batch: int, mode: str, azimuth_range: tuple[float, float], front_share: float,
-                    generator: torch.Generator) -> Tensor:
+def sample_azimuths(
+    batch: int,
+    mode: str,
+    azimuth_range: tuple[float, float],
+    front_share: float,
+    generator: torch.Generator,
+) -> Tensor:
     """``(B,)`` azimuths in degrees (module docstring). ``"range"`` draws exactly as the paper's
     loop always did (one uniform per view), so its runs are unchanged."""
     lo, hi = azimuth_range
@@ -88,8 +100,12 @@ def sample_azimuths(batch: int, mode: str, azimuth_range: tuple[float, float], f
     return torch.where(front, lo + (hi - lo) * u, -180.0 + 360.0 * u)
 
 
-def sample_elevations(batch: int, elevation: float, elevation_range: tuple[float, float] | None,
-                      generator: torch.Generator) -> float | Tensor:
+def sample_elevations(
+    batch: int,
+    elevation: float,
+    elevation_range: tuple[float, float] | None,
+    generator: torch.Generator,
+) -> float | Tensor:
     """``elevation`` for every view (no draw: the paper's runs are unchanged), or ``(B,)``
     degrees uniform in ``elevation_range``."""
     if elevation_range is None:
@@ -149,8 +165,12 @@ def truncated_half_normal(std: Tensor, maximum: float, u: Tensor) -> Tensor:
 class ExpressionSampler:
     """Draws ``(expression (B, E), pose (B, 5, 3))`` from a sequence or the built-in prior."""
 
-    def __init__(self, num_expression: int, sequence: FlameSequence | None = None,
-                 prior: ExpressionPrior = ExpressionPrior()) -> None:
+    def __init__(
+        self,
+        num_expression: int,
+        sequence: FlameSequence | None = None,
+        prior: ExpressionPrior = ExpressionPrior(),
+    ) -> None:
         self.num_expression = num_expression
         self.sequence = sequence
         self.prior = prior
@@ -160,15 +180,20 @@ class ExpressionSampler:
         if self.sequence is not None:
             idx = torch.randint(len(self.sequence), (batch,), generator=generator)
             expr = torch.as_tensor(self.sequence.expression)[idx]
-            expr = expr[:, :E] if expr.shape[1] >= E else torch.cat([expr, expr.new_zeros(batch, E - expr.shape[1])], 1)
+            expr = (
+                expr[:, :E]
+                if expr.shape[1] >= E
+                else torch.cat([expr, expr.new_zeros(batch, E - expr.shape[1])], 1)
+            )
             pose = torch.as_tensor(self.sequence.pose)[idx].reshape(batch, 5, 3)
             return expr.to(device), pose.to(device)
         expr, pose = sample_prior(self.prior, E, batch, generator)
         return expr.to(device), pose.to(device)
 
 
-def sample_prior(prior: ExpressionPrior, num_expression: int, batch: int,
-                 generator: torch.Generator) -> tuple[Tensor, Tensor]:
+def sample_prior(
+    prior: ExpressionPrior, num_expression: int, batch: int, generator: torch.Generator
+) -> tuple[Tensor, Tensor]:
     """``(B, E)`` expressions and ``(B, 5, 3)`` axis-angle poses from ``prior`` (on the CPU)."""
 
     def randn(*shape):
@@ -183,7 +208,9 @@ def sample_prior(prior: ExpressionPrior, num_expression: int, batch: int,
     pose[:, 1] = randn(batch, 3) * (prior.neck_std * deg)
     closed = rand(batch) < prior.jaw_closed
     std = torch.where(closed, prior.jaw_closed_std, prior.jaw_open_std)
-    pose[:, 2, 0] = truncated_half_normal(std, prior.jaw_max, rand(batch)) * deg  # +x opens the mouth
+    pose[:, 2, 0] = (
+        truncated_half_normal(std, prior.jaw_max, rand(batch)) * deg
+    )  # +x opens the mouth
     pose[:, 2, 1:] = randn(batch, 2) * (prior.jaw_side_std * deg)
     gaze = randn(batch, 2) * (prior.gaze_std * deg)
     pose[:, 3, :2] = gaze

@@ -35,19 +35,31 @@ class RunState:
     rollbacks: int = 0  # non-finite steps rolled back
     guidance_nonfinite: int = 0  # iterations whose SDS gradient (the UNet's output) was not finite
     mask_fallbacks: int = 0  # reference views whose segmentation was missing or implausible
-    mask_background_rejections: int = 0  # candidate masks the segmenter rejected as mostly background
+    mask_background_rejections: int = (
+        0  # candidate masks the segmenter rejected as mostly background
+    )
     history: list[dict[str, float]] = dataclasses.field(default_factory=list)  # checked losses
-    reference_masks: Tensor | None = None  # (N, H, W) bool on the host; replaced, never changed in place
+    reference_masks: Tensor | None = (
+        None  # (N, H, W) bool on the host; replaced, never changed in place
+    )
     pool_draw: BackgroundDraw | None = None  # run.background_pool's backgrounds (host)
-    budgets: dict[str, CandidateBudget] = dataclasses.field(default_factory=dict)  # rasteriser sizes
+    budgets: dict[str, CandidateBudget] = dataclasses.field(
+        default_factory=dict
+    )  # rasteriser sizes
     notes: list[str] = dataclasses.field(default_factory=list)  # what the bundle's metadata reports
 
     def stability(self) -> dict[str, int]:
         """The counts of what went wrong and was handled (progress events, bundle metadata)."""
-        return {"rollbacks": self.rollbacks, "guidance_nonfinite": self.guidance_nonfinite,
-                "mask_fallbacks": self.mask_fallbacks, "mask_background_rejections": self.mask_background_rejections}
+        return {
+            "rollbacks": self.rollbacks,
+            "guidance_nonfinite": self.guidance_nonfinite,
+            "mask_fallbacks": self.mask_fallbacks,
+            "mask_background_rejections": self.mask_background_rejections,
+        }
 
-    def to_dict(self, modules: dict[str, Any], keys: tuple[str, ...] | None = None) -> dict[str, Any]:
+    def to_dict(
+        self, modules: dict[str, Any], keys: tuple[str, ...] | None = None
+    ) -> dict[str, Any]:
         """Plain data (tensors, numbers, strings, containers: what ``torch.load(weights_only=True)``
         reads) of ``keys`` (default: all), ``modules`` the parts by :data:`MODULE_KEYS` name.
         Module states are deep copies; the reference masks are the same tensor (never changed
@@ -60,25 +72,37 @@ class RunState:
             elif key == "generator":
                 out[key] = self.generator.get_state()
             elif key == "pool_draw":
-                out[key] = dataclasses.asdict(self.pool_draw) if self.pool_draw is not None else None
+                out[key] = (
+                    dataclasses.asdict(self.pool_draw) if self.pool_draw is not None else None
+                )
             elif key == "budgets":
-                out[key] = {name: b.pairs for name, b in self.budgets.items() if b.pairs is not None}
+                out[key] = {
+                    name: b.pairs for name, b in self.budgets.items() if b.pairs is not None
+                }
             elif key in ("history", "notes"):
                 out[key] = list(getattr(self, key))
             else:
                 out[key] = getattr(self, key)
         return out
 
-    def load_dict(self, state: dict[str, Any], modules: dict[str, Any], keys: tuple[str, ...] | None = None) -> None:
+    def load_dict(
+        self, state: dict[str, Any], modules: dict[str, Any], keys: tuple[str, ...] | None = None
+    ) -> None:
         """The inverse of :meth:`to_dict` for ``keys`` (default: all that ``state`` holds)."""
         for key in keys or tuple(state):
             value = state[key]
             if key in MODULE_KEYS:
                 modules[key].load_state_dict(value)
             elif key == "generator":
-                self.generator.set_state(value.cpu())  # a checkpoint's map_location moved it with the rest
+                self.generator.set_state(
+                    value.cpu()
+                )  # a checkpoint's map_location moved it with the rest
             elif key == "pool_draw":
-                self.pool_draw = BackgroundDraw(**{k: v.cpu() for k, v in value.items()}) if value is not None else None
+                self.pool_draw = (
+                    BackgroundDraw(**{k: v.cpu() for k, v in value.items()})
+                    if value is not None
+                    else None
+                )
             elif key == "budgets":
                 for name, pairs in value.items():
                     if name in self.budgets:

@@ -18,7 +18,10 @@ def local_batch(tmp_path_factory, offline_models, standin_path):
     rows = [BatchRow(p, 0) for p in PROMPTS[:2]]
     start = time.perf_counter()
     events: list[dict] = []
-    manifest = run_batch(rows, BatchSettings(str(out), smoke_args(offline_models, standin_path), env=ONE_THREAD),
-                         report=events.append)
+    manifest = run_batch(
+        rows,
+        BatchSettings(str(out), smoke_args(offline_models, standin_path), env=ONE_THREAD),
+        report=events.append,
+    )
     print(f"local engine: {len(rows)} avatars in {time.perf_counter() - start:.1f} s")
     return out, manifest, events

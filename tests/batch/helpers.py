@@ -13,11 +13,22 @@ ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def smoke_args(offline_models, standin_path) -> tuple[str, ...]:
-    return ("--preset", "smoke", "--flame", str(standin_path), "--model", str(offline_models["sd"]),
-            "--segmenter", "background", "--device", "cpu")
+    return (
+        "--preset",
+        "smoke",
+        "--flame",
+        str(standin_path),
+        "--model",
+        str(offline_models["sd"]),
+        "--segmenter",
+        "background",
+        "--device",
+        "cpu",
+    )
 
 
 def same_bundle(a, b) -> bool:
     x, y = read_bundle(a), read_bundle(b)
-    return (all(np.array_equal(x.rig[k], y.rig[k]) for k in x.rig)
-            and np.array_equal(x.texture_latent, y.texture_latent))
+    return all(np.array_equal(x.rig[k], y.rig[k]) for k in x.rig) and np.array_equal(
+        x.texture_latent, y.texture_latent
+    )

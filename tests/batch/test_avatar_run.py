@@ -17,13 +17,21 @@ def test_the_device_recorded_is_the_one_the_run_used(tmp_path):
 
     bundle = tmp_path / "wizard"
     child = tmp_path / "python"
-    child.write_text(f"#!{sys.executable}\n" + "\n".join([
-        "import json",
-        f"print(json.dumps({{'event': 'progress', 'iteration': 1, 'total': 2, 'phase': 'texture', 'losses': {{}}, "
-        f"'it_per_s': 1.0, 'eta_s': 1.0, 'preview': None, 'device': 'cuda:1'}}), flush=True)",
-        f"print(json.dumps({{'event': 'done', 'iteration': 2, 'total': 2, 'bundle': {json.dumps(str(bundle))}, "
-        f"'device': 'cuda:1'}}), flush=True)",
-    ]) + "\n")
+    child.write_text(
+        f"#!{sys.executable}\n"
+        + "\n".join(
+            [
+                "import json",
+                f"print(json.dumps({{'event': 'progress', 'iteration': 1, 'total': 2, 'phase': 'texture', 'losses': {{}}, "
+                f"'it_per_s': 1.0, 'eta_s': 1.0, 'preview': None, 'device': 'cuda:1'}}), flush=True)",
+                f"print(json.dumps({{'event': 'done', 'iteration': 2, 'total': 2, 'bundle': {json.dumps(str(bundle))}, "
+                f"'device': 'cuda:1'}}), flush=True)",
+            ]
+        )
+        + "\n"
+    )
     os.chmod(child, 0o755)
-    result = run_avatar(AvatarJob("a wizard", 0, str(bundle), ("--device", "auto"), python=str(child)))
+    result = run_avatar(
+        AvatarJob("a wizard", 0, str(bundle), ("--device", "auto"), python=str(child))
+    )
     assert result.status == "done" and result.device == f"{socket.gethostname()}: cuda:1", result

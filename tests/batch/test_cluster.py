@@ -28,11 +28,15 @@ from diffhead_formats.bundle import read_bundle
 from tests.batch.helpers import ONE_THREAD, PROMPTS, same_bundle, smoke_args
 
 psutil = pytest.importorskip("psutil", reason="psutil comes with Ray")
-pytest.importorskip("ray", reason="Ray is an optional extra: pip install -e \".[ray]\"")
+pytest.importorskip("ray", reason='Ray is an optional extra: pip install -e ".[ray]"')
 
 #: a dead node is noticed within about a second and a half instead of Ray's default ~30 s
-FAST_HEALTH_CHECKS = {"RAY_health_check_period_ms": "500", "RAY_health_check_timeout_ms": "500",
-                      "RAY_health_check_failure_threshold": "3", "RAY_health_check_initial_delay_ms": "0"}
+FAST_HEALTH_CHECKS = {
+    "RAY_health_check_period_ms": "500",
+    "RAY_health_check_timeout_ms": "500",
+    "RAY_health_check_failure_threshold": "3",
+    "RAY_health_check_initial_delay_ms": "0",
+}
 
 
 def _free_ports(n: int) -> list[int]:
@@ -51,8 +55,13 @@ def _free_ports(n: int) -> list[int]:
 def _ray_start(args: list[str], env: dict) -> subprocess.Popen:
     """``ray start --block ...`` in a session of its own: it owns the node's processes."""
     ray_bin = str(Path(sys.executable).with_name("ray"))
-    return subprocess.Popen([ray_bin, "start", "--block", "--num-cpus", "1", "--disable-usage-stats", *args], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    return subprocess.Popen(
+        [ray_bin, "start", "--block", "--num-cpus", "1", "--disable-usage-stats", *args],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
 
 
 def _raylet_of(node: subprocess.Popen, deadline: float) -> "psutil.Process":
@@ -99,7 +108,9 @@ def _stop(nodes: list[subprocess.Popen], temp: str) -> None:
     _, alive = psutil.wait_procs(procs, timeout=3)
     for p in alive:
         try:
-            if p.status() != psutil.STATUS_ZOMBIE:  # a zombie has ended already (its parent reaps it)
+            if (
+                p.status() != psutil.STATUS_ZOMBIE
+            ):  # a zombie has ended already (its parent reaps it)
                 p.kill()
         except psutil.Error:
             pass
@@ -108,21 +119,50 @@ def _stop(nodes: list[subprocess.Popen], temp: str) -> None:
 @pytest.fixture
 def two_node_cluster():
     """A head and a worker node, one CPU each; yields ``(address, the worker's raylet)``."""
-    temp = tempfile.mkdtemp(prefix="dh-ray-", dir="/tmp")  # short: Ray's socket paths must fit 107 bytes
+    temp = tempfile.mkdtemp(
+        prefix="dh-ray-", dir="/tmp"
+    )  # short: Ray's socket paths must fit 107 bytes
     gcs, head_nm, head_om, worker_nm, worker_om, low = _free_ports(6)
     env = {**os.environ, **FAST_HEALTH_CHECKS, **ONE_THREAD}
     env.pop("RAY_ADDRESS", None)
     nodes = []
     try:
-        nodes.append(_ray_start(["--head", "--port", str(gcs), "--temp-dir", temp, "--include-dashboard", "false",
-                                 "--node-manager-port", str(head_nm), "--object-manager-port", str(head_om)], env))
+        nodes.append(
+            _ray_start(
+                [
+                    "--head",
+                    "--port",
+                    str(gcs),
+                    "--temp-dir",
+                    temp,
+                    "--include-dashboard",
+                    "false",
+                    "--node-manager-port",
+                    str(head_nm),
+                    "--object-manager-port",
+                    str(head_om),
+                ],
+                env,
+            )
+        )
         deadline = time.monotonic() + 90
         _raylet_of(nodes[0], deadline)
         while not (Path(temp) / "ray_current_cluster").is_file() and time.monotonic() < deadline:
             time.sleep(0.2)
         address = f"127.0.0.1:{gcs}"
-        nodes.append(_ray_start(["--address", address, "--node-manager-port", str(worker_nm),
-                                 "--object-manager-port", str(worker_om)], env))
+        nodes.append(
+            _ray_start(
+                [
+                    "--address",
+                    address,
+                    "--node-manager-port",
+                    str(worker_nm),
+                    "--object-manager-port",
+                    str(worker_om),
+                ],
+                env,
+            )
+        )
         raylet = _raylet_of(nodes[1], deadline)
         yield address, raylet
     finally:
@@ -138,17 +178,37 @@ def _runner_node(pid: int, raylet: "psutil.Process") -> bool:
         return False
 
 
-def test_an_avatar_on_a_node_that_dies_resumes_on_the_other_node(tmp_path, offline_models, standin_path,
-                                                                local_batch, two_node_cluster):
+def test_an_avatar_on_a_node_that_dies_resumes_on_the_other_node(
+    tmp_path, offline_models, standin_path, local_batch, two_node_cluster
+):
     address, raylet = two_node_cluster
     prompts = tmp_path / "prompts.txt"
     prompts.write_text("\n".join(PROMPTS[:2]) + "\n")
     out = tmp_path / "cast"
     args = smoke_args(offline_models, standin_path)
     start = time.monotonic()
-    batch = subprocess.Popen([sys.executable, "-m", "optimizer", "batch", str(prompts), "--out", str(out),
-                              "--engine", "ray", "--address", address, *args, "--progress", "json"],
-                             env={**os.environ, **ONE_THREAD}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    batch = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "optimizer",
+            "batch",
+            str(prompts),
+            "--out",
+            str(out),
+            "--engine",
+            "ray",
+            "--address",
+            address,
+            *args,
+            "--progress",
+            "json",
+        ],
+        env={**os.environ, **ONE_THREAD},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     killed = None
     try:
         while batch.poll() is None and killed is None and time.monotonic() - start < 300:
@@ -166,7 +226,9 @@ def test_an_avatar_on_a_node_that_dies_resumes_on_the_other_node(tmp_path, offli
     finally:
         if batch.poll() is None:
             batch.kill()
-    print(f"two-node batch: {time.monotonic() - start:.1f} s, the worker node's raylet killed under {killed}")
+    print(
+        f"two-node batch: {time.monotonic() - start:.1f} s, the worker node's raylet killed under {killed}"
+    )
     assert killed, "no avatar ran on the second node"
     assert batch.returncode == 0, stderr[-2000:]
     rows = {r["folder"]: r for r in json.loads((out / "manifest.json").read_text())["rows"]}

@@ -11,7 +11,14 @@ from pathlib import Path
 
 import numpy as np
 
-_COMPONENTS = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
+_COMPONENTS = {
+    5120: np.int8,
+    5121: np.uint8,
+    5122: np.int16,
+    5123: np.uint16,
+    5125: np.uint32,
+    5126: np.float32,
+}
 _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
 
 
@@ -21,13 +28,13 @@ def read_glb(path) -> tuple[dict, bytes]:
     assert data[:4] == b"glTF" and struct.unpack_from("<I", data, 8)[0] == len(data)
     json_length, kind = struct.unpack_from("<II", data, 12)
     assert kind == 0x4E4F534A
-    gltf = json.loads(data[20:20 + json_length])
+    gltf = json.loads(data[20 : 20 + json_length])
     pos = 20 + json_length
     binary = b""
     if pos < len(data):
         bin_length, kind = struct.unpack_from("<II", data, pos)
         assert kind == 0x004E4942
-        binary = data[pos + 8:pos + 8 + bin_length]
+        binary = data[pos + 8 : pos + 8 + bin_length]
     return gltf, binary
 
 
@@ -36,8 +43,14 @@ def _view(gltf, binary, view_index, offset, dtype, count, width):
     start = view.get("byteOffset", 0) + offset
     item = np.dtype(dtype).itemsize * width
     stride = view.get("byteStride", item)
-    raw = np.frombuffer(binary, np.uint8, count=(count - 1) * stride + item if count else 0, offset=start)
-    rows = np.lib.stride_tricks.as_strided(raw, shape=(count, item), strides=(stride, 1)) if count else raw.reshape(0, item)
+    raw = np.frombuffer(
+        binary, np.uint8, count=(count - 1) * stride + item if count else 0, offset=start
+    )
+    rows = (
+        np.lib.stride_tricks.as_strided(raw, shape=(count, item), strides=(stride, 1))
+        if count
+        else raw.reshape(0, item)
+    )
     return np.ascontiguousarray(rows).view(dtype).reshape(count, width)
 
 
@@ -46,7 +59,9 @@ def accessor(gltf, binary, index) -> np.ndarray:
     a = gltf["accessors"][index]
     dtype, width, count = _COMPONENTS[a["componentType"]], _WIDTH[a["type"]], a["count"]
     if "bufferView" in a:
-        values = _view(gltf, binary, a["bufferView"], a.get("byteOffset", 0), dtype, count, width).astype(np.float64)
+        values = _view(
+            gltf, binary, a["bufferView"], a.get("byteOffset", 0), dtype, count, width
+        ).astype(np.float64)
     else:
         values = np.zeros((count, width))
     if a.get("normalized"):
@@ -55,10 +70,19 @@ def accessor(gltf, binary, index) -> np.ndarray:
     if sparse:
         n = sparse["count"]
         idx = sparse["indices"]
-        rows = _view(gltf, binary, idx["bufferView"], idx.get("byteOffset", 0), _COMPONENTS[idx["componentType"]], n, 1)
+        rows = _view(
+            gltf,
+            binary,
+            idx["bufferView"],
+            idx.get("byteOffset", 0),
+            _COMPONENTS[idx["componentType"]],
+            n,
+            1,
+        )
         val = sparse["values"]
-        values[rows[:, 0].astype(np.int64)] = _view(gltf, binary, val["bufferView"], val.get("byteOffset", 0), dtype, n,
-                                                   width)
+        values[rows[:, 0].astype(np.int64)] = _view(
+            gltf, binary, val["bufferView"], val.get("byteOffset", 0), dtype, n, width
+        )
     return values
 
 
@@ -67,9 +91,20 @@ def quaternion_matrix(q) -> np.ndarray:
     q = np.asarray(q, np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(*q.shape[:-1], 3, 3)
+    return np.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        ],
+        -1,
+    ).reshape(*q.shape[:-1], 3, 3)
 
 
 def axis_angle_quaternion(r) -> np.ndarray:
@@ -85,7 +120,9 @@ def node_matrix(node) -> np.ndarray:
     if "matrix" in node:
         return np.array(node["matrix"], np.float64).reshape(4, 4).T
     M = np.eye(4)
-    M[:3, :3] = quaternion_matrix(node.get("rotation", [0, 0, 0, 1])) * np.array(node.get("scale", [1, 1, 1]))
+    M[:3, :3] = quaternion_matrix(node.get("rotation", [0, 0, 0, 1])) * np.array(
+        node.get("scale", [1, 1, 1])
+    )
     M[:3, 3] = node.get("translation", [0, 0, 0])
     return M
 
@@ -105,16 +142,22 @@ class GlbEngine:
         self.joint_index = accessor(gltf, binary, attributes["JOINTS_0"]).astype(np.int64)
         self.weights = accessor(gltf, binary, attributes["WEIGHTS_0"])
         self.target_names = mesh["extras"]["targetNames"]
-        self.targets = np.stack([accessor(gltf, binary, t["POSITION"]) for t in primitive["targets"]])
+        self.targets = np.stack(
+            [accessor(gltf, binary, t["POSITION"]) for t in primitive["targets"]]
+        )
         self.default_weights = np.array(mesh.get("weights", [0.0] * len(self.targets)))
         (skin,) = gltf["skins"]
         self.skin_joints = skin["joints"]
-        self.inverse_bind = accessor(gltf, binary, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
+        self.inverse_bind = (
+            accessor(gltf, binary, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
+        )
         self.nodes = gltf["nodes"]
         self.parent = {c: i for i, n in enumerate(self.nodes) for c in n.get("children", [])}
         self.by_name = {n.get("name"): i for i, n in enumerate(self.nodes)}
         self.mesh_node = next(i for i, n in enumerate(self.nodes) if "mesh" in n)
-        self.rig_node = next(i for i, n in enumerate(self.nodes) if "diffhead_rig" in (n.get("extras") or {}))
+        self.rig_node = next(
+            i for i, n in enumerate(self.nodes) if "diffhead_rig" in (n.get("extras") or {})
+        )
         self.rig = self.nodes[self.rig_node]["extras"]["diffhead_rig"]
         self.binary = binary
 
@@ -125,7 +168,9 @@ class GlbEngine:
     def skin(self, local: dict[int, np.ndarray], morph_weights: np.ndarray) -> np.ndarray:
         """World vertices ``(V, 3)`` for node local matrices ``local`` (the others as in the file)."""
         v = self.positions + np.einsum("k,kvc->vc", morph_weights, self.targets)
-        joints = np.stack([self.world(local, j) @ self.inverse_bind[k] for k, j in enumerate(self.skin_joints)])
+        joints = np.stack(
+            [self.world(local, j) @ self.inverse_bind[k] for k, j in enumerate(self.skin_joints)]
+        )
         T = np.einsum("vi,virc->vrc", self.weights, joints[self.joint_index])
         # glTF ignores the skinned mesh node's own transform: the joints place it
         return np.einsum("vrc,vc->vr", T[:, :3, :3], v) + T[:, :3, 3]
@@ -138,22 +183,24 @@ class GlbEngine:
         rest = np.array(rig["rest_joints"]).reshape(J, 3)
         basis = np.array(rig["joint_expression_basis"]).reshape(rig["expression_count"], J, 3)
         psi = np.zeros(rig["expression_count"])
-        psi[:len(expression)] = expression
+        psi[: len(expression)] = expression
         q = axis_angle_quaternion(np.asarray(pose, np.float64).reshape(J, 3))
         R = quaternion_matrix(q)
         weights = np.zeros(len(self.target_names))
         for k, name in enumerate(self.target_names):
             if name.startswith(rig["expression_morph_prefix"]):
-                weights[k] = psi[int(name[len(rig["expression_morph_prefix"]):])]
+                weights[k] = psi[int(name[len(rig["expression_morph_prefix"]) :])]
             elif name.startswith(rig["pose_morph_prefix"]):
-                p = int(name[len(rig["pose_morph_prefix"]):])
+                p = int(name[len(rig["pose_morph_prefix"]) :])
                 weights[k] = (R[1 + p // 9] - np.eye(3)).reshape(-1)[p % 9]
         local = {}
         for j, name in enumerate(names):
             dJ = psi @ basis[:, j]
             M = np.eye(4)
             M[:3, :3] = R[j]
-            M[:3, 3] = rest[j] - (rest[parents[j]] if parents[j] >= 0 else 0) + (np.eye(3) - R[j]) @ dJ
+            M[:3, 3] = (
+                rest[j] - (rest[parents[j]] if parents[j] >= 0 else 0) + (np.eye(3) - R[j]) @ dJ
+            )
             local[self.by_name[name]] = M
         return weights, local
 
@@ -180,7 +227,9 @@ class GlbEngine:
                 value = output[k]
             else:
                 a = (time - times[k - 1]) / (times[k] - times[k - 1])
-                value = (1 - a) * output[k - 1] + a * output[k]  # (a quaternion re-normalised below)
+                value = (1 - a) * output[k - 1] + a * output[
+                    k
+                ]  # (a quaternion re-normalised below)
             if path == "weights":
                 weights = value
             else:
@@ -193,17 +242,27 @@ def smplx_vertices(rig: dict, expression, pose) -> np.ndarray:
     import smplx.lbs
     import torch
 
-    t = {k: torch.as_tensor(v.astype(np.float64) if v.dtype.kind == "f" else v) for k, v in rig.items()}
+    t = {
+        k: torch.as_tensor(v.astype(np.float64) if v.dtype.kind == "f" else v)
+        for k, v in rig.items()
+    }
     V, E = t["v_template"].shape[0], t["shapedirs"].shape[2]
     expression = np.atleast_2d(np.asarray(expression, np.float64))
     psi = np.zeros((len(expression), E))
-    psi[:, :expression.shape[1]] = expression
+    psi[:, : expression.shape[1]] = expression
     parents = t["kintree_table"][0].clone()
     parents[0] = -1
     with torch.no_grad():
-        verts, _ = smplx.lbs.lbs(torch.as_tensor(psi), torch.as_tensor(np.asarray(pose, np.float64).reshape(len(psi), -1)),
-                                 t["v_template"], t["shapedirs"], t["posedirs"].reshape(V * 3, -1).T,
-                                 t["J_regressor"], parents, t["weights"])
+        verts, _ = smplx.lbs.lbs(
+            torch.as_tensor(psi),
+            torch.as_tensor(np.asarray(pose, np.float64).reshape(len(psi), -1)),
+            t["v_template"],
+            t["shapedirs"],
+            t["posedirs"].reshape(V * 3, -1).T,
+            t["J_regressor"],
+            parents,
+            t["weights"],
+        )
     return verts.numpy()
 
 
@@ -211,11 +270,22 @@ def write_head_arrays_bundle(arrays, folder) -> Path:
     """A bundle of HeadArrays (no identity shape: the template is the head), a grey texture."""
     from optimizer.bundle.writer import write_bundle
 
-    rig = {"v_template": arrays.v_template, "f": arrays.faces, "shapedirs": arrays.exprdirs,
-           "posedirs": arrays.posedirs, "J_regressor": arrays.J_regressor, "weights": arrays.weights,
-           "kintree_table": np.stack([arrays.parents, np.arange(len(arrays.parents))]),
-           "vt": arrays.uv_coords, "ft": arrays.uv_faces}
-    meta = {"prompt": "real topology", "generator": "tests", "joint_names": list(arrays.joint_names)}
+    rig = {
+        "v_template": arrays.v_template,
+        "f": arrays.faces,
+        "shapedirs": arrays.exprdirs,
+        "posedirs": arrays.posedirs,
+        "J_regressor": arrays.J_regressor,
+        "weights": arrays.weights,
+        "kintree_table": np.stack([arrays.parents, np.arange(len(arrays.parents))]),
+        "vt": arrays.uv_coords,
+        "ft": arrays.uv_faces,
+    }
+    meta = {
+        "prompt": "real topology",
+        "generator": "tests",
+        "joint_names": list(arrays.joint_names),
+    }
     return write_bundle(folder, meta, rig, np.full((32, 32, 3), 160, np.uint8), None)
 
 

@@ -11,7 +11,10 @@ from blender_addon.jobs import GenerateRequest, OptimiserJob
 REPO = Path(__file__).resolve().parents[2]
 # the repository first, then what the caller had (a checkout run without an editable install
 # puts blender_addon/ there for the shared layer, diffhead_formats)
-ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO)] + [p for p in [os.environ.get("PYTHONPATH")] if p])}
+ENV = {
+    **os.environ,
+    "PYTHONPATH": os.pathsep.join([str(REPO)] + [p for p in [os.environ.get("PYTHONPATH")] if p]),
+}
 
 
 def import_avatar(bpy, folder):
@@ -52,7 +55,9 @@ def stand_in(tmp_path, durations, ignore=0.0, **kwargs):
     script = tmp_path / "stand_in.py"
     script.write_text(STAND_IN)
     command = [sys.executable, str(script), durations, str(ignore), str(tmp_path / "checkpoint")]
-    job = OptimiserJob(GenerateRequest(prompt="a zombie", out=str(tmp_path / "out")), command=command, **kwargs)
+    job = OptimiserJob(
+        GenerateRequest(prompt="a zombie", out=str(tmp_path / "out")), command=command, **kwargs
+    )
     job.start()
     deadline = time.monotonic() + 30
     while not job.latest and time.monotonic() < deadline:
@@ -83,13 +88,23 @@ def evaluated_pose(bpy, arm):
     from blender_addon.rig.animation import joint_bones
 
     evaluated = arm.evaluated_get(bpy.context.evaluated_depsgraph_get())
-    quaternions = [tuple(evaluated.convert_space(pose_bone=evaluated.pose.bones[pb.name],
-                                                 matrix=evaluated.pose.bones[pb.name].matrix, from_space="POSE",
-                                                 to_space="LOCAL").to_quaternion()) for pb in joint_bones(arm)]
+    quaternions = [
+        tuple(
+            evaluated.convert_space(
+                pose_bone=evaluated.pose.bones[pb.name],
+                matrix=evaluated.pose.bones[pb.name].matrix,
+                from_space="POSE",
+                to_space="LOCAL",
+            ).to_quaternion()
+        )
+        for pb in joint_bones(arm)
+    ]
     return drivers_math.quaternions_to_axis_angles(np.array(quaternions))
 
 
-def glb_playback_errors(glb, avatar, expression, pose, blender_mesh, fps: float) -> tuple[float, float]:
+def glb_playback_errors(
+    glb, avatar, expression, pose, blender_mesh, fps: float
+) -> tuple[float, float]:
     """The GLB's animation played by the numpy engine against Blender's mesh at each frame, and
     against smplx.lbs with the skin weights a GLB carries: ``(to Blender, to carried)`` metres."""
     import numpy as np
@@ -99,8 +114,12 @@ def glb_playback_errors(glb, avatar, expression, pose, blender_mesh, fps: float)
 
     engine = GlbEngine(glb)
     index = _to_template(avatar, engine.positions)
-    carried = smplx_vertices({**avatar.rig, "weights": glb_carried_weights(avatar.rig["weights"])}, expression, pose)
-    played = [engine.skin(*reversed(engine.animation_frame(t / fps))) for t in range(len(expression))]
+    carried = smplx_vertices(
+        {**avatar.rig, "weights": glb_carried_weights(avatar.rig["weights"])}, expression, pose
+    )
+    played = [
+        engine.skin(*reversed(engine.animation_frame(t / fps))) for t in range(len(expression))
+    ]
     to_blender = max(np.abs(played[t] - blender_mesh[t][index]).max() for t in range(len(played)))
     to_carried = max(np.abs(played[t] - carried[t][index]).max() for t in range(len(played)))
     return to_blender, to_carried

@@ -14,9 +14,11 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def test_the_checks_import_without_bpy():
-    probe = ("import sys, types; addon = types.ModuleType('blender_addon'); addon.__path__ = [%r]; "
-             "sys.modules['blender_addon'] = addon; import blender_addon.file_checks; "
-             "print('bpy' in sys.modules)" % str(REPO / "blender_addon"))
+    probe = (
+        "import sys, types; addon = types.ModuleType('blender_addon'); addon.__path__ = [%r]; "
+        "sys.modules['blender_addon'] = addon; import blender_addon.file_checks; "
+        "print('bpy' in sys.modules)" % str(REPO / "blender_addon")
+    )
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=REPO)
     assert done.returncode == 0 and done.stdout.strip() == "False", done.stderr
 
@@ -26,16 +28,19 @@ def _glb(document: dict, cut: int = 0) -> bytes:
     text += b" " * (-len(text) % 4)
     body = struct.pack("<II", len(text), 0x4E4F534A) + text
     data = b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body
-    return data[:len(data) - cut]
+    return data[: len(data) - cut]
 
 
 def test_a_glb_reads_back_whole_or_is_refused_by_name(tmp_path):
     from blender_addon.file_checks import Expected, ExportError, glb_document, verify_glb
 
-    document = {"asset": {"version": "2.0"}, "meshes": [{"name": "m", "primitives": [{"targets": [{}, {}]}]}],
-                "nodes": [{"name": j} for j in ("root", "neck", "jaw", "left_eye", "right_eye")]
-                + [{"name": "rig", "extras": {"diffhead_rig": "{}"}}],
-                "skins": [{"joints": [0, 1, 2, 3, 4]}]}
+    document = {
+        "asset": {"version": "2.0"},
+        "meshes": [{"name": "m", "primitives": [{"targets": [{}, {}]}]}],
+        "nodes": [{"name": j} for j in ("root", "neck", "jaw", "left_eye", "right_eye")]
+        + [{"name": "rig", "extras": {"diffhead_rig": "{}"}}],
+        "skins": [{"joints": [0, 1, 2, 3, 4]}],
+    }
     good = tmp_path / "good.glb"
     good.write_bytes(_glb(document))
     assert glb_document(good)["meshes"][0]["name"] == "m"
@@ -57,7 +62,9 @@ def test_obj_and_mtl_counts_and_names(tmp_path):
     from blender_addon.file_checks import ExportError, verify_mtl, verify_obj
 
     obj = tmp_path / "a.obj"
-    obj.write_text("mtllib a.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 2")  # the last face cut off
+    obj.write_text(
+        "mtllib a.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 2"
+    )  # the last face cut off
     verify_obj(obj, 3, 1, "a.mtl")
     with pytest.raises(ExportError, match="read back 3 vertices and 1 faces"):
         verify_obj(obj, 3, 2, "a.mtl")

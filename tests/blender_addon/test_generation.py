@@ -29,9 +29,20 @@ print("objects", sorted(o.type for o in bpy.data.objects if not o.name.startswit
 def test_generate_from_the_panel_imports_the_result(tmp_path, offline_models):
     pytest.importorskip("bpy")
     env = {**ENV, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
-    result = subprocess.run([sys.executable, "-c", GENERATE_FROM_UI, str(offline_models["sd"]),
-                             str(offline_models["sam"]), str(tmp_path / "out")], env=env, capture_output=True,
-                            text=True, timeout=600)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            GENERATE_FROM_UI,
+            str(offline_models["sd"]),
+            str(offline_models["sam"]),
+            str(tmp_path / "out"),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     assert "objects ['ARMATURE', 'MESH']" in result.stdout
     from blender_addon.diffhead_formats.constants import avatar_folder_name
@@ -61,8 +72,13 @@ def test_generate_from_the_panel_with_the_toy_worlds_models(tmp_path):
     # no model or SAM given: the toy preset's own (the shipped world models, background masks)
     pytest.importorskip("bpy")
     env = {**ENV, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
-    result = subprocess.run([sys.executable, "-c", GENERATE_TOY_FROM_UI, str(tmp_path / "out")], env=env,
-                            capture_output=True, text=True, timeout=600)
+    result = subprocess.run(
+        [sys.executable, "-c", GENERATE_TOY_FROM_UI, str(tmp_path / "out")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     assert "objects ['ARMATURE', 'MESH'] texture (256, 256)" in result.stdout
     from blender_addon.diffhead_formats.bundle import read_bundle
@@ -90,19 +106,37 @@ print("prompts", sorted(o["diffhead_prompt"] for o in bpy.data.objects if o.type
 """
 
 
-def test_edit_with_prompt_runs_diffhead_edit_and_imports_the_new_avatar(tmp_path, offline_models, smoke_bundle):
+def test_edit_with_prompt_runs_diffhead_edit_and_imports_the_new_avatar(
+    tmp_path, offline_models, smoke_bundle
+):
     """The panel's Edit with Prompt on an imported avatar: `diffhead edit` of its bundle as a job,
     the result imported beside it, the source bundle unchanged."""
     pytest.importorskip("bpy")
     import hashlib
 
     def digest():
-        return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in smoke_bundle.rglob("*") if p.is_file()}
+        return {
+            p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in smoke_bundle.rglob("*")
+            if p.is_file()
+        }
 
     before = digest()
     env = {**ENV, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
-    result = subprocess.run([sys.executable, "-c", EDIT_FROM_UI, str(offline_models["sd"]), str(smoke_bundle),
-                             str(tmp_path / "out")], env=env, capture_output=True, text=True, timeout=600)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            EDIT_FROM_UI,
+            str(offline_models["sd"]),
+            str(smoke_bundle),
+            str(tmp_path / "out"),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
     assert "prompts ['a zombie', 'a zombie wearing a hat']" in result.stdout
     from blender_addon.diffhead_formats.constants import avatar_folder_name
@@ -128,7 +162,10 @@ def test_the_panels_cancel_shows_saving_until_the_checkpoint_then_cancelled(blen
             seen.add(generation.State.status.split(" (")[0])
             time.sleep(0.1)
         assert seen == {"saving checkpoint..."}, seen
-        assert generation.State.status.startswith("cancelled (the checkpoint is kept") and not generation.State.error
+        assert (
+            generation.State.status.startswith("cancelled (the checkpoint is kept")
+            and not generation.State.error
+        )
         assert job.returncode == 130 and (tmp_path / "checkpoint").is_file()
     finally:
         if job.running:
@@ -151,8 +188,9 @@ def _done_job_factory(tmp_path, bundle):
     return lambda request: OptimiserJob(request, command=[sys.executable, str(script), str(bundle)])
 
 
-def test_opening_another_file_mid_job_keeps_following_it_and_start_works_again(blender, tmp_path, smoke_bundle,
-                                                                                 monkeypatch):
+def test_opening_another_file_mid_job_keeps_following_it_and_start_works_again(
+    blender, tmp_path, smoke_bundle, monkeypatch
+):
     """The timer is persistent: after ``read_homefile`` mid-job it still follows the job; Cancel
     ends it and clears it, and Start then runs a new job and imports its result."""
     from blender_addon import generation
@@ -174,13 +212,22 @@ def test_opening_another_file_mid_job_keeps_following_it_and_start_works_again(b
         if job.running:
             job._kill()
     monkeypatch.setattr(generation, "OptimiserJob", _done_job_factory(tmp_path, smoke_bundle))
-    monkeypatch.setattr(generation, "prepare", lambda context, rig=None: GenerateRequest(prompt="a zombie", out=str(smoke_bundle)))
+    monkeypatch.setattr(
+        generation,
+        "prepare",
+        lambda context, rig=None: GenerateRequest(prompt="a zombie", out=str(smoke_bundle)),
+    )
     assert bpy.ops.diffhead.generate() == {"FINISHED"}  # Start again
     assert generation.State.job is None and generation.State.status.startswith("done")
-    assert sorted(o.type for o in bpy.data.objects if not o.name.startswith("WGT-")) == ["ARMATURE", "MESH"]
+    assert sorted(o.type for o in bpy.data.objects if not o.name.startswith("WGT-")) == [
+        "ARMATURE",
+        "MESH",
+    ]
 
 
-def test_a_job_whose_timer_is_gone_does_not_block_start(blender, tmp_path, smoke_bundle, monkeypatch):
+def test_a_job_whose_timer_is_gone_does_not_block_start(
+    blender, tmp_path, smoke_bundle, monkeypatch
+):
     """A job that ended with nobody following it (its timer lost) is finished by Start itself."""
     from blender_addon import generation
     from blender_addon.jobs import GenerateRequest
@@ -191,9 +238,16 @@ def test_a_job_whose_timer_is_gone_does_not_block_start(blender, tmp_path, smoke
     job.start()
     job.process.wait()
     monkeypatch.setattr(generation, "OptimiserJob", factory)
-    monkeypatch.setattr(generation, "prepare", lambda context, rig=None: GenerateRequest(prompt="a zombie", out=str(smoke_bundle)))
+    monkeypatch.setattr(
+        generation,
+        "prepare",
+        lambda context, rig=None: GenerateRequest(prompt="a zombie", out=str(smoke_bundle)),
+    )
     assert bpy.ops.diffhead.generate() == {"FINISHED"}
-    assert generation.State.job is None and len([o for o in bpy.data.objects if o.type == "MESH" and o.parent is not None]) == 2
+    assert (
+        generation.State.job is None
+        and len([o for o in bpy.data.objects if o.type == "MESH" and o.parent is not None]) == 2
+    )
 
 
 def test_disabling_the_addon_mid_job_ends_and_clears_it_without_waiting(blender, tmp_path, capsys):
@@ -211,7 +265,9 @@ def test_disabling_the_addon_mid_job_ends_and_clears_it_without_waiting(blender,
         began = time.monotonic()
         blender_addon.unregister()
         seconds = time.monotonic() - began
-        assert generation.State.job is None and not bpy.app.timers.is_registered(generation.poll_timer)
+        assert generation.State.job is None and not bpy.app.timers.is_registered(
+            generation.poll_timer
+        )
         assert seconds < 1.0 and job.running, seconds
         assert f"process {job.pid}) was asked to stop" in capsys.readouterr().out
         assert job.wait(timeout=30) == 130 and (tmp_path / "checkpoint").is_file()
@@ -268,11 +324,18 @@ def test_quitting_mid_job_ends_the_child_and_exits(tmp_path):
     script.write_text(STAND_IN)
     command = [sys.executable, str(script), "0.1", "0", str(tmp_path / "checkpoint")]
     start = time.monotonic()
-    result = subprocess.run([sys.executable, "-c", QUIT_MID_JOB, str(tmp_path / "out"), *command], env=ENV,
-                            capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [sys.executable, "-c", QUIT_MID_JOB, str(tmp_path / "out"), *command],
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     pid = int(result.stdout.split("child ")[1].split()[0])
-    deadline = time.monotonic() + 30  # the child ends by itself, checkpointed, after Python has gone
+    deadline = (
+        time.monotonic() + 30
+    )  # the child ends by itself, checkpointed, after Python has gone
     while time.monotonic() < deadline and (tmp_path / "checkpoint").exists() is False:
         time.sleep(0.05)
     while time.monotonic() < deadline and _alive(pid):
@@ -283,7 +346,8 @@ def test_quitting_mid_job_ends_the_child_and_exits(tmp_path):
 
 
 def test_the_default_output_folder_of_an_unsaved_file_is_in_the_home_folder_not_the_working_directory(
-        blender, tmp_path, monkeypatch):
+    blender, tmp_path, monkeypatch
+):
     """``//diffhead_avatars/`` is relative to the .blend; an unsaved file has none, and Blender would
     resolve it against the directory Blender was started from."""
     import os
@@ -297,15 +361,20 @@ def test_the_default_output_folder_of_an_unsaved_file_is_in_the_home_folder_not_
     monkeypatch.setenv("HOME", str(home))
     monkeypatch.chdir(elsewhere)
     assert not bpy.data.filepath
-    assert generation.output_folder(DEFAULT_OUTPUT) == os.path.join(str(home), "diffhead", "diffhead_avatars/")
+    assert generation.output_folder(DEFAULT_OUTPUT) == os.path.join(
+        str(home), "diffhead", "diffhead_avatars/"
+    )
     assert generation.output_folder(str(tmp_path / "mine")) == str(tmp_path / "mine")
     (tmp_path / "shots").mkdir()
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shots" / "shot.blend"))
-    assert os.path.normpath(generation.output_folder(DEFAULT_OUTPUT)) == str(tmp_path / "shots" / "diffhead_avatars")
+    assert os.path.normpath(generation.output_folder(DEFAULT_OUTPUT)) == str(
+        tmp_path / "shots" / "diffhead_avatars"
+    )
 
 
-def test_a_finished_job_imports_as_its_own_undo_step_and_leaves_the_user_where_they_were(blender, tmp_path,
-                                                                                         smoke_bundle):
+def test_a_finished_job_imports_as_its_own_undo_step_and_leaves_the_user_where_they_were(
+    blender, tmp_path, smoke_bundle
+):
     """Issue 27 #4: the avatar a job made arrives (from the timer) as one undo step of its own:
     Ctrl+Z after the user's next action takes that action only, a second Ctrl+Z the avatar; and
     the user, in Edit Mode on their own mesh with it selected, stays there."""
@@ -318,14 +387,19 @@ def test_a_finished_job_imports_as_its_own_undo_step_and_leaves_the_user_where_t
     user = user_object(bpy)
     bpy.ops.ed.undo_push(message="the user's scene")
     bpy.ops.object.mode_set(mode="EDIT")
-    job = _done_job_factory(tmp_path, smoke_bundle)(GenerateRequest(prompt="a zombie", out=str(smoke_bundle)))
+    job = _done_job_factory(tmp_path, smoke_bundle)(
+        GenerateRequest(prompt="a zombie", out=str(smoke_bundle))
+    )
     job.start()
     job.process.wait()
     generation.State.job = job
     while generation.poll_timer() is not None:  # the timer finishes the job: the import
         time.sleep(0.05)
     assert generation.State.status.startswith("done")
-    assert bpy.context.mode == "EDIT_MESH" and bpy.context.view_layer.objects.active.name == "user_object"
+    assert (
+        bpy.context.mode == "EDIT_MESH"
+        and bpy.context.view_layer.objects.active.name == "user_object"
+    )
     assert [o.name for o in bpy.context.selected_objects] == ["user_object"]
 
     def avatars():
@@ -339,6 +413,12 @@ def test_a_finished_job_imports_as_its_own_undo_step_and_leaves_the_user_where_t
     states = []
     while bpy.ops.ed.undo.poll():
         bpy.ops.ed.undo()
-        states.append((len([o for o in bpy.data.objects if o.type == "EMPTY"]), avatars(), "user_object" in bpy.data.objects))
+        states.append(
+            (
+                len([o for o in bpy.data.objects if o.type == "EMPTY"]),
+                avatars(),
+                "user_object" in bpy.data.objects,
+            )
+        )
     # (empties, avatars, the user's object) after each Ctrl+Z: the user's action, then the avatar
     assert states == [(0, 1, True), (0, 0, True)], states

@@ -10,8 +10,10 @@ from tests.blender_addon.helpers import ENV, REPO
 
 
 def test_addon_imports_without_torch():
-    code = ("import sys; sys.modules['torch'] = None; sys.path.insert(0, %r); import blender_addon, "
-            "blender_addon.rig.build, blender_addon.diffhead_formats.bundle, blender_addon.diffhead_formats.sequence; print('ok')") % str(REPO)
+    code = (
+        "import sys; sys.modules['torch'] = None; sys.path.insert(0, %r); import blender_addon, "
+        "blender_addon.rig.build, blender_addon.diffhead_formats.bundle, blender_addon.diffhead_formats.sequence; print('ok')"
+    ) % str(REPO)
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-1500:]
 
@@ -44,7 +46,9 @@ def test_reload_brings_back_every_module():
     """Blender reloads the package on re-registration: every add-on module (the shared layer's
     too) must come back as a new module, none kept from before (a stale ``from .x import y``)."""
     pytest.importorskip("bpy")
-    result = subprocess.run([sys.executable, "-c", RELOAD], env=ENV, capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [sys.executable, "-c", RELOAD], env=ENV, capture_output=True, text=True, timeout=300
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     assert "reloaded" in result.stdout
 
@@ -57,4 +61,6 @@ def test_unregistering_twice_at_exit_is_quiet(blender):
 
     registration._at_exit()  # Python's atexit hook
     registration.unregister()  # Blender's own disable; the fixture unregisters a third time
-    assert not hasattr(blender.types.Scene, "diffhead") and not hasattr(blender.types, "DIFFHEAD_OT_generate")
+    assert not hasattr(blender.types.Scene, "diffhead") and not hasattr(
+        blender.types, "DIFFHEAD_OT_generate"
+    )

@@ -19,9 +19,17 @@ def test_check_python():
 
 def test_cancel_ends_the_process_group_and_keeps_the_checkpoint(tmp_path, offline_models):
     out = tmp_path / "long"
-    job = OptimiserJob(GenerateRequest(prompt="a zombie", out=str(out), preset="smoke", iterations=400,
-                                       model=str(offline_models["sd"]), device="cpu",
-                                       extra=["--segmenter", "background", "--set", "run.checkpoint_every=5"]))
+    job = OptimiserJob(
+        GenerateRequest(
+            prompt="a zombie",
+            out=str(out),
+            preset="smoke",
+            iterations=400,
+            model=str(offline_models["sd"]),
+            device="cpu",
+            extra=["--segmenter", "background", "--set", "run.checkpoint_every=5"],
+        )
+    )
     job.start()
     deadline = time.time() + 300
     while time.time() < deadline and job.latest.get("iteration", 0) < 6:
@@ -47,9 +55,13 @@ def test_cancel_waits_out_a_7_s_iteration_and_the_checkpoint_is_written(tmp_path
         time.sleep(0.05)
     elapsed = time.monotonic() - asked
     job.poll()
-    print(f"cancel during a 7 s iteration: exit {job.returncode} after {elapsed:.1f} s, wait allowed {job.cancel_wait_s:.0f} s")
+    print(
+        f"cancel during a 7 s iteration: exit {job.returncode} after {elapsed:.1f} s, wait allowed {job.cancel_wait_s:.0f} s"
+    )
     assert 6.0 < elapsed < 60.0 and job.returncode == 130 and not job.killed
-    assert (tmp_path / "checkpoint").read_text() == "2" and job.cancel_message.startswith("cancelled")
+    assert (tmp_path / "checkpoint").read_text() == "2" and job.cancel_message.startswith(
+        "cancelled"
+    )
 
 
 def test_a_child_ignoring_sigterm_is_killed_only_after_the_computed_wait(tmp_path):
@@ -79,10 +91,22 @@ def test_a_child_ignoring_sigterm_is_killed_only_after_the_computed_wait(tmp_pat
 # (progress events as (received s, iteration, it_per_s), floor, expected wait s)
 CANCEL_WAITS = [
     ([(0.0, 10, 1.0)], 60.0, 60.0),  # fast iterations: the 60 s floor
-    ([(0.0, 10, 0.1)], 60.0, 60.0),  # the paper preset on a CPU, ~10 s an iteration: 5 x 10 s = 50 s < 60 s
+    (
+        [(0.0, 10, 0.1)],
+        60.0,
+        60.0,
+    ),  # the paper preset on a CPU, ~10 s an iteration: 5 x 10 s = 50 s < 60 s
     ([(0.0, 10, 0.05)], 60.0, 100.0),  # 20 s an iteration: 5 x 20 s
-    ([(0.0, 10, 1.0), (300.0, 20, 1.0)], 60.0, 150.0),  # a slow stretch the mean rate hides: 30 s an iteration
-    ([(0.0, 10, 1.0), (5.0, 10, 1.0)], 1.0, 5.0),  # a repeated iteration (rolled back) is not a 0-length step
+    (
+        [(0.0, 10, 1.0), (300.0, 20, 1.0)],
+        60.0,
+        150.0,
+    ),  # a slow stretch the mean rate hides: 30 s an iteration
+    (
+        [(0.0, 10, 1.0), (5.0, 10, 1.0)],
+        1.0,
+        5.0,
+    ),  # a repeated iteration (rolled back) is not a 0-length step
 ]
 
 

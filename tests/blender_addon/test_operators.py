@@ -5,7 +5,9 @@ import shutil
 import pytest
 
 
-def test_a_bundle_imports_from_its_folder_its_avatar_json_or_a_drop(blender, smoke_bundle, tmp_path):
+def test_a_bundle_imports_from_its_folder_its_avatar_json_or_a_drop(
+    blender, smoke_bundle, tmp_path
+):
     bpy = blender
     json_file = smoke_bundle / "avatar.json"
     assert bpy.ops.diffhead.import_avatar(filepath=str(smoke_bundle)) == {"FINISHED"}
@@ -14,7 +16,10 @@ def test_a_bundle_imports_from_its_folder_its_avatar_json_or_a_drop(blender, smo
     assert bpy.ops.diffhead.import_avatar("INVOKE_DEFAULT", filepath=str(json_file)) == {"FINISHED"}
     assert len([o for o in bpy.data.objects if o.type == "ARMATURE"]) == 3
     handler = bpy.types.FileHandler.bl_rna_get_subclass_py("DIFFHEAD_FH_avatar")
-    assert handler.bl_import_operator == "diffhead.import_avatar" and handler.bl_file_extensions == ".json"
+    assert (
+        handler.bl_import_operator == "diffhead.import_avatar"
+        and handler.bl_file_extensions == ".json"
+    )
 
 
 def test_an_import_of_what_is_not_a_bundle_names_the_file(blender, smoke_bundle, tmp_path):
@@ -55,7 +60,9 @@ def test_a_drop_of_another_json_is_declined(tmp_path, smoke_bundle):
     from blender_addon.operators import drop_refusal
 
     (tmp_path / "settings.json").write_text("{}")
-    assert "settings.json is not an avatar bundle's avatar.json" in drop_refusal(str(tmp_path / "settings.json"))
+    assert "settings.json is not an avatar bundle's avatar.json" in drop_refusal(
+        str(tmp_path / "settings.json")
+    )
     (tmp_path / "avatar.json").write_text("{}")
     assert "no avatar.npz beside it" in drop_refusal(str(tmp_path / "avatar.json"))
     assert drop_refusal(str(smoke_bundle / "avatar.json")) is None

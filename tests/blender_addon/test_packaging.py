@@ -27,7 +27,13 @@ def test_build_writes_an_extension_zip(tmp_path):
     path = build_addon.build(tmp_path)
     assert path.name == f"diffhead-{build_addon.addon_version()}.zip"
     names = zipfile.ZipFile(path).namelist()
-    assert {"blender_manifest.toml", "__init__.py", "diffhead_formats/bundle.py", "rig/build.py", "operators.py"} <= set(names)
+    assert {
+        "blender_manifest.toml",
+        "__init__.py",
+        "diffhead_formats/bundle.py",
+        "rig/build.py",
+        "operators.py",
+    } <= set(names)
     assert not any("__pycache__" in n or n.startswith("tests") for n in names)
     # the shared layer is packaged as it is in the repository, the one copy the optimiser imports too
     import diffhead_formats.bundle
@@ -45,8 +51,13 @@ def test_zip_installs_into_blender_and_imports_a_bundle(tmp_path, smoke_bundle):
 
     path = build_addon.build(tmp_path / "dist")
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}  # keep ~ clean
-    result = subprocess.run([sys.executable, "-c", INSTALL, str(path), str(smoke_bundle)], env=env,
-                            capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [sys.executable, "-c", INSTALL, str(path), str(smoke_bundle)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     assert "installed and imported ['ARMATURE', 'MESH']" in result.stdout
 
@@ -66,9 +77,20 @@ def _blender_ext_cli() -> Path:
 def _blender_build(out: Path) -> Path:
     """The add-on packaged by ``blender_ext.py build`` into ``out``: the zip's path."""
     out.mkdir()
-    result = subprocess.run([sys.executable, str(_blender_ext_cli()), "build", "--source-dir",
-                             str(REPO / "blender_addon"), "--output-dir", str(out)],
-                            capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [
+            sys.executable,
+            str(_blender_ext_cli()),
+            "build",
+            "--source-dir",
+            str(REPO / "blender_addon"),
+            "--output-dir",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stdout + result.stderr
     (path,) = out.glob("diffhead-*.zip")
     return path
@@ -77,8 +99,12 @@ def _blender_build(out: Path) -> Path:
 def test_blenders_validator_accepts_the_manifest():
     """What extensions.blender.org and ``blender --command extension validate`` check: the lengths
     of tagline and permissions, the tags, the platforms."""
-    result = subprocess.run([sys.executable, str(_blender_ext_cli()), "validate", str(REPO / "blender_addon")],
-                            capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [sys.executable, str(_blender_ext_cli()), "validate", str(REPO / "blender_addon")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     print(result.stdout.strip())
     assert result.returncode == 0 and "Success" in result.stdout, result.stdout + result.stderr
 
@@ -90,7 +116,11 @@ def test_the_manifest_installs_on_every_platform():
 
     manifest = tomllib.loads((REPO / "blender_addon" / "blender_manifest.toml").read_text())
     assert "platforms" not in manifest, manifest.get("platforms")
-    assert not [p for p in (REPO / "blender_addon").rglob("*") if p.suffix in (".so", ".pyd", ".dll", ".whl")]
+    assert not [
+        p
+        for p in (REPO / "blender_addon").rglob("*")
+        if p.suffix in (".so", ".pyd", ".dll", ".whl")
+    ]
 
 
 def test_blenders_own_build_installs_enables_and_imports(tmp_path, smoke_bundle):
@@ -98,12 +128,25 @@ def test_blenders_own_build_installs_enables_and_imports(tmp_path, smoke_bundle)
     add-on folder) gives a zip that installs, enables and imports a bundle."""
     path = _blender_build(tmp_path / "dist")
     names = set(zipfile.ZipFile(path).namelist())
-    assert {"blender_manifest.toml", "__init__.py", "diffhead_formats/bundle.py", "diffhead_formats/sequence.py",
-            "rig/build.py", "batch.py"} <= names
-    assert not any("__pycache__" in n or n.endswith(".pyc") or n.startswith("tests/") for n in names)
+    assert {
+        "blender_manifest.toml",
+        "__init__.py",
+        "diffhead_formats/bundle.py",
+        "diffhead_formats/sequence.py",
+        "rig/build.py",
+        "batch.py",
+    } <= names
+    assert not any(
+        "__pycache__" in n or n.endswith(".pyc") or n.startswith("tests/") for n in names
+    )
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
-    result = subprocess.run([sys.executable, "-c", INSTALL, str(path), str(smoke_bundle)], env=env,
-                            capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [sys.executable, "-c", INSTALL, str(path), str(smoke_bundle)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     assert "installed and imported ['ARMATURE', 'MESH']" in result.stdout
 
@@ -130,8 +173,15 @@ def test_batch_runs_from_inside_the_installed_extension(tmp_path, smoke_bundle):
     pytest.importorskip("bpy")
     path = _blender_build(tmp_path / "dist")
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
-    result = subprocess.run([sys.executable, "-c", BATCH_FROM_EXTENSION, str(path), str(smoke_bundle), str(tmp_path)],
-                            env=env, capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [sys.executable, "-c", BATCH_FROM_EXTENSION, str(path), str(smoke_bundle), str(tmp_path)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
     assert "batch codes 0" in result.stdout
-    assert (tmp_path / "head.blend").stat().st_size > 0 and (tmp_path / "head.glb").read_bytes()[:4] == b"glTF"
+    assert (tmp_path / "head.blend").stat().st_size > 0 and (tmp_path / "head.glb").read_bytes()[
+        :4
+    ] == b"glTF"

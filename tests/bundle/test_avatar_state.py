@@ -14,21 +14,57 @@ from optimizer.cli import main
 
 
 def _digest(folder):
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
 def source(tmp_path_factory, offline_models, standin_path):
     out = tmp_path_factory.mktemp("edit") / "zombie"
-    assert main(["generate", "a zombie", "--out", str(out), "--preset", "smoke", "--flame", str(standin_path),
-                 "--model", str(offline_models["sd"]), "--segmenter", "background", "--device", "cpu",
-                 "--progress", "json"]) == 0
+    assert (
+        main(
+            [
+                "generate",
+                "a zombie",
+                "--out",
+                str(out),
+                "--preset",
+                "smoke",
+                "--flame",
+                str(standin_path),
+                "--model",
+                str(offline_models["sd"]),
+                "--segmenter",
+                "background",
+                "--device",
+                "cpu",
+                "--progress",
+                "json",
+            ]
+        )
+        == 0
+    )
     return out
 
 
 def _edit(source, out, *extra):
-    return main(["edit", str(source), "a zombie wearing a hat", "--out", str(out), "--iterations", "8",
-                 "--progress", "json", *extra])
+    return main(
+        [
+            "edit",
+            str(source),
+            "a zombie wearing a hat",
+            "--out",
+            str(out),
+            "--iterations",
+            "8",
+            "--progress",
+            "json",
+            *extra,
+        ]
+    )
 
 
 def test_a_bundle_keeps_its_avatar_state_and_it_is_the_trained_one(source):
@@ -41,7 +77,9 @@ def test_a_bundle_keeps_its_avatar_state_and_it_is_the_trained_one(source):
 
 
 @pytest.mark.parametrize("keep", [None, "geometry", "texture"])
-def test_edit_continues_from_the_source_into_a_new_bundle_and_never_changes_the_source(source, tmp_path, keep):
+def test_edit_continues_from_the_source_into_a_new_bundle_and_never_changes_the_source(
+    source, tmp_path, keep
+):
     before = _digest(source)
     out = tmp_path / f"edit-{keep}"
     assert _edit(source, out, *(["--keep", keep] if keep else [])) == 0
@@ -85,9 +123,14 @@ def test_a_state_that_does_not_fit_the_avatar_is_refused_naming_the_parameter(so
     model = torch.nn.Module()
     model.texture = torch.nn.Parameter(torch.zeros(1, 4, 8, 8))
     model.beta = torch.nn.Parameter(torch.zeros(3))
-    small = {"format": state["format"], "version": 1,
-             "parameters": {"texture": torch.zeros(1, 4, 4, 4), "beta": torch.zeros(3)}}
-    with pytest.raises(ValueError, match="'texture' has shape \\(1, 4, 4, 4\\), this avatar's is \\(1, 4, 8, 8\\)"):
+    small = {
+        "format": state["format"],
+        "version": 1,
+        "parameters": {"texture": torch.zeros(1, 4, 4, 4), "beta": torch.zeros(3)},
+    }
+    with pytest.raises(
+        ValueError, match="'texture' has shape \\(1, 4, 4, 4\\), this avatar's is \\(1, 4, 8, 8\\)"
+    ):
         load_avatar_state(model, small, "s.pt")
     with pytest.raises(ValueError, match="missing"):
         load_avatar_state(model, {**small, "parameters": {"beta": torch.zeros(3)}}, "s.pt")

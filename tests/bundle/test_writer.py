@@ -14,8 +14,13 @@ def _rig():
 
 
 def _write(folder, **kw):
-    args = dict(meta={"prompt": "a zombie"}, rig=_rig(), texture_rgb=np.zeros((8, 8, 3), np.uint8),
-                texture_latent=np.zeros((4, 8, 8), np.float32), previews={"final": np.zeros((4, 4, 3), np.uint8)})
+    args = dict(
+        meta={"prompt": "a zombie"},
+        rig=_rig(),
+        texture_rgb=np.zeros((8, 8, 3), np.uint8),
+        texture_latent=np.zeros((4, 8, 8), np.float32),
+        previews={"final": np.zeros((4, 4, 3), np.uint8)},
+    )
     args.update(kw)
     return write_bundle(folder, **args)
 
@@ -23,11 +28,17 @@ def _write(folder, **kw):
 def test_round_trip_and_articulation(tmp_path):
     folder = _write(tmp_path / "b")
     b = read_bundle(folder)
-    assert b.prompt == "a zombie" and b.meta["format"] == "diffhead-avatar" and b.meta["version"] == 1
+    assert (
+        b.prompt == "a zombie" and b.meta["format"] == "diffhead-avatar" and b.meta["version"] == 1
+    )
     assert set(b.rig) == set(RIG_KEYS) and b.texture_latent.shape == (4, 8, 8)
     assert (folder / "previews" / "final.png").is_file()
     np.testing.assert_allclose(b.vertices(), b.rig["v_template"], atol=1e-6)
-    assert b.vertices(np.zeros((3, 2)), np.zeros((3, 5, 3))).shape == (3, len(b.rig["v_template"]), 3)
+    assert b.vertices(np.zeros((3, 2)), np.zeros((3, 5, 3))).shape == (
+        3,
+        len(b.rig["v_template"]),
+        3,
+    )
     assert oct(folder.stat().st_mode & 0o777) == "0o755"
 
 
@@ -75,7 +86,9 @@ def test_latent_to_rgb_matches_the_torch_map():
 
     latent = np.random.default_rng(0).normal(size=(4, 6, 5)).astype(np.float32)
     ours = latent_to_rgb(latent)
-    ref = (latents_to_rgb_linear(torch.as_tensor(latent)[None])[0].permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+    ref = (
+        latents_to_rgb_linear(torch.as_tensor(latent)[None])[0].permute(1, 2, 0).numpy() * 255 + 0.5
+    ).astype(np.uint8)
     assert np.abs(ours.astype(int) - ref.astype(int)).max() <= 1
 
 
@@ -88,4 +101,7 @@ def test_an_empty_folder_is_used_and_a_foreign_one_refused(tmp_path):
     (tmp_path / "mine" / "thesis.txt").write_text("thesis")
     with pytest.raises(OutputError, match=r"not a diffhead bundle \(holds thesis.txt\)"):
         _write(tmp_path / "mine")
-    assert os.listdir(tmp_path / "mine") == ["thesis.txt"] and sorted(os.listdir(tmp_path)) == ["empty", "mine"]
+    assert os.listdir(tmp_path / "mine") == ["thesis.txt"] and sorted(os.listdir(tmp_path)) == [
+        "empty",
+        "mine",
+    ]

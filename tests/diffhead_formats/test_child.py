@@ -41,8 +41,23 @@ def _speaker(mode, *args, env=None):
 
 def test_the_command_is_the_optimiser_module_with_json_progress():
     assert optimiser_command("py", "generate", "a zombie", "--seed", 3) == [
-        "py", "-m", "optimizer", "generate", "a zombie", "--seed", "3", "--progress", "json"]
-    assert optimiser_command("py", "view", "B", progress=False) == ["py", "-m", "optimizer", "view", "B"]
+        "py",
+        "-m",
+        "optimizer",
+        "generate",
+        "a zombie",
+        "--seed",
+        "3",
+        "--progress",
+        "json",
+    ]
+    assert optimiser_command("py", "view", "B", progress=False) == [
+        "py",
+        "-m",
+        "optimizer",
+        "view",
+        "B",
+    ]
 
 
 def test_events_are_the_protocol_lines_only_and_the_environment_is_added_to_ours():

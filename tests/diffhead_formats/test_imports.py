@@ -34,7 +34,9 @@ print(json.dumps(sorted(new - set(sys.stdlib_module_names) - {{{module!r}.split(
 
 
 def _foreign_imports(module: str, numpy: bool, as_addon: bool = False) -> list[str]:
-    code = PROBE.format(module=module, numpy=numpy, as_addon=as_addon, addon_dir=str(REPO / "blender_addon"))
+    code = PROBE.format(
+        module=module, numpy=numpy, as_addon=as_addon, addon_dir=str(REPO / "blender_addon")
+    )
     result = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
     assert result.returncode == 0, result.stderr[-2000:]
     return json.loads(result.stdout)
@@ -50,7 +52,12 @@ def test_the_add_on_imports_the_same_files_as_its_subpackage(name):
     """Inside Blender the layer is ``<add-on>.diffhead_formats``: relative imports only, so it
     loads under that name too (here as ``blender_addon.diffhead_formats``; an absolute
     ``diffhead_formats`` import would show up as a foreign module)."""
-    assert _foreign_imports(f"blender_addon.diffhead_formats.{name}", numpy=name in USES_NUMPY, as_addon=True) == []
+    assert (
+        _foreign_imports(
+            f"blender_addon.diffhead_formats.{name}", numpy=name in USES_NUMPY, as_addon=True
+        )
+        == []
+    )
 
 
 def test_no_file_is_a_symlink_and_the_optimiser_imports_this_folder():
@@ -68,6 +75,9 @@ def test_the_installed_packages_are_the_source_tree():
     import tomllib
 
     config = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
-    found = {".".join(p.parent.relative_to(REPO).parts) for p in (REPO / "optimizer").rglob("__init__.py")}
+    found = {
+        ".".join(p.parent.relative_to(REPO).parts)
+        for p in (REPO / "optimizer").rglob("__init__.py")
+    }
     assert set(config["packages"]) == found | {"diffhead_formats"}
     assert config["package-dir"] == {"diffhead_formats": "blender_addon/diffhead_formats"}

@@ -25,8 +25,9 @@ sys.exit(130)
 
 
 def _child(code):
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
-                            **processes.child_options())
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, **processes.child_options()
+    )
     assert proc.stdout.readline().strip() == "ready"
     return proc
 
@@ -42,9 +43,11 @@ def test_a_stop_request_reaches_the_childs_handler_and_it_exits_as_cancelled():
 
 @pytest.mark.skipif(os.name == "nt", reason="the POSIX branch")
 def test_kill_ends_the_whole_group_and_says_when_there_was_nothing_to_end():
-    code = ("import subprocess, sys, time\n"
-            "g = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'])\n"
-            "print('ready', flush=True); print(g.pid, flush=True); time.sleep(60)")
+    code = (
+        "import subprocess, sys, time\n"
+        "g = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'])\n"
+        "print('ready', flush=True); print(g.pid, flush=True); time.sleep(60)"
+    )
     proc = _child(code)
     grandchild = int(proc.stdout.readline())
     assert processes.kill(proc)

@@ -7,21 +7,43 @@ import json
 import numpy as np
 
 from diffhead_formats.constants import avatar_folder_name, prompt_slug
-from diffhead_formats.protocol import (CANCELLED_RETURNCODES, ERROR_PREFIX, EXIT_INTERRUPTED, PROGRESS, error_line,
-                                       event_line, parse_event_line)
+from diffhead_formats.protocol import (
+    CANCELLED_RETURNCODES,
+    ERROR_PREFIX,
+    EXIT_INTERRUPTED,
+    PROGRESS,
+    error_line,
+    event_line,
+    parse_event_line,
+)
 
 
 def test_an_event_line_round_trips_and_other_lines_are_not_events():
     event = {"event": PROGRESS, "iteration": 3, "losses": {"sds": np.float32(0.5)}}
     line = event_line(event)
     assert "\n" not in line and json.loads(line)["losses"]["sds"] == 0.5
-    assert parse_event_line(line + "\n") == {"event": PROGRESS, "iteration": 3, "losses": {"sds": 0.5}}
-    for other in ("", "Loading pipeline components...", "{not json", "[1, 2]", '{"iteration": 3}', '{"event"'):
+    assert parse_event_line(line + "\n") == {
+        "event": PROGRESS,
+        "iteration": 3,
+        "losses": {"sds": 0.5},
+    }
+    for other in (
+        "",
+        "Loading pipeline components...",
+        "{not json",
+        "[1, 2]",
+        '{"iteration": 3}',
+        '{"event"',
+    ):
         assert parse_event_line(other) is None
 
 
 def test_errors_and_exit_codes():
-    assert error_line("--out x: refused") == f"{ERROR_PREFIX} --out x: refused" == "diffhead: error: --out x: refused"
+    assert (
+        error_line("--out x: refused")
+        == f"{ERROR_PREFIX} --out x: refused"
+        == "diffhead: error: --out x: refused"
+    )
     assert EXIT_INTERRUPTED in CANCELLED_RETURNCODES and -15 in CANCELLED_RETURNCODES
 
 
@@ -37,5 +59,13 @@ def test_durations_for_a_person():
     from diffhead_formats.protocol import duration_text
 
     assert [duration_text(s) for s in (0, 44.6, 89, 90, 3000, 5399, 5400, 158400)] == [
-        "0 s", "45 s", "89 s", "2 min", "50 min", "90 min", "1.5 h", "44.0 h"]
+        "0 s",
+        "45 s",
+        "89 s",
+        "2 min",
+        "50 min",
+        "90 min",
+        "1.5 h",
+        "44.0 h",
+    ]
     assert {duration_text(s) for s in (None, float("nan"), -1, float("inf"), "x")} == {"?"}

@@ -17,7 +17,9 @@ def test_alignment_is_the_mean_distance_over_the_landmarks_both_have():
     detected = np.zeros((478, 2))
     detected[5], detected[7], detected[470] = [13.0, 14.0], [20.0, 20.0], [0.0, 0.0]
     visible = np.array([True, True, False])
-    assert alignment_px(projected, visible, np.array([5, 7, 470]), detected) == pytest.approx(2.5)  # (5 + 0) / 2
+    assert alignment_px(projected, visible, np.array([5, 7, 470]), detected) == pytest.approx(
+        2.5
+    )  # (5 + 0) / 2
     assert np.isnan(alignment_px(projected, ~visible & False, np.array([5, 7, 470]), detected))
 
 
@@ -32,7 +34,11 @@ def landmark_bundle(smoke_bundle, tmp_path):
     rig = np.load(folder / "avatar.npz")
     v, f = rig["v_template"], rig["f"]
     front = f[np.argsort(-v[f].mean(1)[:, 2])[:40]]  # the 40 faces furthest forward
-    meta["landmarks"] = {"mediapipe": list(range(40)), "vertices": front.tolist(), "barycentric": [[1 / 3] * 3] * 40}
+    meta["landmarks"] = {
+        "mediapipe": list(range(40)),
+        "vertices": front.tolist(),
+        "barycentric": [[1 / 3] * 3] * 40,
+    }
     (folder / "avatar.json").write_text(json.dumps(meta))
     return folder
 
@@ -55,10 +61,16 @@ def test_evaluate_reports_the_distance_to_a_detectors_landmarks(landmark_bundle,
     from optimizer.landmarks import landmark_points
     import torch
 
-    config = EvaluateConfig(clip_models=[str(offline_models["clip"])], renders=4, size=96, texture="baked")
+    config = EvaluateConfig(
+        clip_models=[str(offline_models["clip"])], renders=4, size=96, texture="baked"
+    )
     bundle = read_bundle(landmark_bundle)
-    views = sample_views(bundle.num_expression, config.renders, torch.Generator().manual_seed(config.seed),
-                         config.azimuth_range)
+    views = sample_views(
+        bundle.num_expression,
+        config.renders,
+        torch.Generator().manual_seed(config.seed),
+        config.azimuth_range,
+    )
     views_of = BundleViews(bundle, config.size)
     points = landmark_points(views_of.vertices(views), embedding_of(bundle.meta)).numpy()
     expected = _project(points, views_of, views, config.size)
@@ -71,6 +83,7 @@ def test_evaluate_reports_the_distance_to_a_detectors_landmarks(landmark_bundle,
             found = np.zeros((478, 2))
             found[:40] = expected[k] + [3.0, 4.0]
             return None if k == 3 else found  # the last render: no face found
+
         return detect, "a test detector"
 
     report = evaluate([landmark_bundle], config, detector=detector, progress=False)
@@ -81,13 +94,19 @@ def test_evaluate_reports_the_distance_to_a_detectors_landmarks(landmark_bundle,
     assert "Landmark alignment of a zombie: 5.0 px" in markdown_table(report)
 
 
-def test_without_a_detector_it_is_not_measured(smoke_bundle, landmark_bundle, offline_models, tmp_path,
-                                                monkeypatch):
-    config = EvaluateConfig(clip_models=[str(offline_models["clip"])], renders=2, size=64, texture="baked")
+def test_without_a_detector_it_is_not_measured(
+    smoke_bundle, landmark_bundle, offline_models, tmp_path, monkeypatch
+):
+    config = EvaluateConfig(
+        clip_models=[str(offline_models["clip"])], renders=2, size=64, texture="baked"
+    )
     none = lambda: (None, "not measured: no landmark detector (test)")  # noqa: E731
     report = evaluate([smoke_bundle, landmark_bundle], config, detector=none, progress=False)
     for row in report["rows"]:
-        assert row["landmark_alignment"] == {"px": None, "note": "not measured: no landmark detector (test)"}
+        assert row["landmark_alignment"] == {
+            "px": None,
+            "note": "not measured: no landmark detector (test)",
+        }
     monkeypatch.setenv("DIFFHEAD_DETECTOR_PYTHON", str(tmp_path / "none"))
     detect, note = face_mesh_detector()  # not installed: the note says how to install it
     assert detect is None and "diffhead landmarks --install-detector" in note
@@ -111,11 +130,20 @@ def painted_bundle(tiny_guidance, tmp_path):
     from optimizer.train.loop import Trainer
     from tests.train.helpers import smoke_config
 
-    folder = Trainer(smoke_config(tmp_path), tmp_path / "painted", guidance=tiny_guidance).write_bundle()
+    folder = Trainer(
+        smoke_config(tmp_path), tmp_path / "painted", guidance=tiny_guidance
+    ).write_bundle()
     b = read_bundle(folder)
     v, f = b.rig["v_template"], b.rig["f"]
-    mesh = SimpleNamespace(v_template=v, faces=f, uv_coords=b.rig["vt"], uv_faces=b.rig["ft"],
-                           regions=derive_regions(v, f), num_vertices=len(v), source=str(folder))
+    mesh = SimpleNamespace(
+        v_template=v,
+        faces=f,
+        uv_coords=b.rig["vt"],
+        uv_faces=b.rig["ft"],
+        regions=derive_regions(v, f),
+        num_vertices=len(v),
+        source=str(folder),
+    )
     surface = uv_surface(mesh, Image.open(b.texture_png).size[0])
     albedo = skin_texture(surface, (0.85, 0.65, 0.55), None, np.random.default_rng(0))
     texture = albedo * np.clip(0.25 + 0.75 * surface.normal_z, 0, 1)[None]
@@ -123,13 +151,19 @@ def painted_bundle(tiny_guidance, tmp_path):
     return folder
 
 
-def test_evaluate_measures_the_alignment_with_the_real_detector(face_mesh, painted_bundle, offline_models):
+def test_evaluate_measures_the_alignment_with_the_real_detector(
+    face_mesh, painted_bundle, offline_models
+):
     """No embedding in the bundle: the detector embeds its landmarks on the bundle's textureless
     geometry, then finds the painted face in every Color render of the paper's protocol (noise
     backgrounds, azimuth in [-30, 30], talking-like expressions) within a few pixels of them."""
-    config = EvaluateConfig(clip_models=[str(offline_models["clip"])], renders=6, size=224, texture="baked")
+    config = EvaluateConfig(
+        clip_models=[str(offline_models["clip"])], renders=6, size=224, texture="baked"
+    )
     shared = lambda image: face_mesh(image)  # noqa: E731  (evaluate closes what it is given; the session keeps this one)
-    report = evaluate([painted_bundle], config, detector=lambda: (shared, "MediaPipe (test)"), progress=False)
+    report = evaluate(
+        [painted_bundle], config, detector=lambda: (shared, "MediaPipe (test)"), progress=False
+    )
     a = report["rows"][0]["landmark_alignment"]
     print(a)
     assert a["embedding"] == "landmarks detected on the bundle's own textureless geometry"

@@ -21,10 +21,15 @@ def test_evaluation_renders_follow_the_protocol(smoke_bundle):
     moving = [v for v in views if np.abs(v.expression).max() > 0]
     assert 0.6 * len(views) < len(moving) < len(views)  # the sampler's neutral share is 0.1
     looks = render_looks(BundleViews(bundle, 64), views[:4], g, batch=2)
-    assert {k: tuple(v.shape) for k, v in looks.items()} == {"color": (4, 3, 64, 64), "geo": (4, 3, 64, 64)}
+    assert {k: tuple(v.shape) for k, v in looks.items()} == {
+        "color": (4, 3, 64, 64),
+        "geo": (4, 3, 64, 64),
+    }
     # over noise: the corner pixels differ between images and between looks
     corners = looks["color"][:, :, :4, :4]
-    assert corners.std() > 0.2 and not torch.allclose(looks["color"][:, :, :4, :4], looks["geo"][:, :, :4, :4])
+    assert corners.std() > 0.2 and not torch.allclose(
+        looks["color"][:, :, :4, :4], looks["geo"][:, :, :4, :4]
+    )
     # the textureless look is grey where the head is
     centre = looks["geo"][:, :, 28:36, 28:36]
     assert torch.allclose(centre[:, 0], centre[:, 1]) and torch.allclose(centre[:, 1], centre[:, 2])
@@ -33,6 +38,7 @@ def test_evaluation_renders_follow_the_protocol(smoke_bundle):
 def _per_pixel_noise_statistics(pixels):
     """Mean and std per channel, and the largest |correlation| between horizontal and vertical
     neighbours and between channels, of ``(B, 3, H, W)`` images (NaN where masked out)."""
+
     def corr(a, b):
         keep = ~(torch.isnan(a) | torch.isnan(b))
         return float(torch.corrcoef(torch.stack([a[keep], b[keep]]))[0, 1])
@@ -40,7 +46,10 @@ def _per_pixel_noise_statistics(pixels):
     channels = [pixels[:, c] for c in range(3)]
     mean = [float(ch[~torch.isnan(ch)].mean()) for ch in channels]
     std = [float(ch[~torch.isnan(ch)].std()) for ch in channels]
-    neighbours = max(max(abs(corr(ch[:, :, 1:], ch[:, :, :-1])), abs(corr(ch[:, 1:], ch[:, :-1]))) for ch in channels)
+    neighbours = max(
+        max(abs(corr(ch[:, :, 1:], ch[:, :, :-1])), abs(corr(ch[:, 1:], ch[:, :-1])))
+        for ch in channels
+    )
     between = max(abs(corr(channels[i], channels[j])) for i, j in ((0, 1), (0, 2), (1, 2)))
     return mean, std, neighbours, between
 
@@ -49,7 +58,7 @@ def test_noise_backgrounds_are_per_pixel_uniform_rgb():
     bg = noise_backgrounds(4, 128, torch.Generator().manual_seed(0))
     assert bg.shape == (4, 3, 128, 128) and 0 <= float(bg.min()) and float(bg.max()) < 1
     mean, std, neighbours, between = _per_pixel_noise_statistics(bg)
-    assert np.allclose(mean, 0.5, atol=0.005) and np.allclose(std, 12 ** -0.5, atol=0.003)  # U(0, 1)
+    assert np.allclose(mean, 0.5, atol=0.005) and np.allclose(std, 12**-0.5, atol=0.003)  # U(0, 1)
     assert neighbours < 0.01 and between < 0.01  # independent per pixel and per channel
     assert not torch.equal(bg, noise_backgrounds(4, 128, torch.Generator().manual_seed(1)))
 
@@ -63,9 +72,16 @@ def test_both_looks_keep_the_noise_per_pixel_around_the_head(smoke_bundle, offli
     vae = load_vae(str(offline_models["sd"]))
     views_of = BundleViews(bundle, 96)
     views = sample_views(bundle.num_expression, 4, torch.Generator().manual_seed(0), 30.0)
-    looks = render_looks(views_of, views, torch.Generator().manual_seed(1), batch=4,
-                         decode=lambda latents: vae_decode(vae, latents))
-    frags = views_of.renderer.rasterize(views_of.vertices(views), views_of.faces, views_of._camera(views_of.renderer, views))
+    looks = render_looks(
+        views_of,
+        views,
+        torch.Generator().manual_seed(1),
+        batch=4,
+        decode=lambda latents: vae_decode(vae, latents),
+    )
+    frags = views_of.renderer.rasterize(
+        views_of.vertices(views), views_of.faces, views_of._camera(views_of.renderer, views)
+    )
     # 2x supersampled and anti-aliased: an output pixel sees about 3 render pixels either way
     near = torch.nn.functional.max_pool2d(frags.mask[:, None].float(), 6, 2, 2)
     assert 0.05 < float(near.mean()) < 0.9 and (views_of.coverage(views)[near == 0] == 0).all()
@@ -73,7 +89,11 @@ def test_both_looks_keep_the_noise_per_pixel_around_the_head(smoke_bundle, offli
     for look in ("color", "geo"):
         pixels = torch.where(outside, looks[look], torch.nan)
         mean, std, neighbours, between = _per_pixel_noise_statistics(pixels)
-        assert np.allclose(mean, 0.5, atol=0.02) and np.allclose(std, 12 ** -0.5, atol=0.01), (look, mean, std)
+        assert np.allclose(mean, 0.5, atol=0.02) and np.allclose(std, 12**-0.5, atol=0.01), (
+            look,
+            mean,
+            std,
+        )
         assert neighbours < 0.05 and between < 0.05, (look, neighbours, between)
     # the two looks and the images have their own noise
     assert not torch.equal(looks["color"][outside], looks["geo"][outside])
@@ -81,17 +101,42 @@ def test_both_looks_keep_the_noise_per_pixel_around_the_head(smoke_bundle, offli
 
 def test_evaluate_command_on_the_tiny_clip(smoke_bundle, offline_models, tmp_path, capsys):
     clip = str(offline_models["clip"])
-    code = main(["evaluate", str(smoke_bundle), "--clip", clip, "--renders", "6", "--size", "64",
-                 "--model", str(offline_models["sd"]),  # the smoke bundle names the real SD 1.5
-                 "--json", str(tmp_path / "report.json"), "--markdown", str(tmp_path / "table.md"), "--device", "cpu"])
+    code = main(
+        [
+            "evaluate",
+            str(smoke_bundle),
+            "--clip",
+            clip,
+            "--renders",
+            "6",
+            "--size",
+            "64",
+            "--model",
+            str(offline_models["sd"]),  # the smoke bundle names the real SD 1.5
+            "--json",
+            str(tmp_path / "report.json"),
+            "--markdown",
+            str(tmp_path / "table.md"),
+            "--device",
+            "cpu",
+        ]
+    )
     assert code == 0
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["prefix"] == PREFIX and "a zombie" in report["candidates"]
     # the paper's candidates: 50 head prompts (the bundle's among them) and 277 gallery prompts
-    assert report["num_candidates"] == 327 and report["candidates"] == candidate_prompts(["a zombie"])
-    assert report["gallery"] == {"file": "optimizer/evaluate/data/dreamfusion_prompts.json", "seed": 0}
+    assert report["num_candidates"] == 327 and report["candidates"] == candidate_prompts(
+        ["a zombie"]
+    )
+    assert report["gallery"] == {
+        "file": "optimizer/evaluate/data/dreamfusion_prompts.json",
+        "seed": 0,
+    }
     # the paper's look by default: the latent texture decoded by the VAE (the bundle's model)
-    assert report["config"]["texture"] == "decoded" and EvaluateConfig(clip_models=["x"]).texture == "decoded"
+    assert (
+        report["config"]["texture"] == "decoded"
+        and EvaluateConfig(clip_models=["x"]).texture == "decoded"
+    )
     (row,) = report["rows"]
     assert row["prompt"] == "a zombie" and set(row["scores"]) == {clip}
     for look in ("color", "geo"):
@@ -99,9 +144,13 @@ def test_evaluate_command_on_the_tiny_clip(smoke_bundle, offline_models, tmp_pat
         assert 0 <= value <= 1 and abs(value * 6 - round(value * 6)) < 1e-6  # a share of 6 renders
     table = (tmp_path / "table.md").read_text()
     assert table in capsys.readouterr().out  # the command prints the table it wrote
-    assert table.splitlines()[0] == "| Avatar | clip Color | clip Geo | Average Color | Average Geo |"
+    assert (
+        table.splitlines()[0] == "| Avatar | clip Color | clip Geo | Average Color | Average Geo |"
+    )
     assert table.splitlines()[2].startswith("| a zombie |")
-    assert "327 candidate prompts" in table and "Color: the latent texture decoded by the VAE" in table
+    assert (
+        "327 candidate prompts" in table and "Color: the latent texture decoded by the VAE" in table
+    )
 
 
 def test_evaluate_rejects_bad_input_before_loading_models(smoke_bundle, tmp_path, capsys):
@@ -112,9 +161,26 @@ def test_evaluate_rejects_bad_input_before_loading_models(smoke_bundle, tmp_path
 
 
 def test_evaluate_baked_color_needs_no_model(smoke_bundle, offline_models, tmp_path):
-    code = main(["evaluate", str(smoke_bundle), "--clip", str(offline_models["clip"]), "--renders", "2", "--size", "64",
-                 "--texture", "baked", "--model", str(tmp_path / "no-such-model"), "--markdown", str(tmp_path / "t.md"),
-                 "--device", "cpu"])
+    code = main(
+        [
+            "evaluate",
+            str(smoke_bundle),
+            "--clip",
+            str(offline_models["clip"]),
+            "--renders",
+            "2",
+            "--size",
+            "64",
+            "--texture",
+            "baked",
+            "--model",
+            str(tmp_path / "no-such-model"),
+            "--markdown",
+            str(tmp_path / "t.md"),
+            "--device",
+            "cpu",
+        ]
+    )
     assert code == 0
     assert "Color: the baked RGB texture" in (tmp_path / "t.md").read_text()
 
@@ -123,8 +189,14 @@ def test_evaluate_baked_color_needs_no_model(smoke_bundle, offline_models, tmp_p
 def test_evaluate_refuses_to_replace_a_report_it_did_not_write(tmp_path, capsys, flag, name):
     (tmp_path / name).write_text("the user's own text")
     # refused before anything loads: neither the bundle nor the CLIP model exists
-    assert main(["evaluate", str(tmp_path / "no-bundle"), "--clip", "x/y", flag, str(tmp_path / name)]) == 2
-    assert f"{flag} {tmp_path / name}: exists and was not written by diffhead" in capsys.readouterr().err
+    assert (
+        main(["evaluate", str(tmp_path / "no-bundle"), "--clip", "x/y", flag, str(tmp_path / name)])
+        == 2
+    )
+    assert (
+        f"{flag} {tmp_path / name}: exists and was not written by diffhead"
+        in capsys.readouterr().err
+    )
     assert (tmp_path / name).read_text() == "the user's own text"
 
 
@@ -132,11 +204,24 @@ def test_write_report_replaces_its_own_reports_and_others_only_with_overwrite(tm
     from optimizer.evaluate.run import write_report
     from optimizer.outputs import OutputError
 
-    report = {"metric": "CLIP R-Precision (R=1), test", "prefix": "a photo of ", "num_candidates": 2,
-              "renders_per_bundle": 1, "config": {"texture": "baked"},
-              "rows": [{"prompt": "a", "scores": {"m": {"color": 1.0, "geo": 0.0}},
-                        "average": {"color": 1.0, "geo": 0.0}}],
-              "mean": {"scores": {"m": {"color": 1.0, "geo": 0.0}}, "average": {"color": 1.0, "geo": 0.0}}}
+    report = {
+        "metric": "CLIP R-Precision (R=1), test",
+        "prefix": "a photo of ",
+        "num_candidates": 2,
+        "renders_per_bundle": 1,
+        "config": {"texture": "baked"},
+        "rows": [
+            {
+                "prompt": "a",
+                "scores": {"m": {"color": 1.0, "geo": 0.0}},
+                "average": {"color": 1.0, "geo": 0.0},
+            }
+        ],
+        "mean": {
+            "scores": {"m": {"color": 1.0, "geo": 0.0}},
+            "average": {"color": 1.0, "geo": 0.0},
+        },
+    }
     j, md = tmp_path / "r.json", tmp_path / "r.md"
     write_report(report, str(j), str(md))
     write_report(report, str(j), str(md))  # its own: replaced
@@ -153,8 +238,13 @@ def test_candidates_replace_the_papers_prompts(smoke_bundle, offline_models, tmp
     # own prompt is added, duplicates (case-insensitive) once
     listing = tmp_path / "candidates.txt"
     listing.write_text("a blue person\nA Zombie\n\na red person\na blue person\n")
-    config = EvaluateConfig(clip_models=[str(offline_models["clip"])], renders=2, size=64, texture="baked",
-                            candidates=str(listing))
+    config = EvaluateConfig(
+        clip_models=[str(offline_models["clip"])],
+        renders=2,
+        size=64,
+        texture="baked",
+        candidates=str(listing),
+    )
     from optimizer.evaluate.run import evaluate
 
     report = evaluate([smoke_bundle], config, progress=False)

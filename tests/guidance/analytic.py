@@ -32,12 +32,14 @@ class PointMassDenoiser:
         return (x_t - a.sqrt() * z) / (1 - a).sqrt()
 
 
-def gaussian_noise_prediction(alphas_cumprod_t: Tensor, x_t: Tensor, mean: Tensor, std: Tensor | float) -> Tensor:
+def gaussian_noise_prediction(
+    alphas_cumprod_t: Tensor, x_t: Tensor, mean: Tensor, std: Tensor | float
+) -> Tensor:
     """The optimal noise estimate ``E[eps | x_t]`` when the data are ``N(mean, std^2 I)``:
     ``sqrt(1 - a) (x_t - sqrt(a) mean) / (a std^2 + 1 - a)`` (``std = 0``: the point mass's
     ``(x_t - sqrt(a) mean) / sqrt(1 - a)``). ``alphas_cumprod_t`` broadcasts against ``x_t``."""
     a = alphas_cumprod_t
-    return (1 - a).sqrt() * (x_t - a.sqrt() * mean) / (a * std ** 2 + 1 - a)
+    return (1 - a).sqrt() * (x_t - a.sqrt() * mean) / (a * std**2 + 1 - a)
 
 
 class GaussianDenoiser:

@@ -10,13 +10,19 @@ from optimizer.guidance.loading import ModelLoadError
 
 @pytest.fixture(scope="module")
 def controlled(offline_models, tiny_guidance):
-    controlnet = load_controlnet(str(offline_models["controlnet"]), torch.device("cpu"), torch.float32)
+    controlnet = load_controlnet(
+        str(offline_models["controlnet"]), torch.device("cpu"), torch.float32
+    )
     return tiny_guidance.predictor, controlnet
 
 
 def _inputs(seed=0):
     g = torch.Generator().manual_seed(seed)
-    return (torch.randn(2, 4, 64, 64, generator=g), torch.tensor([400, 400]), torch.randn(2, 77, 32, generator=g))
+    return (
+        torch.randn(2, 4, 64, 64, generator=g),
+        torch.tensor([400, 400]),
+        torch.randn(2, 77, 32, generator=g),
+    )
 
 
 def test_the_controlnets_residuals_reach_the_unet_and_follow_the_conditioning_image(controlled):

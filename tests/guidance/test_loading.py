@@ -2,7 +2,14 @@ import shutil
 
 import pytest
 
-from optimizer.guidance import ClipEmbedder, GuidanceConfig, ModelLoadError, SamSegmenter, SegmenterConfig, StableDiffusionGuidance
+from optimizer.guidance import (
+    ClipEmbedder,
+    GuidanceConfig,
+    ModelLoadError,
+    SamSegmenter,
+    SegmenterConfig,
+    StableDiffusionGuidance,
+)
 
 
 def test_missing_and_incomplete_folders(tmp_path, offline_models):
@@ -14,7 +21,9 @@ def test_missing_and_incomplete_folders(tmp_path, offline_models):
     with pytest.raises(ModelLoadError, match=r"incomplete: missing unet"):
         StableDiffusionGuidance(GuidanceConfig(model=str(broken)))
     (broken / "unet").mkdir()  # present but empty: the library's error, explained
-    with pytest.raises(ModelLoadError, match="could not load the Stable Diffusion model from the local folder"):
+    with pytest.raises(
+        ModelLoadError, match="could not load the Stable Diffusion model from the local folder"
+    ):
         StableDiffusionGuidance(GuidanceConfig(model=str(broken)))
     with pytest.raises(ModelLoadError, match="Segment Anything.*does not exist"):
         SamSegmenter(SegmenterConfig(model=str(tmp_path / "sam")))
@@ -61,7 +70,9 @@ def test_a_hub_that_cannot_be_reached_is_named_at_once(monkeypatch, tmp_path):
     loading.hub_reachable.cache_clear()
     calls = []
     start = time.perf_counter()
-    with pytest.raises(ModelLoadError, match=r"'someone/sd' is not in the hub cache .* cannot be reached from here"):
+    with pytest.raises(
+        ModelLoadError, match=r"'someone/sd' is not in the hub cache .* cannot be reached from here"
+    ):
         loading.load_component("someone/sd", "Stable Diffusion", lambda: calls.append("loaded"))
     assert time.perf_counter() - start < loading.HUB_CONNECT_TIMEOUT_S + 1 and not calls
     # a model in the cache loads without the hub (the libraries fall back to it), as a folder does

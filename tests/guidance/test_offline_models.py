@@ -10,7 +10,10 @@ def test_offline_models_load_through_the_library_classes(offline_models):
     tok = CLIPTokenizer.from_pretrained(offline_models["sd"], subfolder="tokenizer")
     ids = tok("a photo of the face of a wizard wearing a hat").input_ids
     assert ids[0] == tok.bos_token_id and ids[-1] == tok.eos_token_id
-    assert tok.decode(ids, skip_special_tokens=True).strip() == "a photo of the face of a wizard wearing a hat"
+    assert (
+        tok.decode(ids, skip_special_tokens=True).strip()
+        == "a photo of the face of a wizard wearing a hat"
+    )
     assert len(ids) < len("a photo of the face of a wizard wearing a hat") + 2  # merges apply
     SamModel.from_pretrained(offline_models["sam"])
     SamProcessor.from_pretrained(offline_models["sam"])

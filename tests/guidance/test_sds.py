@@ -3,7 +3,12 @@ import math
 import pytest
 import torch
 
-from optimizer.guidance import GuidanceConfig, ModelLoadError, StableDiffusionGuidance, sds_surrogate_loss
+from optimizer.guidance import (
+    GuidanceConfig,
+    ModelLoadError,
+    StableDiffusionGuidance,
+    sds_surrogate_loss,
+)
 from optimizer.guidance.sds import UNetNoisePredictor
 from tests.guidance.analytic import PointMassDenoiser
 
@@ -21,16 +26,16 @@ def test_gradient_equals_the_formula_with_cfg_in_order(tiny_guidance):
     a = g.predictor.alphas_cumprod
     for i in range(3):
         ai = a[t[i]].item()
-        x_t = math.sqrt(ai) * z[i:i + 1] + math.sqrt(1 - ai) * noise[i:i + 1]
+        x_t = math.sqrt(ai) * z[i : i + 1] + math.sqrt(1 - ai) * noise[i : i + 1]
         with torch.no_grad():
-            eps_u = unet(x_t, t[i:i + 1], encoder_hidden_states=uncond).sample
-            eps_c = unet(x_t, t[i:i + 1], encoder_hidden_states=cond).sample
+            eps_u = unet(x_t, t[i : i + 1], encoder_hidden_states=uncond).sample
+            eps_c = unet(x_t, t[i : i + 1], encoder_hidden_states=cond).sample
         # the paper's SDS: "we do not scale or alter these gradients by any value", w(t) = 1
-        expected = eps_u + 100.0 * (eps_c - eps_u) - noise[i:i + 1]
-        swapped = eps_c + 100.0 * (eps_u - eps_c) - noise[i:i + 1]
+        expected = eps_u + 100.0 * (eps_c - eps_u) - noise[i : i + 1]
+        swapped = eps_c + 100.0 * (eps_u - eps_c) - noise[i : i + 1]
         # float32 UNet outputs differ at 1e-6 between batched and single calls; CFG scales by 100
-        assert torch.allclose(grad[i:i + 1], expected, atol=1e-3, rtol=1e-4)
-        assert not torch.allclose(grad[i:i + 1], swapped, atol=1e-2)
+        assert torch.allclose(grad[i : i + 1], expected, atol=1e-3, rtol=1e-4)
+        assert not torch.allclose(grad[i : i + 1], swapped, atol=1e-2)
 
 
 def test_paper_preset_is_unweighted_and_dreamfusion_weighting_is_an_option(offline_models):
@@ -39,7 +44,9 @@ def test_paper_preset_is_unweighted_and_dreamfusion_weighting_is_an_option(offli
     assert build_config("a zombie", "paper").guidance.weighting == "uniform"
     assert build_config("a zombie", "fast").guidance.weighting == "dreamfusion"
     plain = StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"])))
-    weighted = StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"]), weighting="dreamfusion"))
+    weighted = StableDiffusionGuidance(
+        GuidanceConfig(model=str(offline_models["sd"]), weighting="dreamfusion")
+    )
     z, noise = torch.randn(2, 4, 64, 64), torch.randn(2, 4, 64, 64)
     t = torch.tensor([30, 900])
     a = plain.predictor.alphas_cumprod[t][:, None, None, None]
@@ -71,16 +78,32 @@ def test_a_non_finite_unet_output_stays_non_finite():
             return out
 
     e = torch.zeros(1, 1, 1)
-    g = sds_gradient(Overflowing(), torch.zeros(1, 4, 8, 8), torch.tensor([500]), torch.zeros(1, 4, 8, 8), e, e, 100.0)
+    g = sds_gradient(
+        Overflowing(),
+        torch.zeros(1, 4, 8, 8),
+        torch.tensor([500]),
+        torch.zeros(1, 4, 8, 8),
+        e,
+        e,
+        100.0,
+    )
     assert not torch.isfinite(g).all()  # reported to the loop's check, not turned into a zero step
 
 
 def test_autocast_predictor_runs_float32_weights_in_half_precision(offline_models):
     from diffusers import UNet2DConditionModel
 
-    unet = UNet2DConditionModel.from_pretrained(offline_models["sd"], subfolder="unet").eval().requires_grad_(False)
+    unet = (
+        UNet2DConditionModel.from_pretrained(offline_models["sd"], subfolder="unet")
+        .eval()
+        .requires_grad_(False)
+    )
     alphas = torch.linspace(0.99, 0.01, 1000)
-    x, t, e = torch.randn(2, 4, 16, 16), torch.tensor([10, 700]), torch.randn(2, 77, unet.config.cross_attention_dim)
+    x, t, e = (
+        torch.randn(2, 4, 16, 16),
+        torch.tensor([10, 700]),
+        torch.randn(2, 77, unet.config.cross_attention_dim),
+    )
     full = UNetNoisePredictor(unet, alphas)(x, t, e)
     half = UNetNoisePredictor(unet, alphas, autocast=torch.bfloat16)(x, t, e)
     assert half.dtype == torch.float32 and unet.dtype == torch.float32
@@ -138,8 +161,10 @@ def _descend(g, z, opt, steps, schedule=None):
             schedule.step()
 
 
-@pytest.mark.parametrize("scale,weighting,steps", [(1.0, "dreamfusion", 600), (7.5, "dreamfusion", 600),
-                                                    (100.0, "uniform", 1500)])
+@pytest.mark.parametrize(
+    "scale,weighting,steps",
+    [(1.0, "dreamfusion", 600), (7.5, "dreamfusion", 600), (100.0, "uniform", 1500)],
+)
 def test_sds_drives_latents_to_the_analytic_target(tiny_guidance, scale, weighting, steps):
     """The whole guidance path, with the optimal denoiser of a point mass: SDS converges to
     z_u + s (z_c - z_u) (= the target z_c for s = 1; CFG extrapolates beyond it otherwise).
@@ -150,18 +175,24 @@ def test_sds_drives_latents_to_the_analytic_target(tiny_guidance, scale, weighti
     (measured: 9.0 % left after 600 steps at CFG 100, 0.7 % after 1,500)."""
     g = StableDiffusionGuidance.__new__(StableDiffusionGuidance)
     g.__dict__.update(tiny_guidance.__dict__)
-    g.config = GuidanceConfig(model=tiny_guidance.config.model, guidance_scale=scale, weighting=weighting)
+    g.config = GuidanceConfig(
+        model=tiny_guidance.config.model, guidance_scale=scale, weighting=weighting
+    )
     torch.manual_seed(1)
     z_c = torch.randn(1, 4, 16, 16)
     z_u = z_c + 0.01 * torch.randn(1, 4, 16, 16)
     uncond, cond = g.text_embeddings("a zombie")
-    g.predictor = PointMassDenoiser(tiny_guidance.predictor.alphas_cumprod, [(uncond, z_u), (cond, z_c)])
+    g.predictor = PointMassDenoiser(
+        tiny_guidance.predictor.alphas_cumprod, [(uncond, z_u), (cond, z_c)]
+    )
     expected = z_u + scale * (z_c - z_u)
     z = torch.zeros(2, 4, 16, 16, requires_grad=True)
     _descend(g, z, torch.optim.Adam([z], lr=0.02), steps)
     error = (z.detach() - expected).abs().max().item() / expected.abs().max().item()
-    print(f"guidance scale {scale}, {weighting}: max |z - (z_u + s (z_c - z_u))| = {100 * error:.2f} % of "
-          f"max |target| after {steps} Adam steps")
+    print(
+        f"guidance scale {scale}, {weighting}: max |z - (z_u + s (z_c - z_u))| = {100 * error:.2f} % of "
+        f"max |target| after {steps} Adam steps"
+    )
     assert error < 0.02
 
 
@@ -179,7 +210,9 @@ def test_vae_round_trip_and_linear_map(tiny_guidance):
 
 def test_compiled_unet_gives_the_same_gradient(offline_models, tiny_guidance):
     """``guidance.compile``: torch.compile (inductor, here on the CPU) of the real UNet class."""
-    compiled = StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"]), compile="default"))
+    compiled = StableDiffusionGuidance(
+        GuidanceConfig(model=str(offline_models["sd"]), compile="default")
+    )
     g = torch.Generator().manual_seed(0)
     latents, noise = torch.randn(1, 4, 64, 64, generator=g), torch.randn(1, 4, 64, 64, generator=g)
     t = torch.tensor([500])
@@ -193,7 +226,9 @@ def test_compiled_unet_gives_the_same_gradient(offline_models, tiny_guidance):
 def test_the_tiny_autoencoder_encodes_images_in_the_range_taesd_was_trained_on(offline_models):
     """TAESD's encoder layers take RGB in [0, 1] and give SD's scaled latents: ``encode_tiny``
     must hand them exactly the image (diffusers' wrapper expects [-1, 1] and maps it back)."""
-    g = StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"]), tiny_vae=str(offline_models["taesd"])))
+    g = StableDiffusionGuidance(
+        GuidanceConfig(model=str(offline_models["sd"]), tiny_vae=str(offline_models["taesd"]))
+    )
     images = torch.rand(2, 3, 128, 128, generator=torch.Generator().manual_seed(1))
     latents = g.encode_tiny(images)
     assert latents.shape == (2, 4, 16, 16)
@@ -201,10 +236,13 @@ def test_the_tiny_autoencoder_encodes_images_in_the_range_taesd_was_trained_on(o
         direct = g.tiny_vae.encoder.layers(images) * g.tiny_vae.config.scaling_factor
     assert torch.allclose(latents, direct, atol=1e-5)
     with pytest.raises(ModelLoadError, match="tiny autoencoder model folder"):
-        StableDiffusionGuidance(GuidanceConfig(model=str(offline_models["sd"]), tiny_vae="./no-such-taesd")).tiny_vae
+        StableDiffusionGuidance(
+            GuidanceConfig(model=str(offline_models["sd"]), tiny_vae="./no-such-taesd")
+        ).tiny_vae
 
 
 # -- guidance.method: sds | csd | nfsd ------------------------------------------------------------
+
 
 def _method_guidance(tiny_guidance, **config):
     """``tiny_guidance``'s text encoder and cache with another GuidanceConfig."""
@@ -221,14 +259,18 @@ def test_each_method_has_its_papers_default_scale_unless_one_is_set():
     assert GuidanceConfig(method="csd").guidance_scale == 1.0  # Yu et al.: grad = w (eps_c - eps_u)
     assert GuidanceConfig(method="nfsd").guidance_scale == 7.5  # Katzir et al.'s nominal CFG
     assert GuidanceConfig(method="nfsd", guidance_scale=3.0).guidance_scale == 3.0
-    assert NFSD_NEGATIVE_PROMPT == ("unrealistic, blurry, low quality, out of focus, ugly, low contrast, dull, dark, "
-                                    "low-resolution, gloomy")
+    assert NFSD_NEGATIVE_PROMPT == (
+        "unrealistic, blurry, low quality, out of focus, ugly, low contrast, dull, dark, "
+        "low-resolution, gloomy"
+    )
     with pytest.raises(ValueError, match="guidance.method must be one of sds, csd, nfsd"):
         GuidanceConfig(method="vsd")
 
 
-@pytest.mark.parametrize("method,negative_prompt", [("sds", ""), ("csd", ""), ("csd", "blurry, dark"),
-                                                    ("nfsd", ""), ("nfsd", "plastic")])
+@pytest.mark.parametrize(
+    "method,negative_prompt",
+    [("sds", ""), ("csd", ""), ("csd", "blurry, dark"), ("nfsd", ""), ("nfsd", "plastic")],
+)
 def test_each_methods_gradient_is_its_formula(tiny_guidance, method, negative_prompt):
     """The gradient of the real guidance class (its text rows, its one batched call) against
     each paper's formula written out, with an analytic predictor (Gaussian per prompt) whose
@@ -236,7 +278,9 @@ def test_each_methods_gradient_is_its_formula(tiny_guidance, method, negative_pr
     from optimizer.guidance.sds import NFSD_NEGATIVE_PROMPT
     from tests.guidance.analytic import GaussianDenoiser, gaussian_noise_prediction
 
-    g = _method_guidance(tiny_guidance, method=method, negative_prompt=negative_prompt, weighting="dreamfusion")
+    g = _method_guidance(
+        tiny_guidance, method=method, negative_prompt=negative_prompt, weighting="dreamfusion"
+    )
     s = g.config.guidance_scale
     gen = torch.Generator().manual_seed(3)
     mean_c, mean_u, mean_n = (torch.randn(1, 4, 8, 8, generator=gen) for _ in range(3))
@@ -271,7 +315,9 @@ def test_each_methods_gradient_is_its_formula(tiny_guidance, method, negative_pr
     assert torch.allclose(grad, expected, rtol=1e-6, atol=1e-6)
     if method == "nfsd":  # the switch is where the paper puts it
         assert not torch.allclose(grad[2:], (w * (eps_u + s * (eps_c - eps_u)))[2:], atol=1e-3)
-        assert torch.allclose(grad[:2], (w * (eps_u + s * (eps_c - eps_u)))[:2], rtol=1e-6, atol=1e-6)
+        assert torch.allclose(
+            grad[:2], (w * (eps_u + s * (eps_c - eps_u)))[:2], rtol=1e-6, atol=1e-6
+        )
 
 
 def test_nfsd_prepares_its_negative_prompt_before_the_text_encoder_goes(offline_models):
@@ -279,10 +325,14 @@ def test_nfsd_prepares_its_negative_prompt_before_the_text_encoder_goes(offline_
     g.prepare(["a zombie, front view", "a zombie, back view"])
     assert g._text is None  # released: the loop needs only the cached embeddings
     cached = set(g._embeddings)
-    uncond, cond = g.text_embeddings(["a zombie, back view", "a zombie, front view", "a zombie, back view"])
+    uncond, cond = g.text_embeddings(
+        ["a zombie, back view", "a zombie, front view", "a zombie, back view"]
+    )
     g.negative_embedding()
     assert set(g._embeddings) == cached and g._text is None  # nothing encoded again
-    assert cond.shape[0] == 3 and torch.equal(cond[0], cond[2]) and not torch.equal(cond[0], cond[1])
+    assert (
+        cond.shape[0] == 3 and torch.equal(cond[0], cond[2]) and not torch.equal(cond[0], cond[1])
+    )
     assert "" in cached and g.nfsd_negative_prompt in cached
 
 
@@ -324,10 +374,17 @@ def test_perp_neg_removes_the_perpendicular_front_view_direction(tiny_guidance, 
     g = _method_guidance(tiny_guidance, method=method, perp_neg=2.0)
     s = g.config.guidance_scale
     gen = torch.Generator().manual_seed(4)
-    means = {k: torch.randn(1, 4, 8, 8, generator=gen) for k in ("u", "side", "back", "front", "neg")}
-    texts = {"side": "a zombie, side view", "back": "a zombie, back view", "front": "a zombie, front view"}
-    targets = [(g._embedding(""), means["u"], 0.6)] + [(g._embedding(g.full_prompt(texts[k])), means[k], 0.0)
-                                                       for k in texts]
+    means = {
+        k: torch.randn(1, 4, 8, 8, generator=gen) for k in ("u", "side", "back", "front", "neg")
+    }
+    texts = {
+        "side": "a zombie, side view",
+        "back": "a zombie, back view",
+        "front": "a zombie, front view",
+    }
+    targets = [(g._embedding(""), means["u"], 0.6)] + [
+        (g._embedding(g.full_prompt(texts[k])), means[k], 0.0) for k in texts
+    ]
     if method == "nfsd":
         targets.append((g._embedding(NFSD_NEGATIVE_PROMPT), means["neg"], 1.2))
     g.predictor = GaussianDenoiser(tiny_guidance.predictor.alphas_cumprod, targets)
@@ -341,7 +398,9 @@ def test_perp_neg_removes_the_perpendicular_front_view_direction(tiny_guidance, 
     a = g.predictor.alphas_cumprod[t][:, None, None, None]
     x_t = a.sqrt() * z + (1 - a).sqrt() * noise
     eps_u = gaussian_noise_prediction(a, x_t, means["u"], 0.6)
-    eps_c = gaussian_noise_prediction(a, x_t, torch.cat([means["side"], means["back"], means["back"]]), 0.0)
+    eps_c = gaussian_noise_prediction(
+        a, x_t, torch.cat([means["side"], means["back"], means["back"]]), 0.0
+    )
     eps_f = gaussian_noise_prediction(a, x_t, means["front"], 0.0)
     expected = []
     for i in range(3):
@@ -357,5 +416,7 @@ def test_perp_neg_removes_the_perpendicular_front_view_direction(tiny_guidance, 
     plain = _method_guidance(tiny_guidance, method=method)
     plain.predictor = g.predictor
     unweighted = plain.gradient(z, views, t, noise)
-    assert torch.allclose(grad[0], unweighted[0], rtol=1e-5, atol=1e-5 * float(expected.abs().max()))  # weight 0
+    assert torch.allclose(
+        grad[0], unweighted[0], rtol=1e-5, atol=1e-5 * float(expected.abs().max())
+    )  # weight 0
     assert not torch.allclose(grad[1:], unweighted[1:], atol=1e-2)

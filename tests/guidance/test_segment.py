@@ -1,7 +1,13 @@
 import pytest
 import torch
 
-from optimizer.guidance import BackgroundSegmenter, SamSegmenter, SegmenterConfig, choose_mask, select_mask
+from optimizer.guidance import (
+    BackgroundSegmenter,
+    SamSegmenter,
+    SegmenterConfig,
+    choose_mask,
+    select_mask,
+)
 from optimizer.guidance.segment import background_candidates
 from optimizer.head import prepare_template
 from optimizer.render import Renderer, composite, random_backgrounds
@@ -20,7 +26,9 @@ def test_rule_keeps_the_largest_mask_containing_the_centre():
     wall[:, 28:] = True
     wall[0:2] = True  # large-ish but not at the centre
     big_elsewhere = ~_disc(H, W, 16, 16, 13)  # the largest, but excludes the centre
-    candidates = torch.stack([torch.stack([head, hat, big_elsewhere]), torch.stack([wall, big_elsewhere, wall])])
+    candidates = torch.stack(
+        [torch.stack([head, hat, big_elsewhere]), torch.stack([wall, big_elsewhere, wall])]
+    )
     masks, found = select_mask(candidates, torch.tensor([[16, 16], [16, 16]]))
     assert found.tolist() == [True, False]
     assert torch.equal(masks[0], hat)
@@ -82,7 +90,15 @@ def _hand_built_cases():
         ("head only", plain, background, [face, head_mask, eye], head_mask, head_mask, 0),
         ("head plus hat", hatted, background, [face, head_mask, head_hat], head_hat, head_hat, 0),
         ("hat only", hatted, background, [face, head_mask, hat], head_mask, head_mask, 0),
-        ("head plus the background inside its box", plain, background, [face, head_mask, box], box, head_mask, 1),
+        (
+            "head plus the background inside its box",
+            plain,
+            background,
+            [face, head_mask, box],
+            box,
+            head_mask,
+            1,
+        ),
         ("the whole image", plain, background, [head_mask, box, whole], whole, head_mask, 2),
         ("only background candidates", plain, background, [eye, box, whole], whole, none, 2),
     ]
@@ -111,25 +127,41 @@ def test_the_background_guard_rejects_the_two_background_cases():
     centre = torch.tensor([_CENTRE] * len(cases))
     config = SegmenterConfig()
     flagged = background_candidates(candidates, images, backgrounds, config)
-    share = [[round(float(x), 3) for x in row] for row in
-             ((candidates & ((images - backgrounds).abs().amax(1) <= config.threshold)[:, None]).flatten(2).sum(-1)
-              / candidates.flatten(2).sum(-1).clamp(min=1))]
+    share = [
+        [round(float(x), 3) for x in row]
+        for row in (
+            (candidates & ((images - backgrounds).abs().amax(1) <= config.threshold)[:, None])
+            .flatten(2)
+            .sum(-1)
+            / candidates.flatten(2).sum(-1).clamp(min=1)
+        )
+    ]
     print("background share of each candidate:", dict(zip([c[0] for c in cases], share)))
     masks, found, rejected = choose_mask(candidates, centre, images, backgrounds, config)
     for k, ((name, _i, _b, cands, _rule, guarded, n), mask) in enumerate(zip(cases, masks)):
         assert torch.equal(mask, guarded), name
         assert int(rejected[k]) == n, name
-    box_and_whole = [torch.equal(c, _padded_box(cases[0][4])) or bool(c.all()) for case in cases for c in case[3]]
-    assert flagged.flatten().tolist() == box_and_whole  # the head's ring, the face, eye and hat pass
+    box_and_whole = [
+        torch.equal(c, _padded_box(cases[0][4])) or bool(c.all()) for case in cases for c in case[3]
+    ]
+    assert (
+        flagged.flatten().tolist() == box_and_whole
+    )  # the head's ring, the face, eye and hat pass
     assert found.tolist() == [True] * 5 + [False]
     # turned off (1, as before issue 26) or without backgrounds, the guard is the paper's rule alone
-    for off in (choose_mask(candidates, centre, images, backgrounds, SegmenterConfig(max_background_fraction=1.0)),
-                choose_mask(candidates, centre)):
+    for off in (
+        choose_mask(
+            candidates, centre, images, backgrounds, SegmenterConfig(max_background_fraction=1.0)
+        ),
+        choose_mask(candidates, centre),
+    ):
         assert torch.equal(off[0], select_mask(candidates, centre)[0]) and not off[2].any()
 
 
-@pytest.mark.parametrize("name, value", [("prompt", "box"), ("max_background_fraction", 0.0),
-                                         ("max_background_fraction", 1.5)])
+@pytest.mark.parametrize(
+    "name, value",
+    [("prompt", "box"), ("max_background_fraction", 0.0), ("max_background_fraction", 1.5)],
+)
 def test_bad_mask_choice_settings_are_refused_by_name(name, value):
     with pytest.raises(ValueError, match=f"segment.{name} must"):
         SegmenterConfig(**{name: value})
@@ -152,7 +184,9 @@ def test_sam_segmenter_on_the_tiny_model(offline_models, prompt):
     (``point``, the paper's rule), the option with that pixel and the box; three candidates a
     view either way, as SamProcessor's own pipeline computes them, and the rule with the
     background guard applied to them."""
-    seg = SamSegmenter(SegmenterConfig(model=str(offline_models["sam"]), batch_size=2, prompt=prompt))
+    seg = SamSegmenter(
+        SegmenterConfig(model=str(offline_models["sam"]), batch_size=2, prompt=prompt)
+    )
     images, background, heads, centre, boxes = _tiny_sam_views()
     assert seg.needs_backgrounds  # the guard compares the candidates with the decoded background
     with pytest.raises(ValueError, match="background guard needs the backgrounds"):
@@ -171,13 +205,23 @@ def test_sam_segmenter_on_the_tiny_model(offline_models, prompt):
     inputs = proc(images=arrays, **prompts, return_tensors="pt", do_rescale=False)
     with torch.no_grad():
         out = model(**inputs, multimask_output=True)
-    reference = torch.stack([c[0] for c in proc.image_processor.post_process_masks(
-        out.pred_masks, inputs["original_sizes"], inputs["reshaped_input_sizes"])])
+    reference = torch.stack(
+        [
+            c[0]
+            for c in proc.image_processor.post_process_masks(
+                out.pred_masks, inputs["original_sizes"], inputs["reshaped_input_sizes"]
+            )
+        ]
+    )
     agree = (ours == reference).float().mean()
-    print(f"SAM candidates ({prompt}), tensor preprocessing vs SamProcessor: {100 * float(agree):.2f} % of pixels agree")
+    print(
+        f"SAM candidates ({prompt}), tensor preprocessing vs SamProcessor: {100 * float(agree):.2f} % of pixels agree"
+    )
     assert agree > 0.99
     # the rule and the guard were applied to those candidates
-    expected, expected_found, expected_rejected = choose_mask(ours, centre, images, background, seg.config)
+    expected, expected_found, expected_rejected = choose_mask(
+        ours, centre, images, background, seg.config
+    )
     assert torch.equal(masks, expected) and torch.equal(found, expected_found)
     assert torch.equal(seg.background_rejections, expected_rejected)
     for i in range(3):
@@ -201,12 +245,19 @@ def test_the_two_prompts_on_the_same_views(offline_models):
         rule, _ = select_mask(candidates, centre)  # the paper's rule without the guard
 
         def iou(m):
-            return [f"{x:.3f}" for x in ((m & heads).sum((1, 2)).float() / (m | heads).sum((1, 2)).clamp(min=1).float())]
+            return [
+                f"{x:.3f}"
+                for x in (
+                    (m & heads).sum((1, 2)).float() / (m | heads).sum((1, 2)).clamp(min=1).float()
+                )
+            ]
 
         rows[prompt] = candidates
-        print(f"{prompt:9s}: candidate sizes {candidates.flatten(2).sum(-1).tolist()}; the rule's choice: IoU with "
-              f"the head {iou(rule)}; with the guard: found {found.tolist()}, background rejections "
-              f"{seg.background_rejections.tolist()}, IoU {iou(masks)}")
+        print(
+            f"{prompt:9s}: candidate sizes {candidates.flatten(2).sum(-1).tolist()}; the rule's choice: IoU with "
+            f"the head {iou(rule)}; with the guard: found {found.tolist()}, background rejections "
+            f"{seg.background_rejections.tolist()}, IoU {iou(masks)}"
+        )
     assert not torch.equal(rows["point"], rows["point_box"])
 
 
@@ -223,8 +274,10 @@ def test_background_segmenter_on_rendered_heads(standin):
     centre = torch.tensor([[128, 128]] * 5)
     masks, found = BackgroundSegmenter()(images, centre, torch.zeros(5, 4), backgrounds)
     truth = alpha[:, 0] > 0.5
-    iou = ((masks & truth).sum((1, 2)).float() / (masks | truth).sum((1, 2)).float())
-    print(f"background segmenter IoU with the render coverage: {[round(x, 4) for x in iou.tolist()]}")
+    iou = (masks & truth).sum((1, 2)).float() / (masks | truth).sum((1, 2)).float()
+    print(
+        f"background segmenter IoU with the render coverage: {[round(x, 4) for x in iou.tolist()]}"
+    )
     assert found.all() and (iou > 0.97).all()
 
 
@@ -233,11 +286,17 @@ def test_half_precision_sam_gives_the_float32_masks(offline_models):
     agree with float32's except where the tiny model's logits sit at the threshold."""
     images = torch.rand(3, 3, 128, 128, generator=torch.Generator().manual_seed(0))
     centre = torch.tensor([[64, 64], [60, 70], [50, 50]])
-    boxes = torch.tensor([[10.0, 10.0, 110.0, 110.0], [5.0, 5.0, 120.0, 120.0], [20.0, 20.0, 100.0, 100.0]])
+    boxes = torch.tensor(
+        [[10.0, 10.0, 110.0, 110.0], [5.0, 5.0, 120.0, 120.0], [20.0, 20.0, 100.0, 100.0]]
+    )
     full = SamSegmenter(SegmenterConfig(model=str(offline_models["sam"]), dtype="float32"))
     half = SamSegmenter(SegmenterConfig(model=str(offline_models["sam"]), dtype="float16"))
     assert half.model.dtype == torch.float16 and full.model.dtype == torch.float32
-    agree = (half.candidates(images, centre, boxes) == full.candidates(images, centre, boxes)).float().mean()
+    agree = (
+        (half.candidates(images, centre, boxes) == full.candidates(images, centre, boxes))
+        .float()
+        .mean()
+    )
     assert agree > 0.95
 
 
@@ -253,7 +312,9 @@ def test_implausible_masks_are_rejected():
     masks[3, 12:52, 18:46] = True  # 1,120 pixels: the coverage and a decoder's blur around it
     ok = plausible_masks(masks, coverage, SegmenterConfig())
     assert ok.tolist() == [True, False, False, True]
-    assert not plausible_masks(masks[:1], torch.zeros_like(coverage[:1]), SegmenterConfig()).any()  # nothing rendered
+    assert not plausible_masks(
+        masks[:1], torch.zeros_like(coverage[:1]), SegmenterConfig()
+    ).any()  # nothing rendered
 
 
 class _WholeFrameOnView:
@@ -271,15 +332,25 @@ class _WholeFrameOnView:
         return masks, found
 
 
-def test_an_implausible_view_falls_back_to_the_render_coverage_and_is_counted(tmp_path, tiny_guidance):
+def test_an_implausible_view_falls_back_to_the_render_coverage_and_is_counted(
+    tmp_path, tiny_guidance
+):
     from optimizer.train.loop import Trainer
     from tests.train.helpers import TargetMeshSegmenter, smoke_config
 
     def trainer(name, faulty):
-        t = Trainer(smoke_config(tmp_path, **{"schedule.scheduled": False}), tmp_path / name, guidance=tiny_guidance)
+        t = Trainer(
+            smoke_config(tmp_path, **{"schedule.scheduled": False}),
+            tmp_path / name,
+            guidance=tiny_guidance,
+        )
         with torch.no_grad():  # analytic masks: the avatar's own silhouette (the tiny VAE's decoded
             own = t.avatar.vertices()[0]  # views are noise to a segmenter that looks at pixels)
-        t._segmenter = _WholeFrameOnView(TargetMeshSegmenter(t, own), 2) if faulty else TargetMeshSegmenter(t, own)
+        t._segmenter = (
+            _WholeFrameOnView(TargetMeshSegmenter(t, own), 2)
+            if faulty
+            else TargetMeshSegmenter(t, own)
+        )
         t.refresh_masks()
         return t
 
@@ -291,7 +362,9 @@ def test_an_implausible_view_falls_back_to_the_render_coverage_and_is_counted(tm
     assert any("1 an implausible one" in n for n in faulty.state.notes)
     for k in (0, 1, 3, 4):  # the other views keep their segmentation
         assert torch.equal(masks[k], plain.state.reference_masks[k])
-    iou = (masks[2] & plain.state.reference_masks[2]).sum() / (masks[2] | plain.state.reference_masks[2]).sum()
+    iou = (masks[2] & plain.state.reference_masks[2]).sum() / (
+        masks[2] | plain.state.reference_masks[2]
+    ).sum()
     assert iou > 0.9  # the coverage is close to the silhouette the segmenter would have given
 
 
@@ -312,11 +385,16 @@ class _HandBuiltCandidates:
         tr = self.trainer
         with torch.no_grad():
             own = tr.avatar.vertices().expand(len(tr.mask_azimuths), -1, -1)
-            silhouette = tr.renderer.rasterize(own, tr.avatar.head.faces, tr.renderer.camera(tr.mask_azimuths, 0.0),
-                                               size=images.shape[-1]).mask
+            silhouette = tr.renderer.rasterize(
+                own,
+                tr.avatar.head.faces,
+                tr.renderer.camera(tr.mask_azimuths, 0.0),
+                size=images.shape[-1],
+            ).mask
         candidates = torch.stack([silhouette, ~silhouette, torch.ones_like(silhouette)], 1)
-        masks, found, self.background_rejections = choose_mask(candidates, centre, images, backgrounds,
-                                                               tr.config.segment)
+        masks, found, self.background_rejections = choose_mask(
+            candidates, centre, images, backgrounds, tr.config.segment
+        )
         self.silhouette = silhouette
         return masks, found
 
@@ -329,11 +407,21 @@ def test_background_rejections_are_counted_in_the_stability_counts_and_notes(tmp
     from optimizer.train.loop import Trainer
     from tests.train.helpers import NoGuidance, smoke_config
 
-    t = Trainer(smoke_config(tmp_path, **{"schedule.scheduled": False}), tmp_path / "guarded", guidance=NoGuidance())
+    t = Trainer(
+        smoke_config(tmp_path, **{"schedule.scheduled": False}),
+        tmp_path / "guarded",
+        guidance=NoGuidance(),
+    )
     t._segmenter = _HandBuiltCandidates(t)
     t.refresh_masks()
     views = len(t.mask_azimuths)
-    assert t.state.mask_background_rejections == views and t.state.stability()["mask_background_rejections"] == views
+    assert (
+        t.state.mask_background_rejections == views
+        and t.state.stability()["mask_background_rejections"] == views
+    )
     assert t.state.mask_fallbacks == 0
     assert torch.equal(t.state.reference_masks, t._segmenter.silhouette)
-    assert any(f"{views} were mostly background (segment.max_background_fraction)" in n for n in t.state.notes)
+    assert any(
+        f"{views} were mostly background (segment.max_background_fraction)" in n
+        for n in t.state.notes
+    )

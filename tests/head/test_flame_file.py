@@ -6,7 +6,11 @@ import pytest
 from optimizer.head import HeadFileError, UnsafePickleError, read_head_file
 from tests.flame_files import random_flame, write_flame2020, write_flame2023, write_npz
 
-WRITERS = {"flame2020.pkl": write_flame2020, "flame2023.pkl": write_flame2023, "model.npz": write_npz}
+WRITERS = {
+    "flame2020.pkl": write_flame2020,
+    "flame2023.pkl": write_flame2023,
+    "model.npz": write_npz,
+}
 
 
 @pytest.mark.parametrize("name", sorted(WRITERS))
@@ -19,7 +23,9 @@ def test_reads_every_format_without_chumpy(tmp_path, name):
     np.testing.assert_array_equal(arrays.v_template, model["v_template"])
     np.testing.assert_array_equal(arrays.faces, model["f"])
     assert arrays.shapedirs.shape[2] == 300 and arrays.exprdirs.shape[2] == 100
-    np.testing.assert_array_equal(np.concatenate([arrays.shapedirs, arrays.exprdirs], 2), model["shapedirs"])
+    np.testing.assert_array_equal(
+        np.concatenate([arrays.shapedirs, arrays.exprdirs], 2), model["shapedirs"]
+    )
     np.testing.assert_allclose(arrays.J_regressor, model["J_regressor"])
     assert arrays.parents.tolist() == [-1, 0, 1, 1, 1]
     assert arrays.joint_names == ("root", "neck", "jaw", "left_eye", "right_eye")
@@ -53,7 +59,10 @@ def test_faces_alias_and_num_shape_argument(tmp_path):
         (lambda m: m["posedirs"].__setitem__((0, 0, 0), np.inf), "posedirs"),
         (lambda m: m.update(f=m["f"] + 10_000), "'f'"),
         (lambda m: m.pop("J_regressor"), "J_regressor"),
-        (lambda m: m.update(kintree_table=np.array([[0, 2, 0, 1, 1], [0, 1, 2, 3, 4]])), "kintree_table"),
+        (
+            lambda m: m.update(kintree_table=np.array([[0, 2, 0, 1, 1], [0, 1, 2, 3, 4]])),
+            "kintree_table",
+        ),
         (lambda m: m.update(weights=m["weights"] * 2), "weights"),
     ],
 )

@@ -19,14 +19,21 @@ def _smplx_vertices(model: dict, shape, expression, pose) -> torch.Tensor:
     betas = torch.zeros(shape.shape[0], K, dtype=torch.float64)
     betas[:, : shape.shape[1]] = shape
     betas[:, num_shape : num_shape + expression.shape[1]] = expression
-    posedirs = torch.as_tensor(np.asarray(model["posedirs"]).reshape(V * 3, -1).T, dtype=torch.float64)
+    posedirs = torch.as_tensor(
+        np.asarray(model["posedirs"]).reshape(V * 3, -1).T, dtype=torch.float64
+    )
     J = model["J_regressor"]
     J = J.toarray() if hasattr(J, "toarray") else J
     parents = torch.as_tensor(model["kintree_table"][0].astype(np.int64))
     parents[0] = -1
     verts, _ = smplx.lbs.lbs(
-        betas, pose.reshape(pose.shape[0], -1), torch.as_tensor(model["v_template"], dtype=torch.float64),
-        dirs, posedirs, torch.as_tensor(J, dtype=torch.float64), parents,
+        betas,
+        pose.reshape(pose.shape[0], -1),
+        torch.as_tensor(model["v_template"], dtype=torch.float64),
+        dirs,
+        posedirs,
+        torch.as_tensor(J, dtype=torch.float64),
+        parents,
         torch.as_tensor(model["weights"], dtype=torch.float64),
     )
     return verts
@@ -64,8 +71,15 @@ def test_matches_smplx_on_the_standin(standin_path):
         model = pickle.load(fh)
     head = load_head_model(standin_path, dtype=torch.float64)
     rng = np.random.default_rng(1)
-    shape, expression, pose = _random_inputs(rng, 6, head.num_shape, head.num_expression, max_angle=2.5)
-    error = (head.vertices(shape, expression, pose) - _smplx_vertices(model, shape, expression, pose)).abs().max().item()
+    shape, expression, pose = _random_inputs(
+        rng, 6, head.num_shape, head.num_expression, max_angle=2.5
+    )
+    error = (
+        (head.vertices(shape, expression, pose) - _smplx_vertices(model, shape, expression, pose))
+        .abs()
+        .max()
+        .item()
+    )
     print(f"max |ours - smplx| = {error:.3g} m (stand-in head, float64)")
     assert error < 1e-6
 

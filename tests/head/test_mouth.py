@@ -35,7 +35,9 @@ def _annulus(inner, scale=3.0):
 
 def _mouth_like_polygon(L=32):
     # wide in x like a mouth, upper and lower halves of different curvature, uneven spacing
-    t = np.linspace(0, 2 * np.pi, L, endpoint=False) + 0.05 * np.sin(3 * np.linspace(0, 2 * np.pi, L, endpoint=False))
+    t = np.linspace(0, 2 * np.pi, L, endpoint=False) + 0.05 * np.sin(
+        3 * np.linspace(0, 2 * np.pi, L, endpoint=False)
+    )
     return np.stack([1.0 * np.cos(t), np.where(np.sin(t) > 0, 0.35, 0.2) * np.sin(t)], 1)
 
 
@@ -81,8 +83,9 @@ def test_cavity_closes_a_planar_hole_exactly_once():
         assert set(face) & corners or (set(face) & upper and set(face) & lower)
     # deterministic, and the same faces whichever vertex the loop starts at
     again = mouth_cavity_faces(v, np.roll(hole, 7))
-    assert {tuple(np.roll(t, -np.argmin(t))) for t in again.tolist()} == \
-        {tuple(np.roll(t, -np.argmin(t))) for t in cavity.tolist()}
+    assert {tuple(np.roll(t, -np.argmin(t))) for t in again.tolist()} == {
+        tuple(np.roll(t, -np.argmin(t))) for t in cavity.tolist()
+    }
 
 
 def test_cavity_uvs_are_the_lip_corners():
@@ -93,8 +96,12 @@ def test_cavity_uvs_are_the_lip_corners():
     cav_uv = cavity_uv_faces(f, uv_faces, hole, cavity)
     for k, a in enumerate(hole.tolist()):
         b = int(hole[(k + 1) % len(hole)])
-        face, corner = next((i, c) for i, t in enumerate(f.tolist()) for c in range(3)
-                            if t[c] == a and t[(c + 1) % 3] == b)
+        face, corner = next(
+            (i, c)
+            for i, t in enumerate(f.tolist())
+            for c in range(3)
+            if t[c] == a and t[(c + 1) % 3] == b
+        )
         assert (cav_uv[cavity == a] == uv_faces[face, corner]).all()
 
 
@@ -127,8 +134,10 @@ def test_template_has_only_the_neck_cut_open(real):
     loops = boundary_loops(head_faces)
     assert len(loops) == 1
     lowest_lip = a.v_template[mouth, 1].min()
-    print(f"template: one open loop of {len(loops[0])} vertices, highest at y = {v[loops[0], 1].max():.3f} m "
-          f"(lowest lip vertex {lowest_lip:.3f} m); {t.cavity.sum()} cavity faces")
+    print(
+        f"template: one open loop of {len(loops[0])} vertices, highest at y = {v[loops[0], 1].max():.3f} m "
+        f"(lowest lip vertex {lowest_lip:.3f} m); {t.cavity.sum()} cavity faces"
+    )
     assert len(loops[0]) == 2 * 26  # the 26-vertex cut the lower neck leaves, subdivided
     assert v[loops[0], 1].max() < lowest_lip - 0.04  # below the chin (-0.086 m on FLAME)
     # manifold and consistently oriented: no edge in three faces, no directed edge twice
@@ -179,14 +188,18 @@ def test_closing_the_mouth_needs_no_new_uvs(flame_partial_arrays):
     a = flame_partial_arrays
     flat = TemplateConfig(subdivide=False, enlarge_strength=0.0)
     closed = prepare_template(a, flat)
-    open_ = prepare_template(a, TemplateConfig(subdivide=False, enlarge_strength=0.0, close_mouth=False))
+    open_ = prepare_template(
+        a, TemplateConfig(subdivide=False, enlarge_strength=0.0, close_mouth=False)
+    )
     assert len(closed.head.faces) == len(open_.head.faces) + 30
     np.testing.assert_array_equal(closed.head.uv_coords, open_.head.uv_coords)
     # each cavity corner has a UV that a lip face gives the same vertex
     h = closed.head
     cav = closed.cavity
     uses = {(int(x), int(u)) for x, u in zip(h.faces[~cav].ravel(), h.uv_faces[~cav].ravel())}
-    assert all((int(x), int(u)) in uses for x, u in zip(h.faces[cav].ravel(), h.uv_faces[cav].ravel()))
+    assert all(
+        (int(x), int(u)) in uses for x, u in zip(h.faces[cav].ravel(), h.uv_faces[cav].ravel())
+    )
 
 
 def _open_jaw(t, drop):
@@ -225,7 +238,9 @@ def _first_hits(vertices, faces, origins, direction):
 
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     directions = np.tile(direction, (len(origins), 1))
-    loc, ray, tri = RayMeshIntersector(mesh).intersects_location(origins, directions, multiple_hits=True)
+    loc, ray, tri = RayMeshIntersector(mesh).intersects_location(
+        origins, directions, multiple_hits=True
+    )
     first = np.full(len(origins), -1)
     dist = np.linalg.norm(loc - origins[ray], axis=1)
     order = np.lexsort((dist, ray))
@@ -254,8 +269,10 @@ def test_views_through_an_open_mouth_meet_the_cavity(real):
     inside_open = n_open[first_open] @ direction > 0
     inside_closed = n_closed[first_closed] @ direction > 0
     on_cavity = cav[first_closed]
-    print(f"{len(origins)} rays through the mouth: open mouth, {inside_open.sum()} see the inside of the head; "
-          f"closed, {inside_closed.sum()} do and {on_cavity.sum()} meet the cavity first")
+    print(
+        f"{len(origins)} rays through the mouth: open mouth, {inside_open.sum()} see the inside of the head; "
+        f"closed, {inside_closed.sum()} do and {on_cavity.sum()} meet the cavity first"
+    )
     assert inside_open.sum() >= 30
     assert not inside_closed.any()
     assert on_cavity[inside_open].all()

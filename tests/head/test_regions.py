@@ -56,8 +56,12 @@ def test_derived_regions_on_the_standin(standin):
 
 def test_masks_file(tmp_path, standin):
     V = standin.num_vertices
-    masks = {"face": np.arange(10, 200), "scalp": np.arange(300, 400),
-             "left_eyeball": np.arange(V - 20, V - 10), "right_eyeball": np.arange(V - 10, V)}
+    masks = {
+        "face": np.arange(10, 200),
+        "scalp": np.arange(300, 400),
+        "left_eyeball": np.arange(V - 20, V - 10),
+        "right_eyeball": np.arange(V - 10, V),
+    }
     path = tmp_path / "FLAME_masks.pkl"
     path.write_bytes(pickle.dumps(masks, protocol=2))
     r = read_masks_file(path, V)
@@ -90,23 +94,41 @@ def test_masks_file_without_lower_neck_keeps_the_mouth(tmp_path, flame_partial_a
 
     a = flame_partial_arrays
     model = tmp_path / "flame.npz"
-    np.savez(model, v_template=a.v_template, f=a.faces, shapedirs=np.concatenate([a.shapedirs, a.exprdirs], 2),
-             num_shape=a.shapedirs.shape[2], posedirs=a.posedirs, J_regressor=a.J_regressor, weights=a.weights,
-             kintree_table=np.stack([a.parents, np.arange(len(a.parents))]), vt=a.uv_coords, ft=a.uv_faces)
+    np.savez(
+        model,
+        v_template=a.v_template,
+        f=a.faces,
+        shapedirs=np.concatenate([a.shapedirs, a.exprdirs], 2),
+        num_shape=a.shapedirs.shape[2],
+        posedirs=a.posedirs,
+        J_regressor=a.J_regressor,
+        weights=a.weights,
+        kintree_table=np.stack([a.parents, np.arange(len(a.parents))]),
+        vt=a.uv_coords,
+        ft=a.uv_faces,
+    )
     head = ~a.regions["eyeballs"]
     neck, mouth = neck_and_mouth_loops(a.v_template, a.faces[head[a.faces].all(1)])
     # a masks file in FLAME's layout: here the lips and a 'boundary' band at both loops
-    lips = np.flatnonzero(a.regions["face"] & (a.v_template[:, 1] < -0.03) & (a.v_template[:, 1] > -0.07))
-    masks = {"lips": lips, "boundary": np.concatenate([neck, mouth]), "face": np.flatnonzero(a.regions["face"]),
-             "left_eyeball": np.flatnonzero(a.regions["left_eyeball"]),
-             "right_eyeball": np.flatnonzero(a.regions["right_eyeball"])}
+    lips = np.flatnonzero(
+        a.regions["face"] & (a.v_template[:, 1] < -0.03) & (a.v_template[:, 1] > -0.07)
+    )
+    masks = {
+        "lips": lips,
+        "boundary": np.concatenate([neck, mouth]),
+        "face": np.flatnonzero(a.regions["face"]),
+        "left_eyeball": np.flatnonzero(a.regions["left_eyeball"]),
+        "right_eyeball": np.flatnonzero(a.regions["right_eyeball"]),
+    }
     path = tmp_path / "FLAME_masks.pkl"
     path.write_bytes(pickle.dumps(masks, protocol=2))
     loaded = load_head_model(model, masks=path)
     lower = loaded.regions["lower_neck"]
     np.testing.assert_array_equal(lower, a.regions["lower_neck"])
     assert not lower[mouth].any() and lower[neck].all()
-    assert np.array_equal(np.flatnonzero(loaded.regions["lips"]), lips)  # the file's own regions kept
+    assert np.array_equal(
+        np.flatnonzero(loaded.regions["lips"]), lips
+    )  # the file's own regions kept
     t = prepare_template(loaded.arrays)
     h = t.head
     assert len(boundary_loops(h.faces[~h.regions["eyeballs"][h.faces].any(1)])) == 1

@@ -30,7 +30,9 @@ def test_refuses_code_execution_and_runs_nothing(tmp_path, payload):
     marker = tmp_path / "pwned"
     path = tmp_path / "evil.pkl"
     # hidden inside an otherwise valid FLAME-like dict
-    path.write_bytes(pickle.dumps({"v_template": np.zeros((3, 3)), "f": payload(marker)}, protocol=2))
+    path.write_bytes(
+        pickle.dumps({"v_template": np.zeros((3, 3)), "f": payload(marker)}, protocol=2)
+    )
     with pytest.raises(UnsafePickleError, match="allow-list") as info:
         safe_load(path)
     assert str(path) in str(info.value)

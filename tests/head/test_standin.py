@@ -11,9 +11,22 @@ from optimizer.head.standin import EXPRESSION_NAMES
 def test_standin_layout(standin_path, standin):
     with open(standin_path, "rb") as fh:
         raw = pickle.load(fh)
-    for key in ("v_template", "f", "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table", "vt", "ft"):
+    for key in (
+        "v_template",
+        "f",
+        "shapedirs",
+        "posedirs",
+        "J_regressor",
+        "weights",
+        "kintree_table",
+        "vt",
+        "ft",
+    ):
         assert key in raw
-    assert raw["posedirs"].shape[2] == 36 and raw["J_regressor"].shape == (5, len(raw["v_template"]))
+    assert raw["posedirs"].shape[2] == 36 and raw["J_regressor"].shape == (
+        5,
+        len(raw["v_template"]),
+    )
     assert standin.parents.tolist() == [-1, 0, 1, 1, 1]
     assert standin.num_expression == len(EXPRESSION_NAMES) >= 20
     v, f = standin.arrays.v_template, standin.arrays.faces
@@ -22,7 +35,9 @@ def test_standin_layout(standin_path, standin):
     # FLAME's scale and frame: about 30 cm tall, eyes 62 mm apart at +-x, face towards +Z
     assert 0.25 < np.ptp(v[:, 1]) < 0.4
     joints = standin.arrays.J_regressor @ v
-    assert np.allclose(joints[3], [0.031, 0.023, 0.03]) and np.allclose(joints[4], [-0.031, 0.023, 0.03])
+    assert np.allclose(joints[3], [0.031, 0.023, 0.03]) and np.allclose(
+        joints[4], [-0.031, 0.023, 0.03]
+    )
     assert v[:, 2].argmax() in np.flatnonzero(labels == 0)  # the nose is the front-most point
     # normals point outwards; only the neck cut is open
     n = vertex_normals(v, f)
@@ -50,7 +65,9 @@ def test_standin_articulates_like_a_head(standin):
     eye = torch.as_tensor(standin.regions["left_eyeball"])
     moved = head.vertices(pose=pose)[0]
     centre = rest[eye].mean(0)
-    assert torch.allclose((moved[eye] - centre).norm(dim=1), (rest[eye] - centre).norm(dim=1), atol=1e-9)
+    assert torch.allclose(
+        (moved[eye] - centre).norm(dim=1), (rest[eye] - centre).norm(dim=1), atol=1e-9
+    )
     assert (moved[eye] - rest[eye]).abs().max() > 1e-3
     # the eye's pose correctives move the eyelids around it, nothing far away
     far = (rest - centre).norm(dim=1) > 0.06

@@ -37,7 +37,9 @@ def test_subdivided_standin_interpolates_and_keeps_joints(standin):
     edges = split_faces(a.faces, split, V)[1]
     mid = slice(V, None)
     for key in ("v_template", "shapedirs", "exprdirs", "posedirs", "weights"):
-        np.testing.assert_allclose(getattr(sub, key)[mid], getattr(a, key)[edges].mean(1), err_msg=key)
+        np.testing.assert_allclose(
+            getattr(sub, key)[mid], getattr(a, key)[edges].mean(1), err_msg=key
+        )
         np.testing.assert_array_equal(getattr(sub, key)[:V], getattr(a, key))
     for name, mask in a.regions.items():
         assert np.array_equal(sub.regions[name][mid], mask[edges[:, 0]] & mask[edges[:, 1]])
@@ -93,8 +95,10 @@ def test_counts_on_the_real_flame_topology(flame_partial_arrays):
 
     a = flame_partial_arrays
     t = prepare_template(a, TemplateConfig(enlarge_strength=0.0)).head
-    print(f"subdivided FLAME template: {t.num_vertices} vertices, {len(t.faces)} faces "
-          f"(Neural Head Avatars: 16,227 / 32,392)")
+    print(
+        f"subdivided FLAME template: {t.num_vertices} vertices, {len(t.faces)} faces "
+        f"(Neural Head Avatars: 16,227 / 32,392)"
+    )
     assert (t.num_vertices, len(t.faces)) == (16227, 32392)
     assert t.regions["eyeballs"].sum() == 2 * 546  # eyeballs not subdivided
     assert not t.regions["lower_neck"].any()  # lower neck removed

@@ -26,18 +26,26 @@ def test_enlargement_on_the_real_mesh_is_outward_smooth_and_folds_nothing(real_t
     cos = (off * normals).sum(1)[head] / np.maximum(mag[head], 1e-12)
     weighted_cos = (cos * mag[head]).sum() / mag[head].sum()
     L = uniform_laplacian(faces, len(base))
+
     def roughness(field):
-        return np.linalg.norm(L @ field, axis=1)[head].mean() / np.linalg.norm(field, axis=1)[head].mean()
+        return (
+            np.linalg.norm(L @ field, axis=1)[head].mean()
+            / np.linalg.norm(field, axis=1)[head].mean()
+        )
 
     # as smooth as a uniform offset along the surface normals (the smoothest "inflation" the
     # surface itself allows), and far smoother than the raw unsmoothed displacement
     uniform = roughness(normals)
-    print(f"enlarged template: offsets mean {1e3 * mag[head].mean():.1f} mm, max {1e3 * mag.max():.1f} mm; "
-          f"scalp {1e3 * mag[t.head.regions['scalp']].mean():.1f} mm, face {1e3 * mag[t.head.regions['face']].mean():.1f} mm; "
-          f"outward {100 * (cos > 0).mean():.1f} %, magnitude-weighted cos to the normal {weighted_cos:.3f}; "
-          f"roughness |L off|/|off| {roughness(off):.4f} (uniform normal offset {uniform:.4f})")
+    print(
+        f"enlarged template: offsets mean {1e3 * mag[head].mean():.1f} mm, max {1e3 * mag.max():.1f} mm; "
+        f"scalp {1e3 * mag[t.head.regions['scalp']].mean():.1f} mm, face {1e3 * mag[t.head.regions['face']].mean():.1f} mm; "
+        f"outward {100 * (cos > 0).mean():.1f} %, magnitude-weighted cos to the normal {weighted_cos:.3f}; "
+        f"roughness |L off|/|off| {roughness(off):.4f} (uniform normal offset {uniform:.4f})"
+    )
     assert 0.003 < mag[head].mean() < 0.02
-    assert mag[t.head.regions["scalp"]].mean() > mag[t.head.regions["face"]].mean()  # room for hair and hats
+    assert (
+        mag[t.head.regions["scalp"]].mean() > mag[t.head.regions["face"]].mean()
+    )  # room for hair and hats
     assert (cos > 0).mean() > 0.85 and weighted_cos > 0.75
     assert roughness(off) < uniform
     # no self-intersection that the base mesh does not already have: FLAME's lips and ears
@@ -49,13 +57,17 @@ def test_enlargement_on_the_real_mesh_is_outward_smooth_and_folds_nothing(real_t
     centres = base[faces].mean(1)
     old_sites = centres[[f for _, f in before]]
     distance = np.array([np.linalg.norm(old_sites - centres[f], axis=1).min() for _, f in new])
-    print(f"edge-face crossings: base {len(before)}, enlarged {len(after)}, "
-          f"new {len(new)}, all within {1e3 * distance.max(initial=0):.2f} mm of a crossing of the base")
+    print(
+        f"edge-face crossings: base {len(before)}, enlarged {len(after)}, "
+        f"new {len(new)}, all within {1e3 * distance.max(initial=0):.2f} mm of a crossing of the base"
+    )
     assert (distance < 1e-3).all()
+
     # no face flips
     def face_normals(v):
         tri = v[faces]
         return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+
     assert ((face_normals(base) * face_normals(base + off)).sum(1) > 0).all()
 
 

@@ -25,7 +25,9 @@ def test_obj_and_npz_uv_files(tmp_path, standin):
 
 def test_uv_file_errors(tmp_path, standin):
     a = standin.arrays
-    other = write_obj(tmp_path / "other.obj", a.v_template, a.faces[::-1], a.uv_coords, a.uv_faces[::-1])
+    other = write_obj(
+        tmp_path / "other.obj", a.v_template, a.faces[::-1], a.uv_coords, a.uv_faces[::-1]
+    )
     with pytest.raises(HeadFileError, match="other.obj.*faces differ"):
         read_uv_file(other, a.faces)
     no_uv = write_obj(tmp_path / "plain.obj", a.v_template, a.faces)

@@ -100,7 +100,12 @@ def _plane_mesh(n=7, seed=0):
     x, y = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
     pts = np.stack([x.ravel(), y.ravel()], 1) + rng.uniform(-0.2, 0.2, size=(n * n, 2))
     idx = np.arange(n * n).reshape(n, n)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    a, b, c, d = (
+        idx[:-1, :-1].ravel(),
+        idx[:-1, 1:].ravel(),
+        idx[1:, :-1].ravel(),
+        idx[1:, 1:].ravel(),
+    )
     tri = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
     return pts, tri
 
@@ -120,7 +125,7 @@ def test_lscm_of_a_plane_is_a_similarity():
 def test_arap_unrolls_a_cylinder_isometrically():
     pts, tri = _plane_mesh(9, seed=2)
     pts[:, 0] = np.round(pts[:, 0])  # columns on the rulings: every quad is planar, so the
-    radius = 3.0                     # triangulated cylinder is exactly developable
+    radius = 3.0  # triangulated cylinder is exactly developable
     theta = pts[:, 0] / radius  # a turn and a half of a radian: developable, not flat
     points = np.stack([radius * np.sin(theta), pts[:, 1], radius * np.cos(theta)], 1)
     init = lscm(points, tri, np.array([0, len(pts) - 1]), np.array([[0.0, 0.0], [0.5, 0.3]]))
@@ -130,8 +135,11 @@ def test_arap_unrolls_a_cylinder_isometrically():
     np.testing.assert_allclose(area, 1.0, atol=1e-5)
     # and the lengths themselves, not only up to the mean density: an isometry
     e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
-    np.testing.assert_allclose(np.linalg.norm(uv[e[:, 0]] - uv[e[:, 1]], axis=1),
-                               np.linalg.norm(points[e[:, 0]] - points[e[:, 1]], axis=1), rtol=1e-5)
+    np.testing.assert_allclose(
+        np.linalg.norm(uv[e[:, 0]] - uv[e[:, 1]], axis=1),
+        np.linalg.norm(points[e[:, 0]] - points[e[:, 1]], axis=1),
+        rtol=1e-5,
+    )
     assert (det > 0).all()
 
 
@@ -150,7 +158,9 @@ def test_split_corners_cuts_only_along_seams():
 
 def test_coverage_counts_overlaps():
     vt = np.array([[0.1, 0.1], [0.9, 0.1], [0.1, 0.9], [0.9, 0.9]])
-    assert coverage_count(vt, np.array([[0, 1, 2], [1, 3, 2]]), 64).max() == 1  # two halves of a square
+    assert (
+        coverage_count(vt, np.array([[0, 1, 2], [1, 3, 2]]), 64).max() == 1
+    )  # two halves of a square
     assert coverage_count(vt, np.array([[0, 1, 2], [0, 1, 3]]), 64).max() == 2  # overlapping
 
 
@@ -163,7 +173,9 @@ def test_the_figure_is_drawn(real, tmp_path):
     assert image.shape == (256, 256, 3) and (image != 255).any()
 
 
-def test_load_head_model_says_which_uvs(tmp_path, capsys, standin_path, flame_partial_arrays, monkeypatch):
+def test_load_head_model_says_which_uvs(
+    tmp_path, capsys, standin_path, flame_partial_arrays, monkeypatch
+):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     load_head_model(standin_path)
     assert "diffhead: UVs: from the model file" in capsys.readouterr().err
@@ -174,9 +186,15 @@ def test_load_head_model_says_which_uvs(tmp_path, capsys, standin_path, flame_pa
     assert head.uv_faces.shape == head.faces.shape
     # the real FLAME topology without UVs: the head layout, cached beside the model
     a = flame_partial_arrays
-    model = {"v_template": a.v_template, "f": a.faces.astype(np.uint32), "shapedirs": a.shapedirs,
-             "posedirs": a.posedirs.reshape(len(a.v_template), 3, -1), "J_regressor": a.J_regressor,
-             "weights": a.weights, "kintree_table": random_flame()["kintree_table"]}
+    model = {
+        "v_template": a.v_template,
+        "f": a.faces.astype(np.uint32),
+        "shapedirs": a.shapedirs,
+        "posedirs": a.posedirs.reshape(len(a.v_template), 3, -1),
+        "J_regressor": a.J_regressor,
+        "weights": a.weights,
+        "kintree_table": random_flame()["kintree_table"],
+    }
     (tmp_path / "flame").mkdir()
     path = write_npz(tmp_path / "flame" / "flame.npz", model)
     head = load_head_model(path, num_shape=10)

@@ -27,7 +27,10 @@ from optimizer.bundle.writer import write_bundle
 from tests.flame_files import random_bundle_rig
 
 REPO = Path(__file__).resolve().parents[2]
-ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO)] + [p for p in [os.environ.get("PYTHONPATH")] if p])}
+ENV = {
+    **os.environ,
+    "PYTHONPATH": os.pathsep.join([str(REPO)] + [p for p in [os.environ.get("PYTHONPATH")] if p]),
+}
 USERS_BYTES = b"the user's own file, not diffhead's\n"
 #: the full disk: smaller than every file the avatar exports (GLB ~600 KB, FBX ~200 KB, .blend
 #: ~200 KB, OBJ ~25 KB for the random rig below), larger than the user's file
@@ -38,8 +41,13 @@ DISK_BYTES = 16 * 1024
 def bundle(tmp_path_factory):
     pytest.importorskip("bpy")
     folder = tmp_path_factory.mktemp("bundle") / "b"
-    return write_bundle(folder, {"prompt": "x", "config": {"run": {"seed": 0}}}, random_bundle_rig(num_components=4),
-                        np.zeros((8, 8, 3), np.uint8), np.zeros((4, 8, 8), np.float32))
+    return write_bundle(
+        folder,
+        {"prompt": "x", "config": {"run": {"seed": 0}}},
+        random_bundle_rig(num_components=4),
+        np.zeros((8, 8, 3), np.uint8),
+        np.zeros((4, 8, 8), np.float32),
+    )
 
 
 def _fsize_limit() -> None:  # in the child: a write past DISK_BYTES fails (EFBIG), it does not kill
@@ -53,9 +61,23 @@ def full_disk(tmp_path):
     is not allowed, a plain folder and a child limited to files of DISK_BYTES."""
     folder = tmp_path / "disk"
     folder.mkdir()
-    mounted = os.geteuid() == 0 and shutil.which("mount") and subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", f"size={DISK_BYTES}", f"diffhead-test-{uuid.uuid4().hex[:8]}", str(folder)],
-        capture_output=True).returncode == 0
+    mounted = (
+        os.geteuid() == 0
+        and shutil.which("mount")
+        and subprocess.run(
+            [
+                "mount",
+                "-t",
+                "tmpfs",
+                "-o",
+                f"size={DISK_BYTES}",
+                f"diffhead-test-{uuid.uuid4().hex[:8]}",
+                str(folder),
+            ],
+            capture_output=True,
+        ).returncode
+        == 0
+    )
     try:
         yield folder, None if mounted else _fsize_limit
     finally:
@@ -64,18 +86,32 @@ def full_disk(tmp_path):
 
 
 def _batch(bundle: Path, args: list[str], preexec=None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "blender_addon.batch", *args[:1], str(bundle), *args[1:]],
-                          env=ENV, cwd=REPO, capture_output=True, text=True, timeout=300, preexec_fn=preexec)
+    return subprocess.run(
+        [sys.executable, "-m", "blender_addon.batch", *args[:1], str(bundle), *args[1:]],
+        env=ENV,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        preexec_fn=preexec,
+    )
 
 
 def _snapshot(root: Path) -> dict[str, bytes]:
     """Every file under ``root`` (hidden ones too) -> its bytes."""
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
+    }
 
 
 def _opens_as_blend(path: Path) -> bool:
     code = f"import bpy\nwith bpy.data.libraries.load({str(path)!r}) as (src, dst):\n    assert src.objects\n"
-    return subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, timeout=120).returncode == 0
+    return (
+        subprocess.run(
+            [sys.executable, "-c", code], env=ENV, capture_output=True, timeout=120
+        ).returncode
+        == 0
+    )
 
 
 def _complete(path: Path) -> bool:
@@ -84,7 +120,10 @@ def _complete(path: Path) -> bool:
     if path.suffix == ".glb":
         return data[:4] == b"glTF" and int.from_bytes(data[8:12], "little") == len(data)
     if path.suffix == ".fbx":
-        return data.startswith(b"Kaydara FBX Binary  \x00") and b"\xf8\x5a\x8c\x6a\xde\xf5\xd9\x7e" in data[-200:]
+        return (
+            data.startswith(b"Kaydara FBX Binary  \x00")
+            and b"\xf8\x5a\x8c\x6a\xde\xf5\xd9\x7e" in data[-200:]
+        )
     if path.suffix == ".obj":
         return b"\nmtllib " in data and data.count(b"\nf ") > 100
     if path.suffix == ".png":
@@ -114,9 +153,14 @@ def test_an_existing_file_is_refused_without_overwrite(bundle, tmp_path, case):
     result = _batch(bundle, _args(args, out))
     assert result.returncode == 1, result.stderr[-2000:]
     err = result.stderr.strip().splitlines()
-    assert err[-1] == f"diffhead batch: error: {out} exists: not replaced (give --overwrite, or choose another name)"
+    assert (
+        err[-1]
+        == f"diffhead batch: error: {out} exists: not replaced (give --overwrite, or choose another name)"
+    )
     assert "Traceback" not in result.stderr and "diffhead batch: wrote" not in result.stdout
-    assert _snapshot(tmp_path) == {name: USERS_BYTES}  # nothing replaced, nothing added (no temporaries)
+    assert _snapshot(tmp_path) == {
+        name: USERS_BYTES
+    }  # nothing replaced, nothing added (no temporaries)
 
 
 @pytest.mark.parametrize("case", TARGETS, ids=[c[0] for c in TARGETS])
@@ -127,7 +171,11 @@ def test_overwrite_replaces_the_file_with_a_whole_one(bundle, tmp_path, case):
     result = _batch(bundle, _args(args, out) + ["--overwrite"])
     assert result.returncode == 0, result.stderr[-2000:]
     assert out.read_bytes() != USERS_BYTES and _complete(out)
-    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".") or p.name.endswith(("@", ".blend1"))]
+    assert not [
+        p.name
+        for p in tmp_path.iterdir()
+        if p.name.startswith(".") or p.name.endswith(("@", ".blend1"))
+    ]
 
 
 # -- a full disk: one line naming the file; nothing half-written kept; a replaced file stays whole ------
@@ -157,7 +205,9 @@ def test_a_full_disk_is_one_line_and_keeps_what_was_there(bundle, full_disk, cas
     # disk (bpy 4.5's .blend writer says "No such file or directory": the free space is named);
     # Blender prints the exporter's own traceback before it
     assert last.startswith(f"diffhead batch: error: {folder / out.stem}."), result.stderr[-3000:]
-    assert any(s in last for s in ("disk full", "No space left", "File too large", "B free there")), last
+    assert any(
+        s in last for s in ("disk full", "No space left", "File too large", "B free there")
+    ), last
     assert "diffhead batch: wrote" not in result.stdout
     assert _snapshot(folder) == before  # the user's bytes, no half file, no temporaries
 
@@ -166,11 +216,22 @@ def test_a_full_disk_is_one_line_and_keeps_what_was_there(bundle, full_disk, cas
 ZEROS_14 = ",0" * 14
 BAD_VALUES = [  # id, arguments after the bundle, message fragment
     # Blender clamps the shape keys to the avatar's range: an OBJ at another expression, "wrote"
-    ("expression-beyond-range", ["--expression", "0,100.5"],
-     "--expression: 100.5 is outside the avatar's range [-100, 100]"),  # +-100 since issue 27 #12
-    ("expression-huge", ["--expression", "1e300"], "--expression: 1e+300 is outside the avatar's range"),
+    (
+        "expression-beyond-range",
+        ["--expression", "0,100.5"],
+        "--expression: 100.5 is outside the avatar's range [-100, 100]",
+    ),  # +-100 since issue 27 #12
+    (
+        "expression-huge",
+        ["--expression", "1e300"],
+        "--expression: 1e+300 is outside the avatar's range",
+    ),
     # the angle overflowed: "math domain error", naming nothing
-    ("pose-huge", ["--pose", "1e300" + ZEROS_14], "--pose: 1e+300 is outside [-6.283, 6.283] radians"),
+    (
+        "pose-huge",
+        ["--pose", "1e300" + ZEROS_14],
+        "--pose: 1e+300 is outside [-6.283, 6.283] radians",
+    ),
 ]
 
 
@@ -179,7 +240,9 @@ def test_values_beyond_what_the_rig_holds_are_refused(bundle, tmp_path, case):
     _, extra, message = case
     result = _batch(bundle, ["export", "--format", "obj", "--out", str(tmp_path / "x.obj"), *extra])
     assert result.returncode == 1, result.stdout[-1000:] + result.stderr[-2000:]
-    assert result.stderr.strip().splitlines()[-1].startswith(f"diffhead batch: error: {message}"), result.stderr[-2000:]
+    assert result.stderr.strip().splitlines()[-1].startswith(f"diffhead batch: error: {message}"), (
+        result.stderr[-2000:]
+    )
     assert not list(tmp_path.iterdir())
 
 
@@ -222,16 +285,31 @@ def test_an_animated_export_of_a_mesh_without_shape_keys_is_one_line(bundle, tmp
     """It was an AttributeError traceback from the operator (``shape_keys`` is None)."""
     out = tmp_path / f"x.{fmt}"
     reported = _export_with_removed_keys(bundle, tmp_path, fmt, "all")
-    assert reported == ("REPORTED: Error: diffhead: export failed: x has no shape keys: an animation drives its "
-                        "expression and corrective morph targets (re-import the avatar, or export without the sequence)")
+    assert reported == (
+        "REPORTED: Error: diffhead: export failed: x has no shape keys: an animation drives its "
+        "expression and corrective morph targets (re-import the avatar, or export without the sequence)"
+    )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["talk.npz"]
 
 
 def _export_with_removed_keys(bundle, tmp_path, fmt, removed: str) -> str:
     out = tmp_path / f"x.{fmt}"
-    result = subprocess.run([sys.executable, "-c", ANIMATED_EXPORT_WITHOUT_SHAPE_KEYS, str(bundle),
-                             str(tmp_path / "talk.npz"), str(out), removed], env=ENV, cwd=REPO, capture_output=True,
-                            text=True, timeout=300)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            ANIMATED_EXPORT_WITHOUT_SHAPE_KEYS,
+            str(bundle),
+            str(tmp_path / "talk.npz"),
+            str(out),
+            removed,
+        ],
+        env=ENV,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     (reported,) = [l for l in result.stdout.splitlines() if l.startswith("REPORTED:")]
     return reported
@@ -242,5 +320,7 @@ def test_an_animated_export_with_some_shape_keys_removed_is_refused(bundle, tmp_
     """The keys were driven by their place in the list: with Pose05 gone, Pose06 got Pose05's
     weights and so on, a silently wrong animation."""
     reported = _export_with_removed_keys(bundle, tmp_path, "glb", removed)
-    assert f"its shape keys are not the avatar's numbered set (missing {removed};" in reported, reported
+    assert f"its shape keys are not the avatar's numbered set (missing {removed};" in reported, (
+        reported
+    )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["talk.npz"]

@@ -36,13 +36,20 @@ def _rig():
 
 
 def _bundle(folder: Path, prompt: str = "x", seed: int = 0) -> Path:
-    return write_bundle(folder, {"prompt": prompt, "config": {"run": {"seed": seed}}}, _rig(),
-                        np.zeros((8, 8, 3), np.uint8), np.zeros((4, 8, 8), np.float32))
+    return write_bundle(
+        folder,
+        {"prompt": prompt, "config": {"run": {"seed": seed}}},
+        _rig(),
+        np.zeros((8, 8, 3), np.uint8),
+        np.zeros((4, 8, 8), np.float32),
+    )
 
 
 def _snapshot(root: Path) -> dict[str, bytes]:
     """Every file under ``root`` (hidden ones too) -> its bytes."""
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
+    }
 
 
 def _checkpoint(run_dir: Path, prompt="x", iteration=11) -> None:
@@ -53,6 +60,7 @@ def _checkpoint(run_dir: Path, prompt="x", iteration=11) -> None:
 
 
 # -- the CLI cases ---------------------------------------------------------------------------------
+
 
 def _thesis(tmp):
     (tmp / "d").mkdir()
@@ -91,25 +99,84 @@ def _inside_another_bundle(tmp):
 
 CASES = [  # id, setup, extra arguments, exit code, message fragment
     ("non-bundle-folder", _thesis, [], 2, "exists and is not a diffhead bundle (holds thesis.txt)"),
-    ("non-bundle-folder-overwrite", _thesis, ["--overwrite"], 2, "never deletes it, even with --overwrite"),
+    (
+        "non-bundle-folder-overwrite",
+        _thesis,
+        ["--overwrite"],
+        2,
+        "never deletes it, even with --overwrite",
+    ),
     ("a-file", _file, [], 2, "exists and is a file, not a diffhead bundle folder"),
     ("a-file-overwrite", _file, ["--overwrite"], 2, "never replaces it"),
-    ("another-avatar", _other_avatar, [], 2, "holds the avatar of 'a vampire' (seed 3), not of 'x' (seed 0)"),
+    (
+        "another-avatar",
+        _other_avatar,
+        [],
+        2,
+        "holds the avatar of 'a vampire' (seed 3), not of 'x' (seed 0)",
+    ),
     ("pending-checkpoint", _pending, [], 2, "a pending run ('x', seed 0, at iteration 11 of 24)"),
-    ("foreign-run-folder", _foreign_run_dir, [], 2, "is not diffhead's run folder (holds draft.docx)"),
-    ("foreign-run-folder-resume", _foreign_run_dir, ["--resume"], 2, "is not diffhead's run folder"),
-    ("unmarked-run-folder-with-our-names", _unmarked_run_dir_with_our_names, [], 2,
-     "is not diffhead's run folder (holds previews, standin) without its .diffhead-run marker"),
-    ("inside-another-bundle", _inside_another_bundle, ["--overwrite"], 2, "is inside the diffhead bundle"),
-    ("unmarked-run-folder-with-our-names-resume", _unmarked_run_dir_with_our_names, ["--resume"], 2,
-     "touch"),
+    (
+        "foreign-run-folder",
+        _foreign_run_dir,
+        [],
+        2,
+        "is not diffhead's run folder (holds draft.docx)",
+    ),
+    (
+        "foreign-run-folder-resume",
+        _foreign_run_dir,
+        ["--resume"],
+        2,
+        "is not diffhead's run folder",
+    ),
+    (
+        "unmarked-run-folder-with-our-names",
+        _unmarked_run_dir_with_our_names,
+        [],
+        2,
+        "is not diffhead's run folder (holds previews, standin) without its .diffhead-run marker",
+    ),
+    (
+        "inside-another-bundle",
+        _inside_another_bundle,
+        ["--overwrite"],
+        2,
+        "is inside the diffhead bundle",
+    ),
+    (
+        "unmarked-run-folder-with-our-names-resume",
+        _unmarked_run_dir_with_our_names,
+        ["--resume"],
+        2,
+        "touch",
+    ),
 ]
 
 
 def _generate(tmp: Path, *extra: str, out: str = "d") -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "optimizer", "generate", "x", "--out", str(tmp / out), "--preset",
-                           "smoke", "--device", "cpu", "--model", str(tmp / "no-model"), *extra],
-                          capture_output=True, text=True, timeout=300, cwd=REPO)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "optimizer",
+            "generate",
+            "x",
+            "--out",
+            str(tmp / out),
+            "--preset",
+            "smoke",
+            "--device",
+            "cpu",
+            "--model",
+            str(tmp / "no-model"),
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
@@ -121,9 +188,15 @@ def test_generate_refuses_and_changes_nothing(tmp_path, case):
     result = _generate(tmp_path, *extra, out="d/inner" if setup is _inside_another_bundle else "d")
     assert result.returncode == code, result.stderr[-2000:]
     err = result.stderr.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("diffhead: error: ") and message in err[0], result.stderr
-    assert _snapshot(tmp_path) == before  # every byte of the user's files, the checkpoint's included
-    assert sorted(os.listdir(tmp_path)) == names  # nothing added beside --out (no hidden .old / .tmp, no .run)
+    assert len(err) == 1 and err[0].startswith("diffhead: error: ") and message in err[0], (
+        result.stderr
+    )
+    assert (
+        _snapshot(tmp_path) == before
+    )  # every byte of the user's files, the checkpoint's included
+    assert (
+        sorted(os.listdir(tmp_path)) == names
+    )  # nothing added beside --out (no hidden .old / .tmp, no .run)
 
 
 def test_a_second_run_into_a_locked_output_is_refused(tmp_path):
@@ -131,7 +204,10 @@ def test_a_second_run_into_a_locked_output_is_refused(tmp_path):
     (tmp_path / "d.run" / ".diffhead-run").touch()  # as the first run made it
     with OutputLock(tmp_path / "d.run"):  # this process is "the first run"
         result = _generate(tmp_path)
-        assert result.returncode == 2 and f"another diffhead run (pid {os.getpid()} on" in result.stderr
+        assert (
+            result.returncode == 2
+            and f"another diffhead run (pid {os.getpid()} on" in result.stderr
+        )
         with pytest.raises(OutputError, match=f"pid {os.getpid()}"):
             check_outputs(tmp_path / "d", build_config("x", "smoke"))
     assert not (tmp_path / "d.run" / "lock").exists()  # released and removed
@@ -142,8 +218,16 @@ def test_a_lock_left_by_a_dead_run_is_taken_over_with_a_note(tmp_path):
     run_dir = tmp_path / "d.run"
     run_dir.mkdir()
     # a holder killed hard: its lock file stays, its flock died with it
-    subprocess.run([sys.executable, "-c", "import os, sys; from optimizer.outputs import OutputLock; "
-                    f"OutputLock({str(run_dir)!r}).acquire(); os._exit(9)"], cwd=REPO, check=False)
+    subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import os, sys; from optimizer.outputs import OutputLock; "
+            f"OutputLock({str(run_dir)!r}).acquire(); os._exit(9)",
+        ],
+        cwd=REPO,
+        check=False,
+    )
     holder = json.loads((run_dir / "lock").read_text())["pid"]
     lock = OutputLock(run_dir).acquire()
     assert any(f"left by pid {holder}" in n for n in lock.notes)
@@ -152,15 +236,22 @@ def test_a_lock_left_by_a_dead_run_is_taken_over_with_a_note(tmp_path):
 
 # -- what generate accepts -----------------------------------------------------------------------
 
+
 def test_generate_accepts_new_empty_and_own_outputs(tmp_path):
     config = build_config("x", "smoke")
     assert check_outputs(tmp_path / "new", config) == []
     (tmp_path / "empty").mkdir()
     assert check_outputs(tmp_path / "empty", config) == []
     _bundle(tmp_path / "mine", prompt="x", seed=0)
-    assert "replacing the earlier bundle of 'x' (seed 0)" in check_outputs(tmp_path / "mine", config)[0]
+    assert (
+        "replacing the earlier bundle of 'x' (seed 0)"
+        in check_outputs(tmp_path / "mine", config)[0]
+    )
     _bundle(tmp_path / "other", prompt="y", seed=0)
-    assert "--overwrite: replacing the avatar of 'y'" in check_outputs(tmp_path / "other", config, overwrite=True)[0]
+    assert (
+        "--overwrite: replacing the avatar of 'y'"
+        in check_outputs(tmp_path / "other", config, overwrite=True)[0]
+    )
     _checkpoint(tmp_path / "p.run")
     assert check_outputs(tmp_path / "p", config, resume=True) == []
     assert "discarding the pending run" in check_outputs(tmp_path / "p", config, overwrite=True)[0]
@@ -197,14 +288,22 @@ def test_a_kill_between_the_renames_is_recovered_by_the_next_write(tmp_path):
     out = tmp_path / "d"
     _bundle(out, prompt="first")
     first = _snapshot(out)
-    result = subprocess.run([sys.executable, "-c", KILL_BETWEEN_RENAMES.format(tests=str(REPO), out=str(out))],
-                            cwd=REPO, capture_output=True, text=True)
+    result = subprocess.run(
+        [sys.executable, "-c", KILL_BETWEEN_RENAMES.format(tests=str(REPO), out=str(out))],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     assert result.returncode == 9, result.stderr
     left = sorted(os.listdir(tmp_path))
-    assert "d" not in left and len(left) == 2  # --out missing: both bundles hidden (the issue's finding)
+    assert (
+        "d" not in left and len(left) == 2
+    )  # --out missing: both bundles hidden (the issue's finding)
     assert all((tmp_path / n / MARKER).is_file() for n in left)  # ...but both marked as ours
     notes = recover_leftovers(out)
-    assert os.listdir(tmp_path) == ["d"] and _snapshot(out) == first  # the old bundle is back, byte for byte
+    assert (
+        os.listdir(tmp_path) == ["d"] and _snapshot(out) == first
+    )  # the old bundle is back, byte for byte
     assert any("restored the bundle" in n for n in notes) and any(".tmp" in n for n in notes)
     assert read_bundle(_bundle(out, prompt="third")).prompt == "third"
     assert os.listdir(tmp_path) == ["d"] and not (out / MARKER).exists()
@@ -232,7 +331,7 @@ def test_an_exception_between_the_renames_puts_the_old_bundle_back(tmp_path, mon
 
 LEFTOVERS = [  # name beside --out, marked?, removed?
     (".d.a1b2.tmp", True, True),
-    (".d.c3d4.old", True, True),   # --out exists: a marked set-aside bundle is stale
+    (".d.c3d4.old", True, True),  # --out exists: a marked set-aside bundle is stale
     (".d.e5f6.old", False, False),  # an earlier version's, or the user's: never removed
     (".d.g7h8.tmp", False, False),
 ]
@@ -259,7 +358,9 @@ def test_write_bundle_refuses_what_is_not_a_bundle(tmp_path):
     with pytest.raises(OutputError, match="holds thesis.txt"):
         _bundle(tmp_path / "d")
     _file(tmp_path / "d")
-    assert (tmp_path / "d" / "thesis.txt").read_text() == "thesis" and sorted(os.listdir(tmp_path)) == ["d"]
+    assert (tmp_path / "d" / "thesis.txt").read_text() == "thesis" and sorted(
+        os.listdir(tmp_path)
+    ) == ["d"]
 
 
 def test_the_run_folder_is_removed_only_of_what_the_run_wrote(tmp_path):
@@ -273,6 +374,7 @@ def test_the_run_folder_is_removed_only_of_what_the_run_wrote(tmp_path):
 
 
 # -- a signal during the final write -------------------------------------------------------------
+
 
 class _SignalDuringBake:
     """The tiny guidance, sending this process SIGINT the first time the final bake decodes."""
@@ -293,14 +395,20 @@ class _SignalDuringBake:
         return self._g.decode(latents)
 
 
-def test_a_signal_during_the_final_write_is_deferred_until_the_bundle_is_complete(tmp_path, tiny_guidance):
+def test_a_signal_during_the_final_write_is_deferred_until_the_bundle_is_complete(
+    tmp_path, tiny_guidance
+):
     from tests.train.helpers import smoke_config
 
     ref = []
     guidance = _SignalDuringBake(tiny_guidance, ref)
     events = []
-    trainer = Trainer(smoke_config(tmp_path, **{"schedule.iterations": 4}), tmp_path / "d", guidance=guidance,
-                      progress=events.append)
+    trainer = Trainer(
+        smoke_config(tmp_path, **{"schedule.iterations": 4}),
+        tmp_path / "d",
+        guidance=guidance,
+        progress=events.append,
+    )
     ref.append(trainer)
     bundle = trainer.run()
     assert guidance.sent
@@ -311,24 +419,51 @@ def test_a_signal_during_the_final_write_is_deferred_until_the_bundle_is_complet
 
 # -- issue 24: a replaced bundle keeps what the user put in it (D1); --out inside a bundle (D3) -------
 
+
 def _users_files(folder: Path) -> None:
     (folder / "notes.txt").write_text("notes")
     (folder / "myrenders").mkdir()
     (folder / "myrenders" / "shot.png").write_bytes(b"x")
     (folder / "previews").mkdir(exist_ok=True)
-    (folder / "previews" / "sketch.png").write_bytes(b"my sketch")  # theirs: avatar.json does not list it
+    (folder / "previews" / "sketch.png").write_bytes(
+        b"my sketch"
+    )  # theirs: avatar.json does not list it
 
 
-USERS_FILES = {"notes.txt": b"notes", "myrenders/shot.png": b"x", "previews/sketch.png": b"my sketch"}
+USERS_FILES = {
+    "notes.txt": b"notes",
+    "myrenders/shot.png": b"x",
+    "previews/sketch.png": b"my sketch",
+}
 
 
-def test_rerunning_generate_into_a_bundle_keeps_the_users_files(tmp_path, offline_models, standin_path):
+def test_rerunning_generate_into_a_bundle_keeps_the_users_files(
+    tmp_path, offline_models, standin_path
+):
     """The issue's reproduction, through the command: the same prompt and seed twice (and then
     another prompt with --overwrite) into one folder holding the user's notes and renders."""
     out = tmp_path / "b2"
-    cmd = [sys.executable, "-m", "optimizer", "generate", "a zombie", "--out", str(out), "--preset", "smoke",
-           "--flame", str(standin_path), "--model", str(offline_models["sd"]), "--segmenter", "background",
-           "--device", "cpu", "--iterations", "2"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "optimizer",
+        "generate",
+        "a zombie",
+        "--out",
+        str(out),
+        "--preset",
+        "smoke",
+        "--flame",
+        str(standin_path),
+        "--model",
+        str(offline_models["sd"]),
+        "--segmenter",
+        "background",
+        "--device",
+        "cpu",
+        "--iterations",
+        "2",
+    ]
     for run, extra in enumerate(([], [], ["--overwrite"])):
         if extra:
             cmd[4] = "a ghost"
@@ -338,7 +473,9 @@ def test_rerunning_generate_into_a_bundle_keeps_the_users_files(tmp_path, offlin
             _users_files(out)
         else:
             said = result.stdout + result.stderr  # the bar writes its notes to stdout
-            assert "keeping what diffhead did not write" in said and "notes.txt" in said, said[-3000:]
+            assert "keeping what diffhead did not write" in said and "notes.txt" in said, said[
+                -3000:
+            ]
         assert {k: v for k, v in _snapshot(out).items() if k in USERS_FILES} == USERS_FILES
         assert read_bundle(out).prompt == cmd[4]
         assert sorted(os.listdir(tmp_path)) == ["b2"]  # no .old left behind, no run folder
@@ -352,7 +489,9 @@ def test_a_write_killed_while_moving_the_users_files_is_finished_by_the_next(tmp
     (out / MARKER).touch()
     aside = tmp_path / ".d.k1ll.old"
     os.replace(out, aside)
-    _bundle(out, prompt="second")  # recovers nothing yet: d exists; then retires the stale .old into d
+    _bundle(
+        out, prompt="second"
+    )  # recovers nothing yet: d exists; then retires the stale .old into d
     assert {k: v for k, v in _snapshot(out).items() if k in USERS_FILES} == USERS_FILES
     assert sorted(os.listdir(tmp_path)) == ["d"] and read_bundle(out).prompt == "second"
 
@@ -362,10 +501,19 @@ def test_a_users_file_under_a_name_the_new_bundle_has_stays_aside_and_is_named(t
     (out / "previews").mkdir(exist_ok=True)
     (out / "previews" / "final.png").write_bytes(b"mine, not listed in avatar.json")
     notes: list[str] = []
-    write_bundle(out, {"prompt": "again", "config": {"run": {"seed": 0}}}, _rig(), np.zeros((8, 8, 3), np.uint8),
-                 None, {"final": np.zeros((4, 4, 3), np.uint8)}, notes=notes)
+    write_bundle(
+        out,
+        {"prompt": "again", "config": {"run": {"seed": 0}}},
+        _rig(),
+        np.zeros((8, 8, 3), np.uint8),
+        None,
+        {"final": np.zeros((4, 4, 3), np.uint8)},
+        notes=notes,
+    )
     aside = [n for n in os.listdir(tmp_path) if n.endswith(".old")]
-    assert len(aside) == 1 and (tmp_path / aside[0] / "previews" / "final.png").read_bytes().startswith(b"mine")
+    assert len(aside) == 1 and (
+        tmp_path / aside[0] / "previews" / "final.png"
+    ).read_bytes().startswith(b"mine")
     assert notes and "previews/final.png" in notes[0] and "move them by hand" in notes[0]
     assert read_bundle(out).prompt == "again"
 
@@ -388,12 +536,15 @@ def test_edit_refuses_an_out_inside_its_source(tmp_path, smoke_bundle, capsys):
 
 # -- issue 24: a full disk (a real one: a 512 KiB tmpfs, as root) ------------------------------------
 
+
 @pytest.fixture
 def tiny_disk(tmp_path):
     """A 512 KiB file system of its own (tmpfs; needs root, as CI runs): a real ENOSPC."""
     mount = tmp_path / "disk"
     mount.mkdir()
-    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=512k", "tmpfs", str(mount)], capture_output=True)
+    made = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=512k", "tmpfs", str(mount)], capture_output=True
+    )
     if made.returncode != 0:
         pytest.skip(f"cannot mount a small tmpfs here ({made.stderr.decode().strip()[:100]})")
     yield mount
@@ -401,17 +552,46 @@ def tiny_disk(tmp_path):
 
 
 @pytest.mark.parametrize("flame", [True, False], ids=["first checkpoint", "stand-in head"])
-def test_a_full_disk_names_the_file_and_leaves_nothing_half_made(tiny_disk, offline_models, standin_path, flame):
+def test_a_full_disk_names_the_file_and_leaves_nothing_half_made(
+    tiny_disk, offline_models, standin_path, flame
+):
     """The first checkpoint (or, without --flame, the stand-in head the run writes first) does not
     fit: one line naming the file, no advice to --resume what does not exist, no OUT.run left."""
-    cmd = [sys.executable, "-m", "optimizer", "generate", "a zombie", "--out", str(tiny_disk / "b"), "--preset", "smoke",
-           "--model", str(offline_models["sd"]), "--segmenter", "background", "--device", "cpu", "--iterations", "12"]
-    result = subprocess.run(cmd + (["--flame", str(standin_path)] if flame else []), capture_output=True, text=True,
-                            timeout=600, cwd=REPO)
+    cmd = [
+        sys.executable,
+        "-m",
+        "optimizer",
+        "generate",
+        "a zombie",
+        "--out",
+        str(tiny_disk / "b"),
+        "--preset",
+        "smoke",
+        "--model",
+        str(offline_models["sd"]),
+        "--segmenter",
+        "background",
+        "--device",
+        "cpu",
+        "--iterations",
+        "12",
+    ]
+    result = subprocess.run(
+        cmd + (["--flame", str(standin_path)] if flame else []),
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=REPO,
+    )
     errors = [line for line in result.stderr.replace("\r", "\n").splitlines() if "error:" in line]
-    assert result.returncode == 1 and len(errors) == 1 and "Traceback" not in result.stderr, result.stderr[-2000:]
-    named = "b.run/checkpoint.pt: could not write the checkpoint" if flame else "could not write " + str(
-        tiny_disk / "b.run" / "standin" / "head.pkl")
+    assert result.returncode == 1 and len(errors) == 1 and "Traceback" not in result.stderr, (
+        result.stderr[-2000:]
+    )
+    named = (
+        "b.run/checkpoint.pt: could not write the checkpoint"
+        if flame
+        else "could not write " + str(tiny_disk / "b.run" / "standin" / "head.pkl")
+    )
     assert named in errors[0], errors[0]
     assert "--resume" not in errors[0]
     assert os.listdir(tiny_disk) == []  # no half-made run folder

@@ -8,9 +8,19 @@ import numpy as np
 import pytest
 import torch
 
-from optimizer.landmarks import CONNECTIONS, draw_annotation, load_landmark_embedding, project_landmarks
+from optimizer.landmarks import (
+    CONNECTIONS,
+    draw_annotation,
+    load_landmark_embedding,
+    project_landmarks,
+)
 from optimizer.landmarks.annotation import COLOURS, PUPIL_COLOURS, segments
-from optimizer.landmarks.embedding import LEFT_PUPIL, RIGHT_PUPIL, LandmarkEmbedding, landmark_points
+from optimizer.landmarks.embedding import (
+    LEFT_PUPIL,
+    RIGHT_PUPIL,
+    LandmarkEmbedding,
+    landmark_points,
+)
 from optimizer.render.camera import Camera
 from optimizer.render.rasterize import rasterize
 from tests.conftest import FLAME_PARTIAL
@@ -25,10 +35,13 @@ def template_head(flame_partial_arrays):
     arrays = flame_partial_arrays
     template = prepare_template(arrays)
     head = HeadModel(template.head)
-    embedding = load_landmark_embedding(FLAME_PARTIAL, arrays.faces).retarget(arrays.v_template,
-                                                                               template.head.v_template)
+    embedding = load_landmark_embedding(FLAME_PARTIAL, arrays.faces).retarget(
+        arrays.v_template, template.head.v_template
+    )
     labels = connected_components(template.head.faces, template.head.num_vertices)
-    embedding = embedding.with_pupils(template.head.v_template, template.head.regions["eyeballs"], labels)
+    embedding = embedding.with_pupils(
+        template.head.v_template, template.head.regions["eyeballs"], labels
+    )
     return template, head, embedding
 
 
@@ -38,11 +51,17 @@ def test_the_embedding_is_read_and_bad_files_name_what_is_wrong(tmp_path, flame_
     assert len(embedding) == 105 and embedding.vertices.max() < len(flame_partial["v_template"])
     # the same points as the file's definition on FLAME's own mesh
     v = flame_partial["v_template"].astype(np.float64)
-    expected = (v[faces[flame_partial["lmk_face_idx"]]] * flame_partial["lmk_b_coords"][..., None]).sum(1)
+    expected = (
+        v[faces[flame_partial["lmk_face_idx"]]] * flame_partial["lmk_b_coords"][..., None]
+    ).sum(1)
     got = landmark_points(torch.as_tensor(v)[None], embedding)[0].numpy()
     assert np.abs(got - expected).max() < 1e-12
-    np.savez(tmp_path / "bad.npz", lmk_face_idx=np.array([len(faces)]), lmk_b_coords=np.ones((1, 3)) / 3,
-             landmark_indices=np.array([0]))
+    np.savez(
+        tmp_path / "bad.npz",
+        lmk_face_idx=np.array([len(faces)]),
+        lmk_b_coords=np.ones((1, 3)) / 3,
+        landmark_indices=np.array([0]),
+    )
     with pytest.raises(ValueError, match="bad.npz: lmk_face_idx must index the model's 9976 faces"):
         load_landmark_embedding(tmp_path / "bad.npz", faces)
     np.savez(tmp_path / "keys.npz", lmk_face_idx=np.array([0]))
@@ -52,12 +71,19 @@ def test_the_embedding_is_read_and_bad_files_name_what_is_wrong(tmp_path, flame_
         load_landmark_embedding(tmp_path / "none.npz", faces)
 
 
-def test_landmarks_follow_the_template_and_the_pupils_are_the_eyeballs_fronts(template_head, flame_partial_arrays):
+def test_landmarks_follow_the_template_and_the_pupils_are_the_eyeballs_fronts(
+    template_head, flame_partial_arrays
+):
     template, head, embedding = template_head
     arrays = flame_partial_arrays
     rest = landmark_points(torch.as_tensor(template.head.v_template)[None], embedding)[0].numpy()
-    original = landmark_points(torch.as_tensor(arrays.v_template)[None], load_landmark_embedding(FLAME_PARTIAL, arrays.faces))
-    assert np.abs(rest[:105] - original[0].numpy()).max() < 1e-9  # the same points on the renumbered mesh
+    original = landmark_points(
+        torch.as_tensor(arrays.v_template)[None],
+        load_landmark_embedding(FLAME_PARTIAL, arrays.faces),
+    )
+    assert (
+        np.abs(rest[:105] - original[0].numpy()).max() < 1e-9
+    )  # the same points on the renumbered mesh
     right, left = rest[-2], rest[-1]
     assert list(embedding.mediapipe[-2:]) == [RIGHT_PUPIL, LEFT_PUPIL] and right[0] < 0 < left[0]
     eye_corner = rest[list(embedding.mediapipe).index(33)]  # MediaPipe's right eye, outer corner
@@ -77,7 +103,9 @@ def test_a_visible_landmarks_pixel_shows_its_own_triangle(template_head, azimuth
     size = 512
     rng = np.random.default_rng(int(abs(azimuth)))
     with torch.no_grad():
-        expression = torch.as_tensor(rng.normal(size=(1, head.num_expression)) * 0.8, dtype=torch.float32)
+        expression = torch.as_tensor(
+            rng.normal(size=(1, head.num_expression)) * 0.8, dtype=torch.float32
+        )
         pose = torch.zeros(1, 15)
         pose[0, 6] = 0.25  # the jaw open
         vertices = head.vertices(None, expression, pose)
@@ -96,7 +124,10 @@ def test_a_visible_landmarks_pixel_shows_its_own_triangle(template_head, azimuth
     assert seen >= (60 if azimuth == 0.0 else 30)
     assert hits >= 0.9 * seen, (hits, seen)
     if azimuth == -80.0:  # seen from the right: the far (subject's left, +X) eye is hidden
-        left_eye = [list(embedding.mediapipe).index(m) for m in {a for e in CONNECTIONS["left_eye"] for a in e}]
+        left_eye = [
+            list(embedding.mediapipe).index(m)
+            for m in {a for e in CONNECTIONS["left_eye"] for a in e}
+        ]
         assert not visible[0, left_eye].any()
 
 
@@ -107,12 +138,16 @@ def test_the_annotation_draws_each_part_in_its_colour_where_its_landmarks_projec
         vertices = head.vertices()
         camera = _frontal(size)
         fragments = rasterize(vertices, head.faces, camera, size)
-        screen, visible = project_landmarks(landmark_points(vertices, embedding), camera, size, fragments)
+        screen, visible = project_landmarks(
+            landmark_points(vertices, embedding), camera, size, fragments
+        )
         image = draw_annotation(screen, visible, embedding.mediapipe, size)
     assert image.shape == (1, 3, size, size)
     pixels = (image[0].permute(1, 2, 0).numpy() * 255).round().astype(int).reshape(-1, 3)
     drawn = {tuple(p) for p in pixels} - {(0, 0, 0)}
-    expected = {c for part, c in COLOURS.items() if part != "face_oval"} | set(PUPIL_COLOURS.values())
+    expected = {c for part, c in COLOURS.items() if part != "face_oval"} | set(
+        PUPIL_COLOURS.values()
+    )
     assert drawn == expected  # the oval has no embedded points: not drawn; nothing else is
     pairs, _ = segments(embedding.mediapipe)
     assert len(pairs) == sum(len(v) for k, v in CONNECTIONS.items() if k != "face_oval")

@@ -17,7 +17,9 @@ def test_a_missing_detector_names_the_command_that_installs_it(tmp_path, monkeyp
 
 
 @pytest.mark.parametrize("azimuth", [0.0, 30.0, -30.0])
-def test_the_detector_finds_flames_face_where_its_features_are(face_mesh, flame_partial_arrays, azimuth):
+def test_the_detector_finds_flames_face_where_its_features_are(
+    face_mesh, flame_partial_arrays, azimuth
+):
     """Shaded renders of the real topology at 512 px: 478 points, the eyes' outer corners (33, 263)
     level and above the nose tip (1), the mouth's corners (61, 291) below it, and the subject's
     right eye on the image's left; each point where the mesh is."""

@@ -5,9 +5,19 @@ import numpy as np
 import pytest
 import torch
 
-from optimizer.landmarks.embed import (EmbedConfig, GROUPS, back_project, build_embedding, combine, embed_head,
-                                       points_of, read_ringnet_embedding, reprojection, ringnet_distances,
-                                       shaded_views)
+from optimizer.landmarks.embed import (
+    EmbedConfig,
+    GROUPS,
+    back_project,
+    build_embedding,
+    combine,
+    embed_head,
+    points_of,
+    read_ringnet_embedding,
+    reprojection,
+    ringnet_distances,
+    shaded_views,
+)
 from optimizer.render.rasterize import project
 
 from ..conftest import RINGNET_STATIC
@@ -24,14 +34,22 @@ def test_back_projection_returns_the_surface_point_under_the_pixel(flame_partial
     face_id = fragments.face_id[0].numpy()
     seen = np.unique(face_id[face_id >= 0])
     centroids = a.v_template[a.faces[seen]].mean(1)
-    screen = project(torch.as_tensor(centroids, dtype=torch.float32)[None], cameras[0], 256, 256)[0][0].double().numpy()
+    screen = (
+        project(torch.as_tensor(centroids, dtype=torch.float32)[None], cameras[0], 256, 256)[0][0]
+        .double()
+        .numpy()
+    )
     col, row = np.round(screen).astype(int).T
-    shown = face_id[row.clip(0, 255), col.clip(0, 255)] == seen  # not behind another triangle at that pixel
+    shown = (
+        face_id[row.clip(0, 255), col.clip(0, 255)] == seen
+    )  # not behind another triangle at that pixel
     chosen = np.random.default_rng(0).choice(np.flatnonzero(shown), 200, replace=False)
     face, bary, points = back_project(screen[chosen], face_id, cameras[0], a.v_template, a.faces)
     assert (face >= 0).all()
     assert np.abs(points - centroids[chosen]).max() < 1e-5
-    assert (face == seen[chosen]).mean() > 0.95  # the rest: a neighbour sharing the point's edge or corner
+    assert (
+        face == seen[chosen]
+    ).mean() > 0.95  # the rest: a neighbour sharing the point's edge or corner
     assert np.allclose(points_of(face, bary, a.v_template, a.faces), points, atol=1e-6)
 
 
@@ -54,7 +72,9 @@ def flame_embedding(face_mesh, flame_partial_arrays):
     return build_embedding(a.v_template, a.faces, face_mesh, EmbedConfig(views=BUILD_VIEWS))
 
 
-def test_the_embedding_reprojects_into_a_view_it_was_not_built_from(face_mesh, flame_partial_arrays, flame_embedding):
+def test_the_embedding_reprojects_into_a_view_it_was_not_built_from(
+    face_mesh, flame_partial_arrays, flame_embedding
+):
     """Built from 0, +-15 and +-30 degrees, scored at +20: the inner face (eyes, brows, nose,
     lips) within 4 px mean and the whole mesh within 4 px mean at 512 px. 4 px is 3 % of the
     render's outer-eye-corner distance (about 123 px), inside the 5 % of the inter-ocular distance
@@ -64,7 +84,9 @@ def test_the_embedding_reprojects_into_a_view_it_was_not_built_from(face_mesh, f
     a = flame_partial_arrays
     embedding, built = flame_embedding
     assert built["face_found"] == [True] * len(BUILD_VIEWS)
-    assert len(embedding.mediapipe) > 400  # measured: 437 of 468 (the rest: oval points the views disagree on)
+    assert (
+        len(embedding.mediapipe) > 400
+    )  # measured: 437 of 468 (the rest: oval points the views disagree on)
     view = reprojection(embedding, a.v_template, a.faces, face_mesh, [(20.0, 0.0)])["views"][0]
     print({name: round(g["mean"], 2) for name, g in view["groups"].items()})
     for group in ("eyes", "brows", "nose", "lips", "all"):
@@ -86,7 +108,9 @@ def test_the_embedding_is_where_ringnets_is(face_mesh, flame_partial_arrays, fla
     assert max(distances.values()) <= 5.0 and np.mean(list(distances.values())) <= 3.0
 
 
-def test_the_embedding_is_where_the_flame_sites_is(flame_partial, flame_partial_arrays, flame_embedding):
+def test_the_embedding_is_where_the_flame_sites_is(
+    flame_partial, flame_partial_arrays, flame_embedding
+):
     """The FLAME site's own MediaPipe embedding (105 points, in the real extract) was made by hand
     for FLAME: ours within 4 mm on average and 10 mm at most of it (measured 2026-12-21 from the 5
     views: mean 2.8 mm; brows 5.6 mm mean, the largest: on a bald textureless head the detector
@@ -94,8 +118,14 @@ def test_the_embedding_is_where_the_flame_sites_is(flame_partial, flame_partial_
     from optimizer.landmarks.embed import embedding_distances
 
     a = flame_partial_arrays
-    distances = embedding_distances(flame_embedding[0], a.v_template, a.faces, flame_partial["lmk_face_idx"],
-                                    flame_partial["lmk_b_coords"], flame_partial["landmark_indices"])
+    distances = embedding_distances(
+        flame_embedding[0],
+        a.v_template,
+        a.faces,
+        flame_partial["lmk_face_idx"],
+        flame_partial["lmk_b_coords"],
+        flame_partial["landmark_indices"],
+    )
     print({name: g and round(g["mean"], 2) for name, g in distances.items()})
     assert distances["all"]["landmarks"] >= 100
     assert distances["all"]["mean"] <= 4.0 and distances["all"]["max"] <= 10.0
@@ -109,7 +139,9 @@ def test_embed_head_writes_what_landmarks_reads(face_mesh, standin_path, tmp_pat
     from optimizer.landmarks.embed import write_embedding
 
     arrays = read_head_file(standin_path)
-    embedding, report = embed_head(arrays.v_template, arrays.faces, face_mesh, held_out=((20.0, 0.0),))
+    embedding, report = embed_head(
+        arrays.v_template, arrays.faces, face_mesh, held_out=((20.0, 0.0),)
+    )
     path = write_embedding(tmp_path / "emb.npz", embedding)
     loaded = load_landmark_embedding(path, arrays.faces)
     assert len(loaded) == len(embedding.mediapipe) > 300
@@ -129,8 +161,23 @@ def test_the_command_embeds_the_standin_and_reports(face_mesh, tmp_path, capsys)
     from optimizer.cli import main
 
     out, report, png = tmp_path / "emb.npz", tmp_path / "report.json", tmp_path / "landmarks.png"
-    assert main(["landmarks", "embed", "--out", str(out), "--json", str(report), "--picture", str(png),
-                 "--held-out", "20,0"]) == 0
+    assert (
+        main(
+            [
+                "landmarks",
+                "embed",
+                "--out",
+                str(out),
+                "--json",
+                str(report),
+                "--picture",
+                str(png),
+                "--held-out",
+                "20,0",
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "held-out view [20.0, 0.0], px: eyes" in printed and f"wrote {out}" in printed
     data = json.loads(report.read_text())
@@ -151,4 +198,7 @@ def test_a_held_out_view_that_is_not_two_numbers_is_named(capsys):
     from optimizer.cli import main
 
     assert main(["landmarks", "embed", "--out", "x.npz", "--held-out", "20"]) != 0
-    assert "--held-out takes AZIMUTH,ELEVATION in degrees (e.g. 20,0), got '20'" in capsys.readouterr().err
+    assert (
+        "--held-out takes AZIMUTH,ELEVATION in degrees (e.g. 20,0), got '20'"
+        in capsys.readouterr().err
+    )

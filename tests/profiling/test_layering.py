@@ -33,6 +33,12 @@ def test_no_runtime_module_imports_the_profiling_package():
 
 def test_the_bench_uses_no_private_name_of_the_trainer():
     tree = ast.parse((OPTIMIZER / "profiling" / "bench.py").read_text())
-    private = {node.attr for node in ast.walk(tree) if isinstance(node, ast.Attribute)
-               and isinstance(node.value, ast.Name) and node.value.id == "trainer" and node.attr.startswith("_")}
+    private = {
+        node.attr
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Attribute)
+        and isinstance(node.value, ast.Name)
+        and node.value.id == "trainer"
+        and node.attr.startswith("_")
+    }
     assert private == set()

@@ -22,7 +22,9 @@ def ray_cast(vertices: np.ndarray, faces: np.ndarray, camera: Camera, size: int)
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     # only rays that can hit: those through the mesh's screen bounding box
-    tri, ray, locations = mesh.ray.intersects_id(origin, direction, multiple_hits=False, return_locations=True)
+    tri, ray, locations = mesh.ray.intersects_id(
+        origin, direction, multiple_hits=False, return_locations=True
+    )
     face_id = np.full(size * size, -1)
     points = np.full((size * size, 3), np.nan)
     face_id[ray] = tri

@@ -40,11 +40,17 @@ def test_image_axes_and_pixel_centres():
     # NDC depth spans [-1, 1] between the clipping planes
     near = _to_ndc(cam, torch.tensor([[[0.0, 0.0, 1.0 - cam.znear]]]))
     far = _to_ndc(cam, torch.tensor([[[0.0, 0.0, 1.0 - cam.zfar]]]))
-    assert math.isclose(near[0, 0, 2].item(), -1.0, abs_tol=1e-5) and math.isclose(far[0, 0, 2].item(), 1.0, abs_tol=1e-4)
+    assert math.isclose(near[0, 0, 2].item(), -1.0, abs_tol=1e-5) and math.isclose(
+        far[0, 0, 2].item(), 1.0, abs_tol=1e-4
+    )
 
 
 def test_batching_and_indexing():
     cam = Camera.orbit(np.linspace(-30, 30, 61), 0.0, 0.7)
-    assert cam.batch_size == 61 and cam.view.shape == (61, 4, 4) and cam.projection.shape == (61, 4, 4)
+    assert (
+        cam.batch_size == 61 and cam.view.shape == (61, 4, 4) and cam.projection.shape == (61, 4, 4)
+    )
     one = cam[30]
-    assert one.batch_size == 1 and torch.allclose(one.position, torch.tensor([[0.0, 0.0, 0.7]]), atol=1e-6)
+    assert one.batch_size == 1 and torch.allclose(
+        one.position, torch.tensor([[0.0, 0.0, 0.7]]), atol=1e-6
+    )

@@ -35,16 +35,22 @@ def test_standin_template_against_ray_casting(standin):
     t = prepare_template(standin.arrays)
     results = _check_against_ray_casting(t.enlarged_vertices, t.head.faces, [-30.0, 20.0, 180.0])
     for agree, point_error, depth_error, n in results:
-        print(f"stand-in template: {100 * agree:.2f} % of {n} covered pixels agree with ray casting; "
-              f"hit point error {point_error:.2g} m, depth error {depth_error:.2g} m")
+        print(
+            f"stand-in template: {100 * agree:.2f} % of {n} covered pixels agree with ray casting; "
+            f"hit point error {point_error:.2g} m, depth error {depth_error:.2g} m"
+        )
         assert agree >= 0.99 and point_error < 1e-6 and depth_error < 1e-6
 
 
 def test_real_flame_against_ray_casting(flame_partial):
     v = flame_partial["v_template"].astype(np.float64)
     f = flame_partial["faces"].astype(np.int64)
-    for agree, point_error, depth_error, n in _check_against_ray_casting(v, f, [-30.0, 30.0, 90.0], elevation=15.0):
-        print(f"real FLAME: {100 * agree:.2f} % of {n} covered pixels agree; point error {point_error:.2g} m")
+    for agree, point_error, depth_error, n in _check_against_ray_casting(
+        v, f, [-30.0, 30.0, 90.0], elevation=15.0
+    ):
+        print(
+            f"real FLAME: {100 * agree:.2f} % of {n} covered pixels agree; point error {point_error:.2g} m"
+        )
         assert agree >= 0.99 and point_error < 1e-6 and depth_error < 1e-6
 
 
@@ -63,7 +69,9 @@ def test_batched_meshes_chunking_and_background():
     assert not torch.equal(full.face_id[0], full.face_id[1])
     bg = ~full.mask
     assert bg.any() and (full.depth[bg] == -1).all() and (full.barycentric[bg] == 0).all()
-    assert torch.allclose(full.barycentric[full.mask].sum(-1), torch.ones(int(full.mask.sum())), atol=1e-5)
+    assert torch.allclose(
+        full.barycentric[full.mask].sum(-1), torch.ones(int(full.mask.sum())), atol=1e-5
+    )
     # behind the camera: culled, nothing drawn
     behind = rasterize(v + torch.tensor([0.0, 0.0, 2.0]), f, Camera.orbit(0.0, 0.0, 0.7), 32)
     assert not behind.mask.any()
@@ -74,7 +82,9 @@ def test_barycentrics_are_differentiable_in_the_vertices():
 
     sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
     v = torch.as_tensor(sphere.vertices, dtype=torch.float64).requires_grad_()
-    frags = rasterize(v[None], torch.as_tensor(sphere.faces), Camera.orbit(0.0, dtype=torch.float64), 32)
+    frags = rasterize(
+        v[None], torch.as_tensor(sphere.faces), Camera.orbit(0.0, dtype=torch.float64), 32
+    )
     (frags.barycentric[..., 0] * torch.rand(1, 32, 32, dtype=torch.float64)).sum().backward()
     assert torch.isfinite(v.grad).all() and v.grad.abs().sum() > 0
 
@@ -94,7 +104,11 @@ def _template_views(standin, azimuths):
     t = prepare_template(standin.arrays)
     v = torch.as_tensor(t.enlarged_vertices, dtype=torch.float32)
     cams = Camera.orbit(azimuths, 0.0, 0.7, fov=30.0)
-    return v[None].expand(len(azimuths), -1, -1).clone().requires_grad_(), torch.as_tensor(t.head.faces), cams
+    return (
+        v[None].expand(len(azimuths), -1, -1).clone().requires_grad_(),
+        torch.as_tensor(t.head.faces),
+        cams,
+    )
 
 
 @pytest.mark.parametrize("max_candidates", [1 << 22, 30_000])
@@ -104,13 +118,18 @@ def test_a_fixed_candidate_budget_renders_what_exact_sizes_do(standin, max_candi
     budget = CandidateBudget(headroom=1.5)
     fixed = rasterize(v, f, cams, 128, max_candidates=max_candidates, budget=budget)
     # the same fragments, bit for bit; only the order of the gradient's sums differs
-    assert torch.equal(exact.face_id, fixed.face_id) and torch.equal(exact.barycentric, fixed.barycentric)
+    assert torch.equal(exact.face_id, fixed.face_id) and torch.equal(
+        exact.barycentric, fixed.barycentric
+    )
     assert torch.equal(exact.depth, fixed.depth)
-    g_exact, = torch.autograd.grad((exact.barycentric ** 2).sum() + exact.depth.sum(), v)
-    g_fixed, = torch.autograd.grad((fixed.barycentric ** 2).sum() + fixed.depth.sum(), v)
+    (g_exact,) = torch.autograd.grad((exact.barycentric**2).sum() + exact.depth.sum(), v)
+    (g_fixed,) = torch.autograd.grad((fixed.barycentric**2).sum() + fixed.depth.sum(), v)
     assert torch.allclose(g_exact, g_fixed, rtol=1e-5, atol=1e-6 * g_exact.abs().max())
     needed = int(budget.needed)
-    assert needed <= budget.pairs < 1.5 * needed + budget.granule and budget.pairs % budget.granule == 0
+    assert (
+        needed <= budget.pairs < 1.5 * needed + budget.granule
+        and budget.pairs % budget.granule == 0
+    )
 
 
 def test_an_overflowed_budget_says_so_and_drops_only_faces(standin):

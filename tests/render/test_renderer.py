@@ -16,13 +16,15 @@ def test_compiled_fixed_budget_renders_match_eager(standin):
         a = eager.rasterize(v, f, cam, 96, budget=budgets["rasterize"][0])
         b = compiled.rasterize(v, f, cam, 96, budget=budgets["rasterize"][1])
         assert torch.equal(a.face_id, b.face_id)
-        assert torch.allclose(a.barycentric, b.barycentric, atol=1e-6) and torch.allclose(a.depth, b.depth, atol=1e-6)
+        assert torch.allclose(a.barycentric, b.barycentric, atol=1e-6) and torch.allclose(
+            a.depth, b.depth, atol=1e-6
+        )
         va, vb = v.clone().requires_grad_(), v.clone().requires_grad_()
         sa = eager.silhouette(va, f, cam, 32, budget=budgets["silhouette"][0])
         sb = compiled.silhouette(vb, f, cam, 32, budget=budgets["silhouette"][1])
         assert torch.allclose(sa, sb, atol=1e-5)
-        ga, = torch.autograd.grad(sa.sum(), va)
-        gb, = torch.autograd.grad(sb.sum(), vb)
+        (ga,) = torch.autograd.grad(sa.sum(), va)
+        (gb,) = torch.autograd.grad(sb.sum(), vb)
         assert torch.allclose(ga, gb, rtol=1e-4, atol=1e-4 * ga.abs().max())
     assert set(compiled._compiled) == {"rasterize", "silhouette"}
     # the compiled calls still record what they needed, for the loop's overflow check

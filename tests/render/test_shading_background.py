@@ -1,7 +1,15 @@
 import torch
 import trimesh
 
-from optimizer.render import Camera, ShadingConfig, checkerboard, composite, random_backgrounds, rasterize, shade_lambert
+from optimizer.render import (
+    Camera,
+    ShadingConfig,
+    checkerboard,
+    composite,
+    random_backgrounds,
+    rasterize,
+    shade_lambert,
+)
 
 
 def test_lambert_on_a_sphere():
@@ -30,7 +38,14 @@ def test_backgrounds():
         kinds.append(colours.shape[1])
         assert colours.shape[1] in (1, 2)
     assert 1 in kinds and 2 in kinds
-    board = checkerboard(torch.zeros(1, 3), torch.ones(1, 3), torch.tensor([20]), torch.zeros(1, 2, dtype=torch.long), 64, 64)
+    board = checkerboard(
+        torch.zeros(1, 3),
+        torch.ones(1, 3),
+        torch.tensor([20]),
+        torch.zeros(1, 2, dtype=torch.long),
+        64,
+        64,
+    )
     row = board[0, 0, 0]
     assert torch.equal(row[:20], torch.zeros(20)) and torch.equal(row[20:40], torch.ones(20))
     # square sizes stay in 15..25 px: measure runs along rows of the checkerboards
@@ -56,9 +71,15 @@ def test_a_light_that_follows_the_camera_lights_the_back_as_the_front():
     front, back = Camera.orbit(0.0), Camera.orbit(180.0)
     frags_front, frags_back = rasterize(v, f, front, 64), rasterize(v, f, back, 64)
     world_front = shade_lambert(v, f, frags_front, config)
-    assert torch.allclose(shade_lambert(v, f, frags_front, config, front.view[:, :3, :3]), world_front, atol=1e-5)
+    assert torch.allclose(
+        shade_lambert(v, f, frags_front, config, front.view[:, :3, :3]), world_front, atol=1e-5
+    )
     world_back = shade_lambert(v, f, frags_back, config)
-    assert (world_back[0, 0][frags_back.mask[0]] - 0.3).abs().max() < 1e-5  # facing away: ambient only, flat
+    assert (
+        world_back[0, 0][frags_back.mask[0]] - 0.3
+    ).abs().max() < 1e-5  # facing away: ambient only, flat
     following = shade_lambert(v, f, frags_back, config, back.view[:, :3, :3])
     assert abs(following[0, 0, 31:33, 31:33].mean() - 1.0) < 0.01
-    assert (following - world_front).abs().mean() < 1e-3  # the sphere from behind, lit as from the front
+    assert (
+        following - world_front
+    ).abs().mean() < 1e-3  # the sphere from behind, lit as from the front

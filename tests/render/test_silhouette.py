@@ -72,12 +72,19 @@ def test_hard_and_soft_silhouettes_agree(standin):
     for sigma, min_iou in ((1e-4, 0.93), (1e-5, 0.98)):
         soft = soft_silhouette(v, f, cams, size, sigma=sigma, faces_per_pixel=75) > 0.5
         iou = ((hard & soft).sum((1, 2)) / (hard | soft).sum((1, 2))).min().item()
-        print(f"IoU of hard and soft silhouettes (sigma {sigma:g}, soft > 0.5, {size} px): {iou:.4f}")
+        print(
+            f"IoU of hard and soft silhouettes (sigma {sigma:g}, soft > 0.5, {size} px): {iou:.4f}"
+        )
         assert iou > min_iou
         assert (hard & ~soft).sum() <= 1e-3 * hard.sum()  # no holes
         # the spill stays within the blur reach of the hard silhouette
         reach_px = int(np.ceil(np.sqrt(blur_radius_for(sigma)) * size / 2))
-        grown = torch.nn.functional.max_pool2d(hard[:, None].float(), 2 * reach_px + 1, 1, reach_px)[:, 0] > 0
+        grown = (
+            torch.nn.functional.max_pool2d(hard[:, None].float(), 2 * reach_px + 1, 1, reach_px)[
+                :, 0
+            ]
+            > 0
+        )
         assert not (soft & ~grown).any()
 
 
@@ -97,7 +104,12 @@ def test_faces_per_pixel_keeps_the_nearest():
 
 def test_a_fixed_candidate_budget_gives_the_same_soft_silhouette(standin):
     t = prepare_template(standin.arrays)
-    v = torch.as_tensor(t.enlarged_vertices, dtype=torch.float32)[None].expand(2, -1, -1).clone().requires_grad_()
+    v = (
+        torch.as_tensor(t.enlarged_vertices, dtype=torch.float32)[None]
+        .expand(2, -1, -1)
+        .clone()
+        .requires_grad_()
+    )
     f = torch.as_tensor(t.head.faces)
     cams = Camera.orbit([-20.0, 10.0], 0.0, 0.7, fov=30.0)
     weights = torch.rand(2, 48, 48, generator=torch.Generator().manual_seed(0))
@@ -105,7 +117,7 @@ def test_a_fixed_candidate_budget_gives_the_same_soft_silhouette(standin):
     budget = CandidateBudget()
     fixed = soft_silhouette(v, f, cams, 48, max_candidates=40_000, budget=budget)
     assert torch.equal(exact, fixed)
-    g_exact, = torch.autograd.grad((exact * weights).sum(), v)
-    g_fixed, = torch.autograd.grad((fixed * weights).sum(), v)
+    (g_exact,) = torch.autograd.grad((exact * weights).sum(), v)
+    (g_fixed,) = torch.autograd.grad((fixed * weights).sum(), v)
     assert torch.isfinite(g_fixed).all()
     assert torch.allclose(g_exact, g_fixed, rtol=1e-5, atol=1e-6 * g_exact.abs().max())

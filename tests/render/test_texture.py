@@ -12,7 +12,10 @@ def test_texel_centre_convention():
     assert sample_texture(texture, uv).item() == texture[0, 0, r, c].item()
     # halfway between two texel centres: the mean
     uv = torch.tensor([[[[(c + 1.0) / 4, 1 - (r + 0.5) / 3]]]])
-    assert np.isclose(sample_texture(texture, uv).item(), 0.5 * (texture[0, 0, r, c] + texture[0, 0, r, c + 1]).item())
+    assert np.isclose(
+        sample_texture(texture, uv).item(),
+        0.5 * (texture[0, 0, r, c] + texture[0, 0, r, c + 1]).item(),
+    )
 
 
 def test_texture_gradient_matches_finite_differences():
@@ -52,13 +55,17 @@ def test_supersampled_render_reaches_every_touched_texel(standin):
             keep = (wx * wy) > 0
             touched[cy[keep], cx[keep]] = True
     grad = texture.grad[0, 0]
-    print(f"texels touched by the 512 px render: {int(touched.sum())}, with gradient: {int((grad[touched] > 0).sum())}")
+    print(
+        f"texels touched by the 512 px render: {int(touched.sum())}, with gradient: {int((grad[touched] > 0).sum())}"
+    )
     assert (grad[touched] > 0).all()
     assert (grad[~touched] == 0).all()
     # plain bilinear downsampling (no anti-aliasing) reads 4 of every 64 pixels: it misses many
     texture.grad = None
     image = sample_texture(texture, interpolate(uv, uvf, frags)) * frags.mask[:, None]
-    torch.nn.functional.interpolate(image, size=64, mode="bilinear", align_corners=False).sum().backward()
+    torch.nn.functional.interpolate(
+        image, size=64, mode="bilinear", align_corners=False
+    ).sum().backward()
     reached = (texture.grad[0, 0][touched] > 0).float().mean().item()
     print(f"plain bilinear downsampling reaches {100 * reached:.0f} % of them")
     assert reached < 0.6

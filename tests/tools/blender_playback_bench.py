@@ -64,12 +64,17 @@ def _mute(owner, which) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--addon", default=str(Path(__file__).resolve().parents[2]),
-                        help="the checkout whose blender_addon/ is measured")
+    parser.add_argument(
+        "--addon",
+        default=str(Path(__file__).resolve().parents[2]),
+        help="the checkout whose blender_addon/ is measured",
+    )
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--expressions", default="10,100")
-    parser.add_argument("--bundle", action="append", default=[], help="a bundle folder to measure too")
+    parser.add_argument(
+        "--bundle", action="append", default=[], help="a bundle folder to measure too"
+    )
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         rigs = [(_bundle(Path(tmp), int(x)), int(x)) for x in args.expressions.split(",") if x]
@@ -80,14 +85,20 @@ def main(argv: list[str] | None = None) -> int:
         import blender_addon
         from diffhead_formats.bundle import load_avatar
 
-        print(f"Blender {bpy.app.version_string}, add-on from {blender_addon.__file__}; {args.frames} keyed frames, "
-              f"{args.repeats} passes after a warm-up")
+        print(
+            f"Blender {bpy.app.version_string}, add-on from {blender_addon.__file__}; {args.frames} keyed frames, "
+            f"{args.repeats} passes after a warm-up"
+        )
         rigs += [(Path(b), load_avatar(b).num_expression) for b in args.bundle]
         for bundle, E in rigs:
             rng = np.random.default_rng(1)
             sequence = Path(tmp) / f"take_{E}.npz"
-            np.savez(sequence, expression=rng.normal(size=(args.frames, E)),
-                     pose=rng.normal(size=(args.frames, 15)) * 0.2, fps=24.0)
+            np.savez(
+                sequence,
+                expression=rng.normal(size=(args.frames, E)),
+                pose=rng.normal(size=(args.frames, 15)) * 0.2,
+                fps=24.0,
+            )
             for setting in ("drivers", "correctives off", "all drivers off"):
                 bpy.ops.wm.read_homefile(use_empty=True)
                 blender_addon.register()
@@ -99,16 +110,24 @@ def main(argv: list[str] | None = None) -> int:
                     arm = bpy.context.view_layer.objects.active
                     mesh = next(o for o in arm.children if o.type == "MESH")
                     with bpy.context.temp_override(object=arm, active_object=arm):
-                        assert bpy.ops.diffhead.import_sequence(filepath=str(sequence)) == {"FINISHED"}
+                        assert bpy.ops.diffhead.import_sequence(filepath=str(sequence)) == {
+                            "FINISHED"
+                        }
                     if setting != "drivers":
-                        _mute(mesh.data.shape_keys, lambda path: setting == "all drivers off" or "Pose" in path)
+                        _mute(
+                            mesh.data.shape_keys,
+                            lambda path: setting == "all drivers off" or "Pose" in path,
+                        )
                     if setting == "all drivers off":
                         _mute(arm, lambda path: True)
                     times = _frame_times(bpy, scene, args.frames, args.repeats)
                 finally:
                     blender_addon.unregister()
-                print(f"{bundle.name}: {E:4d} expressions, {setting:>16}: {statistics.median(times):6.1f} ms a frame median, "
-                      f"{statistics.fmean(times):6.1f} mean ({len(mesh.data.vertices)} vertices)", flush=True)
+                print(
+                    f"{bundle.name}: {E:4d} expressions, {setting:>16}: {statistics.median(times):6.1f} ms a frame median, "
+                    f"{statistics.fmean(times):6.1f} mean ({len(mesh.data.vertices)} vertices)",
+                    flush=True,
+                )
     return 0
 
 

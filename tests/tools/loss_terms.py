@@ -27,8 +27,12 @@ import torch
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--silhouette-size", default="64", help="render.silhouette_size: pixels or 'mask'")
-    parser.add_argument("--prior-form", default="norm", choices=("norm", "squared"), help="loss.prior_form")
+    parser.add_argument(
+        "--silhouette-size", default="64", help="render.silhouette_size: pixels or 'mask'"
+    )
+    parser.add_argument(
+        "--prior-form", default="norm", choices=("norm", "squared"), help="loss.prior_form"
+    )
     parser.add_argument("--mask-views", type=int, default=61)
     args = parser.parse_args(argv)
 
@@ -40,15 +44,31 @@ def main(argv: list[str] | None = None) -> int:
     from tests.train.test_geometry_growth import crown_growth, write_flame_file
 
     if not FLAME_PARTIAL.is_file():
-        print(f"loss_terms: error: {FLAME_PARTIAL}: the real FLAME extract is not there", file=sys.stderr)
+        print(
+            f"loss_terms: error: {FLAME_PARTIAL}: the real FLAME extract is not there",
+            file=sys.stderr,
+        )
         return 2
     size = args.silhouette_size if args.silhouette_size == "mask" else int(args.silhouette_size)
     with np.load(FLAME_PARTIAL) as z, tempfile.TemporaryDirectory() as tmp:
-        flame_file = write_flame_file(real_flame_arrays({k: z[k] for k in z.files}), Path(tmp) / "flame.npz")
-        config = build_config("a person wearing a hat", "paper", overrides={
-            "inputs.flame": str(flame_file), "run.device": "cpu", "segment.kind": "background",
-            "schedule.scheduled": False, "schedule.shading_cue": False, "run.shading_encoder": "linear",
-            "run.mask_views": args.mask_views, "render.silhouette_size": size, "loss.prior_form": args.prior_form})
+        flame_file = write_flame_file(
+            real_flame_arrays({k: z[k] for k in z.files}), Path(tmp) / "flame.npz"
+        )
+        config = build_config(
+            "a person wearing a hat",
+            "paper",
+            overrides={
+                "inputs.flame": str(flame_file),
+                "run.device": "cpu",
+                "segment.kind": "background",
+                "schedule.scheduled": False,
+                "schedule.shading_cue": False,
+                "run.shading_encoder": "linear",
+                "run.mask_views": args.mask_views,
+                "render.silhouette_size": size,
+                "loss.prior_form": args.prior_form,
+            },
+        )
         w = config.loss
         trainer = Trainer(config, Path(tmp) / "run", guidance=NoGuidance())
         av = trainer.avatar
@@ -56,34 +76,64 @@ def main(argv: list[str] | None = None) -> int:
             start = av.vertices()[0].clone()
         h, directions = crown_growth(trainer, 0.03)
         V, R = len(start), config.render.render_size
-        print(f"paper preset: {V} vertices, masks {R} x {R} = {R * R} pixels, silhouette "
-              f"{config.render.silhouette_pixels} px, {len(trainer.mask_azimuths)} reference views, weights "
-              f"seg {w.seg:g} / off {w.offset:g} / lap {w.laplacian:g} / prior {w.prior:g}, prior {w.prior_form}")
+        print(
+            f"paper preset: {V} vertices, masks {R} x {R} = {R * R} pixels, silhouette "
+            f"{config.render.silhouette_pixels} px, {len(trainer.mask_azimuths)} reference views, weights "
+            f"seg {w.seg:g} / off {w.offset:g} / lap {w.laplacian:g} / prior {w.prior:g}, prior {w.prior_form}"
+        )
         params = [p for p in av.geometry_parameters() if p.requires_grad]
         for name, target in (("own outline", start), ("3 cm hat", start + h[:, None] * directions)):
             trainer._segmenter = TargetMeshSegmenter(trainer, target)
             trainer.state.reference_masks = None  # segment again for this target
             view = len(trainer.mask_azimuths) // 2  # the frontal view
             trainer.geometry_optim.zero_grad(set_to_none=True)
-            values = trainer.geometry_losses(view, 0)  # the Trainer's own computation (and its backward)
+            values = trainer.geometry_losses(
+                view, 0
+            )  # the Trainer's own computation (and its backward)
             trainer.geometry_optim.zero_grad(set_to_none=True)
             rest = av.vertices()
-            silhouette = trainer.renderer.silhouette(rest, av.head.faces, trainer._mask_cameras[view])
-            terms = {"seg": (w.seg, segmentation_loss(trainer._device_masks()[view:view + 1], silhouette)),
-                     "offset": (w.offset, offset_loss(av.rest_offsets())),
-                     "laplacian": (w.laplacian, laplacian_loss(trainer.laplacian, rest[0])),
-                     "prior": (w.prior, prior_loss(trainer.laplacian, rest[0], trainer.base_laplacian, av.prior_weights,
-                                                   w.prior_form))}
+            silhouette = trainer.renderer.silhouette(
+                rest, av.head.faces, trainer._mask_cameras[view]
+            )
+            terms = {
+                "seg": (
+                    w.seg,
+                    segmentation_loss(trainer._device_masks()[view : view + 1], silhouette),
+                ),
+                "offset": (w.offset, offset_loss(av.rest_offsets())),
+                "laplacian": (w.laplacian, laplacian_loss(trainer.laplacian, rest[0])),
+                "prior": (
+                    w.prior,
+                    prior_loss(
+                        trainer.laplacian,
+                        rest[0],
+                        trainer.base_laplacian,
+                        av.prior_weights,
+                        w.prior_form,
+                    ),
+                ),
+            }
             print(f"masks = {name} (view at {trainer.mask_azimuths[view]:+.0f} deg):")
             weighted = {}
             for key, (weight, value) in terms.items():
-                assert torch.isclose(value.detach(), values[key], rtol=1e-5), (key, float(value), float(values[key]))
-                grads = torch.autograd.grad(weight * value, params, retain_graph=True, allow_unused=True)
+                assert torch.isclose(value.detach(), values[key], rtol=1e-5), (
+                    key,
+                    float(value),
+                    float(values[key]),
+                )
+                grads = torch.autograd.grad(
+                    weight * value, params, retain_graph=True, allow_unused=True
+                )
                 norm = torch.sqrt(sum((g.double() ** 2).sum() for g in grads if g is not None))
                 weighted[key] = float(weight * value.detach())
-                print(f"  {key:9s} raw {float(value.detach()):.4e}  weighted {weighted[key]:.4e}  |grad| {float(norm):.4e}")
+                print(
+                    f"  {key:9s} raw {float(value.detach()):.4e}  weighted {weighted[key]:.4e}  |grad| {float(norm):.4e}"
+                )
             total = sum(weighted.values())
-            print("  shares of the weighted total: " + ", ".join(f"{k} {v / total:.1%}" for k, v in weighted.items()))
+            print(
+                "  shares of the weighted total: "
+                + ", ".join(f"{k} {v / total:.1%}" for k, v in weighted.items())
+            )
     return 0
 
 

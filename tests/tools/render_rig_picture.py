@@ -15,8 +15,13 @@ import sys
 from pathlib import Path
 
 #: sRGB-ish colours of Blender's default bone colour sets used by the controls
-PALETTE = {"THEME01": (0.85, 0.15, 0.1), "THEME03": (0.2, 0.7, 0.2), "THEME04": (0.15, 0.35, 0.95),
-           "THEME06": (0.65, 0.2, 0.85), "THEME09": (0.95, 0.8, 0.1)}
+PALETTE = {
+    "THEME01": (0.85, 0.15, 0.1),
+    "THEME03": (0.2, 0.7, 0.2),
+    "THEME04": (0.15, 0.35, 0.95),
+    "THEME06": (0.65, 0.2, 0.85),
+    "THEME09": (0.95, 0.8, 0.1),
+}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -33,7 +33,10 @@ def main(argv: list[str] | None = None) -> int:
     from tests.conftest import FLAME_PARTIAL, real_flame_arrays
 
     if not FLAME_PARTIAL.is_file():
-        print(f"silhouette_pairs: error: {FLAME_PARTIAL}: the real FLAME extract is not there", file=sys.stderr)
+        print(
+            f"silhouette_pairs: error: {FLAME_PARTIAL}: the real FLAME extract is not there",
+            file=sys.stderr,
+        )
         return 2
     with np.load(FLAME_PARTIAL) as z:
         t = prepare_template(real_flame_arrays({k: z[k] for k in z.files}))
@@ -42,7 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     config = RenderConfig()
     renderer = Renderer(config)
     radius = blur_radius_for(config.sigma)
-    print(f"{v.shape[1]} vertices, {len(faces)} faces, sigma {config.sigma:g}, blur radius {radius:.3g} (NDC^2)")
+    print(
+        f"{v.shape[1]} vertices, {len(faces)} faces, sigma {config.sigma:g}, blur radius {radius:.3g} (NDC^2)"
+    )
     for azimuth in (-30.0, 0.0, 30.0):
         camera = renderer.camera(azimuth)
         for size in (64, 128, 256, 512):
@@ -54,8 +59,10 @@ def main(argv: list[str] | None = None) -> int:
             pairs = int(counts.sum())
             budget = CandidateBudget(config.budget_headroom)
             budgeted = budget.size_for(torch.tensor(pairs))
-            print(f"azimuth {azimuth:+4.0f}, {size:3d} px: {pairs:>10,d} box pairs ({pairs / size ** 2:6.1f} a pixel), "
-                  f"budget {budgeted:>10,d}; {pairs / len(faces):7.1f} a face, pad {pad:.2f} px")
+            print(
+                f"azimuth {azimuth:+4.0f}, {size:3d} px: {pairs:>10,d} box pairs ({pairs / size**2:6.1f} a pixel), "
+                f"budget {budgeted:>10,d}; {pairs / len(faces):7.1f} a face, pad {pad:.2f} px"
+            )
     if args.time:
         sizes, camera = (64, 128, 512), renderer.camera(0.0)
         seconds: dict[int, list[float]] = {size: [] for size in sizes}
@@ -65,11 +72,15 @@ def main(argv: list[str] | None = None) -> int:
                 began = time.perf_counter()
                 renderer.silhouette(vertices, faces, camera, size=size).square().mean().backward()
                 seconds[size].append(time.perf_counter() - began)
-        print(f"CPU, {torch.get_num_threads()} threads, frontal view, forward + backward, {args.time} rounds:")
+        print(
+            f"CPU, {torch.get_num_threads()} threads, frontal view, forward + backward, {args.time} rounds:"
+        )
         for size, times in seconds.items():
             kept = times[1:]
-            print(f"  {size:3d} px: median {1e3 * statistics.median(kept):8.0f} ms "
-                  f"(range {1e3 * min(kept):.0f}-{1e3 * max(kept):.0f})")
+            print(
+                f"  {size:3d} px: median {1e3 * statistics.median(kept):8.0f} ms "
+                f"(range {1e3 * min(kept):.0f}-{1e3 * max(kept):.0f})"
+            )
     return 0
 
 

@@ -51,16 +51,21 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="diffhead-shots-") as tmp:
-        sequence = Path(args.sequence) if args.sequence else talking_sequence(
-            load_avatar(args.bundle).num_expression, Path(tmp) / "talk.npz")
+        sequence = (
+            Path(args.sequence)
+            if args.sequence
+            else talking_sequence(load_avatar(args.bundle).num_expression, Path(tmp) / "talk.npz")
+        )
         glb = Path(tmp) / f"{Path(args.bundle).name}.glb"
         export_bundle(args.bundle, glb, "glb", sequence=str(sequence))
         server = ViewerServer(glb, resolve_three(), sequence=sequence, port=0)
         threading.Thread(target=server.serve_forever, daemon=True).start()
         try:
             with sync_playwright() as p:
-                browser = p.chromium.launch(executable_path=shutil.which("chromium"),
-                                            args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+                browser = p.chromium.launch(
+                    executable_path=shutil.which("chromium"),
+                    args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader"],
+                )
                 page = browser.new_page(viewport={"width": width, "height": height})
                 page.goto(server.url)
                 page.wait_for_function("() => window.diffhead && window.diffhead.ready")

@@ -11,7 +11,13 @@ import pytest
 from PIL import Image
 
 from diffhead_formats.bundle import read_bundle
-from optimizer.toy_world.measure import _template_crown, crown_height, face_colour, plan, world_prompt
+from optimizer.toy_world.measure import (
+    _template_crown,
+    crown_height,
+    face_colour,
+    plan,
+    world_prompt,
+)
 from optimizer.toy_world.attributes import Attributes, caption_words
 
 
@@ -33,8 +39,10 @@ def _texel_raster_mean(b, texture: np.ndarray) -> np.ndarray:
     for tri in vt[ft[face]]:
         px = np.stack([tri[:, 0] * W - 0.5, (1 - tri[:, 1]) * H - 0.5], 1)
         lo, hi = np.floor(px.min(0)).astype(int), np.ceil(px.max(0)).astype(int)
-        xs, ys = np.meshgrid(np.arange(max(lo[0], 0), min(hi[0], W - 1) + 1),
-                             np.arange(max(lo[1], 0), min(hi[1], H - 1) + 1))
+        xs, ys = np.meshgrid(
+            np.arange(max(lo[0], 0), min(hi[0], W - 1) + 1),
+            np.arange(max(lo[1], 0), min(hi[1], H - 1) + 1),
+        )
         p = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
         a, bb, c = px
         d = (bb[1] - c[1]) * (a[0] - c[0]) + (c[0] - bb[0]) * (a[1] - c[1])
@@ -63,7 +71,10 @@ def test_face_colour_is_the_textures_mean_over_the_face(smoke_bundle, tmp_path):
     # a uniform texture is its own colour, and the nearest named colour is found
     Image.fromarray(np.full((size, size, 3), (31, 71, 224), np.uint8)).save(b.texture_png)
     result = face_colour(bundle)
-    assert np.allclose(result["rgb"], np.array([31, 71, 224]) / 255, atol=1e-6) and result["nearest"] == "blue"
+    assert (
+        np.allclose(result["rgb"], np.array([31, 71, 224]) / 255, atol=1e-6)
+        and result["nearest"] == "blue"
+    )
 
 
 def test_crown_height_reads_the_template_crowns(smoke_bundle, tmp_path):
@@ -75,10 +86,18 @@ def test_crown_height_reads_the_template_crowns(smoke_bundle, tmp_path):
     template = prepare_template(standin_arrays())
     base, margin = _template_crown()
     assert margin == pytest.approx(0.0297, abs=0.001)
-    for name, vertices, share in (("base", template.base_vertices, 0.0), ("enlarged", template.enlarged_vertices, 1.0)):
+    for name, vertices, share in (
+        ("base", template.base_vertices, 0.0),
+        ("enlarged", template.enlarged_vertices, 1.0),
+    ):
         rig = {**b.rig, "v_template": vertices.astype(b.rig["v_template"].dtype)}
-        out = write_bundle(tmp_path / name, b.meta, rig, np.asarray(Image.open(b.texture_png).convert("RGB")),
-                           b.texture_latent)
+        out = write_bundle(
+            tmp_path / name,
+            b.meta,
+            rig,
+            np.asarray(Image.open(b.texture_png).convert("RGB")),
+            b.texture_latent,
+        )
         assert crown_height(out) / margin == pytest.approx(share, abs=0.01), name
 
 
@@ -86,6 +105,8 @@ def test_the_plan_names_its_prompts_as_captions():
     runs = plan((0, 1))
     assert len([r for r in runs if r.group == "main"]) == 12
     assert {r.group for r in runs} >= {"main", "no_seg", "no_schedule", "no_shading", "csd", "nfsd"}
-    words = caption_words("a photo of the face of " + world_prompt(Attributes("purple", "hat", "bald")))
+    words = caption_words(
+        "a photo of the face of " + world_prompt(Attributes("purple", "hat", "bald"))
+    )
     assert words == {"skin": "purple", "hair": "bald", "hat": True, "textureless": False}
     assert len({r.name for r in runs}) == len(runs)

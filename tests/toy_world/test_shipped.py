@@ -28,23 +28,36 @@ def test_the_shipped_models_are_the_commands_and_load_through_the_real_path():
     # the shipped run is `diffhead toy-world train DIR` with its defaults (so the command remakes it)
     assert summary["settings"] == TrainConfig().settings()
     assert folder_megabytes(TOY_WORLD_MODEL)["total"] < 25
-    assert not list(TOY_WORLD_MODEL.rglob("*.bin")) and not list(TOY_WORLD_MODEL.rglob("*.pt"))  # safetensors only
+    assert not list(TOY_WORLD_MODEL.rglob("*.bin")) and not list(
+        TOY_WORLD_MODEL.rglob("*.pt")
+    )  # safetensors only
     guidance = StableDiffusionGuidance(GuidanceConfig(model=str(TOY_WORLD_MODEL)))
     z = torch.randn(1, 4, 16, 16, generator=torch.Generator().manual_seed(0))
-    grad = guidance.gradient(z, "a blue person wearing a hat", torch.tensor([500]), torch.randn_like(z))
+    grad = guidance.gradient(
+        z, "a blue person wearing a hat", torch.tensor([500]), torch.randn_like(z)
+    )
     assert torch.isfinite(grad).all() and grad.abs().sum() > 0
     pipe = StableDiffusionPipeline.from_pretrained(TOY_WORLD_MODEL)
     assert pipe.vae.config.scaling_factor == pytest.approx(summary["scaling_factor"])
     clip = ClipEmbedder(str(TOY_WORLD_MODEL / "clip"))
-    assert clip.texts(["a photo of the face of a blue person"]).shape[1] == clip.model.config.projection_dim
+    assert (
+        clip.texts(["a photo of the face of a blue person"]).shape[1]
+        == clip.model.config.projection_dim
+    )
 
 
 def test_the_priors_samples_are_classified_as_their_prompts():
     from optimizer.toy_world.prior import PriorCheckConfig, check_prior
 
-    prompts = [Attributes("blue", "hat", "bald"), Attributes("red", "none", "bald"),
-               Attributes("yellow", "hat", "brown"), Attributes("purple", "hat", "bald")]  # the last is held out
-    report = check_prior(TOY_WORLD_MODEL, prompts, PriorCheckConfig(per_prompt=4, steps=20), progress=False)
+    prompts = [
+        Attributes("blue", "hat", "bald"),
+        Attributes("red", "none", "bald"),
+        Attributes("yellow", "hat", "brown"),
+        Attributes("purple", "hat", "bald"),
+    ]  # the last is held out
+    report = check_prior(
+        TOY_WORLD_MODEL, prompts, PriorCheckConfig(per_prompt=4, steps=20), progress=False
+    )
     samples, renders = report["accuracy"]["samples"]["all"], report["accuracy"]["renders"]["all"]
     assert renders["skin"] >= 0.9 and renders["headwear"] >= 0.9, renders  # the classifier itself
     assert samples["skin"] >= 0.75 and samples["headwear"] >= 0.75, samples
@@ -57,13 +70,29 @@ def test_a_short_toy_generate_moves_the_face_towards_the_prompts_colour(tmp_path
     colours = {}
     for skin in ("blue", "red"):
         out = tmp_path / skin
-        assert main(["generate", f"a bald {skin} person", "--preset", "toy", "--iterations", "60", "--out", str(out),
-                     "--set", "run.mask_views=9", "--progress", "json"]) == 0
+        assert (
+            main(
+                [
+                    "generate",
+                    f"a bald {skin} person",
+                    "--preset",
+                    "toy",
+                    "--iterations",
+                    "60",
+                    "--out",
+                    str(out),
+                    "--set",
+                    "run.mask_views=9",
+                    "--progress",
+                    "json",
+                ]
+            )
+            == 0
+        )
         colours[skin] = face_colour(out)
     # each run's face is nearer its own colour than the other run's face is
     assert colours["blue"]["distances"]["blue"] < colours["red"]["distances"]["blue"], colours
     assert colours["red"]["distances"]["red"] < colours["blue"]["distances"]["red"], colours
-
 
 
 def test_the_prior_check_counts_the_faces_the_detector_finds(face_mesh):
@@ -72,10 +101,17 @@ def test_the_prior_check_counts_the_faces_the_detector_finds(face_mesh):
     and that the detector finds faces in the world's own renders of a front-heavy prompt)."""
     from optimizer.toy_world.prior import PriorCheckConfig, check_prior, markdown
 
-    report = check_prior(TOY_WORLD_MODEL, [Attributes("orange", "none", "bald")], PriorCheckConfig(per_prompt=6, steps=10),
-                         progress=False, detect=face_mesh)
+    report = check_prior(
+        TOY_WORLD_MODEL,
+        [Attributes("orange", "none", "bald")],
+        PriorCheckConfig(per_prompt=6, steps=10),
+        progress=False,
+        detect=face_mesh,
+    )
     faces = report["rows"][0]["faces"]
-    assert faces["images"] == 6 and all(0 <= faces[k] <= 6 for k in ("samples", "renders", "vae_round_trip"))
+    assert faces["images"] == 6 and all(
+        0 <= faces[k] <= 6 for k in ("samples", "renders", "vae_round_trip")
+    )
     assert faces["renders"] >= 1  # the world's renders show faces the detector finds
     assert report["faces"]["renders"] == faces["renders"] / 6
     assert "Faces found by the detector" in markdown(report)

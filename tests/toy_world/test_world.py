@@ -10,8 +10,17 @@ import pytest
 import torch
 
 from optimizer.render import ShadingConfig, rasterize, shade_lambert
-from optimizer.toy_world import HAIR_COLOURS, HELD_OUT, SKIN_COLOURS, Attributes, ToyWorld, WorldConfig, \
-    caption_words, draw_attributes, is_held_out
+from optimizer.toy_world import (
+    HAIR_COLOURS,
+    HELD_OUT,
+    SKIN_COLOURS,
+    Attributes,
+    ToyWorld,
+    WorldConfig,
+    caption_words,
+    draw_attributes,
+    is_held_out,
+)
 from optimizer.toy_world.attributes import HAIR, HEADWEAR, WORLD_WORDS, caption
 
 
@@ -29,10 +38,16 @@ def _posed(world, attributes, azimuth=0.0, elevation=0.0, index=3):
 def test_images_are_determined_by_seed_and_index(world):
     a = world.render([world.sample(7, i) for i in range(3)])["image"]
     fresh = ToyWorld()
-    assert torch.equal(fresh.render([fresh.sample(7, i) for i in range(3)])["image"], a)  # bit for bit
-    b = fresh.render([fresh.sample(7, 2)])["image"]  # one image alone: the same up to float rounding
+    assert torch.equal(
+        fresh.render([fresh.sample(7, i) for i in range(3)])["image"], a
+    )  # bit for bit
+    b = fresh.render([fresh.sample(7, 2)])[
+        "image"
+    ]  # one image alone: the same up to float rounding
     assert torch.allclose(a[2], b[0], atol=1e-4)
-    assert [world.sample(7, i).caption for i in range(20)] == [world.sample(7, i).caption for i in range(20)]
+    assert [world.sample(7, i).caption for i in range(20)] == [
+        world.sample(7, i).caption for i in range(20)
+    ]
     other = world.render([world.sample(8, 2)])["image"]
     assert (other[0] - a[2]).abs().mean() > 0.02  # another seed is another image
 
@@ -68,7 +83,9 @@ def test_the_hat_is_black_geometry_where_the_hat_mesh_rasterises(world):
     fragments = out["fragments"]
     on_hat = fragments.face_id[0] >= world.num_head_faces
     assert on_hat.sum() > 300  # the top of the head at 128 px
-    assert not (fragments.face_id[1] >= world.num_head_faces).any()  # a hat not worn never rasterises
+    assert not (
+        fragments.face_id[1] >= world.num_head_faces
+    ).any()  # a hat not worn never rasterises
     # black where the hat is, skin where it is not worn
     hat_rgb = out["image"][0][:, on_hat]
     assert hat_rgb.max() < 0.1
@@ -77,8 +94,12 @@ def test_the_hat_is_black_geometry_where_the_hat_mesh_rasterises(world):
     # rasterises but is not seen, the head is in front (the inside of the shell at the back,
     # seen through the open brim, lies behind the face)
     vertices, _ = world.geometry([wearing])
-    hat_only = rasterize(vertices[:, world.head.num_vertices:], world.hat.faces,
-                         world.renderer.camera(wearing.azimuth, wearing.elevation), world.config.image_size)
+    hat_only = rasterize(
+        vertices[:, world.head.num_vertices :],
+        world.hat.faces,
+        world.renderer.camera(wearing.azimuth, wearing.elevation),
+        world.config.image_size,
+    )
     alone = hat_only.mask[0]
     assert not (on_hat & ~alone).any()
     depth, alone_depth = fragments.depth[0], hat_only.depth[0]
@@ -99,8 +120,8 @@ def test_the_hat_is_sized_to_the_enlarged_templates_crown_margin(world):
     head_top = world.arrays.v_template[:, 1].max()
     vertices, _ = world.geometry([_posed(world, Attributes("red", "hat", "bald"))])
     # neutral identity (beta drawn, so compare with the posed head's own top)
-    posed_head = vertices[0, :world.head.num_vertices, 1].max()
-    hat_top = vertices[0, world.head.num_vertices:, 1].max()
+    posed_head = vertices[0, : world.head.num_vertices, 1].max()
+    hat_top = vertices[0, world.head.num_vertices :, 1].max()
     assert float(hat_top - posed_head) == pytest.approx(world.margin, rel=0.25)
     assert head_top > 0.1
 
@@ -129,20 +150,27 @@ def test_each_colours_face_is_its_named_colour(world, skin):
     # the shaded face's chromaticity is nearer its own colour than any other
     shaded = out["image"][0][:, on_face].mean(1)
     chroma = shaded / shaded.sum()
-    distances = {name: float((chroma - torch.tensor(rgb) / sum(rgb)).norm()) for name, rgb in SKIN_COLOURS.items()}
+    distances = {
+        name: float((chroma - torch.tensor(rgb) / sum(rgb)).norm())
+        for name, rgb in SKIN_COLOURS.items()
+    }
     assert min(distances, key=distances.get) == skin, distances
 
 
 def test_hair_colours_the_scalp_only(world):
     for hair in HAIR_COLOURS:
-        sample = _posed(world, Attributes("blue", "none", hair), azimuth=180.0)  # the back of the head
+        sample = _posed(
+            world, Attributes("blue", "none", hair), azimuth=180.0
+        )  # the back of the head
         bald = dataclasses.replace(sample, attributes=Attributes("blue", "none", "bald"))
         back, back_bald = (world.render([s])["albedo"][0] for s in (sample, bald))
         covered = back_bald.sum(0) > 0
         changed = (back - back_bald).abs().sum(0) > 0.2
         assert changed.sum() > 0.2 * covered.sum()
         assert (back[:, changed].mean(1) - torch.tensor(HAIR_COLOURS[hair])).abs().max() < 0.15
-        front, front_bald = (world.render([dataclasses.replace(s, azimuth=0.0)])["albedo"][0] for s in (sample, bald))
+        front, front_bald = (
+            world.render([dataclasses.replace(s, azimuth=0.0)])["albedo"][0] for s in (sample, bald)
+        )
         # the face keeps its colour (the hair is on the scalp)
         assert ((front - front_bald).abs().sum(0) > 0.2).float().mean() < 0.1
 
@@ -167,23 +195,31 @@ def test_captions_name_exactly_the_drawn_attributes():
 
 
 def test_textureless_renders_are_the_shading_cue(world):
-    sample = _posed(world, Attributes("red", "none", "bald", textureless=True), azimuth=-40.0, elevation=5.0)
+    sample = _posed(
+        world, Attributes("red", "none", "bald", textureless=True), azimuth=-40.0, elevation=5.0
+    )
     out = world.render([sample])
     fragments = out["fragments"]
     vertices, _ = world.geometry([sample])
-    head = vertices[:, :world.head.num_vertices]
+    head = vertices[:, : world.head.num_vertices]
     camera = world.renderer.camera(sample.azimuth, sample.elevation)
     cue = shade_lambert(head, world.head.faces, fragments, ShadingConfig(), camera.view[:, :3, :3])
     covered = fragments.mask[0]
     assert torch.allclose(out["image"][0][:, covered], cue[0][:, covered], atol=1e-5)
-    assert caption_words(sample.caption)["textureless"] and caption_words(sample.caption)["skin"] is None
+    assert (
+        caption_words(sample.caption)["textureless"]
+        and caption_words(sample.caption)["skin"] is None
+    )
 
 
-@pytest.mark.parametrize("bad, message", [
-    (dict(image_size=100), "multiple of 8"),
-    (dict(hat_share=1.5), "hat_share"),
-    (dict(supersample=0), "supersample"),
-])
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (dict(image_size=100), "multiple of 8"),
+        (dict(hat_share=1.5), "hat_share"),
+        (dict(supersample=0), "supersample"),
+    ],
+)
 def test_bad_world_settings_are_refused_with_one_line(bad, message):
     with pytest.raises(ValueError, match=message):
         WorldConfig(**bad)

@@ -25,13 +25,23 @@ class TargetTextureGuidance:
     #: the rows' embeddings are markers: the value is the row's std
     UNCOND_STD, COND_STD, NEGATIVE_STD = 0.5, 0.0, 1.0
 
-    def __init__(self, trainer, target_texture: torch.Tensor, decode=None, method: str = "sds",
-                 guidance_scale: float = 1.0, weighting: str = "uniform") -> None:
+    def __init__(
+        self,
+        trainer,
+        target_texture: torch.Tensor,
+        decode=None,
+        method: str = "sds",
+        guidance_scale: float = 1.0,
+        weighting: str = "uniform",
+    ) -> None:
         self.trainer = trainer
         self.target = target_texture
         self._decode = decode
         self.method, self.guidance_scale, self.weighting = method, guidance_scale, weighting
-        self.prompts, self.azimuths = [], []  # what the loop asked for and the views' azimuths, per iteration
+        self.prompts, self.azimuths = (
+            [],
+            [],
+        )  # what the loop asked for and the views' azimuths, per iteration
         from optimizer.guidance.offline_models import sd_alphas_cumprod
 
         self.alphas = sd_alphas_cumprod()
@@ -48,9 +58,13 @@ class TargetTextureGuidance:
         head = tr.avatar.head
         with torch.no_grad():
             vertices = tr.avatar.vertices(context.expression, context.pose)
-            feats = tr.renderer.features(vertices, head.faces, head.uv_coords, head.uv_faces, self.target, context.camera)
-            target = context.alpha * (feats.image + (1 - feats.alpha) * context.background_latent) \
+            feats = tr.renderer.features(
+                vertices, head.faces, head.uv_coords, head.uv_faces, self.target, context.camera
+            )
+            target = (
+                context.alpha * (feats.image + (1 - feats.alpha) * context.background_latent)
                 + (1 - context.alpha) * context.shaded_latent
+            )
         B = latents.shape[0]
         alphas = self.alphas
 
@@ -60,19 +74,35 @@ class TargetTextureGuidance:
             def __call__(self, x_t, t, embeddings):
                 a = alphas[t][:, None, None, None]
                 mean = target.repeat(x_t.shape[0] // B, 1, 1, 1)
-                return gaussian_noise_prediction(a, x_t, mean, embeddings[:, 0, 0][:, None, None, None])
+                return gaussian_noise_prediction(
+                    a, x_t, mean, embeddings[:, 0, 0][:, None, None, None]
+                )
 
         t = torch.randint(20, 981, (B,), generator=generator)
         noise = torch.randn(latents.shape, generator=generator)
-        uncond, cond, negative = (torch.full((1, 1, 1), v) for v in (self.UNCOND_STD, self.COND_STD, self.NEGATIVE_STD))
-        g = sds_gradient(PerViewGaussians(), latents, t, noise, uncond, cond, self.guidance_scale, self.weighting,
-                         self.method, negative)
+        uncond, cond, negative = (
+            torch.full((1, 1, 1), v) for v in (self.UNCOND_STD, self.COND_STD, self.NEGATIVE_STD)
+        )
+        g = sds_gradient(
+            PerViewGaussians(),
+            latents,
+            t,
+            noise,
+            uncond,
+            cond,
+            self.guidance_scale,
+            self.weighting,
+            self.method,
+            negative,
+        )
         return sds_surrogate_loss(latents, g), g, t
 
     def decode(self, latents):
         from optimizer.guidance.latent import latents_to_rgb_linear
 
-        up = torch.nn.functional.interpolate(latents, scale_factor=8, mode="bilinear", align_corners=False)
+        up = torch.nn.functional.interpolate(
+            latents, scale_factor=8, mode="bilinear", align_corners=False
+        )
         return latents_to_rgb_linear(up)
 
     def encode(self, images):
@@ -88,7 +118,9 @@ class TargetMeshSegmenter:
 
     needs_backgrounds = False
 
-    def __init__(self, trainer, target_vertices: torch.Tensor, as_the_loss_sees_it: bool = False) -> None:
+    def __init__(
+        self, trainer, target_vertices: torch.Tensor, as_the_loss_sees_it: bool = False
+    ) -> None:
         self.trainer = trainer
         self.target = target_vertices
         self.soft = as_the_loss_sees_it
@@ -101,7 +133,9 @@ class TargetMeshSegmenter:
         if self.soft:
             with torch.no_grad():
                 soft = tr.renderer.silhouette(target, tr.avatar.head.faces, cam)
-            up = torch.nn.functional.interpolate(soft, size=(size, size), mode="bilinear", align_corners=False)
+            up = torch.nn.functional.interpolate(
+                soft, size=(size, size), mode="bilinear", align_corners=False
+            )
             return up[:, 0] > 0.5, torch.ones(len(images), dtype=torch.bool)
         frags = tr.renderer.rasterize(target, tr.avatar.head.faces, cam, size=size)
         return frags.mask, torch.ones(len(images), dtype=torch.bool)

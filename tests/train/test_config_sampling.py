@@ -7,7 +7,12 @@ import torch
 from pathlib import Path
 
 from optimizer.train.config import PRESETS, build_config, scaled_schedule
-from optimizer.train.sampling import ExpressionPrior, ExpressionSampler, expression_std, load_sequence
+from optimizer.train.sampling import (
+    ExpressionPrior,
+    ExpressionSampler,
+    expression_std,
+    load_sequence,
+)
 from optimizer.train.schedule import Schedule, ScheduleConfig
 
 
@@ -15,21 +20,46 @@ def test_presets_and_overrides():
     paper = build_config("a zombie", "paper")
     assert paper.schedule.iterations == 20000 and paper.guidance.guidance_scale == 100
     assert paper.optim.texture_lr == 8e-3 and paper.optim.geometry_lr == 1e-4
-    assert (paper.loss.seg, paper.loss.offset, paper.loss.laplacian, paper.loss.prior) == (1000, 0.5, 5000, 5000)
-    assert paper.render.render_size == 512 and paper.render.latent_size == 64 and paper.run.mask_views == 61
+    assert (paper.loss.seg, paper.loss.offset, paper.loss.laplacian, paper.loss.prior) == (
+        1000,
+        0.5,
+        5000,
+        5000,
+    )
+    assert (
+        paper.render.render_size == 512
+        and paper.render.latent_size == 64
+        and paper.run.mask_views == 61
+    )
     fast = build_config("a zombie", "fast")
     assert fast.guidance.anneal == "linear" and fast.run.shading_encoder == "linear"
-    c = build_config("x", "smoke", overrides=["render.fov=25", "guidance.negative_prompt=\"blurry\""])
+    c = build_config("x", "smoke", overrides=["render.fov=25", 'guidance.negative_prompt="blurry"'])
     assert c.render.fov == 25 and c.guidance.negative_prompt == "blurry"
     assert c.to_dict()["render"]["fov"] == 25
     assert set(PRESETS) == {"paper", "fast", "quality", "toy", "smoke"}
     toy = build_config("a blue person wearing a hat", "toy")
     # the paper's schedule proportions at 400 iterations, the world's sizes and models
-    assert (toy.schedule.iterations, toy.schedule.texture_warmup, toy.schedule.dual_block, toy.schedule.texture_block,
-            toy.schedule.mask_every, toy.schedule.alpha_ramp) == (400, 120, 80, 40, 40, 80)
-    assert scaled_schedule("paper", 400) == {k: getattr(toy.schedule, k) for k in scaled_schedule("paper", 400)}
-    assert (toy.render.render_size, toy.render.latent_size, toy.avatar.texture_size) == (128, 16, 128)
-    assert toy.segment.kind == "background" and toy.guidance.method == "sds" and toy.optim == paper.optim
+    assert (
+        toy.schedule.iterations,
+        toy.schedule.texture_warmup,
+        toy.schedule.dual_block,
+        toy.schedule.texture_block,
+        toy.schedule.mask_every,
+        toy.schedule.alpha_ramp,
+    ) == (400, 120, 80, 40, 40, 80)
+    assert scaled_schedule("paper", 400) == {
+        k: getattr(toy.schedule, k) for k in scaled_schedule("paper", 400)
+    }
+    assert (toy.render.render_size, toy.render.latent_size, toy.avatar.texture_size) == (
+        128,
+        16,
+        128,
+    )
+    assert (
+        toy.segment.kind == "background"
+        and toy.guidance.method == "sds"
+        and toy.optim == paper.optim
+    )
     assert (Path(toy.guidance.model) / "model_index.json").is_file()
     with pytest.raises(ValueError, match="render.nope"):
         build_config("x", overrides=["render.nope=1"])
@@ -48,7 +78,11 @@ def test_the_papers_schedule():
     assert phases[18000:20000] == ["dual"] * 2000
     refreshes = [i for i in range(20000) if s.refresh_masks(i)]
     assert refreshes == [6000, 8000, 12000, 14000, 18000]  # every 2,000 geometry iterations
-    assert s.alpha(0, 0.3) == 0 and s.alpha(2000, 0.3) == 0.5 and s.alpha(5000, 0.5) == pytest.approx(0.8)
+    assert (
+        s.alpha(0, 0.3) == 0
+        and s.alpha(2000, 0.3) == 0.5
+        and s.alpha(5000, 0.5) == pytest.approx(0.8)
+    )
 
 
 def test_sequence_files_and_tracker_layouts(tmp_path):
@@ -56,15 +90,28 @@ def test_sequence_files_and_tracker_layouts(tmp_path):
     np.savez(tmp_path / "flame.npz", expression=np.random.rand(T, 50), pose=np.random.rand(T, 15))
     seq = load_sequence(tmp_path / "flame.npz")
     assert seq.expression.shape == (T, 50) and seq.pose.shape == (T, 15)
-    np.savez(tmp_path / "tracker.npz", exp=np.random.rand(T, 100), jaw_pose=np.ones((T, 3)), eyes_pose=2 * np.ones((T, 6)))
+    np.savez(
+        tmp_path / "tracker.npz",
+        exp=np.random.rand(T, 100),
+        jaw_pose=np.ones((T, 3)),
+        eyes_pose=2 * np.ones((T, 6)),
+    )
     seq = load_sequence(tmp_path / "tracker.npz")
-    assert (seq.pose[:, 6:9] == 1).all() and (seq.pose[:, 9:] == 2).all() and (seq.pose[:, :6] == 0).all()
+    assert (
+        (seq.pose[:, 6:9] == 1).all()
+        and (seq.pose[:, 9:] == 2).all()
+        and (seq.pose[:, :6] == 0).all()
+    )
     np.savez(tmp_path / "bad.npz", pose=np.zeros((T, 15)))
     with pytest.raises(ValueError, match="bad.npz.*expression"):
         load_sequence(tmp_path / "bad.npz")
     sampler = ExpressionSampler(24, seq)
     expr, pose = sampler.sample(5, torch.Generator().manual_seed(0))
-    assert expr.shape == (5, 24) and pose.shape == (5, 5, 3)  # longer sequences are cut to the model
+    assert expr.shape == (5, 24) and pose.shape == (
+        5,
+        5,
+        3,
+    )  # longer sequences are cut to the model
 
 
 def _prior_draws(E=100, n=20000, seed=0):
@@ -76,21 +123,29 @@ def test_builtin_prior_is_talking_like():
     expr, pose = _prior_draws()
     assert expr.shape == (20000, 100) and pose.shape == (20000, 5, 3)
     assert (pose[:, 0] == 0).all()  # no root rotation: the camera orbits instead
-    assert torch.equal(pose[:, 3], pose[:, 4]) and (pose[:, 3:, 2] == 0).all()  # one shared gaze, no roll
+    assert (
+        torch.equal(pose[:, 3], pose[:, 4]) and (pose[:, 3:, 2] == 0).all()
+    )  # one shared gaze, no roll
     opening = np.degrees(pose[:, 2, 0].numpy())
     assert opening.min() >= 0  # +x opens the mouth; the jaw never closes past the rest pose
     assert 0.78 < (opening < 5).mean() < 0.84  # mostly near closed (80.8 % measured)
     p95, p99 = np.percentile(opening, [95, 99])
     assert 12.0 < p95 < 14.0 and 16.5 < p99 < 19.5 and 19.0 < opening.max() <= 20.0 + 1e-4
     energy = (expr.double() ** 2).sum(0)
-    assert float(energy[:10].sum() / energy.sum()) > 0.85  # energy in the leading components (90.0 %)
+    assert (
+        float(energy[:10].sum() / energy.sum()) > 0.85
+    )  # energy in the leading components (90.0 %)
     neutral = (expr == 0).all(1) & (pose == 0).flatten(1).all(1)
     assert 0.09 < float(neutral.float().mean()) < 0.11
     moving = ~neutral
     neck = np.degrees(pose[moving, 1].numpy()).std(0)
     gaze = np.degrees(pose[moving, 3, :2].numpy()).std(0)
     side = np.degrees(pose[moving, 2, 1:].numpy()).std(0)
-    assert np.allclose(neck, 3.0, rtol=0.04) and np.allclose(gaze, 4.0, rtol=0.04) and np.allclose(side, 1.0, rtol=0.04)
+    assert (
+        np.allclose(neck, 3.0, rtol=0.04)
+        and np.allclose(gaze, 4.0, rtol=0.04)
+        and np.allclose(side, 1.0, rtol=0.04)
+    )
 
 
 def test_builtin_prior_matches_its_distributions():
@@ -117,8 +172,12 @@ def test_builtin_prior_matches_its_distributions():
     assert np.allclose(expression_std(100, prior).numpy(), expected, rtol=1e-6)
     # the prior's numbers are the sampler's: a wider prior widens the draws
     _, wider = ExpressionSampler(10, prior=ExpressionPrior(jaw_closed=0.0, neck_std=6.0)).sample(
-        20000, torch.Generator().manual_seed(0))
-    assert np.degrees(wider[:, 1].std().item()) > 5.5 and (np.degrees(wider[:, 2, 0].numpy()) < 5).mean() < 0.5
+        20000, torch.Generator().manual_seed(0)
+    )
+    assert (
+        np.degrees(wider[:, 1].std().item()) > 5.5
+        and (np.degrees(wider[:, 2, 0].numpy()) < 5).mean() < 0.5
+    )
 
 
 def test_samplers_are_deterministic_and_the_sequence_path_reads_frames(tmp_path):
@@ -129,7 +188,9 @@ def test_samplers_are_deterministic_and_the_sequence_path_reads_frames(tmp_path)
     # the sequence path: whole tracked frames, uniformly drawn by index, cut or zero-padded to E
     rng = np.random.default_rng(0)
     T = 9
-    np.savez(tmp_path / "seq.npz", expression=rng.normal(size=(T, 6)), pose=rng.normal(size=(T, 15)))
+    np.savez(
+        tmp_path / "seq.npz", expression=rng.normal(size=(T, 6)), pose=rng.normal(size=(T, 15))
+    )
     seq = load_sequence(tmp_path / "seq.npz")
     expr, pose = ExpressionSampler(8, seq).sample(300, torch.Generator().manual_seed(5))
     idx = torch.randint(T, (300,), generator=torch.Generator().manual_seed(5)).numpy()
@@ -142,19 +203,30 @@ def test_vhap_tracking_file_loads_as_a_sequence(tmp_path):
     """The keys and shapes VHAP's FlameTracker.save_result writes (tracked_flame_params_<epoch>.npz)."""
     rng = np.random.default_rng(0)
     T = 5
-    arrays = {"rotation": rng.normal(size=(T, 3)), "translation": rng.normal(size=(T, 3)),
-              "neck_pose": rng.normal(size=(T, 3)), "jaw_pose": rng.normal(size=(T, 3)),
-              "eyes_pose": rng.normal(size=(T, 6)), "shape": rng.normal(size=300), "expr": rng.normal(size=(T, 100)),
-              "timestep_id": np.array([f"{t:05d}" for t in range(T)]), "n_processed_frames": np.array(T),
-              "focal_length": np.array([1.5]), "image_size": np.array([512, 512])}
+    arrays = {
+        "rotation": rng.normal(size=(T, 3)),
+        "translation": rng.normal(size=(T, 3)),
+        "neck_pose": rng.normal(size=(T, 3)),
+        "jaw_pose": rng.normal(size=(T, 3)),
+        "eyes_pose": rng.normal(size=(T, 6)),
+        "shape": rng.normal(size=300),
+        "expr": rng.normal(size=(T, 100)),
+        "timestep_id": np.array([f"{t:05d}" for t in range(T)]),
+        "n_processed_frames": np.array(T),
+        "focal_length": np.array([1.5]),
+        "image_size": np.array([512, 512]),
+    }
     np.savez(tmp_path / "tracked_flame_params_30.npz", **arrays)
     seq = load_sequence(tmp_path / "tracked_flame_params_30.npz")
     assert np.allclose(seq.expression, arrays["expr"])
-    expected = np.concatenate([arrays[k] for k in ("rotation", "neck_pose", "jaw_pose", "eyes_pose")], 1)
+    expected = np.concatenate(
+        [arrays[k] for k in ("rotation", "neck_pose", "jaw_pose", "eyes_pose")], 1
+    )
     assert np.allclose(seq.pose, expected)
 
 
 # -- issue 19: the paper preset unchanged; the quality preset; full-circle views -----------------
+
 
 def test_the_paper_preset_is_what_it_was_before_issue_19():
     """Every setting of ``paper`` as main 9ae645f saved it (its ``to_dict``, recorded in
@@ -165,34 +237,65 @@ def test_the_paper_preset_is_what_it_was_before_issue_19():
 
     from optimizer.train.checkpoint import ADDED_SETTINGS
 
-    before = json.loads((Path(__file__).parent / "data" / "paper_config_main_9ae645f.json").read_text())
+    before = json.loads(
+        (Path(__file__).parent / "data" / "paper_config_main_9ae645f.json").read_text()
+    )
     now = build_config("a zombie", "paper").to_dict()
     for section, values in before.items():
         if not isinstance(values, dict):
             assert now[section] == values, section
             continue
         for key, value in values.items():
-            assert now[section][key] == value, f"{section}.{key}: {now[section][key]!r}, was {value!r}"
-    added = {f"{s}.{k}": v for s, values in now.items() if isinstance(values, dict) for k, v in values.items()
-             if k not in before.get(s, {})}
+            assert now[section][key] == value, (
+                f"{section}.{key}: {now[section][key]!r}, was {value!r}"
+            )
+    added = {
+        f"{s}.{k}": v
+        for s, values in now.items()
+        if isinstance(values, dict)
+        for k, v in values.items()
+        if k not in before.get(s, {})
+    }
     # issue 26 changed, on purpose, how the paper's masks are chosen (the paper's rule: SAM's
     # candidates for the centre point alone, and a background guard); earlier runs had the rest
     chosen_since = {"segment.prompt": "point", "segment.max_background_fraction": 0.2}
-    assert added == {k: chosen_since.get(k, v) for k, v in ADDED_SETTINGS.items()
-                     if k.split(".")[1] in now[k.split(".")[0]]}
-    assert {"guidance.method", "guidance.perp_neg", "run.azimuth_mode", "run.view_prompts"} <= set(added)
+    assert added == {
+        k: chosen_since.get(k, v)
+        for k, v in ADDED_SETTINGS.items()
+        if k.split(".")[1] in now[k.split(".")[0]]
+    }
+    assert {"guidance.method", "guidance.perp_neg", "run.azimuth_mode", "run.view_prompts"} <= set(
+        added
+    )
     assert set(now) == set(before)
 
 
 def test_the_quality_preset():
     q = build_config("a zombie", "quality")
-    assert q.guidance.method == "nfsd" and q.guidance.guidance_scale == 7.5  # NFSD's nominal scale, not CFG 100
+    assert (
+        q.guidance.method == "nfsd" and q.guidance.guidance_scale == 7.5
+    )  # NFSD's nominal scale, not CFG 100
     assert q.guidance.weighting == "dreamfusion" and q.guidance.anneal == "linear"
     assert q.run.azimuth_mode == "full" and q.run.view_prompts
     assert q.schedule.iterations == 20000 and q.render.render_size == 512  # the paper's otherwise
-    assert build_config("a zombie", "quality", overrides={"guidance.guidance_scale": 5.0}).guidance.guidance_scale == 5.0
-    assert build_config("a zombie", "quality", overrides={"guidance.method": "csd"}).guidance.guidance_scale == 1.0
-    assert build_config("a zombie", "paper", overrides={"guidance.method": "nfsd"}).guidance.guidance_scale == 7.5
+    assert (
+        build_config(
+            "a zombie", "quality", overrides={"guidance.guidance_scale": 5.0}
+        ).guidance.guidance_scale
+        == 5.0
+    )
+    assert (
+        build_config(
+            "a zombie", "quality", overrides={"guidance.method": "csd"}
+        ).guidance.guidance_scale
+        == 1.0
+    )
+    assert (
+        build_config(
+            "a zombie", "paper", overrides={"guidance.method": "nfsd"}
+        ).guidance.guidance_scale
+        == 7.5
+    )
 
 
 def test_view_settings_are_validated():
@@ -213,13 +316,19 @@ def test_full_circle_azimuths_weight_the_front():
 
     g = torch.Generator().manual_seed(0)
     paper = sample_azimuths(5, "range", (-30.0, 30.0), 0.5, g)
-    assert torch.equal(paper, -30 + 60 * torch.rand(5, generator=torch.Generator().manual_seed(0)))  # as main drew
+    assert torch.equal(
+        paper, -30 + 60 * torch.rand(5, generator=torch.Generator().manual_seed(0))
+    )  # as main drew
     a = sample_azimuths(40000, "full", (-30.0, 30.0), 0.5, torch.Generator().manual_seed(1))
     assert a.min() >= -180 and a.max() < 180
     front, back = float((a.abs() <= 30).float().mean()), float((a.abs() > 135).float().mean())
     # half from the front range, half uniform on the circle: 0.5 + 0.5 * 60 / 360 and 0.5 * 90 / 360
-    assert front == pytest.approx(0.5 + 0.5 / 6, abs=0.01) and back == pytest.approx(0.125, abs=0.01)
-    assert float((a.abs() < 1).float().mean()) > 5 * float(((a - 90).abs() < 1).float().mean())  # the front weighted
+    assert front == pytest.approx(0.5 + 0.5 / 6, abs=0.01) and back == pytest.approx(
+        0.125, abs=0.01
+    )
+    assert float((a.abs() < 1).float().mean()) > 5 * float(
+        ((a - 90).abs() < 1).float().mean()
+    )  # the front weighted
     assert mask_azimuths("range", (-30.0, 30.0), 61) == [float(x) for x in range(-30, 31)]
     full = mask_azimuths("full", (-30.0, 30.0), 8)
     assert full == [-180.0, -135.0, -90.0, -45.0, 0.0, 45.0, 90.0, 135.0]
@@ -229,10 +338,23 @@ def test_view_dependent_prompt_suffixes():
     from optimizer.guidance.prompts import view_prompts, view_suffix
 
     assert [view_suffix(a) for a in (0, 44.9, -44.9, 45, -90, 135, 135.1, 180, -170, 190, 400)] == [
-        ", front view", ", front view", ", front view", ", side view", ", side view", ", side view", ", back view",
-        ", back view", ", back view", ", back view", ", front view"]
+        ", front view",
+        ", front view",
+        ", front view",
+        ", side view",
+        ", side view",
+        ", side view",
+        ", back view",
+        ", back view",
+        ", back view",
+        ", back view",
+        ", front view",
+    ]
     assert view_prompts("a zombie", torch.tensor([10.0, 100.0, -160.0])) == [
-        "a zombie, front view", "a zombie, side view", "a zombie, back view"]
+        "a zombie, front view",
+        "a zombie, side view",
+        "a zombie, back view",
+    ]
 
 
 def test_perp_neg_weights_and_its_requirement():
@@ -244,7 +366,9 @@ def test_perp_neg_weights_and_its_requirement():
         build_config("x", overrides={"guidance.perp_neg": 1.0})
     with pytest.raises(ValueError, match="guidance.perp_neg must not be negative"):
         build_config("x", overrides={"guidance.perp_neg": -1.0, "run.view_prompts": True})
-    assert build_config("x", "quality", overrides={"guidance.perp_neg": 1.0}).guidance.perp_neg == 1.0
+    assert (
+        build_config("x", "quality", overrides={"guidance.perp_neg": 1.0}).guidance.perp_neg == 1.0
+    )
 
 
 def test_the_prior_form_is_a_setting_that_old_checkpoints_resume_with():
@@ -255,8 +379,13 @@ def test_the_prior_form_is_a_setting_that_old_checkpoints_resume_with():
 
     for preset in PRESETS:
         assert build_config("a zombie", preset).loss.prior_form == "norm"
-    assert build_config("a zombie", "smoke", overrides={"loss.prior_form": "squared"}).loss.prior_form == "squared"
-    with pytest.raises(ValueError, match=r"^loss.prior_form must be 'norm' or 'squared', got 'cubic'$"):
+    assert (
+        build_config("a zombie", "smoke", overrides={"loss.prior_form": "squared"}).loss.prior_form
+        == "squared"
+    )
+    with pytest.raises(
+        ValueError, match=r"^loss.prior_form must be 'norm' or 'squared', got 'cubic'$"
+    ):
         build_config("a zombie", "smoke", overrides={"loss.prior_form": "cubic"})
     assert ADDED_SETTINGS["loss.prior_form"] == "norm"
     now = build_config("a zombie", "smoke").to_dict()
@@ -268,8 +397,10 @@ def test_the_prior_form_is_a_setting_that_old_checkpoints_resume_with():
 
 def test_a_mistyped_key_gets_the_nearest_known_one(tmp_path):
     """Issue 28 #10: an unknown key names the one it is likely to be, in its section or another."""
-    for override, suggestion in (({"render.silhouete_size": 64}, "did you mean render.silhouette_size?"),
-                                 ({"run.iteratons": 5}, "did you mean schedule.iterations?")):
+    for override, suggestion in (
+        ({"render.silhouete_size": 64}, "did you mean render.silhouette_size?"),
+        ({"run.iteratons": 5}, "did you mean schedule.iterations?"),
+    ):
         with pytest.raises(ValueError, match=re.escape(suggestion)):
             build_config("a zombie", "smoke", overrides=override)
     with pytest.raises(ValueError) as info:

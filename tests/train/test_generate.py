@@ -15,26 +15,69 @@ from tests.train.helpers import smoke_config
 def test_cli_smoke_run_writes_a_valid_bundle(tmp_path, offline_models):
     out = tmp_path / "zombie"
     result = subprocess.run(
-        [sys.executable, "-m", "optimizer", "generate", "a zombie", "--out", str(out), "--preset", "smoke",
-         "--model", str(offline_models["sd"]), "--segmenter", "background", "--device", "cpu", "--progress", "json"],
-        capture_output=True, text=True, timeout=600)
+        [
+            sys.executable,
+            "-m",
+            "optimizer",
+            "generate",
+            "a zombie",
+            "--out",
+            str(out),
+            "--preset",
+            "smoke",
+            "--model",
+            str(offline_models["sd"]),
+            "--segmenter",
+            "background",
+            "--device",
+            "cpu",
+            "--progress",
+            "json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     events = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
     progress = [e for e in events if e["event"] == "progress"]
     assert progress[-1]["iteration"] == progress[-1]["total"] == 24
     assert {"phase", "losses", "it_per_s", "eta_s", "preview"} <= set(progress[-1])
     assert any(e["event"] == "note" and "stand-in" in e["message"] for e in events)
-    assert events[-1] == {"event": "done", "iteration": 24, "total": 24, "bundle": str(out), "device": "cpu"}
+    assert events[-1] == {
+        "event": "done",
+        "iteration": 24,
+        "total": 24,
+        "bundle": str(out),
+        "device": "cpu",
+    }
     bundle = read_bundle(out)
     assert bundle.prompt == "a zombie" and bundle.meta["config"]["preset"] == "smoke"
     assert bundle.texture_png.is_file() and bundle.texture_latent.shape == (4, 64, 64)
-    assert (out / "previews" / "final.png").is_file() and (out / "previews" / "losses.png").is_file()
+    assert (out / "previews" / "final.png").is_file() and (
+        out / "previews" / "losses.png"
+    ).is_file()
     assert not out.with_name("zombie.run").exists()
 
 
 def test_bad_arguments_exit_2(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "optimizer", "generate", "x", "--out", str(tmp_path / "o"),
-                             "--preset", "smoke", "--set", "render.no_such_key=1"], capture_output=True, text=True)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "optimizer",
+            "generate",
+            "x",
+            "--out",
+            str(tmp_path / "o"),
+            "--preset",
+            "smoke",
+            "--set",
+            "render.no_such_key=1",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert result.returncode == 2 and "render.no_such_key" in result.stderr
 
 
@@ -52,11 +95,22 @@ def one_thread():
     torch.set_num_threads(n)
 
 
-@pytest.mark.parametrize("sets", [{}, {"run.shading_encoder": "vae", "run.background_pool": 6,
-                                       "render.candidate_budget": "fixed"},
-                                  {"run.shading_encoder": "tiny_vae", "run.background_pool": 6}],
-                         ids=["linear", "vae-pool-fixed", "tiny-vae-pool"])
-def test_resumed_run_ends_where_the_uninterrupted_one_does(tmp_path, tiny_guidance, one_thread, sets):
+@pytest.mark.parametrize(
+    "sets",
+    [
+        {},
+        {
+            "run.shading_encoder": "vae",
+            "run.background_pool": 6,
+            "render.candidate_budget": "fixed",
+        },
+        {"run.shading_encoder": "tiny_vae", "run.background_pool": 6},
+    ],
+    ids=["linear", "vae-pool-fixed", "tiny-vae-pool"],
+)
+def test_resumed_run_ends_where_the_uninterrupted_one_does(
+    tmp_path, tiny_guidance, one_thread, sets
+):
     straight = _trainer(tmp_path, "a", tiny_guidance, **sets)
     straight.run()
     interrupted = _trainer(tmp_path, "b", tiny_guidance, **sets)
@@ -70,8 +124,13 @@ def test_resumed_run_ends_where_the_uninterrupted_one_does(tmp_path, tiny_guidan
         assert saved["budgets"] == {n: b.pairs for n, b in interrupted.state.budgets.items()}
     resumed = _trainer(tmp_path, "b", tiny_guidance, **sets)
     resumed.run(resume=True)
-    assert resumed.state.notes[-1] == "resumed at iteration 11" or "resumed at iteration 11" in resumed.state.notes
-    for (name, p), q in zip(straight.avatar.state_dict().items(), resumed.avatar.state_dict().values()):
+    assert (
+        resumed.state.notes[-1] == "resumed at iteration 11"
+        or "resumed at iteration 11" in resumed.state.notes
+    )
+    for (name, p), q in zip(
+        straight.avatar.state_dict().items(), resumed.avatar.state_dict().values()
+    ):
         assert torch.equal(p, q), name
     a, b = read_bundle(tmp_path / "a"), read_bundle(tmp_path / "b")
     assert np.array_equal(a.rig["v_template"], b.rig["v_template"])
@@ -99,7 +158,8 @@ class _StopInside:
 
 
 def test_a_stop_inside_an_iteration_abandons_it_and_the_resumed_run_ends_where_the_straight_one_does(
-        tmp_path, tiny_guidance, one_thread):
+    tmp_path, tiny_guidance, one_thread
+):
     """Issue 28 #3: a stop request ends the run without finishing the iteration (at the paper's
     sizes on a CPU, minutes); the checkpoint holds the boundary before it, draws included."""
     sets = {"run.shading_encoder": "tiny_vae", "run.background_pool": 6}
@@ -107,7 +167,9 @@ def test_a_stop_inside_an_iteration_abandons_it_and_the_resumed_run_ends_where_t
     straight.run()
     stopping = _StopInside(tiny_guidance, at=14)  # iteration 14 (index 13): mid dual block
     interrupted = Trainer(smoke_config(tmp_path, **sets), tmp_path / "b", guidance=stopping)
-    with pytest.raises(RunInterrupted, match=r"during iteration 14 of 24 \(abandoned\).* at iteration 13"):
+    with pytest.raises(
+        RunInterrupted, match=r"during iteration 14 of 24 \(abandoned\).* at iteration 13"
+    ):
         interrupted.run()
     assert not stopping.returned_after_signal and stopping.calls == 14
     saved = torch.load(interrupted.checkpoint_path, weights_only=True)
@@ -115,9 +177,13 @@ def test_a_stop_inside_an_iteration_abandons_it_and_the_resumed_run_ends_where_t
     resumed = _trainer(tmp_path, "b", tiny_guidance, **sets)
     resumed.run(resume=True)
     assert "resumed at iteration 13" in resumed.state.notes
-    for (name, p), q in zip(straight.avatar.state_dict().items(), resumed.avatar.state_dict().values()):
+    for (name, p), q in zip(
+        straight.avatar.state_dict().items(), resumed.avatar.state_dict().values()
+    ):
         assert torch.equal(p, q), name
-    assert np.array_equal(read_bundle(tmp_path / "a").texture_latent, read_bundle(tmp_path / "b").texture_latent)
+    assert np.array_equal(
+        read_bundle(tmp_path / "a").texture_latent, read_bundle(tmp_path / "b").texture_latent
+    )
 
 
 class _NaNOnce:
@@ -137,7 +203,9 @@ class _NaNOnce:
         return loss, g, t
 
 
-def test_nan_rolls_back_lowers_the_learning_rate_and_writes_a_finite_bundle(tmp_path, tiny_guidance):
+def test_nan_rolls_back_lowers_the_learning_rate_and_writes_a_finite_bundle(
+    tmp_path, tiny_guidance
+):
     trainer = Trainer(smoke_config(tmp_path), tmp_path / "nan", guidance=_NaNOnce(tiny_guidance))
     events = []
     trainer.progress = events.append
@@ -163,16 +231,32 @@ def test_bundle_articulation_matches_the_optimiser_and_smplx(tmp_path, tiny_guid
     expression = rng.normal(size=(4, E)) * 1.5
     pose = rng.normal(size=(4, 5, 3)) * 0.4
     with torch.no_grad():
-        ours = trainer.avatar.vertices(torch.as_tensor(expression, dtype=torch.float32),
-                                       torch.as_tensor(pose, dtype=torch.float32)).double().numpy()
+        ours = (
+            trainer.avatar.vertices(
+                torch.as_tensor(expression, dtype=torch.float32),
+                torch.as_tensor(pose, dtype=torch.float32),
+            )
+            .double()
+            .numpy()
+        )
     numpy_lbs = avatar.vertices(expression, pose)
-    rig = {k: torch.as_tensor(v.astype(np.float64) if v.dtype.kind == "f" else v) for k, v in avatar.rig.items()}
+    rig = {
+        k: torch.as_tensor(v.astype(np.float64) if v.dtype.kind == "f" else v)
+        for k, v in avatar.rig.items()
+    }
     V = rig["v_template"].shape[0]
     parents = rig["kintree_table"][0].clone()
     parents[0] = -1
-    ref, _ = smplx.lbs.lbs(torch.as_tensor(expression), torch.as_tensor(pose.reshape(4, -1)), rig["v_template"],
-                           rig["shapedirs"], rig["posedirs"].reshape(V * 3, -1).T, rig["J_regressor"], parents,
-                           rig["weights"])
+    ref, _ = smplx.lbs.lbs(
+        torch.as_tensor(expression),
+        torch.as_tensor(pose.reshape(4, -1)),
+        rig["v_template"],
+        rig["shapedirs"],
+        rig["posedirs"].reshape(V * 3, -1).T,
+        rig["J_regressor"],
+        parents,
+        rig["weights"],
+    )
     err_smplx = np.abs(numpy_lbs - ref.numpy()).max()
     err_ours = np.abs(numpy_lbs - ours).max()
     print(f"bundle LBS vs smplx {err_smplx:.2g} m, vs the optimiser's avatar {err_ours:.2g} m")
@@ -183,8 +267,25 @@ def test_sigint_checkpoints_and_resume_finishes(tmp_path, offline_models):
     import signal
 
     out = tmp_path / "sig"
-    cmd = [sys.executable, "-m", "optimizer", "generate", "a zombie", "--out", str(out), "--preset", "smoke",
-           "--model", str(offline_models["sd"]), "--segmenter", "background", "--device", "cpu", "--progress", "json"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "optimizer",
+        "generate",
+        "a zombie",
+        "--out",
+        str(out),
+        "--preset",
+        "smoke",
+        "--model",
+        str(offline_models["sd"]),
+        "--segmenter",
+        "background",
+        "--device",
+        "cpu",
+        "--progress",
+        "json",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     for line in proc.stdout:
         if line.startswith("{") and json.loads(line).get("iteration", 0) >= 3:
@@ -197,13 +298,19 @@ def test_sigint_checkpoints_and_resume_finishes(tmp_path, offline_models):
     done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     events = [json.loads(l) for l in done.stdout.splitlines() if l.startswith("{")]
-    assert any(e.get("event") == "note" and e["message"].startswith("resumed at iteration") for e in events)
+    assert any(
+        e.get("event") == "note" and e["message"].startswith("resumed at iteration") for e in events
+    )
     assert read_bundle(out).meta["counts"]["iterations"] == 24
 
 
 def test_a_nan_between_checks_is_caught_at_the_next_check_and_rolled_back(tmp_path, tiny_guidance):
     # losses are read every 4 iterations: the NaN of step 4 is found at the check after step 7
-    trainer = Trainer(smoke_config(tmp_path, **{"run.log_every": 4}), tmp_path / "nan4", guidance=_NaNOnce(tiny_guidance))
+    trainer = Trainer(
+        smoke_config(tmp_path, **{"run.log_every": 4}),
+        tmp_path / "nan4",
+        guidance=_NaNOnce(tiny_guidance),
+    )
     events = []
     trainer.progress = events.append
     trainer.run()
@@ -214,9 +321,14 @@ def test_a_nan_between_checks_is_caught_at_the_next_check_and_rolled_back(tmp_pa
     assert np.isfinite(read_bundle(tmp_path / "nan4").texture_latent).all()
 
 
-def test_an_overflowed_rasteriser_budget_is_grown_and_its_iterations_redone(tmp_path, tiny_guidance):
-    trainer = Trainer(smoke_config(tmp_path, **{"render.candidate_budget": "fixed"}), tmp_path / "grow",
-                      guidance=tiny_guidance)
+def test_an_overflowed_rasteriser_budget_is_grown_and_its_iterations_redone(
+    tmp_path, tiny_guidance
+):
+    trainer = Trainer(
+        smoke_config(tmp_path, **{"render.candidate_budget": "fixed"}),
+        tmp_path / "grow",
+        guidance=tiny_guidance,
+    )
     _, good = trainer.check_finite(trainer.step())
     assert good and trainer.state.budgets["render"].pairs is not None
     checked = {k: v.clone() for k, v in trainer.avatar.state_dict().items()}
@@ -228,11 +340,15 @@ def test_an_overflowed_rasteriser_budget_is_grown_and_its_iterations_redone(tmp_
     assert not good and render.pairs > 1000
     for name, value in trainer.avatar.state_dict().items():  # the short renders' updates are gone
         assert torch.equal(value, checked[name]), name
-    assert trainer.state.iteration == 1 and torch.equal(trainer.state.generator.get_state(), redo_from)  # to be redone
+    assert trainer.state.iteration == 1 and torch.equal(
+        trainer.state.generator.get_state(), redo_from
+    )  # to be redone
     assert trainer.state.rollbacks == 0 and trainer.state.lr_scale == 1.0  # not a numerical failure
     assert sum("grew it to" in n for n in trainer.state.notes) == 1
     trainer.run()
-    assert sum("grew it to" in n for n in trainer.state.notes) == 1  # grown once, enough for the rest
+    assert (
+        sum("grew it to" in n for n in trainer.state.notes) == 1
+    )  # grown once, enough for the rest
     assert read_bundle(tmp_path / "grow").meta["counts"]["iterations"] == 24
 
 
@@ -244,13 +360,22 @@ def test_resume_refuses_settings_that_change_the_result_and_names_them(tmp_path,
     with pytest.raises(ValueError) as error:
         _trainer(tmp_path, "p", tiny_guidance, **changed).run(resume=True)
     message = str(error.value)
-    for key in ("run.background_pool: checkpoint 6, now 9", "guidance.guidance_scale: checkpoint 100.0, now 50.0",
-                "loss.seg: checkpoint 1000.0, now 10.0"):
+    for key in (
+        "run.background_pool: checkpoint 6, now 9",
+        "guidance.guidance_scale: checkpoint 100.0, now 50.0",
+        "loss.seg: checkpoint 1000.0, now 10.0",
+    ):
         assert key in message, message
-    assert "checkpoint.pt" in message and (tmp_path / "p.run" / "checkpoint.pt").is_file()  # nothing lost
+    assert (
+        "checkpoint.pt" in message and (tmp_path / "p.run" / "checkpoint.pt").is_file()
+    )  # nothing lost
     # where it runs and how often it reports may change
-    resumed = _trainer(tmp_path, "p", tiny_guidance, **{**sets, "run.log_every": 2, "run.checkpoint_every": 4,
-                                                        "run.preview_every": 6})
+    resumed = _trainer(
+        tmp_path,
+        "p",
+        tiny_guidance,
+        **{**sets, "run.log_every": 2, "run.checkpoint_every": 4, "run.preview_every": 6},
+    )
     resumed.run(resume=True)
     assert read_bundle(tmp_path / "p").meta["counts"]["iterations"] == 24
 
@@ -260,17 +385,36 @@ def test_changed_settings_ignores_only_device_and_cadence():
     from optimizer.train.checkpoint import RESUMABLE_SETTINGS, changed_settings
 
     base = build_config("a zombie", "smoke").to_dict()
-    other = build_config("a zombie", "smoke", overrides=[
-        "run.device=\"cuda\"", "run.log_every=7", "run.checkpoint_every=3", "run.preview_every=9"]).to_dict()
+    other = build_config(
+        "a zombie",
+        "smoke",
+        overrides=[
+            'run.device="cuda"',
+            "run.log_every=7",
+            "run.checkpoint_every=3",
+            "run.preview_every=9",
+        ],
+    ).to_dict()
     assert changed_settings(base, other) == []
-    assert RESUMABLE_SETTINGS == {"run.device", "run.checkpoint_every", "run.preview_every", "run.log_every"}
-    for override, key in (("run.bake_size=64", "run.bake_size"), ("segment.kind=\"background\"", "segment.kind"),
-                          ("guidance.weighting=\"dreamfusion\"", "guidance.weighting"),
-                          ("optim.texture_lr=0.1", "optim.texture_lr")):
-        diff = changed_settings(base, build_config("a zombie", "smoke", overrides=[override]).to_dict())
+    assert RESUMABLE_SETTINGS == {
+        "run.device",
+        "run.checkpoint_every",
+        "run.preview_every",
+        "run.log_every",
+    }
+    for override, key in (
+        ("run.bake_size=64", "run.bake_size"),
+        ('segment.kind="background"', "segment.kind"),
+        ('guidance.weighting="dreamfusion"', "guidance.weighting"),
+        ("optim.texture_lr=0.1", "optim.texture_lr"),
+    ):
+        diff = changed_settings(
+            base, build_config("a zombie", "smoke", overrides=[override]).to_dict()
+        )
         assert [d.split(":")[0] for d in diff] == [key]
     assert changed_settings(base, build_config("a ghost", "smoke").to_dict()) == [
-        "prompt: checkpoint 'a zombie', now 'a ghost'"]
+        "prompt: checkpoint 'a zombie', now 'a ghost'"
+    ]
 
 
 def test_a_checkpoint_from_before_issue_19_resumes_with_the_settings_it_ran_with():
@@ -280,21 +424,35 @@ def test_a_checkpoint_from_before_issue_19_resumes_with_the_settings_it_ran_with
     from optimizer.train.config import build_config
 
     now = build_config("a zombie", "smoke", overrides=_BEFORE_ISSUE_26).to_dict()
-    old = {s: ({k: v for k, v in values.items() if f"{s}.{k}" not in ADDED_SETTINGS} if isinstance(values, dict) else values)
-           for s, values in now.items()}
+    old = {
+        s: (
+            {k: v for k, v in values.items() if f"{s}.{k}" not in ADDED_SETTINGS}
+            if isinstance(values, dict)
+            else values
+        )
+        for s, values in now.items()
+    }
     assert "guidance.method" in ADDED_SETTINGS and "method" not in old["guidance"]
     assert old != now and changed_settings(old, now) == []
-    quality = build_config("a zombie", "smoke", overrides={**_BEFORE_ISSUE_26, "guidance.method": "nfsd",
-                                                           "run.azimuth_mode": "full"})
+    quality = build_config(
+        "a zombie",
+        "smoke",
+        overrides={**_BEFORE_ISSUE_26, "guidance.method": "nfsd", "run.azimuth_mode": "full"},
+    )
     diff = changed_settings(old, quality.to_dict())
-    assert "guidance.method: checkpoint 'sds', now 'nfsd'" in diff and "run.azimuth_mode: checkpoint 'range', now 'full'" in diff
+    assert (
+        "guidance.method: checkpoint 'sds', now 'nfsd'" in diff
+        and "run.azimuth_mode: checkpoint 'range', now 'full'" in diff
+    )
 
 
 #: SAM's mask choice before issue 26 (point + box prompt, no background guard)
 _BEFORE_ISSUE_26 = {"segment.prompt": "point_box", "segment.max_background_fraction": 1.0}
 
 
-def test_a_checkpoint_from_before_issue_26_resumes_with_the_point_box_prompt(tmp_path, tiny_guidance):
+def test_a_checkpoint_from_before_issue_26_resumes_with_the_point_box_prompt(
+    tmp_path, tiny_guidance
+):
     """A checkpoint whose config has neither ``segment.prompt`` nor ``max_background_fraction``
     ran with SAM prompted by point and box and no guard: today's defaults (the paper's rule)
     would change its result, so they are refused by name; with those two settings it resumes."""
@@ -309,8 +467,11 @@ def test_a_checkpoint_from_before_issue_26_resumes_with_the_point_box_prompt(tmp
         del state["config"]["segment"][key.split(".")[1]]
     del state["mask_background_rejections"]
     torch.save(state, path)
-    with pytest.raises(CheckpointError, match="segment.max_background_fraction: checkpoint 1.0, now 0.2; "
-                                              "segment.prompt: checkpoint 'point_box', now 'point'"):
+    with pytest.raises(
+        CheckpointError,
+        match="segment.max_background_fraction: checkpoint 1.0, now 0.2; "
+        "segment.prompt: checkpoint 'point_box', now 'point'",
+    ):
         _trainer(tmp_path, "old", tiny_guidance, **sets).run(resume=True)
     resumed = _trainer(tmp_path, "old", tiny_guidance, **sets, **_BEFORE_ISSUE_26)
     resumed.run(resume=True)
@@ -345,15 +506,29 @@ def test_a_non_finite_unet_output_is_rolled_back_and_counted(tmp_path, offline_m
     trainer.progress = events.append
     trainer.run()
     # not a silent zero gradient: the step is rolled back and the rates lowered
-    assert trainer.state.rollbacks == 1 and trainer.state.lr_scale == 0.5 and trainer.state.guidance_nonfinite == 1
+    assert (
+        trainer.state.rollbacks == 1
+        and trainer.state.lr_scale == 0.5
+        and trainer.state.guidance_nonfinite == 1
+    )
     progress = [e for e in events if e.get("event") == "progress"]
-    assert [e["guidance_nonfinite"] for e in progress][3:5] == [0, 1]  # the 5th iteration, read at its check
+    assert [e["guidance_nonfinite"] for e in progress][3:5] == [
+        0,
+        1,
+    ]  # the 5th iteration, read at its check
     # (the tiny random VAE's decoded views differ from their backgrounds all over the frame: the
     # background segmenter's whole-frame masks are rejected as implausible and counted too)
-    assert progress[-1]["rollbacks"] == 1 and progress[-1]["mask_fallbacks"] == trainer.state.mask_fallbacks
+    assert (
+        progress[-1]["rollbacks"] == 1
+        and progress[-1]["mask_fallbacks"] == trainer.state.mask_fallbacks
+    )
     meta = read_bundle(tmp_path / "unet-nan").meta
-    assert meta["stability"] == {"rollbacks": 1, "guidance_nonfinite": 1, "mask_fallbacks": trainer.state.mask_fallbacks,
-                                 "mask_background_rejections": 0}  # the background segmenter has no such guard
+    assert meta["stability"] == {
+        "rollbacks": 1,
+        "guidance_nonfinite": 1,
+        "mask_fallbacks": trainer.state.mask_fallbacks,
+        "mask_background_rejections": 0,
+    }  # the background segmenter has no such guard
     assert any("non-finite SDS gradient" in n for n in meta["notes"])
 
 
@@ -367,8 +542,14 @@ def test_a_smoke_run_with_the_quality_presets_distillation_and_views(tmp_path, o
     from optimizer.train.config import PRESETS
 
     quality = PRESETS["quality"]
-    sets = {f"{section}.{key}": value for section, values in quality.items() for key, value in values.items()}
-    config = smoke_config(tmp_path, **sets, **{"guidance.model": str(offline_models["sd"]), "guidance.perp_neg": 1.0})
+    sets = {
+        f"{section}.{key}": value
+        for section, values in quality.items()
+        for key, value in values.items()
+    }
+    config = smoke_config(
+        tmp_path, **sets, **{"guidance.model": str(offline_models["sd"]), "guidance.perp_neg": 1.0}
+    )
     assert config.guidance.method == "nfsd" and config.guidance.guidance_scale == 7.5
     trainer = Trainer(config, tmp_path / "quality")
     guidance = trainer.guidance
@@ -390,7 +571,10 @@ def test_a_smoke_run_with_the_quality_presets_distillation_and_views(tmp_path, o
     # one UNet call per iteration: the empty prompt, the view prompt, NFSD's negative, Perp-Neg's front view
     assert rows == [4] * config.schedule.iterations
     prefix = config.guidance.prompt_prefix
-    assert sorted(encoded) == sorted(["", NFSD_NEGATIVE_PROMPT] + [f"{prefix}a zombie, {v} view" for v in ("front", "side", "back")])
+    assert sorted(encoded) == sorted(
+        ["", NFSD_NEGATIVE_PROMPT]
+        + [f"{prefix}a zombie, {v} view" for v in ("front", "side", "back")]
+    )
     assert guidance._text is None  # released before the loop, never loaded again
     saved = bundle.meta["config"]
     assert saved["guidance"]["method"] == "nfsd" and saved["run"]["azimuth_mode"] == "full"

@@ -45,26 +45,56 @@ SILHOUETTE_SIZE = 64
 @pytest.fixture(scope="module")
 def real_flame_file(tmp_path_factory, flame_partial_arrays):
     """The real topology as a FLAME-layout .npz (in the test's temporary folder only)."""
-    return write_flame_file(flame_partial_arrays, tmp_path_factory.mktemp("flame") / "flame_partial.npz")
+    return write_flame_file(
+        flame_partial_arrays, tmp_path_factory.mktemp("flame") / "flame_partial.npz"
+    )
 
 
 def write_flame_file(a, path):
     """``a`` (HeadArrays) as a FLAME-layout .npz at ``path``; returns ``path``."""
-    np.savez(path, v_template=a.v_template, f=a.faces, shapedirs=np.concatenate([a.shapedirs, a.exprdirs], axis=2),
-             num_shape=a.shapedirs.shape[2], posedirs=a.posedirs, J_regressor=a.J_regressor, weights=a.weights,
-             kintree_table=np.stack([a.parents, np.arange(len(a.parents))]), vt=a.uv_coords, ft=a.uv_faces)
+    np.savez(
+        path,
+        v_template=a.v_template,
+        f=a.faces,
+        shapedirs=np.concatenate([a.shapedirs, a.exprdirs], axis=2),
+        num_shape=a.shapedirs.shape[2],
+        posedirs=a.posedirs,
+        J_regressor=a.J_regressor,
+        weights=a.weights,
+        kintree_table=np.stack([a.parents, np.arange(len(a.parents))]),
+        vt=a.uv_coords,
+        ft=a.uv_faces,
+    )
     return path
 
 
 def geometry_trainer(tmp_path, flame_file, silhouette_size=SILHOUETTE_SIZE, **overrides) -> Trainer:
-    config = build_config("a person wearing a hat", "smoke", overrides={
-        "inputs.flame": str(flame_file), "run.device": "cpu", "segment.kind": "background",
-        "schedule.scheduled": False, "schedule.iterations": ITERATIONS, "schedule.shading_cue": False,
-        "schedule.mask_every": 10 * ITERATIONS,  # the analytic masks do not change: computed once
-        "optim.geometry_lr": GEOMETRY_LR, "run.mask_views": MASK_VIEWS, "run.log_every": ITERATIONS,
-        "render.silhouette_size": silhouette_size, **overrides})
+    config = build_config(
+        "a person wearing a hat",
+        "smoke",
+        overrides={
+            "inputs.flame": str(flame_file),
+            "run.device": "cpu",
+            "segment.kind": "background",
+            "schedule.scheduled": False,
+            "schedule.iterations": ITERATIONS,
+            "schedule.shading_cue": False,
+            "schedule.mask_every": 10
+            * ITERATIONS,  # the analytic masks do not change: computed once
+            "optim.geometry_lr": GEOMETRY_LR,
+            "run.mask_views": MASK_VIEWS,
+            "run.log_every": ITERATIONS,
+            "render.silhouette_size": silhouette_size,
+            **overrides,
+        },
+    )
     if not overrides:
-        assert (config.loss.seg, config.loss.offset, config.loss.laplacian, config.loss.prior) == (1000, 0.5, 5000, 5000)
+        assert (config.loss.seg, config.loss.offset, config.loss.laplacian, config.loss.prior) == (
+            1000,
+            0.5,
+            5000,
+            5000,
+        )
     return Trainer(config, tmp_path / "hat", guidance=NoGuidance())
 
 
@@ -103,7 +133,12 @@ def silhouette_iou(trainer: Trainer, target: torch.Tensor) -> float:
     head, n = trainer.avatar.head, len(trainer.mask_azimuths)
     with torch.no_grad():
         cam = trainer.renderer.camera(trainer.mask_azimuths)
-        ours = trainer.renderer.silhouette(trainer.avatar.vertices().expand(n, -1, -1), head.faces, cam)[:, 0] > 0.5
+        ours = (
+            trainer.renderer.silhouette(
+                trainer.avatar.vertices().expand(n, -1, -1), head.faces, cam
+            )[:, 0]
+            > 0.5
+        )
         size = trainer.config.render.silhouette_pixels
         ref = trainer.renderer.rasterize(target[None].expand(n, -1, -1), head.faces, cam, size).mask
     return float((ours & ref).sum() / (ours | ref).sum())
@@ -121,7 +156,9 @@ def optimise(trainer: Trainer, target: torch.Tensor, **segmenter) -> tuple[float
     return before, silhouette_iou(trainer, target), seconds
 
 
-def seen_by_the_views(normals: torch.Tensor, azimuths: list[float], tolerance: float = 0.1) -> torch.Tensor:
+def seen_by_the_views(
+    normals: torch.Tensor, azimuths: list[float], tolerance: float = 0.1
+) -> torch.Tensor:
     """``(V,)`` bool: vertices whose normal grazes some reference view (``|n . d| <= tolerance``
     for a view direction ``d`` at elevation 0): the points that can lie on a silhouette's
     outline, the only ones whose position the masks fix. From elevation 0 and azimuths in
@@ -132,8 +169,14 @@ def seen_by_the_views(normals: torch.Tensor, azimuths: list[float], tolerance: f
     return ((normals @ directions.T).abs() <= tolerance).any(dim=1)
 
 
-def growth(trainer: Trainer, start: torch.Tensor, target: torch.Tensor, h: torch.Tensor, directions: torch.Tensor,
-           peak: float):
+def growth(
+    trainer: Trainer,
+    start: torch.Tensor,
+    target: torch.Tensor,
+    h: torch.Tensor,
+    directions: torch.Tensor,
+    peak: float,
+):
     """The hat's growth so far: ``({"grown": f, "seen": f}, outward (V,), grown (V,), seen (V,))``,
     ``f`` the mean outward displacement along the target's growth directions over the grown
     vertices (target growth >= half the peak; ``seen``: those the reference views see) as a
@@ -141,15 +184,22 @@ def growth(trainer: Trainer, start: torch.Tensor, target: torch.Tensor, h: torch
     with torch.no_grad():
         moved = trainer.avatar.vertices()[0] - start
     grown = h >= 0.5 * peak
-    normals = torch.as_tensor(vertex_normals(target.double().numpy(), trainer.template.head.faces), dtype=torch.float32)
+    normals = torch.as_tensor(
+        vertex_normals(target.double().numpy(), trainer.template.head.faces), dtype=torch.float32
+    )
     seen = grown & seen_by_the_views(normals, trainer.mask_azimuths)
     outward = (moved * directions).sum(1)
-    fraction = {name: float(outward[m].mean() / h[m].mean()) for name, m in (("grown", grown), ("seen", seen))}
+    fraction = {
+        name: float(outward[m].mean() / h[m].mean())
+        for name, m in (("grown", grown), ("seen", seen))
+    }
     return fraction, outward, grown, seen
 
 
 @pytest.mark.parametrize("peak, silhouette_size", [(0.03, 64), (0.06, 64), (0.03, "mask")])
-def test_the_scalp_grows_into_a_hat_at_the_papers_weights(tmp_path, real_flame_file, peak, silhouette_size):
+def test_the_scalp_grows_into_a_hat_at_the_papers_weights(
+    tmp_path, real_flame_file, peak, silhouette_size
+):
     """The paper's 64 px silhouette (both hats) and the masks' resolution (the quality preset's;
     the 3 cm hat, issue 26: the hat tests at both settings)."""
     trainer = geometry_trainer(tmp_path, real_flame_file, silhouette_size)
@@ -159,12 +209,14 @@ def test_the_scalp_grows_into_a_hat_at_the_papers_weights(tmp_path, real_flame_f
     target = start + h[:, None] * directions
     before, after, seconds = optimise(trainer, target)
     fraction, outward, grown, seen = growth(trainer, start, target, h, directions, peak)
-    print(f"{100 * peak:.0f} cm hat, silhouette {trainer.config.render.silhouette_pixels} px: IoU {before:.3f} -> "
-          f"{after:.3f}; outward growth over the {int(seen.sum())} grown "
-          f"vertices the views see {100 * outward[seen].mean():.2f} of {100 * h[seen].mean():.2f} cm = "
-          f"{fraction['seen']:.0%}, over all {int(grown.sum())} grown vertices {100 * outward[grown].mean():.2f} of "
-          f"{100 * h[grown].mean():.2f} cm = {fraction['grown']:.0%}; {ITERATIONS} iterations at lr {GEOMETRY_LR:g} "
-          f"in {seconds:.0f} s")
+    print(
+        f"{100 * peak:.0f} cm hat, silhouette {trainer.config.render.silhouette_pixels} px: IoU {before:.3f} -> "
+        f"{after:.3f}; outward growth over the {int(seen.sum())} grown "
+        f"vertices the views see {100 * outward[seen].mean():.2f} of {100 * h[seen].mean():.2f} cm = "
+        f"{fraction['seen']:.0%}, over all {int(grown.sum())} grown vertices {100 * outward[grown].mean():.2f} of "
+        f"{100 * h[grown].mean():.2f} cm = {fraction['grown']:.0%}; {ITERATIONS} iterations at lr {GEOMETRY_LR:g} "
+        f"in {seconds:.0f} s"
+    )
     assert after >= 0.97 and after > before
     assert fraction["seen"] >= 0.70
     assert fraction["grown"] > 0.3  # outwards, not inwards as with L_off summed over the vertices
@@ -194,14 +246,22 @@ class NullRun:
     def line(self, label: str) -> str:
         d, moved = self.distance, (self.end - self.start).norm(dim=1)
         render = self.trainer.config.render
-        return (f"null masks ({label}), silhouette {render.silhouette_pixels} px against {render.render_size} px "
-                f"masks: IoU {self.iou[0]:.3f} -> {self.iou[1]:.3f}; distance to the initial surface mean "
-                f"{1e3 * d.mean():.2f} mm, 99th percentile {1e3 * np.quantile(d, 0.99):.2f} mm, max "
-                f"{1e3 * d.max():.2f} mm; vertex movement mean {1e3 * moved.mean():.2f} mm ({self.seconds:.0f} s)")
+        return (
+            f"null masks ({label}), silhouette {render.silhouette_pixels} px against {render.render_size} px "
+            f"masks: IoU {self.iou[0]:.3f} -> {self.iou[1]:.3f}; distance to the initial surface mean "
+            f"{1e3 * d.mean():.2f} mm, 99th percentile {1e3 * np.quantile(d, 0.99):.2f} mm, max "
+            f"{1e3 * d.max():.2f} mm; vertex movement mean {1e3 * moved.mean():.2f} mm ({self.seconds:.0f} s)"
+        )
 
 
-def null_run(tmp_path, flame_file, silhouette_size, iterations: int = NULL_ITERATIONS, soft_masks: bool = False,
-             **overrides) -> NullRun:
+def null_run(
+    tmp_path,
+    flame_file,
+    silhouette_size,
+    iterations: int = NULL_ITERATIONS,
+    soft_masks: bool = False,
+    **overrides,
+) -> NullRun:
     """Masks of the initial mesh's own outline (``soft_masks``: its soft silhouette at the loss's
     0.5 level instead of its hard outline), L_seg alone unless ``overrides`` say otherwise,
     ``iterations`` dual steps. The distance to the initial surface is an independent reference
@@ -209,8 +269,13 @@ def null_run(tmp_path, flame_file, silhouette_size, iterations: int = NULL_ITERA
     from vertices sliding over it."""
     import trimesh
 
-    settings = {**L_SEG_ALONE, "schedule.iterations": iterations, "schedule.mask_every": 10 * iterations,
-                "run.log_every": iterations, **overrides}
+    settings = {
+        **L_SEG_ALONE,
+        "schedule.iterations": iterations,
+        "schedule.mask_every": 10 * iterations,
+        "run.log_every": iterations,
+        **overrides,
+    }
     trainer = geometry_trainer(tmp_path, flame_file, silhouette_size, **settings)
     with torch.no_grad():
         start = trainer.avatar.vertices()[0].clone()
@@ -227,15 +292,20 @@ def null_run(tmp_path, flame_file, silhouette_size, iterations: int = NULL_ITERA
     return NullRun(trainer, start, end, distance, (before, silhouette_iou(trainer, start)), seconds)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "issue 26's bound (p99 <= 2 mm, max <= 4 mm) is not met with L_seg alone at any setting measured "
-    "(docs/method.md, L_seg at rest: the null test; tests/tools/null_masks_run.py, 2026-12-20/21): hard masks of "
-    "the mesh's own outline, 100 iterations at lr 2e-3, distance to the initial surface mean / p99 / max 2.43 / "
-    "10.2 / 34.9 mm at the masks' 128 px, 2.44 / 11.6 / 31.4 mm at 512 px, 2.76 / 9.93 / 44.6 mm at the paper's "
-    "weights; with beta and C frozen (the MLP alone) 1.77 / 6.36 / 14.7 mm; masks on the loss's own 0.5 level "
-    "0.8 / 3.2 / 6.1 mm. The soft silhouette is fatter than the hard outline (IoU 0.94) and the offsets MLP's "
-    "shared weights carry the whole surface while L_seg pulls the outlines in; nothing holds the surface the "
-    "nine views' outlines do not see"))
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason=(
+        "issue 26's bound (p99 <= 2 mm, max <= 4 mm) is not met with L_seg alone at any setting measured "
+        "(docs/method.md, L_seg at rest: the null test; tests/tools/null_masks_run.py, 2026-12-20/21): hard masks of "
+        "the mesh's own outline, 100 iterations at lr 2e-3, distance to the initial surface mean / p99 / max 2.43 / "
+        "10.2 / 34.9 mm at the masks' 128 px, 2.44 / 11.6 / 31.4 mm at 512 px, 2.76 / 9.93 / 44.6 mm at the paper's "
+        "weights; with beta and C frozen (the MLP alone) 1.77 / 6.36 / 14.7 mm; masks on the loss's own 0.5 level "
+        "0.8 / 3.2 / 6.1 mm. The soft silhouette is fatter than the hard outline (IoU 0.94) and the offsets MLP's "
+        "shared weights carry the whole surface while L_seg pulls the outlines in; nothing holds the surface the "
+        "nine views' outlines do not see"
+    ),
+)
 def test_lseg_is_at_rest_at_the_masks_of_the_mesh_itself(tmp_path, real_flame_file):
     """Issue 26's null test: with the silhouette at the masks' resolution (``render.silhouette_size
     = "mask"``, the quality preset's), masks of the mesh's own outline and L_seg alone, the
@@ -252,9 +322,15 @@ def test_the_masks_resolution_holds_the_surface_closer_than_64_px(tmp_path, real
     part of it), L_seg alone. The masks' resolution halves the drift (measured 2026-12-21:
     0.78 / 3.27 / 6.05 mm mean / p99 / max against 1.59 / 6.36 / 15.1 mm at 64 px): an edge
     settles where its own pixels are, not midway between a coarser grid's (issue 26's audit)."""
-    runs = {size: null_run(tmp_path / str(size), real_flame_file, size, soft_masks=True) for size in ("mask", 64)}
+    runs = {
+        size: null_run(tmp_path / str(size), real_flame_file, size, soft_masks=True)
+        for size in ("mask", 64)
+    }
     for size, run in runs.items():
         print(run.line(f"soft masks, L_seg alone, silhouette {size}"))
     fine, paper = runs["mask"].distance, runs[64].distance
-    assert np.quantile(fine, 0.99) < 0.75 * np.quantile(paper, 0.99) and fine.max() < 0.75 * paper.max()
+    assert (
+        np.quantile(fine, 0.99) < 0.75 * np.quantile(paper, 0.99)
+        and fine.max() < 0.75 * paper.max()
+    )
     assert fine.mean() < paper.mean()

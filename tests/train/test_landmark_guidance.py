@@ -15,17 +15,30 @@ from tests.conftest import FLAME_PARTIAL
 def real_flame(tmp_path_factory, flame_partial_arrays):
     a = flame_partial_arrays
     path = tmp_path_factory.mktemp("flame") / "flame_real_topology.npz"
-    np.savez(path, v_template=a.v_template, f=a.faces, shapedirs=np.concatenate([a.shapedirs, a.exprdirs], 2),
-             posedirs=a.posedirs, J_regressor=a.J_regressor, weights=a.weights,
-             kintree_table=np.array([[4294967295, 0, 1, 1, 1], [0, 1, 2, 3, 4]], np.uint32),
-             num_shape=np.int64(a.shapedirs.shape[2]))
+    np.savez(
+        path,
+        v_template=a.v_template,
+        f=a.faces,
+        shapedirs=np.concatenate([a.shapedirs, a.exprdirs], 2),
+        posedirs=a.posedirs,
+        J_regressor=a.J_regressor,
+        weights=a.weights,
+        kintree_table=np.array([[4294967295, 0, 1, 1, 1], [0, 1, 2, 3, 4]], np.uint32),
+        num_shape=np.int64(a.shapedirs.shape[2]),
+    )
     return path
 
 
 def _config(real_flame, offline_models, **extra):
-    sets = {"inputs.flame": str(real_flame), "inputs.landmarks": str(FLAME_PARTIAL),
-            "guidance.model": str(offline_models["sd"]), "guidance.controlnet": str(offline_models["controlnet"]),
-            "segment.kind": "background", "run.device": "cpu", **extra}
+    sets = {
+        "inputs.flame": str(real_flame),
+        "inputs.landmarks": str(FLAME_PARTIAL),
+        "guidance.model": str(offline_models["sd"]),
+        "guidance.controlnet": str(offline_models["controlnet"]),
+        "segment.kind": "background",
+        "run.device": "cpu",
+        **extra,
+    }
     return build_config("a zombie", "smoke", overrides=sets)
 
 
@@ -43,23 +56,31 @@ def test_the_annotation_lies_on_the_rendered_head(trainer):
     with torch.no_grad():
         vertices = trainer.avatar.vertices(scene.expression, scene.pose)
         size = 8 * trainer.config.render.latent_size
-        mask = trainer.renderer.rasterize(vertices, trainer.avatar.head.faces, scene.camera, size=size).mask
+        mask = trainer.renderer.rasterize(
+            vertices, trainer.avatar.head.faces, scene.camera, size=size
+        ).mask
     drawn = context.control.sum(1) > 0
     assert drawn.any() and (drawn & ~mask).sum() <= 0.02 * drawn.sum()
 
 
-def test_each_iteration_conditions_the_unet_on_the_rendered_meshs_landmarks(trainer, offline_models):
+def test_each_iteration_conditions_the_unet_on_the_rendered_meshs_landmarks(
+    trainer, offline_models
+):
     seen = []
     predictor = trainer.guidance.predictor
     set_control = predictor.set_control
     predictor.set_control = lambda image: (seen.append(image.clone()), set_control(image))[1]
     bundle = trainer.run()
-    assert len(seen) == trainer.config.schedule.iterations  # one image per iteration, every iteration
+    assert (
+        len(seen) == trainer.config.schedule.iterations
+    )  # one image per iteration, every iteration
     size = 8 * trainer.config.render.latent_size
     assert all(img.shape == (trainer.config.run.views_per_iteration, 3, size, size) for img in seen)
     drawn = [float((img.sum(1) > 0).float().mean()) for img in seen]
     assert min(drawn) > 0.002  # the contours are there in every view
-    assert len({round(d, 6) for d in drawn}) > 1  # and move with the iteration's camera, expression and jaw
+    assert (
+        len({round(d, 6) for d in drawn}) > 1
+    )  # and move with the iteration's camera, expression and jaw
     import json
 
     meta = json.loads((bundle / "avatar.json").read_text())

@@ -3,7 +3,13 @@ import torch
 
 from optimizer.head import prepare_template
 from optimizer.head.mesh import uniform_laplacian
-from optimizer.train.losses import laplacian_loss, laplacian_matrix, offset_loss, prior_loss, segmentation_loss
+from optimizer.train.losses import (
+    laplacian_loss,
+    laplacian_matrix,
+    offset_loss,
+    prior_loss,
+    segmentation_loss,
+)
 
 
 def test_the_edge_laplacian_is_the_sparse_matrix_product_both_ways(standin):
@@ -16,21 +22,30 @@ def test_the_edge_laplacian_is_the_sparse_matrix_product_both_ways(standin):
     assert np.allclose((L64 @ x).numpy(), reference @ x.numpy(), atol=1e-6)
     g = torch.randn(n, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     x.requires_grad_()
-    grad, = torch.autograd.grad(((L64 @ x) * g).sum(), x)
+    (grad,) = torch.autograd.grad(((L64 @ x) * g).sum(), x)
     assert np.allclose(grad.numpy(), reference.T @ g.numpy(), atol=1e-6)  # the backward is L^T g
     v = torch.as_tensor(t.enlarged_vertices, dtype=torch.float32)
-    assert torch.isclose(laplacian_loss(L, v), torch.as_tensor(np.linalg.norm(reference @ v.numpy(), axis=1).mean(),
-                                                               dtype=torch.float32), rtol=1e-5)
+    assert torch.isclose(
+        laplacian_loss(L, v),
+        torch.as_tensor(np.linalg.norm(reference @ v.numpy(), axis=1).mean(), dtype=torch.float32),
+        rtol=1e-5,
+    )
 
 
 def test_the_losses_are_means_as_pytorch3d_reduces_them():
     g = torch.Generator().manual_seed(2)
     offsets = torch.randn(50, 3, generator=g) * 0.01
     # eq. 8: the mean over vertices of each offset's L1 norm (metres), not a sum over vertices
-    assert torch.isclose(offset_loss(offsets), torch.as_tensor(np.abs(offsets.numpy()).sum(1).mean()), rtol=1e-6)
-    assert torch.isclose(offset_loss(torch.cat([offsets, offsets])), offset_loss(offsets))  # independent of V
+    assert torch.isclose(
+        offset_loss(offsets), torch.as_tensor(np.abs(offsets.numpy()).sum(1).mean()), rtol=1e-6
+    )
+    assert torch.isclose(
+        offset_loss(torch.cat([offsets, offsets])), offset_loss(offsets)
+    )  # independent of V
     # a uniform 1 cm offset along one axis: 0.01 whatever the vertex count
-    assert torch.isclose(offset_loss(torch.tensor([[0.01, 0.0, 0.0]]).expand(1000, 3)), torch.tensor(0.01))
+    assert torch.isclose(
+        offset_loss(torch.tensor([[0.01, 0.0, 0.0]]).expand(1000, 3)), torch.tensor(0.01)
+    )
     # eq. 6: the mean over views and pixels; a fully wrong quarter of the mask is 0.25
     ref = torch.zeros(2, 8, 8)
     ref[:, :4, :4] = 1
@@ -58,11 +73,13 @@ def test_the_squared_prior_is_the_weighted_mean_squared_norm():
     w = torch.tensor([1.0, 0.1, 0.5, 0.5])
     dense = torch.eye(4) - (torch.ones(4, 4) - torch.eye(4)) / 3
     d = (dense @ v - dense @ t).double().numpy()
-    expected = float((w.double().numpy() * (d ** 2).sum(1)).mean())
+    expected = float((w.double().numpy() * (d**2).sum(1)).mean())
     assert np.isclose(float(prior_loss(L, v, L @ t, w, form="squared")), expected, rtol=1e-5)
     # a uniform 0.1 mm difference at every vertex: the norm 1e-4 m, the squared form 1e-8 m^2
     base = L @ t
     shifted = base - torch.tensor([1e-4, 0.0, 0.0])  # L V - L T = (1e-4, 0, 0) at every vertex
     ones = torch.ones(4)
     assert torch.isclose(prior_loss(L, t, shifted, ones), torch.tensor(1e-4), rtol=1e-4)
-    assert torch.isclose(prior_loss(L, t, shifted, ones, form="squared"), torch.tensor(1e-8), rtol=1e-3)
+    assert torch.isclose(
+        prior_loss(L, t, shifted, ones, form="squared"), torch.tensor(1e-8), rtol=1e-3
+    )

@@ -16,13 +16,21 @@ def _psnr(a, b):
 def _texture_oracle(tmp_path, name, iterations, render_size, latent_size, **guidance):
     """A trainer whose guidance is optimal for a known smooth target texture, and the render
     PSNR of its latent texture against the target's at four training-range azimuths."""
-    config = smoke_config(tmp_path, **{
-        "schedule.geometry": False, "schedule.iterations": iterations, "render.render_size": render_size,
-        "render.latent_size": latent_size, "optim.texture_lr": 0.03})
+    config = smoke_config(
+        tmp_path,
+        **{
+            "schedule.geometry": False,
+            "schedule.iterations": iterations,
+            "render.render_size": render_size,
+            "render.latent_size": latent_size,
+            "optim.texture_lr": 0.03,
+        },
+    )
     trainer = Trainer(config, tmp_path / name)
     g = torch.Generator().manual_seed(5)
-    target = torch.nn.functional.interpolate(torch.randn(1, 4, 8, 8, generator=g), size=64, mode="bilinear",
-                                             align_corners=False)
+    target = torch.nn.functional.interpolate(
+        torch.randn(1, 4, 8, 8, generator=g), size=64, mode="bilinear", align_corners=False
+    )
     trainer._guidance = TargetTextureGuidance(trainer, target, **guidance)
     head = trainer.avatar.head
 
@@ -30,11 +38,18 @@ def _texture_oracle(tmp_path, name, iterations, render_size, latent_size, **guid
         with torch.no_grad():
             cam = trainer.renderer.camera([-25.0, -5.0, 10.0, 28.0])
             v = trainer.avatar.vertices().expand(4, -1, -1)
-            ours = trainer.renderer.features(v, head.faces, head.uv_coords, head.uv_faces, trainer.avatar.texture, cam)
-            ref = trainer.renderer.features(v, head.faces, head.uv_coords, head.uv_faces, target, cam)
+            ours = trainer.renderer.features(
+                v, head.faces, head.uv_coords, head.uv_faces, trainer.avatar.texture, cam
+            )
+            ref = trainer.renderer.features(
+                v, head.faces, head.uv_coords, head.uv_faces, target, cam
+            )
             covered = ref.alpha > 0.99
             scale = float(ref.image.abs().max())
-            return _psnr((ours.image / scale)[covered.expand_as(ours.image)], (ref.image / scale)[covered.expand_as(ref.image)])
+            return _psnr(
+                (ours.image / scale)[covered.expand_as(ours.image)],
+                (ref.image / scale)[covered.expand_as(ref.image)],
+            )
 
     return trainer, target, render_psnr
 
@@ -45,7 +60,9 @@ def test_texture_converges_to_the_target(tmp_path):
     for _ in range(200):
         trainer.step()
     after = render_psnr()
-    print(f"render PSNR of the latent texture against the target: {before:.1f} dB before, {after:.1f} dB after")
+    print(
+        f"render PSNR of the latent texture against the target: {before:.1f} dB before, {after:.1f} dB after"
+    )
     assert after > 30 and after > before + 15
 
 
@@ -56,12 +73,16 @@ def test_texture_converges_to_the_target_with_csd_and_nfsd(tmp_path, method, sca
     gradient is c(t) (sqrt(a) (z - z*) + sqrt(1 - a) eps): at the constant rate the texture
     jitters about the target (measured at 128 px renders, 200 iterations: SDS at scale 1 37.8 dB,
     CSD 25.0 dB, NFSD 25.2 dB, from 8.5 dB)."""
-    trainer, _, render_psnr = _texture_oracle(tmp_path, method, 200, 128, 16, method=method, guidance_scale=scale)
+    trainer, _, render_psnr = _texture_oracle(
+        tmp_path, method, 200, 128, 16, method=method, guidance_scale=scale
+    )
     before = render_psnr()
     for _ in range(200):
         trainer.step()
     after = render_psnr()
-    print(f"{method}: render PSNR of the latent texture against the target: {before:.1f} dB before, {after:.1f} dB after")
+    print(
+        f"{method}: render PSNR of the latent texture against the target: {before:.1f} dB before, {after:.1f} dB after"
+    )
     assert after > 22 and after > before + 12
 
 
@@ -73,7 +94,9 @@ def _texels_seen(trainer, azimuths, elevations):
     views = [(a, e) for e in elevations for a in azimuths]
     cam = renderer.camera([a for a, _ in views], [e for _, e in views])
     vertices = av.vertices().detach().expand(len(views), -1, -1)
-    renderer.features(vertices, head.faces, head.uv_coords, head.uv_faces, texture, cam).image.sum().backward()
+    renderer.features(
+        vertices, head.faces, head.uv_coords, head.uv_faces, texture, cam
+    ).image.sum().backward()
     return texture.grad.abs().sum(1)[0] > 0
 
 
@@ -88,21 +111,33 @@ def test_full_circle_training_reaches_every_texel_the_bake_sees(tmp_path, mode):
     with "range", 0 with "full"; the back view's feature variance 3.9e-5 against 0.41."""
     from optimizer.guidance.prompts import view_suffix
 
-    sets = {"schedule.geometry": False, "schedule.iterations": 200, "optim.texture_lr": 0.03,
-            "run.bake_azimuths": [-90.0, -60.0, -30.0, 0.0, 30.0, 60.0, 90.0, 180.0],
-            "run.bake_elevations": [-20.0, 0.0, 25.0], "run.view_prompts": True}
+    sets = {
+        "schedule.geometry": False,
+        "schedule.iterations": 200,
+        "optim.texture_lr": 0.03,
+        "run.bake_azimuths": [-90.0, -60.0, -30.0, 0.0, 30.0, 60.0, 90.0, 180.0],
+        "run.bake_elevations": [-20.0, 0.0, 25.0],
+        "run.view_prompts": True,
+    }
     if mode == "full":
         sets.update({"run.azimuth_mode": "full", "run.elevation_range": [-20.0, 25.0]})
     config = smoke_config(tmp_path, **sets)
     trainer = Trainer(config, tmp_path / mode)
     g = torch.Generator().manual_seed(5)
-    target = torch.nn.functional.interpolate(torch.randn(1, 4, 8, 8, generator=g), size=64, mode="bilinear",
-                                             align_corners=False)
+    target = torch.nn.functional.interpolate(
+        torch.randn(1, 4, 8, 8, generator=g), size=64, mode="bilinear", align_corners=False
+    )
     guidance = TargetTextureGuidance(trainer, target)
     trainer._guidance = guidance
-    assert trainer.training_prompts() == ["a zombie, front view", "a zombie, side view", "a zombie, back view"]
+    assert trainer.training_prompts() == [
+        "a zombie, front view",
+        "a zombie, side view",
+        "a zombie, back view",
+    ]
     # the reference mask views follow the training azimuths (smoke: 5 views)
-    assert trainer.mask_azimuths == ([-180.0, -108.0, -36.0, 36.0, 108.0] if mode == "full" else [-30.0, -15.0, 0.0, 15.0, 30.0])
+    assert trainer.mask_azimuths == (
+        [-180.0, -108.0, -36.0, 36.0, 108.0] if mode == "full" else [-30.0, -15.0, 0.0, 15.0, 30.0]
+    )
     seen = _texels_seen(trainer, config.run.bake_azimuths, config.run.bake_elevations)
     initial = trainer.avatar.texture.detach().clone()
     touched = torch.zeros_like(seen)
@@ -112,21 +147,34 @@ def test_full_circle_training_reaches_every_texel_the_bake_sees(tmp_path, mode):
     texture = trainer.avatar.texture.detach()
     at_initial = (texture == initial).all(1)[0]
     # each view was asked for with its own suffix
-    assert all(p == [f"a zombie{view_suffix(a)}" for a in az.tolist()] for p, az in zip(guidance.prompts, guidance.azimuths))
+    assert all(
+        p == [f"a zombie{view_suffix(a)}" for a in az.tolist()]
+        for p, az in zip(guidance.prompts, guidance.azimuths)
+    )
     suffixes = {p[0].rsplit(",", 1)[1] for p in guidance.prompts}
     head = trainer.avatar.head
     with torch.no_grad():  # the turntable's back view
-        back = trainer.renderer.features(trainer.avatar.vertices(), head.faces, head.uv_coords, head.uv_faces, texture,
-                                         trainer.renderer.camera([180.0]))
+        back = trainer.renderer.features(
+            trainer.avatar.vertices(),
+            head.faces,
+            head.uv_coords,
+            head.uv_faces,
+            texture,
+            trainer.renderer.camera([180.0]),
+        )
         inside = back.alpha[0, 0] > 0.99
         variance = float(back.image[0][:, inside].var(1).mean())
-    print(f"{mode}: of {int(seen.sum())} texels the bake sees, {int((seen & ~touched).sum())} got no gradient and "
-          f"{int((seen & at_initial).sum())} kept their initial value; back view feature variance {variance:.2e}")
+    print(
+        f"{mode}: of {int(seen.sum())} texels the bake sees, {int((seen & ~touched).sum())} got no gradient and "
+        f"{int((seen & at_initial).sum())} kept their initial value; back view feature variance {variance:.2e}"
+    )
     if mode == "full":
         assert not (seen & ~touched).any() and not (seen & at_initial).any()
         assert variance > 0.05 and suffixes == {" front view", " side view", " back view"}
     else:
-        assert (seen & ~touched).sum() > 0.2 * seen.sum() and torch.equal(seen & ~touched, seen & at_initial)
+        assert (seen & ~touched).sum() > 0.2 * seen.sum() and torch.equal(
+            seen & ~touched, seen & at_initial
+        )
         assert variance < 1e-3 and suffixes == {" front view"}
 
 
@@ -134,14 +182,28 @@ def test_silhouette_converges_to_a_known_deformed_head(tmp_path, tiny_guidance):
     # the target is 8 % narrower and taller everywhere; at the paper's weights (L_off a mean
     # over vertices: with the old sum over them the offset term held the IoU near 0.94 and the
     # test needed a tenth of the paper's 0.5)
-    config = smoke_config(tmp_path, **{
-        "schedule.scheduled": False, "schedule.iterations": 100, "optim.geometry_lr": 2e-3, "run.mask_views": 5,
-        "render.silhouette_size": 64})
-    assert (config.loss.seg, config.loss.offset, config.loss.laplacian, config.loss.prior) == (1000, 0.5, 5000, 5000)
+    config = smoke_config(
+        tmp_path,
+        **{
+            "schedule.scheduled": False,
+            "schedule.iterations": 100,
+            "optim.geometry_lr": 2e-3,
+            "run.mask_views": 5,
+            "render.silhouette_size": 64,
+        },
+    )
+    assert (config.loss.seg, config.loss.offset, config.loss.laplacian, config.loss.prior) == (
+        1000,
+        0.5,
+        5000,
+        5000,
+    )
     trainer = Trainer(config, tmp_path / "geo", guidance=tiny_guidance)
     base = trainer.avatar.head.v_template
     centre = base.mean(0)
-    target = centre + (base - centre) * torch.tensor([0.92, 1.08, 1.0])  # narrower and taller than the template
+    target = centre + (base - centre) * torch.tensor(
+        [0.92, 1.08, 1.0]
+    )  # narrower and taller than the template
     trainer._segmenter = TargetMeshSegmenter(trainer, target)
     head = trainer.avatar.head
 
@@ -150,8 +212,15 @@ def test_silhouette_converges_to_a_known_deformed_head(tmp_path, tiny_guidance):
             cam = trainer.renderer.camera(trainer.mask_azimuths)
             n = len(trainer.mask_azimuths)
             # the avatar's silhouette as the loss sees it: the soft silhouette, at 0.5
-            ours = trainer.renderer.silhouette(trainer.avatar.vertices().expand(n, -1, -1), head.faces, cam, 128)[:, 0] > 0.5
-            ref = trainer.renderer.rasterize(target[None].expand(n, -1, -1), head.faces, cam, 128).mask
+            ours = (
+                trainer.renderer.silhouette(
+                    trainer.avatar.vertices().expand(n, -1, -1), head.faces, cam, 128
+                )[:, 0]
+                > 0.5
+            )
+            ref = trainer.renderer.rasterize(
+                target[None].expand(n, -1, -1), head.faces, cam, 128
+            ).mask
             return float(((ours & ref).sum() / (ours | ref).sum()))
 
     before = iou()
@@ -181,7 +250,9 @@ def test_each_ablation_switches_off_exactly_its_part(tmp_path, tiny_guidance):
         return trainer, start, early, texture, records
 
     full, start, early, tex0, rec = run("full")
-    assert not _changed(start, early) and _changed(early, _geometry_state(full))  # geometry only after warm-up
+    assert not _changed(start, early) and _changed(
+        early, _geometry_state(full)
+    )  # geometry only after warm-up
     assert rec[0]["alpha"] == 0.0 and any(r["alpha"] < 1 for r in rec[8:])  # shading cue on
     assert not torch.equal(tex0, full.avatar.texture)
 
@@ -194,4 +265,6 @@ def test_each_ablation_switches_off_exactly_its_part(tmp_path, tiny_guidance):
 
     shade, start, early, _, rec = run("shading", **{"schedule.shading_cue": False})
     assert all(r["alpha"] == 1.0 for r in rec)
-    assert not _changed(start, early) and _changed(early, _geometry_state(shade))  # schedule untouched
+    assert not _changed(start, early) and _changed(
+        early, _geometry_state(shade)
+    )  # schedule untouched

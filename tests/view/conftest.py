@@ -19,11 +19,19 @@ from tests.blender_addon.conftest import pytest_sessionfinish, pytest_unconfigur
 def three_dir():
     """node_modules/three: $DIFFHEAD_THREE_DIR when set, else the pinned release installed once
     with npm (the same ``install_three`` as ``diffhead view --install-three``) into the node cache."""
-    from optimizer.view.server import PINNED_THREE, ViewerError, install_three, resolve_three, three_version
+    from optimizer.view.server import (
+        PINNED_THREE,
+        ViewerError,
+        install_three,
+        resolve_three,
+        three_version,
+    )
 
     if os.environ.get("DIFFHEAD_THREE_DIR"):
         return resolve_three()
-    cache = Path(os.environ.get("DIFFHEAD_NODE_CACHE", Path.home() / ".cache" / "diffhead" / "node"))
+    cache = Path(
+        os.environ.get("DIFFHEAD_NODE_CACHE", Path.home() / ".cache" / "diffhead" / "node")
+    )
     folder = cache / "node_modules" / "three"
     try:
         if not (folder / "package.json").is_file() or three_version(folder) != PINNED_THREE:
@@ -33,17 +41,25 @@ def three_dir():
         pytest.skip(f"three.js {PINNED_THREE} not available from npm: {exc}")
 
 
-@pytest.fixture(scope="module")  # closed with the module: open pages keep rendering (CPU) until then
+@pytest.fixture(
+    scope="module"
+)  # closed with the module: open pages keep rendering (CPU) until then
 def browser():
     """Headless Debian chromium through Playwright (its own browser downloads are not used)."""
     chromium = shutil.which("chromium")
     if chromium is None:
-        pytest.skip("chromium is not installed (Debian: apt-get install chromium; .ci/run does this as root)")
-    playwright = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (the dev extra)")
+        pytest.skip(
+            "chromium is not installed (Debian: apt-get install chromium; .ci/run does this as root)"
+        )
+    playwright = pytest.importorskip(
+        "playwright.sync_api", reason="playwright is not installed (the dev extra)"
+    )
     with playwright.sync_playwright() as p:
         # SwiftShader: WebGL without a GPU, the same on every machine
-        launched = p.chromium.launch(executable_path=chromium, args=["--use-angle=swiftshader",
-                                                                     "--enable-unsafe-swiftshader"])
+        launched = p.chromium.launch(
+            executable_path=chromium,
+            args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader"],
+        )
         yield launched
         launched.close()
 
@@ -89,8 +105,21 @@ def exported(tmp_path_factory, bundle, talk_sequence):
     out = tmp_path_factory.mktemp("glb")
     files = {"static": out / "zombie.glb", "animated": out / "talk.glb"}
     assert main(["export", str(bundle), "--format", "glb", "--out", str(files["static"])]) == 0
-    assert main(["export", str(bundle), "--format", "glb", "--out", str(files["animated"]),
-                 "--sequence", str(talk_sequence)]) == 0
+    assert (
+        main(
+            [
+                "export",
+                str(bundle),
+                "--format",
+                "glb",
+                "--out",
+                str(files["animated"]),
+                "--sequence",
+                str(talk_sequence),
+            ]
+        )
+        == 0
+    )
     return files
 
 
@@ -118,7 +147,9 @@ def open_page(browser, url, size=(900, 700)):
     page.on("pageerror", lambda e: messages.append(f"pageerror: {e}"))
     page.goto(url)
     page.wait_for_function("() => window.diffhead && window.diffhead.ready")
-    outcome = page.evaluate("() => window.diffhead.ready.then(() => 'ok', (e) => String(e && e.stack || e))")
+    outcome = page.evaluate(
+        "() => window.diffhead.ready.then(() => 'ok', (e) => String(e && e.stack || e))"
+    )
     assert outcome == "ok", f"{outcome}\n" + "\n".join(messages)
     page.messages = messages
     return page

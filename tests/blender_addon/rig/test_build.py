@@ -27,38 +27,66 @@ def test_imported_rig_matches_the_bundle_articulation(blender, smoke_bundle):
     keys = mesh.data.shape_keys.key_blocks
     E = avatar.num_expression
     assert [k.name for k in keys][:2] == ["Basis", "Exp000"] and len(keys) == 1 + E + 36
-    assert [k.name for k in keys[1:] if k.value != 0.0] == [] and keys["Exp000"].slider_min <= -3 and keys["Exp000"].slider_max >= 3
+    assert (
+        [k.name for k in keys[1:] if k.value != 0.0] == []
+        and keys["Exp000"].slider_min <= -3
+        and keys["Exp000"].slider_max >= 3
+    )
     assert {"root", "neck", "jaw", "left_eye", "right_eye"} <= {b.name for b in arm.data.bones}
     helpers, joints = arm.data.collections["diffhead helpers"], arm.data.collections["FLAME joints"]
-    shifted = [b.name[len("MCH-"):] for b in arm.data.bones if b.name.startswith("MCH-")]
-    assert shifted and {b.name for b in helpers.bones} == {f"{p}{j}" for j in shifted for p in ("MCH-", "DEF-")}
-    assert {b.name for b in joints.bones} == {"root", "neck", "jaw", "left_eye", "right_eye", "expressions"}
-    assert not helpers.is_visible and joints.is_visible and all(b.hide_select for b in helpers.bones)
+    shifted = [b.name[len("MCH-") :] for b in arm.data.bones if b.name.startswith("MCH-")]
+    assert shifted and {b.name for b in helpers.bones} == {
+        f"{p}{j}" for j in shifted for p in ("MCH-", "DEF-")
+    }
+    assert {b.name for b in joints.bones} == {
+        "root",
+        "neck",
+        "jaw",
+        "left_eye",
+        "right_eye",
+        "expressions",
+    }
+    assert (
+        not helpers.is_visible and joints.is_visible and all(b.hide_select for b in helpers.bones)
+    )
     # a joint the expression moves deforms through its deform bone (-dJ below the control)
-    assert [g.name for g in mesh.vertex_groups] == [f"DEF-{j}" if j in shifted else j
-                                                    for j in ("root", "neck", "jaw", "left_eye", "right_eye")]
+    assert [g.name for g in mesh.vertex_groups] == [
+        f"DEF-{j}" if j in shifted else j for j in ("root", "neck", "jaw", "left_eye", "right_eye")
+    ]
     assert {b.name for b in arm.data.bones if b.use_deform} == {g.name for g in mesh.vertex_groups}
     assert mesh.modifiers[0].type == "ARMATURE" and mesh.parent == arm
     assert tuple(round(a, 6) for a in arm.rotation_euler) == (round(np.pi / 2, 6), 0.0, 0.0)
-    assert np.allclose(np.array([v.co for v in mesh.data.vertices[:10]]), avatar.rig["v_template"][:10], atol=1e-7)
+    assert np.allclose(
+        np.array([v.co for v in mesh.data.vertices[:10]]), avatar.rig["v_template"][:10], atol=1e-7
+    )
     assert mesh["diffhead_prompt"] == "a zombie" and arm["diffhead_format_version"] == 1
-    drivers = list(mesh.data.shape_keys.animation_data.drivers) + list(arm.animation_data.drivers if arm.animation_data else [])
-    not_simple = [(fc.data_path, fc.driver.expression) for fc in drivers
-                  if fc.driver.type != "SUM" and not fc.driver.is_simple_expression]
+    drivers = list(mesh.data.shape_keys.animation_data.drivers) + list(
+        arm.animation_data.drivers if arm.animation_data else []
+    )
+    not_simple = [
+        (fc.data_path, fc.driver.expression)
+        for fc in drivers
+        if fc.driver.type != "SUM" and not fc.driver.is_simple_expression
+    ]
     assert drivers and not not_simple  # they must evaluate with auto-run Python scripts off
     # every driver's F-curve passes the driver's value through (bpy 5.0's driver_add() keys snap
     # values in (0, 1e-4] to 0; 4.x's Generator modifier is the identity but removed too)
     assert not [fc.data_path for fc in drivers if len(fc.keyframe_points) or len(fc.modifiers)]
     rng = np.random.default_rng(0)
     worst = 0.0
-    scales = [(1.5, 0.4)] * 4 + [(1e-3, 1e-3), (1e-5, 1e-4)]  # large faces, and small values (the snap)
+    scales = [(1.5, 0.4)] * 4 + [
+        (1e-3, 1e-3),
+        (1e-5, 1e-4),
+    ]  # large faces, and small values (the snap)
     for expression_scale, pose_scale in scales:
         expression = rng.normal(size=E) * expression_scale
         pose = rng.normal(size=(5, 3)) * pose_scale
         blender_vertices = _evaluated(bpy, arm, mesh, expression, pose)
         worst = max(worst, np.abs(blender_vertices - avatar.vertices(expression, pose)).max())
-    print(f"Blender {bpy.app.version_string} rig vs bundle articulation: max {worst:.2g} m over {len(scales)} random "
-          f"expressions and poses ({E} expression keys, 36 pose correctives)")
+    print(
+        f"Blender {bpy.app.version_string} rig vs bundle articulation: max {worst:.2g} m over {len(scales)} random "
+        f"expressions and poses ({E} expression keys, 36 pose correctives)"
+    )
     assert worst < 1e-6
 
 
@@ -69,10 +97,20 @@ def test_broken_bundle_is_reported_and_leaves_the_scene_alone(blender, smoke_bun
     meta = json.loads((broken / "avatar.json").read_text())
     meta["version"] = 42
     (broken / "avatar.json").write_text(json.dumps(meta))
-    before = (len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.materials), len(bpy.data.armatures))
+    before = (
+        len(bpy.data.objects),
+        len(bpy.data.meshes),
+        len(bpy.data.materials),
+        len(bpy.data.armatures),
+    )
     with pytest.raises(RuntimeError, match="version 42"):
         bpy.ops.diffhead.import_avatar(directory=str(broken))
-    assert (len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.materials), len(bpy.data.armatures)) == before
+    assert (
+        len(bpy.data.objects),
+        len(bpy.data.meshes),
+        len(bpy.data.materials),
+        len(bpy.data.armatures),
+    ) == before
 
 
 def test_latent_only_bundle_gets_the_linear_texture(blender, smoke_bundle, tmp_path):
@@ -133,7 +171,9 @@ def _texture(mesh):
     return next(n for n in mesh.active_material.node_tree.nodes if n.type == "TEX_IMAGE").image
 
 
-def test_the_texture_is_packed_so_moving_the_bundle_changes_nothing(blender, smoke_bundle, tmp_path):
+def test_the_texture_is_packed_so_moving_the_bundle_changes_nothing(
+    blender, smoke_bundle, tmp_path
+):
     """Packed by default: after the bundle is gone, the saved .blend still has the texture, its
     pixels the bundle's PNG; with Pack Texture off the image links the bundle's file."""
     from PIL import Image
@@ -141,7 +181,9 @@ def test_the_texture_is_packed_so_moving_the_bundle_changes_nothing(blender, smo
     bpy = blender
     moved = tmp_path / "moved"
     shutil.copytree(smoke_bundle, moved)
-    want = np.asarray(Image.open(smoke_bundle / "texture.png").convert("RGB"), np.float64)[::-1] / 255
+    want = (
+        np.asarray(Image.open(smoke_bundle / "texture.png").convert("RGB"), np.float64)[::-1] / 255
+    )
     _, _, mesh = import_avatar(bpy, moved)
     assert _texture(mesh).packed_file is not None
     assert bytes(_texture(mesh).packed_file.data) == (smoke_bundle / "texture.png").read_bytes()
@@ -156,18 +198,38 @@ def test_the_texture_is_packed_so_moving_the_bundle_changes_nothing(blender, smo
     image.pixels.foreach_get(pixels)
     assert np.abs(pixels.reshape(h, w, 4)[..., :3] - want).max() < 1e-6
     bpy.ops.wm.read_homefile(use_empty=True)
-    assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle), pack_images=False) == {"FINISHED"}
+    assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle), pack_images=False) == {
+        "FINISHED"
+    }
     image = _texture(next(o for o in bpy.data.objects if o.type == "MESH" and o.parent is not None))
-    assert image.packed_file is None and Path(bpy.path.abspath(image.filepath)) == smoke_bundle / "texture.png"
+    assert (
+        image.packed_file is None
+        and Path(bpy.path.abspath(image.filepath)) == smoke_bundle / "texture.png"
+    )
 
 
 def _counts(bpy):
-    return {kind: len(getattr(bpy.data, kind)) for kind in
-            ("objects", "meshes", "armatures", "materials", "images", "collections", "actions", "shape_keys")}
+    return {
+        kind: len(getattr(bpy.data, kind))
+        for kind in (
+            "objects",
+            "meshes",
+            "armatures",
+            "materials",
+            "images",
+            "collections",
+            "actions",
+            "shape_keys",
+        )
+    }
 
 
-@pytest.mark.parametrize("where", ["helper_bone", "_add_vertex_groups", "_add_shape_keys", "_add_joint_offset_drivers"])
-def test_a_failure_midway_leaves_the_scene_exactly_as_it_was(blender, smoke_bundle, monkeypatch, where):
+@pytest.mark.parametrize(
+    "where", ["helper_bone", "_add_vertex_groups", "_add_shape_keys", "_add_joint_offset_drivers"]
+)
+def test_a_failure_midway_leaves_the_scene_exactly_as_it_was(
+    blender, smoke_bundle, monkeypatch, where
+):
     """Any exception while building (here injected: in Edit Mode while the bones are made, after
     the mesh, midway through the drivers) removes everything the import made and gives back the
     mode, the active object and the selection; the next import works."""
@@ -185,24 +247,37 @@ def test_a_failure_midway_leaves_the_scene_exactly_as_it_was(blender, smoke_bund
         raise RuntimeError(f"injected failure in {where}")
 
     monkeypatch.setattr(build, where, fail)
-    with pytest.raises(RuntimeError, match=f"failed, the scene is unchanged: RuntimeError: injected failure in {where}"):
+    with pytest.raises(
+        RuntimeError,
+        match=f"failed, the scene is unchanged: RuntimeError: injected failure in {where}",
+    ):
         bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle))
     assert calls and _counts(bpy) == before and bpy.context.mode == mode
-    assert bpy.context.view_layer.objects.active == user and list(bpy.context.selected_objects) == [user]
+    assert bpy.context.view_layer.objects.active == user and list(bpy.context.selected_objects) == [
+        user
+    ]
     monkeypatch.undo()
     bpy.ops.object.mode_set(mode="OBJECT")
     assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle)) == {"FINISHED"}
-    assert _counts(bpy)["objects"] == before["objects"] + 2 + 6  # the rig, the head, the six controls' widgets
+    assert (
+        _counts(bpy)["objects"] == before["objects"] + 2 + 6
+    )  # the rig, the head, the six controls' widgets
 
 
 def test_objects_go_into_a_collection_of_their_own_in_the_active_one(blender, smoke_bundle):
     bpy = blender
     target = bpy.data.collections.new("characters")
     bpy.context.scene.collection.children.link(target)
-    bpy.context.view_layer.active_layer_collection = bpy.context.view_layer.layer_collection.children["characters"]
+    bpy.context.view_layer.active_layer_collection = (
+        bpy.context.view_layer.layer_collection.children["characters"]
+    )
     _, arm, mesh = import_avatar(bpy, smoke_bundle)
     (own,) = target.children
-    assert own.name == "a_zombie" and set(own.objects) == {arm, mesh} and not bpy.context.scene.collection.objects
+    assert (
+        own.name == "a_zombie"
+        and set(own.objects) == {arm, mesh}
+        and not bpy.context.scene.collection.objects
+    )
 
 
 def test_a_linked_avatar_is_animated_through_a_library_override(blender, smoke_bundle, tmp_path):
@@ -233,8 +308,14 @@ def test_a_linked_avatar_is_animated_through_a_library_override(blender, smoke_b
     assert np.abs(posed - rest).max() > 1e-3
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
     bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "shot.blend"))
-    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o.override_library is not None)
-    mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None and o.parent is not None)
+    arm = next(
+        o for o in bpy.data.objects if o.type == "ARMATURE" and o.override_library is not None
+    )
+    mesh = next(
+        o
+        for o in bpy.data.objects
+        if o.type == "MESH" and o.override_library is not None and o.parent is not None
+    )
     assert list(arm.pose.bones["expressions"]["diffhead_expression"])[:2] == [2.0, -1.0]
     assert np.abs(_world_vertices(bpy, mesh) - posed).max() < 1e-6
 
@@ -246,7 +327,10 @@ def _world_vertices(bpy, obj):
     try:
         co = np.zeros(3 * len(mesh.vertices))
         mesh.vertices.foreach_get("co", co)
-        return co.reshape(-1, 3) @ np.array(evaluated.matrix_world)[:3, :3].T + np.array(evaluated.matrix_world)[:3, 3]
+        return (
+            co.reshape(-1, 3) @ np.array(evaluated.matrix_world)[:3, :3].T
+            + np.array(evaluated.matrix_world)[:3, 3]
+        )
     finally:
         evaluated.to_mesh_clear()
 
@@ -264,10 +348,18 @@ def test_expressions_beyond_ten_are_not_clamped(blender, smoke_bundle):
     for k, value in ((0, 12.0), (1, -25.0), (0, 60.0), (2, -99.0)):
         expression = np.zeros(E)
         expression[k] = value
-        worst = max(worst, np.abs(_evaluated(bpy, arm, mesh, expression, pose) - avatar.vertices(expression, pose)).max())
+        worst = max(
+            worst,
+            np.abs(
+                _evaluated(bpy, arm, mesh, expression, pose) - avatar.vertices(expression, pose)
+            ).max(),
+        )
     print(f"expressions 12, -25, 60, -99: rig vs bundle max {worst:.2g} m")
     assert worst < 1e-6
-    assert arm.pose.bones["expressions"].id_properties_ui("diffhead_expression").as_dict()["max"] >= 100
+    assert (
+        arm.pose.bones["expressions"].id_properties_ui("diffhead_expression").as_dict()["max"]
+        >= 100
+    )
 
 
 @pytest.mark.parametrize("topology", ["stand-in", "real FLAME"])
@@ -281,26 +373,37 @@ def test_the_joints_are_controls_an_animator_can_see_and_pick(blender, request, 
     else:
         from tests.blender_addon.engine_reference import write_head_arrays_bundle
 
-        bundle = write_head_arrays_bundle(request.getfixturevalue("flame_partial_arrays"), tmp_path / "real")
+        bundle = write_head_arrays_bundle(
+            request.getfixturevalue("flame_partial_arrays"), tmp_path / "real"
+        )
     bpy = blender
     _, arm, mesh = import_avatar(bpy, bundle)
     avatar = load_avatar(bundle)
     assert arm.show_in_front
-    joints = avatar.rig["J_regressor"].astype(np.float64) @ avatar.rig["v_template"].astype(np.float64)
+    joints = avatar.rig["J_regressor"].astype(np.float64) @ avatar.rig["v_template"].astype(
+        np.float64
+    )
     for j, name in enumerate(("root", "neck", "jaw", "left_eye", "right_eye")):
         pb = arm.pose.bones[name]
         shape = pb.custom_shape
         assert shape is not None and shape.type == "MESH" and not pb.use_custom_shape_bone_size
         assert pb.bone.color.palette != "DEFAULT" and not pb.bone.hide_select
         assert all(c.hide_viewport and c.hide_render for c in shape.users_collection)
-        points = np.array([v.co for v in shape.data.vertices]) + joints[j]  # bone space = FLAME's axes here
+        points = (
+            np.array([v.co for v in shape.data.vertices]) + joints[j]
+        )  # bone space = FLAME's axes here
         if name == "jaw":
             v = avatar.rig["v_template"].astype(np.float64)
             jaw_mesh = v[avatar.rig["weights"][:, 2] > 0.5]
-            below = jaw_mesh[jaw_mesh[:, 1] < joints[2, 1] - 0.03]  # the jaw under its joint, the throat included
+            below = jaw_mesh[
+                jaw_mesh[:, 1] < joints[2, 1] - 0.03
+            ]  # the jaw under its joint, the throat included
             chin = below[np.argmax(below[:, 2])]  # its most forward point
             assert np.linalg.norm(points - chin, axis=1).min() < 0.015
         if name.endswith("_eye"):
             assert points[:, 2].min() > joints[j, 2]  # in front of the eyeball's centre
     driven = [b for b in arm.data.bones if b.name.startswith(("MCH-", "DEF-"))]
-    assert all(b.hide_select for b in driven) and not arm.data.collections["diffhead helpers"].is_visible
+    assert (
+        all(b.hide_select for b in driven)
+        and not arm.data.collections["diffhead helpers"].is_visible
+    )
