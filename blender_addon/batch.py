@@ -169,7 +169,6 @@ def render_png(bpy, path: str, expression=None, pose=None, size: int = 512) -> N
     import numpy as np
 
     from .file_checks import verify_png
-
     from .rig.animation import find_rig, get_expression, set_pose
 
     rig = next(find_rig(o) for o in bpy.data.objects if find_rig(o) is not None)

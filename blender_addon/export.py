@@ -50,8 +50,8 @@ import bpy
 
 from .export_context import acting_on, in_object_mode
 from .file_checks import (
-    ExportError,
     Expected,
+    ExportError,
     fbx_summary,
     nonempty,
     referenced,
@@ -293,7 +293,7 @@ def companion_path(out: Path, suffix: str, ours: set[Path], taken: set[Path] = f
     raise ExportError(f"{out.parent}: no free name for {out.stem}{suffix} (tried 999)")
 
 
-def material_images(mesh_obj) -> dict[str, "bpy.types.Image"]:
+def material_images(mesh_obj) -> dict[str, bpy.types.Image]:
     """Material name -> its base-colour image (the image node feeding Base Color, else the first)."""
     images = {}
     for slot in mesh_obj.material_slots:
@@ -353,7 +353,7 @@ def _write_obj(out: Path, mesh_obj) -> list[Path]:
     mtl = companion_path(out, ".mtl", ours)
     images = material_images(mesh_obj)
     textures: dict[str, Path] = {}
-    for k, (material, image) in enumerate(sorted(images.items())):
+    for k, material in enumerate(sorted(images)):
         suffix = "_texture.png" if k == 0 else f"_texture{k + 1}.png"
         textures[material] = companion_path(out, suffix, ours, set(textures.values()))
     tmp, tmp_mtl = _partial(out, ".obj"), _partial(out, ".mtl")

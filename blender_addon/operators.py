@@ -182,8 +182,8 @@ class DIFFHEAD_OT_import_sequence(_OnAvatar, bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
-        from .rig.animation import find_rig, keyframe_sequence
         from .diffhead_formats.sequence import load_sequence
+        from .rig.animation import find_rig, keyframe_sequence
 
         rig = find_rig(context.object)
         if rig is None:
@@ -354,8 +354,8 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
         return False
 
     def execute(self, context):
-        from .rig.animation import avatar_mesh, find_rig
         from .export import check_replaceable, export_avatar, export_target
+        from .rig.animation import avatar_mesh, find_rig
 
         rig = find_rig(context.object)
         mesh = avatar_mesh(rig)

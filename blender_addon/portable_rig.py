@@ -28,12 +28,12 @@ from .names import (
     EXPRESSION_PROPERTY,
     JOINT_NAMES,
     POSE_KEY_PREFIX,
+    deform_bone,
     expression_key,
     is_driven_bone,
     joint_shift_piece_property,
     joint_shift_property,
     pose_key,
-    deform_bone,
 )
 from .rig import drivers_math
 from .rig.animation import (

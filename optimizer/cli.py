@@ -459,6 +459,7 @@ def _decoder(model: str | None, bundle, device: str):
 def _cmd_render(args: argparse.Namespace) -> int:
     from diffhead_formats.bundle import read_bundle
     from diffhead_formats.sequence import load_sequence
+
     from .bundle.renders import BundleViews, sequence_views, turntable_views
     from .device import resolve_device
     from .video import VideoConfig, check_video_targets, render_frames, write_video
@@ -499,8 +500,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from .evaluate.run import EvaluateConfig, check_report_targets, evaluate, write_report
     from .device import resolve_device
+    from .evaluate.run import EvaluateConfig, check_report_targets, evaluate, write_report
 
     check_report_targets(args.json, args.markdown, args.overwrite)  # before anything loads
     config = EvaluateConfig(
@@ -677,6 +678,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv is None:  # the command line itself (not a caller's in-process use, whose handlers stay)
         stop_like_ctrl_c()
     from diffhead_formats.bundle import BundleError
+
     from .guidance.loading import ModelLoadError
     from .head import HeadFileError, UnsafePickleError
 

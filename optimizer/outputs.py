@@ -398,7 +398,7 @@ class OutputLock:
             "choose another --out"
         )
 
-    def acquire(self) -> "OutputLock":
+    def acquire(self) -> OutputLock:
         info = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "start": time.time()})
         try:
             import fcntl
@@ -474,7 +474,7 @@ class OutputLock:
                 os.close(self._fd)  # closing drops the flock
             self._fd = None
 
-    def __enter__(self) -> "OutputLock":
+    def __enter__(self) -> OutputLock:
         return self.acquire()
 
     def __exit__(self, *exc) -> None:

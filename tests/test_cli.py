@@ -39,7 +39,6 @@ def test_python_dash_m_and_demo(tmp_path):
     )
     assert result.returncode == 0, result.stderr
     from diffhead_formats.bundle import read_bundle
-
     from optimizer.demo import DEMO_NAME, DEMO_PROMPT
     from optimizer.toy_world.measure import face_colour
 

@@ -39,5 +39,5 @@ def avatar_folder_name(prompt: str, seed: int) -> str:
     """One avatar per folder: ``<slug>-<8 hex>``, the hex the start of SHA-256 of the exact
     prompt and seed. "a zombie" and "A Zombie!" share the slug but not the folder; the same
     prompt and seed always give the same folder (so Start / a batch rerun resumes or keeps it)."""
-    digest = hashlib.sha256(f"{prompt}\0{int(seed)}".encode("utf-8")).hexdigest()[:8]
+    digest = hashlib.sha256(f"{prompt}\0{int(seed)}".encode()).hexdigest()[:8]
     return f"{prompt_slug(prompt)}-{digest}"

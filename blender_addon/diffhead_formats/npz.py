@@ -19,8 +19,8 @@ import math
 import os
 import zipfile
 import zlib
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Callable, Mapping
 
 import numpy as np
 
@@ -158,7 +158,9 @@ def read_npz(
                     raise error(f"{path}: '{name}' is not a .npy array (a raw zip member)")
                 continue
             try:
-                arrays[name] = _read_member(lambda: zf.open(member), name, limit, check)
+                arrays[name] = _read_member(
+                    lambda member=member: zf.open(member), name, limit, check
+                )
             except _Refused as exc:
                 raise error(f"{path}: {exc}") from None
             except _READ_ERRORS as exc:

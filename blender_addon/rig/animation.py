@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import drivers_math
 from ..diffhead_formats.sequence import MAX_FRAMES, FlameSequence
 from ..names import (
     EXPRESSION_PROPERTY,
@@ -13,6 +12,7 @@ from ..names import (
     JOINT_PROPERTY,
     deform_bone,
 )
+from . import drivers_math
 
 
 def find_rig(obj):

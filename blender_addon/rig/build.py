@@ -31,8 +31,6 @@ import math
 import bpy
 import numpy as np
 
-from . import drivers_math
-from .controls import add_controls
 from ..diffhead_formats.bundle import Bundle, latent_to_rgb
 from ..diffhead_formats.constants import prompt_slug
 from ..names import (
@@ -57,6 +55,8 @@ from ..names import (
     joint_shift_property,
     pose_key,
 )
+from . import drivers_math
+from .controls import add_controls
 
 BONE_LENGTH = 0.01  # 1 cm, as the official FLAME add-on
 EXPRESSION_SLIDER = 3.0  # soft range of the expression sliders
@@ -247,7 +247,7 @@ def _rotation_variables(driver, arm_obj, bone: str) -> None:
     """The bone's evaluated local rotation as a quaternion ``w x y z`` (``TRANSFORMS`` in its
     transform space: any rotation mode, constraints included; issue 27 #3 and #7: the raw
     ``rotation_quaternion`` these read before ignored Euler modes and constraints)."""
-    for c, name in enumerate("wxyz"):
+    for name in "wxyz":
         var = driver.variables.new()
         var.name = name
         var.type = "TRANSFORMS"

@@ -12,7 +12,7 @@ import socket
 import sys
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from diffhead_formats.child import OptimiserProcess, optimiser_command
 from diffhead_formats.layout import CHECKPOINT_FILE, is_bundle_of, run_folder

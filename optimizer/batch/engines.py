@@ -32,8 +32,8 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from diffhead_formats.layout import MANIFEST_FILE, is_bundle_of
 from diffhead_formats.processes import stop_signals
@@ -165,7 +165,7 @@ class _StopOnSignal:
             raise KeyboardInterrupt
         self.signum = signum
 
-    def __enter__(self) -> "_StopOnSignal":
+    def __enter__(self) -> _StopOnSignal:
         if threading.current_thread() is threading.main_thread():
             self._previous = {s: signal.signal(s, self._handle) for s in stop_signals()}
         return self
@@ -214,7 +214,7 @@ class _LocalEngine:
     def __init__(self, settings: BatchSettings) -> None:
         self.settings = settings
 
-    def __enter__(self) -> "_LocalEngine":
+    def __enter__(self) -> _LocalEngine:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -226,7 +226,7 @@ class _LocalEngine:
                 _start(manifest, i)
                 result = run_avatar(
                     jobs[i],
-                    on_event=lambda event: progress.iteration(i, event),
+                    on_event=lambda event, i=i: progress.iteration(i, event),
                     should_stop=lambda: stop.requested,
                 )
                 if not _record(manifest, i, result, self.settings.max_retries, stop.requested):
@@ -291,7 +291,7 @@ class _RayEngine:
         self.started_here = False
         self.demand: dict[str, float] = {}
 
-    def __enter__(self) -> "_RayEngine":
+    def __enter__(self) -> _RayEngine:
         try:
             import ray
         except ImportError:

@@ -38,7 +38,7 @@ class Manifest:
     @classmethod
     def for_rows(
         cls, path: Path, rows: list[BatchRow], folders: list[str], settings: dict[str, Any]
-    ) -> "Manifest":
+    ) -> Manifest:
         """Entries for ``rows``, carried over from an existing manifest where a row is the same."""
         earlier = {Entry(**e).key: e for e in read_rows(path)} if path.is_file() else {}
         entries = []

@@ -24,8 +24,8 @@ from pathlib import Path
 from typing import Any
 
 from diffhead_formats.constants import avatar_folder_name, prompt_slug
-from diffhead_formats.manifest import row_key
 from diffhead_formats.jsontext import loads as json_loads
+from diffhead_formats.manifest import row_key
 
 __all__ = ["BatchRow", "MAX_ROWS", "MAX_SEED", "read_rows", "row_folder_names", "set_arguments"]
 

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
 from diffhead_formats import layout
 
 from ..torch_files import load_failure, load_plain

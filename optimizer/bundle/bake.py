@@ -13,7 +13,7 @@ the baked texture matches the decoded images (PSNR on covered pixels).
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch

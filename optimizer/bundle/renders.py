@@ -18,16 +18,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from diffhead_formats.bundle import Bundle
+
 from ..guidance.latent import rgb_to_latents_linear
 from ..head.lbs import lbs
 from ..render import RenderConfig, Renderer, downsample
-from diffhead_formats.bundle import Bundle
 
 __all__ = ["View", "BundleViews", "turntable_views", "sequence_views", "noise_backgrounds"]
 

@@ -19,7 +19,7 @@ reported as not measured, with the command that installs it.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch

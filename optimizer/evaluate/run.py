@@ -23,18 +23,19 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import torch
 from torch import Tensor
 
-from ..atomic import atomic_write
 from diffhead_formats.bundle import read_bundle
 from diffhead_formats.jsontext import loads as json_loads
+
+from ..atomic import atomic_write
 from ..bundle.renders import BundleViews, View, noise_backgrounds
-from .prompts import GALLERY_FILE, GALLERY_SEED, PREFIX, candidate_prompts, prefixed
 from .landmarks import embedding_of, face_mesh_detector, geometry_embedding, landmark_alignment
+from .prompts import GALLERY_FILE, GALLERY_SEED, PREFIX, candidate_prompts, prefixed
 from .r_precision import r_precision
 
 __all__ = ["EvaluateConfig", "evaluate", "markdown_table", "write_report"]
@@ -144,6 +145,7 @@ def evaluate(
     from tqdm import tqdm
 
     from diffhead_formats.sequence import load_sequence
+
     from ..guidance.clip import ClipEmbedder
 
     loaded = [read_bundle(b) for b in bundles]  # every bundle checked before any model loads

@@ -12,8 +12,9 @@ from __future__ import annotations
 import functools
 import os
 import socket
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, TypeVar
+from typing import TypeVar
 from urllib.parse import urlsplit
 
 __all__ = [
@@ -61,7 +62,7 @@ def check_model_folder(source: str, required: tuple[str, ...], kind: str) -> Pat
 HUB_CONNECT_TIMEOUT_S = 3.0
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def hub_reachable(endpoint: str, timeout: float = HUB_CONNECT_TIMEOUT_S) -> bool:
     """Does a TCP connection to ``endpoint`` (the hub's URL) open within ``timeout``? Asked
     once per process and endpoint."""

@@ -88,7 +88,7 @@ class PromptProcessor:
     perp_neg: float = 0.0
 
     @classmethod
-    def from_config(cls, config) -> "PromptProcessor":
+    def from_config(cls, config) -> PromptProcessor:
         """From a :class:`~optimizer.train.config.TrainConfig`: its prompt, ``run.view_prompts``
         and ``guidance.perp_neg``."""
         return cls(config.prompt, bool(config.run.view_prompts), float(config.guidance.perp_neg))

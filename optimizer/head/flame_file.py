@@ -27,8 +27,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -120,10 +121,10 @@ class HeadArrays:
     def num_vertices(self) -> int:
         return int(self.v_template.shape[0])
 
-    def replace(self, **changes: Any) -> "HeadArrays":
+    def replace(self, **changes: Any) -> HeadArrays:
         return dataclasses.replace(self, **changes)
 
-    def validate(self) -> "HeadArrays":
+    def validate(self) -> HeadArrays:
         """Check shapes, index ranges and finiteness; raise :class:`HeadFileError` naming the key."""
         src = self.source or "head model"
         V = self.v_template.shape[0] if self.v_template.ndim == 2 else -1

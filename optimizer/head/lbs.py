@@ -13,7 +13,7 @@ Shapes use ``B`` batch, ``V`` vertices, ``J`` joints, ``K`` blend-shape componen
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor

@@ -20,7 +20,7 @@ def read_obj(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarra
     """``(v (V, 3), f (F, 3), vt (T, 2), ft (F, 3))`` from a triangle OBJ with ``f v/vt`` faces
     (indices 0-based; ``vt``/``ft`` empty when the file has no UVs)."""
     v, vt, f, ft = [], [], [], []
-    with open(path, "r", encoding="utf-8", errors="replace") as fh:
+    with open(path, encoding="utf-8", errors="replace") as fh:
         for lineno, line in enumerate(fh, 1):
             parts = line.split()
             if not parts:

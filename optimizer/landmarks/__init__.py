@@ -8,8 +8,8 @@ buffer hides, and drawing MediaPipe's face-mesh contours in their colours.
 """
 
 from .annotation import (
-    CONNECTIONS,
     COLOURS,
+    CONNECTIONS,
     Drawing,
     LandmarkAnnotator,
     draw_annotation,

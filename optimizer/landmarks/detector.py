@@ -210,7 +210,7 @@ class FaceMeshDetector:
             process.stdout.close()
         self._log.close()
 
-    def __enter__(self) -> "FaceMeshDetector":
+    def __enter__(self) -> FaceMeshDetector:
         return self
 
     def __exit__(self, *exc) -> None:

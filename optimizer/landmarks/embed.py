@@ -33,7 +33,7 @@ import torch
 
 from ..render.camera import Camera
 from ..render.rasterize import Fragments
-from ..render.renderer import Renderer, RenderConfig
+from ..render.renderer import RenderConfig, Renderer
 from .annotation import CONNECTIONS, project_landmarks
 from .detector import NUM_MESH_LANDMARKS
 

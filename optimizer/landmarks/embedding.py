@@ -49,7 +49,7 @@ class LandmarkEmbedding:
 
     def retarget(
         self, source_rest: np.ndarray, target_rest: np.ndarray, tolerance: float = 1e-7
-    ) -> "LandmarkEmbedding":
+    ) -> LandmarkEmbedding:
         """The same landmarks on another mesh that holds the source's triangle corners at the same
         rest positions (``(V_source, 3)``, ``(V_target, 3)``, metres); ``ValueError`` when one is missing."""
         from scipy.spatial import cKDTree
@@ -70,7 +70,7 @@ class LandmarkEmbedding:
 
     def with_pupils(
         self, rest: np.ndarray, eyeballs: np.ndarray, labels: np.ndarray
-    ) -> "LandmarkEmbedding":
+    ) -> LandmarkEmbedding:
         """Add MediaPipe's iris centres: per eyeball component (``labels`` of the ``eyeballs``
         vertices), the front-most (+Z) vertex at rest; right = the one at -X."""
         points = []

@@ -41,8 +41,8 @@ import resource
 import statistics
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import torch
 from torch import Tensor
@@ -156,8 +156,8 @@ def bench_guidance(
     through the public path); ``"sd15"`` a random-weight UNet of SD 1.5's architecture (no
     download: the same speed as the real model), in the dtype the guidance would use.
     """
-    from ..guidance.offline_models import sd15_unet, sd_alphas_cumprod, write_tiny_stable_diffusion
     from ..device import resolve_dtype
+    from ..guidance.offline_models import sd15_unet, sd_alphas_cumprod, write_tiny_stable_diffusion
     from ..guidance.sds import (
         GuidanceConfig,
         StableDiffusionGuidance,
@@ -198,7 +198,7 @@ def bench_guidance(
     return {
         "device": device_description(device),
         "model": "tiny offline SD" if size == "tiny" else "SD 1.5 architecture, random weights",
-        "dtype": str(getattr(predictor, "unet").dtype),
+        "dtype": str(predictor.unet.dtype),
         "batch": batch,
         "ms": {
             "unet_cfg_pass": _time(unet_pass, device, repeats),
@@ -465,7 +465,7 @@ def bench_iteration(
         dual = [i for i in iterations if schedule.geometry_step(i) is not None]
         refreshes = sum(1 for i in dual if schedule.refresh_masks(i))
         # the mask refresh: decoded neutral views, segmented (models loaded first, not timed)
-        trainer.segmenter, trainer.guidance.vae
+        _ = (trainer.segmenter, trainer.guidance.vae)  # lazy properties: loading them is not timed
         if device.type == "cuda":
             trainer.refresh_masks()  # warm-up: kernel selection, allocator (too slow to repeat on a CPU)
         refresh_s = _seconds(trainer.refresh_masks, device)

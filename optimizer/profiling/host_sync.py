@@ -141,7 +141,7 @@ _ATEN_INDEXING = (
 class _OperatorAudit(TorchDispatchMode):
     """The dispatch layer of :class:`HostSyncAudit` (module docstring)."""
 
-    def __init__(self, owner: "HostSyncAudit") -> None:
+    def __init__(self, owner: HostSyncAudit) -> None:
         super().__init__()
         self.owner = owner
 

@@ -45,11 +45,11 @@ class BackgroundDraw:
     phase: Tensor  # (B, 2) long
     checker: Tensor  # (B,) bool: checkerboard (else uniform colour_a)
 
-    def __getitem__(self, index) -> "BackgroundDraw":
+    def __getitem__(self, index) -> BackgroundDraw:
         """The backgrounds at ``index`` (a slice or an index tensor)."""
         return BackgroundDraw(*(getattr(self, f.name)[index] for f in dataclasses.fields(self)))
 
-    def to(self, device) -> "BackgroundDraw":
+    def to(self, device) -> BackgroundDraw:
         """On ``device`` without waiting for it (pinned, asynchronous copies on CUDA)."""
         return BackgroundDraw(
             *(upload(getattr(self, f.name), torch.device(device)) for f in dataclasses.fields(self))

@@ -17,7 +17,7 @@ Frames and conventions (used everywhere in ``optimizer.render``):
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor
@@ -87,7 +87,7 @@ class Camera:
         zfar: float = 10.0,
         dtype: torch.dtype = torch.float32,
         device: torch.device | str | None = None,
-    ) -> "Camera":
+    ) -> Camera:
         """Cameras on an orbit around ``target`` (module docstring); scalars broadcast to the batch."""
         a, e, r, fov_t = (_as_batch(x, dtype, device) for x in (azimuth, elevation, radius, fov))
         B = max(len(a), len(e), len(r), len(fov_t))
@@ -116,7 +116,7 @@ class Camera:
         """World to clip ``(B, 4, 4)``."""
         return self.projection @ self.view
 
-    def to(self, device=None, dtype=None) -> "Camera":
+    def to(self, device=None, dtype=None) -> Camera:
         """On ``device`` (from the host without waiting: :func:`~optimizer.device.upload`)."""
 
         def move(m: Tensor) -> Tensor:
@@ -125,7 +125,7 @@ class Camera:
 
         return dataclasses.replace(self, view=move(self.view), projection=move(self.projection))
 
-    def __getitem__(self, index) -> "Camera":
+    def __getitem__(self, index) -> Camera:
         return dataclasses.replace(
             self,
             view=self.view[index].reshape(-1, 4, 4),

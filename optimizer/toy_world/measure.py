@@ -35,6 +35,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+
 from diffhead_formats.child import optimiser_command
 from diffhead_formats.layout import CHECKPOINT_FILE, META_FILE, run_folder
 
@@ -269,6 +270,7 @@ def crown_height(bundle_folder: str | Path) -> float:
     """Metres of the bundle's highest point (eyeballs excluded) above the stand-in template's
     own crown."""
     from diffhead_formats.bundle import read_bundle
+
     from ..head.regions import derive_regions
 
     b = read_bundle(bundle_folder)
@@ -477,6 +479,7 @@ def views_strip(
     import torch
 
     from diffhead_formats.bundle import read_bundle
+
     from ..bundle.renders import BundleViews, View
 
     b = read_bundle(bundle_folder)

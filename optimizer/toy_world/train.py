@@ -46,8 +46,8 @@ import math
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import torch
 import torch.nn.functional as F
@@ -135,7 +135,7 @@ class TrainConfig:
             )
 
     @classmethod
-    def for_minutes(cls, minutes: float, **changes) -> "TrainConfig":
+    def for_minutes(cls, minutes: float, **changes) -> TrainConfig:
         """Step counts that take about ``minutes`` at :data:`STEP_SECONDS`: the images first,
         then a tenth of the rest for CLIP, and of what is left a quarter for the VAE and
         three quarters for the UNet."""

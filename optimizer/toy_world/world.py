@@ -34,8 +34,8 @@ from ..head.flame_file import HeadArrays, arrays_from_mapping
 from ..head.model import HeadModel
 from ..head.regions import derive_regions
 from ..render import (
-    Renderer,
     RenderConfig,
+    Renderer,
     ShadingConfig,
     composite,
     downsample,

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
 from diffhead_formats.layout import CHECKPOINT_FILE, run_folder
 
 from ..atomic import atomic_write

@@ -437,7 +437,7 @@ class TrainConfig:
     run: RunConfig = dataclasses.field(default_factory=RunConfig)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         d = dict(d)
         unknown = set(d) - set(_PARTS) - {"prompt", "preset"}
         if unknown:
@@ -618,7 +618,7 @@ def edit_config(
     keep: str | None = None,
     iterations: int | None = None,
     overrides=(),
-) -> "TrainConfig":
+) -> TrainConfig:
     """``diffhead edit``'s config: the source bundle's resolved config ``source`` (its head model,
     template, sizes, seed) with the new ``prompt``, starting from ``avatar_state``, ``keep``'s
     settings (:data:`KEEP_SETTINGS`), then ``overrides``; ``iterations`` default

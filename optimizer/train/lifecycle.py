@@ -10,8 +10,8 @@ import os
 import signal
 import sys
 import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Callable, Iterator
 
 from diffhead_formats.processes import stop_signals
 from diffhead_formats.protocol import event_line

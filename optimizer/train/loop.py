@@ -30,15 +30,16 @@ import dataclasses
 import os
 import signal
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from diffhead_formats.protocol import DONE, NOTE, PROGRESS, ROLLBACK
 from diffhead_formats.layout import CHECKPOINT_FILE, run_folder
+from diffhead_formats.protocol import DONE, NOTE, PROGRESS, ROLLBACK
 
 from ..avatar import Avatar
 from ..device import resolve_device, upload
@@ -47,6 +48,7 @@ from ..guidance.prompts import PromptProcessor
 from ..guidance.protocol import Guidance, RenderContext
 from ..head import load_head_model, prepare_template
 from ..head.flame_file import check_makes_bundle
+from ..landmarks import LandmarkAnnotator, template_embedding
 from ..outputs import RUN_MARKER, clean_run_dir, make_run_dir
 from ..render import (
     BackgroundDraw,
@@ -61,8 +63,9 @@ from ..render.rasterize import CandidateBudget
 from .checkpoint import CheckpointError, check_outputs, read_checkpoint, write_checkpoint
 from .config import TrainConfig
 from .guard import StepFlags
-from .losses import laplacian_loss, laplacian_matrix, offset_loss, prior_loss, segmentation_loss
 from .lifecycle import claim_outputs, handling_stop_signals
+from .losses import laplacian_loss, laplacian_matrix, offset_loss, prior_loss, segmentation_loss
+from .reference_views import decoded_views, preview_grid, segment_views, write_png
 from .sampling import (
     ExpressionSampler,
     load_sequence,
@@ -71,9 +74,7 @@ from .sampling import (
     sample_elevations,
 )
 from .schedule import Schedule
-from ..landmarks import LandmarkAnnotator, template_embedding
 from .state import SNAPSHOT_KEYS, RunState
-from .reference_views import decoded_views, preview_grid, segment_views, write_png
 
 __all__ = ["IterationDraw", "RenderContext", "Scene", "Trainer", "RunInterrupted"]
 
@@ -848,8 +849,8 @@ class Trainer:
 
     def write_bundle(self) -> Path:
         """Bake the texture, assemble the metadata and write the bundle (``optimizer/bundle/writer.py``)."""
-        from ..bundle.bake import bake_agreement, bake_texture
         from ..bundle.avatar_state import avatar_state
+        from ..bundle.bake import bake_agreement, bake_texture
         from ..bundle.writer import bundle_metadata, write_bundle
         from .plot import loss_plot
 

@@ -209,7 +209,7 @@ def dropped_sequence_json(data: bytes, name: str = "dropped.npz") -> bytes:
 
 # -- the HTTP server ------------------------------------------------------------------------------
 class _Handler(http.server.BaseHTTPRequestHandler):
-    server: "ViewerServer"
+    server: ViewerServer
     server_version = "diffhead-view"
 
     def log_message(self, format, *args):  # quiet: the terminal shows the URL, not every request

@@ -22,8 +22,8 @@ def test_the_device_recorded_is_the_one_the_run_used(tmp_path):
         + "\n".join(
             [
                 "import json",
-                f"print(json.dumps({{'event': 'progress', 'iteration': 1, 'total': 2, 'phase': 'texture', 'losses': {{}}, "
-                f"'it_per_s': 1.0, 'eta_s': 1.0, 'preview': None, 'device': 'cuda:1'}}), flush=True)",
+                "print(json.dumps({'event': 'progress', 'iteration': 1, 'total': 2, 'phase': 'texture', 'losses': {}, "
+                "'it_per_s': 1.0, 'eta_s': 1.0, 'preview': None, 'device': 'cuda:1'}), flush=True)",
                 f"print(json.dumps({{'event': 'done', 'iteration': 2, 'total': 2, 'bundle': {json.dumps(str(bundle))}, "
                 f"'device': 'cuda:1'}}), flush=True)",
             ]

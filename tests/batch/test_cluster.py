@@ -24,7 +24,6 @@ from pathlib import Path
 import pytest
 
 from diffhead_formats.bundle import read_bundle
-
 from tests.batch.helpers import ONE_THREAD, PROMPTS, same_bundle, smoke_args
 
 psutil = pytest.importorskip("psutil", reason="psutil comes with Ray")
@@ -64,7 +63,7 @@ def _ray_start(args: list[str], env: dict) -> subprocess.Popen:
     )
 
 
-def _raylet_of(node: subprocess.Popen, deadline: float) -> "psutil.Process":
+def _raylet_of(node: subprocess.Popen, deadline: float) -> psutil.Process:
     while time.monotonic() < deadline:
         if node.poll() is not None:
             raise RuntimeError(f"ray start exited with {node.returncode}")
@@ -170,7 +169,7 @@ def two_node_cluster():
         shutil.rmtree(temp, ignore_errors=True)
 
 
-def _runner_node(pid: int, raylet: "psutil.Process") -> bool:
+def _runner_node(pid: int, raylet: psutil.Process) -> bool:
     """The optimiser ``pid`` runs under ``raylet`` (optimiser -> Ray worker -> raylet)."""
     try:
         return raylet.pid in [p.pid for p in psutil.Process(pid).parents()]

@@ -14,8 +14,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from diffhead_formats.bundle import load_avatar
-from diffhead_formats.bundle import articulate
+from diffhead_formats.bundle import articulate, load_avatar
 
 JOINTS = ("root", "neck", "jaw", "left_eye", "right_eye")
 GLTF_VALIDATOR = "gltf-validator@2.0.0-dev.3.10"
@@ -576,7 +575,7 @@ def test_a_static_glb_driven_by_the_documented_formula_matches_smplx(
     J0 = rest_joints(avatar.rig)
     parents = [-1, 0, 1, 1, 1]
     # every node at the identity but the joints' rest translations; the inverse binds are T(-J0)
-    for i, node in enumerate(nodes):
+    for node in nodes:
         assert np.abs(np.array(node.get("rotation", [0, 0, 0, 1])) - [0, 0, 0, 1]).max() < 1e-7, (
             node
         )

@@ -15,9 +15,10 @@ REPO = Path(__file__).resolve().parents[2]
 
 def test_the_checks_import_without_bpy():
     probe = (
-        "import sys, types; addon = types.ModuleType('blender_addon'); addon.__path__ = [%r]; "
+        "import sys, types; addon = types.ModuleType('blender_addon'); "
+        f"addon.__path__ = [{str(REPO / 'blender_addon')!r}]; "
         "sys.modules['blender_addon'] = addon; import blender_addon.file_checks; "
-        "print('bpy' in sys.modules)" % str(REPO / "blender_addon")
+        "print('bpy' in sys.modules)"
     )
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=REPO)
     assert done.returncode == 0 and done.stdout.strip() == "False", done.stderr

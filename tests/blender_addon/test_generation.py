@@ -1,8 +1,8 @@
 """Generating from the UI (``blender_addon.generation`` and its operators): the panel's Start
 imports the result, and its Cancel shows saving until the checkpoint."""
 
-import sys
 import subprocess
+import sys
 import time
 
 import pytest
@@ -316,7 +316,6 @@ def test_quitting_mid_job_ends_the_child_and_exits(tmp_path):
     exit (bpy 4.5 would hang), which asks the child to stop without waiting (issue 27 #9); the
     child checkpoints and exits by itself."""
     pytest.importorskip("bpy")
-    import os
 
     from tests.blender_addon.helpers import STAND_IN
 
@@ -384,7 +383,7 @@ def test_a_finished_job_imports_as_its_own_undo_step_and_leaves_the_user_where_t
     bpy = blender
     from tests.blender_addon.helpers import user_object
 
-    user = user_object(bpy)
+    user_object(bpy)
     bpy.ops.ed.undo_push(message="the user's scene")
     bpy.ops.object.mode_set(mode="EDIT")
     job = _done_job_factory(tmp_path, smoke_bundle)(

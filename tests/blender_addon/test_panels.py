@@ -230,7 +230,7 @@ def test_the_scene_device_defers_to_the_preferences_with_a_real_item(blender, mo
     )
     monkeypatch.setattr(generation, "preferences", lambda context: prefs)
     for online in (True, False):
-        monkeypatch.setattr(generation, "online_access", lambda: online)
+        monkeypatch.setattr(generation, "online_access", lambda online=online: online)
         request = generation.build_request(blender.context)
         assert request.device == "cuda" and request.offline is (not online)
     s.device = "cpu"
@@ -238,7 +238,6 @@ def test_the_scene_device_defers_to_the_preferences_with_a_real_item(blender, mo
 
 
 def test_an_offline_request_starts_the_optimiser_offline(tmp_path):
-    import json
     import sys
 
     from blender_addon.jobs import GenerateRequest, OptimiserJob

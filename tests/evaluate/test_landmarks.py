@@ -54,12 +54,13 @@ def _project(points, views_of, views, size):
 
 def test_evaluate_reports_the_distance_to_a_detectors_landmarks(landmark_bundle, offline_models):
     """A detector that finds every landmark 3 px right and 4 px down of the rig's: 5 px."""
+    import torch
+
     from diffhead_formats.bundle import read_bundle
     from optimizer.bundle.renders import BundleViews
     from optimizer.evaluate.landmarks import embedding_of
     from optimizer.evaluate.run import sample_views
     from optimizer.landmarks import landmark_points
-    import torch
 
     config = EvaluateConfig(
         clip_models=[str(offline_models["clip"])], renders=4, size=96, texture="baked"
@@ -126,7 +127,6 @@ def painted_bundle(tiny_guidance, tmp_path):
     from diffhead_formats.bundle import read_bundle
     from optimizer.head.regions import derive_regions
     from optimizer.toy_world.texture import skin_texture, uv_surface
-
     from optimizer.train.loop import Trainer
     from tests.train.helpers import smoke_config
 

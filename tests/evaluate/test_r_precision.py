@@ -1,11 +1,10 @@
-import pytest
-import torch
-
 import json
 import tomllib
 from pathlib import Path
 
 import numpy as np
+import pytest
+import torch
 
 from optimizer.evaluate.prompts import (
     GALLERY_DRAW,

@@ -236,7 +236,7 @@ def test_the_tiny_autoencoder_encodes_images_in_the_range_taesd_was_trained_on(o
         direct = g.tiny_vae.encoder.layers(images) * g.tiny_vae.config.scaling_factor
     assert torch.allclose(latents, direct, atol=1e-5)
     with pytest.raises(ModelLoadError, match="tiny autoencoder model folder"):
-        StableDiffusionGuidance(
+        _ = StableDiffusionGuidance(
             GuidanceConfig(model=str(offline_models["sd"]), tiny_vae="./no-such-taesd")
         ).tiny_vae
 

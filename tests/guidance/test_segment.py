@@ -138,7 +138,7 @@ def test_the_background_guard_rejects_the_two_background_cases():
     ]
     print("background share of each candidate:", dict(zip([c[0] for c in cases], share)))
     masks, found, rejected = choose_mask(candidates, centre, images, backgrounds, config)
-    for k, ((name, _i, _b, cands, _rule, guarded, n), mask) in enumerate(zip(cases, masks)):
+    for k, ((name, _i, _b, _cands, _rule, guarded, n), mask) in enumerate(zip(cases, masks)):
         assert torch.equal(mask, guarded), name
         assert int(rejected[k]) == n, name
     box_and_whole = [

@@ -22,7 +22,6 @@ import pytest
 from optimizer.cli import main
 from tests.batch.helpers import smoke_args
 
-
 _MANIFEST_ROW = {
     "prompt": "a zombie",
     "seed": 0,

@@ -283,7 +283,6 @@ blender_addon.unregister()
 @pytest.mark.parametrize("fmt", ["glb", "fbx"])
 def test_an_animated_export_of_a_mesh_without_shape_keys_is_one_line(bundle, tmp_path, fmt):
     """It was an AttributeError traceback from the operator (``shape_keys`` is None)."""
-    out = tmp_path / f"x.{fmt}"
     reported = _export_with_removed_keys(bundle, tmp_path, fmt, "all")
     assert reported == (
         "REPORTED: Error: diffhead: export failed: x has no shape keys: an animation drives its "

@@ -23,8 +23,8 @@ import torch
 from diffhead_formats.bundle import read_bundle
 from optimizer.bundle.writer import write_bundle
 from optimizer.outputs import MARKER, OutputError, OutputLock, clean_run_dir, recover_leftovers
-from optimizer.train.config import build_config
 from optimizer.train.checkpoint import check_outputs
+from optimizer.train.config import build_config
 from optimizer.train.loop import Trainer
 from tests.flame_files import random_bundle_rig
 

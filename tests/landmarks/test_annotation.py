@@ -2,8 +2,6 @@
 camera, checked against the rasteriser (a landmark's pixel shows its own face), and drawn as the
 MediaPipe-face ControlNet's annotation."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -18,7 +16,6 @@ from optimizer.landmarks.annotation import COLOURS, PUPIL_COLOURS, segments
 from optimizer.landmarks.embedding import (
     LEFT_PUPIL,
     RIGHT_PUPIL,
-    LandmarkEmbedding,
     landmark_points,
 )
 from optimizer.render.camera import Camera

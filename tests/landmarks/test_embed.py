@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from optimizer.landmarks.embed import (
-    EmbedConfig,
     GROUPS,
+    EmbedConfig,
     back_project,
     build_embedding,
     combine,

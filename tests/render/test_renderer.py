@@ -1,7 +1,7 @@
 import torch
 
 from optimizer.head import prepare_template
-from optimizer.render import Renderer, RenderConfig
+from optimizer.render import RenderConfig, Renderer
 from optimizer.render.rasterize import CandidateBudget
 
 

@@ -2,7 +2,7 @@ import numpy as np
 import torch
 
 from optimizer.head import prepare_template
-from optimizer.render import Renderer, RenderConfig, downsample, interpolate, sample_texture
+from optimizer.render import RenderConfig, Renderer, downsample, interpolate, sample_texture
 
 
 def test_texel_centre_convention():

@@ -116,7 +116,9 @@ def main(argv: list[str] | None = None) -> int:
                     if setting != "drivers":
                         _mute(
                             mesh.data.shape_keys,
-                            lambda path: setting == "all drivers off" or "Pose" in path,
+                            lambda path, setting=setting: (
+                                setting == "all drivers off" or "Pose" in path
+                            ),
                         )
                     if setting == "all drivers off":
                         _mute(arm, lambda path: True)

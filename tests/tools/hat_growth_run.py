@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
 
     from tests.conftest import FLAME_PARTIAL, real_flame_arrays
+    from tests.train.helpers import TargetMeshSegmenter
     from tests.train.test_geometry_growth import (
         crown_growth,
         geometry_trainer,
@@ -54,7 +55,6 @@ def main(argv: list[str] | None = None) -> int:
         silhouette_iou,
         write_flame_file,
     )
-    from tests.train.helpers import TargetMeshSegmenter
 
     if not FLAME_PARTIAL.is_file():
         print(

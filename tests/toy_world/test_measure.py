@@ -11,6 +11,7 @@ import pytest
 from PIL import Image
 
 from diffhead_formats.bundle import read_bundle
+from optimizer.toy_world.attributes import Attributes, caption_words
 from optimizer.toy_world.measure import (
     _template_crown,
     crown_height,
@@ -18,7 +19,6 @@ from optimizer.toy_world.measure import (
     plan,
     world_prompt,
 )
-from optimizer.toy_world.attributes import Attributes, caption_words
 
 
 def _copy(bundle, tmp_path):

@@ -1,10 +1,9 @@
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-
-from pathlib import Path
 
 from optimizer.train.config import PRESETS, build_config, scaled_schedule
 from optimizer.train.sampling import (

@@ -381,8 +381,8 @@ def test_resume_refuses_settings_that_change_the_result_and_names_them(tmp_path,
 
 
 def test_changed_settings_ignores_only_device_and_cadence():
-    from optimizer.train.config import build_config
     from optimizer.train.checkpoint import RESUMABLE_SETTINGS, changed_settings
+    from optimizer.train.config import build_config
 
     base = build_config("a zombie", "smoke").to_dict()
     other = build_config(

@@ -221,7 +221,7 @@ def test_silhouette_converges_to_a_known_deformed_head(tmp_path, tiny_guidance):
             ref = trainer.renderer.rasterize(
                 target[None].expand(n, -1, -1), head.faces, cam, 128
             ).mask
-            return float(((ours & ref).sum() / (ours | ref).sum()))
+            return float((ours & ref).sum() / (ours | ref).sum())
 
     before = iou()
     for _ in range(100):

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from optimizer.train.plot import BOTTOM, LEFT, LEGEND_WIDTH, TOP, _COLOURS, loss_plot
+from optimizer.train.plot import _COLOURS, BOTTOM, LEFT, LEGEND_WIDTH, TOP, loss_plot
 
 
 def test_the_legend_sits_beside_the_curves_and_the_axis_is_labelled():

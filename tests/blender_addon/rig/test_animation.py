@@ -534,6 +534,7 @@ def test_the_expression_is_held_by_the_pose_library_keying_sets_and_copy_paste_p
     and applying the asset gives the face back (the mesh FLAME's to 1e-6 m), and Copy / Paste
     Pose carries it."""
     import dataclasses
+
     import addon_utils
 
     bpy = blender
