@@ -219,6 +219,9 @@ def strip_to_portable_rig(
     _flame_joint_names(arm_obj)
     key = mesh_obj.data.shape_keys
     if key is not None:
+        # the drivers first: Object.shape_key_remove frees a driven key's driver without telling
+        # the depsgraph, whose next evaluation then reads freed memory (README, Blender);
+        # animation_data_clear does tell it
         key.animation_data_clear()
         scale = float(mesh_obj.get(EXPRESSION_KEY_SCALE_PROPERTY, 1.0))
         basis = np.zeros(3 * len(mesh_obj.data.vertices), np.float32)

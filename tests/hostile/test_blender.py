@@ -269,9 +269,11 @@ assert bpy.ops.diffhead.import_avatar(directory=bundle) == {"FINISHED"}
 mesh = bpy.context.view_layer.objects.active.children[0]
 if sys.argv[4] == "all":
     mesh.shape_key_clear()  # the user removed the shape keys
-else:  # ... or some of them
+else:  # ... or some of them, as the Shape Keys panel's minus button does (README, Blender)
     for name in sys.argv[4].split(","):
-        mesh.shape_key_remove(mesh.data.shape_keys.key_blocks[name])
+        mesh.active_shape_key_index = mesh.data.shape_keys.key_blocks.find(name)
+        with bpy.context.temp_override(object=mesh, active_object=mesh):
+            bpy.ops.object.shape_key_remove()
 try:
     bpy.ops.diffhead.export_avatar(filepath=out, file_format=out[-3:], sequence=sequence)
 except RuntimeError as exc:
@@ -323,3 +325,70 @@ def test_an_animated_export_with_some_shape_keys_removed_is_refused(bundle, tmp_
         reported
     )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["talk.npz"]
+
+
+REMOVE_A_DRIVEN_KEY_REPEATEDLY = """
+import sys
+import bpy
+import blender_addon
+
+bundle, sequence, out, runs, how = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5]
+blender_addon.register()
+for run in range(runs):
+    bpy.ops.wm.read_homefile(use_empty=True)
+    assert bpy.ops.diffhead.import_avatar(directory=bundle) == {"FINISHED"}
+    mesh = bpy.context.view_layer.objects.active.children[0]
+    blocks = mesh.data.shape_keys.key_blocks
+    if how == "panel":  # the Shape Keys panel's minus button
+        mesh.active_shape_key_index = blocks.find("Pose05")
+        with bpy.context.temp_override(object=mesh, active_object=mesh):
+            bpy.ops.object.shape_key_remove()
+    else:  # Object.shape_key_remove: frees the key's driver, leaves the depsgraph pointing at it
+        mesh.shape_key_remove(blocks["Pose05"])
+    for frame in range(1, 6):
+        bpy.context.scene.frame_set(frame)
+    try:
+        bpy.ops.diffhead.export_avatar(filepath=out, file_format="glb", sequence=sequence)
+    except RuntimeError as exc:
+        assert "missing Pose05" in str(exc), exc
+    print("RUN", run, flush=True)
+blender_addon.unregister()
+"""
+
+
+def _busy() -> None:
+    while True:
+        pass
+
+
+def test_a_driven_shape_key_removed_as_the_panel_does_never_crashes_blender(bundle, tmp_path):
+    """A flaky segfault: Blender's ``Object.shape_key_remove`` frees the key block's driver but,
+    unlike ``shape_key_add`` and the panel's operator, does not tag the depsgraph's relations
+    for a rebuild, so the next evaluation reads the freed F-curve (``BKE_animsys_eval_driver`` ->
+    ``rna_path_parse``) and crashes about one time in two on a loaded machine. Removed as the
+    panel does, 50 times beside two busy processes, it never crashes."""
+    import multiprocessing
+
+    np.savez(
+        tmp_path / "talk.npz",
+        expression=np.zeros((5, 4), np.float32),
+        pose=np.zeros((5, 15), np.float32),
+    )
+    load = [multiprocessing.Process(target=_busy, daemon=True) for _ in range(2)]
+    for p in load:
+        p.start()
+    try:
+        args = [str(bundle), str(tmp_path / "talk.npz"), str(tmp_path / "x.glb"), "50", "panel"]
+        result = subprocess.run(
+            [sys.executable, "-c", REMOVE_A_DRIVEN_KEY_REPEATEDLY, *args],
+            env=ENV,
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+    finally:
+        for p in load:
+            p.kill()
+    runs = [line for line in result.stdout.splitlines() if line.startswith("RUN ")]
+    assert result.returncode == 0 and len(runs) == 50, (result.returncode, result.stderr[-2000:])
