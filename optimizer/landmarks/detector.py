@@ -19,10 +19,12 @@ and 1, so ``x_pixel = x * width - 0.5``.
 from __future__ import annotations
 
 import os
+import select
 import struct
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +43,12 @@ __all__ = [
 PINNED_MEDIAPIPE = "0.10.14"
 #: the face mesh's own points (468-477 are the refined iris points)
 NUM_MESH_LANDMARKS = 468
+#: the landmark counts a reply may carry (0: no face): the mesh alone, or with the iris points
+REPLY_COUNTS = (0, NUM_MESH_LANDMARKS, NUM_MESH_LANDMARKS + 10)
+#: seconds the child may take to load its model, and to answer one image (about 30 ms at 512 px
+#: on a CPU; the bounds leave room for a busy machine)
+START_SECONDS = 120.0
+IMAGE_SECONDS = 60.0
 WORKER = Path(__file__).resolve().with_name("detector_worker.py")
 INSTALL_HINT = "run `diffhead landmarks --install-detector` once"
 
@@ -129,8 +137,14 @@ class FaceMeshDetector:
     :meth:`close`. Images are sent whole through a pipe, so a call costs the detection (about
     30 ms at 512 px) and a copy."""
 
-    def __init__(self, python: str | os.PathLike | None = None) -> None:
+    def __init__(
+        self,
+        python: str | os.PathLike | None = None,
+        start_seconds: float = START_SECONDS,
+        image_seconds: float = IMAGE_SECONDS,
+    ) -> None:
         self.python = detector_python(python)
+        self.image_seconds = image_seconds
         self._log = tempfile.TemporaryFile()
         env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
         env.update(
@@ -142,16 +156,24 @@ class FaceMeshDetector:
             stdout=subprocess.PIPE,
             stderr=self._log,
             env=env,
+            bufsize=0,  # unbuffered: every read and write is bounded by select's deadline
         )
-        ready = self._process.stdout.read(4)
+        try:
+            ready = self._read(4, start_seconds, "to load its model")
+        except DetectorError as exc:
+            self.close()
+            raise DetectorError(f"{exc}; {INSTALL_HINT}") from None
         if ready != b"DHFM":
+            tail = self._tail()
             self.close()
             raise DetectorError(
-                f"the landmark detector did not start with {self.python} "
-                f"(exit {self._process.returncode}): {self._tail()}; {INSTALL_HINT}"
+                f"the landmark detector did not start with {self.python} (it answered "
+                f"{ready!r}, not the protocol's greeting): {tail}; {INSTALL_HINT}"
             )
 
     def _tail(self) -> str:
+        if self._log.closed:
+            return "no output"
         self._log.seek(0)
         lines = [
             line
@@ -160,12 +182,49 @@ class FaceMeshDetector:
         ]
         return " / ".join(lines[-6:]) or "no output"
 
-    def _read(self, size: int) -> bytes:
-        data = self._process.stdout.read(size)
-        if len(data) < size:
+    def _stopped(self, why: str, ended: bool = False) -> DetectorError:
+        """Stop the child (it is not answering as the protocol says) and name it; ``ended``:
+        its output ended, so it is exiting by itself (given a moment for its exit code)."""
+        try:
+            code = self._process.wait(timeout=5 if ended else 0)
+        except subprocess.TimeoutExpired:
+            self._process.kill()
             code = self._process.wait()
-            raise DetectorError(f"the landmark detector stopped (exit {code}): {self._tail()}")
+        return DetectorError(
+            f"the landmark detector {self.python} {why} (exit {code}): {self._tail()}"
+        )
+
+    def _ready(self, stream, writing: bool, deadline: float, what: str) -> None:
+        if os.name == "nt":  # pragma: no cover - select() takes no pipes there: blocking I/O
+            return
+        remaining = deadline - time.monotonic()
+        fds = ([], [stream], []) if writing else ([stream], [], [])
+        if remaining <= 0 or not any(select.select(*fds, remaining)):
+            raise self._stopped(f"gave no answer in {deadline - self._started:.0f} s {what}")
+
+    def _read(self, size: int, seconds: float, what: str) -> bytes:
+        self._started = time.monotonic()
+        deadline = self._started + seconds
+        data = b""
+        while len(data) < size:
+            self._ready(self._process.stdout, False, deadline, what)
+            chunk = self._process.stdout.read(size - len(data))
+            if not chunk:
+                raise self._stopped(f"ended while waiting {what}", ended=True)
+            data += chunk
         return data
+
+    def _write(self, data: bytes, seconds: float) -> None:
+        self._started = time.monotonic()
+        deadline = self._started + seconds
+        view = memoryview(data)
+        while view:
+            self._ready(self._process.stdin, True, deadline, "to take an image")
+            try:
+                written = self._process.stdin.write(view[: 1 << 16])
+            except (BrokenPipeError, OSError):
+                raise self._stopped("ended before taking an image", ended=True) from None
+            view = view[written or 0 :]
 
     def normalised(self, image: np.ndarray) -> np.ndarray | None:
         """MediaPipe's own ``(478, 3)`` normalised landmarks for ``image``, or None."""
@@ -180,14 +239,24 @@ class FaceMeshDetector:
                 f"the landmark detector has stopped (exit {self._process.returncode})"
             )
         height, width = image.shape[:2]
-        self._process.stdin.write(
-            struct.pack("<II", height, width) + np.ascontiguousarray(image).tobytes()
+        self._write(
+            struct.pack("<II", height, width) + np.ascontiguousarray(image).tobytes(),
+            self.image_seconds,
         )
-        self._process.stdin.flush()
-        (count,) = struct.unpack("<I", self._read(4))
+        what = f"for a {width} x {height} image"
+        (count,) = struct.unpack("<I", self._read(4, self.image_seconds, what))
+        if count not in REPLY_COUNTS:  # checked before reading: the count sizes the read
+            raise self._stopped(
+                f"answered {count} landmarks {what}, not one of the face mesh's counts "
+                f"{REPLY_COUNTS[1:]}"
+            )
         if count == 0:
             return None
-        return np.frombuffer(self._read(count * 24), "<f8").reshape(count, 3).astype(np.float64)
+        found = np.frombuffer(self._read(count * 24, self.image_seconds, what), "<f8")
+        found = found.reshape(count, 3).astype(np.float64)
+        if not np.isfinite(found).all():
+            raise self._stopped(f"answered non-finite landmark positions {what}")
+        return found
 
     def __call__(self, image: np.ndarray) -> np.ndarray | None:
         found = self.normalised(image)
@@ -200,6 +269,8 @@ class FaceMeshDetector:
         process = getattr(self, "_process", None)
         if process is not None and process.poll() is None:
             try:
+                if os.name != "nt" and not select.select([], [process.stdin], [], 1.0)[1]:
+                    raise subprocess.TimeoutExpired("detector", 1.0)  # not reading: kill it
                 process.stdin.write(struct.pack("<II", 0, 0))
                 process.stdin.close()
                 process.wait(timeout=10)
