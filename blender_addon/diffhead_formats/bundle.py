@@ -234,6 +234,17 @@ def _check_meta(meta: dict, where: str, num_joints: int) -> None:
             where,
             f"'joint_names' must be {num_joints} names (one per joint), found {names!r}",
         )
+        # they become Blender bone names and driver paths (pose.bones["NAME"]): unique, at most
+        # Blender's 63 bytes, and no quote or backslash, which would end or escape the path
+        bad = [n for n in names if len(n.encode()) > 63 or any(c in n for c in "\"\\'")]
+        _check(
+            not bad,
+            where,
+            f"'joint_names' {bad!r}: a joint name is at most 63 bytes and holds no quote or "
+            "backslash",
+        )
+        repeated = sorted({n for n in names if names.count(n) > 1})
+        _check(not repeated, where, f"'joint_names' repeat {repeated!r}: each joint needs its own")
     matrix = meta.get("latent_to_rgb")
     if matrix is not None:
         ok = (

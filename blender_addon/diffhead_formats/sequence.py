@@ -6,6 +6,9 @@ neck, jaw, left eye, right eye; optional ``fps``. Tracker layouts are accepted w
 ``exp`` / ``expr`` for ``expression``, and instead of ``pose`` the parts ``global_pose`` /
 ``root_pose`` / ``rotation`` ``(T, 3)``, ``neck_pose`` ``(T, 3)``, ``jaw_pose`` ``(T, 3)``,
 ``eyes_pose`` ``(T, 6)`` (or ``left_eye_pose`` / ``right_eye_pose``); missing parts are zero.
+Two names for one part (``expression`` and ``exp``, ``pose`` and ``jaw_pose``, ``eyes_pose``
+and ``left_eye_pose``...) are refused, never one silently chosen; so are values beyond
+:data:`MAX_VALUE`.
 """
 
 from __future__ import annotations
@@ -17,7 +20,11 @@ import numpy as np
 
 from .npz import NpyHeader, read_npz
 
-__all__ = ["FlameSequence", "load_sequence", "write_sequence"]
+__all__ = ["FlameSequence", "SequenceTooLarge", "load_sequence", "write_sequence"]
+
+
+class SequenceTooLarge(ValueError):
+    """A sequence holds more numbers than its reader takes (``load_sequence(max_values=)``)."""
 
 
 class FlameSequence:
@@ -47,6 +54,18 @@ class FlameSequence:
 MAX_FRAMES = 100_000
 MAX_EXPRESSION = 1_000
 FPS_RANGE = (1.0, 1000.0)
+#: the largest magnitude of a coefficient or an axis-angle component: FLAME's expression
+#: coefficients lie within about +-10 and axis-angles within +-2 pi, so a larger value is a
+#: wrong file (raw integers read as coefficients), not an animation
+MAX_VALUE = 1_000.0
+#: each part's names; a file gives at most one name of each group
+_POSE_GROUPS = (
+    ("pose", "global_pose", "root_pose", "rotation"),
+    ("pose", "neck_pose"),
+    ("pose", "jaw_pose"),
+    ("pose", "eyes_pose", "left_eye_pose"),
+    ("pose", "eyes_pose", "right_eye_pose"),
+)
 
 _EXPRESSION_NAMES = ("expression", "exp", "expr")
 #: the members this format names, with the most elements each may declare (checked from its
@@ -102,17 +121,39 @@ def _frames(name: str, header: NpyHeader) -> str | None:
     return None
 
 
-def load_sequence(path: str | os.PathLike) -> FlameSequence:
+def load_sequence(path: str | os.PathLike, max_values: int | None = None) -> FlameSequence:
     """Read a FLAME parameter sequence (module docstring); errors name the file and key.
     Only the members the format names are read, each one's size checked from its header first
-    (:data:`MEMBER_ELEMENTS`, :data:`MAX_FRAMES`); other members are ignored."""
+    (:data:`MEMBER_ELEMENTS`, :data:`MAX_FRAMES`); other members are ignored. ``max_values``:
+    the most numbers the caller takes in one member (a viewer's bound, well below the
+    format's), checked from the headers too (:class:`SequenceTooLarge`)."""
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"{path}: is a folder, expected a sequence .npz file")
+    too_large: list[str] = []
+
+    def check(name: str, header: NpyHeader) -> str | None:
+        if max_values is not None and header.size > max_values:
+            too_large.append(name)
+            return (
+                f"'{name}' holds {header.size:,} numbers ({' x '.join(map(str, header.shape))}), "
+                f"more than the {max_values:,} this reader takes"
+            )
+        return _frames(name, header)
+
     try:
-        d = read_npz(path, MEMBER_ELEMENTS, what=".npz sequence", check=_frames)
+        d = read_npz(path, MEMBER_ELEMENTS, what=".npz sequence", check=check)
     except FileNotFoundError:
         raise ValueError(f"{path}: no such sequence file") from None
+    except ValueError as exc:
+        raise (SequenceTooLarge(str(exc)) if too_large else exc) from None
+    for group in (_EXPRESSION_NAMES, *_POSE_GROUPS):
+        given = [name for name in group if name in d]
+        if len(given) > 1:
+            raise ValueError(
+                f"{path}: gives both {given[0]!r} and {given[1]!r}, two names for the same "
+                "part; keep one"
+            )
     key = _first(d, *_EXPRESSION_NAMES)
     if key is None:
         raise ValueError(f"{path}: no 'expression' array (nor 'exp' or 'expr')")
@@ -153,6 +194,13 @@ def load_sequence(path: str | os.PathLike) -> FlameSequence:
             pose[:, 3 * joint : 3 * joint + width] = value.reshape(T, width)
     if not (np.isfinite(expression).all() and np.isfinite(pose).all()):
         raise ValueError(f"{path}: contains NaN or Inf values")
+    for name, values in ((key, expression), ("pose", pose)):
+        largest = float(np.abs(values).max())
+        if largest > MAX_VALUE:
+            raise ValueError(
+                f"{path}: '{name}' holds a value of magnitude {largest:.3g}; FLAME coefficients "
+                f"and axis-angles lie within +-{MAX_VALUE:g} (is it raw integers?)"
+            )
     fps = _fps(path, d["fps"]) if "fps" in d else None
     return FlameSequence(expression, pose, str(path), fps)
 

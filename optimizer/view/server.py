@@ -54,6 +54,10 @@ STATIC = Path(__file__).resolve().parent / "static"
 STATIC_FILES = ("viewer.html", "viewer.js", "flame_rig.js")
 #: the largest .npz a page may send to POST /sequence
 MAX_SEQUENCE_BYTES = 64 * 2**20
+#: the most numbers of one sequence member the page is sent (frames x components: 2 million
+#: is 20,000 frames of 100 components, about 20 MB of JSON); a deflated file may declare far
+#: more than its bytes, so this is checked from its headers before anything is read
+MAX_SEQUENCE_VALUES = 2_000_000
 #: the parts of the three package the page imports (the import map points into these folders)
 THREE_FOLDERS = ("build", "examples/jsm")
 THREE_FILES = (
@@ -182,7 +186,7 @@ def sequence_json(path: str | os.PathLike, name: str | None = None) -> bytes:
     ``source`` is ``name`` or the file's name."""
     from diffhead_formats.sequence import load_sequence
 
-    seq = load_sequence(path)
+    seq = load_sequence(path, max_values=MAX_SEQUENCE_VALUES)
     return json.dumps(
         {
             "fps": seq.fps,
@@ -245,9 +249,13 @@ class _Handler(http.server.BaseHTTPRequestHandler):
                 f"a sequence of {length:,} bytes: at most {MAX_SEQUENCE_BYTES:,} are read",
                 head=False,
             )
+        from diffhead_formats.sequence import SequenceTooLarge
+
         data = self.rfile.read(length)
         try:
             body = dropped_sequence_json(data, parse_qs(url.query).get("name", ["dropped.npz"])[0])
+        except SequenceTooLarge as exc:
+            return self._error(413, str(exc), head=False)
         except (ValueError, OSError) as exc:
             return self._error(400, str(exc), head=False)
         self._send(200, body, CONTENT_TYPES[".json"], head=False)
