@@ -57,6 +57,7 @@ __all__ = [
     "PRESETS",
     "ABLATIONS",
     "AT_MOST",
+    "RANGES",
     "build_config",
     "edit_config",
     "scaled_schedule",
@@ -204,43 +205,95 @@ class RunConfig:
         self.bake_elevations = tuple(self.bake_elevations)
 
 
-#: counts and sizes that must be at least 1
-AT_LEAST_ONE = (
-    "run.views_per_iteration",
-    "run.mask_views",
-    "run.decode_batch",
-    "run.checkpoint_every",
-    "run.preview_every",
-    "run.log_every",
-    "run.bake_size",
-    "avatar.texture_size",
-    "avatar.feature_dim",
-    "avatar.hidden",
-    "avatar.layers",
-    "optim.max_nan_rollbacks",
-    "template.enlarge_iterations",
-)
-#: weights, rates and scales that must be finite and not negative
-NOT_NEGATIVE = (
-    "loss.seg",
-    "loss.offset",
-    "loss.laplacian",
-    "loss.prior",
-    "optim.texture_lr",
-    "optim.geometry_lr",
-    "avatar.offset_scale",
-    "avatar.feature_init_std",
-    "avatar.texture_init_std",
-    "template.enlarge_strength",
-    "template.enlarge_spatial_sigma",
-    "template.scalp_weight",
-    "template.face_weight",
-    "template.forehead_weight",
-    "render.sigma",
-    "render.radius",
-    "guidance.guidance_scale",
-    "guidance.perp_neg",
-)
+#: the valid range of every number in the config: ``dotted key -> (low, high)``, each bound a
+#: ``(value, closed)`` pair or None (unbounded; a float is finite anyway). Checked before
+#: anything loads, so that a value that passes the types but cannot work (a zero blur, a
+#: texture block of 0 iterations, a threshold of 2) is one line, not hours of a broken run.
+#: :data:`AT_MOST` adds the memory bounds of counts and sizes beside it.
+_CLOSED_0, _OPEN_0, _AT_1 = (0, True), (0, False), (1, True)
+_UNIT = ((0, True), (1, True))
+RANGES: dict[str, tuple[tuple[float, bool] | None, tuple[float, bool] | None]] = {
+    "template.enlarge_strength": (_CLOSED_0, None),
+    "template.enlarge_iterations": (_AT_1, None),
+    "template.enlarge_spatial_sigma": (_OPEN_0, None),  # a Gaussian's width: 0 divides by zero
+    "template.scalp_weight": (_CLOSED_0, None),
+    "template.face_weight": (_CLOSED_0, None),
+    "template.forehead_weight": (_CLOSED_0, None),
+    "avatar.feature_dim": (_AT_1, None),
+    "avatar.hidden": (_AT_1, None),
+    "avatar.layers": (_AT_1, None),
+    "avatar.offset_scale": (_CLOSED_0, None),
+    "avatar.feature_init_std": (_CLOSED_0, None),
+    "avatar.texture_size": (_AT_1, None),
+    "avatar.texture_channels": (_AT_1, None),
+    "avatar.texture_init_std": (_CLOSED_0, None),
+    "render.render_size": ((8, True), None),
+    "render.latent_size": (_AT_1, None),
+    "render.fov": (_OPEN_0, (180, False)),  # degrees
+    "render.radius": (_OPEN_0, None),  # metres: the camera at the head's centre sees nothing
+    "render.silhouette_size": ((2, True), None),
+    "render.sigma": (_OPEN_0, None),  # 0: a hard edge with no gradient (a NaN step)
+    "render.faces_per_pixel": (_AT_1, None),
+    "render.max_candidates": (_AT_1, None),
+    "render.budget_headroom": (_AT_1, None),
+    "guidance.guidance_scale": (_CLOSED_0, None),
+    "guidance.perp_neg": (_CLOSED_0, None),
+    "guidance.min_step_percent": _UNIT,
+    "guidance.max_step_percent": _UNIT,
+    "guidance.anneal_max_step_percent": _UNIT,
+    "guidance.controlnet_scale": (_CLOSED_0, None),
+    "segment.batch_size": (_AT_1, None),
+    "segment.threshold": _UNIT,
+    "segment.max_background_fraction": _UNIT,
+    "segment.max_frame_fraction": _UNIT,
+    "segment.max_coverage_ratio": (_OPEN_0, None),
+    "schedule.iterations": (_AT_1, None),
+    "schedule.texture_warmup": (_CLOSED_0, None),
+    "schedule.dual_block": (_AT_1, None),
+    "schedule.texture_block": (_AT_1, None),
+    "schedule.mask_every": (_AT_1, None),
+    "schedule.alpha_ramp": (_CLOSED_0, None),
+    "schedule.alpha_min": _UNIT,
+    "schedule.alpha_max": _UNIT,
+    "loss.seg": (_CLOSED_0, None),
+    "loss.offset": (_CLOSED_0, None),
+    "loss.laplacian": (_CLOSED_0, None),
+    "loss.prior": (_CLOSED_0, None),
+    "optim.texture_lr": (_CLOSED_0, None),
+    "optim.geometry_lr": (_CLOSED_0, None),
+    "optim.nan_lr_factor": (_OPEN_0, (1, True)),
+    "optim.max_nan_rollbacks": (_AT_1, None),
+    "run.seed": (_CLOSED_0, ((1 << 63) - 1, True)),
+    "run.views_per_iteration": (_AT_1, None),
+    "run.front_share": _UNIT,
+    "run.elevation": ((-90, True), (90, True)),  # degrees
+    "run.mask_views": (_AT_1, None),
+    "run.decode_batch": (_AT_1, None),
+    "run.background_pool": (_AT_1, None),
+    "run.checkpoint_every": (_AT_1, None),
+    "run.preview_every": (_AT_1, None),
+    "run.log_every": (_AT_1, None),
+    "run.bake_size": (_AT_1, None),
+}
+
+
+def _range_phrase(low, high) -> str:
+    """What a value must do: ``"be at least 1"``, ``"not be negative"``, ``"be in (0, 1]"``."""
+    if high is None and low in (_AT_1, _CLOSED_0):
+        return "be at least 1" if low == _AT_1 else "not be negative"
+    return f"be in {_range_text(low, high)}"
+
+
+def _range_text(low, high) -> str:
+    left = "(-inf" if low is None else f"{'[' if low[1] else '('}{low[0]:g}"
+    right = "inf)" if high is None else f"{high[0]:g}{']' if high[1] else ')'}"
+    return f"{left}, {right}"
+
+
+def _in_range(value: float, low, high) -> bool:
+    if low is not None and not (value >= low[0] if low[1] else value > low[0]):
+        return False
+    return high is None or (value <= high[0] if high[1] else value < high[0])
 
 
 #: upper bounds on every count and size that sets how much memory or time a run asks for:
@@ -370,13 +423,11 @@ def _check_ranges(parts: dict[str, Any]) -> None:
                 else f"{path} is {value!r}"
             )
             raise ValueError(f"config: {what}, more than the {limit} it may be ({why})")
-    for path in AT_LEAST_ONE + NOT_NEGATIVE:
+    for path, (low, high) in RANGES.items():
         section, key = path.split(".")
         value = getattr(parts[section], key)
-        if path in AT_LEAST_ONE and value < 1:
-            raise ValueError(f"config: {path} must be at least 1, found {value!r}")
-        if path in NOT_NEGATIVE and value < 0:
-            raise ValueError(f"config: {path} must not be negative, found {value!r}")
+        if isinstance(value, (int, float)) and not _in_range(value, low, high):
+            raise ValueError(f"config: {path} must {_range_phrase(low, high)}, found {value!r}")
     render, run = parts["render"], parts["run"]
     if run.shading_encoder != "linear" and render.render_size != 8 * render.latent_size:
         raise ValueError(
@@ -394,10 +445,7 @@ def _check_ranges(parts: dict[str, Any]) -> None:
             f"config: guidance.controlnet ({parts['guidance'].controlnet!r}) needs inputs.landmarks: the "
             "ControlNet is conditioned on the rig's own landmarks (a FLAME -> MediaPipe embedding .npz)"
         )
-    if not 0 < parts["optim"].nan_lr_factor <= 1:
-        raise ValueError(
-            f"config: optim.nan_lr_factor must be in (0, 1], found {parts['optim'].nan_lr_factor!r}"
-        )
+
     if not 0 < render.fov < 180:
         raise ValueError(f"config: render.fov must be in (0, 180) degrees, found {render.fov!r}")
     if parts["avatar"].texture_channels != 4:
