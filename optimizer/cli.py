@@ -46,11 +46,18 @@ from .cli_parser import BATCH_FLAGS, EDIT_FLAGS, SETTING_FLAGS, build_parser, se
 __all__ = ["main", "build_parser"]
 
 
+#: marks a folder as ``make-offline-assets``' own (only such a folder is written into again)
+OFFLINE_ASSETS_MARKER = ".diffhead-offline-assets"
+
+
 def _cmd_make_offline_assets(args: argparse.Namespace) -> int:
     from .guidance.offline_models import write_offline_models
     from .head.standin import write_standin_head
+    from .outputs import check_folder_target, claim_folder
 
     out = Path(args.dir)
+    check_folder_target(out, OFFLINE_ASSETS_MARKER, "offline assets", overwrite=args.overwrite)
+    claim_folder(out, OFFLINE_ASSETS_MARKER)
     path = write_standin_head(out / "head.pkl")
     print(f"wrote the stand-in head: {path}")
     for name, folder in write_offline_models(out).items():
@@ -81,7 +88,9 @@ def _describe_template(head, template) -> list[str]:
 def _cmd_template(args: argparse.Namespace) -> int:
     from .head import TemplateConfig, prepare_template
     from .head.obj import write_obj
+    from .outputs import check_file_target
 
+    check_file_target(args.out, overwrite=args.overwrite, inputs=(args.head, args.uv, args.masks))
     head = _load(args)
     config = TemplateConfig(enlarge_strength=args.enlarge_strength)
     template = prepare_template(head.arrays, config)
@@ -105,8 +114,10 @@ def _cmd_toy_world_check(args: argparse.Namespace) -> int:
     import json
 
     from .atomic import atomic_write
+    from .outputs import check_file_targets
     from .toy_world.prior import PriorCheckConfig, check_prior, markdown, save_grid
 
+    check_file_targets({"--json": args.json, "--grid": args.grid}, overwrite=args.overwrite)
     config = PriorCheckConfig(
         per_prompt=args.samples,
         steps=args.steps,
@@ -568,7 +579,13 @@ def _cmd_landmarks_embed(args: argparse.Namespace) -> int:
     from .atomic import atomic_write
     from .landmarks.detector import FaceMeshDetector
     from .landmarks.embed import EmbedConfig, embed_head, picture, summary_lines, write_embedding
+    from .outputs import check_file_targets
 
+    check_file_targets(
+        {"--out": args.out, "--json": args.json, "--picture": args.picture},
+        overwrite=args.overwrite,
+        inputs=(args.flame, args.ringnet, args.compare),
+    )
     if args.flame is not None:
         from .head.flame_file import read_head_file
 
@@ -703,7 +720,23 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_FAILED
     except KeyboardInterrupt:
         print("diffhead: interrupted", file=sys.stderr)
+        _ignore_further_stops()
         return EXIT_INTERRUPTED
+
+
+def _ignore_further_stops() -> None:
+    """What is left after an interrupted command is the interpreter's own teardown (its
+    ``atexit`` callbacks join worker threads): a second Ctrl-C or SIGTERM there would only
+    print a KeyboardInterrupt traceback from inside it."""
+    import signal
+
+    from diffhead_formats.processes import stop_signals
+
+    from .train.lifecycle import main_thread
+
+    if main_thread():
+        for s in stop_signals():
+            signal.signal(s, signal.SIG_IGN)
 
 
 if __name__ == "__main__":

@@ -19,6 +19,10 @@ __all__ = [
     "DEVICE_HELP",
     "device_name",
     "add_device_option",
+    "add_overwrite_option",
+    "positive_int",
+    "non_negative_int",
+    "finite_float",
     "SettingFlag",
     "SETTING_FLAGS",
     "EDIT_FLAGS",
@@ -39,6 +43,39 @@ def device_name(text: str) -> str:
     if text in ("auto", "cpu", "cuda") or re.fullmatch(r"cuda:\d+", text):
         return text
     raise argparse.ArgumentTypeError(f"{text!r}: expected {DEVICE_HELP}")
+
+
+def _bounded_int(low: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"{text!r}: must be at least {low}")
+        return value
+
+    parse.__name__ = f"whole number >= {low}"
+    return parse
+
+
+#: argparse types: whole numbers of at least 1 / 0, and a finite number
+positive_int = _bounded_int(1)
+non_negative_int = _bounded_int(0)
+
+
+def finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number")
+    return value
+
+
+def add_overwrite_option(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument("--overwrite", action="store_true", help=f"replace an existing {what}")
 
 
 def add_device_option(
@@ -127,7 +164,8 @@ def _add_make_offline_assets(sub, commands) -> None:
     p = sub.add_parser(
         "make-offline-assets", help="write the stand-in head and tiny offline models to DIR"
     )
-    p.add_argument("dir")
+    p.add_argument("dir", help="a new or empty folder (or an earlier one of this command's)")
+    add_overwrite_option(p, "folder of this command's (what else it holds stays)")
     p.set_defaults(func=commands._cmd_make_offline_assets)
 
 
@@ -140,7 +178,8 @@ def _add_template(sub, commands) -> None:
     p.add_argument("--masks", help="FLAME_masks.pkl")
     p.add_argument("--out", required=True, help="output .obj")
     p.add_argument("--base", action="store_true", help="write the un-enlarged base instead")
-    p.add_argument("--enlarge-strength", type=float, default=1.0)
+    p.add_argument("--enlarge-strength", type=finite_float, default=1.0)
+    add_overwrite_option(p, "--out file (never the head model itself)")
     p.set_defaults(func=commands._cmd_template)
 
 
@@ -511,7 +550,7 @@ def _add_landmarks(sub, commands) -> None:
         help="the embedding .npz to write (lmk_face_idx, lmk_b_coords, "
         "landmark_indices, as the FLAME site's)",
     )
-    t.add_argument("--size", type=int, default=512, help="render size in pixels")
+    t.add_argument("--size", type=positive_int, default=512, help="render size in pixels")
     t.add_argument(
         "--held-out",
         action="append",
@@ -538,6 +577,7 @@ def _add_landmarks(sub, commands) -> None:
         help="a Python with mediapipe (default: $DIFFHEAD_DETECTOR_PYTHON, else "
         "the one --install-detector made)",
     )
+    add_overwrite_option(t, "--out, --json or --picture file (never an input)")
     t.set_defaults(landmarks_func=commands._cmd_landmarks_embed)
 
 
@@ -556,27 +596,30 @@ def _add_toy_world(sub, commands) -> None:
     )
     t.add_argument(
         "dir",
-        help="the pipeline folder to write: new, empty, or an earlier toy-world output (replaced "
-        "at the end); checkpoints go to DIR.train/",
+        help="the pipeline folder to write: new, empty, or with --overwrite an earlier toy-world "
+        "output (replaced at the end); checkpoints go to DIR.train/",
     )
     t.add_argument("--seed", type=int, default=0)
     t.add_argument(
         "--minutes",
-        type=float,
+        type=finite_float,
         help="choose the step counts that take about this long on the reference CPU (fixed numbers, so "
         "the result does not depend on the machine's speed)",
     )
-    t.add_argument("--images", type=int, help="world images rendered for training (default 2048)")
-    t.add_argument("--vae-steps", type=int)
-    t.add_argument("--unet-steps", type=int)
-    t.add_argument("--clip-steps", type=int)
+    t.add_argument(
+        "--images", type=positive_int, help="world images rendered for training (default 2048)"
+    )
+    t.add_argument("--vae-steps", type=non_negative_int)
+    t.add_argument("--unet-steps", type=non_negative_int)
+    t.add_argument("--clip-steps", type=non_negative_int)
     t.add_argument(
         "--threads",
-        type=int,
+        type=positive_int,
         default=1,
         help="torch CPU threads (default 1: see optimizer/toy_world/train.py)",
     )
     t.add_argument("--resume", action="store_true", help="continue from DIR.train/checkpoint.pt")
+    add_overwrite_option(t, "DIR of this command's (what else you keep in it stays)")
     t.set_defaults(func=commands._cmd_toy_world_train)
     from .train.presets import TOY_WORLD_MODEL
 
@@ -590,12 +633,13 @@ def _add_toy_world(sub, commands) -> None:
         default=str(TOY_WORLD_MODEL),
         help="the world's pipeline folder (default: the shipped one)",
     )
-    t.add_argument("--samples", type=int, default=8, help="samples per prompt")
-    t.add_argument("--steps", type=int, default=25, help="sampling steps (PNDM)")
-    t.add_argument("--guidance-scale", type=float, default=7.5)
+    t.add_argument("--samples", type=positive_int, default=8, help="samples per prompt")
+    t.add_argument("--steps", type=positive_int, default=25, help="sampling steps (PNDM)")
+    t.add_argument("--guidance-scale", type=finite_float, default=7.5)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--json", help="write the report (per prompt and per attribute) here")
     t.add_argument("--grid", help="write a PNG of the samples, a row per prompt")
+    add_overwrite_option(t, "--json or --grid file")
     t.add_argument(
         "--landmarks",
         action="store_true",
@@ -616,13 +660,22 @@ def _add_toy_world(sub, commands) -> None:
         "no_shading, and csd, nfsd, mask_silhouette, quality)",
     )
     t.add_argument(
-        "--seeds", type=int, default=2, help="seeds of the main group (the others use the first)"
+        "--seeds",
+        type=positive_int,
+        default=2,
+        help="seeds of the main group (the others use the first)",
     )
     t.add_argument(
-        "--jobs", type=int, default=2, help="avatars generated at once (one thread each)"
+        "--jobs",
+        type=positive_int,
+        default=2,
+        help="avatars generated at once (one thread each; at most the CPUs this process may use)",
     )
     t.add_argument(
-        "--renders", type=int, default=100, help="evaluation renders per avatar and look"
+        "--renders",
+        type=positive_int,
+        default=100,
+        help="evaluation renders per avatar and look",
     )
     t.add_argument("--model", help="the world's pipeline folder (default: the shipped one)")
     t.add_argument(
@@ -630,7 +683,7 @@ def _add_toy_world(sub, commands) -> None:
     )
     t.add_argument(
         "--iterations",
-        type=int,
+        type=positive_int,
         help="iterations per avatar, the schedule scaled (default: the toy "
         "preset's 400; fewer for a quick look, not for the table)",
     )

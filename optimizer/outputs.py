@@ -29,6 +29,7 @@ import os
 import shutil
 import socket
 import time
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +47,9 @@ __all__ = [
     "bundle_identity",
     "check_bundle_target",
     "check_file_target",
+    "check_file_targets",
+    "check_folder_target",
+    "claim_folder",
     "foreign_entries",
     "recover_leftovers",
     "remove_marked",
@@ -176,19 +180,96 @@ def check_bundle_target(
     return [f"replacing the earlier bundle of {prompt!r} (seed {seed}) in {out}"] + kept
 
 
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
 def check_file_target(
-    path: str | os.PathLike, ours: bool, overwrite: bool = False, flag: str = "--out"
+    path: str | os.PathLike,
+    ours: bool | None = None,
+    overwrite: bool = False,
+    flag: str = "--out",
+    inputs: Iterable[str | os.PathLike | None] = (),
 ) -> None:
-    """A single-file output (a video, a report): refuse a folder or link there, always, and an
-    existing file unless it is ``ours`` (one we wrote, judged by the caller) or ``overwrite``."""
+    """A single-file output (a video, a report, an OBJ, an embedding): refuse, always, a folder
+    or link there and a path that is one of the command's ``inputs`` (its own source is never
+    written over, even with ``--overwrite``); refuse an existing file unless it is ``ours`` (one
+    we wrote, judged by the caller; None: not judged, any existing file) or ``overwrite``."""
     path = Path(path)
+    for source in inputs:
+        if source is not None and Path(source).exists() and _same_file(path, Path(source)):
+            raise OutputError(
+                f"{flag} {path}: is this command's own input {source}; diffhead never writes over "
+                "its input: choose another path"
+            )
     if path.is_symlink() or (path.exists() and not path.is_file()):
         raise OutputError(f"{flag} {path}: exists and is not a file; choose another path")
     if path.exists() and not ours and not overwrite:
+        whose = "" if ours is None else " and was not written by diffhead"
+        raise OutputError(f"{flag} {path}: exists{whose}; choose another path or pass --overwrite")
+
+
+def check_file_targets(
+    targets: dict[str, str | os.PathLike | None],
+    overwrite: bool = False,
+    inputs: Iterable[str | os.PathLike | None] = (),
+) -> None:
+    """:func:`check_file_target` for each of a command's file outputs (``{flag: path}``, None
+    for one not asked for), and no two of them the same file."""
+    given = {flag: Path(path) for flag, path in targets.items() if path is not None}
+    for flag, path in given.items():
+        check_file_target(path, overwrite=overwrite, flag=flag, inputs=inputs)
+    seen: dict[str, str] = {}
+    for flag, path in given.items():
+        key = os.path.realpath(path)
+        if key in seen:
+            raise OutputError(f"{flag} {path}: is also {seen[key]}; give each output its own path")
+        seen[key] = flag
+
+
+def check_folder_target(
+    folder: str | os.PathLike, marker: str, what: str, flag: str = "", overwrite: bool = True
+) -> bool:
+    """A command's output folder: absent, empty, or marked as this command's own (``marker``,
+    a file in it); True when it is a marked one (an earlier output: the caller continues or
+    replaces it, and only its own names). Refused, always: a file or link there, a folder
+    inside or holding a diffhead bundle, and a folder of the user's (not empty, not marked);
+    a marked one unless ``overwrite``."""
+    folder = Path(os.path.abspath(folder))
+    label = f"{flag} {folder}" if flag else str(folder)
+    if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
+        raise OutputError(f"{label}: exists and is not a folder; choose another path")
+    host = _inside_bundle(folder)
+    if host is not None or bundle_meta(folder) is not None:
         raise OutputError(
-            f"{flag} {path}: exists and was not written by diffhead; choose another path or "
-            "pass --overwrite"
+            f"{label}: is {'inside ' if host is not None else ''}the diffhead bundle "
+            f"{host or folder}; choose a folder outside it for the {what}"
         )
+    if not folder.exists() or not any(folder.iterdir()):
+        return False
+    if not (folder / marker).is_file():
+        raise OutputError(
+            f"{label}: exists and holds {_listing(folder)}, which diffhead did not write (no "
+            f"{marker}); choose a new or empty folder for the {what} (diffhead never writes "
+            "into it, even with --overwrite)"
+        )
+    if not overwrite:
+        raise OutputError(
+            f"{label}: holds earlier {what}; pass --overwrite to replace them (what else you "
+            "keep there stays)"
+        )
+    return True
+
+
+def claim_folder(folder: str | os.PathLike, marker: str) -> Path:
+    """Make ``folder`` (checked by :func:`check_folder_target`) and mark it as ours."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / marker).touch()
+    return folder
 
 
 def _siblings(out: Path, suffix: str) -> list[Path]:

@@ -30,6 +30,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -38,11 +39,76 @@ import numpy as np
 
 from diffhead_formats.child import optimiser_command
 from diffhead_formats.layout import CHECKPOINT_FILE, META_FILE, run_folder
+from diffhead_formats.processes import child_options, request_stop
 
 from ..evaluate.prompts import PREFIX
 from .attributes import SKIN_COLOURS, Attributes, canonical_caption
 
-__all__ = ["Run", "plan", "face_colour", "crown_height", "measure", "world_prompt", "candidates"]
+__all__ = [
+    "Run",
+    "plan",
+    "face_colour",
+    "crown_height",
+    "measure",
+    "world_prompt",
+    "candidates",
+    "MARKER",
+    "usable_cpus",
+]
+
+#: marks OUT as this command's (an earlier measurement there is continued; nothing else is
+#: written into a folder of the user's)
+MARKER = ".diffhead-measure"
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class _Children:
+    """The measurement's running children (each in a process group of its own, so a stop
+    signal to diffhead reaches them only through :meth:`stop_all`)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._running: set[subprocess.Popen] = set()
+        self.stopping = False
+
+    def run(self, command: list[str], log: Path, env: dict) -> int:
+        with open(log, "w") as fh, self._lock:
+            if self.stopping:
+                return 130
+            proc = subprocess.Popen(
+                command, stdout=fh, stderr=subprocess.STDOUT, env=env, **child_options()
+            )
+            self._running.add(proc)
+        try:
+            return proc.wait()
+        except KeyboardInterrupt:  # the main thread's child (an evaluate): stopped with it
+            request_stop(proc)
+            proc.wait()
+            raise
+        finally:
+            with self._lock:
+                self._running.discard(proc)
+
+    def stop_all(self) -> None:
+        """Ask every running child to stop (a generate checkpoints and exits 130) and wait for
+        them; none starts after this."""
+        with self._lock:
+            self.stopping = True
+            running = list(self._running)
+        for proc in running:
+            request_stop(proc)
+        for proc in running:
+            proc.wait()
+
+
+_CHILDREN = _Children()
 
 
 def world_prompt(attributes: Attributes) -> str:
@@ -198,12 +264,9 @@ def _drop_schedule(args: tuple[str, ...]) -> tuple[str, ...]:
 def _run_logged(command: list[str], log: Path, threads: int) -> float:
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     start = time.perf_counter()
-    with open(log, "w") as fh:
-        done = subprocess.run(command, stdout=fh, stderr=subprocess.STDOUT, env=env)
-    if done.returncode != 0:
-        raise RuntimeError(
-            f"{' '.join(command[2:5])} failed (exit {done.returncode}); its output is in {log}"
-        )
+    code = _CHILDREN.run(command, log, env)
+    if code != 0:
+        raise RuntimeError(f"{' '.join(command[2:5])} failed (exit {code}); its output is in {log}")
     return time.perf_counter() - start
 
 
@@ -303,10 +366,18 @@ def measure(
     with ``edit``, one ``diffhead edit`` (:data:`EDIT`); writes ``OUT/measurements.json`` and
     returns it."""
     from ..atomic import atomic_write
+    from ..outputs import check_folder_target, claim_folder
     from ..train.config import TOY_WORLD_MODEL
 
     out = Path(out)
-    (out / "avatars").mkdir(parents=True, exist_ok=True)
+    if jobs < 1:
+        raise ValueError(f"toy-world measure: --jobs must be at least 1, got {jobs}")
+    if jobs > usable_cpus():
+        report(f"--jobs {jobs}: {usable_cpus()} at once, as many as the CPUs this process may use")
+        jobs = usable_cpus()
+    check_folder_target(out, MARKER, "measurements")  # an earlier measurement: continued
+    claim_folder(out, MARKER)
+    (out / "avatars").mkdir(exist_ok=True)
     (out / "logs").mkdir(exist_ok=True)
     runs = runs if runs is not None else plan()
     clip_model = str(Path(model or TOY_WORLD_MODEL) / "clip")
@@ -322,8 +393,16 @@ def measure(
         seconds[run.name] = _run_logged(command, out / "logs" / f"{run.name}.log", 1)
         report(f"{run.name}: {seconds[run.name]:.0f} s")
 
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
+    pool = ThreadPoolExecutor(max_workers=jobs)
+    try:
         list(pool.map(generate, runs))
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the children checkpoint and stop first
+        report("stopping: asking the running avatars to checkpoint (rerun to continue)")
+        pool.shutdown(wait=False, cancel_futures=True)
+        _CHILDREN.stop_all()
+        raise
+    finally:
+        pool.shutdown(wait=True)
 
     (out / "candidates.txt").write_text("\n".join(candidates()) + "\n")
     rows = []

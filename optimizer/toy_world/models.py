@@ -284,13 +284,18 @@ def build_scheduler():
 
 def replace_folder(staged: Path, target: Path) -> None:
     """Move the complete folder ``staged`` to ``target``, replacing what was there in one
-    rename each (a reader sees the old folder or the new one, never a half-written one)."""
+    rename each (a reader sees the old folder or the new one, never a half-written one). What
+    the old ``target`` holds under a name the new one does not have is the user's: it is moved
+    into the new one before the old one is deleted, so only the names this writer writes are
+    replaced (a process killed half way leaves the rest in ``.NAME.old-PID``, never deleted)."""
     old = None
     if target.exists():
         old = target.with_name(f".{target.name}.old-{os.getpid()}")
         os.replace(target, old)
     os.replace(staged, target)
     if old is not None:
+        for name in sorted(set(os.listdir(old)) - set(os.listdir(target))):
+            os.replace(old / name, target / name)
         shutil.rmtree(old, ignore_errors=True)
 
 

@@ -43,7 +43,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import shutil
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -53,6 +53,8 @@ import torch
 import torch.nn.functional as F
 
 from ..atomic import atomic_write
+from ..outputs import OutputError, check_folder_target
+from ..torch_files import load_failure, load_plain
 from .attributes import caption_words
 from .models import (
     ModelsConfig,
@@ -68,10 +70,24 @@ from .models import (
 )
 from .world import ToyWorld, WorldConfig
 
-__all__ = ["TrainConfig", "train", "MARKER", "STEP_SECONDS", "check_output"]
+__all__ = ["TrainConfig", "train", "MARKER", "WORK_MARKER", "STEP_SECONDS", "check_output"]
 
 #: the file that marks a folder as this command's output (it may be replaced)
 MARKER = "toy_world.json"
+#: the file that marks ``OUT.train/`` as this command's work folder (its checkpoint and the
+#: tokenizer it builds); nothing else in it is ever deleted
+WORK_MARKER = ".diffhead-toy-train"
+#: what this command writes into ``OUT.train/``: its checkpoint and the tokenizer's files
+#: (``models.build_tokenizer``: its vocabulary and merges, and what ``save_pretrained`` adds)
+TOKENIZER_FILES = (
+    "vocab.json",
+    "merges.txt",
+    "tokenizer.json",
+    "tokenizer_config.json",
+    "special_tokens_map.json",
+    "added_tokens.json",
+)
+WORK_FILES = ("checkpoint.pt", *(f"tokenizer/{name}" for name in TOKENIZER_FILES), "tokenizer")
 #: seconds per image rendered, per VAE step and per UNet step at the default sizes and batches,
 #: one thread, measured on this 2-core CPU while shared (issue 25's first session); only
 #: ``--minutes`` reads them
@@ -157,15 +173,11 @@ class TrainConfig:
         return json.loads(json.dumps(d))
 
 
-def check_output(out: Path) -> None:
-    """``out`` must be new, empty, or an earlier output of this command (then replaced at the end)."""
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"toy-world train: {out} is a file, not a folder")
-    if out.is_dir() and any(out.iterdir()) and not (out / MARKER).is_file():
-        raise ValueError(
-            f"toy-world train: {out} holds files that are not a toy-world model folder "
-            f"(no {MARKER}); choose a new or empty folder"
-        )
+def check_output(out: Path, overwrite: bool = False) -> None:
+    """``out`` must be new, empty, or an earlier output of this command (marked by
+    :data:`MARKER`), which is replaced at the end only with ``overwrite`` (what else the user
+    keeps in it stays: ``models.replace_folder``)."""
+    check_folder_target(out, MARKER, "toy-world models", overwrite=overwrite)
 
 
 def _report_default(line: str) -> None:
@@ -344,12 +356,13 @@ def train(
     config: TrainConfig | None = None,
     resume: bool = False,
     report: Callable[[str], None] = _report_default,
+    overwrite: bool = False,
 ) -> dict:
     """Train the world's models into the pipeline folder ``out`` (module docstring); returns
     the summary written to ``out/toy_world.json``."""
     config = config or TrainConfig()
     out = Path(out)
-    check_output(out)
+    check_output(out, overwrite=overwrite or resume)  # a resumed run replaces its own output
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
@@ -358,26 +371,55 @@ def train(
         torch.set_num_threads(threads)
 
 
+def _clean_work_folder(work: Path) -> None:
+    """Remove what this command wrote into ``work`` (:data:`WORK_FILES`), then its marker and
+    the folder if nothing else is left: what the user put there stays."""
+    for name in WORK_FILES:
+        entry = work / name
+        if entry.is_file() and not entry.is_symlink():
+            entry.unlink()
+        elif entry.is_dir() and not entry.is_symlink() and not any(entry.iterdir()):
+            entry.rmdir()
+    if set(os.listdir(work)) <= {WORK_MARKER}:
+        (work / WORK_MARKER).unlink(missing_ok=True)
+        work.rmdir()
+
+
 def _work_folder(out: Path, resume: bool) -> tuple[Path, Path]:
     """``OUT.train/`` (where the run keeps its checkpoint) and the checkpoint's path: refused
-    when it holds anything else, emptied when not resuming, made."""
+    when it is not this command's (unmarked and not empty), emptied of this command's files
+    when not resuming, made and marked."""
     work = out.with_name(out.name + ".train")
     checkpoint = work / "checkpoint.pt"
+    if work.is_symlink() or (work.exists() and not work.is_dir()):
+        raise OutputError(f"toy-world train: {work} exists and is not a folder; move it away")
+    if work.is_dir() and any(work.iterdir()) and not (work / WORK_MARKER).is_file():
+        raise OutputError(
+            f"toy-world train: {work} (where this command keeps its checkpoint) holds files it "
+            f"did not write (no {WORK_MARKER}); move them away"
+        )
     if resume and not checkpoint.is_file():
         raise ValueError(f"toy-world train: --resume, but there is no checkpoint at {checkpoint}")
-    if work.exists() and (
-        not work.is_dir() or set(p.name for p in work.iterdir()) - {"checkpoint.pt", "tokenizer"}
-    ):
-        raise ValueError(
-            f"toy-world train: {work} (where this run keeps its checkpoint) holds files that are not "
-            "a toy-world checkpoint; move them away"
-        )
     if not resume and work.exists():
-        shutil.rmtree(
-            work
-        )  # an earlier run's checkpoint of this output: starting again discards it
+        _clean_work_folder(work)  # an earlier run's checkpoint of this output: starting again
     work.mkdir(parents=True, exist_ok=True)
+    (work / WORK_MARKER).touch()
     return work, checkpoint
+
+
+def _read_checkpoint(checkpoint: Path, config: TrainConfig) -> dict:
+    """The checkpoint's state, read with weights only (tensors and plain data: a file holding
+    anything else is refused, nothing in it run), and refused when its settings differ."""
+    try:
+        state = load_plain(checkpoint)
+    except Exception as exc:
+        raise ValueError(f"toy-world train: {checkpoint}: {load_failure(exc)}") from None
+    if not isinstance(state, dict) or state.get("settings") != config.settings():
+        raise ValueError(
+            f"toy-world train: {checkpoint} was written with other settings (seed, sizes or steps); "
+            "rerun without --resume to start again"
+        )
+    return state
 
 
 def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str], None]) -> dict:
@@ -387,13 +429,7 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
     started = time.perf_counter()
     run = _Run(config, work)
     if resume:
-        state = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        if state["settings"] != config.settings():
-            raise ValueError(
-                f"toy-world train: {checkpoint} was written with other settings (seed, sizes or steps); "
-                "rerun without --resume to start again"
-            )
-        run.load(state)
+        run.load(_read_checkpoint(checkpoint, config))
         report(
             f"resumed at VAE step {len(run.losses['vae'])}, CLIP step {len(run.losses['clip'])}, "
             f"UNet step {len(run.losses['unet'])}"
@@ -489,7 +525,7 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
         clip=(run.clip, run.clip_processor),
     )
     summary["megabytes"] = folder_megabytes(out)
-    shutil.rmtree(work, ignore_errors=True)
+    _clean_work_folder(work)
     report(f"wrote {out} ({summary['megabytes']['total']:.1f} MB, {wall:.0f} s)")
     return summary
 
@@ -519,7 +555,7 @@ def main_train(args) -> int:
     if args.clip_steps is not None:
         config.clip_steps = args.clip_steps
     config.__post_init__()
-    summary = train(args.dir, config, resume=args.resume)
+    summary = train(args.dir, config, resume=args.resume, overwrite=args.overwrite)
     for phase in ("vae", "unet", "clip"):
         first, last = first_last(summary["losses"][phase])
         print(

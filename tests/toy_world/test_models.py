@@ -27,7 +27,7 @@ from optimizer.toy_world.models import (
     save_pipeline,
     text_encoder_of,
 )
-from optimizer.toy_world.train import MARKER, TrainConfig, first_last, train
+from optimizer.toy_world.train import MARKER, WORK_MARKER, TrainConfig, first_last, train
 from optimizer.toy_world.world import WorldConfig
 
 SMALL = dict(
@@ -241,6 +241,7 @@ def test_an_interrupted_run_resumes_to_the_same_models(tmp_path):
     other = small_config(1, 3, 4, images=8, clip_steps=2)
     other.log_every = other.checkpoint_every = 1
     (tmp_path / "cut.train").mkdir()
+    (tmp_path / "cut.train" / WORK_MARKER).touch()  # as a run marks it
     torch.save({"settings": config.settings()}, tmp_path / "cut.train" / "checkpoint.pt")
     with pytest.raises(ValueError, match="other settings"):
         train(tmp_path / "cut", other, resume=True, report=lambda _: None)
