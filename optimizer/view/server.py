@@ -207,8 +207,8 @@ def dropped_sequence_json(data: bytes, name: str = "dropped.npz") -> bytes:
         path.write_bytes(data)
         try:
             return sequence_json(path, name=name)
-        except ValueError as exc:
-            raise ValueError(str(exc).replace(str(path), name)) from None
+        except ValueError as exc:  # the same kind (SequenceTooLarge: 413), naming the file
+            raise type(exc)(str(exc).replace(str(path), name)) from None
 
 
 # -- the HTTP server ------------------------------------------------------------------------------
