@@ -5,10 +5,12 @@ does"). ``Object.shape_key_remove`` frees the key block's driver F-curve but, un
 ``Object.shape_key_add`` and the panel's ``object.shape_key_remove`` operator, does not tag the
 depsgraph's relations for a rebuild; the next evaluation reads the freed F-curve
 (``BKE_animsys_eval_driver`` -> ``RNA_path_resolve_property`` -> ``rna_path_parse``, SIGSEGV).
-Whether it crashes depends on what reuses the freed memory: 3 of 20 runs here beside two busy
-processes (bpy 5.0.1). Run: ``python tests/tools/blender_shape_key_remove_crash.py`` in a loop;
-``--driver-first`` removes the driver through ``drivers.remove`` first, which does tag the
-relations, and never crashes.
+Whether it crashes depends on what reuses the freed memory. Measured beside two busy loops on
+a 2-core machine: bpy 4.5.18, 9 of 20 runs crashed (one with Blender's own "Code marked as
+unreachable" in ``BKE_animsys_eval_driver``); bpy 5.0.1, 3 of 60 (the add-on's rig, with its
+300 drivers, about one run in two). Run: ``python tests/tools/blender_shape_key_remove_crash.py``
+in a loop; ``--driver-first`` removes the driver through ``drivers.remove`` first, which does
+tag the relations: 0 of 20 crashed on each version.
 """
 
 import sys
