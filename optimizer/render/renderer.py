@@ -20,7 +20,11 @@ from .shading import ShadingConfig, shade_lambert
 from .silhouette import soft_silhouette
 from .texture import downsample, interpolate, sample_texture
 
-__all__ = ["RenderConfig", "Renderer", "Render"]
+__all__ = ["RenderConfig", "Renderer", "Render", "SIGMA_PIXELS"]
+
+
+#: the silhouette size at which ``RenderConfig.sigma`` is given: the paper's (its 64 x 64 latents)
+SIGMA_PIXELS = 64
 
 
 @dataclasses.dataclass
@@ -38,6 +42,12 @@ class RenderConfig:
     #: the loss settles only where an edge lies midway between pixel centres: edges wander by up
     #: to half a 64 px pixel (about 3 mm on the head; docs/method.md, "L_seg at rest")
     silhouette_size: int | str = 64
+    #: SoftRas's sigma (squared NDC units) at :data:`SIGMA_PIXELS`, the paper's 64 px
+    #: silhouette (its value, Sec. 3.1 / PyTorch3D's). The rule for other sizes: a silhouette of
+    #: S px uses ``sigma (64 / S)^2`` (:meth:`silhouette_sigma`), so that its soft edge spans
+    #: the same number of pixels as the paper's. One constant at every size made the edge a
+    #: quarter as wide at 32 px (a sixteenth at 16 px, where L_seg then had almost no gradient)
+    #: and wider than the paper's at 128 or 512 px (docs/method.md, the soft edge's width)
     sigma: float = 1e-4
     faces_per_pixel: int = 75
     max_candidates: int = MAX_CANDIDATES
@@ -79,6 +89,12 @@ class RenderConfig:
                 f"render.render_size ({self.render_size}) must be a multiple of "
                 f"render.latent_size ({self.latent_size})"
             )
+
+    def silhouette_sigma(self, size: int | None = None) -> float:
+        """The soft silhouette's sigma at ``size`` px (default :attr:`silhouette_pixels`):
+        ``sigma`` at :data:`SIGMA_PIXELS`, scaled by ``(SIGMA_PIXELS / size)^2``."""
+        size = self.silhouette_pixels if size is None else int(size)
+        return self.sigma * (SIGMA_PIXELS / size) ** 2
 
     @property
     def silhouette_pixels(self) -> int:
@@ -195,7 +211,7 @@ class Renderer:
             faces,
             camera,
             size or c.silhouette_pixels,
-            sigma=c.sigma,
+            sigma=c.silhouette_sigma(size),
             faces_per_pixel=c.faces_per_pixel,
             max_candidates=c.max_candidates // 2,
             budget=budget,

@@ -250,7 +250,10 @@ RANGES: dict[str, tuple[tuple[float, bool] | None, tuple[float, bool] | None]] =
     "schedule.iterations": (_AT_1, None),
     "schedule.texture_warmup": (_CLOSED_0, None),
     "schedule.dual_block": (_AT_1, None),
-    "schedule.texture_block": (_AT_1, None),
+    "schedule.texture_block": (
+        _CLOSED_0,
+        None,
+    ),  # 0: dual steps only after the warm-up (a short run scaled)
     "schedule.mask_every": (_AT_1, None),
     "schedule.alpha_ramp": (_CLOSED_0, None),
     "schedule.alpha_min": _UNIT,

@@ -464,7 +464,7 @@ SETTINGS = [
     "run.background_pool=0",
     "render.max_candidates=-1",
     "schedule.alpha_min=2",
-    "schedule.texture_block=0",
+    "schedule.texture_block=-1",
     "segment.threshold=2",
     "run.elevation=1000",
 ]
