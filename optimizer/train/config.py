@@ -132,6 +132,11 @@ class RunConfig:
     #: reference mask views: azimuths spread evenly over azimuth_range (61 = every degree), or
     #: with azimuth_mode "full" over the circle
     mask_views: int = 61
+    #: the one background every mask view is rendered over, at every refresh (RGB in [0, 1]):
+    #: a neutral grey, SAM's usual photo background, never near a painted colour by chance
+    #: (a random colour drawn per view could match the skin, and that view's mask was then
+    #: refused). Training's backgrounds stay the supplement's random ones.
+    mask_background: tuple[float, float, float] = (0.5, 0.5, 0.5)
     #: views rendered and VAE-decoded at a time for the mask refresh and previews (the SD
     #: VAE decoder's activations are 0.7-1.0 GB per 512 px image in float32, measured on the
     #: CPU, about half that in bf16: all 61 views at once would not fit)
@@ -200,6 +205,11 @@ class RunConfig:
             raise ValueError(
                 f"run.shading_encoder must be 'vae', 'tiny_vae' or 'linear', got {self.shading_encoder!r}"
             )
+        if len(self.mask_background) != 3 or not all(0.0 <= c <= 1.0 for c in self.mask_background):
+            raise ValueError(
+                f"run.mask_background must be [r, g, b] in [0, 1], got {self.mask_background!r}"
+            )
+        self.mask_background = tuple(self.mask_background)
         self.azimuth_range = tuple(self.azimuth_range)
         self.bake_azimuths = tuple(self.bake_azimuths)
         self.bake_elevations = tuple(self.bake_elevations)

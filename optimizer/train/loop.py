@@ -535,9 +535,10 @@ class Trainer:
     def refresh_masks(self) -> None:
         """Segment the decoded neutral renders at every mask azimuth (the paper's 61 views)."""
         R, N = self.renderer.size, len(self.mask_azimuths)
-        # a uniform background per view (grey for SAM; the fallback segmenter needs it known)
-        colours = upload(torch.rand(N, 3, generator=self.state.generator), self.device)
-        background = colours[:, :, None, None].expand(N, 3, R, R).contiguous()
+        # one known background for every view and refresh (run.mask_background)
+        colour = torch.tensor(self.config.run.mask_background, dtype=torch.float32)
+        background = upload(colour, self.device)[None, :, None, None].expand(N, 3, R, R)
+        background = background.contiguous()
         views = decoded_views(
             self.avatar,
             self.renderer,
@@ -551,19 +552,36 @@ class Trainer:
         masks, missing, implausible, rejected = segment_views(
             self.segmenter, views, self.config.segment
         )
+        notes = []
         if rejected:
             self.state.mask_background_rejections += rejected
-            self.state.notes.append(
+            notes.append(
                 f"iteration {self.state.iteration}: of the {len(masks)} reference views' candidate masks, {rejected} "
                 "were mostly background (segment.max_background_fraction) and not taken"
             )
         if missing or implausible:
             self.state.mask_fallbacks += missing + implausible
-            self.state.notes.append(
+            notes.append(
                 f"iteration {self.state.iteration}: of {len(masks)} reference views, {missing} had no mask containing "
                 f"the centre pixel and {implausible} an implausible one (segment.max_frame_fraction / "
                 "max_coverage_ratio); their render coverage was used"
             )
+        if 2 * (missing + implausible) > len(masks):
+            notes.append(
+                f"warning: iteration {self.state.iteration}: {missing + implausible} of {len(masks)} reference "
+                "views fell back to the render's own coverage, so L_seg keeps the whole surface there and "
+                "cannot trim or grow it: "
+                + (
+                    f"the {self.config.segment.kind} segmenter's masks covered most of the frame or far more "
+                    "than the render (its decoded images differ from the decoded background where the head is "
+                    "not)"
+                    if implausible >= missing
+                    else f"the {self.config.segment.kind} segmenter found no mask at the head's centre pixel"
+                )
+            )
+        self.state.notes += notes
+        for note in notes:  # on the progress line as they happen, and in avatar.json's notes
+            self.progress({"event": NOTE, "message": note})
         self.state.reference_masks = masks.cpu()
 
     def _device_masks(self) -> Tensor:

@@ -69,7 +69,15 @@ PRESETS: dict[str, dict[str, Any]] = {
         "segment": {"kind": "background"},
         "render": {"render_size": 128, "latent_size": 16, "silhouette_size": 16},
         "avatar": {"texture_size": 128},
-        "run": {"bake_size": 256, "checkpoint_every": 100, "preview_every": 100},
+        # the masks' background: cyan, a colour the world never paints (docs/toy_world.md,
+        # the masks' background): the world's VAE decodes a uniform grey with a spread of 0.16,
+        # so the background segmenter called the whole frame head and every view fell back
+        "run": {
+            "bake_size": 256,
+            "checkpoint_every": 100,
+            "preview_every": 100,
+            "mask_background": [0.1, 0.8, 0.8],
+        },
     },
     "smoke": {
         "schedule": {
