@@ -113,20 +113,42 @@ class TargetMeshSegmenter:
     """Reference masks = the hard silhouette of a known target mesh (an analytic segmenter);
     ``as_the_loss_sees_it``: instead, the target's soft silhouette at the loss's size, upsampled
     as the loss upsamples it, at 0.5 (the soft silhouette of a finely tessellated mesh is
-    fatter than its hard one: 1.5 mm at the outline on the real FLAME template, at 64 and at
-    128 px, since sigma is in NDC units)."""
+    fatter than its hard one: 1.5 mm at the outline on the real FLAME template at 64 px);
+    ``soft_values``: that soft silhouette itself, not thresholded, each view computed by the
+    very call the loss makes (one camera at a time), so that at the target L_seg's residual is
+    exactly zero."""
 
     needs_backgrounds = False
 
     def __init__(
-        self, trainer, target_vertices: torch.Tensor, as_the_loss_sees_it: bool = False
+        self,
+        trainer,
+        target_vertices: torch.Tensor,
+        as_the_loss_sees_it: bool = False,
+        soft_values: bool = False,
     ) -> None:
         self.trainer = trainer
         self.target = target_vertices
         self.soft = as_the_loss_sees_it
+        self.soft_values = soft_values
 
     def __call__(self, images, centre, boxes, backgrounds=None):
         tr = self.trainer
+        if self.soft_values:
+            size = images.shape[-1]
+            with torch.no_grad():
+                views = [
+                    torch.nn.functional.interpolate(
+                        tr.renderer.silhouette(
+                            self.target[None], tr.avatar.head.faces, tr._mask_cameras[k]
+                        ),
+                        size=(size, size),
+                        mode="bilinear",
+                        align_corners=False,
+                    )[0, 0]
+                    for k in range(len(tr.mask_azimuths))
+                ]
+            return torch.stack(views), torch.ones(len(images), dtype=torch.bool)
         cam = tr.renderer.camera(tr.mask_azimuths, 0.0)
         target = self.target[None].expand(len(tr.mask_azimuths), -1, -1)
         size = images.shape[-1]
