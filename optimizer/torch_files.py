@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["load_plain", "load_failure"]
+__all__ = ["load_plain", "load_failure", "save_checkpoint_file"]
 
 
 def load_plain(path: str | os.PathLike, map_location: Any = "cpu") -> Any:
@@ -25,6 +25,28 @@ def load_plain(path: str | os.PathLike, map_location: Any = "cpu") -> Any:
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
         return torch.load(path, map_location=map_location, weights_only=True)
+
+
+def save_checkpoint_file(path: str | os.PathLike, state: Any) -> None:
+    """``torch.save(state)`` to ``path`` atomically. A failed write (a full disk) leaves the
+    previous file as it was and raises ``OSError`` saying so: torch reports a failed write as
+    a ``RuntimeError`` from its zip writer."""
+    from pathlib import Path
+
+    from .atomic import atomic_write
+
+    path = Path(path)
+    try:
+        with atomic_write(path) as fh:
+            torch.save(state, fh)
+    except (OSError, RuntimeError) as exc:
+        if path.is_file():
+            then = "the previous checkpoint is kept; free disk space and continue with --resume"
+        else:
+            then = "there is no earlier checkpoint to resume from; free disk space and run again"
+        raise OSError(
+            f"{path}: could not write the checkpoint ({str(exc).splitlines()[0][:200]}); {then}"
+        ) from None
 
 
 def load_failure(exc: BaseException) -> str:

@@ -266,7 +266,10 @@ def _run_logged(command: list[str], log: Path, threads: int) -> float:
     start = time.perf_counter()
     code = _CHILDREN.run(command, log, env)
     if code != 0:
-        raise RuntimeError(f"{' '.join(command[2:5])} failed (exit {code}); its output is in {log}")
+        # ChildProcessError (an OSError): the command line's one line and exit code 1
+        raise ChildProcessError(
+            f"{' '.join(command[2:5])} failed (exit {code}); its output is in {log}"
+        )
     return time.perf_counter() - start
 
 

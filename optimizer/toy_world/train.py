@@ -52,9 +52,8 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from ..atomic import atomic_write
 from ..outputs import OutputError, check_folder_target
-from ..torch_files import load_failure, load_plain
+from ..torch_files import load_failure, load_plain, save_checkpoint_file
 from .attributes import caption_words
 from .models import (
     ModelsConfig,
@@ -265,8 +264,7 @@ class _Run:
 def _save_checkpoint(path: Path, run: _Run, started: float) -> None:
     state = run.state()
     state["elapsed"] = run.elapsed + time.perf_counter() - started
-    with atomic_write(path) as fh:
-        torch.save(state, fh)
+    save_checkpoint_file(path, state)
 
 
 def _vae_step(run: _Run, pool: torch.Tensor) -> float:

@@ -19,9 +19,8 @@ import torch
 
 from diffhead_formats.layout import CHECKPOINT_FILE, run_folder
 
-from ..atomic import atomic_write
 from ..outputs import OutputError, OutputLock, check_bundle_target, check_run_dir
-from ..torch_files import load_failure, load_plain
+from ..torch_files import load_failure, load_plain, save_checkpoint_file
 from .state import MODULE_KEYS
 
 __all__ = [
@@ -71,18 +70,8 @@ class CheckpointError(ValueError):
 
 def write_checkpoint(path: Path, config: dict[str, Any], state: dict[str, Any]) -> None:
     """Atomically: a failed write (a full disk) leaves the previous checkpoint as it was and
-    raises ``OSError`` saying so."""
-    try:
-        with atomic_write(path) as fh:
-            torch.save({"config": config, **state}, fh)
-    except (OSError, RuntimeError) as exc:  # torch.save reports a failed write as a RuntimeError
-        if path.is_file():
-            then = "the previous checkpoint is kept; free disk space and continue with --resume"
-        else:
-            then = "there is no earlier checkpoint to resume from; free disk space and run again"
-        raise OSError(
-            f"{path}: could not write the checkpoint ({str(exc).splitlines()[0][:200]}); {then}"
-        ) from None
+    raises ``OSError`` saying so (:func:`optimizer.torch_files.save_checkpoint_file`)."""
+    save_checkpoint_file(path, {"config": config, **state})
 
 
 def read_checkpoint(

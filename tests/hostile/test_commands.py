@@ -553,3 +553,45 @@ def test_a_detector_python_without_mediapipe_names_itself_and_the_install(tmp_pa
     message = str(caught.value)
     assert str(python) in message and "--install-detector" in message, message
     assert "ModuleNotFoundError: mediapipe" in message and "seek of closed file" not in message
+
+
+def _small_disk(blocks: int):
+    """In the child: files larger than ``blocks`` KiB cannot be written (EFBIG), as on a full
+    disk (Python ignores SIGXFSZ, so the write fails instead of killing)."""
+    import resource
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (blocks * 1024, blocks * 1024))
+
+    return limit
+
+
+def test_toy_world_train_on_a_full_disk_is_one_line_and_leaves_no_partial_file(tmp_path):
+    out = tmp_path / "models"
+    small = ["--images", "4", "--vae-steps", "1", "--unet-steps", "1", "--clip-steps", "1"]
+    done = subprocess.run(
+        [sys.executable, "-m", "optimizer", "toy-world", "train", str(out), *small],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        preexec_fn=_small_disk(2000),  # the checkpoint is about 2 MB
+    )
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr[-2000:]
+    assert "could not write the checkpoint" in lines[-1] and "free disk space" in lines[-1]
+    work = tmp_path / "models.train"
+    files = sorted(str(p.relative_to(work)) for p in work.rglob("*") if p.is_file())
+    # no partial checkpoint and no models: only the work folder's marker and the tokenizer it
+    # builds first (remade by the next run), nothing beside the folders
+    assert not out.exists() and sorted(os.listdir(tmp_path)) == ["models.train"]
+    assert all(f == WORK_MARKER or f.startswith("tokenizer/") for f in files), files
+
+
+def test_a_failed_measurement_child_is_one_line(tmp_path, capsys):
+    """A generate child that fails (here: no such model folder) ends the measurement with one
+    line naming its log, exit 1, not a RuntimeError traceback."""
+    argv = ["toy-world", "measure", str(tmp_path / "m"), "--groups", "main", "--seeds", "1"]
+    code = main(argv + ["--jobs", "1", "--no-edit", "--model", str(tmp_path / "no-model")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and "failed (exit 2); its output is in" in err[-1], err
