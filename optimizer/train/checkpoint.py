@@ -59,6 +59,9 @@ ADDED_SETTINGS = {
     "segment.prompt": "point_box",
     "segment.max_background_fraction": 1.0,
     "loss.prior_form": "norm",
+    # earlier runs drew a random mask background per view at every refresh: no value of the
+    # setting reproduces that, so such a checkpoint resumes only with a new run
+    "run.mask_background": None,
 }
 #: what every checkpoint holds besides the run state's optional keys
 REQUIRED_KEYS = ("config", "iteration", "generator", *MODULE_KEYS)

@@ -550,7 +550,10 @@ class Trainer:
             self.segmenter.needs_backgrounds,
         )
         masks, missing, implausible, rejected = segment_views(
-            self.segmenter, views, self.config.segment
+            self.segmenter,
+            views,
+            self.config.segment,
+            fallback=lambda: self._own_silhouettes(views.images.shape[-1]),
         )
         notes = []
         if rejected:
@@ -564,13 +567,13 @@ class Trainer:
             notes.append(
                 f"iteration {self.state.iteration}: of {len(masks)} reference views, {missing} had no mask containing "
                 f"the centre pixel and {implausible} an implausible one (segment.max_frame_fraction / "
-                "max_coverage_ratio); their render coverage was used"
+                "max_coverage_ratio); they hold the avatar's own silhouette"
             )
         if 2 * (missing + implausible) > len(masks):
             notes.append(
                 f"warning: iteration {self.state.iteration}: {missing + implausible} of {len(masks)} reference "
-                "views fell back to the render's own coverage, so L_seg keeps the whole surface there and "
-                "cannot trim or grow it: "
+                "views fell back to the avatar's own silhouette, so L_seg holds the surface where it is "
+                "there and cannot trim or grow it: "
                 + (
                     f"the {self.config.segment.kind} segmenter's masks covered most of the frame or far more "
                     "than the render (its decoded images differ from the decoded background where the head is "
@@ -583,6 +586,26 @@ class Trainer:
         for note in notes:  # on the progress line as they happen, and in avatar.json's notes
             self.progress({"event": NOTE, "message": note})
         self.state.reference_masks = masks.cpu()
+
+    @torch.no_grad()
+    def _own_silhouettes(self, size: int) -> Tensor:
+        """``(N, size, size)``: the avatar's soft silhouette at every mask view, each made by the
+        loss's own call and upsampled as the loss upsamples it: against it L_seg's residual is
+        zero at the refresh, so a view that falls back holds the surface where it is (the hard
+        coverage did not: the soft silhouette is fatter, and with the render's coverage as the
+        mask each refresh pulled the outline in again, a ratchet that shrank a toy head's crown
+        below the template's)."""
+        rest = self.avatar.vertices()
+        faces = self.avatar.head.faces
+        budget = self.state.budgets.get("silhouette")
+        views = [
+            self.renderer.silhouette(rest, faces, self._mask_cameras[k], budget=budget)
+            for k in range(len(self.mask_azimuths))
+        ]
+        up = torch.nn.functional.interpolate(
+            torch.cat(views), size=(size, size), mode="bilinear", align_corners=False
+        )
+        return up[:, 0]
 
     def _device_masks(self) -> Tensor:
         """The reference masks on the device, copied once per refresh (not every iteration)."""

@@ -74,14 +74,20 @@ def decoded_views(
 
 
 def segment_views(
-    segmenter, views: DecodedViews, config: SegmenterConfig
+    segmenter,
+    views: DecodedViews,
+    config: SegmenterConfig,
+    fallback: Callable[[], Tensor] | None = None,
 ) -> tuple[Tensor, int, int, int]:
-    """Reference masks ``(N, H, W)`` bool of decoded views; how many views fell back to the
-    render's own coverage because the segmenter found no mask containing the centre pixel, or an
-    implausible one (``segment.max_frame_fraction`` / ``max_coverage_ratio``): no signal rather
-    than a wrong one, so that ``L_seg`` neither grows nor trims the geometry there; and how many
-    candidate masks the segmenter's background guard rejected (its ``background_rejections``,
-    0 for a segmenter without one)."""
+    """Reference masks ``(N, H, W)`` of decoded views; how many views fell back because the
+    segmenter found no mask containing the centre pixel, or an implausible one
+    (``segment.max_frame_fraction`` / ``max_coverage_ratio``): no signal rather than a wrong
+    one, so that ``L_seg`` neither grows nor trims the geometry there; and how many candidate
+    masks the segmenter's background guard rejected (its ``background_rejections``, 0 for a
+    segmenter without one). A view that falls back takes ``fallback()``'s mask (``(N, H, W)``,
+    made only when one is needed): the trainer's is the avatar's own soft silhouette as the loss
+    sees it, which holds the surface where it is; without one, the render's hard coverage (a
+    soft silhouette is fatter than it, so against it L_seg pulls the outline in)."""
     masks, found = segmenter(views.images, views.centre, views.boxes, views.backgrounds)
     rejected = getattr(segmenter, "background_rejections", None)
     rejected = int(rejected.sum()) if rejected is not None else 0
@@ -95,7 +101,8 @@ def segment_views(
     usable = found & plausible
     if bool(usable.all()):
         return masks, 0, 0, rejected
-    masks = torch.where(usable[:, None, None], masks, coverage)
+    fill = coverage if fallback is None else fallback()
+    masks = torch.where(usable[:, None, None], masks.to(fill.dtype), fill)
     return masks, int((~found).sum()), int((found & ~plausible).sum()), rejected
 
 

@@ -332,7 +332,7 @@ class _WholeFrameOnView:
         return masks, found
 
 
-def test_an_implausible_view_falls_back_to_the_render_coverage_and_is_counted(
+def test_an_implausible_view_falls_back_to_its_own_silhouette_and_is_counted(
     tmp_path, tiny_guidance
 ):
     from optimizer.train.loop import Trainer
@@ -358,14 +358,19 @@ def test_an_implausible_view_falls_back_to_the_render_coverage_and_is_counted(
     masks = faulty.state.reference_masks
     assert faulty.state.mask_fallbacks == 1 and faulty.state.stability()["mask_fallbacks"] == 1
     assert plain.state.mask_fallbacks == 0
-    assert masks[2].float().mean() < 0.5  # not the whole frame: the render's coverage
+    assert masks[2].float().mean() < 0.5  # not the whole frame
+    # the avatar's own soft silhouette as the loss sees it: L_seg holds that view where it is
+    assert torch.equal(masks[2], faulty._own_silhouettes(masks.shape[-1])[2])
     assert any("1 an implausible one" in n for n in faulty.state.notes)
-    for k in (0, 1, 3, 4):  # the other views keep their segmentation
-        assert torch.equal(masks[k], plain.state.reference_masks[k])
-    iou = (masks[2] & plain.state.reference_masks[2]).sum() / (
-        masks[2] | plain.state.reference_masks[2]
+    for k in (0, 1, 3, 4):  # the other views keep their segmentation (as 0 / 1 values)
+        assert torch.equal(masks[k], plain.state.reference_masks[k].to(masks.dtype))
+    held = masks[2] > 0.5  # the fallback at the loss's level
+    iou = (held & plain.state.reference_masks[2]).sum() / (
+        held | plain.state.reference_masks[2]
     ).sum()
-    assert iou > 0.9  # the coverage is close to the silhouette the segmenter would have given
+    # close to the silhouette the segmenter would have given: the smoke's 32 px soft silhouette
+    # upsampled to the 128 px masks, at 0.5 (measured 2026-12-24: 0.899)
+    assert iou > 0.85
 
 
 class _HandBuiltCandidates:
@@ -408,7 +413,11 @@ def test_background_rejections_are_counted_in_the_stability_counts_and_notes(tmp
     from tests.train.helpers import NoGuidance, smoke_config
 
     t = Trainer(
-        smoke_config(tmp_path, **{"schedule.scheduled": False}),
+        # a mask background unlike the zero texture's latent, so that the hand-built
+        # decoder's background differs from the head (a grey one would not)
+        smoke_config(
+            tmp_path, **{"schedule.scheduled": False, "run.mask_background": [0.1, 0.8, 0.8]}
+        ),
         tmp_path / "guarded",
         guidance=NoGuidance(),
     )

@@ -473,7 +473,7 @@ SETTINGS = [
 @pytest.mark.parametrize("setting", SETTINGS)
 def test_a_setting_that_cannot_work_is_refused_before_anything_loads(setting):
     key = setting.split("=")[0]
-    with pytest.raises(ValueError, match=f"config: {key} must "):
+    with pytest.raises(ValueError, match=f"{key} must "):
         build_config("x", "smoke", overrides=[setting])
 
 

@@ -258,6 +258,8 @@ def test_the_paper_preset_is_what_it_was_before_issue_19():
     # issue 26 changed, on purpose, how the paper's masks are chosen (the paper's rule: SAM's
     # candidates for the centre point alone, and a background guard); earlier runs had the rest
     chosen_since = {"segment.prompt": "point", "segment.max_background_fraction": 0.2}
+    # and the masks' one known background (it was a random colour per view and refresh)
+    chosen_since["run.mask_background"] = [0.5, 0.5, 0.5]
     assert added == {
         k: chosen_since.get(k, v)
         for k, v in ADDED_SETTINGS.items()

@@ -424,16 +424,26 @@ def test_a_checkpoint_from_before_issue_19_resumes_with_the_settings_it_ran_with
     from optimizer.train.config import build_config
 
     now = build_config("a zombie", "smoke", overrides=_BEFORE_ISSUE_26).to_dict()
-    old = {
-        s: (
-            {k: v for k, v in values.items() if f"{s}.{k}" not in ADDED_SETTINGS}
-            if isinstance(values, dict)
-            else values
-        )
-        for s, values in now.items()
-    }
+    # the masks' random per-view background had no setting: a checkpoint without
+    # run.mask_background cannot be resumed as it ran (below); the rest can
+    no_value = {"run.mask_background"}
+
+    def without(keys):
+        return {
+            s: (
+                {k: v for k, v in values.items() if f"{s}.{k}" not in keys}
+                if isinstance(values, dict)
+                else values
+            )
+            for s, values in now.items()
+        }
+
+    old = without(set(ADDED_SETTINGS) - no_value)
     assert "guidance.method" in ADDED_SETTINGS and "method" not in old["guidance"]
     assert old != now and changed_settings(old, now) == []
+    assert changed_settings(without(set(ADDED_SETTINGS)), now) == [
+        "run.mask_background: checkpoint None, now [0.5, 0.5, 0.5]"
+    ]
     quality = build_config(
         "a zombie",
         "smoke",

@@ -211,13 +211,15 @@ def test_silhouette_converges_to_a_known_deformed_head(tmp_path, tiny_guidance):
         with torch.no_grad():
             cam = trainer.renderer.camera(trainer.mask_azimuths)
             n = len(trainer.mask_azimuths)
-            # the avatar's silhouette as the loss sees it: the soft silhouette, at 0.5
-            ours = (
-                trainer.renderer.silhouette(
-                    trainer.avatar.vertices().expand(n, -1, -1), head.faces, cam, 128
-                )[:, 0]
-                > 0.5
+            # the avatar's silhouette as the loss sees it: the soft silhouette at the loss's
+            # size (its sigma), upsampled as the loss upsamples it, at 0.5
+            soft = trainer.renderer.silhouette(
+                trainer.avatar.vertices().expand(n, -1, -1), head.faces, cam
             )
+            up = torch.nn.functional.interpolate(
+                soft, size=(128, 128), mode="bilinear", align_corners=False
+            )
+            ours = up[:, 0] > 0.5
             ref = trainer.renderer.rasterize(
                 target[None].expand(n, -1, -1), head.faces, cam, 128
             ).mask
