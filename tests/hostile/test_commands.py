@@ -37,16 +37,10 @@ from optimizer.toy_world.train import MARKER as TOY_MARKER
 from optimizer.toy_world.train import WORK_MARKER, TrainConfig
 from optimizer.train.config import build_config
 from tests.flame_files import random_bundle_rig
+from tests.hostile.test_outputs import _snapshot
 
 REPO = Path(__file__).resolve().parents[2]
 USERS = b"the user's own file\n"
-
-
-def _snapshot(root: Path) -> dict[str, bytes]:
-    """Every file under ``root`` (hidden ones too) -> its bytes."""
-    return {
-        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
-    }
 
 
 def _refused(argv: list[str], capsys) -> str:
