@@ -52,7 +52,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from ..outputs import OutputError, check_folder_target
+from ..outputs import check_folder_target, claim_folder
 from ..torch_files import load_failure, load_plain, save_checkpoint_file
 from .attributes import caption_words
 from .models import (
@@ -389,19 +389,12 @@ def _work_folder(out: Path, resume: bool) -> tuple[Path, Path]:
     when not resuming, made and marked."""
     work = out.with_name(out.name + ".train")
     checkpoint = work / "checkpoint.pt"
-    if work.is_symlink() or (work.exists() and not work.is_dir()):
-        raise OutputError(f"toy-world train: {work} exists and is not a folder; move it away")
-    if work.is_dir() and any(work.iterdir()) and not (work / WORK_MARKER).is_file():
-        raise OutputError(
-            f"toy-world train: {work} (where this command keeps its checkpoint) holds files it "
-            f"did not write (no {WORK_MARKER}); move them away"
-        )
+    check_folder_target(work, WORK_MARKER, "toy-world checkpoint")  # the one output rule
     if resume and not checkpoint.is_file():
         raise ValueError(f"toy-world train: --resume, but there is no checkpoint at {checkpoint}")
     if not resume and work.exists():
         _clean_work_folder(work)  # an earlier run's checkpoint of this output: starting again
-    work.mkdir(parents=True, exist_ok=True)
-    (work / WORK_MARKER).touch()
+    claim_folder(work, WORK_MARKER)
     return work, checkpoint
 
 
