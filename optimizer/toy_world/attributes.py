@@ -6,7 +6,10 @@ are drawn from ``numpy.random.default_rng([seed, index])``, so image ``index`` o
 the same whatever else is drawn, in whatever order or batch.
 
 - **skin**: one of :data:`SKIN_COLOURS` (a procedural texture around the named RGB);
-- **headwear**: ``"none"`` or ``"hat"`` (a black hat that is real geometry, ``hat.py``);
+- **headwear**: ``"none"``, ``"hat"`` (a black hat that is real geometry, as thick as the
+  enlarged template's crown margin, ``hat.py``) or ``"tall hat"`` (the same black shell, its
+  crown twice the margin tall: a headwear the enlarged template cannot hold, so the geometry
+  must grow to wear it);
 - **hair**: one of :data:`HAIR_COLOURS` or ``"bald"`` (texture only: the scalp's colour);
 - **textureless**: a grey Lambert render (the shading cue's look); its caption names the
   geometry only (the hat), never a colour.
@@ -53,7 +56,7 @@ HAIR_COLOURS: dict[str, tuple[float, float, float]] = {
     "white": (0.92, 0.92, 0.90),
     "brown": (0.38, 0.22, 0.10),
 }
-HEADWEAR = ("none", "hat")
+HEADWEAR = ("none", "hat", "tall hat")
 HAIR = ("bald", *HAIR_COLOURS)
 
 #: (skin, headwear, hair) patterns never drawn for training; ``None`` matches any value
@@ -83,13 +86,18 @@ def is_held_out(skin: str, headwear: str, hair: str) -> bool:
 
 
 def draw_attributes(
-    rng: np.random.Generator, textureless_share: float = 0.2, hat_share: float = 0.5
+    rng: np.random.Generator,
+    textureless_share: float = 0.2,
+    hat_share: float = 0.5,
+    tall_hat_share: float = 0.5,
 ) -> Attributes:
-    """One training draw: uniform skin and hair, a hat with ``hat_share``, grey with
-    ``textureless_share``; held-out combinations are redrawn (rejection keeps every allowed
-    combination equally likely)."""
+    """One training draw: uniform skin and hair, headwear with ``hat_share`` (of which a tall
+    hat with ``tall_hat_share``), grey with ``textureless_share``; held-out combinations are
+    redrawn (rejection keeps every allowed combination equally likely)."""
     textureless = bool(rng.random() < textureless_share)
     headwear = "hat" if rng.random() < hat_share else "none"
+    if headwear == "hat" and rng.random() < tall_hat_share:
+        headwear = "tall hat"
     while True:
         skin = str(rng.choice(list(SKIN_COLOURS)))
         hair = str(rng.choice(HAIR))
@@ -113,7 +121,20 @@ _GEOMETRY_TEMPLATES = (
     "a grey shaded model of a head{extra}",
     "a plain grey head{extra}",
 )
+#: the phrases of each headwear ("none" has none); the first is the canonical one
 _HAT_PHRASES = ("wearing a hat", "wearing a black hat", "with a hat")
+_TALL_HAT_PHRASES = ("wearing a tall hat", "wearing a tall black hat", "with a tall hat")
+_HEADWEAR_PHRASES = {"none": ("",), "hat": _HAT_PHRASES, "tall hat": _TALL_HAT_PHRASES}
+
+
+def _headwear_phrase(headwear: str, rng: np.random.Generator | None) -> str:
+    """One phrase naming ``headwear`` (drawn from ``rng``; the canonical first one without)."""
+    phrases = _HEADWEAR_PHRASES[headwear]
+    return (
+        phrases[int(rng.integers(len(phrases)))]
+        if rng is not None and headwear != "none"
+        else phrases[0]
+    )
 
 
 def caption(attributes: Attributes, rng: np.random.Generator) -> str:
@@ -121,9 +142,7 @@ def caption(attributes: Attributes, rng: np.random.Generator) -> str:
     if attributes.textureless:
         return geometry_caption(attributes.headwear, rng)
     template = _TEMPLATES[int(rng.integers(len(_TEMPLATES)))]
-    hat_phrase = (
-        _HAT_PHRASES[int(rng.integers(len(_HAT_PHRASES)))] if attributes.headwear == "hat" else ""
-    )
+    hat_phrase = _headwear_phrase(attributes.headwear, rng)
     hair_phrase = f"with {attributes.hair} hair" if attributes.hair != "bald" else ""
     hat_first = bool(hat_phrase and hair_phrase and rng.random() < 0.5)
     return _compose(template, attributes, hat_phrase, hair_phrase, hat_first)
@@ -133,18 +152,11 @@ def canonical_caption(attributes: Attributes) -> str:
     """The one caption of ``attributes`` that classification and the demo use: the first
     template and hat phrase, hair before hat ("a photo of the face of a blue person wearing
     a hat")."""
+    hat_phrase = _headwear_phrase(attributes.headwear, None)
     if attributes.textureless:
-        return _GEOMETRY_TEMPLATES[0].format(
-            extra=f" {_HAT_PHRASES[0]}" if attributes.headwear == "hat" else ""
-        )
+        return _GEOMETRY_TEMPLATES[0].format(extra=f" {hat_phrase}" if hat_phrase else "")
     hair_phrase = f"with {attributes.hair} hair" if attributes.hair != "bald" else ""
-    return _compose(
-        _TEMPLATES[0],
-        attributes,
-        _HAT_PHRASES[0] if attributes.headwear == "hat" else "",
-        hair_phrase,
-        False,
-    )
+    return _compose(_TEMPLATES[0], attributes, hat_phrase, hair_phrase, False)
 
 
 def _compose(
@@ -161,8 +173,8 @@ def _compose(
 
 
 def all_combinations(textureless: bool = False) -> list[Attributes]:
-    """Every colour combination (skin x headwear x hair), or with ``textureless`` the two
-    geometry ones (hat or not)."""
+    """Every colour combination (skin x headwear x hair), or with ``textureless`` the
+    geometry ones (one per headwear)."""
     if textureless:
         return [Attributes("grey", h, "bald", True) for h in HEADWEAR]
     return [Attributes(s, h, hair) for s in SKIN_COLOURS for h in HEADWEAR for hair in HAIR]
@@ -178,15 +190,16 @@ def _articles(text: str) -> str:
 
 
 def geometry_caption(headwear: str, rng: np.random.Generator) -> str:
-    """A caption of a textureless render: the hat or not, no colour."""
+    """A caption of a textureless render: its headwear, no colour."""
     template = _GEOMETRY_TEMPLATES[int(rng.integers(len(_GEOMETRY_TEMPLATES)))]
-    extra = f" {_HAT_PHRASES[int(rng.integers(len(_HAT_PHRASES)))]}" if headwear == "hat" else ""
-    return template.format(extra=extra)
+    phrase = _headwear_phrase(headwear, rng)
+    return template.format(extra=f" {phrase}" if phrase else "")
 
 
 def caption_words(text: str) -> dict[str, str | bool | None]:
     """The attributes a caption names: skin (or None), hair (``"bald"``, a colour or None),
-    hat (bool), textureless (bool). The inverse of :func:`caption` on its own captions."""
+    headwear (one of :data:`HEADWEAR`), textureless (bool). The inverse of :func:`caption`
+    on its own captions."""
     words = text.replace(",", " ").split()
     skins = [w for w in words if w in SKIN_COLOURS]
     hair = "bald" if "bald" in words else None
@@ -197,7 +210,11 @@ def caption_words(text: str) -> dict[str, str | bool | None]:
     return {
         "skin": skins[0] if len(skins) == 1 else (None if not skins else "several"),
         "hair": hair,
-        "hat": "hat" in words,
+        "headwear": (
+            "tall hat"
+            if "hat" in words and "tall" in words
+            else ("hat" if "hat" in words else "none")
+        ),
         "textureless": textureless,
     }
 
@@ -207,7 +224,7 @@ WORLD_WORDS: tuple[str, ...] = tuple(
     sorted(
         {
             w
-            for t in (*_TEMPLATES, *_GEOMETRY_TEMPLATES, *_HAT_PHRASES)
+            for t in (*_TEMPLATES, *_GEOMETRY_TEMPLATES, *_HAT_PHRASES, *_TALL_HAT_PHRASES)
             for w in t.replace("{subject}", " ").replace("{extra}", " ").split()
         }
         | set(SKIN_COLOURS)

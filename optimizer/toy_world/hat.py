@@ -11,6 +11,13 @@ hat follows identity, expression and pose as the scalp does.
 The hat covers the head above a brim that runs through the eye frame (units of ``d``, the
 eyeball distance): 0.75 d above the eyes at the front (above the brows, on the forehead),
 falling to 0.1 d above them at the back.
+
+The tall hat is the same shell with a taller crown: its offset rises from the hat's thickness at
+the brim to ``1 + TALL_HAT_RISE`` times it at the crown (:attr:`Hat.rise`, the vertex's height
+between the brim and the crown, squared, so that the sides stay close to the head and the
+crown stands up). With the default rise of 1 the tall hat's crown stands two margins above the
+scalp: no enlarged template reaches it, so only geometry that grows can wear it (the world's
+analogue of the paper's wizard hat, Fig. 6).
 """
 
 from __future__ import annotations
@@ -24,10 +31,12 @@ from torch import Tensor
 from ..head.flame_file import HeadArrays
 from ..head.regions import eye_frame
 
-__all__ = ["crown_margin", "template_crowns", "Hat", "build_hat"]
+__all__ = ["crown_margin", "template_crowns", "Hat", "build_hat", "TALL_HAT_RISE"]
 
 #: brim height in the eye frame (units of d) at the front and at the back of the head
 BRIM_FRONT, BRIM_BACK = 0.75, 0.1
+#: the tall hat's crown stands ``1 + TALL_HAT_RISE`` hat thicknesses above the scalp
+TALL_HAT_RISE = 1.0
 
 
 def template_crowns(arrays: HeadArrays) -> tuple[float, float]:
@@ -50,20 +59,38 @@ def crown_margin(arrays: HeadArrays) -> float:
 @dataclasses.dataclass
 class Hat:
     """The hat's topology over a head: ``vertex_map`` ``(H,)`` head vertices it is built on,
-    ``faces`` ``(Fh, 3)`` indices into its own ``H`` vertices, ``thickness`` metres."""
+    ``faces`` ``(Fh, 3)`` indices into its own ``H`` vertices, ``thickness`` metres, ``rise``
+    ``(H,)`` in [0, 1] the tall hat's extra offset profile (0 at the brim, 1 at the crown)."""
 
     vertex_map: Tensor
     faces: Tensor
     thickness: float
+    rise: Tensor
 
-    def vertices(self, head_vertices: Tensor, head_normals: Tensor, worn: Tensor) -> Tensor:
+    def vertices(
+        self,
+        head_vertices: Tensor,
+        head_normals: Tensor,
+        worn: Tensor,
+        tall: Tensor | None = None,
+        tall_hat_rise: float = TALL_HAT_RISE,
+    ) -> Tensor:
         """``(B, H, 3)`` hat vertices over posed ``(B, V, 3)`` head vertices and their unit
-        normals. Where ``worn`` ``(B,)`` is False every hat vertex collapses to the origin
-        (inside the head): its faces have no area and never rasterise."""
-        shell = (
-            head_vertices[:, self.vertex_map] + self.thickness * head_normals[:, self.vertex_map]
+        normals; where ``tall`` ``(B,)`` is True, the tall hat's (module docstring). Where
+        ``worn`` ``(B,)`` is False every hat vertex collapses to the origin (inside the head):
+        its faces have no area and never rasterise."""
+        dtype = head_vertices.dtype
+        offset = self.thickness * torch.ones(
+            len(head_vertices), len(self.vertex_map), dtype=dtype, device=head_vertices.device
         )
-        return shell * worn.to(shell.dtype)[:, None, None]
+        if tall is not None:
+            offset = offset * (
+                1 + tall_hat_rise * tall.to(dtype)[:, None] * self.rise.to(dtype)[None]
+            )
+        shell = (
+            head_vertices[:, self.vertex_map] + offset[..., None] * head_normals[:, self.vertex_map]
+        )
+        return shell * worn.to(dtype)[:, None, None]
 
 
 def build_hat(arrays: HeadArrays, thickness: float) -> Hat:
@@ -84,8 +111,13 @@ def build_hat(arrays: HeadArrays, thickness: float) -> Hat:
     used = np.unique(faces)
     remap = np.full(arrays.num_vertices, -1, np.int64)
     remap[used] = np.arange(len(used))
+    # the tall hat's profile: the vertex's height from its brim to the crown, squared
+    height = (rel[used, 1] - brim[used]) / max(float(rel[used, 1].max() - brim[used].min()), 1e-9)
+    rise = np.clip(height, 0.0, 1.0) ** 2
+    rise /= max(float(rise.max()), 1e-9)
     return Hat(
         torch.as_tensor(used, dtype=torch.long),
         torch.as_tensor(remap[faces], dtype=torch.long),
         float(thickness),
+        torch.as_tensor(rise, dtype=torch.float32),
     )

@@ -16,7 +16,7 @@ the same in any batch and any order. A draw (:class:`Sample`) holds:
   checkerboard of 15-25 px squares at the image size).
 
 Colour images are ``albedo * (ambient + diffuse * max(0, n . l))`` with the procedural
-texture (``texture.py``); the hat (``hat.py``) is black. Textureless ones are the shading cue
+texture (``texture.py``); the hat and the tall hat (``hat.py``) are black. Textureless ones are the shading cue
 exactly (``shade_lambert``'s grey albedo, ambient and diffuse, its light fixed to the camera as
 the full-circle runs use it: ``light_follows_camera``), hat included.
 """
@@ -64,7 +64,9 @@ class WorldConfig:
     supersample: int = 1
     texture_size: int = 256
     textureless_share: float = 0.2
+    #: the share of draws wearing headwear, and of those the share wearing the tall hat
     hat_share: float = 0.5
+    tall_hat_share: float = 0.5
     front_share: float = 0.5
     azimuth_range: tuple[float, float] = (-30.0, 30.0)
     elevation_range: tuple[float, float] = (-15.0, 30.0)
@@ -87,7 +89,7 @@ class WorldConfig:
                 f"toy world: supersample must be at least 1 and texture_size at least 8, got "
                 f"{self.supersample} and {self.texture_size}"
             )
-        for name in ("textureless_share", "hat_share", "front_share"):
+        for name in ("textureless_share", "hat_share", "tall_hat_share", "front_share"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"toy world: {name} must lie in [0, 1], got {getattr(self, name)}")
 
@@ -153,7 +155,7 @@ class ToyWorld:
         of combinations the training draws never give; everything else is drawn as usual)."""
         c = self.config
         rng = np.random.default_rng([seed, index])
-        attributes = draw_attributes(rng, c.textureless_share, c.hat_share)
+        attributes = draw_attributes(rng, c.textureless_share, c.hat_share, c.tall_hat_share)
         if held_out is not None:
             attributes = held_out
         text = caption(attributes, rng)
@@ -185,15 +187,15 @@ class ToyWorld:
         )
 
     # -- rendering --------------------------------------------------------------------------
-    def albedo(self, sample: Sample) -> np.ndarray:
-        """``(3, T, T)`` the sample's texture: its skin and hair, or grey when textureless."""
+    def albedo(self, sample: Sample, skin_rgb=None) -> np.ndarray:
+        """``(3, T, T)`` the sample's texture: its skin (or ``skin_rgb``, a colour no caption
+        names) and hair, or grey when textureless."""
         a = sample.attributes
         if a.textureless:
             return grey_texture(self.surface, ShadingConfig().albedo)
         hair = HAIR_COLOURS.get(a.hair)  # None: bald
-        return skin_texture(
-            self.surface, SKIN_COLOURS[a.skin], hair, np.random.default_rng(sample.texture_seed)
-        )
+        skin = SKIN_COLOURS[a.skin] if skin_rgb is None else skin_rgb
+        return skin_texture(self.surface, skin, hair, np.random.default_rng(sample.texture_seed))
 
     def geometry(self, samples: list[Sample]) -> tuple[Tensor, Tensor]:
         """Posed head and hat vertices ``(B, V + H, 3)`` (the hat collapsed where not worn) and
@@ -204,15 +206,24 @@ class ToyWorld:
         with torch.no_grad():
             head = self.head.vertices(beta, expression, pose)
             normals = vertex_normals(head, self.head.faces)
-            worn = torch.tensor([s.attributes.headwear == "hat" for s in samples])
-            hat = self.hat.vertices(head, normals, worn)
+            worn = torch.tensor([s.attributes.headwear != "none" for s in samples])
+            tall = torch.tensor([s.attributes.headwear == "tall hat" for s in samples])
+            hat = self.hat.vertices(head, normals, worn, tall)
         return torch.cat([head, hat], 1), torch.cat([normals, normals[:, self.hat.vertex_map]], 1)
 
     @torch.no_grad()
-    def render(self, samples: list[Sample]) -> dict[str, Tensor]:
+    def render(
+        self,
+        samples: list[Sample],
+        backgrounds: Tensor | None = None,
+        skin_rgb: list | None = None,
+    ) -> dict[str, Tensor]:
         """Images of ``samples``: ``image`` ``(B, 3, S, S)`` in [0, 1] over the background,
-        ``alpha`` ``(B, 1, S, S)``, ``albedo`` ``(B, 3, S, S)`` (unshaded, 0 off the head), ``hat`` ``(B, 1, S, S)`` the hat's coverage, and the
-        fragments at the rasterised size (``supersample`` x ``S``)."""
+        ``alpha`` ``(B, 1, S, S)``, ``albedo`` ``(B, 3, S, S)`` (unshaded, 0 off the head),
+        ``hat`` ``(B, 1, S, S)`` the hat's coverage, and the fragments at the rasterised size
+        (``supersample`` x ``S``). ``backgrounds`` ``(B, 3, S', S')`` replace the drawn ones
+        (resized to the rasterised size); ``skin_rgb``, per sample an RGB or None, replaces the
+        named skin colour (the segmenter's training, ``segmenter.py``)."""
         c = self.config
         size = c.image_size * c.supersample
         vertices, normals = self.geometry(samples)
@@ -220,7 +231,8 @@ class ToyWorld:
         fragments = rasterize(vertices, self.faces, camera, size)
         mask = fragments.mask[:, None].float()
         on_hat = (fragments.face_id >= self.num_head_faces)[:, None].float()
-        textures = torch.as_tensor(np.stack([self.albedo(s) for s in samples]))
+        skins = skin_rgb if skin_rgb is not None else [None] * len(samples)
+        textures = torch.as_tensor(np.stack([self.albedo(s, k) for s, k in zip(samples, skins)]))
         uv = interpolate(self.head.uv_coords, self.uv_faces, fragments)
         albedo = sample_texture(textures, uv)
         albedo = albedo * (1 - on_hat) + HAT_ALBEDO * on_hat
@@ -229,16 +241,21 @@ class ToyWorld:
         n = F.normalize(interpolate(normals, self.faces, fragments), dim=-1, eps=1e-20)
         shading = self._shading(samples, camera.view[:, :3, :3], n)
         image = albedo * shading * mask
-        background = torch.cat(
-            [
-                render_backgrounds(
-                    draw_backgrounds(1, torch.Generator().manual_seed(s.background_seed % (2**63))),
-                    size,
-                    size,
-                )
-                for s in samples
-            ]
-        )
+        if backgrounds is not None:
+            background = F.interpolate(backgrounds.float(), size=(size, size), mode="nearest")
+        else:
+            background = torch.cat(
+                [
+                    render_backgrounds(
+                        draw_backgrounds(
+                            1, torch.Generator().manual_seed(s.background_seed % (2**63))
+                        ),
+                        size,
+                        size,
+                    )
+                    for s in samples
+                ]
+            )
         image = composite(image, mask, background)
         return {
             "image": downsample(image, c.image_size).clamp(0, 1),

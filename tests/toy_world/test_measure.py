@@ -108,5 +108,5 @@ def test_the_plan_names_its_prompts_as_captions():
     words = caption_words(
         "a photo of the face of " + world_prompt(Attributes("purple", "hat", "bald"))
     )
-    assert words == {"skin": "purple", "hair": "bald", "hat": True, "textureless": False}
+    assert words == {"skin": "purple", "hair": "bald", "headwear": "hat", "textureless": False}
     assert len({r.name for r in runs}) == len(runs)

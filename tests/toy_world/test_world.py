@@ -126,6 +126,26 @@ def test_the_hat_is_sized_to_the_enlarged_templates_crown_margin(world):
     assert head_top > 0.1
 
 
+def test_the_tall_hat_stands_two_margins_above_the_crown_and_keeps_the_hats_brim(world):
+    # the enlarged template cannot hold it: only geometry that grows can wear it
+    sample = _posed(world, Attributes("red", "tall hat", "bald"))
+    hat_sample = dataclasses.replace(sample, attributes=Attributes("red", "hat", "bald"))
+    vertices, _ = world.geometry([sample, hat_sample])
+    V = world.head.num_vertices
+    head_top = vertices[0, :V, 1].max()
+    tall_top, hat_top = vertices[0, V:, 1].max(), vertices[1, V:, 1].max()
+    assert float(tall_top - head_top) == pytest.approx(2 * world.margin, rel=0.1)
+    assert float(tall_top - hat_top) > 0.8 * world.margin
+    # at the brim (rise near 0) the two shells coincide (within rise x margin)
+    brim = world.hat.rise < 1e-3
+    assert brim.any()
+    assert torch.allclose(vertices[0, V:][brim], vertices[1, V:][brim], atol=1e-4)
+    # the tall hat's renders are black where it rasterises, as the hat's
+    out = world.render([sample])
+    on_hat = out["fragments"].face_id[0] >= world.num_head_faces
+    assert out["image"][0][:, on_hat].max() < 0.1
+
+
 def test_the_standins_crown_margin_is_flames(flame_partial_arrays):
     from optimizer.toy_world.hat import crown_margin
     from optimizer.toy_world.world import standin_arrays
@@ -183,7 +203,7 @@ def test_captions_name_exactly_the_drawn_attributes():
         text = caption(a, rng)
         texts.add(text)
         named = caption_words(text)
-        assert named["hat"] == (a.headwear == "hat"), text
+        assert named["headwear"] == a.headwear, text
         assert named["textureless"] == a.textureless, text
         if a.textureless:
             assert named["skin"] is None and named["hair"] is None, text
@@ -192,6 +212,7 @@ def test_captions_name_exactly_the_drawn_attributes():
         assert set(text.split()) <= set(WORLD_WORDS), text
     assert len(texts) > 200  # paraphrase: templates, hat wordings, phrase order
     assert "a photo of the face of a bald blue person wearing a hat" in texts
+    assert "a photo of the face of a bald blue person wearing a tall hat" in texts
 
 
 def test_textureless_renders_are_the_shading_cue(world):
