@@ -16,7 +16,7 @@ silent on failures; two guards of ours:
   (:func:`plausible_masks`) is not used: that view falls back to the coverage (counted as
   ``mask_fallbacks``).
 
-Two segmenters share one interface:
+Three segmenters share one interface:
 
 - :class:`SamSegmenter`: ``SamModel`` / ``SamProcessor`` from ``transformers`` (hub id or
   folder; default ViT-H), prompted with the centre pixel (and, with ``segment.prompt =
@@ -47,6 +47,8 @@ __all__ = [
     "Segmenter",
     "SamSegmenter",
     "BackgroundSegmenter",
+    "UNetSegmenter",
+    "SelfieSegmenter",
     "select_mask",
     "background_candidates",
     "choose_mask",
@@ -55,12 +57,14 @@ __all__ = [
 ]
 
 PROMPTS = ("point", "point_box")
+KINDS = ("sam", "background", "unet", "selfie")
 
 
 @dataclasses.dataclass
 class SegmenterConfig:
-    #: "sam" or "background"
+    #: "sam", "background", "unet" or "selfie"
     kind: str = "sam"
+    #: SAM's hub id or folder, or the "unet" segmenter's folder
     model: str = "facebook/sam-vit-huge"
     #: SAM's prompt: "point", the template centre's pixel alone (the paper's rule: its three
     #: multimask candidates are the "levels of specificity" the rule chooses from), or
@@ -92,10 +96,14 @@ class SegmenterConfig:
     #: the mesh only, so the head cannot reach far beyond it (the VAE decoder blurs edges by a
     #: few pixels; a hat painted on the enlarged scalp stays inside the render)
     max_coverage_ratio: float = 1.5
+    #: UNetSegmenter and SelfieSegmenter: the probability above which a pixel is head
+    probability: float = 0.5
 
     def __post_init__(self) -> None:
-        if self.kind not in ("sam", "background"):
-            raise ValueError(f"segment.kind must be 'sam' or 'background', got {self.kind!r}")
+        if self.kind not in KINDS:
+            raise ValueError(f"segment.kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        if not 0.0 < self.probability < 1.0:
+            raise ValueError(f"segment.probability must lie in (0, 1), got {self.probability}")
         if self.prompt not in PROMPTS:
             raise ValueError(f"segment.prompt must be 'point' or 'point_box', got {self.prompt!r}")
         if not 0.0 < self.max_background_fraction <= 1.0:
@@ -349,24 +357,124 @@ class BackgroundSegmenter:
     def __call__(
         self, images: Tensor, centre: Tensor, boxes: Tensor, backgrounds: Tensor | None = None
     ) -> tuple[Tensor, Tensor]:
-        from scipy import ndimage
-
         if backgrounds is None:
             raise ValueError(
                 "BackgroundSegmenter needs the backgrounds the images were rendered over"
             )
         differs = (images - backgrounds).abs().amax(1) > self.config.threshold  # (N, H, W)
-        candidates = []
-        for mask in differs.cpu().numpy():
-            labels, n = ndimage.label(mask)
-            # each connected region, holes filled, is a candidate mask
-            regions = [ndimage.binary_fill_holes(labels == k) for k in range(1, n + 1)]
-            candidates.append(np.stack(regions) if regions else np.zeros((1, *mask.shape), bool))
-        M = max(len(c) for c in candidates)
-        padded = np.zeros((len(candidates), M, *differs.shape[1:]), bool)
-        for i, c in enumerate(candidates):
-            padded[i, : len(c)] = c
-        masks, found = select_mask(torch.from_numpy(padded), centre.cpu())
+        masks, found = select_mask(region_candidates(differs), centre.cpu())
+        return masks.to(images.device), found.to(images.device)
+
+
+def region_candidates(foreground: Tensor) -> Tensor:
+    """``(N, M, H, W)`` bool: each connected region of the foreground ``(N, H, W)`` bool, holes
+    filled, as a candidate mask (``M`` the most regions of any image; padded with empty ones)."""
+    from scipy import ndimage
+
+    candidates = []
+    for mask in foreground.cpu().numpy():
+        labels, n = ndimage.label(mask)
+        regions = [ndimage.binary_fill_holes(labels == k) for k in range(1, n + 1)]
+        candidates.append(np.stack(regions) if regions else np.zeros((1, *mask.shape), bool))
+    M = max(len(c) for c in candidates)
+    padded = np.zeros((len(candidates), M, *foreground.shape[1:]), bool)
+    for i, c in enumerate(candidates):
+        padded[i, : len(c)] = c
+    return torch.from_numpy(padded)
+
+
+class UNetSegmenter:
+    """A binary segmentation U-Net (module docstring): the region of probable head holding the
+    centre pixel. It needs no background: it judges what it sees."""
+
+    needs_backgrounds = False
+
+    def __init__(
+        self, config: SegmenterConfig | None = None, device: torch.device | str = "cpu"
+    ) -> None:
+        from diffusers import UNet2DModel
+
+        self.config = config or SegmenterConfig(kind="unet")
+        self.device = torch.device(device)
+        source = self.config.model
+        check_model_folder(source, ("config.json",), "segmenter U-Net")
+        model = load_component(
+            source, "segmenter U-Net", lambda: UNet2DModel.from_pretrained(source)
+        )
+        if model.config.in_channels != 3 or model.config.out_channels != 1:
+            raise ValueError(
+                f"{source}: a segmenter U-Net maps RGB to one channel of logits; this one has "
+                f"{model.config.in_channels} input and {model.config.out_channels} output channels"
+            )
+        self.model = model.to(self.device).eval().requires_grad_(False)
+        #: the model's own image size: images of another size are resized to it and back
+        self.size = int(model.config.sample_size)
+
+    @torch.no_grad()
+    def probabilities(self, images: Tensor) -> Tensor:
+        """``(N, H, W)`` the head's probability per pixel of ``(N, 3, H, W)`` images in [0, 1]."""
+        H, W = images.shape[-2:]
+        x = images.to(self.device).float().clamp(0, 1)
+        if (H, W) != (self.size, self.size):
+            x = F.interpolate(x, size=(self.size, self.size), mode="bilinear", antialias=True)
+        t = torch.zeros(len(x), dtype=torch.long, device=self.device)
+        logits = self.model(x * 2 - 1, t).sample
+        if (H, W) != (self.size, self.size):
+            logits = F.interpolate(logits, size=(H, W), mode="bilinear", align_corners=False)
+        return torch.sigmoid(logits[:, 0])
+
+    @torch.no_grad()
+    def __call__(
+        self, images: Tensor, centre: Tensor, boxes: Tensor, backgrounds: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        head = self.probabilities(images) > self.config.probability
+        masks, found = select_mask(region_candidates(head), centre.cpu())
+        return masks.to(images.device), found.to(images.device)
+
+
+class SelfieSegmenter:
+    """MediaPipe's selfie segmentation in the detector's child process (module docstring): the
+    region of probable person holding the centre pixel, SAM's background guard on the regions."""
+
+    def __init__(self, config: SegmenterConfig | None = None, python=None) -> None:
+        import weakref
+
+        from ..landmarks.detector import FaceMeshDetector
+
+        self.config = config or SegmenterConfig(kind="selfie")
+        self.detector = FaceMeshDetector(python)
+        weakref.finalize(self, self.detector.close)  # the child ends with the segmenter
+        self.background_rejections: Tensor | None = None
+
+    @property
+    def needs_backgrounds(self) -> bool:
+        return self.config.max_background_fraction < 1.0
+
+    def probabilities(self, images: Tensor) -> Tensor:
+        """``(N, H, W)`` the person's probability per pixel of ``(N, 3, H, W)`` images in [0, 1]."""
+        pixels = (images.detach().float().clamp(0, 1).cpu() * 255 + 0.5).to(torch.uint8)
+        return torch.stack(
+            [torch.from_numpy(self.detector.person(p.permute(1, 2, 0).numpy())) for p in pixels]
+        )
+
+    @torch.no_grad()
+    def __call__(
+        self, images: Tensor, centre: Tensor, boxes: Tensor, backgrounds: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        if self.needs_backgrounds and backgrounds is None:
+            raise ValueError(
+                "SelfieSegmenter's background guard needs the backgrounds the images were rendered "
+                "over (or segment.max_background_fraction = 1 to turn it off)"
+            )
+        candidates = region_candidates(self.probabilities(images) > self.config.probability)
+        masks, found, rejected = choose_mask(
+            candidates,
+            centre.cpu(),
+            images.cpu().float(),
+            backgrounds.cpu().float() if backgrounds is not None else None,
+            self.config,
+        )
+        self.background_rejections = rejected
         return masks.to(images.device), found.to(images.device)
 
 
@@ -374,4 +482,8 @@ def build_segmenter(config: SegmenterConfig, device: torch.device | str = "cpu")
     """The segmenter named by ``config.kind``."""
     if config.kind == "sam":
         return SamSegmenter(config, device)
+    if config.kind == "unet":
+        return UNetSegmenter(config, device)
+    if config.kind == "selfie":
+        return SelfieSegmenter(config)
     return BackgroundSegmenter(config)

@@ -1,8 +1,10 @@
-"""MediaPipe's face mesh, a real trained landmark detector, run beside diffhead in a child process.
+"""MediaPipe's face mesh, a real trained landmark detector, run beside diffhead in a child process,
+with MediaPipe's selfie segmentation in the same child (``segment.kind = "selfie"``).
 
 MediaPipe 0.10.14's wheel ships the face detector and the face-landmark model
 (``face_detection_short_range.tflite``, ``face_landmark.tflite``) with the graphs that run them;
-the legacy ``mediapipe.solutions.face_mesh.FaceMesh`` runs them on the CPU with no download. It
+the legacy ``mediapipe.solutions.face_mesh.FaceMesh`` runs them on the CPU with no download (and
+``selfie_segmentation.SelfieSegmentation`` the wheel's ``selfie_segmentation.tflite``). It
 needs numpy 2, and bpy 5.0.1 needs numpy < 2, so it lives in a virtual environment of its own:
 
 - ``diffhead landmarks --install-detector`` makes it (``python -m venv`` and ``pip install
@@ -49,6 +51,8 @@ REPLY_COUNTS = (0, NUM_MESH_LANDMARKS, NUM_MESH_LANDMARKS + 10)
 #: on a CPU; the bounds leave room for a busy machine)
 START_SECONDS = 120.0
 IMAGE_SECONDS = 60.0
+#: images must be smaller than this a side (a request's size is bounded before it is sent)
+MAX_SIDE = 8192
 WORKER = Path(__file__).resolve().with_name("detector_worker.py")
 INSTALL_HINT = "run `diffhead landmarks --install-detector` once"
 
@@ -226,23 +230,51 @@ class FaceMeshDetector:
                 raise self._stopped("ended before taking an image", ended=True) from None
             view = view[written or 0 :]
 
-    def normalised(self, image: np.ndarray) -> np.ndarray | None:
-        """MediaPipe's own ``(478, 3)`` normalised landmarks for ``image``, or None."""
-        image = np.asarray(image)
-        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-            raise ValueError(
-                f"the landmark detector takes RGB uint8 (H, W, 3) images, got {image.dtype} "
-                f"{image.shape}"
-            )
+    def _send(self, image: np.ndarray, task: int) -> None:
+        """One request of the protocol (``detector_worker.py``) for a checked image."""
         if self._process.poll() is not None:
             raise DetectorError(
                 f"the landmark detector has stopped (exit {self._process.returncode})"
             )
         height, width = image.shape[:2]
         self._write(
-            struct.pack("<II", height, width) + np.ascontiguousarray(image).tobytes(),
+            struct.pack("<III", height, width, task) + np.ascontiguousarray(image).tobytes(),
             self.image_seconds,
         )
+
+    @staticmethod
+    def _checked(image: np.ndarray) -> np.ndarray:
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+            raise ValueError(
+                f"the landmark detector takes RGB uint8 (H, W, 3) images, got {image.dtype} "
+                f"{image.shape}"
+            )
+        if not (0 < image.shape[0] < MAX_SIDE and 0 < image.shape[1] < MAX_SIDE):
+            raise ValueError(
+                f"the landmark detector takes images of 1 to {MAX_SIDE - 1} pixels a side, got "
+                f"{image.shape[1]} x {image.shape[0]}"
+            )
+        return image
+
+    def person(self, image: np.ndarray) -> np.ndarray:
+        """MediaPipe's selfie segmentation of ``image`` (RGB uint8 ``(H, W, 3)``): ``(H, W)``
+        float32, each pixel's probability of being the person (in steps of 1/255)."""
+        image = self._checked(image)
+        self._send(image, task=1)
+        height, width = image.shape[:2]
+        what = f"for the selfie segmentation of a {width} x {height} image"
+        (count,) = struct.unpack("<I", self._read(4, self.image_seconds, what))
+        if count != height * width:  # checked before reading: the count sizes the read
+            raise self._stopped(f"answered {count} mask values {what}, not {height * width}")
+        found = np.frombuffer(self._read(count, self.image_seconds, what), np.uint8)
+        return found.reshape(height, width).astype(np.float32) / 255.0
+
+    def normalised(self, image: np.ndarray) -> np.ndarray | None:
+        """MediaPipe's own ``(478, 3)`` normalised landmarks for ``image``, or None."""
+        image = self._checked(image)
+        height, width = image.shape[:2]
+        self._send(image, task=0)
         what = f"for a {width} x {height} image"
         (count,) = struct.unpack("<I", self._read(4, self.image_seconds, what))
         if count not in REPLY_COUNTS:  # checked before reading: the count sizes the read
@@ -271,7 +303,7 @@ class FaceMeshDetector:
             try:
                 if os.name != "nt" and not select.select([], [process.stdin], [], 1.0)[1]:
                     raise subprocess.TimeoutExpired("detector", 1.0)  # not reading: kill it
-                process.stdin.write(struct.pack("<II", 0, 0))
+                process.stdin.write(struct.pack("<III", 0, 0, 0))
                 process.stdin.close()
                 process.wait(timeout=10)
             except (OSError, subprocess.TimeoutExpired):

@@ -273,7 +273,10 @@ def test_no_command_writes_over_what_it_was_not_asked_to(tmp_path, capsys, setup
 def test_toy_world_train_keeps_the_users_files_in_its_earlier_output(tmp_path):
     """Replacing an earlier output (``--overwrite``) replaces only what the command writes,
     and its work folder keeps what the user put there."""
-    small = ["--images", "4", "--vae-steps", "1", "--unet-steps", "1", "--clip-steps", "1"]
+    small = [
+        *("--images", "4", "--vae-steps", "1", "--unet-steps", "1", "--clip-steps", "1"),
+        *("--segmenter-steps", "1", "--segmenter-images", "4"),
+    ]
     out = tmp_path / "models"
     assert main(["toy-world", "train", str(out), *small]) == 0
     (out / "notes.txt").write_bytes(USERS)
@@ -301,7 +304,7 @@ def _child(tmp_path: Path, body: str) -> Path:
 
 
 GREET = 'os.write(1, b"DHFM")\n'
-TAKE_IMAGE = "sys.stdin.buffer.read(8 + 32 * 32 * 3)\n"
+TAKE_IMAGE = "sys.stdin.buffer.read(12 + 32 * 32 * 3)\n"
 CHILDREN = [
     ("never answers", "time.sleep(100000)\n", "gave no answer in 2 s to load its model"),
     ("greets, then stops", GREET + "time.sleep(100000)\n", "gave no answer in 2 s for a 32 x 32"),
@@ -562,7 +565,10 @@ def _small_disk(blocks: int):
 
 def test_toy_world_train_on_a_full_disk_is_one_line_and_leaves_no_partial_file(tmp_path):
     out = tmp_path / "models"
-    small = ["--images", "4", "--vae-steps", "1", "--unet-steps", "1", "--clip-steps", "1"]
+    small = [
+        *("--images", "4", "--vae-steps", "1", "--unet-steps", "1", "--clip-steps", "1"),
+        *("--segmenter-steps", "1", "--segmenter-images", "4"),
+    ]
     done = subprocess.run(
         [sys.executable, "-m", "optimizer", "toy-world", "train", str(out), *small],
         cwd=REPO,
