@@ -110,6 +110,12 @@ def _cmd_toy_world_train(args: argparse.Namespace) -> int:
     return main_train(args)
 
 
+def _cmd_toy_world_segmenter(args: argparse.Namespace) -> int:
+    from .toy_world.train import main_segmenter
+
+    return main_segmenter(args)
+
+
 def _cmd_toy_world_check(args: argparse.Namespace) -> int:
     import json
 
@@ -141,7 +147,7 @@ def _cmd_toy_world_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_toy_world_measure(args: argparse.Namespace) -> int:
-    from .toy_world.measure import GROUPS, markdown, measure, pictures, plan
+    from .toy_world.measure import GROUPS, PROMPT_SETS, markdown, measure, pictures, plan
 
     groups = tuple(args.groups.split(",")) if args.groups else tuple(GROUPS)
     unknown = [g for g in groups if g not in GROUPS]
@@ -152,7 +158,7 @@ def _cmd_toy_world_measure(args: argparse.Namespace) -> int:
     seeds = tuple(range(args.seeds))
     result = measure(
         args.out,
-        plan(seeds, groups=groups),
+        plan(seeds, prompts=PROMPT_SETS[args.prompts], groups=groups),
         jobs=args.jobs,
         renders=args.renders,
         model=args.model,

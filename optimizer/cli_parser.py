@@ -122,12 +122,18 @@ SETTING_FLAGS = {
             "inputs.landmarks",
             "FLAME -> MediaPipe landmark embedding .npz (mediapipe_landmark_embedding.npz)",
         ),
-        SettingFlag("sam", "segment.model", "Segment Anything hub id or folder"),
+        SettingFlag(
+            "sam",
+            "segment.model",
+            "Segment Anything hub id or folder (or, with --segmenter unet, the U-Net's folder)",
+        ),
         SettingFlag(
             "segmenter",
             "segment.kind",
-            "reference-mask segmenter",
-            (("choices", ("sam", "background")),),
+            "reference-mask segmenter: sam, background, unet (a segmentation U-Net's folder, "
+            "such as the miniature world's own) or selfie (MediaPipe's, in the landmark "
+            "detector: diffhead landmarks --install-detector)",
+            (("choices", ("sam", "background", "unet", "selfie")),),
         ),
         SettingFlag(
             "seed",
@@ -612,6 +618,12 @@ def _add_toy_world(sub, commands) -> None:
     t.add_argument("--vae-steps", type=non_negative_int)
     t.add_argument("--unet-steps", type=non_negative_int)
     t.add_argument("--clip-steps", type=non_negative_int)
+    t.add_argument("--segmenter-steps", type=non_negative_int)
+    t.add_argument(
+        "--segmenter-images",
+        type=positive_int,
+        help="world images decoded for the segmenter's training (default 1024)",
+    )
     t.add_argument(
         "--threads",
         type=positive_int,
@@ -621,6 +633,20 @@ def _add_toy_world(sub, commands) -> None:
     t.add_argument("--resume", action="store_true", help="continue from DIR.train/checkpoint.pt")
     add_overwrite_option(t, "DIR of this command's (what else you keep in it stays)")
     t.set_defaults(func=commands._cmd_toy_world_train)
+    t = toy.add_parser(
+        "segmenter",
+        help="train the world's segmenter alone (the last phase of train) on the VAE of a "
+        "finished model folder DIR, into DIR/segmenter",
+    )
+    t.add_argument("dir", help="a toy-world train output (holds toy_world.json and vae/)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--steps", type=non_negative_int, help="training steps (default 1000)")
+    t.add_argument(
+        "--images", type=positive_int, help="world images decoded for training (default 1024)"
+    )
+    t.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
+    add_overwrite_option(t, "DIR/segmenter")
+    t.set_defaults(func=commands._cmd_toy_world_segmenter)
     from .train.presets import TOY_WORLD_MODEL
 
     t = toy.add_parser(
@@ -663,7 +689,15 @@ def _add_toy_world(sub, commands) -> None:
         "--seeds",
         type=positive_int,
         default=2,
-        help="seeds of the main group (the others use the first)",
+        help="seeds of the main group (the others use the first, except with --prompts geometry)",
+    )
+    t.add_argument(
+        "--prompts",
+        choices=("main", "geometry"),
+        default="main",
+        help="main: six colour prompts held in and out; geometry: four colours each bald, with "
+        "the hat and with the tall hat, every group on every seed, the groups other than main "
+        "on the tall-hat prompts only",
     )
     t.add_argument(
         "--jobs",

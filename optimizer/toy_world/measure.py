@@ -52,6 +52,8 @@ __all__ = [
     "measure",
     "world_prompt",
     "candidates",
+    "GEOMETRY_PROMPTS",
+    "PROMPT_SETS",
     "MARKER",
     "usable_cpus",
 ]
@@ -134,6 +136,17 @@ MAIN_PROMPTS = (
     Attributes("purple", "hat", "bald"),  # held out
     Attributes("yellow", "none", "white"),  # held out
 )
+#: the geometry measurement's prompts: four colours, each bald, with the hat (as thick as the
+#: enlarged template's margin) and with the tall hat (twice it: the geometry must grow)
+GEOMETRY_COLOURS = ("red", "green", "blue", "orange")
+GEOMETRY_PROMPTS = tuple(
+    Attributes(skin, headwear, "bald")
+    for skin in GEOMETRY_COLOURS
+    for headwear in ("tall hat", "hat", "none")
+)
+#: prompt sets by name (``toy-world measure --prompts``)
+PROMPT_SETS = {"main": MAIN_PROMPTS, "geometry": GEOMETRY_PROMPTS}
+
 #: what each group adds to ``diffhead generate``
 GROUPS: dict[str, tuple[str, ...]] = {
     "main": (),
@@ -178,8 +191,13 @@ class Run:
 
 
 def plan(seeds: tuple[int, ...] = (0, 1), prompts=MAIN_PROMPTS, groups=tuple(GROUPS)) -> list[Run]:
-    """The main group on every seed; every other group on the first seed."""
+    """The main group on every seed; every other group on the first seed. With the geometry
+    prompts (:data:`GEOMETRY_PROMPTS`), every group on every seed, and the groups other than
+    main (the ablations) on the tall-hat prompts only: the paper's Fig. 6 ablation."""
     runs = [Run("main", a, s) for s in seeds for a in prompts] if "main" in groups else []
+    if prompts == GEOMETRY_PROMPTS:
+        tall = [a for a in prompts if a.headwear == "tall hat"]
+        return runs + [Run(g, a, s) for g in groups if g != "main" for s in seeds for a in tall]
     runs += [Run(g, a, seeds[0]) for g in groups if g != "main" for a in prompts]
     return runs
 
@@ -204,8 +222,7 @@ def _generate_command(
         toy = PRESETS["toy"]
         if model is None:
             command += ["--model", toy["guidance"]["model"]]
-        command += ["--segmenter", "background"]
-        for section in ("render", "avatar"):
+        for section in ("segment", "render", "avatar"):
             for key, value in toy[section].items():
                 if key != "silhouette_size":  # the other preset's own (quality: "mask")
                     command += ["--set", f"{section}.{key}={json.dumps(value)}"]
@@ -453,11 +470,16 @@ def measure(
             )
     result_edit = _measure_edit(out, runs, model) if edit else None
     base, margin = _template_crown()
+    start = start_colour(str(model or TOY_WORLD_MODEL))
     for row in rows:
         row["crown_share"] = row["crown_height_m"] / margin
+        row["colour_movement"] = colour_movement(
+            row["face_colour"]["rgb"], row["attributes"]["skin"], start
+        )
     result = {
         "crown_margin_m": margin,
         "template_crown_m": base,
+        "start_colour": list(start),
         "renders": renders,
         "rows": rows,
         "groups": summarise(rows),
@@ -477,6 +499,8 @@ def summarise(rows: list[dict]) -> dict:
         chosen = [r for r in rows if r["group"] == group]
         hat = [r["crown_share"] for r in chosen if r["attributes"]["headwear"] == "hat"]
         none = [r["crown_share"] for r in chosen if r["attributes"]["headwear"] == "none"]
+        tall = [r["crown_share"] for r in chosen if r["attributes"]["headwear"] == "tall hat"]
+        moved = [r["colour_movement"] for r in chosen if r.get("colour_movement") is not None]
         out[group] = {
             "avatars": len(chosen),
             "color_r_precision": float(np.mean([r["r_precision"]["color"] for r in chosen])),
@@ -496,8 +520,59 @@ def summarise(rows: list[dict]) -> dict:
             **_landmark_summary([r.get("landmarks") or {} for r in chosen]),
             "crown_share_hat": float(np.mean(hat)) if hat else None,
             "crown_share_no_hat": float(np.mean(none)) if none else None,
+            "crown_share_tall_hat": float(np.mean(tall)) if tall else None,
+            "colour_movement": _mean_or_none(moved),
+            "hat_above_bald": hat_above_bald(chosen),
         }
     return out
+
+
+def hat_above_bald(rows: list[dict], headwear: str = "hat", by: float = 0.5) -> dict | None:
+    """Per seed, the colours whose ``headwear`` prompt's crown stands at least ``by`` margins
+    above the same colour bald at that seed (the done-when test), and of how many pairs."""
+    share = {
+        (r["attributes"]["skin"], r["attributes"]["headwear"], r["seed"]): r["crown_share"]
+        for r in rows
+        if r["attributes"]["hair"] == "bald"
+    }
+    seeds = sorted({k[2] for k in share})
+    out = {}
+    for seed in seeds:
+        pairs = [
+            (skin, share[skin, headwear, seed] - share[skin, "none", seed])
+            for (skin, h, s) in share
+            if h == headwear and s == seed and (skin, "none", seed) in share
+        ]
+        if pairs:
+            out[str(seed)] = {
+                "above": [skin for skin, d in pairs if d >= by],
+                "pairs": len(pairs),
+                "differences": {skin: float(d) for skin, d in pairs},
+            }
+    return out or None
+
+
+@functools.lru_cache(maxsize=4)
+def start_colour(model: str) -> tuple[float, float, float]:
+    """The starting texture's colour: the zero latent decoded by the model's VAE, averaged (an
+    avatar's texture starts at zero; the face colour's movement is measured from here)."""
+    import torch
+    from diffusers import AutoencoderKL
+
+    vae = AutoencoderKL.from_pretrained(Path(model) / "vae").eval()
+    size = int(vae.config.sample_size) // 8
+    with torch.no_grad():
+        image = (vae.decode(torch.zeros(1, 4, size, size)).sample + 1) / 2
+    return tuple(float(c) for c in image.clamp(0, 1).mean((0, 2, 3)))
+
+
+def colour_movement(face_rgb, skin: str, start) -> float:
+    """How far the face moved towards the named colour from the starting texture's colour:
+    ``|start - named| - |face - named|`` (RGB distance; positive: nearer than it started)."""
+    named = np.array(SKIN_COLOURS[skin])
+    return float(
+        np.linalg.norm(np.array(start) - named) - np.linalg.norm(np.array(face_rgb) - named)
+    )
 
 
 def _landmark_summary(alignments: list[dict]) -> dict:
@@ -521,8 +596,9 @@ def _mean_or_none(values: list[float]) -> float | None:
 def markdown(result: dict) -> str:
     lines = [
         "| Group | Avatars | Color R-Prec. | Geo R-Prec. | Face colour nearest | Face to named | "
-        "Back to named (bald) | Crown, hat | Crown, no hat | Face detected | Landmarks (px) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "Back to named (bald) | Moved to named | Crown, tall hat | Crown, hat | Crown, no hat | "
+        "Face detected | Landmarks (px) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def pct(v):
@@ -533,7 +609,8 @@ def markdown(result: dict) -> str:
             f"| {group} | {g['avatars']} | {pct(g['color_r_precision'])} | {pct(g['geo_r_precision'])} | "
             f"{pct(g['colour_correct'])} | {g['colour_distance']:.3f} | "
             f"{'-' if g['back_distance'] is None else format(g['back_distance'], '.3f')} | "
-            f"{pct(g['crown_share_hat'])} | "
+            f"{'-' if g.get('colour_movement') is None else format(g['colour_movement'], '.3f')} | "
+            f"{pct(g.get('crown_share_tall_hat'))} | {pct(g['crown_share_hat'])} | "
             f"{pct(g['crown_share_no_hat'])} | {pct(g.get('face_detected'))} | "
             f"{'-' if g.get('landmark_px') is None else format(g['landmark_px'], '.1f')} |"
         )

@@ -1,4 +1,5 @@
-"""``diffhead toy-world train DIR``: the world's VAE, then its CLIP, then its UNet.
+"""``diffhead toy-world train DIR``: the world's VAE, then its CLIP, then its UNet, then its
+segmenter.
 
 1. **Images.** ``images`` draws of the world (indices ``0..images-1`` of the seed), rendered
    once and kept in memory as bytes, with their captions.
@@ -28,6 +29,10 @@
    differed by 13 % of their norm, the UNet's predictions did not differ at all, and the
    samples' colour followed the initial noise whatever the prompt (18 % skin accuracy, chance
    17 %); the contrastive CLIP's differ by 150 %.
+5. **Segmenter** (``segmenter.steps``): the world's own, which plays SAM's part
+   (``segmenter.py``), trained on the trained VAE's decodings of fresh world draws. It is not
+   in the checkpoint: a run resumed after the UNet trains it again from its own seed (a few
+   minutes), to the same weights.
 
 Every random draw comes from generators seeded from ``seed``; the step counts are fixed
 numbers (``--minutes`` chooses them from the rates measured on this CPU, see
@@ -67,6 +72,7 @@ from .models import (
     save_pipeline,
     text_encoder_of,
 )
+from .segmenter import SegmenterTrainConfig, save_segmenter, train_segmenter
 from .world import ToyWorld, WorldConfig
 
 __all__ = ["TrainConfig", "train", "MARKER", "WORK_MARKER", "STEP_SECONDS", "check_output"]
@@ -119,8 +125,11 @@ class TrainConfig:
     threads: int = 1
     models: ModelsConfig = dataclasses.field(default_factory=ModelsConfig)
     world: WorldConfig = dataclasses.field(default_factory=WorldConfig)
+    #: the segmenter's phase (its seed is the run's)
+    segmenter: SegmenterTrainConfig = dataclasses.field(default_factory=SegmenterTrainConfig)
 
     def __post_init__(self) -> None:
+        self.segmenter.seed = self.seed
         for name in (
             "images",
             "vae_batch",
@@ -169,6 +178,7 @@ class TrainConfig:
         d = dataclasses.asdict(self)
         d.pop("log_every")
         d.pop("checkpoint_every")
+        d["segmenter"].pop("log_every")
         return json.loads(json.dumps(d))
 
 
@@ -491,6 +501,8 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
     )
     run.unet.eval()
 
+    segmenter, segmenter_summary = train_segmenter(run.vae, config.segmenter, config.world, report)
+
     wall = run.elapsed + time.perf_counter() - started
     summary = {
         "settings": config.settings(),
@@ -504,6 +516,7 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
             "clip": parameter_count(run.clip),
         },
         "losses": run.losses,
+        "segmenter": {k: v for k, v in segmenter_summary.items() if k != "losses"},
     }
     save_pipeline(
         out,
@@ -515,6 +528,7 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
         extra_files={MARKER: json.dumps(summary, indent=1)},
         clip=(run.clip, run.clip_processor),
     )
+    save_segmenter(out, segmenter, segmenter_summary)
     summary["megabytes"] = folder_megabytes(out)
     _clean_work_folder(work)
     report(f"wrote {out} ({summary['megabytes']['total']:.1f} MB, {wall:.0f} s)")
@@ -545,6 +559,13 @@ def main_train(args) -> int:
         config.unet_steps = args.unet_steps
     if args.clip_steps is not None:
         config.clip_steps = args.clip_steps
+    if args.segmenter_steps is not None:
+        config.segmenter.steps = args.segmenter_steps
+    if args.segmenter_images is not None:
+        config.segmenter.images = args.segmenter_images
+        config.segmenter.validation_images = min(
+            config.segmenter.validation_images, args.segmenter_images
+        )
     config.__post_init__()
     summary = train(args.dir, config, resume=args.resume, overwrite=args.overwrite)
     for phase in ("vae", "unet", "clip"):
@@ -553,4 +574,38 @@ def main_train(args) -> int:
             f"{phase} loss {first:.4f} -> {last:.4f} over {len(summary['losses'][phase])} steps",
             file=sys.stderr,
         )
+    return 0
+
+
+def main_segmenter(args) -> int:
+    """The CLI's ``toy-world segmenter DIR``: the segmenter phase alone, on the VAE of a finished
+    model folder ``DIR`` (an earlier ``toy-world train`` output), into ``DIR/segmenter``."""
+    from diffusers import AutoencoderKL
+
+    from .segmenter import SEGMENTER_FOLDER
+
+    out = Path(args.dir)
+    if not (out / MARKER).is_file() or not (out / "vae").is_dir():
+        raise ValueError(
+            f"toy-world segmenter: {out} is not a toy-world model folder (no {MARKER} and vae/ in it)"
+        )
+    if (out / SEGMENTER_FOLDER).exists() and not args.overwrite:
+        raise FileExistsError(
+            f"toy-world segmenter: {out / SEGMENTER_FOLDER} exists; pass --overwrite to replace it"
+        )
+    config = SegmenterTrainConfig(seed=args.seed, threads=args.threads)
+    if args.steps is not None:
+        config.steps = args.steps
+    if args.images is not None:
+        config.images = args.images
+    config.__post_init__()
+    vae = AutoencoderKL.from_pretrained(out / "vae")
+    model, summary = train_segmenter(vae, config, WorldConfig())
+    save_segmenter(out, model, summary)
+    first, last = first_last(summary["losses"])
+    print(
+        f"segmenter loss {first:.4f} -> {last:.4f} over {len(summary['losses'])} steps; "
+        f"held-out IoU {summary['validation']['iou']:.3f}",
+        file=sys.stderr,
+    )
     return 0

@@ -62,6 +62,8 @@ ADDED_SETTINGS = {
     # earlier runs drew a random mask background per view at every refresh: no value of the
     # setting reproduces that, so such a checkpoint resumes only with a new run
     "run.mask_background": None,
+    # the U-Net and selfie segmenters' threshold: no earlier run had a segmenter that read it
+    "segment.probability": 0.5,
 }
 #: what every checkpoint holds besides the run state's optional keys
 REQUIRED_KEYS = ("config", "iteration", "generator", *MODULE_KEYS)

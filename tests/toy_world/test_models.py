@@ -27,6 +27,7 @@ from optimizer.toy_world.models import (
     save_pipeline,
     text_encoder_of,
 )
+from optimizer.toy_world.segmenter import SegmenterTrainConfig
 from optimizer.toy_world.train import MARKER, WORK_MARKER, TrainConfig, first_last, train
 from optimizer.toy_world.world import WorldConfig
 
@@ -59,6 +60,9 @@ def small_config(seed=0, vae_steps=60, unet_steps=30, images=24, clip_steps=30) 
         checkpoint_every=10,
         models=ModelsConfig(**SMALL),
         world=WorldConfig(),
+        segmenter=SegmenterTrainConfig(
+            images=16, validation_images=8, steps=12, batch=4, channels=(8, 16), log_every=4
+        ),
     )
 
 
@@ -93,6 +97,15 @@ def test_a_short_training_run_learns(trained):
     assert (out / MARKER).is_file() and not out.with_name(out.name + ".train").exists()
     assert (out / "clip" / "model.safetensors").is_file()
     assert json.loads((out / MARKER).read_text())["losses"] == summary["losses"]
+    # the segmenter phase: its loss falls, and it loads as segment.kind = "unet" loads one
+    seg = json.loads((out / "segmenter" / "segmenter.json").read_text())
+    first, last = first_last(seg["losses"], 3)
+    assert last < first, (first, last)
+    assert any(line.startswith("segmenter step 12/12 loss") for line in lines)
+    from optimizer.guidance import SegmenterConfig, UNetSegmenter
+
+    segmenter = UNetSegmenter(SegmenterConfig(kind="unet", model=str(out / "segmenter")))
+    assert segmenter.probabilities(torch.rand(1, 3, 128, 128)).shape == (1, 128, 128)
     # SD's latent scaling: the scaled latents of the training images have unit std
     assert 0.01 < summary["scaling_factor"] < 100
 
