@@ -235,7 +235,30 @@ def check_cpu_preset(args: argparse.Namespace, config) -> None:
 def _cmd_generate(args: argparse.Namespace) -> int:
     config = _generate_config(args)
     check_cpu_preset(args, config)
+    warn_outside_world(config)
     return _train(config, args)
+
+
+def warn_outside_world(config) -> str | None:
+    """A prompt for the miniature world's models with words their tokenizer does not know as
+    words (it spells them out letter by letter, so they mean nothing to the models): one line
+    on stderr naming them and the world's words; returned (None when every word is known or
+    the models are not the world's)."""
+    from .toy_world.models import unknown_words, world_vocabulary
+
+    vocabulary = world_vocabulary(config.guidance.model)
+    if vocabulary is None:
+        return None
+    unknown = unknown_words(config.prompt, vocabulary)
+    if not unknown:
+        return None
+    line = (
+        f"warning: the miniature world's models know no word {', '.join(repr(w) for w in unknown)} "
+        f"of the prompt (their tokenizer spells it out letter by letter, so it means nothing to "
+        f"them); the world's words: {', '.join(sorted(vocabulary))}"
+    )
+    print(line, file=sys.stderr)
+    return line
 
 
 def _edit_config(args: argparse.Namespace):
@@ -270,7 +293,9 @@ def _edit_config(args: argparse.Namespace):
 
 
 def _cmd_edit(args: argparse.Namespace) -> int:
-    return _train(_edit_config(args), args)
+    config = _edit_config(args)
+    warn_outside_world(config)
+    return _train(config, args)
 
 
 def _train(config, args: argparse.Namespace) -> int:

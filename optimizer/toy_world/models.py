@@ -360,3 +360,26 @@ def folder_megabytes(folder: str | os.PathLike) -> dict[str, float]:
 
 def parameter_count(module: torch.nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
+
+
+def world_vocabulary(model_dir: str | os.PathLike) -> set[str] | None:
+    """The words the world's tokenizer knows as words (one token each), read from a toy-world
+    model folder's ``tokenizer/tokenizer.json``; None for a folder that is not the world's (no
+    ``toy_world.json``: real models get no check)."""
+    folder = Path(model_dir)
+    if not (folder / "toy_world.json").is_file():
+        return None
+    try:
+        vocab = json.loads((folder / "tokenizer" / "tokenizer.json").read_text())["model"]["vocab"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # an unreadable tokenizer is the model loader's to name
+    words = {token[: -len("</w>")] for token in vocab if token.endswith("</w>")}
+    # a byte-level BPE also holds every single letter as a word-final piece: not words
+    return {w for w in words if w.isalpha() and w.islower() and (len(w) > 1 or w == "a")}
+
+
+def unknown_words(prompt: str, vocabulary: set[str]) -> list[str]:
+    """The prompt's words (letters only, lower case, in order, once each) not in ``vocabulary``."""
+    import re
+
+    return [w for w in dict.fromkeys(re.findall(r"[a-z]+", prompt.lower())) if w not in vocabulary]
