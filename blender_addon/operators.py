@@ -341,12 +341,23 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
             self.filepath = str(folder / f"{mesh.name if mesh else 'avatar'}{self.filename_ext}")
         return ExportHelper.invoke(self, context, event)
 
+    def _path_format(self) -> str | None:
+        """The export format the path's extension names (``.fbx`` -> ``"fbx"``), or None."""
+        from .export import FORMATS
+
+        suffix = Path(self.filepath or "").suffix.lower().lstrip(".")
+        return suffix if suffix in FORMATS else None
+
     def check(self, context):
-        """The file browser's name with the format's extension (so its "file exists" warning is right)."""
+        """The file browser's name with the format's extension (so its "file exists" warning is
+        right); until a format is chosen, the format follows the name's extension."""
         from .export import export_target
 
         if not self.filepath or self.filepath.endswith(("/", "\\")):
             return False
+        named = self._path_format()
+        if named and not self.properties.is_property_set("file_format"):
+            self.file_format = named
         fixed = str(export_target(self.filepath, self.file_format, ""))
         if fixed != self.filepath:
             self.filepath = fixed
@@ -365,9 +376,21 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
             )
             return {"CANCELLED"}
         filepath = self.filepath or "//"
+        # the path's extension names the format (a script's `filepath="anim.fbx"` writes FBX);
+        # a format given as well must agree with it
+        fmt, named = self.file_format, self._path_format()
+        if named and named != fmt:
+            if self.properties.is_property_set("file_format"):
+                self.report(
+                    {"ERROR"},
+                    f"diffhead: the path {filepath} names {named.upper()} but the format is "
+                    f"{fmt.upper()}: change one of them",
+                )
+                return {"CANCELLED"}
+            fmt = named
         path = export_target(
             bpy.path.abspath(filepath) + ("/" if filepath.endswith(("/", "\\")) else ""),
-            self.file_format,
+            fmt,
             mesh.name,
         )  # a folder: the file named after the avatar
         try:  # the batch's rule too (`--overwrite`)
@@ -383,11 +406,11 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
                 from .diffhead_formats.sequence import load_sequence
 
                 sequence = load_sequence(bpy.path.abspath(self.sequence))
-            elif self.use_scene_animation and self.file_format != "obj" and is_animated(rig):
+            elif self.use_scene_animation and fmt != "obj" and is_animated(rig):
                 from .rig.animation import sample_sequence
 
                 sequence, _ = sample_sequence(rig, context.scene)
-            result = export_avatar(rig, mesh, self.file_format, path, self.correctives, sequence)
+            result = export_avatar(rig, mesh, fmt, path, self.correctives, sequence)
         except (RuntimeError, OSError, ValueError) as exc:
             self.report({"ERROR"}, f"diffhead: export failed: {exc}")
             return {"CANCELLED"}

@@ -322,6 +322,22 @@ def test_export_operator_leaves_the_users_avatar_as_it_was(blender, smoke_bundle
     assert any(b.name.startswith("MCH-") for b in arm.data.bones)
 
 
+def test_the_export_operator_follows_the_paths_extension_and_refuses_a_mismatch(
+    blender, smoke_bundle, tmp_path
+):
+    bpy = blender
+    assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle)) == {"FINISHED"}
+    (tmp_path / "anim.glb").write_bytes(b"the user's GLB")
+    # a script's path names the format: FBX, and the GLB of the same stem is left alone
+    assert bpy.ops.diffhead.export_avatar(filepath=str(tmp_path / "anim.fbx")) == {"FINISHED"}
+    assert (tmp_path / "anim.fbx").read_bytes()[:18] == b"Kaydara FBX Binary"
+    assert (tmp_path / "anim.glb").read_bytes() == b"the user's GLB"
+    # the path and an explicit format disagree: refused, nothing written
+    with pytest.raises(RuntimeError, match="names OBJ but the format is GLB"):
+        bpy.ops.diffhead.export_avatar(filepath=str(tmp_path / "pose.obj"), file_format="glb")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["anim.fbx", "anim.glb"]
+
+
 # -- hostile cases: nothing a user has is replaced, and a failed write is an error, not "wrote" ---------
 def _folder(path):
     """name -> bytes of every file in a folder (hidden temporaries included)."""
