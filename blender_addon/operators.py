@@ -424,12 +424,30 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
         return {"FINISHED"}
 
 
+def _has_animation(obj) -> bool:
+    """An action, or an NLA strip that is not muted, on ``obj`` or an object it is parented to."""
+    while obj is not None:
+        data = obj.animation_data
+        if data is not None and (
+            data.action is not None
+            or any(not track.mute and len(track.strips) for track in data.nla_tracks)
+        ):
+            return True
+        obj = obj.parent
+    return False
+
+
 def is_animated(rig) -> bool:
-    """Whether the rig moves over the scene's frames: an action, or an NLA strip that is not muted."""
-    data = rig.animation_data
-    return data is not None and (
-        data.action is not None
-        or any(not track.mute and len(track.strips) for track in data.nla_tracks)
+    """Whether the rig moves over the scene's frames: its own action or NLA strips, or an
+    animated object one of its bones' constraints follows (an eye target keyed alone moves the
+    gaze, and an export must carry it)."""
+    if _has_animation(rig):
+        return True
+    return any(
+        not getattr(c, "mute", False) and _has_animation(getattr(c, "target", None))
+        for pb in rig.pose.bones
+        for c in pb.constraints
+        if getattr(c, "target", None) is not rig
     )
 
 

@@ -338,6 +338,32 @@ def test_the_export_operator_follows_the_paths_extension_and_refuses_a_mismatch(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["anim.fbx", "anim.glb"]
 
 
+def test_a_gaze_animated_only_through_its_eye_target_is_exported(blender, smoke_bundle, tmp_path):
+    """The rig has no action: only the eye target is keyed. The export carries the gaze."""
+    from tests.blender_addon.engine_reference import GlbEngine
+
+    bpy = blender
+    assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle)) == {"FINISHED"}
+    arm = bpy.context.view_layer.objects.active
+    with bpy.context.temp_override(object=arm, active_object=arm):
+        assert bpy.ops.diffhead.add_eye_target() == {"FINISHED"}
+    (target,) = [o for o in bpy.data.objects if o.name.endswith("_eye_target")]
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, 10
+    for frame, x in ((1, -0.3), (10, 0.3)):
+        target.location = (x, 0.0, 0.5)
+        target.keyframe_insert("location", frame=frame)
+    assert arm.animation_data is None or arm.animation_data.action is None
+    out = tmp_path / "gaze.glb"
+    assert bpy.ops.diffhead.export_avatar(filepath=str(out)) == {"FINISHED"}
+    engine = GlbEngine(out)
+    eye = next(i for i, n in enumerate(engine.nodes) if n.get("name") == "left_eye")
+    fps = scene.render.fps / scene.render.fps_base
+    first, last = (engine.animation_frame(t)[1][eye] for t in (0.0, 9 / fps))
+    # the eye turns from looking left to looking right: its local rotation changes
+    assert np.abs(first[:3, :3] - last[:3, :3]).max() > 0.1
+
+
 # -- hostile cases: nothing a user has is replaced, and a failed write is an error, not "wrote" ---------
 def _folder(path):
     """name -> bytes of every file in a folder (hidden temporaries included)."""
