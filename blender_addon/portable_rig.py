@@ -291,9 +291,17 @@ def strip_to_portable_rig(
         set_mode(arm_obj, "OBJECT")
 
 
+#: the exported animation's first frame: time 0 in both files (FBX stores frame / fps, and
+#: Blender's glTF exporter slides the range to 0), so that every engine plays the sequence's
+#: first frame at 0 s. Blender's own importers then place it at frame 0 (glTF) and at frame 1
+#: (FBX: its Animation Offset, 1 by default)
+FIRST_FRAME = 0
+
+
 def keyframe_portable_rig(arm_obj, mesh_obj, sequence, description: dict) -> None:
-    """Keyframe a FlameSequence on a stripped rig, one frame per sequence frame from the
-    scene's start: joint rotations (FLAME's axis-angles) and translations (``(I - R) dJ`` over
+    """Keyframe a FlameSequence on a stripped rig, one frame per sequence frame from frame 0
+    (:data:`FIRST_FRAME`: the files' one timeline rule, the sequence's first frame at time 0 in
+    GLB and FBX alike; the caller restores the scene's range): joint rotations (FLAME's axis-angles) and translations (``(I - R) dJ`` over
     the rest: the bones' frames are FLAME's), ``Exp###`` = the coefficients, ``Pose##`` =
     vec(R - I). The scene is left at the first frame: the file's default state."""
     scene = bpy.context.scene
@@ -332,7 +340,7 @@ def keyframe_portable_rig(arm_obj, mesh_obj, sequence, description: dict) -> Non
     shifts = joint_shifts(basis, expression, R)  # (T, J, 3)
     features = pose_feature(R)  # (T, 36)
     quaternions = drivers_math.axis_angles_to_quaternions(pose)  # (T, J, 4)
-    start = scene.frame_start
+    start = scene.frame_start = FIRST_FRAME
     frames = np.arange(T, dtype=np.float64) + start
     # one key per channel through the API creates the F-curves where Blender wants them (action,
     # slot, groups); then every channel's keys are written as arrays (thousands of frames in

@@ -364,6 +364,44 @@ def test_a_gaze_animated_only_through_its_eye_target_is_exported(blender, smoke_
     assert np.abs(first[:3, :3] - last[:3, :3]).max() > 0.1
 
 
+def test_one_timeline_rule_the_first_frame_is_at_time_0_in_glb_and_fbx(
+    blender, smoke_bundle, tmp_path
+):
+    """A scene of frames 1-21 exports as a 21-frame clip whose first frame is at 0 s in both files:
+    Blender's glTF importer puts it at frame 0, its FBX importer at frame 0 with no Animation
+    Offset (at frame 1 with its default offset of 1)."""
+    bpy = blender
+    assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle)) == {"FINISHED"}
+    arm = bpy.context.view_layer.objects.active
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end, scene.render.fps = 1, 21, 30
+    jaw = arm.pose.bones["jaw"]
+    for frame, angle in ((1, 0.0), (21, 0.3)):
+        jaw.rotation_quaternion = (np.cos(angle / 2), np.sin(angle / 2), 0.0, 0.0)
+        jaw.keyframe_insert("rotation_quaternion", frame=frame)
+    for fmt in ("glb", "fbx"):
+        assert bpy.ops.diffhead.export_avatar(filepath=str(tmp_path / f"clip.{fmt}")) == {
+            "FINISHED"
+        }
+    assert (scene.frame_start, scene.frame_end) == (1, 21)  # the user's timeline is kept
+    ranges = {}
+    for fmt, offset in (("glb", None), ("fbx", 0.0), ("fbx", 1.0)):
+        bpy.ops.wm.read_homefile(use_empty=True)
+        bpy.context.scene.render.fps = 30
+        path = str(tmp_path / f"clip.{fmt}")
+        if fmt == "glb":
+            bpy.ops.import_scene.gltf(filepath=path)
+        else:
+            bpy.ops.import_scene.fbx(filepath=path, anim_offset=offset)
+        (action,) = {
+            o.animation_data.action
+            for o in bpy.data.objects
+            if o.type == "ARMATURE" and o.animation_data and o.animation_data.action
+        }
+        ranges[fmt, offset] = tuple(round(f, 3) for f in action.frame_range)
+    assert ranges == {("glb", None): (0, 20), ("fbx", 0.0): (0, 20), ("fbx", 1.0): (1, 21)}, ranges
+
+
 # -- hostile cases: nothing a user has is replaced, and a failed write is an error, not "wrote" ---------
 def _folder(path):
     """name -> bytes of every file in a folder (hidden temporaries included)."""
