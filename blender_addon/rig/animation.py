@@ -119,6 +119,39 @@ def avatar_mesh(rig):
     return next((c for c in rig.children if c.type == "MESH"), None) if rig is not None else None
 
 
+def followed_rigs(mesh_obj) -> set:
+    """The armature objects the mesh's shape-key drivers read (the rig whose expression and
+    pose move the face)."""
+    keys = mesh_obj.data.shape_keys if mesh_obj is not None else None
+    data = keys.animation_data if keys is not None else None
+    if data is None:
+        return set()
+    return {
+        target.id
+        for fc in data.drivers
+        for variable in fc.driver.variables
+        for target in variable.targets
+        if target.id is not None and getattr(target.id, "type", None) == "ARMATURE"
+    }
+
+
+def linked_duplicate_warning(rig) -> str | None:
+    """A rig whose mesh data is shared with another avatar (a linked duplicate, Alt+D) and whose
+    face follows the other rig: the drivers live on the shared mesh's shape keys, so they read
+    one rig for every copy. The line says so and how to make an avatar of its own (Shift+D)."""
+    mesh = avatar_mesh(rig)
+    if mesh is None or mesh.data.users < 2:
+        return None
+    others = sorted(r.name for r in followed_rigs(mesh) if r != rig)
+    if not others:
+        return None
+    return (
+        f"{mesh.name} shares its mesh with another object (a linked duplicate, Alt+D): its "
+        f"expression and pose correctives follow the rig {', '.join(others)}, not {rig.name}; "
+        "duplicate with Shift+D for an avatar of its own"
+    )
+
+
 def set_pose(rig, expression=None, pose=None) -> None:
     """Write FLAME coefficients ``(E',)`` and axis-angle pose ``(5, 3)`` into the rig."""
     if expression is not None:

@@ -407,3 +407,40 @@ def test_the_joints_are_controls_an_animator_can_see_and_pick(blender, request, 
         all(b.hide_select for b in driven)
         and not arm.data.collections["diffhead helpers"].is_visible
     )
+
+
+def test_a_linked_duplicate_is_named_with_the_rig_its_face_follows(blender, smoke_bundle):
+    """Alt+D shares the mesh, and the drivers on its shape keys read the first rig: the copy's
+    face follows the original. The panel and the export say so and point to Shift+D."""
+    from blender_addon.names import EXPRESSION_PROPERTY
+    from blender_addon.rig.animation import avatar_mesh, linked_duplicate_warning, set_pose
+
+    bpy = blender
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
+    for obj in bpy.context.view_layer.objects:
+        obj.select_set(obj in (arm, mesh))
+    bpy.context.view_layer.objects.active = arm
+    assert bpy.ops.object.duplicate(linked=True) == {"FINISHED"}
+    (copy,) = [o for o in bpy.context.selected_objects if o.type == "ARMATURE"]
+    copy_mesh = avatar_mesh(copy)
+    assert copy != arm and copy_mesh.data == mesh.data
+    # the fact the warning states: the copy's expression does not move its face, the original's does
+    expression = np.zeros(len(arm.pose.bones["expressions"][EXPRESSION_PROPERTY]))
+    expression[:3] = (3.0, -2.0, 2.0)
+    before = mesh_now(bpy, copy_mesh).copy()
+    set_pose(copy, expression=expression)
+    bpy.context.view_layer.update()
+    assert np.abs(mesh_now(bpy, copy_mesh) - before).max() < 1e-9
+    set_pose(arm, expression=expression)
+    bpy.context.view_layer.update()
+    assert np.abs(mesh_now(bpy, copy_mesh) - before).max() > 1e-3
+    warning = linked_duplicate_warning(copy)
+    assert warning and arm.name in warning and "Shift+D" in warning and "Alt+D" in warning
+    assert linked_duplicate_warning(arm) is None  # the original follows its own rig
+    # a Shift+D copy is an avatar of its own: no warning
+    for obj in bpy.context.view_layer.objects:
+        obj.select_set(obj in (arm, mesh))
+    bpy.context.view_layer.objects.active = arm
+    assert bpy.ops.object.duplicate(linked=False) == {"FINISHED"}
+    (own,) = [o for o in bpy.context.selected_objects if o.type == "ARMATURE"]
+    assert linked_duplicate_warning(own) is None
