@@ -147,7 +147,15 @@ def _cmd_toy_world_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_toy_world_measure(args: argparse.Namespace) -> int:
-    from .toy_world.measure import GROUPS, PROMPT_SETS, markdown, measure, pictures, plan
+    from .toy_world.measure import (
+        GROUPS,
+        PROMPT_SETS,
+        geometry_markdown,
+        markdown,
+        measure,
+        pictures,
+        plan,
+    )
 
     groups = tuple(args.groups.split(",")) if args.groups else tuple(GROUPS)
     unknown = [g for g in groups if g not in GROUPS]
@@ -168,6 +176,8 @@ def _cmd_toy_world_measure(args: argparse.Namespace) -> int:
     if "main" in groups:
         pictures(args.out, result)
     print(markdown(result))
+    if args.prompts == "geometry":
+        print(geometry_markdown(result))
     return 0
 
 

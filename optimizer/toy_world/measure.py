@@ -352,6 +352,15 @@ def face_colour(bundle_folder: str | Path, points: int = 6, region: str = "face"
 def crown_height(bundle_folder: str | Path) -> float:
     """Metres of the bundle's highest point (eyeballs excluded) above the stand-in template's
     own crown."""
+    return crown_and_eyes(bundle_folder)[0]
+
+
+def crown_and_eyes(bundle_folder: str | Path) -> tuple[float, float, float]:
+    """``(crown, crown above the eyes, eye shift)`` in metres: the bundle's highest point
+    (eyeballs excluded) above the template's own crown; the same measured from the eyeballs'
+    centre, less the template's (a head that moved as a whole keeps it); and how far the
+    eyeballs' centre moved up from the template's. The crown above the eyes is the measure of
+    the head's own growth or trim when L_seg or SDS also moved it."""
     from diffhead_formats.bundle import read_bundle
 
     from ..head.regions import derive_regions
@@ -359,16 +368,21 @@ def crown_height(bundle_folder: str | Path) -> float:
     b = read_bundle(bundle_folder)
     v = b.rig["v_template"]
     eyes = derive_regions(v, b.rig["f"]).get("eyeballs", np.zeros(len(v), bool))
-    return float(v[~eyes, 1].max() - _template_crown()[0])
+    base, _, base_eyes = _template_crown()
+    crown, eye = float(v[~eyes, 1].max()), float(v[eyes, 1].mean()) if eyes.any() else base_eyes
+    return crown - base, (crown - eye) - (base - base_eyes), eye - base_eyes
 
 
 @functools.lru_cache(maxsize=1)
-def _template_crown() -> tuple[float, float]:
-    """The stand-in template's own crown height and its enlarged margin (metres)."""
+def _template_crown() -> tuple[float, float, float]:
+    """The stand-in template's own crown height, its enlarged margin, and its eyeballs' centre
+    height (metres)."""
     from .hat import template_crowns
     from .world import standin_arrays
 
-    return template_crowns(standin_arrays())
+    arrays = standin_arrays()
+    eyes = arrays.regions["eyeballs"]
+    return (*template_crowns(arrays), float(arrays.v_template[eyes, 1].mean()))
 
 
 # -- the whole measurement ----------------------------------------------------------------------
@@ -464,15 +478,21 @@ def measure(
                     "face_colour": colour,
                     "colour_correct": colour["nearest"] == r.attributes.skin,
                     "back_colour": face_colour(bundle, region="back"),
-                    "crown_height_m": crown_height(bundle),
+                    **dict(
+                        zip(
+                            ("crown_height_m", "crown_above_eyes_m", "eye_shift_m"),
+                            crown_and_eyes(bundle),
+                        )
+                    ),
                     "seconds": seconds.get(r.name),
                 }
             )
     result_edit = _measure_edit(out, runs, model) if edit else None
-    base, margin = _template_crown()
+    base, margin, _ = _template_crown()
     start = start_colour(str(model or TOY_WORLD_MODEL))
     for row in rows:
         row["crown_share"] = row["crown_height_m"] / margin
+        row["crown_above_eyes_share"] = row["crown_above_eyes_m"] / margin
         row["colour_movement"] = colour_movement(
             row["face_colour"]["rgb"], row["attributes"]["skin"], start
         )
@@ -500,6 +520,16 @@ def summarise(rows: list[dict]) -> dict:
         hat = [r["crown_share"] for r in chosen if r["attributes"]["headwear"] == "hat"]
         none = [r["crown_share"] for r in chosen if r["attributes"]["headwear"] == "none"]
         tall = [r["crown_share"] for r in chosen if r["attributes"]["headwear"] == "tall hat"]
+
+        def above_eyes(headwear: str, chosen=chosen) -> float | None:
+            return _mean_or_none(
+                [
+                    r["crown_above_eyes_share"]
+                    for r in chosen
+                    if r["attributes"]["headwear"] == headwear
+                ]
+            )
+
         moved = [r["colour_movement"] for r in chosen if r.get("colour_movement") is not None]
         out[group] = {
             "avatars": len(chosen),
@@ -521,17 +551,22 @@ def summarise(rows: list[dict]) -> dict:
             "crown_share_hat": float(np.mean(hat)) if hat else None,
             "crown_share_no_hat": float(np.mean(none)) if none else None,
             "crown_share_tall_hat": float(np.mean(tall)) if tall else None,
+            "crown_above_eyes": {h: above_eyes(h) for h in ("tall hat", "hat", "none")},
+            "eye_shift_m": _mean_or_none([r["eye_shift_m"] for r in chosen]),
             "colour_movement": _mean_or_none(moved),
             "hat_above_bald": hat_above_bald(chosen),
+            "hat_above_bald_from_eyes": hat_above_bald(chosen, key="crown_above_eyes_share"),
         }
     return out
 
 
-def hat_above_bald(rows: list[dict], headwear: str = "hat", by: float = 0.5) -> dict | None:
-    """Per seed, the colours whose ``headwear`` prompt's crown stands at least ``by`` margins
-    above the same colour bald at that seed (the done-when test), and of how many pairs."""
+def hat_above_bald(
+    rows: list[dict], headwear: str = "hat", by: float = 0.5, key: str = "crown_share"
+) -> dict | None:
+    """Per seed, the colours whose ``headwear`` prompt's crown (``key``) stands at least ``by``
+    margins above the same colour bald at that seed, and of how many pairs."""
     share = {
-        (r["attributes"]["skin"], r["attributes"]["headwear"], r["seed"]): r["crown_share"]
+        (r["attributes"]["skin"], r["attributes"]["headwear"], r["seed"]): r[key]
         for r in rows
         if r["attributes"]["hair"] == "bald"
     }
@@ -613,6 +648,40 @@ def markdown(result: dict) -> str:
             f"{pct(g.get('crown_share_tall_hat'))} | {pct(g['crown_share_hat'])} | "
             f"{pct(g['crown_share_no_hat'])} | {pct(g.get('face_detected'))} | "
             f"{'-' if g.get('landmark_px') is None else format(g['landmark_px'], '.1f')} |"
+        )
+    return "\n".join(lines)
+
+
+def geometry_markdown(result: dict) -> str:
+    """The geometry measurement's table (``--prompts geometry``): per group, the crown above the
+    eyes and the crown itself (shares of the margin) by headwear, the eyes' shift, how many
+    colours stand half a margin above bald per seed, and the face colour."""
+    lines = [
+        "| Group | Avatars | Above eyes: tall hat / hat / bald | Crown: tall hat / hat / bald | "
+        "Eye shift (cm) | Hat >= bald + 0.5 (per seed) | Tall hat >= bald + 0.5 | "
+        "Face nearest | Moved to named |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+
+    def pct(v):
+        return "-" if v is None else f"{100 * v:.0f} %"
+
+    def pairs(by):
+        return ", ".join(f"{len(v['above'])}/{v['pairs']}" for v in (by or {}).values()) or "-"
+
+    for group, g in result["groups"].items():
+        eyes = g.get("crown_above_eyes") or {}
+        rows = [r for r in result["rows"] if r["group"] == group]
+        tall = hat_above_bald(rows, "tall hat", key="crown_above_eyes_share")
+        lines.append(
+            f"| {group} | {g['avatars']} | "
+            f"{' / '.join(pct(eyes.get(h)) for h in ('tall hat', 'hat', 'none'))} | "
+            f"{pct(g.get('crown_share_tall_hat'))} / {pct(g['crown_share_hat'])} / "
+            f"{pct(g['crown_share_no_hat'])} | "
+            f"{'-' if g.get('eye_shift_m') is None else format(100 * g['eye_shift_m'], '.1f')} | "
+            f"{pairs(g.get('hat_above_bald_from_eyes'))} | {pairs(tall)} | "
+            f"{pct(g['colour_correct'])} | "
+            f"{'-' if g.get('colour_movement') is None else format(g['colour_movement'], '.3f')} |"
         )
     return "\n".join(lines)
 

@@ -14,6 +14,7 @@ from diffhead_formats.bundle import read_bundle
 from optimizer.toy_world.attributes import Attributes, caption_words
 from optimizer.toy_world.measure import (
     _template_crown,
+    crown_and_eyes,
     crown_height,
     face_colour,
     plan,
@@ -84,7 +85,7 @@ def test_crown_height_reads_the_template_crowns(smoke_bundle, tmp_path):
 
     b = read_bundle(smoke_bundle)
     template = prepare_template(standin_arrays())
-    base, margin = _template_crown()
+    base, margin, _ = _template_crown()
     assert margin == pytest.approx(0.0297, abs=0.001)
     for name, vertices, share in (
         ("base", template.base_vertices, 0.0),
@@ -99,6 +100,22 @@ def test_crown_height_reads_the_template_crowns(smoke_bundle, tmp_path):
             b.texture_latent,
         )
         assert crown_height(out) / margin == pytest.approx(share, abs=0.01), name
+        # a head moved as a whole keeps its crown above the eyes, and the move is read
+        moved = {**rig, "v_template": rig["v_template"] + np.array([0.0, -0.05, 0.0])}
+        shifted = write_bundle(
+            tmp_path / f"{name}-moved",
+            b.meta,
+            moved,
+            np.asarray(Image.open(b.texture_png).convert("RGB")),
+            b.texture_latent,
+        )
+        crown, above_eyes, eye_shift = crown_and_eyes(shifted)
+        _, still_above_eyes, still_eye_shift = crown_and_eyes(out)
+        assert crown / margin == pytest.approx(share - 0.05 / margin, abs=0.01), name
+        assert above_eyes == pytest.approx(still_above_eyes, abs=1e-4), name
+        assert eye_shift == pytest.approx(still_eye_shift - 0.05, abs=1e-4), name
+        if name == "base":
+            assert abs(still_above_eyes) < 1e-4 and abs(still_eye_shift) < 1e-4
 
 
 def test_the_plan_names_its_prompts_as_captions():
@@ -110,3 +127,51 @@ def test_the_plan_names_its_prompts_as_captions():
     )
     assert words == {"skin": "purple", "hair": "bald", "headwear": "hat", "textureless": False}
     assert len({r.name for r in runs}) == len(runs)
+
+
+def test_the_geometry_plan_and_its_summary_on_hand_made_rows():
+    from optimizer.toy_world.measure import (
+        GEOMETRY_PROMPTS,
+        geometry_markdown,
+        hat_above_bald,
+        summarise,
+    )
+
+    runs = plan((0, 1), prompts=GEOMETRY_PROMPTS, groups=("main", "no_seg"))
+    assert len([r for r in runs if r.group == "main"]) == 24  # 4 colours x 3 headwear x 2 seeds
+    assert {r.attributes.headwear for r in runs if r.group == "no_seg"} == {"tall hat"}
+    assert len([r for r in runs if r.group == "no_seg"]) == 8
+    shares = {"tall hat": 1.8, "hat": 1.0, "none": 0.2}
+    rows = [
+        {
+            "group": r.group,
+            "seed": r.seed,
+            "attributes": {
+                "skin": r.attributes.skin,
+                "headwear": r.attributes.headwear,
+                "hair": "bald",
+            },
+            # red's hat stands only 0.3 above its bald head at seed 1
+            "crown_share": shares[r.attributes.headwear]
+            - (
+                0.5
+                if (r.attributes.skin, r.attributes.headwear, r.seed) == ("red", "hat", 1)
+                else 0
+            ),
+            "crown_above_eyes_share": shares[r.attributes.headwear],
+            "eye_shift_m": 0.0,
+            "r_precision": {"color": 0.5, "geo": 0.0},
+            "colour_correct": True,
+            "colour_movement": 0.1,
+            "face_colour": {"distances": {r.attributes.skin: 0.2}},
+            "back_colour": {"distances": {r.attributes.skin: 0.5}},
+        }
+        for r in runs
+    ]
+    by_seed = hat_above_bald([r for r in rows if r["group"] == "main"])
+    assert by_seed["0"]["pairs"] == 4 and len(by_seed["0"]["above"]) == 4
+    assert sorted(by_seed["1"]["above"]) == ["blue", "green", "orange"]
+    groups = summarise(rows)
+    assert groups["main"]["crown_above_eyes"] == {"tall hat": 1.8, "hat": 1.0, "none": 0.2}
+    table = geometry_markdown({"groups": groups, "rows": rows})
+    assert "| main | 24 | 180 % / 100 % / 20 % |" in table and "| 4/4, 4/4 |" in table
