@@ -19,6 +19,11 @@ mask views look, and labelled with what the world knows is there.
   as the avatar's views are; half are composited in latent space first, as the mask views are
   (``reference_views.decoded_views``: the head's latents over the background's latents at the
   render's coverage, downsampled to latent size).
+- **Reframed heads**: half the heads are zoomed out (by up to a quarter) and shifted (by up
+  to 15 % of the frame, upwards): the world's camera puts the neck's cut end at the frame's
+  bottom edge, and a segmenter trained only on such views learned that a neck runs to the edge.
+  On an avatar's views that put its mask 3 px below the neck's end at every refresh, and L_seg
+  followed: a ratchet that moved two avatars 7.7 cm down in 400 iterations.
 - **Labels**: the world's own coverage (head plus hat or tall hat) at image size, above 0.5.
 - **The model**: ``diffusers.UNet2DModel`` (four levels, 8-16-32-64 channels), its time input
   fixed at 0, one output channel of logits; binary cross-entropy, AdamW. Saved with
@@ -81,6 +86,14 @@ class SegmenterTrainConfig:
     empty_share: float = 0.05
     #: share of images composited in latent space (as the mask views are) before decoding
     latent_composite_share: float = 0.5
+    #: share of heads moved in the frame (zoomed out by up to ``reframe_scale`` and shifted by
+    #: up to ``reframe_shift`` of the frame): the world's cameras put the neck's cut end at the
+    #: frame's bottom edge, and a segmenter that never saw it there learns that a neck runs to
+    #: the edge (measured: 3 px below an avatar's own neck at every refresh, a ratchet that
+    #: moved two avatars 7.7 cm down)
+    reframe_share: float = 0.5
+    reframe_scale: float = 0.25
+    reframe_shift: float = 0.15
     channels: tuple[int, ...] = (8, 16, 32, 64)
     log_every: int = 50
     threads: int = 1
@@ -98,6 +111,9 @@ class SegmenterTrainConfig:
             "unnamed_skin_share",
             "empty_share",
             "latent_composite_share",
+            "reframe_share",
+            "reframe_scale",
+            "reframe_shift",
         ):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(
@@ -147,6 +163,24 @@ def _round_trip(
     return ((vae.decode(z).sample + 1) / 2).clamp(0, 1)
 
 
+def _reframe(
+    image: torch.Tensor, backgrounds: torch.Tensor, alpha: torch.Tensor, moves: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The heads of ``image`` (composited over ``backgrounds`` with coverage ``alpha``, all
+    ``(N, C, S, S)``) scaled by ``moves[:, 0]`` about the centre and shifted by ``moves[:, 1:]``
+    (x, y in [-1, 1] units), composited again over the same backgrounds: the premultiplied head
+    is ``image - (1 - alpha) background`` (compositing is linear)."""
+    head = image - (1 - alpha) * backgrounds
+    scale, shift = moves[:, 0], moves[:, 1:]
+    theta = torch.zeros(len(image), 2, 3)
+    theta[:, 0, 0] = theta[:, 1, 1] = 1 / scale
+    theta[:, :, 2] = -shift / scale[:, None]
+    grid = F.affine_grid(theta, list(image.shape), align_corners=False)
+    head = F.grid_sample(head, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    moved = F.grid_sample(alpha, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return head + (1 - moved) * backgrounds, moved
+
+
 def segmenter_pool(
     world: ToyWorld,
     vae,
@@ -183,9 +217,23 @@ def segmenter_pool(
         ]
         empty = torch.tensor([rng.random() < config.empty_share for rng in rngs])
         latent = torch.tensor([rng.random() < config.latent_composite_share for rng in rngs])
+        moves = torch.tensor(
+            [
+                [
+                    1 - config.reframe_scale * rng.random(),
+                    config.reframe_shift * rng.uniform(-1, 1),
+                    -config.reframe_shift * rng.random(),  # up: the neck's end comes into view
+                ]
+                if rng.random() < config.reframe_share
+                else [1.0, 0.0, 0.0]
+                for rng in rngs
+            ],
+            dtype=torch.float32,
+        )
         out = world.render(samples, backgrounds=backgrounds, skin_rgb=skins)
-        alpha = torch.where(empty[:, None, None, None], 0.0, out["alpha"])
-        image = torch.where(empty[:, None, None, None], backgrounds, out["image"])
+        image, alpha = _reframe(out["image"], backgrounds, out["alpha"], moves)
+        alpha = torch.where(empty[:, None, None, None], 0.0, alpha)
+        image = torch.where(empty[:, None, None, None], backgrounds, image)
         decoded = _round_trip(vae, image, backgrounds, alpha, latent)
         images.append((decoded * 255 + 0.5).to(torch.uint8))
         labels.append(alpha > 0.5)

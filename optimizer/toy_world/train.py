@@ -602,6 +602,14 @@ def main_segmenter(args) -> int:
     vae = AutoencoderKL.from_pretrained(out / "vae")
     model, summary = train_segmenter(vae, config, WorldConfig())
     save_segmenter(out, model, summary)
+    # the folder's summary then reads as `toy-world train` writes it with this phase at its end
+    from ..atomic import atomic_write
+
+    folder_summary = json.loads((out / MARKER).read_text())
+    folder_summary["settings"]["segmenter"] = config.settings()
+    folder_summary["segmenter"] = {k: v for k, v in summary.items() if k != "losses"}
+    with atomic_write(out / MARKER, "w") as fh:
+        json.dump(folder_summary, fh, indent=1)
     first, last = first_last(summary["losses"])
     print(
         f"segmenter loss {first:.4f} -> {last:.4f} over {len(summary['losses'])} steps; "
