@@ -56,7 +56,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         # block's length, the alpha ramp as long as a dual block); 128 px renders to 16 x 16
         # latents as the world's models are trained; the silhouette at latent size as the
         # paper's 64 px is SD's; the latent texture 128 px (the paper's 512 is 8 x its latents);
-        # the world's shipped models; background masks (SAM is not trained for the world)
+        # the world's shipped models; the world's own segmenter in SAM's part (SAM is not
+        # trained for the world, and the background segmenter cannot read its decoded heads)
         "schedule": {
             "iterations": 400,
             "texture_warmup": 120,
@@ -66,8 +67,13 @@ PRESETS: dict[str, dict[str, Any]] = {
             "alpha_ramp": 80,
         },
         "guidance": {"model": str(TOY_WORLD_MODEL)},
-        "segment": {"kind": "background"},
-        "render": {"render_size": 128, "latent_size": 16, "silhouette_size": 16},
+        "segment": {"kind": "unet", "model": str(TOY_WORLD_MODEL / "segmenter")},
+        # the silhouette at the masks' 128 px, not at latent size: at 16 px the soft silhouette's
+        # 0.5 contour stands 0.6 silhouette px (5 mask px) outside the hard outline, the masks
+        # follow the decoded avatar's own outline, and every refresh trimmed and moved the head
+        # by that much (a ratchet: 7.6 cm down in 400 iterations; at 128 px, 0.6 cm;
+        # docs/toy_world.md, "The world's own segmenter")
+        "render": {"render_size": 128, "latent_size": 16, "silhouette_size": "mask"},
         "avatar": {"texture_size": 128},
         # the masks' background: cyan, a colour the world never paints (docs/toy_world.md,
         # the masks' background): the world's VAE decodes a uniform grey with a spread of 0.16,

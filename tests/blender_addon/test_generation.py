@@ -86,7 +86,7 @@ def test_generate_from_the_panel_with_the_toy_worlds_models(tmp_path):
 
     bundle = read_bundle(tmp_path / "out" / avatar_folder_name("a blue person wearing a hat", 0))
     assert bundle.meta["config"]["preset"] == "toy" and bundle.meta["counts"]["iterations"] == 12
-    assert bundle.meta["config"]["segment"]["kind"] == "background"
+    assert bundle.meta["config"]["segment"]["kind"] == "unet"  # the world's own segmenter
 
 
 EDIT_FROM_UI = """

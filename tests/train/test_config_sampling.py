@@ -55,7 +55,8 @@ def test_presets_and_overrides():
         128,
     )
     assert (
-        toy.segment.kind == "background"
+        toy.segment.kind == "unet"
+        and Path(toy.segment.model) == Path(toy.guidance.model) / "segmenter"
         and toy.guidance.method == "sds"
         and toy.optim == paper.optim
     )
