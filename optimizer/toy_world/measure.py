@@ -658,8 +658,8 @@ def geometry_markdown(result: dict) -> str:
     colours stand half a margin above bald per seed, and the face colour."""
     lines = [
         "| Group | Avatars | Above eyes: tall hat / hat / bald | Crown: tall hat / hat / bald | "
-        "Eye shift (cm) | Hat >= bald + 0.5 (per seed) | Tall hat >= bald + 0.5 | "
-        "Face nearest | Moved to named |",
+        "Eye shift (cm) | Hat >= bald + 0.5, by crown / from eyes (per seed) | "
+        "Tall hat >= bald + 0.5, by crown / from eyes | Face nearest | Moved to named |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
 
@@ -672,14 +672,16 @@ def geometry_markdown(result: dict) -> str:
     for group, g in result["groups"].items():
         eyes = g.get("crown_above_eyes") or {}
         rows = [r for r in result["rows"] if r["group"] == group]
-        tall = hat_above_bald(rows, "tall hat", key="crown_above_eyes_share")
+        tall = hat_above_bald(rows, "tall hat")
+        tall_eyes = hat_above_bald(rows, "tall hat", key="crown_above_eyes_share")
         lines.append(
             f"| {group} | {g['avatars']} | "
             f"{' / '.join(pct(eyes.get(h)) for h in ('tall hat', 'hat', 'none'))} | "
             f"{pct(g.get('crown_share_tall_hat'))} / {pct(g['crown_share_hat'])} / "
             f"{pct(g['crown_share_no_hat'])} | "
             f"{'-' if g.get('eye_shift_m') is None else format(100 * g['eye_shift_m'], '.1f')} | "
-            f"{pairs(g.get('hat_above_bald_from_eyes'))} | {pairs(tall)} | "
+            f"{pairs(g.get('hat_above_bald'))} / {pairs(g.get('hat_above_bald_from_eyes'))} | "
+            f"{pairs(tall)} / {pairs(tall_eyes)} | "
             f"{pct(g['colour_correct'])} | "
             f"{'-' if g.get('colour_movement') is None else format(g['colour_movement'], '.3f')} |"
         )

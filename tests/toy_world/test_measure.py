@@ -174,4 +174,5 @@ def test_the_geometry_plan_and_its_summary_on_hand_made_rows():
     groups = summarise(rows)
     assert groups["main"]["crown_above_eyes"] == {"tall hat": 1.8, "hat": 1.0, "none": 0.2}
     table = geometry_markdown({"groups": groups, "rows": rows})
-    assert "| main | 24 | 180 % / 100 % / 20 % |" in table and "| 4/4, 4/4 |" in table
+    assert "| main | 24 | 180 % / 100 % / 20 % |" in table
+    assert "| 4/4, 3/4 / 4/4, 4/4 |" in table  # red's hat at seed 1 by the crown, from the eyes
