@@ -65,6 +65,10 @@ PROMPT_PROPERTY = "diffhead_prompt"
 FORMAT_VERSION_PROPERTY = "diffhead_format_version"
 GENERATOR_PROPERTY = "diffhead_generator"
 BUNDLE_PROPERTY = "diffhead_bundle"
+#: on the armature: the distance (metres, armature space) between the neck's and the jaw's
+#: joints at import. Apply Scale changes the bones' rest but not the joint shifts the drivers
+#: hold in metres, so a changed distance is named (``rig.animation.rest_scale_warning``)
+REST_SIZE_PROPERTY = "diffhead_rest_size"
 #: an exported armature's description for engines (``diffhead_formats.engine_rig.rig_description``):
 #: glTF ``extras["diffhead_rig"]`` on the armature node, an FBX custom property (JSON text)
 RIG_DESCRIPTION_PROPERTY = "diffhead_rig"

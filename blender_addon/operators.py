@@ -418,9 +418,9 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
             for obj in context.view_layer.objects:
                 obj.select_set(obj in selected)
             context.view_layer.objects.active = active
-        from .rig.animation import linked_duplicate_warning
+        from .rig.animation import linked_duplicate_warning, rest_scale_warning
 
-        for warning in (*result.warnings, linked_duplicate_warning(rig)):
+        for warning in (*result.warnings, linked_duplicate_warning(rig), rest_scale_warning(rig)):
             if warning:
                 self.report({"WARNING"}, f"diffhead: {warning}")
         self.report({"INFO"}, f"diffhead: wrote {result.path}")

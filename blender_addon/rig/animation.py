@@ -135,6 +135,36 @@ def followed_rigs(mesh_obj) -> set:
     }
 
 
+def rest_size(rig) -> float:
+    """The distance between the neck's and the jaw's joints in armature space (metres)."""
+    bones = dict(zip(JOINT_NAMES, joint_bones(rig)))
+    neck, jaw = (np.array(bones[name].bone.head_local) for name in ("neck", "jaw"))
+    return float(np.linalg.norm(jaw - neck))
+
+
+def rest_scale_warning(rig) -> str | None:
+    """A rig whose rest was scaled since the import (Apply Scale on the armature): the joint-shift
+    drivers still hold the import's metres, so an expression moves the joints by the old amounts
+    and the face no longer follows FLAME's (1.3 mm at a moderate expression after x2). The line
+    says so and how to scale it instead."""
+    from ..names import REST_SIZE_PROPERTY
+
+    stored = rig.get(REST_SIZE_PROPERTY) if rig is not None else None
+    if not stored:
+        return None  # imported before the property existed
+    try:
+        ratio = rest_size(rig) / float(stored)
+    except ValueError:  # a joint's bone was deleted: the pose panel says so
+        return None
+    if abs(ratio - 1.0) < 1e-4:
+        return None
+    return (
+        f"{rig.name}'s rest was scaled x{ratio:.3g} since the import (Apply Scale): its face's "
+        "joint shifts are still the import's metres, so expressions move the jaw and neck by the "
+        "old amounts; undo Apply Scale and scale the object instead, or re-import the avatar"
+    )
+
+
 def linked_duplicate_warning(rig) -> str | None:
     """A rig whose mesh data is shared with another avatar (a linked duplicate, Alt+D) and whose
     face follows the other rig: the drivers live on the shared mesh's shape keys, so they read

@@ -47,6 +47,7 @@ from ..names import (
     OLD_HELPER_BONE_SUFFIX,
     POSE_KEY_PREFIX,
     PROMPT_PROPERTY,
+    REST_SIZE_PROPERTY,
     deform_bone,
     expression_key,
     helper_bone,
@@ -549,6 +550,9 @@ def _build_avatar(bundle: Bundle, name: str | None, pack_images: bool, parent_co
         _add_joint_offset_drivers(arm_obj, names, offsets)
     add_controls(arm_obj, rig, _joints(rig), collection, name)
     to_blender_up(arm_obj)
+    from .animation import rest_size
+
+    arm_obj[REST_SIZE_PROPERTY] = rest_size(arm_obj)
     for target in (obj, arm_obj):
         target[PROMPT_PROPERTY] = bundle.prompt
         target[FORMAT_VERSION_PROPERTY] = int(bundle.meta.get("version", 0))

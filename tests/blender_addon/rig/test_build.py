@@ -444,3 +444,24 @@ def test_a_linked_duplicate_is_named_with_the_rig_its_face_follows(blender, smok
     assert bpy.ops.object.duplicate(linked=False) == {"FINISHED"}
     (own,) = [o for o in bpy.context.selected_objects if o.type == "ARMATURE"]
     assert linked_duplicate_warning(own) is None
+
+
+def test_apply_scale_on_the_armature_is_named_and_an_object_scale_is_not(blender, smoke_bundle):
+    """Apply Scale changes the bones' rest but not the joint shifts the drivers hold in metres,
+    so the face no longer follows FLAME's at an expression; scaling the object is fine."""
+    from blender_addon.rig.animation import rest_scale_warning
+
+    bpy = blender
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
+    assert rest_scale_warning(arm) is None
+    arm.scale = (2.0, 2.0, 2.0)
+    bpy.context.view_layer.update()
+    assert rest_scale_warning(arm) is None  # an object's scale: the rig follows it
+    for obj in bpy.context.view_layer.objects:
+        obj.select_set(obj == arm)
+    bpy.context.view_layer.objects.active = arm
+    assert bpy.ops.object.transform_apply(location=False, rotation=False, scale=True) == {
+        "FINISHED"
+    }
+    warning = rest_scale_warning(arm)
+    assert warning and "x2" in warning and "Apply Scale" in warning
