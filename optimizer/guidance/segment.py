@@ -234,6 +234,31 @@ class Segmenter(Protocol):
         ...
 
 
+def _check_guard(segmenter, backgrounds: Tensor | None) -> None:
+    """A segmenter with SAM's background guard on needs the backgrounds its images were
+    rendered over."""
+    if segmenter.needs_backgrounds and backgrounds is None:
+        raise ValueError(
+            f"{type(segmenter).__name__}'s background guard needs the backgrounds the images were "
+            "rendered over (or segment.max_background_fraction = 1 to turn it off)"
+        )
+
+
+def _guarded_choice(
+    segmenter, candidates: Tensor, images: Tensor, centre: Tensor, backgrounds: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    """The paper's rule among ``candidates`` with the background guard (:func:`choose_mask`) on
+    the candidates' device; sets the segmenter's ``background_rejections`` and returns the
+    masks and ``found`` on the images' device."""
+    device = candidates.device
+    bg = backgrounds.to(device).float() if backgrounds is not None else None
+    masks, found, rejected = choose_mask(
+        candidates, centre.to(device), images.to(device).float(), bg, segmenter.config
+    )
+    segmenter.background_rejections = rejected.to(images.device)
+    return masks.to(images.device), found.to(images.device)
+
+
 class SamSegmenter:
     """Segment Anything via ``transformers`` (hub id or folder saved with ``save_pretrained``)."""
 
@@ -331,18 +356,10 @@ class SamSegmenter:
     def __call__(
         self, images: Tensor, centre: Tensor, boxes: Tensor, backgrounds: Tensor | None = None
     ) -> tuple[Tensor, Tensor]:
-        if self.needs_backgrounds and backgrounds is None:
-            raise ValueError(
-                "SamSegmenter's background guard needs the backgrounds the images were rendered over "
-                "(or segment.max_background_fraction = 1 to turn it off)"
-            )
-        candidates = self.candidates(images, centre, boxes)
-        bg = backgrounds.to(self.device) if backgrounds is not None else None
-        masks, found, rejected = choose_mask(
-            candidates, centre.to(self.device), images.to(self.device), bg, self.config
+        _check_guard(self, backgrounds)
+        return _guarded_choice(
+            self, self.candidates(images, centre, boxes), images, centre, backgrounds
         )
-        self.background_rejections = rejected.to(images.device)
-        return masks.to(images.device), found.to(images.device)
 
 
 class BackgroundSegmenter:
@@ -461,21 +478,9 @@ class SelfieSegmenter:
     def __call__(
         self, images: Tensor, centre: Tensor, boxes: Tensor, backgrounds: Tensor | None = None
     ) -> tuple[Tensor, Tensor]:
-        if self.needs_backgrounds and backgrounds is None:
-            raise ValueError(
-                "SelfieSegmenter's background guard needs the backgrounds the images were rendered "
-                "over (or segment.max_background_fraction = 1 to turn it off)"
-            )
+        _check_guard(self, backgrounds)
         candidates = region_candidates(self.probabilities(images) > self.config.probability)
-        masks, found, rejected = choose_mask(
-            candidates,
-            centre.cpu(),
-            images.cpu().float(),
-            backgrounds.cpu().float() if backgrounds is not None else None,
-            self.config,
-        )
-        self.background_rejections = rejected
-        return masks.to(images.device), found.to(images.device)
+        return _guarded_choice(self, candidates, images, centre, backgrounds)
 
 
 def build_segmenter(config: SegmenterConfig, device: torch.device | str = "cpu") -> Segmenter:
