@@ -400,6 +400,14 @@ def region_candidates(foreground: Tensor) -> Tensor:
     return torch.from_numpy(padded)
 
 
+def unet_logits(model, images: Tensor) -> Tensor:
+    """``(N, 1, H, W)`` a segmentation ``UNet2DModel``'s logits of ``(N, 3, H, W)`` images in
+    [0, 1] (its inputs in [-1, 1], its time input fixed at 0): the one convention its training
+    (``toy_world/segmenter.py``) and :class:`UNetSegmenter` share."""
+    t = torch.zeros(len(images), dtype=torch.long, device=images.device)
+    return model(images * 2 - 1, t).sample
+
+
 class UNetSegmenter:
     """A binary segmentation U-Net (module docstring): the region of probable head holding the
     centre pixel. It needs no background: it judges what it sees."""
@@ -434,8 +442,7 @@ class UNetSegmenter:
         x = images.to(self.device).float().clamp(0, 1)
         if (H, W) != (self.size, self.size):
             x = F.interpolate(x, size=(self.size, self.size), mode="bilinear", antialias=True)
-        t = torch.zeros(len(x), dtype=torch.long, device=self.device)
-        logits = self.model(x * 2 - 1, t).sample
+        logits = unet_logits(self.model, x)
         if (H, W) != (self.size, self.size):
             logits = F.interpolate(logits, size=(H, W), mode="bilinear", align_corners=False)
         return torch.sigmoid(logits[:, 0])

@@ -50,6 +50,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..guidance.segment import unet_logits
 from .world import ToyWorld, WorldConfig
 
 __all__ = [
@@ -140,12 +141,6 @@ def build_segmenter_unet(channels=(8, 16, 32, 64), image_size: int = 128):
         up_block_types=("UpBlock2D",) * len(channels),
         norm_num_groups=8,
     )
-
-
-def segmenter_logits(model, images: torch.Tensor) -> torch.Tensor:
-    """``(N, 1, H, W)`` logits of ``(N, 3, H, W)`` images in [0, 1] (time input 0)."""
-    t = torch.zeros(len(images), dtype=torch.long, device=images.device)
-    return model(images * 2 - 1, t).sample
 
 
 @torch.no_grad()
@@ -257,7 +252,7 @@ def validate(model, images: torch.Tensor, labels: torch.Tensor, batch: int = 32)
     model.eval()
     predicted = torch.cat(
         [
-            segmenter_logits(model, images[s : s + batch].float() / 255) > 0
+            unet_logits(model, images[s : s + batch].float() / 255) > 0
             for s in range(0, len(images), batch)
         ]
     )
@@ -303,7 +298,7 @@ def train_segmenter(
             flip = torch.rand(config.batch, generator=g) < 0.5
             x = torch.where(flip[:, None, None, None], x.flip(-1), x)
             y = torch.where(flip[:, None, None, None], y.flip(-1), y)
-            loss = F.binary_cross_entropy_with_logits(segmenter_logits(model, x), y)
+            loss = F.binary_cross_entropy_with_logits(unet_logits(model, x), y)
             optim.zero_grad(set_to_none=True)
             loss.backward()
             optim.step()
