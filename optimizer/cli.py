@@ -553,18 +553,37 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .device import resolve_device
-    from .evaluate.run import EvaluateConfig, check_report_targets, evaluate, write_report
+    from .evaluate.run import (
+        EvaluateConfig,
+        check_report_targets,
+        evaluate,
+        recorded_evaluation,
+        write_report,
+    )
 
     check_report_targets(args.json, args.markdown, args.overwrite)  # before anything loads
+    clip, candidates = args.clip, args.candidates
+    if not clip:
+        recorded = recorded_evaluation(args.bundles)
+        clip, candidates = [recorded["clip"]], candidates or recorded["candidates"]
+        print(
+            f"diffhead evaluate: with the CLIP the bundles record, {recorded['clip']}"
+            + (
+                f", and their candidate prompts, {candidates}"
+                if candidates == recorded["candidates"]
+                else ""
+            ),
+            file=sys.stderr,
+        )
     config = EvaluateConfig(
-        clip_models=args.clip,
+        clip_models=clip,
         renders=args.renders,
         size=args.size,
         seed=args.seed,
         texture=args.texture,
         sequence=args.sequence,
         extra_prompts=args.prompts,
-        candidates=args.candidates,
+        candidates=candidates,
     )
     device = resolve_device(args.device)
     decoders = {}
@@ -574,7 +593,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         decoders = {b: _decoder(args.model, read_bundle(b), device) for b in args.bundles}
     report = evaluate(args.bundles, config, device=device, decoders=decoders)
     print(write_report(report, args.json, args.markdown, overwrite=args.overwrite))
-    return 0
+    for failure in report["failures"]:  # what was measured is written above; this was not
+        print(f"diffhead evaluate: {failure}", file=sys.stderr)
+    return 1 if report["failures"] else 0
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:

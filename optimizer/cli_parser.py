@@ -419,9 +419,10 @@ def _add_evaluate(sub, commands) -> None:
     p.add_argument(
         "--clip",
         action="append",
-        required=True,
         metavar="ID|DIR",
-        help="CLIP model (repeat for several; the table averages them)",
+        help="CLIP model (repeat for several; the table averages them). Default: the one "
+        "the bundles record (avatars of the toy preset record the world's CLIP and its "
+        "candidate prompts, optimizer/toy_world/weights/sd/clip and candidates.txt)",
     )
     p.add_argument("--renders", type=int, default=100, help="renders per bundle and look")
     p.add_argument("--size", type=int, default=224, help="render size in pixels")
@@ -446,8 +447,8 @@ def _add_evaluate(sub, commands) -> None:
     p.add_argument(
         "--candidates",
         help="text file of the candidate prompts, one per line, in place of the paper's "
-        "head prompts and the DreamFusion gallery (e.g. the toy world's: "
-        "docs/toy_world.md)",
+        "head prompts and the DreamFusion gallery (default: the list the bundles record, "
+        "else the paper's)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the full report as JSON here")

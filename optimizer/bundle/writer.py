@@ -51,6 +51,9 @@ def bundle_metadata(
             }
         }
     )
+    evaluation = _evaluation_of(config.guidance.model)
+    if evaluation is not None:
+        extra["evaluation"] = evaluation
     return {
         **extra,
         "prompt": config.prompt,
@@ -75,6 +78,19 @@ def bundle_metadata(
         "stability": stability,
         "notes": list(notes),
     }
+
+
+def _evaluation_of(model: str) -> dict[str, str] | None:
+    """The CLIP and candidate prompts that the guidance model's folder names for scoring its
+    avatars (``guidance.loading.evaluation_hint``; the world's models name theirs), so that
+    ``diffhead evaluate BUNDLE`` needs no ``--clip``. A broken hint costs the hint, never
+    the finished run's bundle."""
+    from ..guidance.loading import ModelLoadError, evaluation_hint
+
+    try:
+        return evaluation_hint(model)
+    except ModelLoadError:
+        return None
 
 
 def _write_bundle_files(

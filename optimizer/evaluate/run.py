@@ -38,7 +38,13 @@ from .landmarks import embedding_of, face_mesh_detector, geometry_embedding, lan
 from .prompts import GALLERY_FILE, GALLERY_SEED, PREFIX, candidate_prompts, prefixed
 from .r_precision import r_precision
 
-__all__ = ["EvaluateConfig", "evaluate", "markdown_table", "write_report"]
+__all__ = [
+    "EvaluateConfig",
+    "evaluate",
+    "markdown_table",
+    "recorded_evaluation",
+    "write_report",
+]
 
 LOOKS = ("color", "geo")
 
@@ -88,8 +94,10 @@ def render_looks(
     generator: torch.Generator,
     batch: int,
     decode: Callable[[Tensor], Tensor] | None = None,
+    rendered: Callable[[int], object] = lambda n: None,
 ) -> dict[str, Tensor]:
-    """``{"color": (N, 3, S, S), "geo": (N, 3, S, S)}`` over fresh noise backgrounds."""
+    """``{"color": (N, 3, S, S), "geo": (N, 3, S, S)}`` over fresh noise backgrounds;
+    ``rendered(n)`` is told of each chunk of ``n`` views done (a progress bar's update)."""
     out: dict[str, list[Tensor]] = {look: [] for look in LOOKS}
     for s in range(0, len(views), batch):
         chunk = views[s : s + batch]
@@ -98,7 +106,39 @@ def render_looks(
         out["geo"].append(
             views_of.geometry(chunk, noise_backgrounds(len(chunk), views_of.size, generator)).cpu()
         )
+        rendered(len(chunk))
     return {look: torch.cat(images) for look, images in out.items()}
+
+
+def recorded_evaluation(bundles: list[str | os.PathLike]) -> dict[str, str]:
+    """The CLIP folder and candidate list that every one of ``bundles`` records
+    (``avatar.json``'s ``evaluation``: avatars of a model folder that names them, as the
+    miniature world's does); a bundle without one, or bundles that disagree, are refused
+    with the line saying to name ``--clip``."""
+    found: dict[str, str] | None = None
+    for folder in bundles:
+        hint = read_bundle(folder).meta.get("evaluation")
+        if not isinstance(hint, dict) or not {"clip", "candidates"} <= set(hint):
+            raise ValueError(
+                f"{folder}: the bundle records no CLIP to score it with (its guidance model names "
+                "none); name one with --clip ID|DIR, e.g. --clip openai/clip-vit-base-patch32"
+            )
+        hint = {"clip": str(hint["clip"]), "candidates": str(hint["candidates"])}
+        if found is not None and hint != found:
+            raise ValueError(
+                f"{folder}: records {hint['clip']}, the other bundles {found['clip']}; evaluate "
+                "them apart, or name the CLIP with --clip"
+            )
+        found = hint
+    if found is None:
+        raise ValueError("evaluate: no bundles given")
+    for key, is_there in (("clip", Path.is_dir), ("candidates", Path.is_file)):
+        if not is_there(Path(found[key])):
+            raise ValueError(
+                f"{bundles[0]}: the recorded {key} {found[key]} is not there (moved since the "
+                "avatar was made?); name it with --clip / --candidates"
+            )
+    return found
 
 
 def _read_prompts(path: str | None) -> list[str]:
@@ -173,11 +213,14 @@ def evaluate(
     texts = prefixed(candidates)
 
     images, alignment = [], []
+    # what fails after the renders (a landmark step, one CLIP model) is named in the report's
+    # ``failures`` and the rest is still measured and written: minutes of renders are kept
+    failures: list[str] = []
     detect, detector_note = (detector or face_mesh_detector)()
+    bar = tqdm(total=len(loaded) * config.renders, desc="render", unit="view", disable=not progress)
     try:
-        for b, source in zip(
-            tqdm(loaded, desc="render", unit="bundle", disable=not progress), bundles
-        ):
+        for b, source in zip(loaded, bundles):
+            bar.set_postfix_str(Path(b.folder).name)
             generator = torch.Generator().manual_seed(config.seed)
             views = sample_views(
                 b.num_expression, config.renders, generator, config.azimuth_range, sequence
@@ -190,27 +233,50 @@ def evaluate(
                     generator,
                     config.batch,
                     decoders.get(source) if config.texture == "decoded" else None,
+                    rendered=bar.update,
                 )
             )
-            alignment.append(
-                _alignment(b, views_of, views, images[-1]["color"], detect, detector_note)
-            )
+            bar.set_postfix_str(f"{Path(b.folder).name}: landmarks")
+            try:
+                alignment.append(
+                    _alignment(b, views_of, views, images[-1]["color"], detect, detector_note)
+                )
+            except Exception as exc:  # noqa: BLE001 - named in the report, the rest goes on
+                why = f"landmark alignment of {b.folder} failed: {type(exc).__name__}: {exc}"
+                failures.append(why)
+                alignment.append({"px": None, "note": why})
     finally:
+        bar.close()
         getattr(detect, "close", lambda: None)()
 
     scores: list[dict] = [{} for _ in loaded]
+    scored_models = []
     for model in tqdm(config.clip_models, desc="CLIP", unit="model", disable=not progress):
-        clip = ClipEmbedder(model, device=device)
-        text_embeddings = clip.texts(texts)
-        for i, looks in enumerate(images):
-            target = torch.full((config.renders,), targets[i])
-            scores[i][model] = {
-                look: r_precision(clip.images(looks[look]), text_embeddings, target)
-                for look in LOOKS
-            }
+        try:
+            clip = ClipEmbedder(model, device=device)
+            text_embeddings = clip.texts(texts)
+            per_bundle = [
+                {
+                    look: r_precision(
+                        clip.images(looks[look]),
+                        text_embeddings,
+                        torch.full((config.renders,), targets[i]),
+                    )
+                    for look in LOOKS
+                }
+                for i, looks in enumerate(images)
+            ]
+        except Exception as exc:  # noqa: BLE001 - named in the report, other models go on
+            failures.append(f"CLIP {model} failed: {type(exc).__name__}: {exc}")
+            continue
+        for row_scores, model_scores in zip(scores, per_bundle):
+            row_scores[model] = model_scores
+        scored_models.append(model)
         del clip
 
     def average(per_model: dict) -> dict:
+        if not per_model:
+            return {look: None for look in LOOKS}
         return {look: sum(m[look] for m in per_model.values()) / len(per_model) for look in LOOKS}
 
     rows = [
@@ -225,7 +291,7 @@ def evaluate(
     ]
     mean = {
         model: {look: sum(r["scores"][model][look] for r in rows) / len(rows) for look in LOOKS}
-        for model in config.clip_models
+        for model in scored_models
     }
     return {
         "metric": "CLIP R-Precision (R=1), share of renders whose own prompt is retrieved first",
@@ -241,6 +307,7 @@ def evaluate(
         "config": dataclasses.asdict(config),
         "rows": rows,
         "mean": {"scores": mean, "average": average(mean)},
+        "failures": failures,
     }
 
 
@@ -263,7 +330,7 @@ def markdown_table(report: dict) -> str:
 
     def cells(scores: dict, avg: dict) -> list[str]:
         values = [scores[m][look] for m in models for look in LOOKS] + [avg[look] for look in LOOKS]
-        return [f"{100 * v:.1f}" for v in values]
+        return ["-" if v is None else f"{100 * v:.1f}" for v in values]
 
     for row in report["rows"]:
         lines.append(
@@ -301,6 +368,8 @@ def markdown_table(report: dict) -> str:
             )
         else:
             lines.append(f"Landmark alignment of {row['prompt']}: {a.get('note', 'not measured')}.")
+    for failure in report.get("failures", []):
+        lines.append(f"Not measured: {failure}.")
     return "\n".join(lines) + "\n"
 
 

@@ -18,7 +18,9 @@ from typing import TypeVar
 from urllib.parse import urlsplit
 
 __all__ = [
+    "EVALUATION_FILE",
     "ModelLoadError",
+    "evaluation_hint",
     "check_model_folder",
     "check_hub_reachable",
     "hub_reachable",
@@ -130,3 +132,35 @@ def load_component(source: str, kind: str, loader: Callable[[], T]) -> T:
             f"--local-dir DIR`) and pass the folder instead, or use the offline models of "
             f"`diffhead make-offline-assets DIR`."
         ) from None
+
+
+#: the file a Stable Diffusion folder may carry to say how its avatars are scored: the CLIP
+#: that reads its images and the candidate prompts it knows, as paths inside the folder
+#: (the miniature world's models ship one: their CLIP reads no other words)
+EVALUATION_FILE = "evaluation.json"
+
+
+def evaluation_hint(model: str) -> dict[str, str] | None:
+    """``{"clip": DIR, "candidates": FILE}`` (absolute paths) from ``model``'s
+    :data:`EVALUATION_FILE` when ``model`` is a local folder that has one, else None; a
+    file that names paths outside the folder, or paths that are not there, is refused."""
+    import json
+
+    folder = Path(model).expanduser()
+    path = folder / EVALUATION_FILE
+    if not path.is_file():
+        return None
+    try:
+        hint = json.loads(path.read_text(encoding="utf-8")[:10_000])
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ModelLoadError(f"{path}: not a readable evaluation file ({exc})") from None
+    out = {}
+    for key, want_dir in (("clip", True), ("candidates", False)):
+        name = hint.get(key) if isinstance(hint, dict) else None
+        target = (folder / name).resolve() if isinstance(name, str) else None
+        if target is None or folder.resolve() not in target.parents:
+            raise ModelLoadError(f"{path}: '{key}' must name a path inside {folder}, got {name!r}")
+        if not (target.is_dir() if want_dir else target.is_file()):
+            raise ModelLoadError(f"{path}: '{key}' names {target}, which is not there")
+        out[key] = str(target)
+    return out

@@ -79,6 +79,8 @@ __all__ = ["TrainConfig", "train", "MARKER", "WORK_MARKER", "STEP_SECONDS", "che
 
 #: the file that marks a folder as this command's output (it may be replaced)
 MARKER = "toy_world.json"
+#: the world's candidate prompts for ``diffhead evaluate``, one per line, in the model folder
+CANDIDATES_FILE = "candidates.txt"
 #: the file that marks ``OUT.train/`` as this command's work folder (its checkpoint and the
 #: tokenizer it builds); nothing else in it is ever deleted
 WORK_MARKER = ".diffhead-toy-train"
@@ -525,7 +527,7 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
         run.tokenizer,
         run.unet,
         scheduler,
-        extra_files={MARKER: json.dumps(summary, indent=1)},
+        extra_files={MARKER: json.dumps(summary, indent=1), **evaluation_files()},
         clip=(run.clip, run.clip_processor),
     )
     save_segmenter(out, segmenter, segmenter_summary)
@@ -533,6 +535,20 @@ def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str],
     _clean_work_folder(work)
     report(f"wrote {out} ({summary['megabytes']['total']:.1f} MB, {wall:.0f} s)")
     return summary
+
+
+def evaluation_files() -> dict[str, str]:
+    """The world folder's scoring hint (``guidance.loading.EVALUATION_FILE``: the world's CLIP
+    and its candidate prompts, which ``diffhead evaluate`` then finds by itself) and the
+    candidate list it names: every colour combination's prompt (``measure.candidates``)."""
+    from ..guidance.loading import EVALUATION_FILE
+    from .measure import candidates
+
+    hint = {"clip": "clip", "candidates": CANDIDATES_FILE}
+    return {
+        EVALUATION_FILE: json.dumps(hint, indent=1) + "\n",
+        CANDIDATES_FILE: "\n".join(candidates()) + "\n",
+    }
 
 
 def first_last(losses: list[float], n: int = 5) -> tuple[float, float]:

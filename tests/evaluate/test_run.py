@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -252,3 +253,140 @@ def test_candidates_replace_the_papers_prompts(smoke_bundle, offline_models, tmp
     assert report["num_candidates"] == 3 and report["gallery"] is None
     (row,) = report["rows"]
     assert row["prompt"] == "a zombie"  # found as "A Zombie"
+
+
+def _world_like_model_folder(tmp_path, clip_folder) -> "Path":
+    """A guidance model folder that names its CLIP and candidate prompts, as the world's does."""
+    import shutil
+
+    from optimizer.guidance.loading import EVALUATION_FILE
+
+    folder = tmp_path / "world-like-sd"
+    shutil.copytree(clip_folder, folder / "clip")
+    (folder / "candidates.txt").write_text("a blue person\na zombie\na red person\n")
+    (folder / EVALUATION_FILE).write_text(
+        json.dumps({"clip": "clip", "candidates": "candidates.txt"})
+    )
+    return folder
+
+
+def test_a_bundle_records_the_scoring_its_model_folder_names(offline_models, tmp_path):
+    from optimizer.bundle.writer import _evaluation_of
+    from optimizer.guidance.loading import EVALUATION_FILE, ModelLoadError, evaluation_hint
+    from optimizer.toy_world.measure import candidates
+    from optimizer.train.presets import TOY_WORLD_MODEL
+
+    folder = _world_like_model_folder(tmp_path, offline_models["clip"])
+    assert evaluation_hint(str(folder)) == {
+        "clip": str((folder / "clip").resolve()),
+        "candidates": str((folder / "candidates.txt").resolve()),
+    }
+    assert evaluation_hint(str(offline_models["sd"])) is None  # a folder that names none
+    assert evaluation_hint("runwayml/stable-diffusion-v1-5") is None  # a hub id
+    # the shipped world names its own CLIP and every colour combination's prompt
+    world = evaluation_hint(str(TOY_WORLD_MODEL))
+    assert world["clip"] == str((TOY_WORLD_MODEL / "clip").resolve())
+    assert Path(world["candidates"]).read_text().splitlines() == candidates()
+    # a hint naming a path outside its folder, or one not there, is refused by name; the
+    # bundle writer then records nothing rather than losing the run
+    (folder / EVALUATION_FILE).write_text(
+        json.dumps({"clip": "../x", "candidates": "candidates.txt"})
+    )
+    with pytest.raises(ModelLoadError, match="'clip' must name a path inside"):
+        evaluation_hint(str(folder))
+    assert _evaluation_of(str(folder)) is None
+    (folder / EVALUATION_FILE).write_text(json.dumps({"clip": "clip", "candidates": "gone.txt"}))
+    with pytest.raises(ModelLoadError, match="gone.txt, which is not there"):
+        evaluation_hint(str(folder))
+
+
+def _bundle_recording(smoke_bundle, tmp_path, evaluation) -> Path:
+    """A copy of the smoke bundle whose ``avatar.json`` records ``evaluation``."""
+    import shutil
+
+    copy = tmp_path / "recorded"
+    shutil.copytree(smoke_bundle, copy)
+    meta = json.loads((copy / "avatar.json").read_text())
+    meta["evaluation"] = evaluation
+    (copy / "avatar.json").write_text(json.dumps(meta))
+    return copy
+
+
+def test_evaluate_without_clip_uses_what_the_bundle_records(
+    smoke_bundle, offline_models, tmp_path, capsys
+):
+    from optimizer.guidance.loading import evaluation_hint
+
+    folder = _world_like_model_folder(tmp_path, offline_models["clip"])
+    bundle = _bundle_recording(smoke_bundle, tmp_path, evaluation_hint(str(folder)))
+    args = ["evaluate", str(bundle), "--renders", "2", "--size", "64", "--texture", "baked"]
+    assert main([*args, "--json", str(tmp_path / "r.json"), "--device", "cpu"]) == 0
+    err = capsys.readouterr().err
+    assert f"with the CLIP the bundles record, {(folder / 'clip').resolve()}" in err
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["candidates"] == ["a blue person", "a zombie", "a red person"]
+    assert list(report["mean"]["scores"]) == [str((folder / "clip").resolve())]
+    # a bundle that records nothing: the line says to name --clip, before anything loads
+    assert main(["evaluate", str(smoke_bundle), "--renders", "2"]) == 2
+    assert "records no CLIP to score it with" in capsys.readouterr().err
+    # a recorded CLIP that has since moved is named
+    moved = _bundle_recording(
+        smoke_bundle,
+        tmp_path / "b",
+        {"clip": str(tmp_path / "moved"), "candidates": str(folder / "candidates.txt")},
+    )
+    assert main(["evaluate", str(moved), "--renders", "2"]) == 2
+    assert "is not there (moved since the avatar was made?)" in capsys.readouterr().err
+
+
+def test_a_late_failure_keeps_what_evaluate_measured(
+    smoke_bundle, offline_models, tmp_path, capsys
+):
+    from optimizer.evaluate import run as evaluate_run
+
+    def failing_detector():
+        def detect(images):  # the landmark step failing as a missing module made it fail
+            raise ModuleNotFoundError("No module named 'rtree'")
+
+        return detect, "MediaPipe face mesh"
+
+    good, missing = str(offline_models["clip"]), str(tmp_path / "no-such-clip")
+    config = EvaluateConfig(clip_models=[good, missing], renders=2, size=64, texture="baked")
+    report = evaluate_run.evaluate(
+        [smoke_bundle], config, progress=False, detector=failing_detector
+    )
+    assert len(report["failures"]) == 2
+    assert "landmark alignment" in report["failures"][0] and "rtree" in report["failures"][0]
+    assert report["failures"][1].startswith(f"CLIP {missing} failed")
+    (row,) = report["rows"]
+    assert set(row["scores"]) == {good} and list(report["mean"]["scores"]) == [good]
+    assert "rtree" in row["landmark_alignment"]["note"]
+    table = evaluate_run.markdown_table(report)
+    assert (
+        table.splitlines()[0] == "| Avatar | clip Color | clip Geo | Average Color | Average Geo |"
+    )
+    assert f"Not measured: CLIP {missing} failed" in table
+    # through the command: the table is written, the failure named, the exit status 1
+    code = main(
+        [
+            "evaluate",
+            str(smoke_bundle),
+            "--clip",
+            good,
+            "--clip",
+            missing,
+            "--renders",
+            "2",
+            "--size",
+            "64",
+            "--texture",
+            "baked",
+            "--markdown",
+            str(tmp_path / "t.md"),
+            "--device",
+            "cpu",
+        ]
+    )
+    assert code == 1
+    assert f"diffhead evaluate: CLIP {missing} failed" in capsys.readouterr().err
+    assert (tmp_path / "t.md").read_text().startswith("| Avatar | clip Color")
