@@ -369,7 +369,11 @@ def _train(config, args: argparse.Namespace) -> int:
             clean_run_dir(run_dir)
         raise
     if args.progress != "json":
+        from .next_steps import after_generate
+
         print(f"wrote the avatar bundle {bundle}")
+        for line in after_generate(Path(bundle)):
+            print(line)
     return 0
 
 
@@ -483,11 +487,20 @@ def _cmd_batch(args: argparse.Namespace) -> int:
         )
         return EXIT_INTERRUPTED
     failed = [e for e in manifest.entries if e.status != "done"]
+    from .batch.contact import write_contact_sheet
+
+    contact, why_not = write_contact_sheet(args.out, manifest)
     if args.progress != "json":
+        from .next_steps import after_batch
+
         print(
             f"diffhead batch: {len(manifest.entries) - len(failed)} of {len(manifest.entries)} avatars done "
             f"({manifest.path})"
         )
+        if why_not:
+            print(f"diffhead batch: no contact sheet: {why_not}", file=sys.stderr)
+        for line in after_batch(Path(args.out), contact):
+            print(line)
     for e in failed:
         print(
             f"diffhead batch: '{e.prompt}' (seed {e.seed}) {e.status}: {e.error}", file=sys.stderr

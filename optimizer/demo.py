@@ -103,15 +103,19 @@ def _demo_blender(bundle: Path, out: Path) -> int:
 
 
 def next_steps(out: Path) -> list[str]:
-    """What a user runs after the demo (issue 28: the demo's last lines said nothing of it): another
-    prompt of the world, the viewer, an export; the README's Next steps give the same."""
+    """What a user runs after the demo: another prompt of the world, the viewer, an export,
+    each written as the user started diffhead (``next_steps.invocation``); the README's Next
+    steps give the same."""
+    from .next_steps import invocation
+
+    run = invocation()
     return [
         "next:",
-        f'  diffhead generate "a red person with white hair" --preset toy --out {out / "red"}   # another of the '
+        f'  {run} generate "a red person with white hair" --preset toy --out {out / "red"}   # another of the '
         "world's prompts, about 2 minutes",
-        f"  diffhead view {out / DEMO_NAME}                  # the avatar in the browser (once: diffhead view "
+        f"  {run} view {out / DEMO_NAME}                  # the avatar in the browser (once: {run} view "
         "--install-three)",
-        f"  diffhead export {out / DEMO_NAME} --out {out / (DEMO_NAME + '.fbx')}"
+        f"  {run} export {out / DEMO_NAME} --out {out / (DEMO_NAME + '.fbx')}"
         "   # GLB, FBX or OBJ for an engine",
         "  real avatars of any prompt: README.md, Real use (FLAME, Stable Diffusion, SAM, a GPU)",
     ]

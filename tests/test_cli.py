@@ -53,11 +53,12 @@ def test_python_dash_m_and_demo(tmp_path):
             assert (demo / f"{DEMO_NAME}{suffix}").stat().st_size > 0, suffix
     # the world's prior is learned: the baked face is nearest the prompt's blue
     assert face_colour(demo / DEMO_NAME)["nearest"] == "blue"
-    # its last lines say what to run next (issue 28): another prompt, the viewer, an export
-    assert "next:" in result.stdout and f"diffhead view {demo / DEMO_NAME}" in result.stdout
+    # its last lines say what to run next: another prompt, the viewer, an export, each as
+    # diffhead was started (here python -m optimizer: no `diffhead` on any PATH is assumed)
+    assert "next:" in result.stdout and f"-m optimizer view {demo / DEMO_NAME}" in result.stdout
     assert (
         "--preset toy" in result.stdout
-        and f"diffhead export {demo / DEMO_NAME} --out" in result.stdout
+        and f"-m optimizer export {demo / DEMO_NAME} --out" in result.stdout
     )
 
 

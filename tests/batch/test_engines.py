@@ -320,3 +320,33 @@ def test_a_killed_avatar_resumes_to_the_same_bundle_and_a_bad_row_fails_alone(
     assert again[0]["status"] == "done" and again[0]["attempts"] == 2  # untouched
     assert (out / folder / "avatar.json").stat().st_mtime_ns == before
     assert again[1]["status"] == "failed"
+
+
+def test_the_contact_sheet_shows_every_finished_avatar(local_batch, tmp_path):
+    import numpy as np
+    from PIL import Image
+
+    from optimizer.batch.contact import CONTACT_FILE, TILE_WIDTH, write_contact_sheet
+
+    out, manifest, _ = local_batch
+    sheet, why_not = write_contact_sheet(out, manifest)
+    assert why_not is None and sheet == out / CONTACT_FILE
+    image = np.asarray(Image.open(sheet).convert("RGB"), dtype=np.float64)
+    done = [e for e in manifest.entries if e.status == "done"]
+    assert len(done) == 2 and image.shape[1] == 2 * TILE_WIDTH  # two avatars side by side
+    for k, entry in enumerate(done):  # each tile is that avatar's preview, scaled
+        with Image.open(out / entry.folder / "previews" / "final.png") as preview:
+            height = round(preview.height * TILE_WIDTH / preview.width)
+            want = np.asarray(preview.convert("RGB").resize((TILE_WIDTH, height), Image.LANCZOS))
+        tile = image[:height, k * TILE_WIDTH : (k + 1) * TILE_WIDTH]
+        assert np.abs(tile - want).mean() < 1.0, entry.prompt
+    # its own sheet is replaced; a contact.png of the user's is not
+    assert write_contact_sheet(out, manifest)[0] == sheet
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / CONTACT_FILE).write_bytes(b"my picture")
+    assert write_contact_sheet(mine, manifest) == (
+        None,
+        f"{mine / CONTACT_FILE} exists and was not written by diffhead: left as it is",
+    )
+    assert (mine / CONTACT_FILE).read_bytes() == b"my picture"
