@@ -27,7 +27,7 @@ from .diffhead_formats.layout import (
     check_avatar_folder,
     run_folder,
 )
-from .diffhead_formats.protocol import CANCELLED_RETURNCODES, NOTE, PROGRESS, duration_text
+from .diffhead_formats.protocol import CANCELLED_RETURNCODES, NOTE, PROGRESS, STAGE, duration_text
 from .jobs import GenerateRequest, OptimiserJob
 from .names import PREVIEW_IMAGE
 from .properties import DEFAULT_OUTPUT, FROM_PREFERENCES, preferences, settings
@@ -272,7 +272,7 @@ def apply_events(events, job: OptimiserJob | None = None) -> None:
             )
             if event.get("preview"):
                 State.preview = event["preview"]
-        elif event.get("event") == NOTE:
+        elif event.get("event") in (NOTE, STAGE):
             State.status = event["message"]
     if job is not None and job.cancelling:  # the saving state stays visible over the progress lines
         State.status = job.cancel_message

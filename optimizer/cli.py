@@ -38,6 +38,7 @@ from diffhead_formats.protocol import (
     NOTE,
     PROGRESS,
     ROLLBACK,
+    STAGE,
     error_line,
 )
 
@@ -233,13 +234,41 @@ def check_cpu_preset(args: argparse.Namespace, config) -> None:
     ):
         return
     hours = config.schedule.iterations * CPU_SECONDS_PER_SD15_ITERATION / 3600
+    model = config.guidance.model
+    if _model_on_disk(model):  # the real presets can run here, slowly
+        from .train.presets import PRESETS
+
+        fast = PRESETS["fast"]["schedule"]["iterations"] * CPU_SECONDS_PER_SD15_ITERATION / 3600
+        others = (
+            f"give --preset paper to run it anyway, or --preset fast (about {fast:.0f} hours here), "
+            "or --preset toy (the miniature world, about 2 minutes)"
+        )
+    else:  # only what runs here: the world ships with diffhead, Stable Diffusion does not
+        others = (
+            "choose --preset toy (the miniature world, about 2 minutes); the paper's and the fast "
+            f"preset need Stable Diffusion's weights ({model}), which are not on this machine: "
+            "--model DIR once you have them (give --preset paper to run it anyway)"
+        )
     raise ValueError(
         f"no --preset given: the default, the paper's {config.schedule.iterations:,} iterations, would "
         f"take about {hours:.0f} hours on this CPU at Stable Diffusion 1.5's size (about "
-        f"{CPU_SECONDS_PER_SD15_ITERATION:g} s an iteration on a 2-core machine, more with its mask "
-        "refreshes); give --preset paper to run it anyway, or choose --preset toy (the miniature "
-        "world, minutes), smoke (a check) or fast, or run on a GPU (--device cuda)"
+        f"{CPU_SECONDS_PER_SD15_ITERATION:g} s an iteration, an estimate measured on a 2-core machine "
+        f"in 2026-12, more with its mask refreshes); {others}"
     )
+
+
+def _model_on_disk(model: str) -> bool:
+    """Whether ``model`` can load without the network: a folder, or a hub id in the hub's cache."""
+    from pathlib import Path
+
+    if Path(model).expanduser().is_dir():
+        return True
+    try:
+        from huggingface_hub import try_to_load_from_cache
+
+        return isinstance(try_to_load_from_cache(model, "model_index.json"), str)
+    except Exception:  # noqa: BLE001 - not a hub id either: not on disk
+        return False
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
@@ -337,11 +366,12 @@ def _train(config, args: argparse.Namespace) -> int:
                     refresh=False,
                 )
                 bar.refresh()
-            elif event.get("event") in (
-                NOTE,
-                ROLLBACK,
-            ):  # stderr, with the bar (tqdm.write's default is stdout)
-                bar.write(f"diffhead: {event.get('message') or event}", file=sys.stderr)
+            elif event.get("event") in (NOTE, ROLLBACK, STAGE):
+                line = f"diffhead: {event.get('message') or event}"
+                if bar is None:  # the set-up, before the bar exists
+                    print(line, file=sys.stderr, flush=True)
+                else:  # stderr, with the bar (tqdm.write's default is stdout)
+                    bar.write(line, file=sys.stderr)
 
     run_dir = run_folder(args.out)
     fresh = not run_dir.exists()

@@ -112,6 +112,18 @@ def test_the_paper_preset_is_not_run_on_a_cpu_unless_named(tmp_path, capsys):
         and "give --preset paper to run it anyway" in err
     )
     assert list(tmp_path.iterdir()) == []
+    # Stable Diffusion's weights are not here: only what can run is offered, not the fast preset
+    assert "choose --preset toy" in err and "which are not on this machine" in err
+    assert "--preset fast (" not in err
+
+
+def test_the_refusal_offers_the_real_presets_where_the_weights_are(
+    tmp_path, capsys, offline_models
+):
+    args = ["generate", "a wizard", "--out", str(tmp_path / "w"), "--device", "cpu"]
+    assert main([*args, "--model", str(offline_models["sd"])]) == 2
+    err = capsys.readouterr().err
+    assert "--preset fast (about 11 hours here)" in err and "--preset toy" in err
 
 
 def test_help_needs_no_torch():

@@ -8,6 +8,8 @@
   ``cpu``, ``cuda:0``) and the stability counts (``rollbacks``, ``guidance_nonfinite``,
   ``mask_fallbacks``, ``mask_background_rejections``);
 - ``note``: ``message``, something the user should know (a fallback, a resume, a cleaned leftover);
+- ``stage``: ``message``, a step outside the iterations that takes seconds (loading a model,
+  preparing the template, a mask refresh, the bake), said as it starts;
 - ``rollback``: ``iteration``, ``lr_scale``: a non-finite step was undone;
 - ``done``: ``iteration``, ``total``, ``bundle`` (the bundle folder written), ``device``.
 
@@ -35,6 +37,7 @@ from .jsontext import loads as json_loads
 __all__ = [
     "PROGRESS",
     "NOTE",
+    "STAGE",
     "ROLLBACK",
     "DONE",
     "AVATAR",
@@ -55,6 +58,7 @@ __all__ = [
 ]
 
 PROGRESS, NOTE, ROLLBACK, DONE = "progress", "note", "rollback", "done"
+STAGE = "stage"
 AVATAR, AVATAR_PROGRESS, BATCH, PENDING, STOPPING = (
     "avatar",
     "avatar_progress",

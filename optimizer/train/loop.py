@@ -39,7 +39,7 @@ import torch
 from torch import Tensor
 
 from diffhead_formats.layout import CHECKPOINT_FILE, run_folder
-from diffhead_formats.protocol import DONE, NOTE, PROGRESS, ROLLBACK
+from diffhead_formats.protocol import DONE, NOTE, PROGRESS, ROLLBACK, STAGE
 
 from ..avatar import Avatar
 from ..device import resolve_device, upload
@@ -190,6 +190,7 @@ class Trainer:
                     clean_run_dir(self.run_dir)
                 raise
             notes.append("no FLAME model given (--flame): using the built-in stand-in head")
+        self._stage("preparing the template (the head, its subdivision, the enlarged crown)")
         head = load_head_model(head_path, uv=inputs.uv, masks=inputs.masks)
         check_makes_bundle(
             head.arrays
@@ -256,6 +257,10 @@ class Trainer:
         )
         self._masks_on_device: tuple[Tensor, Tensor] | None = None
 
+    def _stage(self, message: str) -> None:
+        """Say that a step of seconds outside the iterations starts (a ``stage`` event)."""
+        self.progress({"event": STAGE, "message": message})
+
     def training_prompts(self) -> str | list[str]:
         """What the guidance is asked for (each encoded once before the loop, ``Guidance.prepare``)."""
         return self.prompts.training_prompts()
@@ -266,6 +271,7 @@ class Trainer:
         if self._guidance is None:
             from ..guidance import StableDiffusionGuidance
 
+            self._stage(f"loading the diffusion model {self.config.guidance.model}")
             self._guidance = StableDiffusionGuidance(self.config.guidance, self.device)
         return self._guidance
 
@@ -274,6 +280,7 @@ class Trainer:
         if self._segmenter is None:
             from ..guidance import build_segmenter
 
+            self._stage(f"loading the {self.config.segment.kind} segmenter")
             self._segmenter = build_segmenter(self.config.segment, self.device)
         return self._segmenter
 
@@ -535,6 +542,8 @@ class Trainer:
     def refresh_masks(self) -> None:
         """Segment the decoded neutral renders at every mask azimuth (the paper's 61 views)."""
         R, N = self.renderer.size, len(self.mask_azimuths)
+        segmenter = self.segmenter  # loaded first (a stage of its own, said before the refresh's)
+        self._stage(f"iteration {self.state.iteration}: segmenting the {N} mask views")
         # one known background for every view and refresh (run.mask_background)
         colour = torch.tensor(self.config.run.mask_background, dtype=torch.float32)
         background = upload(colour, self.device)[None, :, None, None].expand(N, 3, R, R)
@@ -547,10 +556,10 @@ class Trainer:
             self.mask_azimuths,
             background,
             self.config.run.decode_batch,
-            self.segmenter.needs_backgrounds,
+            segmenter.needs_backgrounds,
         )
         masks, missing, implausible, rejected = segment_views(
-            self.segmenter,
+            segmenter,
             views,
             self.config.segment,
             fallback=lambda: self._own_silhouettes(views.images.shape[-1]),
@@ -896,6 +905,10 @@ class Trainer:
         from .plot import loss_plot
 
         c = self.config
+        self._stage(
+            f"baking the texture ({c.run.bake_size} px from "
+            f"{len(c.run.bake_azimuths) * len(c.run.bake_elevations)} views) and writing the bundle"
+        )
         texture_rgb = bake_texture(
             self.avatar,
             self.renderer,

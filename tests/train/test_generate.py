@@ -44,6 +44,14 @@ def test_cli_smoke_run_writes_a_valid_bundle(tmp_path, offline_models):
     assert progress[-1]["iteration"] == progress[-1]["total"] == 24
     assert {"phase", "losses", "it_per_s", "eta_s", "preview"} <= set(progress[-1])
     assert any(e["event"] == "note" and "stand-in" in e["message"] for e in events)
+    # every step of seconds outside the iterations is said as it starts, in this order
+    stages = [e["message"] for e in events if e["event"] == "stage"]
+    assert stages[0].startswith("preparing the template")
+    assert stages[1] == f"loading the diffusion model {offline_models['sd']}"
+    assert stages[-1].startswith("baking the texture") and "writing the bundle" in stages[-1]
+    refreshes = [m for m in stages if "segmenting the" in m and "mask views" in m]
+    assert refreshes and "loading the background segmenter" in stages
+    assert stages.index("loading the background segmenter") < stages.index(refreshes[0])
     assert events[-1] == {
         "event": "done",
         "iteration": 24,
