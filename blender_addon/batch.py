@@ -26,6 +26,7 @@ Work is synchronous; the exit code is non-zero on failure.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 from pathlib import Path
@@ -348,6 +349,21 @@ def _floats(text: str) -> list[float]:
 MAX_POSE_RADIANS = 2 * math.pi
 
 
+def export_source(bundle: str, sequence: str | None) -> dict:
+    """What a straight export of ``bundle`` records of it (:data:`.names.EXPORT_SOURCE_PROPERTY`):
+    the identity and creation time from its ``avatar.json``, and the clip's file name."""
+    from .diffhead_formats.layout import bundle_identity, bundle_meta
+
+    meta = bundle_meta(Path(bundle).parent if Path(bundle).is_file() else bundle) or {}
+    prompt, seed = bundle_identity(meta)
+    return {
+        "prompt": prompt,
+        "seed": seed,
+        "created": meta.get("created"),
+        "sequence": Path(sequence).name if sequence else None,
+    }
+
+
 def export_bundle(
     bundle: str,
     fmt: str,
@@ -365,7 +381,7 @@ def export_bundle(
     import bpy
 
     from .export import check_replaceable, export_avatar
-    from .names import EXPRESSION_PROPERTY
+    from .names import EXPORT_SOURCE_PROPERTY, EXPRESSION_PROPERTY
     from .rig.animation import avatar_mesh, expression_owner, find_rig, get_expression, set_pose
 
     if fmt != "obj" and (expression is not None or pose is not None):
@@ -394,6 +410,7 @@ def export_bundle(
         loaded = load_sequence(sequence)  # checked before the scene is touched
     _fresh_scene(bpy)
     _import(bpy, bundle)
+    bpy.context.scene[EXPORT_SOURCE_PROPERTY] = json.dumps(export_source(bundle, sequence))
     rig = find_rig(bpy.context.view_layer.objects.active)
     mesh = avatar_mesh(rig)
     if mesh is None:

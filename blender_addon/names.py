@@ -65,6 +65,10 @@ PROMPT_PROPERTY = "diffhead_prompt"
 FORMAT_VERSION_PROPERTY = "diffhead_format_version"
 GENERATOR_PROPERTY = "diffhead_generator"
 BUNDLE_PROPERTY = "diffhead_bundle"
+#: the scene property (JSON text) a command-line export of a bundle carries into a GLB's scene
+#: ``extras``: the bundle's prompt, seed and creation time, unedited since, so that
+#: ``diffhead view BUNDLE`` may show a GLB beside it instead of exporting again
+EXPORT_SOURCE_PROPERTY = "diffhead_export_source"
 #: on the armature: the distance (metres, armature space) between the neck's and the jaw's
 #: joints at import. Apply Scale changes the bones' rest but not the joint shifts the drivers
 #: hold in metres, so a changed distance is named (``rig.animation.rest_scale_warning``)

@@ -164,6 +164,50 @@ def load_glb(path: str | os.PathLike) -> bytes:
     return data
 
 
+def _glb_json(path: Path, limit: int = 64 << 20) -> dict | None:
+    """The JSON chunk of a GLB file (glTF 2.0's binary container), or None if it is not one."""
+    import struct
+
+    try:
+        with open(path, "rb") as fh:
+            magic, version, _ = struct.unpack("<4sII", fh.read(12))
+            length, kind = struct.unpack("<I4s", fh.read(8))
+            if magic != b"glTF" or version != 2 or kind != b"JSON" or length > limit:
+                return None
+            data = json.loads(fh.read(length))
+    except (OSError, struct.error, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def reusable_glb(bundle: str | os.PathLike) -> Path | None:
+    """``BUNDLE.glb`` beside the bundle folder when it is a straight export of this very bundle
+    (its scene's ``diffhead_export_source``: the prompt, seed and creation time the bundle's
+    ``avatar.json`` still has; the demo and ``diffhead export`` write one), else None."""
+    from diffhead_formats.layout import bundle_identity, bundle_meta
+
+    bundle = Path(bundle)
+    glb = bundle.parent / f"{bundle.name}.glb"
+    meta = bundle_meta(bundle)
+    data = _glb_json(glb) if glb.is_file() and meta is not None else None
+    if data is None:
+        return None
+    scenes = data.get("scenes") or [{}]
+    extras = scenes[0].get("extras") if isinstance(scenes[0], dict) else None
+    try:
+        source = json.loads((extras or {}).get("diffhead_export_source", ""))
+    except (TypeError, ValueError):
+        return None
+    prompt, seed = bundle_identity(meta)
+    if not isinstance(source, dict) or (
+        source.get("prompt"),
+        source.get("seed"),
+        source.get("created"),
+    ) != (prompt, seed, meta.get("created")):
+        return None
+    return glb
+
+
 def export_glb(
     bundle: str | os.PathLike, out: str | os.PathLike, python: str = sys.executable
 ) -> Path:
@@ -392,7 +436,9 @@ def serve(
         sequence_json(sequence)
     source = Path(source)
     with tempfile.TemporaryDirectory(prefix="diffhead-view-") as tmp:
-        if source.is_dir():
+        if source.is_dir() and (glb := reusable_glb(source)) is not None:
+            print(f"diffhead view: {source} as exported beside it, {glb}", flush=True)
+        elif source.is_dir():
             print(f"diffhead view: exporting {source} to a GLB ...", flush=True)
             glb = export_glb(source, Path(tmp) / f"{source.name}.glb", python=python)
         else:

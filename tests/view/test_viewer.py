@@ -904,3 +904,62 @@ def test_the_page_ships_in_the_package():
     assert not list(
         STATIC.rglob("three*.js")
     )  # three.js comes from npm, never a copy in the repository
+
+
+def test_a_bundle_is_shown_from_its_up_to_date_glb_beside_it(tmp_path, exported, bundle):
+    """`diffhead view BUNDLE` serves BUNDLE.glb when it is a straight export of that very bundle
+    (its scene records the bundle's prompt, seed and creation time), without exporting again;
+    a bundle made anew since, or a GLB of something else, is not taken."""
+    import json
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    import urllib.request
+
+    from optimizer.view.server import reusable_glb
+    from tests.blender_addon.helpers import ENV
+
+    copy = tmp_path / "zombie"
+    shutil.copytree(bundle, copy)
+    glb = tmp_path / "zombie.glb"
+    shutil.copy(exported["static"], glb)
+    assert reusable_glb(copy) == glb
+    assert reusable_glb(tmp_path / "other") is None  # no bundle there
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "optimizer",
+            "view",
+            str(copy),
+            "--three",
+            str(_fake_three(tmp_path / "three")),
+            "--port",
+            "0",
+            "--no-open",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=ENV,
+    )
+    try:
+        line = child.stdout.readline()
+        assert line == f"diffhead view: {copy} as exported beside it, {glb}\n", line
+        url = child.stdout.readline().split(" at ")[1].split()[0]
+        with urllib.request.urlopen(url + "model.glb", timeout=10) as response:
+            assert response.read() == glb.read_bytes()
+        child.send_signal(signal.SIGINT)
+        assert child.wait(20) == 0, child.stderr.read()
+    finally:
+        child.kill()
+        child.wait()
+    # the bundle written anew (another creation time): the GLB beside it is out of date
+    meta = json.loads((copy / "avatar.json").read_text())
+    meta["created"] = "2030-01-01T00:00:00Z"
+    (copy / "avatar.json").write_text(json.dumps(meta))
+    assert reusable_glb(copy) is None
+    # a GLB without the record (exported from an edited scene, or by another tool): not taken
+    shutil.copy(_tiny_glb(tmp_path / "tiny.glb"), glb)
+    assert reusable_glb(copy) is None
