@@ -574,7 +574,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
             args.frames or 120, bundle.num_expression, args.elevation, args.sweep
         )
     else:
-        sequence = load_sequence(args.sequence)
+        from .clips import resolve_sequence
+
+        sequence = load_sequence(resolve_sequence(args.sequence, args.bundle))
         if args.fps is None and sequence.fps:
             config.fps = sequence.fps
         views = sequence_views(
@@ -734,24 +736,33 @@ def _cmd_view(args: argparse.Namespace) -> int:
             return 0
     if args.source is None:
         raise ValueError("diffhead view: name a bundle folder or a .glb (or --install-three)")
+    from .clips import resolve_sequence
+
     return serve(
         args.source,
         port=args.port,
-        sequence=args.sequence,
+        sequence=resolve_sequence(args.sequence, args.source),
         three_dir=args.three,
         open_browser=not args.no_open,
         host=args.host,
     )
 
 
+def _cmd_sample_clip(args: argparse.Namespace) -> int:
+    from .clips import main_sample_clip
+
+    return main_sample_clip(args)
+
+
 def _cmd_export(args: argparse.Namespace) -> int:
+    from .clips import resolve_sequence
     from .export import export_bundle
 
     result = export_bundle(
         args.bundle,
         args.out,
         args.format,
-        sequence=args.sequence,
+        sequence=resolve_sequence(args.sequence, args.bundle),
         expression=args.expression,
         pose=args.pose,
         correctives=not args.no_correctives,

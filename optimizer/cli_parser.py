@@ -370,7 +370,9 @@ def _add_render(sub, commands) -> None:
     p.add_argument("--out", required=True, help="output .mp4")
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument(
-        "--sequence", help="FLAME parameter sequence .npz (expression (T, E), pose (T, 15))"
+        "--sequence",
+        help="FLAME parameter sequence .npz (expression (T, E), pose (T, 15)), or 'sample': "
+        "the shipped clip of talking and blinking",
     )
     what.add_argument("--turntable", action="store_true", help="the neutral head turning around")
     p.add_argument("--frames", type=int, help="number of frames (turntable: 120; sequence: all)")
@@ -475,7 +477,8 @@ def _add_export(sub, commands) -> None:
     )
     p.add_argument(
         "--sequence",
-        help="glb/fbx: a FLAME parameter sequence .npz carried as the file's animation",
+        help="glb/fbx: a FLAME parameter sequence .npz carried as the file's animation, or "
+        "'sample': the shipped clip of talking and blinking",
     )
     p.add_argument(
         "--expression", metavar="E0,E1,...", help="obj: expression coefficients (default: all 0)"
@@ -516,7 +519,10 @@ def _add_view(sub, commands) -> None:
         default="127.0.0.1",
         help="only 127.0.0.1 is accepted: the page serves local files",
     )
-    p.add_argument("--sequence", help="FLAME parameter sequence .npz the page can play")
+    p.add_argument(
+        "--sequence",
+        help="FLAME parameter sequence .npz the page can play, or 'sample': the shipped clip",
+    )
     p.add_argument(
         "--three",
         help="a node_modules/three folder (default: $DIFFHEAD_THREE_DIR, else "
@@ -725,6 +731,25 @@ def _add_toy_world(sub, commands) -> None:
     t.set_defaults(func=commands._cmd_toy_world_measure)
 
 
+def _add_sample_clip(sub, commands) -> None:
+    p = sub.add_parser(
+        "sample-clip",
+        help="write the sample clip (talking, blinking, looking about) as a FLAME sequence .npz",
+    )
+    p.add_argument("--out", required=True, help="the .npz to write")
+    p.add_argument(
+        "--head",
+        choices=("standin", "flame"),
+        default="standin",
+        help="the stand-in's named expressions (with blinks), or FLAME's pose and two leading "
+        "components (default: standin)",
+    )
+    p.add_argument("--seconds", type=finite_float, default=6.0)
+    p.add_argument("--fps", type=finite_float, default=25.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=commands._cmd_sample_clip)
+
+
 def _add_demo(sub, commands) -> None:
     p = sub.add_parser("demo", help="the end-to-end offline demo")
     p.add_argument("out", nargs="?", default="demo-out")
@@ -757,6 +782,7 @@ def build_parser(commands=None) -> argparse.ArgumentParser:
     _add_view(sub, commands)
     _add_landmarks(sub, commands)
     _add_toy_world(sub, commands)
+    _add_sample_clip(sub, commands)
     _add_demo(sub, commands)
     for command in sub.choices.values():  # every option's default in --help (issue 28 #3, #10)
         command.formatter_class = DefaultsHelpFormatter

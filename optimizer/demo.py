@@ -79,6 +79,7 @@ def write_turntable(bundle_dir: Path, out: Path, frames: int = 48, size: int = 2
 
 def _demo_blender(bundle: Path, out: Path) -> int:
     """The demo's last step: the bundle imported into a saved .blend, and a render of it."""
+    from .clips import SAMPLE, resolve_sequence
     from .export import ExportError, blender_problem, export_bundle, run_blender_batch
 
     problem = blender_problem()
@@ -92,11 +93,12 @@ def _demo_blender(bundle: Path, out: Path) -> int:
         print(
             f"[3] imported into Blender as a rigged head: {blend}; rendered at a non-neutral expression: {png}"
         )
-        export_bundle(bundle, glb, "glb", overwrite=True)
+        # the shipped clip as the GLB's animation: the rig moves in any engine at once
+        export_bundle(bundle, glb, "glb", sequence=resolve_sequence(SAMPLE, bundle), overwrite=True)
     except ExportError as exc:
         print(error_line(f"the Blender step failed: {exc}"), file=sys.stderr)
         return EXIT_FAILED
-    print(f"[4] exported for other tools (Unity, Unreal, three.js): {glb}")
+    print(f"[4] exported for other tools (Unity, Unreal, three.js), with the sample clip: {glb}")
     for line in next_steps(out):
         print(line)
     return 0

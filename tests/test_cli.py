@@ -51,6 +51,12 @@ def test_python_dash_m_and_demo(tmp_path):
     if importlib.util.find_spec("bpy") is not None:
         for suffix in (".blend", ".png", ".glb"):
             assert (demo / f"{DEMO_NAME}{suffix}").stat().st_size > 0, suffix
+        from optimizer.view.server import _glb_json, reusable_glb
+
+        # the GLB carries the sample clip, and the viewer shows it without exporting again
+        (animation,) = _glb_json(demo / f"{DEMO_NAME}.glb")["animations"]
+        assert animation["name"] == "sample_standin" and animation["channels"]
+        assert reusable_glb(demo / DEMO_NAME) == demo / f"{DEMO_NAME}.glb"
     # the world's prior is learned: the baked face is nearest the prompt's blue
     assert face_colour(demo / DEMO_NAME)["nearest"] == "blue"
     # its last lines say what to run next: another prompt, the viewer, an export, each as
