@@ -59,18 +59,28 @@ def run_demo(out: Path) -> int:
     return _demo_blender(bundle, out)
 
 
-def write_turntable(bundle_dir: Path, out: Path, frames: int = 48, size: int = 256) -> Path:
-    """A turntable of the baked texture beside the textureless render, on the CPU."""
+def write_turntable(bundle_dir: Path, out: Path, seconds: float = 4.8, size: int = 256) -> Path:
+    """A turntable of the baked texture beside the textureless render (lit from the camera),
+    on the CPU, over what the avatar was trained to be seen from (``trained_sweep_views``:
+    the paper's front range, or the whole circle for a ``quality`` bundle)."""
     import torch
 
     from diffhead_formats.bundle import read_bundle
 
-    from .bundle.renders import BundleViews, turntable_views
+    from .bundle.renders import BundleViews, trained_sweep_views
     from .video import VideoConfig, render_frames, write_video
 
-    config = VideoConfig(size=size, fps=25.0, texture="baked", geometry=True, background=1.0)
+    config = VideoConfig(
+        size=size,
+        fps=25.0,
+        texture="baked",
+        geometry=True,
+        background=1.0,
+        light_follows_camera=True,
+    )
     bundle = read_bundle(bundle_dir)
-    views = turntable_views(frames, bundle.num_expression, 0.0, 360.0)
+    frames = int(round(seconds * config.fps))
+    views = trained_sweep_views(frames, bundle.num_expression, bundle.meta["config"]["run"])
     video = render_frames(
         BundleViews(bundle, config.size, torch.device("cpu")), views, config, None
     )

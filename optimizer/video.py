@@ -45,6 +45,9 @@ class VideoConfig:
     texture: str = "baked"
     #: add the textureless render on the right
     geometry: bool = False
+    #: its light turns with the camera (a turntable's back of the head is lit), else the
+    #: shading cue's fixed light
+    light_follows_camera: bool = False
     #: background grey level in [0, 1]
     background: float = 1.0
     batch: int = 4
@@ -78,7 +81,9 @@ def render_frames(
             batch, background, decode if config.texture == "decoded" else None
         )
         if config.geometry:
-            images = torch.cat([images, views_of.geometry(batch, background)], dim=3)
+            images = torch.cat(
+                [images, views_of.geometry(batch, background, config.light_follows_camera)], dim=3
+            )
         for image in images:
             yield (image.permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)
 

@@ -262,3 +262,36 @@ def test_sigterm_to_a_render_leaves_no_partial_file(smoke_bundle, tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err[-800:]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_demo_turntable_sweeps_what_the_avatar_was_trained_for(smoke_bundle, tmp_path):
+    import torch
+
+    from diffhead_formats.bundle import read_bundle
+    from optimizer.bundle.renders import BundleViews, View, trained_sweep_views
+    from optimizer.demo import write_turntable
+
+    bundle = read_bundle(smoke_bundle)
+    E = bundle.num_expression
+    front = [v.azimuth for v in trained_sweep_views(120, E, {"azimuth_range": [-30, 30]})]
+    assert min(front) == pytest.approx(-30, abs=0.1) and max(front) == pytest.approx(30, abs=0.1)
+    assert front[0] == 0.0  # from the front
+    full = [v.azimuth for v in trained_sweep_views(120, E, {"azimuth_mode": "full"})]
+    assert full[0] == 0.0 and full[-1] == pytest.approx(357.0)
+    # the geometry half lit from the camera: the back of the head is as lit as the front
+    views_of = BundleViews(bundle, 64, torch.device("cpu"))
+    zero = (np.zeros(E), np.zeros((5, 3)))
+    back, ahead = View(*zero, 180.0, 0.0), View(*zero, 0.0, 0.0)
+    black = torch.zeros(2, 3, 64, 64)
+
+    def lit(images):  # the mean brightness of the head's own pixels (the background is black)
+        on = images.amax(1) > 0
+        return [float(image.mean(0)[o].mean()) for image, o in zip(images, on)]
+
+    fixed = lit(views_of.geometry([ahead, back], black))
+    turning = lit(views_of.geometry([ahead, back], black, light_follows_camera=True))
+    assert fixed[1] < 0.8 * fixed[0]  # the shading cue's light is in front: the back is darker
+    assert abs(turning[1] - turning[0]) < 0.2 * turning[0], turning
+    # the demo's turntable: the front range (the smoke bundle's), about 4.8 s at 25 fps
+    meta, frames = _read_mp4(write_turntable(smoke_bundle, tmp_path / "t.mp4", size=64))
+    assert len(frames) == 120 and meta["fps"] == 25.0

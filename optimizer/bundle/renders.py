@@ -30,7 +30,14 @@ from ..guidance.latent import rgb_to_latents_linear
 from ..head.lbs import lbs
 from ..render import RenderConfig, Renderer, downsample
 
-__all__ = ["View", "BundleViews", "turntable_views", "sequence_views", "noise_backgrounds"]
+__all__ = [
+    "trained_sweep_views",
+    "View",
+    "BundleViews",
+    "turntable_views",
+    "sequence_views",
+    "noise_backgrounds",
+]
 
 
 @dataclasses.dataclass
@@ -49,6 +56,24 @@ def turntable_views(
     """``frames`` views at the neutral face, azimuth from 0 through ``sweep`` degrees."""
     zero_e, zero_p = np.zeros(num_expression), np.zeros((5, 3))
     return [View(zero_e, zero_p, sweep * i / frames, elevation) for i in range(frames)]
+
+
+def trained_sweep_views(
+    frames: int, num_expression: int, run: dict, elevation: float = 0.0
+) -> list[View]:
+    """A turntable over what the avatar was trained to be seen from (``run``: its bundle's
+    ``config.run``): the whole circle for ``azimuth_mode`` "full" (the ``quality`` preset);
+    else from the front to one end of ``azimuth_range`` and across to the other and back,
+    a sine (the paper's front-only views never train the back of the head)."""
+    if run.get("azimuth_mode") == "full":
+        return turntable_views(frames, num_expression, elevation, 360.0)
+    low, high = (float(a) for a in run.get("azimuth_range", (-30.0, 30.0)))
+    centre, half = (low + high) / 2, (high - low) / 2
+    zero_e, zero_p = np.zeros(num_expression), np.zeros((5, 3))
+    return [
+        View(zero_e, zero_p, centre + half * math.sin(2 * math.pi * i / frames), elevation)
+        for i in range(frames)
+    ]
 
 
 def sequence_views(
@@ -183,10 +208,18 @@ class BundleViews:
         return (out.image + (1 - out.alpha) * background.to(self.device)).clamp(0, 1)
 
     @torch.no_grad()
-    def geometry(self, views: list[View], background: Tensor) -> Tensor:
-        """``(B, 3, size, size)``: the textureless mesh (Lambert) over ``background``."""
+    def geometry(
+        self, views: list[View], background: Tensor, light_follows_camera: bool = False
+    ) -> Tensor:
+        """``(B, 3, size, size)``: the textureless mesh (Lambert) over ``background``; the
+        shading cue's fixed light, or with ``light_follows_camera`` one that turns with each
+        view (a turntable's back of the head is then lit, not a flat silhouette)."""
         out = self.renderer.shading(
-            self.vertices(views), self.faces, self._camera(self.renderer, views), size=self.size
+            self.vertices(views),
+            self.faces,
+            self._camera(self.renderer, views),
+            size=self.size,
+            light_follows_camera=light_follows_camera,
         )
         # the downsampled shading is premultiplied (zero off the mesh), as the features are
         return (out.image + (1 - out.alpha) * background.to(self.device)).clamp(0, 1)
