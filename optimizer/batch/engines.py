@@ -43,6 +43,7 @@ from diffhead_formats.protocol import (
     BATCH,
     PENDING,
     PROGRESS,
+    STAGE,
     STOPPING,
     duration_text,
 )
@@ -567,6 +568,10 @@ class _Progress:
     def iteration(self, i: int, event: dict) -> None:
         """Row ``i``'s optimiser reported ``event``: its iteration and ETA on the bar, or an
         ``avatar_progress`` event (at most one a second per avatar)."""
+        if event.get("event") == STAGE and self.bar is not None:  # its set-up, said on the bar
+            self.running[i] = {"stage": event.get("message", "")}
+            self._show()
+            return
         if event.get("event") != PROGRESS:
             return
         self.running[i] = event
@@ -598,6 +603,9 @@ class _Progress:
         counts = {s: sum(e.status == s for e in self.manifest.entries) for s in ("done", "failed")}
         parts = [f"{counts['done']} done, {counts['failed']} failed"]
         for i, event in list(self.running.items())[:3]:
+            if "stage" in event:
+                parts.append(f"'{self.manifest.entries[i].prompt[:24]}' {event['stage'][:60]}")
+                continue
             parts.append(
                 f"'{self.manifest.entries[i].prompt[:24]}' {event.get('iteration')}/{event.get('total')} it, "
                 f"ETA {duration_text(event.get('eta_s'))}"

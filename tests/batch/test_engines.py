@@ -350,3 +350,23 @@ def test_the_contact_sheet_shows_every_finished_avatar(local_batch, tmp_path):
         f"{mine / CONTACT_FILE} exists and was not written by diffhead: left as it is",
     )
     assert (mine / CONTACT_FILE).read_bytes() == b"my picture"
+
+
+def test_the_bar_says_what_each_avatar_is_setting_up(tmp_path):
+    from optimizer.batch.engines import _Progress
+    from optimizer.batch.manifest import Manifest
+
+    rows = [BatchRow("a zombie", 0)]
+    manifest = Manifest.for_rows(
+        tmp_path / "manifest.json", rows, row_folder_names(rows), {"engine": "local", "args": []}
+    )
+    progress = _Progress(manifest, 1, None)
+    try:
+        progress.iteration(0, {"event": "stage", "message": "loading the diffusion model X"})
+        assert "'a zombie' loading the diffusion model X" in progress.bar.postfix
+        progress.iteration(
+            0, {"event": "progress", "iteration": 3, "total": 10, "eta_s": 20.0, "losses": {}}
+        )
+        assert "'a zombie' 3/10 it" in progress.bar.postfix
+    finally:
+        progress.close()
