@@ -690,7 +690,8 @@ def _add_toy_world(sub, commands) -> None:
     t.add_argument(
         "--groups",
         help="comma-separated groups (default all: main, the ablations no_seg, no_schedule, "
-        "no_shading, and csd, nfsd, mask_silhouette, quality)",
+        "no_shading, and csd, nfsd, mask_silhouette, quality, and anchor: loss.anchor, beyond the "
+        "paper)",
     )
     t.add_argument(
         "--seeds",
@@ -703,8 +704,8 @@ def _add_toy_world(sub, commands) -> None:
         choices=("main", "geometry"),
         default="main",
         help="main: six colour prompts held in and out; geometry: four colours each bald, with "
-        "the hat and with the tall hat, every group on every seed, the groups other than main "
-        "on the tall-hat prompts only",
+        "the hat and with the tall hat, every group on every seed, the ablations on the "
+        "tall-hat prompts only (anchor on all)",
     )
     t.add_argument(
         "--jobs",

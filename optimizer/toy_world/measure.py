@@ -156,6 +156,8 @@ GROUPS: dict[str, tuple[str, ...]] = {
     "csd": ("--set", 'guidance.method="csd"'),
     "nfsd": ("--set", 'guidance.method="nfsd"'),
     "mask_silhouette": ("--set", 'render.silhouette_size="mask"'),
+    # beyond the paper, opt-in: L_anchor holds the eyeballs' centre (loss.anchor, 1 cm = 10)
+    "anchor": ("--set", "loss.anchor=100000.0"),
     "quality": (
         "--preset",
         "quality",
@@ -173,6 +175,11 @@ GROUPS: dict[str, tuple[str, ...]] = {
         "schedule.alpha_ramp=80",
     ),
 }
+
+
+#: groups that change the method rather than ablate it: with the geometry prompts they run
+#: every prompt, as main does, so that hat and bald compare within the group
+WHOLE_SET_GROUPS = ("anchor",)
 
 
 @dataclasses.dataclass
@@ -193,11 +200,18 @@ class Run:
 def plan(seeds: tuple[int, ...] = (0, 1), prompts=MAIN_PROMPTS, groups=tuple(GROUPS)) -> list[Run]:
     """The main group on every seed; every other group on the first seed. With the geometry
     prompts (:data:`GEOMETRY_PROMPTS`), every group on every seed, and the groups other than
-    main (the ablations) on the tall-hat prompts only: the paper's Fig. 6 ablation."""
+    main (the ablations) on the tall-hat prompts only: the paper's Fig. 6 ablation; the
+    method's variants (:data:`WHOLE_SET_GROUPS`) on every prompt."""
     runs = [Run("main", a, s) for s in seeds for a in prompts] if "main" in groups else []
     if prompts == GEOMETRY_PROMPTS:
         tall = [a for a in prompts if a.headwear == "tall hat"]
-        return runs + [Run(g, a, s) for g in groups if g != "main" for s in seeds for a in tall]
+        return runs + [
+            Run(g, a, s)
+            for g in groups
+            if g != "main"
+            for s in seeds
+            for a in (prompts if g in WHOLE_SET_GROUPS else tall)
+        ]
     runs += [Run(g, a, seeds[0]) for g in groups if g != "main" for a in prompts]
     return runs
 

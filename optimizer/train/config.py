@@ -75,8 +75,17 @@ class LossConfig:
     #: ``|.|``, the form of eq. 9's PyTorch3D L_lap), or "squared", its squared norm (``|.|^2``, the
     #: other reading of the supplement's "weighted L2 difference"); docs/method.md, Loss reductions
     prior_form: str = "norm"
+    #: beyond the paper, opt-in (0: the paper's losses): the weight of L_anchor, the squared
+    #: distance (m^2) of the eyeballs' centre at rest from the template's. Nothing in the paper's
+    #: losses sees a translation of the whole head (L_off costs 0.005 for 1 cm of every
+    #: vertex, the Laplacian terms nothing), so L_seg may meet its masks by sliding the head
+    #: instead of shaping its crown (docs/toy_world.md, The geometry half); 1e5 makes a 1 cm
+    #: slide cost 10, as 1 % of the mask's pixels wrong does under L_seg's 1000
+    anchor: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.anchor < float("inf"):
+            raise ValueError(f"loss.anchor must be 0 or a positive weight, got {self.anchor!r}")
         if self.prior_form not in ("norm", "squared"):
             raise ValueError(
                 f"loss.prior_form must be 'norm' or 'squared', got {self.prior_form!r}"

@@ -226,6 +226,20 @@ class Trainer:
         self.laplacian = laplacian_matrix(
             self.template.head.faces, self.avatar.head.num_vertices, self.device
         )
+        #: L_anchor's vertices (the eyeballs) and their centre on the template, when opted in
+        self._anchor = None
+        if config.loss.anchor > 0:
+            eyes = self.template.head.regions.get("eyeballs")
+            if eyes is None or not eyes.any():
+                raise ValueError(
+                    "loss.anchor holds the eyeballs' centre, and this head has no eyeballs "
+                    "(separate closed meshes, as FLAME's): leave loss.anchor at 0"
+                )
+            index = torch.as_tensor(np.flatnonzero(eyes))
+            centre = torch.as_tensor(
+                self.template.enlarged_vertices[eyes].mean(0), dtype=torch.float32
+            )
+            self._anchor = (upload(index, self.device), upload(centre, self.device))
         with torch.no_grad():
             self.base_laplacian = self.laplacian @ self.avatar.head.v_template
         self.texture_optim = _adam(self.avatar.texture_parameters(), config.optim.texture_lr)
@@ -502,6 +516,12 @@ class Trainer:
                 self.laplacian, v0, self.base_laplacian, av.prior_weights, w.prior_form
             )
             geometry = w.seg * l_seg + w.offset * l_off + w.laplacian * l_lap + w.prior * l_prior
+            anchor = {}
+            if self._anchor is not None:  # beyond the paper, opt-in (loss.anchor)
+                index, centre = self._anchor
+                l_anchor = (v0[index].mean(0) - centre).square().sum()
+                geometry = geometry + w.anchor * l_anchor
+                anchor = {"anchor": l_anchor.detach()}
         with self.timer("backward"):
             geometry.backward()
         return {
@@ -509,6 +529,7 @@ class Trainer:
             "offset": l_off.detach(),
             "laplacian": l_lap.detach(),
             "prior": l_prior.detach(),
+            **anchor,
             "geometry": geometry.detach(),
         }
 

@@ -141,6 +141,13 @@ def test_the_geometry_plan_and_its_summary_on_hand_made_rows():
     assert len([r for r in runs if r.group == "main"]) == 24  # 4 colours x 3 headwear x 2 seeds
     assert {r.attributes.headwear for r in runs if r.group == "no_seg"} == {"tall hat"}
     assert len([r for r in runs if r.group == "no_seg"]) == 8
+    # a variant of the method (beyond the paper) runs every prompt, as main does
+    anchored = plan((0, 1), prompts=GEOMETRY_PROMPTS, groups=("anchor",))
+    assert len(anchored) == 24 and {r.attributes.headwear for r in anchored} == {
+        "none",
+        "hat",
+        "tall hat",
+    }
     shares = {"tall hat": 1.8, "hat": 1.0, "none": 0.2}
     rows = [
         {

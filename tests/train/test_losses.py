@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from optimizer.head import prepare_template
@@ -83,3 +84,34 @@ def test_the_squared_prior_is_the_weighted_mean_squared_norm():
     assert torch.isclose(
         prior_loss(L, t, shifted, ones, form="squared"), torch.tensor(1e-8), rtol=1e-3
     )
+
+
+def test_the_anchor_is_opt_in_and_costs_the_eyes_centre_shift(tmp_path, tiny_guidance):
+    """``loss.anchor`` (beyond the paper): 0 in the paper's presets, and when set the squared
+    distance (m^2) of the eyeballs' centre at rest from the template's, in the geometry loss."""
+    import torch
+
+    from optimizer.train.config import build_config
+    from optimizer.train.loop import Trainer
+    from tests.train.helpers import smoke_config
+
+    for preset in ("paper", "fast", "quality", "toy", "smoke"):
+        assert build_config("x", preset).loss.anchor == 0.0
+    with pytest.raises(ValueError, match="loss.anchor must be 0 or a positive weight"):
+        build_config("x", "smoke", overrides={"loss.anchor": -1.0})
+    plain = Trainer(smoke_config(tmp_path), tmp_path / "a", guidance=tiny_guidance)
+    assert "anchor" not in plain.geometry_losses(0, 1)
+    trainer = Trainer(
+        smoke_config(tmp_path, **{"loss.anchor": 1e5}), tmp_path / "b", guidance=tiny_guidance
+    )
+    eyes = trainer.template.head.regions["eyeballs"]
+    index, centre = trainer._anchor
+    assert eyes.sum() == len(index) > 0
+    with torch.no_grad():
+        rest = trainer.avatar.vertices()[0]
+    start = float((rest[index].mean(0) - centre).square().sum())
+    losses = trainer.geometry_losses(0, 1)
+    assert float(losses["anchor"]) == pytest.approx(start, rel=1e-5, abs=1e-12)
+    # eyes 1 cm above where the anchor holds them: L_anchor is (1 cm)^2, and 1e5 x that is 10
+    trainer._anchor = (index, rest[index].mean(0) - torch.tensor([0.0, 0.01, 0.0]))
+    assert 1e5 * float(trainer.geometry_losses(0, 1)["anchor"]) == pytest.approx(10.0, rel=1e-4)
