@@ -479,7 +479,7 @@ def _write_rigged(
             expected = Expected(mesh=mesh.name, morph_targets=morphs, animated=sequence is not None)
             if sequence is not None:
                 keyframe_portable_rig(arm, mesh, sequence, description)
-            # the exporters name the animation after the scene ("Scene"): after the clip instead (issue 28 #7)
+            # the exporters name the animation after the scene ("Scene"): after the clip instead
             scene_name = scene.name
             if sequence is not None and sequence.name:
                 scene.name = sequence.name

@@ -188,7 +188,7 @@ def settle() -> bool:
 def stop() -> None:
     """When the add-on goes (disabled, or Blender quitting: Blender disables every add-on
     first, and ``registration`` does at interpreter exit for the bpy module): ask a running job
-    to stop, clear it and remove the timer. Not blocking (issue 27 #9: waiting for the
+    to stop, clear it and remove the timer. Not blocking (waiting for the
     checkpoint froze Blender for up to a minute with no feedback): the optimiser, in its own
     process group, abandons its iteration, writes its checkpoint and exits by itself,
     also once Blender has gone (a closed progress pipe is a request to stop too); the console
@@ -213,7 +213,7 @@ def stop() -> None:
 
 def import_as_an_undo_step(folder: str, label: str) -> None:
     """Import a finished job's bundle as an undo step of its own, leaving the user's mode, active
-    object and selection as they were (issue 27 #4: the import ran from a timer, so one Ctrl+Z
+    object and selection as they were (the import runs from a timer: done plainly, one Ctrl+Z
     took the user's next action and the avatar together, and it left Edit or Sculpt Mode and
     replaced the selection when the job ended, whatever the user was doing)."""
     view_layer = bpy.context.view_layer

@@ -309,7 +309,7 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
         name="Scene Animation",
         default=True,
         description="GLB/FBX: carry the rig's animation over the scene's frame range (its action, NLA strips, "
-        "drivers), one key per frame, when it has one (issue 27 #6: a keyed face exported at rest)",
+        "drivers), one key per frame, when it has one (without it a keyed face exports at rest)",
     )
     sequence: StringProperty(
         name="FLAME sequence",

@@ -406,9 +406,7 @@ def portable_copy(arm_obj, mesh_obj, correctives: bool, bake_transform: bool = F
             copy.data = data
             copies.append(copy)
             if copy.override_library is not None:  # a library override's copy is one too, and an
-                copy.make_local(
-                    clear_liboverride=True
-                )  # override cannot enter Edit Mode (issue 27 #5)
+                copy.make_local(clear_liboverride=True)  # override cannot enter Edit Mode
         arm, mesh = copies
         for copy, (_, name, data_name) in zip(copies, names):
             copy.name, copy.data.name = name, data_name
@@ -447,7 +445,7 @@ def restore(copies, names) -> None:
 
 
 def _renamable(block) -> bool:
-    """Whether a datablock's name may change: not a linked one's (read-only, issue 27 #5: a
+    """Whether a datablock's name may change: not a linked one's (read-only: a
     library-overridden character's armature and mesh data are linked)."""
     return block.library is None
 

@@ -12,7 +12,7 @@ __all__ = ["HeadModel", "load_avatar", "load_head_model", "__version__"]
 
 def __getattr__(name: str):
     """The head model's entry points, imported on first use: they need torch, which ``diffhead
-    --help`` and the torch-free commands should not wait for (issue 28 #10: --help took 8.6 s)."""
+    --help`` and the torch-free commands should not wait for (importing torch made --help take 8.6 s)."""
     if name in ("HeadModel", "load_head_model"):
         from . import head
 

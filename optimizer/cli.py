@@ -221,7 +221,7 @@ CPU_SECONDS_PER_SD15_ITERATION = 8.0
 
 
 def check_cpu_preset(args: argparse.Namespace, config) -> None:
-    """Issue 28 #3: on a CPU the paper's 20,000 iterations at Stable Diffusion 1.5's size take
+    """On a CPU the paper's 20,000 iterations at Stable Diffusion 1.5's size take
     days; a run that chose nothing (no preset, iterations or config file) is refused with the
     estimate and the way to run it anyway. Named, it runs."""
     from .device import resolve_device
@@ -394,7 +394,7 @@ def _train(config, args: argparse.Namespace) -> int:
                 bar.close()
     except BaseException:
         # a run that failed before its first checkpoint (a model that would not load) has nothing
-        # to resume: its fresh OUT.run goes (issue 28 #2: wizard.run/ stayed behind)
+        # to resume: its fresh OUT.run goes (it would otherwise stay behind)
         if fresh and not (run_dir / CHECKPOINT_FILE).exists():
             clean_run_dir(run_dir)
         raise
@@ -776,8 +776,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-#: the libraries' own chatter, off in our commands unless the user set these (issue 28 #1: a
-#: fallback warning per image processor and a "Writing model shards" bar per model drowned the
+#: the libraries' own chatter, off in our commands unless the user set these (otherwise a
+#: fallback warning per image processor and a "Writing model shards" bar per model drown the
 #: progress); the user's own setting wins, e.g. TRANSFORMERS_VERBOSITY=info
 QUIET_LIBRARIES = {
     "TRANSFORMERS_VERBOSITY": "error",
@@ -796,7 +796,7 @@ def quiet_libraries() -> None:
 def stop_like_ctrl_c() -> None:
     """SIGTERM (a job system, ``kill``) as Ctrl-C: the command's clean-up runs (a render's
     ``.NAME.*.partial.mp4``, an export's child) and it exits 130, instead of dying where it
-    stood (issue 28 #5). ``generate`` puts its own handlers over this one while it trains."""
+    stood. ``generate`` puts its own handlers over this one while it trains."""
     import signal
 
     from .train.lifecycle import interrupt, main_thread

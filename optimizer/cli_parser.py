@@ -784,7 +784,7 @@ def build_parser(commands=None) -> argparse.ArgumentParser:
     _add_toy_world(sub, commands)
     _add_sample_clip(sub, commands)
     _add_demo(sub, commands)
-    for command in sub.choices.values():  # every option's default in --help (issue 28 #3, #10)
+    for command in sub.choices.values():  # every option's default shown in --help
         command.formatter_class = DefaultsHelpFormatter
     return parser
 

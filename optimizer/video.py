@@ -188,7 +188,7 @@ def write_video(
             png_dir.mkdir(parents=True, exist_ok=True)
             for frame_png in sorted(png_tmp.iterdir()):
                 os.replace(frame_png, png_dir / frame_png.name)
-        os.chmod(tmp, default_mode())  # mkstemp's 0600 would survive the rename (issue 28 #4)
+        os.chmod(tmp, default_mode())  # mkstemp's 0600 would survive the rename
         os.replace(tmp, out)
     finally:
         try:

@@ -472,7 +472,7 @@ def _fcurve_path(rig, frames: np.ndarray):
 def _scene_path(rig, scene, frames: np.ndarray):
     """The same by evaluating the scene at every frame (NLA, drivers, Euler bones, the joints'
     constraints: whatever Blender animates); each joint's rotation is its evaluated local
-    rotation, constraints included (issue 27 #7: the channels alone missed a gaze target's 18
+    rotation, constraints included (the channels alone would miss a gaze target's 18
     degrees). The current frame is restored."""
     import bpy
 

@@ -63,7 +63,7 @@ BONE_LENGTH = 0.01  # 1 cm, as the official FLAME add-on
 EXPRESSION_SLIDER = 3.0  # soft range of the expression sliders
 KEY_RANGE = 10.0  # Blender clamps shape-key values to their slider range; 10 is its widest
 #: an ``Exp###`` key holds 10 x its blend shape, driven by coefficient / 10: coefficients to +-100
-#: (names.EXPRESSION_KEY_SCALE_PROPERTY; at 1 a sequence's 12 showed as 10, issue 27 #12)
+#: (names.EXPRESSION_KEY_SCALE_PROPERTY; at 1 a sequence's 12 showed as 10)
 EXPRESSION_KEY_SCALE = 10.0
 
 
@@ -246,7 +246,7 @@ def _prop_variable(driver, name: str, arm_obj, data_path: str) -> None:
 
 def _rotation_variables(driver, arm_obj, bone: str) -> None:
     """The bone's evaluated local rotation as a quaternion ``w x y z`` (``TRANSFORMS`` in its
-    transform space: any rotation mode, constraints included; issue 27 #3 and #7: the raw
+    transform space: any rotation mode, constraints included; the raw
     ``rotation_quaternion`` these read before ignored Euler modes and constraints)."""
     for name in "wxyz":
         var = driver.variables.new()

@@ -1,4 +1,4 @@
-"""The joints as controls an animator can see and pick (issue 27 #2): bone shapes, colours, in front.
+"""The joints as controls an animator can see and pick: bone shapes, colours, in front.
 
 The joints' bones stay 1 cm long along FLAME's +Y with the identity rest orientation (a FLAME
 axis-angle is their local rotation as it is); what the viewport draws is a custom shape per

@@ -105,7 +105,7 @@ def run_avatar(
             if event.get("event") == DONE:
                 bundle = event.get("bundle")
             if event.get("event") in (PROGRESS, DONE) and event.get("device"):
-                # the device the run uses, not the one asked for (issue 28 #9: "vm: auto")
+                # the device the run uses, not the one asked for (not "vm: auto")
                 device = f"{socket.gethostname()}: {event['device']}"
             if on_event is not None and event.get("event") in (PROGRESS, DONE):
                 on_event(event)

@@ -1,4 +1,4 @@
-"""A ControlNet in the guidance's UNet call (landmark-locked guidance, issue 19).
+"""A ControlNet in the guidance's UNet call (landmark-locked guidance, beyond the paper).
 
 HeadStudio conditions Stable Diffusion on the FLAME head's own facial landmarks through a
 ControlNet, so that what SDS paints as eyes and mouth lands on the rig's eyes and mouth in

@@ -87,7 +87,7 @@ def _in_hub_cache(repo_id: str) -> bool:
 
 def check_hub_reachable(source: str, kind: str) -> None:
     """A hub id that is not in the cache needs the hub: refused at once (:class:`ModelLoadError`)
-    when it cannot be reached, instead of after the libraries' retries (issue 28 #2: about 45 s
+    when it cannot be reached, instead of after the libraries' retries (about 45 s
     before the same error). Offline mode, local folders and cached models pass."""
     if Path(source).expanduser().exists() or os.environ.get("HF_HUB_OFFLINE", "") not in ("", "0"):
         return

@@ -20,7 +20,7 @@ Three segmenters share one interface:
 
 - :class:`SamSegmenter`: ``SamModel`` / ``SamProcessor`` from ``transformers`` (hub id or
   folder; default ViT-H), prompted with the centre pixel (and, with ``segment.prompt =
-  "point_box"``, the avatar's padded bounding box, as before issue 26), three candidate masks
+  "point_box"``, the avatar's padded bounding box, the former default), three candidate masks
   per view, batched.
 - :class:`BackgroundSegmenter`: needs no weights. The render's background is known (we
   chose it), so a pixel is foreground where the decoded image differs from the decoded
@@ -68,8 +68,8 @@ class SegmenterConfig:
     model: str = "facebook/sam-vit-huge"
     #: SAM's prompt: "point", the template centre's pixel alone (the paper's rule: its three
     #: multimask candidates are the "levels of specificity" the rule chooses from), or
-    #: "point_box", that pixel and the avatar's bounding box padded 5 % (the prompt before
-    #: issue 26, which a checkpoint made before it resumes with). The box confines SAM to the
+    #: "point_box", that pixel and the avatar's bounding box padded 5 % (the former default,
+    #: which a checkpoint made before the change resumes with). The box confines SAM to the
     #: box, so its largest candidate is often the box itself: head plus the background inside it
     prompt: str = "point"
     #: images per SAM pass. One ViT-H image at 1024 px is already ~3 TFLOP of work, and its
@@ -87,7 +87,7 @@ class SegmenterConfig:
     #: render's background (within ``threshold`` of the decoded background) is no candidate.
     #: A head's own mask holds only its blurred outline of background (a few %); a box-shaped
     #: candidate around the head holds 35 % (the padded box is 1.54 x the head's coverage at 0
-    #: and +-30 degrees), the whole frame far more. 1 turns the guard off (as before issue 26)
+    #: and +-30 degrees), the whole frame far more. 1 turns the guard off (as before the guard)
     max_background_fraction: float = 0.2
     #: a mask is implausible (that view falls back to the render's coverage) when it covers
     #: more than this share of the frame (SAM took the background) ...

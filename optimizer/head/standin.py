@@ -84,7 +84,7 @@ def _head_surface() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     # spacing about uniform's. Why: the template's enlargement (negative-strength smoothing,
     # template.py) grows a surface by an amount set by its edge lengths; with uniform rings the
     # enlarged crown stood 0.60 cm above the stand-in's own, against 3.0 cm on FLAME's real
-    # topology, too little for the toy world's hat to show at 128 px (issue 25)
+    # topology, too little for the toy world's hat to show at 128 px
     s = (np.arange(1, ROWS + 1) / ROWS) ** CROWN_POWER
     phi = -np.pi + 2 * np.pi * np.arange(COLS) / COLS  # 0 = front (+Z)
     S, P = np.meshgrid(s, phi, indexing="ij")

@@ -1,5 +1,5 @@
 """FLAME -> MediaPipe face landmarks on the avatar's own mesh, and the annotation image that a
-MediaPipe-face ControlNet is conditioned on (issue 19, landmark-locked guidance).
+MediaPipe-face ControlNet is conditioned on (landmark-locked guidance, beyond the paper).
 
 ``embedding``: the landmark embedding (a face and barycentric coordinates per landmark) read
 from a FLAME-site file, carried onto the optimiser's template, evaluated on posed vertices.

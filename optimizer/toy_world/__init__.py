@@ -1,4 +1,4 @@
-"""A miniature world for measuring the method end to end (issue 25): the stand-in head
+"""A miniature world for measuring the method end to end: the stand-in head
 rendered by our renderer with named attributes (skin colour, a hat that is geometry, hair
 colour), captions, and small Stable Diffusion-architecture models trained on it."""
 

@@ -1,4 +1,4 @@
-"""The miniature world's measurements (issue 25, part 5): ``diffhead toy-world measure OUT``.
+"""The miniature world's measurements: ``diffhead toy-world measure OUT``.
 
 Every avatar is made by ``diffhead generate`` (a subprocess, as a user runs it) with the
 ``toy`` preset and the world's shipped models, and scored by ``diffhead evaluate`` with the

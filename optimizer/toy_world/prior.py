@@ -1,4 +1,4 @@
-"""The prior checked first (issue 25, part 3): does the trained diffusion model draw what a
+"""The prior checked first: does the trained diffusion model draw what a
 prompt of the world asks for?
 
 ``StableDiffusionPipeline.from_pretrained(DIR)`` (the path any SD folder takes) samples

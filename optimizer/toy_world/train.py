@@ -35,7 +35,7 @@ segmenter.
    minutes), to the same weights.
 
 Every random draw comes from generators seeded from ``seed``; the step counts are fixed
-numbers (``--minutes`` chooses them from the rates measured on this CPU, see
+numbers (``--minutes`` chooses them from the rates measured on a 2-core CPU, see
 :data:`STEP_SECONDS`), so a seed and a length give the same models on any machine of the
 same arithmetic. A checkpoint (``DIR.train/checkpoint.pt``, written atomically) is saved
 every ``checkpoint_every`` steps and at the end of the VAE phase; ``--resume`` continues from
@@ -96,7 +96,7 @@ TOKENIZER_FILES = (
 )
 WORK_FILES = ("checkpoint.pt", *(f"tokenizer/{name}" for name in TOKENIZER_FILES), "tokenizer")
 #: seconds per image rendered, per VAE step and per UNet step at the default sizes and batches,
-#: one thread, measured on this 2-core CPU while shared (issue 25's first session); only
+#: one thread, measured on a shared 2-core CPU when the world was first trained; only
 #: ``--minutes`` reads them
 STEP_SECONDS = {"image": 0.035, "vae": 0.15, "unet": 0.65, "clip": 0.25}
 
@@ -104,7 +104,7 @@ STEP_SECONDS = {"image": 0.035, "vae": 0.15, "unet": 0.65, "clip": 0.25}
 @dataclasses.dataclass
 class TrainConfig:
     seed: int = 0
-    # the defaults are the shipped models' run (about 30 minutes on this 2-core CPU, one thread)
+    # the defaults are the shipped models' run (about 30 minutes on a 2-core CPU, one thread)
     images: int = 2048
     vae_steps: int = 3000
     unet_steps: int = 1800
@@ -121,7 +121,7 @@ class TrainConfig:
     caption_dropout: float = 0.1
     checkpoint_every: int = 50
     log_every: int = 10
-    #: torch's CPU threads while training. One: on this shared 2-core CPU two threads made
+    #: torch's CPU threads while training. One: on a shared 2-core CPU two threads made
     #: a step 5 to 10 times slower (they wait on each other), and one thread also fixes the
     #: order of every reduction
     threads: int = 1

@@ -39,11 +39,11 @@ RESUMABLE_SETTINGS = frozenset(
     {"run.device", "run.checkpoint_every", "run.preview_every", "run.log_every"}
 )
 #: settings added since checkpoints were first written, with the value every run before them
-#: had: a checkpoint without one ran with that value and resumes as it was (issue 19's: the
-#: distillation methods and views, ``diffhead edit``'s, the landmark ControlNet's; issue 26's:
-#: SAM's point + box prompt and no background guard, which the defaults no longer are, so such
-#: a checkpoint resumes with ``--set segment.prompt=point_box --set
-#: segment.max_background_fraction=1``; a key this version does not have is ignored)
+#: had: a checkpoint without one ran with that value and resumes as it was (the options
+#: beyond the paper: the distillation methods and views, ``diffhead edit``'s, the landmark
+#: ControlNet's; the mask choice: SAM's point + box prompt and no background guard, which the
+#: defaults no longer are, so such a checkpoint resumes with ``--set segment.prompt=point_box
+#: --set segment.max_background_fraction=1``; a key this version does not have is ignored)
 ADDED_SETTINGS = {
     "guidance.method": "sds",
     "guidance.perp_neg": 0.0,

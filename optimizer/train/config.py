@@ -12,14 +12,14 @@ fails with its dotted name. Presets (``PRESETS``):
   end annealed from 0.98 to 0.5 with DreamFusion's weighting w(t) = 1 - alpha_bar_t (larger
   steps early, detail late, as in threestudio's configs), the shading cue through the linear latent map (no VAE pass per iteration), a
   1024 px baked texture.
-- ``quality``: beyond the paper (issue 19): the paper's schedule and sizes with NFSD at its
+- ``quality``: beyond the paper: the paper's schedule and sizes with NFSD at its
   nominal CFG 7.5 instead of SDS at CFG 100 (less saturation: ``docs/method.md``), DreamFusion's
   weighting with the timestep range annealed as ``fast``, and full-circle views (360 degrees,
   front-weighted) at elevations from -20 to 25 degrees (the bake's) with view-dependent
   prompts, so the back, sides and crown of the head are trained too; and L_seg's soft
-  silhouette at the masks' own resolution (``render.silhouette_size = "mask"``, issue 26)
-  instead of the paper's 64 px upsampled, so that an outline is held where the masks put it. No ControlNet (issue 19's part 1 is not part of it yet).
-- ``toy``: the miniature world (issue 25, ``docs/toy_world.md``): the paper's schedule shape
+  silhouette at the masks' own resolution (``render.silhouette_size = "mask"``)
+  instead of the paper's 64 px upsampled, so that an outline is held where the masks put it. No ControlNet (landmark-locked guidance is not part of it yet).
+- ``toy``: the miniature world (``docs/toy_world.md``): the paper's schedule shape
   and settings at the world's sizes (400 iterations, 128 px renders, 16 x 16 latents), with
   the world's shipped models (``TOY_WORLD_MODEL``) and background masks.
 - ``smoke``: tiny sizes that finish on a 2-core CPU in about 15 s with the offline
@@ -654,7 +654,7 @@ def build_config(
 
 def _with_suggestion(section: str, key: str, known) -> str:
     """``section.key``, with the nearest known name when one is close: in its own section, else
-    in another (issue 28 #10: a mistyped ``run.iteratons`` said only that it was unknown; it is
+    in another (so that a mistyped ``run.iteratons`` says more than that it is unknown: it is
     ``schedule.iterations``)."""
     import difflib
 

@@ -19,7 +19,7 @@ _COLOURS = [
 
 
 #: the plot's margins in pixels: the y axis's labels on the left, the legend in a column on the right
-#: (issue 28 #10: the legend sat over the curves, and there was no y axis)
+#: (so that the legend does not sit over the curves, and there is a y axis)
 LEFT, LEGEND_WIDTH, TOP, BOTTOM = 64, 190, 10, 30
 
 

@@ -50,7 +50,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         },
     },
     "toy": {
-        # the miniature world (issue 25, docs/toy_world.md): the paper's schedule shape and
+        # the miniature world (docs/toy_world.md): the paper's schedule shape and
         # settings at the world's sizes. 400 iterations in the paper's proportions (30 %
         # texture warm-up, then dual / texture blocks of 2 : 1, masks refreshed every texture
         # block's length, the alpha ramp as long as a dual block); 128 px renders to 16 x 16

@@ -368,9 +368,7 @@ class ViewerServer(http.server.ThreadingHTTPServer):
         self.verbose = verbose
         try:
             super().__init__((host, int(port)), _Handler)
-        except (
-            OSError
-        ) as exc:  # a port in use: a usage error like the others (exit 2, issue 28 #10)
+        except OSError as exc:  # a port in use: a usage error like the others (exit 2)
             raise ViewerError(
                 f"cannot listen on {host}:{port} ({exc.strerror or exc}): choose another --port "
                 "(0 picks a free one)"

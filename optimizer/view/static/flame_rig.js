@@ -10,7 +10,7 @@
 //   bone_j.quaternion = quaternion(pose_j)
 //   bone_j.position = (J0_j - J0_parent) + (I - R_j) dJ_j(psi),  dJ_j(psi) = sum_e psi_e basis[e, j]
 //   root:  J0_root + (I - R_root) dJ_root(psi) + t
-// A file without the extras (exports before issue 17) is driven with its own rest transforms and
+// A file without the extras (exports by an older diffhead) is driven with its own rest transforms and
 // dJ = 0: the joints stay at their neutral place (rig.hasRig false; the page says so).
 
 import { Matrix4, Quaternion, Vector3 } from 'three';

@@ -161,7 +161,7 @@ function buildExpressionSliders(count) {
   box.replaceChildren();
   const E = rig.expressionCount;
   const n = Math.max(0, Math.min(E, Math.floor(Number(count) || 0)));
-  $('count').value = n; // a box that said 99 while 24 sliders showed misled (issue 28 #8)
+  $('count').value = n; // a box that said 99 while 24 sliders showed misled
   sliders.expression = [];
   for (let e = 0; e < n; e++) {
     const [label, title] = expressionLabel(e);
@@ -365,7 +365,7 @@ function useModel(gltf, name, url) {
 
 function describe() {
   const notes = [`three.js r${THREE.REVISION}`];
-  if (!rig.hasRig) notes.push('no diffhead_rig extras (an export before issue 17): the joints stay at their neutral place');
+  if (!rig.hasRig) notes.push('no diffhead_rig extras (an export by an older diffhead): the joints stay at their neutral place');
   if (clip) notes.push(`animation "${clip.name}": ${clipTimes().length} frames`);
   if (sequence) notes.push(`sequence ${sequence.source}: ${sequence.expression.length} frames at ${sequence.fps || 25} fps`);
   if (sequence && sequence.expression[0]?.length > rig.expressionCount) {
