@@ -102,10 +102,6 @@ class Avatar(nn.Module):
             self.beta[None], expression, pose, rest_offsets=self.rest_offsets()
         )
 
-    def rest_vertices(self) -> Tensor:
-        """The avatar's own rest mesh ``(V, 3)``: beta and offsets baked in, neutral pose."""
-        return self.vertices()[0]
-
     def export_rig(self) -> dict[str, np.ndarray]:
         """FLAME-layout arrays of this avatar (beta and offsets baked into ``v_template``)."""
         with torch.no_grad():

@@ -58,18 +58,6 @@ def corrective_expressions(num_joints: int = 5) -> list[tuple[int, str]]:
     ]
 
 
-def rotation_matrix_from_quaternion(q) -> np.ndarray:
-    w, x, y, z = q
-    n = w * w + x * x + y * y + z * z
-    return np.eye(3) + 2 / n * np.array(
-        [
-            [-(y * y + z * z), x * y - w * z, x * z + w * y],
-            [x * y + w * z, -(x * x + z * z), y * z - w * x],
-            [x * z - w * y, y * z + w * x, -(x * x + y * y)],
-        ]
-    )
-
-
 def axis_angle_to_quaternion(r) -> tuple[float, float, float, float]:
     r = np.asarray(r, dtype=np.float64)
     angle = float(np.linalg.norm(r))

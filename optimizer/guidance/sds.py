@@ -639,9 +639,6 @@ class StableDiffusionGuidance:
             self._vae = load_vae(self.config.model, self.device, self.dtype)
         return self._vae
 
-    def release_vae(self) -> None:
-        self._vae = None
-
     @property
     def tiny_vae(self):
         if self._tiny_vae is None:

@@ -92,8 +92,10 @@ def draw_attributes(
     tall_hat_share: float = 0.5,
 ) -> Attributes:
     """One training draw: uniform skin and hair, headwear with ``hat_share`` (of which a tall
-    hat with ``tall_hat_share``), grey with ``textureless_share``; held-out combinations are
-    redrawn (rejection keeps every allowed combination equally likely)."""
+    hat with ``tall_hat_share``), grey with ``textureless_share``; a held-out combination
+    has its skin and hair drawn again, the headwear kept: each headwear keeps its share, and
+    within it every allowed skin and hair is equally likely (so a combination's chance differs
+    by headwear: fewer combinations are held out without a hat)."""
     textureless = bool(rng.random() < textureless_share)
     headwear = "hat" if rng.random() < hat_share else "none"
     if headwear == "hat" and rng.random() < tall_hat_share:

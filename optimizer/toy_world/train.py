@@ -95,10 +95,12 @@ TOKENIZER_FILES = (
     "added_tokens.json",
 )
 WORK_FILES = ("checkpoint.pt", *(f"tokenizer/{name}" for name in TOKENIZER_FILES), "tokenizer")
-#: seconds per image rendered, per VAE step and per UNet step at the default sizes and batches,
-#: one thread, measured on a shared 2-core CPU when the world was first trained; only
-#: ``--minutes`` reads them
-STEP_SECONDS = {"image": 0.035, "vae": 0.15, "unet": 0.65, "clip": 0.25}
+#: seconds per image rendered and per VAE, UNet and CLIP step at the default sizes and batches,
+#: one thread. Estimates for ``--minutes`` (nothing else reads them), measured on a 2-core CPU
+#: shared with other jobs: the image rate is the shipped run's (``toy_world.json``'s
+#: ``seconds_per_image``, 2026-12-24); the step rates date from the world's first training
+#: (2026-12-20) and ran 1.5 to 3 x faster when the CPU was not shared
+STEP_SECONDS = {"image": 0.032, "vae": 0.15, "unet": 0.65, "clip": 0.25}
 
 
 @dataclasses.dataclass

@@ -15,7 +15,8 @@ Each iteration, in the paper's order:
    ``1000 L_seg + 0.5 L_off + 5000 L_lap + 5000 L_prior`` on the neutral avatar, into
    ``beta``, ``theta`` and ``C`` only;
 5. step both optimisers (Adam: texture lr 8e-3, geometry lr 1e-4). Losses stay on the device;
-   every ``run.log_every`` iterations they are read (the loop's only host-device sync) and,
+   every ``run.log_every`` iterations they are read (a host-device sync; the other is each
+   mask refresh, which reads the masks' counts) and,
    if a loss or parameter went non-finite since the last check, the run rolls back to the
    state of that check and lowers the learning rates.
 

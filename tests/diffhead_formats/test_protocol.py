@@ -52,7 +52,9 @@ def test_one_slug_rule_and_one_folder_per_prompt_and_seed():
     assert prompt_slug("!!!") == "avatar" and len(prompt_slug("x" * 200)) == 48
     names = {avatar_folder_name(p, s) for p in ("a zombie", "A Zombie!") for s in (0, 1)}
     assert len(names) == 4 and all(n.startswith("a_zombie-") for n in names)
-    assert avatar_folder_name("a zombie", 0) == avatar_folder_name("a zombie", 0)
+    # stable across processes and versions: a batch or a panel finds its avatars again by it
+    assert avatar_folder_name("a zombie", 0) == "a_zombie-43edfb49"
+    assert avatar_folder_name("a zombie", 1) == "a_zombie-30ca281b"
 
 
 def test_durations_for_a_person():
