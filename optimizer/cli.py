@@ -12,13 +12,19 @@ Subcommands (each parses its flags, builds its config and hands over; the work i
 - ``edit BUNDLE PROMPT --out DIR``: the same run continued from a bundle's trained state
   with a new prompt, into a new bundle;
 - ``render BUNDLE --out FILE.mp4 (--sequence FILE.npz | --turntable)``: a video of a bundle;
-- ``evaluate BUNDLE... --clip ID``: CLIP R-Precision as in the paper (``optimizer/evaluate``);
+- ``evaluate BUNDLE... [--clip ID]``: CLIP R-Precision as in the paper (``optimizer/evaluate``);
 - ``batch PROMPTS --out DIR``: many avatars, locally or on Ray (``optimizer/batch``);
 - ``bench``: per-stage timings and peak memory (``optimizer/profiling/bench.py``);
 - ``view BUNDLE_OR_GLB``: a local web page (127.0.0.1) that shows the head with three.js and drives
   it from FLAME parameters (``optimizer/view``);
-- ``toy-world train DIR``: the miniature world's models (``optimizer/toy_world``);
+- ``export BUNDLE --out FILE``: GLB, FBX or OBJ through Blender's module (``optimizer/export.py``);
+- ``landmarks``: MediaPipe's face mesh and the landmark embedding (``optimizer/landmarks``);
+- ``toy-world train|segmenter|check|measure``: the miniature world (``optimizer/toy_world``);
+- ``sample-clip --out FILE.npz``: the shipped clip of talking and blinking (``optimizer/clips``);
 - ``demo OUT``: the end-to-end offline run (``optimizer/demo.py``).
+
+Each subcommand's handler is the public ``cmd_<name>`` here (``cli_parser`` binds them by
+those names); the batch's row settings live in ``optimizer/batch/row_settings.py``.
 
 Errors about user input go to stderr with exit code 2; nothing half-written is left behind.
 """
@@ -51,7 +57,7 @@ __all__ = ["main", "build_parser"]
 OFFLINE_ASSETS_MARKER = ".diffhead-offline-assets"
 
 
-def _cmd_make_offline_assets(args: argparse.Namespace) -> int:
+def cmd_make_offline_assets(args: argparse.Namespace) -> int:
     from .guidance.offline_models import write_offline_models
     from .head.standin import write_standin_head
     from .outputs import check_folder_target, claim_folder
@@ -86,7 +92,7 @@ def _describe_template(head, template) -> list[str]:
     ]
 
 
-def _cmd_template(args: argparse.Namespace) -> int:
+def cmd_template(args: argparse.Namespace) -> int:
     from .head import TemplateConfig, prepare_template
     from .head.obj import write_obj
     from .outputs import check_file_target
@@ -105,19 +111,19 @@ def _cmd_template(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_toy_world_train(args: argparse.Namespace) -> int:
+def cmd_toy_world_train(args: argparse.Namespace) -> int:
     from .toy_world.train import main_train
 
     return main_train(args)
 
 
-def _cmd_toy_world_segmenter(args: argparse.Namespace) -> int:
+def cmd_toy_world_segmenter(args: argparse.Namespace) -> int:
     from .toy_world.train import main_segmenter
 
     return main_segmenter(args)
 
 
-def _cmd_toy_world_check(args: argparse.Namespace) -> int:
+def cmd_toy_world_check(args: argparse.Namespace) -> int:
     import json
 
     from .atomic import atomic_write
@@ -147,7 +153,7 @@ def _cmd_toy_world_check(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_toy_world_measure(args: argparse.Namespace) -> int:
+def cmd_toy_world_measure(args: argparse.Namespace) -> int:
     from .toy_world.measure import (
         GROUPS,
         PROMPT_SETS,
@@ -182,7 +188,7 @@ def _cmd_toy_world_measure(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_demo(args: argparse.Namespace) -> int:
+def cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
     return run_demo(Path(args.out))
@@ -271,7 +277,7 @@ def _model_on_disk(model: str) -> bool:
         return False
 
 
-def _cmd_generate(args: argparse.Namespace) -> int:
+def cmd_generate(args: argparse.Namespace) -> int:
     config = _generate_config(args)
     check_cpu_preset(args, config)
     warn_outside_world(config)
@@ -331,7 +337,7 @@ def _edit_config(args: argparse.Namespace):
     )
 
 
-def _cmd_edit(args: argparse.Namespace) -> int:
+def cmd_edit(args: argparse.Namespace) -> int:
     config = _edit_config(args)
     warn_outside_world(config)
     return _train(config, args)
@@ -407,72 +413,34 @@ def _train(config, args: argparse.Namespace) -> int:
     return 0
 
 
-#: generate options a batch passes to every avatar as options (the per-avatar ones, prompt, seed and --out,
-#: are its own); its flags of :data:`BATCH_FLAGS` reach each avatar as ``--set`` after the batch's own
-#: ``--set`` (the flag wins, as in generate) and before the row's settings (a row's own value wins)
-BATCH_OPTIONS = (("preset", "--preset"), ("iterations", "--iterations"), ("config", "--config"))
-
-
-def _key(override: str) -> str:
-    return override.split("=", 1)[0].strip()
-
-
-def _batch_common_arguments(args: argparse.Namespace) -> tuple[str, ...]:
-    """The generate arguments every avatar of the batch gets, before its row's ``--set``."""
-    from .batch.rows import set_arguments
-
-    options = [
-        a
-        for name, flag in BATCH_OPTIONS
-        if getattr(args, name) is not None
-        for a in (flag, str(getattr(args, name)))
-    ]
-    flags = setting_overrides(args, BATCH_FLAGS)
-    return (*options, *set_arguments([*(args.set or []), *flags]))
-
-
-def _check_row_applies(row, iterations: int | None) -> None:
-    """Refuse (``ValueError``) a row setting that its avatar would not run with: the schedule
-    lengths that the batch's ``--iterations`` sets after every ``--set``. (``run.seed`` is refused
-    when the file is read; every other row setting comes last and is applied.)"""
-    from .train.config import SCALED_SCHEDULE_KEYS
-
-    scaled = {f"schedule.{k}" for k in ("iterations", *SCALED_SCHEDULE_KEYS)}
-    clash = [_key(o) for o in row.overrides if _key(o) in scaled]
-    if iterations is not None and clash:
-        raise ValueError(
-            f"setting {clash[0]}: the batch's --iterations {iterations} sets the schedule of every "
-            "avatar (it would override this); drop one of them"
-        )
-
-
 def _batch_row_config(args: argparse.Namespace, row):
     """The config a row's avatar will run with, as its ``generate`` builds it from the batch's
-    arguments (:func:`_batch_common_arguments`): the batch's ``--set`` and flags, the row's
-    settings, its seed last."""
-    import json
+    arguments (``batch.row_settings``)."""
+    from .batch.row_settings import row_overrides
 
-    overrides = [
-        *(args.set or []),
-        *setting_overrides(args, BATCH_FLAGS),
-        *row.overrides,
-        f"run.seed={json.dumps(row.seed)}",
-    ]
-    return _config(row.prompt, args, overrides)
+    return _config(
+        row.prompt, args, row_overrides(args.set or [], setting_overrides(args, BATCH_FLAGS), row)
+    )
 
 
-def _cmd_batch(args: argparse.Namespace) -> int:
+def cmd_batch(args: argparse.Namespace) -> int:
     from diffhead_formats.protocol import event_line
 
     from .batch.avatar_run import requested_device
     from .batch.engines import BatchInterrupted, BatchSettings, run_batch
+    from .batch.row_settings import (
+        BATCH_OPTIONS,
+        check_row_applies,
+        common_arguments,
+        override_key,
+    )
     from .batch.rows import ROW_SEED_KEY, read_rows
 
     if args.seeds is not None and args.seed is not None:
         raise ValueError(
             "--seeds and --seed: give one (N seeds 0..N-1 per prompt, or the one seed S)"
         )
-    if any(_key(o) == ROW_SEED_KEY for o in args.set or []):
+    if any(override_key(o) == ROW_SEED_KEY for o in args.set or []):
         raise ValueError(
             f"--set {ROW_SEED_KEY}: each avatar's seed is its row's (--seed S, --seeds N, or a row's "
             '"seed"); it names the avatar\'s folder and bundle'
@@ -482,13 +450,17 @@ def _cmd_batch(args: argparse.Namespace) -> int:
             f"--report-pending-after {args.report_pending_after:g}: must be a number of seconds above 0"
         )
     rows = read_rows(args.prompts, seeds=args.seeds, seed=args.seed)
-    common = _batch_common_arguments(args)
+    common = common_arguments(
+        {name: getattr(args, name) for name, _ in BATCH_OPTIONS},
+        args.set or [],
+        setting_overrides(args, BATCH_FLAGS),
+    )
 
     def check(row) -> None:
         """A row's settings as its optimiser will read them (ValueError: the row fails, unrun)."""
         from .head.flame_file import check_head_file_makes_bundle
 
-        _check_row_applies(row, args.iterations)
+        check_row_applies(row, args.iterations)
         config = _batch_row_config(args, row)
         if config.inputs.flame is not None:  # read once for all the rows that share it
             check_head_file_makes_bundle(config.inputs.flame)
@@ -551,7 +523,7 @@ def _decoder(model: str | None, bundle, device: str):
     return lambda latents: vae_decode(vae, latents)
 
 
-def _cmd_render(args: argparse.Namespace) -> int:
+def cmd_render(args: argparse.Namespace) -> int:
     from diffhead_formats.bundle import read_bundle
     from diffhead_formats.sequence import load_sequence
 
@@ -596,7 +568,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_evaluate(args: argparse.Namespace) -> int:
+def cmd_evaluate(args: argparse.Namespace) -> int:
     from .device import resolve_device
     from .evaluate.run import (
         EvaluateConfig,
@@ -643,7 +615,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 1 if report["failures"] else 0
 
 
-def _cmd_bench(args: argparse.Namespace) -> int:
+def cmd_bench(args: argparse.Namespace) -> int:
     from .profiling.bench import main as bench_main
 
     return bench_main(
@@ -657,7 +629,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     )
 
 
-def _cmd_landmarks(args: argparse.Namespace) -> int:
+def cmd_landmarks(args: argparse.Namespace) -> int:
     from .landmarks.detector import install_detector
 
     if args.install_detector:
@@ -680,7 +652,7 @@ def _view_degrees(text: str) -> tuple[float, float]:
     return azimuth, elevation
 
 
-def _cmd_landmarks_embed(args: argparse.Namespace) -> int:
+def cmd_landmarks_embed(args: argparse.Namespace) -> int:
     import json
 
     from .atomic import atomic_write
@@ -727,7 +699,7 @@ def _cmd_landmarks_embed(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_view(args: argparse.Namespace) -> int:
+def cmd_view(args: argparse.Namespace) -> int:
     from .view.server import install_three, serve
 
     if args.install_three:
@@ -748,13 +720,13 @@ def _cmd_view(args: argparse.Namespace) -> int:
     )
 
 
-def _cmd_sample_clip(args: argparse.Namespace) -> int:
+def cmd_sample_clip(args: argparse.Namespace) -> int:
     from .clips import main_sample_clip
 
     return main_sample_clip(args)
 
 
-def _cmd_export(args: argparse.Namespace) -> int:
+def cmd_export(args: argparse.Namespace) -> int:
     from .clips import resolve_sequence
     from .export import export_bundle
 

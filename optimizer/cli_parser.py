@@ -172,7 +172,7 @@ def _add_make_offline_assets(sub, commands) -> None:
     )
     p.add_argument("dir", help="a new or empty folder (or an earlier one of this command's)")
     add_overwrite_option(p, "folder of this command's (what else it holds stays)")
-    p.set_defaults(func=commands._cmd_make_offline_assets)
+    p.set_defaults(func=commands.cmd_make_offline_assets)
 
 
 def _add_template(sub, commands) -> None:
@@ -186,7 +186,7 @@ def _add_template(sub, commands) -> None:
     p.add_argument("--base", action="store_true", help="write the un-enlarged base instead")
     p.add_argument("--enlarge-strength", type=finite_float, default=1.0)
     add_overwrite_option(p, "--out file (never the head model itself)")
-    p.set_defaults(func=commands._cmd_template)
+    p.set_defaults(func=commands.cmd_template)
 
 
 def _add_generate(sub, commands) -> None:
@@ -233,7 +233,7 @@ def _add_generate(sub, commands) -> None:
         default="bar",
         help="a progress bar on stderr, or one JSON object per line on stdout",
     )
-    p.set_defaults(func=commands._cmd_generate)
+    p.set_defaults(func=commands.cmd_generate)
 
 
 def _add_edit(sub, commands) -> None:
@@ -270,7 +270,7 @@ def _add_edit(sub, commands) -> None:
     )
     p.add_argument("--overwrite", action="store_true", help="as for generate")
     p.add_argument("--progress", choices=("bar", "json"), default="bar")
-    p.set_defaults(func=commands._cmd_edit)
+    p.set_defaults(func=commands.cmd_edit)
 
 
 def _add_batch(sub, commands) -> None:
@@ -329,7 +329,7 @@ def _add_batch(sub, commands) -> None:
     add_setting_flags(p, BATCH_FLAGS, suffix=" (every avatar)")
     p.add_argument("--config", help="JSON file of settings, as for generate (every avatar)")
     p.add_argument("--iterations", type=int, help="iterations, as for generate (every avatar)")
-    p.set_defaults(func=commands._cmd_batch)
+    p.set_defaults(func=commands.cmd_batch)
 
 
 def _add_bench(sub, commands) -> None:
@@ -361,7 +361,7 @@ def _add_bench(sub, commands) -> None:
         metavar="SECTION.KEY=VALUE",
         help='iteration: override one setting of the preset (JSON value), e.g. guidance.compile="reduce-overhead"',
     )
-    p.set_defaults(func=commands._cmd_bench)
+    p.set_defaults(func=commands.cmd_bench)
 
 
 def _add_render(sub, commands) -> None:
@@ -410,7 +410,7 @@ def _add_render(sub, commands) -> None:
     )
     p.add_argument("--background", type=float, default=1.0, help="background grey level in [0, 1]")
     add_device_option(p)
-    p.set_defaults(func=commands._cmd_render)
+    p.set_defaults(func=commands.cmd_render)
 
 
 def _add_evaluate(sub, commands) -> None:
@@ -461,7 +461,7 @@ def _add_evaluate(sub, commands) -> None:
         help="replace existing --json / --markdown files that diffhead did not write (never a folder)",
     )
     add_device_option(p)
-    p.set_defaults(func=commands._cmd_evaluate)
+    p.set_defaults(func=commands.cmd_evaluate)
 
 
 def _add_export(sub, commands) -> None:
@@ -501,7 +501,7 @@ def _add_export(sub, commands) -> None:
         help="a Python with bpy (Blender's module) if this one has none",
     )
     p.add_argument("--verbose", action="store_true", help="show Blender's own output (on stderr)")
-    p.set_defaults(func=commands._cmd_export)
+    p.set_defaults(func=commands.cmd_export)
 
 
 def _add_view(sub, commands) -> None:
@@ -534,7 +534,7 @@ def _add_view(sub, commands) -> None:
         help="npm install the pinned three.js into ~/.cache/diffhead/web (once)",
     )
     p.add_argument("--no-open", action="store_true", help="do not open a browser")
-    p.set_defaults(func=commands._cmd_view)
+    p.set_defaults(func=commands.cmd_view)
 
 
 def _add_landmarks(sub, commands) -> None:
@@ -549,7 +549,7 @@ def _add_landmarks(sub, commands) -> None:
         help="make the detector's own virtual environment (mediapipe==0.10.14, numpy 2) in "
         "~/.cache/diffhead/detector (once)",
     )
-    p.set_defaults(func=commands._cmd_landmarks)
+    p.set_defaults(func=commands.cmd_landmarks)
     lm = p.add_subparsers(dest="landmarks_command")
     t = lm.add_parser(
         "embed",
@@ -591,7 +591,7 @@ def _add_landmarks(sub, commands) -> None:
         "the one --install-detector made)",
     )
     add_overwrite_option(t, "--out, --json or --picture file (never an input)")
-    t.set_defaults(landmarks_func=commands._cmd_landmarks_embed)
+    t.set_defaults(landmarks_func=commands.cmd_landmarks_embed)
 
 
 def _add_toy_world(sub, commands) -> None:
@@ -639,7 +639,7 @@ def _add_toy_world(sub, commands) -> None:
     )
     t.add_argument("--resume", action="store_true", help="continue from DIR.train/checkpoint.pt")
     add_overwrite_option(t, "DIR of this command's (what else you keep in it stays)")
-    t.set_defaults(func=commands._cmd_toy_world_train)
+    t.set_defaults(func=commands.cmd_toy_world_train)
     t = toy.add_parser(
         "segmenter",
         help="train the world's segmenter alone (the last phase of train) on the VAE of a "
@@ -653,7 +653,7 @@ def _add_toy_world(sub, commands) -> None:
     )
     t.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
     add_overwrite_option(t, "DIR/segmenter")
-    t.set_defaults(func=commands._cmd_toy_world_segmenter)
+    t.set_defaults(func=commands.cmd_toy_world_segmenter)
     from .train.presets import TOY_WORLD_MODEL
 
     t = toy.add_parser(
@@ -679,7 +679,7 @@ def _add_toy_world(sub, commands) -> None:
         help="also count the samples, renders and VAE round trips in which MediaPipe's face mesh finds "
         "a face (diffhead landmarks --install-detector)",
     )
-    t.set_defaults(func=commands._cmd_toy_world_check)
+    t.set_defaults(func=commands.cmd_toy_world_check)
     t = toy.add_parser(
         "measure",
         help="the world's measurements (docs/toy_world.md): generate avatars with the toy "
@@ -729,7 +729,7 @@ def _add_toy_world(sub, commands) -> None:
         help="iterations per avatar, the schedule scaled (default: the toy "
         "preset's 400; fewer for a quick look, not for the table)",
     )
-    t.set_defaults(func=commands._cmd_toy_world_measure)
+    t.set_defaults(func=commands.cmd_toy_world_measure)
 
 
 def _add_sample_clip(sub, commands) -> None:
@@ -748,13 +748,13 @@ def _add_sample_clip(sub, commands) -> None:
     p.add_argument("--seconds", type=finite_float, default=6.0)
     p.add_argument("--fps", type=finite_float, default=25.0)
     p.add_argument("--seed", type=int, default=0)
-    p.set_defaults(func=commands._cmd_sample_clip)
+    p.set_defaults(func=commands.cmd_sample_clip)
 
 
 def _add_demo(sub, commands) -> None:
     p = sub.add_parser("demo", help="the end-to-end offline demo")
     p.add_argument("out", nargs="?", default="demo-out")
-    p.set_defaults(func=commands._cmd_demo)
+    p.set_defaults(func=commands.cmd_demo)
 
 
 def build_parser(commands=None) -> argparse.ArgumentParser:
