@@ -41,6 +41,7 @@ __all__ = [
     "OP_IMPORT_SEQUENCE",
     "OP_RESET_POSE",
     "OP_RANDOM_POSE",
+    "OP_REMOVE_DRIVEN_KEYS",
     "OP_EXPORT_AVATAR",
     "OP_EXPORT_SEQUENCE",
     "OP_CHECK_PYTHON",
@@ -160,6 +161,7 @@ OP_EDIT = "diffhead.edit_avatar"
 OP_CANCEL = "diffhead.cancel"
 OP_ADD_EYE_TARGET = "diffhead.add_eye_target"
 OP_POSE_CORRECTIVES = "diffhead.pose_correctives"
+OP_REMOVE_DRIVEN_KEYS = "diffhead.remove_driven_bone_keys"
 
 #: the empty the eyes look at (``<rig name><suffix>``), made by Add Eye Target
 EYE_TARGET_SUFFIX = "_eye_target"

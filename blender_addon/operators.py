@@ -224,6 +224,21 @@ class DIFFHEAD_OT_reset_pose(_OnAvatar, bpy.types.Operator):
         return {"FINISHED"}
 
 
+class DIFFHEAD_OT_remove_driven_keys(_OnAvatar, bpy.types.Operator):
+    """Delete the animation's keys on the rig's driven helper and deform bones (MCH-, DEF-), which Bake Action writes with Only Selected off: their drivers override them, but other tools read them"""
+
+    bl_idname = names.OP_REMOVE_DRIVEN_KEYS
+    bl_label = "Remove Driven-Bone Keys"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        from .rig.animation import find_rig, remove_driven_bone_keys
+
+        count = remove_driven_bone_keys(find_rig(context.object))
+        self.report({"INFO"}, f"diffhead: removed {count} F-curves of driven bones")
+        return {"FINISHED"}
+
+
 class DIFFHEAD_OT_add_eye_target(_OnAvatar, bpy.types.Operator):
     """Add an empty in front of the face that the eyes look at (a Damped Track on each eye; move the empty to aim the gaze)"""
 
@@ -418,9 +433,18 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
             for obj in context.view_layer.objects:
                 obj.select_set(obj in selected)
             context.view_layer.objects.active = active
-        from .rig.animation import linked_duplicate_warning, rest_scale_warning
+        from .rig.animation import (
+            driven_bone_keys_warning,
+            linked_duplicate_warning,
+            rest_scale_warning,
+        )
 
-        for warning in (*result.warnings, linked_duplicate_warning(rig), rest_scale_warning(rig)):
+        for warning in (
+            *result.warnings,
+            linked_duplicate_warning(rig),
+            rest_scale_warning(rig),
+            driven_bone_keys_warning(rig),
+        ):
             if warning:
                 self.report({"WARNING"}, f"diffhead: {warning}")
         self.report({"INFO"}, f"diffhead: wrote {result.path}")

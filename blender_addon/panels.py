@@ -36,11 +36,18 @@ class DIFFHEAD_PT_avatar(_Sidebar, bpy.types.Panel):
             layout.label(text="Select an imported avatar to animate it")
             return
         layout.label(text=f"Prompt: {rig.get(names.PROMPT_PROPERTY, '')}")
-        from .rig.animation import linked_duplicate_warning, rest_scale_warning
+        from .rig.animation import (
+            driven_bone_keys_warning,
+            linked_duplicate_warning,
+            rest_scale_warning,
+        )
 
         for warning in (linked_duplicate_warning(rig), rest_scale_warning(rig)):
             if warning:
                 layout.label(text=warning, icon="ERROR")
+        if (keys := driven_bone_keys_warning(rig)) is not None:
+            layout.label(text=keys, icon="ERROR")
+            layout.operator(names.OP_REMOVE_DRIVEN_KEYS, icon="TRASH")
         row = layout.row(align=True)
         row.operator(names.OP_RESET_POSE, icon="LOOP_BACK")
         row.operator(names.OP_RANDOM_POSE, icon="MOD_NOISE")

@@ -22,6 +22,7 @@ CLASSES = (
     operators.DIFFHEAD_OT_import_sequence,
     operators.DIFFHEAD_OT_reset_pose,
     operators.DIFFHEAD_OT_random_pose,
+    operators.DIFFHEAD_OT_remove_driven_keys,
     operators.DIFFHEAD_OT_add_eye_target,
     operators.DIFFHEAD_OT_pose_correctives,
     operators.DIFFHEAD_OT_export_avatar,

@@ -11,6 +11,7 @@ from ..names import (
     JOINT_NAMES,
     JOINT_PROPERTY,
     deform_bone,
+    is_driven_bone,
 )
 from . import drivers_math
 
@@ -163,6 +164,80 @@ def rest_scale_warning(rig) -> str | None:
         "joint shifts are still the import's metres, so expressions move the jaw and neck by the "
         "old amounts; undo Apply Scale and scale the object instead, or re-import the avatar"
     )
+
+
+def _rig_actions(rig) -> list:
+    """The actions that move ``rig``: its active action and those of its unmuted NLA strips."""
+    data = rig.animation_data if rig is not None else None
+    if data is None:
+        return []
+    actions = [data.action] if data.action is not None else []
+    for track in data.nla_tracks:
+        if not track.mute:
+            actions += [s.action for s in track.strips if s.action is not None]
+    return list(dict.fromkeys(actions))
+
+
+def _fcurve_collections(action) -> list:
+    """``action``'s F-curve collections: every slot's channel bag (4.4+), or its own list."""
+    layers = getattr(action, "layers", None)
+    if layers:
+        return [
+            bag.fcurves
+            for layer in layers
+            for strip in layer.strips
+            for bag in getattr(strip, "channelbags", ())
+        ]
+    return [action.fcurves]
+
+
+def _driven_bone_of(fcurve) -> str | None:
+    """The bone an F-curve keys when it is one of the rig's driven bones (MCH-, DEF-)."""
+    path = fcurve.data_path
+    if not path.startswith('pose.bones["'):
+        return None
+    name = path[len('pose.bones["') :].split('"]', 1)[0]
+    return name if is_driven_bone(name) else None
+
+
+def driven_bone_keys(rig) -> list:
+    """Every F-curve of the rig's actions that keys one of its driven bones."""
+    return [
+        fc
+        for action in _rig_actions(rig)
+        for fcurves in _fcurve_collections(action)
+        for fc in fcurves
+        if _driven_bone_of(fc) is not None
+    ]
+
+
+def driven_bone_keys_warning(rig) -> str | None:
+    """Keys on the helper and deform bones (MCH-, DEF-), which Bake Action writes with Only
+    Selected off: the drivers override them, so the face is right, but other tools and
+    exporters of the action read them. The line says so and how to remove them."""
+    keys = driven_bone_keys(rig)
+    if not keys:
+        return None
+    bones = sorted({_driven_bone_of(fc) for fc in keys})
+    return (
+        f"{rig.name}'s animation keys {len(bones)} driven bones ({', '.join(bones[:3])}"
+        f"{', ...' if len(bones) > 3 else ''}; Bake Action with Only Selected off does this): "
+        "their drivers override the keys, but other tools read them; Remove Driven-Bone Keys "
+        "deletes them"
+    )
+
+
+def remove_driven_bone_keys(rig) -> int:
+    """Delete the F-curves that key the rig's driven bones (:func:`driven_bone_keys`); returns
+    how many. The face does not change: the drivers set those bones at every frame."""
+    removed = 0
+    for action in _rig_actions(rig):
+        for fcurves in _fcurve_collections(action):
+            doomed = [fc for fc in fcurves if _driven_bone_of(fc) is not None]
+            for fcurve in doomed:
+                fcurves.remove(fcurve)
+            removed += len(doomed)
+    return removed
 
 
 def linked_duplicate_warning(rig) -> str | None:

@@ -465,3 +465,44 @@ def test_apply_scale_on_the_armature_is_named_and_an_object_scale_is_not(blender
     }
     warning = rest_scale_warning(arm)
     assert warning and "x2" in warning and "Apply Scale" in warning
+
+
+def test_bake_action_keys_on_driven_bones_are_named_and_removed(blender, smoke_bundle):
+    """Bake Action with Only Selected off keys every bone, the hidden MCH- and DEF- ones too:
+    their drivers override the keys (the face is right), but other tools read them. The panel
+    and the export name them; Remove Driven-Bone Keys deletes them and the face stays."""
+    from blender_addon.names import OP_REMOVE_DRIVEN_KEYS, is_driven_bone
+    from blender_addon.rig.animation import driven_bone_keys, driven_bone_keys_warning
+
+    bpy = blender
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
+    scene = bpy.context.scene
+    jaw = arm.pose.bones["jaw"]
+    jaw.rotation_mode = "XYZ"
+    for frame, angle in ((1, 0.0), (9, 0.3)):
+        jaw.rotation_euler = (angle, 0.0, 0.0)
+        jaw.keyframe_insert("rotation_euler", frame=frame)
+    assert driven_bone_keys_warning(arm) is None  # the animator's own keys: nothing to say
+    for obj in bpy.context.view_layer.objects:
+        obj.select_set(obj == arm)
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="POSE")
+    assert bpy.ops.nla.bake(
+        frame_start=1, frame_end=9, only_selected=False, visual_keying=True, bake_types={"POSE"}
+    ) == {"FINISHED"}
+    bpy.ops.object.mode_set(mode="OBJECT")
+    keyed = driven_bone_keys(arm)
+    assert keyed and all(is_driven_bone(fc.data_path.split('"')[1]) for fc in keyed)
+    warning = driven_bone_keys_warning(arm)
+    assert warning and "Bake Action" in warning and "Remove Driven-Bone Keys" in warning
+    scene.frame_set(1)
+    first = mesh_now(bpy, mesh).copy()
+    scene.frame_set(5)
+    before = mesh_now(bpy, mesh).copy()
+    assert np.abs(before - first).max() > 1e-3  # the baked jaw moves the face
+    with bpy.context.temp_override(object=arm, active_object=arm):
+        assert getattr(bpy.ops.diffhead, OP_REMOVE_DRIVEN_KEYS.split(".")[1])() == {"FINISHED"}
+    assert driven_bone_keys(arm) == [] and driven_bone_keys_warning(arm) is None
+    scene.frame_set(1)
+    scene.frame_set(5)
+    assert np.abs(mesh_now(bpy, mesh) - before).max() < 1e-7  # the drivers set those bones
