@@ -209,7 +209,7 @@ def generate(
     prompts: list[str], out: str, python: str, extra: list[str], preset: str, seed: int = 0
 ) -> int:
     """The optimiser's batch scheduler (``PYTHON -m optimizer batch``: resumable, retries, one
-    manifest; see the README's batch section), then a .blend per finished avatar.
+    manifest; see docs/cli.md, "Many avatars"), then a .blend per finished avatar.
 
     The bundles are ``DIR/<slug>-<seed>/`` as ``diffhead batch`` names them ("a zombie" and
     "A Zombie!" get two folders), with ``DIR/manifest.json``; each finished one is imported into
@@ -530,7 +530,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     _progress_option(p)
     # `-- OPTIONS` after generate's own options go to `diffhead generate` (argparse's REMAINDER
-    # after the prompt would swallow --out too: the README's example failed with "--out required")
+    # after the prompt would swallow --out too: docs/blender.md's example failed with "--out required")
     passthrough: list[str] = []
     if argv[:1] == ["generate"] and "--" in argv:
         cut = argv.index("--")

@@ -220,7 +220,7 @@ def strip_to_portable_rig(
     key = mesh_obj.data.shape_keys
     if key is not None:
         # the drivers first: Object.shape_key_remove frees a driven key's driver without telling
-        # the depsgraph, whose next evaluation then reads freed memory (README, Blender);
+        # the depsgraph, whose next evaluation then reads freed memory (docs/blender.md, "Scripting the rig");
         # animation_data_clear does tell it
         key.animation_data_clear()
         scale = float(mesh_obj.get(EXPRESSION_KEY_SCALE_PROPERTY, 1.0))

@@ -1,6 +1,6 @@
 """diffhead: text in, an animatable FLAME head avatar out.
 
-The public entry points live here; see README.md for the command line.
+The public entry points live here; see docs/cli.md for the command line.
 """
 
 from diffhead_formats.bundle import load_avatar

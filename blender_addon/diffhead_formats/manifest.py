@@ -3,7 +3,7 @@
 The batch (``optimizer.batch.manifest``) writes it; the Blender batch reads back each row's
 outcome. One entry per row: ``prompt``, ``seed``, ``settings`` (the row's overrides), ``folder``,
 ``status`` (:data:`STATUSES`), ``attempts``, ``seconds``, ``device``, ``bundle``, ``error``
-(README.md, "Many avatars: diffhead batch"). A file that is not one is refused with one line naming it.
+(docs/cli.md, "Many avatars: diffhead batch"). A file that is not one is refused with one line naming it.
 """
 
 from __future__ import annotations

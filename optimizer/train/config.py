@@ -322,7 +322,7 @@ def _in_range(value: float, low, high) -> bool:
 #: ``dotted key -> (limit, why)``, each well above what the product needs (the paper's value,
 #: and the largest the presets use, in the reason), so that a typo (100000 for 1000) is one line
 #: before anything loads instead of an allocation traceback or the kernel's OOM killer. The
-#: README's "Size limits" table is this one.
+#: "Size limits" table of docs/cli.md is this one.
 AT_MOST: dict[str, tuple[int, str]] = {
     "schedule.iterations": (1_000_000, "the paper runs 20,000"),
     "run.views_per_iteration": (

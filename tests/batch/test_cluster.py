@@ -5,7 +5,7 @@ an avatar that has checkpointed. The avatar is retried on the surviving node, re
 checkpoint, and the batch ends with every bundle valid and the attempts in the manifest.
 
 Both nodes share this machine's disk, as a real cluster shares ``--out`` on a network file
-system (README, "Many avatars"). The optimisers run single-threaded (``OMP_NUM_THREADS=1``), so
+system (docs/cli.md, "Many avatars"). The optimisers run single-threaded (``OMP_NUM_THREADS=1``), so
 the resumed avatar equals the uninterrupted one bit for bit."""
 
 from __future__ import annotations

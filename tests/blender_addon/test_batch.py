@@ -120,7 +120,7 @@ BATCHES = [
 def test_batch_generate_runs_the_schedulers_rows_and_imports_each(
     blender, tmp_path, fake_optimiser, capsys, first, second, prompts, summaries
 ):
-    """The README's example as written (options after `--` go to `diffhead batch`); "a zombie" and
+    """docs/blender.md's example as written (options after `--` go to `diffhead batch`); "a zombie" and
     "A Zombie!" (one slug) get two bundles and two .blend files; a finished prompt is kept, never
     replaced; the folders and the manifest are the scheduler's."""
     from blender_addon.batch import main

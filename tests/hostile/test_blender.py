@@ -269,7 +269,7 @@ assert bpy.ops.diffhead.import_avatar(directory=bundle) == {"FINISHED"}
 mesh = bpy.context.view_layer.objects.active.children[0]
 if sys.argv[4] == "all":
     mesh.shape_key_clear()  # the user removed the shape keys
-else:  # ... or some of them, as the Shape Keys panel's minus button does (README, Blender)
+else:  # ... or some of them, as the Shape Keys panel's minus button does (docs/blender.md)
     for name in sys.argv[4].split(","):
         mesh.active_shape_key_index = mesh.data.shape_keys.key_blocks.find(name)
         with bpy.context.temp_override(object=mesh, active_object=mesh):

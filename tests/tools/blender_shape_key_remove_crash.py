@@ -1,6 +1,6 @@
 """Blender alone, no add-on: ``Object.shape_key_remove`` on a driven key, then evaluation.
 
-The reduction of a flaky segfault (README, Blender: "remove a driven shape key as the panel
+The reduction of a flaky segfault (docs/blender.md: "remove a driven shape key as the panel
 does"). ``Object.shape_key_remove`` frees the key block's driver F-curve but, unlike
 ``Object.shape_key_add`` and the panel's ``object.shape_key_remove`` operator, does not tag the
 depsgraph's relations for a rebuild; the next evaluation reads the freed F-curve
