@@ -216,6 +216,12 @@ def strip_to_portable_rig(
     FLAME's frame without rounding. ``bake_transform``: the objects' transforms go into the data
     (:func:`_bake_object_transform`).
     """
+    # the copy's animation first: a copied object shares the user's action, and renaming its
+    # bones below rewrites the F-curve paths of every action its object uses, so a renamed
+    # joint's keys in the user's own action were renamed to FLAME's name and stopped moving
+    # it (a GLB exported from such a scene, then an FBX of it, had the jaw at rest)
+    arm_obj.animation_data_clear()
+    mesh_obj.animation_data_clear()
     _flame_joint_names(arm_obj)
     key = mesh_obj.data.shape_keys
     if key is not None:
@@ -237,7 +243,6 @@ def strip_to_portable_rig(
                 co = np.zeros_like(basis)
                 block.data.foreach_get("co", co)
                 block.data.foreach_set("co", basis + (co - basis) / scale)
-    arm_obj.animation_data_clear()
     # a skinned mesh must be a root node in glTF (its parent's transform would be ignored)
     world = mesh_obj.matrix_world.copy()
     mesh_obj.parent = None

@@ -1244,3 +1244,64 @@ def test_glb_export_carries_the_scenes_animation_frame_by_frame(blender, head, t
     assert (
         np.abs(pose[:, 3]).max() > 0.05 and np.abs(pose[:, 2]).max() > 0.05
     )  # the gaze and the jaw did move
+
+
+def test_the_reviewers_fbx_scene_exports_its_jaw_animation(blender, smoke_bundle, tmp_path):
+    """The scene in which one FBX export lost the jaw (identity at every frame, 2.1 cm): the jaw
+    renamed and keyed in XYZ Euler, the expressions bone renamed, two expression components
+    keyed, an animated Empty, and a GLB exported first. The FBX, and the GLB, read back by
+    Blender's own importers, play the scene's animation at every frame."""
+    from blender_addon.rig.animation import fcurves_of, get_expression
+    from tests.blender_addon.helpers import evaluated_pose, import_avatar
+
+    bpy = blender
+    avatar = load_avatar(smoke_bundle)
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 30, 1.0
+    scene.frame_start, scene.frame_end = 1, 7
+    arm.data.bones["jaw"].name = "Jaw_anim"
+    arm.data.bones["expressions"].name = "Face"
+    jaw, face = arm.pose.bones["Jaw_anim"], arm.pose.bones["Face"]
+    jaw.rotation_mode = "XYZ"
+    prop = bpy.data.objects.new("prop", None)
+    scene.collection.objects.link(prop)
+    for frame, angle, e0, e2 in ((1, 0.0, 0.0, 0.0), (4, 0.35, 2.0, -1.5), (7, 0.1, -1.0, 2.5)):
+        jaw.rotation_euler = (angle, 0.0, 0.05 * angle)
+        jaw.keyframe_insert("rotation_euler", frame=frame)
+        values = list(face["diffhead_expression"])
+        values[0], values[2] = e0, e2
+        face["diffhead_expression"] = values
+        face.keyframe_insert('["diffhead_expression"]', index=0, frame=frame)
+        face.keyframe_insert('["diffhead_expression"]', index=2, frame=frame)
+        prop.location = (0.1 * frame, 0.0, 0.0)
+        prop.keyframe_insert("location", frame=frame)
+    expression, pose = [], []
+    for frame in range(1, 8):
+        scene.frame_set(frame)
+        expression.append(np.array(get_expression(arm)))
+        pose.append(evaluated_pose(bpy, arm))
+    expression, pose = np.stack(expression), np.stack(pose)
+    assert np.degrees(np.abs(pose[:, 2, 0]).max()) > 15  # the jaw opens
+    reference = np.stack([avatar.vertices(e, p) for e, p in zip(expression, pose)])
+    scene.frame_set(1)
+    with bpy.context.temp_override(object=mesh, active_object=mesh):
+        for name in ("first.glb", "jaw.fbx"):  # the GLB first, as the reviewer did
+            assert bpy.ops.diffhead.export_avatar(filepath=str(tmp_path / name)) == {"FINISHED"}
+            # the trigger: the export's copy shared the user's action while its bones took
+            # FLAME's names again, which renamed the user's keys; the user's action is untouched
+            paths = {fc.data_path for fc in fcurves_of(arm)}
+            assert 'pose.bones["Jaw_anim"].rotation_euler' in paths, sorted(paths)
+            assert not any('"jaw"' in p for p in paths)
+    fbx_error = _reimported_animation_error(bpy, tmp_path / "jaw.fbx", avatar, reference)
+    jaw_still = np.stack(
+        [
+            avatar.vertices(e, p * np.array([1, 1, 0, 1, 1])[:, None])
+            for e, p in zip(expression, pose)
+        ]
+    )
+    print(
+        f"the reviewer's scene: FBX re-imported vs the scene's articulation {fbx_error:.2g} m "
+        f"(a jaw left at rest would be {np.abs(jaw_still - reference).max():.2g} m)"
+    )
+    assert fbx_error < 1e-5
