@@ -55,8 +55,8 @@ class _Registered:
 
 def _batch_command(argv: list[str]) -> int:
     """``blender --command diffhead <import|generate|export> ...``: the batch commands of the
-    installed extension (:mod:`.batch`), with Blender's exit code."""
-    from .batch import main
+    installed extension (:mod:`.command_line`), with Blender's exit code."""
+    from .command_line import main
 
     return main(argv)
 

@@ -112,13 +112,13 @@ def cmd_template(args: argparse.Namespace) -> int:
 
 
 def cmd_toy_world_train(args: argparse.Namespace) -> int:
-    from .toy_world.train import main_train
+    from .toy_world.fit_models import main_train
 
     return main_train(args)
 
 
 def cmd_toy_world_segmenter(args: argparse.Namespace) -> int:
-    from .toy_world.train import main_segmenter
+    from .toy_world.fit_models import main_segmenter
 
     return main_segmenter(args)
 
@@ -434,7 +434,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
         common_arguments,
         override_key,
     )
-    from .batch.rows import ROW_SEED_KEY, read_rows
+    from .batch.rows import ROW_SEED_KEY, read_prompt_rows
 
     if args.seeds is not None and args.seed is not None:
         raise ValueError(
@@ -449,7 +449,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
         raise ValueError(
             f"--report-pending-after {args.report_pending_after:g}: must be a number of seconds above 0"
         )
-    rows = read_rows(args.prompts, seeds=args.seeds, seed=args.seed)
+    rows = read_prompt_rows(args.prompts, seeds=args.seeds, seed=args.seed)
     common = common_arguments(
         {name: getattr(args, name) for name, _ in BATCH_OPTIONS},
         args.set or [],

@@ -635,7 +635,7 @@ def _add_toy_world(sub, commands) -> None:
         "--threads",
         type=positive_int,
         default=1,
-        help="torch CPU threads (default 1: see optimizer/toy_world/train.py)",
+        help="torch CPU threads (default 1: see optimizer/toy_world/fit_models.py)",
     )
     t.add_argument("--resume", action="store_true", help="continue from DIR.train/checkpoint.pt")
     add_overwrite_option(t, "DIR of this command's (what else you keep in it stays)")

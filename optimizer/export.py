@@ -1,5 +1,5 @@
 """Blender's side from the command line: the add-on's own importer and exporter
-(``blender_addon.batch``) in a child Python that has ``bpy``, with the add-on on its path.
+(``blender_addon.command_line``) in a child Python that has ``bpy``, with the add-on on its path.
 
 ``diffhead export``, the demo's Blender step and ``diffhead view BUNDLE`` all go through
 :func:`run_blender_batch`, so they work from any folder (the add-on lies beside this package in a
@@ -68,7 +68,7 @@ def blender_problem(python: str = sys.executable) -> str | None:
 def run_blender_batch(
     command: str, *arguments: str, python: str = sys.executable, verbose: bool = False
 ) -> BlenderResult:
-    """``python -m blender_addon.batch COMMAND ARGUMENTS --progress json``, from any folder;
+    """``python -m blender_addon.command_line COMMAND ARGUMENTS --progress json``, from any folder;
     :class:`ExportError` when it cannot start or fails (with the child's error, else the last lines
     of its log). ``verbose``: Blender's own lines go to stderr as they come."""
     problem = blender_problem(python)
@@ -76,7 +76,15 @@ def run_blender_batch(
         raise ExportError(problem)
     path = os.pathsep.join([str(ADDON_DIR.parent), *filter(None, [os.environ.get("PYTHONPATH")])])
     process = OptimiserProcess(
-        [python, "-m", "blender_addon.batch", command, *map(str, arguments), "--progress", "json"],
+        [
+            python,
+            "-m",
+            "blender_addon.command_line",
+            command,
+            *map(str, arguments),
+            "--progress",
+            "json",
+        ],
         env={"PYTHONPATH": path},
         keep_stderr=not verbose,
     )

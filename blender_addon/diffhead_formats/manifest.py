@@ -20,7 +20,7 @@ __all__ = [
     "MANIFEST_FORMAT",
     "MANIFEST_VERSION",
     "row_key",
-    "read_rows",
+    "read_manifest_entries",
     "read_entries",
 ]
 
@@ -67,7 +67,7 @@ _FIELDS = {
 }
 
 
-def read_rows(path: Path) -> list[dict]:
+def read_manifest_entries(path: Path) -> list[dict]:
     """The rows of the manifest at ``path``, each checked field by field; ``ValueError`` (one
     line naming the file) for anything else."""
 
@@ -111,4 +111,4 @@ def read_rows(path: Path) -> list[dict]:
 
 def read_entries(path: str | Path) -> list[Entry]:
     """The manifest at ``path`` as its entries (``ValueError`` naming it, for anything else)."""
-    return [Entry(**row) for row in read_rows(Path(path))]
+    return [Entry(**row) for row in read_manifest_entries(Path(path))]

@@ -3,7 +3,9 @@
 Each tile is the avatar's ``previews/final.png`` (decoded views above, textureless below)
 scaled to :data:`TILE_WIDTH` px, with its prompt and seed under it, in rows of about the
 square root of the count, in the manifest's order. The PNG carries a text chunk that marks it
-as the batch's own: a ``contact.png`` without it (the user's) is never replaced.
+as the batch's own: a ``contact.png`` without it (the user's) is never replaced, and the
+batch's own is rewritten only when its picture changes (a re-run that finds every avatar done
+leaves the folder as it was).
 """
 
 from __future__ import annotations
@@ -70,6 +72,12 @@ def write_contact_sheet(out: str | Path, manifest) -> tuple[Path | None, str | N
     info.add_text(
         "avatars", str(len(images)) + (f" of {len(tiles)}" if len(tiles) > len(shown) else "")
     )
+    import io
+
+    encoded = io.BytesIO()
+    sheet.save(encoded, format="PNG", pnginfo=info)
+    if target.is_file() and target.read_bytes() == encoded.getvalue():
+        return target, None  # the same avatars as the sheet there: left as it is
     with atomic_write(target, "wb") as fh:
-        sheet.save(fh, format="PNG", pnginfo=info)
+        fh.write(encoded.getvalue())
     return target, None

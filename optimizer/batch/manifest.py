@@ -21,7 +21,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from diffhead_formats.manifest import MANIFEST_FORMAT, MANIFEST_VERSION, STATUSES, Entry, read_rows
+from diffhead_formats.manifest import (
+    MANIFEST_FORMAT,
+    MANIFEST_VERSION,
+    STATUSES,
+    Entry,
+    read_manifest_entries,
+)
 
 from ..atomic import atomic_write
 from .rows import BatchRow
@@ -40,7 +46,7 @@ class Manifest:
         cls, path: Path, rows: list[BatchRow], folders: list[str], settings: dict[str, Any]
     ) -> Manifest:
         """Entries for ``rows``, carried over from an existing manifest where a row is the same."""
-        earlier = {Entry(**e).key: e for e in read_rows(path)} if path.is_file() else {}
+        earlier = {Entry(**e).key: e for e in read_manifest_entries(path)} if path.is_file() else {}
         entries = []
         for row, folder in zip(rows, folders):
             entry = Entry(row.prompt, row.seed, list(row.overrides), folder)

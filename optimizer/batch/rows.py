@@ -27,7 +27,14 @@ from diffhead_formats.constants import avatar_folder_name, prompt_slug
 from diffhead_formats.jsontext import loads as json_loads
 from diffhead_formats.manifest import row_key
 
-__all__ = ["BatchRow", "MAX_ROWS", "MAX_SEED", "read_rows", "row_folder_names", "set_arguments"]
+__all__ = [
+    "BatchRow",
+    "MAX_ROWS",
+    "MAX_SEED",
+    "read_prompt_rows",
+    "row_folder_names",
+    "set_arguments",
+]
 
 #: rows in one batch (``--seeds`` included): the manifest is rewritten after every change, so its
 #: cost grows with the square of the rows; 10,000 avatars are ~170 GPU-hours at the paper
@@ -158,7 +165,7 @@ def _entries(path: Path) -> list[tuple[str, str, int | None, tuple[str, ...]]]:
     return out
 
 
-def read_rows(
+def read_prompt_rows(
     path: str | Path, seeds: int | None = None, seed: int | None = None
 ) -> list[BatchRow]:
     """The batch's rows, in file order (each prompt's seeds together). ``ValueError`` naming the

@@ -21,7 +21,7 @@ import pytest
 
 from diffhead_formats.bundle import read_bundle
 from optimizer.batch.engines import BatchSettings, run_batch
-from optimizer.batch.rows import BatchRow, read_rows, row_folder_names
+from optimizer.batch.rows import BatchRow, read_prompt_rows, row_folder_names
 from optimizer.cli import main
 from tests.batch.helpers import ONE_THREAD, PROMPTS, same_bundle, smoke_args
 
@@ -284,7 +284,7 @@ def test_a_killed_avatar_resumes_to_the_same_bundle_and_a_bad_row_fails_alone(
         json.dumps([{"prompt": "a zombie"}, {"prompt": "a ghost", "set": {"run.log_every": 0}}])
     )
     out = tmp_path / "out"
-    folder = row_folder_names(read_rows(prompts))[0]
+    folder = row_folder_names(read_prompt_rows(prompts))[0]
     killed: list = []
     killer = threading.Thread(
         target=_kill_after_first_checkpoint, args=(out / f"{folder}.run", killed), daemon=True

@@ -4,26 +4,26 @@ from __future__ import annotations
 
 import pytest
 
-from optimizer.batch.rows import BatchRow, read_rows, row_folder_names
+from optimizer.batch.rows import BatchRow, read_prompt_rows, row_folder_names
 
 
 def test_text_json_and_csv_rows(tmp_path):
     text = tmp_path / "p.txt"
     text.write_text("a zombie\n\n# a comment\n  a ghost  \n")
-    assert read_rows(text) == [BatchRow("a zombie", 0), BatchRow("a ghost", 0)]
-    assert [(r.prompt, r.seed) for r in read_rows(text, seeds=2)] == [
+    assert read_prompt_rows(text) == [BatchRow("a zombie", 0), BatchRow("a ghost", 0)]
+    assert [(r.prompt, r.seed) for r in read_prompt_rows(text, seeds=2)] == [
         ("a zombie", 0),
         ("a zombie", 1),
         ("a ghost", 0),
         ("a ghost", 1),
     ]
-    assert {r.seed for r in read_rows(text, seed=7)} == {7}
+    assert {r.seed for r in read_prompt_rows(text, seed=7)} == {7}
     js = tmp_path / "p.json"
     js.write_text(
         '["a witch", {"prompt": "a vampire", "seed": 3, "set": {"optim.texture_lr": 0.01}},'
         ' {"prompt": "an elf", "set": ["run.log_every=5"]}]'
     )
-    assert read_rows(js, seeds=1) == [
+    assert read_prompt_rows(js, seeds=1) == [
         BatchRow("a witch", 0),
         BatchRow("a vampire", 3, ("optim.texture_lr=0.01",)),
         BatchRow("an elf", 0, ("run.log_every=5",)),
@@ -32,7 +32,7 @@ def test_text_json_and_csv_rows(tmp_path):
     csv.write_text(
         'prompt,seed,optim.texture_lr,segment.kind\n"a zombie, green",2,0.02,\na ghost,,,background\n'
     )
-    assert read_rows(csv) == [
+    assert read_prompt_rows(csv) == [
         BatchRow("a zombie, green", 2, ("optim.texture_lr=0.02",)),
         BatchRow("a ghost", 0, ('segment.kind="background"',)),
     ]
@@ -59,7 +59,7 @@ def test_malformed_files_name_the_file_and_line(tmp_path, name, content, message
     path = tmp_path / name
     path.write_text(content)
     with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
-        read_rows(path)
+        read_prompt_rows(path)
 
 
 def test_one_folder_per_row_even_when_slugs_collide():

@@ -123,7 +123,7 @@ def test_batch_generate_runs_the_schedulers_rows_and_imports_each(
     """docs/blender.md's example as written (options after `--` go to `diffhead batch`); "a zombie" and
     "A Zombie!" (one slug) get two bundles and two .blend files; a finished prompt is kept, never
     replaced; the folders and the manifest are the scheduler's."""
-    from blender_addon.batch import main
+    from blender_addon.command_line import main
 
     python, log = fake_optimiser
     out = tmp_path / "avatars"
@@ -148,11 +148,16 @@ def test_batch_generate_runs_the_schedulers_rows_and_imports_each(
         )
         == 0
     )
-    stamps = {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name != "manifest.json"}
+    summaries_of_the_batch = ("manifest.json", "contact.png")  # rewritten for each batch's rows
+    stamps = {
+        p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name not in summaries_of_the_batch
+    }
     if second:
         assert main(["generate", str(lists[1]), "--out", str(out), "--python", str(python)]) == 0
         assert {
-            p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name != "manifest.json"
+            p.name: p.stat().st_mtime_ns
+            for p in out.iterdir()
+            if p.name not in summaries_of_the_batch
         } == stamps
     printed = capsys.readouterr().out
     bundles = sorted(p for p in out.iterdir() if p.is_dir())
@@ -176,7 +181,7 @@ def test_batch_generate_refuses_what_it_did_not_write(
 ):
     """A user's folder under a row's name, and a .blend in the way: that row fails, named, and
     the user's files are untouched; the other rows finish."""
-    from blender_addon.batch import main
+    from blender_addon.command_line import main
 
     python, log = fake_optimiser
     out = tmp_path / "avatars"
@@ -210,7 +215,7 @@ def test_batch_generate_refuses_what_it_did_not_write(
 EXIT_CLEANLY = """
 import sys
 import bpy
-from blender_addon.batch import main
+from blender_addon.command_line import main
 code = main(["import", sys.argv[1], "--out", sys.argv[2]])
 print("registered after main:", hasattr(bpy.types, "DIFFHEAD_OT_import_avatar"))
 sys.exit(code)
@@ -244,7 +249,7 @@ def test_batch_export_refuses_values_that_are_not_finite(
     tmp_path, smoke_bundle, capsys, flag, value
 ):
     """NaN poses were written into an OBJ: the values are checked when parsed (exit 2, named)."""
-    from blender_addon.batch import export_bundle, main
+    from blender_addon.command_line import export_bundle, main
 
     with pytest.raises(SystemExit) as exit_info:
         main(

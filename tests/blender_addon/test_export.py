@@ -55,7 +55,7 @@ def gltf_validator():
 
 
 def _export(bpy, bundle, fmt, out, **kwargs):
-    from blender_addon.batch import export_bundle
+    from blender_addon.command_line import export_bundle
 
     return export_bundle(str(bundle), fmt, str(out), **kwargs).path
 
@@ -238,7 +238,7 @@ def test_obj_is_the_posed_mesh_with_its_material(blender, smoke_bundle, tmp_path
 
 
 def test_export_rejects_options_it_cannot_honour(blender, smoke_bundle, tmp_path):
-    from blender_addon.batch import main
+    from blender_addon.command_line import main
 
     assert (
         main(
@@ -512,7 +512,7 @@ def test_a_failed_write_is_an_error_and_leaves_the_folder_as_it_was(
     blender, smoke_bundle, tmp_path, monkeypatch, capsys, case, fmt, fault, message
 ):
     from blender_addon import export
-    from blender_addon.batch import main
+    from blender_addon.command_line import main
 
     out = tmp_path / "out"
     out.mkdir()
@@ -628,7 +628,7 @@ def _assert_within(error, error_with_carried_weights, avatar, bundle):
 def export_bundle_warnings(bundle, fmt):
     import tempfile
 
-    from blender_addon.batch import export_bundle
+    from blender_addon.command_line import export_bundle
 
     with tempfile.TemporaryDirectory() as folder:
         return export_bundle(str(bundle), fmt, str(Path(folder) / f"x.{fmt}")).warnings
@@ -925,7 +925,7 @@ def _five_influences(smoke_bundle, tmp_path):
 def test_skin_weights_an_export_cannot_carry_are_reported(blender, smoke_bundle, tmp_path, capsys):
     """Blender's glTF exporter keeps 4 influences per vertex and drops weights <= 1e-4: the
     result, the batch's stderr and the operator say how many vertices and the largest weight cut."""
-    from blender_addon.batch import export_bundle, main
+    from blender_addon.command_line import export_bundle, main
 
     bundle = _five_influences(smoke_bundle, tmp_path)
     result = export_bundle(str(bundle), "glb", str(tmp_path / "five.glb"))
@@ -1031,7 +1031,7 @@ def test_an_exporter_that_leaves_the_mesh_out_is_an_error(
     """Whatever makes the exporter write something else than the avatar, the file is read back
     for its content: an FBX or GLB without the mesh is an error, nothing is kept."""
     from blender_addon import export
-    from blender_addon.batch import main
+    from blender_addon.command_line import main
 
     for fmt, name in (("fbx", "export_fbx"), ("glb", "export_glb")):
         real = getattr(export, name)

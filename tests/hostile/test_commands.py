@@ -31,10 +31,10 @@ from optimizer.bundle.writer import write_bundle
 from optimizer.cli import OFFLINE_ASSETS_MARKER, main
 from optimizer.head.standin import write_standin_head
 from optimizer.landmarks.detector import DetectorError, FaceMeshDetector
+from optimizer.toy_world.fit_models import MARKER as TOY_MARKER
+from optimizer.toy_world.fit_models import WORK_MARKER, ToyTrainConfig
 from optimizer.toy_world.measure import MARKER as MEASURE_MARKER
 from optimizer.toy_world.measure import measure, usable_cpus
-from optimizer.toy_world.train import MARKER as TOY_MARKER
-from optimizer.toy_world.train import WORK_MARKER, TrainConfig
 from optimizer.train.config import build_config
 from tests.flame_files import random_bundle_rig
 from tests.hostile.test_outputs import _snapshot
@@ -81,7 +81,7 @@ def test_a_toy_world_checkpoint_that_runs_a_command_is_refused_unrun(tmp_path, c
     work = tmp_path / "models.train"
     work.mkdir()
     (work / WORK_MARKER).touch()  # even in a folder marked as ours
-    settings = TrainConfig().settings()
+    settings = ToyTrainConfig().settings()
     torch.save({"settings": settings, "payload": _RunsACommand(ran)}, work / "checkpoint.pt")
     line = _refused(["toy-world", "train", str(tmp_path / "models"), "--resume"], capsys)
     assert "refused" in line and "nothing in it was run" in line and "posix.system" in line, line

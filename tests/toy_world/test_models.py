@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from optimizer.toy_world.attributes import caption, draw_attributes
+from optimizer.toy_world.fit_models import MARKER, WORK_MARKER, ToyTrainConfig, first_last, train
 from optimizer.toy_world.models import (
     TOKENIZER_WORDS,
     ModelsConfig,
@@ -28,7 +29,6 @@ from optimizer.toy_world.models import (
     text_encoder_of,
 )
 from optimizer.toy_world.segmenter import SegmenterTrainConfig
-from optimizer.toy_world.train import MARKER, WORK_MARKER, TrainConfig, first_last, train
 from optimizer.toy_world.world import WorldConfig
 
 SMALL = dict(
@@ -44,8 +44,8 @@ SMALL = dict(
 )
 
 
-def small_config(seed=0, vae_steps=60, unet_steps=30, images=24, clip_steps=30) -> TrainConfig:
-    return TrainConfig(
+def small_config(seed=0, vae_steps=60, unet_steps=30, images=24, clip_steps=30) -> ToyTrainConfig:
+    return ToyTrainConfig(
         seed=seed,
         images=images,
         vae_steps=vae_steps,

@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from optimizer.toy_world.attributes import Attributes
+from optimizer.toy_world.fit_models import MARKER, ToyTrainConfig
 from optimizer.toy_world.models import folder_megabytes
-from optimizer.toy_world.train import MARKER, TrainConfig
 from optimizer.train.config import TOY_WORLD_MODEL
 
 
@@ -26,7 +26,7 @@ def test_the_shipped_models_are_the_commands_and_load_through_the_real_path():
 
     summary = json.loads((TOY_WORLD_MODEL / MARKER).read_text())
     # the shipped run is `diffhead toy-world train DIR` with its defaults (so the command remakes it)
-    assert summary["settings"] == TrainConfig().settings()
+    assert summary["settings"] == ToyTrainConfig().settings()
     assert folder_megabytes(TOY_WORLD_MODEL)["total"] < 25
     assert not list(TOY_WORLD_MODEL.rglob("*.bin")) and not list(
         TOY_WORLD_MODEL.rglob("*.pt")

@@ -100,7 +100,7 @@ def exported(tmp_path_factory, bundle, talk_sequence):
     """``{"static": GLB, "animated": GLB}`` of the bundle, exported with the add-on
     (``blender_addon.batch``: import the bundle, ``export.export_avatar``) in this process."""
     pytest.importorskip("bpy")
-    from blender_addon.batch import main
+    from blender_addon.command_line import main
 
     out = tmp_path_factory.mktemp("glb")
     files = {"static": out / "zombie.glb", "animated": out / "talk.glb"}

@@ -75,7 +75,7 @@ from .models import (
 from .segmenter import SegmenterTrainConfig, save_segmenter, train_segmenter
 from .world import ToyWorld, WorldConfig
 
-__all__ = ["TrainConfig", "train", "MARKER", "WORK_MARKER", "STEP_SECONDS", "check_output"]
+__all__ = ["ToyTrainConfig", "train", "MARKER", "WORK_MARKER", "STEP_SECONDS", "check_output"]
 
 #: the file that marks a folder as this command's output (it may be replaced)
 MARKER = "toy_world.json"
@@ -104,7 +104,7 @@ STEP_SECONDS = {"image": 0.032, "vae": 0.15, "unet": 0.65, "clip": 0.25}
 
 
 @dataclasses.dataclass
-class TrainConfig:
+class ToyTrainConfig:
     seed: int = 0
     # the defaults are the shipped models' run (about 30 minutes on a 2-core CPU, one thread)
     images: int = 2048
@@ -163,7 +163,7 @@ class TrainConfig:
             )
 
     @classmethod
-    def for_minutes(cls, minutes: float, **changes) -> TrainConfig:
+    def for_minutes(cls, minutes: float, **changes) -> ToyTrainConfig:
         """Step counts that take about ``minutes`` at :data:`STEP_SECONDS`: the images first,
         then a tenth of the rest for CLIP, and of what is left a quarter for the VAE and
         three quarters for the UNet."""
@@ -202,7 +202,7 @@ def _to_bytes(x: torch.Tensor) -> torch.Tensor:
 
 
 def _render_pool(
-    world: ToyWorld, config: TrainConfig, report
+    world: ToyWorld, config: ToyTrainConfig, report
 ) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
     """Images ``(N, 3, S, S)`` and coverages ``(N, 1, S, S)`` as bytes, and the captions."""
     images, alphas, captions = [], [], []
@@ -227,7 +227,7 @@ def _render_pool(
 class _Run:
     """The models, optimisers, generators and loss curves of one training run."""
 
-    def __init__(self, config: TrainConfig, work: Path) -> None:
+    def __init__(self, config: ToyTrainConfig, work: Path) -> None:
         torch.manual_seed(config.seed)
         self.config = config
         self.tokenizer = build_tokenizer(work / "tokenizer", config.models.max_tokens)
@@ -365,14 +365,14 @@ def _clip_step(run: _Run, pool, alphas, ids, attention, keys) -> float:
 
 def train(
     out: str | Path,
-    config: TrainConfig | None = None,
+    config: ToyTrainConfig | None = None,
     resume: bool = False,
     report: Callable[[str], None] = _report_default,
     overwrite: bool = False,
 ) -> dict:
     """Train the world's models into the pipeline folder ``out`` (module docstring); returns
     the summary written to ``out/toy_world.json``."""
-    config = config or TrainConfig()
+    config = config or ToyTrainConfig()
     out = Path(out)
     check_output(out, overwrite=overwrite or resume)  # a resumed run replaces its own output
     threads = torch.get_num_threads()
@@ -412,7 +412,7 @@ def _work_folder(out: Path, resume: bool) -> tuple[Path, Path]:
     return work, checkpoint
 
 
-def _read_checkpoint(checkpoint: Path, config: TrainConfig) -> dict:
+def _read_checkpoint(checkpoint: Path, config: ToyTrainConfig) -> dict:
     """The checkpoint's state, read with weights only (tensors and plain data: a file holding
     anything else is refused, nothing in it run), and refused when its settings differ."""
     try:
@@ -427,7 +427,7 @@ def _read_checkpoint(checkpoint: Path, config: TrainConfig) -> dict:
     return state
 
 
-def _train(out: Path, config: TrainConfig, resume: bool, report: Callable[[str], None]) -> dict:
+def _train(out: Path, config: ToyTrainConfig, resume: bool, report: Callable[[str], None]) -> dict:
     from diffusers import DDPMScheduler
 
     work, checkpoint = _work_folder(out, resume)
@@ -567,9 +567,9 @@ def main_train(args) -> int:
     if args.images is not None:
         changes["images"] = args.images
     config = (
-        TrainConfig.for_minutes(args.minutes, **changes)
+        ToyTrainConfig.for_minutes(args.minutes, **changes)
         if args.minutes is not None
-        else TrainConfig(**changes)
+        else ToyTrainConfig(**changes)
     )
     if args.vae_steps is not None:
         config.vae_steps = args.vae_steps
