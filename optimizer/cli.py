@@ -17,7 +17,7 @@ Subcommands (each parses its flags, builds its config and hands over; the work i
 - ``bench``: per-stage timings and peak memory (``optimizer/profiling/bench.py``);
 - ``view BUNDLE_OR_GLB``: a local web page (127.0.0.1) that shows the head with three.js and drives
   it from FLAME parameters (``optimizer/view``);
-- ``export BUNDLE --out FILE``: GLB, FBX or OBJ through Blender's module (``optimizer/export.py``);
+- ``export BUNDLE --out FILE``: GLB, FBX or OBJ through Blender's module (``optimizer/blender_export.py``);
 - ``landmarks``: MediaPipe's face mesh and the landmark embedding (``optimizer/landmarks``);
 - ``toy-world train|segmenter|check|measure``: the miniature world (``optimizer/toy_world``);
 - ``sample-clip --out FILE.npz``: the shipped clip of talking and blinking (``optimizer/clips``);
@@ -727,8 +727,8 @@ def cmd_sample_clip(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
+    from .blender_export import export_bundle
     from .clips import resolve_sequence
-    from .export import export_bundle
 
     result = export_bundle(
         args.bundle,

@@ -89,8 +89,8 @@ def write_turntable(bundle_dir: Path, out: Path, seconds: float = 4.8, size: int
 
 def _demo_blender(bundle: Path, out: Path) -> int:
     """The demo's last step: the bundle imported into a saved .blend, and a render of it."""
+    from .blender_export import ExportError, blender_problem, export_bundle, run_blender_batch
     from .clips import SAMPLE, resolve_sequence
-    from .export import ExportError, blender_problem, export_bundle, run_blender_batch
 
     problem = blender_problem()
     if problem is not None:

@@ -1,5 +1,5 @@
 """``diffhead export``: the add-on's exporter through Blender's module in a child Python, run
-from any folder, reporting as itself (optimizer/export.py). The files are read back with the
+from any folder, reporting as itself (optimizer/blender_export.py). The files are read back with the
 add-on's bpy-free checks; the engines' own validators judge them in tests/blender_addon."""
 
 import os

@@ -34,8 +34,8 @@ from diffhead_formats.jsontext import loads as json_loads
 
 from ..atomic import atomic_write
 from ..bundle.renders import BundleViews, View, noise_backgrounds
+from .candidates import GALLERY_FILE, GALLERY_SEED, PREFIX, candidate_prompts, prefixed
 from .landmarks import embedding_of, face_mesh_detector, geometry_embedding, landmark_alignment
-from .prompts import GALLERY_FILE, GALLERY_SEED, PREFIX, candidate_prompts, prefixed
 from .r_precision import r_precision
 
 __all__ = [

@@ -606,7 +606,7 @@ class StableDiffusionGuidance:
         context=None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """``(surrogate loss, gradient, timesteps)`` for a batch of latents ``(B, 4, h, w)``
-        (:class:`~optimizer.guidance.protocol.Guidance`); ``prompt``: one for all views, or one
+        (:class:`~optimizer.guidance.interface.Guidance`); ``prompt``: one for all views, or one
         per view; of the render ``context`` only Perp-Neg's ``perp_negative`` (when
         ``guidance.perp_neg`` > 0) and the ControlNet's ``control`` image (with
         ``guidance.controlnet``) are read."""

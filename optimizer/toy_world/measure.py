@@ -41,7 +41,7 @@ from diffhead_formats.child import optimiser_command
 from diffhead_formats.layout import CHECKPOINT_FILE, META_FILE, run_folder
 from diffhead_formats.processes import child_options, request_stop
 
-from ..evaluate.prompts import PREFIX
+from ..evaluate.candidates import PREFIX
 from .attributes import SKIN_COLOURS, Attributes, canonical_caption
 
 __all__ = [

@@ -49,7 +49,7 @@ from ..render import (
 from ..train.sampling import ExpressionPrior, sample_prior
 from .attributes import HAIR_COLOURS, SKIN_COLOURS, Attributes, caption, draw_attributes
 from .hat import Hat, build_hat, crown_margin
-from .texture import UVSurface, grey_texture, skin_texture, uv_surface
+from .world_texture import UVSurface, grey_texture, skin_texture, uv_surface
 
 __all__ = ["WorldConfig", "Sample", "ToyWorld", "standin_arrays"]
 

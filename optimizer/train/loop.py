@@ -44,9 +44,9 @@ from diffhead_formats.protocol import DONE, NOTE, PROGRESS, ROLLBACK, STAGE
 
 from ..avatar import Avatar
 from ..device import resolve_device, upload
+from ..guidance.interface import Guidance, RenderContext
 from ..guidance.latent import rgb_to_latents_linear
 from ..guidance.prompts import PromptProcessor
-from ..guidance.protocol import Guidance, RenderContext
 from ..head import load_head_model, prepare_template
 from ..head.flame_file import check_makes_bundle
 from ..landmarks import LandmarkAnnotator, template_embedding
@@ -141,7 +141,7 @@ class Trainer:
     its :class:`~optimizer.train.state.RunState`, and the loop. ``step`` is the paper's
     iteration as a recipe of stage methods; ``run`` loops, checks, checkpoints and writes the
     bundle. ``guidance`` / ``segmenter``: parts to use instead of the configured models
-    (:class:`~optimizer.guidance.protocol.Guidance`, ``Segmenter``); ``timer(stage)`` wraps each
+    (:class:`~optimizer.guidance.interface.Guidance`, ``Segmenter``); ``timer(stage)`` wraps each
     stage of ``step`` (``diffhead bench`` passes a StageTimer)."""
 
     def __init__(

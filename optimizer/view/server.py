@@ -212,8 +212,8 @@ def export_glb(
     bundle: str | os.PathLike, out: str | os.PathLike, python: str = sys.executable
 ) -> Path:
     """Export a bundle to ``out`` (.glb) with the add-on's exporter, in a child Python that has
-    ``bpy`` (:func:`optimizer.export.export_bundle`)."""
-    from ..export import ExportError, export_bundle
+    ``bpy`` (:func:`optimizer.blender_export.export_bundle`)."""
+    from ..blender_export import ExportError, export_bundle
 
     try:
         export_bundle(bundle, out, "glb", python=python)

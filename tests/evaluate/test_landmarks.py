@@ -126,7 +126,7 @@ def painted_bundle(tiny_guidance, tmp_path):
 
     from diffhead_formats.bundle import read_bundle
     from optimizer.head.regions import derive_regions
-    from optimizer.toy_world.texture import skin_texture, uv_surface
+    from optimizer.toy_world.world_texture import skin_texture, uv_surface
     from optimizer.train.loop import Trainer
     from tests.train.helpers import smoke_config
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from optimizer.evaluate.prompts import (
+from optimizer.evaluate.candidates import (
     GALLERY_DRAW,
     GALLERY_SEED,
     PAPER_EVALUATION_PROMPTS,

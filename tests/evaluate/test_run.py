@@ -8,7 +8,7 @@ import torch
 from diffhead_formats.bundle import read_bundle
 from optimizer.bundle.renders import BundleViews, noise_backgrounds
 from optimizer.cli import main
-from optimizer.evaluate.prompts import PREFIX, candidate_prompts
+from optimizer.evaluate.candidates import PREFIX, candidate_prompts
 from optimizer.evaluate.run import EvaluateConfig, render_looks, sample_views
 
 

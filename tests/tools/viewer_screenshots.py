@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     from playwright.sync_api import sync_playwright
 
     from diffhead_formats.bundle import load_avatar
-    from optimizer.export import export_bundle
+    from optimizer.blender_export import export_bundle
     from optimizer.view.server import ViewerServer, resolve_three
 
     width, height = (int(x) for x in args.size.split("x"))
