@@ -421,13 +421,31 @@ def _write_obj(out: Path, mesh_obj) -> list[Path]:
 def export_avatar(
     arm_obj, mesh_obj, fmt: str, out: str | Path, correctives: bool = True, sequence=None
 ) -> ExportResult:
-    """Write ``out`` in ``fmt`` (one of :data:`FORMATS`): GLB/FBX from a stripped copy of the
-    rig (with ``sequence``, a FlameSequence, as its animation), OBJ from the rig as currently
-    posed, with ``NAME.mtl`` and ``NAME_texture.png`` (see :func:`_write_obj`). Every file is
-    written to a temporary, read back (:func:`verify_obj`, :func:`verify_glb`...) and only then
-    renamed: on any failure :class:`ExportError` (or ``OSError``) is raised, the scene is left
-    as it was, and so are ``out`` and every other file in its folder. The result's warnings say
-    what a GLB/FBX could not carry (:func:`influence_warning`)."""
+    """Write an imported avatar to a file for an engine or another tool.
+
+    GLB/FBX come from a stripped copy of the rig (``docs/engines.md``); OBJ is the rig as
+    currently posed, with ``NAME.mtl`` and ``NAME_texture.png`` (:func:`_write_obj`). Every
+    file is written to a temporary, read back (:func:`verify_obj`, :func:`verify_glb`...) and
+    only then renamed: on any failure the scene, ``out`` and every other file in its folder
+    are left as they were.
+
+    Args:
+        arm_obj: the avatar's armature object.
+        mesh_obj: its mesh object.
+        fmt: one of :data:`FORMATS` ("glb", "fbx", "obj"); ``out`` must end in it.
+        out: the file to write.
+        correctives: carry FLAME's pose correctives as morph targets (needed with a sequence).
+        sequence: a ``FlameSequence`` keyed as the file's animation (GLB, FBX), or None.
+
+    Returns:
+        An :class:`ExportResult`: the path, and warnings of what a GLB/FBX could not carry
+        (:func:`influence_warning`).
+
+    Raises:
+        ValueError: an option the format cannot honour.
+        ExportError: Blender's exporter failed, or the file read back is not what was written
+            (or ``OSError`` for the disk).
+    """
     if fmt not in FORMATS:
         raise ValueError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
     if sequence is not None and fmt == "obj":

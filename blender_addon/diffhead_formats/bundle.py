@@ -324,7 +324,19 @@ def _latent_shape(name: str, header: NpyHeader) -> str | None:
 
 
 def read_bundle(folder: str | os.PathLike) -> Bundle:
-    """Read and validate a bundle; nothing is returned half-checked."""
+    """Read and validate a bundle; nothing is returned half-checked.
+
+    Args:
+        folder: the bundle folder (holding ``avatar.json`` and ``avatar.npz``).
+
+    Returns:
+        The :class:`Bundle`: ``meta`` (``avatar.json``), ``rig`` (FLAME's arrays), the texture
+        paths, and ``vertices(expression, pose)`` for its articulation.
+
+    Raises:
+        BundleError: one line naming the file, the member and what is wrong (not a bundle, a
+            newer version, an array over its limit, a bad dtype or shape).
+    """
     folder = Path(folder)
     meta_path = folder / META_FILE
     _check(folder.is_dir(), str(folder), "no such bundle folder")
@@ -470,5 +482,13 @@ def latent_to_rgb(latent: np.ndarray, matrix: np.ndarray | list | None = None) -
 
 
 def load_avatar(folder: str | os.PathLike) -> Bundle:
-    """Read a bundle; ``.vertices(expression, pose)`` articulates it with numpy."""
+    """Read a bundle to articulate it with numpy (:func:`read_bundle`).
+
+    Args:
+        folder: the bundle folder.
+
+    Returns:
+        The :class:`Bundle`; ``bundle.vertices(expression (E',), pose (5, 3))`` gives the posed
+        vertices ``(V, 3)`` in metres, FLAME's frame (as ``smplx.lbs`` on its arrays).
+    """
     return read_bundle(folder)

@@ -512,11 +512,21 @@ def remove_created(before: dict[str, set]) -> None:
 def build_avatar(
     bundle: Bundle, name: str | None = None, pack_images: bool = True, parent_collection=None
 ) -> tuple[bpy.types.Object, bpy.types.Object, str]:
-    """Create the armature and the mesh in a new collection (named like the mesh) inside
-    ``parent_collection`` (the scene's when None); returns ``(armature object, mesh object,
-    texture note)``. The texture is packed into the .blend unless ``pack_images`` is off (then
-    it links to the bundle's ``texture.png``; the decoded latent texture is always packed).
-    On any exception everything made so far is removed before it propagates."""
+    """Create the avatar's armature and mesh in a new collection (named like the mesh).
+
+    On any exception everything made so far is removed before it propagates.
+
+    Args:
+        bundle: a read bundle (``diffhead_formats.bundle.read_bundle``).
+        name: the objects' base name (default: the prompt's slug).
+        pack_images: pack the texture into the .blend; off, it links to the bundle's
+            ``texture.png`` (the decoded latent texture is always packed).
+        parent_collection: where the new collection goes (default: the scene's).
+
+    Returns:
+        ``(armature object, mesh object, texture note)``, the note saying which texture the
+        material shows.
+    """
     before = _snapshot()
     try:
         return _build_avatar(

@@ -611,12 +611,28 @@ def build_config(
     ablate: tuple[str, ...] | list[str] = (),
     iterations: int | None = None,
 ) -> TrainConfig:
-    """Preset, then a config file's dict, then ``iterations`` with the preset's schedule scaled
-    to it (:func:`scaled_schedule`), then ``section.key=value`` overrides (JSON values), then the
-    ``ablate`` -d parts (:data:`ABLATIONS`): the same run from Python, the command line and
-    Blender. Every setting given is applied: an override of a scaled schedule length wins over
-    the scaling, and ``iterations`` with a ``schedule.iterations`` override is refused (one of
-    them would be ignored)."""
+    """The run's configuration, built the same way from Python, the command line and Blender.
+
+    Applied in order: the preset, a config file's dict, ``iterations`` with the preset's
+    schedule scaled to it (:func:`scaled_schedule`), the overrides, the ablations. Every setting
+    given is applied: an override of a scaled schedule length wins over the scaling, and
+    ``iterations`` with a ``schedule.iterations`` override is refused (one would be ignored).
+
+    Args:
+        prompt: what the avatar should be ("a zombie").
+        preset: one of :data:`PRESETS` ("paper", "fast", "quality", "toy", "smoke").
+        file: a config file's content, ``{"section": {"key": value}}``.
+        overrides: ``"section.key=value"`` strings (JSON values) or ``{"section.key": value}``.
+        ablate: parts of the method to switch off (:data:`ABLATIONS`: "seg", "schedule",
+            "shading").
+        iterations: the run's length, the preset's schedule scaled to it.
+
+    Returns:
+        The checked :class:`TrainConfig`.
+
+    Raises:
+        ValueError: an unknown preset, section, key or value, naming it (with a did-you-mean).
+    """
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
     d = _merge({"prompt": prompt, "preset": preset}, PRESETS[preset])

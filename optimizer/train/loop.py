@@ -140,9 +140,24 @@ class Trainer:
     """One run: its parts (head template, avatar, renderer, guidance, segmenter, optimisers),
     its :class:`~optimizer.train.state.RunState`, and the loop. ``step`` is the paper's
     iteration as a recipe of stage methods; ``run`` loops, checks, checkpoints and writes the
-    bundle. ``guidance`` / ``segmenter``: parts to use instead of the configured models
-    (:class:`~optimizer.guidance.interface.Guidance`, ``Segmenter``); ``timer(stage)`` wraps each
-    stage of ``step`` (``diffhead bench`` passes a StageTimer)."""
+    bundle.
+
+    Args:
+        config: the run's settings (:func:`~optimizer.train.config.build_config`).
+        out: the bundle folder to write; its checkpoints and previews go to ``OUT.run/``.
+        guidance: a guidance to use instead of the configured Stable Diffusion
+            (:class:`~optimizer.guidance.interface.Guidance`).
+        segmenter: a segmenter to use instead of the configured one (``segment.kind``).
+        progress: called with each progress event (``diffhead_formats.protocol``: progress,
+            note, stage, rollback, done).
+        overwrite: replace another avatar's bundle at ``out`` and discard a pending checkpoint.
+        timer: ``timer(stage)`` wraps each stage of ``step`` (``diffhead bench`` passes a
+            StageTimer).
+
+    Raises:
+        OutputError: ``out`` holds something the output policy does not let this run replace
+            (checked before anything is loaded).
+    """
 
     def __init__(
         self,
@@ -743,9 +758,17 @@ class Trainer:
 
     # -- the run ------------------------------------------------------------------------------------
     def run(self, resume: bool = False, stop_after: int | None = None) -> Path:
-        """Optimise and write the bundle to ``out``; returns its path.
+        """Optimise and write the bundle to ``out``.
 
-        ``stop_after``: stop (checkpointed, like a signal) once this many iterations are done.
+        Args:
+            resume: continue from ``OUT.run/``'s checkpoint (bit for bit where the run stopped).
+            stop_after: stop (checkpointed, like a signal) once this many iterations are done.
+
+        Returns:
+            The bundle folder written.
+
+        Raises:
+            RunInterrupted: a stop signal arrived; the checkpoint is saved (``resume`` it).
         """
         policy = self._claim_outputs(resume)
         try:
