@@ -16,6 +16,7 @@ __all__ = [
     "JOINT_NAMES",
     "EXPRESSION_PROPERTY",
     "PROMPT_PROPERTY",
+    "EXPRESSION_NAMES_PROPERTY",
     "FORMAT_VERSION_PROPERTY",
     "GENERATOR_PROPERTY",
     "BUNDLE_PROPERTY",
@@ -63,6 +64,8 @@ EXPRESSION_PROPERTY = "diffhead_expression"
 EXPRESSION_BONE = "expressions"
 #: the bundle's prompt, format version, generator and folder, on the armature and the mesh
 PROMPT_PROPERTY = "diffhead_prompt"
+#: the armature's names of its expression components (a JSON list), where the bundle has them
+EXPRESSION_NAMES_PROPERTY = "diffhead_expression_names"
 FORMAT_VERSION_PROPERTY = "diffhead_format_version"
 GENERATOR_PROPERTY = "diffhead_generator"
 BUNDLE_PROPERTY = "diffhead_bundle"

@@ -71,18 +71,21 @@ class DIFFHEAD_PT_avatar_expressions(_AvatarSubpanel, bpy.types.Panel):
     bl_label = "Expressions"
 
     def draw(self, context):
-        from .rig.animation import expression_owner
+        from .rig.animation import expression_names, expression_owner
 
         layout = self.layout
         layout.use_property_split = True
-        owner = expression_owner(_rig(context))
+        rig = _rig(context)
+        owner = expression_owner(rig)
+        labels = expression_names(rig) or []
         column = layout.column(align=True)
         for k in range(len(owner[names.EXPRESSION_PROPERTY])):
             column.prop(
                 owner,
                 f'["{names.EXPRESSION_PROPERTY}"]',
                 index=k,
-                text=names.expression_key(k),
+                # what the component does where the head model says (the stand-in's names)
+                text=labels[k] if k < len(labels) else names.expression_key(k),
                 slider=True,
             )
 

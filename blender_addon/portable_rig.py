@@ -37,6 +37,7 @@ from .names import (
 )
 from .rig import drivers_math
 from .rig.animation import (
+    expression_names,
     expression_owner,
     fcurves_of,
     find_rig,
@@ -121,6 +122,7 @@ def rig_description(arm_obj) -> dict:
         ],
         "expression_morph_prefix": EXPRESSION_KEY_PREFIX,
         "pose_morph_prefix": POSE_KEY_PREFIX,
+        **({"expression_names": names[:E]} if (names := expression_names(arm_obj)) else {}),
     }
 
 

@@ -106,6 +106,12 @@ class Bundle:
         return int(self.rig["shapedirs"].shape[2])
 
     @property
+    def expression_names(self) -> list[str] | None:
+        """What each expression component does, where the head model named them (the
+        stand-in's "jaw_open", "smile", ...): checked when read; None for FLAME's."""
+        return self.meta.get("expression_names")
+
+    @property
     def parents(self) -> np.ndarray:
         parents = self.rig["kintree_table"][0].astype(np.int64)
         parents[0] = -1
@@ -367,6 +373,16 @@ def read_bundle(folder: str | os.PathLike) -> Bundle:
     _check_meta(meta, str(meta_path), rig["kintree_table"].shape[1])
     if meta.get("landmarks") is not None:
         _check_landmarks(meta["landmarks"], str(meta_path), len(rig["v_template"]))
+    if "expression_names" in meta:
+        names = meta["expression_names"]
+        _check(
+            isinstance(names, list)
+            and len(names) == rig["shapedirs"].shape[2]
+            and all(isinstance(n, str) and 0 < len(n) <= 64 for n in names),
+            str(meta_path),
+            f"'expression_names' must hold one name of 1 to 64 characters per expression "
+            f"component ({rig['shapedirs'].shape[2]})",
+        )
     texture_png = folder / files["texture"] if files.get("texture") else None
     if texture_png is not None:
         _check(texture_png.is_file(), str(folder), f"missing {texture_png.name}")

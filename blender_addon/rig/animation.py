@@ -166,6 +166,21 @@ def rest_scale_warning(rig) -> str | None:
     )
 
 
+def expression_names(rig) -> list[str] | None:
+    """The rig's expression components' names (from its bundle: the stand-in's "jaw_open",
+    "smile", ...), or None where the head model gave none (FLAME's PCA components)."""
+    import json
+
+    from ..names import EXPRESSION_NAMES_PROPERTY
+
+    text = rig.get(EXPRESSION_NAMES_PROPERTY) if rig is not None else None
+    try:
+        names = json.loads(text) if isinstance(text, str) else None
+    except ValueError:
+        return None
+    return names if isinstance(names, list) and all(isinstance(n, str) for n in names) else None
+
+
 def _rig_actions(rig) -> list:
     """The actions that move ``rig``: its active action and those of its unmuted NLA strips."""
     data = rig.animation_data if rig is not None else None

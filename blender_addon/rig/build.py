@@ -26,6 +26,7 @@ The names of what is built (properties, shape keys, helper bones) are the add-on
 
 from __future__ import annotations
 
+import json
 import math
 
 import bpy
@@ -37,6 +38,7 @@ from ..names import (
     BUNDLE_PROPERTY,
     EXPRESSION_BONE,
     EXPRESSION_KEY_SCALE_PROPERTY,
+    EXPRESSION_NAMES_PROPERTY,
     EXPRESSION_PROPERTY,
     FORMAT_VERSION_PROPERTY,
     GENERATOR_PROPERTY,
@@ -563,6 +565,8 @@ def _build_avatar(bundle: Bundle, name: str | None, pack_images: bool, parent_co
     from .animation import rest_size
 
     arm_obj[REST_SIZE_PROPERTY] = rest_size(arm_obj)
+    if bundle.expression_names:
+        arm_obj[EXPRESSION_NAMES_PROPERTY] = json.dumps(bundle.expression_names)
     for target in (obj, arm_obj):
         target[PROMPT_PROPERTY] = bundle.prompt
         target[FORMAT_VERSION_PROPERTY] = int(bundle.meta.get("version", 0))

@@ -33,11 +33,13 @@ def bundle_metadata(
     stability: dict[str, int],
     notes: list[str],
     landmarks=None,
+    expression_names=None,
 ) -> dict[str, Any]:
     """``avatar.json``'s content (``docs/bundle.md``) but the format, version and file list that
     :func:`write_bundle` adds: ``config`` the run's ``TrainConfig``, ``rig`` its FLAME-layout
     arrays, ``bake`` the texture bake's settings and agreement, ``landmarks`` the run's landmark
-    embedding on this mesh (:class:`~optimizer.landmarks.LandmarkEmbedding`) or None."""
+    embedding on this mesh (:class:`~optimizer.landmarks.LandmarkEmbedding`) or None,
+    ``expression_names`` what each expression component does where the head model names them."""
     from .. import __version__
 
     extra = (
@@ -54,6 +56,9 @@ def bundle_metadata(
     evaluation = _evaluation_of(config.guidance.model)
     if evaluation is not None:
         extra["evaluation"] = evaluation
+    E = int(rig["shapedirs"].shape[2])  # the bundle's expression components
+    if expression_names is not None and len(expression_names) >= E:
+        extra["expression_names"] = [str(n) for n in list(expression_names)[:E]]
     return {
         **extra,
         "prompt": config.prompt,

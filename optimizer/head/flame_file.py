@@ -116,6 +116,9 @@ class HeadArrays:
     uv_faces: np.ndarray | None = None  # (F, 3) indices into uv_coords, per face corner
     regions: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # name -> (V,) bool
     source: str = ""
+    #: what each expression component does, where the head model says (the stand-in's
+    #: "jaw_open", "smile", ...); FLAME's PCA components have no names: None
+    expression_names: tuple[str, ...] | None = None
 
     @property
     def num_vertices(self) -> int:
@@ -320,7 +323,28 @@ def arrays_from_mapping(d: Mapping[str, Any], src: str, num_shape: int | None = 
     if "vt" in d and "ft" in d:
         arrays.uv_coords = _float_array(d, "vt", src)
         arrays.uv_faces = _array(d, "ft", src).astype(np.int64)
+    if "expression_names" in d:
+        arrays.expression_names = _expression_names(d["expression_names"], K - num_shape, src)
     return arrays.validate()
+
+
+#: the longest expression component name a head file may give
+MAX_EXPRESSION_NAME = 64
+
+
+def _expression_names(value: Any, count: int, src: str) -> tuple[str, ...]:
+    """A head file's ``expression_names``: one short name per expression component."""
+    names = [str(n) for n in np.asarray(value).reshape(-1)] if np.ndim(value) <= 1 else None
+    if (
+        names is None
+        or len(names) != count
+        or any(not 0 < len(n) <= MAX_EXPRESSION_NAME for n in names)
+    ):
+        raise HeadFileError(
+            f"{src}: 'expression_names' must hold one name of 1 to {MAX_EXPRESSION_NAME} "
+            f"characters for each of the {count} expression components"
+        )
+    return tuple(names)
 
 
 def read_head_file(path: str | os.PathLike, num_shape: int | None = None) -> HeadArrays:

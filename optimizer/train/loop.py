@@ -987,6 +987,7 @@ class Trainer:
             self.state.stability(),
             self.state.notes,
             self.landmarks,
+            expression_names=self.template.head.expression_names,
         )
         previews = {"final": self.preview_grid(), "losses": loss_plot(self.state.history)}
         notes: list[str] = []

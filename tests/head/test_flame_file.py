@@ -107,3 +107,23 @@ def test_unsafe_model_file_is_refused(tmp_path):
     with pytest.raises(UnsafePickleError, match="evil.pkl.*posix.system|evil.pkl.*os.system"):
         read_head_file(path)
     assert not (tmp_path / "ran").exists()
+
+
+def test_expression_names_are_read_where_the_file_gives_them(tmp_path):
+    import numpy as np
+
+    from optimizer.head.flame_file import HeadFileError, read_head_file
+    from optimizer.head.standin import EXPRESSION_NAMES, build_standin_head, write_standin_head
+
+    arrays = read_head_file(write_standin_head(tmp_path / "head.pkl"))
+    assert arrays.expression_names == EXPRESSION_NAMES
+    import pickle
+
+    data = build_standin_head()
+    data["expression_names"] = np.array(["smile"] * 3)  # 3 names for 24 components
+    (tmp_path / "bad.pkl").write_bytes(pickle.dumps(data, protocol=4))
+    with pytest.raises(HeadFileError, match="'expression_names' must hold one name"):
+        read_head_file(tmp_path / "bad.pkl")
+    del data["expression_names"]
+    (tmp_path / "plain.pkl").write_bytes(pickle.dumps(data, protocol=4))
+    assert read_head_file(tmp_path / "plain.pkl").expression_names is None

@@ -503,7 +503,11 @@ def test_stats_view_toggles_and_the_count_box(browser, three_dir, exported, bund
         labels = page.eval_on_selector_all(
             "#expression label", "els => els.map(e => e.textContent)"
         )
-        assert labels[:2] == ["expression 0", "expression 1"]
+        # the stand-in's components by their names, FLAME's (no names) by their index
+        from diffhead_formats.bundle import read_bundle
+
+        names = read_bundle(bundle).expression_names
+        assert labels[:2] == (names[:2] if names else ["expression 0", "expression 1"])
         assert "morph target Exp000" in page.get_attribute("#expression .row", "title")
         canvas = page.locator("#view canvas").bounding_box()
         page.mouse.move(canvas["x"] + canvas["width"] / 2, canvas["y"] + canvas["height"] / 2)

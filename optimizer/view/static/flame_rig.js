@@ -103,6 +103,8 @@ export function readRig(scene) {
     const r = extras.rig;
     checkRig(r);
     rig.expressionCount = r.expression_count;
+    // what each component does, where the head model named them (the stand-in's)
+    rig.expressionNames = Array.isArray(r.expression_names) ? r.expression_names.map(String) : null;
     rig.basis = Float64Array.from(r.joint_expression_basis);
     rig.restJoints = Float64Array.from(r.rest_joints);
     rig.expPrefix = r.expression_morph_prefix || 'Exp';

@@ -150,10 +150,11 @@ function slider(parent, label, title, min, max, step, value, oninput) {
 }
 
 function expressionLabel(e) {
-  // FLAME's expression components are a PCA basis with no names: the component's index, the
-  // morph target's name in the tooltip
+  // the component's name where the head model gives one (the stand-in's "smile"); FLAME's
+  // are a PCA basis with no names: its index. The morph target's name in the tooltip
   const morph = `${rig.expPrefix}${String(e).padStart(3, '0')}`;
-  return [`expression ${e}`, `FLAME expression component ${e} (morph target ${morph})`];
+  const named = rig.expressionNames && rig.expressionNames[e];
+  return [named || `expression ${e}`, `FLAME expression component ${e} (morph target ${morph})`];
 }
 
 function buildExpressionSliders(count) {

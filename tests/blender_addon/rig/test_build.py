@@ -506,3 +506,33 @@ def test_bake_action_keys_on_driven_bones_are_named_and_removed(blender, smoke_b
     scene.frame_set(1)
     scene.frame_set(5)
     assert np.abs(mesh_now(bpy, mesh) - before).max() < 1e-7  # the drivers set those bones
+
+
+def test_expression_components_carry_the_head_models_names(blender, smoke_bundle, tmp_path):
+    """The stand-in head names its expression components ("jaw_open", "smile", ...): the
+    bundle records them, the rig keeps them for the Expressions panel's sliders, and an export's
+    rig description carries them to an engine (and the viewer)."""
+    import json as json_module
+    import struct
+
+    from diffhead_formats.bundle import read_bundle
+    from optimizer.head.standin import EXPRESSION_NAMES
+
+    bpy = blender
+    bundle = read_bundle(smoke_bundle)
+    assert bundle.expression_names == list(EXPRESSION_NAMES[: bundle.num_expression])
+    from blender_addon.portable_rig import rig_description
+    from blender_addon.rig.animation import expression_names
+
+    _, arm, mesh = import_avatar(bpy, smoke_bundle)
+    assert expression_names(arm) == bundle.expression_names
+    assert rig_description(arm)["expression_names"] == bundle.expression_names
+    with bpy.context.temp_override(object=mesh, active_object=mesh):
+        assert bpy.ops.diffhead.export_avatar(filepath=str(tmp_path / "named.glb")) == {"FINISHED"}
+    data = (tmp_path / "named.glb").read_bytes()
+    length = struct.unpack("<I", data[12:16])[0]
+    gltf = json_module.loads(data[20 : 20 + length])
+    described = [
+        n["extras"]["diffhead_rig"] for n in gltf["nodes"] if "diffhead_rig" in n.get("extras", {})
+    ]
+    assert described and described[0]["expression_names"][:2] == ["jaw_open", "smile"]
