@@ -129,5 +129,5 @@ def next_steps(out: Path) -> list[str]:
         "--install-three)",
         f"  {run} export {out / DEMO_NAME} --out {out / (DEMO_NAME + '.fbx')}"
         "   # GLB, FBX or OBJ for an engine",
-        "  real avatars of any prompt: README.md, Real use (FLAME, Stable Diffusion, SAM, a GPU)",
+        "  real avatars of any prompt: docs/real_use.md (FLAME, Stable Diffusion, SAM, a GPU)",
     ]
