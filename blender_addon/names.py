@@ -65,7 +65,7 @@ EXPRESSION_BONE = "expressions"
 #: the bundle's prompt, format version, generator and folder, on the armature and the mesh
 PROMPT_PROPERTY = "diffhead_prompt"
 #: the armature's names of its expression components (a JSON list), where the bundle has them
-EXPRESSION_NAMES_PROPERTY = "diffhead_expression_names"
+EXPRESSION_NAMES_PROPERTY = "diffhead_exp_names"
 FORMAT_VERSION_PROPERTY = "diffhead_format_version"
 GENERATOR_PROPERTY = "diffhead_generator"
 BUNDLE_PROPERTY = "diffhead_bundle"

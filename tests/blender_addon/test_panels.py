@@ -80,9 +80,9 @@ def test_avatar_panel_shows_the_operators_sliders_and_joints(blender, smoke_bund
         if name == "prop" and "index" in kwargs
     ]
     assert sliders[:2] == [
-        ('["diffhead_expression"]', "Exp000"),
-        ('["diffhead_expression"]', "Exp001"),
-    ]  # on the expressions bone
+        ('["diffhead_expression"]', "jaw_open"),
+        ('["diffhead_expression"]', "smile"),
+    ]  # on the expressions bone, named as the stand-in head names its components
     E = len(blender.context.object.pose.bones["expressions"]["diffhead_expression"])
     assert len(sliders) == E > 10  # every component, not only the first 10
     calls = _draw(panels.DIFFHEAD_PT_avatar_pose.draw, blender.context)
