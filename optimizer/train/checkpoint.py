@@ -64,6 +64,8 @@ ADDED_SETTINGS = {
     "run.mask_background": None,
     # the U-Net and selfie segmenters' threshold: no earlier run had a segmenter that read it
     "segment.probability": 0.5,
+    # L_anchor, beyond the paper: every earlier run had none
+    "loss.anchor": 0.0,
 }
 #: what every checkpoint holds besides the run state's optional keys
 REQUIRED_KEYS = ("config", "iteration", "generator", *MODULE_KEYS)
