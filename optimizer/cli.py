@@ -389,7 +389,7 @@ def _train(config, args: argparse.Namespace) -> int:
             bar = tqdm(
                 total=config.schedule.iterations, desc="diffhead", unit="it", file=sys.stderr
             )
-            bar.n = trainer.state.iteration
+            bar.n = trainer.recipe.state.iteration
         try:
             bundle = trainer.run(resume=args.resume)
         except RunInterrupted as exc:

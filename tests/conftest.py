@@ -144,8 +144,8 @@ def smoke_bundle(tmp_path_factory, tiny_guidance):
     tmp = tmp_path_factory.mktemp("bundle")
     trainer = Trainer(smoke_config(tmp), tmp / "zombie", guidance=tiny_guidance)
     with torch.no_grad():
-        trainer.avatar.beta.normal_(0, 1, generator=torch.Generator().manual_seed(0))
-        trainer.avatar.features.normal_(0, 0.5, generator=torch.Generator().manual_seed(1))
+        trainer.recipe.avatar.beta.normal_(0, 1, generator=torch.Generator().manual_seed(0))
+        trainer.recipe.avatar.features.normal_(0, 0.5, generator=torch.Generator().manual_seed(1))
     return trainer.write_bundle()
 
 

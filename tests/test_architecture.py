@@ -137,3 +137,22 @@ def test_a_stale_arrow_and_a_missing_one_are_both_named():
         "cli ──> view: in the document, not in the code",
         "cli ──> export: in the code, not in the document",
     ]
+
+
+#: the most lines a class may span: a class past it holds more than one idea (the Trainer held
+#: the recipe, the loop, checkpoints and signals in 861 lines before it was split)
+MAX_CLASS_LINES = 260
+
+
+def test_no_class_is_longer_than_one_idea():
+    import ast
+
+    long = []
+    for root in ("optimizer", "blender_addon"):
+        for path in sorted((REPO / root).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+                if isinstance(node, ast.ClassDef):
+                    lines = node.end_lineno - node.lineno + 1
+                    if lines > MAX_CLASS_LINES:
+                        long.append(f"{path.relative_to(REPO)}: {node.name} {lines} lines")
+    assert long == [], long

@@ -385,37 +385,47 @@ def vae_decode(vae, latents: Tensor) -> Tensor:
     return ((image.to(latents.dtype) + 1) / 2).clamp(0, 1)
 
 
+def _load_unet(config: GuidanceConfig, device: torch.device, dtype: torch.dtype):
+    """``(scheduler, unet)`` of ``config.model`` (a hub id or folder), the UNet frozen on
+    ``device`` with PyTorch's fused attention, channels-last and compiled where configured."""
+    from diffusers import DDPMScheduler, UNet2DConditionModel
+
+    source = config.model
+    check_model_folder(source, SD_FOLDER, "Stable Diffusion")
+    scheduler = load_component(
+        source,
+        "Stable Diffusion",
+        lambda: DDPMScheduler.from_pretrained(source, subfolder="scheduler"),
+    )
+    unet = load_component(
+        source,
+        "Stable Diffusion",
+        lambda: UNet2DConditionModel.from_pretrained(source, subfolder="unet", torch_dtype=dtype),
+    )
+    unet = unet.to(device).eval().requires_grad_(False)
+    if config.channels_last and device.type == "cuda":
+        unet = unet.to(memory_format=torch.channels_last)
+    try:
+        from diffusers.models.attention_processor import AttnProcessor2_0
+
+        unet.set_attn_processor(AttnProcessor2_0())
+    except (ImportError, AttributeError, ValueError):
+        pass  # recent diffusers use SDPA by default
+    if config.compile:
+        unet = torch.compile(unet, mode=config.compile, dynamic=False)
+    return scheduler, unet
+
+
 class StableDiffusionGuidance:
     """SDS from a diffusers Stable Diffusion checkpoint (hub id or folder)."""
 
     def __init__(
         self, config: GuidanceConfig | None = None, device: torch.device | str = "cpu"
     ) -> None:
-        from diffusers import DDPMScheduler, UNet2DConditionModel
-
         self.config = config = config or GuidanceConfig()
         self.device = torch.device(device)
         self.dtype = resolve_dtype(config.dtype, self.device)
-        source = config.model
-        check_model_folder(source, SD_FOLDER, "Stable Diffusion")
-        scheduler = load_component(
-            source,
-            "Stable Diffusion",
-            lambda: DDPMScheduler.from_pretrained(source, subfolder="scheduler"),
-        )
-        unet = load_component(
-            source,
-            "Stable Diffusion",
-            lambda: UNet2DConditionModel.from_pretrained(
-                source, subfolder="unet", torch_dtype=self.dtype
-            ),
-        )
-        unet = unet.to(self.device).eval().requires_grad_(False)
-        if config.channels_last and self.device.type == "cuda":
-            unet = unet.to(memory_format=torch.channels_last)
-        self._set_sdpa(unet)
-        if config.compile:
-            unet = torch.compile(unet, mode=config.compile, dynamic=False)
+        scheduler, unet = _load_unet(config, self.device, self.dtype)
         alphas = scheduler.alphas_cumprod.to(torch.float32)
         self.num_train_timesteps = int(scheduler.config.num_train_timesteps)
         self.predictor: NoisePredictor = UNetNoisePredictor(
@@ -434,15 +444,6 @@ class StableDiffusionGuidance:
         self._text = None  # (tokenizer, text_encoder), loaded on first prompt
         self._vae = None
         self._tiny_vae = None
-
-    @staticmethod
-    def _set_sdpa(unet) -> None:
-        try:
-            from diffusers.models.attention_processor import AttnProcessor2_0
-
-            unet.set_attn_processor(AttnProcessor2_0())
-        except (ImportError, AttributeError, ValueError):
-            pass  # recent diffusers use SDPA by default
 
     # -- text -------------------------------------------------------------------------------
     def full_prompt(self, prompt: str) -> str:

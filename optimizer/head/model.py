@@ -15,7 +15,7 @@ from .flame_file import HeadArrays, read_head_file
 from .regions import derive_regions, read_masks_file
 from .uv import default_uvs, read_uv_file
 
-__all__ = ["HeadModel", "load_head_model"]
+__all__ = ["HeadModel", "head_model_from_arrays", "load_head_model"]
 
 
 class HeadModel(nn.Module):
@@ -179,6 +179,21 @@ def load_head_model(
         num_shape: number of identity components, for files that do not say.
     """
     arrays = read_head_file(path, num_shape=num_shape)
+    cache = Path(atlas_cache) if atlas_cache is not None else Path(path).parent
+    return head_model_from_arrays(arrays, uv, masks, dtype=dtype, atlas_cache=cache)
+
+
+def head_model_from_arrays(
+    arrays: HeadArrays,
+    uv: str | os.PathLike | None = None,
+    masks: str | os.PathLike | None = None,
+    *,
+    dtype: torch.dtype = torch.float32,
+    atlas_cache: str | os.PathLike | None = None,
+) -> HeadModel:
+    """:func:`load_head_model` for arrays already read (the built-in stand-in head is made in
+    memory). ``atlas_cache`` is where an xatlas atlas is cached when neither ``uv`` nor the
+    arrays give UVs (required then)."""
     # every file read before anything is built or written: a bad masks file is refused before
     # the UV atlas is built and cached beside the model
     masked = read_masks_file(masks, arrays.num_vertices) if masks is not None else {}
@@ -187,8 +202,11 @@ def load_head_model(
         arrays = arrays.replace(uv_coords=vt, uv_faces=ft)
         source = str(uv)
     elif arrays.uv_coords is None:
-        cache_dir = Path(atlas_cache) if atlas_cache is not None else Path(path).parent
-        vt, ft, source = default_uvs(arrays.v_template, arrays.faces, cache_dir)
+        if atlas_cache is None:
+            raise ValueError(
+                f"{arrays.source or 'head model'}: no UVs, and no folder to cache an atlas in"
+            )
+        vt, ft, source = default_uvs(arrays.v_template, arrays.faces, Path(atlas_cache))
         arrays = arrays.replace(uv_coords=vt, uv_faces=ft)
     else:
         source = "from the model file"

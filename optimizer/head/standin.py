@@ -27,8 +27,15 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..atomic import atomic_write
+from .flame_file import HeadArrays, arrays_from_mapping
 
-__all__ = ["EXPRESSION_NAMES", "NUM_SHAPE", "build_standin_head", "write_standin_head"]
+__all__ = [
+    "EXPRESSION_NAMES",
+    "NUM_SHAPE",
+    "build_standin_head",
+    "standin_head_arrays",
+    "write_standin_head",
+]
 
 NUM_SHAPE = 50
 ROWS, COLS = 52, 76  # latitude rings below the top pole, vertices per ring
@@ -354,6 +361,12 @@ def build_standin_head(seed: int = 0) -> dict[str, np.ndarray]:
         "bs_style": "lbs",
         "bs_type": "lrotmin",
     }
+
+
+def standin_head_arrays(seed: int = 0) -> HeadArrays:
+    """The stand-in head's arrays, made in memory (what :func:`write_standin_head` writes)."""
+    data = {k: v.toarray() if sp.issparse(v) else v for k, v in build_standin_head(seed).items()}
+    return arrays_from_mapping(data, "the built-in stand-in head")
 
 
 def write_standin_head(path: str | os.PathLike, seed: int = 0) -> Path:

@@ -1,6 +1,6 @@
 """``diffhead bench``: per-stage timings and peak memory, printed (and as JSON).
 
-``--stages iteration`` (the default) times the real training loop (``Trainer.step``) of a
+``--stages iteration`` (the default) times the real training iteration (``Recipe.step``) of a
 preset on the stand-in head, with the tiny offline models or SD 1.5-sized random-weight
 models (``--size sd15``: Stable Diffusion 1.5's UNet, VAE and text tower, SAM ViT-H; the
 real models' speed and memory without a download), per stage (``optimizer/profiling/timing.py``
@@ -345,9 +345,9 @@ def _cuda_syncs(step: Callable[[], None]) -> int:
     return sum(1 for w in caught if "synchroniz" in str(w.message))
 
 
-def _audit(step: Callable[[], object], trainer) -> dict:
+def _audit(step: Callable[[], object], recipe) -> dict:
     """One iteration under the host-sync audit and the FLOP counter (``optimizer/profiling/timing.py``)."""
-    with trainer.timer.audit() as audit:
+    with recipe.timer.audit() as audit:
         step()
     out = {
         "host_syncs": audit.count(),
@@ -355,39 +355,42 @@ def _audit(step: Callable[[], object], trainer) -> dict:
         "host_sync_sites": [
             f"{stage} {kind} {where} x{n}" for stage, kind, where, n in audit.where()[:12]
         ],
-        "gflop_by_stage": {k: round(v, 3) for k, v in trainer.timer.gflop.items() if v > 0},
+        "gflop_by_stage": {k: round(v, 3) for k, v in recipe.timer.gflop.items() if v > 0},
         # the device's operators: the draw stage's are host arithmetic, launching nothing on a GPU
-        "operators": sum(n for stage, n in trainer.timer.ops.items() if stage not in HOST_STAGES),
-        "operators_by_stage": dict(trainer.timer.ops),
+        "operators": sum(n for stage, n in recipe.timer.ops.items() if stage not in HOST_STAGES),
+        "operators_by_stage": dict(recipe.timer.ops),
     }
-    if trainer.device.type == "cuda":
+    if recipe.device.type == "cuda":
         out["cuda_syncs_reported"] = _cuda_syncs(step)
     return out
 
 
-def _iteration_figures(trainer, start: int, repeats: int) -> dict:
+def _iteration_figures(recipe, start: int, repeats: int) -> dict:
     """Profiled per-stage ms and unprofiled ms per iteration of the kind iteration ``start``
     is (every measured step is run as iteration ``start``, so a window never crosses into
     another phase of the schedule), and one audited iteration's sync points and FLOPs."""
-    device = trainer.device
+    from ..train.guard import RunGuard
+
+    device = recipe.device
 
     def step():
-        return trainer.step(iteration=start)
+        return recipe.step(iteration=start)
 
     for _ in range(2):  # warm-up: allocations, lazy loading; the first sizes the rasteriser budgets
         step()  # and the second compiles what is to be compiled
-    audit = _audit(step, trainer)
-    trainer.timer.reset()
-    trainer.timer.enabled = True
+    audit = _audit(step, recipe)
+    recipe.timer.reset()
+    recipe.timer.enabled = True
     for _ in range(repeats):
         step()
-    trainer.timer.enabled = False
-    stages = _stage_ms(trainer.timer, repeats)
+    recipe.timer.enabled = False
+    stages = _stage_ms(recipe.timer, repeats)
+    guard = RunGuard(recipe)
     _sync(device)
     begin = time.perf_counter()
     for _ in range(repeats):
         losses = step()
-    trainer.check_finite(losses)  # the loop's one sync per log interval
+    guard.check(losses)  # the loop's one sync per log interval
     iteration_ms = 1e3 * (time.perf_counter() - begin) / repeats
     unet, profiled = stages.get("sds_guidance", 0.0), sum(stages.values())
     # from the profiled stages (one measurement): the unprofiled loop overlaps host and GPU work
@@ -431,7 +434,7 @@ def bench_iteration(
     projected from them. ``models``: already written folders (:func:`write_models`)."""
     from ..head.standin import write_standin_head
     from ..train.config import build_config
-    from ..train.loop import Trainer
+    from ..train.recipe import Recipe
     from ..train.schedule import Schedule
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -453,11 +456,9 @@ def bench_iteration(
         )
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
-        trainer = Trainer(
-            config, tmp / "out", progress=lambda event: None, timer=StageTimer(device)
-        )
-        trainer.guidance.prepare(
-            trainer.training_prompts()
+        recipe = Recipe(config, timer=StageTimer(device))
+        recipe.guidance.prepare(
+            recipe.training_prompts()
         )  # loads the models; the text encoder is freed, as in a run
         schedule = Schedule(config.schedule)
         c = config.schedule
@@ -465,19 +466,20 @@ def bench_iteration(
         dual = [i for i in iterations if schedule.geometry_step(i) is not None]
         refreshes = sum(1 for i in dual if schedule.refresh_masks(i))
         # the mask refresh: decoded neutral views, segmented (models loaded first, not timed)
-        _ = (trainer.segmenter, trainer.guidance.vae)  # lazy properties: loading them is not timed
+        _ = (recipe.segmenter, recipe.guidance.vae)  # lazy properties: loading them is not timed
         if device.type == "cuda":
-            trainer.refresh_masks()  # warm-up: kernel selection, allocator (too slow to repeat on a CPU)
-        refresh_s = _seconds(trainer.refresh_masks, device)
+            recipe.masks.refresh()  # warm-up: kernel selection, allocator (too slow to repeat on a CPU)
+        refresh_s = _seconds(recipe.masks.refresh, device)
         # drawn and encoded once per run: timed apart, like the refresh
-        pool_s = _seconds(trainer.background_pool, device) if trainer.pools_backgrounds else 0.0
+        views = recipe.views
+        pool_s = _seconds(views.background_pool, device) if views.pools_backgrounds else 0.0
         # a texture-only iteration past the alpha ramp (shading cue on), and a dual one
         texture_only = [i for i in iterations if schedule.geometry_step(i) is None]
         texture_start = next(
             (i for i in texture_only if i >= c.alpha_ramp), texture_only[0] if texture_only else 0
         )
-        texture = _iteration_figures(trainer, texture_start, repeats) if texture_only else None
-        dual_figures = _iteration_figures(trainer, dual[0] + 1, repeats) if dual else None
+        texture = _iteration_figures(recipe, texture_start, repeats) if texture_only else None
+        dual_figures = _iteration_figures(recipe, dual[0] + 1, repeats) if dual else None
         n_texture = c.iterations - len(dual)
         total_s = (
             (
@@ -496,11 +498,11 @@ def bench_iteration(
             "models": "tiny offline"
             if size == "tiny"
             else "SD 1.5 size, random weights (UNet, VAE, text tower); SAM ViT-H (the default facebook/sam-vit-huge)",
-            "unet_dtype": str(trainer.guidance.predictor.unet.dtype),
+            "unet_dtype": str(recipe.guidance.predictor.unet.dtype),
             "preset": preset,
             "overrides": list(overrides or []),
             "shading_encoder": config.run.shading_encoder,
-            "rasteriser_sizes": "fixed budget" if trainer.state.budgets else "exact",
+            "rasteriser_sizes": "fixed budget" if recipe.state.budgets else "exact",
             "mask_views": config.run.mask_views,
             "texture_iteration": texture,
             "dual_iteration": dual_figures,

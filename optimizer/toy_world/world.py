@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..head.flame_file import HeadArrays, arrays_from_mapping
+from ..head.flame_file import HeadArrays
 from ..head.model import HeadModel
 from ..head.regions import derive_regions
 from ..render import (
@@ -114,11 +114,9 @@ class Sample:
 
 def standin_arrays(seed: int = 0) -> HeadArrays:
     """The stand-in head (``head/standin.py``) as validated arrays with derived regions."""
-    from ..head.standin import build_standin_head
+    from ..head.standin import standin_head_arrays
 
-    data = build_standin_head(seed)
-    data["J_regressor"] = data["J_regressor"].toarray()
-    arrays = arrays_from_mapping(data, "stand-in head")
+    arrays = standin_head_arrays(seed)
     return arrays.replace(regions=derive_regions(arrays.v_template, arrays.faces)).validate()
 
 

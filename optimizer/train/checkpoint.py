@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -23,6 +23,9 @@ from ..outputs import OutputError, OutputLock, check_bundle_target, check_run_di
 from ..torch_files import load_failure, load_plain, save_checkpoint_file
 from .state import MODULE_KEYS
 
+if TYPE_CHECKING:
+    from .recipe import Recipe
+
 __all__ = [
     "CheckpointError",
     "RESUMABLE_SETTINGS",
@@ -31,6 +34,8 @@ __all__ = [
     "check_resumable",
     "describe_checkpoint",
     "read_checkpoint",
+    "resume_recipe",
+    "save_recipe",
     "write_checkpoint",
 ]
 
@@ -117,6 +122,30 @@ def read_checkpoint(
             f"{'; '.join(changed)}. Resume with the checkpoint's settings or start a new --out folder"
         )
     return state
+
+
+def save_recipe(path: Path, recipe: Recipe) -> None:
+    """Checkpoint ``recipe``'s config and run state (all of it) at ``path``."""
+    write_checkpoint(path, recipe.config.to_dict(), recipe.state.to_dict(recipe.modules))
+
+
+def resume_recipe(path: Path, recipe: Recipe) -> bool:
+    """Load the checkpoint at ``path`` into ``recipe`` (False when there is none); a
+    checkpoint that does not fit the recipe's parts is a :class:`CheckpointError`."""
+    if not path.is_file():
+        return False
+    saved = read_checkpoint(path, recipe.config.to_dict(), recipe.device)
+    del saved["config"]
+    try:
+        recipe.load_state(saved, resumed=True)
+    except (KeyError, ValueError, RuntimeError, TypeError, AttributeError) as exc:
+        raise CheckpointError(
+            f"{path}: does not fit this run ({type(exc).__name__}: "
+            f"{str(exc).splitlines()[0][:200]}); continue without --resume and with "
+            "--overwrite to discard it and start again"
+        ) from None
+    recipe.state.notes.append(f"resumed at iteration {recipe.state.iteration}")
+    return True
 
 
 def check_outputs(

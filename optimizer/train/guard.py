@@ -4,21 +4,28 @@ The loop never waits for the GPU between its checks. Each step records on the de
 a loss or parameter went non-finite and whether the guidance's gradient did; the rasteriser
 budgets record the most candidate pairs they needed. Every ``run.log_every`` iterations
 :meth:`StepFlags.read` brings all of it to the host with the losses in one copy (the loop's
-only sync) and says what went wrong; the Trainer then commits the state or rolls it back
-(``Trainer.check_finite``).
+only sync) and says what went wrong; :class:`RunGuard` then commits the state as the good
+one or rolls it back to the last good one.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
 
-from ..render.rasterize import CandidateBudget
+from diffhead_formats.protocol import ROLLBACK
 
-__all__ = ["StepFlags", "CheckResult"]
+from ..render.rasterize import CandidateBudget
+from .state import SNAPSHOT_KEYS
+
+if TYPE_CHECKING:
+    from .recipe import Recipe
+
+__all__ = ["CheckResult", "RunGuard", "StepFlags"]
 
 
 @dataclasses.dataclass
@@ -84,3 +91,71 @@ class StepFlags:
             if n > b.pairs
         ]
         return CheckResult(values, read[len(keys)] > 0, int(read[len(keys) + 1]), overflowed)
+
+
+class RunGuard:
+    """The stability guard of one recipe's run: every check reads the losses and flags (one
+    sync), then commits the state as the good one, or rolls back to the last good one: after a
+    non-finite value with lower learning rates, after a rasteriser budget overflow (the budget
+    grown) redoing the iterations since with the same draws."""
+
+    def __init__(self, recipe: Recipe) -> None:
+        self.recipe = recipe
+        self.remember()
+
+    def remember(self) -> None:
+        """Take the present state as the good one (:data:`~optimizer.train.state.SNAPSHOT_KEYS`)."""
+        self._good = self.recipe.state.to_dict(self.recipe.modules, SNAPSHOT_KEYS)
+
+    def check(self, losses: dict[str, Tensor | float]) -> tuple[dict[str, float], bool]:
+        """Read and judge ``losses`` (:meth:`StepFlags.read`); returns the values and whether
+        they were good (else the state was rolled back)."""
+        state = self.recipe.state
+        result = self.recipe.flags.read(losses, state.budgets)
+        values = result.values
+        if result.guidance_nonfinite:
+            state.guidance_nonfinite += result.guidance_nonfinite
+            state.notes.append(
+                f"iteration {values['iteration']}: the guidance returned a non-finite SDS gradient in "
+                f"{result.guidance_nonfinite} iteration(s) since the last check "
+                f"({state.guidance_nonfinite} in all)"
+            )
+        for name, budget, needed in result.overflowed:
+            old = budget.pairs
+            budget.grow(needed)
+            state.notes.append(
+                f"iteration {values['iteration']}: the {name} rasterisation needed {needed} candidate "
+                f"pairs, more than its budget of {old}; grew it to {budget.pairs} and rolled back "
+                "the iterations since the last check"
+            )
+        if result.good:
+            self.remember()
+        else:
+            self.rollback(values, non_finite=result.nonfinite or not result.overflowed)
+        return values, result.good
+
+    def rollback(self, losses: dict[str, Any], non_finite: bool = True) -> None:
+        """Back to the last good state; after non-finite values also with lower learning rates
+        (an overflowed rasteriser budget is not the optimisation's fault: rates stay, and the
+        same iterations are redone with the same draws)."""
+        recipe = self.recipe
+        state, optim, i = recipe.state, recipe.config.optim, losses["iteration"]
+        if non_finite:
+            state.rollbacks += 1
+            if state.rollbacks > optim.max_nan_rollbacks:
+                raise FloatingPointError(
+                    f"non-finite values at iteration {i} after {state.rollbacks - 1} rollbacks; "
+                    f"losses {losses}"
+                )
+        keys = SNAPSHOT_KEYS
+        if non_finite:
+            keys = tuple(k for k in SNAPSHOT_KEYS if k not in ("iteration", "generator"))
+        state.load_dict(self._good, recipe.modules, keys)
+        if non_finite:
+            state.lr_scale *= optim.nan_lr_factor
+            recipe.scale_learning_rates()
+            state.notes.append(
+                f"iteration {i}: non-finite loss or gradient, rolled back to the last good state "
+                f"and lowered the learning rates to x{state.lr_scale:g}"
+            )
+        recipe.progress({"event": ROLLBACK, "iteration": i, "lr_scale": state.lr_scale})

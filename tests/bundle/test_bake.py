@@ -30,7 +30,7 @@ def test_baked_texture_reproduces_the_decoded_renders(tmp_path, tiny_guidance):
     trainer = Trainer(config, tmp_path / "bake", guidance=tiny_guidance)
     with torch.no_grad():  # a smooth latent texture with visible structure
         g = torch.Generator().manual_seed(0)
-        trainer.avatar.texture.copy_(
+        trainer.recipe.avatar.texture.copy_(
             torch.nn.functional.interpolate(
                 torch.randn(1, 4, 8, 8, generator=g) * 1.5,
                 size=64,
@@ -39,12 +39,18 @@ def test_baked_texture_reproduces_the_decoded_renders(tmp_path, tiny_guidance):
             )
         )
     views = dict(azimuths=(-60.0, -30.0, 0.0, 30.0, 60.0), elevations=(-10.0, 10.0))
-    texture = bake_texture(trainer.avatar, trainer.renderer, _linear_decode, 256, **views)
+    texture = bake_texture(
+        trainer.recipe.avatar, trainer.recipe.renderer, _linear_decode, 256, **views
+    )
     assert texture.shape == (256, 256, 3) and texture.dtype == np.uint8
-    consistent = bake_agreement(trainer.avatar, trainer.renderer, _linear_decode, texture, **views)
-    vae_texture = bake_texture(trainer.avatar, trainer.renderer, tiny_guidance.decode, 256, **views)
+    consistent = bake_agreement(
+        trainer.recipe.avatar, trainer.recipe.renderer, _linear_decode, texture, **views
+    )
+    vae_texture = bake_texture(
+        trainer.recipe.avatar, trainer.recipe.renderer, tiny_guidance.decode, 256, **views
+    )
     vae = bake_agreement(
-        trainer.avatar, trainer.renderer, tiny_guidance.decode, vae_texture, **views
+        trainer.recipe.avatar, trainer.recipe.renderer, tiny_guidance.decode, vae_texture, **views
     )
     print(
         f"baked texture vs decoded renders: {consistent:.1f} dB with a view-consistent decoder, "

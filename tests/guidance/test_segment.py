@@ -345,28 +345,33 @@ def test_an_implausible_view_falls_back_to_its_own_silhouette_and_is_counted(
             guidance=tiny_guidance,
         )
         with torch.no_grad():  # analytic masks: the avatar's own silhouette (the tiny VAE's decoded
-            own = t.avatar.vertices()[0]  # views are noise to a segmenter that looks at pixels)
-        t._segmenter = (
+            own = t.recipe.avatar.vertices()[
+                0
+            ]  # views are noise to a segmenter that looks at pixels)
+        t.recipe._segmenter = (
             _WholeFrameOnView(TargetMeshSegmenter(t, own), 2)
             if faulty
             else TargetMeshSegmenter(t, own)
         )
-        t.refresh_masks()
+        t.recipe.masks.refresh()
         return t
 
     faulty, plain = trainer("fallback", True), trainer("plain", False)
-    masks = faulty.state.reference_masks
-    assert faulty.state.mask_fallbacks == 1 and faulty.state.stability()["mask_fallbacks"] == 1
-    assert plain.state.mask_fallbacks == 0
+    masks = faulty.recipe.state.reference_masks
+    assert (
+        faulty.recipe.state.mask_fallbacks == 1
+        and faulty.recipe.state.stability()["mask_fallbacks"] == 1
+    )
+    assert plain.recipe.state.mask_fallbacks == 0
     assert masks[2].float().mean() < 0.5  # not the whole frame
     # the avatar's own soft silhouette as the loss sees it: L_seg holds that view where it is
-    assert torch.equal(masks[2], faulty._own_silhouettes(masks.shape[-1])[2])
-    assert any("1 an implausible one" in n for n in faulty.state.notes)
+    assert torch.equal(masks[2], faulty.recipe.masks.own_silhouettes(masks.shape[-1])[2])
+    assert any("1 an implausible one" in n for n in faulty.recipe.state.notes)
     for k in (0, 1, 3, 4):  # the other views keep their segmentation (as 0 / 1 values)
-        assert torch.equal(masks[k], plain.state.reference_masks[k].to(masks.dtype))
+        assert torch.equal(masks[k], plain.recipe.state.reference_masks[k].to(masks.dtype))
     held = masks[2] > 0.5  # the fallback at the loss's level
-    iou = (held & plain.state.reference_masks[2]).sum() / (
-        held | plain.state.reference_masks[2]
+    iou = (held & plain.recipe.state.reference_masks[2]).sum() / (
+        held | plain.recipe.state.reference_masks[2]
     ).sum()
     # close to the silhouette the segmenter would have given: the smoke's 32 px soft silhouette
     # upsampled to the 128 px masks, at 0.5 (measured 2026-12-24: 0.899)
@@ -389,11 +394,11 @@ class _HandBuiltCandidates:
     def __call__(self, images, centre, boxes, backgrounds=None):
         tr = self.trainer
         with torch.no_grad():
-            own = tr.avatar.vertices().expand(len(tr.mask_azimuths), -1, -1)
-            silhouette = tr.renderer.rasterize(
+            own = tr.recipe.avatar.vertices().expand(len(tr.recipe.mask_azimuths), -1, -1)
+            silhouette = tr.recipe.renderer.rasterize(
                 own,
-                tr.avatar.head.faces,
-                tr.renderer.camera(tr.mask_azimuths, 0.0),
+                tr.recipe.avatar.head.faces,
+                tr.recipe.renderer.camera(tr.recipe.mask_azimuths, 0.0),
                 size=images.shape[-1],
             ).mask
         candidates = torch.stack([silhouette, ~silhouette, torch.ones_like(silhouette)], 1)
@@ -421,16 +426,16 @@ def test_background_rejections_are_counted_in_the_stability_counts_and_notes(tmp
         tmp_path / "guarded",
         guidance=NoGuidance(),
     )
-    t._segmenter = _HandBuiltCandidates(t)
-    t.refresh_masks()
-    views = len(t.mask_azimuths)
+    t.recipe._segmenter = _HandBuiltCandidates(t)
+    t.recipe.masks.refresh()
+    views = len(t.recipe.mask_azimuths)
     assert (
-        t.state.mask_background_rejections == views
-        and t.state.stability()["mask_background_rejections"] == views
+        t.recipe.state.mask_background_rejections == views
+        and t.recipe.state.stability()["mask_background_rejections"] == views
     )
-    assert t.state.mask_fallbacks == 0
-    assert torch.equal(t.state.reference_masks, t._segmenter.silhouette)
+    assert t.recipe.state.mask_fallbacks == 0
+    assert torch.equal(t.recipe.state.reference_masks, t.recipe._segmenter.silhouette)
     assert any(
         f"{views} were mostly background (segment.max_background_fraction)" in n
-        for n in t.state.notes
+        for n in t.recipe.state.notes
     )

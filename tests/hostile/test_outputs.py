@@ -555,8 +555,9 @@ def tiny_disk(tmp_path):
 def test_a_full_disk_names_the_file_and_leaves_nothing_half_made(
     tiny_disk, offline_models, standin_path, flame
 ):
-    """The first checkpoint (or, without --flame, the stand-in head the run writes first) does not
-    fit: one line naming the file, no advice to --resume what does not exist, no OUT.run left."""
+    """The first checkpoint does not fit: one line naming the file, no advice to --resume what
+    does not exist, no OUT.run left. Without --flame too: the stand-in head is made in memory,
+    so the checkpoint is still the run's first file."""
     cmd = [
         sys.executable,
         "-m",
@@ -587,11 +588,6 @@ def test_a_full_disk_names_the_file_and_leaves_nothing_half_made(
     assert result.returncode == 1 and len(errors) == 1 and "Traceback" not in result.stderr, (
         result.stderr[-2000:]
     )
-    named = (
-        "b.run/checkpoint.pt: could not write the checkpoint"
-        if flame
-        else "could not write " + str(tiny_disk / "b.run" / "standin" / "head.pkl")
-    )
-    assert named in errors[0], errors[0]
+    assert "b.run/checkpoint.pt: could not write the checkpoint" in errors[0], errors[0]
     assert "--resume" not in errors[0]
     assert os.listdir(tiny_disk) == []  # no half-made run folder

@@ -86,10 +86,10 @@ def main(argv: list[str] | None = None) -> int:
             5000,
         )  # the paper's weights
         with torch.no_grad():
-            start = trainer.avatar.vertices()[0].clone()
+            start = trainer.recipe.avatar.vertices()[0].clone()
         h, directions = crown_growth(trainer, args.peak)
         target = start + h[:, None] * directions
-        trainer._segmenter = TargetMeshSegmenter(trainer, target)
+        trainer.recipe._segmenter = TargetMeshSegmenter(trainer, target)
 
         def report(iteration: int, seconds: float, losses: dict | None) -> None:
             fraction, outward, grown, seen = growth(
@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         began = time.perf_counter()
         report(0, 0.0, None)
         for i in range(1, args.iterations + 1):
-            losses = trainer.step()
+            losses = trainer.recipe.step()
             if i % args.every == 0 or i == args.iterations:
                 report(i, time.perf_counter() - began, losses)
     return 0

@@ -71,49 +71,54 @@ def main(argv: list[str] | None = None) -> int:
         )
         w = config.loss
         trainer = Trainer(config, Path(tmp) / "run", guidance=NoGuidance())
-        av = trainer.avatar
+        av = trainer.recipe.avatar
         with torch.no_grad():
             start = av.vertices()[0].clone()
         h, directions = crown_growth(trainer, 0.03)
         V, R = len(start), config.render.render_size
         print(
             f"paper preset: {V} vertices, masks {R} x {R} = {R * R} pixels, silhouette "
-            f"{config.render.silhouette_pixels} px, {len(trainer.mask_azimuths)} reference views, weights "
+            f"{config.render.silhouette_pixels} px, {len(trainer.recipe.mask_azimuths)} reference views, weights "
             f"seg {w.seg:g} / off {w.offset:g} / lap {w.laplacian:g} / prior {w.prior:g}, prior {w.prior_form}"
         )
         params = [p for p in av.geometry_parameters() if p.requires_grad]
         for name, target in (("own outline", start), ("3 cm hat", start + h[:, None] * directions)):
-            trainer._segmenter = TargetMeshSegmenter(trainer, target)
-            trainer.state.reference_masks = None  # segment again for this target
-            view = len(trainer.mask_azimuths) // 2  # the frontal view
-            trainer.geometry_optim.zero_grad(set_to_none=True)
-            values = trainer.geometry_losses(
+            trainer.recipe._segmenter = TargetMeshSegmenter(trainer, target)
+            trainer.recipe.state.reference_masks = None  # segment again for this target
+            view = len(trainer.recipe.mask_azimuths) // 2  # the frontal view
+            trainer.recipe.geometry_optim.zero_grad(set_to_none=True)
+            values = trainer.recipe.geometry_losses(
                 view, 0
             )  # the Trainer's own computation (and its backward)
-            trainer.geometry_optim.zero_grad(set_to_none=True)
+            trainer.recipe.geometry_optim.zero_grad(set_to_none=True)
             rest = av.vertices()
-            silhouette = trainer.renderer.silhouette(
-                rest, av.head.faces, trainer._mask_cameras[view]
+            silhouette = trainer.recipe.renderer.silhouette(
+                rest, av.head.faces, trainer.recipe.masks.cameras[view]
             )
             terms = {
                 "seg": (
                     w.seg,
-                    segmentation_loss(trainer._device_masks()[view : view + 1], silhouette),
+                    segmentation_loss(
+                        trainer.recipe.masks.on_device()[view : view + 1], silhouette
+                    ),
                 ),
                 "offset": (w.offset, offset_loss(av.rest_offsets())),
-                "laplacian": (w.laplacian, laplacian_loss(trainer.laplacian, rest[0])),
+                "laplacian": (
+                    w.laplacian,
+                    laplacian_loss(trainer.recipe.objective.laplacian, rest[0]),
+                ),
                 "prior": (
                     w.prior,
                     prior_loss(
-                        trainer.laplacian,
+                        trainer.recipe.objective.laplacian,
                         rest[0],
-                        trainer.base_laplacian,
+                        trainer.recipe.objective.base_laplacian,
                         av.prior_weights,
                         w.prior_form,
                     ),
                 ),
             }
-            print(f"masks = {name} (view at {trainer.mask_azimuths[view]:+.0f} deg):")
+            print(f"masks = {name} (view at {trainer.recipe.mask_azimuths[view]:+.0f} deg):")
             weighted = {}
             for key, (weight, value) in terms.items():
                 assert torch.isclose(value.detach(), values[key], rtol=1e-5), (

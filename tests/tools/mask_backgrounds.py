@@ -33,16 +33,16 @@ def main(out="/tmp/diffhead-mask-backgrounds", views=5) -> None:
     torch.set_num_threads(1)
     config = build_config("a blue person wearing a hat", "toy", overrides={"run.device": "cpu"})
     trainer = Trainer(config, out)
-    azimuths, size = list(np.linspace(-30, 30, views)), trainer.renderer.size
+    azimuths, size = list(np.linspace(-30, 30, views)), trainer.recipe.renderer.size
     for colour in COLOURS:
         background = torch.tensor(colour, dtype=torch.float32)[None, :, None, None]
         background = background.expand(views, 3, size, size).contiguous()
         with torch.no_grad():
             v = decoded_views(
-                trainer.avatar,
-                trainer.renderer,
-                trainer.guidance.decode,
-                trainer._to_latent,
+                trainer.recipe.avatar,
+                trainer.recipe.renderer,
+                trainer.recipe.guidance.decode,
+                trainer.recipe.to_latent,
                 azimuths,
                 background,
                 4,
@@ -52,7 +52,7 @@ def main(out="/tmp/diffhead-mask-backgrounds", views=5) -> None:
         )[:, 0]
         coverage = coverage > 0.5
         outside = (v.images - v.backgrounds).abs().amax(1)[~coverage]
-        masks, _ = trainer.segmenter(v.images, v.centre, v.boxes, v.backgrounds)
+        masks, _ = trainer.recipe.segmenter(v.images, v.centre, v.boxes, v.backgrounds)
         plausible = plausible_masks(masks, coverage, config.segment)
         print(
             f"{colour}: coverage {coverage.float().mean():.2f}, mask {masks.float().mean():.2f}, "

@@ -100,11 +100,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     # where the shape moved: by region, and over the vertices some view's outline can hold
     start = run.start.double().numpy()
-    faces = run.trainer.template.head.faces
+    faces = run.trainer.recipe.template.head.faces
     regions = derive_regions(start, faces)
     normals = torch.as_tensor(vertex_normals(start, faces), dtype=torch.float32)
     regions["on an outline"] = (
-        seen_by_the_views(normals, run.trainer.mask_azimuths).numpy() & ~regions["eyeballs"]
+        seen_by_the_views(normals, run.trainer.recipe.mask_azimuths).numpy() & ~regions["eyeballs"]
     )
     regions["off every outline"] = ~regions["on an outline"] & ~regions["eyeballs"]
     for name in (

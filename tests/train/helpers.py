@@ -55,10 +55,10 @@ class TargetTextureGuidance:
         self.prompts.append(prompt)
         self.azimuths.append(context.azimuth)
         tr = self.trainer
-        head = tr.avatar.head
+        head = tr.recipe.avatar.head
         with torch.no_grad():
-            vertices = tr.avatar.vertices(context.expression, context.pose)
-            feats = tr.renderer.features(
+            vertices = tr.recipe.avatar.vertices(context.expression, context.pose)
+            feats = tr.recipe.renderer.features(
                 vertices, head.faces, head.uv_coords, head.uv_faces, self.target, context.camera
             )
             target = (
@@ -139,27 +139,29 @@ class TargetMeshSegmenter:
             with torch.no_grad():
                 views = [
                     torch.nn.functional.interpolate(
-                        tr.renderer.silhouette(
-                            self.target[None], tr.avatar.head.faces, tr._mask_cameras[k]
+                        tr.recipe.renderer.silhouette(
+                            self.target[None],
+                            tr.recipe.avatar.head.faces,
+                            tr.recipe.masks.cameras[k],
                         ),
                         size=(size, size),
                         mode="bilinear",
                         align_corners=False,
                     )[0, 0]
-                    for k in range(len(tr.mask_azimuths))
+                    for k in range(len(tr.recipe.mask_azimuths))
                 ]
             return torch.stack(views), torch.ones(len(images), dtype=torch.bool)
-        cam = tr.renderer.camera(tr.mask_azimuths, 0.0)
-        target = self.target[None].expand(len(tr.mask_azimuths), -1, -1)
+        cam = tr.recipe.renderer.camera(tr.recipe.mask_azimuths, 0.0)
+        target = self.target[None].expand(len(tr.recipe.mask_azimuths), -1, -1)
         size = images.shape[-1]
         if self.soft:
             with torch.no_grad():
-                soft = tr.renderer.silhouette(target, tr.avatar.head.faces, cam)
+                soft = tr.recipe.renderer.silhouette(target, tr.recipe.avatar.head.faces, cam)
             up = torch.nn.functional.interpolate(
                 soft, size=(size, size), mode="bilinear", align_corners=False
             )
             return up[:, 0] > 0.5, torch.ones(len(images), dtype=torch.bool)
-        frags = tr.renderer.rasterize(target, tr.avatar.head.faces, cam, size=size)
+        frags = tr.recipe.renderer.rasterize(target, tr.recipe.avatar.head.faces, cam, size=size)
         return frags.mask, torch.ones(len(images), dtype=torch.bool)
 
 

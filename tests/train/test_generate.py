@@ -128,16 +128,16 @@ def test_resumed_run_ends_where_the_uninterrupted_one_does(
     saved = torch.load(interrupted.checkpoint_path, weights_only=True)
     if sets:  # the pooled backgrounds were drawn once, before the interruption, and are resumed
         assert saved["pool_draw"]["square"].shape == (6,)
-    if interrupted.state.budgets:  # and the budgets as sized
-        assert saved["budgets"] == {n: b.pairs for n, b in interrupted.state.budgets.items()}
+    if interrupted.recipe.state.budgets:  # and the budgets as sized
+        assert saved["budgets"] == {n: b.pairs for n, b in interrupted.recipe.state.budgets.items()}
     resumed = _trainer(tmp_path, "b", tiny_guidance, **sets)
     resumed.run(resume=True)
     assert (
-        resumed.state.notes[-1] == "resumed at iteration 11"
-        or "resumed at iteration 11" in resumed.state.notes
+        resumed.recipe.state.notes[-1] == "resumed at iteration 11"
+        or "resumed at iteration 11" in resumed.recipe.state.notes
     )
     for (name, p), q in zip(
-        straight.avatar.state_dict().items(), resumed.avatar.state_dict().values()
+        straight.recipe.avatar.state_dict().items(), resumed.recipe.avatar.state_dict().values()
     ):
         assert torch.equal(p, q), name
     a, b = read_bundle(tmp_path / "a"), read_bundle(tmp_path / "b")
@@ -184,9 +184,9 @@ def test_a_stop_inside_an_iteration_abandons_it_and_the_resumed_run_ends_where_t
     assert saved["iteration"] == 13
     resumed = _trainer(tmp_path, "b", tiny_guidance, **sets)
     resumed.run(resume=True)
-    assert "resumed at iteration 13" in resumed.state.notes
+    assert "resumed at iteration 13" in resumed.recipe.state.notes
     for (name, p), q in zip(
-        straight.avatar.state_dict().items(), resumed.avatar.state_dict().values()
+        straight.recipe.avatar.state_dict().items(), resumed.recipe.avatar.state_dict().values()
     ):
         assert torch.equal(p, q), name
     assert np.array_equal(
@@ -216,10 +216,10 @@ def test_nan_rolls_back_lowers_the_learning_rate_and_writes_a_finite_bundle(
 ):
     trainer = Trainer(smoke_config(tmp_path), tmp_path / "nan", guidance=_NaNOnce(tiny_guidance))
     events = []
-    trainer.progress = events.append
+    trainer.recipe.progress = events.append
     trainer.run()
-    assert trainer.state.rollbacks == 1 and trainer.state.lr_scale == 0.5
-    assert trainer.texture_optim.param_groups[0]["lr"] == pytest.approx(0.5 * 8e-3)
+    assert trainer.recipe.state.rollbacks == 1 and trainer.recipe.state.lr_scale == 0.5
+    assert trainer.recipe.texture_optim.param_groups[0]["lr"] == pytest.approx(0.5 * 8e-3)
     assert any(e.get("event") == "rollback" and e["iteration"] == 4 for e in events)
     bundle = read_bundle(tmp_path / "nan")
     assert any("rolled back" in n for n in bundle.meta["notes"])
@@ -230,8 +230,8 @@ def test_bundle_articulation_matches_the_optimiser_and_smplx(tmp_path, tiny_guid
 
     trainer = _trainer(tmp_path, "rig", tiny_guidance)
     with torch.no_grad():  # move the geometry away from the template so the check means something
-        trainer.avatar.beta.normal_(0, 1)
-        trainer.avatar.features.normal_(0, 0.5)
+        trainer.recipe.avatar.beta.normal_(0, 1)
+        trainer.recipe.avatar.features.normal_(0, 0.5)
     bundle_dir = trainer.write_bundle()
     avatar = load_avatar(bundle_dir)
     rng = np.random.default_rng(0)
@@ -240,7 +240,7 @@ def test_bundle_articulation_matches_the_optimiser_and_smplx(tmp_path, tiny_guid
     pose = rng.normal(size=(4, 5, 3)) * 0.4
     with torch.no_grad():
         ours = (
-            trainer.avatar.vertices(
+            trainer.recipe.avatar.vertices(
                 torch.as_tensor(expression, dtype=torch.float32),
                 torch.as_tensor(pose, dtype=torch.float32),
             )
@@ -320,12 +320,12 @@ def test_a_nan_between_checks_is_caught_at_the_next_check_and_rolled_back(tmp_pa
         guidance=_NaNOnce(tiny_guidance),
     )
     events = []
-    trainer.progress = events.append
+    trainer.recipe.progress = events.append
     trainer.run()
-    assert trainer.state.rollbacks == 1 and trainer.state.lr_scale == 0.5
+    assert trainer.recipe.state.rollbacks == 1 and trainer.recipe.state.lr_scale == 0.5
     assert [e["iteration"] for e in events if e.get("event") == "rollback"] == [7]
-    assert all(torch.isfinite(p).all() for p in trainer.avatar.parameters())
-    assert all(math.isfinite(v) for h in trainer.state.history for v in h.values())
+    assert all(torch.isfinite(p).all() for p in trainer.recipe.avatar.parameters())
+    assert all(math.isfinite(v) for h in trainer.recipe.state.history for v in h.values())
     assert np.isfinite(read_bundle(tmp_path / "nan4").texture_latent).all()
 
 
@@ -337,25 +337,30 @@ def test_an_overflowed_rasteriser_budget_is_grown_and_its_iterations_redone(
         tmp_path / "grow",
         guidance=tiny_guidance,
     )
-    _, good = trainer.check_finite(trainer.step())
-    assert good and trainer.state.budgets["render"].pairs is not None
-    checked = {k: v.clone() for k, v in trainer.avatar.state_dict().items()}
-    redo_from = trainer.state.generator.get_state()
-    render = trainer.state.budgets["render"]
+    _, good = trainer.guard.check(trainer.recipe.step())
+    assert good and trainer.recipe.state.budgets["render"].pairs is not None
+    checked = {k: v.clone() for k, v in trainer.recipe.avatar.state_dict().items()}
+    redo_from = trainer.recipe.state.generator.get_state()
+    render = trainer.recipe.state.budgets["render"]
     render.pairs = 1000  # far fewer pairs than a 128 px render needs
-    trainer.step()
-    _, good = trainer.check_finite(trainer.step())
+    trainer.recipe.step()
+    _, good = trainer.guard.check(trainer.recipe.step())
     assert not good and render.pairs > 1000
-    for name, value in trainer.avatar.state_dict().items():  # the short renders' updates are gone
+    for (
+        name,
+        value,
+    ) in trainer.recipe.avatar.state_dict().items():  # the short renders' updates are gone
         assert torch.equal(value, checked[name]), name
-    assert trainer.state.iteration == 1 and torch.equal(
-        trainer.state.generator.get_state(), redo_from
+    assert trainer.recipe.state.iteration == 1 and torch.equal(
+        trainer.recipe.state.generator.get_state(), redo_from
     )  # to be redone
-    assert trainer.state.rollbacks == 0 and trainer.state.lr_scale == 1.0  # not a numerical failure
-    assert sum("grew it to" in n for n in trainer.state.notes) == 1
+    assert (
+        trainer.recipe.state.rollbacks == 0 and trainer.recipe.state.lr_scale == 1.0
+    )  # not a numerical failure
+    assert sum("grew it to" in n for n in trainer.recipe.state.notes) == 1
     trainer.run()
     assert (
-        sum("grew it to" in n for n in trainer.state.notes) == 1
+        sum("grew it to" in n for n in trainer.recipe.state.notes) == 1
     )  # grown once, enough for the rest
     assert read_bundle(tmp_path / "grow").meta["counts"]["iterations"] == 24
 
@@ -493,7 +498,10 @@ def test_a_checkpoint_from_before_issue_26_resumes_with_the_point_box_prompt(
         _trainer(tmp_path, "old", tiny_guidance, **sets).run(resume=True)
     resumed = _trainer(tmp_path, "old", tiny_guidance, **sets, **_BEFORE_ISSUE_26)
     resumed.run(resume=True)
-    assert resumed.state.iteration == 24 and resumed.state.mask_background_rejections == 0
+    assert (
+        resumed.recipe.state.iteration == 24
+        and resumed.recipe.state.mask_background_rejections == 0
+    )
     assert read_bundle(tmp_path / "old").meta["counts"]["iterations"] == 24
 
 
@@ -521,13 +529,13 @@ def test_a_non_finite_unet_output_is_rolled_back_and_counted(tmp_path, offline_m
     guidance.predictor = _NaNUNetOnce(guidance.predictor)
     trainer = Trainer(smoke_config(tmp_path), tmp_path / "unet-nan", guidance=guidance)
     events = []
-    trainer.progress = events.append
+    trainer.recipe.progress = events.append
     trainer.run()
     # not a silent zero gradient: the step is rolled back and the rates lowered
     assert (
-        trainer.state.rollbacks == 1
-        and trainer.state.lr_scale == 0.5
-        and trainer.state.guidance_nonfinite == 1
+        trainer.recipe.state.rollbacks == 1
+        and trainer.recipe.state.lr_scale == 0.5
+        and trainer.recipe.state.guidance_nonfinite == 1
     )
     progress = [e for e in events if e.get("event") == "progress"]
     assert [e["guidance_nonfinite"] for e in progress][3:5] == [
@@ -538,13 +546,13 @@ def test_a_non_finite_unet_output_is_rolled_back_and_counted(tmp_path, offline_m
     # background segmenter's whole-frame masks are rejected as implausible and counted too)
     assert (
         progress[-1]["rollbacks"] == 1
-        and progress[-1]["mask_fallbacks"] == trainer.state.mask_fallbacks
+        and progress[-1]["mask_fallbacks"] == trainer.recipe.state.mask_fallbacks
     )
     meta = read_bundle(tmp_path / "unet-nan").meta
     assert meta["stability"] == {
         "rollbacks": 1,
         "guidance_nonfinite": 1,
-        "mask_fallbacks": trainer.state.mask_fallbacks,
+        "mask_fallbacks": trainer.recipe.state.mask_fallbacks,
         "mask_background_rejections": 0,
     }  # the background segmenter has no such guard
     assert any("non-finite SDS gradient" in n for n in meta["notes"])
@@ -570,7 +578,7 @@ def test_a_smoke_run_with_the_quality_presets_distillation_and_views(tmp_path, o
     )
     assert config.guidance.method == "nfsd" and config.guidance.guidance_scale == 7.5
     trainer = Trainer(config, tmp_path / "quality")
-    guidance = trainer.guidance
+    guidance = trainer.recipe.guidance
     assert isinstance(guidance, StableDiffusionGuidance)
     encoded = []
     encode = guidance._encode_text

@@ -106,9 +106,9 @@ def crown_growth(trainer: Trainer, peak: float, smoothing: int = 30):
     smooth falloff to the face and neck), ``s`` a smoothstep of the height from the top of
     the face (0.45 eye distances above the eyes, where the derived scalp begins) to the top
     of the head."""
-    head = trainer.template.head
+    head = trainer.recipe.template.head
     with torch.no_grad():
-        v = trainer.avatar.vertices()[0].double().numpy()
+        v = trainer.recipe.avatar.vertices()[0].double().numpy()
     eyes = head.regions["eyeballs"]
     faces = head.faces[~eyes[head.faces].any(1)]
     L = uniform_laplacian(faces, len(v))
@@ -130,29 +130,31 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
 def silhouette_iou(trainer: Trainer, target: torch.Tensor) -> float:
     """IoU of the avatar's soft silhouette at 0.5 (as the loss sees it, at its size) with the
     target's hard silhouette, over the reference views."""
-    head, n = trainer.avatar.head, len(trainer.mask_azimuths)
+    head, n = trainer.recipe.avatar.head, len(trainer.recipe.mask_azimuths)
     with torch.no_grad():
-        cam = trainer.renderer.camera(trainer.mask_azimuths)
+        cam = trainer.recipe.renderer.camera(trainer.recipe.mask_azimuths)
         ours = (
-            trainer.renderer.silhouette(
-                trainer.avatar.vertices().expand(n, -1, -1), head.faces, cam
+            trainer.recipe.renderer.silhouette(
+                trainer.recipe.avatar.vertices().expand(n, -1, -1), head.faces, cam
             )[:, 0]
             > 0.5
         )
         size = trainer.config.render.silhouette_pixels
-        ref = trainer.renderer.rasterize(target[None].expand(n, -1, -1), head.faces, cam, size).mask
+        ref = trainer.recipe.renderer.rasterize(
+            target[None].expand(n, -1, -1), head.faces, cam, size
+        ).mask
     return float((ours & ref).sum() / (ours | ref).sum())
 
 
 def optimise(trainer: Trainer, target: torch.Tensor, **segmenter) -> tuple[float, float, float]:
-    trainer._segmenter = TargetMeshSegmenter(trainer, target, **segmenter)
-    texture = trainer.avatar.texture.detach().clone()
+    trainer.recipe._segmenter = TargetMeshSegmenter(trainer, target, **segmenter)
+    texture = trainer.recipe.avatar.texture.detach().clone()
     before = silhouette_iou(trainer, target)
     start = time.perf_counter()
     for _ in range(ITERATIONS):
-        trainer.step()
+        trainer.recipe.step()
     seconds = time.perf_counter() - start
-    assert torch.equal(texture, trainer.avatar.texture)  # no SDS: only the geometry moved
+    assert torch.equal(texture, trainer.recipe.avatar.texture)  # no SDS: only the geometry moved
     return before, silhouette_iou(trainer, target), seconds
 
 
@@ -182,12 +184,13 @@ def growth(
     vertices (target growth >= half the peak; ``seen``: those the reference views see) as a
     fraction of the target's mean growth there."""
     with torch.no_grad():
-        moved = trainer.avatar.vertices()[0] - start
+        moved = trainer.recipe.avatar.vertices()[0] - start
     grown = h >= 0.5 * peak
     normals = torch.as_tensor(
-        vertex_normals(target.double().numpy(), trainer.template.head.faces), dtype=torch.float32
+        vertex_normals(target.double().numpy(), trainer.recipe.template.head.faces),
+        dtype=torch.float32,
     )
-    seen = grown & seen_by_the_views(normals, trainer.mask_azimuths)
+    seen = grown & seen_by_the_views(normals, trainer.recipe.mask_azimuths)
     outward = (moved * directions).sum(1)
     fraction = {
         name: float(outward[m].mean() / h[m].mean())
@@ -204,7 +207,7 @@ def test_the_scalp_grows_into_a_hat_at_the_papers_weights(
     the 3 cm hat, issue 26: the hat tests at both settings)."""
     trainer = geometry_trainer(tmp_path, real_flame_file, silhouette_size)
     with torch.no_grad():
-        start = trainer.avatar.vertices()[0].clone()
+        start = trainer.recipe.avatar.vertices()[0].clone()
     h, directions = crown_growth(trainer, peak)
     target = start + h[:, None] * directions
     before, after, seconds = optimise(trainer, target)
@@ -279,18 +282,20 @@ def null_run(
     }
     trainer = geometry_trainer(tmp_path, flame_file, silhouette_size, **settings)
     with torch.no_grad():
-        start = trainer.avatar.vertices()[0].clone()
-    trainer._segmenter = TargetMeshSegmenter(
+        start = trainer.recipe.avatar.vertices()[0].clone()
+    trainer.recipe._segmenter = TargetMeshSegmenter(
         trainer, start, as_the_loss_sees_it=soft_masks, soft_values=soft_values
     )
     before = silhouette_iou(trainer, start)
     began = time.perf_counter()
     for _ in range(iterations):
-        trainer.step()
+        trainer.recipe.step()
     seconds = time.perf_counter() - began
     with torch.no_grad():
-        end = trainer.avatar.vertices()[0].clone()
-    surface = trimesh.Trimesh(start.double().numpy(), trainer.template.head.faces, process=False)
+        end = trainer.recipe.avatar.vertices()[0].clone()
+    surface = trimesh.Trimesh(
+        start.double().numpy(), trainer.recipe.template.head.faces, process=False
+    )
     _, distance, _ = trimesh.proximity.closest_point(surface, end.double().numpy())
     return NullRun(trainer, start, end, distance, (before, silhouette_iou(trainer, start)), seconds)
 
@@ -311,11 +316,11 @@ def test_lseg_does_not_move_a_surface_whose_reference_is_its_own_soft_silhouette
 
 def _hard_outlines(trainer: Trainer, vertices: torch.Tensor, size: int) -> np.ndarray:
     """``(N, size, size)`` bool: the mesh's hard silhouettes at the mask views."""
-    n = len(trainer.mask_azimuths)
-    cam = trainer.renderer.camera(trainer.mask_azimuths)
+    n = len(trainer.recipe.mask_azimuths)
+    cam = trainer.recipe.renderer.camera(trainer.recipe.mask_azimuths)
     with torch.no_grad():
-        frags = trainer.renderer.rasterize(
-            vertices[None].expand(n, -1, -1), trainer.avatar.head.faces, cam, size
+        frags = trainer.recipe.renderer.rasterize(
+            vertices[None].expand(n, -1, -1), trainer.recipe.avatar.head.faces, cam, size
         )
     return frags.mask.cpu().numpy()
 
@@ -405,13 +410,13 @@ def test_a_real_mask_difference_moves_the_surface_far_more_than_the_null_drift(
         **{**L_SEG_ALONE, "schedule.iterations": NULL_ITERATIONS, "run.log_every": NULL_ITERATIONS},
     )
     with torch.no_grad():
-        start = trainer.avatar.vertices()[0].clone()
+        start = trainer.recipe.avatar.vertices()[0].clone()
     h, directions = crown_growth(trainer, 0.03)
-    trainer._segmenter = TargetMeshSegmenter(trainer, start + h[:, None] * directions)
+    trainer.recipe._segmenter = TargetMeshSegmenter(trainer, start + h[:, None] * directions)
     for _ in range(NULL_ITERATIONS):
-        trainer.step()
+        trainer.recipe.step()
     with torch.no_grad():
-        moved = trainer.avatar.vertices()[0] - start
+        moved = trainer.recipe.avatar.vertices()[0] - start
     grown = (h >= 0.015).numpy()
     null = null_runs[size]
     signal = float((moved * directions).sum(1)[grown].mean())

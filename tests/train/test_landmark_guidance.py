@@ -50,14 +50,14 @@ def trainer(tmp_path_factory, real_flame, offline_models):
 
 def test_the_annotation_lies_on_the_rendered_head(trainer):
     """The conditioning image's contours fall inside the head's silhouette of the same view."""
-    draw = trainer.draw(0, False)
-    scene = trainer.upload(draw)
-    _, context = trainer.render_latents(scene)
+    draw = trainer.recipe.draw(0, False)
+    scene = trainer.recipe.upload(draw)
+    _, context = trainer.recipe.views.render(scene)
     with torch.no_grad():
-        vertices = trainer.avatar.vertices(scene.expression, scene.pose)
+        vertices = trainer.recipe.avatar.vertices(scene.expression, scene.pose)
         size = 8 * trainer.config.render.latent_size
-        mask = trainer.renderer.rasterize(
-            vertices, trainer.avatar.head.faces, scene.camera, size=size
+        mask = trainer.recipe.renderer.rasterize(
+            vertices, trainer.recipe.avatar.head.faces, scene.camera, size=size
         ).mask
     drawn = context.control.sum(1) > 0
     assert drawn.any() and (drawn & ~mask).sum() <= 0.02 * drawn.sum()
@@ -67,7 +67,7 @@ def test_each_iteration_conditions_the_unet_on_the_rendered_meshs_landmarks(
     trainer, offline_models
 ):
     seen = []
-    predictor = trainer.guidance.predictor
+    predictor = trainer.recipe.guidance.predictor
     set_control = predictor.set_control
     predictor.set_control = lambda image: (seen.append(image.clone()), set_control(image))[1]
     bundle = trainer.run()

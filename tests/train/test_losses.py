@@ -100,18 +100,20 @@ def test_the_anchor_is_opt_in_and_costs_the_eyes_centre_shift(tmp_path, tiny_gui
     with pytest.raises(ValueError, match="loss.anchor must be 0 or a positive weight"):
         build_config("x", "smoke", overrides={"loss.anchor": -1.0})
     plain = Trainer(smoke_config(tmp_path), tmp_path / "a", guidance=tiny_guidance)
-    assert "anchor" not in plain.geometry_losses(0, 1)
+    assert "anchor" not in plain.recipe.geometry_losses(0, 1)
     trainer = Trainer(
         smoke_config(tmp_path, **{"loss.anchor": 1e5}), tmp_path / "b", guidance=tiny_guidance
     )
-    eyes = trainer.template.head.regions["eyeballs"]
-    index, centre = trainer._anchor
+    eyes = trainer.recipe.template.head.regions["eyeballs"]
+    index, centre = trainer.recipe.objective.anchor
     assert eyes.sum() == len(index) > 0
     with torch.no_grad():
-        rest = trainer.avatar.vertices()[0]
+        rest = trainer.recipe.avatar.vertices()[0]
     start = float((rest[index].mean(0) - centre).square().sum())
-    losses = trainer.geometry_losses(0, 1)
+    losses = trainer.recipe.geometry_losses(0, 1)
     assert float(losses["anchor"]) == pytest.approx(start, rel=1e-5, abs=1e-12)
     # eyes 1 cm above where the anchor holds them: L_anchor is (1 cm)^2, and 1e5 x that is 10
-    trainer._anchor = (index, rest[index].mean(0) - torch.tensor([0.0, 0.01, 0.0]))
-    assert 1e5 * float(trainer.geometry_losses(0, 1)["anchor"]) == pytest.approx(10.0, rel=1e-4)
+    trainer.recipe.objective.anchor = (index, rest[index].mean(0) - torch.tensor([0.0, 0.01, 0.0]))
+    assert 1e5 * float(trainer.recipe.geometry_losses(0, 1)["anchor"]) == pytest.approx(
+        10.0, rel=1e-4
+    )

@@ -14,7 +14,7 @@ import json
 import pytest
 import torch
 
-import optimizer.train.loop as loop
+import optimizer.train.reference_masks as reference_masks
 from diffhead_formats.protocol import NOTE
 from optimizer.train.loop import Trainer
 from tests.train.helpers import smoke_config
@@ -35,23 +35,23 @@ def test_every_mask_view_and_refresh_uses_the_one_configured_background(
     tmp_path, tiny_guidance, monkeypatch
 ):
     seen = []
-    real = loop.decoded_views
+    real = reference_masks.decoded_views
 
     def recording(avatar, renderer, decode, to_latent, azimuths, background, *args):
         seen.append(background.clone())
         return real(avatar, renderer, decode, to_latent, azimuths, background, *args)
 
-    monkeypatch.setattr(loop, "decoded_views", recording)
+    monkeypatch.setattr(reference_masks, "decoded_views", recording)
     config = smoke_config(tmp_path, **{"run.mask_background": [0.1, 0.8, 0.8]})
     trainer = Trainer(config, tmp_path / "a", guidance=tiny_guidance)
-    generator_state = trainer.state.generator.get_state()
-    trainer.refresh_masks()
-    trainer.refresh_masks()
+    generator_state = trainer.recipe.state.generator.get_state()
+    trainer.recipe.masks.refresh()
+    trainer.recipe.masks.refresh()
     assert len(seen) == 2 and all(b.shape[0] == config.run.mask_views for b in seen)
     expected = torch.tensor([0.1, 0.8, 0.8])[None, :, None, None].expand_as(seen[0])
     assert all(torch.equal(b, expected) for b in seen)
     # no random draw for it: the training's random stream is not touched by a refresh
-    assert torch.equal(trainer.state.generator.get_state(), generator_state)
+    assert torch.equal(trainer.recipe.state.generator.get_state(), generator_state)
 
 
 def test_the_paper_preset_renders_its_masks_over_grey():
@@ -75,7 +75,7 @@ def test_a_refresh_where_most_views_fall_back_warns_on_the_progress_line_and_in_
     trainer = Trainer(
         smoke_config(tmp_path), tmp_path / "a", guidance=tiny_guidance, progress=events.append
     )
-    trainer._segmenter = WholeFrameSegmenter()
+    trainer.recipe._segmenter = WholeFrameSegmenter()
     bundle = trainer.run()
     notes = [e["message"] for e in events if e.get("event") == NOTE]
     warnings = [n for n in notes if n.startswith("warning:")]

@@ -31,17 +31,17 @@ def _texture_oracle(tmp_path, name, iterations, render_size, latent_size, **guid
     target = torch.nn.functional.interpolate(
         torch.randn(1, 4, 8, 8, generator=g), size=64, mode="bilinear", align_corners=False
     )
-    trainer._guidance = TargetTextureGuidance(trainer, target, **guidance)
-    head = trainer.avatar.head
+    trainer.recipe._guidance = TargetTextureGuidance(trainer, target, **guidance)
+    head = trainer.recipe.avatar.head
 
     def render_psnr():
         with torch.no_grad():
-            cam = trainer.renderer.camera([-25.0, -5.0, 10.0, 28.0])
-            v = trainer.avatar.vertices().expand(4, -1, -1)
-            ours = trainer.renderer.features(
-                v, head.faces, head.uv_coords, head.uv_faces, trainer.avatar.texture, cam
+            cam = trainer.recipe.renderer.camera([-25.0, -5.0, 10.0, 28.0])
+            v = trainer.recipe.avatar.vertices().expand(4, -1, -1)
+            ours = trainer.recipe.renderer.features(
+                v, head.faces, head.uv_coords, head.uv_faces, trainer.recipe.avatar.texture, cam
             )
-            ref = trainer.renderer.features(
+            ref = trainer.recipe.renderer.features(
                 v, head.faces, head.uv_coords, head.uv_faces, target, cam
             )
             covered = ref.alpha > 0.99
@@ -58,7 +58,7 @@ def test_texture_converges_to_the_target(tmp_path):
     trainer, _, render_psnr = _texture_oracle(tmp_path, "tex", 200, 256, 32)
     before = render_psnr()
     for _ in range(200):
-        trainer.step()
+        trainer.recipe.step()
     after = render_psnr()
     print(
         f"render PSNR of the latent texture against the target: {before:.1f} dB before, {after:.1f} dB after"
@@ -78,7 +78,7 @@ def test_texture_converges_to_the_target_with_csd_and_nfsd(tmp_path, method, sca
     )
     before = render_psnr()
     for _ in range(200):
-        trainer.step()
+        trainer.recipe.step()
     after = render_psnr()
     print(
         f"{method}: render PSNR of the latent texture against the target: {before:.1f} dB before, {after:.1f} dB after"
@@ -89,7 +89,7 @@ def test_texture_converges_to_the_target_with_csd_and_nfsd(tmp_path, method, sca
 def _texels_seen(trainer, azimuths, elevations):
     """``(S, S)`` bool: the latent-texture texels whose values reach the renders of the given
     views (neutral head): those whose gradient of the rendered features' sum is not zero."""
-    av, head, renderer = trainer.avatar, trainer.avatar.head, trainer.renderer
+    av, head, renderer = trainer.recipe.avatar, trainer.recipe.avatar.head, trainer.recipe.renderer
     texture = av.texture.detach().clone().requires_grad_(True)
     views = [(a, e) for e in elevations for a in azimuths]
     cam = renderer.camera([a for a, _ in views], [e for _, e in views])
@@ -128,23 +128,23 @@ def test_full_circle_training_reaches_every_texel_the_bake_sees(tmp_path, mode):
         torch.randn(1, 4, 8, 8, generator=g), size=64, mode="bilinear", align_corners=False
     )
     guidance = TargetTextureGuidance(trainer, target)
-    trainer._guidance = guidance
-    assert trainer.training_prompts() == [
+    trainer.recipe._guidance = guidance
+    assert trainer.recipe.training_prompts() == [
         "a zombie, front view",
         "a zombie, side view",
         "a zombie, back view",
     ]
     # the reference mask views follow the training azimuths (smoke: 5 views)
-    assert trainer.mask_azimuths == (
+    assert trainer.recipe.mask_azimuths == (
         [-180.0, -108.0, -36.0, 36.0, 108.0] if mode == "full" else [-30.0, -15.0, 0.0, 15.0, 30.0]
     )
     seen = _texels_seen(trainer, config.run.bake_azimuths, config.run.bake_elevations)
-    initial = trainer.avatar.texture.detach().clone()
+    initial = trainer.recipe.avatar.texture.detach().clone()
     touched = torch.zeros_like(seen)
     for _ in range(200):
-        trainer.step()
-        touched |= trainer.avatar.texture.grad.abs().sum(1)[0] > 0
-    texture = trainer.avatar.texture.detach()
+        trainer.recipe.step()
+        touched |= trainer.recipe.avatar.texture.grad.abs().sum(1)[0] > 0
+    texture = trainer.recipe.avatar.texture.detach()
     at_initial = (texture == initial).all(1)[0]
     # each view was asked for with its own suffix
     assert all(
@@ -152,15 +152,15 @@ def test_full_circle_training_reaches_every_texel_the_bake_sees(tmp_path, mode):
         for p, az in zip(guidance.prompts, guidance.azimuths)
     )
     suffixes = {p[0].rsplit(",", 1)[1] for p in guidance.prompts}
-    head = trainer.avatar.head
+    head = trainer.recipe.avatar.head
     with torch.no_grad():  # the turntable's back view
-        back = trainer.renderer.features(
-            trainer.avatar.vertices(),
+        back = trainer.recipe.renderer.features(
+            trainer.recipe.avatar.vertices(),
             head.faces,
             head.uv_coords,
             head.uv_faces,
             texture,
-            trainer.renderer.camera([180.0]),
+            trainer.recipe.renderer.camera([180.0]),
         )
         inside = back.alpha[0, 0] > 0.99
         variance = float(back.image[0][:, inside].var(1).mean())
@@ -199,42 +199,42 @@ def test_silhouette_converges_to_a_known_deformed_head(tmp_path, tiny_guidance):
         5000,
     )
     trainer = Trainer(config, tmp_path / "geo", guidance=tiny_guidance)
-    base = trainer.avatar.head.v_template
+    base = trainer.recipe.avatar.head.v_template
     centre = base.mean(0)
     target = centre + (base - centre) * torch.tensor(
         [0.92, 1.08, 1.0]
     )  # narrower and taller than the template
-    trainer._segmenter = TargetMeshSegmenter(trainer, target)
-    head = trainer.avatar.head
+    trainer.recipe._segmenter = TargetMeshSegmenter(trainer, target)
+    head = trainer.recipe.avatar.head
 
     def iou():
         with torch.no_grad():
-            cam = trainer.renderer.camera(trainer.mask_azimuths)
-            n = len(trainer.mask_azimuths)
+            cam = trainer.recipe.renderer.camera(trainer.recipe.mask_azimuths)
+            n = len(trainer.recipe.mask_azimuths)
             # the avatar's silhouette as the loss sees it: the soft silhouette at the loss's
             # size (its sigma), upsampled as the loss upsamples it, at 0.5
-            soft = trainer.renderer.silhouette(
-                trainer.avatar.vertices().expand(n, -1, -1), head.faces, cam
+            soft = trainer.recipe.renderer.silhouette(
+                trainer.recipe.avatar.vertices().expand(n, -1, -1), head.faces, cam
             )
             up = torch.nn.functional.interpolate(
                 soft, size=(128, 128), mode="bilinear", align_corners=False
             )
             ours = up[:, 0] > 0.5
-            ref = trainer.renderer.rasterize(
+            ref = trainer.recipe.renderer.rasterize(
                 target[None].expand(n, -1, -1), head.faces, cam, 128
             ).mask
             return float((ours & ref).sum() / (ours | ref).sum())
 
     before = iou()
     for _ in range(100):
-        trainer.step()
+        trainer.recipe.step()
     after = iou()
     print(f"silhouette IoU with the target head: {before:.3f} before, {after:.3f} after")
     assert after >= 0.95 and after > before
 
 
 def _geometry_state(trainer):
-    return [p.detach().clone() for p in trainer.avatar.geometry_parameters()]
+    return [p.detach().clone() for p in trainer.recipe.avatar.geometry_parameters()]
 
 
 def _changed(a, b):
@@ -245,10 +245,10 @@ def test_each_ablation_switches_off_exactly_its_part(tmp_path, tiny_guidance):
     def run(name, **sets):
         trainer = Trainer(smoke_config(tmp_path, **sets), tmp_path / name, guidance=tiny_guidance)
         start = _geometry_state(trainer)
-        texture = trainer.avatar.texture.detach().clone()
-        records = [trainer.step() for _ in range(3)]
+        texture = trainer.recipe.avatar.texture.detach().clone()
+        records = [trainer.recipe.step() for _ in range(3)]
         early = _geometry_state(trainer)
-        records += [trainer.step() for _ in range(9)]
+        records += [trainer.recipe.step() for _ in range(9)]
         return trainer, start, early, texture, records
 
     full, start, early, tex0, rec = run("full")
@@ -256,10 +256,12 @@ def test_each_ablation_switches_off_exactly_its_part(tmp_path, tiny_guidance):
         early, _geometry_state(full)
     )  # geometry only after warm-up
     assert rec[0]["alpha"] == 0.0 and any(r["alpha"] < 1 for r in rec[8:])  # shading cue on
-    assert not torch.equal(tex0, full.avatar.texture)
+    assert not torch.equal(tex0, full.recipe.avatar.texture)
 
     seg, start, _, tex0, rec = run("seg", **{"schedule.geometry": False})
-    assert not _changed(start, _geometry_state(seg)) and not torch.equal(tex0, seg.avatar.texture)
+    assert not _changed(start, _geometry_state(seg)) and not torch.equal(
+        tex0, seg.recipe.avatar.texture
+    )
     assert all("seg" not in r for r in rec) and any(r["alpha"] < 1 for r in rec)
 
     sched, start, early, _, rec = run("schedule", **{"schedule.scheduled": False})
