@@ -381,6 +381,10 @@ def _train(config, args: argparse.Namespace) -> int:
 
     run_dir = run_folder(args.out)
     fresh = not run_dir.exists()
+    from . import cpu_threads
+
+    if cpu_threads.chosen:  # how the CPU threads wait, chosen before torch loaded
+        report({"event": NOTE, "message": cpu_threads.chosen})
     try:
         trainer = Trainer(config, args.out, progress=report, overwrite=args.overwrite)
         if args.progress != "json":
@@ -782,6 +786,11 @@ def main(argv: list[str] | None = None) -> int:
     quiet_libraries()
     if argv is None:  # the command line itself (not a caller's in-process use, whose handlers stay)
         stop_like_ctrl_c()
+        if getattr(args, "computes", False) and "torch" not in sys.modules:
+            from . import cpu_threads  # before torch starts its OpenMP
+
+            # said once the work starts (a refusal stays one line): cpu_threads.chosen
+            cpu_threads.chosen = cpu_threads.choose_wait_policy()
     from diffhead_formats.bundle import BundleError
 
     from .guidance.loading import ModelLoadError

@@ -233,7 +233,7 @@ def _add_generate(sub, commands) -> None:
         default="bar",
         help="a progress bar on stderr, or one JSON object per line on stdout",
     )
-    p.set_defaults(func=commands.cmd_generate)
+    p.set_defaults(func=commands.cmd_generate, computes=True)
 
 
 def _add_edit(sub, commands) -> None:
@@ -270,7 +270,7 @@ def _add_edit(sub, commands) -> None:
     )
     p.add_argument("--overwrite", action="store_true", help="as for generate")
     p.add_argument("--progress", choices=("bar", "json"), default="bar")
-    p.set_defaults(func=commands.cmd_edit)
+    p.set_defaults(func=commands.cmd_edit, computes=True)
 
 
 def _add_batch(sub, commands) -> None:
@@ -410,7 +410,7 @@ def _add_render(sub, commands) -> None:
     )
     p.add_argument("--background", type=float, default=1.0, help="background grey level in [0, 1]")
     add_device_option(p)
-    p.set_defaults(func=commands.cmd_render)
+    p.set_defaults(func=commands.cmd_render, computes=True)
 
 
 def _add_evaluate(sub, commands) -> None:
@@ -461,7 +461,7 @@ def _add_evaluate(sub, commands) -> None:
         help="replace existing --json / --markdown files that diffhead did not write (never a folder)",
     )
     add_device_option(p)
-    p.set_defaults(func=commands.cmd_evaluate)
+    p.set_defaults(func=commands.cmd_evaluate, computes=True)
 
 
 def _add_export(sub, commands) -> None:
@@ -754,7 +754,7 @@ def _add_sample_clip(sub, commands) -> None:
 def _add_demo(sub, commands) -> None:
     p = sub.add_parser("demo", help="the end-to-end offline demo")
     p.add_argument("out", nargs="?", default="demo-out")
-    p.set_defaults(func=commands.cmd_demo)
+    p.set_defaults(func=commands.cmd_demo, computes=True)
 
 
 def build_parser(commands=None) -> argparse.ArgumentParser:

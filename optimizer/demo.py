@@ -33,6 +33,10 @@ def run_demo(out: Path) -> int:
     print(
         "      the world's prompts (coloured heads, hats, hair): real avatars need Stable Diffusion, SAM and a GPU"
     )
+    from . import cpu_threads
+
+    if cpu_threads.chosen:  # how the CPU threads wait, chosen before torch loaded
+        print(f"      {cpu_threads.chosen}")
     config = build_config(DEMO_PROMPT, "toy", overrides={"run.device": "cpu"})
     print(
         f"[1] prompt {DEMO_PROMPT!r}, the toy preset ({config.schedule.iterations} iterations, "

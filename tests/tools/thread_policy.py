@@ -3,7 +3,7 @@ competing job (busy loops, one per core), in one run: wall time, the CPU time th
 (user + system, from the child's rusage) and its ratio to the idle 1-thread run's. Prints a
 markdown table (docs/performance.md, "Threads on a busy machine").
 
-    python tests/tools/thread_policy.py [--iterations 120] [--busy 2]
+    python tests/tools/thread_policy.py [--iterations 120] [--busy 2] [--repeats 1] [--loads idle,busy]
 
 Each setting is a fresh ``python -m optimizer generate`` with the environment shown
 (``OMP_NUM_THREADS`` sets torch's intra-op threads at start; ``OMP_WAIT_POLICY=PASSIVE``
@@ -69,10 +69,15 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--iterations", type=int, default=120)
     parser.add_argument("--busy", type=int, default=os.cpu_count() or 2, help="busy loops beside")
+    parser.add_argument("--repeats", type=int, default=1, help="runs of each setting")
+    parser.add_argument("--loads", default="idle,busy", help="idle, busy or both")
+    parser.add_argument("--settings", default=None, help="comma-separated setting indices")
     args = parser.parse_args()
+    chosen = [SETTINGS[int(k)] for k in args.settings.split(",")] if args.settings else SETTINGS
+    loads = {"idle": "idle", "busy": f"beside {args.busy} busy loops"}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for load in ("idle", f"beside {args.busy} busy loops"):
+        for load in [loads[name] for name in args.loads.split(",")]:
             loops = []
             if load != "idle":
                 loops = [
@@ -80,17 +85,19 @@ def main() -> int:
                     for _ in range(args.busy)
                 ]
             try:
-                for k, (name, env) in enumerate(SETTINGS):
-                    out = Path(tmp) / f"{load[:4]}{k}"
-                    wall, cpu = _generate(env, args.iterations, out)
-                    rows.append((load, name, wall, cpu))
-                    print(f"{load}, {name}: {wall:.1f} s wall, {cpu:.1f} s CPU", flush=True)
+                for r in range(args.repeats):
+                    for k, (name, env) in enumerate(chosen):
+                        out = Path(tmp) / f"{load[:4]}{k}_{r}"
+                        wall, cpu = _generate(env, args.iterations, out)
+                        rows.append((load, name, wall, cpu))
+                        print(f"{load}, {name}: {wall:.1f} s wall, {cpu:.1f} s CPU", flush=True)
             finally:
                 for loop in loops:
                     loop.kill()
                     loop.wait()
-    base = next(cpu for load, name, _, cpu in rows if load == "idle" and name == "1 thread")
-    print("\n| Machine | Setting | Wall (s) | CPU (s) | CPU / idle 1 thread |")
+    base = next((cpu for load, name, _, cpu in rows if load == "idle" and name == "1 thread"), None)
+    base = base or rows[0][3]
+    print("\n| Machine | Setting | Wall (s) | CPU (s) | CPU / first idle row |")
     print("|---|---|---:|---:|---:|")
     for load, name, wall, cpu in rows:
         print(f"| {load} | {name} | {wall:.1f} | {cpu:.1f} | {cpu / base:.2f} |")
