@@ -7,9 +7,11 @@ read), :mod:`.file_checks` (the files read back, bpy-free); here, the exporters'
 companion files' names and :func:`export_avatar`, which runs them in order.
 
 - **GLB / FBX**: a copy of the rig that engines drive without Blender's drivers: the mesh with
-  UVs and its texture, one morph target per expression component ``Exp000``..., the pose
-  correctives ``Pose00``... (FLAME's ``posedirs``, one per entry of ``R - I`` of the neck, jaw
-  and eyes), and a skin with the five joints ``root neck jaw left_eye right_eye``. Every joint's
+  UVs and its texture, two morph targets per expression component ``Exp000_pos`` /
+  ``Exp000_neg``... and per pose corrective ``Pose00_pos`` / ``Pose00_neg``... (FLAME's
+  ``posedirs``, one per entry of ``R - I`` of the neck, jaw and eyes), each ``+-S`` times its
+  direction so that every weight lies in [0, 1] (the engines' and Blender's importers' range),
+  and a skin with the five joints ``root neck jaw left_eye right_eye``. Every joint's
   rest rotation is the identity and its rest translation ``J0_j - J0_parent`` (the neutral
   joints), so one rule drives every joint, the root included: rotation = the quaternion of
   FLAME's axis-angle, translation = ``(J0_j - J0_parent) + (I - R_j) dJ_j(expression)``, the
@@ -48,6 +50,7 @@ from pathlib import Path
 
 import bpy
 
+from .diffhead_formats.engine_rig import expression_morph_scales
 from .export_context import acting_on, in_object_mode
 from .file_checks import (
     Expected,
@@ -72,7 +75,7 @@ from .portable_rig import (
     rig_description,
     strip_to_portable_rig,
 )
-from .rig.animation import skin_group_names
+from .rig.animation import get_expression, skin_group_names
 
 __all__ = [
     "FORMATS",
@@ -464,7 +467,10 @@ def export_avatar(
         if fmt == "obj":
             _write_obj(out, mesh_obj)
             return ExportResult(out)
-        description = rig_description(arm_obj)
+        # every morph weight of the file in [0, 1]: the scales reach as far as the animation
+        E = len(get_expression(arm_obj))
+        scales = expression_morph_scales(E, sequence.expression if sequence is not None else None)
+        description = rig_description(arm_obj, scales)
         warning = influence_warning(mesh_obj, fmt, joint_names=skin_group_names(arm_obj))
         _write_rigged(out, fmt, arm_obj, mesh_obj, correctives, sequence, description)
     return ExportResult(out, (warning,) if warning else ())
@@ -488,7 +494,11 @@ def _write_rigged(
             scene.render.fps_base,
         )
         arm, mesh, names = portable_copy(
-            arm_obj, mesh_obj, correctives, bake_transform=fmt == "glb"
+            arm_obj,
+            mesh_obj,
+            correctives,
+            bake_transform=fmt == "glb",
+            expression_scales=description["expression_morph_scales"],
         )
         try:
             # glTF extras take the nested value as it is; FBX custom properties hold text

@@ -18,7 +18,17 @@ import bpy
 import numpy as np
 
 from .diffhead_formats.bundle import axis_angle_to_matrix
-from .diffhead_formats.engine_rig import RIG_DESCRIPTION_VERSION, joint_shifts, pose_feature
+from .diffhead_formats.engine_rig import (
+    NEGATIVE_SUFFIX,
+    POSE_MORPH_SCALE,
+    POSITIVE_SUFFIX,
+    RIG_DESCRIPTION_VERSION,
+    expression_morph_scales,
+    joint_shifts,
+    morph_description,
+    pose_feature,
+    signed_pair_weights,
+)
 from .export_context import set_mode
 from .file_checks import ExportError
 from .names import (
@@ -90,10 +100,11 @@ def _joint_expression_basis(arm_obj, num_expression: int) -> np.ndarray:
     return basis
 
 
-def rig_description(arm_obj) -> dict:
+def rig_description(arm_obj, expression_scales=None) -> dict:
     """The imported rig's :func:`.diffhead_formats.engine_rig.rig_description` (what an export
     carries), from the Blender data: the rest joints are the bones' heads (armature space is
-    FLAME's frame), the basis the joint-shift drivers' coefficients."""
+    FLAME's frame), the basis the joint-shift drivers' coefficients; ``expression_scales``
+    the export's (:func:`~.diffhead_formats.engine_rig.expression_morph_scales`)."""
     if find_rig(arm_obj) is None or EXPRESSION_PROPERTY not in expression_owner(arm_obj):
         raise ExportError(f"{arm_obj.name} is not a diffhead rig (no {EXPRESSION_PROPERTY})")
     try:
@@ -111,6 +122,7 @@ def rig_description(arm_obj) -> dict:
 
     E = len(get_expression(arm_obj))
     rest = np.array([bone.head_local for bone in bones], np.float64)
+    scales = expression_morph_scales(E) if expression_scales is None else expression_scales
     return {
         "version": RIG_DESCRIPTION_VERSION,
         "joints": list(JOINT_NAMES),
@@ -120,8 +132,7 @@ def rig_description(arm_obj) -> dict:
         "joint_expression_basis": [
             float(x) for x in _joint_expression_basis(arm_obj, E).reshape(-1)
         ],
-        "expression_morph_prefix": EXPRESSION_KEY_PREFIX,
-        "pose_morph_prefix": POSE_KEY_PREFIX,
+        **morph_description(EXPRESSION_KEY_PREFIX, POSE_KEY_PREFIX, scales),
         **({"expression_names": names[:E]} if (names := expression_names(arm_obj)) else {}),
     }
 
@@ -207,11 +218,17 @@ def _flame_joint_names(arm_obj) -> None:
 
 
 def strip_to_portable_rig(
-    arm_obj, mesh_obj, correctives: bool = True, bake_transform: bool = False
+    arm_obj,
+    mesh_obj,
+    correctives: bool = True,
+    bake_transform: bool = False,
+    expression_scales=None,
 ) -> None:
     """Turn an imported rig into one without drivers, constraints or helper bones, at the neutral pose.
 
-    The shape keys keep their names and become plain morph targets (value 0); the joints'
+    Each shape key becomes a signed pair of plain morph targets (value 0: ``NAME_pos`` and
+    ``NAME_neg``, ``+-S`` times its direction, :func:`_signed_pairs`; ``expression_scales`` the
+    expression components' ``S``, :data:`POSE_MORPH_SCALE` the correctives'); the joints'
     helper parents and deform children are removed (their rest transforms are the identity, so
     nothing moves), the joints deform the mesh themselves (the vertex groups named after them); the
     joints get tails exactly along FLAME's +Y and roll 0, so that their rest orientation is
@@ -231,20 +248,10 @@ def strip_to_portable_rig(
         # the depsgraph, whose next evaluation then reads freed memory (docs/blender.md, "Scripting the rig");
         # animation_data_clear does tell it
         key.animation_data_clear()
-        scale = float(mesh_obj.get(EXPRESSION_KEY_SCALE_PROPERTY, 1.0))
-        basis = np.zeros(3 * len(mesh_obj.data.vertices), np.float32)
-        key.key_blocks[0].data.foreach_get("co", basis)
         for block in list(key.key_blocks[1:]):
             if not correctives and block.name.startswith(POSE_KEY_PREFIX):
                 mesh_obj.shape_key_remove(block)
-                continue
-            block.value = 0.0
-            if scale != 1.0 and block.name.startswith(
-                EXPRESSION_KEY_PREFIX
-            ):  # a plain morph target again
-                co = np.zeros_like(basis)
-                block.data.foreach_get("co", co)
-                block.data.foreach_set("co", basis + (co - basis) / scale)
+        _signed_pairs(mesh_obj, expression_scales)
     # a skinned mesh must be a root node in glTF (its parent's transform would be ignored)
     world = mesh_obj.matrix_world.copy()
     mesh_obj.parent = None
@@ -298,6 +305,47 @@ def strip_to_portable_rig(
         set_mode(arm_obj, "OBJECT")
 
 
+def _signed_pairs(mesh_obj, expression_scales) -> None:
+    """Replace each ``Exp###`` / ``Pose##`` key by its signed pair ``NAME_pos`` (basis
+    ``+ S d``) and ``NAME_neg`` (basis ``- S d``), ``d`` the key's own direction (the rig's
+    ``Exp`` keys hold ``EXPRESSION_KEY_SCALE_PROPERTY`` times theirs), in the keys' order:
+    every weight an engine sets is then in [0, 1] (``docs/engines.md``, Morph targets)."""
+    key = mesh_obj.data.shape_keys
+    held = float(mesh_obj.get(EXPRESSION_KEY_SCALE_PROPERTY, 1.0))
+    basis = np.zeros(3 * len(mesh_obj.data.vertices), np.float32)
+    key.key_blocks[0].data.foreach_get("co", basis)
+    basis = basis.astype(np.float64)
+    blocks = list(key.key_blocks[1:])
+    if expression_scales is None:  # the static default for every component the keys number
+        numbers = [_number(b.name, EXPRESSION_KEY_PREFIX) for b in blocks]
+        expression_scales = expression_morph_scales(
+            1 + max((n for n in numbers if n is not None), default=-1)
+        )
+    directions, names = [], []
+    for block in blocks:
+        co = np.zeros(len(basis), np.float32)
+        block.data.foreach_get("co", co)
+        k = _number(block.name, EXPRESSION_KEY_PREFIX)
+        if k is not None:
+            directions.append((co - basis) / held * float(expression_scales[k]))
+        else:
+            directions.append((co - basis) * POSE_MORPH_SCALE)
+        names.append(block.name)
+    for block in blocks:  # undriven now (the caller cleared the drivers): removing them is safe
+        mesh_obj.shape_key_remove(block)
+    for name, direction in zip(names, directions):
+        for suffix, sign in ((POSITIVE_SUFFIX, 1.0), (NEGATIVE_SUFFIX, -1.0)):
+            block = mesh_obj.shape_key_add(name=name + suffix, from_mix=False)
+            block.data.foreach_set("co", (basis + sign * direction).astype(np.float32))
+            block.value = 0.0
+
+
+def _number(name: str, prefix: str) -> int | None:
+    """The component ``Exp012`` numbers (12), or None for another name."""
+    rest = name[len(prefix) :]
+    return int(rest) if name.startswith(prefix) and rest.isdigit() else None
+
+
 #: the exported animation's first frame: time 0 in both files (FBX stores frame / fps, and
 #: Blender's glTF exporter slides the range to 0), so that every engine plays the sequence's
 #: first frame at 0 s. Blender's own importers then place it at frame 0 (glTF) and at frame 1
@@ -308,9 +356,11 @@ FIRST_FRAME = 0
 def keyframe_portable_rig(arm_obj, mesh_obj, sequence, description: dict) -> None:
     """Keyframe a FlameSequence on a stripped rig, one frame per sequence frame from frame 0
     (:data:`FIRST_FRAME`: the files' one timeline rule, the sequence's first frame at time 0 in
-    GLB and FBX alike; the caller restores the scene's range): joint rotations (FLAME's axis-angles) and translations (``(I - R) dJ`` over
-    the rest: the bones' frames are FLAME's), ``Exp###`` = the coefficients, ``Pose##`` =
-    vec(R - I). The scene is left at the first frame: the file's default state."""
+    GLB and FBX alike; the caller restores the scene's range): joint rotations (FLAME's
+    axis-angles) and translations (``(I - R) dJ`` over the rest: the bones' frames are
+    FLAME's), the ``Exp###`` pairs' weights from the coefficients and the ``Pose##`` pairs'
+    from vec(R - I), each in [0, 1] (``description``'s scales). The scene is left at the first
+    frame: the file's default state."""
     scene = bpy.context.scene
     if mesh_obj.data.shape_keys is None:  # removed by the user since the import
         raise ExportError(
@@ -318,8 +368,9 @@ def keyframe_portable_rig(arm_obj, mesh_obj, sequence, description: dict) -> Non
             "morph targets (re-import the avatar, or export without the sequence)"
         )
     keys = mesh_obj.data.shape_keys.key_blocks
-    expression_keys = sorted(k.name for k in keys if k.name.startswith(EXPRESSION_KEY_PREFIX))
-    pose_keys = sorted(k.name for k in keys if k.name.startswith(POSE_KEY_PREFIX))
+    pairs = [k.name[: -len(POSITIVE_SUFFIX)] for k in keys if k.name.endswith(POSITIVE_SUFFIX)]
+    expression_keys = sorted(n for n in pairs if n.startswith(EXPRESSION_KEY_PREFIX))
+    pose_keys = sorted(n for n in pairs if n.startswith(POSE_KEY_PREFIX))
     # each key is driven by the coefficient its name numbers, not by its place in the list: a user
     # who deleted some keys must not get the others' weights shifted onto the wrong morph targets
     expected_pose = [pose_key(p) for p in range(len(pose_keys))]
@@ -357,10 +408,22 @@ def keyframe_portable_rig(arm_obj, mesh_obj, sequence, description: dict) -> Non
         pb.rotation_quaternion, pb.location = quaternions[0, j], shifts[0, j]
         pb.keyframe_insert("rotation_quaternion", frame=start)
         pb.keyframe_insert("location", frame=start)
-    values = np.zeros((T, len(expression_keys) + len(pose_keys)))
-    values[:, :E] = expression
-    values[:, len(expression_keys) :] = features[:, : len(pose_keys)]
-    names = expression_keys + pose_keys
+    # the signed pairs' weights, each in [0, 1] (the export's scales: rig_description's)
+    scales = np.asarray(description["expression_morph_scales"], np.float64)[: len(expression_keys)]
+    coefficients = np.zeros((T, len(expression_keys)))
+    coefficients[:, :E] = expression
+    values = np.concatenate(
+        [
+            signed_pair_weights(coefficients, scales),
+            signed_pair_weights(features[:, : len(pose_keys)], POSE_MORPH_SCALE),
+        ],
+        axis=1,
+    )
+    names = [
+        name + suffix
+        for name in expression_keys + pose_keys
+        for suffix in (POSITIVE_SUFFIX, NEGATIVE_SUFFIX)
+    ]
     for k, name in enumerate(names):
         keys[name].value = float(values[0, k])
         keys[name].keyframe_insert("value", frame=start)
@@ -390,10 +453,12 @@ def keyframe_portable_rig(arm_obj, mesh_obj, sequence, description: dict) -> Non
     scene.frame_set(start)
 
 
-def portable_copy(arm_obj, mesh_obj, correctives: bool, bake_transform: bool = False):
-    """Copies of the rig and mesh under the originals' names, stripped for export; the
-    originals are parked under temporary names (Blender gives a taken name a suffix instead)
-    until :func:`_restore` puts everything back."""
+def portable_copy(
+    arm_obj, mesh_obj, correctives: bool, bake_transform: bool = False, expression_scales=None
+):
+    """Copies of the rig and mesh under the originals' names, stripped for export
+    (:func:`strip_to_portable_rig`); the originals are parked under temporary names (Blender
+    gives a taken name a suffix instead) until :func:`_restore` puts everything back."""
     names = [(obj, obj.name, obj.data.name) for obj in (arm_obj, mesh_obj)]
     try:
         for obj, name, data_name in names:
@@ -425,7 +490,7 @@ def portable_copy(arm_obj, mesh_obj, correctives: bool, bake_transform: bool = F
         for modifier in mesh.modifiers:
             if modifier.type == "ARMATURE":
                 modifier.object = arm
-        strip_to_portable_rig(arm, mesh, correctives, bake_transform)
+        strip_to_portable_rig(arm, mesh, correctives, bake_transform, expression_scales)
     except BaseException:  # the user's objects under their own names again, no copies left
         restore(copies, names)
         raise

@@ -186,13 +186,22 @@ class GlbEngine:
         psi[: len(expression)] = expression
         q = axis_angle_quaternion(np.asarray(pose, np.float64).reshape(J, 3))
         R = quaternion_matrix(q)
+        # every signed channel is a pair NAME_pos / NAME_neg of +-S times its direction:
+        # weight = max(+-value / S, 0) (docs/engines.md)
+        assert rig["morph_layout"] == "signed_pairs"
+        positive, negative = rig["morph_suffixes"]
+        scales, pose_scale = rig["expression_morph_scales"], rig["pose_morph_scale"]
         weights = np.zeros(len(self.target_names))
         for k, name in enumerate(self.target_names):
-            if name.startswith(rig["expression_morph_prefix"]):
-                weights[k] = psi[int(name[len(rig["expression_morph_prefix"]) :])]
-            elif name.startswith(rig["pose_morph_prefix"]):
-                p = int(name[len(rig["pose_morph_prefix"]) :])
-                weights[k] = (R[1 + p // 9] - np.eye(3)).reshape(-1)[p % 9]
+            sign = 1.0 if name.endswith(positive) else -1.0
+            channel = name[: -len(positive if sign > 0 else negative)]
+            if channel.startswith(rig["expression_morph_prefix"]):
+                e = int(channel[len(rig["expression_morph_prefix"]) :])
+                value, scale = psi[e], scales[e]
+            else:
+                p = int(channel[len(rig["pose_morph_prefix"]) :])
+                value, scale = (R[1 + p // 9] - np.eye(3)).reshape(-1)[p % 9], pose_scale
+            weights[k] = max(sign * value / scale, 0.0)
         local = {}
         for j, name in enumerate(names):
             dJ = psi @ basis[:, j]

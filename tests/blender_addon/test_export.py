@@ -88,7 +88,10 @@ def _flame_skinning(rig, pose):
 
 def _pose_foreign_rig(bpy, arm, rig, expression, pose, mesh):
     """Pose an armature another importer built (its own bone axes) to FLAME's pose and set
-    the morph weights: Exp### = expression, Pose## = entries of R - I (FLAME's pose feature)."""
+    the morph weights of docs/engines.md: each signed pair ``NAME_pos`` / ``NAME_neg`` at
+    ``max(+-value / S, 0)``, the values ``Exp###`` = expression and ``Pose##`` = entries of
+    ``R - I`` (FLAME's pose feature), ``S`` a static export's 3 and 2: every weight within the
+    [0, 1] Blender's importers give a shape key."""
     from mathutils import Matrix
 
     A, R = _flame_skinning(rig, pose)
@@ -100,11 +103,16 @@ def _pose_foreign_rig(bpy, arm, rig, expression, pose, mesh):
         bpy.context.view_layer.update()
     keys = mesh.data.shape_keys.key_blocks
     feature = (R[1:] - np.eye(3)).reshape(-1)
-    weights = {f"Exp{k:03d}": float(x) for k, x in enumerate(expression)}
-    weights.update({f"Pose{p:02d}": float(x) for p, x in enumerate(feature)})
-    for name, value in weights.items():
-        keys[name].slider_min, keys[name].slider_max = -10.0, 10.0
-        keys[name].value = value
+    values = {f"Exp{k:03d}": (float(x), 3.0) for k, x in enumerate(expression)}
+    values.update({f"Pose{p:02d}": (float(x), 2.0) for p, x in enumerate(feature)})
+    for name, (value, scale) in values.items():
+        for suffix, sign in (("_pos", 1.0), ("_neg", -1.0)):
+            weight = max(sign * value / scale, 0.0)
+            assert weight <= 1.0 and (
+                keys[name + suffix].slider_min,
+                keys[name + suffix].slider_max,
+            ) == (0.0, 1.0)
+            keys[name + suffix].value = weight
     bpy.context.view_layer.update()
 
 
@@ -191,8 +199,11 @@ def test_glb_passes_the_khronos_validator_and_carries_the_rig(
     (mesh,) = gltf["meshes"]
     names = mesh["extras"]["targetNames"]
     E = avatar.num_expression
-    assert names == [f"Exp{k:03d}" for k in range(E)] + [f"Pose{p:02d}" for p in range(36)]
-    assert len(mesh["primitives"][0]["targets"]) == E + 36 and not any(mesh.get("weights", []))
+    pairs = [f"Exp{k:03d}" for k in range(E)] + [f"Pose{p:02d}" for p in range(36)]
+    assert names == [f"{n}{suffix}" for n in pairs for suffix in ("_pos", "_neg")]
+    assert len(mesh["primitives"][0]["targets"]) == 2 * (E + 36) and not any(
+        mesh.get("weights", [])
+    )
     assert not list(tmp_path.glob(".*partial*"))
 
 
@@ -677,12 +688,18 @@ def test_a_static_glb_driven_by_the_documented_formula_matches_smplx(
     assert engine.mesh_node not in engine.parent and engine.rig_node not in engine.parent
     rig = engine.rig
     assert (rig["version"], rig["joints"], rig["parents"], rig["expression_count"]) == (
-        1,
+        2,
         list(JOINTS),
         parents,
         avatar.num_expression,
     )
     assert (rig["expression_morph_prefix"], rig["pose_morph_prefix"]) == ("Exp", "Pose")
+    assert (rig["morph_layout"], rig["morph_suffixes"], rig["pose_morph_scale"]) == (
+        "signed_pairs",
+        ["_pos", "_neg"],
+        2.0,
+    )
+    assert rig["expression_morph_scales"] == [3.0] * avatar.num_expression  # static: the default
     assert np.abs(np.array(rig["rest_joints"]) - J0.reshape(-1)).max() < 1e-6
     basis = joint_expression_basis(avatar.rig)
     assert np.abs(np.array(rig["joint_expression_basis"]) - basis.reshape(-1)).max() < 1e-8
@@ -722,11 +739,9 @@ def _reimported_animation_error(bpy, path, avatar, reference, file_index=None):
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
     mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.parent == arm)
     keys = mesh.data.shape_keys.key_blocks[1:]
-    for key in keys:
-        key.slider_min, key.slider_max = (
-            -10.0,
-            10.0,
-        )  # Blender's importers set [0, 1], and Blender clamps to it
+    # as the importer left them: Blender's importers give shape keys [0, 1] and Blender clamps to
+    # it, and every weight the export keys is in that range
+    assert all((key.slider_min, key.slider_max) == (0.0, 1.0) for key in keys)
     animated = [
         o
         for o in (*bpy.data.objects, *bpy.data.shape_keys)
@@ -792,6 +807,16 @@ def test_animated_glb_and_fbx_reproduce_smplx_at_every_frame(
         {**avatar.rig, "weights": glb_carried_weights(avatar.rig["weights"])}, expression, pose
     )
     frames = [engine.skin(*reversed(engine.animation_frame(t / 30))) for t in range(len(reference))]
+    # what Unity and Unreal accept: every keyed weight in [0, 1] (the sequence's coefficients
+    # reach past +-4, and are negative), names of letters, digits and _, at most 4 joints a vertex
+    keyed = np.array([engine.animation_frame(t / 30)[0] for t in range(len(reference))])
+    assert np.abs(expression).max() > 4 and expression.min() < 0
+    assert keyed.min() >= 0.0 and keyed.max() <= 1.0 + 1e-6, (keyed.min(), keyed.max())
+    assert keyed.max() > 0.75  # the scales follow the sequence (x / ceil(x) for its largest |psi|)
+    assert all(re.fullmatch(r"[A-Za-z][A-Za-z0-9_]{0,62}", n) for n in engine.target_names)
+    assert len(set(engine.target_names)) == len(engine.target_names)
+    (primitive,) = engine.gltf["meshes"][0]["primitives"]
+    assert "JOINTS_1" not in primitive["attributes"]
     played = max(np.abs(f - reference[t][index]).max() for t, f in enumerate(frames))
     played_skin = max(np.abs(f - carried[t][index]).max() for t, f in enumerate(frames))
     # the default state is frame 0, in the morph weights and in the bones alike

@@ -67,3 +67,39 @@ def test_the_formula_skinned_at_the_neutral_joints_is_flame():
             np.abs(articulate(rig, psi, pose, fixed_joints=True) - articulate(rig, psi, pose)).max()
             > 1e-4
         )
+
+
+def test_signed_pairs_carry_every_value_with_weights_in_0_1():
+    """The morph layout (docs/engines.md): a pair's targets +-S d weighted max(+-x / S, 0) add up
+    to x d, and within +-S every weight is in [0, 1]; the expression scales reach as far as an
+    export's animation, never below the static default."""
+    from diffhead_formats.engine_rig import (
+        EXPRESSION_MORPH_RANGE,
+        expression_morph_scales,
+        signed_pair_weights,
+    )
+
+    rng = np.random.default_rng(1)
+    values = rng.normal(size=(6, 4)) * 4
+    scales = expression_morph_scales(5, values)
+    assert scales.shape == (5,) and scales[4] == EXPRESSION_MORPH_RANGE
+    assert np.all(scales[:4] >= np.abs(values).max(0)) and np.all(scales >= EXPRESSION_MORPH_RANGE)
+    assert np.array_equal(scales, np.ceil(scales))
+    weights = signed_pair_weights(values, scales[:4])
+    assert weights.shape == (6, 8) and weights.min() >= 0 and weights.max() <= 1
+    direction = rng.normal(size=(4, 3))
+    targets = scales[:4, None] * direction  # (4, 3): each channel's +S d
+    pairs = np.stack([targets, -targets], axis=1).reshape(8, 3)  # interleaved pos, neg
+    assert np.allclose(weights @ pairs, values @ direction)
+    assert np.array_equal(expression_morph_scales(3), [EXPRESSION_MORPH_RANGE] * 3)
+    # beyond the scale the weight passes 1 (three.js plays it; engines that clamp stop at S)
+    assert np.allclose(signed_pair_weights(np.array([-7.5]), 3.0), [0.0, 2.5])
+
+
+def test_the_description_names_the_morph_layout():
+    rng = np.random.default_rng(2)
+    description = rig_description(_rig(rng, E=3), ["root", "neck", "jaw", "left_eye", "right_eye"])
+    assert description["version"] == 2 and description["morph_layout"] == "signed_pairs"
+    assert description["morph_suffixes"] == ["_pos", "_neg"]
+    assert description["expression_morph_scales"] == [3.0, 3.0, 3.0]
+    assert description["pose_morph_scale"] == 2.0

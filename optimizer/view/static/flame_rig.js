@@ -1,12 +1,16 @@
 // FLAME parameters -> a diffhead GLB's morph weights and joint transforms, the formula of
 // docs/engines.md, in plain JavaScript on three.js objects (no FLAME code, no torch).
 //
-// The file (armature node extras.diffhead_rig, version 1): joints root neck jaw left_eye right_eye
+// The file (armature node extras.diffhead_rig, version 2): joints root neck jaw left_eye right_eye
 // with identity rest rotation and rest translation J0_j - J0_parent; "rest_joints" J0 (5 x 3),
 // "joint_expression_basis" (E x 5 x 3, row-major (e, j, xyz)): how the expression moves each joint.
+// Every signed channel is a pair of morph targets, NAME_pos (+S times its direction) and NAME_neg
+// (-S times it), so that every weight is in [0, 1]; S: "expression_morph_scales" (E), "pose_morph_scale".
 // Per frame, for expression psi (E), axis-angle pose (5 x 3) and a root translation t:
-//   morph  Exp%03d = psi_e
-//   morph  Pose%02d = vec(R_j - I) for neck, jaw, left_eye, right_eye (4 x 9, row-major)
+//   morph  Exp%03d_pos / _neg = max(+-psi_e / S_e, 0)  (in [0, 1] within +-S_e)
+//   morph  Pose%02d_pos / _neg = max(+-vec(R_j - I) / S_pose, 0) for neck, jaw, left_eye,
+//          right_eye (4 x 9, row-major)
+// (version 1 files: one signed target per channel, weight = the value itself.)
 //   bone_j.quaternion = quaternion(pose_j)
 //   bone_j.position = (J0_j - J0_parent) + (I - R_j) dJ_j(psi),  dJ_j(psi) = sum_e psi_e basis[e, j]
 //   root:  J0_root + (I - R_root) dJ_root(psi) + t
@@ -69,7 +73,13 @@ function findRigExtras(root) {
 function checkRig(rig) {
   const E = rig.expression_count;
   const problems = [];
-  if (rig.version !== 1) problems.push(`version ${rig.version} (this page reads version 1)`);
+  if (rig.version !== 1 && rig.version !== 2) problems.push(`version ${rig.version} (this page reads versions 1 and 2)`);
+  if (rig.version === 2) {
+    if (rig.morph_layout !== 'signed_pairs') problems.push(`morph_layout ${rig.morph_layout}`);
+    if (!Array.isArray(rig.expression_morph_scales) || rig.expression_morph_scales.length !== E)
+      problems.push(`expression_morph_scales has ${rig.expression_morph_scales?.length} values, expected ${E}`);
+    if (!(rig.pose_morph_scale > 0)) problems.push(`pose_morph_scale ${rig.pose_morph_scale}`);
+  }
   if (JSON.stringify(rig.joints) !== JSON.stringify(JOINTS)) problems.push(`joints ${JSON.stringify(rig.joints)}`);
   if (JSON.stringify(rig.parents) !== JSON.stringify(PARENTS)) problems.push(`parents ${JSON.stringify(rig.parents)}`);
   if (!Array.isArray(rig.rest_joints) || rig.rest_joints.length !== 15) problems.push('rest_joints is not 5 x 3');
@@ -109,6 +119,11 @@ export function readRig(scene) {
     rig.restJoints = Float64Array.from(r.rest_joints);
     rig.expPrefix = r.expression_morph_prefix || 'Exp';
     rig.posePrefix = r.pose_morph_prefix || 'Pose';
+    if (r.morph_layout === 'signed_pairs') {
+      rig.suffixes = r.morph_suffixes || ['_pos', '_neg'];
+      rig.expressionScales = Float64Array.from(r.expression_morph_scales);
+      rig.poseScale = r.pose_morph_scale;
+    }
     rig.restLocal = JOINTS.map((_, j) => {
       const p = PARENTS[j];
       return new Vector3(...[0, 1, 2].map((c) => rig.restJoints[3 * j + c] - (p < 0 ? 0 : rig.restJoints[3 * p + c])));
@@ -122,16 +137,40 @@ export function readRig(scene) {
     rig.restLocal = restPositions;
     rig.restMismatch = 0;
   }
+  // per channel [index] (a signed target) or [positive, negative] (a pair); -1 where absent
+  const [pos, neg] = rig.suffixes || [];
+  const indices = (dict, name) => (rig.suffixes ? [dict[name + pos] ?? -1, dict[name + neg] ?? -1] : [dict[name] ?? -1]);
   rig.morphs = meshes.map((m) => {
     const dict = m.morphTargetDictionary || {};
     const name3 = (e) => `${rig.expPrefix}${String(e).padStart(3, '0')}`;
     const name2 = (p) => `${rig.posePrefix}${String(p).padStart(2, '0')}`;
     return {
-      expression: Array.from({ length: rig.expressionCount }, (_, e) => dict[name3(e)] ?? -1),
-      pose: Array.from({ length: 36 }, (_, p) => dict[name2(p)] ?? -1),
+      expression: Array.from({ length: rig.expressionCount }, (_, e) => indices(dict, name3(e))),
+      pose: Array.from({ length: 36 }, (_, p) => indices(dict, name2(p))),
     };
   });
   return rig;
+}
+
+/**
+ * Set a channel's weights: a pair gets max(+-value / scale, 0), a signed target the value. Within
+ * +-scale (the file's own clip always) each weight is in [0, 1]; three.js does not clamp, so a
+ * live value beyond the scale still plays exactly here (an engine that clamps stops at the scale).
+ */
+function setChannel(weights, index, value, scale) {
+  if (index.length === 1) {
+    if (index[0] >= 0) weights[index[0]] = value;
+    return;
+  }
+  const x = value / scale;
+  if (index[0] >= 0) weights[index[0]] = Math.max(x, 0);
+  if (index[1] >= 0) weights[index[1]] = Math.max(-x, 0);
+}
+
+/** A channel's value from its weights (the inverse of setChannel within the scale). */
+function readChannel(weights, index, scale) {
+  const w = (i) => (i >= 0 ? weights[i] : 0);
+  return index.length === 1 ? w(index[0]) : scale * (w(index[0]) - w(index[1]));
 }
 
 function numbers(values, length, what) {
@@ -162,11 +201,10 @@ export function applyFlame(rig, { expression = null, pose = null, translation = 
   rig.meshes.forEach((mesh, k) => {
     const w = mesh.morphTargetInfluences;
     const { expression: ei, pose: pi } = rig.morphs[k];
-    ei.forEach((index, e) => { if (index >= 0) w[index] = psi[e]; });
+    ei.forEach((index, e) => setChannel(w, index, psi[e], rig.expressionScales?.[e]));
     for (let j = 1; j < 5; j++) {
       for (let c = 0; c < 9; c++) {
-        const index = pi[9 * (j - 1) + c];
-        if (index >= 0) w[index] = R[j][c] - (c % 4 === 0 ? 1 : 0);
+        setChannel(w, pi[9 * (j - 1) + c], R[j][c] - (c % 4 === 0 ? 1 : 0), rig.poseScale);
       }
     }
   });
@@ -223,7 +261,7 @@ export function axisAngleFromQuaternion(q) {
  */
 export function readFlame(rig) {
   const weights = rig.meshes[0].morphTargetInfluences || [];
-  const expression = rig.morphs[0].expression.map((index) => (index >= 0 ? weights[index] : 0));
+  const expression = rig.morphs[0].expression.map((index, e) => readChannel(weights, index, rig.expressionScales?.[e]));
   const pose = [];
   rig.bones.forEach((bone, j) => {
     pose.push(...axisAngleFromQuaternion(_q.copy(rig.restQuaternions[j]).invert().multiply(bone.quaternion)));

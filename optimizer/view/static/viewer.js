@@ -152,7 +152,8 @@ function slider(parent, label, title, min, max, step, value, oninput) {
 function expressionLabel(e) {
   // the component's name where the head model gives one (the stand-in's "smile"); FLAME's
   // are a PCA basis with no names: its index. The morph target's name in the tooltip
-  const morph = `${rig.expPrefix}${String(e).padStart(3, '0')}`;
+  const base = `${rig.expPrefix}${String(e).padStart(3, '0')}`;
+  const morph = rig.suffixes ? `${base}${rig.suffixes[0]} / ${rig.suffixes[1]}` : base;
   const named = rig.expressionNames && rig.expressionNames[e];
   return [named || `expression ${e}`, `FLAME expression component ${e} (morph target ${morph})`];
 }
