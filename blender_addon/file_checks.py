@@ -10,10 +10,10 @@ an :class:`ExportError` naming it (``shown``: the name the user knows, for a tem
 from __future__ import annotations
 
 import dataclasses
-import json
 import struct
 from pathlib import Path
 
+from .diffhead_formats.glb import GlbError, read_glb_json
 from .names import JOINT_NAMES, RIG_DESCRIPTION_PROPERTY
 
 __all__ = [
@@ -110,22 +110,12 @@ def verify_png(path: Path, size: tuple[int, int], shown: Path | None = None) -> 
 
 
 def glb_document(path: Path, shown: Path | None = None) -> dict:
-    """The GLB's JSON, once its header's length is the file's and the JSON chunk parses."""
-    data = nonempty(path, shown).read_bytes()
-    if len(data) < 20 or data[:4] != b"glTF":
-        raise ExportError(f"{shown or path}: not a GLB (no glTF header)")
-    length, json_length, kind = (
-        struct.unpack("<I", data[8:12])[0],
-        *struct.unpack("<II", data[12:20]),
-    )
-    if length != len(data) or kind != 0x4E4F534A:
-        raise ExportError(
-            f"{shown or path}: the header says {length:,} bytes, the file has {len(data):,} (a short write?)"
-        )
+    """The GLB's JSON, once its header's length is the file's and the JSON chunk parses
+    (:func:`.diffhead_formats.glb.read_glb_json`, its refusal an :class:`ExportError`)."""
     try:
-        return json.loads(data[20 : 20 + json_length])
-    except ValueError as exc:
-        raise ExportError(f"{shown or path}: the glTF JSON does not parse ({exc})") from None
+        return read_glb_json(nonempty(path, shown), shown)
+    except GlbError as exc:
+        raise ExportError(str(exc)) from None
 
 
 @dataclasses.dataclass(frozen=True)

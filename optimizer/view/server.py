@@ -165,19 +165,13 @@ def load_glb(path: str | os.PathLike) -> bytes:
 
 
 def _glb_json(path: Path, limit: int = 64 << 20) -> dict | None:
-    """The JSON chunk of a GLB file (glTF 2.0's binary container), or None if it is not one."""
-    import struct
+    """The JSON document of a GLB file (``diffhead_formats.glb``), or None if it is not one."""
+    from diffhead_formats.glb import GlbError, read_glb_json
 
     try:
-        with open(path, "rb") as fh:
-            magic, version, _ = struct.unpack("<4sII", fh.read(12))
-            length, kind = struct.unpack("<I4s", fh.read(8))
-            if magic != b"glTF" or version != 2 or kind != b"JSON" or length > limit:
-                return None
-            data = json.loads(fh.read(length))
-    except (OSError, struct.error, ValueError):
+        return read_glb_json(path, limit=limit)
+    except (OSError, GlbError):
         return None
-    return data if isinstance(data, dict) else None
 
 
 def reusable_glb(bundle: str | os.PathLike) -> Path | None:

@@ -7,7 +7,6 @@ the FBX; exports under context overrides; the skin-weight warnings."""
 import json
 import os
 import re
-import struct
 from pathlib import Path
 
 import numpy as np
@@ -61,11 +60,9 @@ def _export(bpy, bundle, fmt, out, **kwargs):
 
 
 def _glb_json(path):
-    data = Path(path).read_bytes()
-    assert data[:4] == b"glTF"
-    length, kind = struct.unpack("<II", data[12:20])
-    assert kind == 0x4E4F534A  # "JSON"
-    return json.loads(data[20 : 20 + length])
+    from tests.blender_addon.engine_reference import read_glb
+
+    return read_glb(path)[0]
 
 
 def _flame_skinning(rig, pose):
