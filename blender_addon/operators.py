@@ -452,13 +452,12 @@ class DIFFHEAD_OT_export_avatar(_OnAvatar, bpy.types.Operator, ExportHelper):
 
 
 def _has_animation(obj) -> bool:
-    """An action, or an NLA strip that is not muted, on ``obj`` or an object it is parented to."""
+    """An action that plays (``rig.animation.playing_actions``) on ``obj`` or an object it is
+    parented to."""
+    from .rig.animation import playing_actions
+
     while obj is not None:
-        data = obj.animation_data
-        if data is not None and (
-            data.action is not None
-            or any(not track.mute and len(track.strips) for track in data.nla_tracks)
-        ):
+        if playing_actions(obj):
             return True
         obj = obj.parent
     return False

@@ -181,9 +181,9 @@ def expression_names(rig) -> list[str] | None:
     return names if isinstance(names, list) and all(isinstance(n, str) for n in names) else None
 
 
-def _rig_actions(rig) -> list:
-    """The actions that move ``rig``: its active action and those of its unmuted NLA strips."""
-    data = rig.animation_data if rig is not None else None
+def playing_actions(obj) -> list:
+    """The actions that move ``obj``: its active action and those of its unmuted NLA strips."""
+    data = obj.animation_data if obj is not None else None
     if data is None:
         return []
     actions = [data.action] if data.action is not None else []
@@ -219,7 +219,7 @@ def driven_bone_keys(rig) -> list:
     """Every F-curve of the rig's actions that keys one of its driven bones."""
     return [
         fc
-        for action in _rig_actions(rig)
+        for action in playing_actions(rig)
         for fcurves in _fcurve_collections(action)
         for fc in fcurves
         if _driven_bone_of(fc) is not None
@@ -246,7 +246,7 @@ def remove_driven_bone_keys(rig) -> int:
     """Delete the F-curves that key the rig's driven bones (:func:`driven_bone_keys`); returns
     how many. The face does not change: the drivers set those bones at every frame."""
     removed = 0
-    for action in _rig_actions(rig):
+    for action in playing_actions(rig):
         for fcurves in _fcurve_collections(action):
             doomed = [fc for fc in fcurves if _driven_bone_of(fc) is not None]
             for fcurve in doomed:
