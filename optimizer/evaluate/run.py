@@ -114,10 +114,17 @@ def recorded_evaluation(bundles: list[str | os.PathLike]) -> dict[str, str]:
     """The CLIP folder and candidate list that every one of ``bundles`` records
     (``avatar.json``'s ``evaluation``: avatars of a model folder that names them, as the
     miniature world's does); a bundle without one, or bundles that disagree, are refused
-    with the line saying to name ``--clip``."""
+    with the line saying to name ``--clip``. Only each ``avatar.json`` is read (the arrays are
+    read once, by :func:`evaluate`)."""
+    from diffhead_formats.layout import bundle_meta
+
     found: dict[str, str] | None = None
     for folder in bundles:
-        hint = read_bundle(folder).meta.get("evaluation")
+        meta = bundle_meta(folder)
+        if meta is None:  # not a bundle: the reader's own line says why
+            read_bundle(folder)
+            raise ValueError(f"{folder}: not a diffhead avatar bundle")
+        hint = meta.get("evaluation")
         if not isinstance(hint, dict) or not {"clip", "candidates"} <= set(hint):
             raise ValueError(
                 f"{folder}: the bundle records no CLIP to score it with (its guidance model names "
