@@ -132,7 +132,14 @@ export function readRig(scene) {
     // it relies on; an animated file's nodes hold frame 0)
     rig.restMismatch = Math.max(...rig.restLocal.map((v, j) => v.distanceTo(restPositions[j])));
   } else {
-    rig.expressionCount = Object.keys(meshes[0].morphTargetDictionary || {}).filter((k) => k.startsWith('Exp')).length;
+    const names = Object.keys(meshes[0].morphTargetDictionary || {});
+    if (names.some((k) => k.endsWith('_pos'))) {
+      // signed pairs without the description: the layout's default names and a static export's scales
+      rig.suffixes = ['_pos', '_neg'];
+      rig.poseScale = 2;
+    }
+    rig.expressionCount = names.filter((k) => k.startsWith('Exp') && (!rig.suffixes || k.endsWith('_pos'))).length;
+    if (rig.suffixes) rig.expressionScales = new Float64Array(rig.expressionCount).fill(3);
     rig.basis = null;
     rig.restLocal = restPositions;
     rig.restMismatch = 0;
