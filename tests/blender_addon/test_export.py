@@ -152,7 +152,8 @@ def _reimported_error(bpy, path, avatar, importer):
     distance, index = cKDTree(avatar.rig["v_template"].astype(np.float64)).query(rest)
     assert distance.max() < 1e-5 and len(np.unique(index)) == len(avatar.rig["v_template"])
     rng = np.random.default_rng(3)
-    expression = rng.normal(size=avatar.num_expression)
+    # within a static export's scale (+-3): beyond it a weight passes the importers' [0, 1]
+    expression = np.clip(rng.normal(size=avatar.num_expression), -3.0, 3.0)
     pose = rng.normal(size=(5, 3)) * 0.3
     _pose_foreign_rig(bpy, arm, avatar.rig, expression, pose, mesh)
     posed = _world_vertices(bpy, mesh)
@@ -602,10 +603,14 @@ def head(request):
     return request.param, request.getfixturevalue("real_bundle")
 
 
-def _talking_sequence(avatar, path, T=5, seed=5):
-    """A FLAME sequence with expression and pose on every joint, the root's rotation included."""
+def _talking_sequence(avatar, path, T=5, seed=5, extremes=False):
+    """A FLAME sequence with expression and pose on every joint, the root's rotation included;
+    ``extremes``: two coefficients far past a static export's scale (the reviewer's 6.3 and a
+    negative one), whose weights an importer that clamps to [0, 1] would have cut."""
     rng = np.random.default_rng(seed)
     expression = (rng.normal(size=(T, avatar.num_expression)) * 1.5).astype(np.float32)
+    if extremes:
+        expression[2, 0], expression[3, 1] = 6.3, -4.6
     pose = (rng.normal(size=(T, 5, 3)) * 0.3).astype(np.float32)
     np.savez(path, expression=expression, pose=pose.reshape(T, 15), fps=np.float32(30))
     return expression.astype(np.float64), pose.astype(np.float64)
@@ -785,7 +790,7 @@ def test_animated_glb_and_fbx_reproduce_smplx_at_every_frame(
     bpy = blender
     name, bundle = head
     avatar = load_avatar(bundle)
-    expression, pose = _talking_sequence(avatar, tmp_path / "talk.npz")
+    expression, pose = _talking_sequence(avatar, tmp_path / "talk.npz", extremes=True)
     reference = smplx_vertices(avatar.rig, expression, pose)
     old = np.abs(articulate(avatar.rig, expression, pose, fixed_joints=True) - reference).max()
     glb = _export(bpy, bundle, "glb", tmp_path / "talk.glb", sequence=str(tmp_path / "talk.npz"))
@@ -886,7 +891,7 @@ def test_assimp_reads_the_fbx_mesh_bones_morph_targets_animation_and_texture_nam
     assert done.returncode == 0, done.stderr[-2000:]
     gltf = json.loads(out.read_text())
     assert [len(p.get("targets", [])) for m in gltf["meshes"] for p in m["primitives"]] == [
-        avatar.num_expression + 36
+        2 * (avatar.num_expression + 36)  # a signed pair per channel
     ]
     assert not list(tmp_path.glob(".*partial*"))
     # the static rig's nodes as Assimp reads them: the armature and the mesh at the identity (metres,
@@ -1006,7 +1011,7 @@ def test_export_under_a_context_override_or_in_edit_mode_writes_the_avatar(
         if summary is not None:
             assert (
                 summary["models"].get("a_zombie") == "Mesh"
-                and summary["blend_shape_channels"] == 60
+                and summary["blend_shape_channels"] == 2 * (24 + 36)  # the signed pairs
             ), summary
             assert sorted(n for n, c in summary["models"].items() if c == "LimbNode") == sorted(
                 JOINTS
@@ -1188,9 +1193,8 @@ def test_a_library_overridden_character_exports_and_keeps_its_names(
         assert sorted((o.name, o.data.name) for o in bpy.data.objects) == before
     gltf = _glb_json(tmp_path / "shot.glb")
     assert {n["name"] for n in gltf["nodes"]} >= {"a_zombie", "a_zombie_rig", "root", "jaw"}
-    assert (
-        len(gltf["meshes"][0]["primitives"][0]["targets"])
-        == len(arm.pose.bones["expressions"]["diffhead_expression"]) + 36
+    assert len(gltf["meshes"][0]["primitives"][0]["targets"]) == 2 * (
+        len(arm.pose.bones["expressions"]["diffhead_expression"]) + 36
     )
     assert (tmp_path / "shot.fbx").stat().st_size > 0
 
