@@ -309,13 +309,22 @@ def _signed_pairs(mesh_obj, expression_scales) -> None:
     """Replace each ``Exp###`` / ``Pose##`` key by its signed pair ``NAME_pos`` (basis
     ``+ S d``) and ``NAME_neg`` (basis ``- S d``), ``d`` the key's own direction (the rig's
     ``Exp`` keys hold ``EXPRESSION_KEY_SCALE_PROPERTY`` times theirs), in the keys' order:
-    every weight an engine sets is then in [0, 1] (``docs/engines.md``, Morph targets)."""
+    every weight an engine sets is then in [0, 1] (``docs/engines.md``, Morph targets). Other
+    keys (the user's own) stay plain targets at value 0."""
     key = mesh_obj.data.shape_keys
     held = float(mesh_obj.get(EXPRESSION_KEY_SCALE_PROPERTY, 1.0))
     basis = np.zeros(3 * len(mesh_obj.data.vertices), np.float32)
     key.key_blocks[0].data.foreach_get("co", basis)
     basis = basis.astype(np.float64)
-    blocks = list(key.key_blocks[1:])
+    # the avatar's own keys; a key the user added keeps its name, value 0 and meaning
+    blocks = [
+        b
+        for b in key.key_blocks[1:]
+        if _number(b.name, EXPRESSION_KEY_PREFIX) is not None
+        or _number(b.name, POSE_KEY_PREFIX) is not None
+    ]
+    for block in key.key_blocks[1:]:
+        block.value = 0.0
     if expression_scales is None:  # the static default for every component the keys number
         numbers = [_number(b.name, EXPRESSION_KEY_PREFIX) for b in blocks]
         expression_scales = expression_morph_scales(

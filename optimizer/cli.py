@@ -383,8 +383,9 @@ def _train(config, args: argparse.Namespace) -> int:
     fresh = not run_dir.exists()
     from . import cpu_threads
 
-    if cpu_threads.chosen:  # how the CPU threads wait, chosen before torch loaded
-        report({"event": NOTE, "message": cpu_threads.chosen})
+    if cpu_threads.chosen:  # how the CPU threads wait, chosen before torch loaded; on stderr:
+        # stdout's first event stays the run's own (a reader that stops after it, `| head -1`)
+        print(f"diffhead: {cpu_threads.chosen}", file=sys.stderr, flush=True)
     try:
         trainer = Trainer(config, args.out, progress=report, overwrite=args.overwrite)
         if args.progress != "json":

@@ -3,7 +3,6 @@ other work, OpenMP's default on an idle machine, the user's environment left alo
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -53,8 +52,8 @@ def test_without_proc_stat_nothing_is_chosen(tmp_path):
 
 @pytest.mark.parametrize("environ", [{}, {"OMP_NUM_THREADS": "1"}], ids=["chosen", "the user's"])
 def test_generate_says_how_its_threads_wait_once_the_work_starts(tmp_path, offline_models, environ):
-    """The choice is made before torch loads and said as the run's first note (a refusal, by
-    contrast, stays one line: tests/hostile/test_outputs.py)."""
+    """The choice is made before torch loads and said on stderr once the work starts (a refusal,
+    by contrast, stays one line: tests/hostile/test_outputs.py; stdout's events are the run's)."""
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS")}
     done = subprocess.run(
         [sys.executable, "-m", "optimizer", "generate", "a zombie", "--preset", "smoke",
@@ -63,11 +62,8 @@ def test_generate_says_how_its_threads_wait_once_the_work_starts(tmp_path, offli
         capture_output=True, text=True, cwd=REPO, env={**env, **environ}, timeout=600,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
-    notes = [
-        json.loads(line)["message"]
-        for line in done.stdout.splitlines()
-        if line.startswith("{") and json.loads(line).get("event") == "note"
-    ]
-    assert notes and notes[0].startswith("CPU threads "), notes[:3]
+    said = [line for line in done.stderr.splitlines() if line.startswith("diffhead: CPU threads ")]
+    assert len(said) == 1, done.stderr[-2000:]
+    assert not any("CPU threads" in line for line in done.stdout.splitlines())
     if environ:
-        assert notes[0] == "CPU threads as the environment says (OMP_NUM_THREADS=1)"
+        assert said[0] == "diffhead: CPU threads as the environment says (OMP_NUM_THREADS=1)"

@@ -1331,3 +1331,26 @@ def test_the_reviewers_fbx_scene_exports_its_jaw_animation(blender, smoke_bundle
         f"(a jaw left at rest would be {np.abs(jaw_still - reference).max():.2g} m)"
     )
     assert fbx_error < 1e-5
+
+
+def test_a_shape_key_of_the_users_own_stays_a_plain_morph_target(blender, smoke_bundle, tmp_path):
+    """Only the avatar's Exp### / Pose## keys become signed pairs: a key the user added keeps its
+    name and its own displacement, at weight 0 (docs/engines.md, Morph targets)."""
+    from tests.blender_addon.engine_reference import GlbEngine
+
+    bpy = blender
+    assert bpy.ops.diffhead.import_avatar(directory=str(smoke_bundle)) == {"FINISHED"}
+    mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.data.shape_keys)
+    block = mesh.shape_key_add(name="MyPuff", from_mix=False)
+    co = np.zeros(3 * len(mesh.data.vertices), np.float32)
+    block.data.foreach_get("co", co)
+    co[0::3] += 0.002  # 2 mm along +x at every vertex (the object's own axes)
+    block.data.foreach_set("co", co)
+    out = tmp_path / "puff.glb"
+    assert bpy.ops.diffhead.export_avatar(filepath=str(out)) == {"FINISHED"}
+    engine = GlbEngine(out)
+    names = engine.target_names
+    assert "MyPuff" in names and "MyPuff_pos" not in names and "Exp000_pos" in names
+    target = engine.targets[names.index("MyPuff")]
+    assert np.allclose(np.linalg.norm(target, axis=1), 0.002, atol=1e-6)
+    assert not any(engine.default_weights)
