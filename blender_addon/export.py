@@ -50,7 +50,6 @@ from pathlib import Path
 
 import bpy
 
-from .diffhead_formats.engine_rig import expression_morph_scales
 from .export_context import acting_on, in_object_mode
 from .file_checks import (
     Expected,
@@ -75,7 +74,7 @@ from .portable_rig import (
     rig_description,
     strip_to_portable_rig,
 )
-from .rig.animation import get_expression, skin_group_names
+from .rig.animation import skin_group_names
 
 __all__ = [
     "FORMATS",
@@ -468,9 +467,9 @@ def export_avatar(
             _write_obj(out, mesh_obj)
             return ExportResult(out)
         # every morph weight of the file in [0, 1]: the scales reach as far as the animation
-        E = len(get_expression(arm_obj))
-        scales = expression_morph_scales(E, sequence.expression if sequence is not None else None)
-        description = rig_description(arm_obj, scales)
+        description = rig_description(
+            arm_obj, sequence.expression if sequence is not None else None
+        )
         warning = influence_warning(mesh_obj, fmt, joint_names=skin_group_names(arm_obj))
         _write_rigged(out, fmt, arm_obj, mesh_obj, correctives, sequence, description)
     return ExportResult(out, (warning,) if warning else ())

@@ -100,11 +100,12 @@ def _joint_expression_basis(arm_obj, num_expression: int) -> np.ndarray:
     return basis
 
 
-def rig_description(arm_obj, expression_scales=None) -> dict:
+def rig_description(arm_obj, animation=None) -> dict:
     """The imported rig's :func:`.diffhead_formats.engine_rig.rig_description` (what an export
     carries), from the Blender data: the rest joints are the bones' heads (armature space is
-    FLAME's frame), the basis the joint-shift drivers' coefficients; ``expression_scales``
-    the export's (:func:`~.diffhead_formats.engine_rig.expression_morph_scales`)."""
+    FLAME's frame), the basis the joint-shift drivers' coefficients; the morph scales reach as
+    far as the export's ``animation (T, E')`` expression coefficients, if any
+    (:func:`~.diffhead_formats.engine_rig.expression_morph_scales`)."""
     if find_rig(arm_obj) is None or EXPRESSION_PROPERTY not in expression_owner(arm_obj):
         raise ExportError(f"{arm_obj.name} is not a diffhead rig (no {EXPRESSION_PROPERTY})")
     try:
@@ -122,7 +123,7 @@ def rig_description(arm_obj, expression_scales=None) -> dict:
 
     E = len(get_expression(arm_obj))
     rest = np.array([bone.head_local for bone in bones], np.float64)
-    scales = expression_morph_scales(E) if expression_scales is None else expression_scales
+    scales = expression_morph_scales(E, animation)
     return {
         "version": RIG_DESCRIPTION_VERSION,
         "joints": list(JOINT_NAMES),
@@ -226,9 +227,10 @@ def strip_to_portable_rig(
 ) -> None:
     """Turn an imported rig into one without drivers, constraints or helper bones, at the neutral pose.
 
-    Each shape key becomes a signed pair of plain morph targets (value 0: ``NAME_pos`` and
-    ``NAME_neg``, ``+-S`` times its direction, :func:`_signed_pairs`; ``expression_scales`` the
-    expression components' ``S``, :data:`POSE_MORPH_SCALE` the correctives'); the joints'
+    Each of the avatar's shape keys becomes a signed pair of plain morph targets (value 0:
+    ``NAME_pos`` and ``NAME_neg``, ``+-S`` times its direction, :func:`_signed_pairs`;
+    ``expression_scales`` the expression components' ``S``, :data:`POSE_MORPH_SCALE` the
+    correctives'), a key of the user's own stays as it is; the joints'
     helper parents and deform children are removed (their rest transforms are the identity, so
     nothing moves), the joints deform the mesh themselves (the vertex groups named after them); the
     joints get tails exactly along FLAME's +Y and roll 0, so that their rest orientation is

@@ -1,4 +1,4 @@
-"""Reading a GLB (glTF 2.0's binary container): its header, JSON chunk and BIN chunk, with the
+"""Reading a GLB's document (glTF 2.0's binary container: its header and JSON chunk), with the
 standard library only. One reader for the exporter's checks (``file_checks``) and the viewer's
 reuse of an exported GLB (``optimizer/view/server.py``)."""
 
@@ -7,11 +7,10 @@ from __future__ import annotations
 import json
 import os
 import struct
-from pathlib import Path
 
-__all__ = ["GlbError", "read_glb", "read_glb_json"]
+__all__ = ["GlbError", "read_glb_json"]
 
-_MAGIC, _JSON, _BIN = b"glTF", 0x4E4F534A, 0x004E4942
+_MAGIC, _JSON = b"glTF", 0x4E4F534A
 
 
 class GlbError(ValueError):
@@ -42,22 +41,6 @@ def _document(text: bytes, where: str) -> dict:
     if not isinstance(document, dict):
         raise GlbError(f"{where}: the glTF JSON is a {type(document).__name__}, not an object")
     return document
-
-
-def read_glb(path: str | os.PathLike, shown: str | os.PathLike | None = None) -> tuple[dict, bytes]:
-    """``(JSON document, BIN chunk)`` of the GLB at ``path`` (the BIN chunk empty where there is
-    none); :class:`GlbError` naming ``shown`` (or ``path``) otherwise."""
-    where = str(shown or path)
-    data = Path(path).read_bytes()
-    json_length = _json_length(data[:20], len(data), where)
-    document = _document(data[20 : 20 + json_length], where)
-    binary, at = b"", 20 + json_length
-    if at < len(data):
-        bin_length, kind = struct.unpack_from("<II", data, at) if at + 8 <= len(data) else (0, 0)
-        if kind != _BIN or at + 8 + bin_length > len(data):
-            raise GlbError(f"{where}: its second chunk is not a whole BIN chunk")
-        binary = data[at + 8 : at + 8 + bin_length]
-    return document, binary
 
 
 def read_glb_json(

@@ -1,12 +1,12 @@
-"""The one GLB reader (diffhead_formats/glb.py): a whole file's JSON and BIN chunks, and a
-refusal naming the file for anything else."""
+"""The one GLB reader (diffhead_formats/glb.py): a whole file's JSON document, and a refusal
+naming the file for anything else."""
 
 import json
 import struct
 
 import pytest
 
-from diffhead_formats.glb import GlbError, read_glb, read_glb_json
+from diffhead_formats.glb import GlbError, read_glb_json
 
 
 def _glb(document, binary=b"", version=2, cut=0, kind=0x4E4F534A) -> bytes:
@@ -19,14 +19,12 @@ def _glb(document, binary=b"", version=2, cut=0, kind=0x4E4F534A) -> bytes:
     return data[: len(data) - cut]
 
 
-def test_a_whole_glb_gives_its_json_and_binary(tmp_path):
+def test_a_whole_glb_gives_its_json(tmp_path):
     path = tmp_path / "a.glb"
     path.write_bytes(_glb({"asset": {"version": "2.0"}}, binary=b"\x01\x02\x03\x04"))
-    document, binary = read_glb(path)
-    assert document == {"asset": {"version": "2.0"}} and binary == b"\x01\x02\x03\x04"
-    assert read_glb_json(path) == document
+    assert read_glb_json(path) == {"asset": {"version": "2.0"}}
     path.write_bytes(_glb({"asset": {"version": "2.0"}}))
-    assert read_glb(path)[1] == b""
+    assert read_glb_json(path) == {"asset": {"version": "2.0"}}
 
 
 @pytest.mark.parametrize(
@@ -43,9 +41,8 @@ def test_a_whole_glb_gives_its_json_and_binary(tmp_path):
 def test_anything_else_is_refused_naming_the_file(tmp_path, data, message):
     path = tmp_path / "bad.glb"
     path.write_bytes(data)
-    for read in (read_glb, read_glb_json):
-        with pytest.raises(GlbError, match=f"shown.glb: .*{message}"):
-            read(path, shown="shown.glb")
+    with pytest.raises(GlbError, match=f"shown.glb: .*{message}"):
+        read_glb_json(path, shown="shown.glb")
 
 
 def test_a_json_chunk_over_the_limit_is_not_read(tmp_path):
