@@ -614,6 +614,13 @@ def _add_toy_world(sub, commands) -> None:
     )
     t.add_argument("--seed", type=int, default=0)
     t.add_argument(
+        "--world",
+        choices=("coarse", "fine"),
+        default="coarse",
+        help="the world's size: coarse (the shipped one: 128 px images, 16 x 16 latents) or fine "
+        "(256 px, 32 x 32 latents, a four-level UNet; docs/toy_world.md)",
+    )
+    t.add_argument(
         "--minutes",
         type=finite_float,
         help="choose the step counts that take about this long on the reference CPU (fixed numbers, so "

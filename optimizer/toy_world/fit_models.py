@@ -75,7 +75,16 @@ from .models import (
 from .segmenter import SegmenterTrainConfig, save_segmenter, train_segmenter
 from .world import ToyWorld, WorldConfig
 
-__all__ = ["ToyTrainConfig", "train", "MARKER", "WORK_MARKER", "STEP_SECONDS", "check_output"]
+__all__ = [
+    "ToyTrainConfig",
+    "WORLD_SIZES",
+    "folder_world",
+    "train",
+    "MARKER",
+    "WORK_MARKER",
+    "STEP_SECONDS",
+    "check_output",
+]
 
 #: the file that marks a folder as this command's output (it may be replaced)
 MARKER = "toy_world.json"
@@ -101,6 +110,25 @@ WORK_FILES = ("checkpoint.pt", *(f"tokenizer/{name}" for name in TOKENIZER_FILES
 #: ``seconds_per_image``, 2026-12-24); the step rates date from the world's first training
 #: (2026-12-20) and ran 1.5 to 3 x faster when the CPU was not shared
 STEP_SECONDS = {"image": 0.032, "vae": 0.15, "unet": 0.65, "clip": 0.25}
+
+
+#: the world's sizes (``toy-world train --world``): ``coarse``, the shipped world (128 px
+#: images, 16 x 16 latents: a latent pixel is about 23 mm on the head, the 3 cm hat 1.3 of
+#: them); ``fine``, the same world at twice the resolution (256 px, 32 x 32 latents: 11.7 mm,
+#: the hat 2.5 latent pixels and the tall hat 5), the same camera, with a UNet of four levels
+#: (attention at 16 and 8 px only, 3.6 M parameters; 0.74 s a training step at batch 16 on
+#: one thread against 0.48 s for the coarse UNet at 16 x 16, measured 2026-12-25)
+WORLD_SIZES: dict[str, dict] = {
+    "coarse": {},
+    "fine": {
+        "world": {"image_size": 256},
+        "models": {
+            "image_size": 256,
+            "unet_channels": (32, 64, 96, 96),
+            "unet_attention": (False, True, True, False),
+        },
+    },
+}
 
 
 @dataclasses.dataclass
@@ -133,6 +161,10 @@ class ToyTrainConfig:
     segmenter: SegmenterTrainConfig = dataclasses.field(default_factory=SegmenterTrainConfig)
 
     def __post_init__(self) -> None:
+        if isinstance(self.models, dict):
+            self.models = ModelsConfig(**self.models)
+        if isinstance(self.world, dict):
+            self.world = WorldConfig(**self.world)
         self.segmenter.seed = self.seed
         for name in (
             "images",
@@ -563,7 +595,7 @@ def first_last(losses: list[float], n: int = 5) -> tuple[float, float]:
 
 def main_train(args) -> int:
     """The CLI's ``toy-world train`` (parsed flags in ``args``)."""
-    changes = {"seed": args.seed, "threads": args.threads}
+    changes = {"seed": args.seed, "threads": args.threads, **WORLD_SIZES[args.world]}
     if args.images is not None:
         changes["images"] = args.images
     config = (
@@ -595,6 +627,13 @@ def main_train(args) -> int:
     return 0
 
 
+def folder_world(folder: Path) -> WorldConfig:
+    """The world a ``toy-world train`` output was trained on (its ``toy_world.json``)."""
+    settings = json.loads((Path(folder) / MARKER).read_text()).get("settings", {})
+    world = settings.get("world", {})
+    return WorldConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in world.items()})
+
+
 def main_segmenter(args) -> int:
     """The CLI's ``toy-world segmenter DIR``: the segmenter phase alone, on the VAE of a finished
     model folder ``DIR`` (an earlier ``toy-world train`` output), into ``DIR/segmenter``."""
@@ -618,7 +657,7 @@ def main_segmenter(args) -> int:
         config.images = args.images
     config.__post_init__()
     vae = AutoencoderKL.from_pretrained(out / "vae")
-    model, summary = train_segmenter(vae, config, WorldConfig())
+    model, summary = train_segmenter(vae, config, folder_world(out))
     save_segmenter(out, model, summary)
     # the folder's summary then reads as `toy-world train` writes it with this phase at its end
     from ..atomic import atomic_write

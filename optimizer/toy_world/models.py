@@ -60,7 +60,12 @@ class ModelsConfig:
     image_size: int = 128
     vae_channels: tuple[int, ...] = (16, 32, 64, 64)
     vae_groups: int = 8
-    unet_channels: tuple[int, int, int] = (32, 64, 64)
+    unet_channels: tuple[int, ...] = (32, 64, 64)
+    #: per UNet level, whether it has (self- and cross-) attention; SD's UNet has it at every
+    #: level but the coarsest. The finer world leaves it out at 32 x 32 as well: self-attention
+    #: over 1,024 latent pixels made a training step 6 times slower (4.6 s against 0.74 s at
+    #: batch 16 on one thread, measured 2026-12-25)
+    unet_attention: tuple[bool, ...] = (True, True, False)
     unet_groups: int = 16
     attention_head_dim: int = 8
     #: tokens per caption (the world's longest caption is 19 words)
@@ -79,6 +84,12 @@ class ModelsConfig:
     def __post_init__(self) -> None:
         self.vae_channels = tuple(self.vae_channels)
         self.unet_channels = tuple(self.unet_channels)
+        self.unet_attention = tuple(bool(x) for x in self.unet_attention)
+        if len(self.unet_attention) != len(self.unet_channels):
+            raise ValueError(
+                f"toy models: unet_attention needs one flag per UNet level "
+                f"({len(self.unet_channels)}), got {self.unet_attention}"
+            )
         if len(self.vae_channels) != 4:
             raise ValueError(
                 f"toy models: vae_channels needs 4 blocks (SD's 8x downsampling), got {self.vae_channels}"
@@ -200,8 +211,12 @@ def build_unet(config: ModelsConfig):
         out_channels=4,
         layers_per_block=1,
         block_out_channels=config.unet_channels,
-        down_block_types=("CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"),
-        up_block_types=("UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"),
+        down_block_types=tuple(
+            "CrossAttnDownBlock2D" if a else "DownBlock2D" for a in config.unet_attention
+        ),
+        up_block_types=tuple(
+            "CrossAttnUpBlock2D" if a else "UpBlock2D" for a in reversed(config.unet_attention)
+        ),
         cross_attention_dim=config.clip_width,
         attention_head_dim=config.attention_head_dim,
         norm_num_groups=config.unet_groups,
