@@ -23,6 +23,7 @@ __all__ = [
     "RIG_DESCRIPTION_PROPERTY",
     "EXPRESSION_KEY_SCALE_PROPERTY",
     "JOINT_PROPERTY",
+    "PRESETS_PROPERTY",
     "joint_shift_property",
     "joint_shift_piece_property",
     "EXPRESSION_KEY_PREFIX",
@@ -43,6 +44,7 @@ __all__ = [
     "OP_RESET_POSE",
     "OP_RANDOM_POSE",
     "OP_REMOVE_DRIVEN_KEYS",
+    "OP_APPLY_PRESET",
     "OP_EXPORT_AVATAR",
     "OP_EXPORT_SEQUENCE",
     "OP_CHECK_PYTHON",
@@ -85,6 +87,11 @@ RIG_DESCRIPTION_PROPERTY = "diffhead_rig"
 #: widest slider range): with 10 the rig follows coefficients to +-100. Absent (1) on rigs
 #: imported before; the exports write plain morph targets (weight = coefficient) either way
 EXPRESSION_KEY_SCALE_PROPERTY = "diffhead_exp_key_scale"
+
+#: on the armature: the expression presets fitted at import (JSON: name -> label, expression,
+#: jaw axis-angle, each target's residual; ``rig.presets``), and each preset's pose asset is an
+#: Action named ``<rig name>: <label>``
+PRESETS_PROPERTY = "diffhead_presets"
 
 
 def joint_shift_property(joint: str) -> str:
@@ -165,6 +172,7 @@ OP_CANCEL = "diffhead.cancel"
 OP_ADD_EYE_TARGET = "diffhead.add_eye_target"
 OP_POSE_CORRECTIVES = "diffhead.pose_correctives"
 OP_REMOVE_DRIVEN_KEYS = "diffhead.remove_driven_bone_keys"
+OP_APPLY_PRESET = "diffhead.apply_preset"
 
 #: the empty the eyes look at (``<rig name><suffix>``), made by Add Eye Target
 EYE_TARGET_SUFFIX = "_eye_target"

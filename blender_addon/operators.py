@@ -224,6 +224,38 @@ class DIFFHEAD_OT_reset_pose(_OnAvatar, bpy.types.Operator):
         return {"FINISHED"}
 
 
+class DIFFHEAD_OT_apply_preset(_OnAvatar, bpy.types.Operator):
+    """Set the avatar's expression and jaw to one of its presets (fitted to its own expression basis at import)"""
+
+    bl_idname = names.OP_APPLY_PRESET
+    bl_label = "Apply Expression Preset"
+    bl_options = {"REGISTER", "UNDO"}
+
+    preset: StringProperty(name="Preset", description="the preset's name (smile, viseme_aa, ...)")
+    key: bpy.props.BoolProperty(
+        name="Key",
+        default=False,
+        description="also key the expression and the jaw at the current frame",
+    )
+
+    def execute(self, context):
+        from .rig.animation import find_rig
+        from .rig.presets import apply_preset
+
+        rig = find_rig(context.object)
+        try:
+            label = apply_preset(
+                rig, self.preset, context.scene.frame_current if self.key else None
+            )
+        except ValueError as exc:
+            self.report({"ERROR"}, f"diffhead: {exc}")
+            return {"CANCELLED"}
+        self.report(
+            {"INFO"}, f"diffhead: {rig.name} set to '{label}'" + (" and keyed" if self.key else "")
+        )
+        return {"FINISHED"}
+
+
 class DIFFHEAD_OT_remove_driven_keys(_OnAvatar, bpy.types.Operator):
     """Delete the animation's keys on the rig's driven helper and deform bones (MCH-, DEF-), which Bake Action writes with Only Selected off: their drivers override them, but other tools read them"""
 

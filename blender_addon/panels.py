@@ -90,6 +90,30 @@ class DIFFHEAD_PT_avatar_expressions(_AvatarSubpanel, bpy.types.Panel):
             )
 
 
+class DIFFHEAD_PT_avatar_presets(_AvatarSubpanel, bpy.types.Panel):
+    """The avatar's expression presets (fitted at import: neutral, jaw open, smile, ... and the
+    visemes), a button each; with Key on, the button also keys the current frame. They are
+    pose assets too (the Asset Browser's Actions)."""
+
+    bl_label = "Expression Presets"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        from .rig.presets import NO_EMBEDDING, rig_presets
+
+        layout = self.layout
+        presets = rig_presets(_rig(context))
+        if not presets:
+            layout.label(text=NO_EMBEDDING, icon="INFO")
+            return
+        state = settings(context)
+        layout.prop(state, "preset_key")
+        grid = layout.grid_flow(columns=2, align=True)
+        for name, preset in presets.items():
+            op = grid.operator(names.OP_APPLY_PRESET, text=preset["label"])
+            op.preset, op.key = name, state.preset_key
+
+
 class DIFFHEAD_PT_avatar_pose(_AvatarSubpanel, bpy.types.Panel):
     """The jaw, neck and eyes: FLAME's axis-angle in degrees, the bone's own keyable channels, the eye target."""
 

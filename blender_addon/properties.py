@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import bpy
-from bpy.props import EnumProperty, FloatVectorProperty, IntProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatVectorProperty, IntProperty, StringProperty
 
 from .names import OP_CHECK_PYTHON, SCENE_SETTINGS
 
@@ -94,6 +94,11 @@ class DiffheadSettings(bpy.types.PropertyGroup):
         name="Edit Prompt",
         default="",
         description="Edit with Prompt: the new prompt for the selected avatar",
+    )
+    preset_key: BoolProperty(
+        name="Key",
+        default=False,
+        description="Expression Presets: also key the expression and the jaw at the current frame",
     )
     edit_keep: EnumProperty(
         name="Keep",

@@ -55,6 +55,20 @@ def flame_partial() -> dict:
 
 
 @pytest.fixture(scope="session")
+def flame_partial_embedding(flame_partial, tmp_path_factory):
+    """The extract's own 105-point MediaPipe embedding (the FLAME site's, in its file format)
+    as a LandmarkEmbedding on the real mesh's vertices."""
+    from optimizer.landmarks.embedding import load_landmark_embedding
+
+    path = tmp_path_factory.mktemp("embedding") / "mediapipe_landmark_embedding.npz"
+    np.savez(
+        path,
+        **{k: flame_partial[k] for k in ("lmk_face_idx", "lmk_b_coords", "landmark_indices")},
+    )
+    return load_landmark_embedding(path, flame_partial["faces"].astype(np.int64))
+
+
+@pytest.fixture(scope="session")
 def ringnet_static() -> dict:
     import pickle
 

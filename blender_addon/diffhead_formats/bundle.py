@@ -436,12 +436,15 @@ def articulate(
     expression: np.ndarray | None = None,
     pose: np.ndarray | None = None,
     fixed_joints: bool = False,
+    vertices: np.ndarray | None = None,
 ) -> np.ndarray:
     """FLAME LBS on a bundle's rig in float64: ``expression (E',)`` or ``(B, E')``, ``pose (15,)``,
     ``(5, 3)`` or ``(B, 5, 3)`` -> vertices ``(V, 3)`` or ``(B, V, 3)``.
 
     ``fixed_joints``: regress the joints from the neutral mesh instead of the expression-shaped
     one, as rigs whose joints cannot move with the expression (GLB, FBX exports) articulate.
+    ``vertices``: indices of the only vertices to pose (the joints still come from the whole
+    mesh), ``(B, len(vertices), 3)`` out: a few landmarks' positions for many poses.
     """
     v_template = rig["v_template"].astype(np.float64)
     dirs = rig["shapedirs"].astype(np.float64)
@@ -467,10 +470,20 @@ def articulate(
     p = np.zeros((1, J, 3)) if pose is None else np.asarray(pose, np.float64).reshape(-1, J, 3)
     B = max(len(expr), len(p))
     expr, p = np.broadcast_to(expr, (B, expr.shape[1])), np.broadcast_to(p, (B, J, 3))
-    v_shaped = v_template + np.einsum("bk,vck->bvc", expr, dirs)  # 1. expression blend shapes
-    joints = np.einsum(
-        "jv,bvc->bjc", J_reg, v_template[None] if fixed_joints else v_shaped
-    )  # 2. joints
+    if vertices is None:
+        v_shaped = v_template + np.einsum("bk,vck->bvc", expr, dirs)  # 1. expression blend shapes
+        joints = np.einsum(
+            "jv,bvc->bjc", J_reg, v_template[None] if fixed_joints else v_shaped
+        )  # 2. joints
+    else:  # the same, the blend shapes evaluated at the kept vertices only
+        keep = np.asarray(vertices, np.int64)
+        v_shaped = v_template[keep] + np.einsum("bk,vck->bvc", expr, dirs[keep])
+        joints = (J_reg @ v_template)[None] + (
+            0.0
+            if fixed_joints
+            else np.einsum("bk,jck->bjc", expr, np.einsum("jv,vck->jck", J_reg, dirs))
+        )
+        posedirs, weights = posedirs[keep], weights[keep]
     joints = np.broadcast_to(joints, (B, J, 3))
     R = axis_angle_to_matrix(p)  # 3. pose correctives
     feature = (R[:, 1:] - np.eye(3)).reshape(B, -1)

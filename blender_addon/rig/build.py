@@ -567,6 +567,9 @@ def _build_avatar(bundle: Bundle, name: str | None, pack_images: bool, parent_co
     arm_obj[REST_SIZE_PROPERTY] = rest_size(arm_obj)
     if bundle.expression_names:
         arm_obj[EXPRESSION_NAMES_PROPERTY] = json.dumps(bundle.expression_names)
+    from .presets import add_presets
+
+    add_presets(arm_obj, bundle)
     for target in (obj, arm_obj):
         target[PROMPT_PROPERTY] = bundle.prompt
         target[FORMAT_VERSION_PROPERTY] = int(bundle.meta.get("version", 0))

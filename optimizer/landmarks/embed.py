@@ -31,10 +31,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from diffhead_formats.face_mesh import part_points
+
 from ..render.camera import Camera
 from ..render.rasterize import Fragments
 from ..render.renderer import RenderConfig, Renderer
-from .annotation import CONNECTIONS, project_landmarks
+from .annotation import project_landmarks
 from .detector import NUM_MESH_LANDMARKS
 
 __all__ = [
@@ -54,15 +56,11 @@ __all__ = [
 ]
 
 
-def _indices(*parts: str) -> tuple[int, ...]:
-    return tuple(sorted({i for part in parts for edge in CONNECTIONS[part] for i in edge}))
-
-
 #: MediaPipe's face-mesh points by group: its contour tables (``face_mesh_connections.py``:
 #: FACEMESH_LEFT/RIGHT_EYE, _EYEBROW, _LIPS, _FACE_OVAL, and FACEMESH_NOSE's points)
 GROUPS: dict[str, tuple[int, ...]] = {
-    "eyes": _indices("left_eye", "right_eye"),
-    "brows": _indices("left_eyebrow", "right_eyebrow"),
+    "eyes": part_points("left_eye", "right_eye"),
+    "brows": part_points("left_eyebrow", "right_eyebrow"),
     "nose": (
         1,
         2,
@@ -89,8 +87,8 @@ GROUPS: dict[str, tuple[int, ...]] = {
         344,
         440,
     ),
-    "lips": _indices("lips"),
-    "oval": _indices("face_oval"),
+    "lips": part_points("lips"),
+    "oval": part_points("face_oval"),
 }
 
 #: (MediaPipe face-mesh index, iBUG 68 index) of the points both schemes name with certainty:

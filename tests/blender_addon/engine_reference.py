@@ -275,8 +275,9 @@ def smplx_vertices(rig: dict, expression, pose) -> np.ndarray:
     return verts.numpy()
 
 
-def write_head_arrays_bundle(arrays, folder) -> Path:
-    """A bundle of HeadArrays (no identity shape: the template is the head), a grey texture."""
+def write_head_arrays_bundle(arrays, folder, landmarks=None) -> Path:
+    """A bundle of HeadArrays (no identity shape: the template is the head), a grey texture;
+    ``landmarks``, a LandmarkEmbedding on its vertices, goes into ``avatar.json``."""
     from optimizer.bundle.writer import write_bundle
 
     rig = {
@@ -295,6 +296,12 @@ def write_head_arrays_bundle(arrays, folder) -> Path:
         "generator": "tests",
         "joint_names": list(arrays.joint_names),
     }
+    if landmarks is not None:
+        meta["landmarks"] = {
+            "mediapipe": landmarks.mediapipe.tolist(),
+            "vertices": landmarks.vertices.tolist(),
+            "barycentric": landmarks.barycentric.tolist(),
+        }
     return write_bundle(folder, meta, rig, np.full((32, 32, 3), 160, np.uint8), None)
 
 
