@@ -665,24 +665,42 @@ def cmd_landmarks_embed(args: argparse.Namespace) -> int:
     from .landmarks.embed import EmbedConfig, embed_head, picture, summary_lines, write_embedding
     from .outputs import check_file_targets
 
+    if args.out is None and args.bundle is None:
+        raise ValueError("diffhead landmarks embed: name --out EMB.npz, or --bundle DIR, or both")
+    if args.bundle is not None and args.flame is not None:
+        raise ValueError(
+            "diffhead landmarks embed: --bundle embeds on the bundle's own head; leave out --flame"
+        )
     check_file_targets(
         {"--out": args.out, "--json": args.json, "--picture": args.picture},
         overwrite=args.overwrite,
-        inputs=(args.flame, args.ringnet, args.compare),
+        inputs=(args.flame, args.ringnet, args.compare, args.bundle),
     )
-    if args.flame is not None:
+    if args.bundle is not None:
+        from diffhead_formats.bundle import read_bundle
+
+        bundle = read_bundle(args.bundle)
+        if bundle.meta.get("landmarks") and not args.overwrite:
+            raise FileExistsError(
+                f"diffhead landmarks embed: {bundle.folder} has a landmark embedding already "
+                "(its run's --landmarks, or an earlier embed); pass --overwrite to replace it"
+            )
+        vertices, faces = bundle.rig["v_template"], bundle.rig["f"]
+    elif args.flame is not None:
         from .head.flame_file import read_head_file
 
         arrays = read_head_file(args.flame)
+        vertices, faces = arrays.v_template, arrays.faces
     else:
         from .toy_world.world import standin_arrays
 
         arrays = standin_arrays()
+        vertices, faces = arrays.v_template, arrays.faces
     held_out = [_view_degrees(view) for view in args.held_out] if args.held_out else None
     with FaceMeshDetector(args.detector_python) as detect:
         embedding, result = embed_head(
-            arrays.v_template,
-            arrays.faces,
+            vertices,
+            faces,
             detect,
             EmbedConfig(size=args.size),
             **({"held_out": held_out} if held_out else {}),
@@ -690,17 +708,26 @@ def cmd_landmarks_embed(args: argparse.Namespace) -> int:
             compare=args.compare,
             report=print,
         )
-        write_embedding(args.out, embedding)
+        if args.out is not None:
+            write_embedding(args.out, embedding)
         if args.picture:
-            picture(
-                arrays.v_template, arrays.faces, embedding, detect, args.picture, size=args.size
-            )
+            picture(vertices, faces, embedding, detect, args.picture, size=args.size)
     for line in summary_lines(result):
         print(line)
     if args.json:
         with atomic_write(args.json, "w") as fh:
-            json.dump({"head": args.flame or "stand-in", **result}, fh, indent=1)
-    print(f"diffhead landmarks: wrote {args.out} (pass it as --landmarks)")
+            head = args.bundle or args.flame or "stand-in"
+            json.dump({"head": str(head), **result}, fh, indent=1)
+    if args.out is not None:
+        print(f"diffhead landmarks: wrote {args.out} (pass it as --landmarks)")
+    if args.bundle is not None:
+        from .bundle.writer import add_landmarks
+
+        path = add_landmarks(args.bundle, embedding.on_vertices(faces))
+        print(
+            f"diffhead landmarks: wrote the embedding into {path} (re-import the avatar in "
+            "Blender for its expression presets)"
+        )
     return 0
 
 

@@ -558,10 +558,16 @@ def _add_landmarks(sub, commands) -> None:
     )
     t.add_argument("--flame", help="FLAME .pkl/.npz (default: the built-in stand-in head)")
     t.add_argument(
+        "--bundle",
+        metavar="DIR",
+        help="embed on an avatar bundle's neutral head and write the embedding into its "
+        "avatar.json (what the Blender add-on's expression presets and `diffhead evaluate` "
+        "read); a bundle that has one already needs --overwrite",
+    )
+    t.add_argument(
         "--out",
-        required=True,
         help="the embedding .npz to write (lmk_face_idx, lmk_b_coords, "
-        "landmark_indices, as the FLAME site's)",
+        "landmark_indices, as the FLAME site's); needed without --bundle",
     )
     t.add_argument("--size", type=positive_int, default=512, help="render size in pixels")
     t.add_argument(

@@ -21,7 +21,7 @@ from diffhead_formats.layout import ARRAYS_FILE, LATENT_FILE, META_FILE, PREVIEW
 
 from ..guidance.prompts import full_prompt
 
-__all__ = ["bundle_metadata", "write_bundle"]
+__all__ = ["bundle_metadata", "write_bundle", "landmarks_entry", "add_landmarks"]
 
 
 def bundle_metadata(
@@ -42,17 +42,7 @@ def bundle_metadata(
     ``expression_names`` what each expression component does where the head model names them."""
     from .. import __version__
 
-    extra = (
-        {}
-        if landmarks is None
-        else {
-            "landmarks": {
-                "mediapipe": landmarks.mediapipe.tolist(),
-                "vertices": landmarks.vertices.tolist(),
-                "barycentric": [[round(float(x), 9) for x in row] for row in landmarks.barycentric],
-            }
-        }
-    )
+    extra = {} if landmarks is None else {"landmarks": landmarks_entry(landmarks)}
     evaluation = _evaluation_of(config.guidance.model)
     if evaluation is not None:
         extra["evaluation"] = evaluation
@@ -83,6 +73,36 @@ def bundle_metadata(
         "stability": stability,
         "notes": list(notes),
     }
+
+
+def landmarks_entry(landmarks) -> dict[str, list]:
+    """``avatar.json``'s ``landmarks`` of a :class:`~optimizer.landmarks.LandmarkEmbedding`."""
+    return {
+        "mediapipe": np.asarray(landmarks.mediapipe).tolist(),
+        "vertices": np.asarray(landmarks.vertices).tolist(),
+        "barycentric": [[round(float(x), 9) for x in row] for row in landmarks.barycentric],
+    }
+
+
+def add_landmarks(folder: str | os.PathLike, landmarks) -> Path:
+    """Write a landmark embedding on the bundle's own vertices into its ``avatar.json``
+    (replacing one it had), atomically, and read the bundle back; returns the file's path."""
+    from ..atomic import atomic_write
+
+    bundle = read_bundle(folder)
+    meta = {**bundle.meta, "landmarks": landmarks_entry(landmarks)}
+    path = bundle.folder / META_FILE
+    text = json.dumps(meta, indent=2)
+    json.loads(text)
+    with atomic_write(path, "w") as fh:
+        fh.write(text)
+    try:
+        read_bundle(bundle.folder)
+    except BundleError:  # never leave a bundle we could not read back
+        with atomic_write(path, "w") as fh:
+            fh.write(json.dumps(bundle.meta, indent=2))
+        raise
+    return path
 
 
 def _evaluation_of(model: str) -> dict[str, str] | None:

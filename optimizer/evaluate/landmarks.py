@@ -49,7 +49,6 @@ def geometry_embedding(rig: dict, detect, size: int = 512):
     """``(embedding, None)``: the MediaPipe landmarks found on the bundle's neutral textureless
     head (``rig``: ``avatar.npz``'s arrays), as a :class:`~optimizer.landmarks.LandmarkEmbedding`
     on its vertices; or ``(None, why not)`` where the detector finds too few views with a face."""
-    from ..landmarks import LandmarkEmbedding
     from ..landmarks.embed import EmbedConfig, build_embedding
 
     faces = np.asarray(rig["f"], np.int64)
@@ -59,7 +58,7 @@ def geometry_embedding(rig: dict, detect, size: int = 512):
         )
     except ValueError as exc:
         return None, f"not measured: no embedding on the bundle's geometry ({exc})"
-    return LandmarkEmbedding(faces[built.face], built.barycentric, built.mediapipe), None
+    return built.on_vertices(faces), None
 
 
 def alignment_px(

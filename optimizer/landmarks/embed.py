@@ -148,6 +148,13 @@ class Embedding:
     views_seen: np.ndarray
     spread: np.ndarray
 
+    def on_vertices(self, faces: np.ndarray):
+        """The :class:`~optimizer.landmarks.LandmarkEmbedding` (triangles' vertices) of this one."""
+        from .embedding import LandmarkEmbedding
+
+        faces = np.asarray(faces, np.int64)
+        return LandmarkEmbedding(faces[self.face], self.barycentric, self.mediapipe)
+
 
 # -- rendering and back-projection -----------------------------------------------------------------
 def shaded_views(

@@ -46,20 +46,13 @@ def real(flame_partial_arrays, flame_partial_embedding):
 
 
 @pytest.fixture(scope="module")
-def standin_head():
+def standin_head(face_mesh):
     """The stand-in with the embedding the detector builds on its neutral geometry."""
-    from optimizer.evaluate.landmarks import face_mesh_detector, geometry_embedding
+    from optimizer.evaluate.landmarks import geometry_embedding
     from optimizer.head.standin import standin_head_arrays
 
-    detect, note = face_mesh_detector()
-    if detect is None:
-        pytest.skip(note)
-    arrays = standin_head_arrays(0)
-    rig = rig_of(arrays)
-    try:
-        embedding, why = geometry_embedding(rig, detect)
-    finally:
-        detect.close()
+    rig = rig_of(standin_head_arrays(0))
+    embedding, why = geometry_embedding(rig, face_mesh)
     assert embedding is not None, why
     return rig, landmarks_of(embedding)
 

@@ -202,3 +202,24 @@ def test_a_held_out_view_that_is_not_two_numbers_is_named(capsys):
         "--held-out takes AZIMUTH,ELEVATION in degrees (e.g. 20,0), got '20'"
         in capsys.readouterr().err
     )
+
+
+def test_embed_into_a_bundle_writes_its_avatar_json_and_keeps_an_existing_one(face_mesh, tmp_path):
+    """`diffhead landmarks embed --bundle DIR`: the embedding on the bundle's own neutral head
+    goes into its avatar.json (read back by the bundle reader, on its vertices); a second run
+    is refused without --overwrite and leaves the file as it was."""
+    from diffhead_formats.bundle import read_bundle
+    from optimizer.cli import main
+    from optimizer.head.standin import standin_head_arrays
+    from tests.blender_addon.engine_reference import write_head_arrays_bundle
+
+    folder = write_head_arrays_bundle(standin_head_arrays(0), tmp_path / "bundle")
+    assert "landmarks" not in read_bundle(folder).meta
+    assert main(["landmarks", "embed", "--bundle", str(folder)]) == 0
+    bundle = read_bundle(folder)
+    landmarks = bundle.meta["landmarks"]
+    assert len(landmarks["mediapipe"]) > 400
+    assert max(max(row) for row in landmarks["vertices"]) < len(bundle.rig["v_template"])
+    before = (folder / "avatar.json").read_bytes()
+    assert main(["landmarks", "embed", "--bundle", str(folder)]) == 1
+    assert (folder / "avatar.json").read_bytes() == before
