@@ -12,7 +12,7 @@ jaw, the jaw's angle) that meet the targets in the least-squares sense. For a fi
 landmarks are affine in ``c``: the blend shapes are linear in it, the joints are regressed
 linearly from the shaped mesh, and linear blend skinning with fixed rotations is affine in both.
 So each jaw angle is one linear solve; the jaw's angle is chosen on a grid of
-:data:`JAW_STEP_DEGREES`. The features a preset does not touch are held: the landmarks of the
+:data:`JAW_COARSE_DEGREES`, then of :data:`JAW_STEP_DEGREES` around the best. The features a preset does not touch are held: the landmarks of the
 lips, each eye and the brows (:data:`FEATURES`) that no target's feature includes stay where the
 neutral face has them, with :data:`HOLD_WEIGHT` of the targets' total weight (a smile keeps the
 eyes open; the chin and cheeks, which the jaw moves, are free). A small ridge
@@ -72,7 +72,8 @@ HOLD_WEIGHT = 0.5
 RIDGE = 0.05
 #: the coefficients' bound: the expression sliders' range
 COEFFICIENT_LIMIT = 3.0
-#: the jaw's grid, degrees
+#: the jaw's grids, degrees: a coarse one over the preset's range, then a fine one around its best
+JAW_COARSE_DEGREES = 2.5
 JAW_STEP_DEGREES = 0.5
 #: the rig's jaw joint (FLAME's order: global, neck, jaw, left eye, right eye)
 JAW = 2
@@ -226,10 +227,18 @@ class _LandmarkModel:
         self.unique, self.inverse = np.unique(self.vertices.ravel(), return_inverse=True)
         self.E = int(rig["shapedirs"].shape[2])
         self.row = {int(m): i for i, m in enumerate(self.mediapipe)}
+        self._at: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self.neutral = self.at_jaw(0.0)[0]
 
     def at_jaw(self, degrees: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(base (L, 3), basis (L, 3, E))`` in mm with the jaw open ``degrees``."""
+        """``(base (L, 3), basis (L, 3, E))`` in mm with the jaw open ``degrees`` (kept: the
+        presets search the same angles)."""
+        key = round(float(degrees), 6)
+        if key not in self._at:
+            self._at[key] = self._articulated(key)
+        return self._at[key]
+
+    def _articulated(self, degrees: float) -> tuple[np.ndarray, np.ndarray]:
         E = self.E
         expression = np.concatenate([np.zeros((1, E)), np.eye(E)])
         pose = np.zeros((1, 5, 3))
@@ -356,18 +365,22 @@ def fit_preset(
     (``avatar.json``'s ``landmarks``: ``mediapipe``, ``vertices``, ``barycentric``)."""
     model = model or _LandmarkModel(rig, landmarks)
     lo, hi = preset.jaw_degrees
-    angles = np.arange(lo, hi + 1e-9, JAW_STEP_DEGREES) if hi > lo else np.array([lo])
-    best = None
-    for angle in angles:
-        base, basis = model.at_jaw(float(angle))
+
+    def solve(angle: float):
+        base, basis = model.at_jaw(angle)
         A, b, _ = _rows(model, preset, base, basis)
         if not len(b):  # neutral, or nothing embedded to fit
-            c, cost = np.zeros(model.E), 0.0
-        else:
-            c = _bounded_solve(A, b)
-            cost = float(np.sum((A @ c - b) ** 2) + RIDGE * c @ c)
-        if best is None or cost < best[0] - 1e-12:
-            best = (cost, float(angle), c, base + basis @ c)
+            return 0.0, angle, np.zeros(model.E), base
+        c = _bounded_solve(A, b)
+        return float(np.sum((A @ c - b) ** 2) + RIDGE * c @ c), angle, c, base + basis @ c
+
+    # the jaw's angle: a coarse grid, then the fine one around its best
+    coarse = JAW_COARSE_DEGREES
+    grid = np.unique(np.append(np.arange(lo, hi, coarse), hi)) if hi > lo else np.array([lo])
+    best = min((solve(float(a)) for a in grid), key=lambda r: r[0])
+    fine = np.arange(best[1] - coarse, best[1] + coarse + 1e-9, JAW_STEP_DEGREES)
+    fine = [float(a) for a in fine if lo - 1e-9 <= a <= hi + 1e-9 and hi > lo]
+    best = min([best, *(solve(a) for a in fine)], key=lambda r: r[0])
     _, angle, c, points = best
     jaw = np.array([np.radians(angle), 0.0, 0.0])
     return FittedPreset(preset, c, jaw, _report(model, preset, points))

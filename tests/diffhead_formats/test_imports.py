@@ -14,7 +14,7 @@ SHARED = REPO / "blender_addon" / "diffhead_formats"
 MODULES = sorted(p.stem for p in SHARED.glob("*.py") if p.stem != "__init__")
 
 #: modules that may use numpy; the others import the standard library only
-USES_NUMPY = {"bundle", "engine_rig", "npz", "sequence"}
+USES_NUMPY = {"bundle", "engine_rig", "expression_presets", "npz", "sequence"}
 
 # what importing ``module`` adds to sys.modules, by top-level name, besides the standard library,
 # the package itself and (where allowed, imported first) numpy with everything numpy loads
