@@ -223,3 +223,41 @@ def test_embed_into_a_bundle_writes_its_avatar_json_and_keeps_an_existing_one(fa
     before = (folder / "avatar.json").read_bytes()
     assert main(["landmarks", "embed", "--bundle", str(folder)]) == 1
     assert (folder / "avatar.json").read_bytes() == before
+
+
+def test_a_painted_face_shows_the_detector_where_the_embedding_puts_the_mouth(
+    face_mesh, flame_partial_arrays, flame_partial_embedding
+):
+    """optimizer/landmarks/painted.py: the real FLAME mesh painted from the FLAME site's
+    embedding is a face to the detector, its detected mouth corners lie within 6 px of the
+    embedding's own corners projected (512 px, frontal), and opening the mouth by moving the
+    lower lip's vertices down 6 mm widens the detected lip gap by more than 3 mm (measured
+    2026-12-25: the corners 1.6 and 2.2 px off, the gap 7.9 mm wider)."""
+    from optimizer.landmarks.painted import paint_face, painted_views
+
+    a, e = flame_partial_arrays, flame_partial_embedding
+    albedo = paint_face(a.v_template, e, a.regions)
+    neutral = face_mesh(painted_views(a.v_template, a.faces, albedo, [(0.0, 0.0)])[0])
+    assert neutral is not None
+    points = np.einsum("lkc,lk->lc", a.v_template[e.vertices], e.barycentric)
+    size, d = 512, np.tan(np.radians(15.0))
+    for m in (61, 291):
+        p = points[list(e.mediapipe).index(m)]
+        depth = 0.7 - p[2]
+        pixel = np.array([(p[0] / (depth * d) + 1) * size / 2, (1 - p[1] / (depth * d)) * size / 2])
+        print(f"mouth corner {m}: {np.linalg.norm(neutral[m] - pixel + 0.5):.1f} px")
+        assert np.linalg.norm(neutral[m] - pixel + 0.5) < 6.0
+    lower_lip = points[list(e.mediapipe).index(14)]
+    v = a.v_template.copy()
+    near = (
+        (np.abs(v[:, 0]) < 0.02)
+        & (v[:, 1] < lower_lip[1] + 0.001)
+        & (v[:, 1] > lower_lip[1] - 0.03)
+    )
+    near &= v[:, 2] > lower_lip[2] - 0.02
+    v[near, 1] -= 0.006
+    opened = face_mesh(painted_views(v, a.faces, albedo, [(0.0, 0.0)])[0])
+    assert opened is not None
+    gap = lambda q: (q[14, 1] - q[13, 1]) * 2 * 0.61 * d / size * 1000  # noqa: E731 (mm)
+    print(f"lip gap {gap(opened) - gap(neutral):+.1f} mm")
+    assert gap(opened) - gap(neutral) > 3.0

@@ -63,8 +63,11 @@ def heads(which: str, detect):
         a = standin_head_arrays(0)
         embedding, why = geometry_embedding(rig_of(a), detect)
         assert embedding is not None, why
-        yield "stand-in (its 24 named components)", a, embedding, derive_regions(
-            a.v_template, a.faces
+        yield (
+            "stand-in (its 24 named components)",
+            a,
+            embedding,
+            derive_regions(a.v_template, a.faces),
         )
     if which in ("flame", "both"):
         sys.path.insert(0, str(REPO / "tests"))
@@ -74,7 +77,9 @@ def heads(which: str, detect):
         a = real_flame_arrays(data)
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "e.npz"
-            np.savez(path, **{k: data[k] for k in ("lmk_face_idx", "lmk_b_coords", "landmark_indices")})
+            np.savez(
+                path, **{k: data[k] for k in ("lmk_face_idx", "lmk_b_coords", "landmark_indices")}
+            )
             embedding = load_landmark_embedding(path, a.faces)
         yield "real FLAME topology (synthetic 10-component basis)", a, embedding, a.regions
 
@@ -119,7 +124,11 @@ def main() -> int:
             }
             fitted = fit_presets(rig, landmarks)
             albedo = paint_face(a.v_template, embedding, regions)
-            depth = float(np.einsum("lkc,lk->lc", a.v_template[embedding.vertices], embedding.barycentric)[:, 2].mean())
+            depth = float(
+                np.einsum("lkc,lk->lc", a.v_template[embedding.vertices], embedding.barycentric)[
+                    :, 2
+                ].mean()
+            )
             scale = mm_per_px(depth)
             images, found = [], {}
             for f in fitted:
@@ -129,13 +138,20 @@ def main() -> int:
                 points = detect(image)
                 found[f.preset.name] = None if points is None else measures(points, scale)
             neutral = found["neutral"]
-            print(f"\n### {title}: {len(embedding.mediapipe)} landmarks, {a.exprdirs.shape[2]} components\n")
-            print("| preset | jaw (deg) | asked | the fit reaches (3D) | MediaPipe sees (change from neutral, mm) |")
+            print(
+                f"\n### {title}: {len(embedding.mediapipe)} landmarks, {a.exprdirs.shape[2]} components\n"
+            )
+            print(
+                "| preset | jaw (deg) | asked | the fit reaches (3D) | MediaPipe sees (change from neutral, mm) |"
+            )
             print("|---|---:|---|---|---|")
             for f in fitted:
                 m = found[f.preset.name]
                 asked = "; ".join(f"{t['target']}" for t in f.targets) or "rest"
-                reach = "; ".join(f"{t['reached_mm']:.1f} of {t['asked_mm']:.1f}" for t in f.targets) or "-"
+                reach = (
+                    "; ".join(f"{t['reached_mm']:.1f} of {t['asked_mm']:.1f}" for t in f.targets)
+                    or "-"
+                )
                 if m is None or neutral is None:
                     seen = "no face found"
                 else:
@@ -146,7 +162,9 @@ def main() -> int:
                         f"{m['eye_right']:.1f}/{m['eye_left']:.1f} ({d['eye_right']:+.1f}/{d['eye_left']:+.1f}), "
                         f"brows up {d['brows_y']:+.1f}"
                     )
-                print(f"| {f.preset.label} | {np.degrees(f.jaw[0]):.1f} | {asked} | {reach} | {seen} |")
+                print(
+                    f"| {f.preset.label} | {np.degrees(f.jaw[0]):.1f} | {asked} | {reach} | {seen} |"
+                )
             rows.append(np.concatenate([im[96:416, 96:416] for im in images], 1))
     if args.picture:
         Image.fromarray(np.concatenate(rows, 0)).save(args.picture)
