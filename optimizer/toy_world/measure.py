@@ -241,7 +241,36 @@ def _generate_command(
                 if key != "silhouette_size":  # the other preset's own (quality: "mask")
                     command += ["--set", f"{section}.{key}={json.dumps(value)}"]
         command += ["--set", f"run.bake_size={toy['run']['bake_size']}"]
+    if model is not None:  # last: another world's sizes over the preset's (a later --set wins)
+        command += _world_settings(Path(model))
     return command
+
+
+def _world_settings(model: Path) -> list[str]:
+    """The ``--set`` flags that run the ``toy`` preset in another world's model folder: its own
+    segmenter, and where its images are another size than the shipped world's (``toy-world
+    train --world fine``), the renders, latents, latent texture and bake at that size, in the
+    preset's proportions (renders at image size, latents an eighth, the texture as the renders,
+    the bake twice)."""
+    from ..train.config import PRESETS
+    from .fit_models import MARKER, folder_world
+
+    flags = []
+    if (model / "segmenter").is_dir():
+        flags += ["--set", f"segment.model={json.dumps(str(model / 'segmenter'))}"]
+    if not (model / MARKER).is_file():
+        return flags
+    size = folder_world(model).image_size
+    toy = PRESETS["toy"]
+    if size != toy["render"]["render_size"]:
+        for key, value in (
+            ("render.render_size", size),
+            ("render.latent_size", size // 8),
+            ("avatar.texture_size", size),
+            ("run.bake_size", 2 * size),
+        ):
+            flags += ["--set", f"{key}={value}"]
+    return flags
 
 
 #: the edit measured: the main group's first avatar of this prompt, re-coloured

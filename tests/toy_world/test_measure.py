@@ -183,3 +183,37 @@ def test_the_geometry_plan_and_its_summary_on_hand_made_rows():
     table = geometry_markdown({"groups": groups, "rows": rows})
     assert "| main | 24 | 180 % / 100 % / 20 % |" in table
     assert "| 4/4, 3/4 / 4/4, 4/4 |" in table  # red's hat at seed 1 by the crown, from the eyes
+
+
+def test_another_worlds_folder_runs_the_toy_preset_at_its_own_sizes(tmp_path):
+    """`toy-world measure --model DIR` with a finer world's folder (``toy-world train --world
+    fine``): the generate command takes the folder's segmenter and its image size for the
+    renders, latents, texture and bake, also for a group of another preset (quality), whose
+    toy sizes come first; the shipped world's size adds no sizes."""
+    import json
+
+    from optimizer.toy_world.measure import Run, _generate_command
+    from optimizer.train.config import build_config
+
+    fine = tmp_path / "fine"
+    (fine / "segmenter").mkdir(parents=True)
+    (fine / "toy_world.json").write_text(json.dumps({"settings": {"world": {"image_size": 256}}}))
+    for group in ("main", "quality"):
+        command = _generate_command(
+            Run(group, Attributes("red", "hat", "bald"), 0), tmp_path, str(fine)
+        )
+        sets = [command[i + 1] for i, a in enumerate(command) if a == "--set"]
+        config = build_config("x", "toy", overrides=sets) if group == "main" else None
+        assert f"segment.model={json.dumps(str(fine / 'segmenter'))}" in sets
+        if config is not None:
+            assert (config.render.render_size, config.render.latent_size) == (256, 32)
+            assert config.avatar.texture_size == 256 and config.run.bake_size == 512
+        last = {s.split("=")[0]: s.split("=")[1] for s in sets}
+        assert last["render.render_size"] == "256" and last["render.latent_size"] == "32"
+    coarse = tmp_path / "coarse"
+    coarse.mkdir()
+    (coarse / "toy_world.json").write_text(json.dumps({"settings": {"world": {"image_size": 128}}}))
+    command = _generate_command(
+        Run("main", Attributes("red", "hat", "bald"), 0), tmp_path, str(coarse)
+    )
+    assert not any(a.startswith("render.") for a in command)
