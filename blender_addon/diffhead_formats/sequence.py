@@ -205,9 +205,12 @@ def load_sequence(path: str | os.PathLike, max_values: int | None = None) -> Fla
     return FlameSequence(expression, pose, str(path), fps)
 
 
-def write_sequence(path: str | os.PathLike, sequence: FlameSequence) -> Path:
+def write_sequence(
+    path: str | os.PathLike, sequence: FlameSequence, extra: dict[str, np.ndarray] | None = None
+) -> Path:
     """Write ``sequence`` as the ``.npz`` that :func:`load_sequence` reads (``expression``
-    float32 ``(T, E)``, ``pose`` float32 ``(T, 15)``, ``fps`` when known). The file is written to
+    float32 ``(T, E)``, ``pose`` float32 ``(T, 15)``, ``fps`` when known), with a writer's own
+    ``extra`` members beside them (a tracker's; readers never open them). The file is written to
     a hidden temporary beside ``path`` and renamed: ``path`` is the old file or the whole new one."""
     path = Path(path)
     expression = np.asarray(sequence.expression, np.float32)
@@ -225,6 +228,12 @@ def write_sequence(path: str | os.PathLike, sequence: FlameSequence) -> Path:
         if not FPS_RANGE[0] <= float(sequence.fps) <= FPS_RANGE[1]:
             raise ValueError(f"{path}: fps {sequence.fps} is outside {FPS_RANGE}")
         arrays["fps"] = np.float64(sequence.fps)
+    for name, value in (extra or {}).items():
+        if name in arrays or name in MEMBER_ELEMENTS:
+            raise ValueError(
+                f"{path}: an extra member may not be named {name!r} (the format's own)"
+            )
+        arrays[name] = np.asarray(value)
     tmp = path.with_name(f".{path.name}.partial")
     try:
         with open(tmp, "wb") as fh:

@@ -1,0 +1,178 @@
+"""One track: frames -> detected points -> a fitted FLAME sequence ``.npz``.
+
+The detector (MediaPipe's face mesh, its child process) sees every frame; frames without a
+face are left out of the fit and their parameters interpolated from their neighbours (counted
+in the output). The head is a FLAME file (``--flame``) or the built-in stand-in; its landmark
+embedding a file (``--landmarks``) or one built on the spot from the head's own neutral renders
+by the same detector (``diffhead landmarks embed``'s method). The output is the sequence format
+(``diffhead_formats.sequence``) with the tracker's own members beside ``expression`` / ``pose``
+/ ``fps``: ``translation`` (T, 3), ``tracked`` (T,) bool, ``error_px`` (T,) mean reprojection
+error, ``smoothing`` and, when the identity is fitted, ``shape``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .fit import OVAL, TrackConfig, fit_frames
+from .frames import MAX_FRAMES, open_frames
+
+__all__ = ["TrackResult", "track", "head_and_embedding", "interpolate_missing"]
+
+
+@dataclasses.dataclass
+class TrackResult:
+    path: Path
+    frames: int
+    tracked: int
+    fps: float | None
+    error_px: float  # mean reprojection error over tracked frames and fitted points
+    detect_fps: float
+    fit_fps: float
+    embedding: str  # where the landmark embedding came from
+
+
+def head_and_embedding(flame: str | None, landmarks: str | None, detector, say=print):
+    """The head's arrays (regions derived) and its embedding with the pupils; the embedding
+    built by ``detector`` on the neutral head when no file is given."""
+    from ..head.mesh import connected_components
+    from ..head.model import head_model_from_arrays, load_head_model
+    from ..landmarks.embedding import LandmarkEmbedding, load_landmark_embedding
+
+    if flame is None:
+        from ..head.standin import standin_head_arrays
+
+        head = head_model_from_arrays(standin_head_arrays())
+    else:
+        head = load_head_model(flame)
+    arrays = head.arrays
+    if landmarks is not None:
+        embedding, source = load_landmark_embedding(landmarks, arrays.faces), str(landmarks)
+    else:
+        from ..landmarks.embed import build_embedding
+
+        say("diffhead track: building the head's landmark embedding (the detector on 7 views)")
+        built, _ = build_embedding(arrays.v_template, arrays.faces, detector)
+        faces = np.asarray(arrays.faces, np.int64)
+        embedding = LandmarkEmbedding(faces[built.face], built.barycentric, built.mediapipe)
+        source = "built from the head's neutral renders"
+    eyeballs = arrays.regions.get("eyeballs")
+    if eyeballs is not None and eyeballs.any():
+        labels = connected_components(arrays.faces, arrays.num_vertices)
+        embedding = embedding.with_pupils(arrays.v_template, eyeballs, labels)
+    return arrays, embedding, source
+
+
+def interpolate_missing(values: np.ndarray, tracked: np.ndarray) -> np.ndarray:
+    """``values (T, ...)`` with the untracked frames linearly interpolated between the nearest
+    tracked ones (held at the ends)."""
+    t = np.arange(len(values))
+    flat = values.reshape(len(values), -1)
+    out = np.stack(
+        [np.interp(t, t[tracked], flat[tracked, k]) for k in range(flat.shape[1])], axis=1
+    )
+    return out.reshape(values.shape).astype(values.dtype)
+
+
+def track(
+    source: str,
+    out: str,
+    config: TrackConfig,
+    flame: str | None = None,
+    landmarks: str | None = None,
+    fps: float | None = None,
+    max_frames: int = MAX_FRAMES,
+    detector=None,
+    say=print,
+) -> TrackResult:
+    """Track ``source`` into the sequence ``out`` (written atomically). ``detector``: a
+    :class:`~optimizer.landmarks.detector.FaceMeshDetector` (one is started when None)."""
+    from tqdm import tqdm
+
+    from diffhead_formats.sequence import FlameSequence, write_sequence
+
+    config = config.validate()
+    out = Path(out)
+    if out.suffix != ".npz":
+        raise ValueError(f"--out {out}: a sequence is an .npz file")
+    frames = open_frames(source, fps=fps, max_frames=max_frames)
+    own = detector is None
+    if own:
+        from ..landmarks.detector import FaceMeshDetector
+
+        detector = FaceMeshDetector()
+    try:
+        arrays, embedding, embedding_source = head_and_embedding(flame, landmarks, detector, say)
+        start, points, found = time.perf_counter(), [], []
+        for image in tqdm(
+            frames, total=frames.count or None, desc="detect", unit="frame", mininterval=0.5
+        ):
+            detected = detector(image)
+            found.append(detected is not None and len(detected) >= 478)
+            points.append(detected if found[-1] else np.zeros((478, 2)))
+        detect_seconds = time.perf_counter() - start
+    finally:
+        if own:
+            detector.close()
+    T = len(points)
+    if T == 0:
+        raise ValueError(f"{source}: no frames")
+    tracked = np.array(found)
+    if not tracked.any():
+        raise ValueError(
+            f"{source}: the detector found no face in any of its {T} frames; nothing written"
+        )
+    detected = np.stack(points)
+    bar = tqdm(total=1, desc="fit", unit="step", mininterval=0.5)
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    start = time.perf_counter()
+    try:
+        fitted = fit_frames(arrays, embedding, detected[tracked], frames.size, config, progress)
+    finally:
+        bar.close()
+    fit_seconds = time.perf_counter() - start
+    expression = np.zeros((T, fitted.expression.shape[1]), np.float32)
+    pose = np.zeros((T, 15), np.float32)
+    translation = np.zeros((T, 3))
+    error = np.full(T, np.nan)
+    expression[tracked], pose[tracked], translation[tracked] = (
+        fitted.expression,
+        fitted.pose,
+        fitted.translation,
+    )
+    used = np.array([int(i) not in OVAL for i in fitted.mediapipe])
+    error[tracked] = np.nanmean(fitted.error_px[:, used], axis=1)
+    if not tracked.all():
+        expression = interpolate_missing(expression, tracked)
+        pose = interpolate_missing(pose, tracked)
+        translation = interpolate_missing(translation, tracked)
+    extra = {
+        "translation": translation.astype(np.float32),
+        "tracked": tracked,
+        "error_px": error.astype(np.float32),
+        "smoothing": np.float64(config.smoothing),
+        "fov": np.float64(config.fov),
+    }
+    if fitted.shape.size:
+        extra["shape"] = fitted.shape
+    sequence = FlameSequence(expression, pose, source=str(source), fps=frames.fps, name=out.stem)
+    write_sequence(out, sequence, extra=extra)
+    return TrackResult(
+        out,
+        T,
+        int(tracked.sum()),
+        frames.fps,
+        float(np.nanmean(error)),
+        T / max(detect_seconds, 1e-9),
+        int(tracked.sum()) / max(fit_seconds, 1e-9),
+        embedding_source,
+    )
