@@ -758,6 +758,47 @@ def cmd_sample_clip(args: argparse.Namespace) -> int:
     return main_sample_clip(args)
 
 
+def cmd_track(args: argparse.Namespace) -> int:
+    from .outputs import check_file_targets
+    from .tracking.fit import TrackConfig
+    from .tracking.run import track
+
+    check_file_targets(
+        {"--out": args.out},
+        overwrite=args.overwrite,
+        inputs=(args.source, args.flame, args.landmarks, args.bundle),
+    )
+    config = TrackConfig(
+        fov=args.fov,
+        expression=args.expression,
+        identity=args.identity,
+        smoothing=args.smoothing,
+        steps=args.steps,
+    )
+    result = track(
+        args.source,
+        args.out,
+        config,
+        flame=args.flame,
+        landmarks=args.landmarks,
+        fps=args.fps,
+        max_frames=args.max_frames,
+        bundle=args.bundle,
+        detector_python=args.detector_python,
+        say=lambda line: print(line, file=sys.stderr),
+    )
+    missing = result.frames - result.tracked
+    print(
+        f"diffhead track: wrote {result.path}: {result.frames} frames"
+        + (f" at {result.fps:g} fps" if result.fps else "")
+        + f", {result.tracked} with a face"
+        + (f", {missing} interpolated" if missing else "")
+        + f"; reprojection {result.error_px:.2f} px mean; detector {result.detect_fps:.1f} "
+        f"frames/s, fit {result.fit_fps:.1f} frames/s; embedding: {result.embedding}"
+    )
+    return 0
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     from .blender_export import export_bundle
     from .clips import resolve_sequence

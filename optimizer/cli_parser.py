@@ -764,6 +764,75 @@ def _add_sample_clip(sub, commands) -> None:
     p.set_defaults(func=commands.cmd_sample_clip)
 
 
+def _add_track(sub, commands) -> None:
+    p = sub.add_parser(
+        "track",
+        help="track a face in a video, an image or a folder of frames into a FLAME sequence "
+        ".npz (MediaPipe's face mesh, then a fit of the camera, neck, jaw, gaze and "
+        "expression per frame; docs/tracking.md)",
+    )
+    p.add_argument("source", help="a video (.mp4, .mov, ...), an image, or a folder of images")
+    p.add_argument("--out", required=True, help="the sequence .npz to write")
+    head = p.add_mutually_exclusive_group()
+    head.add_argument(
+        "--bundle",
+        metavar="DIR",
+        help="track with an avatar's own head and expression basis (its coefficients then "
+        "drive that avatar; its landmark embedding where it has one)",
+    )
+    head.add_argument("--flame", help="FLAME .pkl/.npz (default: the built-in stand-in head)")
+    p.add_argument(
+        "--landmarks",
+        metavar="EMB.npz",
+        help="the head's FLAME -> MediaPipe embedding (default: the bundle's, else built on "
+        "the head with the detector, about 7 s)",
+    )
+    p.add_argument(
+        "--fov",
+        type=finite_float,
+        default=30.0,
+        help="the camera's vertical field of view, degrees",
+    )
+    p.add_argument(
+        "--smoothing",
+        type=finite_float,
+        default=0.0,
+        help="temporal smoothing: the weight of every parameter's squared change between "
+        "frames (0: none; stored in the output)",
+    )
+    p.add_argument(
+        "--expression",
+        type=non_negative_int,
+        default=50,
+        help="expression components fitted (at most the head's)",
+    )
+    p.add_argument(
+        "--identity",
+        type=non_negative_int,
+        default=0,
+        help="identity components fitted once over all frames (a FLAME file's; 0: none)",
+    )
+    p.add_argument("--steps", type=positive_int, default=300, help="fit steps (Adam)")
+    p.add_argument(
+        "--fps",
+        type=finite_float,
+        help="frames per second of an image folder (a video's own is used)",
+    )
+    p.add_argument(
+        "--max-frames",
+        type=positive_int,
+        default=90_000,
+        help="refuse longer inputs (default 90,000)",
+    )
+    p.add_argument(
+        "--detector-python",
+        help="a Python with mediapipe (default: $DIFFHEAD_DETECTOR_PYTHON, else the one "
+        "`diffhead landmarks --install-detector` made)",
+    )
+    add_overwrite_option(p, "--out file")
+    p.set_defaults(func=commands.cmd_track, computes=True)
+
+
 def _add_demo(sub, commands) -> None:
     p = sub.add_parser("demo", help="the end-to-end offline demo")
     p.add_argument("out", nargs="?", default="demo-out")
@@ -797,6 +866,7 @@ def build_parser(commands=None) -> argparse.ArgumentParser:
     _add_landmarks(sub, commands)
     _add_toy_world(sub, commands)
     _add_sample_clip(sub, commands)
+    _add_track(sub, commands)
     _add_demo(sub, commands)
     for command in sub.choices.values():  # every option's default shown in --help
         command.formatter_class = DefaultsHelpFormatter

@@ -63,6 +63,10 @@ def _image(path: Path) -> np.ndarray:
         with Image.open(path) as image:
             _scale_for(*image.size, str(path))  # the declared size first, then the pixels
             return np.asarray(image.convert("RGB"))
+    except Image.DecompressionBombError:  # PIL's own guard, before the size is known here
+        raise ValueError(
+            f"{path}: declares a frame too large to read; at most {MAX_SIDE} a side is read"
+        ) from None
     except (UnidentifiedImageError, OSError) as exc:
         raise ValueError(f"{path}: not an image diffhead can read ({type(exc).__name__})") from None
 

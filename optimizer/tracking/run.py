@@ -36,29 +36,74 @@ class TrackResult:
     embedding: str  # where the landmark embedding came from
 
 
-def head_and_embedding(flame: str | None, landmarks: str | None, detector, say=print):
-    """The head's arrays (regions derived) and its embedding with the pupils; the embedding
-    built by ``detector`` on the neutral head when no file is given."""
+def bundle_head_arrays(folder: str):
+    """An avatar bundle's head as HeadArrays: its neutral mesh (the identity baked in), its
+    expression basis, correctives, joints and skinning; no identity components to fit."""
+    from diffhead_formats.bundle import read_bundle
+    from diffhead_formats.constants import JOINT_NAMES
+
+    from ..head.flame_file import HeadArrays
+    from ..head.regions import derive_regions
+
+    rig = read_bundle(folder).rig
+    v = rig["v_template"].astype(np.float64)
+    faces = rig["f"].astype(np.int64)
+    parents = rig["kintree_table"][0].astype(np.int64)
+    parents[0] = -1
+    return HeadArrays(
+        v_template=v,
+        faces=faces,
+        shapedirs=np.zeros((len(v), 3, 0)),
+        exprdirs=rig["shapedirs"].astype(np.float64),
+        posedirs=rig["posedirs"].astype(np.float64),
+        J_regressor=rig["J_regressor"].astype(np.float64),
+        weights=rig["weights"].astype(np.float64),
+        parents=parents,
+        joint_names=tuple(JOINT_NAMES),
+        uv_coords=rig["vt"].astype(np.float64),
+        uv_faces=rig["ft"].astype(np.int64),
+        regions=derive_regions(v, faces),
+        source=str(folder),
+    ).validate()
+
+
+def head_and_embedding(
+    flame: str | None, landmarks: str | None, detector, say=print, bundle: str | None = None
+):
+    """The head's arrays (regions derived) and its embedding with the pupils: the head a
+    bundle's, a FLAME file's or the stand-in's; the embedding a file's, the bundle's own, or
+    built by ``detector`` on the neutral head."""
     from ..head.mesh import connected_components
     from ..head.model import head_model_from_arrays, load_head_model
     from ..landmarks.embedding import LandmarkEmbedding, load_landmark_embedding
 
-    if flame is None:
+    bundle_landmarks = None
+    if bundle is not None:
+        from diffhead_formats.bundle import read_bundle
+
+        arrays = bundle_head_arrays(bundle)
+        bundle_landmarks = read_bundle(bundle).meta.get("landmarks")
+    elif flame is None:
         from ..head.standin import standin_head_arrays
 
-        head = head_model_from_arrays(standin_head_arrays())
+        arrays = head_model_from_arrays(standin_head_arrays()).arrays
     else:
-        head = load_head_model(flame)
-    arrays = head.arrays
+        arrays = load_head_model(flame).arrays
     if landmarks is not None:
         embedding, source = load_landmark_embedding(landmarks, arrays.faces), str(landmarks)
+    elif bundle_landmarks:
+        embedding = LandmarkEmbedding(
+            np.asarray(bundle_landmarks["vertices"], np.int64),
+            np.asarray(bundle_landmarks["barycentric"], np.float64),
+            np.asarray(bundle_landmarks["mediapipe"], np.int64),
+        )
+        source = "the bundle's own"
     else:
         from ..landmarks.embed import build_embedding
 
         say("diffhead track: building the head's landmark embedding (the detector on 7 views)")
         built, _ = build_embedding(arrays.v_template, arrays.faces, detector)
-        faces = np.asarray(arrays.faces, np.int64)
-        embedding = LandmarkEmbedding(faces[built.face], built.barycentric, built.mediapipe)
+        embedding = built.on_vertices(arrays.faces)
         source = "built from the head's neutral renders"
     eyeballs = arrays.regions.get("eyeballs")
     if eyeballs is not None and eyeballs.any():
@@ -88,6 +133,8 @@ def track(
     max_frames: int = MAX_FRAMES,
     detector=None,
     say=print,
+    bundle: str | None = None,
+    detector_python: str | None = None,
 ) -> TrackResult:
     """Track ``source`` into the sequence ``out`` (written atomically). ``detector``: a
     :class:`~optimizer.landmarks.detector.FaceMeshDetector` (one is started when None)."""
@@ -104,9 +151,11 @@ def track(
     if own:
         from ..landmarks.detector import FaceMeshDetector
 
-        detector = FaceMeshDetector()
+        detector = FaceMeshDetector(detector_python)
     try:
-        arrays, embedding, embedding_source = head_and_embedding(flame, landmarks, detector, say)
+        arrays, embedding, embedding_source = head_and_embedding(
+            flame, landmarks, detector, say, bundle=bundle
+        )
         start, points, found = time.perf_counter(), [], []
         for image in tqdm(
             frames, total=frames.count or None, desc="detect", unit="frame", mininterval=0.5

@@ -20,7 +20,6 @@ import torch
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
-from optimizer.landmarks.embed import shaded_views  # noqa: E402
 from optimizer.tracking.fit import TrackConfig  # noqa: E402
 from optimizer.tracking.run import head_and_embedding, track  # noqa: E402
 
@@ -41,20 +40,24 @@ def known_motion(T: int, E: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]
     return expression, pose
 
 
-def render_frames(arrays, expression, pose, folder: Path, size: int = 512) -> None:
+def render_frames(arrays, embedding, expression, pose, folder: Path, size: int = 512):
+    """The posed head painted from its embedding (lips, brows, irises:
+    ``optimizer/landmarks/painted.py``), from the front, a PNG per frame; returns the vertices."""
     from PIL import Image
 
     from optimizer.head.model import HeadModel
+    from optimizer.landmarks.painted import paint_face, painted_views
 
     model = HeadModel(arrays, dtype=torch.float64)
     with torch.no_grad():
         vertices = model.vertices(
             expression=torch.as_tensor(expression), pose=torch.as_tensor(pose)
         ).numpy()
+    albedo = paint_face(arrays.v_template, embedding, arrays.regions)
     folder.mkdir(parents=True, exist_ok=True)
     for k, v in enumerate(vertices):
-        image, _, _ = shaded_views(v, arrays.faces, [(0.0, 0.0)], size)
-        Image.fromarray(image[0]).save(folder / f"frame_{k:04d}.png")
+        image = painted_views(v, arrays.faces, albedo, [(0.0, 0.0)], size)[0]
+        Image.fromarray(image).save(folder / f"frame_{k:04d}.png")
     return vertices
 
 
@@ -107,7 +110,7 @@ def main() -> int:
     with FaceMeshDetector() as detector, tempfile.TemporaryDirectory() as tmp:
         arrays, embedding, _ = head_and_embedding(args.flame, None, detector)
         expression, pose = known_motion(args.frames, arrays.exprdirs.shape[2])
-        truth = render_frames(arrays, expression, pose, Path(tmp) / "frames")
+        truth = render_frames(arrays, embedding, expression, pose, Path(tmp) / "frames")
         rows = []
         for smoothing in (float(s) for s in args.smoothing.split(",")):
             out = Path(tmp) / f"track_{smoothing:g}.npz"
