@@ -759,6 +759,8 @@ def cmd_sample_clip(args: argparse.Namespace) -> int:
 
 
 def cmd_track(args: argparse.Namespace) -> int:
+    from diffhead_formats.protocol import event_line
+
     from .outputs import check_file_targets
     from .tracking.fit import TrackConfig
     from .tracking.run import track
@@ -786,6 +788,9 @@ def cmd_track(args: argparse.Namespace) -> int:
         bundle=args.bundle,
         detector_python=args.detector_python,
         say=lambda line: print(line, file=sys.stderr),
+        events=(lambda event: print(event_line(event), flush=True))
+        if args.progress == "json"
+        else None,
     )
     missing = result.frames - result.tracked
     print(
@@ -794,7 +799,8 @@ def cmd_track(args: argparse.Namespace) -> int:
         + f", {result.tracked} with a face"
         + (f", {missing} interpolated" if missing else "")
         + f"; reprojection {result.error_px:.2f} px mean; detector {result.detect_fps:.1f} "
-        f"frames/s, fit {result.fit_fps:.1f} frames/s; embedding: {result.embedding}"
+        f"frames/s, fit {result.fit_fps:.1f} frames/s; embedding: {result.embedding}",
+        file=sys.stderr if args.progress == "json" else sys.stdout,  # stdout: the events only
     )
     return 0
 

@@ -829,6 +829,12 @@ def _add_track(sub, commands) -> None:
         help="a Python with mediapipe (default: $DIFFHEAD_DETECTOR_PYTHON, else the one "
         "`diffhead landmarks --install-detector` made)",
     )
+    p.add_argument(
+        "--progress",
+        choices=("bar", "json"),
+        default="bar",
+        help="json: one event a line on stdout (docs: the protocol's progress and done events)",
+    )
     add_overwrite_option(p, "--out file")
     p.set_defaults(func=commands.cmd_track, computes=True)
 

@@ -13,6 +13,10 @@
 - ``rollback``: ``iteration``, ``lr_scale``: a non-finite step was undone;
 - ``done``: ``iteration``, ``total``, ``bundle`` (the bundle folder written), ``device``.
 
+``diffhead track --progress json`` prints ``progress`` events (``phase`` ``detect``: frames
+read, then ``fit``: the fit's steps; ``iteration``, ``total``, ``it_per_s``, ``eta_s``) and
+a ``done`` event with ``sequence`` (the ``.npz`` written), ``frames`` and ``tracked``.
+
 ``diffhead batch --progress json`` prints, while an avatar runs, its ``avatar_progress`` events
 (``prompt``, ``seed``, ``folder``, ``iteration``, ``total``, ``eta_s``, ``device``: its own
 optimiser's progress, at most one a second per avatar), per avatar finished an ``avatar`` event

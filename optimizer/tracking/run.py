@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from diffhead_formats.protocol import DONE, PROGRESS
+
 from .fit import OVAL, TrackConfig, fit_frames
 from .frames import MAX_FRAMES, open_frames
 
@@ -112,6 +114,37 @@ def head_and_embedding(
     return arrays, embedding, source
 
 
+class _ProgressEvents:
+    """The protocol's ``progress`` events of a track, at most a few a second: ``iteration`` of
+    ``total`` frames detected or fit steps done, its rate and ETA."""
+
+    def __init__(self, send) -> None:
+        self.send = send
+        self.phase, self.started, self.last = None, 0.0, 0.0
+
+    def __call__(self, phase: str, done: int, total: int) -> None:
+        if self.send is None:
+            return
+        now = time.perf_counter()
+        if phase != self.phase:
+            self.phase, self.started, self.last = phase, now, 0.0
+        if now - self.last < 0.25 and done < total:
+            return
+        self.last = now
+        elapsed = now - self.started
+        rate = done / elapsed if elapsed > 0.05 else 0.0  # none yet at a phase's first event
+        self.send(
+            {
+                "event": PROGRESS,
+                "phase": phase,
+                "iteration": int(done),
+                "total": int(total),
+                "it_per_s": rate,
+                "eta_s": (total - done) / rate if rate > 0 else None,
+            }
+        )
+
+
 def interpolate_missing(values: np.ndarray, tracked: np.ndarray) -> np.ndarray:
     """``values (T, ...)`` with the untracked frames linearly interpolated between the nearest
     tracked ones (held at the ends)."""
@@ -135,10 +168,15 @@ def track(
     say=print,
     bundle: str | None = None,
     detector_python: str | None = None,
+    events=None,
 ) -> TrackResult:
     """Track ``source`` into the sequence ``out`` (written atomically). ``detector``: a
-    :class:`~optimizer.landmarks.detector.FaceMeshDetector` (one is started when None)."""
+    :class:`~optimizer.landmarks.detector.FaceMeshDetector` (one is started when None).
+    ``events``: called with the protocol's ``progress`` events (phase ``detect``, then ``fit``)
+    and its ``done`` event (``sequence``, the file written) instead of progress bars."""
     from tqdm import tqdm
+
+    progress_events = _ProgressEvents(events)
 
     from diffhead_formats.sequence import FlameSequence, write_sequence
 
@@ -158,8 +196,14 @@ def track(
         )
         start, points, found = time.perf_counter(), [], []
         for image in tqdm(
-            frames, total=frames.count or None, desc="detect", unit="frame", mininterval=0.5
+            frames,
+            total=frames.count or None,
+            desc="detect",
+            unit="frame",
+            mininterval=0.5,
+            disable=events is not None,
         ):
+            progress_events("detect", len(points) + 1, max(frames.count, len(points) + 1))
             detected = detector(image)
             found.append(detected is not None and len(detected) >= 478)
             points.append(detected if found[-1] else np.zeros((478, 2)))
@@ -176,12 +220,13 @@ def track(
             f"{source}: the detector found no face in any of its {T} frames; nothing written"
         )
     detected = np.stack(points)
-    bar = tqdm(total=1, desc="fit", unit="step", mininterval=0.5)
+    bar = tqdm(total=1, desc="fit", unit="step", mininterval=0.5, disable=events is not None)
 
     def progress(done: int, total: int) -> None:
         bar.total = total
         bar.n = done
         bar.refresh()
+        progress_events("fit", done, total)
 
     start = time.perf_counter()
     try:
@@ -215,6 +260,8 @@ def track(
         extra["shape"] = fitted.shape
     sequence = FlameSequence(expression, pose, source=str(source), fps=frames.fps, name=out.stem)
     write_sequence(out, sequence, extra=extra)
+    if events is not None:
+        events({"event": DONE, "sequence": str(out), "frames": T, "tracked": int(tracked.sum())})
     return TrackResult(
         out,
         T,

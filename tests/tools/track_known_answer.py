@@ -98,17 +98,44 @@ def compare(arrays, truth_vertices, truth_pose, path: Path) -> dict:
     }
 
 
+def fixture_bundle(folder: Path):
+    """The real-topology fixture (tests/conftest.py's real_flame_arrays) written as a bundle with
+    the FLAME site's embedding: ``(arrays, embedding, bundle folder)``."""
+    from optimizer.landmarks.embedding import load_landmark_embedding
+    from tests.blender_addon.engine_reference import write_head_arrays_bundle
+    from tests.conftest import FLAME_PARTIAL, real_flame_arrays
+
+    data = dict(np.load(FLAME_PARTIAL))
+    arrays = real_flame_arrays(data)
+    path = folder / "embedding.npz"
+    np.savez(path, **{k: data[k] for k in ("lmk_face_idx", "lmk_b_coords", "landmark_indices")})
+    embedding = load_landmark_embedding(path, arrays.faces)
+    bundle = write_head_arrays_bundle(arrays, folder / "bundle", landmarks=embedding)
+    return arrays, embedding, str(bundle)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=24)
     parser.add_argument("--flame", default=None)
+    parser.add_argument(
+        "--head",
+        choices=("standin", "fixture"),
+        default="standin",
+        help="fixture: the real FLAME topology from ../shared with its synthetic basis and the "
+        "FLAME site's 105-point embedding, tracked as a bundle (--bundle)",
+    )
     parser.add_argument("--smoothing", default="0,1")
     parser.add_argument("--steps", type=int, default=300)
     args = parser.parse_args()
     from optimizer.landmarks.detector import FaceMeshDetector
 
     with FaceMeshDetector() as detector, tempfile.TemporaryDirectory() as tmp:
-        arrays, embedding, _ = head_and_embedding(args.flame, None, detector)
+        bundle = None
+        if args.head == "fixture":
+            arrays, embedding, bundle = fixture_bundle(Path(tmp))
+        else:
+            arrays, embedding, _ = head_and_embedding(args.flame, None, detector)
         expression, pose = known_motion(args.frames, arrays.exprdirs.shape[2])
         truth = render_frames(arrays, embedding, expression, pose, Path(tmp) / "frames")
         rows = []
@@ -116,7 +143,7 @@ def main() -> int:
             out = Path(tmp) / f"track_{smoothing:g}.npz"
             config = TrackConfig(smoothing=smoothing, steps=args.steps, expression=10)
             result = track(str(Path(tmp) / "frames"), str(out), config, flame=args.flame,
-                           fps=25, detector=detector)  # fmt: skip
+                           fps=25, detector=detector, bundle=bundle)  # fmt: skip
             rows.append((smoothing, result, compare(arrays, truth, pose, out)))
     print(
         "\n| smoothing | neck (deg) | jaw (deg) | gaze (deg) | vertices mean / max (mm) | face (mm) | reprojection (px) | fit (frames/s) | detector (frames/s) |"
@@ -128,7 +155,8 @@ def main() -> int:
             f"{c['vertex_mm_mean']:.2f} / {c['vertex_mm_max']:.1f} | {c['face_mm_mean']:.2f} | "
             f"{c['reprojection_px']:.2f} | {result.fit_fps:.1f} | {result.detect_fps:.1f} |"
         )
-    print(f"\n{args.frames} frames of 512 px, {args.flame or 'the stand-in head'}")
+    head = "the real FLAME topology (fixture)" if args.head == "fixture" else args.flame or "the stand-in head"
+    print(f"\n{args.frames} frames of 512 px, {head}")
     return 0
 
 
