@@ -28,7 +28,7 @@ from .diffhead_formats.layout import (
     run_folder,
 )
 from .diffhead_formats.protocol import CANCELLED_RETURNCODES, NOTE, PROGRESS, STAGE, duration_text
-from .jobs import GenerateRequest, OptimiserJob
+from .jobs import GenerateRequest, OptimiserJob, TrackRequest
 from .names import PREVIEW_IMAGE
 from .properties import DEFAULT_OUTPUT, FROM_PREFERENCES, preferences, settings
 
@@ -246,8 +246,11 @@ def _push_undo(label: str) -> None:
 
 
 def finish(job: OptimiserJob) -> None:
-    """The job has ended: import its bundle, or say why there is none."""
-    if job.killed:
+    """The job has ended: import its bundle (a track: key its sequence on the avatar), or say
+    why there is none."""
+    if isinstance(job.request, TrackRequest):
+        _finish_track(job)
+    elif job.killed:
         State.error = job.cancel_message
         State.status = "killed"
     elif job.returncode == 0 and job.bundle:
@@ -259,6 +262,58 @@ def finish(job: OptimiserJob) -> None:
         State.error = job.error or f"the optimiser exited with code {job.returncode}"
         State.status = "failed"
     State.job = None
+
+
+def _finish_track(job: OptimiserJob) -> None:
+    """Animate from Video has ended: the sequence keyed on its avatar as an NLA strip at the
+    current frame (the avatar's own action stays), or why not."""
+    request = job.request
+    if job.returncode == 0 and job.sequence:
+        from .diffhead_formats.sequence import load_sequence
+        from .rig.animation import keyframe_sequence
+
+        rig = bpy.data.objects.get(request.rig)
+        if rig is None:
+            State.error = f"the avatar {request.rig!r} is gone; the sequence is in {job.sequence}"
+            State.status = "failed"
+        else:
+            scene = bpy.context.scene
+            report = keyframe_sequence(rig, load_sequence(job.sequence), scene, as_strip=True)
+            _push_undo("Animate from Video")
+            State.status = f"done: {report}"
+    elif job.returncode in CANCELLED_RETURNCODES or job.cancel_requested_at is not None:
+        State.status = "tracking cancelled; nothing was written"
+    else:
+        State.error = job.error or f"the tracker exited with code {job.returncode}"
+        State.status = "failed"
+    State.job = None
+
+
+def track_request(context, rig, video: str) -> TrackRequest:
+    """Animate from Video's job for ``rig``: its bundle's head, the sequence beside the video
+    (``<video>.track.npz``, or ``.track-2.npz`` ... where that exists: nothing is replaced)."""
+    from .names import BUNDLE_PROPERTY
+
+    prefs = preferences(context)
+    python = prefs.python if prefs else ""
+    if not python:
+        raise ValueError(
+            "set the optimiser's Python in the add-on preferences (Edit > Preferences > Add-ons > diffhead)"
+        )
+    bundle = rig.get(BUNDLE_PROPERTY, "")
+    if not bundle or not os.path.isfile(os.path.join(bundle, META_FILE)):
+        raise ValueError(
+            f"{rig.name}'s bundle ({bundle or 'unknown'}) is not there any more: the tracker "
+            "fits the avatar's own head and expression basis from it"
+        )
+    video = bpy.path.abspath(video)
+    if not os.path.exists(video):
+        raise ValueError(f"no such video, image or folder: {video}")
+    stem = os.path.splitext(video.rstrip(os.sep))[0]
+    out, n = f"{stem}.track.npz", 2
+    while os.path.exists(out):
+        out, n = f"{stem}.track-{n}.npz", n + 1
+    return TrackRequest(video=video, bundle=bundle, out=out, rig=rig.name, python=python)
 
 
 def apply_events(events, job: OptimiserJob | None = None) -> None:

@@ -34,6 +34,7 @@ from .diffhead_formats.protocol import DONE, PROGRESS
 
 __all__ = [
     "GenerateRequest",
+    "TrackRequest",
     "OptimiserJob",
     "check_python",
     "MIN_CANCEL_WAIT_S",
@@ -110,6 +111,29 @@ class GenerateRequest:
         return cmd + list(self.extra)
 
 
+@dataclass
+class TrackRequest:
+    """Animate from Video: ``diffhead track VIDEO --bundle BUNDLE --out OUT`` for the avatar
+    ``rig`` (its armature's name), the sequence then keyed on it."""
+
+    video: str
+    bundle: str
+    out: str
+    rig: str
+    python: str = sys.executable
+    smoothing: float = 0.0
+    offline: bool = False  # the tracker loads no model from a hub
+
+    def command(self) -> list[str]:
+        cmd = optimiser_command(
+            self.python, "track", self.video, "--bundle", self.bundle, "--out", self.out,
+            "--progress", "json",
+        )  # fmt: skip
+        if self.smoothing:
+            cmd += ["--smoothing", str(self.smoothing)]
+        return cmd
+
+
 def check_python(python: str) -> tuple[bool, str]:
     """Can ``python`` import the optimiser and torch? Returns ``(ok, message)``."""
     if not python or not Path(python).exists():
@@ -137,7 +161,7 @@ class OptimiserJob:
 
     def __init__(
         self,
-        request: GenerateRequest,
+        request: GenerateRequest | TrackRequest,
         command: list[str] | None = None,
         min_wait_s: float = MIN_CANCEL_WAIT_S,
     ) -> None:
@@ -152,6 +176,7 @@ class OptimiserJob:
         self.events: queue.Queue = queue.Queue()
         self.latest: dict = {}
         self.bundle: str | None = None
+        self.sequence: str | None = None  # a track's output (its done event)
         self.returncode: int | None = None
         self.process = OptimiserProcess(self.command, env=OFFLINE_ENV if request.offline else None)
 
@@ -206,6 +231,7 @@ class OptimiserJob:
                 self.latest = event
             elif event.get("event") == DONE:
                 self.bundle = event.get("bundle")
+                self.sequence = event.get("sequence")
         if self.cancelling and time.monotonic() >= self.cancel_deadline:
             self._kill()
         if self.returncode is None:  # never blocks: Blender's main thread calls this from a timer

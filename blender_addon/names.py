@@ -45,6 +45,7 @@ __all__ = [
     "OP_RANDOM_POSE",
     "OP_REMOVE_DRIVEN_KEYS",
     "OP_APPLY_PRESET",
+    "OP_ANIMATE_FROM_VIDEO",
     "OP_EXPORT_AVATAR",
     "OP_EXPORT_SEQUENCE",
     "OP_CHECK_PYTHON",
@@ -173,6 +174,7 @@ OP_ADD_EYE_TARGET = "diffhead.add_eye_target"
 OP_POSE_CORRECTIVES = "diffhead.pose_correctives"
 OP_REMOVE_DRIVEN_KEYS = "diffhead.remove_driven_bone_keys"
 OP_APPLY_PRESET = "diffhead.apply_preset"
+OP_ANIMATE_FROM_VIDEO = "diffhead.animate_from_video"
 
 #: the empty the eyes look at (``<rig name><suffix>``), made by Add Eye Target
 EYE_TARGET_SUFFIX = "_eye_target"

@@ -207,6 +207,54 @@ class DIFFHEAD_OT_import_sequence(_OnAvatar, bpy.types.Operator):
         return {"FINISHED"}
 
 
+class DIFFHEAD_OT_animate_from_video(_OnAvatar, bpy.types.Operator):
+    """Track a face in a video (or an image, or a folder of frames) with the optimiser's tracker, a separate process, and key it on the active avatar as an NLA strip at the current frame"""
+
+    bl_idname = names.OP_ANIMATE_FROM_VIDEO
+    bl_label = "Animate from Video"
+
+    filepath: StringProperty(name="Video", subtype="FILE_PATH")
+    filter_glob: StringProperty(
+        default="*.mp4;*.mov;*.avi;*.mkv;*.webm;*.m4v;*.png;*.jpg;*.jpeg", options={"HIDDEN"}
+    )
+    smoothing: bpy.props.FloatProperty(
+        name="Smoothing",
+        default=0.0,
+        min=0.0,
+        soft_max=10.0,
+        description="Temporal smoothing of the fit (0: none): the weight of each parameter's "
+        "squared change between frames",
+    )
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        from .rig.animation import find_rig
+
+        if not generation.settle():
+            self.report({"ERROR"}, "diffhead: a job is already running")
+            return {"CANCELLED"}
+        try:
+            request = generation.track_request(context, find_rig(context.object), self.filepath)
+        except ValueError as exc:
+            self.report({"ERROR"}, f"diffhead: {exc}")
+            return {"CANCELLED"}
+        request.smoothing = self.smoothing
+        generation.start(request)
+        if bpy.app.background:
+            generation.wait()
+            if State.error:
+                self.report({"ERROR"}, f"diffhead: {State.error}")
+                return {"CANCELLED"}
+            self.report({"INFO"}, f"diffhead: {State.status}")
+            return {"FINISHED"}
+        generation.watch()
+        self.report({"INFO"}, f"diffhead: tracking {request.video} into {request.out}")
+        return {"FINISHED"}
+
+
 class DIFFHEAD_OT_reset_pose(_OnAvatar, bpy.types.Operator):
     """Set the neutral expression and the rest pose"""
 

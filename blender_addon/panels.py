@@ -52,9 +52,27 @@ class DIFFHEAD_PT_avatar(_Sidebar, bpy.types.Panel):
         row.operator(names.OP_RESET_POSE, icon="LOOP_BACK")
         row.operator(names.OP_RANDOM_POSE, icon="MOD_NOISE")
         layout.operator(names.OP_IMPORT_SEQUENCE, icon="ACTION")
+        _animate_from_video(layout)
         row = layout.row(align=True)
         row.operator(names.OP_EXPORT_AVATAR, icon="EXPORT")
         row.operator(names.OP_EXPORT_SEQUENCE, icon="ACTION", text="Export Sequence")
+
+
+def _animate_from_video(layout) -> None:
+    """Animate from Video, and while a track runs its progress and Cancel."""
+    from .jobs import TrackRequest
+
+    job = State.job
+    row = layout.row()
+    row.enabled = job is None
+    row.operator(names.OP_ANIMATE_FROM_VIDEO, icon="FILE_MOVIE")
+    if job is not None and isinstance(job.request, TrackRequest):
+        layout.progress(factor=State.progress, text=State.status or "tracking")
+        row = layout.row()
+        row.enabled = not job.cancelling
+        row.operator(names.OP_CANCEL, icon="CANCEL", text="Cancel Tracking")
+    elif State.status.startswith(("tracking", "done: keyframed")):
+        layout.label(text=State.status)
 
 
 class _AvatarSubpanel(_Sidebar):

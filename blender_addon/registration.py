@@ -20,6 +20,7 @@ CLASSES = (
     properties.DiffheadSettings,
     operators.DIFFHEAD_OT_import_avatar,
     operators.DIFFHEAD_OT_import_sequence,
+    operators.DIFFHEAD_OT_animate_from_video,
     operators.DIFFHEAD_OT_reset_pose,
     operators.DIFFHEAD_OT_random_pose,
     operators.DIFFHEAD_OT_remove_driven_keys,

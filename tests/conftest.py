@@ -69,6 +69,21 @@ def flame_partial_embedding(flame_partial, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def astronaut() -> Path:
+    """scikit-image's astronaut photograph (NASA, public domain), a real face, from the
+    installed wheel (the dev extra); skipped where scikit-image is not installed."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("skimage")
+    if spec is None or not spec.submodule_search_locations:
+        pytest.skip("scikit-image (the dev extra) is not installed: no real photograph")
+    path = Path(list(spec.submodule_search_locations)[0]) / "data" / "astronaut.png"
+    if not path.is_file():
+        pytest.skip(f"scikit-image has no {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
 def ringnet_static() -> dict:
     import pickle
 

@@ -155,7 +155,11 @@ def main() -> int:
             f"{c['vertex_mm_mean']:.2f} / {c['vertex_mm_max']:.1f} | {c['face_mm_mean']:.2f} | "
             f"{c['reprojection_px']:.2f} | {result.fit_fps:.1f} | {result.detect_fps:.1f} |"
         )
-    head = "the real FLAME topology (fixture)" if args.head == "fixture" else args.flame or "the stand-in head"
+    head = (
+        "the real FLAME topology (fixture)"
+        if args.head == "fixture"
+        else args.flame or "the stand-in head"
+    )
     print(f"\n{args.frames} frames of 512 px, {head}")
     return 0
 

@@ -6,7 +6,6 @@ but the refusals that need no detector do not."""
 
 from __future__ import annotations
 
-import importlib.resources
 import struct
 import sys
 import zlib
@@ -23,25 +22,16 @@ from optimizer.cli import main
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _astronaut() -> Path:
-    """scikit-image's astronaut photograph (NASA, public domain), from the installed wheel."""
-    try:
-        path = importlib.resources.files("skimage") / "data" / "astronaut.png"
-    except ModuleNotFoundError:
-        pytest.skip("scikit-image (the dev extra) is not installed: no real photograph")
-    return Path(str(path))
-
-
 @pytest.fixture(scope="module")
 def detector_ready(face_mesh):
     return face_mesh
 
 
-def test_the_astronaut_is_tracked_to_within_a_few_pixels(detector_ready, tmp_path):
+def test_the_astronaut_is_tracked_to_within_a_few_pixels(detector_ready, astronaut, tmp_path):
     """One real photograph: the fitted stand-in's landmarks reproject within 2.5 px of the
     detected ones on average over the fitted points (measured 2026-12-25: 1.51 px at 512 px)."""
     out = tmp_path / "astronaut.npz"
-    assert main(["track", str(_astronaut()), "--out", str(out)]) == 0
+    assert main(["track", str(astronaut), "--out", str(out)]) == 0
     data = np.load(out)
     assert data["expression"].shape[0] == 1 and data["pose"].shape == (1, 15)
     assert bool(data["tracked"][0]) and float(data["error_px"][0]) < 2.5
@@ -49,13 +39,15 @@ def test_the_astronaut_is_tracked_to_within_a_few_pixels(detector_ready, tmp_pat
     assert sequence.fps is None and len(sequence.pose) == 1
 
 
-def test_the_neck_follows_the_astronaut_turned_in_the_image_plane(detector_ready, tmp_path):
+def test_the_neck_follows_the_astronaut_turned_in_the_image_plane(
+    detector_ready, astronaut, tmp_path
+):
     """Frames made from the photograph by rotations about the face (with shifts and a scale):
     the tracked neck's roll relative to the first frame follows the rotation applied, within
     1.5 degrees (measured 2026-12-25: within 0.4), and a smaller face is farther away."""
     from PIL import Image
 
-    image = Image.open(_astronaut()).convert("RGB")
+    image = Image.open(astronaut).convert("RGB")
     W, H = image.size
     applied = [
         (0.0, 0, 0, 1.0),
