@@ -69,6 +69,7 @@ def test_avatar_panel_shows_the_operators_sliders_and_joints(blender, smoke_bund
         "diffhead.reset_pose",
         "diffhead.random_pose",
         "diffhead.import_sequence",
+        "diffhead.animate_from_video",
         "diffhead.export_avatar",
         "diffhead.export_sequence",
     ]
