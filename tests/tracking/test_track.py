@@ -44,7 +44,8 @@ def test_the_neck_follows_the_astronaut_turned_in_the_image_plane(
 ):
     """Frames made from the photograph by rotations about the face (with shifts and a scale):
     the tracked neck's roll relative to the first frame follows the rotation applied, within
-    1.5 degrees (measured 2026-12-25: within 0.4), and a smaller face is farther away."""
+    1.5 degrees (measured 2026-12-25: within 0.3), and a smaller face is farther away (1.68 m
+    against 1.45 m for 0.85 of the size)."""
     from PIL import Image
 
     image = Image.open(astronaut).convert("RGB")
