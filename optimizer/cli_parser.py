@@ -812,7 +812,7 @@ def _add_track(sub, commands) -> None:
         default=0,
         help="identity components fitted once over all frames (a FLAME file's; 0: none)",
     )
-    p.add_argument("--steps", type=positive_int, default=300, help="fit steps (Adam)")
+    p.add_argument("--steps", type=positive_int, default=120, help="fit steps (Adam)")
     p.add_argument(
         "--fps",
         type=finite_float,

@@ -32,6 +32,11 @@ from ..head import lbs as lbs_math
 from ..head.flame_file import HeadArrays
 from ..landmarks.embedding import LEFT_PUPIL, RIGHT_PUPIL, LandmarkEmbedding
 
+#: the fit's arithmetic: float32 fits to the same pixel as float64 and runs up to 2.6 times
+#: faster on a few frames (16 frames: 15.1 against 5.7 frames/s at 120 steps; 200 frames: 21.1
+#: against 19.7; measured 2026-12-25)
+DTYPE = torch.float32
+
 __all__ = ["TrackConfig", "LandmarkHead", "Camera", "FitResult", "fit_frames", "OVAL"]
 
 #: MediaPipe's face-oval points (FACEMESH_FACE_OVAL): left out of the fit
@@ -48,7 +53,10 @@ class TrackConfig:
     identity: int = 0  # identity components fitted once, shared by every frame (0: none)
     smoothing: float = 0.0  # temporal smoothing: weight of the squared change between frames
     robust_px: float = 3.0  # the robust error's scale, pixels at the image's size
-    steps: int = 300  # Adam steps of the full fit (the rigid stage takes a third as many)
+    #: Adam steps of the full fit (the rigid stage takes a third as many). 120: 2.5 times the
+    #: speed of 300 for 0.03 px more reprojection on the known-answer video and 0.1 px on the
+    #: astronaut (docs/tracking.md, Speed)
+    steps: int = 120
     lr: float = 0.02
     expression_prior: float = 1e-3  # weight of |psi|^2 (coefficients in units of sigma)
     identity_prior: float = 1e-3
@@ -70,7 +78,7 @@ class LandmarkHead:
     ``(B, S + E)`` coefficients and ``(B, J, 3)`` axis-angles (FLAME's LBS on the subset)."""
 
     def __init__(self, arrays: HeadArrays, embedding: LandmarkEmbedding, E: int, S: int) -> None:
-        f64 = torch.float64
+        f64 = DTYPE
         used, inverse = np.unique(embedding.vertices, return_inverse=True)
         dirs = np.concatenate([arrays.shapedirs[:, :, :S], arrays.exprdirs[:, :, :E]], axis=2)
         self.num_shape, self.num_expression = S, E
@@ -130,8 +138,8 @@ class FitResult:
 def _initial_translation(head: LandmarkHead, detected: np.ndarray, camera: Camera) -> np.ndarray:
     """``(T, 3)``: the head placed so that its landmarks' spread and centre match the detection's."""
     rest = head.points(
-        torch.zeros(1, head.dirs.shape[2], dtype=torch.float64),
-        torch.zeros(1, 5, 3, dtype=torch.float64),
+        torch.zeros(1, head.dirs.shape[2], dtype=DTYPE),
+        torch.zeros(1, 5, 3, dtype=DTYPE),
     )[0].numpy()
     model_spread = np.linalg.norm(rest[:, :2] - rest[:, :2].mean(0), axis=1).mean()
     out = np.zeros((len(detected), 3))
@@ -168,10 +176,10 @@ def fit_frames(
         raise ValueError(
             f"the embedding names face-mesh point {index.max()}, the detection has {detected.shape[1]}"
         )
-    target = torch.as_tensor(detected[:, index], dtype=torch.float64)  # (T, L, 2)
-    weight = torch.tensor([0.0 if int(i) in OVAL else 1.0 for i in index], dtype=torch.float64)
+    target = torch.as_tensor(detected[:, index], dtype=DTYPE)  # (T, L, 2)
+    weight = torch.tensor([0.0 if int(i) in OVAL else 1.0 for i in index], dtype=DTYPE)
     pupils = torch.tensor([int(i) in (RIGHT_PUPIL, LEFT_PUPIL) for i in index])
-    f64 = torch.float64
+    f64 = DTYPE
     translation = torch.tensor(
         _initial_translation(head, detected[:, index], camera), dtype=f64, requires_grad=True
     )

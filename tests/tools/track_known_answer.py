@@ -126,7 +126,7 @@ def main() -> int:
         "FLAME site's 105-point embedding, tracked as a bundle (--bundle)",
     )
     parser.add_argument("--smoothing", default="0,1")
-    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--steps", type=int, default=120)
     args = parser.parse_args()
     from optimizer.landmarks.detector import FaceMeshDetector
 

@@ -29,7 +29,7 @@ def detector_ready(face_mesh):
 
 def test_the_astronaut_is_tracked_to_within_a_few_pixels(detector_ready, astronaut, tmp_path):
     """One real photograph: the fitted stand-in's landmarks reproject within 2.5 px of the
-    detected ones on average over the fitted points (measured 2026-12-25: 1.51 px at 512 px)."""
+    detected ones on average over the fitted points (measured 2026-12-25: 1.59 px at 512 px)."""
     out = tmp_path / "astronaut.npz"
     assert main(["track", str(astronaut), "--out", str(out)]) == 0
     data = np.load(out)
