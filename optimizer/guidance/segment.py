@@ -403,8 +403,17 @@ def region_candidates(foreground: Tensor) -> Tensor:
 def unet_logits(model, images: Tensor) -> Tensor:
     """``(N, 1, H, W)`` a segmentation ``UNet2DModel``'s logits of ``(N, 3, H, W)`` images in
     [0, 1] (its inputs in [-1, 1], its time input fixed at 0): the one convention its training
-    (``toy_world/segmenter.py``) and :class:`UNetSegmenter` share."""
+    (``toy_world/segmenter.py``) and :class:`UNetSegmenter` share. A model whose
+    ``sample_size`` is smaller than the images sees them downsampled (area) to it, and its logits
+    are upsampled (bilinear) back, as SAM predicts masks at a quarter of its input and upsamples
+    them."""
     t = torch.zeros(len(images), dtype=torch.long, device=images.device)
+    size = int(getattr(model.config, "sample_size", 0) or 0)
+    H, W = images.shape[-2:]
+    if 0 < size < max(H, W):
+        small = F.interpolate(images, size=(size, size), mode="area")
+        logits = model(small * 2 - 1, t).sample
+        return F.interpolate(logits, size=(H, W), mode="bilinear", align_corners=False)
     return model(images * 2 - 1, t).sample
 
 

@@ -127,6 +127,7 @@ WORLD_SIZES: dict[str, dict] = {
             "unet_channels": (32, 64, 96, 96),
             "unet_attention": (False, True, True, False),
         },
+        "segmenter": {"input_size": 128},
     },
 }
 
@@ -165,6 +166,8 @@ class ToyTrainConfig:
             self.models = ModelsConfig(**self.models)
         if isinstance(self.world, dict):
             self.world = WorldConfig(**self.world)
+        if isinstance(self.segmenter, dict):
+            self.segmenter = SegmenterTrainConfig(**self.segmenter)
         self.segmenter.seed = self.seed
         for name in (
             "images",
@@ -210,12 +213,19 @@ class ToyTrainConfig:
         return config
 
     def settings(self) -> dict:
-        """The settings a checkpoint must share to be resumed (all but the logging)."""
+        """The run's settings (all but the logging), as ``toy_world.json`` records them."""
         d = dataclasses.asdict(self)
         d.pop("log_every")
         d.pop("checkpoint_every")
         d["segmenter"].pop("log_every")
         return json.loads(json.dumps(d))
+
+    def checkpoint_settings(self) -> dict:
+        """The settings a checkpoint must share to be resumed: :meth:`settings` but the
+        segmenter's, whose phase is never in a checkpoint (a resumed run trains it whole)."""
+        d = self.settings()
+        d.pop("segmenter")
+        return d
 
 
 def check_output(out: Path, overwrite: bool = False) -> None:
@@ -451,7 +461,10 @@ def _read_checkpoint(checkpoint: Path, config: ToyTrainConfig) -> dict:
         state = load_plain(checkpoint)
     except Exception as exc:
         raise ValueError(f"toy-world train: {checkpoint}: {load_failure(exc)}") from None
-    if not isinstance(state, dict) or state.get("settings") != config.settings():
+    stored = state.get("settings") if isinstance(state, dict) else None
+    if isinstance(stored, dict):
+        stored = {k: v for k, v in stored.items() if k != "segmenter"}
+    if stored != config.checkpoint_settings():
         raise ValueError(
             f"toy-world train: {checkpoint} was written with other settings (seed, sizes or steps); "
             "rerun without --resume to start again"
@@ -650,7 +663,10 @@ def main_segmenter(args) -> int:
         raise FileExistsError(
             f"toy-world segmenter: {out / SEGMENTER_FOLDER} exists; pass --overwrite to replace it"
         )
-    config = SegmenterTrainConfig(seed=args.seed, threads=args.threads)
+    recorded = json.loads((out / MARKER).read_text()).get("settings", {}).get("segmenter", {})
+    config = SegmenterTrainConfig(
+        seed=args.seed, threads=args.threads, input_size=recorded.get("input_size")
+    )
     if args.steps is not None:
         config.steps = args.steps
     if args.images is not None:

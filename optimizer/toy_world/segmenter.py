@@ -26,7 +26,8 @@ mask views look, and labelled with what the world knows is there.
   followed: a ratchet that moved two avatars 7.7 cm down in 400 iterations.
 - **Labels**: the world's own coverage (head plus hat or tall hat) at image size, above 0.5.
 - **The model**: ``diffusers.UNet2DModel`` (four levels, 8-16-32-64 channels), its time input
-  fixed at 0, one output channel of logits; binary cross-entropy, AdamW. Saved with
+  fixed at 0, one output channel of logits, at the images' size or (``input_size``, the finer
+  world's) at a smaller one, its logits upsampled back (``guidance.segment.unet_logits``); binary cross-entropy, AdamW. Saved with
   ``save_pretrained`` into ``segmenter/`` of the world's model folder, beside
   ``segmenter.json`` (settings, loss curve, held-out IoU), and loaded by
   ``segment.kind = "unet"`` (``guidance/segment.py``, ``UNetSegmenter``).
@@ -96,6 +97,10 @@ class SegmenterTrainConfig:
     reframe_scale: float = 0.25
     reframe_shift: float = 0.15
     channels: tuple[int, ...] = (8, 16, 32, 64)
+    #: the side the model sees (None: the world's image size). The finer world's segmenter sees
+    #: its 256 px images at 128 and its logits are upsampled back (``unet_logits``): at 256 px a
+    #: training step took 10 s on one thread against 1.3 s at 128 (measured 2026-12-25)
+    input_size: int | None = None
     log_every: int = 50
     threads: int = 1
 
@@ -107,6 +112,11 @@ class SegmenterTrainConfig:
                 )
         if self.steps < 0:
             raise ValueError(f"toy-world segmenter: steps must not be negative, got {self.steps}")
+        if self.input_size is not None and (self.input_size < 16 or self.input_size % 8):
+            raise ValueError(
+                f"toy-world segmenter: input_size must be a multiple of 8 of at least 16, got "
+                f"{self.input_size}"
+            )
         for name in (
             "mask_background_share",
             "unnamed_skin_share",
@@ -287,7 +297,7 @@ def train_segmenter(
             world, vae, config, FIRST_INDEX + config.images, config.validation_images
         )
         torch.manual_seed(config.seed + 2)
-        model = build_segmenter_unet(config.channels, world.config.image_size)
+        model = build_segmenter_unet(config.channels, config.input_size or world.config.image_size)
         optim = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=0.0)
         g = torch.Generator().manual_seed(config.seed + 3)
         losses = []
