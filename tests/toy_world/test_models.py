@@ -244,8 +244,16 @@ def test_an_interrupted_run_resumes_to_the_same_models(tmp_path):
     assert (
         not out.exists() and (tmp_path / "cut.train" / "checkpoint.pt").is_file()
     )  # nothing half-written
-    resumed = train(out, config, resume=True, report=lambda _: None)
+    # the segmenter's settings may change on resume: its phase is never in a checkpoint (here
+    # it sees the images at half size, as the finer world's does)
+    changed = small_config(0, 3, 4, images=8, clip_steps=2)
+    changed.log_every = changed.checkpoint_every = 1
+    changed.segmenter.input_size = 64
+    resumed = train(out, changed, resume=True, report=lambda _: None)
     assert resumed["losses"] == whole["losses"]
+    assert resumed["settings"]["segmenter"]["input_size"] == 64
+    segmenter = json.loads((out / "segmenter" / "config.json").read_text())
+    assert segmenter["sample_size"] == 64
     a, b = (
         (tmp_path / n / "unet" / "diffusion_pytorch_model.safetensors").read_bytes()
         for n in ("whole", "cut")
