@@ -40,6 +40,7 @@ __all__ = [
     "Preset",
     "PRESETS",
     "FittedPreset",
+    "LandmarkModel",
     "fit_preset",
     "fit_presets",
     "MOUTH_CORNERS",
@@ -217,7 +218,7 @@ def _landmark_vertices(landmarks: dict) -> tuple[np.ndarray, np.ndarray, np.ndar
     return mediapipe, vertices, bary
 
 
-class _LandmarkModel:
+class LandmarkModel:
     """The embedded landmarks of one rig as an affine function of the expression, per jaw angle:
     ``points(c) = base + basis @ c``, ``(L, 3)`` each, in millimetres."""
 
@@ -252,12 +253,12 @@ class _LandmarkModel:
         return self.row.get(int(mediapipe))
 
 
-def _rows(model: _LandmarkModel, preset: Preset, base, basis):
+def _rows(model: LandmarkModel, preset: Preset, base, basis):
     """The weighted least-squares rows ``(M, E)`` and right-hand sides ``(M,)`` of ``preset``
-    at one jaw angle, and the rows' owners (target index, or -1 for the hold rows)."""
-    A, b, owner = [], [], []
+    at one jaw angle."""
+    A, b = [], []
     named: set[int] = set()
-    for t, target in enumerate(preset.targets):
+    for target in preset.targets:
         if isinstance(target, Move):
             for m in target.landmarks:
                 i = model.index(m)
@@ -269,7 +270,6 @@ def _rows(model: _LandmarkModel, preset: Preset, base, basis):
                 w = np.sqrt(target.weight)
                 A.append(w * basis[i])
                 b.append(w * (want - base[i]))
-                owner += [t] * 3
         else:
             i, j = model.index(target.upper), model.index(target.lower)
             if i is None or j is None:
@@ -278,7 +278,6 @@ def _rows(model: _LandmarkModel, preset: Preset, base, basis):
             w = np.sqrt(target.weight)
             A.append(w * (basis[i, 1] - basis[j, 1])[None])
             b.append(w * np.array([target.mm - (base[i, 1] - base[j, 1])]))
-            owner.append(t)
     touched = {
         feature
         for feature, points in FEATURES.items()
@@ -288,13 +287,12 @@ def _rows(model: _LandmarkModel, preset: Preset, base, basis):
     hold = [i for i, m in enumerate(model.mediapipe) if int(m) in held_points and i not in named]
     target_rows = sum(len(rows) for rows in b)
     if not target_rows:  # none of the preset's landmarks is embedded: nothing to fit
-        return np.zeros((0, model.E)), np.zeros(0), np.zeros(0, np.int64)
+        return np.zeros((0, model.E)), np.zeros(0)
     if hold:
         w = np.sqrt(HOLD_WEIGHT * target_rows / (3 * len(hold)))
         A.append(w * basis[hold].reshape(-1, model.E))
         b.append(w * (model.neutral[hold] - base[hold]).ravel())
-        owner += [-1] * (3 * len(hold))
-    return np.concatenate(A), np.concatenate(b), np.asarray(owner)
+    return np.concatenate(A), np.concatenate(b)
 
 
 def _bounded_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -317,7 +315,7 @@ def _bounded_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     return c
 
 
-def _report(model: _LandmarkModel, preset: Preset, points: np.ndarray) -> list[dict]:
+def _report(model: LandmarkModel, preset: Preset, points: np.ndarray) -> list[dict]:
     out = []
     for target in preset.targets:
         if isinstance(target, Move):
@@ -359,16 +357,16 @@ def _report(model: _LandmarkModel, preset: Preset, points: np.ndarray) -> list[d
 
 
 def fit_preset(
-    rig: dict, landmarks: dict, preset: Preset, model: _LandmarkModel | None = None
+    rig: dict, landmarks: dict, preset: Preset, model: LandmarkModel | None = None
 ) -> FittedPreset:
     """``preset`` fitted on ``rig`` (a bundle's ``avatar.npz`` arrays) through ``landmarks``
     (``avatar.json``'s ``landmarks``: ``mediapipe``, ``vertices``, ``barycentric``)."""
-    model = model or _LandmarkModel(rig, landmarks)
+    model = model or LandmarkModel(rig, landmarks)
     lo, hi = preset.jaw_degrees
 
     def solve(angle: float):
         base, basis = model.at_jaw(angle)
-        A, b, _ = _rows(model, preset, base, basis)
+        A, b = _rows(model, preset, base, basis)
         if not len(b):  # neutral, or nothing embedded to fit
             return 0.0, angle, np.zeros(model.E), base
         c = _bounded_solve(A, b)
@@ -388,5 +386,5 @@ def fit_preset(
 
 def fit_presets(rig: dict, landmarks: dict, presets=PRESETS) -> list[FittedPreset]:
     """Every preset fitted on one head (the landmark model built once)."""
-    model = _LandmarkModel(rig, landmarks)
+    model = LandmarkModel(rig, landmarks)
     return [fit_preset(rig, landmarks, p, model) for p in presets]

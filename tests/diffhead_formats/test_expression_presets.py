@@ -12,8 +12,8 @@ from diffhead_formats.expression_presets import (
     LIPS_INNER,
     PRESETS,
     Gap,
+    LandmarkModel,
     Preset,
-    _LandmarkModel,
     fit_preset,
     fit_presets,
 )
@@ -62,7 +62,7 @@ def test_the_landmarks_are_affine_in_the_expression_at_a_fixed_jaw(real):
     the landmarks an affine function of the coefficients, so one linear solve per jaw angle is
     exact. Checked against the articulation itself at random coefficients."""
     rig, landmarks = real
-    model = _LandmarkModel(rig, landmarks)
+    model = LandmarkModel(rig, landmarks)
     rng = np.random.default_rng(0)
     for degrees in (0.0, 12.5):
         base, basis = model.at_jaw(degrees)
@@ -91,7 +91,7 @@ def test_a_target_the_basis_can_reach_is_met(real):
     """A lip gap that a known coefficient vector gives is met by the fit (to 0.1 mm), whatever
     vector it picks: the solve finds what the basis can do."""
     rig, landmarks = real
-    model = _LandmarkModel(rig, landmarks)
+    model = LandmarkModel(rig, landmarks)
     base, basis = model.at_jaw(0.0)
     i, j = model.index(LIPS_INNER[0]), model.index(LIPS_INNER[1])
     c = np.zeros(model.E)
@@ -105,7 +105,7 @@ def test_the_eyes_sides_are_the_heads_own(real, standin_head):
     """MediaPipe's "left" eye is the subject's left: +X on FLAME's mesh (the presets' blink
     left closes that one)."""
     for rig, landmarks in (real, standin_head):
-        model = _LandmarkModel(rig, landmarks)
+        model = LandmarkModel(rig, landmarks)
         for side, sign in (("left", 1.0), ("right", -1.0)):
             for m in EYE_LIDS[side]:
                 assert np.sign(model.neutral[model.index(m), 0]) == sign
