@@ -45,6 +45,16 @@ def test_presets_are_fitted_at_import_and_play_as_the_bundle_articulates(
         action = bpy.data.actions[preset_action_name(arm.name, stored[name]["label"])]
         assert action.asset_data is not None and action.use_fake_user
         assert action[PRESETS_PROPERTY] == name
+        # as Blender's pose library applies it (Pose.apply_pose_from_action: every bone when
+        # none is selected), from the rest pose
+        bpy.ops.diffhead.reset_pose()
+        for pb in arm.pose.bones:  # 5.0 keeps the selection on the pose bone, 4.5 on the bone
+            setattr(pb if hasattr(pb, "select") else pb.bone, "select", False)
+        arm.pose.apply_pose_from_action(action, evaluation_time=1.0)
+        worst[name] = max(
+            worst[name],
+            np.abs(mesh_now(bpy, mesh) - avatar.vertices(fit.expression, fit.pose)).max(),
+        )
     print({k: f"{v:.1e}" for k, v in worst.items()})
     assert max(worst.values()) < 1e-6
     bpy.ops.diffhead.reset_pose()
