@@ -49,7 +49,7 @@ def test_presets_are_fitted_at_import_and_play_as_the_bundle_articulates(
         # none is selected), from the rest pose
         bpy.ops.diffhead.reset_pose()
         for pb in arm.pose.bones:  # 5.0 keeps the selection on the pose bone, 4.5 on the bone
-            setattr(pb if hasattr(pb, "select") else pb.bone, "select", False)
+            (pb if hasattr(pb, "select") else pb.bone).select = False
         arm.pose.apply_pose_from_action(action, evaluation_time=1.0)
         worst[name] = max(
             worst[name],
