@@ -17,6 +17,20 @@ def standin_path(tmp_path_factory) -> Path:
     return write_standin_head(tmp_path_factory.mktemp("assets") / "head.pkl")
 
 
+@pytest.fixture
+def one_thread():
+    """torch on one CPU thread for the test. Multi-threaded kernels add floats in an order that
+    depends on the threads (differences of 1e-7), and on a loaded machine a hundred optimiser
+    steps carried them to IoUs from 0.938 to 0.973 in one test; with one thread a run is bit for
+    bit reproducible, which is what resuming must preserve and a threshold may rely on."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def offline_models(tmp_path_factory) -> dict:
     """Tiny random-weight SD / SAM / CLIP folders, as `diffhead make-offline-assets` writes them."""

@@ -93,16 +93,6 @@ def _trainer(tmp_path, name, tiny_guidance, **overrides):
     return Trainer(smoke_config(tmp_path, **overrides), tmp_path / name, guidance=tiny_guidance)
 
 
-@pytest.fixture
-def one_thread():
-    # multi-threaded CPU kernels add floats in a thread-dependent order (differences of 1e-7);
-    # with one thread a run is bit-for-bit reproducible, which is what resuming must preserve
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.mark.parametrize(
     "sets",
     [

@@ -178,7 +178,7 @@ def test_full_circle_training_reaches_every_texel_the_bake_sees(tmp_path, mode):
         assert variance < 1e-3 and suffixes == {" front view"}
 
 
-def test_silhouette_converges_to_a_known_deformed_head(tmp_path, tiny_guidance):
+def test_silhouette_converges_to_a_known_deformed_head(tmp_path, tiny_guidance, one_thread):
     # the target is 8 % narrower and taller everywhere; at the paper's weights (L_off a mean
     # over vertices: with the old sum over them the offset term held the IoU near 0.94 and the
     # test needed a tenth of the paper's 0.5)
