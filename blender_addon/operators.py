@@ -233,26 +233,21 @@ class DIFFHEAD_OT_animate_from_video(_OnAvatar, bpy.types.Operator):
     def execute(self, context):
         from .rig.animation import find_rig
 
-        if not generation.settle():
-            self.report({"ERROR"}, "diffhead: a job is already running")
-            return {"CANCELLED"}
-        try:
-            request = generation.track_request(context, find_rig(context.object), self.filepath)
-        except ValueError as exc:
-            self.report({"ERROR"}, f"diffhead: {exc}")
-            return {"CANCELLED"}
-        request.smoothing = self.smoothing
-        generation.start(request)
-        if bpy.app.background:
-            generation.wait()
-            if State.error:
-                self.report({"ERROR"}, f"diffhead: {State.error}")
-                return {"CANCELLED"}
-            self.report({"INFO"}, f"diffhead: {State.status}")
-            return {"FINISHED"}
-        generation.watch()
-        self.report({"INFO"}, f"diffhead: tracking {request.video} into {request.out}")
-        return {"FINISHED"}
+        def request():
+            track = generation.track_request(context, find_rig(context.object), self.filepath)
+            track.smoothing = self.smoothing
+            return track
+
+        result = _start_job(self, request)
+        job = State.job  # None once a background wait has finished it
+        if result == {"FINISHED"}:
+            self.report(
+                {"INFO"},
+                f"diffhead: {State.status}"
+                if job is None
+                else f"diffhead: tracking {job.request.video} into {job.request.out}",
+            )
+        return result
 
 
 class DIFFHEAD_OT_reset_pose(_OnAvatar, bpy.types.Operator):
@@ -662,7 +657,7 @@ class DIFFHEAD_OT_generate(bpy.types.Operator):
         return _no_job_running(cls)
 
     def execute(self, context):
-        return _start_job(self, context)
+        return _start_job(self, lambda: generation.prepare(context))
 
 
 class DIFFHEAD_OT_edit_avatar(bpy.types.Operator):
@@ -689,18 +684,18 @@ class DIFFHEAD_OT_edit_avatar(bpy.types.Operator):
     def execute(self, context):
         from .rig.animation import find_rig
 
-        return _start_job(self, context, find_rig(context.object))
+        return _start_job(self, lambda: generation.prepare(context, find_rig(context.object)))
 
 
-def _start_job(operator, context, rig=None) -> set[str]:
-    """Start (Generate) or edit (``rig``): a job like the panel's, followed by its timer, or
-    waited for in background mode."""
+def _start_job(operator, make_request) -> set[str]:
+    """Start the job ``make_request()`` returns (Generate, an edit, a track): followed by its
+    timer, or waited for in background mode."""
     if not generation.settle():
         operator.report({"ERROR"}, "diffhead: a job is already running")
         return {"CANCELLED"}
     try:
-        request = generation.prepare(context, rig)
-    except ValueError as exc:  # no optimiser Python, or a bundle in the way
+        request = make_request()
+    except ValueError as exc:  # no optimiser Python, a bundle in the way, no video
         operator.report({"ERROR"}, f"diffhead: {exc}")
         return {"CANCELLED"}
     generation.start(request)

@@ -537,6 +537,15 @@ def _add_view(sub, commands) -> None:
     p.set_defaults(func=commands.cmd_view)
 
 
+def add_detector_python_option(p) -> None:
+    """``--detector-python``: the Python MediaPipe's face mesh runs in (embed, track)."""
+    p.add_argument(
+        "--detector-python",
+        help="a Python with mediapipe (default: $DIFFHEAD_DETECTOR_PYTHON, else the one "
+        "`diffhead landmarks --install-detector` made)",
+    )
+
+
 def _add_landmarks(sub, commands) -> None:
     p = sub.add_parser(
         "landmarks",
@@ -591,11 +600,7 @@ def _add_landmarks(sub, commands) -> None:
     t.add_argument(
         "--picture", help="write a PNG: the detected points on a render, and the embedding's"
     )
-    t.add_argument(
-        "--detector-python",
-        help="a Python with mediapipe (default: $DIFFHEAD_DETECTOR_PYTHON, else "
-        "the one --install-detector made)",
-    )
+    add_detector_python_option(t)
     add_overwrite_option(t, "--out, --json or --picture file (never an input)")
     t.set_defaults(landmarks_func=commands.cmd_landmarks_embed)
 
@@ -824,11 +829,7 @@ def _add_track(sub, commands) -> None:
         default=90_000,
         help="refuse longer inputs (default 90,000)",
     )
-    p.add_argument(
-        "--detector-python",
-        help="a Python with mediapipe (default: $DIFFHEAD_DETECTOR_PYTHON, else the one "
-        "`diffhead landmarks --install-detector` made)",
-    )
+    add_detector_python_option(p)
     p.add_argument(
         "--progress",
         choices=("bar", "json"),

@@ -275,12 +275,9 @@ def smplx_vertices(rig: dict, expression, pose) -> np.ndarray:
     return verts.numpy()
 
 
-def write_head_arrays_bundle(arrays, folder, landmarks=None) -> Path:
-    """A bundle of HeadArrays (no identity shape: the template is the head), a grey texture;
-    ``landmarks``, a LandmarkEmbedding on its vertices, goes into ``avatar.json``."""
-    from optimizer.bundle.writer import write_bundle
-
-    rig = {
+def head_rig(arrays) -> dict:
+    """HeadArrays as a bundle's rig arrays (no identity shape: the template is the head)."""
+    return {
         "v_template": arrays.v_template,
         "f": arrays.faces,
         "shapedirs": arrays.exprdirs,
@@ -291,18 +288,21 @@ def write_head_arrays_bundle(arrays, folder, landmarks=None) -> Path:
         "vt": arrays.uv_coords,
         "ft": arrays.uv_faces,
     }
+
+
+def write_head_arrays_bundle(arrays, folder, landmarks=None) -> Path:
+    """A bundle of HeadArrays (:func:`head_rig`), a grey texture; ``landmarks``, a
+    LandmarkEmbedding on its vertices, goes into ``avatar.json``."""
+    from optimizer.bundle.writer import landmarks_entry, write_bundle
+
     meta = {
         "prompt": "real topology",
         "generator": "tests",
         "joint_names": list(arrays.joint_names),
     }
     if landmarks is not None:
-        meta["landmarks"] = {
-            "mediapipe": landmarks.mediapipe.tolist(),
-            "vertices": landmarks.vertices.tolist(),
-            "barycentric": landmarks.barycentric.tolist(),
-        }
-    return write_bundle(folder, meta, rig, np.full((32, 32, 3), 160, np.uint8), None)
+        meta["landmarks"] = landmarks_entry(landmarks)
+    return write_bundle(folder, meta, head_rig(arrays), np.full((32, 32, 3), 160, np.uint8), None)
 
 
 def glb_carried_weights(weights, limit: int = 4, floor: float = 1e-4) -> np.ndarray:

@@ -17,32 +17,13 @@ from diffhead_formats.expression_presets import (
     fit_preset,
     fit_presets,
 )
-
-
-def rig_of(arrays) -> dict:
-    parents = np.where(arrays.parents < 0, 0, arrays.parents)
-    return {
-        "v_template": arrays.v_template,
-        "f": arrays.faces,
-        "shapedirs": arrays.exprdirs,
-        "posedirs": arrays.posedirs,
-        "J_regressor": arrays.J_regressor,
-        "weights": arrays.weights,
-        "kintree_table": np.stack([parents, np.arange(len(parents))]),
-    }
-
-
-def landmarks_of(embedding) -> dict:
-    return {
-        "mediapipe": embedding.mediapipe.tolist(),
-        "vertices": embedding.vertices.tolist(),
-        "barycentric": embedding.barycentric.tolist(),
-    }
+from optimizer.bundle.writer import landmarks_entry
+from tests.blender_addon.engine_reference import head_rig
 
 
 @pytest.fixture(scope="module")
 def real(flame_partial_arrays, flame_partial_embedding):
-    return rig_of(flame_partial_arrays), landmarks_of(flame_partial_embedding)
+    return head_rig(flame_partial_arrays), landmarks_entry(flame_partial_embedding)
 
 
 @pytest.fixture(scope="module")
@@ -51,10 +32,10 @@ def standin_head(face_mesh):
     from optimizer.evaluate.landmarks import geometry_embedding
     from optimizer.head.standin import standin_head_arrays
 
-    rig = rig_of(standin_head_arrays(0))
+    rig = head_rig(standin_head_arrays(0))
     embedding, why = geometry_embedding(rig, face_mesh)
     assert embedding is not None, why
-    return rig, landmarks_of(embedding)
+    return rig, landmarks_entry(embedding)
 
 
 def test_the_landmarks_are_affine_in_the_expression_at_a_fixed_jaw(real):

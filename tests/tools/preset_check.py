@@ -33,23 +33,12 @@ from diffhead_formats.expression_presets import (  # noqa: E402
     MOUTH_CORNERS,
     fit_presets,
 )
+from optimizer.bundle.writer import landmarks_entry  # noqa: E402
+from tests.blender_addon.engine_reference import head_rig  # noqa: E402
 
 SIZE = 512
 FOV = 30.0
 RADIUS = 0.7
-
-
-def rig_of(arrays) -> dict:
-    parents = np.where(arrays.parents < 0, 0, arrays.parents)
-    return {
-        "v_template": arrays.v_template,
-        "f": arrays.faces,
-        "shapedirs": arrays.exprdirs,
-        "posedirs": arrays.posedirs,
-        "J_regressor": arrays.J_regressor,
-        "weights": arrays.weights,
-        "kintree_table": np.stack([parents, np.arange(len(parents))]),
-    }
 
 
 def heads(which: str, detect):
@@ -61,7 +50,7 @@ def heads(which: str, detect):
         from optimizer.head.standin import standin_head_arrays
 
         a = standin_head_arrays(0)
-        embedding, why = geometry_embedding(rig_of(a), detect)
+        embedding, why = geometry_embedding(head_rig(a), detect)
         assert embedding is not None, why
         yield (
             "stand-in (its 24 named components)",
@@ -116,13 +105,8 @@ def main() -> int:
     rows = []
     with FaceMeshDetector() as detect:
         for title, a, embedding, regions in heads(args.head, detect):
-            rig = rig_of(a)
-            landmarks = {
-                "mediapipe": embedding.mediapipe,
-                "vertices": embedding.vertices,
-                "barycentric": embedding.barycentric,
-            }
-            fitted = fit_presets(rig, landmarks)
+            rig = head_rig(a)
+            fitted = fit_presets(rig, landmarks_entry(embedding))
             albedo = paint_face(a.v_template, embedding, regions)
             depth = float(
                 np.einsum("lkc,lk->lc", a.v_template[embedding.vertices], embedding.barycentric)[
